@@ -1,0 +1,140 @@
+"""The exact optimum of problem (12), in closed form.
+
+With P the null-space projector (9), a = P a_t(theta_us) and b = P H_uc^H, problem (12) reads
+max |a^H w|^2 s.t. |b^H w|^2 <= I, ||w||^2 <= P_um (w in range(P)). Its optimum lies in span{a, b}: writing
+w = x e1 + y e2 with e1 = a/||a|| and e2 the unit part of b orthogonal to e1, b = beta1 e1 + beta2 e2, either MRT in
+the null space already meets the SINR (P_um |beta1|^2 <= I), or both constraints are active, ||w||^2 = P_um and
+|beta1| x - beta2 |y| = sqrt(I), which fixes the split angle phi (x = sqrt(P_um) cos phi) in closed form.
+
+For K UAVs sharing one CU the problem stays tight (the SDR (14) of K blocks with K + 1 constraints has a rank-one
+solution), and its optimum splits the CU's interference budget among the UAVs; :class:`ExactBeamformer` finds the
+split by bisection on the Lagrange multiplier of (12b) and then applies the single-UAV closed form per UAV.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from marl_isac.beamforming.base import (
+    STATUS_INFEASIBLE,
+    STATUS_OK,
+    STATUS_SILENT,
+    BeamformerResult,
+    BeamformerUnsupported,
+    SlotCSI,
+    silent,
+)
+from marl_isac.beamforming.nullspace import project
+
+_TINY = 1e-12
+
+
+def _span_basis(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Orthonormal e1 = a/||a||, e2 and coordinates b = beta1 e1 + beta2 e2 (beta2 >= 0 real); batched (..., L)."""
+    norm_a = np.linalg.norm(a, axis=-1)
+    e1 = a / np.where(norm_a > 0, norm_a, 1.0)[..., None]
+    beta1 = np.sum(np.conj(e1) * b, axis=-1)
+    rest = b - beta1[..., None] * e1
+    beta2 = np.linalg.norm(rest, axis=-1)
+    e2 = rest / np.where(beta2 > 0, beta2, 1.0)[..., None]
+    return norm_a, e1, e2, beta1, beta2
+
+
+def exact_single(
+    a: np.ndarray, b: np.ndarray, budget: np.ndarray, p_max: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Closed-form optimum of max |a^H w|^2 s.t. |b^H w|^2 <= budget, ||w||^2 <= p_max, batched over (...).
+
+    a, b: (..., L) already projected into the null space; budget, p_max: (...) in W. A negative budget is
+    infeasible and gives w = 0. Returns (w (..., L), objective |a^H w|^2 (...)).
+    """
+    budget = np.asarray(budget, dtype=float)
+    p_max = np.broadcast_to(np.asarray(p_max, dtype=float), budget.shape)
+    norm_a, e1, e2, beta1, beta2 = _span_basis(a, b)
+    abs_b1 = np.abs(beta1)
+    safe_budget = np.clip(budget, 0.0, None)
+    mrt_ok = p_max * abs_b1**2 <= safe_budget
+    radius = np.sqrt(abs_b1**2 + beta2**2)
+    ratio = np.sqrt(safe_budget / np.where(p_max > 0, p_max, 1.0)) / np.where(radius > 0, radius, 1.0)
+    phi = np.arccos(np.clip(ratio, 0.0, 1.0)) - np.arctan2(beta2, abs_b1)
+    phi = np.where(mrt_ok, 0.0, np.clip(phi, 0.0, np.pi / 2))
+    x = np.sqrt(p_max) * np.cos(phi)
+    phase = np.where(abs_b1 > 0, np.conj(beta1) / np.where(abs_b1 > 0, abs_b1, 1.0), 1.0)
+    y = -np.sqrt(p_max) * np.sin(phi) * phase
+    w = x[..., None] * e1 + y[..., None] * e2
+    usable = (budget >= 0) & (norm_a > _TINY)
+    w = np.where(usable[..., None], w, 0.0)
+    return w, np.where(usable, norm_a**2 * x**2, 0.0)
+
+
+def exact_beams(
+    a_target: np.ndarray, a_bs: np.ndarray, h_uc: np.ndarray, budget: np.ndarray, p_max: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Batched single-UAV, single-CU optimum of (12) from raw steering vectors and channels.
+
+    a_target, a_bs, h_uc: (..., L) (h_uc a row, received = h_uc @ w); budget, p_max: (...). Returns (w, gain) with
+    gain = |a_t^H(theta_us) w|^2. This is the fast path used by the environment and the trajectory oracle.
+    """
+    a = project(a_bs, a_target)
+    b = project(a_bs, np.conj(h_uc))
+    return exact_single(a, b, budget, p_max)
+
+
+class ExactBeamformer:
+    """Closed-form optimum of (12) for one target and one CU, any number of UAVs (Sec. III-A, DESIGN.md 4)."""
+
+    name = "exact"
+
+    def __init__(self, bisection_steps: int = 80) -> None:
+        self.bisection_steps = bisection_steps
+
+    def __call__(self, csi: SlotCSI, power: np.ndarray | None = None) -> BeamformerResult:
+        """Return the optimal beams; raises :class:`BeamformerUnsupported` for T > 1 or C > 1."""
+        if csi.n_targets != 1 or csi.n_cus != 1:
+            raise BeamformerUnsupported(
+                f"beamformer 'exact' solves one target and one CU (got T = {csi.n_targets}, C = {csi.n_cus}); "
+                "use beamformer 'sdr' for several targets or CUs"
+            )
+        budget = float(csi.interference_budget()[0])
+        if budget < 0:
+            return silent(csi, STATUS_INFEASIBLE)
+        a = project(csi.a_bs, csi.a_target[:, 0, :])
+        b = project(csi.a_bs, np.conj(csi.h_uc[:, 0, :]))
+        weight = csi.alpha_us[:, 0] ** 2
+        if csi.n_uavs == 1:
+            w, _ = exact_single(a, b, np.array([budget]), csi.p_max)
+        else:
+            w = self._coupled(a, b, weight, budget, np.asarray(csi.p_max, dtype=float))
+        status = np.where(np.linalg.norm(a, axis=-1) > _TINY, STATUS_OK, STATUS_SILENT).astype(object)
+        return BeamformerResult(w, status)
+
+    def _coupled(self, a: np.ndarray, b: np.ndarray, weight: np.ndarray, budget: float, p_max: np.ndarray) -> np.ndarray:
+        """K UAVs, one shared interference budget: bisection on the multiplier, then per-UAV closed form."""
+        norm_a, e1, e2, beta1, beta2 = _span_basis(a, b)
+        mrt_interference = p_max * np.abs(beta1) ** 2
+        if mrt_interference.sum() <= budget:
+            return np.sqrt(p_max)[:, None] * e1 * (norm_a > _TINY)[:, None]
+        gain = weight * norm_a**2  # c ||a||^2
+        # Lagrangian per UAV: max v^H Q v, Q = c a a^H - lam b b^H in the {e1, e2} basis.
+        def spent(lam: float) -> np.ndarray:
+            q = np.zeros((len(gain), 2, 2), dtype=complex)
+            q[:, 0, 0] = gain - lam * np.abs(beta1) ** 2
+            q[:, 0, 1] = -lam * beta1 * beta2
+            q[:, 1, 0] = np.conj(q[:, 0, 1])
+            q[:, 1, 1] = -lam * beta2**2
+            _, vecs = np.linalg.eigh(q)
+            v = vecs[:, :, 1]
+            return p_max * np.abs(np.conj(beta1) * v[:, 0] + beta2 * v[:, 1]) ** 2
+
+        scale = float(np.max(gain / np.maximum(beta1.real**2 + beta1.imag**2 + beta2**2, _TINY)))
+        lo, hi = np.log(scale * 1e-12 + _TINY), np.log(scale * 1e12 + _TINY)
+        for _ in range(self.bisection_steps):
+            mid = 0.5 * (lo + hi)
+            if spent(np.exp(mid)).sum() > budget:
+                lo = mid
+            else:
+                hi = mid
+        share = spent(np.exp(hi))
+        share = share * (budget / share.sum()) if share.sum() > 0 else np.full_like(share, budget / len(share))
+        w, _ = exact_single(a, b, share, p_max)
+        return w

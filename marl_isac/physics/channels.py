@@ -1,0 +1,39 @@
+"""Communication channels of Sec. II-A, stored as rows h so that the received sample is h @ w."""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from marl_isac.physics.arrays import steering_vector
+
+
+def rician_scatter(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
+    """Samples of CN(0, 1) (unit total variance), the G_2 term of eq. (3)."""
+    return (rng.standard_normal(shape) + 1j * rng.standard_normal(shape)) / np.sqrt(2.0)
+
+
+def bs_cu_channel(
+    sin_theta_bc: ArrayLike,
+    distance_bc: ArrayLike,
+    n_bs: int,
+    beta0: float,
+    rician_k: float,
+    scatter: np.ndarray,
+) -> np.ndarray:
+    """Rician BS-CU row H_bc = sqrt(beta0 / ((K_R+1) d^2)) (sqrt(K_R) G_1^H + G_2^H), shape (..., M).
+
+    ``scatter`` holds the CN(0, I) samples G_2^H with shape (..., M) (see :func:`rician_scatter`); passing them in
+    keeps this function pure and lets callers draw all fading of a slot (or a Monte Carlo batch) at once.
+    """
+    u = np.asarray(sin_theta_bc, dtype=float)
+    d = np.asarray(distance_bc, dtype=float)
+    los = np.conj(steering_vector(u, n_bs))
+    scale = np.sqrt(beta0 / ((rician_k + 1.0) * d * d))[..., None]
+    return scale * (np.sqrt(rician_k) * los + scatter)
+
+
+def uav_cu_channel(sin_theta_uc: ArrayLike, distance_uc: ArrayLike, n_uav: int, beta0: float) -> np.ndarray:
+    """LoS UAV-CU row H_uc = sqrt(beta0) / d_uc G_u^H, shape (..., L)."""
+    d = np.asarray(distance_uc, dtype=float)
+    return (np.sqrt(beta0) / d)[..., None] * np.conj(steering_vector(sin_theta_uc, n_uav))
