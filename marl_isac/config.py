@@ -276,6 +276,7 @@ class RewardConfig(_Record):
 
     iota_d: float = 1.0
     iota_s: float = 10.0
+    iota_crb: float = 1.0
     time_penalty: float = -0.1
     terminal_reward: float = 10.0
     terminal_tolerance_m: float = 0.5
@@ -542,7 +543,7 @@ _UAV_KEYS = ("start_m", "end_m", "altitude_m", "antennas", "array_axis", "power_
 _TARGET_KEYS = ("position_m", "rcs_m2")
 _CU_KEYS = ("position_m",)
 _REWARD_KEYS = (
-    "iota_d", "iota_s", "time_penalty", "terminal_reward", "terminal_tolerance_m", "sinr_violation_penalty",
+    "iota_d", "iota_s", "iota_crb", "time_penalty", "terminal_reward", "terminal_tolerance_m", "sinr_violation_penalty",
     "power_violation", "team_reward",
 )  # fmt: skip
 _OBSERVATION_KEYS = ("time_left", "other_uavs", "own_power")
@@ -684,6 +685,7 @@ def scenario_from_dict(data: Mapping[str, Any]) -> Scenario:
     reward = RewardConfig(
         iota_d=rw.number("iota_d", defaults.iota_d, ge=0.0),
         iota_s=rw.number("iota_s", defaults.iota_s, ge=0.0),
+        iota_crb=rw.number("iota_crb", defaults.iota_crb, ge=0.0),
         time_penalty=rw.number("time_penalty", defaults.time_penalty),
         terminal_reward=rw.number("terminal_reward", defaults.terminal_reward),
         terminal_tolerance_m=rw.number("terminal_tolerance_m", defaults.terminal_tolerance_m, ge=0.0),

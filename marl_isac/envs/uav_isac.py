@@ -1,0 +1,370 @@
+"""The UAV-assisted ISAC PettingZoo ``ParallelEnv``: K UAVs and the BS are agents, the beamformer is a service.
+
+One step (one slot of dt seconds):
+1. every UAV's action (velocity in [-1, 1]^2 scaled by V_max, plus the AN power for agent-powered MRT) passes the
+   OSQP safety filter (speed bound, q_F reachable by the horizon (7e), flight area, separation), then the UAVs move;
+2. the slot's Rician fading is drawn from ``np_random``, the BS forms its beam from its action (the beam parameter
+   rho, see :meth:`marl_isac.scene.Scene.bs_beam`), and the beamformer service designs every UAV's AN beam at once;
+3. SINR (4), CRB (6) (or the Slepian-Bangs CRB for several targets), rewards (16), observations and infos follow.
+
+The paper's scenario (``envs/paper.toml``) is the degenerate case: one UAV, one target, one CU, BS on a fixed beam.
+Episodes have a fixed horizon: every agent is truncated after T_u / dt moves; nothing terminates early.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import gymnasium
+import numpy as np
+from gymnasium.utils import seeding
+from pettingzoo import ParallelEnv
+from pettingzoo.utils.conversions import parallel_to_aec
+
+from marl_isac.agents.policy import AgentContext
+from marl_isac.beamforming import make_beamformer
+from marl_isac.beamforming.base import Beamformer
+from marl_isac.config import Scenario, load_scenario
+from marl_isac.envs.safety import SafetyFilter
+from marl_isac.errors import ActionError
+from marl_isac.scene import Scene, SlotOutcome
+
+#: log-CRB observations are log(CRB / CRB_bs_only) times this factor, so that a 10 % CRB change is about 1.
+CRB_OBS_SCALE = 10.0
+
+
+class UavIsacEnv(ParallelEnv):
+    """Parallel environment of Sec. II generalised to K UAVs, T targets and C CUs (see module docstring).
+
+    Agents ``uav_0 ... uav_{K-1}`` and ``bs_0``. UAV action: Box([-1, 1]^2) velocity / V_max, or Box([-1, 1]^3) with
+    the AN power as third component (P_u = (a + 1) / 2 * P_um) when the beamformer is ``mrt_power`` (benchmark 4).
+    BS action: Box([0, 1]^1), the beam parameter rho (1 = all power on the sensing direction, the paper's beam;
+    0 = MRT to the CUs); it is used when ``bs.beam = "param"``, otherwise the scenario's fixed beam rule applies.
+    """
+
+    metadata = {"name": "uav_isac_v0", "render_modes": ["human", "rgb_array"], "is_parallelizable": True,
+                "render_fps": 10}
+
+    def __init__(
+        self,
+        scenario: Scenario | str | Path = "paper",
+        beamformer: str | Beamformer | None = None,
+        render_mode: str | None = None,
+        **overrides: Any,
+    ) -> None:
+        if isinstance(scenario, Scenario):
+            from marl_isac.config import with_overrides
+
+            self.scenario = with_overrides(scenario, overrides) if overrides else scenario
+        else:
+            self.scenario = load_scenario(scenario, **overrides)
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode = {render_mode!r}: must be one of {self.metadata['render_modes']} or None")
+        self.render_mode = render_mode
+        s = self.scenario
+        if beamformer is None:
+            beamformer = s.beamformer.kind
+        if isinstance(beamformer, str):
+            beamformer = make_beamformer(beamformer, n_randomizations=s.beamformer.n_randomizations)
+        self.beamformer: Beamformer = beamformer
+        self.agent_power = getattr(beamformer, "name", "") == "mrt_power"
+        self.scene = Scene(s)
+        self.n_uavs = s.n_uavs
+        self.uav_agents = [f"uav_{k}" for k in range(self.n_uavs)]
+        self.possible_agents = [*self.uav_agents, "bs_0"]
+        self.agents: list[str] = []
+        self.n_slots = s.n_slots
+        self.dt = s.dt_s
+        self.v_max = s.v_max_mps
+        self.start = np.array([u.start_m for u in s.uavs], dtype=float)  # (K, 3)
+        self.goal = np.array([u.end_m for u in s.uavs], dtype=float)
+        self.safety = SafetyFilter(
+            n_uavs=self.n_uavs, v_max=self.v_max, dt=self.dt, speed_norm=s.speed_norm, area_x=tuple(s.area_x_m),
+            area_y=tuple(s.area_y_m), min_separation=s.min_separation_m, goals=self.goal[:, :2],
+        )
+        self._center = np.array([np.mean(s.area_x_m), np.mean(s.area_y_m)])
+        self._half = np.array([np.ptp(s.area_x_m), np.ptp(s.area_y_m)]) / 2.0
+        self._diag = float(np.hypot(*(2 * self._half)))
+        # reference CRB: the BS alone (no UAV), with the fixed sensing beam
+        self.crb_ref = float(np.mean(self._bs_only_crb()))
+        self._log_crb_ref = float(np.log(self.crb_ref))
+
+        obs = s.observation
+        self._uav_obs_dim = 4 + int(obs.time_left) + 2 * (self.n_uavs - 1) * int(obs.other_uavs) + int(obs.own_power)
+        act_dim = 3 if self.agent_power else 2
+        self._observation_spaces = {a: self._box(self._uav_obs_dim) for a in self.uav_agents}
+        self._observation_spaces["bs_0"] = self._box(2 + s.n_cus)
+        self._action_spaces = {
+            a: gymnasium.spaces.Box(-1.0, 1.0, shape=(act_dim,), dtype=np.float32) for a in self.uav_agents
+        }
+        self._action_spaces["bs_0"] = gymnasium.spaces.Box(0.0, 1.0, shape=(1,), dtype=np.float32)
+        self.np_random, self._np_random_seed = seeding.np_random(None)
+        self._fig = None
+
+    # ------------------------------------------------------------------------------------------------ spaces
+    @staticmethod
+    def _box(n: int) -> gymnasium.spaces.Box:
+        return gymnasium.spaces.Box(-np.inf, np.inf, shape=(n,), dtype=np.float32)
+
+    def observation_space(self, agent: str) -> gymnasium.spaces.Box:
+        """The (cached) observation space of ``agent``."""
+        return self._observation_spaces[agent]
+
+    def action_space(self, agent: str) -> gymnasium.spaces.Box:
+        """The (cached) action space of ``agent``."""
+        return self._action_spaces[agent]
+
+    # ------------------------------------------------------------------------------------------------ state
+    @property
+    def positions(self) -> np.ndarray:
+        """Current UAV positions (K, 3), metres."""
+        return self._pos.copy()
+
+    @property
+    def steps_left(self) -> int:
+        """Moves left before the horizon."""
+        return self.n_slots - self._t
+
+    @property
+    def trajectory(self) -> np.ndarray:
+        """Positions visited so far, (n + 1, K, 3)."""
+        return np.array(self._path)
+
+    @property
+    def crb_history(self) -> np.ndarray:
+        """Mean-over-targets CRB of every visited position so far (rad^2); its mean is (7a)."""
+        return np.array(self._crb_hist)
+
+    def context(self, agent: str) -> AgentContext:
+        """The kinematic context of a UAV agent (or the BS) for scripted policies."""
+        k = self.uav_agents.index(agent) if agent in self.uav_agents else -1
+        pos = self._pos[k, :2].copy() if k >= 0 else np.zeros(2)
+        goal = self.goal[k, :2].copy() if k >= 0 else np.zeros(2)
+        return AgentContext(
+            agent=agent, index=k, position=pos, goal=goal, steps_left=self.n_slots - self._t, n_slots=self.n_slots,
+            v_max=self.v_max, dt=self.dt, speed_norm=self.scenario.speed_norm,
+            action_dim=self._action_spaces[agent].shape[0],
+        )
+
+    def _bs_only_crb(self) -> np.ndarray:
+        sc = self.scene
+        w_b = np.sqrt(sc.p_bs) * sc.sense_dir
+        csi = sc.csi(self.start, np.zeros((self.scenario.n_cus, sc.n_bs), dtype=complex), w_b)
+        return sc.crb(w_b, csi, np.zeros((self.n_uavs, sc.n_uav), dtype=complex))
+
+    # ------------------------------------------------------------------------------------------------ API
+    def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
+        """Start an episode at q_I; the first slot (position q[1]) is evaluated with fresh fading."""
+        if seed is not None:
+            self.np_random, self._np_random_seed = seeding.np_random(seed)
+        self.agents = list(self.possible_agents)
+        self.safety.reset()
+        self._t = 0
+        self._pos = self.start.copy()
+        self._path = [self._pos.copy()]
+        self._correction = np.zeros(self.n_uavs)
+        self._safety_status = "ok"
+        self._power_request = None
+        rho = None
+        self._last = self._evaluate(rho)
+        self._crb_hist = [self._last.crb_mean]
+        self._prev_log_crb = np.log(self._last.crb_mean)
+        self._prev_dist = np.linalg.norm(self._pos[:, :2] - self.goal[:, :2], axis=-1)
+        return self._observations(), self._infos(np.zeros(self.n_uavs, dtype=bool))
+
+    def step(self, actions: dict[str, np.ndarray]) -> tuple[dict, dict, dict, dict, dict]:
+        """Advance one slot: safety filter, move, fading, BS beam, beamformer service, SINR, CRB, rewards."""
+        if not self.agents:
+            raise RuntimeError("step() called on a finished episode: call reset() first")
+        velocity = np.zeros((self.n_uavs, 2))
+        power = np.zeros(self.n_uavs) if self.agent_power else None
+        for k, agent in enumerate(self.uav_agents):
+            a = self._check_action(agent, actions)
+            velocity[k] = np.clip(a[:2], -1.0, 1.0) * self.v_max
+            if power is not None:
+                power[k] = (np.clip(a[2], -1.0, 1.0) + 1.0) / 2.0 * self.scene.p_max[k]
+        rho = None
+        if "bs_0" in actions or self.scenario.bs.beam == "param":
+            bs_action = self._check_action("bs_0", actions)
+            if self.scenario.bs.beam == "param":
+                rho = float(np.clip(bs_action[0], 0.0, 1.0))
+        steps_left = self.n_slots - self._t
+        res = self.safety.project(self._pos[:, :2], velocity, steps_left)
+        self._pos[:, :2] = self._pos[:, :2] + res.velocity * self.dt
+        if steps_left == 1:  # (7e) by construction: land exactly on q_F
+            self._pos[:, :2] = self.goal[:, :2]
+        self._correction = res.correction
+        self._safety_status = res.status
+        self._t += 1
+        self._path.append(self._pos.copy())
+        self._power_request = power
+        self._last = self._evaluate(rho, power)
+        self._crb_hist.append(self._last.crb_mean)
+
+        rewards, violated = self._rewards()
+        done = self._t >= self.n_slots
+        terminations = {a: False for a in self.agents}
+        truncations = {a: done for a in self.agents}
+        observations = self._observations()
+        infos = self._infos(violated)
+        if done:
+            self.agents = []
+        if self.render_mode == "human":
+            self.render()
+        return observations, rewards, terminations, truncations, infos
+
+    def _check_action(self, agent: str, actions: dict[str, np.ndarray]) -> np.ndarray:
+        if agent not in actions:
+            raise ActionError(f"actions[{agent!r}] is missing: step() needs an action for every live agent")
+        space = self._action_spaces[agent]
+        raw = actions[agent]
+        try:
+            a = np.asarray(raw)
+        except Exception:  # noqa: BLE001 - anything that is not array-like
+            raise ActionError(f"actions[{agent!r}] = {raw!r}: must be an array of shape {space.shape}") from None
+        if a.dtype.kind not in "fiu":
+            raise ActionError(f"actions[{agent!r}] has dtype {a.dtype}: must be a real number array of shape "
+                              f"{space.shape}")
+        if a.shape != space.shape:
+            raise ActionError(f"actions[{agent!r}] has shape {a.shape}: must be {space.shape} "
+                              f"(values in [{space.low[0]}, {space.high[0]}])")
+        a = a.astype(float)
+        if not np.all(np.isfinite(a)):
+            raise ActionError(f"actions[{agent!r}] = {a.tolist()}: must be finite (no NaN or inf)")
+        return a
+
+    def _evaluate(self, rho: float | None, power: np.ndarray | None = None) -> SlotOutcome:
+        scatter = self.scene.draw_scatter(self.np_random)
+        out = self.scene.slot(self._pos, scatter, self.beamformer, power=power, rho=rho)
+        if power is not None and self.scenario.reward.power_violation == "clip":
+            # benchmark 4 with clipping: scale the agents' powers down jointly until every CU meets gamma
+            over = out.sinr < self.scenario.radio.sinr_threshold
+            if np.any(over):
+                budget = np.clip(out.budget, 0.0, None)
+                interference = np.sum(np.abs(np.einsum("kcl,kl->kc", out.csi.h_uc, out.w_u)) ** 2, axis=0)
+                scale = float(np.min(np.where(interference > 0, budget / interference, np.inf)))
+                out = self.scene.slot(self._pos, scatter, self.beamformer, power=power * min(scale, 1.0), rho=rho)
+        return out
+
+    def _rewards(self) -> tuple[dict[str, float], np.ndarray]:
+        cfg = self.scenario.reward
+        out = self._last
+        log_crb = float(np.log(out.crb_mean))
+        dist = np.linalg.norm(self._pos[:, :2] - self.goal[:, :2], axis=-1)
+        gamma = self.scenario.radio.sinr_threshold
+        cu_violation = out.sinr < gamma * (1.0 - 1e-9)
+        violated = np.zeros(self.n_uavs, dtype=bool)
+        if self.agent_power and np.any(cu_violation):
+            # blame every UAV that sent AN a CU could not tolerate
+            violated = out.uav_power > 0
+        r_s = cfg.iota_s * (self._prev_log_crb - log_crb)
+        r_c = -cfg.iota_crb * CRB_OBS_SCALE * (log_crb - self._log_crb_ref)
+        uav_r = cfg.iota_d * (self._prev_dist - dist) + r_s + r_c + cfg.time_penalty
+        if self._t >= self.n_slots:
+            uav_r = uav_r + cfg.terminal_reward * (dist <= cfg.terminal_tolerance_m)
+        uav_r = uav_r - cfg.sinr_violation_penalty * violated
+        if cfg.team_reward:
+            uav_r = np.full(self.n_uavs, float(np.mean(uav_r)))
+        self._prev_log_crb = log_crb
+        self._prev_dist = dist
+        rewards = {a: float(uav_r[k]) for k, a in enumerate(self.uav_agents)}
+        rewards["bs_0"] = float(-(log_crb - self._log_crb_ref) * CRB_OBS_SCALE
+                                - cfg.sinr_violation_penalty * np.sum(cu_violation))
+        return rewards, violated
+
+    def _observations(self) -> dict[str, np.ndarray]:
+        cfg = self.scenario.observation
+        out = self._last
+        xy = (self._pos[:, :2] - self._center) / self._half
+        dist = np.linalg.norm(self._pos[:, :2] - self.goal[:, :2], axis=-1) / self._diag
+        log_crb = (np.log(out.crb_mean) - self._log_crb_ref) * CRB_OBS_SCALE
+        time_left = (self.n_slots - self._t) / self.n_slots
+        obs = {}
+        for k, agent in enumerate(self.uav_agents):
+            parts = [xy[k], [dist[k], log_crb]]
+            if cfg.time_left:
+                parts.append([time_left])
+            if cfg.other_uavs:
+                parts.append(np.delete(xy - xy[k], k, axis=0).ravel())
+            if cfg.own_power:
+                parts.append([out.uav_power[k] / self.scene.p_max[k]])
+            obs[agent] = np.concatenate(parts).astype(np.float32)
+        sinr_db = 10.0 * np.log10(np.maximum(out.sinr, 1e-30))
+        margin = (sinr_db - self.scenario.radio.sinr_threshold_db) / 10.0
+        obs["bs_0"] = np.concatenate([[time_left, log_crb], margin]).astype(np.float32)
+        return {a: obs[a] for a in self.agents}
+
+    def _infos(self, violated: np.ndarray) -> dict[str, dict[str, Any]]:
+        out = self._last
+        shared = {
+            "slot": self._t,
+            "crb": out.crb.copy(),
+            "crb_mean": out.crb_mean,
+            "sinr_db": 10.0 * np.log10(np.maximum(out.sinr, 1e-30)),
+            "uav_power_w": out.uav_power.copy(),
+            "feasible": out.feasible,
+            "rho": None,
+        }
+        if self._t >= self.n_slots:
+            shared["crb_time_avg"] = float(np.mean(self._crb_hist))
+        infos: dict[str, dict[str, Any]] = {}
+        for k, agent in enumerate(self.uav_agents):
+            infos[agent] = {
+                **shared,
+                "position_m": self._pos[k].copy(),
+                "power_w": float(out.uav_power[k]),
+                "beamformer_status": str(out.status[k]),
+                "safety_correction": float(self._correction[k]),
+                "safety_status": self._safety_status,
+                "sinr_violation": bool(violated[k]),
+            }
+        infos["bs_0"] = dict(shared)
+        return {a: infos[a] for a in self.agents}
+
+    # ------------------------------------------------------------------------------------------------ render
+    def render(self) -> np.ndarray | None:
+        """A top-down matplotlib frame: flight area, BS, CUs, targets, UAV paths. rgb_array returns (H, W, 3)."""
+        if self.render_mode is None:
+            gymnasium.logger.warn("render() called without a render_mode")
+            return None
+        import matplotlib
+
+        from marl_isac.viz.plots import draw_scene
+
+        if self.render_mode == "rgb_array":
+            from matplotlib.backends.backend_agg import FigureCanvasAgg
+            from matplotlib.figure import Figure
+
+            fig = Figure(figsize=(5, 5), dpi=80)
+            canvas = FigureCanvasAgg(fig)
+            draw_scene(fig.add_subplot(111), self.scenario, self.trajectory)
+            canvas.draw()
+            return np.asarray(canvas.buffer_rgba())[..., :3].copy()
+        import matplotlib.pyplot as plt
+
+        if self._fig is None:
+            self._fig = plt.figure(figsize=(5, 5))
+        self._fig.clf()
+        draw_scene(self._fig.add_subplot(111), self.scenario, self.trajectory)
+        if matplotlib.get_backend().lower() != "agg":
+            plt.pause(0.001)
+        return None
+
+    def close(self) -> None:
+        """Close the human-mode figure, if any."""
+        if self._fig is not None:
+            import matplotlib.pyplot as plt
+
+            plt.close(self._fig)
+            self._fig = None
+
+
+def parallel_env(scenario: Scenario | str | Path = "paper", **kwargs: Any) -> UavIsacEnv:
+    """The parallel environment (PettingZoo's ``parallel_env`` convention); see :class:`UavIsacEnv`."""
+    return UavIsacEnv(scenario, **kwargs)
+
+
+def env(scenario: Scenario | str | Path = "paper", **kwargs: Any):
+    """The AEC form through PettingZoo's ``parallel_to_aec`` converter."""
+    return parallel_to_aec(parallel_env(scenario, **kwargs))

@@ -1,0 +1,90 @@
+"""Roll policies through the environment and summarise the sensing and communication metrics of Sec. IV."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from marl_isac.agents.policy import Policy
+from marl_isac.envs.uav_isac import UavIsacEnv
+
+
+@dataclass
+class EpisodeResult:
+    """One episode: the time-averaged CRB (7a), per-slot histories, returns and the path."""
+
+    crb_time_avg: float
+    crb: np.ndarray  # (N_u,) mean-over-targets CRB per visited position
+    sinr_db: np.ndarray  # (N_u, C)
+    uav_power_w: np.ndarray  # (N_u, K)
+    trajectory: np.ndarray  # (N_u, K, 3)
+    returns: dict[str, float] = field(default_factory=dict)
+    sinr_violations: int = 0
+    infeasible_slots: int = 0
+
+
+def rollout(
+    env: UavIsacEnv,
+    policies: Mapping[str, Policy],
+    seed: int | None,
+    deterministic: bool = True,
+    on_step: Callable[[UavIsacEnv, dict, dict, dict], None] | None = None,
+) -> EpisodeResult:
+    """Run one episode with one policy per agent; ``on_step(env, actions, rewards, infos)`` sees every slot
+    (``actions``/``rewards`` are empty for the reset slot)."""
+    missing = [a for a in env.possible_agents if a not in policies]
+    if missing:
+        raise ValueError(f"no policy for agents {missing}: give one per agent of {env.possible_agents}")
+    obs, infos = env.reset(seed=seed)
+    gamma_db = env.scenario.radio.sinr_threshold_db
+    sinr = [infos["bs_0"]["sinr_db"]]
+    power = [infos["bs_0"]["uav_power_w"]]
+    infeasible = int(not infos["bs_0"]["feasible"])
+    returns = dict.fromkeys(env.possible_agents, 0.0)
+    if on_step is not None:
+        on_step(env, {}, {}, infos)
+    while env.agents:
+        actions = {a: policies[a].act(obs[a], env.context(a), deterministic) for a in env.agents}
+        obs, rewards, _, _, infos = env.step(actions)
+        for a, r in rewards.items():
+            returns[a] += r
+        info = infos["bs_0"]
+        sinr.append(info["sinr_db"])
+        power.append(info["uav_power_w"])
+        infeasible += int(not info["feasible"])
+        if on_step is not None:
+            on_step(env, actions, rewards, infos)
+    sinr_arr = np.array(sinr)
+    power_arr = np.array(power)
+    # a violation is a slot where the UAVs' AN pushed a CU below gamma (infeasible slots with w = 0 are not)
+    violations = int(np.sum(np.any(sinr_arr < gamma_db - 1e-6, axis=1) & np.any(power_arr > 0, axis=1)))
+    crb = env.crb_history
+    return EpisodeResult(
+        crb_time_avg=float(np.mean(crb)), crb=crb, sinr_db=sinr_arr, uav_power_w=power_arr,
+        trajectory=env.trajectory, returns=returns, sinr_violations=violations, infeasible_slots=infeasible,
+    )
+
+
+def summarize(results: list[EpisodeResult]) -> dict:
+    """The JSON summary of ``marl-isac evaluate`` over episodes."""
+    crb = np.array([r.crb_time_avg for r in results])
+    return {
+        "crb_time_avg": float(np.mean(crb)),
+        "crb_time_avg_std": float(np.std(crb, ddof=1)) if len(crb) > 1 else 0.0,
+        "episodes": len(results),
+        "sinr_min_db": float(min(np.min(r.sinr_db) for r in results)),
+        "sinr_violations": int(sum(r.sinr_violations for r in results)),
+        "infeasible_slots": int(sum(r.infeasible_slots for r in results)),
+        "uav_power_mean_w": float(np.mean([np.mean(r.uav_power_w) for r in results])),
+        "final_position": results[-1].trajectory[-1, :, :].tolist(),
+        "returns": {a: float(np.mean([r.returns[a] for r in results])) for a in results[0].returns},
+    }
+
+
+def evaluate(env: UavIsacEnv, policies: Mapping[str, Policy], episodes: int, seed: int) -> dict:
+    """Run ``episodes`` episodes with seeds seed, seed + 1, ... and summarise them (see :func:`summarize`)."""
+    if episodes < 1:
+        raise ValueError(f"episodes = {episodes}: must be >= 1")
+    return summarize([rollout(env, policies, seed + i) for i in range(episodes)])
