@@ -66,6 +66,31 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_train(args: argparse.Namespace) -> int:
+    from marl_isac.config import load_scenario
+    from marl_isac.train import open_run, parse_agent_args, start_run
+
+    opts = {"eval_every": args.eval_every, "eval_episodes": args.eval_episodes,
+            "checkpoint_every": args.checkpoint_every}
+    if args.resume:
+        trainer = open_run(args.out, threads=args.threads)
+        print(f"resuming {args.out} at episode {trainer.episode}", file=sys.stderr)
+    else:
+        scenario = load_scenario(args.env, **_overrides(args.set))
+        agent_args = parse_agent_args(args.agent or ["uav=agents/sac.toml", "bs=agents/bs_fixed.toml"])
+        seeds = [scenario] * args.runs
+        trainer = start_run(args.out, seeds, args.beamformer, agent_args, args.seed, threads=args.threads, **opts)
+    trainer.fit(args.episodes, progress=not args.no_progress)
+    if trainer.episode < args.episodes:
+        print(f"interrupted: checkpoint saved at episode {trainer.episode}; continue with --resume", file=sys.stderr)
+        return 0
+    crb = trainer.evaluate(args.eval_episodes)
+    summary = {"out": str(args.out), "episodes": trainer.episode, "env_steps": trainer.env_steps,
+               "eval_crb_time_avg": crb.tolist()}
+    print(json.dumps(summary))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every sub-command."""
     parser = argparse.ArgumentParser(prog="marl-isac", description=__doc__)
@@ -80,6 +105,23 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--json", action="store_true", help="print one JSON object")
     ev.add_argument("--rerun", default=None, metavar="PATH.rrd", help="record the episodes to a Rerun file")
     ev.set_defaults(func=_cmd_evaluate)
+
+    tr = sub.add_parser("train", help="train SAC agents (Algorithm 2) on a scenario")
+    _add_env_args(tr)
+    tr.add_argument("--agent", action="append", metavar="GROUP=SPEC",
+                    help="agent spec per group: uav (all UAVs, shared), uav_K, bs; "
+                         "default: uav=agents/sac.toml, bs=agents/bs_fixed.toml")
+    tr.add_argument("--episodes", type=int, default=300, help="total training episodes")
+    tr.add_argument("--runs", type=int, default=1, help="independent runs (seeds) trained as one batched model")
+    tr.add_argument("--out", default="runs/default", help="run directory")
+    tr.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    tr.add_argument("--eval-every", type=int, default=50)
+    tr.add_argument("--eval-episodes", type=int, default=3)
+    tr.add_argument("--checkpoint-every", type=int, default=25)
+    tr.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    tr.add_argument("--no-progress", action="store_true")
+    tr.add_argument("--rerun", default=None, metavar="PATH.rrd", help="record training curves to a Rerun file")
+    tr.set_defaults(func=_cmd_train)
     return parser
 
 

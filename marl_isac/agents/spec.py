@@ -1,0 +1,83 @@
+"""Agent specifications (``agents/*.toml``): a learner (SAC) or a scripted policy, validated on load."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import tomllib
+
+from marl_isac.agents.sac import AgentConfig, load_sac_config
+from marl_isac.agents.scripted import FixedBeam, HoverAt, StraightLine
+from marl_isac.errors import ConfigError
+
+#: Directory of the ready agent specs (editable install: the repository's ``agents/``).
+AGENTS_DIR: Path = Path(__file__).resolve().parents[2] / "agents"
+
+_SCRIPTED_KEYS: dict[str, dict[str, Any]] = {
+    "straight_line": {"power_fraction": 1.0},
+    "hover_at": {"point": None, "power_fraction": 1.0},
+    "bs_fixed": {"rho": 1.0},
+}
+SPEC_KINDS: tuple[str, ...] = ("sac", *_SCRIPTED_KEYS)
+
+
+@dataclass(frozen=True)
+class ScriptedSpec:
+    """A scripted policy: ``kind`` (straight_line, hover_at, bs_fixed) and its parameters."""
+
+    kind: str
+    params: dict[str, Any] = field(default_factory=dict)
+
+    def build(self) -> StraightLine | HoverAt | FixedBeam:
+        """The policy object."""
+        if self.kind == "straight_line":
+            return StraightLine(**self.params)
+        if self.kind == "hover_at":
+            return HoverAt(**self.params)
+        return FixedBeam(**self.params)
+
+
+AgentSpec = AgentConfig | ScriptedSpec
+
+
+def resolve_spec_path(source: str | os.PathLike[str]) -> Path:
+    """A spec path as given, or a bare name in ``agents/`` (``"sac"`` -> ``agents/sac.toml``)."""
+    p = Path(source)
+    if p.exists():
+        return p
+    for cand in (AGENTS_DIR / p, AGENTS_DIR / f"{p}.toml"):
+        if cand.exists():
+            return cand
+    raise ConfigError(f"agent spec {str(source)!r}: no such file (ready specs: "
+                      f"{sorted(q.stem for q in AGENTS_DIR.glob('*.toml'))})")
+
+
+def load_agent_spec(source: str | os.PathLike[str]) -> AgentSpec:
+    """Load ``agents/NAME.toml``: ``kind = "sac"`` (see :func:`load_sac_config`) or a scripted kind."""
+    path = resolve_spec_path(source)
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML ({exc})") from exc
+    kind = data.get("kind", "sac")
+    if kind not in SPEC_KINDS:
+        raise ConfigError(f"{path}: kind = {kind!r}: must be one of {list(SPEC_KINDS)}")
+    if kind == "sac":
+        return load_sac_config(path)
+    allowed = _SCRIPTED_KEYS[kind]
+    params = {k: v for k, v in data.items() if k != "kind"}
+    unknown = sorted(set(params) - set(allowed))
+    if unknown:
+        raise ConfigError(f"{path}: unknown key(s) {unknown} for kind = {kind!r}; allowed keys are {sorted(allowed)}")
+    for key, default in allowed.items():
+        if default is None and key not in params:
+            raise ConfigError(f"{path}: {key} is required for kind = {kind!r}")
+    spec = ScriptedSpec(kind, params)
+    try:
+        spec.build()
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{path}: {exc}") from exc
+    return spec
