@@ -91,6 +91,35 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_oracle(args: argparse.Namespace) -> int:
+    import time
+
+    from marl_isac.agents.oracle import optimal_trajectory, oracle_policy
+    from marl_isac.agents.scripted import FixedBeam
+    from marl_isac.config import load_scenario
+    from marl_isac.envs.uav_isac import parallel_env
+    from marl_isac.evaluate import evaluate
+
+    scenario = load_scenario(args.env, **_overrides(args.set))
+    t0 = time.perf_counter()
+    result = optimal_trajectory(scenario, spacing=args.spacing, n_fading=args.n_fading, seed=args.seed)
+    wall = time.perf_counter() - t0
+    env = parallel_env(scenario, beamformer="exact")
+    summary = evaluate(env, {"uav_0": oracle_policy(result), "bs_0": FixedBeam(scenario.bs.beam_param)},
+                       args.episodes, args.seed)
+    out = {"crb_time_avg": summary["crb_time_avg"], "crb_time_avg_std": summary["crb_time_avg_std"],
+           "crb_time_avg_expected": result.crb_time_avg, "episodes": summary["episodes"],
+           "path": result.path.tolist(), "spacing": result.spacing, "n_fading": result.n_fading,
+           "wall_s": wall, "eval_wall_s": time.perf_counter() - t0 - wall, "env": scenario.name,
+           "beamformer": "exact", "policy": "oracle"}
+    if args.json:
+        print(json.dumps(out))
+    else:
+        for k, v in out.items():
+            print(f"{k:>22}: {v}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every sub-command."""
     parser = argparse.ArgumentParser(prog="marl-isac", description=__doc__)
@@ -122,6 +151,16 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--no-progress", action="store_true")
     tr.add_argument("--rerun", default=None, metavar="PATH.rrd", help="record training curves to a Rerun file")
     tr.set_defaults(func=_cmd_train)
+    orc = sub.add_parser("oracle", help="DP-optimal trajectory of one UAV (exact beamformer), flown through the env")
+    orc.add_argument("--env", default="envs/paper.toml", help="scenario TOML file or name in envs/ (default: paper)")
+    orc.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                     help="override a scenario field in TOML terms (repeatable)")
+    orc.add_argument("--spacing", type=float, default=1.0, help="lattice spacing in m (must divide V_max * dt)")
+    orc.add_argument("--n-fading", type=int, default=64, help="fading samples of the expected CRB (common to all)")
+    orc.add_argument("--seed", type=int, default=0, help="seed of the fading samples and of the env episodes")
+    orc.add_argument("--episodes", type=int, default=10, help="env episodes flying the oracle path")
+    orc.add_argument("--json", action="store_true", help="print one JSON object")
+    orc.set_defaults(func=_cmd_oracle)
     return parser
 
 
