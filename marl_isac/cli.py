@@ -120,6 +120,19 @@ def _cmd_oracle(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_reproduce(args: argparse.Namespace) -> int:
+    from marl_isac.experiments import parse_cli_config, reproduce
+
+    cfg = parse_cli_config(args.quick, args.smoke, args.episodes, args.seeds)
+    result = reproduce(args.out, cfg, backend=args.backend, workers=args.workers)
+    held = sum(bool(c["holds"]) for c in result["claims"])
+    for c in result["claims"]:
+        print(f"[{'holds' if c['holds'] else 'fails'}] {c['claim']}: {c['numbers']}")
+    print(f"{held}/{len(result['claims'])} claims hold; wall time {result['wall_s']:.0f} s; "
+          f"figures and summary in {args.out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every sub-command."""
     parser = argparse.ArgumentParser(prog="marl-isac", description=__doc__)
@@ -151,6 +164,17 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--no-progress", action="store_true")
     tr.add_argument("--rerun", default=None, metavar="PATH.rrd", help="record training curves to a Rerun file")
     tr.set_defaults(func=_cmd_train)
+
+    rp = sub.add_parser("reproduce", help="regenerate every result of Sec. IV (figures, summary.csv/md)")
+    rp.add_argument("--quick", action="store_true", help="a reduced budget (a few minutes)")
+    rp.add_argument("--smoke", action="store_true", help="a tiny budget for tests (seconds)")
+    rp.add_argument("--episodes", type=int, default=None, help="training episodes per learned method")
+    rp.add_argument("--seeds", type=int, default=None, help="independent seeds per sweep point")
+    rp.add_argument("--out", default="results")
+    rp.add_argument("--backend", default="process", choices=["serial", "process", "ray"])
+    rp.add_argument("--workers", type=int, default=None)
+    rp.add_argument("--rerun", default=None, metavar="PATH.rrd", help="record the default point's runs to Rerun")
+    rp.set_defaults(func=_cmd_reproduce)
     orc = sub.add_parser("oracle", help="DP-optimal trajectory of one UAV (exact beamformer), flown through the env")
     orc.add_argument("--env", default="envs/paper.toml", help="scenario TOML file or name in envs/ (default: paper)")
     orc.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
