@@ -167,7 +167,9 @@ class UavIsacEnv(ParallelEnv):
         self._safety_status = "ok"
         self._power_request = None
         rho = None
-        self._last = self._evaluate(rho)
+        # benchmark 4: no power was chosen yet for the first slot, so the UAVs stay silent there
+        power0 = np.zeros(self.n_uavs) if self.agent_power else None
+        self._last = self._evaluate(rho, power0)
         self._crb_hist = [self._last.crb_mean]
         self._prev_log_crb = np.log(self._last.crb_mean)
         self._prev_dist = np.linalg.norm(self._pos[:, :2] - self.goal[:, :2], axis=-1)
