@@ -7,13 +7,15 @@ environment benchmark calls directly as its raw-physics baseline. Everything is 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
 from marl_isac.beamforming.base import Beamformer, SlotCSI
 from marl_isac.config import Scenario
-from marl_isac.physics.arrays import steering_derivative_norm_sq, steering_vector
+from marl_isac.physics.arrays import element_index, steering_derivative_norm_sq, steering_vector
 from marl_isac.physics.channels import rician_scatter
 from marl_isac.physics.crb import crb_slepian_bangs
 from marl_isac.physics.radar import reflection_coefficient
@@ -32,15 +34,16 @@ class SlotOutcome:
     budget: np.ndarray
     csi: SlotCSI
 
-    @property
+    @cached_property
     def feasible(self) -> bool:
-        """True unless some CU was below gamma even without AN (the UAVs must then stay silent)."""
-        return not bool(np.any(self.budget < 0))
+        """True unless some CU was below gamma even without AN (the UAVs must then stay silent); computed once."""
+        return not any(b < 0 for b in self.budget.tolist())  # = not np.any(budget < 0), cheaper for few CUs
 
-    @property
+    @cached_property
     def crb_mean(self) -> float:
-        """The slot's CRB averaged over targets: the per-slot term of the objective (7a)."""
-        return float(np.mean(self.crb))
+        """The slot's CRB averaged over targets: the per-slot term of the objective (7a) (computed once)."""
+        crb = self.crb
+        return float(crb[0]) if crb.shape == (1,) else float(np.mean(crb))
 
 
 class Scene:
@@ -85,6 +88,35 @@ class Scene:
         self.beam = s.bs.beam
         self.beam_param = s.bs.beam_param
         self.isac_margin = s.bs.isac_margin
+        self._init_fast_path()
+
+    def _init_fast_path(self) -> None:
+        """Constants of the scalar slot path for one UAV, one target and one CU (the paper's scenario).
+
+        :meth:`slot` then computes geometry with ``math`` on floats, the three UAV steering vectors with one
+        ``exp`` over a precomputed j pi k index vector, and the CRB (6) from precomputed BS-side terms. The
+        numbers agree with the general (batched) path to rounding (tests/test_scene_fastpath.py).
+        """
+        self.fast_path = len(self.scenario.uavs) == 1 and len(self.target_pos) == 1 and len(self.cu_pos) == 1
+        if not self.fast_path:
+            return
+        r = self.radio
+        self._jpi_uav = 1j * np.pi * element_index(self.n_uav)  # exp(u * this) = a(theta), bit for bit
+        self._tgt = tuple(float(x) for x in self.target_pos[0])
+        self._bs = tuple(float(x) for x in self.bs_pos)
+        self._cu = tuple(float(x) for x in self.cu_pos[0])
+        self._axis = tuple(float(x) for x in self.uav_axis[0])
+        self._c_us0 = float(self.c_us[0])
+        self._sqrt_beta0 = math.sqrt(r.beta0)
+        self._h_bc_scale0 = float(self.h_bc_scale[0])
+        self._h_bc_los0 = self.h_bc_los[0]
+        self._a_bt0 = self.a_bt[0]
+        self._alpha_bs_sq = float(self.alpha_bs[0]) ** 2
+        self._darr0 = float(self.darr_bt[0])
+        self._w_sense = np.sqrt(self.p_bs) * self.sense_dir  # bs_beam's answer for beam = "sensing", rho = None
+        self._w_sense.setflags(write=False)
+        self._los_w_sense = complex(self._h_bc_los0 @ self._w_sense)
+        self._gain_sense = abs(np.vdot(self._a_bt0, self._w_sense)) ** 2
 
     # ------------------------------------------------------------------------------------------------ BS side
     def draw_scatter(self, rng: np.random.Generator) -> np.ndarray:
@@ -174,7 +206,25 @@ class Scene:
         power: np.ndarray | None = None,
         rho: float | None = None,
     ) -> SlotOutcome:
-        """Evaluate one slot: BS channel and beam, beamformer service for all UAVs, SINR (4) and CRB (6)."""
+        """Evaluate one slot: BS channel and beam, beamformer service for all UAVs, SINR (4) and CRB (6).
+
+        uav_pos (K, 3) in m; scatter (C, M) from :meth:`draw_scatter`; ``power`` (K,) W for agent-powered MRT;
+        ``rho`` the BS beam parameter (see :meth:`bs_beam`). K = T = C = 1 takes the scalar path of
+        :meth:`_slot_single` (same numbers to rounding).
+        """
+        if self.fast_path:
+            return self._slot_single(uav_pos, scatter, beamformer, power, rho)
+        return self.slot_general(uav_pos, scatter, beamformer, power, rho)
+
+    def slot_general(
+        self,
+        uav_pos: np.ndarray,
+        scatter: np.ndarray,
+        beamformer: Beamformer,
+        power: np.ndarray | None = None,
+        rho: float | None = None,
+    ) -> SlotOutcome:
+        """:meth:`slot` by the batched formulas for any K, T, C (the reference the scalar path is tested against)."""
         h_bc = self.bs_channel(scatter)
         w_b = self.bs_beam(h_bc, rho)
         csi = self.csi(uav_pos, h_bc, w_b)
@@ -190,5 +240,77 @@ class Scene:
             sinr=sinr,
             uav_power=np.sum(np.abs(w_u) ** 2, axis=-1),
             budget=csi.interference_budget(),
+            csi=csi,
+        )
+
+    def _slot_single(
+        self,
+        uav_pos: np.ndarray,
+        scatter: np.ndarray,
+        beamformer: Beamformer,
+        power: np.ndarray | None,
+        rho: float | None,
+    ) -> SlotOutcome:
+        """:meth:`slot_general` for K = T = C = 1 with scalar ``math`` and a handful of length-L numpy calls."""
+        r = self.radio
+        x, y, z = uav_pos[0].tolist()
+        ax, ay, az = self._axis
+        tx, ty, tz = self._tgt
+        dx, dy, dz = tx - x, ty - y, tz - z
+        d_ut = math.sqrt(dx * dx + dy * dy + dz * dz)
+        u_ut = (dx * ax + dy * ay + dz * az) / d_ut
+        bx, by, bz = self._bs
+        dx, dy, dz = bx - x, by - y, bz - z
+        u_ub = (dx * ax + dy * ay + dz * az) / math.sqrt(dx * dx + dy * dy + dz * dz)
+        cx, cy, cz = self._cu
+        dx, dy, dz = cx - x, cy - y, cz - z
+        d_uc = math.sqrt(dx * dx + dy * dy + dz * dz)
+        u_uc = (dx * ax + dy * ay + dz * az) / d_uc
+        # rows a(theta_ut), a(theta_ub), a(theta_uc): one exp; conj(steer) gives a_t^H, the (unused) a_bs^H, G_u^H
+        steer = np.exp(np.array([[u_ut], [u_ub], [u_uc]]) * self._jpi_uav)  # (3, L)
+        steer_h = steer.conj()
+        cu_scale = self._sqrt_beta0 / d_uc
+        a_target = steer[:1, None]  # (1, 1, L)
+        h_uc = (cu_scale * steer_h[2:])[None]  # (1, 1, L)
+
+        if self.beam == "sensing" and rho is None:
+            w_b = self._w_sense
+            hw = self._h_bc_scale0 * (self._los_w_sense + complex(scatter[0] @ w_b))
+            bs_gain = self._gain_sense
+        else:
+            h_bc = self.bs_channel(scatter)
+            w_b = self.bs_beam(h_bc, rho)
+            hw = complex(h_bc[0] @ w_b)
+            bs_gain = abs(np.vdot(self._a_bt0, w_b)) ** 2
+        signal = hw.real * hw.real + hw.imag * hw.imag
+        alpha_us = self._c_us0 / d_ut
+        csi = SlotCSI(
+            a_target=a_target,
+            alpha_us=np.array([[alpha_us]]),
+            a_bs=steer[1:2],
+            h_uc=h_uc,
+            signal_cu=np.array([signal]),
+            noise_cu=r.noise_cu_w,
+            gamma=r.sinr_threshold,
+            p_max=self.p_max,
+        )
+        result = beamformer(csi, power)
+        w_u = result.w
+        w0 = w_u[0]
+        g, _, rx = (steer_h @ w0).tolist()  # a_t^H w_u and G_u^H w_u; h_uc w_u = cu_scale * G_u^H w_u
+        rx = cu_scale * rx
+        interference = rx.real * rx.real + rx.imag * rx.imag
+        zeta = alpha_us * alpha_us * (g.real * g.real + g.imag * g.imag)
+        noise = r.noise_sensing_w
+        m = self.n_bs
+        info = self._alpha_bs_sq * bs_gain + zeta * zeta * m / (noise + zeta * m)
+        return SlotOutcome(
+            w_b=w_b,
+            w_u=w_u,
+            status=result.status,
+            crb=np.array([noise / (2.0 * info * self._darr0)]),
+            sinr=np.array([signal / (r.noise_cu_w + interference)]),
+            uav_power=np.array([float(np.vdot(w0, w0).real)]),
+            budget=np.array([signal / r.sinr_threshold - r.noise_cu_w]),
             csi=csi,
         )

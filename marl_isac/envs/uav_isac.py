@@ -13,6 +13,7 @@ Episodes have a fixed horizon: every agent is truncated after T_u / dt moves; no
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any
 
@@ -79,6 +80,7 @@ class UavIsacEnv(ParallelEnv):
         self.v_max = s.v_max_mps
         self.start = np.array([u.start_m for u in s.uavs], dtype=float)  # (K, 3)
         self.goal = np.array([u.end_m for u in s.uavs], dtype=float)
+        self._goal_list = [(float(g[0]), float(g[1])) for g in self.goal]
         self.safety = SafetyFilter(
             n_uavs=self.n_uavs, v_max=self.v_max, dt=self.dt, speed_norm=s.speed_norm, area_x=tuple(s.area_x_m),
             area_y=tuple(s.area_y_m), min_separation=s.min_separation_m, goals=self.goal[:, :2],
@@ -171,8 +173,9 @@ class UavIsacEnv(ParallelEnv):
         power0 = np.zeros(self.n_uavs) if self.agent_power else None
         self._last = self._evaluate(rho, power0)
         self._crb_hist = [self._last.crb_mean]
-        self._prev_log_crb = np.log(self._last.crb_mean)
-        self._prev_dist = np.linalg.norm(self._pos[:, :2] - self.goal[:, :2], axis=-1)
+        self._derive()
+        self._prev_log_crb = self._log_crb
+        self._prev_dist = self._dist
         return self._observations(), self._infos(np.zeros(self.n_uavs, dtype=bool))
 
     def step(self, actions: dict[str, np.ndarray]) -> tuple[dict, dict, dict, dict, dict]:
@@ -183,7 +186,7 @@ class UavIsacEnv(ParallelEnv):
         power = np.zeros(self.n_uavs) if self.agent_power else None
         for k, agent in enumerate(self.uav_agents):
             a = self._check_action(agent, actions)
-            velocity[k] = np.clip(a[:2], -1.0, 1.0) * self.v_max
+            velocity[k] = np.minimum(np.maximum(a[:2], -1.0), 1.0) * self.v_max  # np.clip, cheaper (a is finite)
             if power is not None:
                 power[k] = (np.clip(a[2], -1.0, 1.0) + 1.0) / 2.0 * self.scene.p_max[k]
         rho = None
@@ -203,6 +206,7 @@ class UavIsacEnv(ParallelEnv):
         self._power_request = power
         self._last = self._evaluate(rho, power)
         self._crb_hist.append(self._last.crb_mean)
+        self._derive()
 
         rewards, violated = self._rewards()
         done = self._t >= self.n_slots
@@ -232,7 +236,7 @@ class UavIsacEnv(ParallelEnv):
             raise ActionError(f"actions[{agent!r}] has shape {a.shape}: must be {space.shape} "
                               f"(values in [{space.low[0]}, {space.high[0]}])")
         a = a.astype(float)
-        if not np.all(np.isfinite(a)):
+        if not all(map(math.isfinite, a.tolist())):  # np.isfinite(a).all() without a numpy reduction
             raise ActionError(f"actions[{agent!r}] = {a.tolist()}: must be finite (no NaN or inf)")
         return a
 
@@ -249,11 +253,23 @@ class UavIsacEnv(ParallelEnv):
                 out = self.scene.slot(self._pos, scatter, self.beamformer, power=power * min(scale, 1.0), rho=rho)
         return out
 
+    def _derive(self) -> None:
+        """Per-slot quantities shared by rewards, observations and infos, computed once per slot.
+
+        Distances and positions are kept as Python floats: for a few UAVs scalar arithmetic is cheaper than numpy
+        calls on (K,) arrays and gives the same IEEE results (the distance is np.linalg.norm's sqrt(dx^2 + dy^2)).
+        """
+        self._xy = [(p[0], p[1]) for p in self._pos.tolist()]
+        self._dist = [math.sqrt((x - gx) * (x - gx) + (y - gy) * (y - gy)) for (x, y), (gx, gy) in
+                      zip(self._xy, self._goal_list, strict=True)]
+        self._log_crb = float(np.log(self._last.crb_mean))
+        self._sinr_db = 10.0 * np.log10(np.maximum(self._last.sinr, 1e-30))
+
     def _rewards(self) -> tuple[dict[str, float], np.ndarray]:
         cfg = self.scenario.reward
         out = self._last
-        log_crb = float(np.log(out.crb_mean))
-        dist = np.linalg.norm(self._pos[:, :2] - self.goal[:, :2], axis=-1)
+        log_crb = self._log_crb
+        dist = self._dist
         gamma = self.scenario.radio.sinr_threshold
         cu_violation = out.sinr < gamma * (1.0 - 1e-9)
         violated = np.zeros(self.n_uavs, dtype=bool)
@@ -262,39 +278,45 @@ class UavIsacEnv(ParallelEnv):
             violated = out.uav_power > 0
         r_s = cfg.iota_s * (self._prev_log_crb - log_crb)
         r_c = -cfg.iota_crb * CRB_OBS_SCALE * (log_crb - self._log_crb_ref)
-        uav_r = cfg.iota_d * (self._prev_dist - dist) + r_s + r_c + cfg.time_penalty
+        # per-UAV terms on Python floats: the same IEEE operations in the same order as on (K,) arrays
+        uav_r = [cfg.iota_d * (prev - d) + r_s + r_c + cfg.time_penalty
+                 for prev, d in zip(self._prev_dist, dist, strict=True)]
         if self._t >= self.n_slots:
-            uav_r = uav_r + cfg.terminal_reward * (dist <= cfg.terminal_tolerance_m)
-        uav_r = uav_r - cfg.sinr_violation_penalty * violated
+            tol = cfg.terminal_tolerance_m
+            uav_r = [r + cfg.terminal_reward * (d <= tol) for r, d in zip(uav_r, dist, strict=True)]
+        uav_r = [r - cfg.sinr_violation_penalty * v for r, v in zip(uav_r, violated.tolist(), strict=True)]
         if cfg.team_reward:
-            uav_r = np.full(self.n_uavs, float(np.mean(uav_r)))
+            uav_r = [float(np.mean(uav_r))] * self.n_uavs
         self._prev_log_crb = log_crb
         self._prev_dist = dist
         rewards = {a: float(uav_r[k]) for k, a in enumerate(self.uav_agents)}
         rewards["bs_0"] = float(-(log_crb - self._log_crb_ref) * CRB_OBS_SCALE
-                                - cfg.sinr_violation_penalty * np.sum(cu_violation))
+                                - cfg.sinr_violation_penalty * sum(cu_violation.tolist()))
         return rewards, violated
 
     def _observations(self) -> dict[str, np.ndarray]:
         cfg = self.scenario.observation
         out = self._last
-        xy = (self._pos[:, :2] - self._center) / self._half
-        dist = np.linalg.norm(self._pos[:, :2] - self.goal[:, :2], axis=-1) / self._diag
-        log_crb = (np.log(out.crb_mean) - self._log_crb_ref) * CRB_OBS_SCALE
+        (cx, cy), (hx, hy) = self._center.tolist(), self._half.tolist()
+        xy_list = [((x - cx) / hx, (y - cy) / hy) for x, y in self._xy]  # (pos - center) / half
+        dist = [d / self._diag for d in self._dist]
+        log_crb = (self._log_crb - self._log_crb_ref) * CRB_OBS_SCALE
         time_left = (self.n_slots - self._t) / self.n_slots
         obs = {}
+        # each observation is built as a list of floats and rounded once to float32 (as concatenate + astype did)
         for k, agent in enumerate(self.uav_agents):
-            parts = [xy[k], [dist[k], log_crb]]
+            parts = [*xy_list[k], dist[k], log_crb]
             if cfg.time_left:
-                parts.append([time_left])
+                parts.append(time_left)
             if cfg.other_uavs:
-                parts.append(np.delete(xy - xy[k], k, axis=0).ravel())
+                xk, yk = xy_list[k]
+                parts.extend(c for j, (x, y) in enumerate(xy_list) if j != k for c in (x - xk, y - yk))
             if cfg.own_power:
-                parts.append([out.uav_power[k] / self.scene.p_max[k]])
-            obs[agent] = np.concatenate(parts).astype(np.float32)
-        sinr_db = 10.0 * np.log10(np.maximum(out.sinr, 1e-30))
-        margin = (sinr_db - self.scenario.radio.sinr_threshold_db) / 10.0
-        obs["bs_0"] = np.concatenate([[time_left, log_crb], margin]).astype(np.float32)
+                parts.append(float(out.uav_power[k] / self.scene.p_max[k]))
+            obs[agent] = np.array(parts, dtype=np.float32)
+        thr_db = self.scenario.radio.sinr_threshold_db
+        margin = [(v - thr_db) / 10.0 for v in self._sinr_db.tolist()]
+        obs["bs_0"] = np.array([time_left, log_crb, *margin], dtype=np.float32)
         return {a: obs[a] for a in self.agents}
 
     def _infos(self, violated: np.ndarray) -> dict[str, dict[str, Any]]:
@@ -303,7 +325,7 @@ class UavIsacEnv(ParallelEnv):
             "slot": self._t,
             "crb": out.crb.copy(),
             "crb_mean": out.crb_mean,
-            "sinr_db": 10.0 * np.log10(np.maximum(out.sinr, 1e-30)),
+            "sinr_db": self._sinr_db,
             "uav_power_w": out.uav_power.copy(),
             "feasible": out.feasible,
             "rho": None,

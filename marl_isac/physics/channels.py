@@ -7,10 +7,23 @@ from numpy.typing import ArrayLike
 
 from marl_isac.physics.arrays import steering_vector
 
+_SQRT2 = float(np.sqrt(2.0))
+
 
 def rician_scatter(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
-    """Samples of CN(0, 1) (unit total variance), the G_2 term of eq. (3)."""
-    return (rng.standard_normal(shape) + 1j * rng.standard_normal(shape)) / np.sqrt(2.0)
+    """Samples of CN(0, 1) (unit total variance), the G_2 term of eq. (3).
+
+    The real parts are drawn first, then the imaginary parts (one ``standard_normal`` call of twice the size gives
+    the same numbers as two calls): bit for bit ``(rng.standard_normal(shape) + 1j * rng.standard_normal(shape))
+    / sqrt(2)``, with fewer temporaries.
+    """
+    shape = (shape,) if isinstance(shape, int) else tuple(shape)
+    x = rng.standard_normal((2, *shape))
+    out = np.empty(shape, dtype=complex)
+    out.real = x[0]
+    out.imag = x[1]
+    out /= _SQRT2
+    return out
 
 
 def bs_cu_channel(
