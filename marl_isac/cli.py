@@ -42,6 +42,21 @@ def _make_env(args: argparse.Namespace, **kwargs: Any):
     return parallel_env(args.env, beamformer=args.beamformer, **_overrides(args.set), **kwargs)
 
 
+def _open_recorder(path: str | None) -> Any:
+    """A :class:`~marl_isac.viz.rerun.RerunRecorder` saving to ``path`` (``--rerun``), or None."""
+    if not path:
+        return None
+    from marl_isac.viz.rerun import RerunRecorder
+
+    return RerunRecorder(path)
+
+
+def _cmd_view(args: argparse.Namespace) -> int:
+    from marl_isac.viz.rerun import view
+
+    return view(args.path, web=args.web, port=args.port, web_port=args.web_port, dry_run=args.dry_run)
+
+
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from marl_isac.agents.scripted import FixedBeam, parse_policy
     from marl_isac.evaluate import evaluate
@@ -55,7 +70,15 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         uav = parse_policy(args.policy)
         policies = {a: uav for a in env.uav_agents}
         policies["bs_0"] = FixedBeam(args.bs_rho)
-    summary = evaluate(env, policies, args.episodes, args.seed)
+    recorder = _open_recorder(args.rerun)
+    try:
+        summary = evaluate(env, policies, args.episodes, args.seed,
+                           on_step=recorder.on_step if recorder is not None else None)
+    finally:
+        if recorder is not None:
+            recorder.close()
+            print(f"recorded {args.episodes} episode(s) to {args.rerun}; open with: marl-isac view {args.rerun}",
+                  file=sys.stderr)
     summary.update({"env": env.scenario.name, "beamformer": env.beamformer.name,
                     "policy": "checkpoint:" + args.checkpoint if args.checkpoint else args.policy})
     if args.json:
@@ -80,7 +103,18 @@ def _cmd_train(args: argparse.Namespace) -> int:
         agent_args = parse_agent_args(args.agent or ["uav=agents/sac.toml", "bs=agents/bs_fixed.toml"])
         seeds = [scenario] * args.runs
         trainer = start_run(args.out, seeds, args.beamformer, agent_args, args.seed, threads=args.threads, **opts)
-    trainer.fit(args.episodes, progress=not args.no_progress)
+    recorder = _open_recorder(args.rerun)
+    try:
+        trainer.fit(args.episodes, progress=not args.no_progress,
+                    on_episode=recorder.on_episode if recorder is not None else None)
+        if recorder is not None and trainer.episode >= args.episodes:
+            from marl_isac.viz.rerun import record_evaluation_episode
+
+            record_evaluation_episode(recorder, trainer)
+    finally:
+        if recorder is not None:
+            recorder.close()
+            print(f"recorded training curves (and one evaluation episode) to {args.rerun}", file=sys.stderr)
     if trainer.episode < args.episodes:
         print(f"interrupted: checkpoint saved at episode {trainer.episode}; continue with --resume", file=sys.stderr)
         return 0
@@ -185,6 +219,14 @@ def build_parser() -> argparse.ArgumentParser:
     orc.add_argument("--episodes", type=int, default=10, help="env episodes flying the oracle path")
     orc.add_argument("--json", action="store_true", help="print one JSON object")
     orc.set_defaults(func=_cmd_oracle)
+
+    vw = sub.add_parser("view", help="open a Rerun recording (native viewer, or --web on 127.0.0.1)")
+    vw.add_argument("path", metavar="PATH.rrd")
+    vw.add_argument("--web", action="store_true", help="serve the web viewer on 127.0.0.1 and print its URL")
+    vw.add_argument("--port", type=int, default=None, help="gRPC port of the recording server (default 9876)")
+    vw.add_argument("--web-port", type=int, default=None, help="HTTP port of the web viewer (default 9090)")
+    vw.add_argument("--dry-run", action="store_true", help="print the rerun command line, start nothing")
+    vw.set_defaults(func=_cmd_view)
     return parser
 
 

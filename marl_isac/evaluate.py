@@ -83,8 +83,10 @@ def summarize(results: list[EpisodeResult]) -> dict:
     }
 
 
-def evaluate(env: UavIsacEnv, policies: Mapping[str, Policy], episodes: int, seed: int) -> dict:
-    """Run ``episodes`` episodes with seeds seed, seed + 1, ... and summarise them (see :func:`summarize`)."""
+def evaluate(env: UavIsacEnv, policies: Mapping[str, Policy], episodes: int, seed: int,
+             on_step: Callable[[UavIsacEnv, dict, dict, dict], None] | None = None) -> dict:
+    """Run ``episodes`` episodes with seeds seed, seed + 1, ... and summarise them (see :func:`summarize`);
+    ``on_step`` is passed to every :func:`rollout` (e.g. a Rerun recorder's hook)."""
     if episodes < 1:
         raise ValueError(f"episodes = {episodes}: must be >= 1")
-    return summarize([rollout(env, policies, seed + i) for i in range(episodes)])
+    return summarize([rollout(env, policies, seed + i, on_step=on_step) for i in range(episodes)])

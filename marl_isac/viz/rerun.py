@@ -1,0 +1,550 @@
+"""Rerun recordings of episodes and training runs (DESIGN.md section 6).
+
+:class:`RerunRecorder` owns one ``rr.RecordingStream`` (never rerun's global one) and plugs into the project's
+hooks: ``on_step`` matches :func:`marl_isac.evaluate.rollout`'s ``on_step(env, actions, rewards, infos)`` and
+``on_episode`` matches :meth:`marl_isac.train.Trainer.fit`'s ``on_episode(trainer, rows)``.
+
+Entity layout (all positions in metres, world frame, z up):
+
+* static: ``world/bs``, ``world/cus``, ``world/targets`` (labelled points), ``world/area`` (flight area outline at
+  the UAV altitude and on the ground), ``world/uav_k/start`` and ``world/uav_k/end`` (q_I, q_F markers);
+* per slot: ``world/uav_k/position``, ``world/uav_k/trajectory`` (the path so far), ``world/uav_k/an_beam`` (one arrow
+  per target, length d_ut * |a_t^H w_u|^2 / (L P_um): it reaches the target at full array gain),
+  ``world/uav_k/null`` (a short arrow toward the BS, labelled with the null depth |a_bs^H w_u|^2 / (L P_um) in dB),
+  ``world/bs/beam`` (arrows toward each target scaled by |a_bt^H w_b|^2 / (M P_bm)), and the beam patterns
+  ``world/uav_k/pattern`` and ``world/bs/pattern``: the normalised gain over theta in [-90 deg, 90 deg] drawn as a
+  polar line strip around the array, in the plane spanned by the array axis and the direction to the (first)
+  target, radius ``pattern_radius_m`` at gain 1 (so the main lobe points at the target and the null at the BS is
+  visible);
+* scalars: ``metrics/crb/target_t``, ``metrics/sinr_db/cu_c``, ``metrics/sinr_db/threshold``,
+  ``metrics/uav_power_w/uav_k``, ``metrics/reward/<agent>``, ``metrics/safety_correction/uav_k``;
+* training (``episode`` timeline only): ``train/reward/run_r``, ``train/crb_time_avg/run_r``,
+  ``train/critic_loss/run_r``, ``train/actor_loss/run_r``, ``train/alpha/run_r``, ``train/eval_crb_time_avg/run_r``.
+
+Timelines: ``slot`` (slot index within the episode, 0 = the reset slot), ``episode`` (episode index) and ``step``
+(a global slot counter over the whole recording, so that several episodes do not overlap on one axis).
+
+Cost: ``on_step`` only buffers references to the slot's arrays; everything is sent column-wise
+(``send_columns``) when the episode ends (or every ``flush_every`` slots), with gains and patterns computed for all
+buffered slots at once. See ``benchmarks/env_step.py`` for the measured overhead.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+from urllib.parse import quote
+
+import numpy as np
+
+#: default gRPC and web-viewer ports of ``marl-isac view --web`` (rerun's own defaults)
+DEFAULT_GRPC_PORT = 9876
+DEFAULT_WEB_PORT = 9090
+LOCALHOST = "127.0.0.1"
+
+_DB_FLOOR = -120.0
+
+
+def rerun_executable() -> list[str]:
+    """The ``rerun`` CLI of this interpreter's environment (the venv's ``bin/rerun``), else the one on PATH."""
+    local = Path(sys.executable).parent / "rerun"
+    if local.exists():
+        return [str(local)]
+    found = shutil.which("rerun")
+    if found:
+        return [found]
+    return [sys.executable, "-m", "rerun"]
+
+
+def web_viewer_url(port: int = DEFAULT_GRPC_PORT, web_port: int = DEFAULT_WEB_PORT) -> str:
+    """The URL of the web viewer served by :func:`view_command` with ``web=True``."""
+    proxy = f"rerun+http://{LOCALHOST}:{port}/proxy"
+    return f"http://{LOCALHOST}:{web_port}/?url={quote(proxy, safe='')}"
+
+
+def view_command(path: str | Path, web: bool = False, port: int | None = None, web_port: int | None = None
+                 ) -> list[str]:
+    """The ``rerun`` command line that opens ``path``: the native viewer, or (``web``) a web viewer server.
+
+    Every server it starts binds 127.0.0.1 only (``--bind``; rerun's default is 0.0.0.0).
+    """
+    cmd = [*rerun_executable(), "--bind", LOCALHOST]
+    if web:
+        cmd += ["--serve-web", "--port", str(port or DEFAULT_GRPC_PORT),
+                "--web-viewer-port", str(web_port or DEFAULT_WEB_PORT)]
+    elif port is not None:
+        cmd += ["--port", str(port)]
+    return [*cmd, str(path)]
+
+
+def has_display(environ: Mapping[str, str] | None = None) -> bool:
+    """True where a native window can open ($DISPLAY or $WAYLAND_DISPLAY set, or not Linux)."""
+    env = os.environ if environ is None else environ
+    if not sys.platform.startswith("linux"):
+        return True
+    return bool(env.get("DISPLAY") or env.get("WAYLAND_DISPLAY"))
+
+
+def _wait_for_port(port: int, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        with socket.socket() as s:
+            s.settimeout(0.2)
+            if s.connect_ex((LOCALHOST, port)) == 0:
+                return True
+        time.sleep(0.1)
+    return False
+
+
+def free_port() -> int:
+    """A TCP port free on 127.0.0.1 right now."""
+    with socket.socket() as s:
+        s.bind((LOCALHOST, 0))
+        return int(s.getsockname()[1])
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    return v / np.where(n > 0, n, 1.0)
+
+
+def _db(x: np.ndarray) -> np.ndarray:
+    return np.maximum(10.0 * np.log10(np.maximum(x, 1e-300)), _DB_FLOOR)
+
+
+def _growing_strips(path: np.ndarray, start: int) -> Any:
+    """Arrow list array of the strips path[:start + 1], path[:start + 2], ..., path[:] (one per slot from start).
+
+    Built directly (fancy indexing + offsets) so that the O(N^2) points of a growing trajectory cost one copy.
+    """
+    import pyarrow as pa
+    from rerun.components import LineStrip3DBatch
+
+    lengths = np.arange(start + 1, len(path) + 1)
+    offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int32)
+    take = np.concatenate([np.arange(m) for m in lengths])
+    flat = np.ascontiguousarray(path[take], dtype=np.float32).reshape(-1)
+    dtype = LineStrip3DBatch._ARROW_DATATYPE
+    inner = pa.FixedSizeListArray.from_arrays(pa.array(flat), type=dtype.value_type)
+    return pa.ListArray.from_arrays(pa.array(offsets), inner, type=dtype)
+
+
+@dataclass
+class _Buffer:
+    """The slots of the current episode not sent yet (references, no copies of the big arrays)."""
+
+    slots: list[int] = field(default_factory=list)
+    steps: list[int] = field(default_factory=list)
+    positions: list[np.ndarray] = field(default_factory=list)  # (K, 3) each
+    crb: list[np.ndarray] = field(default_factory=list)  # (T,)
+    sinr_db: list[np.ndarray] = field(default_factory=list)  # (C,)
+    power: list[np.ndarray] = field(default_factory=list)  # (K,)
+    correction: list[list[float]] = field(default_factory=list)  # (K,)
+    outcomes: list[Any] = field(default_factory=list)  # SlotOutcome
+    reward_slots: list[int] = field(default_factory=list)
+    reward_steps: list[int] = field(default_factory=list)
+    rewards: list[Mapping[str, float]] = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return len(self.slots)
+
+
+class RerunRecorder:
+    """Records episodes (``on_step``) and training curves (``on_episode``) to a .rrd file and/or a viewer.
+
+    Parameters
+    ----------
+    path:
+        Save the recording to this .rrd file (parent folders are created). ``None`` and ``spawn=False`` records
+        nothing anywhere (rerun buffers in memory), which is only useful for tests of the hooks.
+    application_id:
+        Rerun application id (the viewer keys blueprints by it).
+    spawn:
+        Also start a native viewer (``rerun --bind 127.0.0.1 --port <free>``) and stream to it live; the viewer
+        keeps running after :meth:`close`.
+    flush_every:
+        Send the buffered slots every this many slots; ``None`` = at the end of every episode (cheapest). A spawned
+        viewer defaults to 1 (live).
+    pattern_every:
+        Log the beam patterns every this many slots (1 = every slot).
+    pattern_points:
+        Angles of the pattern grid over [-90 deg, 90 deg].
+    pattern_radius_m:
+        Radius of a pattern line strip at normalised gain 1 (UAV arrays; the BS pattern is 1.5 times larger).
+    """
+
+    def __init__(
+        self,
+        path: str | Path | None = None,
+        application_id: str = "marl_isac",
+        spawn: bool = False,
+        flush_every: int | None = None,
+        pattern_every: int = 1,
+        pattern_points: int = 181,
+        pattern_radius_m: float = 10.0,
+    ) -> None:
+        import rerun as rr
+
+        if pattern_every < 1:
+            raise ValueError(f"pattern_every = {pattern_every}: must be >= 1")
+        if flush_every is not None and flush_every < 1:
+            raise ValueError(f"flush_every = {flush_every}: must be >= 1 or None")
+        self._rr = rr
+        self.path = Path(path) if path is not None else None
+        self.application_id = application_id
+        self.rec = rr.RecordingStream(application_id, make_default=False, make_thread_default=False)
+        self.flush_every = flush_every if flush_every is not None else (1 if spawn else None)
+        self.pattern_every = pattern_every
+        self.pattern_radius_m = float(pattern_radius_m)
+        theta = np.linspace(-np.pi / 2.0, np.pi / 2.0, int(pattern_points))
+        self._sin = np.sin(theta)
+        self._cos = np.cos(theta)
+        self._steer_cache: dict[int, np.ndarray] = {}
+        self.viewer: subprocess.Popen | None = None
+        self.blueprint = default_blueprint()
+        sinks: list[Any] = []
+        if self.path is not None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            sinks.append(rr.FileSink(str(self.path)))
+        if spawn:
+            port = free_port()
+            self.viewer = subprocess.Popen(
+                [*rerun_executable(), "--bind", LOCALHOST, "--port", str(port), "--expect-data-soon"])
+            if not _wait_for_port(port, 20.0):
+                raise RuntimeError(f"the spawned Rerun viewer (pid {self.viewer.pid}) did not open port {port}")
+            sinks.append(rr.GrpcSink(f"rerun+http://{LOCALHOST}:{port}/proxy"))
+        if sinks:
+            self.rec.set_sinks(*sinks)
+            self.rec.send_blueprint(self.blueprint, make_active=True, make_default=True)
+        self.episode = -1  # index of the episode being recorded
+        self._next_episode = 0
+        self._step = 0
+        self._last_slot = -1
+        self._scene_env: int | None = None
+        self._buf = _Buffer()
+        self._traj: list[np.ndarray] = []  # positions of the current episode so far (trajectory strips)
+        self._train_blueprint_sent = False
+        self._env: Any | None = None
+        self._closed = False
+
+    # -------------------------------------------------------------------------------------------- scene
+    def log_scene(self, env: Any) -> None:
+        """Static geometry of ``env.scene``: BS, CUs, targets, flight area, UAV start/end markers, axes."""
+        rr = self._rr
+        rec = self.rec
+        sc = env.scene
+        s = env.scenario
+        rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        rec.log("world/bs", rr.Points3D([sc.bs_pos], labels=["BS"], colors=[[230, 60, 60]], radii=[1.2]), static=True)
+        rec.log("world/cus", rr.Points3D(sc.cu_pos, labels=[f"CU {c}" for c in range(len(sc.cu_pos))],
+                                         colors=[[60, 120, 230]], radii=[1.0]), static=True)
+        rec.log("world/targets", rr.Points3D(sc.target_pos, labels=[f"target {t}" for t in range(len(sc.target_pos))],
+                                             colors=[[240, 170, 30]], radii=[1.0]), static=True)
+        (x0, x1), (y0, y1) = s.area_x_m, s.area_y_m
+        z_fly = float(np.mean(env.start[:, 2]))
+        rect = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1], [x0, y0]], dtype=float)
+        strips = [np.c_[rect, np.full(5, z)] for z in (0.0, z_fly)]
+        rec.log("world/area", rr.LineStrips3D(strips, colors=[[150, 150, 150], [90, 200, 90]], radii=[0.1],
+                                              labels=["ground", "flight area"]), static=True)
+        for k in range(env.n_uavs):
+            rec.log(f"world/uav_{k}/start", rr.Points3D([env.start[k]], labels=[f"q_I {k}"],
+                                                         colors=[[120, 220, 120]], radii=[0.6]), static=True)
+            rec.log(f"world/uav_{k}/end", rr.Points3D([env.goal[k]], labels=[f"q_F {k}"],
+                                                       colors=[[220, 120, 220]], radii=[0.6]), static=True)
+        for c in range(len(sc.cu_pos)):
+            rec.log(f"metrics/sinr_db/cu_{c}", rr.SeriesLines(names=f"CU {c}"), static=True)
+        rec.log("metrics/sinr_db/threshold", rr.SeriesLines(names="gamma", colors=[[200, 60, 60]]), static=True)
+        for t in range(len(sc.target_pos)):
+            rec.log(f"metrics/crb/target_{t}", rr.SeriesLines(names=f"CRB target {t} (rad^2)"), static=True)
+        self._scene_env = id(env)
+
+    # -------------------------------------------------------------------------------------------- episodes
+    def begin_episode(self, index: int) -> None:
+        """Make the next recorded episode carry ``index`` on the ``episode`` timeline (default: 0, 1, 2, ...)."""
+        self._next_episode = int(index)
+
+    def on_step(self, env: Any, actions: Mapping[str, Any], rewards: Mapping[str, float],
+                infos: Mapping[str, Mapping[str, Any]]) -> None:
+        """Hook of :func:`marl_isac.evaluate.rollout`: buffer one slot (the reset slot has empty ``rewards``).
+
+        A new episode starts at slot 0 (or whenever the slot index does not increase); the buffer is sent when
+        the episode ends (``env.agents`` empty) or every ``flush_every`` slots.
+        """
+        if self._closed:
+            raise RuntimeError("RerunRecorder.on_step after close()")
+        if self._scene_env != id(env):
+            self.log_scene(env)
+        info = infos.get("bs_0") or next(iter(infos.values()))
+        slot = int(info["slot"])
+        if slot == 0 or slot <= self._last_slot or self.episode < 0:
+            self._flush(env)
+            self.episode = self._next_episode
+            self._next_episode += 1
+            self._traj = []
+        self._last_slot = slot
+        self._env = env
+        b = self._buf
+        pos = env.positions
+        b.slots.append(slot)
+        b.steps.append(self._step)
+        b.positions.append(pos)
+        self._traj.append(pos)
+        b.crb.append(info["crb"])
+        b.sinr_db.append(info["sinr_db"])
+        b.power.append(info["uav_power_w"])
+        b.correction.append([float(infos[a]["safety_correction"]) if a in infos else 0.0 for a in env.uav_agents])
+        b.outcomes.append(env._last)
+        if rewards:
+            b.reward_slots.append(slot)
+            b.reward_steps.append(self._step)
+            b.rewards.append(dict(rewards))
+        self._step += 1
+        if not env.agents or (self.flush_every is not None and len(b) >= self.flush_every):
+            self._flush(env)
+
+    def _steer(self, n: int) -> np.ndarray:
+        """conj(a(theta))^T of the pattern grid for an n-element array, (n, G), contiguous (cached)."""
+        a = self._steer_cache.get(n)
+        if a is None:
+            from marl_isac.physics.arrays import steering_vector
+
+            a = np.ascontiguousarray(steering_vector(self._sin, n).conj().T)
+            self._steer_cache[n] = a
+        return a
+
+    def _pattern_strips(self, origin: np.ndarray, axis: np.ndarray, toward: np.ndarray, w: np.ndarray,
+                        norm: float, radius: float) -> np.ndarray:
+        """Polar line strips (N, G, 3) of |a(theta)^H w|^2 / norm around ``origin`` (N, 3) for beams w (N, n)."""
+        # broadcast product, not BLAS: tiny complex GEMMs can stall for ms in a threaded OpenBLAS on a busy machine
+        y = (w[:, :, None] * self._steer(w.shape[-1])[None, :, :]).sum(axis=1)
+        gain = (y.real**2 + y.imag**2) / norm  # (N, G)
+        d = toward - origin
+        perp = d - (d @ axis)[:, None] * axis[None, :]
+        bad = np.linalg.norm(perp, axis=-1) < 1e-9
+        if np.any(bad):
+            fallback = np.cross(axis, [0.0, 0.0, 1.0])
+            if np.linalg.norm(fallback) < 1e-9:
+                fallback = np.array([1.0, 0.0, 0.0])
+            perp[bad] = fallback
+        perp = _unit(perp)
+        r = radius * gain
+        return (origin[:, None, :] + (r * self._sin)[..., None] * axis[None, None, :]
+                + (r * self._cos)[..., None] * perp[:, None, :])
+
+    def _flush(self, env: Any) -> None:
+        """Send the buffered slots column-wise and clear the buffer."""
+        b = self._buf
+        if not len(b):
+            return
+        rr = self._rr
+        rec = self.rec
+        sc = env.scene
+        n = len(b)
+        slots = np.asarray(b.slots, dtype=np.int64)
+        idx = [rr.TimeColumn("slot", sequence=slots), rr.TimeColumn("episode", sequence=np.full(n, self.episode)),
+               rr.TimeColumn("step", sequence=np.asarray(b.steps, dtype=np.int64))]
+        pos = np.stack(b.positions)  # (N, K, 3)
+        k_uav = pos.shape[1]
+        w_u = np.stack([o.w_u for o in b.outcomes])  # (N, K, L)
+        w_b = np.stack([o.w_b for o in b.outcomes])  # (N, M)
+        a_t = np.stack([o.csi.a_target for o in b.outcomes])  # (N, K, T, L)
+        a_bs = np.stack([o.csi.a_bs for o in b.outcomes])  # (N, K, L)
+        n_uav = w_u.shape[-1]
+        tgt = sc.target_pos
+        p_max = sc.p_max
+        # achieved AN gains toward every target and toward the BS, normalised by L P_um
+        g_t = np.abs(np.einsum("nktl,nkl->nkt", a_t.conj(), w_u)) ** 2 / (n_uav * p_max[None, :, None])
+        g_b = np.abs(np.einsum("nkl,nkl->nk", a_bs.conj(), w_u)) ** 2 / (n_uav * p_max[None, :])
+        traj = np.stack(self._traj)  # (slots so far, K, 3)
+        start = len(traj) - n
+        pat = np.zeros(n, dtype=bool)
+        pat[(slots % self.pattern_every) == 0] = True
+        pat[-1] = pat[-1] or not env.agents
+        pat_idx = [rr.TimeColumn("slot", sequence=slots[pat]),
+                   rr.TimeColumn("episode", sequence=np.full(int(pat.sum()), self.episode)),
+                   rr.TimeColumn("step", sequence=np.asarray(b.steps, dtype=np.int64)[pat])]
+        ones = [1] * n
+        n_t = len(tgt)
+        for k in range(k_uav):
+            e = f"world/uav_{k}"
+            p = pos[:, k, :]
+            rec.send_columns(f"{e}/position", idx, rr.Points3D.columns(positions=p))
+            rec.send_columns(f"{e}/trajectory", idx, rr.LineStrips3D.columns(
+                strips=_growing_strips(traj[:, k, :], start)).partition(ones))
+            vec = (tgt[None, :, :] - p[:, None, :]) * g_t[:, k, :, None]  # (N, T, 3)
+            rec.send_columns(f"{e}/an_beam", idx, rr.Arrows3D.columns(
+                origins=np.repeat(p, n_t, axis=0), vectors=vec.reshape(-1, 3)).partition([n_t] * n))
+            null = _unit(sc.bs_pos[None, :] - p) * 0.6 * self.pattern_radius_m
+            labels = [f"null {x:.0f} dB" for x in _db(g_b[:, k])]
+            rec.send_columns(f"{e}/null", idx, rr.Arrows3D.columns(origins=p, vectors=null, labels=labels))
+            if pat.any():
+                patt = self._pattern_strips(p[pat], sc.uav_axis[k], tgt[0], w_u[pat, k, :], n_uav * p_max[k],
+                                            self.pattern_radius_m)
+                rec.send_columns(f"{e}/pattern", pat_idx,
+                                 rr.LineStrips3D.columns(strips=patt).partition([1] * len(patt)))
+        m = w_b.shape[-1]
+        g_bs = np.abs(w_b @ sc.a_bt.conj().T) ** 2 / (m * sc.p_bs)  # (N, T)
+        vec = (tgt - sc.bs_pos)[None, :, :] * g_bs[..., None]
+        rec.send_columns("world/bs/beam", idx, rr.Arrows3D.columns(
+            origins=np.repeat(np.broadcast_to(sc.bs_pos, (n, 3)), n_t, axis=0), vectors=vec.reshape(-1, 3)
+        ).partition([n_t] * n))
+        if pat.any():
+            patt = self._pattern_strips(np.broadcast_to(sc.bs_pos, (int(pat.sum()), 3)).copy(), sc.bs_axis, tgt[0],
+                                        w_b[pat], m * sc.p_bs, 1.5 * self.pattern_radius_m)
+            rec.send_columns("world/bs/pattern", pat_idx,
+                             rr.LineStrips3D.columns(strips=patt).partition([1] * len(patt)))
+        # scalars
+        crb = np.stack(b.crb)
+        for t in range(crb.shape[1]):
+            rec.send_columns(f"metrics/crb/target_{t}", idx, rr.Scalars.columns(scalars=crb[:, t]))
+        sinr = np.stack(b.sinr_db)
+        for c in range(sinr.shape[1]):
+            rec.send_columns(f"metrics/sinr_db/cu_{c}", idx, rr.Scalars.columns(scalars=sinr[:, c]))
+        rec.send_columns("metrics/sinr_db/threshold", idx,
+                         rr.Scalars.columns(scalars=np.full(n, env.scenario.radio.sinr_threshold_db)))
+        power = np.stack(b.power)
+        corr = np.asarray(b.correction, dtype=float)
+        for k in range(k_uav):
+            rec.send_columns(f"metrics/uav_power_w/uav_{k}", idx, rr.Scalars.columns(scalars=power[:, k]))
+            rec.send_columns(f"metrics/safety_correction/uav_{k}", idx, rr.Scalars.columns(scalars=corr[:, k]))
+        if b.rewards:
+            nr = len(b.rewards)
+            ridx = [rr.TimeColumn("slot", sequence=np.asarray(b.reward_slots, dtype=np.int64)),
+                    rr.TimeColumn("episode", sequence=np.full(nr, self.episode)),
+                    rr.TimeColumn("step", sequence=np.asarray(b.reward_steps, dtype=np.int64))]
+            for agent in b.rewards[0]:
+                vals = np.array([r.get(agent, np.nan) for r in b.rewards], dtype=float)
+                rec.send_columns(f"metrics/reward/{agent}", ridx, rr.Scalars.columns(scalars=vals))
+        self._buf = _Buffer()
+
+    # -------------------------------------------------------------------------------------------- training
+    def on_episode(self, trainer: Any, rows: Sequence[Mapping[str, Any]]) -> None:
+        """Hook of :meth:`marl_isac.train.Trainer.fit`: per-run training metrics on the ``episode`` timeline."""
+        rr = self._rr
+        rec = self.rec
+        if not self._train_blueprint_sent:  # training curves live on the episode timeline: show that one
+            self.blueprint = default_blueprint(timeline="episode")
+            rec.send_blueprint(self.blueprint, make_active=True, make_default=True)
+            self._train_blueprint_sent = True
+        rec.reset_time()
+        for row in rows:
+            rec.set_time("episode", sequence=int(row["episode"]))
+            r = int(row.get("run", 0))
+            for key in ("reward", "crb_time_avg", "critic_loss", "actor_loss", "alpha", "alpha_loss",
+                        "eval_crb_time_avg"):
+                v = row.get(key)
+                if v is None or v == "":
+                    continue
+                rec.log(f"train/{key}/run_{r}", rr.Scalars(float(v)))
+        rec.reset_time()
+
+    # -------------------------------------------------------------------------------------------- teardown
+    def flush(self) -> None:
+        """Send what is buffered (a partly recorded episode) and flush the stream."""
+        if self._env is not None:
+            self._flush(self._env)
+        self.rec.flush()
+
+    def close(self) -> None:
+        """Send anything buffered, flush and close the file (idempotent). A spawned viewer keeps running."""
+        if self._closed:
+            return
+        self.flush()
+        self.rec.disconnect()
+        self._closed = True
+
+    def __enter__(self) -> RerunRecorder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def default_blueprint(timeline: str = "slot") -> Any:
+    """The default layout: the 3-D view of ``world/`` beside time-series panels (CRB, SINR, power, reward, train)."""
+    import rerun.blueprint as rrb
+
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial3DView(origin="world", name="scene"),
+            rrb.Vertical(
+                rrb.TimeSeriesView(origin="metrics/crb", name="CRB (rad^2)"),
+                rrb.TimeSeriesView(origin="metrics/sinr_db", name="SINR (dB)"),
+                rrb.TimeSeriesView(origin="metrics/uav_power_w", name="UAV AN power (W)"),
+                rrb.Tabs(
+                    rrb.TimeSeriesView(origin="metrics/reward", name="reward"),
+                    rrb.TimeSeriesView(origin="metrics/safety_correction", name="safety correction"),
+                    rrb.TimeSeriesView(origin="train", name="train"),
+                    active_tab=2 if timeline == "episode" else 0,
+                ),
+            ),
+            column_shares=[3, 2],
+        ),
+        rrb.TimePanel(timeline=timeline),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.BlueprintPanel(state="collapsed"),
+        collapse_panels=False,
+    )
+
+
+def record_evaluation_episode(recorder: RerunRecorder, trainer: Any, seed: int | None = None) -> float:
+    """Record one deterministic evaluation episode of run 0 of ``trainer`` (on episode index ``trainer.episode``).
+
+    Returns its time-averaged CRB (7a). ``seed`` defaults to the trainer's first evaluation seed.
+    """
+    from marl_isac.evaluate import rollout
+    from marl_isac.train import EVAL_SEED_BASE
+
+    recorder.begin_episode(trainer.episode)
+    result = rollout(trainer.envs[0], trainer.policies(0), EVAL_SEED_BASE if seed is None else seed,
+                     deterministic=True, on_step=recorder.on_step)
+    return result.crb_time_avg
+
+
+def view(path: str | Path, web: bool = False, port: int | None = None, web_port: int | None = None,
+         dry_run: bool = False) -> int:
+    """``marl-isac view``: open ``path`` in the native viewer, or serve the web viewer on 127.0.0.1.
+
+    The native viewer needs a display ($DISPLAY or $WAYLAND_DISPLAY); without one this prints how to use ``--web``
+    and returns 2. ``--web`` runs ``rerun --serve-web --bind 127.0.0.1 ...`` as a child process, prints the URL and
+    stops the child (by its PID) on Ctrl-C. ``dry_run`` prints the command line and starts nothing.
+    """
+    path = Path(path)
+    cmd = view_command(path, web=web, port=port, web_port=web_port)
+    if dry_run:
+        print(" ".join(cmd))
+        return 0
+    if not path.exists():
+        print(f"marl-isac view: error: {path} does not exist", file=sys.stderr)
+        return 2
+    if not web:
+        if not has_display():
+            print("marl-isac view: no display ($DISPLAY / $WAYLAND_DISPLAY unset). Serve the web viewer instead:\n"
+                  f"    marl-isac view {path} --web [--port {DEFAULT_GRPC_PORT}] [--web-port {DEFAULT_WEB_PORT}]\n"
+                  "and open the printed http://127.0.0.1:... URL (forward the ports with ssh -L if remote).",
+                  file=sys.stderr)
+            return 2
+        return subprocess.call(cmd)
+    proc = subprocess.Popen(cmd, start_new_session=True)  # own session: our Ctrl-C does not reach it directly
+    url = web_viewer_url(port or DEFAULT_GRPC_PORT, web_port or DEFAULT_WEB_PORT)
+    print(f"serving {path} (pid {proc.pid}); open {url}\npress Ctrl-C to stop", flush=True)
+    try:
+        return proc.wait()
+    except KeyboardInterrupt:
+        return 0
+    finally:
+        if proc.poll() is None:
+            proc.terminate()
+            try:
+                proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
