@@ -182,11 +182,13 @@ class UavIsacEnv(ParallelEnv):
         """Advance one slot: safety filter, move, fading, BS beam, beamformer service, SINR, CRB, rewards."""
         if not self.agents:
             raise RuntimeError("step() called on a finished episode: call reset() first")
-        velocity = np.zeros((self.n_uavs, 2))
+        rows = []
         power = np.zeros(self.n_uavs) if self.agent_power else None
+        v_max = self.v_max
         for k, agent in enumerate(self.uav_agents):
             a = self._check_action(agent, actions)
-            velocity[k] = np.minimum(np.maximum(a[:2], -1.0), 1.0) * self.v_max  # np.clip, cheaper (a is finite)
+            ax, ay = a[:2].tolist()  # clip to [-1, 1] on floats (a is finite): the same numbers as np.clip
+            rows.append((min(max(ax, -1.0), 1.0) * v_max, min(max(ay, -1.0), 1.0) * v_max))
             if power is not None:
                 power[k] = (np.clip(a[2], -1.0, 1.0) + 1.0) / 2.0 * self.scene.p_max[k]
         rho = None
@@ -194,6 +196,7 @@ class UavIsacEnv(ParallelEnv):
             bs_action = self._check_action("bs_0", actions)
             if self.scenario.bs.beam == "param":
                 rho = float(np.clip(bs_action[0], 0.0, 1.0))
+        velocity = np.array(rows)
         steps_left = self.n_slots - self._t
         res = self.safety.project(self._pos[:, :2], velocity, steps_left)
         self._pos[:, :2] = self._pos[:, :2] + res.velocity * self.dt
