@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -51,17 +52,30 @@ DEFAULT_WEB_PORT = 9090
 LOCALHOST = "127.0.0.1"
 
 _DB_FLOOR = -120.0
+_UAV_COLORS = [[80, 220, 220], [170, 120, 250], [120, 230, 120], [250, 150, 90], [240, 240, 240]]
 
 
 def rerun_executable() -> list[str]:
-    """The ``rerun`` CLI of this interpreter's environment (the venv's ``bin/rerun``), else the one on PATH."""
+    """The ``rerun`` viewer binary of the installed rerun-sdk (``rerun_cli/rerun``), else ``rerun`` on PATH.
+
+    The binary itself, not the venv's ``bin/rerun`` Python wrapper: that wrapper runs the binary as a child
+    process, so stopping the wrapper by its PID would leave the server running.
+    """
+    if "RERUN_CLI_PATH" in os.environ:
+        return [os.environ["RERUN_CLI_PATH"]]
+    try:
+        import rerun_cli
+
+        binary = Path(rerun_cli.__file__).parent / ("rerun.exe" if sys.platform.startswith("win") else "rerun")
+        if binary.exists():
+            return [str(binary)]
+    except ImportError:
+        pass
     local = Path(sys.executable).parent / "rerun"
     if local.exists():
         return [str(local)]
     found = shutil.which("rerun")
-    if found:
-        return [found]
-    return [sys.executable, "-m", "rerun"]
+    return [found] if found else [sys.executable, "-m", "rerun_cli"]
 
 
 def web_viewer_url(port: int = DEFAULT_GRPC_PORT, web_port: int = DEFAULT_WEB_PORT) -> str:
@@ -223,7 +237,9 @@ class RerunRecorder:
             sinks.append(rr.GrpcSink(f"rerun+http://{LOCALHOST}:{port}/proxy"))
         if sinks:
             self.rec.set_sinks(*sinks)
-            self.rec.send_blueprint(self.blueprint, make_active=True, make_default=True)
+        self._timeline = "slot"
+        self._eye: tuple[np.ndarray, np.ndarray] | None = None
+        self._blueprint_sent = False
         self.episode = -1  # index of the episode being recorded
         self._next_episode = 0
         self._step = 0
@@ -231,7 +247,6 @@ class RerunRecorder:
         self._scene_env: int | None = None
         self._buf = _Buffer()
         self._traj: list[np.ndarray] = []  # positions of the current episode so far (trajectory strips)
-        self._train_blueprint_sent = False
         self._env: Any | None = None
         self._closed = False
 
@@ -255,6 +270,17 @@ class RerunRecorder:
         rec.log("world/area", rr.LineStrips3D(strips, colors=[[150, 150, 150], [90, 200, 90]], radii=[0.1],
                                               labels=["ground", "flight area"]), static=True)
         for k in range(env.n_uavs):
+            color = _UAV_COLORS[k % len(_UAV_COLORS)]
+            # static styling; the per-slot geometry comes column-wise from _flush and combines with it
+            rec.log(f"world/uav_{k}/position", rr.Points3D.from_fields(colors=[color], radii=[1.0],
+                                                                        labels=[f"UAV {k}"]), static=True)
+            rec.log(f"world/uav_{k}/trajectory", rr.LineStrips3D.from_fields(colors=[color], radii=[0.25]),
+                    static=True)
+            rec.log(f"world/uav_{k}/an_beam", rr.Arrows3D.from_fields(colors=[[250, 210, 60]], radii=[0.25]),
+                    static=True)
+            rec.log(f"world/uav_{k}/null", rr.Arrows3D.from_fields(colors=[[90, 200, 240]], radii=[0.2]), static=True)
+            rec.log(f"world/uav_{k}/pattern", rr.LineStrips3D.from_fields(colors=[[250, 140, 40]], radii=[0.12]),
+                    static=True)
             rec.log(f"world/uav_{k}/start", rr.Points3D([env.start[k]], labels=[f"q_I {k}"],
                                                          colors=[[120, 220, 120]], radii=[0.6]), static=True)
             rec.log(f"world/uav_{k}/end", rr.Points3D([env.goal[k]], labels=[f"q_F {k}"],
@@ -264,7 +290,14 @@ class RerunRecorder:
         rec.log("metrics/sinr_db/threshold", rr.SeriesLines(names="gamma", colors=[[200, 60, 60]]), static=True)
         for t in range(len(sc.target_pos)):
             rec.log(f"metrics/crb/target_{t}", rr.SeriesLines(names=f"CRB target {t} (rad^2)"), static=True)
+        rec.log("world/bs/beam", rr.Arrows3D.from_fields(colors=[[230, 60, 60]], radii=[0.25]), static=True)
+        rec.log("world/bs/pattern", rr.LineStrips3D.from_fields(colors=[[240, 90, 160]], radii=[0.12]), static=True)
         self._scene_env = id(env)
+        # look at the flight area from the south-west, above the UAVs
+        span = float(max(x1 - x0, y1 - y0))
+        center = np.array([(x0 + x1) / 2.0, (y0 + y1) / 2.0, z_fly / 3.0])
+        self._eye = (center + np.array([-0.5 * span, -0.95 * span, 0.6 * span + z_fly]), center)
+        self._send_blueprint()
 
     # -------------------------------------------------------------------------------------------- episodes
     def begin_episode(self, index: int) -> None:
@@ -430,10 +463,9 @@ class RerunRecorder:
         """Hook of :meth:`marl_isac.train.Trainer.fit`: per-run training metrics on the ``episode`` timeline."""
         rr = self._rr
         rec = self.rec
-        if not self._train_blueprint_sent:  # training curves live on the episode timeline: show that one
-            self.blueprint = default_blueprint(timeline="episode")
-            rec.send_blueprint(self.blueprint, make_active=True, make_default=True)
-            self._train_blueprint_sent = True
+        if self._timeline != "episode":  # training curves live on the episode timeline: show that one
+            self._timeline = "episode"
+            self._send_blueprint()
         rec.reset_time()
         for row in rows:
             rec.set_time("episode", sequence=int(row["episode"]))
@@ -447,6 +479,12 @@ class RerunRecorder:
         rec.reset_time()
 
     # -------------------------------------------------------------------------------------------- teardown
+    def _send_blueprint(self) -> None:
+        """(Re)send the default blueprint for the current timeline and camera; the last one sent is active."""
+        self.blueprint = default_blueprint(self._timeline, self._eye)
+        self.rec.send_blueprint(self.blueprint, make_active=True, make_default=True)
+        self._blueprint_sent = True
+
     def flush(self) -> None:
         """Send what is buffered (a partly recorded episode) and flush the stream."""
         if self._env is not None:
@@ -458,6 +496,9 @@ class RerunRecorder:
         if self._closed:
             return
         self.flush()
+        if not self._blueprint_sent:
+            self._send_blueprint()
+        self.rec.flush()
         self.rec.disconnect()
         self._closed = True
 
@@ -468,13 +509,19 @@ class RerunRecorder:
         self.close()
 
 
-def default_blueprint(timeline: str = "slot") -> Any:
-    """The default layout: the 3-D view of ``world/`` beside time-series panels (CRB, SINR, power, reward, train)."""
+def default_blueprint(timeline: str = "slot", eye: tuple[np.ndarray, np.ndarray] | None = None) -> Any:
+    """The default layout: the 3-D view of ``world/`` beside time-series panels (CRB, SINR, power, reward, train).
+
+    ``timeline`` is the time panel's timeline; ``eye`` = (camera position, look-at point) of the 3-D view.
+    """
     import rerun.blueprint as rrb
 
+    controls = None
+    if eye is not None:
+        controls = rrb.EyeControls3D(position=eye[0].tolist(), look_target=eye[1].tolist(), eye_up=[0.0, 0.0, 1.0])
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Spatial3DView(origin="world", name="scene"),
+            rrb.Spatial3DView(origin="world", name="scene", eye_controls=controls),
             rrb.Vertical(
                 rrb.TimeSeriesView(origin="metrics/crb", name="CRB (rad^2)"),
                 rrb.TimeSeriesView(origin="metrics/sinr_db", name="SINR (dB)"),
@@ -536,11 +583,21 @@ def view(path: str | Path, web: bool = False, port: int | None = None, web_port:
     proc = subprocess.Popen(cmd, start_new_session=True)  # own session: our Ctrl-C does not reach it directly
     url = web_viewer_url(port or DEFAULT_GRPC_PORT, web_port or DEFAULT_WEB_PORT)
     print(f"serving {path} (pid {proc.pid}); open {url}\npress Ctrl-C to stop", flush=True)
+
+    def _stop(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    try:
+        previous = signal.signal(signal.SIGTERM, _stop)  # a SIGTERM to us stops the server too
+    except ValueError:  # not the main thread
+        previous = None
     try:
         return proc.wait()
     except KeyboardInterrupt:
         return 0
     finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
         if proc.poll() is None:
             proc.terminate()
             try:
