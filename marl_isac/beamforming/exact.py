@@ -13,6 +13,8 @@ split by bisection on the Lagrange multiplier of (12b) and then applies the sing
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from marl_isac.beamforming.base import (
@@ -27,6 +29,7 @@ from marl_isac.beamforming.base import (
 from marl_isac.beamforming.nullspace import project
 
 _TINY = 1e-12
+_PARALLEL = 1e-10  # relative size of b's part orthogonal to a below which b is taken parallel to a
 
 
 def _span_basis(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -36,7 +39,9 @@ def _span_basis(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, ...]:
     beta1 = np.sum(np.conj(e1) * b, axis=-1)
     rest = b - beta1[..., None] * e1
     beta2 = np.linalg.norm(rest, axis=-1)
-    e2 = rest / np.where(beta2 > 0, beta2, 1.0)[..., None]
+    # b parallel to a (always for L = 2): the remainder is rounding noise, not a direction of the null space.
+    beta2 = np.where(beta2 > _PARALLEL * np.linalg.norm(b, axis=-1), beta2, 0.0)
+    e2 = np.where((beta2 > 0)[..., None], rest / np.where(beta2 > 0, beta2, 1.0)[..., None], 0.0)
     return norm_a, e1, e2, beta1, beta2
 
 
@@ -77,7 +82,51 @@ def exact_beams(
     """
     a = project(a_bs, a_target)
     b = project(a_bs, np.conj(h_uc))
-    return exact_single(a, b, budget, p_max)
+    w, gain = exact_single(a, b, budget, p_max)
+    return project(a_bs, w), gain  # re-projection removes the rounding left along a_t(theta_bu), (12c)
+
+
+_OK_STATUS = np.array([STATUS_OK], dtype=object)
+_SILENT_STATUS = np.array([STATUS_SILENT], dtype=object)
+
+
+def _exact_one(csi: SlotCSI, budget: float) -> BeamformerResult:
+    """The single-UAV closed form of :func:`exact_single` on 1-D vectors with scalar math (the environment's hot path).
+
+    Same formulas as the batched version: P a and P H_uc^H via (9), basis e1, e2 of their span, then MRT if
+    P_um |beta1|^2 <= I, else both (12b) and (12d) active with the split angle phi. ``budget`` = I >= 0.
+    """
+    a_bs = csi.a_bs[0]
+    a_t = csi.a_target[0, 0]
+    g = np.conj(csi.h_uc[0, 0])
+    nb = float(np.vdot(a_bs, a_bs).real)
+    a = a_t - (np.vdot(a_bs, a_t) / nb) * a_bs
+    norm_a = math.sqrt(float(np.vdot(a, a).real))
+    if norm_a <= _TINY:
+        return BeamformerResult(np.zeros((1, a.shape[0]), dtype=complex), _SILENT_STATUS.copy())
+    p = float(csi.p_max[0])
+    sqrt_p = math.sqrt(p) if p > 0 else 0.0
+    e1 = a / norm_a
+    b = g - (np.vdot(a_bs, g) / nb) * a_bs
+    beta1 = complex(np.vdot(e1, b))
+    abs_b1 = abs(beta1)
+    if p * abs_b1 * abs_b1 <= budget:
+        w = sqrt_p * e1
+    else:
+        rest = b - beta1 * e1
+        beta2 = math.sqrt(float(np.vdot(rest, rest).real))
+        if beta2 <= _PARALLEL * math.sqrt(float(np.vdot(b, b).real)):
+            beta2 = 0.0
+        radius = math.sqrt(abs_b1 * abs_b1 + beta2 * beta2)
+        ratio = math.sqrt(budget / p) / radius if p > 0 and radius > 0 else 0.0
+        phi = math.acos(min(max(ratio, 0.0), 1.0)) - math.atan2(beta2, abs_b1)
+        phi = min(max(phi, 0.0), math.pi / 2)
+        w = (sqrt_p * math.cos(phi)) * e1
+        if beta2 > 0:
+            phase = beta1.conjugate() / abs_b1 if abs_b1 > 0 else 1.0
+            w = w + (-sqrt_p * math.sin(phi) * phase / beta2) * rest
+    w = w - (np.vdot(a_bs, w) / nb) * a_bs  # re-projection: rounding along a_t(theta_bu) removed, (12c)
+    return BeamformerResult(w[None, :], _OK_STATUS.copy())
 
 
 class ExactBeamformer:
@@ -98,17 +147,18 @@ class ExactBeamformer:
         budget = float(csi.interference_budget()[0])
         if budget < 0:
             return silent(csi, STATUS_INFEASIBLE)
+        if csi.n_uavs == 1:
+            return _exact_one(csi, budget)
         a = project(csi.a_bs, csi.a_target[:, 0, :])
         b = project(csi.a_bs, np.conj(csi.h_uc[:, 0, :]))
         weight = csi.alpha_us[:, 0] ** 2
-        if csi.n_uavs == 1:
-            w, _ = exact_single(a, b, np.array([budget]), csi.p_max)
-        else:
-            w = self._coupled(a, b, weight, budget, np.asarray(csi.p_max, dtype=float))
+        w = project(csi.a_bs, self._coupled(a, b, weight, budget, np.asarray(csi.p_max, dtype=float)))
         status = np.where(np.linalg.norm(a, axis=-1) > _TINY, STATUS_OK, STATUS_SILENT).astype(object)
         return BeamformerResult(w, status)
 
-    def _coupled(self, a: np.ndarray, b: np.ndarray, weight: np.ndarray, budget: float, p_max: np.ndarray) -> np.ndarray:
+    def _coupled(
+        self, a: np.ndarray, b: np.ndarray, weight: np.ndarray, budget: float, p_max: np.ndarray
+    ) -> np.ndarray:
         """K UAVs, one shared interference budget: bisection on the multiplier, then per-UAV closed form."""
         norm_a, e1, e2, beta1, beta2 = _span_basis(a, b)
         mrt_interference = p_max * np.abs(beta1) ** 2
@@ -134,7 +184,14 @@ class ExactBeamformer:
                 lo = mid
             else:
                 hi = mid
-        share = spent(np.exp(hi))
-        share = share * (budget / share.sum()) if share.sum() > 0 else np.full_like(share, budget / len(share))
+        # spent() jumps where a UAV's Lagrangian maximiser is not unique (b parallel to a, e.g. L = 2: its problem
+        # is linear in its power): the UAVs that jump between lo and hi take the budget left at hi, pro rata.
+        share_hi, share_lo = spent(np.exp(hi)), spent(np.exp(lo))
+        jump = np.clip(share_lo - share_hi, 0.0, None)
+        left = max(budget - float(share_hi.sum()), 0.0)
+        if jump.sum() > 0:
+            share = share_hi + left * jump / jump.sum()
+        else:
+            share = share_hi + left / len(share_hi)
         w, _ = exact_single(a, b, share, p_max)
         return w

@@ -1,0 +1,430 @@
+"""Beamformers of Sec. III-A: feasibility of (12b)-(12d), optimality of ``exact`` (eqs. (12)-(13)), Algorithm 1
+(``sdr``, eq. (14)) against it, MRT (benchmark 3), infeasible slots, solver fallback and the factory."""
+
+from __future__ import annotations
+
+import warnings
+
+import cvxpy as cp
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from scipy.optimize import minimize
+
+from marl_isac.beamforming import (
+    BEAMFORMER_KINDS,
+    STATUS_FALLBACK,
+    STATUS_INFEASIBLE,
+    BeamformerUnsupported,
+    ExactBeamformer,
+    MRTBeamformer,
+    OffBeamformer,
+    SlotCSI,
+    interference,
+    make_beamformer,
+    objective,
+)
+from marl_isac.beamforming.exact import exact_single
+from marl_isac.beamforming.nullspace import project
+from marl_isac.beamforming.sdr import SDRBeamformer, scale_to_boundary
+from marl_isac.physics.arrays import steering_vector
+from marl_isac.physics.channels import bs_cu_channel, rician_scatter, uav_cu_channel
+from marl_isac.physics.geometry import direction_cosine, distance
+from marl_isac.physics.radar import reflection_coefficient
+
+REL = 1e-9
+SDR_SETTINGS = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+FAST_SETTINGS = settings(max_examples=200, deadline=None)
+
+
+def dbm(x: float) -> float:
+    """dBm -> W."""
+    return 10.0 ** (x / 10.0 - 3.0)
+
+
+# --------------------------------------------------------------------------------------------- instances
+
+
+def random_csi(
+    seed: int,
+    n_uavs: int = 1,
+    n_targets: int = 1,
+    n_cus: int = 1,
+    n_ant: int | None = None,
+    physical: bool | None = None,
+) -> SlotCSI:
+    """A random slot: directions as direction cosines, steering vectors of physics.arrays, L in 2..16.
+
+    ``physical``: realistic magnitudes (|h| ~ 1e-4..3e-3, sigma^2 = 1e-7 W, P_um ~ 1-10 W, alpha ~ 1e-5..1e-3) or
+    normalised ones (all O(1)); None draws either. Each CU's budget I_c is P_um ||h||^2 times 10^U(-6, 1), so the
+    SINR constraint spans very active (I_c a millionth of what MRT would spend) to inactive.
+    """
+    rng = np.random.default_rng(seed)
+    if n_ant is None:
+        n_ant = int(rng.integers(2, 17))
+    if physical is None:
+        physical = bool(rng.integers(2))
+    k, t, c, ll = n_uavs, n_targets, n_cus, n_ant
+    a_target = steering_vector(rng.uniform(-1, 1, (k, t)), ll)
+    a_bs = steering_vector(rng.uniform(-1, 1, k), ll)
+    phase = np.exp(1j * rng.uniform(0, 2 * np.pi, (k, c, 1)))
+    h_dir = np.conj(steering_vector(rng.uniform(-1, 1, (k, c)), ll)) * phase
+    if physical:
+        h_uc = 10 ** rng.uniform(-4, -2.5, (k, c, 1)) * h_dir
+        p_max = 10 ** rng.uniform(0, 1, k)
+        noise, alpha = 1e-7, 10 ** rng.uniform(-5, -3, (k, t))
+    else:
+        h_uc = rng.uniform(0.3, 3.0, (k, c, 1)) * h_dir
+        p_max = rng.uniform(0.5, 2.0, k)
+        noise, alpha = 1.0, rng.uniform(0.3, 3.0, (k, t))
+    spend = np.sum(p_max[:, None] * np.sum(np.abs(h_uc) ** 2, axis=-1), axis=0)  # (C,)
+    budget = spend * 10 ** rng.uniform(-6, 1, c)
+    gamma = 10.0
+    return SlotCSI(a_target, alpha, a_bs, h_uc, gamma * (budget + noise), noise, gamma, p_max)
+
+
+def paper_csi(y: float, seed: int = 0, gamma_db: float = 10.0, n_ant: int = 8) -> SlotCSI:
+    """The paper's scenario (Sec. IV, Table I) with the UAV at (25, y, 30): BS (0, 25, 10), array along y, M = 8,
+    48 dBm on the beam a(theta_bs)/sqrt(M) toward the target; UAV array along x, L antennas, 40 dBm; target
+    (40, 30, 1.5) with RCS 4 m^2; CU (10, 20, 1.5); lambda = 0.125 m, 8 dBi antennas, beta0 = -30 dB, K_R = 9,
+    sigma^2 = -40 dBm. The Rician scatter of H_bc is drawn from a seeded Generator."""
+    rng = np.random.default_rng(seed)
+    bs, uav = np.array([0.0, 25.0, 10.0]), np.array([25.0, y, 30.0])
+    target, cu = np.array([40.0, 30.0, 1.5]), np.array([10.0, 20.0, 1.5])
+    axis_bs, axis_uav = np.array([0.0, 1.0, 0.0]), np.array([1.0, 0.0, 0.0])
+    n_bs, wavelength, gain, beta0, k_r = 8, 0.125, 10**0.8, 1e-3, 9.0
+    w_b = np.sqrt(dbm(48.0)) * steering_vector(direction_cosine(bs, target, axis_bs), n_bs) / np.sqrt(n_bs)
+    h_bc = bs_cu_channel(
+        direction_cosine(bs, cu, axis_bs), distance(bs, cu), n_bs, beta0, k_r, rician_scatter(rng, (n_bs,))
+    )
+    signal = abs(h_bc @ w_b) ** 2
+    a_t = steering_vector(direction_cosine(uav, target, axis_uav), n_ant)
+    a_b = steering_vector(direction_cosine(uav, bs, axis_uav), n_ant)
+    h_uc = uav_cu_channel(direction_cosine(uav, cu, axis_uav), distance(uav, cu), n_ant, beta0)
+    alpha = reflection_coefficient(distance(uav, target), distance(target, bs), wavelength, 4.0, gain, gain)
+    gamma = 10 ** (gamma_db / 10)
+    return SlotCSI(
+        a_t[None, None], np.array([[alpha]]), a_b[None], h_uc[None, None], np.array([signal]), dbm(-40.0), gamma,
+        np.array([dbm(40.0)]),
+    )  # fmt: skip
+
+
+def with_budget_scale(csi: SlotCSI, factor: float) -> SlotCSI:
+    """The same slot with each CU's interference budget multiplied by ``factor``."""
+    budget = csi.interference_budget() * factor
+    signal = csi.gamma * (budget + csi.noise_cu)
+    return SlotCSI(csi.a_target, csi.alpha_us, csi.a_bs, csi.h_uc, signal, csi.noise_cu, csi.gamma, csi.p_max)
+
+
+def assert_feasible(csi: SlotCSI, w: np.ndarray) -> None:
+    """(12b) SINR >= gamma (1 - 1e-9), (12d) ||w_k||^2 <= P_um (1 + 1e-9), (12c) |a^H w_k| <= 1e-9 sqrt(P_um)."""
+    assert w.shape == (csi.n_uavs, csi.n_antennas)
+    assert np.all(np.isfinite(w))
+    interf = interference(csi, w)
+    budget = csi.interference_budget()
+    assert np.all(interf <= budget + REL * (budget + csi.noise_cu)), (interf, budget)
+    power = np.sum(np.abs(w) ** 2, axis=-1)
+    assert np.all(power <= csi.p_max * (1 + REL)), (power, csi.p_max)
+    null = np.abs(np.sum(np.conj(csi.a_bs) * w, axis=-1))
+    assert np.all(null <= REL * np.sqrt(csi.p_max)), null
+
+
+def rel_gap(value: float, reference: float) -> float:
+    """(reference - value) / reference (positive: value is worse)."""
+    return (reference - value) / reference
+
+
+# --------------------------------------------------------------------------------------------- feasibility
+
+
+@FAST_SETTINGS
+@given(seed=st.integers(0, 2**32 - 1), n_uavs=st.integers(1, 3))
+def test_fast_beamformers_feasible(seed: int, n_uavs: int) -> None:
+    csi = random_csi(seed, n_uavs=n_uavs)
+    for bf in (ExactBeamformer(), MRTBeamformer(), OffBeamformer()):
+        assert_feasible(csi, bf(csi).w)
+
+
+@FAST_SETTINGS
+@given(seed=st.integers(0, 2**32 - 1), n_targets=st.integers(1, 2), n_cus=st.integers(1, 3))
+def test_mrt_feasible_several_targets_and_cus(seed: int, n_targets: int, n_cus: int) -> None:
+    csi = random_csi(seed, n_uavs=2, n_targets=n_targets, n_cus=n_cus)
+    assert_feasible(csi, MRTBeamformer()(csi).w)
+
+
+@SDR_SETTINGS
+@given(seed=st.integers(0, 2**32 - 1))
+def test_sdr_matches_exact_single_uav(seed: int) -> None:
+    csi = random_csi(seed)
+    exact, sdr = ExactBeamformer()(csi), SDRBeamformer()(csi)
+    assert_feasible(csi, exact.w)
+    assert_feasible(csi, sdr.w)
+    ref = objective(csi, exact.w)
+    if ref > 0:
+        assert abs(rel_gap(objective(csi, sdr.w), ref)) <= 1e-4
+
+
+@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**32 - 1))
+def test_sdr_matches_exact_two_uavs_one_cu(seed: int) -> None:
+    csi = random_csi(seed, n_uavs=2, n_ant=int(np.random.default_rng(seed).integers(2, 10)))
+    exact, sdr = ExactBeamformer()(csi), SDRBeamformer()(csi)
+    assert_feasible(csi, exact.w)
+    assert_feasible(csi, sdr.w)
+    ref = objective(csi, exact.w)
+    assert abs(rel_gap(objective(csi, sdr.w), ref)) <= 1e-4
+
+
+def test_exact_two_uavs_parallel_channels() -> None:
+    """L = 2 (b parallel to a in the 1-D null space): each UAV's problem is linear in its power, the budget must go
+    to the UAV with the best gain per unit of interference (regression: the bisection split it evenly)."""
+    for seed in range(20):
+        csi = random_csi(seed, n_uavs=2, n_ant=2, physical=True)
+        w = ExactBeamformer()(csi).w
+        assert_feasible(csi, w)
+        a = project(csi.a_bs, csi.a_target[:, 0])
+        b = project(csi.a_bs, np.conj(csi.h_uc[:, 0]))
+        gain = csi.alpha_us[:, 0] ** 2 * np.sum(np.abs(a) ** 2, -1)  # objective per W
+        cost = np.abs(np.sum(np.conj(b) * a, -1)) ** 2 / np.sum(np.abs(a) ** 2, -1)  # interference per W
+        order = np.argsort(-gain / cost)
+        left, best = csi.interference_budget()[0], 0.0
+        for k in order:  # fractional knapsack
+            p = min(csi.p_max[k], left / cost[k])
+            best, left = best + p * gain[k], left - p * cost[k]
+        assert abs(rel_gap(objective(csi, w), best)) <= 1e-9
+
+
+@pytest.mark.parametrize("y", [0.0, 12.5, 25.0, 37.5, 50.0])
+@pytest.mark.parametrize("gamma_db", [10.0, 20.0])
+def test_paper_geometry_sdr_matches_exact(y: float, gamma_db: float) -> None:
+    csi = paper_csi(y, seed=int(y), gamma_db=gamma_db)
+    if csi.interference_budget()[0] < 0:
+        csi = with_budget_scale(paper_csi(y, seed=int(y)), 1e-3)  # keep an active SINR constraint
+    exact, sdr = ExactBeamformer()(csi), SDRBeamformer()(csi)
+    assert_feasible(csi, exact.w)
+    assert_feasible(csi, sdr.w)
+    assert list(exact.status) == ["ok"] and list(sdr.status) == ["ok"]
+    assert abs(rel_gap(objective(csi, sdr.w), objective(csi, exact.w))) <= 1e-4
+
+
+def test_paper_geometry_sinr_active_and_inactive() -> None:
+    """The paper instance covers both regimes of (13): MRT at full power, and the SINR-limited split."""
+    ex = ExactBeamformer()
+    loose = paper_csi(25.0, seed=0, gamma_db=0.0)
+    w = ex(loose).w
+    assert np.sum(np.abs(w) ** 2) == pytest.approx(loose.p_max[0], rel=1e-12)
+    tight = with_budget_scale(paper_csi(25.0, seed=0), 1e-3)
+    w = ex(tight).w
+    assert interference(tight, w)[0] == pytest.approx(tight.interference_budget()[0], rel=1e-9)
+    assert np.sum(np.abs(w) ** 2) == pytest.approx(tight.p_max[0], rel=1e-9)
+
+
+# --------------------------------------------------------------------------------------------- optimality of exact
+
+
+@FAST_SETTINGS
+@given(seed=st.integers(0, 2**32 - 1))
+def test_no_random_feasible_beam_beats_exact(seed: int) -> None:
+    csi = random_csi(seed)
+    ref = objective(csi, ExactBeamformer()(csi).w)
+    rng = np.random.default_rng(seed)
+    v = rng.standard_normal((2000, 1, csi.n_antennas)) + 1j * rng.standard_normal((2000, 1, csi.n_antennas))
+    s2, value = scale_to_boundary(csi, project(csi.a_bs[None], v))
+    assert np.max(value) <= ref * (1 + REL) + 1e-300
+
+
+def brute_force(csi: SlotCSI, restarts: int = 30) -> float:
+    """Independent optimum of (12) for one UAV/target/CU: SLSQP over the full null space (orthonormal basis from an
+    SVD of P, not the 2-D span of ``exact``), on normalised data, best of many random starts."""
+    p = np.eye(csi.n_antennas) - np.outer(csi.a_bs[0], np.conj(csi.a_bs[0])) / csi.n_antennas
+    u, s, _ = np.linalg.svd(p)
+    q = u[:, s > 0.5]  # (L, L-1)
+    a = np.conj(q).T @ csi.a_target[0, 0]  # a^H w = conj(a)^T Q z
+    h = csi.h_uc[0, 0] @ q
+    budget = csi.interference_budget()[0] / csi.p_max[0]  # z = w / sqrt(P_um), ||z|| <= 1
+    hn = np.linalg.norm(h)
+    hs, bs = h / hn, budget / hn**2
+    n = q.shape[1]
+
+    def cz(x: np.ndarray) -> np.ndarray:
+        return x[:n] + 1j * x[n:]
+
+    def fun(x: np.ndarray) -> float:
+        return -(abs(np.vdot(a, cz(x))) ** 2) / np.sum(np.abs(a) ** 2)
+
+    cons = [
+        {"type": "ineq", "fun": lambda x: 1.0 - np.sum(x**2)},
+        {"type": "ineq", "fun": lambda x: (bs - abs(hs @ cz(x)) ** 2) / max(bs, 1e-12)},
+    ]
+    rng = np.random.default_rng(0)
+    best = 0.0
+    for _ in range(restarts):
+        x0 = rng.standard_normal(2 * n)
+        x0 /= np.linalg.norm(x0)
+        res = minimize(fun, x0, method="SLSQP", constraints=cons, options={"ftol": 1e-15, "maxiter": 500})
+        z = cz(res.x)
+        z = z * min(1.0, 1.0 / max(np.linalg.norm(z), 1e-300))
+        z = z * min(1.0, np.sqrt(bs / max(abs(hs @ z) ** 2, 1e-300)))  # make it feasible
+        best = max(best, abs(np.vdot(a, z)) ** 2)
+    return float(best * csi.p_max[0] * csi.alpha_us[0, 0] ** 2)
+
+
+@settings(max_examples=12, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n_ant=st.integers(2, 5))
+def test_exact_equals_brute_force(seed: int, n_ant: int) -> None:
+    csi = random_csi(seed, n_ant=n_ant, physical=False)
+    ref = objective(csi, ExactBeamformer()(csi).w)
+    best = brute_force(csi)
+    assert best <= ref * (1 + 1e-9)
+    assert abs(rel_gap(best, ref)) <= 1e-6
+
+
+@FAST_SETTINGS
+@given(seed=st.integers(0, 2**32 - 1))
+def test_exact_fast_path_equals_batched(seed: int) -> None:
+    """The scalar K = 1 path of ExactBeamformer agrees with the batched closed form exact_single."""
+    csi = random_csi(seed)
+    w = ExactBeamformer()(csi).w
+    a = project(csi.a_bs, csi.a_target[:, 0])
+    b = project(csi.a_bs, np.conj(csi.h_uc[:, 0]))
+    w_ref, _ = exact_single(a, b, csi.interference_budget(), csi.p_max)
+    np.testing.assert_allclose(w, w_ref, rtol=0, atol=1e-9 * np.sqrt(csi.p_max[0]))
+
+
+# --------------------------------------------------------------------------------------------- infeasible, fallback
+
+
+@pytest.mark.parametrize("kind", ["exact", "sdr", "mrt"])
+def test_infeasible_slot_is_silent(kind: str) -> None:
+    csi = random_csi(3, n_uavs=2)
+    bad = SlotCSI(csi.a_target, csi.alpha_us, csi.a_bs, csi.h_uc, np.array([0.5 * csi.gamma * csi.noise_cu]),
+                  csi.noise_cu, csi.gamma, csi.p_max)  # fmt: skip
+    assert bad.interference_budget()[0] < 0
+    res = make_beamformer(kind)(bad)
+    assert np.all(res.w == 0) and np.all(np.isfinite(res.w))
+    assert list(res.status) == [STATUS_INFEASIBLE] * 2
+
+
+def test_sdr_infeasible_does_not_call_solver(monkeypatch: pytest.MonkeyPatch) -> None:
+    def boom(*args: object, **kwargs: object) -> None:
+        raise AssertionError("solver called")
+
+    monkeypatch.setattr(cp.Problem, "solve", boom)
+    csi = random_csi(4, n_cus=2)
+    bad = with_budget_scale(csi, 1.0)
+    bad = SlotCSI(bad.a_target, bad.alpha_us, bad.a_bs, bad.h_uc, np.array([1.0, 0.0]), 1.0, 10.0, bad.p_max)
+    assert list(SDRBeamformer()(bad).status) == [STATUS_INFEASIBLE]
+
+
+@pytest.mark.parametrize("shape", [(1, 1, 1), (2, 1, 1), (2, 2, 2)])
+def test_sdr_solver_failure_falls_back(monkeypatch: pytest.MonkeyPatch, shape: tuple[int, int, int]) -> None:
+    def boom(*args: object, **kwargs: object) -> None:
+        raise cp.SolverError("simulated failure")
+
+    monkeypatch.setattr(cp.Problem, "solve", boom)
+    k, t, c = shape
+    csi = random_csi(11, n_uavs=k, n_targets=t, n_cus=c, n_ant=6)
+    with pytest.warns(RuntimeWarning, match="falling back"):
+        res = SDRBeamformer()(csi)
+    assert list(res.status) == [STATUS_FALLBACK] * k
+    assert_feasible(csi, res.w)
+    if t == 1 and c == 1:
+        np.testing.assert_allclose(res.w, ExactBeamformer()(csi).w, atol=1e-9)
+    else:
+        assert objective(csi, res.w) > 0
+
+
+def test_sdr_solver_bad_status_falls_back(monkeypatch: pytest.MonkeyPatch) -> None:
+    sdr = SDRBeamformer()
+    csi = random_csi(12)
+
+    def unsolved(self: cp.Problem, *args: object, **kwargs: object) -> None:
+        self._status = cp.SOLVER_ERROR
+
+    monkeypatch.setattr(cp.Problem, "solve", unsolved)
+    with pytest.warns(RuntimeWarning):
+        res = sdr(csi)
+    assert list(res.status) == [STATUS_FALLBACK]
+    assert_feasible(csi, res.w)
+
+
+# --------------------------------------------------------------------------------------------- general shapes
+
+
+@pytest.mark.parametrize("shape", [(1, 2), (2, 1), (2, 2)])
+def test_exact_rejects_several_targets_or_cus(shape: tuple[int, int]) -> None:
+    t, c = shape
+    with pytest.raises(BeamformerUnsupported):
+        ExactBeamformer()(random_csi(0, n_targets=t, n_cus=c))
+
+
+@settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**32 - 1))
+def test_sdr_general_shape_feasible_and_beats_mrt(seed: int) -> None:
+    csi = random_csi(seed, n_uavs=2, n_targets=2, n_cus=2, n_ant=int(np.random.default_rng(seed).integers(3, 9)))
+    res = SDRBeamformer(n_randomizations=50, seed=seed)(csi)
+    assert res.w.shape == (2, csi.n_antennas)
+    assert_feasible(csi, res.w)
+    assert objective(csi, res.w) >= objective(csi, MRTBeamformer()(csi).w) * (1 - 1e-9)
+
+
+def test_sdr_caches_compiled_problem_and_is_dpp() -> None:
+    sdr = SDRBeamformer()
+    csi = random_csi(5, n_ant=6)
+    sdr(csi)
+    sdr(random_csi(6, n_ant=6))
+    assert len(sdr._cache) == 1
+    prob = next(iter(sdr._cache.values())).problem
+    assert prob.is_dpp()
+
+
+def test_sdr_seeded_reproducible() -> None:
+    csi = random_csi(7, n_uavs=2, n_targets=2, n_cus=2, n_ant=5)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # cvxpy's "solution may be inaccurate"
+        w1 = SDRBeamformer(seed=3)(csi).w
+        w2 = SDRBeamformer(seed=3)(csi).w
+    np.testing.assert_array_equal(w1, w2)
+
+
+# --------------------------------------------------------------------------------------------- MRT
+
+
+@FAST_SETTINGS
+@given(seed=st.integers(0, 2**32 - 1))
+def test_mrt_direction_and_largest_power(seed: int) -> None:
+    csi = random_csi(seed)
+    w = MRTBeamformer()(csi).w[0]
+    pa = project(csi.a_bs[0], csi.a_target[0, 0])
+    if np.linalg.norm(pa) < 1e-9:
+        return
+    power = float(np.sum(np.abs(w) ** 2))
+    np.testing.assert_allclose(w / np.sqrt(power), pa / np.linalg.norm(pa), atol=1e-12)
+    budget = csi.interference_budget()[0]
+    if power < csi.p_max[0] * (1 - 1e-12):
+        assert interference(csi, w[None])[0] == pytest.approx(budget, rel=1e-9)
+    else:
+        assert power == pytest.approx(csi.p_max[0], rel=1e-12)
+        assert interference(csi, w[None])[0] <= budget * (1 + 1e-12)
+
+
+def test_mrt_power_uses_agent_power() -> None:
+    csi = random_csi(8, n_uavs=2)
+    res = MRTBeamformer(agent_power=True)(csi, power=np.array([0.25, 1e9]))
+    np.testing.assert_allclose(np.sum(np.abs(res.w) ** 2, -1), [0.25, csi.p_max[1]], rtol=1e-12)
+    with pytest.raises(ValueError):
+        MRTBeamformer(agent_power=True)(csi)
+
+
+# --------------------------------------------------------------------------------------------- factory
+
+
+def test_factory_kinds_and_names() -> None:
+    assert BEAMFORMER_KINDS == ("exact", "sdr", "mrt", "mrt_power", "off")
+    for kind in BEAMFORMER_KINDS:
+        assert make_beamformer(kind).name == kind
+    sdr = make_beamformer("sdr", n_randomizations=7, seed=1)
+    assert isinstance(sdr, SDRBeamformer) and sdr.n_randomizations == 7
+    with pytest.raises(ValueError, match="exact, sdr, mrt, mrt_power, off"):
+        make_beamformer("zf")
