@@ -1,0 +1,202 @@
+"""Replay buffer for R independent runs stored side by side.
+
+Every array has a leading run axis ``R``: run ``r`` only ever reads and writes row ``r``, and it draws its
+sample indices from its own generator, seeded from ``(seed, r)``. Consequently run 0 of an ``R = 2`` buffer
+behaves bit-identically to the single run of an ``R = 1`` buffer with the same seed, whatever run 1 holds.
+
+Storage is preallocated torch tensors of shape ``(R, capacity, ...)`` (float32), so :meth:`ReplayBuffer.sample`
+is one ``index_select`` per field into preallocated output tensors and no numpy -> torch copy of the batch.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import numpy as np
+import torch
+
+from marl_isac.errors import ConfigError
+
+__all__ = ["Batch", "ReplayBuffer", "run_seed_sequence"]
+
+# Tags that separate the random streams derived from one user seed (see run_seed_sequence).
+STREAM_REPLAY = 0
+STREAM_INIT = 1
+STREAM_NOISE = 2
+STREAM_EXPLORE = 3
+
+
+def run_seed_sequence(seed: int, run: int, stream: int) -> np.random.SeedSequence:
+    """The seed sequence of random stream ``stream`` of run ``run`` for the user seed ``seed``.
+
+    Each (seed, run, stream) triple gives an independent, reproducible stream; run ``r``'s streams do not
+    depend on how many runs are batched together.
+    """
+    return np.random.SeedSequence([int(seed), int(run), int(stream)])
+
+
+class Batch(NamedTuple):
+    """A sampled minibatch, one row per run.
+
+    Attributes:
+        obs: ``(R, B, obs_dim)`` float32.
+        act: ``(R, B, act_dim)`` float32, in ``[-1, 1]``.
+        rew: ``(R, B)`` float32.
+        next_obs: ``(R, B, obs_dim)`` float32.
+        done: ``(R, B)`` float32, 1.0 where the episode *terminated* at this transition (not for time-limit
+            truncation: a truncated transition must be stored with ``done = 0`` so that it bootstraps).
+    """
+
+    obs: torch.Tensor
+    act: torch.Tensor
+    rew: torch.Tensor
+    next_obs: torch.Tensor
+    done: torch.Tensor
+
+
+class ReplayBuffer:
+    """FIFO replay memory for ``n_runs`` independent runs.
+
+    Args:
+        n_runs: number of runs R (leading axis of everything).
+        obs_dim: observation length.
+        act_dim: action length.
+        capacity: transitions kept per run; the oldest are overwritten.
+        seed: user seed; run r samples with a generator seeded from ``(seed, r)``.
+    """
+
+    def __init__(self, n_runs: int, obs_dim: int, act_dim: int, capacity: int, seed: int) -> None:
+        for name, value in (("n_runs", n_runs), ("obs_dim", obs_dim), ("act_dim", act_dim), ("capacity", capacity)):
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+                raise ConfigError(f"ReplayBuffer.{name} = {value!r}: must be an integer >= 1")
+        self.n_runs = int(n_runs)
+        self.obs_dim = int(obs_dim)
+        self.act_dim = int(act_dim)
+        self.capacity = int(capacity)
+        self.seed = int(seed)
+        shape = (self.n_runs, self.capacity)
+        self._obs = torch.zeros((*shape, self.obs_dim), dtype=torch.float32)
+        self._next_obs = torch.zeros((*shape, self.obs_dim), dtype=torch.float32)
+        self._act = torch.zeros((*shape, self.act_dim), dtype=torch.float32)
+        self._rew = torch.zeros(shape, dtype=torch.float32)
+        self._done = torch.zeros(shape, dtype=torch.float32)
+        self._ptr = 0
+        self._size = 0
+        self._rngs = [np.random.default_rng(run_seed_sequence(seed, r, STREAM_REPLAY)) for r in range(self.n_runs)]
+        # Offsets that turn per-run indices into indices of the (R * capacity) flattened storage.
+        self._run_offset = (np.arange(self.n_runs, dtype=np.int64) * self.capacity)[:, None]
+        self._out: dict[int, Batch] = {}
+
+    def __len__(self) -> int:
+        """Transitions stored per run (the same for every run)."""
+        return self._size
+
+    def _as_rows(self, x: Any, width: int | None, name: str) -> np.ndarray:
+        """``x`` as float32 ``(R, n, width)`` (or ``(R, n)`` when ``width`` is None), checking its shape."""
+        arr = np.asarray(x, dtype=np.float32)
+        lead = arr.shape if width is None else arr.shape[:-1]
+        if arr.ndim < 1 or arr.shape[0] != self.n_runs or len(lead) > 2 or (
+            width is not None and (arr.ndim < 2 or arr.shape[-1] != width)
+        ):
+            want = "(R,) or (R, n)" if width is None else f"(R, {width}) or (R, n, {width})"
+            raise ValueError(f"ReplayBuffer.add: {name} has shape {arr.shape}, expected {want} with R={self.n_runs}")
+        if width is None:
+            return arr.reshape(self.n_runs, -1)
+        return arr.reshape(self.n_runs, -1, width)
+
+    def add(self, obs: Any, act: Any, rew: Any, next_obs: Any, done: Any) -> None:
+        """Store one transition per run (or ``n`` per run, e.g. one per UAV sharing a policy).
+
+        Args:
+            obs: ``(R, obs_dim)`` or ``(R, n, obs_dim)``.
+            act: ``(R, act_dim)`` or ``(R, n, act_dim)``.
+            rew: ``(R,)`` or ``(R, n)``.
+            next_obs: like ``obs``.
+            done: like ``rew``; true only for termination (see :class:`Batch`).
+        """
+        o = self._as_rows(obs, self.obs_dim, "obs")
+        n = o.shape[1]
+        parts = (
+            (self._obs, o),
+            (self._act, self._as_rows(act, self.act_dim, "act")),
+            (self._rew, self._as_rows(rew, None, "rew")),
+            (self._next_obs, self._as_rows(next_obs, self.obs_dim, "next_obs")),
+            (self._done, self._as_rows(done, None, "done")),
+        )
+        for _, arr in parts:
+            if arr.shape[1] != n:
+                raise ValueError(f"ReplayBuffer.add: inconsistent transition counts {arr.shape[1]} vs {n}")
+        if n > self.capacity:
+            raise ValueError(f"ReplayBuffer.add: {n} transitions per run exceed the capacity {self.capacity}")
+        idx = (self._ptr + np.arange(n)) % self.capacity
+        idx_t = torch.from_numpy(idx)
+        for store, arr in parts:
+            store[:, idx_t] = torch.from_numpy(arr)
+        self._ptr = int((self._ptr + n) % self.capacity)
+        self._size = min(self._size + n, self.capacity)
+
+    def sample(self, batch_size: int) -> Batch:
+        """Draw ``batch_size`` transitions per run, uniformly with replacement, run r from its own generator.
+
+        The returned tensors are reused by the next call with the same ``batch_size``; copy them if kept.
+        """
+        if self._size == 0:
+            raise RuntimeError("ReplayBuffer.sample: the buffer is empty")
+        idx = np.empty((self.n_runs, batch_size), dtype=np.int64)
+        for r, rng in enumerate(self._rngs):
+            idx[r] = rng.integers(0, self._size, size=batch_size)
+        flat = torch.from_numpy((idx + self._run_offset).reshape(-1))
+        out = self._out.get(batch_size)
+        if out is None:
+            out = Batch(
+                obs=torch.empty((self.n_runs, batch_size, self.obs_dim)),
+                act=torch.empty((self.n_runs, batch_size, self.act_dim)),
+                rew=torch.empty((self.n_runs, batch_size)),
+                next_obs=torch.empty((self.n_runs, batch_size, self.obs_dim)),
+                done=torch.empty((self.n_runs, batch_size)),
+            )
+            self._out[batch_size] = out
+        rc = self.n_runs * self.capacity
+        torch.index_select(self._obs.view(rc, self.obs_dim), 0, flat, out=out.obs.view(-1, self.obs_dim))
+        torch.index_select(self._act.view(rc, self.act_dim), 0, flat, out=out.act.view(-1, self.act_dim))
+        torch.index_select(self._rew.view(rc), 0, flat, out=out.rew.view(-1))
+        torch.index_select(self._next_obs.view(rc, self.obs_dim), 0, flat, out=out.next_obs.view(-1, self.obs_dim))
+        torch.index_select(self._done.view(rc), 0, flat, out=out.done.view(-1))
+        return out
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to resume exactly: the stored transitions (filled part only), cursor and RNGs."""
+        n = self._size
+        return {
+            "n_runs": self.n_runs,
+            "obs_dim": self.obs_dim,
+            "act_dim": self.act_dim,
+            "capacity": self.capacity,
+            "seed": self.seed,
+            "ptr": self._ptr,
+            "size": n,
+            "obs": self._obs[:, :n].clone(),
+            "act": self._act[:, :n].clone(),
+            "rew": self._rew[:, :n].clone(),
+            "next_obs": self._next_obs[:, :n].clone(),
+            "done": self._done[:, :n].clone(),
+            "rng": [rng.bit_generator.state for rng in self._rngs],
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore a :meth:`state_dict`; the buffer's shape (runs, dims, capacity) must match."""
+        for key in ("n_runs", "obs_dim", "act_dim", "capacity"):
+            if int(state[key]) != getattr(self, key):
+                raise ValueError(
+                    f"ReplayBuffer.load_state_dict: {key} = {state[key]} in the state, {getattr(self, key)} here"
+                )
+        n = int(state["size"])
+        for name in ("obs", "act", "rew", "next_obs", "done"):
+            store = getattr(self, f"_{name}")
+            store.zero_()
+            store[:, :n] = torch.as_tensor(state[name], dtype=torch.float32)
+        self._size = n
+        self._ptr = int(state["ptr"])
+        self.seed = int(state["seed"])
+        for rng, st in zip(self._rngs, state["rng"], strict=True):
+            rng.bit_generator.state = st

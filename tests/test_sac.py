@@ -1,0 +1,390 @@
+"""Tests of the batched SAC learner and its replay buffer (marl_isac.agents.sac / .replay)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from marl_isac.agents.replay import Batch, ReplayBuffer
+from marl_isac.agents.sac import (
+    AgentConfig,
+    BatchedSAC,
+    SACConfig,
+    load_sac_config,
+    squashed_gaussian_log_prob,
+)
+from marl_isac.errors import ConfigError
+
+REPO = Path(__file__).resolve().parents[1]
+SMALL = SACConfig(hidden=32, layers=2, batch_size=16, buffer_size=256, warmup_steps=0)
+
+
+def _fill(buf: ReplayBuffer, n: int, rng: np.random.Generator, scale: np.ndarray | None = None) -> None:
+    """Add ``n`` random transitions per run; ``scale[r]`` multiplies run r's observations and rewards."""
+    R = buf.n_runs
+    s = np.ones(R) if scale is None else scale
+    for _ in range(n):
+        buf.add(
+            rng.normal(size=(R, buf.obs_dim)) * s[:, None],
+            rng.uniform(-1, 1, size=(R, buf.act_dim)),
+            rng.normal(size=R) * s,
+            rng.normal(size=(R, buf.obs_dim)) * s[:, None],
+            (rng.random(R) < 0.1).astype(np.float32),
+        )
+
+
+def _params(agent: BatchedSAC, run: int) -> list[torch.Tensor]:
+    """Run ``run``'s actor, critic and target tensors plus its temperature."""
+    R = agent.n_runs
+    out = [t.detach()[run] for t in agent.actor_w + agent.actor_b]
+    for group in (agent.critic_w, agent.critic_b, agent.target_w, agent.target_b):
+        out += [t.detach()[c * R + run] for t in group for c in range(2)]
+    return [*out, agent.log_alpha.detach()[run : run + 1]]
+
+
+# ---------------------------------------------------------------- shapes, bounds, densities
+
+
+def test_act_shapes_and_bounds() -> None:
+    agent = BatchedSAC(5, 3, 4, SMALL, seed=1)
+    obs = np.random.default_rng(0).normal(size=(4, 5)) * 100.0  # large inputs: saturated tanh
+    for det in (False, True):
+        a = agent.act(obs, deterministic=det)
+        assert a.shape == (4, 3) and a.dtype == np.float32
+        assert np.all(np.abs(a) <= 1.0)
+    many = agent.act(np.zeros((4, 7, 5)), deterministic=False)
+    assert many.shape == (4, 7, 3)
+    np.testing.assert_array_equal(agent.act(obs, True), agent.act(obs, True))
+    mean, _ = agent._actor_head(torch.as_tensor(obs, dtype=torch.float32).unsqueeze(1))
+    np.testing.assert_allclose(agent.act(obs, True), torch.tanh(mean)[:, 0].detach().numpy(), rtol=1e-6)
+    r = agent.random_action()
+    assert r.shape == (4, 3) and np.all(np.abs(r) <= 1.0)
+    with pytest.raises(ValueError):
+        agent.act(np.zeros((3, 5)))
+
+
+def test_tanh_gaussian_log_prob_analytic_and_normalised() -> None:
+    torch.manual_seed(0)
+    mean = torch.tensor([[0.3, -1.2, 2.0]], dtype=torch.float64)
+    log_std = torch.tensor([[-0.5, 0.4, -2.0]], dtype=torch.float64)
+    u = mean + log_std.exp() * torch.randn(1000, 3, dtype=torch.float64)
+    got = squashed_gaussian_log_prob(mean, log_std, u)
+    # Independent change of variables: p_a(a) = N(atanh a; mean, std) / (1 - a^2), a = tanh(u).
+    a = torch.tanh(u)
+    normal = torch.distributions.Normal(mean, log_std.exp())
+    want = (normal.log_prob(u) - torch.log1p(-a.square())).sum(-1)
+    finite = torch.isfinite(want)
+    torch.testing.assert_close(got[finite], want[finite], rtol=1e-9, atol=1e-8)
+    # The squashed 1-D density integrates to one over (-1, 1).
+    for m, ls in ((0.3, -0.5), (-1.2, 0.4), (1.5, -1.0)):
+        grid_u = torch.linspace(-12, 12, 200_001, dtype=torch.float64)
+        grid_a = torch.tanh(grid_u)
+        dens = squashed_gaussian_log_prob(
+            torch.tensor([[m]], dtype=torch.float64), torch.tensor([[ls]], dtype=torch.float64), grid_u[:, None]
+        ).exp()
+        assert abs(torch.trapezoid(dens, grid_a).item() - 1.0) < 1e-4
+    # Monte-Carlo: E[-log p(a)] of the learner's own sampler matches the entropy estimated via a histogram.
+    agent = BatchedSAC(2, 1, 1, SMALL, seed=3)
+    obs = torch.zeros(1, 200_000, 2)
+    eps = torch.randn(1, 200_000, 1, generator=torch.Generator().manual_seed(5))
+    with torch.no_grad():
+        act, logp = agent._sample(obs, eps)
+    mean1, log_std1 = agent._actor_head(obs[:, :1])
+    ref = squashed_gaussian_log_prob(mean1.detach(), log_std1.detach(), torch.atanh(act.clamp(-1 + 1e-7, 1 - 1e-7)))
+    torch.testing.assert_close(logp[0, :1000], ref[0, :1000], rtol=1e-3, atol=1e-3)
+    hist, edges = np.histogram(act.numpy().ravel(), bins=400, range=(-1, 1), density=True)
+    width = edges[1] - edges[0]
+    nz = hist > 0
+    hist_entropy = -np.sum(hist[nz] * np.log(hist[nz]) * width)
+    assert abs(float(-logp.mean()) - hist_entropy) < 0.02
+
+
+# ---------------------------------------------------------------- update mechanics
+
+
+def test_soft_update_math_and_losses() -> None:
+    cfg = SACConfig(hidden=16, layers=2, batch_size=8, buffer_size=64, tau=0.1)
+    agent = BatchedSAC(3, 2, 2, cfg, seed=0)
+    buf = agent.make_buffer()
+    _fill(buf, 40, np.random.default_rng(0))
+    agent.update(buf.sample(8))  # targets and critics now differ
+    old_target = [t.clone() for t in agent.target_w + agent.target_b]
+    info = agent.update(buf.sample(8))
+    new_critic = [t.detach() for t in agent.critic_w + agent.critic_b]
+    for tgt, old, new in zip(agent.target_w + agent.target_b, old_target, new_critic, strict=True):
+        torch.testing.assert_close(tgt, 0.9 * old + 0.1 * new, rtol=1e-6, atol=1e-7)
+    assert set(info) == {"critic_loss", "actor_loss", "alpha_loss", "alpha", "entropy"}
+    for v in info.values():
+        assert v.shape == (2,) and np.all(np.isfinite(v))
+    assert np.all(info["critic_loss"] >= 0)
+
+
+def test_one_adam_over_stacked_params_is_independent_adams() -> None:
+    g = torch.Generator().manual_seed(0)
+    R = 3
+    stacked = torch.randn(R, 5, 4, generator=g).requires_grad_(True)
+    singles = [stacked[r].detach().clone().requires_grad_(True) for r in range(R)]
+    opt = torch.optim.Adam([stacked], lr=1e-2, fused=True)
+    opts = [torch.optim.Adam([p], lr=1e-2, fused=True) for p in singles]
+    for _ in range(20):
+        grads = torch.randn(R, 5, 4, generator=g) * torch.tensor([1e-3, 1.0, 1e3])[:, None, None]
+        stacked.grad = grads.clone()
+        opt.step()
+        for r in range(R):
+            singles[r].grad = grads[r].clone()
+            opts[r].step()
+    for r in range(R):
+        torch.testing.assert_close(stacked.detach()[r], singles[r].detach(), rtol=0, atol=0)
+
+
+def test_runs_in_a_batch_are_independent() -> None:
+    """Run 0 of an R=2 model whose run 1 sees garbage equals the single run of an R=1 model, same seed."""
+    steps = 15
+    one = BatchedSAC(4, 2, 1, SMALL, seed=7)
+    two = BatchedSAC(4, 2, 2, SMALL, seed=7)
+    for a, b in zip(_params(one, 0), _params(two, 0), strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    buf1 = one.make_buffer()
+    buf2 = two.make_buffer()
+    rng1 = np.random.default_rng(11)
+    garbage = np.random.default_rng(99)
+    for _ in range(steps):
+        o, a, r, o2, d = rng1.normal(size=4), rng1.uniform(-1, 1, 2), rng1.normal(), rng1.normal(size=4), 0.0
+        buf1.add(o[None], a[None], [r], o2[None], [d])
+        buf2.add(
+            np.stack([o, garbage.normal(size=4) * 1e3]),
+            np.stack([a, garbage.uniform(-1, 1, 2)]),
+            [r, garbage.normal() * 1e4],
+            np.stack([o2, garbage.normal(size=4) * 1e3]),
+            [d, 1.0],
+        )
+        act1 = one.act(o[None])
+        act2 = two.act(np.stack([o, garbage.normal(size=4)]))
+        np.testing.assert_array_equal(act1[0], act2[0])
+        info1 = one.update(buf1.sample(SMALL.batch_size))
+        info2 = two.update(buf2.sample(SMALL.batch_size))
+        for k in info1:
+            np.testing.assert_allclose(info1[k][0], info2[k][0], rtol=1e-6, atol=1e-7)
+    for a, b in zip(_params(one, 0), _params(two, 0), strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-7)
+    # ... and run 1 really did learn something different.
+    assert not torch.allclose(two.actor_w[1].detach()[0], two.actor_w[1].detach()[1])
+
+
+def test_save_load_round_trip_continues_identically(tmp_path: Path) -> None:
+    cfg = SMALL
+    agent = BatchedSAC(3, 2, 2, cfg, seed=4)
+    buf = agent.make_buffer()
+    _fill(buf, 50, np.random.default_rng(1))
+    for _ in range(5):
+        agent.update(buf.sample(cfg.batch_size))
+    agent.act(np.zeros((2, 3)))
+    path = tmp_path / "ckpt" / "sac.pt"
+    agent.save(path, extra={"replay": buf.state_dict(), "episode": 3})
+    assert [p.name for p in path.parent.iterdir()] == ["sac.pt"]  # no temp file left behind
+
+    def continue_(ag: BatchedSAC, bf: ReplayBuffer) -> list[np.ndarray]:
+        out = []
+        rng = np.random.default_rng(2)
+        for _ in range(4):
+            _fill(bf, 3, rng)
+            out.append(ag.act(np.ones((2, 3))))
+            out.append(ag.random_action())
+            out.extend(ag.update(bf.sample(cfg.batch_size)).values())
+        out += [p.detach().numpy().copy() for p in ag.actor_w + ag.critic_w + ag.target_w]
+        return out
+
+    first = continue_(agent, buf)
+    fresh = BatchedSAC(3, 2, 2, cfg, seed=123)
+    fresh_buf = ReplayBuffer(2, 3, 2, cfg.buffer_size, seed=123)
+    extra = fresh.load(path)
+    assert extra["episode"] == 3
+    fresh_buf.load_state_dict(extra["replay"])
+    second = continue_(fresh, fresh_buf)
+    assert len(first) == len(second)
+    for x, y in zip(first, second, strict=True):
+        np.testing.assert_array_equal(x, y)
+    with pytest.raises(ValueError):
+        BatchedSAC(3, 2, 3, cfg, seed=0).load(path)
+
+
+def test_atomic_save_keeps_old_file_on_failure(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    agent = BatchedSAC(2, 1, 1, SMALL, seed=0)
+    path = tmp_path / "a.pt"
+    agent.save(path)
+    before = path.read_bytes()
+
+    def boom(*args: object, **kwargs: object) -> None:
+        raise OSError("disk full")
+
+    monkeypatch.setattr(torch, "save", boom)
+    with pytest.raises(OSError):
+        agent.save(path)
+    assert path.read_bytes() == before
+    assert [p.name for p in tmp_path.iterdir()] == ["a.pt"]
+
+
+# ---------------------------------------------------------------- replay buffer
+
+
+def test_replay_buffer_wraparound_sampling_and_state() -> None:
+    buf = ReplayBuffer(2, 1, 1, capacity=5, seed=0)
+    for i in range(7):
+        buf.add([[i], [100 + i]], [[0.0], [0.0]], [i, 100 + i], [[i + 1], [101 + i]], [0, 0])
+    assert len(buf) == 5
+    b = buf.sample(64)
+    assert isinstance(b, Batch)
+    assert b.obs.shape == (2, 64, 1) and b.rew.shape == (2, 64) and b.done.shape == (2, 64)
+    assert set(b.obs[0, :, 0].tolist()) <= {2.0, 3.0, 4.0, 5.0, 6.0}
+    assert set(b.obs[1, :, 0].tolist()) <= {102.0, 103.0, 104.0, 105.0, 106.0}
+    torch.testing.assert_close(b.next_obs, b.obs + 1)
+    torch.testing.assert_close(b.rew, b.obs[..., 0])
+    state = buf.state_dict()
+    again = ReplayBuffer(2, 1, 1, capacity=5, seed=42)
+    again.load_state_dict(state)
+    x, y = buf.sample(16), again.sample(16)
+    for u, v in zip(x, y, strict=True):
+        torch.testing.assert_close(u, v, rtol=0, atol=0)
+    buf.add(np.zeros((2, 3, 1)), np.zeros((2, 3, 1)), np.zeros((2, 3)), np.zeros((2, 3, 1)), np.zeros((2, 3)))
+    assert len(buf) == 5
+    with pytest.raises(ValueError):
+        buf.add(np.zeros((3, 1)), np.zeros((3, 1)), np.zeros(3), np.zeros((3, 1)), np.zeros(3))
+    with pytest.raises(RuntimeError):
+        ReplayBuffer(1, 1, 1, 4, 0).sample(2)
+
+
+# ---------------------------------------------------------------- configuration
+
+
+def test_config_defaults_follow_table_1() -> None:
+    c = SACConfig()
+    assert (c.hidden, c.layers, c.batch_size, c.gamma, c.tau) == (128, 3, 128, 0.99, 0.005)
+    assert SACConfig.from_mapping(c.to_dict()) == c
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("lr_actor", 0.0),
+        ("lr_critic", -1e-3),
+        ("lr_alpha", float("nan")),
+        ("gamma", 1.0),
+        ("gamma", 0.0),
+        ("tau", 0.0),
+        ("tau", 1.5),
+        ("batch_size", 0),
+        ("batch_size", 12.5),
+        ("hidden", True),
+        ("layers", "3"),
+        ("warmup_steps", -1),
+        ("updates_per_step", 0),
+        ("init_alpha", 0.0),
+        ("autotune", 1),
+    ],
+)
+def test_config_rejects_bad_values(field: str, value: object) -> None:
+    with pytest.raises(ConfigError) as exc:
+        SACConfig.from_mapping({field: value})
+    msg = str(exc.value)
+    assert field in msg and repr(value) in msg and "must be" in msg
+
+
+def test_config_rejects_unknown_keys_and_inconsistent_sizes(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="unknown key.*learning_rate"):
+        SACConfig.from_mapping({"learning_rate": 1e-3})
+    with pytest.raises(ConfigError, match="buffer_size = 64.*batch_size = 128"):
+        SACConfig.from_mapping({"buffer_size": 64})
+    with pytest.raises(ConfigError, match="log_std_min"):
+        SACConfig(log_std_min=3.0)
+    bad = tmp_path / "bad.toml"
+    bad.write_text('kind = "sac"\naction = "teleport"\n[sac]\n')
+    with pytest.raises(ConfigError, match="action = 'teleport'"):
+        load_sac_config(bad)
+    bad.write_text('kind = "ppo"\n')
+    with pytest.raises(ConfigError, match="kind = 'ppo'"):
+        load_sac_config(bad)
+    bad.write_text("[sac]\ngamma = 2.0\n")
+    with pytest.raises(ConfigError, match="bad.toml.*sac.gamma = 2.0"):
+        load_sac_config(bad)
+    bad.write_text("[sac\n")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_sac_config(bad)
+
+
+def test_shipped_agent_files() -> None:
+    main = load_sac_config(REPO / "agents" / "sac.toml")
+    mrt = load_sac_config(REPO / "agents" / "sac_mrt_power.toml")
+    assert isinstance(main, AgentConfig) and main.kind == "sac"
+    assert main.action == "velocity" and mrt.action == "velocity_power"
+    assert main.sac.batch_size == 128 and main.sac.buffer_size == 100_000 and main.sac.warmup_steps == 1000
+
+
+# ---------------------------------------------------------------- real learning
+
+
+class PointOnLine:
+    """x in [-2, 2] starts at +-U(0.5, 2); action a in [-1, 1] moves it by 0.25 a; reward -|x'|; 20 steps."""
+
+    horizon = 20
+
+    def __init__(self, n_runs: int, seed: int) -> None:
+        self.rng = np.random.default_rng(seed)
+        self.n = n_runs
+        self.x = np.zeros(n_runs)
+        self.t = 0
+
+    def reset(self) -> np.ndarray:
+        self.x = self.rng.uniform(0.5, 2.0, self.n) * self.rng.choice([-1.0, 1.0], self.n)
+        self.t = 0
+        return self.obs()
+
+    def obs(self) -> np.ndarray:
+        return np.stack([self.x, np.full(self.n, self.t / self.horizon)], axis=1).astype(np.float32)
+
+    def step(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
+        self.x = np.clip(self.x + 0.25 * a[:, 0], -2.0, 2.0)
+        self.t += 1
+        return self.obs(), -np.abs(self.x), self.t >= self.horizon
+
+
+def _evaluate(policy: Callable[[np.ndarray], np.ndarray], n_runs: int, episodes: int, seed: int) -> np.ndarray:
+    env = PointOnLine(n_runs, seed)
+    total = np.zeros(n_runs)
+    for _ in range(episodes):
+        o = env.reset()
+        done = False
+        while not done:
+            o, r, done = env.step(policy(o))
+            total += r
+    return total / episodes
+
+
+def test_sac_learns_point_on_a_line() -> None:
+    torch.manual_seed(0)
+    cfg = SACConfig(hidden=64, layers=2, batch_size=64, buffer_size=5000, warmup_steps=200,
+                    lr_actor=1e-3, lr_critic=1e-3, lr_alpha=1e-3, gamma=0.9, tau=0.01)
+    R = 2
+    agent = BatchedSAC(2, 1, R, cfg, seed=0)
+    buf = agent.make_buffer()
+    env = PointOnLine(R, seed=1)
+    o = env.reset()
+    for step in range(1800):
+        a = agent.random_action() if step < cfg.warmup_steps else agent.act(o)
+        o2, r, trunc = env.step(a)
+        buf.add(o, a, r, o2, np.zeros(R))  # time-limit end: truncation, so it bootstraps
+        o = env.reset() if trunc else o2
+        if step >= cfg.warmup_steps:
+            agent.update(buf.sample(cfg.batch_size))
+    rng = np.random.default_rng(3)
+    learned = _evaluate(lambda x: agent.act(x, deterministic=True), R, 10, seed=5)
+    random = _evaluate(lambda x: rng.uniform(-1, 1, (R, 1)), R, 10, seed=5)
+    # Random: about -24 (|x| stays ~1.2 for 20 steps); reaching 0 in <= 8 steps and staying: about -5.
+    assert np.all(random < -15.0), random
+    assert np.all(learned > -9.0), (learned, random)
+    assert np.all(learned > random + 10.0), (learned, random)
+    assert math.isfinite(float(agent.alpha.mean()))
