@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +22,15 @@ from marl_isac.errors import ConfigError
 
 REPO = Path(__file__).resolve().parents[1]
 SMALL = SACConfig(hidden=32, layers=2, batch_size=16, buffer_size=256, warmup_steps=0)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread() -> Iterator[None]:
+    """Tiny networks: one intra-op thread is fastest and avoids OpenMP spinning on a shared machine."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 def _fill(buf: ReplayBuffer, n: int, rng: np.random.Generator, scale: np.ndarray | None = None) -> None:
