@@ -161,10 +161,36 @@ def time_raw(env: UavIsacEnv, actions: list[dict[str, np.ndarray]], steps: int, 
     return Timing(done, spent, cpu_spent)
 
 
+class RerunHook:
+    """``on_step`` of the "recorder on" row: a :class:`marl_isac.viz.rerun.RerunRecorder` saving to a temp .rrd.
+
+    Created on first use (so rows that are not run write nothing, and the warm-up pays the set-up). Its default
+    batched flushes (every 8 episodes) fall inside the timed steps; the rerun-sdk's encoder/writer threads run
+    beside them, so compare the CPU columns too.
+    """
+
+    def __init__(self) -> None:
+        self.recorder: Any = None
+
+    def __call__(self, env: UavIsacEnv, out: tuple) -> None:
+        if self.recorder is None:
+            import atexit
+            import tempfile
+
+            from marl_isac.viz.rerun import RerunRecorder
+
+            tmp = tempfile.TemporaryDirectory(prefix="env_step_rerun_")
+            self.recorder = RerunRecorder(f"{tmp.name}/bench.rrd")
+            atexit.register(tmp.cleanup)
+            atexit.register(self.recorder.close)
+        self.recorder.on_step(env, {}, out[1], out[4])
+
+
 def rows() -> list[Row]:
     """The table's rows. Add e.g. ``Row("paper / exact, recorder on", "paper", "exact", on_step=recorder)``."""
     return [
         Row("paper / exact", "paper", "exact"),
+        Row("paper exact + Rerun recorder", "paper", "exact", on_step=RerunHook()),
         Row("paper / sdr", "paper", "sdr", max_steps=30),
         Row("three_uav / exact", "envs/three_uav.toml", "exact"),
         Row("three_uav / mrt", "envs/three_uav.toml", "mrt"),
@@ -202,7 +228,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--only", default=None, help="run only rows whose label contains this text")
     args = parser.parse_args(argv)
     warnings.simplefilter("ignore", UserWarning)  # cvxpy's "solution may be inaccurate" on some SDR slots
-    header = f"{'row':<22} {'steps':>6} {'env steps/s':>12} {'env us/step':>12} {'raw steps/s':>12} " \
+    header = f"{'row':<28} {'steps':>6} {'env steps/s':>12} {'env us/step':>12} {'raw steps/s':>12} " \
              f"{'raw us/step':>12} {'env/raw':>8} {'env cpu us':>11} {'raw cpu us':>11} {'cpu env/raw':>12}"
     print(header)
     print("-" * len(header))
@@ -211,7 +237,7 @@ def main(argv: list[str] | None = None) -> None:
             continue
         r = run_row(row, args.steps, args.seconds, args.policy, args.repeat)
         e, w = r["env"], r["raw"]
-        print(f"{r['row']:<22} {e.steps:>6} {e.steps_per_s:>12,.0f} {e.per_step_us:>12.1f} {w.steps_per_s:>12,.0f} "
+        print(f"{r['row']:<28} {e.steps:>6} {e.steps_per_s:>12,.0f} {e.per_step_us:>12.1f} {w.steps_per_s:>12,.0f} "
               f"{w.per_step_us:>12.1f} {r['ratio']:>8.2f} {e.cpu_us:>11.1f} {w.cpu_us:>11.1f} "
               f"{e.cpu_us / w.cpu_us:>12.2f}", flush=True)
 

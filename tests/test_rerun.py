@@ -127,7 +127,7 @@ def test_entity_layout_and_timelines(paper_recording: tuple[Path, dict]) -> None
     assert len(data["/metrics/reward/uav_0"]["slot"]) == n - 1  # no reward at the reset slot
     strips = data["/world/uav_0/trajectory"]["LineStrips3D:strips"]
     assert [len(s[0]) for s in strips] == list(range(1, n + 1))  # growing
-    assert len(data["/world/uav_0/pattern"]["LineStrips3D:strips"][0][0]) == 181
+    assert len(data["/world/uav_0/pattern"]["LineStrips3D:strips"][0][0]) == 121
     threshold = {v[0] for v in data["/metrics/sinr_db/threshold"]["Scalars:scalars"]}
     assert threshold == {10.0}
 
@@ -176,6 +176,28 @@ def test_episodes_timeline_and_multi_uav(tmp_path: Path) -> None:
         assert len(data[f"/world/uav_{k}/trajectory"]["LineStrips3D:strips"][61][0]) == 1
         assert data[f"/world/uav_{k}/pattern"]["slot"] == [0, 10, 20, 30, 40, 50, 60] * 2
         assert f"/metrics/safety_correction/uav_{k}" in data
+    # the fixed BS beam's pattern is sent once per episode (the viewer holds it)
+    assert data["/world/bs/pattern"]["episode"] == [0, 1] and data["/world/bs/pattern"]["slot"] == [0, 0]
+
+
+def test_flush_every_and_episode_batching_record_the_same(tmp_path: Path) -> None:
+    """Mid-episode flushes (live viewers) and multi-episode batches give the same rows as one flush per episode."""
+    env = parallel_env("envs/two_uav.toml", beamformer="mrt")
+    out = {}
+    for name, kwargs in {"per_episode": {"flush_episodes": 1}, "every7": {"flush_every": 7, "flush_episodes": 1},
+                         "batched": {"flush_episodes": 8}}.items():
+        path = tmp_path / f"{name}.rrd"
+        with RerunRecorder(path, **kwargs) as rec:
+            for ep in range(2):
+                rollout(env, _policies(env), seed=ep, on_step=rec.on_step)
+        out[name] = read_rrd(path)
+    ref = out["per_episode"]
+    for name in ("every7", "batched"):
+        for entity in ("/world/uav_1/trajectory", "/world/uav_0/position", "/metrics/reward/uav_1",
+                       "/world/uav_0/pattern", "/metrics/crb/target_0"):
+            for col in ref[entity]:
+                if col != "static":
+                    assert out[name][entity][col] == ref[entity][col], (name, entity, col)
 
 
 def test_on_step_without_reset_call_starts_episodes(tmp_path: Path) -> None:

@@ -25,8 +25,9 @@ Timelines: ``slot`` (slot index within the episode, 0 = the reset slot), ``episo
 (a global slot counter over the whole recording, so that several episodes do not overlap on one axis).
 
 Cost: ``on_step`` only buffers references to the slot's arrays; everything is sent column-wise
-(``send_columns``) when the episode ends (or every ``flush_every`` slots), with gains and patterns computed for all
-buffered slots at once. See ``benchmarks/env_step.py`` for the measured overhead.
+(``send_columns``, one chunk per entity) after every ``flush_episodes`` finished episodes (or every ``flush_every``
+slots, or on :meth:`RerunRecorder.close`), with gains and patterns computed for all buffered slots at once. See the
+"paper exact + Rerun recorder" row of ``benchmarks/env_step.py`` for the measured overhead.
 """
 
 from __future__ import annotations
@@ -125,6 +126,12 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def _pattern_column(rr: Any, strips: np.ndarray) -> Any:
+    """``send_columns`` column of one equal-length strip (G points) per row, from (N, G, 3)."""
+    arr = _strips_array(strips.reshape(-1, 3), np.full(len(strips), strips.shape[1]))
+    return rr.LineStrips3D.columns(strips=arr).partition([1] * len(strips))
+
+
 def _unit(v: np.ndarray) -> np.ndarray:
     n = np.linalg.norm(v, axis=-1, keepdims=True)
     return v / np.where(n > 0, n, 1.0)
@@ -134,18 +141,17 @@ def _db(x: np.ndarray) -> np.ndarray:
     return np.maximum(10.0 * np.log10(np.maximum(x, 1e-300)), _DB_FLOOR)
 
 
-def _growing_strips(path: np.ndarray, start: int) -> Any:
-    """Arrow list array of the strips path[:start + 1], path[:start + 2], ..., path[:] (one per slot from start).
+def _strips_array(points: np.ndarray, lengths: np.ndarray) -> Any:
+    """Arrow list array of line strips: consecutive runs of ``lengths`` points of ``points`` (P, 3).
 
-    Built directly (fancy indexing + offsets) so that the O(N^2) points of a growing trajectory cost one copy.
+    Built directly (one float32 copy plus offsets), bypassing rerun's per-strip Python conversion.
     """
     import pyarrow as pa
     from rerun.components import LineStrip3DBatch
 
-    lengths = np.arange(start + 1, len(path) + 1)
-    offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int32)
-    take = np.concatenate([np.arange(m) for m in lengths])
-    flat = np.ascontiguousarray(path[take], dtype=np.float32).reshape(-1)
+    offsets = np.zeros(len(lengths) + 1, dtype=np.int32)
+    np.cumsum(lengths, out=offsets[1:])
+    flat = np.ascontiguousarray(points, dtype=np.float32).reshape(-1)
     dtype = LineStrip3DBatch._ARROW_DATATYPE
     inner = pa.FixedSizeListArray.from_arrays(pa.array(flat), type=dtype.value_type)
     return pa.ListArray.from_arrays(pa.array(offsets), inner, type=dtype)
@@ -153,11 +159,21 @@ def _growing_strips(path: np.ndarray, start: int) -> Any:
 
 @dataclass
 class _Buffer:
-    """The slots of the current episode not sent yet (references, no copies of the big arrays)."""
+    """The slots not sent yet, of one or several episodes (references, no copies of the big arrays).
+
+    ``path`` holds the UAV positions (K, 3) of the buffered slots, preceded by those of the current episode that an
+    earlier mid-episode flush already sent (the growing trajectory strips need them); slot i is ``path[pidx[i]]``
+    and its episode starts at ``path[traj_start[i]]``.
+    """
 
     slots: list[int] = field(default_factory=list)
     steps: list[int] = field(default_factory=list)
-    positions: list[np.ndarray] = field(default_factory=list)  # (K, 3) each
+    episodes: list[int] = field(default_factory=list)
+    ends: list[bool] = field(default_factory=list)  # the slot is its episode's last
+    path: list[np.ndarray] = field(default_factory=list)
+    pidx: list[int] = field(default_factory=list)
+    traj_start: list[int] = field(default_factory=list)
+    episodes_done: int = 0
     crb: list[np.ndarray] = field(default_factory=list)  # (T,)
     sinr_db: list[np.ndarray] = field(default_factory=list)  # (C,)
     power: list[np.ndarray] = field(default_factory=list)  # (K,)
@@ -165,6 +181,7 @@ class _Buffer:
     outcomes: list[Any] = field(default_factory=list)  # SlotOutcome
     reward_slots: list[int] = field(default_factory=list)
     reward_steps: list[int] = field(default_factory=list)
+    reward_episodes: list[int] = field(default_factory=list)
     rewards: list[Mapping[str, float]] = field(default_factory=list)
 
     def __len__(self) -> int:
@@ -185,10 +202,15 @@ class RerunRecorder:
         Also start a native viewer (``rerun --bind 127.0.0.1 --port <free>``) and stream to it live; the viewer
         keeps running after :meth:`close`.
     flush_every:
-        Send the buffered slots every this many slots; ``None`` = at the end of every episode (cheapest). A spawned
-        viewer defaults to 1 (live).
+        Also send the buffered slots every this many slots (``None``: only at episode ends). A spawned viewer
+        defaults to 1 (live).
+    flush_episodes:
+        Send the buffer after this many finished episodes (default 8 for a file, 1 with a viewer): every send costs
+        a fixed overhead per entity, so batching episodes is what keeps the recorder cheap. :meth:`close` sends
+        the rest.
     pattern_every:
-        Log the beam patterns every this many slots (1 = every slot).
+        Log the UAV beam patterns every this many slots (1 = every slot; the last slot of an episode always). The
+        BS pattern is logged where the BS beam changes (a fixed beam: once per episode).
     pattern_points:
         Angles of the pattern grid over [-90 deg, 90 deg].
     pattern_radius_m:
@@ -201,8 +223,9 @@ class RerunRecorder:
         application_id: str = "marl_isac",
         spawn: bool = False,
         flush_every: int | None = None,
+        flush_episodes: int | None = None,
         pattern_every: int = 1,
-        pattern_points: int = 181,
+        pattern_points: int = 121,
         pattern_radius_m: float = 10.0,
     ) -> None:
         import rerun as rr
@@ -215,13 +238,16 @@ class RerunRecorder:
         self.path = Path(path) if path is not None else None
         self.application_id = application_id
         self.rec = rr.RecordingStream(application_id, make_default=False, make_thread_default=False)
+        if flush_episodes is not None and flush_episodes < 1:
+            raise ValueError(f"flush_episodes = {flush_episodes}: must be >= 1 or None")
         self.flush_every = flush_every if flush_every is not None else (1 if spawn else None)
+        self.flush_episodes = flush_episodes if flush_episodes is not None else (1 if spawn else 8)
         self.pattern_every = pattern_every
         self.pattern_radius_m = float(pattern_radius_m)
         theta = np.linspace(-np.pi / 2.0, np.pi / 2.0, int(pattern_points))
         self._sin = np.sin(theta)
         self._cos = np.cos(theta)
-        self._steer_cache: dict[int, np.ndarray] = {}
+        self._steer_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.viewer: subprocess.Popen | None = None
         self.blueprint = default_blueprint()
         sinks: list[Any] = []
@@ -246,7 +272,7 @@ class RerunRecorder:
         self._last_slot = -1
         self._scene_env: int | None = None
         self._buf = _Buffer()
-        self._traj: list[np.ndarray] = []  # positions of the current episode so far (trajectory strips)
+        self._ep_start = 0  # index in self._buf.path where the current episode's positions begin
         self._env: Any | None = None
         self._closed = False
 
@@ -308,28 +334,31 @@ class RerunRecorder:
                 infos: Mapping[str, Mapping[str, Any]]) -> None:
         """Hook of :func:`marl_isac.evaluate.rollout`: buffer one slot (the reset slot has empty ``rewards``).
 
-        A new episode starts at slot 0 (or whenever the slot index does not increase); the buffer is sent when
-        the episode ends (``env.agents`` empty) or every ``flush_every`` slots.
+        A new episode starts at slot 0 (or whenever the slot index does not increase); the buffer is sent after
+        ``flush_episodes`` finished episodes (``env.agents`` empty), every ``flush_every`` slots, and on close.
         """
         if self._closed:
             raise RuntimeError("RerunRecorder.on_step after close()")
         if self._scene_env != id(env):
+            self._flush()  # the buffered slots belong to the previous env
             self.log_scene(env)
         info = infos.get("bs_0") or next(iter(infos.values()))
         slot = int(info["slot"])
+        b = self._buf
         if slot == 0 or slot <= self._last_slot or self.episode < 0:
-            self._flush(env)
             self.episode = self._next_episode
             self._next_episode += 1
-            self._traj = []
+            self._ep_start = len(b.path)
         self._last_slot = slot
         self._env = env
-        b = self._buf
-        pos = env.positions
+        end = not env.agents
         b.slots.append(slot)
         b.steps.append(self._step)
-        b.positions.append(pos)
-        self._traj.append(pos)
+        b.episodes.append(self.episode)
+        b.ends.append(end)
+        b.traj_start.append(self._ep_start)
+        b.pidx.append(len(b.path))
+        b.path.append(env.positions)
         b.crb.append(info["crb"])
         b.sinr_db.append(info["sinr_db"])
         b.power.append(info["uav_power_w"])
@@ -338,27 +367,34 @@ class RerunRecorder:
         if rewards:
             b.reward_slots.append(slot)
             b.reward_steps.append(self._step)
+            b.reward_episodes.append(self.episode)
             b.rewards.append(dict(rewards))
         self._step += 1
-        if not env.agents or (self.flush_every is not None and len(b) >= self.flush_every):
-            self._flush(env)
+        b.episodes_done += int(end)
+        if (end and b.episodes_done >= self.flush_episodes) or (
+                self.flush_every is not None and len(b) >= self.flush_every):
+            self._flush()
 
-    def _steer(self, n: int) -> np.ndarray:
-        """conj(a(theta))^T of the pattern grid for an n-element array, (n, G), contiguous (cached)."""
+    def _steer(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """Real and imaginary parts of conj(a(theta))^T on the pattern grid, (n, G) each (cached per n)."""
         a = self._steer_cache.get(n)
         if a is None:
             from marl_isac.physics.arrays import steering_vector
 
-            a = np.ascontiguousarray(steering_vector(self._sin, n).conj().T)
+            c = steering_vector(self._sin, n).conj().T
+            a = (np.ascontiguousarray(c.real), np.ascontiguousarray(c.imag))
             self._steer_cache[n] = a
         return a
 
     def _pattern_strips(self, origin: np.ndarray, axis: np.ndarray, toward: np.ndarray, w: np.ndarray,
                         norm: float, radius: float) -> np.ndarray:
         """Polar line strips (N, G, 3) of |a(theta)^H w|^2 / norm around ``origin`` (N, 3) for beams w (N, n)."""
-        # broadcast product, not BLAS: tiny complex GEMMs can stall for ms in a threaded OpenBLAS on a busy machine
-        y = (w[:, :, None] * self._steer(w.shape[-1])[None, :, :]).sum(axis=1)
-        gain = (y.real**2 + y.imag**2) / norm  # (N, G)
+        # real GEMMs, not a complex one: small zgemm calls were seen to stall for ~30 ms in this OpenBLAS
+        br, bi = self._steer(w.shape[-1])
+        wr, wi = np.ascontiguousarray(w.real), np.ascontiguousarray(w.imag)
+        re = wr @ br - wi @ bi
+        im = wr @ bi + wi @ br
+        gain = (re * re + im * im) / norm  # (N, G)
         d = toward - origin
         perp = d - (d @ axis)[:, None] * axis[None, :]
         bad = np.linalg.norm(perp, axis=-1) < 1e-9
@@ -369,22 +405,33 @@ class RerunRecorder:
             perp[bad] = fallback
         perp = _unit(perp)
         r = radius * gain
-        return (origin[:, None, :] + (r * self._sin)[..., None] * axis[None, None, :]
-                + (r * self._cos)[..., None] * perp[:, None, :])
+        rs, rc = r * self._sin, r * self._cos
+        # per coordinate into one float32 block: (N, G, 3) float64 temporaries cost more than all the maths
+        out = np.empty((*r.shape, 3), dtype=np.float32)
+        for j in range(3):
+            out[..., j] = origin[:, j, None] + axis[j] * rs + perp[:, j, None] * rc
+        return out
 
-    def _flush(self, env: Any) -> None:
-        """Send the buffered slots column-wise and clear the buffer."""
+    def _flush(self) -> None:
+        """Send the buffered slots column-wise (one chunk per entity) and start a new buffer."""
         b = self._buf
         if not len(b):
             return
+        env = self._env
         rr = self._rr
         rec = self.rec
         sc = env.scene
         n = len(b)
         slots = np.asarray(b.slots, dtype=np.int64)
-        idx = [rr.TimeColumn("slot", sequence=slots), rr.TimeColumn("episode", sequence=np.full(n, self.episode)),
-               rr.TimeColumn("step", sequence=np.asarray(b.steps, dtype=np.int64))]
-        pos = np.stack(b.positions)  # (N, K, 3)
+        episodes = np.asarray(b.episodes, dtype=np.int64)
+        steps = np.asarray(b.steps, dtype=np.int64)
+        idx = [rr.TimeColumn("slot", sequence=slots), rr.TimeColumn("episode", sequence=episodes),
+               rr.TimeColumn("step", sequence=steps)]
+        path = np.stack(b.path)  # (P, K, 3)
+        pidx = np.asarray(b.pidx)
+        pos = path[pidx]  # (N, K, 3)
+        take = np.concatenate([np.arange(s0, p0 + 1) for s0, p0 in zip(b.traj_start, b.pidx, strict=True)])
+        lengths = pidx - np.asarray(b.traj_start) + 1
         k_uav = pos.shape[1]
         w_u = np.stack([o.w_u for o in b.outcomes])  # (N, K, L)
         w_b = np.stack([o.w_b for o in b.outcomes])  # (N, M)
@@ -396,14 +443,9 @@ class RerunRecorder:
         # achieved AN gains toward every target and toward the BS, normalised by L P_um
         g_t = np.abs(np.einsum("nktl,nkl->nkt", a_t.conj(), w_u)) ** 2 / (n_uav * p_max[None, :, None])
         g_b = np.abs(np.einsum("nkl,nkl->nk", a_bs.conj(), w_u)) ** 2 / (n_uav * p_max[None, :])
-        traj = np.stack(self._traj)  # (slots so far, K, 3)
-        start = len(traj) - n
-        pat = np.zeros(n, dtype=bool)
-        pat[(slots % self.pattern_every) == 0] = True
-        pat[-1] = pat[-1] or not env.agents
-        pat_idx = [rr.TimeColumn("slot", sequence=slots[pat]),
-                   rr.TimeColumn("episode", sequence=np.full(int(pat.sum()), self.episode)),
-                   rr.TimeColumn("step", sequence=np.asarray(b.steps, dtype=np.int64)[pat])]
+        pat = ((slots % self.pattern_every) == 0) | np.asarray(b.ends, dtype=bool)
+        pat_idx = [rr.TimeColumn("slot", sequence=slots[pat]), rr.TimeColumn("episode", sequence=episodes[pat]),
+                   rr.TimeColumn("step", sequence=steps[pat])]
         ones = [1] * n
         n_t = len(tgt)
         for k in range(k_uav):
@@ -411,7 +453,7 @@ class RerunRecorder:
             p = pos[:, k, :]
             rec.send_columns(f"{e}/position", idx, rr.Points3D.columns(positions=p))
             rec.send_columns(f"{e}/trajectory", idx, rr.LineStrips3D.columns(
-                strips=_growing_strips(traj[:, k, :], start)).partition(ones))
+                strips=_strips_array(path[take, k, :], lengths)).partition(ones))
             vec = (tgt[None, :, :] - p[:, None, :]) * g_t[:, k, :, None]  # (N, T, 3)
             rec.send_columns(f"{e}/an_beam", idx, rr.Arrows3D.columns(
                 origins=np.repeat(p, n_t, axis=0), vectors=vec.reshape(-1, 3)).partition([n_t] * n))
@@ -422,18 +464,26 @@ class RerunRecorder:
                 patt = self._pattern_strips(p[pat], sc.uav_axis[k], tgt[0], w_u[pat, k, :], n_uav * p_max[k],
                                             self.pattern_radius_m)
                 rec.send_columns(f"{e}/pattern", pat_idx,
-                                 rr.LineStrips3D.columns(strips=patt).partition([1] * len(patt)))
+                                 _pattern_column(rr, patt))
         m = w_b.shape[-1]
-        g_bs = np.abs(w_b @ sc.a_bt.conj().T) ** 2 / (m * sc.p_bs)  # (N, T)
+        g_bs = np.abs(np.einsum("nm,tm->nt", w_b, sc.a_bt.conj())) ** 2 / (m * sc.p_bs)  # (N, T), no zgemm
         vec = (tgt - sc.bs_pos)[None, :, :] * g_bs[..., None]
         rec.send_columns("world/bs/beam", idx, rr.Arrows3D.columns(
             origins=np.repeat(np.broadcast_to(sc.bs_pos, (n, 3)), n_t, axis=0), vectors=vec.reshape(-1, 3)
         ).partition([n_t] * n))
-        if pat.any():
-            patt = self._pattern_strips(np.broadcast_to(sc.bs_pos, (int(pat.sum()), 3)).copy(), sc.bs_axis, tgt[0],
-                                        w_b[pat], m * sc.p_bs, 1.5 * self.pattern_radius_m)
-            rec.send_columns("world/bs/pattern", pat_idx,
-                             rr.LineStrips3D.columns(strips=patt).partition([1] * len(patt)))
+        # the BS pattern only where its beam changed (a fixed beam: once per episode); the viewer holds the last one
+        prev = [None, *b.outcomes[:-1]]
+        changed = np.array([p is None or b.episodes[i] != b.episodes[i - 1]
+                            or (o.w_b is not p.w_b and not np.array_equal(o.w_b, p.w_b))
+                            for i, (o, p) in enumerate(zip(b.outcomes, prev, strict=True))])
+        bs_pat = pat & changed
+        if bs_pat.any():
+            patt = self._pattern_strips(np.broadcast_to(sc.bs_pos, (int(bs_pat.sum()), 3)).copy(), sc.bs_axis,
+                                        tgt[0], w_b[bs_pat], m * sc.p_bs, 1.5 * self.pattern_radius_m)
+            bs_idx = [rr.TimeColumn("slot", sequence=slots[bs_pat]),
+                      rr.TimeColumn("episode", sequence=episodes[bs_pat]),
+                      rr.TimeColumn("step", sequence=steps[bs_pat])]
+            rec.send_columns("world/bs/pattern", bs_idx, _pattern_column(rr, patt))
         # scalars
         crb = np.stack(b.crb)
         for t in range(crb.shape[1]):
@@ -449,14 +499,15 @@ class RerunRecorder:
             rec.send_columns(f"metrics/uav_power_w/uav_{k}", idx, rr.Scalars.columns(scalars=power[:, k]))
             rec.send_columns(f"metrics/safety_correction/uav_{k}", idx, rr.Scalars.columns(scalars=corr[:, k]))
         if b.rewards:
-            nr = len(b.rewards)
             ridx = [rr.TimeColumn("slot", sequence=np.asarray(b.reward_slots, dtype=np.int64)),
-                    rr.TimeColumn("episode", sequence=np.full(nr, self.episode)),
+                    rr.TimeColumn("episode", sequence=np.asarray(b.reward_episodes, dtype=np.int64)),
                     rr.TimeColumn("step", sequence=np.asarray(b.reward_steps, dtype=np.int64))]
             for agent in b.rewards[0]:
                 vals = np.array([r.get(agent, np.nan) for r in b.rewards], dtype=float)
                 rec.send_columns(f"metrics/reward/{agent}", ridx, rr.Scalars.columns(scalars=vals))
-        self._buf = _Buffer()
+        carry = [] if b.ends[-1] else b.path[self._ep_start:]  # mid-episode: keep the path for the strips
+        self._buf = _Buffer(path=list(carry))
+        self._ep_start = 0
 
     # -------------------------------------------------------------------------------------------- training
     def on_episode(self, trainer: Any, rows: Sequence[Mapping[str, Any]]) -> None:
@@ -487,8 +538,7 @@ class RerunRecorder:
 
     def flush(self) -> None:
         """Send what is buffered (a partly recorded episode) and flush the stream."""
-        if self._env is not None:
-            self._flush(self._env)
+        self._flush()
         self.rec.flush()
 
     def close(self) -> None:
