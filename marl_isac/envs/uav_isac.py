@@ -70,6 +70,8 @@ class UavIsacEnv(ParallelEnv):
             beamformer = make_beamformer(beamformer, n_randomizations=s.beamformer.n_randomizations)
         self.beamformer: Beamformer = beamformer
         self.agent_power = getattr(beamformer, "name", "") == "mrt_power"
+        self._mrt_safe = make_beamformer("mrt")
+        self._fixed_rho = {"sensing": 1.0, "mrt_cu": 0.0, "param": s.bs.beam_param}.get(s.bs.beam)
         self.scene = Scene(s)
         self.n_uavs = s.n_uavs
         self.uav_agents = [f"uav_{k}" for k in range(self.n_uavs)]
@@ -168,10 +170,9 @@ class UavIsacEnv(ParallelEnv):
         self._correction = np.zeros(self.n_uavs)
         self._safety_status = "ok"
         self._power_request = None
-        rho = None
-        # benchmark 4: no power was chosen yet for the first slot, so the UAVs stay silent there
-        power0 = np.zeros(self.n_uavs) if self.agent_power else None
-        self._last = self._evaluate(rho, power0)
+        if seed is not None and hasattr(self.beamformer, "rng"):  # the SDR's Gaussian randomisation
+            self.beamformer.rng = np.random.default_rng([seed, 0x5D4])
+        self._last = self._evaluate(None, None)
         self._crb_hist = [self._last.crb_mean]
         self._derive()
         self._prev_log_crb = self._log_crb
@@ -245,6 +246,10 @@ class UavIsacEnv(ParallelEnv):
 
     def _evaluate(self, rho: float | None, power: np.ndarray | None = None) -> SlotOutcome:
         scatter = self.scene.draw_scatter(self.np_random)
+        self._rho = rho if rho is not None else self._fixed_rho
+        if self.agent_power and power is None:
+            # benchmark 4 at q_I: no power was chosen yet, so the first slot uses the largest SINR-safe MRT power
+            return self.scene.slot(self._pos, scatter, self._mrt_safe, rho=rho)
         out = self.scene.slot(self._pos, scatter, self.beamformer, power=power, rho=rho)
         if power is not None and self.scenario.reward.power_violation == "clip":
             # benchmark 4 with clipping: scale the agents' powers down jointly until every CU meets gamma
@@ -331,8 +336,9 @@ class UavIsacEnv(ParallelEnv):
             "sinr_db": self._sinr_db,
             "uav_power_w": out.uav_power.copy(),
             "feasible": out.feasible,
-            "rho": None,
         }
+        if self._rho is not None:
+            shared["rho"] = self._rho
         if self._t >= self.n_slots:
             shared["crb_time_avg"] = float(np.mean(self._crb_hist))
         infos: dict[str, dict[str, Any]] = {}
