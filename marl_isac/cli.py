@@ -236,7 +236,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (ConfigError, ValueError) as exc:
+    except (ConfigError, ValueError, FileExistsError, FileNotFoundError) as exc:
         print(f"marl-isac {args.command}: error: {exc}", file=sys.stderr)
         return 2
 

@@ -184,7 +184,9 @@ class Trainer:
                 o = np.stack([[ob[a] for a in g.agents] for ob in obs])
                 o2 = np.stack([[ob[a] for a in g.agents] for ob in next_obs])
                 rw = np.array([[res[1][a] for a in g.agents] for res in results])
-                g.buffer.add(o, raw[g.name], rw, o2, np.zeros_like(rw))
+                # The horizon T_u is part of the problem (7a), not a time limit imposed on an endless task: the
+                # last transition is terminal, so no value is bootstrapped from beyond q_F.
+                g.buffer.add(o, raw[g.name], rw, o2, np.full_like(rw, float(not self.envs[0].agents)))
             uav_rewards = [np.mean([res[1][a] for a in self.envs[0].uav_agents]) for res in results]
             returns += np.array(uav_rewards)
             obs = next_obs

@@ -200,9 +200,7 @@ class UavIsacEnv(ParallelEnv):
         velocity = np.array(rows)
         steps_left = self.n_slots - self._t
         res = self.safety.project(self._pos[:, :2], velocity, steps_left)
-        self._pos[:, :2] = self._pos[:, :2] + res.velocity * self.dt
-        if steps_left == 1:  # (7e) by construction: land exactly on q_F
-            self._pos[:, :2] = self.goal[:, :2]
+        self._pos[:, :2] = res.position  # p + v dt kept inside the area; exactly q_F after the last move (7e)
         self._correction = res.correction
         self._safety_status = res.status
         self._t += 1

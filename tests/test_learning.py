@@ -1,0 +1,32 @@
+"""A short real training run: SAC on the paper scenario must beat the straight line with the same beamformer."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from marl_isac.agents.scripted import FixedBeam, StraightLine
+from marl_isac.config import load_scenario
+from marl_isac.envs.uav_isac import UavIsacEnv
+from marl_isac.evaluate import evaluate
+from marl_isac.train import Trainer, make_envs
+
+EVAL_SEED = 12_345
+
+
+def test_sac_beats_the_straight_line_on_the_paper_scenario(tmp_path: Path) -> None:
+    spec = tmp_path / "sac.toml"
+    # agents/sac.toml (Table I) with a shorter warm-up, to fit the CI budget
+    spec.write_text(Path("agents/sac.toml").read_text().replace("warmup_steps = 1000", "warmup_steps = 600"))
+    trainer = Trainer(make_envs([load_scenario("paper")], "exact"), {"uav": str(spec), "bs": "bs_fixed"}, seed=0,
+                      eval_every=0, threads=1)
+    trainer.fit(45, progress=False)
+    env = UavIsacEnv(load_scenario("paper"), beamformer="exact")
+    learned = evaluate(env, trainer.policies(0), episodes=4, seed=EVAL_SEED)
+    straight = evaluate(env, {"uav_0": StraightLine(), "bs_0": FixedBeam(1.0)}, episodes=4, seed=EVAL_SEED)
+    off = evaluate(UavIsacEnv(load_scenario("paper"), beamformer="off"),
+                   {"uav_0": StraightLine(), "bs_0": FixedBeam(1.0)}, episodes=4, seed=EVAL_SEED)
+    # the straight line with the exact beamformer is ~14 % below no UAV; the trained policy must do better still
+    assert straight["crb_time_avg"] < 0.9 * off["crb_time_avg"]
+    assert learned["crb_time_avg"] < 0.99 * straight["crb_time_avg"], (learned, straight)
+    assert learned["final_position"] == [[25.0, 50.0, 30.0]]
+    assert learned["sinr_violations"] == 0
