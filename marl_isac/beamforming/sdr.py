@@ -15,15 +15,21 @@ the relaxed problem (14) solved here is the convex SDP
 objective is zeta of eq. (6) (the CRB decreases in zeta); for T > 1 the sum of the per-target zetas is a linear
 surrogate of the per-target CRBs, the same objective as :func:`marl_isac.beamforming.base.objective`.
 
-Numerics (DESIGN.md section 4): the data are normalised before the solve (W_k scaled by 1/P_um,k, each CU's
-constraint divided by max(I_c, sum_k P_um,k ||P_k H_uc,kc^H||^2), the objective by its largest coefficient), since
-raw magnitudes (|h| ~ 1e-3, sigma^2 ~ 1e-7) make interior-point solvers return wrong optima. The cvxpy problem is
-built once per shape with Parameters (DPP) and only re-solved in later slots.
+Numerics (DESIGN.md section 4): the data are preconditioned before the solve, since raw magnitudes (|h| ~ 1e-3,
+sigma^2 ~ 1e-7) make interior-point solvers return wrong optima, and so do tiny budgets: a CU row divided by the
+MRT-scale interference s_c has a right-hand side I_c / s_c ~ 1e-9 in a physical slot with a tight SINR, below the
+solver's accuracy, and the "optimal" W then leaks far more than I_c. Per UAV, with Q_k an orthonormal basis of
+range(P_k) (dimension L - 1), W_k = T_k Z_k T_k^H where T_k = Q_k M_k^-1/2 and
+M_k = I / P_um,k + sum_c Q_k^H B_kc Q_k / s_c, s_c = max(I_c, 1e-12 x MRT-scale interference): a congruence (the
+rank of W_k is that of Z_k) after which the power matrix and the CU matrices of each UAV add up to the identity and
+every right-hand side is 1 (I_c / s_c <= 1), whatever the magnitudes. The objective is divided by its largest
+coefficient. The cvxpy problem is built once per shape with Parameters (DPP) and only re-solved in later slots.
 
 Rank-one recovery avoids the two traps of Algorithm 1 as printed: (i) the direction a_t(theta_bu) is invisible to
-A, B and C, so W_k may come out rank two; the decomposition is of P_k W_k P_k, not of W_k. (ii) Gaussian-randomised
-candidates are scaled to the feasible boundary (the largest common factor meeting every power and SINR constraint)
-before they are compared; the principal-eigenvector candidate is always among them.
+A, B and C, so W_k may come out rank two; here W_k lives in range(P_k) by construction, and the decomposition is of
+P_k W_k P_k, not of W_k. (ii) Gaussian-randomised candidates are scaled to the feasible boundary (the largest common
+factor meeting every power and SINR constraint) before they are compared; the principal-eigenvector candidate is
+always among them.
 """
 
 from __future__ import annotations
@@ -50,18 +56,19 @@ from marl_isac.beamforming.nullspace import nullspace_projector, project
 _RANK_ONE_TOL = 1e-6  # lambda_2 < tol * lambda_1: P W P is numerically rank one
 _SLACK = 1e-11  # polished beam: interference <= I_c + _SLACK (I_c + sigma^2), i.e. SINR >= gamma (1 - _SLACK)
 _TINY = 1e-12
+_BUDGET_FLOOR = 1e-12  # preconditioner: I_c counted as at least this fraction of its MRT-scale interference
 
 
 @dataclass
 class _Compiled:
-    """One cvxpy problem of shape (K, C, L) with its parameters and variables."""
+    """One cvxpy problem of shape (K, C, L - 1) with its parameters and variables (preconditioned, see the module)."""
 
     problem: cp.Problem
-    w: list[cp.Variable]  # K Hermitian PSD (L, L): the normalised W_k / P_um,k
-    a: list[cp.Parameter]  # K Hermitian (L, L): normalised sum_t alpha_us[k,t]^2 P_um,k A_kt
-    b: list[list[cp.Parameter]]  # C x K Hermitian (L, L): normalised P_um,k B_kc
-    c: list[cp.Parameter]  # K Hermitian (L, L): C_k = P_k
-    budget: cp.Parameter  # (C,) normalised I_c, >= 0
+    w: list[cp.Variable]  # K Hermitian PSD (L-1, L-1): Z_k, W_k = T_k Z_k T_k^H
+    a: list[cp.Parameter]  # K Hermitian (L-1, L-1): sum_t alpha_us[k,t]^2 T_k^H A_kt T_k, normalised
+    b: list[list[cp.Parameter]]  # C x K Hermitian (L-1, L-1): T_k^H B_kc T_k / s_c
+    c: list[cp.Parameter]  # K Hermitian (L-1, L-1): T_k^H T_k / P_um,k
+    budget: cp.Parameter  # (C,) I_c / s_c, >= 0
     power_cons: list[cp.Constraint]  # K: (14c)
     sinr_cons: list[cp.Constraint]  # C: (14b)
 
@@ -74,7 +81,7 @@ def _build(n_uavs: int, n_cus: int, n_ant: int) -> _Compiled:
     b = [[cp.Parameter((n_ant, n_ant), hermitian=True, name=f"B{k}_{j}") for k in range(n_uavs)] for j in range(n_cus)]
     budget = cp.Parameter(n_cus, nonneg=True, name="budget")
     objective = cp.Maximize(sum(cp.real(cp.trace(a[k] @ w[k])) for k in range(n_uavs)))
-    power_cons = [cp.real(cp.trace(c[k] @ w[k])) <= 1.0 for k in range(n_uavs)]  # (14c), normalised by P_um,k
+    power_cons = [cp.real(cp.trace(c[k] @ w[k])) <= 1.0 for k in range(n_uavs)]  # (14c) / P_um,k
     sinr_cons = [
         sum(cp.real(cp.trace(b[j][k] @ w[k])) for k in range(n_uavs)) <= budget[j] for j in range(n_cus)
     ]  # (14b), coupled over the UAVs
@@ -158,7 +165,7 @@ class SDRBeamformer:
         """The cached cvxpy problem for this shape (built on first use)."""
         key = (n_uavs, n_targets, n_cus, n_ant)
         if key not in self._cache:
-            self._cache[key] = _build(n_uavs, n_cus, n_ant)
+            self._cache[key] = _build(n_uavs, n_cus, n_ant - 1)  # variables live in range(P_k), dimension L - 1
         return self._cache[key]
 
     def __call__(self, csi: SlotCSI, power: np.ndarray | None = None) -> BeamformerResult:
@@ -179,18 +186,32 @@ class SDRBeamformer:
             return silent(csi, STATUS_SILENT)
         status = np.where(active, STATUS_OK, STATUS_SILENT).astype(object)
 
-        # normalised data: X_k = W_k / P_um,k, objective / top, CU c's constraint / scale_c
-        a_mat = np.einsum("kt,ktl,ktm->klm", csi.alpha_us**2, a_p, np.conj(a_p)) * (p_max / top)[:, None, None]
-        b_mat = np.einsum("kcl,kcm->kclm", b_p, np.conj(b_p)) * p_max[:, None, None, None]
-        spread = np.sum(np.sum(np.abs(b_p) ** 2, axis=-1) * p_max[:, None], axis=0)  # (C,)
-        scale = np.maximum(budget, spread)
+        # preconditioned data (module docstring): W_k = T_k Z_k T_k^H, T_k = Q_k M_k^-1/2 with Q_k a basis of range(P_k)
+        spread = np.sum(np.sum(np.abs(b_p) ** 2, axis=-1) * p_max[:, None], axis=0)  # (C,) MRT-scale interference
+        scale = np.maximum(budget, _BUDGET_FLOOR * spread)
         scale = np.where(scale > 0, scale, 1.0)
+        basis = np.linalg.eigh(proj)[1][:, :, 1:]  # (K, L, L-1): P_k has eigenvalues 0, 1, ..., 1
+        qa = np.einsum("klr,ktl->ktr", np.conj(basis), a_p)  # Q^H P a_kt
+        qb = np.einsum("klr,kcl->kcr", np.conj(basis), b_p)  # Q^H P H_uc,kc^H
+        eye = np.eye(n_ant - 1)
+        m = eye / np.where(p_max > 0, p_max, 1.0)[:, None, None]
+        m = m + np.einsum(
+            "kcr,kcs->krs", qb / np.sqrt(scale)[None, :, None], np.conj(qb) / np.sqrt(scale)[None, :, None]
+        )
+        m_val, m_vec = np.linalg.eigh(m)
+        m_isqrt = np.einsum("krs,ks,kqs->krq", m_vec, 1.0 / np.sqrt(m_val), np.conj(m_vec))  # M_k^-1/2
+        ta = np.einsum("krs,kts->ktr", m_isqrt, qa)  # T^H P a (M^-1/2 is Hermitian)
+        tb = np.einsum("krs,kcs->kcr", m_isqrt, qb)  # T^H P H_uc^H
+        a_mat = np.einsum("kt,ktr,kts->krs", csi.alpha_us**2, ta, np.conj(ta))
+        a_mat /= float(np.max(np.trace(a_mat, axis1=-2, axis2=-1).real))
+        c_mat = (m_isqrt @ m_isqrt) / np.where(p_max > 0, p_max, 1.0)[:, None, None]
+        b_mat = np.einsum("kcr,kcs->kcrs", tb, np.conj(tb)) / scale[None, :, None, None]
         prob = self.compiled(n_uavs, csi.n_targets, csi.n_cus, n_ant)
         for k in range(n_uavs):
             prob.a[k].value = _hermitian(a_mat[k])
-            prob.c[k].value = _hermitian(proj[k])
+            prob.c[k].value = _hermitian(c_mat[k])
             for j in range(csi.n_cus):
-                prob.b[j][k].value = _hermitian(b_mat[k, j] / scale[j])
+                prob.b[j][k].value = _hermitian(b_mat[k, j])
         prob.budget.value = np.clip(budget / scale, 0.0, None)
 
         try:
@@ -204,7 +225,9 @@ class SDRBeamformer:
         if not ok or any(wk.value is None for wk in prob.w):
             return self._fallback(csi, why)
 
-        x = np.stack([np.asarray(wk.value, dtype=complex) for wk in prob.w])  # (K, L, L)
+        z = np.stack([np.asarray(wk.value, dtype=complex) for wk in prob.w])  # (K, L-1, L-1)
+        t = np.einsum("klr,krs->kls", basis, m_isqrt)  # (K, L, L-1)
+        x = np.einsum("klr,krs,kms->klm", t, z, np.conj(t)) / np.where(p_max > 0, p_max, 1.0)[:, None, None]
         w = self._recover(csi, proj, x, p_max, budget)
         w[~active] = 0.0
         return BeamformerResult(polish(csi, w), status)
@@ -254,36 +277,54 @@ def _hermitian(m: np.ndarray) -> np.ndarray:
 
 
 def _refine_powers(csi: SlotCSI, w: np.ndarray, budget: np.ndarray) -> np.ndarray:
-    """Per-UAV power split for fixed directions: the LP max sum_k p_k g_k s.t. p_k ||w_k||^2 <= P_um,k and
-    sum_k p_k |H_uc,kc w_k|^2 <= I_c (scalings p_k >= 0 of the powers). Starts from the common scaling (p_k = 1,
-    feasible), so the result is never worse than it."""
+    """Per-UAV power split for fixed directions; never returns a worse (or an infeasible) beam than ``w``.
+
+    With unit directions d_k = P_k w_k / ||P_k w_k|| and t_k = ||w_k||^2 / P_um,k in [0, 1], the split is the LP
+    max sum_k t_k P_um,k g_k s.t. sum_k t_k P_um,k |H_uc,kc d_k|^2 <= I_c (g_k the objective of d_k). It is solved in
+    these normalised variables: in the raw scalings p_k of ||w_k||^2 a UAV the SDP left at rounding-level power
+    (~1e-19 W) gets a bound p_k <= P_um,k / ||w_k||^2 ~ 1e19 and interference coefficients ~1e-14, which HiGHS drops
+    as zero (its small_matrix_value), so the LP sent that UAV to full power and broke (12b). The LP answer is then
+    checked against the true constraints: it and ``w`` are both scaled to the feasible boundary and the better kept.
+    """
     from scipy.optimize import linprog
 
-    power = np.sum(np.abs(w) ** 2, axis=-1)
-    use = power > 0
+    p_max = np.asarray(csi.p_max, dtype=float)
+    d = project(csi.a_bs, w)
+    norm = np.linalg.norm(d, axis=-1)
+    use = (norm > 0) & (p_max > 0)
     if np.count_nonzero(use) < 2:
         return w
-    gain = np.sum(csi.alpha_us**2 * np.abs(np.einsum("ktl,kl->kt", np.conj(csi.a_target), w)) ** 2, axis=-1)
-    interf = np.abs(np.einsum("kcl,kl->ck", csi.h_uc, w)) ** 2  # (C, K)
-    g_scale = float(np.max(gain[use])) or 1.0
-    rows = interf[:, use] / np.where(budget > 0, budget, 1.0)[:, None]
-    rhs = np.where(budget > 0, 1.0, 0.0)
-    bounds = [(0.0, float(csi.p_max[k] / power[k])) for k in np.flatnonzero(use)]
-    res = linprog(-gain[use] / g_scale, A_ub=rows, b_ub=rhs, bounds=bounds, method="highs")
-    if res.status != 0 or -res.fun <= float(np.sum(gain[use])) / g_scale:
+    d[use] /= norm[use, None]
+    d[~use] = 0.0
+    gain = p_max * np.sum(csi.alpha_us**2 * np.abs(np.einsum("ktl,kl->kt", np.conj(csi.a_target), d)) ** 2, -1)
+    interf = p_max * np.abs(np.einsum("kcl,kl->ck", csi.h_uc, d)) ** 2  # (C, K): at full power
+    g_scale = float(np.max(gain[use]))
+    if g_scale <= 0:
         return w
-    out = w.copy()
-    out[use] *= np.sqrt(np.clip(res.x, 0.0, None))[:, None]
-    return out
+    rows = interf[:, use]
+    row_scale = np.where(budget > 0, budget, np.max(rows, axis=-1, initial=0.0))
+    rows = rows / np.where(row_scale > 0, row_scale, 1.0)[:, None]
+    rhs = np.where(budget > 0, 1.0, 0.0)
+    res = linprog(-gain[use] / g_scale, A_ub=rows, b_ub=rhs, bounds=[(0.0, 1.0)] * rows.shape[1], method="highs")
+    if res.status != 0:
+        return w
+    out = np.zeros_like(w)
+    out[use] = np.sqrt(np.clip(res.x, 0.0, 1.0) * p_max[use])[:, None] * d[use]
+    cands = np.stack([w, out])
+    s2, value = scale_to_boundary(csi, cands, budget)
+    if float(value[1]) <= float(value[0]):
+        return w
+    return np.sqrt(s2[1]) * out
 
 
 def _local_refine(csi: SlotCSI, w: np.ndarray, budget: np.ndarray) -> np.ndarray:
-    """Local ascent of the non-convex QCQP (13) (SLSQP) from a feasible beam w (K, L); never returns a worse one.
+    """Local ascent of the non-convex QCQP (13) (SLSQP) from a beam w (K, L); never returns a worse one.
 
     Each w_k is kept in span{P a_kt, P H_uc,kc^H, w_k} (range(P_k), so (12c) holds): a component outside the span
     of the objective and constraint vectors only spends power, so the optimum lies in it (DESIGN.md section 4).
     Variables are normalised (w_k / sqrt(P_um,k)), the objective by its value at the start and each CU's
-    constraint by its budget, so SLSQP's tolerances are relative ones.
+    constraint by its budget, so SLSQP's tolerances are relative ones. The start is first scaled to the feasible
+    boundary (a local ascent from an infeasible point can settle in a worse local maximum than the scaled start).
     """
     from scipy.optimize import minimize
 
@@ -291,7 +332,8 @@ def _local_refine(csi: SlotCSI, w: np.ndarray, budget: np.ndarray) -> np.ndarray
     a_p = project(csi.a_bs, csi.a_target) * csi.alpha_us[..., None]  # (K, T, L), weights folded in
     b_p = project(csi.a_bs, np.conj(csi.h_uc))  # (K, C, L)
     w = _revive(w, a_p, b_p, p_max)
-    start_value = float(scale_to_boundary(csi, w[None], budget)[1][0])
+    s2, value = scale_to_boundary(csi, w[None], budget)  # start on the feasible boundary, never outside it
+    w, start_value = np.sqrt(s2[0]) * w, float(value[0])
     if start_value <= 0:
         return w
     bases, gains, chans = [], [], []

@@ -15,4 +15,5 @@ def reflection_coefficient(
     """
     dt = np.asarray(d_tx, dtype=float)
     dr = np.asarray(d_rx, dtype=float)
-    return np.sqrt(gain_tx * gain_rx * wavelength**2 * np.asarray(rcs, dtype=float) / ((4 * np.pi) ** 3 * dt**2 * dr**2))
+    power = gain_tx * gain_rx * wavelength**2 * np.asarray(rcs, dtype=float)
+    return np.sqrt(power / ((4 * np.pi) ** 3 * dt**2 * dr**2))
