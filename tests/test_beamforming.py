@@ -27,7 +27,7 @@ from marl_isac.beamforming import (
 )
 from marl_isac.beamforming.exact import exact_single
 from marl_isac.beamforming.nullspace import project
-from marl_isac.beamforming.sdr import SDRBeamformer, scale_to_boundary
+from marl_isac.beamforming.sdr import SDRBeamformer, _local_refine, _refine_powers, scale_to_boundary
 from marl_isac.physics.arrays import steering_vector
 from marl_isac.physics.channels import bs_cu_channel, rician_scatter, uav_cu_channel
 from marl_isac.physics.geometry import direction_cosine, distance
@@ -176,6 +176,19 @@ def test_sdr_matches_exact_two_uavs_one_cu(seed: int) -> None:
     assert abs(rel_gap(objective(csi, sdr.w), ref)) <= 1e-4
 
 
+def knapsack_optimum(csi: SlotCSI) -> float:
+    """Optimum of (12) for K UAVs, one target and one CU with L = 2 (1-D null spaces): a fractional knapsack."""
+    a = project(csi.a_bs, csi.a_target[:, 0])
+    b = project(csi.a_bs, np.conj(csi.h_uc[:, 0]))
+    gain = csi.alpha_us[:, 0] ** 2 * np.sum(np.abs(a) ** 2, -1)  # objective per W
+    cost = np.abs(np.sum(np.conj(b) * a, -1)) ** 2 / np.sum(np.abs(a) ** 2, -1)  # interference per W
+    left, best = csi.interference_budget()[0], 0.0
+    for k in np.argsort(-gain / cost):
+        p = min(csi.p_max[k], left / cost[k])
+        best, left = best + p * gain[k], left - p * cost[k]
+    return float(best)
+
+
 def test_exact_two_uavs_parallel_channels() -> None:
     """L = 2 (b parallel to a in the 1-D null space): each UAV's problem is linear in its power, the budget must go
     to the UAV with the best gain per unit of interference (regression: the bisection split it evenly)."""
@@ -183,16 +196,96 @@ def test_exact_two_uavs_parallel_channels() -> None:
         csi = random_csi(seed, n_uavs=2, n_ant=2, physical=True)
         w = ExactBeamformer()(csi).w
         assert_feasible(csi, w)
-        a = project(csi.a_bs, csi.a_target[:, 0])
-        b = project(csi.a_bs, np.conj(csi.h_uc[:, 0]))
-        gain = csi.alpha_us[:, 0] ** 2 * np.sum(np.abs(a) ** 2, -1)  # objective per W
-        cost = np.abs(np.sum(np.conj(b) * a, -1)) ** 2 / np.sum(np.abs(a) ** 2, -1)  # interference per W
-        order = np.argsort(-gain / cost)
-        left, best = csi.interference_budget()[0], 0.0
-        for k in order:  # fractional knapsack
-            p = min(csi.p_max[k], left / cost[k])
-            best, left = best + p * gain[k], left - p * cost[k]
-        assert abs(rel_gap(objective(csi, w), best)) <= 1e-9
+        assert abs(rel_gap(objective(csi, w), knapsack_optimum(csi))) <= 1e-9
+
+
+def two_uav_tiny_budget_csi(n_ant: int, budget: float = 7.2112695e-05) -> SlotCSI:
+    """The falsifying example of test_sdr_matches_exact_two_uavs_one_cu (K = 2, one CU, normalised magnitudes,
+    I = 7.2e-5): UAV 0 has ~2600 times UAV 1's gain per unit of interference, so the optimum gives UAV 1 no power
+    and the SDP leaves it at rounding level (~1e-19 W)."""
+    sin_t, sin_b, sin_h = (
+        np.array([-0.0830088878, 0.8700137017]),
+        np.array([0.8936513915, -0.8064293726]),
+        np.array([0.8166519349, 0.6211127132]),
+    )
+    phase = np.exp(1j * np.array([0.0056047369, 2.8480921031]))[:, None, None]
+    h_uc = np.array([2.7417963472, 2.4949502975])[:, None, None] * np.conj(steering_vector(sin_h[:, None], n_ant))
+    return SlotCSI(
+        steering_vector(sin_t[:, None], n_ant), np.array([[1.2663576386], [0.3027699877]]),
+        steering_vector(sin_b, n_ant), h_uc * phase, np.array([10.0 * (budget + 1.0)]), 1.0, 10.0,
+        np.array([0.7441326584, 1.9684739496]),
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize("n_ant", [2, 3])
+def test_sdr_two_uavs_tiny_budget_regression(n_ant: int) -> None:
+    """Regression: the LP power re-split saw the rounding-level UAV's interference coefficients (~1e-14, dropped by
+    HiGHS) with a bound ~1e19, sent it to full power (infeasible), and the local refinement then climbed from that
+    infeasible start to a worse local maximum (objective 0.000392 instead of 0.001055 for L = 2)."""
+    csi = two_uav_tiny_budget_csi(n_ant)
+    exact, sdr = ExactBeamformer()(csi), SDRBeamformer()(csi)
+    assert_feasible(csi, exact.w)
+    assert_feasible(csi, sdr.w)
+    ref = objective(csi, exact.w)
+    if n_ant == 2:
+        assert abs(rel_gap(ref, knapsack_optimum(csi))) <= 1e-9
+        assert ref == pytest.approx(0.0010552951656754, rel=1e-6)
+    assert abs(rel_gap(objective(csi, sdr.w), ref)) <= 1e-6
+
+
+@pytest.mark.parametrize("n_ant", [2, 3, 6])
+def test_sdr_power_resplit_and_refine_keep_feasibility(n_ant: int) -> None:
+    """_refine_powers and _local_refine from the exact beam with UAV 1 replaced by rounding-level power (1e-20 W) in
+    a random null-space direction: both stay feasible and never lose objective against that start; for L = 2 (where
+    the optimum gives UAV 1 no power) the start is the optimum and is kept."""
+    csi = two_uav_tiny_budget_csi(n_ant)
+    budget = csi.interference_budget()
+    w = ExactBeamformer()(csi).w
+    ref = objective(csi, w)
+    rng = np.random.default_rng(n_ant)
+    noise = project(csi.a_bs[1], rng.standard_normal(n_ant) + 1j * rng.standard_normal(n_ant))
+    w[1] = 1e-10 * noise / np.linalg.norm(noise)
+    s2, _ = scale_to_boundary(csi, w[None], budget)
+    w = np.sqrt(min(float(s2[0]), 1.0)) * w
+    assert_feasible(csi, w)
+    start = objective(csi, w)
+    for step in (_refine_powers, _local_refine):
+        out = step(csi, w, budget)
+        assert_feasible(csi, out)
+        assert objective(csi, out) >= start * (1 - 1e-12)
+        if n_ant == 2:
+            assert objective(csi, out) >= ref * (1 - 1e-9)
+
+
+def tiny_budget(csi: SlotCSI, fraction: float) -> SlotCSI:
+    """The same slot with the CU's budget set to ``fraction`` of the interference of all UAVs at full power along
+    their channel (sum_k P_um,k ||h_k||^2)."""
+    spend = float(np.sum(csi.p_max * np.sum(np.abs(csi.h_uc[:, 0]) ** 2, axis=-1)))
+    return with_budget_scale(csi, fraction * spend / csi.interference_budget()[0])
+
+
+@pytest.mark.parametrize(("seed", "n_ant"), [(0, 4), (0, 8), (0, 14), (4, 4), (4, 8), (5, 16)])
+def test_sdr_two_uavs_physical_tiny_budget(seed: int, n_ant: int) -> None:
+    """Physical magnitudes with a budget 1e-9 of the full-power interference (I ~ 1e-13 W): with the CU rows divided
+    by the MRT-scale interference the SDP's right-hand side was below the solver's accuracy and the SDR lost up to
+    all of the objective (seed 0, L = 8); the preconditioned SDP matches exact."""
+    csi = tiny_budget(random_csi(seed, n_uavs=2, n_ant=n_ant, physical=True), 1e-9)
+    exact, sdr = ExactBeamformer()(csi), SDRBeamformer()(csi)
+    assert_feasible(csi, exact.w)
+    assert_feasible(csi, sdr.w)
+    assert abs(rel_gap(objective(csi, sdr.w), objective(csi, exact.w))) <= 1e-6
+
+
+@settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**32 - 1), n_ant=st.integers(2, 16), exponent=st.floats(-10.0, -3.0))
+def test_sdr_matches_exact_two_uavs_tiny_budget(seed: int, n_ant: int, exponent: float) -> None:
+    csi = tiny_budget(random_csi(seed, n_uavs=2, n_ant=n_ant), 10.0**exponent)
+    exact, sdr = ExactBeamformer()(csi), SDRBeamformer()(csi)
+    assert_feasible(csi, exact.w)
+    assert_feasible(csi, sdr.w)
+    if n_ant == 2:
+        assert abs(rel_gap(objective(csi, exact.w), knapsack_optimum(csi))) <= 1e-9
+    assert abs(rel_gap(objective(csi, sdr.w), objective(csi, exact.w))) <= 1e-4
 
 
 @pytest.mark.parametrize("y", [0.0, 12.5, 25.0, 37.5, 50.0])

@@ -1,0 +1,11 @@
+"""Shared test configuration: hypothesis profiles ("ci" when the environment variable CI is set, else "dev")."""
+
+from __future__ import annotations
+
+import os
+
+from hypothesis import settings
+
+settings.register_profile("ci", derandomize=True, deadline=None, print_blob=True)
+settings.register_profile("dev", deadline=None)
+settings.load_profile("ci" if os.environ.get("CI") else "dev")
