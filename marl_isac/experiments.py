@@ -43,8 +43,8 @@ class ReproduceConfig:
     """Budget and sweep grid of a reproduction (``quick`` shrinks it to a few minutes)."""
 
     scenario: str = "paper"
-    episodes: int = 400
-    seeds: int = 3
+    episodes: int = 250
+    seeds: int = 2
     eval_episodes: int = 10
     sdr_eval_episodes: int = 2
     power_w: tuple[float, ...] = (2.0, 4.0, 6.0, 8.0, 10.0)
@@ -254,6 +254,9 @@ def reproduce(out: str | Path, cfg: ReproduceConfig | None = None, backend: str 
 
     curves = {m: _reward_curves(job["metrics"], [i for i, (k, _) in enumerate(runs) if k == "default"])
               for m, job in learned.items()}
+    raw = {"crb": [[m, k, v] for (m, k), v in crb.items()], "paths": paths,
+           "curves": {m: c.tolist() for m, c in curves.items()}, "sweeps": sweeps}
+    (out / "raw.json").write_text(json.dumps(raw, default=float))
     rows = _summary_rows(crb, points, sweeps)
     claims = evaluate_claims(crb, sweeps, curves)
     wall = time.perf_counter() - t_start
