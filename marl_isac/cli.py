@@ -159,6 +159,11 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 
     cfg = parse_cli_config(args.quick, args.smoke, args.episodes, args.seeds)
     result = reproduce(args.out, cfg, backend=args.backend, workers=args.workers)
+    if args.rerun:
+        from marl_isac.experiments import record_reproduction
+
+        record_reproduction(args.out, args.rerun)
+        print(f"recorded the proposed method to {args.rerun}; open with: marl-isac view {args.rerun}", file=sys.stderr)
     held = sum(bool(c["holds"]) for c in result["claims"])
     for c in result["claims"]:
         print(f"[{'holds' if c['holds'] else 'fails'}] {c['claim']}: {c['numbers']}")

@@ -270,6 +270,26 @@ def reproduce(out: str | Path, cfg: ReproduceConfig | None = None, backend: str 
     return result
 
 
+def record_reproduction(out: str | Path, path: str | Path) -> float:
+    """Record the proposed method of a finished reproduction to Rerun: the training curves of the default point's
+    runs and one deterministic evaluation episode of its first run. Returns that episode's time-averaged CRB."""
+    from marl_isac.train import open_run
+    from marl_isac.viz.rerun import RerunRecorder, record_evaluation_episode
+
+    trainer = open_run(Path(out) / "runs" / "proposed")
+    base = trainer.envs[0].scenario
+    default_runs = {r for r, env in enumerate(trainer.envs) if env.scenario == base}
+    with RerunRecorder(path) as rec:
+        by_episode: dict[int, list[dict]] = {}
+        for row in trainer.metrics:
+            if int(row["run"]) in default_runs:
+                by_episode.setdefault(int(row["episode"]), []).append(row)
+        for ep in sorted(by_episode):
+            rec.on_episode(trainer, by_episode[ep])
+        rec.log_scene(trainer.envs[0])
+        return record_evaluation_episode(rec, trainer, seed=EVAL_SEED)
+
+
 def _key(d: dict, i: int) -> Any:
     """Run-index keys survive pickling as ints but JSON as strings; accept both."""
     return i if i in d else str(i)
