@@ -218,7 +218,7 @@ class SDRBeamformer:
             with warnings.catch_warnings():  # "solution may be inaccurate": recovery, refinement and polish handle it
                 warnings.filterwarnings("ignore", message="Solution may be inaccurate", category=UserWarning)
                 # raised inside cvxpy's own canonicalisation of the complex PSD cone, not by our data
-                warnings.filterwarnings("ignore", message="Initializing a Constant with a nested list", category=UserWarning)
+                warnings.filterwarnings("ignore", message="Initializing a Constant with a nested list")
                 prob.problem.solve(solver=self.solver)
             ok = prob.problem.status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE)
             why = f"status {prob.problem.status!r}"
