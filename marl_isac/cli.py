@@ -36,6 +36,16 @@ def _add_env_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0)
 
 
+def _print_result(result: dict[str, Any], as_json: bool) -> None:
+    """One JSON object (``--json``), or one ``key: value`` line per field."""
+    if as_json:
+        print(json.dumps(result))
+        return
+    width = max(len(k) for k in result)
+    for k, v in result.items():
+        print(f"{k:>{width}}: {v}")
+
+
 def _make_env(args: argparse.Namespace, **kwargs: Any):
     from marl_isac.envs.uav_isac import parallel_env
 
@@ -81,11 +91,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
                   file=sys.stderr)
     summary.update({"env": env.scenario.name, "beamformer": env.beamformer.name,
                     "policy": "checkpoint:" + args.checkpoint if args.checkpoint else args.policy})
-    if args.json:
-        print(json.dumps(summary))
-    else:
-        for k, v in summary.items():
-            print(f"{k:>18}: {v}")
+    _print_result(summary, args.json)
     return 0
 
 
@@ -146,11 +152,7 @@ def _cmd_oracle(args: argparse.Namespace) -> int:
            "path": result.path.tolist(), "spacing": result.spacing, "n_fading": result.n_fading,
            "wall_s": wall, "eval_wall_s": time.perf_counter() - t0 - wall, "env": scenario.name,
            "beamformer": "exact", "policy": "oracle"}
-    if args.json:
-        print(json.dumps(out))
-    else:
-        for k, v in out.items():
-            print(f"{k:>22}: {v}")
+    _print_result(out, args.json)
     return 0
 
 
