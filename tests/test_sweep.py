@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from marl_isac.experiments import scripted_task
 from marl_isac.config import load_scenario, scenario_to_dict
+from marl_isac.experiments import scripted_task
 from marl_isac.sweep import Task, run_sweep
 
 
