@@ -888,7 +888,9 @@ def _resolve(source: str | Path) -> Path:
     path = Path(source)
     if path.is_file():
         return path
-    candidates = [ENVS_DIR / path.name, ENVS_DIR / f"{path.name}.toml"] if path.parent == Path(".") else []
+    # a bare name ("paper") or the repository-relative path ("envs/paper.toml") from any working directory
+    relative = path.parent == Path(".") or (not path.is_absolute() and path.parent == Path("envs"))
+    candidates = [ENVS_DIR / path.name, ENVS_DIR / f"{path.name}.toml"] if relative else []
     for c in candidates:
         if c.is_file():
             return c

@@ -48,7 +48,9 @@ def resolve_spec_path(source: str | os.PathLike[str]) -> Path:
     p = Path(source)
     if p.exists():
         return p
-    for cand in (AGENTS_DIR / p, AGENTS_DIR / f"{p}.toml"):
+    # a bare name ("sac") or the repository-relative path ("agents/sac.toml") from any working directory
+    name = p.name if not p.is_absolute() and p.parent in (Path("."), Path("agents")) else str(p)
+    for cand in (AGENTS_DIR / name, AGENTS_DIR / f"{name}.toml"):
         if cand.exists():
             return cand
     raise ConfigError(f"agent spec {str(source)!r}: no such file (ready specs: "
