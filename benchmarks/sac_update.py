@@ -8,7 +8,8 @@ Rows:
 Every row samples from a replay buffer of random transitions (uniform indices, like the real loop), so the
 numbers include batch sampling. Rows are measured in interleaved slices (``--rounds`` rounds, each row runs
 ``--seconds / --rounds`` per round) so that background load on a shared machine hits every row alike; the
-table reports the median slice rate (and the best slice in brackets).
+tables report the median slice rate (and the best slice in brackets) per second of wall time, of the process's
+CPU time (all threads) and of the calling thread's CPU time.
 
 Usage: ``python benchmarks/sac_update.py [--seconds 6] [--threads 1] [--runs 1 4 8] [--rounds 6]``
 """
@@ -161,17 +162,23 @@ def _batched_step(cfg: SACConfig, n_runs: int) -> Callable[[], None]:
     return step
 
 
-def _measure(step: Callable[[], None], seconds: float) -> float:
-    """Updates per second of ``step`` over about ``seconds``."""
+def _measure(step: Callable[[], None], seconds: float) -> tuple[float, float, float]:
+    """Updates per second of ``step`` over about ``seconds``: per wall second, per second of this process's CPU
+    time (all threads; ``time.process_time``) and per second of the calling thread's CPU time
+    (``time.thread_time``). On a loaded machine the CPU-time rates are far less noisy than the wall rate."""
     n = 0
     t0 = time.perf_counter()
+    c0 = time.process_time()
+    h0 = time.thread_time()
     end = t0 + seconds
     while True:
         step()
         n += 1
         t = time.perf_counter()
         if t >= end:
-            return n / (t - t0)
+            c = time.process_time() - c0
+            h = time.thread_time() - h0
+            return n / (t - t0), n / max(c, 1e-9), n / max(h, 1e-9)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -189,24 +196,25 @@ def main(argv: list[str] | None = None) -> None:
     rows += [(f"BatchedSAC R={r}", r, _batched_step(cfg, r)) for r in args.runs]
     for _, _, step in rows:  # warm-up: allocator, optimizer state, first-call overheads
         _measure(step, 0.3)
-    slices: list[list[float]] = [[] for _ in rows]
+    slices: list[list[tuple[float, float, float]]] = [[] for _ in rows]
     per_slice = args.seconds / args.rounds
     for _ in range(args.rounds):
         for i, (_, _, step) in enumerate(rows):
             slices[i].append(_measure(step, per_slice))
 
-    med = [statistics.median(s) for s in slices]
-    best = [max(s) for s in slices]
     print(f"SAC update throughput: obs_dim={OBS_DIM} act_dim={ACT_DIM} hidden={cfg.hidden}x{cfg.layers} "
           f"batch={cfg.batch_size} threads={args.threads} torch={torch.__version__}; "
           f"{args.seconds:g} s per row in {args.rounds} interleaved rounds; median slice [best slice]")
-    header = f"{'row':<28}{'updates/s (per run)':>24}{'run-updates/s (aggregate)':>30}{'x reference':>18}"
-    print(header)
-    print("-" * len(header))
-    for (name, r, _), m, b in zip(rows, med, best, strict=True):
-        ratio = f"{r * m / med[0]:.2f} [{r * b / best[0]:.2f}]"
-        print(f"{name:<28}{f'{m:.0f} [{b:.0f}]':>24}{f'{r * m:.0f} [{r * b:.0f}]':>30}{ratio:>18}")
-
+    for col, what in enumerate(("wall time", "process CPU time (all threads)", "calling thread's CPU time")):
+        med = [statistics.median(s[col] for s in sl) for sl in slices]
+        best = [max(s[col] for s in sl) for sl in slices]
+        print(f"\nper second of {what}")
+        header = f"{'row':<28}{'updates/s (per run)':>24}{'run-updates/s (aggregate)':>30}{'x reference':>18}"
+        print(header)
+        print("-" * len(header))
+        for (name, r, _), m, b in zip(rows, med, best, strict=True):
+            ratio = f"{r * m / med[0]:.2f} [{r * b / best[0]:.2f}]"
+            print(f"{name:<28}{f'{m:.0f} [{b:.0f}]':>24}{f'{r * m:.0f} [{r * b:.0f}]':>30}{ratio:>18}")
 
 if __name__ == "__main__":
     main()

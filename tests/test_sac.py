@@ -397,3 +397,63 @@ def test_sac_learns_point_on_a_line() -> None:
     assert np.all(learned > -9.0), (learned, random)
     assert np.all(learned > random + 10.0), (learned, random)
     assert math.isfinite(float(agent.alpha.mean()))
+
+
+def test_hand_written_gradients_match_autograd() -> None:
+    """The update's hand-written backward passes give autograd's gradients of eqs. (18)-(19) and J(kappa)."""
+    cfg = SACConfig(hidden=24, layers=2, batch_size=32, buffer_size=256, warmup_steps=0)
+    R = 3
+    agent = BatchedSAC(4, 2, R, cfg, seed=6)
+    buf = agent.make_buffer()
+    _fill(buf, 100, np.random.default_rng(4))
+    for _ in range(3):
+        agent.update(buf.sample(cfg.batch_size))
+    before = agent.state_dict()
+    batch = Batch(*(t.clone() for t in buf.sample(cfg.batch_size)))
+    agent.update(batch)
+    B, A = cfg.batch_size, 2
+
+    def leaves(ts: list[torch.Tensor]) -> list[torch.Tensor]:
+        return [t.detach().clone().double().requires_grad_(True) for t in ts]
+
+    def mlp(x: torch.Tensor, ws: list[torch.Tensor], bs: list[torch.Tensor]) -> torch.Tensor:
+        for i, (w, b) in enumerate(zip(ws, bs, strict=True)):
+            x = torch.baddbmm(b, x, w)
+            x = x.relu() if i < len(ws) - 1 else x
+        return x
+
+    def q(o: torch.Tensor, a: torch.Tensor, ws: list[torch.Tensor], bs: list[torch.Tensor]) -> torch.Tensor:
+        x = torch.cat((o, a), -1).repeat(2, 1, 1)
+        return mlp(x, ws, bs).view(2, R, -1)
+
+    def sample(o: torch.Tensor, ws: list[torch.Tensor], bs: list[torch.Tensor], eps: torch.Tensor):
+        mean, log_std = mlp(o, ws, bs).split(A, -1)
+        log_std = log_std.clamp(cfg.log_std_min, cfg.log_std_max)
+        u = mean + log_std.exp() * eps
+        return torch.tanh(u), squashed_gaussian_log_prob(mean, log_std, u)
+
+    obs, act, rew, next_obs, done = (t.double() for t in batch)
+    gens = [torch.Generator().manual_seed(0) for _ in range(R)]
+    for g, st in zip(gens, before["noise_gens"], strict=True):
+        g.set_state(st)
+    eps = torch.stack([torch.randn((2, B, A), generator=g) for g in gens]).double()
+    alpha = before["log_alpha"].double().exp().unsqueeze(1)
+    aw, ab = leaves(before["actor_w"]), leaves(before["actor_b"])
+    cw, cb = leaves(before["critic_w"]), leaves(before["critic_b"])
+    with torch.no_grad():
+        next_a, next_logp = sample(next_obs, aw, ab, eps[:, 0])
+        qn = q(next_obs, next_a, [t.double() for t in before["target_w"]], [t.double() for t in before["target_b"]])
+        y = rew + (1 - done) * cfg.gamma * (torch.minimum(qn[0], qn[1]) - alpha * next_logp)
+    (q(obs, act, cw, cb) - y).square().mean(2).sum().backward()
+    got_w, got_b = agent._critic_gw, agent._critic_gb
+    for ref, got in zip([t.grad for t in cw + cb], got_w + got_b, strict=True):
+        torch.testing.assert_close(got.double(), ref, rtol=1e-4, atol=1e-6)
+    # The actor's gradient is taken against the critics after their step (the weights the agent now has).
+    pi, logp = sample(obs, aw, ab, eps[:, 1])
+    qp = q(obs, pi, [t.detach().double() for t in agent.critic_w], [t.detach().double() for t in agent.critic_b])
+    (alpha * logp - torch.minimum(qp[0], qp[1])).mean(1).sum().backward()
+    for ref, got in zip([t.grad for t in aw + ab], agent._actor_gw + agent._actor_gb, strict=True):
+        torch.testing.assert_close(got.double(), ref, rtol=1e-4, atol=1e-6)
+    la = before["log_alpha"].double().requires_grad_(True)
+    (-la.exp() * (logp.detach().mean(1) + agent.target_entropy)).sum().backward()
+    torch.testing.assert_close(agent._alpha_grad.double(), la.grad, rtol=1e-5, atol=1e-7)

@@ -307,27 +307,51 @@ class BatchedSAC:
                     critic_w[c][layer].append(w)
                     critic_b[c][layer].append(b)
 
-        def leaf(t: torch.Tensor) -> torch.Tensor:
-            return t.to(self.device).contiguous().requires_grad_(True)
+        # All weights live in two flat buffers, actor then critics (each layer's weight (G, in, out), then its
+        # bias (G, 1, out)); the attributes below are views into them, and so are the gradients. Adam and the
+        # Polyak update are then one kernel each over a contiguous segment.
+        n_layers = len(actor_sizes) - 1
+        actor_shapes = [((R, i, o), (R, 1, o)) for i, o in zip(actor_sizes[:-1], actor_sizes[1:], strict=True)]
+        critic_shapes = [((2 * R, i, o), (2 * R, 1, o)) for i, o in zip(critic_sizes[:-1], critic_sizes[1:],
+                                                                        strict=True)]
+        n_actor = sum(math.prod(w) + math.prod(b) for w, b in actor_shapes)
+        n_critic = sum(math.prod(w) + math.prod(b) for w, b in critic_shapes)
+        self._shapes = (actor_shapes, critic_shapes)
+        self._flat = torch.empty(n_actor + n_critic, device=self.device)
+        self._grad = torch.zeros(n_actor + n_critic, device=self.device)
+        self._actor_flat, self._critic_flat = self._flat[:n_actor], self._flat[n_actor:]
+        self._actor_grad, self._critic_grad = self._grad[:n_actor], self._grad[n_actor:]
+        self._target_flat = torch.empty(n_critic, device=self.device)
+        self.actor_w, self.actor_b = _views(self._actor_flat, actor_shapes)
+        self.critic_w, self.critic_b = _views(self._critic_flat, critic_shapes)
+        self.target_w, self.target_b = _views(self._target_flat, critic_shapes)
+        self._actor_gw, self._actor_gb = _views(self._actor_grad, actor_shapes)
+        self._critic_gw, self._critic_gb = _views(self._critic_grad, critic_shapes)
+        for i in range(n_layers):
+            self.actor_w[i].copy_(torch.stack(actor_w[i]))
+            self.actor_b[i].copy_(torch.stack(actor_b[i]).unsqueeze(1))
+            # Critic c of run r is row c * R + r.
+            self.critic_w[i].copy_(torch.stack(critic_w[0][i] + critic_w[1][i]))
+            self.critic_b[i].copy_(torch.stack(critic_b[0][i] + critic_b[1][i]).unsqueeze(1))
+        self._target_flat.copy_(self._critic_flat)
+        self.log_alpha = torch.full((R,), math.log(cfg.init_alpha), device=self.device)
+        self._alpha_grad = torch.zeros(R, device=self.device)
 
-        n_act = len(actor_sizes) - 1
-        self.actor_w = [leaf(torch.stack(actor_w[i])) for i in range(n_act)]
-        self.actor_b = [leaf(torch.stack(actor_b[i]).unsqueeze(1)) for i in range(n_act)]
-        # Critic c of run r is row c * R + r.
-        self.critic_w = [leaf(torch.stack(critic_w[0][i] + critic_w[1][i])) for i in range(n_act)]
-        self.critic_b = [leaf(torch.stack(critic_b[0][i] + critic_b[1][i]).unsqueeze(1)) for i in range(n_act)]
-        self.target_w = [w.detach().clone() for w in self.critic_w]
-        self.target_b = [b.detach().clone() for b in self.critic_b]
-        self.log_alpha = torch.full((R,), math.log(cfg.init_alpha), device=self.device, requires_grad=cfg.autotune)
-
-        self._critic_params = [*self.critic_w, *self.critic_b]
-        self._target_params = [*self.target_w, *self.target_b]
-        fused = self.device.type in ("cpu", "cuda")
-        self.critic_opt = torch.optim.Adam(self._critic_params, lr=cfg.lr_critic, fused=fused)
-        actor_groups: list[dict[str, Any]] = [{"params": [*self.actor_w, *self.actor_b], "lr": cfg.lr_actor}]
+        self.critic_opt = _FlatAdam([(self._critic_flat, self._critic_grad, cfg.lr_critic)])
+        actor_groups = [(self._actor_flat, self._actor_grad, cfg.lr_actor)]
         if cfg.autotune:
-            actor_groups.append({"params": [self.log_alpha], "lr": cfg.lr_alpha})
-        self.actor_opt = torch.optim.Adam(actor_groups, fused=fused)
+            actor_groups.append((self.log_alpha, self._alpha_grad, cfg.lr_alpha))
+        self.actor_opt = _FlatAdam(actor_groups)
+        # Stand-ins with the per-tensor layout of the checkpoint format (one torch Adam over the critic tensors,
+        # one over the actor tensors plus, with autotune, log_alpha); never stepped, only (de)serialised.
+        self._critic_params = [*self.critic_w, *self.critic_b]
+        self._actor_params = [*self.actor_w, *self.actor_b]
+        fused = self.device.type in ("cpu", "cuda")
+        self._critic_opt_fmt = torch.optim.Adam(self._critic_params, lr=cfg.lr_critic, fused=fused)
+        fmt_groups: list[dict[str, Any]] = [{"params": self._actor_params, "lr": cfg.lr_actor}]
+        if cfg.autotune:
+            fmt_groups.append({"params": [self.log_alpha], "lr": cfg.lr_alpha})
+        self._actor_opt_fmt = torch.optim.Adam(fmt_groups, fused=fused)
 
         self._noise_gens = [
             torch.Generator(device=self.device).manual_seed(_torch_seed(run_seed_sequence(seed, r, STREAM_NOISE)))
@@ -348,13 +372,21 @@ class BatchedSAC:
     # ------------------------------------------------------------------ forward passes
 
     @staticmethod
-    def _mlp(x: torch.Tensor, ws: list[torch.Tensor], bs: list[torch.Tensor]) -> torch.Tensor:
-        """Batched MLP: ``x (G, N, in)`` through ReLU layers with weights ``(G, in, out)``."""
+    def _mlp(
+        x: torch.Tensor, ws: list[torch.Tensor], bs: list[torch.Tensor], keep: list[torch.Tensor] | None = None
+    ) -> torch.Tensor:
+        """Batched MLP: ``x (G, N, in)`` through ReLU layers with weights ``(G, in, out)``.
+
+        With ``keep``, every layer's input is appended to it (what :func:`_mlp_backward` needs).
+        """
         last = len(ws) - 1
         for i, (w, b) in enumerate(zip(ws, bs, strict=True)):
-            x = torch.baddbmm(b, x, w)
+            if keep is not None:
+                keep.append(x)
             if i < last:
-                x = x.relu_()
+                x = _add_relu_(torch.bmm(x, w), b)
+            else:
+                x = torch.baddbmm(b, x, w)
         return x
 
     def _actor_head(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -368,18 +400,32 @@ class BatchedSAC:
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Reparameterised action ``(R, N, A)`` and its log-density ``(R, N)`` for standard-normal ``eps``."""
         mean, log_std = self._actor_head(obs)
-        u = mean + log_std.exp() * eps
+        return self._squash(mean, log_std, eps)[:2]
+
+    def _squash(
+        self, mean: torch.Tensor, log_std: torch.Tensor, eps: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(tanh(u), log pi, std)`` for ``u = mean + std * eps``."""
+        std = log_std.exp()
+        u = torch.addcmul(mean, std, eps)
         # log N(u; mean, std) - sum log(1 - tanh(u)^2), with (u - mean) / std = eps exactly.
         log_prob = (-0.5 * eps.square() - log_std - 2.0 * (_LOG2 - u - F.softplus(-2.0 * u))).sum(-1)
-        return torch.tanh(u), log_prob - _LOG_SQRT_2PI * self.act_dim
+        return torch.tanh(u), log_prob - _LOG_SQRT_2PI * self.act_dim, std
+
+    def _critic_input(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        """``(obs, act)`` for both critics: ``(2R, N, obs_dim + act_dim)``, critic c of run r at ``c * R + r``."""
+        R, N = obs.shape[:2]
+        x = torch.empty((2, R, N, self.obs_dim + self.act_dim), device=obs.device, dtype=obs.dtype)
+        x[:, :, :, : self.obs_dim] = obs
+        x[:, :, :, self.obs_dim :] = act
+        return x.view(2 * R, N, -1)
 
     def _q(
-        self, obs: torch.Tensor, act: torch.Tensor, ws: list[torch.Tensor], bs: list[torch.Tensor]
+        self, obs: torch.Tensor, act: torch.Tensor, ws: list[torch.Tensor], bs: list[torch.Tensor],
+        keep: list[torch.Tensor] | None = None,
     ) -> torch.Tensor:
         """Both critics in one batched pass: ``(2, R, N)``."""
-        x = torch.cat((obs, act), dim=-1)
-        x = x.unsqueeze(0).expand(2, *x.shape).reshape(2 * self.n_runs, x.shape[1], x.shape[2])
-        return self._mlp(x, ws, bs).view(2, self.n_runs, -1)
+        return self._mlp(self._critic_input(obs, act), ws, bs, keep).view(2, self.n_runs, -1)
 
     # ------------------------------------------------------------------ acting
 
@@ -430,62 +476,88 @@ class BatchedSAC:
     def update(self, batch: Batch) -> dict[str, np.ndarray]:
         """One gradient step of every run on ``batch`` (tensors ``(R, B, ...)``, see :class:`Batch`).
 
+        The gradients are written out by hand (the networks are plain Linear+ReLU stacks; see
+        :func:`_mlp_backward`) rather than taken with autograd: the same quantities up to float rounding, at a
+        fraction of the per-operation overhead.
+
         Returns:
             Per-run ``(R,)`` float arrays: ``critic_loss`` (sum of the two critics' MSEs), ``actor_loss``,
             ``alpha_loss``, ``alpha`` (the temperature used in this step) and ``entropy`` (minus the mean
             log-density of the actor's actions).
         """
+        with torch.no_grad():
+            return self._update(batch)
+
+    def _update(self, batch: Batch) -> dict[str, np.ndarray]:
         R = self.n_runs
+        A = self.act_dim
+        cfg = self.config
         obs, act, rew, next_obs, done = batch
         B = obs.shape[1]
         if obs.shape[0] != R:
             raise ValueError(f"BatchedSAC.update: batch has {obs.shape[0]} runs, expected {R}")
         eps = self._eps_buf
         if eps.shape[2] != B:
-            eps = self._eps_buf = torch.empty((R, 2, B, self.act_dim), device=self.device)
+            eps = self._eps_buf = torch.empty((R, 2, B, A), device=self.device)
         for r, g in enumerate(self._noise_gens):
             torch.randn(eps.shape[1:], generator=g, out=eps[r], device=self.device)
-        eps_next, eps_now = eps[:, 0], eps[:, 1]
-        log_alpha = self.log_alpha.detach()
-        alpha = log_alpha.exp().unsqueeze(1)  # (R, 1)
-        gamma = self.config.gamma
+        eps = eps.view(R, 2 * B, A)  # samples [0, B): next states, [B, 2B): current states
+        alpha = self.log_alpha.exp().unsqueeze(1)  # (R, 1)
+
+        # One actor pass over (s', s): the actor does not change before its own step, so its actions for the
+        # critic target (at s') and for the actor loss (at s) come from the same forward pass.
+        actor_in: list[torch.Tensor] = []
+        out = self._mlp(torch.cat((next_obs, obs), 1), self.actor_w, self.actor_b, actor_in)
+        mean, raw_log_std = out.split(A, dim=-1)
+        log_std = raw_log_std.clamp(cfg.log_std_min, cfg.log_std_max)
+        a, logp, std = self._squash(mean, log_std, eps)
+        next_a, pi = a[:, :B], a[:, B:]
 
         # Critic target, eq. (18): r + chi (1 - done) (min_i Q_target_i(s', a') - kappa log pi(a'|s')).
-        with torch.no_grad():
-            next_a, next_logp = self._sample(next_obs, eps_next)
-            q_next = self._q(next_obs, next_a, self.target_w, self.target_b)
-            v_next = torch.minimum(q_next[0], q_next[1]) - alpha * next_logp
-            y = torch.addcmul(rew, (1.0 - done) * gamma, v_next)
+        q_next = self._q(next_obs, next_a, self.target_w, self.target_b)
+        v_next = torch.minimum(q_next[0], q_next[1]) - alpha * logp[:, :B]
+        y = torch.addcmul(rew, (1.0 - done) * cfg.gamma, v_next)
 
-        q = self._q(obs, act, self.critic_w, self.critic_b)
-        critic_loss = (q - y).square().mean(2).sum(0)  # (R,)
-        self.critic_opt.zero_grad(set_to_none=True)
-        critic_loss.sum().backward()
+        # Critics: d/dq of sum_c mean_b (q_c - y)^2 is 2 (q_c - y) / B.
+        critic_in: list[torch.Tensor] = []
+        q = self._q(obs, act, self.critic_w, self.critic_b, critic_in)
+        diff = q - y
+        critic_loss = diff.square().mean(2).sum(0)  # (R,)
+        _mlp_backward(critic_in, self.critic_w, diff.mul_(2.0 / B).view(2 * R, B, 1),
+                      self._critic_gw, self._critic_gb)
         self.critic_opt.step()
 
-        # Actor, eq. (19), against the updated critics (their weights detached: no critic gradients).
-        pi, logp = self._sample(obs, eps_now)
-        q_pi = self._q(
-            obs, pi, [w.detach() for w in self.critic_w], [b.detach() for b in self.critic_b]
-        )
-        actor_loss = (alpha * logp - torch.minimum(q_pi[0], q_pi[1])).mean(1)  # (R,)
-        mean_logp = logp.detach().mean(1)
-        total = actor_loss.sum()
-        if self.config.autotune:
-            alpha_loss = -self.log_alpha.exp() * (mean_logp + self.target_entropy)
-            total = total + alpha_loss.sum()
+        # Actor, eq. (19), against the updated critics (gradients reach the actions, not the critic weights).
+        logp_now = logp[:, B:]
+        q_in: list[torch.Tensor] = []
+        q_pi = self._q(obs, pi, self.critic_w, self.critic_b, q_in)
+        actor_loss = (alpha * logp_now - torch.minimum(q_pi[0], q_pi[1])).mean(1)  # (R,)
+        mean_logp = logp_now.mean(1)
+        if cfg.autotune:
+            alpha_loss = -alpha[:, 0] * (mean_logp + self.target_entropy)
+            self._alpha_grad.copy_(alpha_loss)  # d alpha_loss / d log_alpha = alpha_loss
         else:
             alpha_loss = torch.zeros_like(mean_logp)
-        self.actor_opt.zero_grad(set_to_none=True)
-        total.backward()
+        # d(-min(q1, q2))/dq_c with torch.minimum's convention: a tie splits the gradient evenly.
+        first = (q_pi[0] < q_pi[1]).to(q_pi.dtype) + 0.5 * (q_pi[0] == q_pi[1]).to(q_pi.dtype)
+        dq = torch.stack((first, 1.0 - first)).mul_(-1.0 / B).view(2 * R, B, 1)
+        dx = _mlp_backward(q_in, self.critic_w, dq, input_cols=slice(self.obs_dim, None))
+        da = dx.unflatten(0, (2, R)).sum(0)  # (R, B, A)
+        # a = tanh(u), u = mean + std * eps; log pi has -log_std and -log(1 - tanh(u)^2), whose u-derivative
+        # is 2 tanh(u).
+        dlogp = (alpha / B).unsqueeze(2)  # (R, 1, 1)
+        a_now = pi
+        du = torch.addcmul(da * (1.0 - a_now * a_now), a_now, dlogp, value=2.0)
+        dlog_std = torch.addcmul(-dlogp, du, eps[:, B:] * std[:, B:])
+        raw = raw_log_std[:, B:]
+        dlog_std.mul_(((raw >= cfg.log_std_min) & (raw <= cfg.log_std_max)).to(dlog_std.dtype))
+        _mlp_backward([x[:, B:] for x in actor_in], self.actor_w, torch.cat((du, dlog_std), 2),
+                      self._actor_gw, self._actor_gb)
         self.actor_opt.step()
 
-        with torch.no_grad():
-            torch._foreach_lerp_(self._target_params, [p.detach() for p in self._critic_params], self.config.tau)
+        self._target_flat.lerp_(self._critic_flat, cfg.tau)
         self.n_updates += 1
-        info = torch.stack(
-            (critic_loss.detach(), actor_loss.detach(), alpha_loss.detach(), alpha[:, 0], -mean_logp)
-        ).cpu().numpy()
+        info = torch.stack((critic_loss, actor_loss, alpha_loss, alpha[:, 0], -mean_logp)).cpu().numpy()
         return {
             "critic_loss": info[0],
             "actor_loss": info[1],
@@ -500,6 +572,45 @@ class BatchedSAC:
         return self.log_alpha.detach().exp().cpu().numpy()
 
     # ------------------------------------------------------------------ state
+
+    def _opt_state(self, flat: _FlatAdam, fmt: torch.optim.Adam) -> dict[str, Any]:
+        """``flat``'s state in the layout of the per-tensor torch Adam ``fmt`` (the checkpoint format)."""
+        fmt.state.clear()
+        if flat.started:
+            for group, (param, _, _), exp_avg, exp_avg_sq, step in zip(
+                fmt.param_groups, flat.groups, flat.exp_avg, flat.exp_avg_sq, flat.steps, strict=True
+            ):
+                for p, m, v in zip(group["params"], *self._same_views(param, exp_avg, exp_avg_sq), strict=True):
+                    fmt.state[p] = {"step": step.clone(), "exp_avg": m.clone(), "exp_avg_sq": v.clone()}
+        out = fmt.state_dict()
+        fmt.state.clear()
+        return out
+
+    def _load_opt_state(self, flat: _FlatAdam, fmt: torch.optim.Adam, state: Mapping[str, Any]) -> None:
+        fmt.load_state_dict(state)
+        flat.reset()
+        if fmt.state:
+            for group, (param, _, _), exp_avg, exp_avg_sq, step in zip(
+                fmt.param_groups, flat.groups, flat.exp_avg, flat.exp_avg_sq, flat.steps, strict=True
+            ):
+                for p, m, v in zip(group["params"], *self._same_views(param, exp_avg, exp_avg_sq), strict=True):
+                    st = fmt.state[p]
+                    m.copy_(st["exp_avg"])
+                    v.copy_(st["exp_avg_sq"])
+                    step.copy_(st["step"])
+            flat.started = True
+        fmt.state.clear()
+
+    def _same_views(self, param: torch.Tensor, *flats: torch.Tensor) -> list[list[torch.Tensor]]:
+        """Per-tensor views of each of ``flats`` laid out like ``param`` (a flat segment or ``log_alpha``)."""
+        if param is self.log_alpha:
+            return [[f] for f in flats]
+        shapes = self._shapes[0] if param is self._actor_flat else self._shapes[1]
+        out = []
+        for f in flats:
+            ws, bs = _views(f, shapes)
+            out.append([*ws, *bs])
+        return out
 
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to continue bit-identically: networks, targets, optimizers, temperature, RNGs."""
@@ -518,8 +629,8 @@ class BatchedSAC:
             "target_w": [t.clone() for t in self.target_w],
             "target_b": [t.clone() for t in self.target_b],
             "log_alpha": self.log_alpha.detach().clone(),
-            "critic_opt": self.critic_opt.state_dict(),
-            "actor_opt": self.actor_opt.state_dict(),
+            "critic_opt": self._opt_state(self.critic_opt, self._critic_opt_fmt),
+            "actor_opt": self._opt_state(self.actor_opt, self._actor_opt_fmt),
             "noise_gens": [g.get_state() for g in self._noise_gens],
             "explore_rngs": [rng.bit_generator.state for rng in self._explore_rngs],
         }
@@ -542,8 +653,8 @@ class BatchedSAC:
                                          f"expected {tuple(dst.shape)}")
                     dst.copy_(src)
             self.log_alpha.copy_(state["log_alpha"])
-        self.critic_opt.load_state_dict(state["critic_opt"])
-        self.actor_opt.load_state_dict(state["actor_opt"])
+            self._load_opt_state(self.critic_opt, self._critic_opt_fmt, state["critic_opt"])
+            self._load_opt_state(self.actor_opt, self._actor_opt_fmt, state["actor_opt"])
         for g, st in zip(self._noise_gens, state["noise_gens"], strict=True):
             g.set_state(st)
         for rng, st in zip(self._explore_rngs, state["explore_rngs"], strict=True):
@@ -589,3 +700,110 @@ def atomic_torch_save(obj: Any, path: str | os.PathLike[str]) -> None:
         os.fsync(dir_fd)
     finally:
         os.close(dir_fd)
+
+
+def _add_relu_reference(x: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    return x.add_(b).relu_()
+
+
+try:  # one pass over the activations instead of two (same numbers: the add, then max(., 0))
+    _add_relu_ = torch.ops.aten._add_relu_
+except (AttributeError, RuntimeError):  # pragma: no cover - torch without the fused kernel
+    _add_relu_ = _add_relu_reference
+
+
+def _views(
+    flat: torch.Tensor, shapes: list[tuple[tuple[int, ...], tuple[int, ...]]]
+) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+    """Split a flat buffer into per-layer weight and bias views of the given shapes (weight, bias, weight, ...)."""
+    ws, bs, at = [], [], 0
+    for w_shape, b_shape in shapes:
+        for shape, out in ((w_shape, ws), (b_shape, bs)):
+            n = math.prod(shape)
+            out.append(flat[at : at + n].view(shape))
+            at += n
+    if at != flat.numel():
+        raise ValueError(f"flat buffer of {flat.numel()} elements does not match the layer shapes ({at})")
+    return ws, bs
+
+
+def _mlp_backward(
+    inputs: list[torch.Tensor],
+    ws: list[torch.Tensor],
+    grad_out: torch.Tensor,
+    grad_ws: list[torch.Tensor] | None = None,
+    grad_bs: list[torch.Tensor] | None = None,
+    input_cols: slice | None = None,
+) -> torch.Tensor:
+    """Backward pass of :meth:`BatchedSAC._mlp` (ReLU after every layer but the last).
+
+    Args:
+        inputs: each layer's input ``(G, N, in)`` from the forward pass (for layers after the first these are
+            the ReLU outputs, whose sign is the ReLU mask).
+        ws: the weights ``(G, in, out)`` used in the forward pass.
+        grad_out: gradient of the loss with respect to the MLP output ``(G, N, out)``.
+        grad_ws: if given, the weight gradients ``x^T dy`` are written into these ``(G, in, out)`` tensors ...
+        grad_bs: ... and the bias gradients ``sum_n dy`` into these ``(G, 1, out)`` tensors.
+        input_cols: if given, also propagate to these columns of the first layer's input.
+
+    Returns:
+        The gradient with respect to ``input[..., input_cols]`` ``(G, N, ncols)`` if ``input_cols`` is given,
+        else the first layer's output gradient.
+    """
+    dy = grad_out
+    for i in range(len(ws) - 1, -1, -1):
+        if grad_ws is not None and grad_bs is not None:
+            gw = grad_ws[i]
+            if gw.shape[2] == 1:  # one output: dy^T x is the same numbers as x^T dy and a far faster gemm shape
+                torch.bmm(dy.transpose(1, 2), inputs[i], out=gw.view(gw.shape[0], 1, gw.shape[1]))
+            else:
+                torch.bmm(inputs[i].transpose(1, 2), dy, out=gw)
+            torch.sum(dy, 1, keepdim=True, out=grad_bs[i])
+        if i == 0:
+            if input_cols is None:
+                return dy
+            # (W[cols] dy^T)^T: a wide gemm instead of one with a handful of output columns.
+            return torch.bmm(ws[0][:, input_cols], dy.transpose(1, 2)).transpose(1, 2)
+        dx = torch.bmm(dy, ws[i].transpose(1, 2))
+        dy = torch.ops.aten.threshold_backward.grad_input(dx, inputs[i], 0.0, grad_input=dx)
+    return dy
+
+
+class _FlatAdam:
+    """Adam (torch's, without weight decay) over a few flat tensors, each with its own learning rate.
+
+    The state is one ``exp_avg`` / ``exp_avg_sq`` per tensor and one step counter per tensor, exactly what
+    ``torch.optim.Adam`` keeps per parameter; a step is one fused kernel per tensor, with none of the optimizer
+    framework's per-call bookkeeping.
+    """
+
+    def __init__(
+        self, groups: list[tuple[torch.Tensor, torch.Tensor, float]], betas: tuple[float, float] = (0.9, 0.999),
+        eps: float = 1e-8,
+    ) -> None:
+        self.groups = groups
+        self.betas = betas
+        self.eps = eps
+        self.exp_avg = [torch.zeros_like(p) for p, _, _ in groups]
+        self.exp_avg_sq = [torch.zeros_like(p) for p, _, _ in groups]
+        self.steps = [torch.zeros((), dtype=torch.float32, device=p.device) for p, _, _ in groups]
+        self.started = False
+        fused_ok = hasattr(torch, "_fused_adam_") and all(p.device.type in ("cpu", "cuda") for p, _, _ in groups)
+        self._fused = fused_ok
+
+    def reset(self) -> None:
+        for t in (*self.exp_avg, *self.exp_avg_sq, *self.steps):
+            t.zero_()
+        self.started = False
+
+    def step(self) -> None:
+        self.started = True
+        b1, b2 = self.betas
+        for (p, g, lr), m, v, s in zip(self.groups, self.exp_avg, self.exp_avg_sq, self.steps, strict=True):
+            s.add_(1.0)
+            if self._fused:
+                torch._fused_adam_([p], [g], [m], [v], [], [s], lr=lr, beta1=b1, beta2=b2, weight_decay=0.0,
+                                   eps=self.eps, amsgrad=False, maximize=False)
+            else:  # pragma: no cover - torch without the fused kernel
+                torch.optim.adam.adam([p], [g], [m], [v], [], [s], foreach=False, amsgrad=False, beta1=b1,
+                                      beta2=b2, lr=lr, weight_decay=0.0, eps=self.eps, maximize=False)
