@@ -14,6 +14,13 @@ layers are evaluated with ``torch.baddbmm``. Nothing couples the runs:
 
 A single run is R = 1 of the same code.
 
+Speed (see ``benchmarks/sac_update.py``): the networks are plain Linear+ReLU stacks, so the gradients are written
+out by hand (:func:`_mlp_backward`: ``dW = x^T dy``, ``db = sum dy``, ``dx = (dy W^T) * [h > 0]``) instead of
+taken with autograd; all weights (and their gradients) are views into one flat buffer per network kind, so each
+Adam step is one fused kernel per segment and the Polyak update one ``lerp_``; the large activations live in
+scratch tensors reused across updates; and the actor is evaluated once per update, on ``s'`` and ``s``
+together (it does not change before its own step).
+
 Update order per gradient step (Algorithm 2): critics with (18), then the actor with (19) against the freshly
 updated critics, then the temperature, then the Polyak update of the target critics. The temperature loss is
 ``J(kappa) = E[-kappa (log pi(a|s) + H0)]`` with ``kappa = exp(log_alpha)`` and the target entropy
@@ -359,6 +366,7 @@ class BatchedSAC:
         ]
         self._explore_rngs = [np.random.default_rng(run_seed_sequence(seed, r, STREAM_EXPLORE)) for r in range(R)]
         self._eps_buf = torch.empty((R, 2, cfg.batch_size, self.act_dim), device=self.device)
+        self._scratch: dict[str, torch.Tensor] = {}
         self.n_updates = 0
 
     @staticmethod
@@ -371,23 +379,39 @@ class BatchedSAC:
 
     # ------------------------------------------------------------------ forward passes
 
-    @staticmethod
+    def _work(self, key: str, shape: tuple[int, ...]) -> torch.Tensor:
+        """A scratch tensor kept between updates (the large activations: allocating them afresh every update
+        costs thousands of page faults per update once they exceed the allocator's mmap threshold)."""
+        t = self._scratch.get(key)
+        if t is None or t.shape != shape:
+            t = self._scratch[key] = torch.empty(shape, device=self.device)
+        return t
+
     def _mlp(
-        x: torch.Tensor, ws: list[torch.Tensor], bs: list[torch.Tensor], keep: list[torch.Tensor] | None = None
+        self, x: torch.Tensor, ws: list[torch.Tensor], bs: list[torch.Tensor], keep: list[torch.Tensor] | None = None,
+        key: str | None = None,
     ) -> torch.Tensor:
         """Batched MLP: ``x (G, N, in)`` through ReLU layers with weights ``(G, in, out)``.
 
-        With ``keep``, every layer's input is appended to it (what :func:`_mlp_backward` needs).
+        With ``keep``, every layer's input is appended to it (what :func:`_mlp_backward` needs); with ``key``,
+        the layer outputs go into scratch tensors named after it (valid until the next use of that key).
         """
         last = len(ws) - 1
+        G, N = x.shape[:2]
         for i, (w, b) in enumerate(zip(ws, bs, strict=True)):
             if keep is not None:
                 keep.append(x)
+            out = None if key is None else self._work(f"{key}{i}", (G, N, w.shape[2]))
             if i < last:
-                x = _add_relu_(torch.bmm(x, w), b)
+                x = _add_relu_(torch.bmm(x, w, out=out), b)
             else:
-                x = torch.baddbmm(b, x, w)
+                x = torch.baddbmm(b, x, w, out=out)
         return x
+
+    def _backward_work(self, key: str, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        G, N = like.shape[:2]
+        shape = (G, N, self.config.hidden)
+        return self._work(f"{key}a", shape), self._work(f"{key}b", shape)
 
     def _actor_head(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Mean and clamped log-std, each ``(R, N, act_dim)``."""
@@ -422,10 +446,10 @@ class BatchedSAC:
 
     def _q(
         self, obs: torch.Tensor, act: torch.Tensor, ws: list[torch.Tensor], bs: list[torch.Tensor],
-        keep: list[torch.Tensor] | None = None,
+        keep: list[torch.Tensor] | None = None, key: str | None = None,
     ) -> torch.Tensor:
         """Both critics in one batched pass: ``(2, R, N)``."""
-        return self._mlp(self._critic_input(obs, act), ws, bs, keep).view(2, self.n_runs, -1)
+        return self._mlp(self._critic_input(obs, act), ws, bs, keep, key).view(2, self.n_runs, -1)
 
     # ------------------------------------------------------------------ acting
 
@@ -507,30 +531,31 @@ class BatchedSAC:
         # One actor pass over (s', s): the actor does not change before its own step, so its actions for the
         # critic target (at s') and for the actor loss (at s) come from the same forward pass.
         actor_in: list[torch.Tensor] = []
-        out = self._mlp(torch.cat((next_obs, obs), 1), self.actor_w, self.actor_b, actor_in)
+        out = self._mlp(torch.cat((next_obs, obs), 1), self.actor_w, self.actor_b, actor_in, "actor")
         mean, raw_log_std = out.split(A, dim=-1)
         log_std = raw_log_std.clamp(cfg.log_std_min, cfg.log_std_max)
         a, logp, std = self._squash(mean, log_std, eps)
         next_a, pi = a[:, :B], a[:, B:]
 
         # Critic target, eq. (18): r + chi (1 - done) (min_i Q_target_i(s', a') - kappa log pi(a'|s')).
-        q_next = self._q(next_obs, next_a, self.target_w, self.target_b)
+        q_next = self._q(next_obs, next_a, self.target_w, self.target_b, key="target")
         v_next = torch.minimum(q_next[0], q_next[1]) - alpha * logp[:, :B]
         y = torch.addcmul(rew, (1.0 - done) * cfg.gamma, v_next)
 
         # Critics: d/dq of sum_c mean_b (q_c - y)^2 is 2 (q_c - y) / B.
         critic_in: list[torch.Tensor] = []
-        q = self._q(obs, act, self.critic_w, self.critic_b, critic_in)
+        q = self._q(obs, act, self.critic_w, self.critic_b, critic_in, "critic")
         diff = q - y
         critic_loss = diff.square().mean(2).sum(0)  # (R,)
-        _mlp_backward(critic_in, self.critic_w, diff.mul_(2.0 / B).view(2 * R, B, 1),
-                      self._critic_gw, self._critic_gb)
+        dq = diff.mul_(2.0 / B).view(2 * R, B, 1)
+        _mlp_backward(critic_in, self.critic_w, dq, self._critic_gw, self._critic_gb,
+                      work=self._backward_work("dcritic", dq))
         self.critic_opt.step()
 
         # Actor, eq. (19), against the updated critics (gradients reach the actions, not the critic weights).
         logp_now = logp[:, B:]
         q_in: list[torch.Tensor] = []
-        q_pi = self._q(obs, pi, self.critic_w, self.critic_b, q_in)
+        q_pi = self._q(obs, pi, self.critic_w, self.critic_b, q_in, "target")
         actor_loss = (alpha * logp_now - torch.minimum(q_pi[0], q_pi[1])).mean(1)  # (R,)
         mean_logp = logp_now.mean(1)
         if cfg.autotune:
@@ -541,7 +566,8 @@ class BatchedSAC:
         # d(-min(q1, q2))/dq_c with torch.minimum's convention: a tie splits the gradient evenly.
         first = (q_pi[0] < q_pi[1]).to(q_pi.dtype) + 0.5 * (q_pi[0] == q_pi[1]).to(q_pi.dtype)
         dq = torch.stack((first, 1.0 - first)).mul_(-1.0 / B).view(2 * R, B, 1)
-        dx = _mlp_backward(q_in, self.critic_w, dq, input_cols=slice(self.obs_dim, None))
+        dx = _mlp_backward(q_in, self.critic_w, dq, input_cols=slice(self.obs_dim, None),
+                           work=self._backward_work("dcritic", dq))
         da = dx.unflatten(0, (2, R)).sum(0)  # (R, B, A)
         # a = tanh(u), u = mean + std * eps; log pi has -log_std and -log(1 - tanh(u)^2), whose u-derivative
         # is 2 tanh(u).
@@ -551,8 +577,9 @@ class BatchedSAC:
         dlog_std = torch.addcmul(-dlogp, du, eps[:, B:] * std[:, B:])
         raw = raw_log_std[:, B:]
         dlog_std.mul_(((raw >= cfg.log_std_min) & (raw <= cfg.log_std_max)).to(dlog_std.dtype))
-        _mlp_backward([x[:, B:] for x in actor_in], self.actor_w, torch.cat((du, dlog_std), 2),
-                      self._actor_gw, self._actor_gb)
+        d_out = torch.cat((du, dlog_std), 2)
+        _mlp_backward([x[:, B:] for x in actor_in], self.actor_w, d_out, self._actor_gw, self._actor_gb,
+                      work=self._backward_work("dactor", d_out))
         self.actor_opt.step()
 
         self._target_flat.lerp_(self._critic_flat, cfg.tau)
@@ -734,6 +761,7 @@ def _mlp_backward(
     grad_ws: list[torch.Tensor] | None = None,
     grad_bs: list[torch.Tensor] | None = None,
     input_cols: slice | None = None,
+    work: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> torch.Tensor:
     """Backward pass of :meth:`BatchedSAC._mlp` (ReLU after every layer but the last).
 
@@ -745,6 +773,7 @@ def _mlp_backward(
         grad_ws: if given, the weight gradients ``x^T dy`` are written into these ``(G, in, out)`` tensors ...
         grad_bs: ... and the bias gradients ``sum_n dy`` into these ``(G, 1, out)`` tensors.
         input_cols: if given, also propagate to these columns of the first layer's input.
+        work: two scratch tensors ``(G, N, hidden)`` for the hidden layers' gradients (alternately).
 
     Returns:
         The gradient with respect to ``input[..., input_cols]`` ``(G, N, ncols)`` if ``input_cols`` is given,
@@ -764,7 +793,7 @@ def _mlp_backward(
                 return dy
             # (W[cols] dy^T)^T: a wide gemm instead of one with a handful of output columns.
             return torch.bmm(ws[0][:, input_cols], dy.transpose(1, 2)).transpose(1, 2)
-        dx = torch.bmm(dy, ws[i].transpose(1, 2))
+        dx = torch.bmm(dy, ws[i].transpose(1, 2), out=None if work is None else work[i % 2])
         dy = torch.ops.aten.threshold_backward.grad_input(dx, inputs[i], 0.0, grad_input=dx)
     return dy
 
