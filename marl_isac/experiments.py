@@ -46,7 +46,7 @@ class ReproduceConfig:
     episodes: int = 250
     seeds: int = 2
     eval_episodes: int = 10
-    sdr_eval_episodes: int = 2
+    sdr_eval_episodes: int = 10
     power_w: tuple[float, ...] = (2.0, 4.0, 6.0, 8.0, 10.0)
     antennas: tuple[int, ...] = (4, 8, 12, 16)
     sinr_db: tuple[float, ...] = (0.0, 5.0, 10.0, 15.0, 20.0)
@@ -142,10 +142,13 @@ def oracle_task(scenario: dict, spacing: float, n_fading: int, episodes: int, se
 
 def train_task(scenarios: list[dict], beamformer: str, spec: str, seed: int, episodes: int, eval_episodes: int,
                eval_beamformers: dict[str, list[int]], out_dir: str, warmup_steps: int | None,
-               sdr_eval_episodes: int) -> dict:
+               sdr_eval_episodes: int, eval_overrides: dict[str, Any] | None = None) -> dict:
     """Train one batched SAC over all given scenarios (one run each), then evaluate every run deterministically.
 
     eval_beamformers: beamformer -> run indices to evaluate with it (the training beamformer evaluates all runs).
+    eval_overrides: scenario overrides for evaluation only (benchmark 4 is scored with its powers clipped to the
+    SINR constraint (7b), so that no reported CRB comes from a slot that broke it).
+    An ``out_dir`` that already holds this job's checkpoint is resumed (a finished one is only re-evaluated).
     Returns per-run metric rows, evaluation CRBs per beamformer and run, and each run's evaluation path.
     """
     import torch
@@ -153,7 +156,7 @@ def train_task(scenarios: list[dict], beamformer: str, spec: str, seed: int, epi
     from marl_isac.agents.spec import load_agent_spec
     from marl_isac.envs.uav_isac import UavIsacEnv
     from marl_isac.evaluate import rollout
-    from marl_isac.train import start_run
+    from marl_isac.train import open_run, start_run
 
     torch.set_num_threads(1)
     spec_path = spec
@@ -170,11 +173,18 @@ def train_task(scenarios: list[dict], beamformer: str, spec: str, seed: int, epi
         lines.insert(idx + 1, f"warmup_steps = {min(warmup_steps, agent.sac.buffer_size)}")
         Path(spec_path).write_text("\n".join(lines) + "\n")
     scen = [scenario_from_dict(d) for d in scenarios]
-    t0 = time.perf_counter()
-    trainer = start_run(out_dir, scen, beamformer, {"uav": spec_path, "bs": "bs_fixed"}, seed,
-                        eval_every=0, checkpoint_every=max(episodes // 4, 1))
+    if (Path(out_dir) / "checkpoint.pt").exists():
+        trainer = open_run(out_dir)
+        if [e.scenario for e in trainer.envs] != scen or trainer.envs[0].beamformer.name != beamformer:
+            raise ValueError(f"{out_dir} holds a different training job: pick a new --out")
+    else:
+        trainer = start_run(out_dir, scen, beamformer, {"uav": spec_path, "bs": "bs_fixed"}, seed,
+                            eval_every=0, checkpoint_every=max(episodes // 4, 1))
     trainer.fit(episodes, progress=False)
-    train_wall = time.perf_counter() - t0
+    # training wall time: the per-episode times of the metrics (resumed jobs included)
+    train_wall = float(sum({int(r["episode"]): float(r["wall_s"]) for r in trainer.metrics}.values()))
+    if eval_overrides:
+        scen = [with_overrides(x, eval_overrides) for x in scen]
     evals: dict[str, dict[int, list[float]]] = {}
     paths: dict[int, list] = {}
     for bf, runs in {beamformer: list(range(len(scen))), **eval_beamformers}.items():
@@ -214,7 +224,8 @@ def reproduce(out: str | Path, cfg: ReproduceConfig | None = None, backend: str 
         Task(train_task, dict(scenarios=run_scen, beamformer="mrt_power", spec=cfg.bm4_spec, seed=1,
                               episodes=cfg.episodes, eval_episodes=cfg.eval_episodes, eval_beamformers={},
                               out_dir=str(out / "runs" / "bm4"), warmup_steps=cfg.warmup_steps,
-                              sdr_eval_episodes=cfg.sdr_eval_episodes), "bm4"),
+                              sdr_eval_episodes=cfg.sdr_eval_episodes,
+                              eval_overrides={"reward.power_violation": "clip"}), "bm4"),
     ]
     scripted = {"no_uav": ("off", "straight_line"), "bm2_straight_opt": ("exact", "straight_line"),
                 "bm3_straight_mrt": ("mrt", "straight_line")}
