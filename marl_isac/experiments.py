@@ -395,7 +395,8 @@ def _write_md(path: Path, rows: list[dict], claims: list[dict], cfg: ReproduceCo
               train_wall: dict[str, float]) -> None:
     lines = ["# Reproduction of Sec. IV", "",
              f"Budget: {cfg.episodes} training episodes, {cfg.seeds} seed(s), {cfg.eval_episodes} evaluation episodes; "
-             f"wall time {wall:.0f} s (training: " + ", ".join(f"{k} {v:.0f} s" for k, v in train_wall.items()) + ").",
+             f"wall time of this invocation {wall:.0f} s; SAC training time recorded in the run checkpoints: "
+             + ", ".join(f"{k} {v:.0f} s" for k, v in train_wall.items()) + ".",
              "", "## Claims", "", "| claim | numbers | holds |", "|---|---|---|"]
     lines += [f"| {c['claim']} | {c['numbers']} | {'yes' if c['holds'] else 'no'} |" for c in claims]
     held = sum(bool(c["holds"]) for c in claims)

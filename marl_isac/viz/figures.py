@@ -49,7 +49,7 @@ def write_figures(out: Path, scenario: Scenario, paths: dict[str, list], curves:
         if c.size == 0:
             continue
         mean = c.mean(axis=0)
-        window = min(100, max(1, len(mean) // 4))
+        window = min(100, max(1, len(mean) // 2))  # the paper's 100-episode moving average on a full budget
         ax.plot(np.arange(1, len(mean) + 1), moving_average(mean, window),
                 label=f"{'proposed' if name == 'proposed' else LABELS.get(name, name)} ({window}-ep. avg)")
     ax.set_xlabel("episode")
