@@ -144,11 +144,12 @@ class ExactBeamformer:
                 f"beamformer 'exact' solves one target and one CU (got T = {csi.n_targets}, C = {csi.n_cus}); "
                 "use beamformer 'sdr' for several targets or CUs"
             )
+        if csi.n_uavs == 1:  # the environment's hot path: scalar budget, no temporary arrays
+            budget = float(csi.signal_cu[0]) / csi.gamma - csi.noise_cu
+            return silent(csi, STATUS_INFEASIBLE) if budget < 0 else _exact_one(csi, budget)
         budget = float(csi.interference_budget()[0])
         if budget < 0:
             return silent(csi, STATUS_INFEASIBLE)
-        if csi.n_uavs == 1:
-            return _exact_one(csi, budget)
         a = project(csi.a_bs, csi.a_target[:, 0, :])
         b = project(csi.a_bs, np.conj(csi.h_uc[:, 0, :]))
         weight = csi.alpha_us[:, 0] ** 2
