@@ -55,6 +55,7 @@ __all__ = [
     "dbm_to_watt",
     "linear_to_db",
     "load_scenario",
+    "read_toml",
     "scenario_from_dict",
     "scenario_to_dict",
     "scenario_to_toml",
@@ -900,6 +901,16 @@ def _resolve(source: str | Path) -> Path:
     )
 
 
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """Parse a TOML file; a syntax error becomes a :class:`ConfigError` naming the file."""
+    p = Path(path)
+    try:
+        with p.open("rb") as fh:
+            return tomllib.load(fh)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: invalid TOML: {exc}") from None
+
+
 def load_scenario(source: str | Path | Mapping[str, Any], **overrides: Any) -> Scenario:
     """Load and validate a scenario from a TOML path, a bare name in ``envs/`` (``"paper"``) or a mapping.
 
@@ -911,11 +922,7 @@ def load_scenario(source: str | Path | Mapping[str, Any], **overrides: Any) -> S
         origin = None
     elif isinstance(source, (str, Path)):
         path = _resolve(source)
-        try:
-            with path.open("rb") as fh:
-                data = tomllib.load(fh)
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"{path}: invalid TOML: {exc}") from None
+        data = read_toml(path)
         data.setdefault("name", path.stem)
         origin = path
     else:

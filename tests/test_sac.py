@@ -321,7 +321,7 @@ def test_config_rejects_unknown_keys_and_inconsistent_sizes(tmp_path: Path) -> N
     with pytest.raises(ConfigError, match="bad.toml.*sac.gamma = 2.0"):
         load_sac_config(bad)
     bad.write_text("[sac\n")
-    with pytest.raises(ConfigError, match="not valid TOML"):
+    with pytest.raises(ConfigError, match="invalid TOML"):
         load_sac_config(bad)
 
 

@@ -56,12 +56,13 @@ from marl_isac.agents.replay import (
     ReplayBuffer,
     run_seed_sequence,
 )
+from marl_isac.config import read_toml
 from marl_isac.errors import ConfigError
 
 if sys.version_info >= (3, 11):
-    import tomllib
+    pass
 else:  # pragma: no cover
-    import tomli as tomllib
+    pass
 
 __all__ = [
     "ACTION_KINDS",
@@ -224,11 +225,7 @@ def load_sac_config(path: str | os.PathLike[str]) -> AgentConfig:
         ConfigError: unreadable TOML, unknown top-level key, bad ``kind``/``action``, or any ``[sac]`` error.
     """
     p = Path(path)
-    try:
-        with p.open("rb") as fh:
-            data = tomllib.load(fh)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{p}: not valid TOML ({exc})") from exc
+    data = read_toml(p)
     allowed = {"kind", "action", "sac"}
     unknown = sorted(set(data) - allowed)
     if unknown:

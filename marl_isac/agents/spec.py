@@ -7,10 +7,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import tomllib
-
 from marl_isac.agents.sac import AgentConfig, load_sac_config
 from marl_isac.agents.scripted import FixedBeam, HoverAt, StraightLine
+from marl_isac.config import read_toml
 from marl_isac.errors import ConfigError
 
 #: Directory of the ready agent specs (editable install: the repository's ``agents/``).
@@ -60,10 +59,7 @@ def resolve_spec_path(source: str | os.PathLike[str]) -> Path:
 def load_agent_spec(source: str | os.PathLike[str]) -> AgentSpec:
     """Load ``agents/NAME.toml``: ``kind = "sac"`` (see :func:`load_sac_config`) or a scripted kind."""
     path = resolve_spec_path(source)
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from exc
+    data = read_toml(path)
     kind = data.get("kind", "sac")
     if kind not in SPEC_KINDS:
         raise ConfigError(f"{path}: kind = {kind!r}: must be one of {list(SPEC_KINDS)}")
