@@ -33,7 +33,22 @@ def _add_env_args(p: argparse.ArgumentParser) -> None:
                    help="beamformer service (default: the scenario's beamformer.kind)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a scenario field in TOML terms, e.g. --set uav.power_dbm=37 (repeatable)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_at_least(0), default=0)
+
+
+def _at_least(lo: int) -> Any:
+    """An argparse ``type`` for integers >= ``lo`` with a message naming the allowed range."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r}: must be an integer >= {lo}") from None
+        if value < lo:
+            raise argparse.ArgumentTypeError(f"{value}: must be an integer >= {lo}")
+        return value
+
+    return parse
 
 
 def _print_result(result: dict[str, Any], as_json: bool) -> None:
@@ -184,7 +199,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--policy", default="straight_line", help="'straight_line' or 'hover_at X,Y'")
     ev.add_argument("--checkpoint", default=None, help="a training run directory (runs/NAME) to evaluate")
     ev.add_argument("--bs-rho", type=float, default=1.0, help="BS beam parameter for bs.beam = 'param'")
-    ev.add_argument("--episodes", type=int, default=10)
+    ev.add_argument("--episodes", type=_at_least(1), default=10)
     ev.add_argument("--json", action="store_true", help="print one JSON object")
     ev.add_argument("--rerun", default=None, metavar="PATH.rrd", help="record the episodes to a Rerun file")
     ev.set_defaults(func=_cmd_evaluate)
@@ -194,14 +209,14 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--agent", action="append", metavar="GROUP=SPEC",
                     help="agent spec per group: uav (all UAVs, shared), uav_K, bs; "
                          "default: uav=agents/sac.toml, bs=agents/bs_fixed.toml")
-    tr.add_argument("--episodes", type=int, default=300, help="total training episodes")
-    tr.add_argument("--runs", type=int, default=1, help="independent runs (seeds) trained as one batched model")
+    tr.add_argument("--episodes", type=_at_least(1), default=300, help="total training episodes")
+    tr.add_argument("--runs", type=_at_least(1), default=1, help="independent runs (seeds), one batched model")
     tr.add_argument("--out", default="runs/default", help="run directory")
     tr.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
-    tr.add_argument("--eval-every", type=int, default=50)
-    tr.add_argument("--eval-episodes", type=int, default=3)
-    tr.add_argument("--checkpoint-every", type=int, default=25)
-    tr.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    tr.add_argument("--eval-every", type=_at_least(0), default=50, help="0: never")
+    tr.add_argument("--eval-episodes", type=_at_least(1), default=3)
+    tr.add_argument("--checkpoint-every", type=_at_least(0), default=25, help="0: only at the end")
+    tr.add_argument("--threads", type=_at_least(1), default=None, help="torch threads (default: torch's choice)")
     tr.add_argument("--no-progress", action="store_true")
     tr.add_argument("--rerun", default=None, metavar="PATH.rrd", help="record training curves to a Rerun file")
     tr.set_defaults(func=_cmd_train)
@@ -209,11 +224,11 @@ def build_parser() -> argparse.ArgumentParser:
     rp = sub.add_parser("reproduce", help="regenerate every result of Sec. IV (figures, summary.csv/md)")
     rp.add_argument("--quick", action="store_true", help="a reduced budget (a few minutes)")
     rp.add_argument("--smoke", action="store_true", help="a tiny budget for tests (seconds)")
-    rp.add_argument("--episodes", type=int, default=None, help="training episodes per learned method")
-    rp.add_argument("--seeds", type=int, default=None, help="independent seeds per sweep point")
+    rp.add_argument("--episodes", type=_at_least(1), default=None, help="training episodes per learned method")
+    rp.add_argument("--seeds", type=_at_least(1), default=None, help="independent seeds per sweep point")
     rp.add_argument("--out", default="results")
     rp.add_argument("--backend", default="process", choices=["serial", "process", "ray"])
-    rp.add_argument("--workers", type=int, default=None)
+    rp.add_argument("--workers", type=_at_least(1), default=None)
     rp.add_argument("--rerun", default=None, metavar="PATH.rrd", help="record the default point's runs to Rerun")
     rp.set_defaults(func=_cmd_reproduce)
     orc = sub.add_parser("oracle", help="DP-optimal trajectory of one UAV (exact beamformer), flown through the env")
@@ -222,8 +237,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="override a scenario field in TOML terms (repeatable)")
     orc.add_argument("--spacing", type=float, default=1.0, help="lattice spacing in m (must divide V_max * dt)")
     orc.add_argument("--n-fading", type=int, default=64, help="fading samples of the expected CRB (common to all)")
-    orc.add_argument("--seed", type=int, default=0, help="seed of the fading samples and of the env episodes")
-    orc.add_argument("--episodes", type=int, default=10, help="env episodes flying the oracle path")
+    orc.add_argument("--seed", type=_at_least(0), default=0, help="seed of the fading samples and of the env episodes")
+    orc.add_argument("--episodes", type=_at_least(1), default=10, help="env episodes flying the oracle path")
     orc.add_argument("--json", action="store_true", help="print one JSON object")
     orc.set_defaults(func=_cmd_oracle)
 

@@ -161,8 +161,10 @@ def train_task(scenarios: list[dict], beamformer: str, spec: str, seed: int, epi
     torch.set_num_threads(1)
     spec_path = spec
     if warmup_steps is not None:  # a reduced budget: shorten the warm-up of the spec
+        from marl_isac.agents.spec import resolve_spec_path
+
         agent = load_agent_spec(spec)
-        text = Path(spec).read_text()
+        text = resolve_spec_path(spec).read_text()
         spec_path = str(Path(out_dir) / f"{Path(spec).stem}_warmup.toml")
         Path(out_dir).mkdir(parents=True, exist_ok=True)
         lines = [ln for ln in text.splitlines() if not ln.strip().startswith("warmup_steps")]
@@ -335,13 +337,14 @@ def _mean(crb: dict, method: str, key: str) -> float:
 
 
 def _episodes_to_converge(curve: np.ndarray, window: int) -> int:
-    """First episode where the moving-average reward reaches 90 % of the way from its start to its final value."""
+    """First episode where the moving-average reward (trailing ``window``, the Fig. 5 smoothing) has covered 90 % of
+    the way from its first to its last value."""
     from marl_isac.viz.plots import moving_average
 
     ma = moving_average(curve, window)
     if len(ma) < 2:
         return len(ma)
-    start, final = ma[min(window, len(ma) - 1) // 4], ma[-1]
+    start, final = ma[0], ma[-1]
     target = start + 0.9 * (final - start)
     hit = np.nonzero(ma >= target)[0] if final >= start else np.nonzero(ma <= target)[0]
     return int(hit[0]) + 1 if len(hit) else len(ma)
@@ -353,12 +356,18 @@ def evaluate_claims(crb: dict, sweeps: dict, curves: dict[str, np.ndarray]) -> l
     p, n = _mean(crb, "proposed_exact", "default"), _mean(crb, "no_uav", "default")
     c.append({"claim": "proposed reduces the time-averaged CRB by over 10% vs no UAV",
               "numbers": f"{p:.4e} vs {n:.4e} ({100 * (1 - p / n):.1f}% lower)", "holds": p < 0.9 * n})
+    all_keys = sorted({k for pairs in sweeps.values() for _, k in pairs})
     for bm, label in (("bm2_straight_opt", "benchmark 2 (shortest path + Alg. 1)"),
                       ("bm3_straight_mrt", "benchmark 3 (shortest path + MRT)"),
                       ("bm4_traj_mrt", "benchmark 4 (trajectory + MRT power)")):
         b = _mean(crb, bm, "default")
-        c.append({"claim": f"proposed below {label}", "numbers": f"{p:.4e} vs {b:.4e} ({100 * (1 - p / b):.2f}%)",
-                  "holds": p < b})
+        keys = [k for k in all_keys if (bm, k) in crb and ("proposed_exact", k) in crb]
+        below = [k for k in keys if _mean(crb, "proposed_exact", k) < _mean(crb, bm, k)]
+        missed = sorted(set(keys) - set(below))
+        c.append({"claim": f"proposed below {label} at every sweep point",
+                  "numbers": f"default {p:.4e} vs {b:.4e} ({100 * (1 - p / b):.2f}%); below at {len(below)} of "
+                             f"{len(keys)} points" + (f" (not at {', '.join(missed)})" if missed else ""),
+                  "holds": bool(keys) and not missed})
     o = _mean(crb, "oracle", "default")
     c.append({"claim": "(beyond the paper) proposed within 2% of the DP oracle",
               "numbers": f"{p:.4e} vs {o:.4e} (+{100 * (p / o - 1):.2f}%)", "holds": p <= 1.02 * o})
@@ -375,11 +384,27 @@ def evaluate_claims(crb: dict, sweeps: dict, curves: dict[str, np.ndarray]) -> l
         first, last = vals[0] - vals[1], vals[-2] - vals[-1]
         c.append({"claim": "proposed CRB saturates in P_um (smaller gains at high power)",
                   "numbers": f"first step {first:.3e}, last step {last:.3e}", "holds": bool(last < first)})
+    if len(sweeps["power"]) >= 2:
+        lo, hi = sweeps["power"][0][1], sweeps["power"][-1][1]
+        gaps = {bm: (_mean(crb, bm, lo) - _mean(crb, "proposed_exact", lo), _mean(crb, bm, hi)
+                     - _mean(crb, "proposed_exact", hi)) for bm in ("bm2_straight_opt", "bm3_straight_mrt",
+                                                                   "bm4_traj_mrt")}
+        c.append({"claim": "the gap to every benchmark widens as P_um grows",
+                  "numbers": "; ".join(f"{bm.split('_')[0]}: {g0:.2e} -> {g1:.2e}" for bm, (g0, g1) in gaps.items()),
+                  "holds": all(g1 > g0 for g0, g1 in gaps.values())})
+    if len(sweeps["sinr"]) >= 2:
+        lo, hi = sweeps["sinr"][0][1], sweeps["sinr"][-1][1]
+        rise = {m: _mean(crb, m, hi) / _mean(crb, m, lo) - 1 for m in ("proposed_exact", "bm2_straight_opt",
+                                                                      "bm4_traj_mrt")}
+        c.append({"claim": "proposed less sensitive to gamma than benchmarks 2 and 4 (CRB rise over the gamma range)",
+                  "numbers": ", ".join(f"{m.split('_')[0]} +{100 * r:.1f}%" for m, r in rise.items()),
+                  "holds": rise["proposed_exact"] < min(rise["bm2_straight_opt"], rise["bm4_traj_mrt"])})
     if "proposed" in curves and "bm4_traj_mrt" in curves and curves["proposed"].size and curves["bm4_traj_mrt"].size:
-        window = max(1, min(100, curves["proposed"].shape[1] // 4))
+        window = min(100, max(1, curves["proposed"].shape[1] // 2))  # the smoothing of Fig. 5
         ep = [int(np.mean([_episodes_to_converge(r, window) for r in curves[m]])) for m in ("proposed", "bm4_traj_mrt")]
         c.append({"claim": "benchmark 4 converges more slowly than the proposed method",
-                  "numbers": f"episodes to 90% of final reward: proposed {ep[0]}, benchmark 4 {ep[1]}",
+                  "numbers": f"episodes until the {window}-episode average covers 90% of its rise: "
+                             f"proposed {ep[0]}, benchmark 4 {ep[1]}",
                   "holds": ep[1] > ep[0]})
     return c
 

@@ -110,9 +110,13 @@ class Trainer:
         self.checkpoint_every = checkpoint_every
         self.agent_args = dict(agent_args)
         if threads is not None:
+            if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+                raise ConfigError(f"threads = {threads!r}: must be an integer >= 1")
             torch.set_num_threads(threads)
         env0 = self.envs[0]
         for e in self.envs[1:]:
+            if e.n_slots != env0.n_slots:
+                raise ValueError(f"all runs of one Trainer need the same horizon: {e.n_slots} vs {env0.n_slots} slots")
             if e.possible_agents != env0.possible_agents or any(
                 e.observation_space(a).shape != env0.observation_space(a).shape
                 or e.action_space(a).shape != env0.action_space(a).shape for a in e.possible_agents
@@ -383,7 +387,17 @@ def open_run(out_dir: str | Path, **kwargs: Any) -> Trainer:
 def load_policies(run_dir: str | Path, env: UavIsacEnv | None = None, run: int = 0) -> dict[str, Any]:
     """The trained policies of ``runs/NAME`` (run index ``run``), for ``marl-isac evaluate --checkpoint``."""
     trainer = open_run(run_dir)
-    if env is not None and env.possible_agents != trainer.envs[0].possible_agents:
-        raise ConfigError(f"--checkpoint {run_dir}: trained for agents {trainer.envs[0].possible_agents}, "
+    trained = trainer.envs[0]
+    if env is not None and env.possible_agents != trained.possible_agents:
+        raise ConfigError(f"--checkpoint {run_dir}: trained for agents {trained.possible_agents}, "
                           f"the environment has {env.possible_agents}")
+    if env is not None:
+        for a in env.possible_agents:
+            for kind, ours, theirs in (("observation", env.observation_space(a), trained.observation_space(a)),
+                                       ("action", env.action_space(a), trained.action_space(a))):
+                if ours.shape != theirs.shape:
+                    raise ConfigError(f"--checkpoint {run_dir}: {a} was trained with {kind} shape "
+                                      f"{theirs.shape}, the environment gives {ours.shape}")
+    if not 0 <= run < trainer.n_runs:
+        raise ConfigError(f"run = {run}: the checkpoint holds runs 0..{trainer.n_runs - 1}")
     return trainer.policies(run)

@@ -33,15 +33,25 @@ def test_claims_are_judged_from_the_numbers() -> None:
     crb = {("proposed_exact", "default"): [4.6], ("no_uav", "default"): [5.6], ("bm2_straight_opt", "default"): [4.8],
            ("bm3_straight_mrt", "default"): [4.9], ("bm4_traj_mrt", "default"): [4.5], ("oracle", "default"): [4.55],
            ("proposed_exact", "p2"): [5.4], ("proposed_exact", "p6"): [4.8], ("proposed_exact", "a4"): [5.0],
-           ("proposed_exact", "s0"): [4.7]}
-    claims = {c["claim"]: c["holds"] for c in evaluate_claims(crb, sweeps, {})}
-    assert claims["proposed reduces the time-averaged CRB by over 10% vs no UAV"]
-    assert claims["proposed below benchmark 2 (shortest path + Alg. 1)"]
-    assert not claims["proposed below benchmark 4 (trajectory + MRT power)"]
-    assert claims["(beyond the paper) proposed within 2% of the DP oracle"]
-    assert claims["proposed CRB decreasing in P_um"]
-    assert not claims["proposed CRB increasing in gamma"]
-    assert claims["proposed CRB saturates in P_um (smaller gains at high power)"]
+           ("proposed_exact", "s0"): [4.7],
+           ("bm2_straight_opt", "p2"): [5.45], ("bm3_straight_mrt", "p2"): [5.5], ("bm4_traj_mrt", "p2"): [5.41],
+           ("bm2_straight_opt", "s0"): [4.5], ("bm4_traj_mrt", "s0"): [4.3]}
+    claims = {c["claim"]: c for c in evaluate_claims(crb, sweeps, {})}
+    holds = {k: c["holds"] for k, c in claims.items()}
+    assert holds["proposed reduces the time-averaged CRB by over 10% vs no UAV"]
+    # below benchmark 2 at the default point (4.6 < 4.8) and at p2 (5.4 < 5.45), but not at s0 (4.7 > 4.5)
+    assert not holds["proposed below benchmark 2 (shortest path + Alg. 1) at every sweep point"]
+    assert "not at s0" in claims["proposed below benchmark 2 (shortest path + Alg. 1) at every sweep point"]["numbers"]
+    assert holds["proposed below benchmark 3 (shortest path + MRT) at every sweep point"]
+    assert not holds["proposed below benchmark 4 (trajectory + MRT power) at every sweep point"]
+    assert holds["(beyond the paper) proposed within 2% of the DP oracle"]
+    assert holds["proposed CRB decreasing in P_um"]
+    assert not holds["proposed CRB increasing in gamma"]
+    assert holds["proposed CRB saturates in P_um (smaller gains at high power)"]
+    # gaps at 2 W: 0.05, 0.1, 0.01; at 10 W: 0.2, 0.3, -0.1 -> benchmark 4's gap shrinks
+    assert not holds["the gap to every benchmark widens as P_um grows"]
+    # rise from 0 to 10 dB: proposed -2.1 %, bm2 +6.7 %, bm4 +4.7 %
+    assert holds["proposed less sensitive to gamma than benchmarks 2 and 4 (CRB rise over the gamma range)"]
 
 
 def test_reproduce_smoke_writes_every_figure_and_summary(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
@@ -65,7 +75,7 @@ def test_reproduce_smoke_writes_every_figure_and_summary(tmp_path: Path, capsys:
     md = (out / "summary.md").read_text()
     assert "| claim | numbers | holds |" in md and "claims hold" in md
     summary = json.loads((out / "summary.json").read_text())
-    assert len(summary["claims"]) >= 9
+    assert len(summary["claims"]) >= 11
     no_uav = [float(r["crb_mean"]) for r in rows if r["method"] == "no_uav" and r["point"] == "default"][0]
     oracle = [float(r["crb_mean"]) for r in rows if r["method"] == "oracle" and r["point"] == "default"][0]
     assert oracle < 0.9 * no_uav  # the DP optimum with the exact beamformer, whatever the training budget

@@ -23,7 +23,9 @@ def mrt_directions(csi: SlotCSI) -> np.ndarray:
     steer = np.einsum("kt,ktl->kl", csi.alpha_us, csi.a_target)
     d = project(csi.a_bs, steer)
     norm = np.linalg.norm(d, axis=-1, keepdims=True)
-    return np.where(norm > 1e-12 * np.max(norm, initial=1e-300), d / np.where(norm > 0, norm, 1.0), 0.0)
+    # vanishing relative to the steering vector itself (the target seen along the BS direction): no direction
+    scale = np.linalg.norm(steer, axis=-1, keepdims=True)
+    return np.where(norm > 1e-12 * scale, d / np.where(norm > 0, norm, 1.0), 0.0)
 
 
 class MRTBeamformer:
