@@ -95,37 +95,39 @@ def _exact_one(csi: SlotCSI, budget: float) -> BeamformerResult:
 
     Same formulas as the batched version: P a and P H_uc^H via (9), basis e1, e2 of their span, then MRT if
     P_um |beta1|^2 <= I, else both (12b) and (12d) active with the split angle phi. ``budget`` = I >= 0.
+    Inner products are taken against conjugated copies with ``ndarray.dot`` (the cheapest small-vector kernel).
     """
     a_bs = csi.a_bs[0]
+    ca_bs = a_bs.conj()
     a_t = csi.a_target[0, 0]
-    g = np.conj(csi.h_uc[0, 0])
-    nb = float(np.vdot(a_bs, a_bs).real)
-    a = a_t - (np.vdot(a_bs, a_t) / nb) * a_bs
-    norm_a = math.sqrt(float(np.vdot(a, a).real))
+    g = csi.h_uc[0, 0].conj()
+    nb = ca_bs.dot(a_bs).real
+    a = a_t - (ca_bs.dot(a_t) / nb) * a_bs
+    ca = a.conj()
+    norm_a = math.sqrt(ca.dot(a).real)
     if norm_a <= _TINY:
         return BeamformerResult(np.zeros((1, a.shape[0]), dtype=complex), _SILENT_STATUS.copy())
     p = float(csi.p_max[0])
     sqrt_p = math.sqrt(p) if p > 0 else 0.0
-    e1 = a / norm_a
-    b = g - (np.vdot(a_bs, g) / nb) * a_bs
-    beta1 = complex(np.vdot(e1, b))
+    b = g - (ca_bs.dot(g) / nb) * a_bs
+    beta1 = complex(ca.dot(b)) / norm_a
     abs_b1 = abs(beta1)
     if p * abs_b1 * abs_b1 <= budget:
-        w = sqrt_p * e1
+        w = (sqrt_p / norm_a) * a
     else:
-        rest = b - beta1 * e1
-        beta2 = math.sqrt(float(np.vdot(rest, rest).real))
-        if beta2 <= _PARALLEL * math.sqrt(float(np.vdot(b, b).real)):
+        rest = b - (beta1 / norm_a) * a
+        beta2 = math.sqrt(rest.conj().dot(rest).real)
+        if beta2 <= _PARALLEL * math.sqrt(b.conj().dot(b).real):
             beta2 = 0.0
         radius = math.sqrt(abs_b1 * abs_b1 + beta2 * beta2)
         ratio = math.sqrt(budget / p) / radius if p > 0 and radius > 0 else 0.0
         phi = math.acos(min(max(ratio, 0.0), 1.0)) - math.atan2(beta2, abs_b1)
         phi = min(max(phi, 0.0), math.pi / 2)
-        w = (sqrt_p * math.cos(phi)) * e1
+        w = (sqrt_p * math.cos(phi) / norm_a) * a
         if beta2 > 0:
             phase = beta1.conjugate() / abs_b1 if abs_b1 > 0 else 1.0
             w = w + (-sqrt_p * math.sin(phi) * phase / beta2) * rest
-    w = w - (np.vdot(a_bs, w) / nb) * a_bs  # re-projection: rounding along a_t(theta_bu) removed, (12c)
+    w = w - (ca_bs.dot(w) / nb) * a_bs  # re-projection: rounding along a_t(theta_bu) removed, (12c)
     return BeamformerResult(w[None, :], _OK_STATUS.copy())
 
 
@@ -139,12 +141,13 @@ class ExactBeamformer:
 
     def __call__(self, csi: SlotCSI, power: np.ndarray | None = None) -> BeamformerResult:
         """Return the optimal beams; raises :class:`BeamformerUnsupported` for T > 1 or C > 1."""
-        if csi.n_targets != 1 or csi.n_cus != 1:
+        shape = csi.h_uc.shape
+        if csi.a_target.shape[1] != 1 or shape[1] != 1:
             raise BeamformerUnsupported(
-                f"beamformer 'exact' solves one target and one CU (got T = {csi.n_targets}, C = {csi.n_cus}); "
+                f"beamformer 'exact' solves one target and one CU (got T = {csi.n_targets}, C = {shape[1]}); "
                 "use beamformer 'sdr' for several targets or CUs"
             )
-        if csi.n_uavs == 1:  # the environment's hot path: scalar budget, no temporary arrays
+        if shape[0] == 1:  # the environment's hot path: scalar budget, no temporary arrays
             budget = float(csi.signal_cu[0]) / csi.gamma - csi.noise_cu
             return silent(csi, STATUS_INFEASIBLE) if budget < 0 else _exact_one(csi, budget)
         budget = float(csi.interference_budget()[0])
