@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol
+from typing import NamedTuple, Protocol
 
 import numpy as np
 
@@ -61,9 +61,8 @@ class SlotCSI:
         return np.asarray(self.signal_cu, dtype=float) / self.gamma - self.noise_cu
 
 
-@dataclass(frozen=True)
-class BeamformerResult:
-    """Each UAV's beam w (K, L) complex and a status string per UAV (K,)."""
+class BeamformerResult(NamedTuple):
+    """Each UAV's beam w (K, L) complex and a status string per UAV (K,) (a NamedTuple: built every slot)."""
 
     w: np.ndarray
     status: np.ndarray

@@ -87,11 +87,14 @@ def exact_beams(
 
 
 _OK_STATUS = np.array([STATUS_OK], dtype=object)
+#: below this fraction of the unprojected norm, the Gram-matrix form of the single-UAV optimum loses digits to
+#: cancellation and the explicit projection is used instead
+_GRAM_SAFE = 1e-3
 _SILENT_STATUS = np.array([STATUS_SILENT], dtype=object)
 
 
-def _exact_one(csi: SlotCSI, budget: float) -> BeamformerResult:
-    """The single-UAV closed form of :func:`exact_single` on 1-D vectors with scalar math (the environment's hot path).
+def _exact_one_explicit(csi: SlotCSI, budget: float) -> BeamformerResult:
+    """The single-UAV closed form with explicit projections (the reference of :func:`_exact_one`).
 
     Same formulas as the batched version: P a and P H_uc^H via (9), basis e1, e2 of their span, then MRT if
     P_um |beta1|^2 <= I, else both (12b) and (12d) active with the split angle phi. ``budget`` = I >= 0.
@@ -131,6 +134,49 @@ def _exact_one(csi: SlotCSI, budget: float) -> BeamformerResult:
     return BeamformerResult(w[None, :], _OK_STATUS.copy())
 
 
+def _exact_one(csi: SlotCSI, budget: float, buf: np.ndarray) -> BeamformerResult:
+    """The single-UAV closed form of :func:`exact_single` from one Gram matrix (the environment's hot path).
+
+    With m = [a_t(theta_bu); a_t(theta_us); H_uc^H] and G = m^* m^T, every inner product of the projected vectors
+    a = P a_t(theta_us), b = P H_uc^H follows from G by scalar algebra (P of eq. (9) is never formed), and the beam
+    w = c0 a_t(theta_bu) + c1 a_t(theta_us) + c2 H_uc^H is one combination of the rows. Where the projections
+    cancel badly (a or b nearly along a_t(theta_bu), or b nearly along a) the explicit form takes over.
+    ``buf`` is a (3, L) complex scratch array; ``budget`` = I >= 0.
+    """
+    m = buf
+    m[0] = csi.a_bs[0]
+    m[1] = csi.a_target[0, 0]
+    np.conjugate(csi.h_uc[0, 0], out=m[2])
+    (g0, g1, g2) = (m.conj() @ m.T).tolist()
+    g00 = g0[0].real
+    g01, g02 = g0[1], g0[2]
+    na2 = g1[1].real - (g01.real * g01.real + g01.imag * g01.imag) / g00
+    nb2 = g2[2].real - (g02.real * g02.real + g02.imag * g02.imag) / g00
+    if na2 <= _GRAM_SAFE * g1[1].real or nb2 <= _GRAM_SAFE * g2[2].real:
+        return _exact_one_explicit(csi, budget)
+    na = math.sqrt(na2)
+    beta1 = (g1[2] - g1[0] * g02 / g00) / na  # <e1, b>
+    abs_b1 = abs(beta1)
+    p = float(csi.p_max[0])
+    sqrt_p = math.sqrt(p) if p > 0 else 0.0
+    if p * abs_b1 * abs_b1 <= budget:
+        ca, cb = sqrt_p / na, 0.0
+    else:
+        beta2_sq = nb2 - abs_b1 * abs_b1
+        if beta2_sq <= _GRAM_SAFE * nb2:
+            return _exact_one_explicit(csi, budget)
+        beta2 = math.sqrt(beta2_sq)
+        radius = math.sqrt(nb2)
+        ratio = math.sqrt(budget / p) / radius if p > 0 else 0.0
+        phi = math.acos(min(max(ratio, 0.0), 1.0)) - math.atan2(beta2, abs_b1)
+        phi = min(max(phi, 0.0), math.pi / 2)
+        phase = beta1.conjugate() / abs_b1 if abs_b1 > 0 else 1.0
+        cb = -sqrt_p * math.sin(phi) * phase / beta2  # coefficient of the unit-free rest = b - beta1 e1
+        ca = (sqrt_p * math.cos(phi) - cb * beta1) / na
+    w = np.array([[-(ca * g01 + cb * g02) / g00, ca, cb]]) @ m  # (1, L)
+    return BeamformerResult(w, _OK_STATUS.copy())
+
+
 class ExactBeamformer:
     """Closed-form optimum of (12) for one target and one CU, any number of UAVs (Sec. III-A, DESIGN.md 4)."""
 
@@ -138,6 +184,7 @@ class ExactBeamformer:
 
     def __init__(self, bisection_steps: int = 80) -> None:
         self.bisection_steps = bisection_steps
+        self._buf = np.empty((3, 0), dtype=complex)  # scratch rows of the single-UAV Gram form
 
     def __call__(self, csi: SlotCSI, power: np.ndarray | None = None) -> BeamformerResult:
         """Return the optimal beams; raises :class:`BeamformerUnsupported` for T > 1 or C > 1."""
@@ -149,7 +196,12 @@ class ExactBeamformer:
             )
         if shape[0] == 1:  # the environment's hot path: scalar budget, no temporary arrays
             budget = float(csi.signal_cu[0]) / csi.gamma - csi.noise_cu
-            return silent(csi, STATUS_INFEASIBLE) if budget < 0 else _exact_one(csi, budget)
+            if budget < 0:
+                return silent(csi, STATUS_INFEASIBLE)
+            n = shape[2]
+            if self._buf.shape[1] != n:
+                self._buf = np.empty((3, n), dtype=complex)
+            return _exact_one(csi, budget, self._buf)
         budget = float(csi.interference_budget()[0])
         if budget < 0:
             return silent(csi, STATUS_INFEASIBLE)
