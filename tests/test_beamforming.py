@@ -521,3 +521,27 @@ def test_factory_kinds_and_names() -> None:
     assert isinstance(sdr, SDRBeamformer) and sdr.n_randomizations == 7
     with pytest.raises(ValueError, match="exact, sdr, mrt, mrt_power, off"):
         make_beamformer("zf")
+
+
+def test_single_uav_gram_form_equals_the_explicit_projection() -> None:
+    """The hot-path Gram-matrix form of the single-UAV optimum equals the explicit-projection form, including
+    geometries where the target direction nearly coincides with the BS direction or the CU with the target."""
+    from marl_isac.beamforming.exact import _exact_one, _exact_one_explicit
+
+    rng = np.random.default_rng(11)
+    n_ant = 8
+    buf = np.empty((3, n_ant), dtype=complex)
+    checked = 0
+    for _ in range(3000):
+        u_bs = rng.uniform(-1, 1)
+        u_t = float(np.clip(u_bs + rng.choice([1e-9, 1e-6, 1e-3, 0.1, 1.0]) * rng.uniform(-1, 1), -1, 1))
+        u_c = rng.uniform(-1, 1) if rng.random() < 0.7 else float(np.clip(u_t + 1e-4 * rng.uniform(-1, 1), -1, 1))
+        h = np.sqrt(1e-3) / 40 * np.conj(steering_vector(u_c, n_ant))
+        csi = SlotCSI(steering_vector(u_t, n_ant)[None, None], np.array([[1e-5]]), steering_vector(u_bs, n_ant)[None],
+                      h[None, None], np.array([1e-4]), 1e-7, 10.0, np.array([10.0]))
+        budget = float(csi.signal_cu[0]) / csi.gamma - csi.noise_cu * rng.choice([1.0, 50.0, 99.0])
+        ref = _exact_one_explicit(csi, budget).w
+        got = _exact_one(csi, budget, buf).w
+        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-9 * max(np.max(np.abs(ref)), 1e-300))
+        checked += 1
+    assert checked == 3000
