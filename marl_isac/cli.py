@@ -15,15 +15,14 @@ def _overrides(pairs: Sequence[str]) -> dict[str, Any]:
     """Parse ``--set key=value`` pairs (values as TOML scalars: numbers, true/false, "strings")."""
     import tomllib
 
+    from marl_isac.config import key_value_pairs
+
     out: dict[str, Any] = {}
-    for pair in pairs:
-        if "=" not in pair:
-            raise ConfigError(f"--set {pair!r}: must be KEY=VALUE, e.g. --set radio.sinr_threshold_db=5")
-        key, value = pair.split("=", 1)
+    for key, value in key_value_pairs(pairs, "--set", "KEY=VALUE, e.g. --set radio.sinr_threshold_db=5"):
         try:
-            out[key.strip()] = tomllib.loads(f"v = {value.strip()}")["v"]
+            out[key] = tomllib.loads(f"v = {value}")["v"]
         except tomllib.TOMLDecodeError:
-            out[key.strip()] = value.strip()
+            out[key] = value
     return out
 
 

@@ -55,6 +55,7 @@ __all__ = [
     "dbm_to_watt",
     "linear_to_db",
     "load_scenario",
+    "key_value_pairs",
     "read_toml",
     "scenario_from_dict",
     "scenario_to_dict",
@@ -899,6 +900,17 @@ def _resolve(source: str | Path) -> Path:
         f"scenario = {str(source)!r}: no such file, and not a scenario name in {ENVS_DIR} "
         f"(available: {', '.join(available_scenarios()) or 'none'})"
     )
+
+
+def key_value_pairs(items: Sequence[str], flag: str, example: str) -> list[tuple[str, str]]:
+    """Split command-line ``KEY=VALUE`` items (``--set``, ``--agent``); a missing ``=`` is a ConfigError."""
+    pairs = []
+    for item in items:
+        if "=" not in item:
+            raise ConfigError(f"{flag} {item!r}: must be {example}")
+        key, value = item.split("=", 1)
+        pairs.append((key.strip(), value.strip()))
+    return pairs
 
 
 def read_toml(path: str | Path) -> dict[str, Any]:

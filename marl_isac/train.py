@@ -24,7 +24,7 @@ from marl_isac.agents.policy import AgentContext
 from marl_isac.agents.replay import ReplayBuffer
 from marl_isac.agents.sac import AgentConfig, BatchedSAC, atomic_torch_save
 from marl_isac.agents.spec import AgentSpec, ScriptedSpec, load_agent_spec
-from marl_isac.config import Scenario, scenario_from_dict, scenario_to_dict
+from marl_isac.config import Scenario, key_value_pairs, scenario_from_dict, scenario_to_dict
 from marl_isac.envs.uav_isac import UavIsacEnv
 from marl_isac.errors import ConfigError
 
@@ -58,13 +58,7 @@ class Group:
 
 def parse_agent_args(items: Sequence[str]) -> dict[str, str]:
     """``["uav=agents/sac.toml", "bs=agents/bs_fixed.toml"]`` -> {"uav": path, "bs": path}."""
-    out: dict[str, str] = {}
-    for item in items:
-        if "=" not in item:
-            raise ConfigError(f"--agent {item!r}: must be GROUP=SPEC, e.g. uav=agents/sac.toml")
-        key, path = item.split("=", 1)
-        out[key.strip()] = path.strip()
-    return out
+    return dict(key_value_pairs(items, "--agent", "GROUP=SPEC, e.g. uav=agents/sac.toml"))
 
 
 def assign_specs(env: UavIsacEnv, agent_args: Mapping[str, str]) -> dict[str, tuple[str, str]]:
