@@ -1,0 +1,50 @@
+"""Golden rollouts (tests/golden): today's behaviour, frozen before the batched redesign, must keep holding.
+
+Tolerances: 1e-10 relative on every float64 quantity (CRB, SINR, powers, rewards, positions), one float32 ulp on
+observations (they are float32 by the space declaration), 1e-9 relative on the 20-episode SAC curves (same seeds,
+one thread: the run is deterministic; a reordering of floating-point sums would show up here first).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from golden.cases import ROLLOUT_CASES, oracle_record, rollout_record, sac_record
+
+GOLDEN = np.load(Path(__file__).parent / "golden" / "golden.npz")
+
+
+def _compare(prefix: str, got: dict[str, np.ndarray], rtol: float = 1e-10) -> None:
+    expected_keys = sorted(k[len(prefix):] for k in GOLDEN.files if k.startswith(prefix))
+    assert sorted(got) == expected_keys
+    for key in expected_keys:
+        want = GOLDEN[prefix + key]
+        tol = 2.0**-23 if key.startswith("obs/") else rtol
+        np.testing.assert_allclose(got[key], want, rtol=tol, atol=tol * 1e-30, err_msg=f"{prefix}{key}")
+
+
+@pytest.mark.parametrize(
+    ("name", "scenario", "beamformer", "rule", "seed"),
+    [(n, s, b, r, seed) for n, s, b, r, seeds in ROLLOUT_CASES for seed in seeds],
+)
+def test_rollout_matches_golden(name: str, scenario: str, beamformer: str, rule: str, seed: int) -> None:
+    _compare(f"{name}/seed{seed}/", rollout_record(scenario, beamformer, rule, seed))
+
+
+def test_oracle_matches_golden() -> None:
+    _compare("oracle/", oracle_record())
+
+
+def test_sac_run_matches_golden() -> None:
+    _compare("sac/", sac_record(), rtol=1e-9)
+
+
+def test_golden_cases_are_not_degenerate() -> None:
+    # the records would catch a wrong formula: UAV AN is on in the exact cases, and the CRB moves along the path
+    crb = GOLDEN["paper_exact_straight/seed0/crb"]
+    assert np.ptp(crb) > 0.05 * np.mean(crb)
+    assert np.mean(GOLDEN["paper_exact_straight/seed0/uav_power_w"] > 0) > 0.9
+    assert np.all(GOLDEN["paper_off_random/seed7/uav_power_w"] == 0)
+    assert GOLDEN["two_uav_two_target_mrt_straight/seed0/crb"].shape[1] == 2
