@@ -16,6 +16,7 @@ from marl_isac.beamforming import (
     BEAMFORMER_KINDS,
     STATUS_FALLBACK,
     STATUS_INFEASIBLE,
+    STATUS_OK,
     BeamformerUnsupported,
     ExactBeamformer,
     MRTBeamformer,
@@ -297,7 +298,7 @@ def test_paper_geometry_sdr_matches_exact(y: float, gamma_db: float) -> None:
     exact, sdr = ExactBeamformer()(csi), SDRBeamformer()(csi)
     assert_feasible(csi, exact.w)
     assert_feasible(csi, sdr.w)
-    assert list(exact.status) == ["ok"] and list(sdr.status) == ["ok"]
+    assert list(exact.status) == [STATUS_OK] and list(sdr.status) == [STATUS_OK]
     assert abs(rel_gap(objective(csi, sdr.w), objective(csi, exact.w))) <= 1e-4
 
 
@@ -375,8 +376,8 @@ def test_exact_equals_brute_force(seed: int, n_ant: int) -> None:
 
 @FAST_SETTINGS
 @given(seed=st.integers(0, 2**32 - 1))
-def test_exact_fast_path_equals_batched(seed: int) -> None:
-    """The scalar K = 1 path of ExactBeamformer agrees with the batched closed form exact_single."""
+def test_exact_class_equals_closed_form(seed: int) -> None:
+    """ExactBeamformer for one UAV is the closed form exact_single of the projected vectors."""
     csi = random_csi(seed)
     w = ExactBeamformer()(csi).w
     a = project(csi.a_bs, csi.a_target[:, 0])
@@ -523,25 +524,25 @@ def test_factory_kinds_and_names() -> None:
         make_beamformer("zf")
 
 
-def test_single_uav_gram_form_equals_the_explicit_projection() -> None:
-    """The hot-path Gram-matrix form of the single-UAV optimum equals the explicit-projection form, including
+def test_exact_batched_equals_per_slot_near_degenerate() -> None:
+    """One batched call over 3000 slots equals 3000 single-slot calls, and every beam meets (12b)-(12d), including
     geometries where the target direction nearly coincides with the BS direction or the CU with the target."""
-    from marl_isac.beamforming.exact import _exact_one, _exact_one_explicit
-
     rng = np.random.default_rng(11)
-    n_ant = 8
-    buf = np.empty((3, n_ant), dtype=complex)
-    checked = 0
-    for _ in range(3000):
-        u_bs = rng.uniform(-1, 1)
-        u_t = float(np.clip(u_bs + rng.choice([1e-9, 1e-6, 1e-3, 0.1, 1.0]) * rng.uniform(-1, 1), -1, 1))
-        u_c = rng.uniform(-1, 1) if rng.random() < 0.7 else float(np.clip(u_t + 1e-4 * rng.uniform(-1, 1), -1, 1))
-        h = np.sqrt(1e-3) / 40 * np.conj(steering_vector(u_c, n_ant))
-        csi = SlotCSI(steering_vector(u_t, n_ant)[None, None], np.array([[1e-5]]), steering_vector(u_bs, n_ant)[None],
-                      h[None, None], np.array([1e-4]), 1e-7, 10.0, np.array([10.0]))
-        budget = float(csi.signal_cu[0]) / csi.gamma - csi.noise_cu * rng.choice([1.0, 50.0, 99.0])
-        ref = _exact_one_explicit(csi, budget).w
-        got = _exact_one(csi, budget, buf).w
-        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-9 * max(np.max(np.abs(ref)), 1e-300))
-        checked += 1
-    assert checked == 3000
+    n_ant, n = 8, 3000
+    u_bs = rng.uniform(-1, 1, n)
+    u_t = np.clip(u_bs + rng.choice([1e-9, 1e-6, 1e-3, 0.1, 1.0], n) * rng.uniform(-1, 1, n), -1, 1)
+    near = rng.random(n) < 0.3
+    u_c = np.where(near, np.clip(u_t + 1e-4 * rng.uniform(-1, 1, n), -1, 1), rng.uniform(-1, 1, n))
+    h = np.sqrt(1e-3) / 40 * np.conj(steering_vector(u_c, n_ant))
+    noise, gamma, p_max = 1e-7, 10.0, np.array([10.0])
+    signal = gamma * noise * rng.choice([1.0, 50.0, 99.0], n) + rng.choice([0.0, 1e-9, 1e-6], n)
+    csi = SlotCSI(steering_vector(u_t, n_ant)[:, None, None], np.full((n, 1, 1), 1e-5),
+                  steering_vector(u_bs, n_ant)[:, None], h[:, None, None], signal[:, None], noise, gamma, p_max)
+    batched = ExactBeamformer()(csi)
+    assert batched.w.shape == (n, 1, n_ant) and batched.status.shape == (n, 1)
+    for i in range(n):
+        one = ExactBeamformer()(csi.at((i,)))
+        np.testing.assert_array_equal(one.status, batched.status[i])
+        np.testing.assert_allclose(one.w, batched.w[i], rtol=0, atol=1e-12 * np.sqrt(p_max[0]))
+    for i in range(n):
+        assert_feasible(csi.at((i,)), batched.w[i])

@@ -27,6 +27,7 @@ from pettingzoo.test import api_test, parallel_api_test, parallel_seed_test
 
 from marl_isac.agents.scripted import FixedBeam, HoverAt, StraightLine
 from marl_isac.beamforming import ExactBeamformer, SlotCSI
+from marl_isac.beamforming.base import BeamStatus
 from marl_isac.beamforming.exact import exact_beams
 from marl_isac.config import ENVS_DIR, load_scenario
 from marl_isac.envs import ENV_ID, SingleUavEnv, env, parallel_env
@@ -296,7 +297,7 @@ def test_infos_finite(scenario: str, kind: str) -> None:
         assert_finite(obs, f"obs of step {steps}")
         assert_finite(rewards, f"rewards of step {steps}")
         for a in e.uav_agents:
-            assert infos[a]["beamformer_status"] in ("ok", "infeasible", "fallback", "silent")
+            assert infos[a]["beamformer_status"] in set(BeamStatus)
     assert steps == e.n_slots
     assert math.isfinite(infos["uav_0"]["crb_time_avg"])
 

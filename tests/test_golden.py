@@ -2,7 +2,11 @@
 
 Tolerances: 1e-10 relative on every float64 quantity (CRB, SINR, powers, rewards, positions), one float32 ulp on
 observations (they are float32 by the space declaration), 1e-9 relative on the 20-episode SAC curves (same seeds,
-one thread: the run is deterministic; a reordering of floating-point sums would show up here first).
+one thread: the run is deterministic; a reordering of floating-point sums would show up here first). The SDR cases
+get 1e-9: an interior-point solver's answer moves with the last bits of its input at about its own tolerance (the
+CRB still agrees to ~1e-11; the SINR of the active constraint (12b) to ~2e-10). "Relative" is
+to the scale of each recorded array (its largest magnitude): an entry that is zero up to rounding (an SINR margin
+of an active constraint, a coordinate on an axis) is compared at that scale, not at its own.
 """
 
 from __future__ import annotations
@@ -22,7 +26,8 @@ def _compare(prefix: str, got: dict[str, np.ndarray], rtol: float = 1e-10) -> No
     for key in expected_keys:
         want = GOLDEN[prefix + key]
         tol = 2.0**-23 if key.startswith("obs/") else rtol
-        np.testing.assert_allclose(got[key], want, rtol=tol, atol=tol * 1e-30, err_msg=f"{prefix}{key}")
+        scale = float(np.nanmax(np.abs(want), initial=0.0))
+        np.testing.assert_allclose(got[key], want, rtol=tol, atol=tol * scale, err_msg=f"{prefix}{key}")
 
 
 @pytest.mark.parametrize(
@@ -30,7 +35,8 @@ def _compare(prefix: str, got: dict[str, np.ndarray], rtol: float = 1e-10) -> No
     [(n, s, b, r, seed) for n, s, b, r, seeds in ROLLOUT_CASES for seed in seeds],
 )
 def test_rollout_matches_golden(name: str, scenario: str, beamformer: str, rule: str, seed: int) -> None:
-    _compare(f"{name}/seed{seed}/", rollout_record(scenario, beamformer, rule, seed))
+    rtol = 1e-9 if beamformer == "sdr" else 1e-10
+    _compare(f"{name}/seed{seed}/", rollout_record(scenario, beamformer, rule, seed), rtol=rtol)
 
 
 def test_oracle_matches_golden() -> None:

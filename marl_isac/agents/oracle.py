@@ -15,11 +15,11 @@ Lattice: spacing h with V_max * dt / h = m an integer; the origin is q_I, so q_I
 be one too. Moves per slot: for ``speed_norm = "axis"`` every (i, j) h with |i|, |j| <= m; for ``"euclidean"``
 those with (i^2 + j^2) h^2 <= (V_max dt)^2. The lattice covers the flight area.
 
-Vectorisation: :func:`expected_crb_grid` evaluates the whole lattice at once, (P positions) x (S samples), with
-the batched :func:`~marl_isac.beamforming.exact.exact_beams` and the closed-form CRB (6) (chunked over positions
-to bound memory); the DP relaxes all cells per slot with shifted slices of an inf-padded value array. A cell from
-which q_F cannot be reached in the remaining moves keeps value inf (reachability pruning falls out of the
-recursion, whose final slot is inf everywhere but at q_F).
+Vectorisation: :func:`expected_crb_grid` evaluates the whole lattice at once, (P positions) x (S samples), through
+the same batched :meth:`~marl_isac.scene.Scene.slot` as the environment (positions broadcast against the fading
+samples; chunked over positions to bound memory); the DP relaxes all cells per slot with shifted slices of an
+inf-padded value array. A cell from which q_F cannot be reached in the remaining moves keeps value inf
+(reachability pruning falls out of the recursion, whose final slot is inf everywhere but at q_F).
 
 Scope: one UAV (K = 1), one target (T = 1) and one CU (C = 1), the case where the ``exact`` closed form applies;
 other scenarios raise :class:`ValueError`. Every BS beam rule is supported: the BS beam never depends on the UAV
@@ -36,9 +36,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from marl_isac.agents.scripted import FollowPath
-from marl_isac.beamforming.exact import exact_beams
+from marl_isac.beamforming.exact import ExactBeamformer
 from marl_isac.config import Scenario
-from marl_isac.physics.arrays import steering_vector
 from marl_isac.physics.channels import rician_scatter
 from marl_isac.scene import Scene
 
@@ -88,40 +87,6 @@ def _fading(scene: Scene, n_fading: int, seed: int) -> np.ndarray:
     return rician_scatter(np.random.default_rng(seed), (n_fading, len(scene.cu_pos), scene.n_bs))
 
 
-def _bs_side(scene: Scene, scatter: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per fading sample: the CU's interference budget I (S,) of (12b) and the BS's target gain |a^H w_b|^2 (S,)."""
-    h_bc = scene.bs_channel(scatter)  # (S, C, M)
-    if scene.beam == "sensing":
-        w_b = np.broadcast_to(scene.bs_beam(h_bc[0]), (len(h_bc), scene.n_bs))
-    else:  # the beam depends on the fading, never on the UAV: one beam per sample
-        w_b = np.stack([scene.bs_beam(h) for h in h_bc])
-    signal = np.abs(np.einsum("scm,sm->sc", h_bc, w_b)[:, 0]) ** 2
-    budget = signal / scene.radio.sinr_threshold - scene.radio.noise_cu_w
-    bs_gain = np.abs(w_b @ np.conj(scene.a_bt[0])) ** 2
-    return budget, bs_gain
-
-
-def _crb_positions(scene: Scene, pos: np.ndarray, budget: np.ndarray, bs_gain: np.ndarray) -> np.ndarray:
-    """CRB (6) with the exact beamformer for UAV positions ``pos`` (P, 3) and fading samples (S,): (P, S)."""
-    r = scene.radio
-    axis = scene.uav_axis[0]
-    dt = scene.target_pos[0][None, :] - pos  # (P, 3)
-    d_ut = np.sqrt(np.sum(dt * dt, axis=-1))
-    db = scene.bs_pos[None, :] - pos
-    dc = scene.cu_pos[0][None, :] - pos
-    d_uc = np.sqrt(np.sum(dc * dc, axis=-1))
-    a_target = steering_vector(dt @ axis / d_ut, scene.n_uav)  # (P, L)
-    a_bs = steering_vector(db @ axis / np.sqrt(np.sum(db * db, axis=-1)), scene.n_uav)
-    h_uc = (np.sqrt(r.beta0) / d_uc)[:, None] * np.conj(steering_vector(dc @ axis / d_uc, scene.n_uav))
-    w, _ = exact_beams(a_target[:, None, :], a_bs[:, None, :], h_uc[:, None, :], budget[None, :], scene.p_max[0])
-    gain = np.abs(np.sum(np.conj(a_target)[:, None, :] * w, axis=-1)) ** 2  # (P, S)
-    zeta = (scene.c_us[0] / d_ut)[:, None] ** 2 * gain
-    m = scene.n_bs
-    noise = r.noise_sensing_w
-    info = scene.alpha_bs[0] ** 2 * bs_gain[None, :] + zeta * zeta * m / (noise + zeta * m)
-    return noise / (2.0 * info * scene.darr_bt[0])
-
-
 def _positions(scenario: Scenario, xy: np.ndarray) -> np.ndarray:
     """Horizontal points (..., 2) -> flat 3-D UAV positions (P, 3) at the altitude of uav[0]."""
     xy = np.asarray(xy, dtype=float).reshape(-1, 2)
@@ -132,12 +97,13 @@ def _crb_batched(scenario: Scenario, xy: np.ndarray, n_fading: int, seed: int, a
     """CRB (6) at points ``xy`` over the common samples: (P, n_fading), or its mean over samples (P,)."""
     _check_scope(scenario)
     scene = Scene(scenario)
-    budget, bs_gain = _bs_side(scene, _fading(scene, n_fading, seed))
-    pos = _positions(scenario, xy)
+    scatter = _fading(scene, n_fading, seed)  # (S, C, M)
+    pos = _positions(scenario, xy)[:, None, None, :]  # (P, 1, K = 1, 3): broadcast against the S samples
+    beamformer = ExactBeamformer()
     chunk = max(1, _CHUNK_ENTRIES // (n_fading * scene.n_uav))
     out = np.empty((len(pos),) if average else (len(pos), n_fading))
     for lo in range(0, len(pos), chunk):
-        crb = _crb_positions(scene, pos[lo:lo + chunk], budget, bs_gain)
+        crb = scene.slot(pos[lo:lo + chunk], scatter, beamformer).crb_mean  # (P, S)
         out[lo:lo + chunk] = crb.mean(axis=1) if average else crb
     return out
 

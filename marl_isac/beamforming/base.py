@@ -2,15 +2,27 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from enum import IntEnum
 from typing import NamedTuple, Protocol
 
 import numpy as np
 
-STATUS_OK = "ok"
-STATUS_INFEASIBLE = "infeasible"  # a CU is below gamma even without AN: the UAVs stay silent (w = 0)
-STATUS_FALLBACK = "fallback"  # the solver failed; a simpler beamformer answered
-STATUS_SILENT = "silent"  # beamformer off, or no direction in the null space reaches the target
+
+class BeamStatus(IntEnum):
+    """A beamformer's status per UAV and slot, stored as small integers (int8 arrays, batched like the beams)."""
+
+    OK = 0  #: the beam solves the beamformer's problem
+    INFEASIBLE = 1  #: a CU is below gamma even without AN: the UAVs stay silent (w = 0)
+    FALLBACK = 2  #: the solver failed; a simpler beamformer answered
+    SILENT = 3  #: beamformer off, or no direction in the null space reaches the target
+
+
+STATUS_OK = BeamStatus.OK
+STATUS_INFEASIBLE = BeamStatus.INFEASIBLE
+STATUS_FALLBACK = BeamStatus.FALLBACK
+STATUS_SILENT = BeamStatus.SILENT
 
 
 class BeamformerUnsupported(ValueError):
@@ -21,10 +33,12 @@ class BeamformerUnsupported(ValueError):
 class SlotCSI:
     """Everything a beamformer needs in one slot, for K UAVs, T targets, C CUs and L antennas per UAV.
 
-    a_target (K, T, L): UAV steering vectors a_t(theta_us) toward each target; alpha_us (K, T): UAV-target-BS
-    reflection magnitudes; a_bs (K, L): steering vector toward the BS a_t(theta_bu) (nulled, (12c)); h_uc (K, C, L):
-    UAV-CU rows H_uc; signal_cu (C,): |H_bc w_b|^2 in W; noise_cu: sigma_c^2 in W; gamma: SINR threshold (linear);
-    p_max (K,): P_um in W.
+    Every array may carry leading batch axes ``...`` (B copies of the scenario, or points x fading samples for the
+    oracle), which broadcast against each other; the trailing axes are:
+    a_target (..., K, T, L): UAV steering vectors a_t(theta_us) toward each target; alpha_us (..., K, T):
+    UAV-target-BS reflection magnitudes; a_bs (..., K, L): steering vector toward the BS a_t(theta_bu) (nulled,
+    (12c)); h_uc (..., K, C, L): UAV-CU rows H_uc; signal_cu (..., C): |H_bc w_b|^2 in W; noise_cu: sigma_c^2 in W;
+    gamma: SINR threshold (linear); p_max (K,): P_um in W.
     """
 
     a_target: np.ndarray
@@ -39,30 +53,53 @@ class SlotCSI:
     @property
     def n_uavs(self) -> int:
         """K."""
-        return self.a_target.shape[0]
+        return self.a_target.shape[-3]
 
     @property
     def n_targets(self) -> int:
         """T."""
-        return self.a_target.shape[1]
+        return self.a_target.shape[-2]
 
     @property
     def n_cus(self) -> int:
         """C."""
-        return self.h_uc.shape[1]
+        return self.h_uc.shape[-2]
 
     @property
     def n_antennas(self) -> int:
         """L."""
-        return self.a_target.shape[2]
+        return self.a_target.shape[-1]
+
+    @property
+    def batch_shape(self) -> tuple[int, ...]:
+        """The broadcast leading axes ``...`` of the arrays (``()`` for one slot)."""
+        return np.broadcast_shapes(
+            self.a_target.shape[:-3], np.shape(self.alpha_us)[:-2], self.a_bs.shape[:-2], self.h_uc.shape[:-3],
+            np.shape(self.signal_cu)[:-1],
+        )
 
     def interference_budget(self) -> np.ndarray:
-        """I_c = |H_bc w_b|^2 / gamma - sigma_c^2: the AN power each CU tolerates under (12b); (C,), may be < 0."""
+        """I_c = |H_bc w_b|^2 / gamma - sigma_c^2: the AN power each CU tolerates under (12b); (..., C), may be < 0."""
         return np.asarray(self.signal_cu, dtype=float) / self.gamma - self.noise_cu
+
+    def at(self, index: tuple[int, ...]) -> SlotCSI:
+        """The single slot at batch position ``index`` (for beamformers that solve one slot at a time)."""
+        batch = self.batch_shape
+
+        def pick(x: np.ndarray, core: int) -> np.ndarray:
+            x = np.asarray(x)
+            return np.broadcast_to(x, batch + x.shape[x.ndim - core:])[index]
+
+        return SlotCSI(
+            a_target=pick(self.a_target, 3), alpha_us=pick(self.alpha_us, 2), a_bs=pick(self.a_bs, 2),
+            h_uc=pick(self.h_uc, 3), signal_cu=pick(self.signal_cu, 1), noise_cu=self.noise_cu, gamma=self.gamma,
+            p_max=self.p_max,
+        )
 
 
 class BeamformerResult(NamedTuple):
-    """Each UAV's beam w (K, L) complex and a status string per UAV (K,) (a NamedTuple: built every slot)."""
+    """Each UAV's beam w (..., K, L) complex and a :class:`BeamStatus` code per UAV (..., K) int8 (a NamedTuple:
+    built every slot)."""
 
     w: np.ndarray
     status: np.ndarray
@@ -74,23 +111,49 @@ class Beamformer(Protocol):
     name: str
 
     def __call__(self, csi: SlotCSI, power: np.ndarray | None = None) -> BeamformerResult:
-        """Return the UAV beams for this slot; ``power`` (K,) is used only by agent-powered MRT."""
+        """Return the UAV beams for this slot (or batch of slots); ``power`` (..., K) is used only by agent-powered
+        MRT."""
         ...
 
 
-def objective(csi: SlotCSI, w: np.ndarray) -> float:
-    """sum_k sum_t alpha_us[k,t]^2 |a_t^H(theta_us,kt) w_k|^2: zeta of eq. (6) for T = 1, the aim of (12a)/(13a)."""
-    gain = np.abs(np.einsum("ktl,kl->kt", np.conj(csi.a_target), w)) ** 2
-    return float(np.sum(csi.alpha_us**2 * gain))
+def uav_gain(csi: SlotCSI, w: np.ndarray) -> np.ndarray:
+    """The UAV array gains a_t^H(theta_us,kt) w_k toward every target, (..., K, T) complex."""
+    return np.einsum("...ktl,...kl->...kt", np.conj(csi.a_target), w)
+
+
+def objective(csi: SlotCSI, w: np.ndarray) -> np.ndarray | float:
+    """sum_k sum_t alpha_us[k,t]^2 |a_t^H(theta_us,kt) w_k|^2: zeta of eq. (6) for T = 1, the aim of (12a)/(13a).
+
+    Returns (...) for batched inputs, a float for one slot.
+    """
+    value = np.sum(np.abs(csi.alpha_us) ** 2 * np.abs(uav_gain(csi, w)) ** 2, axis=(-2, -1))
+    return float(value) if np.ndim(value) == 0 else value
 
 
 def interference(csi: SlotCSI, w: np.ndarray) -> np.ndarray:
-    """AN power received at each CU, sum_k |H_uc,kc w_k|^2, shape (C,)."""
-    return np.sum(np.abs(np.einsum("kcl,kl->kc", csi.h_uc, w)) ** 2, axis=0)
+    """AN power received at each CU, sum_k |H_uc,kc w_k|^2, shape (..., C)."""
+    return np.sum(np.abs(np.einsum("...kcl,...kl->...kc", csi.h_uc, w)) ** 2, axis=-2)
 
 
-def silent(csi: SlotCSI, status: str) -> BeamformerResult:
-    """All UAVs silent (w = 0) with one status."""
-    return BeamformerResult(
-        np.zeros((csi.n_uavs, csi.n_antennas), dtype=complex), np.full(csi.n_uavs, status, dtype=object)
-    )
+def silent(csi: SlotCSI, status: BeamStatus) -> BeamformerResult:
+    """All UAVs silent (w = 0) with one status, shaped like the CSI's batch."""
+    shape = (*csi.batch_shape, csi.n_uavs)
+    return BeamformerResult(np.zeros((*shape, csi.n_antennas), dtype=complex), np.full(shape, status, dtype=np.int8))
+
+
+def per_slot(solve: Callable[[SlotCSI, np.ndarray | None], BeamformerResult], csi: SlotCSI,
+             power: np.ndarray | None) -> BeamformerResult:
+    """Apply a one-slot solver to every slot of a batched CSI (the loop that iterative solvers such as the SDR need).
+
+    ``solve(csi_one_slot, power_one_slot)`` returns (K, L) beams and (K,) statuses; the result is (..., K, L) and
+    (..., K). For an unbatched CSI this is just ``solve(csi, power)``.
+    """
+    batch = csi.batch_shape
+    if not batch:
+        return solve(csi, power)
+    w = np.zeros((*batch, csi.n_uavs, csi.n_antennas), dtype=complex)
+    status = np.empty((*batch, csi.n_uavs), dtype=np.int8)
+    p = None if power is None else np.broadcast_to(power, (*batch, csi.n_uavs))
+    for index in np.ndindex(*batch):
+        w[index], status[index] = solve(csi.at(index), None if p is None else p[index])
+    return BeamformerResult(w, status)

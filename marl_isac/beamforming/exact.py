@@ -13,8 +13,6 @@ split by bisection on the Lagrange multiplier of (12b) and then applies the sing
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from marl_isac.beamforming.base import (
@@ -24,7 +22,6 @@ from marl_isac.beamforming.base import (
     BeamformerResult,
     BeamformerUnsupported,
     SlotCSI,
-    silent,
 )
 from marl_isac.beamforming.nullspace import project
 
@@ -78,7 +75,7 @@ def exact_beams(
     """Batched single-UAV, single-CU optimum of (12) from raw steering vectors and channels.
 
     a_target, a_bs, h_uc: (..., L) (h_uc a row, received = h_uc @ w); budget, p_max: (...). Returns (w, gain) with
-    gain = |a_t^H(theta_us) w|^2. This is the fast path used by the environment and the trajectory oracle.
+    gain = |a_t^H(theta_us) w|^2.
     """
     a = project(a_bs, a_target)
     b = project(a_bs, np.conj(h_uc))
@@ -86,168 +83,85 @@ def exact_beams(
     return project(a_bs, w), gain  # re-projection removes the rounding left along a_t(theta_bu), (12c)
 
 
-_OK_STATUS = np.array([STATUS_OK], dtype=object)
-#: below this fraction of the unprojected norm, the Gram-matrix form of the single-UAV optimum loses digits to
-#: cancellation and the explicit projection is used instead
-_GRAM_SAFE = 1e-3
-_SILENT_STATUS = np.array([STATUS_SILENT], dtype=object)
-
-
-def _exact_one_explicit(csi: SlotCSI, budget: float) -> BeamformerResult:
-    """The single-UAV closed form with explicit projections (the reference of :func:`_exact_one`).
-
-    Same formulas as the batched version: P a and P H_uc^H via (9), basis e1, e2 of their span, then MRT if
-    P_um |beta1|^2 <= I, else both (12b) and (12d) active with the split angle phi. ``budget`` = I >= 0.
-    Inner products are taken against conjugated copies with ``ndarray.dot`` (the cheapest small-vector kernel).
-    """
-    a_bs = csi.a_bs[0]
-    ca_bs = a_bs.conj()
-    a_t = csi.a_target[0, 0]
-    g = csi.h_uc[0, 0].conj()
-    nb = ca_bs.dot(a_bs).real
-    a = a_t - (ca_bs.dot(a_t) / nb) * a_bs
-    ca = a.conj()
-    norm_a = math.sqrt(ca.dot(a).real)
-    if norm_a <= _TINY:
-        return BeamformerResult(np.zeros((1, a.shape[0]), dtype=complex), _SILENT_STATUS.copy())
-    p = float(csi.p_max[0])
-    sqrt_p = math.sqrt(p) if p > 0 else 0.0
-    b = g - (ca_bs.dot(g) / nb) * a_bs
-    beta1 = complex(ca.dot(b)) / norm_a
-    abs_b1 = abs(beta1)
-    if p * abs_b1 * abs_b1 <= budget:
-        w = (sqrt_p / norm_a) * a
-    else:
-        rest = b - (beta1 / norm_a) * a
-        beta2 = math.sqrt(rest.conj().dot(rest).real)
-        if beta2 <= _PARALLEL * math.sqrt(b.conj().dot(b).real):
-            beta2 = 0.0
-        radius = math.sqrt(abs_b1 * abs_b1 + beta2 * beta2)
-        ratio = math.sqrt(budget / p) / radius if p > 0 and radius > 0 else 0.0
-        phi = math.acos(min(max(ratio, 0.0), 1.0)) - math.atan2(beta2, abs_b1)
-        phi = min(max(phi, 0.0), math.pi / 2)
-        w = (sqrt_p * math.cos(phi) / norm_a) * a
-        if beta2 > 0:
-            phase = beta1.conjugate() / abs_b1 if abs_b1 > 0 else 1.0
-            w = w + (-sqrt_p * math.sin(phi) * phase / beta2) * rest
-    w = w - (ca_bs.dot(w) / nb) * a_bs  # re-projection: rounding along a_t(theta_bu) removed, (12c)
-    return BeamformerResult(w[None, :], _OK_STATUS.copy())
-
-
-def _exact_one(csi: SlotCSI, budget: float, buf: np.ndarray) -> BeamformerResult:
-    """The single-UAV closed form of :func:`exact_single` from one Gram matrix (the environment's hot path).
-
-    With m = [a_t(theta_bu); a_t(theta_us); H_uc^H] and G = m^* m^T, every inner product of the projected vectors
-    a = P a_t(theta_us), b = P H_uc^H follows from G by scalar algebra (P of eq. (9) is never formed), and the beam
-    w = c0 a_t(theta_bu) + c1 a_t(theta_us) + c2 H_uc^H is one combination of the rows. Where the projections
-    cancel badly (a or b nearly along a_t(theta_bu), or b nearly along a) the explicit form takes over.
-    ``buf`` is a (3, L) complex scratch array; ``budget`` = I >= 0.
-    """
-    m = buf
-    m[0] = csi.a_bs[0]
-    m[1] = csi.a_target[0, 0]
-    np.conjugate(csi.h_uc[0, 0], out=m[2])
-    (g0, g1, g2) = (m.conj() @ m.T).tolist()
-    g00 = g0[0].real
-    g01, g02 = g0[1], g0[2]
-    na2 = g1[1].real - (g01.real * g01.real + g01.imag * g01.imag) / g00
-    nb2 = g2[2].real - (g02.real * g02.real + g02.imag * g02.imag) / g00
-    if na2 <= _GRAM_SAFE * g1[1].real or nb2 <= _GRAM_SAFE * g2[2].real:
-        return _exact_one_explicit(csi, budget)
-    na = math.sqrt(na2)
-    beta1 = (g1[2] - g1[0] * g02 / g00) / na  # <e1, b>
-    abs_b1 = abs(beta1)
-    p = float(csi.p_max[0])
-    sqrt_p = math.sqrt(p) if p > 0 else 0.0
-    if p * abs_b1 * abs_b1 <= budget:
-        ca, cb = sqrt_p / na, 0.0
-    else:
-        beta2_sq = nb2 - abs_b1 * abs_b1
-        if beta2_sq <= _GRAM_SAFE * nb2:
-            return _exact_one_explicit(csi, budget)
-        beta2 = math.sqrt(beta2_sq)
-        radius = math.sqrt(nb2)
-        ratio = math.sqrt(budget / p) / radius if p > 0 else 0.0
-        phi = math.acos(min(max(ratio, 0.0), 1.0)) - math.atan2(beta2, abs_b1)
-        phi = min(max(phi, 0.0), math.pi / 2)
-        phase = beta1.conjugate() / abs_b1 if abs_b1 > 0 else 1.0
-        cb = -sqrt_p * math.sin(phi) * phase / beta2  # coefficient of the unit-free rest = b - beta1 e1
-        ca = (sqrt_p * math.cos(phi) - cb * beta1) / na
-    w = np.array([[-(ca * g01 + cb * g02) / g00, ca, cb]]) @ m  # (1, L)
-    return BeamformerResult(w, _OK_STATUS.copy())
-
-
 class ExactBeamformer:
-    """Closed-form optimum of (12) for one target and one CU, any number of UAVs (Sec. III-A, DESIGN.md 4)."""
+    """Closed-form optimum of (12) for one target and one CU, any number of UAVs (Sec. III-A), batched.
+
+    Accepts a :class:`SlotCSI` with any leading batch axes ``...``; one UAV uses :func:`exact_beams` directly, K UAVs
+    sharing the CU split its interference budget by a bisection on the multiplier of (12b) run for every slot of the
+    batch at once (:func:`coupled_split`), then apply the same closed form per UAV.
+    """
 
     name = "exact"
 
     def __init__(self, bisection_steps: int = 80) -> None:
         self.bisection_steps = bisection_steps
-        self._buf = np.empty((3, 0), dtype=complex)  # scratch rows of the single-UAV Gram form
 
     def __call__(self, csi: SlotCSI, power: np.ndarray | None = None) -> BeamformerResult:
-        """Return the optimal beams; raises :class:`BeamformerUnsupported` for T > 1 or C > 1."""
-        shape = csi.h_uc.shape
-        if csi.a_target.shape[1] != 1 or shape[1] != 1:
+        """Return the optimal beams (..., K, L); raises :class:`BeamformerUnsupported` for T > 1 or C > 1."""
+        if csi.n_targets != 1 or csi.n_cus != 1:
             raise BeamformerUnsupported(
-                f"beamformer 'exact' solves one target and one CU (got T = {csi.n_targets}, C = {shape[1]}); "
+                f"beamformer 'exact' solves one target and one CU (got T = {csi.n_targets}, C = {csi.n_cus}); "
                 "use beamformer 'sdr' for several targets or CUs"
             )
-        if shape[0] == 1:  # the environment's hot path: scalar budget, no temporary arrays
-            budget = float(csi.signal_cu[0]) / csi.gamma - csi.noise_cu
-            if budget < 0:
-                return silent(csi, STATUS_INFEASIBLE)
-            n = shape[2]
-            if self._buf.shape[1] != n:
-                self._buf = np.empty((3, n), dtype=complex)
-            return _exact_one(csi, budget, self._buf)
-        budget = float(csi.interference_budget()[0])
-        if budget < 0:
-            return silent(csi, STATUS_INFEASIBLE)
-        a = project(csi.a_bs, csi.a_target[:, 0, :])
-        b = project(csi.a_bs, np.conj(csi.h_uc[:, 0, :]))
-        weight = csi.alpha_us[:, 0] ** 2
-        w = project(csi.a_bs, self._coupled(a, b, weight, budget, np.asarray(csi.p_max, dtype=float)))
-        status = np.where(np.linalg.norm(a, axis=-1) > _TINY, STATUS_OK, STATUS_SILENT).astype(object)
-        return BeamformerResult(w, status)
-
-    def _coupled(
-        self, a: np.ndarray, b: np.ndarray, weight: np.ndarray, budget: float, p_max: np.ndarray
-    ) -> np.ndarray:
-        """K UAVs, one shared interference budget: bisection on the multiplier, then per-UAV closed form."""
-        norm_a, e1, e2, beta1, beta2 = _span_basis(a, b)
-        mrt_interference = p_max * np.abs(beta1) ** 2
-        if mrt_interference.sum() <= budget:
-            return np.sqrt(p_max)[:, None] * e1 * (norm_a > _TINY)[:, None]
-        gain = weight * norm_a**2  # c ||a||^2
-        # Lagrangian per UAV: max v^H Q v, Q = c a a^H - lam b b^H in the {e1, e2} basis.
-        def spent(lam: float) -> np.ndarray:
-            q = np.zeros((len(gain), 2, 2), dtype=complex)
-            q[:, 0, 0] = gain - lam * np.abs(beta1) ** 2
-            q[:, 0, 1] = -lam * beta1 * beta2
-            q[:, 1, 0] = np.conj(q[:, 0, 1])
-            q[:, 1, 1] = -lam * beta2**2
-            _, vecs = np.linalg.eigh(q)
-            v = vecs[:, :, 1]
-            return p_max * np.abs(np.conj(beta1) * v[:, 0] + beta2 * v[:, 1]) ** 2
-
-        scale = float(np.max(gain / np.maximum(beta1.real**2 + beta1.imag**2 + beta2**2, _TINY)))
-        lo, hi = np.log(scale * 1e-12 + _TINY), np.log(scale * 1e12 + _TINY)
-        for _ in range(self.bisection_steps):
-            mid = 0.5 * (lo + hi)
-            if spent(np.exp(mid)).sum() > budget:
-                lo = mid
-            else:
-                hi = mid
-        # spent() jumps where a UAV's Lagrangian maximiser is not unique (b parallel to a, e.g. L = 2: its problem
-        # is linear in its power): the UAVs that jump between lo and hi take the budget left at hi, pro rata.
-        share_hi, share_lo = spent(np.exp(hi)), spent(np.exp(lo))
-        jump = np.clip(share_lo - share_hi, 0.0, None)
-        left = max(budget - float(share_hi.sum()), 0.0)
-        if jump.sum() > 0:
-            share = share_hi + left * jump / jump.sum()
+        budget = csi.interference_budget()[..., 0]  # (...,)
+        a = project(csi.a_bs, csi.a_target[..., 0, :])  # (..., K, L)
+        b = project(csi.a_bs, np.conj(csi.h_uc[..., 0, :]))
+        p_max = np.asarray(csi.p_max, dtype=float)
+        if csi.n_uavs == 1:
+            share = budget[..., None]
         else:
-            share = share_hi + left / len(share_hi)
+            weight = np.abs(csi.alpha_us[..., 0]) ** 2
+            share = coupled_split(a, b, weight, budget, p_max, self.bisection_steps)
+            share = np.where((budget < 0)[..., None], -1.0, share)  # an infeasible slot: every UAV silent
         w, _ = exact_single(a, b, share, p_max)
-        return w
+        w = project(csi.a_bs, w)  # re-projection removes the rounding left along a_t(theta_bu), (12c)
+        norm_a = np.linalg.norm(a, axis=-1)
+        status = np.where(norm_a > _TINY, STATUS_OK, STATUS_SILENT)
+        status = np.where((budget < 0)[..., None], STATUS_INFEASIBLE, status)
+        return BeamformerResult(w, status.astype(np.int8))
+
+
+def coupled_split(
+    a: np.ndarray, b: np.ndarray, weight: np.ndarray, budget: np.ndarray, p_max: np.ndarray, steps: int = 80
+) -> np.ndarray:
+    """Each UAV's share of one CU's interference budget at the optimum of (12) for K UAVs, batched over (...).
+
+    a, b: (..., K, L) projected target directions and CU rows; weight: (..., K) alpha_us^2; budget: (...) I of
+    (12b) in W; p_max: (K,). Where MRT of every UAV fits the budget each UAV keeps its MRT interference; otherwise
+    the multiplier lam of (12b) is bisected (in log scale, ``steps`` halvings) until the UAVs' Lagrangian maximisers
+    of c_k |a_k^H w|^2 - lam |b_k^H w|^2 spend the budget. Returns (..., K) budgets in W (>= 0).
+    """
+    norm_a, _, _, beta1, beta2 = _span_basis(a, b)
+    abs_b1_sq = beta1.real**2 + beta1.imag**2
+    mrt_interference = p_max * abs_b1_sq  # (..., K)
+    safe_budget = np.clip(budget, 0.0, None)
+    gain = weight * norm_a**2  # c ||a||^2
+
+    def spent(lam: np.ndarray) -> np.ndarray:
+        """Interference of each UAV's Lagrangian maximiser v of v^H Q v, Q = c a a^H - lam b b^H in {e1, e2}."""
+        lam = lam[..., None]
+        q = np.empty((*gain.shape, 2, 2), dtype=complex)
+        q[..., 0, 0] = gain - lam * abs_b1_sq
+        q[..., 0, 1] = -lam * beta1 * beta2
+        q[..., 1, 0] = np.conj(q[..., 0, 1])
+        q[..., 1, 1] = -lam * beta2**2
+        _, vecs = np.linalg.eigh(q)
+        v = vecs[..., :, 1]
+        return p_max * np.abs(np.conj(beta1) * v[..., 0] + beta2 * v[..., 1]) ** 2
+
+    scale = np.max(gain / np.maximum(abs_b1_sq + beta2**2, _TINY), axis=-1)
+    lo, hi = np.log(scale * 1e-12 + _TINY), np.log(scale * 1e12 + _TINY)
+    for _ in range(steps):
+        mid = 0.5 * (lo + hi)
+        over = spent(np.exp(mid)).sum(axis=-1) > safe_budget
+        lo, hi = np.where(over, mid, lo), np.where(over, hi, mid)
+    # spent() jumps where a UAV's Lagrangian maximiser is not unique (b parallel to a, e.g. L = 2: its problem is
+    # linear in its power): the UAVs that jump between lo and hi take the budget left at hi, pro rata.
+    share_hi, share_lo = spent(np.exp(hi)), spent(np.exp(lo))
+    jump = np.clip(share_lo - share_hi, 0.0, None)
+    left = np.clip(safe_budget - share_hi.sum(axis=-1), 0.0, None)[..., None]
+    jump_sum = jump.sum(axis=-1, keepdims=True)
+    pro_rata = np.where(jump_sum > 0, jump / np.where(jump_sum > 0, jump_sum, 1.0), 1.0 / gain.shape[-1])
+    share = share_hi + left * pro_rata
+    mrt_fits = (mrt_interference.sum(axis=-1) <= safe_budget)[..., None]
+    return np.where(mrt_fits, mrt_interference, share)

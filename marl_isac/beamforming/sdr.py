@@ -47,6 +47,7 @@ from marl_isac.beamforming.base import (
     STATUS_SILENT,
     BeamformerResult,
     SlotCSI,
+    per_slot,
     silent,
 )
 from marl_isac.beamforming.exact import ExactBeamformer
@@ -169,7 +170,12 @@ class SDRBeamformer:
         return self._cache[key]
 
     def __call__(self, csi: SlotCSI, power: np.ndarray | None = None) -> BeamformerResult:
-        """Solve (14) for this slot and recover a feasible rank-one beam per UAV; ``power`` is ignored."""
+        """Solve (14) for every slot of ``csi`` (one at a time) and recover a feasible rank-one beam per UAV;
+        ``power`` is ignored."""
+        return per_slot(self.solve_slot, csi, power)
+
+    def solve_slot(self, csi: SlotCSI, power: np.ndarray | None = None) -> BeamformerResult:
+        """Solve (14) for one slot (unbatched CSI) and recover a feasible rank-one beam per UAV."""
         budget = csi.interference_budget()
         if np.any(budget < 0):
             return silent(csi, STATUS_INFEASIBLE)
@@ -184,7 +190,7 @@ class SDRBeamformer:
         active = reach > _TINY * top if top > 0 else np.zeros(n_uavs, dtype=bool)
         if not np.any(active):
             return silent(csi, STATUS_SILENT)
-        status = np.where(active, STATUS_OK, STATUS_SILENT).astype(object)
+        status = np.where(active, STATUS_OK, STATUS_SILENT).astype(np.int8)
 
         # preconditioned data (module docstring): W_k = T_k Z_k T_k^H, T_k = Q_k M_k^-1/2 with Q_k a basis of range(P_k)
         spread = np.sum(np.sum(np.abs(b_p) ** 2, axis=-1) * p_max[:, None], axis=0)  # (C,) MRT-scale interference
@@ -270,7 +276,7 @@ class SDRBeamformer:
             w = self._exact(csi).w
         else:
             w = self._mrt(csi).w
-        return BeamformerResult(polish(csi, w), np.full(csi.n_uavs, STATUS_FALLBACK, dtype=object))
+        return BeamformerResult(polish(csi, w), np.full(csi.n_uavs, STATUS_FALLBACK, dtype=np.int8))
 
 
 def _hermitian(m: np.ndarray) -> np.ndarray:

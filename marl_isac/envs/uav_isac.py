@@ -345,7 +345,7 @@ class UavIsacEnv(ParallelEnv):
                 **shared,
                 "position_m": self._pos[k].copy(),
                 "power_w": float(out.uav_power[k]),
-                "beamformer_status": str(out.status[k]),
+                "beamformer_status": int(out.status[k]),
                 "safety_correction": float(self._correction[k]),
                 "safety_status": self._safety_status,
                 "sinr_violation": bool(violated[k]),
