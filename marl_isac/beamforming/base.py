@@ -14,9 +14,9 @@ class BeamStatus(IntEnum):
     """A beamformer's status per UAV and slot, stored as small integers (int8 arrays, batched like the beams)."""
 
     OK = 0  #: the beam solves the beamformer's problem
-    INFEASIBLE = 1  #: a CU is below gamma even without AN: the UAVs stay silent (w = 0)
-    FALLBACK = 2  #: the solver failed; a simpler beamformer answered
-    SILENT = 3  #: beamformer off, or no direction in the null space reaches the target
+    SILENT = 1  #: beamformer off, or no direction in the null space reaches the target
+    INFEASIBLE = 2  #: a CU is below gamma even without AN: the UAVs stay silent (w = 0)
+    FALLBACK = 3  #: the solver failed; a simpler beamformer answered
 
 
 STATUS_OK = BeamStatus.OK

@@ -127,41 +127,63 @@ def coupled_split(
     """Each UAV's share of one CU's interference budget at the optimum of (12) for K UAVs, batched over (...).
 
     a, b: (..., K, L) projected target directions and CU rows; weight: (..., K) alpha_us^2; budget: (...) I of
-    (12b) in W; p_max: (K,). Where MRT of every UAV fits the budget each UAV keeps its MRT interference; otherwise
-    the multiplier lam of (12b) is bisected (in log scale, ``steps`` halvings) until the UAVs' Lagrangian maximisers
-    of c_k |a_k^H w|^2 - lam |b_k^H w|^2 spend the budget. Returns (..., K) budgets in W (>= 0).
+    (12b) in W; p_max: (K,). Where MRT of every UAV fits the budget each UAV keeps its MRT interference; in the other
+    slots the multiplier lam of (12b) is bisected (in log scale, ``steps`` halvings) until the UAVs' Lagrangian
+    maximisers of c_k |a_k^H w|^2 - lam |b_k^H w|^2 spend the budget. Returns (..., K) budgets in W (>= 0).
     """
     norm_a, _, _, beta1, beta2 = _span_basis(a, b)
-    abs_b1_sq = beta1.real**2 + beta1.imag**2
+    batch = np.broadcast_shapes(norm_a.shape, np.shape(weight), (*np.shape(budget), 1))  # (..., K)
+    abs_b1_sq = np.broadcast_to(beta1.real**2 + beta1.imag**2, batch)
     mrt_interference = p_max * abs_b1_sq  # (..., K)
-    safe_budget = np.clip(budget, 0.0, None)
-    gain = weight * norm_a**2  # c ||a||^2
+    safe_budget = np.broadcast_to(np.clip(budget, 0.0, None), batch[:-1])
+    share = mrt_interference.copy()
+    tight = mrt_interference.sum(axis=-1) > safe_budget  # (...,): MRT of every UAV does not fit
+    if not np.any(tight):
+        return share
+    sub = (np.broadcast_to(weight * norm_a**2, batch)[tight], abs_b1_sq[tight],  # c ||a||^2, |beta1|^2
+           np.broadcast_to(beta1, batch)[tight], np.broadcast_to(beta2, batch)[tight])
+    share[tight] = _bisect_multiplier(*sub, safe_budget[tight], p_max, steps)
+    return share
 
-    def spent(lam: np.ndarray) -> np.ndarray:
-        """Interference of each UAV's Lagrangian maximiser v of v^H Q v, Q = c a a^H - lam b b^H in {e1, e2}."""
-        lam = lam[..., None]
-        q = np.empty((*gain.shape, 2, 2), dtype=complex)
-        q[..., 0, 0] = gain - lam * abs_b1_sq
-        q[..., 0, 1] = -lam * beta1 * beta2
-        q[..., 1, 0] = np.conj(q[..., 0, 1])
-        q[..., 1, 1] = -lam * beta2**2
-        _, vecs = np.linalg.eigh(q)
-        v = vecs[..., :, 1]
-        return p_max * np.abs(np.conj(beta1) * v[..., 0] + beta2 * v[..., 1]) ** 2
 
-    scale = np.max(gain / np.maximum(abs_b1_sq + beta2**2, _TINY), axis=-1)
+def _lagrangian_spend(lam: np.ndarray, gain: np.ndarray, b1_sq: np.ndarray, beta1: np.ndarray, beta2: np.ndarray,
+                      p_max: np.ndarray) -> np.ndarray:
+    """Interference p_max |b^H v|^2 of each UAV's maximiser v of v^H Q v, Q = c a a^H - lam b b^H (unit v).
+
+    In the basis {e1, e2}, Q = [[g - lam |beta1|^2, -lam beta1 beta2], [conj, -lam beta2^2]] (2 x 2 Hermitian); its
+    top eigenvector in closed form is the larger of [lam_max - q22, conj(q12)] and [q12, lam_max - q11].
+    lam (N,), the others (N, K). Returns (N, K) in W.
+    """
+    lam = lam[:, None]
+    q11 = gain - lam * b1_sq
+    q22 = -lam * beta2**2
+    q12 = -lam * beta1 * beta2
+    q12_sq = q12.real**2 + q12.imag**2
+    top = 0.5 * (q11 + q22) + np.sqrt(0.25 * (q11 - q22) ** 2 + q12_sq)
+    x1, x2 = top - q22, top - q11  # candidate eigenvectors [x1, conj(q12)] and [q12, x2]
+    first = x1 * x1 >= x2 * x2
+    v0 = np.where(first, x1, q12)
+    v1 = np.where(first, q12.conj(), x2)
+    size = np.abs(v0) ** 2 + np.abs(v1) ** 2
+    size = np.where(size > 0, size, 1.0)
+    return p_max * np.abs(np.conj(beta1) * v0 + beta2 * v1) ** 2 / size
+
+
+def _bisect_multiplier(gain: np.ndarray, b1_sq: np.ndarray, beta1: np.ndarray, beta2: np.ndarray,
+                       budget: np.ndarray, p_max: np.ndarray, steps: int) -> np.ndarray:
+    """The budget shares (N, K) of the N tight slots: bisection on log lam, then the jumps split pro rata."""
+    scale = np.max(gain / np.maximum(b1_sq + beta2**2, _TINY), axis=-1)
     lo, hi = np.log(scale * 1e-12 + _TINY), np.log(scale * 1e12 + _TINY)
     for _ in range(steps):
         mid = 0.5 * (lo + hi)
-        over = spent(np.exp(mid)).sum(axis=-1) > safe_budget
+        over = _lagrangian_spend(np.exp(mid), gain, b1_sq, beta1, beta2, p_max).sum(axis=-1) > budget
         lo, hi = np.where(over, mid, lo), np.where(over, hi, mid)
-    # spent() jumps where a UAV's Lagrangian maximiser is not unique (b parallel to a, e.g. L = 2: its problem is
+    # the spend jumps where a UAV's Lagrangian maximiser is not unique (b parallel to a, e.g. L = 2: its problem is
     # linear in its power): the UAVs that jump between lo and hi take the budget left at hi, pro rata.
-    share_hi, share_lo = spent(np.exp(hi)), spent(np.exp(lo))
+    share_hi = _lagrangian_spend(np.exp(hi), gain, b1_sq, beta1, beta2, p_max)
+    share_lo = _lagrangian_spend(np.exp(lo), gain, b1_sq, beta1, beta2, p_max)
     jump = np.clip(share_lo - share_hi, 0.0, None)
-    left = np.clip(safe_budget - share_hi.sum(axis=-1), 0.0, None)[..., None]
+    left = np.clip(budget - share_hi.sum(axis=-1), 0.0, None)[:, None]
     jump_sum = jump.sum(axis=-1, keepdims=True)
     pro_rata = np.where(jump_sum > 0, jump / np.where(jump_sum > 0, jump_sum, 1.0), 1.0 / gain.shape[-1])
-    share = share_hi + left * pro_rata
-    mrt_fits = (mrt_interference.sum(axis=-1) <= safe_budget)[..., None]
-    return np.where(mrt_fits, mrt_interference, share)
+    return share_hi + left * pro_rata
