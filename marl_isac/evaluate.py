@@ -9,11 +9,18 @@ import numpy as np
 
 from marl_isac.agents.policy import Policy
 from marl_isac.envs.uav_isac import UavIsacEnv
+from marl_isac.status import Feasibility
+
+_INFEASIBLE = int(Feasibility.INFEASIBLE)
 
 
 @dataclass
 class EpisodeResult:
-    """One episode: the time-averaged CRB (7a), per-slot histories, returns and the path."""
+    """One episode: the time-averaged CRB (7a), per-slot histories, returns and the path.
+
+    ``min_separation_m`` is the smallest horizontal distance between two UAVs over the episode's positions (m),
+    ``None`` for one UAV.
+    """
 
     crb_time_avg: float
     crb: np.ndarray  # (N_u,) mean-over-targets CRB per visited position
@@ -23,6 +30,7 @@ class EpisodeResult:
     returns: dict[str, float] = field(default_factory=dict)
     sinr_violations: int = 0
     infeasible_slots: int = 0
+    min_separation_m: float | None = None
 
 
 def rollout(
@@ -41,7 +49,8 @@ def rollout(
     gamma_db = env.scenario.radio.sinr_threshold_db
     sinr = [infos["bs_0"]["sinr_db"]]
     power = [infos["bs_0"]["uav_power_w"]]
-    infeasible = int(not infos["bs_0"]["feasible"])
+    infeasible = int(infos["bs_0"]["feasibility"] == _INFEASIBLE)
+    separation = [infos["bs_0"]["min_separation_m"]]
     returns = dict.fromkeys(env.possible_agents, 0.0)
     if on_step is not None:
         on_step(env, {}, {}, infos)
@@ -53,7 +62,8 @@ def rollout(
         info = infos["bs_0"]
         sinr.append(info["sinr_db"])
         power.append(info["uav_power_w"])
-        infeasible += int(not info["feasible"])
+        infeasible += int(info["feasibility"] == _INFEASIBLE)
+        separation.append(info["min_separation_m"])
         if on_step is not None:
             on_step(env, actions, rewards, infos)
     sinr_arr = np.array(sinr)
@@ -64,12 +74,18 @@ def rollout(
     return EpisodeResult(
         crb_time_avg=float(np.mean(crb)), crb=crb, sinr_db=sinr_arr, uav_power_w=power_arr,
         trajectory=env.trajectory, returns=returns, sinr_violations=violations, infeasible_slots=infeasible,
+        min_separation_m=float(min(separation)) if env.n_uavs > 1 else None,
     )
 
 
 def summarize(results: list[EpisodeResult]) -> dict:
-    """The JSON summary of ``marl-isac evaluate`` over episodes."""
+    """The JSON summary of ``marl-isac evaluate`` over episodes (strict JSON: no NaN or infinity).
+
+    ``min_separation_m`` is the smallest UAV pair distance (horizontal, m) over all episodes, ``None`` (JSON null)
+    for one UAV.
+    """
     crb = np.array([r.crb_time_avg for r in results])
+    separations = [r.min_separation_m for r in results if r.min_separation_m is not None]
     return {
         "crb_time_avg": float(np.mean(crb)),
         "crb_time_avg_std": float(np.std(crb, ddof=1)) if len(crb) > 1 else 0.0,
@@ -78,6 +94,7 @@ def summarize(results: list[EpisodeResult]) -> dict:
         "sinr_violations": int(sum(r.sinr_violations for r in results)),
         "infeasible_slots": int(sum(r.infeasible_slots for r in results)),
         "uav_power_mean_w": float(np.mean([np.mean(r.uav_power_w) for r in results])),
+        "min_separation_m": float(min(separations)) if separations else None,
         "final_position": results[-1].trajectory[-1, :, :].tolist(),
         "returns": {a: float(np.mean([r.returns[a] for r in results])) for a in results[0].returns},
     }

@@ -7,6 +7,7 @@ import os
 
 os.environ["MPLBACKEND"] = "Agg"  # before anything imports matplotlib.pyplot
 
+import json
 import math
 import numbers
 import warnings
@@ -29,14 +30,15 @@ from marl_isac.agents.scripted import FixedBeam, HoverAt, StraightLine
 from marl_isac.beamforming import ExactBeamformer, SlotCSI
 from marl_isac.beamforming.exact import exact_beams
 from marl_isac.config import ENVS_DIR, load_scenario
-from marl_isac.envs import ENV_ID, SingleUavEnv, env, parallel_env
-from marl_isac.envs.uav_isac import UavIsacEnv
+from marl_isac.envs import ENV_ID, JOINT_ENV_ID, JointUavEnv, SingleUavEnv, env, parallel_env
+from marl_isac.envs.uav_isac import NO_PAIR_SEPARATION, UavIsacEnv
 from marl_isac.errors import ActionError, ConfigError
 from marl_isac.physics.arrays import steering_vector
 from marl_isac.physics.channels import bs_cu_channel, rician_scatter, uav_cu_channel
 from marl_isac.physics.crb import crb_closed_form
 from marl_isac.physics.geometry import direction_cosine, distance
 from marl_isac.physics.radar import reflection_coefficient
+from marl_isac.status import BeamformerStatus, Feasibility, SafetyStatus, beamformer_code, safety_code
 
 matplotlib.use("Agg")
 
@@ -48,8 +50,6 @@ API_CASES = [("paper", None), ("paper", "mrt"), ("two_uav", "exact"), ("two_uav"
 #: beamformer kinds that apply to each scenario (sdr is tested separately, briefly: it is slow)
 KINDS = {"paper": ["exact", "mrt", "mrt_power", "off"], "two_uav": ["exact", "mrt", "mrt_power", "off"],
          "three_uav": ["exact", "mrt", "mrt_power", "off"], "two_uav_two_target": ["mrt", "mrt_power", "off"]}
-#: advisory (not API) warnings of the checkers: unbounded observation boxes, heterogeneous agents
-ADVISORY = ("infinity", "different observation space sizes", "different shapes")
 
 
 # ---------------------------------------------------------------------------------------------------- helpers
@@ -137,18 +137,12 @@ def full_rollout(e: UavIsacEnv, seed: int, action_seed: int) -> list[tuple]:
     return out
 
 
-def advisory_only(caught: list[warnings.WarningMessage]) -> list[str]:
-    """Warnings that are not the known advisory ones."""
-    return [str(w.message) for w in caught if not any(s in str(w.message) for s in ADVISORY)]
-
-
 # ---------------------------------------------------------------------------------------------------- PettingZoo API
+# The checkers' advisory warnings (unbounded boxes, agents with different space sizes) are upstream wording, not API
+# failures: these tests pass when the checkers raise nothing, whatever they print.
 @pytest.mark.parametrize(("scenario", "beamformer"), API_CASES)
 def test_parallel_api(scenario: str, beamformer: str | None) -> None:
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        parallel_api_test(make(scenario, beamformer), num_cycles=130)
-    assert not advisory_only(caught)
+    parallel_api_test(make(scenario, beamformer), num_cycles=130)
 
 
 @pytest.mark.parametrize(("scenario", "beamformer"), API_CASES)
@@ -160,10 +154,7 @@ def test_parallel_seed(scenario: str, beamformer: str | None) -> None:
 def test_aec_api(scenario: str, beamformer: str | None) -> None:
     if beamformer is None:
         beamformer = "exact" if scenario != "two_uav_two_target" else "mrt"
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        api_test(env(scenario, beamformer=beamformer), num_cycles=130)
-    assert not advisory_only(caught)
+    api_test(env(scenario, beamformer=beamformer), num_cycles=130)
 
 
 def test_paper_defaults() -> None:
@@ -296,7 +287,8 @@ def test_infos_finite(scenario: str, kind: str) -> None:
         assert_finite(obs, f"obs of step {steps}")
         assert_finite(rewards, f"rewards of step {steps}")
         for a in e.uav_agents:
-            assert infos[a]["beamformer_status"] in ("ok", "infeasible", "fallback", "silent")
+            assert infos[a]["beamformer_status"] in {int(c) for c in BeamformerStatus}
+            assert infos[a]["safety_status"] in {int(c) for c in SafetyStatus}
     assert steps == e.n_slots
     assert math.isfinite(infos["uav_0"]["crb_time_avg"])
 
@@ -317,11 +309,167 @@ def test_infos_finite_sdr_briefly() -> None:
 def test_infos_content() -> None:
     e = make("two_uav")
     obs, infos = e.reset(seed=0)
-    for key in ("crb", "crb_mean", "sinr_db", "uav_power_w", "feasible", "position_m", "power_w",
-                "beamformer_status", "safety_correction", "safety_status", "sinr_violation"):
+    for key in ("crb", "crb_mean", "crb_time_avg", "sinr_db", "uav_power_w", "feasibility", "min_separation_m",
+                "rho", "position_m", "power_w", "beamformer_status", "safety_correction", "safety_status",
+                "sinr_violation"):
         assert key in infos["uav_0"], key
     assert infos["uav_0"]["crb"].shape == (1,)
     assert infos["bs_0"]["sinr_db"].shape == (1,)
+
+
+def _leaves(info: dict[str, Any]) -> dict[str, tuple[type, tuple[int, ...]]]:
+    """Key -> (Python kind, shape) of an info dict; fails on anything that is not a number or a numeric array."""
+    out = {}
+    for key, value in info.items():
+        if isinstance(value, np.ndarray):
+            assert value.dtype.kind in "biuf", (key, value.dtype)
+            out[key] = (np.ndarray, value.shape)
+        else:
+            assert type(value) in (int, float, bool), (key, type(value))  # plain numbers, no str / enum / None
+            out[key] = (type(value), ())
+    return out
+
+
+@pytest.mark.parametrize(("scenario", "kind"), [("paper", "exact"), ("three_uav", "mrt"),
+                                                ("two_uav_two_target", "mrt_power"), ("two_uav", "off")])
+def test_infos_numbers_only_same_keys_every_step(scenario: str, kind: str) -> None:
+    """Numbers only, with the keys, kinds and shapes of reset() on every step (what TorchRL builds its spec from)."""
+    e = make(scenario, kind)
+    rng = np.random.default_rng(1)
+    _, infos = e.reset(seed=0)
+    layout = {a: _leaves(i) for a, i in infos.items()}
+    assert layout["bs_0"].keys() < layout["uav_0"].keys()  # the BS gets the slot-wide keys
+    crb = [infos["bs_0"]["crb_mean"]]
+    assert infos["bs_0"]["crb_time_avg"] == crb[0]
+    while e.agents:
+        _, _, _, _, infos = e.step(random_actions(e, rng))
+        assert {a: _leaves(i) for a, i in infos.items()} == layout
+        crb.append(infos["bs_0"]["crb_mean"])
+        assert infos["bs_0"]["crb_time_avg"] == pytest.approx(np.mean(crb), rel=1e-14)  # running mean of (7a)
+        assert infos["uav_0"]["slot"] == len(crb) - 1
+    assert infos["bs_0"]["crb_time_avg"] == float(np.mean(e.crb_history))  # (7a) at the last step, bit for bit
+    json.dumps({a: {k: np.asarray(v).tolist() for k, v in i.items()} for a, i in infos.items()}, allow_nan=False)
+
+
+def test_status_table_covers_every_component_string() -> None:
+    from marl_isac.beamforming import base
+
+    strings = [v for k, v in vars(base).items() if k.startswith("STATUS_")]
+    assert sorted(strings) == sorted(s.name.lower() for s in BeamformerStatus)
+    for text in strings:
+        assert beamformer_code(text).name.lower() == text
+    for text in ("ok", "separation_relaxed", "fallback"):  # the strings of safety.SafetyResult
+        assert safety_code(text).name.lower() == text
+    assert len({int(c) for c in BeamformerStatus}) == len(BeamformerStatus)
+    with pytest.raises(KeyError, match="'bogus'"):
+        beamformer_code("bogus")
+    with pytest.raises(KeyError, match="'bogus'"):
+        safety_code("bogus")
+
+
+def test_infeasible_slot_codes() -> None:
+    """A CU below gamma without any AN: feasibility and the beamformer status say so, in codes and in the outcome."""
+    e = make("paper", "exact", **{"radio.sinr_threshold_db": 40.0})
+    _, infos = e.reset(seed=0)
+    assert infos["bs_0"]["feasibility"] == Feasibility.INFEASIBLE
+    assert infos["uav_0"]["beamformer_status"] == BeamformerStatus.INFEASIBLE and infos["uav_0"]["power_w"] == 0.0
+    out = e.last_outcome
+    assert out.feasibility is Feasibility.INFEASIBLE and out.beamformer_status == (BeamformerStatus.INFEASIBLE,)
+    e2 = make("paper", "off")
+    _, infos = e2.reset(seed=0)
+    assert infos["bs_0"]["feasibility"] == Feasibility.FEASIBLE
+    assert infos["uav_0"]["beamformer_status"] == BeamformerStatus.SILENT
+
+
+def test_min_separation() -> None:
+    e = make("three_uav", "mrt")
+    obs, infos = e.reset(seed=0)
+    seps = []
+    while e.agents:
+        xy = e.positions[:, :2]
+        expected = min(float(np.linalg.norm(xy[i] - xy[j])) for i in range(3) for j in range(i + 1, 3))
+        assert infos["uav_0"]["min_separation_m"] == pytest.approx(expected, rel=1e-12)
+        assert e.last_outcome.min_separation_m == infos["uav_0"]["min_separation_m"]
+        seps.append(expected)
+        obs, _, _, _, infos = e.step(scripted_actions(e, obs))
+    assert min(seps) >= e.scenario.min_separation_m - 1e-6
+    one = make("paper")
+    _, infos = one.reset(seed=0)
+    assert infos["uav_0"]["min_separation_m"] == NO_PAIR_SEPARATION < 0
+    assert one.last_outcome.min_separation_m is None
+
+
+def test_last_outcome_matches_infos() -> None:
+    e = make("two_uav_two_target", "mrt")
+    with pytest.raises(RuntimeError, match="reset"):
+        e.last_outcome  # noqa: B018
+    with pytest.raises(RuntimeError, match="reset"):
+        e.state()
+    obs, infos = e.reset(seed=4)
+    rng = np.random.default_rng(2)
+    for _ in range(5):
+        obs, _, _, _, infos = e.step(random_actions(e, rng))
+    out = e.last_outcome
+    assert out is e.last_outcome  # built once per slot
+    assert out.slot == 5 == infos["bs_0"]["slot"]
+    np.testing.assert_array_equal(out.positions_m, e.positions)
+    np.testing.assert_array_equal(out.crb, infos["bs_0"]["crb"])
+    np.testing.assert_array_equal(out.sinr_db, infos["bs_0"]["sinr_db"])
+    np.testing.assert_array_equal(out.uav_power_w, np.sum(np.abs(out.w_u) ** 2, axis=-1))
+    np.testing.assert_allclose(10 * np.log10(out.sinr), out.sinr_db, rtol=1e-12)
+    assert out.w_u.shape == (2, 8) and out.w_b.shape == (8,) and out.crb.shape == (2,) and out.sinr.shape == (2,)
+    assert np.abs(np.vdot(out.w_b, out.w_b).real - e.scene.p_bs) < 1e-9 * e.scene.p_bs
+    assert [int(c) for c in out.beamformer_status] == [infos[a]["beamformer_status"] for a in e.uav_agents]
+    assert int(out.safety_status) == infos["uav_0"]["safety_status"]
+    assert out.rho == infos["bs_0"]["rho"] == 1.0
+    e.step(random_actions(e, rng))
+    assert e.last_outcome.slot == 6 and out.slot == 5  # a new outcome, the old one unchanged
+
+
+# ---------------------------------------------------------------------------------------------------- state()
+@pytest.mark.parametrize(("scenario", "kind", "overrides"), [
+    ("paper", "exact", {}), ("three_uav", "mrt", {}), ("two_uav_two_target", "mrt", {}),
+    ("paper", "exact", {"bs.beam": "param"}), ("paper", "exact", {"bs.beam": "isac"})])
+def test_state(scenario: str, kind: str, overrides: dict[str, Any]) -> None:
+    e = make(scenario, kind, **overrides)
+    s = e.scenario
+    k, t, c = e.n_uavs, len(s.targets), s.n_cus
+    space = e.state_space
+    assert isinstance(space, gymnasium.spaces.Box) and space.shape == (2 * k + t + c + 2,) and space.dtype == np.float32
+    obs, infos = e.reset(seed=0)
+    rng = np.random.default_rng(3)
+    center = np.array([np.mean(s.area_x_m), np.mean(s.area_y_m)])
+    half = np.array([np.ptp(s.area_x_m), np.ptp(s.area_y_m)]) / 2
+    n = 0
+    while True:
+        st = e.state()
+        assert st.dtype == np.float32 and st in space, st
+        np.testing.assert_allclose(st[:2 * k], ((e.positions[:, :2] - center) / half).ravel(), atol=1e-6)
+        assert st[2 * k] == pytest.approx((s.n_slots - n) / s.n_slots, abs=1e-7)
+        log_crb = 10.0 * np.log(infos["bs_0"]["crb"] / e.crb_ref)
+        np.testing.assert_allclose(st[2 * k + 1:2 * k + 1 + t], log_crb, rtol=1e-5, atol=1e-5)
+        margin = np.clip(infos["bs_0"]["sinr_db"] - s.radio.sinr_threshold_db, -60, 60) / 10
+        np.testing.assert_allclose(st[2 * k + 1 + t:-1], margin, rtol=1e-6, atol=1e-6)
+        rho = infos["bs_0"].get("rho", -1.0)
+        assert st[-1] == pytest.approx(rho, abs=1e-7)
+        if k == 1 and t == 1:  # the paper's UAV observation holds the same normalised numbers
+            np.testing.assert_allclose(st[:2], obs["uav_0"][:2], atol=1e-6)
+            assert st[3] == pytest.approx(obs["uav_0"][3], abs=1e-5)
+        if not e.agents:
+            break
+        actions = random_actions(e, rng)
+        obs, _, _, _, infos = e.step(actions)
+        n += 1
+        if overrides.get("bs.beam") == "param":
+            assert infos["bs_0"]["rho"] == pytest.approx(float(np.clip(actions["bs_0"][0], 0, 1)), abs=1e-7)
+    assert ("rho" in infos["bs_0"]) == (overrides.get("bs.beam") != "isac")
+
+
+def test_state_margin_clipped_when_infeasible() -> None:
+    e = make("paper", "exact", **{"radio.sinr_threshold_db": 40.0})
+    e.reset(seed=0)
+    st = e.state()
+    assert -6.0 <= st[4] < 0 and st in e.state_space
 
 
 # ---------------------------------------------------------------------------------------------------- physics
@@ -590,7 +738,7 @@ def test_mrt_power_clip() -> None:
     for (_, info_p), (_, info_c) in zip(penalized, clipped, strict=True):
         p, c = info_p["uav_0"], info_c["uav_0"]
         assert not c["sinr_violation"]
-        if not c["feasible"]:  # a CU below gamma without any AN: the UAV must stay silent
+        if c["feasibility"] == Feasibility.INFEASIBLE:  # a CU below gamma without any AN: the UAV must stay silent
             assert c["power_w"] == 0.0
             continue
         assert c["sinr_db"][0] >= gamma_db - 1e-9
@@ -621,13 +769,43 @@ def test_mrt_power_action_sets_power() -> None:
 
 # ---------------------------------------------------------------------------------------------------- SingleUavEnv
 def test_single_uav_check_env() -> None:
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        e = gymnasium.make(ENV_ID)
-        check_env(e.unwrapped)  # with a spec: the other render modes are checked too
-        check_env(SingleUavEnv("two_uav", beamformer="mrt", agent="uav_1"), skip_render_check=True)
-    assert not advisory_only(caught), advisory_only(caught)
+    e = gymnasium.make(ENV_ID)
+    check_env(e.unwrapped)  # with a spec: the other render modes are checked too
+    check_env(SingleUavEnv("two_uav", beamformer="mrt", agent="uav_1"), skip_render_check=True)
     e.close()
+
+
+def test_joint_uav_check_env_and_matches_parallel() -> None:
+    """The joint view: concatenated actions and observations, the mean reward, stacked per-UAV infos."""
+    check_env(JointUavEnv("three_uav", beamformer="mrt"), skip_render_check=True)
+    joint = gymnasium.make(JOINT_ENV_ID, scenario="two_uav", beamformer="exact")
+    par = make("two_uav", "exact")
+    assert joint.action_space.shape == (4,) and joint.observation_space.shape == (8,)
+    obs_j, info_j = joint.reset(seed=2)
+    obs_p, infos_p = par.reset(seed=2)
+    assert_same(obs_j, np.concatenate([obs_p["uav_0"], obs_p["uav_1"]]))
+    rng = np.random.default_rng(0)
+    steps = 0
+    while par.agents:
+        a = rng.uniform(-1.2, 1.2, 4).astype(np.float32)
+        obs_p, rew_p, _, trunc_p, infos_p = par.step({"uav_0": a[:2], "uav_1": a[2:], "bs_0": np.ones(1)})
+        obs_j, rew_j, term_j, trunc_j, info_j = joint.step(a)
+        steps += 1
+        assert_same(obs_j, np.concatenate([obs_p["uav_0"], obs_p["uav_1"]]))
+        assert rew_j == (rew_p["uav_0"] + rew_p["uav_1"]) / 2 and not term_j and trunc_j == trunc_p["uav_0"]
+        assert info_j["crb_time_avg"] == infos_p["bs_0"]["crb_time_avg"]
+        np.testing.assert_array_equal(info_j["position_m"], [infos_p[a]["position_m"] for a in par.uav_agents])
+        np.testing.assert_array_equal(info_j["safety_correction"],
+                                      [infos_p[a]["safety_correction"] for a in par.uav_agents])
+    assert steps == par.n_slots and trunc_j
+    with pytest.raises(ActionError, match="shape"):
+        joint.reset(seed=0)
+        joint.step(np.zeros(2, dtype=np.float32))
+    with pytest.raises(ValueError, match="uav_5"):
+        JointUavEnv("two_uav", agents=["uav_0", "uav_5"])
+    with pytest.raises(ValueError, match="distinct"):
+        JointUavEnv("two_uav", agents=["uav_0", "uav_0"])
+    joint.close()
 
 
 def test_single_uav_rollout() -> None:

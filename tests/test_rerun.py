@@ -139,9 +139,11 @@ def test_beam_arrows_are_the_achieved_gains(paper_recording: tuple[Path, dict]) 
     obs, _ = env.reset(seed=SEED)
     for _ in range(20):
         obs, *_ = env.step({a: pol[a].act(obs[a], env.context(a)) for a in env.agents})
-    out, sc = env._last, env.scene
-    gain = abs(np.vdot(out.csi.a_target[0, 0], out.w_u[0])) ** 2 / (sc.n_uav * sc.p_max[0])
-    expected = (sc.target_pos[0] - env.positions[0]) * gain
+    out, sc = env.last_outcome, env.scene
+    assert out.slot == 20
+    np.testing.assert_array_equal(out.positions_m, env.positions)
+    gain = abs(np.vdot(out.physics.csi.a_target[0, 0], out.w_u[0])) ** 2 / (sc.n_uav * sc.p_max[0])
+    expected = (sc.target_pos[0] - out.positions_m[0]) * gain
     got = np.array(data["/world/uav_0/an_beam"]["Arrows3D:vectors"][20][0])
     np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-4)
     assert 0.0 <= gain <= 1.0 + 1e-9

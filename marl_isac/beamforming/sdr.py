@@ -23,7 +23,10 @@ range(P_k) (dimension L - 1), W_k = T_k Z_k T_k^H where T_k = Q_k M_k^-1/2 and
 M_k = I / P_um,k + sum_c Q_k^H B_kc Q_k / s_c, s_c = max(I_c, 1e-12 x MRT-scale interference): a congruence (the
 rank of W_k is that of Z_k) after which the power matrix and the CU matrices of each UAV add up to the identity and
 every right-hand side is 1 (I_c / s_c <= 1), whatever the magnitudes. The objective is divided by its largest
-coefficient. The cvxpy problem is built once per shape with Parameters (DPP) and only re-solved in later slots.
+coefficient. The cvxpy problem is built once per shape with Parameters (DPP) and only re-solved in later slots;
+every solve starts a fresh Clarabel solver, so a slot's beam depends on its data (and the randomisation generator)
+alone, not on the slots solved before. The compiled problems do not pickle: a pickled :class:`SDRBeamformer` leaves
+them behind (with its generator's state travelling) and rebuilds them on first use, then continues bit-identically.
 
 Rank-one recovery avoids the two traps of Algorithm 1 as printed: (i) the direction a_t(theta_bu) is invisible to
 A, B and C, so W_k may come out rank two; here W_k lives in range(P_k) by construction, and the decomposition is of
@@ -161,6 +164,16 @@ class SDRBeamformer:
         self._mrt = MRTBeamformer()
         self.last_rank_one: bool | None = None  # diagnostics of the last solve
 
+    def __getstate__(self) -> dict[str, object]:
+        """Pickle without the compiled cvxpy problems (they hold Clarabel solver handles, which do not pickle).
+
+        Everything else travels, the randomisation generator's state included; the copy rebuilds each problem
+        on first use (:meth:`compiled`), and a rebuilt problem gives the same beams as the cached one.
+        """
+        state = self.__dict__.copy()
+        state["_cache"] = {}
+        return state
+
     def compiled(self, n_uavs: int, n_targets: int, n_cus: int, n_ant: int) -> _Compiled:
         """The cached cvxpy problem for this shape (built on first use)."""
         key = (n_uavs, n_targets, n_cus, n_ant)
@@ -219,7 +232,10 @@ class SDRBeamformer:
                 warnings.filterwarnings("ignore", message="Solution may be inaccurate", category=UserWarning)
                 # raised inside cvxpy's own canonicalisation of the complex PSD cone, not by our data
                 warnings.filterwarnings("ignore", message="Initializing a Constant with a nested list")
-                prob.problem.solve(solver=self.solver)
+                # warm_start=False: a new Clarabel solver per slot. Updating the previous slot's solver in place
+                # (cvxpy's default) makes the answer depend on the call history (~1e-5 relative), so a rebuilt
+                # problem (an unpickled copy) would drift from the original; from scratch it is no slower here.
+                prob.problem.solve(solver=self.solver, warm_start=False)
             ok = prob.problem.status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE)
             why = f"status {prob.problem.status!r}"
         except (cp.SolverError, ValueError, ArithmeticError) as err:

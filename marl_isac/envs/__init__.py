@@ -1,20 +1,26 @@
-"""The UAV-ISAC environments: the PettingZoo parallel / AEC forms and the single-UAV Gymnasium wrapper.
+"""The UAV-ISAC environments: the PettingZoo parallel / AEC forms and the Gymnasium views.
 
-Importing this package registers the Gymnasium id :data:`ENV_ID` (``gymnasium.make("marl_isac/UavIsac-v0")``),
-which builds a :class:`SingleUavEnv`; keyword arguments of ``make`` go to its constructor.
+Importing this package registers the Gymnasium ids :data:`ENV_ID` (``gymnasium.make("marl_isac/UavIsac-v0")``),
+which builds a :class:`SingleUavEnv`, and :data:`JOINT_ENV_ID`, which builds a :class:`JointUavEnv` (all UAVs under
+one controller); keyword arguments of ``make`` / ``make_vec`` go to the constructor.
 """
 
 from __future__ import annotations
 
 import gymnasium
 
-from marl_isac.envs.uav_isac import UavIsacEnv, env, parallel_env
-from marl_isac.envs.wrappers import SingleUavEnv
+from marl_isac.envs.uav_isac import EnvOutcome, UavIsacEnv, env, parallel_env
+from marl_isac.envs.wrappers import JointUavEnv, SingleUavEnv
 
 #: Gymnasium id of :class:`SingleUavEnv`.
 ENV_ID = "marl_isac/UavIsac-v0"
+#: Gymnasium id of :class:`JointUavEnv`.
+JOINT_ENV_ID = "marl_isac/UavIsacJoint-v0"
 
 if ENV_ID not in gymnasium.registry:
     gymnasium.register(id=ENV_ID, entry_point="marl_isac.envs.wrappers:SingleUavEnv")
+if JOINT_ENV_ID not in gymnasium.registry:
+    gymnasium.register(id=JOINT_ENV_ID, entry_point="marl_isac.envs.wrappers:JointUavEnv")
 
-__all__ = ["ENV_ID", "SingleUavEnv", "UavIsacEnv", "env", "parallel_env"]
+__all__ = ["ENV_ID", "JOINT_ENV_ID", "EnvOutcome", "JointUavEnv", "SingleUavEnv", "UavIsacEnv", "env",
+           "parallel_env"]

@@ -9,11 +9,17 @@ One step (one slot of dt seconds):
 
 The paper's scenario (``envs/paper.toml``) is the degenerate case: one UAV, one target, one CU, BS on a fixed beam.
 Episodes have a fixed horizon: every agent is truncated after T_u / dt moves; nothing terminates early.
+
+For the ecosystem (TorchRL, Gymnasium vector envs, SuperSuit, Ray): infos hold numbers only, with the same keys
+from ``reset()`` on (statuses as the integer codes of :mod:`marl_isac.status`); the typed outcome of the last slot
+is :attr:`UavIsacEnv.last_outcome`; :meth:`UavIsacEnv.state` / ``state_space`` give the centralised state; the env
+pickles (pickle and cloudpickle), and the copy continues bit-identically. docs/environment-api.md has the tables.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -30,9 +36,57 @@ from marl_isac.config import Scenario, load_scenario
 from marl_isac.envs.safety import SafetyFilter
 from marl_isac.errors import ActionError
 from marl_isac.scene import Scene, SlotOutcome
+from marl_isac.status import BeamformerStatus, Feasibility, SafetyStatus, beamformer_code, safety_code
 
 #: log-CRB observations are log(CRB / CRB_bs_only) times this factor, so that a 10 % CRB change is about 1.
 CRB_OBS_SCALE = 10.0
+#: the SINR margin SINR_dB - gamma_dB in :meth:`UavIsacEnv.state` is clipped to +-this many dB (then divided by 10)
+STATE_MARGIN_CLIP_DB = 60.0
+#: ``min_separation_m`` of the infos when there is no UAV pair (K = 1): a negative distance cannot occur, and unlike
+#: +inf or NaN it stays valid strict JSON; :attr:`EnvOutcome.min_separation_m` is ``None`` then
+NO_PAIR_SEPARATION = -1.0
+#: ``rho`` in :meth:`UavIsacEnv.state` when ``bs.beam = "isac"`` (the Scene picks rho inside the slot, unreported)
+RHO_UNREPORTED = -1.0
+
+
+@dataclass(frozen=True)
+class EnvOutcome:
+    """The last slot of :class:`UavIsacEnv` (``env.last_outcome``), typed; SI units, shapes for K UAVs, T targets,
+    C CUs, L antennas per UAV and M at the BS.
+
+    Attributes:
+        slot: the slot index n (0 = the reset slot, position q[1] ... N_u - 1 after the last move).
+        positions_m: (K, 3) UAV positions q[n], m.
+        w_b: (M,) BS beam, complex (sqrt(W)); ``rho`` the BS beam parameter in effect (None for ``bs.beam = "isac"``).
+        w_u: (K, L) UAV AN beams, complex (sqrt(W)), in the null space of a_t(theta_bu) (12c).
+        crb: (T,) CRB of every target angle, rad^2 (eq. (6) for T = 1); ``crb_mean`` its mean, the term of (7a).
+        sinr: (C,) SINR of every CU (4), linear; ``sinr_db`` the same in dB (floored at -300 dB).
+        uav_power_w: (K,) AN power ||w_u||^2, W.
+        beamformer_status: (K,) per-UAV :class:`~marl_isac.status.BeamformerStatus`.
+        safety_status: the slot's :class:`~marl_isac.status.SafetyStatus`; ``safety_correction`` (K,) the size of the
+            safety projection ||v_safe - v_desired|| per UAV, m/s (0 at the reset slot).
+        feasibility: :class:`~marl_isac.status.Feasibility` of the slot (can the CUs tolerate any AN at all).
+        min_separation_m: the smallest horizontal distance between two UAVs, m (the quantity the safety filter keeps
+            above the scenario's ``min_separation_m``); ``None`` for K = 1.
+        physics: the :class:`~marl_isac.scene.SlotOutcome` itself (CSI, budgets) for consumers that need more.
+    """
+
+    slot: int
+    positions_m: np.ndarray
+    w_b: np.ndarray
+    w_u: np.ndarray
+    rho: float | None
+    crb: np.ndarray
+    crb_mean: float
+    sinr: np.ndarray
+    sinr_db: np.ndarray
+    uav_power_w: np.ndarray
+    beamformer_status: tuple[BeamformerStatus, ...]
+    safety_status: SafetyStatus
+    safety_correction: np.ndarray
+    feasibility: Feasibility
+    min_separation_m: float | None
+    physics: SlotOutcome
 
 
 class UavIsacEnv(ParallelEnv):
@@ -42,6 +96,18 @@ class UavIsacEnv(ParallelEnv):
     the AN power as third component (P_u = (a + 1) / 2 * P_um) when the beamformer is ``mrt_power`` (benchmark 4).
     BS action: Box([0, 1]^1), the beam parameter rho (1 = all power on the sensing direction, the paper's beam;
     0 = MRT to the CUs); it is used when ``bs.beam = "param"``, otherwise the scenario's fixed beam rule applies.
+
+    Infos (numbers only, the same keys on every step from ``reset()`` on; see docs/environment-api.md):
+    every agent gets ``slot``, ``crb`` (T,) rad^2, ``crb_mean`` rad^2, ``crb_time_avg`` (the running mean of
+    ``crb_mean`` over the slots so far, (7a) at the last step) rad^2, ``sinr_db`` (C,), ``uav_power_w`` (K,) W,
+    ``feasibility`` (a :class:`~marl_isac.status.Feasibility` code), ``min_separation_m`` (closest UAV pair,
+    horizontal, m; :data:`NO_PAIR_SEPARATION` for K = 1) and, unless ``bs.beam = "isac"``, ``rho``; each UAV also
+    ``position_m`` (3,) m, ``power_w`` W, ``beamformer_status`` and ``safety_status`` (codes of
+    :mod:`marl_isac.status`), ``safety_correction`` m/s and ``sinr_violation`` (bool).
+
+    :attr:`last_outcome` is the typed outcome of the last slot, :meth:`state` the centralised state
+    (``state_space``). The env pickles; the SDR's compiled problems and the human-mode figure are left behind and
+    rebuilt on use.
     """
 
     metadata = {"name": "uav_isac_v0", "render_modes": ["human", "rgb_array"], "is_parallelizable": True,
@@ -105,6 +171,9 @@ class UavIsacEnv(ParallelEnv):
         self._action_spaces["bs_0"] = gymnasium.spaces.Box(0.0, 1.0, shape=(1,), dtype=np.float32)
         self.np_random, self._np_random_seed = seeding.np_random(None)
         self._fig = None
+        self._outcome: EnvOutcome | None = None
+        self._crb_buf = np.empty(self.n_slots + 1)  # crb_mean of every visited position, filled up to slot _t
+        self.state_space = self._make_state_space()
 
     # ------------------------------------------------------------------------------------------------ spaces
     @staticmethod
@@ -138,7 +207,54 @@ class UavIsacEnv(ParallelEnv):
     @property
     def crb_history(self) -> np.ndarray:
         """Mean-over-targets CRB of every visited position so far (rad^2); its mean is (7a)."""
-        return np.array(self._crb_hist)
+        return self._crb_buf[: self._t + 1].copy()
+
+    @property
+    def last_outcome(self) -> EnvOutcome:
+        """The typed outcome of the last slot (the reset slot right after ``reset()``); built once per slot."""
+        if self._outcome is None:
+            if not hasattr(self, "_last"):
+                raise RuntimeError("last_outcome before the first reset(): call reset() first")
+            out = self._last
+            self._outcome = EnvOutcome(
+                slot=self._t, positions_m=self._pos.copy(), w_b=out.w_b, w_u=out.w_u, rho=self._rho,
+                crb=out.crb, crb_mean=out.crb_mean, sinr=out.sinr, sinr_db=self._sinr_db,
+                uav_power_w=out.uav_power, beamformer_status=tuple(beamformer_code(x) for x in out.status.tolist()),
+                safety_status=self._safety_code, safety_correction=self._correction.copy(),
+                feasibility=Feasibility.FEASIBLE if out.feasible else Feasibility.INFEASIBLE,
+                min_separation_m=self._min_sep, physics=out,
+            )
+        return self._outcome
+
+    def _make_state_space(self) -> gymnasium.spaces.Box:
+        """The Box of :meth:`state`: exact bounds where the layout guarantees them, unbounded log-CRBs."""
+        k, t, c = self.n_uavs, len(self.scenario.targets), self.scenario.n_cus
+        m = STATE_MARGIN_CLIP_DB / 10.0
+        rho_low = RHO_UNREPORTED if self.scenario.bs.beam == "isac" else 0.0
+        low = np.array([-1.0] * (2 * k) + [0.0] + [-np.inf] * t + [-m] * c + [rho_low], dtype=np.float32)
+        high = np.array([1.0] * (2 * k) + [1.0] + [np.inf] * t + [m] * c + [1.0], dtype=np.float32)
+        return gymnasium.spaces.Box(low, high, dtype=np.float32)
+
+    def state(self) -> np.ndarray:
+        """The centralised state (PettingZoo's ``state()``): float32, shape ``state_space.shape`` = (2K + T + C + 2,).
+
+        Layout: the K UAV positions (x, y) normalised to the flight area, (q - centre) / half-width, in [-1, 1]; the
+        time left (N_u - 1 - n) / (N_u - 1) in [0, 1]; per target the log-CRB normalised as the observations are,
+        10 log(CRB_t / CRB_ref) (CRB_ref: the BS alone, fixed sensing beam); per CU the SINR margin
+        clip(SINR_dB - gamma_dB, -60, 60) / 10; the BS beam parameter rho in effect ([0, 1];
+        :data:`RHO_UNREPORTED` for ``bs.beam = "isac"``, whose rho the Scene picks inside the slot).
+        """
+        if not hasattr(self, "_last"):
+            raise RuntimeError("state() before the first reset(): call reset() first")
+        (cx, cy), (hx, hy) = self._center.tolist(), self._half.tolist()
+        parts = [c for x, y in self._xy for c in ((x - cx) / hx, (y - cy) / hy)]
+        parts.append((self.n_slots - self._t) / self.n_slots)
+        parts.extend(((np.log(self._last.crb) - self._log_crb_ref) * CRB_OBS_SCALE).tolist())
+        clip = STATE_MARGIN_CLIP_DB
+        thr_db = self.scenario.radio.sinr_threshold_db
+        parts.extend(min(max(v - thr_db, -clip), clip) / 10.0 for v in self._sinr_db.tolist())
+        parts.append(self._rho if self._rho is not None else RHO_UNREPORTED)
+        return np.array(parts, dtype=np.float32)
 
     def context(self, agent: str) -> AgentContext:
         """The kinematic context of a UAV agent (or the BS) for scripted policies."""
@@ -168,12 +284,13 @@ class UavIsacEnv(ParallelEnv):
         self._pos = self.start.copy()
         self._path = [self._pos.copy()]
         self._correction = np.zeros(self.n_uavs)
-        self._safety_status = "ok"
+        self._safety_code = SafetyStatus.OK
         self._power_request = None
         if seed is not None and hasattr(self.beamformer, "rng"):  # the SDR's Gaussian randomisation
             self.beamformer.rng = np.random.default_rng([seed, 0x5D4])
         self._last = self._evaluate(None, None)
-        self._crb_hist = [self._last.crb_mean]
+        self._outcome = None
+        self._crb_buf[0] = self._last.crb_mean
         self._derive()
         self._prev_log_crb = self._log_crb
         self._prev_dist = self._dist
@@ -202,12 +319,13 @@ class UavIsacEnv(ParallelEnv):
         res = self.safety.project(self._pos[:, :2], velocity, steps_left)
         self._pos[:, :2] = res.position  # p + v dt kept inside the area; exactly q_F after the last move (7e)
         self._correction = res.correction
-        self._safety_status = res.status
+        self._safety_code = safety_code(res.status)
         self._t += 1
         self._path.append(self._pos.copy())
         self._power_request = power
         self._last = self._evaluate(rho, power)
-        self._crb_hist.append(self._last.crb_mean)
+        self._outcome = None
+        self._crb_buf[self._t] = self._last.crb_mean
         self._derive()
 
         rewards, violated = self._rewards()
@@ -265,9 +383,11 @@ class UavIsacEnv(ParallelEnv):
         Distances and positions are kept as Python floats: for a few UAVs scalar arithmetic is cheaper than numpy
         calls on (K,) arrays and gives the same IEEE results (the distance is np.linalg.norm's sqrt(dx^2 + dy^2)).
         """
-        self._xy = [(p[0], p[1]) for p in self._pos.tolist()]
+        self._xy = xy = [(p[0], p[1]) for p in self._pos.tolist()]
         self._dist = [math.sqrt((x - gx) * (x - gx) + (y - gy) * (y - gy)) for (x, y), (gx, gy) in
-                      zip(self._xy, self._goal_list, strict=True)]
+                      zip(xy, self._goal_list, strict=True)]
+        self._min_sep = min((math.hypot(xi - xj, yi - yj) for i, (xi, yi) in enumerate(xy)
+                             for xj, yj in xy[i + 1:]), default=None)
         self._log_crb = float(np.log(self._last.crb_mean))
         self._sinr_db = 10.0 * np.log10(np.maximum(self._last.sinr, 1e-30))
 
@@ -326,28 +446,30 @@ class UavIsacEnv(ParallelEnv):
         return {a: obs[a] for a in self.agents}
 
     def _infos(self, violated: np.ndarray) -> dict[str, dict[str, Any]]:
+        """Numbers only, the same keys on every slot (class docstring); statuses as :mod:`marl_isac.status` codes."""
         out = self._last
         shared = {
             "slot": self._t,
             "crb": out.crb.copy(),
             "crb_mean": out.crb_mean,
+            "crb_time_avg": float(np.mean(self._crb_buf[: self._t + 1])),  # running (7a); np.mean as crb_history
             "sinr_db": self._sinr_db,
             "uav_power_w": out.uav_power.copy(),
-            "feasible": out.feasible,
+            "feasibility": int(Feasibility.FEASIBLE if out.feasible else Feasibility.INFEASIBLE),
+            "min_separation_m": self._min_sep if self._min_sep is not None else NO_PAIR_SEPARATION,
         }
         if self._rho is not None:
             shared["rho"] = self._rho
-        if self._t >= self.n_slots:
-            shared["crb_time_avg"] = float(np.mean(self._crb_hist))
+        safety = int(self._safety_code)
         infos: dict[str, dict[str, Any]] = {}
-        for k, agent in enumerate(self.uav_agents):
+        for k, (agent, bf) in enumerate(zip(self.uav_agents, out.status.tolist(), strict=True)):
             infos[agent] = {
                 **shared,
                 "position_m": self._pos[k].copy(),
                 "power_w": float(out.uav_power[k]),
-                "beamformer_status": str(out.status[k]),
+                "beamformer_status": int(beamformer_code(bf)),
                 "safety_correction": float(self._correction[k]),
-                "safety_status": self._safety_status,
+                "safety_status": safety,
                 "sinr_violation": bool(violated[k]),
             }
         infos["bs_0"] = dict(shared)
@@ -381,6 +503,16 @@ class UavIsacEnv(ParallelEnv):
         if matplotlib.get_backend().lower() != "agg":
             plt.pause(0.001)
         return None
+
+    def __getstate__(self) -> dict[str, Any]:
+        """Pickle state: everything but the human-mode figure (reopened by the next ``render()``).
+
+        The beamformer and the safety filter pickle themselves (solver handles are left behind and rebuilt on first
+        use); the generator's state travels, so the copy continues bit-identically.
+        """
+        state = self.__dict__.copy()
+        state["_fig"] = None
+        return state
 
     def close(self) -> None:
         """Close the human-mode figure, if any."""

@@ -1,13 +1,27 @@
-"""Single-agent Gymnasium view of the UAV-ISAC parallel environment.
+"""Gymnasium views of the UAV-ISAC parallel environment: one UAV learning, or all UAVs under one joint controller.
 
-:class:`SingleUavEnv` lets one UAV learn while every other agent (the BS and the other UAVs) follows a scripted
-policy, so that off-the-shelf single-agent libraries (Stable-Baselines3, CleanRL) train on it unchanged. It is
-registered as ``marl_isac/UavIsac-v0`` (see :mod:`marl_isac.envs`).
+Both are one implementation (:class:`_UavGymEnv`): a set of *learning* UAVs acts through the Gymnasium ``step``,
+every other agent (the BS and the UAVs not learning) follows a scripted policy.
+
+* :class:`SingleUavEnv` (``marl_isac/UavIsac-v0``): one UAV learns; its observation, action, reward and infos are
+  exactly those of that agent in the parallel env, so single-agent libraries (Stable-Baselines3, CleanRL) train on
+  it unchanged.
+* :class:`JointUavEnv` (``marl_isac/UavIsacJoint-v0``): the multi-UAV view, a centralised controller of all UAVs
+  (or a chosen subset). The action is the UAVs' actions concatenated in agent order (K x 2, or K x 3 for
+  ``mrt_power``), the observation their observations concatenated, the reward the team reward (the mean of the
+  UAVs' rewards, which equals each UAV's reward when the scenario sets ``reward.team_reward = true``). Its info
+  holds the slot-wide keys of the parallel env's infos plus the per-UAV keys stacked over the controlled UAVs
+  (``position_m`` (n, 3), ``power_w`` (n,), ...), numbers only.
+
+Episodes have a fixed horizon (``truncated`` after T_u / dt steps, never ``terminated``), so both views work with
+every autoreset mode of Gymnasium's vector envs; ``gymnasium.make_vec(..., vectorization_mode="async")`` builds the
+copies in worker processes (the default mode, ``AutoresetMode.NEXT_STEP``, is declared in the vector env's
+``metadata["autoreset_mode"]``).
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -20,10 +34,153 @@ from marl_isac.beamforming.base import Beamformer
 from marl_isac.config import Scenario
 from marl_isac.envs.uav_isac import UavIsacEnv
 
-__all__ = ["SingleUavEnv"]
+__all__ = ["JointUavEnv", "SingleUavEnv"]
 
 
-class SingleUavEnv(gymnasium.Env):
+class _UavGymEnv(gymnasium.Env):
+    """Some UAVs of :class:`~marl_isac.envs.uav_isac.UavIsacEnv` as one Gymnasium ``Env``, the other agents scripted.
+
+    Args:
+        scenario, beamformer, render_mode, **overrides: as for :class:`~marl_isac.envs.uav_isac.UavIsacEnv`.
+        learners: the learning UAVs (a non-empty, duplicate-free list of ``"uav_k"`` names, in any order);
+            ``None`` for all of them.
+        others: policies of (some of) the other agents, by agent name; the rest keep the defaults: the BS holds
+            ``FixedBeam(rho=1.0)`` and every UAV not learning flies ``StraightLine()``.
+    """
+
+    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": UavIsacEnv.metadata["render_fps"]}
+
+    def __init__(
+        self,
+        scenario: Scenario | str | Path,
+        beamformer: str | Beamformer | None,
+        learners: Sequence[str] | None,
+        others: Mapping[str, Policy] | None,
+        render_mode: str | None,
+        overrides: Mapping[str, Any],
+    ) -> None:
+        self.par_env = UavIsacEnv(scenario, beamformer=beamformer, render_mode=render_mode, **overrides)
+        par = self.par_env
+        learners = list(learners) if learners is not None else list(par.uav_agents)
+        for name in learners:
+            if name not in par.uav_agents:
+                raise ValueError(f"agent = {name!r}: must be one of the UAV agents {par.uav_agents}")
+        if not learners or len(set(learners)) != len(learners):
+            raise ValueError(f"agents = {learners}: must be a non-empty list of distinct UAV agents of "
+                             f"{par.uav_agents}")
+        self.learners = learners
+        policies: dict[str, Policy] = {a: StraightLine() for a in par.uav_agents if a not in learners}
+        policies["bs_0"] = FixedBeam(rho=1.0)
+        for name, policy in (others or {}).items():
+            if name not in policies:
+                raise ValueError(f"others[{name!r}]: not a scripted agent; the others are {sorted(policies)} "
+                                 f"(learning: {learners})")
+            if not callable(getattr(policy, "act", None)):
+                raise TypeError(f"others[{name!r}] = {policy!r}: must have an act(obs, ctx, deterministic) method")
+            policies[name] = policy
+        self.others: dict[str, Policy] = policies
+        self.render_mode = render_mode
+        spaces = [par.action_space(a) for a in learners]
+        self._cuts = np.cumsum([0, *(sp.shape[0] for sp in spaces)]).tolist()
+        if len(learners) == 1:
+            self.observation_space = par.observation_space(learners[0])
+            self.action_space = spaces[0]
+        else:
+            obs_spaces = [par.observation_space(a) for a in learners]
+            self.observation_space = gymnasium.spaces.Box(
+                np.concatenate([sp.low for sp in obs_spaces]), np.concatenate([sp.high for sp in obs_spaces]),
+                dtype=np.float32)
+            self.action_space = gymnasium.spaces.Box(
+                np.concatenate([sp.low for sp in spaces]), np.concatenate([sp.high for sp in spaces]),
+                dtype=np.float32)
+        self._obs: dict[str, np.ndarray] = {}
+
+    @property
+    def scenario(self) -> Scenario:
+        """The parallel env's validated scenario."""
+        return self.par_env.scenario
+
+    # ------------------------------------------------------------------------------------------------ joining
+    def _join_obs(self, obs: Mapping[str, np.ndarray]) -> np.ndarray:
+        if len(self.learners) == 1:
+            return obs[self.learners[0]]
+        return np.concatenate([obs[a] for a in self.learners])
+
+    def _join_info(self, infos: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
+        if len(self.learners) == 1:
+            return infos[self.learners[0]]
+        shared = infos["bs_0"]  # the slot-wide keys
+        out = dict(shared)
+        per_uav = [infos[a] for a in self.learners]
+        for key in per_uav[0]:
+            if key not in shared:
+                out[key] = np.array([info[key] for info in per_uav])
+        return out
+
+    def _split_action(self, action: Any) -> dict[str, Any]:
+        if len(self.learners) == 1:
+            return {self.learners[0]: action}
+        from marl_isac.errors import ActionError
+
+        shape = self.action_space.shape
+        try:
+            a = np.asarray(action)
+        except Exception:  # noqa: BLE001 - anything that is not array-like
+            raise ActionError(f"action = {action!r}: must be an array of shape {shape}") from None
+        if a.shape != shape:
+            raise ActionError(f"action has shape {a.shape}: must be {shape} (the actions of {self.learners} "
+                              f"concatenated)")
+        c = self._cuts
+        return {name: a[c[i]:c[i + 1]] for i, name in enumerate(self.learners)}
+
+    # ------------------------------------------------------------------------------------------------ API
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
+        """Start an episode; ``seed`` seeds the fading generator (``None`` continues the current one)."""
+        self._obs, infos = self.par_env.reset(seed=seed, options=options)
+        # one generator for the whole episode: the parallel env's, which draws the fading
+        self._np_random = self.par_env.np_random
+        self._np_random_seed = self.par_env._np_random_seed
+        return self._join_obs(self._obs), self._join_info(infos)
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """One slot: ``action`` for the learning UAV(s), scripted actions for the others.
+
+        Raises :class:`~marl_isac.errors.ActionError` for a malformed action, RuntimeError after the episode ended.
+        """
+        par = self.par_env
+        if not par.agents:
+            raise RuntimeError("step() called on a finished episode (or before reset()): call reset() first")
+        own = self._split_action(action)
+        actions: dict[str, Any] = {
+            name: policy.act(self._obs.get(name), par.context(name), True)
+            for name, policy in self.others.items()
+            if name in par.agents
+        }
+        actions.update(own)
+        self._obs, rewards, terminations, truncations, infos = par.step(actions)
+        first = self.learners[0]
+        if len(self.learners) == 1:
+            reward = float(rewards[first])
+        else:
+            reward = float(np.mean([rewards[a] for a in self.learners]))
+        return (
+            self._join_obs(self._obs),
+            reward,
+            bool(terminations[first]),
+            bool(truncations[first]),
+            self._join_info(infos),
+        )
+
+    def render(self) -> np.ndarray | None:
+        """Delegated to the parallel env: an (H, W, 3) uint8 frame for ``"rgb_array"``, a figure for ``"human"``."""
+        return self.par_env.render()
+
+    def close(self) -> None:
+        """Close the parallel env (its human-mode figure); safe to call twice."""
+        self.par_env.close()
+
+
+class SingleUavEnv(_UavGymEnv):
     """One UAV of :class:`~marl_isac.envs.uav_isac.UavIsacEnv` as a Gymnasium ``Env``; the other agents scripted.
 
     Args:
@@ -41,8 +198,6 @@ class SingleUavEnv(gymnasium.Env):
     own ``np_random``.
     """
 
-    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": UavIsacEnv.metadata["render_fps"]}
-
     def __init__(
         self,
         scenario: Scenario | str | Path = "paper",
@@ -52,67 +207,31 @@ class SingleUavEnv(gymnasium.Env):
         render_mode: str | None = None,
         **overrides: Any,
     ) -> None:
-        self.par_env = UavIsacEnv(scenario, beamformer=beamformer, render_mode=render_mode, **overrides)
-        par = self.par_env
-        if agent not in par.uav_agents:
-            raise ValueError(f"agent = {agent!r}: must be one of the UAV agents {par.uav_agents}")
+        super().__init__(scenario, beamformer, [agent], others, render_mode, overrides)
         self.agent = agent
-        policies: dict[str, Policy] = {a: StraightLine() for a in par.uav_agents if a != agent}
-        policies["bs_0"] = FixedBeam(rho=1.0)
-        for name, policy in (others or {}).items():
-            if name not in policies:
-                raise ValueError(
-                    f"others[{name!r}]: not a scripted agent; the others are {sorted(policies)} (agent = {agent!r})"
-                )
-            if not callable(getattr(policy, "act", None)):
-                raise TypeError(f"others[{name!r}] = {policy!r}: must have an act(obs, ctx, deterministic) method")
-            policies[name] = policy
-        self.others: dict[str, Policy] = policies
-        self.render_mode = render_mode
-        self.observation_space = par.observation_space(agent)
-        self.action_space = par.action_space(agent)
-        self._obs: dict[str, np.ndarray] = {}
 
-    @property
-    def scenario(self) -> Scenario:
-        """The parallel env's validated scenario."""
-        return self.par_env.scenario
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
-        """Start an episode; ``seed`` seeds the fading generator (``None`` continues the current one)."""
-        self._obs, infos = self.par_env.reset(seed=seed, options=options)
-        # one generator for the whole episode: the parallel env's, which draws the fading
-        self._np_random = self.par_env.np_random
-        self._np_random_seed = self.par_env._np_random_seed
-        return self._obs[self.agent], infos[self.agent]
+class JointUavEnv(_UavGymEnv):
+    """All (or some) UAVs of :class:`~marl_isac.envs.uav_isac.UavIsacEnv` under one joint controller (see the module).
 
-    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        """One slot: ``action`` for the learning UAV, scripted actions for the others.
+    Args:
+        scenario, beamformer, others, render_mode, **overrides: as for :class:`SingleUavEnv`.
+        agents: the controlled UAVs, in the order of the concatenation; ``None`` takes all of them.
 
-        Raises :class:`~marl_isac.errors.ActionError` for a malformed action, RuntimeError after the episode ended.
-        """
-        par = self.par_env
-        if not par.agents:
-            raise RuntimeError("step() called on a finished episode (or before reset()): call reset() first")
-        actions: dict[str, Any] = {
-            name: policy.act(self._obs.get(name), par.context(name), True)
-            for name, policy in self.others.items()
-            if name in par.agents
-        }
-        actions[self.agent] = action
-        self._obs, rewards, terminations, truncations, infos = par.step(actions)
-        return (
-            self._obs[self.agent],
-            float(rewards[self.agent]),
-            bool(terminations[self.agent]),
-            bool(truncations[self.agent]),
-            infos[self.agent],
-        )
+    Action: Box, the controlled UAVs' actions concatenated; observation: Box, their observations concatenated;
+    reward: the mean of their rewards (the team reward); info: the slot-wide info keys, plus every per-UAV key as an
+    array over the controlled UAVs. Truncated after T_u / dt steps, never terminated.
+    """
 
-    def render(self) -> np.ndarray | None:
-        """Delegated to the parallel env: an (H, W, 3) uint8 frame for ``"rgb_array"``, a figure for ``"human"``."""
-        return self.par_env.render()
-
-    def close(self) -> None:
-        """Close the parallel env (its human-mode figure); safe to call twice."""
-        self.par_env.close()
+    def __init__(
+        self,
+        scenario: Scenario | str | Path = "two_uav",
+        beamformer: str | Beamformer | None = None,
+        agents: Sequence[str] | None = None,
+        others: Mapping[str, Policy] | None = None,
+        render_mode: str | None = None,
+        **overrides: Any,
+    ) -> None:
+        if isinstance(agents, str):
+            raise ValueError(f"agents = {agents!r}: must be a list of UAV agents (or None for all)")
+        super().__init__(scenario, beamformer, agents, others, render_mode, overrides)

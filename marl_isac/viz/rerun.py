@@ -177,8 +177,8 @@ class _Buffer:
     crb: list[np.ndarray] = field(default_factory=list)  # (T,)
     sinr_db: list[np.ndarray] = field(default_factory=list)  # (C,)
     power: list[np.ndarray] = field(default_factory=list)  # (K,)
-    correction: list[list[float]] = field(default_factory=list)  # (K,)
-    outcomes: list[Any] = field(default_factory=list)  # SlotOutcome
+    correction: list[np.ndarray] = field(default_factory=list)  # (K,)
+    outcomes: list[Any] = field(default_factory=list)  # EnvOutcome (env.last_outcome)
     reward_slots: list[int] = field(default_factory=list)
     reward_steps: list[int] = field(default_factory=list)
     reward_episodes: list[int] = field(default_factory=list)
@@ -334,6 +334,9 @@ class RerunRecorder:
                 infos: Mapping[str, Mapping[str, Any]]) -> None:
         """Hook of :func:`marl_isac.evaluate.rollout`: buffer one slot (the reset slot has empty ``rewards``).
 
+        The slot's data come from ``env.last_outcome`` (:class:`~marl_isac.envs.uav_isac.EnvOutcome`); ``infos``
+        is accepted for the hook's signature and not read.
+
         A new episode starts at slot 0 (or whenever the slot index does not increase); the buffer is sent after
         ``flush_episodes`` finished episodes (``env.agents`` empty), every ``flush_every`` slots, and on close.
         """
@@ -342,8 +345,8 @@ class RerunRecorder:
         if self._scene_env != id(env):
             self._flush()  # the buffered slots belong to the previous env
             self.log_scene(env)
-        info = infos.get("bs_0") or next(iter(infos.values()))
-        slot = int(info["slot"])
+        out = env.last_outcome  # the public, typed outcome of the slot (beams, CRB, SINR, positions, statuses)
+        slot = int(out.slot)
         b = self._buf
         if slot == 0 or slot <= self._last_slot or self.episode < 0:
             self.episode = self._next_episode
@@ -358,12 +361,12 @@ class RerunRecorder:
         b.ends.append(end)
         b.traj_start.append(self._ep_start)
         b.pidx.append(len(b.path))
-        b.path.append(env.positions)
-        b.crb.append(info["crb"])
-        b.sinr_db.append(info["sinr_db"])
-        b.power.append(info["uav_power_w"])
-        b.correction.append([float(infos[a]["safety_correction"]) if a in infos else 0.0 for a in env.uav_agents])
-        b.outcomes.append(env._last)
+        b.path.append(out.positions_m)
+        b.crb.append(out.crb)
+        b.sinr_db.append(out.sinr_db)
+        b.power.append(out.uav_power_w)
+        b.correction.append(out.safety_correction)
+        b.outcomes.append(out)
         if rewards:
             b.reward_slots.append(slot)
             b.reward_steps.append(self._step)
@@ -435,8 +438,8 @@ class RerunRecorder:
         k_uav = pos.shape[1]
         w_u = np.stack([o.w_u for o in b.outcomes])  # (N, K, L)
         w_b = np.stack([o.w_b for o in b.outcomes])  # (N, M)
-        a_t = np.stack([o.csi.a_target for o in b.outcomes])  # (N, K, T, L)
-        a_bs = np.stack([o.csi.a_bs for o in b.outcomes])  # (N, K, L)
+        a_t = np.stack([o.physics.csi.a_target for o in b.outcomes])  # (N, K, T, L)
+        a_bs = np.stack([o.physics.csi.a_bs for o in b.outcomes])  # (N, K, L)
         n_uav = w_u.shape[-1]
         tgt = sc.target_pos
         p_max = sc.p_max

@@ -1,0 +1,76 @@
+"""Status codes of the environment's infos: the one table that maps every component's status string to a number.
+
+Infos hold numbers only (so that TorchRL, Gymnasium's vector envs, SuperSuit and Ray can stack them); the
+components (beamformers, the safety filter) report strings, and :class:`~marl_isac.envs.uav_isac.UavIsacEnv` turns
+them into these codes through :func:`beamformer_code` and :func:`safety_code`. ``env.last_outcome`` keeps the enums.
+
+=====================  ====  ======================  ================================================================
+info key               code  name                    meaning
+=====================  ====  ======================  ================================================================
+``beamformer_status``  0     ``OK``                  (per UAV) the beamformer designed this UAV's AN beam
+``beamformer_status``  1     ``SILENT``              w_u = 0: beamformer ``off``, or no null-space direction reaches a
+                                                     target
+``beamformer_status``  2     ``INFEASIBLE``          w_u = 0: a CU is below gamma even without AN (12b)
+``beamformer_status``  3     ``FALLBACK``            the SDR solver failed; a simpler beamformer answered
+``safety_status``      0     ``OK``                  (per slot) the safety QP (or its exact closed form) met every
+                                                     constraint
+``safety_status``      1     ``SEPARATION_RELAXED``  the QP with separation was infeasible; solved without it
+``safety_status``      2     ``FALLBACK``            OSQP failed; the per-UAV projection ignoring separation
+``feasibility``        0     ``FEASIBLE``            (per slot) every CU meets gamma with the UAVs silent
+``feasibility``        1     ``INFEASIBLE``          some CU is below gamma even without AN (the UAVs stay silent)
+=====================  ====  ======================  ================================================================
+
+A status string without a code here is a programming error and raises :class:`KeyError` naming the string.
+"""
+
+from __future__ import annotations
+
+from enum import IntEnum
+
+__all__ = ["BeamformerStatus", "Feasibility", "SafetyStatus", "beamformer_code", "safety_code"]
+
+
+class BeamformerStatus(IntEnum):
+    """Per-UAV outcome of the beamformer service (the strings of :mod:`marl_isac.beamforming.base`)."""
+
+    OK = 0
+    SILENT = 1
+    INFEASIBLE = 2
+    FALLBACK = 3
+
+
+class SafetyStatus(IntEnum):
+    """Outcome of the slot's safety projection (the strings of :class:`marl_isac.envs.safety.SafetyResult`)."""
+
+    OK = 0
+    SEPARATION_RELAXED = 1
+    FALLBACK = 2
+
+
+class Feasibility(IntEnum):
+    """Whether the slot's BS beam leaves every CU above gamma without any AN (the budget I_c >= 0 for every c)."""
+
+    FEASIBLE = 0
+    INFEASIBLE = 1
+
+
+_BEAMFORMER = {s.name.lower(): s for s in BeamformerStatus}
+_SAFETY = {s.name.lower(): s for s in SafetyStatus}
+
+
+def beamformer_code(status: str) -> BeamformerStatus:
+    """The code of a beamformer status string (``"ok"``, ``"silent"``, ``"infeasible"``, ``"fallback"``)."""
+    try:
+        return _BEAMFORMER[status]
+    except KeyError:
+        raise KeyError(f"beamformer status {status!r} has no code in marl_isac.status (known: "
+                       f"{', '.join(_BEAMFORMER)})") from None
+
+
+def safety_code(status: str) -> SafetyStatus:
+    """The code of a safety-filter status string (``"ok"``, ``"separation_relaxed"``, ``"fallback"``)."""
+    try:
+        return _SAFETY[status]
+    except KeyError:
+        raise KeyError(f"safety status {status!r} has no code in marl_isac.status (known: "
+                       f"{', '.join(_SAFETY)})") from None
