@@ -4,20 +4,15 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from enum import IntEnum
 from typing import NamedTuple, Protocol
 
 import numpy as np
 
+from marl_isac.status import BeamformerStatus
 
-class BeamStatus(IntEnum):
-    """A beamformer's status per UAV and slot, stored as small integers (int8 arrays, batched like the beams)."""
-
-    OK = 0  #: the beam solves the beamformer's problem
-    SILENT = 1  #: beamformer off, or no direction in the null space reaches the target
-    INFEASIBLE = 2  #: a CU is below gamma even without AN: the UAVs stay silent (w = 0)
-    FALLBACK = 3  #: the solver failed; a simpler beamformer answered
-
+#: A beamformer's status per UAV and slot, stored as small integers (int8 arrays, batched like the beams); the one
+#: table of codes is :class:`marl_isac.status.BeamformerStatus`.
+BeamStatus = BeamformerStatus
 
 STATUS_OK = BeamStatus.OK
 STATUS_INFEASIBLE = BeamStatus.INFEASIBLE
