@@ -101,14 +101,42 @@ class BeamformerResult(NamedTuple):
 
 
 class Beamformer(Protocol):
-    """A beamformer service: called by the environment once per slot for all UAVs."""
+    """A beamformer service: called by the environment once per slot for all UAVs (and all copies of a batch).
+
+    Besides the call, a beamformer declares what it needs, so that the environment never tests its name:
+    ``agent_power`` (the UAV agents choose each UAV's AN power; their action gets a third component),
+    ``stateful`` (it carries random state: the vector environment keeps one instance per copy and reseeds it with
+    ``reset(seed)`` when the copy is reset with a seed), ``max_targets`` / ``max_cus`` (the largest T and C it
+    solves, None for any).
+    """
 
     name: str
+    agent_power: bool
+    stateful: bool
+    max_targets: int | None
+    max_cus: int | None
+
+    def reset(self, seed: int | list[int] | None) -> None:
+        """Reseed the beamformer's random state (a no-op for deterministic beamformers)."""
+        ...
 
     def __call__(self, csi: SlotCSI, power: np.ndarray | None = None) -> BeamformerResult:
         """Return the UAV beams for this slot (or batch of slots); ``power`` (..., K) is used only by agent-powered
         MRT."""
         ...
+
+
+class BeamformerBase:
+    """Defaults of the :class:`Beamformer` declarations: deterministic, beamformer-chosen power, any T and C."""
+
+    name = "base"
+    agent_power = False
+    stateful = False
+    max_targets: int | None = None
+    max_cus: int | None = None
+
+    def reset(self, seed: int | list[int] | None) -> None:
+        """Nothing to reseed."""
 
 
 def uav_gain(csi: SlotCSI, w: np.ndarray) -> np.ndarray:

@@ -19,6 +19,7 @@ from marl_isac.beamforming.base import (
     STATUS_INFEASIBLE,
     STATUS_OK,
     STATUS_SILENT,
+    BeamformerBase,
     BeamformerResult,
     BeamformerUnsupported,
     SlotCSI,
@@ -83,7 +84,7 @@ def exact_beams(
     return project(a_bs, w), gain  # re-projection removes the rounding left along a_t(theta_bu), (12c)
 
 
-class ExactBeamformer:
+class ExactBeamformer(BeamformerBase):
     """Closed-form optimum of (12) for one target and one CU, any number of UAVs (Sec. III-A), batched.
 
     Accepts a :class:`SlotCSI` with any leading batch axes ``...``; one UAV uses :func:`exact_beams` directly, K UAVs
@@ -92,6 +93,8 @@ class ExactBeamformer:
     """
 
     name = "exact"
+    max_targets = 1
+    max_cus = 1
 
     def __init__(self, bisection_steps: int = 80) -> None:
         self.bisection_steps = bisection_steps

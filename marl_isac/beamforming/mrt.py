@@ -8,6 +8,7 @@ from marl_isac.beamforming.base import (
     STATUS_INFEASIBLE,
     STATUS_OK,
     STATUS_SILENT,
+    BeamformerBase,
     BeamformerResult,
     SlotCSI,
     interference,
@@ -29,7 +30,7 @@ def mrt_directions(csi: SlotCSI) -> np.ndarray:
     return np.where(norm > 1e-12 * scale, d / np.where(norm > 0, norm, 1.0), 0.0)
 
 
-class MRTBeamformer:
+class MRTBeamformer(BeamformerBase):
     """Benchmark 3 (``agent_power=False``): the largest power on the MRT direction that keeps every CU at gamma,
     scaled jointly for all UAVs. Benchmark 4 (``agent_power=True``): the power is the agent's action, passed as
     ``power`` (..., K) in W; the environment checks (12b) and penalises or clips by configuration. Batched over the
@@ -60,7 +61,7 @@ class MRTBeamformer:
         return BeamformerResult(np.sqrt(scale)[..., None, None] * full, status)
 
 
-class OffBeamformer:
+class OffBeamformer(BeamformerBase):
     """Benchmark 1: the UAVs send nothing (the ISAC system without UAV assistance)."""
 
     name = "off"

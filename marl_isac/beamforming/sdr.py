@@ -48,6 +48,7 @@ from marl_isac.beamforming.base import (
     STATUS_INFEASIBLE,
     STATUS_OK,
     STATUS_SILENT,
+    BeamformerBase,
     BeamformerResult,
     SlotCSI,
     per_slot,
@@ -139,7 +140,7 @@ def polish(csi: SlotCSI, w: np.ndarray) -> np.ndarray:
     return w
 
 
-class SDRBeamformer:
+class SDRBeamformer(BeamformerBase):
     """Algorithm 1 (SDR (14) + rank-one recovery) for K UAVs, T targets and C CUs jointly.
 
     ``n_randomizations`` is N_gr of Algorithm 1, ``seed`` seeds the instance's Gaussian-randomisation generator,
@@ -150,6 +151,7 @@ class SDRBeamformer:
     """
 
     name = "sdr"
+    stateful = True  # the Gaussian randomisation draws from self.rng
 
     def __init__(
         self, n_randomizations: int = 100, seed: int = 0, solver: str = "CLARABEL", refine: bool = True
@@ -174,6 +176,10 @@ class SDRBeamformer:
         state = self.__dict__.copy()
         state["_cache"] = {}
         return state
+
+    def reset(self, seed: int | list[int] | None) -> None:
+        """Reseed the Gaussian randomisation's generator."""
+        self.rng = np.random.default_rng(seed)
 
     def compiled(self, n_uavs: int, n_targets: int, n_cus: int, n_ant: int) -> _Compiled:
         """The cached cvxpy problem for this shape (built on first use)."""

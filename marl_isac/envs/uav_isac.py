@@ -18,35 +18,35 @@ pickles (pickle and cloudpickle), and the copy continues bit-identically. docs/e
 
 from __future__ import annotations
 
-import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import gymnasium
 import numpy as np
-from gymnasium.utils import seeding
 from pettingzoo import ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec
 
 from marl_isac.agents.policy import AgentContext
-from marl_isac.beamforming import make_beamformer
 from marl_isac.beamforming.base import Beamformer
-from marl_isac.config import Scenario, load_scenario
-from marl_isac.envs.safety import SafetyFilter
+from marl_isac.config import Scenario
+from marl_isac.envs.vector import (
+    CRB_OBS_SCALE,
+    NO_PAIR_SEPARATION,
+    RHO_UNREPORTED,
+    STATE_MARGIN_CLIP_DB,
+    VectorUavIsacEnv,
+)
 from marl_isac.errors import ActionError
-from marl_isac.scene import Scene, SlotOutcome
-from marl_isac.status import BeamformerStatus, Feasibility, SafetyStatus, safety_code
+from marl_isac.scene import SlotOutcome
+from marl_isac.status import BeamformerStatus, Feasibility, SafetyStatus
 
-#: log-CRB observations are log(CRB / CRB_bs_only) times this factor, so that a 10 % CRB change is about 1.
-CRB_OBS_SCALE = 10.0
-#: the SINR margin SINR_dB - gamma_dB in :meth:`UavIsacEnv.state` is clipped to +-this many dB (then divided by 10)
-STATE_MARGIN_CLIP_DB = 60.0
-#: ``min_separation_m`` of the infos when there is no UAV pair (K = 1): a negative distance cannot occur, and unlike
-#: +inf or NaN it stays valid strict JSON; :attr:`EnvOutcome.min_separation_m` is ``None`` then
-NO_PAIR_SEPARATION = -1.0
-#: ``rho`` in :meth:`UavIsacEnv.state` when ``bs.beam = "isac"`` (the Scene picks rho inside the slot, unreported)
-RHO_UNREPORTED = -1.0
+__all__ = [
+    "CRB_OBS_SCALE", "NO_PAIR_SEPARATION", "RHO_UNREPORTED", "STATE_MARGIN_CLIP_DB", "EnvOutcome", "UavIsacEnv",
+    "env", "parallel_env",
+]
+
 
 
 @dataclass(frozen=True)
@@ -118,362 +118,131 @@ class UavIsacEnv(ParallelEnv):
         scenario: Scenario | str | Path = "paper",
         beamformer: str | Beamformer | None = None,
         render_mode: str | None = None,
-        **overrides: Any,
+        overrides: Mapping[str, Any] | None = None,
+        **extra_overrides: Any,
     ) -> None:
-        if isinstance(scenario, Scenario):
-            from marl_isac.config import with_overrides
-
-            self.scenario = with_overrides(scenario, overrides) if overrides else scenario
-        else:
-            self.scenario = load_scenario(scenario, **overrides)
+        if extra_overrides:  # the keyword form of the same dotted keys
+            overrides = {**(overrides or {}), **extra_overrides}
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode = {render_mode!r}: must be one of {self.metadata['render_modes']} or None")
         self.render_mode = render_mode
-        s = self.scenario
-        if beamformer is None:
-            beamformer = s.beamformer.kind
-        if isinstance(beamformer, str):
-            beamformer = make_beamformer(beamformer, n_randomizations=s.beamformer.n_randomizations)
-        self.beamformer: Beamformer = beamformer
-        self.agent_power = getattr(beamformer, "name", "") == "mrt_power"
-        self._mrt_safe = make_beamformer("mrt")
-        self._fixed_rho = {"sensing": 1.0, "mrt_cu": 0.0, "param": s.bs.beam_param}.get(s.bs.beam)
-        self.scene = Scene(s)
-        self.n_uavs = s.n_uavs
-        self.uav_agents = [f"uav_{k}" for k in range(self.n_uavs)]
-        self.possible_agents = [*self.uav_agents, "bs_0"]
+        self.vector = vec = VectorUavIsacEnv(scenario, 1, beamformer=beamformer, overrides=overrides)
+        self.scenario = vec.scenario
+        self.beamformer = vec.beamformer
+        self.agent_power = vec.agent_power
+        self.scene = vec.scene
+        self.n_uavs = vec.n_uavs
+        self.uav_agents = vec.uav_agents
+        self.possible_agents = vec.possible_agents
         self.agents: list[str] = []
-        self.n_slots = s.n_slots
-        self.dt = s.dt_s
-        self.v_max = s.v_max_mps
-        self.start = np.array([u.start_m for u in s.uavs], dtype=float)  # (K, 3)
-        self.goal = np.array([u.end_m for u in s.uavs], dtype=float)
-        self._goal_list = [(float(g[0]), float(g[1])) for g in self.goal]
-        self.safety = SafetyFilter(
-            n_uavs=self.n_uavs, v_max=self.v_max, dt=self.dt, speed_norm=s.speed_norm, area_x=tuple(s.area_x_m),
-            area_y=tuple(s.area_y_m), min_separation=s.min_separation_m, goals=self.goal[:, :2],
-        )
-        self._center = np.array([np.mean(s.area_x_m), np.mean(s.area_y_m)])
-        self._half = np.array([np.ptp(s.area_x_m), np.ptp(s.area_y_m)]) / 2.0
-        self._diag = float(np.hypot(*(2 * self._half)))
-        # reference CRB: the BS alone (no UAV), with the fixed sensing beam
-        self.crb_ref = float(np.mean(self._bs_only_crb()))
-        self._log_crb_ref = float(np.log(self.crb_ref))
-
-        obs = s.observation
-        self._uav_obs_dim = 4 + int(obs.time_left) + 2 * (self.n_uavs - 1) * int(obs.other_uavs) + int(obs.own_power)
-        act_dim = 3 if self.agent_power else 2
-        self._observation_spaces = {a: self._box(self._uav_obs_dim) for a in self.uav_agents}
-        self._observation_spaces["bs_0"] = self._box(2 + s.n_cus)
-        self._action_spaces = {
-            a: gymnasium.spaces.Box(-1.0, 1.0, shape=(act_dim,), dtype=np.float32) for a in self.uav_agents
-        }
-        self._action_spaces["bs_0"] = gymnasium.spaces.Box(0.0, 1.0, shape=(1,), dtype=np.float32)
-        self.np_random, self._np_random_seed = seeding.np_random(None)
+        self.n_slots, self.dt, self.v_max = vec.n_slots, vec.dt, vec.v_max
+        self.start, self.goal = vec.start, vec.goal
+        self.safety = vec.safety[0]
+        self.crb_ref = vec.crb_ref
+        self.state_space = vec.state_space
+        self._np_random_seed: int | None = None
         self._fig = None
         self._outcome: EnvOutcome | None = None
-        self._crb_buf = np.empty(self.n_slots + 1)  # crb_mean of every visited position, filled up to slot _t
-        self.state_space = self._make_state_space()
 
     # ------------------------------------------------------------------------------------------------ spaces
-    @staticmethod
-    def _box(n: int) -> gymnasium.spaces.Box:
-        return gymnasium.spaces.Box(-np.inf, np.inf, shape=(n,), dtype=np.float32)
-
     def observation_space(self, agent: str) -> gymnasium.spaces.Box:
         """The (cached) observation space of ``agent``."""
-        return self._observation_spaces[agent]
+        return self.vector.observation_spaces[agent]
 
     def action_space(self, agent: str) -> gymnasium.spaces.Box:
         """The (cached) action space of ``agent``."""
-        return self._action_spaces[agent]
+        return self.vector.action_spaces[agent]
 
     # ------------------------------------------------------------------------------------------------ state
     @property
+    def np_random(self) -> np.random.Generator:
+        """The fading generator (seeded by ``reset(seed=...)``)."""
+        return self.vector.np_random[0]
+
+    @property
     def positions(self) -> np.ndarray:
         """Current UAV positions (K, 3), metres."""
-        return self._pos.copy()
+        return self.vector.current.pos[0].copy()
 
     @property
     def steps_left(self) -> int:
         """Moves left before the horizon."""
-        return self.n_slots - self._t
+        return self.n_slots - self.vector.t
 
     @property
     def trajectory(self) -> np.ndarray:
         """Positions visited so far, (n + 1, K, 3)."""
-        return np.array(self._path)
+        return self.vector.trajectory[:, 0]
 
     @property
     def crb_history(self) -> np.ndarray:
         """Mean-over-targets CRB of every visited position so far (rad^2); its mean is (7a)."""
-        return self._crb_buf[: self._t + 1].copy()
+        return self.vector.crb_history[0]
 
     @property
     def last_outcome(self) -> EnvOutcome:
         """The typed outcome of the last slot (the reset slot right after ``reset()``); built once per slot."""
         if self._outcome is None:
-            if not hasattr(self, "_last"):
-                raise RuntimeError("last_outcome before the first reset(): call reset() first")
-            out = self._last
+            st = self.vector.current
+            out = st.outcome
+            rho = None if st.rho is None else float(st.rho[0])
+            min_sep = float(st.min_sep[0]) if self.n_uavs > 1 else None
+            physics = SlotOutcome(w_b=out.w_b[0], w_u=out.w_u[0], status=out.status[0], crb=out.crb[0],
+                                  sinr=out.sinr[0], uav_power=out.uav_power[0], budget=out.budget[0],
+                                  csi=out.csi.at((0,)))
             self._outcome = EnvOutcome(
-                slot=self._t, positions_m=self._pos.copy(), w_b=out.w_b, w_u=out.w_u, rho=self._rho,
-                crb=out.crb, crb_mean=out.crb_mean, sinr=out.sinr, sinr_db=self._sinr_db,
-                uav_power_w=out.uav_power, beamformer_status=tuple(BeamformerStatus(x) for x in out.status.tolist()),
-                safety_status=self._safety_code, safety_correction=self._correction.copy(),
-                feasibility=Feasibility.FEASIBLE if out.feasible else Feasibility.INFEASIBLE,
-                min_separation_m=self._min_sep, physics=out,
+                slot=st.t, positions_m=st.pos[0].copy(), w_b=physics.w_b, w_u=physics.w_u, rho=rho,
+                crb=physics.crb, crb_mean=physics.crb_mean, sinr=physics.sinr, sinr_db=st.sinr_db[0],
+                uav_power_w=physics.uav_power,
+                beamformer_status=tuple(BeamformerStatus(x) for x in physics.status.tolist()),
+                safety_status=SafetyStatus(int(st.safety[0])), safety_correction=st.correction[0].copy(),
+                feasibility=Feasibility.FEASIBLE if physics.feasible else Feasibility.INFEASIBLE,
+                min_separation_m=min_sep, physics=physics,
             )
         return self._outcome
-
-    def _make_state_space(self) -> gymnasium.spaces.Box:
-        """The Box of :meth:`state`: exact bounds where the layout guarantees them, unbounded log-CRBs."""
-        k, t, c = self.n_uavs, len(self.scenario.targets), self.scenario.n_cus
-        m = STATE_MARGIN_CLIP_DB / 10.0
-        rho_low = RHO_UNREPORTED if self.scenario.bs.beam == "isac" else 0.0
-        low = np.array([-1.0] * (2 * k) + [0.0] + [-np.inf] * t + [-m] * c + [rho_low], dtype=np.float32)
-        high = np.array([1.0] * (2 * k) + [1.0] + [np.inf] * t + [m] * c + [1.0], dtype=np.float32)
-        return gymnasium.spaces.Box(low, high, dtype=np.float32)
 
     def state(self) -> np.ndarray:
         """The centralised state (PettingZoo's ``state()``): float32, shape ``state_space.shape`` = (2K + T + C + 2,).
 
-        Layout: the K UAV positions (x, y) normalised to the flight area, (q - centre) / half-width, in [-1, 1]; the
-        time left (N_u - 1 - n) / (N_u - 1) in [0, 1]; per target the log-CRB normalised as the observations are,
-        10 log(CRB_t / CRB_ref) (CRB_ref: the BS alone, fixed sensing beam); per CU the SINR margin
-        clip(SINR_dB - gamma_dB, -60, 60) / 10; the BS beam parameter rho in effect ([0, 1];
-        :data:`RHO_UNREPORTED` for ``bs.beam = "isac"``, whose rho the Scene picks inside the slot).
+        Layout (see :meth:`VectorUavIsacEnv.state`): the K UAV positions (x, y) normalised to the flight area, the
+        time left, per target the normalised log-CRB, per CU the clipped SINR margin, the BS beam parameter.
         """
-        if not hasattr(self, "_last"):
-            raise RuntimeError("state() before the first reset(): call reset() first")
-        (cx, cy), (hx, hy) = self._center.tolist(), self._half.tolist()
-        parts = [c for x, y in self._xy for c in ((x - cx) / hx, (y - cy) / hy)]
-        parts.append((self.n_slots - self._t) / self.n_slots)
-        parts.extend(((np.log(self._last.crb) - self._log_crb_ref) * CRB_OBS_SCALE).tolist())
-        clip = STATE_MARGIN_CLIP_DB
-        thr_db = self.scenario.radio.sinr_threshold_db
-        parts.extend(min(max(v - thr_db, -clip), clip) / 10.0 for v in self._sinr_db.tolist())
-        parts.append(self._rho if self._rho is not None else RHO_UNREPORTED)
-        return np.array(parts, dtype=np.float32)
+        return self.vector.state()[0]
 
     def context(self, agent: str) -> AgentContext:
         """The kinematic context of a UAV agent (or the BS) for scripted policies."""
-        k = self.uav_agents.index(agent) if agent in self.uav_agents else -1
-        pos = self._pos[k, :2].copy() if k >= 0 else np.zeros(2)
-        goal = self.goal[k, :2].copy() if k >= 0 else np.zeros(2)
-        return AgentContext(
-            agent=agent, index=k, position=pos, goal=goal, steps_left=self.n_slots - self._t, n_slots=self.n_slots,
-            v_max=self.v_max, dt=self.dt, speed_norm=self.scenario.speed_norm,
-            action_dim=self._action_spaces[agent].shape[0],
-        )
-
-    def _bs_only_crb(self) -> np.ndarray:
-        sc = self.scene
-        w_b = np.sqrt(sc.p_bs) * sc.sense_dir
-        csi = sc.csi(self.start, np.zeros((self.scenario.n_cus, sc.n_bs), dtype=complex), w_b)
-        return sc.crb(w_b, csi, np.zeros((self.n_uavs, sc.n_uav), dtype=complex))
+        return self.vector.context(agent, 0)
 
     # ------------------------------------------------------------------------------------------------ API
     def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
         """Start an episode at q_I; the first slot (position q[1]) is evaluated with fresh fading."""
         if seed is not None:
-            self.np_random, self._np_random_seed = seeding.np_random(seed)
+            self._np_random_seed = int(seed)
+        obs, infos = self.vector.reset(seed=None if seed is None else [int(seed)])
         self.agents = list(self.possible_agents)
-        self.safety.reset()
-        self._t = 0
-        self._pos = self.start.copy()
-        self._path = [self._pos.copy()]
-        self._correction = np.zeros(self.n_uavs)
-        self._safety_code = SafetyStatus.OK
-        self._power_request = None
-        if seed is not None and hasattr(self.beamformer, "rng"):  # the SDR's Gaussian randomisation
-            self.beamformer.rng = np.random.default_rng([seed, 0x5D4])
-        self._last = self._evaluate(None, None)
         self._outcome = None
-        self._crb_buf[0] = self._last.crb_mean
-        self._derive()
-        self._prev_log_crb = self._log_crb
-        self._prev_dist = self._dist
-        return self._observations(), self._infos(np.zeros(self.n_uavs, dtype=bool))
+        return _first_obs(obs), _first_infos(infos)
 
     def step(self, actions: dict[str, np.ndarray]) -> tuple[dict, dict, dict, dict, dict]:
         """Advance one slot: safety filter, move, fading, BS beam, beamformer service, SINR, CRB, rewards."""
         if not self.agents:
             raise RuntimeError("step() called on a finished episode: call reset() first")
-        rows = []
-        power = np.zeros(self.n_uavs) if self.agent_power else None
-        v_max = self.v_max
-        for k, agent in enumerate(self.uav_agents):
-            a = self._check_action(agent, actions)
-            ax, ay = a[:2].tolist()  # clip to [-1, 1] on floats (a is finite): the same numbers as np.clip
-            rows.append((min(max(ax, -1.0), 1.0) * v_max, min(max(ay, -1.0), 1.0) * v_max))
-            if power is not None:
-                power[k] = (np.clip(a[2], -1.0, 1.0) + 1.0) / 2.0 * self.scene.p_max[k]
-        rho = None
-        if "bs_0" in actions or self.scenario.bs.beam == "param":
-            bs_action = self._check_action("bs_0", actions)
-            if self.scenario.bs.beam == "param":
-                rho = float(np.clip(bs_action[0], 0.0, 1.0))
-        velocity = np.array(rows)
-        steps_left = self.n_slots - self._t
-        res = self.safety.project(self._pos[:, :2], velocity, steps_left)
-        self._pos[:, :2] = res.position  # p + v dt kept inside the area; exactly q_F after the last move (7e)
-        self._correction = res.correction
-        self._safety_code = safety_code(res.status)
-        self._t += 1
-        self._path.append(self._pos.copy())
-        self._power_request = power
-        self._last = self._evaluate(rho, power)
+        if not isinstance(actions, Mapping):
+            raise ActionError(f"actions = {actions!r}: must be a dict {{agent: action}} over {self.agents}")
+        batched = {a: _one_copy_action(a, raw) for a, raw in actions.items()}
+        obs, rewards, terms, truncs, infos = self.vector.step(batched)
         self._outcome = None
-        self._crb_buf[self._t] = self._last.crb_mean
-        self._derive()
-
-        rewards, violated = self._rewards()
-        done = self._t >= self.n_slots
+        done = bool(truncs["bs_0"][0])
+        observations = _first_obs(obs)
+        out_infos = _first_infos(infos)
+        rewards_1 = {a: float(r[0]) for a, r in rewards.items()}
         terminations = {a: False for a in self.agents}
         truncations = {a: done for a in self.agents}
-        observations = self._observations()
-        infos = self._infos(violated)
         if done:
             self.agents = []
         if self.render_mode == "human":
             self.render()
-        return observations, rewards, terminations, truncations, infos
-
-    def _check_action(self, agent: str, actions: dict[str, np.ndarray]) -> np.ndarray:
-        if agent not in actions:
-            raise ActionError(f"actions[{agent!r}] is missing: step() needs an action for every live agent")
-        space = self._action_spaces[agent]
-        raw = actions[agent]
-        try:
-            a = np.asarray(raw)
-        except Exception:  # noqa: BLE001 - anything that is not array-like
-            raise ActionError(f"actions[{agent!r}] = {raw!r}: must be an array of shape {space.shape}") from None
-        if a.dtype.kind not in "fiu":
-            raise ActionError(f"actions[{agent!r}] has dtype {a.dtype}: must be a real number array of shape "
-                              f"{space.shape}")
-        if a.shape != space.shape:
-            raise ActionError(f"actions[{agent!r}] has shape {a.shape}: must be {space.shape} "
-                              f"(values in [{space.low[0]}, {space.high[0]}])")
-        a = a.astype(float)
-        if not all(map(math.isfinite, a.tolist())):  # np.isfinite(a).all() without a numpy reduction
-            raise ActionError(f"actions[{agent!r}] = {a.tolist()}: must be finite (no NaN or inf)")
-        return a
-
-    def _evaluate(self, rho: float | None, power: np.ndarray | None = None) -> SlotOutcome:
-        scatter = self.scene.draw_scatter(self.np_random)
-        self._rho = rho if rho is not None else self._fixed_rho
-        if self.agent_power and power is None:
-            # benchmark 4 at q_I: no power was chosen yet, so the first slot uses the largest SINR-safe MRT power
-            return self.scene.slot(self._pos, scatter, self._mrt_safe, rho=rho)
-        out = self.scene.slot(self._pos, scatter, self.beamformer, power=power, rho=rho)
-        if power is not None and self.scenario.reward.power_violation == "clip":
-            # benchmark 4 with clipping: scale the agents' powers down jointly until every CU meets gamma
-            over = out.sinr < self.scenario.radio.sinr_threshold
-            if np.any(over):
-                budget = np.clip(out.budget, 0.0, None)
-                interference = np.sum(np.abs(np.einsum("kcl,kl->kc", out.csi.h_uc, out.w_u)) ** 2, axis=0)
-                scale = float(np.min(np.where(interference > 0, budget / interference, np.inf)))
-                out = self.scene.slot(self._pos, scatter, self.beamformer, power=power * min(scale, 1.0), rho=rho)
-        return out
-
-    def _derive(self) -> None:
-        """Per-slot quantities shared by rewards, observations and infos, computed once per slot.
-
-        Distances and positions are kept as Python floats: for a few UAVs scalar arithmetic is cheaper than numpy
-        calls on (K,) arrays and gives the same IEEE results (the distance is np.linalg.norm's sqrt(dx^2 + dy^2)).
-        """
-        self._xy = xy = [(p[0], p[1]) for p in self._pos.tolist()]
-        self._dist = [math.sqrt((x - gx) * (x - gx) + (y - gy) * (y - gy)) for (x, y), (gx, gy) in
-                      zip(xy, self._goal_list, strict=True)]
-        self._min_sep = min((math.hypot(xi - xj, yi - yj) for i, (xi, yi) in enumerate(xy)
-                             for xj, yj in xy[i + 1:]), default=None)
-        self._log_crb = float(np.log(self._last.crb_mean))
-        self._sinr_db = 10.0 * np.log10(np.maximum(self._last.sinr, 1e-30))
-
-    def _rewards(self) -> tuple[dict[str, float], np.ndarray]:
-        cfg = self.scenario.reward
-        out = self._last
-        log_crb = self._log_crb
-        dist = self._dist
-        gamma = self.scenario.radio.sinr_threshold
-        cu_violation = out.sinr < gamma * (1.0 - 1e-9)
-        violated = np.zeros(self.n_uavs, dtype=bool)
-        if self.agent_power and np.any(cu_violation):
-            # blame every UAV that sent AN a CU could not tolerate
-            violated = out.uav_power > 0
-        r_s = cfg.iota_s * (self._prev_log_crb - log_crb)
-        r_c = -cfg.iota_crb * CRB_OBS_SCALE * (log_crb - self._log_crb_ref)
-        # per-UAV terms on Python floats: the same IEEE operations in the same order as on (K,) arrays
-        uav_r = [cfg.iota_d * (prev - d) + r_s + r_c + cfg.time_penalty
-                 for prev, d in zip(self._prev_dist, dist, strict=True)]
-        if self._t >= self.n_slots:
-            tol = cfg.terminal_tolerance_m
-            uav_r = [r + cfg.terminal_reward * (d <= tol) for r, d in zip(uav_r, dist, strict=True)]
-        uav_r = [r - cfg.sinr_violation_penalty * v for r, v in zip(uav_r, violated.tolist(), strict=True)]
-        if cfg.team_reward:
-            uav_r = [float(np.mean(uav_r))] * self.n_uavs
-        self._prev_log_crb = log_crb
-        self._prev_dist = dist
-        rewards = {a: float(uav_r[k]) for k, a in enumerate(self.uav_agents)}
-        rewards["bs_0"] = float(-(log_crb - self._log_crb_ref) * CRB_OBS_SCALE
-                                - cfg.sinr_violation_penalty * sum(cu_violation.tolist()))
-        return rewards, violated
-
-    def _observations(self) -> dict[str, np.ndarray]:
-        cfg = self.scenario.observation
-        out = self._last
-        (cx, cy), (hx, hy) = self._center.tolist(), self._half.tolist()
-        xy_list = [((x - cx) / hx, (y - cy) / hy) for x, y in self._xy]  # (pos - center) / half
-        dist = [d / self._diag for d in self._dist]
-        log_crb = (self._log_crb - self._log_crb_ref) * CRB_OBS_SCALE
-        time_left = (self.n_slots - self._t) / self.n_slots
-        obs = {}
-        # each observation is built as a list of floats and rounded once to float32 (as concatenate + astype did)
-        for k, agent in enumerate(self.uav_agents):
-            parts = [*xy_list[k], dist[k], log_crb]
-            if cfg.time_left:
-                parts.append(time_left)
-            if cfg.other_uavs:
-                xk, yk = xy_list[k]
-                parts.extend(c for j, (x, y) in enumerate(xy_list) if j != k for c in (x - xk, y - yk))
-            if cfg.own_power:
-                parts.append(float(out.uav_power[k] / self.scene.p_max[k]))
-            obs[agent] = np.array(parts, dtype=np.float32)
-        thr_db = self.scenario.radio.sinr_threshold_db
-        margin = [(v - thr_db) / 10.0 for v in self._sinr_db.tolist()]
-        obs["bs_0"] = np.array([time_left, log_crb, *margin], dtype=np.float32)
-        return {a: obs[a] for a in self.agents}
-
-    def _infos(self, violated: np.ndarray) -> dict[str, dict[str, Any]]:
-        """Numbers only, the same keys on every slot (class docstring); statuses as :mod:`marl_isac.status` codes."""
-        out = self._last
-        shared = {
-            "slot": self._t,
-            "crb": out.crb.copy(),
-            "crb_mean": out.crb_mean,
-            "crb_time_avg": float(np.mean(self._crb_buf[: self._t + 1])),  # running (7a); np.mean as crb_history
-            "sinr_db": self._sinr_db,
-            "uav_power_w": out.uav_power.copy(),
-            "feasibility": int(Feasibility.FEASIBLE if out.feasible else Feasibility.INFEASIBLE),
-            "min_separation_m": self._min_sep if self._min_sep is not None else NO_PAIR_SEPARATION,
-        }
-        if self._rho is not None:
-            shared["rho"] = self._rho
-        safety = int(self._safety_code)
-        infos: dict[str, dict[str, Any]] = {}
-        for k, (agent, bf) in enumerate(zip(self.uav_agents, out.status.tolist(), strict=True)):
-            infos[agent] = {
-                **shared,
-                "position_m": self._pos[k].copy(),
-                "power_w": float(out.uav_power[k]),
-                "beamformer_status": int(bf),
-                "safety_correction": float(self._correction[k]),
-                "safety_status": safety,
-                "sinr_violation": bool(violated[k]),
-            }
-        infos["bs_0"] = dict(shared)
-        return {a: infos[a] for a in self.agents}
+        return observations, rewards_1, terminations, truncations, out_infos
 
     # ------------------------------------------------------------------------------------------------ render
     def render(self) -> np.ndarray | None:
@@ -521,6 +290,23 @@ class UavIsacEnv(ParallelEnv):
 
             plt.close(self._fig)
             self._fig = None
+
+
+def _one_copy_action(agent: str, raw: Any) -> np.ndarray:
+    """One agent's action with the batch axis of one copy added (the vector env checks shape, dtype, finiteness)."""
+    try:
+        return np.asarray(raw)[None]
+    except Exception:  # noqa: BLE001 - anything that is not array-like
+        raise ActionError(f"actions[{agent!r}] = {raw!r}: must be a real number array") from None
+
+
+def _first_obs(obs: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    return {a: o[0] for a, o in obs.items()}
+
+
+def _first_infos(infos: Mapping[str, Mapping[str, np.ndarray]]) -> dict[str, dict[str, Any]]:
+    """Copy 0 of batched infos: scalars as Python numbers, vectors as arrays."""
+    return {a: {k: (v[0].item() if v.ndim == 1 else v[0]) for k, v in info.items()} for a, info in infos.items()}
 
 
 def parallel_env(scenario: Scenario | str | Path = "paper", **kwargs: Any) -> UavIsacEnv:

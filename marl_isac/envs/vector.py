@@ -1,0 +1,465 @@
+"""B copies of the UAV-ISAC environment stepped in one call: the one implementation of the environment's dynamics.
+
+:class:`VectorUavIsacEnv` keeps a batch axis B in front of everything (positions (B, K, 3), fading (B, C, M), beams
+(B, K, L), CRB (B, T), SINR (B, C)) and evaluates a slot of all copies with one call of the batched
+:meth:`marl_isac.scene.Scene.slot`. The PettingZoo ``ParallelEnv`` :class:`~marl_isac.envs.uav_isac.UavIsacEnv` is
+its B = 1 view, so the paper's single-UAV scenario is the degenerate case of the same code.
+
+Per-agent arrays with B first: ``step(actions)`` takes ``{agent: (B, action_dim)}`` and returns observations
+``{agent: (B, obs_dim)}`` float32, rewards ``{agent: (B,)}``, terminations and truncations ``{agent: (B,)}`` bool
+and infos ``{agent: {key: (B, ...)}}`` (the keys of :class:`~marl_isac.envs.uav_isac.UavIsacEnv`, numbers only).
+
+Seeds: ``reset(seed=[s_0, ..., s_{B-1}])`` gives copy i exactly the episode that ``parallel_env(...)`` reset with
+``seed=s_i`` has (its own fading generator, and its own beamformer generator where the beamformer is stateful);
+``reset(seed=s)`` with one int spawns the per-copy seeds ``numpy.random.SeedSequence(s).spawn(B)`` (copy i is seeded
+with the first 32-bit word of child i's state, see :func:`copy_seeds`); ``reset()`` continues every copy's streams.
+
+Autoreset: every copy has the same fixed horizon, so all copies end together. ``metadata["autoreset_mode"]`` is
+``"next_step"`` (Gymnasium's default): after the step that ends the episodes, the next ``step()`` resets every copy
+(continuing its generators) and returns the first observations with zero rewards and no truncation; ``reset()`` may
+be called instead.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import gymnasium
+import numpy as np
+from gymnasium.utils import seeding
+
+from marl_isac.agents.policy import AgentContext
+from marl_isac.beamforming import make_beamformer
+from marl_isac.beamforming.base import Beamformer, interference, per_slot
+from marl_isac.config import Scenario, load_scenario
+from marl_isac.envs.safety import SafetyFilter
+from marl_isac.errors import ActionError
+from marl_isac.scene import Scene, SlotOutcome
+from marl_isac.status import Feasibility, SafetyStatus, safety_code
+
+#: log-CRB observations are log(CRB / CRB_bs_only) times this factor, so that a 10 % CRB change is about 1.
+CRB_OBS_SCALE = 10.0
+#: the SINR margin SINR_dB - gamma_dB in the centralised state is clipped to +-this many dB (then divided by 10)
+STATE_MARGIN_CLIP_DB = 60.0
+#: ``min_separation_m`` of the infos when there is no UAV pair (K = 1): a negative distance cannot occur, and unlike
+#: +inf or NaN it stays valid strict JSON
+NO_PAIR_SEPARATION = -1.0
+#: ``rho`` in the state when ``bs.beam = "isac"`` (the Scene picks rho inside the slot, unreported)
+RHO_UNREPORTED = -1.0
+#: seed of a copy's beamformer generator, [episode seed, this] (the SDR's Gaussian randomisation)
+_BEAMFORMER_SEED_TAG = 0x5D4
+
+
+def copy_seeds(seed: int, n: int) -> list[int]:
+    """The per-copy seeds ``reset(seed=seed)`` uses for ``n`` copies: SeedSequence(seed).spawn(n), one word each."""
+    return [int(child.generate_state(1, dtype=np.uint32)[0]) for child in np.random.SeedSequence(seed).spawn(n)]
+
+
+def resolve_scenario(scenario: Scenario | str | Path, overrides: Mapping[str, Any] | None) -> Scenario:
+    """A Scenario from a Scenario, a preset name or a TOML path, with ``--set``-style overrides applied."""
+    if isinstance(scenario, Scenario):
+        from marl_isac.config import with_overrides
+
+        return with_overrides(scenario, dict(overrides)) if overrides else scenario
+    return load_scenario(scenario, **dict(overrides or {}))
+
+
+@dataclass(frozen=True)
+class BatchState:
+    """What the copies hold between slots (all arrays B first); replaced, never mutated, once per slot."""
+
+    t: int  # slots done (0 after reset); the same in every copy
+    pos: np.ndarray  # (B, K, 3) m
+    dist: np.ndarray  # (B, K) distance to the goal, m
+    log_crb: np.ndarray  # (B,) log of the slot's mean CRB
+    sinr_db: np.ndarray  # (B, C)
+    min_sep: np.ndarray  # (B,) closest UAV pair (horizontal), m; NO_PAIR_SEPARATION for K = 1
+    rho: np.ndarray | None  # (B,) BS beam parameter in effect, None for "isac"
+    correction: np.ndarray  # (B, K) m/s
+    safety: np.ndarray  # (B,) SafetyStatus codes
+    violated: np.ndarray  # (B, K) bool: this UAV's AN broke a CU's SINR (agent-powered MRT)
+    outcome: SlotOutcome  # the batched physics of the slot
+
+
+class VectorUavIsacEnv:
+    """``num_envs`` copies of the parallel environment of Sec. II (K UAVs, T targets, C CUs) as one batch.
+
+    Args:
+        scenario: a :class:`~marl_isac.config.Scenario`, a preset name (``"paper"``) or a TOML path.
+        num_envs: B >= 1.
+        beamformer: a registered name (``"exact"``, ``"sdr"``, ...), a beamformer object, or None for the
+            scenario's ``beamformer.kind``.
+        overrides: ``--set``-style dotted keys applied to the scenario (a mapping: keys never collide with
+            argument names).
+
+    Agents, spaces (per copy), observations, rewards and infos are those of
+    :class:`~marl_isac.envs.uav_isac.UavIsacEnv`, with B in front (module docstring).
+    """
+
+    metadata = {"name": "uav_isac_vector_v0", "autoreset_mode": "next_step"}
+
+    def __init__(
+        self,
+        scenario: Scenario | str | Path = "paper",
+        num_envs: int = 1,
+        beamformer: str | Beamformer | None = None,
+        overrides: Mapping[str, Any] | None = None,
+    ) -> None:
+        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
+            raise ValueError(f"num_envs = {num_envs!r}: must be an integer >= 1")
+        self.scenario = s = resolve_scenario(scenario, overrides)
+        self.num_envs = b = int(num_envs)
+        if beamformer is None:
+            beamformer = s.beamformer.kind
+        if isinstance(beamformer, str):
+            beamformer = make_beamformer(beamformer, n_randomizations=s.beamformer.n_randomizations)
+        self.beamformer: Beamformer = beamformer
+        # a beamformer that carries random state (the SDR) gets one instance per copy: copy i then draws exactly
+        # what a single env would; a stateless one serves the whole batch in one call
+        self._per_copy = ([beamformer] + [copy.deepcopy(beamformer) for _ in range(b - 1)]
+                          if beamformer.stateful else None)
+        self.agent_power = bool(beamformer.agent_power)
+        self._mrt_safe = make_beamformer("mrt")
+        self._fixed_rho = {"sensing": 1.0, "mrt_cu": 0.0, "param": s.bs.beam_param}.get(s.bs.beam)
+        self.scene = Scene(s)
+        self.n_uavs = k = s.n_uavs
+        self.uav_agents = [f"uav_{i}" for i in range(k)]
+        self.possible_agents = [*self.uav_agents, "bs_0"]
+        self.n_slots = s.n_slots
+        self.dt = s.dt_s
+        self.v_max = s.v_max_mps
+        self.start = np.array([u.start_m for u in s.uavs], dtype=float)  # (K, 3)
+        self.goal = np.array([u.end_m for u in s.uavs], dtype=float)
+        self.safety = [SafetyFilter(
+            n_uavs=k, v_max=self.v_max, dt=self.dt, speed_norm=s.speed_norm, area_x=tuple(s.area_x_m),
+            area_y=tuple(s.area_y_m), min_separation=s.min_separation_m, goals=self.goal[:, :2],
+        ) for _ in range(b)]
+        self._center = np.array([np.mean(s.area_x_m), np.mean(s.area_y_m)])
+        self._half = np.array([np.ptp(s.area_x_m), np.ptp(s.area_y_m)]) / 2.0
+        self._diag = float(np.hypot(*(2 * self._half)))
+        self.crb_ref = float(np.mean(self._bs_only_crb()))  # the BS alone (no UAV), fixed sensing beam
+        self._log_crb_ref = float(np.log(self.crb_ref))
+
+        obs = s.observation
+        uav_obs = 4 + int(obs.time_left) + 2 * (k - 1) * int(obs.other_uavs) + int(obs.own_power)
+        act_dim = 3 if self.agent_power else 2
+        box = gymnasium.spaces.Box
+        self.observation_spaces = {a: box(-np.inf, np.inf, shape=(uav_obs,), dtype=np.float32)
+                                   for a in self.uav_agents}
+        self.observation_spaces["bs_0"] = box(-np.inf, np.inf, shape=(2 + s.n_cus,), dtype=np.float32)
+        self.action_spaces = {a: box(-1.0, 1.0, shape=(act_dim,), dtype=np.float32) for a in self.uav_agents}
+        self.action_spaces["bs_0"] = box(0.0, 1.0, shape=(1,), dtype=np.float32)
+        self.state_space = self._make_state_space()
+        self.np_random = [seeding.np_random(None)[0] for _ in range(b)]
+        self._crb_buf = np.empty((b, self.n_slots + 1))  # mean CRB of every visited position, up to slot t
+        self._path = np.empty((self.n_slots + 1, b, k, 3))
+        self._state: BatchState | None = None
+
+    # ------------------------------------------------------------------------------------------------ spaces
+    def observation_space(self, agent: str) -> gymnasium.spaces.Box:
+        """The observation space of ``agent`` in one copy."""
+        return self.observation_spaces[agent]
+
+    def action_space(self, agent: str) -> gymnasium.spaces.Box:
+        """The action space of ``agent`` in one copy."""
+        return self.action_spaces[agent]
+
+    def _make_state_space(self) -> gymnasium.spaces.Box:
+        """The Box of :meth:`state` (per copy): exact bounds where the layout guarantees them, unbounded log-CRBs."""
+        k, t, c = self.n_uavs, self.scenario.n_targets, self.scenario.n_cus
+        m = STATE_MARGIN_CLIP_DB / 10.0
+        rho_low = RHO_UNREPORTED if self.scenario.bs.beam == "isac" else 0.0
+        low = np.array([-1.0] * (2 * k) + [0.0] + [-np.inf] * t + [-m] * c + [rho_low], dtype=np.float32)
+        high = np.array([1.0] * (2 * k) + [1.0] + [np.inf] * t + [m] * c + [1.0], dtype=np.float32)
+        return gymnasium.spaces.Box(low, high, dtype=np.float32)
+
+    def _bs_only_crb(self) -> np.ndarray:
+        sc = self.scene
+        w_b = np.sqrt(sc.p_bs) * sc.sense_dir
+        csi = sc.csi(self.start, np.zeros((self.scenario.n_cus, sc.n_bs), dtype=complex), w_b)
+        return sc.crb(w_b, csi, np.zeros((self.n_uavs, sc.n_uav), dtype=complex))
+
+    # ------------------------------------------------------------------------------------------------ state
+    @property
+    def current(self) -> BatchState:
+        """The copies' state after the last slot (raises before the first ``reset()``)."""
+        if self._state is None:
+            raise RuntimeError("no episode yet: call reset() first")
+        return self._state
+
+    @property
+    def t(self) -> int:
+        """Slots done in the current episodes (0 right after ``reset()``)."""
+        return self.current.t
+
+    @property
+    def done(self) -> bool:
+        """True once the copies have reached the horizon (the next ``step()`` autoresets)."""
+        return self._state is not None and self._state.t >= self.n_slots
+
+    @property
+    def trajectory(self) -> np.ndarray:
+        """Positions visited so far, (t + 1, B, K, 3) m."""
+        return self._path[: self.t + 1].copy()
+
+    @property
+    def crb_history(self) -> np.ndarray:
+        """Mean-over-targets CRB of every visited position so far, (B, t + 1) rad^2; its mean is (7a)."""
+        return self._crb_buf[:, : self.t + 1].copy()
+
+    def context(self, agent: str, copy_index: int) -> AgentContext:
+        """The kinematic context of ``agent`` in copy ``copy_index``, for scripted policies."""
+        k = self.uav_agents.index(agent) if agent in self.uav_agents else -1
+        st = self.current
+        pos = st.pos[copy_index, k, :2].copy() if k >= 0 else np.zeros(2)
+        goal = self.goal[k, :2].copy() if k >= 0 else np.zeros(2)
+        return AgentContext(
+            agent=agent, index=k, position=pos, goal=goal, steps_left=self.n_slots - st.t, n_slots=self.n_slots,
+            v_max=self.v_max, dt=self.dt, speed_norm=self.scenario.speed_norm,
+            action_dim=self.action_spaces[agent].shape[0],
+        )
+
+    # ------------------------------------------------------------------------------------------------ API
+    def reset(self, seed: int | Sequence[int] | None = None) -> tuple[dict[str, np.ndarray], dict[str, dict]]:
+        """Start every copy's episode at q_I; the first slot (position q[1]) is evaluated with fresh fading.
+
+        ``seed``: None (continue the generators), one int (per-copy seeds :func:`copy_seeds`) or B ints.
+        """
+        b = self.num_envs
+        if seed is not None:
+            seeds = copy_seeds(int(seed), b) if np.ndim(seed) == 0 else [int(x) for x in seed]
+            if len(seeds) != b:
+                raise ValueError(f"seed = {list(seed)}: needs one seed per copy ({b})")
+            self.np_random = [seeding.np_random(x)[0] for x in seeds]
+            if self._per_copy is not None:
+                for bf, x in zip(self._per_copy, seeds, strict=True):
+                    bf.reset([x, _BEAMFORMER_SEED_TAG])
+        for f in self.safety:
+            f.reset()
+        pos = np.broadcast_to(self.start, (b, self.n_uavs, 3)).copy()
+        out = self._evaluate(pos, None, None)
+        zeros = np.zeros((b, self.n_uavs))
+        self._state = self._derive(0, pos, out, None, zeros, np.full(b, int(SafetyStatus.OK)), zeros.astype(bool))
+        self._path[0] = pos
+        self._crb_buf[:, 0] = out.crb_mean
+        return self._observations(), self._infos()
+
+    def step(self, actions: Mapping[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
+        """Advance every copy one slot: safety filter, move, fading, BS beam, beamformer service, SINR, CRB, rewards.
+
+        ``actions``: ``{agent: (B, action_dim)}`` for every UAV (and ``bs_0`` when ``bs.beam = "param"``).
+        """
+        if self._state is None:
+            raise RuntimeError("step() before reset(): call reset() first")
+        if self.done:  # next-step autoreset
+            obs, infos = self.reset()
+            zeros = dict.fromkeys(self.possible_agents, np.zeros(self.num_envs))
+            flags = dict.fromkeys(self.possible_agents, np.zeros(self.num_envs, dtype=bool))
+            return obs, zeros, flags, dict(flags), infos
+        prev = self._state
+        b, k = self.num_envs, self.n_uavs
+        unknown = sorted(set(actions) - set(self.possible_agents))
+        if unknown:
+            raise ActionError(f"actions for unknown agents {unknown}: the agents are {self.possible_agents}")
+        uav = np.stack([self._check_action(a, actions) for a in self.uav_agents], axis=1)  # (B, K, act)
+        velocity = np.clip(uav[..., :2], -1.0, 1.0) * self.v_max
+        power = (np.clip(uav[..., 2], -1.0, 1.0) + 1.0) / 2.0 * self.scene.p_max if self.agent_power else None
+        rho = None
+        if "bs_0" in actions or self.scenario.bs.beam == "param":
+            bs_action = self._check_action("bs_0", actions)
+            if self.scenario.bs.beam == "param":
+                rho = np.clip(bs_action[:, 0], 0.0, 1.0)
+        steps_left = self.n_slots - prev.t
+        pos = prev.pos.copy()
+        correction = np.empty((b, k))
+        safety = np.empty(b, dtype=np.int64)
+        for i, f in enumerate(self.safety):
+            res = f.project(pos[i, :, :2], velocity[i], steps_left)
+            pos[i, :, :2] = res.position  # p + v dt inside the area; exactly q_F after the last move (7e)
+            correction[i] = res.correction
+            safety[i] = safety_code(res.status)
+        out = self._evaluate(pos, rho, power)
+        t = prev.t + 1
+        gamma = self.scenario.radio.sinr_threshold
+        cu_violation = out.sinr < gamma * (1.0 - 1e-9)  # (B, C)
+        if self.agent_power:  # blame every UAV that sent AN a CU could not tolerate
+            violated = np.any(cu_violation, axis=-1, keepdims=True) & (out.uav_power > 0)
+        else:
+            violated = np.zeros((b, k), dtype=bool)
+        self._state = state = self._derive(t, pos, out, rho, correction, safety, violated)
+        self._path[t] = pos
+        self._crb_buf[:, t] = out.crb_mean
+        rewards = self._rewards(prev, state, cu_violation)
+        done = t >= self.n_slots
+        terminations = {a: np.zeros(b, dtype=bool) for a in self.possible_agents}
+        truncations = {a: np.full(b, done) for a in self.possible_agents}
+        return self._observations(), rewards, terminations, truncations, self._infos()
+
+    def _check_action(self, agent: str, actions: Mapping[str, Any]) -> np.ndarray:
+        """The (B, action_dim) float64 action of ``agent``: one clear :class:`ActionError` for anything else."""
+        if agent not in actions:
+            raise ActionError(f"actions[{agent!r}] is missing: step() needs an action for every live agent")
+        space = self.action_spaces[agent]
+        want = (self.num_envs, *space.shape)
+        raw = actions[agent]
+        try:
+            a = np.asarray(raw)
+        except Exception:  # noqa: BLE001 - anything that is not array-like
+            raise ActionError(f"actions[{agent!r}] = {raw!r}: must be an array of shape {want}") from None
+        if a.dtype.kind not in "fiu":
+            raise ActionError(f"actions[{agent!r}] has dtype {a.dtype}: must be a real number array of shape {want}")
+        if a.shape != want:
+            raise ActionError(f"actions[{agent!r}] has shape {a.shape}: must be {want} "
+                              f"(values in [{space.low[0]}, {space.high[0]}])")
+        a = a.astype(float)
+        if not np.isfinite(a).all():
+            raise ActionError(f"actions[{agent!r}] = {a.tolist()}: must be finite (no NaN or inf)")
+        return a
+
+    # ------------------------------------------------------------------------------------------------ physics
+    def _beamform(self, pos: np.ndarray, scatter: np.ndarray, bf: Beamformer, power: np.ndarray | None,
+                  rho: np.ndarray | None) -> SlotOutcome:
+        """One batched slot; a stateful beamformer answers copy by copy with its own instance (same code path)."""
+        if self._per_copy is None or bf is not self.beamformer:
+            return self.scene.slot(pos, scatter, bf, power=power, rho=rho)
+        per_copy = iter(self._per_copy)
+
+        def solve(csi: Any, p: np.ndarray | None) -> Any:
+            return next(per_copy)(csi, p)
+
+        return self.scene.slot(pos, scatter, lambda csi, p: per_slot(solve, csi, p), power=power, rho=rho)
+
+    def _evaluate(self, pos: np.ndarray, rho: np.ndarray | None, power: np.ndarray | None) -> SlotOutcome:
+        scatter = np.stack([self.scene.draw_scatter(g) for g in self.np_random])  # (B, C, M), copy i from its own
+        if self.agent_power and power is None:
+            # benchmark 4 at q_I: no power was chosen yet, so the first slot uses the largest SINR-safe MRT power
+            return self._beamform(pos, scatter, self._mrt_safe, None, rho)
+        out = self._beamform(pos, scatter, self.beamformer, power, rho)
+        if power is not None and self.scenario.reward.power_violation == "clip":
+            # benchmark 4 with clipping: scale the agents' powers down jointly until every CU meets gamma
+            over = np.any(out.sinr < self.scenario.radio.sinr_threshold, axis=-1)  # (B,)
+            if np.any(over):
+                budget = np.clip(out.budget, 0.0, None)
+                leak = interference(out.csi, out.w_u)
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    scale = np.min(np.where(leak > 0, budget / leak, np.inf), axis=-1)
+                scale = np.where(over, np.minimum(scale, 1.0), 1.0)
+                out = self._beamform(pos, scatter, self.beamformer, power * scale[:, None], rho)
+        return out
+
+    def _derive(self, t: int, pos: np.ndarray, out: SlotOutcome, rho: np.ndarray | None, correction: np.ndarray,
+                safety: np.ndarray, violated: np.ndarray) -> BatchState:
+        """Per-slot quantities shared by rewards, observations and infos, computed once per slot."""
+        b, k = self.num_envs, self.n_uavs
+        delta = pos[..., :2] - self.goal[:, :2]
+        dist = np.sqrt(delta[..., 0] * delta[..., 0] + delta[..., 1] * delta[..., 1])  # sqrt(dx^2 + dy^2)
+        if k > 1:
+            i, j = np.triu_indices(k, 1)
+            sep = pos[:, i, :2] - pos[:, j, :2]
+            min_sep = np.min(np.hypot(sep[..., 0], sep[..., 1]), axis=-1)
+        else:
+            min_sep = np.full(b, NO_PAIR_SEPARATION)
+        if rho is None and self._fixed_rho is not None:
+            rho = np.full(b, self._fixed_rho)
+        return BatchState(
+            t=t, pos=pos, dist=dist, log_crb=np.log(out.crb_mean),
+            sinr_db=10.0 * np.log10(np.maximum(out.sinr, 1e-30)), min_sep=min_sep, rho=rho,
+            correction=correction, safety=safety, violated=violated, outcome=out,
+        )
+
+    # ------------------------------------------------------------------------------------------------ outputs
+    def _rewards(self, prev: BatchState, st: BatchState, cu_violation: np.ndarray) -> dict[str, np.ndarray]:
+        """Reward (16) per UAV plus R_c (docs/design.md), and the BS's CRB reward; (B,) per agent."""
+        cfg = self.scenario.reward
+        r_s = cfg.iota_s * (prev.log_crb - st.log_crb)
+        r_c = -cfg.iota_crb * CRB_OBS_SCALE * (st.log_crb - self._log_crb_ref)
+        uav_r = cfg.iota_d * (prev.dist - st.dist) + r_s[:, None] + r_c[:, None] + cfg.time_penalty  # (B, K)
+        if st.t >= self.n_slots:
+            uav_r = uav_r + cfg.terminal_reward * (st.dist <= cfg.terminal_tolerance_m)
+        uav_r = uav_r - cfg.sinr_violation_penalty * st.violated
+        if cfg.team_reward:
+            uav_r = np.broadcast_to(np.mean(uav_r, axis=-1, keepdims=True), uav_r.shape)
+        rewards = {a: uav_r[:, i].copy() for i, a in enumerate(self.uav_agents)}
+        rewards["bs_0"] = (-(st.log_crb - self._log_crb_ref) * CRB_OBS_SCALE
+                           - cfg.sinr_violation_penalty * np.sum(cu_violation, axis=-1))
+        return rewards
+
+    def _observations(self) -> dict[str, np.ndarray]:
+        """Each agent's observation (B, obs_dim), float64 arithmetic rounded once to float32."""
+        cfg = self.scenario.observation
+        st = self.current
+        xy = (st.pos[..., :2] - self._center) / self._half  # (B, K, 2)
+        log_crb = (st.log_crb - self._log_crb_ref) * CRB_OBS_SCALE  # (B,)
+        time_left = (self.n_slots - st.t) / self.n_slots
+        b = self.num_envs
+        obs = {}
+        for i, agent in enumerate(self.uav_agents):
+            parts = [xy[:, i], (st.dist[:, i] / self._diag)[:, None], log_crb[:, None]]
+            if cfg.time_left:
+                parts.append(np.full((b, 1), time_left))
+            if cfg.other_uavs:
+                parts.append((np.delete(xy, i, axis=1) - xy[:, i:i + 1]).reshape(b, -1))
+            if cfg.own_power:
+                parts.append((st.outcome.uav_power[:, i] / self.scene.p_max[i])[:, None])
+            obs[agent] = np.concatenate(parts, axis=-1).astype(np.float32)
+        margin = (st.sinr_db - self.scenario.radio.sinr_threshold_db) / 10.0
+        obs["bs_0"] = np.concatenate([np.full((b, 1), time_left), log_crb[:, None], margin], axis=-1).astype(np.float32)
+        return obs
+
+    def _infos(self) -> dict[str, dict[str, np.ndarray]]:
+        """Numbers only, the same keys on every slot, B first (see :class:`~marl_isac.envs.uav_isac.UavIsacEnv`)."""
+        st = self.current
+        out = st.outcome
+        b = self.num_envs
+        feasible = np.asarray(out.feasible)
+        shared = {
+            "slot": np.full(b, st.t),
+            "crb": out.crb.copy(),
+            "crb_mean": np.asarray(out.crb_mean, dtype=float).copy(),
+            "crb_time_avg": np.mean(self._crb_buf[:, : st.t + 1], axis=1),  # running (7a)
+            "sinr_db": st.sinr_db,
+            "uav_power_w": out.uav_power.copy(),
+            "feasibility": np.where(feasible, int(Feasibility.FEASIBLE), int(Feasibility.INFEASIBLE)),
+            "min_separation_m": st.min_sep,
+        }
+        if st.rho is not None:
+            shared["rho"] = np.asarray(st.rho, dtype=float)
+        infos: dict[str, dict[str, np.ndarray]] = {}
+        for i, agent in enumerate(self.uav_agents):
+            infos[agent] = {
+                **shared,
+                "position_m": st.pos[:, i].copy(),
+                "power_w": out.uav_power[:, i].copy(),
+                "beamformer_status": out.status[:, i].astype(np.int64),
+                "safety_correction": st.correction[:, i].copy(),
+                "safety_status": st.safety.copy(),
+                "sinr_violation": st.violated[:, i].copy(),
+            }
+        infos["bs_0"] = dict(shared)
+        return infos
+
+    def state(self) -> np.ndarray:
+        """The centralised state of every copy, (B, 2K + T + C + 2) float32 (layout: ``state_space``).
+
+        The K UAV positions (x, y) normalised to the flight area, (q - centre) / half-width, in [-1, 1]; the time
+        left (N_u - 1 - n) / (N_u - 1) in [0, 1]; per target the log-CRB normalised as the observations are,
+        10 log(CRB_t / CRB_ref); per CU the SINR margin clip(SINR_dB - gamma_dB, -60, 60) / 10; the BS beam
+        parameter rho in effect ([0, 1]; :data:`RHO_UNREPORTED` for ``bs.beam = "isac"``).
+        """
+        st = self.current
+        b = self.num_envs
+        xy = ((st.pos[..., :2] - self._center) / self._half).reshape(b, -1)
+        time_left = np.full((b, 1), (self.n_slots - st.t) / self.n_slots)
+        log_crb = (np.log(st.outcome.crb) - self._log_crb_ref) * CRB_OBS_SCALE
+        clip = STATE_MARGIN_CLIP_DB
+        margin = np.clip(st.sinr_db - self.scenario.radio.sinr_threshold_db, -clip, clip) / 10.0
+        rho = st.rho if st.rho is not None else np.full(b, RHO_UNREPORTED)
+        return np.concatenate([xy, time_left, log_crb, margin, np.asarray(rho)[:, None]], axis=-1).astype(np.float32)
+
+    def __getstate__(self) -> dict[str, Any]:
+        """Pickle state: everything (the beamformers and safety filters leave their solver handles behind)."""
+        return self.__dict__.copy()
