@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from marl_isac.beamforming.registry import beamformer_names  # the one list of beamformer names
 from marl_isac.errors import ConfigError
 
 try:  # Python >= 3.11
@@ -69,7 +70,7 @@ ENVS_DIR: Path = Path(__file__).resolve().parents[1] / "envs"
 
 #: Allowed values of the string-valued options.
 BEAMS: tuple[str, ...] = ("sensing", "mrt_cu", "isac", "param")
-BEAMFORMER_KINDS: tuple[str, ...] = ("exact", "sdr", "mrt", "mrt_power", "off")
+BEAMFORMER_KINDS: tuple[str, ...] = beamformer_names()
 SPEED_NORMS: tuple[str, ...] = ("axis", "euclidean")
 POWER_VIOLATIONS: tuple[str, ...] = ("penalize", "clip")
 
@@ -671,7 +672,7 @@ def scenario_from_dict(data: Mapping[str, Any]) -> Scenario:
 
     bf = top.table("beamformer", _BEAMFORMER_KEYS, required=False)
     beamformer = BeamformerConfig(
-        kind=bf.string("kind", "exact", choices=BEAMFORMER_KINDS),
+        kind=bf.string("kind", "exact", choices=beamformer_names()),
         n_randomizations=bf.integer("n_randomizations", 100, ge=1),
     )
 

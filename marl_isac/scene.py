@@ -21,6 +21,7 @@ from marl_isac.physics.arrays import steering_vector
 from marl_isac.physics.channels import bs_cu_channel, rician_scatter, uav_cu_channel
 from marl_isac.physics.crb import crb_closed_form, crb_slepian_bangs, illumination
 from marl_isac.physics.geometry import direction_cosine, distance
+from marl_isac.physics.linalg import norm, vsum
 from marl_isac.physics.radar import reflection_coefficient
 from marl_isac.physics.sinr import sinr
 
@@ -117,9 +118,9 @@ class Scene:
         batch = h_bc.shape[:-2]
         if self.beam == "sensing" and rho is None:
             return np.broadcast_to(np.sqrt(self.p_bs) * self.sense_dir, (*batch, self.n_bs))
-        comm = np.sum(np.conj(h_bc) / np.linalg.norm(h_bc, axis=-1, keepdims=True), axis=-2)
-        comm = comm / np.linalg.norm(comm, axis=-1, keepdims=True)
-        overlap = np.sum(np.conj(comm) * self.sense_dir, axis=-1, keepdims=True)  # np.vdot(comm, s)
+        comm = np.sum(np.conj(h_bc) / norm(h_bc, keepdims=True), axis=-2)
+        comm = comm / norm(comm, keepdims=True)
+        overlap = vsum(np.conj(comm) * self.sense_dir, keepdims=True)  # np.vdot(comm, s)
         size = np.abs(overlap)
         comm = np.where(size > 0, comm * (overlap / np.where(size > 0, size, 1.0)), comm)
         if rho is None:
@@ -137,7 +138,7 @@ class Scene:
     def _mix(self, rho: np.ndarray, comm: np.ndarray) -> np.ndarray:
         rho = np.asarray(rho, dtype=float)[..., None]
         v = np.sqrt(rho) * self.sense_dir + np.sqrt(1.0 - rho) * comm
-        return np.sqrt(self.p_bs) * v / np.linalg.norm(v, axis=-1, keepdims=True)
+        return np.sqrt(self.p_bs) * v / norm(v, keepdims=True)
 
     # ------------------------------------------------------------------------------------------------ UAV side
     def csi(self, uav_pos: np.ndarray, h_bc: np.ndarray, w_b: np.ndarray) -> SlotCSI:
@@ -163,7 +164,7 @@ class Scene:
         noise = self.radio.noise_sensing_w
         if len(self.target_pos) == 1:
             zeta = illumination(csi.alpha_us[..., 0], csi.a_target[..., 0, :], w_u)
-            bs_gain = np.abs(np.sum(np.conj(self.a_bt[0]) * w_b, axis=-1)) ** 2
+            bs_gain = np.abs(vsum(np.conj(self.a_bt[0]) * w_b)) ** 2
             return crb_closed_form(self.alpha_bs[0], bs_gain, zeta, self.u_bt[0], self.n_bs, noise)[..., None]
         return crb_slepian_bangs(self.u_bt, self.alpha_bs, w_b, csi.alpha_us, uav_gain(csi, w_u), noise, self.n_bs)
 
@@ -192,7 +193,7 @@ class Scene:
             status=result.status,
             crb=self.crb(w_b, csi, w_u),
             sinr=sinr(csi.signal_cu, csi.h_uc, w_u, csi.noise_cu),
-            uav_power=np.sum(np.abs(w_u) ** 2, axis=-1),
+            uav_power=vsum(np.abs(w_u) ** 2),
             budget=csi.interference_budget(),
             csi=csi,
         )

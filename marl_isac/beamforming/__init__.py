@@ -1,7 +1,8 @@
 """Null-space beamformers of Sec. III-A: the closed-form optimum, Algorithm 1 (SDR), MRT and off.
 
-:func:`make_beamformer` builds one by name; every beamformer follows the protocol
-``bf(csi: SlotCSI, power=None) -> BeamformerResult`` of :mod:`marl_isac.beamforming.base`.
+:func:`make_beamformer` builds one by name from the registry (:mod:`marl_isac.beamforming.registry`); every
+beamformer follows the protocol ``bf(csi: SlotCSI, power=None) -> BeamformerResult`` of
+:mod:`marl_isac.beamforming.base`, batched over the CSI's leading axes.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from marl_isac.beamforming.base import (
     STATUS_OK,
     STATUS_SILENT,
     Beamformer,
+    BeamformerBase,
     BeamformerResult,
     BeamformerUnsupported,
     SlotCSI,
@@ -21,27 +23,10 @@ from marl_isac.beamforming.base import (
 from marl_isac.beamforming.exact import ExactBeamformer, exact_beams, exact_single
 from marl_isac.beamforming.mrt import MRTBeamformer, OffBeamformer
 from marl_isac.beamforming.nullspace import nullspace_projector, project
+from marl_isac.beamforming.registry import beamformer_names, describe, make_beamformer, register
 
-BEAMFORMER_KINDS: tuple[str, ...] = ("exact", "sdr", "mrt", "mrt_power", "off")
-
-
-def make_beamformer(kind: str, *, n_randomizations: int = 100, seed: int = 0) -> Beamformer:
-    """The beamformer named ``kind``: "exact" (closed-form optimum of (12)), "sdr" (Algorithm 1 with N_gr =
-    ``n_randomizations`` and a generator seeded by ``seed``), "mrt" (benchmark 3: MRT direction at the largest power
-    the SINR allows), "mrt_power" (benchmark 4: MRT direction at the agent's power) or "off" (benchmark 1)."""
-    if kind == "exact":
-        return ExactBeamformer()
-    if kind == "sdr":
-        from marl_isac.beamforming.sdr import SDRBeamformer  # lazy: cvxpy is slow to import
-
-        return SDRBeamformer(n_randomizations=n_randomizations, seed=seed)
-    if kind == "mrt":
-        return MRTBeamformer(agent_power=False)
-    if kind == "mrt_power":
-        return MRTBeamformer(agent_power=True)
-    if kind == "off":
-        return OffBeamformer()
-    raise ValueError(f"beamformer = {kind!r}: unknown kind, must be one of {', '.join(BEAMFORMER_KINDS)}")
+#: the registered names (the built-in ones; :func:`beamformer_names` includes later registrations)
+BEAMFORMER_KINDS: tuple[str, ...] = beamformer_names()
 
 
 def __getattr__(name: str) -> object:
@@ -55,6 +40,7 @@ def __getattr__(name: str) -> object:
 
 __all__ = [
     "BEAMFORMER_KINDS",
+    "BeamformerBase",
     "STATUS_FALLBACK",
     "STATUS_INFEASIBLE",
     "STATUS_OK",
@@ -70,8 +56,11 @@ __all__ = [
     "exact_beams",
     "exact_single",
     "interference",
+    "beamformer_names",
+    "describe",
     "make_beamformer",
     "nullspace_projector",
     "objective",
     "project",
+    "register",
 ]

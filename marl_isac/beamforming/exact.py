@@ -25,6 +25,7 @@ from marl_isac.beamforming.base import (
     SlotCSI,
 )
 from marl_isac.beamforming.nullspace import project
+from marl_isac.physics.linalg import norm, vsum
 
 _TINY = 1e-12
 _PARALLEL = 1e-10  # relative size of b's part orthogonal to a below which b is taken parallel to a
@@ -32,13 +33,13 @@ _PARALLEL = 1e-10  # relative size of b's part orthogonal to a below which b is 
 
 def _span_basis(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, ...]:
     """Orthonormal e1 = a/||a||, e2 and coordinates b = beta1 e1 + beta2 e2 (beta2 >= 0 real); batched (..., L)."""
-    norm_a = np.linalg.norm(a, axis=-1)
+    norm_a = norm(a)
     e1 = a / np.where(norm_a > 0, norm_a, 1.0)[..., None]
-    beta1 = np.sum(np.conj(e1) * b, axis=-1)
+    beta1 = vsum(np.conj(e1) * b)
     rest = b - beta1[..., None] * e1
-    beta2 = np.linalg.norm(rest, axis=-1)
+    beta2 = norm(rest)
     # b parallel to a (always for L = 2): the remainder is rounding noise, not a direction of the null space.
-    beta2 = np.where(beta2 > _PARALLEL * np.linalg.norm(b, axis=-1), beta2, 0.0)
+    beta2 = np.where(beta2 > _PARALLEL * norm(b), beta2, 0.0)
     e2 = np.where((beta2 > 0)[..., None], rest / np.where(beta2 > 0, beta2, 1.0)[..., None], 0.0)
     return norm_a, e1, e2, beta1, beta2
 
@@ -118,7 +119,7 @@ class ExactBeamformer(BeamformerBase):
             share = np.where((budget < 0)[..., None], -1.0, share)  # an infeasible slot: every UAV silent
         w, _ = exact_single(a, b, share, p_max)
         w = project(csi.a_bs, w)  # re-projection removes the rounding left along a_t(theta_bu), (12c)
-        norm_a = np.linalg.norm(a, axis=-1)
+        norm_a = norm(a)
         status = np.where(norm_a > _TINY, STATUS_OK, STATUS_SILENT)
         status = np.where((budget < 0)[..., None], STATUS_INFEASIBLE, status)
         return BeamformerResult(w, status.astype(np.int8))

@@ -15,6 +15,7 @@ from marl_isac.beamforming.base import (
     silent,
 )
 from marl_isac.beamforming.nullspace import project
+from marl_isac.physics.linalg import norm
 
 
 def mrt_directions(csi: SlotCSI) -> np.ndarray:
@@ -24,10 +25,10 @@ def mrt_directions(csi: SlotCSI) -> np.ndarray:
     """
     steer = np.einsum("...kt,...ktl->...kl", csi.alpha_us, csi.a_target)
     d = project(csi.a_bs, steer)
-    norm = np.linalg.norm(d, axis=-1, keepdims=True)
+    size = norm(d, keepdims=True)
     # vanishing relative to the steering vector itself (the target seen along the BS direction): no direction
-    scale = np.linalg.norm(steer, axis=-1, keepdims=True)
-    return np.where(norm > 1e-12 * scale, d / np.where(norm > 0, norm, 1.0), 0.0)
+    scale = norm(steer, keepdims=True)
+    return np.where(size > 1e-12 * scale, d / np.where(size > 0, size, 1.0), 0.0)
 
 
 class MRTBeamformer(BeamformerBase):
@@ -43,7 +44,7 @@ class MRTBeamformer(BeamformerBase):
     def __call__(self, csi: SlotCSI, power: np.ndarray | None = None) -> BeamformerResult:
         """Return the MRT beams of this slot."""
         d = mrt_directions(csi)
-        status = np.where(np.linalg.norm(d, axis=-1) > 0, STATUS_OK, STATUS_SILENT).astype(np.int8)
+        status = np.where(norm(d) > 0, STATUS_OK, STATUS_SILENT).astype(np.int8)
         if self.agent_power:
             if power is None:
                 raise ValueError("beamformer 'mrt_power' needs the agents' power (K,) in W")

@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import numpy as np
 
+from marl_isac.physics.linalg import vsum
+
 
 def nullspace_projector(a_bs: np.ndarray) -> np.ndarray:
     """w_perp = I - a a^H / (a^H a) for a = a_t(theta_bu), eq. (9); a_bs (..., L) -> (..., L, L)."""
     a = np.asarray(a_bs, dtype=complex)
     eye = np.eye(a.shape[-1])
     outer = a[..., :, None] * np.conj(a[..., None, :])
-    return eye - outer / np.sum(np.abs(a) ** 2, axis=-1)[..., None, None]
+    return eye - outer / vsum(np.abs(a) ** 2)[..., None, None]
 
 
 def project(a_bs: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -18,5 +20,5 @@ def project(a_bs: np.ndarray, v: np.ndarray) -> np.ndarray:
     a = np.asarray(a_bs, dtype=complex)
     if v.ndim > a.ndim:
         a = a[..., None, :]
-    coef = np.sum(np.conj(a) * v, axis=-1, keepdims=True) / np.sum(np.abs(a) ** 2, axis=-1, keepdims=True)
+    coef = vsum(np.conj(a) * v, keepdims=True) / vsum(np.abs(a) ** 2, keepdims=True)
     return v - coef * a

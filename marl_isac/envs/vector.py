@@ -37,7 +37,7 @@ from marl_isac.beamforming import make_beamformer
 from marl_isac.beamforming.base import Beamformer, interference, per_slot
 from marl_isac.config import Scenario, load_scenario
 from marl_isac.envs.safety import SafetyFilter
-from marl_isac.errors import ActionError
+from marl_isac.errors import ActionError, ConfigError
 from marl_isac.scene import Scene, SlotOutcome
 from marl_isac.status import Feasibility, SafetyStatus, safety_code
 
@@ -118,6 +118,11 @@ class VectorUavIsacEnv:
         if isinstance(beamformer, str):
             beamformer = make_beamformer(beamformer, n_randomizations=s.beamformer.n_randomizations)
         self.beamformer: Beamformer = beamformer
+        for what, have, most in (("targets", s.n_targets, beamformer.max_targets),
+                                 ("CUs", s.n_cus, beamformer.max_cus)):
+            if most is not None and have > most:
+                raise ConfigError(f"beamformer = {beamformer.name!r} solves at most {most} {what}, the scenario "
+                                  f"{s.name!r} has {have}: choose another beamformer (e.g. 'sdr' or 'mrt')")
         # a beamformer that carries random state (the SDR) gets one instance per copy: copy i then draws exactly
         # what a single env would; a stateless one serves the whole batch in one call
         self._per_copy = ([beamformer] + [copy.deepcopy(beamformer) for _ in range(b - 1)]

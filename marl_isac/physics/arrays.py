@@ -7,8 +7,18 @@ Angles enter through u = sin(theta), the direction cosine between the line of si
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 from numpy.typing import ArrayLike
+
+
+@functools.lru_cache(maxsize=64)
+def _phase_index(n: int) -> np.ndarray:
+    """j pi k for the centred indices k of an n-element ULA (read-only, cached: built once per array size)."""
+    out = 1j * np.pi * element_index(n)
+    out.setflags(write=False)
+    return out
 
 
 def element_index(n: int) -> np.ndarray:
@@ -21,7 +31,7 @@ def element_index(n: int) -> np.ndarray:
 def steering_vector(sin_theta: ArrayLike, n: int) -> np.ndarray:
     """Steering vector a(theta), shape (..., n), for direction cosines of any shape (...)."""
     u = np.asarray(sin_theta, dtype=float)[..., None]
-    return np.exp(1j * np.pi * element_index(n) * u)
+    return np.exp(_phase_index(n) * u)
 
 
 def steering_derivative(sin_theta: ArrayLike, n: int) -> np.ndarray:

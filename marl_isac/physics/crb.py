@@ -11,6 +11,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from marl_isac.physics.arrays import steering_derivative, steering_derivative_norm_sq, steering_vector
+from marl_isac.physics.linalg import vsum
 
 
 def illumination(alpha_us: ArrayLike, a_target: np.ndarray, w_u: np.ndarray) -> np.ndarray:
@@ -18,8 +19,8 @@ def illumination(alpha_us: ArrayLike, a_target: np.ndarray, w_u: np.ndarray) -> 
 
     alpha_us: (..., K); a_target: (..., K, L) steering vectors toward the target; w_u: (..., K, L). Returns (...).
     """
-    gain = np.abs(np.sum(np.conj(a_target) * w_u, axis=-1)) ** 2
-    return np.sum(np.abs(np.asarray(alpha_us)) ** 2 * gain, axis=-1)
+    gain = np.abs(vsum(np.conj(a_target) * w_u)) ** 2
+    return vsum(np.abs(np.asarray(alpha_us)) ** 2 * gain)
 
 
 def crb_closed_form(

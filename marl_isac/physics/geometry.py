@@ -5,10 +5,12 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike
 
+from marl_isac.physics.linalg import norm, vsum
+
 
 def distance(src: ArrayLike, dst: ArrayLike) -> np.ndarray:
     """Euclidean distance between points of shape (..., 3), broadcast against each other."""
-    return np.linalg.norm(np.asarray(dst, dtype=float) - np.asarray(src, dtype=float), axis=-1)
+    return norm(np.asarray(dst, dtype=float) - np.asarray(src, dtype=float))
 
 
 def direction_cosine(src: ArrayLike, dst: ArrayLike, axis: ArrayLike) -> np.ndarray:
@@ -18,5 +20,5 @@ def direction_cosine(src: ArrayLike, dst: ArrayLike, axis: ArrayLike) -> np.ndar
     """
     d = np.asarray(dst, dtype=float) - np.asarray(src, dtype=float)
     ax = np.asarray(axis, dtype=float)
-    ax = ax / np.linalg.norm(ax, axis=-1, keepdims=True)
-    return np.sum(d * ax, axis=-1) / np.linalg.norm(d, axis=-1)
+    ax = ax / norm(ax, keepdims=True)
+    return vsum(d * ax) / norm(d)

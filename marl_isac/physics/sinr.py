@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from marl_isac.physics.linalg import vsum
+
 
 def received_power(h: np.ndarray, w: np.ndarray) -> np.ndarray:
     """|h @ w|^2 over the last axis, broadcast over leading axes."""
-    return np.abs(np.sum(h * w, axis=-1)) ** 2
+    return np.abs(vsum(h * w)) ** 2
 
 
 def sinr(signal_cu: np.ndarray, h_uc: np.ndarray, w_u: np.ndarray, noise_cu: float) -> np.ndarray:

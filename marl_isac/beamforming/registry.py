@@ -1,0 +1,92 @@
+"""The beamformer registry: one list of names for the configuration, the CLI and the environment.
+
+Each entry maps a name to a factory; what a beamformer needs from the environment (an agent-chosen AN power, the
+largest numbers of targets and CUs it solves, random state reseeded per episode) is declared on the beamformer
+itself (see :class:`~marl_isac.beamforming.base.Beamformer`), so nothing outside this module tests a name.
+A researcher adds a beamformer with :func:`register` (before building environments that name it).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from marl_isac.beamforming.base import Beamformer
+
+#: factory(n_randomizations, seed) -> Beamformer
+Factory = Callable[[int, int], Beamformer]
+
+
+@dataclass(frozen=True)
+class Entry:
+    """A registered beamformer: its name, a one-line summary (CLI help) and its factory."""
+
+    name: str
+    summary: str
+    build: Factory
+
+
+_REGISTRY: dict[str, Entry] = {}
+
+
+def register(name: str, summary: str, build: Factory) -> None:
+    """Add (or replace) the beamformer ``name``; ``build(n_randomizations, seed)`` makes one instance."""
+    if not name.isidentifier():
+        raise ValueError(f"beamformer name {name!r}: must be an identifier (letters, digits, underscores)")
+    _REGISTRY[name] = Entry(name, summary, build)
+
+
+def beamformer_names() -> tuple[str, ...]:
+    """The registered names, in registration order."""
+    return tuple(_REGISTRY)
+
+
+def describe() -> dict[str, str]:
+    """Name -> one-line summary of every registered beamformer."""
+    return {e.name: e.summary for e in _REGISTRY.values()}
+
+
+def make_beamformer(kind: str, *, n_randomizations: int = 100, seed: int = 0) -> Beamformer:
+    """The beamformer named ``kind`` (see :func:`describe`); ``n_randomizations`` is N_gr of Algorithm 1 and ``seed``
+    seeds a stateful beamformer's generator (both ignored by the others)."""
+    entry = _REGISTRY.get(kind)
+    if entry is None:
+        raise ValueError(f"beamformer = {kind!r}: unknown kind, must be one of {', '.join(_REGISTRY)}")
+    return entry.build(n_randomizations, seed)
+
+
+def _exact(n_randomizations: int, seed: int) -> Beamformer:
+    from marl_isac.beamforming.exact import ExactBeamformer
+
+    return ExactBeamformer()
+
+
+def _sdr(n_randomizations: int, seed: int) -> Beamformer:
+    from marl_isac.beamforming.sdr import SDRBeamformer  # lazy: cvxpy is slow to import
+
+    return SDRBeamformer(n_randomizations=n_randomizations, seed=seed)
+
+
+def _mrt(n_randomizations: int, seed: int) -> Beamformer:
+    from marl_isac.beamforming.mrt import MRTBeamformer
+
+    return MRTBeamformer(agent_power=False)
+
+
+def _mrt_power(n_randomizations: int, seed: int) -> Beamformer:
+    from marl_isac.beamforming.mrt import MRTBeamformer
+
+    return MRTBeamformer(agent_power=True)
+
+
+def _off(n_randomizations: int, seed: int) -> Beamformer:
+    from marl_isac.beamforming.mrt import OffBeamformer
+
+    return OffBeamformer()
+
+
+register("exact", "closed-form optimum of (12): one target, one CU, any number of UAVs", _exact)
+register("sdr", "Algorithm 1: SDR (14) + Gaussian randomisation, any K, T, C (cvxpy/Clarabel)", _sdr)
+register("mrt", "benchmark 3: null-space MRT at the largest SINR-safe power", _mrt)
+register("mrt_power", "benchmark 4: null-space MRT at the power the UAV agent chooses", _mrt_power)
+register("off", "benchmark 1: the UAVs send no AN", _off)
