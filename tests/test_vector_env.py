@@ -1,0 +1,102 @@
+"""The vector environment: B copies in one call behave exactly as B single environments with the same seeds."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from marl_isac.envs.uav_isac import parallel_env
+from marl_isac.envs.vector import VectorUavIsacEnv, copy_seeds
+
+CASES = [("paper", "exact"), ("paper", "mrt_power"), ("paper", "sdr"), ("three_uav", "exact"),
+         ("two_uav_two_target", "mrt"), ("two_uav", "mrt")]
+
+
+def _random_actions(env: VectorUavIsacEnv, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    return {a: rng.uniform(env.action_space(a).low, env.action_space(a).high,
+                           size=(env.num_envs, *env.action_space(a).shape)) for a in env.possible_agents}
+
+
+@pytest.mark.parametrize(("scenario", "beamformer"), CASES)
+def test_copy_i_equals_single_env_with_seed_i(scenario: str, beamformer: str) -> None:
+    seeds = [3, 11, 3]  # a repeated seed gives two identical copies
+    steps = 6 if beamformer == "sdr" else 25
+    vec = VectorUavIsacEnv(scenario, len(seeds), beamformer=beamformer)
+    singles = [parallel_env(scenario, beamformer=beamformer) for _ in seeds]
+    obs, infos = vec.reset(seed=seeds)
+    single_out = [e.reset(seed=s) for e, s in zip(singles, seeds, strict=True)]
+    rng = np.random.default_rng(0)
+    for step in range(steps + 1):
+        for i, (o1, i1) in enumerate(single_out):
+            for a in vec.possible_agents:
+                np.testing.assert_array_equal(obs[a][i], o1[a], err_msg=f"step {step} copy {i} obs {a}")
+                for key, value in i1[a].items():
+                    np.testing.assert_array_equal(infos[a][key][i], value, err_msg=f"step {step} {a} {key}")
+        if step == steps:
+            break
+        acts = _random_actions(vec, rng)
+        obs, rewards, terms, truncs, infos = vec.step(acts)
+        single_out = []
+        for i, e in enumerate(singles):
+            o1, r1, _, tr1, i1 = e.step({a: acts[a][i] for a in vec.possible_agents})
+            for a in vec.possible_agents:
+                assert rewards[a][i] == r1[a]
+                assert truncs[a][i] == tr1[a] and not terms[a][i]
+            single_out.append((o1, i1))
+
+
+def test_int_seed_spawns_documented_per_copy_seeds() -> None:
+    vec = VectorUavIsacEnv("paper", 3, beamformer="exact")
+    obs, _ = vec.reset(seed=7)
+    seeds = copy_seeds(7, 3)
+    assert len(set(seeds)) == 3
+    for i, s in enumerate(seeds):
+        single, _ = parallel_env("paper", beamformer="exact").reset(seed=s)
+        np.testing.assert_array_equal(obs["bs_0"][i], single["bs_0"])  # the reset slot's fading differs per copy
+    assert not np.array_equal(obs["bs_0"][0], obs["bs_0"][1])
+
+
+def test_batched_shapes_and_next_step_autoreset() -> None:
+    b = 4
+    vec = VectorUavIsacEnv("three_uav", b, beamformer="mrt")
+    assert vec.metadata["autoreset_mode"] == "next_step"
+    obs, infos = vec.reset(seed=list(range(b)))
+    k, c, t = vec.n_uavs, vec.scenario.n_cus, vec.scenario.n_targets
+    assert all(obs[a].shape == (b, *vec.observation_space(a).shape) and obs[a].dtype == np.float32 for a in obs)
+    assert infos["uav_0"]["position_m"].shape == (b, 3) and infos["bs_0"]["crb"].shape == (b, t)
+    assert infos["bs_0"]["sinr_db"].shape == (b, c) and infos["bs_0"]["uav_power_w"].shape == (b, k)
+    assert vec.state().shape == (b, *vec.state_space.shape)
+    rng = np.random.default_rng(1)
+    for n in range(vec.n_slots):
+        obs, rewards, terms, truncs, infos = vec.step(_random_actions(vec, rng))
+        assert all(r.shape == (b,) for r in rewards.values())
+        assert bool(truncs["bs_0"].all()) == (n == vec.n_slots - 1)
+    final_pos = infos["uav_0"]["position_m"]
+    np.testing.assert_allclose(final_pos, np.broadcast_to(vec.goal[0], (b, 3)), atol=1e-9)  # (7e) in every copy
+    history = vec.crb_history
+    np.testing.assert_array_equal(infos["bs_0"]["crb_time_avg"], history.mean(axis=1))
+    # next-step autoreset: the step after the horizon starts new episodes (rewards 0, nothing truncated)
+    obs, rewards, terms, truncs, infos = vec.step(_random_actions(vec, rng))
+    assert vec.t == 0 and not truncs["bs_0"].any() and all(np.all(r == 0) for r in rewards.values())
+    np.testing.assert_allclose(infos["uav_0"]["position_m"], np.broadcast_to(vec.start[0], (b, 3)))
+
+
+def test_bad_batched_actions_raise_one_clear_error() -> None:
+    from marl_isac.errors import ActionError
+
+    vec = VectorUavIsacEnv("paper", 2, beamformer="exact")
+    vec.reset(seed=0)
+    good = {"uav_0": np.zeros((2, 2)), "bs_0": np.ones((2, 1))}
+    for bad, match in (({**good, "uav_0": np.zeros(2)}, r"shape \(2,\): must be \(2, 2\)"),
+                       ({**good, "uav_0": np.full((2, 2), np.nan)}, "finite"),
+                       ({**good, "uav_9": np.zeros((2, 2))}, "unknown agents"),
+                       ({"bs_0": np.ones((2, 1))}, "missing")):
+        with pytest.raises(ActionError, match=match):
+            vec.step(bad)
+
+
+def test_beamformer_limits_are_checked_at_construction() -> None:
+    from marl_isac.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="at most 1 targets"):
+        VectorUavIsacEnv("two_uav_two_target", 2, beamformer="exact")
