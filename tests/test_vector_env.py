@@ -100,3 +100,33 @@ def test_beamformer_limits_are_checked_at_construction() -> None:
 
     with pytest.raises(ConfigError, match="at most 1 targets"):
         VectorUavIsacEnv("two_uav_two_target", 2, beamformer="exact")
+
+
+def test_gymnasium_vector_env_matches_single_uav_views() -> None:
+    import gymnasium
+
+    from marl_isac.envs import ENV_ID, JointUavEnv, SingleUavEnv
+
+    b = 3
+    venv = gymnasium.make_vec(ENV_ID, num_envs=b, vectorization_mode="vector_entry_point", scenario="two_uav",
+                              beamformer="mrt")
+    assert venv.metadata["autoreset_mode"] == gymnasium.vector.AutoresetMode.NEXT_STEP
+    singles = [SingleUavEnv("two_uav", beamformer="mrt") for _ in range(b)]
+    obs, info = venv.reset(seed=[5, 6, 7])
+    single_obs = [e.reset(seed=s)[0] for e, s in zip(singles, [5, 6, 7], strict=True)]
+    rng = np.random.default_rng(2)
+    for _ in range(venv.unwrapped.vector.n_slots):
+        np.testing.assert_array_equal(obs, np.stack(single_obs))
+        act = rng.uniform(-1, 1, size=(b, 2)).astype(np.float32)
+        obs, reward, term, trunc, info = venv.step(act)
+        outs = [e.step(act[i]) for i, e in enumerate(singles)]
+        single_obs = [o[0] for o in outs]
+        np.testing.assert_array_equal(reward, [o[1] for o in outs])
+        np.testing.assert_array_equal(trunc, [o[3] for o in outs])
+    assert trunc.all() and info["_crb_time_avg"].all()
+    joint = gymnasium.make_vec(
+        ENV_ID, num_envs=2, vectorization_mode="vector_entry_point", scenario="two_uav", learners=["uav_0", "uav_1"])
+    obs, _ = joint.reset(seed=[1, 2])
+    ref = JointUavEnv("two_uav").reset(seed=2)[0]
+    np.testing.assert_array_equal(obs[1], ref)
+    assert joint.single_action_space.shape == (4,)

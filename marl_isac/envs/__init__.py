@@ -2,14 +2,18 @@
 
 Importing this package registers the Gymnasium ids :data:`ENV_ID` (``gymnasium.make("marl_isac/UavIsac-v0")``),
 which builds a :class:`SingleUavEnv`, and :data:`JOINT_ENV_ID`, which builds a :class:`JointUavEnv` (all UAVs under
-one controller); keyword arguments of ``make`` / ``make_vec`` go to the constructor.
+one controller); keyword arguments of ``make`` / ``make_vec`` go to the constructor. ``make_vec(ENV_ID, num_envs=B,
+vectorization_mode="vector_entry_point")`` builds the batched :class:`UavIsacVectorEnv` (one process, one call per
+step for all B copies); :class:`VectorUavIsacEnv` is the batched multi-agent environment itself.
 """
 
 from __future__ import annotations
 
 import gymnasium
 
+from marl_isac.envs.gym_vector import UavIsacVectorEnv
 from marl_isac.envs.uav_isac import EnvOutcome, UavIsacEnv, env, parallel_env
+from marl_isac.envs.vector import VectorUavIsacEnv
 from marl_isac.envs.wrappers import JointUavEnv, SingleUavEnv
 
 #: Gymnasium id of :class:`SingleUavEnv`.
@@ -18,9 +22,10 @@ ENV_ID = "marl_isac/UavIsac-v0"
 JOINT_ENV_ID = "marl_isac/UavIsacJoint-v0"
 
 if ENV_ID not in gymnasium.registry:
-    gymnasium.register(id=ENV_ID, entry_point="marl_isac.envs.wrappers:SingleUavEnv")
+    gymnasium.register(id=ENV_ID, entry_point="marl_isac.envs.wrappers:SingleUavEnv",
+                       vector_entry_point="marl_isac.envs.gym_vector:UavIsacVectorEnv")
 if JOINT_ENV_ID not in gymnasium.registry:
     gymnasium.register(id=JOINT_ENV_ID, entry_point="marl_isac.envs.wrappers:JointUavEnv")
 
-__all__ = ["ENV_ID", "JOINT_ENV_ID", "EnvOutcome", "JointUavEnv", "SingleUavEnv", "UavIsacEnv", "env",
-           "parallel_env"]
+__all__ = ["ENV_ID", "JOINT_ENV_ID", "EnvOutcome", "JointUavEnv", "SingleUavEnv", "UavIsacEnv", "UavIsacVectorEnv",
+           "VectorUavIsacEnv", "env", "parallel_env"]
