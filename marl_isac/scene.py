@@ -10,6 +10,7 @@ composes them. Everything is in SI units.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -18,7 +19,7 @@ import numpy as np
 from marl_isac.beamforming.base import Beamformer, SlotCSI, uav_gain
 from marl_isac.config import Scenario
 from marl_isac.physics.arrays import steering_vector
-from marl_isac.physics.channels import bs_cu_channel, rician_scatter, uav_cu_channel
+from marl_isac.physics.channels import bs_cu_channel, rician_scatter, rician_scatter_each, uav_cu_channel
 from marl_isac.physics.crb import crb_closed_form, crb_slepian_bangs, illumination
 from marl_isac.physics.geometry import direction_cosine, distance
 from marl_isac.physics.linalg import norm, vsum
@@ -100,6 +101,10 @@ class Scene:
     def draw_scatter(self, rng: np.random.Generator) -> np.ndarray:
         """One slot's fading G_2^H for every CU, (C, M), drawn from ``rng``."""
         return rician_scatter(rng, (len(self.cu_pos), self.n_bs))
+
+    def draw_scatter_each(self, rngs: Sequence[np.random.Generator]) -> np.ndarray:
+        """One slot's fading for each of B copies, (B, C, M): row i drawn from ``rngs[i]`` (as :meth:`draw_scatter`)."""
+        return rician_scatter_each(rngs, (len(self.cu_pos), self.n_bs))
 
     def bs_channel(self, scatter: np.ndarray) -> np.ndarray:
         """Rician BS-CU rows H_bc (..., C, M) of eq. (3) for fading samples ``scatter`` (..., C, M)."""

@@ -339,7 +339,7 @@ class VectorUavIsacEnv:
         return self.scene.slot(pos, scatter, lambda csi, p: per_slot(solve, csi, p), power=power, rho=rho)
 
     def _evaluate(self, pos: np.ndarray, rho: np.ndarray | None, power: np.ndarray | None) -> SlotOutcome:
-        scatter = np.stack([self.scene.draw_scatter(g) for g in self.np_random])  # (B, C, M), copy i from its own
+        scatter = self.scene.draw_scatter_each(self.np_random)  # (B, C, M), copy i from its own generator
         if self.agent_power and power is None:
             # benchmark 4 at q_I: no power was chosen yet, so the first slot uses the largest SINR-safe MRT power
             return self._beamform(pos, scatter, self._mrt_safe, None, rho)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 from numpy.typing import ArrayLike
 
@@ -18,10 +20,20 @@ def rician_scatter(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarr
     / sqrt(2)``, with fewer temporaries.
     """
     shape = (shape,) if isinstance(shape, int) else tuple(shape)
-    x = rng.standard_normal((2, *shape))
-    out = np.empty(shape, dtype=complex)
-    out.real = x[0]
-    out.imag = x[1]
+    return rician_scatter_each([rng], shape)[0]
+
+
+def rician_scatter_each(rngs: Sequence[np.random.Generator], shape: tuple[int, ...]) -> np.ndarray:
+    """One :func:`rician_scatter` sample of ``shape`` from each generator, stacked: (len(rngs), *shape).
+
+    Row i is bit for bit ``rician_scatter(rngs[i], shape)`` (each generator fills its own slice of one buffer).
+    """
+    x = np.empty((len(rngs), 2, *shape))
+    for g, row in zip(rngs, x, strict=True):
+        g.standard_normal(out=row)
+    out = np.empty((len(rngs), *shape), dtype=complex)
+    out.real = x[:, 0]
+    out.imag = x[:, 1]
     out /= _SQRT2
     return out
 
