@@ -722,6 +722,10 @@ def scenario_from_dict(data: Mapping[str, Any]) -> Scenario:
         beamformer=beamformer,
     )
     _check_cross(scenario)
+    if scenario.n_uavs > 1 and scenario.min_separation_m > 0.0:  # a separated plan to q_F must exist (safety.py)
+        from marl_isac.envs.safety import check_separable  # deferred: marl_isac.envs imports this module
+
+        check_separable(scenario)
     return scenario
 
 

@@ -1,56 +1,79 @@
-"""Safety filter for the UAVs' velocity commands (DESIGN.md section 5).
+"""Safety filter for the UAVs' velocity commands: speed, flight area, arrival at q_F (7e) and separation.
 
-Each slot, the K UAVs' desired velocities are projected onto a safe set: the closest velocities (in the
-sum of squared Euclidean distances) that
+Each slot the K UAVs' desired velocities are replaced by the closest safe ones. "Safe" means that every UAV
 
-* respect the speed limit ``V_max`` ("axis": ``|v_x|, |v_y| <= V_max``; "euclidean": ``||v|| <= V_max``),
-* keep the final waypoint ``q_F`` reachable with the moves that remain after this one (constraint (7e)),
-* keep every UAV inside the flight area, and
-* keep the UAVs apart (``||p'_i - p'_j|| >= d_min``, linearised around the current positions).
+* respects the speed limit ``V_max`` ("axis": ``|v_x|, |v_y| <= V_max``; "euclidean": ``||v|| <= V_max``),
+* stays inside the flight area,
+* reaches its final waypoint ``q_F`` exactly after the last move (constraint (7e)), and
+* never comes closer than ``d_min`` (``min_separation``) to another UAV.
 
-The constraints act on the next position ``p' = p + v * dt``. For the "euclidean" norm the discs
-(speed and reachability) are replaced by a regular polygon with :data:`POLYGON_SIDES` sides *inscribed* in
-the disc, so the polygon constraint implies the disc constraint (the filter is slightly conservative: at
-most a factor ``cos(pi / POLYGON_SIDES)`` ~ 0.981 of the radius is lost in the worst direction). The speed
-polygon and the reachability polygons share their orientation, so the reachable set with ``m + 1`` moves
-is exactly the reachable set with ``m`` moves plus one step of the speed polygon: a UAV that starts
-feasible can always stay feasible (ignoring separation).
+For the "euclidean" norm the speed disc is replaced by a regular polygon with :data:`POLYGON_SIDES` sides
+*inscribed* in it (slightly conservative: at most a factor ``cos(pi / POLYGON_SIDES)`` ~ 0.981 of ``V_max`` is
+lost in the worst direction); speed, reachability and plan steps all use this polygon.
 
-The separation constraint ``||p'_i - p'_j|| >= d_min`` is non-convex. It is replaced by the half-space
-``n_ij^T (p'_i - p'_j) >= d_min`` with ``n_ij`` the unit vector from ``p_j`` to ``p_i``; by Cauchy-Schwarz
-this implies the true separation. Only pairs currently closer than ``d_min + 4 V_max dt`` are constrained
-(the others cannot get closer than ``d_min`` in one slot); the rows of the others are kept with an
-infinite lower bound so that the QP structure is fixed.
+One UAV (or ``d_min = 0``): the constraints decouple per UAV and the filter is the exact closed-form projection
+(a clip for "axis", a vertex/edge enumeration for "euclidean") onto the velocities that keep ``q_F`` reachable
+with the moves left. For K = 1 with "axis" this runs scalar code in a few microseconds.
 
-The QP is built once and solved with OSQP; each slot only the vectors ``q, l, u`` and the values of the
-separation rows are updated, and OSQP warm-starts from the previous slot's solution. The answer is then
-made exactly feasible for the per-UAV constraints (clipped into the box for "axis"; projected exactly onto
-the per-UAV polygon for "euclidean"), so these constraints hold to rounding error and not merely to OSQP's
-tolerance. On the last move (``steps_left == 1``) every UAV is sent exactly to its goal.
+Several UAVs with ``d_min > 0``: a one-step filter cannot promise separation and arrival together (two UAVs may be
+driven where the remaining moves cannot both keep them apart and bring them to ``q_F``). This filter therefore
+keeps a **plan**: positions of every UAV at knots of the remaining horizon, ending at ``q_F``, with every step
+within the speed set, inside the area, and every pair at least ``d_min`` apart along the whole straight segment
+between consecutive knots (so the UAVs are separated at the slots *and* between them, as each flies straight
+within a slot). A plan exists at the start (checked when a scenario is loaded, :func:`check_separable`; found by
+:meth:`SafetyFilter.initial_plan`) and every slot flies to the first knot of a plan:
 
-Without separation the QP decouples into one projection per UAV, solved exactly in closed form: a clip
-for "axis" (a box) and a small vertex/edge enumeration for "euclidean" (a convex polygon). With
-``shortcut=True`` (the default) this closed form is tried first; when it also satisfies the linearised
-separation rows it *is* the QP's optimum and OSQP is skipped (always so for K = 1, which for "axis" runs
-scalar code in a few microseconds). OSQP solves the coupled cases, and every case with ``shortcut=False``.
-If OSQP stalls from the warm start it is retried from a cold start, then with the desired velocities
-shrunk radially to ``2 V_max`` (the answer is then exactly safe, but only close to the projection).
+1. The exact per-UAV projection ``c`` of the command (speed, area, reachability; separation ignored) is accepted,
+   status ``"ok"``, if a cheap certificate shows that it admits a plan (:meth:`SafetyFilter._certify`): ``c``,
+   then straight to a later knot of the current plan (or to ``q_F``), or the current plan shifted by ``c`` minus
+   its next knot with the shift tapering off in time; speed, area and separation are checked in closed form on
+   the new segments. The admissible first moves lie in the per-UAV set, so ``c`` is then their projection.
+2. Otherwise the first-move QP (``2K`` variables, solved exactly by a dual active-set method): the next
+   positions closest to the command under the per-UAV constraints and, per pair, the separation of the first
+   segment linearised around the current plan. Its answer, if certified as in 1, is flown: ``"projected"``.
+3. Otherwise the plan QP (OSQP) over all knots: the first move as close as possible to the command, the other
+   knots regularised towards the current plan, speed / area / arrival as linear constraints, and the separation
+   of each pair on each segment replaced by ``n^T (x_i - x_j) >= d_min`` at both ends of the segment, with ``n``
+   the unit vector to the point of the current plan's relative segment closest to the origin. This is a convex
+   *inner* approximation (``||r|| >= n^T r`` for a unit ``n``, and a segment whose ends satisfy the half-plane
+   lies in it), and the current plan satisfies it (the closest point of a convex set defines a supporting
+   half-plane). So the QP is never infeasible: **recursive feasibility**. Its answer is made exactly feasible
+   per UAV (a forward pass that clips each knot into the set allowed by the previous one), checked in closed
+   form for separation, and blended towards the current plan if the check fails: ``"projected"``.
+4. If OSQP fails or no blend passes the check, the current plan's next knot is flown (``"fallback"``): the plan
+   is feasible by construction, so even then nothing is relaxed.
 
-Status strings of :class:`SafetyResult`:
+Since each step only ever flies to the first knot of a checked plan and keeps the rest, a plan exists at every
+slot, the last move lands exactly on ``q_F``, and no pair is ever closer than ``d_min``.
 
-* ``"ok"``: the QP (or the exact clip) was solved with all constraints.
-* ``"separation_relaxed"``: the QP with separation was infeasible (e.g. separation impossible together
-  with reachability); it was solved again without the separation rows.
-* ``"fallback"``: OSQP failed (an exception, no usable iterate, or an answer that fails the separation
-  check); the closed-form per-UAV projection is returned, which respects speed, area and reachability
-  exactly but ignores separation.
+The plan has a knot at each of the next :data:`FINE_KNOTS` slots and, beyond them, every ``block`` slots
+(``block = max(FINE_KNOTS, ceil(T / COARSE_KNOTS))``, fixed for the episode), so the plan QP has at most about
+``FINE_KNOTS + COARSE_KNOTS`` knots whatever the horizon; a coarse segment is refined by linear interpolation
+when it comes near, which keeps it feasible (a sub-segment of a separated segment is separated).
+
+Status strings of :class:`SafetyResult` (:data:`STATUSES`):
+
+* ``"ok"``: the exact per-UAV projection of the command was safe (it is the projection onto the admissible set);
+  always so for K = 1, for ``d_min = 0``, and on the last move (which lands exactly on ``q_F``).
+* ``"projected"``: separation coupled the UAVs; the command was projected by the first-move QP or the plan QP.
+* ``"fallback"``: the plan QP failed; the next knot of the current plan was flown (safe; ignores the command).
+
+Desired speeds beyond ``4 V_max`` are shrunk radially before the QPs (only the closed form of
+step 1 sees them unchanged); commands of an env (at most ``sqrt(2) V_max``) are never shrunk.
+
+Tolerances: the area holds exactly, arrival is exact, the speed bound holds to 1e-12 relative (rounding of the
+float positions), and separation to :data:`SEPARATION_TOL_M` (the checks are made on the float positions that
+are returned; only the linear interpolation that refines a coarse plan can shave a rounding error off them).
+
+The filter pickles (pickle and cloudpickle): it holds no solver (each QP gets a fresh OSQP set-up from the
+filter's state, including the dual warm start), so an unpickled copy continues bit-identically.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import osqp
@@ -58,27 +81,60 @@ import scipy.sparse as sp
 
 from marl_isac.errors import ActionError, ConfigError
 
-__all__ = ["POLYGON_SIDES", "SafetyFilter", "SafetyResult"]
+__all__ = [
+    "FINE_KNOTS",
+    "POLYGON_SIDES",
+    "SEPARATION_TOL_M",
+    "STATUSES",
+    "SafetyFilter",
+    "SafetyResult",
+    "check_separable",
+]
 
 POLYGON_SIDES = 16
 """Number of sides of the regular polygon inscribed in the speed and reachability discs ("euclidean")."""
 
+STATUSES = ("ok", "projected", "fallback")
+"""The values of :attr:`SafetyResult.status` (see the module docstring)."""
+
+SEPARATION_TOL_M = 1e-9
+"""Documented tolerance of the separation guarantee, metres (rounding only)."""
+
+FINE_KNOTS = 8
+"""Slots planned one by one; beyond them the plan has knots every ``block`` slots (see the module docstring)."""
+
+COARSE_KNOTS = 16
+"""At most about this many coarse knots: ``block = max(FINE_KNOTS, ceil(T / COARSE_KNOTS))``."""
+
 _INF = math.inf
 _OSQP_SETTINGS: dict[str, Any] = {
     "verbose": False,
-    "eps_abs": 1e-9,
-    "eps_rel": 1e-9,
-    "eps_prim_inf": 1e-7,
-    "eps_dual_inf": 1e-7,
-    "max_iter": 4000,
-    "rho": 0.1,
-    "check_dualgap": False,  # the gap involves the +-1e30 "infinite" bounds and never closes
-    "polishing": False,  # the C library prints a message when polishing finds no active set
+    "eps_abs": 1e-6,
+    "eps_rel": 1e-6,
+    "max_iter": 2000,
+    "check_dualgap": False,  # the gap involves the "infinite" bounds and never closes
+    "polishing": False,
     "warm_starting": True,
 }
-_OK_STATUSES = ("solved", "solved inaccurate")
-_INFEASIBLE_STATUSES = ("primal infeasible", "primal infeasible inaccurate")
-_STALLED_STATUSES = ("maximum iterations reached",)
+_USABLE_STATUSES = ("solved", "solved inaccurate", "maximum iterations reached")
+#: margin of the plan QP's separation rows beyond d_min, in units of V_max * dt (absorbs OSQP's tolerance)
+_SEP_MARGIN = 1e-4
+#: margin of the first-move QP's separation rows (solved exactly), in units of V_max * dt (rounding only)
+_FIRST_MARGIN = 1e-9
+#: weight of the regularisation of the later knots towards the current plan (the first move has weight 1)
+_REG_WEIGHT = 1e-2
+#: desired speeds beyond this multiple of V_max are shrunk radially before the QP (keeps its scale sane)
+_TARGET_CAP = 4.0
+#: relative tolerance of the speed checks of the certificates (rounding of the float positions)
+_SPEED_RTOL = 1e-12
+#: blends of the QP's answer with the current plan tried when the answer fails the separation check
+_BLENDS = (1.0, 0.5, 0.25, 0.125, 1.0 / 16.0, 1.0 / 64.0)
+#: initial planner: iterations, proximal weight, slack weight
+_SCP_ITERS = 40
+_SCP_PROX = 0.05
+_SCP_SLACK_WEIGHT = 1.0
+#: number of initial plans remembered (keyed by start positions and horizon)
+_CACHE_SIZE = 8
 
 
 @dataclass(frozen=True)
@@ -88,15 +144,28 @@ class SafetyResult:
     Attributes:
         velocity: ``(K, 2)`` safe velocities in m/s.
         correction: ``(K,)`` size of the safety projection ``||v_safe - v_desired||`` per UAV, m/s.
-        status: ``"ok"``, ``"separation_relaxed"`` or ``"fallback"`` (see the module docstring).
-        position: ``(K, 2)`` next positions ``p + v * dt`` in m, clipped into the flight area to remove
-            the rounding of the sum; on the last move (``steps_left == 1``) they are exactly the goals.
+        status: one of :data:`STATUSES` (see the module docstring).
+        position: ``(K, 2)`` next positions in m (``p + v * dt`` kept exactly inside the area; exactly the
+            goals after the last move).
     """
 
     velocity: np.ndarray
     correction: np.ndarray
     status: str
     position: np.ndarray
+
+
+class _Plan(NamedTuple):
+    """Positions of all UAVs at the knots of the remaining horizon.
+
+    ``togo[n]`` is the number of moves left at knot ``n`` (strictly decreasing; ``togo[0]`` is the current slot,
+    ``togo[-1] = 0``); ``pos`` is ``(len(togo), K, 2)`` in m with ``pos[0]`` the current positions and
+    ``pos[-1]`` the goals; ``block`` is the knot spacing of the coarse part (fixed for an episode).
+    """
+
+    togo: tuple[int, ...]
+    pos: np.ndarray
+    block: int
 
 
 def _as_pair(value: Any, name: str) -> tuple[float, float]:
@@ -110,8 +179,98 @@ def _as_pair(value: Any, name: str) -> tuple[float, float]:
     return lo, hi
 
 
+def _segment_closest(r0: np.ndarray, r1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Point of each segment ``r0 -> r1`` closest to the origin and its distance.
+
+    Args:
+        r0, r1: ``(..., 2)`` segment ends (relative positions of two UAVs at consecutive knots), m.
+
+    Returns:
+        ``(closest, dist)`` of shapes ``(..., 2)`` and ``(...)``; ``dist`` is also capped by the distances of
+        the two ends, so rounding of the closest point can never overstate the separation.
+    """
+    dr = r1 - r0
+    den = dr[..., 0] * dr[..., 0] + dr[..., 1] * dr[..., 1]
+    num = -(r0[..., 0] * dr[..., 0] + r0[..., 1] * dr[..., 1])
+    pos = den > 0.0
+    s = np.where(pos, np.clip(num / np.where(pos, den, 1.0), 0.0, 1.0), 0.0)
+    closest = r0 + s[..., None] * dr
+    dist = np.minimum(np.hypot(closest[..., 0], closest[..., 1]),
+                      np.minimum(np.hypot(r0[..., 0], r0[..., 1]), np.hypot(r1[..., 0], r1[..., 1])))
+    return closest, dist
+
+
+def _project_polyhedron(tau: np.ndarray, g: np.ndarray, h: np.ndarray, max_iter: int = 500) -> np.ndarray | None:
+    """Euclidean projection of ``tau`` onto ``{x : g x <= h}`` by the dual active-set method of Goldfarb and Idnani.
+
+    With an identity Hessian the method is short: start at ``tau`` (the unconstrained minimum), add the most
+    violated constraint, and move along the projection of its normal onto the null space of the active normals
+    until it holds, dropping any active constraint whose multiplier would turn negative. Each added constraint
+    raises the objective, so the iterations end; the answer satisfies ``g x <= h`` to 1e-12 (relative to
+    ``1 + |h|``). Returns ``None`` if the set is empty or the iterations run out.
+
+    Args:
+        tau: ``(n,)`` the point; g: ``(r, n)`` constraint normals; h: ``(r,)`` offsets.
+    """
+    x = np.array(tau, dtype=float)
+    scale = 1.0 + np.abs(h)
+    active: list[int] = []
+    mult = np.zeros(0)
+    for _ in range(max_iter):
+        viol = (g @ x - h) / scale
+        p = int(np.argmax(viol))
+        if viol[p] <= 1e-12:
+            return x
+        n_p = g[p]
+        added = 0.0
+        while True:
+            if active:
+                nrm = g[active]
+                r = np.linalg.solve(nrm @ nrm.T, nrm @ n_p)
+                z = n_p - nrm.T @ r
+            else:
+                r = np.zeros(0)
+                z = n_p
+            zz = float(z @ n_p)
+            t_full = float(n_p @ x - h[p]) / zz if zz > 1e-14 * float(n_p @ n_p) else _INF
+            pos = r > 1e-14
+            t_part, drop = _INF, -1
+            if pos.any():
+                ratios = np.where(pos, mult / np.where(pos, r, 1.0), _INF)
+                drop = int(np.argmin(ratios))
+                t_part = float(ratios[drop])
+            t = min(t_full, t_part)
+            if not math.isfinite(t):
+                return None  # the new constraint contradicts the active ones: the set is empty
+            if math.isfinite(t_full):
+                x = x - t * z
+            mult = mult - t * r
+            added += t
+            if t == t_full:
+                active.append(p)
+                mult = np.append(mult, added)
+                break
+            del active[drop]
+            mult = np.delete(mult, drop)
+    return None
+
+
+def _grid(n: int, block: int) -> list[int]:
+    """Times-to-go of the plan knots from a slot with ``n`` moves left: ``n`` first, 0 last.
+
+    All of ``n, n - 1, ..., n - FINE_KNOTS`` and, below, the multiples of ``block``. The grid at ``n - 1``
+    contains the grid at ``n`` without its first knot, so shifting a plan by one slot only adds knots (by
+    interpolation, which keeps it feasible).
+    """
+    fine_end = max(n - FINE_KNOTS, 0)
+    knots = list(range(n, fine_end - 1, -1))
+    if fine_end > 0:
+        knots += list(range((fine_end - 1) // block * block, -1, -block))
+    return knots
+
+
 class SafetyFilter:
-    """Projects the K UAVs' desired velocities onto the safe set of one slot.
+    """Projects the K UAVs' desired velocities onto the safe set of one slot (see the module docstring).
 
     Args:
         n_uavs: number of UAVs ``K >= 1``.
@@ -124,10 +283,13 @@ class SafetyFilter:
         min_separation: minimum distance ``d_min >= 0`` between two UAVs in m (ignored for K = 1).
         goals: ``(K, 2)`` final waypoints ``q_F`` in m, inside the area and pairwise at least
             ``min_separation`` apart.
-        shortcut: skip OSQP when the exact per-UAV projection (the QP without separation rows, solved in
-            closed form) already satisfies the linearised separation rows, since it is then the QP's
-            optimum; always so for K = 1. ``False`` runs OSQP on every move but the last (which is
-            closed form), which is useful for testing that both give the same answer.
+        shortcut: try the cheap certificate of the per-UAV projection before the plan QP (the default).
+            ``False`` solves the plan QP on every coupled move (K >= 2, ``d_min > 0``), which is useful for
+            testing that both agree.
+
+    The filter is stateful for K >= 2 with ``d_min > 0``: it keeps the plan made at the previous call and uses it
+    when :meth:`project` is called with the positions it returned (within 1e-9 m) and one move less. Any other
+    call (the first after :meth:`reset`, or positions from elsewhere) plans afresh from the given positions.
 
     Raises:
         ConfigError: if a value is out of its allowed range.
@@ -187,18 +349,22 @@ class SafetyFilter:
         self.min_separation = min_separation
         self.goals = g
         self.goals.setflags(write=False)
+        self.shortcut = bool(shortcut)
         self._shape = (k, 2)
         self._area_lo = np.broadcast_to(area_lo, (k, 2)).copy()
         self._area_hi = np.broadcast_to(area_hi, (k, 2)).copy()
-        self._pairs = [(i, j) for i in range(k) for j in range(i + 1, k)]
-        # Pairs farther apart than this cannot violate the separation in one slot.
-        self._pair_range = min_separation + 4.0 * v_max * dt
-        self._qp_slack = 1e-8 * v_max
+        self._step = v_max * dt  # the largest move per slot (axis) / the polygon's circumradius (euclidean)
+        pairs = [(i, j) for i in range(k) for j in range(i + 1, k)]
+        self._pi = np.array([i for i, _ in pairs], dtype=np.intp)
+        self._pj = np.array([j for _, j in pairs], dtype=np.intp)
+        self._coupled = k > 1 and min_separation > 0.0
+        # a few ulps of the largest coordinate: the rounding of a position
+        self._round = 16.0 * float(np.spacing(max(abs(ax[0]), abs(ax[1]), abs(ay[0]), abs(ay[1]), min_separation)))
 
         # Polygon inscribed in the unit disc: vertices at angles 2*pi*n/N, facet normals half-way.
         n_sides = POLYGON_SIDES
         angles = (2.0 * np.arange(n_sides) + 1.0) * np.pi / n_sides
-        self._normals = np.stack([np.cos(angles), np.sin(angles)], axis=1)  # (N, 2)
+        self._normals = np.stack([np.cos(angles), np.sin(angles)], axis=1)  # (N, 2); rows N/2.. are -rows ..N/2
         self._apothem = math.cos(math.pi / n_sides)
         eye = np.eye(2)
         self._facet_normals = np.concatenate([self._normals, eye, -eye], axis=0)  # (M, 2)
@@ -209,77 +375,28 @@ class SafetyFilter:
         self._inv_det = np.where(self._crossing, 1.0 / np.where(self._crossing, det, 1.0), 0.0)
 
         self._goal0 = (float(g[0, 0]), float(g[0, 1]))
-        self.shortcut = bool(shortcut)
-        self._fast = k == 1 and speed_norm == "axis" and self.shortcut
-        self._solver: osqp.OSQP | None = None
-        if not self._fast:
-            self._build_qp()
+        self._fast = k == 1 and speed_norm == "axis"
+        # State of the coupled filter (all plain data, so the filter pickles and continues bit-identically).
+        self._plan: _Plan | None = None
+        self._duals: dict[tuple, np.ndarray] = {}
+        self.last_iterations = 0
+        self._initial: dict[tuple[bytes, int], _Plan | None] = {}
 
-    # ------------------------------------------------------------------ QP structure
-
-    def _build_qp(self) -> None:
-        """Set up the OSQP problem once; later slots only update vectors and the separation values."""
-        k, n_var = self.n_uavs, 2 * self.n_uavs
-        rows: list[int] = []
-        cols: list[int] = []
-        vals: list[float] = []
-        r = 0
-        if self.speed_norm == "axis":
-            # One row per velocity component: speed, reachability and area merge into one box.
-            for c in range(n_var):
-                rows.append(r)
-                cols.append(c)
-                vals.append(1.0)
-                r += 1
-        else:
-            # Per UAV: N polygon rows (speed and reachability share the normals), then 2 area rows.
-            for u in range(k):
-                for a in self._normals:
-                    rows += [r, r]
-                    cols += [2 * u, 2 * u + 1]
-                    vals += [float(a[0]), float(a[1])]
-                    r += 1
-            for c in range(n_var):
-                rows.append(r)
-                cols.append(c)
-                vals.append(1.0)
-                r += 1
-        self._n_local_rows = r
-        sep_start = len(vals)
-        for i, j in self._pairs:
-            rows += [r, r, r, r]
-            cols += [2 * i, 2 * i + 1, 2 * j, 2 * j + 1]
-            vals += [1.0, 1.0, -1.0, -1.0]  # placeholders, replaced each slot
-            r += 1
-        self._n_rows = r
-        self._sep_slice = slice(sep_start, len(vals))
-        self._coo_vals = np.array(vals, dtype=float)
-        nnz = len(vals)
-        ids = sp.csc_matrix((np.arange(1, nnz + 1, dtype=float), (rows, cols)), shape=(r, n_var))
-        ids.sort_indices()
-        self._csc_perm = ids.data.astype(np.int64) - 1  # CSC position -> COO entry
-        a_mat = sp.csc_matrix((self._coo_vals[self._csc_perm], ids.indices, ids.indptr), shape=(r, n_var))
-        p_mat = sp.csc_matrix(2.0 * sp.eye(n_var, format="csc"))
-        self._l = np.full(r, -_INF)
-        self._u = np.full(r, _INF)
-        self._solver = osqp.OSQP()
-        self._solver.setup(p_mat, np.zeros(n_var), a_mat, np.full(r, -1e30), np.full(r, 1e30), **_OSQP_SETTINGS)
-        self._last_status = "unsolved"
+    # ------------------------------------------------------------------ state
 
     def reset(self) -> None:
-        """Forget the warm start and OSQP's adapted step size (call at the start of an episode)."""
-        if self._solver is not None:
-            self._solver.warm_start(x=np.zeros(2 * self.n_uavs), y=np.zeros(self._n_rows))
-            self._solver.update_settings(rho=_OSQP_SETTINGS["rho"])  # undo OSQP's adaptive rho
+        """Forget the current plan (call at the start of an episode); the next call plans from its positions."""
+        self._plan = None
+        self._duals = {}
 
-    # ------------------------------------------------------------------ helpers
+    # ------------------------------------------------------------------ per-UAV closed forms
 
     def _reach_radius(self, m: int) -> float:
         """Radius of the set of positions from which the goal is reachable with ``m`` moves."""
         return m * self.v_max * self.dt
 
     def _axis_bounds(self, p: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Velocity bounds from the area and reachability (position boxes), and the speed bound."""
+        """Velocity bounds from the area and reachability (position boxes), and the position boxes."""
         radius = self._reach_radius(m)
         lo_pos = np.maximum(self._area_lo, self.goals - radius)
         hi_pos = np.minimum(self._area_hi, self.goals + radius)
@@ -304,25 +421,31 @@ class SafetyFilter:
         return b, lo_v, hi_v
 
     def _poly_project(self, p: np.ndarray, v: np.ndarray, m: int) -> np.ndarray:
-        """Exact Euclidean projection of each ``v_k`` onto its per-UAV "euclidean" constraint set.
-
-        The set is a convex polygon in the plane (speed and reachability facets, area bounds), so the
-        projection is the closest feasible point among the projections of ``v_k`` onto the violated
-        facet lines and the intersections of a violated line with any other line (the nearest point has
-        an active constraint with a positive multiplier, which ``v_k`` violates). Feasibility is checked
-        to 1e-12 (relative), so the answer satisfies the constraints to rounding error rather than to
-        OSQP's tolerance. If the set is empty (an infeasible start) the candidate with the smallest
-        worst violation is returned.
-        """
+        """Exact Euclidean projection of each ``v_k`` onto its per-UAV "euclidean" constraint set."""
         b, lo_v, hi_v = self._poly_rows(p, m)
+        return self._polygon_point(v, np.concatenate([b, hi_v, -lo_v], axis=1), lo_v, hi_v)
+
+    def _polygon_point(self, v: np.ndarray, c: np.ndarray, lo_v: np.ndarray, hi_v: np.ndarray) -> np.ndarray:
+        """Exact projection of each row of ``v`` onto the polygon ``facet_normals @ z <= c[k]``.
+
+        The polygon (facet normals: the :data:`POLYGON_SIDES` polygon normals, +e_x, +e_y, -e_x, -e_y; the last
+        four are the box ``lo_v <= z <= hi_v``) is convex, so the projection is the closest feasible point among
+        the projections of ``v_k`` onto the violated facet lines and the intersections of a violated line with
+        any other line (the nearest point has an active constraint with a positive multiplier, which ``v_k``
+        violates). Feasibility is checked to 1e-12 (relative), so the answer satisfies the constraints to
+        rounding error. If the set is empty (an infeasible start) the candidate with the smallest worst
+        violation is returned.
+
+        Args:
+            v: ``(K, 2)`` points; c: ``(K, M)`` facet offsets; lo_v, hi_v: ``(K, 2)`` the box part of ``c``.
+        """
         g = self._facet_normals  # (M, 2) unit rows: polygon normals, +e_x, +e_y, -e_x, -e_y
-        c = np.concatenate([b, hi_v, -lo_v], axis=1)  # (K, M)
         tol = 1e-12 * (1.0 + np.abs(c))
         viol = v @ g.T - c  # (K, M)
         if np.all(viol <= tol):
             return v
         out = v.copy()
-        for k in range(self.n_uavs):
+        for k in range(v.shape[0]):
             if np.all(viol[k] <= tol[k]):
                 continue  # this UAV is already feasible
             vk, ck = v[k], c[k]
@@ -348,7 +471,7 @@ class SafetyFilter:
         return np.minimum(np.maximum(out, lo_v), hi_v)  # the area rows exactly (vertex rounding)
 
     def _closed_form(self, p: np.ndarray, d: np.ndarray, m: int) -> np.ndarray:
-        """Closed-form safe velocities ignoring separation (used as the fallback)."""
+        """Exact per-UAV projection of the desired velocities, ignoring separation."""
         if self.speed_norm == "axis":
             return self._axis_clip(p, d, m)
         return self._poly_project(p, d, m)
@@ -405,13 +528,15 @@ class SafetyFilter:
         Args:
             positions: ``(K, 2)`` current positions in m.
             desired: ``(K, 2)`` desired velocities in m/s (any finite values).
-            steps_left: moves remaining including this one (``T_u`` on the first move, 1 on the last).
+            steps_left: moves remaining including this one (``T_u / dt`` on the first move, 1 on the last).
 
         Returns:
             The safe velocities, the size of the correction per UAV, a status, and the next positions.
 
         Raises:
-            ActionError: if ``positions`` or ``desired`` have the wrong shape or non-finite values.
+            ActionError: if ``positions`` or ``desired`` have the wrong shape or non-finite values, or (K >= 2,
+                ``d_min > 0``) if the positions admit no separated plan to the goals (never along the filter's
+                own outputs from separable starts).
             ValueError: if ``steps_left < 1``.
         """
         p = np.asarray(positions, dtype=float)
@@ -425,145 +550,521 @@ class SafetyFilter:
             return self._project_single_axis(p, d, m)
         if not (np.isfinite(d).all() and np.isfinite(p).all()):
             raise ActionError("positions and desired velocities must be finite")
-        if m == 0:
-            return self._finish(p, d, d, m, "ok")
-        if self.shortcut:
-            # The per-UAV projection solves the QP without separation rows; if it also satisfies the
-            # linearised separation rows it is the QP's optimum and OSQP is not needed.
-            v = self._closed_form(p, d, m)
-            if self._separation_holds(p, v):
-                return self._finish(p, d, v, m, "ok")
-        return self._solve_qp(p, d, m)
+        if not self._coupled:
+            return self._finish(p, d, d if m == 0 else self._closed_form(p, d, m), m, "ok")
+        return self._project_coupled(p, d, m + 1)
 
-    def _separation_holds(self, p: np.ndarray, v: np.ndarray, slack: float = 0.0) -> bool:
-        """Whether ``v`` satisfies every linearised separation row in range (to ``slack`` metres)."""
-        nxt = p + v * self.dt
-        for i, j in self._pairs:
-            delta = p[i] - p[j]
-            dist = math.hypot(float(delta[0]), float(delta[1]))
-            if dist >= self._pair_range:
-                continue
-            if dist <= 1e-12:
-                return False
-            if float((nxt[i] - nxt[j]) @ delta) / dist < self.min_separation - slack:
-                return False
-        return True
+    # ------------------------------------------------------------------ coupled filter (K >= 2, d_min > 0)
 
-    def _solve_qp(self, p: np.ndarray, d: np.ndarray, m: int) -> SafetyResult:
-        """Update and solve the warm-started QP, with the relaxation and fallback paths."""
-        k = self.n_uavs
-        lo_local, hi_local = self._local_bounds(p, d, m)
-        nl = self._n_local_rows
-        # Loosen the per-UAV rows by a hair for OSQP: a UAV that must fly straight at full speed to make
-        # its deadline has a single feasible velocity, and ADMM then stalls or wrongly reports the QP
-        # infeasible. The exact per-UAV projection below removes the slack again.
-        self._l[:nl] = lo_local - self._qp_slack
-        self._u[:nl] = hi_local + self._qp_slack
-        sep_active = self._update_separation(p)
-        # OSQP needs a sane cost scale: desired speeds beyond 1e3 V_max are shrunk radially to it (this
-        # changes the projection only for directions within ~1e-3 rad of a facet normal).
+    def _project_coupled(self, p: np.ndarray, d: np.ndarray, n: int) -> SafetyResult:
+        """One slot of the plan-keeping filter (``n`` moves left including this one)."""
+        plan = self._current_plan(p, n)
+        if n == 1:  # the plan's last segment ends at the goals: land on them exactly (7e)
+            self._plan = None
+            v = (self.goals - p) / self.dt
+            corr = np.hypot(v[:, 0] - d[:, 0], v[:, 1] - d[:, 1])
+            return SafetyResult(velocity=v, correction=corr, status="ok", position=self.goals.copy())
+        v = self._closed_form(p, d, n - 1)
+        c = np.minimum(np.maximum(p + v * self.dt, self._area_lo), self._area_hi)
         speed = np.hypot(d[:, 0], d[:, 1])
-        cap = 1e3 * self.v_max
+        cap = _TARGET_CAP * self.v_max
         d_qp = d * np.minimum(1.0, cap / np.maximum(speed, 1e-300))[:, None] if np.any(speed > cap) else d
-        q = -2.0 * d_qp.reshape(-1)
-        status = "ok"
-        # Attempts: warm start; if ADMM stalls (a poor warm start, huge desired velocities), a cold start;
-        # then the desired velocities shrunk radially to 2 V_max (a slightly suboptimal, still exactly safe
-        # answer). A stalled iterate is kept as a candidate: it is made exactly feasible per UAV and
-        # accepted if it passes the separation check below.
-        shrink = np.minimum(1.0, 2.0 * self.v_max / np.maximum(speed, 1e-300))
-        attempts = (q, q, -2.0 * (d * shrink[:, None]).reshape(-1))
-        x: np.ndarray | None = None
-        for n_try, q_try in enumerate(attempts):
-            if n_try > 0:
-                self.reset()
-            x_try = self._run_osqp(q_try, a_values=self._coo_vals[self._csc_perm] if n_try == 0 else None)
-            if x_try is not None:
-                x = x_try
-            if self._last_status == "solved" or self._last_status in _INFEASIBLE_STATUSES:
-                break
-            if self._last_status == "error":
-                x = None
-                break
-        if x is None and sep_active and self._last_status in _INFEASIBLE_STATUSES:
-            self._l[nl:] = -_INF
-            x = self._run_osqp(q)
-            status = "separation_relaxed"
+        target = p + d_qp * self.dt
+        if self.shortcut:
+            new = self._certify(plan, c)
+            if new is not None:
+                return self._commit(new, p, d, "ok", velocity=v)
+            z = self._first_move_qp(p, target, plan, n)
+            new = None if z is None else self._certify(plan, z)
+            if new is not None:
+                return self._commit(new, p, d, "projected")
+        ref = self._refine(plan, _grid(n, plan.block))
+        x = self._solve(ref, target=target)
         if x is not None:
-            v = x.reshape(k, 2)
-            if self.speed_norm == "axis":
-                v = np.minimum(np.maximum(v, lo_local.reshape(k, 2)), hi_local.reshape(k, 2))
-            else:
-                v = self._poly_project(p, v, m)
-            if status == "separation_relaxed" or self._separation_holds(p, v, slack=2e-7 * self.min_separation):
-                return self._finish(p, d, v, m, status)
-        # OSQP failed: the exact per-UAV projection ignoring separation (still the QP's optimum when it
-        # happens to satisfy the separation rows).
-        return self._finish(p, d, self._closed_form(p, d, m), m, "fallback")
+            for lam in _BLENDS:
+                z = self._repair(ref.togo, x if lam == 1.0 else ref.pos + lam * (x - ref.pos))
+                if self._separated(z):
+                    return self._commit(_Plan(ref.togo, z, ref.block), p, d, "projected")
+        return self._commit(ref, p, d, "fallback")
 
-    def _local_bounds(self, p: np.ndarray, d: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray]:
-        """Bounds ``l, u`` of the per-UAV rows (never crossing, so OSQP always accepts them)."""
+    def _commit(self, plan: _Plan, p: np.ndarray, d: np.ndarray, status: str,
+                velocity: np.ndarray | None = None) -> SafetyResult:
+        """Fly to the plan's next knot (one move ahead) and keep the rest of the plan for the next slot."""
+        nxt = plan.pos[1].copy()
+        v = (nxt - p) / self.dt if velocity is None else velocity
+        self._plan = _Plan(plan.togo[1:], plan.pos[1:], plan.block)
+        corr = np.hypot(v[:, 0] - d[:, 0], v[:, 1] - d[:, 1])
+        return SafetyResult(velocity=v, correction=corr, status=status, position=nxt)
+
+    def _current_plan(self, p: np.ndarray, n: int) -> _Plan:
+        """The kept plan if ``p`` is where it stands (within 1e-9 m) with ``n`` moves left, else a fresh one."""
+        plan = self._plan
+        if plan is not None and plan.togo[0] == n:
+            gap = float(np.abs(plan.pos[0] - p).max())
+            if gap == 0.0:
+                return plan
+            if gap <= 1e-9 * max(1.0, float(np.abs(p).max())):
+                pos = plan.pos.copy()
+                pos[0] = p
+                return _Plan(plan.togo, pos, plan.block)
+        fresh = self.initial_plan(p, n)
+        if fresh is None:
+            raise ActionError(
+                f"positions {p.tolist()} admit no plan to the goals {self.goals.tolist()} in {n} moves that keeps "
+                f"every pair {self.min_separation:g} m apart (the filter keeps separation along its own outputs; "
+                "call reset() and start from separable positions)"
+            )
+        return fresh
+
+    # ------------------------------------------------------------------ plan checks
+
+    def _separated(self, pos: np.ndarray) -> bool:
+        """Whether every pair is at least ``d_min`` apart along every segment of the knots ``pos``."""
+        rel = pos[:, self._pi] - pos[:, self._pj]  # (M + 1, P, 2)
+        return bool(_segment_closest(rel[:-1], rel[1:])[1].min() >= self.min_separation)
+
+    def _steps_ok(self, start: np.ndarray, end: np.ndarray, length: np.ndarray | float) -> bool:
+        """Whether every UAV can move from ``start`` to ``end`` (``(K, 2)``) in ``length`` slots."""
+        delta = end - start
+        lim = np.asarray(length, dtype=float) * self._step * (1.0 + _SPEED_RTOL)
         if self.speed_norm == "axis":
-            lo_v, hi_v, _, _ = self._axis_bounds(p, m)
-            lo = np.maximum(lo_v, -self.v_max)
-            hi = np.minimum(hi_v, self.v_max)
-            bad = lo > hi  # infeasible start: pin to the best-effort clip
-            if bad.any():
-                pin = self._axis_clip(p, d, m)
-                lo = np.where(bad, pin, lo)
-                hi = np.where(bad, pin, hi)
-            return lo.reshape(-1), hi.reshape(-1)
-        b, lo_v, hi_v = self._poly_rows(p, m)
-        lo = np.concatenate([np.full(b.size, -_INF), lo_v.reshape(-1)])
-        hi = np.concatenate([b.reshape(-1), hi_v.reshape(-1)])
-        return lo, hi
+            return bool(np.all(np.abs(delta) <= lim))
+        return bool(np.all(np.abs(delta @ self._normals[: POLYGON_SIDES // 2].T) <= lim * self._apothem))
 
-    def _update_separation(self, p: np.ndarray) -> bool:
-        """Linearise the separation of each pair around ``p``; return whether any pair is active."""
-        nl = self._n_local_rows
-        vals = self._coo_vals[self._sep_slice].reshape(-1, 4)
-        active = False
-        for r, (i, j) in enumerate(self._pairs):
-            delta = p[i] - p[j]
-            dist = math.hypot(float(delta[0]), float(delta[1]))
-            if dist > 1e-12:
-                n = delta / dist
-            else:  # coincident: separate along the goals' direction (or x)
-                gd = self.goals[i] - self.goals[j]
-                gn = math.hypot(float(gd[0]), float(gd[1]))
-                n = gd / gn if gn > 1e-12 else np.array([1.0, 0.0])
-            vals[r, :2] = self.dt * n
-            vals[r, 2:] = -self.dt * n
-            if dist < self._pair_range:
-                self._l[nl + r] = self.min_separation - float(n @ delta)
-                active = True
-            else:
-                self._l[nl + r] = -_INF
-        self._coo_vals[self._sep_slice] = vals.reshape(-1)
-        return active
+    def _certify(self, plan: _Plan, z: np.ndarray) -> _Plan | None:
+        """A plan that starts with the move to ``z`` (``(K, 2)``), or ``None`` if the cheap candidates all fail.
 
-    def _run_osqp(self, q: np.ndarray, a_values: np.ndarray | None = None) -> np.ndarray | None:
-        """Update the QP and solve it; return the iterate or ``None`` (status in ``_last_status``).
-
-        The iterate is returned for a solved, inaccurate or stalled (iteration limit) run; the caller
-        checks ``_last_status`` and verifies the answer.
+        Candidates after ``z``: straight to a later knot of ``plan`` (the next ones, a few further, the goals),
+        or ``plan`` itself shifted by ``z`` minus its next knot with the shift tapering off linearly in time
+        to a later knot. Speed, area and separation (in closed form) are checked on the new segments; the rest
+        is ``plan``'s.
         """
-        solver = self._solver
-        assert solver is not None
-        self._last_status = "error"
+        pos, togo = plan.pos, plan.togo
+        pi, pj, d_min = self._pi, self._pj, self.min_separation
+        rel_z = z[pi] - z[pj]
+        if _segment_closest(pos[0, pi] - pos[0, pj], rel_z)[1].min() < d_min:
+            return None
+        now = togo[0] - 1  # moves left once at z
+        first = 1 if togo[1] < now else 2  # the first knot of plan after z
+        last = len(togo) - 1
+        straight = sorted({min(first + off, last) for off in (0, 2, 8)} | {last})
+        tapered = sorted({min(first + off, last) for off in (2, 8)} | {last}) if first == 2 else []
+        for kind, j in [("s", j) for j in straight[:2]] + [("t", j) for j in tapered] + [
+                ("s", j) for j in straight[2:]]:
+            if kind == "s":
+                if not self._steps_ok(z, pos[j], now - togo[j]):
+                    continue
+                rel_j = pos[j, pi] - pos[j, pj]
+                if _segment_closest(rel_z, rel_j)[1].min() >= d_min:
+                    return _Plan((togo[0], now, *togo[j:]), np.concatenate([pos[:1], z[None], pos[j:]]), plan.block)
+                continue
+            t = np.asarray(togo[1:j + 1], dtype=float)
+            w = (t - t[-1]) / (t[0] - t[-1])  # 1 at z, 0 at knot j
+            seg = pos[1:j + 1] + (z - pos[1]) * w[:, None, None]
+            seg[0] = z
+            seg[-1] = pos[j]
+            if np.any(seg < self._area_lo) or np.any(seg > self._area_hi):
+                continue
+            if not self._steps_ok(seg[:-1], seg[1:], (t[:-1] - t[1:])[:, None, None]):
+                continue
+            rel = seg[:, pi] - seg[:, pj]
+            if _segment_closest(rel[:-1], rel[1:])[1].min() >= d_min:
+                return _Plan(togo, np.concatenate([pos[:1], seg, pos[j + 1:]]), plan.block)
+        return None
+
+    def _first_move_qp(self, p: np.ndarray, target: np.ndarray, plan: _Plan, n: int) -> np.ndarray | None:
+        """The next positions closest to ``target`` under the per-UAV constraints and one separation row per pair.
+
+        A QP in the ``2K`` next coordinates: speed, area and reachability per UAV (as in the closed form) and
+        ``n^T (z_i - z_j) >= d_min`` with ``n`` linearised on the plan's first segment. Its set contains every
+        first move that admits a plan linearised the same way, so when :meth:`_certify` accepts its answer that
+        answer is at least as close to ``target`` as the plan QP's. The answer is made exactly feasible per UAV
+        by the closed form; ``None`` if OSQP fails.
+        """
+        k_uav, a, m = self.n_uavs, self._step, n - 1
+        ref = self._refine(plan, [n, n - 1, 0])
+        y1 = ref.pos[1]
+        normal, dist = self._normals_of(ref.pos[:2])  # (1, P, 2), (1, P)
+        normal, dist = normal[0], dist[0]
+        n_pair = len(self._pi)
+        nx = 2 * k_uav
+        var = np.arange(nx).reshape(k_uav, 2)
+        rows, cols, vals, lows, highs = [], [], [], [], []
+        if self.speed_norm == "axis":
+            lo = np.maximum(np.maximum(self._area_lo, self.goals - m * a), p - a)
+            hi = np.minimum(np.minimum(self._area_hi, self.goals + m * a), p + a)
+            rows.append(np.arange(nx))
+            cols.append(np.arange(nx))
+            vals.append(np.ones(nx))
+            lows.append(((lo - y1) / a).ravel())
+            highs.append(((hi - y1) / a).ravel())
+            r0 = nx
+        else:
+            nq = POLYGON_SIDES // 2
+            nrm = self._normals[:nq]
+            ap = self._apothem
+            off_p = (y1 - p) @ nrm.T / a  # (K, Q)
+            off_g = (y1 - self.goals) @ nrm.T / a
+            lo_q = np.maximum(-ap - off_p, -m * ap - off_g)
+            hi_q = np.minimum(ap - off_p, m * ap - off_g)
+            ridx = np.arange(k_uav * nq).reshape(k_uav, nq)
+            shape = (k_uav, nq, 2)
+            rows.append(np.broadcast_to(ridx[..., None], shape).ravel())
+            cols.append(np.broadcast_to(var[:, None, :], shape).ravel())
+            vals.append(np.broadcast_to(nrm, shape).ravel())
+            lows.append(lo_q.ravel())
+            highs.append(hi_q.ravel())
+            r0 = k_uav * nq
+            rows.append(r0 + np.arange(nx))
+            cols.append(np.arange(nx))
+            vals.append(np.ones(nx))
+            lows.append(((self._area_lo - y1) / a).ravel())
+            highs.append(((self._area_hi - y1) / a).ravel())
+            r0 += nx
+        b = np.minimum(self.min_separation + max(_FIRST_MARGIN * a, self._round), dist)
+        rel = y1[self._pi] - y1[self._pj]
+        ridx = r0 + np.arange(n_pair)
+        for who, sign in ((self._pi, 1.0), (self._pj, -1.0)):
+            rows.append(np.repeat(ridx, 2))
+            cols.append(var[who].ravel())
+            vals.append((sign * normal).ravel())
+        lows.append((b - (normal * rel).sum(-1)) / a)
+        highs.append(np.full(n_pair, _INF))
+        r0 += n_pair
+        g_mat = np.zeros((r0, nx))
+        g_mat[np.concatenate(rows), np.concatenate(cols)] = np.concatenate(vals)
+        lo_all, hi_all = np.concatenate(lows), np.concatenate(highs)
+        up, dn = np.isfinite(hi_all), np.isfinite(lo_all)
+        x = _project_polyhedron(((target - y1) / a).ravel(), np.concatenate([g_mat[up], -g_mat[dn]]),
+                                np.concatenate([hi_all[up], -lo_all[dn]]))
+        if x is None:
+            return None
+        v = self._closed_form(p, (y1 + a * x.reshape(k_uav, 2) - p) / self.dt, m)
+        return np.minimum(np.maximum(p + v * self.dt, self._area_lo), self._area_hi)
+
+    # ------------------------------------------------------------------ plan construction
+
+    def _refine(self, plan: _Plan, grid: list[int]) -> _Plan:
+        """The same path with knots at ``grid`` (and the plan's own knots) by linear interpolation."""
+        togo = sorted(set(grid) | set(plan.togo), reverse=True)
+        if len(togo) == len(plan.togo):
+            return plan
+        t = np.asarray(plan.togo, dtype=float)
+        want = np.asarray(togo, dtype=float)
+        # knot a: the last plan knot with togo >= want (plan.togo is decreasing)
+        a = np.clip(np.searchsorted(-t, -want, side="right") - 1, 0, len(t) - 2)
+        b = a + 1
+        w = ((t[a] - want) / (t[a] - t[b]))[:, None, None]
+        pos = plan.pos[a] + (plan.pos[b] - plan.pos[a]) * w
+        exact = np.isin(want, t)
+        idx = {m: n for n, m in enumerate(plan.togo)}
+        for n in np.flatnonzero(exact):
+            pos[n] = plan.pos[idx[togo[n]]]
+        return _Plan(tuple(togo), pos, plan.block)
+
+    def _repair(self, togo: tuple[int, ...], pos: np.ndarray) -> np.ndarray:
+        """Make the knots exactly feasible per UAV: each knot clipped into the set allowed by the previous one.
+
+        Knot ``n`` must be one segment of speed away from knot ``n - 1``, within ``togo[n]`` moves of the goal,
+        and inside the area; this set is never empty when knot ``n - 1`` is feasible (the straight line to the
+        goal passes through it). ``pos[0]`` (the current positions) and ``pos[-1]`` (the goals) are kept; a plan
+        that is already feasible is returned unchanged.
+        """
+        out = np.array(pos, dtype=float)
+        out[-1] = self.goals
+        t = np.asarray(togo, dtype=float)
+        lengths = (t[:-1] - t[1:]) * self._step  # (M,)
+        reach = t[1:-1] * self._step  # (M - 1,)
+        lo_a, hi_a, g = self._area_lo, self._area_hi, self.goals
+        if self.speed_norm == "axis":
+            step = np.abs(out[1:] - out[:-1]) - lengths[:, None, None]
+            gap = np.abs(out[1:-1] - g) - reach[:, None, None]
+            inside = np.all(out[1:-1] >= lo_a) and np.all(out[1:-1] <= hi_a)
+            if np.all(step <= 0.0) and np.all(gap <= 0.0) and inside:
+                return out
+            for n in range(1, len(t) - 1):
+                ln, r = lengths[n - 1], reach[n - 1]
+                lo = np.maximum(np.maximum(out[n - 1] - ln, g - r), lo_a)
+                hi = np.minimum(np.minimum(out[n - 1] + ln, g + r), hi_a)
+                out[n] = np.minimum(np.maximum(out[n], lo), hi)
+            return out
+        normals = self._normals
+        ap = self._apothem
+        steps = (out[1:] - out[:-1]) @ normals.T - (lengths * ap)[:, None, None]
+        gap = (out[1:-1] - g) @ normals.T - (reach * ap)[:, None, None]
+        inside = np.all(out[1:-1] >= lo_a) and np.all(out[1:-1] <= hi_a)
+        if np.all(steps <= 0.0) and np.all(gap <= 0.0) and inside:
+            return out
+        g_off = g @ normals.T  # (K, N)
+        for n in range(1, len(t) - 1):
+            b = np.minimum(out[n - 1] @ normals.T + lengths[n - 1] * ap, g_off + reach[n - 1] * ap)
+            c = np.concatenate([b, hi_a, -lo_a], axis=1)
+            out[n] = self._polygon_point(out[n], c, lo_a, hi_a)
+        return out
+
+    def _normals_of(self, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Unit normals of the linearised separation per segment and pair, and the plan's distances there.
+
+        ``n`` points to the point of the relative segment closest to the origin (so ``n^T r >= dist`` on the
+        whole segment); where that point is the origin itself (an unseparated initial guess), ``n`` is
+        perpendicular to the segment (or along x for a degenerate one).
+        """
+        rel = pos[:, self._pi] - pos[:, self._pj]
+        closest, dist = _segment_closest(rel[:-1], rel[1:])
+        tiny = 1e-9 * max(1.0, self.min_separation)
+        ok = dist > tiny
+        norm = np.hypot(closest[..., 0], closest[..., 1])
+        n = closest / np.where(ok, norm, 1.0)[..., None]
+        dr = rel[1:] - rel[:-1]
+        perp = np.stack([-dr[..., 1], dr[..., 0]], axis=-1)
+        pn = np.hypot(perp[..., 0], perp[..., 1])
+        perp = np.where((pn > 0.0)[..., None], perp / np.where(pn > 0.0, pn, 1.0)[..., None], [1.0, 0.0])
+        return np.where(ok[..., None], n, perp), dist
+
+    def _solve(self, ref: _Plan, target: np.ndarray | None, slack: bool = False,
+               trust: float = _INF) -> np.ndarray | None:
+        """Solve the plan QP linearised around ``ref``; return the new knots ``(M + 1, K, 2)`` or ``None``.
+
+        Variables: the displacements ``u = (x - ref) / (V_max dt)`` of the inner knots (the current positions and
+        the goals are fixed), plus one slack per segment and pair when ``slack`` (the initial planner). Rows:
+        per-segment speed (a box, or the polygon's POLYGON_SIDES / 2 two-sided rows), the area (intersected with
+        ``|u| <= trust``), and the linearised separation at both ends of every segment. Objective: the first
+        move's distance to ``target`` (or nothing) plus a small regularisation of the rest towards ``ref``
+        (proximal weight and slack penalty when ``slack``). With ``slack = False`` ``u = 0`` is feasible.
+        """
+        k_uav = self.n_uavs
+        a = self._step
+        pos = ref.pos
+        t = np.asarray(ref.togo, dtype=float)
+        n_seg = len(t) - 1
+        nk = n_seg - 1  # inner knots
+        if nk < 1:
+            return pos.copy()
+        k2 = 2 * k_uav
+        nx = nk * k2
+        n_pair = len(self._pi)
+        lengths = t[:-1] - t[1:]
+        var = np.arange(nx).reshape(nk, k_uav, 2)
+        steps = (pos[1:] - pos[:-1]) / a  # (M, K, 2)
+        rows, cols, vals, lows, highs = [], [], [], [], []
+        r0 = 0
+        # --- speed
+        if self.speed_norm == "axis":
+            n_rows = n_seg * k2
+            ridx = np.arange(n_rows).reshape(n_seg, k_uav, 2)
+            rows += [ridx[:-1].ravel(), ridx[1:].ravel()]
+            cols += [var.ravel(), var.ravel()]
+            vals += [np.ones(nx), -np.ones(nx)]
+            cap = np.repeat(lengths, k2)
+            val = steps.ravel()
+        else:
+            nq = POLYGON_SIDES // 2
+            nrm = self._normals[:nq]  # (Q, 2); the other half are their negatives
+            n_rows = n_seg * k_uav * nq
+            ridx = np.arange(n_rows).reshape(n_seg, k_uav, nq)
+            shape = (nk, k_uav, nq, 2)
+            for sl, sign in ((slice(None, -1), 1.0), (slice(1, None), -1.0)):
+                rows.append(np.broadcast_to(ridx[sl][..., None], shape).ravel())
+                cols.append(np.broadcast_to(var[:, :, None, :], shape).ravel())
+                vals.append(np.broadcast_to(sign * nrm, shape).ravel())
+            cap = np.repeat(lengths * self._apothem, k_uav * nq)
+            val = (steps @ nrm.T).ravel()
+        lows.append(-cap - val)
+        highs.append(cap - val)
+        togo = ref.togo
+        width = n_rows // n_seg
+        blocks = [(("v", togo[s], togo[s + 1]), width) for s in range(n_seg)]
+        r0 += n_rows
+        # --- area (and trust region) on every variable
+        rows.append(r0 + np.arange(nx))
+        cols.append(np.arange(nx))
+        vals.append(np.ones(nx))
+        inner = pos[1:-1]
+        lows.append(np.maximum((self._area_lo - inner) / a, -trust).ravel())
+        highs.append(np.minimum((self._area_hi - inner) / a, trust).ravel())
+        blocks += [(("a", togo[s + 1]), k2) for s in range(nk)]
+        r0 += nx
+        # --- separation at both ends of every segment (the fixed ends need no row)
+        normal, dist = self._normals_of(pos)  # (M, P, 2), (M, P)
+        d_min = self.min_separation
+        if slack:
+            b = np.full_like(dist, d_min + _SEP_MARGIN * 2.0 * a)
+        else:
+            b = np.minimum(d_min + _SEP_MARGIN * a, dist)
+        rel = pos[1:-1, self._pi] - pos[1:-1, self._pj]  # (nk, P, 2) at the inner knots
+        n_slack = n_seg * n_pair if slack else 0
+        slack_idx = nx + np.arange(n_slack).reshape(n_seg, n_pair) if slack else None
+        for side, seg in enumerate((slice(None, -1), slice(1, None))):  # the segment ending / starting at a knot
+            nrm_s = normal[seg]  # (nk, P, 2)
+            blocks += [(("s", side, togo[s + side], togo[s + side + 1]), n_pair) for s in range(nk)]
+            ridx = r0 + np.arange(nk * n_pair).reshape(nk, n_pair)
+            shape = (nk, n_pair, 2)
+            for who, sign in ((self._pi, 1.0), (self._pj, -1.0)):
+                rows.append(np.broadcast_to(ridx[..., None], shape).ravel())
+                cols.append(var[:, who, :].ravel())
+                vals.append((sign * nrm_s).ravel())
+            if slack_idx is not None:
+                rows.append(ridx.ravel())
+                cols.append(slack_idx[seg].ravel())
+                vals.append(np.ones(nk * n_pair))
+            lin = (nrm_s * rel).sum(-1)
+            lows.append(((b[seg] - lin) / a).ravel())
+            highs.append(np.full(nk * n_pair, _INF))
+            r0 += nk * n_pair
+        if slack_idx is not None:
+            rows.append(r0 + np.arange(n_slack))
+            cols.append(slack_idx.ravel())
+            vals.append(np.ones(n_slack))
+            lows.append(np.zeros(n_slack))
+            highs.append(np.full(n_slack, _INF))
+            r0 += n_slack
+        n_var = nx + n_slack
+        a_mat = sp.csc_matrix(
+            (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(r0, n_var)
+        )
+        weight = np.full(n_var, _SCP_PROX if slack else _REG_WEIGHT)
+        q = np.zeros(n_var)
+        if target is not None:
+            weight[:k2] = 1.0
+            q[:k2] = -2.0 * ((target - pos[1]) / a).ravel()
+        if slack:
+            weight[nx:] = 1e-6
+            q[nx:] = _SCP_SLACK_WEIGHT
+        p_mat = sp.diags(2.0 * weight, format="csc")
+        lo = np.concatenate(lows)
+        hi = np.concatenate(highs)
+        # Dual warm start: the multipliers of the previous slot's rows with the same knots (u = 0, the plan
+        # shifted by one slot, is the primal warm start).
+        y0 = np.zeros(r0)
+        if not slack and self._duals:
+            start = 0
+            for key, width in blocks:
+                prev = self._duals.get(key)
+                if prev is not None and prev.shape == (width,):
+                    y0[start:start + width] = prev
+                start += width
         try:
-            if a_values is not None and self._pairs:
-                solver.update(q=q, l=self._l, u=self._u, Ax=a_values)
-            else:
-                solver.update(q=q, l=self._l, u=self._u)
+            solver = osqp.OSQP(algebra="builtin")
+            solver.setup(p_mat, q, a_mat, lo, hi, **_OSQP_SETTINGS)
+            solver.warm_start(x=np.zeros(n_var), y=y0)
             res = solver.solve(raise_error=False)
-            self._last_status = str(res.info.status)
-        except Exception:  # any solver failure falls back to the closed form
+            status = str(res.info.status)
+        except Exception:  # noqa: BLE001 - any solver failure: the caller falls back to the current plan
             return None
-        if self._last_status not in _OK_STATUSES + _STALLED_STATUSES:
+        if status not in _USABLE_STATUSES:
             return None
-        x = np.asarray(res.x, dtype=float)
-        if x.shape != (2 * self.n_uavs,) or not np.isfinite(x).all():
-            self._last_status = "non-finite"
+        u = np.asarray(res.x, dtype=float)[:nx]
+        if u.shape != (nx,) or not np.isfinite(u).all():
             return None
-        return x.copy()
+        if not slack:
+            y = np.asarray(res.y, dtype=float)
+            if np.isfinite(y).all():
+                duals, start = {}, 0
+                for key, width in blocks:
+                    duals[key] = y[start:start + width].copy()
+                    start += width
+                self._duals = duals
+        self.last_iterations = int(res.info.iter)
+        out = pos.copy()
+        out[1:-1] += a * u.reshape(nk, k_uav, 2)
+        return out
+
+    def initial_plan(self, start: np.ndarray, n: int) -> _Plan | None:
+        """A separated plan from ``start`` (``(K, 2)``, m) to the goals in ``n`` moves, or ``None`` if none found.
+
+        The straight lines at constant speed if they are separated; otherwise a sequential convex programme:
+        the plan QP with a slack on each linearised separation row, an L1 penalty on the slacks, a proximal
+        term and a trust region, relinearised around each answer until the plan is separated. Results are
+        remembered per ``(start, n)``. Returns ``None`` if the starts are not separated, a goal is out of reach
+        or the iterations end without a separated plan.
+        """
+        p = np.array(start, dtype=float).reshape(self._shape)
+        n = int(n)
+        key = (p.tobytes(), n)
+        if key in self._initial:
+            return self._initial[key]
+        plan = self._plan_from(p, n)
+        if len(self._initial) >= _CACHE_SIZE:
+            self._initial.pop(next(iter(self._initial)))
+        self._initial[key] = plan
+        return plan
+
+    def _plan_from(self, p: np.ndarray, n: int) -> _Plan | None:
+        """The uncached planner of :meth:`initial_plan`."""
+        if n < 1 or not np.isfinite(p).all():
+            return None
+        if np.any(p < self._area_lo) or np.any(p > self._area_hi):
+            return None
+        rel = p[self._pi] - p[self._pj]
+        if self._coupled and np.hypot(rel[:, 0], rel[:, 1]).min() < self.min_separation:
+            return None
+        if not self._steps_ok(p, self.goals, n):
+            return None
+        block = max(FINE_KNOTS, -(-n // COARSE_KNOTS))
+        togo = tuple(_grid(n, block))
+        w = (1.0 - np.asarray(togo, dtype=float) / n)[:, None, None]
+        pos = p[None] + (self.goals - p)[None] * w
+        pos[0] = p
+        pos = self._repair(togo, pos)
+        if not self._coupled or self._separated(pos):
+            return _Plan(togo, pos, block)
+        trust = 2.0 * self.min_separation / self._step + 2.0
+        for _ in range(_SCP_ITERS):
+            x = self._solve(_Plan(togo, pos, block), target=None, slack=True, trust=trust)
+            if x is None:
+                return None
+            pos = self._repair(togo, x)
+            if self._separated(pos):
+                return _Plan(togo, pos, block)
+        return None
+
+    # ------------------------------------------------------------------ pickling
+
+    def __getstate__(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self.goals.setflags(write=False)
+
+
+def check_separable(scenario: Any) -> None:
+    """Reject a scenario whose starts and ends admit no plan that keeps the UAVs ``min_separation_m`` apart.
+
+    Args:
+        scenario: a :class:`marl_isac.config.Scenario` (uses ``uavs[k].start_m / end_m``, ``n_slots``,
+            ``v_max_mps``, ``dt_s``, ``speed_norm``, ``area_x_m``, ``area_y_m``, ``min_separation_m``).
+
+    Raises:
+        ConfigError: one line naming the UAVs' ``start_m`` / ``end_m`` and ``scenario.min_separation_m`` with
+            their values: two starts or two ends closer than the separation, or no separated plan found by
+            :meth:`SafetyFilter.initial_plan`.
+    """
+    k = len(scenario.uavs)
+    d_min = float(scenario.min_separation_m)
+    if k < 2 or d_min <= 0.0:
+        return
+    starts = np.array([u.start_m[:2] for u in scenario.uavs], dtype=float)
+    ends = np.array([u.end_m[:2] for u in scenario.uavs], dtype=float)
+    for key, pts in (("start_m", starts), ("end_m", ends)):
+        for i in range(k):
+            for j in range(i + 1, k):
+                dist = float(np.hypot(*(pts[i] - pts[j])))
+                if dist < d_min:
+                    raise ConfigError(
+                        f"uav[{i}].{key} = {pts[i].tolist()}, uav[{j}].{key} = {pts[j].tolist()}: {dist:g} m apart, "
+                        f"less than scenario.min_separation_m = {d_min:g}"
+                    )
+    filt = SafetyFilter(
+        n_uavs=k, v_max=scenario.v_max_mps, dt=scenario.dt_s, speed_norm=scenario.speed_norm,
+        area_x=tuple(scenario.area_x_m), area_y=tuple(scenario.area_y_m), min_separation=d_min, goals=ends,
+    )
+    if filt.initial_plan(starts, int(scenario.n_slots)) is None:
+        points = ", ".join(
+            f"uav[{i}].start_m = {starts[i].tolist()} -> uav[{i}].end_m = {ends[i].tolist()}" for i in range(k)
+        )
+        raise ConfigError(
+            f"{points}: no plan found that keeps every pair scenario.min_separation_m = {d_min:g} m apart within "
+            f"{int(scenario.n_slots)} moves at scenario.v_max_mps = {scenario.v_max_mps:g} inside the area; move the "
+            "start/end points apart, lengthen scenario.horizon_s or lower scenario.min_separation_m"
+        )
