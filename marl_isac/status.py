@@ -15,8 +15,10 @@ info key               code  name                    meaning
 ``beamformer_status``  3     ``FALLBACK``            the SDR solver failed; a simpler beamformer answered
 ``safety_status``      0     ``OK``                  (per slot) the safety QP (or its exact closed form) met every
                                                      constraint
-``safety_status``      1     ``SEPARATION_RELAXED``  the QP with separation was infeasible; solved without it
-``safety_status``      2     ``FALLBACK``            OSQP failed; the per-UAV projection ignoring separation
+``safety_status``      1     ``PROJECTED``           separation coupled the UAVs: the command was projected onto the
+                                                     first moves that keep a separated plan to q_F
+``safety_status``      2     ``FALLBACK``            the plan QP failed: the next knot of the current (safe) plan was
+                                                     flown
 ``feasibility``        0     ``FEASIBLE``            (per slot) every CU meets gamma with the UAVs silent
 ``feasibility``        1     ``INFEASIBLE``          some CU is below gamma even without AN (the UAVs stay silent)
 =====================  ====  ======================  ================================================================
@@ -44,7 +46,7 @@ class SafetyStatus(IntEnum):
     """Outcome of the slot's safety projection (the strings of :class:`marl_isac.envs.safety.SafetyResult`)."""
 
     OK = 0
-    SEPARATION_RELAXED = 1
+    PROJECTED = 1
     FALLBACK = 2
 
 
@@ -59,7 +61,7 @@ _SAFETY = {s.name.lower(): s for s in SafetyStatus}
 
 
 def safety_code(status: str) -> SafetyStatus:
-    """The code of a safety-filter status string (``"ok"``, ``"separation_relaxed"``, ``"fallback"``)."""
+    """The code of a safety-filter status string (``"ok"``, ``"projected"``, ``"fallback"``)."""
     try:
         return _SAFETY[status]
     except KeyError:

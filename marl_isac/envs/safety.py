@@ -496,29 +496,46 @@ class SafetyFilter:
         corr = np.hypot(v[:, 0] - d[:, 0], v[:, 1] - d[:, 1])
         return SafetyResult(velocity=v, correction=corr, status=status, position=nxt)
 
-    def _project_single_axis(self, p: np.ndarray, d: np.ndarray, m: int) -> SafetyResult:
-        """Closed-form box projection for one UAV with the "axis" norm (scalar code, a few microseconds)."""
-        ((px, py),) = p.tolist()
-        ((dx, dy),) = d.tolist()
-        if not (math.isfinite(px) and math.isfinite(py) and math.isfinite(dx) and math.isfinite(dy)):
+    @property
+    def batched(self) -> bool:
+        """True when :meth:`project_batch` applies: the per-UAV "axis" closed form (K = 1), no coupling."""
+        return self._fast
+
+    def project_batch(self, positions: np.ndarray, desired: np.ndarray, steps_left: int
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The closed-form box projection of one UAV ("axis" norm) for B copies at once (the filter is stateless
+        then, so one filter serves every copy).
+
+        positions, desired: (B, 1, 2) m and m/s, finite; ``steps_left`` as for :meth:`project`. Returns the next
+        positions (B, 1, 2) (clipped into the area, exactly q_F on the last move), the safe velocities (B, 1, 2) and
+        the corrections ``||v - d||`` (B, 1). Box = speed bound, area, and q_F reachable in the moves left.
+        """
+        if not self._fast:
+            raise RuntimeError("project_batch needs one UAV and the 'axis' speed norm (see SafetyFilter.batched)")
+        m = int(steps_left) - 1
+        if m < 0:
+            raise ValueError(f"steps_left must be >= 1, got {steps_left!r}")
+        p = np.asarray(positions, dtype=float)
+        d = np.asarray(desired, dtype=float)
+        if not (np.isfinite(p).all() and np.isfinite(d).all()):
             raise ActionError("positions and desired velocities must be finite")
         vmax, dt = self.v_max, self.dt
-        gx, gy = self._goal0
+        goal = self.goals  # (1, 2)
         radius = m * vmax * dt
-        lox, hix = max(self.area_x[0], gx - radius), min(self.area_x[1], gx + radius)
-        loy, hiy = max(self.area_y[0], gy - radius), min(self.area_y[1], gy + radius)
-        vx = min(max(min(max(dx, (lox - px) / dt), (hix - px) / dt), -vmax), vmax)
-        vy = min(max(min(max(dy, (loy - py) / dt), (hiy - py) / dt), -vmax), vmax)
-        nx = min(max(px + vx * dt, self.area_x[0]), self.area_x[1])
-        ny = min(max(py + vy * dt, self.area_y[0]), self.area_y[1])
-        if m == 0 and vx == (gx - px) / dt and vy == (gy - py) / dt:
-            nx, ny = gx, gy  # the last move lands exactly on the goal
-        return SafetyResult(
-            velocity=np.array([[vx, vy]]),
-            correction=np.array([math.hypot(vx - dx, vy - dy)]),
-            status="ok",
-            position=np.array([[nx, ny]]),
-        )
+        lo = np.maximum(self._area_lo, goal - radius)
+        hi = np.minimum(self._area_hi, goal + radius)
+        v = np.minimum(np.maximum(np.minimum(np.maximum(d, (lo - p) / dt), (hi - p) / dt), -vmax), vmax)
+        nxt = np.minimum(np.maximum(p + v * dt, self._area_lo), self._area_hi)
+        if m == 0:  # the last move lands exactly on the goal
+            on_goal = np.all(v == (goal - p) / dt, axis=-1, keepdims=True)
+            nxt = np.where(on_goal, goal, nxt)
+        delta = v - d
+        return nxt, v, np.hypot(delta[..., 0], delta[..., 1])
+
+    def _project_single_axis(self, p: np.ndarray, d: np.ndarray, m: int) -> SafetyResult:
+        """:meth:`project_batch` for one copy."""
+        nxt, v, corr = self.project_batch(p[None], d[None], m + 1)
+        return SafetyResult(velocity=v[0], correction=corr[0], status="ok", position=nxt[0])
 
     # ------------------------------------------------------------------ projection
 

@@ -280,13 +280,17 @@ class VectorUavIsacEnv:
                 rho = np.clip(bs_action[:, 0], 0.0, 1.0)
         steps_left = self.n_slots - prev.t
         pos = prev.pos.copy()
-        correction = np.empty((b, k))
-        safety = np.empty(b, dtype=np.int64)
-        for i, f in enumerate(self.safety):
-            res = f.project(pos[i, :, :2], velocity[i], steps_left)
-            pos[i, :, :2] = res.position  # p + v dt inside the area; exactly q_F after the last move (7e)
-            correction[i] = res.correction
-            safety[i] = safety_code(res.status)
+        if self.safety[0].batched:  # one closed form for every copy (the per-UAV box, no coupling)
+            pos[..., :2], _, correction = self.safety[0].project_batch(pos[..., :2], velocity, steps_left)
+            safety = np.full(b, int(SafetyStatus.OK))
+        else:
+            correction = np.empty((b, k))
+            safety = np.empty(b, dtype=np.int64)
+            for i, f in enumerate(self.safety):  # separation couples the UAVs: each copy keeps its own plan
+                res = f.project(pos[i, :, :2], velocity[i], steps_left)
+                pos[i, :, :2] = res.position  # p + v dt inside the area; exactly q_F after the last move (7e)
+                correction[i] = res.correction
+                safety[i] = safety_code(res.status)
         out = self._evaluate(pos, rho, power)
         t = prev.t + 1
         gamma = self.scenario.radio.sinr_threshold
