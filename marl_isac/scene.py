@@ -19,7 +19,7 @@ import numpy as np
 from marl_isac.beamforming.base import Beamformer, SlotCSI, uav_gain
 from marl_isac.config import Scenario
 from marl_isac.physics.arrays import steering_vector
-from marl_isac.physics.channels import bs_cu_channel, rician_scatter, rician_scatter_each, uav_cu_channel
+from marl_isac.physics.channels import bs_cu_channel, rician_scatter, rician_scatter_slots, uav_cu_channel
 from marl_isac.physics.crb import crb_closed_form, crb_slepian_bangs, illumination
 from marl_isac.physics.geometry import direction_cosine, distance
 from marl_isac.physics.linalg import norm, vsum
@@ -58,7 +58,7 @@ class SlotOutcome:
     @cached_property
     def crb_mean(self) -> np.ndarray | float:
         """The slot's CRB averaged over targets: the per-slot term of the objective (7a); (...,)."""
-        mean = np.mean(self.crb, axis=-1)
+        mean = vsum(self.crb) / self.crb.shape[-1]  # np.mean over the targets
         return float(mean) if mean.ndim == 0 else mean
 
 
@@ -102,9 +102,10 @@ class Scene:
         """One slot's fading G_2^H for every CU, (C, M), drawn from ``rng``."""
         return rician_scatter(rng, (len(self.cu_pos), self.n_bs))
 
-    def draw_scatter_each(self, rngs: Sequence[np.random.Generator]) -> np.ndarray:
-        """One slot's fading for each of B copies, (B, C, M): row i drawn from ``rngs[i]`` (as :meth:`draw_scatter`)."""
-        return rician_scatter_each(rngs, (len(self.cu_pos), self.n_bs))
+    def draw_scatter_slots(self, rngs: Sequence[np.random.Generator], n_slots: int) -> np.ndarray:
+        """The fading of ``n_slots`` consecutive slots for each of B copies, (B, n_slots, C, M): [i, n] is the n-th of
+        successive :meth:`draw_scatter` calls on ``rngs[i]``."""
+        return rician_scatter_slots(rngs, n_slots, (len(self.cu_pos), self.n_bs))
 
     def bs_channel(self, scatter: np.ndarray) -> np.ndarray:
         """Rician BS-CU rows H_bc (..., C, M) of eq. (3) for fading samples ``scatter`` (..., C, M)."""

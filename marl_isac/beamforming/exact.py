@@ -56,12 +56,12 @@ def exact_single(
     p_max = np.broadcast_to(np.asarray(p_max, dtype=float), budget.shape)
     norm_a, e1, e2, beta1, beta2 = _span_basis(a, b)
     abs_b1 = np.abs(beta1)
-    safe_budget = np.clip(budget, 0.0, None)
+    safe_budget = np.maximum(budget, 0.0)
     mrt_ok = p_max * abs_b1**2 <= safe_budget
     radius = np.sqrt(abs_b1**2 + beta2**2)
     ratio = np.sqrt(safe_budget / np.where(p_max > 0, p_max, 1.0)) / np.where(radius > 0, radius, 1.0)
-    phi = np.arccos(np.clip(ratio, 0.0, 1.0)) - np.arctan2(beta2, abs_b1)
-    phi = np.where(mrt_ok, 0.0, np.clip(phi, 0.0, np.pi / 2))
+    phi = np.arccos(np.minimum(np.maximum(ratio, 0.0), 1.0)) - np.arctan2(beta2, abs_b1)
+    phi = np.where(mrt_ok, 0.0, np.minimum(np.maximum(phi, 0.0), np.pi / 2))
     x = np.sqrt(p_max) * np.cos(phi)
     phase = np.where(abs_b1 > 0, np.conj(beta1) / np.where(abs_b1 > 0, abs_b1, 1.0), 1.0)
     y = -np.sqrt(p_max) * np.sin(phi) * phase
@@ -139,7 +139,7 @@ def coupled_split(
     batch = np.broadcast_shapes(norm_a.shape, np.shape(weight), (*np.shape(budget), 1))  # (..., K)
     abs_b1_sq = np.broadcast_to(beta1.real**2 + beta1.imag**2, batch)
     mrt_interference = p_max * abs_b1_sq  # (..., K)
-    safe_budget = np.broadcast_to(np.clip(budget, 0.0, None), batch[:-1])
+    safe_budget = np.broadcast_to(np.maximum(budget, 0.0), batch[:-1])
     share = mrt_interference.copy()
     tight = mrt_interference.sum(axis=-1) > safe_budget  # (...,): MRT of every UAV does not fit
     if not np.any(tight):
@@ -186,8 +186,8 @@ def _bisect_multiplier(gain: np.ndarray, b1_sq: np.ndarray, beta1: np.ndarray, b
     # linear in its power): the UAVs that jump between lo and hi take the budget left at hi, pro rata.
     share_hi = _lagrangian_spend(np.exp(hi), gain, b1_sq, beta1, beta2, p_max)
     share_lo = _lagrangian_spend(np.exp(lo), gain, b1_sq, beta1, beta2, p_max)
-    jump = np.clip(share_lo - share_hi, 0.0, None)
-    left = np.clip(budget - share_hi.sum(axis=-1), 0.0, None)[:, None]
+    jump = np.maximum(share_lo - share_hi, 0.0)
+    left = np.maximum(budget - share_hi.sum(axis=-1), 0.0)[:, None]
     jump_sum = jump.sum(axis=-1, keepdims=True)
     pro_rata = np.where(jump_sum > 0, jump / np.where(jump_sum > 0, jump_sum, 1.0), 1.0 / gain.shape[-1])
     return share_hi + left * pro_rata

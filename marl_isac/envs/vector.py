@@ -50,6 +50,8 @@ STATE_MARGIN_CLIP_DB = 60.0
 NO_PAIR_SEPARATION = -1.0
 #: ``rho`` in the state when ``bs.beam = "isac"`` (the Scene picks rho inside the slot, unreported)
 RHO_UNREPORTED = -1.0
+#: slots of fading drawn per generator call (bounds memory to B x FADING_BLOCK x C x M complex numbers)
+FADING_BLOCK = 64
 #: seed of a copy's beamformer generator, [episode seed, this] (the SDR's Gaussian randomisation)
 _BEAMFORMER_SEED_TAG = 0x5D4
 
@@ -163,6 +165,8 @@ class VectorUavIsacEnv:
         self._crb_buf = np.empty((b, self.n_slots + 1))  # mean CRB of every visited position, up to slot t
         self._path = np.empty((self.n_slots + 1, b, k, 3))
         self._state: BatchState | None = None
+        self._fading = np.empty((b, 0, s.n_cus, self.scene.n_bs), dtype=complex)  # drawn blocks (B, n, C, M)
+        self._fading_next = 0
 
     # ------------------------------------------------------------------------------------------------ spaces
     def observation_space(self, agent: str) -> gymnasium.spaces.Box:
@@ -245,6 +249,7 @@ class VectorUavIsacEnv:
                     bf.reset([x, _BEAMFORMER_SEED_TAG])
         for f in self.safety:
             f.reset()
+        self._fading_next = self._fading.shape[1]  # a fresh block for the new episodes
         pos = np.broadcast_to(self.start, (b, self.n_uavs, 3)).copy()
         out = self._evaluate(pos, None, None)
         zeros = np.zeros((b, self.n_uavs))
@@ -342,8 +347,21 @@ class VectorUavIsacEnv:
 
         return self.scene.slot(pos, scatter, lambda csi, p: per_slot(solve, csi, p), power=power, rho=rho)
 
+    def _next_fading(self) -> np.ndarray:
+        """The next slot's fading of every copy, (B, C, M), from blocks of :data:`FADING_BLOCK` slots per copy.
+
+        Copy i's generator fills a block in one call; the stream is the one successive per-slot draws give, so the
+        copies and the single env see the same fading (a reset discards the rest of the block: the generators
+        move on by whole blocks).
+        """
+        if self._fading_next >= self._fading.shape[1]:
+            self._fading = self.scene.draw_scatter_slots(self.np_random, FADING_BLOCK)
+            self._fading_next = 0
+        self._fading_next += 1
+        return self._fading[:, self._fading_next - 1]
+
     def _evaluate(self, pos: np.ndarray, rho: np.ndarray | None, power: np.ndarray | None) -> SlotOutcome:
-        scatter = self.scene.draw_scatter_each(self.np_random)  # (B, C, M), copy i from its own generator
+        scatter = self._next_fading()  # (B, C, M), copy i from its own generator
         if self.agent_power and power is None:
             # benchmark 4 at q_I: no power was chosen yet, so the first slot uses the largest SINR-safe MRT power
             return self._beamform(pos, scatter, self._mrt_safe, None, rho)
@@ -352,7 +370,7 @@ class VectorUavIsacEnv:
             # benchmark 4 with clipping: scale the agents' powers down jointly until every CU meets gamma
             over = np.any(out.sinr < self.scenario.radio.sinr_threshold, axis=-1)  # (B,)
             if np.any(over):
-                budget = np.clip(out.budget, 0.0, None)
+                budget = np.maximum(out.budget, 0.0)
                 leak = interference(out.csi, out.w_u)
                 with np.errstate(divide="ignore", invalid="ignore"):
                     scale = np.min(np.where(leak > 0, budget / leak, np.inf), axis=-1)

@@ -15,8 +15,8 @@ from numpy.typing import ArrayLike
 
 @functools.lru_cache(maxsize=64)
 def _phase_index(n: int) -> np.ndarray:
-    """j pi k for the centred indices k of an n-element ULA (read-only, cached: built once per array size)."""
-    out = 1j * np.pi * element_index(n)
+    """pi k for the centred indices k of an n-element ULA (read-only, cached: built once per array size)."""
+    out = np.pi * element_index(n)
     out.setflags(write=False)
     return out
 
@@ -30,8 +30,11 @@ def element_index(n: int) -> np.ndarray:
 
 def steering_vector(sin_theta: ArrayLike, n: int) -> np.ndarray:
     """Steering vector a(theta), shape (..., n), for direction cosines of any shape (...)."""
-    u = np.asarray(sin_theta, dtype=float)[..., None]
-    return np.exp(_phase_index(n) * u)
+    phase = _phase_index(n) * np.asarray(sin_theta, dtype=float)[..., None]  # pi k u
+    out = np.empty(phase.shape, dtype=complex)  # exp(j phase) as cos + j sin: two real kernels, not a complex exp
+    np.cos(phase, out=out.real)
+    np.sin(phase, out=out.imag)
+    return out
 
 
 def steering_derivative(sin_theta: ArrayLike, n: int) -> np.ndarray:

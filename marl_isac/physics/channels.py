@@ -20,20 +20,22 @@ def rician_scatter(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarr
     / sqrt(2)``, with fewer temporaries.
     """
     shape = (shape,) if isinstance(shape, int) else tuple(shape)
-    return rician_scatter_each([rng], shape)[0]
+    return rician_scatter_slots([rng], 1, shape)[0, 0]
 
 
-def rician_scatter_each(rngs: Sequence[np.random.Generator], shape: tuple[int, ...]) -> np.ndarray:
-    """One :func:`rician_scatter` sample of ``shape`` from each generator, stacked: (len(rngs), *shape).
+def rician_scatter_slots(rngs: Sequence[np.random.Generator], n_slots: int, shape: tuple[int, ...]) -> np.ndarray:
+    """``n_slots`` consecutive :func:`rician_scatter` samples of ``shape`` from each generator: (B, n_slots, *shape).
 
-    Row i is bit for bit ``rician_scatter(rngs[i], shape)`` (each generator fills its own slice of one buffer).
+    Entry [i, n] is bit for bit the n-th of ``n_slots`` successive ``rician_scatter(rngs[i], shape)`` calls: each
+    generator fills its slice of one buffer in one call (the draws are sequential, so one call of n_slots x (2,
+    *shape) gives the same stream as n_slots calls of (2, *shape)).
     """
-    x = np.empty((len(rngs), 2, *shape))
+    x = np.empty((len(rngs), n_slots, 2, *shape))
     for g, row in zip(rngs, x, strict=True):
         g.standard_normal(out=row)
-    out = np.empty((len(rngs), *shape), dtype=complex)
-    out.real = x[:, 0]
-    out.imag = x[:, 1]
+    out = np.empty((len(rngs), n_slots, *shape), dtype=complex)
+    out.real = x[:, :, 0]
+    out.imag = x[:, :, 1]
     out /= _SQRT2
     return out
 

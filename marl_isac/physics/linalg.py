@@ -19,7 +19,7 @@ def vsum(x: np.ndarray, keepdims: bool = False) -> np.ndarray:
 
 def sq_norm(x: np.ndarray, keepdims: bool = False) -> np.ndarray:
     """||x||^2 over the last axis (real or complex x), (...)."""
-    s = (x.conj() * x).real if np.iscomplexobj(x) else x * x
+    s = (x.conj() * x).real if x.dtype.kind == "c" else x * x
     return _add(s, axis=-1, keepdims=keepdims)
 
 
