@@ -7,9 +7,11 @@ import os
 
 os.environ["MPLBACKEND"] = "Agg"  # before anything imports matplotlib.pyplot
 
+import dataclasses
 import json
 import math
 import numbers
+import pickle
 import warnings
 from collections.abc import Iterator
 from pathlib import Path
@@ -27,7 +29,7 @@ from hypothesis.extra.numpy import arrays
 from pettingzoo.test import api_test, parallel_api_test, parallel_seed_test
 
 from marl_isac.agents.scripted import FixedBeam, HoverAt, StraightLine
-from marl_isac.beamforming import ExactBeamformer, SlotCSI
+from marl_isac.beamforming import BeamformerUnsupported, ExactBeamformer, SlotCSI
 from marl_isac.beamforming.exact import exact_beams
 from marl_isac.config import ENVS_DIR, load_scenario
 from marl_isac.envs import ENV_ID, JOINT_ENV_ID, JointUavEnv, SingleUavEnv, env, parallel_env
@@ -877,4 +879,76 @@ def test_single_uav_render() -> None:
     e.step(np.zeros(2, dtype=np.float32))
     frame = e.render()
     assert frame is not None and frame.dtype == np.uint8 and frame.ndim == 3 and frame.shape[2] == 3
+    e.close()
+
+
+# ---------------------------------------------------------------------------------------------------- pickling
+SCENARIO_FILES = sorted(p.stem for p in ENVS_DIR.glob("*.toml"))
+
+
+def _outcome_tree(e: UavIsacEnv) -> dict[str, Any]:
+    """``last_outcome`` as nested dicts (its SlotOutcome and SlotCSI included) for :func:`assert_same`."""
+    return dataclasses.asdict(e.last_outcome)
+
+
+@pytest.mark.parametrize("kind", ["exact", "sdr", "mrt", "mrt_power", "off"])
+@pytest.mark.parametrize("scenario", SCENARIO_FILES)
+def test_pickle_round_trip_continues_bit_identically(scenario: str, kind: str) -> None:
+    """pickle and cloudpickle copies taken mid-episode continue exactly as the original (every envs/*.toml)."""
+    import cloudpickle
+
+    e = parallel_env(scenario, beamformer=kind)
+    try:
+        e.reset(seed=7)
+    except BeamformerUnsupported:
+        pytest.skip(f"beamformer {kind!r} rejects scenario {scenario!r}")
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        e.step(random_actions(e, rng))
+    copies = [pickle.loads(pickle.dumps(e)), cloudpickle.loads(cloudpickle.dumps(e))]
+    if kind == "sdr":  # the compiled problems stay behind and are rebuilt on use; the generator's state travels
+        for c in copies:
+            assert c.beamformer._cache == {}
+            assert c.beamformer.rng.bit_generator.state == e.beamformer.rng.bit_generator.state
+    n_steps = 4 if kind == "sdr" else e.n_slots  # sdr is slow; the others run past the episode's end
+    for _ in range(n_steps):
+        if not e.agents:  # a new episode without a seed: the fading generator continues in every copy
+            ref = e.reset()
+            for c in copies:
+                assert_same(c.reset(), ref)
+            continue
+        actions = random_actions(e, rng)
+        ref = e.step(actions)
+        for c in copies:
+            assert_same(c.step({a: v.copy() for a, v in actions.items()}), ref)
+            assert_same(c.state(), e.state())
+            assert_same(_outcome_tree(c), _outcome_tree(e))
+            assert_same(c.crb_history, e.crb_history)
+    if kind == "sdr":
+        assert all(c.beamformer._cache for c in copies)  # rebuilt lazily
+
+
+def test_pickle_fresh_env_and_gymnasium_views() -> None:
+    """An env pickled before reset, and the Gymnasium views, behave as the original after the round trip."""
+    e = parallel_env("paper")
+    twin = pickle.loads(pickle.dumps(e))
+    assert_same(full_rollout(twin, seed=5, action_seed=1), full_rollout(e, seed=5, action_seed=1))
+    for g in (SingleUavEnv("paper"), JointUavEnv("paper")):
+        g.reset(seed=3)
+        h = pickle.loads(pickle.dumps(g))
+        a = np.full(g.action_space.shape, 0.3, dtype=np.float32)
+        assert_same(h.step(a), g.step(a))
+
+
+def test_pickle_human_render_env() -> None:
+    """The human-mode figure is left behind and reopened by the copy's next render()."""
+    e = make("paper", render_mode="human")
+    obs, _ = e.reset(seed=0)
+    e.step(scripted_actions(e, obs))
+    assert e._fig is not None
+    c = pickle.loads(pickle.dumps(e))
+    assert c._fig is None
+    c.render()
+    assert c._fig is not None
+    c.close()
     e.close()

@@ -1,0 +1,136 @@
+"""The environment in the MARL ecosystem: TorchRL's PettingZoo wrapper (with the centralised state) and Gymnasium's
+asynchronous vector env (worker processes), checked on behaviour: specs, episode boundaries, numbers that agree
+with the env's own infos and with a serial run."""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+import gymnasium
+import numpy as np
+import pytest
+import torch
+from gymnasium.vector import AutoresetMode
+
+from marl_isac.envs import ENV_ID, JOINT_ENV_ID, JointUavEnv, SingleUavEnv, parallel_env
+
+
+def _import_torchrl() -> tuple:
+    """TorchRL's wrapper and checker. Importing torchrl switches the process-wide multiprocessing start method to
+    "spawn" unless one is fixed already; fixing the platform's default first keeps every other test (and the async
+    vector env below) on the start method it would have had without this module."""
+    multiprocessing.get_start_method()  # fixes the default context (allow_none=False)
+    from torchrl.envs.libs.pettingzoo import PettingZooWrapper
+    from torchrl.envs.utils import check_env_specs
+
+    return PettingZooWrapper, check_env_specs
+
+pytestmark = pytest.mark.filterwarnings("ignore:PettingZoo in TorchRL is tested:UserWarning")
+
+
+# ---------------------------------------------------------------------------------------------------- TorchRL
+@pytest.mark.parametrize(("scenario", "beamformer"), [("paper", "exact"), ("three_uav", "mrt")])
+def test_torchrl_pettingzoo_wrapper(scenario: str, beamformer: str) -> None:
+    """``PettingZooWrapper(env, return_state=True)`` passes ``check_env_specs``; a two-episode rollout ends each
+    episode after N_u - 1 steps, and its state, infos and running (7a) agree with each other."""
+    start_method = multiprocessing.get_start_method()
+    PettingZooWrapper, check_env_specs = _import_torchrl()  # noqa: N806 - classes
+    assert multiprocessing.get_start_method() == start_method
+    par = parallel_env(scenario, beamformer=beamformer)  # three_uav with mrt: the fast beamformer of the API tests
+    env = PettingZooWrapper(par, return_state=True, seed=0)
+    check_env_specs(env, seed=0)
+    k, n = par.n_uavs, par.n_slots
+    assert env.observation_spec["state"].shape == par.state_space.shape
+    torch.manual_seed(0)
+    td = env.rollout(2 * n, break_when_any_done=False)  # TorchRL resets by itself after the first episode
+    assert td.batch_size == (2 * n,)
+    done = td["next", "done"].squeeze(-1)
+    assert done.nonzero().squeeze(-1).tolist() == [n - 1, 2 * n - 1]
+    assert td["next", "uav", "truncated"][done].all() and not td["next", "uav", "terminated"].any()
+
+    s = par.scenario
+    center = torch.tensor([np.mean(s.area_x_m), np.mean(s.area_y_m)], dtype=torch.float32)
+    half = torch.tensor([np.ptp(s.area_x_m), np.ptp(s.area_y_m)], dtype=torch.float32) / 2
+    pos = td["next", "uav", "info", "position_m"][..., :2]  # (2n, K, 2)
+    state = td["next", "state"]
+    torch.testing.assert_close(state[:, : 2 * k], ((pos - center) / half).reshape(2 * n, 2 * k), atol=1e-5, rtol=0)
+    slot = td["next", "uav", "info", "slot"][:, 0]
+    torch.testing.assert_close(state[:, 2 * k], (n - slot) / n, atol=1e-6, rtol=0)
+    # the second episode restarts at q_I (the root entry at index n is TorchRL's reset)
+    start = torch.tensor(np.array([u.start_m for u in s.uavs]), dtype=torch.float32)
+    torch.testing.assert_close(td["uav", "info", "position_m"][n], start)
+    torch.testing.assert_close(td["uav", "info", "position_m"][0], start)
+    for ep in range(2):  # crb_time_avg at an episode's last step: the mean of crb_mean over its N_u slots
+        first = td["bs", "info", "crb_mean"][ep * n, :1]  # the reset slot
+        crb = torch.cat([first, td["next", "bs", "info", "crb_mean"][ep * n:(ep + 1) * n, 0]])
+        got = td["next", "bs", "info", "crb_time_avg"][(ep + 1) * n - 1, 0]
+        torch.testing.assert_close(got, crb.double().mean().float(), rtol=1e-5, atol=0)
+    # fresh fading in the second episode: the SINR history differs
+    sinr = td["next", "bs", "info", "sinr_db"][:, 0]
+    assert not torch.equal(sinr[:n], sinr[n:])
+    env.close()
+
+
+# ---------------------------------------------------------------------------------------------------- Gymnasium
+def _serial(env_id: str, kwargs: dict, seed: int, actions: np.ndarray) -> list[tuple]:
+    """The same steps as one copy of the vector env, on one env in this process (NEXT_STEP autoreset by hand)."""
+    env = gymnasium.make(env_id, **kwargs)
+    out = [(env.reset(seed=seed)[0], 0.0, False, False)]
+    reset_next = False
+    for a in actions:
+        if reset_next:
+            out.append((env.reset()[0], 0.0, False, False))
+            reset_next = False
+            continue
+        obs, reward, term, trunc, _ = env.step(a)
+        out.append((obs, reward, term, trunc))
+        reset_next = term or trunc
+    env.close()
+    return out
+
+
+@pytest.mark.parametrize(("env_id", "kwargs", "cls"), [
+    (ENV_ID, {"scenario": "paper"}, SingleUavEnv),
+    (JOINT_ENV_ID, {"scenario": "two_uav", "beamformer": "exact"}, JointUavEnv),
+], ids=["paper-single", "two_uav-joint"])
+def test_gymnasium_async_vector_env(env_id: str, kwargs: dict, cls: type) -> None:
+    """Four copies in worker processes: the autoreset mode is declared, every copy equals a serial run of its seed
+    (truncation after N_u - 1 steps, then the NEXT_STEP reset), and the infos arrive as stacked numbers."""
+    n_envs, seed = 4, 10
+    venv = gymnasium.make_vec(env_id, num_envs=n_envs, vectorization_mode="async", **kwargs)
+    try:
+        assert isinstance(venv, gymnasium.vector.AsyncVectorEnv)
+        assert venv.metadata["autoreset_mode"] == AutoresetMode.NEXT_STEP
+        single = cls(**kwargs)
+        n = single.par_env.n_slots
+        assert venv.single_action_space == single.action_space
+        assert venv.single_observation_space == single.observation_space
+        rng = np.random.default_rng(0)
+        actions = rng.uniform(-1.2, 1.2, (n + 3, n_envs, *single.action_space.shape)).astype(np.float32)
+        obs, info = venv.reset(seed=seed)
+        got = [[(obs[i], 0.0, False, False)] for i in range(n_envs)]
+        last_info = info
+        for t in range(n + 3):
+            obs, reward, term, trunc, info = venv.step(actions[t])
+            for i in range(n_envs):
+                got[i].append((obs[i], float(reward[i]), bool(term[i]), bool(trunc[i])))
+            if t == n - 1:
+                last_info = info
+        for i in range(n_envs):
+            want = _serial(env_id, kwargs, seed + i, actions[:, i])
+            assert len(got[i]) == len(want)
+            for t, (g, w) in enumerate(zip(got[i], want, strict=True)):
+                np.testing.assert_array_equal(g[0], w[0], err_msg=f"copy {i}, step {t}")
+                assert g[1:] == w[1:], (i, t, g[1:], w[1:])
+            assert [x[3] for x in got[i]].index(True) == n  # truncated on the (N_u - 1)-th step, once
+        # infos: one array per key over the copies, numbers only; (7a) at the last step of every copy
+        crb_avg = last_info["crb_time_avg"]
+        assert crb_avg.shape == (n_envs,) and np.all(np.isfinite(crb_avg)) and np.all(crb_avg > 0)
+        assert len(set(crb_avg.tolist())) == n_envs  # different seeds, different fading
+        assert last_info["slot"].tolist() == [n] * n_envs
+        assert last_info["beamformer_status"].dtype.kind in "iu"
+    finally:
+        venv.close()
