@@ -952,3 +952,27 @@ def test_pickle_human_render_env() -> None:
     assert c._fig is not None
     c.close()
     e.close()
+
+
+# ---------------------------------------------------------------------------------------------------- evaluate
+def test_evaluate_summary_min_separation() -> None:
+    """``summarize``: the closest UAV pair over all episodes' positions; JSON null for one UAV; strict JSON."""
+    from marl_isac.evaluate import evaluate, rollout, summarize
+
+    e = make("three_uav", "mrt")
+    policies = {a: HoverAt((25.0, 25.0)) for a in e.uav_agents}  # all head for one point: separation is tested
+    policies["bs_0"] = FixedBeam(1.0)
+    results = [rollout(e, policies, seed) for seed in (0, 1)]
+    per_episode = []
+    for r in results:
+        xy = r.trajectory[:, :, :2]
+        d = [np.linalg.norm(xy[:, i] - xy[:, j], axis=-1) for i in range(3) for j in range(i + 1, 3)]
+        per_episode.append(float(np.min(d)))
+        assert r.min_separation_m == pytest.approx(per_episode[-1], rel=1e-12)
+    summary = summarize(results)
+    assert summary["min_separation_m"] == pytest.approx(min(per_episode), rel=1e-12)
+    assert e.scenario.min_separation_m - 1e-6 <= summary["min_separation_m"] < 10.0  # they did close in
+    json.dumps(summary, allow_nan=False)
+    one = make("paper")
+    s1 = evaluate(one, {"uav_0": StraightLine(), "bs_0": FixedBeam(1.0)}, episodes=1, seed=0)
+    assert s1["min_separation_m"] is None and '"min_separation_m": null' in json.dumps(s1, allow_nan=False)

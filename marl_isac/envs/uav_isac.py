@@ -47,6 +47,7 @@ STATE_MARGIN_CLIP_DB = 60.0
 NO_PAIR_SEPARATION = -1.0
 #: ``rho`` in :meth:`UavIsacEnv.state` when ``bs.beam = "isac"`` (the Scene picks rho inside the slot, unreported)
 RHO_UNREPORTED = -1.0
+_FEASIBLE, _INFEASIBLE = int(Feasibility.FEASIBLE), int(Feasibility.INFEASIBLE)
 
 
 @dataclass(frozen=True)
@@ -291,6 +292,7 @@ class UavIsacEnv(ParallelEnv):
         self._last = self._evaluate(None, None)
         self._outcome = None
         self._crb_buf[0] = self._last.crb_mean
+        self._crb_sum = 0.0
         self._derive()
         self._prev_log_crb = self._log_crb
         self._prev_dist = self._dist
@@ -386,8 +388,9 @@ class UavIsacEnv(ParallelEnv):
         self._xy = xy = [(p[0], p[1]) for p in self._pos.tolist()]
         self._dist = [math.sqrt((x - gx) * (x - gx) + (y - gy) * (y - gy)) for (x, y), (gx, gy) in
                       zip(xy, self._goal_list, strict=True)]
-        self._min_sep = min((math.hypot(xi - xj, yi - yj) for i, (xi, yi) in enumerate(xy)
-                             for xj, yj in xy[i + 1:]), default=None)
+        self._min_sep = min(math.hypot(xi - xj, yi - yj) for i, (xi, yi) in enumerate(xy)
+                            for xj, yj in xy[i + 1:]) if len(xy) > 1 else None
+        self._crb_sum += self._last.crb_mean
         self._log_crb = float(np.log(self._last.crb_mean))
         self._sinr_db = 10.0 * np.log10(np.maximum(self._last.sinr, 1e-30))
 
@@ -445,6 +448,13 @@ class UavIsacEnv(ParallelEnv):
         obs["bs_0"] = np.array([time_left, log_crb, *margin], dtype=np.float32)
         return {a: obs[a] for a in self.agents}
 
+    def _crb_time_avg(self) -> float:
+        """The running mean of crb_mean over the slots so far; at the last step np.mean(crb_history), (7a) to the bit
+        as :func:`marl_isac.evaluate.rollout` reports it (a numpy mean every step would cost more than the sum)."""
+        if self._t >= self.n_slots:
+            return float(np.mean(self._crb_buf[: self._t + 1]))
+        return self._crb_sum / (self._t + 1)
+
     def _infos(self, violated: np.ndarray) -> dict[str, dict[str, Any]]:
         """Numbers only, the same keys on every slot (class docstring); statuses as :mod:`marl_isac.status` codes."""
         out = self._last
@@ -452,10 +462,10 @@ class UavIsacEnv(ParallelEnv):
             "slot": self._t,
             "crb": out.crb.copy(),
             "crb_mean": out.crb_mean,
-            "crb_time_avg": float(np.mean(self._crb_buf[: self._t + 1])),  # running (7a); np.mean as crb_history
+            "crb_time_avg": self._crb_time_avg(),
             "sinr_db": self._sinr_db,
             "uav_power_w": out.uav_power.copy(),
-            "feasibility": int(Feasibility.FEASIBLE if out.feasible else Feasibility.INFEASIBLE),
+            "feasibility": _FEASIBLE if out.feasible else _INFEASIBLE,
             "min_separation_m": self._min_sep if self._min_sep is not None else NO_PAIR_SEPARATION,
         }
         if self._rho is not None:
