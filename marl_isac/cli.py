@@ -3,16 +3,37 @@
 from __future__ import annotations
 
 import argparse
+import errno
 import json
+import math
+import os
 import sys
 from collections.abc import Sequence
-from typing import Any
+from pathlib import Path
+from typing import Any, NoReturn
 
-from marl_isac.errors import ConfigError
+from marl_isac.errors import ActionError, ConfigError
+
+#: Exit status of every reported error (argparse's convention).
+EXIT_ERROR = 2
+
+
+class UsageError(Exception):
+    """A command-line usage error (bad flag or flag value), reported as one line by :func:`main`."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose errors are one line (raised to :func:`main`) instead of usage text and exit."""
+
+    def error(self, message: str) -> NoReturn:
+        raise UsageError(f"{message} (see {self.prog} --help)")
 
 
 def _overrides(pairs: Sequence[str]) -> dict[str, Any]:
-    """Parse ``--set key=value`` pairs (values as TOML scalars: numbers, true/false, "strings")."""
+    """Parse ``--set key=value`` pairs (values as TOML values: numbers, true/false, "strings", [lists]).
+
+    A value that is not TOML is taken as a bare string (``--set bs.beam=isac``).
+    """
     import tomllib
 
     from marl_isac.config import key_value_pairs
@@ -23,6 +44,8 @@ def _overrides(pairs: Sequence[str]) -> dict[str, Any]:
             out[key] = tomllib.loads(f"v = {value}")["v"]
         except tomllib.TOMLDecodeError:
             out[key] = value
+        except RecursionError:
+            raise ConfigError(f"--set {key}=...: the value is nested too deeply to parse") from None
     return out
 
 
@@ -50,20 +73,83 @@ def _at_least(lo: int) -> Any:
     return parse
 
 
-def _print_result(result: dict[str, Any], as_json: bool) -> None:
-    """One JSON object (``--json``), or one ``key: value`` line per field."""
-    if as_json:
-        print(json.dumps(result))
+def _port(text: str) -> int:
+    """An argparse ``type`` for TCP ports: 0 (pick a free port) to 65535."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: must be an integer port in [0, 65535] (0: a free port)") from None
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"{value}: must be an integer port in [0, 65535] (0: a free port)")
+    return value
+
+
+def _rrd_path(text: str) -> str:
+    """An argparse ``type`` for ``--rerun``: a path ending in ``.rrd`` that is not a directory (it is overwritten)."""
+    if not text.endswith(".rrd"):
+        raise argparse.ArgumentTypeError(f"{text!r}: must be a path ending in .rrd (a Rerun recording, overwritten)")
+    if Path(text).is_dir():
+        raise argparse.ArgumentTypeError(f"{text!r}: is a directory; give a file path ending in .rrd")
+    return text
+
+
+def _check_outputs(args: argparse.Namespace) -> None:
+    """Before any work: ``--rerun`` must not be one of the command's input files, and must be writable."""
+    out = getattr(args, "rerun", None)
+    if not out:
         return
-    width = max(len(k) for k in result)
-    for k, v in result.items():
+    target = Path(out)
+    for flag in ("env", "checkpoint", "path"):
+        given = getattr(args, flag, None)
+        if given and target.exists() and Path(given).exists() and target.resolve() == Path(given).resolve():
+            raise ConfigError(f"--rerun {out}: is the --{flag} input file; the recording would overwrite it")
+    parent = target.parent if str(target.parent) else Path(".")
+    if not parent.is_dir():
+        raise ConfigError(f"--rerun {out}: directory {parent} does not exist")
+    if not os.access(parent, os.W_OK) or (target.exists() and not os.access(target, os.W_OK)):
+        raise ConfigError(f"--rerun {out}: not writable (permission denied or read-only file system)")
+
+
+def _strict(value: Any, where: str) -> Any:
+    """``value`` with numpy scalars / arrays as Python numbers / lists; a non-finite float is an error.
+
+    The rule: a result never holds NaN or +-inf (JSON has no such numbers, and the house rule is no silent NaN):
+    a command whose result is not finite fails with one error line naming the field, instead of printing it.
+    """
+    if hasattr(value, "tolist") and not isinstance(value, (str, bytes)):
+        value = value.tolist()
+    if isinstance(value, bool) or value is None or isinstance(value, (str, int)):
+        return value
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            raise ValueError(f"result {where} = {value!r} is not a finite number (JSON has no NaN/Infinity); "
+                             f"the scenario's numbers left the float range: check its fields against docs/limits.md")
+        return value
+    if isinstance(value, dict):
+        return {str(k): _strict(v, f"{where}.{k}" if where else str(k)) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_strict(v, f"{where}[{i}]") for i, v in enumerate(value)]
+    return str(value)
+
+
+def _print_result(result: dict[str, Any], as_json: bool) -> None:
+    """The one result printer: strict JSON (``--json``, never NaN/Infinity), or one ``key: value`` line per field.
+
+    Every number is checked first (:func:`_strict`): a non-finite one is an error, in both modes.
+    """
+    clean = _strict(result, "")
+    if as_json:
+        print(json.dumps(clean, allow_nan=False))
+        return
+    width = max(len(k) for k in clean)
+    for k, v in clean.items():
         print(f"{k:>{width}}: {v}")
 
 
 def _make_env(args: argparse.Namespace, **kwargs: Any):
     from marl_isac.envs.uav_isac import parallel_env
 
-    return parallel_env(args.env, beamformer=args.beamformer, **_overrides(args.set), **kwargs)
+    return parallel_env(args.env, beamformer=args.beamformer, overrides=_overrides(args.set), **kwargs)
 
 
 def _open_recorder(path: str | None) -> Any:
@@ -119,7 +205,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         trainer = open_run(args.out, threads=args.threads)
         print(f"resuming {args.out} at episode {trainer.episode}", file=sys.stderr)
     else:
-        scenario = load_scenario(args.env, **_overrides(args.set))
+        scenario = load_scenario(args.env, _overrides(args.set))
         agent_args = parse_agent_args(args.agent or ["uav=agents/sac.toml", "bs=agents/bs_fixed.toml"])
         seeds = [scenario] * args.runs
         trainer = start_run(args.out, seeds, args.beamformer, agent_args, args.seed, threads=args.threads, **opts)
@@ -141,7 +227,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     crb = trainer.evaluate(args.eval_episodes)
     summary = {"out": str(args.out), "episodes": trainer.episode, "env_steps": trainer.env_steps,
                "eval_crb_time_avg": crb.tolist()}
-    print(json.dumps(summary))
+    _print_result(summary, as_json=True)
     return 0
 
 
@@ -154,7 +240,7 @@ def _cmd_oracle(args: argparse.Namespace) -> int:
     from marl_isac.envs.uav_isac import parallel_env
     from marl_isac.evaluate import evaluate
 
-    scenario = load_scenario(args.env, **_overrides(args.set))
+    scenario = load_scenario(args.env, _overrides(args.set))
     t0 = time.perf_counter()
     result = optimal_trajectory(scenario, spacing=args.spacing, n_fading=args.n_fading, seed=args.seed)
     wall = time.perf_counter() - t0
@@ -190,7 +276,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every sub-command."""
-    parser = argparse.ArgumentParser(prog="marl-isac", description=__doc__)
+    parser = _Parser(prog="marl-isac", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
 
     ev = sub.add_parser("evaluate", help="fly a scripted or trained policy through a scenario, print metrics")
@@ -200,7 +286,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--bs-rho", type=float, default=1.0, help="BS beam parameter for bs.beam = 'param'")
     ev.add_argument("--episodes", type=_at_least(1), default=10)
     ev.add_argument("--json", action="store_true", help="print one JSON object")
-    ev.add_argument("--rerun", default=None, metavar="PATH.rrd", help="record the episodes to a Rerun file")
+    ev.add_argument("--rerun", type=_rrd_path, default=None, metavar="PATH.rrd",
+                    help="record the episodes to a Rerun file")
     ev.set_defaults(func=_cmd_evaluate)
 
     tr = sub.add_parser("train", help="train SAC agents (Algorithm 2) on a scenario")
@@ -217,7 +304,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--checkpoint-every", type=_at_least(0), default=25, help="0: only at the end")
     tr.add_argument("--threads", type=_at_least(1), default=None, help="torch threads (default: torch's choice)")
     tr.add_argument("--no-progress", action="store_true")
-    tr.add_argument("--rerun", default=None, metavar="PATH.rrd", help="record training curves to a Rerun file")
+    tr.add_argument("--rerun", type=_rrd_path, default=None, metavar="PATH.rrd",
+                    help="record training curves to a Rerun file")
     tr.set_defaults(func=_cmd_train)
 
     rp = sub.add_parser("reproduce", help="regenerate every result of Sec. IV (figures, summary.csv/md)")
@@ -228,7 +316,8 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--out", default="results")
     rp.add_argument("--backend", default="process", choices=["serial", "process", "ray"])
     rp.add_argument("--workers", type=_at_least(1), default=None)
-    rp.add_argument("--rerun", default=None, metavar="PATH.rrd", help="record the default point's runs to Rerun")
+    rp.add_argument("--rerun", type=_rrd_path, default=None, metavar="PATH.rrd",
+                    help="record the default point's runs to Rerun")
     rp.set_defaults(func=_cmd_reproduce)
     orc = sub.add_parser("oracle", help="DP-optimal trajectory of one UAV (exact beamformer), flown through the env")
     orc.add_argument("--env", default="envs/paper.toml", help="scenario TOML file or name in envs/ (default: paper)")
@@ -244,22 +333,49 @@ def build_parser() -> argparse.ArgumentParser:
     vw = sub.add_parser("view", help="open a Rerun recording (native viewer, or --web on 127.0.0.1)")
     vw.add_argument("path", metavar="PATH.rrd")
     vw.add_argument("--web", action="store_true", help="serve the web viewer on 127.0.0.1 and print its URL")
-    vw.add_argument("--port", type=int, default=None, help="gRPC port of the recording server (default 9876)")
-    vw.add_argument("--web-port", type=int, default=None, help="HTTP port of the web viewer (default 9090)")
+    vw.add_argument("--port", type=_port, default=None,
+                    help="gRPC port of the recording server (default 9876; 0: a free port)")
+    vw.add_argument("--web-port", type=_port, default=None,
+                    help="HTTP port of the web viewer (default 9090; 0: a free port)")
     vw.add_argument("--dry-run", action="store_true", help="print the rerun command line, start nothing")
     vw.set_defaults(func=_cmd_view)
     return parser
 
 
+def _describe(exc: BaseException) -> str:
+    """The one-line text of an error: file, field, value and what is allowed come from the exception's message."""
+    if isinstance(exc, OSError) and exc.strerror:
+        name = errno.errorcode.get(exc.errno or 0, "")
+        where = f"{exc.filename}: " if exc.filename else ""
+        hint = {"ENOSPC": " (the disk is full)", "EDQUOT": " (disk quota exceeded)"}.get(name, "")
+        text = f"{where}{exc.strerror}{hint} [{name}]" if name else f"{where}{exc.strerror}"
+    elif isinstance(exc, MemoryError):
+        text = "out of memory" + (f": {exc}" if str(exc) else "") + " (see docs/limits.md for the resource bounds)"
+    elif isinstance(exc, RecursionError):
+        text = "input nested too deeply to process"
+    else:
+        text = str(exc) or type(exc).__name__
+    return " ".join(text.split())
+
+
+def _fail(exc: BaseException) -> int:
+    print(f"marl-isac: error: {_describe(exc)}", file=sys.stderr)
+    return EXIT_ERROR
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``marl-isac`` console script."""
+    """Entry point of the ``marl-isac`` console script.
+
+    Every error (bad flags, bad files or fields, bad paths, I/O on a full or read-only disk, out of memory) is one
+    line ``marl-isac: error: ...`` on stderr and exit status 2, never a traceback.
+    """
     parser = build_parser()
-    args = parser.parse_args(argv)
     try:
+        args = parser.parse_args(argv)
+        _check_outputs(args)
         return int(args.func(args) or 0)
-    except (ConfigError, ValueError, FileExistsError, FileNotFoundError) as exc:
-        print(f"marl-isac {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+    except (UsageError, ConfigError, ActionError, ValueError, OSError, MemoryError, RecursionError) as exc:
+        return _fail(exc)
 
 
 if __name__ == "__main__":

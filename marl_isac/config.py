@@ -1,21 +1,25 @@
 """Typed scenario configuration: TOML loading, validation, overrides, round trips.
 
 A scenario file (``envs/*.toml``) holds dB / dBm values; the loaded :class:`Scenario` holds SI units only
-(watts, metres, seconds, linear gains). Every field is validated on load, and a bad file fails with one
+(watts, metres, seconds, linear gains). Every field is declared once in :data:`FIELDS` (type, default, physically
+plausible range, unit, reason; docs/limits.md is its rendering) and validated on load, together with the resource
+bounds (slots, antennas, entries) and the cross-field checks; a bad file fails with one
 :class:`~marl_isac.errors.ConfigError` whose message names the field by its dotted path (``uav[0].start_m``), the
-offending value and what is allowed.
+offending value and what is allowed (and, for a resource bound, the expected cost).
 
 Typical use::
 
     s = load_scenario("paper")                                  # envs/paper.toml
-    s = load_scenario("paper", **{"uav.power_dbm": 37.0})       # dotted keys in TOML terms
-    s = load_scenario("paper", radio__sinr_threshold_db=5.0)    # "__" works as a separator too
+    s = load_scenario("paper", {"uav.power_dbm": 37.0})         # overrides: one mapping, dotted keys in TOML terms
+    s = load_scenario("paper", {"radio__sinr_threshold_db": 5.0})  # "__" works as a separator too
     s2 = with_overrides(s, {"uav.0.antennas": 4, "beamformer.kind": "sdr"})
+
+Overrides are always one mapping argument (never ``**kwargs``), so a key can never collide with a Python parameter
+name (``scenario``, ``source``, ``beamformer``, ``render_mode``).
 """
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import json
 import math
@@ -40,19 +44,30 @@ __all__ = [
     "BEAMFORMER_KINDS",
     "CU",
     "ENVS_DIR",
+    "FIELDS",
+    "MAX_ANTENNAS",
+    "MAX_CUS",
+    "MAX_INR_DB",
+    "MAX_SDR_ANTENNAS",
+    "MAX_SLOTS",
+    "MAX_TARGETS",
+    "MAX_UAVS",
     "POWER_VIOLATIONS",
     "SPEED_NORMS",
     "UAV",
     "BaseStation",
     "BeamformerConfig",
+    "Field",
     "ObservationConfig",
     "Radio",
     "RewardConfig",
     "Scenario",
     "Target",
     "available_scenarios",
+    "check_beamformer",
     "db_to_linear",
     "dbm_to_watt",
+    "limits_table",
     "linear_to_db",
     "load_scenario",
     "key_value_pairs",
@@ -77,12 +92,6 @@ POWER_VIOLATIONS: tuple[str, ...] = ("penalize", "clip")
 _COINCIDENCE_M = 0.1
 #: Relative tolerance of float comparisons in ``==`` (absorbs dB <-> linear round-off).
 _EQ_RTOL = 1e-12
-#: Allowed range of every dB / dBm / dBi field (keeps the linear values finite and non-zero).
-_DB_MIN, _DB_MAX = -300.0, 300.0
-#: Largest number of slots per episode.
-_MAX_SLOTS = 10_000_000
-#: Largest magnitude of a coordinate (m).
-_MAX_COORD = 1e6
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -352,7 +361,7 @@ class Scenario(_Record):
 
 
 # ----------------------------------------------------------------------------------------------------------------
-# validation
+# field declarations: every TOML field's type, default and allowed range, stated once
 # ----------------------------------------------------------------------------------------------------------------
 class _Missing:
     def __repr__(self) -> str:
@@ -360,24 +369,36 @@ class _Missing:
 
 
 _REQUIRED: Any = _Missing()
+#: Containers nested deeper than this are shown as ``[...]`` / ``{...}`` in messages.
+_FMT_DEPTH = 3
 
 
-def _fmt(value: Any) -> str:
-    """Short human-readable rendering of a config value for error messages."""
+def _fmt(value: Any, depth: int = 0) -> str:
+    """Short human-readable rendering of a config value for error messages (bounded depth and length)."""
     if isinstance(value, np.ndarray):
-        value = value.tolist()
+        value = value.tolist() if value.size <= 64 else f"<array of shape {value.shape}>"
     if isinstance(value, (bool, np.bool_)):
         text = repr(bool(value))
     elif isinstance(value, numbers.Integral):
-        text = repr(int(value))
+        text = repr(int(value)) if abs(int(value)) < 10**30 else f"{float(value):g}"
     elif isinstance(value, numbers.Real):
         text = repr(float(value))
     elif isinstance(value, (list, tuple)):
-        text = "[" + ", ".join(_fmt(v) for v in value) + "]"
+        if depth >= _FMT_DEPTH:
+            return "[...]"
+        text = "[" + ", ".join(_fmt(v, depth + 1) for v in value[:16]) + (", ..." if len(value) > 16 else "") + "]"
     elif isinstance(value, Mapping):
-        text = "{" + ", ".join(f"{k}: {_fmt(v)}" for k, v in value.items()) + "}"
+        if depth >= _FMT_DEPTH:
+            return "{...}"
+        items = list(value.items())
+        text = "{" + ", ".join(f"{k}: {_fmt(v, depth + 1)}" for k, v in items[:16]) + (
+            ", ..." if len(items) > 16 else "") + "}"
+    elif isinstance(value, str):
+        text = repr(value if len(value) <= 120 else value[:117] + "...")
+    elif value is None:
+        text = "None"
     else:
-        text = repr(value)
+        text = f"<{type(value).__name__}>"
     return text if len(text) <= 120 else text[:117] + "..."
 
 
@@ -393,169 +414,306 @@ def _fail(path: str, value: Any, requirement: str) -> ConfigError:
     return ConfigError(f"{path} = {_fmt(value)}: {requirement}")
 
 
-def _interval(gt: float | None, ge: float | None, le: float | None) -> str:
-    low = f"> {gt:g}" if gt is not None else (f">= {ge:g}" if ge is not None else "")
-    if le is not None and ge is not None:
-        return f"in [{ge:g}, {le:g}]"
-    if le is not None and gt is not None:
-        return f"in ({gt:g}, {le:g}]"
-    if le is not None:
-        return f"<= {le:g}"
-    return low
+@dataclass(frozen=True)
+class Field:
+    """The declaration of one scenario field in TOML terms: kind, default, allowed range, unit and the reason.
+
+    ``kind`` is one of ``number`` (finite, in [lo, hi], (lo, hi] if ``lo_open``), ``integer`` (in [lo, hi]),
+    ``boolean``, ``string`` (non-empty, at most ``hi`` characters), ``choice`` (one of ``choices``), ``vector``
+    (``size`` finite numbers with |x| <= hi), ``axis`` (3 numbers of non-zero length), ``interval`` ([low, high],
+    low < high, |x| <= hi), ``table`` and ``tables`` (an array of ``lo`` to ``hi`` tables). ``cost`` (resource
+    bounds only) is appended to the message of a value above ``hi``. The rendering of every declaration is the
+    table of docs/limits.md (:func:`limits_table`).
+    """
+
+    kind: str
+    default: Any = _REQUIRED
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False
+    choices: tuple[str, ...] = ()
+    size: int = 0
+    unit: str = ""
+    why: str = ""
+    cost: str = ""
+
+    def interval(self) -> str:
+        """The allowed range as ``[lo, hi]`` / ``(lo, hi]`` / ``> lo`` (numbers and integers)."""
+        if self.hi is None:
+            return f"> {self.lo:g}" if self.lo_open else f">= {self.lo:g}"
+        return f"{'(' if self.lo_open else '['}{self.lo:g}, {self.hi:g}]"
+
+    def allowed(self) -> str:
+        """What the field accepts, in words (the tail of every error message about it)."""
+        unit = f" {self.unit}" if self.unit else ""
+        if self.kind == "number":
+            return f"a finite number {'in ' if self.hi is not None else ''}{self.interval()}{unit}"
+        if self.kind == "integer":
+            return f"an integer in {self.interval()}"
+        if self.kind == "boolean":
+            return "true or false"
+        if self.kind == "string":
+            return f"a non-empty string of at most {self.hi:g} characters"
+        if self.kind == "choice":
+            return "one of " + ", ".join(repr(c) for c in self.choices)
+        if self.kind == "vector":
+            return f"a list of {self.size} finite numbers with |x| <= {self.hi:g}{unit}"
+        if self.kind == "axis":
+            return "a list of 3 finite numbers with non-zero length"
+        if self.kind == "interval":
+            return f"[low, high] with low < high and |x| <= {self.hi:g}{unit}"
+        if self.kind == "table":
+            return "a table"
+        return f"an array of {self.lo:g} to {self.hi:g} tables"
+
+    def _over(self) -> str:
+        return f" ({self.cost})" if self.cost else ""
+
+    def read(self, path: str, value: Any) -> Any:
+        """``value`` checked against this declaration (a ConfigError naming ``path``, the value and the range)."""
+        kind = self.kind
+        if kind == "number":
+            if not _is_number(value) or not math.isfinite(float(value)):
+                raise _fail(path, value, f"must be {self.allowed()}")
+            x = float(value)
+            below = self.lo is not None and (x <= self.lo if self.lo_open else x < self.lo)
+            above = self.hi is not None and x > self.hi
+            if below or above:
+                unit = f" {self.unit}" if self.unit else ""
+                where = f"in {self.interval()}{unit}" if self.hi is not None else self.interval()
+                raise _fail(path, value, f"must be {where}{self._over() if above else ''}")
+            return x
+        if kind == "table":
+            return value
+        if kind == "integer":
+            if not _is_integer(value) or (self.lo is not None and int(value) < self.lo):
+                raise _fail(path, value, f"must be {self.allowed()}")
+            if self.hi is not None and int(value) > self.hi:
+                raise _fail(path, value, f"must be {self.allowed()}{self._over()}")
+            return int(value)
+        if kind == "boolean":
+            if not isinstance(value, (bool, np.bool_)):
+                raise _fail(path, value, "must be true or false")
+            return bool(value)
+        if kind in ("string", "choice"):
+            ok = isinstance(value, str) and bool(value)
+            ok = ok and (value in self.choices if kind == "choice" else len(value) <= (self.hi or math.inf))
+            if not ok:
+                raise _fail(path, value, f"must be {self.allowed()}")
+            return value
+        if kind in ("vector", "axis", "interval"):
+            size = {"axis": 3, "interval": 2}.get(kind, self.size)
+            if isinstance(value, np.ndarray):
+                items: list[Any] = value.tolist() if value.ndim == 1 else [value]
+            elif isinstance(value, (list, tuple)):
+                items = list(value)
+            else:
+                raise _fail(path, value, f"must be {self.allowed()}")
+            if len(items) != size or not all(_is_number(v) and math.isfinite(float(v)) for v in items):
+                raise _fail(path, value, f"must be {self.allowed()}")
+            v = np.array([float(x) for x in items], dtype=float)
+            if self.hi is not None and any(abs(x) > self.hi for x in v.tolist()):
+                raise _fail(path, value, f"must be {self.allowed()}")
+            if kind == "interval":
+                if not v[0] < v[1]:
+                    raise _fail(path, v, "must be [low, high] with low < high")
+                return float(v[0]), float(v[1])
+            if kind == "axis":
+                u = _unit(v)
+                if u is None:
+                    raise _fail(path, v, f"must be {self.allowed()}")
+                return u
+            return v
+        raise AssertionError(f"unknown field kind {kind!r}")  # pragma: no cover - declarations are static
+
+
+#: Resource bounds (the measurements behind them are in docs/limits.md).
+MAX_SLOTS = 10_000
+MAX_ANTENNAS = 1024
+MAX_SDR_ANTENNAS = 32
+MAX_UAVS = 16
+MAX_TARGETS = 64
+MAX_CUS = 64
+MAX_RANDOMIZATIONS = 10_000
+#: Largest UAV-to-CU interference-to-noise ratio (dB) at the nearest point a UAV can reach (see _check_link_budget).
+MAX_INR_DB = 150.0
+#: Largest magnitude of a coordinate (m).
+MAX_COORD_M = 1e5
+#: Measured cost of one slot with the exact beamformer (paper scenario), for the horizon bound's message.
+_SLOT_COST_S, _SLOT_COST_BYTES = 8e-5, 500.0
+
+_ANTENNA_COST = (
+    f"resource bound: per-slot arrays grow as K (T + C + 2) L complex numbers and the exact null-space beam as L; "
+    f"a slot takes ~0.2 ms at L = {MAX_ANTENNAS} and ~8 ms at L = 4096, and L = 1e8 allocates GBs for a minute "
+    f"before failing"
+)
+
+
+def _db(lo: float, hi: float, unit: str, why: str, default: Any = _REQUIRED) -> Field:
+    return Field("number", default, lo=lo, hi=hi, unit=unit, why=why)
+
+
+def _coord(size: int, why: str) -> Field:
+    return Field("vector", size=size, hi=MAX_COORD_M, unit="m", why=why)
+
+
+_SECTION = Field("table", why="required section")
+_OPTIONAL_SECTION = Field("table", {}, why="optional section (defaults below)")
+
+#: Every field of a scenario file, by section ("" = top level); the list sections uav/target/cu are per entry.
+FIELDS: dict[str, dict[str, Field]] = {
+    "": {
+        "name": Field("string", "custom", hi=200, why="label in results; defaults to the file's stem"),
+        "scenario": _SECTION,
+        "radio": _SECTION,
+        "bs": _SECTION,
+        "beamformer": _OPTIONAL_SECTION,
+        "uav": Field("tables", lo=1, hi=MAX_UAVS, why="the UAV agents",
+                     cost="resource bound: the safety filter couples every pair of UAVs and the beamformer solves "
+                          "per UAV"),
+        "target": Field("tables", lo=1, hi=MAX_TARGETS, why="sensing targets",
+                        cost="resource bound: the Slepian-Bangs FIM and the per-slot arrays grow with T"),
+        "cu": Field("tables", lo=1, hi=MAX_CUS, why="communication users",
+                    cost="resource bound: one SINR constraint per CU in every beamformer call"),
+        "reward": _OPTIONAL_SECTION,
+        "observation": _OPTIONAL_SECTION,
+    },
+    "scenario": {
+        "dt_s": Field("number", lo=0.0, lo_open=True, hi=3600.0, unit="s", why="slot length, at most an hour"),
+        "horizon_s": Field("number", lo=0.0, lo_open=True, unit="s",
+                           why=f"T_u: an integer multiple of dt_s giving 1 to {MAX_SLOTS} slots (resource bound)"),
+        "v_max_mps": Field("number", lo=0.0, lo_open=True, hi=150.0, unit="m/s",
+                           why="V_max; fixed-wing UAVs fly up to ~100 m/s"),
+        "speed_norm": Field("choice", "axis", choices=SPEED_NORMS, why="per-axis bound (Sec. IV) or Euclidean (7f)"),
+        "area_x_m": Field("interval", hi=MAX_COORD_M, unit="m", why="flight area, within 100 km of the origin"),
+        "area_y_m": Field("interval", hi=MAX_COORD_M, unit="m", why="flight area, within 100 km of the origin"),
+        "min_separation_m": Field("number", 0.0, lo=0.0, hi=1000.0, unit="m", why="horizontal UAV separation"),
+    },
+    "radio": {
+        "wavelength_m": Field("number", lo=1e-4, hi=10.0, unit="m", why="carrier from 30 MHz to 3 THz"),
+        "beta0_db": _db(-150.0, 0.0, "dB", "channel gain at 1 m; free space is -22 dB at 300 MHz, -102 dB at 3 THz"),
+        "rician_k": Field("number", lo=0.0, hi=1e4, why="linear Rician factor, up to 40 dB"),
+        "noise_sensing_dbm": _db(-180.0, 0.0, "dBm", "thermal noise is -174 dBm in 1 Hz"),
+        "noise_cu_dbm": _db(-180.0, 0.0, "dBm", "thermal noise is -174 dBm in 1 Hz"),
+        "gain_tx_dbi": _db(-30.0, 50.0, "dBi", "antenna gain, up to a large dish"),
+        "gain_rx_dbi": _db(-30.0, 50.0, "dBi", "antenna gain, up to a large dish"),
+        "sinr_threshold_db": _db(-30.0, 50.0, "dB", "gamma"),
+    },
+    "bs": {
+        "position_m": _coord(3, "BS position"),
+        "antennas": Field("integer", lo=2, hi=MAX_ANTENNAS, why="M (resource bound)", cost=_ANTENNA_COST),
+        "array_axis": Field("axis", why="ULA direction, normalised on load"),
+        "power_dbm": _db(-30.0, 60.0, "dBm", "P_bm; a macro BS transmits ~46 dBm"),
+        "beam": Field("choice", "sensing", choices=BEAMS, why="the BS beam rule"),
+        "beam_param": Field("number", 1.0, lo=0.0, hi=1.0, why="rho for beam = 'param'"),
+        "isac_margin_db": _db(0.0, 30.0, "dB", "SNR margin over gamma for beam = 'isac'", 3.0),
+    },
+    "beamformer": {
+        "kind": Field("choice", "exact", choices=BEAMFORMER_KINDS, why="the beamformer service"),
+        "n_randomizations": Field("integer", 100, lo=1, hi=MAX_RANDOMIZATIONS, why="N_gr of the SDR",
+                                  cost="resource bound: each candidate costs O(L^2) per UAV per slot"),
+    },
+    "uav": {
+        "start_m": _coord(2, "q_I (x, y), inside the flight area"),
+        "end_m": _coord(2, "q_F (x, y), inside the flight area"),
+        "altitude_m": Field("number", lo=0.0, lo_open=True, hi=1e4, unit="m", why="flight altitude H"),
+        "antennas": Field("integer", lo=2, hi=MAX_ANTENNAS, cost=_ANTENNA_COST,
+                          why=f"L (resource bound; at most {MAX_SDR_ANTENNAS} with the sdr beamformer)"),
+        "array_axis": Field("axis", why="ULA direction, normalised on load"),
+        "power_dbm": _db(-30.0, 50.0, "dBm", "P_um; UAV radios transmit up to ~30 dBm"),
+    },
+    "target": {
+        "position_m": _coord(3, "target position"),
+        "rcs_m2": Field("number", lo=1e-6, hi=1e6, unit="m^2", why="radar cross section, -60 to +60 dBsm"),
+    },
+    "cu": {"position_m": _coord(3, "CU position")},
+    "reward": {
+        "iota_d": Field("number", RewardConfig.iota_d, lo=0.0, hi=1e4, why="weight of R_d (16)"),
+        "iota_s": Field("number", RewardConfig.iota_s, lo=0.0, hi=1e4, why="weight of R_s (16)"),
+        "iota_crb": Field("number", RewardConfig.iota_crb, lo=0.0, hi=1e4, why="weight of R_c"),
+        "time_penalty": Field("number", RewardConfig.time_penalty, lo=-1e4, hi=0.0, why="per-slot penalty (<= 0)"),
+        "terminal_reward": Field("number", RewardConfig.terminal_reward, lo=0.0, hi=1e4, why="bonus at q_F"),
+        "terminal_tolerance_m": Field("number", RewardConfig.terminal_tolerance_m, lo=0.0, hi=1000.0, unit="m",
+                                      why="distance to q_F that earns the bonus"),
+        "sinr_violation_penalty": Field("number", RewardConfig.sinr_violation_penalty, lo=0.0, hi=1e4,
+                                        why="benchmark 4's penalty"),
+        "power_violation": Field("choice", RewardConfig.power_violation, choices=POWER_VIOLATIONS,
+                                 why="benchmark 4: penalise or clip"),
+        "team_reward": Field("boolean", RewardConfig.team_reward, why="one shared UAV reward"),
+    },
+    "observation": {
+        "time_left": Field("boolean", False, why="extra observation"),
+        "other_uavs": Field("boolean", False, why="extra observation"),
+        "own_power": Field("boolean", False, why="extra observation"),
+    },
+}
+_LIST_SECTIONS = ("uav", "target", "cu")
+
+
+def limits_table() -> str:
+    """The markdown table of every field's declaration (the table in docs/limits.md is this text)."""
+    rows = ["| field | allowed | default | why |", "|---|---|---|---|"]
+    for section, fields in FIELDS.items():
+        for key, f in fields.items():
+            name = key if not section else (f"{section}[i].{key}" if section in _LIST_SECTIONS else f"{section}.{key}")
+            default = "required" if f.default is _REQUIRED else ("-" if f.kind == "table" else _fmt(f.default))
+            rows.append(f"| `{name}` | {f.allowed()} | {default} | {f.why} |")
+    return "\n".join(rows) + "\n"
 
 
 class _Table:
-    """A TOML table being read: checks unknown keys up front, then typed getters with dotted paths."""
+    """A TOML table being read against its declarations: unknown keys first, then checked values by key."""
 
-    def __init__(self, data: Any, path: str, allowed: Sequence[str]) -> None:
+    def __init__(self, data: Any, path: str, section: str) -> None:
         if not isinstance(data, Mapping):
             raise _fail(path, data, "must be a table")
         self.data = data
         self.path = path
-        self.allowed = tuple(allowed)
+        self.fields = FIELDS[section]
         for key in data:
-            if key not in self.allowed:
-                raise _fail(self.key_path(key), data[key], f"unknown key; allowed keys: {', '.join(self.allowed)}")
+            if key not in self.fields:
+                raise _fail(self.key_path(key), data[key], f"unknown key; allowed keys: {', '.join(self.fields)}")
 
     def key_path(self, key: Any) -> str:
         """The dotted path of ``key`` inside this table."""
         return f"{self.path}.{key}" if self.path else str(key)
 
-    def raw(self, key: str, default: Any, what: str) -> Any:
-        """The raw value of ``key``, or ``default``; missing and required raises."""
-        if key in self.data:
-            return self.data[key]
-        if default is _REQUIRED:
-            raise ConfigError(f"{self.key_path(key)}: missing required key (expected {what})")
-        return default
+    def get(self, key: str) -> Any:
+        """The value of ``key`` checked against its declaration (its default when absent and optional)."""
+        f = self.fields[key]
+        if key not in self.data:
+            if f.default is _REQUIRED:
+                raise ConfigError(f"{self.key_path(key)}: missing required key (expected {f.allowed()})")
+            return f.default
+        return f.read(self.key_path(key), self.data[key])
 
-    def number(
-        self,
-        key: str,
-        default: Any = _REQUIRED,
-        *,
-        gt: float | None = None,
-        ge: float | None = None,
-        le: float | None = None,
-    ) -> float:
-        """A finite real number (int accepted, bool rejected), optionally bounded."""
-        bound = _interval(gt, ge, le)
-        what = "a finite number" + (f" {bound}" if bound else "")
-        value = self.raw(key, default, what)
-        path = self.key_path(key)
-        if not _is_number(value):
-            raise _fail(path, value, f"must be {what}")
-        x = float(value)
-        if not math.isfinite(x):
-            raise _fail(path, value, "must be a finite number")
-        if (gt is not None and not x > gt) or (ge is not None and not x >= ge) or (le is not None and not x <= le):
-            raise _fail(path, value, f"must be {bound}")
-        return x
-
-    def db(self, key: str, default: Any = _REQUIRED) -> float:
-        """A finite dB / dBm / dBi value in [_DB_MIN, _DB_MAX]."""
-        return self.number(key, default, ge=_DB_MIN, le=_DB_MAX)
-
-    def integer(self, key: str, default: Any = _REQUIRED, *, ge: int | None = None) -> int:
-        """An integer (bool and float rejected), optionally bounded below."""
-        what = "an integer" + (f" >= {ge}" if ge is not None else "")
-        value = self.raw(key, default, what)
-        path = self.key_path(key)
-        if not _is_integer(value):
-            raise _fail(path, value, f"must be {what}")
-        if ge is not None and int(value) < ge:
-            raise _fail(path, value, f"must be {what}")
-        return int(value)
-
-    def boolean(self, key: str, default: Any = _REQUIRED) -> bool:
-        """A boolean (``true`` / ``false``)."""
-        value = self.raw(key, default, "true or false")
-        if not isinstance(value, (bool, np.bool_)):
-            raise _fail(self.key_path(key), value, "must be true or false")
-        return bool(value)
-
-    def string(self, key: str, default: Any = _REQUIRED, *, choices: Sequence[str] | None = None) -> str:
-        """A string, optionally one of ``choices``."""
-        what = "one of " + ", ".join(repr(c) for c in choices) if choices else "a non-empty string"
-        value = self.raw(key, default, what)
-        path = self.key_path(key)
-        if not isinstance(value, str) or (choices is not None and value not in choices) or not value:
-            raise _fail(path, value, f"must be {what}")
-        return value
-
-    def vector(self, key: str, n: int, default: Any = _REQUIRED, *, limit: float | None = None) -> np.ndarray:
-        """A list of exactly ``n`` finite numbers (each of magnitude at most ``limit`` if given)."""
-        what = f"a list of {n} finite numbers" + (f" with |x| <= {limit:g}" if limit is not None else "")
-        value = self.raw(key, default, what)
-        path = self.key_path(key)
-        if isinstance(value, np.ndarray):
-            items: list[Any] = value.tolist() if value.ndim == 1 else [value]
-        elif isinstance(value, (list, tuple)):
-            items = list(value)
-        else:
-            raise _fail(path, value, f"must be {what}")
-        if len(items) != n or not all(_is_number(v) and math.isfinite(float(v)) for v in items):
-            raise _fail(path, value, f"must be {what}")
-        if limit is not None and any(abs(float(v)) > limit for v in items):
-            raise _fail(path, value, f"must be {what}")
-        return np.array([float(v) for v in items], dtype=float)
-
-    def axis(self, key: str, default: Any = _REQUIRED) -> np.ndarray:
-        """A 3-vector of non-zero length, normalised to unit length."""
-        v = self.vector(key, 3, default)
-        u = _unit(v)
-        if u is None:
-            raise _fail(self.key_path(key), v, "must be a list of 3 finite numbers with non-zero length")
-        return u
-
-    def interval(self, key: str, default: Any = _REQUIRED) -> tuple[float, float]:
-        """An ordered pair ``[low, high]`` with ``low < high``."""
-        v = self.vector(key, 2, default, limit=_MAX_COORD)
-        if not v[0] < v[1]:
-            raise _fail(self.key_path(key), v, "must be [low, high] with low < high")
-        return float(v[0]), float(v[1])
-
-    def table(self, key: str, allowed: Sequence[str], *, required: bool) -> _Table:
+    def table(self, key: str) -> _Table:
         """A sub-table (``{}`` when optional and absent)."""
-        value = self.raw(key, _REQUIRED if required else {}, "a table")
-        return _Table(value, self.key_path(key), allowed)
+        return _Table(self.get(key), self.key_path(key), key)
 
-    def table_list(self, key: str, allowed: Sequence[str]) -> list[_Table]:
-        """A non-empty array of tables (``[[key]]``), entries addressed as ``key[i]``."""
-        value = self.raw(key, _REQUIRED, f"at least one [[{key}]] table")
+    def table_list(self, key: str) -> list[_Table]:
+        """The array of tables ``[[key]]`` (entries addressed as ``key[i]``), lo to hi entries."""
+        f = self.fields[key]
         path = self.key_path(key)
+        if key not in self.data:
+            raise ConfigError(f"{path}: missing required key (expected at least one [[{key}]] table)")
+        value = self.data[key]
         if isinstance(value, Mapping) or not isinstance(value, (list, tuple)):
             raise _fail(path, value, f"must be an array of tables ([[{key}]])")
         if len(value) == 0:
             raise _fail(path, value, f"must have at least one [[{key}]] entry")
-        return [_Table(entry, f"{path}[{i}]", allowed) for i, entry in enumerate(value)]
-
-
-_TOP_KEYS = ("name", "scenario", "radio", "bs", "beamformer", "uav", "target", "cu", "reward", "observation")
-_SCENARIO_KEYS = (
-    "dt_s", "horizon_s", "v_max_mps", "speed_norm", "area_x_m", "area_y_m", "min_separation_m",
-)  # fmt: skip
-_RADIO_KEYS = (
-    "wavelength_m", "beta0_db", "rician_k", "noise_sensing_dbm", "noise_cu_dbm", "gain_tx_dbi", "gain_rx_dbi",
-    "sinr_threshold_db",
-)  # fmt: skip
-_BS_KEYS = ("position_m", "antennas", "array_axis", "power_dbm", "beam", "beam_param", "isac_margin_db")
-_BEAMFORMER_KEYS = ("kind", "n_randomizations")
-_UAV_KEYS = ("start_m", "end_m", "altitude_m", "antennas", "array_axis", "power_dbm")
-_TARGET_KEYS = ("position_m", "rcs_m2")
-_CU_KEYS = ("position_m",)
-_REWARD_KEYS = (
-    "iota_d", "iota_s", "iota_crb", "time_penalty", "terminal_reward", "terminal_tolerance_m", "sinr_violation_penalty",
-    "power_violation", "team_reward",
-)  # fmt: skip
-_OBSERVATION_KEYS = ("time_left", "other_uavs", "own_power")
+        if len(value) > (f.hi or math.inf):
+            raise ConfigError(
+                f"{path}: {len(value)} [[{key}]] entries; at most {f.hi:g} are allowed{f._over()}"
+            )
+        return [_Table(entry, f"{path}[{i}]", key) for i, entry in enumerate(value)]
 
 
 def _read_uav(t: _Table, area_x: tuple[float, float], area_y: tuple[float, float]) -> UAV:
-    altitude = t.number("altitude_m", gt=0.0, le=_MAX_COORD)
+    altitude = t.get("altitude_m")
     points = {}
     for key in ("start_m", "end_m"):
-        xy = t.vector(key, 2, limit=_MAX_COORD)
+        xy = t.get(key)
         if not (area_x[0] <= xy[0] <= area_x[1] and area_y[0] <= xy[1] <= area_y[1]):
             raise _fail(
                 t.key_path(key),
@@ -564,9 +722,9 @@ def _read_uav(t: _Table, area_x: tuple[float, float], area_y: tuple[float, float
                 f"y in [{area_y[0]:g}, {area_y[1]:g}] (scenario.area_x_m, scenario.area_y_m)",
             )
         points[key] = np.array([xy[0], xy[1], altitude])
-    antennas = t.integer("antennas", ge=2)
-    axis = t.axis("array_axis")
-    power_w = dbm_to_watt(t.db("power_dbm"))
+    antennas = t.get("antennas")
+    axis = t.get("array_axis")
+    power_w = dbm_to_watt(t.get("power_dbm"))
     return UAV(points["start_m"], points["end_m"], altitude, antennas, axis, power_w)
 
 
@@ -622,86 +780,118 @@ def _check_cross(s: Scenario) -> None:
                 )
 
 
+def _check_link_budget(s: Scenario) -> None:
+    """The largest UAV-to-CU interference-to-noise ratio must stay within :data:`MAX_INR_DB`.
+
+    A UAV at altitude H can fly anywhere in the area; its AN beam of power P_um reaches a CU at distance d with at
+    most P_um beta0 L / d^2 (array gain L, channel (3)). The beamformers null the CUs in float64, whose residual
+    leakage (relative ~1e-19 of that power) stays below the noise only up to a ratio of about 190 dB (measured on
+    the paper scenario: the exact beamformer first breaks the SINR constraint at uav.power_dbm = 200).
+    """
+    r = s.radio
+    (x0, x1), (y0, y1) = s.area_x_m, s.area_y_m
+    for k, u in enumerate(s.uavs):
+        for c, cu in enumerate(s.cus):
+            x, y, z = cu.position_m.tolist()
+            dx, dy = max(x0 - x, 0.0, x - x1), max(y0 - y, 0.0, y - y1)
+            d = max(math.sqrt(dx * dx + dy * dy + (u.altitude_m - z) ** 2), _COINCIDENCE_M)
+            inr_db = linear_to_db(u.power_w * r.beta0 * u.antennas / (r.noise_cu_w * d * d))
+            if inr_db > MAX_INR_DB:
+                raise _fail(
+                    f"uav[{k}].power_dbm",
+                    _nice_db(u.power_w, watt_to_dbm, dbm_to_watt),
+                    f"the UAV's interference at cu[{c}] can reach {inr_db:.0f} dB above radio.noise_cu_dbm "
+                    f"(P_um beta0 L / (sigma^2 d^2), d = {d:.3g} m the nearest the UAV can fly); at most "
+                    f"{MAX_INR_DB:g} dB keeps the float64 nulls within the SINR constraint: lower uav.power_dbm or "
+                    f"radio.beta0_db, or raise radio.noise_cu_dbm or uav.altitude_m",
+                )
+
+
+def check_beamformer(s: Scenario, kind: str, source: str = "beamformer.kind") -> None:
+    """Resource bounds that depend on the beamformer ``kind`` (``source`` names where the kind came from).
+
+    The SDR (Algorithm 1) lifts each UAV's beam to an (L - 1) x (L - 1) Hermitian matrix: its interior-point solve
+    grows roughly as L^5, so it is limited to :data:`MAX_SDR_ANTENNAS` elements per UAV.
+    """
+    if kind != "sdr":
+        return
+    for k, u in enumerate(s.uavs):
+        n = u.antennas
+        if n > MAX_SDR_ANTENNAS:
+            raise _fail(
+                f"uav[{k}].antennas",
+                n,
+                f"must be at most {MAX_SDR_ANTENNAS} with {source} = 'sdr' (resource bound: the SDP has (L - 1)^2 = "
+                f"{(n - 1) ** 2} real variables per UAV per slot and its solve grows ~L^5: measured 8 ms, 71 ms and "
+                f"2.6 s per slot at L = 8, 16, 32); use the exact or mrt beamformer for larger arrays",
+            )
+
+
 def scenario_from_dict(data: Mapping[str, Any]) -> Scenario:
-    """Validate a scenario mapping in TOML terms (dB / dBm) and build the SI :class:`Scenario`.
+    """Validate a scenario mapping in TOML terms (dB / dBm) against :data:`FIELDS` and build the SI :class:`Scenario`.
 
     Raises a single :class:`ConfigError` naming the first bad field, its value, and what is allowed.
     """
-    top = _Table(data, "", _TOP_KEYS)
-    name = top.string("name", "custom")
+    top = _Table(data, "", "")
+    name = top.get("name")
 
-    sc = top.table("scenario", _SCENARIO_KEYS, required=True)
-    dt = sc.number("dt_s", gt=0.0)
-    horizon = sc.number("horizon_s", gt=0.0)
+    sc = top.table("scenario")
+    dt = sc.get("dt_s")
+    horizon = sc.get("horizon_s")
     ratio = horizon / dt
-    if not (0.5 <= ratio <= _MAX_SLOTS) or abs(ratio - round(ratio)) > 1e-9 * ratio:
+    if not (0.5 <= ratio <= MAX_SLOTS + 0.5) or abs(ratio - round(ratio)) > 1e-9 * ratio:
+        cost = ""
+        if ratio > MAX_SLOTS:
+            cost = (
+                f"; resource bound: {ratio:.3g} slots would take ~{ratio * _SLOT_COST_S:.3g} s and "
+                f"~{ratio * _SLOT_COST_BYTES / 1e6:.3g} MB per episode with the exact beamformer"
+            )
         raise _fail(
             sc.key_path("horizon_s"),
             horizon,
-            f"must be a positive integer multiple of scenario.dt_s = {dt:g} (at most {_MAX_SLOTS} slots)",
+            f"must be a positive integer multiple of scenario.dt_s = {dt:g} giving 1 to {MAX_SLOTS} slots "
+            f"(got {ratio:.6g}){cost}",
         )
-    v_max = sc.number("v_max_mps", gt=0.0)
-    speed_norm = sc.string("speed_norm", "axis", choices=SPEED_NORMS)
-    area_x = sc.interval("area_x_m")
-    area_y = sc.interval("area_y_m")
-    min_sep = sc.number("min_separation_m", 0.0, ge=0.0)
+    v_max = sc.get("v_max_mps")
+    speed_norm = sc.get("speed_norm")
+    area_x = sc.get("area_x_m")
+    area_y = sc.get("area_y_m")
+    min_sep = sc.get("min_separation_m")
 
-    ra = top.table("radio", _RADIO_KEYS, required=True)
+    ra = top.table("radio")
     radio = Radio(
-        wavelength_m=ra.number("wavelength_m", gt=0.0),
-        beta0=db_to_linear(ra.db("beta0_db")),
-        rician_k=ra.number("rician_k", ge=0.0),
-        noise_sensing_w=dbm_to_watt(ra.db("noise_sensing_dbm")),
-        noise_cu_w=dbm_to_watt(ra.db("noise_cu_dbm")),
-        gain_tx=db_to_linear(ra.db("gain_tx_dbi")),
-        gain_rx=db_to_linear(ra.db("gain_rx_dbi")),
-        sinr_threshold=db_to_linear(ra.db("sinr_threshold_db")),
+        wavelength_m=ra.get("wavelength_m"),
+        beta0=db_to_linear(ra.get("beta0_db")),
+        rician_k=ra.get("rician_k"),
+        noise_sensing_w=dbm_to_watt(ra.get("noise_sensing_dbm")),
+        noise_cu_w=dbm_to_watt(ra.get("noise_cu_dbm")),
+        gain_tx=db_to_linear(ra.get("gain_tx_dbi")),
+        gain_rx=db_to_linear(ra.get("gain_rx_dbi")),
+        sinr_threshold=db_to_linear(ra.get("sinr_threshold_db")),
     )
 
-    b = top.table("bs", _BS_KEYS, required=True)
+    b = top.table("bs")
     bs = BaseStation(
-        position_m=b.vector("position_m", 3, limit=_MAX_COORD),
-        antennas=b.integer("antennas", ge=2),
-        array_axis=b.axis("array_axis"),
-        power_w=dbm_to_watt(b.db("power_dbm")),
-        beam=b.string("beam", "sensing", choices=BEAMS),
-        beam_param=b.number("beam_param", 1.0, ge=0.0, le=1.0),
-        isac_margin=db_to_linear(b.db("isac_margin_db", 3.0)),
+        position_m=b.get("position_m"),
+        antennas=b.get("antennas"),
+        array_axis=b.get("array_axis"),
+        power_w=dbm_to_watt(b.get("power_dbm")),
+        beam=b.get("beam"),
+        beam_param=b.get("beam_param"),
+        isac_margin=db_to_linear(b.get("isac_margin_db")),
     )
 
-    bf = top.table("beamformer", _BEAMFORMER_KEYS, required=False)
-    beamformer = BeamformerConfig(
-        kind=bf.string("kind", "exact", choices=BEAMFORMER_KINDS),
-        n_randomizations=bf.integer("n_randomizations", 100, ge=1),
-    )
+    bf = top.table("beamformer")
+    beamformer = BeamformerConfig(kind=bf.get("kind"), n_randomizations=bf.get("n_randomizations"))
 
-    uavs = tuple(_read_uav(t, area_x, area_y) for t in top.table_list("uav", _UAV_KEYS))
-    targets = tuple(
-        Target(position_m=t.vector("position_m", 3, limit=_MAX_COORD), rcs_m2=t.number("rcs_m2", gt=0.0))
-        for t in top.table_list("target", _TARGET_KEYS)
-    )
-    cus = tuple(CU(position_m=t.vector("position_m", 3, limit=_MAX_COORD)) for t in top.table_list("cu", _CU_KEYS))
+    uavs = tuple(_read_uav(t, area_x, area_y) for t in top.table_list("uav"))
+    targets = tuple(Target(position_m=t.get("position_m"), rcs_m2=t.get("rcs_m2")) for t in top.table_list("target"))
+    cus = tuple(CU(position_m=t.get("position_m")) for t in top.table_list("cu"))
 
-    rw = top.table("reward", _REWARD_KEYS, required=False)
-    defaults = RewardConfig()
-    reward = RewardConfig(
-        iota_d=rw.number("iota_d", defaults.iota_d, ge=0.0),
-        iota_s=rw.number("iota_s", defaults.iota_s, ge=0.0),
-        iota_crb=rw.number("iota_crb", defaults.iota_crb, ge=0.0),
-        time_penalty=rw.number("time_penalty", defaults.time_penalty),
-        terminal_reward=rw.number("terminal_reward", defaults.terminal_reward),
-        terminal_tolerance_m=rw.number("terminal_tolerance_m", defaults.terminal_tolerance_m, ge=0.0),
-        sinr_violation_penalty=rw.number("sinr_violation_penalty", defaults.sinr_violation_penalty, ge=0.0),
-        power_violation=rw.string("power_violation", defaults.power_violation, choices=POWER_VIOLATIONS),
-        team_reward=rw.boolean("team_reward", defaults.team_reward),
-    )
-
-    ob = top.table("observation", _OBSERVATION_KEYS, required=False)
-    observation = ObservationConfig(
-        time_left=ob.boolean("time_left", False),
-        other_uavs=ob.boolean("other_uavs", False),
-        own_power=ob.boolean("own_power", False),
-    )
+    rw = top.table("reward")
+    reward = RewardConfig(**{key: rw.get(key) for key in FIELDS["reward"]})
+    ob = top.table("observation")
+    observation = ObservationConfig(**{key: ob.get(key) for key in FIELDS["observation"]})
 
     scenario = Scenario(
         name=name,
@@ -722,6 +912,8 @@ def scenario_from_dict(data: Mapping[str, Any]) -> Scenario:
         beamformer=beamformer,
     )
     _check_cross(scenario)
+    _check_link_budget(scenario)
+    check_beamformer(scenario, scenario.beamformer.kind)
     return scenario
 
 
@@ -815,21 +1007,23 @@ def scenario_to_toml(s: Scenario) -> str:
 # ----------------------------------------------------------------------------------------------------------------
 # overrides and loading
 # ----------------------------------------------------------------------------------------------------------------
-_LIST_SECTIONS = ("uav", "target", "cu")
-
-
 def _split_key(key: str) -> list[str]:
     """Split an override key: ``a.b``, ``a__b`` and ``uav[0].x`` are all accepted."""
     if not isinstance(key, str):
-        raise ConfigError(f"override key {key!r}: must be a string like 'uav.power_dbm'")
+        raise ConfigError(f"override key {_fmt(key)}: must be a string like 'uav.power_dbm'")
     normalised = re.sub(r"\[(\d+)\]", r".\1", key).replace("__", ".")
     parts = normalised.split(".")
     if not parts or any(p == "" for p in parts):
-        raise ConfigError(f"override key {key!r}: must be dotted keys like 'radio.sinr_threshold_db'")
+        raise ConfigError(f"override key {_fmt(key)}: must be dotted keys like 'radio.sinr_threshold_db'")
     return parts
 
 
 def _apply_override(d: dict[str, Any], key: str, value: Any) -> None:
+    """Set ``key`` (dotted, TOML terms) to ``value`` in ``d``, copying (shallowly) every container it changes.
+
+    Containers of ``d`` are never modified in place, so ``d`` may share them with the caller's data (no deep copy:
+    a deeply nested value is neither copied nor walked).
+    """
     parts = _split_key(key)
     head, rest = parts[0], parts[1:]
     if not rest:
@@ -837,9 +1031,11 @@ def _apply_override(d: dict[str, Any], key: str, value: Any) -> None:
         return
     if head in _LIST_SECTIONS:
         entries = d.get(head)
-        if not isinstance(entries, list):
+        if not isinstance(entries, (list, tuple)):
             raise ConfigError(f"override {key!r}: the scenario has no [[{head}]] entries")
-        if rest[0].isdigit():
+        entries = list(entries)
+        d[head] = entries
+        if rest[0].isascii() and rest[0].isdigit():
             idx = int(rest[0])
             if idx >= len(entries):
                 raise ConfigError(
@@ -848,33 +1044,44 @@ def _apply_override(d: dict[str, Any], key: str, value: Any) -> None:
             if len(rest) == 1:
                 entries[idx] = value
                 return
-            targets, rest = [entries[idx]], rest[1:]
+            indices, rest = [idx], rest[1:]
         else:
-            targets = entries
+            indices = list(range(len(entries)))
     else:
-        section = d.setdefault(head, {})
-        if not isinstance(section, dict):
-            raise ConfigError(f"override {key!r}: {head} is not a table")
-        targets = [section]
+        section = d.get(head, {})
+        if not isinstance(section, Mapping):
+            raise ConfigError(f"override {key!r}: {head} = {_fmt(section)} is not a table")
+        entries = [section]
+        indices = [0]
     if len(rest) != 1:
         raise ConfigError(f"override {key!r}: too many levels; expected 'section.key' or 'section.index.key'")
-    for t in targets:
-        if not isinstance(t, dict):
+    for i in indices:
+        if not isinstance(entries[i], Mapping):
             raise ConfigError(f"override {key!r}: {head} entries are not tables")
-        t[rest[0]] = value
+        entries[i] = {**entries[i], rest[0]: value}
+    if head not in _LIST_SECTIONS:
+        d[head] = entries[0]
+
+
+def _overridden(data: Mapping[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:
+    """``data`` with ``overrides`` applied (``data`` itself is left untouched)."""
+    if not isinstance(overrides, Mapping):
+        raise ConfigError(f"overrides = {_fmt(overrides)}: must be a mapping like {{'uav.power_dbm': 37.0}}")
+    d = dict(data)
+    for key, value in overrides.items():
+        _apply_override(d, key, value)
+    return d
 
 
 def with_overrides(s: Scenario, overrides: Mapping[str, Any]) -> Scenario:
     """A copy of ``s`` with overrides applied (keys in TOML terms, e.g. ``{"uav.0.antennas": 4}``), re-validated.
 
     ``"uav.power_dbm"`` sets the field of every UAV, ``"uav.0.power_dbm"`` (or ``"uav[0].power_dbm"``) of one,
-    ``"uav"`` replaces the whole list. ``"__"`` may be used instead of ``"."`` (for keyword arguments).
+    ``"uav"`` replaces the whole list. ``"__"`` may be used instead of ``"."``.
     """
     if not overrides:
         return s
-    d = copy.deepcopy(scenario_to_dict(s))
-    for key, value in overrides.items():
-        _apply_override(d, key, value)
+    d = _overridden(scenario_to_dict(s), overrides)
     try:
         return scenario_from_dict(d)
     except ConfigError as exc:
@@ -914,20 +1121,32 @@ def key_value_pairs(items: Sequence[str], flag: str, example: str) -> list[tuple
 
 
 def read_toml(path: str | Path) -> dict[str, Any]:
-    """Parse a TOML file; a syntax error becomes a :class:`ConfigError` naming the file."""
+    """Parse a TOML file; any failure (syntax, encoding, nesting, I/O) becomes one :class:`ConfigError` naming it."""
     p = Path(path)
     try:
         with p.open("rb") as fh:
-            return tomllib.load(fh)
+            raw = fh.read()
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read: {exc.strerror or exc}") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(
+            f"{p}: not a UTF-8 text file (byte 0x{raw[exc.start]:02x} at offset {exc.start}); TOML files must be UTF-8"
+        ) from None
+    try:
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{p}: invalid TOML: {exc}") from None
+        raise ConfigError(f"{p}: invalid TOML: {str(exc).splitlines()[0] if str(exc) else exc}") from None
+    except RecursionError:
+        raise ConfigError(f"{p}: invalid TOML: arrays or inline tables nested too deeply to parse") from None
 
 
-def load_scenario(source: str | Path | Mapping[str, Any], **overrides: Any) -> Scenario:
+def load_scenario(source: str | Path | Mapping[str, Any], overrides: Mapping[str, Any] | None = None) -> Scenario:
     """Load and validate a scenario from a TOML path, a bare name in ``envs/`` (``"paper"``) or a mapping.
 
-    Keyword ``overrides`` are applied as in :func:`with_overrides`; use ``**{"uav.power_dbm": 37.0}`` or
-    ``uav__power_dbm=37.0``.
+    ``overrides`` (a mapping, keys in TOML terms) are applied as in :func:`with_overrides`, e.g.
+    ``load_scenario("paper", {"uav.power_dbm": 37.0})``.
     """
     if isinstance(source, Mapping):
         data: dict[str, Any] = dict(source)
@@ -940,13 +1159,10 @@ def load_scenario(source: str | Path | Mapping[str, Any], **overrides: Any) -> S
     else:
         raise ConfigError(f"scenario = {_fmt(source)}: must be a path, a scenario name, or a mapping")
     if overrides:
-        d = copy.deepcopy(data)
-        for key, value in overrides.items():
-            _apply_override(d, key, value)
-        data = d
+        data = _overridden(data, overrides)
     try:
         return scenario_from_dict(data)
     except ConfigError as exc:
         prefix = f"{origin}: " if origin is not None else ""
-        suffix = f" (after overrides: {', '.join(overrides)})" if overrides else ""
+        suffix = f" (after overrides: {', '.join(map(str, overrides))})" if overrides else ""
         raise ConfigError(f"{prefix}{exc}{suffix}") from None

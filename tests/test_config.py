@@ -168,10 +168,10 @@ def test_with_overrides() -> None:
 
 
 def test_load_scenario_overrides() -> None:
-    s = load_scenario("paper", **{"uav.power_dbm": 37.0}, radio__sinr_threshold_db=5.0)
+    s = load_scenario("paper", {"uav.power_dbm": 37.0, "radio__sinr_threshold_db": 5.0})
     assert s.uavs[0].power_w == pytest.approx(10**0.7)
     assert s.radio.sinr_threshold_db == pytest.approx(5.0)
-    s2 = load_scenario(paper_dict(), scenario__speed_norm="euclidean")
+    s2 = load_scenario(paper_dict(), overrides={"scenario__speed_norm": "euclidean"})
     assert s2.speed_norm == "euclidean"
 
 
@@ -193,7 +193,7 @@ def test_invalid_override_raises(overrides: dict[str, Any], match: str) -> None:
     with pytest.raises(ConfigError, match=re.escape(match)):
         with_overrides(s, overrides)
     with pytest.raises(ConfigError, match=re.escape(match)):
-        load_scenario("paper", **overrides)
+        load_scenario("paper", overrides)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -240,15 +240,15 @@ NAN, INF = float("nan"), float("inf")
 
 BAD_INPUTS: list[tuple[str, Callable[[dict[str, Any]], None], str]] = [
     ("uav_power_nan", _set("uav", 0, "power_dbm", value=NAN), "uav[0].power_dbm = nan: must be a finite number"),
-    ("dt_zero", _set("scenario", "dt_s", value=0), "scenario.dt_s = 0: must be > 0"),
+    ("dt_zero", _set("scenario", "dt_s", value=0), "scenario.dt_s = 0: must be in (0, 3600] s"),
     ("horizon_negative", _set("scenario", "horizon_s", value=-60.0), "scenario.horizon_s = -60.0: must be > 0"),
     ("v_max_inf", _set("scenario", "v_max_mps", value=INF), "scenario.v_max_mps = inf: must be a finite number"),
-    ("v_max_zero", _set("scenario", "v_max_mps", value=0.0), "scenario.v_max_mps = 0.0: must be > 0"),
-    ("wavelength_zero", _set("radio", "wavelength_m", value=0.0), "radio.wavelength_m = 0.0: must be > 0"),
-    ("rcs_negative", _set("target", 0, "rcs_m2", value=-4.0), "target[0].rcs_m2 = -4.0: must be > 0"),
-    ("bs_antennas_1", _set("bs", "antennas", value=1), "bs.antennas = 1: must be an integer >= 2"),
-    ("uav_antennas_1", _set("uav", 0, "antennas", value=1), "uav[0].antennas = 1: must be an integer >= 2"),
-    ("uav_antennas_0", _set("uav", 0, "antennas", value=0), "uav[0].antennas = 0: must be an integer >= 2"),
+    ("v_max_zero", _set("scenario", "v_max_mps", value=0.0), "scenario.v_max_mps = 0.0: must be in (0, 150] m/s"),
+    ("wavelength_zero", _set("radio", "wavelength_m", value=0.0), "radio.wavelength_m = 0.0: must be in [0.0001, 10]"),
+    ("rcs_negative", _set("target", 0, "rcs_m2", value=-4.0), "target[0].rcs_m2 = -4.0: must be in [1e-06, 1e+06]"),
+    ("bs_antennas_1", _set("bs", "antennas", value=1), "bs.antennas = 1: must be an integer in [2, 1024]"),
+    ("uav_antennas_1", _set("uav", 0, "antennas", value=1), "uav[0].antennas = 1: must be an integer in [2,"),
+    ("uav_antennas_0", _set("uav", 0, "antennas", value=0), "uav[0].antennas = 0: must be an integer in [2,"),
     ("uav_antennas_float", _set("uav", 0, "antennas", value=8.0), "uav[0].antennas = 8.0: must be an integer"),
     ("bs_antennas_bool", _set("bs", "antennas", value=True), "bs.antennas = True: must be an integer"),
     ("bs_power_bool", _set("bs", "power_dbm", value=True), "bs.power_dbm = True: must be a finite number"),
@@ -263,7 +263,7 @@ BAD_INPUTS: list[tuple[str, Callable[[dict[str, Any]], None], str]] = [
     ("cu_z_inf", _set("cu", 0, "position_m", value=[1.0, 2.0, INF]), "cu[0].position_m = [1.0, 2.0, inf]"),
     ("horizon_not_multiple", _set("scenario", "horizon_s", value=60.5), "scenario.horizon_s = 60.5: must be a posi"),
     ("dt_above_horizon", _set("scenario", "dt_s", value=120.0), "scenario.horizon_s = 60.0: must be a positive int"),
-    ("rician_negative", _set("radio", "rician_k", value=-1.0), "radio.rician_k = -1.0: must be >= 0"),
+    ("rician_negative", _set("radio", "rician_k", value=-1.0), "radio.rician_k = -1.0: must be in [0, 10000]"),
     ("beam_unknown", _set("bs", "beam", value="laser"), "bs.beam = 'laser': must be one of 'sensing'"),
     ("kind_unknown", _set("beamformer", "kind", value="magic"), "beamformer.kind = 'magic': must be one of 'exact'"),
     ("speed_norm_unknown", _set("scenario", "speed_norm", value="manhattan"), "scenario.speed_norm = 'manhattan'"),
@@ -292,7 +292,7 @@ BAD_INPUTS: list[tuple[str, Callable[[dict[str, Any]], None], str]] = [
     ("no_target", _delete("target"), "target: missing required key"),
     ("no_cu", _set("cu", value=[]), "cu = []: must have at least one"),
     ("n_random_zero", _set("beamformer", "n_randomizations", value=0), "beamformer.n_randomizations = 0: must be"),
-    ("altitude_zero", _set("uav", 0, "altitude_m", value=0.0), "uav[0].altitude_m = 0.0: must be in (0, 1e+06]"),
+    ("altitude_zero", _set("uav", 0, "altitude_m", value=0.0), "uav[0].altitude_m = 0.0: must be in (0, 10000]"),
     ("min_sep_negative", _set("scenario", "min_separation_m", value=-1.0), "scenario.min_separation_m = -1.0"),
     ("area_unordered", _set("scenario", "area_x_m", value=[50.0, 0.0]), "scenario.area_x_m = [50.0, 0.0]: must be"),
     ("area_equal", _set("scenario", "area_y_m", value=[5.0, 5.0]), "scenario.area_y_m = [5.0, 5.0]: must be"),
@@ -310,8 +310,8 @@ BAD_INPUTS: list[tuple[str, Callable[[dict[str, Any]], None], str]] = [
     ("name_int", _set("name", value=3), "name = 3: must be a non-empty string"),
     ("isac_margin_inf", _set("bs", "isac_margin_db", value=INF), "bs.isac_margin_db = inf"),
     ("tolerance_negative", _set("reward", "terminal_tolerance_m", value=-0.5), "reward.terminal_tolerance_m = -0.5"),
-    ("power_huge", _set("uav", 0, "power_dbm", value=1e308), "uav[0].power_dbm = 1e+308: must be in [-300, 300]"),
-    ("beta0_tiny", _set("radio", "beta0_db", value=-1e308), "radio.beta0_db = -1e+308: must be in [-300, 300]"),
+    ("power_huge", _set("uav", 0, "power_dbm", value=1e308), "uav[0].power_dbm = 1e+308: must be in [-30, 50]"),
+    ("beta0_tiny", _set("radio", "beta0_db", value=-1e308), "radio.beta0_db = -1e+308: must be in [-150, 0]"),
     ("too_many_slots", _many(
         _set("scenario", "dt_s", value=1e-300), _set("scenario", "horizon_s", value=1e300),
     ), "scenario.horizon_s = 1e+300: must be a positive integer multiple"),  # fmt: skip

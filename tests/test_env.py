@@ -53,13 +53,14 @@ ADVISORY = ("infinity", "different observation space sizes", "different shapes")
 
 
 # ---------------------------------------------------------------------------------------------------- helpers
-def make(scenario: str = "paper", beamformer: str | None = None, **kw: Any) -> UavIsacEnv:
+def make(scenario: str = "paper", beamformer: str | None = None, overrides: dict | None = None,
+         **kw: Any) -> UavIsacEnv:
     """A parallel env; the default beamformer of multi-target scenarios (sdr) is replaced by mrt for speed."""
     if beamformer is None and scenario == "two_uav_two_target":
         beamformer = "mrt"
     if beamformer is None and scenario in ("two_uav", "three_uav"):
         beamformer = "exact"
-    return parallel_env(scenario, beamformer=beamformer, **kw)
+    return parallel_env(scenario, beamformer=beamformer, overrides=overrides, **kw)
 
 
 def random_actions(e: UavIsacEnv, rng: np.random.Generator, scale: float = 1.5) -> dict[str, np.ndarray]:
@@ -187,7 +188,7 @@ _ELEMENTS = st.one_of(
 
 def _check_kinematics(scenario: str, actions: np.ndarray, speed_norm: str = "axis") -> None:
     overrides = {"scenario.speed_norm": speed_norm} if speed_norm != "axis" else {}
-    e = make(scenario, "off", **overrides)
+    e = make(scenario, "off", overrides)
     s = e.scenario
     e.reset(seed=0)
     step_max = s.v_max_mps * s.dt_s
@@ -448,7 +449,7 @@ def test_missing_action(scenario: str) -> None:
 
 
 def test_bs_action_required_for_param_beam() -> None:
-    e = make("paper", **{"bs.beam": "param"})
+    e = make("paper", overrides={"bs.beam": "param"})
     e.reset(seed=0)
     with pytest.raises(ActionError, match="bs_0"):
         e.step({"uav_0": np.zeros(2)})
@@ -456,11 +457,11 @@ def test_bs_action_required_for_param_beam() -> None:
 
 def test_unknown_override_key() -> None:
     with pytest.raises(ConfigError, match="foo"):
-        parallel_env("paper", **{"radio.foo": 1.0})
+        parallel_env("paper", overrides={"radio.foo": 1.0})
     with pytest.raises(ConfigError, match="bogus"):
-        parallel_env("paper", **{"bogus.x": 1.0})
+        parallel_env("paper", overrides={"bogus.x": 1.0})
     with pytest.raises(ConfigError):
-        SingleUavEnv("paper", **{"scenario.dt": 1.0})
+        SingleUavEnv("paper", overrides={"scenario.dt": 1.0})
 
 
 def test_unknown_toml_key(tmp_path: Path) -> None:
@@ -554,7 +555,7 @@ def test_render_without_mode_warns() -> None:
 
 # ---------------------------------------------------------------------------------------------------- benchmark 4
 def _mrt_power_run(seed: int, **overrides: Any) -> list[tuple]:
-    e = make("paper", "mrt_power", **overrides)
+    e = make("paper", "mrt_power", overrides)
     assert e.action_space("uav_0").shape == (3,)
     obs, infos = e.reset(seed=seed)
     out = []

@@ -22,8 +22,8 @@ def _bs_only_crb(s) -> float:
 
 @pytest.mark.parametrize("seed", [0, 1])
 def test_rewards_and_observations_follow_their_definitions(seed: int) -> None:
-    s = load_scenario("paper", **{"reward.iota_d": 0.7, "reward.iota_s": 3.0, "reward.iota_crb": 2.0,
-                                  "reward.time_penalty": -0.3, "reward.terminal_reward": 5.0})
+    s = load_scenario("paper", {"reward.iota_d": 0.7, "reward.iota_s": 3.0, "reward.iota_crb": 2.0,
+                                "reward.time_penalty": -0.3, "reward.terminal_reward": 5.0})
     env = parallel_env(s, beamformer="exact")
     rng = np.random.default_rng(seed)
     obs, infos = env.reset(seed=seed)

@@ -48,7 +48,7 @@ def _random_positions(scene: Scene, rng: np.random.Generator) -> np.ndarray:
     ids=["sensing", "mrt_cu", "isac", "param", "infeasible"],
 )
 def test_paper_fast_path_matches_general(beamformer: str, overrides: dict) -> None:
-    scene = Scene(load_scenario("paper", **overrides))
+    scene = Scene(load_scenario("paper", overrides))
     assert scene.fast_path
     bf = make_beamformer(beamformer)
     rng = np.random.default_rng(7)
@@ -87,10 +87,10 @@ def test_multi_uav_takes_general_path(name: str, beamformer: str) -> None:
             assert np.array_equal(getattr(a, field), getattr(b, field))
     # each UAV of the multi-UAV scenario flying alone goes through the scalar path
     for k in range(scenario.n_uavs):
-        single = Scene(load_scenario(name, uav=[{
+        single = Scene(load_scenario(name, {"uav": [{
             "start_m": list(u.start_m[:2]), "end_m": list(u.end_m[:2]), "altitude_m": float(u.altitude_m),
             "antennas": u.antennas, "array_axis": list(u.array_axis), "power_dbm": 10 * np.log10(u.power_w) + 30,
-        } for u in scenario.uavs[k:k + 1]]))
+        } for u in scenario.uavs[k:k + 1]]}))
         assert single.fast_path
         for _ in range(30):
             pos = _random_positions(single, rng)

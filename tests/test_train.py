@@ -81,7 +81,7 @@ def test_ctrl_c_saves_a_checkpoint_and_resume_continues_exactly(tmp_path: Path, 
 def test_batched_runs_are_independent(tmp_path: Path, spec: str) -> None:
     """Run 0 of a 2-run batch learns exactly what a 1-run trainer with the same seed learns."""
     one = Trainer(make_envs([load_scenario("paper")], "exact"), {"uav": spec}, seed=2, eval_every=0)
-    two = Trainer(make_envs([load_scenario("paper"), load_scenario("paper", **{"uav.power_dbm": 37.0})], "exact"),
+    two = Trainer(make_envs([load_scenario("paper"), load_scenario("paper", {"uav.power_dbm": 37.0})], "exact"),
                   {"uav": spec}, seed=2, eval_every=0)
     one.fit(3, progress=False)
     two.fit(3, progress=False)

@@ -14,6 +14,8 @@ Episodes have a fixed horizon: every agent is truncated after T_u / dt moves; no
 from __future__ import annotations
 
 import math
+import reprlib
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -26,13 +28,18 @@ from pettingzoo.utils.conversions import parallel_to_aec
 from marl_isac.agents.policy import AgentContext
 from marl_isac.beamforming import make_beamformer
 from marl_isac.beamforming.base import Beamformer
-from marl_isac.config import Scenario, load_scenario
+from marl_isac.config import Scenario, check_beamformer, load_scenario, with_overrides
 from marl_isac.envs.safety import SafetyFilter
 from marl_isac.errors import ActionError
 from marl_isac.scene import Scene, SlotOutcome
 
 #: log-CRB observations are log(CRB / CRB_bs_only) times this factor, so that a 10 % CRB change is about 1.
 CRB_OBS_SCALE = 10.0
+
+
+def _short(value: Any) -> str:
+    """A bounded one-line repr for error messages (huge or nested values are cut)."""
+    return " ".join(reprlib.repr(value).split())
 
 
 class UavIsacEnv(ParallelEnv):
@@ -52,16 +59,20 @@ class UavIsacEnv(ParallelEnv):
         scenario: Scenario | str | Path = "paper",
         beamformer: str | Beamformer | None = None,
         render_mode: str | None = None,
-        **overrides: Any,
+        *,
+        overrides: Mapping[str, Any] | None = None,
     ) -> None:
+        """``overrides``: scenario overrides in TOML terms (one mapping, as in :func:`marl_isac.config.load_scenario`;
+        never keyword arguments, so a key cannot collide with a parameter name)."""
         if isinstance(scenario, Scenario):
-            from marl_isac.config import with_overrides
-
             self.scenario = with_overrides(scenario, overrides) if overrides else scenario
         else:
-            self.scenario = load_scenario(scenario, **overrides)
+            self.scenario = load_scenario(scenario, overrides)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode = {render_mode!r}: must be one of {self.metadata['render_modes']} or None")
+        if beamformer is not None:  # the scenario's own beamformer.kind was checked on load
+            check_beamformer(self.scenario, beamformer if isinstance(beamformer, str) else
+                             str(getattr(beamformer, "name", "")), "beamformer")
         self.render_mode = render_mode
         s = self.scenario
         if beamformer is None:
@@ -222,21 +233,34 @@ class UavIsacEnv(ParallelEnv):
             self.render()
         return observations, rewards, terminations, truncations, infos
 
-    def _check_action(self, agent: str, actions: dict[str, np.ndarray]) -> np.ndarray:
+    def _check_action(self, agent: str, actions: Mapping[str, Any]) -> np.ndarray:
+        """``actions[agent]`` as a finite float array of the agent's action shape, else one clear ActionError.
+
+        On the first UAV of a step it also checks the whole argument: a mapping whose keys are live agents only (a
+        list, tuple or scalar instead of a dict, or extra names, are ActionErrors naming what was given).
+        """
+        if not isinstance(actions, Mapping):
+            raise ActionError(f"actions = {_short(actions)}: must be a dict {{agent name: action}} over the live "
+                              f"agents {', '.join(self.agents)}")
+        if agent == self.uav_agents[0]:
+            extra = [a for a in actions if a not in self.agents]
+            if extra:
+                raise ActionError(f"actions has unknown agent names {', '.join(_short(a) for a in extra[:8])}"
+                                  f"{' ...' if len(extra) > 8 else ''}: the live agents are {', '.join(self.agents)}")
         if agent not in actions:
             raise ActionError(f"actions[{agent!r}] is missing: step() needs an action for every live agent")
         space = self._action_spaces[agent]
         raw = actions[agent]
+        allowed = f"must be an array of shape {space.shape} of finite numbers (used in [{space.low[0]:g}, " \
+                  f"{space.high[0]:g}])"
         try:
             a = np.asarray(raw)
-        except Exception:  # noqa: BLE001 - anything that is not array-like
-            raise ActionError(f"actions[{agent!r}] = {raw!r}: must be an array of shape {space.shape}") from None
+        except Exception:  # noqa: BLE001 - anything that is not array-like (ragged lists, failing __array__)
+            raise ActionError(f"actions[{agent!r}] = {_short(raw)}: {allowed}") from None
         if a.dtype.kind not in "fiu":
-            raise ActionError(f"actions[{agent!r}] has dtype {a.dtype}: must be a real number array of shape "
-                              f"{space.shape}")
+            raise ActionError(f"actions[{agent!r}] = {_short(raw)} (dtype {a.dtype}): {allowed}")
         if a.shape != space.shape:
-            raise ActionError(f"actions[{agent!r}] has shape {a.shape}: must be {space.shape} "
-                              f"(values in [{space.low[0]}, {space.high[0]}])")
+            raise ActionError(f"actions[{agent!r}] = {_short(raw)} (shape {a.shape}): {allowed}")
         a = a.astype(float)
         if not all(map(math.isfinite, a.tolist())):  # np.isfinite(a).all() without a numpy reduction
             raise ActionError(f"actions[{agent!r}] = {a.tolist()}: must be finite (no NaN or inf)")

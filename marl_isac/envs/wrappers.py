@@ -33,7 +33,7 @@ class SingleUavEnv(gymnasium.Env):
         others: policies of (some of) the other agents, by agent name; the rest keep the defaults: the BS holds
             ``FixedBeam(rho=1.0)`` and every other UAV flies ``StraightLine()``.
         render_mode: ``None``, ``"human"`` or ``"rgb_array"``; rendering is delegated to the parallel env.
-        **overrides: scenario overrides, as in :func:`marl_isac.config.load_scenario`.
+        overrides: scenario overrides (one mapping, keys in TOML terms), as in :func:`marl_isac.config.load_scenario`.
 
     The observation and action spaces, the reward and the infos are those of ``agent`` in the parallel env.
     Episodes have a fixed horizon: ``terminated`` is always False and ``truncated`` becomes True after T_u / dt
@@ -50,9 +50,9 @@ class SingleUavEnv(gymnasium.Env):
         agent: str = "uav_0",
         others: Mapping[str, Policy] | None = None,
         render_mode: str | None = None,
-        **overrides: Any,
+        overrides: Mapping[str, Any] | None = None,
     ) -> None:
-        self.par_env = UavIsacEnv(scenario, beamformer=beamformer, render_mode=render_mode, **overrides)
+        self.par_env = UavIsacEnv(scenario, beamformer=beamformer, render_mode=render_mode, overrides=overrides)
         par = self.par_env
         if agent not in par.uav_agents:
             raise ValueError(f"agent = {agent!r}: must be one of the UAV agents {par.uav_agents}")

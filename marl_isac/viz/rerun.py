@@ -89,12 +89,16 @@ def view_command(path: str | Path, web: bool = False, port: int | None = None, w
                  ) -> list[str]:
     """The ``rerun`` command line that opens ``path``: the native viewer, or (``web``) a web viewer server.
 
-    Every server it starts binds 127.0.0.1 only (``--bind``; rerun's default is 0.0.0.0).
+    Every server it starts binds 127.0.0.1 only (``--bind``; rerun's default is 0.0.0.0). ``None`` ports are the
+    defaults; port 0 is refused here (:func:`view` replaces it by a free port first, so the printed URL is right).
     """
+    for flag, value in (("--port", port), ("--web-port", web_port)):
+        if value is not None and not 1 <= value <= 65535:
+            raise ValueError(f"{flag} {value}: must be a port in [1, 65535] here (view() resolves 0 to a free port)")
     cmd = [*rerun_executable(), "--bind", LOCALHOST]
     if web:
-        cmd += ["--serve-web", "--port", str(port or DEFAULT_GRPC_PORT),
-                "--web-viewer-port", str(web_port or DEFAULT_WEB_PORT)]
+        cmd += ["--serve-web", "--port", str(DEFAULT_GRPC_PORT if port is None else port),
+                "--web-viewer-port", str(DEFAULT_WEB_PORT if web_port is None else web_port)]
     elif port is not None:
         cmd += ["--port", str(port)]
     return [*cmd, str(path)]
@@ -606,32 +610,120 @@ def record_evaluation_episode(recorder: RerunRecorder, trainer: Any, seed: int |
     return result.crb_time_avg
 
 
+#: prctl(2) option: the signal the calling process gets when its parent dies (Linux).
+_PR_SET_PDEATHSIG = 1
+
+
+def _tie_to_parent(sig: int = signal.SIGTERM) -> Any:
+    """A ``preexec_fn`` that makes the child receive ``sig`` when this process dies, even by SIGKILL (Linux only).
+
+    It runs in the forked child before ``exec``: ``prctl(PR_SET_PDEATHSIG, sig)``, then, if the parent already died
+    between fork and prctl (the child was re-parented), the child signals itself. None where prctl is unavailable.
+    """
+    if not sys.platform.startswith("linux"):
+        return None
+    import ctypes
+
+    try:
+        prctl = ctypes.CDLL(None, use_errno=True).prctl  # libc's, resolved here: nothing is loaded in the child
+    except (OSError, AttributeError):
+        return None
+    parent = os.getpid()
+
+    def preexec() -> None:
+        prctl(_PR_SET_PDEATHSIG, int(sig), 0, 0, 0)
+        if os.getppid() != parent:
+            os.kill(os.getpid(), sig)
+
+    return preexec
+
+
+def spawn_tied(cmd: Sequence[str], **kwargs: Any) -> subprocess.Popen:
+    """Start ``cmd`` in its own process group (session), tied to this process's lifetime (see :func:`_tie_to_parent`).
+
+    Its own session keeps a terminal's Ctrl-C from reaching it directly; :func:`stop_group` stops it and anything
+    it started. The parent-death signal covers the case no ``finally`` can: this process killed by SIGKILL.
+    """
+    return subprocess.Popen(list(cmd), start_new_session=True, preexec_fn=_tie_to_parent(), **kwargs)
+
+
+def stop_group(proc: subprocess.Popen, timeout_s: float = 5.0) -> None:
+    """Stop the process group of ``proc`` (started by :func:`spawn_tied`): SIGTERM, then SIGKILL after ``timeout_s``."""
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        if proc.poll() is not None:
+            break
+        try:
+            os.killpg(proc.pid, sig)
+        except ProcessLookupError:
+            break
+        try:
+            proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            continue
+    if proc.poll() is None:
+        proc.wait()
+
+
+def _resolve_port(port: int | None, default: int, flag: str, check: bool, taken: int | None = None) -> int:
+    """The port to use for ``flag``: ``None`` is ``default``, 0 a free port; a busy one is a ConfigError."""
+    from marl_isac.errors import ConfigError
+
+    if port == 0:
+        while True:
+            chosen = free_port()
+            if chosen != taken:
+                return chosen
+    value = default if port is None else port
+    if value == taken:
+        raise ConfigError(f"{flag} {value}: the same port as the other server port; give two different ports")
+    if check:
+        with socket.socket() as probe:
+            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                probe.bind((LOCALHOST, value))
+            except OSError as exc:
+                raise ConfigError(
+                    f"{flag} {value}: {LOCALHOST}:{value} is not available ({exc.strerror}); "
+                    f"pass {flag} 0 for a free port"
+                ) from None
+    return value
+
+
 def view(path: str | Path, web: bool = False, port: int | None = None, web_port: int | None = None,
          dry_run: bool = False) -> int:
     """``marl-isac view``: open ``path`` in the native viewer, or serve the web viewer on 127.0.0.1.
 
-    The native viewer needs a display ($DISPLAY or $WAYLAND_DISPLAY); without one this prints how to use ``--web``
-    and returns 2. ``--web`` runs ``rerun --serve-web --bind 127.0.0.1 ...`` as a child process, prints the URL and
-    stops the child (by its PID) on Ctrl-C. ``dry_run`` prints the command line and starts nothing.
+    Port 0 is replaced by a free port (the printed command / URL carry the real one); a busy port is a ConfigError.
+    The native viewer needs a display ($DISPLAY or $WAYLAND_DISPLAY); without one this is a ConfigError pointing to
+    ``--web``. ``--web`` runs ``rerun --serve-web --bind 127.0.0.1 ...`` as a child process in its own process
+    group, tied to this process (it gets SIGTERM when this process dies, even by SIGKILL, on Linux), prints the URL
+    and stops the group on Ctrl-C or SIGTERM. ``dry_run`` prints the command line and starts nothing.
     """
+    from marl_isac.errors import ConfigError
+
     path = Path(path)
-    cmd = view_command(path, web=web, port=port, web_port=web_port)
+    grpc = None if port is None and not web else _resolve_port(port, DEFAULT_GRPC_PORT, "--port", not dry_run)
+    http = _resolve_port(web_port, DEFAULT_WEB_PORT, "--web-port", not dry_run, taken=grpc) if web else None
+    cmd = view_command(path, web=web, port=grpc, web_port=http)
     if dry_run:
         print(" ".join(cmd))
         return 0
-    if not path.exists():
-        print(f"marl-isac view: error: {path} does not exist", file=sys.stderr)
-        return 2
+    if not path.is_file():
+        raise ConfigError(f"{path}: no such recording (a .rrd file written by --rerun)")
     if not web:
         if not has_display():
-            print("marl-isac view: no display ($DISPLAY / $WAYLAND_DISPLAY unset). Serve the web viewer instead:\n"
-                  f"    marl-isac view {path} --web [--port {DEFAULT_GRPC_PORT}] [--web-port {DEFAULT_WEB_PORT}]\n"
-                  "and open the printed http://127.0.0.1:... URL (forward the ports with ssh -L if remote).",
-                  file=sys.stderr)
-            return 2
-        return subprocess.call(cmd)
-    proc = subprocess.Popen(cmd, start_new_session=True)  # own session: our Ctrl-C does not reach it directly
-    url = web_viewer_url(port or DEFAULT_GRPC_PORT, web_port or DEFAULT_WEB_PORT)
+            raise ConfigError(
+                f"no display ($DISPLAY / $WAYLAND_DISPLAY unset) for the native viewer: serve the web viewer instead "
+                f"with: marl-isac view {path} --web [--port {DEFAULT_GRPC_PORT}] [--web-port {DEFAULT_WEB_PORT}] "
+                f"and open the printed http://127.0.0.1:... URL (forward the ports with ssh -L if remote)"
+            )
+        proc = spawn_tied(cmd)
+        try:
+            return proc.wait()
+        finally:
+            stop_group(proc)
+    proc = spawn_tied(cmd)
+    url = web_viewer_url(grpc, http)
     print(f"serving {path} (pid {proc.pid}); open {url}\npress Ctrl-C to stop", flush=True)
 
     def _stop(signum: int, frame: Any) -> None:
@@ -648,10 +740,4 @@ def view(path: str | Path, web: bool = False, port: int | None = None, web_port:
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
-        if proc.poll() is None:
-            proc.terminate()
-            try:
-                proc.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        stop_group(proc)
