@@ -342,11 +342,25 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _cut(text: str, n: int = 160) -> str:
+    return text if len(text) <= n else text[: n - 3] + "..."
+
+
+def _raised_in(exc: BaseException, package: str) -> bool:
+    """True if the innermost Python frame of ``exc``'s traceback belongs to ``package`` (e.g. the rerun SDK)."""
+    tb = exc.__traceback__
+    name = ""
+    while tb is not None:
+        name = str(tb.tb_frame.f_globals.get("__name__", ""))
+        tb = tb.tb_next
+    return name == package or name.startswith(package + ".")
+
+
 def _describe(exc: BaseException) -> str:
     """The one-line text of an error: file, field, value and what is allowed come from the exception's message."""
     if isinstance(exc, OSError) and exc.strerror:
         name = errno.errorcode.get(exc.errno or 0, "")
-        where = f"{exc.filename}: " if exc.filename else ""
+        where = f"{_cut(str(exc.filename))}: " if exc.filename else ""
         hint = {"ENOSPC": " (the disk is full)", "EDQUOT": " (disk quota exceeded)"}.get(name, "")
         text = f"{where}{exc.strerror}{hint} [{name}]" if name else f"{where}{exc.strerror}"
     elif isinstance(exc, MemoryError):
@@ -376,6 +390,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(args.func(args) or 0)
     except (UsageError, ConfigError, ActionError, ValueError, OSError, MemoryError, RecursionError) as exc:
         return _fail(exc)
+    except RuntimeError as exc:
+        if not _raised_in(exc, "rerun"):
+            raise  # a bug: keep its traceback
+        return _fail(RuntimeError(f"writing the Rerun recording failed: {exc}"))
 
 
 if __name__ == "__main__":

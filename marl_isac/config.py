@@ -557,8 +557,8 @@ def _coord(size: int, why: str) -> Field:
     return Field("vector", size=size, hi=MAX_COORD_M, unit="m", why=why)
 
 
-_SECTION = Field("table", why="required section")
-_OPTIONAL_SECTION = Field("table", {}, why="optional section (defaults below)")
+_SECTION = Field("table", why="section")
+_OPTIONAL_SECTION = Field("table", {}, why="section; every key has a default")
 
 #: Every field of a scenario file, by section ("" = top level); the list sections uav/target/cu are per entry.
 FIELDS: dict[str, dict[str, Field]] = {
@@ -656,8 +656,12 @@ def limits_table() -> str:
     for section, fields in FIELDS.items():
         for key, f in fields.items():
             name = key if not section else (f"{section}[i].{key}" if section in _LIST_SECTIONS else f"{section}.{key}")
-            default = "required" if f.default is _REQUIRED else ("-" if f.kind == "table" else _fmt(f.default))
-            rows.append(f"| `{name}` | {f.allowed()} | {default} | {f.why} |")
+            if f.default is _REQUIRED:
+                default = "required"
+            else:
+                default = "optional" if f.kind == "table" else f"`{_toml_value(f.default)}`"
+            allowed = f.allowed().replace("|", "\\|")
+            rows.append(f"| `{name}` | {allowed} | {default} | {f.why} |")
     return "\n".join(rows) + "\n"
 
 

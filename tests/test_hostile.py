@@ -1,0 +1,640 @@
+"""Hostile but fair inputs: every one gets exactly one error line naming the field / file / value, never a traceback.
+
+Families (table-driven): bad TOML files, ``--set`` overrides (every declared bound, type misuse, names that were
+Python argument names), CLI misuse, bad paths, bad actions. The CLI runs in-process through
+``marl_isac.cli.main`` (fast); a few cases run as subprocesses to see the real stderr and exit status. Beside them:
+strict JSON results, the field table of docs/limits.md, physics that stays finite at every declared bound, and the
+``view --web`` server's lifetime (SIGKILL of its parent) and sockets (127.0.0.1 only).
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import math
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from marl_isac import cli
+from marl_isac.cli import main
+from marl_isac.config import ENVS_DIR, FIELDS, MAX_SLOTS, limits_table, load_scenario, with_overrides
+from marl_isac.envs.uav_isac import UavIsacEnv, parallel_env
+from marl_isac.errors import ActionError, ConfigError
+
+REPO = Path(__file__).resolve().parents[1]
+PAPER_TEXT = (ENVS_DIR / "paper.toml").read_text()
+PREFIX = "marl-isac: error: "
+
+
+def one_error_line(capsys: pytest.CaptureFixture[str], argv: list[str], *needles: str) -> str:
+    """Run the CLI in-process; assert exit 2, exactly one stderr line starting with PREFIX holding every needle."""
+    rc = main(argv)
+    captured = capsys.readouterr()
+    lines = captured.err.splitlines()
+    assert rc == 2, (rc, captured.err)
+    assert len(lines) == 1, captured.err
+    line = lines[0]
+    assert line.startswith(PREFIX), line
+    assert "Traceback" not in captured.err and "Traceback" not in captured.out
+    for needle in needles:
+        assert needle in line, (needle, line)
+    return line
+
+
+def _declared_bounds() -> list[tuple[str, str, Any]]:
+    """(--set key, the dotted field the error names, a value just outside) for every declared numeric bound."""
+    cases = []
+    for section, fields in FIELDS.items():
+        for key, f in fields.items():
+            if f.kind not in ("number", "integer") or not section:
+                continue
+            name = f"{section}[0].{key}" if section in ("uav", "target", "cu") else f"{section}.{key}"
+            integer = f.kind == "integer"
+            if f.hi is not None:
+                cases.append((f"{section}.{key}", name, int(f.hi) * 10 + 7 if integer else f.hi * 10 + 1.5))
+            if f.lo is not None:
+                cases.append((f"{section}.{key}", name, int(f.lo) - 1 if integer else (f.lo if f.lo_open else
+                                                                                          f.lo - abs(f.lo) - 1.5)))
+    return cases
+
+
+DECLARED = _declared_bounds()
+
+
+# ------------------------------------------------------------------------------------------ family 1: --set bounds
+@pytest.mark.parametrize(("key", "name", "value"), DECLARED, ids=[f"{k}={v}" for k, _, v in DECLARED])
+def test_set_outside_every_declared_bound(capsys: pytest.CaptureFixture[str], key: str, name: str, value: Any
+                                          ) -> None:
+    line = one_error_line(capsys, ["evaluate", "--set", f"{key}={value!r}"], f"{name} = ", "must be", "paper.toml")
+    assert re.search(r"\[|\(|>", line.split(f"{name} = ", 1)[1])  # the allowed range is stated
+
+
+def test_declared_bounds_are_many() -> None:
+    assert len(DECLARED) >= 50
+
+
+# ------------------------------------------------------------------------------------ family 2: --set misuse / names
+SET_CASES: list[tuple[str, list[str], tuple[str, ...]]] = [
+    # the issue's silent wrong numbers
+    ("rcs_1e300", ["target.0.rcs_m2=1e300"], ("target[0].rcs_m2 = 1e+300", "[1e-06, 1e+06]")),
+    ("power_250", ["uav.power_dbm=250"], ("uav[0].power_dbm = 250", "[-30, 50] dBm")),
+    ("rician_1e308", ["radio.rician_k=1e308"], ("radio.rician_k = 1e+308", "[0, 10000]")),
+    ("wavelength_1e200", ["radio.wavelength_m=1e200"], ("radio.wavelength_m = 1e+200", "[0.0001, 10] m")),
+    ("power_1e309_is_inf", ["uav.power_dbm=1e309"], ("uav[0].power_dbm = inf", "finite")),
+    # names that used to collide with Python parameter names
+    ("scenario_5", ["scenario=5"], ("scenario = 5: must be a table",)),
+    ("beamformer_5", ["beamformer=5"], ("beamformer = 5: must be a table",)),
+    ("source_1", ["source=1"], ("source = 1: unknown key",)),
+    ("render_mode", ['render_mode="human"'], ("render_mode = 'human': unknown key",)),
+    ("overrides_1", ["overrides=1"], ("overrides = 1: unknown key",)),
+    ("self_1", ["self=1"], ("self = 1: unknown key",)),
+    ("kwargs_1", ["kwargs={a=1}"], ("kwargs = {a: 1}: unknown key",)),
+    ("env_str", ["env=paper"], ("env = 'paper': unknown key",)),
+    # resource bounds, with their cost
+    ("horizon_1e7", ["scenario.horizon_s=1e7"], ("scenario.horizon_s = 10000000.0", f"1 to {MAX_SLOTS} slots",
+                                                 "resource bound", "s and")),
+    ("antennas_1e8", ["uav.antennas=100000000"], ("uav[0].antennas = 100000000", "[2, 1024]", "resource bound")),
+    ("bs_antennas_1e6", ["bs.antennas=1000000"], ("bs.antennas = 1000000", "[2, 1024]", "resource bound")),
+    ("sdr_64", ["uav.antennas=64", 'beamformer.kind="sdr"'], ("uav[0].antennas = 64", "at most 32",
+                                                              "beamformer.kind = 'sdr'", "resource bound")),
+    ("too_many_uavs", ["uav=[" + ",".join(["{}"] * 17) + "]"], ("uav: 17 [[uav]] entries", "at most 16")),
+    ("too_many_cus", ["cu=[" + ",".join(["{}"] * 65) + "]"], ("cu: 65 [[cu]] entries", "at most 64")),
+    ("randomizations", ["beamformer.n_randomizations=1000000"], ("beamformer.n_randomizations = 1000000",
+                                                                "[1, 10000]")),
+    ("link_budget", ["uav.power_dbm=50", "radio.noise_cu_dbm=-180"], ("uav[0].power_dbm = 50.0", "cu[0]",
+                                                                      "at most 150 dB")),
+    # values of the wrong type
+    ("nan", ["uav.power_dbm=nan"], ("uav[0].power_dbm = nan", "finite")),
+    ("inf", ["radio.beta0_db=inf"], ("radio.beta0_db = inf", "finite")),
+    ("minus_inf", ["bs.power_dbm=-inf"], ("bs.power_dbm = -inf", "finite")),
+    ("bool", ["uav.power_dbm=true"], ("uav[0].power_dbm = True", "finite number")),
+    ("word", ["uav.power_dbm=high"], ("uav[0].power_dbm = 'high'", "finite number")),
+    ("list", ["uav.power_dbm=[1, 2]"], ("uav[0].power_dbm = [1, 2]", "finite number")),
+    ("inline_table", ["radio.rician_k={a=1}"], ("radio.rician_k = {a: 1}", "finite number")),
+    ("float_antennas", ["uav.antennas=8.5"], ("uav[0].antennas = 8.5", "an integer")),
+    ("start_huge", ["uav.start_m=[1e300, 0]"], ("uav[0].start_m = [1e+300, 0]", "|x| <= 100000")),
+    ("target_2d", ["target.0.position_m=[1, 2]"], ("target[0].position_m = [1, 2]", "3 finite numbers")),
+    ("axis_zero", ["bs.array_axis=[0, 0, 0]"], ("bs.array_axis = [0.0, 0.0, 0.0]", "non-zero length")),
+    ("name_empty", ['name=""'], ("name = ''", "non-empty string")),
+    ("name_long", ["name=" + "x" * 300], ("name = 'xxx", "at most 200 characters")),
+    ("speed_norm", ["scenario.speed_norm=manhattan"], ("scenario.speed_norm = 'manhattan'", "'axis'")),
+    ("kind", ["beamformer.kind=magic"], ("beamformer.kind = 'magic'", "'exact'")),
+    ("time_penalty_positive", ["reward.time_penalty=1"], ("reward.time_penalty = 1", "[-10000, 0]")),
+    ("uav_entry_incomplete", ["uav=[{start_m=[1, 2]}]"], ("uav[0].altitude_m: missing required key",)),
+    ("radio_list", ["radio=[1]"], ("radio = [1]: must be a table",)),
+    ("uav_scalar", ["uav=5"], ("uav = 5: must be an array of tables",)),
+    ("uav_empty", ["uav=[]"], ("uav = []: must have at least one",)),
+    ("deep_value", ["uav.power_dbm=" + "[" * 3000 + "]" * 3000], ("uav.power_dbm", "nested too deeply")),
+    # malformed keys
+    ("index_out_of_range", ["uav.7.power_dbm=40"], ("uav.7.power_dbm", "index 7 out of range")),
+    ("too_many_levels", ["uav[0].start_m.1=4"], ("uav[0].start_m.1", "too many levels")),
+    ("empty_part", ["uav..power_dbm=1"], ("uav..power_dbm", "dotted keys")),
+    ("empty_key", ["=5"], ("override key ''",)),
+    ("no_equals", ["uav.power_dbm"], ("--set 'uav.power_dbm'", "KEY=VALUE")),
+    ("unknown_field", ["radio.foo=1"], ("radio.foo = 1: unknown key", "allowed keys")),
+    ("section_not_table", ["name.x=1"], ("override 'name.x'", "is not a table")),
+]
+
+
+@pytest.mark.parametrize(("sets", "needles"), [(s, n) for _, s, n in SET_CASES], ids=[i for i, _, _ in SET_CASES])
+def test_set_misuse(capsys: pytest.CaptureFixture[str], sets: list[str], needles: tuple[str, ...]) -> None:
+    argv = ["evaluate"] + [x for item in sets for x in ("--set", item)]
+    line = one_error_line(capsys, argv, *needles)
+    assert len(line) < 1200
+
+
+@pytest.mark.parametrize("command", ["train", "oracle"])
+@pytest.mark.parametrize("key", ["source", "scenario", "beamformer", "render_mode"])
+def test_former_argument_names_on_every_command(capsys: pytest.CaptureFixture[str], tmp_path: Path, command: str,
+                                                key: str) -> None:
+    argv = [command, "--set", f"{key}=1"] + (["--out", str(tmp_path / "run")] if command == "train" else [])
+    one_error_line(capsys, argv, f"{key} = 1")
+    assert not (tmp_path / "run" / "checkpoint.pt").exists()
+
+
+def test_sdr_bound_applies_to_the_beamformer_flag(capsys: pytest.CaptureFixture[str]) -> None:
+    one_error_line(capsys, ["evaluate", "--beamformer", "sdr", "--set", "uav.antennas=33"],
+                   "uav[0].antennas = 33", "at most 32 with beamformer = 'sdr'")
+    with pytest.raises(ConfigError, match=re.escape("uav[0].antennas = 64: must be at most 32")):
+        UavIsacEnv("paper", beamformer="sdr", overrides={"uav.antennas": 64})
+
+
+def test_overrides_are_one_mapping_in_the_api() -> None:
+    for key in ("scenario", "source", "beamformer", "render_mode", "overrides"):
+        with pytest.raises(ConfigError, match=re.escape(f"{key} = 1")):
+            load_scenario("paper", {key: 1})
+        with pytest.raises(ConfigError, match=re.escape(f"{key} = 1")):
+            parallel_env("paper", overrides={key: 1})
+    with pytest.raises(ConfigError, match="must be a mapping"):
+        load_scenario("paper", [("uav.power_dbm", 37.0)])  # type: ignore[arg-type]
+    s = load_scenario("paper", {"uav.power_dbm": 37.0})
+    assert parallel_env(s, overrides={"uav.power_dbm": 30.0}).scenario.uavs[0].power_w == pytest.approx(1.0)
+    assert with_overrides(s, {"uav[0].power_dbm": 30.0}) == parallel_env("paper", overrides={"uav.power_dbm": 30}
+                                                                         ).scenario
+
+
+def test_overrides_leave_the_source_mapping_untouched() -> None:
+    import tomllib
+
+    data = tomllib.loads(PAPER_TEXT)
+    before = json.dumps(data, sort_keys=True)
+    load_scenario(data, {"uav.power_dbm": 37.0, "radio.rician_k": 3.0, "uav.0.antennas": 4})
+    assert json.dumps(data, sort_keys=True) == before
+
+
+# ---------------------------------------------------------------------------------------- family 3: bad TOML files
+def _paper_with(old: str, new: str) -> str:
+    assert old in PAPER_TEXT
+    return PAPER_TEXT.replace(old, new, 1)
+
+
+FILE_CASES: list[tuple[str, Callable[[], bytes], tuple[str, ...]]] = [
+    ("empty", lambda: b"", ("scenario: missing required key",)),
+    ("binary", lambda: bytes(range(256)) * 4, ("not a UTF-8 text file", "byte 0x80 at offset 128")),
+    ("png_header", lambda: b"\x89PNG\r\n\x1a\n\x00\x00\x00\rIHDR", ("not a UTF-8 text file", "0x89")),
+    ("latin1", lambda: _paper_with('name = "paper"', 'name = "caf\u00e9"').encode("latin-1"),
+     ("not a UTF-8 text file", "0xe9")),
+    ("utf16", lambda: PAPER_TEXT.encode("utf-16"), ("not a UTF-8 text file", "0xff at offset 0")),
+    ("nul_byte", lambda: b"name = \"a\x00b\"\n", ("invalid TOML",)),
+    ("syntax", lambda: b"name = \n[scenario\n", ("invalid TOML",)),
+    ("duplicate_key", lambda: (PAPER_TEXT + "\n[radio]\nrician_k = 3.0\n").encode(), ("invalid TOML",)),
+    ("deep_arrays", lambda: b"a = " + b"[" * 2000 + b"]" * 2000, ("invalid TOML", "nested too deeply")),
+    ("deep_inline_tables", lambda: b"a = " + b"{b=" * 2000 + b"1" + b"}" * 2000, ("nested too deeply",)),
+    ("deep_table_header", lambda: ("[" + ".".join(["x"] * 3000) + "]\n").encode(),
+     ("x = {x: {x: {x: {...}}}}: unknown key",)),
+    ("huge_array_value", lambda: _paper_with("dt_s = 1.0", "dt_s = [" + "0," * 100_000 + "0]").encode(),
+     ("scenario.dt_s = [0, 0,", "...", "finite number")),
+    ("rcs_1e300", lambda: _paper_with("rcs_m2 = 4.0", "rcs_m2 = 1e300").encode(), ("target[0].rcs_m2 = 1e+300",)),
+    ("power_250", lambda: _paper_with("power_dbm = 40.0", "power_dbm = 250.0").encode(),
+     ("uav[0].power_dbm = 250.0", "[-30, 50] dBm")),
+    ("rician_1e308", lambda: _paper_with("rician_k = 9.0", "rician_k = 1e308").encode(), ("radio.rician_k = 1e+308",)),
+    ("wavelength", lambda: _paper_with("wavelength_m = 0.125", "wavelength_m = 1e200").encode(),
+     ("radio.wavelength_m = 1e+200",)),
+    ("horizon_1e7", lambda: _paper_with("horizon_s = 60.0", "horizon_s = 1e7").encode(),
+     ("scenario.horizon_s = 10000000.0", "resource bound")),
+    ("antennas_1e8", lambda: _paper_with("antennas = 8\narray_axis = [1.0", "antennas = 100000000\narray_axis = [1.0"
+                                         ).encode(), ("uav[0].antennas = 100000000", "resource bound")),
+    ("nan_literal", lambda: _paper_with("beta0_db = -30.0", "beta0_db = nan").encode(), ("radio.beta0_db = nan",)),
+    ("string_number", lambda: _paper_with("dt_s = 1.0", 'dt_s = "1.0"').encode(), ("scenario.dt_s = '1.0'",)),
+    ("unknown_section", lambda: (PAPER_TEXT + "\n[extra]\nx = 1\n").encode(), ("extra = {x: 1}: unknown key",)),
+    ("table_as_array", lambda: _paper_with("[[target]]", "[target]").encode(), ("target = {", "array of tables")),
+    ("negative_rcs", lambda: _paper_with("rcs_m2 = 4.0", "rcs_m2 = -4.0").encode(), ("target[0].rcs_m2 = -4.0",)),
+    ("bom_utf8", lambda: b"\xef\xbb\xbf" + PAPER_TEXT.encode(), ("invalid TOML",)),
+]
+
+
+@pytest.mark.parametrize(("make", "needles"), [(m, n) for _, m, n in FILE_CASES], ids=[i for i, _, _ in FILE_CASES])
+def test_bad_toml_file(capsys: pytest.CaptureFixture[str], tmp_path: Path, make: Callable[[], bytes],
+                       needles: tuple[str, ...]) -> None:
+    path = tmp_path / "hostile.toml"
+    path.write_bytes(make())
+    line = one_error_line(capsys, ["evaluate", "--env", str(path)], str(path), *needles)
+    assert len(line) < 1200
+
+
+def test_bad_agent_spec_file(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    spec = tmp_path / "spec.toml"
+    spec.write_bytes(b"\xff\xfe\x00binary")
+    one_error_line(capsys, ["train", "--agent", f"uav={spec}", "--out", str(tmp_path / "run"), "--episodes", "1"],
+                   str(spec), "not a UTF-8 text file")
+
+
+# ---------------------------------------------------------------------------------------------- family 4: CLI misuse
+CLI_CASES: list[tuple[str, list[str], tuple[str, ...]]] = [
+    ("no_command", [], ("required: command",)),
+    ("unknown_command", ["fly"], ("invalid choice: 'fly'",)),
+    ("unknown_flag", ["evaluate", "--bogus"], ("unrecognized arguments: --bogus",)),
+    ("episodes_zero", ["evaluate", "--episodes", "0"], ("--episodes", "0: must be an integer >= 1")),
+    ("episodes_negative", ["evaluate", "--episodes", "-3"], ("--episodes", "must be an integer >= 1")),
+    ("episodes_word", ["evaluate", "--episodes", "ten"], ("--episodes", "'ten'")),
+    ("episodes_float", ["evaluate", "--episodes", "1.5"], ("--episodes", "'1.5'")),
+    ("seed_negative", ["evaluate", "--seed", "-1"], ("--seed", "must be an integer >= 0")),
+    ("beamformer_magic", ["evaluate", "--beamformer", "magic"], ("--beamformer", "invalid choice: 'magic'")),
+    ("set_without_value", ["evaluate", "--set"], ("--set", "expected one argument")),
+    ("bs_rho_word", ["evaluate", "--bs-rho", "x"], ("--bs-rho", "'x'")),
+    ("bs_rho_nan", ["evaluate", "--bs-rho", "nan", "--episodes", "1"], ("rho = nan", "[0, 1]")),
+    ("bs_rho_above", ["evaluate", "--bs-rho", "5", "--episodes", "1"], ("rho = 5.0", "[0, 1]")),
+    ("policy_unknown", ["evaluate", "--policy", "teleport"], ("--policy 'teleport'",)),
+    ("policy_bad_point", ["evaluate", "--policy", "hover_at x,y"], ("--policy 'hover_at x,y'",)),
+    ("runs_zero", ["train", "--runs", "0"], ("--runs", "must be an integer >= 1")),
+    ("threads_zero", ["train", "--threads", "0"], ("--threads", "must be an integer >= 1")),
+    ("eval_every_negative", ["train", "--eval-every", "-1"], ("--eval-every", "must be an integer >= 0")),
+    ("checkpoint_every_word", ["train", "--checkpoint-every", "often"], ("--checkpoint-every", "'often'")),
+    ("oracle_spacing_zero", ["oracle", "--spacing", "0"], ("spacing = 0.0",)),
+    ("oracle_n_fading_zero", ["oracle", "--n-fading", "0"], ("n_fading = 0",)),
+    ("reproduce_backend", ["reproduce", "--backend", "mpi"], ("--backend", "invalid choice: 'mpi'")),
+    ("reproduce_workers", ["reproduce", "--workers", "0"], ("--workers", "must be an integer >= 1")),
+    ("view_no_path", ["view"], ("required: PATH.rrd",)),
+    ("port_too_big", ["view", "x.rrd", "--port", "70000"], ("--port", "70000", "[0, 65535]")),
+    ("port_negative", ["view", "x.rrd", "--port", "-1"], ("--port", "[0, 65535]")),
+    ("port_word", ["view", "x.rrd", "--port", "http"], ("--port", "'http'")),
+    ("web_port_too_big", ["view", "x.rrd", "--web", "--web-port", "65536"], ("--web-port", "65536")),
+    ("same_ports", ["view", "x.rrd", "--web", "--port", "40001", "--web-port", "40001", "--dry-run"],
+     ("--web-port 40001", "same port")),
+]
+
+
+@pytest.mark.parametrize(("argv", "needles"), [(a, n) for _, a, n in CLI_CASES], ids=[i for i, _, _ in CLI_CASES])
+def test_cli_misuse(capsys: pytest.CaptureFixture[str], argv: list[str], needles: tuple[str, ...]) -> None:
+    one_error_line(capsys, argv, *needles)
+
+
+def test_busy_port_is_refused(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    rrd = tmp_path / "x.rrd"
+    rrd.write_bytes(b"")
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        one_error_line(capsys, ["view", str(rrd), "--web", "--port", str(port)], f"--port {port}",
+                       "not available", "--port 0")
+
+
+def test_port_zero_is_a_real_free_port(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["view", "x.rrd", "--web", "--port", "0", "--web-port", "0", "--dry-run"]) == 0
+    printed = capsys.readouterr().out.split()
+    grpc, http = int(printed[printed.index("--port") + 1]), int(printed[printed.index("--web-viewer-port") + 1])
+    assert grpc != 0 and http != 0 and grpc != http and 9876 not in (grpc, http)
+    for port in (grpc, http):
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", port))  # free right now
+
+
+# ---------------------------------------------------------------------------------------------- family 5: bad paths
+def _readonly_dir() -> Path | None:
+    for candidate in ("/proc/sys/kernel", "/sys/kernel", "/sys"):
+        p = Path(candidate)
+        try:
+            if p.is_dir() and os.statvfs(p).f_flag & os.ST_RDONLY:
+                return p
+        except OSError:
+            continue
+    return None
+
+
+def test_paths(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    env = tmp_path / "scenario.toml"
+    env.write_text(PAPER_TEXT)
+    one_error_line(capsys, ["evaluate", "--env", str(tmp_path / "missing.toml")], "missing.toml", "no such file")
+    one_error_line(capsys, ["evaluate", "--env", str(tmp_path)], str(tmp_path), "no such file")
+    one_error_line(capsys, ["evaluate", "--env", "a\x00b"], "a\\x00b")
+    one_error_line(capsys, ["evaluate", "--env", "x" * 5000])
+    one_error_line(capsys, ["evaluate", "--env", "/proc/self/mem"], "/proc/self/mem", "cannot read")
+    # --rerun never overwrites an input, never writes outside .rrd, and is checked before any work
+    one_error_line(capsys, ["evaluate", "--env", str(env), "--rerun", str(env)], "--rerun", "must be a path ending "
+                   "in .rrd")
+    assert env.read_text() == PAPER_TEXT
+    as_rrd = tmp_path / "scenario.rrd"
+    as_rrd.write_text(PAPER_TEXT)
+    one_error_line(capsys, ["evaluate", "--env", str(as_rrd), "--rerun", str(as_rrd)], "is the --env input file")
+    assert as_rrd.read_text() == PAPER_TEXT
+    (tmp_path / "d.rrd").mkdir()
+    one_error_line(capsys, ["evaluate", "--rerun", str(tmp_path / "d.rrd")], "is a directory")
+    one_error_line(capsys, ["evaluate", "--rerun", str(tmp_path / "nope" / "x.rrd")], "does not exist")
+    one_error_line(capsys, ["train", "--rerun", "curves.toml", "--out", str(tmp_path / "run")], "ending in .rrd")
+    one_error_line(capsys, ["reproduce", "--rerun", "results.csv"], "ending in .rrd")
+    readonly = _readonly_dir()
+    if readonly is not None:
+        one_error_line(capsys, ["evaluate", "--rerun", str(readonly / "x.rrd")], "not writable")
+    # other inputs
+    one_error_line(capsys, ["view", str(tmp_path / "missing.rrd")], "missing.rrd", "no such recording")
+    one_error_line(capsys, ["view", str(tmp_path)], "no such recording")
+    one_error_line(capsys, ["evaluate", "--checkpoint", str(tmp_path / "norun")], "norun")
+    one_error_line(capsys, ["train", "--agent", "uav=/no/such/spec.toml", "--out", str(tmp_path / "r2")],
+                   "/no/such/spec.toml")
+
+
+def test_full_disk_while_recording(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    if not Path("/dev/full").exists():
+        pytest.skip("no /dev/full")
+    full = tmp_path / "full.rrd"
+    full.symlink_to("/dev/full")
+    one_error_line(capsys, ["evaluate", "--episodes", "1", "--rerun", str(full)], "Rerun recording", "space")
+
+
+@pytest.mark.parametrize(
+    ("exc", "needles"),
+    [
+        (OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), "runs/x/metrics.csv"), ("runs/x/metrics.csv", "[ENOSPC]",
+                                                                                  "disk is full")),
+        (OSError(errno.EROFS, os.strerror(errno.EROFS), "runs/x"), ("runs/x", "[EROFS]")),
+        (PermissionError(errno.EACCES, os.strerror(errno.EACCES), "/root/x"), ("/root/x", "[EACCES]")),
+        (MemoryError(), ("out of memory", "docs/limits.md")),
+        (RecursionError(), ("nested too deeply",)),
+        (ValueError("line one\nline two"), ("line one line two",)),
+    ],
+    ids=["enospc", "erofs", "eacces", "memory", "recursion", "multiline"],
+)
+def test_errors_raised_inside_a_command(capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch,
+                                        exc: BaseException, needles: tuple[str, ...]) -> None:
+    """Whatever a command body raises from the I/O or resource families is one line (read-only / full disk...)."""
+
+    def body(args: Any) -> int:
+        raise exc
+
+    monkeypatch.setattr(cli, "_cmd_evaluate", body)
+    one_error_line(capsys, ["evaluate"], *needles)
+
+
+def test_a_bug_keeps_its_traceback(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Only input / resource errors are one line: a programming error is not hidden."""
+
+    def body(args: Any) -> int:
+        raise RuntimeError("a bug")
+
+    monkeypatch.setattr(cli, "_cmd_evaluate", body)
+    with pytest.raises(RuntimeError, match="a bug"):
+        main(["evaluate"])
+
+
+# --------------------------------------------------------------------------------------------- family 6: bad actions
+def _paper_env() -> UavIsacEnv:
+    e = parallel_env("paper", beamformer="exact")
+    e.reset(seed=0)
+    return e
+
+
+GOOD = np.zeros(2, dtype=np.float32)
+ACTION_CASES: list[tuple[str, Any, tuple[str, ...]]] = [
+    ("list", [GOOD, np.ones(1)], ("actions = [", "must be a dict")),
+    ("tuple", (GOOD,), ("actions = (", "must be a dict")),
+    ("scalar", 0.5, ("actions = 0.5", "must be a dict")),
+    ("none", None, ("actions = None", "must be a dict")),
+    ("array", GOOD, ("actions = array(", "must be a dict")),
+    ("string", "uav_0", ("actions = 'uav_0'", "must be a dict")),
+    ("extra_agent", {"uav_0": GOOD, "uav_7": GOOD}, ("unknown agent names 'uav_7'", "uav_0, bs_0")),
+    ("extra_int_key", {"uav_0": GOOD, 5: GOOD}, ("unknown agent names 5",)),
+    ("many_extra", {"uav_0": GOOD, **{f"x{i}": GOOD for i in range(20)}}, ("'x0'", "...")),
+    ("missing", {"bs_0": np.ones(1)}, ("actions['uav_0'] is missing",)),
+    ("short", {"uav_0": [0.1]}, ("actions['uav_0'] = [0.1] (shape (1,))", "shape (2,)")),
+    ("scalar_action", {"uav_0": 0.5}, ("actions['uav_0'] = 0.5 (shape ())",)),
+    ("column", {"uav_0": np.zeros((2, 1))}, ("(shape (2, 1))",)),
+    ("text_action", {"uav_0": "ab"}, ("actions['uav_0'] = 'ab' (dtype <U2)",)),
+    ("complex", {"uav_0": [1 + 2j, 0]}, ("actions['uav_0']", "dtype complex128")),
+    ("bool", {"uav_0": [True, False]}, ("actions['uav_0']", "dtype bool")),
+    ("none_action", {"uav_0": None}, ("actions['uav_0'] = None", "dtype object")),
+    ("dict_action", {"uav_0": {"vx": 1}}, ("actions['uav_0'] = {'vx': 1}",)),
+    ("ragged", {"uav_0": [[1.0, 2.0], [3.0]]}, ("actions['uav_0'] = [[1.0, 2.0], [3.0]]", "shape (2,)")),
+    ("nan", {"uav_0": [math.nan, 0.0]}, ("actions['uav_0'] = [nan, 0.0]", "finite")),
+    ("inf", {"uav_0": [0.0, -math.inf]}, ("actions['uav_0'] = [0.0, -inf]", "finite")),
+    ("huge_list", {"uav_0": list(range(100_000))}, ("actions['uav_0'] = [0, 1, 2", "...", "(shape (100000,))")),
+]
+
+
+@pytest.mark.parametrize(("actions", "needles"), [(a, n) for _, a, n in ACTION_CASES],
+                         ids=[i for i, _, _ in ACTION_CASES])
+def test_bad_action(actions: Any, needles: tuple[str, ...]) -> None:
+    e = _paper_env()
+    with pytest.raises(ActionError) as info:
+        e.step(actions)
+    message = str(info.value)
+    assert "\n" not in message and len(message) < 400, message
+    for needle in needles:
+        assert needle in message, (needle, message)
+    assert e.step({"uav_0": GOOD})[0]  # the env is still usable after a refused action
+
+
+def test_bad_action_multi_uav() -> None:
+    e = parallel_env("two_uav", beamformer="exact")
+    e.reset(seed=0)
+    with pytest.raises(ActionError, match=re.escape("unknown agent names 'uav_2'")):
+        e.step({"uav_0": GOOD, "uav_1": GOOD, "uav_2": GOOD})
+    with pytest.raises(ActionError, match=re.escape("actions['uav_1'] is missing")):
+        e.step({"uav_0": GOOD})
+
+
+def test_the_families_hold_at_least_100_cases() -> None:
+    n = len(DECLARED) + len(SET_CASES) + len(FILE_CASES) + len(CLI_CASES) + len(ACTION_CASES) + 8
+    assert n >= 100
+
+
+# --------------------------------------------------------------------------------------------- strict JSON results
+def _strict_loads(text: str) -> Any:
+    def refuse(name: str) -> None:
+        raise AssertionError(f"non-JSON constant {name}")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+def test_result_printer_is_strict(capsys: pytest.CaptureFixture[str]) -> None:
+    cli._print_result({"a": np.float32(1.5), "b": np.int64(3), "c": np.arange(3), "d": [1.0, {"e": True}]}, True)
+    assert _strict_loads(capsys.readouterr().out) == {"a": 1.5, "b": 3, "c": [0, 1, 2], "d": [1.0, {"e": True}]}
+    for bad, where in [({"crb": math.inf}, "crb"), ({"x": [1.0, math.nan]}, "x[1]"),
+                       ({"r": {"uav_0": -math.inf}}, "r.uav_0"), ({"v": np.array([np.nan])}, "v[0]")]:
+        for as_json in (True, False):
+            with pytest.raises(ValueError, match=re.escape(f"result {where} = ") + ".*not a finite number"):
+                cli._print_result(bad, as_json)
+    assert capsys.readouterr().out == ""  # nothing half-printed
+
+
+def test_evaluate_json_is_strict(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["evaluate", "--episodes", "1", "--json", "--set", "target.0.rcs_m2=1e6"]) == 0
+    result = _strict_loads(capsys.readouterr().out)
+    assert result["episodes"] == 1 and math.isfinite(result["crb_time_avg"]) and result["crb_time_avg"] > 0
+
+
+# ----------------------------------------------------------------------------------------- declarations and physics
+def test_docs_limits_table_is_the_declarations() -> None:
+    text = (REPO / "docs" / "limits.md").read_text()
+    table = text.split("<!-- fields:begin -->\n", 1)[1].split("<!-- fields:end -->", 1)[0]
+    assert table == limits_table()
+    for fields in FIELDS.values():
+        for key in fields:
+            assert f"{key}`" in table
+
+
+def _bound_values() -> list[tuple[str, float]]:
+    out = []
+    for section, fields in FIELDS.items():
+        for key, f in fields.items():
+            if f.kind not in ("number", "integer") or section in ("", "reward", "beamformer") or f.hi is None:
+                continue
+            lo = math.nextafter(f.lo, math.inf) if f.lo_open else f.lo
+            out += [(f"{section}.{key}", v) for v in ((int(lo), int(f.hi)) if f.kind == "integer" else (lo, f.hi))]
+    return out
+
+
+BOUND_VALUES = _bound_values()
+
+
+@pytest.mark.parametrize(("key", "value"), BOUND_VALUES, ids=[f"{k}={v:g}" for k, v in BOUND_VALUES])
+def test_physics_is_finite_at_every_declared_bound(key: str, value: float) -> None:
+    """A field at either end of its range loads (or fails a cross-field check) and then steps with finite numbers,
+    and the exact beamformer keeps every CU's SINR constraint whenever the UAV transmits."""
+    try:
+        env = parallel_env("paper", beamformer="exact", overrides={key: value})
+    except ConfigError as exc:
+        assert any(why in str(exc) for why in ("unreachable", "slots", "dB above")), str(exc)  # cross-field checks
+        return
+    obs, infos = env.reset(seed=3)
+    gamma_db = env.scenario.radio.sinr_threshold_db
+    rng = np.random.default_rng(0)
+    for _ in range(min(env.n_slots, 6)):
+        obs, rewards, _, _, infos = env.step({"uav_0": rng.uniform(-1, 1, 2)})
+        values = [*rewards.values(), *(x for o in obs.values() for x in o.tolist())]
+        info = infos["bs_0"]
+        values += [*info["crb"].tolist(), info["crb_mean"], *info["uav_power_w"].tolist()]
+        assert all(math.isfinite(v) for v in values), (key, value, values)
+        assert info["crb_mean"] > 0
+        if np.any(info["uav_power_w"] > 0):
+            assert np.all(info["sinr_db"] >= gamma_db - 1e-6), (key, value, info["sinr_db"])
+
+
+def test_most_bounds_load_alone() -> None:
+    loaded = 0
+    for key, value in BOUND_VALUES:
+        try:
+            load_scenario("paper", {key: value})
+            loaded += 1
+        except ConfigError:
+            pass
+    assert loaded >= 30 and len(BOUND_VALUES) >= 30
+
+
+def test_extreme_but_allowed_corners_are_finite() -> None:
+    """Every SNR-raising field at its top (and every SNR-lowering one at its bottom), and the reverse corner."""
+    loud = {"radio.wavelength_m": 10.0, "target.0.rcs_m2": 1e6, "radio.gain_tx_dbi": 50.0, "radio.gain_rx_dbi": 50.0,
+            "bs.power_dbm": 60.0, "radio.noise_sensing_dbm": -180.0, "radio.beta0_db": 0.0, "uav.power_dbm": 50.0,
+            "radio.noise_cu_dbm": -50.0, "uav.antennas": 1024, "bs.antennas": 1024, "radio.rician_k": 1e4}
+    quiet = {"radio.wavelength_m": 1e-4, "target.0.rcs_m2": 1e-6, "radio.gain_tx_dbi": -30.0,
+             "radio.gain_rx_dbi": -30.0, "bs.power_dbm": -30.0, "radio.noise_sensing_dbm": 0.0,
+             "radio.beta0_db": -150.0, "uav.power_dbm": -30.0, "radio.noise_cu_dbm": 0.0, "radio.rician_k": 0.0}
+    for corner in (loud, quiet):
+        env = parallel_env("paper", beamformer="exact", overrides=corner)
+        env.reset(seed=1)
+        for _ in range(5):
+            obs, rewards, _, _, infos = env.step({"uav_0": np.array([0.3, 1.0])})
+            assert all(math.isfinite(r) for r in rewards.values())
+            assert all(np.all(np.isfinite(o)) for o in obs.values())
+            assert 0 < infos["bs_0"]["crb_mean"] < math.inf
+
+
+# ------------------------------------------------------------------------------------------------------ subprocess
+def _cli_subprocess(*argv: str, timeout: float = 120.0) -> subprocess.CompletedProcess[str]:
+    env = {**os.environ, "PYTHONPATH": str(REPO), "RERUN_ANALYTICS": "0", "MPLBACKEND": "Agg"}
+    return subprocess.run([sys.executable, "-m", "marl_isac.cli", *argv], capture_output=True, text=True,
+                          env=env, timeout=timeout, cwd=REPO)
+
+
+@pytest.mark.parametrize(
+    ("argv", "needle"),
+    [(["evaluate", "--set", "scenario=5"], "scenario = 5"), (["train", "--set", "source=1"], "source = 1"),
+     (["view", "x.rrd", "--port", "70000"], "--port"), (["evaluate", "--env", "/proc/self/mem"], "/proc/self/mem")],
+    ids=["set_scenario", "train_source", "port", "unreadable"],
+)
+def test_real_process_stderr(argv: list[str], needle: str) -> None:
+    proc = _cli_subprocess(*argv)
+    assert proc.returncode == 2
+    lines = proc.stderr.splitlines()
+    assert len(lines) == 1 and lines[0].startswith(PREFIX) and needle in lines[0], proc.stderr
+    assert "Traceback" not in proc.stderr and proc.stdout == ""
+
+
+# ----------------------------------------------------------------------------------------------- view --web lifetime
+def _listening(pid: int) -> list[Any]:
+    import psutil
+
+    return [c for c in psutil.Process(pid).net_connections(kind="inet") if c.status == psutil.CONN_LISTEN]
+
+
+def _gone(pid: int) -> bool:
+    import psutil
+
+    try:
+        return psutil.Process(pid).status() == psutil.STATUS_ZOMBIE
+    except psutil.NoSuchProcess:
+        return True
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux-only")
+def test_sigkilled_view_leaves_no_server(tmp_path: Path) -> None:
+    """SIGKILL ``marl-isac view --web``: its rerun server (127.0.0.1 only while it ran) must go away, ports freed."""
+    psutil = pytest.importorskip("psutil")
+    rr = pytest.importorskip("rerun")
+    path = tmp_path / "x.rrd"
+    rec = rr.RecordingStream("hostile")
+    rec.save(str(path))
+    rec.log("x", rr.Scalars(1.0))
+    rec.flush()
+    rec.disconnect()
+    env = {**os.environ, "PYTHONPATH": str(REPO), "RERUN_ANALYTICS": "0"}
+    parent = subprocess.Popen([sys.executable, "-m", "marl_isac.cli", "view", str(path), "--web", "--port", "0",
+                               "--web-port", "0"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    server = None
+    try:
+        line = parent.stdout.readline() if parent.stdout else ""
+        match = re.search(r"\(pid (\d+)\); open http://127\.0\.0\.1:(\d+)/\?url=.*127\.0\.0\.1%3A(\d+)", line)
+        assert match, (line, parent.stderr.read() if parent.poll() is not None and parent.stderr else "")
+        server, http, grpc = (int(g) for g in match.groups())
+        assert psutil.Process(server).ppid() == parent.pid
+        deadline = time.monotonic() + 30
+        while len(_listening(server)) < 2 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        sockets = _listening(server)
+        assert {c.laddr.port for c in sockets} >= {http, grpc}
+        assert all(c.laddr.ip == "127.0.0.1" for c in sockets), sockets
+        parent.send_signal(signal.SIGKILL)
+        parent.wait(timeout=10)
+        deadline = time.monotonic() + 10
+        while not _gone(server) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert _gone(server), "the rerun server outlived its SIGKILLed parent"
+        ports = {c.laddr.port for c in psutil.net_connections(kind="inet") if c.status == psutil.CONN_LISTEN}
+        assert http not in ports and grpc not in ports
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+            parent.wait()
+        if server is not None and not _gone(server):
+            os.kill(server, signal.SIGKILL)  # only the PID this test saw start
