@@ -390,6 +390,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(args.func(args) or 0)
     except (UsageError, ConfigError, ActionError, ValueError, OSError, MemoryError, RecursionError) as exc:
         return _fail(exc)
+    except KeyboardInterrupt:
+        print("marl-isac: interrupted", file=sys.stderr)
+        return 130
     except RuntimeError as exc:
         if not _raised_in(exc, "rerun"):
             raise  # a bug: keep its traceback

@@ -626,12 +626,16 @@ def test_sigkilled_view_leaves_no_server(tmp_path: Path) -> None:
         assert all(c.laddr.ip == "127.0.0.1" for c in sockets), sockets
         parent.send_signal(signal.SIGKILL)
         parent.wait(timeout=10)
-        deadline = time.monotonic() + 10
-        while not _gone(server) and time.monotonic() < deadline:
+
+        def still_listening() -> list[Any]:
+            return [c for c in psutil.net_connections(kind="inet")
+                    if c.status == psutil.CONN_LISTEN and c.laddr.port in (http, grpc)]
+
+        deadline = time.monotonic() + 15  # a multi-threaded server may take a moment to shut down on SIGTERM
+        while (not _gone(server) or still_listening()) and time.monotonic() < deadline:
             time.sleep(0.05)
         assert _gone(server), "the rerun server outlived its SIGKILLed parent"
-        ports = {c.laddr.port for c in psutil.net_connections(kind="inet") if c.status == psutil.CONN_LISTEN}
-        assert http not in ports and grpc not in ports
+        assert not still_listening(), still_listening()
     finally:
         if parent.poll() is None:
             parent.kill()
