@@ -55,13 +55,14 @@ KINDS = {"paper": ["exact", "mrt", "mrt_power", "off"], "two_uav": ["exact", "mr
 
 
 # ---------------------------------------------------------------------------------------------------- helpers
-def make(scenario: str = "paper", beamformer: str | None = None, **kw: Any) -> UavIsacEnv:
+def make(scenario: str = "paper", beamformer: str | None = None, overrides: dict | None = None,
+         **kw: Any) -> UavIsacEnv:
     """A parallel env; the default beamformer of multi-target scenarios (sdr) is replaced by mrt for speed."""
     if beamformer is None and scenario == "two_uav_two_target":
         beamformer = "mrt"
     if beamformer is None and scenario in ("two_uav", "three_uav"):
         beamformer = "exact"
-    return parallel_env(scenario, beamformer=beamformer, **kw)
+    return parallel_env(scenario, beamformer=beamformer, overrides=overrides, **kw)
 
 
 def random_actions(e: UavIsacEnv, rng: np.random.Generator, scale: float = 1.5) -> dict[str, np.ndarray]:
@@ -180,7 +181,7 @@ _ELEMENTS = st.one_of(
 
 def _check_kinematics(scenario: str, actions: np.ndarray, speed_norm: str = "axis") -> None:
     overrides = {"scenario.speed_norm": speed_norm} if speed_norm != "axis" else {}
-    e = make(scenario, "off", **overrides)
+    e = make(scenario, "off", overrides)
     s = e.scenario
     e.reset(seed=0)
     step_max = s.v_max_mps * s.dt_s
@@ -371,7 +372,7 @@ def test_status_table_covers_every_component_string() -> None:
 
 def test_infeasible_slot_codes() -> None:
     """A CU below gamma without any AN: feasibility and the beamformer status say so, in codes and in the outcome."""
-    e = make("paper", "exact", **{"radio.sinr_threshold_db": 40.0})
+    e = make("paper", "exact", {"radio.sinr_threshold_db": 40.0})
     _, infos = e.reset(seed=0)
     assert infos["bs_0"]["feasibility"] == Feasibility.INFEASIBLE
     assert infos["uav_0"]["beamformer_status"] == BeamformerStatus.INFEASIBLE and infos["uav_0"]["power_w"] == 0.0
@@ -433,7 +434,7 @@ def test_last_outcome_matches_infos() -> None:
     ("paper", "exact", {}), ("three_uav", "mrt", {}), ("two_uav_two_target", "mrt", {}),
     ("paper", "exact", {"bs.beam": "param"}), ("paper", "exact", {"bs.beam": "isac"})])
 def test_state(scenario: str, kind: str, overrides: dict[str, Any]) -> None:
-    e = make(scenario, kind, **overrides)
+    e = make(scenario, kind, overrides)
     s = e.scenario
     k, t, c = e.n_uavs, len(s.targets), s.n_cus
     space = e.state_space
@@ -468,7 +469,7 @@ def test_state(scenario: str, kind: str, overrides: dict[str, Any]) -> None:
 
 
 def test_state_margin_clipped_when_infeasible() -> None:
-    e = make("paper", "exact", **{"radio.sinr_threshold_db": 40.0})
+    e = make("paper", "exact", {"radio.sinr_threshold_db": 40.0})
     e.reset(seed=0)
     st = e.state()
     assert -6.0 <= st[4] < 0 and st in e.state_space
@@ -598,7 +599,7 @@ def test_missing_action(scenario: str) -> None:
 
 
 def test_bs_action_required_for_param_beam() -> None:
-    e = make("paper", **{"bs.beam": "param"})
+    e = make("paper", overrides={"bs.beam": "param"})
     e.reset(seed=0)
     with pytest.raises(ActionError, match="bs_0"):
         e.step({"uav_0": np.zeros(2)})
@@ -606,11 +607,11 @@ def test_bs_action_required_for_param_beam() -> None:
 
 def test_unknown_override_key() -> None:
     with pytest.raises(ConfigError, match="foo"):
-        parallel_env("paper", **{"radio.foo": 1.0})
+        parallel_env("paper", overrides={"radio.foo": 1.0})
     with pytest.raises(ConfigError, match="bogus"):
-        parallel_env("paper", **{"bogus.x": 1.0})
+        parallel_env("paper", overrides={"bogus.x": 1.0})
     with pytest.raises(ConfigError):
-        SingleUavEnv("paper", **{"scenario.dt": 1.0})
+        SingleUavEnv("paper", overrides={"scenario.dt": 1.0})
 
 
 def test_unknown_toml_key(tmp_path: Path) -> None:
@@ -704,7 +705,7 @@ def test_render_without_mode_warns() -> None:
 
 # ---------------------------------------------------------------------------------------------------- benchmark 4
 def _mrt_power_run(seed: int, **overrides: Any) -> list[tuple]:
-    e = make("paper", "mrt_power", **overrides)
+    e = make("paper", "mrt_power", overrides)
     assert e.action_space("uav_0").shape == (3,)
     obs, infos = e.reset(seed=seed)
     out = []
