@@ -26,6 +26,9 @@ def _overrides(pairs: Sequence[str]) -> dict[str, Any]:
     return out
 
 
+_DEFAULT_ENV = "envs/paper.toml"
+
+
 def _add_env_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--env", default="envs/paper.toml", help="scenario TOML file or name in envs/ (default: paper)")
     p.add_argument("--beamformer", default=None, choices=["exact", "sdr", "mrt", "mrt_power", "off"],
@@ -85,12 +88,20 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from marl_isac.agents.scripted import FixedBeam, parse_policy
     from marl_isac.evaluate import evaluate
 
-    env = _make_env(args)
     if args.checkpoint:
-        from marl_isac.train import load_policies
+        # the run's own scenario and beamformer; --env / --set / --beamformer override them, and say so
+        from marl_isac.config import load_scenario
+        from marl_isac.train import checkpoint_environment
 
-        policies = load_policies(args.checkpoint, env)
+        env, policies, notes = checkpoint_environment(
+            args.checkpoint, args.run, scenario=load_scenario(args.env) if args.env is not None else None,
+            overrides=_overrides(args.set), beamformer=args.beamformer)
+        for note in notes:
+            print(f"marl-isac evaluate: note: {note}", file=sys.stderr)
     else:
+        if args.env is None:
+            args.env = _DEFAULT_ENV
+        env = _make_env(args)
         uav = parse_policy(args.policy)
         policies = {a: uav for a in env.uav_agents}
         policies["bs_0"] = FixedBeam(args.bs_rho)
@@ -110,35 +121,47 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    from marl_isac.config import load_scenario
-    from marl_isac.train import open_run, parse_agent_args, start_run
+    from marl_isac.config import load_scenario, with_overrides
+    from marl_isac.train import ExpectedRun, open_run, parse_agent_args, start_run
 
-    opts = {"eval_every": args.eval_every, "eval_episodes": args.eval_episodes,
-            "checkpoint_every": args.checkpoint_every}
+    opts = {k: getattr(args, k) for k in ("eval_every", "eval_episodes", "checkpoint_every")
+            if getattr(args, k) is not None}
+    overrides = _overrides(args.set)
+    if args.resume and args.force:
+        raise ConfigError("--resume with --force: pick one (--resume continues the run, --force starts afresh)")
     if args.resume:
-        trainer = open_run(args.out, threads=args.threads)
+        # everything the run is comes from its checkpoint; explicit flags must agree with it
+        expect = ExpectedRun(
+            scenario=with_overrides(load_scenario(args.env), overrides) if args.env is not None else None,
+            overrides=overrides if args.env is None else None, beamformer=args.beamformer, seed=args.seed,
+            runs=args.runs, agent_args=parse_agent_args(args.agent) if args.agent else None)
+        trainer = open_run(args.out, expect=expect, threads=args.threads, **opts)
         print(f"resuming {args.out} at episode {trainer.episode}", file=sys.stderr)
     else:
-        scenario = load_scenario(args.env, **_overrides(args.set))
+        scenario = with_overrides(load_scenario(args.env if args.env is not None else _DEFAULT_ENV), overrides)
         agent_args = parse_agent_args(args.agent or ["uav=agents/sac.toml", "bs=agents/bs_fixed.toml"])
-        seeds = [scenario] * args.runs
-        trainer = start_run(args.out, seeds, args.beamformer, agent_args, args.seed, threads=args.threads, **opts)
-    recorder = _open_recorder(args.rerun)
-    try:
-        trainer.fit(args.episodes, progress=not args.no_progress,
-                    on_episode=recorder.on_episode if recorder is not None else None)
-        if recorder is not None and trainer.episode >= args.episodes:
-            from marl_isac.viz.rerun import record_evaluation_episode
+        trainer = start_run(args.out, [scenario] * (args.runs or 1), args.beamformer, agent_args, args.seed or 0,
+                            force=args.force, threads=args.threads, **opts)
+    with trainer:  # holds the run directory's lock until the command ends
+        for path in trainer.removed_temp_files:
+            print(f"marl-isac train: removed {path}, left by an interrupted save", file=sys.stderr)
+        recorder = _open_recorder(args.rerun)
+        try:
+            trainer.fit(args.episodes, progress=not args.no_progress,
+                        on_episode=recorder.on_episode if recorder is not None else None)
+            if recorder is not None and trainer.episode >= args.episodes:
+                from marl_isac.viz.rerun import record_evaluation_episode
 
-            record_evaluation_episode(recorder, trainer)
-    finally:
-        if recorder is not None:
-            recorder.close()
-            print(f"recorded training curves (and one evaluation episode) to {args.rerun}", file=sys.stderr)
-    if trainer.episode < args.episodes:
-        print(f"interrupted: checkpoint saved at episode {trainer.episode}; continue with --resume", file=sys.stderr)
-        return 0
-    crb = trainer.evaluate(args.eval_episodes)
+                record_evaluation_episode(recorder, trainer)
+        finally:
+            if recorder is not None:
+                recorder.close()
+                print(f"recorded training curves (and one evaluation episode) to {args.rerun}", file=sys.stderr)
+        if trainer.episode < args.episodes:
+            print(f"interrupted: checkpoint saved at episode {trainer.episode}; continue with --resume",
+                  file=sys.stderr)
+            return 0
+        crb = trainer.evaluate(trainer.eval_episodes)
     summary = {"out": str(args.out), "episodes": trainer.episode, "env_steps": trainer.env_steps,
                "eval_crb_time_avg": crb.tolist()}
     print(json.dumps(summary))
@@ -196,7 +219,11 @@ def build_parser() -> argparse.ArgumentParser:
     ev = sub.add_parser("evaluate", help="fly a scripted or trained policy through a scenario, print metrics")
     _add_env_args(ev)
     ev.add_argument("--policy", default="straight_line", help="'straight_line' or 'hover_at X,Y'")
-    ev.add_argument("--checkpoint", default=None, help="a training run directory (runs/NAME) to evaluate")
+    ev.add_argument("--checkpoint", default=None,
+                    help="a training run directory (runs/NAME) to evaluate, on its own scenario and beamformer "
+                         "unless --env/--set/--beamformer override them")
+    ev.add_argument("--run", type=_at_least(0), default=0, help="which run of a --checkpoint with --runs > 1")
+    ev.set_defaults(env=None)  # None: the checkpoint's scenario, else paper
     ev.add_argument("--bs-rho", type=float, default=1.0, help="BS beam parameter for bs.beam = 'param'")
     ev.add_argument("--episodes", type=_at_least(1), default=10)
     ev.add_argument("--json", action="store_true", help="print one JSON object")
@@ -209,12 +236,17 @@ def build_parser() -> argparse.ArgumentParser:
                     help="agent spec per group: uav (all UAVs, shared), uav_K, bs; "
                          "default: uav=agents/sac.toml, bs=agents/bs_fixed.toml")
     tr.add_argument("--episodes", type=_at_least(1), default=300, help="total training episodes")
-    tr.add_argument("--runs", type=_at_least(1), default=1, help="independent runs (seeds), one batched model")
-    tr.add_argument("--out", default="runs/default", help="run directory")
-    tr.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
-    tr.add_argument("--eval-every", type=_at_least(0), default=50, help="0: never")
-    tr.add_argument("--eval-episodes", type=_at_least(1), default=3)
-    tr.add_argument("--checkpoint-every", type=_at_least(0), default=25, help="0: only at the end")
+    tr.add_argument("--runs", type=_at_least(1), default=None,
+                    help="independent runs (seeds), one batched model (default 1)")
+    tr.add_argument("--out", default="runs/default", help="run directory (locked while training)")
+    tr.add_argument("--resume", action="store_true",
+                    help="continue the run in --out from its checkpoint; --env/--set/--seed/--runs/--agent/"
+                         "--beamformer, if given, must agree with the run")
+    tr.add_argument("--force", action="store_true", help="delete the run already in --out and start afresh")
+    tr.add_argument("--eval-every", type=_at_least(0), default=None, help="0: never (default 50)")
+    tr.add_argument("--eval-episodes", type=_at_least(1), default=None, help="(default 3)")
+    tr.add_argument("--checkpoint-every", type=_at_least(0), default=None, help="0: only at the end (default 25)")
+    tr.set_defaults(env=None, seed=None)  # None: not given (a fresh run uses paper and seed 0)
     tr.add_argument("--threads", type=_at_least(1), default=None, help="torch threads (default: torch's choice)")
     tr.add_argument("--no-progress", action="store_true")
     tr.add_argument("--rerun", default=None, metavar="PATH.rrd", help="record training curves to a Rerun file")

@@ -180,8 +180,8 @@ def train_task(scenarios: list[dict], beamformer: str, spec: str, seed: int, epi
         if [e.scenario for e in trainer.envs] != scen or trainer.envs[0].beamformer.name != beamformer:
             raise ValueError(f"{out_dir} holds a different training job: pick a new --out")
     else:
-        trainer = start_run(out_dir, scen, beamformer, {"uav": spec_path, "bs": "bs_fixed"}, seed,
-                            eval_every=0, checkpoint_every=max(episodes // 4, 1))
+        trainer = start_run(out_dir, scen, beamformer, {"uav": spec_path, "bs": "bs_fixed"}, seed, force=True,
+                            eval_every=0, checkpoint_every=max(episodes // 4, 1))  # force: no checkpoint to keep
     trainer.fit(episodes, progress=False)
     # training wall time: the per-episode times of the metrics (resumed jobs included)
     train_wall = float(sum({int(r["episode"]): float(r["wall_s"]) for r in trainer.metrics}.values()))
@@ -289,7 +289,7 @@ def record_reproduction(out: str | Path, path: str | Path) -> float:
     from marl_isac.train import open_run
     from marl_isac.viz.rerun import RerunRecorder, record_evaluation_episode
 
-    trainer = open_run(Path(out) / "runs" / "proposed")
+    trainer = open_run(Path(out) / "runs" / "proposed", lock=False)
     base = trainer.envs[0].scenario
     default_runs = {r for r, env in enumerate(trainer.envs) if env.scenario == base}
     with RerunRecorder(path) as rec:

@@ -1,18 +1,37 @@
 """The multi-agent training loop (Algorithm 2): one SAC learner per learning agent group, scripted policies for
 the rest, R independent runs (seeds or sweep points) trained in lockstep as one batched model.
 
-A run directory ``runs/NAME`` holds ``run.json`` (scenarios, agent specs, seed), ``metrics.csv`` (one row per
-episode and run) and ``checkpoint.pt`` (learners, optimisers, replay buffers, RNG states; written atomically), so
-``--resume`` continues exactly where training stopped.
+A run directory ``runs/NAME`` holds ``run.json`` (what the run is: its identity, see below), ``checkpoint.pt``
+(learners, optimisers, replay buffers, RNG states, the metric rows and the identity again; tensors plus JSON,
+written atomically and read without running any code, see :mod:`marl_isac.checkpoint`), ``metrics.csv`` (one
+row per episode and run, rewritten after each checkpoint) and ``.lock``. ``--resume`` continues exactly where
+training stopped.
+
+The *identity* of a run is every input that decides its numbers: the full resolved scenario of every run (as
+data, with a SHA-256 of it), the beamformer of every run, which agent follows which spec and every spec as data,
+the seed and the number of runs (plus, for information, the library version and the spec sources as given). A
+checkpoint whose identity differs from its directory's ``run.json``, or from what ``train --resume`` is told
+explicitly, is refused with an error naming the first field that differs.
+
+Every process that writes a run directory holds an exclusive ``fcntl.flock`` on ``RUN/.lock`` (:class:`RunLock`)
+for as long as its :class:`Trainer` lives; the OS drops it when the process dies, even by SIGKILL. Taking the
+lock also checks that the directory is writable and removes the temporary files of saves that a killed writer
+left behind. See ``docs/checkpoints.md``.
 """
 
 from __future__ import annotations
 
 import csv
+import fcntl
+import hashlib
+import io
 import json
+import math
+import os
 import signal
+import tempfile
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -20,17 +39,38 @@ from typing import Any
 import numpy as np
 import torch
 
+from marl_isac import __version__
+from marl_isac import checkpoint as ckpt
 from marl_isac.agents.policy import AgentContext
 from marl_isac.agents.replay import ReplayBuffer
-from marl_isac.agents.sac import AgentConfig, BatchedSAC, atomic_torch_save
-from marl_isac.agents.spec import AgentSpec, ScriptedSpec, load_agent_spec
-from marl_isac.config import Scenario, key_value_pairs, scenario_from_dict, scenario_to_dict
+from marl_isac.agents.sac import ACTION_KINDS, AgentConfig, BatchedSAC, SACConfig
+from marl_isac.agents.spec import SPEC_KINDS, AgentSpec, ScriptedSpec, load_agent_spec
+from marl_isac.checkpoint import CheckpointError
+from marl_isac.config import Scenario, key_value_pairs, scenario_from_dict, scenario_to_dict, with_overrides
 from marl_isac.envs.uav_isac import UavIsacEnv
 from marl_isac.errors import ConfigError
 
 METRIC_FIELDS = ("episode", "run", "reward", "crb_time_avg", "alpha", "critic_loss", "actor_loss", "alpha_loss",
                  "eval_crb_time_avg", "env_steps", "wall_s")
 EVAL_SEED_BASE = 1_000_000
+CHECKPOINT = "checkpoint.pt"
+RUN_JSON = "run.json"
+METRICS = "metrics.csv"
+LOCK = ".lock"
+#: The files that make a directory a run: ``train`` refuses to start in a directory holding any of them unless
+#: told ``--resume`` (continue) or ``--force`` (delete them, start afresh).
+RUN_FILES = (CHECKPOINT, METRICS, RUN_JSON)
+_PROBE = "write-probe"
+_LEGACY_TEMP = ("metrics.csv.tmp",)
+_RUN_FORMAT = "marl-isac-run"
+_TRAINER_OPTS = ("eval_every", "eval_episodes", "checkpoint_every")
+
+
+class RunDirError(ValueError):
+    """A run directory is locked by another process, already holds a run, holds none, or cannot be written.
+
+    The message is one line naming the directory (or file) and what to do.
+    """
 
 
 def episode_seed(seed: int, run: int, episode: int) -> int:
@@ -61,14 +101,16 @@ def parse_agent_args(items: Sequence[str]) -> dict[str, str]:
     return dict(key_value_pairs(items, "--agent", "GROUP=SPEC, e.g. uav=agents/sac.toml"))
 
 
-def assign_specs(env: UavIsacEnv, agent_args: Mapping[str, str]) -> dict[str, tuple[str, str]]:
-    """For every agent, the (group name, spec path) it follows. ``uav`` covers all UAVs (shared parameters),
-    ``uav_k`` one UAV, ``bs``/``bs_0`` the BS. Defaults: UAVs fly straight, the BS holds its fixed beam."""
+def assign_specs(env: UavIsacEnv, agent_args: Mapping[str, str | AgentSpec]
+                 ) -> dict[str, tuple[str, str | AgentSpec]]:
+    """For every agent, the (group name, spec path or spec) it follows. ``uav`` covers all UAVs (shared
+    parameters), ``uav_k`` one UAV, ``bs``/``bs_0`` the BS. Defaults: UAVs fly straight, the BS holds its fixed
+    beam."""
     known = set(env.possible_agents) | {"uav", "bs"}
     unknown = sorted(set(agent_args) - known)
     if unknown:
         raise ConfigError(f"--agent {unknown[0]}=...: unknown agent group; use one of {sorted(known)}")
-    out: dict[str, tuple[str, str]] = {}
+    out: dict[str, tuple[str, str | AgentSpec]] = {}
     for a in env.uav_agents:
         if a in agent_args:
             out[a] = (a, agent_args[a])
@@ -79,13 +121,334 @@ def assign_specs(env: UavIsacEnv, agent_args: Mapping[str, str]) -> dict[str, tu
     return out
 
 
+def _load_spec(source: str | os.PathLike[str] | AgentSpec) -> AgentSpec:
+    return source if isinstance(source, (AgentConfig, ScriptedSpec)) else load_agent_spec(source)
+
+
+def spec_to_dict(spec: AgentSpec) -> dict[str, Any]:
+    """An agent spec as data (the TOML file's content, resolved: every SAC field present)."""
+    if isinstance(spec, ScriptedSpec):
+        return {"kind": spec.kind, **json.loads(json.dumps(spec.params))}
+    return {"kind": spec.kind, "action": spec.action, "sac": spec.sac.to_dict()}
+
+
+def spec_from_dict(data: Any, where: str) -> AgentSpec:
+    """Inverse of :func:`spec_to_dict`, validated (SAC fields by :class:`SACConfig`, scripted parameters by the
+    policy's constructor).
+
+    Raises:
+        ValueError: not a spec, unknown kind or key, or a value out of range (the message starts with ``where``).
+    """
+    if not isinstance(data, Mapping) or not isinstance(data.get("kind"), str):
+        raise ValueError(f"{where}: expected a spec table with a string 'kind'")
+    kind = data["kind"]
+    if kind not in SPEC_KINDS:
+        raise ValueError(f"{where}.kind = {kind!r}: must be one of {list(SPEC_KINDS)}")
+    if kind == "sac":
+        unknown = sorted(set(data) - {"kind", "action", "sac"})
+        if unknown:
+            raise ValueError(f"{where}: unknown key(s) {unknown} for kind = 'sac'")
+        if data.get("action") not in ACTION_KINDS:
+            raise ValueError(f"{where}.action = {data.get('action')!r}: must be one of {list(ACTION_KINDS)}")
+        try:
+            return AgentConfig(kind="sac", action=data["action"], sac=SACConfig.from_mapping(data.get("sac", {})))
+        except ConfigError as exc:
+            raise ValueError(f"{where}: {exc}") from None
+    spec = ScriptedSpec(kind, {k: v for k, v in data.items() if k != "kind"})
+    try:
+        spec.build()
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{where}: {exc}") from None
+    return spec
+
+
+def scenario_sha256(scenario: Scenario | Mapping[str, Any]) -> str:
+    """SHA-256 of a scenario's data (:func:`~marl_isac.config.scenario_to_dict`, canonical JSON)."""
+    d = scenario_to_dict(scenario) if isinstance(scenario, Scenario) else scenario
+    text = json.dumps(d, sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _leaves(x: Any, prefix: str = "") -> Iterator[tuple[str, Any]]:
+    """(dotted key, value) of every leaf of nested mappings and lists of mappings (lists of scalars are leaves)."""
+    if isinstance(x, Mapping):
+        for k, v in x.items():
+            yield from _leaves(v, f"{prefix}.{k}" if prefix else str(k))
+    elif isinstance(x, list) and any(isinstance(v, (Mapping, list)) for v in x):
+        for i, v in enumerate(x):
+            yield from _leaves(v, f"{prefix}.{i}" if prefix else str(i))
+    else:
+        yield prefix, x
+
+
+def first_difference(ours: Any, theirs: Any, ours_name: str = "in the run", theirs_name: str = "given") -> str | None:
+    """``"KEY = A in the run, B given"`` for the first leaf where two nested structures differ, or None."""
+    a, b = dict(_leaves(ours)), dict(_leaves(theirs))
+    for key in [*a, *(k for k in b if k not in a)]:
+        va, vb = a.get(key, "(absent)"), b.get(key, "(absent)")
+        if va != vb:
+            return f"{key or 'value'} = {va!r} {ours_name}, {vb!r} {theirs_name}"
+    return None
+
+
+# ----------------------------------------------------------------------------------------------- identity
+@dataclass(frozen=True)
+class RunIdentity:
+    """What a run is (see the module docstring): enough to rebuild its :class:`Trainer` and to tell it apart.
+
+    Attributes:
+        scenarios: the resolved scenario of every run, ``(R,)``.
+        beamformers: the beamformer name of every run, ``(R,)``.
+        agents: agent name -> the group whose policy it follows.
+        specs: group -> its agent spec.
+        seed: the user seed.
+        sources: the ``--agent`` arguments as given (information only: the specs are what counts).
+        version: the marl-isac version that wrote it (information only).
+    """
+
+    scenarios: tuple[Scenario, ...]
+    beamformers: tuple[str, ...]
+    agents: dict[str, str]
+    specs: dict[str, AgentSpec]
+    seed: int
+    sources: dict[str, str] = field(default_factory=dict)
+    version: str = __version__
+
+    @property
+    def runs(self) -> int:
+        """The number of runs R."""
+        return len(self.scenarios)
+
+    def comparable(self) -> dict[str, Any]:
+        """The fields that must agree between two descriptions of one run, as data."""
+        return {"scenarios": [scenario_to_dict(s) for s in self.scenarios], "runs": self.runs,
+                "beamformers": list(self.beamformers), "seed": self.seed, "agents": dict(self.agents),
+                "specs": {g: spec_to_dict(s) for g, s in self.specs.items()}}
+
+    def describe(self) -> str:
+        """One line: the scenarios (name and SHA-256 prefix), beamformers, seed and runs."""
+        names = sorted({f"{s.name!r} (sha256 {scenario_sha256(s)[:12]})" for s in self.scenarios})
+        return (f"scenario {', '.join(names)}, beamformer {', '.join(sorted(set(self.beamformers)))}, "
+                f"seed {self.seed}, {self.runs} run(s)")
+
+    def to_dict(self) -> dict[str, Any]:
+        """As JSON-able data (with each scenario's SHA-256 and the library version)."""
+        scen = [scenario_to_dict(s) for s in self.scenarios]
+        return {"library": "marl-isac", "version": self.version, "seed": self.seed, "runs": self.runs,
+                "scenarios": scen, "scenario_sha256": [scenario_sha256(d) for d in scen],
+                "beamformers": list(self.beamformers), "agents": dict(self.agents),
+                "specs": {g: spec_to_dict(s) for g, s in self.specs.items()}, "sources": dict(self.sources)}
+
+    @classmethod
+    def from_dict(cls, data: Any, where: str) -> RunIdentity:
+        """Inverse of :meth:`to_dict`, validated; each scenario's stored SHA-256 must match its data.
+
+        Raises:
+            ValueError: a missing or malformed field, an invalid scenario or spec, or a hash that does not match.
+        """
+        w = f"{where}: identity"
+        runs = ckpt.get(data, "runs", int, w)
+        seed = ckpt.get(data, "seed", int, w)
+        version = ckpt.get(data, "version", str, w)
+        scen = ckpt.get_list(data, "scenarios", runs, w)
+        hashes = ckpt.get_list(data, "scenario_sha256", runs, w)
+        beamformers = ckpt.get_list(data, "beamformers", runs, w)
+        scenarios = []
+        for r, (d, h) in enumerate(zip(scen, hashes, strict=True)):
+            if not isinstance(d, dict):
+                raise ValueError(f"{w}.scenarios.{r}: expected a scenario table")
+            try:
+                digest = scenario_sha256(d)
+            except (TypeError, ValueError):
+                raise ValueError(f"{w}.scenarios.{r}: not JSON data") from None
+            if digest != h:
+                raise ValueError(f"{w}.scenarios.{r}: its data does not match its scenario_sha256 {str(h)[:12]}... "
+                                 f"(edited or corrupt)")
+            try:
+                scenarios.append(scenario_from_dict(d))
+            except ConfigError as exc:
+                raise ValueError(f"{w}.scenarios.{r}: {exc}") from None
+        if not all(isinstance(b, str) for b in beamformers):
+            raise ValueError(f"{w}.beamformers: expected {runs} beamformer names")
+        agents = ckpt.get(data, "agents", dict, w)
+        specs_data = ckpt.get(data, "specs", dict, w)
+        if not all(isinstance(g, str) and g in specs_data for g in agents.values()):
+            raise ValueError(f"{w}.agents: every agent must follow a group of 'specs' {sorted(specs_data)}")
+        specs = {g: spec_from_dict(d, f"{w}.specs.{g}") for g, d in specs_data.items()}
+        sources = ckpt.get(data, "sources", dict, w)
+        return cls(tuple(scenarios), tuple(beamformers), dict(agents), specs, seed,
+                   {str(k): str(v) for k, v in sources.items()}, version)
+
+    def difference(self, other: RunIdentity, ours: str, theirs: str) -> str | None:
+        """The first field where two identities differ (see :func:`first_difference`), or None."""
+        return first_difference(self.comparable(), other.comparable(), ours, theirs)
+
+
+@dataclass(frozen=True)
+class ExpectedRun:
+    """What ``train --resume`` was told explicitly; every given field must agree with the run's identity.
+
+    Attributes:
+        scenario: ``--env`` (with ``--set`` applied): every run's scenario must equal it.
+        overrides: ``--set`` without ``--env``: applying them to every run's scenario must change nothing.
+        beamformer: ``--beamformer``.
+        seed: ``--seed``.
+        runs: ``--runs``.
+        agent_args: ``--agent`` (group -> spec path): every agent must follow an equal spec in the same grouping.
+    """
+
+    scenario: Scenario | None = None
+    overrides: Mapping[str, Any] | None = None
+    beamformer: str | None = None
+    seed: int | None = None
+    runs: int | None = None
+    agent_args: Mapping[str, str] | None = None
+
+
+def _check_expected(identity: RunIdentity, expect: ExpectedRun, out: Path) -> None:
+    """Refuse (ConfigError naming the flag and the first difference) what conflicts with the run's identity."""
+    hint = f"drop it to resume {out}, or train into a new --out"
+    if expect.runs is not None and expect.runs != identity.runs:
+        raise ConfigError(f"--runs {expect.runs}: the run in {out} has {identity.runs} run(s); {hint}")
+    if expect.seed is not None and expect.seed != identity.seed:
+        raise ConfigError(f"--seed {expect.seed}: the run in {out} was trained with seed {identity.seed}; {hint}")
+    if expect.beamformer is not None:
+        for r, bf in enumerate(identity.beamformers):
+            if bf != expect.beamformer:
+                raise ConfigError(f"--beamformer {expect.beamformer}: run {r} in {out} was trained with {bf!r}; "
+                                  f"{hint}")
+    for r, s in enumerate(identity.scenarios):
+        given = expect.scenario
+        flag = "--env/--set" if given is not None else "--set"
+        if given is None and expect.overrides:
+            given = with_overrides(s, expect.overrides)
+        if given is None:
+            continue
+        diff = first_difference(scenario_to_dict(s), scenario_to_dict(given))
+        if diff is not None:
+            raise ConfigError(
+                f"{flag}: run {r} in {out} was trained on scenario {s.name!r} (sha256 {scenario_sha256(s)[:12]}), "
+                f"the given scenario is {given.name!r} ({scenario_sha256(given)[:12]}): {diff}; {hint}")
+
+
+def _check_agents(trainer: Trainer, agent_args: Mapping[str, str], out: Path) -> None:
+    """Refuse ``--agent`` arguments that give any agent another spec or grouping than the run's."""
+    given = assign_specs(trainer.envs[0], agent_args)
+    loaded: dict[str, AgentSpec] = {}
+    for agent, (group, source) in given.items():
+        spec = loaded.setdefault(group, _load_spec(source))
+        ours_group = trainer.assignment[agent][0]
+        if group != ours_group:
+            raise ConfigError(f"--agent: {agent} follows group {ours_group!r} in the run in {out}, {group!r} as "
+                              f"given; drop --agent to resume, or train into a new --out")
+        diff = first_difference(spec_to_dict(trainer.specs[ours_group]), spec_to_dict(spec))
+        if diff is not None:
+            raise ConfigError(f"--agent: the spec of {group!r} differs from the run's in {out}: {diff}; drop "
+                              f"--agent to resume, or train into a new --out")
+
+
+# ----------------------------------------------------------------------------------------------- run-directory lock
+class RunLock:
+    """An exclusive ``fcntl.flock`` on ``RUN/.lock`` (the file holds the owner's pid, for messages).
+
+    Held until :meth:`release` or until this object is collected; the OS releases it when the process ends, even
+    by SIGKILL, so a dead owner never blocks a directory. The lock file itself is never removed (removing it
+    would let two processes lock two different files). Use :meth:`acquire`.
+    """
+
+    def __init__(self, directory: Path, fd: int, removed: list[Path]) -> None:
+        self.directory = directory
+        self._fd: int | None = fd
+        #: Temporary files of interrupted saves removed when the lock was taken.
+        self.removed = removed
+
+    @classmethod
+    def acquire(cls, directory: str | os.PathLike[str]) -> RunLock:
+        """Create ``directory`` if needed, lock it, check that it is writable, remove stale temporary files.
+
+        Raises:
+            RunDirError: the directory cannot be created or written, or another process (or another open
+                Trainer of this process) holds its lock. One line naming the directory.
+        """
+        d = Path(directory)
+        try:
+            d.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise RunDirError(f"{d}: cannot create the run directory ({exc.strerror or exc})") from None
+        lock_path = d / LOCK
+        try:
+            fd = os.open(lock_path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+        except OSError as exc:
+            raise RunDirError(f"{d}: not writable, cannot open its lock file {lock_path} "
+                              f"({exc.strerror or exc})") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = _lock_holder(fd)
+            os.close(fd)
+            who = "this process: close its other Trainer first" if holder == str(os.getpid()) else f"pid {holder}"
+            raise RunDirError(f"{d} is in use by another training ({who}; lock {lock_path}): wait for it to end, "
+                              f"or pick another --out") from None
+        except OSError as exc:
+            os.close(fd)
+            raise RunDirError(f"{d}: cannot lock {lock_path} ({exc.strerror or exc})") from None
+        lock = cls(d, fd, [])
+        try:
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        except OSError:
+            pass  # the pid is only for messages
+        try:
+            probe_fd, probe = tempfile.mkstemp(prefix=f".{_PROBE}.", suffix=".tmp", dir=d)
+            os.close(probe_fd)
+            os.unlink(probe)
+        except OSError as exc:
+            lock.release()
+            raise RunDirError(f"{d}: not writable ({exc.strerror or exc}); a run directory must hold its "
+                              f"checkpoint") from None
+        lock.removed = ckpt.remove_stale_temp_files(d, (*RUN_FILES, _PROBE))
+        for name in _LEGACY_TEMP:
+            if (d / name).exists():
+                (d / name).unlink()
+                lock.removed.append(d / name)
+        return lock
+
+    @property
+    def held(self) -> bool:
+        """Whether this object still holds the lock."""
+        return self._fd is not None
+
+    def release(self) -> None:
+        """Release the lock (idempotent)."""
+        if self._fd is not None:
+            fd, self._fd = self._fd, None
+            os.close(fd)  # closing the only descriptor of the open file drops the flock
+
+    def __del__(self) -> None:
+        self.release()
+
+
+def _lock_holder(fd: int) -> str:
+    try:
+        text = os.pread(fd, 32, 0).decode(errors="replace").strip()
+    except OSError:
+        text = ""
+    return text if text.isdigit() else "unknown"
+
+
+# ----------------------------------------------------------------------------------------------- trainer
 class Trainer:
-    """Trains every learning group of R environments (one per run) in lockstep; see the module docstring."""
+    """Trains every learning group of R environments (one per run) in lockstep; see the module docstring.
+
+    With ``out_dir``, checkpoints go there, under the directory's lock (taken at the first save if
+    :func:`start_run` / :func:`open_run` did not already); :meth:`close` (or leaving a ``with`` block) releases it.
+    ``agent_args`` maps groups to spec paths, names or :data:`~marl_isac.agents.spec.AgentSpec` objects.
+    """
 
     def __init__(
         self,
         envs: Sequence[UavIsacEnv],
-        agent_args: Mapping[str, str],
+        agent_args: Mapping[str, str | AgentSpec],
         seed: int = 0,
         out_dir: str | Path | None = None,
         eval_every: int = 50,
@@ -95,14 +458,21 @@ class Trainer:
     ) -> None:
         if not envs:
             raise ValueError("Trainer needs at least one environment (one per run)")
+        for name, value, lo in (("seed", seed, 0), ("eval_every", eval_every, 0), ("eval_episodes", eval_episodes, 1),
+                                ("checkpoint_every", checkpoint_every, 0)):
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < lo:
+                raise ConfigError(f"{name} = {value!r}: must be an integer >= {lo}")
         self.envs = list(envs)
         self.n_runs = len(self.envs)
-        self.seed = seed
+        self.seed = int(seed)
         self.out_dir = Path(out_dir) if out_dir is not None else None
-        self.eval_every = eval_every
-        self.eval_episodes = eval_episodes
-        self.checkpoint_every = checkpoint_every
+        self.eval_every = int(eval_every)
+        self.eval_episodes = int(eval_episodes)
+        self.checkpoint_every = int(checkpoint_every)
         self.agent_args = dict(agent_args)
+        #: the ``--agent`` arguments as given (information stored with the identity)
+        self.agent_sources = {k: v if isinstance(v, str) else (str(v) if isinstance(v, os.PathLike) else "inline")
+                              for k, v in agent_args.items()}
         if threads is not None:
             if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
                 raise ConfigError(f"threads = {threads!r}: must be an integer >= 1")
@@ -117,12 +487,13 @@ class Trainer:
             ):
                 raise ValueError("all runs of one Trainer need the same agents and space shapes")
         self.assignment = assign_specs(env0, agent_args)
-        specs: dict[str, AgentSpec] = {}
-        for group, path in self.assignment.values():
-            specs.setdefault(group, load_agent_spec(path))
+        self.specs: dict[str, AgentSpec] = {}
+        for group, source in self.assignment.values():
+            if group not in self.specs:
+                self.specs[group] = _load_spec(source)
         self.scripted: dict[str, Any] = {}
         self.groups: list[Group] = []
-        for gi, (group, spec) in enumerate(specs.items()):
+        for gi, (group, spec) in enumerate(self.specs.items()):
             members = [a for a, (g, _) in self.assignment.items() if g == group]
             if isinstance(spec, ScriptedSpec):
                 for a in members:
@@ -135,13 +506,17 @@ class Trainer:
                     f"--agent {group}: spec action = {spec.action!r} needs a {want}-D action, but the environment's "
                     f"{members[0]} has {space.shape[0]} (velocity_power needs --beamformer mrt_power)")
             learner = BatchedSAC(env0.observation_space(members[0]).shape[0], space.shape[0], self.n_runs, spec.sac,
-                                 seed=seed * 1000 + gi)
+                                 seed=self.seed * 1000 + gi)
             self.groups.append(Group(group, members, spec, learner, learner.make_buffer(),
                                      space.low.astype(float), space.high.astype(float)))
         self.episode = 0
         self.env_steps = 0
         self.metrics: list[dict[str, Any]] = []
         self._stop = False
+        self._lock: RunLock | None = None
+        self._saved_episode: int | None = None
+        #: temporary files of interrupted saves that opening the run directory removed
+        self.removed_temp_files: list[Path] = []
 
     # ------------------------------------------------------------------------------------------- acting
     def _act(self, obs: list[dict[str, np.ndarray]], explore: bool, deterministic: bool
@@ -226,6 +601,22 @@ class Trainer:
         return crbs.mean(axis=1)
 
     # ------------------------------------------------------------------------------------------- persistence
+    def identity(self) -> RunIdentity:
+        """What this trainer is (see the module docstring)."""
+        beamformers = []
+        for r, env in enumerate(self.envs):
+            name = getattr(env.beamformer, "name", None)
+            if not isinstance(name, str):
+                raise ValueError(f"run {r}: a beamformer without a name cannot be stored in a run's identity")
+            beamformers.append(name)
+        return RunIdentity(tuple(e.scenario for e in self.envs), tuple(beamformers),
+                           {a: g for a, (g, _) in self.assignment.items()}, dict(self.specs), self.seed,
+                           dict(self.agent_sources))
+
+    def options(self) -> dict[str, int]:
+        """The evaluation and checkpoint schedule (stored with the run; not part of its identity)."""
+        return {k: getattr(self, k) for k in _TRAINER_OPTS}
+
     def state_dict(self) -> dict[str, Any]:
         """Learners, buffers and counters: enough to continue bit-identically at an episode boundary."""
         return {"episode": self.episode, "env_steps": self.env_steps, "seed": self.seed,
@@ -233,19 +624,91 @@ class Trainer:
                            for g in self.groups}}
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
-        """Restore :meth:`state_dict`."""
-        self.episode = int(state["episode"])
-        self.env_steps = int(state["env_steps"])
+        """Restore :meth:`state_dict`.
+
+        Raises:
+            ValueError: a missing, malformed or mismatching entry (the message names it).
+        """
+        episode = ckpt.get(state, "episode", int, "state")
+        env_steps = ckpt.get(state, "env_steps", int, "state")
+        if episode < 0 or env_steps < 0 or env_steps > episode * self.envs[0].n_slots:
+            raise ValueError(f"state: episode = {episode}, env_steps = {env_steps}: must be >= 0, with at most "
+                             f"{self.envs[0].n_slots} steps per episode")
+        if ckpt.get(state, "seed", int, "state") != self.seed:
+            raise ValueError(f"state.seed = {state['seed']}: the run's seed is {self.seed}")
+        groups = ckpt.get(state, "groups", Mapping, "state")
+        if sorted(groups) != sorted(g.name for g in self.groups):
+            raise ValueError(f"state.groups: {sorted(groups)}, the run's learning groups are "
+                             f"{sorted(g.name for g in self.groups)}")
         for g in self.groups:
-            g.learner.load_state_dict(state["groups"][g.name]["learner"])
-            g.buffer.load_state_dict(state["groups"][g.name]["buffer"])
+            st = ckpt.get(groups, g.name, Mapping, "state.groups")
+            for what, obj in (("learner", g.learner), ("buffer", g.buffer)):
+                try:
+                    obj.load_state_dict(ckpt.get(st, what, Mapping, f"state.groups.{g.name}"))
+                except ValueError as exc:
+                    raise ValueError(f"state.groups.{g.name}.{exc}") from None
+        self.episode = episode
+        self.env_steps = env_steps
+
+    def checkpoint_state(self) -> dict[str, Any]:
+        """The content of ``checkpoint.pt``: identity, schedule, :meth:`state_dict` and the metric rows
+        (a float64 tensor, one column per :data:`METRIC_FIELDS` entry, NaN for a blank)."""
+        rows = torch.tensor([[_metric_number(row.get(k)) for k in METRIC_FIELDS] for row in self.metrics],
+                            dtype=torch.float64).reshape(len(self.metrics), len(METRIC_FIELDS))
+        return {"identity": self.identity().to_dict(), "trainer": self.options(), "state": self.state_dict(),
+                "metrics": {"fields": list(METRIC_FIELDS), "rows": rows}}
+
+    def load_checkpoint_state(self, state: Mapping[str, Any]) -> None:
+        """Restore :meth:`checkpoint_state` (the identity is checked by :func:`open_run`, not here).
+
+        Raises:
+            ValueError: a missing, malformed or mismatching entry.
+        """
+        self.load_state_dict(ckpt.get(state, "state", Mapping, "checkpoint"))
+        m = ckpt.get(state, "metrics", Mapping, "checkpoint")
+        fields = ckpt.get(m, "fields", list, "metrics")
+        rows = ckpt.get(m, "rows", torch.Tensor, "metrics")
+        if fields != list(METRIC_FIELDS) or rows.dtype != torch.float64 or rows.ndim != 2 \
+                or rows.shape[1] != len(METRIC_FIELDS):
+            raise ValueError(f"metrics: expected a float64 tensor (rows, {len(METRIC_FIELDS)}) with columns "
+                             f"{list(METRIC_FIELDS)}")
+        metrics = [_metric_row(values) for values in rows.tolist()]
+        if any(not isinstance(r["episode"], int) or not 1 <= r["episode"] <= self.episode for r in metrics):
+            raise ValueError(f"metrics: rows must have episodes in [1, {self.episode}]")
+        self.metrics = metrics
 
     def save_checkpoint(self) -> None:
-        """Write ``checkpoint.pt`` atomically and rewrite ``metrics.csv`` up to this episode."""
+        """Write ``checkpoint.pt`` atomically, then ``metrics.csv`` (its rows are also in the checkpoint).
+
+        Raises:
+            RunDirError: the directory is locked by another process, or a write failed (disk full, ...): the
+                previous checkpoint is then intact.
+        """
         if self.out_dir is None:
             return
-        atomic_torch_save(self.state_dict(), self.out_dir / "checkpoint.pt")
-        write_metrics(self.out_dir / "metrics.csv", self.metrics)
+        if self._lock is None or not self._lock.held:
+            self._lock = RunLock.acquire(self.out_dir)
+        for path, write in ((self.out_dir / CHECKPOINT,
+                             lambda p: ckpt.write_checkpoint(p, "trainer", self.checkpoint_state())),
+                            (self.out_dir / METRICS, lambda p: write_metrics(p, self.metrics))):
+            try:
+                write(path)
+            except OSError as exc:
+                raise RunDirError(f"{path}: cannot write ({exc.strerror or exc}); the previous file is intact "
+                                  f"and training stopped at episode {self.episode}") from None
+        self._saved_episode = self.episode
+
+    def close(self) -> None:
+        """Release the run directory's lock (the trainer stays usable in memory; saving again re-locks)."""
+        if self._lock is not None:
+            self._lock.release()
+            self._lock = None
+
+    def __enter__(self) -> Trainer:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
     def policies(self, run: int = 0) -> dict[str, Any]:
         """Deterministic per-agent policies of one run, for :func:`marl_isac.evaluate.evaluate`."""
@@ -295,7 +758,8 @@ class Trainer:
                 signal.signal(signal.SIGINT, previous)
             except ValueError:
                 pass
-        self.save_checkpoint()
+        if self._saved_episode != self.episode:
+            self.save_checkpoint()
 
 
 class LearnedPolicy:
@@ -314,15 +778,31 @@ class LearnedPolicy:
         return self.group.to_env(a)
 
 
+def _metric_number(v: Any) -> float:
+    return math.nan if v is None or v == "" else float(v)
+
+
+def _metric_row(values: Sequence[float]) -> dict[str, Any]:
+    """A metric row from its checkpoint numbers (NaN -> blank, counters as ints)."""
+    row: dict[str, Any] = {}
+    for k, v in zip(METRIC_FIELDS, values, strict=True):
+        if math.isnan(v):
+            row[k] = ""
+        elif k in ("episode", "run", "env_steps"):
+            row[k] = int(v) if v.is_integer() else v
+        else:
+            row[k] = v
+    return row
+
+
 def write_metrics(path: Path, rows: Sequence[Mapping[str, Any]]) -> None:
-    """Write the metric rows as CSV (through a temporary file, then rename)."""
-    tmp = path.with_suffix(".csv.tmp")
-    with tmp.open("w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=METRIC_FIELDS)
-        w.writeheader()
-        for row in rows:
-            w.writerow({k: row.get(k, "") for k in METRIC_FIELDS})
-    tmp.replace(path)
+    """Write the metric rows as CSV, atomically (see :func:`marl_isac.checkpoint.atomic_write`)."""
+    text = io.StringIO(newline="")
+    w = csv.DictWriter(text, fieldnames=METRIC_FIELDS)
+    w.writeheader()
+    for row in rows:
+        w.writerow({k: row.get(k, "") for k in METRIC_FIELDS})
+    ckpt.atomic_write(path, lambda fh: fh.write(text.getvalue().encode()))
 
 
 def read_metrics(path: str | Path) -> list[dict[str, Any]]:
@@ -337,61 +817,200 @@ def read_metrics(path: str | Path) -> list[dict[str, Any]]:
 
 
 # ----------------------------------------------------------------------------------------------- run directories
-def make_envs(scenarios: Sequence[Scenario], beamformer: str | None) -> list[UavIsacEnv]:
-    """One environment per run."""
-    return [UavIsacEnv(s, beamformer=beamformer) for s in scenarios]
+def make_envs(scenarios: Sequence[Scenario], beamformer: str | Sequence[str] | None) -> list[UavIsacEnv]:
+    """One environment per run (``beamformer``: one name for all runs, or one per run)."""
+    bfs = [beamformer] * len(scenarios) if beamformer is None or isinstance(beamformer, str) else list(beamformer)
+    if len(bfs) != len(scenarios):
+        raise ValueError(f"{len(bfs)} beamformers for {len(scenarios)} runs")
+    return [UavIsacEnv(s, beamformer=bf) for s, bf in zip(scenarios, bfs, strict=True)]
+
+
+def _run_description(trainer: Trainer) -> dict[str, Any]:
+    """The content of ``run.json``."""
+    return {"format": _RUN_FORMAT, "version": ckpt.VERSION, "identity": trainer.identity().to_dict(),
+            "trainer": trainer.options()}
+
+
+def _write_json(path: Path, data: Any) -> None:
+    text = json.dumps(data, indent=1, allow_nan=False) + "\n"
+    try:
+        ckpt.atomic_write(path, lambda fh: fh.write(text.encode()))
+    except OSError as exc:
+        raise RunDirError(f"{path}: cannot write ({exc.strerror or exc})") from None
 
 
 def start_run(out_dir: str | Path, scenarios: Sequence[Scenario], beamformer: str | None,
-              agent_args: Mapping[str, str], seed: int, **kwargs: Any) -> Trainer:
-    """A new run directory (refuses to overwrite an existing checkpoint) and its trainer."""
+              agent_args: Mapping[str, str | AgentSpec], seed: int, *, force: bool = False,
+              **kwargs: Any) -> Trainer:
+    """A new run in ``out_dir`` and its trainer, holding the directory's lock.
+
+    The trainer is built first (so bad specs fail before anything is written); then the directory is created,
+    locked and checked writable. A directory that already holds a run (any of :data:`RUN_FILES`) is refused
+    unless ``force``, which deletes those files (nothing else) and starts afresh.
+
+    Raises:
+        RunDirError: locked by another process, not writable, or already holding a run (without ``force``).
+    """
     out = Path(out_dir)
-    if (out / "checkpoint.pt").exists():
-        raise FileExistsError(f"{out}/checkpoint.pt exists: pass --resume to continue it, or pick another --out")
-    out.mkdir(parents=True, exist_ok=True)
     trainer = Trainer(make_envs(scenarios, beamformer), agent_args, seed=seed, out_dir=out, **kwargs)
-    specs = {g: Path(p).read_text() if Path(p).exists() else p for g, p in agent_args.items()}
-    meta = {"scenarios": [scenario_to_dict(s) for s in scenarios], "beamformer": beamformer,
-            "agent_args": dict(agent_args), "agent_specs": specs, "seed": seed,
-            "trainer": {k: v for k, v in kwargs.items() if k != "threads"}}
-    (out / "run.json").write_text(json.dumps(meta, indent=1, default=str))
+    try:
+        trainer._lock = lock = RunLock.acquire(out)
+        trainer.removed_temp_files = list(lock.removed)
+        existing = [name for name in RUN_FILES if (out / name).exists()]
+        if existing and not force:
+            raise RunDirError(f"{out} already holds a run ({', '.join(existing)}): pass --resume to continue it, "
+                              f"--force to delete it and start afresh, or pick another --out")
+        for name in existing:
+            (out / name).unlink()
+        _write_json(out / RUN_JSON, _run_description(trainer))
+    except BaseException:
+        trainer.close()
+        raise
     return trainer
 
 
-def open_run(out_dir: str | Path, **kwargs: Any) -> Trainer:
-    """Rebuild the trainer of an existing run directory and load its checkpoint."""
+def _read_run_json(path: Path) -> dict[str, Any]:
+    try:
+        data = json.loads(path.read_text(), parse_constant=ckpt._reject_constant)
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError) as exc:
+        raise RunDirError(f"{path}: unreadable run description ({type(exc).__name__})") from None
+    if not isinstance(data, dict) or data.get("format") != _RUN_FORMAT or data.get("version") != ckpt.VERSION:
+        raise RunDirError(f"{path}: not a run description of this marl-isac (format {_RUN_FORMAT!r} version "
+                          f"{ckpt.VERSION}); it may come from an older version: train into a new --out")
+    return data
+
+
+def _options(data: Any, where: str) -> dict[str, int]:
+    opts = ckpt.get(data, "trainer", Mapping, where)
+    return {k: ckpt.get(opts, k, int, f"{where}.trainer") for k in _TRAINER_OPTS}
+
+
+def open_run(out_dir: str | Path, *, lock: bool = True, require_checkpoint: bool = False,
+             expect: ExpectedRun | None = None, **kwargs: Any) -> Trainer:
+    """Rebuild the trainer of an existing run directory from its identity and load its checkpoint.
+
+    Args:
+        out_dir: the run directory.
+        lock: take the directory's lock (to train on; also checks that it is writable and removes stale
+            temporary files). Readers (``evaluate``) pass False: a checkpoint is replaced atomically, so reading
+            one while another process trains is safe.
+        require_checkpoint: refuse a run that has not saved a checkpoint yet (else it starts at episode 0).
+        expect: explicit ``train --resume`` arguments, each of which must agree with the run's identity.
+        kwargs: trainer options (``eval_every``, ``eval_episodes``, ``checkpoint_every``, ``threads``) that
+            replace the run's.
+
+    Raises:
+        RunDirError: no such run, locked, not writable.
+        CheckpointError: unreadable or tampered checkpoint, or one that belongs to another run than ``run.json``.
+        ConfigError: ``expect`` conflicts with the run (the message names the flag and the first difference).
+    """
     out = Path(out_dir)
-    meta_path = out / "run.json"
-    if not meta_path.exists():
-        raise FileNotFoundError(f"{out}: not a training run directory (no run.json)")
-    meta = json.loads(meta_path.read_text())
-    scenarios = [scenario_from_dict(d) for d in meta["scenarios"]]
-    opts = {**meta.get("trainer", {}), **kwargs}
-    trainer = Trainer(make_envs(scenarios, meta["beamformer"]), meta["agent_args"], seed=meta["seed"],
-                      out_dir=out, **opts)
-    ckpt = out / "checkpoint.pt"
-    if ckpt.exists():
-        trainer.load_state_dict(torch.load(ckpt, weights_only=False))
-        if (out / "metrics.csv").exists():
-            rows = read_metrics(out / "metrics.csv")
-            trainer.metrics = [r for r in rows if r["episode"] is not None and r["episode"] <= trainer.episode]
+    if not out.is_dir():
+        raise RunDirError(f"{out}: no such run directory")
+    held = RunLock.acquire(out) if lock else None
+    try:
+        trainer = _open(out, require_checkpoint, expect, kwargs)
+    except BaseException:
+        if held is not None:
+            held.release()
+        raise
+    trainer._lock = held
+    trainer.removed_temp_files = list(held.removed) if held is not None else []
     return trainer
 
 
-def load_policies(run_dir: str | Path, env: UavIsacEnv | None = None, run: int = 0) -> dict[str, Any]:
-    """The trained policies of ``runs/NAME`` (run index ``run``), for ``marl-isac evaluate --checkpoint``."""
-    trainer = open_run(run_dir)
-    trained = trainer.envs[0]
+def _open(out: Path, require_checkpoint: bool, expect: ExpectedRun | None, kwargs: Mapping[str, Any]) -> Trainer:
+    meta_path, ckpt_path = out / RUN_JSON, out / CHECKPOINT
+    described = _read_run_json(meta_path) if meta_path.exists() else None
+    state = ckpt.read_checkpoint(ckpt_path, "trainer") if ckpt_path.exists() else None
+    if state is None and described is None:
+        raise RunDirError(f"{out}: not a training run directory (no {RUN_JSON}, no {CHECKPOINT})")
+    if state is None and require_checkpoint:
+        raise RunDirError(f"{out}: no {CHECKPOINT} yet (the run has not saved one)")
+    try:
+        if state is not None:
+            identity = RunIdentity.from_dict(state.get("identity"), str(ckpt_path))
+            opts = _options(state, str(ckpt_path))
+        else:
+            identity = RunIdentity.from_dict(described.get("identity"), str(meta_path))
+            opts = _options(described, str(meta_path))
+        if state is not None and described is not None:
+            other = RunIdentity.from_dict(described.get("identity"), str(meta_path))
+            diff = identity.difference(other, f"in {CHECKPOINT}", f"in {RUN_JSON}")
+            if diff is not None:
+                raise CheckpointError(f"{ckpt_path}: belongs to another run than {meta_path}: the checkpoint is "
+                                      f"{identity.describe()}, the run {other.describe()} (first difference: "
+                                      f"{diff}); copy back the right checkpoint, or train into a new --out")
+    except ValueError as exc:
+        if isinstance(exc, (CheckpointError, ConfigError)):
+            raise
+        raise CheckpointError(str(exc)) from None
+    if expect is not None:
+        _check_expected(identity, expect, out)
+    trainer = Trainer(make_envs(identity.scenarios, identity.beamformers), dict(identity.specs),
+                      seed=identity.seed, out_dir=out, **{**opts, **kwargs})
+    trainer.agent_sources = dict(identity.sources)
+    built = {a: g for a, (g, _) in trainer.assignment.items()}
+    if built != identity.agents:
+        raise CheckpointError(f"{out}: the run's agents {identity.agents} do not match its scenario's {built}")
+    if expect is not None and expect.agent_args is not None:
+        _check_agents(trainer, expect.agent_args, out)
+    if state is not None:
+        try:
+            trainer.load_checkpoint_state(state)
+        except ValueError as exc:
+            raise CheckpointError(f"{ckpt_path}: {exc}") from None
+    return trainer
+
+
+def load_policies(source: str | Path | Trainer, env: UavIsacEnv | None = None, run: int = 0) -> dict[str, Any]:
+    """The trained policies of run ``run`` of ``runs/NAME`` (or of an open trainer), checked to fit ``env``."""
+    trainer = source if isinstance(source, Trainer) else open_run(source, lock=False, require_checkpoint=True)
+    where = trainer.out_dir if trainer.out_dir is not None else "the trainer"
+    if not 0 <= run < trainer.n_runs:
+        raise ConfigError(f"run = {run}: {where} holds runs 0..{trainer.n_runs - 1}")
+    trained = trainer.envs[run]
     if env is not None and env.possible_agents != trained.possible_agents:
-        raise ConfigError(f"--checkpoint {run_dir}: trained for agents {trained.possible_agents}, "
+        raise ConfigError(f"--checkpoint {where}: trained for agents {trained.possible_agents}, "
                           f"the environment has {env.possible_agents}")
     if env is not None:
         for a in env.possible_agents:
             for kind, ours, theirs in (("observation", env.observation_space(a), trained.observation_space(a)),
                                        ("action", env.action_space(a), trained.action_space(a))):
                 if ours.shape != theirs.shape:
-                    raise ConfigError(f"--checkpoint {run_dir}: {a} was trained with {kind} shape "
+                    raise ConfigError(f"--checkpoint {where}: {a} was trained with {kind} shape "
                                       f"{theirs.shape}, the environment gives {ours.shape}")
-    if not 0 <= run < trainer.n_runs:
-        raise ConfigError(f"run = {run}: the checkpoint holds runs 0..{trainer.n_runs - 1}")
     return trainer.policies(run)
+
+
+def checkpoint_environment(run_dir: str | Path, run: int = 0, scenario: Scenario | None = None,
+                           overrides: Mapping[str, Any] | None = None, beamformer: str | None = None
+                           ) -> tuple[UavIsacEnv, dict[str, Any], list[str]]:
+    """The environment and policies to evaluate run ``run`` of ``runs/NAME`` with: the run's own scenario and
+    beamformer, unless ``scenario`` (``--env``), ``overrides`` (``--set``, applied to the run's scenario or to
+    ``scenario``) or ``beamformer`` say otherwise.
+
+    Returns:
+        ``(env, policies, notes)``; ``notes`` says, one line each, what was overridden and how it differs.
+    """
+    trainer = open_run(run_dir, lock=False, require_checkpoint=True)
+    if not 0 <= run < trainer.n_runs:
+        raise ConfigError(f"--run {run}: {run_dir} holds runs 0..{trainer.n_runs - 1}")
+    identity = trainer.identity()
+    ours = identity.scenarios[run]
+    chosen = ours
+    notes = []
+    if scenario is not None:
+        chosen = scenario
+    if overrides:
+        chosen = with_overrides(chosen, overrides)
+    diff = first_difference(scenario_to_dict(ours), scenario_to_dict(chosen), "in the run", "given")
+    if diff is not None:
+        notes.append(f"--env/--set override the run's scenario {ours.name!r}: evaluating on {chosen.name!r} "
+                     f"({diff})")
+    bf = identity.beamformers[run]
+    if beamformer is not None and beamformer != bf:
+        notes.append(f"--beamformer {beamformer} overrides the run's beamformer {bf!r}")
+        bf = beamformer
+    env = UavIsacEnv(chosen, beamformer=bf)
+    return env, load_policies(trainer, env, run), notes

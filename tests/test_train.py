@@ -1,4 +1,5 @@
-"""The training loop: exact resume, Ctrl-C checkpoints, agent specs, and the train / evaluate --checkpoint CLI."""
+"""The training loop: exact resume, Ctrl-C checkpoints, agent specs, run identity, and the train / evaluate
+--checkpoint CLI."""
 
 from __future__ import annotations
 
@@ -50,8 +51,9 @@ def test_resume_gives_the_same_weights_as_an_uninterrupted_run(tmp_path: Path, s
     paper = [load_scenario("paper")] * 2
     full = start_run(tmp_path / "full", paper, "exact", {"uav": spec}, seed=3, eval_every=0, checkpoint_every=1)
     full.fit(4, progress=False)
-    part = start_run(tmp_path / "part", paper, "exact", {"uav": spec}, seed=3, eval_every=0, checkpoint_every=1)
-    part.fit(2, progress=False)
+    with start_run(tmp_path / "part", paper, "exact", {"uav": spec}, seed=3, eval_every=0,
+                   checkpoint_every=1) as part:
+        part.fit(2, progress=False)
     resumed = open_run(tmp_path / "part")
     assert resumed.episode == 2 and resumed.env_steps == 120
     resumed.fit(4, progress=False)
@@ -70,6 +72,7 @@ def test_ctrl_c_saves_a_checkpoint_and_resume_continues_exactly(tmp_path: Path, 
 
     cut = start_run(tmp_path / "cut", paper, "exact", {"uav": spec}, seed=5, eval_every=0, checkpoint_every=0)
     cut.fit(3, progress=False, on_episode=interrupt)
+    cut.close()
     assert cut.episode == 1
     assert (tmp_path / "cut" / "checkpoint.pt").exists()
     assert not list((tmp_path / "cut").glob(".*tmp"))  # atomic write left no temporary file
@@ -120,6 +123,94 @@ def test_train_and_evaluate_checkpoint_cli(tmp_path: Path, spec: str, capsys: py
     assert set(scripted) <= set(learned)
     assert np.isfinite(learned["crb_time_avg"]) and learned["episodes"] == 2
     assert learned["final_position"] == [[25.0, 50.0, 30.0]]
-    # a second train into the same directory refuses to overwrite it
+    # a second train into the same directory refuses to overwrite it ...
+    before = (out / "checkpoint.pt").read_bytes()
+    capsys.readouterr()
     rc = main(["train", "--agent", f"uav={spec}", "--episodes", "1", "--out", str(out), "--no-progress"])
-    assert rc == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and str(out) in err[0] and "--resume" in err[0] and "--force" in err[0]
+    assert (out / "checkpoint.pt").read_bytes() == before
+    assert {r["episode"] for r in read_metrics(out / "metrics.csv")} == {1, 2}
+    # ... unless told --force: then it starts afresh
+    rc = main(["train", "--agent", f"uav={spec}", "--episodes", "1", "--out", str(out), "--no-progress", "--force",
+               "--eval-episodes", "1"])
+    assert rc == 0
+    assert [r["episode"] for r in read_metrics(out / "metrics.csv")] == [1]
+    assert open_run(out, lock=False).episode == 1
+
+
+def _empty_run(path: Path, scenario: str, spec: str, seed: int = 3) -> None:
+    """A run directory with a checkpoint at episode 0 (no training: cheap)."""
+    with start_run(path, [load_scenario(scenario)], None, {"uav": spec}, seed=seed, eval_every=0) as trainer:
+        trainer.fit(0, progress=False)
+
+
+@pytest.mark.parametrize(("flags", "named"), [
+    (["--seed", "4"], ["--seed 4", "seed 3"]),
+    (["--runs", "2"], ["--runs 2", "1 run"]),
+    (["--env", "envs/two_uav.toml"], ["--env", "'paper'", "'two_uav'"]),
+    (["--set", "uav.power_dbm=37"], ["--set", "uav.0.power_dbm", "40", "37"]),
+    (["--beamformer", "mrt"], ["--beamformer mrt", "'exact'"]),
+    (["--agent", "uav=straight_line"], ["--agent", "'uav'", "kind"]),
+])
+def test_resume_refuses_flags_that_conflict_with_the_run(tmp_path: Path, spec: str, flags: list[str],
+                                                         named: list[str], capsys: pytest.CaptureFixture) -> None:
+    out = tmp_path / "run"
+    _empty_run(out, "paper", spec)
+    before = (out / "checkpoint.pt").read_bytes()
+    rc = main(["train", "--resume", "--out", str(out), "--episodes", "1", "--no-progress", *flags])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1, err
+    for text in named:
+        assert text in err[0], (text, err[0])
+    assert (out / "checkpoint.pt").read_bytes() == before  # nothing was trained or written
+
+
+def test_resume_accepts_flags_equal_to_the_run(tmp_path: Path, spec: str, capsys: pytest.CaptureFixture) -> None:
+    out = tmp_path / "run"
+    _empty_run(out, "paper", spec)
+    rc = main(["train", "--resume", "--out", str(out), "--episodes", "1", "--no-progress", "--seed", "3",
+               "--runs", "1", "--env", "paper", "--set", "uav.power_dbm=40", "--beamformer", "exact",
+               "--agent", f"uav={spec}", "--agent", "bs=bs_fixed", "--eval-episodes", "1"])
+    assert rc == 0, capsys.readouterr().err
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["episodes"] == 1
+
+
+def test_a_checkpoint_of_another_run_is_refused(tmp_path: Path, spec: str, capsys: pytest.CaptureFixture) -> None:
+    """A two_uav checkpoint copied into a paper run directory: evaluate and --resume both refuse it."""
+    _empty_run(tmp_path / "paper", "paper", spec)
+    _empty_run(tmp_path / "two", "two_uav", spec)
+    (tmp_path / "paper" / "checkpoint.pt").write_bytes((tmp_path / "two" / "checkpoint.pt").read_bytes())
+    for argv in (["evaluate", "--checkpoint", str(tmp_path / "paper"), "--episodes", "1"],
+                 ["train", "--resume", "--out", str(tmp_path / "paper"), "--episodes", "1", "--no-progress"]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "belongs to another run" in err[0] and "two_uav" in err[0], err
+
+
+def test_evaluate_checkpoint_uses_the_runs_scenario_and_beamformer(tmp_path: Path, spec: str,
+                                                                   capsys: pytest.CaptureFixture) -> None:
+    out = tmp_path / "three"
+    rc = main(["train", "--env", "envs/three_uav.toml", "--beamformer", "mrt", "--agent", f"uav={spec}",
+               "--episodes", "2", "--out", str(out), "--no-progress", "--eval-episodes", "1"])
+    assert rc == 0
+    capsys.readouterr()
+    assert main(["evaluate", "--checkpoint", str(out), "--episodes", "1", "--json"]) == 0
+    captured = capsys.readouterr()
+    own = json.loads(captured.out)
+    assert own["env"] == "three_uav" and own["beamformer"] == "mrt" and captured.err == ""
+    assert own["final_position"] == [[15.0, 50.0, 30.0], [25.0, 50.0, 30.0], [35.0, 50.0, 30.0]]
+    # explicit flags override the run's settings, and say so on stderr
+    assert main(["evaluate", "--checkpoint", str(out), "--episodes", "1", "--json", "--beamformer", "off",
+                 "--set", "uav.power_dbm=37"]) == 0
+    captured = capsys.readouterr()
+    other = json.loads(captured.out)
+    notes = captured.err.strip().splitlines()
+    assert other["env"] == "three_uav" and other["beamformer"] == "off"
+    assert len(notes) == 2 and "uav.0.power_dbm = 40.0 in the run, 37.0 given" in notes[0]
+    assert "--beamformer off" in notes[1] and "'mrt'" in notes[1]
+    assert other["uav_power_mean_w"] == 0.0 < own["uav_power_mean_w"]  # the override really applied
+    # a scenario whose agents the run was not trained for: one clear line
+    assert main(["evaluate", "--checkpoint", str(out), "--env", "paper", "--episodes", "1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "uav_2" in err[0] and "note" not in err[0]

@@ -10,11 +10,13 @@ is one ``index_select`` per field into preallocated output tensors and no numpy 
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any, NamedTuple
 
 import numpy as np
 import torch
 
+from marl_isac import checkpoint as ckpt
 from marl_isac.errors import ConfigError
 
 __all__ = ["Batch", "ReplayBuffer", "run_seed_sequence"]
@@ -165,7 +167,8 @@ class ReplayBuffer:
         return out
 
     def state_dict(self) -> dict[str, Any]:
-        """Everything needed to resume exactly: the stored transitions (filled part only), cursor and RNGs."""
+        """Everything needed to resume exactly: the stored transitions (filled part only, as tensors), the cursor
+        and each run's numpy generator state (a JSON-able mapping; see :mod:`marl_isac.checkpoint`)."""
         n = self._size
         return {
             "n_runs": self.n_runs,
@@ -183,20 +186,40 @@ class ReplayBuffer:
             "rng": [rng.bit_generator.state for rng in self._rngs],
         }
 
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore a :meth:`state_dict`; the buffer's shape (runs, dims, capacity) must match."""
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Restore a :meth:`state_dict`; the buffer's shape (runs, dims, capacity) must match.
+
+        Every entry is checked before anything changes.
+
+        Raises:
+            ValueError: another shape, or a malformed entry (type, shape, dtype, cursor out of range; the message
+                names it).
+        """
+        where = "buffer"
         for key in ("n_runs", "obs_dim", "act_dim", "capacity"):
-            if int(state[key]) != getattr(self, key):
-                raise ValueError(
-                    f"ReplayBuffer.load_state_dict: {key} = {state[key]} in the state, {getattr(self, key)} here"
-                )
-        n = int(state["size"])
-        for name in ("obs", "act", "rew", "next_obs", "done"):
+            if ckpt.get(state, key, int, where) != getattr(self, key):
+                raise ValueError(f"{where}.{key} = {state[key]} in the state, {getattr(self, key)} here")
+        n = ckpt.get(state, "size", int, where)
+        ptr = ckpt.get(state, "ptr", int, where)
+        seed = ckpt.get(state, "seed", int, where)
+        if not 0 <= n <= self.capacity:
+            raise ValueError(f"{where}.size = {n}: must be in [0, capacity = {self.capacity}]")
+        if not 0 <= ptr < self.capacity or (n < self.capacity and ptr != n):
+            raise ValueError(f"{where}.ptr = {ptr}: must be size = {n} until the buffer is full, then in "
+                             f"[0, {self.capacity})")
+        R = self.n_runs
+        shapes = {"obs": (R, n, self.obs_dim), "act": (R, n, self.act_dim), "rew": (R, n),
+                  "next_obs": (R, n, self.obs_dim), "done": (R, n)}
+        data = {name: ckpt.get_tensor(state, name, shape, torch.float32, where) for name, shape in shapes.items()}
+        rng_states = ckpt.get_list(state, "rng", R, where)
+        for r, st in enumerate(rng_states):  # validate on a scratch generator first
+            ckpt.set_numpy_state(np.random.default_rng(0), st, f"{where}.rng.{r}")
+        for name, src in data.items():
             store = getattr(self, f"_{name}")
             store.zero_()
-            store[:, :n] = torch.as_tensor(state[name], dtype=torch.float32)
+            store[:, :n] = src
         self._size = n
-        self._ptr = int(state["ptr"])
-        self.seed = int(state["seed"])
-        for rng, st in zip(self._rngs, state["rng"], strict=True):
-            rng.bit_generator.state = st
+        self._ptr = ptr
+        self.seed = seed
+        for r, (rng, st) in enumerate(zip(self._rngs, rng_states, strict=True)):
+            ckpt.set_numpy_state(rng, st, f"{where}.rng.{r}")

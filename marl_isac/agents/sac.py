@@ -38,7 +38,6 @@ import dataclasses
 import math
 import os
 import sys
-import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -48,6 +47,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from marl_isac import checkpoint as ckpt
 from marl_isac.agents.replay import (
     STREAM_EXPLORE,
     STREAM_INIT,
@@ -76,7 +76,7 @@ __all__ = [
 ACTION_KINDS = ("velocity", "velocity_power")
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 _LOG2 = math.log(2.0)
-_CHECKPOINT_FORMAT = 1
+_STATE_FORMAT = 2  # layout of BatchedSAC.state_dict
 
 
 @dataclass(frozen=True)
@@ -346,17 +346,6 @@ class BatchedSAC:
         if cfg.autotune:
             actor_groups.append((self.log_alpha, self._alpha_grad, cfg.lr_alpha))
         self.actor_opt = _FlatAdam(actor_groups)
-        # Stand-ins with the per-tensor layout of the checkpoint format (one torch Adam over the critic tensors,
-        # one over the actor tensors plus, with autotune, log_alpha); never stepped, only (de)serialised.
-        self._critic_params = [*self.critic_w, *self.critic_b]
-        self._actor_params = [*self.actor_w, *self.actor_b]
-        fused = self.device.type in ("cpu", "cuda")
-        self._critic_opt_fmt = torch.optim.Adam(self._critic_params, lr=cfg.lr_critic, fused=fused)
-        fmt_groups: list[dict[str, Any]] = [{"params": self._actor_params, "lr": cfg.lr_actor}]
-        if cfg.autotune:
-            fmt_groups.append({"params": [self.log_alpha], "lr": cfg.lr_alpha})
-        self._actor_opt_fmt = torch.optim.Adam(fmt_groups, fused=fused)
-
         self._noise_gens = [
             torch.Generator(device=self.device).manual_seed(_torch_seed(run_seed_sequence(seed, r, STREAM_NOISE)))
             for r in range(R)
@@ -597,49 +586,33 @@ class BatchedSAC:
 
     # ------------------------------------------------------------------ state
 
-    def _opt_state(self, flat: _FlatAdam, fmt: torch.optim.Adam) -> dict[str, Any]:
-        """``flat``'s state in the layout of the per-tensor torch Adam ``fmt`` (the checkpoint format)."""
-        fmt.state.clear()
-        if flat.started:
-            for group, (param, _, _), exp_avg, exp_avg_sq, step in zip(
-                fmt.param_groups, flat.groups, flat.exp_avg, flat.exp_avg_sq, flat.steps, strict=True
-            ):
-                for p, m, v in zip(group["params"], *self._same_views(param, exp_avg, exp_avg_sq), strict=True):
-                    fmt.state[p] = {"step": step.clone(), "exp_avg": m.clone(), "exp_avg_sq": v.clone()}
-        out = fmt.state_dict()
-        fmt.state.clear()
-        return out
+    def _adam_state(self, opt: _FlatAdam) -> dict[str, Any]:
+        """``opt``'s moments and step counts, one entry per flat tensor it steps."""
+        return {"started": opt.started, "exp_avg": [m.clone() for m in opt.exp_avg],
+                "exp_avg_sq": [v.clone() for v in opt.exp_avg_sq], "step": [s.clone() for s in opt.steps]}
 
-    def _load_opt_state(self, flat: _FlatAdam, fmt: torch.optim.Adam, state: Mapping[str, Any]) -> None:
-        fmt.load_state_dict(state)
-        flat.reset()
-        if fmt.state:
-            for group, (param, _, _), exp_avg, exp_avg_sq, step in zip(
-                fmt.param_groups, flat.groups, flat.exp_avg, flat.exp_avg_sq, flat.steps, strict=True
-            ):
-                for p, m, v in zip(group["params"], *self._same_views(param, exp_avg, exp_avg_sq), strict=True):
-                    st = fmt.state[p]
-                    m.copy_(st["exp_avg"])
-                    v.copy_(st["exp_avg_sq"])
-                    step.copy_(st["step"])
-            flat.started = True
-        fmt.state.clear()
-
-    def _same_views(self, param: torch.Tensor, *flats: torch.Tensor) -> list[list[torch.Tensor]]:
-        """Per-tensor views of each of ``flats`` laid out like ``param`` (a flat segment or ``log_alpha``)."""
-        if param is self.log_alpha:
-            return [[f] for f in flats]
-        shapes = self._shapes[0] if param is self._actor_flat else self._shapes[1]
-        out = []
-        for f in flats:
-            ws, bs = _views(f, shapes)
-            out.append([*ws, *bs])
-        return out
+    @staticmethod
+    def _load_adam_state(opt: _FlatAdam, state: Any, where: str) -> None:
+        """Restore :meth:`_adam_state` into ``opt`` (everything is checked before anything is copied)."""
+        started = ckpt.get(state, "started", bool, where)
+        copies = []
+        for key, targets in (("exp_avg", opt.exp_avg), ("exp_avg_sq", opt.exp_avg_sq), ("step", opt.steps)):
+            srcs = ckpt.get_list(state, key, len(targets), where)
+            copies += [(d, _tensor_like(s, d, f"{where}.{key}.{i}"))
+                       for i, (d, s) in enumerate(zip(targets, srcs, strict=True))]
+        for dst, src in copies:
+            dst.copy_(src)
+        opt.started = started
 
     def state_dict(self) -> dict[str, Any]:
-        """Everything needed to continue bit-identically: networks, targets, optimizers, temperature, RNGs."""
+        """Everything needed to continue bit-identically: networks, targets, optimizers, temperature, RNGs.
+
+        Tensors (cloned), numbers, strings and lists only (see :mod:`marl_isac.checkpoint`): the numpy
+        exploration generators as their ``bit_generator.state`` mappings, the torch noise generators as their
+        state tensors, each Adam as per-tensor moments and step counts.
+        """
         return {
-            "format": _CHECKPOINT_FORMAT,
+            "format": _STATE_FORMAT,
             "obs_dim": self.obs_dim,
             "act_dim": self.act_dim,
             "n_runs": self.n_runs,
@@ -653,78 +626,95 @@ class BatchedSAC:
             "target_w": [t.clone() for t in self.target_w],
             "target_b": [t.clone() for t in self.target_b],
             "log_alpha": self.log_alpha.detach().clone(),
-            "critic_opt": self._opt_state(self.critic_opt, self._critic_opt_fmt),
-            "actor_opt": self._opt_state(self.actor_opt, self._actor_opt_fmt),
+            "critic_opt": self._adam_state(self.critic_opt),
+            "actor_opt": self._adam_state(self.actor_opt),
             "noise_gens": [g.get_state() for g in self._noise_gens],
             "explore_rngs": [rng.bit_generator.state for rng in self._explore_rngs],
         }
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
-        """Restore a :meth:`state_dict` of a learner with the same dims, runs and config."""
-        if state.get("format") != _CHECKPOINT_FORMAT:
-            raise ValueError(f"BatchedSAC: checkpoint format {state.get('format')!r}, expected {_CHECKPOINT_FORMAT}")
+        """Restore a :meth:`state_dict` of a learner with the same dims, runs and config.
+
+        Every entry is checked (type, shape, dtype, length) before anything is changed, so a malformed state
+        leaves the learner as it was.
+
+        Raises:
+            ValueError: another format, dims, runs or config, or a malformed entry (the message names it).
+        """
+        where = "learner"
+        if ckpt.get(state, "format", int, where) != _STATE_FORMAT:
+            raise ValueError(f"{where}.format = {state['format']!r}: expected {_STATE_FORMAT}")
         for key in ("obs_dim", "act_dim", "n_runs"):
-            if int(state[key]) != getattr(self, key):
-                raise ValueError(f"BatchedSAC.load_state_dict: {key} = {state[key]} in the state, "
-                                 f"{getattr(self, key)} here")
-        if SACConfig.from_mapping(state["config"]) != self.config:
-            raise ValueError("BatchedSAC.load_state_dict: the checkpoint was made with a different SACConfig")
+            if ckpt.get(state, key, int, where) != getattr(self, key):
+                raise ValueError(f"{where}.{key} = {state[key]} in the state, {getattr(self, key)} here")
+        try:
+            config = SACConfig.from_mapping(ckpt.get(state, "config", Mapping, where))
+        except ConfigError as exc:
+            raise ValueError(f"{where}.config: {exc}") from None
+        if config != self.config:
+            raise ValueError(f"{where}.config: the state was made with a different SACConfig")
+        seed = ckpt.get(state, "seed", int, where)
+        n_updates = ckpt.get(state, "n_updates", int, where)
+        copies: list[tuple[torch.Tensor, torch.Tensor]] = []
+        for name in ("actor_w", "actor_b", "critic_w", "critic_b", "target_w", "target_b"):
+            dsts = getattr(self, name)
+            srcs = ckpt.get_list(state, name, len(dsts), where)
+            copies += [(d, _tensor_like(s, d, f"{where}.{name}.{i}"))
+                       for i, (d, s) in enumerate(zip(dsts, srcs, strict=True))]
+        copies.append((self.log_alpha, _tensor_like(state.get("log_alpha"), self.log_alpha, f"{where}.log_alpha")))
+        noise = ckpt.get_list(state, "noise_gens", self.n_runs, where)
+        explore = ckpt.get_list(state, "explore_rngs", self.n_runs, where)
+        # Validate the optimizer and generator states on scratch copies before touching the learner.
+        for name, opt in (("critic_opt", self.critic_opt), ("actor_opt", self.actor_opt)):
+            self._load_adam_state(_FlatAdam([(p.clone(), g, lr) for p, g, lr in opt.groups]),
+                                  ckpt.get(state, name, Mapping, where), f"{where}.{name}")
+        for r, st in enumerate(noise):
+            ckpt.set_torch_state(torch.Generator(device=self.device), st, f"{where}.noise_gens.{r}")
+        for r, st in enumerate(explore):
+            ckpt.set_numpy_state(np.random.default_rng(0), st, f"{where}.explore_rngs.{r}")
         with torch.no_grad():
-            for name in ("actor_w", "actor_b", "critic_w", "critic_b", "target_w", "target_b"):
-                for dst, src in zip(getattr(self, name), state[name], strict=True):
-                    if dst.shape != src.shape:
-                        raise ValueError(f"BatchedSAC.load_state_dict: {name} shape {tuple(src.shape)}, "
-                                         f"expected {tuple(dst.shape)}")
-                    dst.copy_(src)
-            self.log_alpha.copy_(state["log_alpha"])
-            self._load_opt_state(self.critic_opt, self._critic_opt_fmt, state["critic_opt"])
-            self._load_opt_state(self.actor_opt, self._actor_opt_fmt, state["actor_opt"])
-        for g, st in zip(self._noise_gens, state["noise_gens"], strict=True):
-            g.set_state(st)
-        for rng, st in zip(self._explore_rngs, state["explore_rngs"], strict=True):
-            rng.bit_generator.state = st
-        self.seed = int(state["seed"])
-        self.n_updates = int(state["n_updates"])
+            for dst, src in copies:
+                dst.copy_(src)
+            self._load_adam_state(self.critic_opt, state["critic_opt"], f"{where}.critic_opt")
+            self._load_adam_state(self.actor_opt, state["actor_opt"], f"{where}.actor_opt")
+        for r, (g, st) in enumerate(zip(self._noise_gens, noise, strict=True)):
+            ckpt.set_torch_state(g, st, f"{where}.noise_gens.{r}")
+        for r, (rng, st) in enumerate(zip(self._explore_rngs, explore, strict=True)):
+            ckpt.set_numpy_state(rng, st, f"{where}.explore_rngs.{r}")
+        self.seed = seed
+        self.n_updates = n_updates
 
     def save(self, path: str | os.PathLike[str], extra: Mapping[str, Any] | None = None) -> None:
-        """Write :meth:`state_dict` (plus ``extra`` under key ``"extra"``, e.g. a replay buffer's state)
-        atomically: a temporary file in the same directory, fsync, ``os.replace``, fsync of the directory."""
-        state = self.state_dict()
-        if extra is not None:
-            state["extra"] = dict(extra)
-        atomic_torch_save(state, path)
+        """Write :meth:`state_dict` (plus ``extra``, e.g. a replay buffer's state, which must be storable: see
+        :func:`marl_isac.checkpoint.encode`) as a checkpoint of kind ``"batched_sac"``, atomically (temporary
+        file in the same directory, fsync, ``os.replace``, fsync of the directory).
+
+        Raises:
+            OSError: the file could not be written (a previous file at ``path`` is intact).
+        """
+        ckpt.write_checkpoint(path, "batched_sac", {"learner": self.state_dict(), "extra": dict(extra or {})})
 
     def load(self, path: str | os.PathLike[str]) -> dict[str, Any]:
-        """Restore from a :meth:`save` file; returns its ``extra`` mapping (empty if none)."""
-        state = torch.load(Path(path), map_location=self.device, weights_only=False)
-        self.load_state_dict(state)
-        return dict(state.get("extra", {}))
+        """Restore from a :meth:`save` file, read without running code from it; returns its ``extra`` mapping.
+
+        Raises:
+            CheckpointError: unreadable, tampered or foreign file, or a state that does not fit this learner.
+        """
+        state = ckpt.read_checkpoint(path, "batched_sac")
+        try:
+            self.load_state_dict(ckpt.get(state, "learner", Mapping, "checkpoint"))
+            extra = ckpt.get(state, "extra", Mapping, "checkpoint")
+        except ValueError as exc:
+            raise ckpt.CheckpointError(f"{path}: {exc}") from None
+        return dict(extra)
 
 
-def atomic_torch_save(obj: Any, path: str | os.PathLike[str]) -> None:
-    """``torch.save`` that never leaves a partial file at ``path`` (temp file + fsync + ``os.replace``)."""
-    dst = Path(path)
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{dst.name}.", suffix=".tmp", dir=dst.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            torch.save(obj, fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, dst)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    try:
-        dir_fd = os.open(dst.parent, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(dir_fd)
-    finally:
-        os.close(dir_fd)
-
+def _tensor_like(src: Any, like: torch.Tensor, where: str) -> torch.Tensor:
+    """``src`` checked to be a tensor of ``like``'s shape and dtype (raises ValueError naming ``where``)."""
+    if not isinstance(src, torch.Tensor) or src.shape != like.shape or src.dtype != like.dtype:
+        got = f"shape {tuple(src.shape)}, dtype {src.dtype}" if isinstance(src, torch.Tensor) else type(src).__name__
+        raise ValueError(f"{where}: {got}; expected a tensor of shape {tuple(like.shape)}, dtype {like.dtype}")
+    return src
 
 def _add_relu_reference(x: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return x.add_(b).relu_()
