@@ -307,7 +307,7 @@ class ExpectedRun:
 
 def _check_expected(identity: RunIdentity, expect: ExpectedRun, out: Path) -> None:
     """Refuse (ConfigError naming the flag and the first difference) what conflicts with the run's identity."""
-    hint = f"drop it to resume {out}, or train into a new --out"
+    hint = f"drop the flag to resume {out}, or train into a new --out"
     if expect.runs is not None and expect.runs != identity.runs:
         raise ConfigError(f"--runs {expect.runs}: the run in {out} has {identity.runs} run(s); {hint}")
     if expect.seed is not None and expect.seed != identity.seed:
@@ -371,6 +371,8 @@ class RunLock:
                 Trainer of this process) holds its lock. One line naming the directory.
         """
         d = Path(directory)
+        if d.exists() and not d.is_dir():
+            raise RunDirError(f"{d}: exists and is not a directory")
         try:
             d.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
@@ -906,7 +908,7 @@ def open_run(out_dir: str | Path, *, lock: bool = True, require_checkpoint: bool
     """
     out = Path(out_dir)
     if not out.is_dir():
-        raise RunDirError(f"{out}: no such run directory")
+        raise RunDirError(f"{out}: no such run directory" + (" (a new run starts without --resume)" if lock else ""))
     held = RunLock.acquire(out) if lock else None
     try:
         trainer = _open(out, require_checkpoint, expect, kwargs)

@@ -365,6 +365,22 @@ def test_a_full_disk_during_a_save_fails_clearly_and_keeps_the_previous_checkpoi
     assert not list(out.glob(".*.tmp"))
 
 
+@pytest.mark.parametrize("existing", ["metrics.csv", "run.json", "checkpoint.pt"])
+def test_a_directory_holding_any_run_file_is_not_overwritten(tmp_path: Path, spec: str, existing: str,
+                                                             capsys: pytest.CaptureFixture) -> None:
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / existing).write_text("someone's results\n")
+    assert main(["train", "--agent", f"uav={spec}", "--episodes", "1", "--out", str(out), "--no-progress"]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert f"{out} already holds a run ({existing})" in line and "--resume" in line and "--force" in line
+    assert (out / existing).read_text() == "someone's results\n"
+    assert sorted(p.name for p in out.iterdir()) == sorted([existing, ".lock"])
+    (tmp_path / "file").write_text("x")
+    assert main(["train", "--agent", f"uav={spec}", "--episodes", "1", "--out", str(tmp_path / "file")]) == 2
+    assert "is not a directory" in _one_line(capsys.readouterr().err)
+
+
 # ----------------------------------------------------------------------------------------------- unwritable paths
 def _without_permission_override() -> None:
     """``preexec_fn``: a root child loses CAP_DAC_OVERRIDE / CAP_DAC_READ_SEARCH at its exec (dropped from the
