@@ -188,6 +188,27 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from marl_isac.sweep import SweepError
+    from marl_isac.sweepfile import run_sweep_file, summary_line
+
+    backend = args.backend or ("ray" if args.address else "process")
+    if args.address and backend != "ray":
+        raise ConfigError(f"--address {args.address}: a cluster address needs --backend ray, not {backend!r}")
+    try:
+        spec, results, out = run_sweep_file(args.sweep, out=args.out, backend=backend, workers=args.workers,
+                                            address=args.address, resume=args.resume,
+                                            progress=not args.no_progress)
+    except SweepError as exc:
+        print(f"marl-isac sweep: error: {exc}", file=sys.stderr)
+        return 2
+    for r in results:
+        if not r.ok:
+            print(f"failed: {r.name}: {r.error}", file=sys.stderr)
+    print(f"sweep {spec.name}: {summary_line(results)}; {out / 'results.csv'}, plot {out / 'sweep.png'}")
+    return 0 if all(r.ok for r in results) else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every sub-command."""
     parser = argparse.ArgumentParser(prog="marl-isac", description=__doc__)
@@ -230,6 +251,19 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--workers", type=_at_least(1), default=None)
     rp.add_argument("--rerun", default=None, metavar="PATH.rrd", help="record the default point's runs to Rerun")
     rp.set_defaults(func=_cmd_reproduce)
+    sw = sub.add_parser("sweep", help="run a grid of trials from a SWEEP.toml (serial, process pool or Ray)")
+    sw.add_argument("sweep", metavar="SWEEP.toml", help="the sweep file (see docs/sweeps.md)")
+    sw.add_argument("--backend", default=None, choices=["serial", "process", "ray"],
+                    help="where trials run (default: process; ray when --address is given)")
+    sw.add_argument("--address", default=None, metavar="HOST:PORT",
+                    help="an existing Ray cluster (default: RAY_ADDRESS, else a local instance on 127.0.0.1)")
+    sw.add_argument("--out", default=None, metavar="DIR", help="output directory (default: sweeps/NAME)")
+    sw.add_argument("--resume", action="store_true", help="skip the trials already finished in --out")
+    sw.add_argument("--workers", type=_at_least(1), default=None,
+                    help="parallel processes, or CPUs of the local Ray instance (default: the CPU count)")
+    sw.add_argument("--no-progress", action="store_true")
+    sw.set_defaults(func=_cmd_sweep)
+
     orc = sub.add_parser("oracle", help="DP-optimal trajectory of one UAV (exact beamformer), flown through the env")
     orc.add_argument("--env", default="envs/paper.toml", help="scenario TOML file or name in envs/ (default: paper)")
     orc.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",

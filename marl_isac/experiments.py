@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from marl_isac.config import Scenario, load_scenario, scenario_from_dict, scenario_to_dict, with_overrides
-from marl_isac.sweep import Task, run_sweep
+from marl_isac.sweep import Task, run_sweep, unwrap
 
 EVAL_SEED = 2_000_000
 
@@ -206,7 +206,7 @@ def reproduce(out: str | Path, cfg: ReproduceConfig | None = None, backend: str 
               workers: int | None = None, progress: bool = True) -> dict:
     """Run every method on every sweep point, write figures, ``summary.csv`` and ``summary.md``; return a dict."""
     cfg = cfg or ReproduceConfig()
-    out = Path(out)
+    out = Path(out).resolve()  # absolute: the jobs may run on other nodes
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
     base = load_scenario(cfg.scenario)
@@ -240,7 +240,9 @@ def reproduce(out: str | Path, cfg: ReproduceConfig | None = None, backend: str 
     sdr_bm2 = Task(scripted_task, dict(scenario=scen["default"], beamformer="sdr", policy="straight_line",
                                        episodes=cfg.sdr_eval_episodes, seed=EVAL_SEED), "bm2_sdr@default")
     tasks.append(sdr_bm2)
-    results = run_sweep(tasks, backend=backend, workers=workers)
+    # train_task writes its checkpoints on the node that runs it: on Ray that directory must be shared
+    results = unwrap(run_sweep(tasks, backend=backend, workers=workers, progress=progress,
+                               shared_dirs=[out / "runs"] if backend == "ray" else ()))
     by_name = {t.name: r for t, r in zip(tasks, results, strict=True)}
 
     # collect per (method, point): the CRB samples (over seeds for learned, over episodes for scripted)

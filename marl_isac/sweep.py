@@ -1,74 +1,556 @@
-"""One sweep API with interchangeable backends: in-process, a local process pool, or Ray.
+"""One sweep engine with interchangeable backends: in-process, a local process pool, or Ray.
 
-A sweep is a list of :class:`Task` objects (a picklable top-level function and its keyword arguments); the backend
-runs them and returns their results in order. Experiments never talk to a backend directly, so moving a sweep from
-a laptop to a cluster is the change of one argument.
+A sweep is a list of :class:`Task` objects (an importable top-level function, its keyword arguments, the CPUs it
+needs). :func:`run_sweep` runs them on a backend and returns one :class:`TrialResult` per task, in submission order,
+whatever order they finish in. Nothing is lost on the way:
+
+* a task that raises is recorded as ``failed`` with a one-line error (``"ExcType: message"``) and the others go on;
+* transient failures are retried (``retries`` times): the worker process or node died under the task
+  (a killed or out-of-memory process: ``BrokenProcessPool``, Ray's worker-crashed / node-died / object-lost
+  errors), or the task raised one of ``retry_on`` (default :data:`TRANSIENT_ERRORS`: ``ConnectionError``,
+  ``TimeoutError``). Any other exception is a property of the trial's configuration (the same seed gives the same
+  error), so it is recorded, not retried;
+* with a ``store`` directory every successful result is written there as it arrives (one JSON file per trial,
+  through a temporary file and a rename), and ``resume=True`` loads those instead of rerunning them.
+
+Results always travel back to the driver, which alone writes the store, so a cluster needs no shared filesystem.
+Tasks that themselves write files on the node that runs them (SAC checkpoints of ``reproduce``) name those
+directories in ``shared_dirs``; on Ray they must be absolute and visible from every node (checked before any task
+runs).
+
+Each task runs with ``cpus`` threads: ``torch.set_num_threads`` and the OpenMP / BLAS thread variables, in every
+backend (the same thread count gives the same floating-point results, so rows match across backends). The local
+Ray instance started when no address is given listens on 127.0.0.1 only (see :func:`ray_session`).
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
-from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, field
+import secrets
+import sys
+import time
+from collections import deque
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any
 
 BACKENDS: tuple[str, ...] = ("serial", "process", "ray")
+#: Exceptions raised by a task that are worth another attempt (a flaky connection, a timeout).
+TRANSIENT_ERRORS: tuple[type[BaseException], ...] = (ConnectionError, TimeoutError)
+#: The only address a local Ray instance listens on.
+LOOPBACK = "127.0.0.1"
+#: Thread-count variables read by OpenMP / BLAS libraries when they load.
+THREAD_ENV_VARS: tuple[str, ...] = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
+
+
+class SweepError(RuntimeError):
+    """Trials of a sweep failed (raised by :func:`unwrap`), or a sweep cannot start (unsafe or unshared paths)."""
 
 
 @dataclass(frozen=True)
 class Task:
-    """A unit of sweep work: ``fn(**kwargs)``; ``fn`` must be importable (a module-level function)."""
+    """A unit of sweep work: ``fn(**kwargs)`` on ``cpus`` cores; ``fn`` must be importable (module level)."""
 
     fn: Callable[..., Any]
     kwargs: dict[str, Any] = field(default_factory=dict)
     name: str = ""
+    cpus: int = 1
+
+    def __post_init__(self) -> None:
+        if isinstance(self.cpus, bool) or not isinstance(self.cpus, int) or self.cpus < 1:
+            raise ValueError(f"Task {self.name!r}: cpus = {self.cpus!r}: must be an integer >= 1")
 
     def __call__(self) -> Any:
         """Run the task in this process."""
         return self.fn(**self.kwargs)
 
+    def key(self) -> str:
+        """A stable identity of (function, arguments): the file name of its stored result."""
+        text = json.dumps({"fn": f"{self.fn.__module__}.{self.fn.__qualname__}", "kwargs": self.kwargs},
+                          sort_keys=True, default=repr)
+        return hashlib.sha256(text.encode()).hexdigest()[:20]
 
-def _run_task(task: Task) -> Any:
-    return task()
+
+@dataclass(frozen=True)
+class TrialResult:
+    """The outcome of one task: ``status`` is ``"ok"`` (``value`` holds its return) or ``"failed"`` (``error``)."""
+
+    name: str
+    status: str
+    value: Any = None
+    error: str = ""
+    attempts: int = 1
+    wall_s: float = 0.0
+    resumed: bool = False
+
+    @property
+    def ok(self) -> bool:
+        """Whether the task returned."""
+        return self.status == "ok"
 
 
-def run_sweep(tasks: Sequence[Task], backend: str = "process", workers: int | None = None) -> list[Any]:
-    """Run ``tasks`` and return their results in the same order.
+def unwrap(results: Sequence[TrialResult]) -> list[Any]:
+    """The values of ``results``; a :class:`SweepError` naming every failed trial if any failed."""
+    failed = [r for r in results if not r.ok]
+    if failed:
+        listing = "; ".join(f"{r.name or '#'}: {r.error}" for r in failed)
+        raise SweepError(f"{len(failed)} of {len(results)} trials failed: {listing}")
+    return [r.value for r in results]
 
-    backend: ``serial`` (in this process), ``process`` (a local process pool of ``workers`` processes, default
-    the CPU count) or ``ray`` (``ray.remote`` tasks on a running or local Ray cluster; ``pip install
-    marl-isac[ray]``; a local cluster is started bound to 127.0.0.1 with the dashboard off).
+
+def error_line(exc: BaseException) -> str:
+    """``"ExcType: message"`` on one line (whitespace of the message collapsed)."""
+    message = " ".join(str(exc).split())
+    return f"{type(exc).__name__}: {message}" if message else type(exc).__name__
+
+
+# ------------------------------------------------------------------------------------------------ worker side
+@dataclass(frozen=True)
+class _Outcome:
+    """What a worker sends back for one attempt."""
+
+    ok: bool
+    value: Any
+    error: str
+    transient: bool
+    wall_s: float
+
+
+def _set_thread_env(n: int) -> None:
+    """Thread limits for numerical libraries loaded after this call (a fresh worker process)."""
+    for var in THREAD_ENV_VARS:
+        os.environ[var] = str(n)
+
+
+@contextmanager
+def thread_limit(n: int) -> Iterator[None]:
+    """Run with ``n`` torch (intra-op) threads, and the thread variables of libraries loaded meanwhile set to ``n``
+    (torch reads ``OMP_NUM_THREADS`` when it is first imported); the variables and torch's previous count are
+    restored afterwards."""
+    saved_env = {v: os.environ.get(v) for v in THREAD_ENV_VARS}
+    torch = sys.modules.get("torch")
+    saved_threads = torch.get_num_threads() if torch is not None else None
+    _set_thread_env(n)
+    if torch is not None:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        for var, value in saved_env.items():
+            if value is None:
+                os.environ.pop(var, None)
+            else:
+                os.environ[var] = value
+        if torch is not None and saved_threads is not None:
+            torch.set_num_threads(saved_threads)
+
+
+def _execute(task: Task, retry_on: tuple[type[BaseException], ...]) -> _Outcome:
+    """One attempt of ``task`` with its thread limit; an exception becomes a failed outcome (never propagates)."""
+    t0 = time.perf_counter()
+    with thread_limit(task.cpus):
+        try:
+            value = task()
+        except Exception as exc:  # the trial's own failure: recorded by the driver
+            return _Outcome(False, None, error_line(exc), isinstance(exc, retry_on), time.perf_counter() - t0)
+    return _Outcome(True, value, "", False, time.perf_counter() - t0)
+
+
+# ------------------------------------------------------------------------------------------------ backends
+class _Serial:
+    """Runs each task in this process when the driver waits for it."""
+
+    capacity = 1
+
+    def __init__(self, retry_on: tuple[type[BaseException], ...]) -> None:
+        self.retry_on = retry_on
+        self.queue: deque[tuple[int, Task]] = deque()
+
+    def submit(self, index: int, task: Task) -> None:
+        self.queue.append((index, task))
+
+    def wait(self) -> list[tuple[int, _Outcome]]:
+        index, task = self.queue.popleft()
+        return [(index, _execute(task, self.retry_on))]
+
+    def close(self) -> None:
+        self.queue.clear()
+
+
+class _Pool:
+    """A pool of ``workers`` spawned processes (fresh interpreters: no inherited threads, thread limits applied
+    before numpy/torch load). A dead worker breaks the whole pool: every task in flight then counts one transient
+    failure and a new pool takes over; at most ``workers`` tasks are in flight, so only those pay for a crash."""
+
+    def __init__(self, workers: int, threads: int, retry_on: tuple[type[BaseException], ...]) -> None:
+        import multiprocessing
+
+        self.capacity = workers
+        self.threads = threads
+        self.retry_on = retry_on
+        self.context = multiprocessing.get_context("spawn")
+        self.pool = self._new_pool()
+        self.inflight: dict[Future, int] = {}
+
+    def _new_pool(self) -> ProcessPoolExecutor:
+        return ProcessPoolExecutor(max_workers=self.capacity, mp_context=self.context,
+                                   initializer=_set_thread_env, initargs=(self.threads,))
+
+    def submit(self, index: int, task: Task) -> None:
+        self.inflight[self.pool.submit(_execute, task, self.retry_on)] = index
+
+    def wait(self) -> list[tuple[int, _Outcome]]:
+        done, _ = wait(self.inflight, return_when=FIRST_COMPLETED)
+        out: list[tuple[int, _Outcome]] = []
+        broken = False
+        for fut in done:
+            index = self.inflight.pop(fut)
+            try:
+                out.append((index, fut.result()))
+            except BrokenProcessPool as exc:
+                broken = True
+                out.append((index, _Outcome(False, None, f"worker process died ({error_line(exc)})", True, 0.0)))
+        if broken:  # the remaining futures fail the same way; collect them and start afresh
+            for fut, index in list(self.inflight.items()):
+                exc = fut.exception()
+                out.append((index, _Outcome(False, None, f"worker process died ({error_line(exc)})", True, 0.0)))
+            self.inflight.clear()
+            self.pool.shutdown(wait=True, cancel_futures=True)
+            self.pool = self._new_pool()
+        return out
+
+    def close(self) -> None:
+        self.pool.shutdown(wait=True, cancel_futures=True)
+
+
+class _Ray:
+    """Ray tasks (``num_cpus`` = the task's ``cpus``, Ray's own retries off: this engine retries)."""
+
+    capacity = sys.maxsize  # Ray queues tasks by their resources
+
+    def __init__(self, ray: Any, retry_on: tuple[type[BaseException], ...]) -> None:
+        self.ray = ray
+        self.retry_on = retry_on
+        self.remote = ray.remote(max_retries=0)(_execute)
+        self.inflight: dict[Any, int] = {}
+
+    def submit(self, index: int, task: Task) -> None:
+        ref = self.remote.options(num_cpus=task.cpus, name=f"trial:{task.name or index}").remote(task, self.retry_on)
+        self.inflight[ref] = index
+
+    def wait(self) -> list[tuple[int, _Outcome]]:
+        ready, _ = self.ray.wait(list(self.inflight), num_returns=1)
+        out = []
+        for ref in ready:
+            index = self.inflight.pop(ref)
+            try:
+                out.append((index, self.ray.get(ref)))
+            except self.ray.exceptions.RayTaskError as exc:  # failed outside the task body, e.g. unpickling it
+                cause = exc.cause if isinstance(getattr(exc, "cause", None), BaseException) else exc
+                out.append((index, _Outcome(False, None, error_line(cause), False, 0.0)))
+            except self.ray.exceptions.RayError as exc:  # the worker, its node or the result object was lost
+                out.append((index, _Outcome(False, None, f"worker lost ({error_line(exc)})", True, 0.0)))
+        return out
+
+    def close(self) -> None:
+        for ref in self.inflight:
+            self.ray.cancel(ref, force=True)
+        self.inflight.clear()
+
+
+# ------------------------------------------------------------------------------------------------ Ray sessions
+@contextmanager
+def _environ(updates: dict[str, str]) -> Iterator[None]:
+    """Set environment variables (inherited by every process started meanwhile); restore the whole environment
+    afterwards, including variables the code inside set (Ray sets ``RAY_AUTH_MODE``)."""
+    saved = dict(os.environ)
+    os.environ.update(updates)
+    try:
+        yield
+    finally:
+        for key in set(os.environ) - set(saved):
+            del os.environ[key]
+        os.environ.update(saved)
+
+
+def local_ray_env(token: str | None = None) -> dict[str, str]:
+    """The environment of a local, loopback-only Ray instance and of every process it starts.
+
+    ``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0`` makes Ray resolve the node address to 127.0.0.1 (it must be set before
+    ``import ray``: Ray reads it at import); usage statistics are off; the cluster token travels in
+    ``RAY_AUTH_TOKEN`` (a fresh random one by default) so that Ray does not write ``~/.ray/auth_token``.
+    """
+    env = {"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "RAY_USAGE_STATS_ENABLED": "0"}
+    if os.environ.get("RAY_AUTH_MODE", "token").lower() == "token" and not os.environ.get("RAY_AUTH_TOKEN_PATH"):
+        env["RAY_AUTH_TOKEN"] = os.environ.get("RAY_AUTH_TOKEN") or token or secrets.token_hex(32)
+    return env
+
+
+def _import_ray() -> Any:
+    """``import ray`` with the loopback setting in place (it only counts if this is the first import)."""
+    with _environ({"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}):
+        try:
+            import ray
+        except ImportError as exc:
+            raise SweepError("backend 'ray' needs Ray: pip install 'marl-isac[ray]'") from exc
+    return ray
+
+
+def _reset_ray_auth() -> None:
+    """Forget the auth mode and token Ray's C++ core cached in this process, so that the next session reads its own
+    (Ray caches them on first use; this is what Ray's own test utilities do between clusters)."""
+    try:
+        from ray._raylet import AuthenticationTokenLoader, Config
+    except ImportError:  # pragma: no cover - other Ray versions: nothing cached to reset
+        return
+    Config.initialize("")
+    AuthenticationTokenLoader.instance().reset_cache()
+
+
+@contextmanager
+def ray_session(address: str | None = None, temp_dir: str | os.PathLike[str] | None = None,
+                num_cpus: int | None = None, log_to_driver: bool = True) -> Iterator[Any]:
+    """Connect to Ray for the duration of the block; yields the ``ray`` module.
+
+    * Already connected (``ray.is_initialized()``): that connection is used and left open.
+    * ``address`` (or ``RAY_ADDRESS``): connect to that cluster; disconnect afterwards.
+    * Neither: start a local instance of ``num_cpus`` CPUs whose every listening socket (GCS, raylet, object
+      manager, workers, runtime-env agent) is on 127.0.0.1, without dashboard or usage statistics, its files under
+      ``temp_dir`` (default: ``RAY_TMPDIR``, else Ray's default ``/tmp/ray``; keep the path short, Ray's Unix
+      sockets live below it), no file written in ``$HOME``; it is shut down when the block ends. If Ray was
+      imported before without ``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0`` it would bind the machine's external
+      address: that is refused with a :class:`SweepError` before anything starts, and so is a started instance
+      that reports any other address.
+    """
+    ray = _import_ray()
+    if ray.is_initialized():
+        yield ray
+        return
+    address = address or os.environ.get("RAY_ADDRESS") or None
+    if address:
+        ray.init(address=address, log_to_driver=log_to_driver)
+        try:
+            yield ray
+        finally:
+            ray.shutdown()
+        return
+    from ray._private import ray_constants
+
+    if ray_constants.ENABLE_RAY_CLUSTER:
+        raise SweepError("a local Ray instance would listen on this machine's external address: ray was imported "
+                         "before marl_isac could set RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0; set it in the environment "
+                         "before importing ray, or pass --address of a cluster you started")
+    temp = str(Path(temp_dir).resolve()) if temp_dir is not None else None  # None: RAY_TMPDIR, else /tmp/ray
+    with _environ(local_ray_env()):
+        _reset_ray_auth()
+        try:
+            ctx = ray.init(num_cpus=num_cpus, include_dashboard=False, _temp_dir=temp,
+                           log_to_driver=log_to_driver)
+            info = ctx.address_info
+            hosts = {info["node_ip_address"], info["gcs_address"].rsplit(":", 1)[0]}
+            if hosts != {LOOPBACK}:
+                raise SweepError(f"the local Ray instance reports address(es) {sorted(hosts)}, not only {LOOPBACK}: "
+                                 "stopped it")
+            yield ray
+        finally:
+            ray.shutdown()
+            _reset_ray_auth()
+
+
+def check_shared_dirs(ray: Any, dirs: Sequence[str | os.PathLike[str]]) -> None:
+    """Every directory must be absolute and visible from every alive Ray node: the driver writes a random marker
+    into each and a task pinned to each node reads it back. A :class:`SweepError` names the first that is not."""
+    paths = [Path(d) for d in dirs]
+    for p in paths:
+        if not p.is_absolute():
+            raise SweepError(f"output directory {str(p)!r}: must be an absolute path on a filesystem shared by "
+                             "every Ray node (tasks write there on the node that runs them)")
+    if not paths:
+        return
+    from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+    token = secrets.token_hex(8)
+    markers = []
+    for p in paths:
+        p.mkdir(parents=True, exist_ok=True)
+        marker = p / f".shared-check-{token}"
+        marker.write_text(token)
+        markers.append(str(marker))
+    try:
+        probe = ray.remote(num_cpus=0, max_retries=0)(_read_markers)
+        nodes = [n for n in ray.nodes() if n.get("Alive")]
+        refs = {n["NodeManagerAddress"]: probe.options(scheduling_strategy=NodeAffinitySchedulingStrategy(
+            n["NodeID"], soft=False)).remote(markers, token) for n in nodes}
+        for host, ref in refs.items():
+            missing = ray.get(ref)
+            if missing:
+                raise SweepError(f"output directory {str(Path(missing[0]).parent)!r} is not shared with the Ray "
+                                 f"node {host}: put it on a filesystem every node mounts at the same path")
+    finally:
+        for m in markers:
+            Path(m).unlink(missing_ok=True)
+
+
+def _read_markers(markers: list[str], token: str) -> list[str]:
+    """The markers this node cannot read (or reads with other contents)."""
+    missing = []
+    for m in markers:
+        try:
+            if Path(m).read_text() != token:
+                missing.append(m)
+        except OSError:
+            missing.append(m)
+    return missing
+
+
+# ------------------------------------------------------------------------------------------------ the store
+def _store_path(store: Path, task: Task) -> Path:
+    return store / f"{task.key()}.json"
+
+
+def _save(store: Path, task: Task, result: TrialResult) -> None:
+    """Write one finished trial atomically (temporary file, fsync, rename)."""
+    path = _store_path(store, task)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    record = asdict(result) | {"key": task.key(), "kwargs": task.kwargs}
+    with tmp.open("w") as fh:
+        json.dump(record, fh, default=repr)
+        fh.flush()
+        os.fsync(fh.fileno())
+    tmp.replace(path)
+
+
+def _load(store: Path, task: Task) -> TrialResult | None:
+    path = _store_path(store, task)
+    if not path.exists():
+        return None
+    try:
+        rec = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):  # a damaged file: run the trial again
+        return None
+    if rec.get("status") != "ok":
+        return None
+    return TrialResult(name=task.name, status="ok", value=rec["value"], attempts=int(rec["attempts"]),
+                       wall_s=float(rec["wall_s"]), resumed=True)
+
+
+# ------------------------------------------------------------------------------------------------ the engine
+def run_sweep(
+    tasks: Sequence[Task],
+    backend: str = "process",
+    workers: int | None = None,
+    *,
+    retries: int = 2,
+    retry_on: tuple[type[BaseException], ...] = TRANSIENT_ERRORS,
+    store: str | os.PathLike[str] | None = None,
+    resume: bool = False,
+    address: str | None = None,
+    temp_dir: str | os.PathLike[str] | None = None,
+    shared_dirs: Sequence[str | os.PathLike[str]] = (),
+    progress: bool = False,
+    on_result: Callable[[int, TrialResult], None] | None = None,
+) -> list[TrialResult]:
+    """Run ``tasks``; return one :class:`TrialResult` per task, in the order of ``tasks``.
+
+    backend: ``serial`` (in this process), ``process`` (a pool of ``workers`` spawned processes, default
+      ``cpu_count // max(cpus)``) or ``ray`` (``pip install 'marl-isac[ray]'``; the cluster at ``address`` /
+      ``RAY_ADDRESS``, else a loopback-only local instance of ``workers`` CPUs with its files under ``temp_dir``,
+      see :func:`ray_session`).
+    retries: further attempts after a transient failure (see the module docstring); ``retry_on`` the exception
+      types of a task that count as transient.
+    store: a directory on the driver where each successful result is written as it arrives (values must be JSON
+      serialisable); ``resume`` loads the results found there instead of rerunning those trials (a store that
+      holds results refuses to be reused without it).
+    shared_dirs: directories the tasks themselves write on the node that runs them; on Ray each must be absolute and
+      shared by every node (checked first).
+    progress: a tqdm bar over trials; ``on_result(index, result)`` is called for each trial as it is settled.
     """
     if backend not in BACKENDS:
         raise ValueError(f"backend = {backend!r}: must be one of {', '.join(BACKENDS)}")
-    if not tasks:
-        return []
-    if backend == "serial" or (backend == "process" and (workers == 1 or len(tasks) == 1)):
-        return [t() for t in tasks]
-    if backend == "process":
-        n = min(workers or os.cpu_count() or 1, len(tasks))
-        with ProcessPoolExecutor(max_workers=n) as pool:
-            return list(pool.map(_run_task, tasks))
-    return _run_ray(tasks, workers)
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
+        raise ValueError(f"workers = {workers!r}: must be an integer >= 1")
+    if isinstance(retries, bool) or not isinstance(retries, int) or retries < 0:
+        raise ValueError(f"retries = {retries!r}: must be an integer >= 0")
+    results: list[TrialResult | None] = [None] * len(tasks)
+    store_dir = Path(store) if store is not None else None
+    if store_dir is not None:
+        store_dir.mkdir(parents=True, exist_ok=True)
+        if resume:
+            results = [_load(store_dir, t) for t in tasks]
+        elif any(_store_path(store_dir, t).exists() for t in tasks):
+            raise FileExistsError(f"{store_dir} holds results of this sweep: resume it (--resume) or pick another "
+                                  "output directory")
+    todo = [i for i, r in enumerate(results) if r is None]
+    from tqdm import tqdm
 
-
-def _run_ray(tasks: Sequence[Task], workers: int | None) -> list[Any]:
+    bar = tqdm(total=len(tasks), initial=len(tasks) - len(todo), disable=not progress, unit="trial",
+               dynamic_ncols=True)
     try:
-        import ray
-    except ImportError as exc:  # pragma: no cover - optional dependency
-        raise RuntimeError("backend 'ray' needs Ray: pip install 'marl-isac[ray]'") from exc
-    started = False
-    if not ray.is_initialized():
-        address = os.environ.get("RAY_ADDRESS")
-        if address:
-            ray.init(address=address)
-        else:
-            ray.init(num_cpus=workers, include_dashboard=False, _node_ip_address="127.0.0.1")
-        started = True
-    try:
-        remote = ray.remote(_run_task)
-        return ray.get([remote.remote(t) for t in tasks])
+        for i, r in enumerate(results):
+            if r is not None and on_result is not None:
+                on_result(i, r)
+        if todo:
+            with _open_backend(backend, tasks, todo, workers, retry_on, address, temp_dir, shared_dirs) as runner:
+                _drive(runner, tasks, todo, results, retries, store_dir, bar, on_result)
     finally:
-        if started:
-            ray.shutdown()
+        bar.close()
+    return [r for r in results if r is not None]
+
+
+@contextmanager
+def _open_backend(backend: str, tasks: Sequence[Task], todo: list[int], workers: int | None,
+                  retry_on: tuple[type[BaseException], ...], address: str | None,
+                  temp_dir: str | os.PathLike[str] | None, shared_dirs: Sequence[str | os.PathLike[str]]
+                  ) -> Iterator[Any]:
+    threads = max(tasks[i].cpus for i in todo)
+    if backend == "serial":
+        runner: Any = _Serial(retry_on)
+    elif backend == "process":
+        n = workers or max((os.cpu_count() or 1) // threads, 1)
+        runner = _Pool(min(n, len(todo)), threads, retry_on)
+    else:
+        with ray_session(address, temp_dir, num_cpus=workers) as ray:
+            check_shared_dirs(ray, shared_dirs)
+            runner = _Ray(ray, retry_on)
+            try:
+                yield runner
+            finally:
+                runner.close()
+        return
+    try:
+        yield runner
+    finally:
+        runner.close()
+
+
+def _drive(runner: Any, tasks: Sequence[Task], todo: list[int], results: list[TrialResult | None], retries: int,
+           store: Path | None, bar: Any, on_result: Callable[[int, TrialResult], None] | None) -> None:
+    """Keep the runner fed (at most its capacity in flight), retry transient failures, settle the rest."""
+    queue = deque(todo)
+    attempts = dict.fromkeys(todo, 0)
+    inflight = 0
+    while queue or inflight:
+        while queue and inflight < runner.capacity:
+            i = queue.popleft()
+            runner.submit(i, tasks[i])
+            inflight += 1
+        for i, out in runner.wait():
+            inflight -= 1
+            attempts[i] += 1
+            if not out.ok and out.transient and attempts[i] <= retries:
+                queue.appendleft(i)
+                continue
+            res = TrialResult(name=tasks[i].name, status="ok" if out.ok else "failed", value=out.value,
+                              error=out.error, attempts=attempts[i], wall_s=out.wall_s)
+            if res.ok and store is not None:
+                _save(store, tasks[i], res)
+            results[i] = res
+            bar.update(1)
+            if on_result is not None:
+                on_result(i, res)
