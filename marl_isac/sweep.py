@@ -45,6 +45,8 @@ BACKENDS: tuple[str, ...] = ("serial", "process", "ray")
 TRANSIENT_ERRORS: tuple[type[BaseException], ...] = (ConnectionError, TimeoutError)
 #: The only address a local Ray instance listens on.
 LOOPBACK = "127.0.0.1"
+#: Longest Ray temp dir: a Unix socket path (at most 107 bytes) ends in /session_<date>_<time>_<us>_<pid>/sockets/...
+MAX_RAY_TEMP_CHARS = 107 - len("/session_2026-01-01_00-00-00_000000_4194304/sockets/plasma_store")
 #: Thread-count variables read by OpenMP / BLAS libraries when they load.
 THREAD_ENV_VARS: tuple[str, ...] = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
 
@@ -323,10 +325,9 @@ def ray_session(address: str | None = None, temp_dir: str | os.PathLike[str] | N
     * Neither: start a local instance of ``num_cpus`` CPUs whose every listening socket (GCS, raylet, object
       manager, workers, runtime-env agent) is on 127.0.0.1, without dashboard or usage statistics, its files under
       ``temp_dir`` (default: ``RAY_TMPDIR``, else Ray's default ``/tmp/ray``; keep the path short, Ray's Unix
-      sockets live below it), no file written in ``$HOME``; it is shut down when the block ends. If Ray was
-      imported before without ``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0`` it would bind the machine's external
-      address: that is refused with a :class:`SweepError` before anything starts, and so is a started instance
-      that reports any other address.
+      sockets live below it), no file written in ``$HOME``; it is shut down when the block ends (also when
+      the instance reports any address but 127.0.0.1: a :class:`SweepError`). This holds whether or not Ray
+      was imported before (see :func:`_loopback_node_address`).
     """
     ray = _import_ray()
     if ray.is_initialized():
@@ -340,18 +341,12 @@ def ray_session(address: str | None = None, temp_dir: str | os.PathLike[str] | N
         finally:
             ray.shutdown()
         return
-    from ray._private import ray_constants
-
-    if ray_constants.ENABLE_RAY_CLUSTER:
-        raise SweepError("a local Ray instance would listen on this machine's external address: ray was imported "
-                         "before marl_isac could set RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0; set it in the environment "
-                         "before importing ray, or pass --address of a cluster you started")
-    temp = str(Path(temp_dir).resolve()) if temp_dir is not None else None  # None: RAY_TMPDIR, else /tmp/ray
-    with _environ(local_ray_env()):
+    temp = ray_temp_dir(temp_dir)
+    with _environ(local_ray_env()), _loopback_node_address(ray):
         _reset_ray_auth()
         try:
-            ctx = ray.init(num_cpus=num_cpus, include_dashboard=False, _temp_dir=temp,
-                           log_to_driver=log_to_driver)
+            ctx = ray.init(num_cpus=num_cpus, include_dashboard=False, _temp_dir=str(temp),
+                           _node_ip_address=LOOPBACK, log_to_driver=log_to_driver)
             info = ctx.address_info
             hosts = {info["node_ip_address"], info["gcs_address"].rsplit(":", 1)[0]}
             if hosts != {LOOPBACK}:
@@ -361,6 +356,38 @@ def ray_session(address: str | None = None, temp_dir: str | os.PathLike[str] | N
         finally:
             ray.shutdown()
             _reset_ray_auth()
+
+
+@contextmanager
+def _loopback_node_address(ray: Any) -> Iterator[None]:
+    """Make this process resolve the local node's address to 127.0.0.1 while Ray starts.
+
+    Ray turns ``localhost``/``127.0.0.1`` into the machine's external address unless its cluster mode is off, a
+    setting it reads from ``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER`` once, at ``import ray``. If Ray was imported before
+    that variable was set, the setting is switched here for the duration of the start (and restored), which is
+    what the variable would have done; the processes Ray starts get the variable itself.
+    """
+    from ray._private import ray_constants
+
+    saved = ray_constants.ENABLE_RAY_CLUSTER
+    ray_constants.ENABLE_RAY_CLUSTER = False
+    try:
+        yield
+    finally:
+        ray_constants.ENABLE_RAY_CLUSTER = saved
+
+
+def ray_temp_dir(temp_dir: str | os.PathLike[str] | None = None) -> Path:
+    """The root of a local Ray instance's files: ``temp_dir``, else ``$RAY_TMPDIR/ray`` (Ray's own rule), else
+    ``/tmp/ray``; a :class:`SweepError` if it is too long for the Unix socket paths Ray puts below it."""
+    if temp_dir is not None:
+        root = Path(temp_dir).resolve()
+    else:
+        root = Path(os.environ.get("RAY_TMPDIR") or os.environ.get("TMPDIR") or "/tmp").resolve() / "ray"
+    if len(str(root)) > MAX_RAY_TEMP_CHARS:
+        raise SweepError(f"Ray temp dir {str(root)!r} is {len(str(root))} characters long: Ray's Unix sockets below "
+                         f"it need at most {MAX_RAY_TEMP_CHARS}; pick a shorter one (RAY_TMPDIR or temp_dir)")
+    return root
 
 
 def check_shared_dirs(ray: Any, dirs: Sequence[str | os.PathLike[str]]) -> None:
