@@ -220,8 +220,9 @@ class _Pool:
                 out.append((index, _Outcome(False, None, f"worker process died ({error_line(exc)})", True, 0.0)))
         if broken:  # the remaining futures fail the same way; collect them and start afresh
             for fut, index in list(self.inflight.items()):
-                exc = fut.exception()
-                out.append((index, _Outcome(False, None, f"worker process died ({error_line(exc)})", True, 0.0)))
+                exc = fut.exception()  # waits until the pool has settled it
+                out.append((index, fut.result() if exc is None else
+                            _Outcome(False, None, f"worker process died ({error_line(exc)})", True, 0.0)))
             self.inflight.clear()
             self.pool.shutdown(wait=True, cancel_futures=True)
             self.pool = self._new_pool()
@@ -281,16 +282,17 @@ def _environ(updates: dict[str, str]) -> Iterator[None]:
         os.environ.update(saved)
 
 
-def local_ray_env(token: str | None = None) -> dict[str, str]:
+def local_ray_env() -> dict[str, str]:
     """The environment of a local, loopback-only Ray instance and of every process it starts.
 
-    ``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0`` makes Ray resolve the node address to 127.0.0.1 (it must be set before
-    ``import ray``: Ray reads it at import); usage statistics are off; the cluster token travels in
-    ``RAY_AUTH_TOKEN`` (a fresh random one by default) so that Ray does not write ``~/.ray/auth_token``.
+    ``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0`` keeps Ray's node address on 127.0.0.1 (see
+    :func:`_loopback_node_address`); usage statistics are off; the session's token travels in ``RAY_AUTH_TOKEN``
+    (a fresh random one, unless the user set a token or ``RAY_AUTH_MODE=disabled``) so that Ray does not write
+    ``~/.ray/auth_token``.
     """
     env = {"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "RAY_USAGE_STATS_ENABLED": "0"}
     if os.environ.get("RAY_AUTH_MODE", "token").lower() == "token" and not os.environ.get("RAY_AUTH_TOKEN_PATH"):
-        env["RAY_AUTH_TOKEN"] = os.environ.get("RAY_AUTH_TOKEN") or token or secrets.token_hex(32)
+        env["RAY_AUTH_TOKEN"] = os.environ.get("RAY_AUTH_TOKEN") or secrets.token_hex(32)
     return env
 
 
