@@ -447,9 +447,14 @@ def _save(store: Path, task: Task, result: TrialResult) -> None:
     """Write one finished trial atomically (temporary file, fsync, rename)."""
     path = _store_path(store, task)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    record = asdict(result) | {"key": task.key(), "kwargs": task.kwargs}
+    arguments = json.loads(json.dumps(task.kwargs, default=repr))  # provenance only: repr what JSON cannot hold
+    try:
+        text = json.dumps(asdict(result) | {"key": task.key(), "kwargs": arguments})
+    except TypeError as exc:  # a value that would come back changed on resume
+        raise TypeError(f"trial {task.name!r}: its result cannot be stored as JSON ({exc}); return plain numbers, "
+                        "strings, lists and dicts, or run without a store") from None
     with tmp.open("w") as fh:
-        json.dump(record, fh, default=repr)
+        fh.write(text)
         fh.flush()
         os.fsync(fh.fileno())
     tmp.replace(path)

@@ -206,13 +206,14 @@ def test_run_sweep_starts_a_private_loopback_ray_and_stops_it(tmp_path_factory: 
     home, ray_tmp = tmp_path_factory.mktemp("home"), tmp_path_factory.mktemp("rt")  # short: Ray's sockets
     monkeypatch.setenv("HOME", str(home))
     before = dict(os.environ)
+    older = {p.pid for p in psutil.Process().children(recursive=True)}  # e.g. multiprocessing's resource tracker
     seen: list[tuple[str, str, int]] = []
     pids: list[int] = []
 
     def look(index: int, result) -> None:
         if not seen:
             seen.extend(_ray_listeners(ray_tmp))
-            pids.extend(p.pid for p in psutil.Process().children(recursive=True))
+            pids.extend(p.pid for p in psutil.Process().children(recursive=True) if p.pid not in older)
 
     paper = scenario_to_dict(load_scenario("paper"))
     ts = [Task(scripted_task, dict(scenario=paper, beamformer="off", policy="straight_line", episodes=1, seed=s))
@@ -254,7 +255,8 @@ def test_four_trials_identical_on_every_backend_and_ray_listens_on_loopback_only
     assert not outside, f"listening beyond 127.0.0.1: {outside}"
 
 
-def test_a_trial_that_raises_is_recorded_on_every_backend(ray_local) -> None:
+def test_a_trial_that_raises_is_recorded_and_the_others_finish_on_ray(ray_local) -> None:
+    """(serial and process: test_results_in_order_and_a_failure_is_recorded)"""
     paper = scenario_to_dict(load_scenario("paper"))
     good = dict(scenario=paper, beamformer="off", seed=0, episodes=1, eval_episodes=1)
     specs = ['kind = "straight_line"', 'kind = "straight_line"\npower_fraction = 0.5', 'kind = "warp_drive"',
@@ -262,11 +264,11 @@ def test_a_trial_that_raises_is_recorded_on_every_backend(ray_local) -> None:
     from marl_isac.sweepfile import run_trial
 
     ts = [Task(run_trial, good | {"agent_spec": s}, name=f"t{i}") for i, s in enumerate(specs)]
-    outcomes = {b: run_sweep(ts, backend=b, workers=2) for b in ("serial", "process", "ray")}
-    for b, res in outcomes.items():
-        assert [r.status for r in res] == ["ok", "ok", "failed", "ok"], b
-        assert res[2].error.startswith("ConfigError: ") and "kind = 'warp_drive'" in res[2].error, b
-        assert [r.value for r in res] == [r.value for r in outcomes["serial"]], b
+    res = run_sweep(ts, backend="ray")
+    assert [r.status for r in res] == ["ok", "ok", "failed", "ok"]
+    assert res[2].error.startswith("ConfigError: ") and "kind = 'warp_drive'" in res[2].error
+    assert res[2].attempts == 1 and "\n" not in res[2].error
+    assert [r.value for r in res if r.ok] == [ts[i]() for i in (0, 1, 3)]  # what the trials give in this process
 
 
 def test_ray_retries_a_crashed_worker_and_limits_threads(tmp_path: Path, ray_local) -> None:
