@@ -7,7 +7,7 @@ of a scripted UAV policy, or a SAC training followed by a deterministic evaluati
     env = "paper"               # base scenario: a TOML path (relative to this file or the working directory)
                                 # or a name in envs/
     episodes = 20               # training episodes of a learned agent (>= 1)
-    eval_episodes = 3           # evaluation episodes of every trial (>= 1)
+    eval_episodes = 3           # evaluation episodes of every trial (1 .. 10000)
     cpus = 1                    # CPU cores (and torch/BLAS threads) per trial (>= 1)
     retries = 2                 # further attempts after a transient failure (>= 0)
 
@@ -17,7 +17,8 @@ of a scripted UAV policy, or a SAC training followed by a deterministic evaluati
     [grid]                      # every combination of these lists is one trial (the last key varies fastest)
     uav.power_dbm = [33, 40]    # scenario fields: the dotted keys of --set, each a non-empty list of values
     agent = ["straight_line", "sac"]   # required: agent presets (agents/NAME.toml) or spec files for the UAVs
-    beamformer = ["exact"]      # optional: exact, sdr, mrt, mrt_power, off (default: the scenario's)
+    beamformer = ["exact"]      # optional: exact, sdr, mrt, mrt_power, off (default: the scenario's; not as
+                                # beamformer.kind)
     seed = [0, 1]               # optional: training seeds (default [0]); evaluation episodes depend on the seed
 
     [plot]
@@ -111,10 +112,11 @@ def _flatten(table: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
-def _count(data: Mapping[str, Any], key: str, default: int, lo: int, where: str) -> int:
+def _count(data: Mapping[str, Any], key: str, default: int, lo: int, where: str, hi: int | None = None) -> int:
     value = data.get(key, default)
-    if isinstance(value, bool) or not isinstance(value, int) or value < lo:
-        raise ConfigError(f"{where}: {key} = {value!r}: must be an integer >= {lo}")
+    if isinstance(value, bool) or not isinstance(value, int) or value < lo or (hi is not None and value > hi):
+        allowed = f"in [{lo}, {hi}]" if hi is not None else f">= {lo}"
+        raise ConfigError(f"{where}: {key} = {value!r}: must be an integer {allowed}")
     return value
 
 
@@ -171,7 +173,7 @@ def load_sweep(path: str | Path) -> SweepSpec:
     if not isinstance(name, str) or not name:
         raise ConfigError(f"{where}: name = {name!r}: must be a non-empty string")
     episodes = _count(data, "episodes", 20, 1, where)
-    eval_episodes = _count(data, "eval_episodes", 3, 1, where)
+    eval_episodes = _count(data, "eval_episodes", 3, 1, where, hi=EVAL_STRIDE)  # seeds' episodes must not overlap
     cpus = _count(data, "cpus", 1, 1, where)
     retries = _count(data, "retries", 2, 0, where)
 
@@ -184,6 +186,8 @@ def load_sweep(path: str | Path) -> SweepSpec:
     raw_grid = _flatten(data.get("grid", {}))
     if not raw_grid:
         raise ConfigError(f"{where}: grid is empty: give at least grid.agent = [...] (and scenario fields to sweep)")
+    if "beamformer.kind" in raw_grid:
+        raise ConfigError(f"{where}: grid.beamformer.kind: sweep the beamformer with grid.beamformer = [...]")
     if "agent" not in raw_grid:
         raise ConfigError(f"{where}: grid.agent is missing: list the UAV agent presets, e.g. agent = ['sac']")
     grid = {k: _values(k, v, where) for k, v in raw_grid.items()}

@@ -20,7 +20,7 @@ import psutil
 import pytest
 
 from marl_isac.cli import main
-from marl_isac.config import load_scenario, scenario_to_dict
+from marl_isac.config import load_scenario, scenario_from_dict, scenario_to_dict
 from marl_isac.errors import ConfigError
 from marl_isac.experiments import scripted_task
 from marl_isac.sweep import SweepError, Task, check_shared_dirs, ray_session, ray_temp_dir, run_sweep, unwrap
@@ -350,6 +350,8 @@ BASE = '[grid]\nagent = ["straight_line"]\n'
     ('[grid]\nagent = ["no_such_agent"]\n', "grid.agent = 'no_such_agent'"),
     ('[grid]\nagent = ["sac"]\nbeamformer = ["mrt_power"]\n', "grid.agent = 'sac'"),
     ('episodes = 0\n' + BASE, "episodes = 0: must be an integer >= 1"),
+    ('eval_episodes = 20000\n' + BASE, "eval_episodes = 20000: must be an integer in [1, 10000]"),
+    (BASE + 'beamformer.kind = ["mrt"]\n', "grid.beamformer.kind"),
     ('env = "nowhere"\n' + BASE, "scenario = 'nowhere'"),
     ('[set]\nradio.sinr_threshold_db = "high"\n' + BASE, "radio.sinr_threshold_db"),
     (BASE + '[plot]\nx = "uav.altitude_m"\n', "plot.x = 'uav.altitude_m'"),
@@ -365,6 +367,15 @@ def test_bad_sweep_files_give_one_error_naming_the_field(tmp_path: Path, text: s
     assert main(["sweep", str(path), "--out", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and field in err
+
+
+def test_the_documented_sweep_file_is_valid(tmp_path: Path) -> None:
+    doc = (ROOT / "docs" / "sweeps.md").read_text()
+    block = doc.split("```toml\n", 1)[1].split("```", 1)[0]
+    spec = load_sweep(_write_sweep(tmp_path, block))
+    assert spec.grid == {"uav.power_dbm": [33, 40], "agent": ["straight_line", "sac"], "beamformer": ["exact"],
+                         "seed": [0, 1]}
+    assert scenario_from_dict(spec.base).radio.sinr_threshold_db == 10.0
 
 
 def test_example_sweep_file_is_valid() -> None:
