@@ -82,11 +82,11 @@ class TreeCPU:
 
 
 def run_backend(sweep: Path, backend: str, workers: int, out: Path) -> tuple[Timing, list[dict]]:
-    """Run the sweep on one backend; its timing and its CSV rows."""
+    """Run the sweep on one backend (a local Ray keeps its files under ``out/ray``); its timing and its CSV rows."""
     load_before = os.getloadavg()[0]
     t0 = time.perf_counter()
     with TreeCPU() as cpu:
-        _, results, out_dir = run_sweep_file(sweep, out=out, backend=backend, workers=workers)
+        _, results, out_dir = run_sweep_file(sweep, out=out, backend=backend, workers=workers, temp_dir=out / "ray")
     wall = time.perf_counter() - t0
     with (out_dir / "results.csv").open() as fh:
         rows = list(csv.DictReader(fh))
