@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from marl_isac.config import Scenario, load_scenario, scenario_from_dict, scenario_to_dict, with_overrides
-from marl_isac.sweep import Task, run_sweep
+from marl_isac.sweep import Task, run_sweep, unwrap
 
 EVAL_SEED = 2_000_000
 
@@ -180,8 +180,8 @@ def train_task(scenarios: list[dict], beamformer: str, spec: str, seed: int, epi
         if [e.scenario for e in trainer.envs] != scen or trainer.envs[0].beamformer.name != beamformer:
             raise ValueError(f"{out_dir} holds a different training job: pick a new --out")
     else:
-        trainer = start_run(out_dir, scen, beamformer, {"uav": spec_path, "bs": "bs_fixed"}, seed,
-                            eval_every=0, checkpoint_every=max(episodes // 4, 1))
+        trainer = start_run(out_dir, scen, beamformer, {"uav": spec_path, "bs": "bs_fixed"}, seed, force=True,
+                            eval_every=0, checkpoint_every=max(episodes // 4, 1))  # force: no checkpoint to keep
     trainer.fit(episodes, progress=False)
     # training wall time: the per-episode times of the metrics (resumed jobs included)
     train_wall = float(sum({int(r["episode"]): float(r["wall_s"]) for r in trainer.metrics}.values()))
@@ -206,7 +206,7 @@ def reproduce(out: str | Path, cfg: ReproduceConfig | None = None, backend: str 
               workers: int | None = None, progress: bool = True) -> dict:
     """Run every method on every sweep point, write figures, ``summary.csv`` and ``summary.md``; return a dict."""
     cfg = cfg or ReproduceConfig()
-    out = Path(out)
+    out = Path(out).resolve()  # absolute: the jobs may run on other nodes
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
     base = load_scenario(cfg.scenario)
@@ -240,7 +240,9 @@ def reproduce(out: str | Path, cfg: ReproduceConfig | None = None, backend: str 
     sdr_bm2 = Task(scripted_task, dict(scenario=scen["default"], beamformer="sdr", policy="straight_line",
                                        episodes=cfg.sdr_eval_episodes, seed=EVAL_SEED), "bm2_sdr@default")
     tasks.append(sdr_bm2)
-    results = run_sweep(tasks, backend=backend, workers=workers)
+    # train_task writes its checkpoints on the node that runs it: on Ray that directory must be shared
+    results = unwrap(run_sweep(tasks, backend=backend, workers=workers, progress=progress,
+                               shared_dirs=[out / "runs"] if backend == "ray" else ()))
     by_name = {t.name: r for t, r in zip(tasks, results, strict=True)}
 
     # collect per (method, point): the CRB samples (over seeds for learned, over episodes for scripted)
@@ -289,7 +291,7 @@ def record_reproduction(out: str | Path, path: str | Path) -> float:
     from marl_isac.train import open_run
     from marl_isac.viz.rerun import RerunRecorder, record_evaluation_episode
 
-    trainer = open_run(Path(out) / "runs" / "proposed")
+    trainer = open_run(Path(out) / "runs" / "proposed", lock=False)
     base = trainer.envs[0].scenario
     default_runs = {r for r, env in enumerate(trainer.envs) if env.scenario == base}
     with RerunRecorder(path) as rec:

@@ -7,9 +7,11 @@ import os
 
 os.environ["MPLBACKEND"] = "Agg"  # before anything imports matplotlib.pyplot
 
+import dataclasses
 import json
 import math
 import numbers
+import pickle
 import warnings
 from collections.abc import Iterator
 from pathlib import Path
@@ -53,13 +55,14 @@ KINDS = {"paper": ["exact", "mrt", "mrt_power", "off"], "two_uav": ["exact", "mr
 
 
 # ---------------------------------------------------------------------------------------------------- helpers
-def make(scenario: str = "paper", beamformer: str | None = None, **kw: Any) -> UavIsacEnv:
+def make(scenario: str = "paper", beamformer: str | None = None, overrides: dict | None = None,
+         **kw: Any) -> UavIsacEnv:
     """A parallel env; the default beamformer of multi-target scenarios (sdr) is replaced by mrt for speed."""
     if beamformer is None and scenario == "two_uav_two_target":
         beamformer = "mrt"
     if beamformer is None and scenario in ("two_uav", "three_uav"):
         beamformer = "exact"
-    return parallel_env(scenario, beamformer=beamformer, **kw)
+    return parallel_env(scenario, beamformer=beamformer, overrides=overrides, **kw)
 
 
 def random_actions(e: UavIsacEnv, rng: np.random.Generator, scale: float = 1.5) -> dict[str, np.ndarray]:
@@ -178,7 +181,7 @@ _ELEMENTS = st.one_of(
 
 def _check_kinematics(scenario: str, actions: np.ndarray, speed_norm: str = "axis") -> None:
     overrides = {"scenario.speed_norm": speed_norm} if speed_norm != "axis" else {}
-    e = make(scenario, "off", **overrides)
+    e = make(scenario, "off", overrides)
     s = e.scenario
     e.reset(seed=0)
     step_max = s.v_max_mps * s.dt_s
@@ -367,7 +370,7 @@ def test_status_table_covers_every_component_string() -> None:
 
 def test_infeasible_slot_codes() -> None:
     """A CU below gamma without any AN: feasibility and the beamformer status say so, in codes and in the outcome."""
-    e = make("paper", "exact", **{"radio.sinr_threshold_db": 40.0})
+    e = make("paper", "exact", {"radio.sinr_threshold_db": 40.0})
     _, infos = e.reset(seed=0)
     assert infos["bs_0"]["feasibility"] == Feasibility.INFEASIBLE
     assert infos["uav_0"]["beamformer_status"] == BeamformerStatus.INFEASIBLE and infos["uav_0"]["power_w"] == 0.0
@@ -429,7 +432,7 @@ def test_last_outcome_matches_infos() -> None:
     ("paper", "exact", {}), ("three_uav", "mrt", {}), ("two_uav_two_target", "mrt", {}),
     ("paper", "exact", {"bs.beam": "param"}), ("paper", "exact", {"bs.beam": "isac"})])
 def test_state(scenario: str, kind: str, overrides: dict[str, Any]) -> None:
-    e = make(scenario, kind, **overrides)
+    e = make(scenario, kind, overrides)
     s = e.scenario
     k, t, c = e.n_uavs, len(s.targets), s.n_cus
     space = e.state_space
@@ -464,7 +467,7 @@ def test_state(scenario: str, kind: str, overrides: dict[str, Any]) -> None:
 
 
 def test_state_margin_clipped_when_infeasible() -> None:
-    e = make("paper", "exact", **{"radio.sinr_threshold_db": 40.0})
+    e = make("paper", "exact", {"radio.sinr_threshold_db": 40.0})
     e.reset(seed=0)
     st = e.state()
     assert -6.0 <= st[4] < 0 and st in e.state_space
@@ -594,7 +597,7 @@ def test_missing_action(scenario: str) -> None:
 
 
 def test_bs_action_required_for_param_beam() -> None:
-    e = make("paper", **{"bs.beam": "param"})
+    e = make("paper", overrides={"bs.beam": "param"})
     e.reset(seed=0)
     with pytest.raises(ActionError, match="bs_0"):
         e.step({"uav_0": np.zeros(2)})
@@ -602,11 +605,11 @@ def test_bs_action_required_for_param_beam() -> None:
 
 def test_unknown_override_key() -> None:
     with pytest.raises(ConfigError, match="foo"):
-        parallel_env("paper", **{"radio.foo": 1.0})
+        parallel_env("paper", overrides={"radio.foo": 1.0})
     with pytest.raises(ConfigError, match="bogus"):
-        parallel_env("paper", **{"bogus.x": 1.0})
+        parallel_env("paper", overrides={"bogus.x": 1.0})
     with pytest.raises(ConfigError):
-        SingleUavEnv("paper", **{"scenario.dt": 1.0})
+        SingleUavEnv("paper", overrides={"scenario.dt": 1.0})
 
 
 def test_unknown_toml_key(tmp_path: Path) -> None:
@@ -700,7 +703,7 @@ def test_render_without_mode_warns() -> None:
 
 # ---------------------------------------------------------------------------------------------------- benchmark 4
 def _mrt_power_run(seed: int, **overrides: Any) -> list[tuple]:
-    e = make("paper", "mrt_power", **overrides)
+    e = make("paper", "mrt_power", overrides)
     assert e.action_space("uav_0").shape == (3,)
     obs, infos = e.reset(seed=seed)
     out = []
@@ -876,3 +879,99 @@ def test_single_uav_render() -> None:
     frame = e.render()
     assert frame is not None and frame.dtype == np.uint8 and frame.ndim == 3 and frame.shape[2] == 3
     e.close()
+
+
+# ---------------------------------------------------------------------------------------------------- pickling
+SCENARIO_FILES = sorted(p.stem for p in ENVS_DIR.glob("*.toml"))
+
+
+def _outcome_tree(e: UavIsacEnv) -> dict[str, Any]:
+    """``last_outcome`` as nested dicts (its SlotOutcome and SlotCSI included) for :func:`assert_same`."""
+    return dataclasses.asdict(e.last_outcome)
+
+
+@pytest.mark.parametrize("kind", ["exact", "sdr", "mrt", "mrt_power", "off"])
+@pytest.mark.parametrize("scenario", SCENARIO_FILES)
+def test_pickle_round_trip_continues_bit_identically(scenario: str, kind: str) -> None:
+    """pickle and cloudpickle copies taken mid-episode continue exactly as the original (every envs/*.toml)."""
+    import cloudpickle
+
+    try:
+        e = parallel_env(scenario, beamformer=kind)
+    except ConfigError:  # the beamformer declares fewer targets / CUs than the scenario has
+        pytest.skip(f"beamformer {kind!r} rejects scenario {scenario!r}")
+    e.reset(seed=7)
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        e.step(random_actions(e, rng))
+    copies = [pickle.loads(pickle.dumps(e)), cloudpickle.loads(cloudpickle.dumps(e))]
+    if kind == "sdr":  # the compiled problems stay behind and are rebuilt on use; the generator's state travels
+        for c in copies:
+            assert c.beamformer._cache == {}
+            assert c.beamformer.rng.bit_generator.state == e.beamformer.rng.bit_generator.state
+    n_steps = 4 if kind == "sdr" else e.n_slots  # sdr is slow; the others run past the episode's end
+    for _ in range(n_steps):
+        if not e.agents:  # a new episode without a seed: the fading generator continues in every copy
+            ref = e.reset()
+            for c in copies:
+                assert_same(c.reset(), ref)
+            continue
+        actions = random_actions(e, rng)
+        ref = e.step(actions)
+        for c in copies:
+            assert_same(c.step({a: v.copy() for a, v in actions.items()}), ref)
+            assert_same(c.state(), e.state())
+            assert_same(_outcome_tree(c), _outcome_tree(e))
+            assert_same(c.crb_history, e.crb_history)
+    if kind == "sdr":
+        assert all(c.beamformer._cache for c in copies)  # rebuilt lazily
+
+
+def test_pickle_fresh_env_and_gymnasium_views() -> None:
+    """An env pickled before reset, and the Gymnasium views, behave as the original after the round trip."""
+    e = parallel_env("paper")
+    twin = pickle.loads(pickle.dumps(e))
+    assert_same(full_rollout(twin, seed=5, action_seed=1), full_rollout(e, seed=5, action_seed=1))
+    for g in (SingleUavEnv("paper"), JointUavEnv("paper")):
+        g.reset(seed=3)
+        h = pickle.loads(pickle.dumps(g))
+        a = np.full(g.action_space.shape, 0.3, dtype=np.float32)
+        assert_same(h.step(a), g.step(a))
+
+
+def test_pickle_human_render_env() -> None:
+    """The human-mode figure is left behind and reopened by the copy's next render()."""
+    e = make("paper", render_mode="human")
+    obs, _ = e.reset(seed=0)
+    e.step(scripted_actions(e, obs))
+    assert e._fig is not None
+    c = pickle.loads(pickle.dumps(e))
+    assert c._fig is None
+    c.render()
+    assert c._fig is not None
+    c.close()
+    e.close()
+
+
+# ---------------------------------------------------------------------------------------------------- evaluate
+def test_evaluate_summary_min_separation() -> None:
+    """``summarize``: the closest UAV pair over all episodes' positions; JSON null for one UAV; strict JSON."""
+    from marl_isac.evaluate import evaluate, rollout, summarize
+
+    e = make("three_uav", "mrt")
+    policies = {a: HoverAt((25.0, 25.0)) for a in e.uav_agents}  # all head for one point: separation is tested
+    policies["bs_0"] = FixedBeam(1.0)
+    results = [rollout(e, policies, seed) for seed in (0, 1)]
+    per_episode = []
+    for r in results:
+        xy = r.trajectory[:, :, :2]
+        d = [np.linalg.norm(xy[:, i] - xy[:, j], axis=-1) for i in range(3) for j in range(i + 1, 3)]
+        per_episode.append(float(np.min(d)))
+        assert r.min_separation_m == pytest.approx(per_episode[-1], rel=1e-12)
+    summary = summarize(results)
+    assert summary["min_separation_m"] == pytest.approx(min(per_episode), rel=1e-12)
+    assert e.scenario.min_separation_m - 1e-6 <= summary["min_separation_m"] < 10.0  # they did close in
+    json.dumps(summary, allow_nan=False)
+    one = make("paper")
+    s1 = evaluate(one, {"uav_0": StraightLine(), "bs_0": FixedBeam(1.0)}, episodes=1, seed=0)
+    assert s1["min_separation_m"] is None and '"min_separation_m": null' in json.dumps(s1, allow_nan=False)

@@ -87,9 +87,9 @@ def test_bad_batched_actions_raise_one_clear_error() -> None:
     vec = VectorUavIsacEnv("paper", 2, beamformer="exact")
     vec.reset(seed=0)
     good = {"uav_0": np.zeros((2, 2)), "bs_0": np.ones((2, 1))}
-    for bad, match in (({**good, "uav_0": np.zeros(2)}, r"shape \(2,\): must be \(2, 2\)"),
+    for bad, match in (({**good, "uav_0": np.zeros(2)}, r"shape \(2,\)\): must be an array of shape \(2, 2\)"),
                        ({**good, "uav_0": np.full((2, 2), np.nan)}, "finite"),
-                       ({**good, "uav_9": np.zeros((2, 2))}, "unknown agents"),
+                       ({**good, "uav_9": np.zeros((2, 2))}, "unknown agent names 'uav_9'"),
                        ({"bs_0": np.ones((2, 1))}, "missing")):
         with pytest.raises(ActionError, match=match):
             vec.step(bad)

@@ -19,21 +19,30 @@ Factory = Callable[[int, int], Beamformer]
 
 @dataclass(frozen=True)
 class Entry:
-    """A registered beamformer: its name, a one-line summary (CLI help) and its factory."""
+    """A registered beamformer: its name, a one-line summary (CLI help), its factory, and the resource bound that
+    configurations are checked against before anything is built (``max_antennas``: the largest L per UAV, with the
+    reason as ``cost``; None for no bound beyond the general one)."""
 
     name: str
     summary: str
     build: Factory
+    max_antennas: int | None = None
+    cost: str = ""
 
 
 _REGISTRY: dict[str, Entry] = {}
 
 
-def register(name: str, summary: str, build: Factory) -> None:
+def register(name: str, summary: str, build: Factory, max_antennas: int | None = None, cost: str = "") -> None:
     """Add (or replace) the beamformer ``name``; ``build(n_randomizations, seed)`` makes one instance."""
     if not name.isidentifier():
         raise ValueError(f"beamformer name {name!r}: must be an identifier (letters, digits, underscores)")
-    _REGISTRY[name] = Entry(name, summary, build)
+    _REGISTRY[name] = Entry(name, summary, build, max_antennas, cost)
+
+
+def entry(name: str) -> Entry | None:
+    """The registry entry of ``name`` (None if unknown)."""
+    return _REGISTRY.get(name)
 
 
 def beamformer_names() -> tuple[str, ...]:
@@ -86,7 +95,9 @@ def _off(n_randomizations: int, seed: int) -> Beamformer:
 
 
 register("exact", "closed-form optimum of (12): one target, one CU, any number of UAVs", _exact)
-register("sdr", "Algorithm 1: SDR (14) + Gaussian randomisation, any K, T, C (cvxpy/Clarabel)", _sdr)
+register("sdr", "Algorithm 1: SDR (14) + Gaussian randomisation, any K, T, C (cvxpy/Clarabel)", _sdr,
+         max_antennas=32, cost="the SDP has (L - 1)^2 real variables per UAV per slot and its solve grows ~L^5: "
+                                "measured 8 ms, 71 ms and 2.6 s per slot at L = 8, 16, 32")
 register("mrt", "benchmark 3: null-space MRT at the largest SINR-safe power", _mrt)
 register("mrt_power", "benchmark 4: null-space MRT at the power the UAV agent chooses", _mrt_power)
 register("off", "benchmark 1: the UAVs send no AN", _off)

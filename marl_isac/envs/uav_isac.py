@@ -38,7 +38,6 @@ from marl_isac.envs.vector import (
     STATE_MARGIN_CLIP_DB,
     VectorUavIsacEnv,
 )
-from marl_isac.errors import ActionError
 from marl_isac.scene import SlotOutcome
 from marl_isac.status import BeamformerStatus, Feasibility, SafetyStatus
 
@@ -118,11 +117,11 @@ class UavIsacEnv(ParallelEnv):
         scenario: Scenario | str | Path = "paper",
         beamformer: str | Beamformer | None = None,
         render_mode: str | None = None,
+        *,
         overrides: Mapping[str, Any] | None = None,
-        **extra_overrides: Any,
     ) -> None:
-        if extra_overrides:  # the keyword form of the same dotted keys
-            overrides = {**(overrides or {}), **extra_overrides}
+        """``overrides``: scenario overrides in TOML terms (one mapping, as in :func:`marl_isac.config.load_scenario`;
+        never keyword arguments, so a key cannot collide with a parameter name)."""
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode = {render_mode!r}: must be one of {self.metadata['render_modes']} or None")
         self.render_mode = render_mode
@@ -227,10 +226,8 @@ class UavIsacEnv(ParallelEnv):
         """Advance one slot: safety filter, move, fading, BS beam, beamformer service, SINR, CRB, rewards."""
         if not self.agents:
             raise RuntimeError("step() called on a finished episode: call reset() first")
-        if not isinstance(actions, Mapping):
-            raise ActionError(f"actions = {actions!r}: must be a dict {{agent: action}} over {self.agents}")
-        batched = {a: _one_copy_action(a, raw) for a, raw in actions.items()}
-        obs, rewards, terms, truncs, infos = self.vector.step(batched)
+        uav, bs = self.vector.checked_actions(actions, ())
+        obs, rewards, terms, truncs, infos = self.vector.advance(uav[None], None if bs is None else bs[None])
         self._outcome = None
         done = bool(truncs["bs_0"][0])
         observations = _first_obs(obs)
@@ -290,14 +287,6 @@ class UavIsacEnv(ParallelEnv):
 
             plt.close(self._fig)
             self._fig = None
-
-
-def _one_copy_action(agent: str, raw: Any) -> np.ndarray:
-    """One agent's action with the batch axis of one copy added (the vector env checks shape, dtype, finiteness)."""
-    try:
-        return np.asarray(raw)[None]
-    except Exception:  # noqa: BLE001 - anything that is not array-like
-        raise ActionError(f"actions[{agent!r}] = {raw!r}: must be a real number array") from None
 
 
 def _first_obs(obs: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:

@@ -23,6 +23,7 @@ be called instead.
 from __future__ import annotations
 
 import copy
+import reprlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,7 +36,7 @@ from gymnasium.utils import seeding
 from marl_isac.agents.policy import AgentContext
 from marl_isac.beamforming import make_beamformer
 from marl_isac.beamforming.base import Beamformer, interference, per_slot
-from marl_isac.config import Scenario, load_scenario
+from marl_isac.config import Scenario, check_beamformer, load_scenario
 from marl_isac.envs.safety import SafetyFilter
 from marl_isac.errors import ActionError, ConfigError
 from marl_isac.scene import Scene, SlotOutcome
@@ -56,6 +57,45 @@ FADING_BLOCK = 64
 _BEAMFORMER_SEED_TAG = 0x5D4
 
 
+def _short(value: Any) -> str:
+    """A bounded one-line repr for error messages (huge or nested values are cut)."""
+    return " ".join(reprlib.repr(value).split())
+
+
+def check_action_names(actions: Any, agents: Sequence[str]) -> None:
+    """``actions`` must be a mapping whose keys are agents (a list, tuple or scalar instead of a dict, or extra names,
+    are one :class:`ActionError` naming what was given)."""
+    if not isinstance(actions, Mapping):
+        raise ActionError(f"actions = {_short(actions)}: must be a dict {{agent name: action}} over the live agents "
+                          f"{', '.join(agents)}")
+    extra = [a for a in actions if a not in agents]
+    if extra:
+        raise ActionError(f"actions has unknown agent names {', '.join(_short(a) for a in extra[:8])}"
+                          f"{' ...' if len(extra) > 8 else ''}: the live agents are {', '.join(agents)}")
+
+
+def check_action(agent: str, actions: Mapping[str, Any], space: gymnasium.spaces.Box, batch: tuple[int, ...]
+                 ) -> np.ndarray:
+    """``actions[agent]`` as a finite float64 array of shape ``batch + space.shape``, else one clear ActionError."""
+    if agent not in actions:
+        raise ActionError(f"actions[{agent!r}] is missing: step() needs an action for every live agent")
+    raw = actions[agent]
+    shape = (*batch, *space.shape)
+    allowed = f"must be an array of shape {shape} of finite numbers (used in [{space.low[0]:g}, {space.high[0]:g}])"
+    try:
+        a = np.asarray(raw)
+    except Exception:  # noqa: BLE001 - anything that is not array-like (ragged lists, failing __array__)
+        raise ActionError(f"actions[{agent!r}] = {_short(raw)}: {allowed}") from None
+    if a.dtype.kind not in "fiu":
+        raise ActionError(f"actions[{agent!r}] = {_short(raw)} (dtype {a.dtype}): {allowed}")
+    if a.shape != shape:
+        raise ActionError(f"actions[{agent!r}] = {_short(raw)} (shape {a.shape}): {allowed}")
+    a = a.astype(float)
+    if not np.isfinite(a).all():
+        raise ActionError(f"actions[{agent!r}] = {_short(a.tolist())}: must be finite (no NaN or inf)")
+    return a
+
+
 def copy_seeds(seed: int, n: int) -> list[int]:
     """The per-copy seeds ``reset(seed=seed)`` uses for ``n`` copies: SeedSequence(seed).spawn(n), one word each."""
     return [int(child.generate_state(1, dtype=np.uint32)[0]) for child in np.random.SeedSequence(seed).spawn(n)]
@@ -66,8 +106,8 @@ def resolve_scenario(scenario: Scenario | str | Path, overrides: Mapping[str, An
     if isinstance(scenario, Scenario):
         from marl_isac.config import with_overrides
 
-        return with_overrides(scenario, dict(overrides)) if overrides else scenario
-    return load_scenario(scenario, **dict(overrides or {}))
+        return with_overrides(scenario, overrides) if overrides else scenario
+    return load_scenario(scenario, overrides)
 
 
 @dataclass(frozen=True)
@@ -109,12 +149,15 @@ class VectorUavIsacEnv:
         scenario: Scenario | str | Path = "paper",
         num_envs: int = 1,
         beamformer: str | Beamformer | None = None,
+        *,
         overrides: Mapping[str, Any] | None = None,
     ) -> None:
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise ValueError(f"num_envs = {num_envs!r}: must be an integer >= 1")
         self.scenario = s = resolve_scenario(scenario, overrides)
         self.num_envs = b = int(num_envs)
+        if beamformer is not None:  # the scenario's own beamformer.kind was checked on load
+            check_beamformer(s, beamformer if isinstance(beamformer, str) else beamformer.name, "beamformer")
         if beamformer is None:
             beamformer = s.beamformer.kind
         if isinstance(beamformer, str):
@@ -270,19 +313,28 @@ class VectorUavIsacEnv:
             zeros = dict.fromkeys(self.possible_agents, np.zeros(self.num_envs))
             flags = dict.fromkeys(self.possible_agents, np.zeros(self.num_envs, dtype=bool))
             return obs, zeros, flags, dict(flags), infos
-        prev = self._state
+        return self.advance(*self.checked_actions(actions, (self.num_envs,)))
+
+    def checked_actions(self, actions: Mapping[str, Any], batch: tuple[int, ...]
+                        ) -> tuple[np.ndarray, np.ndarray | None]:
+        """The UAV actions (*batch, K, action_dim) and the BS action (*batch, 1) (None when not given and not used)
+        of ``actions``, validated: one :class:`ActionError` naming the agent, the value and the allowed shape."""
+        check_action_names(actions, self.possible_agents)
+        uav = np.stack([check_action(a, actions, self.action_spaces[a], batch) for a in self.uav_agents], axis=-2)
+        bs = None
+        if "bs_0" in actions or self.scenario.bs.beam == "param":
+            bs = check_action("bs_0", actions, self.action_spaces["bs_0"], batch)
+        return uav, bs
+
+    def advance(self, uav: np.ndarray, bs_action: np.ndarray | None) -> tuple[dict, dict, dict, dict, dict]:
+        """:meth:`step` with validated actions: ``uav`` (B, K, action_dim), ``bs_action`` (B, 1) or None."""
+        prev = self.current
         b, k = self.num_envs, self.n_uavs
-        unknown = sorted(set(actions) - set(self.possible_agents))
-        if unknown:
-            raise ActionError(f"actions for unknown agents {unknown}: the agents are {self.possible_agents}")
-        uav = np.stack([self._check_action(a, actions) for a in self.uav_agents], axis=1)  # (B, K, act)
         velocity = np.clip(uav[..., :2], -1.0, 1.0) * self.v_max
         power = (np.clip(uav[..., 2], -1.0, 1.0) + 1.0) / 2.0 * self.scene.p_max if self.agent_power else None
         rho = None
-        if "bs_0" in actions or self.scenario.bs.beam == "param":
-            bs_action = self._check_action("bs_0", actions)
-            if self.scenario.bs.beam == "param":
-                rho = np.clip(bs_action[:, 0], 0.0, 1.0)
+        if bs_action is not None and self.scenario.bs.beam == "param":
+            rho = np.clip(bs_action[:, 0], 0.0, 1.0)
         steps_left = self.n_slots - prev.t
         pos = prev.pos.copy()
         if self.safety[0].batched:  # one closed form for every copy (the per-UAV box, no coupling)
@@ -312,27 +364,6 @@ class VectorUavIsacEnv:
         terminations = {a: np.zeros(b, dtype=bool) for a in self.possible_agents}
         truncations = {a: np.full(b, done) for a in self.possible_agents}
         return self._observations(), rewards, terminations, truncations, self._infos()
-
-    def _check_action(self, agent: str, actions: Mapping[str, Any]) -> np.ndarray:
-        """The (B, action_dim) float64 action of ``agent``: one clear :class:`ActionError` for anything else."""
-        if agent not in actions:
-            raise ActionError(f"actions[{agent!r}] is missing: step() needs an action for every live agent")
-        space = self.action_spaces[agent]
-        want = (self.num_envs, *space.shape)
-        raw = actions[agent]
-        try:
-            a = np.asarray(raw)
-        except Exception:  # noqa: BLE001 - anything that is not array-like
-            raise ActionError(f"actions[{agent!r}] = {raw!r}: must be an array of shape {want}") from None
-        if a.dtype.kind not in "fiu":
-            raise ActionError(f"actions[{agent!r}] has dtype {a.dtype}: must be a real number array of shape {want}")
-        if a.shape != want:
-            raise ActionError(f"actions[{agent!r}] has shape {a.shape}: must be {want} "
-                              f"(values in [{space.low[0]}, {space.high[0]}])")
-        a = a.astype(float)
-        if not np.isfinite(a).all():
-            raise ActionError(f"actions[{agent!r}] = {a.tolist()}: must be finite (no NaN or inf)")
-        return a
 
     # ------------------------------------------------------------------------------------------------ physics
     def _beamform(self, pos: np.ndarray, scatter: np.ndarray, bf: Beamformer, power: np.ndarray | None,

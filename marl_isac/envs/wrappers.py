@@ -41,7 +41,7 @@ class _UavGymEnv(gymnasium.Env):
     """Some UAVs of :class:`~marl_isac.envs.uav_isac.UavIsacEnv` as one Gymnasium ``Env``, the other agents scripted.
 
     Args:
-        scenario, beamformer, render_mode, **overrides: as for :class:`~marl_isac.envs.uav_isac.UavIsacEnv`.
+        scenario, beamformer, render_mode, overrides: as for :class:`~marl_isac.envs.uav_isac.UavIsacEnv`.
         learners: the learning UAVs (a non-empty, duplicate-free list of ``"uav_k"`` names, in any order);
             ``None`` for all of them.
         others: policies of (some of) the other agents, by agent name; the rest keep the defaults: the BS holds
@@ -57,9 +57,9 @@ class _UavGymEnv(gymnasium.Env):
         learners: Sequence[str] | None,
         others: Mapping[str, Policy] | None,
         render_mode: str | None,
-        overrides: Mapping[str, Any],
+        overrides: Mapping[str, Any] | None,
     ) -> None:
-        self.par_env = UavIsacEnv(scenario, beamformer=beamformer, render_mode=render_mode, **overrides)
+        self.par_env = UavIsacEnv(scenario, beamformer=beamformer, render_mode=render_mode, overrides=overrides)
         par = self.par_env
         learners = list(learners) if learners is not None else list(par.uav_agents)
         for name in learners:
@@ -190,7 +190,7 @@ class SingleUavEnv(_UavGymEnv):
         others: policies of (some of) the other agents, by agent name; the rest keep the defaults: the BS holds
             ``FixedBeam(rho=1.0)`` and every other UAV flies ``StraightLine()``.
         render_mode: ``None``, ``"human"`` or ``"rgb_array"``; rendering is delegated to the parallel env.
-        **overrides: scenario overrides, as in :func:`marl_isac.config.load_scenario`.
+        overrides: scenario overrides (one mapping, keys in TOML terms), as in :func:`marl_isac.config.load_scenario`.
 
     The observation and action spaces, the reward and the infos are those of ``agent`` in the parallel env.
     Episodes have a fixed horizon: ``terminated`` is always False and ``truncated`` becomes True after T_u / dt
@@ -205,7 +205,7 @@ class SingleUavEnv(_UavGymEnv):
         agent: str = "uav_0",
         others: Mapping[str, Policy] | None = None,
         render_mode: str | None = None,
-        **overrides: Any,
+        overrides: Mapping[str, Any] | None = None,
     ) -> None:
         super().__init__(scenario, beamformer, [agent], others, render_mode, overrides)
         self.agent = agent
@@ -215,7 +215,7 @@ class JointUavEnv(_UavGymEnv):
     """All (or some) UAVs of :class:`~marl_isac.envs.uav_isac.UavIsacEnv` under one joint controller (see the module).
 
     Args:
-        scenario, beamformer, others, render_mode, **overrides: as for :class:`SingleUavEnv`.
+        scenario, beamformer, others, render_mode, overrides: as for :class:`SingleUavEnv`.
         agents: the controlled UAVs, in the order of the concatenation; ``None`` takes all of them.
 
     Action: Box, the controlled UAVs' actions concatenated; observation: Box, their observations concatenated;
@@ -230,7 +230,7 @@ class JointUavEnv(_UavGymEnv):
         agents: Sequence[str] | None = None,
         others: Mapping[str, Policy] | None = None,
         render_mode: str | None = None,
-        **overrides: Any,
+        overrides: Mapping[str, Any] | None = None,
     ) -> None:
         if isinstance(agents, str):
             raise ValueError(f"agents = {agents!r}: must be a list of UAV agents (or None for all)")
