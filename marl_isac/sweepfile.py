@@ -179,7 +179,7 @@ def load_sweep(path: str | Path) -> SweepSpec:
 
     fixed = _flatten(data.get("set", {}))
     try:
-        base = load_scenario(_resolve_env(data.get("env", "paper"), source.parent, where), **fixed)
+        base = load_scenario(_resolve_env(data.get("env", "paper"), source.parent, where), fixed)
     except ConfigError as exc:
         raise ConfigError(f"{where}: {'set: ' if fixed else ''}{exc}") from None
 
