@@ -109,16 +109,16 @@ COARSE_KNOTS = 16
 _INF = math.inf
 _OSQP_SETTINGS: dict[str, Any] = {
     "verbose": False,
-    "eps_abs": 1e-6,
-    "eps_rel": 1e-6,
-    "max_iter": 2000,
+    "eps_abs": 1e-4,
+    "eps_rel": 1e-4,
+    "max_iter": 500,
     "check_dualgap": False,  # the gap involves the "infinite" bounds and never closes
     "polishing": False,
     "warm_starting": True,
 }
 _USABLE_STATUSES = ("solved", "solved inaccurate", "maximum iterations reached")
 #: margin of the plan QP's separation rows beyond d_min, in units of V_max * dt (absorbs OSQP's tolerance)
-_SEP_MARGIN = 1e-4
+_SEP_MARGIN = 1e-3
 #: margin of the first-move QP's separation rows (solved exactly), in units of V_max * dt (rounding only)
 _FIRST_MARGIN = 1e-9
 #: weight of the regularisation of the later knots towards the current plan (the first move has weight 1)
@@ -355,6 +355,7 @@ class SafetyFilter:
         self._area_hi = np.broadcast_to(area_hi, (k, 2)).copy()
         self._step = v_max * dt  # the largest move per slot (axis) / the polygon's circumradius (euclidean)
         pairs = [(i, j) for i in range(k) for j in range(i + 1, k)]
+        self._pair_list = pairs
         self._pi = np.array([i for i, _ in pairs], dtype=np.intp)
         self._pj = np.array([j for _, j in pairs], dtype=np.intp)
         self._coupled = k > 1 and min_separation > 0.0
@@ -566,14 +567,15 @@ class SafetyFilter:
             return SafetyResult(velocity=v, correction=corr, status="ok", position=self.goals.copy())
         v = self._closed_form(p, d, n - 1)
         c = np.minimum(np.maximum(p + v * self.dt, self._area_lo), self._area_hi)
+        if self.shortcut:
+            new = self._certify(plan, c)
+            if new is not None:
+                return self._commit(new, p, d, "ok", velocity=v)
         speed = np.hypot(d[:, 0], d[:, 1])
         cap = _TARGET_CAP * self.v_max
         d_qp = d * np.minimum(1.0, cap / np.maximum(speed, 1e-300))[:, None] if np.any(speed > cap) else d
         target = p + d_qp * self.dt
         if self.shortcut:
-            new = self._certify(plan, c)
-            if new is not None:
-                return self._commit(new, p, d, "ok", velocity=v)
             z = self._first_move_qp(p, target, plan, n)
             new = None if z is None else self._certify(plan, z)
             if new is not None:
@@ -600,9 +602,9 @@ class SafetyFilter:
         """The kept plan if ``p`` is where it stands (within 1e-9 m) with ``n`` moves left, else a fresh one."""
         plan = self._plan
         if plan is not None and plan.togo[0] == n:
-            gap = float(np.abs(plan.pos[0] - p).max())
-            if gap == 0.0:
+            if plan.pos[0].tolist() == p.tolist():
                 return plan
+            gap = float(np.abs(plan.pos[0] - p).max())
             if gap <= 1e-9 * max(1.0, float(np.abs(p).max())):
                 pos = plan.pos.copy()
                 pos[0] = p
@@ -623,6 +625,21 @@ class SafetyFilter:
         rel = pos[:, self._pi] - pos[:, self._pj]  # (M + 1, P, 2)
         return bool(_segment_closest(rel[:-1], rel[1:])[1].min() >= self.min_separation)
 
+    def _pairs_apart(self, a: list[list[float]], b: list[list[float]]) -> float:
+        """Smallest distance of any pair along the straight moves from ``a`` to ``b`` (``K`` x 2 lists), m.
+
+        The closed form of :func:`_segment_closest` on Python floats (cheaper than numpy for a few UAVs).
+        """
+        best = _INF
+        for i, j in self._pair_list:
+            x0, y0 = a[i][0] - a[j][0], a[i][1] - a[j][1]
+            dx, dy = b[i][0] - b[j][0] - x0, b[i][1] - b[j][1] - y0
+            den = dx * dx + dy * dy
+            s = min(max(-(x0 * dx + y0 * dy) / den, 0.0), 1.0) if den > 0.0 else 0.0
+            dist = min(math.hypot(x0 + s * dx, y0 + s * dy), math.hypot(x0, y0), math.hypot(x0 + dx, y0 + dy))
+            best = min(best, dist)
+        return best
+
     def _steps_ok(self, start: np.ndarray, end: np.ndarray, length: np.ndarray | float) -> bool:
         """Whether every UAV can move from ``start`` to ``end`` (``(K, 2)``) in ``length`` slots."""
         delta = end - start
@@ -641,21 +658,26 @@ class SafetyFilter:
         """
         pos, togo = plan.pos, plan.togo
         pi, pj, d_min = self._pi, self._pj, self.min_separation
-        rel_z = z[pi] - z[pj]
-        if _segment_closest(pos[0, pi] - pos[0, pj], rel_z)[1].min() < d_min:
+        z_list = z.tolist()
+        if self._pairs_apart(pos[0].tolist(), z_list) < d_min:
             return None
         now = togo[0] - 1  # moves left once at z
         first = 1 if togo[1] < now else 2  # the first knot of plan after z
         last = len(togo) - 1
-        straight = sorted({min(first + off, last) for off in (0, 2, 8)} | {last})
-        tapered = sorted({min(first + off, last) for off in (2, 8)} | {last}) if first == 2 else []
-        for kind, j in [("s", j) for j in straight[:2]] + [("t", j) for j in tapered] + [
-                ("s", j) for j in straight[2:]]:
+        near, far = min(first + 2, last), min(first + 8, last)
+        order = [("s", first), ("s", near)]
+        if first == 2:
+            order += [("t", near), ("t", far), ("t", last)]
+        order += [("s", far), ("s", last)]
+        tried = set()
+        for kind, j in order:
+            if (kind, j) in tried:
+                continue
+            tried.add((kind, j))
             if kind == "s":
                 if not self._steps_ok(z, pos[j], now - togo[j]):
                     continue
-                rel_j = pos[j, pi] - pos[j, pj]
-                if _segment_closest(rel_z, rel_j)[1].min() >= d_min:
+                if self._pairs_apart(z_list, pos[j].tolist()) >= d_min:
                     return _Plan((togo[0], now, *togo[j:]), np.concatenate([pos[:1], z[None], pos[j:]]), plan.block)
                 continue
             t = np.asarray(togo[1:j + 1], dtype=float)
@@ -782,12 +804,15 @@ class SafetyFilter:
             inside = np.all(out[1:-1] >= lo_a) and np.all(out[1:-1] <= hi_a)
             if np.all(step <= 0.0) and np.all(gap <= 0.0) and inside:
                 return out
-            for n in range(1, len(t) - 1):
-                ln, r = lengths[n - 1], reach[n - 1]
-                lo = np.maximum(np.maximum(out[n - 1] - ln, g - r), lo_a)
-                hi = np.minimum(np.minimum(out[n - 1] + ln, g + r), hi_a)
-                out[n] = np.minimum(np.maximum(out[n], lo), hi)
-            return out
+            # Python floats: for a few UAVs cheaper than numpy calls on (K, 2) arrays, with the same IEEE results.
+            pts = out.tolist()
+            goal, alo, ahi = g.tolist(), lo_a[0].tolist(), hi_a[0].tolist()
+            for n, (ln, r) in enumerate(zip(lengths.tolist(), reach.tolist(), strict=False), start=1):
+                prev, cur = pts[n - 1], pts[n]
+                for k, (pk, gk) in enumerate(zip(prev, goal, strict=True)):
+                    cur[k] = [min(max(cur[k][c], max(pk[c] - ln, gk[c] - r, alo[c])),
+                                  min(pk[c] + ln, gk[c] + r, ahi[c])) for c in (0, 1)]
+            return np.array(pts)
         normals = self._normals
         ap = self._apothem
         steps = (out[1:] - out[:-1]) @ normals.T - (lengths * ap)[:, None, None]
@@ -922,7 +947,7 @@ class SafetyFilter:
         a_mat = sp.csc_matrix(
             (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(r0, n_var)
         )
-        weight = np.full(n_var, _SCP_PROX if slack else _REG_WEIGHT)
+        weight = np.full(n_var, _SCP_PROX if slack else 0.0)
         q = np.zeros(n_var)
         if target is not None:
             weight[:k2] = 1.0
@@ -931,6 +956,15 @@ class SafetyFilter:
             weight[nx:] = 1e-6
             q[nx:] = _SCP_SLACK_WEIGHT
         p_mat = sp.diags(2.0 * weight, format="csc")
+        if not slack:
+            # Smoothness: sum over segments of |change of the displacement|^2 / length, so that the deviation
+            # from the current plan fades out gradually (a plan the next slot's certificates can follow).
+            inv_len = _REG_WEIGHT / lengths  # (M,)
+            diag = np.repeat(inv_len[:-1] + inv_len[1:], k2)
+            off = np.repeat(inv_len[1:-1], k2)
+            idx = np.arange(nx - k2)
+            band = sp.csc_matrix((-2.0 * off, (idx, idx + k2)), shape=(n_var, n_var))
+            p_mat = (p_mat + sp.diags(np.concatenate([2.0 * diag, np.zeros(n_var - nx)]), format="csc") + band).tocsc()
         lo = np.concatenate(lows)
         hi = np.concatenate(highs)
         # Dual warm start: the multipliers of the previous slot's rows with the same knots (u = 0, the plan
