@@ -1,14 +1,36 @@
-"""Tests for the velocity safety filter (marl_isac.envs.safety)."""
+"""Tests of the velocity safety filter (marl_isac.envs.safety): speed, area, arrival at q_F and separation.
+
+The property tests fly whole episodes with random, bang-bang (+-1e300) and adversarial commands (towards the
+nearest UAV, the centroid, the area's corners, another UAV's goal, away from the own goal) on every envs/*.toml
+with K >= 2 and on random small scenarios, and check at every slot that no pair comes closer than d_min (along
+the whole straight move), the speed bound and the area hold, and that every UAV ends exactly at q_F.
+"""
 
 from __future__ import annotations
 
+import dataclasses
+import math
+import pickle
+
+import cloudpickle
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
+from scipy.optimize import nnls
 
+from marl_isac.config import ENVS_DIR, Scenario, load_scenario
 from marl_isac.envs import safety
-from marl_isac.envs.safety import SafetyFilter, SafetyResult
+from marl_isac.envs.safety import (
+    COARSE_KNOTS,
+    FINE_KNOTS,
+    SEPARATION_TOL_M,
+    STATUSES,
+    SafetyFilter,
+    SafetyResult,
+    check_separable,
+)
+from marl_isac.envs.uav_isac import UavIsacEnv
 from marl_isac.errors import ActionError, ConfigError
 
 T_U = 60
@@ -17,105 +39,272 @@ DT = 1.0
 AREA = (0.0, 50.0)
 MIN_SEP = 5.0
 XS = {1: [25.0], 2: [15.0, 25.0], 3: [15.0, 25.0, 35.0]}
+SPEED_RTOL = 1e-12  # rounding of the float positions
+MULTI = sorted(p.stem for p in ENVS_DIR.glob("*.toml") if len(load_scenario(p).uavs) >= 2)
 
-# Finite desired velocities, from tiny to huge.
+HUGE = 1e300
+ADVERSARIES = ("collide", "centroid", "corner", "swap", "away", "hover")
+# Finite command components, from tiny to huge.
 _component = st.one_of(
     st.floats(-3.0, 3.0, allow_nan=False),
     st.floats(-1e12, 1e12, allow_nan=False),
-    st.sampled_from([0.0, 1.0, -1.0, 1e300, -1e300]),
+    st.sampled_from([0.0, 1.0, -1.0, HUGE, -HUGE, 5e-324]),
 )
 
 
-def _desired_sequences(k: int) -> st.SearchStrategy[np.ndarray]:
-    """T_U rows of K desired velocities each."""
-    return st.lists(
-        st.lists(st.tuples(_component, _component), min_size=k, max_size=k), min_size=T_U, max_size=T_U
-    ).map(lambda rows: np.array(rows, dtype=float))
-
-
 def _make(k: int, speed_norm: str, **kw: object) -> tuple[SafetyFilter, np.ndarray, np.ndarray]:
-    """The paper-like scenario with K UAVs flying from y = 0 to y = 50 on parallel lines."""
+    """The paper-like scenario with K UAVs flying from y = 0 to y = 50 on parallel lines 10 m apart."""
     starts = np.array([[x, 0.0] for x in XS[k]])
     goals = np.array([[x, 50.0] for x in XS[k]])
     filt = SafetyFilter(
-        n_uavs=k,
-        v_max=V_MAX,
-        dt=DT,
-        speed_norm=speed_norm,
-        area_x=AREA,
-        area_y=AREA,
-        min_separation=MIN_SEP,
-        goals=goals,
-        **kw,  # type: ignore[arg-type]
+        n_uavs=k, v_max=V_MAX, dt=DT, speed_norm=speed_norm, area_x=AREA, area_y=AREA, min_separation=MIN_SEP,
+        goals=goals, **kw,  # type: ignore[arg-type]
     )
     return filt, starts, goals
 
 
-def _speed(v: np.ndarray, speed_norm: str) -> np.ndarray:
-    """Per-UAV speed in the filter's norm."""
-    return np.abs(v).max(axis=1) if speed_norm == "axis" else np.hypot(v[:, 0], v[:, 1])
+def _from_scenario(s: Scenario, **kw: object) -> tuple[SafetyFilter, np.ndarray]:
+    """The filter the env builds for scenario ``s``, and the starts."""
+    goals = np.array([u.end_m[:2] for u in s.uavs])
+    filt = SafetyFilter(
+        n_uavs=s.n_uavs, v_max=s.v_max_mps, dt=s.dt_s, speed_norm=s.speed_norm, area_x=tuple(s.area_x_m),
+        area_y=tuple(s.area_y_m), min_separation=s.min_separation_m, goals=goals, **kw,  # type: ignore[arg-type]
+    )
+    return filt, np.array([u.start_m[:2] for u in s.uavs])
 
 
-def _fly(filt: SafetyFilter, starts: np.ndarray, goals: np.ndarray, desired: np.ndarray) -> np.ndarray:
-    """Fly one episode, checking the invariants at every step; return the final positions."""
-    tol = 1e-12 if filt.speed_norm == "axis" else 1e-9
-    p = starts.copy()
+def _adversary(kind: str, filt: SafetyFilter, p: np.ndarray) -> np.ndarray:
+    """A full-speed (1e300) command that pushes the UAVs at each other, into the area's corners, or off course."""
     k = filt.n_uavs
-    for t in range(T_U):
-        res = filt.project(p, desired[t], T_U - t)
-        assert isinstance(res, SafetyResult)
-        assert res.velocity.shape == (k, 2) and res.correction.shape == (k,)
+    if kind == "collide":
+        diff = p[None] - p[:, None]
+        dist = np.hypot(diff[..., 0], diff[..., 1]) + np.diag(np.full(k, np.inf))
+        direction = diff[np.arange(k), np.argmin(dist, axis=1)]
+    elif kind == "centroid":
+        direction = p.mean(axis=0) - p
+    elif kind == "corner":
+        centre = np.array([np.mean(filt.area_x), np.mean(filt.area_y)])
+        direction = np.where(p < centre, -1.0, 1.0)
+    elif kind == "swap":
+        direction = np.roll(filt.goals, 1, axis=0) - p
+    elif kind == "away":
+        direction = p - filt.goals
+    else:
+        return np.zeros((k, 2))
+    return np.sign(direction) * HUGE
+
+
+def _command_sequence(k: int, n: int) -> st.SearchStrategy[list[object]]:
+    """``n`` commands: explicit (K, 2) velocities (random, bang-bang, huge) or adversarial rules."""
+    explicit = st.lists(st.tuples(_component, _component), min_size=k, max_size=k).map(np.array)
+    bang = st.lists(st.tuples(st.sampled_from([-HUGE, HUGE]), st.sampled_from([-HUGE, HUGE])), min_size=k,
+                    max_size=k).map(np.array)
+    rule = st.sampled_from(ADVERSARIES)
+    return st.one_of(
+        st.lists(st.one_of(explicit, bang, rule), min_size=n, max_size=n),
+        rule.map(lambda r: [r] * n),  # one adversary for the whole episode
+        st.tuples(rule, rule, st.integers(0, n)).map(lambda t: [t[0]] * t[2] + [t[1]] * (n - t[2])),
+    )
+
+
+def _speed(move: np.ndarray, speed_norm: str) -> np.ndarray:
+    """Per-UAV length of a move in the filter's norm."""
+    return np.abs(move).max(axis=1) if speed_norm == "axis" else np.hypot(move[:, 0], move[:, 1])
+
+
+def _closest_along(prev: np.ndarray, cur: np.ndarray) -> float:
+    """Smallest pairwise distance along the straight moves prev -> cur (independent of the filter's code)."""
+    best = math.inf
+    for i in range(len(cur)):
+        for j in range(i + 1, len(cur)):
+            r0, r1 = prev[i] - prev[j], cur[i] - cur[j]
+            for s in np.linspace(0.0, 1.0, 201):  # dense sampling ...
+                best = min(best, float(np.hypot(*(r0 + s * (r1 - r0)))))
+            dr = r1 - r0  # ... and the exact minimiser
+            if float(dr @ dr) > 0.0:
+                s = min(max(-float(r0 @ dr) / float(dr @ dr), 0.0), 1.0)
+                best = min(best, float(np.hypot(*(r0 + s * dr))))
+    return best
+
+
+def _fly(filt: SafetyFilter, starts: np.ndarray, n: int, commands: list[object]) -> tuple[np.ndarray, list[str]]:
+    """Fly one episode from ``starts``, checking every invariant at every slot; return final positions, statuses."""
+    lo = np.array([filt.area_x[0], filt.area_y[0]])
+    hi = np.array([filt.area_x[1], filt.area_y[1]])
+    k = filt.n_uavs
+    p = starts.copy()
+    statuses = []
+    filt.reset()
+    for t in range(n):
+        cmd = commands[t]
+        d = _adversary(cmd, filt, p) if isinstance(cmd, str) else np.asarray(cmd, dtype=float)
+        res = filt.project(p, d, n - t)
+        assert isinstance(res, SafetyResult) and res.status in STATUSES, res.status
+        statuses.append(res.status)
+        assert res.velocity.shape == (k, 2) and res.correction.shape == (k,) and res.position.shape == (k, 2)
         assert np.isfinite(res.velocity).all() and np.isfinite(res.correction).all()
-        # "fallback" is allowed (OSQP may stall on adversarial inputs), but it must still be safe below.
-        assert res.status in ("ok", "fallback")
-        assert np.all(_speed(res.velocity, filt.speed_norm) <= V_MAX + tol)
-        np.testing.assert_allclose(res.position, p + res.velocity * DT, rtol=0, atol=1e-9)
+        move = res.position - p
+        assert np.all(_speed(move, filt.speed_norm) <= filt.v_max * filt.dt * (1.0 + SPEED_RTOL)), (t, move)
+        np.testing.assert_allclose(res.velocity * filt.dt, move, rtol=0, atol=1e-9 * (1.0 + np.abs(p).max()))
+        assert np.all(res.position >= lo) and np.all(res.position <= hi), res.position
+        if k > 1 and filt.min_separation > 0.0:
+            sep = _closest_along(p, res.position)
+            assert sep >= filt.min_separation - SEPARATION_TOL_M, (t, sep, res.status)
         p = res.position
-        assert np.all(p >= AREA[0]) and np.all(p <= AREA[1])
-        for i in range(k):
-            for j in range(i + 1, k):
-                assert np.hypot(*(p[i] - p[j])) >= MIN_SEP - 1e-6
-    return p
+    assert np.array_equal(p, filt.goals), (p, filt.goals)  # exactly q_F after the last move (7e)
+    return p, statuses
 
 
-_SETTINGS = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+_PROPERTY = settings(max_examples=12, deadline=None,
+                     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+
+
+# ------------------------------------------------------------------------------------------------ properties
+@pytest.mark.parametrize("speed_norm", ["axis", "euclidean"])
+@pytest.mark.parametrize("scenario", MULTI)
+@_PROPERTY
+@given(data=st.data())
+def test_no_collision_and_arrival_on_shipped_scenarios(scenario: str, speed_norm: str, data: st.DataObject) -> None:
+    s = load_scenario(scenario, **{"scenario.speed_norm": speed_norm})
+    filt, starts = _from_scenario(s)
+    _fly(filt, starts, s.n_slots, data.draw(_command_sequence(s.n_uavs, s.n_slots)))
+
+
+@pytest.mark.parametrize("adversary", ADVERSARIES)
+@pytest.mark.parametrize("scenario", MULTI)
+def test_every_adversary_on_shipped_scenarios(scenario: str, adversary: str) -> None:
+    s = load_scenario(scenario)
+    filt, starts = _from_scenario(s)
+    _, statuses = _fly(filt, starts, s.n_slots, [adversary] * s.n_slots)
+    if adversary in ("collide", "centroid"):
+        assert "projected" in statuses  # the UAVs really were pushed into each other
+
+
+@st.composite
+def _small_scenario(draw: st.DrawFn) -> tuple[SafetyFilter, np.ndarray, int]:
+    """A random small scenario (K = 2..3, a tight area, d_min up to a third of it) that admits a plan."""
+    k = draw(st.integers(2, 3))
+    speed_norm = draw(st.sampled_from(["axis", "euclidean"]))
+    w, h = draw(st.floats(6.0, 40.0)), draw(st.floats(6.0, 40.0))
+    d_min = draw(st.floats(0.2, min(w, h) / 3.0))
+    v_max, dt = draw(st.floats(0.3, 3.0)), draw(st.sampled_from([0.5, 1.0, 2.0]))
+    n = draw(st.integers(1, 30))
+    point = st.tuples(st.floats(0.0, w), st.floats(0.0, h))
+    starts = np.array(draw(st.lists(point, min_size=k, max_size=k)))
+    goals = starts[::-1].copy() if draw(st.booleans()) else np.array(draw(st.lists(point, min_size=k, max_size=k)))
+    for pts in (starts, goals):
+        rel = pts[:, None] - pts[None]
+        dist = np.hypot(rel[..., 0], rel[..., 1]) + np.diag(np.full(k, np.inf))
+        assume(dist.min() >= d_min)
+    filt = SafetyFilter(n_uavs=k, v_max=v_max, dt=dt, speed_norm=speed_norm, area_x=(0.0, w), area_y=(0.0, h),
+                        min_separation=d_min, goals=goals)
+    assume(filt.initial_plan(starts, n) is not None)
+    return filt, starts, n
+
+
+@settings(max_examples=40, deadline=None,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large, HealthCheck.filter_too_much])
+@given(data=st.data())
+def test_no_collision_and_arrival_on_random_small_scenarios(data: st.DataObject) -> None:
+    filt, starts, n = data.draw(_small_scenario())
+    _fly(filt, starts, n, data.draw(_command_sequence(filt.n_uavs, n)))
 
 
 @pytest.mark.parametrize("speed_norm", ["axis", "euclidean"])
 @pytest.mark.parametrize("k", [1, 2, 3])
 @pytest.mark.parametrize("shortcut", [True, False])
-@_SETTINGS
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 @given(data=st.data())
-def test_random_episodes_stay_safe_and_reach_goal(k: int, speed_norm: str, shortcut: bool, data: st.DataObject) -> None:
-    desired = data.draw(_desired_sequences(k))
-    filt, starts, goals = _make(k, speed_norm, shortcut=shortcut)
-    final = _fly(filt, starts, goals, desired)
-    np.testing.assert_allclose(final, goals, rtol=0, atol=1e-9)
+def test_paper_like_geometry_both_paths(k: int, speed_norm: str, shortcut: bool, data: st.DataObject) -> None:
+    filt, starts, _ = _make(k, speed_norm, shortcut=shortcut)
+    _fly(filt, starts, T_U, data.draw(_command_sequence(k, T_U)))
+
+
+def test_plan_is_kept_feasible() -> None:
+    """The invariant behind the guarantee: after every slot the kept plan starts at the new positions, ends at
+    the goals, and every segment respects speed, area and separation."""
+    filt, starts, goals = _make(3, "axis")
+    p = starts.copy()
+    rng = np.random.default_rng(3)
+    for t in range(T_U - 1):
+        d = _adversary(ADVERSARIES[t % 3], filt, p) if t % 2 else rng.uniform(-2.0, 2.0, (3, 2))
+        p = filt.project(p, d, T_U - t).position
+        plan = filt._plan  # noqa: SLF001 - the invariant is internal
+        assert plan is not None and plan.togo[0] == T_U - t - 1 and plan.togo[-1] == 0
+        assert np.array_equal(plan.pos[0], p) and np.array_equal(plan.pos[-1], goals)
+        lengths = -np.diff(np.asarray(plan.togo, dtype=float)) * V_MAX * DT
+        assert np.all(np.abs(np.diff(plan.pos, axis=0)).max(axis=2) <= lengths[:, None] * (1 + SPEED_RTOL))
+        assert np.all(plan.pos >= AREA[0]) and np.all(plan.pos <= AREA[1])
+        for n in range(len(plan.togo) - 1):
+            assert _closest_along(plan.pos[n], plan.pos[n + 1]) >= MIN_SEP - SEPARATION_TOL_M
+
+
+def test_long_horizon_plan_stays_small() -> None:
+    n = 1000
+    goals = np.array([[10.0, 40.0], [40.0, 40.0]])
+    filt = SafetyFilter(n_uavs=2, v_max=0.1, dt=1.0, speed_norm="axis", area_x=(0.0, 50.0), area_y=(0.0, 50.0),
+                        min_separation=5.0, goals=goals)
+    starts = np.array([[40.0, 10.0], [10.0, 10.0]])  # crossing paths: the initial planner must steer round
+    commands = ["collide"] * 300 + ["swap"] * 300 + [np.zeros((2, 2))] * 400
+    _fly(filt, starts, n, commands)
+    filt.project(starts, np.zeros((2, 2)), n)
+    assert len(filt._plan.togo) <= FINE_KNOTS + COARSE_KNOTS + 2  # noqa: SLF001
+
+
+# ------------------------------------------------------------------------------------------------ projection
+def test_converging_uavs_are_projected_exactly() -> None:
+    """Two UAVs 6 m apart flying at each other: the separated move closest to the command is half a metre each."""
+    filt, _, _ = _make(2, "axis")
+    p = np.array([[20.0, 10.0], [26.0, 10.0]])
+    res = filt.project(p, np.array([[1.0, 0.0], [-1.0, 0.0]]), 50)  # 40 m to go in 49 moves: y is free
+    assert res.status == "projected"
+    np.testing.assert_allclose(res.velocity, [[0.5, 0.0], [-0.5, 0.0]], atol=1e-8)
+    assert MIN_SEP <= float(np.hypot(*(res.position[0] - res.position[1]))) <= MIN_SEP + 1e-8
+    np.testing.assert_allclose(res.correction, 0.5, atol=1e-8)
 
 
 @pytest.mark.parametrize("speed_norm", ["axis", "euclidean"])
-def test_last_move_lands_exactly_on_goal(speed_norm: str) -> None:
-    filt, _, goals = _make(1, speed_norm)
-    p = goals + np.array([[0.3, -0.7]])
-    res = filt.project(p, np.array([[5.0, 5.0]]), 1)
-    assert np.array_equal(res.position, goals)
-    np.testing.assert_allclose(res.velocity, (goals - p) / DT, atol=1e-15)
+@pytest.mark.parametrize("k", [2, 3])
+def test_far_apart_command_is_unchanged(k: int, speed_norm: str) -> None:
+    """Far from each other and from the bounds, a safe command passes untouched (both paths)."""
+    for shortcut in (True, False):
+        filt, starts, _ = _make(k, speed_norm, shortcut=shortcut)
+        p = starts + np.array([0.0, 10.0])
+        desired = np.tile([0.3, 0.6], (k, 1))
+        res = filt.project(p, desired, 50)  # 40 m to go with 49 moves left after this one
+        np.testing.assert_allclose(res.velocity, desired, atol=1e-3 if not shortcut else 0.0)  # QP: regularised
+        assert res.status == ("ok" if shortcut else "projected")
 
 
 @pytest.mark.parametrize("speed_norm", ["axis", "euclidean"])
-@pytest.mark.parametrize("k", [1, 3])
-def test_safe_desired_is_unchanged(k: int, speed_norm: str) -> None:
-    filt, starts, _ = _make(k, speed_norm, shortcut=False)
-    p = starts + np.array([0.0, 10.0])
-    desired = np.tile([0.3, 0.6], (k, 1))
-    res = filt.project(p, desired, 50)  # 40 m to go with 49 moves left after this one
-    np.testing.assert_allclose(res.velocity, desired, atol=1e-8)
-    np.testing.assert_allclose(res.correction, 0.0, atol=1e-8)
+@settings(max_examples=30, deadline=None)
+@given(desired=st.lists(st.tuples(st.floats(-2.5, 2.5), st.floats(-2.5, 2.5)), min_size=3, max_size=3),
+       y=st.floats(0.0, 30.0), steps_left=st.integers(25, 60))  # |desired| < 4 V_max: not shrunk for the QP
+def test_shortcut_agrees_with_plan_qp(speed_norm: str, desired: list[tuple[float, float]], y: float,
+                                      steps_left: int) -> None:
+    """Where separation does not bind, the closed form (shortcut) and the plan QP give the same first move."""
+    assume(50.0 - y <= 0.9 * (steps_left - 1) * V_MAX * DT)  # the goals are reachable from here
+    fast, starts, _ = _make(3, speed_norm, shortcut=True)
+    slow, _, _ = _make(3, speed_norm, shortcut=False)
+    p = starts + np.array([0.0, y])
+    d = np.array(desired)
+    a, b = fast.project(p, d, steps_left), slow.project(p, d, steps_left)
+    if a.status == "ok":  # the plan QP is regularised and solved to 1e-4: a few mm/s
+        np.testing.assert_allclose(a.velocity, b.velocity, atol=3e-3)
+
+
+def test_last_move_lands_exactly_on_goal() -> None:
+    for speed_norm in ("axis", "euclidean"):
+        filt, _, goals = _make(1, speed_norm)
+        p = goals + np.array([[0.3, -0.7]])
+        res = filt.project(p, np.array([[5.0, 5.0]]), 1)
+        assert np.array_equal(res.position, goals)
+        np.testing.assert_allclose(res.velocity, (goals - p) / DT, atol=1e-15)
 
 
 @pytest.mark.parametrize("speed_norm", ["axis", "euclidean"])
 @pytest.mark.parametrize("k", [1, 2, 3])
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=30, deadline=None)
 @given(desired=st.lists(st.tuples(_component, _component), min_size=3, max_size=3))
 def test_correction_is_norm_of_change(k: int, speed_norm: str, desired: list[tuple[float, float]]) -> None:
     filt, starts, _ = _make(k, speed_norm)
@@ -130,129 +319,7 @@ def test_axis_single_uav_is_the_exact_clip() -> None:
     res = filt.project(np.array([[49.5, 10.0]]), np.array([[3.0, -0.2]]), 45)
     np.testing.assert_array_equal(res.velocity, [[0.5, -0.2]])
     assert res.correction[0] == pytest.approx(2.5)
-
-
-@pytest.mark.parametrize("speed_norm", ["axis", "euclidean"])
-@pytest.mark.parametrize("k", [1, 3])
-@settings(max_examples=30, deadline=None)
-@given(
-    desired=st.lists(st.tuples(st.floats(-4, 4), st.floats(-4, 4)), min_size=3, max_size=3),
-    y=st.floats(0.0, 40.0),
-    steps_left=st.integers(2, 60),
-)
-def test_shortcut_agrees_with_osqp(
-    k: int, speed_norm: str, desired: list[tuple[float, float]], y: float, steps_left: int
-) -> None:
-    fast, starts, goals = _make(k, speed_norm, shortcut=True)
-    slow, _, _ = _make(k, speed_norm, shortcut=False)
-    p = starts + np.array([0.0, y])
-    if np.any(np.abs(p - goals).max(axis=1) > (steps_left) * V_MAX * DT * 0.95):
-        return  # not reachable from here: outside the tested domain
-    d = np.array(desired[:k])
-    a, b = fast.project(p, d, steps_left), slow.project(p, d, steps_left)
-    np.testing.assert_allclose(a.velocity, b.velocity, atol=1e-6)
-
-
-def test_separation_is_enforced_for_converging_uavs() -> None:
-    filt, _, _ = _make(2, "axis")
-    p = np.array([[20.0, 10.0], [26.0, 10.0]])
-    res = filt.project(p, np.array([[1.0, 0.0], [-1.0, 0.0]]), 40)
     assert res.status == "ok"
-    assert np.hypot(*(res.position[0] - res.position[1])) >= MIN_SEP - 1e-9
-    assert np.all(res.correction > 0.1)
-
-
-def test_separation_relaxed_when_infeasible() -> None:
-    # With one move left after this one, reachability pins the two UAVs closer than min_separation.
-    goals = np.array([[20.0, 50.0], [26.0, 50.0]])
-    filt = SafetyFilter(
-        n_uavs=2,
-        v_max=1.0,
-        dt=1.0,
-        speed_norm="axis",
-        area_x=AREA,
-        area_y=AREA,
-        min_separation=6.0,
-        goals=goals,
-    )
-    p = np.array([[22.0, 49.0], [24.0, 49.0]])  # 2 m apart; reachability allows at most 4 m next
-    res = filt.project(p, np.zeros((2, 2)), 2)
-    assert res.status == "separation_relaxed"
-    assert np.all(np.abs(res.velocity) <= 1.0 + 1e-12)
-    # Reachability (7e) still holds: the goal is at most one move away.
-    assert np.all(np.abs(res.position - goals) <= 1.0 + 1e-12)
-
-
-class _BrokenSolver:
-    """Stands in for OSQP: raises, or returns a non-solved status."""
-
-    def __init__(self, mode: str) -> None:
-        self.mode = mode
-
-    def update(self, **_: object) -> None:
-        return None
-
-    def warm_start(self, **_: object) -> None:
-        return None
-
-    def update_settings(self, **_: object) -> None:
-        return None
-
-    def solve(self, **_: object) -> object:
-        if self.mode == "raise":
-            raise RuntimeError("solver exploded")
-
-        class _Info:
-            status = "maximum iterations reached"
-
-        class _Res:
-            info = _Info()
-            x = np.full(6, np.nan)
-
-        return _Res()
-
-
-@pytest.mark.parametrize("mode", ["raise", "status"])
-@pytest.mark.parametrize("speed_norm", ["axis", "euclidean"])
-def test_fallback_when_osqp_fails(mode: str, speed_norm: str, monkeypatch: pytest.MonkeyPatch) -> None:
-    filt, starts, goals = _make(3, speed_norm, shortcut=False)
-    monkeypatch.setattr(filt, "_solver", _BrokenSolver(mode))
-    p = starts + np.array([0.0, 20.0])
-    d = np.array([[50.0, -3.0], [0.2, 0.1], [-1e9, 7.0]])
-    res = filt.project(p, d, 31)
-    assert res.status == "fallback"
-    assert np.isfinite(res.velocity).all()
-    tol = 1e-12 if speed_norm == "axis" else 1e-9
-    assert np.all(_speed(res.velocity, speed_norm) <= V_MAX + tol)
-    assert np.all(res.position >= AREA[0]) and np.all(res.position <= AREA[1])
-    # Reachable with the 30 moves left (box radius for "axis"; the disc contains the polygon).
-    dist = np.abs(res.position - goals).max(axis=1) if speed_norm == "axis" else np.hypot(*(res.position - goals).T)
-    assert np.all(dist <= 30 * V_MAX * DT + 1e-9)
-
-
-def test_osqp_is_really_used_and_fails_over_in_shortcut_mode(monkeypatch: pytest.MonkeyPatch) -> None:
-    filt, _, _ = _make(2, "axis")
-    monkeypatch.setattr(filt, "_solver", _BrokenSolver("raise"))
-    p = np.array([[20.0, 10.0], [26.0, 10.0]])
-    res = filt.project(p, np.array([[1.0, 0.0], [-1.0, 0.0]]), 40)  # coupled: needs the QP
-    assert res.status == "fallback"
-    # Far apart: the closed form is optimal and OSQP is not called.
-    res = filt.project(np.array([[10.0, 10.0], [30.0, 10.0]]), np.zeros((2, 2)), 40)
-    assert res.status == "ok"
-
-
-@pytest.mark.parametrize("speed_norm", ["axis", "euclidean"])
-def test_warm_start_repeat_gives_same_answer(speed_norm: str) -> None:
-    filt, _, _ = _make(3, speed_norm, shortcut=False)
-    p = np.array([[20.0, 10.0], [26.0, 10.5], [33.0, 9.0]])
-    d = np.array([[1.0, 0.3], [-1.0, 0.2], [-0.8, -0.4]])
-    first = filt.project(p, d, 50)
-    second = filt.project(p, d, 50)
-    np.testing.assert_allclose(second.velocity, first.velocity, atol=1e-8)
-    filt.reset()
-    third = filt.project(p, d, 50)
-    np.testing.assert_allclose(third.velocity, first.velocity, atol=1e-8)
-    assert first.status == second.status == third.status == "ok"
 
 
 def test_euclidean_polygon_is_inscribed() -> None:
@@ -264,6 +331,142 @@ def test_euclidean_polygon_is_inscribed() -> None:
         assert np.cos(np.pi / safety.POLYGON_SIDES) - 1e-9 <= speed <= 1.0 + 1e-12
 
 
+@settings(max_examples=200, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 8), m=st.integers(1, 30))
+def test_polyhedron_projection_is_optimal(seed: int, n: int, m: int) -> None:
+    """The dual active-set projection satisfies the KKT conditions: feasible, and tau - x is a non-negative
+    combination of the normals of the constraints active at x (checked by non-negative least squares)."""
+    rng = np.random.default_rng(seed)
+    g = rng.normal(size=(m, n))
+    h = rng.uniform(0.05, 1.0, m)  # 0 is strictly feasible
+    tau = rng.normal(size=n) * rng.choice([0.1, 3.0, 100.0])
+    x = safety._project_polyhedron(tau, g, h)  # noqa: SLF001
+    assert x is not None
+    slack = g @ x - h
+    assert np.all(slack <= 1e-10 * (1.0 + np.abs(h)))
+    active = slack >= -1e-9 * (1.0 + np.abs(h))
+    if not active.any():
+        np.testing.assert_allclose(x, tau, atol=0)  # tau itself was feasible
+        return
+    mult, residual = nnls(g[active].T, tau - x)
+    assert residual <= 1e-8 * (1.0 + float(np.abs(tau).max())), (residual, mult)
+
+
+def test_polyhedron_projection_empty_set() -> None:
+    g = np.array([[1.0, 0.0], [-1.0, 0.0]])
+    assert safety._project_polyhedron(np.zeros(2), g, np.array([-1.0, -1.0])) is None  # noqa: SLF001
+
+
+# ------------------------------------------------------------------------------------------------ statuses
+class _BrokenOSQP:
+    """Stands in for osqp.OSQP: every set-up raises."""
+
+    def __init__(self, **_: object) -> None:
+        pass
+
+    def setup(self, *_: object, **__: object) -> None:
+        raise RuntimeError("solver exploded")
+
+
+@pytest.mark.parametrize("speed_norm", ["axis", "euclidean"])
+def test_fallback_when_osqp_fails_is_still_safe(speed_norm: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    filt, starts, _ = _make(3, speed_norm, shortcut=False)  # the plan QP on every coupled move
+    monkeypatch.setattr(safety.osqp, "OSQP", _BrokenOSQP)
+    _, statuses = _fly(filt, starts, T_U, ["centroid"] * T_U)
+    assert set(statuses) == {"fallback", "ok"}  # the last move is "ok"
+
+
+def test_statuses_are_the_documented_set() -> None:
+    assert STATUSES == ("ok", "projected", "fallback")
+    filt, starts, _ = _make(2, "axis")
+    seen = set()
+    for adversary in ("hover", "collide"):
+        seen |= set(_fly(filt, starts, T_U, [adversary] * T_U)[1])
+    assert seen == {"ok", "projected"}
+
+
+# ------------------------------------------------------------------------------------------------ pickling
+@pytest.mark.parametrize("dumps", [pickle.dumps, cloudpickle.dumps], ids=["pickle", "cloudpickle"])
+@pytest.mark.parametrize("shortcut", [True, False])
+@pytest.mark.parametrize("speed_norm", ["axis", "euclidean"])
+def test_pickled_filter_continues_bit_identically(dumps: object, shortcut: bool, speed_norm: str) -> None:
+    filt, starts, _ = _make(3, speed_norm, shortcut=shortcut)
+    rng = np.random.default_rng(7)
+    commands = [rng.uniform(-0.3, 0.3, (3, 2)) + [0.0, 1.0] for _ in range(T_U)]  # random, ahead of time
+    p = starts.copy()
+    for t in range(25):
+        p = filt.project(p, commands[t], T_U - t).position
+    copy = pickle.loads(dumps(filt))  # type: ignore[operator]
+    pa, pb = p.copy(), p.copy()
+    statuses = set()
+    press = np.array([[HUGE, 0.0], [HUGE, 0.0], [-HUGE, 0.0]])  # UAVs 1 and 2 flown into each other
+    for t in range(25, T_U):
+        d = press if t % 4 else commands[t]
+        a, b = filt.project(pa, d, T_U - t), copy.project(pb, d, T_U - t)
+        assert a.status == b.status
+        statuses.add(a.status)
+        for name in ("velocity", "correction", "position"):
+            assert np.array_equal(getattr(a, name), getattr(b, name)), (t, name)
+        pa, pb = a.position, b.position
+    assert "projected" in statuses
+
+
+def test_env_with_filter_pickles() -> None:
+    env = UavIsacEnv("three_uav", beamformer="off")
+    env.reset(seed=1)
+    for _ in range(10):
+        env.step({a: np.array([1.0, 0.0]) if a != "uav_2" else np.array([-1.0, 0.0]) for a in env.uav_agents})
+    clone = cloudpickle.loads(cloudpickle.dumps(env))
+    for _ in range(50):
+        act = {a: np.array([1.0, 0.3]) if a != "uav_2" else np.array([-1.0, 0.3]) for a in env.uav_agents}
+        env.step(act)
+        clone.step(act)
+        assert np.array_equal(env.positions, clone.positions)
+    assert np.array_equal(env.positions, clone.positions) and not env.agents
+
+
+# ------------------------------------------------------------------------------------------------ load checks
+def test_check_separable_names_fields_of_close_starts() -> None:
+    s = load_scenario("two_uav")
+    bad = dataclasses.replace(s, min_separation_m=12.0)  # starts and ends are 10 m apart
+    with pytest.raises(ConfigError) as err:
+        check_separable(bad)
+    msg = str(err.value)
+    assert "\n" not in msg
+    for part in ("uav[0].start_m = [25.0, 0.0]", "uav[1].start_m = [35.0, 0.0]", "scenario.min_separation_m = 12"):
+        assert part in msg, msg
+
+
+def test_load_rejects_scenario_without_separated_plan() -> None:
+    """Two UAVs must swap places at full speed with the euclidean norm: they would meet head-on."""
+    swap = {"uav.0.start_m": [10.0, 25.0], "uav.1.start_m": [40.0, 25.0], "uav.0.end_m": [40.0, 25.0],
+            "uav.1.end_m": [10.0, 25.0], "scenario.speed_norm": "euclidean"}
+    with pytest.raises(ConfigError) as err:
+        load_scenario("two_uav", **swap, **{"scenario.horizon_s": 30.0})
+    msg = str(err.value)
+    assert "\n" not in msg
+    for part in ("uav[0].start_m = [10.0, 25.0]", "uav[0].end_m = [40.0, 25.0]", "uav[1].start_m = [40.0, 25.0]",
+                 "scenario.min_separation_m = 5", "no plan"):
+        assert part in msg, msg
+    # with time to step aside (or the per-axis norm, which allows it at full speed) the swap is accepted and flown
+    for extra in ({"scenario.horizon_s": 34.0}, {"scenario.horizon_s": 30.0, "scenario.speed_norm": "axis"}):
+        s = load_scenario("two_uav", **{**swap, **extra})
+        filt, starts = _from_scenario(s)
+        _fly(filt, starts, s.n_slots, ["swap"] * s.n_slots)
+
+
+def test_load_rejects_close_ends() -> None:
+    with pytest.raises(ConfigError, match=r"uav\[1\]\.end_m"):
+        load_scenario("two_uav", **{"uav.1.end_m": [28.0, 50.0]})
+
+
+def test_env_rejects_unplannable_positions() -> None:
+    filt, _, _ = _make(2, "axis")
+    with pytest.raises(ActionError, match="no plan"):
+        filt.project(np.array([[20.0, 10.0], [22.0, 10.0]]), np.zeros((2, 2)), 30)  # 2 m apart already
+
+
+# ------------------------------------------------------------------------------------------------ inputs
 def test_invalid_inputs() -> None:
     filt, starts, _ = _make(2, "axis")
     with pytest.raises(ActionError):
@@ -277,25 +480,8 @@ def test_invalid_inputs() -> None:
         single.project(s1, np.array([[np.inf, 0.0]]), 10)
     with pytest.raises(ConfigError):
         _make(1, "manhattan")
+    kw = {"v_max": 1.0, "dt": 1.0, "speed_norm": "axis", "area_x": AREA, "area_y": AREA, "min_separation": 5.0}
     with pytest.raises(ConfigError):
-        SafetyFilter(
-            n_uavs=2,
-            v_max=1.0,
-            dt=1.0,
-            speed_norm="axis",
-            area_x=AREA,
-            area_y=AREA,
-            min_separation=5.0,
-            goals=np.array([[10.0, 50.0], [12.0, 50.0]]),
-        )
+        SafetyFilter(n_uavs=2, goals=np.array([[10.0, 50.0], [12.0, 50.0]]), **kw)  # type: ignore[arg-type]
     with pytest.raises(ConfigError):
-        SafetyFilter(
-            n_uavs=1,
-            v_max=1.0,
-            dt=1.0,
-            speed_norm="axis",
-            area_x=AREA,
-            area_y=AREA,
-            min_separation=5.0,
-            goals=np.array([[60.0, 50.0]]),
-        )
+        SafetyFilter(n_uavs=1, goals=np.array([[60.0, 50.0]]), **kw)  # type: ignore[arg-type]

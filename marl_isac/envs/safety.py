@@ -464,9 +464,15 @@ class SafetyFilter:
             worst = (cand @ g.T - ck - tol[k]).max(axis=1)
             feasible = worst <= 0.0
             if feasible.any():
-                scale = max(1.0, float(np.abs(vk).max()))  # keeps the squares finite; same ordering
-                dist2 = (((cand - vk) / scale) ** 2).sum(axis=1)
-                out[k] = cand[np.argmin(np.where(feasible, dist2, _INF))]
+                fc = cand[feasible]
+                scale = float(np.abs(vk).max())
+                if scale <= 1.0:
+                    dist2 = ((fc - vk) ** 2).sum(axis=1)
+                else:
+                    # ||c - v||^2 / scale up to a constant: well-conditioned even for |v| ~ 1e300, where the
+                    # differences c - v all round to -v
+                    dist2 = (fc * fc).sum(axis=1) / scale - 2.0 * (fc @ (vk / scale))
+                out[k] = fc[np.argmin(dist2)]
             else:
                 out[k] = cand[np.argmin(worst)]
         return np.minimum(np.maximum(out, lo_v), hi_v)  # the area rows exactly (vertex rounding)
@@ -957,9 +963,11 @@ class SafetyFilter:
             q[nx:] = _SCP_SLACK_WEIGHT
         p_mat = sp.diags(2.0 * weight, format="csc")
         if not slack:
-            # Smoothness: sum over segments of |change of the displacement|^2 / length, so that the deviation
-            # from the current plan fades out gradually (a plan the next slot's certificates can follow).
+            # Smoothness: sum over the segments after the first of |change of the displacement|^2 / length, so
+            # that the deviation from the current plan fades out gradually (a plan the next slot's certificates
+            # can follow); the first move itself is not regularised.
             inv_len = _REG_WEIGHT / lengths  # (M,)
+            inv_len[0] = 0.0
             diag = np.repeat(inv_len[:-1] + inv_len[1:], k2)
             off = np.repeat(inv_len[1:-1], k2)
             idx = np.arange(nx - k2)
