@@ -43,6 +43,7 @@ from marl_isac.beamforming import BEAMFORMER_KINDS, BeamformerUnsupported, make_
 from marl_isac.config import ENVS_DIR
 from marl_isac.envs.safety import SEPARATION_TOL_M
 from marl_isac.envs.uav_isac import UavIsacEnv
+from marl_isac.status import SafetyStatus
 
 #: share of a beamformer's steps that ``sdr`` gets (one SDR slot costs tens of milliseconds)
 SDR_SHARE = 0.01
@@ -177,7 +178,7 @@ def soak_pair(env: UavIsacEnv, row: SoakRow, steps: int, seed: int) -> SoakRow:
             row.area_excess = max(row.area_excess, float(np.max(lo - cur)), float(np.max(cur - hi)))
             if env.n_uavs > 1:
                 row.min_sep = min(row.min_sep, _pair_distance_along(prev, cur))
-            status = infos[env.uav_agents[0]]["safety_status"]
+            status = SafetyStatus(int(infos[env.uav_agents[0]]["safety_status"])).name.lower()
             row.statuses[status] = row.statuses.get(status, 0) + 1
             prev = cur
         if not env.agents:

@@ -165,7 +165,7 @@ _PROPERTY = settings(max_examples=12, deadline=None,
 @_PROPERTY
 @given(data=st.data())
 def test_no_collision_and_arrival_on_shipped_scenarios(scenario: str, speed_norm: str, data: st.DataObject) -> None:
-    s = load_scenario(scenario, **{"scenario.speed_norm": speed_norm})
+    s = load_scenario(scenario, {"scenario.speed_norm": speed_norm})
     filt, starts = _from_scenario(s)
     _fly(filt, starts, s.n_slots, data.draw(_command_sequence(s.n_uavs, s.n_slots)))
 
@@ -442,7 +442,7 @@ def test_load_rejects_scenario_without_separated_plan() -> None:
     swap = {"uav.0.start_m": [10.0, 25.0], "uav.1.start_m": [40.0, 25.0], "uav.0.end_m": [40.0, 25.0],
             "uav.1.end_m": [10.0, 25.0], "scenario.speed_norm": "euclidean"}
     with pytest.raises(ConfigError) as err:
-        load_scenario("two_uav", **swap, **{"scenario.horizon_s": 30.0})
+        load_scenario("two_uav", {**swap, "scenario.horizon_s": 30.0})
     msg = str(err.value)
     assert "\n" not in msg
     for part in ("uav[0].start_m = [10.0, 25.0]", "uav[0].end_m = [40.0, 25.0]", "uav[1].start_m = [40.0, 25.0]",
@@ -450,14 +450,14 @@ def test_load_rejects_scenario_without_separated_plan() -> None:
         assert part in msg, msg
     # with time to step aside (or the per-axis norm, which allows it at full speed) the swap is accepted and flown
     for extra in ({"scenario.horizon_s": 34.0}, {"scenario.horizon_s": 30.0, "scenario.speed_norm": "axis"}):
-        s = load_scenario("two_uav", **{**swap, **extra})
+        s = load_scenario("two_uav", {**swap, **extra})
         filt, starts = _from_scenario(s)
         _fly(filt, starts, s.n_slots, ["swap"] * s.n_slots)
 
 
 def test_load_rejects_close_ends() -> None:
     with pytest.raises(ConfigError, match=r"uav\[1\]\.end_m"):
-        load_scenario("two_uav", **{"uav.1.end_m": [28.0, 50.0]})
+        load_scenario("two_uav", {"uav.1.end_m": [28.0, 50.0]})
 
 
 def test_env_rejects_unplannable_positions() -> None:
