@@ -31,8 +31,9 @@ within a slot). A plan exists at the start (checked when a scenario is loaded, :
 2. Otherwise the first-move QP (``2K`` variables, solved exactly by a dual active-set method): the next
    positions closest to the command under the per-UAV constraints and, per pair, the separation of the first
    segment linearised around the current plan. Its answer, if certified as in 1, is flown: ``"projected"``.
-3. Otherwise the plan QP (OSQP) over all knots: the first move as close as possible to the command, the other
-   knots regularised towards the current plan, speed / area / arrival as linear constraints, and the separation
+3. Otherwise the plan QP (OSQP) over all knots: the first move as close as possible to the command, the change of
+   the later knots regularised to fade out smoothly (weight :data:`_REG_WEIGHT` per slot; the next slot's
+   certificates can then follow the new plan), speed / area / arrival as linear constraints, and the separation
    of each pair on each segment replaced by ``n^T (x_i - x_j) >= d_min`` at both ends of the segment, with ``n``
    the unit vector to the point of the current plan's relative segment closest to the origin. This is a convex
    *inner* approximation (``||r|| >= n^T r`` for a unit ``n``, and a segment whose ends satisfy the half-plane
@@ -121,7 +122,8 @@ _USABLE_STATUSES = ("solved", "solved inaccurate", "maximum iterations reached")
 _SEP_MARGIN = 1e-3
 #: margin of the first-move QP's separation rows (solved exactly), in units of V_max * dt (rounding only)
 _FIRST_MARGIN = 1e-9
-#: weight of the regularisation of the later knots towards the current plan (the first move has weight 1)
+#: weight (per slot of segment length) of the smoothness of the plan QP's change of the later knots; the first
+#: move's distance to the command has weight 1
 _REG_WEIGHT = 1e-2
 #: desired speeds beyond this multiple of V_max are shrunk radially before the QP (keeps its scale sane)
 _TARGET_CAP = 4.0
@@ -380,7 +382,6 @@ class SafetyFilter:
         # State of the coupled filter (all plain data, so the filter pickles and continues bit-identically).
         self._plan: _Plan | None = None
         self._duals: dict[tuple, np.ndarray] = {}
-        self.last_iterations = 0
         self._initial: dict[tuple[bytes, int], _Plan | None] = {}
 
     # ------------------------------------------------------------------ state
@@ -707,12 +708,13 @@ class SafetyFilter:
         ``n^T (z_i - z_j) >= d_min`` with ``n`` linearised on the plan's first segment. Its set contains every
         first move that admits a plan linearised the same way, so when :meth:`_certify` accepts its answer that
         answer is at least as close to ``target`` as the plan QP's. The answer is made exactly feasible per UAV
-        by the closed form; ``None`` if OSQP fails.
+        by the closed form; ``None`` if the active-set method fails.
         """
         k_uav, a, m = self.n_uavs, self._step, n - 1
-        ref = self._refine(plan, [n, n - 1, 0])
-        y1 = ref.pos[1]
-        normal, dist = self._normals_of(ref.pos[:2])  # (1, P, 2), (1, P)
+        pos, togo = plan.pos, plan.togo
+        # the plan's position one move ahead (on its first segment, as _refine would interpolate it)
+        y1 = pos[1] if togo[1] == n - 1 else pos[0] + (pos[1] - pos[0]) * (1.0 / (togo[0] - togo[1]))
+        normal, dist = self._normals_of(np.stack([p, y1]))  # (1, P, 2), (1, P)
         normal, dist = normal[0], dist[0]
         n_pair = len(self._pi)
         nx = 2 * k_uav
@@ -1006,7 +1008,6 @@ class SafetyFilter:
                     duals[key] = y[start:start + width].copy()
                     start += width
                 self._duals = duals
-        self.last_iterations = int(res.info.iter)
         out = pos.copy()
         out[1:-1] += a * u.reshape(nk, k_uav, 2)
         return out
