@@ -13,12 +13,10 @@ info key               code  name                    meaning
                                                      target
 ``beamformer_status``  2     ``INFEASIBLE``          w_u = 0: a CU is below gamma even without AN (12b)
 ``beamformer_status``  3     ``FALLBACK``            the SDR solver failed; a simpler beamformer answered
-``safety_status``      0     ``OK``                  (per slot) the safety QP (or its exact closed form) met every
-                                                     constraint
-``safety_status``      1     ``PROJECTED``           separation coupled the UAVs: the command was projected onto the
-                                                     first moves that keep a separated plan to q_F
-``safety_status``      2     ``FALLBACK``            the plan QP failed: the next knot of the current (safe) plan was
-                                                     flown
+``safety_status``      0     ``OK``                  (per slot) the exact per-UAV projection of the command was safe
+``safety_status``      1     ``PROJECTED``           separation coupled the UAVs: the command was projected onto
+                                                     the moves that keep a separated plan to q_F
+``safety_status``      2     ``FALLBACK``            the plan QP failed: the kept plan's next move (still safe)
 ``feasibility``        0     ``FEASIBLE``            (per slot) every CU meets gamma with the UAVs silent
 ``feasibility``        1     ``INFEASIBLE``          some CU is below gamma even without AN (the UAVs stay silent)
 =====================  ====  ======================  ================================================================
