@@ -76,7 +76,8 @@ POLICIES: dict[str, Policy] = {
     "collide": lambda env, rng: _toward(_nearest_other(env.positions[:, :2])) if env.n_uavs > 1
     else rng.choice([-HUGE, HUGE], (1, 2)),
     "edge": lambda env, rng: np.where(
-        env.positions[:, :2] - env._center < 0.0, -HUGE, HUGE),  # noqa: SLF001 - the area's centre
+        env.positions[:, :2] - np.array([np.mean(env.scenario.area_x_m), np.mean(env.scenario.area_y_m)]) < 0.0,
+        -HUGE, HUGE),  # toward the nearest edges of the flight area
     "swap": lambda env, rng: _toward(np.roll(env.goal[:, :2], 1, axis=0) - env.positions[:, :2]),
     "away": lambda env, rng: _toward(env.positions[:, :2] - env.goal[:, :2]),
 }
