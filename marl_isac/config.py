@@ -21,6 +21,7 @@ import json
 import math
 import numbers
 import re
+import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,11 +30,7 @@ from typing import Any
 import numpy as np
 
 from marl_isac.errors import ConfigError
-
-try:  # Python >= 3.11
-    import tomllib
-except ModuleNotFoundError:  # pragma: no cover - Python 3.10
-    import tomli as tomllib  # type: ignore[no-redef]
+from marl_isac.presets import available_presets, preset_dir, resolve_preset
 
 __all__ = [
     "BEAMS",
@@ -64,8 +61,8 @@ __all__ = [
     "with_overrides",
 ]
 
-#: Directory holding the ready scenarios (editable install: the repository's ``envs/``).
-ENVS_DIR: Path = Path(__file__).resolve().parents[1] / "envs"
+#: Directory holding the ready scenarios inside the package (the repository's ``envs/`` links to it).
+ENVS_DIR: Path = preset_dir("envs")
 
 #: Allowed values of the string-valued options.
 BEAMS: tuple[str, ...] = ("sensing", "mrt_cu", "isac", "param")
@@ -883,23 +880,7 @@ def with_overrides(s: Scenario, overrides: Mapping[str, Any]) -> Scenario:
 
 def available_scenarios() -> list[str]:
     """Names of the ready scenarios in :data:`ENVS_DIR`."""
-    return sorted(p.stem for p in ENVS_DIR.glob("*.toml")) if ENVS_DIR.is_dir() else []
-
-
-def _resolve(source: str | Path) -> Path:
-    path = Path(source)
-    if path.is_file():
-        return path
-    # a bare name ("paper") or the repository-relative path ("envs/paper.toml") from any working directory
-    relative = path.parent == Path(".") or (not path.is_absolute() and path.parent == Path("envs"))
-    candidates = [ENVS_DIR / path.name, ENVS_DIR / f"{path.name}.toml"] if relative else []
-    for c in candidates:
-        if c.is_file():
-            return c
-    raise ConfigError(
-        f"scenario = {str(source)!r}: no such file, and not a scenario name in {ENVS_DIR} "
-        f"(available: {', '.join(available_scenarios()) or 'none'})"
-    )
+    return available_presets("envs")
 
 
 def key_value_pairs(items: Sequence[str], flag: str, example: str) -> list[tuple[str, str]]:
@@ -933,7 +914,7 @@ def load_scenario(source: str | Path | Mapping[str, Any], **overrides: Any) -> S
         data: dict[str, Any] = dict(source)
         origin = None
     elif isinstance(source, (str, Path)):
-        path = _resolve(source)
+        path = resolve_preset("envs", source)
         data = read_toml(path)
         data.setdefault("name", path.stem)
         origin = path

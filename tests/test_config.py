@@ -6,6 +6,7 @@ import copy
 import dataclasses
 import math
 import re
+import tomllib
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -26,11 +27,6 @@ from marl_isac.config import (
     with_overrides,
 )
 from marl_isac.errors import ConfigError
-
-try:  # Python >= 3.11
-    import tomllib
-except ModuleNotFoundError:  # pragma: no cover - Python 3.10
-    import tomli as tomllib  # type: ignore[no-redef]
 
 ENV_FILES = sorted(ENVS_DIR.glob("*.toml"))
 

@@ -37,7 +37,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-import sys
 import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -58,11 +57,6 @@ from marl_isac.agents.replay import (
 )
 from marl_isac.config import read_toml
 from marl_isac.errors import ConfigError
-
-if sys.version_info >= (3, 11):
-    pass
-else:  # pragma: no cover
-    pass
 
 __all__ = [
     "ACTION_KINDS",

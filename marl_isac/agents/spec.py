@@ -11,9 +11,10 @@ from marl_isac.agents.sac import AgentConfig, load_sac_config
 from marl_isac.agents.scripted import FixedBeam, HoverAt, StraightLine
 from marl_isac.config import read_toml
 from marl_isac.errors import ConfigError
+from marl_isac.presets import preset_dir, resolve_preset
 
-#: Directory of the ready agent specs (editable install: the repository's ``agents/``).
-AGENTS_DIR: Path = Path(__file__).resolve().parents[2] / "agents"
+#: Directory of the ready agent specs inside the package (the repository's ``agents/`` links to it).
+AGENTS_DIR: Path = preset_dir("agents")
 
 _SCRIPTED_KEYS: dict[str, dict[str, Any]] = {
     "straight_line": {"power_fraction": 1.0},
@@ -43,17 +44,8 @@ AgentSpec = AgentConfig | ScriptedSpec
 
 
 def resolve_spec_path(source: str | os.PathLike[str]) -> Path:
-    """A spec path as given, or a bare name in ``agents/`` (``"sac"`` -> ``agents/sac.toml``)."""
-    p = Path(source)
-    if p.exists():
-        return p
-    # a bare name ("sac") or the repository-relative path ("agents/sac.toml") from any working directory
-    name = p.name if not p.is_absolute() and p.parent in (Path("."), Path("agents")) else str(p)
-    for cand in (AGENTS_DIR / name, AGENTS_DIR / f"{name}.toml"):
-        if cand.exists():
-            return cand
-    raise ConfigError(f"agent spec {str(source)!r}: no such file (ready specs: "
-                      f"{sorted(q.stem for q in AGENTS_DIR.glob('*.toml'))})")
+    """A spec path as given, or a ready spec by name (``"sac"`` -> the packaged ``agents/sac.toml``)."""
+    return resolve_preset("agents", source)
 
 
 def load_agent_spec(source: str | os.PathLike[str]) -> AgentSpec:
