@@ -54,5 +54,5 @@ def resolve_preset(kind: str, source: str | os.PathLike[str]) -> Path:
             if cand.is_file():
                 return cand
     what = PRESET_KINDS[kind]
-    raise ConfigError(f"{what} = {str(source)!r}: no such file, and not a {what} name "
+    raise ConfigError(f"{what} = {str(source)!r}: no such file, and not the name of a ready {what} "
                       f"(available: {', '.join(available_presets(kind)) or 'none'})")
