@@ -1,6 +1,6 @@
 """Section IV of the paper, regenerated: every method, the three sweeps, the figures and a table of the claims.
 
-Methods are triples (scenario, beamformer, agent spec per agent), never code paths of their own (DESIGN.md 2):
+Methods are triples (scenario, beamformer, agent spec per agent), never code paths of their own (docs/design.md §2):
 
 ========================  ============  ==========================================
 method                    beamformer    UAV agent

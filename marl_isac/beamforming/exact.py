@@ -178,7 +178,7 @@ def _exact_one(csi: SlotCSI, budget: float, buf: np.ndarray) -> BeamformerResult
 
 
 class ExactBeamformer:
-    """Closed-form optimum of (12) for one target and one CU, any number of UAVs (Sec. III-A, DESIGN.md 4)."""
+    """Closed-form optimum of (12) for one target and one CU, any number of UAVs (Sec. III-A, docs/design.md §4)."""
 
     name = "exact"
 

@@ -1,4 +1,4 @@
-"""Safety filter for the UAVs' velocity commands (DESIGN.md section 5).
+"""Safety filter for the UAVs' velocity commands (docs/design.md §5, docs/safety.md).
 
 Each slot, the K UAVs' desired velocities are projected onto a safe set: the closest velocities (in the
 sum of squared Euclidean distances) that

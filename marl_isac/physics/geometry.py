@@ -14,7 +14,7 @@ def distance(src: ArrayLike, dst: ArrayLike) -> np.ndarray:
 def direction_cosine(src: ArrayLike, dst: ArrayLike, axis: ArrayLike) -> np.ndarray:
     """sin(theta) of the line of sight src -> dst seen by an array at src whose axis is ``axis``.
 
-    It is the cosine between the line of sight and the array axis (DESIGN.md section 3): theta = 0 is broadside.
+    It is the cosine between the line of sight and the array axis (docs/design.md §3): theta = 0 is broadside.
     """
     d = np.asarray(dst, dtype=float) - np.asarray(src, dtype=float)
     ax = np.asarray(axis, dtype=float)

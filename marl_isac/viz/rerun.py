@@ -1,4 +1,4 @@
-"""Rerun recordings of episodes and training runs (DESIGN.md section 6).
+"""Rerun recordings of episodes and training runs (docs/design.md §6, docs/rerun.md).
 
 :class:`RerunRecorder` owns one ``rr.RecordingStream`` (never rerun's global one) and plugs into the project's
 hooks: ``on_step`` matches :func:`marl_isac.evaluate.rollout`'s ``on_step(env, actions, rewards, infos)`` and
