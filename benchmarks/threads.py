@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import statistics
 import subprocess
 import sys
@@ -60,7 +61,12 @@ def run_once(episodes: int, threads: int) -> Sample:
         t0 = time.perf_counter()
         proc = subprocess.Popen(train_command(episodes, threads, Path(tmp) / "run"), cwd=ROOT,
                                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-        _, status, usage = os.wait4(proc.pid, 0)
+        try:
+            _, status, usage = os.wait4(proc.pid, 0)
+        except BaseException:  # interrupted: do not leave the training process behind
+            proc.kill()
+            proc.wait()
+            raise
         wall = time.perf_counter() - t0
         proc.returncode = os.waitstatus_to_exitcode(status)
         err = proc.stderr.read().decode() if proc.stderr else ""
@@ -112,6 +118,7 @@ def main() -> None:
     parser.add_argument("--threads", nargs="+", default=["1", "2", "torch"], help="integers or 'torch'")
     parser.add_argument("--repeat", type=int, default=1, help="interleaved rounds (medians are reported)")
     args = parser.parse_args()
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # run the finally blocks that stop the busy loops
     if args.episodes < 1 or args.repeat < 1 or any(c < 0 for c in args.competitors):
         parser.error("--episodes and --repeat must be >= 1, --competitors >= 0")
     default = torch_default_threads()
