@@ -151,7 +151,7 @@ def test_top_level_folders_are_the_packaged_presets() -> None:
     """The repository's envs/ and agents/ are the package's files (one copy), wherever the checkout has them."""
     for kind in PRESET_KINDS:
         top = ROOT / kind
-        if not top.exists():  # an unpacked sdist has only the packaged copy
+        if not top.is_dir():  # an unpacked sdist has only the packaged copy (and git without symlinks a text file)
             continue
         assert sorted(p.stem for p in top.glob("*.toml")) == available_presets(kind)
         for name in available_presets(kind):
