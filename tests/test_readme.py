@@ -109,9 +109,18 @@ def test_links_point_at_files_of_the_repository(page: Path) -> None:
             continue
         path = (page.parent / target.split("#", 1)[0]).resolve()
         assert path.is_relative_to(ROOT), f"{page.name}: {target} points outside the repository"
-        if path.name in _PENDING_PAGES and path.parent == ROOT / "docs":
+        if path.name in _PENDING_PAGES and path.parent == ROOT / "docs" and not path.exists():
             continue
         assert path.exists(), f"{page.name}: {target} does not exist"
+        if "#" in target and path.suffix == ".md":
+            fragment = target.split("#", 1)[1]
+            assert fragment in _anchors(path), f"{page.name}: {target}: no such heading in {path.name}"
+
+
+def _anchors(page: Path) -> set[str]:
+    """GitHub's anchors of a Markdown page's headings: lower case, punctuation dropped, spaces as hyphens."""
+    headings = re.findall(r"^#+ (.+)$", re.sub(r"^```.*?^```", "", page.read_text(), flags=re.S | re.M), flags=re.M)
+    return {re.sub(r"[^\w\- ]", "", h.strip().lower()).replace(" ", "-") for h in headings}
 
 
 def test_readme_is_short_and_nothing_points_outside_the_repository() -> None:
