@@ -21,7 +21,7 @@ scenario x beamformer:
 to q_F after the last move, ``min sep`` the smallest distance of any pair (along the moves), ``projected`` /
 ``fallback`` the safety statuses seen (see :mod:`marl_isac.envs.safety`).
 
-    .venv/bin/python benchmarks/soak.py                    # 1e6 steps (takes long; the sdr rows dominate)
+    .venv/bin/python benchmarks/soak.py                    # 1e6 steps (about half an hour)
     .venv/bin/python benchmarks/soak.py --steps 5000       # a short version
     .venv/bin/python benchmarks/soak.py --only two_uav --beamformers exact,mrt
 """
@@ -221,13 +221,13 @@ def soak(total_steps: int, *, seed: int = 0, scenarios: Iterable[Path] | None = 
 
 
 HEADER = (f"{'scenario':<20} {'beamformer':<10} {'steps':>8} {'episodes':>8} {'nan/inf':>7} {'speed+ m/s':>11} "
-          f"{'area+ m':>9} {'arrival m':>9} {'min sep m':>10} {'d_min':>6} {'projected':>9} {'fallback':>8} "
+          f"{'area+ m':>9} {'arrival m':>9} {'min sep m':>12} {'d_min':>6} {'projected':>9} {'fallback':>8} "
           f"{'wall s':>8}")
 
 
 def format_row(r: SoakRow) -> str:
     """One line of the table."""
-    sep = f"{r.min_sep:10.6f}" if math.isfinite(r.min_sep) else f"{'-':>10}"
+    sep = f"{r.min_sep:12.9f}" if math.isfinite(r.min_sep) else f"{'-':>12}"
     arrival = f"{r.arrival_error:9.2e}" if r.episodes else f"{'-':>9}"
     return (f"{r.scenario:<20} {r.beamformer:<10} {r.steps:>8} {r.episodes:>8} {r.nonfinite:>7} "
             f"{r.speed_excess:11.2e} {r.area_excess:9.2e} {arrival} {sep} {r.min_separation:6g} "
