@@ -39,8 +39,8 @@ from pathlib import Path
 
 import numpy as np
 
-from marl_isac.beamforming import BEAMFORMER_KINDS, BeamformerUnsupported, make_beamformer
-from marl_isac.config import ENVS_DIR
+from marl_isac.beamforming import BEAMFORMER_KINDS, make_beamformer
+from marl_isac.config import ENVS_DIR, load_scenario
 from marl_isac.envs.safety import SEPARATION_TOL_M
 from marl_isac.envs.uav_isac import UavIsacEnv
 from marl_isac.status import SafetyStatus
@@ -76,7 +76,8 @@ POLICIES: dict[str, Policy] = {
     "collide": lambda env, rng: _toward(_nearest_other(env.positions[:, :2])) if env.n_uavs > 1
     else rng.choice([-HUGE, HUGE], (1, 2)),
     "edge": lambda env, rng: np.where(
-        env.positions[:, :2] - env._center < 0.0, -HUGE, HUGE),  # noqa: SLF001 - the area's centre
+        env.positions[:, :2] - np.array([np.mean(env.scenario.area_x_m), np.mean(env.scenario.area_y_m)]) < 0.0,
+        -HUGE, HUGE),  # toward the nearest edges of the flight area
     "swap": lambda env, rng: _toward(np.roll(env.goal[:, :2], 1, axis=0) - env.positions[:, :2]),
     "away": lambda env, rng: _toward(env.positions[:, :2] - env.goal[:, :2]),
 }
@@ -191,11 +192,13 @@ def soak_pair(env: UavIsacEnv, row: SoakRow, steps: int, seed: int) -> SoakRow:
 
 def supported(scenario: Path, kind: str) -> UavIsacEnv | None:
     """The env of ``scenario`` with beamformer ``kind``, or ``None`` if the beamformer does not apply to it."""
-    env = UavIsacEnv(scenario, beamformer=make_beamformer(kind))
-    try:
-        env.reset(seed=0)
-    except BeamformerUnsupported:
+    bf = make_beamformer(kind)
+    s = load_scenario(scenario)
+    if any(most is not None and have > most
+           for have, most in ((s.n_targets, bf.max_targets), (s.n_cus, bf.max_cus))):  # declared limits
         return None
+    env = UavIsacEnv(s, beamformer=bf)
+    env.reset(seed=0)
     return env
 
 

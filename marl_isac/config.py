@@ -32,6 +32,8 @@ from typing import Any
 
 import numpy as np
 
+from marl_isac.beamforming.registry import beamformer_names
+from marl_isac.beamforming.registry import entry as registry_entry
 from marl_isac.errors import ConfigError
 
 try:  # Python >= 3.11
@@ -84,7 +86,7 @@ ENVS_DIR: Path = Path(__file__).resolve().parents[1] / "envs"
 
 #: Allowed values of the string-valued options.
 BEAMS: tuple[str, ...] = ("sensing", "mrt_cu", "isac", "param")
-BEAMFORMER_KINDS: tuple[str, ...] = ("exact", "sdr", "mrt", "mrt_power", "off")
+BEAMFORMER_KINDS: tuple[str, ...] = beamformer_names()  # the one list of names (the beamformer registry)
 SPEED_NORMS: tuple[str, ...] = ("axis", "euclidean")
 POWER_VIOLATIONS: tuple[str, ...] = ("penalize", "clip")
 
@@ -530,7 +532,7 @@ class Field:
 #: Resource bounds (the measurements behind them are in docs/limits.md).
 MAX_SLOTS = 10_000
 MAX_ANTENNAS = 1024
-MAX_SDR_ANTENNAS = 32
+MAX_SDR_ANTENNAS: int = registry_entry("sdr").max_antennas  # declared by the sdr registry entry
 MAX_UAVS = 16
 MAX_TARGETS = 64
 MAX_CUS = 64
@@ -812,22 +814,20 @@ def _check_link_budget(s: Scenario) -> None:
 
 
 def check_beamformer(s: Scenario, kind: str, source: str = "beamformer.kind") -> None:
-    """Resource bounds that depend on the beamformer ``kind`` (``source`` names where the kind came from).
-
-    The SDR (Algorithm 1) lifts each UAV's beam to an (L - 1) x (L - 1) Hermitian matrix: its interior-point solve
-    grows roughly as L^5, so it is limited to :data:`MAX_SDR_ANTENNAS` elements per UAV.
-    """
-    if kind != "sdr":
+    """Resource bounds that the beamformer ``kind`` declares in the registry (``source`` names where the kind came
+    from); for example the SDR (Algorithm 1) lifts each UAV's beam to an (L - 1) x (L - 1) Hermitian matrix, so it
+    declares at most :data:`MAX_SDR_ANTENNAS` elements per UAV."""
+    declared = registry_entry(kind)
+    if declared is None or declared.max_antennas is None:
         return
     for k, u in enumerate(s.uavs):
         n = u.antennas
-        if n > MAX_SDR_ANTENNAS:
+        if n > declared.max_antennas:
             raise _fail(
                 f"uav[{k}].antennas",
                 n,
-                f"must be at most {MAX_SDR_ANTENNAS} with {source} = 'sdr' (resource bound: the SDP has (L - 1)^2 = "
-                f"{(n - 1) ** 2} real variables per UAV per slot and its solve grows ~L^5: measured 8 ms, 71 ms and "
-                f"2.6 s per slot at L = 8, 16, 32); use the exact or mrt beamformer for larger arrays",
+                f"must be at most {declared.max_antennas} with {source} = {kind!r} (resource bound: {declared.cost}); "
+                f"use the exact or mrt beamformer for larger arrays",
             )
 
 

@@ -1,8 +1,9 @@
 """Status codes of the environment's infos: the one table that maps every component's status string to a number.
 
 Infos hold numbers only (so that TorchRL, Gymnasium's vector envs, SuperSuit and Ray can stack them); the
-components (beamformers, the safety filter) report strings, and :class:`~marl_isac.envs.uav_isac.UavIsacEnv` turns
-them into these codes through :func:`beamformer_code` and :func:`safety_code`. ``env.last_outcome`` keeps the enums.
+beamformers report :class:`BeamformerStatus` codes themselves (int8 arrays, batched like their beams), the safety
+filter reports strings that :func:`safety_code` turns into :class:`SafetyStatus` codes. ``env.last_outcome`` keeps
+the enums.
 
 =====================  ====  ======================  ================================================================
 info key               code  name                    meaning
@@ -27,11 +28,11 @@ from __future__ import annotations
 
 from enum import IntEnum
 
-__all__ = ["BeamformerStatus", "Feasibility", "SafetyStatus", "beamformer_code", "safety_code"]
+__all__ = ["BeamformerStatus", "Feasibility", "SafetyStatus", "safety_code"]
 
 
 class BeamformerStatus(IntEnum):
-    """Per-UAV outcome of the beamformer service (the strings of :mod:`marl_isac.beamforming.base`)."""
+    """Per-UAV outcome of the beamformer service (``BeamStatus`` of :mod:`marl_isac.beamforming.base`)."""
 
     OK = 0
     SILENT = 1
@@ -54,17 +55,7 @@ class Feasibility(IntEnum):
     INFEASIBLE = 1
 
 
-_BEAMFORMER = {s.name.lower(): s for s in BeamformerStatus}
 _SAFETY = {s.name.lower(): s for s in SafetyStatus}
-
-
-def beamformer_code(status: str) -> BeamformerStatus:
-    """The code of a beamformer status string (``"ok"``, ``"silent"``, ``"infeasible"``, ``"fallback"``)."""
-    try:
-        return _BEAMFORMER[status]
-    except KeyError:
-        raise KeyError(f"beamformer status {status!r} has no code in marl_isac.status (known: "
-                       f"{', '.join(_BEAMFORMER)})") from None
 
 
 def safety_code(status: str) -> SafetyStatus:

@@ -29,10 +29,10 @@ from hypothesis.extra.numpy import arrays
 from pettingzoo.test import api_test, parallel_api_test, parallel_seed_test
 
 from marl_isac.agents.scripted import FixedBeam, HoverAt, StraightLine
-from marl_isac.beamforming import BeamformerUnsupported, ExactBeamformer, SlotCSI
+from marl_isac.beamforming import ExactBeamformer, SlotCSI
 from marl_isac.beamforming.exact import exact_beams
 from marl_isac.config import ENVS_DIR, load_scenario
-from marl_isac.envs import ENV_ID, JOINT_ENV_ID, JointUavEnv, SingleUavEnv, env, parallel_env, safety
+from marl_isac.envs import ENV_ID, JOINT_ENV_ID, JointUavEnv, SingleUavEnv, env, parallel_env
 from marl_isac.envs.uav_isac import NO_PAIR_SEPARATION, UavIsacEnv
 from marl_isac.errors import ActionError, ConfigError
 from marl_isac.physics.arrays import steering_vector
@@ -40,7 +40,7 @@ from marl_isac.physics.channels import bs_cu_channel, rician_scatter, uav_cu_cha
 from marl_isac.physics.crb import crb_closed_form
 from marl_isac.physics.geometry import direction_cosine, distance
 from marl_isac.physics.radar import reflection_coefficient
-from marl_isac.status import BeamformerStatus, Feasibility, SafetyStatus, beamformer_code, safety_code
+from marl_isac.status import BeamformerStatus, Feasibility, SafetyStatus, safety_code
 
 matplotlib.use("Agg")
 
@@ -357,15 +357,13 @@ def test_infos_numbers_only_same_keys_every_step(scenario: str, kind: str) -> No
 def test_status_table_covers_every_component_string() -> None:
     from marl_isac.beamforming import base
 
-    strings = [v for k, v in vars(base).items() if k.startswith("STATUS_")]
-    assert sorted(strings) == sorted(s.name.lower() for s in BeamformerStatus)
-    for text in strings:
-        assert beamformer_code(text).name.lower() == text
-    for text in safety.STATUSES:  # the strings of safety.SafetyResult
+    codes = [v for k, v in vars(base).items() if k.startswith("STATUS_")]
+    assert sorted(codes) == sorted(BeamformerStatus)  # every beamformer status constant is a code of the one table
+    from marl_isac.envs.safety import STATUSES
+
+    for text in STATUSES:  # the strings of safety.SafetyResult
         assert safety_code(text).name.lower() == text
     assert len({int(c) for c in BeamformerStatus}) == len(BeamformerStatus)
-    with pytest.raises(KeyError, match="'bogus'"):
-        beamformer_code("bogus")
     with pytest.raises(KeyError, match="'bogus'"):
         safety_code("bogus")
 
@@ -898,11 +896,11 @@ def test_pickle_round_trip_continues_bit_identically(scenario: str, kind: str) -
     """pickle and cloudpickle copies taken mid-episode continue exactly as the original (every envs/*.toml)."""
     import cloudpickle
 
-    e = parallel_env(scenario, beamformer=kind)
     try:
-        e.reset(seed=7)
-    except BeamformerUnsupported:
+        e = parallel_env(scenario, beamformer=kind)
+    except ConfigError:  # the beamformer declares fewer targets / CUs than the scenario has
         pytest.skip(f"beamformer {kind!r} rejects scenario {scenario!r}")
+    e.reset(seed=7)
     rng = np.random.default_rng(0)
     for _ in range(3):
         e.step(random_actions(e, rng))

@@ -48,8 +48,10 @@ from marl_isac.beamforming.base import (
     STATUS_INFEASIBLE,
     STATUS_OK,
     STATUS_SILENT,
+    BeamformerBase,
     BeamformerResult,
     SlotCSI,
+    per_slot,
     silent,
 )
 from marl_isac.beamforming.exact import ExactBeamformer
@@ -138,7 +140,7 @@ def polish(csi: SlotCSI, w: np.ndarray) -> np.ndarray:
     return w
 
 
-class SDRBeamformer:
+class SDRBeamformer(BeamformerBase):
     """Algorithm 1 (SDR (14) + rank-one recovery) for K UAVs, T targets and C CUs jointly.
 
     ``n_randomizations`` is N_gr of Algorithm 1, ``seed`` seeds the instance's Gaussian-randomisation generator,
@@ -149,6 +151,7 @@ class SDRBeamformer:
     """
 
     name = "sdr"
+    stateful = True  # the Gaussian randomisation draws from self.rng
 
     def __init__(
         self, n_randomizations: int = 100, seed: int = 0, solver: str = "CLARABEL", refine: bool = True
@@ -174,6 +177,10 @@ class SDRBeamformer:
         state["_cache"] = {}
         return state
 
+    def reset(self, seed: int | list[int] | None) -> None:
+        """Reseed the Gaussian randomisation's generator."""
+        self.rng = np.random.default_rng(seed)
+
     def compiled(self, n_uavs: int, n_targets: int, n_cus: int, n_ant: int) -> _Compiled:
         """The cached cvxpy problem for this shape (built on first use)."""
         key = (n_uavs, n_targets, n_cus, n_ant)
@@ -182,7 +189,12 @@ class SDRBeamformer:
         return self._cache[key]
 
     def __call__(self, csi: SlotCSI, power: np.ndarray | None = None) -> BeamformerResult:
-        """Solve (14) for this slot and recover a feasible rank-one beam per UAV; ``power`` is ignored."""
+        """Solve (14) for every slot of ``csi`` (one at a time) and recover a feasible rank-one beam per UAV;
+        ``power`` is ignored."""
+        return per_slot(self.solve_slot, csi, power)
+
+    def solve_slot(self, csi: SlotCSI, power: np.ndarray | None = None) -> BeamformerResult:
+        """Solve (14) for one slot (unbatched CSI) and recover a feasible rank-one beam per UAV."""
         budget = csi.interference_budget()
         if np.any(budget < 0):
             return silent(csi, STATUS_INFEASIBLE)
@@ -197,7 +209,7 @@ class SDRBeamformer:
         active = reach > _TINY * top if top > 0 else np.zeros(n_uavs, dtype=bool)
         if not np.any(active):
             return silent(csi, STATUS_SILENT)
-        status = np.where(active, STATUS_OK, STATUS_SILENT).astype(object)
+        status = np.where(active, STATUS_OK, STATUS_SILENT).astype(np.int8)
 
         # preconditioned data (module docstring): W_k = T_k Z_k T_k^H, T_k = Q_k M_k^-1/2 with Q_k a basis of range(P_k)
         spread = np.sum(np.sum(np.abs(b_p) ** 2, axis=-1) * p_max[:, None], axis=0)  # (C,) MRT-scale interference
@@ -286,7 +298,7 @@ class SDRBeamformer:
             w = self._exact(csi).w
         else:
             w = self._mrt(csi).w
-        return BeamformerResult(polish(csi, w), np.full(csi.n_uavs, STATUS_FALLBACK, dtype=object))
+        return BeamformerResult(polish(csi, w), np.full(csi.n_uavs, STATUS_FALLBACK, dtype=np.int8))
 
 
 def _hermitian(m: np.ndarray) -> np.ndarray:
