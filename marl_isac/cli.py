@@ -215,7 +215,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--eval-every", type=_at_least(0), default=50, help="0: never")
     tr.add_argument("--eval-episodes", type=_at_least(1), default=3)
     tr.add_argument("--checkpoint-every", type=_at_least(0), default=25, help="0: only at the end")
-    tr.add_argument("--threads", type=_at_least(1), default=None, help="torch threads (default: torch's choice)")
+    tr.add_argument("--threads", type=_at_least(1), default=1,
+                    help="torch intra-op threads (default: 1, the fastest on a shared CPU; docs/training.md)")
     tr.add_argument("--no-progress", action="store_true")
     tr.add_argument("--rerun", default=None, metavar="PATH.rrd", help="record training curves to a Rerun file")
     tr.set_defaults(func=_cmd_train)
