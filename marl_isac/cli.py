@@ -355,7 +355,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--eval-episodes", type=_at_least(1), default=None, help="(default 3)")
     tr.add_argument("--checkpoint-every", type=_at_least(0), default=None, help="0: only at the end (default 25)")
     tr.set_defaults(env=None, seed=None)  # None: not given (a fresh run uses paper and seed 0)
-    tr.add_argument("--threads", type=_at_least(1), default=None, help="torch threads (default: torch's choice)")
+    tr.add_argument("--threads", type=_at_least(1), default=1,
+                    help="torch intra-op threads (default: 1, the fastest on a shared CPU; docs/training.md)")
     tr.add_argument("--no-progress", action="store_true")
     tr.add_argument("--rerun", type=_rrd_path, default=None, metavar="PATH.rrd",
                     help="record training curves to a Rerun file")
