@@ -1,5 +1,12 @@
-"""The multi-agent training loop (Algorithm 2): one SAC learner per learning agent group, scripted policies for
-the rest, R independent runs (seeds or sweep points) trained in lockstep as one batched model.
+"""The multi-agent training loop (Algorithm 2): one learner per agent group (SAC, or a scripted policy that does not
+learn), R independent runs (seeds or sweep points) trained in lockstep as one batched model.
+
+The R runs are stepped through vector environments: one :class:`~marl_isac.envs.vector.VectorUavIsacEnv` per
+distinct (scenario, beamformer) among them (usually one, with B = R), run r being copy ``i`` of vector env ``j``
+(:attr:`Trainer.slots`); episode e of run r is reset with ``episode_seed(seed, r, e)``, so every run sees exactly
+what a single environment reset with that seed shows. The trainer talks to its learners only through the
+:class:`~marl_isac.agents.learner.Learner` protocol (built by :func:`~marl_isac.agents.spec.make_learner` from the
+group's spec): act, warm-up actions, a replay buffer, an update schedule, update, state_dict / load_state_dict.
 
 A run directory ``runs/NAME`` holds ``run.json`` (what the run is: its identity, see below), ``checkpoint.pt``
 (learners, optimisers, replay buffers, RNG states, the metric rows and the identity again; tensors plus JSON,
@@ -21,6 +28,7 @@ left behind. See ``docs/checkpoints.md``.
 
 from __future__ import annotations
 
+import copy
 import csv
 import fcntl
 import hashlib
@@ -41,13 +49,15 @@ import torch
 
 from marl_isac import __version__
 from marl_isac import checkpoint as ckpt
+from marl_isac.agents.learner import Learner, ScriptedLearner
 from marl_isac.agents.policy import AgentContext
 from marl_isac.agents.replay import ReplayBuffer
-from marl_isac.agents.sac import ACTION_KINDS, AgentConfig, BatchedSAC, SACConfig
-from marl_isac.agents.spec import SPEC_KINDS, AgentSpec, ScriptedSpec, load_agent_spec
+from marl_isac.agents.sac import ACTION_KINDS, AgentConfig, SACConfig
+from marl_isac.agents.spec import SPEC_KINDS, AgentSpec, ScriptedSpec, load_agent_spec, make_learner
 from marl_isac.checkpoint import CheckpointError
 from marl_isac.config import Scenario, key_value_pairs, scenario_from_dict, scenario_to_dict, with_overrides
 from marl_isac.envs.uav_isac import UavIsacEnv
+from marl_isac.envs.vector import VectorUavIsacEnv
 from marl_isac.errors import ConfigError
 
 METRIC_FIELDS = ("episode", "run", "reward", "crb_time_avg", "alpha", "critic_loss", "actor_loss", "alpha_loss",
@@ -80,20 +90,49 @@ def episode_seed(seed: int, run: int, episode: int) -> int:
 
 @dataclass
 class Group:
-    """Agents that share one learner: a SAC over R runs, its replay buffer, and the agents it acts for."""
+    """Agents that share one learner over R runs, its replay buffer (None when it does not learn), and the agents
+    it acts for."""
 
     name: str
     agents: list[str]
-    spec: AgentConfig
-    learner: BatchedSAC
-    buffer: ReplayBuffer
+    spec: AgentSpec
+    learner: Learner
+    buffer: ReplayBuffer | None
     low: np.ndarray
     high: np.ndarray
-    last_losses: dict[str, list[float]] = field(default_factory=dict)
 
     def to_env(self, a: np.ndarray) -> np.ndarray:
-        """Map a tanh action in [-1, 1] to the agent's Box."""
+        """The learner's actions ``(..., act_dim)`` in the agent's Box: as they are when the learner acts in the Box
+        (``box_actions``), else mapped affinely from [-1, 1]."""
+        if self.learner.box_actions:
+            return np.asarray(a, dtype=np.float32)
         return (self.low + (a + 1.0) * 0.5 * (self.high - self.low)).astype(np.float32)
+
+
+def vector_slots(envs: Sequence[UavIsacEnv]) -> tuple[list[VectorUavIsacEnv], list[list[int]]]:
+    """One vector environment per distinct (scenario, beamformer) among the runs' environments, and for each the runs
+    its copies hold (copy i of vector env j is run ``runs[j][i]``), in order of first appearance.
+
+    Two runs share a vector env when their scenarios are equal and their beamformers have the same class and name;
+    the vector env gets a copy of the first such run's beamformer (a stateful one is copied again per copy and
+    reseeded by every reset, see :mod:`marl_isac.envs.vector`).
+    """
+    keys: list[tuple[Any, ...]] = []
+    runs: list[list[int]] = []
+    for r, env in enumerate(envs):
+        bf = env.beamformer
+        name = getattr(bf, "name", None)
+        key = (env.scenario, type(bf), name if isinstance(name, str) else id(bf))
+        for j, k in enumerate(keys):
+            if k == key:
+                runs[j].append(r)
+                break
+        else:
+            keys.append(key)
+            runs.append([r])
+    vectors = [VectorUavIsacEnv(envs[m[0]].scenario, len(m), beamformer=copy.deepcopy(envs[m[0]].beamformer))
+               for m in runs]
+    return vectors, runs
 
 
 def parse_agent_args(items: Sequence[str]) -> dict[str, str]:
@@ -493,24 +532,29 @@ class Trainer:
         for group, source in self.assignment.values():
             if group not in self.specs:
                 self.specs[group] = _load_spec(source)
-        self.scripted: dict[str, Any] = {}
-        self.groups: list[Group] = []
+        #: the vector envs the runs are stepped through, and the runs of each one's copies (see :func:`vector_slots`)
+        self.vectors, self.vector_runs = vector_slots(self.envs)
+        #: run r -> (vector env index, copy index)
+        self.slots: list[tuple[int, int]] = [(-1, -1)] * self.n_runs
+        for j, runs in enumerate(self.vector_runs):
+            for i, r in enumerate(runs):
+                self.slots[r] = (j, i)
+        self._one_vector = self.vector_runs == [list(range(self.n_runs))]
+        #: every group in spec order (learning or scripted); ``groups`` are the ones that learn
+        self.actors: list[Group] = []
         for gi, (group, spec) in enumerate(self.specs.items()):
             members = [a for a, (g, _) in self.assignment.items() if g == group]
-            if isinstance(spec, ScriptedSpec):
-                for a in members:
-                    self.scripted[a] = spec.build()
-                continue
-            space = env0.action_space(members[0])
-            want = {"velocity": 2, "velocity_power": 3}[spec.action] if members[0] != "bs_0" else 1
-            if space.shape[0] != want:
-                raise ConfigError(
-                    f"--agent {group}: spec action = {spec.action!r} needs a {want}-D action, but the environment's "
-                    f"{members[0]} has {space.shape[0]} (velocity_power needs --beamformer mrt_power)")
-            learner = BatchedSAC(env0.observation_space(members[0]).shape[0], space.shape[0], self.n_runs, spec.sac,
-                                 seed=self.seed * 1000 + gi)
-            self.groups.append(Group(group, members, spec, learner, learner.make_buffer(),
+            space, obs_space = env0.action_space(members[0]), env0.observation_space(members[0])
+            learner = make_learner(spec, group=group, agents=members, obs_dim=obs_space.shape[0],
+                                   act_dim=space.shape[0], n_runs=self.n_runs, seed=self.seed * 1000 + gi)
+            self.actors.append(Group(group, members, spec, learner, learner.make_buffer() if learner.learns else None,
                                      space.low.astype(float), space.high.astype(float)))
+        self.groups: list[Group] = [g for g in self.actors if g.learner.learns]
+        #: scripted agent -> its policy (a :class:`~marl_isac.agents.policy.Policy`)
+        self.scripted: dict[str, Any] = {a: p for g in self.actors if isinstance(g.learner, ScriptedLearner)
+                                         for a, p in zip(g.agents, g.learner.policies, strict=True)}
+        #: env steps with warm-up actions: the longest warm-up of the learning groups
+        self.warmup_steps = max((g.learner.schedule.warmup_steps for g in self.groups), default=0)
         self.episode = 0
         self.env_steps = 0
         self.metrics: list[dict[str, Any]] = []
@@ -520,56 +564,90 @@ class Trainer:
         #: temporary files of interrupted saves that opening the run directory removed
         self.removed_temp_files: list[Path] = []
 
+    # ------------------------------------------------------------------------------------------- vector envs
+    def _gather(self, per_vector: Sequence[Mapping[str, np.ndarray]]) -> dict[str, np.ndarray]:
+        """Per-agent arrays of the vector envs ``{agent: (B_j, ...)}`` as per-run arrays ``{agent: (R, ...)}``."""
+        if self._one_vector:
+            return dict(per_vector[0])
+        out: dict[str, np.ndarray] = {}
+        for agent in per_vector[0]:
+            first = per_vector[0][agent]
+            arr = np.empty((self.n_runs, *first.shape[1:]), dtype=first.dtype)
+            for runs, values in zip(self.vector_runs, per_vector, strict=True):
+                arr[runs] = values[agent]
+            out[agent] = arr
+        return out
+
+    def _reset(self, seeds: Sequence[int]) -> dict[str, np.ndarray]:
+        """Reset run r with ``seeds[r]``; the observations ``{agent: (R, obs_dim)}``."""
+        return self._gather([v.reset(seed=[seeds[r] for r in runs])[0]
+                             for v, runs in zip(self.vectors, self.vector_runs, strict=True)])
+
+    def _step(self, actions: Mapping[str, np.ndarray]) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray], bool,
+                                                                   np.ndarray]:
+        """Step every run: ``actions`` ``{agent: (R, act_dim)}`` -> observations ``{agent: (R, obs_dim)}``, rewards
+        ``{agent: (R,)}``, whether the episodes ended, and the running time-averaged CRB (7a) of every run (R,)."""
+        results = [v.step(actions if self._one_vector else {a: x[runs] for a, x in actions.items()})
+                   for v, runs in zip(self.vectors, self.vector_runs, strict=True)]
+        obs = self._gather([res[0] for res in results])
+        rewards = self._gather([res[1] for res in results])
+        crb = self._gather([{"crb": res[4]["bs_0"]["crb_time_avg"]} for res in results])["crb"]
+        return obs, rewards, self.vectors[0].done, crb
+
+    def _contexts(self, agents: Sequence[str]) -> list[list[AgentContext]]:
+        """``[run][i]``: the kinematic context of ``agents[i]`` in every run."""
+        return [[self.vectors[j].context(a, i) for a in agents] for j, i in self.slots]
+
     # ------------------------------------------------------------------------------------------- acting
-    def _act(self, obs: list[dict[str, np.ndarray]], explore: bool, deterministic: bool
-             ) -> tuple[list[dict[str, np.ndarray]], dict[str, np.ndarray]]:
-        actions: list[dict[str, np.ndarray]] = [{} for _ in self.envs]
+    def _act(self, obs: Mapping[str, np.ndarray], explore: bool, deterministic: bool
+             ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+        """Every agent's action in every run, ``{agent: (R, act_dim)}`` in its Box, and each learning group's
+        learner actions ``(R, n, act_dim)`` (what its buffer stores)."""
+        actions: dict[str, np.ndarray] = {}
         raw: dict[str, np.ndarray] = {}
-        for g in self.groups:
-            o = np.stack([[ob[a] for a in g.agents] for ob in obs]).astype(np.float32)  # (R, n, obs)
-            if explore:
+        for g in self.actors:
+            o = np.stack([obs[a] for a in g.agents], axis=1).astype(np.float32)  # (R, n, obs)
+            if explore and g.learner.learns:
                 a = g.learner.random_action(len(g.agents))
             else:
-                a = g.learner.act(o, deterministic=deterministic)
-            raw[g.name] = a
-            for r in range(self.n_runs):
-                for i, agent in enumerate(g.agents):
-                    actions[r][agent] = g.to_env(a[r, i])
-        for agent, policy in self.scripted.items():
-            for r, env in enumerate(self.envs):
-                actions[r][agent] = policy.act(obs[r][agent], env.context(agent), True)
+                ctx = self._contexts(g.agents) if g.learner.uses_context else None
+                a = g.learner.act(o, deterministic=deterministic, contexts=ctx)
+            if g.learner.learns:
+                raw[g.name] = a
+            for i, agent in enumerate(g.agents):
+                actions[agent] = g.to_env(a[:, i])
         return actions, raw
 
     # ------------------------------------------------------------------------------------------- episodes
     def train_episode(self) -> list[dict[str, Any]]:
         """One training episode in every run; returns the per-run metric rows."""
         t0 = time.perf_counter()
-        obs = [env.reset(seed=episode_seed(self.seed, r, self.episode))[0] for r, env in enumerate(self.envs)]
+        obs = self._reset([episode_seed(self.seed, r, self.episode) for r in range(self.n_runs)])
         returns = np.zeros(self.n_runs)
         losses: dict[str, list[np.ndarray]] = {"alpha": [], "critic_loss": [], "actor_loss": [], "alpha_loss": []}
-        infos: list[dict] = [{} for _ in self.envs]
-        while self.envs[0].agents:
-            warm = [g.spec.sac.warmup_steps for g in self.groups]
-            explore = bool(self.groups) and self.env_steps < max(warm)
-            actions, raw = self._act(obs, explore=explore, deterministic=False)
-            results = [env.step(act) for env, act in zip(self.envs, actions, strict=True)]
-            next_obs = [res[0] for res in results]
-            infos = [res[4] for res in results]
+        uavs = self.envs[0].uav_agents
+        done = False
+        crb = np.zeros(self.n_runs)
+        while not done:
+            actions, raw = self._act(obs, explore=self.env_steps < self.warmup_steps, deterministic=False)
+            next_obs, rewards, done, crb = self._step(actions)
             for g in self.groups:
-                o = np.stack([[ob[a] for a in g.agents] for ob in obs])
-                o2 = np.stack([[ob[a] for a in g.agents] for ob in next_obs])
-                rw = np.array([[res[1][a] for a in g.agents] for res in results])
+                assert g.buffer is not None
+                o = np.stack([obs[a] for a in g.agents], axis=1)
+                o2 = np.stack([next_obs[a] for a in g.agents], axis=1)
+                rw = np.stack([rewards[a] for a in g.agents], axis=1)
                 # The horizon T_u is part of the problem (7a), not a time limit imposed on an endless task: the
                 # last transition is terminal, so no value is bootstrapped from beyond q_F.
-                g.buffer.add(o, raw[g.name], rw, o2, np.full_like(rw, float(not self.envs[0].agents)))
-            uav_rewards = [np.mean([res[1][a] for a in self.envs[0].uav_agents]) for res in results]
-            returns += np.array(uav_rewards)
+                g.buffer.add(o, raw[g.name], rw, o2, np.full_like(rw, float(done)))
+            returns += np.stack([rewards[a] for a in uavs], axis=1).mean(axis=1)
             obs = next_obs
             self.env_steps += 1
             for g in self.groups:
-                if self.env_steps >= g.spec.sac.warmup_steps and len(g.buffer) >= g.spec.sac.batch_size:
-                    for _ in range(g.spec.sac.updates_per_step):
-                        out = g.learner.update(g.buffer.sample(g.spec.sac.batch_size))
+                assert g.buffer is not None
+                due = g.learner.schedule.updates_due(self.env_steps, len(g.buffer))
+                if due:
+                    for _ in range(due):
+                        out = g.learner.update(g.buffer.sample(g.learner.schedule.batch_size))
                     for k in losses:
                         losses[k].append(out[k])
         self.episode += 1
@@ -577,14 +655,14 @@ class Trainer:
         rows = []
         for r in range(self.n_runs):
             row = {"episode": self.episode, "run": r, "reward": float(returns[r]),
-                   "crb_time_avg": float(infos[r]["bs_0"]["crb_time_avg"]), "env_steps": self.env_steps,
+                   "crb_time_avg": float(crb[r]), "env_steps": self.env_steps,
                    "wall_s": wall, "eval_crb_time_avg": ""}
             for k, v in losses.items():
                 row[k] = float(np.mean([x[r] for x in v])) if v else ""
             rows.append(row)
         if self.eval_every and self.episode % self.eval_every == 0:
-            for r, crb in enumerate(self.evaluate(self.eval_episodes)):
-                rows[r]["eval_crb_time_avg"] = crb
+            for r, value in enumerate(self.evaluate(self.eval_episodes)):
+                rows[r]["eval_crb_time_avg"] = value
         self.metrics.extend(rows)
         return rows
 
@@ -592,14 +670,11 @@ class Trainer:
         """Deterministic evaluation of every run on fixed seeds: the mean time-averaged CRB (7a) per run."""
         crbs = np.zeros((self.n_runs, episodes))
         for i in range(episodes):
-            obs = [env.reset(seed=seed_base + i)[0] for env in self.envs]
-            infos: list[dict] = []
-            while self.envs[0].agents:
+            obs = self._reset([seed_base + i] * self.n_runs)
+            done = False
+            while not done:
                 actions, _ = self._act(obs, explore=False, deterministic=True)
-                results = [env.step(a) for env, a in zip(self.envs, actions, strict=True)]
-                obs = [res[0] for res in results]
-                infos = [res[4] for res in results]
-            crbs[:, i] = [inf["bs_0"]["crb_time_avg"] for inf in infos]
+                obs, _, done, crbs[:, i] = self._step(actions)
         return crbs.mean(axis=1)
 
     # ------------------------------------------------------------------------------------------- persistence

@@ -48,6 +48,7 @@ import torch
 import torch.nn.functional as F
 
 from marl_isac import checkpoint as ckpt
+from marl_isac.agents.learner import UpdateSchedule
 from marl_isac.agents.replay import (
     STREAM_EXPLORE,
     STREAM_INIT,
@@ -74,6 +75,8 @@ __all__ = [
 ]
 
 ACTION_KINDS = ("velocity", "velocity_power")
+#: the UAV action length each ``action`` kind needs: (v_x, v_y), or (v_x, v_y, P_u)
+ACTION_DIMS: dict[str, int] = {"velocity": 2, "velocity_power": 3}
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 _LOG2 = math.log(2.0)
 _STATE_FORMAT = 2  # layout of BatchedSAC.state_dict
@@ -217,6 +220,11 @@ class AgentConfig:
     action: str = "velocity"
     sac: SACConfig = dataclasses.field(default_factory=SACConfig)
 
+    @property
+    def action_dim(self) -> int:
+        """The UAV action length ``action`` needs (:data:`ACTION_DIMS`)."""
+        return ACTION_DIMS[self.action]
+
 
 def load_sac_config(path: str | os.PathLike[str]) -> AgentConfig:
     """Read an agent TOML file: top-level ``kind = "sac"`` and ``action`` (both optional) and a ``[sac]`` table.
@@ -259,7 +267,7 @@ def _torch_seed(ss: np.random.SeedSequence) -> int:
 
 
 class BatchedSAC:
-    """R independent SAC learners evaluated as one batched model.
+    """R independent SAC learners evaluated as one batched model (a :class:`~marl_isac.agents.learner.Learner`).
 
     Args:
         obs_dim: observation length.
@@ -354,6 +362,17 @@ class BatchedSAC:
         self._eps_buf = torch.empty((R, 2, cfg.batch_size, self.act_dim), device=self.device)
         self._scratch: dict[str, torch.Tensor] = {}
         self.n_updates = 0
+
+    #: a :class:`~marl_isac.agents.learner.Learner` that learns, acting in [-1, 1]^act_dim
+    learns = True
+    box_actions = False
+    uses_context = False
+
+    @property
+    def schedule(self) -> UpdateSchedule:
+        """Warm-up, batch size and updates per env step, from the config (read by the training loop)."""
+        c = self.config
+        return UpdateSchedule(c.warmup_steps, c.batch_size, c.updates_per_step)
 
     @staticmethod
     def _init_linear(fan_in: int, fan_out: int, g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
@@ -451,11 +470,11 @@ class BatchedSAC:
             )
         return o, squeeze
 
-    def act(self, obs: Any, deterministic: bool = False) -> np.ndarray:
+    def act(self, obs: Any, deterministic: bool = False, contexts: Any = None) -> np.ndarray:
         """Actions in ``[-1, 1]``: ``(R, obs_dim) -> (R, act_dim)`` or ``(R, n, obs_dim) -> (R, n, act_dim)``.
 
         Stochastic actions draw from run r's own generator; ``deterministic=True`` returns ``tanh(mean)`` and
-        consumes no randomness.
+        consumes no randomness. ``contexts`` (the agents' kinematics) is not used: the policy sees observations.
         """
         o, squeeze = self._obs_tensor(obs)
         with torch.no_grad():

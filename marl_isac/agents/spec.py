@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from marl_isac.agents.sac import AgentConfig, load_sac_config
+from marl_isac.agents.learner import Learner, ScriptedLearner
+from marl_isac.agents.sac import AgentConfig, BatchedSAC, load_sac_config
 from marl_isac.agents.scripted import FixedBeam, HoverAt, StraightLine
 from marl_isac.config import read_toml
 from marl_isac.errors import ConfigError
@@ -20,7 +22,9 @@ _SCRIPTED_KEYS: dict[str, dict[str, Any]] = {
     "hover_at": {"point": None, "power_fraction": 1.0},
     "bs_fixed": {"rho": 1.0},
 }
-SPEC_KINDS: tuple[str, ...] = ("sac", *_SCRIPTED_KEYS)
+#: the scripted policy kinds (a :class:`ScriptedSpec` each)
+SCRIPTED_KINDS: tuple[str, ...] = tuple(_SCRIPTED_KEYS)
+SPEC_KINDS: tuple[str, ...] = ("sac", *SCRIPTED_KINDS)
 
 
 @dataclass(frozen=True)
@@ -79,3 +83,37 @@ def load_agent_spec(source: str | os.PathLike[str]) -> AgentSpec:
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"{path}: {exc}") from exc
     return spec
+
+
+def _sac_learner(spec: AgentSpec, group: str, agents: Sequence[str], obs_dim: int, act_dim: int, n_runs: int,
+                 seed: int) -> BatchedSAC:
+    assert isinstance(spec, AgentConfig)
+    want = spec.action_dim if agents[0] != "bs_0" else 1
+    if act_dim != want:
+        raise ConfigError(
+            f"--agent {group}: spec action = {spec.action!r} needs a {want}-D action, but the environment's "
+            f"{agents[0]} has {act_dim} (velocity_power needs --beamformer mrt_power)")
+    return BatchedSAC(obs_dim, act_dim, n_runs, spec.sac, seed=seed)
+
+
+def _scripted_learner(spec: AgentSpec, group: str, agents: Sequence[str], obs_dim: int, act_dim: int, n_runs: int,
+                      seed: int) -> ScriptedLearner:
+    assert isinstance(spec, ScriptedSpec)
+    return ScriptedLearner([spec.build() for _ in agents], n_runs, obs_dim, act_dim)
+
+
+#: spec kind -> factory ``(spec, group, agents, obs_dim, act_dim, n_runs, seed) -> Learner``
+LEARNER_FACTORIES: dict[str, Callable[..., Learner]] = {
+    "sac": _sac_learner, **dict.fromkeys(SCRIPTED_KINDS, _scripted_learner)}
+
+
+def make_learner(spec: AgentSpec, *, group: str, agents: Sequence[str], obs_dim: int, act_dim: int, n_runs: int,
+                 seed: int) -> Learner:
+    """The :class:`~marl_isac.agents.learner.Learner` of group ``group`` (``agents`` share its policy) over
+    ``n_runs`` runs; ``obs_dim`` and ``act_dim`` are one agent's observation and action lengths. ``seed`` seeds a
+    learning kind's weights and random streams (run r from ``(seed, r)``).
+
+    Raises:
+        ConfigError: the spec's action does not fit the environment's action space (the message names the group).
+    """
+    return LEARNER_FACTORIES[spec.kind](spec, group, agents, obs_dim, act_dim, n_runs, seed)

@@ -1,0 +1,156 @@
+"""The seam between the training loop and what acts for a group of agents: the :class:`Learner` protocol.
+
+A *group* is one or more agents that follow one policy (the UAVs sharing parameters, or the BS). For every group the
+:class:`~marl_isac.train.Trainer` holds one object satisfying :class:`Learner`, built by
+:func:`marl_isac.agents.spec.make_learner` from the group's agent spec, keyed by the spec's ``kind``
+(:data:`marl_isac.agents.spec.LEARNER_FACTORIES`; this module imports neither the specs nor SAC, so that both can
+implement it). The Trainer only uses what the protocol declares:
+
+* ``act(obs (R, n, obs_dim), deterministic, contexts) -> (R, n, act_dim)``: the actions of the group's n agents in
+  each of the R runs (``contexts[r][i]`` is agent i's :class:`~marl_isac.agents.policy.AgentContext` in run r,
+  passed when ``uses_context`` says the learner steers by kinematics); ``box_actions`` says whether they are
+  already in the agent's Box (scripted policies) or squashed into [-1, 1]^act_dim and mapped affinely onto the Box
+  by the trainer (SAC);
+* ``random_action(n) -> (R, n, act_dim)`` for the warm-up, taken while the env-step count is below the largest
+  ``schedule.warmup_steps`` of the learning groups;
+* ``make_buffer()``: the replay memory the trainer adds every transition to, ``(R, n, ...)`` per step;
+* ``schedule`` (:class:`UpdateSchedule`, data): how many ``update(buffer.sample(schedule.batch_size))`` calls are
+  due after each env step;
+* ``state_dict()`` / ``load_state_dict()``: everything a checkpoint needs to continue bit-identically (the trainer
+  stores it with the buffer's state under the group's name); a group whose ``learns`` is False stores nothing.
+
+:class:`~marl_isac.agents.sac.BatchedSAC` implements the protocol for ``kind = "sac"``; :class:`ScriptedLearner`
+is the learner that does not learn, through which the scripted policies (straight line, hover, fixed BS beam) act.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from marl_isac.agents.policy import AgentContext, Policy
+from marl_isac.agents.replay import Batch, ReplayBuffer
+
+__all__ = ["Learner", "ScriptedLearner", "UpdateSchedule"]
+
+
+@dataclass(frozen=True)
+class UpdateSchedule:
+    """When a learner explores and how often it learns, counted in environment steps of every run.
+
+    Attributes:
+        warmup_steps: env steps with uniform random actions and no updates (0: none).
+        batch_size: transitions per run per gradient step.
+        updates_per_step: gradient steps after each env step once warm (0: the learner never updates).
+    """
+
+    warmup_steps: int = 0
+    batch_size: int = 1
+    updates_per_step: int = 0
+
+    def updates_due(self, env_steps: int, stored: int) -> int:
+        """Gradient steps due after env step ``env_steps`` with ``stored`` transitions per run in the buffer."""
+        if env_steps < self.warmup_steps or stored < self.batch_size:
+            return 0
+        return self.updates_per_step
+
+
+@runtime_checkable
+class Learner(Protocol):
+    """What acts (and possibly learns) for one group of n agents in R runs; see the module docstring."""
+
+    n_runs: int
+    obs_dim: int
+    act_dim: int
+    #: False for a policy that never updates (no buffer, no state in checkpoints)
+    learns: bool
+    #: True: ``act`` returns actions in the agents' Box; False: in [-1, 1]^act_dim (mapped onto the Box)
+    box_actions: bool
+    #: True: ``act`` needs ``contexts`` (the agents' kinematics), else it sees observations only
+    uses_context: bool
+
+    @property
+    def schedule(self) -> UpdateSchedule:
+        """Warm-up, batch size and updates per env step."""
+        ...
+
+    def act(self, obs: Any, deterministic: bool = False,
+            contexts: Sequence[Sequence[AgentContext]] | None = None) -> np.ndarray:
+        """``(R, n, obs_dim) -> (R, n, act_dim)`` (or ``(R, obs_dim) -> (R, act_dim)``)."""
+        ...
+
+    def random_action(self, n: int | None = None) -> np.ndarray:
+        """Warm-up actions ``(R, n, act_dim)``."""
+        ...
+
+    def make_buffer(self) -> ReplayBuffer | None:
+        """The replay memory matching this learner (None when it does not learn)."""
+        ...
+
+    def update(self, batch: Batch) -> Mapping[str, np.ndarray]:
+        """One gradient step of every run; per-run ``(R,)`` metrics (``critic_loss``, ``actor_loss``,
+        ``alpha_loss``, ``alpha`` for SAC)."""
+        ...
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to continue bit-identically (tensors, numbers, strings, lists)."""
+        ...
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Restore :meth:`state_dict` (ValueError naming the entry on a mismatch)."""
+        ...
+
+
+class ScriptedLearner:
+    """The learner that does not learn: one scripted :class:`~marl_isac.agents.policy.Policy` per agent of the
+    group, the same in every run; its actions are in the agents' Box and need each agent's context."""
+
+    learns = False
+    box_actions = True
+    uses_context = True
+
+    def __init__(self, policies: Sequence[Policy], n_runs: int, obs_dim: int, act_dim: int) -> None:
+        self.policies = list(policies)
+        self.n_runs, self.obs_dim, self.act_dim = int(n_runs), int(obs_dim), int(act_dim)
+
+    @property
+    def schedule(self) -> UpdateSchedule:
+        """Never explores, never updates."""
+        return UpdateSchedule()
+
+    def act(self, obs: Any, deterministic: bool = True,
+            contexts: Sequence[Sequence[AgentContext]] | None = None) -> np.ndarray:
+        """Each agent's policy on its observation and context, run by run: ``(R, n, act_dim)`` float32."""
+        o = np.asarray(obs)
+        if o.ndim != 3 or o.shape[:2] != (self.n_runs, len(self.policies)):
+            raise ValueError(f"ScriptedLearner: obs has shape {o.shape}, expected (R={self.n_runs}, "
+                             f"n={len(self.policies)}, obs_dim)")
+        if contexts is None:
+            raise ValueError("ScriptedLearner.act needs every agent's context (contexts[run][agent])")
+        out = np.empty((self.n_runs, len(self.policies), self.act_dim), dtype=np.float32)
+        for r in range(self.n_runs):
+            for i, policy in enumerate(self.policies):
+                out[r, i] = policy.act(o[r, i], contexts[r][i], True)
+        return out
+
+    def random_action(self, n: int | None = None) -> np.ndarray:
+        """A scripted policy does not explore."""
+        raise TypeError("a scripted policy has no warm-up actions; call act()")
+
+    def make_buffer(self) -> None:
+        """No replay memory."""
+        return None
+
+    def update(self, batch: Batch) -> Mapping[str, np.ndarray]:
+        """A scripted policy does not learn."""
+        raise TypeError("a scripted policy does not learn")
+
+    def state_dict(self) -> dict[str, Any]:
+        """Nothing to keep (the policies are rebuilt from their spec)."""
+        return {}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Nothing to restore."""
