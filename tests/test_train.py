@@ -214,3 +214,99 @@ def test_evaluate_checkpoint_uses_the_runs_scenario_and_beamformer(tmp_path: Pat
     assert main(["evaluate", "--checkpoint", str(out), "--env", "paper", "--episodes", "1"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "uav_2" in err[0] and "note" not in err[0]
+
+
+# ----------------------------------------------------------------------------------------------- vector stepping
+def _scripted_rollout(scenario: object, seed: int) -> tuple[float, float]:
+    """(return, time-averaged CRB) of one straight-line episode in a single env reset with ``seed``."""
+    from marl_isac.agents.scripted import FixedBeam, StraightLine
+    from marl_isac.envs.uav_isac import UavIsacEnv
+
+    env = UavIsacEnv(scenario, beamformer="exact")
+    obs, _ = env.reset(seed=seed)
+    line, beam, total, infos = StraightLine(), FixedBeam(), 0.0, {}
+    while env.agents:
+        acts = {a: line.act(obs[a], env.context(a)) for a in env.uav_agents}
+        acts["bs_0"] = beam.act(obs["bs_0"])
+        obs, rewards, _, _, infos = env.step(acts)
+        total += float(np.mean([rewards[a] for a in env.uav_agents]))
+    return total, float(infos["bs_0"]["crb_time_avg"])
+
+
+def test_runs_are_slots_of_vector_envs_seeded_per_run() -> None:
+    """Runs 0 and 2 (equal scenarios) share one vector env, run 1 gets its own; every run's episode is exactly a
+    single env's episode reset with episode_seed(seed, run, episode)."""
+    from marl_isac.train import episode_seed
+
+    paper, louder = load_scenario("paper"), load_scenario("paper", {"uav.power_dbm": 37.0})
+    trainer = Trainer(make_envs([paper, louder, paper], "exact"), {"uav": "straight_line"}, seed=4, eval_every=0)
+    assert [v.num_envs for v in trainer.vectors] == [2, 1]
+    assert trainer.vector_runs == [[0, 2], [1]] and trainer.slots == [(0, 0), (1, 0), (0, 1)]
+    assert trainer.groups == [] and sorted(trainer.scripted) == ["bs_0", "uav_0"]
+    for episode in range(2):
+        rows = trainer.train_episode()
+        for r, scenario in enumerate([paper, louder, paper]):
+            ret, crb = _scripted_rollout(scenario, episode_seed(4, r, episode))
+            assert rows[r]["crb_time_avg"] == crb and rows[r]["reward"] == pytest.approx(ret, rel=1e-12)
+    assert rows[0]["crb_time_avg"] != rows[2]["crb_time_avg"]  # same scenario, different per-run seeds
+    # evaluation resets every run with the same seed: equal scenarios give equal CRBs
+    crbs = trainer.evaluate(1)
+    assert crbs[0] == crbs[2] == _scripted_rollout(paper, 1_000_000)[1] and crbs[1] != crbs[0]
+
+
+# ----------------------------------------------------------------------------------------------- learner protocol
+def test_learners_are_built_by_spec_kind_and_declare_their_schedule(spec: str) -> None:
+    from marl_isac.agents.learner import Learner, ScriptedLearner, UpdateSchedule
+    from marl_isac.agents.sac import BatchedSAC
+    from marl_isac.agents.spec import SPEC_KINDS, ScriptedSpec, load_agent_spec, make_learner
+
+    sac = make_learner(load_agent_spec(spec), group="uav", agents=["uav_0", "uav_1"], obs_dim=5, act_dim=2,
+                       n_runs=3, seed=7)
+    assert isinstance(sac, BatchedSAC) and isinstance(sac, Learner) and sac.learns and not sac.box_actions
+    assert sac.schedule == UpdateSchedule(warmup_steps=60, batch_size=32, updates_per_step=1)
+    assert sac.act(np.zeros((3, 2, 5)), deterministic=True).shape == (3, 2, 2)
+    assert sac.random_action(2).shape == (3, 2, 2) and np.all(np.abs(sac.random_action(2)) <= 1.0)
+    assert sac.make_buffer().n_runs == 3
+    with pytest.raises(ConfigError, match="--agent uav: spec action = 'velocity' needs a 2-D action"):
+        make_learner(load_agent_spec(spec), group="uav", agents=["uav_0"], obs_dim=5, act_dim=3, n_runs=1, seed=0)
+    scripted_specs = [load_agent_spec("straight_line"), load_agent_spec("bs_fixed"),
+                      ScriptedSpec("hover_at", {"point": [35.0, 25.0]})]
+    assert sorted(s.kind for s in scripted_specs) == sorted(SPEC_KINDS[1:])  # every scripted kind
+    for scripted_spec in scripted_specs:
+        learner = make_learner(scripted_spec, group="g", agents=["uav_0"], obs_dim=5, act_dim=2, n_runs=2, seed=0)
+        assert isinstance(learner, ScriptedLearner) and isinstance(learner, Learner)
+        assert not learner.learns and learner.make_buffer() is None and learner.state_dict() == {}
+        assert learner.schedule.updates_due(10**6, 10**6) == 0
+
+
+def test_update_schedule_counts_warmup_and_batch() -> None:
+    from marl_isac.agents.learner import UpdateSchedule
+
+    s = UpdateSchedule(warmup_steps=100, batch_size=32, updates_per_step=2)
+    assert s.updates_due(99, 500) == 0  # still warming up
+    assert s.updates_due(100, 31) == 0  # not a full batch yet
+    assert s.updates_due(100, 32) == 2 and s.updates_due(10_000, 10_000) == 2
+
+
+def test_scripted_learner_acts_per_run_from_each_context() -> None:
+    """The straight line through the protocol: run r's action is the policy's on run r's own position."""
+    from marl_isac.agents.learner import ScriptedLearner
+    from marl_isac.agents.scripted import StraightLine
+    from marl_isac.envs.vector import VectorUavIsacEnv
+
+    vec = VectorUavIsacEnv("two_uav", 2, beamformer="mrt")
+    vec.reset(seed=[1, 2])
+    move = {a: np.array([[1.0, 0.0], [0.0, -1.0]]) for a in vec.uav_agents}
+    observations = vec.step(move)[0]  # the copies now stand at different positions
+    learner = ScriptedLearner([StraightLine(), StraightLine()], n_runs=2,
+                              obs_dim=vec.observation_space("uav_0").shape[0], act_dim=2)
+    ctx = [[vec.context(a, i) for a in vec.uav_agents] for i in range(2)]
+    obs = np.stack([observations[a] for a in vec.uav_agents], axis=1)
+    acts = learner.act(obs, contexts=ctx)
+    assert acts.shape == (2, 2, 2) and acts.dtype == np.float32
+    for r in range(2):
+        for i in range(2):
+            np.testing.assert_array_equal(acts[r, i], StraightLine().act(obs[r, i], ctx[r][i]))
+    assert not np.array_equal(acts[0], acts[1])
+    with pytest.raises(ValueError, match="context"):
+        learner.act(obs)
