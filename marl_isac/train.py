@@ -479,7 +479,13 @@ def _lock_holder(fd: int) -> str:
 
 # ----------------------------------------------------------------------------------------------- trainer
 class Trainer:
-    """Trains every learning group of R environments (one per run) in lockstep; see the module docstring.
+    """Trains every learning group of R runs in lockstep; see the module docstring.
+
+    ``envs`` describe the runs, one each (its scenario and beamformer; e.g. :func:`make_envs`); they stay available
+    as :attr:`envs` (for rollouts and the run's identity) but are not stepped: the runs are stepped as the copies of
+    :attr:`vectors` (:func:`vector_slots`), run r being copy ``slots[r][1]`` of ``vectors[slots[r][0]]``. Each group
+    of agents is acted for by a :class:`~marl_isac.agents.learner.Learner`: :attr:`groups` are the ones that learn
+    (with their replay buffers, stored in checkpoints), :attr:`actors` all of them in spec order.
 
     With ``out_dir``, checkpoints go there, under the directory's lock (taken at the first save if
     :func:`start_run` / :func:`open_run` did not already); :meth:`close` (or leaving a ``with`` block) releases it.
