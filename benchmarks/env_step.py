@@ -2,7 +2,8 @@
 
 For each row (scenario, beamformer) and each batch size B, the benchmark steps ``VectorUavIsacEnv(num_envs=B)``
 with seeded uniform random actions and, in the same run, a Python loop over B ``parallel_env`` copies given the
-same actions (the baseline a user would write without the batch axis). It prints aggregate env-steps per second
+same kind of actions (the baseline a user would write without the batch axis; at most 64 copies, since its rate per
+env-step does not depend on B). It prints aggregate env-steps per second
 (B x slots / s) of both, and their ratio. Resets are not timed. CPU time of this process is reported beside the wall
 clock: on a shared machine it is the steadier number. One intra-op thread (numpy's BLAS is not used on these
 shapes, and torch is not involved).
@@ -74,8 +75,14 @@ def bench_vector(scenario: str, beamformer: str, batch: int, seconds: float, see
     return _timed(step, lambda: env.reset(seed=seed), env.n_slots, batch, seconds)
 
 
+#: the loop baseline steps at most this many single envs: its env-steps per second do not depend on B (each copy
+#: costs the same), and a whole episode of 1024 single envs would take minutes
+LOOP_CAP = 64
+
+
 def bench_loop(scenario: str, beamformer: str, batch: int, seconds: float, seed: int = 0) -> Timing:
-    """A Python loop over B single environments with the same kind of actions."""
+    """A Python loop over B (at most :data:`LOOP_CAP`) single environments with the same kind of actions."""
+    batch = min(batch, LOOP_CAP)
     envs = [parallel_env(scenario, beamformer=beamformer) for _ in range(batch)]
     rng = np.random.default_rng(seed)
     env0 = envs[0]
