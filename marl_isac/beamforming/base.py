@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from typing import NamedTuple, Protocol
 
 import numpy as np
+
+from marl_isac.physics.crb import bs_echo_model, crb_reduced, uav_echo_covariance
 
 STATUS_OK = "ok"
 STATUS_INFEASIBLE = "infeasible"  # a CU is below gamma even without AN: the UAVs stay silent (w = 0)
@@ -13,8 +16,47 @@ STATUS_FALLBACK = "fallback"  # the solver failed; a simpler beamformer answered
 STATUS_SILENT = "silent"  # beamformer off, or no direction in the null space reaches the target
 
 
+#: aggregates of the per-target CRBs a CRB-aware beamformer minimises (all identical for one target)
+CRB_OBJECTIVES: tuple[str, ...] = ("mean", "max", "sum")
+
+
 class BeamformerUnsupported(ValueError):
     """The beamformer has no solution method for this configuration (for example ``exact`` with two CUs)."""
+
+
+@dataclass(frozen=True)
+class SensingCSI:
+    """The BS side of one slot, what a CRB-aware beamformer needs to evaluate the per-target CRBs of its beams.
+
+    sin_theta_bs (..., T): direction cosines of the targets at the BS array; alpha_bs (..., T) complex BS-target-BS
+    reflection coefficients (magnitude and phase); w_b (..., M) complex BS beam (sqrt(W)); noise: sigma_s^2 in W
+    (scalar or (...,)). Leading axes ``...`` are an optional batch (the same as the :class:`SlotCSI`'s).
+    """
+
+    sin_theta_bs: np.ndarray
+    alpha_bs: np.ndarray
+    w_b: np.ndarray
+    noise: float | np.ndarray
+
+    def __post_init__(self) -> None:
+        """One-line errors for inconsistent shapes or a non-positive noise power."""
+        u, alpha = np.shape(self.sin_theta_bs), np.shape(self.alpha_bs)
+        if len(u) < 1 or alpha != u:
+            raise ValueError(f"SensingCSI.alpha_bs shape {alpha}: must equal sin_theta_bs shape {u} (..., T)")
+        if np.ndim(self.w_b) < 1 or np.shape(self.w_b)[:-1] != u[:-1]:
+            raise ValueError(f"SensingCSI.w_b shape {np.shape(self.w_b)}: must be (..., M) with ... = {u[:-1]}")
+        if not np.all(np.asarray(self.noise) > 0):
+            raise ValueError(f"SensingCSI.noise = {self.noise!r}: must be > 0 (sigma_s^2 in W)")
+
+    @property
+    def n_bs(self) -> int:
+        """M, the number of BS antennas."""
+        return int(np.shape(self.w_b)[-1])
+
+    @cached_property
+    def echo_model(self) -> tuple[np.ndarray, np.ndarray]:
+        """(Gram, Phi) of :func:`marl_isac.physics.crb.bs_echo_model`: the beam-independent part of the FIM."""
+        return bs_echo_model(self.sin_theta_bs, self.alpha_bs, self.w_b, self.n_bs)
 
 
 @dataclass(frozen=True)
@@ -22,9 +64,13 @@ class SlotCSI:
     """Everything a beamformer needs in one slot, for K UAVs, T targets, C CUs and L antennas per UAV.
 
     a_target (K, T, L): UAV steering vectors a_t(theta_us) toward each target; alpha_us (K, T): UAV-target-BS
-    reflection magnitudes; a_bs (K, L): steering vector toward the BS a_t(theta_bu) (nulled, (12c)); h_uc (K, C, L):
-    UAV-CU rows H_uc; signal_cu (C,): |H_bc w_b|^2 in W; noise_cu: sigma_c^2 in W; gamma: SINR threshold (linear);
-    p_max (K,): P_um in W.
+    reflection coefficients, real or complex (the phase matters for T >= 2, see :func:`crb_objective`); a_bs (K, L):
+    steering vector toward the BS a_t(theta_bu) (nulled, (12c)); h_uc (K, C, L): UAV-CU rows H_uc; signal_cu (C,):
+    |H_bc w_b|^2 in W; noise_cu: sigma_c^2 in W; gamma: SINR threshold (linear); p_max (K,): P_um in W; sensing:
+    the BS side (:class:`SensingCSI`), needed only by CRB-aware beamformers with T >= 2 (None: not known).
+
+    Every array may carry the same leading batch axes (B, ...) (noise_cu and gamma then scalars or (B,)): the batched
+    beamformers (``crb_fast``) solve all slots at once; the per-slot protocol takes unbatched slots.
     """
 
     a_target: np.ndarray
@@ -35,30 +81,39 @@ class SlotCSI:
     noise_cu: float
     gamma: float
     p_max: np.ndarray
+    sensing: SensingCSI | None = None
+
+    @property
+    def batch_shape(self) -> tuple[int, ...]:
+        """The leading batch axes (() for one slot)."""
+        return self.a_target.shape[:-3]
 
     @property
     def n_uavs(self) -> int:
         """K."""
-        return self.a_target.shape[0]
+        return self.a_target.shape[-3]
 
     @property
     def n_targets(self) -> int:
         """T."""
-        return self.a_target.shape[1]
+        return self.a_target.shape[-2]
 
     @property
     def n_cus(self) -> int:
         """C."""
-        return self.h_uc.shape[1]
+        return self.h_uc.shape[-2]
 
     @property
     def n_antennas(self) -> int:
         """L."""
-        return self.a_target.shape[2]
+        return self.a_target.shape[-1]
 
     def interference_budget(self) -> np.ndarray:
-        """I_c = |H_bc w_b|^2 / gamma - sigma_c^2: the AN power each CU tolerates under (12b); (C,), may be < 0."""
-        return np.asarray(self.signal_cu, dtype=float) / self.gamma - self.noise_cu
+        """I_c = |H_bc w_b|^2 / gamma - sigma_c^2: the AN power each CU tolerates under (12b); (..., C), may be < 0."""
+        if not self.batch_shape:
+            return np.asarray(self.signal_cu, dtype=float) / self.gamma - self.noise_cu
+        gamma = np.asarray(self.gamma, dtype=float)[..., None]
+        return np.asarray(self.signal_cu, dtype=float) / gamma - np.asarray(self.noise_cu, dtype=float)[..., None]
 
 
 class BeamformerResult(NamedTuple):
@@ -79,9 +134,58 @@ class Beamformer(Protocol):
 
 
 def objective(csi: SlotCSI, w: np.ndarray) -> float:
-    """sum_k sum_t alpha_us[k,t]^2 |a_t^H(theta_us,kt) w_k|^2: zeta of eq. (6) for T = 1, the aim of (12a)/(13a)."""
+    """sum_k sum_t |alpha_us[k,t]|^2 |a_t^H(theta_us,kt) w_k|^2: zeta of eq. (6) for T = 1, the aim of (12a)/(13a).
+
+    For T >= 2 this summed illumination is only a surrogate of the per-target CRBs (see :func:`crb_objective`).
+    """
     gain = np.abs(np.einsum("ktl,kl->kt", np.conj(csi.a_target), w)) ** 2
-    return float(np.sum(csi.alpha_us**2 * gain))
+    return float(np.sum(np.abs(csi.alpha_us) ** 2 * gain))
+
+
+def echo_covariance(csi: SlotCSI, w: np.ndarray) -> np.ndarray:
+    """Z = sum_k c_k c_k^H, c_kt = alpha_us[k,t] a_t^H(theta_us,kt) w_k, of the beams w (..., K, L): (..., T, T)."""
+    gain = np.einsum("...ktl,...kl->...kt", np.conj(csi.a_target), w)
+    return uav_echo_covariance(csi.alpha_us, gain)
+
+
+def _sensing(csi: SlotCSI) -> SensingCSI:
+    if csi.sensing is None:
+        raise ValueError(
+            "SlotCSI.sensing = None: the per-target CRBs need the BS side of the slot "
+            "(SensingCSI: sin_theta_bs, alpha_bs, w_b, noise)"
+        )
+    return csi.sensing
+
+
+def _check_kind(kind: str) -> None:
+    if kind not in CRB_OBJECTIVES:
+        raise ValueError(f"objective = {kind!r}: unknown, must be one of {', '.join(CRB_OBJECTIVES)}")
+
+
+def aggregate(crb: np.ndarray, kind: str) -> np.ndarray:
+    """The objective of the per-target CRBs (..., T): their mean, max or sum (rad^2); (...)."""
+    _check_kind(kind)
+    if kind == "mean":
+        return np.mean(crb, axis=-1)
+    if kind == "max":
+        return np.max(crb, axis=-1)
+    return np.sum(crb, axis=-1)
+
+
+def target_crbs(csi: SlotCSI, w: np.ndarray) -> np.ndarray:
+    """CRB of every target angle at the BS (..., T) in rad^2 for the UAV beams w (..., K, L): the Slepian-Bangs FIM
+    (Appendix A, eq. (21)) through Z (:func:`echo_covariance`); needs ``csi.sensing``."""
+    sensing = _sensing(csi)
+    gram, phi = sensing.echo_model
+    return crb_reduced(gram, phi, echo_covariance(csi, w), sensing.noise)
+
+
+def crb_objective(csi: SlotCSI, w: np.ndarray, kind: str = "mean") -> float | np.ndarray:
+    """The CRB objective of the beams w (..., K, L): ``kind`` = "mean" | "max" | "sum" over the targets' CRBs
+    (rad^2; identical for one target). A float for one slot, (B, ...) for a batched slot. The one place where
+    every beamformer, benchmark and test evaluates what the CRB-aware beamformers minimise."""
+    value = aggregate(target_crbs(csi, w), kind)
+    return float(value) if np.ndim(value) == 0 else value
 
 
 def interference(csi: SlotCSI, w: np.ndarray) -> np.ndarray:

@@ -44,6 +44,128 @@ def crb_closed_form(
         return 1.0 / fisher
 
 
+def uav_echo_covariance(alpha_us: ArrayLike, uav_gain: ArrayLike) -> np.ndarray:
+    """Z = sum_k c_k c_k^H, c_k = [alpha_us,kt a_t^H(theta_us,kt) w_u,k]_t: the UAV echo covariance in target space.
+
+    alpha_us (..., K, T) complex reflection coefficients; uav_gain (..., K, T) complex array gains
+    a_t^H(theta_us,kt) w_u,k. Returns the Hermitian PSD (..., T, T) in W (the AN symbols are CN(0, 1), independent
+    across UAVs): the UAV part of the BS echo covariance is A Z A^H, A = [a(theta_1) .. a(theta_T)] at the BS.
+    """
+    c = np.asarray(alpha_us, dtype=complex) * np.asarray(uav_gain, dtype=complex)
+    return np.einsum("...kt,...ks->...ts", c, np.conj(c))
+
+
+def bs_echo_model(
+    sin_theta_bs: ArrayLike, alpha_bs: ArrayLike, w_b: np.ndarray, n_bs: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """The BS side of the FIM (21) in the basis V = [a(theta_1) .. a(theta_T), da_1 .. da_T] (M x 2T) of the echo.
+
+    Every vector in the FIM lies in range(V): the mean derivatives d mu / d xi = V Phi and the covariance derivatives
+    dC / d theta_t = V d_t V^H. With mu = sum_t alpha_bs,t a_t (a_t^H w_b) and xi = [theta_1..T, Re alpha_bs,1..T,
+    Im alpha_bs,1..T]: d mu / d theta_t = alpha_bs,t (da_t (a_t^H w_b) + a_t (da_t^H w_b)),
+    d mu / d Re alpha_bs,t = a_t (a_t^H w_b), d mu / d Im alpha_bs,t = j a_t (a_t^H w_b).
+
+    Shapes (leading axes broadcast): sin_theta_bs (..., T); alpha_bs (..., T) complex; w_b (..., M). Returns
+    (Gram = V^H V (..., 2T, 2T), Phi (..., 2T, 3T)); neither depends on the UAV beams.
+    """
+    u = np.asarray(sin_theta_bs, dtype=float)
+    alpha = np.asarray(alpha_bs, dtype=complex)
+    w_b = np.asarray(w_b, dtype=complex)
+    n_t = u.shape[-1]
+    rows = np.concatenate([steering_vector(u, n_bs), steering_derivative(u, n_bs)], axis=-2)  # (..., 2T, M) = V^T
+    gram = np.einsum("...im,...jm->...ij", np.conj(rows), rows)
+    proj = np.einsum("...im,...m->...i", np.conj(rows), w_b)  # [a_t^H w_b, da_t^H w_b]
+    b, db = proj[..., :n_t], proj[..., n_t:]
+    batch = np.broadcast_shapes(b.shape[:-1], alpha.shape[:-1])
+    b, db, alpha = (np.broadcast_to(x, (*batch, n_t)) for x in (b, db, alpha))
+    phi = np.zeros((*batch, 2 * n_t, 3 * n_t), dtype=complex)
+    t = np.arange(n_t)
+    phi[..., t, t] = alpha * db
+    phi[..., n_t + t, t] = alpha * b
+    phi[..., t, n_t + t] = b
+    phi[..., t, 2 * n_t + t] = 1j * b
+    return np.broadcast_to(gram, (*batch, 2 * n_t, 2 * n_t)), phi
+
+
+def _covariance_derivatives(z: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """sum_s weights[..., j, s] d_s for each j, d_s = [[0, z_s e_s^T], [e_s z_s^H, 0]] (2T x 2T): dC / d theta_s
+    in the basis V of :func:`bs_echo_model` (z_s the s-th column of Z). weights (..., J, T) real -> (..., J, 2T, 2T).
+    """
+    n_t = z.shape[-1]
+    top = z[..., None, :, :] * weights[..., :, None, :]  # Z diag(weights_j)
+    out = np.zeros((*top.shape[:-2], 2 * n_t, 2 * n_t), dtype=complex)
+    out[..., :n_t, n_t:] = top
+    out[..., n_t:, :n_t] = np.conj(np.swapaxes(top, -1, -2))
+    return out
+
+
+def _fim_reduced(gram: np.ndarray, phi: np.ndarray, z: np.ndarray, noise: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
+    """FIM (..., 3T, 3T) from :func:`bs_echo_model` and Z (..., T, T); also H = V^H C^-1 V (..., 2T, 2T).
+
+    C = V diag(Z, 0) V^H + sigma^2 I gives C^-1 V = V (diag(Z, 0) Gram + sigma^2 I)^-1, hence
+    H = Gram (diag(Z, 0) Gram + sigma^2 I)^-1, J = 2 Re(Phi^H H Phi) + [Re Tr(H d_t H d_s)]_ts (theta block):
+    eq. (21) exactly, for any M, at the cost of 2T x 2T algebra.
+    """
+    n_t = z.shape[-1]
+    noise = np.asarray(noise, dtype=float)[..., None, None]
+    big = np.zeros((*z.shape[:-2], 2 * n_t, 2 * n_t), dtype=complex)
+    big[..., :n_t, :n_t] = z
+    lhs = big @ gram + noise * np.eye(2 * n_t)
+    # H = Gram lhs^-1 <=> lhs^H H^H = Gram^H = Gram
+    h = np.conj(np.swapaxes(np.linalg.solve(np.conj(np.swapaxes(lhs, -1, -2)), gram), -1, -2))
+    h = 0.5 * (h + np.conj(np.swapaxes(h, -1, -2)))
+    fim = 2.0 * np.real(np.conj(np.swapaxes(phi, -1, -2)) @ (h @ phi))
+    hd = h[..., None, :, :] @ _covariance_derivatives(z, np.broadcast_to(np.eye(n_t), (*z.shape[:-2], n_t, n_t)))
+    flat = hd.reshape(*hd.shape[:-2], -1)  # Tr(X_t X_s) = vec(X_t) . vec(X_s^T)
+    flat_t = np.swapaxes(hd, -1, -2).reshape(flat.shape)
+    fim[..., :n_t, :n_t] += np.real(flat @ np.swapaxes(flat_t, -1, -2))
+    return fim, h
+
+
+def fisher_information_z(
+    sin_theta_bs: ArrayLike, alpha_bs: ArrayLike, w_b: np.ndarray, z: np.ndarray, noise: ArrayLike, n_bs: int
+) -> np.ndarray:
+    """Slepian-Bangs FIM (Appendix A, eq. (21)) as a function of the UAV echo covariance Z (..., T, T) in W.
+
+    Same model and unknowns as :func:`fisher_information` (which calls this), Z from :func:`uav_echo_covariance`.
+    Returns the real (..., 3T, 3T) FIM. The per-target CRBs depend on the UAV beams only through Z.
+    """
+    gram, phi = bs_echo_model(sin_theta_bs, alpha_bs, w_b, n_bs)
+    return _fim_reduced(gram, phi, np.asarray(z, dtype=complex), noise)[0]
+
+
+def crb_reduced(gram: np.ndarray, phi: np.ndarray, z: np.ndarray, noise: ArrayLike) -> np.ndarray:
+    """Per-target CRBs [J^-1]_tt (..., T) in rad^2 from :func:`bs_echo_model` and the UAV echo covariance Z."""
+    n_t = z.shape[-1]
+    fim = _fim_reduced(gram, phi, np.asarray(z, dtype=complex), noise)[0]
+    return np.diagonal(np.linalg.inv(fim), axis1=-2, axis2=-1)[..., :n_t].copy()
+
+
+def crb_and_gradient_reduced(
+    gram: np.ndarray, phi: np.ndarray, z: np.ndarray, noise: ArrayLike
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per-target CRBs (..., T) and their gradients dCRB_t / dZ (..., T, T, T), from :func:`bs_echo_model`.
+
+    The gradient G_t is the Hermitian T x T matrix with d CRB_t = Tr(G_t dZ) for every Hermitian dZ. With
+    K = J^-1, k_t its t-th column, kappa_t = k_t[:T], D_t = sum_s kappa_t,s d_s and L = P0^H H Phi (reverse-mode
+    differentiation of [J^-1]_tt through eq. (21)):
+    G_t = herm(2 (L k_t)(L k_t)^H + 2 [H D_t H D_t H]_{:T,:T} - 4 diag(kappa_t) [H D_t H]_{T:,:T}).
+    """
+    n_t = z.shape[-1]
+    fim, h = _fim_reduced(gram, phi, z, noise)
+    kinv = np.linalg.inv(fim)
+    kcol = kinv[..., :, :n_t]  # (..., 3T, T)
+    crb = np.diagonal(kinv, axis1=-2, axis2=-1)[..., :n_t]
+    lk = (h @ phi)[..., :n_t, :] @ kcol  # (..., T, T): column t = L k_t
+    grad = 2.0 * np.einsum("...it,...jt->...tij", lk, np.conj(lk))
+    kappa = np.swapaxes(kcol[..., :n_t, :], -1, -2)  # (..., T, T): row t = kappa_t
+    d = _covariance_derivatives(z, kappa)  # (..., T, 2T, 2T): D_t
+    hdh = h[..., None, :, :] @ d @ h[..., None, :, :]  # H D_t H
+    grad = grad + 2.0 * (hdh @ d @ h[..., None, :, :])[..., :n_t, :n_t]
+    grad = grad - 4.0 * kappa[..., :, :, None] * hdh[..., n_t:, :n_t]
+    return crb, 0.5 * (grad + np.conj(np.swapaxes(grad, -1, -2)))
+
+
 def fisher_information(
     sin_theta_bs: ArrayLike,
     alpha_bs: ArrayLike,
@@ -63,32 +185,8 @@ def fisher_information(
     alpha_us (..., K, T) complex; uav_gain (..., K, T) complex, the UAV array gains a_t^H(theta_us,kt) w_u,k.
     Returns the real (..., 3T, 3T) FIM.
     """
-    u = np.asarray(sin_theta_bs, dtype=float)
-    alpha = np.asarray(alpha_bs, dtype=complex)
-    w_b = np.asarray(w_b, dtype=complex)
-    coupling = np.asarray(alpha_us, dtype=complex) * np.asarray(uav_gain, dtype=complex)  # (..., K, T)
-    n_targets = u.shape[-1]
-    a = steering_vector(u, n_bs)  # (..., T, M)
-    da = steering_derivative(u, n_bs)
-    bw = np.einsum("...tm,...m->...t", np.conj(a), w_b)  # a^H w_b
-    dbw = np.einsum("...tm,...m->...t", np.conj(da), w_b)  # (da)^H w_b
-
-    d_mu_theta = alpha[..., None] * (da * bw[..., None] + a * dbw[..., None])
-    d_mu_re = a * bw[..., None]
-    d_mu = np.concatenate([d_mu_theta, d_mu_re, 1j * d_mu_re], axis=-2)  # (..., 3T, M)
-
-    g = np.einsum("...kt,...tm->...km", coupling, a)  # (..., K, M)
-    dg = coupling[..., None] * da[..., None, :, :]  # (..., K, T, M): d g_k / d theta_t
-    cov = np.einsum("...km,...kn->...mn", g, np.conj(g)) + noise * np.eye(n_bs)
-    d_cov = np.einsum("...ktm,...kn->...tmn", dg, np.conj(g))
-    d_cov = d_cov + np.conj(np.swapaxes(d_cov, -1, -2))  # (..., T, M, M)
-
-    cov_inv = np.linalg.inv(cov)
-    fim = 2.0 * np.real(np.einsum("...im,...mn,...jn->...ij", np.conj(d_mu), cov_inv, d_mu))
-    x = np.einsum("...mn,...tnp->...tmp", cov_inv, d_cov)
-    fim_cov = np.real(np.einsum("...imn,...jnm->...ij", x, x))
-    fim[..., :n_targets, :n_targets] += fim_cov
-    return fim
+    z = uav_echo_covariance(alpha_us, uav_gain)
+    return fisher_information_z(sin_theta_bs, alpha_bs, w_b, z, noise, n_bs)
 
 
 def crb_slepian_bangs(

@@ -1,0 +1,558 @@
+"""``crb_fast``: the CRB-minimising beams of K UAVs for T targets and C CUs, batched over slots (numpy only).
+
+Problem: minimise the mean / max / sum of the per-target CRBs (Slepian-Bangs FIM of Appendix A through the UAV echo
+covariance Z) over the beams that meet (12b) for every CU, (12c) and (12d). It is solved in the reduced basis of
+:mod:`marl_isac.beamforming.reduced` (exact: an optimum lies in span{P a_kt, P H_uc,kc^H}), where the unknowns are
+n = 2 K (T + C) <= 30 real coordinates x = [Re z, Im z] and the constraints are K + C convex quadratics.
+
+Method: a primal log-barrier interior-point method with (modified) Newton steps, for all N = B x R (slots x starts)
+problems at once. The barrier function t f(x) - sum_i log(-g_i(x)) (f the objective normalised by its value at the
+start, g_i the normalised constraints) is minimised for t = t_0, mu t_0, ... until the barrier gap m / t is below
+``tol`` relative to f. Newton steps use the exact gradient and the Hessian
+
+    d^2 f = J^T H_Z J + 2 sum_k E_k^H G E_k (in real form),
+
+with G = df/dZ (analytic, :func:`marl_isac.physics.crb.crb_and_gradient_reduced`), J = dZ/dx and H_Z the T^2 x T^2
+Hessian in Z by central differences of G (T^2 <= 9 directions). The objective is not convex (neither in z nor in
+Z, which we checked numerically), so negative Hessian eigenvalues are flipped (|lambda|, a descent direction that
+also leaves saddles), steps stay strictly inside the convex feasible set (the largest feasible step along d is known
+in closed form for quadratic constraints) and are accepted by an Armijo backtracking test on the barrier function.
+"max" uses the epigraph: minimise s subject to CRB_t / f_0 <= s. For one target every aggregate is the same and
+the CRB decreases in the illumination zeta (Proposition 1), so T = 1 maximises zeta (a quadratic) instead and needs
+no ``sensing``; T = 1 with one CU is answered by the closed form of ``exact``.
+
+Guarantee: every answer is feasible (strictly, up to the final polish) and at least as good as silent UAVs and as
+every start point; each start converges to a first-order stationary (KKT) point of the non-convex problem up to the
+barrier gap. It is a local method: R starts (the direction that is best to first order at silence, each target
+alone, and random ones) guard against poor local minima, which are rare in the instances we tested.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+
+from marl_isac.beamforming.base import (
+    CRB_OBJECTIVES,
+    STATUS_FALLBACK,
+    STATUS_INFEASIBLE,
+    STATUS_OK,
+    STATUS_SILENT,
+    BeamformerResult,
+    SlotCSI,
+)
+from marl_isac.beamforming.reduced import Reduced, reduce_slots
+from marl_isac.physics.crb import crb_and_gradient_reduced, crb_reduced
+
+_ARMIJO = 1e-4
+_BACKTRACK = 0.5
+_N_BACKTRACK = 28
+_EXPAND = 16.0
+_N_NEAR = 24  # steps (1 - 2^-j) of the way to the boundary of the quadratic constraints
+_FD_STEP = 1e-5  # central-difference step for H_Z, relative to max(||Z||, sigma^2 / M)
+_SLACK = 1e-11
+_DEBUG = False
+_FLOOR_START = 1e-2  # relative eigenvalue floor of the SQP metric: adapted (x 0.1 after a full step, x 10 after a
+_FLOOR_MIN = 1e-12  # step below 1/4), between these bounds
+_REFRESH = 4  # iterations between finite-difference Hessians in Z (SR1 updates in between)
+_AGGREGATE = {"mean": np.mean, "sum": np.sum, "max": np.max}  # final polish: SINR >= gamma (1 - ~1e-11), as sdr.polish
+
+
+def hermitian_basis(n: int) -> np.ndarray:
+    """An orthonormal basis B_j (n^2, n, n) of the n x n Hermitian matrices under <X, Y> = Tr(X Y)."""
+    out = []
+    for a in range(n):
+        m = np.zeros((n, n), dtype=complex)
+        m[a, a] = 1.0
+        out.append(m)
+    for a in range(n):
+        for b in range(a + 1, n):
+            m = np.zeros((n, n), dtype=complex)
+            m[a, b] = m[b, a] = 1.0 / np.sqrt(2.0)
+            out.append(m)
+            m = np.zeros((n, n), dtype=complex)
+            m[a, b], m[b, a] = 1j / np.sqrt(2.0), -1j / np.sqrt(2.0)
+            out.append(m)
+    return np.stack(out)
+
+
+def _realblock(m: np.ndarray) -> np.ndarray:
+    """Real form [[Re M, -Im M], [Im M, Re M]] of a Hermitian form z^H M z in x = [Re z, Im z]; (..., 2n, 2n)."""
+    top = np.concatenate([m.real, -m.imag], axis=-1)
+    bottom = np.concatenate([m.imag, m.real], axis=-1)
+    return np.concatenate([top, bottom], axis=-2)
+
+
+class _Problem:
+    """The batched reduced problem in real coordinates x (N, n), n = 2 K r (+1 for the epigraph variable of max)."""
+
+    def __init__(self, red: Reduced, kind: str, gram: np.ndarray | None, phi: np.ndarray | None, noise: np.ndarray):
+        self.red = red
+        self.kind = kind
+        n_, k, t, r = red.shape
+        self.k, self.t, self.r = k, t, r
+        self.m = k * r  # complex unknowns
+        self.epi = kind == "max"
+        self.n = 2 * self.m + (1 if self.epi else 0)
+        self.gram, self.phi, self.noise = gram, phi, noise
+        # quadratic constraints x^T Q_i x <= 1: K powers, C interferences
+        eye = np.eye(r)
+        q_pow = np.zeros((n_, k, 2 * self.m, 2 * self.m))
+        for i in range(k):
+            blk = np.zeros((self.m, self.m), dtype=complex)
+            blk[i * r : (i + 1) * r, i * r : (i + 1) * r] = eye
+            q_pow[:, i] = _realblock(blk)[None] / np.where(red.p_max[:, i] > 0, red.p_max[:, i], 1.0)[:, None, None]
+        hc = red.h  # (N, K, C, r)
+        c = hc.shape[2]
+        q_int = np.zeros((n_, c, 2 * self.m, 2 * self.m))
+        for j in range(c):
+            full = np.zeros((n_, self.m, self.m), dtype=complex)
+            for i in range(k):
+                row = hc[:, i, j, :]
+                full[:, i * r : (i + 1) * r, i * r : (i + 1) * r] = np.conj(row)[:, :, None] * row[:, None, :]
+            q_int[:, j] = _realblock(full) / red.budget[:, j, None, None]
+        q = np.concatenate([q_pow, q_int], axis=1)
+        if self.epi:
+            q = np.pad(q, ((0, 0), (0, 0), (0, 1), (0, 1)))
+        self.q = q  # (N, K + C, n, n)
+        if kind == "illumination":  # -sum_kt |c_kt|^2 = -z^H (E^H E) z per UAV, normalised later
+            blk = np.zeros((n_, self.m, self.m), dtype=complex)
+            for i in range(k):
+                ei = red.e[:, i]
+                blk[:, i * r : (i + 1) * r, i * r : (i + 1) * r] = np.einsum("ntr,nts->nrs", np.conj(ei), ei)
+            self.illum = _realblock(blk)
+        else:
+            self.basis_h = hermitian_basis(t)
+        self.scale = np.ones(n_)
+        self.radius = np.sqrt(np.sum(red.p_max, axis=-1))
+        n_terms = 1 if kind == "illumination" else t
+        self.weights = np.full(n_terms, 1.0 / n_terms) if kind == "mean" else np.ones(n_terms)
+
+    # ------------------------------------------------------------------------------------------------ pieces
+    def z_of(self, x: np.ndarray) -> np.ndarray:
+        """Complex coordinates (..., K, r) of x (..., n)."""
+        z = x[..., : self.m] + 1j * x[..., self.m : 2 * self.m]
+        return z.reshape(*x.shape[:-1], self.k, self.r)
+
+    def echo(self, x: np.ndarray, rows: np.ndarray | slice = slice(None)) -> tuple[np.ndarray, np.ndarray]:
+        """c (..., K, T) and Z (..., T, T) for x (N', ..., n) belonging to problems ``rows``."""
+        e = self.red.e[rows]
+        z = self.z_of(x)
+        extra = z.ndim - 3
+        e = e.reshape(e.shape[:1] + (1,) * extra + e.shape[1:])
+        c = np.einsum("...ktr,...kr->...kt", e, z)
+        return c, np.einsum("...kt,...ks->...ts", c, np.conj(c))
+
+    def crbs(self, x: np.ndarray, rows: np.ndarray | slice = slice(None)) -> np.ndarray:
+        """Per-target CRBs (N', ..., T) (for "illumination": minus the summed illumination, (N', ..., 1))."""
+        if self.kind == "illumination":
+            z = self.z_of(x)
+            e = self.red.e[rows]
+            e = e.reshape(e.shape[:1] + (1,) * (z.ndim - 3) + e.shape[1:])
+            c = np.einsum("...ktr,...kr->...kt", e, z)
+            return -np.sum(np.abs(c) ** 2, axis=(-2, -1))[..., None]
+        _, z = self.echo(x, rows)
+        extra = z.ndim - 3
+        gram, phi = self._bs(rows, extra)
+        noise = self.noise[rows].reshape((-1,) + (1,) * extra)
+        return crb_reduced(gram, phi, z, noise)
+
+    def _bs(self, rows: np.ndarray | slice, extra: int) -> tuple[np.ndarray, np.ndarray]:
+        gram, phi = self.gram[rows], self.phi[rows]
+        shape = (1,) * extra
+        return gram.reshape(gram.shape[:1] + shape + gram.shape[1:]), phi.reshape(phi.shape[:1] + shape + phi.shape[1:])
+
+    def merit(self, x: np.ndarray, rows: np.ndarray | slice = slice(None)) -> np.ndarray:
+        """The normalised objective (N', ...) of x (N', ..., n): mean / sum / max of CRB_t / f_0 (the epigraph
+        variable ignored), or minus the normalised illumination."""
+        crb = self.crbs(x[..., : 2 * self.m], rows)
+        scale = self.scale[rows].reshape((-1,) + (1,) * (crb.ndim - 1))
+        crb = crb / scale
+        if self.epi:
+            return np.max(crb, axis=-1)
+        return np.einsum("t,...t->...", self.weights, crb)
+
+    def restore(self, x: np.ndarray, rows: np.ndarray | slice = slice(None)) -> np.ndarray:
+        """x (N', ..., n) pulled onto the feasible set: each UAV's z_k scaled down to ||z_k||^2 <= P_um,k, then all
+        jointly to every CU's budget (homogeneous constraints: a common factor <= 1 keeps the powers)."""
+        z = self.z_of(x[..., : 2 * self.m])  # (N', ..., K, r)
+        extra = z.ndim - 3
+        p = self.red.p_max[rows].reshape((-1,) + (1,) * extra + (self.k,))
+        power = np.sum(z.real**2 + z.imag**2, axis=-1)
+        z = z * np.sqrt(np.minimum(1.0, p / np.maximum(power, 1e-300)))[..., None]
+        h = self.red.h[rows]
+        h = h.reshape(h.shape[:1] + (1,) * extra + h.shape[1:])
+        hz = np.einsum("...kcr,...kr->...kc", h, z)
+        interf = np.sum(hz.real**2 + hz.imag**2, axis=-2)  # (..., C)
+        budget = self.red.budget[rows].reshape((-1,) + (1,) * extra + (interf.shape[-1],))
+        worst = np.max(interf / budget, axis=-1, initial=0.0)
+        z = z * np.sqrt(np.minimum(1.0, 1.0 / np.maximum(worst, 1e-300)))[..., None, None]
+        out = x.copy()
+        flat = z.reshape(*z.shape[:-2], self.m)
+        out[..., : self.m] = flat.real
+        out[..., self.m : 2 * self.m] = flat.imag
+        return out
+
+    def derivatives(self, x: np.ndarray, rows: np.ndarray, memory: _Curvature | None = None) -> tuple[np.ndarray, ...]:
+        """Per-target normalised CRB values (N', T'), gradients (N', T', 2m) and Hessians (N', T', 2m, 2m) at
+        x (N', n) of the problems ``rows`` (T' = 1 for "illumination": minus the summed illumination).
+
+        H_Z comes from ``memory`` (central differences where it asks for a refresh, else its SR1 update)."""
+        xs = x[:, : 2 * self.m]
+        n_ = x.shape[0]
+        s = self.scale[rows][:, None]
+        if self.kind == "illumination":
+            illum = self.illum[rows]
+            g = 2.0 * np.einsum("nij,nj->ni", illum, xs)
+            val = np.einsum("ni,ni->n", xs, g) / 2.0
+            return (-val[:, None] / s, -g[:, None, :] / s[..., None], -2.0 * illum[:, None] / s[..., None, None])
+        t = self.t
+        e = self.red.e[rows]
+        gram, phi, noise = self.gram[rows], self.phi[rows], self.noise[rows]
+        c, z = self.echo(xs, rows)
+        crb, grad_z = crb_and_gradient_reduced(gram, phi, z, noise)  # (N', T), (N', T, T, T)
+        bh = self.basis_h  # (T^2, T, T)
+        xi = np.real(np.einsum("jab,nba->nj", bh, z))  # coordinates of Z
+        g_coord = np.real(np.einsum("jab,ntba->ntj", bh, grad_z))  # (N', T, T^2): coordinates of G_t
+        if memory is None:
+            memory = _Curvature(n_, t, self.basis_h.shape[0])
+            rows_m = np.arange(n_)
+        else:
+            rows_m = rows
+        fresh = memory.stale(rows_m)
+        h_z = memory.update(rows_m, xi, g_coord)
+        if np.any(fresh):
+            sel = np.flatnonzero(fresh)
+            h_z[sel] = _fd_hessian(gram[sel], phi[sel], z[sel], noise[sel], bh)
+            memory.store(rows_m[sel], h_z[sel])
+        # J = dZ/dx in the basis: xi_j = sum_k 2 Re(c_k^H B_j E_k v_k)
+        u = np.einsum("nkt,jts,nksr->njkr", np.conj(c), bh, e).reshape(n_, t * t, self.m)
+        jac = np.concatenate([2.0 * u.real, -2.0 * u.imag], axis=-1)  # (N, T^2, 2m)
+        grad = np.einsum("ntj,njx->ntx", g_coord, jac)
+        m_blk = np.zeros((n_, t, self.m, self.m), dtype=complex)
+        for i in range(self.k):
+            ei = e[:, i]
+            sl = slice(i * self.r, (i + 1) * self.r)
+            m_blk[:, :, sl, sl] = np.einsum("ntr,nqts,nsu->nqru", np.conj(ei), grad_z, ei)
+        hess = np.swapaxes(jac, -1, -2)[:, None] @ h_z @ jac[:, None] + 2.0 * _realblock(m_blk)
+        return crb / s, grad / s[..., None], hess / s[..., None, None]
+
+
+def _fd_hessian(gram: np.ndarray, phi: np.ndarray, z: np.ndarray, noise: np.ndarray, bh: np.ndarray) -> np.ndarray:
+    """H_Z,t (N, T, T^2, T^2): the Hessians of the CRBs in the coordinates of Z, by central differences of the
+    analytic gradient along the Hermitian basis ``bh`` (step 1e-5 max(||Z||, sigma^2 / M))."""
+    t = z.shape[-1]
+    m_bs = gram.shape[-1] // 2
+    step = _FD_STEP * np.maximum(np.linalg.norm(z, axis=(-2, -1)), noise / max(m_bs, 1))
+    zz = z[:, None] + step[:, None, None, None] * np.concatenate([bh, -bh])[None]
+    _, g_fd = crb_and_gradient_reduced(gram[:, None], phi[:, None], zz, noise[:, None])
+    dg = (g_fd[:, : t * t] - g_fd[:, t * t :]) / (2.0 * step[:, None, None, None, None])  # (N, T^2, T, T, T)
+    h_z = np.real(np.einsum("iab,njtba->ntij", bh, dg))
+    return 0.5 * (h_z + np.swapaxes(h_z, -1, -2))
+
+
+class _Curvature:
+    """Per problem and target, the T^2 x T^2 Hessian H_Z in the coordinates of Z: central differences every
+    ``refresh`` iterations, symmetric-rank-one (SR1) secant updates from the gradients in between (H_Z may be
+    indefinite: the CRBs are not convex in Z)."""
+
+    def __init__(self, n: int, t: int, dim: int, refresh: int = _REFRESH) -> None:
+        self.h = np.zeros((n, t, dim, dim))
+        self.xi = np.full((n, dim), np.nan)
+        self.g = np.zeros((n, t, dim))
+        self.age = np.full(n, refresh)
+        self.refresh = refresh
+
+    def stale(self, rows: np.ndarray) -> np.ndarray:
+        """Rows whose H_Z is recomputed by differences this time."""
+        return self.age[rows] >= self.refresh
+
+    def update(self, rows: np.ndarray, xi: np.ndarray, g: np.ndarray) -> np.ndarray:
+        """SR1 update of the rows' H_Z with the step in Z and the change of the gradients; returns (N', T, d, d)."""
+        h = self.h[rows].copy()
+        ds = xi - self.xi[rows]  # (N', d)
+        dy = g - self.g[rows]  # (N', T, d)
+        known = np.all(np.isfinite(ds), axis=-1)
+        r = dy - np.einsum("ntij,nj->nti", h, np.where(known[:, None], ds, 0.0))
+        sr = np.einsum("nti,ni->nt", r, np.where(known[:, None], ds, 0.0))
+        ok = known[:, None] & (np.abs(sr) > 1e-8 * np.linalg.norm(ds, axis=-1)[:, None] * np.linalg.norm(r, axis=-1))
+        h = h + np.where(
+            ok[..., None, None], r[..., :, None] * r[..., None, :] / np.where(ok, sr, 1.0)[..., None, None], 0.0
+        )
+        self.h[rows] = h
+        self.xi[rows] = xi
+        self.g[rows] = g
+        self.age[rows] += 1
+        return h
+
+    def store(self, rows: np.ndarray, h: np.ndarray) -> None:
+        """Fresh finite-difference Hessians for ``rows``."""
+        self.h[rows] = h
+        self.age[rows] = 0
+
+
+def _pd_inverse(hess: np.ndarray, floor: np.ndarray) -> np.ndarray:
+    """|H|^-1 (N, n, n): H's eigenvalues replaced by max(|lambda|, floor max|lambda|) (a descent metric; the
+    relative ``floor`` (N,) damps steps along directions of little curvature, Levenberg-Marquardt style)."""
+    lam, vec = np.linalg.eigh(hess)
+    mag = np.abs(lam)
+    mag = np.maximum(mag, floor[:, None] * np.max(mag, axis=-1, keepdims=True) + 1e-300)
+    return np.einsum("nij,nj,nkj->nik", vec, 1.0 / mag, vec)
+
+
+def _subsets(m: int) -> np.ndarray:
+    """All 2^m active sets as a boolean table (2^m, m)."""
+    idx = np.arange(2**m)
+    return ((idx[:, None] >> np.arange(m)[None, :]) & 1).astype(bool)
+
+
+def qp_active_set(w_inv: np.ndarray, grad: np.ndarray, a: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """min grad^T d + d^T W d / 2 s.t. g_i + a_i^T d <= 0 (W positive definite), by enumerating the active sets.
+
+    w_inv (N, n, n) = W^-1; grad (N, n); a (N, m, n) constraint gradients; g (N, m) constraint values (<= 0, so
+    d = 0 is feasible). With u = W^-1 grad, M = A^T W^-1 A and b = g - A^T u, the active set S gives
+    nu_S = M_SS^-1 b_S and d = -u - W^-1 A_S nu_S; it is the solution iff nu_S >= 0 and b_i - (M nu)_i <= 0 off S.
+    Of the valid sets the one with the largest dual value nu^T b - nu^T M nu / 2 is taken. Returns (d, nu (N, m)).
+    """
+    n_, m = g.shape
+    u = np.einsum("nij,nj->ni", w_inv, grad)
+    y = np.einsum("nij,nkj->nik", w_inv, a)  # (N, n, m) W^-1 A
+    mm = np.einsum("nki,nil->nkl", a, y)  # (N, m, m)
+    b = g - np.einsum("nki,ni->nk", a, u)
+    sets = _subsets(m)  # (S, m)
+    on = sets[None, :, :, None] & sets[None, :, None, :]
+    scale = np.max(np.abs(np.diagonal(mm, axis1=-2, axis2=-1)), axis=-1)[:, None, None, None] + 1e-300
+    eye = np.eye(m, dtype=bool)[None, None]
+    mat = np.where(on, mm[:, None], 0.0) + np.where(eye & ~on, scale, 0.0) + 1e-13 * scale * eye
+    rhs = np.where(sets[None], b[:, None, :], 0.0)
+    nu = np.linalg.solve(mat, rhs[..., None])[..., 0]  # (N, S, m)
+    nu = np.where(sets[None], nu, 0.0)
+    slack = b[:, None, :] - np.einsum("nkl,nsl->nsk", mm, nu)
+    size = np.abs(b[:, None, :]) + np.einsum("nkk->nk", mm)[:, None, :] * np.max(np.abs(nu), axis=-1, keepdims=True)
+    tol = 1e-10 * size
+    valid = np.all(np.where(sets[None], nu >= -tol, slack <= tol), axis=-1)
+    dual = np.einsum("nsk,nk->ns", nu, b) - 0.5 * np.einsum("nsk,nkl,nsl->ns", nu, mm, nu)
+    best = np.argmax(np.where(valid, dual, -np.inf), axis=1)
+    nu_b = nu[np.arange(n_), best]
+    nu_b = np.where(np.any(valid, axis=1)[:, None], nu_b, 0.0)  # none valid (numerically): the unconstrained step
+    d = -u - np.einsum("nik,nk->ni", y, nu_b)
+    return d, nu_b
+
+
+def sqp_solve(prob: _Problem, x0: np.ndarray, tol: float = 1e-12, max_iter: int = 60) -> np.ndarray:
+    """Minimise prob's objective from x0 (N, n) by SQP; returns x (N, n), feasible.
+
+    Each iteration: the Hessian of the Lagrangian W = d^2 f + sum_i nu_i d^2 g_i (multipliers of the last QP; for
+    "max" the epigraph constraints CRB_t / f_0 - s <= 0 are among the g_i), made positive definite by |eigenvalues|;
+    the QP of :func:`qp_active_set` on the linearised constraints; then a backtracking (Armijo) search along
+    x + alpha d, each trial point pulled back onto the feasible set by :meth:`_Problem.restore` (a second-order
+    correction: every UAV scaled to its power budget, then all jointly to the CUs' budgets, and s = max_t CRB_t / f_0).
+    Iterates are always feasible and the objective decreases monotonically.
+    """
+    x = prob.restore(x0)
+    n_ = x.shape[0]
+    m_q = prob.q.shape[1]
+    m = m_q + (prob.t if prob.epi else 0)
+    nu = np.zeros((n_, m))
+    active = np.ones(n_, dtype=bool)
+    f_cur = prob.merit(x, np.arange(n_))
+    if prob.epi:
+        x[:, -1] = f_cur
+    weights = None if prob.epi else prob.weights
+    alphas = _BACKTRACK ** np.arange(_N_BACKTRACK)
+    memory = _Curvature(n_, prob.t, prob.t * prob.t) if prob.kind != "illumination" else None
+    floor = np.full(n_, _FLOOR_START)
+    for _ in range(max_iter):
+        rows = np.flatnonzero(active)
+        if rows.size == 0:
+            break
+        xr, nr = x[rows], nu[rows]
+        val, grad_t, hess_t = prob.derivatives(xr, rows, memory)
+        q = prob.q[rows]
+        qx = np.einsum("nixy,ny->nix", q, xr)
+        g_q = np.einsum("nix,nx->ni", qx, xr) - 1.0
+        a_q = 2.0 * qx
+        lag = np.einsum("ni,nixy->nxy", 2.0 * nr[:, :m_q], q)
+        if prob.epi:
+            nt = rows.size
+            grad = np.zeros((nt, prob.n))
+            grad[:, -1] = 1.0
+            g_e = val - xr[:, -1:]
+            a_e = np.concatenate([grad_t, -np.ones((nt, prob.t, 1))], axis=-1)
+            lag[:, :-1, :-1] += np.einsum("nt,ntxy->nxy", nr[:, m_q:], hess_t)
+            lag[:, -1, -1] += 1.0  # s enters linearly: a unit curvature keeps W definite (the correction fixes s)
+            g_all = np.concatenate([g_q, g_e], axis=1)
+            a_all = np.concatenate([a_q, a_e], axis=1)
+        else:
+            grad = np.einsum("t,ntx->nx", weights, grad_t)
+            lag = lag + np.einsum("t,ntxy->nxy", weights, hess_t)
+            g_all, a_all = g_q, a_q
+        d, nu_new = qp_active_set(_pd_inverse(lag, floor[rows]), grad, a_all, np.minimum(g_all, 0.0))
+        # a step longer than the feasible set is wide (its radius sqrt(sum_k P_um,k)) is cut to half that width
+        radius = prob.radius[rows]
+        length = np.linalg.norm(d[:, : 2 * prob.m], axis=-1)
+        d = d * np.minimum(1.0, 0.5 * radius / np.maximum(length, 1e-300))[:, None]
+        slope = np.einsum("nx,nx->n", grad, d)  # < 0 unless converged
+        pick_x, pick_f, step = _line_search(prob, xr, d, slope, f_cur[rows], rows, alphas)
+        moved = np.isfinite(pick_f) & (slope < 0)
+        pick_f = np.where(moved, pick_f, f_cur[rows])
+        gain = f_cur[rows] - pick_f
+        floor[rows] = np.clip(
+            np.where(step >= 1.0, floor[rows] * 0.1, np.where(step < 0.25, floor[rows] * 10.0, floor[rows])),
+            _FLOOR_MIN,
+            1.0,
+        )
+        new_x = np.where(moved[:, None], pick_x, xr)
+        f_cur[rows] = np.where(moved, pick_f, f_cur[rows])
+        if prob.epi:
+            new_x[:, -1] = f_cur[rows]  # s = max_t CRB_t / f_0: the epigraph constraints active
+        x[rows] = new_x
+        nu[rows] = nu_new
+        scale = np.abs(f_cur[rows])
+        small = (-slope <= tol * scale) | (moved & (gain <= 1e-3 * tol * scale))
+        active[rows[~moved | small]] = False
+        if _DEBUG:
+            print(rows.size, " ".join(f"{r}:{f_cur[r]:.10f}/{a:.0e}" for r, a in zip(rows, step)))
+    return x
+
+
+def _line_search(
+    prob: _Problem,
+    x: np.ndarray,
+    d: np.ndarray,
+    slope: np.ndarray,
+    f0: np.ndarray,
+    rows: np.ndarray,
+    alphas: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Armijo backtracking along x + alpha d, each trial restored to feasibility; the full step is tried first, the
+    grid ``alphas`` only where it fails. Returns (x_new, f_new (inf where no step passes), alpha)."""
+    n_ = x.shape[0]
+    slope = np.minimum(slope, 0.0)
+    full = prob.restore(x + d, rows)
+    f_full = prob.merit(full, rows)
+    ok = np.isfinite(f_full) & (f_full <= f0 + _ARMIJO * slope)
+    out_x, out_f, out_a = full, np.where(ok, f_full, np.inf), np.where(ok, 1.0, 0.0)
+    bad = np.flatnonzero(~ok)
+    if bad.size:
+        a = alphas[1:]
+        cand = prob.restore(x[bad, None, :] + a[None, :, None] * d[bad, None, :], rows[bad])
+        f_new = prob.merit(cand, rows[bad])
+        good = np.isfinite(f_new) & (f_new <= f0[bad, None] + _ARMIJO * a[None, :] * slope[bad, None])
+        first = np.argmax(good, axis=1)
+        hit = good[np.arange(bad.size), first]
+        out_x[bad] = cand[np.arange(bad.size), first]
+        out_f[bad] = np.where(hit, f_new[np.arange(bad.size), first], np.inf)
+        out_a[bad] = np.where(hit, a[first], 0.0)
+    del n_
+    return out_x, out_f, out_a
+
+
+# ---------------------------------------------------------------------------------------------------- start points
+def _scale_inside(red: Reduced, z: np.ndarray, margin: float = 0.5) -> np.ndarray:
+    """z (N, S, K, r) scaled per UAV to ||z_k||^2 = margin P_um,k, then jointly to interference <= margin I_c."""
+    norm = np.linalg.norm(z, axis=-1, keepdims=True)
+    p = red.p_max[:, None, :, None]
+    z = z * np.sqrt(margin * p) / np.where(norm > 0, norm, 1.0)
+    interf = np.sum(np.abs(np.einsum("nkcr,nskr->nskc", red.h, z)) ** 2, axis=-2)  # (N, S, C)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.where(interf > 0, margin * red.budget[:, None, :] / interf, np.inf)
+    s = np.minimum(1.0, np.min(ratio, axis=-1, initial=np.inf))
+    return z * np.sqrt(s)[..., None, None]
+
+
+def _zero_forcing(red: Reduced, z: np.ndarray) -> np.ndarray:
+    """z (N, S, K, r) with each UAV's components along its CU channels h_kc removed (no interference at all);
+    where nothing is left (r_k <= C) the direction is kept."""
+    h = red.h  # (N, K, C, r)
+    gram = np.einsum("nkcr,nkdr->nkcd", h, np.conj(h))
+    lam, vec = np.linalg.eigh(gram)
+    keep = lam > 1e-12 * np.max(lam, axis=-1, keepdims=True) + 1e-300
+    basis = (
+        np.einsum("nkcd,nkcr->nkdr", vec, np.conj(h)) / np.sqrt(np.where(keep, lam, 1.0))[..., None] * keep[..., None]
+    )
+    zf = (
+        z - np.einsum("nkdr,nkdq,nskq->nskr", np.conj(basis), basis, z)
+        if False
+        else z - np.einsum("nkdr,nskd->nskr", basis, np.einsum("nkdq,nskq->nskd", np.conj(basis), z))
+    )
+    left = np.linalg.norm(zf, axis=-1, keepdims=True) > 1e-9 * np.linalg.norm(z, axis=-1, keepdims=True)
+    return np.where(left, zf, z)
+
+
+def start_points(red: Reduced, n_random: int, rng: np.random.Generator) -> np.ndarray:
+    """Feasible starts (N, S, K, r) on the boundary: every UAV toward the sum of the targets (maximising
+    sum_t |c_kt|^2 / ||E_k[t]||), every UAV toward each target alone (T starts), and ``n_random`` complex Gaussian
+    directions; each made zero-forcing toward the CUs (:func:`_zero_forcing`) and put at full power (then scaled
+    jointly to the CUs' budgets where zero forcing was impossible). (The first-order best direction at silence is
+    no start: at Z = 0 the CRBs' gradient in Z can be zero or even positive, the gain being second order.)"""
+    n_, k, t, r = red.shape
+    each = np.conj(np.swapaxes(red.e, 1, 2))  # (N, T, K, r): maximises |c_kt|
+    norm = np.linalg.norm(each, axis=-1, keepdims=True)
+    both = np.sum(each / np.where(norm > 0, norm, 1.0), axis=1, keepdims=True)
+    rand = rng.standard_normal((n_, n_random, k, r)) + 1j * rng.standard_normal((n_, n_random, k, r))
+    z = np.concatenate([both, each, rand], axis=1) if t > 1 else np.concatenate([each, rand], axis=1)
+    z = _zero_forcing(red, z)
+    dead = np.linalg.norm(z, axis=-1, keepdims=True) <= 1e-300
+    z = np.where(dead, 1.0 + 0j, z) * red.useful[:, None, :, None]
+    return _scale_inside(red, z, margin=1.0)
+
+
+# ---------------------------------------------------------------------------------------------------- the solve
+def _take(red: Reduced, idx: np.ndarray) -> Reduced:
+    return Reduced(*(getattr(red, f)[idx] for f in Reduced.__dataclass_fields__))
+
+
+def solve_reduced(
+    red: Reduced,
+    kind: str,
+    sensing: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
+    n_random: int = 2,
+    seed: int = 0,
+    tol: float = 1e-12,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Best coordinates z (N, K, r) over all starts and silence, and the objective value (N,) (rad^2, or minus the
+    illumination in W for kind = "illumination"). ``sensing`` = (Gram, Phi, sigma_s^2) per slot (N, ...)."""
+    n_, k, t, r = red.shape
+    rng = np.random.default_rng(seed)
+    gram = phi = noise = None
+    if kind != "illumination":
+        gram, phi, noise = sensing
+        crb0 = crb_reduced(gram, phi, np.zeros((n_, t, t), dtype=complex), noise)
+    z0 = start_points(red, n_random, rng)  # (N, S, K, r)
+    n_s = z0.shape[1]
+    idx = np.repeat(np.arange(n_), n_s)
+    rep = _take(red, idx)
+    sub = (gram[idx], phi[idx], noise[idx]) if gram is not None else (None, None, None)
+    prob = _Problem(rep, kind, *sub)
+    zf = z0.reshape(n_ * n_s, k, r)
+    x0 = np.concatenate([zf.real.reshape(n_ * n_s, -1), zf.imag.reshape(n_ * n_s, -1)], axis=-1)
+    raw = prob.crbs(x0)  # (N S, T')
+    if kind == "illumination":
+        start_val = -raw[:, 0]
+    else:
+        start_val = _AGGREGATE[kind](raw, axis=-1)
+    prob.scale = np.where(np.isfinite(start_val) & (np.abs(start_val) > 0), np.abs(start_val), 1.0)
+    if prob.epi:
+        x0 = np.concatenate([x0, np.zeros((x0.shape[0], 1))], axis=-1)
+    x = sqp_solve(prob, x0, tol=tol)
+    z = prob.z_of(x[:, : 2 * prob.m]).reshape(n_, n_s, k, r)
+    value = _value(prob, x).reshape(n_, n_s)
+    best = np.argmin(np.where(np.isfinite(value), value, np.inf), axis=1)
+    z_best = z[np.arange(n_), best]
+    v_best = value[np.arange(n_), best]
+    if kind != "illumination":  # silence is a candidate too
+        v_silent = _AGGREGATE[kind](crb0, axis=-1)
+        quiet = v_silent < v_best
+        z_best = np.where(quiet[:, None, None], 0.0, z_best)
+        v_best = np.where(quiet, v_silent, v_best)
+    return z_best, v_best
+
+
+def _value(prob: _Problem, x: np.ndarray) -> np.ndarray:
+    """Unnormalised objective of x (N, n): the aggregate of the CRBs (or minus the illumination)."""
+    raw = prob.crbs(x[:, : 2 * prob.m])
+    if prob.kind == "illumination":
+        return raw[:, 0]
+    return _AGGREGATE[prob.kind](raw, axis=-1)
