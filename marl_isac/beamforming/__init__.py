@@ -1,4 +1,5 @@
-"""Null-space beamformers of Sec. III-A: the closed-form optimum, Algorithm 1 (SDR), MRT and off.
+"""Null-space beamformers of Sec. III-A: the closed-form optimum, Algorithm 1 (SDR) generalised to the CRB of several
+targets, its fast batched counterpart, MRT and off.
 
 :func:`make_beamformer` builds one by name; every beamformer follows the protocol
 ``bf(csi: SlotCSI, power=None) -> BeamformerResult`` of :mod:`marl_isac.beamforming.base`.
@@ -7,6 +8,7 @@
 from __future__ import annotations
 
 from marl_isac.beamforming.base import (
+    CRB_OBJECTIVES,
     STATUS_FALLBACK,
     STATUS_INFEASIBLE,
     STATUS_OK,
@@ -14,27 +16,37 @@ from marl_isac.beamforming.base import (
     Beamformer,
     BeamformerResult,
     BeamformerUnsupported,
+    SensingCSI,
     SlotCSI,
+    crb_objective,
+    echo_covariance,
     interference,
     objective,
+    target_crbs,
 )
+from marl_isac.beamforming.crb_fast import CRBFastBeamformer
 from marl_isac.beamforming.exact import ExactBeamformer, exact_beams, exact_single
 from marl_isac.beamforming.mrt import MRTBeamformer, OffBeamformer
 from marl_isac.beamforming.nullspace import nullspace_projector, project
 
-BEAMFORMER_KINDS: tuple[str, ...] = ("exact", "sdr", "mrt", "mrt_power", "off")
+BEAMFORMER_KINDS: tuple[str, ...] = ("exact", "sdr", "crb_fast", "mrt", "mrt_power", "off")
 
 
-def make_beamformer(kind: str, *, n_randomizations: int = 100, seed: int = 0) -> Beamformer:
-    """The beamformer named ``kind``: "exact" (closed-form optimum of (12)), "sdr" (Algorithm 1 with N_gr =
-    ``n_randomizations`` and a generator seeded by ``seed``), "mrt" (benchmark 3: MRT direction at the largest power
-    the SINR allows), "mrt_power" (benchmark 4: MRT direction at the agent's power) or "off" (benchmark 1)."""
+def make_beamformer(kind: str, *, n_randomizations: int = 100, seed: int = 0, objective: str = "mean") -> Beamformer:
+    """The beamformer named ``kind``: "exact" (closed-form optimum of (12), one target and one CU), "sdr"
+    (Algorithm 1 generalised: sequential convex approximation of ``objective`` with SDR steps, N_gr =
+    ``n_randomizations``, a generator seeded by ``seed``), "crb_fast" (the batched numpy solver of the same problem),
+    "mrt" (benchmark 3: MRT direction at the largest power the SINR allows), "mrt_power" (benchmark 4: MRT direction
+    at the agent's power) or "off" (benchmark 1). ``objective`` = "mean" | "max" | "sum" over the targets' CRBs
+    (sdr also takes "surrogate", the summed illumination of Algorithm 1)."""
     if kind == "exact":
         return ExactBeamformer()
     if kind == "sdr":
         from marl_isac.beamforming.sdr import SDRBeamformer  # lazy: cvxpy is slow to import
 
-        return SDRBeamformer(n_randomizations=n_randomizations, seed=seed)
+        return SDRBeamformer(n_randomizations=n_randomizations, seed=seed, objective=objective)
+    if kind == "crb_fast":
+        return CRBFastBeamformer(objective=objective, seed=seed)
     if kind == "mrt":
         return MRTBeamformer(agent_power=False)
     if kind == "mrt_power":
@@ -55,6 +67,8 @@ def __getattr__(name: str) -> object:
 
 __all__ = [
     "BEAMFORMER_KINDS",
+    "CRB_OBJECTIVES",
+    "CRBFastBeamformer",
     "STATUS_FALLBACK",
     "STATUS_INFEASIBLE",
     "STATUS_OK",
@@ -66,7 +80,10 @@ __all__ = [
     "MRTBeamformer",
     "OffBeamformer",
     "SDRBeamformer",
+    "SensingCSI",
     "SlotCSI",
+    "crb_objective",
+    "echo_covariance",
     "exact_beams",
     "exact_single",
     "interference",
@@ -74,4 +91,5 @@ __all__ = [
     "nullspace_projector",
     "objective",
     "project",
+    "target_crbs",
 ]

@@ -40,8 +40,11 @@ from marl_isac.beamforming.base import (
     STATUS_OK,
     STATUS_SILENT,
     BeamformerResult,
+    SensingCSI,
     SlotCSI,
+    crb_objective,
 )
+from marl_isac.beamforming.nullspace import project
 from marl_isac.beamforming.reduced import Reduced, reduce_slots
 from marl_isac.physics.crb import crb_and_gradient_reduced, crb_reduced
 
@@ -52,11 +55,16 @@ _EXPAND = 16.0
 _N_NEAR = 24  # steps (1 - 2^-j) of the way to the boundary of the quadratic constraints
 _FD_STEP = 1e-5  # central-difference step for H_Z, relative to max(||Z||, sigma^2 / M)
 _SLACK = 1e-11
-_DEBUG = False
 _FLOOR_START = 1e-2  # relative eigenvalue floor of the SQP metric: adapted (x 0.1 after a full step, x 10 after a
 _FLOOR_MIN = 1e-12  # step below 1/4), between these bounds
 _REFRESH = 4  # iterations between finite-difference Hessians in Z (SR1 updates in between)
-_AGGREGATE = {"mean": np.mean, "sum": np.sum, "max": np.max}  # final polish: SINR >= gamma (1 - ~1e-11), as sdr.polish
+_AGGREGATE = {"mean": np.mean, "sum": np.sum, "max": np.max}
+KINDS: tuple[str, ...] = (
+    "mean",
+    "max",
+    "sum",
+    "illumination",
+)  # final polish: SINR >= gamma (1 - ~1e-11), as sdr.polish
 
 
 def hermitian_basis(n: int) -> np.ndarray:
@@ -412,8 +420,6 @@ def sqp_solve(prob: _Problem, x0: np.ndarray, tol: float = 1e-12, max_iter: int 
         scale = np.abs(f_cur[rows])
         small = (-slope <= tol * scale) | (moved & (gain <= 1e-3 * tol * scale))
         active[rows[~moved | small]] = False
-        if _DEBUG:
-            print(rows.size, " ".join(f"{r}:{f_cur[r]:.10f}/{a:.0e}" for r, a in zip(rows, step)))
     return x
 
 
@@ -511,16 +517,23 @@ def solve_reduced(
     n_random: int = 2,
     seed: int = 0,
     tol: float = 1e-12,
+    starts: np.ndarray | None = None,
+    default_starts: bool = True,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Best coordinates z (N, K, r) over all starts and silence, and the objective value (N,) (rad^2, or minus the
-    illumination in W for kind = "illumination"). ``sensing`` = (Gram, Phi, sigma_s^2) per slot (N, ...)."""
+    illumination in W for kind = "illumination"). ``sensing`` = (Gram, Phi, sigma_s^2) per slot (N, ...);
+    ``starts`` (N, S', K, r) extra start coordinates (made feasible first), ``default_starts`` adds those of
+    :func:`start_points`."""
     n_, k, t, r = red.shape
     rng = np.random.default_rng(seed)
     gram = phi = noise = None
     if kind != "illumination":
         gram, phi, noise = sensing
         crb0 = crb_reduced(gram, phi, np.zeros((n_, t, t), dtype=complex), noise)
-    z0 = start_points(red, n_random, rng)  # (N, S, K, r)
+    parts = [start_points(red, n_random, rng)] if default_starts else []
+    if starts is not None:
+        parts.append(starts)
+    z0 = np.concatenate(parts, axis=1)  # (N, S, K, r)
     n_s = z0.shape[1]
     idx = np.repeat(np.arange(n_), n_s)
     rep = _take(red, idx)
@@ -537,6 +550,7 @@ def solve_reduced(
     if prob.epi:
         x0 = np.concatenate([x0, np.zeros((x0.shape[0], 1))], axis=-1)
     x = sqp_solve(prob, x0, tol=tol)
+    x[~np.all(np.isfinite(x), axis=-1)] = 0.0  # a numerical failure of one start: silence (never chosen if worse)
     z = prob.z_of(x[:, : 2 * prob.m]).reshape(n_, n_s, k, r)
     value = _value(prob, x).reshape(n_, n_s)
     best = np.argmin(np.where(np.isfinite(value), value, np.inf), axis=1)
@@ -556,3 +570,176 @@ def _value(prob: _Problem, x: np.ndarray) -> np.ndarray:
     if prob.kind == "illumination":
         return raw[:, 0]
     return _AGGREGATE[prob.kind](raw, axis=-1)
+
+
+# ---------------------------------------------------------------------------------------------------- beamformer
+def polish_batch(csi: SlotCSI, w: np.ndarray) -> np.ndarray:
+    """Strictly feasible copies of near-feasible beams w (N, K, L) of the flattened slots of ``csi``: re-projected
+    onto the null spaces ((12c) to rounding), each UAV scaled to ||w_k||^2 <= P_um,k (12d), then all jointly to
+    interference <= I_c + 1e-11 (I_c + sigma_c^2) for every CU (12b), as :func:`marl_isac.beamforming.sdr.polish`."""
+    n_, k, ll = w.shape
+    a_bs = np.reshape(csi.a_bs, (n_, k, ll))
+    w = project(a_bs, np.asarray(w, dtype=complex))
+    p_max = np.broadcast_to(np.asarray(csi.p_max, dtype=float), (*csi.batch_shape, k)).reshape(n_, k)
+    power = np.sum(np.abs(w) ** 2, axis=-1)
+    shrink = np.where(power > p_max, np.sqrt(p_max / np.where(power > 0, power, 1.0)) * (1.0 - 1e-15), 1.0)
+    w = w * shrink[..., None]
+    budget = np.reshape(csi.interference_budget(), (n_, -1))
+    noise = np.broadcast_to(np.asarray(csi.noise_cu, dtype=float), csi.batch_shape).reshape(n_)
+    allowed = budget + _SLACK * (budget + noise[:, None])
+    h = np.reshape(csi.h_uc, (n_, k, -1, ll))
+    interf = np.sum(np.abs(np.einsum("nkcl,nkl->nkc", h, w)) ** 2, axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.where(interf > allowed, allowed / interf, 1.0)
+    worst = np.clip(np.min(ratio, axis=-1, initial=1.0), 0.0, 1.0)
+    return w * np.sqrt(worst)[:, None, None]
+
+
+def _flat_sensing(csi: SlotCSI, n_: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    if csi.sensing is None:
+        raise ValueError(
+            "SlotCSI.sensing = None: beamformer 'crb_fast' needs the BS side of the slot (SensingCSI) for T >= 2"
+        )
+    gram, phi = csi.sensing.echo_model
+    t2 = gram.shape[-1]
+    noise = np.broadcast_to(np.asarray(csi.sensing.noise, dtype=float), csi.batch_shape).reshape(n_)
+    return gram.reshape(n_, t2, t2), phi.reshape(n_, t2, -1), noise
+
+
+class CRBFastBeamformer:
+    """``crb_fast``: the beams of all UAVs minimising the slot's CRB objective (module docstring), numpy only.
+
+    ``objective``: "mean" | "max" | "sum" over the targets' CRBs (one target: the closed form of ``exact`` for one
+    CU, the illumination zeta otherwise). ``n_random`` random starts on top of the T + 1 structured ones; ``seed``
+    seeds them (per call, so answers are reproducible). A slot may carry leading batch axes (all solved at once);
+    the result then has w (..., K, L) and status (..., K). Statuses: "ok"; "silent" for a UAV that cannot reach
+    any target; "infeasible" (all UAVs silent) where a CU is below gamma even without AN; "fallback" (MRT at the
+    largest safe power, with a RuntimeWarning) where the solve produced non-finite numbers.
+    """
+
+    name = "crb_fast"
+
+    def __init__(self, objective: str = "mean", n_random: int = 2, seed: int = 0) -> None:
+        if objective not in CRB_OBJECTIVES:
+            raise ValueError(f"objective = {objective!r}: unknown, must be one of {', '.join(CRB_OBJECTIVES)}")
+        if n_random < 0:
+            raise ValueError(f"n_random = {n_random}: must be >= 0")
+        self.objective = objective
+        self.n_random = int(n_random)
+        self.seed = int(seed)
+
+    def __call__(self, csi: SlotCSI, power: np.ndarray | None = None) -> BeamformerResult:
+        """Beams for this slot (or batch of slots); ``power`` is ignored."""
+        batch = csi.batch_shape
+        n_ = int(np.prod(batch)) if batch else 1
+        k, t, c, ll = csi.n_uavs, csi.n_targets, csi.n_cus, csi.n_antennas
+        budget = np.reshape(csi.interference_budget(), (n_, c))
+        feasible = np.all(budget >= 0, axis=-1)
+        w = np.zeros((n_, k, ll), dtype=complex)
+        status = np.full((n_, k), STATUS_INFEASIBLE, dtype=object)
+        rows = np.flatnonzero(feasible)
+        if rows.size:
+            if t == 1 and c == 1:
+                w_ok, st_ok = self._exact(csi, rows, n_)
+            else:
+                w_ok, st_ok = self._solve(csi, rows, n_)
+            w[rows], status[rows] = w_ok, st_ok
+        if not batch:
+            return BeamformerResult(w[0], status[0])
+        return BeamformerResult(w.reshape(*batch, k, ll), status.reshape(*batch, k))
+
+    def _exact(self, csi: SlotCSI, rows: np.ndarray, n_: int) -> tuple[np.ndarray, np.ndarray]:
+        """T = 1, C = 1: the closed-form optimum (every CRB aggregate is decreasing in zeta, Proposition 1)."""
+        from marl_isac.beamforming.exact import ExactBeamformer
+
+        exact = ExactBeamformer()
+        flat = _flatten(csi, n_)
+        out = [exact(_row(flat, i)) for i in rows]
+        return np.stack([o.w for o in out]), np.stack([o.status for o in out])
+
+    def _solve(self, csi: SlotCSI, rows: np.ndarray, n_: int) -> tuple[np.ndarray, np.ndarray]:
+        t = csi.n_targets
+        red = _take(reduce_slots(csi), rows)
+        if t == 1:
+            kind, sensing = "illumination", None
+        else:
+            gram, phi, noise = _flat_sensing(csi, n_)
+            kind, sensing = self.objective, (gram[rows], phi[rows], noise[rows])
+        with np.errstate(all="ignore"):
+            z, _ = solve_reduced(red, kind, sensing, n_random=self.n_random, seed=self.seed)
+            w = red.beams(z)
+        flat = _flatten(csi, n_)
+        sub = _rows(flat, rows)
+        status = np.where(red.useful, STATUS_OK, STATUS_SILENT).astype(object)
+        bad = ~np.all(np.isfinite(w), axis=(-2, -1))
+        if np.any(bad):
+            from marl_isac.beamforming.mrt import MRTBeamformer
+
+            warnings.warn(
+                f"crb_fast: non-finite beams in {int(bad.sum())} slot(s); falling back to MRT", RuntimeWarning, 3
+            )
+            mrt = MRTBeamformer()
+            for i in np.flatnonzero(bad):
+                w[i] = mrt(_row(flat, rows[i])).w
+                status[i] = STATUS_FALLBACK
+        w = polish_batch(sub, w * red.useful[..., None])
+        return w, status
+
+
+def _flatten(csi: SlotCSI, n_: int) -> SlotCSI:
+    """The slot with its batch axes merged into one leading axis N (N = 1 for an unbatched slot)."""
+    k, t, c, ll = csi.n_uavs, csi.n_targets, csi.n_cus, csi.n_antennas
+    batch = csi.batch_shape
+
+    def flat(x: object, tail: tuple[int, ...]) -> np.ndarray:
+        return np.broadcast_to(np.asarray(x), (*batch, *tail)).reshape(n_, *tail)
+
+    sensing = None
+    if csi.sensing is not None:
+        s = csi.sensing
+        sensing = SensingCSI(
+            flat(s.sin_theta_bs, (t,)), flat(s.alpha_bs, (t,)), flat(s.w_b, (s.n_bs,)), flat(s.noise, ())
+        )
+    return SlotCSI(
+        flat(csi.a_target, (k, t, ll)), flat(csi.alpha_us, (k, t)), flat(csi.a_bs, (k, ll)), flat(csi.h_uc, (k, c, ll)),
+        flat(csi.signal_cu, (c,)), flat(csi.noise_cu, ()), flat(csi.gamma, ()), flat(csi.p_max, (k,)), sensing,
+    )  # fmt: skip
+
+
+def _rows(csi: SlotCSI, rows: np.ndarray) -> SlotCSI:
+    """Rows of a flattened slot (still batched)."""
+    s = csi.sensing
+    sensing = None if s is None else SensingCSI(s.sin_theta_bs[rows], s.alpha_bs[rows], s.w_b[rows], s.noise[rows])
+    return SlotCSI(
+        csi.a_target[rows], csi.alpha_us[rows], csi.a_bs[rows], csi.h_uc[rows], csi.signal_cu[rows],
+        csi.noise_cu[rows], csi.gamma[rows], csi.p_max[rows], sensing,
+    )  # fmt: skip
+
+
+def _row(csi: SlotCSI, i: int) -> SlotCSI:
+    """One row of a flattened slot, unbatched."""
+    s = csi.sensing
+    sensing = None if s is None else SensingCSI(s.sin_theta_bs[i], s.alpha_bs[i], s.w_b[i], float(s.noise[i]))
+    return SlotCSI(
+        csi.a_target[i], csi.alpha_us[i], csi.a_bs[i], csi.h_uc[i], csi.signal_cu[i], float(csi.noise_cu[i]),
+        float(csi.gamma[i]), csi.p_max[i], sensing,
+    )  # fmt: skip
+
+
+def refine_beams(csi: SlotCSI, w: np.ndarray, objective: str, seed: int = 0) -> np.ndarray:
+    """The SQP of :func:`sqp_solve` started from each of the beams w (S, K, L) (or one (K, L)) of one slot (T >= 2,
+    ``sensing`` given); the best result, never worse than the best start (the projection onto the reduced basis
+    keeps a beam's objective; silence is also a candidate). Returns (K, L)."""
+    w = np.asarray(w, dtype=complex)
+    if w.ndim == 2:
+        w = w[None]
+    red = reduce_slots(csi)
+    z = np.einsum("nkrl,skl->nskr", np.conj(red.basis), w)  # (1, S, K, r)
+    gram, phi, noise = _flat_sensing(csi, 1)
+    with np.errstate(all="ignore"):
+        zb, _ = solve_reduced(red, objective, (gram, phi, noise), n_random=0, seed=seed, starts=z, default_starts=False)
+    out = red.beams(zb)[0]
+    start = w[int(np.argmin(np.atleast_1d(crb_objective(csi, w, objective))))]
+    if not np.all(np.isfinite(out)):
+        return start
+    return out if crb_objective(csi, out, objective) <= crb_objective(csi, start, objective) else start

@@ -45,9 +45,7 @@ def _span_basis(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, ...]:
     return norm_a, e1, e2, beta1, beta2
 
 
-def exact_single(
-    a: np.ndarray, b: np.ndarray, budget: np.ndarray, p_max: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
+def exact_single(a: np.ndarray, b: np.ndarray, budget: np.ndarray, p_max: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Closed-form optimum of max |a^H w|^2 s.t. |b^H w|^2 <= budget, ||w||^2 <= p_max, batched over (...).
 
     a, b: (..., L) already projected into the null space; budget, p_max: (...) in W. A negative budget is
@@ -207,7 +205,7 @@ class ExactBeamformer:
             return silent(csi, STATUS_INFEASIBLE)
         a = project(csi.a_bs, csi.a_target[:, 0, :])
         b = project(csi.a_bs, np.conj(csi.h_uc[:, 0, :]))
-        weight = csi.alpha_us[:, 0] ** 2
+        weight = np.abs(csi.alpha_us[:, 0]) ** 2
         w = project(csi.a_bs, self._coupled(a, b, weight, budget, np.asarray(csi.p_max, dtype=float)))
         status = np.where(np.linalg.norm(a, axis=-1) > _TINY, STATUS_OK, STATUS_SILENT).astype(object)
         return BeamformerResult(w, status)
@@ -221,6 +219,7 @@ class ExactBeamformer:
         if mrt_interference.sum() <= budget:
             return np.sqrt(p_max)[:, None] * e1 * (norm_a > _TINY)[:, None]
         gain = weight * norm_a**2  # c ||a||^2
+
         # Lagrangian per UAV: max v^H Q v, Q = c a a^H - lam b b^H in the {e1, e2} basis.
         def spent(lam: float) -> np.ndarray:
             q = np.zeros((len(gain), 2, 2), dtype=complex)

@@ -16,11 +16,11 @@ from marl_isac.beamforming.nullspace import project
 
 
 def mrt_directions(csi: SlotCSI) -> np.ndarray:
-    """Unit MRT directions (K, L): the null-space projection of sum_t alpha_us[k,t] a_t(theta_us,kt), normalised.
+    """Unit MRT directions (K, L): the null-space projection of sum_t |alpha_us[k,t]| a_t(theta_us,kt), normalised.
 
     For one target this is the paper's P a_t(theta_us) / ||P a_t(theta_us)||; zero where the projection vanishes.
     """
-    steer = np.einsum("kt,ktl->kl", csi.alpha_us, csi.a_target)
+    steer = np.einsum("kt,ktl->kl", np.abs(csi.alpha_us), csi.a_target)
     d = project(csi.a_bs, steer)
     norm = np.linalg.norm(d, axis=-1, keepdims=True)
     # vanishing relative to the steering vector itself (the target seen along the BS direction): no direction

@@ -41,22 +41,29 @@ import cvxpy as cp
 import numpy as np
 
 from marl_isac.beamforming.base import (
+    CRB_OBJECTIVES,
     STATUS_FALLBACK,
     STATUS_INFEASIBLE,
     STATUS_OK,
     STATUS_SILENT,
     BeamformerResult,
     SlotCSI,
+    aggregate,
+    crb_objective,
     silent,
 )
+from marl_isac.beamforming.crb_fast import CRBFastBeamformer, refine_beams
 from marl_isac.beamforming.exact import ExactBeamformer
 from marl_isac.beamforming.mrt import MRTBeamformer
 from marl_isac.beamforming.nullspace import nullspace_projector, project
+from marl_isac.beamforming.reduced import reduce_slots
+from marl_isac.physics.crb import crb_and_gradient_reduced, crb_reduced
 
 _RANK_ONE_TOL = 1e-6  # lambda_2 < tol * lambda_1: P W P is numerically rank one
 _SLACK = 1e-11  # polished beam: interference <= I_c + _SLACK (I_c + sigma^2), i.e. SINR >= gamma (1 - _SLACK)
 _TINY = 1e-12
 _BUDGET_FLOOR = 1e-12  # preconditioner: I_c counted as at least this fraction of its MRT-scale interference
+_N_REFINE_STARTS = 4  # recovered candidates the local refinement of the CRB objective starts from
 
 
 @dataclass
@@ -103,7 +110,7 @@ def scale_to_boundary(csi: SlotCSI, w: np.ndarray, budget: np.ndarray | None = N
     power = np.sum(np.abs(w) ** 2, axis=-1)  # (..., K)
     interf = np.sum(np.abs(np.einsum("kcl,...kl->...kc", csi.h_uc, w)) ** 2, axis=-2)  # (..., C)
     gain = np.abs(np.einsum("ktl,...kl->...kt", np.conj(csi.a_target), w)) ** 2
-    value = np.sum(csi.alpha_us**2 * gain, axis=(-2, -1))
+    value = np.sum(np.abs(csi.alpha_us) ** 2 * gain, axis=(-2, -1))
     with np.errstate(divide="ignore", invalid="ignore"):
         by_power = np.where(power > 0, csi.p_max / power, np.inf)
         by_sinr = np.where(interf > 0, np.clip(budget, 0.0, None) / interf, np.inf)
@@ -135,85 +142,238 @@ def polish(csi: SlotCSI, w: np.ndarray) -> np.ndarray:
     return w
 
 
-class SDRBeamformer:
-    """Algorithm 1 (SDR (14) + rank-one recovery) for K UAVs, T targets and C CUs jointly.
+def _weights(kind: str, n_targets: int) -> np.ndarray:
+    """Weights of the per-target CRBs in a smooth aggregate (mean: 1/T, sum: 1)."""
+    return np.full(n_targets, 1.0 / n_targets) if kind == "mean" else np.ones(n_targets)
 
-    ``n_randomizations`` is N_gr of Algorithm 1, ``seed`` seeds the instance's Gaussian-randomisation generator,
-    ``solver`` the cvxpy solver (Clarabel by default). Problems are compiled once per shape (K, T, C, L) and cached.
-    ``refine``: finish with a local ascent of the QCQP (13) from the recovered beam (:func:`_local_refine`); an
-    interior-point solution sits ~1e-9 inside the PSD cone, which costs up to ~1e-3 of the objective when a CU's
-    budget is a small fraction of the interference MRT would cause, and the refinement removes that loss.
+
+def _segment_search(
+    gram: np.ndarray, phi: np.ndarray, noise: float, z0: np.ndarray, z1: np.ndarray, kind: str
+) -> tuple[float, float]:
+    """argmin over tau in [0, 1] of the CRB objective at (1 - tau) Z0 + tau Z1: a 65-point grid, then a 65-point grid
+    around its best point (resolution ~2e-4 of the segment). Returns (tau, value)."""
+    lo, hi = 0.0, 1.0
+    best_tau, best_f = 0.0, np.inf
+    for _ in range(2):
+        taus = np.linspace(lo, hi, 65)
+        zs = (1.0 - taus)[:, None, None] * z0 + taus[:, None, None] * z1
+        vals = aggregate(crb_reduced(gram, phi, zs, noise), kind)
+        i = int(np.argmin(vals))
+        if vals[i] < best_f:
+            best_tau, best_f = float(taus[i]), float(vals[i])
+        width = (hi - lo) / 64
+        lo, hi = max(0.0, taus[i] - width), min(1.0, taus[i] + width)
+    return best_tau, best_f
+
+
+def scale_into(csi: SlotCSI, w: np.ndarray, budget: np.ndarray | None = None) -> np.ndarray:
+    """Candidates w (..., K, L) pulled into the feasible set: every UAV scaled down to ||w_k||^2 <= P_um,k (12d),
+    then all UAVs of a candidate by one factor to meet every CU's budget (12b)."""
+    if budget is None:
+        budget = csi.interference_budget()
+    power = np.sum(np.abs(w) ** 2, axis=-1)
+    w = w * np.sqrt(np.minimum(1.0, csi.p_max / np.maximum(power, 1e-300)))[..., None]
+    interf = np.sum(np.abs(np.einsum("kcl,...kl->...kc", csi.h_uc, w)) ** 2, axis=-2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.where(interf > 0, np.clip(budget, 0.0, None) / interf, np.inf)
+    s = np.minimum(1.0, np.min(ratio, axis=-1, initial=np.inf))
+    return w * np.sqrt(s)[..., None, None]
+
+
+@dataclass
+class _CompiledEpigraph:
+    """The epigraph SDP of the linearised max-CRB problem: min s s.t. off_t + sum_k Tr(G_tk V_k) <= s, (14b)-(14d)."""
+
+    problem: cp.Problem
+    w: list[cp.Variable]
+    g: list[list[cp.Parameter]]  # T x K Hermitian (d, d)
+    off: list[cp.Parameter]  # T scalars
+    b: list[list[cp.Parameter]]
+    c: list[cp.Parameter]
+    budget: cp.Parameter
+
+
+def _build_epigraph(n_uavs: int, n_targets: int, n_cus: int, dim: int) -> _CompiledEpigraph:
+    """The DPP epigraph problem for one shape (same preconditioned constraints as :func:`_build`)."""
+    w = [cp.Variable((dim, dim), hermitian=True, name=f"W{k}") for k in range(n_uavs)]
+    c = [cp.Parameter((dim, dim), hermitian=True, name=f"C{k}") for k in range(n_uavs)]
+    b = [[cp.Parameter((dim, dim), hermitian=True, name=f"B{k}_{j}") for k in range(n_uavs)] for j in range(n_cus)]
+    g = [[cp.Parameter((dim, dim), hermitian=True, name=f"G{t}_{k}") for k in range(n_uavs)] for t in range(n_targets)]
+    off = [cp.Parameter(name=f"off{t}") for t in range(n_targets)]
+    budget = cp.Parameter(n_cus, nonneg=True, name="budget")
+    s = cp.Variable(name="s")
+    cons = [wk >> 0 for wk in w]
+    cons += [cp.real(cp.trace(c[k] @ w[k])) <= 1.0 for k in range(n_uavs)]
+    cons += [sum(cp.real(cp.trace(b[j][k] @ w[k])) for k in range(n_uavs)) <= budget[j] for j in range(n_cus)]
+    cons += [off[t] + sum(cp.real(cp.trace(g[t][k] @ w[k])) for k in range(n_uavs)) <= s for t in range(n_targets)]
+    problem = cp.Problem(cp.Minimize(s), cons)
+    if not problem.is_dpp():  # pragma: no cover - a programming error, not a data condition
+        raise RuntimeError("the epigraph SDP is not DPP; re-solves would recompile")
+    return _CompiledEpigraph(problem, w, g, off, b, c, budget)
+
+
+@dataclass
+class _Prepared:
+    """One slot's preconditioned SDP data (module docstring): W_k = T_k V_k T_k^H in watts, V_k the SDP variable."""
+
+    proj: np.ndarray  # (K, L, L) null-space projectors
+    t: np.ndarray  # (K, L, d): T_k = Q_k M_k^-1/2
+    m_isqrt: np.ndarray  # (K, d, d)
+    c_mat: np.ndarray  # (K, d, d)
+    b_mat: np.ndarray  # (K, C, d, d)
+    budget_scaled: np.ndarray  # (C,)
+    p_max: np.ndarray  # (K,)
+    active: np.ndarray  # (K,) bool
+    status: np.ndarray  # (K,) object
+
+
+class SDRBeamformer:
+    """Algorithm 1 (SDR (14) + rank-one recovery) for K UAVs, T targets and C CUs jointly, and its sequential convex
+    approximation (SCA) for the CRB objectives.
+
+    ``objective``: "mean" | "max" | "sum" over the targets' per-target CRBs (default "mean"), or "surrogate": the
+    summed illumination sum_kt |alpha_us,kt|^2 |a_kt^H w_k|^2 of Algorithm 1 (the old objective for T >= 2). For one
+    target every objective is the surrogate (the CRB (6) decreases in zeta): one SDP, as in the paper.
+
+    For T >= 2 the CRB objective Phi(Z) is a function of the UAV echo covariance Z = sum_k c_k c_k^H, which is linear
+    in the lifted W_k = w_k w_k^H; Phi is neither convex nor concave in Z (checked numerically: midpoint tests fail
+    both ways on the feasible set), so there is no convex program for it. The SCA used here is conditional gradient
+    (Frank-Wolfe) on the lifted problem: at the lifted iterate W, G = dPhi/dZ (T x T Hermitian, analytic); the
+    linearised problem min sum_k Tr(G c_k c_k^H) = sum_k Tr(R_k W_k) under (12b)-(12d) is exactly the SDR (14) with
+    another objective matrix (for "max": its epigraph, min s s.t. CRB_t + Tr(G_t dZ) <= s); an exact line search on
+    Phi along the segment to the SDP's solution gives the next W. Starting from the surrogate's SDR solution, this
+    decreases Phi monotonically and converges to a stationary point of the relaxed (lifted) problem; it stops when the
+    linearised gap Tr(G (Z - Z_lmo)) falls below ``tol`` Phi. The lifted iterate mixes several SDP solutions, so it
+    is rarely rank one: the beams are recovered from its principal eigenvectors, from the last SDP's solution (rank
+    one for C <= 2 by the rank bound of separable SDPs) and from ``n_randomizations`` Gaussian randomisations, each
+    scaled into the feasible set (every UAV to its power, then all to the CUs' budgets), the best by Phi kept; with
+    ``refine`` a local SQP on the exact objective (that of ``crb_fast``) starts from it. Guarantee: a feasible beam
+    never worse than the recovered candidates, a first-order stationary point of the rank-one problem when the
+    refinement converges; global optimality is not guaranteed (the problem is non-convex), the tests measure it.
+
+    ``basis``: the SDP variables live in an orthonormal basis of range(P_k) ("full", dimension L - 1: Algorithm 1
+    as printed) or of span{P_k a_kt, P_k H_uc,kc^H} ("reduced", dimension <= T + C; exact, since an optimum lies in
+    it, and far cheaper: an L = 32 full-basis SDP takes tens of seconds); "auto" = "full" for the surrogate,
+    "reduced" for the CRB objectives. ``n_randomizations`` is N_gr, ``seed`` seeds the randomisation generator,
+    ``solver`` the cvxpy solver (Clarabel). Problems are compiled once per shape and cached (DPP).
+    ``refine`` (surrogate): a local ascent of the QCQP (13) from the recovered beam (:func:`_local_refine`).
     """
 
     name = "sdr"
 
     def __init__(
-        self, n_randomizations: int = 100, seed: int = 0, solver: str = "CLARABEL", refine: bool = True
+        self,
+        n_randomizations: int = 100,
+        seed: int = 0,
+        solver: str = "CLARABEL",
+        refine: bool = True,
+        objective: str = "mean",
+        basis: str = "auto",
+        max_iter: int = 60,
+        tol: float = 1e-7,
     ) -> None:
         if n_randomizations < 0:
             raise ValueError(f"n_randomizations = {n_randomizations}: must be >= 0")
+        if objective not in (*CRB_OBJECTIVES, "surrogate"):
+            raise ValueError(
+                f"objective = {objective!r}: unknown, must be one of {', '.join((*CRB_OBJECTIVES, 'surrogate'))}"
+            )
+        if basis not in ("auto", "full", "reduced"):
+            raise ValueError(f"basis = {basis!r}: unknown, must be one of auto, full, reduced")
+        if max_iter < 1:
+            raise ValueError(f"max_iter = {max_iter}: must be >= 1")
         self.n_randomizations = int(n_randomizations)
         self.solver = solver
         self.refine = refine
+        self.objective = objective
+        self.basis = basis
+        self.max_iter = int(max_iter)
+        self.tol = float(tol)
+        self.seed = int(seed)
         self.rng = np.random.default_rng(seed)
         self._cache: dict[tuple[int, int, int, int], _Compiled] = {}
+        self._cache_epi: dict[tuple[int, int, int, int], _CompiledEpigraph] = {}
         self._exact = ExactBeamformer()
         self._mrt = MRTBeamformer()
         self.last_rank_one: bool | None = None  # diagnostics of the last solve
+        self.last_iterations: int = 0  # SCA iterations (SDP solves after the first) of the last CRB solve
 
-    def compiled(self, n_uavs: int, n_targets: int, n_cus: int, n_ant: int) -> _Compiled:
-        """The cached cvxpy problem for this shape (built on first use)."""
-        key = (n_uavs, n_targets, n_cus, n_ant)
+    def compiled(self, n_uavs: int, n_targets: int, n_cus: int, n_ant: int, dim: int | None = None) -> _Compiled:
+        """The cached cvxpy problem for this shape (built on first use); ``dim`` the basis size (L - 1 if None)."""
+        dim = n_ant - 1 if dim is None else dim
+        key = (n_uavs, n_targets, n_cus, dim)
         if key not in self._cache:
-            self._cache[key] = _build(n_uavs, n_cus, n_ant - 1)  # variables live in range(P_k), dimension L - 1
+            self._cache[key] = _build(n_uavs, n_cus, dim)
         return self._cache[key]
 
+    def _basis_kind(self, crb: bool) -> str:
+        if self.basis != "auto":
+            return self.basis
+        return "reduced" if crb else "full"
+
     def __call__(self, csi: SlotCSI, power: np.ndarray | None = None) -> BeamformerResult:
-        """Solve (14) for this slot and recover a feasible rank-one beam per UAV; ``power`` is ignored."""
+        """Beams for this slot (module and class docstrings); ``power`` is ignored."""
         budget = csi.interference_budget()
         if np.any(budget < 0):
             return silent(csi, STATUS_INFEASIBLE)
-        n_uavs, n_ant = csi.n_uavs, csi.n_antennas
+        crb = self.objective != "surrogate" and csi.n_targets > 1
+        if crb and csi.sensing is None:
+            raise ValueError(
+                f"SlotCSI.sensing = None: beamformer 'sdr' with objective {self.objective!r} and T = "
+                f"{csi.n_targets} needs the BS side of the slot (SensingCSI); objective 'surrogate' does not"
+            )
+        prep = self._prepare(csi, budget, self._basis_kind(crb))
+        if prep is None:
+            return silent(csi, STATUS_SILENT)
+        if not crb:
+            return self._surrogate(csi, budget, prep)
+        return self._sca(csi, budget, prep)
+
+    # ------------------------------------------------------------------------------------------------ SDP data
+    def _prepare(self, csi: SlotCSI, budget: np.ndarray, basis_kind: str) -> _Prepared | None:
+        """Preconditioned data of (14) (module docstring); None when no UAV can reach any target."""
+        n_uavs = csi.n_uavs
         proj = nullspace_projector(csi.a_bs)  # (K, L, L), eq. (9)
         a_p = project(csi.a_bs, csi.a_target)  # (K, T, L): P a_t(theta_us)
         b_p = project(csi.a_bs, np.conj(csi.h_uc))  # (K, C, L): P H_uc^H
         p_max = np.asarray(csi.p_max, dtype=float)
-        weight = csi.alpha_us**2 * np.sum(np.abs(a_p) ** 2, axis=-1)  # (K, T)
+        weight = np.abs(csi.alpha_us) ** 2 * np.sum(np.abs(a_p) ** 2, axis=-1)  # (K, T)
         reach = np.sum(weight, axis=-1) * p_max  # (K,) best objective of each UAV alone
         top = float(np.max(reach, initial=0.0))
         active = reach > _TINY * top if top > 0 else np.zeros(n_uavs, dtype=bool)
         if not np.any(active):
-            return silent(csi, STATUS_SILENT)
+            return None
         status = np.where(active, STATUS_OK, STATUS_SILENT).astype(object)
-
-        # preconditioned data (module docstring): W_k = T_k Z_k T_k^H, T_k = Q_k M_k^-1/2 with Q_k a basis of range(P_k)
         spread = np.sum(np.sum(np.abs(b_p) ** 2, axis=-1) * p_max[:, None], axis=0)  # (C,) MRT-scale interference
         scale = np.maximum(budget, _BUDGET_FLOOR * spread)
         scale = np.where(scale > 0, scale, 1.0)
-        basis = np.linalg.eigh(proj)[1][:, :, 1:]  # (K, L, L-1): P_k has eigenvalues 0, 1, ..., 1
-        qa = np.einsum("klr,ktl->ktr", np.conj(basis), a_p)  # Q^H P a_kt
+        if basis_kind == "full":
+            basis = np.linalg.eigh(proj)[1][:, :, 1:]  # (K, L, L-1): P_k has eigenvalues 0, 1, ..., 1
+        else:
+            basis = np.swapaxes(reduce_slots(csi).basis[0], -1, -2)  # (K, L, T + C), zero columns where degenerate
+        dim = basis.shape[-1]
         qb = np.einsum("klr,kcl->kcr", np.conj(basis), b_p)  # Q^H P H_uc,kc^H
-        eye = np.eye(n_ant - 1)
-        m = eye / np.where(p_max > 0, p_max, 1.0)[:, None, None]
+        m = np.eye(dim) / np.where(p_max > 0, p_max, 1.0)[:, None, None]
         m = m + np.einsum(
             "kcr,kcs->krs", qb / np.sqrt(scale)[None, :, None], np.conj(qb) / np.sqrt(scale)[None, :, None]
         )
         m_val, m_vec = np.linalg.eigh(m)
         m_isqrt = np.einsum("krs,ks,kqs->krq", m_vec, 1.0 / np.sqrt(m_val), np.conj(m_vec))  # M_k^-1/2
-        ta = np.einsum("krs,kts->ktr", m_isqrt, qa)  # T^H P a (M^-1/2 is Hermitian)
         tb = np.einsum("krs,kcs->kcr", m_isqrt, qb)  # T^H P H_uc^H
-        a_mat = np.einsum("kt,ktr,kts->krs", csi.alpha_us**2, ta, np.conj(ta))
-        a_mat /= float(np.max(np.trace(a_mat, axis1=-2, axis2=-1).real))
         c_mat = (m_isqrt @ m_isqrt) / np.where(p_max > 0, p_max, 1.0)[:, None, None]
         b_mat = np.einsum("kcr,kcs->kcrs", tb, np.conj(tb)) / scale[None, :, None, None]
-        prob = self.compiled(n_uavs, csi.n_targets, csi.n_cus, n_ant)
-        for k in range(n_uavs):
-            prob.a[k].value = _hermitian(a_mat[k])
-            prob.c[k].value = _hermitian(c_mat[k])
-            for j in range(csi.n_cus):
-                prob.b[j][k].value = _hermitian(b_mat[k, j])
-        prob.budget.value = np.clip(budget / scale, 0.0, None)
+        t = np.einsum("klr,krs->kls", basis, m_isqrt)  # (K, L, d)
+        return _Prepared(proj, t, m_isqrt, c_mat, b_mat, np.clip(budget / scale, 0.0, None), p_max, active, status)
 
+    def _load(self, prob: _Compiled | _CompiledEpigraph, prep: _Prepared) -> None:
+        for k in range(prep.c_mat.shape[0]):
+            prob.c[k].value = _hermitian(prep.c_mat[k])
+            for j in range(prep.b_mat.shape[1]):
+                prob.b[j][k].value = _hermitian(prep.b_mat[k, j])
+        prob.budget.value = prep.budget_scaled
+
+    def _run(self, prob: _Compiled | _CompiledEpigraph, prep: _Prepared) -> tuple[np.ndarray | None, str]:
+        """Solve the loaded problem; the lifted W_k / P_um,k (K, L, L), or None and the reason."""
         try:
             with warnings.catch_warnings():  # "solution may be inaccurate": recovery, refinement and polish handle it
                 warnings.filterwarnings("ignore", message="Solution may be inaccurate", category=UserWarning)
@@ -225,14 +385,23 @@ class SDRBeamformer:
         except (cp.SolverError, ValueError, ArithmeticError) as err:
             ok, why = False, f"{type(err).__name__}: {err}"
         if not ok or any(wk.value is None for wk in prob.w):
-            return self._fallback(csi, why)
+            return None, why
+        z = np.stack([np.asarray(wk.value, dtype=complex) for wk in prob.w])  # (K, d, d)
+        x = (
+            np.einsum("klr,krs,kms->klm", prep.t, z, np.conj(prep.t))
+            / np.where(prep.p_max > 0, prep.p_max, 1.0)[:, None, None]
+        )
+        return x, why
 
-        z = np.stack([np.asarray(wk.value, dtype=complex) for wk in prob.w])  # (K, L-1, L-1)
-        t = np.einsum("klr,krs->kls", basis, m_isqrt)  # (K, L, L-1)
-        x = np.einsum("klr,krs,kms->klm", t, z, np.conj(t)) / np.where(p_max > 0, p_max, 1.0)[:, None, None]
-        w = self._recover(csi, proj, x, p_max, budget)
-        w[~active] = 0.0
-        return BeamformerResult(polish(csi, w), status)
+    # ------------------------------------------------------------------------------------------------ surrogate
+    def _surrogate(self, csi: SlotCSI, budget: np.ndarray, prep: _Prepared) -> BeamformerResult:
+        """Algorithm 1: the SDR (14) of the summed illumination, rank-one recovery, refinement, polish."""
+        x, why = self._solve_surrogate(csi, prep)
+        if x is None:
+            return self._fallback(csi, why)
+        w = self._recover(csi, prep.proj, x, prep.p_max, budget)
+        w[~prep.active] = 0.0
+        return BeamformerResult(polish(csi, w), prep.status)
 
     def _recover(
         self, csi: SlotCSI, proj: np.ndarray, x: np.ndarray, p_max: np.ndarray, budget: np.ndarray
@@ -261,13 +430,154 @@ class SDRBeamformer:
             w = _local_refine(csi, w, budget)
         return w
 
+    def _solve_surrogate(
+        self, csi: SlotCSI, prep: _Prepared, weight: np.ndarray | None = None
+    ) -> tuple[np.ndarray | None, str]:
+        """The SDR (14) of sum_kt weight_kt |a_kt^H w_k|^2 (weight (K, T), default |alpha_us|^2: Algorithm 1)."""
+        a_p = project(csi.a_bs, csi.a_target)
+        ta = np.einsum("klr,ktl->ktr", np.conj(prep.t), a_p)  # T^H P a
+        weight = np.abs(csi.alpha_us) ** 2 if weight is None else weight
+        a_mat = np.einsum("kt,ktr,kts->krs", weight, ta, np.conj(ta))
+        a_mat /= max(float(np.max(np.trace(a_mat, axis1=-2, axis2=-1).real)), 1e-300)
+        prob = self.compiled(csi.n_uavs, csi.n_targets, csi.n_cus, csi.n_antennas, prep.t.shape[-1])
+        self._load(prob, prep)
+        for k in range(csi.n_uavs):
+            prob.a[k].value = _hermitian(a_mat[k])
+        return self._run(prob, prep)
+
+    # ------------------------------------------------------------------------------------------------ CRB (SCA)
+    def _sca(self, csi: SlotCSI, budget: np.ndarray, prep: _Prepared) -> BeamformerResult:
+        """Frank-Wolfe SCA on the lifted CRB problem from T + 1 starts (class docstring), rank-one recovery,
+        refinement, polish."""
+        kind = self.objective
+        w2 = np.abs(csi.alpha_us) ** 2
+        weights = [w2] + [w2 * (np.arange(csi.n_targets) == t) for t in range(csi.n_targets)]
+        cands = []
+        self.last_iterations = 0
+        for weight in weights:
+            x0, why = self._solve_surrogate(csi, prep, weight)
+            if x0 is None:
+                return self._fallback(csi, why)
+            lifted, last_lmo = self._frank_wolfe(csi, prep, x0 * prep.p_max[:, None, None], kind)
+            cands.append(self._recover_crb(csi, prep, lifted, last_lmo, budget, kind))
+        cands = np.concatenate(cands, axis=0)
+        values = np.atleast_1d(crb_objective(csi, cands, kind))
+        cands = cands[np.argsort(values)[:_N_REFINE_STARTS]]
+        w = cands[0]
+        if self.refine:
+            w = refine_beams(csi, cands, kind, seed=self.seed)
+        w[~prep.active] = 0.0
+        return BeamformerResult(polish(csi, w), prep.status)
+
+    def _frank_wolfe(
+        self, csi: SlotCSI, prep: _Prepared, lifted: np.ndarray, kind: str
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Conditional gradient on the lifted problem from W (K, L, L) in watts: linearised SDP, exact segment search,
+        until the linearised gap is below ``tol`` Phi; returns (final lifted W, last SDP solution), both in watts."""
+        gram, phi = csi.sensing.echo_model
+        noise = csi.sensing.noise
+        p_max = prep.p_max
+        ca = np.conj(csi.a_target) * csi.alpha_us[..., None]  # (K, T, L): c_kt = ca_kt . w_k
+
+        def echo(w_lift: np.ndarray) -> np.ndarray:
+            return np.einsum("ktl,klm,ksm->ts", ca, w_lift, np.conj(ca))  # Z = sum_k C_k W_k C_k^H
+
+        last_lmo = lifted
+        for _ in range(self.max_iter):
+            z_cur = echo(lifted)
+            crb, grad = crb_and_gradient_reduced(gram, phi, z_cur, noise)
+            f_cur = float(aggregate(crb, kind))
+            x_lmo, _ = self._lmo(csi, prep, crb / f_cur, grad / f_cur, z_cur, kind)
+            if x_lmo is None:
+                break  # the solver failed mid-way: keep what we have (feasible), recovery follows
+            self.last_iterations += 1
+            w_lmo = x_lmo * p_max[:, None, None]
+            z_lmo = echo(w_lmo)
+            last_lmo = w_lmo
+            if kind == "max":
+                model = np.max(crb + np.real(np.einsum("tab,ba->t", grad, z_lmo - z_cur)))
+                gap = (f_cur - model) / f_cur
+            else:
+                g_agg = np.einsum("t,tab->ab", _weights(kind, csi.n_targets), grad)
+                gap = float(np.real(np.trace(g_agg @ (z_cur - z_lmo)))) / f_cur
+            if gap <= self.tol:
+                break
+            tau, f_new = _segment_search(gram, phi, noise, z_cur, z_lmo, kind)
+            if f_new >= f_cur * (1.0 - 1e-12):
+                break
+            lifted = (1.0 - tau) * lifted + tau * w_lmo
+        return lifted, last_lmo
+
+    def _lmo(
+        self, csi: SlotCSI, prep: _Prepared, crb: np.ndarray, grad: np.ndarray, z_cur: np.ndarray, kind: str
+    ) -> tuple[np.ndarray | None, str]:
+        """The linearised problem at Z (normalised CRBs and gradients): an SDP (14) with objective
+        max -sum_k Tr(R_k W_k) (mean, sum) or the epigraph min s, CRB_t + Tr(G_t (Z(W) - Z)) <= s (max)."""
+        # c_k = C_k w_k with C_k = diag(alpha_us,k) A_k^H, and W_k = T_k V_k T_k^H (V_k the SDP variable, watts):
+        # Tr(R_k W_k) = Tr((C_k T_k)^H G (C_k T_k) V_k)
+        ca = np.conj(csi.a_target) * csi.alpha_us[..., None]  # (K, T, L)
+        ct = np.einsum("ktl,klr->ktr", ca, prep.t)  # (K, T, d)
+        if kind != "max":
+            g_agg = np.einsum("t,tab->ab", _weights(kind, csi.n_targets), grad)
+            obj = -np.einsum("ktr,ts,ksu->kru", np.conj(ct), g_agg, ct)
+            obj = obj / max(float(np.max(np.abs(obj))), 1e-300)
+            prob = self.compiled(csi.n_uavs, csi.n_targets, csi.n_cus, csi.n_antennas, prep.t.shape[-1])
+            self._load(prob, prep)
+            for k in range(csi.n_uavs):
+                prob.a[k].value = _hermitian(obj[k])
+            return self._run(prob, prep)
+        r_t = np.einsum("ktr,jts,ksu->jkru", np.conj(ct), grad, ct)  # (T, K, d, d)
+        offset = crb - np.real(np.einsum("jab,ba->j", grad, z_cur))  # CRB_t - Tr(G_t Z)
+        prob = self._epigraph(csi.n_uavs, csi.n_targets, csi.n_cus, prep.t.shape[-1])
+        self._load(prob, prep)
+        for j in range(csi.n_targets):
+            prob.off[j].value = float(offset[j])
+            for k in range(csi.n_uavs):
+                prob.g[j][k].value = _hermitian(r_t[j, k])
+        return self._run(prob, prep)
+
+    def _epigraph(self, n_uavs: int, n_targets: int, n_cus: int, dim: int) -> _CompiledEpigraph:
+        key = (n_uavs, n_targets, n_cus, dim)
+        if key not in self._cache_epi:
+            self._cache_epi[key] = _build_epigraph(n_uavs, n_targets, n_cus, dim)
+        return self._cache_epi[key]
+
+    def _recover_crb(
+        self, csi: SlotCSI, prep: _Prepared, lifted: np.ndarray, last_lmo: np.ndarray, budget: np.ndarray, kind: str
+    ) -> np.ndarray:
+        """Rank-one candidates from the lifted iterate and the last SDP solution (principal eigenvectors) and
+        Gaussian randomisations, each scaled into the feasible set; the best few (S, K, L) by the CRB objective."""
+        cands = []
+        eig = []
+        for mat in (lifted, last_lmo):
+            pmp = prep.proj @ mat @ prep.proj
+            pmp = 0.5 * (pmp + np.conj(np.swapaxes(pmp, -1, -2)))
+            lam, vec = np.linalg.eigh(pmp)
+            lam = np.clip(lam, 0.0, None)
+            cands.append(np.sqrt(lam[:, -1])[:, None] * vec[:, :, -1])
+            eig.append((lam, vec))
+        lam, vec = eig[0]
+        self.last_rank_one = bool(np.all(lam[:, -2] <= _RANK_ONE_TOL * lam[:, -1])) if lam.shape[-1] > 1 else True
+        cand = np.stack(cands)
+        if not self.last_rank_one and self.n_randomizations > 0:
+            n, (k, ll) = self.n_randomizations, cands[0].shape
+            v = (self.rng.standard_normal((n, k, ll)) + 1j * self.rng.standard_normal((n, k, ll))) / np.sqrt(2.0)
+            rand = project(csi.a_bs[None], np.einsum("klm,km,nkm->nkl", vec, np.sqrt(lam), v))
+            cand = np.concatenate([cand, rand], axis=0)
+        cand = scale_into(csi, cand, budget)
+        values = np.atleast_1d(crb_objective(csi, cand, kind))
+        return cand[np.argsort(values)[:_N_REFINE_STARTS]]
+
     def _fallback(self, csi: SlotCSI, why: str) -> BeamformerResult:
-        """The solver failed: the closed form where it applies (T = 1, C = 1), else MRT at the largest safe power."""
+        """The solver failed: the closed form where it applies (T = 1, C = 1), else for the CRB objectives the
+        solver-free ``crb_fast``, else MRT at the largest safe power; always with a RuntimeWarning."""
         warnings.warn(
             f"SDR beamformer: solver {self.solver} failed ({why}); falling back", RuntimeWarning, stacklevel=3
         )
         if csi.n_targets == 1 and csi.n_cus == 1:
             w = self._exact(csi).w
+        elif self.objective != "surrogate" and csi.n_targets > 1:
+            w = CRBFastBeamformer(self.objective, seed=self.seed)(csi).w
         else:
             w = self._mrt(csi).w
         return BeamformerResult(polish(csi, w), np.full(csi.n_uavs, STATUS_FALLBACK, dtype=object))
@@ -298,7 +608,9 @@ def _refine_powers(csi: SlotCSI, w: np.ndarray, budget: np.ndarray) -> np.ndarra
         return w
     d[use] /= norm[use, None]
     d[~use] = 0.0
-    gain = p_max * np.sum(csi.alpha_us**2 * np.abs(np.einsum("ktl,kl->kt", np.conj(csi.a_target), d)) ** 2, -1)
+    gain = p_max * np.sum(
+        np.abs(csi.alpha_us) ** 2 * np.abs(np.einsum("ktl,kl->kt", np.conj(csi.a_target), d)) ** 2, -1
+    )
     interf = p_max * np.abs(np.einsum("kcl,kl->ck", csi.h_uc, d)) ** 2  # (C, K): at full power
     g_scale = float(np.max(gain[use]))
     if g_scale <= 0:
@@ -331,7 +643,7 @@ def _local_refine(csi: SlotCSI, w: np.ndarray, budget: np.ndarray) -> np.ndarray
     from scipy.optimize import minimize
 
     p_max = np.asarray(csi.p_max, dtype=float)
-    a_p = project(csi.a_bs, csi.a_target) * csi.alpha_us[..., None]  # (K, T, L), weights folded in
+    a_p = project(csi.a_bs, csi.a_target) * np.abs(csi.alpha_us)[..., None]  # (K, T, L), weights folded in
     b_p = project(csi.a_bs, np.conj(csi.h_uc))  # (K, C, L)
     w = _revive(w, a_p, b_p, p_max)
     s2, value = scale_to_boundary(csi, w[None], budget)  # start on the feasible boundary, never outside it
