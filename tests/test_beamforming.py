@@ -514,7 +514,7 @@ def test_mrt_power_uses_agent_power() -> None:
 
 
 def test_factory_kinds_and_names() -> None:
-    assert BEAMFORMER_KINDS == ("exact", "sdr", "mrt", "mrt_power", "off")
+    assert BEAMFORMER_KINDS == ("exact", "sdr", "mrt", "mrt_power", "off", "crb_fast")
     for kind in BEAMFORMER_KINDS:
         assert make_beamformer(kind).name == kind
     sdr = make_beamformer("sdr", n_randomizations=7, seed=1)

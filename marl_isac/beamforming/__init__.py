@@ -29,7 +29,7 @@ from marl_isac.beamforming.exact import ExactBeamformer, exact_beams, exact_sing
 from marl_isac.beamforming.mrt import MRTBeamformer, OffBeamformer
 from marl_isac.beamforming.nullspace import nullspace_projector, project
 
-BEAMFORMER_KINDS: tuple[str, ...] = ("exact", "sdr", "crb_fast", "mrt", "mrt_power", "off")
+BEAMFORMER_KINDS: tuple[str, ...] = ("exact", "sdr", "mrt", "mrt_power", "off", "crb_fast")
 
 
 def make_beamformer(kind: str, *, n_randomizations: int = 100, seed: int = 0, objective: str = "mean") -> Beamformer:

@@ -18,6 +18,11 @@ STATUS_SILENT = "silent"  # beamformer off, or no direction in the null space re
 
 #: aggregates of the per-target CRBs a CRB-aware beamformer minimises (all identical for one target)
 CRB_OBJECTIVES: tuple[str, ...] = ("mean", "max", "sum")
+#: the warning of a CRB-aware beamformer given a slot without its BS side (``SlotCSI.sensing = None``, T >= 2)
+NO_SENSING = (
+    "beamformer '{name}' (objective {objective!r}): SlotCSI.sensing = None, so the per-target CRBs cannot be "
+    "evaluated; using the summed illumination (surrogate) objective for such slots"
+)
 
 
 class BeamformerUnsupported(ValueError):

@@ -35,6 +35,7 @@ import numpy as np
 
 from marl_isac.beamforming.base import (
     CRB_OBJECTIVES,
+    NO_SENSING,
     STATUS_FALLBACK,
     STATUS_INFEASIBLE,
     STATUS_OK,
@@ -612,7 +613,8 @@ class CRBFastBeamformer:
     ``objective``: "mean" | "max" | "sum" over the targets' CRBs (one target: the closed form of ``exact`` for one
     CU, the illumination zeta otherwise). ``n_random`` random starts on top of the T + 1 structured ones; ``seed``
     seeds them (per call, so answers are reproducible). A slot may carry leading batch axes (all solved at once);
-    the result then has w (..., K, L) and status (..., K). Statuses: "ok"; "silent" for a UAV that cannot reach
+    the result then has w (..., K, L) and status (..., K). A slot without ``sensing`` gets the summed illumination
+    (one RuntimeWarning per instance). Statuses: "ok"; "silent" for a UAV that cannot reach
     any target; "infeasible" (all UAVs silent) where a CU is below gamma even without AN; "fallback" (MRT at the
     largest safe power, with a RuntimeWarning) where the solve produced non-finite numbers.
     """
@@ -627,6 +629,7 @@ class CRBFastBeamformer:
         self.objective = objective
         self.n_random = int(n_random)
         self.seed = int(seed)
+        self._warned_no_sensing = False
 
     def __call__(self, csi: SlotCSI, power: np.ndarray | None = None) -> BeamformerResult:
         """Beams for this slot (or batch of slots); ``power`` is ignored."""
@@ -660,7 +663,10 @@ class CRBFastBeamformer:
     def _solve(self, csi: SlotCSI, rows: np.ndarray, n_: int) -> tuple[np.ndarray, np.ndarray]:
         t = csi.n_targets
         red = _take(reduce_slots(csi), rows)
-        if t == 1:
+        if t == 1 or csi.sensing is None:
+            if t > 1 and not self._warned_no_sensing:
+                warnings.warn(NO_SENSING.format(name=self.name, objective=self.objective), RuntimeWarning, 3)
+                self._warned_no_sensing = True
             kind, sensing = "illumination", None
         else:
             gram, phi, noise = _flat_sensing(csi, n_)

@@ -42,6 +42,7 @@ import numpy as np
 
 from marl_isac.beamforming.base import (
     CRB_OBJECTIVES,
+    NO_SENSING,
     STATUS_FALLBACK,
     STATUS_INFEASIBLE,
     STATUS_OK,
@@ -233,7 +234,9 @@ class SDRBeamformer:
 
     ``objective``: "mean" | "max" | "sum" over the targets' per-target CRBs (default "mean"), or "surrogate": the
     summed illumination sum_kt |alpha_us,kt|^2 |a_kt^H w_k|^2 of Algorithm 1 (the old objective for T >= 2). For one
-    target every objective is the surrogate (the CRB (6) decreases in zeta): one SDP, as in the paper.
+    target every objective is the surrogate (the CRB (6) decreases in zeta): one SDP, as in the paper. A slot
+    without ``sensing`` (the BS side) cannot be scored by its CRBs: it gets the surrogate, with one RuntimeWarning
+    per beamformer instance.
 
     For T >= 2 the CRB objective Phi(Z) is a function of the UAV echo covariance Z = sum_k c_k c_k^H, which is linear
     in the lifted W_k = w_k w_k^H; Phi is neither convex nor concave in Z (checked numerically: midpoint tests fail
@@ -297,6 +300,7 @@ class SDRBeamformer:
         self._mrt = MRTBeamformer()
         self.last_rank_one: bool | None = None  # diagnostics of the last solve
         self.last_iterations: int = 0  # SCA iterations (SDP solves after the first) of the last CRB solve
+        self._warned_no_sensing = False
 
     def compiled(self, n_uavs: int, n_targets: int, n_cus: int, n_ant: int, dim: int | None = None) -> _Compiled:
         """The cached cvxpy problem for this shape (built on first use); ``dim`` the basis size (L - 1 if None)."""
@@ -318,10 +322,10 @@ class SDRBeamformer:
             return silent(csi, STATUS_INFEASIBLE)
         crb = self.objective != "surrogate" and csi.n_targets > 1
         if crb and csi.sensing is None:
-            raise ValueError(
-                f"SlotCSI.sensing = None: beamformer 'sdr' with objective {self.objective!r} and T = "
-                f"{csi.n_targets} needs the BS side of the slot (SensingCSI); objective 'surrogate' does not"
-            )
+            if not self._warned_no_sensing:
+                warnings.warn(NO_SENSING.format(name="sdr", objective=self.objective), RuntimeWarning, stacklevel=2)
+                self._warned_no_sensing = True
+            crb = False
         prep = self._prepare(csi, budget, self._basis_kind(crb))
         if prep is None:
             return silent(csi, STATUS_SILENT)
