@@ -150,8 +150,8 @@ class _Problem:
         z = self.z_of(x)
         extra = z.ndim - 3
         e = e.reshape(e.shape[:1] + (1,) * extra + e.shape[1:])
-        c = np.einsum("...ktr,...kr->...kt", e, z)
-        return c, np.einsum("...kt,...ks->...ts", c, np.conj(c))
+        c = (e @ z[..., None])[..., 0]
+        return c, np.swapaxes(c, -1, -2) @ np.conj(c)
 
     def crbs(self, x: np.ndarray, rows: np.ndarray | slice = slice(None)) -> np.ndarray:
         """Per-target CRBs (N', ..., T) (for "illumination": minus the summed illumination, (N', ..., 1))."""
@@ -159,7 +159,7 @@ class _Problem:
             z = self.z_of(x)
             e = self.red.e[rows]
             e = e.reshape(e.shape[:1] + (1,) * (z.ndim - 3) + e.shape[1:])
-            c = np.einsum("...ktr,...kr->...kt", e, z)
+            c = (e @ z[..., None])[..., 0]
             return -np.sum(np.abs(c) ** 2, axis=(-2, -1))[..., None]
         _, z = self.echo(x, rows)
         extra = z.ndim - 3
@@ -236,14 +236,15 @@ class _Problem:
             h_z[sel] = _fd_hessian(gram[sel], phi[sel], z[sel], noise[sel], bh)
             memory.store(rows_m[sel], h_z[sel])
         # J = dZ/dx in the basis: xi_j = sum_k 2 Re(c_k^H B_j E_k v_k)
-        u = np.einsum("nkt,jts,nksr->njkr", np.conj(c), bh, e).reshape(n_, t * t, self.m)
+        cb = np.einsum("nkt,jts->njks", np.conj(c), bh)  # c_k^H B_j
+        u = (cb[..., None, :] @ e[:, None])[..., 0, :].reshape(n_, t * t, self.m)  # c_k^H B_j E_k
         jac = np.concatenate([2.0 * u.real, -2.0 * u.imag], axis=-1)  # (N, T^2, 2m)
         grad = np.einsum("ntj,njx->ntx", g_coord, jac)
         m_blk = np.zeros((n_, t, self.m, self.m), dtype=complex)
         for i in range(self.k):
             ei = e[:, i]
             sl = slice(i * self.r, (i + 1) * self.r)
-            m_blk[:, :, sl, sl] = np.einsum("ntr,nqts,nsu->nqru", np.conj(ei), grad_z, ei)
+            m_blk[:, :, sl, sl] = np.conj(np.swapaxes(ei, -1, -2))[:, None] @ grad_z @ ei[:, None]
         hess = np.swapaxes(jac, -1, -2)[:, None] @ h_z @ jac[:, None] + 2.0 * _realblock(m_blk)
         return crb / s, grad / s[..., None], hess / s[..., None, None]
 
@@ -307,7 +308,7 @@ def _pd_inverse(hess: np.ndarray, floor: np.ndarray) -> np.ndarray:
     lam, vec = np.linalg.eigh(hess)
     mag = np.abs(lam)
     mag = np.maximum(mag, floor[:, None] * np.max(mag, axis=-1, keepdims=True) + 1e-300)
-    return np.einsum("nij,nj,nkj->nik", vec, 1.0 / mag, vec)
+    return (vec / mag[:, None, :]) @ np.swapaxes(vec, -1, -2)
 
 
 def _subsets(m: int) -> np.ndarray:
