@@ -350,7 +350,7 @@ def qp_active_set(w_inv: np.ndarray, grad: np.ndarray, a: np.ndarray, g: np.ndar
     return d, nu_b
 
 
-def sqp_solve(prob: _Problem, x0: np.ndarray, tol: float = 1e-12, max_iter: int = 60) -> np.ndarray:
+def sqp_solve(prob: _Problem, x0: np.ndarray, tol: float = 1e-10, max_iter: int = 60) -> np.ndarray:
     """Minimise prob's objective from x0 (N, n) by SQP; returns x (N, n), feasible.
 
     Each iteration: the Hessian of the Lagrangian W = d^2 f + sum_i nu_i d^2 g_i (multipliers of the last QP; for
@@ -404,7 +404,8 @@ def sqp_solve(prob: _Problem, x0: np.ndarray, tol: float = 1e-12, max_iter: int 
         length = np.linalg.norm(d[:, : 2 * prob.m], axis=-1)
         d = d * np.minimum(1.0, 0.5 * radius / np.maximum(length, 1e-300))[:, None]
         slope = np.einsum("nx,nx->n", grad, d)  # < 0 unless converged
-        pick_x, pick_f, step = _line_search(prob, xr, d, slope, f_cur[rows], rows, alphas)
+        act = nu_new[:, :m_q] > 0
+        pick_x, pick_f, step = _line_search(prob, xr, d, slope, f_cur[rows], rows, alphas, act)
         moved = np.isfinite(pick_f) & (slope < 0)
         pick_f = np.where(moved, pick_f, f_cur[rows])
         gain = f_cur[rows] - pick_f
@@ -420,9 +421,29 @@ def sqp_solve(prob: _Problem, x0: np.ndarray, tol: float = 1e-12, max_iter: int 
         x[rows] = new_x
         nu[rows] = nu_new
         scale = np.abs(f_cur[rows])
-        small = (-slope <= tol * scale) | (moved & (gain <= 1e-3 * tol * scale))
+        small = (-slope <= tol * scale) | (moved & (gain <= 1e-4 * tol * scale))
         active[rows[~moved | small]] = False
     return x
+
+
+def _correct(prob: _Problem, y: np.ndarray, act: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """Second-order correction: y (N', S, n) moved back onto the quadratic constraints in ``act`` (N', m_q), the
+    active set of the last QP, by two Gauss-Newton steps delta = -A^T (A A^T)^-1 g_act (A their gradients); then
+    :meth:`_Problem.restore` guarantees feasibility. Without it a step along an active CU constraint followed by a
+    joint down-scaling left every power budget slack, and the iterates zig-zagged (linear convergence)."""
+    if not np.any(act):
+        return prob.restore(y, rows)
+    q = prob.q[rows][:, None]  # (N', 1, m, n, n)
+    on = act[:, None, :]  # (N', 1, m)
+    eye = np.eye(act.shape[-1], dtype=bool)
+    for _ in range(2):
+        qy = np.einsum("nsixy,nsy->nsix", q, y)
+        g = np.where(on, np.einsum("nsix,nsx->nsi", qy, y) - 1.0, 0.0)
+        a = 2.0 * qy * on[..., None]
+        mm = a @ np.swapaxes(a, -1, -2) + np.where(eye & ~on[..., None], 1.0, 0.0)
+        lam = np.linalg.solve(mm + 1e-14 * np.eye(act.shape[-1]), g[..., None])[..., 0]
+        y = y - np.einsum("nsix,nsi->nsx", a, lam)
+    return prob.restore(y, rows)
 
 
 def _line_search(
@@ -433,19 +454,20 @@ def _line_search(
     f0: np.ndarray,
     rows: np.ndarray,
     alphas: np.ndarray,
+    act: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Armijo backtracking along x + alpha d, each trial restored to feasibility; the full step is tried first, the
-    grid ``alphas`` only where it fails. Returns (x_new, f_new (inf where no step passes), alpha)."""
-    n_ = x.shape[0]
+    """Armijo backtracking along x + alpha d, each trial corrected onto the active constraints (:func:`_correct`)
+    and restored to feasibility; the full step is tried first, the grid ``alphas`` only where it fails. Returns
+    (x_new, f_new (inf where no step passes), alpha)."""
     slope = np.minimum(slope, 0.0)
-    full = prob.restore(x + d, rows)
+    full = _correct(prob, (x + d)[:, None, :], act, rows)[:, 0]
     f_full = prob.merit(full, rows)
     ok = np.isfinite(f_full) & (f_full <= f0 + _ARMIJO * slope)
     out_x, out_f, out_a = full, np.where(ok, f_full, np.inf), np.where(ok, 1.0, 0.0)
     bad = np.flatnonzero(~ok)
     if bad.size:
         a = alphas[1:]
-        cand = prob.restore(x[bad, None, :] + a[None, :, None] * d[bad, None, :], rows[bad])
+        cand = _correct(prob, x[bad, None, :] + a[None, :, None] * d[bad, None, :], act[bad], rows[bad])
         f_new = prob.merit(cand, rows[bad])
         good = np.isfinite(f_new) & (f_new <= f0[bad, None] + _ARMIJO * a[None, :] * slope[bad, None])
         first = np.argmax(good, axis=1)
@@ -453,7 +475,6 @@ def _line_search(
         out_x[bad] = cand[np.arange(bad.size), first]
         out_f[bad] = np.where(hit, f_new[np.arange(bad.size), first], np.inf)
         out_a[bad] = np.where(hit, a[first], 0.0)
-    del n_
     return out_x, out_f, out_a
 
 
@@ -491,17 +512,18 @@ def _zero_forcing(red: Reduced, z: np.ndarray) -> np.ndarray:
 
 def start_points(red: Reduced, n_random: int, rng: np.random.Generator) -> np.ndarray:
     """Feasible starts (N, S, K, r) on the boundary: every UAV toward the sum of the targets (maximising
-    sum_t |c_kt|^2 / ||E_k[t]||), every UAV toward each target alone (T starts), and ``n_random`` complex Gaussian
-    directions; each made zero-forcing toward the CUs (:func:`_zero_forcing`) and put at full power (then scaled
-    jointly to the CUs' budgets where zero forcing was impossible). (The first-order best direction at silence is
-    no start: at Z = 0 the CRBs' gradient in Z can be zero or even positive, the gain being second order.)"""
+    sum_t |c_kt|^2 / ||E_k[t]||) and toward each target alone, all made zero-forcing toward the CUs
+    (:func:`_zero_forcing`) and at full power (T + 1 starts; one for T = 1); the sum direction once more without
+    zero forcing, and ``n_random`` complex Gaussian directions, both scaled jointly to the CUs' budgets. (The
+    first-order best direction at silence is no start: at Z = 0 the CRBs' gradient in Z can be zero or even
+    positive, the gain being second order.)"""
     n_, k, t, r = red.shape
     each = np.conj(np.swapaxes(red.e, 1, 2))  # (N, T, K, r): maximises |c_kt|
     norm = np.linalg.norm(each, axis=-1, keepdims=True)
     both = np.sum(each / np.where(norm > 0, norm, 1.0), axis=1, keepdims=True)
     rand = rng.standard_normal((n_, n_random, k, r)) + 1j * rng.standard_normal((n_, n_random, k, r))
-    z = np.concatenate([both, each, rand], axis=1) if t > 1 else np.concatenate([each, rand], axis=1)
-    z = _zero_forcing(red, z)
+    structured = np.concatenate([both, each], axis=1) if t > 1 else each
+    z = np.concatenate([_zero_forcing(red, structured), both, rand], axis=1)
     dead = np.linalg.norm(z, axis=-1, keepdims=True) <= 1e-300
     z = np.where(dead, 1.0 + 0j, z) * red.useful[:, None, :, None]
     return _scale_inside(red, z, margin=1.0)
@@ -516,9 +538,9 @@ def solve_reduced(
     red: Reduced,
     kind: str,
     sensing: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
-    n_random: int = 2,
+    n_random: int = 1,
     seed: int = 0,
-    tol: float = 1e-12,
+    tol: float = 1e-10,
     starts: np.ndarray | None = None,
     default_starts: bool = True,
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -612,7 +634,7 @@ class CRBFastBeamformer:
     """``crb_fast``: the beams of all UAVs minimising the slot's CRB objective (module docstring), numpy only.
 
     ``objective``: "mean" | "max" | "sum" over the targets' CRBs (one target: the closed form of ``exact`` for one
-    CU, the illumination zeta otherwise). ``n_random`` random starts on top of the T + 1 structured ones; ``seed``
+    CU, the illumination zeta otherwise). ``n_random`` random starts on top of the structured ones; ``seed``
     seeds them (per call, so answers are reproducible). A slot may carry leading batch axes (all solved at once);
     the result then has w (..., K, L) and status (..., K). A slot without ``sensing`` gets the summed illumination
     (one RuntimeWarning per instance). Statuses: "ok"; "silent" for a UAV that cannot reach
@@ -622,7 +644,7 @@ class CRBFastBeamformer:
 
     name = "crb_fast"
 
-    def __init__(self, objective: str = "mean", n_random: int = 2, seed: int = 0) -> None:
+    def __init__(self, objective: str = "mean", n_random: int = 1, seed: int = 0) -> None:
         if objective not in CRB_OBJECTIVES:
             raise ValueError(f"objective = {objective!r}: unknown, must be one of {', '.join(CRB_OBJECTIVES)}")
         if n_random < 0:
