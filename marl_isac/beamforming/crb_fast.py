@@ -694,9 +694,14 @@ class CRBFastBeamformer:
         else:
             gram, phi, noise = _flat_sensing(csi, n_)
             kind, sensing = self.objective, (gram[rows], phi[rows], noise[rows])
-        with np.errstate(all="ignore"):
-            z, _ = solve_reduced(red, kind, sensing, n_random=self.n_random, seed=self.seed)
-            w = red.beams(z)
+        why = "non-finite beams"
+        try:
+            with np.errstate(all="ignore"):
+                z, _ = solve_reduced(red, kind, sensing, n_random=self.n_random, seed=self.seed)
+                w = red.beams(z)
+        except np.linalg.LinAlgError as err:
+            why = f"LinAlgError: {err}"
+            w = np.full((rows.size, csi.n_uavs, csi.n_antennas), np.nan, dtype=complex)
         flat = _flatten(csi, n_)
         sub = _rows(flat, rows)
         status = np.where(red.useful, STATUS_OK, STATUS_SILENT).astype(object)
@@ -704,9 +709,7 @@ class CRBFastBeamformer:
         if np.any(bad):
             from marl_isac.beamforming.mrt import MRTBeamformer
 
-            warnings.warn(
-                f"crb_fast: non-finite beams in {int(bad.sum())} slot(s); falling back to MRT", RuntimeWarning, 3
-            )
+            warnings.warn(f"crb_fast: {why} in {int(bad.sum())} slot(s); falling back to MRT", RuntimeWarning, 3)
             mrt = MRTBeamformer()
             for i in np.flatnonzero(bad):
                 w[i] = mrt(_row(flat, rows[i])).w

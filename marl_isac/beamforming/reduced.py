@@ -23,7 +23,7 @@ import numpy as np
 from marl_isac.beamforming.base import SlotCSI
 from marl_isac.beamforming.nullspace import project
 
-_RANK_TOL = 1e-10  # basis vectors below this fraction of the largest Gram eigenvalue are dropped (zero columns)
+_RANK_TOL = 1e-12  # directions below this fraction of the largest Gram eigenvalue (of unit vectors) are dropped
 _ZERO_BUDGET = 1e-12  # I_c below this fraction of the full-power interference: treated as "no interference"
 
 
@@ -76,6 +76,10 @@ def reduce_slots(csi: SlotCSI) -> Reduced:
         coef = np.einsum("nkl,nkil->nki", np.conj(u), stack)
         stack = stack - use[:, :, None, None] * coef[..., None] * u[:, :, None, :]
         b_p = b_p - use[:, :, None, None] * np.einsum("nkl,nkil->nki", np.conj(u), b_p)[..., None] * u[:, :, None, :]
+    # unit vectors first: the CU channels are ~1e-3 of the steering vectors, and a direction of the span that only
+    # a CU channel adds (what a tight SINR budget is about) must not fall under a tolerance set by the targets
+    norms = np.linalg.norm(stack, axis=-1, keepdims=True)
+    stack = stack / np.where(norms > 0, norms, 1.0)
     gram = np.einsum("nkil,nkjl->nkij", np.conj(stack), stack)
     lam, vec = np.linalg.eigh(gram)  # ascending
     top = lam[..., -1:]

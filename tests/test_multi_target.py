@@ -1,0 +1,527 @@
+"""Several targets and CUs: the CRB objective with complex reflection coefficients, its gradient, and the beamformers
+that minimise it (``sdr``'s sequential convex approximation and the batched ``crb_fast``) against a generic
+multi-start optimiser (:mod:`marl_isac.beamforming.reference`), on random slots with the geometry and magnitudes of
+``envs/two_uav_two_target.toml`` (:mod:`marl_isac.beamforming.instances`).
+
+Reference values of the CRB come from an independent model written in this file (mean and covariance of the BS
+echo, eq. (5) summed over targets and UAVs, derivatives by central differences), never from the library's FIM.
+``pytest -m slow`` runs the optimality checks on several hundred more slots and on every objective.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import replace
+
+import cvxpy as cp
+import numpy as np
+import pytest
+
+from marl_isac.beamforming import (
+    STATUS_FALLBACK,
+    STATUS_INFEASIBLE,
+    STATUS_OK,
+    CRBFastBeamformer,
+    ExactBeamformer,
+    SensingCSI,
+    SlotCSI,
+    crb_objective,
+    echo_covariance,
+    interference,
+    make_beamformer,
+    objective,
+    target_crbs,
+)
+from marl_isac.beamforming import crb_fast as crb_fast_module
+from marl_isac.beamforming.instances import random_slot
+from marl_isac.beamforming.reference import multistart_reference
+from marl_isac.beamforming.sdr import SDRBeamformer
+from marl_isac.physics.crb import (
+    bs_echo_model,
+    crb_and_gradient_reduced,
+    crb_closed_form,
+    crb_reduced,
+    crb_slepian_bangs,
+    fisher_information,
+    fisher_information_z,
+)
+
+REL = 1e-9
+
+
+# --------------------------------------------------------------------------------------------- helpers
+
+
+def _ula(u: float, n: int) -> np.ndarray:
+    """a(theta) with entries exp(j pi (i - (n-1)/2) sin theta), i = 0..n-1, from the paper's formula."""
+    return np.array([np.exp(1j * np.pi * (i - (n - 1) / 2.0) * u) for i in range(n)])
+
+
+def _crandn(rng: np.random.Generator, *shape: int) -> np.ndarray:
+    return (rng.standard_normal(shape) + 1j * rng.standard_normal(shape)) / np.sqrt(2.0)
+
+
+def assert_feasible(csi: SlotCSI, w: np.ndarray) -> None:
+    """(12b) every CU's SINR >= gamma (1 - 1e-9), (12c) |a_bs^H w_k| <= 1e-9 sqrt(P_um), (12d) ||w_k||^2 <= P_um."""
+    assert w.shape == (csi.n_uavs, csi.n_antennas)
+    assert np.all(np.isfinite(w))
+    interf = interference(csi, w)
+    budget = csi.interference_budget()
+    assert np.all(interf <= budget + REL * (budget + csi.noise_cu)), (interf, budget)
+    sinr = csi.signal_cu / (csi.noise_cu + interf)
+    assert np.all(sinr >= csi.gamma * (1 - REL)), (sinr, csi.gamma)
+    power = np.sum(np.abs(w) ** 2, axis=-1)
+    assert np.all(power <= csi.p_max * (1 + REL)), (power, csi.p_max)
+    null = np.abs(np.sum(np.conj(csi.a_bs) * w, axis=-1))
+    assert np.all(null <= REL * np.sqrt(csi.p_max)), null
+
+
+def instances(seed: int, n: int, n_ant: tuple[int, ...] = (4, 6, 8)) -> list[SlotCSI]:
+    """n random feasible slots, K in 1..3, T in 2..3, C in 1..2, L from ``n_ant``; every fifth with the CUs' budgets
+    cut to 1e-3 of what they were (the SINR constraint strongly active)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        k, t, c = int(rng.integers(1, 4)), int(rng.integers(2, 4)), int(rng.integers(1, 3))
+        csi = random_slot(rng, k, t, c, int(rng.choice(n_ant)), gamma_db=float(rng.choice([0.0, 10.0, 20.0])))
+        if i % 5 == 4:
+            csi = scale_budget(csi, 1e-3)
+        out.append(csi)
+    return out
+
+
+def scale_budget(csi: SlotCSI, factor: float) -> SlotCSI:
+    """The same slot with every CU's interference budget multiplied by ``factor``."""
+    budget = csi.interference_budget() * factor
+    return replace(csi, signal_cu=csi.gamma * (budget + csi.noise_cu))
+
+
+def gaps(csis: list[SlotCSI], beams: list[np.ndarray], kind: str, restarts: int) -> np.ndarray:
+    """(objective / reference - 1) per slot, the reference being the multi-start optimiser started from
+    ``restarts`` random points and from the beams under test."""
+    out = []
+    for i, (csi, w) in enumerate(zip(csis, beams, strict=True)):
+        _, ref = multistart_reference(csi, kind, restarts=restarts, seed=i, starts=[w])
+        out.append(crb_objective(csi, w, kind) / ref - 1.0)
+    return np.array(out)
+
+
+def stack(csis: list[SlotCSI]) -> SlotCSI:
+    """Slots of one shape stacked along a leading batch axis."""
+
+    def f(name: str) -> np.ndarray:
+        return np.stack([np.asarray(getattr(c, name)) for c in csis])
+
+    sensing = SensingCSI(
+        np.stack([c.sensing.sin_theta_bs for c in csis]),
+        np.stack([c.sensing.alpha_bs for c in csis]),
+        np.stack([c.sensing.w_b for c in csis]),
+        np.array([c.sensing.noise for c in csis]),
+    )
+    return SlotCSI(
+        f("a_target"), f("alpha_us"), f("a_bs"), f("h_uc"), f("signal_cu"), f("noise_cu"), f("gamma"), f("p_max"),
+        sensing,
+    )  # fmt: skip
+
+
+# --------------------------------------------------------------------------------------------- the CRB itself
+
+
+def _echo_model(xi: np.ndarray, w_b: np.ndarray, coupling: np.ndarray, noise: float, m: int) -> tuple[np.ndarray, ...]:
+    """mu(xi), C(xi) of the BS echo: xi = [theta_1..T, Re alpha_1..T, Im alpha_1..T];
+    mu = sum_t alpha_t a(theta_t) a(theta_t)^H w_b, C = sigma^2 I + sum_k g_k g_k^H with g_k = sum_t coupling_kt
+    a(theta_t) (UAV k's AN, CN(0, 1), reflected by every target; coupling_kt = alpha_us,kt a_t^H(theta_us,kt) w_k)."""
+    n_t = coupling.shape[1]
+    th, alpha = xi[:n_t], xi[n_t : 2 * n_t] + 1j * xi[2 * n_t :]
+    steer = [_ula(np.sin(v), m) for v in th]
+    mu = sum(alpha[t] * steer[t] * np.vdot(steer[t], w_b) for t in range(n_t))
+    cov = noise * np.eye(m, dtype=complex)
+    for k in range(coupling.shape[0]):
+        g = sum(coupling[k, t] * steer[t] for t in range(n_t))
+        cov = cov + np.outer(g, np.conj(g))
+    return mu, cov
+
+
+def _fim_numeric(xi: np.ndarray, w_b: np.ndarray, coupling: np.ndarray, noise: float, m: int) -> np.ndarray:
+    """Gaussian FIM 2 Re(dmu^H C^-1 dmu) + Tr(C^-1 dC C^-1 dC), every derivative by central differences."""
+    h, p = 1e-6, xi.size
+    cinv = np.linalg.inv(_echo_model(xi, w_b, coupling, noise, m)[1])
+    dmu, dcov = [], []
+    for i in range(p):
+        e = np.zeros(p)
+        e[i] = h
+        (mp, cp_), (mm, cm) = _echo_model(xi + e, w_b, coupling, noise, m), _echo_model(xi - e, w_b, coupling, noise, m)
+        dmu.append((mp - mm) / (2 * h))
+        dcov.append((cp_ - cm) / (2 * h))
+    return np.array(
+        [
+            [
+                2 * np.real(np.conj(dmu[i]) @ cinv @ dmu[j]) + np.real(np.trace(cinv @ dcov[i] @ cinv @ dcov[j]))
+                for j in range(p)
+            ]
+            for i in range(p)
+        ]
+    )
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_two_target_crb_with_complex_phases_equals_numerical_fim(seed: int) -> None:
+    """A two-target, two-UAV slot with random phases on every alpha: target_crbs (through Z and the reduced FIM)
+    equals the inverse of the numerically differentiated FIM of the echo's log-likelihood to 1e-6."""
+    rng = np.random.default_rng(seed)
+    csi = random_slot(rng, 2, 2, 1, 6)
+    w = _crandn(rng, 2, 6) * 2.0
+    s = csi.sensing
+    coupling = csi.alpha_us * np.einsum("ktl,kl->kt", np.conj(csi.a_target), w)
+    assert np.all(np.abs(np.angle(s.alpha_bs)) > 0) and np.any(np.abs(np.imag(csi.alpha_us)) > 0)
+    xi = np.concatenate([np.arcsin(s.sin_theta_bs), s.alpha_bs.real, s.alpha_bs.imag])
+    ref = np.linalg.inv(_fim_numeric(xi, s.w_b, coupling, s.noise, s.n_bs))
+    np.testing.assert_allclose(target_crbs(csi, w), np.diag(ref)[:2], rtol=1e-6)
+    fim = fisher_information(
+        s.sin_theta_bs,
+        s.alpha_bs,
+        s.w_b,
+        csi.alpha_us,
+        np.einsum("ktl,kl->kt", np.conj(csi.a_target), w),
+        s.noise,
+        s.n_bs,
+    )
+    np.testing.assert_allclose(np.linalg.inv(fim)[:2, :2], ref[:2, :2], rtol=1e-6)
+    assert crb_objective(csi, w, "mean") == pytest.approx(np.mean(np.diag(ref)[:2]), rel=1e-6)
+    assert crb_objective(csi, w, "max") == pytest.approx(np.max(np.diag(ref)[:2]), rel=1e-6)
+    assert crb_objective(csi, w, "sum") == pytest.approx(np.sum(np.diag(ref)[:2]), rel=1e-6)
+
+
+def _fim_dense(u: np.ndarray, alpha: np.ndarray, w_b: np.ndarray, z: np.ndarray, noise: float, m: int) -> np.ndarray:
+    """eq. (21) with M x M matrices: C = A Z A^H + sigma^2 I, dC_t = da_t z_t^H A^H + A z_t da_t^H."""
+    k = np.arange(m) - (m - 1) / 2
+    a = np.stack([_ula(v, m) for v in u], axis=1)
+    da = 1j * np.pi * k[:, None] * np.sqrt(1 - u**2)[None, :] * a
+    b, db = np.conj(a).T @ w_b, np.conj(da).T @ w_b
+    dmu = np.concatenate([alpha * (da * b + a * db), a * b, 1j * a * b], axis=1)
+    cov = a @ z @ np.conj(a).T + noise * np.eye(m)
+    ci = np.linalg.inv(cov)
+    fim = 2 * np.real(np.conj(dmu).T @ ci @ dmu)
+    dcs = [np.outer(da[:, t], np.conj(a @ z[:, t])) + np.outer(a @ z[:, t], np.conj(da[:, t])) for t in range(len(u))]
+    for t, dt in enumerate(dcs):
+        for s, ds in enumerate(dcs):
+            fim[t, s] += np.real(np.trace(ci @ dt @ ci @ ds))
+    return fim
+
+
+def test_reduced_fim_equals_dense_formula() -> None:
+    """The 2T x 2T reduced FIM equals eq. (21) evaluated with full M x M matrices (any PSD Z, 1..3 targets, M up to
+    64), so nothing is lost by working in the span of the steering vectors and their derivatives."""
+    rng = np.random.default_rng(7)
+    for _ in range(30):
+        t, m = int(rng.integers(1, 4)), int(rng.choice([4, 8, 16, 64]))
+        u = np.sort(rng.uniform(-0.9, 0.9, t))
+        alpha = 1e-4 * _crandn(rng, t)
+        w_b = _crandn(rng, m)
+        c = 1e-3 * _crandn(rng, 3, t)
+        z = np.conj(c).T @ c
+        noise = 10.0 ** rng.uniform(-9, -6)
+        dense = _fim_dense(u, alpha, w_b, z, noise, m)
+        np.testing.assert_allclose(
+            fisher_information_z(u, alpha, w_b, z, noise, m), dense, rtol=1e-8, atol=1e-10 * np.abs(dense).max()
+        )
+
+
+def test_crb_gradient_in_z_matches_differences() -> None:
+    """d CRB_t = Tr(G_t dZ) for Hermitian dZ: the analytic gradient against central differences, T = 1..3."""
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        t, m = int(rng.integers(1, 4)), 8
+        gram, phi = bs_echo_model(np.sort(rng.uniform(-0.8, 0.8, t)), _crandn(rng, t), _crandn(rng, m), m)
+        c = _crandn(rng, 2, t)
+        z = np.conj(c).T @ c
+        crb, grad = crb_and_gradient_reduced(gram, phi, z, 0.5)
+        d = _crandn(rng, t, t)
+        d = d + np.conj(d).T
+        h = 1e-6
+        fd = (crb_reduced(gram, phi, z + h * d, 0.5) - crb_reduced(gram, phi, z - h * d, 0.5)) / (2 * h)
+        np.testing.assert_allclose(
+            np.real(np.einsum("tab,ba->t", grad, d)), fd, rtol=1e-6, atol=1e-9 * np.abs(crb).max()
+        )
+
+
+def test_one_target_phases_do_not_matter() -> None:
+    """T = 1: the CRB depends on |alpha_bs| and |alpha_us| only (eq. (6)), for any beams; and it equals eq. (6)."""
+    rng = np.random.default_rng(11)
+    for _ in range(20):
+        csi = random_slot(rng, int(rng.integers(1, 4)), 1, 1, 8)
+        w = _crandn(rng, csi.n_uavs, 8) * 3.0
+        base = target_crbs(csi, w)[0]
+        turned = replace(
+            csi,
+            alpha_us=csi.alpha_us * np.exp(1j * rng.uniform(0, 2 * np.pi, csi.alpha_us.shape)),
+            sensing=replace(csi.sensing, alpha_bs=csi.sensing.alpha_bs * np.exp(1j * rng.uniform(0, 2 * np.pi))),
+        )
+        assert target_crbs(turned, w)[0] == pytest.approx(base, rel=1e-10)
+        s = csi.sensing
+        zeta = float(np.real(echo_covariance(csi, w))[0, 0])
+        bs_gain = abs(np.vdot(_ula(s.sin_theta_bs[0], s.n_bs), s.w_b)) ** 2
+        assert base == pytest.approx(
+            float(crb_closed_form(s.alpha_bs[0], bs_gain, zeta, s.sin_theta_bs[0], s.n_bs, s.noise)), rel=1e-9
+        )
+
+
+def test_two_target_phases_matter() -> None:
+    """T = 2: redrawing the relative phases of the echoes changes the CRBs of the same beams (by more than 1 % for
+    some draw), so the phases must be part of the slot."""
+    rng = np.random.default_rng(12)
+    changes = []
+    for _ in range(10):
+        csi = random_slot(rng, 2, 2, 1, 8)
+        w = make_beamformer("mrt")(csi).w
+        base = crb_objective(csi, w)
+        turned = replace(csi, alpha_us=csi.alpha_us * np.exp(1j * rng.uniform(0, 2 * np.pi, csi.alpha_us.shape)))
+        changes.append(abs(crb_objective(turned, w) / base - 1))
+    assert max(changes) > 1e-2
+
+
+def test_crb_objective_is_neither_convex_nor_concave_in_z() -> None:
+    """Why sdr needs sequential convex approximation: along segments between echo covariances of feasible beams of
+    realistic slots, the mean CRB violates midpoint convexity by more than 1 % (on some slots) and midpoint
+    concavity by more than 1 % (on others), so no convex program in the lifted W_k has it as objective."""
+    rng = np.random.default_rng(5)
+    worst_convex, worst_concave = 0.0, 0.0
+    for _ in range(10):
+        csi = random_slot(rng, 2, 2, 1, 8)
+        gram, phi = csi.sensing.echo_model
+
+        def random_z(n: int, csi: SlotCSI = csi) -> np.ndarray:
+            w = _crandn(rng, n, 2, 8)
+            w *= np.sqrt(csi.p_max * rng.uniform(0, 1, (n, 2)))[..., None] / np.linalg.norm(w, axis=-1, keepdims=True)
+            return echo_covariance(csi, w)
+
+        z1, z2 = random_z(200), random_z(200)
+
+        def f(z: np.ndarray, gram: np.ndarray = gram, phi: np.ndarray = phi, csi: SlotCSI = csi) -> np.ndarray:
+            return np.mean(crb_reduced(gram, phi, z, csi.sensing.noise), axis=-1)
+
+        excess = f(0.5 * (z1 + z2)) / (0.5 * (f(z1) + f(z2))) - 1
+        worst_convex, worst_concave = max(worst_convex, excess.max()), min(worst_concave, excess.min())
+    assert worst_convex > 1e-2 and worst_concave < -1e-2, (worst_convex, worst_concave)
+
+
+def test_sensing_csi_validation() -> None:
+    u, a, w = np.array([0.1, 0.5]), np.array([1e-4, 2e-4j]), np.ones(8, complex)
+    with pytest.raises(ValueError, match="alpha_bs"):
+        SensingCSI(u, a[:1], w, 1e-7)
+    with pytest.raises(ValueError, match="noise"):
+        SensingCSI(u, a, w, 0.0)
+    with pytest.raises(ValueError, match="w_b"):
+        SensingCSI(u, a, np.ones((2, 8)), 1e-7)
+    with pytest.raises(ValueError, match="objective"):
+        crb_objective(random_slot(np.random.default_rng(0), 1, 2, 1, 4), np.zeros((1, 4)), "median")
+
+
+# --------------------------------------------------------------------------------------------- one target
+
+
+@pytest.mark.parametrize("kind", ["mean", "max", "sum"])
+def test_one_target_every_beamformer_is_exact(kind: str) -> None:
+    """T = 1, one CU: sdr (any objective) and crb_fast equal the closed form to 1e-9, and random reflection phases
+    change neither the beams' objective nor the CRB."""
+    rng = np.random.default_rng(21)
+    sdr, fast, exact = SDRBeamformer(objective=kind), CRBFastBeamformer(objective=kind), ExactBeamformer()
+    for _ in range(8):
+        csi = random_slot(rng, int(rng.integers(1, 3)), 1, 1, 8, gamma_db=float(rng.choice([10.0, 20.0])))
+        ref = objective(csi, exact(csi).w)
+        for bf in (sdr, fast):
+            w = bf(csi).w
+            assert_feasible(csi, w)
+            assert objective(csi, w) == pytest.approx(ref, rel=1e-9)
+            assert crb_objective(csi, w, kind) == pytest.approx(crb_objective(csi, exact(csi).w, kind), rel=1e-9)
+
+
+def test_one_target_two_cus_fast_matches_sdr() -> None:
+    """T = 1 with two CUs (no closed form): crb_fast maximises the illumination as well as the SDR (tight here)."""
+    rng = np.random.default_rng(22)
+    sdr, fast = SDRBeamformer(), CRBFastBeamformer()
+    for _ in range(8):
+        csi = random_slot(rng, int(rng.integers(1, 4)), 1, 2, 6)
+        ws, wf = sdr(csi).w, fast(csi).w
+        assert_feasible(csi, wf)
+        assert objective(csi, wf) >= objective(csi, ws) * (1 - 1e-6)
+
+
+# --------------------------------------------------------------------------------------------- optimality
+
+
+def test_crb_fast_near_multistart_optimum() -> None:
+    """100 random slots (K 1..3, T 2..3, C 1..2, L 4..8, tight budgets on a fifth): crb_fast's mean CRB is never
+    more than 1 % above the best of a multi-start SLSQP over the full null space (from a random point and from the
+    beam under test), and within 0.1 % in the median; every beam meets (12b)-(12d)."""
+    csis = instances(100, 100)
+    fast = CRBFastBeamformer()
+    beams = [fast(c).w for c in csis]
+    for c, w in zip(csis, beams, strict=True):
+        assert_feasible(c, w)
+    g = gaps(csis, beams, "mean", restarts=1)
+    assert np.max(g) <= 1e-2, np.sort(g)[-5:]
+    assert np.median(g) <= 1e-3
+
+
+def test_sdr_near_multistart_optimum() -> None:
+    """16 random slots: sdr (SCA with SDR steps) is never more than 1 % above the multi-start optimum, within
+    0.1 % in the median, and feasible; the surrogate objective of Algorithm 1 is markedly worse in the median."""
+    csis = instances(200, 16, n_ant=(4, 6))
+    sdr, sur = SDRBeamformer(), SDRBeamformer(objective="surrogate")
+    beams = [sdr(c).w for c in csis]
+    for c, w in zip(csis, beams, strict=True):
+        assert_feasible(c, w)
+    g = gaps(csis, beams, "mean", restarts=1)
+    assert np.max(g) <= 1e-2, np.sort(g)[-5:]
+    assert np.median(g) <= 1e-3
+    old = np.array([crb_objective(c, sur(c).w) / crb_objective(c, w) - 1 for c, w in zip(csis, beams, strict=True)])
+    assert np.median(old) > 1e-2 and np.min(old) >= -1e-6
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", ["mean", "max", "sum"])
+def test_fast_and_sdr_near_multistart_optimum_many(kind: str) -> None:
+    """Several hundred slots per objective (pytest -m slow): the same bounds, L up to 8, more restarts."""
+    csis = instances({"mean": 300, "max": 301, "sum": 302}[kind], 300)
+    fast = CRBFastBeamformer(objective=kind)
+    beams = [fast(c).w for c in csis]
+    for c, w in zip(csis, beams, strict=True):
+        assert_feasible(c, w)
+    g = gaps(csis, beams, kind, restarts=6)
+    assert np.max(g) <= 1e-2 and np.median(g) <= 1e-3, np.sort(g)[-5:]
+    sub = csis[:100]
+    sdr = SDRBeamformer(objective=kind)
+    beams = [sdr(c).w for c in sub]
+    for c, w in zip(sub, beams, strict=True):
+        assert_feasible(c, w)
+    g = gaps(sub, beams, kind, restarts=6)
+    assert np.max(g) <= 1e-2 and np.median(g) <= 1e-3, np.sort(g)[-5:]
+
+
+@pytest.mark.parametrize("kind", ["max", "sum"])
+def test_other_objectives_near_optimum(kind: str) -> None:
+    """max and sum: crb_fast (8 slots) and sdr (3 slots) within 1 % of the multi-start optimum of the same
+    objective, and each at least as good on its own objective as the mean-CRB beams."""
+    csis = instances(400 + len(kind), 8, n_ant=(4, 6))
+    mean = CRBFastBeamformer()
+    for bf, sub in ((CRBFastBeamformer(objective=kind), csis), (SDRBeamformer(objective=kind), csis[:3])):
+        beams = [bf(c).w for c in sub]
+        assert np.max(gaps(sub, beams, kind, restarts=1)) <= 1e-2
+        for c, w in zip(sub, beams, strict=True):
+            assert_feasible(c, w)
+            assert crb_objective(c, w, kind) <= crb_objective(c, mean(c).w, kind) * (1 + 1e-6)
+
+
+def test_reduced_basis_sdr_equals_full_basis() -> None:
+    """The SDPs over span{P a_kt, P H_uc^H} reach the same CRB as over the whole null space (Algorithm 1's basis)."""
+    for csi in instances(500, 2, n_ant=(5,)):
+        full = SDRBeamformer(basis="full")(csi).w
+        red = SDRBeamformer(basis="reduced")(csi).w
+        assert crb_objective(csi, red) == pytest.approx(crb_objective(csi, full), rel=1e-6)
+
+
+# --------------------------------------------------------------------------------------------- batch, edge cases
+
+
+def test_crb_fast_batched_equals_per_slot() -> None:
+    """A stack of slots (leading batch axis) gives the same beams' objectives and statuses as one call per slot."""
+    rng = np.random.default_rng(31)
+    csis = [random_slot(rng, 2, 2, 2, 6) for _ in range(6)]
+    csis[2] = replace(csis[2], signal_cu=np.array([0.5, 1.0]) * csis[2].gamma * csis[2].noise_cu)  # infeasible
+    fast = CRBFastBeamformer()
+    batched = fast(stack(csis))
+    assert batched.w.shape == (6, 2, 6) and batched.status.shape == (6, 2)
+    for i, c in enumerate(csis):
+        one = fast(c)
+        assert list(batched.status[i]) == list(one.status)
+        assert crb_objective(c, batched.w[i]) == pytest.approx(crb_objective(c, one.w), rel=1e-9)
+        assert_feasible(c, batched.w[i]) if c.interference_budget().min() >= 0 else None
+    assert list(batched.status[2]) == [STATUS_INFEASIBLE] * 2 and np.all(batched.w[2] == 0)
+
+
+@pytest.mark.parametrize("kind", ["sdr", "crb_fast"])
+def test_infeasible_slot_is_silent(kind: str) -> None:
+    csi = random_slot(np.random.default_rng(41), 2, 2, 2, 6)
+    bad = replace(csi, signal_cu=np.array([2.0, 0.5]) * csi.gamma * csi.noise_cu)
+    assert bad.interference_budget().min() < 0
+    res = make_beamformer(kind)(bad)
+    assert np.all(res.w == 0) and list(res.status) == [STATUS_INFEASIBLE] * 2
+
+
+@pytest.mark.parametrize("kind", ["sdr", "crb_fast"])
+def test_edge_geometries_feasible(kind: str) -> None:
+    """L = 2 (one-dimensional null spaces), a CU with a zero budget (no interference allowed at all), three UAVs
+    and two CUs: feasible beams, never worse than silence."""
+    rng = np.random.default_rng(42)
+    bf = make_beamformer(kind)
+    cases = [random_slot(rng, 2, 2, 1, 2), random_slot(rng, 3, 3, 2, 4)]
+    zero = random_slot(rng, 2, 2, 2, 6)
+    budget = zero.interference_budget()
+    cases.append(replace(zero, signal_cu=zero.gamma * (np.array([0.0, budget[1]]) + zero.noise_cu)))
+    for csi in cases:
+        res = bf(csi)
+        assert_feasible(csi, res.w)
+        silent = crb_objective(csi, np.zeros_like(res.w))
+        assert crb_objective(csi, res.w) <= silent * (1 + 1e-12)
+        assert set(res.status) <= {STATUS_OK, "silent"}
+    assert interference(cases[2], bf(cases[2]).w)[0] <= 1e-9 * cases[2].noise_cu
+
+
+def test_sdr_solver_failure_falls_back_with_warning(monkeypatch: pytest.MonkeyPatch) -> None:
+    def boom(*args: object, **kwargs: object) -> None:
+        raise cp.SolverError("simulated failure")
+
+    monkeypatch.setattr(cp.Problem, "solve", boom)
+    csi = random_slot(np.random.default_rng(51), 2, 2, 2, 6)
+    with pytest.warns(RuntimeWarning, match="falling back"):
+        res = SDRBeamformer()(csi)
+    assert list(res.status) == [STATUS_FALLBACK] * 2
+    assert_feasible(csi, res.w)
+    assert crb_objective(csi, res.w) < crb_objective(csi, np.zeros_like(res.w))
+
+
+def test_crb_fast_numerical_failure_falls_back_with_warning(monkeypatch: pytest.MonkeyPatch) -> None:
+    def broken(*args: object, **kwargs: object) -> np.ndarray:
+        raise np.linalg.LinAlgError("simulated singular matrix")
+
+    monkeypatch.setattr(crb_fast_module, "sqp_solve", broken)
+    csi = random_slot(np.random.default_rng(52), 2, 2, 1, 6)
+    with pytest.warns(RuntimeWarning, match="falling back"):
+        res = CRBFastBeamformer()(csi)
+    assert list(res.status) == [STATUS_FALLBACK] * 2
+    assert_feasible(csi, res.w)
+
+
+def test_slot_without_sensing_uses_the_surrogate_once_warned() -> None:
+    csi = replace(random_slot(np.random.default_rng(53), 2, 2, 1, 6), sensing=None)
+    for bf in (SDRBeamformer(), CRBFastBeamformer()):
+        with pytest.warns(RuntimeWarning, match="sensing"):
+            w = bf(csi).w
+        assert_feasible(csi, w)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", RuntimeWarning)
+            bf(csi)  # warned once per instance
+    with pytest.raises(ValueError, match="sensing"):
+        crb_objective(csi, w)
+
+
+def test_factory_objective_and_errors() -> None:
+    assert make_beamformer("crb_fast", objective="max").objective == "max"
+    assert make_beamformer("sdr", objective="surrogate").objective == "surrogate"
+    with pytest.raises(ValueError, match="objective"):
+        make_beamformer("crb_fast", objective="surrogate")
+    with pytest.raises(ValueError, match="basis"):
+        SDRBeamformer(basis="half")
+
+
+def test_crb_slepian_bangs_unchanged_by_the_z_route() -> None:
+    """crb_slepian_bangs (now through Z) still equals the dense eq. (21) for K UAVs with complex couplings."""
+    rng = np.random.default_rng(61)
+    u, alpha, w_b = np.array([-0.3, 0.4]), 1e-4 * _crandn(rng, 2), _crandn(rng, 8)
+    alpha_us, gain = 1e-4 * _crandn(rng, 3, 2), 5 * _crandn(rng, 3, 2)
+    c = alpha_us * gain
+    dense = _fim_dense(u, alpha, w_b, c.T @ np.conj(c), 1e-8, 8)
+    np.testing.assert_allclose(
+        crb_slepian_bangs(u, alpha, w_b, alpha_us, gain, 1e-8, 8), np.diag(np.linalg.inv(dense))[:2], rtol=1e-8
+    )
