@@ -8,6 +8,7 @@ beamformer follows the protocol ``bf(csi: SlotCSI, power=None) -> BeamformerResu
 from __future__ import annotations
 
 from marl_isac.beamforming.base import (
+    CRB_OBJECTIVES,
     STATUS_FALLBACK,
     STATUS_INFEASIBLE,
     STATUS_OK,
@@ -16,10 +17,15 @@ from marl_isac.beamforming.base import (
     BeamformerBase,
     BeamformerResult,
     BeamformerUnsupported,
+    SensingCSI,
     SlotCSI,
+    crb_objective,
+    echo_covariance,
     interference,
     objective,
+    target_crbs,
 )
+from marl_isac.beamforming.crb_fast import CRBFastBeamformer
 from marl_isac.beamforming.exact import ExactBeamformer, exact_beams, exact_single
 from marl_isac.beamforming.mrt import MRTBeamformer, OffBeamformer
 from marl_isac.beamforming.nullspace import nullspace_projector, project
@@ -41,6 +47,12 @@ def __getattr__(name: str) -> object:
 __all__ = [
     "BEAMFORMER_KINDS",
     "BeamformerBase",
+    "CRB_OBJECTIVES",
+    "CRBFastBeamformer",
+    "SensingCSI",
+    "crb_objective",
+    "echo_covariance",
+    "target_crbs",
     "STATUS_FALLBACK",
     "STATUS_INFEASIBLE",
     "STATUS_OK",

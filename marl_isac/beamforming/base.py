@@ -4,10 +4,12 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import cached_property
 from typing import NamedTuple, Protocol
 
 import numpy as np
 
+from marl_isac.physics.crb import bs_echo_model, crb_reduced, uav_echo_covariance
 from marl_isac.status import BeamformerStatus
 
 #: A beamformer's status per UAV and slot, stored as small integers (int8 arrays, batched like the beams); the one
@@ -19,9 +21,52 @@ STATUS_INFEASIBLE = BeamStatus.INFEASIBLE
 STATUS_FALLBACK = BeamStatus.FALLBACK
 STATUS_SILENT = BeamStatus.SILENT
 
+#: aggregates of the per-target CRBs a CRB-aware beamformer minimises (all identical for one target)
+CRB_OBJECTIVES: tuple[str, ...] = ("mean", "max", "sum")
+#: the warning of a CRB-aware beamformer given a slot without its BS side (``SlotCSI.sensing = None``, T >= 2)
+NO_SENSING = (
+    "beamformer '{name}' (objective {objective!r}): SlotCSI.sensing = None, so the per-target CRBs cannot be "
+    "evaluated; using the summed illumination (surrogate) objective for such slots"
+)
+
 
 class BeamformerUnsupported(ValueError):
     """The beamformer has no solution method for this configuration (for example ``exact`` with two CUs)."""
+
+
+@dataclass(frozen=True)
+class SensingCSI:
+    """The BS side of one slot, what a CRB-aware beamformer needs to evaluate the per-target CRBs of its beams.
+
+    sin_theta_bs (..., T): direction cosines of the targets at the BS array; alpha_bs (..., T) complex BS-target-BS
+    reflection coefficients (magnitude and phase); w_b (..., M) complex BS beam (sqrt(W)); noise: sigma_s^2 in W
+    (scalar or (...,)). Leading axes ``...`` are an optional batch (the same as the :class:`SlotCSI`'s).
+    """
+
+    sin_theta_bs: np.ndarray
+    alpha_bs: np.ndarray
+    w_b: np.ndarray
+    noise: float | np.ndarray
+
+    def __post_init__(self) -> None:
+        """One-line errors for inconsistent shapes or a non-positive noise power."""
+        u, alpha = np.shape(self.sin_theta_bs), np.shape(self.alpha_bs)
+        if len(u) < 1 or alpha != u:
+            raise ValueError(f"SensingCSI.alpha_bs shape {alpha}: must equal sin_theta_bs shape {u} (..., T)")
+        if np.ndim(self.w_b) < 1 or np.shape(self.w_b)[:-1] != u[:-1]:
+            raise ValueError(f"SensingCSI.w_b shape {np.shape(self.w_b)}: must be (..., M) with ... = {u[:-1]}")
+        if not np.all(np.asarray(self.noise) > 0):
+            raise ValueError(f"SensingCSI.noise = {self.noise!r}: must be > 0 (sigma_s^2 in W)")
+
+    @property
+    def n_bs(self) -> int:
+        """M, the number of BS antennas."""
+        return int(np.shape(self.w_b)[-1])
+
+    @cached_property
+    def echo_model(self) -> tuple[np.ndarray, np.ndarray]:
+        """(Gram, Phi) of :func:`marl_isac.physics.crb.bs_echo_model`: the beam-independent part of the FIM."""
+        return bs_echo_model(self.sin_theta_bs, self.alpha_bs, self.w_b, self.n_bs)
 
 
 @dataclass(frozen=True)
@@ -33,7 +78,9 @@ class SlotCSI:
     a_target (..., K, T, L): UAV steering vectors a_t(theta_us) toward each target; alpha_us (..., K, T):
     UAV-target-BS reflection magnitudes; a_bs (..., K, L): steering vector toward the BS a_t(theta_bu) (nulled,
     (12c)); h_uc (..., K, C, L): UAV-CU rows H_uc; signal_cu (..., C): |H_bc w_b|^2 in W; noise_cu: sigma_c^2 in W;
-    gamma: SINR threshold (linear); p_max (K,): P_um in W.
+    gamma: SINR threshold (linear); p_max (K,): P_um in W; sensing: the BS side (:class:`SensingCSI`, batched like
+    the rest), needed only by CRB-aware beamformers with T >= 2 (None: not known). alpha_us may be complex: the
+    echo phases matter for T >= 2 (see :func:`crb_objective`).
     """
 
     a_target: np.ndarray
@@ -44,6 +91,7 @@ class SlotCSI:
     noise_cu: float
     gamma: float
     p_max: np.ndarray
+    sensing: SensingCSI | None = None
 
     @property
     def n_uavs(self) -> int:
@@ -74,21 +122,34 @@ class SlotCSI:
         )
 
     def interference_budget(self) -> np.ndarray:
-        """I_c = |H_bc w_b|^2 / gamma - sigma_c^2: the AN power each CU tolerates under (12b); (..., C), may be < 0."""
-        return np.asarray(self.signal_cu, dtype=float) / self.gamma - self.noise_cu
+        """I_c = |H_bc w_b|^2 / gamma - sigma_c^2: the AN power each CU tolerates under (12b); (..., C), may be < 0.
+
+        ``gamma`` and ``noise_cu`` are scalars, or (...) per slot of a batch.
+        """
+        gamma, noise = np.asarray(self.gamma, dtype=float), np.asarray(self.noise_cu, dtype=float)
+        return (np.asarray(self.signal_cu, dtype=float) / (gamma[..., None] if gamma.ndim else gamma)
+                - (noise[..., None] if noise.ndim else noise))
 
     def at(self, index: tuple[int, ...]) -> SlotCSI:
         """The single slot at batch position ``index`` (for beamformers that solve one slot at a time)."""
         batch = self.batch_shape
 
+        def per_slot_scalar(x: float | np.ndarray) -> float:
+            return float(np.broadcast_to(np.asarray(x, dtype=float), batch)[index]) if np.ndim(x) else x
+
         def pick(x: np.ndarray, core: int) -> np.ndarray:
             x = np.asarray(x)
             return np.broadcast_to(x, batch + x.shape[x.ndim - core:])[index]
 
+        sensing = self.sensing
+        if sensing is not None:
+            sensing = SensingCSI(pick(sensing.sin_theta_bs, 1), pick(sensing.alpha_bs, 1), pick(sensing.w_b, 1),
+                                 sensing.noise)
         return SlotCSI(
             a_target=pick(self.a_target, 3), alpha_us=pick(self.alpha_us, 2), a_bs=pick(self.a_bs, 2),
-            h_uc=pick(self.h_uc, 3), signal_cu=pick(self.signal_cu, 1), noise_cu=self.noise_cu, gamma=self.gamma,
-            p_max=self.p_max,
+            h_uc=pick(self.h_uc, 3), signal_cu=pick(self.signal_cu, 1), noise_cu=per_slot_scalar(self.noise_cu),
+            gamma=per_slot_scalar(self.gamma),
+            p_max=self.p_max, sensing=sensing,
         )
 
 
@@ -145,11 +206,58 @@ def uav_gain(csi: SlotCSI, w: np.ndarray) -> np.ndarray:
 
 
 def objective(csi: SlotCSI, w: np.ndarray) -> np.ndarray | float:
-    """sum_k sum_t alpha_us[k,t]^2 |a_t^H(theta_us,kt) w_k|^2: zeta of eq. (6) for T = 1, the aim of (12a)/(13a).
+    """sum_k sum_t |alpha_us[k,t]|^2 |a_t^H(theta_us,kt) w_k|^2: zeta of eq. (6) for T = 1, the aim of (12a)/(13a).
 
+    For T >= 2 this summed illumination is only a surrogate of the per-target CRBs (see :func:`crb_objective`).
     Returns (...) for batched inputs, a float for one slot.
     """
     value = np.sum(np.abs(csi.alpha_us) ** 2 * np.abs(uav_gain(csi, w)) ** 2, axis=(-2, -1))
+    return float(value) if np.ndim(value) == 0 else value
+
+
+def echo_covariance(csi: SlotCSI, w: np.ndarray) -> np.ndarray:
+    """Z = sum_k c_k c_k^H, c_kt = alpha_us[k,t] a_t^H(theta_us,kt) w_k, of the beams w (..., K, L): (..., T, T)."""
+    gain = np.einsum("...ktl,...kl->...kt", np.conj(csi.a_target), w)
+    return uav_echo_covariance(csi.alpha_us, gain)
+
+
+def _sensing(csi: SlotCSI) -> SensingCSI:
+    if csi.sensing is None:
+        raise ValueError(
+            "SlotCSI.sensing = None: the per-target CRBs need the BS side of the slot "
+            "(SensingCSI: sin_theta_bs, alpha_bs, w_b, noise)"
+        )
+    return csi.sensing
+
+
+def _check_kind(kind: str) -> None:
+    if kind not in CRB_OBJECTIVES:
+        raise ValueError(f"objective = {kind!r}: unknown, must be one of {', '.join(CRB_OBJECTIVES)}")
+
+
+def aggregate(crb: np.ndarray, kind: str) -> np.ndarray:
+    """The objective of the per-target CRBs (..., T): their mean, max or sum (rad^2); (...)."""
+    _check_kind(kind)
+    if kind == "mean":
+        return np.mean(crb, axis=-1)
+    if kind == "max":
+        return np.max(crb, axis=-1)
+    return np.sum(crb, axis=-1)
+
+
+def target_crbs(csi: SlotCSI, w: np.ndarray) -> np.ndarray:
+    """CRB of every target angle at the BS (..., T) in rad^2 for the UAV beams w (..., K, L): the Slepian-Bangs FIM
+    (Appendix A, eq. (21)) through Z (:func:`echo_covariance`); needs ``csi.sensing``."""
+    sensing = _sensing(csi)
+    gram, phi = sensing.echo_model
+    return crb_reduced(gram, phi, echo_covariance(csi, w), sensing.noise)
+
+
+def crb_objective(csi: SlotCSI, w: np.ndarray, kind: str = "mean") -> float | np.ndarray:
+    """The CRB objective of the beams w (..., K, L): ``kind`` = "mean" | "max" | "sum" over the targets' CRBs
+    (rad^2; identical for one target). A float for one slot, (B, ...) for a batched slot. The one place where
+    every beamformer, benchmark and test evaluates what the CRB-aware beamformers minimise."""
+    value = aggregate(target_crbs(csi, w), kind)
     return float(value) if np.ndim(value) == 0 else value
 
 

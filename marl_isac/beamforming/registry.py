@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 from marl_isac.beamforming.base import Beamformer
 
-#: factory(n_randomizations, seed) -> Beamformer
-Factory = Callable[[int, int], Beamformer]
+#: factory(n_randomizations, seed, objective) -> Beamformer
+Factory = Callable[[int, int, str], Beamformer]
 
 
 @dataclass(frozen=True)
@@ -34,7 +34,7 @@ _REGISTRY: dict[str, Entry] = {}
 
 
 def register(name: str, summary: str, build: Factory, max_antennas: int | None = None, cost: str = "") -> None:
-    """Add (or replace) the beamformer ``name``; ``build(n_randomizations, seed)`` makes one instance."""
+    """Add (or replace) the beamformer ``name``; ``build(n_randomizations, seed, objective)`` makes one instance."""
     if not name.isidentifier():
         raise ValueError(f"beamformer name {name!r}: must be an identifier (letters, digits, underscores)")
     _REGISTRY[name] = Entry(name, summary, build, max_antennas, cost)
@@ -55,40 +55,47 @@ def describe() -> dict[str, str]:
     return {e.name: e.summary for e in _REGISTRY.values()}
 
 
-def make_beamformer(kind: str, *, n_randomizations: int = 100, seed: int = 0) -> Beamformer:
-    """The beamformer named ``kind`` (see :func:`describe`); ``n_randomizations`` is N_gr of Algorithm 1 and ``seed``
-    seeds a stateful beamformer's generator (both ignored by the others)."""
+def make_beamformer(kind: str, *, n_randomizations: int = 100, seed: int = 0, objective: str = "mean") -> Beamformer:
+    """The beamformer named ``kind`` (see :func:`describe`); ``n_randomizations`` is N_gr of Algorithm 1, ``seed``
+    seeds a stateful beamformer's generator and ``objective`` ("mean" | "max" | "sum" over the targets' CRBs) is
+    what the CRB-aware ones (sdr, crb_fast) minimise (each ignored by beamformers that do not use it)."""
     entry = _REGISTRY.get(kind)
     if entry is None:
         raise ValueError(f"beamformer = {kind!r}: unknown kind, must be one of {', '.join(_REGISTRY)}")
-    return entry.build(n_randomizations, seed)
+    return entry.build(n_randomizations, seed, objective)
 
 
-def _exact(n_randomizations: int, seed: int) -> Beamformer:
+def _exact(n_randomizations: int, seed: int, objective: str) -> Beamformer:
     from marl_isac.beamforming.exact import ExactBeamformer
 
     return ExactBeamformer()
 
 
-def _sdr(n_randomizations: int, seed: int) -> Beamformer:
+def _sdr(n_randomizations: int, seed: int, objective: str) -> Beamformer:
     from marl_isac.beamforming.sdr import SDRBeamformer  # lazy: cvxpy is slow to import
 
-    return SDRBeamformer(n_randomizations=n_randomizations, seed=seed)
+    return SDRBeamformer(n_randomizations=n_randomizations, seed=seed, objective=objective)
 
 
-def _mrt(n_randomizations: int, seed: int) -> Beamformer:
+def _crb_fast(n_randomizations: int, seed: int, objective: str) -> Beamformer:
+    from marl_isac.beamforming.crb_fast import CRBFastBeamformer
+
+    return CRBFastBeamformer(objective=objective, seed=seed)
+
+
+def _mrt(n_randomizations: int, seed: int, objective: str) -> Beamformer:
     from marl_isac.beamforming.mrt import MRTBeamformer
 
     return MRTBeamformer(agent_power=False)
 
 
-def _mrt_power(n_randomizations: int, seed: int) -> Beamformer:
+def _mrt_power(n_randomizations: int, seed: int, objective: str) -> Beamformer:
     from marl_isac.beamforming.mrt import MRTBeamformer
 
     return MRTBeamformer(agent_power=True)
 
 
-def _off(n_randomizations: int, seed: int) -> Beamformer:
+def _off(n_randomizations: int, seed: int, objective: str) -> Beamformer:
     from marl_isac.beamforming.mrt import OffBeamformer
 
     return OffBeamformer()
@@ -101,3 +108,5 @@ register("sdr", "Algorithm 1: SDR (14) + Gaussian randomisation, any K, T, C (cv
 register("mrt", "benchmark 3: null-space MRT at the largest SINR-safe power", _mrt)
 register("mrt_power", "benchmark 4: null-space MRT at the power the UAV agent chooses", _mrt_power)
 register("off", "benchmark 1: the UAVs send no AN", _off)
+register("crb_fast", "minimises the CRB objective in the reduced basis span{P a, P h}, batched numpy (any K, T, C)",
+         _crb_fast)
