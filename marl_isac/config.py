@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from marl_isac.beamforming.base import CRB_OBJECTIVES
 from marl_isac.beamforming.registry import beamformer_names
 from marl_isac.beamforming.registry import entry as registry_entry
 from marl_isac.errors import ConfigError
@@ -310,6 +311,7 @@ class BeamformerConfig(_Record):
 
     kind: str = "exact"
     n_randomizations: int = 100
+    objective: str = "mean"  # "mean" | "max" | "sum" over the targets' CRBs (identical for one target)
 
 
 @dataclass(frozen=True, eq=False)
@@ -611,6 +613,8 @@ FIELDS: dict[str, dict[str, Field]] = {
         "kind": Field("choice", "exact", choices=BEAMFORMER_KINDS, why="the beamformer service"),
         "n_randomizations": Field("integer", 100, lo=1, hi=MAX_RANDOMIZATIONS, why="N_gr of the SDR",
                                   cost="resource bound: each candidate costs O(L^2) per UAV per slot"),
+        "objective": Field("choice", "mean", choices=CRB_OBJECTIVES,
+                           why="aggregate of the targets' CRBs that beamformers, rewards, infos and (7a) use"),
     },
     "uav": {
         "start_m": _coord(2, "q_I (x, y), inside the flight area"),
@@ -883,7 +887,8 @@ def scenario_from_dict(data: Mapping[str, Any]) -> Scenario:
     )
 
     bf = top.table("beamformer")
-    beamformer = BeamformerConfig(kind=bf.get("kind"), n_randomizations=bf.get("n_randomizations"))
+    beamformer = BeamformerConfig(kind=bf.get("kind"), n_randomizations=bf.get("n_randomizations"),
+                                  objective=bf.get("objective"))
 
     uavs = tuple(_read_uav(t, area_x, area_y) for t in top.table_list("uav"))
     targets = tuple(Target(position_m=t.get("position_m"), rcs_m2=t.get("rcs_m2")) for t in top.table_list("target"))
@@ -962,7 +967,8 @@ def scenario_to_dict(s: Scenario) -> dict[str, Any]:
             "beam_param": float(s.bs.beam_param),
             "isac_margin_db": _nice_db(s.bs.isac_margin, linear_to_db, db_to_linear),
         },
-        "beamformer": {"kind": s.beamformer.kind, "n_randomizations": int(s.beamformer.n_randomizations)},
+        "beamformer": {"kind": s.beamformer.kind, "n_randomizations": int(s.beamformer.n_randomizations),
+                       "objective": s.beamformer.objective},
         "uav": [
             {
                 "start_m": _list(u.start_m[:2]),

@@ -16,7 +16,7 @@ from functools import cached_property
 
 import numpy as np
 
-from marl_isac.beamforming.base import Beamformer, SlotCSI, uav_gain
+from marl_isac.beamforming.base import Beamformer, SensingCSI, SlotCSI, uav_gain
 from marl_isac.config import Scenario
 from marl_isac.physics.arrays import steering_vector
 from marl_isac.physics.channels import bs_cu_channel, rician_scatter, rician_scatter_slots, uav_cu_channel
@@ -163,7 +163,14 @@ class Scene:
             noise_cu=r.noise_cu_w,
             gamma=r.sinr_threshold,
             p_max=self.p_max,
+            sensing=self._sensing(w_b) if len(self.target_pos) > 1 else None,
         )
+
+    def _sensing(self, w_b: np.ndarray) -> SensingCSI:
+        """The BS side of the slots (what a CRB-aware beamformer needs for T >= 2), batched like ``w_b`` (..., M)."""
+        shape = (*w_b.shape[:-1], len(self.target_pos))
+        return SensingCSI(np.broadcast_to(self.u_bt, shape), np.broadcast_to(self.alpha_bs, shape).astype(complex),
+                          w_b, self.radio.noise_sensing_w)
 
     def crb(self, w_b: np.ndarray, csi: SlotCSI, w_u: np.ndarray) -> np.ndarray:
         """CRB of every target angle (..., T), rad^2: eq. (6) for one target, the Slepian-Bangs FIM (21) otherwise."""

@@ -35,7 +35,7 @@ from gymnasium.utils import seeding
 
 from marl_isac.agents.policy import AgentContext
 from marl_isac.beamforming import make_beamformer
-from marl_isac.beamforming.base import Beamformer, interference, per_slot
+from marl_isac.beamforming.base import Beamformer, aggregate, interference, per_slot
 from marl_isac.config import Scenario, check_beamformer, load_scenario
 from marl_isac.envs.safety import SafetyFilter
 from marl_isac.errors import ActionError, ConfigError
@@ -161,7 +161,8 @@ class VectorUavIsacEnv:
         if beamformer is None:
             beamformer = s.beamformer.kind
         if isinstance(beamformer, str):
-            beamformer = make_beamformer(beamformer, n_randomizations=s.beamformer.n_randomizations)
+            beamformer = make_beamformer(beamformer, n_randomizations=s.beamformer.n_randomizations,
+                                         objective=s.beamformer.objective)
         self.beamformer: Beamformer = beamformer
         for what, have, most in (("targets", s.n_targets, beamformer.max_targets),
                                  ("CUs", s.n_cus, beamformer.max_cus)):
@@ -298,7 +299,7 @@ class VectorUavIsacEnv:
         zeros = np.zeros((b, self.n_uavs))
         self._state = self._derive(0, pos, out, None, zeros, np.full(b, int(SafetyStatus.OK)), zeros.astype(bool))
         self._path[0] = pos
-        self._crb_buf[:, 0] = out.crb_mean
+        self._crb_buf[:, 0] = self._objective(out)
         return self._observations(), self._infos()
 
     def step(self, actions: Mapping[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
@@ -358,7 +359,7 @@ class VectorUavIsacEnv:
             violated = np.zeros((b, k), dtype=bool)
         self._state = state = self._derive(t, pos, out, rho, correction, safety, violated)
         self._path[t] = pos
-        self._crb_buf[:, t] = out.crb_mean
+        self._crb_buf[:, t] = self._objective(out)
         rewards = self._rewards(prev, state, cu_violation)
         done = t >= self.n_slots
         terminations = {a: np.zeros(b, dtype=bool) for a in self.possible_agents}
@@ -409,6 +410,11 @@ class VectorUavIsacEnv:
                 out = self._beamform(pos, scatter, self.beamformer, power * scale[:, None], rho)
         return out
 
+    def _objective(self, out: SlotOutcome) -> np.ndarray:
+        """The slot's CRB objective (B,): ``beamformer.objective`` ("mean" | "max" | "sum") over the targets' CRBs,
+        the per-slot term of (7a) that rewards, observations and ``crb_time_avg`` use (identical for one target)."""
+        return np.asarray(aggregate(out.crb, self.scenario.beamformer.objective), dtype=float)
+
     def _derive(self, t: int, pos: np.ndarray, out: SlotOutcome, rho: np.ndarray | None, correction: np.ndarray,
                 safety: np.ndarray, violated: np.ndarray) -> BatchState:
         """Per-slot quantities shared by rewards, observations and infos, computed once per slot."""
@@ -424,7 +430,7 @@ class VectorUavIsacEnv:
         if rho is None and self._fixed_rho is not None:
             rho = np.full(b, self._fixed_rho)
         return BatchState(
-            t=t, pos=pos, dist=dist, log_crb=np.log(out.crb_mean),
+            t=t, pos=pos, dist=dist, log_crb=np.log(self._objective(out)),
             sinr_db=10.0 * np.log10(np.maximum(out.sinr, 1e-30)), min_sep=min_sep, rho=rho,
             correction=correction, safety=safety, violated=violated, outcome=out,
         )
