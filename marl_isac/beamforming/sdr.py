@@ -15,7 +15,7 @@ the relaxed problem (14) solved here is the convex SDP
 objective is zeta of eq. (6) (the CRB decreases in zeta); for T > 1 the sum of the per-target zetas is a linear
 surrogate of the per-target CRBs, the same objective as :func:`marl_isac.beamforming.base.objective`.
 
-Numerics (DESIGN.md section 4): the data are preconditioned before the solve, since raw magnitudes (|h| ~ 1e-3,
+Numerics (docs/design.md, numerics): the data are preconditioned before the solve, since raw magnitudes (|h| ~ 1e-3,
 sigma^2 ~ 1e-7) make interior-point solvers return wrong optima, and so do tiny budgets: a CU row divided by the
 MRT-scale interference s_c has a right-hand side I_c / s_c ~ 1e-9 in a physical slot with a tight SINR, below the
 solver's accuracy, and the "optimal" W then leaks far more than I_c. Per UAV, with Q_k an orthonormal basis of
@@ -666,7 +666,7 @@ def _local_refine(csi: SlotCSI, w: np.ndarray, budget: np.ndarray) -> np.ndarray
     """Local ascent of the non-convex QCQP (13) (SLSQP) from a beam w (K, L); never returns a worse one.
 
     Each w_k is kept in span{P a_kt, P H_uc,kc^H, w_k} (range(P_k), so (12c) holds): a component outside the span
-    of the objective and constraint vectors only spends power, so the optimum lies in it (DESIGN.md section 4).
+    of the objective and constraint vectors only spends power, so the optimum lies in it (docs/design.md, numerics).
     Variables are normalised (w_k / sqrt(P_um,k)), the objective by its value at the start and each CU's
     constraint by its budget, so SLSQP's tolerances are relative ones. The start is first scaled to the feasible
     boundary (a local ascent from an infeasible point can settle in a worse local maximum than the scaled start).
