@@ -17,6 +17,9 @@ null-space basis of Algorithm 1 as printed: measured on ``--full-slots`` slots a
 SDP takes tens of seconds, so its time is measured once per (K, C) and multiplied by the number of SDPs ``sdr``
 solved on the same slots (marked ~).
 
+With ``--scenario NAME [--gamma-db G]`` it prints instead the mean-CRB reduction by the UAVs along the straight paths of
+a scenario in ``envs/``, old (surrogate) vs new (``crb_fast``) vs the multi-start optimiser.
+
 Run: ``.venv/bin/python benchmarks/multi_target.py [--quick] [--slots N] [--restarts R] [--antennas 8 32]
 [--batch B]`` (BLAS
 threads are pinned to one before numpy loads, for comparable CPU times).
@@ -129,6 +132,49 @@ def run_config(t: int, k: int, c: int, n_ant: int, args: argparse.Namespace, rng
     }
 
 
+def scenario_summary(name: str, gamma_db: float | None, restarts: int, stride: int = 3) -> None:
+    """The mean-CRB reduction by the UAVs along the straight start-to-end paths of a scenario (every ``stride``-th
+    slot, BS beam and fading as in the environment, zero and random reflection phases), old (``sdr`` with the
+    surrogate objective) vs new (``crb_fast``) vs the multi-start optimiser; printed as one line per phase model."""
+    from dataclasses import replace
+
+    from marl_isac.config import load_scenario
+    from marl_isac.scene import Scene
+
+    sc = load_scenario(name) if gamma_db is None else load_scenario(name, radio__sinr_threshold_db=gamma_db)
+    scene = Scene(sc)
+    rng = np.random.default_rng(0)
+    sur, fast = SDRBeamformer(objective="surrogate"), CRBFastBeamformer()
+    for phases in ("zero", "random"):
+        red = {"surrogate sdr": [], "crb_fast": [], "multi-start": []}
+        slots = range(0, sc.n_slots + 1, stride)
+        n_ok = 0
+        for i in slots:
+            frac = i / sc.n_slots
+            pos = np.array([u.start_m + frac * (u.end_m - u.start_m) for u in sc.uavs])
+            pos[:, 2] = [u.altitude_m for u in sc.uavs]
+            h_bc = scene.bs_channel(scene.draw_scatter(rng))
+            w_b = scene.bs_beam(h_bc)
+            csi = scene.csi(pos, h_bc, w_b)
+            t = len(scene.u_bt)
+            turn_bs = np.exp(2j * np.pi * rng.uniform(size=t)) if phases == "random" else np.ones(t)
+            turn_us = np.exp(2j * np.pi * rng.uniform(size=csi.alpha_us.shape)) if phases == "random" else 1.0
+            sensing = SensingCSI(scene.u_bt, scene.alpha_bs * turn_bs, w_b, sc.radio.noise_sensing_w)
+            csi = replace(csi, alpha_us=csi.alpha_us * turn_us, sensing=sensing)
+            if csi.interference_budget().min() < 0:
+                continue
+            n_ok += 1
+            base = crb_objective(csi, np.zeros((csi.n_uavs, csi.n_antennas), dtype=complex))
+            w_old, w_new = sur(csi).w, fast(csi).w
+            _, ref = multistart_reference(csi, "mean", restarts=restarts, seed=i, starts=[w_old, w_new])
+            red["surrogate sdr"].append(1 - crb_objective(csi, w_old) / base)
+            red["crb_fast"].append(1 - crb_objective(csi, w_new) / base)
+            red["multi-start"].append(1 - ref / base)
+        cells = ", ".join(f"{k} {100 * np.median(v):.1f} % (mean {100 * np.mean(v):.1f} %)" for k, v in red.items())
+        print(f"{name}, gamma = {sc.radio.sinr_threshold_db:g} dB, {phases} phases: {n_ok}/{len(slots)} slots "
+              f"feasible; mean-CRB reduction by the UAVs, median over slots: {cells}", flush=True)  # fmt: skip
+
+
 def fmt_gap(med: float, top: float) -> str:
     return f"{100 * med:.3g} / {100 * top:.3g}"
 
@@ -142,8 +188,13 @@ def main() -> None:
     parser.add_argument("--full-slots", type=int, default=2, help="slots timed with the full-basis sdr at L = 8")
     parser.add_argument("--antennas", type=int, nargs="+", default=[8, 32], help="values of L (full table)")
     parser.add_argument("--batch", type=int, default=64, help="slots in crb_fast's batched call (B of the env)")
+    parser.add_argument("--scenario", help="instead of the table: the UAVs' CRB reduction along this scenario's paths")
+    parser.add_argument("--gamma-db", type=float, default=None, help="with --scenario: override the SINR threshold")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
+    if args.scenario:
+        scenario_summary(args.scenario, args.gamma_db, args.restarts)
+        return
     if args.quick:
         configs = [(1, 2, 2, 8), (2, 1, 1, 8), (2, 2, 2, 8), (3, 3, 2, 8), (2, 2, 2, 32)]
         args.slots = min(args.slots, 4)

@@ -336,6 +336,60 @@ def test_one_target_every_beamformer_is_exact(kind: str) -> None:
             assert crb_objective(csi, w, kind) == pytest.approx(crb_objective(csi, exact(csi).w, kind), rel=1e-9)
 
 
+def paper_slot(y: float, gamma_db: float, phase: complex) -> SlotCSI:
+    """The paper's scenario (Sec. IV, Table I) with the UAV at (25, y, 30): BS (0, 25, 10) with M = 8 along y and
+    48 dBm on a(theta_bs)/sqrt(M), UAV with L = 8 along x and 40 dBm, target (40, 30, 1.5) with RCS 4 m^2, CU
+    (10, 20, 1.5), lambda = 0.125 m, 8 dBi, beta0 = -30 dB, K_R = 9, sigma^2 = -40 dBm; ``phase`` multiplies
+    both reflection coefficients."""
+    from marl_isac.physics.arrays import steering_vector
+    from marl_isac.physics.channels import bs_cu_channel, rician_scatter, uav_cu_channel
+    from marl_isac.physics.geometry import direction_cosine, distance
+    from marl_isac.physics.radar import reflection_coefficient
+
+    bs, uav = np.array([0.0, 25.0, 10.0]), np.array([25.0, y, 30.0])
+    tgt, cu = np.array([40.0, 30.0, 1.5]), np.array([10.0, 20.0, 1.5])
+    ax_bs, ax_u = np.array([0.0, 1.0, 0.0]), np.array([1.0, 0.0, 0.0])
+    g = 10**0.8
+    u_bt = direction_cosine(bs, tgt, ax_bs)
+    w_b = np.sqrt(10**1.8) * steering_vector(u_bt, 8) / np.sqrt(8)
+    scatter = rician_scatter(np.random.default_rng(int(y)), (8,))
+    h_bc = bs_cu_channel(direction_cosine(bs, cu, ax_bs), distance(bs, cu), 8, 1e-3, 9.0, scatter)
+    d_bt = distance(bs, tgt)
+    alpha_bs = reflection_coefficient(d_bt, d_bt, 0.125, 4.0, g, g) * phase
+    alpha_us = reflection_coefficient(distance(uav, tgt), d_bt, 0.125, 4.0, g, g) * phase
+    return SlotCSI(
+        steering_vector(direction_cosine(uav, tgt, ax_u), 8)[None, None], np.array([[alpha_us]]),
+        steering_vector(direction_cosine(uav, bs, ax_u), 8)[None],
+        uav_cu_channel(direction_cosine(uav, cu, ax_u), distance(uav, cu), 8, 1e-3)[None, None],
+        np.array([abs(h_bc @ w_b) ** 2]), 1e-7, 10 ** (gamma_db / 10), np.array([10.0]),
+        SensingCSI(np.array([u_bt]), np.array([alpha_bs]), w_b, 1e-7),
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize("gamma_db", [10.0, 15.0, 20.0])
+def test_paper_geometry_exact_equals_sdr_and_crb_fast(gamma_db: float) -> None:
+    """The paper's one-target scenario along the UAV's path, with a complex reflection phase: sdr (every objective,
+    and the surrogate) and crb_fast give the closed form's illumination to 1e-9, hence its CRB; the phase changes
+    neither the beams' objective nor the CRB."""
+    exact = ExactBeamformer()
+    bfs = [SDRBeamformer(objective=k) for k in ("mean", "max", "sum", "surrogate")] + [CRBFastBeamformer()]
+    tested = 0
+    for y in np.linspace(0.0, 50.0, 6):
+        csi = paper_slot(float(y), gamma_db, np.exp(0.7j))
+        if csi.interference_budget()[0] < 0:
+            continue
+        tested += 1
+        ref = objective(csi, exact(csi).w)
+        plain = paper_slot(float(y), gamma_db, 1.0)
+        assert objective(plain, exact(plain).w) == pytest.approx(ref, rel=1e-12)
+        assert crb_objective(plain, exact(plain).w) == pytest.approx(crb_objective(csi, exact(csi).w), rel=1e-10)
+        for bf in bfs:
+            w = bf(csi).w
+            assert_feasible(csi, w)
+            assert objective(csi, w) == pytest.approx(ref, rel=1e-9), bf
+    assert tested >= 2
+
+
 def test_one_target_two_cus_fast_matches_sdr() -> None:
     """T = 1 with two CUs (no closed form): crb_fast maximises the illumination as well as the SDR (tight here)."""
     rng = np.random.default_rng(22)

@@ -5,26 +5,25 @@ covariance Z) over the beams that meet (12b) for every CU, (12c) and (12d). It i
 :mod:`marl_isac.beamforming.reduced` (exact: an optimum lies in span{P a_kt, P H_uc,kc^H}), where the unknowns are
 n = 2 K (T + C) <= 30 real coordinates x = [Re z, Im z] and the constraints are K + C convex quadratics.
 
-Method: a primal log-barrier interior-point method with (modified) Newton steps, for all N = B x R (slots x starts)
-problems at once. The barrier function t f(x) - sum_i log(-g_i(x)) (f the objective normalised by its value at the
-start, g_i the normalised constraints) is minimised for t = t_0, mu t_0, ... until the barrier gap m / t is below
-``tol`` relative to f. Newton steps use the exact gradient and the Hessian
+Method: sequential quadratic programming (:func:`sqp_solve`) for all N = B x S (slots x starts) problems at once.
+Each iteration uses the exact gradient and the Hessian
 
     d^2 f = J^T H_Z J + 2 sum_k E_k^H G E_k (in real form),
 
 with G = df/dZ (analytic, :func:`marl_isac.physics.crb.crb_and_gradient_reduced`), J = dZ/dx and H_Z the T^2 x T^2
-Hessian in Z by central differences of G (T^2 <= 9 directions). The objective is not convex (neither in z nor in
-Z, which we checked numerically), so negative Hessian eigenvalues are flipped (|lambda|, a descent direction that
-also leaves saddles), steps stay strictly inside the convex feasible set (the largest feasible step along d is known
-in closed form for quadratic constraints) and are accepted by an Armijo backtracking test on the barrier function.
-"max" uses the epigraph: minimise s subject to CRB_t / f_0 <= s. For one target every aggregate is the same and
-the CRB decreases in the illumination zeta (Proposition 1), so T = 1 maximises zeta (a quadratic) instead and needs
-no ``sensing``; T = 1 with one CU is answered by the closed form of ``exact``.
+Hessian in Z (central differences of G every few iterations, SR1 updates in between). The objective is not convex
+(neither in z nor in Z, checked numerically), so the Lagrangian's Hessian gets an augmented-Lagrangian term on the
+active constraints and then |eigenvalues| (a descent metric that also leaves saddles); the QP on the linearised
+constraints is solved exactly by enumerating its active sets; steps are accepted by Armijo backtracking, each trial
+point corrected onto the active constraints and scaled into the feasible set, so iterates stay feasible and the
+objective decreases monotonically. "max" uses the epigraph: minimise s subject to CRB_t / f_0 <= s. For one target
+every aggregate is the same and the CRB decreases in the illumination zeta (Proposition 1), so T = 1 maximises zeta
+(a quadratic) instead and needs no ``sensing``; T = 1 with one CU is answered by the closed form of ``exact``.
 
-Guarantee: every answer is feasible (strictly, up to the final polish) and at least as good as silent UAVs and as
-every start point; each start converges to a first-order stationary (KKT) point of the non-convex problem up to the
-barrier gap. It is a local method: R starts (the direction that is best to first order at silence, each target
-alone, and random ones) guard against poor local minima, which are rare in the instances we tested.
+Guarantee: every answer is feasible and at least as good as silent UAVs and as every start point; each start
+converges to a first-order stationary (KKT) point of the non-convex problem. It is a local method: the starts of
+:func:`start_points` plus the best of many random feasible points (:func:`_sampled_starts`) guard against poor
+local minima (the tests and ``benchmarks/multi_target.py`` measure the gap to a multi-start optimiser).
 """
 
 from __future__ import annotations

@@ -18,7 +18,7 @@ import warnings
 import numpy as np
 from scipy.optimize import minimize
 
-from marl_isac.beamforming.base import SlotCSI, aggregate, crb_objective
+from marl_isac.beamforming.base import SlotCSI, crb_objective
 from marl_isac.beamforming.nullspace import nullspace_projector
 from marl_isac.physics.crb import crb_and_gradient_reduced, uav_echo_covariance
 
@@ -135,23 +135,21 @@ def multistart_reference(
         if epi:
             crb0, _ = crb_grad(x0)
             x0 = np.append(x0, float(np.max(crb0)))
-        with warnings.catch_warnings():
+        with warnings.catch_warnings(), np.errstate(all="ignore"):
             warnings.simplefilter("ignore", RuntimeWarning)
-            res = minimize(
-                fun, x0, jac=True, method="SLSQP", options={"ftol": 1e-14, "maxiter": maxiter},
-                constraints=[{"type": "ineq", "fun": cons, "jac": cons_jac}],
-            )  # fmt: skip
+            try:
+                res = minimize(
+                    fun, x0, jac=True, method="SLSQP", options={"ftol": 1e-14, "maxiter": maxiter},
+                    constraints=[{"type": "ineq", "fun": cons, "jac": cons_jac}],
+                )  # fmt: skip
+            except (ValueError, np.linalg.LinAlgError):  # SLSQP wandered to non-finite points: skip this start
+                continue
+        if not np.all(np.isfinite(res.x)):
+            continue
         ys = unpack(res.x)
         w = _feasible(csi, np.stack([bases[i] @ ys[i] for i in range(k)]))
-        v = float(aggregate(np.asarray(_crbs(csi, w)), kind))
+        v = crb_objective(csi, w, kind)
         if v < best_v:
             best_w, best_v = w, v
     return best_w, best_v
 
-
-def _crbs(csi: SlotCSI, w: np.ndarray) -> np.ndarray:
-    from marl_isac.physics.crb import crb_slepian_bangs
-
-    s = csi.sensing
-    gain = np.einsum("ktl,kl->kt", np.conj(csi.a_target), w)
-    return crb_slepian_bangs(s.sin_theta_bs, s.alpha_bs, s.w_b, csi.alpha_us, gain, s.noise, s.n_bs)

@@ -7,13 +7,14 @@ W_k = w_1,k w_1,k^H with (Sec. III-A, below (13))
 
 the relaxed problem (14) solved here is the convex SDP
 
-    max  sum_k sum_t alpha_us[k,t]^2 Tr(A_kt W_k)
+    max  sum_k sum_t |alpha_us[k,t]|^2 Tr(A_kt W_k)
     s.t. gamma (sigma_c^2 + sum_k Tr(B_kc W_k)) <= |H_bc w_b|^2   for every CU c   (14b), coupled over the UAVs,
          Tr(C_k W_k) <= P_um,k,  W_k >= 0                                         (14c), (14d).
 
 (14b) is written as sum_k Tr(B_kc W_k) <= I_c with I_c = :meth:`SlotCSI.interference_budget`. For T = 1 the
-objective is zeta of eq. (6) (the CRB decreases in zeta); for T > 1 the sum of the per-target zetas is a linear
-surrogate of the per-target CRBs, the same objective as :func:`marl_isac.beamforming.base.objective`.
+objective is zeta of eq. (6) (the CRB decreases in zeta); for T > 1 the sum of the per-target zetas is only a linear
+surrogate of the per-target CRBs (:func:`marl_isac.beamforming.base.objective`), and :class:`SDRBeamformer` minimises
+the CRBs themselves by a sequential convex approximation whose steps are this SDP with other objective matrices.
 
 Numerics (docs/design.md, numerics): the data are preconditioned before the solve, since raw magnitudes (|h| ~ 1e-3,
 sigma^2 ~ 1e-7) make interior-point solvers return wrong optima, and so do tiny budgets: a CU row divided by the

@@ -135,11 +135,28 @@ def fisher_information_z(
     return _fim_reduced(gram, phi, np.asarray(z, dtype=complex), noise)[0]
 
 
+def _inverse(fim: np.ndarray) -> np.ndarray:
+    """J^-1 over a batch; where a J is singular (an angle the echo does not identify, or non-finite input) its
+    inverse is set to +inf, so that CRB = inf there instead of one bad matrix failing the whole batch."""
+    try:
+        return np.linalg.inv(fim)
+    except np.linalg.LinAlgError:
+        flat = fim.reshape(-1, *fim.shape[-2:])
+        out = np.full(flat.shape, np.inf)
+        for i, mat in enumerate(flat):
+            if np.all(np.isfinite(mat)):
+                try:
+                    out[i] = np.linalg.inv(mat)
+                except np.linalg.LinAlgError:
+                    pass
+        return out.reshape(fim.shape)
+
+
 def crb_reduced(gram: np.ndarray, phi: np.ndarray, z: np.ndarray, noise: ArrayLike) -> np.ndarray:
     """Per-target CRBs [J^-1]_tt (..., T) in rad^2 from :func:`bs_echo_model` and the UAV echo covariance Z."""
     n_t = z.shape[-1]
     fim = _fim_reduced(gram, phi, np.asarray(z, dtype=complex), noise)[0]
-    return np.diagonal(np.linalg.inv(fim), axis1=-2, axis2=-1)[..., :n_t].copy()
+    return np.diagonal(_inverse(fim), axis1=-2, axis2=-1)[..., :n_t].copy()
 
 
 def crb_and_gradient_reduced(
@@ -154,7 +171,7 @@ def crb_and_gradient_reduced(
     """
     n_t = z.shape[-1]
     fim, h = _fim_reduced(gram, phi, z, noise)
-    kinv = np.linalg.inv(fim)
+    kinv = _inverse(fim)
     kcol = kinv[..., :, :n_t]  # (..., 3T, T)
     crb = np.diagonal(kinv, axis1=-2, axis2=-1)[..., :n_t]
     lk = (h @ phi)[..., :n_t, :] @ kcol  # (..., T, T): column t = L k_t
