@@ -18,7 +18,6 @@ from marl_isac.envs import parallel_env
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 # pages written alongside this one that other changes add; a link to them may dangle until they land
-_PENDING_PAGES = {"environment-api.md", "sweeps.md", "safety.md", "checkpoints.md", "limits.md"}
 _FLOAT = r"[-+]?\d+(?:\.\d+)?(?:e[-+]?\d+)?"
 
 
@@ -109,8 +108,6 @@ def test_links_point_at_files_of_the_repository(page: Path) -> None:
             continue
         path = (page.parent / target.split("#", 1)[0]).resolve()
         assert path.is_relative_to(ROOT), f"{page.name}: {target} points outside the repository"
-        if path.name in _PENDING_PAGES and path.parent == ROOT / "docs" and not path.exists():
-            continue
         assert path.exists(), f"{page.name}: {target} does not exist"
         if "#" in target and path.suffix == ".md":
             fragment = target.split("#", 1)[1]
