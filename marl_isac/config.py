@@ -37,6 +37,7 @@ from marl_isac.beamforming.base import CRB_OBJECTIVES
 from marl_isac.beamforming.registry import beamformer_names
 from marl_isac.beamforming.registry import entry as registry_entry
 from marl_isac.errors import ConfigError
+from marl_isac.physics.radar import REFLECTION_PHASES
 from marl_isac.presets import available_presets, preset_dir, resolve_preset
 
 __all__ = [
@@ -207,6 +208,7 @@ class Radio(_Record):
     gain_rx: float
     sinr_threshold: float
     sinr_threshold_db: float | None = None
+    reflection_phase: str = "random"
 
     def __post_init__(self) -> None:
         """Fill ``sinr_threshold_db`` from ``sinr_threshold``, or check that both agree."""
@@ -599,6 +601,8 @@ FIELDS: dict[str, dict[str, Field]] = {
         "gain_tx_dbi": _db(-30.0, 50.0, "dBi", "antenna gain, up to a large dish"),
         "gain_rx_dbi": _db(-30.0, 50.0, "dBi", "antenna gain, up to a large dish"),
         "sinr_threshold_db": _db(-30.0, 50.0, "dB", "gamma"),
+        "reflection_phase": Field("choice", "random", choices=REFLECTION_PHASES,
+                                  why="arg(alpha): i.i.d. per slot and target, path length, or real (T >= 2 only)"),
     },
     "bs": {
         "position_m": _coord(3, "BS position"),
@@ -873,6 +877,7 @@ def scenario_from_dict(data: Mapping[str, Any]) -> Scenario:
         gain_tx=db_to_linear(ra.get("gain_tx_dbi")),
         gain_rx=db_to_linear(ra.get("gain_rx_dbi")),
         sinr_threshold=db_to_linear(ra.get("sinr_threshold_db")),
+        reflection_phase=ra.get("reflection_phase"),
     )
 
     b = top.table("bs")
@@ -957,6 +962,7 @@ def scenario_to_dict(s: Scenario) -> dict[str, Any]:
             "gain_tx_dbi": _nice_db(r.gain_tx, linear_to_db, db_to_linear),
             "gain_rx_dbi": _nice_db(r.gain_rx, linear_to_db, db_to_linear),
             "sinr_threshold_db": _nice_db(r.sinr_threshold, linear_to_db, db_to_linear),
+            "reflection_phase": r.reflection_phase,
         },
         "bs": {
             "position_m": _list(s.bs.position_m),

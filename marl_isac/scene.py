@@ -17,13 +17,14 @@ from functools import cached_property
 import numpy as np
 
 from marl_isac.beamforming.base import Beamformer, SensingCSI, SlotCSI, uav_gain
+from marl_isac.beamforming.sensing import sensing_direction
 from marl_isac.config import Scenario
 from marl_isac.physics.arrays import steering_vector
 from marl_isac.physics.channels import bs_cu_channel, rician_scatter, rician_scatter_slots, uav_cu_channel
 from marl_isac.physics.crb import crb_closed_form, crb_slepian_bangs, illumination
 from marl_isac.physics.geometry import direction_cosine, distance
 from marl_isac.physics.linalg import norm, vsum
-from marl_isac.physics.radar import reflection_coefficient
+from marl_isac.physics.radar import reflection_coefficient, scatter_phase_slots
 from marl_isac.physics.sinr import sinr
 
 #: candidate beam parameters of the "isac" BS beam rule, from pure sensing down to pure MRT
@@ -87,11 +88,15 @@ class Scene:
         self.u_bt = direction_cosine(self.bs_pos, self.target_pos, self.bs_axis)
         self.a_bt = steering_vector(self.u_bt, self.n_bs)  # (T, M)
         self.alpha_bs = reflection_coefficient(self.d_bt, self.d_bt, r.wavelength_m, self.rcs, r.gain_tx, r.gain_rx)
+        self.phase_model = r.reflection_phase
+        #: whether the slots need drawn scattering phases: "random" with T >= 2 (for one target the phase provably
+        #: does not change the CRB (eq. (6) has |alpha| only) nor any beam, so nothing is drawn)
+        self.draws_phase = self.phase_model == "random" and len(self.target_pos) > 1
         self.d_bc = distance(self.bs_pos, self.cu_pos)  # (C,)
         self.u_bc = direction_cosine(self.bs_pos, self.cu_pos, self.bs_axis)
 
-        sense = self.a_bt.sum(axis=0)
-        self.sense_dir = sense / np.linalg.norm(sense)  # unit sensing direction (a(theta_bs)/sqrt(M) for T = 1)
+        # unit sensing direction: a(theta_bs)/sqrt(M) for T = 1, equal gain with max-min phases for T >= 2
+        self.sense_dir = sensing_direction(self.a_bt)
         self.p_bs = s.bs.power_w
         self.beam = s.bs.beam
         self.beam_param = s.bs.beam_param
@@ -106,6 +111,34 @@ class Scene:
         """The fading of ``n_slots`` consecutive slots for each of B copies, (B, n_slots, C, M): [i, n] is the n-th of
         successive :meth:`draw_scatter` calls on ``rngs[i]``."""
         return rician_scatter_slots(rngs, n_slots, (len(self.cu_pos), self.n_bs))
+
+    def draw_phase_slots(self, rngs: Sequence[np.random.Generator], n_slots: int) -> np.ndarray | None:
+        """The targets' scattering phases psi (rad) of ``n_slots`` slots for each of B copies, (B, n_slots, T), from
+        ``rngs`` (i.i.d. U[0, 2 pi)); None when the scenario needs none (:attr:`draws_phase` False)."""
+        if not self.draws_phase:
+            return None
+        return scatter_phase_slots(rngs, n_slots, len(self.target_pos))
+
+    def reflection(self, uav_pos: np.ndarray, phase: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The complex reflection coefficients (alpha_bs (..., T), alpha_us (..., K, T)) of eq. (5) for UAVs at
+        ``uav_pos`` (..., K, 3) m, with the scenario's ``radio.reflection_phase``: "random" uses the scattering
+        phases ``phase`` (..., T) rad (None: psi = 0), common to the BS-target-BS and every UAV-target-BS path;
+        "geometric" the path lengths (d_T + d_R = 2 d_bt, and d_ut + d_bt); "zero" none.
+        """
+        r = self.radio
+        model = self.phase_model
+        if phase is not None and model != "random":
+            raise ValueError(f"Scene.slot(phase=...): radio.reflection_phase = {model!r} takes no scattering phases "
+                             f"(only 'random' does)")
+        psi = None
+        if model == "random":
+            psi = np.zeros(len(self.target_pos)) if phase is None else np.asarray(phase, dtype=float)
+        d_ut = distance(uav_pos[..., :, None, :], self.target_pos)  # (..., K, T)
+        alpha_bs = reflection_coefficient(self.d_bt, self.d_bt, r.wavelength_m, self.rcs, r.gain_tx, r.gain_rx,
+                                          phase=model, scatter_phase=psi)
+        alpha_us = reflection_coefficient(d_ut, self.d_bt, r.wavelength_m, self.rcs, r.gain_tx, r.gain_rx,
+                                          phase=model, scatter_phase=None if psi is None else psi[..., None, :])
+        return alpha_bs, alpha_us
 
     def bs_channel(self, scatter: np.ndarray) -> np.ndarray:
         """Rician BS-CU rows H_bc (..., C, M) of eq. (3) for fading samples ``scatter`` (..., C, M)."""
@@ -147,30 +180,34 @@ class Scene:
         return np.sqrt(self.p_bs) * v / norm(v, keepdims=True)
 
     # ------------------------------------------------------------------------------------------------ UAV side
-    def csi(self, uav_pos: np.ndarray, h_bc: np.ndarray, w_b: np.ndarray) -> SlotCSI:
-        """The beamformer's input for UAVs at ``uav_pos`` (..., K, 3) m, BS channels (..., C, M), BS beam (..., M)."""
+    def csi(self, uav_pos: np.ndarray, h_bc: np.ndarray, w_b: np.ndarray, phase: np.ndarray | None = None) -> SlotCSI:
+        """The beamformer's input for UAVs at ``uav_pos`` (..., K, 3) m, BS channels (..., C, M), BS beam (..., M)
+        and scattering phases ``phase`` (..., T) rad (see :meth:`reflection`): perfect CSI, the UAVs know the
+        slot's complex reflection coefficients."""
         r = self.radio
         pos = uav_pos[..., :, None, :]  # (..., K, 1, 3)
         axis = self.uav_axis[:, None, :]
-        d_ut = distance(pos, self.target_pos)  # (..., K, T)
         d_uc = distance(pos, self.cu_pos)  # (..., K, C)
+        alpha_bs, alpha_us = self.reflection(uav_pos, phase)
         return SlotCSI(
             a_target=steering_vector(direction_cosine(pos, self.target_pos, axis), self.n_uav),
-            alpha_us=reflection_coefficient(d_ut, self.d_bt, r.wavelength_m, self.rcs, r.gain_tx, r.gain_rx),
+            alpha_us=alpha_us,
             a_bs=steering_vector(direction_cosine(uav_pos, self.bs_pos, self.uav_axis), self.n_uav),
             h_uc=uav_cu_channel(direction_cosine(pos, self.cu_pos, axis), d_uc, self.n_uav, r.beta0),
             signal_cu=np.abs(np.einsum("...cm,...m->...c", h_bc, w_b)) ** 2,
             noise_cu=r.noise_cu_w,
             gamma=r.sinr_threshold,
             p_max=self.p_max,
-            sensing=self._sensing(w_b) if len(self.target_pos) > 1 else None,
+            sensing=self._sensing(w_b, alpha_bs) if len(self.target_pos) > 1 else None,
         )
 
-    def _sensing(self, w_b: np.ndarray) -> SensingCSI:
-        """The BS side of the slots (what a CRB-aware beamformer needs for T >= 2), batched like ``w_b`` (..., M)."""
-        shape = (*w_b.shape[:-1], len(self.target_pos))
-        return SensingCSI(np.broadcast_to(self.u_bt, shape), np.broadcast_to(self.alpha_bs, shape).astype(complex),
-                          w_b, self.radio.noise_sensing_w)
+    def _sensing(self, w_b: np.ndarray, alpha_bs: np.ndarray) -> SensingCSI:
+        """The BS side of the slots (what a CRB-aware beamformer needs for T >= 2): w_b (..., M) and the complex
+        alpha_bs (..., T) broadcast to one batch."""
+        batch = np.broadcast_shapes(w_b.shape[:-1], alpha_bs.shape[:-1])
+        shape = (*batch, len(self.target_pos))
+        return SensingCSI(np.broadcast_to(self.u_bt, shape), np.broadcast_to(alpha_bs, shape),
+                          np.broadcast_to(w_b, (*batch, self.n_bs)), self.radio.noise_sensing_w)
 
     def crb(self, w_b: np.ndarray, csi: SlotCSI, w_u: np.ndarray) -> np.ndarray:
         """CRB of every target angle (..., T), rad^2: eq. (6) for one target, the Slepian-Bangs FIM (21) otherwise."""
@@ -179,7 +216,8 @@ class Scene:
             zeta = illumination(csi.alpha_us[..., 0], csi.a_target[..., 0, :], w_u)
             bs_gain = np.abs(vsum(np.conj(self.a_bt[0]) * w_b)) ** 2
             return crb_closed_form(self.alpha_bs[0], bs_gain, zeta, self.u_bt[0], self.n_bs, noise)[..., None]
-        return crb_slepian_bangs(self.u_bt, self.alpha_bs, w_b, csi.alpha_us, uav_gain(csi, w_u), noise, self.n_bs)
+        alpha_bs = csi.sensing.alpha_bs if csi.sensing is not None else self.alpha_bs
+        return crb_slepian_bangs(self.u_bt, alpha_bs, w_b, csi.alpha_us, uav_gain(csi, w_u), noise, self.n_bs)
 
     def slot(
         self,
@@ -188,16 +226,19 @@ class Scene:
         beamformer: Beamformer,
         power: np.ndarray | None = None,
         rho: np.ndarray | float | None = None,
+        phase: np.ndarray | None = None,
     ) -> SlotOutcome:
         """Evaluate slots: BS channel and beam, the beamformer service for all UAVs, SINR (4) and CRB (6)/(21).
 
         uav_pos (..., K, 3) in m; scatter (..., C, M) from :meth:`draw_scatter`; ``power`` (..., K) W for
         agent-powered MRT; ``rho`` the BS beam parameter, scalar or (...) (see :meth:`bs_beam`). The leading axes
-        broadcast (the oracle passes points (P, 1, K, 3) against fading samples (S, C, M)).
+        broadcast (the oracle passes points (P, 1, K, 3) against fading samples (S, C, M)). ``phase`` (..., T) rad:
+        the targets' scattering phases for ``radio.reflection_phase = "random"`` (from :meth:`draw_phase_slots`;
+        None: psi = 0, the only choice that needs no draw; for one target every choice gives the same slot).
         """
         h_bc = self.bs_channel(scatter)
         w_b = self.bs_beam(h_bc, rho)
-        csi = self.csi(uav_pos, h_bc, w_b)
+        csi = self.csi(uav_pos, h_bc, w_b, phase)
         result = beamformer(csi, power)
         w_u = result.w
         return SlotOutcome(

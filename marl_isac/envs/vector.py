@@ -13,6 +13,9 @@ Seeds: ``reset(seed=[s_0, ..., s_{B-1}])`` gives copy i exactly the episode that
 ``seed=s_i`` has (its own fading generator, and its own beamformer generator where the beamformer is stateful);
 ``reset(seed=s)`` with one int spawns the per-copy seeds ``numpy.random.SeedSequence(s).spawn(B)`` (copy i is seeded
 with the first 32-bit word of child i's state, see :func:`copy_seeds`); ``reset()`` continues every copy's streams.
+The targets' random scattering phases (``radio.reflection_phase = "random"``, T >= 2) come from a second stream of
+each copy, spawned from its ``np_random`` when that is seeded, so the fading stream is the same whatever the phase
+model (and bit for bit the one of earlier versions).
 
 Autoreset: every copy has the same fixed horizon, so all copies end together. ``metadata["autoreset_mode"]`` is
 ``"next_step"`` (Gymnasium's default): after the step that ends the episodes, the next ``step()`` resets every copy
@@ -206,10 +209,12 @@ class VectorUavIsacEnv:
         self.action_spaces["bs_0"] = box(0.0, 1.0, shape=(1,), dtype=np.float32)
         self.state_space = self._make_state_space()
         self.np_random = [seeding.np_random(None)[0] for _ in range(b)]
+        self._phase_rng = [g.spawn(1)[0] for g in self.np_random]  # the scattering phases' streams
         self._crb_buf = np.empty((b, self.n_slots + 1))  # mean CRB of every visited position, up to slot t
         self._path = np.empty((self.n_slots + 1, b, k, 3))
         self._state: BatchState | None = None
         self._fading = np.empty((b, 0, s.n_cus, self.scene.n_bs), dtype=complex)  # drawn blocks (B, n, C, M)
+        self._phases: np.ndarray | None = None  # the block's scattering phases (B, n, T), None if not drawn
         self._fading_next = 0
 
     # ------------------------------------------------------------------------------------------------ spaces
@@ -288,6 +293,7 @@ class VectorUavIsacEnv:
             if len(seeds) != b:
                 raise ValueError(f"seed = {list(seed)}: needs one seed per copy ({b})")
             self.np_random = [seeding.np_random(x)[0] for x in seeds]
+            self._phase_rng = [g.spawn(1)[0] for g in self.np_random]
             if self._per_copy is not None:
                 for bf, x in zip(self._per_copy, seeds, strict=True):
                     bf.reset([x, _BEAMFORMER_SEED_TAG])
@@ -368,36 +374,40 @@ class VectorUavIsacEnv:
 
     # ------------------------------------------------------------------------------------------------ physics
     def _beamform(self, pos: np.ndarray, scatter: np.ndarray, bf: Beamformer, power: np.ndarray | None,
-                  rho: np.ndarray | None) -> SlotOutcome:
+                  rho: np.ndarray | None, phase: np.ndarray | None = None) -> SlotOutcome:
         """One batched slot; a stateful beamformer answers copy by copy with its own instance (same code path)."""
         if self._per_copy is None or bf is not self.beamformer:
-            return self.scene.slot(pos, scatter, bf, power=power, rho=rho)
+            return self.scene.slot(pos, scatter, bf, power=power, rho=rho, phase=phase)
         per_copy = iter(self._per_copy)
 
         def solve(csi: Any, p: np.ndarray | None) -> Any:
             return next(per_copy)(csi, p)
 
-        return self.scene.slot(pos, scatter, lambda csi, p: per_slot(solve, csi, p), power=power, rho=rho)
+        return self.scene.slot(pos, scatter, lambda csi, p: per_slot(solve, csi, p), power=power, rho=rho,
+                               phase=phase)
 
-    def _next_fading(self) -> np.ndarray:
-        """The next slot's fading of every copy, (B, C, M), from blocks of :data:`FADING_BLOCK` slots per copy.
+    def _next_fading(self) -> tuple[np.ndarray, np.ndarray | None]:
+        """The next slot's fading (B, C, M) and scattering phases (B, T) or None, of every copy, from blocks of
+        :data:`FADING_BLOCK` slots per copy.
 
-        Copy i's generator fills a block in one call; the stream is the one successive per-slot draws give, so the
-        copies and the single env see the same fading (a reset discards the rest of the block: the generators
-        move on by whole blocks).
+        Copy i's generators fill a block in one call each; the streams are the ones successive per-slot draws give,
+        so the copies and the single env see the same fading and phases (a reset discards the rest of the block:
+        the generators move on by whole blocks).
         """
         if self._fading_next >= self._fading.shape[1]:
             self._fading = self.scene.draw_scatter_slots(self.np_random, FADING_BLOCK)
+            self._phases = self.scene.draw_phase_slots(self._phase_rng, FADING_BLOCK)
             self._fading_next = 0
         self._fading_next += 1
-        return self._fading[:, self._fading_next - 1]
+        i = self._fading_next - 1
+        return self._fading[:, i], None if self._phases is None else self._phases[:, i]
 
     def _evaluate(self, pos: np.ndarray, rho: np.ndarray | None, power: np.ndarray | None) -> SlotOutcome:
-        scatter = self._next_fading()  # (B, C, M), copy i from its own generator
+        scatter, phase = self._next_fading()  # (B, C, M) and (B, T) or None, copy i from its own generators
         if self.agent_power and power is None:
             # benchmark 4 at q_I: no power was chosen yet, so the first slot uses the largest SINR-safe MRT power
-            return self._beamform(pos, scatter, self._mrt_safe, None, rho)
-        out = self._beamform(pos, scatter, self.beamformer, power, rho)
+            return self._beamform(pos, scatter, self._mrt_safe, None, rho, phase)
+        out = self._beamform(pos, scatter, self.beamformer, power, rho, phase)
         if power is not None and self.scenario.reward.power_violation == "clip":
             # benchmark 4 with clipping: scale the agents' powers down jointly until every CU meets gamma
             over = np.any(out.sinr < self.scenario.radio.sinr_threshold, axis=-1)  # (B,)
@@ -407,7 +417,7 @@ class VectorUavIsacEnv:
                 with np.errstate(divide="ignore", invalid="ignore"):
                     scale = np.min(np.where(leak > 0, budget / leak, np.inf), axis=-1)
                 scale = np.where(over, np.minimum(scale, 1.0), 1.0)
-                out = self._beamform(pos, scatter, self.beamformer, power * scale[:, None], rho)
+                out = self._beamform(pos, scatter, self.beamformer, power * scale[:, None], rho, phase)
         return out
 
     def _objective(self, out: SlotOutcome) -> np.ndarray:
