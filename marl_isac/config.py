@@ -602,7 +602,8 @@ FIELDS: dict[str, dict[str, Field]] = {
         "gain_rx_dbi": _db(-30.0, 50.0, "dBi", "antenna gain, up to a large dish"),
         "sinr_threshold_db": _db(-30.0, 50.0, "dB", "gamma"),
         "reflection_phase": Field("choice", "random", choices=REFLECTION_PHASES,
-                                  why="arg(alpha): i.i.d. per slot and target, path length, or real (T >= 2 only)"),
+                                  why="arg(alpha): i.i.d. per slot and target, path length, or real "
+                                      "(no effect for one target)"),
     },
     "bs": {
         "position_m": _coord(3, "BS position"),

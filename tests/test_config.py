@@ -405,7 +405,7 @@ def test_wrong_type_anywhere(path: tuple[Any, ...], bad: Any) -> None:
 REQUIRED = {"scenario", "radio", "bs", "uav", "target", "cu"}
 OPTIONAL_KEYS = {
     ("name",), ("scenario", "speed_norm"), ("scenario", "min_separation_m"), ("bs", "beam"), ("bs", "beam_param"),
-    ("bs", "isac_margin_db"),
+    ("bs", "isac_margin_db"), ("radio", "reflection_phase"),
 }  # fmt: skip
 
 

@@ -17,6 +17,7 @@ import cvxpy as cp
 import numpy as np
 import pytest
 
+from marl_isac.agents.scripted import StraightLine
 from marl_isac.beamforming import (
     STATUS_FALLBACK,
     STATUS_INFEASIBLE,
@@ -36,6 +37,13 @@ from marl_isac.beamforming import crb_fast as crb_fast_module
 from marl_isac.beamforming.instances import random_slot
 from marl_isac.beamforming.reference import multistart_reference
 from marl_isac.beamforming.sdr import SDRBeamformer
+from marl_isac.beamforming.sensing import sensing_direction, sensing_gains, sensing_phases
+from marl_isac.config import available_scenarios, load_scenario, scenario_to_dict
+from marl_isac.envs.uav_isac import parallel_env
+from marl_isac.envs.vector import VectorUavIsacEnv
+from marl_isac.errors import ConfigError
+from marl_isac.physics.arrays import steering_vector
+from marl_isac.physics.channels import rician_scatter
 from marl_isac.physics.crb import (
     bs_echo_model,
     crb_and_gradient_reduced,
@@ -45,6 +53,9 @@ from marl_isac.physics.crb import (
     fisher_information,
     fisher_information_z,
 )
+from marl_isac.physics.radar import reflection_coefficient
+from marl_isac.scene import Scene
+from marl_isac.status import Feasibility
 
 REL = 1e-9
 
@@ -579,3 +590,218 @@ def test_crb_slepian_bangs_unchanged_by_the_z_route() -> None:
     np.testing.assert_allclose(
         crb_slepian_bangs(u, alpha, w_b, alpha_us, gain, 1e-8, 8), np.diag(np.linalg.inv(dense))[:2], rtol=1e-8
     )
+
+
+# --------------------------------------------------------------------------------------------- reflection phases
+def _scene(name: str, **overrides: object) -> Scene:
+    return Scene(load_scenario(name, {k.replace("__", "."): v for k, v in overrides.items()}))
+
+
+def _slot_positions(scene: Scene, frac: float) -> np.ndarray:
+    """The UAVs at fraction ``frac`` of their straight start-to-end paths, (K, 3) m."""
+    s = scene.scenario
+    return np.array([u.start_m + frac * (u.end_m - u.start_m) for u in s.uavs])
+
+
+def test_reflection_coefficient_phase_models() -> None:
+    """The three phase models against their definitions: magnitude unchanged (the radar equation), random = the
+    given scattering phase, geometric = exp(-j 2 pi (d_T + d_R) / lambda) written out here, zero = real."""
+    rng = np.random.default_rng(3)
+    d_t, d_r = rng.uniform(10.0, 3000.0, 6), rng.uniform(10.0, 3000.0, 6)
+    lam, rcs, g = 0.125, 4.0, 10**0.8
+    size = np.sqrt(g * g * lam**2 * rcs / ((4 * np.pi) ** 3 * d_t**2 * d_r**2))
+    assert np.allclose(reflection_coefficient(d_t, d_r, lam, rcs, g, g), size, rtol=1e-12)
+    psi = rng.uniform(0, 2 * np.pi, 6)
+    rand = reflection_coefficient(d_t, d_r, lam, rcs, g, g, phase="random", scatter_phase=psi)
+    assert np.allclose(rand, size * (np.cos(psi) + 1j * np.sin(psi)), rtol=1e-12)
+    geo = reflection_coefficient(d_t, d_r, lam, rcs, g, g, phase="geometric")
+    path = d_t + d_r
+    assert np.allclose(geo, size * (np.cos(2 * np.pi * path / lam) - 1j * np.sin(2 * np.pi * path / lam)), rtol=1e-9)
+    zero = reflection_coefficient(d_t, d_r, lam, rcs, g, g, phase="zero")
+    assert zero.dtype == complex and np.all(zero.imag == 0) and np.allclose(zero.real, size, rtol=1e-12)
+    with pytest.raises(ValueError, match="reflection_phase = 'magic'"):
+        reflection_coefficient(d_t, d_r, lam, rcs, g, g, phase="magic")
+    with pytest.raises(ValueError, match="scatter_phase"):
+        reflection_coefficient(d_t, d_r, lam, rcs, g, g, phase="random")
+
+
+def test_scene_reflection_uses_the_stated_paths() -> None:
+    """Scene: geometric alpha_bs,t has d_T + d_R = 2 |BS - target t|, alpha_us,kt has |UAV k - target t| +
+    |target t - BS|; random gives every path through target t the same phase psi_t."""
+    geo = _scene("two_uav_two_target", radio__reflection_phase="geometric")
+    pos = _slot_positions(geo, 0.3)
+    lam = geo.radio.wavelength_m
+    a_bs, a_us = geo.reflection(pos)
+    d_bt = np.linalg.norm(geo.target_pos - geo.bs_pos, axis=-1)
+    d_ut = np.linalg.norm(pos[:, None, :] - geo.target_pos[None], axis=-1)
+    assert np.allclose(np.exp(1j * np.angle(a_bs)), np.exp(-2j * np.pi * 2 * d_bt / lam), atol=1e-9)
+    assert np.allclose(np.exp(1j * np.angle(a_us)), np.exp(-2j * np.pi * (d_ut + d_bt) / lam), atol=1e-9)
+    rnd = _scene("two_uav_two_target", radio__reflection_phase="random")
+    psi = np.array([0.4, 2.9])
+    a_bs, a_us = rnd.reflection(pos, psi)
+    assert np.allclose(np.angle(a_bs), psi) and np.allclose(np.angle(a_us), np.broadcast_to(psi, (2, 2)))
+    zero = _scene("two_uav_two_target", radio__reflection_phase="zero")
+    assert np.all(zero.reflection(pos)[1].imag == 0)
+    with pytest.raises(ValueError, match="reflection_phase = 'zero'"):
+        zero.reflection(pos, psi)
+
+
+@pytest.mark.parametrize("kind", ["exact", "sdr", "crb_fast", "mrt", "mrt_power", "off"])
+def test_one_target_three_phase_models_same_crb(kind: str) -> None:
+    """T = 1 (the paper scenario): the three phase models give the same CRB to 1e-9 for every beamformer, through
+    the Scene and through the general Slepian-Bangs FIM with the slot's complex coefficients."""
+    rng = np.random.default_rng(7)
+    bf = make_beamformer(kind)
+    for frac in (0.1, 0.5, 0.8):
+        scatter = rician_scatter(rng, (1, 8))
+        psi = rng.uniform(0, 2 * np.pi, 1)
+        crbs = []
+        for model in ("zero", "geometric", "random"):
+            scene = _scene("paper", radio__reflection_phase=model)
+            pos = _slot_positions(scene, frac)
+            out = scene.slot(pos, scatter, bf, power=np.array([0.5]), phase=psi if model == "random" else None)
+            if model != "zero":
+                assert abs(np.angle(out.csi.alpha_us[0, 0])) > 1e-3  # the phase is really there
+            alpha_bs = scene.reflection(pos, psi if model == "random" else None)[0]
+            gain = np.einsum("ktl,kl->kt", np.conj(out.csi.a_target), out.w_u)
+            general = crb_slepian_bangs(scene.u_bt, alpha_bs, out.w_b, out.csi.alpha_us, gain,
+                                        scene.radio.noise_sensing_w, scene.n_bs)
+            assert general[0] == pytest.approx(out.crb[0], rel=1e-9)
+            crbs.append(out.crb[0])
+        assert crbs[1] == pytest.approx(crbs[0], rel=1e-9) and crbs[2] == pytest.approx(crbs[0], rel=1e-9)
+
+
+def test_two_target_scene_phases_change_the_crb_but_not_the_fading() -> None:
+    """T = 2 in the env: the random and geometric phases change the CRBs of the same slots; the fading stream (hence
+    every CU's SNR with silent UAVs) is the same under every phase model; the UAVs' CSI carries the drawn phase."""
+    runs = {}
+    for model in ("zero", "random", "geometric"):
+        env = VectorUavIsacEnv("two_uav_two_target", 2, beamformer="off", overrides={"radio.reflection_phase": model})
+        env.reset(seed=[5, 6])
+        sinr, crb = [env.current.sinr_db], [env.current.outcome.crb]
+        for _ in range(4):
+            env.step({a: np.zeros((2, 2)) for a in env.uav_agents})
+            sinr.append(env.current.sinr_db)
+            crb.append(env.current.outcome.crb)
+        runs[model] = (np.array(sinr), np.array(crb), env.current.outcome.csi)
+    for model in ("random", "geometric"):
+        np.testing.assert_array_equal(runs[model][0], runs["zero"][0])
+        assert np.max(np.abs(runs[model][1] / runs["zero"][1] - 1)) > 1e-3
+    csi = runs["random"][2]
+    psi = np.angle(csi.sensing.alpha_bs)  # (B, T)
+    assert np.ptp(psi) > 0.1
+    assert np.allclose(np.exp(1j * np.angle(csi.alpha_us)), np.exp(1j * psi)[:, None, :], atol=1e-12)
+
+
+def test_vector_env_phases_match_parallel_env_per_copy() -> None:
+    """reset(seed=[...]) gives copy i the episode (fading and scattering phases) of parallel_env reset(seed=s_i)."""
+    seeds = [3, 14, 15]
+    vec = VectorUavIsacEnv("two_uav_two_target", 3, beamformer="mrt")
+    vec.reset(seed=seeds)
+    rng = np.random.default_rng(0)
+    actions = [rng.uniform(-1, 1, (3, 2, 2)) for _ in range(5)]
+    vec_crb = [vec.current.outcome.crb]
+    for a in actions:
+        vec.step({f"uav_{k}": a[:, k] for k in range(2)})
+        vec_crb.append(vec.current.outcome.crb)
+    for i, s in enumerate(seeds):
+        one = parallel_env("two_uav_two_target", beamformer="mrt")
+        _, infos = one.reset(seed=s)
+        got = [infos["bs_0"]["crb"]]
+        for a in actions:
+            _, _, _, _, infos = one.step({f"uav_{k}": a[i, k] for k in range(2)})
+            got.append(infos["bs_0"]["crb"])
+        np.testing.assert_allclose(np.array(got), np.array(vec_crb)[:, i], rtol=1e-12)
+
+
+def test_perfect_csi_beams_beat_phase_blind_beams() -> None:
+    """The UAVs design with the slot's phases known: crb_fast given the true complex coefficients does better on
+    average than crb_fast designed for zero phases and evaluated under the true ones (the phases matter, T = 2)."""
+    rng = np.random.default_rng(21)
+    fast = CRBFastBeamformer()
+    ratios = []
+    for _ in range(12):
+        csi = random_slot(rng, 2, 2, 1, 8)
+        blind = replace(csi, alpha_us=np.abs(csi.alpha_us).astype(complex),
+                        sensing=replace(csi.sensing, alpha_bs=np.abs(csi.sensing.alpha_bs).astype(complex)))
+        ratios.append(crb_objective(csi, fast(csi).w) / crb_objective(csi, fast(blind).w))
+    assert np.max(ratios) < 1 + 1e-3 and np.mean(ratios) < 0.99
+
+
+def test_reflection_phase_config() -> None:
+    """radio.reflection_phase: default random, round trip, one clear error naming the field for a bad value."""
+    assert load_scenario("paper").radio.reflection_phase == "random"
+    s = load_scenario("paper", {"radio.reflection_phase": "geometric"})
+    assert s.radio.reflection_phase == "geometric"
+    assert scenario_to_dict(s)["radio"]["reflection_phase"] == "geometric"
+    with pytest.raises(ConfigError, match="radio.reflection_phase = 'magic'") as err:
+        load_scenario("paper", {"radio.reflection_phase": "magic"})
+    assert "\n" not in str(err.value) and "zero" in str(err.value)
+
+
+# --------------------------------------------------------------------------------------------- BS sensing beam
+def _min_gain(a: np.ndarray, w: np.ndarray) -> float:
+    return float(np.min(np.abs(np.conj(a) @ w) ** 2) / np.vdot(w, w).real)
+
+
+def test_sensing_direction_one_target_is_the_paper_beam() -> None:
+    a = steering_vector(np.array([0.37]), 8)
+    np.testing.assert_allclose(sensing_direction(a), a[0] / np.sqrt(8), rtol=1e-15, atol=0)
+
+
+@pytest.mark.parametrize("u2", [0.2, 0.31, 0.45, 0.6, -0.5])
+def test_sensing_direction_two_targets_closed_form_is_max_min(u2: float) -> None:
+    """T = 2: equal gains, (M + |a_1^H a_2|) / 2 each, no worse than any phase on a fine grid; the old
+    (a_1 + a_2)/||.|| is worse whenever a_1^H a_2 < 0 (targets in each other's odd sidelobes)."""
+    m = 8
+    a = steering_vector(np.array([0.05, u2]), m)
+    s = sensing_direction(a)
+    gains = np.abs(np.conj(a) @ s) ** 2
+    rho = np.vdot(a[0], a[1])
+    assert gains[0] == pytest.approx(gains[1], rel=1e-12)
+    assert gains[0] == pytest.approx((m + abs(rho)) / 2, rel=1e-12)
+    grid = np.linspace(0, 2 * np.pi, 4001)
+    best = max(_min_gain(a, a[0] + np.exp(1j * p) * a[1]) for p in grid)
+    assert gains[0] >= best * (1 - 1e-12)
+    old = _min_gain(a, a[0] + a[1])
+    if rho.real < -1e-3:
+        assert old < gains[0] * (1 - 1e-3)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_sensing_direction_three_targets_vs_exhaustive_grid(seed: int) -> None:
+    """T = 3: the search reaches the best of an exhaustive 181 x 181 grid of the two relative phases (to 1e-3)."""
+    rng = np.random.default_rng(seed)
+    a = steering_vector(np.sort(rng.uniform(-0.8, 0.8, 3)), 8)
+    s = sensing_direction(a)
+    grid = np.linspace(0, 2 * np.pi, 181)
+    p2, p3 = np.meshgrid(grid, grid)
+    phases = np.stack([np.zeros(p2.size), p2.ravel(), p3.ravel()], axis=-1)
+    best = float(np.max(np.min(sensing_gains(a, phases), axis=-1)))
+    assert _min_gain(a, s) >= best * (1 - 1e-3)
+    assert np.all(sensing_phases(a) >= 0) and sensing_phases(a)[0] == 0.0
+
+
+# --------------------------------------------------------------------------------------------- shipped scenarios
+def _feasible_fraction(name: str, seeds: list[int]) -> float:
+    """Share of feasible slots (every CU meets gamma without AN) along the straight start-to-end paths."""
+    env = VectorUavIsacEnv(name, len(seeds), beamformer="off")
+    obs, infos = env.reset(seed=seeds)
+    line = StraightLine()
+    ok = [infos["bs_0"]["feasibility"] == int(Feasibility.FEASIBLE)]
+    while not env.done:
+        actions = {a: np.stack([line.act(obs[a][i], env.context(a, i), True) for i in range(len(seeds))])
+                   for a in env.uav_agents}
+        obs, _, _, _, infos = env.step(actions)
+        ok.append(infos["bs_0"]["feasibility"] == int(Feasibility.FEASIBLE))
+    return float(np.mean(ok))
+
+
+def test_shipped_multi_target_scenarios_are_mostly_feasible() -> None:
+    """Every scenario in envs/ with T >= 2: at least 80 % of the slots along the straight paths are feasible over
+    four seeds (measured: 100 % for two_uav_two_target with the "isac" BS beam; 93 % with "sensing" at 10 dB and
+    26 % at 20 dB, the measurement in the scenario's comment)."""
+    names = [n for n in available_scenarios() if load_scenario(n).n_targets >= 2]
+    assert "two_uav_two_target" in names
+    for name in names:
+        assert _feasible_fraction(name, [0, 1, 2, 3]) >= 0.8, name
