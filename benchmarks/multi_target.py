@@ -17,8 +17,10 @@ null-space basis of Algorithm 1 as printed: measured on ``--full-slots`` slots a
 SDP takes tens of seconds, so its time is measured once per (K, C) and multiplied by the number of SDPs ``sdr``
 solved on the same slots (marked ~).
 
-With ``--scenario NAME [--gamma-db G]`` it prints instead the mean-CRB reduction by the UAVs along the straight paths of
-a scenario in ``envs/``, old (surrogate) vs new (``crb_fast``) vs the multi-start optimiser.
+With ``--scenario NAME [--set KEY=VALUE ...] [--phases zero geometric random]`` it prints instead the mean-CRB
+reduction by the UAVs (against silent UAVs) along the straight paths of a scenario in ``envs/``, per
+reflection-phase model: old (``sdr`` with the surrogate objective) vs ``sdr`` vs ``crb_fast`` vs the multi-start
+optimiser (:func:`scenario_summary`).
 
 Run: ``.venv/bin/python benchmarks/multi_target.py [--quick] [--slots N] [--restarts R] [--antennas 8 32]
 [--batch B]`` (BLAS
@@ -132,47 +134,70 @@ def run_config(t: int, k: int, c: int, n_ant: int, args: argparse.Namespace, rng
     }
 
 
-def scenario_summary(name: str, gamma_db: float | None, restarts: int, stride: int = 3) -> None:
-    """The mean-CRB reduction by the UAVs along the straight start-to-end paths of a scenario (every ``stride``-th
-    slot, BS beam and fading as in the environment, zero and random reflection phases), old (``sdr`` with the
-    surrogate objective) vs new (``crb_fast``) vs the multi-start optimiser; printed as one line per phase model."""
-    from dataclasses import replace
+def _parse_sets(items: list[str] | None) -> dict[str, object]:
+    """``--set key=value`` pairs as scenario overrides (numbers parsed, the rest kept as strings)."""
+    out: dict[str, object] = {}
+    for item in items or []:
+        key, _, value = item.partition("=")
+        try:
+            out[key] = float(value)
+        except ValueError:
+            out[key] = value
+    return out
 
+
+def scenario_summary(name: str, sets: dict[str, object], restarts: int, stride: int, with_sdr: bool,
+                     models: tuple[str, ...]) -> None:
+    """The mean-CRB reduction by the UAVs along the straight start-to-end paths of a scenario in ``envs/``.
+
+    Every ``stride``-th slot of the paths, with the environment's physics (:meth:`marl_isac.scene.Scene.csi`: BS
+    beam rule, fading and, per phase model, the reflection phases of ``radio.reflection_phase``; the UAVs know
+    them); the same fading and scattering phases for every method and model. Per method: the reduction of the
+    path's time-averaged mean CRB (7a) against silent UAVs, and the median per-slot reduction. Methods: ``sdr`` with
+    the old surrogate objective, ``sdr`` (CRB objective, with ``with_sdr``), ``crb_fast`` and the multi-start
+    optimiser (started from every method's beams).
+    """
     from marl_isac.config import load_scenario
     from marl_isac.scene import Scene
 
-    sc = load_scenario(name) if gamma_db is None else load_scenario(name, radio__sinr_threshold_db=gamma_db)
-    scene = Scene(sc)
-    rng = np.random.default_rng(0)
-    sur, fast = SDRBeamformer(objective="surrogate"), CRBFastBeamformer()
-    for phases in ("zero", "random"):
-        red = {"surrogate sdr": [], "crb_fast": [], "multi-start": []}
+    methods = ["surrogate sdr", *(["sdr"] if with_sdr else []), "crb_fast", "multi-start"]
+    for model in models:
+        sc = load_scenario(name, {**sets, "radio.reflection_phase": model})
+        scene = Scene(sc)
+        rng = np.random.default_rng(0)
+        sur, sdr, fast = SDRBeamformer(objective="surrogate"), SDRBeamformer(), CRBFastBeamformer()
+        crb = {m: [] for m in ["silent", *methods]}
         slots = range(0, sc.n_slots + 1, stride)
         n_ok = 0
         for i in slots:
             frac = i / sc.n_slots
             pos = np.array([u.start_m + frac * (u.end_m - u.start_m) for u in sc.uavs])
-            pos[:, 2] = [u.altitude_m for u in sc.uavs]
             h_bc = scene.bs_channel(scene.draw_scatter(rng))
-            w_b = scene.bs_beam(h_bc)
-            csi = scene.csi(pos, h_bc, w_b)
-            t = len(scene.u_bt)
-            turn_bs = np.exp(2j * np.pi * rng.uniform(size=t)) if phases == "random" else np.ones(t)
-            turn_us = np.exp(2j * np.pi * rng.uniform(size=csi.alpha_us.shape)) if phases == "random" else 1.0
-            sensing = SensingCSI(scene.u_bt, scene.alpha_bs * turn_bs, w_b, sc.radio.noise_sensing_w)
-            csi = replace(csi, alpha_us=csi.alpha_us * turn_us, sensing=sensing)
-            if csi.interference_budget().min() < 0:
+            psi = rng.uniform(0.0, 2.0 * np.pi, len(scene.u_bt))  # drawn under every model: the same fading
+            csi = scene.csi(pos, h_bc, scene.bs_beam(h_bc), psi if model == "random" else None)
+            if csi.interference_budget().min() < 0:  # infeasible: every method is silent
+                for m in crb:
+                    crb[m].append(crb_objective(csi, np.zeros((csi.n_uavs, csi.n_antennas), dtype=complex)))
                 continue
             n_ok += 1
-            base = crb_objective(csi, np.zeros((csi.n_uavs, csi.n_antennas), dtype=complex))
-            w_old, w_new = sur(csi).w, fast(csi).w
-            _, ref = multistart_reference(csi, "mean", restarts=restarts, seed=i, starts=[w_old, w_new])
-            red["surrogate sdr"].append(1 - crb_objective(csi, w_old) / base)
-            red["crb_fast"].append(1 - crb_objective(csi, w_new) / base)
-            red["multi-start"].append(1 - ref / base)
-        cells = ", ".join(f"{k} {100 * np.median(v):.1f} % (mean {100 * np.mean(v):.1f} %)" for k, v in red.items())
-        print(f"{name}, gamma = {sc.radio.sinr_threshold_db:g} dB, {phases} phases: {n_ok}/{len(slots)} slots "
-              f"feasible; mean-CRB reduction by the UAVs, median over slots: {cells}", flush=True)  # fmt: skip
+            beams = {"silent": np.zeros((csi.n_uavs, csi.n_antennas), dtype=complex), "surrogate sdr": sur(csi).w,
+                     "crb_fast": fast(csi).w}
+            if with_sdr:
+                beams["sdr"] = sdr(csi).w
+            starts = [beams[m] for m in beams if m != "silent"]
+            best, ref = multistart_reference(csi, "mean", restarts=restarts, seed=i, starts=starts)
+            for m, w in beams.items():
+                crb[m].append(crb_objective(csi, w))
+            crb["multi-start"].append(ref)
+        base = np.array(crb["silent"])
+        cells = []
+        for m in methods:
+            v = np.array(crb[m])
+            cells.append(f"{m} {100 * (1 - v.mean() / base.mean()):.1f} % (per slot median "
+                         f"{100 * np.median(1 - v / base):.1f} %)")
+        extra = ", ".join(f"{k}={v}" for k, v in sets.items())
+        print(f"| {name}{' (' + extra + ')' if extra else ''} | {sc.bs.beam} | {model} | "
+              f"{sc.radio.sinr_threshold_db:g} | {n_ok}/{len(slots)} | " + " | ".join(cells) + " |", flush=True)
 
 
 def fmt_gap(med: float, top: float) -> str:
@@ -189,11 +214,21 @@ def main() -> None:
     parser.add_argument("--antennas", type=int, nargs="+", default=[8, 32], help="values of L (full table)")
     parser.add_argument("--batch", type=int, default=64, help="slots in crb_fast's batched call (B of the env)")
     parser.add_argument("--scenario", help="instead of the table: the UAVs' CRB reduction along this scenario's paths")
-    parser.add_argument("--gamma-db", type=float, default=None, help="with --scenario: override the SINR threshold")
+    parser.add_argument("--set", action="append", metavar="KEY=VALUE",
+                        help="with --scenario: a scenario override, e.g. bs.beam=sensing (repeatable)")
+    parser.add_argument("--phases", nargs="+", default=["zero", "geometric", "random"],
+                        help="with --scenario: the reflection-phase models to run")
+    parser.add_argument("--stride", type=int, default=3, help="with --scenario: every stride-th slot of the paths")
+    parser.add_argument("--no-sdr", action="store_true", help="with --scenario: skip sdr (0.2-2 s per slot)")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     if args.scenario:
-        scenario_summary(args.scenario, args.gamma_db, args.restarts)
+        names = ["surrogate sdr", *([] if args.no_sdr else ["sdr"]), "crb_fast", "multi-start"]
+        print("| scenario | BS beam | phases | gamma (dB) | feasible slots | "
+              + " | ".join(f"{m}: reduction of mean CRB" for m in names) + " |")
+        print("|" + "---|" * (5 + len(names)))
+        scenario_summary(args.scenario, _parse_sets(args.set), args.restarts, args.stride, not args.no_sdr,
+                         tuple(args.phases))
         return
     if args.quick:
         configs = [(1, 2, 2, 8), (2, 1, 1, 8), (2, 2, 2, 8), (3, 3, 2, 8), (2, 2, 2, 32)]
