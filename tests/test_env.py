@@ -401,7 +401,7 @@ def test_min_separation() -> None:
 
 
 def test_last_outcome_matches_infos() -> None:
-    e = make("two_uav_two_target", "mrt")
+    e = make("two_uav_two_target", "mrt", overrides={"bs.beam": "sensing"})  # a fixed BS beam: rho = 1 reported
     with pytest.raises(RuntimeError, match="reset"):
         e.last_outcome  # noqa: B018
     with pytest.raises(RuntimeError, match="reset"):
@@ -463,7 +463,7 @@ def test_state(scenario: str, kind: str, overrides: dict[str, Any]) -> None:
         n += 1
         if overrides.get("bs.beam") == "param":
             assert infos["bs_0"]["rho"] == pytest.approx(float(np.clip(actions["bs_0"][0], 0, 1)), abs=1e-7)
-    assert ("rho" in infos["bs_0"]) == (overrides.get("bs.beam") != "isac")
+    assert ("rho" in infos["bs_0"]) == (s.bs.beam != "isac")
 
 
 def test_state_margin_clipped_when_infeasible() -> None:
