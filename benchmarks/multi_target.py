@@ -15,7 +15,8 @@ summed-illumination objective, the old behaviour), ``mrt`` (benchmark 3) and sil
 ``crb_fast`` (batched) are given against ``sdr`` (measured in the same run) and against ``sdr`` with the full
 null-space basis of Algorithm 1 as printed: measured on ``--full-slots`` slots at L = 8; at L = 32 one full-basis
 SDP takes tens of seconds, so its time is measured once per (K, C) and multiplied by the number of SDPs ``sdr``
-solved on the same slots (marked ~).
+solved on the same slots (marked ~; not in ``--quick``). The surrogate runs in the reduced basis (the same optimum
+as the full basis, tested; the full basis costs 10-20 s per slot at L = 32).
 
 With ``--scenario NAME [--set KEY=VALUE ...] [--phases zero geometric random]`` it prints instead the mean-CRB
 reduction by the UAVs (against silent UAVs) along the straight paths of a scenario in ``envs/``, per
@@ -82,7 +83,9 @@ def full_sdp_time(k: int, c: int, n_ant: int, rng: np.random.Generator) -> float
 def run_config(t: int, k: int, c: int, n_ant: int, args: argparse.Namespace, rng: np.random.Generator, cache: dict):
     """One table row (a dict) for the config (T, K, C, L)."""
     csis = [random_slot(rng, k, t, c, n_ant) for _ in range(args.slots)]
-    sdr, sur = SDRBeamformer(), SDRBeamformer(objective="surrogate")
+    # the surrogate in the reduced basis: the same optimum as Algorithm 1's full basis (tests/test_multi_target.py),
+    # at a fraction of the cost (a full-basis SDP takes ~10-20 s at L = 32)
+    sdr, sur = SDRBeamformer(), SDRBeamformer(objective="surrogate", basis="reduced")
     fast, mrt = CRBFastBeamformer(), MRTBeamformer()
     beams = {m: [] for m in METHODS}
     times = {m: [] for m in METHODS}
@@ -116,6 +119,8 @@ def run_config(t: int, k: int, c: int, n_ant: int, args: argparse.Namespace, rng
         full(csis[0])
         t_full = float(np.median([timed(full, csi)[1] for csi in csis[: args.full_slots]]))
         full_note = ""
+    elif args.quick:  # one full-basis SDP at L = 32 takes 10-20 s: not in the quick run
+        t_full, full_note = float("nan"), ""
     else:
         key = (k, c, n_ant)
         if key not in cache:
@@ -233,6 +238,7 @@ def main() -> None:
     if args.quick:
         configs = [(1, 2, 2, 8), (2, 1, 1, 8), (2, 2, 2, 8), (3, 3, 2, 8), (2, 2, 2, 32)]
         args.slots = min(args.slots, 4)
+        args.full_slots = min(args.full_slots, 1)
     else:
         configs = list(itertools.product((1, 2, 3), (1, 2, 3), (1, 2), args.antennas))
         configs.sort(key=lambda x: (x[3], x[0], x[1], x[2]))
@@ -253,10 +259,11 @@ def main() -> None:
             cells = " | ".join(fmt_gap(*g[m]) for m in METHODS)
             speed = tm["sdr"] / row["t_batch"]
             speed_full = row["t_full"] / row["t_batch"]
+            full_cell = "-" if not np.isfinite(speed_full) else f"{row['full_note']}{speed_full:,.0f}x"
             t, k, c, n_ant = cfg
             print(f"| {t} | {k} | {c} | {n_ant} | {cells} | {1e3 * tm['sdr']:.1f} | {1e3 * tm['crb_fast']:.1f} "
                   f"| {1e3 * row['t_batch']:.2f} | {1e3 * tm['mrt']:.2f} | {row['n_sdp']:.0f} | {speed:,.0f}x "
-                  f"| {row['full_note']}{speed_full:,.0f}x |", flush=True)  # fmt: skip
+                  f"| {full_cell} |", flush=True)  # fmt: skip
     print("\nlargest gap over all configs (%): " + ", ".join(f"{m} {100 * max(v):.3g}" for m, v in all_gaps.items()))
 
 
