@@ -198,8 +198,7 @@ def scenario_summary(name: str, sets: dict[str, object], restarts: int, stride: 
         cells = []
         for m in methods:
             v = np.array(crb[m])
-            cells.append(f"{m} {100 * (1 - v.mean() / base.mean()):.1f} % (per slot median "
-                         f"{100 * np.median(1 - v / base):.1f} %)")
+            cells.append(f"{100 * (1 - v.mean() / base.mean()):.1f} % ({100 * np.median(1 - v / base):.1f} %)")
         extra = ", ".join(f"{k}={v}" for k, v in sets.items())
         print(f"| {name}{' (' + extra + ')' if extra else ''} | {sc.bs.beam} | {model} | "
               f"{sc.radio.sinr_threshold_db:g} | {n_ok}/{len(slots)} | " + " | ".join(cells) + " |", flush=True)
@@ -230,7 +229,7 @@ def main() -> None:
     if args.scenario:
         names = ["surrogate sdr", *([] if args.no_sdr else ["sdr"]), "crb_fast", "multi-start"]
         print("| scenario | BS beam | phases | gamma (dB) | feasible slots | "
-              + " | ".join(f"{m}: reduction of mean CRB" for m in names) + " |")
+              + " | ".join(f"{m}: reduction of the mean CRB (median per slot)" for m in names) + " |")
         print("|" + "---|" * (5 + len(names)))
         scenario_summary(args.scenario, _parse_sets(args.set), args.restarts, args.stride, not args.no_sdr,
                          tuple(args.phases))
