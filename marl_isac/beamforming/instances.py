@@ -4,9 +4,11 @@ The geometry follows ``envs/two_uav_two_target.toml`` (Table I radio parameters)
 (0, 30, 10) m with an 8-element ULA along y and 48 dBm, UAVs at 30 m altitude with L-element ULAs along x and 40 dBm,
 targets (RCS 4 m^2) and CUs at 1.5 m, lambda = 0.125 m, 8 dBi antennas, beta0 = -30 dB, K_R = 9, sigma_s^2 =
 sigma_c^2 = -40 dBm. Every quantity comes from :mod:`marl_isac.physics` (steering vectors, channels, radar equation).
-Reflection phases are i.i.d. uniform (a Swerling-I-like draw per slot and target). The BS beam mixes a multi-target
-sensing beam with the MRT direction toward the CUs (share ``rho`` drawn per slot), so that both SINR-active and
-SINR-inactive slots occur.
+Reflection phases are i.i.d. uniform on every path (alpha_bs,t and each alpha_us,kt independently: more general than
+the environment's ``radio.reflection_phase = "random"``, whose phase is common to the paths through a target). The
+BS beam mixes a sum of the targets' steering vectors with random relative phases (a wider family than the
+environment's max-min sensing direction) with the MRT direction toward the CUs (share ``rho`` drawn per slot), so
+that both SINR-active and SINR-inactive slots occur.
 """
 
 from __future__ import annotations

@@ -11,9 +11,11 @@ relative phases phi (phi_1 = 0) chosen to maximise the smallest beam gain min_t 
   into phase with the first, and every gain is (M + |rho|) / 2. (The old (a_1 + a_2)/||.|| took c = cos(beta),
   anything between (M - |rho|)/2 and (M + |rho|)/2 depending on the geometry.)
 - T >= 3: a small deterministic search (no closed form): cyclic coordinate ascent on the phases with 1-D grids
-  of 33 points over shrinking spans (2 pi, 2 pi/16, 2 pi/256), from a greedy start (each phase aligning a_t
-  with the sum so far) and 8 seeded random starts; the best result is kept. It is a local method: tested
-  against an exhaustive grid for T = 3.
+  of 33 points over shrinking spans (2 pi, 2 pi/16, 2 pi/256), at most 12 sweeps per span, from a greedy start
+  (each phase aligning a_t with the sum so far) and 8 seeded random starts; the best result is kept. Each
+  candidate costs O(T) in the Gram domain. For many targets the search is bounded: 2 random starts for
+  9 <= T <= 16, none and 3 sweeps per span beyond (0.05 s for T = 3, 0.35 s for T = M = 64 on a loaded CPU). It is
+  a local method: tested against an exhaustive grid for T = 3.
 
 Computed once per scenario (the BS and the targets do not move); the result is independent of the echo phases.
 """
@@ -37,24 +39,42 @@ def sensing_gains(a_bt: np.ndarray, phases: np.ndarray) -> np.ndarray:
     return np.where(norm2 > 0, gain / np.where(norm2 > 0, norm2, 1.0), 0.0)
 
 
-def _ascend(a_bt: np.ndarray, phases: np.ndarray) -> tuple[np.ndarray, float]:
-    """Cyclic coordinate ascent of min_t gain over phases[1:] (phases[0] fixed), shrinking 1-D grids."""
-    best = float(np.min(sensing_gains(a_bt, phases)))
+def _ascend(gram: np.ndarray, phases: np.ndarray, max_sweeps: int) -> tuple[np.ndarray, float]:
+    """Cyclic coordinate ascent of min_t gain over phases[1:] (phases[0] fixed), shrinking 1-D grids, in the Gram
+    domain: with x = exp(j phases) and G = A^H A (T x T), the gains are |(G x)_t|^2 / Re(x^H G x), and moving x_t
+    by delta changes G x by G[:, t] delta and x^H G x by 2 Re(conj(delta) (G x)_t) + |delta|^2 G_tt (O(T) per
+    candidate, whatever M)."""
+    x = np.exp(1j * phases)
+    y = np.einsum("ts,s->t", gram, x)  # einsum, not BLAS: no thread start-up per tiny product
+    norm2 = float(np.real(np.sum(np.conj(x) * y)))
+    best = float(np.min(np.abs(y) ** 2) / norm2)
     for span in _SPANS:
         offsets = np.linspace(-0.5, 0.5, _GRID) * span
-        for _ in range(_MAX_SWEEPS):
+        for _ in range(max_sweeps):
             improved = False
             for t in range(1, len(phases)):
-                cand = np.repeat(phases[None, :], _GRID, axis=0)
-                cand[:, t] = phases[t] + offsets
-                value = np.min(sensing_gains(a_bt, cand), axis=-1)
+                cand = phases[t] + offsets  # (G,)
+                delta = np.exp(1j * cand) - x[t]  # (G,)
+                y_c = y[None, :] + delta[:, None] * gram[None, :, t]  # (G, T)
+                n_c = norm2 + 2.0 * np.real(np.conj(delta) * y[t]) + np.abs(delta) ** 2 * gram[t, t].real
+                value = np.min(np.abs(y_c) ** 2, axis=-1) / n_c
                 i = int(np.argmax(value))
                 if value[i] > best * (1.0 + 1e-12):
-                    best, phases = float(value[i]), cand[i]
+                    best, phases = float(value[i]), phases.copy()
+                    phases[t] = cand[i]
+                    x[t] = x[t] + delta[i]
+                    y, norm2 = y_c[i], float(n_c[i])  # updated, not recomputed (the result is re-evaluated)
                     improved = True
             if not improved:
                 break
-    return np.mod(phases, 2.0 * np.pi), best
+    return np.mod(phases, 2.0 * np.pi), float(np.min(sensing_gains_from_gram(gram, phases)))
+
+
+def sensing_gains_from_gram(gram: np.ndarray, phases: np.ndarray) -> np.ndarray:
+    """:func:`sensing_gains` from the Gram matrix G = A^H A (T, T) of the steering vectors: (..., T)."""
+    x = np.exp(1j * np.asarray(phases, dtype=float))
+    y = np.einsum("ts,...s->...t", gram, x)
+    return np.abs(y) ** 2 / np.real(np.sum(np.conj(x) * y, axis=-1, keepdims=True))
 
 
 def sensing_phases(a_bt: np.ndarray) -> np.ndarray:
@@ -74,8 +94,11 @@ def sensing_phases(a_bt: np.ndarray) -> np.ndarray:
         greedy[t] = np.angle(overlap) if abs(overlap) > 0 else 0.0
         partial = partial + np.exp(1j * greedy[t]) * a_bt[t]
     rng = np.random.default_rng(0)
-    starts = [greedy] + [np.concatenate([[0.0], rng.uniform(0, 2 * np.pi, n_t - 1)]) for _ in range(_RANDOM_STARTS)]
-    results = [_ascend(a_bt, s) for s in starts]
+    n_random = _RANDOM_STARTS if n_t <= 8 else (2 if n_t <= 16 else 0)  # bounded cost for many targets
+    starts = [greedy] + [np.concatenate([[0.0], rng.uniform(0, 2 * np.pi, n_t - 1)]) for _ in range(n_random)]
+    gram = np.conj(a_bt) @ a_bt.T  # G_ts = a_t^H a_s
+    sweeps = _MAX_SWEEPS if n_t <= 16 else 3
+    results = [_ascend(gram, s, sweeps) for s in starts]
     return max(results, key=lambda r: r[1])[0]
 
 
