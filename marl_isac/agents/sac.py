@@ -37,7 +37,8 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-from collections.abc import Mapping
+import re
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -98,6 +99,19 @@ class SACConfig:
         target_entropy: H0; ``None`` means ``-|A|``.
         log_std_min: lower clamp of the policy's log standard deviation.
         log_std_max: upper clamp of the policy's log standard deviation.
+        backend: how the gradients are taken: ``"kernel"`` (hand-written backward of the ReLU MLPs,
+            :class:`BatchedSAC`) or ``"autograd"`` (any ``torch.nn.Module``, a ``torch.func`` ensemble over the
+            runs, :class:`marl_isac.agents.sac_autograd.AutogradSAC`); the same SAC either way.
+        sharing: ``"shared"`` (the n agents of a group share one actor and one pair of critics per run and all
+            their transitions) or ``"independent"`` (agent i of run r has its own networks, temperature and
+            replay memory: an ensemble of R * n members, see :class:`PerAgentSAC`).
+        actor: the actor network: ``"mlp"`` (``layers`` ReLU layers of ``hidden`` units) or
+            ``"package.module:function"``, a factory ``(obs_dim, act_dim, config) -> torch.nn.Module`` mapping
+            ``(N, obs_dim)`` to ``(N, 2 act_dim)`` (mean, then the unclamped log-std); needs ``backend =
+            "autograd"``.
+        critic: a critic network, ``"mlp"`` or a factory ``(obs_dim, act_dim, config) -> torch.nn.Module`` whose
+            ``forward(obs (N, obs_dim), act (N, act_dim))`` returns ``(N,)`` or ``(N, 1)``; needs ``backend =
+            "autograd"``.
     """
 
     hidden: int = 128
@@ -116,11 +130,20 @@ class SACConfig:
     target_entropy: float | None = None
     log_std_min: float = -20.0
     log_std_max: float = 2.0
+    backend: str = "kernel"
+    sharing: str = "shared"
+    actor: str = "mlp"
+    critic: str = "mlp"
 
     def __post_init__(self) -> None:
         """Validate every field (the same checks as :meth:`from_mapping`)."""
         for f in dataclasses.fields(self):
             _check_field(f.name, getattr(self, f.name))
+        for name in ("actor", "critic"):
+            value = getattr(self, name)
+            if value != "mlp" and self.backend != "autograd":
+                raise ConfigError(f"sac.{name} = {value!r}: a custom network needs sac.backend = 'autograd' "
+                                  f"(the kernel backend differentiates ReLU MLPs only); got {self.backend!r}")
         if self.buffer_size < self.batch_size:
             raise ConfigError(
                 f"sac.buffer_size = {self.buffer_size}: must be >= sac.batch_size = {self.batch_size}"
@@ -171,7 +194,14 @@ _FIELD_RULES: dict[str, tuple[str, float | None, bool, float | None, bool, str]]
     "target_entropy": ("float?", None, False, None, False, "a finite number, or absent for -|A|"),
     "log_std_min": ("float", None, False, None, False, "a finite number < log_std_max"),
     "log_std_max": ("float", None, False, None, False, "a finite number > log_std_min"),
+    "backend": ("choice", None, False, None, False, "one of ['kernel', 'autograd']"),
+    "sharing": ("choice", None, False, None, False, "one of ['shared', 'independent']"),
+    "actor": ("network", None, False, None, False, "'mlp' or a factory 'package.module:function'"),
+    "critic": ("network", None, False, None, False, "'mlp' or a factory 'package.module:function'"),
 }
+#: the allowed values of the ``choice`` fields
+SAC_CHOICES: dict[str, tuple[str, ...]] = {"backend": ("kernel", "autograd"), "sharing": ("shared", "independent")}
+_FACTORY_PATH = re.compile(r"[A-Za-z_]\w*(\.[A-Za-z_]\w*)*:[A-Za-z_]\w*(\.[A-Za-z_]\w*)*")
 
 
 def _check_field(name: str, value: Any) -> None:
@@ -180,6 +210,14 @@ def _check_field(name: str, value: Any) -> None:
     bad = ConfigError(f"sac.{name} = {value!r}: must be {allowed}")
     if kind == "bool":
         if not isinstance(value, bool):
+            raise bad
+        return
+    if kind == "choice":
+        if not isinstance(value, str) or value not in SAC_CHOICES[name]:
+            raise bad
+        return
+    if kind == "network":
+        if not isinstance(value, str) or not (value == "mlp" or _FACTORY_PATH.fullmatch(value)):
             raise bad
         return
     if kind == "float?" and value is None:
@@ -255,12 +293,212 @@ def squashed_gaussian_log_prob(mean: torch.Tensor, log_std: torch.Tensor, u: tor
     return (gauss - 2.0 * (_LOG2 - u - F.softplus(-2.0 * u))).sum(-1)
 
 
+def tanh_gaussian(
+    mean: torch.Tensor, log_std: torch.Tensor, eps: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The reparameterised tanh-Gaussian policy: ``(a, log pi(a|s), std)`` for a standard-normal draw ``eps``.
+
+    ``u = mean + std * eps``, ``a = tanh(u)``; ``log pi = log N(u; mean, std^2) - sum log(1 - tanh(u)^2)`` summed
+    over the last (action) axis, with ``(u - mean) / std = eps`` exactly and the Jacobian term in the
+    overflow-free form ``2 (log 2 - u - softplus(-2u))``. Shapes: ``mean``, ``log_std``, ``eps`` ``(..., A)``;
+    ``a``, ``std`` ``(..., A)``, ``log pi`` ``(...)``. Both backends use this function (the kernel
+    differentiates it by hand, the autograd backend through torch).
+    """
+    std = log_std.exp()
+    u = torch.addcmul(mean, std, eps)
+    log_prob = (-0.5 * eps.square() - log_std - 2.0 * (_LOG2 - u - F.softplus(-2.0 * u))).sum(-1)
+    return torch.tanh(u), log_prob - _LOG_SQRT_2PI * eps.shape[-1], std
+
+
+def soft_target(
+    rew: torch.Tensor, done: torch.Tensor, gamma: float, q_next: torch.Tensor, alpha: torch.Tensor,
+    logp_next: torch.Tensor,
+) -> torch.Tensor:
+    """The critic target of eq. (18): ``y = r + chi (1 - done) (min_i Q'_i(s', a') - kappa log pi(a'|s'))``.
+
+    Shapes: ``rew``, ``done``, ``logp_next`` ``(R, B)``; ``q_next`` ``(2, R, B)`` (both target critics at
+    ``(s', a')``, ``a' ~ pi(.|s')``); ``alpha`` ``(R, 1)``; returns ``(R, B)``.
+    """
+    v_next = torch.minimum(q_next[0], q_next[1]) - alpha * logp_next
+    return torch.addcmul(rew, (1.0 - done) * gamma, v_next)
+
+
+def critic_loss(q: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """The critics' loss, eq. (18): the sum over both critics of the batch-mean squared TD error, per run.
+
+    ``q`` ``(2, R, B)``, ``y`` ``(R, B)`` (held fixed) -> ``(R,)``.
+    """
+    return (q - y).square().mean(2).sum(0)
+
+
+def actor_loss(alpha: torch.Tensor, logp: torch.Tensor, q_pi: torch.Tensor) -> torch.Tensor:
+    """The actor's loss, eq. (19): ``E[kappa log pi(a|s) - min_i Q_i(s, a)]``, ``a ~ pi(.|s)``, per run.
+
+    ``alpha`` ``(R, 1)`` (held fixed), ``logp`` ``(R, B)``, ``q_pi`` ``(2, R, B)`` -> ``(R,)``.
+    """
+    return (alpha * logp - torch.minimum(q_pi[0], q_pi[1])).mean(1)
+
+
+def temperature_loss(alpha: torch.Tensor, mean_logp: torch.Tensor, target_entropy: float) -> torch.Tensor:
+    """``J(kappa) = -kappa (E[log pi(a|s)] + H0)`` per run (below eq. (16)); its derivative with respect to
+    ``log kappa`` is the loss itself. ``alpha``, ``mean_logp`` (held fixed) ``(R,)`` -> ``(R,)``."""
+    return -alpha * (mean_logp + target_entropy)
+
+
 def _torch_seed(ss: np.random.SeedSequence) -> int:
     """A 63-bit integer seed for ``torch.Generator.manual_seed`` from a seed sequence."""
     return int(ss.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1))
 
 
-class BatchedSAC:
+class _SACBase:
+    """What both SAC backends share: dims, config, seeding, the per-run random streams, acting, the warm-up
+    actions, the replay buffer and the per-update noise. A subclass supplies the networks (``_actor_head``) and
+    ``update``."""
+
+    #: a :class:`~marl_isac.agents.learner.Learner` that learns, acting in [-1, 1]^act_dim
+    learns = True
+    box_actions = False
+    uses_context = False
+
+    def __init__(self, obs_dim: int, act_dim: int, n_runs: int, config: SACConfig | None, seed: int,
+                 device: str | torch.device) -> None:
+        for name, value in (("obs_dim", obs_dim), ("act_dim", act_dim), ("n_runs", n_runs)):
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+                raise ConfigError(f"{type(self).__name__}.{name} = {value!r}: must be an integer >= 1")
+        self.config = config if config is not None else SACConfig()
+        self.obs_dim = int(obs_dim)
+        self.act_dim = int(act_dim)
+        self.n_runs = int(n_runs)
+        self.seed = int(seed)
+        self.device = torch.device(device)
+        cfg = self.config
+        self.target_entropy = float(-self.act_dim if cfg.target_entropy is None else cfg.target_entropy)
+        self._noise_gens = [
+            torch.Generator(device=self.device).manual_seed(_torch_seed(run_seed_sequence(seed, r, STREAM_NOISE)))
+            for r in range(self.n_runs)
+        ]
+        self._explore_rngs = [np.random.default_rng(run_seed_sequence(seed, r, STREAM_EXPLORE))
+                              for r in range(self.n_runs)]
+        self._eps_buf = torch.empty((self.n_runs, 2, cfg.batch_size, self.act_dim), device=self.device)
+        self.n_updates = 0
+
+    @property
+    def schedule(self) -> UpdateSchedule:
+        """Warm-up, batch size and updates per env step, from the config (read by the training loop)."""
+        c = self.config
+        return UpdateSchedule(c.warmup_steps, c.batch_size, c.updates_per_step)
+
+    def _actor_head(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean and clamped log-std of every run's actor, each ``(R, N, act_dim)``, for ``obs (R, N, obs_dim)``."""
+        raise NotImplementedError
+
+    def _sample(self, obs: torch.Tensor, eps: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Reparameterised action ``(R, N, A)`` and its log-density ``(R, N)`` for standard-normal ``eps``."""
+        mean, log_std = self._actor_head(obs)
+        return tanh_gaussian(mean, log_std, eps)[:2]
+
+    def _obs_tensor(self, obs: Any) -> tuple[torch.Tensor, bool]:
+        o = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=self.device)
+        squeeze = o.ndim == 2
+        if squeeze:
+            o = o.unsqueeze(1)
+        if o.ndim != 3 or o.shape[0] != self.n_runs or o.shape[2] != self.obs_dim:
+            raise ValueError(
+                f"{type(self).__name__}: obs has shape {tuple(np.shape(obs))}, expected (R, obs_dim) or "
+                f"(R, n, obs_dim) with R={self.n_runs}, obs_dim={self.obs_dim}"
+            )
+        return o, squeeze
+
+    def act(self, obs: Any, deterministic: bool = False, contexts: Any = None) -> np.ndarray:
+        """Actions in ``[-1, 1]``: ``(R, obs_dim) -> (R, act_dim)`` or ``(R, n, obs_dim) -> (R, n, act_dim)``.
+
+        Stochastic actions draw from run r's own generator; ``deterministic=True`` returns ``tanh(mean)`` and
+        consumes no randomness. ``contexts`` (the agents' kinematics) is not used: the policy sees observations.
+        """
+        o, squeeze = self._obs_tensor(obs)
+        with torch.no_grad():
+            if deterministic:
+                a = torch.tanh(self._actor_head(o)[0])
+            else:
+                eps = torch.empty((self.n_runs, o.shape[1], self.act_dim), device=self.device)
+                for r, g in enumerate(self._noise_gens):
+                    torch.randn(eps.shape[1:], generator=g, out=eps[r], device=self.device)
+                a = self._sample(o, eps)[0]
+        out = a.cpu().numpy()
+        return out[:, 0] if squeeze else out
+
+    def random_action(self, n: int | None = None) -> np.ndarray:
+        """Uniform actions in ``[-1, 1]`` for warm-up, ``(R, act_dim)`` (or ``(R, n, act_dim)``), run r from
+        its own numpy generator."""
+        shape = (self.act_dim,) if n is None else (n, self.act_dim)
+        return np.stack([rng.uniform(-1.0, 1.0, size=shape) for rng in self._explore_rngs]).astype(np.float32)
+
+    def make_buffer(self, capacity: int | None = None) -> ReplayBuffer:
+        """A replay buffer matching this learner (runs, dims, seed); capacity defaults to ``buffer_size``."""
+        cap = self.config.buffer_size if capacity is None else capacity
+        return ReplayBuffer(self.n_runs, self.obs_dim, self.act_dim, cap, self.seed)
+
+    def _update_noise(self, B: int) -> torch.Tensor:
+        """The standard-normal draws of one update, ``(R, 2B, A)``: run r's from its own generator, samples
+        ``[0, B)`` for the next states, ``[B, 2B)`` for the current ones."""
+        eps = self._eps_buf
+        if eps.shape[2] != B:
+            eps = self._eps_buf = torch.empty((self.n_runs, 2, B, self.act_dim), device=self.device)
+        for r, g in enumerate(self._noise_gens):
+            torch.randn(eps.shape[1:], generator=g, out=eps[r], device=self.device)
+        return eps.view(self.n_runs, 2 * B, self.act_dim)
+
+    def _check_batch(self, batch: Batch) -> int:
+        """The batch size B of ``batch`` (ValueError unless it has R runs)."""
+        if batch.obs.shape[0] != self.n_runs:
+            raise ValueError(f"{type(self).__name__}.update: batch has {batch.obs.shape[0]} runs, expected "
+                             f"{self.n_runs}")
+        return int(batch.obs.shape[1])
+
+    @property
+    def alpha(self) -> np.ndarray:
+        """Current temperature per run, ``(R,)``."""
+        return self.log_alpha.detach().exp().cpu().numpy()
+
+    def _stream_state(self) -> dict[str, Any]:
+        """The random streams as checkpoint data (the torch noise generators' state tensors, the numpy
+        exploration generators' ``bit_generator.state`` mappings)."""
+        return {"noise_gens": [g.get_state() for g in self._noise_gens],
+                "explore_rngs": [rng.bit_generator.state for rng in self._explore_rngs]}
+
+    def _checked_streams(self, state: Mapping[str, Any], where: str) -> tuple[list[Any], list[Any]]:
+        """:meth:`_stream_state`'s entries of ``state``, validated on scratch generators (nothing changes)."""
+        noise = ckpt.get_list(state, "noise_gens", self.n_runs, where)
+        explore = ckpt.get_list(state, "explore_rngs", self.n_runs, where)
+        for r, st in enumerate(noise):
+            ckpt.set_torch_state(torch.Generator(device=self.device), st, f"{where}.noise_gens.{r}")
+        for r, st in enumerate(explore):
+            ckpt.set_numpy_state(np.random.default_rng(0), st, f"{where}.explore_rngs.{r}")
+        return noise, explore
+
+    def _load_streams(self, noise: list[Any], explore: list[Any], where: str) -> None:
+        """Restore :meth:`_checked_streams`' result."""
+        for r, (g, st) in enumerate(zip(self._noise_gens, noise, strict=True)):
+            ckpt.set_torch_state(g, st, f"{where}.noise_gens.{r}")
+        for r, (rng, st) in enumerate(zip(self._explore_rngs, explore, strict=True)):
+            ckpt.set_numpy_state(rng, st, f"{where}.explore_rngs.{r}")
+
+    def _check_header(self, state: Mapping[str, Any], where: str, fmt: int) -> None:
+        """Check a state's format, dims, runs and config against this learner (ValueError naming the entry)."""
+        if ckpt.get(state, "format", int, where) != fmt:
+            raise ValueError(f"{where}.format = {state['format']!r}: expected {fmt}")
+        for key in ("obs_dim", "act_dim", "n_runs"):
+            if ckpt.get(state, key, int, where) != getattr(self, key):
+                raise ValueError(f"{where}.{key} = {state[key]} in the state, {getattr(self, key)} here")
+        try:
+            config = SACConfig.from_mapping(ckpt.get(state, "config", Mapping, where))
+        except ConfigError as exc:
+            raise ValueError(f"{where}.config: {exc}") from None
+        if config != self.config:
+            raise ValueError(f"{where}.config: the state was made with a different SACConfig")
+
+
+class BatchedSAC(_SACBase):
     """R independent SAC learners evaluated as one batched model (a :class:`~marl_isac.agents.learner.Learner`).
 
     Args:
@@ -282,19 +520,9 @@ class BatchedSAC:
         seed: int = 0,
         device: str | torch.device = "cpu",
     ) -> None:
-        for name, value in (("obs_dim", obs_dim), ("act_dim", act_dim), ("n_runs", n_runs)):
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-                raise ConfigError(f"BatchedSAC.{name} = {value!r}: must be an integer >= 1")
-        self.config = config if config is not None else SACConfig()
-        self.obs_dim = int(obs_dim)
-        self.act_dim = int(act_dim)
-        self.n_runs = int(n_runs)
-        self.seed = int(seed)
-        self.device = torch.device(device)
+        super().__init__(obs_dim, act_dim, n_runs, config, seed, device)
         cfg = self.config
         R = self.n_runs
-        self.target_entropy = float(-self.act_dim if cfg.target_entropy is None else cfg.target_entropy)
-
         actor_sizes = [self.obs_dim] + [cfg.hidden] * cfg.layers + [2 * self.act_dim]
         critic_sizes = [self.obs_dim + self.act_dim] + [cfg.hidden] * cfg.layers + [1]
         actor_w: list[list[torch.Tensor]] = [[] for _ in actor_sizes[1:]]
@@ -348,25 +576,7 @@ class BatchedSAC:
         if cfg.autotune:
             actor_groups.append((self.log_alpha, self._alpha_grad, cfg.lr_alpha))
         self.actor_opt = _FlatAdam(actor_groups)
-        self._noise_gens = [
-            torch.Generator(device=self.device).manual_seed(_torch_seed(run_seed_sequence(seed, r, STREAM_NOISE)))
-            for r in range(R)
-        ]
-        self._explore_rngs = [np.random.default_rng(run_seed_sequence(seed, r, STREAM_EXPLORE)) for r in range(R)]
-        self._eps_buf = torch.empty((R, 2, cfg.batch_size, self.act_dim), device=self.device)
         self._scratch: dict[str, torch.Tensor] = {}
-        self.n_updates = 0
-
-    #: a :class:`~marl_isac.agents.learner.Learner` that learns, acting in [-1, 1]^act_dim
-    learns = True
-    box_actions = False
-    uses_context = False
-
-    @property
-    def schedule(self) -> UpdateSchedule:
-        """Warm-up, batch size and updates per env step, from the config (read by the training loop)."""
-        c = self.config
-        return UpdateSchedule(c.warmup_steps, c.batch_size, c.updates_per_step)
 
     @staticmethod
     def _init_linear(fan_in: int, fan_out: int, g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
@@ -418,22 +628,11 @@ class BatchedSAC:
         mean, log_std = out.split(self.act_dim, dim=-1)
         return mean, log_std.clamp(self.config.log_std_min, self.config.log_std_max)
 
-    def _sample(
-        self, obs: torch.Tensor, eps: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Reparameterised action ``(R, N, A)`` and its log-density ``(R, N)`` for standard-normal ``eps``."""
-        mean, log_std = self._actor_head(obs)
-        return self._squash(mean, log_std, eps)[:2]
-
     def _squash(
         self, mean: torch.Tensor, log_std: torch.Tensor, eps: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """``(tanh(u), log pi, std)`` for ``u = mean + std * eps``."""
-        std = log_std.exp()
-        u = torch.addcmul(mean, std, eps)
-        # log N(u; mean, std) - sum log(1 - tanh(u)^2), with (u - mean) / std = eps exactly.
-        log_prob = (-0.5 * eps.square() - log_std - 2.0 * (_LOG2 - u - F.softplus(-2.0 * u))).sum(-1)
-        return torch.tanh(u), log_prob - _LOG_SQRT_2PI * self.act_dim, std
+        """``(tanh(u), log pi, std)`` for ``u = mean + std * eps`` (:func:`tanh_gaussian`)."""
+        return tanh_gaussian(mean, log_std, eps)
 
     def _critic_input(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         """``(obs, act)`` for both critics: ``(2R, N, obs_dim + act_dim)``, critic c of run r at ``c * R + r``."""
@@ -449,50 +648,6 @@ class BatchedSAC:
     ) -> torch.Tensor:
         """Both critics in one batched pass: ``(2, R, N)``."""
         return self._mlp(self._critic_input(obs, act), ws, bs, keep, key).view(2, self.n_runs, -1)
-
-    # ------------------------------------------------------------------ acting
-
-    def _obs_tensor(self, obs: Any) -> tuple[torch.Tensor, bool]:
-        o = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=self.device)
-        squeeze = o.ndim == 2
-        if squeeze:
-            o = o.unsqueeze(1)
-        if o.ndim != 3 or o.shape[0] != self.n_runs or o.shape[2] != self.obs_dim:
-            raise ValueError(
-                f"BatchedSAC: obs has shape {tuple(np.shape(obs))}, expected (R, obs_dim) or (R, n, obs_dim) "
-                f"with R={self.n_runs}, obs_dim={self.obs_dim}"
-            )
-        return o, squeeze
-
-    def act(self, obs: Any, deterministic: bool = False, contexts: Any = None) -> np.ndarray:
-        """Actions in ``[-1, 1]``: ``(R, obs_dim) -> (R, act_dim)`` or ``(R, n, obs_dim) -> (R, n, act_dim)``.
-
-        Stochastic actions draw from run r's own generator; ``deterministic=True`` returns ``tanh(mean)`` and
-        consumes no randomness. ``contexts`` (the agents' kinematics) is not used: the policy sees observations.
-        """
-        o, squeeze = self._obs_tensor(obs)
-        with torch.no_grad():
-            if deterministic:
-                mean, _ = self._actor_head(o)
-                a = torch.tanh(mean)
-            else:
-                eps = torch.empty((self.n_runs, o.shape[1], self.act_dim), device=self.device)
-                for r, g in enumerate(self._noise_gens):
-                    torch.randn(eps.shape[1:], generator=g, out=eps[r], device=self.device)
-                a, _ = self._sample(o, eps)
-        out = a.cpu().numpy()
-        return out[:, 0] if squeeze else out
-
-    def random_action(self, n: int | None = None) -> np.ndarray:
-        """Uniform actions in ``[-1, 1]`` for warm-up, ``(R, act_dim)`` (or ``(R, n, act_dim)``), run r from
-        its own numpy generator."""
-        shape = (self.act_dim,) if n is None else (n, self.act_dim)
-        return np.stack([rng.uniform(-1.0, 1.0, size=shape) for rng in self._explore_rngs]).astype(np.float32)
-
-    def make_buffer(self, capacity: int | None = None) -> ReplayBuffer:
-        """A replay buffer matching this learner (runs, dims, seed); capacity defaults to ``buffer_size``."""
-        cap = self.config.buffer_size if capacity is None else capacity
-        return ReplayBuffer(self.n_runs, self.obs_dim, self.act_dim, cap, self.seed)
 
     # ------------------------------------------------------------------ learning
 
@@ -516,15 +671,8 @@ class BatchedSAC:
         A = self.act_dim
         cfg = self.config
         obs, act, rew, next_obs, done = batch
-        B = obs.shape[1]
-        if obs.shape[0] != R:
-            raise ValueError(f"BatchedSAC.update: batch has {obs.shape[0]} runs, expected {R}")
-        eps = self._eps_buf
-        if eps.shape[2] != B:
-            eps = self._eps_buf = torch.empty((R, 2, B, A), device=self.device)
-        for r, g in enumerate(self._noise_gens):
-            torch.randn(eps.shape[1:], generator=g, out=eps[r], device=self.device)
-        eps = eps.view(R, 2 * B, A)  # samples [0, B): next states, [B, 2B): current states
+        B = self._check_batch(batch)
+        eps = self._update_noise(B)  # samples [0, B): next states, [B, 2B): current states
         alpha = self.log_alpha.exp().unsqueeze(1)  # (R, 1)
 
         # One actor pass over (s', s): the actor does not change before its own step, so its actions for the
@@ -538,15 +686,13 @@ class BatchedSAC:
 
         # Critic target, eq. (18): r + chi (1 - done) (min_i Q_target_i(s', a') - kappa log pi(a'|s')).
         q_next = self._q(next_obs, next_a, self.target_w, self.target_b, key="target")
-        v_next = torch.minimum(q_next[0], q_next[1]) - alpha * logp[:, :B]
-        y = torch.addcmul(rew, (1.0 - done) * cfg.gamma, v_next)
+        y = soft_target(rew, done, cfg.gamma, q_next, alpha, logp[:, :B])
 
         # Critics: d/dq of sum_c mean_b (q_c - y)^2 is 2 (q_c - y) / B.
         critic_in: list[torch.Tensor] = []
         q = self._q(obs, act, self.critic_w, self.critic_b, critic_in, "critic")
-        diff = q - y
-        critic_loss = diff.square().mean(2).sum(0)  # (R,)
-        dq = diff.mul_(2.0 / B).view(2 * R, B, 1)
+        c_loss = critic_loss(q, y)  # (R,)
+        dq = (q - y).mul_(2.0 / B).view(2 * R, B, 1)
         _mlp_backward(critic_in, self.critic_w, dq, self._critic_gw, self._critic_gb,
                       work=self._backward_work("dcritic", dq))
         self.critic_opt.step()
@@ -555,10 +701,10 @@ class BatchedSAC:
         logp_now = logp[:, B:]
         q_in: list[torch.Tensor] = []
         q_pi = self._q(obs, pi, self.critic_w, self.critic_b, q_in, "target")
-        actor_loss = (alpha * logp_now - torch.minimum(q_pi[0], q_pi[1])).mean(1)  # (R,)
+        a_loss = actor_loss(alpha, logp_now, q_pi)  # (R,)
         mean_logp = logp_now.mean(1)
         if cfg.autotune:
-            alpha_loss = -alpha[:, 0] * (mean_logp + self.target_entropy)
+            alpha_loss = temperature_loss(alpha[:, 0], mean_logp, self.target_entropy)
             self._alpha_grad.copy_(alpha_loss)  # d alpha_loss / d log_alpha = alpha_loss
         else:
             alpha_loss = torch.zeros_like(mean_logp)
@@ -583,7 +729,7 @@ class BatchedSAC:
 
         self._target_flat.lerp_(self._critic_flat, cfg.tau)
         self.n_updates += 1
-        info = torch.stack((critic_loss, actor_loss, alpha_loss, alpha[:, 0], -mean_logp)).cpu().numpy()
+        info = torch.stack((c_loss, a_loss, alpha_loss, alpha[:, 0], -mean_logp)).cpu().numpy()
         return {
             "critic_loss": info[0],
             "actor_loss": info[1],
@@ -592,30 +738,7 @@ class BatchedSAC:
             "entropy": info[4],
         }
 
-    @property
-    def alpha(self) -> np.ndarray:
-        """Current temperature per run, ``(R,)``."""
-        return self.log_alpha.detach().exp().cpu().numpy()
-
     # ------------------------------------------------------------------ state
-
-    def _adam_state(self, opt: _FlatAdam) -> dict[str, Any]:
-        """``opt``'s moments and step counts, one entry per flat tensor it steps."""
-        return {"started": opt.started, "exp_avg": [m.clone() for m in opt.exp_avg],
-                "exp_avg_sq": [v.clone() for v in opt.exp_avg_sq], "step": [s.clone() for s in opt.steps]}
-
-    @staticmethod
-    def _load_adam_state(opt: _FlatAdam, state: Any, where: str) -> None:
-        """Restore :meth:`_adam_state` into ``opt`` (everything is checked before anything is copied)."""
-        started = ckpt.get(state, "started", bool, where)
-        copies = []
-        for key, targets in (("exp_avg", opt.exp_avg), ("exp_avg_sq", opt.exp_avg_sq), ("step", opt.steps)):
-            srcs = ckpt.get_list(state, key, len(targets), where)
-            copies += [(d, _tensor_like(s, d, f"{where}.{key}.{i}"))
-                       for i, (d, s) in enumerate(zip(targets, srcs, strict=True))]
-        for dst, src in copies:
-            dst.copy_(src)
-        opt.started = started
 
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to continue bit-identically: networks, targets, optimizers, temperature, RNGs.
@@ -639,10 +762,9 @@ class BatchedSAC:
             "target_w": [t.clone() for t in self.target_w],
             "target_b": [t.clone() for t in self.target_b],
             "log_alpha": self.log_alpha.detach().clone(),
-            "critic_opt": self._adam_state(self.critic_opt),
-            "actor_opt": self._adam_state(self.actor_opt),
-            "noise_gens": [g.get_state() for g in self._noise_gens],
-            "explore_rngs": [rng.bit_generator.state for rng in self._explore_rngs],
+            "critic_opt": adam_state(self.critic_opt),
+            "actor_opt": adam_state(self.actor_opt),
+            **self._stream_state(),
         }
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
@@ -655,17 +777,7 @@ class BatchedSAC:
             ValueError: another format, dims, runs or config, or a malformed entry (the message names it).
         """
         where = "learner"
-        if ckpt.get(state, "format", int, where) != _STATE_FORMAT:
-            raise ValueError(f"{where}.format = {state['format']!r}: expected {_STATE_FORMAT}")
-        for key in ("obs_dim", "act_dim", "n_runs"):
-            if ckpt.get(state, key, int, where) != getattr(self, key):
-                raise ValueError(f"{where}.{key} = {state[key]} in the state, {getattr(self, key)} here")
-        try:
-            config = SACConfig.from_mapping(ckpt.get(state, "config", Mapping, where))
-        except ConfigError as exc:
-            raise ValueError(f"{where}.config: {exc}") from None
-        if config != self.config:
-            raise ValueError(f"{where}.config: the state was made with a different SACConfig")
+        self._check_header(state, where, _STATE_FORMAT)
         seed = ckpt.get(state, "seed", int, where)
         n_updates = ckpt.get(state, "n_updates", int, where)
         copies: list[tuple[torch.Tensor, torch.Tensor]] = []
@@ -675,25 +787,16 @@ class BatchedSAC:
             copies += [(d, _tensor_like(s, d, f"{where}.{name}.{i}"))
                        for i, (d, s) in enumerate(zip(dsts, srcs, strict=True))]
         copies.append((self.log_alpha, _tensor_like(state.get("log_alpha"), self.log_alpha, f"{where}.log_alpha")))
-        noise = ckpt.get_list(state, "noise_gens", self.n_runs, where)
-        explore = ckpt.get_list(state, "explore_rngs", self.n_runs, where)
         # Validate the optimizer and generator states on scratch copies before touching the learner.
-        for name, opt in (("critic_opt", self.critic_opt), ("actor_opt", self.actor_opt)):
-            self._load_adam_state(_FlatAdam([(p.clone(), g, lr) for p, g, lr in opt.groups]),
-                                  ckpt.get(state, name, Mapping, where), f"{where}.{name}")
-        for r, st in enumerate(noise):
-            ckpt.set_torch_state(torch.Generator(device=self.device), st, f"{where}.noise_gens.{r}")
-        for r, st in enumerate(explore):
-            ckpt.set_numpy_state(np.random.default_rng(0), st, f"{where}.explore_rngs.{r}")
+        opts = (("critic_opt", self.critic_opt), ("actor_opt", self.actor_opt))
+        check_adam_states(state, opts, where)
+        noise, explore = self._checked_streams(state, where)
         with torch.no_grad():
             for dst, src in copies:
                 dst.copy_(src)
-            self._load_adam_state(self.critic_opt, state["critic_opt"], f"{where}.critic_opt")
-            self._load_adam_state(self.actor_opt, state["actor_opt"], f"{where}.actor_opt")
-        for r, (g, st) in enumerate(zip(self._noise_gens, noise, strict=True)):
-            ckpt.set_torch_state(g, st, f"{where}.noise_gens.{r}")
-        for r, (rng, st) in enumerate(zip(self._explore_rngs, explore, strict=True)):
-            ckpt.set_numpy_state(rng, st, f"{where}.explore_rngs.{r}")
+            for name, opt in opts:
+                load_adam_state(opt, state[name], f"{where}.{name}")
+        self._load_streams(noise, explore, where)
         self.seed = seed
         self.n_updates = n_updates
 
@@ -796,6 +899,32 @@ def _mlp_backward(
         dx = torch.bmm(dy, ws[i].transpose(1, 2), out=None if work is None else work[i % 2])
         dy = torch.ops.aten.threshold_backward.grad_input(dx, inputs[i], 0.0, grad_input=dx)
     return dy
+
+
+def adam_state(opt: _FlatAdam) -> dict[str, Any]:
+    """``opt``'s moments and step counts as checkpoint data, one entry per flat tensor it steps."""
+    return {"started": opt.started, "exp_avg": [m.clone() for m in opt.exp_avg],
+            "exp_avg_sq": [v.clone() for v in opt.exp_avg_sq], "step": [s.clone() for s in opt.steps]}
+
+
+def load_adam_state(opt: _FlatAdam, state: Any, where: str) -> None:
+    """Restore :func:`adam_state` into ``opt`` (everything is checked before anything is copied)."""
+    started = ckpt.get(state, "started", bool, where)
+    copies = []
+    for key, targets in (("exp_avg", opt.exp_avg), ("exp_avg_sq", opt.exp_avg_sq), ("step", opt.steps)):
+        srcs = ckpt.get_list(state, key, len(targets), where)
+        copies += [(d, _tensor_like(s, d, f"{where}.{key}.{i}"))
+                   for i, (d, s) in enumerate(zip(targets, srcs, strict=True))]
+    for dst, src in copies:
+        dst.copy_(src)
+    opt.started = started
+
+
+def check_adam_states(state: Mapping[str, Any], opts: Sequence[tuple[str, _FlatAdam]], where: str) -> None:
+    """Validate the :func:`adam_state` entries ``state[name]`` for ``opts`` on scratch copies (nothing changes)."""
+    for name, opt in opts:
+        load_adam_state(_FlatAdam([(p.clone(), g, lr) for p, g, lr in opt.groups]),
+                        ckpt.get(state, name, Mapping, where), f"{where}.{name}")
 
 
 class _FlatAdam:
