@@ -797,8 +797,8 @@ class Trainer:
         """Deterministic per-agent policies of one run, for :func:`marl_isac.evaluate.evaluate`."""
         out: dict[str, Any] = dict(self.scripted)
         for g in self.groups:
-            for agent in g.agents:
-                out[agent] = LearnedPolicy(g, run)
+            for i, agent in enumerate(g.agents):
+                out[agent] = LearnedPolicy(g, run, i)
         return out
 
     # ------------------------------------------------------------------------------------------- main loop
@@ -846,19 +846,21 @@ class Trainer:
 
 
 class LearnedPolicy:
-    """The deterministic (mean-action) policy of one run of a trained group."""
+    """The deterministic (mean-action) policy of one run of a trained group, for its agent ``index``."""
 
-    def __init__(self, group: Group, run: int) -> None:
+    def __init__(self, group: Group, run: int, index: int = 0) -> None:
         self.group = group
         self.run = run
+        self.index = index
 
     def act(self, obs: np.ndarray, ctx: AgentContext, deterministic: bool = True) -> np.ndarray:
         """tanh(mean) of the run's actor (a sample if not deterministic), mapped to the agent's Box."""
         learner = self.group.learner
-        o = np.zeros((learner.n_runs, learner.obs_dim), dtype=np.float32)
-        o[self.run] = obs
-        a = learner.act(o, deterministic=deterministic)[self.run]
-        return self.group.to_env(a)
+        n = len(self.group.agents)
+        o = np.zeros((learner.n_runs, n, learner.obs_dim), dtype=np.float32)
+        o[self.run, self.index] = obs  # agent index selects its own actor when each agent has one
+        a = learner.act(o[:, 0] if n == 1 else o, deterministic=deterministic)[self.run]
+        return self.group.to_env(a if n == 1 else a[self.index])
 
 
 def _metric_number(v: Any) -> float:

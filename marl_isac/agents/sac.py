@@ -63,10 +63,18 @@ from marl_isac.errors import ConfigError
 __all__ = [
     "ACTION_KINDS",
     "AgentConfig",
+    "AgentReplayBuffer",
     "BatchedSAC",
+    "PerAgentSAC",
     "SACConfig",
+    "actor_loss",
+    "critic_loss",
     "load_sac_config",
+    "make_sac",
+    "soft_target",
     "squashed_gaussian_log_prob",
+    "tanh_gaussian",
+    "temperature_loss",
 ]
 
 ACTION_KINDS = ("velocity", "velocity_power")
@@ -823,6 +831,141 @@ class BatchedSAC(_SACBase):
         except ValueError as exc:
             raise ckpt.CheckpointError(f"{path}: {exc}") from None
         return dict(extra)
+
+
+class AgentReplayBuffer(ReplayBuffer):
+    """The replay memory of independent SAC: one :class:`ReplayBuffer` row per (run r, agent i), member
+    ``m = r * n_agents + i``, each holding only that agent's transitions and sampling from its own generator
+    (seeded from ``(seed, m)``).
+
+    :meth:`add` takes the trainer's ``(R, n_agents, ...)`` arrays; :meth:`sample` returns ``(R * n_agents, B,
+    ...)`` tensors, what the ensemble of :class:`PerAgentSAC` learns from. ``len()`` is the number of transitions
+    per member.
+    """
+
+    def __init__(self, n_runs: int, n_agents: int, obs_dim: int, act_dim: int, capacity: int, seed: int) -> None:
+        for name, value in (("n_runs", n_runs), ("n_agents", n_agents)):
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+                raise ConfigError(f"AgentReplayBuffer.{name} = {value!r}: must be an integer >= 1")
+        self.n_agents = int(n_agents)
+        super().__init__(int(n_runs) * self.n_agents, obs_dim, act_dim, capacity, seed)
+
+    def add(self, obs: Any, act: Any, rew: Any, next_obs: Any, done: Any) -> None:
+        """Store one step of every agent of every run: ``obs``/``next_obs`` ``(R, n, obs_dim)``, ``act``
+        ``(R, n, act_dim)``, ``rew``/``done`` ``(R, n)``; agent i of run r goes to member ``r * n + i``."""
+        n, M = self.n_agents, self.n_runs
+        arrays = []
+        for name, x, width in (("obs", obs, self.obs_dim), ("act", act, self.act_dim), ("rew", rew, None),
+                               ("next_obs", next_obs, self.obs_dim), ("done", done, None)):
+            arr = np.asarray(x, dtype=np.float32)
+            want = (M // n, n) if width is None else (M // n, n, width)
+            if arr.shape != want:
+                raise ValueError(f"AgentReplayBuffer.add: {name} has shape {arr.shape}, expected {want} "
+                                 f"(runs, agents{'' if width is None else ', width'})")
+            arrays.append(arr.reshape(M, *want[2:]))
+        super().add(*arrays)
+
+
+class PerAgentSAC:
+    """Independent SAC (``[sac] sharing = "independent"``): each of the n agents of a group has its own actor,
+    critics, temperature, random streams and replay memory, in every run.
+
+    The agents are the members of one batched learner of R * n runs (``inner``, either backend), member
+    ``m = r * n + i`` for agent i of run r, seeded from ``(seed, m)``; nothing couples the members (see
+    :class:`BatchedSAC`), so agent i learns only from its own transitions. With n = 1 it is exactly the shared
+    learner (same seeds, same draws). A :class:`~marl_isac.agents.learner.Learner` over R runs: ``act`` maps
+    ``(R, n, obs_dim) -> (R, n, act_dim)``; ``update`` returns per-run ``(R,)`` metrics, the mean over the group's
+    agents.
+    """
+
+    learns = True
+    box_actions = False
+    uses_context = False
+
+    def __init__(self, inner: BatchedSAC | Any, n_agents: int) -> None:
+        if isinstance(n_agents, bool) or not isinstance(n_agents, (int, np.integer)) or n_agents < 1:
+            raise ConfigError(f"PerAgentSAC.n_agents = {n_agents!r}: must be an integer >= 1")
+        if inner.n_runs % n_agents:
+            raise ValueError(f"PerAgentSAC: the inner learner's {inner.n_runs} members are not R x {n_agents}")
+        self.inner = inner
+        self.n_agents = int(n_agents)
+        self.n_runs = inner.n_runs // self.n_agents
+        self.obs_dim, self.act_dim = inner.obs_dim, inner.act_dim
+        self.config = inner.config
+
+    @property
+    def schedule(self) -> UpdateSchedule:
+        """The inner learner's schedule (counted per member)."""
+        return self.inner.schedule
+
+    @property
+    def alpha(self) -> np.ndarray:
+        """Temperature of every agent of every run, ``(R, n)``."""
+        return self.inner.alpha.reshape(self.n_runs, self.n_agents)
+
+    def _members(self, obs: Any) -> np.ndarray:
+        o = np.asarray(obs, dtype=np.float32)
+        if o.ndim == 2 and self.n_agents == 1:
+            o = o[:, None]
+        if o.shape != (self.n_runs, self.n_agents, self.obs_dim):
+            raise ValueError(f"PerAgentSAC: obs has shape {o.shape}, expected (R={self.n_runs}, "
+                             f"n={self.n_agents}, obs_dim={self.obs_dim})")
+        return o.reshape(self.n_runs * self.n_agents, self.obs_dim)
+
+    def act(self, obs: Any, deterministic: bool = False, contexts: Any = None) -> np.ndarray:
+        """``(R, n, obs_dim) -> (R, n, act_dim)`` in ``[-1, 1]``: agent i of run r by its own actor (and its own
+        noise generator); ``(R, obs_dim) -> (R, act_dim)`` when n = 1."""
+        squeeze = np.ndim(obs) == 2
+        a = self.inner.act(self._members(obs), deterministic).reshape(self.n_runs, self.n_agents, self.act_dim)
+        return a[:, 0] if squeeze else a
+
+    def random_action(self, n: int | None = None) -> np.ndarray:
+        """Warm-up actions ``(R, n, act_dim)``, agent i of run r from its own generator."""
+        if n is not None and n != self.n_agents:
+            raise ValueError(f"PerAgentSAC.random_action: n = {n}, but the group has {self.n_agents} agents")
+        a = self.inner.random_action().reshape(self.n_runs, self.n_agents, self.act_dim)
+        return a[:, 0] if n is None and self.n_agents == 1 else a
+
+    def make_buffer(self, capacity: int | None = None) -> AgentReplayBuffer:
+        """Every agent's own replay memory (:class:`AgentReplayBuffer`), ``buffer_size`` transitions each."""
+        cap = self.config.buffer_size if capacity is None else capacity
+        return AgentReplayBuffer(self.n_runs, self.n_agents, self.obs_dim, self.act_dim, cap, self.inner.seed)
+
+    def update(self, batch: Batch) -> dict[str, np.ndarray]:
+        """One gradient step of every agent of every run on ``batch`` (``(R n, B, ...)``, from
+        :class:`AgentReplayBuffer`); the per-run metrics are means over the agents, ``(R,)``."""
+        out = self.inner.update(batch)
+        return {k: np.asarray(v).reshape(self.n_runs, self.n_agents).mean(1) for k, v in out.items()}
+
+    def state_dict(self) -> dict[str, Any]:
+        """The ensemble's state, with the sharing and group size."""
+        return {"sharing": "independent", "n_agents": self.n_agents, "members": self.inner.state_dict()}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Restore :meth:`state_dict` (ValueError naming the entry on a mismatch)."""
+        if state.get("sharing") != "independent":
+            raise ValueError(f"learner.sharing = {state.get('sharing')!r}: expected 'independent'")
+        if ckpt.get(state, "n_agents", int, "learner") != self.n_agents:
+            raise ValueError(f"learner.n_agents = {state['n_agents']} in the state, {self.n_agents} here")
+        self.inner.load_state_dict(ckpt.get(state, "members", Mapping, "learner"))
+
+
+def make_sac(
+    obs_dim: int, act_dim: int, n_runs: int, config: SACConfig | None = None, seed: int = 0, n_agents: int = 1,
+    device: str | torch.device = "cpu",
+) -> BatchedSAC | PerAgentSAC | Any:
+    """The SAC learner a config describes for a group of ``n_agents`` agents over ``n_runs`` runs: the
+    ``backend`` (:class:`BatchedSAC` or :class:`~marl_isac.agents.sac_autograd.AutogradSAC`), shared by the
+    group, or, with ``sharing = "independent"``, a :class:`PerAgentSAC` over ``n_runs * n_agents`` members."""
+    cfg = config if config is not None else SACConfig()
+    members = n_runs * n_agents if cfg.sharing == "independent" else n_runs
+    if cfg.backend == "autograd":
+        from marl_isac.agents.sac_autograd import AutogradSAC  # it imports this module
+
+        inner: Any = AutogradSAC(obs_dim, act_dim, members, cfg, seed=seed, device=device)
+    else:
+        inner = BatchedSAC(obs_dim, act_dim, members, cfg, seed=seed, device=device)
+    return PerAgentSAC(inner, n_agents) if cfg.sharing == "independent" else inner
 
 
 def _tensor_like(src: Any, like: torch.Tensor, where: str) -> torch.Tensor:

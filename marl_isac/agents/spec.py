@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from marl_isac.agents.learner import Learner, ScriptedLearner
-from marl_isac.agents.sac import AgentConfig, BatchedSAC, load_sac_config
+from marl_isac.agents.sac import AgentConfig, load_sac_config, make_sac
 from marl_isac.agents.scripted import FixedBeam, HoverAt, StraightLine
 from marl_isac.config import read_toml
 from marl_isac.errors import ConfigError
@@ -78,14 +78,14 @@ def load_agent_spec(source: str | os.PathLike[str]) -> AgentSpec:
 
 
 def _sac_learner(spec: AgentSpec, group: str, agents: Sequence[str], obs_dim: int, act_dim: int, n_runs: int,
-                 seed: int) -> BatchedSAC:
+                 seed: int) -> Learner:
     assert isinstance(spec, AgentConfig)
     want = spec.action_dim if agents[0] != "bs_0" else 1
     if act_dim != want:
         raise ConfigError(
             f"--agent {group}: spec action = {spec.action!r} needs a {want}-D action, but the environment's "
             f"{agents[0]} has {act_dim} (velocity_power needs --beamformer mrt_power)")
-    return BatchedSAC(obs_dim, act_dim, n_runs, spec.sac, seed=seed)
+    return make_sac(obs_dim, act_dim, n_runs, spec.sac, seed=seed, n_agents=len(agents))
 
 
 def _scripted_learner(spec: AgentSpec, group: str, agents: Sequence[str], obs_dim: int, act_dim: int, n_runs: int,
