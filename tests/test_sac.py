@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -13,9 +14,12 @@ import torch
 from marl_isac.agents.replay import Batch, ReplayBuffer
 from marl_isac.agents.sac import (
     AgentConfig,
+    AgentReplayBuffer,
     BatchedSAC,
+    PerAgentSAC,
     SACConfig,
     load_sac_config,
+    make_sac,
     squashed_gaussian_log_prob,
 )
 from marl_isac.errors import ConfigError
@@ -294,6 +298,11 @@ def test_config_defaults_follow_table_1() -> None:
         ("updates_per_step", 0),
         ("init_alpha", 0.0),
         ("autotune", 1),
+        ("backend", "cuda"),
+        ("backend", None),
+        ("sharing", "per_uav"),
+        ("actor", "mlp2"),
+        ("critic", 3),
     ],
 )
 def test_config_rejects_bad_values(field: str, value: object) -> None:
@@ -331,6 +340,15 @@ def test_shipped_agent_files() -> None:
     assert isinstance(main, AgentConfig) and main.kind == "sac"
     assert main.action == "velocity" and mrt.action == "velocity_power"
     assert main.sac.batch_size == 128 and main.sac.buffer_size == 100_000 and main.sac.warmup_steps == 1000
+    assert (main.sac.backend, main.sac.sharing, main.sac.actor, main.sac.critic) == ("kernel", "shared", "mlp", "mlp")
+    ind = load_sac_config(REPO / "agents" / "sac_independent.toml")
+    auto = load_sac_config(REPO / "agents" / "sac_autograd.toml")
+    assert (ind.sac.sharing, ind.sac.backend) == ("independent", "kernel")
+    assert (auto.sac.sharing, auto.sac.backend) == ("shared", "autograd")
+    # apart from what they are about, both are agents/sac.toml
+    for other, changed in ((ind, {"sharing"}), (auto, {"backend"})):
+        diff = {k for k, v in other.sac.to_dict().items() if main.sac.to_dict()[k] != v}
+        assert diff == changed, diff
 
 
 # ---------------------------------------------------------------- real learning
@@ -373,12 +391,13 @@ def _evaluate(policy: Callable[[np.ndarray], np.ndarray], n_runs: int, episodes:
     return total / episodes
 
 
-def test_sac_learns_point_on_a_line() -> None:
+@pytest.mark.parametrize("backend", ["kernel", pytest.param("autograd", marks=pytest.mark.slow)])
+def test_sac_learns_point_on_a_line(backend: str) -> None:
     torch.manual_seed(0)
     cfg = SACConfig(hidden=64, layers=2, batch_size=64, buffer_size=5000, warmup_steps=200,
-                    lr_actor=1e-3, lr_critic=1e-3, lr_alpha=1e-3, gamma=0.9, tau=0.01)
+                    lr_actor=1e-3, lr_critic=1e-3, lr_alpha=1e-3, gamma=0.9, tau=0.01, backend=backend)
     R = 2
-    agent = BatchedSAC(2, 1, R, cfg, seed=0)
+    agent = make_sac(2, 1, R, cfg, seed=0)
     buf = agent.make_buffer()
     env = PointOnLine(R, seed=1)
     o = env.reset()
@@ -457,3 +476,139 @@ def test_hand_written_gradients_match_autograd() -> None:
     la = before["log_alpha"].double().requires_grad_(True)
     (-la.exp() * (logp.detach().mean(1) + agent.target_entropy)).sum().backward()
     torch.testing.assert_close(agent._alpha_grad.double(), la.grad, rtol=1e-5, atol=1e-7)
+
+
+# ---------------------------------------------------------------- independent SAC (sharing = "independent")
+
+
+def _member_tensors(agent: PerAgentSAC, agent_index: int) -> dict[str, list[torch.Tensor]]:
+    """Every run's actor, critic and target tensors of UAV ``agent_index`` (member r * n + i), either backend."""
+    inner, n, R = agent.inner, agent.n_agents, agent.n_runs
+    members = [r * n + agent_index for r in range(R)]
+    if isinstance(inner, BatchedSAC):
+        M = inner.n_runs
+        crit = [m + c * M for c in range(2) for m in members]
+        return {"actor": [t.detach()[members] for t in inner.actor_w + inner.actor_b],
+                "critic": [t.detach()[crit] for t in inner.critic_w + inner.critic_b],
+                "target": [t.detach()[crit] for t in inner.target_w + inner.target_b]}
+    return {"actor": [t.detach()[members] for t in inner.parameters("actor").values()],
+            "critic": [t.detach()[:, members] for t in inner.parameters("critic").values()],
+            "target": [t.detach()[:, members] for t in inner.parameters("target").values()]}
+
+
+@pytest.mark.parametrize("backend", ["kernel", "autograd"])
+def test_independent_agents_learn_only_from_their_own_transitions(backend: str) -> None:
+    """Two UAVs, two runs: zeroing UAV 1's rewards changes UAV 1's critics and actor, and leaves UAV 0's networks
+    exactly as they were; the two UAVs' actors differ, and each is moved by its updates."""
+    cfg = dataclasses.replace(SMALL, sharing="independent", backend=backend)
+    R, n = 2, 2
+    learners = [make_sac(3, 2, R, cfg, seed=5, n_agents=n) for _ in range(2)]
+    assert all(isinstance(x, PerAgentSAC) and x.inner.n_runs == R * n for x in learners)
+    start = _member_tensors(learners[0], 1)
+    buffers = [x.make_buffer() for x in learners]
+    assert isinstance(buffers[0], AgentReplayBuffer) and buffers[0].n_runs == R * n
+    rng = np.random.default_rng(0)
+    for _ in range(60):
+        o, a = rng.normal(size=(R, n, 3)), rng.uniform(-1, 1, (R, n, 2))
+        rew, o2, d = rng.normal(size=(R, n)) + 1.0, rng.normal(size=(R, n, 3)), np.zeros((R, n))
+        buffers[0].add(o, a, rew, o2, d)
+        buffers[1].add(o, a, rew * np.array([1.0, 0.0]), o2, d)  # UAV 1 never rewarded in the second learner
+    for _ in range(8):
+        for x, b in zip(learners, buffers, strict=True):
+            info = x.update(b.sample(cfg.batch_size))
+            assert all(v.shape == (R,) for v in info.values())
+    same, other = _member_tensors(learners[0], 0), _member_tensors(learners[1], 0)
+    for kind in same:
+        for p, q in zip(same[kind], other[kind], strict=True):
+            torch.testing.assert_close(p, q, rtol=0, atol=0)
+    mine, zeroed = _member_tensors(learners[0], 1), _member_tensors(learners[1], 1)
+    for kind in ("critic", "actor"):
+        assert max(float((p - q).abs().max()) for p, q in zip(mine[kind], zeroed[kind], strict=True)) > 1e-4, kind
+    for p, q in zip(same["actor"], mine["actor"], strict=True):  # the two UAVs' actors are not one network
+        assert not torch.allclose(p, q)
+    assert max(float((p - q).abs().max()) for p, q in zip(mine["actor"], start["actor"], strict=True)) > 1e-4
+    # acting: UAV i of run r uses its own actor (changing UAV 0's observation leaves UAV 1's action alone)
+    obs = rng.normal(size=(R, n, 3))
+    act = learners[0].act(obs, deterministic=True)
+    obs[:, 0] += 5.0
+    act2 = learners[0].act(obs, deterministic=True)
+    np.testing.assert_array_equal(act[:, 1], act2[:, 1])
+    assert not np.allclose(act[:, 0], act2[:, 0])
+
+
+def test_independent_state_dict_round_trip() -> None:
+    cfg = dataclasses.replace(SMALL, sharing="independent")
+    agent = make_sac(3, 2, 2, cfg, seed=1, n_agents=3)
+    buf = agent.make_buffer()
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        buf.add(rng.normal(size=(2, 3, 3)), rng.uniform(-1, 1, (2, 3, 2)), rng.normal(size=(2, 3)),
+                rng.normal(size=(2, 3, 3)), np.zeros((2, 3)))
+    agent.update(buf.sample(cfg.batch_size))
+    state, bstate = agent.state_dict(), buf.state_dict()
+    twin, tbuf = make_sac(3, 2, 2, cfg, seed=8, n_agents=3), agent.make_buffer()
+    twin.load_state_dict(state)
+    tbuf.load_state_dict(bstate)
+    for x, y in ((agent, buf), (twin, tbuf)):
+        x.update(y.sample(cfg.batch_size))
+    np.testing.assert_array_equal(twin.act(np.ones((2, 3, 3))), agent.act(np.ones((2, 3, 3))))
+    with pytest.raises(ValueError, match="n_agents"):
+        make_sac(3, 2, 2, cfg, seed=8, n_agents=2).load_state_dict(state)
+    with pytest.raises(ValueError, match="expected \\(2, 3, 3\\)"):
+        buf.add(np.zeros((2, 2, 3)), np.zeros((2, 2, 2)), np.zeros((2, 2)), np.zeros((2, 2, 3)), np.zeros((2, 2)))
+
+
+def test_independent_with_one_uav_is_shared_sac() -> None:
+    """n = 1: sharing = "independent" is the shared learner, step for step (paper scenario, training loop)."""
+    from marl_isac.config import load_scenario
+    from marl_isac.train import Trainer, make_envs
+
+    tiny = SACConfig(hidden=32, warmup_steps=60, batch_size=32, buffer_size=2000)
+    trainers = []
+    for sharing in ("shared", "independent"):
+        spec = AgentConfig(sac=dataclasses.replace(tiny, sharing=sharing))
+        t = Trainer(make_envs([load_scenario("paper")] * 2, "exact"), {"uav": spec}, seed=2, eval_every=0, threads=1)
+        t.fit(3, progress=False)
+        trainers.append(t)
+    shared, independent = trainers
+    assert isinstance(independent.groups[0].learner, PerAgentSAC)
+    keys = ("reward", "crb_time_avg", "critic_loss", "actor_loss", "alpha")
+    assert [[r[k] for k in keys] for r in shared.metrics] == [[r[k] for k in keys] for r in independent.metrics]
+    inner = independent.groups[0].learner.inner
+    for a, b in zip(_params(shared.groups[0].learner, 1), _params(inner, 1), strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+def test_independent_uavs_in_the_training_loop(tmp_path: Path) -> None:
+    """Two UAVs with agents/sac_independent.toml (made tiny): one replay memory per UAV, per-run metrics,
+    each UAV's evaluation policy is its own actor, and resume is exact."""
+    from marl_isac.config import load_scenario
+    from marl_isac.train import Trainer, make_envs, open_run, start_run
+
+    text = (REPO / "agents" / "sac_independent.toml").read_text()
+    for old, new in (("hidden = 128", "hidden = 32"), ("batch_size = 128", "batch_size = 32"),
+                     ("buffer_size = 100_000", "buffer_size = 2000"), ("warmup_steps = 1000", "warmup_steps = 60")):
+        assert old in text
+        text = text.replace(old, new)
+    spec = tmp_path / "ind.toml"
+    spec.write_text(text)
+    two = [load_scenario("two_uav")]
+    full = Trainer(make_envs(two, "exact"), {"uav": str(spec)}, seed=4, eval_every=0, threads=1)
+    full.fit(3, progress=False)
+    g = full.groups[0]
+    assert g.agents == ["uav_0", "uav_1"] and isinstance(g.learner, PerAgentSAC)
+    assert isinstance(g.buffer, AgentReplayBuffer) and len(g.buffer) == 180  # 3 episodes x 60 steps per UAV
+    obs = np.random.default_rng(0).normal(size=(1, 2, g.learner.obs_dim)).astype(np.float32)
+    want = g.learner.act(obs, deterministic=True)
+    policies = full.policies(0)
+    for i, agent in enumerate(g.agents):
+        np.testing.assert_allclose(policies[agent].act(obs[0, i], None), g.to_env(want[0, i]), rtol=1e-6)
+    with start_run(tmp_path / "part", two, "exact", {"uav": str(spec)}, seed=4, eval_every=0,
+                   checkpoint_every=1) as part:
+        part.fit(2, progress=False)
+    resumed = open_run(tmp_path / "part")
+    resumed.fit(3, progress=False)
+    for a, b in zip(_params(full.groups[0].learner.inner, 1), _params(resumed.groups[0].learner.inner, 1),
+                    strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    assert [r["crb_time_avg"] for r in full.metrics] == [r["crb_time_avg"] for r in resumed.metrics]
