@@ -1,9 +1,11 @@
-"""Throughput of the SAC gradient step: a plain single-run reference vs :class:`BatchedSAC` with R runs.
+"""Throughput of the SAC gradient step: a plain single-run reference vs both SAC backends with R runs.
 
 Rows:
-  reference   a straightforward CleanRL-style single-run SAC written here (nn.Sequential actor and critics,
-              separate Adam optimizers, ``.item()`` logging, python-loop Polyak update);
-  batched R=n BatchedSAC with n runs in one model.
+  reference    a straightforward CleanRL-style single-run SAC written here (nn.Sequential actor and critics,
+               separate Adam optimizers, ``.item()`` logging, python-loop Polyak update);
+  batched R=n  BatchedSAC (``backend = "kernel"``: hand-written backward of the ReLU MLPs) with n runs in one model;
+  autograd R=n AutogradSAC (``backend = "autograd"``: a torch.func ensemble of nn.Modules, autograd gradients)
+               with n runs, the same networks.
 
 Every row samples from a replay buffer of random transitions (uniform indices, like the real loop), so the
 numbers include batch sampling. Rows are measured in interleaved slices (``--rounds`` rounds, each row runs
@@ -11,7 +13,8 @@ numbers include batch sampling. Rows are measured in interleaved slices (``--rou
 tables report the median slice rate (and the best slice in brackets) per second of wall time, of the process's
 CPU time (all threads) and of the calling thread's CPU time.
 
-Usage: ``python benchmarks/sac_update.py [--seconds 6] [--threads 1] [--runs 1 4 8] [--rounds 6]``
+Usage: ``python benchmarks/sac_update.py [--seconds 6] [--threads 1] [--runs 1 4 8] [--rounds 6]
+[--backends kernel autograd]``
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ import torch.nn.functional as F
 
 from marl_isac.agents.replay import ReplayBuffer
 from marl_isac.agents.sac import BatchedSAC, SACConfig
+from marl_isac.agents.sac_autograd import AutogradSAC
 
 OBS_DIM = 4  # paper state (x, y, d, log CRB)
 ACT_DIM = 2  # (v_x, v_y)
@@ -152,8 +156,9 @@ def _reference_step(cfg: SACConfig) -> Callable[[], None]:
     return step
 
 
-def _batched_step(cfg: SACConfig, n_runs: int) -> Callable[[], None]:
-    agent = BatchedSAC(OBS_DIM, ACT_DIM, n_runs, cfg, seed=0)
+def _batched_step(cfg: SACConfig, n_runs: int, backend: str = "kernel") -> Callable[[], None]:
+    make = AutogradSAC if backend == "autograd" else BatchedSAC
+    agent = make(OBS_DIM, ACT_DIM, n_runs, cfg, seed=0)
     buf = _filled_buffer(n_runs, cfg.buffer_size, 2)
 
     def step() -> None:
@@ -187,13 +192,16 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seconds", type=float, default=6.0, help="measured seconds per row (all rounds)")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     parser.add_argument("--runs", type=int, nargs="+", default=[1, 4, 8], help="R values of the batched rows")
+    parser.add_argument("--backends", nargs="+", choices=["kernel", "autograd"], default=["kernel", "autograd"],
+                        help="SAC backends to measure")
     parser.add_argument("--rounds", type=int, default=6, help="interleaved measuring rounds")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     cfg = SACConfig()
     rows: list[tuple[str, int, Callable[[], None]]] = [("reference (CleanRL-style)", 1, _reference_step(cfg))]
-    rows += [(f"BatchedSAC R={r}", r, _batched_step(cfg, r)) for r in args.runs]
+    names = {"kernel": "BatchedSAC", "autograd": "AutogradSAC"}
+    rows += [(f"{names[b]} R={r}", r, _batched_step(cfg, r, b)) for b in args.backends for r in args.runs]
     for _, _, step in rows:  # warm-up: allocator, optimizer state, first-call overheads
         _measure(step, 0.3)
     slices: list[list[tuple[float, float, float]]] = [[] for _ in rows]
