@@ -331,3 +331,33 @@ def test_resume_with_the_autograd_backend_is_exact(tmp_path: Path) -> None:
                     strict=True):
         assert torch.equal(x, y)
     assert [r["crb_time_avg"] for r in full.metrics] == [r["crb_time_avg"] for r in resumed.metrics]
+
+
+def test_the_training_docs_network_example_trains(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """docs/training.md's own-network example, as written: the module and the spec load, the networks are the
+    ones it defines, and a short run in the training loop learns with them."""
+    import re
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "training.md").read_text()
+    start = text.index("\n## SAC backends, independent UAVs and your own networks\n")
+    section = text[start: text.index("\n## ", start + 1)]
+    (code,) = re.findall(r"^```python\n(.*?)^```", section, flags=re.S | re.M)
+    (toml,) = re.findall(r"^```toml\n(.*?)^```", section, flags=re.S | re.M)
+    (tmp_path / "my_nets.py").write_text(code)
+    spec = tmp_path / "my_sac.toml"
+    spec.write_text(toml + "warmup_steps = 60\nbatch_size = 32\nbuffer_size = 2000\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    cfg = load_sac_config(spec).sac
+    assert (cfg.backend, cfg.actor, cfg.critic) == ("autograd", "my_nets:actor", "my_nets:Critic")
+    trainer = Trainer(make_envs([load_scenario("paper")], "exact"), {"uav": str(spec)}, seed=0, eval_every=0,
+                      threads=1)
+    learner = trainer.groups[0].learner
+    assert isinstance(learner, AutogradSAC)
+    assert any("1.weight" in k for k in learner.parameters("actor"))  # the LayerNorm of the example
+    assert list(learner.parameters("critic"))[0].startswith("net.")
+    before = learner.state_dict()["tensors"]["actor"].clone()
+    trainer.fit(2, progress=False)
+    losses = [r["critic_loss"] for r in trainer.metrics if r["episode"] == 2]
+    assert np.isfinite(losses).all()
+    assert float((learner.state_dict()["tensors"]["actor"] - before).abs().max()) > 1e-4
+    sys.modules.pop("my_nets", None)
