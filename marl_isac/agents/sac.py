@@ -14,6 +14,13 @@ layers are evaluated with ``torch.baddbmm``. Nothing couples the runs:
 
 A single run is R = 1 of the same code.
 
+Backends and sharing (``[sac] backend`` / ``sharing``, see :func:`make_sac`): :class:`BatchedSAC` is the ``"kernel"``
+backend; :class:`marl_isac.agents.sac_autograd.AutogradSAC` the ``"autograd"`` one (any ``torch.nn.Module``,
+gradients by autograd over a ``torch.func`` ensemble). Both evaluate the same loss functions of this module
+(:func:`tanh_gaussian`, :func:`soft_target`, :func:`critic_loss`, :func:`actor_loss`, :func:`temperature_loss`) and
+share acting, seeding, noise and checkpoint plumbing (``_SACBase``). With ``sharing = "independent"``,
+:class:`PerAgentSAC` runs one batched learner of R * n members, agent i of run r being member ``r * n + i``.
+
 Speed (see ``benchmarks/sac_update.py``): the networks are plain Linear+ReLU stacks, so the gradients are written
 out by hand (:func:`_mlp_backward`: ``dW = x^T dy``, ``db = sum dy``, ``dx = (dy W^T) * [h > 0]``) instead of
 taken with autograd; all weights (and their gradients) are views into one flat buffer per network kind, so each
@@ -398,6 +405,18 @@ class _SACBase:
 
     def _actor_head(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Mean and clamped log-std of every run's actor, each ``(R, N, act_dim)``, for ``obs (R, N, obs_dim)``."""
+        raise NotImplementedError
+
+    def update(self, batch: Batch) -> dict[str, np.ndarray]:
+        """One gradient step of every run; per-run ``(R,)`` metrics (see :meth:`BatchedSAC.update`)."""
+        raise NotImplementedError
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to continue bit-identically."""
+        raise NotImplementedError
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Restore :meth:`state_dict`."""
         raise NotImplementedError
 
     def _sample(self, obs: torch.Tensor, eps: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -882,7 +901,7 @@ class PerAgentSAC:
     box_actions = False
     uses_context = False
 
-    def __init__(self, inner: BatchedSAC | Any, n_agents: int) -> None:
+    def __init__(self, inner: _SACBase, n_agents: int) -> None:
         if isinstance(n_agents, bool) or not isinstance(n_agents, (int, np.integer)) or n_agents < 1:
             raise ConfigError(f"PerAgentSAC.n_agents = {n_agents!r}: must be an integer >= 1")
         if inner.n_runs % n_agents:
@@ -953,7 +972,7 @@ class PerAgentSAC:
 def make_sac(
     obs_dim: int, act_dim: int, n_runs: int, config: SACConfig | None = None, seed: int = 0, n_agents: int = 1,
     device: str | torch.device = "cpu",
-) -> BatchedSAC | PerAgentSAC | Any:
+) -> _SACBase | PerAgentSAC:
     """The SAC learner a config describes for a group of ``n_agents`` agents over ``n_runs`` runs: the
     ``backend`` (:class:`BatchedSAC` or :class:`~marl_isac.agents.sac_autograd.AutogradSAC`), shared by the
     group, or, with ``sharing = "independent"``, a :class:`PerAgentSAC` over ``n_runs * n_agents`` members."""
@@ -962,7 +981,7 @@ def make_sac(
     if cfg.backend == "autograd":
         from marl_isac.agents.sac_autograd import AutogradSAC  # it imports this module
 
-        inner: Any = AutogradSAC(obs_dim, act_dim, members, cfg, seed=seed, device=device)
+        inner: _SACBase = AutogradSAC(obs_dim, act_dim, members, cfg, seed=seed, device=device)
     else:
         inner = BatchedSAC(obs_dim, act_dim, members, cfg, seed=seed, device=device)
     return PerAgentSAC(inner, n_agents) if cfg.sharing == "independent" else inner
