@@ -14,6 +14,8 @@ import torch
 from torch import nn
 from torch.func import functional_call
 
+from marl_isac import checkpoint as ckpt
+from marl_isac.agents.learner import Learner
 from marl_isac.agents.replay import Batch, ReplayBuffer
 from marl_isac.agents.sac import AgentConfig, BatchedSAC, SACConfig, load_sac_config, make_sac
 from marl_isac.agents.sac_autograd import AutogradSAC, copy_kernel_weights
@@ -106,6 +108,8 @@ def test_same_weights_batch_and_noise_give_the_kernels_gradients_and_parameters(
 def test_default_networks_start_from_the_kernels_weights_and_act_alike() -> None:
     kernel = BatchedSAC(4, 2, 2, dataclasses.replace(SMALL, backend="kernel"), seed=9)
     auto = AutogradSAC(4, 2, 2, SMALL, seed=9)
+    assert isinstance(auto, Learner) and auto.learns and not auto.box_actions
+    assert isinstance(make_sac(4, 2, 2, dataclasses.replace(SMALL, sharing="independent"), n_agents=2), Learner)
     for kind in ("actor", "critic", "target"):
         for k, a in zip(_kernel_view(kernel, kind), _autograd_view(auto, kind), strict=True):
             torch.testing.assert_close(a, k, rtol=0, atol=0)
@@ -215,7 +219,7 @@ def test_runs_do_not_depend_on_how_many_are_batched() -> None:
         torch.testing.assert_close(three.parameters("critic")[n][:, 0], t[:, 0], rtol=1e-5, atol=1e-6)
 
 
-def test_state_dict_round_trip_continues_bit_identically() -> None:
+def test_state_dict_round_trip_continues_bit_identically(tmp_path: Path) -> None:
     auto = AutogradSAC(3, 2, 2, SMALL, seed=4, actor=TanhActor, critic=BilinearCritic)
     buf = auto.make_buffer()
     _fill(buf, 50, np.random.default_rng(1))
@@ -236,7 +240,10 @@ def test_state_dict_round_trip_continues_bit_identically() -> None:
     first = continue_(auto, buf)
     fresh = AutogradSAC(3, 2, 2, SMALL, seed=99, actor=TanhActor, critic=BilinearCritic)
     fresh_buf = fresh.make_buffer()
-    fresh.load_state_dict(state)
+    path = tmp_path / "auto.ckpt"  # through the checkpoint file format (module buffers included)
+    ckpt.write_checkpoint(path, "test", {"learner": state})
+    assert "actor_buffer.scale" in state["tensors"]
+    fresh.load_state_dict(ckpt.read_checkpoint(path, "test")["learner"])
     fresh_buf.load_state_dict(buf_state)
     second = continue_(fresh, fresh_buf)
     for x, y in zip(first, second, strict=True):
