@@ -296,13 +296,29 @@ class RewardConfig(_Record):
     team_reward: bool = False
 
 
+#: the value of an observation switch that turns the component on exactly when the scenario has several UAVs
+AUTO = "auto"
+
+
 @dataclass(frozen=True, eq=False)
 class ObservationConfig(_Record):
-    """Optional extra UAV observation components (the paper's observation has none of them)."""
+    """Optional extra UAV observation components (the paper's observation, K = 1, has none of them).
 
-    time_left: bool = False
-    other_uavs: bool = False
+    Each switch is ``True``, ``False`` or :data:`AUTO` (on when the scenario has K > 1 UAVs); :meth:`enabled`
+    resolves it. The components, in the order they are appended to the paper's four numbers, are: the time left
+    (1), the other UAVs' positions relative to this one (2 (K - 1)), this UAV's AN power fraction (1) and the
+    agent index as a one-hot vector over the K UAVs (K); see docs/environment.md.
+    """
+
+    time_left: bool | str = AUTO
+    other_uavs: bool | str = AUTO
     own_power: bool = False
+    agent_index: bool | str = AUTO
+
+    def enabled(self, name: str, n_uavs: int) -> bool:
+        """Whether component ``name`` is on in a scenario with ``n_uavs`` UAVs (:data:`AUTO`: ``n_uavs > 1``)."""
+        value = getattr(self, name)
+        return n_uavs > 1 if value == AUTO else bool(value)
 
 
 @dataclass(frozen=True, eq=False)
@@ -420,11 +436,11 @@ class Field:
     """The declaration of one scenario field in TOML terms: kind, default, allowed range, unit and the reason.
 
     ``kind`` is one of ``number`` (finite, in [lo, hi], (lo, hi] if ``lo_open``), ``integer`` (in [lo, hi]),
-    ``boolean``, ``string`` (non-empty, at most ``hi`` characters), ``choice`` (one of ``choices``), ``vector``
-    (``size`` finite numbers with |x| <= hi), ``axis`` (3 numbers of non-zero length), ``interval`` ([low, high],
-    low < high, |x| <= hi), ``table`` and ``tables`` (an array of ``lo`` to ``hi`` tables). ``cost`` (resource
-    bounds only) is appended to the message of a value above ``hi``. The rendering of every declaration is the
-    table of docs/limits.md (:func:`limits_table`).
+    ``boolean``, ``switch`` (true, false or ``"auto"``), ``string`` (non-empty, at most ``hi`` characters),
+    ``choice`` (one of ``choices``), ``vector`` (``size`` finite numbers with |x| <= hi), ``axis`` (3 numbers of
+    non-zero length), ``interval`` ([low, high], low < high, |x| <= hi), ``table`` and ``tables`` (an array of
+    ``lo`` to ``hi`` tables). ``cost`` (resource bounds only) is appended to the message of a value above ``hi``.
+    The rendering of every declaration is the table of docs/limits.md (:func:`limits_table`).
     """
 
     kind: str
@@ -453,6 +469,8 @@ class Field:
             return f"an integer in {self.interval()}"
         if self.kind == "boolean":
             return "true or false"
+        if self.kind == "switch":
+            return f"true, false or {AUTO!r}"
         if self.kind == "string":
             return f"a non-empty string of at most {self.hi:g} characters"
         if self.kind == "choice":
@@ -496,6 +514,12 @@ class Field:
             if not isinstance(value, (bool, np.bool_)):
                 raise _fail(path, value, "must be true or false")
             return bool(value)
+        if kind == "switch":
+            if isinstance(value, (bool, np.bool_)):
+                return bool(value)
+            if not (isinstance(value, str) and value == AUTO):
+                raise _fail(path, value, f"must be {self.allowed()}")
+            return AUTO
         if kind in ("string", "choice"):
             ok = isinstance(value, str) and bool(value)
             ok = ok and (value in self.choices if kind == "choice" else len(value) <= (self.hi or math.inf))
@@ -645,9 +669,12 @@ FIELDS: dict[str, dict[str, Field]] = {
         "team_reward": Field("boolean", RewardConfig.team_reward, why="one shared UAV reward"),
     },
     "observation": {
-        "time_left": Field("boolean", False, why="extra observation"),
-        "other_uavs": Field("boolean", False, why="extra observation"),
-        "own_power": Field("boolean", False, why="extra observation"),
+        "time_left": Field("switch", AUTO, why="extra UAV observation: time left; 'auto' = on when K > 1"),
+        "other_uavs": Field("switch", AUTO, why="extra UAV observation: the other UAVs' relative positions; "
+                                                "'auto' = on when K > 1"),
+        "own_power": Field("boolean", False, why="extra UAV observation: own AN power fraction"),
+        "agent_index": Field("switch", AUTO, why="extra UAV observation: one-hot agent index over the K UAVs; "
+                                                 "'auto' = on when K > 1"),
     },
 }
 _LIST_SECTIONS = ("uav", "target", "cu")

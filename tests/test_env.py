@@ -466,6 +466,67 @@ def test_state(scenario: str, kind: str, overrides: dict[str, Any]) -> None:
     assert ("rho" in infos["bs_0"]) == (overrides.get("bs.beam") != "isac")
 
 
+# ---------------------------------------------------------------------------------------------------- observations
+def test_paper_observation_is_the_papers_four_numbers() -> None:
+    e = make("paper", "exact")
+    assert e.observation_space("uav_0").shape == (4,)
+    assert not any(e.vector.obs_parts.values())  # "auto" is off for K = 1
+    on = make("paper", "exact", {"observation.time_left": True, "observation.agent_index": True})
+    assert on.observation_space("uav_0").shape == (6,)
+    a, _ = e.reset(seed=1)
+    b, _ = on.reset(seed=1)
+    np.testing.assert_array_equal(b["uav_0"][:4], a["uav_0"])
+    assert b["uav_0"][4] == 1.0 and b["uav_0"][5] == 1.0  # full time left, one-hot of the only UAV
+
+
+@pytest.mark.parametrize("scenario", ["two_uav", "three_uav"])
+def test_multi_uav_observation_layout(scenario: str) -> None:
+    """K > 1: time left, the others' relative positions and the one-hot index follow the paper's four numbers, each
+    checked against the positions of the infos (not the env's own normalisation code)."""
+    e = make(scenario)
+    s = e.scenario
+    k = e.n_uavs
+    assert e.observation_space("uav_0").shape == (4 + 1 + 2 * (k - 1) + k,)
+    center = np.array([np.mean(s.area_x_m), np.mean(s.area_y_m)])
+    half = np.array([np.ptp(s.area_x_m), np.ptp(s.area_y_m)]) / 2
+    obs, infos = e.reset(seed=4)
+    rng = np.random.default_rng(5)
+    n = 0
+    while True:
+        xy = np.array([(infos[f"uav_{i}"]["position_m"][:2] - center) / half for i in range(k)])
+        for i in range(k):
+            o = obs[f"uav_{i}"]
+            np.testing.assert_allclose(o[:2], xy[i], atol=1e-6)
+            assert o[4] == pytest.approx((s.n_slots - n) / s.n_slots, abs=1e-7)
+            others = [j for j in range(k) if j != i]
+            np.testing.assert_allclose(o[5:5 + 2 * (k - 1)], (xy[others] - xy[i]).ravel(), atol=1e-6)
+            np.testing.assert_array_equal(o[5 + 2 * (k - 1):], np.eye(k)[i])
+        if not e.agents or n == 6:
+            break
+        obs, _, _, _, infos = e.step(random_actions(e, rng))
+        n += 1
+
+
+def test_observation_switches_explicit_false_honoured_and_physics_unchanged() -> None:
+    off = {f"observation.{key}": False for key in ("time_left", "other_uavs", "agent_index")}
+    a, b = make("two_uav"), make("two_uav", overrides=off)
+    assert b.observation_space("uav_0").shape == (4,)
+    assert a.state_space.shape == b.state_space.shape  # the centralised state does not depend on the switches
+    oa, ia = a.reset(seed=2)
+    ob, ib = b.reset(seed=2)
+    rng = np.random.default_rng(0)
+    while a.agents:
+        np.testing.assert_array_equal(oa["uav_1"][:4], ob["uav_1"])
+        assert_same(ia, ib)  # positions, CRBs, SINRs: the physics does not read the observations
+        np.testing.assert_array_equal(a.state(), b.state())
+        actions = random_actions(a, rng)
+        oa, ra, _, _, ia = a.step(actions)
+        ob, rb, _, _, ib = b.step(actions)
+        assert_same(ra, rb)
+    with pytest.raises(ConfigError, match=r"observation\.other_uavs = 'on': must be true, false or 'auto'"):
+        make("two_uav", overrides={"observation.other_uavs": "on"})
+
+
 def test_state_margin_clipped_when_infeasible() -> None:
     e = make("paper", "exact", {"radio.sinr_threshold_db": 40.0})
     e.reset(seed=0)
@@ -781,7 +842,8 @@ def test_joint_uav_check_env_and_matches_parallel() -> None:
     check_env(JointUavEnv("three_uav", beamformer="mrt"), skip_render_check=True)
     joint = gymnasium.make(JOINT_ENV_ID, scenario="two_uav", beamformer="exact")
     par = make("two_uav", "exact")
-    assert joint.action_space.shape == (4,) and joint.observation_space.shape == (8,)
+    # per UAV: the paper's 4, time left 1, the other UAV 2, one-hot index 2 (K = 2 turns the extras on)
+    assert joint.action_space.shape == (4,) and joint.observation_space.shape == (18,)
     obs_j, info_j = joint.reset(seed=2)
     obs_p, infos_p = par.reset(seed=2)
     assert_same(obs_j, np.concatenate([obs_p["uav_0"], obs_p["uav_1"]]))

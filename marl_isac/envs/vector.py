@@ -57,6 +57,15 @@ FADING_BLOCK = 64
 _BEAMFORMER_SEED_TAG = 0x5D4
 
 
+#: the optional UAV observation components, in the order they follow the paper's four numbers
+OBS_EXTRAS = ("time_left", "other_uavs", "own_power", "agent_index")
+
+
+def obs_extra_size(name: str, n_uavs: int) -> int:
+    """The length of the optional UAV observation component ``name`` (:data:`OBS_EXTRAS`) with K = ``n_uavs``."""
+    return {"time_left": 1, "other_uavs": 2 * (n_uavs - 1), "own_power": 1, "agent_index": n_uavs}[name]
+
+
 def _short(value: Any) -> str:
     """A bounded one-line repr for error messages (huge or nested values are cut)."""
     return " ".join(reprlib.repr(value).split())
@@ -195,8 +204,9 @@ class VectorUavIsacEnv:
         self.crb_ref = float(np.mean(self._bs_only_crb()))  # the BS alone (no UAV), fixed sensing beam
         self._log_crb_ref = float(np.log(self.crb_ref))
 
-        obs = s.observation
-        uav_obs = 4 + int(obs.time_left) + 2 * (k - 1) * int(obs.other_uavs) + int(obs.own_power)
+        #: the extra UAV observation components in effect (``observation.*`` with "auto" resolved for this K)
+        self.obs_parts = {name: s.observation.enabled(name, k) for name in OBS_EXTRAS}
+        uav_obs = 4 + sum(obs_extra_size(name, k) for name, on in self.obs_parts.items() if on)
         act_dim = 3 if self.agent_power else 2
         box = gymnasium.spaces.Box
         self.observation_spaces = {a: box(-np.inf, np.inf, shape=(uav_obs,), dtype=np.float32)
@@ -453,8 +463,14 @@ class VectorUavIsacEnv:
         return rewards
 
     def _observations(self) -> dict[str, np.ndarray]:
-        """Each agent's observation (B, obs_dim), float64 arithmetic rounded once to float32."""
-        cfg = self.scenario.observation
+        """Each agent's observation (B, obs_dim), float64 arithmetic rounded once to float32.
+
+        UAV k: its (x, y) normalised to the flight area, its distance to q_F over the area's diagonal and the slot's
+        normalised log-CRB (the paper's four numbers), then the components of :attr:`obs_parts` that are on, in
+        the order of :data:`OBS_EXTRAS`: time left (N_u - n) / N_u; the other UAVs' normalised (x, y) minus its own,
+        in UAV order; its AN power over P_max; the one-hot agent index e_k of length K.
+        """
+        cfg = self.obs_parts
         st = self.current
         xy = (st.pos[..., :2] - self._center) / self._half  # (B, K, 2)
         log_crb = (st.log_crb - self._log_crb_ref) * CRB_OBS_SCALE  # (B,)
@@ -463,12 +479,14 @@ class VectorUavIsacEnv:
         obs = {}
         for i, agent in enumerate(self.uav_agents):
             parts = [xy[:, i], (st.dist[:, i] / self._diag)[:, None], log_crb[:, None]]
-            if cfg.time_left:
+            if cfg["time_left"]:
                 parts.append(np.full((b, 1), time_left))
-            if cfg.other_uavs:
+            if cfg["other_uavs"]:
                 parts.append((np.delete(xy, i, axis=1) - xy[:, i:i + 1]).reshape(b, -1))
-            if cfg.own_power:
+            if cfg["own_power"]:
                 parts.append((st.outcome.uav_power[:, i] / self.scene.p_max[i])[:, None])
+            if cfg["agent_index"]:
+                parts.append(np.broadcast_to(np.eye(self.n_uavs)[i], (b, self.n_uavs)))
             obs[agent] = np.concatenate(parts, axis=-1).astype(np.float32)
         margin = (st.sinr_db - self.scenario.radio.sinr_threshold_db) / 10.0
         obs["bs_0"] = np.concatenate([np.full((b, 1), time_left), log_crb[:, None], margin], axis=-1).astype(np.float32)
@@ -507,12 +525,15 @@ class VectorUavIsacEnv:
         return infos
 
     def state(self) -> np.ndarray:
-        """The centralised state of every copy, (B, 2K + T + C + 2) float32 (layout: ``state_space``).
+        """The centralised state of every copy, (B, 2K + T + C + 2) float32 (layout: ``state_space``), for
+        centralised critics (:mod:`marl_isac.agents.masac`).
 
-        The K UAV positions (x, y) normalised to the flight area, (q - centre) / half-width, in [-1, 1]; the time
-        left (N_u - 1 - n) / (N_u - 1) in [0, 1]; per target the log-CRB normalised as the observations are,
-        10 log(CRB_t / CRB_ref); per CU the SINR margin clip(SINR_dB - gamma_dB, -60, 60) / 10; the BS beam
-        parameter rho in effect ([0, 1]; :data:`RHO_UNREPORTED` for ``bs.beam = "isac"``).
+        Columns, in order: ``[0, 2K)`` the K UAV positions (x_0, y_0, x_1, y_1, ...) normalised to the flight area,
+        (q - centre) / half-width, in [-1, 1]; ``2K`` the time left (N_u - n) / N_u in [0, 1] after n of the N_u
+        moves (as in the observations); ``[2K + 1, 2K + 1 + T)`` per target the log-CRB normalised as the
+        observations are, 10 log(CRB_t / CRB_ref); the next C columns per CU the SINR margin
+        clip(SINR_dB - gamma_dB, -60, 60) / 10; the last column the BS beam parameter rho in effect ([0, 1];
+        :data:`RHO_UNREPORTED` for ``bs.beam = "isac"``).
         """
         st = self.current
         b = self.num_envs
