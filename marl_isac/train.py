@@ -6,7 +6,9 @@ distinct (scenario, beamformer) among them (usually one, with B = R), run r bein
 (:attr:`Trainer.slots`); episode e of run r is reset with ``episode_seed(seed, r, e)``, so every run sees exactly
 what a single environment reset with that seed shows. The trainer talks to its learners only through the
 :class:`~marl_isac.agents.learner.Learner` protocol (built by :func:`~marl_isac.agents.spec.make_learner` from the
-group's spec): act, warm-up actions, a replay buffer, an update schedule, update, state_dict / load_state_dict.
+group's spec): act, warm-up actions, a replay buffer, an update schedule, update, state_dict / load_state_dict,
+and its declared needs: a learner with ``uses_state`` (MASAC's centralised critics) gets the centralised state
+``env.state()`` of every run (R, state_dim) before and after each step in its buffer, with the group's joint action.
 
 A run directory ``runs/NAME`` holds ``run.json`` (what the run is: its identity, see below), ``checkpoint.pt``
 (learners, optimisers, replay buffers, RNG states, the metric rows and the identity again; tensors plus JSON,
@@ -50,10 +52,11 @@ import torch
 from marl_isac import __version__
 from marl_isac import checkpoint as ckpt
 from marl_isac.agents.learner import Learner, ScriptedLearner
+from marl_isac.agents.masac import JointReplayBuffer, MASACSpec
 from marl_isac.agents.policy import AgentContext
 from marl_isac.agents.replay import ReplayBuffer
 from marl_isac.agents.sac import ACTION_KINDS, AgentConfig, SACConfig
-from marl_isac.agents.spec import SPEC_KINDS, AgentSpec, ScriptedSpec, load_agent_spec, make_learner
+from marl_isac.agents.spec import SPEC_KINDS, SPEC_TYPES, AgentSpec, ScriptedSpec, load_agent_spec, make_learner
 from marl_isac.checkpoint import CheckpointError
 from marl_isac.config import Scenario, key_value_pairs, scenario_from_dict, scenario_to_dict, with_overrides
 from marl_isac.envs.uav_isac import UavIsacEnv
@@ -97,7 +100,7 @@ class Group:
     agents: list[str]
     spec: AgentSpec
     learner: Learner
-    buffer: ReplayBuffer | None
+    buffer: ReplayBuffer | JointReplayBuffer | None
     low: np.ndarray
     high: np.ndarray
 
@@ -161,13 +164,15 @@ def assign_specs(env: UavIsacEnv, agent_args: Mapping[str, str | AgentSpec]
 
 
 def _load_spec(source: str | os.PathLike[str] | AgentSpec) -> AgentSpec:
-    return source if isinstance(source, (AgentConfig, ScriptedSpec)) else load_agent_spec(source)
+    return source if isinstance(source, SPEC_TYPES) else load_agent_spec(source)
 
 
 def spec_to_dict(spec: AgentSpec) -> dict[str, Any]:
     """An agent spec as data (the TOML file's content, resolved: every SAC field present)."""
     if isinstance(spec, ScriptedSpec):
         return {"kind": spec.kind, **json.loads(json.dumps(spec.params))}
+    if isinstance(spec, MASACSpec):
+        return spec.to_dict()
     return {"kind": spec.kind, "action": spec.action, "sac": spec.sac.to_dict()}
 
 
@@ -183,6 +188,11 @@ def spec_from_dict(data: Any, where: str) -> AgentSpec:
     kind = data["kind"]
     if kind not in SPEC_KINDS:
         raise ValueError(f"{where}.kind = {kind!r}: must be one of {list(SPEC_KINDS)}")
+    if kind == "masac":
+        try:
+            return MASACSpec.from_mapping(data)
+        except ConfigError as exc:
+            raise ValueError(f"{where}: {exc}") from None
     if kind == "sac":
         unknown = sorted(set(data) - {"kind", "action", "sac"})
         if unknown:
@@ -552,10 +562,13 @@ class Trainer:
             members = [a for a, (g, _) in self.assignment.items() if g == group]
             space, obs_space = env0.action_space(members[0]), env0.observation_space(members[0])
             learner = make_learner(spec, group=group, agents=members, obs_dim=obs_space.shape[0],
-                                   act_dim=space.shape[0], n_runs=self.n_runs, seed=self.seed * 1000 + gi)
+                                   act_dim=space.shape[0], n_runs=self.n_runs, seed=self.seed * 1000 + gi,
+                                   state_dim=env0.state_space.shape[0])
             self.actors.append(Group(group, members, spec, learner, learner.make_buffer() if learner.learns else None,
                                      space.low.astype(float), space.high.astype(float)))
         self.groups: list[Group] = [g for g in self.actors if g.learner.learns]
+        #: whether any learning group declared that it needs the centralised state (``uses_state``)
+        self._needs_state = any(g.learner.uses_state for g in self.groups)
         #: scripted agent -> its policy (a :class:`~marl_isac.agents.policy.Policy`)
         self.scripted: dict[str, Any] = {a: p for g in self.actors if isinstance(g.learner, ScriptedLearner)
                                          for a, p in zip(g.agents, g.learner.policies, strict=True)}
@@ -600,6 +613,12 @@ class Trainer:
         crb = self._gather([{"crb": res[4]["bs_0"]["crb_time_avg"]} for res in results])["crb"]
         return obs, rewards, self.vectors[0].done, crb
 
+    def _states(self) -> np.ndarray | None:
+        """The centralised state of every run, ``(R, state_dim)`` float32, when a learner uses it (else None)."""
+        if not self._needs_state:
+            return None
+        return self._gather([{"state": v.state()} for v in self.vectors])["state"]
+
     def _contexts(self, agents: Sequence[str]) -> list[list[AgentContext]]:
         """``[run][i]``: the kinematic context of ``agents[i]`` in every run."""
         return [[self.vectors[j].context(a, i) for a in agents] for j, i in self.slots]
@@ -634,9 +653,11 @@ class Trainer:
         uavs = self.envs[0].uav_agents
         done = False
         crb = np.zeros(self.n_runs)
+        state = self._states()
         while not done:
             actions, raw = self._act(obs, explore=self.env_steps < self.warmup_steps, deterministic=False)
             next_obs, rewards, done, crb = self._step(actions)
+            next_state = self._states()
             for g in self.groups:
                 assert g.buffer is not None
                 o = np.stack([obs[a] for a in g.agents], axis=1)
@@ -644,7 +665,9 @@ class Trainer:
                 rw = np.stack([rewards[a] for a in g.agents], axis=1)
                 # The horizon T_u is part of the problem (7a), not a time limit imposed on an endless task: the
                 # last transition is terminal, so no value is bootstrapped from beyond q_F.
-                g.buffer.add(o, raw[g.name], rw, o2, np.full_like(rw, float(done)))
+                extra = {"state": state, "next_state": next_state} if g.learner.uses_state else {}
+                g.buffer.add(o, raw[g.name], rw, o2, np.full_like(rw, float(done)), **extra)
+            state = next_state
             returns += np.stack([rewards[a] for a in uavs], axis=1).mean(axis=1)
             obs = next_obs
             self.env_steps += 1
@@ -797,8 +820,8 @@ class Trainer:
         """Deterministic per-agent policies of one run, for :func:`marl_isac.evaluate.evaluate`."""
         out: dict[str, Any] = dict(self.scripted)
         for g in self.groups:
-            for agent in g.agents:
-                out[agent] = LearnedPolicy(g, run)
+            for i, agent in enumerate(g.agents):
+                out[agent] = LearnedPolicy(g, run, i)
         return out
 
     # ------------------------------------------------------------------------------------------- main loop
@@ -846,18 +869,20 @@ class Trainer:
 
 
 class LearnedPolicy:
-    """The deterministic (mean-action) policy of one run of a trained group."""
+    """The deterministic (mean-action) policy of agent ``index`` of a trained group in one run (the index matters
+    where the group's agents have their own actors, e.g. MASAC with ``sharing = "independent"``)."""
 
-    def __init__(self, group: Group, run: int) -> None:
+    def __init__(self, group: Group, run: int, index: int = 0) -> None:
         self.group = group
         self.run = run
+        self.index = index
 
     def act(self, obs: np.ndarray, ctx: AgentContext, deterministic: bool = True) -> np.ndarray:
         """tanh(mean) of the run's actor (a sample if not deterministic), mapped to the agent's Box."""
         learner = self.group.learner
-        o = np.zeros((learner.n_runs, learner.obs_dim), dtype=np.float32)
-        o[self.run] = obs
-        a = learner.act(o, deterministic=deterministic)[self.run]
+        o = np.zeros((learner.n_runs, len(self.group.agents), learner.obs_dim), dtype=np.float32)
+        o[self.run, self.index] = obs
+        a = learner.act(o, deterministic=deterministic)[self.run, self.index]
         return self.group.to_env(a)
 
 

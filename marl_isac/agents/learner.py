@@ -17,9 +17,15 @@ implement it). The Trainer only uses what the protocol declares:
 * ``schedule`` (:class:`UpdateSchedule`, data): how many ``update(buffer.sample(schedule.batch_size))`` calls are
   due after each env step;
 * ``state_dict()`` / ``load_state_dict()``: everything a checkpoint needs to continue bit-identically (the trainer
-  stores it with the buffer's state under the group's name); a group whose ``learns`` is False stores nothing.
+  stores it with the buffer's state under the group's name); a group whose ``learns`` is False stores nothing;
+* ``uses_state``: the learner's critics see the environment's centralised state (``env.state()``, see
+  :meth:`marl_isac.envs.vector.VectorUavIsacEnv.state`): the trainer then adds every transition as
+  ``buffer.add(obs, act, rew, next_obs, done, state=(R, state_dim), next_state=(R, state_dim))``, ``act`` being the
+  group's joint action ``(R, n, act_dim)``, and :func:`~marl_isac.agents.spec.make_learner` passes ``state_dim``.
+  The trainer reads this declaration; it never asks which learner it holds.
 
-:class:`~marl_isac.agents.sac.BatchedSAC` implements the protocol for ``kind = "sac"``; :class:`ScriptedLearner`
+:class:`~marl_isac.agents.sac.BatchedSAC` implements the protocol for ``kind = "sac"``,
+:class:`~marl_isac.agents.masac.MASAC` for ``kind = "masac"`` (with ``uses_state``); :class:`ScriptedLearner`
 is the learner that does not learn, through which the scripted policies (straight line, hover, fixed BS beam) act.
 """
 
@@ -32,7 +38,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from marl_isac.agents.policy import AgentContext, Policy
-from marl_isac.agents.replay import Batch, ReplayBuffer
+from marl_isac.agents.replay import Batch
 
 __all__ = ["Learner", "ScriptedLearner", "UpdateSchedule"]
 
@@ -71,6 +77,8 @@ class Learner(Protocol):
     box_actions: bool
     #: True: ``act`` needs ``contexts`` (the agents' kinematics), else it sees observations only
     uses_context: bool
+    #: True: the buffer stores the centralised state with every (joint) transition (see the module docstring)
+    uses_state: bool
 
     @property
     def schedule(self) -> UpdateSchedule:
@@ -86,13 +94,15 @@ class Learner(Protocol):
         """Warm-up actions ``(R, n, act_dim)``."""
         ...
 
-    def make_buffer(self) -> ReplayBuffer | None:
-        """The replay memory matching this learner (None when it does not learn)."""
+    def make_buffer(self) -> Any:
+        """The replay memory matching this learner (a :class:`~marl_isac.agents.replay.ReplayBuffer`, or with
+        ``uses_state`` one whose ``add`` also takes ``state`` and ``next_state``; None when it does not learn)."""
         ...
 
-    def update(self, batch: Batch) -> Mapping[str, np.ndarray]:
-        """One gradient step of every run; per-run ``(R,)`` metrics (``critic_loss``, ``actor_loss``,
-        ``alpha_loss``, ``alpha`` for SAC)."""
+    def update(self, batch: Any) -> Mapping[str, np.ndarray]:
+        """One gradient step of every run on ``buffer.sample(schedule.batch_size)`` (a
+        :class:`~marl_isac.agents.replay.Batch`, or the learner's own batch type); per-run ``(R,)`` metrics
+        (``critic_loss``, ``actor_loss``, ``alpha_loss``, ``alpha``)."""
         ...
 
     def state_dict(self) -> dict[str, Any]:
@@ -111,6 +121,7 @@ class ScriptedLearner:
     learns = False
     box_actions = True
     uses_context = True
+    uses_state = False
 
     def __init__(self, policies: Sequence[Policy], n_runs: int, obs_dim: int, act_dim: int) -> None:
         self.policies = list(policies)

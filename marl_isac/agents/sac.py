@@ -361,6 +361,7 @@ class BatchedSAC:
     learns = True
     box_actions = False
     uses_context = False
+    uses_state = False
 
     @property
     def schedule(self) -> UpdateSchedule:

@@ -1,4 +1,4 @@
-"""Agent specifications (``agents/*.toml``): a learner (SAC) or a scripted policy, validated on load."""
+"""Agent specifications (``agents/*.toml``): a learner (SAC, MASAC) or a scripted policy, validated on load."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from marl_isac.agents.learner import Learner, ScriptedLearner
+from marl_isac.agents.masac import MASAC, MASACSpec, load_masac_spec
 from marl_isac.agents.sac import AgentConfig, BatchedSAC, load_sac_config
 from marl_isac.agents.scripted import FixedBeam, HoverAt, StraightLine
 from marl_isac.config import read_toml
@@ -25,7 +26,10 @@ _SCRIPTED_KEYS: dict[str, dict[str, Any]] = {
 }
 #: the scripted policy kinds (a :class:`ScriptedSpec` each)
 SCRIPTED_KINDS: tuple[str, ...] = tuple(_SCRIPTED_KEYS)
-SPEC_KINDS: tuple[str, ...] = ("sac", *SCRIPTED_KINDS)
+#: the learning kinds (``sac``: :class:`~marl_isac.agents.sac.AgentConfig`, ``masac``:
+#: :class:`~marl_isac.agents.masac.MASACSpec`)
+LEARNING_KINDS: tuple[str, ...] = ("sac", "masac")
+SPEC_KINDS: tuple[str, ...] = (*LEARNING_KINDS, *SCRIPTED_KINDS)
 
 
 @dataclass(frozen=True)
@@ -44,7 +48,9 @@ class ScriptedSpec:
         return FixedBeam(**self.params)
 
 
-AgentSpec = AgentConfig | ScriptedSpec
+AgentSpec = AgentConfig | MASACSpec | ScriptedSpec
+#: the spec classes (what ``--agent`` accepts besides a path or preset name)
+SPEC_TYPES: tuple[type, ...] = (AgentConfig, MASACSpec, ScriptedSpec)
 
 
 def resolve_spec_path(source: str | os.PathLike[str]) -> Path:
@@ -53,7 +59,8 @@ def resolve_spec_path(source: str | os.PathLike[str]) -> Path:
 
 
 def load_agent_spec(source: str | os.PathLike[str]) -> AgentSpec:
-    """Load ``agents/NAME.toml``: ``kind = "sac"`` (see :func:`load_sac_config`) or a scripted kind."""
+    """Load ``agents/NAME.toml``: ``kind = "sac"`` (see :func:`load_sac_config`), ``kind = "masac"`` (see
+    :func:`~marl_isac.agents.masac.load_masac_spec`) or a scripted kind."""
     path = resolve_spec_path(source)
     data = read_toml(path)
     kind = data.get("kind", "sac")
@@ -61,6 +68,8 @@ def load_agent_spec(source: str | os.PathLike[str]) -> AgentSpec:
         raise ConfigError(f"{path}: kind = {kind!r}: must be one of {list(SPEC_KINDS)}")
     if kind == "sac":
         return load_sac_config(path)
+    if kind == "masac":
+        return load_masac_spec(path)
     allowed = _SCRIPTED_KEYS[kind]
     params = {k: v for k, v in data.items() if k != "kind"}
     unknown = sorted(set(params) - set(allowed))
@@ -77,35 +86,52 @@ def load_agent_spec(source: str | os.PathLike[str]) -> AgentSpec:
     return spec
 
 
-def _sac_learner(spec: AgentSpec, group: str, agents: Sequence[str], obs_dim: int, act_dim: int, n_runs: int,
-                 seed: int) -> BatchedSAC:
-    assert isinstance(spec, AgentConfig)
+def _check_action(spec: AgentConfig | MASACSpec, group: str, agents: Sequence[str], act_dim: int) -> None:
+    """The spec's ``action`` must fit the environment's action length (the BS's is its 1-D beam parameter)."""
     want = spec.action_dim if agents[0] != "bs_0" else 1
     if act_dim != want:
         raise ConfigError(
             f"--agent {group}: spec action = {spec.action!r} needs a {want}-D action, but the environment's "
             f"{agents[0]} has {act_dim} (velocity_power needs --beamformer mrt_power)")
+
+
+def _sac_learner(spec: AgentSpec, group: str, agents: Sequence[str], obs_dim: int, act_dim: int, n_runs: int,
+                 seed: int, state_dim: int) -> BatchedSAC:
+    assert isinstance(spec, AgentConfig)
+    _check_action(spec, group, agents, act_dim)
     return BatchedSAC(obs_dim, act_dim, n_runs, spec.sac, seed=seed)
 
 
+def _masac_learner(spec: AgentSpec, group: str, agents: Sequence[str], obs_dim: int, act_dim: int, n_runs: int,
+                   seed: int, state_dim: int) -> MASAC:
+    assert isinstance(spec, MASACSpec)
+    _check_action(spec, group, agents, act_dim)
+    if state_dim < 1:
+        raise ConfigError(f"--agent {group}: kind = 'masac' needs the environment's centralised state "
+                          f"(state_dim = {state_dim})")
+    return MASAC(len(agents), obs_dim, act_dim, state_dim, n_runs, spec.sac, sharing=spec.sharing, seed=seed)
+
+
 def _scripted_learner(spec: AgentSpec, group: str, agents: Sequence[str], obs_dim: int, act_dim: int, n_runs: int,
-                      seed: int) -> ScriptedLearner:
+                      seed: int, state_dim: int) -> ScriptedLearner:
     assert isinstance(spec, ScriptedSpec)
     return ScriptedLearner([spec.build() for _ in agents], n_runs, obs_dim, act_dim)
 
 
-#: spec kind -> factory ``(spec, group, agents, obs_dim, act_dim, n_runs, seed) -> Learner``
+#: spec kind -> factory ``(spec, group, agents, obs_dim, act_dim, n_runs, seed, state_dim) -> Learner``
 LEARNER_FACTORIES: dict[str, Callable[..., Learner]] = {
-    "sac": _sac_learner, **dict.fromkeys(SCRIPTED_KINDS, _scripted_learner)}
+    "sac": _sac_learner, "masac": _masac_learner, **dict.fromkeys(SCRIPTED_KINDS, _scripted_learner)}
 
 
 def make_learner(spec: AgentSpec, *, group: str, agents: Sequence[str], obs_dim: int, act_dim: int, n_runs: int,
-                 seed: int) -> Learner:
-    """The :class:`~marl_isac.agents.learner.Learner` of group ``group`` (``agents`` share its policy) over
-    ``n_runs`` runs; ``obs_dim`` and ``act_dim`` are one agent's observation and action lengths. ``seed`` seeds a
-    learning kind's weights and random streams (run r from ``(seed, r)``).
+                 seed: int, state_dim: int = 0) -> Learner:
+    """The :class:`~marl_isac.agents.learner.Learner` of group ``group`` (``agents`` share its policy, or with
+    ``kind = "masac"`` and ``sharing = "independent"`` each have their own actor) over ``n_runs`` runs; ``obs_dim``
+    and ``act_dim`` are one agent's observation and action lengths, ``state_dim`` the environment's centralised
+    state length (needed by learners with ``uses_state``). ``seed`` seeds a learning kind's weights and random
+    streams (run r from ``(seed, r)``).
 
     Raises:
         ConfigError: the spec's action does not fit the environment's action space (the message names the group).
     """
-    return LEARNER_FACTORIES[spec.kind](spec, group, agents, obs_dim, act_dim, n_runs, seed)
+    return LEARNER_FACTORIES[spec.kind](spec, group, agents, obs_dim, act_dim, n_runs, seed, state_dim)
