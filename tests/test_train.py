@@ -258,7 +258,8 @@ def test_runs_are_slots_of_vector_envs_seeded_per_run() -> None:
 def test_learners_are_built_by_spec_kind_and_declare_their_schedule(spec: str) -> None:
     from marl_isac.agents.learner import Learner, ScriptedLearner, UpdateSchedule
     from marl_isac.agents.sac import BatchedSAC
-    from marl_isac.agents.spec import SPEC_KINDS, ScriptedSpec, load_agent_spec, make_learner
+    from marl_isac.agents.masac import MASAC
+    from marl_isac.agents.spec import SCRIPTED_KINDS, SPEC_KINDS, ScriptedSpec, load_agent_spec, make_learner
 
     sac = make_learner(load_agent_spec(spec), group="uav", agents=["uav_0", "uav_1"], obs_dim=5, act_dim=2,
                        n_runs=3, seed=7)
@@ -271,11 +272,19 @@ def test_learners_are_built_by_spec_kind_and_declare_their_schedule(spec: str) -
         make_learner(load_agent_spec(spec), group="uav", agents=["uav_0"], obs_dim=5, act_dim=3, n_runs=1, seed=0)
     scripted_specs = [load_agent_spec("straight_line"), load_agent_spec("bs_fixed"),
                       ScriptedSpec("hover_at", {"point": [35.0, 25.0]})]
-    assert sorted(s.kind for s in scripted_specs) == sorted(SPEC_KINDS[1:])  # every scripted kind
+    assert sorted(s.kind for s in scripted_specs) == sorted(SCRIPTED_KINDS)  # every scripted kind
+    assert set(SPEC_KINDS) == {"sac", "masac", *SCRIPTED_KINDS}
+    assert not sac.uses_state
+    masac = make_learner(load_agent_spec("masac"), group="uav", agents=["uav_0", "uav_1"], obs_dim=5, act_dim=2,
+                         n_runs=3, seed=7, state_dim=8)
+    assert isinstance(masac, MASAC) and isinstance(masac, Learner) and masac.uses_state and masac.n_agents == 2
+    buf = masac.make_buffer(10)
+    assert (buf.n_runs, buf.n_agents, buf.obs_dim, buf.act_dim, buf.state_dim) == (3, 2, 5, 2, 8)
     for scripted_spec in scripted_specs:
         learner = make_learner(scripted_spec, group="g", agents=["uav_0"], obs_dim=5, act_dim=2, n_runs=2, seed=0)
         assert isinstance(learner, ScriptedLearner) and isinstance(learner, Learner)
         assert not learner.learns and learner.make_buffer() is None and learner.state_dict() == {}
+        assert not learner.uses_state
         assert learner.schedule.updates_due(10**6, 10**6) == 0
 
 
