@@ -257,8 +257,8 @@ def test_runs_are_slots_of_vector_envs_seeded_per_run() -> None:
 # ----------------------------------------------------------------------------------------------- learner protocol
 def test_learners_are_built_by_spec_kind_and_declare_their_schedule(spec: str) -> None:
     from marl_isac.agents.learner import Learner, ScriptedLearner, UpdateSchedule
-    from marl_isac.agents.sac import BatchedSAC
     from marl_isac.agents.masac import MASAC
+    from marl_isac.agents.sac import BatchedSAC
     from marl_isac.agents.spec import SCRIPTED_KINDS, SPEC_KINDS, ScriptedSpec, load_agent_spec, make_learner
 
     sac = make_learner(load_agent_spec(spec), group="uav", agents=["uav_0", "uav_1"], obs_dim=5, act_dim=2,
