@@ -341,7 +341,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr = sub.add_parser("train", help="train SAC agents (Algorithm 2) on a scenario")
     _add_env_args(tr)
     tr.add_argument("--agent", action="append", metavar="GROUP=SPEC",
-                    help="agent spec per group: uav (all UAVs, shared), uav_K, bs; "
+                    help="agent spec per group: uav (all UAVs: sac shared, masac), uav_K, bs (sac_bs with "
+                         "--set bs.beam=param); "
                          "default: uav=agents/sac.toml, bs=agents/bs_fixed.toml")
     tr.add_argument("--episodes", type=_at_least(1), default=300, help="total training episodes")
     tr.add_argument("--runs", type=_at_least(1), default=None,

@@ -273,3 +273,9 @@ def test_bs_learns_its_beam_parameter() -> None:
     assert rho.shape == (scenario.n_slots,) and np.all((rho >= 0.0) & (rho <= 1.0))
     assert np.ptp(rho) > 1e-3  # rho follows the observation (time left, log CRB, SINR margin) within the episode
     assert np.max(np.abs(rho - before)) > 1e-3  # training changed the policy
+
+
+def test_a_learning_bs_needs_the_param_beam() -> None:
+    with pytest.raises(ConfigError, match=r"^--agent bs: a learning BS acts on its beam parameter rho.*bs\.beam = "
+                                          r"'sensing'.*--set bs\.beam=param"):
+        Trainer(make_envs([load_scenario("paper")], "mrt"), {"bs": "sac_bs"}, seed=0)
