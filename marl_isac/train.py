@@ -567,12 +567,12 @@ class Trainer:
             self.actors.append(Group(group, members, spec, learner, learner.make_buffer() if learner.learns else None,
                                      space.low.astype(float), space.high.astype(float)))
         self.groups: list[Group] = [g for g in self.actors if g.learner.learns]
+        other_beams = [e.scenario.bs.beam for e in self.envs if e.scenario.bs.beam != "param"]
         for g in self.groups:
-            beams = sorted({e.scenario.bs.beam for e in self.envs})
-            if "bs_0" in g.agents and beams != ["param"]:
+            if "bs_0" in g.agents and other_beams:
                 raise ConfigError(f"--agent {g.name}: a learning BS acts on its beam parameter rho, which the "
                                   f"environment uses only with bs.beam = 'param' (the run has bs.beam = "
-                                  f"{beams[0]!r}): add --set bs.beam=param, or keep bs=bs_fixed")
+                                  f"{other_beams[0]!r}): add --set bs.beam=param, or keep bs=bs_fixed")
         #: whether any learning group declared that it needs the centralised state (``uses_state``)
         self._needs_state = any(g.learner.uses_state for g in self.groups)
         #: scripted agent -> its policy (a :class:`~marl_isac.agents.policy.Policy`)
