@@ -374,6 +374,7 @@ class _SACBase:
     learns = True
     box_actions = False
     uses_context = False
+    uses_state = False
 
     def __init__(self, obs_dim: int, act_dim: int, n_runs: int, config: SACConfig | None, seed: int,
                  device: str | torch.device) -> None:
@@ -900,6 +901,7 @@ class PerAgentSAC:
     learns = True
     box_actions = False
     uses_context = False
+    uses_state = False
 
     def __init__(self, inner: _SACBase, n_agents: int) -> None:
         if isinstance(n_agents, bool) or not isinstance(n_agents, (int, np.integer)) or n_agents < 1:
