@@ -36,18 +36,21 @@ from dataclasses import dataclass
 import numpy as np
 
 from marl_isac.agents.scripted import FollowPath
+from marl_isac.beamforming.base import Beamformer, aggregate
 from marl_isac.beamforming.exact import ExactBeamformer
 from marl_isac.config import Scenario
 from marl_isac.physics.channels import rician_scatter
 from marl_isac.scene import Scene
 
 __all__ = [
-    "OracleResult", "crb_samples", "expected_crb_grid", "lattice_moves", "optimal_trajectory", "oracle_policy",
-    "solve_dp",
+    "Lattice", "OracleResult", "crb_samples", "expected_crb_grid", "lattice_moves", "optimal_trajectory",
+    "oracle_policy", "slot_objective", "solve_dp", "uav_lattice",
 ]
 
-#: Largest number of complex (position, sample, antenna) entries evaluated in one chunk of the cost grid.
-_CHUNK_ENTRIES = 1 << 21
+#: Largest number of complex (position, sample, UAV, antenna) entries evaluated in one chunk of the cost grid:
+#: 2^16 (1 MiB per complex array) keeps a chunk's temporaries in cache; benchmarks/oracle.py measured 2^21 ~1.6x
+#: slower on the paper scenario.
+CHUNK_ENTRIES = 1 << 16
 #: Relative tolerance when checking that a point lies on the lattice or that h divides V_max * dt.
 _LATTICE_RTOL = 1e-9
 
@@ -88,24 +91,59 @@ def _fading(scene: Scene, n_fading: int, seed: int) -> np.ndarray:
 
 
 def _positions(scenario: Scenario, xy: np.ndarray) -> np.ndarray:
-    """Horizontal points (..., 2) -> flat 3-D UAV positions (P, 3) at the altitude of uav[0]."""
+    """Horizontal points (..., 2) -> flat 3-D UAV positions (P, 1, 3) (K = 1) at the altitude of uav[0]."""
     xy = np.asarray(xy, dtype=float).reshape(-1, 2)
-    return np.concatenate([xy, np.full((len(xy), 1), scenario.uavs[0].start_m[2])], axis=-1)
+    return np.concatenate([xy, np.full((len(xy), 1), scenario.uavs[0].start_m[2])], axis=-1)[:, None, :]
+
+
+def slot_objective(
+    scene: Scene,
+    beamformer: Beamformer,
+    positions: np.ndarray,
+    scatter: np.ndarray,
+    objective: str = "mean",
+    average: bool = True,
+) -> np.ndarray:
+    """The slot's CRB objective (rad^2) at P joint placements of the K UAVs for each of S common fading samples.
+
+    positions (P, K, 3) in m; scatter (S, C, M) fading samples G_2^H; ``objective`` "mean" | "max" | "sum" over the
+    targets' CRBs (eq. (6) for one target, the FIM (21) otherwise). Each (placement, sample) pair is one slot of the
+    batched :meth:`~marl_isac.scene.Scene.slot` (the env's path) with ``beamformer`` serving all UAVs (an
+    agent-powered one at full power P_um). Returns (P, S), or the mean over the samples (P,) when ``average``.
+
+    Chunked over placements (at most :data:`CHUNK_ENTRIES` complex (placement, sample, UAV, antenna) entries per
+    call). The ``exact`` beamformer broadcasts the placements (P, 1, K, 3) against the samples (S, C, M), so the
+    position-only parts (steering vectors, null-space projections, the span basis) are computed once per placement;
+    other beamformers get the fully expanded batch (P S, ...).
+    """
+    positions = np.asarray(positions, dtype=float)
+    n_pos, k = positions.shape[:2]
+    n_s = len(scatter)
+    power = np.broadcast_to(scene.p_max, (n_s, k)) if beamformer.agent_power else None
+    broadcast = isinstance(beamformer, ExactBeamformer)
+    chunk = max(1, CHUNK_ENTRIES // (n_s * k * scene.n_uav))
+    out = np.empty((n_pos,) if average else (n_pos, n_s))
+    for lo in range(0, n_pos, chunk):
+        x = positions[lo:lo + chunk]
+        n = len(x)
+        if broadcast:
+            crb = scene.slot(x[:, None], scatter, beamformer, power).crb  # (n, S, T)
+        else:
+            flat = np.broadcast_to(x[:, None], (n, n_s, k, 3)).reshape(n * n_s, k, 3)
+            fading = np.broadcast_to(scatter, (n, *scatter.shape)).reshape(n * n_s, *scatter.shape[1:])
+            pw = None if power is None else np.broadcast_to(scene.p_max, (n * n_s, k))
+            crb = scene.slot(flat, fading, beamformer, pw).crb.reshape(n, n_s, -1)
+        value = aggregate(crb, objective)
+        out[lo:lo + chunk] = value.mean(axis=1) if average else value
+    return out
 
 
 def _crb_batched(scenario: Scenario, xy: np.ndarray, n_fading: int, seed: int, average: bool) -> np.ndarray:
     """CRB (6) at points ``xy`` over the common samples: (P, n_fading), or its mean over samples (P,)."""
     _check_scope(scenario)
     scene = Scene(scenario)
-    scatter = _fading(scene, n_fading, seed)  # (S, C, M)
-    pos = _positions(scenario, xy)[:, None, None, :]  # (P, 1, K = 1, 3): broadcast against the S samples
-    beamformer = ExactBeamformer()
-    chunk = max(1, _CHUNK_ENTRIES // (n_fading * scene.n_uav))
-    out = np.empty((len(pos),) if average else (len(pos), n_fading))
-    for lo in range(0, len(pos), chunk):
-        crb = scene.slot(pos[lo:lo + chunk], scatter, beamformer).crb_mean  # (P, S)
-        out[lo:lo + chunk] = crb.mean(axis=1) if average else crb
-    return out
+    return slot_objective(scene, ExactBeamformer(), _positions(scenario, xy), _fading(scene, n_fading, seed),
+                          average=average)
 
 
 def crb_samples(scenario: Scenario, xy: np.ndarray, n_fading: int = 64, seed: int = 0) -> np.ndarray:
@@ -182,26 +220,45 @@ def _shift(value: np.ndarray, pad: int, di: int, dj: int) -> np.ndarray:
 
 
 def solve_dp(
-    cost: np.ndarray, moves: np.ndarray, start: tuple[int, int], goal: tuple[int, int], n_moves: int
+    cost: np.ndarray,
+    moves: np.ndarray,
+    start: tuple[int, int],
+    goal: tuple[int, int],
+    n_moves: int,
+    allowed: np.ndarray | None = None,
 ) -> tuple[float, np.ndarray]:
-    """Minimise the sum of ``cost`` over the n_moves + 1 visited cells of a path from ``start`` to ``goal``.
+    """Minimise the summed cost over the n_moves + 1 visited cells of a path from ``start`` to ``goal``.
 
-    value[t][c] = cost[c] + min over moves of value[t + 1][c + move] (inf off the lattice), value[n_moves] = cost
-    at ``goal``, inf elsewhere. Returns (total cost, path of cell indices (n_moves + 1, 2)); raises
-    :class:`ValueError` when ``goal`` cannot be reached from ``start`` in ``n_moves`` moves.
+    ``cost``: (nx, ny), the same at every visit, or (n_moves + 1, nx, ny), a per-slot cost grid (``cost[t]`` is
+    paid at the t-th visited cell; the multi-UAV best response has one because the other UAVs move). An inf entry is a
+    forbidden cell. ``allowed``: optional (n_moves, n_moves_options, nx, ny) bool, False where move ``moves[o]`` from
+    a cell at visit t to visit t + 1 is forbidden (e.g. it passes too close to another UAV).
+    value[t][c] = cost[t][c] + min over allowed moves of value[t + 1][c + move] (inf off the lattice),
+    value[n_moves] = cost at ``goal``, inf elsewhere. Returns (total cost, path of cell indices (n_moves + 1, 2));
+    raises :class:`ValueError` when ``goal`` cannot be reached from ``start`` in ``n_moves`` moves.
     """
     cost = np.asarray(cost, dtype=float)
+    per_slot = cost.ndim == 3
+    if per_slot and cost.shape[0] != n_moves + 1:
+        raise ValueError(f"cost has {cost.shape[0]} slots: a per-slot cost needs n_moves + 1 = {n_moves + 1}")
+    shape = cost.shape[-2:]
+
+    def paid(t: int) -> np.ndarray:
+        return cost[t] if per_slot else cost
+
     pad = int(np.max(np.abs(moves)))
-    value = np.full(cost.shape, np.inf)
-    value[goal] = cost[goal]
-    choice = np.empty((n_moves, *cost.shape), dtype=np.int16)
-    padded = np.full((cost.shape[0] + 2 * pad, cost.shape[1] + 2 * pad), np.inf)
+    value = np.full(shape, np.inf)
+    value[goal] = paid(n_moves)[goal]
+    choice = np.empty((n_moves, *shape), dtype=np.int16)
+    padded = np.full((shape[0] + 2 * pad, shape[1] + 2 * pad), np.inf)
     for t in range(n_moves - 1, -1, -1):
-        padded[pad:pad + cost.shape[0], pad:pad + cost.shape[1]] = value
+        padded[pad:pad + shape[0], pad:pad + shape[1]] = value
         cand = np.stack([_shift(padded, pad, int(di), int(dj)) for di, dj in moves])
+        if allowed is not None:
+            cand = np.where(allowed[t], cand, np.inf)
         best = np.argmin(cand, axis=0)
         choice[t] = best
-        value = cost + np.take_along_axis(cand, best[None], axis=0)[0]
+        value = paid(t) + np.take_along_axis(cand, best[None], axis=0)[0]
     total = float(value[start])
     if not math.isfinite(total):
         raise ValueError(f"q_F (cell {goal}) is unreachable from q_I (cell {start}) in {n_moves} lattice moves")
@@ -210,6 +267,39 @@ def solve_dp(
     for t in range(n_moves):
         cells[t + 1] = cells[t] + moves[choice[t][tuple(cells[t])]]
     return total, cells
+
+
+@dataclass(frozen=True)
+class Lattice:
+    """The position lattice of one UAV: axes xs (nx,), ys (ny,) in m (anchored at its q_I), the cells of q_I and
+    q_F, the allowed moves (n_moves, 2) in lattice steps and the spacing h in m."""
+
+    xs: np.ndarray
+    ys: np.ndarray
+    start: tuple[int, int]
+    goal: tuple[int, int]
+    moves: np.ndarray
+    spacing: float
+
+    def points(self, cells: np.ndarray) -> np.ndarray:
+        """Horizontal positions (..., 2) in m of lattice cells (..., 2) int."""
+        return np.stack([self.xs[cells[..., 0]], self.ys[cells[..., 1]]], axis=-1)
+
+
+def uav_lattice(scenario: Scenario, spacing: float, uav: int = 0) -> Lattice:
+    """The lattice of spacing ``spacing`` (m) over the flight area for UAV ``uav``, anchored at its q_I.
+
+    Raises :class:`ValueError` when the spacing does not divide V_max * dt or q_F is not a lattice point.
+    """
+    moves = lattice_moves(scenario, spacing)
+    u = scenario.uavs[uav]
+    xs = _lattice_axis(*scenario.area_x_m, float(u.start_m[0]), spacing)
+    ys = _lattice_axis(*scenario.area_y_m, float(u.start_m[1]), spacing)
+    start = (_lattice_index(xs, float(u.start_m[0]), spacing, "q_I x"),
+             _lattice_index(ys, float(u.start_m[1]), spacing, "q_I y"))
+    goal = (_lattice_index(xs, float(u.end_m[0]), spacing, "q_F x"),
+            _lattice_index(ys, float(u.end_m[1]), spacing, "q_F y"))
+    return Lattice(xs=xs, ys=ys, start=start, goal=goal, moves=moves, spacing=float(spacing))
 
 
 def optimal_trajectory(scenario: Scenario, spacing: float = 1.0, n_fading: int = 64, seed: int = 0) -> OracleResult:
@@ -221,19 +311,14 @@ def optimal_trajectory(scenario: Scenario, spacing: float = 1.0, n_fading: int =
     K = 1, T = 1, C = 1, for a spacing that does not divide V_max * dt, or when q_F is not on the lattice.
     """
     _check_scope(scenario)
-    moves = lattice_moves(scenario, spacing)
+    lat = uav_lattice(scenario, spacing)
     uav = scenario.uavs[0]
-    xs = _lattice_axis(*scenario.area_x_m, float(uav.start_m[0]), spacing)
-    ys = _lattice_axis(*scenario.area_y_m, float(uav.start_m[1]), spacing)
-    start = (_lattice_index(xs, float(uav.start_m[0]), spacing, "q_I x"),
-             _lattice_index(ys, float(uav.start_m[1]), spacing, "q_I y"))
-    goal = (_lattice_index(xs, float(uav.end_m[0]), spacing, "q_F x"),
-            _lattice_index(ys, float(uav.end_m[1]), spacing, "q_F y"))
-    cost = expected_crb_grid(scenario, xs, ys, n_fading=n_fading, seed=seed)
-    total, cells = solve_dp(cost, moves, start, goal, scenario.n_slots)
-    path = np.stack([xs[cells[:, 0]], ys[cells[:, 1]]], axis=-1)
+    cost = expected_crb_grid(scenario, lat.xs, lat.ys, n_fading=n_fading, seed=seed)
+    total, cells = solve_dp(cost, lat.moves, lat.start, lat.goal, scenario.n_slots)
+    path = lat.points(cells)
     path[0] = uav.start_m[:2]
     path[-1] = uav.end_m[:2]
+    xs, ys = lat.xs, lat.ys
     return OracleResult(path=path, crb_time_avg=total / scenario.n_positions, cost_grid=cost, xs=xs, ys=ys,
                         spacing=float(spacing), n_fading=int(n_fading))
 
