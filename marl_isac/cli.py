@@ -257,24 +257,39 @@ def _cmd_train(args: argparse.Namespace) -> int:
 def _cmd_oracle(args: argparse.Namespace) -> int:
     import time
 
-    from marl_isac.agents.oracle import optimal_trajectory, oracle_policy
     from marl_isac.agents.scripted import FixedBeam
     from marl_isac.config import load_scenario
     from marl_isac.envs.uav_isac import parallel_env
     from marl_isac.evaluate import evaluate
 
     scenario = load_scenario(args.env, _overrides(args.set))
+    single = scenario.n_uavs == 1 and scenario.n_targets == 1 and scenario.n_cus == 1 and args.beamformer in (
+        None, "exact")
     t0 = time.perf_counter()
-    result = optimal_trajectory(scenario, spacing=args.spacing, n_fading=args.n_fading, seed=args.seed)
+    if single:  # the single-UAV DP (K = T = C = 1, exact): the global optimum on the lattice
+        from marl_isac.agents.oracle import optimal_trajectory, oracle_policy
+
+        result = optimal_trajectory(scenario, spacing=args.spacing, n_fading=args.n_fading, seed=args.seed)
+        policies = {"uav_0": oracle_policy(result)}
+        beamformer, paths, expected = "exact", result.path.tolist(), result.crb_time_avg
+        extra: dict[str, Any] = {}
+    else:  # several UAVs (or targets / CUs): the best-response DP, a coordinate-wise optimum
+        from marl_isac.agents.oracle_multi import best_response_oracle, oracle_team_policy
+
+        multi = best_response_oracle(scenario, spacing=args.spacing, n_fading=args.n_fading, seed=args.seed,
+                                     max_sweeps=args.max_sweeps, beamformer=args.beamformer)
+        policies = oracle_team_policy(multi)
+        beamformer, paths, expected = multi.beamformer, multi.paths.tolist(), multi.expected_objective
+        extra = {"method": "best_response", "objective": multi.objective, "sweeps": multi.sweeps,
+                 "converged": multi.converged, "updates": multi.updates, "history": multi.history}
     wall = time.perf_counter() - t0
-    env = parallel_env(scenario, beamformer="exact")
-    summary = evaluate(env, {"uav_0": oracle_policy(result), "bs_0": FixedBeam(scenario.bs.beam_param)},
-                       args.episodes, args.seed)
+    env = parallel_env(scenario, beamformer=beamformer)
+    summary = evaluate(env, {**policies, "bs_0": FixedBeam(scenario.bs.beam_param)}, args.episodes, args.seed)
     out = {"crb_time_avg": summary["crb_time_avg"], "crb_time_avg_std": summary["crb_time_avg_std"],
-           "crb_time_avg_expected": result.crb_time_avg, "episodes": summary["episodes"],
-           "path": result.path.tolist(), "spacing": result.spacing, "n_fading": result.n_fading,
+           "crb_time_avg_expected": expected, "episodes": summary["episodes"], **extra,
+           "path" if single else "paths": paths, "spacing": args.spacing, "n_fading": args.n_fading,
            "wall_s": wall, "eval_wall_s": time.perf_counter() - t0 - wall, "env": scenario.name,
-           "beamformer": "exact", "policy": "oracle"}
+           "beamformer": beamformer, "policy": "oracle"}
     _print_result(out, args.json)
     return 0
 
@@ -386,10 +401,17 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--no-progress", action="store_true")
     sw.set_defaults(func=_cmd_sweep)
 
-    orc = sub.add_parser("oracle", help="DP-optimal trajectory of one UAV (exact beamformer), flown through the env")
+    from marl_isac.beamforming import registry
+
+    orc = sub.add_parser("oracle", help="DP-optimal trajectories flown through the env: the exact DP for one UAV, "
+                                         "best-response DP for K <= 3 UAVs (docs/oracle.md)")
     orc.add_argument("--env", default="envs/paper.toml", help="scenario TOML file or name in envs/ (default: paper)")
     orc.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                      help="override a scenario field in TOML terms (repeatable)")
+    orc.add_argument("--beamformer", default=None, choices=registry.beamformer_names(),
+                     help="beamformer of the oracle and the env (default: exact where it applies, else crb_fast)")
+    orc.add_argument("--max-sweeps", type=_at_least(1), default=10,
+                     help="best-response sweeps at most (several UAVs)")
     orc.add_argument("--spacing", type=float, default=1.0, help="lattice spacing in m (must divide V_max * dt)")
     orc.add_argument("--n-fading", type=int, default=64, help="fading samples of the expected CRB (common to all)")
     orc.add_argument("--seed", type=_at_least(0), default=0, help="seed of the fading samples and of the env episodes")

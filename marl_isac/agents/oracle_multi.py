@@ -53,6 +53,7 @@ import numpy as np
 from marl_isac.agents.oracle import Lattice, _fading, slot_objective, solve_dp, uav_lattice
 from marl_isac.agents.scripted import FollowPath
 from marl_isac.beamforming.base import Beamformer
+from marl_isac.beamforming.exact import ExactBeamformer
 from marl_isac.beamforming.registry import make_beamformer
 from marl_isac.config import Scenario
 from marl_isac.scene import Scene
@@ -66,6 +67,10 @@ __all__ = [
 MAX_UAVS = 3
 #: Relative improvement of J below which a best response counts as a tie (the old path is kept).
 _IMPROVE_RTOL = 1e-12
+#: Halvings of the ``exact`` beamformer's bisection on log lam (K >= 2): its bracket is ~55 wide, so 64 halvings
+#: leave 3e-18, below double precision; the env's 80 give the same beams (benchmarks/oracle.py checks the grids
+#: agree) and cost a quarter more.
+_BISECTION_STEPS = 64
 #: Slack (m) in favour of "separated" when comparing a distance with d_min (rounding only).
 _SEP_SLACK_M = 1e-9
 
@@ -151,6 +156,8 @@ def _problem(scenario: Scenario, spacing: float | None, n_fading: int, seed: int
     if scenario.n_uavs > MAX_UAVS:
         raise ValueError(f"best-response oracle: the scenario has {scenario.n_uavs} UAVs; it solves 1 to {MAX_UAVS}")
     bf = default_beamformer(scenario) if beamformer is None else beamformer
+    if bf == "exact":
+        bf = ExactBeamformer(bisection_steps=_BISECTION_STEPS)
     if isinstance(bf, str):
         bf = make_beamformer(bf, n_randomizations=scenario.beamformer.n_randomizations, seed=seed,
                              objective=scenario.beamformer.objective)

@@ -1,0 +1,108 @@
+"""Wall time of the trajectory oracles: the single-UAV DP on ``paper`` and the best-response DP on ``two_uav``.
+
+Rows, each against a baseline measured in the same run (interleaved, best of ``--repeats``):
+
+* ``paper`` single-UAV oracle (spacing 1 m, ``--n-fading`` samples, default 64) at several chunk sizes of the cost
+  grid (complex (position, sample, UAV, antenna) entries per :meth:`Scene.slot` call); the baseline is 2^21, the
+  chunk before it was tuned; "agree" is the largest relative difference of the expected CRB to the baseline's.
+* ``two_uav`` best-response oracle (spacing 1 m, ``--n-fading-multi`` samples, default 64): as configured (chunk 2^16,
+  the ``exact`` bisection at 64 halvings) against chunk 2^21 with the env's 80 halvings; the sweeps, the objective
+  and whether the two found the same paths.
+
+Run: ``.venv/bin/python benchmarks/oracle.py [--repeats N] [--n-fading S] [--n-fading-multi S] [--skip-multi]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+import marl_isac.agents.oracle as oracle
+from marl_isac.agents.oracle_multi import best_response_oracle
+from marl_isac.beamforming.exact import ExactBeamformer
+from marl_isac.config import load_scenario
+
+BASELINE_CHUNK = 1 << 21
+CHUNKS = (1 << 14, 1 << 15, 1 << 16, 1 << 17, 1 << 18, BASELINE_CHUNK)
+
+
+def timed(fn, chunk: int):
+    """(wall s, result) of fn() with the oracle's chunk size set to ``chunk``."""
+    saved = oracle.CHUNK_ENTRIES
+    oracle.CHUNK_ENTRIES = chunk
+    try:
+        t0 = time.perf_counter()
+        out = fn()
+        return time.perf_counter() - t0, out
+    finally:
+        oracle.CHUNK_ENTRIES = saved
+
+
+def single_rows(n_fading: int, repeats: int) -> list[str]:
+    paper = load_scenario("paper")
+
+    def run():
+        return oracle.optimal_trajectory(paper, spacing=1.0, n_fading=n_fading)
+
+    best = {c: np.inf for c in CHUNKS}
+    value = {}
+    for _ in range(repeats):
+        for c in CHUNKS:
+            wall, res = timed(run, c)
+            best[c] = min(best[c], wall)
+            value[c] = res.crb_time_avg
+    rows = []
+    for c in CHUNKS:
+        mark = " (baseline)" if c == BASELINE_CHUNK else (" (default)" if c == oracle.CHUNK_ENTRIES else "")
+        rows.append(f"| paper single-UAV | chunk 2^{int(np.log2(c))}{mark} | {best[c] * 1e3:8.1f} ms | "
+                    f"{best[BASELINE_CHUNK] / best[c]:5.2f} | {abs(value[c] / value[BASELINE_CHUNK] - 1):.1e} |")
+    return rows
+
+
+def multi_rows(n_fading: int, repeats: int) -> list[str]:
+    two = load_scenario("two_uav")
+    cases = {
+        "chunk 2^21, exact 80 halvings (baseline)": (BASELINE_CHUNK, ExactBeamformer()),
+        "chunk 2^16, exact 64 halvings (default)": (oracle.CHUNK_ENTRIES, None),
+    }
+    best = dict.fromkeys(cases, np.inf)
+    result = {}
+    for _ in range(repeats):
+        for name, (chunk, bf) in cases.items():
+            wall, res = timed(lambda bf=bf: best_response_oracle(two, spacing=1.0, n_fading=n_fading, beamformer=bf),
+                              chunk)
+            best[name] = min(best[name], wall)
+            result[name] = res
+    base = next(iter(cases))
+    rows = []
+    for name in cases:
+        r = result[name]
+        same = np.array_equal(r.paths, result[base].paths)
+        rows.append(f"| two_uav best response | {name} | {best[name]:8.2f} s | {best[base] / best[name]:5.2f} | "
+                    f"{abs(r.expected_objective / result[base].expected_objective - 1):.1e} |")
+        rows.append(f"|   | sweeps {r.sweeps}, converged {r.converged}, J {r.expected_objective:.4e} rad^2, "
+                    f"history {', '.join(f'{h:.4e}' for h in r.history)}, same paths as baseline: {same} | | | |")
+    return rows
+
+
+def main() -> None:
+    """Print the table."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=3, help="timings per row (best kept), interleaved")
+    parser.add_argument("--n-fading", type=int, default=64, help="fading samples of the single-UAV oracle")
+    parser.add_argument("--n-fading-multi", type=int, default=64, help="fading samples of the best response")
+    parser.add_argument("--skip-multi", action="store_true", help="only the single-UAV rows")
+    args = parser.parse_args()
+    print("| oracle | configuration | wall | speed-up vs baseline | agree (rel.) |")
+    print("|---|---|---:|---:|---:|")
+    for row in single_rows(args.n_fading, args.repeats):
+        print(row, flush=True)
+    if not args.skip_multi:
+        for row in multi_rows(args.n_fading_multi, max(1, args.repeats // 3)):
+            print(row, flush=True)
+
+
+if __name__ == "__main__":
+    main()
