@@ -268,3 +268,21 @@ def test_errors() -> None:
     with pytest.raises(ValueError, match="at most 1 targets"):
         best_response_oracle(load_scenario("two_uav_two_target"), beamformer="exact")
 
+
+
+def test_cli_oracle_for_two_uavs(capsys: pytest.CaptureFixture[str]) -> None:
+    import json
+
+    from marl_isac.cli import main
+
+    argv = ["oracle", "--env", "envs/two_uav.toml", "--set", "scenario.horizon_s=16", "--set", "uav.0.end_m=[25, 16]",
+            "--set", "uav.1.end_m=[35, 16]", "--n-fading", "4", "--episodes", "2", "--json"]
+    assert main(argv) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["method"] == "best_response" and out["beamformer"] == "exact"
+    paths = np.array(out["paths"])
+    assert paths.shape == (2, 17, 2)
+    np.testing.assert_array_equal(paths[:, -1], [[25.0, 16.0], [35.0, 16.0]])
+    assert out["sweeps"] == len(out["history"]) - 1 and np.all(np.diff(out["history"]) <= 0)
+    assert out["crb_time_avg_expected"] == out["history"][-1]
+    assert 0.5 < out["crb_time_avg"] / out["crb_time_avg_expected"] < 1.5  # flown through the env (2 episodes)

@@ -16,13 +16,16 @@ be one too. Moves per slot: for ``speed_norm = "axis"`` every (i, j) h with |i|,
 those with (i^2 + j^2) h^2 <= (V_max dt)^2. The lattice covers the flight area.
 
 Vectorisation: :func:`expected_crb_grid` evaluates the whole lattice at once, (P positions) x (S samples), through
-the same batched :meth:`~marl_isac.scene.Scene.slot` as the environment (positions broadcast against the fading
-samples; chunked over positions to bound memory); the DP relaxes all cells per slot with shifted slices of an
-inf-padded value array. A cell from which q_F cannot be reached in the remaining moves keeps value inf
-(reachability pruning falls out of the recursion, whose final slot is inf everywhere but at q_F).
+:func:`slot_objective`, i.e. the same batched :meth:`~marl_isac.scene.Scene.slot` as the environment (positions
+broadcast against the fading samples; chunked over positions, :data:`CHUNK_ENTRIES`, to bound memory and stay in
+cache); the DP relaxes all cells per slot with shifted slices of an inf-padded value array. A cell from which q_F
+cannot be reached in the remaining moves keeps value inf (reachability pruning falls out of the recursion, whose
+final slot is inf everywhere but at q_F). :func:`solve_dp` also takes a per-slot cost grid and per-move masks, which
+the best-response oracle for several UAVs (:mod:`marl_isac.agents.oracle_multi`) uses.
 
-Scope: one UAV (K = 1), one target (T = 1) and one CU (C = 1), the case where the ``exact`` closed form applies;
-other scenarios raise :class:`ValueError`. Every BS beam rule is supported: the BS beam never depends on the UAV
+Scope of :func:`optimal_trajectory`: one UAV (K = 1), one target (T = 1) and one CU (C = 1), the case where the
+``exact`` closed form applies; other scenarios raise :class:`ValueError` (see :mod:`marl_isac.agents.oracle_multi`
+for K <= 3 UAVs and T, C >= 1). Every BS beam rule is supported: the BS beam never depends on the UAV
 position, so it is formed once per fading sample (for the paper's ``"sensing"`` beam it does not depend on the
 fading either); ``"param"`` uses the scenario's ``bs.beam_param``.
 """

@@ -126,6 +126,8 @@ class _Problem:
     objective: str
     lattices: list[Lattice]
     altitude: np.ndarray = field(init=False)
+    #: memoised cost maps: (uav, others' positions as bytes) -> (nx, ny) expected objective, NaN = not evaluated
+    cache: dict[tuple[int, bytes], np.ndarray] = field(init=False, default_factory=dict)
 
     def __post_init__(self) -> None:
         self.altitude = np.array([u.start_m[2] for u in self.scenario.uavs], dtype=float)
@@ -234,7 +236,9 @@ def _slot_costs(prob: _Problem, k: int, others: np.ndarray, needed: np.ndarray) 
     """UAV k's per-slot cost grid (N, nx, ny): the expected slot objective where ``needed`` (N, nx, ny) and the
     cell is separated from the others' positions ``others`` (N, K-1, 2) in that slot, inf elsewhere.
 
-    Slots with the same others' positions share one evaluation (of the union of their needed cells)."""
+    Slots with the same others' positions share one cost map, memoised in ``prob.cache`` across calls (a later
+    sweep re-evaluates only the cells and configurations it has not seen), so each (configuration, cell) is
+    evaluated once per run."""
     lat = prob.lattices[k]
     pts = _lattice_points(lat)
     d_min = prob.scenario.min_separation_m
@@ -242,17 +246,15 @@ def _slot_costs(prob: _Problem, k: int, others: np.ndarray, needed: np.ndarray) 
     groups: dict[bytes, list[int]] = {}
     for t in range(len(others)):
         groups.setdefault(np.round(others[t], 9).tobytes(), []).append(t)
-    for slots in groups.values():
+    for key, slots in groups.items():
         ok = _separated(pts, others[slots[0]], d_min)
-        want = np.any(needed[slots], axis=0) & ok
-        idx = np.flatnonzero(want)
-        if idx.size == 0:
-            continue
-        values = prob.evaluate(prob.placements(k, pts.reshape(-1, 2)[idx], others[slots[0]]))
+        known = prob.cache.setdefault((k, key), np.full(ok.shape, np.nan))
+        idx = np.flatnonzero(np.any(needed[slots], axis=0) & ok & np.isnan(known))
+        if idx.size:
+            known.reshape(-1)[idx] = prob.evaluate(prob.placements(k, pts.reshape(-1, 2)[idx], others[slots[0]]))
         for t in slots:
-            flat = cost[t].reshape(-1)
-            keep = (needed[t] & ok).reshape(-1)[idx]
-            flat[idx[keep]] = values[keep]
+            use = needed[t] & ok
+            cost[t][use] = known[use]
     return cost
 
 
