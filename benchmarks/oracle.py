@@ -1,6 +1,6 @@
 """Wall time of the trajectory oracles: the single-UAV DP on ``paper`` and the best-response DP on ``two_uav``.
 
-Rows, each against a baseline measured in the same run (interleaved, best of ``--repeats``):
+Rows, each against a baseline measured in the same run (interleaved, best of ``--repeats``; CPU time of the process):
 
 * ``paper`` single-UAV oracle (spacing 1 m, ``--n-fading`` samples, default 64) at several chunk sizes of the cost
   grid (complex (position, sample, UAV, antenna) entries per :meth:`Scene.slot` call); the baseline is 2^21, the
@@ -29,13 +29,16 @@ CHUNKS = (1 << 14, 1 << 15, 1 << 16, 1 << 17, 1 << 18, BASELINE_CHUNK)
 
 
 def timed(fn, chunk: int):
-    """(wall s, result) of fn() with the oracle's chunk size set to ``chunk``."""
+    """(CPU s of this process, result) of fn() with the oracle's chunk size set to ``chunk``.
+
+    CPU time, not wall time: on a shared machine the wall time mostly measures the other processes (numpy runs
+    these kernels on one thread, so the two agree on a quiet machine)."""
     saved = oracle.CHUNK_ENTRIES
     oracle.CHUNK_ENTRIES = chunk
     try:
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         out = fn()
-        return time.perf_counter() - t0, out
+        return time.process_time() - t0, out
     finally:
         oracle.CHUNK_ENTRIES = saved
 
@@ -95,7 +98,7 @@ def main() -> None:
     parser.add_argument("--n-fading-multi", type=int, default=64, help="fading samples of the best response")
     parser.add_argument("--skip-multi", action="store_true", help="only the single-UAV rows")
     args = parser.parse_args()
-    print("| oracle | configuration | wall | speed-up vs baseline | agree (rel.) |")
+    print("| oracle | configuration | CPU time | speed-up vs baseline | agree (rel.) |")
     print("|---|---|---:|---:|---:|")
     for row in single_rows(args.n_fading, args.repeats):
         print(row, flush=True)

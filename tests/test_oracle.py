@@ -13,6 +13,7 @@ from marl_isac.agents.oracle import (
     lattice_moves,
     optimal_trajectory,
     oracle_policy,
+    solve_dp,
 )
 from marl_isac.agents.scripted import FixedBeam, HoverAt, StraightLine
 from marl_isac.beamforming.exact import ExactBeamformer
@@ -153,3 +154,38 @@ def test_errors(paper) -> None:
         optimal_trajectory(far, n_fading=4)
     with pytest.raises(ValueError, match="n_fading"):
         expected_crb_grid(paper, [25.0], [25.0], n_fading=0)
+
+
+def test_solve_dp_per_slot_cost_and_move_masks_equal_brute_force() -> None:
+    rng = np.random.default_rng(7)
+    moves = lattice_moves(_tiny(), 1.0)  # the 9 axis moves, "stay" first
+    n_moves, shape = 4, (4, 5)
+    cost = rng.uniform(1.0, 2.0, (n_moves + 1, *shape))
+    cost[2, 1, 1] = cost[3, 2, 2] = np.inf  # forbidden cells at some slots
+    allowed = rng.uniform(size=(n_moves, len(moves), *shape)) > 0.3
+    start, goal = (0, 0), (2, 3)
+    total, cells = solve_dp(cost, moves, start, goal, n_moves, allowed)
+    best = np.inf
+    for seq in itertools.product(range(len(moves)), repeat=n_moves):
+        c, value, ok = np.array(start), cost[0][start], True
+        for t, o in enumerate(seq):
+            nxt = c + moves[o]
+            if not (0 <= nxt[0] < shape[0] and 0 <= nxt[1] < shape[1]) or not allowed[t, o, c[0], c[1]]:
+                ok = False
+                break
+            c = nxt
+            value += cost[t + 1][tuple(c)]
+        if ok and tuple(c) == goal:
+            best = min(best, value)
+    assert np.isfinite(best) and total == pytest.approx(best, rel=1e-12)
+    assert tuple(cells[0]) == start and tuple(cells[-1]) == goal
+    assert sum(cost[t][tuple(c)] for t, c in enumerate(cells)) == pytest.approx(total, rel=1e-12)
+    steps = [tuple(m) for m in np.diff(cells, axis=0)]
+    index = {tuple(m): i for i, m in enumerate(moves)}
+    assert all(allowed[t, index[m], cells[t][0], cells[t][1]] for t, m in enumerate(steps))
+    # a static cost is the per-slot cost repeated
+    static = cost[0]
+    assert solve_dp(static, moves, start, goal, n_moves)[0] == pytest.approx(
+        solve_dp(np.broadcast_to(static, cost.shape), moves, start, goal, n_moves)[0], rel=0)
+    with pytest.raises(ValueError, match="n_moves \\+ 1 = 5"):
+        solve_dp(cost[:3], moves, start, goal, n_moves)
