@@ -103,7 +103,9 @@ def test_k1_is_the_single_uav_optimum() -> None:
     assert multi.beamformer == "exact"
     # the static cost map of the only UAV is the single-UAV oracle's grid
     grid = cost_grid(paper, 0, np.zeros((0, 2)), n_fading=16, seed=2)
-    np.testing.assert_allclose(grid.values, single.cost_grid, rtol=1e-12)
+    seen = np.isfinite(single.cost_grid)  # the single oracle evaluates only the cells a feasible path visits
+    assert 0.5 < seen.mean() < 1.0 and np.all(np.isfinite(grid.values))
+    np.testing.assert_allclose(grid.values[seen], single.cost_grid[seen], rtol=1e-12)
 
 
 def test_joint_dp_is_the_brute_force_optimum_and_bounds_the_best_response(pair, pair_result) -> None:

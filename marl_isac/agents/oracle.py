@@ -47,7 +47,7 @@ from marl_isac.scene import Scene
 
 __all__ = [
     "Lattice", "OracleResult", "crb_samples", "expected_crb_grid", "lattice_moves", "optimal_trajectory",
-    "oracle_policy", "slot_objective", "solve_dp", "uav_lattice",
+    "oracle_policy", "reachable_cells", "slot_objective", "solve_dp", "uav_lattice",
 ]
 
 #: Largest number of complex (position, sample, UAV, antenna) entries evaluated in one chunk of the cost grid:
@@ -62,7 +62,8 @@ _LATTICE_RTOL = 1e-9
 class OracleResult:
     """The DP optimum: the path (N_u, 2) in metres, its expected time-averaged CRB (rad^2), and the lattice data.
 
-    ``cost_grid[i, j]`` is the expected per-slot CRB at (xs[i], ys[j]) at the UAV's altitude.
+    ``cost_grid[i, j]`` is the expected per-slot CRB at (xs[i], ys[j]) at the UAV's altitude, inf at the cells no
+    feasible path visits (not evaluated; :func:`expected_crb_grid` gives the whole map).
     """
 
     path: np.ndarray
@@ -305,18 +306,46 @@ def uav_lattice(scenario: Scenario, spacing: float, uav: int = 0) -> Lattice:
     return Lattice(xs=xs, ys=ys, start=start, goal=goal, moves=moves, spacing=float(spacing))
 
 
+def reachable_cells(lat: Lattice, n_moves: int) -> np.ndarray:
+    """(n_moves + 1, nx, ny) bool: the cells the UAV can occupy at visit t (reachable from q_I in t moves, and q_F
+    reachable from them in n_moves - t) on the lattice with its moves."""
+    shape = (len(lat.xs), len(lat.ys))
+    pad = int(np.max(np.abs(lat.moves)))
+
+    def dilate(mask: np.ndarray) -> np.ndarray:
+        padded = np.zeros((shape[0] + 2 * pad, shape[1] + 2 * pad), dtype=bool)
+        padded[pad:pad + shape[0], pad:pad + shape[1]] = mask
+        out = np.zeros(shape, dtype=bool)
+        for di, dj in lat.moves:  # the move set is symmetric
+            out |= padded[pad + di:pad + di + shape[0], pad + dj:pad + dj + shape[1]]
+        return out
+
+    fwd = np.zeros((n_moves + 1, *shape), dtype=bool)
+    bwd = np.zeros_like(fwd)
+    fwd[0][lat.start] = True
+    bwd[n_moves][lat.goal] = True
+    for t in range(n_moves):
+        fwd[t + 1] = dilate(fwd[t])
+        bwd[n_moves - 1 - t] = dilate(bwd[n_moves - t])
+    return fwd & bwd
+
+
 def optimal_trajectory(scenario: Scenario, spacing: float = 1.0, n_fading: int = 64, seed: int = 0) -> OracleResult:
     """The path of uav[0] minimising the expected time-averaged CRB (7a) over the lattice of spacing ``spacing``.
 
-    Expected per-slot CRB from :func:`expected_crb_grid` (``n_fading`` common fading samples of seed ``seed``,
-    the ``exact`` beamformer), then :func:`solve_dp` over n_slots moves from q_I to q_F inside the flight area.
+    Expected per-slot CRB as :func:`expected_crb_grid` (``n_fading`` common fading samples of seed ``seed``,
+    the ``exact`` beamformer) at the cells some feasible path visits (:func:`reachable_cells`), then
+    :func:`solve_dp` over n_slots moves from q_I to q_F inside the flight area.
     ``crb_time_avg`` is the DP's value divided by N_u. Raises :class:`ValueError` for scenarios other than
     K = 1, T = 1, C = 1, for a spacing that does not divide V_max * dt, or when q_F is not on the lattice.
     """
     _check_scope(scenario)
     lat = uav_lattice(scenario, spacing)
     uav = scenario.uavs[0]
-    cost = expected_crb_grid(scenario, lat.xs, lat.ys, n_fading=n_fading, seed=seed)
+    visited = np.any(reachable_cells(lat, scenario.n_slots), axis=0)  # cells some feasible path visits
+    cost = np.full(visited.shape, np.inf)
+    gx, gy = np.meshgrid(lat.xs, lat.ys, indexing="ij")
+    cost[visited] = _crb_batched(scenario, np.stack([gx[visited], gy[visited]], axis=-1), n_fading, seed, True)
     total, cells = solve_dp(cost, lat.moves, lat.start, lat.goal, scenario.n_slots)
     path = lat.points(cells)
     path[0] = uav.start_m[:2]

@@ -50,7 +50,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from marl_isac.agents.oracle import Lattice, _fading, slot_objective, solve_dp, uav_lattice
+from marl_isac.agents.oracle import Lattice, _fading, reachable_cells, slot_objective, solve_dp, uav_lattice
 from marl_isac.agents.scripted import FollowPath
 from marl_isac.beamforming.base import Beamformer
 from marl_isac.beamforming.exact import ExactBeamformer
@@ -207,30 +207,6 @@ def _moves_separated(lat: Lattice, others: np.ndarray, d_min: float) -> np.ndarr
     return allowed
 
 
-def _reachable(lat: Lattice, n_moves: int) -> np.ndarray:
-    """(n_moves + 1, nx, ny) bool: the cells the UAV can occupy at visit t (reachable from q_I in t moves, and q_F
-    reachable from them in n_moves - t) on the lattice with its moves."""
-    shape = (len(lat.xs), len(lat.ys))
-    pad = int(np.max(np.abs(lat.moves)))
-
-    def dilate(mask: np.ndarray) -> np.ndarray:
-        padded = np.zeros((shape[0] + 2 * pad, shape[1] + 2 * pad), dtype=bool)
-        padded[pad:pad + shape[0], pad:pad + shape[1]] = mask
-        out = np.zeros(shape, dtype=bool)
-        for di, dj in lat.moves:  # the move set is symmetric
-            out |= padded[pad + di:pad + di + shape[0], pad + dj:pad + dj + shape[1]]
-        return out
-
-    fwd = np.zeros((n_moves + 1, *shape), dtype=bool)
-    bwd = np.zeros_like(fwd)
-    fwd[0][lat.start] = True
-    bwd[n_moves][lat.goal] = True
-    for t in range(n_moves):
-        fwd[t + 1] = dilate(fwd[t])
-        bwd[n_moves - 1 - t] = dilate(bwd[n_moves - t])
-    return fwd & bwd
-
-
 # ---------------------------------------------------------------------------------------------- cost grids
 def _slot_costs(prob: _Problem, k: int, others: np.ndarray, needed: np.ndarray) -> np.ndarray:
     """UAV k's per-slot cost grid (N, nx, ny): the expected slot objective where ``needed`` (N, nx, ny) and the
@@ -378,7 +354,7 @@ def best_response_oracle(
         raise ValueError(f"max_sweeps = {max_sweeps}: must be >= 1")
     prob = _problem(scenario, spacing, n_fading, seed, beamformer)
     n = scenario.n_slots
-    needed = [_reachable(lat, n) for lat in prob.lattices]
+    needed = [reachable_cells(lat, n) for lat in prob.lattices]
     cells = _straight_lines(prob)
     paths = _paths_xy(prob, cells)
     value = _evaluate_paths(prob, paths)
