@@ -125,6 +125,7 @@ class _Problem:
     beamformer: Beamformer
     objective: str
     lattices: list[Lattice]
+    seed: int = 0
     altitude: np.ndarray = field(init=False)
     #: memoised cost maps: (uav, others' positions as bytes) -> (nx, ny) expected objective, NaN = not evaluated
     cache: dict[tuple[int, bytes], np.ndarray] = field(init=False, default_factory=dict)
@@ -143,7 +144,10 @@ class _Problem:
         return pos
 
     def evaluate(self, pos: np.ndarray) -> np.ndarray:
-        """Expected slot objective (P,) at joint positions (P, K, 3)."""
+        """Expected slot objective (P,) at joint positions (P, K, 3) (a stateful beamformer, e.g. ``sdr``, is
+        reseeded first, so that an evaluation depends only on its input)."""
+        if self.beamformer.stateful:
+            self.beamformer.reset(self.seed)
         return slot_objective(self.scene, self.beamformer, pos, self.scatter, self.objective)
 
 
@@ -168,7 +172,8 @@ def _problem(scenario: Scenario, spacing: float | None, n_fading: int, seed: int
             raise ValueError(f"beamformer = {bf.name!r} solves at most {most} {what}; the scenario has {have}")
     scene = Scene(scenario)
     lattices = [] if spacing is None else [uav_lattice(scenario, spacing, k) for k in range(scenario.n_uavs)]
-    return _Problem(scenario, scene, _fading(scene, n_fading, seed), bf, scenario.beamformer.objective, lattices)
+    return _Problem(scenario, scene, _fading(scene, n_fading, seed), bf, scenario.beamformer.objective, lattices,
+                    seed)
 
 
 # ---------------------------------------------------------------------------------------------- separation
