@@ -33,14 +33,18 @@ and the acceptance test only settles ties.
 
 What it is: a **coordinate-wise optimum** (no single UAV can improve by changing its own path alone), not the joint
 optimum over all K paths; the joint optimum's objective is <= the best response's, so the best response is an
-**upper bound on the true optimum's CRB** (and a lower bound on what a learner can hope for is the joint optimum,
-which :func:`joint_dp` computes exactly for K = 2 on small lattices). For K = 1 it is the single-UAV optimum of
-:func:`~marl_isac.agents.oracle.optimal_trajectory` (one best response from any start).
+**upper bound on the true optimum's CRB** on the lattice (a learner may in principle beat it, never the joint
+optimum, which :func:`joint_dp` computes exactly for K = 2 on small lattices). The accepted path of a best response
+is evaluated in one fixed batch (``evaluate_paths``), and the time average uses all N_u positions, as the env's
+``crb_time_avg``. For K = 1 it is the single-UAV optimum of :func:`~marl_isac.agents.oracle.optimal_trajectory`
+(one best response from any start).
 
 Beamformer: ``exact`` (closed form, K UAVs sharing one CU) where it applies (T = 1, C = 1), else ``crb_fast``
 (K, T, C general; a local method: the grid values are its answers), or any registered name / instance. Cost: one
-best response evaluates up to N_u x (reachable cells) x n_fading slots; on two_uav (1 m lattice, exact) see
-benchmarks/oracle.py. ``crb_fast`` costs ~10 ms per slot, so T >= 2 needs few samples or a small area.
+best response evaluates up to N_u x (reachable cells) x n_fading slots, memoised per configuration of the other
+UAVs across sweeps; two_uav (1 m lattice, 64 samples, exact) takes ~14 s of CPU (benchmarks/oracle.py, docs/oracle.md).
+``crb_fast`` costs ~10 ms per slot, so T >= 2 needs few samples or a small area. A stateful beamformer (``sdr``) is
+reseeded before every evaluation.
 """
 
 from __future__ import annotations
