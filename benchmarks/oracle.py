@@ -5,9 +5,9 @@ Rows, each against a baseline measured in the same run (interleaved, best of ``-
 * ``paper`` single-UAV oracle (spacing 1 m, ``--n-fading`` samples, default 64) at several chunk sizes of the cost
   grid (complex (position, sample, UAV, antenna) entries per :meth:`Scene.slot` call); the baseline is 2^21, the
   chunk before it was tuned; "agree" is the largest relative difference of the expected CRB to the baseline's.
-* ``two_uav`` best-response oracle (spacing 1 m, ``--n-fading-multi`` samples, default 64): as configured (chunk 2^16,
-  the ``exact`` bisection at 64 halvings) against chunk 2^21 with the env's 80 halvings; the sweeps, the objective
-  and whether the two found the same paths.
+* ``two_uav`` best-response oracle (spacing 1 m, ``--n-fading-multi`` samples, default 64): as configured (the
+  default chunk, the ``exact`` bisection at 64 halvings) against chunk 2^21 with the env's 80 halvings; the
+  sweeps, the objective and whether the two found the same paths.
 
 Run: ``.venv/bin/python benchmarks/oracle.py [--repeats N] [--n-fading S] [--n-fading-multi S] [--skip-multi]``.
 """
@@ -68,7 +68,7 @@ def multi_rows(n_fading: int, repeats: int) -> list[str]:
     two = load_scenario("two_uav")
     cases = {
         "chunk 2^21, exact 80 halvings (baseline)": (BASELINE_CHUNK, ExactBeamformer()),
-        "chunk 2^16, exact 64 halvings (default)": (oracle.CHUNK_ENTRIES, None),
+        f"chunk 2^{int(np.log2(oracle.CHUNK_ENTRIES))}, exact 64 halvings (default)": (oracle.CHUNK_ENTRIES, None),
     }
     best = dict.fromkeys(cases, np.inf)
     result = {}

@@ -51,9 +51,9 @@ __all__ = [
 ]
 
 #: Largest number of complex (position, sample, UAV, antenna) entries evaluated in one chunk of the cost grid:
-#: 2^16 (1 MiB per complex array) keeps a chunk's temporaries in cache; benchmarks/oracle.py measured 2^21 ~1.6x
-#: slower on the paper scenario.
-CHUNK_ENTRIES = 1 << 16
+#: 2^17 (2 MiB per complex array) keeps a chunk's temporaries in cache: benchmarks/oracle.py measured 2^21 (the
+#: previous value) 1.3x slower on the paper scenario, and 2^16 slightly slower for two UAVs.
+CHUNK_ENTRIES = 1 << 17
 #: Relative tolerance when checking that a point lies on the lattice or that h divides V_max * dt.
 _LATTICE_RTOL = 1e-9
 
