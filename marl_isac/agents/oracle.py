@@ -50,10 +50,11 @@ __all__ = [
     "oracle_policy", "reachable_cells", "slot_objective", "solve_dp", "uav_lattice",
 ]
 
-#: Largest number of complex (position, sample, UAV, antenna) entries evaluated in one chunk of the cost grid:
-#: 2^17 (2 MiB per complex array) keeps a chunk's temporaries in cache: benchmarks/oracle.py measured 2^21 (the
-#: previous value) 1.3x slower on the paper scenario, and 2^16 slightly slower for two UAVs.
-CHUNK_ENTRIES = 1 << 17
+#: Largest number of complex (position, sample, antenna) entries evaluated in one chunk of the cost grid (x K UAVs
+#: in the per-UAV arrays): 2^16 (128 positions x 64 samples x 8 antennas, 1 MiB per complex array for K = 1) keeps a
+#: chunk's temporaries in cache; benchmarks/oracle.py measured 2^21 (the previous value) ~1.3x slower on the paper
+#: scenario and ~1.15x slower for two UAVs.
+CHUNK_ENTRIES = 1 << 16
 #: Relative tolerance when checking that a point lies on the lattice or that h divides V_max * dt.
 _LATTICE_RTOL = 1e-9
 
@@ -115,17 +116,17 @@ def slot_objective(
     batched :meth:`~marl_isac.scene.Scene.slot` (the env's path) with ``beamformer`` serving all UAVs (an
     agent-powered one at full power P_um). Returns (P, S), or the mean over the samples (P,) when ``average``.
 
-    Chunked over placements (at most :data:`CHUNK_ENTRIES` complex (placement, sample, UAV, antenna) entries per
-    call). The ``exact`` beamformer broadcasts the placements (P, 1, K, 3) against the samples (S, C, M), so the
-    position-only parts (steering vectors, null-space projections, the span basis) are computed once per placement;
-    other beamformers get the fully expanded batch (P S, ...).
+    Chunked over placements (at most :data:`CHUNK_ENTRIES` complex (placement, sample, antenna) entries per call,
+    times K in the per-UAV arrays). The ``exact`` beamformer broadcasts the placements (P, 1, K, 3) against the
+    samples (S, C, M), so the position-only parts (steering vectors, null-space projections, the span basis) are
+    computed once per placement; other beamformers get the fully expanded batch (P S, ...).
     """
     positions = np.asarray(positions, dtype=float)
     n_pos, k = positions.shape[:2]
     n_s = len(scatter)
     power = np.broadcast_to(scene.p_max, (n_s, k)) if beamformer.agent_power else None
     broadcast = isinstance(beamformer, ExactBeamformer)
-    chunk = max(1, CHUNK_ENTRIES // (n_s * k * scene.n_uav))
+    chunk = max(1, CHUNK_ENTRIES // (n_s * scene.n_uav))
     out = np.empty((n_pos,) if average else (n_pos, n_s))
     for lo in range(0, n_pos, chunk):
         x = positions[lo:lo + chunk]

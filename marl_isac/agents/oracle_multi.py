@@ -42,7 +42,7 @@ is evaluated in one fixed batch (``evaluate_paths``), and the time average uses 
 Beamformer: ``exact`` (closed form, K UAVs sharing one CU) where it applies (T = 1, C = 1), else ``crb_fast``
 (K, T, C general; a local method: the grid values are its answers), or any registered name / instance. Cost: one
 best response evaluates up to N_u x (reachable cells) x n_fading slots, memoised per configuration of the other
-UAVs across sweeps; two_uav (1 m lattice, 64 samples, exact) takes ~14 s of CPU (benchmarks/oracle.py, docs/oracle.md).
+UAVs across sweeps; two_uav (1 m lattice, 64 samples, exact) takes ~12 s of CPU (benchmarks/oracle.py, docs/oracle.md).
 ``crb_fast`` costs ~10 ms per slot, so T >= 2 needs few samples or a small area. A stateful beamformer (``sdr``) is
 reseeded before every evaluation.
 """
