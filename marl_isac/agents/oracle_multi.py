@@ -347,7 +347,7 @@ def best_response_oracle(
     scenario: Scenario,
     *,
     spacing: float = 1.0,
-    n_fading: int = 32,
+    n_fading: int = 64,
     seed: int = 0,
     max_sweeps: int = 10,
     beamformer: str | Beamformer | None = None,
@@ -403,7 +403,7 @@ def joint_dp(
     scenario: Scenario,
     *,
     spacing: float = 1.0,
-    n_fading: int = 32,
+    n_fading: int = 64,
     seed: int = 0,
     beamformer: str | Beamformer | None = None,
 ) -> tuple[float, np.ndarray]:
