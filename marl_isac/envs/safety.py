@@ -73,6 +73,7 @@ filter's state, including the dual warm start), so an unpickled copy continues b
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
@@ -83,6 +84,7 @@ import scipy.sparse as sp
 from marl_isac.errors import ActionError, ConfigError
 
 __all__ = [
+    "BatchSafetyResult",
     "FINE_KNOTS",
     "POLYGON_SIDES",
     "SEPARATION_TOL_M",
@@ -90,6 +92,7 @@ __all__ = [
     "SafetyFilter",
     "SafetyResult",
     "check_separable",
+    "project_copies",
 ]
 
 POLYGON_SIDES = 16
@@ -156,6 +159,22 @@ class SafetyResult:
     status: str
     position: np.ndarray
 
+
+
+@dataclass(frozen=True)
+class BatchSafetyResult:
+    """The outcome of one projection of B copies (:func:`project_copies`): the fields of :class:`SafetyResult`
+    with B first, and the status as codes, ``status[i]`` the index of copy i's status in :data:`STATUSES`
+    (0 ``"ok"``, 1 ``"projected"``, 2 ``"fallback"``; the codes of :class:`marl_isac.status.SafetyStatus`).
+
+    Attributes:
+        velocity: ``(B, K, 2)`` m/s; correction: ``(B, K)`` m/s; status: ``(B,)`` int8; position: ``(B, K, 2)`` m.
+    """
+
+    velocity: np.ndarray
+    correction: np.ndarray
+    status: np.ndarray
+    position: np.ndarray
 
 class _Plan(NamedTuple):
     """Positions of all UAVs at the knots of the remaining horizon.
@@ -377,8 +396,6 @@ class SafetyFilter:
         self._crossing = np.abs(det) > 1e-9  # parallel lines do not intersect
         self._inv_det = np.where(self._crossing, 1.0 / np.where(self._crossing, det, 1.0), 0.0)
 
-        self._goal0 = (float(g[0, 0]), float(g[0, 1]))
-        self._fast = k == 1 and speed_norm == "axis"
         # State of the coupled filter (all plain data, so the filter pickles and continues bit-identically).
         self._plan: _Plan | None = None
         self._duals: dict[tuple, np.ndarray] = {}
@@ -424,8 +441,11 @@ class SafetyFilter:
 
     def _poly_project(self, p: np.ndarray, v: np.ndarray, m: int) -> np.ndarray:
         """Exact Euclidean projection of each ``v_k`` onto its per-UAV "euclidean" constraint set."""
-        b, lo_v, hi_v = self._poly_rows(p, m)
-        return self._polygon_point(v, np.concatenate([b, hi_v, -lo_v], axis=1), lo_v, hi_v)
+        b, lo_v, hi_v = self._poly_rows(p, m)  # (..., K, N), (..., K, 2)
+        c = np.concatenate([b, hi_v, -lo_v], axis=-1)
+        rows = self._polygon_point(v.reshape(-1, 2), c.reshape(-1, c.shape[-1]), lo_v.reshape(-1, 2),
+                                   hi_v.reshape(-1, 2))
+        return rows.reshape(v.shape)
 
     def _polygon_point(self, v: np.ndarray, c: np.ndarray, lo_v: np.ndarray, hi_v: np.ndarray) -> np.ndarray:
         """Exact projection of each row of ``v`` onto the polygon ``facet_normals @ z <= c[k]``.
@@ -484,71 +504,31 @@ class SafetyFilter:
             return self._axis_clip(p, d, m)
         return self._poly_project(p, d, m)
 
-    def _finish(self, p: np.ndarray, d: np.ndarray, v: np.ndarray, m: int, status: str) -> SafetyResult:
-        """Snap the last move onto the goals and assemble the result."""
+    def _finish(self, p: np.ndarray, d: np.ndarray, v: np.ndarray, m: int) -> BatchSafetyResult:
+        """The uncoupled result for copies (..., K, 2): the last move snapped onto the goals, status ``"ok"``."""
         if m == 0:
             v = (self.goals - p) / self.dt
             if self.speed_norm == "axis":
                 clipped = np.minimum(np.maximum(v, -self.v_max), self.v_max)
-                reached = np.all(clipped == v, axis=1)
+                reached = np.all(clipped == v, axis=-1)
                 v = clipped
             else:
-                speed = np.hypot(v[:, 0], v[:, 1])
+                speed = np.hypot(v[..., 0], v[..., 1])
                 reached = speed <= self.v_max * (1.0 + 1e-10)  # rounding of the polygon's vertices
                 # Goal out of reach (only after an infeasible start): head for it at full speed.
-                v = np.where(reached[:, None], v, v * (self.v_max / np.maximum(speed, 1e-300))[:, None])
-            nxt = np.where(reached[:, None], self.goals, p + v * self.dt)
+                v = np.where(reached[..., None], v, v * (self.v_max / np.maximum(speed, 1e-300))[..., None])
+            nxt = np.where(reached[..., None], self.goals, p + v * self.dt)
         else:
             # Clip away the rounding of p + v * dt (at most an ulp) so the area bound holds exactly.
             nxt = np.minimum(np.maximum(p + v * self.dt, self._area_lo), self._area_hi)
-        corr = np.hypot(v[:, 0] - d[:, 0], v[:, 1] - d[:, 1])
-        return SafetyResult(velocity=v, correction=corr, status=status, position=nxt)
-
-    @property
-    def batched(self) -> bool:
-        """True when :meth:`project_batch` applies: the per-UAV "axis" closed form (K = 1), no coupling."""
-        return self._fast
-
-    def project_batch(self, positions: np.ndarray, desired: np.ndarray, steps_left: int
-                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The closed-form box projection of one UAV ("axis" norm) for B copies at once (the filter is stateless
-        then, so one filter serves every copy).
-
-        positions, desired: (B, 1, 2) m and m/s, finite; ``steps_left`` as for :meth:`project`. Returns the next
-        positions (B, 1, 2) (clipped into the area, exactly q_F on the last move), the safe velocities (B, 1, 2) and
-        the corrections ``||v - d||`` (B, 1). Box = speed bound, area, and q_F reachable in the moves left.
-        """
-        if not self._fast:
-            raise RuntimeError("project_batch needs one UAV and the 'axis' speed norm (see SafetyFilter.batched)")
-        m = int(steps_left) - 1
-        if m < 0:
-            raise ValueError(f"steps_left must be >= 1, got {steps_left!r}")
-        p = np.asarray(positions, dtype=float)
-        d = np.asarray(desired, dtype=float)
-        if not (np.isfinite(p).all() and np.isfinite(d).all()):
-            raise ActionError("positions and desired velocities must be finite")
-        vmax, dt = self.v_max, self.dt
-        goal = self.goals  # (1, 2)
-        radius = m * vmax * dt
-        lo = np.maximum(self._area_lo, goal - radius)
-        hi = np.minimum(self._area_hi, goal + radius)
-        v = np.minimum(np.maximum(np.minimum(np.maximum(d, (lo - p) / dt), (hi - p) / dt), -vmax), vmax)
-        nxt = np.minimum(np.maximum(p + v * dt, self._area_lo), self._area_hi)
-        if m == 0:  # the last move lands exactly on the goal
-            on_goal = np.all(v == (goal - p) / dt, axis=-1, keepdims=True)
-            nxt = np.where(on_goal, goal, nxt)
-        delta = v - d
-        return nxt, v, np.hypot(delta[..., 0], delta[..., 1])
-
-    def _project_single_axis(self, p: np.ndarray, d: np.ndarray, m: int) -> SafetyResult:
-        """:meth:`project_batch` for one copy."""
-        nxt, v, corr = self.project_batch(p[None], d[None], m + 1)
-        return SafetyResult(velocity=v[0], correction=corr[0], status="ok", position=nxt[0])
+        corr = np.hypot(v[..., 0] - d[..., 0], v[..., 1] - d[..., 1])
+        return BatchSafetyResult(velocity=v, correction=corr, status=np.zeros(p.shape[0], dtype=np.int8), position=nxt)
 
     # ------------------------------------------------------------------ projection
 
     def project(self, positions: np.ndarray, desired: np.ndarray, steps_left: int) -> SafetyResult:
-        """Project the desired velocities onto the safe set of this slot.
+        """Project the desired velocities onto the safe set of this slot (one copy: :func:`project_copies` of
+        ``[self]``, the same code).
 
         Args:
             positions: ``(K, 2)`` current positions in m.
@@ -568,59 +548,90 @@ class SafetyFilter:
         d = np.asarray(desired, dtype=float)
         if p.shape != self._shape or d.shape != self._shape:
             raise ActionError(f"positions and desired must have shape {self._shape}, got {p.shape} and {d.shape}")
-        m = int(steps_left) - 1
-        if m < 0:
-            raise ValueError(f"steps_left must be >= 1, got {steps_left!r}")
-        if self._fast:
-            return self._project_single_axis(p, d, m)
-        if not (np.isfinite(d).all() and np.isfinite(p).all()):
-            raise ActionError("positions and desired velocities must be finite")
-        if not self._coupled:
-            return self._finish(p, d, d if m == 0 else self._closed_form(p, d, m), m, "ok")
-        return self._project_coupled(p, d, m + 1)
+        res = project_copies([self], p[None], d[None], steps_left)
+        return SafetyResult(velocity=res.velocity[0], correction=res.correction[0], status=STATUSES[res.status[0]],
+                            position=res.position[0])
 
     # ------------------------------------------------------------------ coupled filter (K >= 2, d_min > 0)
 
-    def _project_coupled(self, p: np.ndarray, d: np.ndarray, n: int) -> SafetyResult:
-        """One slot of the plan-keeping filter (``n`` moves left including this one)."""
-        plan = self._current_plan(p, n)
+    def _project_coupled(self, copies: list[SafetyFilter], p: np.ndarray, d: np.ndarray, n: int
+                         ) -> BatchSafetyResult:
+        """One slot of the plan-keeping filter for copies ``(B, K, 2)`` (``n`` moves left including this one).
+
+        Stages, each over every copy still undecided: the closed form ``c`` and its certificate (batched), the
+        first-move QP and its certificate (batched), then per copy the plan QP and the fallback. Each copy keeps
+        its own plan (``copies[i]._plan``); ``self`` supplies the configuration.
+        """
+        b = len(copies)
+        plans = self._current_plans(copies, p, n)
+        status = np.zeros(b, dtype=np.int8)
         if n == 1:  # the plan's last segment ends at the goals: land on them exactly (7e)
-            self._plan = None
+            for f in copies:
+                f._plan = None
             v = (self.goals - p) / self.dt
-            corr = np.hypot(v[:, 0] - d[:, 0], v[:, 1] - d[:, 1])
-            return SafetyResult(velocity=v, correction=corr, status="ok", position=self.goals.copy())
+            corr = np.hypot(v[..., 0] - d[..., 0], v[..., 1] - d[..., 1])
+            return BatchSafetyResult(v, corr, status, np.broadcast_to(self.goals, p.shape).copy())
         v = self._closed_form(p, d, n - 1)
-        c = np.minimum(np.maximum(p + v * self.dt, self._area_lo), self._area_hi)
+        nxt = np.minimum(np.maximum(p + v * self.dt, self._area_lo), self._area_hi)
+        todo = np.arange(b)
         if self.shortcut:
-            new = self._certify(plan, c)
-            if new is not None:
-                return self._commit(new, p, d, "ok", velocity=v)
-        speed = np.hypot(d[:, 0], d[:, 1])
-        cap = _TARGET_CAP * self.v_max
-        d_qp = d * np.minimum(1.0, cap / np.maximum(speed, 1e-300))[:, None] if np.any(speed > cap) else d
-        target = p + d_qp * self.dt
-        if self.shortcut:
-            z = self._first_move_qp(p, target, plan, n)
-            new = None if z is None else self._certify(plan, z)
-            if new is not None:
-                return self._commit(new, p, d, "projected")
+            todo = self._advance(copies, plans, todo, nxt)
+        if todo.size:
+            v = v.copy()
+            speed = np.hypot(d[todo, :, 0], d[todo, :, 1])
+            cap = _TARGET_CAP * self.v_max
+            # desired speeds beyond the cap shrunk radially (a factor of exactly 1 elsewhere)
+            d_qp = d[todo] * np.minimum(1.0, cap / np.maximum(speed, 1e-300))[..., None]
+            target = p[todo] + d_qp * self.dt  # (U, K, 2)
+            rest = todo
+            if self.shortcut:
+                z = [self._first_move_qp(p[i], target[u], plans[i], n) for u, i in enumerate(todo)]
+                solved = np.array([zz is not None for zz in z], dtype=bool)
+                if solved.any():
+                    zs = np.stack([zz for zz in z if zz is not None])
+                    left = self._advance(copies, plans, todo[solved], zs)
+                    done = np.setdiff1d(todo[solved], left)
+                    moved = {int(i): zz for i, zz in zip(todo[solved].tolist(), zs, strict=True)}
+                    for i in done.tolist():
+                        nxt[i] = moved[i]
+                    status[done] = 1
+                    keep = ~solved
+                    keep[solved] = np.isin(todo[solved], left)
+                    rest, target = todo[keep], target[keep]
+            for i, tgt in zip(rest.tolist(), target, strict=True):
+                plan, code = self._plan_move(copies[i], plans[i], tgt, n)
+                nxt[i] = plan.pos[1]
+                copies[i]._plan = _Plan(plan.togo[1:], plan.pos[1:], plan.block)
+                status[i] = code
+            v[todo] = (nxt[todo] - p[todo]) / self.dt  # the first knot of the projected plans
+        corr = np.hypot(v[..., 0] - d[..., 0], v[..., 1] - d[..., 1])
+        return BatchSafetyResult(v, corr, status, nxt)
+
+    def _plan_move(self, copy: SafetyFilter, plan: _Plan, target: np.ndarray, n: int) -> tuple[_Plan, int]:
+        """The plan QP of one copy around its current plan, blended until separated; else the plan itself.
+
+        Returns the plan to fly (its ``pos[1]`` is the next position) and the status code (1 projected,
+        2 fallback). ``copy`` keeps its dual warm start.
+        """
         ref = self._refine(plan, _grid(n, plan.block))
-        x = self._solve(ref, target=target)
+        x = copy._solve(ref, target=target)
         if x is not None:
             for lam in _BLENDS:
                 z = self._repair(ref.togo, x if lam == 1.0 else ref.pos + lam * (x - ref.pos))
                 if self._separated(z):
-                    return self._commit(_Plan(ref.togo, z, ref.block), p, d, "projected")
-        return self._commit(ref, p, d, "fallback")
+                    return _Plan(ref.togo, z, ref.block), 1
+        return ref, 2
 
-    def _commit(self, plan: _Plan, p: np.ndarray, d: np.ndarray, status: str,
-                velocity: np.ndarray | None = None) -> SafetyResult:
-        """Fly to the plan's next knot (one move ahead) and keep the rest of the plan for the next slot."""
-        nxt = plan.pos[1].copy()
-        v = (nxt - p) / self.dt if velocity is None else velocity
-        self._plan = _Plan(plan.togo[1:], plan.pos[1:], plan.block)
-        corr = np.hypot(v[:, 0] - d[:, 0], v[:, 1] - d[:, 1])
-        return SafetyResult(velocity=v, correction=corr, status=status, position=nxt)
+    def _current_plans(self, copies: list[SafetyFilter], p: np.ndarray, n: int) -> list[_Plan]:
+        """Every copy's plan from ``p[i]`` with ``n`` moves left: the kept one where it stands exactly there (one
+        batched comparison), else :meth:`_current_plan` of that copy."""
+        plans = [f._plan for f in copies]
+        same = np.zeros(len(copies), dtype=bool)
+        if all(pl is not None and pl.togo[0] == n for pl in plans):
+            same = np.all(np.stack([pl.pos[0] for pl in plans]) == p, axis=(1, 2))
+        for i in np.flatnonzero(~same).tolist():
+            plans[i] = copies[i]._current_plan(p[i], n)
+        return plans
 
     def _current_plan(self, p: np.ndarray, n: int) -> _Plan:
         """The kept plan if ``p`` is where it stands (within 1e-9 m) with ``n`` moves left, else a fresh one."""
@@ -649,42 +660,59 @@ class SafetyFilter:
         rel = pos[:, self._pi] - pos[:, self._pj]  # (M + 1, P, 2)
         return bool(_segment_closest(rel[:-1], rel[1:])[1].min() >= self.min_separation)
 
-    def _pairs_apart(self, a: list[list[float]], b: list[list[float]]) -> float:
-        """Smallest distance of any pair along the straight moves from ``a`` to ``b`` (``K`` x 2 lists), m.
+    def _pairs_apart(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """Smallest distance of any pair along the straight moves from ``a`` to ``b`` (``(G, K, 2)``), (G,) m."""
+        rel_a = a[:, self._pi] - a[:, self._pj]
+        rel_b = b[:, self._pi] - b[:, self._pj]
+        return _segment_closest(rel_a, rel_b)[1].min(axis=-1)
 
-        The closed form of :func:`_segment_closest` on Python floats (cheaper than numpy for a few UAVs).
-        """
-        best = _INF
-        for i, j in self._pair_list:
-            x0, y0 = a[i][0] - a[j][0], a[i][1] - a[j][1]
-            dx, dy = b[i][0] - b[j][0] - x0, b[i][1] - b[j][1] - y0
-            den = dx * dx + dy * dy
-            s = min(max(-(x0 * dx + y0 * dy) / den, 0.0), 1.0) if den > 0.0 else 0.0
-            dist = min(math.hypot(x0 + s * dx, y0 + s * dy), math.hypot(x0, y0), math.hypot(x0 + dx, y0 + dy))
-            best = min(best, dist)
-        return best
-
-    def _steps_ok(self, start: np.ndarray, end: np.ndarray, length: np.ndarray | float) -> bool:
-        """Whether every UAV can move from ``start`` to ``end`` (``(K, 2)``) in ``length`` slots."""
+    def _steps_ok(self, start: np.ndarray, end: np.ndarray, length: np.ndarray | float) -> np.ndarray:
+        """Whether every UAV of each copy can move from ``start`` to ``end`` (``(G, ..., K, 2)``) in ``length``
+        slots (broadcast against the middle axes); (G,) bool."""
         delta = end - start
         lim = np.asarray(length, dtype=float) * self._step * (1.0 + _SPEED_RTOL)
         if self.speed_norm == "axis":
-            return bool(np.all(np.abs(delta) <= lim))
-        return bool(np.all(np.abs(delta @ self._normals[: POLYGON_SIDES // 2].T) <= lim * self._apothem))
+            ok = np.abs(delta) <= lim
+        else:
+            ok = np.abs(delta @ self._normals[: POLYGON_SIDES // 2].T) <= lim * self._apothem
+        return ok.reshape(ok.shape[0], -1).all(axis=1)
 
-    def _certify(self, plan: _Plan, z: np.ndarray) -> _Plan | None:
-        """A plan that starts with the move to ``z`` (``(K, 2)``), or ``None`` if the cheap candidates all fail.
+    def _advance(self, copies: list[SafetyFilter], plans: list[_Plan], idx: np.ndarray, z: np.ndarray
+                 ) -> np.ndarray:
+        """Certify the moves ``z`` (``(len(idx), K, 2)``) of the copies ``idx``; where certified, keep the new plan
+        from ``z`` on (``copies[i]._plan``). Returns the copies left uncertified (in the order of ``idx``)."""
+        groups: dict[tuple, list[int]] = {}
+        for u, i in enumerate(idx.tolist()):
+            pl = plans[i]
+            groups.setdefault((pl.togo, pl.block), []).append(u)
+        failed = np.zeros(len(idx), dtype=bool)
+        for (togo, block), members in groups.items():
+            rows = np.asarray(members)
+            cop = idx[rows]
+            pos = np.stack([plans[i].pos for i in cop.tolist()])
+            new = self._certify(togo, pos, z[rows])
+            for (ntogo, npos, which) in new:
+                for i, k in zip(cop[which].tolist(), range(len(npos)), strict=True):
+                    copies[i]._plan = _Plan(ntogo, npos[k], block)
+            covered = np.zeros(len(rows), dtype=bool)
+            for (_, _, which) in new:
+                covered[which] = True
+            failed[rows[~covered]] = True
+        return idx[failed]
 
-        Candidates after ``z``: straight to a later knot of ``plan`` (the next ones, a few further, the goals),
-        or ``plan`` itself shifted by ``z`` minus its next knot with the shift tapering off linearly in time
-        to a later knot. Speed, area and separation (in closed form) are checked on the new segments; the rest
-        is ``plan``'s.
+    def _certify(self, togo: tuple[int, ...], pos: np.ndarray, z: np.ndarray
+                 ) -> list[tuple[tuple[int, ...], np.ndarray, np.ndarray]]:
+        """Plans that start with the moves to ``z``, for G copies whose plans share the knots ``togo``.
+
+        ``pos`` (G, N, K, 2) are the plans' knots, ``z`` (G, K, 2) the moves. Candidates after ``z``, in order:
+        straight to a later knot of the plan (the next ones, a few further, the goals), or the plan itself
+        shifted by ``z`` minus its next knot with the shift tapering off linearly in time to a later knot. Speed,
+        area and separation (closed form) are checked on the new segments; the rest is the plan's. Returns, per
+        candidate that some copies passed first, ``(knots from z on, positions (G', N', K, 2) from z on, indices
+        of those copies in 0..G-1)``; a copy in none of them has no certified plan.
         """
-        pos, togo = plan.pos, plan.togo
-        pi, pj, d_min = self._pi, self._pj, self.min_separation
-        z_list = z.tolist()
-        if self._pairs_apart(pos[0].tolist(), z_list) < d_min:
-            return None
+        d_min = self.min_separation
+        undecided = self._pairs_apart(pos[:, 0], z) >= d_min
         now = togo[0] - 1  # moves left once at z
         first = 1 if togo[1] < now else 2  # the first knot of plan after z
         last = len(togo) - 1
@@ -693,30 +721,37 @@ class SafetyFilter:
         if first == 2:
             order += [("t", near), ("t", far), ("t", last)]
         order += [("s", far), ("s", last)]
+        out = []
         tried = set()
         for kind, j in order:
             if (kind, j) in tried:
                 continue
             tried.add((kind, j))
+            u = np.flatnonzero(undecided)
+            if not u.size:
+                break
+            zu, pu = z[u], pos[u]
             if kind == "s":
-                if not self._steps_ok(z, pos[j], now - togo[j]):
-                    continue
-                if self._pairs_apart(z_list, pos[j].tolist()) >= d_min:
-                    return _Plan((togo[0], now, *togo[j:]), np.concatenate([pos[:1], z[None], pos[j:]]), plan.block)
-                continue
-            t = np.asarray(togo[1:j + 1], dtype=float)
-            w = (t - t[-1]) / (t[0] - t[-1])  # 1 at z, 0 at knot j
-            seg = pos[1:j + 1] + (z - pos[1]) * w[:, None, None]
-            seg[0] = z
-            seg[-1] = pos[j]
-            if np.any(seg < self._area_lo) or np.any(seg > self._area_hi):
-                continue
-            if not self._steps_ok(seg[:-1], seg[1:], (t[:-1] - t[1:])[:, None, None]):
-                continue
-            rel = seg[:, pi] - seg[:, pj]
-            if _segment_closest(rel[:-1], rel[1:])[1].min() >= d_min:
-                return _Plan(togo, np.concatenate([pos[:1], seg, pos[j + 1:]]), plan.block)
-        return None
+                good = self._steps_ok(zu, pu[:, j], now - togo[j]) & (self._pairs_apart(zu, pu[:, j]) >= d_min)
+                if good.any():
+                    w = u[good]
+                    out.append(((now, *togo[j:]), np.concatenate([z[w, None], pos[w, j:]], axis=1), w))
+            else:
+                t = np.asarray(togo[1:j + 1], dtype=float)
+                wt = (t - t[-1]) / (t[0] - t[-1])  # 1 at z, 0 at knot j
+                seg = pu[:, 1:j + 1] + (zu - pu[:, 1])[:, None] * wt[None, :, None, None]
+                seg[:, 0] = zu
+                seg[:, -1] = pu[:, j]
+                inside = ((seg >= self._area_lo) & (seg <= self._area_hi)).reshape(len(u), -1).all(axis=1)
+                good = inside & self._steps_ok(seg[:, :-1], seg[:, 1:], (t[:-1] - t[1:])[:, None, None])
+                rel = seg[:, :, self._pi] - seg[:, :, self._pj]
+                sep = _segment_closest(rel[:, :-1], rel[:, 1:])[1].reshape(len(u), -1).min(axis=1)
+                good &= sep >= d_min
+                if good.any():
+                    w = u[good]
+                    out.append((togo[1:], np.concatenate([seg[good], pos[w, j + 1:]], axis=1), w))
+            undecided[u[good]] = False
+        return out
 
     def _first_move_qp(self, p: np.ndarray, target: np.ndarray, plan: _Plan, n: int) -> np.ndarray | None:
         """The next positions closest to ``target`` under the per-UAV constraints and one separation row per pair.
@@ -1058,7 +1093,7 @@ class SafetyFilter:
         rel = p[self._pi] - p[self._pj]
         if self._coupled and np.hypot(rel[:, 0], rel[:, 1]).min() < self.min_separation:
             return None
-        if not self._steps_ok(p, self.goals, n):
+        if not self._steps_ok(p[None], self.goals[None], n)[0]:
             return None
         block = max(FINE_KNOTS, -(-n // COARSE_KNOTS))
         togo = tuple(_grid(n, block))
@@ -1087,6 +1122,41 @@ class SafetyFilter:
         self.__dict__.update(state)
         self.goals.setflags(write=False)
 
+
+
+def project_copies(copies: Sequence[SafetyFilter], positions: np.ndarray, desired: np.ndarray, steps_left: int
+                   ) -> BatchSafetyResult:
+    """:meth:`SafetyFilter.project` for B copies of one filter configuration in one call.
+
+    Args:
+        copies: B filters built with the same arguments (copy i keeps its own plan and warm start; ``copies[0]``
+            supplies the configuration).
+        positions: ``(B, K, 2)`` current positions in m; desired: ``(B, K, 2)`` desired velocities in m/s (finite).
+        steps_left: moves remaining including this one, the same for every copy.
+
+    One UAV or ``d_min = 0``: the per-UAV closed form of every copy at once. Otherwise the stages of the module
+    docstring, each over all copies still undecided: the closed form and its certificate, the first-move QP and
+    its certificate, then per copy the plan QP (OSQP) and the fallback. Copy i's result is bit for bit what
+    ``copies[i].project(positions[i], desired[i], steps_left)`` returns.
+
+    Raises:
+        ActionError: wrong shapes or non-finite values, or positions that admit no separated plan.
+        ValueError: ``steps_left < 1``.
+    """
+    f = copies[0]
+    p = np.asarray(positions, dtype=float)
+    d = np.asarray(desired, dtype=float)
+    shape = (len(copies), *f._shape)
+    if p.shape != shape or d.shape != shape:
+        raise ActionError(f"positions and desired must have shape {shape}, got {p.shape} and {d.shape}")
+    m = int(steps_left) - 1
+    if m < 0:
+        raise ValueError(f"steps_left must be >= 1, got {steps_left!r}")
+    if not (np.isfinite(d).all() and np.isfinite(p).all()):
+        raise ActionError("positions and desired velocities must be finite")
+    if not f._coupled:
+        return f._finish(p, d, d if m == 0 else f._closed_form(p, d, m), m)
+    return f._project_coupled(list(copies), p, d, m + 1)
 
 def check_separable(scenario: Any) -> None:
     """Reject a scenario whose starts and ends admit no plan that keeps the UAVs ``min_separation_m`` apart.

@@ -37,10 +37,10 @@ from marl_isac.agents.policy import AgentContext
 from marl_isac.beamforming import make_beamformer
 from marl_isac.beamforming.base import Beamformer, aggregate, interference, per_slot
 from marl_isac.config import Scenario, check_beamformer, load_scenario
-from marl_isac.envs.safety import SafetyFilter
+from marl_isac.envs.safety import SafetyFilter, project_copies
 from marl_isac.errors import ActionError, ConfigError
 from marl_isac.scene import Scene, SlotOutcome
-from marl_isac.status import Feasibility, SafetyStatus, safety_code
+from marl_isac.status import Feasibility, SafetyStatus
 
 #: log-CRB observations are log(CRB / CRB_bs_only) times this factor, so that a 10 % CRB change is about 1.
 CRB_OBS_SCALE = 10.0
@@ -338,17 +338,11 @@ class VectorUavIsacEnv:
             rho = np.clip(bs_action[:, 0], 0.0, 1.0)
         steps_left = self.n_slots - prev.t
         pos = prev.pos.copy()
-        if self.safety[0].batched:  # one closed form for every copy (the per-UAV box, no coupling)
-            pos[..., :2], _, correction = self.safety[0].project_batch(pos[..., :2], velocity, steps_left)
-            safety = np.full(b, int(SafetyStatus.OK))
-        else:
-            correction = np.empty((b, k))
-            safety = np.empty(b, dtype=np.int64)
-            for i, f in enumerate(self.safety):  # separation couples the UAVs: each copy keeps its own plan
-                res = f.project(pos[i, :, :2], velocity[i], steps_left)
-                pos[i, :, :2] = res.position  # p + v dt inside the area; exactly q_F after the last move (7e)
-                correction[i] = res.correction
-                safety[i] = safety_code(res.status)
+        # every copy at once: the per-UAV closed form, or (separation couples the UAVs) the batched certificates
+        # with each copy's own plan and, for the few copies that need one, its plan QP
+        res = project_copies(self.safety, pos[..., :2], velocity, steps_left)
+        pos[..., :2] = res.position  # p + v dt inside the area; exactly q_F after the last move (7e)
+        correction, safety = res.correction, res.status.astype(np.int64)
         out = self._evaluate(pos, rho, power)
         t = prev.t + 1
         gamma = self.scenario.radio.sinr_threshold
