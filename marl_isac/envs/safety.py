@@ -128,6 +128,8 @@ _FIRST_MARGIN = 1e-9
 #: weight (per slot of segment length) of the smoothness of the plan QP's change of the later knots; the first
 #: move's distance to the command has weight 1
 _REG_WEIGHT = 1e-2
+#: iterations of the batched first-move QP (:func:`_project_box_rows`) before a copy falls back to the active set
+_NEWTON_ITERS = 20
 #: desired speeds beyond this multiple of V_max are shrunk radially before the QP (keeps its scale sane)
 _TARGET_CAP = 4.0
 #: relative tolerance of the speed checks of the certificates (rounding of the float positions)
@@ -275,6 +277,49 @@ def _project_polyhedron(tau: np.ndarray, g: np.ndarray, h: np.ndarray, max_iter:
             mult = np.delete(mult, drop)
     return None
 
+
+def _project_box_rows(tau: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: np.ndarray, low: np.ndarray,
+                      max_iter: int = _NEWTON_ITERS) -> tuple[np.ndarray, np.ndarray]:
+    """Euclidean projections of ``tau`` onto ``{x : lo <= x <= hi, rows x >= low}`` for a batch of problems.
+
+    The dual of each projection has one multiplier per row: ``x(mu) = clip(tau + rows^T mu, lo, hi)`` minimises
+    the Lagrangian over the box, and ``mu >= 0`` maximises the concave dual, whose gradient is
+    ``low - rows x(mu)``. A semi-smooth Newton (primal-dual active-set) method solves its optimality conditions
+    for the whole batch at once: the rows with ``mu + gradient > 0`` are held with equality, the Newton system
+    over them is ``rows diag(free) rows^T`` (``free``: the coordinates inside the box), the others get
+    ``mu = 0``. A problem counts as solved when every row holds and every positive multiplier's row is active,
+    both to 1e-12 relative to ``1 + |low|`` (the tolerance of :func:`_project_polyhedron`); the answer is then
+    the unique projection up to that tolerance.
+
+    Args:
+        tau, lo, hi: (U, n) points and box bounds; rows: (U, r, n) row normals; low: (U, r) offsets.
+
+    Returns:
+        ``(x, solved)``: (U, n) projections and (U,) bool; an unsolved problem (an empty set, a singular
+        Newton system, or ``max_iter`` reached) is left to the caller.
+    """
+    u_n, r = low.shape
+    mu = np.zeros((u_n, r))
+    scale = 1e-12 * (1.0 + np.abs(low))
+    solved = np.zeros(u_n, dtype=bool)
+    x = np.clip(tau, lo, hi)
+    eye = np.eye(r)
+    with np.errstate(all="ignore"):
+        for _ in range(max_iter):
+            y = tau + np.einsum("urn,ur->un", rows, mu)
+            x = np.minimum(np.maximum(y, lo), hi)
+            grad = low - np.einsum("urn,un->ur", rows, x)
+            solved = np.all(grad <= scale, axis=1) & np.all((mu <= 0.0) | (grad >= -scale), axis=1)
+            if solved.all():
+                break
+            act = mu + grad > 0.0
+            free = ((y > lo) & (y < hi)).astype(float)
+            hess = np.einsum("urn,un,usn->urs", rows, free, rows)
+            both = act[:, :, None] & act[:, None, :]
+            hess = np.where(both, hess, 0.0) + eye * (~act)[:, None, :]
+            step = np.linalg.solve(hess + 1e-14 * eye, np.where(act, grad, -mu)[..., None])[..., 0]
+            mu = np.where(np.isfinite(step), np.maximum(mu + step, 0.0), np.inf)
+    return x, solved & np.isfinite(x).all(axis=1)
 
 def _grid(n: int, block: int) -> list[int]:
     """Times-to-go of the plan knots from a slot with ``n`` moves left: ``n`` first, 0 last.
@@ -585,19 +630,13 @@ class SafetyFilter:
             target = p[todo] + d_qp * self.dt  # (U, K, 2)
             rest = todo
             if self.shortcut:
-                z = [self._first_move_qp(p[i], target[u], plans[i], n) for u, i in enumerate(todo)]
-                solved = np.array([zz is not None for zz in z], dtype=bool)
+                z, solved = self._first_move_qp(p[todo], target, [plans[i] for i in todo.tolist()], n)
                 if solved.any():
-                    zs = np.stack([zz for zz in z if zz is not None])
-                    left = self._advance(copies, plans, todo[solved], zs)
-                    done = np.setdiff1d(todo[solved], left)
-                    moved = {int(i): zz for i, zz in zip(todo[solved].tolist(), zs, strict=True)}
-                    for i in done.tolist():
-                        nxt[i] = moved[i]
-                    status[done] = 1
-                    keep = ~solved
-                    keep[solved] = np.isin(todo[solved], left)
-                    rest, target = todo[keep], target[keep]
+                    left = self._advance(copies, plans, todo[solved], z[solved])
+                    done = solved & ~np.isin(todo, left)
+                    nxt[todo[done]] = z[done]
+                    status[todo[done]] = 1
+                    rest, target = todo[~done], target[~done]
             for i, tgt in zip(rest.tolist(), target, strict=True):
                 plan, code = self._plan_move(copies[i], plans[i], tgt, n)
                 nxt[i] = plan.pos[1]
@@ -753,76 +792,76 @@ class SafetyFilter:
             undecided[u[good]] = False
         return out
 
-    def _first_move_qp(self, p: np.ndarray, target: np.ndarray, plan: _Plan, n: int) -> np.ndarray | None:
-        """The next positions closest to ``target`` under the per-UAV constraints and one separation row per pair.
+    def _first_move_qp(self, p: np.ndarray, target: np.ndarray, plans: list[_Plan], n: int
+                       ) -> tuple[np.ndarray, np.ndarray]:
+        """The next positions closest to ``target`` under the per-UAV constraints and one separation row per pair,
+        for U copies at once.
 
-        A QP in the ``2K`` next coordinates: speed, area and reachability per UAV (as in the closed form) and
-        ``n^T (z_i - z_j) >= d_min`` with ``n`` linearised on the plan's first segment. Its set contains every
+        A QP per copy in the ``2K`` next coordinates: speed, area and reachability per UAV (as in the closed form)
+        and ``n^T (z_i - z_j) >= d_min`` with ``n`` linearised on the plan's first segment. Its set contains every
         first move that admits a plan linearised the same way, so when :meth:`_certify` accepts its answer that
         answer is at least as close to ``target`` as the plan QP's. The answer is made exactly feasible per UAV
-        by the closed form; ``None`` if the active-set method fails.
+        by the closed form.
+
+        ``p``, ``target``: (U, K, 2) m; ``plans``: the U copies' plans. For the "axis" norm the QPs are solved
+        together by :func:`_project_box_rows` (a semi-smooth Newton method on the separation multipliers over the
+        batch, to 1e-12); a copy it leaves unconverged, and every copy for "euclidean", gets the dual active-set
+        method :func:`_project_polyhedron`. Returns the moves (U, K, 2) and which copies have one (U,) bool.
         """
-        k_uav, a, m = self.n_uavs, self._step, n - 1
-        pos, togo = plan.pos, plan.togo
-        # the plan's position one move ahead (on its first segment, as _refine would interpolate it)
-        y1 = pos[1] if togo[1] == n - 1 else pos[0] + (pos[1] - pos[0]) * (1.0 / (togo[0] - togo[1]))
-        normal, dist = self._normals_of(np.stack([p, y1]))  # (1, P, 2), (1, P)
+        u_n, k_uav, a, m = len(plans), self.n_uavs, self._step, n - 1
+        y1 = np.empty_like(p)  # the plans' positions one move ahead (on the first segment, as _refine would)
+        for u, pl in enumerate(plans):
+            pos, togo = pl.pos, pl.togo
+            y1[u] = pos[1] if togo[1] == n - 1 else pos[0] + (pos[1] - pos[0]) * (1.0 / (togo[0] - togo[1]))
+        normal, dist = self._normals_of(np.stack([p, y1]))  # (1, U, P, 2), (1, U, P)
         normal, dist = normal[0], dist[0]
         n_pair = len(self._pi)
         nx = 2 * k_uav
-        var = np.arange(nx).reshape(k_uav, 2)
-        rows, cols, vals, lows, highs = [], [], [], [], []
+        # the rows as lows <= G x <= highs, x = (z - y1) / a: per-UAV rows first, then one per pair
+        blocks, lows, highs = [], [], []
         if self.speed_norm == "axis":
             lo = np.maximum(np.maximum(self._area_lo, self.goals - m * a), p - a)
             hi = np.minimum(np.minimum(self._area_hi, self.goals + m * a), p + a)
-            rows.append(np.arange(nx))
-            cols.append(np.arange(nx))
-            vals.append(np.ones(nx))
-            lows.append(((lo - y1) / a).ravel())
-            highs.append(((hi - y1) / a).ravel())
-            r0 = nx
+            blocks.append(np.broadcast_to(np.eye(nx), (u_n, nx, nx)))
+            lows.append(((lo - y1) / a).reshape(u_n, nx))
+            highs.append(((hi - y1) / a).reshape(u_n, nx))
         else:
             nq = POLYGON_SIDES // 2
             nrm = self._normals[:nq]
             ap = self._apothem
-            off_p = (y1 - p) @ nrm.T / a  # (K, Q)
+            off_p = (y1 - p) @ nrm.T / a  # (U, K, Q)
             off_g = (y1 - self.goals) @ nrm.T / a
-            lo_q = np.maximum(-ap - off_p, -m * ap - off_g)
-            hi_q = np.minimum(ap - off_p, m * ap - off_g)
-            ridx = np.arange(k_uav * nq).reshape(k_uav, nq)
-            shape = (k_uav, nq, 2)
-            rows.append(np.broadcast_to(ridx[..., None], shape).ravel())
-            cols.append(np.broadcast_to(var[:, None, :], shape).ravel())
-            vals.append(np.broadcast_to(nrm, shape).ravel())
-            lows.append(lo_q.ravel())
-            highs.append(hi_q.ravel())
-            r0 = k_uav * nq
-            rows.append(r0 + np.arange(nx))
-            cols.append(np.arange(nx))
-            vals.append(np.ones(nx))
-            lows.append(((self._area_lo - y1) / a).ravel())
-            highs.append(((self._area_hi - y1) / a).ravel())
-            r0 += nx
-        b = np.minimum(self.min_separation + max(_FIRST_MARGIN * a, self._round), dist)
-        rel = y1[self._pi] - y1[self._pj]
-        ridx = r0 + np.arange(n_pair)
-        for who, sign in ((self._pi, 1.0), (self._pj, -1.0)):
-            rows.append(np.repeat(ridx, 2))
-            cols.append(var[who].ravel())
-            vals.append((sign * normal).ravel())
-        lows.append((b - (normal * rel).sum(-1)) / a)
-        highs.append(np.full(n_pair, _INF))
-        r0 += n_pair
-        g_mat = np.zeros((r0, nx))
-        g_mat[np.concatenate(rows), np.concatenate(cols)] = np.concatenate(vals)
-        lo_all, hi_all = np.concatenate(lows), np.concatenate(highs)
-        up, dn = np.isfinite(hi_all), np.isfinite(lo_all)
-        x = _project_polyhedron(((target - y1) / a).ravel(), np.concatenate([g_mat[up], -g_mat[dn]]),
-                                np.concatenate([hi_all[up], -lo_all[dn]]))
-        if x is None:
-            return None
-        v = self._closed_form(p, (y1 + a * x.reshape(k_uav, 2) - p) / self.dt, m)
-        return np.minimum(np.maximum(p + v * self.dt, self._area_lo), self._area_hi)
+            poly = np.zeros((k_uav, nq, k_uav, 2))
+            poly[np.arange(k_uav), :, np.arange(k_uav), :] = nrm
+            blocks.append(np.broadcast_to(poly.reshape(k_uav * nq, nx), (u_n, k_uav * nq, nx)))
+            lows.append(np.maximum(-ap - off_p, -m * ap - off_g).reshape(u_n, -1))
+            highs.append(np.minimum(ap - off_p, m * ap - off_g).reshape(u_n, -1))
+            blocks.append(np.broadcast_to(np.eye(nx), (u_n, nx, nx)))
+            lows.append(((self._area_lo - y1) / a).reshape(u_n, nx))
+            highs.append(((self._area_hi - y1) / a).reshape(u_n, nx))
+        b = np.minimum(self.min_separation + max(_FIRST_MARGIN * a, self._round), dist)  # (U, P)
+        rel = y1[:, self._pi] - y1[:, self._pj]
+        sep = np.zeros((u_n, n_pair, k_uav, 2))
+        sep[:, np.arange(n_pair), self._pi] = normal
+        sep[:, np.arange(n_pair), self._pj] = -normal
+        sep = sep.reshape(u_n, n_pair, nx)
+        sep_low = (b - (normal * rel).sum(-1)) / a
+        tau = ((target - y1) / a).reshape(u_n, nx)
+        x = np.zeros((u_n, nx))
+        solved = np.zeros(u_n, dtype=bool)
+        if self.speed_norm == "axis":
+            x, solved = _project_box_rows(tau, lows[0], highs[0], sep, sep_low)
+        g_all = np.concatenate([*blocks, sep], axis=1)
+        lo_all = np.concatenate([*lows, sep_low], axis=1)
+        hi_all = np.concatenate([*highs, np.full((u_n, n_pair), _INF)], axis=1)
+        for u in np.flatnonzero(~solved).tolist():
+            up, dn = np.isfinite(hi_all[u]), np.isfinite(lo_all[u])
+            xu = _project_polyhedron(tau[u], np.concatenate([g_all[u][up], -g_all[u][dn]]),
+                                     np.concatenate([hi_all[u][up], -lo_all[u][dn]]))
+            if xu is not None:
+                x[u], solved[u] = xu, True
+        v = self._closed_form(p, (y1 + a * x.reshape(u_n, k_uav, 2) - p) / self.dt, m)
+        return np.minimum(np.maximum(p + v * self.dt, self._area_lo), self._area_hi), solved
 
     # ------------------------------------------------------------------ plan construction
 
@@ -894,7 +933,7 @@ class SafetyFilter:
         whole segment); where that point is the origin itself (an unseparated initial guess), ``n`` is
         perpendicular to the segment (or along x for a degenerate one).
         """
-        rel = pos[:, self._pi] - pos[:, self._pj]
+        rel = pos[..., self._pi, :] - pos[..., self._pj, :]
         closest, dist = _segment_closest(rel[:-1], rel[1:])
         tiny = 1e-9 * max(1.0, self.min_separation)
         ok = dist > tiny
