@@ -669,12 +669,12 @@ class SafetyFilter:
         if all(pl is not None and pl.togo[0] == n for pl in plans):
             same = np.all(np.stack([pl.pos[0] for pl in plans]) == p, axis=(1, 2))
         for i in np.flatnonzero(~same).tolist():
-            plans[i] = copies[i]._current_plan(p[i], n)
+            plans[i] = self._current_plan(plans[i], p[i], n)
         return plans
 
-    def _current_plan(self, p: np.ndarray, n: int) -> _Plan:
-        """The kept plan if ``p`` is where it stands (within 1e-9 m) with ``n`` moves left, else a fresh one."""
-        plan = self._plan
+    def _current_plan(self, plan: _Plan | None, p: np.ndarray, n: int) -> _Plan:
+        """``plan`` if ``p`` is where it stands (within 1e-9 m) with ``n`` moves left, else a fresh one (from
+        :meth:`initial_plan` of ``self``, whose cache then serves every copy starting at the same positions)."""
         if plan is not None and plan.togo[0] == n:
             if plan.pos[0].tolist() == p.tolist():
                 return plan

@@ -294,8 +294,19 @@ def _first_obs(obs: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
 
 
 def _first_infos(infos: Mapping[str, Mapping[str, np.ndarray]]) -> dict[str, dict[str, Any]]:
-    """Copy 0 of batched infos: scalars as Python numbers, vectors as arrays."""
-    return {a: {k: (v[0].item() if v.ndim == 1 else v[0]) for k, v in info.items()} for a, info in infos.items()}
+    """Copy 0 of batched infos: scalars as Python numbers, vectors as arrays (an array shared by several agents'
+    infos is converted once)."""
+    seen: dict[int, Any] = {}
+    out = {}
+    for a, info in infos.items():
+        one = {}
+        for k, v in info.items():
+            got = seen.get(id(v))
+            if got is None:
+                got = seen[id(v)] = v.item(0) if v.ndim == 1 else v[0]
+            one[k] = got
+        out[a] = one
+    return out
 
 
 def parallel_env(scenario: Scenario | str | Path = "paper", **kwargs: Any) -> UavIsacEnv:

@@ -39,6 +39,7 @@ from marl_isac.beamforming.base import Beamformer, aggregate, interference, per_
 from marl_isac.config import Scenario, check_beamformer, load_scenario
 from marl_isac.envs.safety import SafetyFilter, project_copies
 from marl_isac.errors import ActionError, ConfigError
+from marl_isac.physics.linalg import vsum
 from marl_isac.scene import Scene, SlotOutcome
 from marl_isac.status import Feasibility, SafetyStatus
 
@@ -74,26 +75,36 @@ def check_action_names(actions: Any, agents: Sequence[str]) -> None:
                           f"{' ...' if len(extra) > 8 else ''}: the live agents are {', '.join(agents)}")
 
 
-def check_action(agent: str, actions: Mapping[str, Any], space: gymnasium.spaces.Box, batch: tuple[int, ...]
-                 ) -> np.ndarray:
-    """``actions[agent]`` as a finite float64 array of shape ``batch + space.shape``, else one clear ActionError."""
+def check_action(agent: str, actions: Mapping[str, Any], space: gymnasium.spaces.Box, batch: tuple[int, ...],
+                 out: np.ndarray | None = None) -> np.ndarray:
+    """``actions[agent]`` as a finite float64 array of shape ``batch + space.shape``, else one clear ActionError.
+
+    ``out``: where to write it (a float64 array of that shape; a new one when None). An ndarray of the right shape
+    and a numeric dtype is written straight away (the common case); anything else goes through ``np.asarray``.
+    """
     if agent not in actions:
         raise ActionError(f"actions[{agent!r}] is missing: step() needs an action for every live agent")
     raw = actions[agent]
     shape = (*batch, *space.shape)
-    allowed = f"must be an array of shape {shape} of finite numbers (used in [{space.low[0]:g}, {space.high[0]:g}])"
-    try:
-        a = np.asarray(raw)
-    except Exception:  # noqa: BLE001 - anything that is not array-like (ragged lists, failing __array__)
-        raise ActionError(f"actions[{agent!r}] = {_short(raw)}: {allowed}") from None
-    if a.dtype.kind not in "fiu":
-        raise ActionError(f"actions[{agent!r}] = {_short(raw)} (dtype {a.dtype}): {allowed}")
-    if a.shape != shape:
-        raise ActionError(f"actions[{agent!r}] = {_short(raw)} (shape {a.shape}): {allowed}")
-    a = a.astype(float)
-    if not np.isfinite(a).all():
-        raise ActionError(f"actions[{agent!r}] = {_short(a.tolist())}: must be finite (no NaN or inf)")
-    return a
+    if out is None:
+        out = np.empty(shape)
+    if type(raw) is np.ndarray and raw.shape == shape and raw.dtype.kind in "fiu":
+        out[...] = raw
+    else:
+        allowed = (f"must be an array of shape {shape} of finite numbers (used in [{space.low[0]:g}, "
+                   f"{space.high[0]:g}])")
+        try:
+            a = np.asarray(raw)
+        except Exception:  # noqa: BLE001 - anything that is not array-like (ragged lists, failing __array__)
+            raise ActionError(f"actions[{agent!r}] = {_short(raw)}: {allowed}") from None
+        if a.dtype.kind not in "fiu":
+            raise ActionError(f"actions[{agent!r}] = {_short(raw)} (dtype {a.dtype}): {allowed}")
+        if a.shape != shape:
+            raise ActionError(f"actions[{agent!r}] = {_short(raw)} (shape {a.shape}): {allowed}")
+        out[...] = a
+    if not np.isfinite(out).all():
+        raise ActionError(f"actions[{agent!r}] = {_short(out.tolist())}: must be finite (no NaN or inf)")
+    return out
 
 
 def copy_seeds(seed: int, n: int) -> list[int]:
@@ -117,7 +128,8 @@ class BatchState:
     t: int  # slots done (0 after reset); the same in every copy
     pos: np.ndarray  # (B, K, 3) m
     dist: np.ndarray  # (B, K) distance to the goal, m
-    log_crb: np.ndarray  # (B,) log of the slot's mean CRB
+    objective: np.ndarray  # (B,) the slot's CRB objective (beamformer.objective over the targets), rad^2
+    log_crb: np.ndarray  # (B,) its log
     sinr_db: np.ndarray  # (B, C)
     min_sep: np.ndarray  # (B,) closest UAV pair (horizontal), m; NO_PAIR_SEPARATION for K = 1
     rho: np.ndarray | None  # (B,) BS beam parameter in effect, None for "isac"
@@ -211,6 +223,10 @@ class VectorUavIsacEnv:
         self._state: BatchState | None = None
         self._fading = np.empty((b, 0, s.n_cus, self.scene.n_bs), dtype=complex)  # drawn blocks (B, n, C, M)
         self._fading_next = 0
+        self._no_violation = np.zeros((b, k), dtype=bool)  # no UAV broke a CU's SINR (read-only, shared)
+        self._no_violation.setflags(write=False)
+        self._no_violation = np.zeros((b, k), dtype=bool)  # no UAV broke a CU's SINR (read-only, shared)
+        self._no_violation.setflags(write=False)
 
     # ------------------------------------------------------------------------------------------------ spaces
     def observation_space(self, agent: str) -> gymnasium.spaces.Box:
@@ -297,9 +313,10 @@ class VectorUavIsacEnv:
         pos = np.broadcast_to(self.start, (b, self.n_uavs, 3)).copy()
         out = self._evaluate(pos, None, None)
         zeros = np.zeros((b, self.n_uavs))
-        self._state = self._derive(0, pos, out, None, zeros, np.full(b, int(SafetyStatus.OK)), zeros.astype(bool))
+        self._state = st = self._derive(0, pos, out, None, zeros, np.full(b, int(SafetyStatus.OK)),
+                                        self._no_violation)
         self._path[0] = pos
-        self._crb_buf[:, 0] = self._objective(out)
+        self._crb_buf[:, 0] = st.objective
         return self._observations(), self._infos()
 
     def step(self, actions: Mapping[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
@@ -321,7 +338,9 @@ class VectorUavIsacEnv:
         """The UAV actions (*batch, K, action_dim) and the BS action (*batch, 1) (None when not given and not used)
         of ``actions``, validated: one :class:`ActionError` naming the agent, the value and the allowed shape."""
         check_action_names(actions, self.possible_agents)
-        uav = np.stack([check_action(a, actions, self.action_spaces[a], batch) for a in self.uav_agents], axis=-2)
+        uav = np.empty((*batch, self.n_uavs, self.action_spaces[self.uav_agents[0]].shape[0]))
+        for i, a in enumerate(self.uav_agents):
+            check_action(a, actions, self.action_spaces[a], batch, uav[..., i, :])
         bs = None
         if "bs_0" in actions or self.scenario.bs.beam == "param":
             bs = check_action("bs_0", actions, self.action_spaces["bs_0"], batch)
@@ -330,12 +349,15 @@ class VectorUavIsacEnv:
     def advance(self, uav: np.ndarray, bs_action: np.ndarray | None) -> tuple[dict, dict, dict, dict, dict]:
         """:meth:`step` with validated actions: ``uav`` (B, K, action_dim), ``bs_action`` (B, 1) or None."""
         prev = self.current
-        b, k = self.num_envs, self.n_uavs
-        velocity = np.clip(uav[..., :2], -1.0, 1.0) * self.v_max
-        power = (np.clip(uav[..., 2], -1.0, 1.0) + 1.0) / 2.0 * self.scene.p_max if self.agent_power else None
+        b = self.num_envs
+        # np.minimum(np.maximum(.)) is np.clip without its argument handling (the same numbers)
+        velocity = np.minimum(np.maximum(uav[..., :2], -1.0), 1.0) * self.v_max
+        power = None
+        if self.agent_power:
+            power = (np.minimum(np.maximum(uav[..., 2], -1.0), 1.0) + 1.0) / 2.0 * self.scene.p_max
         rho = None
         if bs_action is not None and self.scenario.bs.beam == "param":
-            rho = np.clip(bs_action[:, 0], 0.0, 1.0)
+            rho = np.minimum(np.maximum(bs_action[:, 0], 0.0), 1.0)
         steps_left = self.n_slots - prev.t
         pos = prev.pos.copy()
         # every copy at once: the per-UAV closed form, or (separation couples the UAVs) the batched certificates
@@ -350,10 +372,10 @@ class VectorUavIsacEnv:
         if self.agent_power:  # blame every UAV that sent AN a CU could not tolerate
             violated = np.any(cu_violation, axis=-1, keepdims=True) & (out.uav_power > 0)
         else:
-            violated = np.zeros((b, k), dtype=bool)
+            violated = self._no_violation
         self._state = state = self._derive(t, pos, out, rho, correction, safety, violated)
         self._path[t] = pos
-        self._crb_buf[:, t] = self._objective(out)
+        self._crb_buf[:, t] = state.objective
         rewards = self._rewards(prev, state, cu_violation)
         done = t >= self.n_slots
         terminations = {a: np.zeros(b, dtype=bool) for a in self.possible_agents}
@@ -423,8 +445,9 @@ class VectorUavIsacEnv:
             min_sep = np.full(b, NO_PAIR_SEPARATION)
         if rho is None and self._fixed_rho is not None:
             rho = np.full(b, self._fixed_rho)
+        objective = self._objective(out)
         return BatchState(
-            t=t, pos=pos, dist=dist, log_crb=np.log(self._objective(out)),
+            t=t, pos=pos, dist=dist, objective=objective, log_crb=np.log(objective),
             sinr_db=10.0 * np.log10(np.maximum(out.sinr, 1e-30)), min_sep=min_sep, rho=rho,
             correction=correction, safety=safety, violated=violated, outcome=out,
         )
@@ -438,12 +461,13 @@ class VectorUavIsacEnv:
         uav_r = cfg.iota_d * (prev.dist - st.dist) + r_s[:, None] + r_c[:, None] + cfg.time_penalty  # (B, K)
         if st.t >= self.n_slots:
             uav_r = uav_r + cfg.terminal_reward * (st.dist <= cfg.terminal_tolerance_m)
-        uav_r = uav_r - cfg.sinr_violation_penalty * st.violated
+        if st.violated.any():
+            uav_r = uav_r - cfg.sinr_violation_penalty * st.violated
         if cfg.team_reward:
             uav_r = np.broadcast_to(np.mean(uav_r, axis=-1, keepdims=True), uav_r.shape)
         rewards = {a: uav_r[:, i].copy() for i, a in enumerate(self.uav_agents)}
         rewards["bs_0"] = (-(st.log_crb - self._log_crb_ref) * CRB_OBS_SCALE
-                           - cfg.sinr_violation_penalty * np.sum(cu_violation, axis=-1))
+                           - cfg.sinr_violation_penalty * np.count_nonzero(cu_violation, axis=-1))
         return rewards
 
     def _observations(self) -> dict[str, np.ndarray]:
@@ -478,7 +502,7 @@ class VectorUavIsacEnv:
             "slot": np.full(b, st.t),
             "crb": out.crb.copy(),
             "crb_mean": np.asarray(out.crb_mean, dtype=float).copy(),
-            "crb_time_avg": np.mean(self._crb_buf[:, : st.t + 1], axis=1),  # running (7a)
+            "crb_time_avg": vsum(self._crb_buf[:, : st.t + 1]) / (st.t + 1),  # running (7a); np.mean's numbers
             "sinr_db": st.sinr_db,
             "uav_power_w": out.uav_power.copy(),
             "feasibility": np.where(feasible, int(Feasibility.FEASIBLE), int(Feasibility.INFEASIBLE)),
