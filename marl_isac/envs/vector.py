@@ -121,7 +121,7 @@ def resolve_scenario(scenario: Scenario | str | Path, overrides: Mapping[str, An
     return load_scenario(scenario, overrides)
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class BatchState:
     """What the copies hold between slots (all arrays B first); replaced, never mutated, once per slot."""
 
@@ -225,6 +225,8 @@ class VectorUavIsacEnv:
         self._fading_next = 0
         self._no_violation = np.zeros((b, k), dtype=bool)  # no UAV broke a CU's SINR (read-only, shared)
         self._no_violation.setflags(write=False)
+        self._no_pair = np.full(b, NO_PAIR_SEPARATION)  # min_separation_m for K = 1 (read-only, shared)
+        self._no_pair.setflags(write=False)
         self._no_violation = np.zeros((b, k), dtype=bool)  # no UAV broke a CU's SINR (read-only, shared)
         self._no_violation.setflags(write=False)
 
@@ -429,7 +431,10 @@ class VectorUavIsacEnv:
     def _objective(self, out: SlotOutcome) -> np.ndarray:
         """The slot's CRB objective (B,): ``beamformer.objective`` ("mean" | "max" | "sum") over the targets' CRBs,
         the per-slot term of (7a) that rewards, observations and ``crb_time_avg`` use (identical for one target)."""
-        return np.asarray(aggregate(out.crb, self.scenario.beamformer.objective), dtype=float)
+        kind = self.scenario.beamformer.objective
+        if kind == "mean":  # the slot's own mean (aggregate's numbers, computed once for the infos too)
+            return np.asarray(out.crb_mean, dtype=float)
+        return np.asarray(aggregate(out.crb, kind), dtype=float)
 
     def _derive(self, t: int, pos: np.ndarray, out: SlotOutcome, rho: np.ndarray | None, correction: np.ndarray,
                 safety: np.ndarray, violated: np.ndarray) -> BatchState:
@@ -442,7 +447,7 @@ class VectorUavIsacEnv:
             sep = pos[:, i, :2] - pos[:, j, :2]
             min_sep = np.min(np.hypot(sep[..., 0], sep[..., 1]), axis=-1)
         else:
-            min_sep = np.full(b, NO_PAIR_SEPARATION)
+            min_sep = self._no_pair
         if rho is None and self._fixed_rho is not None:
             rho = np.full(b, self._fixed_rho)
         objective = self._objective(out)
