@@ -29,6 +29,7 @@ from marl_isac.envs.safety import (
     SafetyFilter,
     SafetyResult,
     check_separable,
+    project_copies,
 )
 from marl_isac.envs.uav_isac import UavIsacEnv
 from marl_isac.errors import ActionError, ConfigError
@@ -485,3 +486,105 @@ def test_invalid_inputs() -> None:
         SafetyFilter(n_uavs=2, goals=np.array([[10.0, 50.0], [12.0, 50.0]]), **kw)  # type: ignore[arg-type]
     with pytest.raises(ConfigError):
         SafetyFilter(n_uavs=1, goals=np.array([[60.0, 50.0]]), **kw)  # type: ignore[arg-type]
+
+
+# ------------------------------------------------------------------------------------------------ batched copies
+def _mixed_commands(kinds: list[str], copies: list[SafetyFilter], p: np.ndarray, rng: np.random.Generator
+                    ) -> np.ndarray:
+    """(B, K, 2) commands: uniform in +-1.5 V_max for the "random" copies, an adversary's for the others."""
+    k = p.shape[1]
+    return np.stack([rng.uniform(-1.5, 1.5, (k, 2)) * copies[i].v_max if kind == "random"
+                     else _adversary(kind, copies[i], p[i]) for i, kind in enumerate(kinds)])
+
+
+@pytest.mark.parametrize("scenario", ["three_uav", "two_uav"])
+def test_project_copies_is_the_per_copy_filter(scenario: str) -> None:
+    """B copies in one call give, bit for bit, what B filters projecting one copy each give (statuses included)."""
+    s = load_scenario(scenario)
+    b = 12
+    batch = [_from_scenario(s)[0] for _ in range(b)]
+    singles = [_from_scenario(s)[0] for _ in range(b)]
+    _, starts = _from_scenario(s)
+    kinds = ["random" if i % 3 == 0 else ADVERSARIES[i % len(ADVERSARIES)] for i in range(b)]
+    rng = np.random.default_rng(5)
+    p = np.broadcast_to(starts, (b, s.n_uavs, 2)).copy()
+    seen: set[int] = set()
+    for t in range(s.n_slots):
+        d = _mixed_commands(kinds, batch, p, rng)
+        res = project_copies(batch, p, d, s.n_slots - t)
+        assert res.status.shape == (b,) and res.position.shape == p.shape
+        for i, f in enumerate(singles):
+            one = f.project(p[i], d[i], s.n_slots - t)
+            np.testing.assert_array_equal(res.position[i], one.position, err_msg=f"slot {t} copy {i}")
+            np.testing.assert_array_equal(res.velocity[i], one.velocity)
+            np.testing.assert_array_equal(res.correction[i], one.correction)
+            assert STATUSES[res.status[i]] == one.status
+        seen.update(res.status.tolist())
+        p = res.position
+    assert np.array_equal(p, np.broadcast_to(batch[0].goals, p.shape))  # every copy lands on q_F (7e)
+    assert {0, 1} <= seen  # both the certified closed form and the projection were exercised
+
+
+def test_certified_commands_pass_as_the_closed_form_and_agree_with_the_qp() -> None:
+    """Status ok means the per-UAV closed form of the command, bit for bit (the command itself when it already lies
+    in the per-UAV set: correction exactly 0), and it is what the first-move QP (the projection onto moves that
+    keep a linearised plan) returns for that command."""
+    s = load_scenario("three_uav")
+    b = 48
+    copies = [_from_scenario(s)[0] for _ in range(b)]
+    f = copies[0]
+    _, starts = _from_scenario(s)
+    rng = np.random.default_rng(11)
+    p = np.broadcast_to(starts, (b, s.n_uavs, 2)).copy()
+    unchanged = agreed = certified = 0
+    for t in range(s.n_slots - 1):  # the last move snaps onto q_F
+        n = s.n_slots - t
+        d = rng.uniform([-1.2, 0.2], [1.2, 1.2], (b, s.n_uavs, 2)) * s.v_max_mps  # drifting towards q_F
+        plans = [f._current_plan(c._plan, p[i], n) for i, c in enumerate(copies)]  # noqa: SLF001 - what it uses
+        closed = f._closed_form(p, d, n - 1)  # noqa: SLF001
+        res = project_copies(copies, p, d, n)
+        ok = np.flatnonzero(res.status == 0)
+        certified += ok.size
+        np.testing.assert_array_equal(res.velocity[ok], closed[ok])
+        inside = ok[np.all(closed[ok] == d[ok], axis=(1, 2))]
+        assert np.all(res.correction[inside] == 0.0)
+        unchanged += inside.size
+        z, solved = f._first_move_qp(p[ok], p[ok] + d[ok] * s.dt_s, [plans[i] for i in ok], n)  # noqa: SLF001
+        assert solved.all()
+        agree = np.abs(z - res.position[ok]).max(axis=(1, 2)) <= 1e-12 * 50.0
+        agreed += int(agree.sum())
+        p = res.position
+    assert unchanged > 0.1 * certified and certified > 0.8 * b * (s.n_slots - 1)
+    assert agreed >= 0.95 * certified  # the rest: the QP's linearised rows are stricter than the certificate
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_batched_first_move_qp_is_the_exact_projection(seed: int) -> None:
+    """The batched semi-smooth Newton projection onto a box and three pair rows equals the dual active-set method,
+    and leaves empty sets unsolved."""
+    rng = np.random.default_rng(seed)
+    u, k = 300, 3
+    pairs = [(0, 1), (0, 2), (1, 2)]
+    tau = rng.normal(0.0, 2.0, (u, 2 * k))
+    lo, hi = -rng.uniform(0.2, 2.0, (u, 2 * k)), rng.uniform(0.2, 2.0, (u, 2 * k))
+    angle = rng.uniform(0.0, 2 * np.pi, (u, len(pairs)))
+    normal = np.stack([np.cos(angle), np.sin(angle)], axis=-1)
+    rows = np.zeros((u, len(pairs), k, 2))
+    for r, (i, j) in enumerate(pairs):
+        rows[:, r, i], rows[:, r, j] = normal[:, r], -normal[:, r]
+    rows = rows.reshape(u, len(pairs), 2 * k)
+    low = rng.uniform(-1.5, 1.5, (u, len(pairs)))
+    x, solved = safety._project_box_rows(tau, lo, hi, rows, low)  # noqa: SLF001
+    active = empty = 0
+    for n in range(u):
+        g = np.concatenate([np.eye(2 * k), -np.eye(2 * k), -rows[n]])
+        h = np.concatenate([hi[n], -lo[n], -low[n]])
+        ref = safety._project_polyhedron(tau[n], g, h)  # noqa: SLF001
+        if ref is None:
+            empty += 1
+            assert not solved[n]
+            continue
+        assert solved[n], n
+        np.testing.assert_allclose(x[n], ref, rtol=0, atol=1e-9)
+        active += bool(np.any(rows[n] @ ref - low[n] < 1e-9))
+    assert active > u // 5 and u - empty > u // 2  # many binding rows, and mostly non-empty sets

@@ -306,19 +306,21 @@ def _project_box_rows(tau: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: np.
     eye = np.eye(r)
     with np.errstate(all="ignore"):
         for _ in range(max_iter):
-            y = tau + np.einsum("urn,ur->un", rows, mu)
+            # explicit products and sums (not einsum): a problem's numbers do not depend on the rest of the batch
+            y = tau + (rows * mu[:, :, None]).sum(axis=1)
             x = np.minimum(np.maximum(y, lo), hi)
-            grad = low - np.einsum("urn,un->ur", rows, x)
+            grad = low - (rows * x[:, None, :]).sum(axis=-1)
             solved = np.all(grad <= scale, axis=1) & np.all((mu <= 0.0) | (grad >= -scale), axis=1)
             if solved.all():
                 break
             act = mu + grad > 0.0
             free = ((y > lo) & (y < hi)).astype(float)
-            hess = np.einsum("urn,un,usn->urs", rows, free, rows)
+            hess = (rows[:, :, None, :] * (free[:, None, :] * rows)[:, None, :, :]).sum(axis=-1)
             both = act[:, :, None] & act[:, None, :]
             hess = np.where(both, hess, 0.0) + eye * (~act)[:, None, :]
             step = np.linalg.solve(hess + 1e-14 * eye, np.where(act, grad, -mu)[..., None])[..., 0]
-            mu = np.where(np.isfinite(step), np.maximum(mu + step, 0.0), np.inf)
+            # a solved problem keeps its multipliers (so its answer does not depend on the rest of the batch)
+            mu = np.where(solved[:, None], mu, np.where(np.isfinite(step), np.maximum(mu + step, 0.0), np.inf))
     return x, solved & np.isfinite(x).all(axis=1)
 
 def _grid(n: int, block: int) -> list[int]:
