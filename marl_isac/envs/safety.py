@@ -129,7 +129,7 @@ _FIRST_MARGIN = 1e-9
 #: move's distance to the command has weight 1
 _REG_WEIGHT = 1e-2
 #: iterations of the batched first-move QP (:func:`_project_box_rows`) before a copy falls back to the active set
-_NEWTON_ITERS = 20
+_NEWTON_ITERS = 30
 #: desired speeds beyond this multiple of V_max are shrunk radially before the QP (keeps its scale sane)
 _TARGET_CAP = 4.0
 #: relative tolerance of the speed checks of the certificates (rounding of the float positions)
@@ -283,32 +283,47 @@ def _project_box_rows(tau: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: np.
     """Euclidean projections of ``tau`` onto ``{x : lo <= x <= hi, rows x >= low}`` for a batch of problems.
 
     The dual of each projection has one multiplier per row: ``x(mu) = clip(tau + rows^T mu, lo, hi)`` minimises
-    the Lagrangian over the box, and ``mu >= 0`` maximises the concave dual, whose gradient is
-    ``low - rows x(mu)``. A semi-smooth Newton (primal-dual active-set) method solves its optimality conditions
-    for the whole batch at once: the rows with ``mu + gradient > 0`` are held with equality, the Newton system
-    over them is ``rows diag(free) rows^T`` (``free``: the coordinates inside the box), the others get
-    ``mu = 0``. A problem counts as solved when every row holds and every positive multiplier's row is active,
-    both to 1e-12 relative to ``1 + |low|`` (the tolerance of :func:`_project_polyhedron`); the answer is then
-    the unique projection up to that tolerance.
+    the Lagrangian ``|x - tau|^2 / 2 - mu^T (rows x - low)`` over the box, and ``mu >= 0`` maximises the concave
+    dual ``q(mu)``, whose gradient is ``low - rows x(mu)``. Each iteration, for the whole batch at once, takes the
+    best (largest ``q``) of a semi-smooth Newton step (primal-dual active set: the rows with ``mu + gradient > 0``
+    held with equality, the system ``rows diag(free) rows^T`` over them, ``free`` the coordinates inside the box),
+    its fractions 1/2 ... 1/256, and a projected gradient step of length 1 / (sum of the squared row norms); the
+    gradient step makes every iteration an ascent, the Newton step ends it in a few iterations. A problem counts as
+    solved when every row holds and every positive multiplier's row is active, both to 1e-12 relative to
+    ``1 + |low|`` (the tolerance of :func:`_project_polyhedron`): the answer is then the unique projection up to
+    that tolerance. A solved problem keeps its multipliers, and every number of a problem is computed from that
+    problem alone, so its answer does not depend on the rest of the batch.
 
     Args:
         tau, lo, hi: (U, n) points and box bounds; rows: (U, r, n) row normals; low: (U, r) offsets.
 
     Returns:
-        ``(x, solved)``: (U, n) projections and (U,) bool; an unsolved problem (an empty set, a singular
-        Newton system, or ``max_iter`` reached) is left to the caller.
+        ``(x, solved)``: (U, n) projections and (U,) bool; an unsolved problem (an empty set, or ``max_iter``
+        reached) is left to the caller.
     """
     u_n, r = low.shape
     mu = np.zeros((u_n, r))
     scale = 1e-12 * (1.0 + np.abs(low))
-    solved = np.zeros(u_n, dtype=bool)
-    x = np.clip(tau, lo, hi)
     eye = np.eye(r)
+    lip = (rows * rows).sum(axis=(1, 2))[:, None]  # >= the largest eigenvalue of rows rows^T
+    fractions = 0.5 ** np.arange(9.0)
+
+    def primal(m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``tau + rows^T m`` and its clip into the box for candidates m (U, C, r): (U, C, n) each. Explicit
+        products and sums over fixed axes (not einsum), so a problem's numbers do not depend on the batch."""
+        y = tau[:, None, :] + (rows[:, None, :, :] * m[..., None]).sum(axis=-2)
+        return y, np.minimum(np.maximum(y, lo[:, None, :]), hi[:, None, :])
+
+    def dual(m: np.ndarray) -> np.ndarray:
+        """q at candidates m (U, C, r): (U, C)."""
+        _, xc = primal(m)
+        dev = xc - tau[:, None, :]
+        res = (rows[:, None, :, :] * xc[:, :, None, :]).sum(axis=-1) - low[:, None, :]
+        return 0.5 * (dev * dev).sum(axis=-1) - (m * res).sum(axis=-1)
+
     with np.errstate(all="ignore"):
         for _ in range(max_iter):
-            # explicit products and sums (not einsum): a problem's numbers do not depend on the rest of the batch
-            y = tau + (rows * mu[:, :, None]).sum(axis=1)
-            x = np.minimum(np.maximum(y, lo), hi)
+            y, x = (v[:, 0] for v in primal(mu[:, None]))
             grad = low - (rows * x[:, None, :]).sum(axis=-1)
             solved = np.all(grad <= scale, axis=1) & np.all((mu <= 0.0) | (grad >= -scale), axis=1)
             if solved.all():
@@ -319,9 +334,17 @@ def _project_box_rows(tau: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: np.
             both = act[:, :, None] & act[:, None, :]
             hess = np.where(both, hess, 0.0) + eye * (~act)[:, None, :]
             step = np.linalg.solve(hess + 1e-14 * eye, np.where(act, grad, -mu)[..., None])[..., 0]
-            # a solved problem keeps its multipliers (so its answer does not depend on the rest of the batch)
-            mu = np.where(solved[:, None], mu, np.where(np.isfinite(step), np.maximum(mu + step, 0.0), np.inf))
+            newton = np.maximum(mu + step, 0.0)
+            cand = np.concatenate([mu[:, None] + fractions[None, :, None] * (newton - mu)[:, None],
+                                   np.maximum(mu + grad / lip, 0.0)[:, None]], axis=1)  # (U, C, r)
+            value = np.where(np.isfinite(cand).all(axis=-1), dual(cand), -np.inf)
+            best = cand[np.arange(u_n), np.argmax(value, axis=1)]
+            mu = np.where(solved[:, None], mu, best)
+        x = primal(mu[:, None])[1][:, 0]
+        grad = low - (rows * x[:, None, :]).sum(axis=-1)
+        solved = np.all(grad <= scale, axis=1) & np.all((mu <= 0.0) | (grad >= -scale), axis=1)
     return x, solved & np.isfinite(x).all(axis=1)
+
 
 def _grid(n: int, block: int) -> list[int]:
     """Times-to-go of the plan knots from a slot with ``n`` moves left: ``n`` first, 0 last.
