@@ -130,3 +130,45 @@ def test_gymnasium_vector_env_matches_single_uav_views() -> None:
     ref = JointUavEnv("two_uav").reset(seed=2)[0]
     np.testing.assert_array_equal(obs[1], ref)
     assert joint.single_action_space.shape == (4,)
+
+
+def _closest_along(prev: np.ndarray, cur: np.ndarray) -> np.ndarray:
+    """Smallest distance of any UAV pair along the straight moves prev -> cur ((B, K, 2) each), per copy (B,)."""
+    k = prev.shape[1]
+    best = np.full(len(prev), np.inf)
+    for i in range(k):
+        for j in range(i + 1, k):
+            r0 = prev[:, i] - prev[:, j]
+            dr = cur[:, i] - cur[:, j] - r0
+            den = np.sum(dr * dr, axis=-1)
+            s = np.clip(-np.sum(r0 * dr, axis=-1) / np.where(den > 0, den, 1.0), 0.0, 1.0)
+            best = np.minimum(best, np.linalg.norm(r0 + s[:, None] * dr, axis=-1))
+    return best
+
+
+@pytest.mark.parametrize("scenario", ["three_uav", "two_uav"])
+def test_batched_safety_keeps_every_copy_safe(scenario: str) -> None:
+    """Soak-style: random, bang-bang and converging commands in 24 copies for two episodes; every copy keeps the
+    speed bound, the area and the separation along every move, and lands exactly on q_F."""
+    b = 24
+    vec = VectorUavIsacEnv(scenario, b, beamformer="mrt")
+    s = vec.scenario
+    lo, hi = np.array([s.area_x_m[0], s.area_y_m[0]]), np.array([s.area_x_m[1], s.area_y_m[1]])
+    rng = np.random.default_rng(3)
+    statuses: set[int] = set()
+    for episode in range(2):
+        vec.reset(seed=episode)
+        for _ in range(vec.n_slots):
+            prev = vec.current.pos[..., :2].copy()
+            centre = prev.mean(axis=1, keepdims=True)
+            move = np.concatenate([rng.uniform(-1.0, 1.0, (b // 3, vec.n_uavs, 2)),  # random
+                                   rng.choice([-1.0, 1.0], (b // 3, vec.n_uavs, 2)),  # bang-bang
+                                   np.sign(centre - prev)[2 * (b // 3):]])  # towards each other
+            vec.step({a: move[:, i] for i, a in enumerate(vec.uav_agents)} | {"bs_0": np.ones((b, 1))})
+            cur = vec.current.pos[..., :2]
+            assert np.all(np.abs(cur - prev) <= s.v_max_mps * s.dt_s * (1 + 1e-12))
+            assert np.all(cur >= lo) and np.all(cur <= hi)
+            assert np.all(_closest_along(prev, cur) >= s.min_separation_m - 1e-9)
+            statuses.update(vec.current.safety.tolist())
+        np.testing.assert_array_equal(vec.current.pos, np.broadcast_to(vec.goal, vec.current.pos.shape))
+    assert 1 in statuses  # the converging copies were projected
