@@ -18,7 +18,7 @@ pickles (pickle and cloudpickle), and the copy continues bit-identically. docs/e
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -220,21 +220,22 @@ class UavIsacEnv(ParallelEnv):
         obs, infos = self.vector.reset(seed=None if seed is None else [int(seed)])
         self.agents = list(self.possible_agents)
         self._outcome = None
-        return _first_obs(obs), _first_infos(infos)
+        return _first_obs(obs), _first_infos(*self.vector.info_parts(), self.uav_agents)
 
     def step(self, actions: dict[str, np.ndarray]) -> tuple[dict, dict, dict, dict, dict]:
         """Advance one slot: safety filter, move, fading, BS beam, beamformer service, SINR, CRB, rewards."""
         if not self.agents:
             raise RuntimeError("step() called on a finished episode: call reset() first")
-        uav, bs = self.vector.checked_actions(actions, ())
-        obs, rewards, terms, truncs, infos = self.vector.advance(uav[None], None if bs is None else bs[None])
+        vec = self.vector
+        uav, bs = vec.checked_actions(actions, ())
+        rewards = vec.move(uav[None], None if bs is None else bs[None])
         self._outcome = None
-        done = bool(truncs["bs_0"][0])
-        observations = _first_obs(obs)
-        out_infos = _first_infos(infos)
-        rewards_1 = {a: float(r[0]) for a, r in rewards.items()}
-        terminations = {a: False for a in self.agents}
-        truncations = {a: done for a in self.agents}
+        done = vec.done
+        observations = _first_obs(vec._observations())
+        out_infos = _first_infos(*vec.info_parts(), self.uav_agents)
+        rewards_1 = {a: r.item(0) for a, r in rewards.items()}
+        terminations = dict.fromkeys(self.agents, False)
+        truncations = dict.fromkeys(self.agents, done)
         if done:
             self.agents = []
         if self.render_mode == "human":
@@ -293,20 +294,17 @@ def _first_obs(obs: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
     return {a: o[0] for a, o in obs.items()}
 
 
-def _first_infos(infos: Mapping[str, Mapping[str, np.ndarray]]) -> dict[str, dict[str, Any]]:
-    """Copy 0 of batched infos: scalars as Python numbers, vectors as arrays (an array shared by several agents'
-    infos is converted once)."""
-    seen: dict[int, Any] = {}
-    out = {}
-    for a, info in infos.items():
-        one = {}
-        for k, v in info.items():
-            got = seen.get(id(v))
-            if got is None:
-                got = seen[id(v)] = v.item(0) if v.ndim == 1 else v[0]
-            one[k] = got
-        out[a] = one
-    return out
+def _first_infos(shared: Mapping[str, np.ndarray], per_uav: Sequence[Mapping[str, np.ndarray]],
+                 uav_agents: Sequence[str]) -> dict[str, dict[str, Any]]:
+    """Copy 0 of the batched infos (:meth:`VectorUavIsacEnv.info_parts`): scalars as Python numbers, vectors as
+    arrays, the shared keys converted once."""
+    def first(part: Mapping[str, np.ndarray]) -> dict[str, Any]:
+        return {k: (v.item(0) if v.ndim == 1 else v[0]) for k, v in part.items()}
+
+    common = first(shared)
+    infos = {agent: {**common, **first(own)} for agent, own in zip(uav_agents, per_uav, strict=True)}
+    infos["bs_0"] = common
+    return infos
 
 
 def parallel_env(scenario: Scenario | str | Path = "paper", **kwargs: Any) -> UavIsacEnv:

@@ -227,6 +227,9 @@ class VectorUavIsacEnv:
         self._no_violation.setflags(write=False)
         self._no_pair = np.full(b, NO_PAIR_SEPARATION)  # min_separation_m for K = 1 (read-only, shared)
         self._no_pair.setflags(write=False)
+        self._rho_fixed = None if self._fixed_rho is None else np.full(b, self._fixed_rho)  # (read-only, shared)
+        if self._rho_fixed is not None:
+            self._rho_fixed.setflags(write=False)
         self._no_violation = np.zeros((b, k), dtype=bool)  # no UAV broke a CU's SINR (read-only, shared)
         self._no_violation.setflags(write=False)
 
@@ -350,8 +353,16 @@ class VectorUavIsacEnv:
 
     def advance(self, uav: np.ndarray, bs_action: np.ndarray | None) -> tuple[dict, dict, dict, dict, dict]:
         """:meth:`step` with validated actions: ``uav`` (B, K, action_dim), ``bs_action`` (B, 1) or None."""
-        prev = self.current
+        rewards = self.move(uav, bs_action)
         b = self.num_envs
+        terminations = {a: np.zeros(b, dtype=bool) for a in self.possible_agents}
+        truncations = {a: np.full(b, self.done) for a in self.possible_agents}
+        return self._observations(), rewards, terminations, truncations, self._infos()
+
+    def move(self, uav: np.ndarray, bs_action: np.ndarray | None) -> dict[str, np.ndarray]:
+        """The slot of :meth:`advance` without its outputs: safety filter, move, physics, the new :attr:`current`
+        state; returns the rewards ``{agent: (B,)}`` (observations and infos then come from the state)."""
+        prev = self.current
         # np.minimum(np.maximum(.)) is np.clip without its argument handling (the same numbers)
         velocity = np.minimum(np.maximum(uav[..., :2], -1.0), 1.0) * self.v_max
         power = None
@@ -378,11 +389,7 @@ class VectorUavIsacEnv:
         self._state = state = self._derive(t, pos, out, rho, correction, safety, violated)
         self._path[t] = pos
         self._crb_buf[:, t] = state.objective
-        rewards = self._rewards(prev, state, cu_violation)
-        done = t >= self.n_slots
-        terminations = {a: np.zeros(b, dtype=bool) for a in self.possible_agents}
-        truncations = {a: np.full(b, done) for a in self.possible_agents}
-        return self._observations(), rewards, terminations, truncations, self._infos()
+        return self._rewards(prev, state, cu_violation)
 
     # ------------------------------------------------------------------------------------------------ physics
     def _beamform(self, pos: np.ndarray, scatter: np.ndarray, bf: Beamformer, power: np.ndarray | None,
@@ -439,7 +446,7 @@ class VectorUavIsacEnv:
     def _derive(self, t: int, pos: np.ndarray, out: SlotOutcome, rho: np.ndarray | None, correction: np.ndarray,
                 safety: np.ndarray, violated: np.ndarray) -> BatchState:
         """Per-slot quantities shared by rewards, observations and infos, computed once per slot."""
-        b, k = self.num_envs, self.n_uavs
+        k = self.n_uavs
         delta = pos[..., :2] - self.goal[:, :2]
         dist = np.sqrt(delta[..., 0] * delta[..., 0] + delta[..., 1] * delta[..., 1])  # sqrt(dx^2 + dy^2)
         if k > 1:
@@ -449,7 +456,7 @@ class VectorUavIsacEnv:
         else:
             min_sep = self._no_pair
         if rho is None and self._fixed_rho is not None:
-            rho = np.full(b, self._fixed_rho)
+            rho = self._rho_fixed
         objective = self._objective(out)
         return BatchState(
             t=t, pos=pos, dist=dist, objective=objective, log_crb=np.log(objective),
@@ -472,7 +479,7 @@ class VectorUavIsacEnv:
             uav_r = np.broadcast_to(np.mean(uav_r, axis=-1, keepdims=True), uav_r.shape)
         rewards = {a: uav_r[:, i].copy() for i, a in enumerate(self.uav_agents)}
         rewards["bs_0"] = (-(st.log_crb - self._log_crb_ref) * CRB_OBS_SCALE
-                           - cfg.sinr_violation_penalty * np.count_nonzero(cu_violation, axis=-1))
+                           - cfg.sinr_violation_penalty * cu_violation.sum(axis=-1))
         return rewards
 
     def _observations(self) -> dict[str, np.ndarray]:
@@ -499,6 +506,13 @@ class VectorUavIsacEnv:
 
     def _infos(self) -> dict[str, dict[str, np.ndarray]]:
         """Numbers only, the same keys on every slot, B first (see :class:`~marl_isac.envs.uav_isac.UavIsacEnv`)."""
+        shared, per_uav = self.info_parts()
+        infos = {agent: {**shared, **own} for agent, own in zip(self.uav_agents, per_uav, strict=True)}
+        infos["bs_0"] = dict(shared)
+        return infos
+
+    def info_parts(self) -> tuple[dict[str, np.ndarray], list[dict[str, np.ndarray]]]:
+        """The infos of :meth:`step` in two parts: the keys every agent gets, and each UAV's own keys (B first)."""
         st = self.current
         out = st.outcome
         b = self.num_envs
@@ -515,19 +529,15 @@ class VectorUavIsacEnv:
         }
         if st.rho is not None:
             shared["rho"] = np.asarray(st.rho, dtype=float)
-        infos: dict[str, dict[str, np.ndarray]] = {}
-        for i, agent in enumerate(self.uav_agents):
-            infos[agent] = {
-                **shared,
-                "position_m": st.pos[:, i].copy(),
-                "power_w": out.uav_power[:, i].copy(),
-                "beamformer_status": out.status[:, i].astype(np.int64),
-                "safety_correction": st.correction[:, i].copy(),
-                "safety_status": st.safety.copy(),
-                "sinr_violation": st.violated[:, i].copy(),
-            }
-        infos["bs_0"] = dict(shared)
-        return infos
+        per_uav = [{
+            "position_m": st.pos[:, i].copy(),
+            "power_w": out.uav_power[:, i].copy(),
+            "beamformer_status": out.status[:, i].astype(np.int64),
+            "safety_correction": st.correction[:, i].copy(),
+            "safety_status": st.safety.copy(),
+            "sinr_violation": st.violated[:, i].copy(),
+        } for i in range(self.n_uavs)]
+        return shared, per_uav
 
     def state(self) -> np.ndarray:
         """The centralised state of every copy, (B, 2K + T + C + 2) float32 (layout: ``state_space``).
