@@ -5,7 +5,8 @@ with seeded uniform random actions and, in the same run, a Python loop over B ``
 same kind of actions (the baseline a user would write without the batch axis; at most 64 copies, since its rate per
 env-step does not depend on B). It prints aggregate env-steps per second
 (B x slots / s) of both, and their ratio. Resets are not timed. CPU time of this process is reported beside the wall
-clock: on a shared machine it is the steadier number. One intra-op thread (numpy's BLAS is not used on these
+clock: on a shared machine it is the steadier number, and the one compared with the issue's targets (last
+column, :data:`TARGETS`). One intra-op thread (numpy's BLAS is not used on these
 shapes, and torch is not involved).
 
     .venv/bin/python benchmarks/env_step.py                     # the three rows at B = 1, 64, 1024
@@ -25,6 +26,8 @@ from marl_isac.envs.uav_isac import parallel_env
 from marl_isac.envs.vector import VectorUavIsacEnv
 
 ROWS: tuple[tuple[str, str], ...] = (("paper", "exact"), ("three_uav", "exact"), ("two_uav_two_target", "mrt"))
+#: the issue's targets, aggregate env-steps per CPU second of the vector env: (scenario, B) -> steps/s
+TARGETS: dict[tuple[str, int], float] = {("paper", 1): 5_000, ("paper", 1024): 300_000, ("three_uav", 1024): 50_000}
 
 
 @dataclass(frozen=True)
@@ -101,19 +104,26 @@ def bench_loop(scenario: str, beamformer: str, batch: int, seconds: float, seed:
     return _timed(step, reset, env0.n_slots, batch, seconds)
 
 
+def _target(scenario: str, batch: int, cpu_rate: float) -> str:
+    """The issue's target for this row, and whether the CPU rate meets it ("" where there is none)."""
+    goal = TARGETS.get((scenario, batch))
+    return "" if goal is None else f"{goal:,.0f} {'met' if cpu_rate >= goal else 'MISSED'}"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch", type=int, nargs="+", default=[1, 64, 1024])
     parser.add_argument("--seconds", type=float, default=2.0, help="wall-clock budget per measurement")
     args = parser.parse_args()
     print(f"{'scenario / beamformer':32s} {'B':>5s} {'vector steps/s':>15s} {'(cpu)':>10s} "
-          f"{'loop steps/s':>13s} {'(cpu)':>10s} {'vector/loop':>12s}")
+          f"{'loop steps/s':>13s} {'(cpu)':>10s} {'vector/loop':>12s} {'target (cpu)':>14s}")
     for scenario, beamformer in ROWS:
         for b in args.batch:
             vec = bench_vector(scenario, beamformer, b, args.seconds)
             loop = bench_loop(scenario, beamformer, b, args.seconds)
             print(f"{scenario + ' / ' + beamformer:32s} {b:5d} {vec.rate:15,.0f} {vec.cpu_rate:10,.0f} "
-                  f"{loop.rate:13,.0f} {loop.cpu_rate:10,.0f} {vec.cpu_rate / loop.cpu_rate:11.1f}x", flush=True)
+                  f"{loop.rate:13,.0f} {loop.cpu_rate:10,.0f} {vec.cpu_rate / loop.cpu_rate:11.1f}x "
+                  f"{_target(scenario, b, vec.cpu_rate):>14s}", flush=True)
 
 
 if __name__ == "__main__":
