@@ -13,7 +13,12 @@ lost in the worst direction); speed, reachability and plan steps all use this po
 
 One UAV (or ``d_min = 0``): the constraints decouple per UAV and the filter is the exact closed-form projection
 (a clip for "axis", a vertex/edge enumeration for "euclidean") onto the velocities that keep ``q_F`` reachable
-with the moves left. For K = 1 with "axis" this runs scalar code in a few microseconds.
+with the moves left, one array expression for any number of copies.
+
+B copies of one configuration (the vector environment) are projected in one call, :func:`project_copies`; each
+copy keeps its own plan, and every stage below runs over all copies still undecided (steps 1 and 2 batched, 3 and
+4 per copy). :meth:`SafetyFilter.project` is the same function for one copy, and copy i's result does not depend on
+the other copies (docs/safety.md, "Batched copies").
 
 Several UAVs with ``d_min > 0``: a one-step filter cannot promise separation and arrival together (two UAVs may be
 driven where the remaining moves cannot both keep them apart and bring them to ``q_F``). This filter therefore
@@ -28,7 +33,8 @@ within a slot). A plan exists at the start (checked when a scenario is loaded, :
    then straight to a later knot of the current plan (or to ``q_F``), or the current plan shifted by ``c`` minus
    its next knot with the shift tapering off in time; speed, area and separation are checked in closed form on
    the new segments. The admissible first moves lie in the per-UAV set, so ``c`` is then their projection.
-2. Otherwise the first-move QP (``2K`` variables, solved exactly by a dual active-set method): the next
+2. Otherwise the first-move QP (``2K`` variables; for the box norm solved for all copies at once on its dual by
+   :func:`_project_box_rows`, otherwise or where that does not converge exactly by a dual active-set method): the next
    positions closest to the command under the per-UAV constraints and, per pair, the separation of the first
    segment linearised around the current plan. Its answer, if certified as in 1, is flown: ``"projected"``.
 3. Otherwise the plan QP (OSQP) over all knots: the first move as close as possible to the command, the change of
