@@ -24,6 +24,7 @@ to q_F after the last move, ``min sep`` the smallest distance of any pair (along
     .venv/bin/python benchmarks/soak.py                    # 1e6 steps (about half an hour)
     .venv/bin/python benchmarks/soak.py --steps 5000       # a short version
     .venv/bin/python benchmarks/soak.py --only two_uav --beamformers exact,mrt
+    .venv/bin/python benchmarks/soak.py --batch 64 --steps 200000   # the batched filter of the vector env
 """
 
 from __future__ import annotations
@@ -43,6 +44,7 @@ from marl_isac.beamforming import BEAMFORMER_KINDS, make_beamformer
 from marl_isac.config import ENVS_DIR, load_scenario
 from marl_isac.envs.safety import SEPARATION_TOL_M
 from marl_isac.envs.uav_isac import UavIsacEnv
+from marl_isac.envs.vector import VectorUavIsacEnv
 from marl_isac.status import SafetyStatus
 
 #: share of a beamformer's steps that ``sdr`` gets (one SDR slot costs tens of milliseconds)
@@ -190,6 +192,68 @@ def soak_pair(env: UavIsacEnv, row: SoakRow, steps: int, seed: int) -> SoakRow:
     return row
 
 
+@dataclass(frozen=True)
+class CopyView:
+    """What the policies read of one copy of a vector env (the attributes of :class:`UavIsacEnv` they use)."""
+
+    positions: np.ndarray  # (K, 3) m
+    n_uavs: int
+    scenario: object
+    goal: np.ndarray  # (K, 3) m
+
+
+def soak_vector(env: VectorUavIsacEnv, row: SoakRow, steps: int, seed: int) -> SoakRow:
+    """:func:`soak_pair` for the B copies of a vector env (``steps`` env-steps in all, whole batched slots): copy i
+    follows policy ``(episode + i) mod 7``; the same checks per copy, the statuses counted per copy."""
+    s = env.scenario
+    b = env.num_envs
+    rng = np.random.default_rng(seed)
+    names = list(POLICIES)
+    lo = np.array([s.area_x_m[0], s.area_y_m[0]])
+    hi = np.array([s.area_x_m[1], s.area_y_m[1]])
+    dim = env.action_space(env.uav_agents[0]).shape[0]
+    t0 = time.perf_counter()
+    done = 0
+    episode = row.episodes
+    while done < steps:
+        policies = [POLICIES[names[(episode + i) % len(names)]] for i in range(b)]
+        obs, infos = env.reset(seed=seed + episode)
+        row.nonfinite += _count_nonfinite(obs) + _count_nonfinite(infos)
+        prev = env.current.pos[..., :2].copy()
+        while not env.done and done < steps:
+            pos = env.current.pos
+            move = np.stack([pol(CopyView(pos[i], env.n_uavs, s, env.goal), rng) for i, pol in enumerate(policies)])
+            acts = {}
+            for k, agent in enumerate(env.uav_agents):
+                a = np.empty((b, dim))
+                a[:, :2] = move[:, k]
+                if dim == 3:
+                    a[:, 2] = rng.uniform(-1.0, 1.0, b)
+                acts[agent] = a
+            acts["bs_0"] = rng.uniform(0.0, 1.0, (b, 1))
+            obs, rewards, _, _, infos = env.step(acts)
+            done += b
+            row.steps += b
+            row.nonfinite += _count_nonfinite(obs) + _count_nonfinite(rewards) + _count_nonfinite(infos)
+            cur = env.current.pos[..., :2]
+            step = cur - prev
+            speed = np.abs(step).max(axis=-1) if s.speed_norm == "axis" else np.hypot(step[..., 0], step[..., 1])
+            row.speed_excess = max(row.speed_excess, float(speed.max()) / s.dt_s - s.v_max_mps)
+            row.area_excess = max(row.area_excess, float(np.max(lo - cur)), float(np.max(cur - hi)))
+            if env.n_uavs > 1:
+                row.min_sep = min(row.min_sep, *(_pair_distance_along(prev[i], cur[i]) for i in range(b)))
+            for code, count in zip(*np.unique(env.current.safety, return_counts=True), strict=True):
+                status = SafetyStatus(int(code)).name.lower()
+                row.statuses[status] = row.statuses.get(status, 0) + int(count)
+            prev = cur.copy()
+        if env.done:
+            row.episodes += b
+            row.arrival_error = max(row.arrival_error, float(np.abs(env.current.pos - env.goal).max()))
+        episode += 1
+    row.wall_s += time.perf_counter() - t0
+    return row
+
+
 def supported(scenario: Path, kind: str) -> UavIsacEnv | None:
     """The env of ``scenario`` with beamformer ``kind``, or ``None`` if the beamformer does not apply to it."""
     bf = make_beamformer(kind)
@@ -204,9 +268,10 @@ def supported(scenario: Path, kind: str) -> UavIsacEnv | None:
 
 def soak(total_steps: int, *, seed: int = 0, scenarios: Iterable[Path] | None = None,
          beamformers: Sequence[str] = BEAMFORMER_KINDS, sdr_share: float = SDR_SHARE,
-         report: Callable[[SoakRow], None] | None = None) -> list[SoakRow]:
+         report: Callable[[SoakRow], None] | None = None, batch: int = 1) -> list[SoakRow]:
     """Run the soak; ``total_steps`` is split evenly over the supported pairs (``sdr`` gets ``sdr_share`` of a
-    share, at least one step). Returns one :class:`SoakRow` per pair; ``report`` is called as each finishes."""
+    share, at least one step). Returns one :class:`SoakRow` per pair; ``report`` is called as each finishes.
+    ``batch`` > 1 steps a :class:`VectorUavIsacEnv` of that many copies instead of one env (:func:`soak_vector`)."""
     paths = sorted(ENVS_DIR.glob("*.toml")) if scenarios is None else [Path(p) for p in scenarios]
     pairs = [(p, kind, env) for p in paths for kind in beamformers if (env := supported(p, kind)) is not None]
     weights = [sdr_share if kind == "sdr" else 1.0 for _, kind, _ in pairs]
@@ -216,7 +281,11 @@ def soak(total_steps: int, *, seed: int = 0, scenarios: Iterable[Path] | None = 
         warnings.simplefilter("ignore", UserWarning)  # cvxpy's "solution may be inaccurate" on some SDR slots
         for n, ((path, kind, env), w) in enumerate(zip(pairs, weights, strict=True)):
             row = SoakRow(path.stem, kind, env.scenario.min_separation_m, env.scenario.v_max_mps)
-            soak_pair(env, row, max(1, round(unit * w)), seed=seed + 1000 * n)
+            if batch > 1:
+                soak_vector(VectorUavIsacEnv(env.scenario, batch, beamformer=kind), row, max(1, round(unit * w)),
+                            seed=seed + 1000 * n)
+            else:
+                soak_pair(env, row, max(1, round(unit * w)), seed=seed + 1000 * n)
             rows.append(row)
             if report is not None:
                 report(row)
@@ -246,9 +315,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--beamformers", default=",".join(BEAMFORMER_KINDS),
                         help=f"comma-separated subset of {','.join(BEAMFORMER_KINDS)}")
     parser.add_argument("--sdr-share", type=float, default=SDR_SHARE, help="share of a row's steps for sdr")
+    parser.add_argument("--batch", type=int, default=1,
+                        help="step B copies of a VectorUavIsacEnv (the batched safety filter) instead of one env")
     args = parser.parse_args(argv)
     if args.steps < 1:
         parser.error(f"--steps = {args.steps}: must be >= 1")
+    if args.batch < 1:
+        parser.error(f"--batch = {args.batch}: must be >= 1")
     kinds = [k for k in args.beamformers.split(",") if k]
     bad = [k for k in kinds if k not in BEAMFORMER_KINDS]
     if bad:
@@ -258,7 +331,7 @@ def main(argv: list[str] | None = None) -> int:
     print("-" * len(HEADER), flush=True)
     t0 = time.perf_counter()
     rows = soak(args.steps, seed=args.seed, scenarios=paths, beamformers=kinds, sdr_share=args.sdr_share,
-                report=lambda r: print(format_row(r), flush=True))
+                report=lambda r: print(format_row(r), flush=True), batch=args.batch)
     total = sum(r.steps for r in rows)
     failed = [f"{r.scenario}/{r.beamformer}" for r in rows if r.violations]
     print("-" * len(HEADER))

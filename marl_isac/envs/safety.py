@@ -168,7 +168,6 @@ class SafetyResult:
     position: np.ndarray
 
 
-
 @dataclass(frozen=True)
 class BatchSafetyResult:
     """The outcome of one projection of B copies (:func:`project_copies`): the fields of :class:`SafetyResult`
@@ -183,6 +182,7 @@ class BatchSafetyResult:
     correction: np.ndarray
     status: np.ndarray
     position: np.ndarray
+
 
 class _Plan(NamedTuple):
     """Positions of all UAVs at the knots of the remaining horizon.
@@ -452,7 +452,6 @@ class SafetyFilter:
         self._area_hi = np.broadcast_to(area_hi, (k, 2)).copy()
         self._step = v_max * dt  # the largest move per slot (axis) / the polygon's circumradius (euclidean)
         pairs = [(i, j) for i in range(k) for j in range(i + 1, k)]
-        self._pair_list = pairs
         self._pi = np.array([i for i, _ in pairs], dtype=np.intp)
         self._pj = np.array([j for _, j in pairs], dtype=np.intp)
         self._coupled = k > 1 and min_separation > 0.0
@@ -694,7 +693,7 @@ class SafetyFilter:
 
     def _current_plans(self, copies: list[SafetyFilter], p: np.ndarray, n: int) -> list[_Plan]:
         """Every copy's plan from ``p[i]`` with ``n`` moves left: the kept one where it stands exactly there (one
-        batched comparison), else :meth:`_current_plan` of that copy."""
+        batched comparison), else :meth:`_current_plan` (a fresh plan from the shared cache of ``self``)."""
         plans = [f._plan for f in copies]
         same = np.zeros(len(copies), dtype=bool)
         if all(pl is not None and pl.togo[0] == n for pl in plans):
