@@ -230,8 +230,6 @@ class VectorUavIsacEnv:
         self._rho_fixed = None if self._fixed_rho is None else np.full(b, self._fixed_rho)  # (read-only, shared)
         if self._rho_fixed is not None:
             self._rho_fixed.setflags(write=False)
-        self._no_violation = np.zeros((b, k), dtype=bool)  # no UAV broke a CU's SINR (read-only, shared)
-        self._no_violation.setflags(write=False)
 
     # ------------------------------------------------------------------------------------------------ spaces
     def observation_space(self, agent: str) -> gymnasium.spaces.Box:
