@@ -217,7 +217,7 @@ class UavIsacEnv(ParallelEnv):
         """Start an episode at q_I; the first slot (position q[1]) is evaluated with fresh fading."""
         if seed is not None:
             self._np_random_seed = int(seed)
-        obs, infos = self.vector.reset(seed=None if seed is None else [int(seed)])
+        obs, _ = self.vector.reset(seed=None if seed is None else [int(seed)])
         self.agents = list(self.possible_agents)
         self._outcome = None
         return _first_obs(obs), _first_infos(*self.vector.info_parts(), self.uav_agents)
