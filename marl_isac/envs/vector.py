@@ -37,10 +37,11 @@ from marl_isac.agents.policy import AgentContext
 from marl_isac.beamforming import make_beamformer
 from marl_isac.beamforming.base import Beamformer, aggregate, interference, per_slot
 from marl_isac.config import Scenario, check_beamformer, load_scenario
-from marl_isac.envs.safety import SafetyFilter
+from marl_isac.envs.safety import SafetyFilter, project_copies
 from marl_isac.errors import ActionError, ConfigError
+from marl_isac.physics.linalg import vsum
 from marl_isac.scene import Scene, SlotOutcome
-from marl_isac.status import Feasibility, SafetyStatus, safety_code
+from marl_isac.status import Feasibility, SafetyStatus
 
 #: log-CRB observations are log(CRB / CRB_bs_only) times this factor, so that a 10 % CRB change is about 1.
 CRB_OBS_SCALE = 10.0
@@ -83,26 +84,36 @@ def check_action_names(actions: Any, agents: Sequence[str]) -> None:
                           f"{' ...' if len(extra) > 8 else ''}: the live agents are {', '.join(agents)}")
 
 
-def check_action(agent: str, actions: Mapping[str, Any], space: gymnasium.spaces.Box, batch: tuple[int, ...]
-                 ) -> np.ndarray:
-    """``actions[agent]`` as a finite float64 array of shape ``batch + space.shape``, else one clear ActionError."""
+def check_action(agent: str, actions: Mapping[str, Any], space: gymnasium.spaces.Box, batch: tuple[int, ...],
+                 out: np.ndarray | None = None) -> np.ndarray:
+    """``actions[agent]`` as a finite float64 array of shape ``batch + space.shape``, else one clear ActionError.
+
+    ``out``: where to write it (a float64 array of that shape; a new one when None). An ndarray of the right shape
+    and a numeric dtype is written straight away (the common case); anything else goes through ``np.asarray``.
+    """
     if agent not in actions:
         raise ActionError(f"actions[{agent!r}] is missing: step() needs an action for every live agent")
     raw = actions[agent]
     shape = (*batch, *space.shape)
-    allowed = f"must be an array of shape {shape} of finite numbers (used in [{space.low[0]:g}, {space.high[0]:g}])"
-    try:
-        a = np.asarray(raw)
-    except Exception:  # noqa: BLE001 - anything that is not array-like (ragged lists, failing __array__)
-        raise ActionError(f"actions[{agent!r}] = {_short(raw)}: {allowed}") from None
-    if a.dtype.kind not in "fiu":
-        raise ActionError(f"actions[{agent!r}] = {_short(raw)} (dtype {a.dtype}): {allowed}")
-    if a.shape != shape:
-        raise ActionError(f"actions[{agent!r}] = {_short(raw)} (shape {a.shape}): {allowed}")
-    a = a.astype(float)
-    if not np.isfinite(a).all():
-        raise ActionError(f"actions[{agent!r}] = {_short(a.tolist())}: must be finite (no NaN or inf)")
-    return a
+    if out is None:
+        out = np.empty(shape)
+    if type(raw) is np.ndarray and raw.shape == shape and raw.dtype.kind in "fiu":
+        out[...] = raw
+    else:
+        allowed = (f"must be an array of shape {shape} of finite numbers (used in [{space.low[0]:g}, "
+                   f"{space.high[0]:g}])")
+        try:
+            a = np.asarray(raw)
+        except Exception:  # noqa: BLE001 - anything that is not array-like (ragged lists, failing __array__)
+            raise ActionError(f"actions[{agent!r}] = {_short(raw)}: {allowed}") from None
+        if a.dtype.kind not in "fiu":
+            raise ActionError(f"actions[{agent!r}] = {_short(raw)} (dtype {a.dtype}): {allowed}")
+        if a.shape != shape:
+            raise ActionError(f"actions[{agent!r}] = {_short(raw)} (shape {a.shape}): {allowed}")
+        out[...] = a
+    if not np.isfinite(out).all():
+        raise ActionError(f"actions[{agent!r}] = {_short(out.tolist())}: must be finite (no NaN or inf)")
+    return out
 
 
 def copy_seeds(seed: int, n: int) -> list[int]:
@@ -119,14 +130,15 @@ def resolve_scenario(scenario: Scenario | str | Path, overrides: Mapping[str, An
     return load_scenario(scenario, overrides)
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class BatchState:
     """What the copies hold between slots (all arrays B first); replaced, never mutated, once per slot."""
 
     t: int  # slots done (0 after reset); the same in every copy
     pos: np.ndarray  # (B, K, 3) m
     dist: np.ndarray  # (B, K) distance to the goal, m
-    log_crb: np.ndarray  # (B,) log of the slot's mean CRB
+    objective: np.ndarray  # (B,) the slot's CRB objective (beamformer.objective over the targets), rad^2
+    log_crb: np.ndarray  # (B,) its log
     sinr_db: np.ndarray  # (B, C)
     min_sep: np.ndarray  # (B,) closest UAV pair (horizontal), m; NO_PAIR_SEPARATION for K = 1
     rho: np.ndarray | None  # (B,) BS beam parameter in effect, None for "isac"
@@ -221,6 +233,13 @@ class VectorUavIsacEnv:
         self._state: BatchState | None = None
         self._fading = np.empty((b, 0, s.n_cus, self.scene.n_bs), dtype=complex)  # drawn blocks (B, n, C, M)
         self._fading_next = 0
+        self._no_violation = np.zeros((b, k), dtype=bool)  # no UAV broke a CU's SINR (read-only, shared)
+        self._no_violation.setflags(write=False)
+        self._no_pair = np.full(b, NO_PAIR_SEPARATION)  # min_separation_m for K = 1 (read-only, shared)
+        self._no_pair.setflags(write=False)
+        self._rho_fixed = None if self._fixed_rho is None else np.full(b, self._fixed_rho)  # (read-only, shared)
+        if self._rho_fixed is not None:
+            self._rho_fixed.setflags(write=False)
 
     # ------------------------------------------------------------------------------------------------ spaces
     def observation_space(self, agent: str) -> gymnasium.spaces.Box:
@@ -307,9 +326,10 @@ class VectorUavIsacEnv:
         pos = np.broadcast_to(self.start, (b, self.n_uavs, 3)).copy()
         out = self._evaluate(pos, None, None)
         zeros = np.zeros((b, self.n_uavs))
-        self._state = self._derive(0, pos, out, None, zeros, np.full(b, int(SafetyStatus.OK)), zeros.astype(bool))
+        self._state = st = self._derive(0, pos, out, None, zeros, np.full(b, int(SafetyStatus.OK)),
+                                        self._no_violation)
         self._path[0] = pos
-        self._crb_buf[:, 0] = self._objective(out)
+        self._crb_buf[:, 0] = st.objective
         return self._observations(), self._infos()
 
     def step(self, actions: Mapping[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
@@ -331,7 +351,9 @@ class VectorUavIsacEnv:
         """The UAV actions (*batch, K, action_dim) and the BS action (*batch, 1) (None when not given and not used)
         of ``actions``, validated: one :class:`ActionError` naming the agent, the value and the allowed shape."""
         check_action_names(actions, self.possible_agents)
-        uav = np.stack([check_action(a, actions, self.action_spaces[a], batch) for a in self.uav_agents], axis=-2)
+        uav = np.empty((*batch, self.n_uavs, self.action_spaces[self.uav_agents[0]].shape[0]))
+        for i, a in enumerate(self.uav_agents):
+            check_action(a, actions, self.action_spaces[a], batch, uav[..., i, :])
         bs = None
         if "bs_0" in actions or self.scenario.bs.beam == "param":
             bs = check_action("bs_0", actions, self.action_spaces["bs_0"], batch)
@@ -339,26 +361,31 @@ class VectorUavIsacEnv:
 
     def advance(self, uav: np.ndarray, bs_action: np.ndarray | None) -> tuple[dict, dict, dict, dict, dict]:
         """:meth:`step` with validated actions: ``uav`` (B, K, action_dim), ``bs_action`` (B, 1) or None."""
+        rewards = self.move(uav, bs_action)
+        b = self.num_envs
+        terminations = {a: np.zeros(b, dtype=bool) for a in self.possible_agents}
+        truncations = {a: np.full(b, self.done) for a in self.possible_agents}
+        return self._observations(), rewards, terminations, truncations, self._infos()
+
+    def move(self, uav: np.ndarray, bs_action: np.ndarray | None) -> dict[str, np.ndarray]:
+        """The slot of :meth:`advance` without its outputs: safety filter, move, physics, the new :attr:`current`
+        state; returns the rewards ``{agent: (B,)}`` (observations and infos then come from the state)."""
         prev = self.current
-        b, k = self.num_envs, self.n_uavs
-        velocity = np.clip(uav[..., :2], -1.0, 1.0) * self.v_max
-        power = (np.clip(uav[..., 2], -1.0, 1.0) + 1.0) / 2.0 * self.scene.p_max if self.agent_power else None
+        # np.minimum(np.maximum(.)) is np.clip without its argument handling (the same numbers)
+        velocity = np.minimum(np.maximum(uav[..., :2], -1.0), 1.0) * self.v_max
+        power = None
+        if self.agent_power:
+            power = (np.minimum(np.maximum(uav[..., 2], -1.0), 1.0) + 1.0) / 2.0 * self.scene.p_max
         rho = None
         if bs_action is not None and self.scenario.bs.beam == "param":
-            rho = np.clip(bs_action[:, 0], 0.0, 1.0)
+            rho = np.minimum(np.maximum(bs_action[:, 0], 0.0), 1.0)
         steps_left = self.n_slots - prev.t
         pos = prev.pos.copy()
-        if self.safety[0].batched:  # one closed form for every copy (the per-UAV box, no coupling)
-            pos[..., :2], _, correction = self.safety[0].project_batch(pos[..., :2], velocity, steps_left)
-            safety = np.full(b, int(SafetyStatus.OK))
-        else:
-            correction = np.empty((b, k))
-            safety = np.empty(b, dtype=np.int64)
-            for i, f in enumerate(self.safety):  # separation couples the UAVs: each copy keeps its own plan
-                res = f.project(pos[i, :, :2], velocity[i], steps_left)
-                pos[i, :, :2] = res.position  # p + v dt inside the area; exactly q_F after the last move (7e)
-                correction[i] = res.correction
-                safety[i] = safety_code(res.status)
+        # every copy at once: the per-UAV closed form, or (separation couples the UAVs) the batched certificates
+        # with each copy's own plan and, for the few copies that need one, its plan QP
+        res = project_copies(self.safety, pos[..., :2], velocity, steps_left)
+        pos[..., :2] = res.position  # p + v dt inside the area; exactly q_F after the last move (7e)
+        correction, safety = res.correction, res.status.astype(np.int64)
         out = self._evaluate(pos, rho, power)
         t = prev.t + 1
         gamma = self.scenario.radio.sinr_threshold
@@ -366,15 +393,11 @@ class VectorUavIsacEnv:
         if self.agent_power:  # blame every UAV that sent AN a CU could not tolerate
             violated = np.any(cu_violation, axis=-1, keepdims=True) & (out.uav_power > 0)
         else:
-            violated = np.zeros((b, k), dtype=bool)
+            violated = self._no_violation
         self._state = state = self._derive(t, pos, out, rho, correction, safety, violated)
         self._path[t] = pos
-        self._crb_buf[:, t] = self._objective(out)
-        rewards = self._rewards(prev, state, cu_violation)
-        done = t >= self.n_slots
-        terminations = {a: np.zeros(b, dtype=bool) for a in self.possible_agents}
-        truncations = {a: np.full(b, done) for a in self.possible_agents}
-        return self._observations(), rewards, terminations, truncations, self._infos()
+        self._crb_buf[:, t] = state.objective
+        return self._rewards(prev, state, cu_violation)
 
     # ------------------------------------------------------------------------------------------------ physics
     def _beamform(self, pos: np.ndarray, scatter: np.ndarray, bf: Beamformer, power: np.ndarray | None,
@@ -423,12 +446,15 @@ class VectorUavIsacEnv:
     def _objective(self, out: SlotOutcome) -> np.ndarray:
         """The slot's CRB objective (B,): ``beamformer.objective`` ("mean" | "max" | "sum") over the targets' CRBs,
         the per-slot term of (7a) that rewards, observations and ``crb_time_avg`` use (identical for one target)."""
-        return np.asarray(aggregate(out.crb, self.scenario.beamformer.objective), dtype=float)
+        kind = self.scenario.beamformer.objective
+        if kind == "mean":  # the slot's own mean (aggregate's numbers, computed once for the infos too)
+            return np.asarray(out.crb_mean, dtype=float)
+        return np.asarray(aggregate(out.crb, kind), dtype=float)
 
     def _derive(self, t: int, pos: np.ndarray, out: SlotOutcome, rho: np.ndarray | None, correction: np.ndarray,
                 safety: np.ndarray, violated: np.ndarray) -> BatchState:
         """Per-slot quantities shared by rewards, observations and infos, computed once per slot."""
-        b, k = self.num_envs, self.n_uavs
+        k = self.n_uavs
         delta = pos[..., :2] - self.goal[:, :2]
         dist = np.sqrt(delta[..., 0] * delta[..., 0] + delta[..., 1] * delta[..., 1])  # sqrt(dx^2 + dy^2)
         if k > 1:
@@ -436,11 +462,12 @@ class VectorUavIsacEnv:
             sep = pos[:, i, :2] - pos[:, j, :2]
             min_sep = np.min(np.hypot(sep[..., 0], sep[..., 1]), axis=-1)
         else:
-            min_sep = np.full(b, NO_PAIR_SEPARATION)
+            min_sep = self._no_pair
         if rho is None and self._fixed_rho is not None:
-            rho = np.full(b, self._fixed_rho)
+            rho = self._rho_fixed
+        objective = self._objective(out)
         return BatchState(
-            t=t, pos=pos, dist=dist, log_crb=np.log(self._objective(out)),
+            t=t, pos=pos, dist=dist, objective=objective, log_crb=np.log(objective),
             sinr_db=10.0 * np.log10(np.maximum(out.sinr, 1e-30)), min_sep=min_sep, rho=rho,
             correction=correction, safety=safety, violated=violated, outcome=out,
         )
@@ -454,12 +481,13 @@ class VectorUavIsacEnv:
         uav_r = cfg.iota_d * (prev.dist - st.dist) + r_s[:, None] + r_c[:, None] + cfg.time_penalty  # (B, K)
         if st.t >= self.n_slots:
             uav_r = uav_r + cfg.terminal_reward * (st.dist <= cfg.terminal_tolerance_m)
-        uav_r = uav_r - cfg.sinr_violation_penalty * st.violated
+        if st.violated.any():
+            uav_r = uav_r - cfg.sinr_violation_penalty * st.violated
         if cfg.team_reward:
             uav_r = np.broadcast_to(np.mean(uav_r, axis=-1, keepdims=True), uav_r.shape)
         rewards = {a: uav_r[:, i].copy() for i, a in enumerate(self.uav_agents)}
         rewards["bs_0"] = (-(st.log_crb - self._log_crb_ref) * CRB_OBS_SCALE
-                           - cfg.sinr_violation_penalty * np.sum(cu_violation, axis=-1))
+                           - cfg.sinr_violation_penalty * cu_violation.sum(axis=-1))
         return rewards
 
     def _observations(self) -> dict[str, np.ndarray]:
@@ -494,6 +522,13 @@ class VectorUavIsacEnv:
 
     def _infos(self) -> dict[str, dict[str, np.ndarray]]:
         """Numbers only, the same keys on every slot, B first (see :class:`~marl_isac.envs.uav_isac.UavIsacEnv`)."""
+        shared, per_uav = self.info_parts()
+        infos = {agent: {**shared, **own} for agent, own in zip(self.uav_agents, per_uav, strict=True)}
+        infos["bs_0"] = dict(shared)
+        return infos
+
+    def info_parts(self) -> tuple[dict[str, np.ndarray], list[dict[str, np.ndarray]]]:
+        """The infos of :meth:`step` in two parts: the keys every agent gets, and each UAV's own keys (B first)."""
         st = self.current
         out = st.outcome
         b = self.num_envs
@@ -502,7 +537,7 @@ class VectorUavIsacEnv:
             "slot": np.full(b, st.t),
             "crb": out.crb.copy(),
             "crb_mean": np.asarray(out.crb_mean, dtype=float).copy(),
-            "crb_time_avg": np.mean(self._crb_buf[:, : st.t + 1], axis=1),  # running (7a)
+            "crb_time_avg": vsum(self._crb_buf[:, : st.t + 1]) / (st.t + 1),  # running (7a); np.mean's numbers
             "sinr_db": st.sinr_db,
             "uav_power_w": out.uav_power.copy(),
             "feasibility": np.where(feasible, int(Feasibility.FEASIBLE), int(Feasibility.INFEASIBLE)),
@@ -510,19 +545,15 @@ class VectorUavIsacEnv:
         }
         if st.rho is not None:
             shared["rho"] = np.asarray(st.rho, dtype=float)
-        infos: dict[str, dict[str, np.ndarray]] = {}
-        for i, agent in enumerate(self.uav_agents):
-            infos[agent] = {
-                **shared,
-                "position_m": st.pos[:, i].copy(),
-                "power_w": out.uav_power[:, i].copy(),
-                "beamformer_status": out.status[:, i].astype(np.int64),
-                "safety_correction": st.correction[:, i].copy(),
-                "safety_status": st.safety.copy(),
-                "sinr_violation": st.violated[:, i].copy(),
-            }
-        infos["bs_0"] = dict(shared)
-        return infos
+        per_uav = [{
+            "position_m": st.pos[:, i].copy(),
+            "power_w": out.uav_power[:, i].copy(),
+            "beamformer_status": out.status[:, i].astype(np.int64),
+            "safety_correction": st.correction[:, i].copy(),
+            "safety_status": st.safety.copy(),
+            "sinr_violation": st.violated[:, i].copy(),
+        } for i in range(self.n_uavs)]
+        return shared, per_uav
 
     def state(self) -> np.ndarray:
         """The centralised state of every copy, (B, 2K + T + C + 2) float32 (layout: ``state_space``), for
