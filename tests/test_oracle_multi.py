@@ -288,3 +288,24 @@ def test_cli_oracle_for_two_uavs(capsys: pytest.CaptureFixture[str]) -> None:
     assert out["sweeps"] == len(out["history"]) - 1 and np.all(np.diff(out["history"]) <= 0)
     assert out["crb_time_avg_expected"] == out["history"][-1]
     assert 0.5 < out["crb_time_avg"] / out["crb_time_avg_expected"] < 1.5  # flown through the env (2 episodes)
+
+
+def test_random_phases_enter_the_expectation_as_the_env_draws_them() -> None:
+    """Two targets with random reflection phases: each fading sample carries its own psi (S, T), and the oracle's
+    expectation equals the mean of Scene.slot over those (sample, phase) pairs one by one; one target draws none."""
+    from marl_isac.agents.oracle import _phases
+
+    s = load_scenario("two_uav_two_target")
+    assert s.radio.reflection_phase == "random"
+    scene = Scene(s)
+    scatter, phase = _fading(scene, 4, 3), _phases(scene, 4, 3)
+    assert phase is not None and phase.shape == (4, 2)
+    assert np.all((phase >= 0.0) & (phase < 2 * np.pi)) and np.ptp(phase) > 0.1
+    bf = make_beamformer("mrt")
+    pos = np.array([[[20.0, 10.0, 30.0], [30.0, 12.0, 30.0]], [[25.0, 20.0, 30.0], [35.0, 25.0, 30.0]]])
+    got = slot_objective(scene, bf, pos, scatter, "mean", phase=phase)
+    want = [np.mean([scene.slot(p, scatter[i], bf, phase=phase[i]).crb.mean() for i in range(4)]) for p in pos]
+    np.testing.assert_allclose(got, want, rtol=1e-12)
+    blind = slot_objective(scene, bf, pos, scatter, "mean")
+    assert np.max(np.abs(got / blind - 1.0)) > 1e-6  # the phases matter for two targets
+    assert _phases(Scene(load_scenario("paper")), 4, 3) is None

@@ -95,6 +95,14 @@ def _fading(scene: Scene, n_fading: int, seed: int) -> np.ndarray:
     return rician_scatter(np.random.default_rng(seed), (n_fading, len(scene.cu_pos), scene.n_bs))
 
 
+def _phases(scene: Scene, n_fading: int, seed: int) -> np.ndarray | None:
+    """The targets' scattering phases psi (S, T) rad paired with the fading samples, for ``radio.reflection_phase =
+    "random"`` with T >= 2 (drawn like the env's, i.i.d. U[0, 2 pi), from a stream of their own,
+    ``np.random.default_rng([seed, 1])``, so the fading samples stay the same); None when the scenario needs none."""
+    drawn = scene.draw_phase_slots([np.random.default_rng([seed, 1])], n_fading)
+    return None if drawn is None else drawn[0]
+
+
 def _positions(scenario: Scenario, xy: np.ndarray) -> np.ndarray:
     """Horizontal points (..., 2) -> flat 3-D UAV positions (P, 1, 3) (K = 1) at the altitude of uav[0]."""
     xy = np.asarray(xy, dtype=float).reshape(-1, 2)
@@ -108,13 +116,16 @@ def slot_objective(
     scatter: np.ndarray,
     objective: str = "mean",
     average: bool = True,
+    phase: np.ndarray | None = None,
 ) -> np.ndarray:
     """The slot's CRB objective (rad^2) at P joint placements of the K UAVs for each of S common fading samples.
 
     positions (P, K, 3) in m; scatter (S, C, M) fading samples G_2^H; ``objective`` "mean" | "max" | "sum" over the
-    targets' CRBs (eq. (6) for one target, the FIM (21) otherwise). Each (placement, sample) pair is one slot of the
-    batched :meth:`~marl_isac.scene.Scene.slot` (the env's path) with ``beamformer`` serving all UAVs (an
-    agent-powered one at full power P_um). Returns (P, S), or the mean over the samples (P,) when ``average``.
+    targets' CRBs (eq. (6) for one target, the FIM (21) otherwise); ``phase`` (S, T) rad the targets' scattering
+    phases paired with the samples (``radio.reflection_phase = "random"``, from :func:`_phases`; None: none drawn).
+    Each (placement, sample) pair is one slot of the batched :meth:`~marl_isac.scene.Scene.slot` (the env's path)
+    with ``beamformer`` serving all UAVs (an agent-powered one at full power P_um). Returns (P, S), or the mean over
+    the samples (P,) when ``average``.
 
     Chunked over placements (at most :data:`CHUNK_ENTRIES` complex (placement, sample, antenna) entries per call,
     times K in the per-UAV arrays). The ``exact`` beamformer broadcasts the placements (P, 1, K, 3) against the
@@ -132,12 +143,13 @@ def slot_objective(
         x = positions[lo:lo + chunk]
         n = len(x)
         if broadcast:
-            crb = scene.slot(x[:, None], scatter, beamformer, power).crb  # (n, S, T)
+            crb = scene.slot(x[:, None], scatter, beamformer, power, phase=phase).crb  # (n, S, T)
         else:
             flat = np.broadcast_to(x[:, None], (n, n_s, k, 3)).reshape(n * n_s, k, 3)
             fading = np.broadcast_to(scatter, (n, *scatter.shape)).reshape(n * n_s, *scatter.shape[1:])
             pw = None if power is None else np.broadcast_to(scene.p_max, (n * n_s, k))
-            crb = scene.slot(flat, fading, beamformer, pw).crb.reshape(n, n_s, -1)
+            ph = None if phase is None else np.broadcast_to(phase, (n, *phase.shape)).reshape(n * n_s, -1)
+            crb = scene.slot(flat, fading, beamformer, pw, phase=ph).crb.reshape(n, n_s, -1)
         value = aggregate(crb, objective)
         out[lo:lo + chunk] = value.mean(axis=1) if average else value
     return out

@@ -11,7 +11,9 @@ where f is the scenario's ``[beamformer] objective`` ("mean" | "max" | "sum" ove
 one target and the FIM (21) otherwise) with the beams of the beamformer serving all UAVs jointly in that slot. The
 fading is i.i.d. over slots, so the expectation of a slot depends only on the K positions of that slot; it is a
 Monte Carlo mean over ``n_fading`` samples of the Rician scatter G_2 drawn from ``np.random.default_rng(seed)``,
-the SAME samples at every slot and every placement (common random numbers, as the single-UAV oracle).
+the SAME samples at every slot and every placement (common random numbers, as the single-UAV oracle); with
+``radio.reflection_phase = "random"`` and T >= 2 each sample carries the targets' scattering phases too, drawn as
+the env draws them (from a stream of their own, so the fading samples do not change).
 
 Method (Gauss-Seidel best response): UAV k's path is replaced by its optimum given the other UAVs' current paths,
 for k = 0, ..., K-1 (a sweep), sweep after sweep until a sweep changes no path (a fixed point) or ``max_sweeps``.
@@ -54,7 +56,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from marl_isac.agents.oracle import Lattice, _fading, reachable_cells, slot_objective, solve_dp, uav_lattice
+from marl_isac.agents.oracle import Lattice, _fading, _phases, reachable_cells, slot_objective, solve_dp, uav_lattice
 from marl_isac.agents.scripted import FollowPath
 from marl_isac.beamforming.base import Beamformer
 from marl_isac.beamforming.exact import ExactBeamformer
@@ -130,6 +132,8 @@ class _Problem:
     objective: str
     lattices: list[Lattice]
     seed: int = 0
+    #: the targets' scattering phases (S, T) paired with the fading samples (None: the scenario draws none)
+    phase: np.ndarray | None = None
     altitude: np.ndarray = field(init=False)
     #: memoised cost maps: (uav, others' positions as bytes) -> (nx, ny) expected objective, NaN = not evaluated
     cache: dict[tuple[int, bytes], np.ndarray] = field(init=False, default_factory=dict)
@@ -152,7 +156,7 @@ class _Problem:
         reseeded first, so that an evaluation depends only on its input)."""
         if self.beamformer.stateful:
             self.beamformer.reset(self.seed)
-        return slot_objective(self.scene, self.beamformer, pos, self.scatter, self.objective)
+        return slot_objective(self.scene, self.beamformer, pos, self.scatter, self.objective, phase=self.phase)
 
 
 def default_beamformer(scenario: Scenario) -> str:
@@ -177,7 +181,7 @@ def _problem(scenario: Scenario, spacing: float | None, n_fading: int, seed: int
     scene = Scene(scenario)
     lattices = [] if spacing is None else [uav_lattice(scenario, spacing, k) for k in range(scenario.n_uavs)]
     return _Problem(scenario, scene, _fading(scene, n_fading, seed), bf, scenario.beamformer.objective, lattices,
-                    seed)
+                    seed, _phases(scene, n_fading, seed))
 
 
 # ---------------------------------------------------------------------------------------------- separation
