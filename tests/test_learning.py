@@ -4,13 +4,18 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
+
 from marl_isac.agents.scripted import FixedBeam, StraightLine
 from marl_isac.config import load_scenario
 from marl_isac.envs.uav_isac import UavIsacEnv
 from marl_isac.evaluate import evaluate
-from marl_isac.train import Trainer, make_envs
+from marl_isac.train import EVAL_SEED_BASE, Trainer, make_envs
 
 EVAL_SEED = 12_345
+#: The K > 1 observations (time left, the other UAVs' relative positions); explicit so the test reads the same
+#: whether or not they are on by default.
+K_GT_1_OBSERVATIONS = {"observation.time_left": True, "observation.other_uavs": True}
 
 
 def test_sac_beats_the_straight_line_on_the_paper_scenario(tmp_path: Path) -> None:
@@ -30,3 +35,24 @@ def test_sac_beats_the_straight_line_on_the_paper_scenario(tmp_path: Path) -> No
     assert learned["crb_time_avg"] < 0.99 * straight["crb_time_avg"], (learned, straight)
     assert learned["final_position"] == [[25.0, 50.0, 30.0]]
     assert learned["sinr_violations"] == 0
+
+
+@pytest.mark.slow
+def test_shared_sac_beats_two_straight_lines_on_two_uav() -> None:
+    """Shared SAC (agents/sac.toml, one policy for both UAVs) on two_uav, 60 episodes at seed 0 (about 2 minutes on a
+    quiet machine; docs/study.md has the 3-seed table against the best-response DP): the two learned paths must
+    beat the two straight lines by more than 1 % on the trainer's evaluation seeds (straight lines are ~4 % above the
+    best-response DP there, so this fails for a policy that only learned to fly to q_F)."""
+    two = load_scenario("two_uav", K_GT_1_OBSERVATIONS)
+    trainer = Trainer(make_envs([two], "exact"), {"uav": "agents/sac.toml", "bs": "bs_fixed"}, seed=0,
+                      eval_every=0, threads=1)
+    trainer.fit(60, progress=False)
+    env = UavIsacEnv(two, beamformer="exact")
+    bs = FixedBeam(two.bs.beam_param)
+    learned = evaluate(env, trainer.policies(0), episodes=10, seed=EVAL_SEED_BASE)
+    straight = evaluate(env, {"uav_0": StraightLine(), "uav_1": StraightLine(), "bs_0": bs}, episodes=10,
+                        seed=EVAL_SEED_BASE)
+    assert learned["crb_time_avg"] < 0.99 * straight["crb_time_avg"], (learned, straight)
+    assert learned["final_position"] == [[25.0, 50.0, 30.0], [35.0, 50.0, 30.0]]
+    assert learned["sinr_violations"] == 0
+    assert learned["min_separation_m"] >= two.min_separation_m - 1e-9
