@@ -13,9 +13,6 @@ from marl_isac.evaluate import evaluate
 from marl_isac.train import EVAL_SEED_BASE, Trainer, make_envs
 
 EVAL_SEED = 12_345
-#: The K > 1 observations (time left, the other UAVs' relative positions); explicit so the test reads the same
-#: whether or not they are on by default.
-K_GT_1_OBSERVATIONS = {"observation.time_left": True, "observation.other_uavs": True}
 
 
 def test_sac_beats_the_straight_line_on_the_paper_scenario(tmp_path: Path) -> None:
@@ -43,7 +40,7 @@ def test_shared_sac_beats_two_straight_lines_on_two_uav() -> None:
     quiet machine; docs/study.md has the 3-seed table against the best-response DP): the two learned paths must
     beat the two straight lines by more than 1 % on the trainer's evaluation seeds (straight lines are ~4 % above the
     best-response DP there, so this fails for a policy that only learned to fly to q_F)."""
-    two = load_scenario("two_uav", K_GT_1_OBSERVATIONS)
+    two = load_scenario("two_uav")  # K > 1 observations on ("auto"): time left, the other UAV, agent index
     trainer = Trainer(make_envs([two], "exact"), {"uav": "agents/sac.toml", "bs": "bs_fixed"}, seed=0,
                       eval_every=0, threads=1)
     trainer.fit(60, progress=False)
