@@ -9,7 +9,8 @@ Needs the optional extra: ``pip install 'marl-isac[benchmarl]'`` (BenchMARL, and
   ``"uav"`` (agents ``uav_0 ... uav_{K-1}``; plus the group ``"bs"`` with ``learn_bs``), continuous actions only,
   per-agent observations (the env's observation, docs/environment-api.md), the centralised ``state``
   (2K + T + C + 2 entries) for the critics of MASAC / MAPPO, per-agent rewards (eq. (16) plus the CRB term), done
-  = truncated after the N_u - 1 moves of an episode (nothing terminates early), ``max_steps`` = N_u - 1.
+  after the N_u - 1 moves of an episode (terminated by default, see ``horizon_terminal``; nothing ends an episode
+  early), ``max_steps`` = N_u - 1.
 * :class:`BenchmarlPolicy` / :func:`benchmarl_policies`: a trained experiment's actor as marl-isac
   :class:`~marl_isac.agents.policy.Policy` objects, so :func:`marl_isac.evaluate.evaluate` reports for it exactly
   what ``marl-isac evaluate`` reports for a marl-isac checkpoint (time-averaged CRB (7a), SINR, ...).
@@ -26,6 +27,9 @@ The BenchMARL Task config (a mapping; every key optional):
     the scripted BS's beam parameter rho in [0, 1] (default 1.0, the paper's sensing beam)
 ``learn_bs``
     ``True``: the BS is a second agent group ``"bs"`` that BenchMARL trains (useful with ``bs.beam = "param"``)
+``horizon_terminal``
+    ``True`` (default): the episode's last move is reported *terminated*, so no value is bootstrapped past q_F, as
+    marl-isac's own Trainer does; ``False``: *truncated*, as the env itself reports it
 """
 
 from __future__ import annotations
@@ -59,7 +63,7 @@ __all__ = ["BS_AGENT", "BenchmarlPolicy", "UavIsacTask", "UavIsacTaskClass", "Ua
 BS_AGENT = "bs_0"
 #: Keys of the task config and their defaults (``scenario`` defaults to the task's name).
 CONFIG_DEFAULTS: dict[str, Any] = {"scenario": None, "beamformer": None, "overrides": None, "bs_rho": 1.0,
-                                   "learn_bs": False}
+                                   "learn_bs": False, "horizon_terminal": True}
 
 
 # ---------------------------------------------------------------------------------------------------- the env
@@ -68,18 +72,22 @@ class UavTeamEnv(ParallelEnv):
 
     Observations, actions, rewards, infos, ``state()`` / ``state_space`` and episode ends are those of the wrapped
     env for the UAVs; each step the BS's action comes from ``bs_policy`` on its own observation. With
-    ``bs_policy=None`` the BS stays an agent (then this is the wrapped env unchanged).
+    ``bs_policy=None`` the BS stays an agent. With ``horizon_terminal`` the last move of an episode (the wrapped env
+    truncates every agent there) is reported as a termination instead, the convention of marl-isac's Trainer (the
+    fixed horizon is part of the task; nothing is bootstrapped past q_F).
 
     Args:
         env: the parallel env to wrap (owned: :meth:`close` closes it).
         bs_policy: the scripted BS (``act(obs, ctx, deterministic)``), or None to keep ``bs_0`` an agent.
+        horizon_terminal: report the horizon as ``terminated`` (True) or, as the env does, ``truncated`` (False).
     """
 
     metadata = UavIsacEnv.metadata
 
-    def __init__(self, env: UavIsacEnv, bs_policy: Policy | None) -> None:
+    def __init__(self, env: UavIsacEnv, bs_policy: Policy | None, horizon_terminal: bool = False) -> None:
         self.env = env
         self.bs_policy = bs_policy
+        self.horizon_terminal = horizon_terminal
         self.possible_agents = list(env.uav_agents) if bs_policy is not None else list(env.possible_agents)
         self.agents: list[str] = []
         self.state_space = env.state_space
@@ -119,7 +127,11 @@ class UavTeamEnv(ParallelEnv):
         obs, rewards, terms, truncs, infos = self.env.step(actions)
         self._bs_obs = obs[BS_AGENT]
         self.agents = [a for a in self.possible_agents if a in self.env.agents]
-        return self._keep(obs), self._keep(rewards), self._keep(terms), self._keep(truncs), self._keep(infos)
+        terms, truncs = self._keep(terms), self._keep(truncs)
+        if self.horizon_terminal:
+            terms = {a: bool(terms[a] or truncs[a]) for a in terms}
+            truncs = dict.fromkeys(truncs, False)
+        return self._keep(obs), self._keep(rewards), terms, truncs, self._keep(infos)
 
     def render(self) -> np.ndarray | None:
         """The wrapped env's rendering."""
@@ -148,8 +160,9 @@ def check_config(config: Mapping[str, Any] | None, default_scenario: str) -> dic
     rho = out["bs_rho"]
     if isinstance(rho, bool) or not isinstance(rho, (int, float)) or not 0.0 <= float(rho) <= 1.0:
         raise ConfigError(f"task config bs_rho = {rho!r}: must be a number in [0, 1]")
-    if not isinstance(out["learn_bs"], bool):
-        raise ConfigError(f"task config learn_bs = {out['learn_bs']!r}: must be true or false")
+    for key in ("learn_bs", "horizon_terminal"):
+        if not isinstance(out[key], bool):
+            raise ConfigError(f"task config {key} = {out[key]!r}: must be true or false")
     return out
 
 
@@ -157,7 +170,7 @@ def make_team_env(config: Mapping[str, Any]) -> UavTeamEnv:
     """The :class:`UavTeamEnv` of a checked task config (see :func:`check_config`)."""
     env = UavIsacEnv(config["scenario"], beamformer=config["beamformer"], overrides=config["overrides"])
     bs = None if config["learn_bs"] else FixedBeam(float(config["bs_rho"]))
-    return UavTeamEnv(env, bs)
+    return UavTeamEnv(env, bs, horizon_terminal=config["horizon_terminal"])
 
 
 def make_torchrl_env(config: Mapping[str, Any], seed: int | None, device: Any) -> PettingZooWrapper:
@@ -287,12 +300,14 @@ class UavIsacTask(Task):
 
 
 def uav_isac_task(scenario: str | Path | Scenario = "paper", *, beamformer: str | None = None,
-                  overrides: Mapping[str, Any] | None = None, bs_rho: float = 1.0,
-                  learn_bs: bool = False) -> UavIsacTaskClass:
-    """A BenchMARL task of any scenario (a name in ``envs/``, a TOML path or a :class:`Scenario`), named after it."""
+                  overrides: Mapping[str, Any] | None = None, bs_rho: float = 1.0, learn_bs: bool = False,
+                  horizon_terminal: bool = True) -> UavIsacTaskClass:
+    """A BenchMARL task of any scenario (a name in ``envs/``, a TOML path or a :class:`Scenario`), named after it;
+    the keywords are the task config's keys (module docstring)."""
     name = scenario.name if isinstance(scenario, Scenario) else Path(scenario).stem
     return UavIsacTaskClass(name.upper(), {"scenario": scenario, "beamformer": beamformer, "overrides": overrides,
-                                           "bs_rho": bs_rho, "learn_bs": learn_bs})
+                                           "bs_rho": bs_rho, "learn_bs": learn_bs,
+                                           "horizon_terminal": horizon_terminal})
 
 
 # ---------------------------------------------------------------------------------------------------- policies
