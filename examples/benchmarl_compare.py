@@ -3,8 +3,9 @@
 For every scenario (default ``paper`` and ``two_uav``) and method, one training of ``--episodes`` episodes
 (60 env steps each: the env-step budget is the same for all), then the deterministic policy is scored by
 :func:`marl_isac.evaluate.evaluate` on seeds ``--eval-seed`` ... ``--eval-seed + --eval-episodes - 1``: the
-time-averaged CRB (7a) that ``marl-isac evaluate --checkpoint RUN --episodes 10`` reports. Wall time is the
-training alone (setup included, evaluation excluded), all on ``--threads`` torch threads.
+time-averaged CRB (7a) that ``marl-isac evaluate --checkpoint RUN --episodes 10`` reports. Wall time and this
+process's CPU time are the training alone (setup included, evaluation excluded), all on ``--threads`` torch
+threads; on a shared machine the CPU time is the steadier of the two.
 
 * ``sac`` (ours): ``marl-isac train --env SCENARIO --agent uav=sac --agent bs=bs_fixed --episodes N --seed S``
   (parameter-shared over the UAVs), through the same :func:`marl_isac.train.start_run` the command calls, with
@@ -12,9 +13,10 @@ training alone (setup included, evaluation excluded), all on ``--threads`` torch
 * ``masac`` / ``mappo``: BenchMARL's algorithms on :func:`marl_isac.integrations.benchmarl.uav_isac_task` (the UAV
   group, the BS on its fixed beam rho = 1, the centralised state for the critics), actor and critics MLPs of three
   ReLU layers of 128 units (``agents/sac.toml``), lr 3e-4, gamma 0.99, policy parameters shared in the group.
-  MASAC: 10 envs x 60 steps per iteration, one gradient step per env step (600 per iteration), batch 128,
-  1000 random warm-up frames, tau 0.005, initial temperature 0.2 (ours' values). MAPPO: 600 frames per
-  iteration, 10 epochs of minibatches of 120. Everything else is BenchMARL's default.
+  MASAC: 10 envs x 60 steps per iteration (gcd(episodes, 10) envs for budgets that are not a multiple of 10, so
+  that BenchMARL collects exactly episodes * 60 frames), one gradient step per env step, batch 128, 1000 random
+  warm-up frames, tau 0.005, initial temperature 0.2 (ours' values). MAPPO: the same iterations, 10 epochs of
+  minibatches of 120 frames. Everything else is BenchMARL's default.
 * ``straight``: the straight line q_I -> q_F at constant speed, no training (the reference of Sec. IV).
 
 The beamformer is ``--beamformer`` (default ``exact``, the closed-form null-space beam) for every method, so the
@@ -28,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import tempfile
 import time
@@ -57,22 +60,24 @@ def run_straight(scenario: str, beamformer: str, args: argparse.Namespace) -> di
     """The straight line, scored on the evaluation seeds."""
     env = UavIsacEnv(scenario, beamformer=beamformer)
     policies = {a: StraightLine() for a in env.uav_agents} | {"bs_0": FixedBeam(1.0)}
-    return {"wall_s": 0.0, "env_steps": 0, **_score(env, policies, args.eval_episodes, args.eval_seed)}
+    return {"wall_s": 0.0, "cpu_s": 0.0, "env_steps": 0,
+            **_score(env, policies, args.eval_episodes, args.eval_seed)}
 
 
 def run_ours(scenario: str, beamformer: str, args: argparse.Namespace, out: Path) -> dict[str, Any]:
     """marl-isac's SAC (``marl-isac train ... --agent uav=sac``), then ``marl-isac evaluate --checkpoint``'s path."""
     from marl_isac.config import load_scenario
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     trainer = start_run(out, [load_scenario(scenario)], beamformer, {"uav": "sac", "bs": "bs_fixed"}, args.seed,
                         force=True, threads=args.threads, eval_every=0, checkpoint_every=0)
     with trainer:
         trainer.fit(args.episodes, progress=False)
         steps = int(trainer.env_steps)
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     env, policies, _ = checkpoint_environment(out, 0)
-    return {"wall_s": wall, "env_steps": steps, **_score(env, policies, args.eval_episodes, args.eval_seed)}
+    return {"wall_s": wall, "cpu_s": cpu, "env_steps": steps,
+            **_score(env, policies, args.eval_episodes, args.eval_seed)}
 
 
 def benchmarl_experiment(algorithm: str, scenario: str, beamformer: str, episodes: int, seed: int,
@@ -98,21 +103,22 @@ def benchmarl_experiment(algorithm: str, scenario: str, beamformer: str, episode
     cfg.checkpoint_interval = 0
     cfg.checkpoint_at_end = False
     cfg.save_folder = str(out)
+    n_envs = math.gcd(episodes, 10)  # 10 episodes per iteration where the budget allows: exactly episodes * 60 frames
     if algorithm == "masac":
         algo = MasacConfig.get_from_yaml()
         algo.alpha_init = 0.2
-        cfg.off_policy_n_envs_per_worker = 10
-        cfg.off_policy_collected_frames_per_batch = 10 * STEPS_PER_EPISODE
-        cfg.off_policy_n_optimizer_steps = 10 * STEPS_PER_EPISODE
+        cfg.off_policy_n_envs_per_worker = n_envs
+        cfg.off_policy_collected_frames_per_batch = n_envs * STEPS_PER_EPISODE
+        cfg.off_policy_n_optimizer_steps = n_envs * STEPS_PER_EPISODE
         cfg.off_policy_train_batch_size = 128
         cfg.off_policy_memory_size = 100_000
         cfg.off_policy_init_random_frames = 1000
         cfg.polyak_tau = 0.005
     elif algorithm == "mappo":
         algo = MappoConfig.get_from_yaml()
-        cfg.on_policy_n_envs_per_worker = 10
-        cfg.on_policy_collected_frames_per_batch = 10 * STEPS_PER_EPISODE
-        cfg.on_policy_minibatch_size = 2 * STEPS_PER_EPISODE
+        cfg.on_policy_n_envs_per_worker = n_envs
+        cfg.on_policy_collected_frames_per_batch = n_envs * STEPS_PER_EPISODE
+        cfg.on_policy_minibatch_size = 2 * STEPS_PER_EPISODE if n_envs % 2 == 0 else STEPS_PER_EPISODE
         cfg.on_policy_n_minibatch_iters = 10
     else:
         raise ValueError(f"algorithm = {algorithm!r}: must be 'masac' or 'mappo'")
@@ -128,27 +134,27 @@ def run_benchmarl(algorithm: str, scenario: str, beamformer: str, args: argparse
     """Train with BenchMARL, then score its actor with marl-isac's evaluation."""
     from marl_isac.integrations.benchmarl import benchmarl_policies
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     experiment = benchmarl_experiment(algorithm, scenario, beamformer, args.episodes, args.seed, out)
     experiment.run()
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     steps = int(experiment.total_frames)
     env = UavIsacEnv(scenario, beamformer=beamformer)
     score = _score(env, benchmarl_policies(experiment, env), args.eval_episodes, args.eval_seed)
     experiment.close()
-    return {"wall_s": wall, "env_steps": steps, **score}
+    return {"wall_s": wall, "cpu_s": cpu, "env_steps": steps, **score}
 
 
 def markdown(rows: list[dict[str, Any]]) -> str:
     """The comparison table: CRB (mean +- std over the evaluation episodes) and training wall time."""
-    lines = ["| scenario | method | env steps | CRB (7a) (rad^2) | vs straight | train wall (s) |",
-             "|---|---|---|---|---|---|"]
+    lines = ["| scenario | method | env steps | CRB (7a) (rad^2) | vs straight | train wall (s) | train CPU (s) |",
+             "|---|---|---|---|---|---|---|"]
     straight = {r["scenario"]: r["crb_time_avg"] for r in rows if r["method"] == "straight"}
     for r in rows:
         ref = straight.get(r["scenario"])
         rel = f"{100 * (r['crb_time_avg'] / ref - 1):+.2f} %" if ref and r["method"] != "straight" else "-"
         lines.append(f"| {r['scenario']} | {r['method']} | {r['env_steps']:,} | {r['crb_time_avg']:.4e} "
-                     f"+- {r['crb_time_avg_std']:.1e} | {rel} | {r['wall_s']:.0f} |")
+                     f"+- {r['crb_time_avg_std']:.1e} | {rel} | {r['wall_s']:.0f} | {r['cpu_s']:.0f} |")
     return "\n".join(lines)
 
 
