@@ -1,4 +1,4 @@
-"""The ``marl-isac`` command line: evaluate, train, oracle, reproduce, view."""
+"""The ``marl-isac`` command line: evaluate, train, oracle, reproduce, study, sweep, view."""
 
 from __future__ import annotations
 
@@ -318,6 +318,23 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     return 0 if all(r.ok for r in results) else 1
 
 
+def _cmd_study(args: argparse.Namespace) -> int:
+    from marl_isac.study import load_study, run_study
+    from marl_isac.sweep import SweepError
+
+    try:
+        summary = run_study(args.out, load_study(args.file or args.study, quick=args.quick), backend=args.backend,
+                            workers=args.workers, resume=args.resume, progress=not args.no_progress)
+    except SweepError as exc:
+        print(f"marl-isac study: error: {exc}", file=sys.stderr)
+        return 2
+    for c in summary["claims"]:
+        print(f"[{'holds' if c['holds'] else 'fails'}] {c['claim']}: {c['numbers']}")
+    print(f"study {summary['study']}: {sum(c['holds'] for c in summary['claims'])}/{len(summary['claims'])} claims "
+          f"hold; wall time {summary['budget']['wall_s']:.0f} s; summary and figures in {args.out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every sub-command."""
     parser = _Parser(prog="marl-isac", description=__doc__)
@@ -373,6 +390,16 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--rerun", type=_rrd_path, default=None, metavar="PATH.rrd",
                     help="record the default point's runs to Rerun")
     rp.set_defaults(func=_cmd_reproduce)
+    st = sub.add_parser("study", help="a study from a study file: 'multi' = the CRB objective vs the number of UAVs")
+    st.add_argument("study", choices=["multi"], help="the shipped study (marl_isac/presets/studies/NAME.toml)")
+    st.add_argument("--out", required=True, metavar="DIR", help="output directory (figures, summary.*, runs/)")
+    st.add_argument("--quick", action="store_true", help="the study file's [quick] budget (a few minutes)")
+    st.add_argument("--file", default=None, metavar="STUDY.toml", help="a study file instead of the shipped one")
+    st.add_argument("--resume", action="store_true", help="reuse the tasks already finished in --out")
+    st.add_argument("--backend", default="process", choices=["serial", "process", "ray"])
+    st.add_argument("--workers", type=_at_least(1), default=None)
+    st.add_argument("--no-progress", action="store_true")
+    st.set_defaults(func=_cmd_study)
     sw = sub.add_parser("sweep", help="run a grid of trials from a SWEEP.toml (serial, process pool or Ray)")
     sw.add_argument("sweep", metavar="SWEEP.toml", help="the sweep file (see docs/sweeps.md)")
     sw.add_argument("--backend", default=None, choices=["serial", "process", "ray"],

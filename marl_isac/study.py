@@ -1,0 +1,730 @@
+"""``marl-isac study multi``: the CRB objective vs the number of UAVs K, for every method, through the sweep engine.
+
+The study is data (``marl_isac/presets/studies/multi.toml``, docs/study.md): settings (a base scenario plus the
+UAVs' start and end points per K), methods, the budget and the seeds, validated on load (:func:`load_study`; the
+first problem is one :class:`~marl_isac.errors.ConfigError` line naming the field, its value and what is allowed).
+
+Every method is a ``kind`` of :data:`METHOD_KINDS`, the one table that maps a declared method to the code that runs
+it; a learned method maps its ``grouping`` through :data:`GROUPINGS` and each BS variant through
+:data:`BS_VARIANTS` to the trainer's agent specs, so no method name is tested anywhere. What a method needs and
+this installation lacks (an agent spec, the multi-UAV oracle) is a ConfigError at load time, never a stand-in.
+
+The objective is the time-averaged (7a) of the scenario's ``[beamformer] objective`` over the N_u visited
+positions, rad^2. Seed s (0 <= s < ``seeds``) is run s of every batched training (one
+:class:`~marl_isac.train.Trainer` per method variant, setting and K, its runs trained in lockstep) and is scored on
+the deterministic evaluation episodes ``eval_seed(s, i)`` (:func:`marl_isac.sweepfile.eval_seed`), the same
+episodes for every method; error bars are the standard deviation over seeds. K = 0 is the BS alone: the scenario
+of K = 1 with the UAV silent (beamformer ``off``: w_u = 0, so the CRB is the BS-only CRB of the same physics path;
+a scenario cannot have zero UAVs).
+
+One :class:`~marl_isac.sweep.Task` per (setting, K, method variant) goes through :func:`marl_isac.sweep.run_sweep`
+(serial, process pool or Ray); :func:`run_study` then writes the figures, ``summary.csv`` / ``summary.md`` /
+``summary.json`` (claims checked against the numbers, :mod:`marl_isac.study_report`) and a Rerun recording of the
+best learned method's episode at the study's ``record`` point.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from importlib.resources import files
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from marl_isac.config import load_scenario, read_toml, scenario_from_dict, scenario_to_dict, with_overrides
+from marl_isac.errors import ConfigError
+from marl_isac.sweep import Task, run_sweep, unwrap
+from marl_isac.sweepfile import eval_seed
+
+#: The studies shipped with the package (``marl_isac/presets/studies/*.toml``).
+STUDIES_DIR = Path(str(files("marl_isac.presets") / "studies"))
+TOP_KEYS = ("name", "uav_counts", "seeds", "seed", "episodes", "warmup_steps", "eval_episodes", "bs_spec", "record",
+            "oracle", "quick", "setting", "method")
+BUDGET_KEYS = ("seeds", "episodes", "warmup_steps", "eval_episodes", "oracle")
+ORACLE_KEYS = ("spacing", "n_fading", "max_sweeps")
+SETTING_KEYS = ("name", "title", "env", "set", "fleet")
+MAX_UAVS_STUDY = 8
+#: K = 0: the UAVs of the K = 1 fleet fly but send nothing (no AN), the BS senses alone.
+SILENT_BEAMFORMER = "off"
+
+
+# ------------------------------------------------------------------------------------------------ method table
+@dataclass(frozen=True)
+class MethodKind:
+    """What a method ``kind`` runs: ``build(study, setting, k, variant, out) -> Task``, its extra TOML keys, and
+    ``check(study, setting, k, method)`` raising :class:`ConfigError` when this installation cannot run it."""
+
+    build: Callable[..., Task]
+    keys: tuple[str, ...]
+    check: Callable[..., None]
+    learns: bool = False
+
+
+#: grouping -> the trainer's ``agent_args`` for the UAVs: (uav spec, K) -> {group: spec}
+GROUPINGS: dict[str, Callable[[Any, int], dict[str, Any]]] = {
+    "shared": lambda spec, k: {"uav": spec},
+    "per_uav": lambda spec, k: {f"uav_{i}": spec for i in range(k)},
+}
+#: BS variant -> (suffix of the variant's name, suffix of its label, scenario overrides, learns)
+BS_VARIANTS: dict[str, tuple[str, str, dict[str, Any], bool]] = {
+    "fixed": ("", "", {}, False),
+    "learned": ("+bs", ", learned BS", {"bs.beam": "param"}, True),
+}
+
+
+@dataclass(frozen=True)
+class Setting:
+    """A base scenario (TOML-terms dict, ``set`` applied) and the UAVs' (start, end) points per K (m)."""
+
+    name: str
+    title: str
+    base: dict[str, Any]
+    fleets: dict[int, tuple[tuple[tuple[float, float], tuple[float, float]], ...]]
+
+    def scenario(self, k: int) -> dict[str, Any]:
+        """The scenario of K UAVs as data: uav[0]'s hardware at each declared start/end; K = 0 is the K = 1 fleet
+        with the beamformer ``off`` (the BS alone)."""
+        fleet = self.fleets[max(k, 1)]
+        template = self.base["uav"][0]
+        d = dict(self.base)
+        d["uav"] = [{**template, "start_m": list(s), "end_m": list(e)} for s, e in fleet]
+        if k == 0:
+            d["beamformer"] = {**d["beamformer"], "kind": SILENT_BEAMFORMER}
+        d["name"] = f"{self.base['name']}_k{k}"
+        return d
+
+
+@dataclass(frozen=True)
+class Method:
+    """A declared method: its name, label, kind and (learned kinds) the UAV spec, grouping, BS variants."""
+
+    name: str
+    label: str
+    kind: str
+    uav: str | None = None
+    grouping: str | None = None
+    bs: tuple[str, ...] = ("fixed",)
+    min_uavs: int = 1
+
+    def variants(self) -> list[Variant]:
+        """One variant per BS variant (a scripted method has the fixed BS only)."""
+        return [Variant(self, b) for b in self.bs]
+
+
+@dataclass(frozen=True)
+class Variant:
+    """A method with one BS variant: the unit of a row of the results."""
+
+    method: Method
+    bs: str
+
+    @property
+    def name(self) -> str:
+        return self.method.name + BS_VARIANTS[self.bs][0]
+
+    @property
+    def label(self) -> str:
+        return self.method.label + BS_VARIANTS[self.bs][1]
+
+
+@dataclass(frozen=True)
+class Budget:
+    """Training and evaluation budget (``--quick`` replaces any of it)."""
+
+    seeds: int
+    episodes: int
+    warmup_steps: int
+    eval_episodes: int
+    spacing: float
+    n_fading: int
+    max_sweeps: int
+
+
+@dataclass(frozen=True)
+class Study:
+    """A validated study file."""
+
+    name: str
+    source: Path
+    uav_counts: tuple[int, ...]
+    seed: int
+    bs_spec: str
+    record: tuple[str, int] | None
+    budget: Budget
+    settings: tuple[Setting, ...]
+    methods: tuple[Method, ...]
+
+    def variants(self) -> list[Variant]:
+        return [v for m in self.methods for v in m.variants()]
+
+    def setting(self, name: str) -> Setting:
+        return next(s for s in self.settings if s.name == name)
+
+
+# ------------------------------------------------------------------------------------------------ loading
+def _int(data: Mapping[str, Any], key: str, where: str, lo: int, hi: int | None = None,
+         default: Any = None) -> int:
+    value = data.get(key, default)
+    if isinstance(value, bool) or not isinstance(value, int) or value < lo or (hi is not None and value > hi):
+        allowed = f"in [{lo}, {hi}]" if hi is not None else f">= {lo}"
+        raise ConfigError(f"{where}{key} = {value!r}: must be an integer {allowed}")
+    return value
+
+
+def _str(data: Mapping[str, Any], key: str, where: str, default: Any = None) -> str:
+    value = data.get(key, default)
+    if not isinstance(value, str) or not value:
+        raise ConfigError(f"{where}{key} = {value!r}: must be a non-empty string")
+    return value
+
+
+def _unknown(data: Mapping[str, Any], allowed: Sequence[str], where: str) -> None:
+    bad = [k for k in data if k not in allowed]
+    if bad:
+        raise ConfigError(f"{where}{bad[0]}: unknown key; allowed keys: {', '.join(allowed)}")
+
+
+def resolve_study(source: str | Path) -> Path:
+    """A study file as given, or a shipped study by name (``"multi"`` -> ``presets/studies/multi.toml``)."""
+    path = Path(source)
+    if path.is_file():
+        return path
+    for cand in (STUDIES_DIR / path.name, STUDIES_DIR / f"{path.name}.toml"):
+        if path.parent == Path(".") and cand.is_file():
+            return cand
+    names = sorted(p.stem for p in STUDIES_DIR.glob("*.toml"))
+    raise ConfigError(f"study = {str(source)!r}: no such file, and not a shipped study (available: {', '.join(names)})")
+
+
+def _budget(data: Mapping[str, Any], where: str, base: Budget | None = None) -> Budget:
+    d = dataclasses.asdict(base) if base else {}
+    if "seeds" in data or base is None:
+        d["seeds"] = _int(data, "seeds", where, 1, 100, 3)
+    if "episodes" in data or base is None:
+        d["episodes"] = _int(data, "episodes", where, 1, 100_000, 150)
+    if "warmup_steps" in data or base is None:
+        d["warmup_steps"] = _int(data, "warmup_steps", where, 0, 10_000_000, 1000)
+    if "eval_episodes" in data or base is None:
+        d["eval_episodes"] = _int(data, "eval_episodes", where, 1, 10_000, 3)
+    oracle = data.get("oracle", {})
+    if not isinstance(oracle, Mapping):
+        raise ConfigError(f"{where}oracle = {oracle!r}: must be a table")
+    _unknown(oracle, ORACLE_KEYS, f"{where}oracle.")
+    if "spacing" in oracle or base is None:
+        sp = oracle.get("spacing", 1.0)
+        if isinstance(sp, bool) or not isinstance(sp, (int, float)) or not (math.isfinite(sp) and sp > 0):
+            raise ConfigError(f"{where}oracle.spacing = {sp!r}: must be a positive number of metres")
+        d["spacing"] = float(sp)
+    if "n_fading" in oracle or base is None:
+        d["n_fading"] = _int(oracle, "n_fading", f"{where}oracle.", 1, 4096, 32)
+    if "max_sweeps" in oracle or base is None:
+        d["max_sweeps"] = _int(oracle, "max_sweeps", f"{where}oracle.", 1, 100, 6)
+    return Budget(**d)
+
+
+def _point(value: Any, where: str) -> tuple[float, float]:
+    if (not isinstance(value, list) or len(value) != 2
+            or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in value)):
+        raise ConfigError(f"{where} = {value!r}: must be two finite numbers [x, y] in metres")
+    return float(value[0]), float(value[1])
+
+
+def _setting(data: Any, where: str, uav_counts: Sequence[int]) -> Setting:
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{where}: must be a table ([[setting]])")
+    _unknown(data, SETTING_KEYS, f"{where}.")
+    name = _str(data, "name", f"{where}.")
+    title = _str(data, "title", f"{where}.", name)
+    overrides = data.get("set", {})
+    if not isinstance(overrides, Mapping):
+        raise ConfigError(f"{where}.set = {overrides!r}: must be a table of scenario overrides")
+    try:
+        base = load_scenario(_str(data, "env", f"{where}."), dict(overrides))
+    except ConfigError as exc:
+        raise ConfigError(f"{where} ({name}): {exc}") from None
+    fleet_data = data.get("fleet", {})
+    if not isinstance(fleet_data, Mapping):
+        raise ConfigError(f"{where}.fleet = {fleet_data!r}: must be a table fleet.K = {{start_m, end_m}}")
+    fleets: dict[int, tuple] = {}
+    for key, entry in fleet_data.items():
+        w = f"{where}.fleet.{key}"
+        if not (isinstance(key, str) and key.isdigit() and 1 <= int(key) <= MAX_UAVS_STUDY):
+            raise ConfigError(f"{w}: the key must be a number of UAVs in [1, {MAX_UAVS_STUDY}]")
+        k = int(key)
+        if not isinstance(entry, Mapping):
+            raise ConfigError(f"{w} = {entry!r}: must be a table {{start_m = [[x, y], ...], end_m = [[x, y], ...]}}")
+        _unknown(entry, ("start_m", "end_m"), f"{w}.")
+        starts, ends = entry.get("start_m"), entry.get("end_m")
+        for label, pts in (("start_m", starts), ("end_m", ends)):
+            if not isinstance(pts, list) or len(pts) != k:
+                raise ConfigError(f"{w}.{label} = {pts!r}: must list {k} points [x, y] (one per UAV)")
+        fleets[k] = tuple((_point(s, f"{w}.start_m[{i}]"), _point(e, f"{w}.end_m[{i}]"))
+                          for i, (s, e) in enumerate(zip(starts, ends, strict=True)))
+    need = sorted({max(k, 1) for k in uav_counts} - set(fleets))
+    if need:
+        raise ConfigError(f"{where}.fleet.{need[0]}: missing; uav_counts needs the start and end points of "
+                          f"{need[0]} UAV(s)" + (" (K = 0 flies the K = 1 fleet silently)" if need[0] == 1 else ""))
+    setting = Setting(name, title, scenario_to_dict(base), fleets)
+    for k in uav_counts:  # each K's scenario must be valid (area, separation, reachability of q_F)
+        try:
+            scenario_from_dict(setting.scenario(k))
+        except ConfigError as exc:
+            raise ConfigError(f"{where}.fleet.{max(k, 1)} ({name}, K = {k}): {exc}") from None
+    return setting
+
+
+def _method(data: Any, where: str) -> Method:
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{where}: must be a table ([[method]])")
+    kind = data.get("kind")
+    if kind not in METHOD_KINDS:
+        raise ConfigError(f"{where}.kind = {kind!r}: must be one of {', '.join(METHOD_KINDS)}")
+    mk = METHOD_KINDS[kind]
+    _unknown(data, ("name", "label", "kind", *mk.keys), f"{where}.")
+    name = _str(data, "name", f"{where}.")
+    if not name.isidentifier():
+        raise ConfigError(f"{where}.name = {name!r}: must be an identifier (letters, digits, underscores)")
+    label = _str(data, "label", f"{where}.", name)
+    if not mk.learns:
+        return Method(name, label, kind)
+    uav = _str(data, "uav", f"{where}.")
+    grouping = data.get("grouping", "shared")
+    if grouping not in GROUPINGS:
+        raise ConfigError(f"{where}.grouping = {grouping!r}: must be one of {', '.join(GROUPINGS)}")
+    bs = data.get("bs", ["fixed"])
+    if (not isinstance(bs, list) or not bs or any(b not in BS_VARIANTS for b in bs) or len(set(bs)) != len(bs)):
+        raise ConfigError(f"{where}.bs = {bs!r}: must be a non-empty list of distinct values from "
+                          f"{', '.join(BS_VARIANTS)}")
+    min_uavs = _int(data, "min_uavs", f"{where}.", 1, MAX_UAVS_STUDY, 1)
+    from marl_isac.agents.spec import load_agent_spec
+
+    try:
+        load_agent_spec(uav)
+    except ConfigError as exc:
+        raise ConfigError(f"{where} ({name}).uav: {exc}") from None
+    return Method(name, label, kind, uav, grouping, tuple(bs), min_uavs)
+
+
+def load_study(source: str | Path = "multi", quick: bool = False) -> Study:
+    """Read and validate a study file (a path or a shipped name); ``quick`` applies its ``[quick]`` budget.
+
+    Raises:
+        ConfigError: the first problem, one line naming the field, its value and what is allowed (including a
+            method this installation cannot run, e.g. an agent spec or the multi-UAV oracle it lacks).
+    """
+    path = resolve_study(source)
+    data = read_toml(path)
+    where = f"{path}: "
+    _unknown(data, TOP_KEYS, where)
+    name = _str(data, "name", where, path.stem)
+    counts = data.get("uav_counts", [0, 1, 2, 3])
+    if (not isinstance(counts, list) or not counts or len(set(counts)) != len(counts)
+            or any(isinstance(k, bool) or not isinstance(k, int) or not 0 <= k <= MAX_UAVS_STUDY for k in counts)):
+        raise ConfigError(f"{where}uav_counts = {counts!r}: must be a non-empty list of distinct integers in "
+                          f"[0, {MAX_UAVS_STUDY}]")
+    counts = sorted(counts)
+    seed = _int(data, "seed", where, 0, 2**31 - 1, 0)
+    budget = _budget(data, where)
+    quick_data = data.get("quick", {})
+    if not isinstance(quick_data, Mapping):
+        raise ConfigError(f"{where}quick = {quick_data!r}: must be a table of budget keys")
+    _unknown(quick_data, BUDGET_KEYS, f"{where}quick.")
+    quick_budget = _budget(quick_data, f"{where}quick.", budget)
+    bs_spec = _str(data, "bs_spec", where, "sac")
+    from marl_isac.agents.spec import load_agent_spec
+
+    try:
+        load_agent_spec(bs_spec)
+    except ConfigError as exc:
+        raise ConfigError(f"{where}bs_spec: {exc}") from None
+    settings_data = data.get("setting")
+    if not isinstance(settings_data, list) or not settings_data:
+        raise ConfigError(f"{where}setting: missing; give at least one [[setting]] table")
+    settings = tuple(_setting(s, f"{where}setting[{i}]", counts) for i, s in enumerate(settings_data))
+    dup = _duplicate([s.name for s in settings])
+    if dup:
+        raise ConfigError(f"{where}setting.name = {dup!r}: setting names must be distinct")
+    methods_data = data.get("method")
+    if not isinstance(methods_data, list) or not methods_data:
+        raise ConfigError(f"{where}method: missing; give at least one [[method]] table")
+    methods = tuple(_method(m, f"{where}method[{i}]") for i, m in enumerate(methods_data))
+    dup = _duplicate([m.name for m in methods])
+    if dup:
+        raise ConfigError(f"{where}method.name = {dup!r}: method names must be distinct")
+    record = data.get("record")
+    rec: tuple[str, int] | None = None
+    if record is not None:
+        if not isinstance(record, Mapping):
+            raise ConfigError(f"{where}record = {record!r}: must be a table {{setting = NAME, uavs = K}}")
+        _unknown(record, ("setting", "uavs"), f"{where}record.")
+        rs, rk = record.get("setting"), record.get("uavs")
+        if rs not in [s.name for s in settings]:
+            raise ConfigError(f"{where}record.setting = {rs!r}: must be one of {', '.join(s.name for s in settings)}")
+        if rk not in counts or rk == 0:
+            raise ConfigError(f"{where}record.uavs = {rk!r}: must be one of uav_counts >= 1 {[k for k in counts if k]}")
+        rec = (rs, rk)
+    study = Study(name, path, tuple(counts), seed, bs_spec, rec, quick_budget if quick else budget, settings, methods)
+    for m in methods:
+        for s in settings:
+            for k in counts:
+                if k >= max(m.min_uavs, 1):
+                    METHOD_KINDS[m.kind].check(study, s, k, m)
+    if rec is not None and not any(METHOD_KINDS[m.kind].learns and rec[1] >= m.min_uavs for m in methods):
+        raise ConfigError(f"{where}record: no learned method runs at K = {rec[1]} to record")
+    return study
+
+
+def _duplicate(names: Sequence[str]) -> str | None:
+    seen: set[str] = set()
+    for n in names:
+        if n in seen:
+            return n
+        seen.add(n)
+    return None
+
+
+# ------------------------------------------------------------------------------------------------ oracles
+def _multi_oracle() -> Any:
+    """``marl_isac.agents.oracle_multi`` (the best-response DP of several UAVs), or None where it is missing."""
+    try:
+        from marl_isac.agents import oracle_multi
+    except ImportError:
+        return None
+    return oracle_multi
+
+
+def _single_dp_applies(s: dict[str, Any]) -> bool:
+    """The single-UAV DP (marl_isac.agents.oracle) solves K = 1, T = 1, C = 1 with the exact beamformer."""
+    return len(s["uav"]) == 1 and len(s["target"]) == 1 and len(s["cu"]) == 1 and s["beamformer"]["kind"] == "exact"
+
+
+def _check_oracle(study: Study, setting: Setting, k: int, method: Method) -> None:
+    if k == 0 or _multi_oracle() is not None or _single_dp_applies(setting.scenario(k)):
+        return
+    raise ConfigError(f"{study.source}: method {method.name!r} (kind {method.kind!r}) at K = {k} in setting "
+                      f"{setting.name!r}: needs marl_isac.agents.oracle_multi (the best-response DP of several UAVs "
+                      f"and targets), which this installation lacks; the single-UAV DP covers K = 1 with one target, "
+                      f"one CU and the exact beamformer only; drop the method or that K from the study")
+
+
+def _check_none(study: Study, setting: Setting, k: int, method: Method) -> None:
+    return None
+
+
+def _check_learn(study: Study, setting: Setting, k: int, method: Method) -> None:
+    return None  # the specs were loaded with the method; the trainer checks their actions against the env
+
+
+def reachable_mask(scenario: dict[str, Any], k: int, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+    """Lattice points (nx, ny) where UAV k can hover: q_I -> point -> q_F fits in the horizon at V_max (the
+    norm of ``speed_norm``: per-axis max for "axis", Euclidean for "euclidean")."""
+    sc = scenario["scenario"]
+    n_slots = round(sc["horizon_s"] / sc["dt_s"])
+    budget = n_slots * sc["v_max_mps"] * sc["dt_s"] + 1e-9
+    gx, gy = np.meshgrid(xs, ys, indexing="ij")
+    u = scenario["uav"][k]
+
+    def reach(px: float, py: float) -> np.ndarray:
+        dx, dy = np.abs(gx - px), np.abs(gy - py)
+        return np.maximum(dx, dy) if sc["speed_norm"] == "axis" else np.hypot(dx, dy)
+
+    return reach(*u["start_m"]) + reach(*u["end_m"]) <= budget
+
+
+def hover_points(scenario: dict[str, Any], budget: Budget) -> list[list[float]]:
+    """Each UAV's hover point: the minimum of its expected cost grid over the points it can reach and leave in
+    time (:func:`reachable_mask`). One UAV, target and CU with the exact beamformer: the single-UAV oracle's grid
+    (eq. (6)); otherwise coordinate-wise with ``oracle_multi.cost_grid`` (see :func:`_hover_multi`)."""
+    s = scenario_from_dict(scenario)
+    om = _multi_oracle()
+    if om is None or _single_dp_applies(scenario):
+        if not _single_dp_applies(scenario):
+            raise ConfigError("hover points for this scenario need marl_isac.agents.oracle_multi (not installed)")
+        from marl_isac.agents.oracle import _lattice_axis, expected_crb_grid
+
+        u = scenario["uav"][0]
+        xs = _lattice_axis(*s.area_x_m, float(u["start_m"][0]), budget.spacing)
+        ys = _lattice_axis(*s.area_y_m, float(u["start_m"][1]), budget.spacing)
+        cost = expected_crb_grid(s, xs, ys, n_fading=budget.n_fading, seed=0)
+        return [_argmin_point(cost, reachable_mask(scenario, 0, xs, ys), xs, ys)]
+    return _hover_multi(scenario, s, om, budget)
+
+
+def _hover_multi(scenario: dict[str, Any], s: Any, om: Any, budget: Budget) -> list[list[float]]:
+    """Coordinate-wise hover points of K UAVs: starting from the midpoints of their straight lines, each UAV in
+    turn takes the reachable point of least expected cost given the others at their points, points within the
+    separation of another UAV's point excluded; ``max_sweeps`` rounds or until no point moves."""
+    raise ConfigError("hover points of several UAVs: marl_isac.agents.oracle_multi.cost_grid is not wired yet")
+
+
+def _argmin_point(cost: np.ndarray, mask: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> list[float]:
+    masked = np.where(mask, cost, np.inf)
+    i, j = np.unravel_index(int(np.argmin(masked)), masked.shape)
+    return [float(xs[i]), float(ys[j])]
+
+
+def best_response_paths(scenario: dict[str, Any], budget: Budget) -> tuple[np.ndarray, float, dict[str, Any]]:
+    """The best-response DP's paths (K, N_u, 2) m, its expected objective (rad^2) and its diagnostics; K = 1 with
+    one target and one CU and the exact beamformer without the multi-UAV oracle: the single-UAV DP (the same
+    problem: best response to nobody)."""
+    s = scenario_from_dict(scenario)
+    om = _multi_oracle()
+    if om is None:
+        from marl_isac.agents.oracle import optimal_trajectory
+
+        res = optimal_trajectory(s, spacing=budget.spacing, n_fading=budget.n_fading, seed=0)
+        return res.path[None], float(res.crb_time_avg), {"converged": True, "sweeps": 1, "solver": "single-UAV DP"}
+    res = om.best_response_oracle(s, spacing=budget.spacing, n_fading=budget.n_fading, seed=0,
+                                  max_sweeps=budget.max_sweeps, beamformer=s.beamformer.kind)
+    return (np.asarray(res.paths, dtype=float), float(res.expected_objective),
+            {"converged": bool(res.converged), "sweeps": int(res.sweeps), "solver": "best-response DP",
+             "history": [float(x) for x in res.history]})
+
+
+# ------------------------------------------------------------------------------------------------ tasks
+def _fly(scenario: dict[str, Any], plans: Sequence[Mapping[str, Any]], seeds: int, eval_episodes: int
+         ) -> dict[str, Any]:
+    """Fly one scripted plan per UAV (``{"kind": "straight_line"}``, ``{"kind": "hover_at", "point": [x, y]}`` or
+    ``{"kind": "follow", "path": [[x, y], ...]}``) with the BS on its fixed beam; per seed the mean objective over
+    its evaluation episodes, and the first episode's path (N_u, K, 2)."""
+    from marl_isac.agents.scripted import FixedBeam, FollowPath, HoverAt, StraightLine
+    from marl_isac.envs.uav_isac import UavIsacEnv
+    from marl_isac.evaluate import rollout
+
+    build = {"straight_line": lambda p: StraightLine(), "hover_at": lambda p: HoverAt(p["point"]),
+             "follow": lambda p: FollowPath(np.asarray(p["path"]))}
+    env = UavIsacEnv(scenario_from_dict(scenario))
+    policies: dict[str, Any] = {a: build[p["kind"]](p) for a, p in zip(env.uav_agents, plans, strict=True)}
+    policies["bs_0"] = FixedBeam(1.0)
+    per_seed, episodes, violations, path = [], [], 0, None
+    for s in range(seeds):
+        res = [rollout(env, policies, eval_seed(s, i)) for i in range(eval_episodes)]
+        episodes.append([r.crb_time_avg for r in res])
+        per_seed.append(float(np.mean(episodes[-1])))
+        violations += sum(r.sinr_violations for r in res)
+        if path is None:
+            path = res[0].trajectory[:, :, :2].tolist()
+    return {"crb": per_seed, "episodes": episodes, "path": path, "violations": int(violations)}
+
+
+def straight_task(scenario: dict[str, Any], seeds: int, eval_episodes: int) -> dict[str, Any]:
+    """Every UAV on its straight line q_I -> q_F (benchmark 2 of the paper, for K UAVs)."""
+    return _fly(scenario, [{"kind": "straight_line"}] * len(scenario["uav"]), seeds, eval_episodes)
+
+
+def hover_task(scenario: dict[str, Any], budget: dict[str, Any], seeds: int, eval_episodes: int) -> dict[str, Any]:
+    """Every UAV flies to its hover point (:func:`hover_points`), waits, and leaves in time to reach q_F."""
+    t0 = time.perf_counter()
+    points = hover_points(scenario, Budget(**budget))
+    plan_s = time.perf_counter() - t0
+    out = _fly(scenario, [{"kind": "hover_at", "point": p} for p in points], seeds, eval_episodes)
+    return out | {"points": points, "plan_wall_s": plan_s}
+
+
+def best_response_task(scenario: dict[str, Any], budget: dict[str, Any], seeds: int, eval_episodes: int
+                       ) -> dict[str, Any]:
+    """The best-response DP's paths (:func:`best_response_paths`), flown through the environment."""
+    t0 = time.perf_counter()
+    paths, expected, info = best_response_paths(scenario, Budget(**budget))
+    plan_s = time.perf_counter() - t0
+    out = _fly(scenario, [{"kind": "follow", "path": p.tolist()} for p in paths], seeds, eval_episodes)
+    return out | {"expected": expected, "plan_wall_s": plan_s, "oracle": info}
+
+
+def _with_warmup(spec: Any, warmup_steps: int) -> Any:
+    """A learning spec with its warm-up replaced (capped at its buffer size); scripted specs as they are."""
+    sac = getattr(spec, "sac", None)
+    if sac is None or not hasattr(sac, "warmup_steps"):
+        return spec
+    return dataclasses.replace(spec, sac=dataclasses.replace(sac, warmup_steps=min(warmup_steps, sac.buffer_size)))
+
+
+def learn_task(scenario: dict[str, Any], uav_spec: str, grouping: str, bs_spec: str, seed: int, seeds: int,
+               episodes: int, warmup_steps: int, eval_episodes: int, out_dir: str) -> dict[str, Any]:
+    """Train ``seeds`` runs of one batched trainer (UAV groups by ``grouping``, the BS by ``bs_spec``), then fly
+    each run's deterministic policy on its seed's evaluation episodes.
+
+    Returns per seed the mean objective (rad^2), the episodes' values, run 0's first evaluation path (N_u, K, 2)
+    and its BS parameter rho per slot (N_u,), the training curves (per run and episode: the training episode's
+    objective and the UAVs' mean return) and the training wall time (s). A finished checkpoint in ``out_dir`` is
+    reused (only re-evaluated); one of a different job is refused.
+    """
+    from marl_isac.agents.spec import load_agent_spec
+    from marl_isac.envs.uav_isac import UavIsacEnv
+    from marl_isac.evaluate import rollout
+    from marl_isac.train import open_run, start_run
+
+    s = scenario_from_dict(scenario)
+    uav = _with_warmup(load_agent_spec(uav_spec), warmup_steps)
+    agents = GROUPINGS[grouping](uav, s.n_uavs) | {"bs": _with_warmup(load_agent_spec(bs_spec), warmup_steps)}
+    out = Path(out_dir)
+    if (out / "checkpoint.pt").exists():
+        trainer = open_run(out)
+        if [e.scenario for e in trainer.envs] != [s] * seeds:
+            raise ValueError(f"{out} holds a different training job: pick a new --out")
+    else:
+        trainer = start_run(out, [s] * seeds, None, agents, seed, force=True, eval_every=0,
+                            checkpoint_every=max(episodes // 4, 1))
+    try:
+        trainer.fit(episodes, progress=False)
+        if trainer.episode < episodes:  # Ctrl-C stopped training: no result
+            raise KeyboardInterrupt
+        train_wall = float(sum({int(r["episode"]): float(r["wall_s"]) for r in trainer.metrics}.values()))
+        env = UavIsacEnv(s)
+        per_seed, episodes_crb, violations, path, rho = [], [], 0, None, None
+        for r in range(seeds):
+            rhos: list[float] = []
+
+            def hook(e: Any, actions: Any, rewards: Any, infos: Any, rhos: list[float] = rhos) -> None:
+                rhos.append(float(infos["bs_0"]["rho"]))
+
+            res = [rollout(env, trainer.policies(r), eval_seed(r, i), on_step=hook if r == 0 and i == 0 else None)
+                   for i in range(eval_episodes)]
+            episodes_crb.append([x.crb_time_avg for x in res])
+            per_seed.append(float(np.mean(episodes_crb[-1])))
+            violations += sum(x.sinr_violations for x in res)
+            if r == 0:
+                path, rho = res[0].trajectory[:, :, :2].tolist(), rhos
+        curves: dict[str, list[list[float]]] = {"crb": [[] for _ in range(seeds)], "reward": [[] for _ in range(seeds)]}
+        for row in sorted(trainer.metrics, key=lambda x: (int(x["run"]), int(x["episode"]))):
+            curves["crb"][int(row["run"])].append(float(row["crb_time_avg"]))
+            curves["reward"][int(row["run"])].append(float(row["reward"]))
+    finally:
+        trainer.close()
+    return {"crb": per_seed, "episodes": episodes_crb, "path": path, "rho": rho, "curves": curves,
+            "violations": int(violations), "train_wall_s": train_wall}
+
+
+def _build_scripted(task_fn: Callable[..., dict[str, Any]], with_budget: bool) -> Callable[..., Task]:
+    def build(study: Study, setting: Setting, k: int, variant: Variant, out: Path) -> Task:
+        kwargs: dict[str, Any] = {"scenario": setting.scenario(k), "seeds": study.budget.seeds,
+                                  "eval_episodes": study.budget.eval_episodes}
+        if with_budget:
+            kwargs["budget"] = dataclasses.asdict(study.budget)
+        return Task(task_fn, kwargs, name=task_name(setting.name, k, variant.name))
+    return build
+
+
+def _build_learn(study: Study, setting: Setting, k: int, variant: Variant, out: Path) -> Task:
+    m, b = variant.method, study.budget
+    scen = setting.scenario(k)
+    overrides = BS_VARIANTS[variant.bs][2]
+    if overrides:
+        scen = scenario_to_dict(with_overrides(scenario_from_dict(scen), overrides))
+    bs = study.bs_spec if BS_VARIANTS[variant.bs][3] else "bs_fixed"
+    name = task_name(setting.name, k, variant.name)
+    return Task(learn_task, dict(scenario=scen, uav_spec=m.uav, grouping=m.grouping, bs_spec=bs, seed=study.seed,
+                                 seeds=b.seeds, episodes=b.episodes, warmup_steps=b.warmup_steps,
+                                 eval_episodes=b.eval_episodes, out_dir=str(out / "runs" / name)), name=name)
+
+
+#: method kind -> how it runs (the one table from declared methods to code)
+METHOD_KINDS: dict[str, MethodKind] = {
+    "straight_line": MethodKind(_build_scripted(straight_task, False), (), _check_none),
+    "hover": MethodKind(_build_scripted(hover_task, True), (), _check_oracle),
+    "best_response": MethodKind(_build_scripted(best_response_task, True), (), _check_oracle),
+    "learn": MethodKind(_build_learn, ("uav", "grouping", "bs", "min_uavs"), _check_learn, learns=True),
+}
+#: the K = 0 row: the BS alone (silent UAVs on their straight lines)
+BS_ONLY = "bs_only"
+
+
+def task_name(setting: str, k: int, variant: str) -> str:
+    """``SETTING/kK/VARIANT``: the name of a trial (and of its run directory)."""
+    return f"{setting}-k{k}-{variant}"
+
+
+def study_tasks(study: Study, out: Path) -> list[tuple[tuple[str, int, str], Task]]:
+    """Every (setting, K, variant) of the study and its task, the learned ones first (the longest), larger K first;
+    K = 0 is one BS-only task per setting."""
+    jobs: list[tuple[tuple[str, int, str], Task]] = []
+    for s in study.settings:
+        for k in study.uav_counts:
+            if k == 0:
+                jobs.append(((s.name, 0, BS_ONLY), Task(straight_task, {
+                    "scenario": s.scenario(0), "seeds": study.budget.seeds,
+                    "eval_episodes": study.budget.eval_episodes}, name=task_name(s.name, 0, BS_ONLY))))
+                continue
+            for v in study.variants():
+                if k >= v.method.min_uavs:
+                    jobs.append(((s.name, k, v.name), METHOD_KINDS[v.method.kind].build(study, s, k, v, out)))
+    return sorted(jobs, key=lambda j: (j[1].fn is not learn_task, -j[0][1]))
+
+
+# ------------------------------------------------------------------------------------------------ driver
+@dataclass
+class StudyResult:
+    """The numbers of a finished study: per (setting, K, variant) the task's value (see the task functions)."""
+
+    study: Study
+    values: dict[tuple[str, int, str], dict[str, Any]]
+    wall_s: dict[tuple[str, int, str], float] = field(default_factory=dict)
+
+    def crb(self, setting: str, k: int, variant: str) -> list[float] | None:
+        """Per-seed objective (rad^2) of a row, None where the study has no such row."""
+        v = self.values.get((setting, k, variant))
+        return None if v is None else list(v["crb"])
+
+
+def run_study(out: str | Path, study: Study, backend: str = "process", workers: int | None = None,
+              resume: bool = False, progress: bool = True, record: bool = True) -> dict[str, Any]:
+    """Run every task of ``study`` through the sweep engine (results stored in ``OUT/trials`` as they finish;
+    ``resume`` reuses them), then write the figures, ``summary.csv`` / ``summary.md`` / ``summary.json`` and, with
+    ``record`` and a ``record`` point in the study, ``OUT/multi_uav.rrd``. Returns the summary as a dict."""
+    from marl_isac import study_report
+
+    out = Path(out).resolve()  # absolute: tasks may run on other Ray nodes
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    jobs = study_tasks(study, out)
+    (out / "study.toml").write_text(study.source.read_text())
+    results = run_sweep([t for _, t in jobs], backend=backend, workers=workers, store=out / "trials", resume=resume,
+                        progress=progress, shared_dirs=[out / "runs"] if backend == "ray" else ())
+    values = unwrap(results)
+    res = StudyResult(study, {key: v for (key, _), v in zip(jobs, values, strict=True)},
+                      {key: r.wall_s for (key, _), r in zip(jobs, results, strict=True)})
+    wall = time.perf_counter() - t0
+    recording = None
+    if record and study.record is not None:
+        recording = record_best(out, res, out / "multi_uav.rrd")
+    summary = study_report.write_report(out, res, wall, recording)
+    (out / "raw.json").write_text(json.dumps({"/".join(map(str, k)): v for k, v in res.values.items()}))
+    return summary
+
+
+def best_learned(res: StudyResult, setting: str, k: int) -> str | None:
+    """The learned variant with the lowest mean objective at (setting, K), None if none ran there."""
+    cands = [(float(np.mean(v["crb"])), key[2]) for key, v in res.values.items()
+             if key[0] == setting and key[1] == k and "curves" in v]
+    return min(cands)[1] if cands else None
+
+
+def record_best(out: Path, res: StudyResult, path: Path) -> dict[str, Any] | None:
+    """Record run 0 of the best learned variant at the study's ``record`` point: its scene and one deterministic
+    evaluation episode (seed 0's first). Returns what was recorded (variant, objective, path)."""
+    from marl_isac.train import open_run
+    from marl_isac.viz.rerun import RerunRecorder, record_evaluation_episode
+
+    assert res.study.record is not None
+    setting, k = res.study.record
+    variant = best_learned(res, setting, k)
+    if variant is None:
+        return None
+    trainer = open_run(out / "runs" / task_name(setting, k, variant), lock=False)
+    try:
+        with RerunRecorder(path) as rec:
+            rec.log_scene(trainer.envs[0])
+            crb = record_evaluation_episode(rec, trainer, seed=eval_seed(0, 0))
+    finally:
+        trainer.close()
+    return {"setting": setting, "uavs": k, "variant": variant, "crb_time_avg": crb, "path": str(path)}
+
+
+__all__: Sequence[str] = ["BS_VARIANTS", "GROUPINGS", "METHOD_KINDS", "Study", "StudyResult", "load_study",
+                          "run_study", "study_tasks"]
