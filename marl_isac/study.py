@@ -110,7 +110,11 @@ class Method:
     uav: str | None = None
     grouping: str | None = None
     bs: tuple[str, ...] = ("fixed",)
-    min_uavs: int = 1
+    uavs: tuple[int, ...] | None = None
+
+    def runs_at(self, k: int) -> bool:
+        """Whether the method runs with K UAVs (K >= 1; ``uavs`` restricts it to those K, default all)."""
+        return k >= 1 and (self.uavs is None or k in self.uavs)
 
     def variants(self) -> list[Variant]:
         """One variant per BS variant (a scripted method has the fixed BS only)."""
@@ -279,20 +283,26 @@ def _setting(data: Any, where: str, uav_counts: Sequence[int]) -> Setting:
     return setting
 
 
-def _method(data: Any, where: str) -> Method:
+def _method(data: Any, where: str, uav_counts: Sequence[int]) -> Method:
     if not isinstance(data, Mapping):
         raise ConfigError(f"{where}: must be a table ([[method]])")
     kind = data.get("kind")
     if kind not in METHOD_KINDS:
         raise ConfigError(f"{where}.kind = {kind!r}: must be one of {', '.join(METHOD_KINDS)}")
     mk = METHOD_KINDS[kind]
-    _unknown(data, ("name", "label", "kind", *mk.keys), f"{where}.")
+    _unknown(data, ("name", "label", "kind", "uavs", *mk.keys), f"{where}.")
     name = _str(data, "name", f"{where}.")
     if not name.isidentifier():
         raise ConfigError(f"{where}.name = {name!r}: must be an identifier (letters, digits, underscores)")
     label = _str(data, "label", f"{where}.", name)
+    uavs = data.get("uavs")
+    if uavs is not None and (not isinstance(uavs, list) or not uavs or any(
+            isinstance(k, bool) or not isinstance(k, int) or k not in uav_counts or k < 1 for k in uavs)):
+        raise ConfigError(f"{where}.uavs = {uavs!r}: must be a non-empty list of values of uav_counts >= 1 "
+                          f"{[k for k in uav_counts if k >= 1]}")
+    uavs_t = tuple(uavs) if uavs is not None else None
     if not mk.learns:
-        return Method(name, label, kind)
+        return Method(name, label, kind, uavs=uavs_t)
     uav = _str(data, "uav", f"{where}.")
     grouping = data.get("grouping", "shared")
     if grouping not in GROUPINGS:
@@ -301,14 +311,13 @@ def _method(data: Any, where: str) -> Method:
     if (not isinstance(bs, list) or not bs or any(b not in BS_VARIANTS for b in bs) or len(set(bs)) != len(bs)):
         raise ConfigError(f"{where}.bs = {bs!r}: must be a non-empty list of distinct values from "
                           f"{', '.join(BS_VARIANTS)}")
-    min_uavs = _int(data, "min_uavs", f"{where}.", 1, MAX_UAVS_STUDY, 1)
     from marl_isac.agents.spec import load_agent_spec
 
     try:
         load_agent_spec(uav)
     except ConfigError as exc:
         raise ConfigError(f"{where} ({name}).uav: {exc}") from None
-    return Method(name, label, kind, uav, grouping, tuple(bs), min_uavs)
+    return Method(name, label, kind, uav, grouping, tuple(bs), uavs_t)
 
 
 def load_study(source: str | Path = "multi", quick: bool = False) -> Study:
@@ -353,7 +362,7 @@ def load_study(source: str | Path = "multi", quick: bool = False) -> Study:
     methods_data = data.get("method")
     if not isinstance(methods_data, list) or not methods_data:
         raise ConfigError(f"{where}method: missing; give at least one [[method]] table")
-    methods = tuple(_method(m, f"{where}method[{i}]") for i, m in enumerate(methods_data))
+    methods = tuple(_method(m, f"{where}method[{i}]", counts) for i, m in enumerate(methods_data))
     dup = _duplicate([m.name for m in methods])
     if dup:
         raise ConfigError(f"{where}method.name = {dup!r}: method names must be distinct")
@@ -373,9 +382,9 @@ def load_study(source: str | Path = "multi", quick: bool = False) -> Study:
     for m in methods:
         for s in settings:
             for k in counts:
-                if k >= max(m.min_uavs, 1):
+                if m.runs_at(k):
                     METHOD_KINDS[m.kind].check(study, s, k, m)
-    if rec is not None and not any(METHOD_KINDS[m.kind].learns and rec[1] >= m.min_uavs for m in methods):
+    if rec is not None and not any(METHOD_KINDS[m.kind].learns and m.runs_at(rec[1]) for m in methods):
         raise ConfigError(f"{where}record: no learned method runs at K = {rec[1]} to record")
     return study
 
@@ -629,7 +638,7 @@ METHOD_KINDS: dict[str, MethodKind] = {
     "straight_line": MethodKind(_build_scripted(straight_task, False), (), _check_none),
     "hover": MethodKind(_build_scripted(hover_task, True), (), _check_oracle),
     "best_response": MethodKind(_build_scripted(best_response_task, True), (), _check_oracle),
-    "learn": MethodKind(_build_learn, ("uav", "grouping", "bs", "min_uavs"), _check_learn, learns=True),
+    "learn": MethodKind(_build_learn, ("uav", "grouping", "bs"), _check_learn, learns=True),
 }
 #: the K = 0 row: the BS alone (silent UAVs on their straight lines)
 BS_ONLY = "bs_only"
@@ -652,7 +661,7 @@ def study_tasks(study: Study, out: Path) -> list[tuple[tuple[str, int, str], Tas
                     "eval_episodes": study.budget.eval_episodes}, name=task_name(s.name, 0, BS_ONLY))))
                 continue
             for v in study.variants():
-                if k >= v.method.min_uavs:
+                if v.method.runs_at(k):
                     jobs.append(((s.name, k, v.name), METHOD_KINDS[v.method.kind].build(study, s, k, v, out)))
     return sorted(jobs, key=lambda j: (j[1].fn is not learn_task, -j[0][1]))
 

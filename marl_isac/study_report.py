@@ -61,7 +61,7 @@ def summary_rows(res: StudyResult) -> list[dict[str, Any]]:
                 v = res.values[(s.name, k, name)]
                 rows.append({"setting": s.name, "uavs": k, "method": name, "label": labels[name],
                              "crb_mean": mean, "crb_std": std, "n_seeds": len(vals),
-                             "crb_per_seed": ";".join(f"{x:.6e}" for x in vals), "gap_to_br_dp_pct": gap,
+                             "crb_per_seed": ";".join(f"{x:.12e}" for x in vals), "gap_to_br_dp_pct": gap,
                              "sinr_violations": v["violations"],
                              "wall_s": round(res.wall_s.get((s.name, k, name), 0.0), 1)})
     return rows

@@ -1,0 +1,182 @@
+"""``marl-isac study multi``: the study file's validation and a smoke run of a tiny study (every output file, the
+numbers checked against ``marl-isac evaluate`` and against each other)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from marl_isac.cli import main
+from marl_isac.config import scenario_from_dict, scenario_to_toml
+from marl_isac.errors import ConfigError
+from marl_isac.study import load_study, run_study, study_tasks
+from marl_isac.sweepfile import eval_seed
+
+TINY = """
+name = "tiny"
+uav_counts = [0, 1, 2]
+seeds = 2
+episodes = 2
+warmup_steps = 30
+eval_episodes = 2
+record = { setting = "one_target", uavs = 2 }
+[oracle]
+spacing = 1.0
+n_fading = 4
+max_sweeps = 1
+
+[[setting]]
+name = "one_target"
+env = "three_uav"
+set = { "beamformer.kind" = "exact" }
+fleet.1 = { start_m = [[25.0, 0.0]], end_m = [[25.0, 50.0]] }
+fleet.2 = { start_m = [[15.0, 0.0], [35.0, 0.0]], end_m = [[15.0, 50.0], [35.0, 50.0]] }
+
+[[method]]
+name = "straight"
+kind = "straight_line"
+
+[[method]]
+name = "hover"
+kind = "hover"
+uavs = [1]
+
+[[method]]
+name = "br_dp"
+kind = "best_response"
+uavs = [1]
+
+[[method]]
+name = "shared_sac"
+kind = "learn"
+uav = "sac"
+uavs = [2]
+"""
+
+
+def _write(tmp_path: Path, text: str, name: str = "study.toml") -> Path:
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict, object]:
+    tmp = tmp_path_factory.mktemp("study")
+    study = load_study(_write(tmp, TINY))
+    out = tmp / "out"
+    summary = run_study(out, study, backend="serial", progress=False)
+    return out, summary, study
+
+
+def _row(summary: dict, k: int, method: str) -> dict:
+    return next(r for r in summary["rows"] if r["uavs"] == k and r["method"] == method)
+
+
+def test_smoke_files(tiny_run: tuple[Path, dict, object]) -> None:
+    out, summary, _ = tiny_run
+    for name in ("summary.csv", "summary.md", "summary.json", "crb_vs_k.png", "trajectories.png",
+                 "learning_curves.png", "bs_rho.png", "multi_uav.rrd", "study.toml"):
+        assert (out / name).stat().st_size > 0, name
+    assert json.loads((out / "summary.json").read_text())["rows"] == summary["rows"]
+    with (out / "summary.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert {(int(r["uavs"]), r["method"]) for r in rows} == {
+        (0, "bs_only"), (1, "straight"), (2, "straight"), (1, "hover"), (1, "br_dp"), (2, "shared_sac")}
+    for r in rows:  # mean and std over the seeds of the per-seed values
+        per_seed = [float(x) for x in r["crb_per_seed"].split(";")]
+        assert len(per_seed) == int(r["n_seeds"]) == 2
+        assert all(math.isfinite(x) and 1e-7 < x < 1e-1 for x in per_seed)
+        assert float(r["crb_mean"]) == pytest.approx(np.mean(per_seed), rel=1e-6)
+        assert float(r["crb_std"]) == pytest.approx(np.std(per_seed, ddof=1), rel=1e-5, abs=1e-12)
+    md = (out / "summary.md").read_text()
+    assert "| straight_line |" not in md and "| straight |" in md  # labels default to the names
+    assert summary["claims"] and all(isinstance(c["holds"], bool) and c["numbers"] for c in summary["claims"])
+    assert summary["recording"]["variant"] == "shared_sac" and summary["recording"]["uavs"] == 2
+
+
+def test_smoke_straight_line_equals_evaluate(tiny_run: tuple[Path, dict, object], tmp_path: Path,
+                                             capsys: pytest.CaptureFixture[str]) -> None:
+    """Straight lines at K = 1 are what ``marl-isac evaluate`` gives on the same scenario and episodes, and K = 0
+    is the same scenario evaluated with the UAV silent (``--beamformer off``)."""
+    out, summary, study = tiny_run
+    setting = study.settings[0]
+    env = _write(tmp_path, scenario_to_toml(scenario_from_dict(setting.scenario(1))), "k1.toml")
+    per_seed = {}
+    for bf in ("exact", "off"):
+        vals = []
+        for s in range(2):
+            assert main(["evaluate", "--env", str(env), "--beamformer", bf, "--seed", str(eval_seed(s, 0)),
+                         "--episodes", "2", "--json"]) == 0
+            vals.append(json.loads(capsys.readouterr().out)["crb_time_avg"])
+        per_seed[bf] = vals
+    for k, method, bf in ((1, "straight", "exact"), (0, "bs_only", "off")):
+        got = [float(x) for x in _row(summary, k, method)["crb_per_seed"].split(";")]
+        assert got == pytest.approx(per_seed[bf], rel=1e-6)
+
+
+def test_smoke_orderings(tiny_run: tuple[Path, dict, object]) -> None:
+    """BR-DP at or below straight lines and hovering (the flown DP path, on the evaluation episodes), hovering
+    below straight lines, and the BS alone above every method with UAVs."""
+    _, summary, _ = tiny_run
+    straight, hover, br = (_row(summary, 1, m)["crb_mean"] for m in ("straight", "hover", "br_dp"))
+    assert br <= straight and br <= hover * 1.01
+    assert hover < straight
+    k0 = _row(summary, 0, "bs_only")["crb_mean"]
+    assert all(r["crb_mean"] < k0 for r in summary["rows"] if r["uavs"] >= 1)
+    assert _row(summary, 2, "straight")["crb_mean"] < _row(summary, 1, "straight")["crb_mean"]
+
+
+def test_tasks_are_ordered_and_named(tmp_path: Path) -> None:
+    study = load_study(_write(tmp_path, TINY))
+    jobs = study_tasks(study, tmp_path)
+    keys = [k for k, _ in jobs]
+    assert keys[0] == ("one_target", 2, "shared_sac")  # the learned task first
+    assert len(keys) == len(set(keys)) == 6
+    assert {t.name for _, t in jobs} == {f"{s}-k{k}-{m}" for s, k, m in keys}
+
+
+@pytest.mark.parametrize(("edit", "message"), [
+    (("seeds = 2", "seeds = 0"), "seeds = 0: must be an integer in [1, 100]"),
+    (("uav_counts = [0, 1, 2]", "uav_counts = [0, 1, 1]"), "uav_counts = [0, 1, 1]: must be a non-empty list"),
+    (('kind = "straight_line"', 'kind = "zigzag"'), "method[0].kind = 'zigzag': must be one of"),
+    (('uav = "sac"', 'uav = "no_such_spec"'), "method[3] (shared_sac).uav: agent spec = 'no_such_spec'"),
+    (("uavs = [2]", "uavs = [4]"), "method[3].uavs = [4]: must be a non-empty list of values of uav_counts"),
+    (("end_m = [[15.0, 50.0], [35.0, 50.0]]", "end_m = [[15.0, 50.0]]"), "setting[0].fleet.2.end_m"),
+    (("fleet.2 = { start_m = [[15.0, 0.0], [35.0, 0.0]], end_m = [[15.0, 50.0], [35.0, 50.0]] }", ""),
+     "setting[0].fleet.2: missing"),
+    (("n_fading = 4", "n_fading = -1"), "oracle.n_fading = -1: must be an integer in [1, 4096]"),
+    (("record = { setting = \"one_target\", uavs = 2 }", "record = { setting = \"other\", uavs = 2 }"),
+     "record.setting = 'other': must be one of one_target"),
+    (('name = "br_dp"', 'name = "straight"'), "method.name = 'straight': method names must be distinct"),
+    (("[oracle]", "colour = 3\n[oracle]"), "colour: unknown key; allowed keys"),
+    (("fleet.1 = { start_m = [[25.0, 0.0]]", "fleet.1 = { start_m = [[25.0, 90.0]]"), "fleet.1 (one_target, K = 0)"),
+])
+def test_bad_study_is_one_line_error(tmp_path: Path, edit: tuple[str, str], message: str) -> None:
+    old, new = edit
+    assert old in TINY
+    path = _write(tmp_path, TINY.replace(old, new, 1))
+    with pytest.raises(ConfigError) as info:
+        load_study(path)
+    text = str(info.value)
+    assert message in text and "\n" not in text
+
+
+def test_cli_bad_study_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path = _write(tmp_path, TINY.replace("seeds = 2", "seeds = -3", 1))
+    assert main(["study", "multi", "--file", str(path), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "seeds = -3" in err[0]
+    assert not (tmp_path / "o").exists()
+
+
+def test_quick_budget_replaces_keys(tmp_path: Path) -> None:
+    text = TINY.replace("[oracle]", "[quick]\nepisodes = 1\noracle = { n_fading = 2 }\n[oracle]", 1)
+    full, quick = load_study(_write(tmp_path, text)), load_study(tmp_path / "study.toml", quick=True)
+    assert (full.budget.episodes, full.budget.n_fading) == (2, 4)
+    assert (quick.budget.episodes, quick.budget.n_fading, quick.budget.seeds) == (1, 2, 2)
