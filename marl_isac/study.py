@@ -48,7 +48,7 @@ TOP_KEYS = ("name", "uav_counts", "seeds", "seed", "episodes", "warmup_steps", "
             "oracle", "quick", "setting", "method")
 BUDGET_KEYS = ("seeds", "episodes", "warmup_steps", "eval_episodes", "oracle")
 ORACLE_KEYS = ("spacing", "n_fading", "max_sweeps")
-SETTING_KEYS = ("name", "title", "env", "set", "fleet")
+SETTING_KEYS = ("name", "title", "env", "set", "fleet", "episodes")
 MAX_UAVS_STUDY = 8
 #: K = 0: the UAVs of the K = 1 fleet fly but send nothing (no AN), the BS senses alone.
 SILENT_BEAMFORMER = "off"
@@ -86,6 +86,7 @@ class Setting:
     title: str
     base: dict[str, Any]
     fleets: dict[int, tuple[tuple[tuple[float, float], tuple[float, float]], ...]]
+    episodes: int | None = None  # the learners' training episodes here (None: the study's)
 
     def scenario(self, k: int) -> dict[str, Any]:
         """The scenario of K UAVs as data: uav[0]'s hardware at each declared start/end; K = 0 is the K = 1 fleet
@@ -274,7 +275,8 @@ def _setting(data: Any, where: str, uav_counts: Sequence[int]) -> Setting:
     if need:
         raise ConfigError(f"{where}.fleet.{need[0]}: missing; uav_counts needs the start and end points of "
                           f"{need[0]} UAV(s)" + (" (K = 0 flies the K = 1 fleet silently)" if need[0] == 1 else ""))
-    setting = Setting(name, title, scenario_to_dict(base), fleets)
+    episodes = _int(data, "episodes", f"{where}.", 1, 100_000) if "episodes" in data else None
+    setting = Setting(name, title, scenario_to_dict(base), fleets, episodes)
     for k in uav_counts:  # each K's scenario must be valid (area, separation, reachability of q_F)
         try:
             scenario_from_dict(setting.scenario(k))
@@ -378,6 +380,8 @@ def load_study(source: str | Path = "multi", quick: bool = False) -> Study:
         if rk not in counts or rk == 0:
             raise ConfigError(f"{where}record.uavs = {rk!r}: must be one of uav_counts >= 1 {[k for k in counts if k]}")
         rec = (rs, rk)
+    if quick:  # the quick budget holds for every setting
+        settings = tuple(dataclasses.replace(s, episodes=None) for s in settings)
     study = Study(name, path, tuple(counts), seed, bs_spec, rec, quick_budget if quick else budget, settings, methods)
     for m in methods:
         for s in settings:
@@ -467,9 +471,21 @@ def hover_points(scenario: dict[str, Any], budget: Budget) -> list[list[float]]:
 
 def _hover_multi(scenario: dict[str, Any], s: Any, om: Any, budget: Budget) -> list[list[float]]:
     """Coordinate-wise hover points of K UAVs: starting from the midpoints of their straight lines, each UAV in
-    turn takes the reachable point of least expected cost given the others at their points, points within the
-    separation of another UAV's point excluded; ``max_sweeps`` rounds or until no point moves."""
-    raise ConfigError("hover points of several UAVs: marl_isac.agents.oracle_multi.cost_grid is not wired yet")
+    turn takes the reachable point of least expected cost given the others standing at their points
+    (``oracle_multi.cost_grid``: inf within the separation of another UAV); ``max_sweeps`` rounds or until no
+    point moves."""
+    points = np.array([(np.asarray(u["start_m"], float) + np.asarray(u["end_m"], float)) / 2 for u in scenario["uav"]])
+    for _ in range(budget.max_sweeps):
+        moved = False
+        for k in range(len(points)):
+            grid = om.cost_grid(s, k, np.delete(points, k, axis=0), spacing=budget.spacing, n_fading=budget.n_fading,
+                                seed=0, beamformer=s.beamformer.kind)
+            p = np.array(_argmin_point(grid.values, reachable_mask(scenario, k, grid.xs, grid.ys), grid.xs, grid.ys))
+            moved |= not np.allclose(p, points[k])
+            points[k] = p
+        if not moved:
+            break
+    return points.tolist()
 
 
 def _argmin_point(cost: np.ndarray, mask: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> list[float]:
@@ -629,7 +645,7 @@ def _build_learn(study: Study, setting: Setting, k: int, variant: Variant, out: 
     bs = study.bs_spec if BS_VARIANTS[variant.bs][3] else "bs_fixed"
     name = task_name(setting.name, k, variant.name)
     return Task(learn_task, dict(scenario=scen, uav_spec=m.uav, grouping=m.grouping, bs_spec=bs, seed=study.seed,
-                                 seeds=b.seeds, episodes=b.episodes, warmup_steps=b.warmup_steps,
+                                 seeds=b.seeds, episodes=setting.episodes or b.episodes, warmup_steps=b.warmup_steps,
                                  eval_episodes=b.eval_episodes, out_dir=str(out / "runs" / name)), name=name)
 
 

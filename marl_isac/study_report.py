@@ -249,6 +249,12 @@ def objective_table(res: StudyResult) -> list[str]:
     return lines
 
 
+def _episodes_text(res: StudyResult) -> str:
+    b = res.study.budget
+    per = [f"{s.episodes} in {s.name}" for s in res.study.settings if s.episodes]
+    return f"{b.episodes}" + (f" ({', '.join(per)})" if per else "")
+
+
 def write_report(out: Path, res: StudyResult, wall_s: float, recording: dict[str, Any] | None) -> dict[str, Any]:
     """Write ``summary.csv``, ``summary.md``, ``summary.json`` and the figures; return the summary."""
     rows = summary_rows(res)
@@ -261,7 +267,9 @@ def write_report(out: Path, res: StudyResult, wall_s: float, recording: dict[str
     task_wall = sum(res.wall_s.values())
     train_wall = sum(v.get("train_wall_s", 0.0) for v in res.values.values())
     plan_wall = sum(v.get("plan_wall_s", 0.0) for v in res.values.values())
-    budget = {"seeds": b.seeds, "episodes": b.episodes, "warmup_steps": b.warmup_steps,
+    budget = {"seeds": b.seeds, "episodes": b.episodes,
+              "episodes_per_setting": {s.name: s.episodes or b.episodes for s in res.study.settings},
+              "warmup_steps": b.warmup_steps,
               "eval_episodes": b.eval_episodes, "oracle_spacing": b.spacing, "oracle_fading": b.n_fading,
               "oracle_max_sweeps": b.max_sweeps, "wall_s": wall_s, "task_wall_s": task_wall,
               "train_wall_s": train_wall, "oracle_wall_s": plan_wall, "tasks": len(res.values)}
@@ -269,7 +277,8 @@ def write_report(out: Path, res: StudyResult, wall_s: float, recording: dict[str
     lines = [f"# Study `{res.study.name}`: the CRB objective vs the number of UAVs", "",
              "Objective: the time-averaged (7a) of each scenario's `[beamformer] objective`, rad^2, evaluated "
              f"deterministically on {b.eval_episodes} episode(s) per seed; mean +- std over {b.seeds} seed(s). "
-             f"Learned methods: {b.episodes} training episodes ({b.warmup_steps} warm-up steps). K = 0: the BS "
+             f"Learned methods: {_episodes_text(res)} training episodes ({b.warmup_steps} warm-up steps). K = 0: "
+             "the BS "
              "alone (the K = 1 scenario with the UAV silent, beamformer `off`).", "",
              f"Wall time {wall_s:.0f} s for {len(res.values)} tasks (sum of task times {task_wall:.0f} s: training "
              f"{train_wall:.0f} s, oracle planning {plan_wall:.0f} s).", "", "## Objective vs K", "",
