@@ -111,34 +111,32 @@ def marginal_claims(res: StudyResult) -> list[dict[str, Any]]:
 
 
 def oracle_gap_claims(res: StudyResult) -> list[dict[str, Any]]:
-    """The best learned method vs the best-response DP (within :data:`ORACLE_GAP`) and vs straight lines (better at
-    every seed), at every K >= 1 of every setting."""
+    """At every (setting, K >= 1): the best learned method within :data:`ORACLE_GAP` of the best-response DP, and
+    better than straight lines at every seed."""
     out = []
     br = _of_kind(res, "best_response")
     straight = _of_kind(res, "straight_line")
+    labels = _labels(res)
     for s in res.study.settings:
-        gaps, wins, all_within, all_win = [], [], True, True
         for k in (k for k in res.study.uav_counts if k >= 1):
             best = best_learned(res, s.name, k)
             if best is None:
                 continue
             learned = res.crb(s.name, k, best)
+            jl = float(np.mean(learned))
             if br and res.crb(s.name, k, br[0]) is not None:
                 ref = float(np.mean(res.crb(s.name, k, br[0])))
-                gap = float(np.mean(learned)) / ref - 1.0
-                gaps.append(f"K={k} {_labels(res)[best]} {100 * gap:+.2f}%")
-                all_within &= gap <= ORACLE_GAP
+                out.append(_claim(f"[{s.title}, K = {k}] the best learned method is within "
+                                  f"{100 * ORACLE_GAP:g}% of the best-response DP",
+                                  f"{labels[best]} {jl:.4e} vs {ref:.4e} ({100 * (jl / ref - 1):+.2f}%)",
+                                  jl <= (1 + ORACLE_GAP) * ref))
             if straight and res.crb(s.name, k, straight[0]) is not None:
                 base = res.crb(s.name, k, straight[0])
                 n_win = sum(a < b for a, b in zip(learned, base, strict=True))
-                wins.append(f"K={k} {n_win}/{len(base)} ({100 * (np.mean(learned) / np.mean(base) - 1):+.2f}%)")
-                all_win &= n_win == len(base)
-        if gaps:
-            out.append(_claim(f"[{s.title}] the best learned method is within {100 * ORACLE_GAP:g}% of the "
-                              "best-response DP at every K", "; ".join(gaps), all_within))
-        if wins:
-            out.append(_claim(f"[{s.title}] the best learned method beats straight lines at every seed, every K",
-                              "seeds won: " + "; ".join(wins), all_win))
+                out.append(_claim(f"[{s.title}, K = {k}] the best learned method beats straight lines at every seed",
+                                  f"{labels[best]} below at {n_win} of {len(base)} seeds; means {jl:.4e} vs "
+                                  f"{np.mean(base):.4e} ({100 * (jl / np.mean(base) - 1):+.2f}%)",
+                                  n_win == len(base)))
     return out
 
 
