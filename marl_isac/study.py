@@ -452,11 +452,12 @@ def reachable_mask(scenario: dict[str, Any], k: int, xs: np.ndarray, ys: np.ndar
 
 def hover_points(scenario: dict[str, Any], budget: Budget) -> list[list[float]]:
     """Each UAV's hover point: the minimum of its expected cost grid over the points it can reach and leave in
-    time (:func:`reachable_mask`). One UAV, target and CU with the exact beamformer: the single-UAV oracle's grid
-    (eq. (6)); otherwise coordinate-wise with ``oracle_multi.cost_grid`` (see :func:`_hover_multi`)."""
+    time (:func:`reachable_mask`): coordinate-wise with ``oracle_multi.cost_grid`` (:func:`_hover_multi`), the
+    grid of the best-response DP; without that module, for one UAV, target and CU with the exact beamformer, the
+    single-UAV oracle's grid (eq. (6), the same expectation)."""
     s = scenario_from_dict(scenario)
     om = _multi_oracle()
-    if om is None or _single_dp_applies(scenario):
+    if om is None:
         if not _single_dp_applies(scenario):
             raise ConfigError("hover points for this scenario need marl_isac.agents.oracle_multi (not installed)")
         from marl_isac.agents.oracle import _lattice_axis, expected_crb_grid
@@ -540,26 +541,28 @@ def _fly(scenario: dict[str, Any], plans: Sequence[Mapping[str, Any]], seeds: in
 
 def straight_task(scenario: dict[str, Any], seeds: int, eval_episodes: int) -> dict[str, Any]:
     """Every UAV on its straight line q_I -> q_F (benchmark 2 of the paper, for K UAVs)."""
-    return _fly(scenario, [{"kind": "straight_line"}] * len(scenario["uav"]), seeds, eval_episodes)
+    c0 = time.process_time()
+    out = _fly(scenario, [{"kind": "straight_line"}] * len(scenario["uav"]), seeds, eval_episodes)
+    return out | {"cpu_s": time.process_time() - c0}
 
 
 def hover_task(scenario: dict[str, Any], budget: dict[str, Any], seeds: int, eval_episodes: int) -> dict[str, Any]:
     """Every UAV flies to its hover point (:func:`hover_points`), waits, and leaves in time to reach q_F."""
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     points = hover_points(scenario, Budget(**budget))
     plan_s = time.perf_counter() - t0
     out = _fly(scenario, [{"kind": "hover_at", "point": p} for p in points], seeds, eval_episodes)
-    return out | {"points": points, "plan_wall_s": plan_s}
+    return out | {"points": points, "plan_wall_s": plan_s, "cpu_s": time.process_time() - c0}
 
 
 def best_response_task(scenario: dict[str, Any], budget: dict[str, Any], seeds: int, eval_episodes: int
                        ) -> dict[str, Any]:
     """The best-response DP's paths (:func:`best_response_paths`), flown through the environment."""
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     paths, expected, info = best_response_paths(scenario, Budget(**budget))
     plan_s = time.perf_counter() - t0
     out = _fly(scenario, [{"kind": "follow", "path": p.tolist()} for p in paths], seeds, eval_episodes)
-    return out | {"expected": expected, "plan_wall_s": plan_s, "oracle": info}
+    return out | {"expected": expected, "plan_wall_s": plan_s, "oracle": info, "cpu_s": time.process_time() - c0}
 
 
 def _with_warmup(spec: Any, warmup_steps: int) -> Any:
@@ -585,6 +588,7 @@ def learn_task(scenario: dict[str, Any], uav_spec: str, grouping: str, bs_spec: 
     from marl_isac.evaluate import rollout
     from marl_isac.train import open_run, start_run
 
+    c0 = time.process_time()
     s = scenario_from_dict(scenario)
     uav = _with_warmup(load_agent_spec(uav_spec), warmup_steps)
     agents = GROUPINGS[grouping](uav, s.n_uavs) | {"bs": _with_warmup(load_agent_spec(bs_spec), warmup_steps)}
@@ -623,7 +627,7 @@ def learn_task(scenario: dict[str, Any], uav_spec: str, grouping: str, bs_spec: 
     finally:
         trainer.close()
     return {"crb": per_seed, "episodes": episodes_crb, "path": path, "rho": rho, "curves": curves,
-            "violations": int(violations), "train_wall_s": train_wall}
+            "violations": int(violations), "train_wall_s": train_wall, "cpu_s": time.process_time() - c0}
 
 
 def _build_scripted(task_fn: Callable[..., dict[str, Any]], with_budget: bool) -> Callable[..., Task]:
@@ -708,10 +712,10 @@ def run_study(out: str | Path, study: Study, backend: str = "process", workers: 
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     jobs = study_tasks(study, out)
-    (out / "study.toml").write_text(study.source.read_text())
     results = run_sweep([t for _, t in jobs], backend=backend, workers=workers, store=out / "trials", resume=resume,
                         progress=progress, shared_dirs=[out / "runs"] if backend == "ray" else ())
     values = unwrap(results)
+    (out / "study.toml").write_text(study.source.read_text())
     res = StudyResult(study, {key: v for (key, _), v in zip(jobs, values, strict=True)},
                       {key: r.wall_s for (key, _), r in zip(jobs, results, strict=True)})
     wall = time.perf_counter() - t0

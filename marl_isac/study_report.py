@@ -63,7 +63,8 @@ def summary_rows(res: StudyResult) -> list[dict[str, Any]]:
                              "crb_mean": mean, "crb_std": std, "n_seeds": len(vals),
                              "crb_per_seed": ";".join(f"{x:.12e}" for x in vals), "gap_to_br_dp_pct": gap,
                              "sinr_violations": v["violations"],
-                             "wall_s": round(res.wall_s.get((s.name, k, name), 0.0), 1)})
+                             "wall_s": round(res.wall_s.get((s.name, k, name), 0.0), 1),
+                             "cpu_s": round(float(v.get("cpu_s", 0.0)), 1)})
     return rows
 
 
@@ -265,12 +266,13 @@ def write_report(out: Path, res: StudyResult, wall_s: float, recording: dict[str
     task_wall = sum(res.wall_s.values())
     train_wall = sum(v.get("train_wall_s", 0.0) for v in res.values.values())
     plan_wall = sum(v.get("plan_wall_s", 0.0) for v in res.values.values())
+    cpu = sum(float(v.get("cpu_s", 0.0)) for v in res.values.values())
     budget = {"seeds": b.seeds, "episodes": b.episodes,
               "episodes_per_setting": {s.name: s.episodes or b.episodes for s in res.study.settings},
               "warmup_steps": b.warmup_steps,
               "eval_episodes": b.eval_episodes, "oracle_spacing": b.spacing, "oracle_fading": b.n_fading,
               "oracle_max_sweeps": b.max_sweeps, "wall_s": wall_s, "task_wall_s": task_wall,
-              "train_wall_s": train_wall, "oracle_wall_s": plan_wall, "tasks": len(res.values)}
+              "train_wall_s": train_wall, "oracle_wall_s": plan_wall, "task_cpu_s": cpu, "tasks": len(res.values)}
     held = sum(c["holds"] for c in cl)
     lines = [f"# Study `{res.study.name}`: the CRB objective vs the number of UAVs", "",
              "Objective: the time-averaged (7a) of each scenario's `[beamformer] objective`, rad^2, evaluated "
@@ -279,7 +281,8 @@ def write_report(out: Path, res: StudyResult, wall_s: float, recording: dict[str
              "the BS "
              "alone (the K = 1 scenario with the UAV silent, beamformer `off`).", "",
              f"Wall time {wall_s:.0f} s for {len(res.values)} tasks (sum of task times {task_wall:.0f} s: training "
-             f"{train_wall:.0f} s, oracle planning {plan_wall:.0f} s).", "", "## Objective vs K", "",
+             f"{train_wall:.0f} s, oracle planning {plan_wall:.0f} s; the tasks' CPU time {cpu:.0f} s, what two "
+             f"idle cores need ~{cpu / 2:.0f} s for).", "", "## Objective vs K", "",
              *objective_table(res), "## Claims", "", "| claim | numbers | holds |", "|---|---|---|"]
     lines += [f"| {c['claim']} | {c['numbers']} | {'yes' if c['holds'] else 'no'} |" for c in cl]
     lines += ["", f"{held} of {len(cl)} claims hold."]
