@@ -184,3 +184,48 @@ def test_quick_budget_replaces_keys(tmp_path: Path) -> None:
     assert quick.settings[0].episodes is None  # --quick holds for every setting
     learn = [t for k, t in study_tasks(full, tmp_path) if k[2] == "shared_sac"]
     assert [t.kwargs["episodes"] for t in learn] == [5]
+
+
+def test_claims_follow_the_numbers(tmp_path: Path) -> None:
+    """Claims computed from known per-seed values: the marginal gains, the oracle gap, the BS-alone check."""
+    from marl_isac.study import StudyResult
+    from marl_isac.study_report import claims, summary_rows
+
+    text = TINY.replace("uav_counts = [0, 1, 2]", "uav_counts = [0, 1, 2, 3]").replace(
+        "uavs = [1]", "uavs = [1, 2, 3]").replace("uavs = [2]", "uavs = [1, 2, 3]").replace(
+        "[[method]]\nname = \"hover\"", "[[method]]\nname = \"hover\"", 1)
+    text = text.replace(
+        "fleet.2 = {", "fleet.3 = { start_m = [[15.0, 0.0], [25.0, 0.0], [35.0, 0.0]], end_m = [[15.0, 50.0], "
+        "[25.0, 50.0], [35.0, 50.0]] }\nfleet.2 = {", 1)
+    try:
+        study = load_study(_write(tmp_path, text))
+    except ConfigError as exc:  # this installation lacks the multi-UAV oracle: test the claims without it
+        assert "oracle_multi" in str(exc)
+        study = load_study(_write(tmp_path, text.replace('kind = "best_response"\nuavs = [1, 2, 3]',
+                                                         'kind = "best_response"\nuavs = [1]').replace(
+            'kind = "hover"\nuavs = [1, 2, 3]', 'kind = "hover"\nuavs = [1]')))
+    s = "one_target"
+    crb = {(s, 0, "bs_only"): [10.0, 10.0], (s, 1, "straight"): [8.0, 8.2], (s, 2, "straight"): [7.0, 7.2],
+           (s, 3, "straight"): [6.5, 6.7], (s, 1, "br_dp"): [6.0, 6.2], (s, 1, "hover"): [6.5, 6.7],
+           (s, 1, "shared_sac"): [6.1, 6.4], (s, 2, "shared_sac"): [6.9, 7.3], (s, 3, "shared_sac"): [6.0, 6.0]}
+    if ("br_dp", 2) in {(m.name, k) for m in study.methods for k in (m.uavs or ())}:
+        crb |= {(s, 2, "br_dp"): [5.0, 5.0], (s, 3, "br_dp"): [4.5, 4.5], (s, 2, "hover"): [5.5, 5.5],
+                (s, 3, "hover"): [5.0, 5.0]}
+    values = {k: {"crb": v, "violations": 0, "path": None} | ({"curves": {}} if k[2] == "shared_sac" else {})
+              for k, v in crb.items()}
+    res = StudyResult(study, values)
+    by_text = {c["claim"]: c for c in claims(res)}
+    second = next(c for t, c in by_text.items() if "a 2nd UAV lowers" in t)
+    if (s, 2, "br_dp") in crb:  # on the DP: 6.1 -> 5.0, 18.03 %
+        assert "+18.03% gain" in second["numbers"] and second["holds"]
+    else:  # the best method at each K: 6.1 (br_dp) -> 7.1 (straight)
+        assert "K=1 6.1000e+00 -> K=2 7.1000e+00" in second["numbers"] and not second["holds"]
+    gap1 = by_text["[one_target, K = 1] the best learned method is within 3% of the best-response DP"]
+    assert "+2.46%" in gap1["numbers"] and gap1["holds"]  # 6.25 vs 6.1
+    won = by_text["[one_target, K = 3] the best learned method beats straight lines at every seed"]
+    assert "below at 2 of 2 seeds" in won["numbers"] and won["holds"]
+    alone = by_text["[one_target] the BS alone (K = 0) is above every method with K >= 1"]
+    assert alone["holds"] and "8.1000e+00 (straight, K=1)" in alone["numbers"]
+    rows = {(r["uavs"], r["method"]): r for r in summary_rows(res)}
+    assert rows[(1, "shared_sac")]["gap_to_br_dp_pct"] == pytest.approx(100 * (6.25 / 6.1 - 1))
+    assert rows[(1, "straight")]["crb_std"] == pytest.approx(np.std([8.0, 8.2], ddof=1))
