@@ -48,7 +48,7 @@ TOP_KEYS = ("name", "uav_counts", "seeds", "seed", "episodes", "warmup_steps", "
             "oracle", "quick", "setting", "method")
 BUDGET_KEYS = ("seeds", "episodes", "warmup_steps", "eval_episodes", "oracle")
 ORACLE_KEYS = ("spacing", "n_fading", "max_sweeps")
-SETTING_KEYS = ("name", "title", "env", "set", "fleet", "episodes")
+SETTING_KEYS = ("name", "title", "env", "set", "fleet", "episodes", "oracle")
 MAX_UAVS_STUDY = 8
 #: K = 0: the UAVs of the K = 1 fleet fly but send nothing (no AN), the BS senses alone.
 SILENT_BEAMFORMER = "off"
@@ -87,6 +87,7 @@ class Setting:
     base: dict[str, Any]
     fleets: dict[int, tuple[tuple[tuple[float, float], tuple[float, float]], ...]]
     episodes: int | None = None  # the learners' training episodes here (None: the study's)
+    oracle: dict[str, Any] = field(default_factory=dict)  # the oracle budget keys that differ here
 
     def scenario(self, k: int) -> dict[str, Any]:
         """The scenario of K UAVs as data: uav[0]'s hardware at each declared start/end; K = 0 is the K = 1 fleet
@@ -111,11 +112,13 @@ class Method:
     uav: str | None = None
     grouping: str | None = None
     bs: tuple[str, ...] = ("fixed",)
-    uavs: tuple[int, ...] | None = None
+    uavs: dict[str, tuple[int, ...]] = field(default_factory=dict)
 
-    def runs_at(self, k: int) -> bool:
-        """Whether the method runs with K UAVs (K >= 1; ``uavs`` restricts it to those K, default all)."""
-        return k >= 1 and (self.uavs is None or k in self.uavs)
+    def runs_at(self, k: int, setting: str) -> bool:
+        """Whether the method runs with K UAVs in ``setting`` (K >= 1; ``uavs`` restricts it to the K given for that
+        setting, or for every setting under the key ``"*"``; default every K)."""
+        allowed = self.uavs.get(setting, self.uavs.get("*"))
+        return k >= 1 and (allowed is None or k in allowed)
 
     def variants(self) -> list[Variant]:
         """One variant per BS variant (a scripted method has the fixed BS only)."""
@@ -276,7 +279,13 @@ def _setting(data: Any, where: str, uav_counts: Sequence[int]) -> Setting:
         raise ConfigError(f"{where}.fleet.{need[0]}: missing; uav_counts needs the start and end points of "
                           f"{need[0]} UAV(s)" + (" (K = 0 flies the K = 1 fleet silently)" if need[0] == 1 else ""))
     episodes = _int(data, "episodes", f"{where}.", 1, 100_000) if "episodes" in data else None
-    setting = Setting(name, title, scenario_to_dict(base), fleets, episodes)
+    oracle = data.get("oracle", {})
+    if not isinstance(oracle, Mapping):
+        raise ConfigError(f"{where}.oracle = {oracle!r}: must be a table of oracle budget keys")
+    default = Budget(1, 1, 0, 1, 1.0, 1, 1)
+    checked = _budget({"oracle": dict(oracle)}, f"{where}.", default)  # validates the keys and values
+    oracle_d = {k: getattr(checked, k) for k in oracle}
+    setting = Setting(name, title, scenario_to_dict(base), fleets, episodes, oracle_d)
     for k in uav_counts:  # each K's scenario must be valid (area, separation, reachability of q_F)
         try:
             scenario_from_dict(setting.scenario(k))
@@ -285,7 +294,7 @@ def _setting(data: Any, where: str, uav_counts: Sequence[int]) -> Setting:
     return setting
 
 
-def _method(data: Any, where: str, uav_counts: Sequence[int]) -> Method:
+def _method(data: Any, where: str, uav_counts: Sequence[int], settings: Sequence[str]) -> Method:
     if not isinstance(data, Mapping):
         raise ConfigError(f"{where}: must be a table ([[method]])")
     kind = data.get("kind")
@@ -298,11 +307,18 @@ def _method(data: Any, where: str, uav_counts: Sequence[int]) -> Method:
         raise ConfigError(f"{where}.name = {name!r}: must be an identifier (letters, digits, underscores)")
     label = _str(data, "label", f"{where}.", name)
     uavs = data.get("uavs")
-    if uavs is not None and (not isinstance(uavs, list) or not uavs or any(
-            isinstance(k, bool) or not isinstance(k, int) or k not in uav_counts or k < 1 for k in uavs)):
-        raise ConfigError(f"{where}.uavs = {uavs!r}: must be a non-empty list of values of uav_counts >= 1 "
-                          f"{[k for k in uav_counts if k >= 1]}")
-    uavs_t = tuple(uavs) if uavs is not None else None
+    table = uavs if isinstance(uavs, Mapping) else {} if uavs is None else {"*": uavs}
+    uavs_t: dict[str, tuple[int, ...]] = {}
+    for key, ks in table.items():
+        w = f"{where}.uavs" + (f".{key}" if isinstance(uavs, Mapping) else "")
+        if key != "*" and key not in settings:
+            raise ConfigError(f"{w}: unknown setting; uavs is a list of K, or a table SETTING = [K, ...] over "
+                              f"{', '.join(settings)}")
+        if not isinstance(ks, list) or not ks or any(
+                isinstance(k, bool) or not isinstance(k, int) or k not in uav_counts or k < 1 for k in ks):
+            raise ConfigError(f"{w} = {ks!r}: must be a non-empty list of values of uav_counts >= 1 "
+                              f"{[k for k in uav_counts if k >= 1]}")
+        uavs_t[key] = tuple(ks)
     if not mk.learns:
         return Method(name, label, kind, uavs=uavs_t)
     uav = _str(data, "uav", f"{where}.")
@@ -364,7 +380,8 @@ def load_study(source: str | Path = "multi", quick: bool = False) -> Study:
     methods_data = data.get("method")
     if not isinstance(methods_data, list) or not methods_data:
         raise ConfigError(f"{where}method: missing; give at least one [[method]] table")
-    methods = tuple(_method(m, f"{where}method[{i}]", counts) for i, m in enumerate(methods_data))
+    methods = tuple(_method(m, f"{where}method[{i}]", counts, [s.name for s in settings])
+                    for i, m in enumerate(methods_data))
     dup = _duplicate([m.name for m in methods])
     if dup:
         raise ConfigError(f"{where}method.name = {dup!r}: method names must be distinct")
@@ -381,14 +398,14 @@ def load_study(source: str | Path = "multi", quick: bool = False) -> Study:
             raise ConfigError(f"{where}record.uavs = {rk!r}: must be one of uav_counts >= 1 {[k for k in counts if k]}")
         rec = (rs, rk)
     if quick:  # the quick budget holds for every setting
-        settings = tuple(dataclasses.replace(s, episodes=None) for s in settings)
+        settings = tuple(dataclasses.replace(s, episodes=None, oracle={}) for s in settings)
     study = Study(name, path, tuple(counts), seed, bs_spec, rec, quick_budget if quick else budget, settings, methods)
     for m in methods:
         for s in settings:
             for k in counts:
-                if m.runs_at(k):
+                if m.runs_at(k, s.name):
                     METHOD_KINDS[m.kind].check(study, s, k, m)
-    if rec is not None and not any(METHOD_KINDS[m.kind].learns and m.runs_at(rec[1]) for m in methods):
+    if rec is not None and not any(METHOD_KINDS[m.kind].learns and m.runs_at(rec[1], rec[0]) for m in methods):
         raise ConfigError(f"{where}record: no learned method runs at K = {rec[1]} to record")
     return study
 
@@ -635,7 +652,7 @@ def _build_scripted(task_fn: Callable[..., dict[str, Any]], with_budget: bool) -
         kwargs: dict[str, Any] = {"scenario": setting.scenario(k), "seeds": study.budget.seeds,
                                   "eval_episodes": study.budget.eval_episodes}
         if with_budget:
-            kwargs["budget"] = dataclasses.asdict(study.budget)
+            kwargs["budget"] = dataclasses.asdict(study.budget) | setting.oracle
         return Task(task_fn, kwargs, name=task_name(setting.name, k, variant.name))
     return build
 
@@ -681,7 +698,7 @@ def study_tasks(study: Study, out: Path) -> list[tuple[tuple[str, int, str], Tas
                     "eval_episodes": study.budget.eval_episodes}, name=task_name(s.name, 0, BS_ONLY))))
                 continue
             for v in study.variants():
-                if v.method.runs_at(k):
+                if v.method.runs_at(k, s.name):
                     jobs.append(((s.name, k, v.name), METHOD_KINDS[v.method.kind].build(study, s, k, v, out)))
     return sorted(jobs, key=lambda j: (j[1].fn is not learn_task, -j[0][1]))
 

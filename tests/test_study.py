@@ -155,6 +155,9 @@ def test_tasks_are_ordered_and_named(tmp_path: Path) -> None:
      "record.setting = 'other': must be one of one_target"),
     (('name = "br_dp"', 'name = "straight"'), "method.name = 'straight': method names must be distinct"),
     (("[oracle]", "colour = 3\n[oracle]"), "colour: unknown key; allowed keys"),
+    (("uavs = [2]", "uavs = { nowhere = [2] }"), "method[3].uavs.nowhere: unknown setting"),
+    (('env = "three_uav"', 'env = "three_uav"\noracle = { n_fading = 0 }'),
+     "setting[0].oracle.n_fading = 0: must be an integer in [1, 4096]"),
     (("fleet.1 = { start_m = [[25.0, 0.0]]", "fleet.1 = { start_m = [[25.0, 90.0]]"), "fleet.1 (one_target, K = 0)"),
 ])
 def test_bad_study_is_one_line_error(tmp_path: Path, edit: tuple[str, str], message: str) -> None:
@@ -184,6 +187,21 @@ def test_quick_budget_replaces_keys(tmp_path: Path) -> None:
     assert quick.settings[0].episodes is None  # --quick holds for every setting
     learn = [t for k, t in study_tasks(full, tmp_path) if k[2] == "shared_sac"]
     assert [t.kwargs["episodes"] for t in learn] == [5]
+
+
+def test_setting_budget_and_per_setting_uavs(tmp_path: Path) -> None:
+    """A setting's own oracle budget reaches its oracle tasks (not under --quick); ``uavs`` as a table restricts a
+    method per setting."""
+    text = TINY.replace('env = "three_uav"', 'env = "three_uav"\noracle = { n_fading = 7 }', 1).replace(
+        'kind = "best_response"\nuavs = [1]', 'kind = "best_response"\nuavs = { one_target = [1] }', 1).replace(
+        'kind = "straight_line"', 'kind = "straight_line"\nuavs = { one_target = [2] }', 1)
+    study = load_study(_write(tmp_path, text))
+    jobs = dict(study_tasks(study, tmp_path))
+    assert jobs[("one_target", 1, "br_dp")].kwargs["budget"]["n_fading"] == 7
+    assert jobs[("one_target", 1, "hover")].kwargs["budget"]["n_fading"] == 7
+    assert ("one_target", 2, "straight") in jobs and ("one_target", 1, "straight") not in jobs
+    quick = dict(study_tasks(load_study(tmp_path / "study.toml", quick=True), tmp_path))
+    assert quick[("one_target", 1, "br_dp")].kwargs["budget"]["n_fading"] == 4
 
 
 def test_claims_follow_the_numbers(tmp_path: Path) -> None:
