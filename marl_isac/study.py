@@ -7,7 +7,8 @@ first problem is one :class:`~marl_isac.errors.ConfigError` line naming the fiel
 Every method is a ``kind`` of :data:`METHOD_KINDS`, the one table that maps a declared method to the code that runs
 it; a learned method maps its ``grouping`` through :data:`GROUPINGS` and each BS variant through
 :data:`BS_VARIANTS` to the trainer's agent specs, so no method name is tested anywhere. What a method needs and
-this installation lacks (an agent spec, the multi-UAV oracle) is a ConfigError at load time, never a stand-in.
+cannot have (an agent spec that does not exist, more UAVs than the best-response DP solves) is a ConfigError at
+load time, never a stand-in.
 
 The objective is the time-averaged (7a) of the scenario's ``[beamformer] objective`` over the N_u visited
 positions, rad^2. Seed s (0 <= s < ``seeds``) is run s of every batched training (one
@@ -420,27 +421,13 @@ def _duplicate(names: Sequence[str]) -> str | None:
 
 
 # ------------------------------------------------------------------------------------------------ oracles
-def _multi_oracle() -> Any:
-    """``marl_isac.agents.oracle_multi`` (the best-response DP of several UAVs), or None where it is missing."""
-    try:
-        from marl_isac.agents import oracle_multi
-    except ImportError:
-        return None
-    return oracle_multi
-
-
-def _single_dp_applies(s: dict[str, Any]) -> bool:
-    """The single-UAV DP (marl_isac.agents.oracle) solves K = 1, T = 1, C = 1 with the exact beamformer."""
-    return len(s["uav"]) == 1 and len(s["target"]) == 1 and len(s["cu"]) == 1 and s["beamformer"]["kind"] == "exact"
-
-
 def _check_oracle(study: Study, setting: Setting, k: int, method: Method) -> None:
-    if k == 0 or _multi_oracle() is not None or _single_dp_applies(setting.scenario(k)):
-        return
-    raise ConfigError(f"{study.source}: method {method.name!r} (kind {method.kind!r}) at K = {k} in setting "
-                      f"{setting.name!r}: needs marl_isac.agents.oracle_multi (the best-response DP of several UAVs "
-                      f"and targets), which this installation lacks; the single-UAV DP covers K = 1 with one target, "
-                      f"one CU and the exact beamformer only; drop the method or that K from the study")
+    from marl_isac.agents.oracle_multi import MAX_UAVS
+
+    if k > MAX_UAVS:
+        raise ConfigError(f"{study.source}: method {method.name!r} (kind {method.kind!r}) at K = {k} in setting "
+                          f"{setting.name!r}: the best-response DP (marl_isac.agents.oracle_multi) solves at most "
+                          f"{MAX_UAVS} UAVs; restrict the method with uavs = [...]")
 
 
 def _check_none(study: Study, setting: Setting, k: int, method: Method) -> None:
@@ -468,36 +455,20 @@ def reachable_mask(scenario: dict[str, Any], k: int, xs: np.ndarray, ys: np.ndar
 
 
 def hover_points(scenario: dict[str, Any], budget: Budget) -> list[list[float]]:
-    """Each UAV's hover point: the minimum of its expected cost grid over the points it can reach and leave in
-    time (:func:`reachable_mask`): coordinate-wise with ``oracle_multi.cost_grid`` (:func:`_hover_multi`), the
-    grid of the best-response DP; without that module, for one UAV, target and CU with the exact beamformer, the
-    single-UAV oracle's grid (eq. (6), the same expectation)."""
+    """Each UAV's hover point (m), coordinate-wise: starting from the midpoints of their straight lines, each UAV in
+    turn takes the point of least expected objective (``oracle_multi.cost_grid``: the best-response DP's Monte Carlo,
+    beamformer and objective; inf within the separation of another UAV) given the others standing at their points,
+    among the points it can reach and leave in time (:func:`reachable_mask`); ``max_sweeps`` rounds or until no
+    point moves. For K = 1 this is the minimum of the single UAV's static cost grid."""
+    from marl_isac.agents.oracle_multi import cost_grid
+
     s = scenario_from_dict(scenario)
-    om = _multi_oracle()
-    if om is None:
-        if not _single_dp_applies(scenario):
-            raise ConfigError("hover points for this scenario need marl_isac.agents.oracle_multi (not installed)")
-        from marl_isac.agents.oracle import _lattice_axis, expected_crb_grid
-
-        u = scenario["uav"][0]
-        xs = _lattice_axis(*s.area_x_m, float(u["start_m"][0]), budget.spacing)
-        ys = _lattice_axis(*s.area_y_m, float(u["start_m"][1]), budget.spacing)
-        cost = expected_crb_grid(s, xs, ys, n_fading=budget.n_fading, seed=0)
-        return [_argmin_point(cost, reachable_mask(scenario, 0, xs, ys), xs, ys)]
-    return _hover_multi(scenario, s, om, budget)
-
-
-def _hover_multi(scenario: dict[str, Any], s: Any, om: Any, budget: Budget) -> list[list[float]]:
-    """Coordinate-wise hover points of K UAVs: starting from the midpoints of their straight lines, each UAV in
-    turn takes the reachable point of least expected cost given the others standing at their points
-    (``oracle_multi.cost_grid``: inf within the separation of another UAV); ``max_sweeps`` rounds or until no
-    point moves."""
     points = np.array([(np.asarray(u["start_m"], float) + np.asarray(u["end_m"], float)) / 2 for u in scenario["uav"]])
     for _ in range(budget.max_sweeps):
         moved = False
         for k in range(len(points)):
-            grid = om.cost_grid(s, k, np.delete(points, k, axis=0), spacing=budget.spacing, n_fading=budget.n_fading,
-                                seed=0, beamformer=s.beamformer.kind)
+            grid = cost_grid(s, k, np.delete(points, k, axis=0), spacing=budget.spacing, n_fading=budget.n_fading,
+                             seed=0, beamformer=s.beamformer.kind)
             p = np.array(_argmin_point(grid.values, reachable_mask(scenario, k, grid.xs, grid.ys), grid.xs, grid.ys))
             moved |= not np.allclose(p, points[k])
             points[k] = p
@@ -513,21 +484,15 @@ def _argmin_point(cost: np.ndarray, mask: np.ndarray, xs: np.ndarray, ys: np.nda
 
 
 def best_response_paths(scenario: dict[str, Any], budget: Budget) -> tuple[np.ndarray, float, dict[str, Any]]:
-    """The best-response DP's paths (K, N_u, 2) m, its expected objective (rad^2) and its diagnostics; K = 1 with
-    one target and one CU and the exact beamformer without the multi-UAV oracle: the single-UAV DP (the same
-    problem: best response to nobody)."""
-    s = scenario_from_dict(scenario)
-    om = _multi_oracle()
-    if om is None:
-        from marl_isac.agents.oracle import optimal_trajectory
+    """The best-response DP's paths (K, N_u, 2) m, its expected objective (rad^2) and its diagnostics (converged,
+    sweeps, the objective after each sweep); for K = 1 it is the single-UAV DP optimum."""
+    from marl_isac.agents.oracle_multi import best_response_oracle
 
-        res = optimal_trajectory(s, spacing=budget.spacing, n_fading=budget.n_fading, seed=0)
-        return res.path[None], float(res.crb_time_avg), {"converged": True, "sweeps": 1, "solver": "single-UAV DP"}
-    res = om.best_response_oracle(s, spacing=budget.spacing, n_fading=budget.n_fading, seed=0,
-                                  max_sweeps=budget.max_sweeps, beamformer=s.beamformer.kind)
+    s = scenario_from_dict(scenario)
+    res = best_response_oracle(s, spacing=budget.spacing, n_fading=budget.n_fading, seed=0,
+                               max_sweeps=budget.max_sweeps, beamformer=s.beamformer.kind)
     return (np.asarray(res.paths, dtype=float), float(res.expected_objective),
-            {"converged": bool(res.converged), "sweeps": int(res.sweeps), "solver": "best-response DP",
-             "history": [float(x) for x in res.history]})
+            {"converged": bool(res.converged), "sweeps": int(res.sweeps), "history": [float(x) for x in res.history]})
 
 
 # ------------------------------------------------------------------------------------------------ tasks

@@ -215,29 +215,26 @@ def test_claims_follow_the_numbers(tmp_path: Path) -> None:
     text = text.replace(
         "fleet.2 = {", "fleet.3 = { start_m = [[15.0, 0.0], [25.0, 0.0], [35.0, 0.0]], end_m = [[15.0, 50.0], "
         "[25.0, 50.0], [35.0, 50.0]] }\nfleet.2 = {", 1)
-    try:
-        study = load_study(_write(tmp_path, text))
-    except ConfigError as exc:  # this installation lacks the multi-UAV oracle: test the claims without it
-        assert "oracle_multi" in str(exc)
-        study = load_study(_write(tmp_path, text.replace('kind = "best_response"\nuavs = [1, 2, 3]',
-                                                         'kind = "best_response"\nuavs = [1]').replace(
-            'kind = "hover"\nuavs = [1, 2, 3]', 'kind = "hover"\nuavs = [1]')))
+    study = load_study(_write(tmp_path, text))
     s = "one_target"
     crb = {(s, 0, "bs_only"): [10.0, 10.0], (s, 1, "straight"): [8.0, 8.2], (s, 2, "straight"): [7.0, 7.2],
            (s, 3, "straight"): [6.5, 6.7], (s, 1, "br_dp"): [6.0, 6.2], (s, 1, "hover"): [6.5, 6.7],
            (s, 1, "shared_sac"): [6.1, 6.4], (s, 2, "shared_sac"): [6.9, 7.3], (s, 3, "shared_sac"): [6.0, 6.0]}
-    if ("br_dp", 2) in {(m.name, k) for m in study.methods for k in (m.uavs or ())}:
-        crb |= {(s, 2, "br_dp"): [5.0, 5.0], (s, 3, "br_dp"): [4.5, 4.5], (s, 2, "hover"): [5.5, 5.5],
-                (s, 3, "hover"): [5.0, 5.0]}
+    crb |= {(s, 2, "br_dp"): [5.0, 5.0], (s, 3, "br_dp"): [4.5, 4.5], (s, 2, "hover"): [5.5, 5.5],
+            (s, 3, "hover"): [5.0, 5.0]}
     values = {k: {"crb": v, "violations": 0, "path": None} | ({"curves": {}} if k[2] == "shared_sac" else {})
               for k, v in crb.items()}
     res = StudyResult(study, values)
     by_text = {c["claim"]: c for c in claims(res)}
-    second = next(c for t, c in by_text.items() if "a 2nd UAV lowers" in t)
-    if (s, 2, "br_dp") in crb:  # on the DP: 6.1 -> 5.0, 18.03 %
-        assert "+18.03% gain" in second["numbers"] and second["holds"]
-    else:  # the best method at each K: 6.1 (br_dp) -> 7.1 (straight)
-        assert "K=1 6.1000e+00 -> K=2 7.1000e+00" in second["numbers"] and not second["holds"]
+    second = by_text["[one_target] a 2nd UAV lowers the objective (br_dp)"]  # on the DP: 6.1 -> 5.0
+    assert "K=1 6.1000e+00 -> K=2 5.0000e+00: +18.03% gain" in second["numbers"] and second["holds"]
+    third = by_text["[one_target] a 3rd UAV lowers it further (br_dp)"]
+    assert "+10.00% gain" in third["numbers"] and third["holds"]
+    assert by_text["[one_target] diminishing returns: the 3rd UAV gains less than the 2nd"]["holds"]
+    masked = {k: v for k, v in crb.items() if k != (s, 2, "br_dp")}  # without the DP at K = 2: the best method
+    res2 = StudyResult(study, {k: values[k] for k in masked})
+    second2 = next(c for c in claims(res2) if "a 2nd UAV lowers" in c["claim"])
+    assert "the best method at each K" in second2["claim"] and "K=2 5.5000e+00" in second2["numbers"]
     gap1 = by_text["[one_target, K = 1] the best learned method is within 3% of the best-response DP"]
     assert "+2.46%" in gap1["numbers"] and gap1["holds"]  # 6.25 vs 6.1
     won = by_text["[one_target, K = 3] the best learned method beats straight lines at every seed"]
