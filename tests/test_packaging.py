@@ -81,8 +81,10 @@ def built(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 
 def _expected_presets() -> dict[str, str]:
     """{"marl_isac/presets/KIND/NAME.toml": sha256} of the presets in this checkout."""
+    studies = preset_dir("envs").parent / "studies"  # the study files of `marl-isac study` ship beside them
     return {f"marl_isac/presets/{kind}/{name}.toml": _sha256(preset_dir(kind) / f"{name}.toml")
-            for kind in PRESET_KINDS for name in available_presets(kind)}
+            for kind in PRESET_KINDS for name in available_presets(kind)} | {
+        f"marl_isac/presets/studies/{p.name}": _sha256(p) for p in sorted(studies.glob("*.toml"))}
 
 
 @pytest.mark.parametrize("which", ["wheel", "wheel_from_sdist"])
