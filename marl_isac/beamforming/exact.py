@@ -132,8 +132,9 @@ def coupled_split(
 
     a, b: (..., K, L) projected target directions and CU rows; weight: (..., K) alpha_us^2; budget: (...) I of
     (12b) in W; p_max: (K,). Where MRT of every UAV fits the budget each UAV keeps its MRT interference; in the other
-    slots the multiplier lam of (12b) is bisected (in log scale, ``steps`` halvings) until the UAVs' Lagrangian
-    maximisers of c_k |a_k^H w|^2 - lam |b_k^H w|^2 spend the budget. Returns (..., K) budgets in W (>= 0).
+    slots the multiplier lam of (12b) is found (:func:`_solve_multiplier`, at most ``steps`` iterations) where the
+    UAVs' Lagrangian maximisers of c_k |a_k^H w|^2 - lam |b_k^H w|^2 spend the budget. Returns (..., K) budgets in W
+    (>= 0).
     """
     norm_a, _, _, beta1, beta2 = _span_basis(a, b)
     batch = np.broadcast_shapes(norm_a.shape, np.shape(weight), (*np.shape(budget), 1))  # (..., K)
@@ -142,52 +143,169 @@ def coupled_split(
     safe_budget = np.broadcast_to(np.maximum(budget, 0.0), batch[:-1])
     share = mrt_interference.copy()
     tight = mrt_interference.sum(axis=-1) > safe_budget  # (...,): MRT of every UAV does not fit
-    if not np.any(tight):
+    if not tight.any():
         return share
-    sub = (np.broadcast_to(weight * norm_a**2, batch)[tight], abs_b1_sq[tight],  # c ||a||^2, |beta1|^2
-           np.broadcast_to(beta1, batch)[tight], np.broadcast_to(beta2, batch)[tight])
-    share[tight] = _bisect_multiplier(*sub, safe_budget[tight], p_max, steps)
+    share[tight] = _solve_multiplier(np.broadcast_to(weight * norm_a**2, batch)[tight], abs_b1_sq[tight],
+                                     np.broadcast_to(beta2, batch)[tight], safe_budget[tight], p_max, steps)
     return share
 
 
-def _lagrangian_spend(lam: np.ndarray, gain: np.ndarray, b1_sq: np.ndarray, beta1: np.ndarray, beta2: np.ndarray,
-                      p_max: np.ndarray) -> np.ndarray:
-    """Interference p_max |b^H v|^2 of each UAV's maximiser v of v^H Q v, Q = c a a^H - lam b b^H (unit v).
+class _SpendModel:
+    """The interference s_k(lam) = p_k |b_k^H v_k|^2 of each UAV's Lagrangian maximiser v_k (unit) of
+    c_k |a_k^H v|^2 - lam |b_k^H v|^2, in closed form, for N slots of K UAVs (arrays (N, K)).
 
-    In the basis {e1, e2}, Q = [[g - lam |beta1|^2, -lam beta1 beta2], [conj, -lam beta2^2]] (2 x 2 Hermitian); its
-    top eigenvector in closed form is the larger of [lam_max - q22, conj(q12)] and [q12, lam_max - q11].
-    lam (N,), the others (N, K). Returns (N, K) in W.
+    In the basis {e1, e2} of span{a, b} (b = beta1 e1 + beta2 e2) the Lagrangian is the real symmetric 2 x 2 matrix
+    g e1 e1^T - lam b b^T (phases drop out), g = c ||a||^2. With r^2 = |beta1|^2 + beta2^2, cos 2 psi = c2 =
+    (|beta1|^2 - beta2^2) / r^2 and the dimensionless multiplier rho = lam r^2 / g, its top eigenvector gives
+    s = (p r^2 / 2) (1 + (c2 - rho) / D), D = sqrt((rho - c2)^2 + 1 - c2^2), and ds/drho = -(p r^2 / 2)
+    (1 - c2^2) / D^3 < 0 (written so that neither cancels). For b parallel to a (beta2 = 0: always for L = 2) s is a
+    step from p |beta1|^2 to 0 at rho = 1. UAVs that cannot spend (g = 0 or beta1 = 0) spend 0 for every lam > 0.
     """
-    lam = lam[:, None]
-    q11 = gain - lam * b1_sq
-    q22 = -lam * beta2**2
-    q12 = -lam * beta1 * beta2
-    q12_sq = q12.real**2 + q12.imag**2
-    top = 0.5 * (q11 + q22) + np.sqrt(0.25 * (q11 - q22) ** 2 + q12_sq)
-    x1, x2 = top - q22, top - q11  # candidate eigenvectors [x1, conj(q12)] and [q12, x2]
-    first = x1 * x1 >= x2 * x2
-    v0 = np.where(first, x1, q12)
-    v1 = np.where(first, q12.conj(), x2)
-    size = np.abs(v0) ** 2 + np.abs(v1) ** 2
-    size = np.where(size > 0, size, 1.0)
-    return p_max * np.abs(np.conj(beta1) * v0 + beta2 * v1) ** 2 / size
+
+    def __init__(self, gain: np.ndarray, b1_sq: np.ndarray, beta2: np.ndarray, p_max: np.ndarray) -> None:
+        r_sq = b1_sq + beta2**2
+        active = (gain > 0) & (b1_sq > 0)
+        self.rate = np.where(active, r_sq, 1.0) / np.where(active, gain, 1.0)  # rho / lam
+        self.half = np.where(active, 0.5 * p_max * r_sq, 0.0)
+        safe_r_sq = np.where(active, r_sq, 1.0)
+        self.one_minus_c = 2.0 * beta2**2 / safe_r_sq  # 1 - c2
+        self.sin_sq = 4.0 * b1_sq * beta2**2 / (safe_r_sq * safe_r_sq)  # 1 - c2^2 = sin^2 2 psi
+        self.b1_ratio = np.where(active, b1_sq / safe_r_sq, 0.5)  # cos^2 psi = |beta1|^2 / r^2 (0.5: unused)
+        #: UAVs whose spend is a step (b parallel to a): its jump lies at log lam = log(1 / rate)
+        self.step = active & (beta2 == 0)
+        self.mrt = np.where(active, p_max * b1_sq, 0.0)  # s_k(0+)
+
+    def spend(self, t: np.ndarray, rows: np.ndarray | slice = slice(None)) -> tuple[np.ndarray, np.ndarray]:
+        """(s (n, K), ds / d log lam (n, K)) at log multipliers t (n,) of the slots ``rows``."""
+        rho = np.exp(t)[:, None] * self.rate[rows]
+        sin_sq = self.sin_sq[rows]
+        above = (1.0 - rho) - self.one_minus_c[rows]  # c2 - rho
+        gap = np.abs(above)
+        d = np.sqrt(gap * gap + sin_sq)
+        safe_d = np.where(d > 0, d, 1.0)  # d = 0 only on a step's jump: taken as its midpoint
+        close = d + gap
+        tilt = np.where(above >= 0, close, sin_sq / np.where(close > 0, close, 1.0))  # d + c2 - rho, no cancelling
+        half = self.half[rows]
+        s = half * tilt / safe_d
+        ds = -rho * half * sin_sq / (safe_d * safe_d * safe_d)
+        return s, ds
+
+    def bounds(self, fraction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """log lam of the closed-form single-UAV bounds (n,), (n,): lam_k solves s_k(lam_k) = fraction mrt_k, so
+        with sum_k mrt_k fraction = I the root lies in [min_k lam_k, max_k lam_k] (S(lam) >= I below every lam_k,
+        <= I above every one). fraction (n,) in (0, 1)."""
+        q = 2.0 * fraction[:, None] * self.b1_ratio - 1.0  # cos 2 alpha, alpha the UAV's beam tilt off b
+        one_minus_c = self.one_minus_c
+        rho = (1.0 - one_minus_c) - q * np.sqrt(self.sin_sq / ((1.0 - q) * (1.0 + q)))  # c2 - q tan-ratio
+        rho = np.where(self.step, 1.0, rho)
+        usable = self.half > 0
+        log_lam = np.log(np.maximum(rho, 1e-300) / self.rate)
+        lo = np.min(np.where(usable, log_lam, np.inf), axis=-1)
+        hi = np.max(np.where(usable, log_lam, -np.inf), axis=-1)
+        return lo, hi
 
 
-def _bisect_multiplier(gain: np.ndarray, b1_sq: np.ndarray, beta1: np.ndarray, beta2: np.ndarray,
-                       budget: np.ndarray, p_max: np.ndarray, steps: int) -> np.ndarray:
-    """The budget shares (N, K) of the N tight slots: bisection on log lam, then the jumps split pro rata."""
-    scale = np.max(gain / np.maximum(b1_sq + beta2**2, _TINY), axis=-1)
-    lo, hi = np.log(scale * 1e-12 + _TINY), np.log(scale * 1e12 + _TINY)
+#: the bracket on t = log lam counts as closed at this width times max(1, |t|) (a few ulps of t) ...
+_ROOT_TOL = 4e-15
+#: ... or where G = log(S / I) changes by at most this across it (S then varies by ~1e-14 of itself inside it,
+#: near the rounding of S; so does every UAV's share, since each s_k decreases with lam)
+_SPEND_TOL = 2e-14
+#: paddings tried (in log lam, times max(1, |t|)) around the closed-form bracket until the spend confirms it
+_PADS = (1e-9, 1e-6, 1e-3, 1.0, 30.0)
+
+
+def _solve_multiplier(gain: np.ndarray, b1_sq: np.ndarray, beta2: np.ndarray, budget: np.ndarray,
+                      p_max: np.ndarray, steps: int) -> np.ndarray:
+    """The budget shares (N, K) of the N tight slots (sum_k mrt_k > I): the multiplier lam of (12b) by a
+    safeguarded Newton iteration on G(t) = log(S(e^t) / I), S = sum_k s_k (:class:`_SpendModel`), vectorised over
+    the slots.
+
+    The bracket [lo, hi] (G(lo) > 0 >= G(hi), as evaluated) starts from the closed-form single-UAV bounds
+    (:meth:`_SpendModel.bounds`). The first point is the Newton point of hi, then each step is the Newton point of
+    the last one, at least a tolerance away from it (so that a converged iterate closes the bracket from the other
+    side); where that leaves the bracket or the steps do not halve every two iterations, the step is the jump of a
+    step UAV inside the bracket (just beside it) or else the bracket's midpoint. A slot stops when its bracket is
+    closed (:data:`_ROOT_TOL`, :data:`_SPEND_TOL`), after at most ``steps`` iterations. The spend jumps where a
+    UAV's maximiser is not unique (b parallel to a, e.g. L = 2: its problem is linear in its power): the UAVs that
+    jump between lo and hi take the budget left at hi, pro rata. Budget 0 gives every UAV 0.
+    """
+    n, k = gain.shape
+    model = _SpendModel(gain, b1_sq, beta2, p_max)
+    reach = model.mrt.sum(axis=-1)  # what the UAVs that can spend reach at lam -> 0
+    live = (budget > 0) & (reach > budget)
+    if not live.all():
+        # I = 0: nothing may reach the CU (the maximisers at lam -> inf); or only UAVs that cannot spend broke the
+        # budget: the others keep MRT (lam -> 0)
+        out = np.where((budget > 0)[:, None], model.mrt, 0.0)
+        if live.any():
+            out[live] = _solve_multiplier(gain[live], b1_sq[live], beta2[live], budget[live], p_max, steps)
+        return out
+
+    def evaluate(t: np.ndarray, rows: np.ndarray | slice) -> tuple[np.ndarray, np.ndarray]:
+        s, ds = model.spend(t, rows)
+        total = s.sum(axis=-1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.log(total / budget[rows]), ds.sum(axis=-1) / total  # G, dG/dt
+
+    base_lo, base_hi = model.bounds(budget / reach)
+    lo, hi = base_lo.copy(), base_hi.copy()
+    g_lo, g_hi, slope = np.empty(n), np.empty(n), np.empty(n)
+    need_lo, need_hi = np.ones(n, dtype=bool), np.ones(n, dtype=bool)
+    for pad in _PADS:  # confirm the bracket by evaluating it (widen where rounding put a bound on the wrong side)
+        for need, base, sign, g in ((need_lo, base_lo, -1.0, g_lo), (need_hi, base_hi, 1.0, g_hi)):
+            rows = np.flatnonzero(need)
+            if rows.size:
+                t = base[rows] + sign * pad * np.maximum(1.0, np.abs(base[rows]))
+                g[rows], d = evaluate(t, rows)
+                if sign > 0:
+                    slope[rows] = d
+                (lo if sign < 0 else hi)[rows] = t
+                need[rows[g[rows] > 0 if sign < 0 else g[rows] <= 0]] = False
+        if not (need_lo.any() or need_hi.any()):
+            break
+    rows = np.arange(n)
+    t_cur, g_cur = hi.copy(), g_hi.copy()
+    step_old = step_older = np.full(n, np.inf)  # the last two step lengths
+    jumps = np.where(model.step, -np.log(model.rate), np.nan) if model.step.any() else None
     for _ in range(steps):
-        mid = 0.5 * (lo + hi)
-        over = _lagrangian_spend(np.exp(mid), gain, b1_sq, beta1, beta2, p_max).sum(axis=-1) > budget
-        lo, hi = np.where(over, mid, lo), np.where(over, hi, mid)
-    # the spend jumps where a UAV's Lagrangian maximiser is not unique (b parallel to a, e.g. L = 2: its problem is
-    # linear in its power): the UAVs that jump between lo and hi take the budget left at hi, pro rata.
-    share_hi = _lagrangian_spend(np.exp(hi), gain, b1_sq, beta1, beta2, p_max)
-    share_lo = _lagrangian_spend(np.exp(lo), gain, b1_sq, beta1, beta2, p_max)
+        lo_r, hi_r = lo[rows], hi[rows]
+        tol = _ROOT_TOL * np.maximum(1.0, np.abs(lo_r))
+        going = (hi_r - lo_r > 3.0 * tol) & (g_lo[rows] - g_hi[rows] > _SPEND_TOL)
+        if not going.all():
+            rows, lo_r, hi_r, tol = rows[going], lo_r[going], hi_r[going], tol[going]
+            t_cur, g_cur, slope = t_cur[going], g_cur[going], slope[going]
+            step_old, step_older = step_old[going], step_older[going]
+            if not rows.size:
+                break
+        with np.errstate(divide="ignore", invalid="ignore"):
+            step = -g_cur / slope
+            least = np.maximum(tol, 0.5 * _SPEND_TOL / np.abs(slope))
+        # at least a tolerance toward the root: a converged iterate then closes the bracket from the other side
+        step = np.where(np.abs(step) >= least, step, np.where(g_cur > 0, least, -least))
+        t_new = t_cur + step
+        # bisect where Newton leaves the bracket (or is NaN) or does not shrink its steps fast enough
+        bisect = ~((t_new > lo_r) & (t_new < hi_r) & (np.abs(step) <= 0.5 * step_older))
+        if bisect.any():
+            mid = 0.5 * (lo_r + hi_r)
+            if jumps is not None:  # a step UAV's jump inside the bracket: try just beside it
+                cand = np.concatenate([jumps[rows] - tol[:, None], jumps[rows] + tol[:, None]], axis=-1)
+                dist = np.where((cand > lo_r[:, None]) & (cand < hi_r[:, None]), np.abs(cand - mid[:, None]), np.inf)
+                pick = np.argmin(dist, axis=-1)[:, None]
+                mid = np.where(np.isfinite(np.take_along_axis(dist, pick, axis=-1)[:, 0]),
+                               np.take_along_axis(cand, pick, axis=-1)[:, 0], mid)
+            t_new = np.where(bisect, mid, t_new)
+        step_older, step_old = step_old, np.abs(t_new - t_cur)
+        g_cur, slope = evaluate(t_new, rows)
+        t_cur = t_new
+        over = g_cur > 0
+        lo[rows] = np.where(over, t_cur, lo_r)
+        g_lo[rows] = np.where(over, g_cur, g_lo[rows])
+        hi[rows] = np.where(over, hi_r, t_cur)
+        g_hi[rows] = np.where(over, g_hi[rows], g_cur)
+    share_hi, _ = model.spend(hi)
+    share_lo, _ = model.spend(lo)
     jump = np.maximum(share_lo - share_hi, 0.0)
     left = np.maximum(budget - share_hi.sum(axis=-1), 0.0)[:, None]
     jump_sum = jump.sum(axis=-1, keepdims=True)
-    pro_rata = np.where(jump_sum > 0, jump / np.where(jump_sum > 0, jump_sum, 1.0), 1.0 / gain.shape[-1])
+    pro_rata = np.where(jump_sum > 0, jump / np.where(jump_sum > 0, jump_sum, 1.0), 1.0 / k)
     return share_hi + left * pro_rata
