@@ -13,6 +13,8 @@ split by bisection on the Lagrange multiplier of (12b) and then applies the sing
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from marl_isac.beamforming.base import (
@@ -25,23 +27,55 @@ from marl_isac.beamforming.base import (
     SlotCSI,
 )
 from marl_isac.beamforming.nullspace import project
-from marl_isac.physics.linalg import norm, vsum
+from marl_isac.physics.linalg import sq_norm, vsum
 
 _TINY = 1e-12
 _PARALLEL = 1e-10  # relative size of b's part orthogonal to a below which b is taken parallel to a
 
 
-def _span_basis(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, ...]:
-    """Orthonormal e1 = a/||a||, e2 and coordinates b = beta1 e1 + beta2 e2 (beta2 >= 0 real); batched (..., L)."""
-    norm_a = norm(a)
-    e1 = a / np.where(norm_a > 0, norm_a, 1.0)[..., None]
-    beta1 = vsum(np.conj(e1) * b)
-    rest = b - beta1[..., None] * e1
-    beta2 = norm(rest)
-    # b parallel to a (always for L = 2): the remainder is rounding noise, not a direction of the null space.
-    beta2 = np.where(beta2 > _PARALLEL * norm(b), beta2, 0.0)
-    e2 = np.where((beta2 > 0)[..., None], rest / np.where(beta2 > 0, beta2, 1.0)[..., None], 0.0)
-    return norm_a, e1, e2, beta1, beta2
+class _Span(NamedTuple):
+    """a, b in the basis e1 = a/||a||, e2 = rest/beta2 of span{a, b}, batched (...): b = beta1 e1 + beta2 e2.
+
+    a, rest (..., L): a and the part of b orthogonal to it (rest = 0 where b is parallel to a); norm_a, beta2
+    (...) real (beta2 >= 0); a_b (...) complex a^H b = ||a|| beta1; b1_sq (...) |beta1|^2."""
+
+    a: np.ndarray
+    rest: np.ndarray
+    norm_a: np.ndarray
+    a_b: np.ndarray
+    b1_sq: np.ndarray
+    beta2: np.ndarray
+
+
+def _span_basis(a: np.ndarray, b: np.ndarray) -> _Span:
+    """The :class:`_Span` of a, b (..., L); b parallel to a (always for L = 2) within :data:`_PARALLEL` of ||b||
+    gets beta2 = 0: the remainder is rounding noise, not a direction of the null space."""
+    na_sq = sq_norm(a)
+    a_b = vsum(np.conj(a) * b)
+    safe_na_sq = np.maximum(na_sq, 1e-300)  # a = 0 gives a_b = 0, coefficient 0
+    rest = b - (a_b / safe_na_sq)[..., None] * a
+    rest_sq = sq_norm(rest)
+    keep = rest_sq > _PARALLEL**2 * sq_norm(b)
+    rest = rest * keep[..., None]
+    return _Span(a, rest, np.sqrt(na_sq), a_b, (a_b.real**2 + a_b.imag**2) / safe_na_sq, np.sqrt(rest_sq * keep))
+
+
+def _closed_form(sp: _Span, budget: np.ndarray, p_max: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The optimum of (12) for one UAV and budget (...) in the basis of ``sp``: (w (..., L), x (...)) with
+    w = x e1 + y e2, x = sqrt(P) cos phi the part along a and y = -sqrt(P) sin phi conj(beta1)/|beta1| (0 where the
+    slot is unusable: budget < 0 or a = 0)."""
+    safe_budget = np.maximum(budget, 0.0)
+    mrt_ok = p_max * sp.b1_sq <= safe_budget
+    radius = np.sqrt(sp.b1_sq + sp.beta2 * sp.beta2)
+    ratio = np.sqrt(safe_budget / np.maximum(p_max, 1e-300)) / np.maximum(radius, 1e-300)
+    # phi <= pi/2 always (arccos of ratio >= 0 minus an angle in [0, pi/2]); phi < 0 only where MRT fits
+    phi = np.maximum(np.arccos(np.minimum(ratio, 1.0)) - np.arctan2(sp.beta2, np.sqrt(sp.b1_sq)), 0.0) * ~mrt_ok
+    scale = np.sqrt(p_max) * ((budget >= 0) & (sp.norm_a > _TINY))
+    x = scale * np.cos(phi)
+    size_ab = np.maximum(np.abs(sp.a_b), 1e-300)  # a_b = 0 only where MRT fits (sin phi = 0)
+    coef_rest = (-scale * np.sin(phi) / (np.maximum(sp.beta2, 1e-300) * size_ab)) * np.conj(sp.a_b)
+    w = (x / np.maximum(sp.norm_a, 1e-300))[..., None] * sp.a + coef_rest[..., None] * sp.rest
+    return w, x
 
 
 def exact_single(
@@ -52,23 +86,9 @@ def exact_single(
     a, b: (..., L) already projected into the null space; budget, p_max: (...) in W. A negative budget is
     infeasible and gives w = 0. Returns (w (..., L), objective |a^H w|^2 (...)).
     """
-    budget = np.asarray(budget, dtype=float)
-    p_max = np.broadcast_to(np.asarray(p_max, dtype=float), budget.shape)
-    norm_a, e1, e2, beta1, beta2 = _span_basis(a, b)
-    abs_b1 = np.abs(beta1)
-    safe_budget = np.maximum(budget, 0.0)
-    mrt_ok = p_max * abs_b1**2 <= safe_budget
-    radius = np.sqrt(abs_b1**2 + beta2**2)
-    ratio = np.sqrt(safe_budget / np.where(p_max > 0, p_max, 1.0)) / np.where(radius > 0, radius, 1.0)
-    phi = np.arccos(np.minimum(np.maximum(ratio, 0.0), 1.0)) - np.arctan2(beta2, abs_b1)
-    phi = np.where(mrt_ok, 0.0, np.minimum(np.maximum(phi, 0.0), np.pi / 2))
-    x = np.sqrt(p_max) * np.cos(phi)
-    phase = np.where(abs_b1 > 0, np.conj(beta1) / np.where(abs_b1 > 0, abs_b1, 1.0), 1.0)
-    y = -np.sqrt(p_max) * np.sin(phi) * phase
-    w = x[..., None] * e1 + y[..., None] * e2
-    usable = (budget >= 0) & (norm_a > _TINY)
-    w = np.where(usable[..., None], w, 0.0)
-    return w, np.where(usable, norm_a**2 * x**2, 0.0)
+    sp = _span_basis(a, b)
+    w, x = _closed_form(sp, np.asarray(budget, dtype=float), np.asarray(p_max, dtype=float))
+    return w, sp.norm_a**2 * x**2
 
 
 def exact_beams(
@@ -88,9 +108,9 @@ def exact_beams(
 class ExactBeamformer(BeamformerBase):
     """Closed-form optimum of (12) for one target and one CU, any number of UAVs (Sec. III-A), batched.
 
-    Accepts a :class:`SlotCSI` with any leading batch axes ``...``; one UAV uses :func:`exact_beams` directly, K UAVs
-    sharing the CU split its interference budget by a bisection on the multiplier of (12b) run for every slot of the
-    batch at once (:func:`coupled_split`), then apply the same closed form per UAV.
+    Accepts a :class:`SlotCSI` with any leading batch axes ``...``; one UAV uses the closed form of
+    :func:`exact_single` directly, K UAVs sharing the CU split its interference budget (:func:`coupled_split`:
+    the multiplier of (12b) found for every slot of the batch at once), then apply the same closed form per UAV.
     """
 
     name = "exact"
@@ -98,6 +118,7 @@ class ExactBeamformer(BeamformerBase):
     max_cus = 1
 
     def __init__(self, bisection_steps: int = 80) -> None:
+        #: at most this many root-finder iterations (Newton or bisection steps) for the K-UAV multiplier
         self.bisection_steps = bisection_steps
 
     def __call__(self, csi: SlotCSI, power: np.ndarray | None = None) -> BeamformerResult:
@@ -108,20 +129,23 @@ class ExactBeamformer(BeamformerBase):
                 "use beamformer 'sdr' for several targets or CUs"
             )
         budget = csi.interference_budget()[..., 0]  # (...,)
-        a = project(csi.a_bs, csi.a_target[..., 0, :])  # (..., K, L)
-        b = project(csi.a_bs, np.conj(csi.h_uc[..., 0, :]))
+        # a = P a_t(theta_us) and b = P H_uc^H in one projection, (..., K, 2, L)
+        both = project(csi.a_bs, np.concatenate([csi.a_target, np.conj(csi.h_uc)], axis=-2))
+        sp = _span_basis(both[..., 0, :], both[..., 1, :])
         p_max = np.asarray(csi.p_max, dtype=float)
+        infeasible = budget < 0
         if csi.n_uavs == 1:
             share = budget[..., None]
         else:
             weight = np.abs(csi.alpha_us[..., 0]) ** 2
-            share = coupled_split(a, b, weight, budget, p_max, self.bisection_steps)
-            share = np.where((budget < 0)[..., None], -1.0, share)  # an infeasible slot: every UAV silent
-        w, _ = exact_single(a, b, share, p_max)
-        w = project(csi.a_bs, w)  # re-projection removes the rounding left along a_t(theta_bu), (12c)
-        norm_a = norm(a)
-        status = np.where(norm_a > _TINY, STATUS_OK, STATUS_SILENT)
-        status = np.where((budget < 0)[..., None], STATUS_INFEASIBLE, status)
+            share = _split(sp, weight, budget, p_max, self.bisection_steps)
+            share = np.where(infeasible[..., None], -1.0, share)  # an infeasible slot: every UAV silent
+        w, _ = _closed_form(sp, share, p_max)
+        # re-projection removes the rounding left along a_t(theta_bu), (12c): w ~ a / ||a|| amplifies it where the
+        # target direction nearly coincides with the BS direction (||P a_t|| << ||a_t||)
+        w = project(csi.a_bs, w)
+        status = np.where(infeasible[..., None], STATUS_INFEASIBLE, np.where(sp.norm_a > _TINY, STATUS_OK,
+                                                                            STATUS_SILENT))
         return BeamformerResult(w, status.astype(np.int8))
 
 
@@ -134,19 +158,23 @@ def coupled_split(
     (12b) in W; p_max: (K,). Where MRT of every UAV fits the budget each UAV keeps its MRT interference; in the other
     slots the multiplier lam of (12b) is found (:func:`_solve_multiplier`, at most ``steps`` iterations) where the
     UAVs' Lagrangian maximisers of c_k |a_k^H w|^2 - lam |b_k^H w|^2 spend the budget. Returns (..., K) budgets in W
-    (>= 0).
+    (>= 0; 0 where the budget is <= 0).
     """
-    norm_a, _, _, beta1, beta2 = _span_basis(a, b)
-    batch = np.broadcast_shapes(norm_a.shape, np.shape(weight), (*np.shape(budget), 1))  # (..., K)
-    abs_b1_sq = np.broadcast_to(beta1.real**2 + beta1.imag**2, batch)
+    return _split(_span_basis(a, b), weight, budget, np.asarray(p_max, dtype=float), steps)
+
+
+def _split(sp: _Span, weight: np.ndarray, budget: np.ndarray, p_max: np.ndarray, steps: int) -> np.ndarray:
+    """:func:`coupled_split` from the :class:`_Span` of a, b."""
+    batch = np.broadcast_shapes(sp.norm_a.shape, np.shape(weight), (*np.shape(budget), 1))  # (..., K)
+    abs_b1_sq = np.broadcast_to(sp.b1_sq, batch)
     mrt_interference = p_max * abs_b1_sq  # (..., K)
-    safe_budget = np.broadcast_to(np.maximum(budget, 0.0), batch[:-1])
-    share = mrt_interference.copy()
-    tight = mrt_interference.sum(axis=-1) > safe_budget  # (...,): MRT of every UAV does not fit
-    if not tight.any():
-        return share
-    share[tight] = _solve_multiplier(np.broadcast_to(weight * norm_a**2, batch)[tight], abs_b1_sq[tight],
-                                     np.broadcast_to(beta2, batch)[tight], safe_budget[tight], p_max, steps)
+    budget = np.broadcast_to(budget, batch[:-1])
+    # MRT of every UAV does not fit (slots with I <= 0 get 0: nothing may reach the CU, or the slot is infeasible)
+    tight = (mrt_interference.sum(axis=-1) > budget) & (budget > 0)
+    share = mrt_interference * (budget > 0)[..., None]
+    if tight.any():
+        share[tight] = _solve_multiplier(np.broadcast_to(weight * sp.norm_a**2, batch)[tight], abs_b1_sq[tight],
+                                         np.broadcast_to(sp.beta2, batch)[tight], budget[tight], p_max, steps)
     return share
 
 
