@@ -26,7 +26,7 @@ from marl_isac.beamforming import (
     make_beamformer,
     objective,
 )
-from marl_isac.beamforming.exact import exact_single
+from marl_isac.beamforming.exact import coupled_split, exact_single
 from marl_isac.beamforming.nullspace import project
 from marl_isac.beamforming.sdr import SDRBeamformer, _local_refine, _refine_powers, scale_to_boundary
 from marl_isac.physics.arrays import steering_vector
@@ -198,6 +198,87 @@ def test_exact_two_uavs_parallel_channels() -> None:
         w = ExactBeamformer()(csi).w
         assert_feasible(csi, w)
         assert abs(rel_gap(objective(csi, w), knapsack_optimum(csi))) <= 1e-9
+
+
+def bisection_split(a: np.ndarray, b: np.ndarray, weight: np.ndarray, budget: float, p_max: np.ndarray,
+                    steps: int = 200) -> np.ndarray:
+    """Reference for coupled_split on one slot, independent of its closed forms: plain bisection on log lam over
+    [scale 1e-20, scale 1e20], each UAV's spend p_k |b_k^H v_k|^2 from the top eigenvector v_k of the L x L
+    Lagrangian c_k a_k a_k^H - lam b_k b_k^H (numpy's eigh), the UAVs that jump inside the final bracket sharing
+    the budget left at its top pro rata (their maximiser is not unique there)."""
+    def spend(lam: float) -> np.ndarray:
+        outer_a, outer_b = a[:, :, None] * np.conj(a[:, None, :]), b[:, :, None] * np.conj(b[:, None, :])
+        q = weight[:, None, None] * outer_a - lam * outer_b
+        v = np.linalg.eigh(q)[1][..., -1]  # (K, L), the top eigenvector of each UAV
+        return p_max * np.abs(np.sum(np.conj(b) * v, axis=-1)) ** 2
+
+    mrt = p_max * np.abs(np.sum(np.conj(a) * b, axis=-1)) ** 2 / np.sum(np.abs(a) ** 2, axis=-1)
+    if mrt.sum() <= budget:
+        return mrt
+    scale = np.max(weight * np.sum(np.abs(a) ** 2, -1) / np.sum(np.abs(b) ** 2, -1))
+    lo, hi = np.log(scale * 1e-20), np.log(scale * 1e20)
+    assert spend(np.exp(lo)).sum() > budget >= spend(np.exp(hi)).sum()  # the reference's bracket is valid
+    for _ in range(steps):
+        mid = 0.5 * (lo + hi)
+        if spend(np.exp(mid)).sum() > budget:
+            lo = mid
+        else:
+            hi = mid
+    top, bottom = spend(np.exp(hi)), spend(np.exp(lo))
+    jump = np.maximum(bottom - top, 0.0)
+    left = max(budget - top.sum(), 0.0)
+    return top + left * (jump / jump.sum() if jump.sum() > 0 else 1.0 / len(top))
+
+
+def split_instances(seed: int, n: int) -> list[tuple[np.ndarray, ...]]:
+    """Random K-UAV instances (a, b projected, weight, budget, p_max) for K in 2..4, L in {2, 3, 4, 8}: generic ones
+    and near-degenerate ones where P h is nearly parallel to P a_t (relative offsets 1e-3 .. 1e-12), where the
+    target direction nearly coincides with the BS direction, and L = 2 (P h always parallel to P a_t)."""
+    rng = np.random.default_rng(seed)
+    powers = 10 ** rng.uniform(0, 1, 4)  # P_um of UAV k (one vector per seed: batched calls share p_max)
+    out = []
+    for i in range(n):
+        k, n_ant = int(rng.integers(2, 5)), int(rng.choice([2, 3, 4, 8]))
+        u_bs = rng.uniform(-1, 1, k)
+        u_t = rng.uniform(-1, 1, k)
+        kind = i % 4
+        if kind == 2:  # target direction close to the BS direction: ||P a_t|| small
+            u_t = np.clip(u_bs + 10.0 ** rng.uniform(-6, -2, k) * rng.choice([-1, 1], k), -1, 1)
+        a_bs = steering_vector(u_bs, n_ant)
+        a = project(a_bs, steering_vector(u_t, n_ant))
+        h = np.conj(steering_vector(rng.uniform(-1, 1, k), n_ant)) * 10 ** rng.uniform(-4, -2.5, (k, 1))
+        b = project(a_bs, np.conj(h))
+        if kind == 1:  # the CU row nearly parallel to the target direction in the null space
+            tilt = 10.0 ** rng.uniform(-12, -3, (k, 1))
+            b = np.abs(b).sum(-1, keepdims=True) / n_ant * (a / np.linalg.norm(a, axis=-1, keepdims=True) + tilt * b)
+        weight = 10 ** rng.uniform(-10, -6, k)
+        p_max = powers[:k]
+        mrt = p_max * np.abs(np.sum(np.conj(a) * b, axis=-1)) ** 2 / np.sum(np.abs(a) ** 2, axis=-1)
+        out.append((a, b, weight, float(mrt.sum() * 10 ** rng.uniform(-6, 0.2)), p_max))
+    return out
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_coupled_split_equals_plain_bisection(seed: int) -> None:
+    """The K-UAV budget split (safeguarded Newton on the closed-form spends, bracketed by the single-UAV bounds)
+    equals a plain 200-step bisection on eigendecompositions of the Lagrangians to 1e-12 of the budget, one
+    instance at a time and all of them in one batched call, generic and near-degenerate geometry alike."""
+    cases = split_instances(seed, 60)
+    refs = [bisection_split(*case) for case in cases]
+    for case, ref in zip(cases, refs, strict=True):
+        got = coupled_split(*case)
+        assert np.all(got >= 0)
+        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12 * case[3])
+        assert got.sum() <= case[3] * (1 + 1e-12)
+    # batched: the instances of one (K, L) stacked along a batch axis give the same shares in one call
+    batched = 0
+    for shape in {c[0].shape for c in cases}:
+        group = [(c, r) for c, r in zip(cases, refs, strict=True) if c[0].shape == shape]
+        stacked = [np.stack([c[j] for c, _ in group]) for j in range(4)]
+        err = np.abs(coupled_split(*stacked, group[0][0][4]) - np.stack([r for _, r in group]))
+        assert np.all(err <= 1e-12 * stacked[3][:, None]), (shape, np.max(err / stacked[3][:, None]))
+        batched += len(group)
+    assert batched == len(cases)
 
 
 def two_uav_tiny_budget_csi(n_ant: int, budget: float = 7.2112695e-05) -> SlotCSI:
