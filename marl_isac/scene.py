@@ -19,13 +19,19 @@ import numpy as np
 from marl_isac.beamforming.base import Beamformer, SensingCSI, SlotCSI, uav_gain
 from marl_isac.beamforming.sensing import sensing_direction
 from marl_isac.config import Scenario
-from marl_isac.physics.arrays import steering_vector
-from marl_isac.physics.channels import bs_cu_channel, rician_scatter, rician_scatter_slots, uav_cu_channel
-from marl_isac.physics.crb import crb_closed_form, crb_slepian_bangs, illumination
-from marl_isac.physics.geometry import direction_cosine, distance
-from marl_isac.physics.linalg import norm, vsum
+from marl_isac.physics.arrays import steering_derivative_norm_sq, steering_vector
+from marl_isac.physics.channels import (
+    rician_channel,
+    rician_scatter,
+    rician_scatter_slots,
+    rician_terms,
+    uav_cu_row,
+)
+from marl_isac.physics.crb import crb_closed_form_terms, crb_slepian_bangs, illumination
+from marl_isac.physics.geometry import direction_cosine, distance, line_of_sight
+from marl_isac.physics.linalg import norm, sq_norm, vsum
 from marl_isac.physics.radar import reflection_coefficient, scatter_phase_slots
-from marl_isac.physics.sinr import sinr
+from marl_isac.physics.sinr import received_power, sinr
 
 #: candidate beam parameters of the "isac" BS beam rule, from pure sensing down to pure MRT
 _ISAC_RHOS = np.linspace(1.0, 0.0, 41)
@@ -102,6 +108,20 @@ class Scene:
         self.beam_param = s.bs.beam_param
         self.isac_margin = s.bs.isac_margin
 
+        # what the slots reuse: the fixed nodes a UAV looks at (targets, CUs, the BS: one line of sight each), the
+        # UAVs' unit array axes, the LoS part of the BS-CU channels, the BS's own sensing factors of eq. (6)
+        self._nodes = np.concatenate([self.target_pos, self.cu_pos, self.bs_pos[None]])  # (T + C + 1, 3)
+        self._uav_axis_unit = self.uav_axis / norm(self.uav_axis, keepdims=True)
+        self._bs_los, self._bs_scale = rician_terms(self.u_bc, self.d_bc, self.n_bs, r.beta0, r.rician_k)
+        self._w_sense = np.sqrt(self.p_bs) * self.sense_dir
+        self._a_bt_h = np.conj(self.a_bt)  # rows a^H(theta_bs,t), (T, M)
+        self._alpha_bs_sq = np.abs(self.alpha_bs) ** 2  # |alpha_bs|^2 (T,): the phase model leaves it unchanged
+        self._deriv_sq = steering_derivative_norm_sq(self.u_bt, self.n_bs)  # ||da/dtheta||^2 at the BS, (T,)
+        # where no scattering phase is drawn alpha_bs does not move ("random" with psi = 0 gives the "zero" numbers)
+        self._fixed_model = "zero" if self.phase_model == "random" else self.phase_model
+        self._alpha_bs_fixed = reflection_coefficient(self.d_bt, self.d_bt, r.wavelength_m, self.rcs, r.gain_tx,
+                                                      r.gain_rx, phase=self._fixed_model)
+
     # ------------------------------------------------------------------------------------------------ BS side
     def draw_scatter(self, rng: np.random.Generator) -> np.ndarray:
         """One slot's fading G_2^H for every CU, (C, M), drawn from ``rng``."""
@@ -125,25 +145,28 @@ class Scene:
         phases ``phase`` (..., T) rad (None: psi = 0), common to the BS-target-BS and every UAV-target-BS path;
         "geometric" the path lengths (d_T + d_R = 2 d_bt, and d_ut + d_bt); "zero" none.
         """
+        return self._reflection(distance(uav_pos[..., :, None, :], self.target_pos), phase)
+
+    def _reflection(self, d_ut: np.ndarray, phase: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`reflection` from the UAV-target distances d_ut (..., K, T) m."""
         r = self.radio
         model = self.phase_model
         if phase is not None and model != "random":
             raise ValueError(f"Scene.slot(phase=...): radio.reflection_phase = {model!r} takes no scattering phases "
                              f"(only 'random' does)")
-        psi = None
-        if model == "random":
-            psi = np.zeros(len(self.target_pos)) if phase is None else np.asarray(phase, dtype=float)
-        d_ut = distance(uav_pos[..., :, None, :], self.target_pos)  # (..., K, T)
+        if phase is None:
+            return self._alpha_bs_fixed, reflection_coefficient(d_ut, self.d_bt, r.wavelength_m, self.rcs, r.gain_tx,
+                                                                r.gain_rx, phase=self._fixed_model)
+        psi = np.asarray(phase, dtype=float)
         alpha_bs = reflection_coefficient(self.d_bt, self.d_bt, r.wavelength_m, self.rcs, r.gain_tx, r.gain_rx,
                                           phase=model, scatter_phase=psi)
         alpha_us = reflection_coefficient(d_ut, self.d_bt, r.wavelength_m, self.rcs, r.gain_tx, r.gain_rx,
-                                          phase=model, scatter_phase=None if psi is None else psi[..., None, :])
+                                          phase=model, scatter_phase=psi[..., None, :])
         return alpha_bs, alpha_us
 
     def bs_channel(self, scatter: np.ndarray) -> np.ndarray:
         """Rician BS-CU rows H_bc (..., C, M) of eq. (3) for fading samples ``scatter`` (..., C, M)."""
-        r = self.radio
-        return bs_cu_channel(self.u_bc, self.d_bc, self.n_bs, r.beta0, r.rician_k, scatter)
+        return rician_channel(self._bs_los, self._bs_scale, scatter)
 
     def bs_beam(self, h_bc: np.ndarray, rho: np.ndarray | float | None = None) -> np.ndarray:
         """The BS beam w_b (..., M) with ||w_b||^2 = P_bm, for channels h_bc (..., C, M).
@@ -156,7 +179,9 @@ class Scene:
         """
         batch = h_bc.shape[:-2]
         if self.beam == "sensing" and rho is None:
-            return np.broadcast_to(np.sqrt(self.p_bs) * self.sense_dir, (*batch, self.n_bs))
+            out = np.empty((*batch, self.n_bs), dtype=complex)
+            out[...] = self._w_sense
+            return out
         comm = np.sum(np.conj(h_bc) / norm(h_bc, keepdims=True), axis=-2)
         comm = comm / norm(comm, keepdims=True)
         overlap = vsum(np.conj(comm) * self.sense_dir, keepdims=True)  # np.vdot(comm, s)
@@ -185,16 +210,17 @@ class Scene:
         and scattering phases ``phase`` (..., T) rad (see :meth:`reflection`): perfect CSI, the UAVs know the
         slot's complex reflection coefficients."""
         r = self.radio
-        pos = uav_pos[..., :, None, :]  # (..., K, 1, 3)
-        axis = self.uav_axis[:, None, :]
-        d_uc = distance(pos, self.cu_pos)  # (..., K, C)
-        alpha_bs, alpha_us = self.reflection(uav_pos, phase)
+        t, c = len(self.target_pos), len(self.cu_pos)
+        # one line of sight from each UAV to every fixed node (targets, CUs, BS) and one steering vector each
+        dist, u = line_of_sight(uav_pos[..., :, None, :], self._nodes, self._uav_axis_unit[:, None, :])
+        steer = steering_vector(u, self.n_uav)  # (..., K, T + C + 1, L)
+        alpha_bs, alpha_us = self._reflection(dist[..., :t], phase)
         return SlotCSI(
-            a_target=steering_vector(direction_cosine(pos, self.target_pos, axis), self.n_uav),
+            a_target=steer[..., :t, :],
             alpha_us=alpha_us,
-            a_bs=steering_vector(direction_cosine(uav_pos, self.bs_pos, self.uav_axis), self.n_uav),
-            h_uc=uav_cu_channel(direction_cosine(pos, self.cu_pos, axis), d_uc, self.n_uav, r.beta0),
-            signal_cu=np.abs(np.einsum("...cm,...m->...c", h_bc, w_b)) ** 2,
+            a_bs=steer[..., t + c, :],
+            h_uc=uav_cu_row(steer[..., t:t + c, :], dist[..., t:t + c], r.beta0),
+            signal_cu=received_power(h_bc, w_b[..., None, :]),
             noise_cu=r.noise_cu_w,
             gamma=r.sinr_threshold,
             p_max=self.p_max,
@@ -214,8 +240,9 @@ class Scene:
         noise = self.radio.noise_sensing_w
         if len(self.target_pos) == 1:
             zeta = illumination(csi.alpha_us[..., 0], csi.a_target[..., 0, :], w_u)
-            bs_gain = np.abs(vsum(np.conj(self.a_bt[0]) * w_b)) ** 2
-            return crb_closed_form(self.alpha_bs[0], bs_gain, zeta, self.u_bt[0], self.n_bs, noise)[..., None]
+            bs_gain = received_power(self._a_bt_h[0], w_b)
+            return crb_closed_form_terms(self._alpha_bs_sq[0], bs_gain, zeta, self._deriv_sq[0], self.n_bs,
+                                         noise)[..., None]
         alpha_bs = csi.sensing.alpha_bs if csi.sensing is not None else self.alpha_bs
         return crb_slepian_bangs(self.u_bt, alpha_bs, w_b, csi.alpha_us, uav_gain(csi, w_u), noise, self.n_bs)
 
@@ -247,7 +274,7 @@ class Scene:
             status=result.status,
             crb=self.crb(w_b, csi, w_u),
             sinr=sinr(csi.signal_cu, csi.h_uc, w_u, csi.noise_cu),
-            uav_power=vsum(np.abs(w_u) ** 2),
+            uav_power=sq_norm(w_u),
             budget=csi.interference_budget(),
             csi=csi,
         )

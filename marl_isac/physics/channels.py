@@ -51,16 +51,34 @@ def bs_cu_channel(
     """Rician BS-CU row H_bc = sqrt(beta0 / ((K_R+1) d^2)) (sqrt(K_R) G_1^H + G_2^H), shape (..., M).
 
     ``scatter`` holds the CN(0, I) samples G_2^H with shape (..., M) (see :func:`rician_scatter`); passing them in
-    keeps this function pure and lets callers draw all fading of a slot (or a Monte Carlo batch) at once.
+    keeps this function pure and lets callers draw all fading of a slot (or a Monte Carlo batch) at once. Callers
+    with fixed BS and CUs compute :func:`rician_terms` once and call :func:`rician_channel` per slot (the same row).
     """
+    return rician_channel(*rician_terms(sin_theta_bc, distance_bc, n_bs, beta0, rician_k), scatter)
+
+
+def rician_terms(
+    sin_theta_bc: ArrayLike, distance_bc: ArrayLike, n_bs: int, beta0: float, rician_k: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The fading-independent parts of :func:`bs_cu_channel`: the LoS mean sqrt(K_R) G_1^H (..., M) (unit-modulus
+    entries times sqrt(K_R)) and the path-loss amplitude sqrt(beta0 / ((K_R+1) d^2)) (...)."""
     u = np.asarray(sin_theta_bc, dtype=float)
     d = np.asarray(distance_bc, dtype=float)
-    los = np.conj(steering_vector(u, n_bs))
-    scale = np.sqrt(beta0 / ((rician_k + 1.0) * d * d))[..., None]
-    return scale * (np.sqrt(rician_k) * los + scatter)
+    los = np.sqrt(rician_k) * np.conj(steering_vector(u, n_bs))
+    return los, np.sqrt(beta0 / ((rician_k + 1.0) * d * d))
+
+
+def rician_channel(los: np.ndarray, scale: np.ndarray, scatter: np.ndarray) -> np.ndarray:
+    """H_bc = scale (los + G_2^H) (..., M) from :func:`rician_terms` and fading samples ``scatter`` (..., M)."""
+    return scale[..., None] * (los + scatter)
 
 
 def uav_cu_channel(sin_theta_uc: ArrayLike, distance_uc: ArrayLike, n_uav: int, beta0: float) -> np.ndarray:
     """LoS UAV-CU row H_uc = sqrt(beta0) / d_uc G_u^H, shape (..., L)."""
+    return uav_cu_row(steering_vector(sin_theta_uc, n_uav), distance_uc, beta0)
+
+
+def uav_cu_row(steering: np.ndarray, distance_uc: ArrayLike, beta0: float) -> np.ndarray:
+    """:func:`uav_cu_channel` from the UAV's steering vector G_u (..., L) toward the CU (already computed)."""
     d = np.asarray(distance_uc, dtype=float)
-    return (np.sqrt(beta0) / d)[..., None] * np.conj(steering_vector(sin_theta_uc, n_uav))
+    return (np.sqrt(beta0) / d)[..., None] * np.conj(steering)

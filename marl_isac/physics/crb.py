@@ -33,14 +33,24 @@ def crb_closed_form(
 ) -> np.ndarray:
     """CRB_bs = [2/sigma_s^2 (|alpha_bs|^2 |a^H w_b|^2 + zeta^2 M / (sigma_s^2 + zeta M)) ||da/dtheta||^2]^-1, eq. (6).
 
-    alpha_bs: BS-target-BS reflection magnitude; bs_gain: |a_t^H(theta_bs) w_b|^2 (W); zeta: UAV illumination
-    (W, see :func:`illumination`); sin_theta_bs: direction cosine of the target at the BS array; noise: sigma_s^2
-    (W). All broadcast together. Returns rad^2; infinite only if neither BS nor UAVs illuminate the target.
+    alpha_bs: BS-target-BS reflection coefficient (its magnitude enters); bs_gain: |a_t^H(theta_bs) w_b|^2 (W);
+    zeta: UAV illumination (W, see :func:`illumination`); sin_theta_bs: direction cosine of the target at the BS
+    array; noise: sigma_s^2 (W). All broadcast together. Returns rad^2; infinite only if neither BS nor UAVs
+    illuminate the target. Callers with a fixed target precompute the two geometry factors once and call
+    :func:`crb_closed_form_terms`.
     """
-    a2 = np.abs(np.asarray(alpha_bs, dtype=complex)) ** 2
+    alpha_sq = np.abs(np.asarray(alpha_bs, dtype=complex)) ** 2
+    return crb_closed_form_terms(alpha_sq, bs_gain, zeta, steering_derivative_norm_sq(sin_theta_bs, n_bs), n_bs, noise)
+
+
+def crb_closed_form_terms(
+    alpha_sq: ArrayLike, bs_gain: ArrayLike, zeta: ArrayLike, deriv_sq: ArrayLike, n_bs: int, noise: float
+) -> np.ndarray:
+    """Eq. (6) from |alpha_bs|^2 and ||da/dtheta||^2 (:func:`~marl_isac.physics.arrays.steering_derivative_norm_sq`)
+    instead of alpha_bs and sin(theta_bs): the one place of the formula (see :func:`crb_closed_form`)."""
     z = np.asarray(zeta, dtype=float)
-    info = a2 * np.asarray(bs_gain, dtype=float) + z * z * n_bs / (noise + z * n_bs)
-    fisher = 2.0 / noise * info * steering_derivative_norm_sq(sin_theta_bs, n_bs)
+    info = alpha_sq * np.asarray(bs_gain, dtype=float) + z * z * n_bs / (noise + z * n_bs)
+    fisher = 2.0 / noise * info * deriv_sq
     with np.errstate(divide="ignore"):
         return 1.0 / fisher
 

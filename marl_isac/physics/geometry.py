@@ -18,7 +18,16 @@ def direction_cosine(src: ArrayLike, dst: ArrayLike, axis: ArrayLike) -> np.ndar
 
     It is the cosine between the line of sight and the array axis (docs/design.md §3): theta = 0 is broadside.
     """
-    d = np.asarray(dst, dtype=float) - np.asarray(src, dtype=float)
     ax = np.asarray(axis, dtype=float)
-    ax = ax / norm(ax, keepdims=True)
-    return vsum(d * ax) / norm(d)
+    return line_of_sight(src, dst, ax / norm(ax, keepdims=True))[1]
+
+
+def line_of_sight(src: ArrayLike, dst: ArrayLike, unit_axis: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
+    """(distance |dst - src| in m, direction cosine sin(theta)) of the lines of sight src -> dst, from one difference.
+
+    src, dst (..., 3) broadcast against each other; ``unit_axis`` (..., 3) the array axis at src, of unit length
+    (:func:`direction_cosine` normalises it). Both outputs have the broadcast shape (...).
+    """
+    d = np.asarray(dst, dtype=float) - np.asarray(src, dtype=float)
+    dist = norm(d)
+    return dist, vsum(d * unit_axis) / dist
