@@ -151,7 +151,7 @@ def scenario_summary(name: str, gamma_db: float | None, restarts: int, stride: i
         n_ok = 0
         for i in slots:
             frac = i / sc.n_slots
-            pos = np.array([u.start_m + frac * (u.end_m - u.start_m) for u in sc.uavs])
+            pos = np.array([u.start_xyz_m + frac * (u.end_xyz_m - u.start_xyz_m) for u in sc.uavs])
             pos[:, 2] = [u.altitude_m for u in sc.uavs]
             h_bc = scene.bs_channel(scene.draw_scatter(rng))
             w_b = scene.bs_beam(h_bc)

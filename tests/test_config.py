@@ -59,8 +59,9 @@ def test_paper_si_values() -> None:
     assert s.bs.isac_margin == pytest.approx(10**0.3, rel=1e-12)
     # geometry of Sec. IV
     np.testing.assert_array_equal(s.bs.position_m, [0.0, 25.0, 10.0])
-    np.testing.assert_array_equal(s.uavs[0].start_m, [25.0, 0.0, 30.0])
-    np.testing.assert_array_equal(s.uavs[0].end_m, [25.0, 50.0, 30.0])
+    assert s.uavs[0].start_m == (25.0, 0.0) and s.uavs[0].end_m == (25.0, 50.0)  # as written
+    np.testing.assert_array_equal(s.uavs[0].start_xyz_m, [25.0, 0.0, 30.0])
+    np.testing.assert_array_equal(s.uavs[0].end_xyz_m, [25.0, 50.0, 30.0])
     np.testing.assert_array_equal(s.targets[0].position_m, [40.0, 30.0, 1.5])
     np.testing.assert_array_equal(s.cus[0].position_m, [10.0, 20.0, 1.5])
     assert s.targets[0].rcs_m2 == 4.0
@@ -76,26 +77,49 @@ def test_paper_si_values() -> None:
     assert s.reward.iota_s == 10.0 and s.reward.power_violation == "penalize" and s.reward.team_reward is False
 
 
-def test_types_are_si_tuples_and_frozen() -> None:
+def test_types_are_tuples_and_frozen() -> None:
     s = load_scenario("paper")
     assert isinstance(s.uavs, tuple) and isinstance(s.targets, tuple) and isinstance(s.cus, tuple)
     assert isinstance(s.area_x_m, tuple)
-    assert isinstance(s.bs.antennas, int) and isinstance(s.bs.power_w, float)
-    assert s.bs.position_m.shape == (3,) and s.bs.position_m.dtype == np.float64
+    assert isinstance(s.bs.antennas, int) and isinstance(s.bs.power_w, float) and isinstance(s.bs.power_dbm, float)
+    assert s.bs.position_m == (0.0, 25.0, 10.0) and all(type(x) is float for x in s.bs.position_m)
     with pytest.raises(dataclasses.FrozenInstanceError):
         s.dt_s = 2.0  # type: ignore[misc]
-    with pytest.raises(ValueError):
-        s.uavs[0].start_m[0] = 1.0  # arrays are read-only
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        s.uavs[0].power_dbm = 1.0  # type: ignore[misc]
+    assert s.uavs[0].start_xyz_m.shape == (3,) and s.uavs[0].start_xyz_m.dtype == np.float64
     hash(s)  # frozen scenarios are hashable
+    assert hash(load_scenario("paper")) == hash(s)
 
 
-def test_axes_are_unit_normalised() -> None:
+def test_integers_in_float_fields_are_stored_as_floats() -> None:
+    d = paper_dict()
+    d["uav"][0]["power_dbm"] = 40
+    d["bs"]["position_m"] = [0, 25, 10]
+    s = scenario_from_dict(d)
+    assert type(s.uavs[0].power_dbm) is float and all(type(x) is float for x in s.bs.position_m)
+    assert s == load_scenario("paper")
+
+
+def test_axes_are_kept_as_written_and_only_their_direction_matters() -> None:
+    from marl_isac.scene import Scene
+
     d = paper_dict()
     d["bs"]["array_axis"] = [0.0, 3.0, 0.0]
     d["uav"][0]["array_axis"] = [1, 1, 0]
     s = scenario_from_dict(d)
-    np.testing.assert_allclose(s.bs.array_axis, [0.0, 1.0, 0.0])
-    np.testing.assert_allclose(s.uavs[0].array_axis, [2**-0.5, 2**-0.5, 0.0])
+    assert s.bs.array_axis == (0.0, 3.0, 0.0) and s.uavs[0].array_axis == (1.0, 1.0, 0.0)
+    assert scenario_to_dict(s)["bs"]["array_axis"] == [0.0, 3.0, 0.0]
+    d["bs"]["array_axis"] = [0.0, 1.0, 0.0]
+    d["uav"][0]["array_axis"] = [2**-0.5, 2**-0.5, 0.0]
+    unit = scenario_from_dict(d)
+    a, b = Scene(s), Scene(unit)
+    np.testing.assert_allclose(a.u_bt, b.u_bt, rtol=1e-15, atol=1e-15)
+    pos, h_bc, w_b = np.array([[20.0, 10.0, 30.0]]), np.zeros((1, 8), complex), np.zeros(8, complex)
+    ca, cb = a.csi(pos, h_bc, w_b), b.csi(pos, h_bc, w_b)
+    for name in ("a_target", "a_bs", "h_uc"):
+        np.testing.assert_allclose(getattr(ca, name), getattr(cb, name), rtol=1e-14, atol=1e-14)
+    assert np.abs(ca.a_target - Scene(load_scenario("paper")).csi(pos, h_bc, w_b).a_target).max() > 0.1
 
 
 @pytest.mark.parametrize("path", ENV_FILES, ids=lambda p: p.stem)
@@ -133,13 +157,19 @@ def test_round_trip_dict_and_toml(path: Path) -> None:
     assert d["radio"] == raw["radio"]
 
 
-def test_round_trip_arbitrary_si_values() -> None:
+def test_round_trip_is_exact_for_arbitrary_written_values() -> None:
     s = load_scenario("paper")
-    uav = dataclasses.replace(s.uavs[0], power_w=5.0)
-    s2 = dataclasses.replace(s, uavs=(uav,))
+    uav = dataclasses.replace(s.uavs[0], power_dbm=36.98970004336019, altitude_m=31.123456789012345)
+    s2 = dataclasses.replace(s, uavs=(uav,), radio=dataclasses.replace(s.radio, noise_cu_dbm=-71.23456789012345))
     back = scenario_from_dict(scenario_to_dict(s2))
     assert back == s2
-    assert back.uavs[0].power_w == pytest.approx(5.0, rel=1e-14)
+    assert back.uavs[0].power_dbm == 36.98970004336019 and back.radio.noise_cu_dbm == -71.23456789012345
+    assert load_scenario(tomllib.loads(scenario_to_toml(s2))) == s2
+    assert scenario_to_toml(load_scenario(tomllib.loads(scenario_to_toml(s2)))) == scenario_to_toml(s2)
+    # the SI values are derived with one formula each, from the written value
+    assert back.uavs[0].power_w == 10 ** ((36.98970004336019 - 30.0) / 10.0)
+    assert back.radio.noise_cu_w == 10 ** ((-71.23456789012345 - 30.0) / 10.0)
+    np.testing.assert_array_equal(back.uavs[0].end_xyz_m, [25.0, 50.0, 31.123456789012345])
 
 
 def test_inequality() -> None:
@@ -155,7 +185,7 @@ def test_with_overrides() -> None:
     assert all(u.power_w == pytest.approx(10**0.7 / 1000 * 1000, rel=1e-12) for u in s2.uavs)
     s3 = with_overrides(s, {"uav.0.antennas": 4, "uav[1].altitude_m": 40.0})
     assert [u.antennas for u in s3.uavs] == [4, 8]
-    assert [u.start_m[2] for u in s3.uavs] == [30.0, 40.0]
+    assert [u.start_xyz_m[2] for u in s3.uavs] == [30.0, 40.0]
     s4 = with_overrides(s, {"radio.sinr_threshold_db": 5.0, "beamformer.kind": "sdr"})
     assert s4.radio.sinr_threshold == pytest.approx(10**0.5)
     assert s4.beamformer.kind == "sdr"
@@ -460,13 +490,15 @@ def test_bad_source_type() -> None:
 
 
 def test_direct_construction_validates_arrays() -> None:
-    with pytest.raises(ConfigError, match="uav.start_m"):
-        UAV([0.0, 0.0], [1.0, 1.0, 30.0], 30.0, 8, [1.0, 0.0, 0.0], 10.0)
+    with pytest.raises(ConfigError, match=re.escape("uav.start_m = [0.0, 0.0, 30.0]: must be a list of 2")):
+        UAV(30.0, [0.0, 0.0, 30.0], [1.0, 1.0], 8, [1.0, 0.0, 0.0], 10.0)
+    with pytest.raises(ConfigError, match=re.escape("uav.power_dbm = 90.0: must be in [-30, 50] dBm")):
+        UAV(30.0, [0.0, 0.0], [1.0, 1.0], 8, [1.0, 0.0, 0.0], 90.0)
     with pytest.raises(ConfigError, match="bs.array_axis"):
         BaseStation([0.0, 0.0, 10.0], 8, [0.0, 0.0, 0.0], 10.0)
     bs = BaseStation([0.0, 0.0, 10.0], 8, [0.0, 2.0, 0.0], 10.0)
-    np.testing.assert_array_equal(bs.array_axis, [0.0, 1.0, 0.0])
-    assert math.isclose(bs.isac_margin, 10**0.3)
+    assert bs.array_axis == (0.0, 2.0, 0.0) and bs.position_m == (0.0, 0.0, 10.0)
+    assert math.isclose(bs.isac_margin, 10**0.3) and bs.power_w == 10 ** ((10.0 - 30.0) / 10.0)
 
 
 @pytest.mark.parametrize(

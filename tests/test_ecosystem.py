@@ -60,7 +60,7 @@ def test_torchrl_pettingzoo_wrapper(scenario: str, beamformer: str) -> None:
     slot = td["next", "uav", "info", "slot"][:, 0]
     torch.testing.assert_close(state[:, 2 * k], (n - slot) / n, atol=1e-6, rtol=0)
     # the second episode restarts at q_I (the root entry at index n is TorchRL's reset)
-    start = torch.tensor(np.array([u.start_m for u in s.uavs]), dtype=torch.float32)
+    start = torch.tensor(np.array([u.start_xyz_m for u in s.uavs]), dtype=torch.float32)
     torch.testing.assert_close(td["uav", "info", "position_m"][n], start)
     torch.testing.assert_close(td["uav", "info", "position_m"][0], start)
     for ep in range(2):  # crb_time_avg at an episode's last step: the mean of crb_mean over its N_u slots

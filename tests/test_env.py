@@ -203,7 +203,7 @@ def _check_kinematics(scenario: str, actions: np.ndarray, speed_norm: str = "axi
                 sep = float(np.linalg.norm(pos[i] - pos[j]))
                 assert sep >= s.min_separation_m - 1e-6, (n, i, j, sep, infos["uav_0"]["safety_status"])
         assert all(trunc.values()) == (n == s.n_slots - 1)
-    goal = np.array([u.end_m for u in s.uavs])
+    goal = np.array([u.end_xyz_m for u in s.uavs])
     np.testing.assert_array_equal(e.positions, goal)  # q_F exactly at T_u, (7e)
     assert e.trajectory.shape == (s.n_slots + 1, e.n_uavs, 3)
 
@@ -477,8 +477,8 @@ def test_state_margin_clipped_when_infeasible() -> None:
 def straight_path(scenario: str) -> np.ndarray:
     """q[n] = q_I + n / N (q_F - q_I), n = 0..N, for every UAV: (N_u, K, 3)."""
     s = load_scenario(scenario)
-    start = np.array([u.start_m for u in s.uavs])
-    end = np.array([u.end_m for u in s.uavs])
+    start = np.array([u.start_xyz_m for u in s.uavs])
+    end = np.array([u.end_xyz_m for u in s.uavs])
     frac = np.arange(s.n_slots + 1)[:, None, None] / s.n_slots
     return start[None] + frac * (end - start)[None]
 
@@ -827,7 +827,7 @@ def test_single_uav_rollout() -> None:
         assert steps < 1000
     assert steps == 60
     assert math.isfinite(ret) and math.isfinite(info["crb_time_avg"])
-    np.testing.assert_array_equal(info["position_m"], load_scenario("paper").uavs[0].end_m)
+    np.testing.assert_array_equal(info["position_m"], load_scenario("paper").uavs[0].end_xyz_m)
     with pytest.raises(RuntimeError, match="reset"):
         e.unwrapped.step(np.zeros(2, dtype=np.float32))
     e.close()

@@ -135,7 +135,7 @@ def test_grid_matches_scene_slot(paper) -> None:
         bf = ExactBeamformer()
         for i, x in enumerate(xs):
             for j, y in enumerate(ys):
-                pos = np.array([[x, y, s.uavs[0].start_m[2]]])
+                pos = np.array([[x, y, s.uavs[0].altitude_m]])
                 direct = np.mean([scene.slot(pos, scatter[k], bf).crb_mean for k in range(n)])
                 assert grid[i, j] == pytest.approx(direct, rel=1e-9)
 

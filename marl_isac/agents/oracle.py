@@ -90,7 +90,7 @@ def _fading(scene: Scene, n_fading: int, seed: int) -> np.ndarray:
 def _positions(scenario: Scenario, xy: np.ndarray) -> np.ndarray:
     """Horizontal points (..., 2) -> flat 3-D UAV positions (P, 3) at the altitude of uav[0]."""
     xy = np.asarray(xy, dtype=float).reshape(-1, 2)
-    return np.concatenate([xy, np.full((len(xy), 1), scenario.uavs[0].start_m[2])], axis=-1)
+    return np.concatenate([xy, np.full((len(xy), 1), scenario.uavs[0].altitude_m)], axis=-1)
 
 
 def _crb_batched(scenario: Scenario, xy: np.ndarray, n_fading: int, seed: int, average: bool) -> np.ndarray:

@@ -183,8 +183,8 @@ class VectorUavIsacEnv:
         self.n_slots = s.n_slots
         self.dt = s.dt_s
         self.v_max = s.v_max_mps
-        self.start = np.array([u.start_m for u in s.uavs], dtype=float)  # (K, 3)
-        self.goal = np.array([u.end_m for u in s.uavs], dtype=float)
+        self.start = np.array([u.start_xyz_m for u in s.uavs], dtype=float)  # (K, 3)
+        self.goal = np.array([u.end_xyz_m for u in s.uavs], dtype=float)
         self.safety = [SafetyFilter(
             n_uavs=k, v_max=self.v_max, dt=self.dt, speed_norm=s.speed_norm, area_x=tuple(s.area_x_m),
             area_y=tuple(s.area_y_m), min_separation=s.min_separation_m, goals=self.goal[:, :2],
