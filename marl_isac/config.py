@@ -302,7 +302,8 @@ class Record:
     def __post_init__(self) -> None:
         """Check and canonicalise every declared field."""
         for name, f in declared(type(self)).items():
-            object.__setattr__(self, name, f.read(f"{self.SECTION}.{name}", getattr(self, name)))
+            path = f"{self.SECTION}.{name}" if self.SECTION else name
+            object.__setattr__(self, name, f.read(path, getattr(self, name)))
 
 
 class Table:

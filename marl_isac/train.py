@@ -52,8 +52,8 @@ from marl_isac import checkpoint as ckpt
 from marl_isac.agents.learner import Learner, ScriptedLearner
 from marl_isac.agents.policy import AgentContext
 from marl_isac.agents.replay import ReplayBuffer
-from marl_isac.agents.sac import ACTION_KINDS, AgentConfig, SACConfig
-from marl_isac.agents.spec import SPEC_KINDS, AgentSpec, ScriptedSpec, load_agent_spec, make_learner
+from marl_isac.agents.sac import AgentConfig
+from marl_isac.agents.spec import AgentSpec, ScriptedSpec, load_agent_spec, make_learner, spec_from_mapping
 from marl_isac.checkpoint import CheckpointError
 from marl_isac.config import Scenario, key_value_pairs, scenario_from_dict, scenario_to_dict, with_overrides
 from marl_isac.envs.uav_isac import UavIsacEnv
@@ -171,36 +171,6 @@ def spec_to_dict(spec: AgentSpec) -> dict[str, Any]:
     return {"kind": spec.kind, "action": spec.action, "sac": spec.sac.to_dict()}
 
 
-def spec_from_dict(data: Any, where: str) -> AgentSpec:
-    """Inverse of :func:`spec_to_dict`, validated (SAC fields by :class:`SACConfig`, scripted parameters by the
-    policy's constructor).
-
-    Raises:
-        ValueError: not a spec, unknown kind or key, or a value out of range (the message starts with ``where``).
-    """
-    if not isinstance(data, Mapping) or not isinstance(data.get("kind"), str):
-        raise ValueError(f"{where}: expected a spec table with a string 'kind'")
-    kind = data["kind"]
-    if kind not in SPEC_KINDS:
-        raise ValueError(f"{where}.kind = {kind!r}: must be one of {list(SPEC_KINDS)}")
-    if kind == "sac":
-        unknown = sorted(set(data) - {"kind", "action", "sac"})
-        if unknown:
-            raise ValueError(f"{where}: unknown key(s) {unknown} for kind = 'sac'")
-        if data.get("action") not in ACTION_KINDS:
-            raise ValueError(f"{where}.action = {data.get('action')!r}: must be one of {list(ACTION_KINDS)}")
-        try:
-            return AgentConfig(kind="sac", action=data["action"], sac=SACConfig.from_mapping(data.get("sac", {})))
-        except ConfigError as exc:
-            raise ValueError(f"{where}: {exc}") from None
-    spec = ScriptedSpec(kind, {k: v for k, v in data.items() if k != "kind"})
-    try:
-        spec.build()
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{where}: {exc}") from None
-    return spec
-
-
 def scenario_sha256(scenario: Scenario | Mapping[str, Any]) -> str:
     """SHA-256 of a scenario's data (:func:`~marl_isac.config.scenario_to_dict`, canonical JSON)."""
     d = scenario_to_dict(scenario) if isinstance(scenario, Scenario) else scenario
@@ -313,7 +283,7 @@ class RunIdentity:
         specs_data = ckpt.get(data, "specs", dict, w)
         if not all(isinstance(g, str) and g in specs_data for g in agents.values()):
             raise ValueError(f"{w}.agents: every agent must follow a group of 'specs' {sorted(specs_data)}")
-        specs = {g: spec_from_dict(d, f"{w}.specs.{g}") for g, d in specs_data.items()}
+        specs = {g: spec_from_mapping(d, f"{w}.specs.{g}") for g, d in specs_data.items()}
         sources = ckpt.get(data, "sources", dict, w)
         return cls(tuple(scenarios), tuple(beamformers), dict(agents), specs, seed,
                    {str(k): str(v) for k, v in sources.items()}, version)

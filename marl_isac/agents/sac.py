@@ -56,7 +56,7 @@ from marl_isac.agents.replay import (
     ReplayBuffer,
     run_seed_sequence,
 )
-from marl_isac.config import read_toml
+from marl_isac.config import Field, Record, Table, declare, declared, read_toml
 from marl_isac.errors import ConfigError
 
 __all__ = [
@@ -77,50 +77,36 @@ _STATE_FORMAT = 2  # layout of BatchedSAC.state_dict
 
 
 @dataclass(frozen=True)
-class SACConfig:
-    """SAC hyperparameters (defaults: paper Table I where it gives them).
+class SACConfig(Record):
+    """SAC hyperparameters (defaults: paper Table I where it gives them), each declared with its range and meaning
+    (:func:`~marl_isac.config.declare`; rendered in docs/limits.md). ``warmup_steps`` and ``updates_per_step`` are
+    read by the training loop; the learner itself does not count steps."""
 
-    Attributes:
-        hidden: units per hidden layer (Table I: 128).
-        layers: hidden layers in actor and each critic (Table I: 3).
-        lr_actor: Adam learning rate of the actor.
-        lr_critic: Adam learning rate of the critics.
-        lr_alpha: Adam learning rate of log-temperature.
-        batch_size: minibatch per run per gradient step (Table I: 128).
-        gamma: discount factor chi (Table I: 0.99).
-        tau: Polyak rate of the target critics (Table I: 0.005).
-        buffer_size: replay capacity per run.
-        warmup_steps: environment steps per run with uniform random actions and no updates (read by the
-            training loop; the learner itself does not count steps).
-        updates_per_step: gradient steps per environment step (read by the training loop).
-        init_alpha: initial temperature kappa (0.2, as in Haarnoja et al.; with ``autotune`` it is learned).
-        autotune: learn the temperature towards the target entropy; else kappa stays ``init_alpha``.
-        target_entropy: H0; ``None`` means ``-|A|``.
-        log_std_min: lower clamp of the policy's log standard deviation.
-        log_std_max: upper clamp of the policy's log standard deviation.
-    """
-
-    hidden: int = 128
-    layers: int = 3
-    lr_actor: float = 3e-4
-    lr_critic: float = 3e-4
-    lr_alpha: float = 3e-4
-    batch_size: int = 128
-    gamma: float = 0.99
-    tau: float = 0.005
-    buffer_size: int = 100_000
-    warmup_steps: int = 1000
-    updates_per_step: int = 1
-    init_alpha: float = 0.2
-    autotune: bool = True
-    target_entropy: float | None = None
-    log_std_min: float = -20.0
-    log_std_max: float = 2.0
+    SECTION = "sac"
+    hidden: int = declare("integer", 128, lo=1, why="units per hidden layer (Table I: 128)")
+    layers: int = declare("integer", 3, lo=1, why="hidden layers in actor and each critic (Table I: 3)")
+    lr_actor: float = declare("number", 3e-4, lo=0.0, lo_open=True, why="Adam learning rate of the actor")
+    lr_critic: float = declare("number", 3e-4, lo=0.0, lo_open=True, why="Adam learning rate of the critics")
+    lr_alpha: float = declare("number", 3e-4, lo=0.0, lo_open=True, why="Adam learning rate of log-temperature")
+    batch_size: int = declare("integer", 128, lo=1, why="minibatch per run per gradient step (Table I: 128)")
+    gamma: float = declare("number", 0.99, lo=0.0, lo_open=True, hi=1.0, hi_open=True,
+                           why="discount factor chi (Table I: 0.99)")
+    tau: float = declare("number", 0.005, lo=0.0, lo_open=True, hi=1.0,
+                         why="Polyak rate of the target critics (Table I: 0.005)")
+    buffer_size: int = declare("integer", 100_000, lo=1, why="replay capacity per run; at least batch_size")
+    warmup_steps: int = declare("integer", 1000, lo=0,
+                                why="environment steps per run with uniform random actions and no updates")
+    updates_per_step: int = declare("integer", 1, lo=1, why="gradient steps per environment step")
+    init_alpha: float = declare("number", 0.2, lo=0.0, lo_open=True,
+                                why="initial temperature kappa (as in Haarnoja et al.; learned with autotune)")
+    autotune: bool = declare("boolean", True, why="learn the temperature towards the target entropy")
+    target_entropy: float | None = declare("number", None, why="H0; absent means -|A|")
+    log_std_min: float = declare("number", -20.0, why="lower clamp of the policy's log standard deviation")
+    log_std_max: float = declare("number", 2.0, why="upper clamp of the policy's log standard deviation")
 
     def __post_init__(self) -> None:
-        """Validate every field (the same checks as :meth:`from_mapping`)."""
-        for f in dataclasses.fields(self):
-            _check_field(f.name, getattr(self, f.name))
+        """Check every field against its declaration, then the cross-field rules."""
+        super().__post_init__()
         if self.buffer_size < self.batch_size:
             raise ConfigError(
                 f"sac.buffer_size = {self.buffer_size}: must be >= sac.batch_size = {self.batch_size}"
@@ -131,87 +117,28 @@ class SACConfig:
             )
 
     @classmethod
-    def from_mapping(cls, d: Mapping[str, Any]) -> SACConfig:
-        """Build a config from a mapping (e.g. a TOML ``[sac]`` table); missing keys take the defaults.
+    def from_mapping(cls, d: Mapping[str, Any], path: str = "sac") -> SACConfig:
+        """Build a config from a mapping (e.g. a TOML ``[sac]`` table at ``path``); missing keys take the defaults.
 
         Raises:
             ConfigError: unknown key, wrong type or value out of range; the message names the field, the
                 value and what is allowed.
         """
-        if not isinstance(d, Mapping):
-            raise ConfigError(f"sac: expected a table of settings, got {type(d).__name__} {d!r}")
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ConfigError(f"sac: unknown key(s) {unknown}; allowed keys are {sorted(known)}")
-        for key, value in d.items():
-            _check_field(key, value)
-        return cls(**dict(d))
+        return cls(**Table(d, path, declared(cls)).values())
 
     def to_dict(self) -> dict[str, Any]:
         """The config as a plain dict (round-trips through :meth:`from_mapping`)."""
         return dataclasses.asdict(self)
 
 
-# field -> (kind, lower bound, lower inclusive, upper bound, upper inclusive, description)
-_FIELD_RULES: dict[str, tuple[str, float | None, bool, float | None, bool, str]] = {
-    "hidden": ("int", 1, True, None, False, "an integer >= 1"),
-    "layers": ("int", 1, True, None, False, "an integer >= 1"),
-    "lr_actor": ("float", 0.0, False, None, False, "a finite number > 0"),
-    "lr_critic": ("float", 0.0, False, None, False, "a finite number > 0"),
-    "lr_alpha": ("float", 0.0, False, None, False, "a finite number > 0"),
-    "batch_size": ("int", 1, True, None, False, "an integer >= 1"),
-    "gamma": ("float", 0.0, False, 1.0, False, "a number in the open interval (0, 1)"),
-    "tau": ("float", 0.0, False, 1.0, True, "a number in (0, 1]"),
-    "buffer_size": ("int", 1, True, None, False, "an integer >= 1 (and >= batch_size)"),
-    "warmup_steps": ("int", 0, True, None, False, "an integer >= 0"),
-    "updates_per_step": ("int", 1, True, None, False, "an integer >= 1"),
-    "init_alpha": ("float", 0.0, False, None, False, "a finite number > 0"),
-    "autotune": ("bool", None, False, None, False, "true or false"),
-    "target_entropy": ("float?", None, False, None, False, "a finite number, or absent for -|A|"),
-    "log_std_min": ("float", None, False, None, False, "a finite number < log_std_max"),
-    "log_std_max": ("float", None, False, None, False, "a finite number > log_std_min"),
-}
-
-
-def _check_field(name: str, value: Any) -> None:
-    """Raise :class:`ConfigError` unless ``value`` is a valid value of SACConfig field ``name``."""
-    kind, lo, lo_inc, hi, hi_inc, allowed = _FIELD_RULES[name]
-    bad = ConfigError(f"sac.{name} = {value!r}: must be {allowed}")
-    if kind == "bool":
-        if not isinstance(value, bool):
-            raise bad
-        return
-    if kind == "float?" and value is None:
-        return
-    if isinstance(value, bool):
-        raise bad
-    if kind == "int":
-        if not isinstance(value, (int, np.integer)):
-            raise bad
-    else:
-        if not isinstance(value, (int, float, np.integer, np.floating)) or not math.isfinite(float(value)):
-            raise bad
-    v = float(value)
-    if lo is not None and (v < lo or (v == lo and not lo_inc)):
-        raise bad
-    if hi is not None and (v > hi or (v == hi and not hi_inc)):
-        raise bad
-
-
 @dataclass(frozen=True)
-class AgentConfig:
-    """What an agent TOML file (``agents/*.toml``) describes.
+class AgentConfig(Record):
+    """What a SAC agent file (``agents/*.toml``) describes: ``kind = "sac"``, the ``action`` space the environment
+    must expose (``"velocity"``: ``(v_x, v_y)``, the proposed method; ``"velocity_power"``: ``(v_x, v_y, P_u)``,
+    benchmark 4 with MRT beam direction) and the ``[sac]`` hyperparameters."""
 
-    Attributes:
-        kind: learner kind; only ``"sac"``.
-        action: the action space the environment must expose: ``"velocity"`` (``(v_x, v_y)``, the proposed
-            method) or ``"velocity_power"`` (``(v_x, v_y, P_u)``, benchmark 4 with MRT beam direction).
-        sac: the SAC hyperparameters.
-    """
-
-    kind: str = "sac"
-    action: str = "velocity"
+    kind: str = declare("choice", "sac", choices=("sac",), why="learner kind")
+    action: str = declare("choice", "velocity", choices=ACTION_KINDS, why="the UAV action space")
     sac: SACConfig = dataclasses.field(default_factory=SACConfig)
 
     @property
@@ -219,30 +146,26 @@ class AgentConfig:
         """The UAV action length ``action`` needs (:data:`ACTION_DIMS`)."""
         return ACTION_DIMS[self.action]
 
+    @classmethod
+    def from_mapping(cls, d: Mapping[str, Any], path: str = "") -> AgentConfig:
+        """Build the spec from an agent file's content (at ``path`` in messages); every key is optional."""
+        top = Table(d, path, {**declared(cls), "sac": Field("table", {}, why="the SAC hyperparameters")})
+        return cls(**top.values(), sac=SACConfig.from_mapping(top.get("sac"), top.key_path("sac")))
+
 
 def load_sac_config(path: str | os.PathLike[str]) -> AgentConfig:
     """Read an agent TOML file: top-level ``kind = "sac"`` and ``action`` (both optional) and a ``[sac]`` table.
 
     Raises:
-        ConfigError: unreadable TOML, unknown top-level key, bad ``kind``/``action``, or any ``[sac]`` error.
+        ConfigError: unreadable TOML, unknown top-level key, bad ``kind``/``action``, or any ``[sac]`` error; the
+            message starts with the file's path.
     """
     p = Path(path)
     data = read_toml(p)
-    allowed = {"kind", "action", "sac"}
-    unknown = sorted(set(data) - allowed)
-    if unknown:
-        raise ConfigError(f"{p}: unknown top-level key(s) {unknown}; allowed keys are {sorted(allowed)}")
-    kind = data.get("kind", "sac")
-    if kind != "sac":
-        raise ConfigError(f"{p}: kind = {kind!r}: must be 'sac'")
-    action = data.get("action", "velocity")
-    if action not in ACTION_KINDS:
-        raise ConfigError(f"{p}: action = {action!r}: must be one of {list(ACTION_KINDS)}")
     try:
-        sac = SACConfig.from_mapping(data.get("sac", {}))
+        return AgentConfig.from_mapping(data)
     except ConfigError as exc:
-        raise ConfigError(f"{p}: {exc}") from exc
-    return AgentConfig(kind=kind, action=action, sac=sac)
+        raise ConfigError(f"{p}: {exc}") from None
 
 
 def squashed_gaussian_log_prob(mean: torch.Tensor, log_std: torch.Tensor, u: torch.Tensor) -> torch.Tensor:

@@ -3,34 +3,38 @@
 from __future__ import annotations
 
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from marl_isac.agents.learner import Learner, ScriptedLearner
-from marl_isac.agents.sac import AgentConfig, BatchedSAC, load_sac_config
+from marl_isac.agents.sac import AgentConfig, BatchedSAC
 from marl_isac.agents.scripted import FixedBeam, HoverAt, StraightLine
-from marl_isac.config import read_toml
+from marl_isac.config import MAX_COORD_M, Field, Table, read_toml
 from marl_isac.errors import ConfigError
 from marl_isac.presets import preset_dir, resolve_preset
 
 #: Directory of the ready agent specs inside the package (the repository's ``agents/`` links to it).
 AGENTS_DIR: Path = preset_dir("agents")
 
-_SCRIPTED_KEYS: dict[str, dict[str, Any]] = {
-    "straight_line": {"power_fraction": 1.0},
-    "hover_at": {"point": None, "power_fraction": 1.0},
-    "bs_fixed": {"rho": 1.0},
+_KIND = Field("choice", "sac", choices=("sac", "straight_line", "hover_at", "bs_fixed"), why="the policy kind")
+_POWER_FRACTION = Field("number", 1.0, lo=0.0, hi=1.0, why="fraction of P_um the UAV transmits")
+#: the declared parameters of each scripted policy kind (a :class:`ScriptedSpec` each)
+_SCRIPTED_FIELDS: dict[str, dict[str, Field]] = {
+    "straight_line": {"kind": _KIND, "power_fraction": _POWER_FRACTION},
+    "hover_at": {"kind": _KIND, "point": Field("vector", size=2, hi=MAX_COORD_M, unit="m", why="hover point (x, y)"),
+                 "power_fraction": _POWER_FRACTION},
+    "bs_fixed": {"kind": _KIND, "rho": Field("number", 1.0, lo=0.0, hi=1.0, why="the BS beam's sensing share rho")},
 }
 #: the scripted policy kinds (a :class:`ScriptedSpec` each)
-SCRIPTED_KINDS: tuple[str, ...] = tuple(_SCRIPTED_KEYS)
-SPEC_KINDS: tuple[str, ...] = ("sac", *SCRIPTED_KINDS)
+SCRIPTED_KINDS: tuple[str, ...] = tuple(_SCRIPTED_FIELDS)
+SPEC_KINDS: tuple[str, ...] = _KIND.choices
 
 
 @dataclass(frozen=True)
 class ScriptedSpec:
-    """A scripted policy: ``kind`` (straight_line, hover_at, bs_fixed) and its parameters."""
+    """A scripted policy: ``kind`` (straight_line, hover_at, bs_fixed) and its parameters (as given, checked)."""
 
     kind: str
     params: dict[str, Any] = field(default_factory=dict)
@@ -52,29 +56,36 @@ def resolve_spec_path(source: str | os.PathLike[str]) -> Path:
     return resolve_preset("agents", source)
 
 
+def spec_from_mapping(data: Any, path: str = "") -> AgentSpec:
+    """An agent spec from its data (a spec file's content, at ``path`` in messages), checked against the
+    declarations: ``kind = "sac"`` (the default, :meth:`AgentConfig.from_mapping`) or a scripted kind with its
+    parameters (a required one has no default).
+
+    Raises:
+        ConfigError: one line naming the field, the value and what is allowed.
+    """
+    has_kind = isinstance(data, Mapping) and "kind" in data
+    kind = _KIND.read(f"{path}.kind" if path else "kind", data["kind"]) if has_kind else "sac"
+    if kind == "sac":
+        return AgentConfig.from_mapping(data, path)
+    table = Table(data, path, _SCRIPTED_FIELDS[kind])
+    values = table.values()  # every parameter checked (a missing required one fails here)
+    spec = ScriptedSpec(kind, {k: v for k, v in values.items() if k in data and k != "kind"})
+    try:
+        spec.build()
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{path + ': ' if path else ''}{exc}") from None
+    return spec
+
+
 def load_agent_spec(source: str | os.PathLike[str]) -> AgentSpec:
     """Load ``agents/NAME.toml``: ``kind = "sac"`` (see :func:`load_sac_config`) or a scripted kind."""
     path = resolve_spec_path(source)
     data = read_toml(path)
-    kind = data.get("kind", "sac")
-    if kind not in SPEC_KINDS:
-        raise ConfigError(f"{path}: kind = {kind!r}: must be one of {list(SPEC_KINDS)}")
-    if kind == "sac":
-        return load_sac_config(path)
-    allowed = _SCRIPTED_KEYS[kind]
-    params = {k: v for k, v in data.items() if k != "kind"}
-    unknown = sorted(set(params) - set(allowed))
-    if unknown:
-        raise ConfigError(f"{path}: unknown key(s) {unknown} for kind = {kind!r}; allowed keys are {sorted(allowed)}")
-    for key, default in allowed.items():
-        if default is None and key not in params:
-            raise ConfigError(f"{path}: {key} is required for kind = {kind!r}")
-    spec = ScriptedSpec(kind, params)
     try:
-        spec.build()
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(f"{path}: {exc}") from exc
-    return spec
+        return spec_from_mapping(data)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
 
 
 def _sac_learner(spec: AgentSpec, group: str, agents: Sequence[str], obs_dim: int, act_dim: int, n_runs: int,
