@@ -32,7 +32,7 @@ import math
 import numbers
 import re
 import tomllib
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
@@ -378,6 +378,11 @@ def _coord(size: int, why: str) -> Any:
     return declare("vector", size=size, hi=MAX_COORD_M, unit="m", why=why)
 
 
+def _si(name: str, formula: Callable[[float], float], doc: str) -> Any:
+    """A read-only property: ``formula`` of the written field ``name`` (the one place that SI value is derived)."""
+    return property(lambda self: formula(getattr(self, name)), doc=doc)
+
+
 def _axis() -> Any:
     return declare("axis", hi=MAX_COORD_M, why="ULA direction; any non-zero length (the physics normalises it)")
 
@@ -396,35 +401,12 @@ class Radio(Record):
     gain_rx_dbi: float = _db(-30.0, 50.0, "dBi", "antenna gain, up to a large dish")
     sinr_threshold_db: float = _db(-30.0, 50.0, "dB", "gamma")
 
-    @property
-    def beta0(self) -> float:
-        """Channel power gain at 1 m, linear."""
-        return db_to_linear(self.beta0_db)
-
-    @property
-    def noise_sensing_w(self) -> float:
-        """Sensing receiver noise power sigma_s^2 (W)."""
-        return dbm_to_watt(self.noise_sensing_dbm)
-
-    @property
-    def noise_cu_w(self) -> float:
-        """CU receiver noise power sigma_c^2 (W)."""
-        return dbm_to_watt(self.noise_cu_dbm)
-
-    @property
-    def gain_tx(self) -> float:
-        """Transmit antenna gain, linear."""
-        return db_to_linear(self.gain_tx_dbi)
-
-    @property
-    def gain_rx(self) -> float:
-        """Receive antenna gain, linear."""
-        return db_to_linear(self.gain_rx_dbi)
-
-    @property
-    def sinr_threshold(self) -> float:
-        """The CUs' SINR threshold gamma, linear."""
-        return db_to_linear(self.sinr_threshold_db)
+    beta0 = _si("beta0_db", db_to_linear, "Channel power gain at 1 m, linear.")
+    noise_sensing_w = _si("noise_sensing_dbm", dbm_to_watt, "Sensing receiver noise power sigma_s^2 (W).")
+    noise_cu_w = _si("noise_cu_dbm", dbm_to_watt, "CU receiver noise power sigma_c^2 (W).")
+    gain_tx = _si("gain_tx_dbi", db_to_linear, "Transmit antenna gain, linear.")
+    gain_rx = _si("gain_rx_dbi", db_to_linear, "Receive antenna gain, linear.")
+    sinr_threshold = _si("sinr_threshold_db", db_to_linear, "The CUs' SINR threshold gamma, linear.")
 
 
 @dataclass(frozen=True)
@@ -440,15 +422,8 @@ class BaseStation(Record):
     beam_param: float = declare("number", 1.0, lo=0.0, hi=1.0, why="rho for beam = 'param'")
     isac_margin_db: float = _db(0.0, 30.0, "dB", "SNR margin over gamma for beam = 'isac'", 3.0)
 
-    @property
-    def power_w(self) -> float:
-        """Maximum BS power P_bm (W)."""
-        return dbm_to_watt(self.power_dbm)
-
-    @property
-    def isac_margin(self) -> float:
-        """SNR margin over gamma for ``beam = "isac"``, linear."""
-        return db_to_linear(self.isac_margin_db)
+    power_w = _si("power_dbm", dbm_to_watt, "Maximum BS power P_bm (W).")
+    isac_margin = _si("isac_margin_db", db_to_linear, "SNR margin over gamma for beam = 'isac', linear.")
 
 
 @dataclass(frozen=True)
@@ -464,10 +439,7 @@ class UAV(Record):
     array_axis: tuple[float, float, float] = _axis()
     power_dbm: float = _db(-30.0, 50.0, "dBm", "P_um; UAV radios transmit up to ~30 dBm")
 
-    @property
-    def power_w(self) -> float:
-        """Maximum UAV power P_um (W)."""
-        return dbm_to_watt(self.power_dbm)
+    power_w = _si("power_dbm", dbm_to_watt, "Maximum UAV power P_um (W).")
 
     @property
     def start_xyz_m(self) -> np.ndarray:
