@@ -520,3 +520,55 @@ def test_extreme_numbers_never_crash(path: tuple[Any, ...], index: int | None, b
             scenario_from_dict(d)
         except ConfigError as exc:
             assert " = " in str(exc) or "missing" in str(exc)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# agent files: the same declarations and reader
+# ---------------------------------------------------------------------------------------------------------------
+def test_docs_agent_table_is_the_declarations() -> None:
+    from marl_isac.agents.spec import AGENT_FIELDS
+    from marl_isac.config import limits_table
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "limits.md").read_text()
+    table = text.split("<!-- agents:begin -->\n", 1)[1].split("<!-- agents:end -->", 1)[0]
+    assert table == limits_table(AGENT_FIELDS)
+    assert "`sac.gamma` | a finite number in (0, 1) |" in table
+
+
+@pytest.mark.parametrize(
+    ("data", "match"),
+    [
+        ({"kind": "ppo"}, "specs.uav.kind = 'ppo': must be one of 'sac', 'straight_line'"),
+        ({"kind": "sac", "action": "teleport"}, "specs.uav.action = 'teleport': must be one of 'velocity'"),
+        ({"kind": "sac", "sac": {"gamma": 1.0}}, "specs.uav.sac.gamma = 1.0: must be in (0, 1)"),
+        ({"kind": "sac", "sac": {"tau": 0.0}}, "specs.uav.sac.tau = 0.0: must be in (0, 1]"),
+        ({"kind": "sac", "sac": {"hidden": 0}}, "specs.uav.sac.hidden = 0: must be an integer >= 1"),
+        ({"kind": "sac", "sac": 3}, "specs.uav.sac = 3: must be a table"),
+        ({"kind": "sac", "policy": "x"}, "specs.uav.policy = 'x': unknown key; allowed keys: kind, action, sac"),
+        ({"kind": "hover_at"}, "specs.uav.point: missing required key (expected a list of 2 finite numbers"),
+        ({"kind": "hover_at", "point": [1.0, float("nan")]}, "specs.uav.point = [1.0, nan]: must be a list of 2"),
+        ({"kind": "straight_line", "power_fraction": 1.5}, "specs.uav.power_fraction = 1.5: must be in [0, 1]"),
+        ({"kind": "bs_fixed", "rho": "high"}, "specs.uav.rho = 'high': must be a finite number in [0, 1]"),
+        ({"kind": "bs_fixed", "power_fraction": 1}, "specs.uav.power_fraction = 1: unknown key; allowed keys: kind"),
+    ],
+)
+def test_agent_spec_errors_name_field_value_and_range(data: dict[str, Any], match: str) -> None:
+    from marl_isac.agents.spec import spec_from_mapping
+
+    with pytest.raises(ConfigError, match=re.escape(match)) as info:
+        spec_from_mapping(data, "specs.uav")
+    assert "\n" not in str(info.value)
+
+
+def test_agent_specs_read_back_what_they_hold() -> None:
+    from marl_isac.agents.sac import AgentConfig, SACConfig
+    from marl_isac.agents.spec import ScriptedSpec, spec_from_mapping
+
+    sac = spec_from_mapping({"kind": "sac", "action": "velocity_power", "sac": {"gamma": 0.9, "hidden": 16}})
+    assert isinstance(sac, AgentConfig) and sac.action_dim == 3
+    assert sac.sac == SACConfig(gamma=0.9, hidden=16) and type(sac.sac.lr_actor) is float
+    assert spec_from_mapping({"kind": "sac", "action": sac.action, "sac": sac.sac.to_dict()}) == sac
+    hover = spec_from_mapping({"kind": "hover_at", "point": [35, 25]})
+    assert hover == ScriptedSpec("hover_at", {"point": (35.0, 25.0)})  # only the keys given, checked
+    np.testing.assert_array_equal(hover.build().point, [35.0, 25.0])
+    assert SACConfig(tau=1.0).tau == 1.0 and SACConfig(target_entropy=None).target_entropy is None

@@ -100,7 +100,7 @@ class SACConfig(Record):
     init_alpha: float = declare("number", 0.2, lo=0.0, lo_open=True,
                                 why="initial temperature kappa (as in Haarnoja et al.; learned with autotune)")
     autotune: bool = declare("boolean", True, why="learn the temperature towards the target entropy")
-    target_entropy: float | None = declare("number", None, why="H0; absent means -|A|")
+    target_entropy: float | None = declare("number", None, why="H0; absent means minus the action length")
     log_std_min: float = declare("number", -20.0, why="lower clamp of the policy's log standard deviation")
     log_std_max: float = declare("number", 2.0, why="upper clamp of the policy's log standard deviation")
 

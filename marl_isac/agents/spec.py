@@ -9,9 +9,9 @@ from pathlib import Path
 from typing import Any
 
 from marl_isac.agents.learner import Learner, ScriptedLearner
-from marl_isac.agents.sac import AgentConfig, BatchedSAC
+from marl_isac.agents.sac import AgentConfig, BatchedSAC, SACConfig
 from marl_isac.agents.scripted import FixedBeam, HoverAt, StraightLine
-from marl_isac.config import MAX_COORD_M, Field, Table, read_toml
+from marl_isac.config import MAX_COORD_M, Field, Table, declared, read_toml
 from marl_isac.errors import ConfigError
 from marl_isac.presets import preset_dir, resolve_preset
 
@@ -26,6 +26,11 @@ _SCRIPTED_FIELDS: dict[str, dict[str, Field]] = {
     "hover_at": {"kind": _KIND, "point": Field("vector", size=2, hi=MAX_COORD_M, unit="m", why="hover point (x, y)"),
                  "power_fraction": _POWER_FRACTION},
     "bs_fixed": {"kind": _KIND, "rho": Field("number", 1.0, lo=0.0, hi=1.0, why="the BS beam's sensing share rho")},
+}
+#: the declarations of a SAC agent file by section (docs/limits.md renders them with ``limits_table``)
+AGENT_FIELDS: dict[str, dict[str, Field]] = {
+    "": {**declared(AgentConfig), "kind": _KIND, "sac": Field("table", {}, why="the SAC hyperparameters")},
+    "sac": declared(SACConfig),
 }
 #: the scripted policy kinds (a :class:`ScriptedSpec` each)
 SCRIPTED_KINDS: tuple[str, ...] = tuple(_SCRIPTED_FIELDS)
