@@ -32,7 +32,7 @@ import math
 import numbers
 import re
 import tomllib
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
@@ -361,10 +361,10 @@ class Table:
         return tuple(cls(**Table(entry, f"{path}[{i}]", declared(cls)).values()) for i, entry in enumerate(value))
 
 
-def written(record: Any) -> dict[str, Any]:
-    """A record's declared fields as TOML data (tuples as lists); inverse of reading it."""
-    return {k: list(v) if isinstance(v, tuple) else v for k in declared(type(record)) if (v := getattr(record, k))
-            is not None}
+def written(record: Any, names: Iterable[str] | None = None) -> dict[str, Any]:
+    """A record's declared fields (or ``names``) as TOML data: tuples as lists, None (absent) left out."""
+    values = {k: getattr(record, k) for k in (declared(type(record)) if names is None else names)}
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in values.items() if v is not None}
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -746,8 +746,7 @@ def scenario_to_dict(s: Scenario) -> dict[str, Any]:
     """The scenario as a TOML-style mapping, every value as written; inverse of :func:`scenario_from_dict`."""
     return {
         "name": s.name,
-        "scenario": {k: list(v) if isinstance(v, tuple) else v for k in FIELDS["scenario"] if (v := getattr(s, k))
-                     is not None},
+        "scenario": written(s, FIELDS["scenario"]),
         "radio": written(s.radio),
         "bs": written(s.bs),
         "beamformer": written(s.beamformer),
