@@ -759,17 +759,8 @@ def scenario_to_dict(s: Scenario) -> dict[str, Any]:
 
 
 def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v)
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+    """A TOML value: the JSON text of a bool, number, string or list is TOML too (no NaN or infinity here)."""
+    return json.dumps(v, allow_nan=False)
 
 
 def scenario_to_toml(s: Scenario) -> str:
