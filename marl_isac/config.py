@@ -174,10 +174,11 @@ class Field:
 
     ``kind`` is one of ``number`` (finite, in [lo, hi]; ``lo_open`` / ``hi_open`` exclude an end; a missing bound
     is no bound), ``integer`` (in [lo, hi]), ``boolean``, ``string`` (non-empty, at most ``hi`` characters),
-    ``choice`` (one of ``choices``), ``vector`` (``size`` finite numbers with |x| <= hi), ``axis`` (3 numbers with
-    |x| <= hi and non-zero length), ``interval`` ([low, high], low < high, |x| <= hi), ``table`` and ``tables``
-    (an array of ``lo`` to ``hi`` tables). A field whose default is None also accepts None (absent). ``cost``
-    (resource bounds only) is appended to the message of a value above ``hi``.
+    ``choice`` (one of ``choices``, or a string matching ``pattern``, described by ``pattern_text``), ``vector``
+    (``size`` finite numbers with |x| <= hi), ``axis`` (3 numbers with |x| <= hi and non-zero length),
+    ``interval`` ([low, high], low < high, |x| <= hi), ``table`` and ``tables`` (an array of ``lo`` to ``hi``
+    tables). A field whose default is None also accepts None (absent). ``cost`` (resource bounds only) is appended
+    to the message of a value above ``hi``.
     """
 
     kind: str
@@ -187,6 +188,8 @@ class Field:
     lo_open: bool = False
     hi_open: bool = False
     choices: tuple[str, ...] = ()
+    pattern: str = ""
+    pattern_text: str = ""
     size: int = 0
     unit: str = ""
     why: str = ""
@@ -211,7 +214,8 @@ class Field:
         elif self.kind == "string":
             text = "a non-empty string" + (f" of at most {self.hi:g} characters" if self.hi else "")
         elif self.kind == "choice":
-            text = "one of " + ", ".join(repr(c) for c in self.choices)
+            text = ", ".join(repr(c) for c in self.choices)
+            text = f"{text} or {self.pattern_text}" if self.pattern else f"one of {text}"
         elif self.kind == "vector":
             text = f"a list of {self.size} finite numbers with |x| <= {self.hi:g}{unit}"
         elif self.kind == "axis":
@@ -259,7 +263,8 @@ class Field:
             return bool(value)
         if kind in ("string", "choice"):
             ok = isinstance(value, str) and bool(value)
-            ok = ok and (value in self.choices if kind == "choice" else len(value) <= (self.hi or math.inf))
+            ok = ok and (value in self.choices or bool(self.pattern and re.fullmatch(self.pattern, value))
+                         if kind == "choice" else len(value) <= (self.hi or math.inf))
             if not ok:
                 raise _fail(path, value, f"must be {self.allowed()}")
             return value
