@@ -46,7 +46,7 @@ from marl_isac.errors import ConfigError
 from marl_isac.presets import available_presets, preset_dir, resolve_preset
 
 __all__ = [
-    "BEAMS", "BEAMFORMER_KINDS", "CU", "ENVS_DIR", "FIELDS", "MAX_ANTENNAS", "MAX_CUS", "MAX_INR_DB",
+    "AUTO", "BEAMS", "BEAMFORMER_KINDS", "CU", "ENVS_DIR", "FIELDS", "MAX_ANTENNAS", "MAX_CUS", "MAX_INR_DB",
     "MAX_SDR_ANTENNAS", "MAX_SLOTS", "MAX_TARGETS", "MAX_UAVS", "POWER_VIOLATIONS", "SPEED_NORMS", "UAV",
     "BaseStation", "BeamformerConfig", "Field", "ObservationConfig", "Radio", "Record", "RewardConfig", "Scenario",
     "Table", "Target", "available_scenarios", "check_beamformer", "db_to_linear", "declare", "declared",
@@ -75,6 +75,8 @@ MAX_RANDOMIZATIONS = 10_000
 MAX_INR_DB = 150.0
 #: Largest magnitude of a coordinate (m) or of an array-axis component.
 MAX_COORD_M = 1e5
+#: The value of an observation switch that turns the component on exactly when the scenario has several UAVs.
+AUTO = "auto"
 #: Minimum distance (m) between a target / CU / UAV waypoint and the BS or a UAV waypoint.
 _COINCIDENCE_M = 0.1
 #: Measured cost of one slot with the exact beamformer (paper scenario), for the horizon bound's message.
@@ -173,12 +175,12 @@ class Field:
     """The declaration of one field in TOML terms: kind, default, allowed range, unit and the reason.
 
     ``kind`` is one of ``number`` (finite, in [lo, hi]; ``lo_open`` / ``hi_open`` exclude an end; a missing bound
-    is no bound), ``integer`` (in [lo, hi]), ``boolean``, ``string`` (non-empty, at most ``hi`` characters),
-    ``choice`` (one of ``choices``, or a string matching ``pattern``, described by ``pattern_text``), ``vector``
-    (``size`` finite numbers with |x| <= hi), ``axis`` (3 numbers with |x| <= hi and non-zero length),
-    ``interval`` ([low, high], low < high, |x| <= hi), ``table`` and ``tables`` (an array of ``lo`` to ``hi``
-    tables). A field whose default is None also accepts None (absent). ``cost`` (resource bounds only) is appended
-    to the message of a value above ``hi``.
+    is no bound), ``integer`` (in [lo, hi]), ``boolean``, ``switch`` (true, false or :data:`AUTO`), ``string``
+    (non-empty, at most ``hi`` characters), ``choice`` (one of ``choices``, or a string matching ``pattern``,
+    described by ``pattern_text``), ``vector`` (``size`` finite numbers with |x| <= hi), ``axis`` (3 numbers with
+    |x| <= hi and non-zero length), ``interval`` ([low, high], low < high, |x| <= hi), ``table`` and ``tables``
+    (an array of ``lo`` to ``hi`` tables). A field whose default is None also accepts None (absent). ``cost``
+    (resource bounds only) is appended to the message of a value above ``hi``.
     """
 
     kind: str
@@ -209,8 +211,8 @@ class Field:
             text = f"a finite number{bounded}{unit}"
         elif self.kind == "integer":
             text = f"an integer{bounded}"
-        elif self.kind == "boolean":
-            text = "true or false"
+        elif self.kind in ("boolean", "switch"):
+            text = "true or false" if self.kind == "boolean" else f"true, false or {AUTO!r}"
         elif self.kind == "string":
             text = "a non-empty string" + (f" of at most {self.hi:g} characters" if self.hi else "")
         elif self.kind == "choice":
@@ -257,9 +259,11 @@ class Field:
             if not isinstance(value, Mapping):
                 raise _fail(path, value, "must be a table")
             return value
-        if kind == "boolean":
+        if kind in ("boolean", "switch"):
+            if kind == "switch" and isinstance(value, str) and value == AUTO:
+                return AUTO
             if not isinstance(value, (bool, np.bool_)):
-                raise _fail(path, value, "must be true or false")
+                raise _fail(path, value, f"must be {self.allowed()}")
             return bool(value)
         if kind in ("string", "choice"):
             ok = isinstance(value, str) and bool(value)
@@ -493,12 +497,26 @@ class RewardConfig(Record):
 
 @dataclass(frozen=True)
 class ObservationConfig(Record):
-    """Optional extra UAV observation components (the paper's observation has none of them)."""
+    """Optional extra UAV observation components (the paper's observation, K = 1, has none of them).
+
+    Each switch is ``True``, ``False`` or :data:`AUTO` (on when the scenario has K > 1 UAVs); :meth:`enabled`
+    resolves it. The components, in the order they are appended to the paper's four numbers, are: the time left
+    (1), the other UAVs' positions relative to this one (2 (K - 1)), this UAV's AN power fraction (1) and the
+    agent index as a one-hot vector over the K UAVs (K); see docs/environment.md.
+    """
 
     SECTION = "observation"
-    time_left: bool = declare("boolean", False, why="extra observation")
-    other_uavs: bool = declare("boolean", False, why="extra observation")
-    own_power: bool = declare("boolean", False, why="extra observation")
+    time_left: bool | str = declare("switch", AUTO, why="extra UAV observation: time left; 'auto' = on when K > 1")
+    other_uavs: bool | str = declare("switch", AUTO, why="extra UAV observation: the other UAVs' relative positions; "
+                                                         "'auto' = on when K > 1")
+    own_power: bool = declare("boolean", False, why="extra UAV observation: own AN power fraction")
+    agent_index: bool | str = declare("switch", AUTO, why="extra UAV observation: one-hot agent index over the K "
+                                                          "UAVs; 'auto' = on when K > 1")
+
+    def enabled(self, name: str, n_uavs: int) -> bool:
+        """Whether component ``name`` is on in a scenario with ``n_uavs`` UAVs (:data:`AUTO`: ``n_uavs > 1``)."""
+        value = getattr(self, name)
+        return n_uavs > 1 if value == AUTO else bool(value)
 
 
 @dataclass(frozen=True)

@@ -332,7 +332,10 @@ BAD_INPUTS: list[tuple[str, Callable[[dict[str, Any]], None], str]] = [
     ("uav_table_not_list", _set("uav", value={"start_m": [1.0, 2.0]}), "uav = {start_m: [1.0, 2.0]}: must be an arr"),
     ("uav_entry_not_table", _set("uav", value=[5]), "uav[0] = 5: must be a table"),
     ("team_reward_str", _set("reward", "team_reward", value="yes"), "reward.team_reward = 'yes': must be true or"),
-    ("time_left_int", _set("observation", "time_left", value=1), "observation.time_left = 1: must be true or false"),
+    ("time_left_int", _set("observation", "time_left", value=1),
+     "observation.time_left = 1: must be true, false or 'auto'"),
+    ("agent_index_str", _set("observation", "agent_index", value="yes"),
+     "observation.agent_index = 'yes': must be true, false or 'auto'"),
     ("name_int", _set("name", value=3), "name = 3: must be a non-empty string"),
     ("isac_margin_inf", _set("bs", "isac_margin_db", value=INF), "bs.isac_margin_db = inf"),
     ("tolerance_negative", _set("reward", "terminal_tolerance_m", value=-0.5), "reward.terminal_tolerance_m = -0.5"),
@@ -538,7 +541,7 @@ def test_docs_agent_table_is_the_declarations() -> None:
 @pytest.mark.parametrize(
     ("data", "match"),
     [
-        ({"kind": "ppo"}, "specs.uav.kind = 'ppo': must be one of 'sac', 'straight_line'"),
+        ({"kind": "ppo"}, "specs.uav.kind = 'ppo': must be one of 'sac', 'masac', 'straight_line'"),
         ({"kind": "sac", "action": "teleport"}, "specs.uav.action = 'teleport': must be one of 'velocity'"),
         ({"kind": "sac", "sac": {"gamma": 1.0}}, "specs.uav.sac.gamma = 1.0: must be in (0, 1)"),
         ({"kind": "sac", "sac": {"tau": 0.0}}, "specs.uav.sac.tau = 0.0: must be in (0, 1]"),

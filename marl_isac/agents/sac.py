@@ -47,7 +47,7 @@ import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import torch
@@ -192,8 +192,17 @@ class AgentConfig(Record):
     @classmethod
     def from_mapping(cls, d: Mapping[str, Any], path: str = "") -> AgentConfig:
         """Build the spec from an agent file's content (at ``path`` in messages); every key is optional."""
-        top = Table(d, path, {**declared(cls), "sac": Field("table", {}, why="the SAC hyperparameters")})
-        return cls(**top.values(), sac=SACConfig.from_mapping(top.get("sac"), top.key_path("sac")))
+        return learner_spec(cls, d, path)
+
+
+_S = TypeVar("_S")
+
+
+def learner_spec(cls: type[_S], data: Mapping[str, Any], path: str = "") -> _S:
+    """A learning kind's spec (``cls``: its declared top-level keys and a ``sac`` field) read from an agent file's
+    content with the shared reader; ``path`` prefixes the dotted names in messages."""
+    top = Table(data, path, {**declared(cls), "sac": Field("table", {}, why="the SAC hyperparameters")})
+    return cls(**top.values(), sac=SACConfig.from_mapping(top.get("sac"), top.key_path("sac")))
 
 
 def load_sac_config(path: str | os.PathLike[str]) -> AgentConfig:
@@ -287,6 +296,7 @@ class _SACBase:
     learns = True
     box_actions = False
     uses_context = False
+    uses_state = False
 
     def __init__(self, obs_dim: int, act_dim: int, n_runs: int, config: SACConfig | None, seed: int,
                  device: str | torch.device) -> None:
@@ -813,6 +823,7 @@ class PerAgentSAC:
     learns = True
     box_actions = False
     uses_context = False
+    uses_state = False
 
     def __init__(self, inner: _SACBase, n_agents: int) -> None:
         if isinstance(n_agents, bool) or not isinstance(n_agents, (int, np.integer)) or n_agents < 1:

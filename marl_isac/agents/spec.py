@@ -1,4 +1,4 @@
-"""Agent specifications (``agents/*.toml``): a learner (SAC) or a scripted policy, validated on load."""
+"""Agent specifications (``agents/*.toml``): a learner (SAC, MASAC) or a scripted policy, validated on load."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from marl_isac.agents.learner import Learner, ScriptedLearner
+from marl_isac.agents.masac import MASAC, MASACSpec
 from marl_isac.agents.sac import AgentConfig, SACConfig, make_sac
 from marl_isac.agents.scripted import FixedBeam, HoverAt, StraightLine
 from marl_isac.config import MAX_COORD_M, Field, Table, declared, read_toml
@@ -18,7 +19,8 @@ from marl_isac.presets import preset_dir, resolve_preset
 #: Directory of the ready agent specs inside the package (the repository's ``agents/`` links to it).
 AGENTS_DIR: Path = preset_dir("agents")
 
-_KIND = Field("choice", "sac", choices=("sac", "straight_line", "hover_at", "bs_fixed"), why="the policy kind")
+_KIND = Field("choice", "sac", choices=("sac", "masac", "straight_line", "hover_at", "bs_fixed"),
+              why="the policy kind")
 _POWER_FRACTION = Field("number", 1.0, lo=0.0, hi=1.0, why="fraction of P_um the UAV transmits")
 #: the declared parameters of each scripted policy kind (a :class:`ScriptedSpec` each)
 _SCRIPTED_FIELDS: dict[str, dict[str, Field]] = {
@@ -34,6 +36,9 @@ AGENT_FIELDS: dict[str, dict[str, Field]] = {
 }
 #: the scripted policy kinds (a :class:`ScriptedSpec` each)
 SCRIPTED_KINDS: tuple[str, ...] = tuple(_SCRIPTED_FIELDS)
+#: the learning kinds (``sac``: :class:`~marl_isac.agents.sac.AgentConfig`, ``masac``:
+#: :class:`~marl_isac.agents.masac.MASACSpec`)
+LEARNING_KINDS: tuple[str, ...] = ("sac", "masac")
 SPEC_KINDS: tuple[str, ...] = _KIND.choices
 
 
@@ -53,7 +58,9 @@ class ScriptedSpec:
         return FixedBeam(**self.params)
 
 
-AgentSpec = AgentConfig | ScriptedSpec
+AgentSpec = AgentConfig | MASACSpec | ScriptedSpec
+#: the spec classes (what ``--agent`` accepts besides a path or preset name)
+SPEC_TYPES: tuple[type, ...] = (AgentConfig, MASACSpec, ScriptedSpec)
 
 
 def resolve_spec_path(source: str | os.PathLike[str]) -> Path:
@@ -63,16 +70,17 @@ def resolve_spec_path(source: str | os.PathLike[str]) -> Path:
 
 def spec_from_mapping(data: Any, path: str = "") -> AgentSpec:
     """An agent spec from its data (a spec file's content, at ``path`` in messages), checked against the
-    declarations: ``kind = "sac"`` (the default, :meth:`AgentConfig.from_mapping`) or a scripted kind with its
-    parameters (a required one has no default).
+    declarations: ``kind = "sac"`` (the default, :meth:`AgentConfig.from_mapping`), ``kind = "masac"``
+    (:meth:`~marl_isac.agents.masac.MASACSpec.from_mapping`) or a scripted kind with its parameters (a required one
+    has no default).
 
     Raises:
         ConfigError: one line naming the field, the value and what is allowed.
     """
     has_kind = isinstance(data, Mapping) and "kind" in data
     kind = _KIND.read(f"{path}.kind" if path else "kind", data["kind"]) if has_kind else "sac"
-    if kind == "sac":
-        return AgentConfig.from_mapping(data, path)
+    if kind in ("sac", "masac"):
+        return (AgentConfig if kind == "sac" else MASACSpec).from_mapping(data, path)
     table = Table(data, path, _SCRIPTED_FIELDS[kind])
     values = table.values()  # every parameter checked (a missing required one fails here)
     spec = ScriptedSpec(kind, {k: v for k, v in values.items() if k in data and k != "kind"})
@@ -84,7 +92,7 @@ def spec_from_mapping(data: Any, path: str = "") -> AgentSpec:
 
 
 def load_agent_spec(source: str | os.PathLike[str]) -> AgentSpec:
-    """Load ``agents/NAME.toml``: ``kind = "sac"`` (see :func:`load_sac_config`) or a scripted kind."""
+    """Load ``agents/NAME.toml`` (see :func:`spec_from_mapping`); a bad file is one ConfigError naming it."""
     path = resolve_spec_path(source)
     data = read_toml(path)
     try:
@@ -93,35 +101,52 @@ def load_agent_spec(source: str | os.PathLike[str]) -> AgentSpec:
         raise ConfigError(f"{path}: {exc}") from None
 
 
-def _sac_learner(spec: AgentSpec, group: str, agents: Sequence[str], obs_dim: int, act_dim: int, n_runs: int,
-                 seed: int) -> Learner:
-    assert isinstance(spec, AgentConfig)
+def _check_action(spec: AgentConfig | MASACSpec, group: str, agents: Sequence[str], act_dim: int) -> None:
+    """The spec's ``action`` must fit the environment's action length (the BS's is its 1-D beam parameter)."""
     want = spec.action_dim if agents[0] != "bs_0" else 1
     if act_dim != want:
         raise ConfigError(
             f"--agent {group}: spec action = {spec.action!r} needs a {want}-D action, but the environment's "
             f"{agents[0]} has {act_dim} (velocity_power needs --beamformer mrt_power)")
+
+
+def _sac_learner(spec: AgentSpec, group: str, agents: Sequence[str], obs_dim: int, act_dim: int, n_runs: int,
+                 seed: int, state_dim: int) -> Learner:
+    assert isinstance(spec, AgentConfig)
+    _check_action(spec, group, agents, act_dim)
     return make_sac(obs_dim, act_dim, n_runs, spec.sac, seed=seed, n_agents=len(agents))
 
 
+def _masac_learner(spec: AgentSpec, group: str, agents: Sequence[str], obs_dim: int, act_dim: int, n_runs: int,
+                   seed: int, state_dim: int) -> MASAC:
+    assert isinstance(spec, MASACSpec)
+    _check_action(spec, group, agents, act_dim)
+    if state_dim < 1:
+        raise ConfigError(f"--agent {group}: kind = 'masac' needs the environment's centralised state "
+                          f"(state_dim = {state_dim})")
+    return MASAC(len(agents), obs_dim, act_dim, state_dim, n_runs, spec.sac, sharing=spec.sharing, seed=seed)
+
+
 def _scripted_learner(spec: AgentSpec, group: str, agents: Sequence[str], obs_dim: int, act_dim: int, n_runs: int,
-                      seed: int) -> ScriptedLearner:
+                      seed: int, state_dim: int) -> ScriptedLearner:
     assert isinstance(spec, ScriptedSpec)
     return ScriptedLearner([spec.build() for _ in agents], n_runs, obs_dim, act_dim)
 
 
-#: spec kind -> factory ``(spec, group, agents, obs_dim, act_dim, n_runs, seed) -> Learner``
+#: spec kind -> factory ``(spec, group, agents, obs_dim, act_dim, n_runs, seed, state_dim) -> Learner``
 LEARNER_FACTORIES: dict[str, Callable[..., Learner]] = {
-    "sac": _sac_learner, **dict.fromkeys(SCRIPTED_KINDS, _scripted_learner)}
+    "sac": _sac_learner, "masac": _masac_learner, **dict.fromkeys(SCRIPTED_KINDS, _scripted_learner)}
 
 
 def make_learner(spec: AgentSpec, *, group: str, agents: Sequence[str], obs_dim: int, act_dim: int, n_runs: int,
-                 seed: int) -> Learner:
-    """The :class:`~marl_isac.agents.learner.Learner` of group ``group`` (``agents`` share its policy) over
-    ``n_runs`` runs; ``obs_dim`` and ``act_dim`` are one agent's observation and action lengths. ``seed`` seeds a
-    learning kind's weights and random streams (run r from ``(seed, r)``).
+                 seed: int, state_dim: int = 0) -> Learner:
+    """The :class:`~marl_isac.agents.learner.Learner` of group ``group`` (``agents`` share its policy, or with
+    ``kind = "masac"`` and ``sharing = "independent"`` each have their own actor) over ``n_runs`` runs; ``obs_dim``
+    and ``act_dim`` are one agent's observation and action lengths, ``state_dim`` the environment's centralised
+    state length (needed by learners with ``uses_state``). ``seed`` seeds a learning kind's weights and random
+    streams (run r from ``(seed, r)``).
 
     Raises:
         ConfigError: the spec's action does not fit the environment's action space (the message names the group).
     """
-    return LEARNER_FACTORIES[spec.kind](spec, group, agents, obs_dim, act_dim, n_runs, seed)
+    return LEARNER_FACTORIES[spec.kind](spec, group, agents, obs_dim, act_dim, n_runs, seed, state_dim)
