@@ -75,6 +75,7 @@ __all__ = [
     "SACConfig",
     "actor_loss",
     "critic_loss",
+    "learner_spec",
     "load_sac_config",
     "make_sac",
     "soft_target",
