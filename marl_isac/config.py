@@ -43,6 +43,7 @@ from marl_isac.beamforming.base import CRB_OBJECTIVES
 from marl_isac.beamforming.registry import beamformer_names
 from marl_isac.beamforming.registry import entry as registry_entry
 from marl_isac.errors import ConfigError
+from marl_isac.physics.radar import REFLECTION_PHASES
 from marl_isac.presets import available_presets, preset_dir, resolve_preset
 
 __all__ = [
@@ -409,6 +410,9 @@ class Radio(Record):
     gain_tx_dbi: float = _db(-30.0, 50.0, "dBi", "antenna gain, up to a large dish")
     gain_rx_dbi: float = _db(-30.0, 50.0, "dBi", "antenna gain, up to a large dish")
     sinr_threshold_db: float = _db(-30.0, 50.0, "dB", "gamma")
+    reflection_phase: str = declare("choice", "random", choices=REFLECTION_PHASES,
+                                    why="arg(alpha): i.i.d. per slot and target, path length, or real "
+                                        "(no effect for one target)")
 
     beta0 = _si("beta0_db", db_to_linear, "Channel power gain at 1 m, linear.")
     noise_sensing_w = _si("noise_sensing_dbm", dbm_to_watt, "Sensing receiver noise power sigma_s^2 (W).")
