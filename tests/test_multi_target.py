@@ -600,7 +600,7 @@ def _scene(name: str, **overrides: object) -> Scene:
 def _slot_positions(scene: Scene, frac: float) -> np.ndarray:
     """The UAVs at fraction ``frac`` of their straight start-to-end paths, (K, 3) m."""
     s = scene.scenario
-    return np.array([u.start_m + frac * (u.end_m - u.start_m) for u in s.uavs])
+    return np.array([u.start_xyz_m + frac * (u.end_xyz_m - u.start_xyz_m) for u in s.uavs])
 
 
 def test_reflection_coefficient_phase_models() -> None:
