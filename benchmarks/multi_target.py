@@ -176,7 +176,7 @@ def scenario_summary(name: str, sets: dict[str, object], restarts: int, stride: 
         n_ok = 0
         for i in slots:
             frac = i / sc.n_slots
-            pos = np.array([u.start_m + frac * (u.end_m - u.start_m) for u in sc.uavs])
+            pos = np.array([u.start_xyz_m + frac * (u.end_xyz_m - u.start_xyz_m) for u in sc.uavs])
             h_bc = scene.bs_channel(scene.draw_scatter(rng))
             psi = rng.uniform(0.0, 2.0 * np.pi, len(scene.u_bt))  # drawn under every model: the same fading
             csi = scene.csi(pos, h_bc, scene.bs_beam(h_bc), psi if model == "random" else None)

@@ -14,13 +14,13 @@ import torch.nn.functional as F
 
 from marl_isac.agents.masac import MASAC, JointBatch, JointReplayBuffer, MASACSpec
 from marl_isac.agents.sac import SACConfig
-from marl_isac.agents.spec import load_agent_spec
+from marl_isac.agents.spec import load_agent_spec, spec_from_mapping
 from marl_isac.cli import main
 from marl_isac.config import load_scenario
 from marl_isac.envs.uav_isac import UavIsacEnv
 from marl_isac.envs.vector import VectorUavIsacEnv
 from marl_isac.errors import ConfigError
-from marl_isac.train import Trainer, episode_seed, make_envs, open_run, spec_from_dict, spec_to_dict, start_run
+from marl_isac.train import Trainer, episode_seed, make_envs, open_run, spec_to_dict, start_run
 
 TINY = SACConfig(hidden=32, layers=2, batch_size=32, warmup_steps=60, buffer_size=2000)
 
@@ -218,16 +218,16 @@ def test_masac_spec_round_trips_and_ships() -> None:
     spec = load_agent_spec("masac")
     assert isinstance(spec, MASACSpec) and spec.sharing == "shared" and spec.sac == SACConfig()
     data = spec_to_dict(spec)
-    assert data["kind"] == "masac" and spec_from_dict(data, "specs.uav") == spec
+    assert data["kind"] == "masac" and spec_from_mapping(data, "specs.uav") == spec
     other = MASACSpec(sharing="independent", sac=TINY)
-    assert spec_from_dict(spec_to_dict(other), "x") == other
+    assert spec_from_mapping(spec_to_dict(other), "x") == other
 
 
 @pytest.mark.parametrize(("text", "message"), [
-    ('kind = "masac"\nsharing = "both"\n', "sharing = 'both': must be one of ['shared', 'independent']"),
-    ('kind = "masac"\naction = "thrust"\n', "action = 'thrust': must be one of ['velocity', 'velocity_power']"),
-    ('kind = "masac"\ncritic = 3\n', "unknown key(s) ['critic'] for kind = 'masac'"),
-    ('kind = "masac"\n[sac]\ngamma = 1.5\n', "sac.gamma = 1.5: must be a number in the open interval (0, 1)"),
+    ('kind = "masac"\nsharing = "both"\n', "sharing = 'both': must be one of 'shared', 'independent'"),
+    ('kind = "masac"\naction = "thrust"\n', "action = 'thrust': must be one of 'velocity', 'velocity_power'"),
+    ('kind = "masac"\ncritic = 3\n', "critic = 3: unknown key; allowed keys: kind, action, sharing, sac"),
+    ('kind = "masac"\n[sac]\ngamma = 1.5\n', "sac.gamma = 1.5: must be in (0, 1)"),
 ])
 def test_masac_spec_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str], text: str,
                                         message: str) -> None:
@@ -240,8 +240,8 @@ def test_masac_spec_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFi
                "--out", str(tmp_path / "run")])
     err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
     assert rc == 2 and len(err) == 1 and message in err[0] and "Traceback" not in err[0]
-    with pytest.raises(ValueError, match=r"^specs\.uav: sharing = 'both'"):
-        spec_from_dict({"kind": "masac", "sharing": "both"}, "specs.uav")
+    with pytest.raises(ValueError, match=r"^specs\.uav\.sharing = 'both'"):
+        spec_from_mapping({"kind": "masac", "sharing": "both"}, "specs.uav")
 
 
 # ----------------------------------------------------------------------------------------------- the BS learns rho

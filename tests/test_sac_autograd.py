@@ -273,7 +273,7 @@ def test_backend_and_networks_are_validated(tmp_path: Path, monkeypatch: pytest.
         SACConfig(actor="a.b:c")
     p = tmp_path / "bad.toml"
     p.write_text('kind = "sac"\n[sac]\nbackend = "gpu"\n')
-    with pytest.raises(ConfigError, match=r"bad.toml: sac\.backend = 'gpu': must be one of \['kernel', 'autograd'\]"):
+    with pytest.raises(ConfigError, match=r"bad.toml: sac\.backend = 'gpu': must be one of 'kernel', 'autograd'"):
         load_sac_config(p)
     # a factory by import path, as a TOML file names it
     (tmp_path / "my_nets.py").write_text(

@@ -59,10 +59,11 @@ from marl_isac.agents.sac import (
     _torch_seed,
     _views,
     adam_state,
+    learner_spec,
     load_adam_state,
     squashed_gaussian_log_prob,
 )
-from marl_isac.config import read_toml
+from marl_isac.config import Record, declare, read_toml
 from marl_isac.errors import ConfigError
 
 __all__ = ["SHARING", "JointBatch", "JointReplayBuffer", "MASAC", "MASACSpec", "load_masac_spec"]
@@ -73,31 +74,16 @@ _STATE_FORMAT = 1  # layout of MASAC.state_dict
 
 
 @dataclass(frozen=True)
-class MASACSpec:
-    """What an agent TOML file with ``kind = "masac"`` describes (``agents/masac.toml``).
+class MASACSpec(Record):
+    """What an agent TOML file with ``kind = "masac"`` describes (``agents/masac.toml``): ``action`` (as for SAC;
+    the BS's action is its beam parameter whatever this says), ``sharing`` and the ``[sac]`` hyperparameters (the
+    same table and meaning as SAC's; the critics are sized by ``hidden`` and ``layers`` too)."""
 
-    Attributes:
-        kind: ``"masac"``.
-        action: the UAV action space the environment must expose (as for SAC: ``"velocity"`` or
-            ``"velocity_power"``; the BS's action is its beam parameter whatever this says).
-        sharing: ``"shared"`` (one actor for the group's agents) or ``"independent"`` (one actor per agent).
-        sac: the hyperparameters (the same table and meaning as SAC's; the critics are sized by ``hidden`` and
-            ``layers`` too).
-    """
-
-    kind: str = "masac"
-    action: str = "velocity"
-    sharing: str = "shared"
+    kind: str = declare("choice", "masac", choices=("masac",), why="learner kind")
+    action: str = declare("choice", "velocity", choices=ACTION_KINDS, why="the UAV action space")
+    sharing: str = declare("choice", "shared", choices=SHARING,
+                           why="one actor for the group's agents, or one actor per agent")
     sac: SACConfig = field(default_factory=SACConfig)
-
-    def __post_init__(self) -> None:
-        """Validate ``action`` and ``sharing`` (one-line ConfigError naming the field, value and choices)."""
-        if self.kind != "masac":
-            raise ConfigError(f"kind = {self.kind!r}: must be 'masac'")
-        if self.action not in ACTION_KINDS:
-            raise ConfigError(f"action = {self.action!r}: must be one of {list(ACTION_KINDS)}")
-        if self.sharing not in SHARING:
-            raise ConfigError(f"sharing = {self.sharing!r}: must be one of {list(SHARING)}")
 
     @property
     def action_dim(self) -> int:
@@ -109,18 +95,9 @@ class MASACSpec:
         return {"kind": self.kind, "action": self.action, "sharing": self.sharing, "sac": self.sac.to_dict()}
 
     @classmethod
-    def from_mapping(cls, data: Mapping[str, Any]) -> MASACSpec:
-        """Validate a spec mapping: keys ``kind``, ``action``, ``sharing``, ``sac`` (all optional but ``kind``).
-
-        Raises:
-            ConfigError: unknown key or a bad value (one line naming it and what is allowed).
-        """
-        allowed = {"kind", "action", "sharing", "sac"}
-        unknown = sorted(set(data) - allowed)
-        if unknown:
-            raise ConfigError(f"unknown key(s) {unknown} for kind = 'masac'; allowed keys are {sorted(allowed)}")
-        return cls(kind=data.get("kind", "masac"), action=data.get("action", "velocity"),
-                   sharing=data.get("sharing", "shared"), sac=SACConfig.from_mapping(data.get("sac", {})))
+    def from_mapping(cls, data: Mapping[str, Any], path: str = "") -> MASACSpec:
+        """Read a spec mapping (at ``path`` in messages) with the shared reader (:func:`learner_spec`)."""
+        return learner_spec(cls, data, path)
 
 
 def load_masac_spec(path: str | os.PathLike[str]) -> MASACSpec:

@@ -106,7 +106,7 @@ def _phases(scene: Scene, n_fading: int, seed: int) -> np.ndarray | None:
 def _positions(scenario: Scenario, xy: np.ndarray) -> np.ndarray:
     """Horizontal points (..., 2) -> flat 3-D UAV positions (P, 1, 3) (K = 1) at the altitude of uav[0]."""
     xy = np.asarray(xy, dtype=float).reshape(-1, 2)
-    return np.concatenate([xy, np.full((len(xy), 1), scenario.uavs[0].start_m[2])], axis=-1)[:, None, :]
+    return np.concatenate([xy, np.full((len(xy), 1), scenario.uavs[0].altitude_m)], axis=-1)[:, None, :]
 
 
 def slot_objective(

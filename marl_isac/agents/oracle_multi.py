@@ -139,7 +139,7 @@ class _Problem:
     cache: dict[tuple[int, bytes], np.ndarray] = field(init=False, default_factory=dict)
 
     def __post_init__(self) -> None:
-        self.altitude = np.array([u.start_m[2] for u in self.scenario.uavs], dtype=float)
+        self.altitude = np.array([u.altitude_m for u in self.scenario.uavs], dtype=float)
 
     def placements(self, k: int, xy: np.ndarray, others: np.ndarray) -> np.ndarray:
         """Joint positions (P, K, 3): UAV k at the points ``xy`` (P, 2), the others at ``others`` (K-1, 2)."""
