@@ -46,7 +46,14 @@ import torch
 
 from marl_isac import checkpoint as ckpt
 from marl_isac.agents.learner import UpdateSchedule
-from marl_isac.agents.replay import STREAM_EXPLORE, STREAM_INIT, STREAM_NOISE, STREAM_REPLAY, run_seed_sequence
+from marl_isac.agents.replay import (
+    STREAM_EXPLORE,
+    STREAM_INIT,
+    STREAM_NOISE,
+    STREAM_REPLAY,
+    run_seed_sequence,
+    sample_rows,
+)
 from marl_isac.agents.sac import (
     ACTION_DIMS,
     ACTION_KINDS,
@@ -213,12 +220,7 @@ class JointReplayBuffer:
 
         The returned tensors are reused by the next call with the same ``batch_size``; copy them if kept.
         """
-        if self._size == 0:
-            raise RuntimeError("JointReplayBuffer.sample: the buffer is empty")
-        idx = np.empty((self.n_runs, batch_size), dtype=np.int64)
-        for r, rng in enumerate(self._rngs):
-            idx[r] = rng.integers(0, self._size, size=batch_size)
-        flat = torch.from_numpy((idx + self._run_offset).reshape(-1))
+        flat = sample_rows(self._rngs, self._size, batch_size, self._run_offset, "JointReplayBuffer")
         out = self._out.get(batch_size)
         if out is None:
             out = self._out[batch_size] = JointBatch(**{

@@ -10,7 +10,7 @@ is one ``index_select`` per field into preallocated output tensors and no numpy 
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -19,7 +19,7 @@ import torch
 from marl_isac import checkpoint as ckpt
 from marl_isac.errors import ConfigError
 
-__all__ = ["Batch", "ReplayBuffer", "run_seed_sequence"]
+__all__ = ["Batch", "ReplayBuffer", "run_seed_sequence", "sample_rows"]
 
 # Tags that separate the random streams derived from one user seed (see run_seed_sequence).
 STREAM_REPLAY = 0
@@ -54,6 +54,23 @@ class Batch(NamedTuple):
     rew: torch.Tensor
     next_obs: torch.Tensor
     done: torch.Tensor
+
+
+def sample_rows(rngs: Sequence[np.random.Generator], size: int, batch_size: int, run_offset: np.ndarray,
+                owner: str) -> torch.Tensor:
+    """Flat row indices ``(R batch_size,)`` into run-major storage of capacity C: for run r, ``batch_size`` slots
+    drawn uniformly with replacement from the ``size`` filled ones by ``rngs[r]``, offset by ``run_offset[r]``
+    (= r C, shape (R, 1)).
+
+    Raises:
+        RuntimeError: the buffer is empty (``owner`` names it).
+    """
+    if size == 0:
+        raise RuntimeError(f"{owner}.sample: the buffer is empty")
+    idx = np.empty((len(rngs), batch_size), dtype=np.int64)
+    for r, rng in enumerate(rngs):
+        idx[r] = rng.integers(0, size, size=batch_size)
+    return torch.from_numpy((idx + run_offset).reshape(-1))
 
 
 class ReplayBuffer:
@@ -142,12 +159,7 @@ class ReplayBuffer:
 
         The returned tensors are reused by the next call with the same ``batch_size``; copy them if kept.
         """
-        if self._size == 0:
-            raise RuntimeError("ReplayBuffer.sample: the buffer is empty")
-        idx = np.empty((self.n_runs, batch_size), dtype=np.int64)
-        for r, rng in enumerate(self._rngs):
-            idx[r] = rng.integers(0, self._size, size=batch_size)
-        flat = torch.from_numpy((idx + self._run_offset).reshape(-1))
+        flat = sample_rows(self._rngs, self._size, batch_size, self._run_offset, "ReplayBuffer")
         out = self._out.get(batch_size)
         if out is None:
             out = Batch(

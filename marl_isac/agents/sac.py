@@ -427,6 +427,23 @@ class _SACBase:
             ckpt.set_numpy_state(np.random.default_rng(0), st, f"{where}.explore_rngs.{r}")
         return noise, explore
 
+    def _restore(self, copies: Sequence[tuple[torch.Tensor, torch.Tensor]], state: Mapping[str, Any], where: str,
+                 seed: int, n_updates: int) -> None:
+        """The end of ``load_state_dict``: check both Adam states and the generator states of ``state`` on scratch
+        copies, then copy every checked ``(destination, source)`` tensor pair, the Adam states and the streams (a
+        failed check changes nothing)."""
+        opts = (("critic_opt", self.critic_opt), ("actor_opt", self.actor_opt))
+        check_adam_states(state, opts, where)
+        noise, explore = self._checked_streams(state, where)
+        with torch.no_grad():
+            for dst, src in copies:
+                dst.copy_(src)
+            for name, opt in opts:
+                load_adam_state(opt, state[name], f"{where}.{name}")
+        self._load_streams(noise, explore, where)
+        self.seed = seed
+        self.n_updates = n_updates
+
     def _load_streams(self, noise: list[Any], explore: list[Any], where: str) -> None:
         """Restore :meth:`_checked_streams`' result."""
         for r, (g, st) in enumerate(zip(self._noise_gens, noise, strict=True)):
@@ -738,18 +755,7 @@ class BatchedSAC(_SACBase):
             copies += [(d, _tensor_like(s, d, f"{where}.{name}.{i}"))
                        for i, (d, s) in enumerate(zip(dsts, srcs, strict=True))]
         copies.append((self.log_alpha, _tensor_like(state.get("log_alpha"), self.log_alpha, f"{where}.log_alpha")))
-        # Validate the optimizer and generator states on scratch copies before touching the learner.
-        opts = (("critic_opt", self.critic_opt), ("actor_opt", self.actor_opt))
-        check_adam_states(state, opts, where)
-        noise, explore = self._checked_streams(state, where)
-        with torch.no_grad():
-            for dst, src in copies:
-                dst.copy_(src)
-            for name, opt in opts:
-                load_adam_state(opt, state[name], f"{where}.{name}")
-        self._load_streams(noise, explore, where)
-        self.seed = seed
-        self.n_updates = n_updates
+        self._restore(copies, state, where, seed, n_updates)
 
     def save(self, path: str | os.PathLike[str], extra: Mapping[str, Any] | None = None) -> None:
         """Write :meth:`state_dict` (plus ``extra``, e.g. a replay buffer's state, which must be storable: see

@@ -58,9 +58,7 @@ from marl_isac.agents.sac import (
     _torch_seed,
     actor_loss,
     adam_state,
-    check_adam_states,
     critic_loss,
-    load_adam_state,
     soft_target,
     tanh_gaussian,
     temperature_loss,
@@ -399,17 +397,7 @@ class AutogradSAC(_SACBase):
         if not isinstance(tensors, Mapping) or set(tensors) != set(self._tensors()):
             raise ValueError(f"{where}.tensors: expected the entries {sorted(self._tensors())}")
         copies = [(dst, _tensor_like(tensors[k], dst, f"{where}.tensors.{k}")) for k, dst in self._tensors().items()]
-        opts = (("critic_opt", self.critic_opt), ("actor_opt", self.actor_opt))
-        check_adam_states(state, opts, where)
-        noise, explore = self._checked_streams(state, where)
-        with torch.no_grad():
-            for dst, src in copies:
-                dst.copy_(src)
-            for name, opt in opts:
-                load_adam_state(opt, state[name], f"{where}.{name}")
-        self._load_streams(noise, explore, where)
-        self.seed = seed
-        self.n_updates = n_updates
+        self._restore(copies, state, where, seed, n_updates)
 
 
 def copy_kernel_weights(dst: AutogradSAC, src: BatchedSAC) -> None:
