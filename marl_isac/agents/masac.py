@@ -51,6 +51,7 @@ from marl_isac.agents.replay import (
     STREAM_INIT,
     STREAM_NOISE,
     STREAM_REPLAY,
+    read_cursor,
     run_seed_sequence,
     sample_rows,
 )
@@ -246,17 +247,8 @@ class JointReplayBuffer:
             ValueError: another shape or a malformed entry (the message names it).
         """
         where = "buffer"
-        for key in ("n_runs", "n_agents", "obs_dim", "act_dim", "state_dim", "capacity"):
-            if ckpt.get(state, key, int, where) != getattr(self, key):
-                raise ValueError(f"{where}.{key} = {state[key]} in the state, {getattr(self, key)} here")
-        n = ckpt.get(state, "size", int, where)
-        ptr = ckpt.get(state, "ptr", int, where)
-        seed = ckpt.get(state, "seed", int, where)
-        if not 0 <= n <= self.capacity:
-            raise ValueError(f"{where}.size = {n}: must be in [0, capacity = {self.capacity}]")
-        if not 0 <= ptr < self.capacity or (n < self.capacity and ptr != n):
-            raise ValueError(f"{where}.ptr = {ptr}: must be size = {n} until the buffer is full, then in "
-                             f"[0, {self.capacity})")
+        n, ptr, seed = read_cursor(state, self, ("n_runs", "n_agents", "obs_dim", "act_dim", "state_dim", "capacity"),
+                                   where)
         data = {k: ckpt.get_tensor(state, k, (self.n_runs, n, *s), torch.float32, where)
                 for k, s in self.fields.items()}
         rngs = ckpt.get_list(state, "rng", self.n_runs, where)

@@ -19,7 +19,7 @@ import torch
 from marl_isac import checkpoint as ckpt
 from marl_isac.errors import ConfigError
 
-__all__ = ["Batch", "ReplayBuffer", "run_seed_sequence", "sample_rows"]
+__all__ = ["Batch", "ReplayBuffer", "read_cursor", "run_seed_sequence", "sample_rows"]
 
 # Tags that separate the random streams derived from one user seed (see run_seed_sequence).
 STREAM_REPLAY = 0
@@ -71,6 +71,27 @@ def sample_rows(rngs: Sequence[np.random.Generator], size: int, batch_size: int,
     for r, rng in enumerate(rngs):
         idx[r] = rng.integers(0, size, size=batch_size)
     return torch.from_numpy((idx + run_offset).reshape(-1))
+
+
+def read_cursor(state: Mapping[str, Any], buffer: Any, dims: Sequence[str], where: str) -> tuple[int, int, int]:
+    """Check a buffer state's ``dims`` (integers that must equal the attributes of ``buffer`` of the same names) and
+    return its (size, ptr, seed), with 0 <= size <= capacity and ptr == size until the buffer is full.
+
+    Raises:
+        ValueError: a mismatch or a malformed entry (the message names it, under ``where``).
+    """
+    for key in dims:
+        if ckpt.get(state, key, int, where) != getattr(buffer, key):
+            raise ValueError(f"{where}.{key} = {state[key]} in the state, {getattr(buffer, key)} here")
+    n = ckpt.get(state, "size", int, where)
+    ptr = ckpt.get(state, "ptr", int, where)
+    seed = ckpt.get(state, "seed", int, where)
+    capacity = buffer.capacity
+    if not 0 <= n <= capacity:
+        raise ValueError(f"{where}.size = {n}: must be in [0, capacity = {capacity}]")
+    if not 0 <= ptr < capacity or (n < capacity and ptr != n):
+        raise ValueError(f"{where}.ptr = {ptr}: must be size = {n} until the buffer is full, then in [0, {capacity})")
+    return n, ptr, seed
 
 
 class ReplayBuffer:
@@ -208,17 +229,7 @@ class ReplayBuffer:
                 names it).
         """
         where = "buffer"
-        for key in ("n_runs", "obs_dim", "act_dim", "capacity"):
-            if ckpt.get(state, key, int, where) != getattr(self, key):
-                raise ValueError(f"{where}.{key} = {state[key]} in the state, {getattr(self, key)} here")
-        n = ckpt.get(state, "size", int, where)
-        ptr = ckpt.get(state, "ptr", int, where)
-        seed = ckpt.get(state, "seed", int, where)
-        if not 0 <= n <= self.capacity:
-            raise ValueError(f"{where}.size = {n}: must be in [0, capacity = {self.capacity}]")
-        if not 0 <= ptr < self.capacity or (n < self.capacity and ptr != n):
-            raise ValueError(f"{where}.ptr = {ptr}: must be size = {n} until the buffer is full, then in "
-                             f"[0, {self.capacity})")
+        n, ptr, seed = read_cursor(state, self, ("n_runs", "obs_dim", "act_dim", "capacity"), where)
         R = self.n_runs
         shapes = {"obs": (R, n, self.obs_dim), "act": (R, n, self.act_dim), "rew": (R, n),
                   "next_obs": (R, n, self.obs_dim), "done": (R, n)}
