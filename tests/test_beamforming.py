@@ -8,6 +8,7 @@ import warnings
 import cvxpy as cp
 import numpy as np
 import pytest
+from feasibility import REL, assert_feasible
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy.optimize import minimize
@@ -34,7 +35,6 @@ from marl_isac.physics.channels import bs_cu_channel, rician_scatter, uav_cu_cha
 from marl_isac.physics.geometry import direction_cosine, distance
 from marl_isac.physics.radar import reflection_coefficient
 
-REL = 1e-9
 SDR_SETTINGS = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 FAST_SETTINGS = settings(max_examples=200, deadline=None)
 
@@ -116,19 +116,6 @@ def with_budget_scale(csi: SlotCSI, factor: float) -> SlotCSI:
     budget = csi.interference_budget() * factor
     signal = csi.gamma * (budget + csi.noise_cu)
     return SlotCSI(csi.a_target, csi.alpha_us, csi.a_bs, csi.h_uc, signal, csi.noise_cu, csi.gamma, csi.p_max)
-
-
-def assert_feasible(csi: SlotCSI, w: np.ndarray) -> None:
-    """(12b) SINR >= gamma (1 - 1e-9), (12d) ||w_k||^2 <= P_um (1 + 1e-9), (12c) |a^H w_k| <= 1e-9 sqrt(P_um)."""
-    assert w.shape == (csi.n_uavs, csi.n_antennas)
-    assert np.all(np.isfinite(w))
-    interf = interference(csi, w)
-    budget = csi.interference_budget()
-    assert np.all(interf <= budget + REL * (budget + csi.noise_cu)), (interf, budget)
-    power = np.sum(np.abs(w) ** 2, axis=-1)
-    assert np.all(power <= csi.p_max * (1 + REL)), (power, csi.p_max)
-    null = np.abs(np.sum(np.conj(csi.a_bs) * w, axis=-1))
-    assert np.all(null <= REL * np.sqrt(csi.p_max)), null
 
 
 def rel_gap(value: float, reference: float) -> float:

@@ -16,6 +16,7 @@ from dataclasses import replace
 import cvxpy as cp
 import numpy as np
 import pytest
+from feasibility import assert_feasible
 
 from marl_isac.agents.scripted import StraightLine
 from marl_isac.beamforming import (
@@ -57,9 +58,6 @@ from marl_isac.physics.radar import reflection_coefficient
 from marl_isac.scene import Scene
 from marl_isac.status import Feasibility
 
-REL = 1e-9
-
-
 # --------------------------------------------------------------------------------------------- helpers
 
 
@@ -70,21 +68,6 @@ def _ula(u: float, n: int) -> np.ndarray:
 
 def _crandn(rng: np.random.Generator, *shape: int) -> np.ndarray:
     return (rng.standard_normal(shape) + 1j * rng.standard_normal(shape)) / np.sqrt(2.0)
-
-
-def assert_feasible(csi: SlotCSI, w: np.ndarray) -> None:
-    """(12b) every CU's SINR >= gamma (1 - 1e-9), (12c) |a_bs^H w_k| <= 1e-9 sqrt(P_um), (12d) ||w_k||^2 <= P_um."""
-    assert w.shape == (csi.n_uavs, csi.n_antennas)
-    assert np.all(np.isfinite(w))
-    interf = interference(csi, w)
-    budget = csi.interference_budget()
-    assert np.all(interf <= budget + REL * (budget + csi.noise_cu)), (interf, budget)
-    sinr = csi.signal_cu / (csi.noise_cu + interf)
-    assert np.all(sinr >= csi.gamma * (1 - REL)), (sinr, csi.gamma)
-    power = np.sum(np.abs(w) ** 2, axis=-1)
-    assert np.all(power <= csi.p_max * (1 + REL)), (power, csi.p_max)
-    null = np.abs(np.sum(np.conj(csi.a_bs) * w, axis=-1))
-    assert np.all(null <= REL * np.sqrt(csi.p_max)), null
 
 
 def instances(seed: int, n: int, n_ant: tuple[int, ...] = (4, 6, 8)) -> list[SlotCSI]:
