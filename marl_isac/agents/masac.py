@@ -60,7 +60,6 @@ from marl_isac.agents.sac import (
     ACTION_KINDS,
     BatchedSAC,
     SACConfig,
-    _add_relu_,
     _FlatAdam,
     _mlp_backward,
     _tensor_like,
@@ -69,6 +68,7 @@ from marl_isac.agents.sac import (
     adam_state,
     learner_spec,
     load_adam_state,
+    mlp_forward,
     squashed_gaussian_log_prob,
 )
 from marl_isac.config import Record, declare, read_toml
@@ -263,18 +263,6 @@ class JointReplayBuffer:
 
 
 # ----------------------------------------------------------------------------------------------- learner
-def _forward(x: torch.Tensor, ws: list[torch.Tensor], bs: list[torch.Tensor],
-             keep: list[torch.Tensor] | None = None) -> torch.Tensor:
-    """The batched ReLU MLP of :mod:`marl_isac.agents.sac`: ``x (G, N, in)``, weights ``(G, in, out)``; with
-    ``keep``, every layer's input is appended (what :func:`~marl_isac.agents.sac._mlp_backward` needs)."""
-    last = len(ws) - 1
-    for i, (w, b) in enumerate(zip(ws, bs, strict=True)):
-        if keep is not None:
-            keep.append(x)
-        x = _add_relu_(torch.bmm(x, w), b) if i < last else torch.baddbmm(b, x, w)
-    return x
-
-
 class MASAC:
     """R independent MASAC learners of one group of n agents, batched (a
     :class:`~marl_isac.agents.learner.Learner` with ``uses_state = True``); see the module docstring.
@@ -397,7 +385,7 @@ class MASAC:
     def _heads(self, obs: torch.Tensor, keep: list[torch.Tensor] | None = None
                ) -> tuple[torch.Tensor, torch.Tensor]:
         """Actor mean and raw (unclamped) log-std for ``obs (R, H, n, N, obs_dim)``, each ``(R, H, n, N, A)``."""
-        out = self._from_actor(_forward(self._to_actor(obs), self.actor_w, self.actor_b, keep), obs.shape[1])
+        out = self._from_actor(mlp_forward(self._to_actor(obs), self.actor_w, self.actor_b, keep), obs.shape[1])
         return out[..., : self.act_dim], out[..., self.act_dim:]
 
     def critic_input(self, state: torch.Tensor, joint: torch.Tensor) -> torch.Tensor:
@@ -413,7 +401,7 @@ class MASAC:
         """Every agent's twin centralised critics (or their targets): ``(2, n, R, N)`` for state ``(R, N, S)``
         and joint action ``(R, N, n A)`` (agent i's action at columns ``[i A, (i + 1) A)``)."""
         ws, bs = (self.target_w, self.target_b) if target else (self.critic_w, self.critic_b)
-        q = _forward(self.critic_input(state, joint), ws, bs, keep)
+        q = mlp_forward(self.critic_input(state, joint), ws, bs, keep)
         return q.view(2, self.n_agents, self.n_runs, -1)
 
     # ------------------------------------------------------------------ acting

@@ -44,7 +44,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
@@ -568,22 +568,10 @@ class BatchedSAC(_SACBase):
         self, x: torch.Tensor, ws: list[torch.Tensor], bs: list[torch.Tensor], keep: list[torch.Tensor] | None = None,
         key: str | None = None,
     ) -> torch.Tensor:
-        """Batched MLP: ``x (G, N, in)`` through ReLU layers with weights ``(G, in, out)``.
-
-        With ``keep``, every layer's input is appended to it (what :func:`_mlp_backward` needs); with ``key``,
-        the layer outputs go into scratch tensors named after it (valid until the next use of that key).
-        """
-        last = len(ws) - 1
-        G, N = x.shape[:2]
-        for i, (w, b) in enumerate(zip(ws, bs, strict=True)):
-            if keep is not None:
-                keep.append(x)
-            out = None if key is None else self._work(f"{key}{i}", (G, N, w.shape[2]))
-            if i < last:
-                x = _add_relu_(torch.bmm(x, w, out=out), b)
-            else:
-                x = torch.baddbmm(b, x, w, out=out)
-        return x
+        """:func:`mlp_forward`; with ``key``, the layer outputs go into scratch tensors named after it (valid until
+        the next use of that key)."""
+        work = None if key is None else (lambda i, shape: self._work(f"{key}{i}", shape))
+        return mlp_forward(x, ws, bs, keep, work)
 
     def _backward_work(self, key: str, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         G, N = like.shape[:2]
@@ -948,6 +936,28 @@ def _views(
     if at != flat.numel():
         raise ValueError(f"flat buffer of {flat.numel()} elements does not match the layer shapes ({at})")
     return ws, bs
+
+
+def mlp_forward(x: torch.Tensor, ws: Sequence[torch.Tensor], bs: Sequence[torch.Tensor],
+                keep: list[torch.Tensor] | None = None,
+                work: Callable[[int, tuple[int, ...]], torch.Tensor] | None = None) -> torch.Tensor:
+    """The batched ReLU MLP: ``x (G, N, in)`` through layers with weights ``(G, in, out)`` and biases ``(G, 1, out)``
+    (ReLU after every layer but the last).
+
+    With ``keep``, every layer's input is appended to it (what :func:`_mlp_backward` needs); with ``work``, layer i's
+    output is written into ``work(i, (G, N, out))`` instead of a new tensor.
+    """
+    last = len(ws) - 1
+    G, N = x.shape[:2]
+    for i, (w, b) in enumerate(zip(ws, bs, strict=True)):
+        if keep is not None:
+            keep.append(x)
+        out = None if work is None else work(i, (G, N, w.shape[2]))
+        if i < last:
+            x = _add_relu_(torch.bmm(x, w, out=out), b)
+        else:
+            x = torch.baddbmm(b, x, w, out=out)
+    return x
 
 
 def _mlp_backward(
