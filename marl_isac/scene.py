@@ -82,6 +82,10 @@ class Scene:
         self.n_uav = antennas.pop()
         r = s.radio
         self.radio = r
+        # the SI values the slots use, derived once (the config derives them from the dB fields on every access)
+        self._beta0, self._noise_cu, self._gamma = r.beta0, r.noise_cu_w, r.sinr_threshold
+        self._noise_s, self._gains = r.noise_sensing_w, (r.wavelength_m, r.gain_tx, r.gain_rx)
+        self._n_targets = len(s.targets)
         self.bs_pos = np.asarray(s.bs.position_m, dtype=float)
         self.bs_axis = np.asarray(s.bs.array_axis, dtype=float)
         self.target_pos = np.array([t.position_m for t in s.targets], dtype=float)  # (T, 3)
@@ -149,18 +153,18 @@ class Scene:
 
     def _reflection(self, d_ut: np.ndarray, phase: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`reflection` from the UAV-target distances d_ut (..., K, T) m."""
-        r = self.radio
         model = self.phase_model
+        wavelength, gain_tx, gain_rx = self._gains
         if phase is not None and model != "random":
             raise ValueError(f"Scene.slot(phase=...): radio.reflection_phase = {model!r} takes no scattering phases "
                              f"(only 'random' does)")
         if phase is None:
-            return self._alpha_bs_fixed, reflection_coefficient(d_ut, self.d_bt, r.wavelength_m, self.rcs, r.gain_tx,
-                                                                r.gain_rx, phase=self._fixed_model)
+            return self._alpha_bs_fixed, reflection_coefficient(d_ut, self.d_bt, wavelength, self.rcs, gain_tx,
+                                                                gain_rx, phase=self._fixed_model)
         psi = np.asarray(phase, dtype=float)
-        alpha_bs = reflection_coefficient(self.d_bt, self.d_bt, r.wavelength_m, self.rcs, r.gain_tx, r.gain_rx,
+        alpha_bs = reflection_coefficient(self.d_bt, self.d_bt, wavelength, self.rcs, gain_tx, gain_rx,
                                           phase=model, scatter_phase=psi)
-        alpha_us = reflection_coefficient(d_ut, self.d_bt, r.wavelength_m, self.rcs, r.gain_tx, r.gain_rx,
+        alpha_us = reflection_coefficient(d_ut, self.d_bt, wavelength, self.rcs, gain_tx, gain_rx,
                                           phase=model, scatter_phase=psi[..., None, :])
         return alpha_bs, alpha_us
 
@@ -193,7 +197,7 @@ class Scene:
             elif self.beam == "param":
                 rho = self.beam_param
             else:  # isac: the first candidate (largest rho) that serves every CU
-                need = self.isac_margin * self.radio.sinr_threshold * self.radio.noise_cu_w
+                need = self.isac_margin * self._gamma * self._noise_cu
                 cand = self._mix(_ISAC_RHOS.reshape(-1, *([1] * len(batch))), comm)  # (41, ..., M)
                 ok = np.all(np.abs(np.einsum("...cm,...m->...c", h_bc, cand)) ** 2 >= need, axis=-1)  # (41, ...)
                 rho = np.where(ok.any(axis=0), _ISAC_RHOS[np.argmax(ok, axis=0)], 0.0)
@@ -209,8 +213,7 @@ class Scene:
         """The beamformer's input for UAVs at ``uav_pos`` (..., K, 3) m, BS channels (..., C, M), BS beam (..., M)
         and scattering phases ``phase`` (..., T) rad (see :meth:`reflection`): perfect CSI, the UAVs know the
         slot's complex reflection coefficients."""
-        r = self.radio
-        t, c = len(self.target_pos), len(self.cu_pos)
+        t, c = self._n_targets, len(self.cu_pos)
         # one line of sight from each UAV to every fixed node (targets, CUs, BS) and one steering vector each
         dist, u = line_of_sight(uav_pos[..., :, None, :], self._nodes, self._uav_axis_unit[:, None, :])
         steer = steering_vector(u, self.n_uav)  # (..., K, T + C + 1, L)
@@ -219,12 +222,12 @@ class Scene:
             a_target=steer[..., :t, :],
             alpha_us=alpha_us,
             a_bs=steer[..., t + c, :],
-            h_uc=uav_cu_row(steer[..., t:t + c, :], dist[..., t:t + c], r.beta0),
+            h_uc=uav_cu_row(steer[..., t:t + c, :], dist[..., t:t + c], self._beta0),
             signal_cu=received_power(h_bc, w_b[..., None, :]),
-            noise_cu=r.noise_cu_w,
-            gamma=r.sinr_threshold,
+            noise_cu=self._noise_cu,
+            gamma=self._gamma,
             p_max=self.p_max,
-            sensing=self._sensing(w_b, alpha_bs) if len(self.target_pos) > 1 else None,
+            sensing=self._sensing(w_b, alpha_bs) if t > 1 else None,
         )
 
     def _sensing(self, w_b: np.ndarray, alpha_bs: np.ndarray) -> SensingCSI:
@@ -233,12 +236,12 @@ class Scene:
         batch = np.broadcast_shapes(w_b.shape[:-1], alpha_bs.shape[:-1])
         shape = (*batch, len(self.target_pos))
         return SensingCSI(np.broadcast_to(self.u_bt, shape), np.broadcast_to(alpha_bs, shape),
-                          np.broadcast_to(w_b, (*batch, self.n_bs)), self.radio.noise_sensing_w)
+                          np.broadcast_to(w_b, (*batch, self.n_bs)), self._noise_s)
 
     def crb(self, w_b: np.ndarray, csi: SlotCSI, w_u: np.ndarray) -> np.ndarray:
         """CRB of every target angle (..., T), rad^2: eq. (6) for one target, the Slepian-Bangs FIM (21) otherwise."""
-        noise = self.radio.noise_sensing_w
-        if len(self.target_pos) == 1:
+        noise = self._noise_s
+        if self._n_targets == 1:
             zeta = illumination(csi.alpha_us[..., 0], csi.a_target[..., 0, :], w_u)
             bs_gain = received_power(self._a_bt_h[0], w_b)
             return crb_closed_form_terms(self._alpha_bs_sq[0], bs_gain, zeta, self._deriv_sq[0], self.n_bs,

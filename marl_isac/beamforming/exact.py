@@ -31,6 +31,8 @@ from marl_isac.physics.linalg import sq_norm, vsum
 
 _TINY = 1e-12
 _PARALLEL = 1e-10  # relative size of b's part orthogonal to a below which b is taken parallel to a
+#: the status codes as int8 scalars (np.where then builds int8 statuses directly)
+_OK, _SILENT, _INFEASIBLE = (np.array(x, dtype=np.int8) for x in (STATUS_OK, STATUS_SILENT, STATUS_INFEASIBLE))
 
 
 class _Span(NamedTuple):
@@ -47,15 +49,17 @@ class _Span(NamedTuple):
     beta2: np.ndarray
 
 
-def _span_basis(a: np.ndarray, b: np.ndarray) -> _Span:
+def _span_basis(a: np.ndarray, b: np.ndarray, na_sq: np.ndarray | None = None, nb_sq: np.ndarray | None = None
+                ) -> _Span:
     """The :class:`_Span` of a, b (..., L); b parallel to a (always for L = 2) within :data:`_PARALLEL` of ||b||
-    gets beta2 = 0: the remainder is rounding noise, not a direction of the null space."""
-    na_sq = sq_norm(a)
+    gets beta2 = 0: the remainder is rounding noise, not a direction of the null space. ``na_sq``, ``nb_sq``:
+    ||a||^2 and ||b||^2 (...) where the caller has them (:func:`~marl_isac.physics.linalg.sq_norm`'s numbers)."""
+    na_sq = sq_norm(a) if na_sq is None else na_sq
     a_b = vsum(np.conj(a) * b)
     safe_na_sq = np.maximum(na_sq, 1e-300)  # a = 0 gives a_b = 0, coefficient 0
     rest = b - (a_b / safe_na_sq)[..., None] * a
     rest_sq = sq_norm(rest)
-    keep = rest_sq > _PARALLEL**2 * sq_norm(b)
+    keep = rest_sq > _PARALLEL**2 * (sq_norm(b) if nb_sq is None else nb_sq)
     rest = rest * keep[..., None]
     return _Span(a, rest, np.sqrt(na_sq), a_b, (a_b.real**2 + a_b.imag**2) / safe_na_sq, np.sqrt(rest_sq * keep))
 
@@ -129,9 +133,10 @@ class ExactBeamformer(BeamformerBase):
                 "use beamformer 'sdr' for several targets or CUs"
             )
         budget = csi.interference_budget()[..., 0]  # (...,)
-        # a = P a_t(theta_us) and b = P H_uc^H in one projection, (..., K, 2, L)
+        # a = P a_t(theta_us) and b = P H_uc^H in one projection, (..., K, 2, L), and their squared norms (..., K, 2)
         both = project(csi.a_bs, np.concatenate([csi.a_target, np.conj(csi.h_uc)], axis=-2))
-        sp = _span_basis(both[..., 0, :], both[..., 1, :])
+        norms = sq_norm(both)
+        sp = _span_basis(both[..., 0, :], both[..., 1, :], norms[..., 0], norms[..., 1])
         p_max = np.asarray(csi.p_max, dtype=float)
         infeasible = budget < 0
         if csi.n_uavs == 1:
@@ -144,9 +149,10 @@ class ExactBeamformer(BeamformerBase):
         # re-projection removes the rounding left along a_t(theta_bu), (12c): w ~ a / ||a|| amplifies it where the
         # target direction nearly coincides with the BS direction (||P a_t|| << ||a_t||)
         w = project(csi.a_bs, w)
-        status = np.where(infeasible[..., None], STATUS_INFEASIBLE, np.where(sp.norm_a > _TINY, STATUS_OK,
-                                                                            STATUS_SILENT))
-        return BeamformerResult(w, status.astype(np.int8))
+        status = np.where(sp.norm_a > _TINY, _OK, _SILENT)
+        if infeasible.any():
+            status = np.where(infeasible[..., None], _INFEASIBLE, status)
+        return BeamformerResult(w, status)
 
 
 def coupled_split(

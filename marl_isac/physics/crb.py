@@ -51,6 +51,8 @@ def crb_closed_form_terms(
     z = np.asarray(zeta, dtype=float)
     info = alpha_sq * np.asarray(bs_gain, dtype=float) + z * z * n_bs / (noise + z * n_bs)
     fisher = 2.0 / noise * info * deriv_sq
+    if fisher.all():  # the common case, without the cost of an errstate context
+        return 1.0 / fisher
     with np.errstate(divide="ignore"):
         return 1.0 / fisher
 
