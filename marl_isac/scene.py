@@ -10,9 +10,9 @@ composes them. Everything is in SI units.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from functools import cached_property
+from typing import Any
 
 import numpy as np
 
@@ -37,6 +37,22 @@ from marl_isac.physics.sinr import received_power, sinr
 _ISAC_RHOS = np.linspace(1.0, 0.0, 41)
 
 
+class _once:  # noqa: N801 - used as a decorator, like functools.cached_property
+    """``functools.cached_property`` without its per-access lock (Python < 3.12): the value is computed on first
+    access and stored in the instance's ``__dict__`` (so it also works on frozen dataclasses)."""
+
+    def __init__(self, func: Callable[[Any], Any]) -> None:
+        self.func = func
+        self.name = func.__name__
+        self.__doc__ = func.__doc__
+
+    def __get__(self, obj: Any, owner: type | None = None) -> Any:
+        if obj is None:
+            return self
+        value = obj.__dict__[self.name] = self.func(obj)
+        return value
+
+
 @dataclass(frozen=True)
 class SlotOutcome:
     """Everything a slot (or a batch of slots, leading axes ``...``) produced.
@@ -56,13 +72,13 @@ class SlotOutcome:
     budget: np.ndarray
     csi: SlotCSI
 
-    @cached_property
+    @_once
     def feasible(self) -> np.ndarray | bool:
         """True unless some CU was below gamma even without AN (the UAVs must then stay silent); (...,)."""
-        ok = np.all(self.budget >= 0, axis=-1)
+        ok = np.logical_and.reduce(self.budget >= 0, axis=-1)  # np.all's answer
         return bool(ok) if ok.ndim == 0 else ok
 
-    @cached_property
+    @_once
     def crb_mean(self) -> np.ndarray | float:
         """The slot's CRB averaged over targets: the per-slot term of the objective (7a); (...,)."""
         mean = vsum(self.crb) / self.crb.shape[-1]  # np.mean over the targets

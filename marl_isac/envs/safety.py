@@ -98,6 +98,7 @@ __all__ = [
     "SafetyFilter",
     "SafetyResult",
     "check_separable",
+    "project_checked",
     "project_copies",
 ]
 
@@ -475,6 +476,7 @@ class SafetyFilter:
         self._plan: _Plan | None = None
         self._duals: dict[tuple, np.ndarray] = {}
         self._initial: dict[tuple[bytes, int], _Plan | None] = {}
+        self._boxes: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # m -> the per-axis position boxes
 
     # ------------------------------------------------------------------ state
 
@@ -491,9 +493,14 @@ class SafetyFilter:
 
     def _axis_bounds(self, p: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Velocity bounds from the area and reachability (position boxes), and the position boxes."""
-        radius = self._reach_radius(m)
-        lo_pos = np.maximum(self._area_lo, self.goals - radius)
-        hi_pos = np.minimum(self._area_hi, self.goals + radius)
+        boxes = self._boxes.get(m)
+        if boxes is None:  # the position boxes depend on m only: built once per m (read-only)
+            radius = self._reach_radius(m)
+            boxes = (np.maximum(self._area_lo, self.goals - radius), np.minimum(self._area_hi, self.goals + radius))
+            for box in boxes:
+                box.setflags(write=False)
+            self._boxes[m] = boxes
+        lo_pos, hi_pos = boxes
         return (lo_pos - p) / self.dt, (hi_pos - p) / self.dt, lo_pos, hi_pos
 
     def _axis_clip(self, p: np.ndarray, d: np.ndarray, m: int) -> np.ndarray:
@@ -1189,6 +1196,7 @@ class SafetyFilter:
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
+        self.__dict__.setdefault("_boxes", {})
         self.goals.setflags(write=False)
 
 
@@ -1223,9 +1231,19 @@ def project_copies(copies: Sequence[SafetyFilter], positions: np.ndarray, desire
         raise ValueError(f"steps_left must be >= 1, got {steps_left!r}")
     if not (np.isfinite(d).all() and np.isfinite(p).all()):
         raise ActionError("positions and desired velocities must be finite")
+    return project_checked(copies, p, d, m + 1)
+
+
+def project_checked(copies: Sequence[SafetyFilter], positions: np.ndarray, desired: np.ndarray, steps_left: int
+                    ) -> BatchSafetyResult:
+    """:func:`project_copies` on inputs already known to be right (float (B, K, 2), finite, ``steps_left >= 1``):
+    the same projection without re-validating what its caller (the vector environment's own state and clipped
+    actions) guarantees."""
+    f = copies[0]
+    m = steps_left - 1
     if not f._coupled:
-        return f._finish(p, d, d if m == 0 else f._closed_form(p, d, m), m)
-    return f._project_coupled(list(copies), p, d, m + 1)
+        return f._finish(positions, desired, desired if m == 0 else f._closed_form(positions, desired, m), m)
+    return f._project_coupled(list(copies), positions, desired, steps_left)
 
 def check_separable(scenario: Any) -> None:
     """Reject a scenario whose starts and ends admit no plan that keeps the UAVs ``min_separation_m`` apart.

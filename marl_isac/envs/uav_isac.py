@@ -18,7 +18,7 @@ pickles (pickle and cloudpickle), and the copy continues bit-identically. docs/e
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -217,10 +217,10 @@ class UavIsacEnv(ParallelEnv):
         """Start an episode at q_I; the first slot (position q[1]) is evaluated with fresh fading."""
         if seed is not None:
             self._np_random_seed = int(seed)
-        obs, _ = self.vector.reset(seed=None if seed is None else [int(seed)])
+        self.vector.restart(seed=None if seed is None else [int(seed)])
         self.agents = list(self.possible_agents)
         self._outcome = None
-        return _first_obs(obs), _first_infos(*self.vector.info_parts(), self.uav_agents)
+        return self._first_obs(), self._first_infos()
 
     def step(self, actions: dict[str, np.ndarray]) -> tuple[dict, dict, dict, dict, dict]:
         """Advance one slot: safety filter, move, fading, BS beam, beamformer service, SINR, CRB, rewards."""
@@ -228,12 +228,13 @@ class UavIsacEnv(ParallelEnv):
             raise RuntimeError("step() called on a finished episode: call reset() first")
         vec = self.vector
         uav, bs = vec.checked_actions(actions, ())
-        rewards = vec.move(uav[None], None if bs is None else bs[None])
+        uav_r, bs_r = vec.move(uav[None], None if bs is None else bs[None])
         self._outcome = None
         done = vec.done
-        observations = _first_obs(vec._observations())
-        out_infos = _first_infos(*vec.info_parts(), self.uav_agents)
-        rewards_1 = {a: r.item(0) for a, r in rewards.items()}
+        observations = self._first_obs()
+        out_infos = self._first_infos()
+        rewards_1 = dict(zip(self.uav_agents, uav_r[0].tolist(), strict=True))
+        rewards_1["bs_0"] = bs_r.item(0)
         terminations = dict.fromkeys(self.agents, False)
         truncations = dict.fromkeys(self.agents, done)
         if done:
@@ -241,6 +242,24 @@ class UavIsacEnv(ParallelEnv):
         if self.render_mode == "human":
             self.render()
         return observations, rewards_1, terminations, truncations, out_infos
+
+    def _first_obs(self) -> dict[str, np.ndarray]:
+        """Copy 0 of the batched observations (:meth:`VectorUavIsacEnv.observation_arrays`), (obs_dim,) each."""
+        uav, bs = self.vector.observation_arrays()
+        obs = {agent: uav[i, 0] for i, agent in enumerate(self.uav_agents)}
+        obs["bs_0"] = bs[0]
+        return obs
+
+    def _first_infos(self) -> dict[str, dict[str, Any]]:
+        """Copy 0 of the batched infos (:meth:`VectorUavIsacEnv.info_parts`): scalars as Python numbers, vectors as
+        arrays, the shared keys converted once, each UAV key once for all UAVs."""
+        shared, per_uav = self.vector.info_parts()
+        common = {k: (v.item(0) if v.ndim == 1 else v[0]) for k, v in shared.items()}
+        own = [v[0].tolist() if v.ndim == 2 else list(v[0]) for v in per_uav.values()]
+        infos = {agent: {**common, **dict(zip(per_uav, values, strict=True))}
+                 for agent, values in zip(self.uav_agents, zip(*own, strict=True), strict=True)}
+        infos["bs_0"] = common
+        return infos
 
     # ------------------------------------------------------------------------------------------------ render
     def render(self) -> np.ndarray | None:
@@ -288,23 +307,6 @@ class UavIsacEnv(ParallelEnv):
 
             plt.close(self._fig)
             self._fig = None
-
-
-def _first_obs(obs: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
-    return {a: o[0] for a, o in obs.items()}
-
-
-def _first_infos(shared: Mapping[str, np.ndarray], per_uav: Sequence[Mapping[str, np.ndarray]],
-                 uav_agents: Sequence[str]) -> dict[str, dict[str, Any]]:
-    """Copy 0 of the batched infos (:meth:`VectorUavIsacEnv.info_parts`): scalars as Python numbers, vectors as
-    arrays, the shared keys converted once."""
-    def first(part: Mapping[str, np.ndarray]) -> dict[str, Any]:
-        return {k: (v.item(0) if v.ndim == 1 else v[0]) for k, v in part.items()}
-
-    common = first(shared)
-    infos = {agent: {**common, **first(own)} for agent, own in zip(uav_agents, per_uav, strict=True)}
-    infos["bs_0"] = common
-    return infos
 
 
 def parallel_env(scenario: Scenario | str | Path = "paper", **kwargs: Any) -> UavIsacEnv:

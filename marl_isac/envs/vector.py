@@ -40,9 +40,9 @@ from marl_isac.agents.policy import AgentContext
 from marl_isac.beamforming import make_beamformer
 from marl_isac.beamforming.base import Beamformer, aggregate, interference, per_slot
 from marl_isac.config import Scenario, check_beamformer, load_scenario
-from marl_isac.envs.safety import SafetyFilter, project_copies
+from marl_isac.envs.safety import SafetyFilter, project_checked
 from marl_isac.errors import ActionError, ConfigError
-from marl_isac.physics.linalg import vsum
+from marl_isac.physics.linalg import norm, vsum
 from marl_isac.scene import Scene, SlotOutcome
 from marl_isac.status import Feasibility, SafetyStatus
 
@@ -55,6 +55,8 @@ STATE_MARGIN_CLIP_DB = 60.0
 NO_PAIR_SEPARATION = -1.0
 #: ``rho`` in the state when ``bs.beam = "isac"`` (the Scene picks rho inside the slot, unreported)
 RHO_UNREPORTED = -1.0
+#: the :class:`~marl_isac.status.Feasibility` codes of the infos, as plain ints
+_FEASIBLE, _INFEASIBLE = int(Feasibility.FEASIBLE), int(Feasibility.INFEASIBLE)
 #: slots of fading drawn per generator call (bounds memory to B x FADING_BLOCK x C x M complex numbers)
 FADING_BLOCK = 64
 #: seed of a copy's beamformer generator, [episode seed, this] (the SDR's Gaussian randomisation)
@@ -142,6 +144,7 @@ class BatchState:
     dist: np.ndarray  # (B, K) distance to the goal, m
     objective: np.ndarray  # (B,) the slot's CRB objective (beamformer.objective over the targets), rad^2
     log_crb: np.ndarray  # (B,) its log
+    log_crb_rel: np.ndarray  # (B,) log(objective / CRB_ref), the normalised log-CRB of rewards and observations
     sinr_db: np.ndarray  # (B, C)
     min_sep: np.ndarray  # (B,) closest UAV pair (horizontal), m; NO_PAIR_SEPARATION for K = 1
     rho: np.ndarray | None  # (B,) BS beam parameter in effect, None for "isac"
@@ -242,6 +245,12 @@ class VectorUavIsacEnv:
         self._no_violation.setflags(write=False)
         self._no_pair = np.full(b, NO_PAIR_SEPARATION)  # min_separation_m for K = 1 (read-only, shared)
         self._no_pair.setflags(write=False)
+        self._bs_param = s.bs.beam == "param"
+        #: an SINR below gamma (1 - 1e-9) breaks the CU's constraint (the slack absorbs the rounding of an active one)
+        self._gamma_violated = s.radio.sinr_threshold * (1.0 - 1e-9)
+        self._goal_xy = self.goal[:, :2].copy()
+        self._pairs = np.triu_indices(k, 1)  # the UAV pairs (i < j) of min_separation_m
+        self._others = ~np.eye(k, dtype=bool)  # [i, j]: UAV j is another UAV than i (the "other_uavs" observation)
         self._rho_fixed = None if self._fixed_rho is None else np.full(b, self._fixed_rho)  # (read-only, shared)
         if self._rho_fixed is not None:
             self._rho_fixed.setflags(write=False)
@@ -316,6 +325,11 @@ class VectorUavIsacEnv:
 
         ``seed``: None (continue the generators), one int (per-copy seeds :func:`copy_seeds`) or B ints.
         """
+        self.restart(seed)
+        return self._observations(), self._infos()
+
+    def restart(self, seed: int | Sequence[int] | None = None) -> None:
+        """:meth:`reset` without its outputs (the state then holds the reset slot)."""
         b = self.num_envs
         if seed is not None:
             seeds = copy_seeds(int(seed), b) if np.ndim(seed) == 0 else [int(x) for x in seed]
@@ -336,7 +350,6 @@ class VectorUavIsacEnv:
                                         self._no_violation)
         self._path[0] = pos
         self._crb_buf[:, 0] = st.objective
-        return self._observations(), self._infos()
 
     def step(self, actions: Mapping[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
         """Advance every copy one slot: safety filter, move, fading, BS beam, beamformer service, SINR, CRB, rewards.
@@ -367,15 +380,18 @@ class VectorUavIsacEnv:
 
     def advance(self, uav: np.ndarray, bs_action: np.ndarray | None) -> tuple[dict, dict, dict, dict, dict]:
         """:meth:`step` with validated actions: ``uav`` (B, K, action_dim), ``bs_action`` (B, 1) or None."""
-        rewards = self.move(uav, bs_action)
+        uav_r, bs_r = self.move(uav, bs_action)
+        rewards = {a: uav_r[:, i].copy() for i, a in enumerate(self.uav_agents)}
+        rewards["bs_0"] = bs_r
         b = self.num_envs
         terminations = {a: np.zeros(b, dtype=bool) for a in self.possible_agents}
         truncations = {a: np.full(b, self.done) for a in self.possible_agents}
         return self._observations(), rewards, terminations, truncations, self._infos()
 
-    def move(self, uav: np.ndarray, bs_action: np.ndarray | None) -> dict[str, np.ndarray]:
+    def move(self, uav: np.ndarray, bs_action: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         """The slot of :meth:`advance` without its outputs: safety filter, move, physics, the new :attr:`current`
-        state; returns the rewards ``{agent: (B,)}`` (observations and infos then come from the state)."""
+        state; returns the rewards (:meth:`_rewards`: the UAVs' (B, K), the BS's (B,)); observations and infos
+        then come from the state."""
         prev = self.current
         # np.minimum(np.maximum(.)) is np.clip without its argument handling (the same numbers)
         velocity = np.minimum(np.maximum(uav[..., :2], -1.0), 1.0) * self.v_max
@@ -383,19 +399,18 @@ class VectorUavIsacEnv:
         if self.agent_power:
             power = (np.minimum(np.maximum(uav[..., 2], -1.0), 1.0) + 1.0) / 2.0 * self.scene.p_max
         rho = None
-        if bs_action is not None and self.scenario.bs.beam == "param":
+        if bs_action is not None and self._bs_param:
             rho = np.minimum(np.maximum(bs_action[:, 0], 0.0), 1.0)
         steps_left = self.n_slots - prev.t
         pos = prev.pos.copy()
         # every copy at once: the per-UAV closed form, or (separation couples the UAVs) the batched certificates
         # with each copy's own plan and, for the few copies that need one, its plan QP
-        res = project_copies(self.safety, pos[..., :2], velocity, steps_left)
+        res = project_checked(self.safety, pos[..., :2], velocity, steps_left)
         pos[..., :2] = res.position  # p + v dt inside the area; exactly q_F after the last move (7e)
         correction, safety = res.correction, res.status.astype(np.int64)
         out = self._evaluate(pos, rho, power)
         t = prev.t + 1
-        gamma = self.scenario.radio.sinr_threshold
-        cu_violation = out.sinr < gamma * (1.0 - 1e-9)  # (B, C)
+        cu_violation = out.sinr < self._gamma_violated  # (B, C)
         if self.agent_power:  # blame every UAV that sent AN a CU could not tolerate
             violated = np.any(cu_violation, axis=-1, keepdims=True) & (out.uav_power > 0)
         else:
@@ -465,10 +480,9 @@ class VectorUavIsacEnv:
                 safety: np.ndarray, violated: np.ndarray) -> BatchState:
         """Per-slot quantities shared by rewards, observations and infos, computed once per slot."""
         k = self.n_uavs
-        delta = pos[..., :2] - self.goal[:, :2]
-        dist = np.sqrt(delta[..., 0] * delta[..., 0] + delta[..., 1] * delta[..., 1])  # sqrt(dx^2 + dy^2)
+        dist = norm(pos[..., :2] - self._goal_xy)  # sqrt(dx^2 + dy^2)
         if k > 1:
-            i, j = np.triu_indices(k, 1)
+            i, j = self._pairs
             sep = pos[:, i, :2] - pos[:, j, :2]
             min_sep = np.min(np.hypot(sep[..., 0], sep[..., 1]), axis=-1)
         else:
@@ -476,18 +490,19 @@ class VectorUavIsacEnv:
         if rho is None and self._fixed_rho is not None:
             rho = self._rho_fixed
         objective = self._objective(out)
+        log_crb = np.log(objective)
         return BatchState(
-            t=t, pos=pos, dist=dist, objective=objective, log_crb=np.log(objective),
+            t=t, pos=pos, dist=dist, objective=objective, log_crb=log_crb, log_crb_rel=log_crb - self._log_crb_ref,
             sinr_db=10.0 * np.log10(np.maximum(out.sinr, 1e-30)), min_sep=min_sep, rho=rho,
             correction=correction, safety=safety, violated=violated, outcome=out,
         )
 
     # ------------------------------------------------------------------------------------------------ outputs
-    def _rewards(self, prev: BatchState, st: BatchState, cu_violation: np.ndarray) -> dict[str, np.ndarray]:
-        """Reward (16) per UAV plus R_c (docs/design.md), and the BS's CRB reward; (B,) per agent."""
+    def _rewards(self, prev: BatchState, st: BatchState, cu_violation: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Reward (16) per UAV plus R_c (docs/design.md), (B, K), and the BS's CRB reward, (B,)."""
         cfg = self.scenario.reward
         r_s = cfg.iota_s * (prev.log_crb - st.log_crb)
-        r_c = -cfg.iota_crb * CRB_OBS_SCALE * (st.log_crb - self._log_crb_ref)
+        r_c = -cfg.iota_crb * CRB_OBS_SCALE * st.log_crb_rel
         uav_r = cfg.iota_d * (prev.dist - st.dist) + r_s[:, None] + r_c[:, None] + cfg.time_penalty  # (B, K)
         if st.t >= self.n_slots:
             uav_r = uav_r + cfg.terminal_reward * (st.dist <= cfg.terminal_tolerance_m)
@@ -495,74 +510,90 @@ class VectorUavIsacEnv:
             uav_r = uav_r - cfg.sinr_violation_penalty * st.violated
         if cfg.team_reward:
             uav_r = np.broadcast_to(np.mean(uav_r, axis=-1, keepdims=True), uav_r.shape)
-        rewards = {a: uav_r[:, i].copy() for i, a in enumerate(self.uav_agents)}
-        rewards["bs_0"] = (-(st.log_crb - self._log_crb_ref) * CRB_OBS_SCALE
-                           - cfg.sinr_violation_penalty * cu_violation.sum(axis=-1))
-        return rewards
+        bs_r = -st.log_crb_rel * CRB_OBS_SCALE - cfg.sinr_violation_penalty * np.add.reduce(cu_violation, axis=-1)
+        return uav_r, bs_r
 
     def _observations(self) -> dict[str, np.ndarray]:
-        """Each agent's observation (B, obs_dim), float64 arithmetic rounded once to float32.
+        """Each agent's observation (B, obs_dim) float32 (:meth:`observation_arrays` split by agent)."""
+        uav, bs = self.observation_arrays()
+        obs = {agent: uav[i] for i, agent in enumerate(self.uav_agents)}
+        obs["bs_0"] = bs
+        return obs
+
+    def observation_arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """The observations of all UAVs, (K, B, obs_dim), and of the BS, (B, 2 + C): float32, every entry computed in
+        float64 and rounded once.
 
         UAV k: its (x, y) normalised to the flight area, its distance to q_F over the area's diagonal and the slot's
         normalised log-CRB (the paper's four numbers), then the components of :attr:`obs_parts` that are on, in
         the order of :data:`OBS_EXTRAS`: time left (N_u - n) / N_u; the other UAVs' normalised (x, y) minus its own,
-        in UAV order; its AN power over P_max; the one-hot agent index e_k of length K.
+        in UAV order; its AN power over P_max; the one-hot agent index e_k of length K. The BS: the time left, the
+        normalised log-CRB and each CU's SINR margin (SINR_dB - gamma_dB) / 10.
         """
         cfg = self.obs_parts
         st = self.current
+        k, b = self.n_uavs, self.num_envs
         xy = (st.pos[..., :2] - self._center) / self._half  # (B, K, 2)
-        log_crb = (st.log_crb - self._log_crb_ref) * CRB_OBS_SCALE  # (B,)
+        log_crb = st.log_crb_rel * CRB_OBS_SCALE  # (B,)
         time_left = (self.n_slots - st.t) / self.n_slots
-        b = self.num_envs
-        obs = {}
-        for i, agent in enumerate(self.uav_agents):
-            parts = [xy[:, i], (st.dist[:, i] / self._diag)[:, None], log_crb[:, None]]
-            if cfg["time_left"]:
-                parts.append(np.full((b, 1), time_left))
-            if cfg["other_uavs"]:
-                parts.append((np.delete(xy, i, axis=1) - xy[:, i:i + 1]).reshape(b, -1))
-            if cfg["own_power"]:
-                parts.append((st.outcome.uav_power[:, i] / self.scene.p_max[i])[:, None])
-            if cfg["agent_index"]:
-                parts.append(np.broadcast_to(np.eye(self.n_uavs)[i], (b, self.n_uavs)))
-            obs[agent] = np.concatenate(parts, axis=-1).astype(np.float32)
-        margin = (st.sinr_db - self.scenario.radio.sinr_threshold_db) / 10.0
-        obs["bs_0"] = np.concatenate([np.full((b, 1), time_left), log_crb[:, None], margin], axis=-1).astype(np.float32)
-        return obs
+        uav = np.empty((k, b, self.observation_spaces[self.uav_agents[0]].shape[0]), dtype=np.float32)
+        uav[..., :2] = xy.transpose(1, 0, 2)
+        uav[..., 2] = (st.dist / self._diag).T
+        uav[..., 3] = log_crb
+        col = 4
+        if cfg["time_left"]:
+            uav[..., col] = time_left
+            col += 1
+        if cfg["other_uavs"]:  # [i, :, j] = xy_j - xy_i over the other UAVs j, in UAV order
+            rel = (xy[:, None, :, :] - xy[:, :, None, :])[:, self._others]  # (B, K (K - 1), 2)
+            uav[..., col:col + 2 * (k - 1)] = rel.reshape(b, k, 2 * (k - 1)).transpose(1, 0, 2)
+            col += 2 * (k - 1)
+        if cfg["own_power"]:
+            uav[..., col] = (st.outcome.uav_power / self.scene.p_max).T
+            col += 1
+        if cfg["agent_index"]:
+            uav[..., col:col + k] = np.eye(k)[:, None, :]
+        bs = np.empty((b, 2 + self.scenario.n_cus), dtype=np.float32)
+        bs[:, 0] = time_left
+        bs[:, 1] = log_crb
+        bs[:, 2:] = (st.sinr_db - self.scenario.radio.sinr_threshold_db) / 10.0
+        return uav, bs
 
     def _infos(self) -> dict[str, dict[str, np.ndarray]]:
         """Numbers only, the same keys on every slot, B first (see :class:`~marl_isac.envs.uav_isac.UavIsacEnv`)."""
         shared, per_uav = self.info_parts()
-        infos = {agent: {**shared, **own} for agent, own in zip(self.uav_agents, per_uav, strict=True)}
+        infos = {agent: {**shared, **{key: v[:, i].copy() for key, v in per_uav.items()}}
+                 for i, agent in enumerate(self.uav_agents)}
         infos["bs_0"] = dict(shared)
         return infos
 
-    def info_parts(self) -> tuple[dict[str, np.ndarray], list[dict[str, np.ndarray]]]:
-        """The infos of :meth:`step` in two parts: the keys every agent gets, and each UAV's own keys (B first)."""
+    def info_parts(self) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+        """The infos of :meth:`step` in two parts: the keys every agent gets (B first), and the UAVs' own keys as
+        (B, K, ...) arrays (UAV k's value at ``[:, k]``); fresh arrays, never views of the state."""
         st = self.current
         out = st.outcome
         b = self.num_envs
-        feasible = np.asarray(out.feasible)
+        feasible = out.feasible
         shared = {
             "slot": np.full(b, st.t),
             "crb": out.crb.copy(),
-            "crb_mean": np.asarray(out.crb_mean, dtype=float).copy(),
+            "crb_mean": np.array(out.crb_mean, dtype=float),
             "crb_time_avg": vsum(self._crb_buf[:, : st.t + 1]) / (st.t + 1),  # running (7a); np.mean's numbers
-            "sinr_db": st.sinr_db,
+            "sinr_db": st.sinr_db.copy(),
             "uav_power_w": out.uav_power.copy(),
-            "feasibility": np.where(feasible, int(Feasibility.FEASIBLE), int(Feasibility.INFEASIBLE)),
-            "min_separation_m": st.min_sep,
+            "feasibility": np.where(feasible, _FEASIBLE, _INFEASIBLE),
+            "min_separation_m": st.min_sep.copy(),
         }
         if st.rho is not None:
-            shared["rho"] = np.asarray(st.rho, dtype=float)
-        per_uav = [{
-            "position_m": st.pos[:, i].copy(),
-            "power_w": out.uav_power[:, i].copy(),
-            "beamformer_status": out.status[:, i].astype(np.int64),
-            "safety_correction": st.correction[:, i].copy(),
-            "safety_status": st.safety.copy(),
-            "sinr_violation": st.violated[:, i].copy(),
-        } for i in range(self.n_uavs)]
+            shared["rho"] = np.array(st.rho, dtype=float)
+        per_uav = {
+            "position_m": st.pos.copy(),
+            "power_w": shared["uav_power_w"],
+            "beamformer_status": out.status.astype(np.int64),
+            "safety_correction": st.correction.copy(),
+            "safety_status": np.repeat(st.safety[:, None], self.n_uavs, axis=1),
+            "sinr_violation": st.violated.copy(),
+        }
         return shared, per_uav
 
     def state(self) -> np.ndarray:
