@@ -70,11 +70,13 @@ def _closed_form(sp: _Span, budget: np.ndarray, p_max: np.ndarray) -> tuple[np.n
     slot is unusable: budget < 0 or a = 0)."""
     safe_budget = np.maximum(budget, 0.0)
     mrt_ok = p_max * sp.b1_sq <= safe_budget
+    scale = np.sqrt(p_max) * ((budget >= 0) & (sp.norm_a > _TINY))
+    if mrt_ok.all():  # MRT in the null space meets the SINR in every slot (phi = 0): w = sqrt(P) a / ||a||
+        return (scale / np.maximum(sp.norm_a, 1e-300))[..., None] * sp.a, scale
     radius = np.sqrt(sp.b1_sq + sp.beta2 * sp.beta2)
     ratio = np.sqrt(safe_budget / np.maximum(p_max, 1e-300)) / np.maximum(radius, 1e-300)
     # phi <= pi/2 always (arccos of ratio >= 0 minus an angle in [0, pi/2]); phi < 0 only where MRT fits
     phi = np.maximum(np.arccos(np.minimum(ratio, 1.0)) - np.arctan2(sp.beta2, np.sqrt(sp.b1_sq)), 0.0) * ~mrt_ok
-    scale = np.sqrt(p_max) * ((budget >= 0) & (sp.norm_a > _TINY))
     x = scale * np.cos(phi)
     size_ab = np.maximum(np.abs(sp.a_b), 1e-300)  # a_b = 0 only where MRT fits (sin phi = 0)
     coef_rest = (-scale * np.sin(phi) / (np.maximum(sp.beta2, 1e-300) * size_ab)) * np.conj(sp.a_b)

@@ -225,7 +225,7 @@ class VectorUavIsacEnv:
         #: the extra UAV observation components in effect (``observation.*`` with "auto" resolved for this K)
         self.obs_parts = {name: s.observation.enabled(name, k) for name in OBS_EXTRAS}
         uav_obs = 4 + sum(obs_extra_size(name, k) for name, on in self.obs_parts.items() if on)
-        act_dim = 3 if self.agent_power else 2
+        self._act_dim = act_dim = 3 if self.agent_power else 2
         box = gymnasium.spaces.Box
         self.observation_spaces = {a: box(-np.inf, np.inf, shape=(uav_obs,), dtype=np.float32)
                                    for a in self.uav_agents}
@@ -370,11 +370,11 @@ class VectorUavIsacEnv:
         """The UAV actions (*batch, K, action_dim) and the BS action (*batch, 1) (None when not given and not used)
         of ``actions``, validated: one :class:`ActionError` naming the agent, the value and the allowed shape."""
         check_action_names(actions, self.possible_agents)
-        uav = np.empty((*batch, self.n_uavs, self.action_spaces[self.uav_agents[0]].shape[0]))
+        uav = np.empty((*batch, self.n_uavs, self._act_dim))
         for i, a in enumerate(self.uav_agents):
             check_action(a, actions, self.action_spaces[a], batch, uav[..., i, :])
         bs = None
-        if "bs_0" in actions or self.scenario.bs.beam == "param":
+        if "bs_0" in actions or self._bs_param:
             bs = check_action("bs_0", actions, self.action_spaces["bs_0"], batch)
         return uav, bs
 
