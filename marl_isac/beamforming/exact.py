@@ -13,8 +13,6 @@ split by bisection on the Lagrange multiplier of (12b) and then applies the sing
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import numpy as np
 
 from marl_isac.beamforming.base import (
@@ -35,33 +33,56 @@ _PARALLEL = 1e-10  # relative size of b's part orthogonal to a below which b is 
 _OK, _SILENT, _INFEASIBLE = (np.array(x, dtype=np.int8) for x in (STATUS_OK, STATUS_SILENT, STATUS_INFEASIBLE))
 
 
-class _Span(NamedTuple):
+class _Span:
     """a, b in the basis e1 = a/||a||, e2 = rest/beta2 of span{a, b}, batched (...): b = beta1 e1 + beta2 e2.
 
     a, rest (..., L): a and the part of b orthogonal to it (rest = 0 where b is parallel to a); norm_a, beta2
-    (...) real (beta2 >= 0); a_b (...) complex a^H b = ||a|| beta1; b1_sq (...) |beta1|^2."""
+    (...) real (beta2 >= 0); a_b (...) complex a^H b = ||a|| beta1; b1_sq (...) |beta1|^2. b parallel to a (always
+    for L = 2) within :data:`_PARALLEL` of ||b|| gets beta2 = 0: the remainder is rounding noise, not a direction
+    of the null space. ``rest`` and ``beta2`` are computed on first use (MRT needs neither).
 
-    a: np.ndarray
-    rest: np.ndarray
-    norm_a: np.ndarray
-    a_b: np.ndarray
-    b1_sq: np.ndarray
-    beta2: np.ndarray
+    Built from a, b (..., L) and, where the caller has them, ||a||^2 and ||b||^2 (...) (``sq_norm``'s numbers).
+    """
+
+    __slots__ = ("_b", "_nb_sq", "_rest", "_safe_na_sq", "a", "a_b", "b1_sq", "beta2_", "norm_a")
+
+    def __init__(self, a: np.ndarray, b: np.ndarray, na_sq: np.ndarray | None = None,
+                 nb_sq: np.ndarray | None = None) -> None:
+        na_sq = sq_norm(a) if na_sq is None else na_sq
+        self.a, self._b, self._nb_sq = a, b, nb_sq
+        self.a_b = a_b = vsum(np.conj(a) * b)
+        self._safe_na_sq = safe_na_sq = np.maximum(na_sq, 1e-300)  # a = 0 gives a_b = 0, coefficient 0
+        self.norm_a = np.sqrt(na_sq)
+        self.b1_sq = (a_b.real**2 + a_b.imag**2) / safe_na_sq
+        self._rest: np.ndarray | None = None
+
+    def _orthogonal(self) -> None:
+        a, b = self.a, self._b
+        rest = b - (self.a_b / self._safe_na_sq)[..., None] * a
+        rest_sq = sq_norm(rest)
+        keep = rest_sq > _PARALLEL**2 * (sq_norm(b) if self._nb_sq is None else self._nb_sq)
+        self._rest = rest * keep[..., None]
+        self.beta2_ = np.sqrt(rest_sq * keep)
+
+    @property
+    def rest(self) -> np.ndarray:
+        """The part of b orthogonal to a, (..., L)."""
+        if self._rest is None:
+            self._orthogonal()
+        return self._rest
+
+    @property
+    def beta2(self) -> np.ndarray:
+        """||rest||, (...)."""
+        if self._rest is None:
+            self._orthogonal()
+        return self.beta2_
 
 
 def _span_basis(a: np.ndarray, b: np.ndarray, na_sq: np.ndarray | None = None, nb_sq: np.ndarray | None = None
                 ) -> _Span:
-    """The :class:`_Span` of a, b (..., L); b parallel to a (always for L = 2) within :data:`_PARALLEL` of ||b||
-    gets beta2 = 0: the remainder is rounding noise, not a direction of the null space. ``na_sq``, ``nb_sq``:
-    ||a||^2 and ||b||^2 (...) where the caller has them (:func:`~marl_isac.physics.linalg.sq_norm`'s numbers)."""
-    na_sq = sq_norm(a) if na_sq is None else na_sq
-    a_b = vsum(np.conj(a) * b)
-    safe_na_sq = np.maximum(na_sq, 1e-300)  # a = 0 gives a_b = 0, coefficient 0
-    rest = b - (a_b / safe_na_sq)[..., None] * a
-    rest_sq = sq_norm(rest)
-    keep = rest_sq > _PARALLEL**2 * (sq_norm(b) if nb_sq is None else nb_sq)
-    rest = rest * keep[..., None]
-    return _Span(a, rest, np.sqrt(na_sq), a_b, (a_b.real**2 + a_b.imag**2) / safe_na_sq, np.sqrt(rest_sq * keep))
+    """The :class:`_Span` of a, b (..., L) (``na_sq``, ``nb_sq``: their squared norms where the caller has them)."""
+    return _Span(a, b, na_sq, nb_sq)
 
 
 def _closed_form(sp: _Span, budget: np.ndarray, p_max: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
