@@ -135,6 +135,7 @@ class Scene:
         self._bs_los, self._bs_scale = rician_terms(self.u_bc, self.d_bc, self.n_bs, r.beta0, r.rician_k)
         self._w_sense = np.sqrt(self.p_bs) * self.sense_dir
         self._a_bt_h = np.conj(self.a_bt)  # rows a^H(theta_bs,t), (T, M)
+        self._bs_gain_sense = received_power(self._a_bt_h[0], self._w_sense)  # |a^H w_b|^2 of the fixed beam (T = 1)
         self._alpha_bs_sq = np.abs(self.alpha_bs) ** 2  # |alpha_bs|^2 (T,): the phase model leaves it unchanged
         self._deriv_sq = steering_derivative_norm_sq(self.u_bt, self.n_bs)  # ||da/dtheta||^2 at the BS, (T,)
         # where no scattering phase is drawn alpha_bs does not move ("random" with psi = 0 gives the "zero" numbers)
@@ -254,12 +255,15 @@ class Scene:
         return SensingCSI(np.broadcast_to(self.u_bt, shape), np.broadcast_to(alpha_bs, shape),
                           np.broadcast_to(w_b, (*batch, self.n_bs)), self._noise_s)
 
-    def crb(self, w_b: np.ndarray, csi: SlotCSI, w_u: np.ndarray) -> np.ndarray:
-        """CRB of every target angle (..., T), rad^2: eq. (6) for one target, the Slepian-Bangs FIM (21) otherwise."""
+    def crb(self, w_b: np.ndarray, csi: SlotCSI, w_u: np.ndarray, fixed_beam: bool = False) -> np.ndarray:
+        """CRB of every target angle (..., T), rad^2: eq. (6) for one target, the Slepian-Bangs FIM (21) otherwise.
+
+        ``fixed_beam``: w_b is the scenario's fixed sensing beam in every slot (its BS gain |a^H w_b|^2 is then the
+        one computed once)."""
         noise = self._noise_s
         if self._n_targets == 1:
             zeta = illumination(csi.alpha_us[..., 0], csi.a_target[..., 0, :], w_u)
-            bs_gain = received_power(self._a_bt_h[0], w_b)
+            bs_gain = self._bs_gain_sense if fixed_beam else received_power(self._a_bt_h[0], w_b)
             return crb_closed_form_terms(self._alpha_bs_sq[0], bs_gain, zeta, self._deriv_sq[0], self.n_bs,
                                          noise)[..., None]
         alpha_bs = csi.sensing.alpha_bs if csi.sensing is not None else self.alpha_bs
@@ -291,7 +295,7 @@ class Scene:
             w_b=w_b,
             w_u=w_u,
             status=result.status,
-            crb=self.crb(w_b, csi, w_u),
+            crb=self.crb(w_b, csi, w_u, fixed_beam=self.beam == "sensing" and rho is None),
             sinr=sinr(csi.signal_cu, csi.h_uc, w_u, csi.noise_cu),
             uav_power=sq_norm(w_u),
             budget=csi.interference_budget(),

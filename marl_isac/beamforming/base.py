@@ -124,11 +124,17 @@ class SlotCSI:
     def interference_budget(self) -> np.ndarray:
         """I_c = |H_bc w_b|^2 / gamma - sigma_c^2: the AN power each CU tolerates under (12b); (..., C), may be < 0.
 
-        ``gamma`` and ``noise_cu`` are scalars, or (...) per slot of a batch.
+        ``gamma`` and ``noise_cu`` are scalars, or (...) per slot of a batch. Computed once per CSI (the beamformer
+        and the slot's outcome both need it) and returned read-only.
         """
-        gamma, noise = np.asarray(self.gamma, dtype=float), np.asarray(self.noise_cu, dtype=float)
-        return (np.asarray(self.signal_cu, dtype=float) / (gamma[..., None] if gamma.ndim else gamma)
-                - (noise[..., None] if noise.ndim else noise))
+        budget = self.__dict__.get("_budget")
+        if budget is None:
+            gamma, noise = np.asarray(self.gamma, dtype=float), np.asarray(self.noise_cu, dtype=float)
+            budget = (np.asarray(self.signal_cu, dtype=float) / (gamma[..., None] if gamma.ndim else gamma)
+                      - (noise[..., None] if noise.ndim else noise))
+            budget.setflags(write=False)
+            object.__setattr__(self, "_budget", budget)  # a cache, not a field (frozen dataclass)
+        return budget
 
     def at(self, index: tuple[int, ...]) -> SlotCSI:
         """The single slot at batch position ``index`` (for beamformers that solve one slot at a time)."""

@@ -24,7 +24,7 @@ from marl_isac.beamforming.base import (
     BeamformerUnsupported,
     SlotCSI,
 )
-from marl_isac.beamforming.nullspace import project
+from marl_isac.beamforming.nullspace import project, projector_terms
 from marl_isac.physics.linalg import sq_norm, vsum
 
 _TINY = 1e-12
@@ -157,7 +157,8 @@ class ExactBeamformer(BeamformerBase):
             )
         budget = csi.interference_budget()[..., 0]  # (...,)
         # a = P a_t(theta_us) and b = P H_uc^H in one projection, (..., K, 2, L), and their squared norms (..., K, 2)
-        both = project(csi.a_bs, np.concatenate([csi.a_target, np.conj(csi.h_uc)], axis=-2))
+        null = projector_terms(csi.a_bs)
+        both = project(csi.a_bs, np.concatenate([csi.a_target, np.conj(csi.h_uc)], axis=-2), null)
         norms = sq_norm(both)
         sp = _span_basis(both[..., 0, :], both[..., 1, :], norms[..., 0], norms[..., 1])
         p_max = np.asarray(csi.p_max, dtype=float)
@@ -171,7 +172,7 @@ class ExactBeamformer(BeamformerBase):
         w, _ = _closed_form(sp, share, p_max)
         # re-projection removes the rounding left along a_t(theta_bu), (12c): w ~ a / ||a|| amplifies it where the
         # target direction nearly coincides with the BS direction (||P a_t|| << ||a_t||)
-        w = project(csi.a_bs, w)
+        w = project(csi.a_bs, w, null)
         status = np.where(sp.norm_a > _TINY, _OK, _SILENT)
         if infeasible.any():
             status = np.where(infeasible[..., None], _INFEASIBLE, status)

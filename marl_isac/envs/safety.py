@@ -476,7 +476,7 @@ class SafetyFilter:
         self._plan: _Plan | None = None
         self._duals: dict[tuple, np.ndarray] = {}
         self._initial: dict[tuple[bytes, int], _Plan | None] = {}
-        self._boxes: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # m -> the per-axis position boxes
+        self._boxes: dict[int, np.ndarray] = {}  # m -> the per-axis position boxes (2, K, 2)
 
     # ------------------------------------------------------------------ state
 
@@ -494,14 +494,14 @@ class SafetyFilter:
     def _axis_bounds(self, p: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Velocity bounds from the area and reachability (position boxes), and the position boxes."""
         boxes = self._boxes.get(m)
-        if boxes is None:  # the position boxes depend on m only: built once per m (read-only)
+        if boxes is None:  # the position boxes [lo, hi] (2, K, 2) depend on m only: built once per m (read-only)
             radius = self._reach_radius(m)
-            boxes = (np.maximum(self._area_lo, self.goals - radius), np.minimum(self._area_hi, self.goals + radius))
-            for box in boxes:
-                box.setflags(write=False)
+            boxes = np.stack([np.maximum(self._area_lo, self.goals - radius),
+                              np.minimum(self._area_hi, self.goals + radius)])
+            boxes.setflags(write=False)
             self._boxes[m] = boxes
-        lo_pos, hi_pos = boxes
-        return (lo_pos - p) / self.dt, (hi_pos - p) / self.dt, lo_pos, hi_pos
+        v = (boxes - p[..., None, :, :]) / self.dt  # both velocity bounds in one pass
+        return v[..., 0, :, :], v[..., 1, :, :], boxes[0], boxes[1]
 
     def _axis_clip(self, p: np.ndarray, d: np.ndarray, m: int) -> np.ndarray:
         """Exact projection onto the per-UAV box (the speed bound wins if the box is empty)."""

@@ -253,9 +253,9 @@ class UavIsacEnv(ParallelEnv):
     def _first_infos(self) -> dict[str, dict[str, Any]]:
         """Copy 0 of the batched infos (:meth:`VectorUavIsacEnv.info_parts`): scalars as Python numbers, vectors as
         arrays, the shared keys converted once, each UAV key once for all UAVs."""
-        shared, per_uav = self.vector.info_parts()
-        common = {k: (v.item(0) if v.ndim == 1 else v[0]) for k, v in shared.items()}
-        own = [v[0].tolist() if v.ndim == 2 else list(v[0]) for v in per_uav.values()]
+        shared, per_uav = self.vector.info_parts(fresh=False)  # views of the state: converted or copied here
+        common = {k: (v.item(0) if v.ndim == 1 else v[0].copy()) for k, v in shared.items()}
+        own = [v[0].tolist() if v.ndim == 2 else list(v[0].copy()) for v in per_uav.values()]
         infos = {agent: {**common, **dict(zip(per_uav, values, strict=True))}
                  for agent, values in zip(self.uav_agents, zip(*own, strict=True), strict=True)}
         infos["bs_0"] = common

@@ -567,32 +567,35 @@ class VectorUavIsacEnv:
         infos["bs_0"] = dict(shared)
         return infos
 
-    def info_parts(self) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    def info_parts(self, fresh: bool = True) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
         """The infos of :meth:`step` in two parts: the keys every agent gets (B first), and the UAVs' own keys as
-        (B, K, ...) arrays (UAV k's value at ``[:, k]``); fresh arrays, never views of the state."""
+        (B, K, ...) arrays (UAV k's value at ``[:, k]``). ``fresh``: new arrays, never views of the state (False:
+        some are views of the state, for a caller that converts or copies what it keeps)."""
         st = self.current
         out = st.outcome
         b = self.num_envs
-        feasible = out.feasible
+        keep = np.array if fresh else np.asarray
+        safety = np.empty((b, self.n_uavs), dtype=np.int64)
+        safety[...] = st.safety[:, None]
         shared = {
             "slot": np.full(b, st.t),
-            "crb": out.crb.copy(),
-            "crb_mean": np.array(out.crb_mean, dtype=float),
+            "crb": keep(out.crb),
+            "crb_mean": keep(out.crb_mean, dtype=float),
             "crb_time_avg": vsum(self._crb_buf[:, : st.t + 1]) / (st.t + 1),  # running (7a); np.mean's numbers
-            "sinr_db": st.sinr_db.copy(),
-            "uav_power_w": out.uav_power.copy(),
-            "feasibility": np.where(feasible, _FEASIBLE, _INFEASIBLE),
-            "min_separation_m": st.min_sep.copy(),
+            "sinr_db": keep(st.sinr_db),
+            "uav_power_w": keep(out.uav_power),
+            "feasibility": np.where(out.feasible, _FEASIBLE, _INFEASIBLE),
+            "min_separation_m": keep(st.min_sep),
         }
         if st.rho is not None:
-            shared["rho"] = np.array(st.rho, dtype=float)
+            shared["rho"] = keep(st.rho, dtype=float)
         per_uav = {
-            "position_m": st.pos.copy(),
+            "position_m": keep(st.pos),
             "power_w": shared["uav_power_w"],
             "beamformer_status": out.status.astype(np.int64),
-            "safety_correction": st.correction.copy(),
-            "safety_status": np.repeat(st.safety[:, None], self.n_uavs, axis=1),
-            "sinr_violation": st.violated.copy(),
+            "safety_correction": keep(st.correction),
+            "safety_status": safety,
+            "sinr_violation": keep(st.violated),
         }
         return shared, per_uav
 
