@@ -102,6 +102,7 @@ class Scene:
         self._beta0, self._noise_cu, self._gamma = r.beta0, r.noise_cu_w, r.sinr_threshold
         self._noise_s, self._gains = r.noise_sensing_w, (r.wavelength_m, r.gain_tx, r.gain_rx)
         self._n_targets = len(s.targets)
+        self.n_cus = len(s.cus)
         self.bs_pos = np.asarray(s.bs.position_m, dtype=float)
         self.bs_axis = np.asarray(s.bs.array_axis, dtype=float)
         self.target_pos = np.array([t.position_m for t in s.targets], dtype=float)  # (T, 3)

@@ -224,7 +224,7 @@ class VectorUavIsacEnv:
 
         #: the extra UAV observation components in effect (``observation.*`` with "auto" resolved for this K)
         self.obs_parts = {name: s.observation.enabled(name, k) for name in OBS_EXTRAS}
-        uav_obs = 4 + sum(obs_extra_size(name, k) for name, on in self.obs_parts.items() if on)
+        self._uav_obs_dim = uav_obs = 4 + sum(obs_extra_size(name, k) for name, on in self.obs_parts.items() if on)
         self._act_dim = act_dim = 3 if self.agent_power else 2
         box = gymnasium.spaces.Box
         self.observation_spaces = {a: box(-np.inf, np.inf, shape=(uav_obs,), dtype=np.float32)
@@ -246,6 +246,7 @@ class VectorUavIsacEnv:
         self._no_pair = np.full(b, NO_PAIR_SEPARATION)  # min_separation_m for K = 1 (read-only, shared)
         self._no_pair.setflags(write=False)
         self._bs_param = s.bs.beam == "param"
+        self._objective_kind = s.beamformer.objective
         #: an SINR below gamma (1 - 1e-9) breaks the CU's constraint (the slack absorbs the rounding of an active one)
         self._gamma_violated = s.radio.sinr_threshold * (1.0 - 1e-9)
         self._goal_xy = self.goal[:, :2].copy()
@@ -407,7 +408,7 @@ class VectorUavIsacEnv:
         # with each copy's own plan and, for the few copies that need one, its plan QP
         res = project_checked(self.safety, pos[..., :2], velocity, steps_left)
         pos[..., :2] = res.position  # p + v dt inside the area; exactly q_F after the last move (7e)
-        correction, safety = res.correction, res.status.astype(np.int64)
+        correction, safety = res.correction, res.status  # int8 codes (the infos hold them as int64)
         out = self._evaluate(pos, rho, power)
         t = prev.t + 1
         cu_violation = out.sinr < self._gamma_violated  # (B, C)
@@ -471,7 +472,7 @@ class VectorUavIsacEnv:
     def _objective(self, out: SlotOutcome) -> np.ndarray:
         """The slot's CRB objective (B,): ``beamformer.objective`` ("mean" | "max" | "sum") over the targets' CRBs,
         the per-slot term of (7a) that rewards, observations and ``crb_time_avg`` use (identical for one target)."""
-        kind = self.scenario.beamformer.objective
+        kind = self._objective_kind
         if kind == "mean":  # the slot's own mean (aggregate's numbers, computed once for the infos too)
             return np.asarray(out.crb_mean, dtype=float)
         return np.asarray(aggregate(out.crb, kind), dtype=float)
@@ -506,7 +507,7 @@ class VectorUavIsacEnv:
         uav_r = cfg.iota_d * (prev.dist - st.dist) + r_s[:, None] + r_c[:, None] + cfg.time_penalty  # (B, K)
         if st.t >= self.n_slots:
             uav_r = uav_r + cfg.terminal_reward * (st.dist <= cfg.terminal_tolerance_m)
-        if st.violated.any():
+        if st.violated is not self._no_violation and st.violated.any():
             uav_r = uav_r - cfg.sinr_violation_penalty * st.violated
         if cfg.team_reward:
             uav_r = np.broadcast_to(np.mean(uav_r, axis=-1, keepdims=True), uav_r.shape)
@@ -536,7 +537,7 @@ class VectorUavIsacEnv:
         xy = (st.pos[..., :2] - self._center) / self._half  # (B, K, 2)
         log_crb = st.log_crb_rel * CRB_OBS_SCALE  # (B,)
         time_left = (self.n_slots - st.t) / self.n_slots
-        uav = np.empty((k, b, self.observation_spaces[self.uav_agents[0]].shape[0]), dtype=np.float32)
+        uav = np.empty((k, b, self._uav_obs_dim), dtype=np.float32)
         uav[..., :2] = xy.transpose(1, 0, 2)
         uav[..., 2] = (st.dist / self._diag).T
         uav[..., 3] = log_crb
@@ -553,7 +554,7 @@ class VectorUavIsacEnv:
             col += 1
         if cfg["agent_index"]:
             uav[..., col:col + k] = np.eye(k)[:, None, :]
-        bs = np.empty((b, 2 + self.scenario.n_cus), dtype=np.float32)
+        bs = np.empty((b, 2 + self.scene.n_cus), dtype=np.float32)
         bs[:, 0] = time_left
         bs[:, 1] = log_crb
         bs[:, 2:] = (st.sinr_db - self.scenario.radio.sinr_threshold_db) / 10.0
