@@ -384,9 +384,9 @@ class VectorUavIsacEnv:
         uav_r, bs_r = self.move(uav, bs_action)
         rewards = {a: uav_r[:, i].copy() for i, a in enumerate(self.uav_agents)}
         rewards["bs_0"] = bs_r
-        b = self.num_envs
-        terminations = {a: np.zeros(b, dtype=bool) for a in self.possible_agents}
-        truncations = {a: np.full(b, self.done) for a in self.possible_agents}
+        never, done = np.zeros(self.num_envs, dtype=bool), np.full(self.num_envs, self.done)
+        terminations = {a: never.copy() for a in self.possible_agents}
+        truncations = {a: done.copy() for a in self.possible_agents}
         return self._observations(), rewards, terminations, truncations, self._infos()
 
     def move(self, uav: np.ndarray, bs_action: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
