@@ -11,6 +11,7 @@ shapes, and torch is not involved).
 
     .venv/bin/python benchmarks/env_step.py                     # the three rows at B = 1, 64, 1024
     .venv/bin/python benchmarks/env_step.py --batch 1 64 --seconds 1
+    .venv/bin/python benchmarks/env_step.py --batch 1 --repeat 5   # best of 5 (a shared machine's noise is one-sided)
 """
 
 from __future__ import annotations
@@ -114,13 +115,22 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch", type=int, nargs="+", default=[1, 64, 1024])
     parser.add_argument("--seconds", type=float, default=2.0, help="wall-clock budget per measurement")
+    parser.add_argument("--repeat", type=int, default=1,
+                        help="measurements per cell; the fastest (by CPU time) is reported")
     args = parser.parse_args()
+    if args.repeat < 1:
+        parser.error(f"--repeat = {args.repeat}: must be >= 1")
+
+    def best(bench: Callable[..., Timing], scenario: str, beamformer: str, b: int) -> Timing:
+        return max((bench(scenario, beamformer, b, args.seconds) for _ in range(args.repeat)),
+                   key=lambda t: t.cpu_rate)
+
     print(f"{'scenario / beamformer':32s} {'B':>5s} {'vector steps/s':>15s} {'(cpu)':>10s} "
           f"{'loop steps/s':>13s} {'(cpu)':>10s} {'vector/loop':>12s} {'target (cpu)':>14s}")
     for scenario, beamformer in ROWS:
         for b in args.batch:
-            vec = bench_vector(scenario, beamformer, b, args.seconds)
-            loop = bench_loop(scenario, beamformer, b, args.seconds)
+            vec = best(bench_vector, scenario, beamformer, b)
+            loop = best(bench_loop, scenario, beamformer, b)
             print(f"{scenario + ' / ' + beamformer:32s} {b:5d} {vec.rate:15,.0f} {vec.cpu_rate:10,.0f} "
                   f"{loop.rate:13,.0f} {loop.cpu_rate:10,.0f} {vec.cpu_rate / loop.cpu_rate:11.1f}x "
                   f"{_target(scenario, b, vec.cpu_rate):>14s}", flush=True)
