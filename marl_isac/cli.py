@@ -170,6 +170,53 @@ def _cmd_view(args: argparse.Namespace) -> int:
     return view(args.path, web=args.web, port=args.port, web_port=args.web_port, dry_run=args.dry_run)
 
 
+def _factories(specs: Any) -> set[str]:
+    """The network factories (``[sac] actor``/``critic`` other than ``"mlp"``) that agent specs name."""
+    out = set()
+    for spec in specs:
+        sac = getattr(spec, "sac", None)
+        for name in ("actor", "critic"):
+            value = getattr(sac, name, "mlp")
+            if value != "mlp":
+                out.add(value)
+    return out
+
+
+def _check_run_factories(run_dir: str, trusted: bool, agent_args: Sequence[str] | None = None) -> None:
+    """Refuse a run directory whose agent specs name network factories the user did not name.
+
+    Rebuilding a run imports and calls the factories its ``run.json`` / checkpoint name: a copied or edited run
+    directory would otherwise choose the code that ``evaluate --checkpoint`` and ``train --resume`` run. Factories
+    are accepted when ``--trust-factories`` is given or when the ``--agent`` spec files name them. A directory
+    that cannot be read is left to the loader (it refuses it before building anything).
+    """
+    if trusted:
+        return
+    from marl_isac import checkpoint as ckpt
+    from marl_isac.train import CHECKPOINT, RUN_JSON, RunIdentity, _read_run_json
+
+    out = Path(run_dir)
+    try:  # the loader builds from the checkpoint's identity, which must equal run.json's when both exist
+        if (out / RUN_JSON).is_file():
+            data, where = _read_run_json(out / RUN_JSON).get("identity"), str(out / RUN_JSON)
+        elif (out / CHECKPOINT).is_file():
+            data, where = ckpt.read_checkpoint(out / CHECKPOINT, "trainer").get("identity"), str(out / CHECKPOINT)
+        else:
+            return
+        named = _factories(RunIdentity.from_dict(data, where).specs.values())
+    except (ValueError, OSError):
+        return
+    if agent_args:
+        from marl_isac.agents.spec import load_agent_spec
+        from marl_isac.train import parse_agent_args
+
+        named -= _factories(load_agent_spec(path) for path in parse_agent_args(agent_args).values())
+    if named:
+        raise ConfigError(f"{run_dir}: its agent specs name the network factories {sorted(named)}, which loading "
+                          f"the run would import and call; pass --trust-factories if you trust this run directory "
+                          f"(or, for train --resume, --agent with spec files naming them)")
+
+
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from marl_isac.agents.scripted import FixedBeam, parse_policy
     from marl_isac.evaluate import evaluate
@@ -179,6 +226,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         from marl_isac.config import load_scenario
         from marl_isac.train import checkpoint_environment
 
+        _check_run_factories(args.checkpoint, args.trust_factories)
         env, policies, notes = checkpoint_environment(
             args.checkpoint, args.run, scenario=load_scenario(args.env) if args.env is not None else None,
             overrides=_overrides(args.set), beamformer=args.beamformer)
@@ -216,6 +264,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if args.resume and args.force:
         raise ConfigError("--resume with --force: pick one (--resume continues the run, --force starts afresh)")
     if args.resume:
+        _check_run_factories(args.out, args.trust_factories, args.agent)
         # everything the run is comes from its checkpoint; explicit flags must agree with it
         expect = ExpectedRun(
             scenario=with_overrides(load_scenario(args.env), overrides) if args.env is not None else None,
@@ -361,6 +410,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--checkpoint", default=None,
                     help="a training run directory (runs/NAME) to evaluate, on its own scenario and beamformer "
                          "unless --env/--set/--beamformer override them")
+    ev.add_argument("--trust-factories", action="store_true",
+                    help="allow a --checkpoint run whose specs name network factories (their code is imported and run)")
     ev.add_argument("--run", type=_at_least(0), default=0, help="which run of a --checkpoint with --runs > 1")
     ev.set_defaults(env=None)  # None: the checkpoint's scenario, else paper
     ev.add_argument("--bs-rho", type=float, default=1.0, help="BS beam parameter for bs.beam = 'param'")
@@ -383,6 +434,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--resume", action="store_true",
                     help="continue the run in --out from its checkpoint; --env/--set/--seed/--runs/--agent/"
                          "--beamformer, if given, must agree with the run")
+    tr.add_argument("--trust-factories", action="store_true",
+                    help="--resume a run whose specs name network factories (their code is imported and run)")
     tr.add_argument("--force", action="store_true", help="delete the run already in --out and start afresh")
     tr.add_argument("--eval-every", type=_at_least(0), default=None, help="0: never (default 50)")
     tr.add_argument("--eval-episodes", type=_at_least(1), default=None, help="(default 3)")

@@ -642,3 +642,149 @@ def test_sigkilled_view_leaves_no_server(tmp_path: Path) -> None:
             parent.wait()
         if server is not None and not _gone(server):
             os.kill(server, signal.SIGKILL)  # only the PID this test saw start
+
+
+# ------------------------------------------------------------- network factories ([sac] actor / critic = "mod:fn")
+_FACTORY_MODULE = '''
+import torch
+from torch import nn
+def good_actor(obs_dim, act_dim, config):
+    return nn.Sequential(nn.Linear(obs_dim, 8), nn.Tanh(), nn.Linear(8, 2 * act_dim))
+def raises(obs_dim, act_dim, config):
+    raise RuntimeError("factory failed\\non two lines")
+def returns_int(obs_dim, act_dim, config):
+    return 5
+def one_argument(obs_dim):
+    return nn.Linear(obs_dim, 4)
+class NaNActor(nn.Module):
+    def __init__(self, obs_dim, act_dim, config):
+        super().__init__()
+        self.lin = nn.Linear(obs_dim, 2 * act_dim)
+    def forward(self, obs):
+        return self.lin(obs) * float("nan")
+class FailingForward(nn.Module):
+    def __init__(self, obs_dim, act_dim, config):
+        super().__init__()
+    def forward(self, obs):
+        raise ValueError("no forward")
+class NotAModule:
+    def __init__(self, obs_dim, act_dim, config):
+        pass
+_hidden = good_actor
+pi = 3.14
+'''
+FACTORY_CASES = [  # (actor value, words the one-line error holds)
+    ("os:system", ("built-in",)),
+    ("builtins:eval", ("built-in",)),
+    ("builtins:exec", ("built-in",)),
+    ("subprocess:Popen", ("not a torch.nn.Module subclass",)),
+    ("os:environ", ("not a Python function or class",)),
+    ("h15_nets:pi", ("not a Python function or class",)),
+    ("h15_nets:_hidden", ("public attribute",)),
+    ("h15_nets:good_actor.__globals__", ("public attribute",)),
+    ("h15_nets:NotAModule", ("not a torch.nn.Module subclass",)),
+    ("h15_nets:one_argument", ("(obs_dim, act_dim, config)",)),
+    ("h15_nets:returns_int", ("returned int", "nn.Module")),
+    ("h15_nets:raises", ("raised RuntimeError", "factory failed on two lines")),
+    ("h15_nets:NaNActor", ("not finite",)),
+    ("h15_nets:FailingForward", ("forward pass raised ValueError",)),
+    ("h15_nets:nope", ("no attribute",)),
+    ("no_such_module_h15:f", ("cannot import",)),
+    ("h15_broken:f", ("importing 'h15_broken' raised ZeroDivisionError",)),
+]
+
+
+@pytest.fixture()
+def factory_modules(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """``h15_nets`` (factories good and bad) and ``h15_broken`` (raises on import) importable from tmp_path."""
+    (tmp_path / "h15_nets.py").write_text(_FACTORY_MODULE)
+    (tmp_path / "h15_broken.py").write_text("1 / 0\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    yield tmp_path
+    for name in ("h15_nets", "h15_broken"):
+        sys.modules.pop(name, None)
+
+
+@pytest.mark.parametrize(("value", "needles"), FACTORY_CASES, ids=[v for v, _ in FACTORY_CASES])
+def test_bad_network_factory_is_one_config_error(factory_modules: Path, value: str, needles: tuple[str, ...]
+                                                 ) -> None:
+    """A factory that is a built-in, not callable, takes other arguments, raises, returns no Module, or gives a
+    network that fails or is NaN at the start: one ConfigError line naming the field and value, nothing trained."""
+    from marl_isac.agents.sac import SACConfig, make_sac
+
+    cfg = SACConfig(backend="autograd", actor=value, hidden=8, layers=1, batch_size=4, buffer_size=8)
+    with pytest.raises(ConfigError) as exc:
+        make_sac(3, 2, 2, cfg, seed=0)
+    text = str(exc.value)
+    assert "\n" not in text and text.startswith(f"sac.actor = {value!r}"), text
+    for needle in needles:
+        assert needle in text, (needle, text)
+
+
+def test_good_network_factory_still_trains(factory_modules: Path) -> None:
+    from marl_isac.agents.sac import SACConfig, make_sac
+
+    cfg = SACConfig(backend="autograd", actor="h15_nets:good_actor", hidden=8, layers=1, batch_size=4, buffer_size=8)
+    agent = make_sac(3, 2, 2, cfg, seed=0)
+    act = agent.act(np.zeros((2, 3)))
+    assert act.shape == (2, 2) and np.all(np.isfinite(act)) and np.all(np.abs(act) <= 1.0)
+
+
+def test_a_bad_factory_in_a_spec_file_is_one_cli_line(capsys: pytest.CaptureFixture[str], factory_modules: Path
+                                                      ) -> None:
+    spec = factory_modules / "bad.toml"
+    spec.write_text('kind = "sac"\n[sac]\nbackend = "autograd"\nactor = "os:system"\n')
+    one_error_line(capsys, ["train", "--agent", f"uav={spec}", "--episodes", "1", "--out",
+                            str(factory_modules / "run"), "--no-progress"], "sac.actor = 'os:system'", "built-in")
+    assert not (factory_modules / "run" / "checkpoint.pt").exists()
+
+
+_MARKER_MODULE = '''
+import pathlib, os
+pathlib.Path(os.environ["H15_MARKER"]).write_text("imported")
+from torch import nn
+def actor(obs_dim, act_dim, config):
+    return nn.Sequential(nn.Linear(obs_dim, 8), nn.Tanh(), nn.Linear(8, 2 * act_dim))
+'''
+
+
+def test_a_run_directory_cannot_choose_the_code_it_runs(capsys: pytest.CaptureFixture[str], tmp_path: Path,
+                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    """A run whose specs name a factory (here planted by editing run.json and the checkpoint's identity of a
+    plain run) is refused by ``evaluate --checkpoint`` and ``train --resume`` before anything is imported, unless
+    ``--trust-factories`` (or, for resume, an ``--agent`` file naming it) says the user means that code."""
+    from marl_isac import checkpoint as ckpt
+
+    spec = tmp_path / "tiny.toml"
+    spec.write_text('kind = "sac"\n[sac]\nhidden = 8\nlayers = 1\nbatch_size = 8\nwarmup_steps = 20\n'
+                    'buffer_size = 200\n')
+    run = tmp_path / "run"
+    assert main(["train", "--agent", f"uav={spec}", "--episodes", "1", "--eval-every", "0", "--out", str(run),
+                 "--no-progress"]) == 0
+    capsys.readouterr()
+    (tmp_path / "h15_marker.py").write_text(_MARKER_MODULE)
+    marker = tmp_path / "imported.txt"
+    monkeypatch.setenv("H15_MARKER", str(marker))
+    monkeypatch.syspath_prepend(str(tmp_path))
+
+    def plant(identity: dict[str, Any]) -> None:
+        identity["specs"]["uav"]["sac"].update(backend="autograd", actor="h15_marker:actor")
+
+    meta = json.loads((run / "run.json").read_text())
+    plant(meta["identity"])
+    (run / "run.json").write_text(json.dumps(meta))
+    state = ckpt.read_checkpoint(run / "checkpoint.pt", "trainer")
+    plant(state["identity"])
+    ckpt.write_checkpoint(run / "checkpoint.pt", "trainer", state)
+    try:
+        for argv in (["evaluate", "--checkpoint", str(run), "--episodes", "1"],
+                     ["train", "--resume", "--out", str(run), "--episodes", "2", "--no-progress"]):
+            one_error_line(capsys, argv, str(run), "h15_marker:actor", "--trust-factories")
+            assert not marker.exists(), "the planted module was imported"
+        # trusted: the factory is imported (and then the learner's state does not fit it: one clear line)
+        rc = main(["evaluate", "--checkpoint", str(run), "--episodes", "1", "--trust-factories"])
+        assert marker.exists()
+        err = capsys.readouterr().err
+        assert rc == 2 and len(err.splitlines()) == 1 and "Traceback" not in err, err
+    finally:
+        sys.modules.pop("h15_marker", None)

@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import copy
 import importlib
+import inspect
 import math
 from collections.abc import Callable, Mapping
 from typing import Any
@@ -115,25 +116,62 @@ class MLPCritic(nn.Module):
 
 def resolve_factory(name: str, value: str) -> NetworkFactory:
     """The network factory a ``[sac] actor``/``critic`` value names: ``"mlp"`` (:class:`MLPActor` /
-    :class:`MLPCritic`) or ``"package.module:function"`` (imported; any callable with the factory signature).
+    :class:`MLPCritic`) or ``"package.module:function"``.
+
+    Naming a factory runs code, as a Python config would: the module is imported (its top-level code runs) and
+    the factory is later called as ``factory(obs_dim, act_dim, config)``. What is accepted is checked here: a
+    Python function or class (not a built-in such as ``os:system`` or ``builtins:eval``), reached through public
+    attributes (no ``_``-prefixed part), whose signature takes those three positional arguments.
 
     Raises:
-        ConfigError: the module cannot be imported or has no such callable (the message names the field).
+        ConfigError: the module cannot be imported (or raises while importing), has no such attribute, or the
+            object is not a Python function/class taking ``(obs_dim, act_dim, config)``; one line naming the field.
     """
     if value == "mlp":
         return MLPActor if name == "actor" else MLPCritic
+    where = f"sac.{name} = {value!r}"
     module_name, _, attr = value.partition(":")
+    if not attr or any(not part or part.startswith("_") for part in attr.split(".")):
+        raise ConfigError(f"{where}: expected a factory 'package.module:function' with public attribute names")
     try:
         obj: Any = importlib.import_module(module_name)
     except ImportError as exc:
-        raise ConfigError(f"sac.{name} = {value!r}: cannot import {module_name!r} ({exc})") from None
+        raise ConfigError(f"{where}: cannot import {module_name!r} ({' '.join(str(exc).split())})") from None
+    except Exception as exc:  # the module's own code failed: its error, on one line
+        raise ConfigError(f"{where}: importing {module_name!r} raised {type(exc).__name__}: "
+                          f"{' '.join(str(exc).split())}") from None
     for part in attr.split("."):
         if not hasattr(obj, part):
-            raise ConfigError(f"sac.{name} = {value!r}: {module_name!r} has no attribute {attr!r}")
+            raise ConfigError(f"{where}: {module_name!r} has no attribute {attr!r}")
         obj = getattr(obj, part)
-    if not callable(obj):
-        raise ConfigError(f"sac.{name} = {value!r}: {attr!r} is not callable")
+    if not (inspect.isfunction(obj) or inspect.isclass(obj)):
+        what = "a built-in" if inspect.isbuiltin(obj) or inspect.ismethoddescriptor(obj) else type(obj).__name__
+        raise ConfigError(f"{where}: {attr!r} is {what}, not a Python function or class "
+                          f"(obs_dim, act_dim, config) -> torch.nn.Module")
+    if inspect.isclass(obj) and not issubclass(obj, nn.Module):
+        raise ConfigError(f"{where}: {attr!r} is a class but not a torch.nn.Module subclass")
+    try:
+        inspect.signature(obj).bind(1, 1, SACConfig())
+    except (TypeError, ValueError):
+        raise ConfigError(f"{where}: {attr!r} does not take the factory's arguments (obs_dim, act_dim, config)"
+                          ) from None
     return obj
+
+
+def _build(make: NetworkFactory, name: str, value: str, obs_dim: int, act_dim: int, cfg: SACConfig) -> nn.Module:
+    """``make(obs_dim, act_dim, cfg)``, checked to be a ``torch.nn.Module``; an error it raises is one ConfigError
+    naming the field (``value``: what the config names, for the message)."""
+    where = f"sac.{name} = {value!r}"
+    try:
+        net = make(obs_dim, act_dim, cfg)
+    except ConfigError:
+        raise
+    except Exception as exc:
+        raise ConfigError(f"{where}: the factory raised {type(exc).__name__}: {' '.join(str(exc).split())}"
+                          ) from None
+    if not isinstance(net, nn.Module):
+        raise ConfigError(f"{where}: the factory returned {type(net).__name__}, not a torch.nn.Module")
+    return net
 
 
 class _Ensemble:
@@ -197,7 +235,8 @@ class AutogradSAC(_SACBase):
         critic: the critic factory; default: the one ``config.critic`` names.
 
     Raises:
-        ConfigError: bad dims, or a network whose output does not have the contract's shape.
+        ConfigError: bad dims, a factory that raises or returns no ``nn.Module``, or a network whose forward
+            pass raises, does not have the contract's shape or is not finite on zero inputs.
     """
 
     def __init__(
@@ -221,9 +260,9 @@ class AutogradSAC(_SACBase):
         for r in range(R):
             with torch.random.fork_rng(devices=[]):
                 torch.manual_seed(_torch_seed(run_seed_sequence(seed, r, STREAM_INIT)))
-                actors.append(make_actor(self.obs_dim, self.act_dim, cfg))
+                actors.append(_build(make_actor, "actor", cfg.actor, self.obs_dim, self.act_dim, cfg))
                 for c in range(2):
-                    critics[c].append(make_critic(self.obs_dim, self.act_dim, cfg))
+                    critics[c].append(_build(make_critic, "critic", cfg.critic, self.obs_dim, self.act_dim, cfg))
         self._check_networks(actors[0], critics[0][0], cfg)
         self._actor = _Ensemble(actors, (R,), self.device)
         self._critic = _Ensemble(critics[0] + critics[1], (2, R), self.device)
@@ -258,20 +297,31 @@ class AutogradSAC(_SACBase):
                         params[f"{k}.bias"][index].copy_(b)
 
     def _check_networks(self, actor: nn.Module, critic: nn.Module, cfg: SACConfig) -> None:
-        """One forward pass of each on two zero rows; ConfigError unless the shapes follow the contract."""
-        for name, net in (("actor", actor), ("critic", critic)):
-            if not isinstance(net, nn.Module):
-                raise ConfigError(f"sac.{name} = {getattr(cfg, name)!r}: the factory returned "
-                                  f"{type(net).__name__}, not a torch.nn.Module")
+        """One forward pass of each on two zero rows; ConfigError unless it runs, follows the contract's shapes
+        and gives finite values (a network that is NaN at the start would train to NaN silently)."""
         obs, act = torch.zeros(2, self.obs_dim), torch.zeros(2, self.act_dim)
-        with torch.no_grad():
-            a_out, q_out = actor(obs), critic(obs, act)
+        outs = {}
+        for name, net, inputs in (("actor", actor, (obs,)), ("critic", critic, (obs, act))):
+            try:
+                with torch.no_grad():
+                    outs[name] = net(*inputs)
+            except Exception as exc:
+                raise ConfigError(f"sac.{name} = {getattr(cfg, name)!r}: its forward pass raised "
+                                  f"{type(exc).__name__}: {' '.join(str(exc).split())}") from None
+            if not isinstance(outs[name], torch.Tensor):
+                raise ConfigError(f"sac.{name} = {getattr(cfg, name)!r}: its forward pass returned "
+                                  f"{type(outs[name]).__name__}, not a tensor")
+        a_out, q_out = outs["actor"], outs["critic"]
         if tuple(a_out.shape) != (2, 2 * self.act_dim):
             raise ConfigError(f"sac.actor = {cfg.actor!r}: maps (N=2, obs_dim={self.obs_dim}) to "
                               f"{tuple(a_out.shape)}, expected (N, 2 act_dim) = (2, {2 * self.act_dim})")
         if tuple(q_out.shape) not in ((2,), (2, 1)):
             raise ConfigError(f"sac.critic = {cfg.critic!r}: maps (N=2, obs_dim), (N=2, act_dim) to "
                               f"{tuple(q_out.shape)}, expected (N,) or (N, 1)")
+        for name, out in outs.items():
+            if not out.is_floating_point() or not bool(torch.isfinite(out).all()):
+                raise ConfigError(f"sac.{name} = {getattr(cfg, name)!r}: its output on zero inputs is not finite "
+                                  f"floating point (dtype {out.dtype}); the network must start finite")
 
     # ------------------------------------------------------------------ networks
 
