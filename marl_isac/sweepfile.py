@@ -229,7 +229,7 @@ def load_sweep(path: str | Path) -> SweepSpec:
 
 
 def _check_trial(spec: SweepSpec, trial: Trial, where: str) -> None:
-    from marl_isac.agents.sac import AgentConfig
+    from marl_isac.beamforming.registry import make_beamformer
 
     try:
         s = scenario_from_dict(trial.scenario)
@@ -237,9 +237,16 @@ def _check_trial(spec: SweepSpec, trial: Trial, where: str) -> None:
         raise ConfigError(f"{where}: grid combination {trial.name}: {exc}") from None
     agent = _parse_spec(spec.agent_specs[trial.config["agent"]])
     bf = trial.config["beamformer"] or s.beamformer.kind
-    if isinstance(agent, AgentConfig) and (agent.action == "velocity_power") != (bf == "mrt_power"):
-        raise ConfigError(f"{where}: grid.agent = {trial.config['agent']!r} (action = {agent.action!r}) cannot run "
-                          f"with beamformer {bf!r}: action 'velocity_power' needs 'mrt_power' and 'velocity' any other")
+    needs = getattr(agent, "action_dim", None)  # a learner spec declares its UAV action length; scripted ones adapt
+    if needs is None:
+        return
+    # the environment's UAV action: (v_x, v_y), plus the AN power when the beamformer declares agent_power
+    has = 3 if make_beamformer(bf).agent_power else 2
+    if needs != has:
+        raise ConfigError(f"{where}: grid.agent = {trial.config['agent']!r} (action = {agent.action!r}, "
+                          f"{needs}-D) cannot run with beamformer {bf!r}, whose UAV action is {has}-D: action "
+                          f"'velocity_power' needs a beamformer with agent-chosen power (mrt_power), 'velocity' any "
+                          f"other")
 
 
 def _parse_spec(text: str) -> Any:

@@ -788,3 +788,28 @@ def test_a_run_directory_cannot_choose_the_code_it_runs(capsys: pytest.CaptureFi
         assert rc == 2 and len(err.splitlines()) == 1 and "Traceback" not in err, err
     finally:
         sys.modules.pop("h15_marker", None)
+
+
+# ------------------------------------------------------------------ sweep files: agent action vs beamformer
+@pytest.mark.parametrize("kind", ["sac", "masac"])
+@pytest.mark.parametrize(("action", "beamformer", "fits"), [
+    ("velocity_power", "exact", False), ("velocity", "mrt_power", False),
+    ("velocity_power", "mrt_power", True), ("velocity", "exact", True)])
+def test_sweep_checks_every_learner_kinds_action_at_load(tmp_path: Path, kind: str, action: str, beamformer: str,
+                                                         fits: bool) -> None:
+    """Every learner spec kind declaring an action length is checked against the beamformer's UAV action when the
+    sweep file loads (a MASAC spec used to pass and fail trial by trial)."""
+    from marl_isac.sweepfile import load_sweep
+
+    (tmp_path / "agent.toml").write_text(f'kind = "{kind}"\naction = "{action}"\n')
+    path = tmp_path / "s.toml"
+    path.write_text(f'name = "t"\nenv = "two_uav"\nepisodes = 1\neval_episodes = 1\n[grid]\n'
+                    f'agent = ["agent.toml"]\nbeamformer = ["{beamformer}"]\n')
+    if fits:
+        assert load_sweep(path).grid["beamformer"] == [beamformer]
+        return
+    with pytest.raises(ConfigError) as exc:
+        load_sweep(path)
+    text = str(exc.value)
+    assert "\n" not in text and str(path) in text and "agent.toml" in text and repr(beamformer) in text
+    assert repr(action) in text
