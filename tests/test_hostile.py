@@ -813,3 +813,77 @@ def test_sweep_checks_every_learner_kinds_action_at_load(tmp_path: Path, kind: s
     text = str(exc.value)
     assert "\n" not in text and str(path) in text and "agent.toml" in text and repr(beamformer) in text
     assert repr(action) in text
+
+
+# -------------------------------------------------------- checkpoints of MASAC, AutogradSAC, independent SAC
+_TINY_SAC = 'hidden = 8\nlayers = 1\nbatch_size = 8\nwarmup_steps = 20\nbuffer_size = 200\n'
+_LEARNER_SPECS = {"masac": 'kind = "masac"\n', "autograd": 'kind = "sac"\n[sac]\nbackend = "autograd"\n',
+                  "independent": 'kind = "sac"\n[sac]\nsharing = "independent"\n'}
+
+
+@pytest.fixture(scope="module")
+def learner_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """One-episode two_uav runs of each newer learner kind."""
+    base = tmp_path_factory.mktemp("learners")
+    runs = {}
+    for name, head in _LEARNER_SPECS.items():
+        spec = base / f"{name}.toml"
+        spec.write_text(head + ("" if "[sac]" in head else "[sac]\n") + _TINY_SAC)
+        runs[name] = base / f"run_{name}"
+        assert main(["train", "--env", "two_uav", "--agent", f"uav={spec}", "--episodes", "1", "--eval-every", "0",
+                     "--out", str(runs[name]), "--no-progress"]) == 0
+    return runs
+
+
+def _learner_tensors(tree: Any, path: str = "") -> list[tuple[str, Any]]:
+    import torch
+
+    if isinstance(tree, dict):
+        return [x for k, v in tree.items() for x in _learner_tensors(v, f"{path}.{k}")]
+    if isinstance(tree, list):
+        return [x for i, v in enumerate(tree) for x in _learner_tensors(v, f"{path}.{i}")]
+    if isinstance(tree, torch.Tensor) and ".learner." in path and tree.is_floating_point():
+        return [(path.lstrip("."), tree)]
+    return []
+
+
+@pytest.mark.parametrize("kind", list(_LEARNER_SPECS))
+@pytest.mark.parametrize("damage", ["nan", "inf", "shape"])
+def test_damaged_learner_checkpoint_is_one_line(capsys: pytest.CaptureFixture[str], tmp_path: Path,
+                                                learner_runs: dict[str, Path], kind: str, damage: str) -> None:
+    """Non-finite weights (which used to surface as "actions['uav_0'] must be finite", blaming the user) or a
+    tensor of the wrong shape: evaluate and resume refuse with one line naming the checkpoint and the entry."""
+    import shutil
+
+    import torch
+
+    from marl_isac import checkpoint as ckpt
+
+    run = tmp_path / "run"
+    shutil.copytree(learner_runs[kind], run)
+    state = ckpt.read_checkpoint(run / "checkpoint.pt", "trainer")
+    tensors = _learner_tensors(state)
+    assert tensors
+    name, first = tensors[0]
+    if damage == "shape":
+        parts = name.split(".")
+        node: Any = state
+        for p in parts[:-1]:
+            node = node[int(p)] if isinstance(node, list) else node[p]
+        node[int(parts[-1]) if isinstance(node, list) else parts[-1]] = torch.zeros(3)
+    else:
+        first.fill_(float(damage))
+    ckpt.write_checkpoint(run / "checkpoint.pt", "trainer", state)
+    for argv in (["evaluate", "--checkpoint", str(run), "--episodes", "1"],
+                 ["train", "--resume", "--out", str(run), "--episodes", "2", "--no-progress"]):
+        line = one_error_line(capsys, argv, str(run / "checkpoint.pt"), ".learner.", name.rsplit(".", 1)[-1])
+        assert ("NaN or inf" in line) == (damage != "shape"), line
+        assert "actions[" not in line
+
+
+def test_intact_learner_checkpoints_evaluate(capsys: pytest.CaptureFixture[str], learner_runs: dict[str, Path]
+                                             ) -> None:
+    for run in learner_runs.values():
+        assert main(["evaluate", "--checkpoint", str(run), "--episodes", "1", "--json"]) == 0
+        out = _strict_loads(capsys.readouterr().out)
+        assert math.isfinite(out["crb_time_avg"]) and out["crb_time_avg"] > 0

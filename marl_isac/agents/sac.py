@@ -907,10 +907,14 @@ def make_sac(
 
 
 def _tensor_like(src: Any, like: torch.Tensor, where: str) -> torch.Tensor:
-    """``src`` checked to be a tensor of ``like``'s shape and dtype (raises ValueError naming ``where``)."""
+    """``src`` checked to be a tensor of ``like``'s shape and dtype, finite if floating point (raises ValueError
+    naming ``where``)."""
     if not isinstance(src, torch.Tensor) or src.shape != like.shape or src.dtype != like.dtype:
         got = f"shape {tuple(src.shape)}, dtype {src.dtype}" if isinstance(src, torch.Tensor) else type(src).__name__
         raise ValueError(f"{where}: {got}; expected a tensor of shape {tuple(like.shape)}, dtype {like.dtype}")
+    if src.is_floating_point() and not bool(torch.isfinite(src).all()):
+        raise ValueError(f"{where}: holds NaN or inf; a learner's weights, temperature and optimiser state must be "
+                         f"finite (a corrupt checkpoint, or a run that diverged)")
     return src
 
 def _add_relu_reference(x: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
