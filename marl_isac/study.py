@@ -696,6 +696,9 @@ def run_study(out: str | Path, study: Study, backend: str = "process", workers: 
     jobs = study_tasks(study, out)
     results = run_sweep([t for _, t in jobs], backend=backend, workers=workers, store=out / "trials", resume=resume,
                         progress=progress, shared_dirs=[out / "runs"] if backend == "ray" else ())
+    for (_, task), r in zip(jobs, results, strict=True):
+        if r.resumed:
+            _check_stored(r.value, task, out / "trials" / f"{task.key()}.json")
     values = unwrap(results)
     (out / "study.toml").write_text(study.source.read_text())
     res = StudyResult(study, {key: v for (key, _), v in zip(jobs, values, strict=True)},
@@ -707,6 +710,34 @@ def run_study(out: str | Path, study: Study, backend: str = "process", workers: 
     summary = study_report.write_report(out, res, wall, recording)
     (out / "raw.json").write_text(json.dumps({"/".join(map(str, k)): v for k, v in res.values.items()}))
     return summary
+
+
+def _finite_array(x: Any, ndim: int) -> bool:
+    try:
+        a = np.asarray(x, dtype=float)
+    except (TypeError, ValueError):
+        return False
+    return a.ndim == ndim and bool(np.all(np.isfinite(a)))
+
+
+def _check_stored(value: Any, task: Task, path: Path) -> None:
+    """A result ``--resume`` read back must have the shape a study task returns (per-seed positive finite CRBs,
+    per-episode CRBs, a path (N_u, K, 2), a violation count, and for learned methods finite curves); else one
+    ConfigError naming the file (a damaged or edited store)."""
+    seeds = task.kwargs.get("seeds")
+    v = value if isinstance(value, Mapping) else {}
+    crb = v.get("crb")
+    ok = (isinstance(value, Mapping) and _finite_array(crb, 1) and bool(np.all(np.asarray(crb, dtype=float) > 0))
+          and (seeds is None or len(crb) == seeds) and _finite_array(v.get("episodes"), 2)
+          and _finite_array(v.get("path"), 3) and isinstance(v.get("violations"), int)
+          and not isinstance(v.get("violations"), bool) and v["violations"] >= 0)
+    if ok and "curves" in v:
+        curves = v["curves"]
+        ok = isinstance(curves, Mapping) and all(
+            isinstance(curves.get(k), list) and all(_finite_array(c, 1) for c in curves[k]) for k in ("crb", "reward"))
+    if not ok:
+        raise ConfigError(f"{path}: the stored result of {task.name!r} is not a study result (damaged or edited): "
+                          f"delete it to run that task again with --resume")
 
 
 def best_learned(res: StudyResult, setting: str, k: int) -> str | None:

@@ -464,14 +464,21 @@ def _load(store: Path, task: Task) -> TrialResult | None:
     path = _store_path(store, task)
     if not path.exists():
         return None
-    try:
-        rec = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError):  # a damaged file: run the trial again
+    try:  # NaN / Infinity are refused: a stored result is standard JSON, never a silent NaN
+        rec = json.loads(path.read_text(), parse_constant=_no_constant)
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError):  # a damaged file: run the trial again
         return None
-    if rec.get("status") != "ok":
-        return None
-    return TrialResult(name=task.name, status="ok", value=rec["value"], attempts=int(rec["attempts"]),
-                       wall_s=float(rec["wall_s"]), resumed=True)
+    attempts, wall = (rec.get("attempts"), rec.get("wall_s")) if isinstance(rec, dict) else (None, None)
+    if (not isinstance(rec, dict) or rec.get("status") != "ok" or rec.get("key") != task.key() or "value" not in rec
+            or isinstance(attempts, bool) or not isinstance(attempts, int) or attempts < 1
+            or isinstance(wall, bool) or not isinstance(wall, (int, float)) or not wall >= 0):
+        return None  # failed, another trial's result copied here, or damaged: run the trial again
+    return TrialResult(name=task.name, status="ok", value=rec["value"], attempts=attempts, wall_s=float(wall),
+                       resumed=True)
+
+
+def _no_constant(name: str) -> Any:
+    raise ValueError(f"non-standard JSON constant {name}")
 
 
 # ------------------------------------------------------------------------------------------------ the engine

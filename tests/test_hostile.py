@@ -887,3 +887,88 @@ def test_intact_learner_checkpoints_evaluate(capsys: pytest.CaptureFixture[str],
         assert main(["evaluate", "--checkpoint", str(run), "--episodes", "1", "--json"]) == 0
         out = _strict_loads(capsys.readouterr().out)
         assert math.isfinite(out["crb_time_avg"]) and out["crb_time_avg"] > 0
+
+
+# ------------------------------------------------------------------ study --resume reads JSON results back
+_MINI_STUDY = """
+name = "mini"
+uav_counts = [1, 2]
+seeds = 1
+episodes = 1
+warmup_steps = 10
+eval_episodes = 1
+[oracle]
+spacing = 1.0
+n_fading = 2
+max_sweeps = 1
+
+[[setting]]
+name = "one_target"
+env = "three_uav"
+set = { "beamformer.kind" = "exact" }
+fleet.1 = { start_m = [[25.0, 0.0]], end_m = [[25.0, 50.0]] }
+fleet.2 = { start_m = [[15.0, 0.0], [35.0, 0.0]], end_m = [[15.0, 50.0], [35.0, 50.0]] }
+
+[[method]]
+name = "straight"
+kind = "straight_line"
+"""
+
+
+@pytest.fixture(scope="module")
+def mini_study(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, dict[str, Any]]:
+    base = tmp_path_factory.mktemp("study")
+    (base / "mini.toml").write_text(_MINI_STUDY)
+    out = base / "out"
+    assert main(["study", "multi", "--file", str(base / "mini.toml"), "--out", str(out), "--backend", "serial",
+                 "--no-progress"]) == 0
+    return base / "mini.toml", out, json.loads((out / "summary.json").read_text())
+
+
+def _stored(out: Path) -> list[Path]:
+    return sorted((out / "trials").glob("*.json"))
+
+
+@pytest.mark.parametrize("damage", ["nan", "list", "no_value", "attempts", "other_trial"])
+def test_study_resume_reruns_a_damaged_stored_result(capsys: pytest.CaptureFixture[str], tmp_path: Path,
+                                                     mini_study: tuple[Path, Path, dict[str, Any]], damage: str
+                                                     ) -> None:
+    """A stored result that is not standard JSON (NaN), not a record, lacks fields, or belongs to another trial
+    is run again, never read back: the summary keeps the numbers of an undamaged run (NaN used to reach it)."""
+    import shutil
+
+    study, out0, summary0 = mini_study
+    out = tmp_path / "out"
+    shutil.copytree(out0, out)
+    first, second = _stored(out)
+    rec = json.loads(first.read_text())
+    text = {"nan": lambda: json.dumps({**rec, "value": {**rec["value"], "crb": [float("nan")]}}),
+            "list": lambda: "[]",
+            "no_value": lambda: json.dumps({k: v for k, v in rec.items() if k != "value"}),
+            "attempts": lambda: json.dumps({**rec, "attempts": "x"}),
+            "other_trial": lambda: second.read_text()}[damage]()
+    first.write_text(text)
+    assert main(["study", "multi", "--file", str(study), "--out", str(out), "--backend", "serial", "--resume",
+                 "--no-progress"]) == 0
+    capsys.readouterr()
+    summary = _strict_loads((out / "summary.json").read_text())
+    assert summary["rows"] == summary0["rows"]
+    assert json.loads(first.read_text())["key"] == rec["key"]  # rerun and stored again
+
+
+@pytest.mark.parametrize("value", [5, {"crb": ["a"]}, {"crb": [-1.0], "episodes": [[1.0]], "path": [[[0, 0]]],
+                                                       "violations": 0}])
+def test_study_resume_refuses_a_malformed_stored_value(capsys: pytest.CaptureFixture[str], tmp_path: Path,
+                                                       mini_study: tuple[Path, Path, dict[str, Any]], value: Any
+                                                       ) -> None:
+    """Well-formed JSON records whose value is not a study result: one line naming the file (was a traceback or
+    'could not convert string to float')."""
+    import shutil
+
+    study, out0, _ = mini_study
+    out = tmp_path / "out"
+    shutil.copytree(out0, out)
+    first = _stored(out)[0]
+    first.write_text(json.dumps({**json.loads(first.read_text()), "value": value}))
+    one_error_line(capsys, ["study", "multi", "--file", str(study), "--out", str(out), "--backend", "serial",
+                            "--resume", "--no-progress"], str(first), "not a study result")
