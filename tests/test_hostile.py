@@ -972,3 +972,34 @@ def test_study_resume_refuses_a_malformed_stored_value(capsys: pytest.CaptureFix
     first.write_text(json.dumps({**json.loads(first.read_text()), "value": value}))
     one_error_line(capsys, ["study", "multi", "--file", str(study), "--out", str(out), "--backend", "serial",
                             "--resume", "--no-progress"], str(first), "not a study result")
+
+
+# ------------------------------------------------------------------ one place starts Ray, and the study uses it
+def test_ray_is_started_in_one_place() -> None:
+    """Only the sweep engine's ray_session (local instance bound to 127.0.0.1, checked by tests/test_sweep.py's
+    listening-socket test) calls ray.init; every other module goes through it."""
+    callers = sorted(str(p.relative_to(REPO)) for p in (REPO / "marl_isac").rglob("*.py")
+                     if re.search(r"\bray\.init\(|\bray_init\(|\binit\(\s*address", p.read_text()))
+    assert callers == ["marl_isac/sweep.py"], callers
+
+
+def test_study_ray_backend_goes_through_ray_session(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                    mini_study: tuple[Path, Path, dict[str, Any]]) -> None:
+    from contextlib import contextmanager
+
+    from marl_isac import sweep
+    from marl_isac.study import load_study, run_study
+
+    seen: list[Any] = []
+
+    @contextmanager
+    def fake_session(address: Any = None, temp_dir: Any = None, **kw: Any) -> Any:
+        seen.append(address)
+        raise sweep.SweepError("ray_session reached")
+        yield  # pragma: no cover
+
+    monkeypatch.setattr(sweep, "ray_session", fake_session)
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    with pytest.raises(sweep.SweepError, match="ray_session reached"):
+        run_study(tmp_path / "out", load_study(mini_study[0]), backend="ray", progress=False)
+    assert seen == [None]  # a local instance (127.0.0.1), not a cluster address
