@@ -76,6 +76,42 @@ def _at_least(lo: int) -> Any:
     return parse
 
 
+def _int_in(lo: int, hi: int, why: str = "") -> Any:
+    """An argparse ``type`` for integers in ``[lo, hi]`` (``why``: the reason for the bound, in the message)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = None
+        if value is None or not lo <= value <= hi:
+            raise argparse.ArgumentTypeError(f"{text!r}: must be an integer in [{lo}, {hi}]{why}")
+        return value
+
+    return parse
+
+
+#: the oracle's lattice (cells x positions per episode) at most this many entries (resource bound, docs/limits.md)
+MAX_ORACLE_LATTICE = 20_000_000
+#: fading samples of the oracle's expected CRB at most (the study file's oracle.n_fading bound too)
+MAX_ORACLE_FADING = 4096
+
+
+def _check_oracle_budget(scenario: Any, spacing: float) -> None:
+    """Refuse a lattice too large to hold before the oracle allocates it (its cost: one float per entry per
+    array, and the DP's work grows with entries x moves per slot)."""
+    if not (math.isfinite(spacing) and spacing > 0):
+        return  # the oracle's own check names it
+    (x0, x1), (y0, y1) = scenario.area_x_m, scenario.area_y_m
+    nx, ny = math.floor((x1 - x0) / spacing) + 1, math.floor((y1 - y0) / spacing) + 1
+    entries = nx * ny * scenario.n_positions
+    if entries > MAX_ORACLE_LATTICE:
+        finest = math.sqrt((x1 - x0) * (y1 - y0) * scenario.n_positions / MAX_ORACLE_LATTICE)
+        raise ConfigError(f"--spacing {spacing:g}: the lattice has {nx} x {ny} cells x {scenario.n_positions} "
+                          f"positions = {entries:.3g} entries, more than the bound {MAX_ORACLE_LATTICE:.0e} (about "
+                          f"{8 * entries / 2**30:.3g} GiB per float array); use a spacing of at least ~{finest:.2g} m")
+
+
 def _port(text: str) -> int:
     """An argparse ``type`` for TCP ports: 0 (pick a free port) to 65535."""
     try:
@@ -312,6 +348,7 @@ def _cmd_oracle(args: argparse.Namespace) -> int:
     from marl_isac.evaluate import evaluate
 
     scenario = load_scenario(args.env, _overrides(args.set))
+    _check_oracle_budget(scenario, args.spacing)
     single = scenario.n_uavs == 1 and scenario.n_targets == 1 and scenario.n_cus == 1 and args.beamformer in (
         None, "exact")
     t0 = time.perf_counter()
@@ -494,7 +531,8 @@ def build_parser() -> argparse.ArgumentParser:
     orc.add_argument("--max-sweeps", type=_at_least(1), default=10,
                      help="best-response sweeps at most (several UAVs)")
     orc.add_argument("--spacing", type=float, default=1.0, help="lattice spacing in m (must divide V_max * dt)")
-    orc.add_argument("--n-fading", type=int, default=64, help="fading samples of the expected CRB (common to all)")
+    orc.add_argument("--n-fading", type=_int_in(1, MAX_ORACLE_FADING, " (resource bound)"), default=64,
+                     help="fading samples of the expected CRB (common to all)")
     orc.add_argument("--seed", type=_at_least(0), default=0, help="seed of the fading samples and of the env episodes")
     orc.add_argument("--episodes", type=_at_least(1), default=10, help="env episodes flying the oracle path")
     orc.add_argument("--json", action="store_true", help="print one JSON object")

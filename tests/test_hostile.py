@@ -272,7 +272,7 @@ CLI_CASES: list[tuple[str, list[str], tuple[str, ...]]] = [
     ("eval_every_negative", ["train", "--eval-every", "-1"], ("--eval-every", "must be an integer >= 0")),
     ("checkpoint_every_word", ["train", "--checkpoint-every", "often"], ("--checkpoint-every", "'often'")),
     ("oracle_spacing_zero", ["oracle", "--spacing", "0"], ("spacing = 0.0",)),
-    ("oracle_n_fading_zero", ["oracle", "--n-fading", "0"], ("n_fading = 0",)),
+    ("oracle_n_fading_zero", ["oracle", "--n-fading", "0"], ("--n-fading", "'0'", "[1, 4096]")),
     ("reproduce_backend", ["reproduce", "--backend", "mpi"], ("--backend", "invalid choice: 'mpi'")),
     ("reproduce_workers", ["reproduce", "--workers", "0"], ("--workers", "must be an integer >= 1")),
     ("view_no_path", ["view"], ("required: PATH.rrd",)),
@@ -1003,3 +1003,19 @@ def test_study_ray_backend_goes_through_ray_session(tmp_path: Path, monkeypatch:
     with pytest.raises(sweep.SweepError, match="ray_session reached"):
         run_study(tmp_path / "out", load_study(mini_study[0]), backend="ray", progress=False)
     assert seen == [None]  # a local instance (127.0.0.1), not a cluster address
+
+
+# ------------------------------------------------------------------ oracle CLI: resource bounds before any work
+@pytest.mark.parametrize(("argv", "needles"), [
+    (["--spacing", "1e-3"], ("--spacing 0.001", "50001 x 50001", "bound", "at least")),
+    (["--spacing", "0.05"], ("--spacing 0.05", "1001 x 1001", "bound")),
+    (["--n-fading", "100000000"], ("--n-fading", "[1, 4096]")),
+    (["--n-fading", "0"], ("--n-fading", "[1, 4096]")),
+    (["--n-fading", "2.5"], ("--n-fading", "[1, 4096]")),
+])
+@pytest.mark.parametrize("env", ["paper", "two_uav"])
+def test_oracle_resource_bounds(capsys: pytest.CaptureFixture[str], env: str, argv: list[str],
+                                needles: tuple[str, ...]) -> None:
+    """A lattice of 1.5e11 entries used to be attempted (out of memory after allocating), and 1e8 fading samples
+    ran for minutes: both are refused at once with the bound and what to use instead."""
+    one_error_line(capsys, ["oracle", "--env", env, *argv], *needles)
