@@ -91,6 +91,17 @@ def _int_in(lo: int, hi: int, why: str = "") -> Any:
     return parse
 
 
+def _unit_interval(text: str) -> float:
+    """An argparse ``type`` for a finite number in [0, 1] (the BS beam parameter rho)."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"{text!r}: must be a number in [0, 1]")
+    return value
+
+
 #: the oracle's lattice (cells x positions per episode) at most this many entries (resource bound, docs/limits.md)
 MAX_ORACLE_LATTICE = 20_000_000
 #: fading samples of the oracle's expected CRB at most (the study file's oracle.n_fading bound too)
@@ -451,7 +462,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="allow a --checkpoint run whose specs name network factories (their code is imported and run)")
     ev.add_argument("--run", type=_at_least(0), default=0, help="which run of a --checkpoint with --runs > 1")
     ev.set_defaults(env=None)  # None: the checkpoint's scenario, else paper
-    ev.add_argument("--bs-rho", type=float, default=1.0, help="BS beam parameter for bs.beam = 'param'")
+    ev.add_argument("--bs-rho", type=_unit_interval, default=1.0, help="BS beam parameter for bs.beam = 'param'")
     ev.add_argument("--episodes", type=_at_least(1), default=10)
     ev.add_argument("--json", action="store_true", help="print one JSON object")
     ev.add_argument("--rerun", type=_rrd_path, default=None, metavar="PATH.rrd",

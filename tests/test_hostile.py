@@ -273,6 +273,8 @@ CLI_CASES: list[tuple[str, list[str], tuple[str, ...]]] = [
     ("checkpoint_every_word", ["train", "--checkpoint-every", "often"], ("--checkpoint-every", "'often'")),
     ("oracle_spacing_zero", ["oracle", "--spacing", "0"], ("spacing = 0.0",)),
     ("oracle_n_fading_zero", ["oracle", "--n-fading", "0"], ("--n-fading", "'0'", "[1, 4096]")),
+    ("bs_rho_out_of_range", ["evaluate", "--bs-rho", "5"], ("--bs-rho", "'5'", "[0, 1]")),
+    ("bs_rho_nan", ["evaluate", "--bs-rho", "nan"], ("--bs-rho", "[0, 1]")),
     ("reproduce_backend", ["reproduce", "--backend", "mpi"], ("--backend", "invalid choice: 'mpi'")),
     ("reproduce_workers", ["reproduce", "--workers", "0"], ("--workers", "must be an integer >= 1")),
     ("view_no_path", ["view"], ("required: PATH.rrd",)),
