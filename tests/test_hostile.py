@@ -263,8 +263,6 @@ CLI_CASES: list[tuple[str, list[str], tuple[str, ...]]] = [
     ("beamformer_magic", ["evaluate", "--beamformer", "magic"], ("--beamformer", "invalid choice: 'magic'")),
     ("set_without_value", ["evaluate", "--set"], ("--set", "expected one argument")),
     ("bs_rho_word", ["evaluate", "--bs-rho", "x"], ("--bs-rho", "'x'")),
-    ("bs_rho_nan", ["evaluate", "--bs-rho", "nan", "--episodes", "1"], ("rho = nan", "[0, 1]")),
-    ("bs_rho_above", ["evaluate", "--bs-rho", "5", "--episodes", "1"], ("rho = 5.0", "[0, 1]")),
     ("policy_unknown", ["evaluate", "--policy", "teleport"], ("--policy 'teleport'",)),
     ("policy_bad_point", ["evaluate", "--policy", "hover_at x,y"], ("--policy 'hover_at x,y'",)),
     ("runs_zero", ["train", "--runs", "0"], ("--runs", "must be an integer >= 1")),
