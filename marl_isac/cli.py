@@ -103,7 +103,7 @@ def _unit_interval(text: str) -> float:
 
 
 #: the oracle's lattice (cells x positions per episode) at most this many entries (resource bound, docs/limits.md)
-MAX_ORACLE_LATTICE = 20_000_000
+MAX_ORACLE_LATTICE = 4_000_000
 #: fading samples of the oracle's expected CRB at most (the study file's oracle.n_fading bound too)
 MAX_ORACLE_FADING = 4096
 

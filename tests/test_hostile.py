@@ -1008,7 +1008,7 @@ def test_study_ray_backend_goes_through_ray_session(tmp_path: Path, monkeypatch:
 # ------------------------------------------------------------------ oracle CLI: resource bounds before any work
 @pytest.mark.parametrize(("argv", "needles"), [
     (["--spacing", "1e-3"], ("--spacing 0.001", "50001 x 50001", "bound", "at least")),
-    (["--spacing", "0.05"], ("--spacing 0.05", "1001 x 1001", "bound")),
+    (["--spacing", "0.1"], ("--spacing 0.1", "501 x 501", "bound")),
     (["--n-fading", "100000000"], ("--n-fading", "[1, 4096]")),
     (["--n-fading", "0"], ("--n-fading", "[1, 4096]")),
     (["--n-fading", "2.5"], ("--n-fading", "[1, 4096]")),
@@ -1019,3 +1019,49 @@ def test_oracle_resource_bounds(capsys: pytest.CaptureFixture[str], env: str, ar
     """A lattice of 1.5e11 entries used to be attempted (out of memory after allocating), and 1e8 fading samples
     ran for minutes: both are refused at once with the bound and what to use instead."""
     one_error_line(capsys, ["oracle", "--env", env, *argv], *needles)
+
+
+# ------------------------------------------------------------------ the BenchMARL task config (optional extra)
+def _import_benchmarl() -> None:
+    import multiprocessing
+
+    multiprocessing.get_start_method()  # pinned first: importing torchrl would otherwise switch it to "spawn"
+    pytest.importorskip("benchmarl")
+
+
+@pytest.mark.parametrize(("config", "needles"), [
+    ({"beamformer": 5}, ("beamformer = 5", "exact")),
+    ({"beamformer": "xx"}, ("beamformer = 'xx'", "exact")),
+    ([1, 2], ("task config = [1, 2]", "mapping")),
+    ({"bs_rho": float("nan")}, ("bs_rho = nan", "[0, 1]")),
+])
+def test_benchmarl_task_config(config: Any, needles: tuple[str, ...]) -> None:
+    """Bad task configs: one ConfigError line (a non-string beamformer used to be an AttributeError deep in the
+    vector env, a list config a TypeError)."""
+    _import_benchmarl()
+    from marl_isac.integrations.benchmarl import UavIsacTask
+
+    with pytest.raises(ConfigError) as exc:
+        UavIsacTask.PAPER.get_task(config)
+    text = str(exc.value)
+    assert "\n" not in text and all(n in text for n in needles), text
+
+
+def test_benchmarl_task_yaml_runs_nothing(tmp_path: Path) -> None:
+    """A task YAML with a Python tag is refused (nothing runs) and broken YAML is one line naming the file."""
+    _import_benchmarl()
+    from marl_isac.integrations.benchmarl import UavIsacTask
+
+    marker = tmp_path / "ran"
+    evil = tmp_path / "evil.yaml"
+    evil.write_text(f"!!python/object/apply:os.system ['touch {marker}']\n")
+    broken = tmp_path / "broken.yaml"
+    broken.write_text("bs_rho: [\n")
+    for path in (evil, broken):
+        with pytest.raises(ConfigError) as exc:
+            UavIsacTask.PAPER.get_from_yaml(str(path))
+        assert str(path) in str(exc.value) and "\n" not in str(exc.value)
+    assert not marker.exists()
+    good = tmp_path / "good.yaml"
+    good.write_text("bs_rho: 0.5\n")
+    assert UavIsacTask.PAPER.get_from_yaml(str(good)).config["bs_rho"] == 0.5

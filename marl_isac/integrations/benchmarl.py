@@ -145,6 +145,8 @@ class UavTeamEnv(ParallelEnv):
 # ---------------------------------------------------------------------------------------------------- config
 def check_config(config: Mapping[str, Any] | None, default_scenario: str) -> dict[str, Any]:
     """The task config with defaults filled in; an unknown key or a bad value is one :class:`ConfigError`."""
+    if config is not None and not isinstance(config, Mapping):
+        raise ConfigError(f"task config = {config!r}: must be a mapping of the keys {sorted(CONFIG_DEFAULTS)}")
     config = dict(config or {})
     unknown = sorted(set(config) - set(CONFIG_DEFAULTS))
     if unknown:
@@ -157,6 +159,13 @@ def check_config(config: Mapping[str, Any] | None, default_scenario: str) -> dic
                           f"Scenario")
     if out["overrides"] is not None and not isinstance(out["overrides"], Mapping):
         raise ConfigError(f"task config overrides = {out['overrides']!r}: must be a mapping of TOML keys to values")
+    bf = out["beamformer"]
+    if bf is not None:
+        from marl_isac.beamforming.registry import beamformer_names
+
+        if not isinstance(bf, str) or bf not in beamformer_names():
+            raise ConfigError(f"task config beamformer = {bf!r}: must be one of {', '.join(beamformer_names())} "
+                              f"or None (the scenario's own)")
     rho = out["bs_rho"]
     if isinstance(rho, bool) or not isinstance(rho, (int, float)) or not 0.0 <= float(rho) <= 1.0:
         raise ConfigError(f"task config bs_rho = {rho!r}: must be a number in [0, 1]")
@@ -290,9 +299,13 @@ class UavIsacTask(Task):
         ``path`` if given (BenchMARL's ``benchmarl/conf/task`` holds no file for this task)."""
         config: dict[str, Any] = {}
         if path is not None:
+            import yaml
             from omegaconf import OmegaConf  # BenchMARL's own config library (through hydra-core)
 
-            loaded = OmegaConf.to_container(OmegaConf.load(path))
+            try:  # OmegaConf reads YAML safely (no Python tags); interpolations stay unresolved text
+                loaded = OmegaConf.to_container(OmegaConf.load(path))
+            except yaml.YAMLError as exc:
+                raise ConfigError(f"task config file {path}: not valid YAML ({' '.join(str(exc).split())})") from None
             if not isinstance(loaded, dict):
                 raise ConfigError(f"task config file {path}: must hold a mapping, got {type(loaded).__name__}")
             config = loaded
