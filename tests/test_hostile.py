@@ -1065,3 +1065,25 @@ def test_benchmarl_task_yaml_runs_nothing(tmp_path: Path) -> None:
     good = tmp_path / "good.yaml"
     good.write_text("bs_rho: 0.5\n")
     assert UavIsacTask.PAPER.get_from_yaml(str(good)).config["bs_rho"] == 0.5
+
+
+def test_a_bad_factory_fails_when_the_spec_file_loads(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    """A spec file naming a bad factory fails when a sweep or study file naming it loads (it used to fail in each
+    trial, after the others had run), and train fails before its run directory is made."""
+    from marl_isac.study import load_study
+    from marl_isac.sweepfile import load_sweep
+
+    spec = tmp_path / "evil_sac.toml"
+    spec.write_text('kind = "sac"\n[sac]\nbackend = "autograd"\ncritic = "builtins:exec"\n')
+    sweep = tmp_path / "s.toml"
+    sweep.write_text(f'name = "t"\nenv = "paper"\nepisodes = 1\n[grid]\nagent = ["{spec.name}"]\n')
+    study = tmp_path / "study.toml"
+    study.write_text(_MINI_STUDY + f'\n[[method]]\nname = "sac"\nkind = "learn"\nuav = "{spec}"\n')
+    for load, path in ((load_sweep, sweep), (load_study, study)):
+        with pytest.raises(ConfigError) as exc:
+            load(path)
+        text = str(exc.value)
+        assert "\n" not in text and str(path) in text and "sac.critic = 'builtins:exec'" in text, text
+    one_error_line(capsys, ["train", "--agent", f"uav={spec}", "--out", str(tmp_path / "run"), "--episodes", "1"],
+                   str(spec), "sac.critic = 'builtins:exec'")
+    assert not (tmp_path / "run").exists()

@@ -71,6 +71,7 @@ __all__ = [
     "MLPActor",
     "MLPCritic",
     "NetworkFactory",
+    "check_factories",
     "copy_kernel_weights",
     "resolve_factory",
 ]
@@ -156,6 +157,18 @@ def resolve_factory(name: str, value: str) -> NetworkFactory:
         raise ConfigError(f"{where}: {attr!r} does not take the factory's arguments (obs_dim, act_dim, config)"
                           ) from None
     return obj
+
+
+def check_factories(config: SACConfig) -> None:
+    """Resolve the factories ``config.actor`` / ``config.critic`` name (:func:`resolve_factory`: import, kind and
+    signature checks, nothing called), so that a spec file naming a bad one fails when it is loaded, not when a
+    learner is first built (in a sweep: in every trial).
+
+    Raises:
+        ConfigError: as :func:`resolve_factory`.
+    """
+    for name in ("actor", "critic"):
+        resolve_factory(name, getattr(config, name))
 
 
 def _build(make: NetworkFactory, name: str, value: str, obs_dim: int, act_dim: int, cfg: SACConfig) -> nn.Module:

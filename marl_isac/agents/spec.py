@@ -96,7 +96,13 @@ def load_agent_spec(source: str | os.PathLike[str]) -> AgentSpec:
     path = resolve_spec_path(source)
     data = read_toml(path)
     try:
-        return spec_from_mapping(data)
+        spec = spec_from_mapping(data)
+        sac = getattr(spec, "sac", None)
+        if sac is not None and (sac.actor, sac.critic) != ("mlp", "mlp"):  # a file naming a factory: resolve it now
+            from marl_isac.agents.sac_autograd import check_factories
+
+            check_factories(sac)
+        return spec
     except ConfigError as exc:
         raise ConfigError(f"{path}: {exc}") from None
 
