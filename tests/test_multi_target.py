@@ -36,6 +36,7 @@ from marl_isac.beamforming import (
 )
 from marl_isac.beamforming import crb_fast as crb_fast_module
 from marl_isac.beamforming.instances import random_slot
+from marl_isac.beamforming.reduced import reduce_slots
 from marl_isac.beamforming.reference import multistart_reference
 from marl_isac.beamforming.sdr import SDRBeamformer
 from marl_isac.beamforming.sensing import sensing_direction, sensing_gains, sensing_phases
@@ -393,6 +394,26 @@ def test_one_target_two_cus_fast_matches_sdr() -> None:
         ws, wf = sdr(csi).w, fast(csi).w
         assert_feasible(csi, wf)
         assert objective(csi, wf) >= objective(csi, ws) * (1 - 1e-6)
+
+
+def test_illumination_dual_certifies_the_sqp_optimum() -> None:
+    """T = 1, C in {1, 2}, K in 1..3 (64 slots in one batch): the dual of crb_fast certifies (duality gap <= 1e-10)
+    on nearly every slot, its beams are feasible, and the SQP from all its starts never finds more illumination
+    (the dual value is an upper bound: a wrong gradient, Hessian or certificate would show here)."""
+    rng = np.random.default_rng(23)
+    for k, c in ((1, 1), (2, 2), (3, 2)):
+        csis = [random_slot(rng, k, 1, c, 6, gamma_db=float(rng.choice([0.0, 10.0, 20.0]))) for _ in range(64)]
+        red = reduce_slots(stack(csis))
+        z, certified = crb_fast_module.illumination_dual(red)
+        assert np.mean(certified) >= 0.9
+        w = red.beams(z)
+        zero = np.zeros((64, 0, k, red.shape[-1]), dtype=complex)
+        z_sqp, _ = crb_fast_module.solve_reduced(red, "illumination", None, starts=zero)  # the SQP, no dual
+        w_sqp = red.beams(z_sqp)
+        for i, csi in enumerate(csis):
+            assert_feasible(csi, w[i])
+            if certified[i]:
+                assert objective(csi, w[i]) >= objective(csi, w_sqp[i]) * (1 - 1e-9)
 
 
 # --------------------------------------------------------------------------------------------- optimality

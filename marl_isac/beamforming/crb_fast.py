@@ -18,12 +18,15 @@ constraints is solved exactly by enumerating its active sets; steps are accepted
 point corrected onto the active constraints and scaled into the feasible set, so iterates stay feasible and the
 objective decreases monotonically. "max" uses the epigraph: minimise s subject to CRB_t / f_0 <= s. For one target
 every aggregate is the same and the CRB decreases in the illumination zeta (Proposition 1), so T = 1 maximises zeta
-(a quadratic) instead and needs no ``sensing``; T = 1 with one CU is answered by the closed form of ``exact``.
+(a quadratic) instead and needs no ``sensing``: by the Lagrange dual in the C CU multipliers
+(:func:`illumination_dual`, projected Newton), whose duality gap certifies the beams globally optimal (for one
+target whenever C <= 2, the relaxation being tight); slots it does not certify go to the SQP.
 
-Guarantee: every answer is feasible and at least as good as silent UAVs and as every start point; each start
-converges to a first-order stationary (KKT) point of the non-convex problem. It is a local method: the starts of
-:func:`start_points` plus the best of many random feasible points (:func:`_sampled_starts`) guard against poor
-local minima (the tests and ``benchmarks/multi_target.py`` measure the gap to a multi-start optimiser).
+Guarantee: every answer is feasible and at least as good as silent UAVs and as every start point. For T >= 2 each
+start converges to a first-order stationary (KKT) point of the non-convex problem. It is a local method: the starts
+of :func:`start_points` plus the best of many random feasible points (:func:`_sampled_starts`) guard against poor
+local minima (the tests and ``benchmarks/multi_target.py`` measure the gap to a multi-start optimiser). For T = 1
+the answer is the global optimum (to a relative duality gap of 1e-10) wherever the dual certifies it.
 """
 
 from __future__ import annotations
@@ -576,6 +579,108 @@ def _sampled_starts(
     return np.take_along_axis(z, best[..., None, None], axis=1)
 
 
+# ---------------------------------------------------------------------------------------------------- illumination
+_DUAL_ITER = 60
+_DUAL_TOL = 1e-13  # projected-gradient tolerance of the dual (the CUs' budgets normalised to 1)
+_DUAL_GAP = 1e-10  # relative duality gap below which the dual's beams are certified optimal
+
+
+def _dual_value(a: np.ndarray, b: np.ndarray, lam: np.ndarray) -> np.ndarray:
+    """The dual function D (...,) of :func:`illumination_dual` at lam (..., C) (eigenvalues only)."""
+    top = np.linalg.eigvalsh(a - np.einsum("...c,...kcij->...kij", lam, b))[..., -1]
+    return np.sum(lam, axis=-1) + np.sum(np.maximum(top, 0.0), axis=-1)
+
+
+def _dual_parts(a: np.ndarray, b: np.ndarray, lam: np.ndarray, hessian: bool) -> tuple[np.ndarray, ...]:
+    """Value D (N,), gradient (N, C), Hessian (N, C, C) (if ``hessian``) of the dual function of the illumination
+    problem at lam (N, C) >= 0, and each UAV's top eigenpair (sigma (N, K), v (N, K, r)); see
+    :func:`illumination_dual` for a (N, K, r, r) and b (N, K, C, r, r)."""
+    m = a - np.einsum("nc,nkcij->nkij", lam, b)
+    mu, u = np.linalg.eigh(m)
+    sigma, v = mu[..., -1], u[..., :, -1]  # (N, K), (N, K, r)
+    on = sigma > 0
+    bv = np.einsum("nkcij,nkj->nkci", b, v)  # B_c v
+    quad = np.real(np.einsum("nki,nkci->nkc", np.conj(v), bv))  # v^H B_c v
+    value = np.sum(lam, axis=-1) + np.sum(np.where(on, sigma, 0.0), axis=-1)
+    grad = 1.0 - np.sum(np.where(on[..., None], quad, 0.0), axis=1)
+    if not hessian:
+        return value, grad, None, sigma, v
+    # d^2 sigma / dlam_c dlam_d = 2 sum_j Re[(v^H B_c u_j)(u_j^H B_d v)] / (sigma - mu_j): sigma is simple where > 0
+    # (a rank-T' matrix minus a PSD one has at most T' positive eigenvalues; T' = 1 for one target)
+    proj = np.einsum("nkij,nkci->nkjc", np.conj(u[..., :, :-1]), bv)  # (N, K, r-1, C): u_j^H B_c v
+    gap = sigma[..., None] - mu[..., :-1]
+    inv = np.where(on[..., None] & (gap > 0), 1.0 / np.where(gap > 0, gap, 1.0), 0.0)
+    hess = 2.0 * np.real(np.einsum("nkjc,nkjd,nkj->ncd", np.conj(proj), proj, inv))
+    return value, grad, hess, sigma, v
+
+
+def illumination_dual(red: Reduced) -> tuple[np.ndarray, np.ndarray]:
+    """The summed illumination's maximum by its Lagrange dual; returns z (N, K, r) and a mask (N,) of the slots
+    where the duality gap certifies z globally optimal.
+
+    With u_k = z_k / sqrt(P_um,k), A_k = P_um,k E_k^H E_k / s and B_kc = P_um,k h_kc^H h_kc / I_c, the problem
+    max sum_k u_k^H A_k u_k s.t. ||u_k|| <= 1, sum_k u_k^H B_kc u_k <= 1 has the dual
+    D(lam) = sum_c lam_c + sum_k max(0, lambda_max(A_k - sum_c lam_c B_kc)), lam >= 0 (convex, smooth where every
+    top eigenvalue is positive: then it is simple for one target). D is minimised by projected Newton steps with
+    an Armijo search (the Hessian from eigenvalue perturbation); the primal candidate is every UAV at full power
+    along its top eigenvector, scaled into the CUs' budgets. Weak duality makes D an upper bound of the
+    illumination, so a relative gap D - f below 1e-10 certifies z (the relaxation (14) is then tight; for one
+    target it is whenever C <= 2: a rank-reduction of the separable SDP with K + C constraints gives
+    sum_k rank(W_k)^2 <= K + C). Slots not certified go to the SQP (:func:`solve_reduced`)."""
+    n_, k, t, r = red.shape
+    c = red.h.shape[2]
+    e = red.e
+    p = red.p_max
+    ata = np.einsum("nkti,nktj->nkij", np.conj(e), e) * p[..., None, None]
+    scale = np.max(np.real(np.einsum("nkii->nk", ata)), axis=-1)
+    scale = np.where(scale > 0, scale, 1.0)
+    a = ata / scale[:, None, None, None]
+    b = np.einsum("nkci,nkcj->nkcij", np.conj(red.h), red.h) * (p[..., None] / red.budget[:, None, :])[..., None, None]
+    lam = np.zeros((n_, c))
+    live = np.ones(n_, dtype=bool)
+    steps = 0.5 ** np.arange(0, 30)
+    for _ in range(_DUAL_ITER):
+        rows = np.flatnonzero(live)
+        if rows.size == 0:
+            break
+        ar, br, lr = a[rows], b[rows], lam[rows]
+        value, grad, hess, _, _ = _dual_parts(ar, br, lr, True)
+        free = (lr > 0) | (grad < 0)
+        done = np.all(np.where(free, np.abs(grad), 0.0) <= _DUAL_TOL, axis=-1)
+        both = free[:, :, None] & free[:, None, :]
+        eye = np.eye(c, dtype=bool)[None]
+        size = np.max(np.abs(hess), axis=(-2, -1), initial=0.0)[:, None, None] + 1e-300
+        mat = np.where(both, hess, 0.0) + np.where(eye & ~both, 1.0, 0.0) + 1e-14 * size * eye
+        d = -np.linalg.solve(mat, np.where(free, grad, 0.0)[..., None])[..., 0]
+        # Armijo with a rounding allowance: near the minimum the decrease (~ grad^2 / Hessian) is below the
+        # resolution of D, and the Newton steps are then taken on the gradient alone (quadratic convergence);
+        # the full step first, the halvings only where it fails
+        new = lr.copy()
+        hit = np.zeros(rows.size, dtype=bool)
+        todo = np.flatnonzero(~done)
+        for grid in (steps[:1], steps[1:]):
+            if todo.size == 0:
+                break
+            trial = np.maximum(lr[todo, None, :] + grid[None, :, None] * d[todo, None, :], 0.0)  # (N'', S, C)
+            v_trial = _dual_value(ar[todo, None], br[todo, None], trial)  # (N'', S)
+            slack = 1e-4 * np.einsum("nc,nsc->ns", grad[todo], trial - lr[todo, None, :])
+            armijo = v_trial <= value[todo, None] + slack + 4e-16 * np.abs(value[todo])[:, None]
+            first = np.argmax(armijo, axis=1)
+            ok = armijo[np.arange(todo.size), first]
+            new[todo] = np.where(ok[:, None], trial[np.arange(todo.size), first], lr[todo])
+            hit[todo] = ok
+            todo = todo[~ok]
+        hit &= np.any(new != lr, axis=-1)
+        lam[rows] = new
+        live[rows[~hit]] = False
+    value, _, _, sigma, v = _dual_parts(a, b, lam, False)
+    z = np.where((sigma > 0)[..., None], v * np.sqrt(p)[..., None], 0.0)
+    z = _scale_inside(red, z[:, None], margin=1.0)[:, 0]  # full power, then jointly into the CUs' budgets
+    f = np.sum(np.abs(np.einsum("nktr,nkr->nkt", e, z)) ** 2, axis=(-2, -1)) / scale
+    certified = np.isfinite(value) & np.isfinite(f) & (value - f <= _DUAL_GAP * np.maximum(value, 1e-300))
+    return z, certified
+
+
 # ---------------------------------------------------------------------------------------------------- the solve
 def _take(red: Reduced, idx: np.ndarray) -> Reduced:
     return Reduced(*(getattr(red, f)[idx] for f in Reduced.__dataclass_fields__))
@@ -597,6 +702,14 @@ def solve_reduced(
     illumination in W for kind = "illumination"). ``sensing`` = (Gram, Phi, sigma_s^2) per slot (N, ...);
     ``starts`` (N, S', K, r) extra start coordinates (made feasible first), ``default_starts`` adds those of
     :func:`start_points` and the ``n_keep`` best of ``n_sample`` random feasible points (:func:`_sampled_starts`)."""
+    if kind == "illumination" and default_starts and starts is None:
+        z_dual, certified = illumination_dual(red)
+        if np.all(certified):
+            return z_dual, -np.sum(np.abs(np.einsum("nktr,nkr->nkt", red.e, z_dual)) ** 2, axis=(-2, -1))
+        z = z_dual.copy()
+        rest = np.flatnonzero(~certified)
+        z[rest], _ = solve_reduced(_take(red, rest), kind, None, n_random, seed, tol, z_dual[rest, None], True)
+        return z, -np.sum(np.abs(np.einsum("nktr,nkr->nkt", red.e, z)) ** 2, axis=(-2, -1))
     n_, k, t, r = red.shape
     rng = np.random.default_rng(seed)
     gram = phi = noise = None
@@ -684,10 +797,11 @@ def _flat_sensing(csi: SlotCSI, n_: int) -> tuple[np.ndarray, np.ndarray, np.nda
 class CRBFastBeamformer(BeamformerBase):
     """``crb_fast``: the beams of all UAVs minimising the slot's CRB objective (module docstring), numpy only.
 
-    ``objective``: "mean" | "max" | "sum" over the targets' CRBs (one target: the closed form of ``exact`` for one
-    CU, the illumination zeta otherwise). Starts: the structured ones of :func:`start_points`, ``n_random``
-    random directions and the ``n_keep`` best of ``n_sample`` random feasible points; ``seed`` seeds them (per
-    call, so answers are reproducible). A slot may carry leading batch axes (all solved at once);
+    ``objective``: "mean" | "max" | "sum" over the targets' CRBs (one target: the illumination zeta, maximised by
+    the certified dual of :func:`illumination_dual`; for one CU the optimum of ``exact``). Starts (T >= 2, and
+    slots the dual does not certify): the structured ones of :func:`start_points`, ``n_random`` random directions
+    and the ``n_keep`` best of ``n_sample`` random feasible points; ``seed`` seeds them (per call, so answers are
+    reproducible). A slot may carry leading batch axes (all solved at once);
     the result then has w (..., K, L) and status (..., K). A slot without ``sensing`` gets the summed illumination
     (one RuntimeWarning per instance). Statuses: "ok"; "silent" for a UAV that cannot reach
     any target; "infeasible" (all UAVs silent) where a CU is below gamma even without AN; "fallback" (MRT at the
@@ -715,30 +829,18 @@ class CRBFastBeamformer(BeamformerBase):
         """Beams for this slot (or batch of slots); ``power`` is ignored."""
         batch = csi.batch_shape
         n_ = int(np.prod(batch)) if batch else 1
-        k, t, c, ll = csi.n_uavs, csi.n_targets, csi.n_cus, csi.n_antennas
+        k, c, ll = csi.n_uavs, csi.n_cus, csi.n_antennas
         budget = np.reshape(csi.interference_budget(), (n_, c))
         feasible = np.all(budget >= 0, axis=-1)
         w = np.zeros((n_, k, ll), dtype=complex)
         status = np.full((n_, k), STATUS_INFEASIBLE, dtype=np.int8)
         rows = np.flatnonzero(feasible)
         if rows.size:
-            if t == 1 and c == 1:
-                w_ok, st_ok = self._exact(csi, rows, n_)
-            else:
-                w_ok, st_ok = self._solve(csi, rows, n_)
+            w_ok, st_ok = self._solve(csi, rows, n_)
             w[rows], status[rows] = w_ok, st_ok
         if not batch:
             return BeamformerResult(w[0], status[0])
         return BeamformerResult(w.reshape(*batch, k, ll), status.reshape(*batch, k))
-
-    def _exact(self, csi: SlotCSI, rows: np.ndarray, n_: int) -> tuple[np.ndarray, np.ndarray]:
-        """T = 1, C = 1: the closed-form optimum (every CRB aggregate is decreasing in zeta, Proposition 1)."""
-        from marl_isac.beamforming.exact import ExactBeamformer
-
-        exact = ExactBeamformer()
-        flat = _flatten(csi, n_)
-        out = [exact(_row(flat, i)) for i in rows]
-        return np.stack([o.w for o in out]), np.stack([o.status for o in out])
 
     def _solve(self, csi: SlotCSI, rows: np.ndarray, n_: int) -> tuple[np.ndarray, np.ndarray]:
         t = csi.n_targets
