@@ -653,7 +653,8 @@ def illumination_dual(red: Reduced) -> tuple[np.ndarray, np.ndarray]:
         mat = np.where(both, hess, 0.0) + np.where(eye & ~both, 1.0, 0.0) + 1e-14 * size * eye
         d = -np.linalg.solve(mat, np.where(free, grad, 0.0)[..., None])[..., 0]
         # Armijo with a rounding allowance: near the minimum the decrease (~ grad^2 / Hessian) is below the
-        # resolution of D, and the Newton steps are then taken on the gradient alone (quadratic convergence);
+        # resolution of D (1e-13 relative: eigh and eigvalsh round differently), and the Newton steps are then
+        # taken on the gradient alone (quadratic convergence);
         # the full step first, the halvings only where it fails
         new = lr.copy()
         hit = np.zeros(rows.size, dtype=bool)
@@ -664,7 +665,7 @@ def illumination_dual(red: Reduced) -> tuple[np.ndarray, np.ndarray]:
             trial = np.maximum(lr[todo, None, :] + grid[None, :, None] * d[todo, None, :], 0.0)  # (N'', S, C)
             v_trial = _dual_value(ar[todo, None], br[todo, None], trial)  # (N'', S)
             slack = 1e-4 * np.einsum("nc,nsc->ns", grad[todo], trial - lr[todo, None, :])
-            armijo = v_trial <= value[todo, None] + slack + 4e-16 * np.abs(value[todo])[:, None]
+            armijo = v_trial <= value[todo, None] + slack + 1e-13 * np.abs(value[todo])[:, None]
             first = np.argmax(armijo, axis=1)
             ok = armijo[np.arange(todo.size), first]
             new[todo] = np.where(ok[:, None], trial[np.arange(todo.size), first], lr[todo])
