@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import csv
 import itertools
+import math
 import os
 import tempfile
 from collections.abc import Mapping, Sequence
@@ -393,6 +394,20 @@ def plot_rows(spec: SweepSpec, rows: Sequence[Mapping[str, Any]], path: Path) ->
     return path
 
 
+def _check_stored(value: Any, path: Path, name: str) -> None:
+    """A result ``--resume`` read back must be what :func:`run_trial` returns: the metrics of
+    :data:`RESULT_COLUMNS` as finite numbers (the violation count an integer >= 0); else one ConfigError naming
+    the file (a damaged or edited store)."""
+    ok = isinstance(value, Mapping)
+    for col in RESULT_COLUMNS[:5] if ok else ():
+        v = value.get(col)
+        ok = ok and not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
+    ok = ok and isinstance(value["sinr_violations"], int) and value["sinr_violations"] >= 0
+    if not ok:
+        raise ConfigError(f"{path}: the stored result of trial {name!r} is not a sweep result (damaged or edited): "
+                          f"delete it to run that trial again with --resume")
+
+
 def summary_line(results: Sequence[TrialResult]) -> str:
     """``N trials: a ok, b failed (c resumed)``."""
     ok = sum(r.ok for r in results)
@@ -416,6 +431,9 @@ def run_sweep_file(path: str | Path, out: str | Path | None = None, backend: str
     (out_dir / "sweep.toml").write_text(spec.source.read_text())
     results = run_sweep(tasks(spec), backend=backend, workers=workers, retries=spec.retries, store=store,
                         resume=resume, address=address, temp_dir=temp_dir, progress=progress)
+    for task, res in zip(tasks(spec), results, strict=True):
+        if res.resumed:
+            _check_stored(res.value, store / f"{task.key()}.json", res.name)
     rows = result_rows(spec, results)
     write_rows(out_dir / "results.csv", rows)
     plot_rows(spec, rows, out_dir / "sweep.png")

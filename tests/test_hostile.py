@@ -1087,3 +1087,27 @@ def test_a_bad_factory_fails_when_the_spec_file_loads(capsys: pytest.CaptureFixt
     one_error_line(capsys, ["train", "--agent", f"uav={spec}", "--out", str(tmp_path / "run"), "--episodes", "1"],
                    str(spec), "sac.critic = 'builtins:exec'")
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("value", [5, {"crb_time_avg": "a"}, {"crb_time_avg": 1e-4, "crb_time_avg_std": 0.0,
+                                                             "return_uav": 1.0, "return_bs": 1.0,
+                                                             "sinr_violations": -2}])
+def test_sweep_resume_refuses_a_malformed_stored_value(capsys: pytest.CaptureFixture[str], tmp_path: Path,
+                                                       value: Any) -> None:
+    """A stored sweep trial whose value is not a trial's metrics: one line naming the file (was an
+    AttributeError traceback); an intact store resumes to the same results.csv."""
+    sweep = tmp_path / "s.toml"
+    sweep.write_text('name = "t"\nenv = "paper"\nepisodes = 1\neval_episodes = 1\n[grid]\n'
+                     'agent = ["straight_line"]\n')
+    out = tmp_path / "out"
+    argv = ["sweep", str(sweep), "--backend", "serial", "--out", str(out), "--no-progress"]
+    assert main(argv) == 0
+    capsys.readouterr()
+    csv_before = (out / "results.csv").read_text()
+    assert main([*argv, "--resume"]) == 0
+    capsys.readouterr()
+    strip = [re.sub(r",[0-9.]+,ok,", ",W,ok,", line) for line in csv_before.splitlines()]
+    assert [re.sub(r",[0-9.]+,ok,", ",W,ok,", line) for line in (out / "results.csv").read_text().splitlines()] == strip
+    (stored,) = (out / "trials").glob("*.json")
+    stored.write_text(json.dumps({**json.loads(stored.read_text()), "value": value}))
+    one_error_line(capsys, [*argv, "--resume"], str(stored), "not a sweep result")
