@@ -102,6 +102,8 @@ def _unit_interval(text: str) -> float:
     return value
 
 
+#: independent runs of one ``train`` at most (resource bound, docs/limits.md)
+MAX_RUNS = 256
 #: the oracle's lattice (cells x positions per episode) at most this many entries (resource bound, docs/limits.md)
 MAX_ORACLE_LATTICE = 4_000_000
 #: fading samples of the oracle's expected CRB at most (the study file's oracle.n_fading bound too)
@@ -476,7 +478,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "--set bs.beam=param); "
                          "default: uav=agents/sac.toml, bs=agents/bs_fixed.toml")
     tr.add_argument("--episodes", type=_at_least(1), default=300, help="total training episodes")
-    tr.add_argument("--runs", type=_at_least(1), default=None,
+    tr.add_argument("--runs", type=_int_in(1, MAX_RUNS, " (resource bound)"), default=None,
                     help="independent runs (seeds), one batched model (default 1)")
     tr.add_argument("--out", default="runs/default", help="run directory (locked while training)")
     tr.add_argument("--resume", action="store_true",
