@@ -76,6 +76,55 @@ def _at_least(lo: int) -> Any:
     return parse
 
 
+def _int_in(lo: int, hi: int, why: str = "") -> Any:
+    """An argparse ``type`` for integers in ``[lo, hi]`` (``why``: the reason for the bound, in the message)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = None
+        if value is None or not lo <= value <= hi:
+            raise argparse.ArgumentTypeError(f"{text!r}: must be an integer in [{lo}, {hi}]{why}")
+        return value
+
+    return parse
+
+
+def _unit_interval(text: str) -> float:
+    """An argparse ``type`` for a finite number in [0, 1] (the BS beam parameter rho)."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"{text!r}: must be a number in [0, 1]")
+    return value
+
+
+#: independent runs of one ``train`` at most (resource bound, docs/limits.md)
+MAX_RUNS = 256
+#: the oracle's lattice (cells x positions per episode) at most this many entries (resource bound, docs/limits.md)
+MAX_ORACLE_LATTICE = 4_000_000
+#: fading samples of the oracle's expected CRB at most (the study file's oracle.n_fading bound too)
+MAX_ORACLE_FADING = 4096
+
+
+def _check_oracle_budget(scenario: Any, spacing: float) -> None:
+    """Refuse a lattice too large to hold before the oracle allocates it (its cost: one float per entry per
+    array, and the DP's work grows with entries x moves per slot)."""
+    if not (math.isfinite(spacing) and spacing > 0):
+        return  # the oracle's own check names it
+    (x0, x1), (y0, y1) = scenario.area_x_m, scenario.area_y_m
+    nx, ny = math.floor((x1 - x0) / spacing) + 1, math.floor((y1 - y0) / spacing) + 1
+    entries = nx * ny * scenario.n_positions
+    if entries > MAX_ORACLE_LATTICE:
+        finest = math.sqrt((x1 - x0) * (y1 - y0) * scenario.n_positions / MAX_ORACLE_LATTICE)
+        raise ConfigError(f"--spacing {spacing:g}: the lattice has {nx} x {ny} cells x {scenario.n_positions} "
+                          f"positions = {entries:.3g} entries, more than the bound {MAX_ORACLE_LATTICE:.0e} (about "
+                          f"{8 * entries / 2**30:.3g} GiB per float array); use a spacing of at least ~{finest:.2g} m")
+
+
 def _port(text: str) -> int:
     """An argparse ``type`` for TCP ports: 0 (pick a free port) to 65535."""
     try:
@@ -170,6 +219,53 @@ def _cmd_view(args: argparse.Namespace) -> int:
     return view(args.path, web=args.web, port=args.port, web_port=args.web_port, dry_run=args.dry_run)
 
 
+def _factories(specs: Any) -> set[str]:
+    """The network factories (``[sac] actor``/``critic`` other than ``"mlp"``) that agent specs name."""
+    out = set()
+    for spec in specs:
+        sac = getattr(spec, "sac", None)
+        for name in ("actor", "critic"):
+            value = getattr(sac, name, "mlp")
+            if value != "mlp":
+                out.add(value)
+    return out
+
+
+def _check_run_factories(run_dir: str, trusted: bool, agent_args: Sequence[str] | None = None) -> None:
+    """Refuse a run directory whose agent specs name network factories the user did not name.
+
+    Rebuilding a run imports and calls the factories its ``run.json`` / checkpoint name: a copied or edited run
+    directory would otherwise choose the code that ``evaluate --checkpoint`` and ``train --resume`` run. Factories
+    are accepted when ``--trust-factories`` is given or when the ``--agent`` spec files name them. A directory
+    that cannot be read is left to the loader (it refuses it before building anything).
+    """
+    if trusted:
+        return
+    from marl_isac import checkpoint as ckpt
+    from marl_isac.train import CHECKPOINT, RUN_JSON, RunIdentity, _read_run_json
+
+    out = Path(run_dir)
+    try:  # the loader builds from the checkpoint's identity, which must equal run.json's when both exist
+        if (out / RUN_JSON).is_file():
+            data, where = _read_run_json(out / RUN_JSON).get("identity"), str(out / RUN_JSON)
+        elif (out / CHECKPOINT).is_file():
+            data, where = ckpt.read_checkpoint(out / CHECKPOINT, "trainer").get("identity"), str(out / CHECKPOINT)
+        else:
+            return
+        named = _factories(RunIdentity.from_dict(data, where).specs.values())
+    except (ValueError, OSError):
+        return
+    if agent_args:
+        from marl_isac.agents.spec import load_agent_spec
+        from marl_isac.train import parse_agent_args
+
+        named -= _factories(load_agent_spec(path) for path in parse_agent_args(agent_args).values())
+    if named:
+        raise ConfigError(f"{run_dir}: its agent specs name the network factories {sorted(named)}, which loading "
+                          f"the run would import and call; pass --trust-factories if you trust this run directory "
+                          f"(or, for train --resume, --agent with spec files naming them)")
+
+
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from marl_isac.agents.scripted import FixedBeam, parse_policy
     from marl_isac.evaluate import evaluate
@@ -179,6 +275,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         from marl_isac.config import load_scenario
         from marl_isac.train import checkpoint_environment
 
+        _check_run_factories(args.checkpoint, args.trust_factories)
         env, policies, notes = checkpoint_environment(
             args.checkpoint, args.run, scenario=load_scenario(args.env) if args.env is not None else None,
             overrides=_overrides(args.set), beamformer=args.beamformer)
@@ -216,6 +313,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if args.resume and args.force:
         raise ConfigError("--resume with --force: pick one (--resume continues the run, --force starts afresh)")
     if args.resume:
+        _check_run_factories(args.out, args.trust_factories, args.agent)
         # everything the run is comes from its checkpoint; explicit flags must agree with it
         expect = ExpectedRun(
             scenario=with_overrides(load_scenario(args.env), overrides) if args.env is not None else None,
@@ -263,6 +361,7 @@ def _cmd_oracle(args: argparse.Namespace) -> int:
     from marl_isac.evaluate import evaluate
 
     scenario = load_scenario(args.env, _overrides(args.set))
+    _check_oracle_budget(scenario, args.spacing)
     single = scenario.n_uavs == 1 and scenario.n_targets == 1 and scenario.n_cus == 1 and args.beamformer in (
         None, "exact")
     t0 = time.perf_counter()
@@ -361,9 +460,11 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--checkpoint", default=None,
                     help="a training run directory (runs/NAME) to evaluate, on its own scenario and beamformer "
                          "unless --env/--set/--beamformer override them")
+    ev.add_argument("--trust-factories", action="store_true",
+                    help="allow a --checkpoint run whose specs name network factories (their code is imported and run)")
     ev.add_argument("--run", type=_at_least(0), default=0, help="which run of a --checkpoint with --runs > 1")
     ev.set_defaults(env=None)  # None: the checkpoint's scenario, else paper
-    ev.add_argument("--bs-rho", type=float, default=1.0, help="BS beam parameter for bs.beam = 'param'")
+    ev.add_argument("--bs-rho", type=_unit_interval, default=1.0, help="BS beam parameter for bs.beam = 'param'")
     ev.add_argument("--episodes", type=_at_least(1), default=10)
     ev.add_argument("--json", action="store_true", help="print one JSON object")
     ev.add_argument("--rerun", type=_rrd_path, default=None, metavar="PATH.rrd",
@@ -377,12 +478,14 @@ def build_parser() -> argparse.ArgumentParser:
                          "--set bs.beam=param); "
                          "default: uav=agents/sac.toml, bs=agents/bs_fixed.toml")
     tr.add_argument("--episodes", type=_at_least(1), default=300, help="total training episodes")
-    tr.add_argument("--runs", type=_at_least(1), default=None,
+    tr.add_argument("--runs", type=_int_in(1, MAX_RUNS, " (resource bound)"), default=None,
                     help="independent runs (seeds), one batched model (default 1)")
     tr.add_argument("--out", default="runs/default", help="run directory (locked while training)")
     tr.add_argument("--resume", action="store_true",
                     help="continue the run in --out from its checkpoint; --env/--set/--seed/--runs/--agent/"
                          "--beamformer, if given, must agree with the run")
+    tr.add_argument("--trust-factories", action="store_true",
+                    help="--resume a run whose specs name network factories (their code is imported and run)")
     tr.add_argument("--force", action="store_true", help="delete the run already in --out and start afresh")
     tr.add_argument("--eval-every", type=_at_least(0), default=None, help="0: never (default 50)")
     tr.add_argument("--eval-episodes", type=_at_least(1), default=None, help="(default 3)")
@@ -441,7 +544,8 @@ def build_parser() -> argparse.ArgumentParser:
     orc.add_argument("--max-sweeps", type=_at_least(1), default=10,
                      help="best-response sweeps at most (several UAVs)")
     orc.add_argument("--spacing", type=float, default=1.0, help="lattice spacing in m (must divide V_max * dt)")
-    orc.add_argument("--n-fading", type=int, default=64, help="fading samples of the expected CRB (common to all)")
+    orc.add_argument("--n-fading", type=_int_in(1, MAX_ORACLE_FADING, " (resource bound)"), default=64,
+                     help="fading samples of the expected CRB (common to all)")
     orc.add_argument("--seed", type=_at_least(0), default=0, help="seed of the fading samples and of the env episodes")
     orc.add_argument("--episodes", type=_at_least(1), default=10, help="env episodes flying the oracle path")
     orc.add_argument("--json", action="store_true", help="print one JSON object")

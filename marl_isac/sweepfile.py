@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import csv
 import itertools
+import math
 import os
 import tempfile
 from collections.abc import Mapping, Sequence
@@ -229,7 +230,7 @@ def load_sweep(path: str | Path) -> SweepSpec:
 
 
 def _check_trial(spec: SweepSpec, trial: Trial, where: str) -> None:
-    from marl_isac.agents.sac import AgentConfig
+    from marl_isac.beamforming.registry import make_beamformer
 
     try:
         s = scenario_from_dict(trial.scenario)
@@ -237,9 +238,16 @@ def _check_trial(spec: SweepSpec, trial: Trial, where: str) -> None:
         raise ConfigError(f"{where}: grid combination {trial.name}: {exc}") from None
     agent = _parse_spec(spec.agent_specs[trial.config["agent"]])
     bf = trial.config["beamformer"] or s.beamformer.kind
-    if isinstance(agent, AgentConfig) and (agent.action == "velocity_power") != (bf == "mrt_power"):
-        raise ConfigError(f"{where}: grid.agent = {trial.config['agent']!r} (action = {agent.action!r}) cannot run "
-                          f"with beamformer {bf!r}: action 'velocity_power' needs 'mrt_power' and 'velocity' any other")
+    needs = getattr(agent, "action_dim", None)  # a learner spec declares its UAV action length; scripted ones adapt
+    if needs is None:
+        return
+    # the environment's UAV action: (v_x, v_y), plus the AN power when the beamformer declares agent_power
+    has = 3 if make_beamformer(bf).agent_power else 2
+    if needs != has:
+        raise ConfigError(f"{where}: grid.agent = {trial.config['agent']!r} (action = {agent.action!r}, "
+                          f"{needs}-D) cannot run with beamformer {bf!r}, whose UAV action is {has}-D: action "
+                          f"'velocity_power' needs a beamformer with agent-chosen power (mrt_power), 'velocity' any "
+                          f"other")
 
 
 def _parse_spec(text: str) -> Any:
@@ -386,6 +394,20 @@ def plot_rows(spec: SweepSpec, rows: Sequence[Mapping[str, Any]], path: Path) ->
     return path
 
 
+def _check_stored(value: Any, path: Path, name: str) -> None:
+    """A result ``--resume`` read back must be what :func:`run_trial` returns: the metrics of
+    :data:`RESULT_COLUMNS` as finite numbers (the violation count an integer >= 0); else one ConfigError naming
+    the file (a damaged or edited store)."""
+    ok = isinstance(value, Mapping)
+    for col in RESULT_COLUMNS[:5] if ok else ():
+        v = value.get(col)
+        ok = ok and not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
+    ok = ok and isinstance(value["sinr_violations"], int) and value["sinr_violations"] >= 0
+    if not ok:
+        raise ConfigError(f"{path}: the stored result of trial {name!r} is not a sweep result (damaged or edited): "
+                          f"delete it to run that trial again with --resume")
+
+
 def summary_line(results: Sequence[TrialResult]) -> str:
     """``N trials: a ok, b failed (c resumed)``."""
     ok = sum(r.ok for r in results)
@@ -409,6 +431,9 @@ def run_sweep_file(path: str | Path, out: str | Path | None = None, backend: str
     (out_dir / "sweep.toml").write_text(spec.source.read_text())
     results = run_sweep(tasks(spec), backend=backend, workers=workers, retries=spec.retries, store=store,
                         resume=resume, address=address, temp_dir=temp_dir, progress=progress)
+    for task, res in zip(tasks(spec), results, strict=True):
+        if res.resumed:
+            _check_stored(res.value, store / f"{task.key()}.json", res.name)
     rows = result_rows(spec, results)
     write_rows(out_dir / "results.csv", rows)
     plot_rows(spec, rows, out_dir / "sweep.png")

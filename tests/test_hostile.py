@@ -263,16 +263,17 @@ CLI_CASES: list[tuple[str, list[str], tuple[str, ...]]] = [
     ("beamformer_magic", ["evaluate", "--beamformer", "magic"], ("--beamformer", "invalid choice: 'magic'")),
     ("set_without_value", ["evaluate", "--set"], ("--set", "expected one argument")),
     ("bs_rho_word", ["evaluate", "--bs-rho", "x"], ("--bs-rho", "'x'")),
-    ("bs_rho_nan", ["evaluate", "--bs-rho", "nan", "--episodes", "1"], ("rho = nan", "[0, 1]")),
-    ("bs_rho_above", ["evaluate", "--bs-rho", "5", "--episodes", "1"], ("rho = 5.0", "[0, 1]")),
     ("policy_unknown", ["evaluate", "--policy", "teleport"], ("--policy 'teleport'",)),
     ("policy_bad_point", ["evaluate", "--policy", "hover_at x,y"], ("--policy 'hover_at x,y'",)),
-    ("runs_zero", ["train", "--runs", "0"], ("--runs", "must be an integer >= 1")),
+    ("runs_zero", ["train", "--runs", "0"], ("--runs", "[1, 256]")),
+    ("runs_huge", ["train", "--runs", "100000000"], ("--runs", "[1, 256]", "resource bound")),
     ("threads_zero", ["train", "--threads", "0"], ("--threads", "must be an integer >= 1")),
     ("eval_every_negative", ["train", "--eval-every", "-1"], ("--eval-every", "must be an integer >= 0")),
     ("checkpoint_every_word", ["train", "--checkpoint-every", "often"], ("--checkpoint-every", "'often'")),
     ("oracle_spacing_zero", ["oracle", "--spacing", "0"], ("spacing = 0.0",)),
-    ("oracle_n_fading_zero", ["oracle", "--n-fading", "0"], ("n_fading = 0",)),
+    ("oracle_n_fading_zero", ["oracle", "--n-fading", "0"], ("--n-fading", "'0'", "[1, 4096]")),
+    ("bs_rho_out_of_range", ["evaluate", "--bs-rho", "5"], ("--bs-rho", "'5'", "[0, 1]")),
+    ("bs_rho_nan", ["evaluate", "--bs-rho", "nan"], ("--bs-rho", "[0, 1]")),
     ("reproduce_backend", ["reproduce", "--backend", "mpi"], ("--backend", "invalid choice: 'mpi'")),
     ("reproduce_workers", ["reproduce", "--workers", "0"], ("--workers", "must be an integer >= 1")),
     ("view_no_path", ["view"], ("required: PATH.rrd",)),
@@ -642,3 +643,472 @@ def test_sigkilled_view_leaves_no_server(tmp_path: Path) -> None:
             parent.wait()
         if server is not None and not _gone(server):
             os.kill(server, signal.SIGKILL)  # only the PID this test saw start
+
+
+# ------------------------------------------------------------- network factories ([sac] actor / critic = "mod:fn")
+_FACTORY_MODULE = '''
+import torch
+from torch import nn
+def good_actor(obs_dim, act_dim, config):
+    return nn.Sequential(nn.Linear(obs_dim, 8), nn.Tanh(), nn.Linear(8, 2 * act_dim))
+def raises(obs_dim, act_dim, config):
+    raise RuntimeError("factory failed\\non two lines")
+def returns_int(obs_dim, act_dim, config):
+    return 5
+def one_argument(obs_dim):
+    return nn.Linear(obs_dim, 4)
+class NaNActor(nn.Module):
+    def __init__(self, obs_dim, act_dim, config):
+        super().__init__()
+        self.lin = nn.Linear(obs_dim, 2 * act_dim)
+    def forward(self, obs):
+        return self.lin(obs) * float("nan")
+class FailingForward(nn.Module):
+    def __init__(self, obs_dim, act_dim, config):
+        super().__init__()
+    def forward(self, obs):
+        raise ValueError("no forward")
+class NotAModule:
+    def __init__(self, obs_dim, act_dim, config):
+        pass
+_hidden = good_actor
+pi = 3.14
+'''
+FACTORY_CASES = [  # (actor value, words the one-line error holds)
+    ("os:system", ("built-in",)),
+    ("builtins:eval", ("built-in",)),
+    ("builtins:exec", ("built-in",)),
+    ("subprocess:Popen", ("not a torch.nn.Module subclass",)),
+    ("os:environ", ("not a Python function or class",)),
+    ("h15_nets:pi", ("not a Python function or class",)),
+    ("h15_nets:_hidden", ("public attribute",)),
+    ("h15_nets:good_actor.__globals__", ("public attribute",)),
+    ("h15_nets:NotAModule", ("not a torch.nn.Module subclass",)),
+    ("h15_nets:one_argument", ("(obs_dim, act_dim, config)",)),
+    ("h15_nets:returns_int", ("returned int", "nn.Module")),
+    ("h15_nets:raises", ("raised RuntimeError", "factory failed on two lines")),
+    ("h15_nets:NaNActor", ("not finite",)),
+    ("h15_nets:FailingForward", ("forward pass raised ValueError",)),
+    ("h15_nets:nope", ("no attribute",)),
+    ("no_such_module_h15:f", ("cannot import",)),
+    ("h15_broken:f", ("importing 'h15_broken' raised ZeroDivisionError",)),
+]
+
+
+@pytest.fixture()
+def factory_modules(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """``h15_nets`` (factories good and bad) and ``h15_broken`` (raises on import) importable from tmp_path."""
+    (tmp_path / "h15_nets.py").write_text(_FACTORY_MODULE)
+    (tmp_path / "h15_broken.py").write_text("1 / 0\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    yield tmp_path
+    for name in ("h15_nets", "h15_broken"):
+        sys.modules.pop(name, None)
+
+
+@pytest.mark.parametrize(("value", "needles"), FACTORY_CASES, ids=[v for v, _ in FACTORY_CASES])
+def test_bad_network_factory_is_one_config_error(factory_modules: Path, value: str, needles: tuple[str, ...]
+                                                 ) -> None:
+    """A factory that is a built-in, not callable, takes other arguments, raises, returns no Module, or gives a
+    network that fails or is NaN at the start: one ConfigError line naming the field and value, nothing trained."""
+    from marl_isac.agents.sac import SACConfig, make_sac
+
+    cfg = SACConfig(backend="autograd", actor=value, hidden=8, layers=1, batch_size=4, buffer_size=8)
+    with pytest.raises(ConfigError) as exc:
+        make_sac(3, 2, 2, cfg, seed=0)
+    text = str(exc.value)
+    assert "\n" not in text and text.startswith(f"sac.actor = {value!r}"), text
+    for needle in needles:
+        assert needle in text, (needle, text)
+
+
+def test_good_network_factory_still_trains(factory_modules: Path) -> None:
+    from marl_isac.agents.sac import SACConfig, make_sac
+
+    cfg = SACConfig(backend="autograd", actor="h15_nets:good_actor", hidden=8, layers=1, batch_size=4, buffer_size=8)
+    agent = make_sac(3, 2, 2, cfg, seed=0)
+    act = agent.act(np.zeros((2, 3)))
+    assert act.shape == (2, 2) and np.all(np.isfinite(act)) and np.all(np.abs(act) <= 1.0)
+
+
+def test_a_bad_factory_in_a_spec_file_is_one_cli_line(capsys: pytest.CaptureFixture[str], factory_modules: Path
+                                                      ) -> None:
+    spec = factory_modules / "bad.toml"
+    spec.write_text('kind = "sac"\n[sac]\nbackend = "autograd"\nactor = "os:system"\n')
+    one_error_line(capsys, ["train", "--agent", f"uav={spec}", "--episodes", "1", "--out",
+                            str(factory_modules / "run"), "--no-progress"], "sac.actor = 'os:system'", "built-in")
+    assert not (factory_modules / "run" / "checkpoint.pt").exists()
+
+
+_MARKER_MODULE = '''
+import pathlib, os
+pathlib.Path(os.environ["H15_MARKER"]).write_text("imported")
+from torch import nn
+def actor(obs_dim, act_dim, config):
+    return nn.Sequential(nn.Linear(obs_dim, 8), nn.Tanh(), nn.Linear(8, 2 * act_dim))
+'''
+
+
+def test_a_run_directory_cannot_choose_the_code_it_runs(capsys: pytest.CaptureFixture[str], tmp_path: Path,
+                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    """A run whose specs name a factory (here planted by editing run.json and the checkpoint's identity of a
+    plain run) is refused by ``evaluate --checkpoint`` and ``train --resume`` before anything is imported, unless
+    ``--trust-factories`` (or, for resume, an ``--agent`` file naming it) says the user means that code."""
+    from marl_isac import checkpoint as ckpt
+
+    spec = tmp_path / "tiny.toml"
+    spec.write_text('kind = "sac"\n[sac]\nhidden = 8\nlayers = 1\nbatch_size = 8\nwarmup_steps = 20\n'
+                    'buffer_size = 200\n')
+    run = tmp_path / "run"
+    assert main(["train", "--agent", f"uav={spec}", "--episodes", "1", "--eval-every", "0", "--out", str(run),
+                 "--no-progress"]) == 0
+    capsys.readouterr()
+    (tmp_path / "h15_marker.py").write_text(_MARKER_MODULE)
+    marker = tmp_path / "imported.txt"
+    monkeypatch.setenv("H15_MARKER", str(marker))
+    monkeypatch.syspath_prepend(str(tmp_path))
+
+    def plant(identity: dict[str, Any]) -> None:
+        identity["specs"]["uav"]["sac"].update(backend="autograd", actor="h15_marker:actor")
+
+    meta = json.loads((run / "run.json").read_text())
+    plant(meta["identity"])
+    (run / "run.json").write_text(json.dumps(meta))
+    state = ckpt.read_checkpoint(run / "checkpoint.pt", "trainer")
+    plant(state["identity"])
+    ckpt.write_checkpoint(run / "checkpoint.pt", "trainer", state)
+    try:
+        for argv in (["evaluate", "--checkpoint", str(run), "--episodes", "1"],
+                     ["train", "--resume", "--out", str(run), "--episodes", "2", "--no-progress"]):
+            one_error_line(capsys, argv, str(run), "h15_marker:actor", "--trust-factories")
+            assert not marker.exists(), "the planted module was imported"
+        # trusted: the factory is imported (and then the learner's state does not fit it: one clear line)
+        rc = main(["evaluate", "--checkpoint", str(run), "--episodes", "1", "--trust-factories"])
+        assert marker.exists()
+        err = capsys.readouterr().err
+        assert rc == 2 and len(err.splitlines()) == 1 and "Traceback" not in err, err
+    finally:
+        sys.modules.pop("h15_marker", None)
+
+
+# ------------------------------------------------------------------ sweep files: agent action vs beamformer
+@pytest.mark.parametrize("kind", ["sac", "masac"])
+@pytest.mark.parametrize(("action", "beamformer", "fits"), [
+    ("velocity_power", "exact", False), ("velocity", "mrt_power", False),
+    ("velocity_power", "mrt_power", True), ("velocity", "exact", True)])
+def test_sweep_checks_every_learner_kinds_action_at_load(tmp_path: Path, kind: str, action: str, beamformer: str,
+                                                         fits: bool) -> None:
+    """Every learner spec kind declaring an action length is checked against the beamformer's UAV action when the
+    sweep file loads (a MASAC spec used to pass and fail trial by trial)."""
+    from marl_isac.sweepfile import load_sweep
+
+    (tmp_path / "agent.toml").write_text(f'kind = "{kind}"\naction = "{action}"\n')
+    path = tmp_path / "s.toml"
+    path.write_text(f'name = "t"\nenv = "two_uav"\nepisodes = 1\neval_episodes = 1\n[grid]\n'
+                    f'agent = ["agent.toml"]\nbeamformer = ["{beamformer}"]\n')
+    if fits:
+        assert load_sweep(path).grid["beamformer"] == [beamformer]
+        return
+    with pytest.raises(ConfigError) as exc:
+        load_sweep(path)
+    text = str(exc.value)
+    assert "\n" not in text and str(path) in text and "agent.toml" in text and repr(beamformer) in text
+    assert repr(action) in text
+
+
+# -------------------------------------------------------- checkpoints of MASAC, AutogradSAC, independent SAC
+_TINY_SAC = 'hidden = 8\nlayers = 1\nbatch_size = 8\nwarmup_steps = 20\nbuffer_size = 200\n'
+_LEARNER_SPECS = {"masac": 'kind = "masac"\n', "autograd": 'kind = "sac"\n[sac]\nbackend = "autograd"\n',
+                  "independent": 'kind = "sac"\n[sac]\nsharing = "independent"\n'}
+
+
+@pytest.fixture(scope="module")
+def learner_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """One-episode two_uav runs of each newer learner kind."""
+    base = tmp_path_factory.mktemp("learners")
+    runs = {}
+    for name, head in _LEARNER_SPECS.items():
+        spec = base / f"{name}.toml"
+        spec.write_text(head + ("" if "[sac]" in head else "[sac]\n") + _TINY_SAC)
+        runs[name] = base / f"run_{name}"
+        assert main(["train", "--env", "two_uav", "--agent", f"uav={spec}", "--episodes", "1", "--eval-every", "0",
+                     "--out", str(runs[name]), "--no-progress"]) == 0
+    return runs
+
+
+def _learner_tensors(tree: Any, path: str = "") -> list[tuple[str, Any]]:
+    import torch
+
+    if isinstance(tree, dict):
+        return [x for k, v in tree.items() for x in _learner_tensors(v, f"{path}.{k}")]
+    if isinstance(tree, list):
+        return [x for i, v in enumerate(tree) for x in _learner_tensors(v, f"{path}.{i}")]
+    if isinstance(tree, torch.Tensor) and ".learner." in path and tree.is_floating_point():
+        return [(path.lstrip("."), tree)]
+    return []
+
+
+@pytest.mark.parametrize("kind", list(_LEARNER_SPECS))
+@pytest.mark.parametrize("damage", ["nan", "inf", "shape"])
+def test_damaged_learner_checkpoint_is_one_line(capsys: pytest.CaptureFixture[str], tmp_path: Path,
+                                                learner_runs: dict[str, Path], kind: str, damage: str) -> None:
+    """Non-finite weights (which used to surface as "actions['uav_0'] must be finite", blaming the user) or a
+    tensor of the wrong shape: evaluate and resume refuse with one line naming the checkpoint and the entry."""
+    import shutil
+
+    import torch
+
+    from marl_isac import checkpoint as ckpt
+
+    run = tmp_path / "run"
+    shutil.copytree(learner_runs[kind], run)
+    state = ckpt.read_checkpoint(run / "checkpoint.pt", "trainer")
+    tensors = _learner_tensors(state)
+    assert tensors
+    name, first = tensors[0]
+    if damage == "shape":
+        parts = name.split(".")
+        node: Any = state
+        for p in parts[:-1]:
+            node = node[int(p)] if isinstance(node, list) else node[p]
+        node[int(parts[-1]) if isinstance(node, list) else parts[-1]] = torch.zeros(3)
+    else:
+        first.fill_(float(damage))
+    ckpt.write_checkpoint(run / "checkpoint.pt", "trainer", state)
+    for argv in (["evaluate", "--checkpoint", str(run), "--episodes", "1"],
+                 ["train", "--resume", "--out", str(run), "--episodes", "2", "--no-progress"]):
+        line = one_error_line(capsys, argv, str(run / "checkpoint.pt"), ".learner.", name.rsplit(".", 1)[-1])
+        assert ("NaN or inf" in line) == (damage != "shape"), line
+        assert "actions[" not in line
+
+
+def test_intact_learner_checkpoints_evaluate(capsys: pytest.CaptureFixture[str], learner_runs: dict[str, Path]
+                                             ) -> None:
+    for run in learner_runs.values():
+        assert main(["evaluate", "--checkpoint", str(run), "--episodes", "1", "--json"]) == 0
+        out = _strict_loads(capsys.readouterr().out)
+        assert math.isfinite(out["crb_time_avg"]) and out["crb_time_avg"] > 0
+
+
+# ------------------------------------------------------------------ study --resume reads JSON results back
+_MINI_STUDY = """
+name = "mini"
+uav_counts = [1, 2]
+seeds = 1
+episodes = 1
+warmup_steps = 10
+eval_episodes = 1
+[oracle]
+spacing = 1.0
+n_fading = 2
+max_sweeps = 1
+
+[[setting]]
+name = "one_target"
+env = "three_uav"
+set = { "beamformer.kind" = "exact" }
+fleet.1 = { start_m = [[25.0, 0.0]], end_m = [[25.0, 50.0]] }
+fleet.2 = { start_m = [[15.0, 0.0], [35.0, 0.0]], end_m = [[15.0, 50.0], [35.0, 50.0]] }
+
+[[method]]
+name = "straight"
+kind = "straight_line"
+"""
+
+
+@pytest.fixture(scope="module")
+def mini_study(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, dict[str, Any]]:
+    base = tmp_path_factory.mktemp("study")
+    (base / "mini.toml").write_text(_MINI_STUDY)
+    out = base / "out"
+    assert main(["study", "multi", "--file", str(base / "mini.toml"), "--out", str(out), "--backend", "serial",
+                 "--no-progress"]) == 0
+    return base / "mini.toml", out, json.loads((out / "summary.json").read_text())
+
+
+def _stored(out: Path) -> list[Path]:
+    return sorted((out / "trials").glob("*.json"))
+
+
+@pytest.mark.parametrize("damage", ["nan", "list", "no_value", "attempts", "other_trial"])
+def test_study_resume_reruns_a_damaged_stored_result(capsys: pytest.CaptureFixture[str], tmp_path: Path,
+                                                     mini_study: tuple[Path, Path, dict[str, Any]], damage: str
+                                                     ) -> None:
+    """A stored result that is not standard JSON (NaN), not a record, lacks fields, or belongs to another trial
+    is run again, never read back: the summary keeps the numbers of an undamaged run (NaN used to reach it)."""
+    import shutil
+
+    study, out0, summary0 = mini_study
+    out = tmp_path / "out"
+    shutil.copytree(out0, out)
+    first, second = _stored(out)
+    rec = json.loads(first.read_text())
+    text = {"nan": lambda: json.dumps({**rec, "value": {**rec["value"], "crb": [float("nan")]}}),
+            "list": lambda: "[]",
+            "no_value": lambda: json.dumps({k: v for k, v in rec.items() if k != "value"}),
+            "attempts": lambda: json.dumps({**rec, "attempts": "x"}),
+            "other_trial": lambda: second.read_text()}[damage]()
+    first.write_text(text)
+    assert main(["study", "multi", "--file", str(study), "--out", str(out), "--backend", "serial", "--resume",
+                 "--no-progress"]) == 0
+    capsys.readouterr()
+    summary = _strict_loads((out / "summary.json").read_text())
+    assert summary["rows"] == summary0["rows"]
+    assert json.loads(first.read_text())["key"] == rec["key"]  # rerun and stored again
+
+
+@pytest.mark.parametrize("value", [5, {"crb": ["a"]}, {"crb": [-1.0], "episodes": [[1.0]], "path": [[[0, 0]]],
+                                                       "violations": 0}])
+def test_study_resume_refuses_a_malformed_stored_value(capsys: pytest.CaptureFixture[str], tmp_path: Path,
+                                                       mini_study: tuple[Path, Path, dict[str, Any]], value: Any
+                                                       ) -> None:
+    """Well-formed JSON records whose value is not a study result: one line naming the file (was a traceback or
+    'could not convert string to float')."""
+    import shutil
+
+    study, out0, _ = mini_study
+    out = tmp_path / "out"
+    shutil.copytree(out0, out)
+    first = _stored(out)[0]
+    first.write_text(json.dumps({**json.loads(first.read_text()), "value": value}))
+    one_error_line(capsys, ["study", "multi", "--file", str(study), "--out", str(out), "--backend", "serial",
+                            "--resume", "--no-progress"], str(first), "not a study result")
+
+
+# ------------------------------------------------------------------ one place starts Ray, and the study uses it
+def test_ray_is_started_in_one_place() -> None:
+    """Only the sweep engine's ray_session (local instance bound to 127.0.0.1, checked by tests/test_sweep.py's
+    listening-socket test) calls ray.init; every other module goes through it."""
+    callers = sorted(str(p.relative_to(REPO)) for p in (REPO / "marl_isac").rglob("*.py")
+                     if re.search(r"\bray\.init\(|\bray_init\(|\binit\(\s*address", p.read_text()))
+    assert callers == ["marl_isac/sweep.py"], callers
+
+
+def test_study_ray_backend_goes_through_ray_session(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                    mini_study: tuple[Path, Path, dict[str, Any]]) -> None:
+    from contextlib import contextmanager
+
+    from marl_isac import sweep
+    from marl_isac.study import load_study, run_study
+
+    seen: list[Any] = []
+
+    @contextmanager
+    def fake_session(address: Any = None, temp_dir: Any = None, **kw: Any) -> Any:
+        seen.append(address)
+        raise sweep.SweepError("ray_session reached")
+        yield  # pragma: no cover
+
+    monkeypatch.setattr(sweep, "ray_session", fake_session)
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    with pytest.raises(sweep.SweepError, match="ray_session reached"):
+        run_study(tmp_path / "out", load_study(mini_study[0]), backend="ray", progress=False)
+    assert seen == [None]  # a local instance (127.0.0.1), not a cluster address
+
+
+# ------------------------------------------------------------------ oracle CLI: resource bounds before any work
+@pytest.mark.parametrize(("argv", "needles"), [
+    (["--spacing", "1e-3"], ("--spacing 0.001", "50001 x 50001", "bound", "at least")),
+    (["--spacing", "0.1"], ("--spacing 0.1", "501 x 501", "bound")),
+    (["--n-fading", "100000000"], ("--n-fading", "[1, 4096]")),
+    (["--n-fading", "0"], ("--n-fading", "[1, 4096]")),
+    (["--n-fading", "2.5"], ("--n-fading", "[1, 4096]")),
+])
+@pytest.mark.parametrize("env", ["paper", "two_uav"])
+def test_oracle_resource_bounds(capsys: pytest.CaptureFixture[str], env: str, argv: list[str],
+                                needles: tuple[str, ...]) -> None:
+    """A lattice of 1.5e11 entries used to be attempted (out of memory after allocating), and 1e8 fading samples
+    ran for minutes: both are refused at once with the bound and what to use instead."""
+    one_error_line(capsys, ["oracle", "--env", env, *argv], *needles)
+
+
+# ------------------------------------------------------------------ the BenchMARL task config (optional extra)
+def _import_benchmarl() -> None:
+    import multiprocessing
+
+    multiprocessing.get_start_method()  # pinned first: importing torchrl would otherwise switch it to "spawn"
+    pytest.importorskip("benchmarl")
+
+
+@pytest.mark.parametrize(("config", "needles"), [
+    ({"beamformer": 5}, ("beamformer = 5", "exact")),
+    ({"beamformer": "xx"}, ("beamformer = 'xx'", "exact")),
+    ([1, 2], ("task config = [1, 2]", "mapping")),
+    ({"bs_rho": float("nan")}, ("bs_rho = nan", "[0, 1]")),
+])
+def test_benchmarl_task_config(config: Any, needles: tuple[str, ...]) -> None:
+    """Bad task configs: one ConfigError line (a non-string beamformer used to be an AttributeError deep in the
+    vector env, a list config a TypeError)."""
+    _import_benchmarl()
+    from marl_isac.integrations.benchmarl import UavIsacTask
+
+    with pytest.raises(ConfigError) as exc:
+        UavIsacTask.PAPER.get_task(config)
+    text = str(exc.value)
+    assert "\n" not in text and all(n in text for n in needles), text
+
+
+def test_benchmarl_task_yaml_runs_nothing(tmp_path: Path) -> None:
+    """A task YAML with a Python tag is refused (nothing runs) and broken YAML is one line naming the file."""
+    _import_benchmarl()
+    from marl_isac.integrations.benchmarl import UavIsacTask
+
+    marker = tmp_path / "ran"
+    evil = tmp_path / "evil.yaml"
+    evil.write_text(f"!!python/object/apply:os.system ['touch {marker}']\n")
+    broken = tmp_path / "broken.yaml"
+    broken.write_text("bs_rho: [\n")
+    for path in (evil, broken):
+        with pytest.raises(ConfigError) as exc:
+            UavIsacTask.PAPER.get_from_yaml(str(path))
+        assert str(path) in str(exc.value) and "\n" not in str(exc.value)
+    assert not marker.exists()
+    good = tmp_path / "good.yaml"
+    good.write_text("bs_rho: 0.5\n")
+    assert UavIsacTask.PAPER.get_from_yaml(str(good)).config["bs_rho"] == 0.5
+
+
+def test_a_bad_factory_fails_when_the_spec_file_loads(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    """A spec file naming a bad factory fails when a sweep or study file naming it loads (it used to fail in each
+    trial, after the others had run), and train fails before its run directory is made."""
+    from marl_isac.study import load_study
+    from marl_isac.sweepfile import load_sweep
+
+    spec = tmp_path / "evil_sac.toml"
+    spec.write_text('kind = "sac"\n[sac]\nbackend = "autograd"\ncritic = "builtins:exec"\n')
+    sweep = tmp_path / "s.toml"
+    sweep.write_text(f'name = "t"\nenv = "paper"\nepisodes = 1\n[grid]\nagent = ["{spec.name}"]\n')
+    study = tmp_path / "study.toml"
+    study.write_text(_MINI_STUDY + f'\n[[method]]\nname = "sac"\nkind = "learn"\nuav = "{spec}"\n')
+    for load, path in ((load_sweep, sweep), (load_study, study)):
+        with pytest.raises(ConfigError) as exc:
+            load(path)
+        text = str(exc.value)
+        assert "\n" not in text and str(path) in text and "sac.critic = 'builtins:exec'" in text, text
+    one_error_line(capsys, ["train", "--agent", f"uav={spec}", "--out", str(tmp_path / "run"), "--episodes", "1"],
+                   str(spec), "sac.critic = 'builtins:exec'")
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("value", [5, {"crb_time_avg": "a"}, {"crb_time_avg": 1e-4, "crb_time_avg_std": 0.0,
+                                                             "return_uav": 1.0, "return_bs": 1.0,
+                                                             "sinr_violations": -2}])
+def test_sweep_resume_refuses_a_malformed_stored_value(capsys: pytest.CaptureFixture[str], tmp_path: Path,
+                                                       value: Any) -> None:
+    """A stored sweep trial whose value is not a trial's metrics: one line naming the file (was an
+    AttributeError traceback); an intact store resumes to the same results.csv."""
+    sweep = tmp_path / "s.toml"
+    sweep.write_text('name = "t"\nenv = "paper"\nepisodes = 1\neval_episodes = 1\n[grid]\n'
+                     'agent = ["straight_line"]\n')
+    out = tmp_path / "out"
+    argv = ["sweep", str(sweep), "--backend", "serial", "--out", str(out), "--no-progress"]
+    assert main(argv) == 0
+    capsys.readouterr()
+    csv_before = (out / "results.csv").read_text()
+    assert main([*argv, "--resume"]) == 0
+    capsys.readouterr()
+    strip = [re.sub(r",[0-9.]+,ok,", ",W,ok,", line) for line in csv_before.splitlines()]
+    assert [re.sub(r",[0-9.]+,ok,", ",W,ok,", line) for line in (out / "results.csv").read_text().splitlines()] == strip
+    (stored,) = (out / "trials").glob("*.json")
+    stored.write_text(json.dumps({**json.loads(stored.read_text()), "value": value}))
+    one_error_line(capsys, [*argv, "--resume"], str(stored), "not a sweep result")
