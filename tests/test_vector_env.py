@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
 
@@ -93,6 +95,43 @@ def test_bad_batched_actions_raise_one_clear_error() -> None:
                        ({"bs_0": np.ones((2, 1))}, "missing")):
         with pytest.raises(ActionError, match=match):
             vec.step(bad)
+
+
+@pytest.mark.parametrize("seed", [[-1, 2], -5, [1.5, 2], [True, False], "ab", [None, 3], [1, 2, 3], 2.0, np.bool_(1)])
+def test_bad_seeds_raise_one_clear_error_and_leave_the_env_as_it_was(seed: Any) -> None:
+    vec = VectorUavIsacEnv("paper", 2, beamformer="exact")
+    vec.reset(seed=[4, 5])
+    before = vec.state().copy()
+    with pytest.raises(ValueError, match=r"seed = .*: must be None, an integer >= 0, or a list of 2 integers >= 0"):
+        vec.reset(seed=seed)
+    np.testing.assert_array_equal(vec.state(), before)
+
+
+def test_good_seed_forms_are_accepted_and_mean_the_same() -> None:
+    vec = VectorUavIsacEnv("paper", 2, beamformer="exact")
+    a = vec.reset(seed=[np.int64(3), 7])[0]["uav_0"]
+    b = vec.reset(seed=np.array([3, 7]))[0]["uav_0"]
+    c = vec.reset(seed=(3, 7))[0]["uav_0"]
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(a, c)
+    d = vec.reset(seed=np.uint32(11))[0]["uav_0"]
+    e = vec.reset(seed=copy_seeds(11, 2))[0]["uav_0"]
+    np.testing.assert_array_equal(d, e)
+
+
+@pytest.mark.parametrize("seed", [-1, 1.5, True, "3"])
+def test_parallel_env_refuses_a_seed_that_is_not_a_nonnegative_integer(seed: Any) -> None:
+    env = parallel_env("paper", beamformer="exact")
+    with pytest.raises(ValueError, match=r"seed = .*: must be None or an integer >= 0"):
+        env.reset(seed=seed)
+
+
+@pytest.mark.parametrize("n", [0, -3, 2**20 + 1, 10**9, 2.0, True])
+def test_num_envs_outside_its_range_is_refused_before_any_allocation(n: Any) -> None:
+    from marl_isac.envs.vector import MAX_COPIES
+
+    with pytest.raises(ValueError, match=rf"num_envs = .*: must be an integer in \[1, {MAX_COPIES}\]"):
+        VectorUavIsacEnv("paper", n, beamformer="exact")
 
 
 def test_beamformer_limits_are_checked_at_construction() -> None:

@@ -37,6 +37,7 @@ from marl_isac.envs.vector import (
     RHO_UNREPORTED,
     STATE_MARGIN_CLIP_DB,
     VectorUavIsacEnv,
+    is_seed,
 )
 from marl_isac.scene import SlotOutcome
 from marl_isac.status import BeamformerStatus, Feasibility, SafetyStatus
@@ -216,6 +217,8 @@ class UavIsacEnv(ParallelEnv):
     def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
         """Start an episode at q_I; the first slot (position q[1]) is evaluated with fresh fading."""
         if seed is not None:
+            if not is_seed(seed):
+                raise ValueError(f"seed = {seed!r}: must be None or an integer >= 0")
             self._np_random_seed = int(seed)
         self.vector.restart(seed=None if seed is None else [int(seed)])
         self.agents = list(self.possible_agents)

@@ -121,6 +121,29 @@ def check_action(agent: str, actions: Mapping[str, Any], space: gymnasium.spaces
     return out
 
 
+#: the most copies one vector env holds: ~20 KiB of state per copy (paper), so 2^20 copies need ~20 GiB
+MAX_COPIES = 2**20
+
+
+def is_seed(value: Any) -> bool:
+    """Whether ``value`` is a seed ``reset`` accepts: an integer >= 0 (numpy integers too; bool is not one)."""
+    return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_)) and value >= 0
+
+
+def checked_seeds(seed: Any, n: int) -> list[int] | None:
+    """The per-copy seeds of ``reset(seed=...)`` for ``n`` copies: None, one seed (spawned by :func:`copy_seeds`)
+    or a sequence of ``n`` seeds; anything else is one ValueError naming the value and the allowed forms."""
+    if seed is None:
+        return None
+    if is_seed(seed):
+        return copy_seeds(int(seed), n)
+    items = list(seed) if isinstance(seed, (list, tuple, np.ndarray)) else None
+    if items is None or len(items) != n or not all(is_seed(x) for x in items):
+        raise ValueError(f"seed = {seed!r}: must be None, an integer >= 0, or a list of {n} integers >= 0 "
+                         "(one per copy)")
+    return [int(x) for x in items]
+
+
 def copy_seeds(seed: int, n: int) -> list[int]:
     """The per-copy seeds ``reset(seed=seed)`` uses for ``n`` copies: SeedSequence(seed).spawn(n), one word each."""
     return [int(child.generate_state(1, dtype=np.uint32)[0]) for child in np.random.SeedSequence(seed).spawn(n)]
@@ -179,8 +202,8 @@ class VectorUavIsacEnv:
         *,
         overrides: Mapping[str, Any] | None = None,
     ) -> None:
-        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
-            raise ValueError(f"num_envs = {num_envs!r}: must be an integer >= 1")
+        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or not 1 <= num_envs <= MAX_COPIES:
+            raise ValueError(f"num_envs = {num_envs!r}: must be an integer in [1, {MAX_COPIES}]")
         self.scenario = s = resolve_scenario(scenario, overrides)
         self.num_envs = b = int(num_envs)
         if beamformer is not None:  # the scenario's own beamformer.kind was checked on load
@@ -332,10 +355,8 @@ class VectorUavIsacEnv:
     def restart(self, seed: int | Sequence[int] | None = None) -> None:
         """:meth:`reset` without its outputs (the state then holds the reset slot)."""
         b = self.num_envs
-        if seed is not None:
-            seeds = copy_seeds(int(seed), b) if np.ndim(seed) == 0 else [int(x) for x in seed]
-            if len(seeds) != b:
-                raise ValueError(f"seed = {list(seed)}: needs one seed per copy ({b})")
+        seeds = checked_seeds(seed, b)
+        if seeds is not None:
             self.np_random = [seeding.np_random(x)[0] for x in seeds]
             self._phase_rng = [g.spawn(1)[0] for g in self.np_random]
             if self._per_copy is not None:
