@@ -652,6 +652,7 @@ def illumination_dual(red: Reduced) -> tuple[np.ndarray, np.ndarray]:
         size = np.max(np.abs(hess), axis=(-2, -1), initial=0.0)[:, None, None] + 1e-300
         mat = np.where(both, hess, 0.0) + np.where(eye & ~both, 1.0, 0.0) + 1e-14 * size * eye
         d = -np.linalg.solve(mat, np.where(free, grad, 0.0)[..., None])[..., 0]
+        done |= np.max(np.abs(d), axis=-1) <= 1e-15 * np.max(lr, axis=-1)  # at the rounding floor of lam
         # Armijo with a rounding allowance: near the minimum the decrease (~ grad^2 / Hessian) is below the
         # resolution of D (1e-13 relative: eigh and eigvalsh round differently), and the Newton steps are then
         # taken on the gradient alone (quadratic convergence);
