@@ -48,7 +48,7 @@ STUDIES_DIR = Path(str(files("marl_isac.presets") / "studies"))
 TOP_KEYS = ("name", "uav_counts", "seeds", "seed", "episodes", "warmup_steps", "eval_episodes", "bs_spec", "record",
             "oracle", "quick", "setting", "method")
 BUDGET_KEYS = ("seeds", "episodes", "warmup_steps", "eval_episodes", "oracle")
-ORACLE_KEYS = ("spacing", "n_fading", "max_sweeps")
+ORACLE_KEYS = ("spacing", "n_fading", "max_sweeps", "hover_spacing", "window_m")
 SETTING_KEYS = ("name", "title", "env", "set", "fleet", "episodes", "oracle")
 MAX_UAVS_STUDY = 8
 #: K = 0: the UAVs of the K = 1 fleet fly but send nothing (no AN), the BS senses alone.
@@ -153,6 +153,12 @@ class Budget:
     spacing: float
     n_fading: int
     max_sweeps: int
+    #: the hover points' search lattice (m): every point of the oracle lattice at a multiple of it from q_I
+    #: (None: the oracle lattice itself)
+    hover_spacing: float | None = None
+    #: the best-response DP searches within this distance (m, per axis) of each UAV's current path (None: every
+    #: reachable cell; ``oracle_multi.best_response_oracle``)
+    window_m: float | None = None
 
 
 @dataclass(frozen=True)
@@ -234,6 +240,13 @@ def _budget(data: Mapping[str, Any], where: str, base: Budget | None = None) -> 
         d["n_fading"] = _int(oracle, "n_fading", f"{where}oracle.", 1, 4096, 32)
     if "max_sweeps" in oracle or base is None:
         d["max_sweeps"] = _int(oracle, "max_sweeps", f"{where}oracle.", 1, 100, 6)
+    for key in ("hover_spacing", "window_m"):
+        if key in oracle or base is None:
+            v = oracle.get(key)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float))
+                                  or not (math.isfinite(v) and v > 0)):
+                raise ConfigError(f"{where}oracle.{key} = {v!r}: must be a positive number of metres")
+            d[key] = None if v is None else float(v)
     return Budget(**d)
 
 
@@ -421,13 +434,34 @@ def _duplicate(names: Sequence[str]) -> str | None:
 
 
 # ------------------------------------------------------------------------------------------------ oracles
+def oracle_budget(study: Study, setting: Setting) -> Budget:
+    """The oracle tasks' budget in ``setting``: the study's, with the setting's own ``oracle`` keys."""
+    return dataclasses.replace(study.budget, **setting.oracle)
+
+
 def _check_oracle(study: Study, setting: Setting, k: int, method: Method) -> None:
+    from marl_isac.agents.oracle import uav_lattice
     from marl_isac.agents.oracle_multi import MAX_UAVS
 
+    where = f"{study.source}: method {method.name!r} (kind {method.kind!r}) at K = {k} in setting {setting.name!r}"
     if k > MAX_UAVS:
-        raise ConfigError(f"{study.source}: method {method.name!r} (kind {method.kind!r}) at K = {k} in setting "
-                          f"{setting.name!r}: the best-response DP (marl_isac.agents.oracle_multi) solves at most "
+        raise ConfigError(f"{where}: the best-response DP (marl_isac.agents.oracle_multi) solves at most "
                           f"{MAX_UAVS} UAVs; restrict the method with uavs = [...]")
+    b = oracle_budget(study, setting)
+    scenario = scenario_from_dict(setting.scenario(k))
+    try:
+        for u in range(k):
+            uav_lattice(scenario, b.spacing, u)
+    except ValueError as exc:
+        raise ConfigError(f"{where}: oracle.spacing = {b.spacing:g}: {exc}") from None
+    if b.window_m is not None and b.window_m < b.spacing:
+        raise ConfigError(f"{where}: oracle.window_m = {b.window_m:g}: must be at least oracle.spacing = "
+                          f"{b.spacing:g} m")
+    if b.hover_spacing is not None:
+        ratio = b.hover_spacing / b.spacing
+        if round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-9 * ratio:
+            raise ConfigError(f"{where}: oracle.hover_spacing = {b.hover_spacing:g}: must be a multiple (1, 2, "
+                              f"...) of oracle.spacing = {b.spacing:g} m")
 
 
 def _check_none(study: Study, setting: Setting, k: int, method: Method) -> None:
@@ -454,12 +488,31 @@ def reachable_mask(scenario: dict[str, Any], k: int, xs: np.ndarray, ys: np.ndar
     return reach(*u["start_m"]) + reach(*u["end_m"]) <= budget
 
 
+def hover_cells(scenario: dict[str, Any], k: int, xs: np.ndarray, ys: np.ndarray, hover_spacing: float | None
+                ) -> np.ndarray:
+    """The points (nx, ny) of UAV k's oracle lattice (axes xs, ys in m, anchored at its q_I) searched for its hover
+    point: those it can reach and leave in time (:func:`reachable_mask`) and, with ``hover_spacing`` (m), only those
+    at a multiple of it from q_I in x and y (a coarser search for a smaller budget)."""
+    mask = reachable_mask(scenario, k, xs, ys)
+    if hover_spacing is not None:
+        x0, y0 = scenario["uav"][k]["start_m"]
+
+        def on_grid(v: np.ndarray, origin: float) -> np.ndarray:
+            r = (v - origin) / hover_spacing
+            return np.abs(r - np.round(r)) < 1e-6
+
+        mask &= on_grid(xs, x0)[:, None] & on_grid(ys, y0)[None, :]
+    return mask
+
+
 def hover_points(scenario: dict[str, Any], budget: Budget) -> list[list[float]]:
     """Each UAV's hover point (m), coordinate-wise: starting from the midpoints of their straight lines, each UAV in
     turn takes the point of least expected objective (``oracle_multi.cost_grid``: the best-response DP's Monte Carlo,
     beamformer and objective; inf within the separation of another UAV) given the others standing at their points,
-    among the points it can reach and leave in time (:func:`reachable_mask`); ``max_sweeps`` rounds or until no
-    point moves. For K = 1 this is the minimum of the single UAV's static cost grid."""
+    among the points it can reach and leave in time (:func:`hover_cells`: only those are evaluated, in one batch);
+    ``max_sweeps`` rounds or until no point moves. For K = 1 this is the minimum of the single UAV's static cost
+    grid over those points."""
+    from marl_isac.agents.oracle import uav_lattice
     from marl_isac.agents.oracle_multi import cost_grid
 
     s = scenario_from_dict(scenario)
@@ -467,9 +520,11 @@ def hover_points(scenario: dict[str, Any], budget: Budget) -> list[list[float]]:
     for _ in range(budget.max_sweeps):
         moved = False
         for k in range(len(points)):
+            lat = uav_lattice(s, budget.spacing, k)
+            cells = hover_cells(scenario, k, lat.xs, lat.ys, budget.hover_spacing)
             grid = cost_grid(s, k, np.delete(points, k, axis=0), spacing=budget.spacing, n_fading=budget.n_fading,
-                             seed=0, beamformer=s.beamformer.kind)
-            p = np.array(_argmin_point(grid.values, reachable_mask(scenario, k, grid.xs, grid.ys), grid.xs, grid.ys))
+                             seed=0, beamformer=s.beamformer.kind, cells=cells)
+            p = np.array(_argmin_point(grid.values, cells, grid.xs, grid.ys))
             moved |= not np.allclose(p, points[k])
             points[k] = p
         if not moved:
@@ -485,12 +540,12 @@ def _argmin_point(cost: np.ndarray, mask: np.ndarray, xs: np.ndarray, ys: np.nda
 
 def best_response_paths(scenario: dict[str, Any], budget: Budget) -> tuple[np.ndarray, float, dict[str, Any]]:
     """The best-response DP's paths (K, N_u, 2) m, its expected objective (rad^2) and its diagnostics (converged,
-    sweeps, the objective after each sweep); for K = 1 it is the single-UAV DP optimum."""
+    sweeps, the objective after each sweep); for K = 1 (and no ``window_m``) it is the single-UAV DP optimum."""
     from marl_isac.agents.oracle_multi import best_response_oracle
 
     s = scenario_from_dict(scenario)
     res = best_response_oracle(s, spacing=budget.spacing, n_fading=budget.n_fading, seed=0,
-                               max_sweeps=budget.max_sweeps, beamformer=s.beamformer.kind)
+                               max_sweeps=budget.max_sweeps, beamformer=s.beamformer.kind, window_m=budget.window_m)
     return (np.asarray(res.paths, dtype=float), float(res.expected_objective),
             {"converged": bool(res.converged), "sweeps": int(res.sweeps), "history": [float(x) for x in res.history]})
 
@@ -593,7 +648,8 @@ def learn_task(scenario: dict[str, Any], uav_spec: str, grouping: str, bs_spec: 
             rhos: list[float] = []
 
             def hook(e: Any, actions: Any, rewards: Any, infos: Any, rhos: list[float] = rhos) -> None:
-                rhos.append(float(infos["bs_0"]["rho"]))
+                if "rho" in infos["bs_0"]:  # only a parametric BS beam (bs.beam = "param") has rho
+                    rhos.append(float(infos["bs_0"]["rho"]))
 
             res = [rollout(env, trainer.policies(r), eval_seed(r, i), on_step=hook if r == 0 and i == 0 else None)
                    for i in range(eval_episodes)]
@@ -601,7 +657,7 @@ def learn_task(scenario: dict[str, Any], uav_spec: str, grouping: str, bs_spec: 
             per_seed.append(float(np.mean(episodes_crb[-1])))
             violations += sum(x.sinr_violations for x in res)
             if r == 0:
-                path, rho = res[0].trajectory[:, :, :2].tolist(), rhos
+                path, rho = res[0].trajectory[:, :, :2].tolist(), rhos or None
         curves: dict[str, list[list[float]]] = {"crb": [[] for _ in range(seeds)], "reward": [[] for _ in range(seeds)]}
         for row in sorted(trainer.metrics, key=lambda x: (int(x["run"]), int(x["episode"]))):
             curves["crb"][int(row["run"])].append(float(row["crb_time_avg"]))
@@ -617,7 +673,7 @@ def _build_scripted(task_fn: Callable[..., dict[str, Any]], with_budget: bool) -
         kwargs: dict[str, Any] = {"scenario": setting.scenario(k), "seeds": study.budget.seeds,
                                   "eval_episodes": study.budget.eval_episodes}
         if with_budget:
-            kwargs["budget"] = dataclasses.asdict(study.budget) | setting.oracle
+            kwargs["budget"] = dataclasses.asdict(oracle_budget(study, setting))
         return Task(task_fn, kwargs, name=task_name(setting.name, k, variant.name))
     return build
 
@@ -652,8 +708,9 @@ def task_name(setting: str, k: int, variant: str) -> str:
 
 
 def study_tasks(study: Study, out: Path) -> list[tuple[tuple[str, int, str], Task]]:
-    """Every (setting, K, variant) of the study and its task, the learned ones first (the longest), larger K first;
-    K = 0 is one BS-only task per setting."""
+    """Every (setting, K, variant) of the study and its task, the longest first (so that no long task starts last):
+    the best-response DPs, then the learners, then hover and the rest, each by K from the largest; K = 0 is one
+    BS-only task per setting."""
     jobs: list[tuple[tuple[str, int, str], Task]] = []
     for s in study.settings:
         for k in study.uav_counts:
@@ -665,7 +722,8 @@ def study_tasks(study: Study, out: Path) -> list[tuple[tuple[str, int, str], Tas
             for v in study.variants():
                 if v.method.runs_at(k, s.name):
                     jobs.append(((s.name, k, v.name), METHOD_KINDS[v.method.kind].build(study, s, k, v, out)))
-    return sorted(jobs, key=lambda j: (j[1].fn is not learn_task, -j[0][1]))
+    rank = {best_response_task: 0, learn_task: 1, hover_task: 2}
+    return sorted(jobs, key=lambda j: (rank.get(j[1].fn, 3), -j[0][1]))
 
 
 # ------------------------------------------------------------------------------------------------ driver

@@ -233,6 +233,66 @@ def test_cost_grid_separation_and_per_slot() -> None:
     assert not np.array_equal(per_slot.values[0], per_slot.values[1])
 
 
+def test_cost_grid_restricted_to_cells() -> None:
+    s = load_scenario("two_uav")
+    other = np.array([[38.0, 33.0]])
+    full = cost_grid(s, 0, other, n_fading=2)
+    rng = np.random.default_rng(3)
+    cells = rng.random(full.values.shape) < 0.05
+    part = cost_grid(s, 0, other, n_fading=2, cells=cells)
+    np.testing.assert_array_equal(part.values[cells], full.values[cells])  # the same numbers where evaluated
+    assert np.all(np.isinf(part.values[~cells]))
+    per_slot = cost_grid(s, 1, np.array([[[25.0, 0.0]], [[0.0, 50.0]]]), n_fading=2,
+                         cells=np.stack([cells, ~cells]))
+    for t, (where, at) in enumerate(((cells, [25.0, 0.0]), (~cells, [0.0, 50.0]))):
+        alone = cost_grid(s, 1, np.array([at]), n_fading=2).values
+        np.testing.assert_array_equal(per_slot.values[t][where], alone[where])
+        assert np.all(np.isinf(per_slot.values[t][~where]))
+    with pytest.raises(ValueError, match="cells has shape"):
+        cost_grid(s, 0, other, n_fading=2, cells=cells[:-1])
+
+
+def test_reachable_cells_give_the_full_lattice_best_response() -> None:
+    """The best response evaluates only the cells UAV k can occupy at each slot; on a small case the DP over the
+    whole lattice (every cell evaluated at every slot) finds the same path and value."""
+    from marl_isac.agents.oracle import reachable_cells
+    from marl_isac.agents.oracle_multi import _best_response, _paths_xy, _problem, _straight_lines
+
+    s = _small_pair(d_min=1.5, horizon=5.0)
+    for k in (0, 1):
+        prob = _problem(s, 1.0, 4, 0, None)
+        paths = _paths_xy(prob, _straight_lines(prob))
+        lat = prob.lattices[k]
+        reach = reachable_cells(lat, s.n_slots)
+        assert 0 < reach.mean() < 0.6  # the restriction drops most (cell, slot) pairs
+        fast = _best_response(prob, k, paths, reach)
+        full = _best_response(_problem(s, 1.0, 4, 0, None), k, paths, np.ones_like(reach))
+        np.testing.assert_array_equal(fast, full)
+
+
+def test_window_restricts_the_best_response() -> None:
+    """window_m: each response stays within the window of the current path; a window holding every reachable cell
+    is the unrestricted best response, a narrow one a local search (never below the optimum, monotone)."""
+    paper = load_scenario("paper")
+    free = best_response_oracle(paper, spacing=1.0, n_fading=4, seed=1)
+    wide = best_response_oracle(paper, spacing=1.0, n_fading=4, seed=1, window_m=60.0)
+    np.testing.assert_array_equal(wide.paths, free.paths)
+    assert wide.expected_objective == free.expected_objective and wide.window_m == 60.0
+    one = best_response_oracle(paper, spacing=1.0, n_fading=4, seed=1, window_m=1.5, max_sweeps=1)
+    start = one.history[0]
+    assert free.history[0] == start and free.expected_objective < one.expected_objective < start
+    lines = best_response_oracle(paper, spacing=1.0, n_fading=4, seed=1, max_sweeps=1, window_m=1.0)
+    assert one.expected_objective == lines.expected_objective  # 1.5 m holds the same cells as 1 m
+    frac = np.arange(paper.n_positions)[:, None] / paper.n_slots
+    line = np.asarray(paper.uavs[0].start_m[:2]) + frac * (np.asarray(paper.uavs[0].end_m[:2])
+                                                          - np.asarray(paper.uavs[0].start_m[:2]))
+    assert np.max(np.abs(one.paths[0] - line)) <= 1.0 + 0.5 + 1e-9  # the start path is within 0.5 m of the line
+    many = best_response_oracle(paper, spacing=1.0, n_fading=4, seed=1, window_m=1.0, max_sweeps=40)
+    assert np.all(np.diff(many.history) <= 0.0) and many.expected_objective >= free.expected_objective * (1 - 1e-12)
+    with pytest.raises(ValueError, match="window_m = 0.5: must be a number of metres >= spacing = 1"):
+        best_response_oracle(paper, spacing=1.0, n_fading=1, window_m=0.5)
+
+
 def test_two_targets_use_crb_fast_and_stay_monotone() -> None:
     d = scenario_to_dict(load_scenario("two_uav_two_target"))
     d["scenario"].update(horizon_s=3.0, area_x_m=[40.0, 42.0], area_y_m=[30.0, 32.0], min_separation_m=1.0)

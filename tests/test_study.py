@@ -136,7 +136,7 @@ def test_tasks_are_ordered_and_named(tmp_path: Path) -> None:
     study = load_study(_write(tmp_path, TINY))
     jobs = study_tasks(study, tmp_path)
     keys = [k for k, _ in jobs]
-    assert keys[0] == ("one_target", 2, "shared_sac")  # the learned task first
+    assert keys[:2] == [("one_target", 1, "br_dp"), ("one_target", 2, "shared_sac")]  # the longest first
     assert len(keys) == len(set(keys)) == 6
     assert {t.name for _, t in jobs} == {f"{s}-k{k}-{m}" for s, k, m in keys}
 
@@ -159,6 +159,11 @@ def test_tasks_are_ordered_and_named(tmp_path: Path) -> None:
     (('env = "three_uav"', 'env = "three_uav"\noracle = { n_fading = 0 }'),
      "setting[0].oracle.n_fading = 0: must be an integer in [1, 4096]"),
     (("fleet.1 = { start_m = [[25.0, 0.0]]", "fleet.1 = { start_m = [[25.0, 90.0]]"), "fleet.1 (one_target, K = 0)"),
+    (("spacing = 1.0", "spacing = 2.0"), "at K = 1 in setting 'one_target': oracle.spacing = 2: spacing = 2 m: "
+                                         "must divide V_max * dt = 1 m"),
+    (("spacing = 1.0", "spacing = 1.0\nhover_spacing = 1.5"),
+     "oracle.hover_spacing = 1.5: must be a multiple (1, 2, ...) of oracle.spacing = 1 m"),
+    (("spacing = 1.0", "spacing = 1.0\nhover_spacing = -2"), "oracle.hover_spacing = -2: must be a positive number"),
 ])
 def test_bad_study_is_one_line_error(tmp_path: Path, edit: tuple[str, str], message: str) -> None:
     old, new = edit
@@ -244,3 +249,29 @@ def test_claims_follow_the_numbers(tmp_path: Path) -> None:
     rows = {(r["uavs"], r["method"]): r for r in summary_rows(res)}
     assert rows[(1, "shared_sac")]["gap_to_br_dp_pct"] == pytest.approx(100 * (6.25 / 6.1 - 1))
     assert rows[(1, "straight")]["crb_std"] == pytest.approx(np.std([8.0, 8.2], ddof=1))
+
+
+def test_hover_points_search_the_reachable_sub_lattice(tmp_path: Path) -> None:
+    """The hover point is the minimum of the expected cost over exactly the points the UAV can reach and leave in
+    time, on the ``hover_spacing`` sub-lattice anchored at q_I (the cost grid evaluates only those points)."""
+    from marl_isac.agents.oracle_multi import cost_grid
+    from marl_isac.study import Budget, hover_cells, hover_points
+
+    study = load_study(_write(tmp_path, TINY))
+    d = study.settings[0].scenario(1)
+    d["scenario"]["horizon_s"] = 56.0  # 6 s of slack: a band around the straight line x = 25 m
+    s = scenario_from_dict(d)
+    full = cost_grid(s, 0, np.zeros((0, 2)), n_fading=2)
+    for hs in (None, 3.0):
+        cells = hover_cells(d, 0, full.xs, full.ys, hs)
+        gx, gy = np.meshgrid(full.xs, full.ys, indexing="ij")
+        slack = 56.0 - (np.maximum(np.abs(gx - 25.0), gy) + np.maximum(np.abs(gx - 25.0), 50.0 - gy))
+        on = np.ones_like(cells) if hs is None else (np.mod(gx - 25.0, hs) == 0) & (np.mod(gy, hs) == 0)
+        np.testing.assert_array_equal(cells, (slack >= 0) & on)
+        assert 0 < cells.sum() < (0.75 if hs is None else 0.1) * cells.size
+        point = hover_points(d, Budget(1, 1, 0, 1, 1.0, 2, 1, hs))[0]
+        masked = np.where(cells, full.values, np.inf)
+        i, j = np.unravel_index(int(np.argmin(masked)), masked.shape)
+        assert point == [full.xs[i], full.ys[j]]
+    coarse = np.where(hover_cells(d, 0, full.xs, full.ys, 3.0), full.values, np.inf).min()
+    assert coarse >= np.where(hover_cells(d, 0, full.xs, full.ys, None), full.values, np.inf).min()

@@ -33,6 +33,10 @@ objective after each sweep, ``history``, never increases; the old path is always
 kept their separation from it), so with a deterministic beamformer (``exact``) the DP's value is at most the old one
 and the acceptance test only settles ties.
 
+Restricted best response (``window_m``): each response searches only the cells within ``window_m`` (per axis) of
+the UAV's current path at each slot, a local search for a smaller budget; everything above holds (monotone,
+separated, an upper bound), but a fixed point is only optimal within that window.
+
 What it is: a **coordinate-wise optimum** (no single UAV can improve by changing its own path alone), not the joint
 optimum over all K paths; the joint optimum's objective is <= the best response's, so the best response is an
 **upper bound on the true optimum's CRB** on the lattice (a learner may in principle beat it, never the joint
@@ -88,7 +92,8 @@ class MultiOracleResult:
     paths (K, N_u, 2): each UAV's positions in m (paths[k, 0] = q_I, paths[k, -1] = q_F); expected_objective: J of
     the paths (time-averaged objective, rad^2, from :func:`evaluate_paths`); history: J of the start and after each
     sweep (non-increasing); converged: the last sweep changed no path (a fixed point); sweeps: sweeps run;
-    updates: accepted best responses; beamformer, objective, spacing (m), n_fading, seed: how it was computed.
+    updates: accepted best responses; beamformer, objective, spacing (m), n_fading, seed, window_m (m, None: the
+    unrestricted best response): how it was computed.
     """
 
     paths: np.ndarray
@@ -102,6 +107,7 @@ class MultiOracleResult:
     spacing: float
     n_fading: int
     seed: int
+    window_m: float | None = None
 
 
 @dataclass(frozen=True)
@@ -256,6 +262,7 @@ def cost_grid(
     n_fading: int = 64,
     seed: int = 0,
     beamformer: str | Beamformer | None = None,
+    cells: np.ndarray | None = None,
 ) -> CostGrid:
     """UAV ``uav``'s expected slot objective (rad^2) at every point of its lattice, the other UAVs standing still.
 
@@ -263,6 +270,8 @@ def cost_grid(
     for N slots (one grid per slot; slots with equal positions share one evaluation). Cells closer than
     ``min_separation_m`` to another UAV are inf. Same Monte Carlo (``n_fading`` common samples of ``seed``),
     beamformer and objective as :func:`best_response_oracle`; the static map behind "hover at the best point".
+    cells: optional bool (nx, ny), or (N, nx, ny) per slot, the only cells evaluated (one batched beamformer call
+    per grid); the others are inf, so a grid restricted to the points a UAV can reach costs only those points.
     """
     prob = _problem(scenario, spacing, n_fading, seed, beamformer)
     if not 0 <= uav < scenario.n_uavs:
@@ -274,7 +283,15 @@ def cost_grid(
         raise ValueError(f"others_xy has shape {np.shape(others_xy)}: must be ({scenario.n_uavs - 1}, 2) or "
                          f"(N, {scenario.n_uavs - 1}, 2), the other UAVs' positions in m")
     lat = prob.lattices[uav]
-    needed = np.ones((len(others), len(lat.xs), len(lat.ys)), dtype=bool)
+    shape = (len(others), len(lat.xs), len(lat.ys))
+    if cells is None:
+        needed = np.ones(shape, dtype=bool)
+    else:
+        mask = np.asarray(cells)
+        if mask.dtype != bool or mask.shape not in (shape[1:], shape):
+            raise ValueError(f"cells has shape {mask.shape} and dtype {mask.dtype}: must be bool {shape[1:]} or "
+                             f"{shape}, the lattice cells to evaluate")
+        needed = np.broadcast_to(mask, shape)
     values = _slot_costs(prob, uav, others, needed)
     return CostGrid(values if per_slot else values[0], lat.xs, lat.ys)
 
@@ -347,6 +364,15 @@ def _best_response(prob: _Problem, k: int, paths: np.ndarray, needed: np.ndarray
     return cells
 
 
+def _tube(shape: tuple[int, int], path: np.ndarray, width: int) -> np.ndarray:
+    """(N_u, nx, ny) bool: the cells within ``width`` lattice steps (per axis) of the cell path (N_u, 2) at each
+    slot."""
+    i, j = np.arange(shape[0]), np.arange(shape[1])
+    near_i = np.abs(i[None, :] - path[:, :1]) <= width  # (N_u, nx)
+    near_j = np.abs(j[None, :] - path[:, 1:]) <= width  # (N_u, ny)
+    return near_i[:, :, None] & near_j[:, None, :]
+
+
 def best_response_oracle(
     scenario: Scenario,
     *,
@@ -355,19 +381,28 @@ def best_response_oracle(
     seed: int = 0,
     max_sweeps: int = 10,
     beamformer: str | Beamformer | None = None,
+    window_m: float | None = None,
 ) -> MultiOracleResult:
     """Best-response DP for K <= 3 UAVs (module docstring): sweeps of per-UAV optimal paths to a fixed point.
 
     spacing: lattice spacing in m (must divide V_max dt); n_fading: common fading samples of the Monte Carlo;
     seed: their seed; max_sweeps: at most this many sweeps (>= 1); beamformer: a registered name or instance
-    (default :func:`default_beamformer`). Raises :class:`ValueError` for K > 3, a bad spacing, q_F off the lattice,
-    or a start without separated straight lines.
+    (default :func:`default_beamformer`). window_m: None (default) for the best response over every reachable
+    cell; else a **restricted** best response, a local search: UAV k's new path stays within ``window_m`` (per
+    axis, m) of its current path at every slot, so a response costs ~(2 window_m / spacing + 1)^2 cells per slot
+    instead of all reachable ones. Still monotone, feasible and an upper bound on the optimum's objective, but its
+    fixed point is only a local optimum within the window (a smaller budget, e.g. a smoke run; for K = 1 it is
+    not the single-UAV optimum unless the window holds every reachable cell). Raises :class:`ValueError` for
+    K > 3, a bad spacing or window, q_F off the lattice, or a start without separated straight lines.
     """
     if max_sweeps < 1:
         raise ValueError(f"max_sweeps = {max_sweeps}: must be >= 1")
+    if window_m is not None and not (math.isfinite(window_m) and window_m >= spacing):
+        raise ValueError(f"window_m = {window_m!r}: must be a number of metres >= spacing = {spacing:g} (or None)")
     prob = _problem(scenario, spacing, n_fading, seed, beamformer)
     n = scenario.n_slots
     needed = [reachable_cells(lat, n) for lat in prob.lattices]
+    width = None if window_m is None else int(math.floor(window_m / spacing + 1e-9))
     cells = _straight_lines(prob)
     paths = _paths_xy(prob, cells)
     value = _evaluate_paths(prob, paths)
@@ -377,7 +412,8 @@ def best_response_oracle(
         sweeps += 1
         changed = False
         for k in range(scenario.n_uavs):
-            new = _best_response(prob, k, paths, needed[k])
+            where = needed[k] if width is None else needed[k] & _tube(needed[k].shape[1:], cells[k], width)
+            new = _best_response(prob, k, paths, where)
             if np.array_equal(new, cells[k]):
                 continue
             trial = list(cells)
@@ -393,7 +429,7 @@ def best_response_oracle(
     return MultiOracleResult(paths=paths, expected_objective=value, history=history, converged=converged,
                              sweeps=sweeps, updates=updates, beamformer=prob.beamformer.name,
                              objective=prob.objective, spacing=float(spacing), n_fading=int(n_fading),
-                             seed=int(seed))
+                             seed=int(seed), window_m=None if window_m is None else float(window_m))
 
 
 def oracle_team_policy(result: MultiOracleResult) -> dict[str, FollowPath]:
