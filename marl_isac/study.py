@@ -551,29 +551,61 @@ def best_response_paths(scenario: dict[str, Any], budget: Budget) -> tuple[np.nd
 
 
 # ------------------------------------------------------------------------------------------------ tasks
+def rollouts(scenario: dict[str, Any], policies: Sequence[Mapping[str, Any]], seeds: Sequence[int]
+             ) -> list[dict[str, Any]]:
+    """Fly copy c with the policies ``policies[c]`` (one per agent, deterministic) on the episode of seed
+    ``seeds[c]``, all copies as one batch of :class:`~marl_isac.envs.vector.VectorUavIsacEnv` (one beamformer call
+    per slot for every copy; copy c draws what a single env reset with ``seeds[c]`` draws, so each copy is the
+    episode :func:`marl_isac.evaluate.rollout` flies). Returns per copy: ``crb`` the time-averaged (7a) objective
+    (rad^2), ``violations`` the slots where the UAVs' AN pushed a CU below gamma (as ``rollout`` counts them),
+    ``path`` (N_u, K, 2) m, and ``rho`` the BS parameter per slot (N_u,), None unless ``bs.beam = "param"``."""
+    from marl_isac.envs.vector import VectorUavIsacEnv
+
+    env = VectorUavIsacEnv(scenario_from_dict(scenario), num_envs=len(seeds))
+    obs, infos = env.reset(seed=list(seeds))
+    info = [infos["bs_0"]]
+    while not env.done:
+        actions = {a: np.stack([policies[c][a].act(obs[a][c], env.context(a, c), True) for c in range(len(seeds))])
+                   for a in env.possible_agents}
+        obs, _, _, _, infos = env.step(actions)
+        info.append(infos["bs_0"])
+    gamma_db = env.scenario.radio.sinr_threshold_db
+    sinr = np.stack([np.asarray(i["sinr_db"]) for i in info], axis=1)  # (B, N_u, C)
+    power = np.stack([np.asarray(i["uav_power_w"]) for i in info], axis=1)  # (B, N_u, K)
+    violations = np.sum(np.any(sinr < gamma_db - 1e-6, axis=2) & np.any(power > 0, axis=2), axis=1)
+    rho = np.stack([np.asarray(i["rho"]) for i in info], axis=1) if "rho" in info[0] else None
+    crb, path = env.crb_history, env.trajectory[..., :2]  # (B, N_u), (N_u, B, K, 2)
+    return [{"crb": float(np.mean(crb[c])), "violations": int(violations[c]), "path": path[:, c].tolist(),
+             "rho": None if rho is None else rho[c].tolist()} for c in range(len(seeds))]
+
+
+def _per_seed(flown: list[dict[str, Any]], seeds: int, eval_episodes: int) -> dict[str, Any]:
+    """Copies ordered (seed, episode) -> per seed the mean objective, the episodes' values, the violations."""
+    episodes = [[flown[s * eval_episodes + i]["crb"] for i in range(eval_episodes)] for s in range(seeds)]
+    return {"crb": [float(np.mean(e)) for e in episodes], "episodes": episodes,
+            "violations": int(sum(f["violations"] for f in flown))}
+
+
+def _eval_seeds(seeds: int, eval_episodes: int) -> list[int]:
+    """The evaluation episodes of every seed, (seed, episode) order: ``eval_seed(s, i)``."""
+    return [eval_seed(s, i) for s in range(seeds) for i in range(eval_episodes)]
+
+
 def _fly(scenario: dict[str, Any], plans: Sequence[Mapping[str, Any]], seeds: int, eval_episodes: int
          ) -> dict[str, Any]:
     """Fly one scripted plan per UAV (``{"kind": "straight_line"}``, ``{"kind": "hover_at", "point": [x, y]}`` or
-    ``{"kind": "follow", "path": [[x, y], ...]}``) with the BS on its fixed beam; per seed the mean objective over
-    its evaluation episodes, and the first episode's path (N_u, K, 2)."""
+    ``{"kind": "follow", "path": [[x, y], ...]}``) with the BS on its fixed beam, every seed's evaluation episodes
+    in one batch (:func:`rollouts`); per seed the mean objective over its episodes, and the first episode's path
+    (N_u, K, 2)."""
     from marl_isac.agents.scripted import FixedBeam, FollowPath, HoverAt, StraightLine
-    from marl_isac.envs.uav_isac import UavIsacEnv
-    from marl_isac.evaluate import rollout
 
     build = {"straight_line": lambda p: StraightLine(), "hover_at": lambda p: HoverAt(p["point"]),
              "follow": lambda p: FollowPath(np.asarray(p["path"]))}
-    env = UavIsacEnv(scenario_from_dict(scenario))
-    policies: dict[str, Any] = {a: build[p["kind"]](p) for a, p in zip(env.uav_agents, plans, strict=True)}
+    policies: dict[str, Any] = {f"uav_{k}": build[p["kind"]](p) for k, p in enumerate(plans)}
     policies["bs_0"] = FixedBeam(1.0)
-    per_seed, episodes, violations, path = [], [], 0, None
-    for s in range(seeds):
-        res = [rollout(env, policies, eval_seed(s, i)) for i in range(eval_episodes)]
-        episodes.append([r.crb_time_avg for r in res])
-        per_seed.append(float(np.mean(episodes[-1])))
-        violations += sum(r.sinr_violations for r in res)
-        if path is None:
-            path = res[0].trajectory[:, :, :2].tolist()
-    return {"crb": per_seed, "episodes": episodes, "path": path, "violations": int(violations)}
+    ep_seeds = _eval_seeds(seeds, eval_episodes)
+    flown = rollouts(scenario, [policies] * len(ep_seeds), ep_seeds)
+    return _per_seed(flown, seeds, eval_episodes) | {"path": flown[0]["path"]}
 
 
 def straight_task(scenario: dict[str, Any], seeds: int, eval_episodes: int) -> dict[str, Any]:
@@ -621,8 +653,6 @@ def learn_task(scenario: dict[str, Any], uav_spec: str, grouping: str, bs_spec: 
     reused (only re-evaluated); one of a different job is refused.
     """
     from marl_isac.agents.spec import load_agent_spec
-    from marl_isac.envs.uav_isac import UavIsacEnv
-    from marl_isac.evaluate import rollout
     from marl_isac.train import open_run, start_run
 
     c0 = time.process_time()
@@ -642,30 +672,19 @@ def learn_task(scenario: dict[str, Any], uav_spec: str, grouping: str, bs_spec: 
         if trainer.episode < episodes:  # Ctrl-C stopped training: no result
             raise KeyboardInterrupt
         train_wall = float(sum({int(r["episode"]): float(r["wall_s"]) for r in trainer.metrics}.values()))
-        env = UavIsacEnv(s)
-        per_seed, episodes_crb, violations, path, rho = [], [], 0, None, None
-        for r in range(seeds):
-            rhos: list[float] = []
-
-            def hook(e: Any, actions: Any, rewards: Any, infos: Any, rhos: list[float] = rhos) -> None:
-                if "rho" in infos["bs_0"]:  # only a parametric BS beam (bs.beam = "param") has rho
-                    rhos.append(float(infos["bs_0"]["rho"]))
-
-            res = [rollout(env, trainer.policies(r), eval_seed(r, i), on_step=hook if r == 0 and i == 0 else None)
-                   for i in range(eval_episodes)]
-            episodes_crb.append([x.crb_time_avg for x in res])
-            per_seed.append(float(np.mean(episodes_crb[-1])))
-            violations += sum(x.sinr_violations for x in res)
-            if r == 0:
-                path, rho = res[0].trajectory[:, :, :2].tolist(), rhos or None
+        ep_seeds = _eval_seeds(seeds, eval_episodes)
+        team = [trainer.policies(r) for r in range(seeds)]
+        flown = rollouts(scenario, [team[c // eval_episodes] for c in range(len(ep_seeds))], ep_seeds)
+        scored = _per_seed(flown, seeds, eval_episodes)
+        path, rho = flown[0]["path"], flown[0]["rho"]
         curves: dict[str, list[list[float]]] = {"crb": [[] for _ in range(seeds)], "reward": [[] for _ in range(seeds)]}
         for row in sorted(trainer.metrics, key=lambda x: (int(x["run"]), int(x["episode"]))):
             curves["crb"][int(row["run"])].append(float(row["crb_time_avg"]))
             curves["reward"][int(row["run"])].append(float(row["reward"]))
     finally:
         trainer.close()
-    return {"crb": per_seed, "episodes": episodes_crb, "path": path, "rho": rho, "curves": curves,
-            "violations": int(violations), "train_wall_s": train_wall, "cpu_s": time.process_time() - c0}
+    return scored | {"path": path, "rho": rho, "curves": curves, "train_wall_s": train_wall,
+                     "cpu_s": time.process_time() - c0}
 
 
 def _build_scripted(task_fn: Callable[..., dict[str, Any]], with_budget: bool) -> Callable[..., Task]:

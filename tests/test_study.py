@@ -275,3 +275,26 @@ def test_hover_points_search_the_reachable_sub_lattice(tmp_path: Path) -> None:
         assert point == [full.xs[i], full.ys[j]]
     coarse = np.where(hover_cells(d, 0, full.xs, full.ys, 3.0), full.values, np.inf).min()
     assert coarse >= np.where(hover_cells(d, 0, full.xs, full.ys, None), full.values, np.inf).min()
+
+
+def test_batched_rollouts_are_the_single_episodes(tmp_path: Path) -> None:
+    """The study flies every seed's evaluation episodes as one batch: each copy is the episode ``rollout`` flies
+    with that seed (objective, path, SINR violations, the BS parameter per slot)."""
+    from marl_isac.agents.scripted import FixedBeam, HoverAt, StraightLine
+    from marl_isac.envs.uav_isac import UavIsacEnv
+    from marl_isac.evaluate import rollout
+    from marl_isac.study import rollouts
+
+    d = load_study(_write(tmp_path, TINY)).settings[0].scenario(2)
+    d["bs"].update(beam="param", beam_param=0.9)
+    policies = {"uav_0": HoverAt([20.0, 30.0]), "uav_1": StraightLine(), "bs_0": FixedBeam(0.6)}
+    seeds = [eval_seed(s, i) for s in range(2) for i in range(2)]
+    flown = rollouts(d, [policies] * len(seeds), seeds)
+    env = UavIsacEnv(scenario_from_dict(d))
+    singles = [rollout(env, policies, sd) for sd in seeds]
+    assert len({r.crb_time_avg for r in singles}) == len(seeds)  # the episodes differ
+    for f, r in zip(flown, singles, strict=True):
+        assert f["crb"] == pytest.approx(r.crb_time_avg, rel=1e-12)
+        np.testing.assert_allclose(f["path"], r.trajectory[:, :, :2], rtol=0, atol=1e-12)
+        assert f["violations"] == r.sinr_violations
+        assert f["rho"] == pytest.approx([0.9] + [0.6] * (len(f["rho"]) - 1))  # slot 0: the reset slot's beam
