@@ -49,7 +49,7 @@ TOP_KEYS = ("name", "uav_counts", "seeds", "seed", "episodes", "warmup_steps", "
             "oracle", "quick", "setting", "method")
 BUDGET_KEYS = ("seeds", "episodes", "warmup_steps", "eval_episodes", "oracle")
 ORACLE_KEYS = ("spacing", "n_fading", "max_sweeps", "hover_spacing", "window_m")
-SETTING_KEYS = ("name", "title", "env", "set", "fleet", "episodes", "oracle")
+SETTING_KEYS = ("name", "title", "env", "set", "fleet", "episodes", "warmup_steps", "oracle")
 MAX_UAVS_STUDY = 8
 #: K = 0: the UAVs of the K = 1 fleet fly but send nothing (no AN), the BS senses alone.
 SILENT_BEAMFORMER = "off"
@@ -89,6 +89,7 @@ class Setting:
     fleets: dict[int, tuple[tuple[tuple[float, float], tuple[float, float]], ...]]
     episodes: int | None = None  # the learners' training episodes here (None: the study's)
     oracle: dict[str, Any] = field(default_factory=dict)  # the oracle budget keys that differ here
+    warmup_steps: int | None = None  # the learners' warm-up here (None: the study's)
 
     def scenario(self, k: int) -> dict[str, Any]:
         """The scenario of K UAVs as data: uav[0]'s hardware at each declared start/end; K = 0 is the K = 1 fleet
@@ -299,7 +300,8 @@ def _setting(data: Any, where: str, uav_counts: Sequence[int]) -> Setting:
     default = Budget(1, 1, 0, 1, 1.0, 1, 1)
     checked = _budget({"oracle": dict(oracle)}, f"{where}.", default)  # validates the keys and values
     oracle_d = {k: getattr(checked, k) for k in oracle}
-    setting = Setting(name, title, scenario_to_dict(base), fleets, episodes, oracle_d)
+    warmup = _int(data, "warmup_steps", f"{where}.", 0, 10_000_000) if "warmup_steps" in data else None
+    setting = Setting(name, title, scenario_to_dict(base), fleets, episodes, oracle_d, warmup)
     for k in uav_counts:  # each K's scenario must be valid (area, separation, reachability of q_F)
         try:
             scenario_from_dict(setting.scenario(k))
@@ -412,7 +414,7 @@ def load_study(source: str | Path = "multi", quick: bool = False) -> Study:
             raise ConfigError(f"{where}record.uavs = {rk!r}: must be one of uav_counts >= 1 {[k for k in counts if k]}")
         rec = (rs, rk)
     if quick:  # the quick budget holds for every setting
-        settings = tuple(dataclasses.replace(s, episodes=None, oracle={}) for s in settings)
+        settings = tuple(dataclasses.replace(s, episodes=None, oracle={}, warmup_steps=None) for s in settings)
     study = Study(name, path, tuple(counts), seed, bs_spec, rec, quick_budget if quick else budget, settings, methods)
     for m in methods:
         for s in settings:
@@ -510,20 +512,26 @@ def hover_points(scenario: dict[str, Any], budget: Budget) -> list[list[float]]:
     turn takes the point of least expected objective (``oracle_multi.cost_grid``: the best-response DP's Monte Carlo,
     beamformer and objective; inf within the separation of another UAV) given the others standing at their points,
     among the points it can reach and leave in time (:func:`hover_cells`: only those are evaluated, in one batch);
-    ``max_sweeps`` rounds or until no point moves. For K = 1 this is the minimum of the single UAV's static cost
-    grid over those points."""
+    ``max_sweeps`` rounds or until no point moves (a UAV whose others have not moved since its last grid keeps its
+    point without a new grid). For K = 1 this is the minimum of the single UAV's static cost grid over those
+    points."""
     from marl_isac.agents.oracle import uav_lattice
     from marl_isac.agents.oracle_multi import cost_grid
 
     s = scenario_from_dict(scenario)
     points = np.array([(np.asarray(u["start_m"], float) + np.asarray(u["end_m"], float)) / 2 for u in scenario["uav"]])
+    seen: list[np.ndarray | None] = [None] * len(points)  # the others' points of each UAV's last grid
     for _ in range(budget.max_sweeps):
         moved = False
         for k in range(len(points)):
+            others = np.delete(points, k, axis=0)
+            if seen[k] is not None and np.array_equal(seen[k], others):
+                continue  # the same grid as last time: its point is already the minimum
+            seen[k] = others
             lat = uav_lattice(s, budget.spacing, k)
             cells = hover_cells(scenario, k, lat.xs, lat.ys, budget.hover_spacing)
-            grid = cost_grid(s, k, np.delete(points, k, axis=0), spacing=budget.spacing, n_fading=budget.n_fading,
-                             seed=0, beamformer=s.beamformer.kind, cells=cells)
+            grid = cost_grid(s, k, others, spacing=budget.spacing, n_fading=budget.n_fading, seed=0,
+                             beamformer=s.beamformer.kind, cells=cells)
             p = np.array(_argmin_point(grid.values, cells, grid.xs, grid.ys))
             moved |= not np.allclose(p, points[k])
             points[k] = p
@@ -706,7 +714,8 @@ def _build_learn(study: Study, setting: Setting, k: int, variant: Variant, out: 
     bs = study.bs_spec if BS_VARIANTS[variant.bs][3] else "bs_fixed"
     name = task_name(setting.name, k, variant.name)
     return Task(learn_task, dict(scenario=scen, uav_spec=m.uav, grouping=m.grouping, bs_spec=bs, seed=study.seed,
-                                 seeds=b.seeds, episodes=setting.episodes or b.episodes, warmup_steps=b.warmup_steps,
+                                 seeds=b.seeds, episodes=setting.episodes or b.episodes,
+                                 warmup_steps=b.warmup_steps if setting.warmup_steps is None else setting.warmup_steps,
                                  eval_episodes=b.eval_episodes, out_dir=str(out / "runs" / name)), name=name)
 
 

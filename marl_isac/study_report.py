@@ -269,6 +269,8 @@ def write_report(out: Path, res: StudyResult, wall_s: float, recording: dict[str
     cpu = sum(float(v.get("cpu_s", 0.0)) for v in res.values.values())
     budget = {"seeds": b.seeds, "episodes": b.episodes,
               "episodes_per_setting": {s.name: s.episodes or b.episodes for s in res.study.settings},
+              "warmup_steps_per_setting": {s.name: b.warmup_steps if s.warmup_steps is None else s.warmup_steps
+                                           for s in res.study.settings},
               "oracle_per_setting": {s.name: s.oracle for s in res.study.settings if s.oracle},
               "warmup_steps": b.warmup_steps,
               "eval_episodes": b.eval_episodes, "oracle_spacing": b.spacing, "oracle_fading": b.n_fading,

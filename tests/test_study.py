@@ -185,13 +185,15 @@ def test_cli_bad_study_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[str
 
 def test_quick_budget_replaces_keys(tmp_path: Path) -> None:
     text = TINY.replace("[oracle]", "[quick]\nepisodes = 1\noracle = { n_fading = 2 }\n[oracle]", 1)
-    text = text.replace('env = "three_uav"', 'env = "three_uav"\nepisodes = 5', 1)  # the setting's own budget
+    text = text.replace('env = "three_uav"', 'env = "three_uav"\nepisodes = 5\nwarmup_steps = 7', 1)  # its own
     full, quick = load_study(_write(tmp_path, text)), load_study(tmp_path / "study.toml", quick=True)
     assert (full.budget.episodes, full.budget.n_fading, full.settings[0].episodes) == (2, 4, 5)
     assert (quick.budget.episodes, quick.budget.n_fading, quick.budget.seeds) == (1, 2, 2)
-    assert quick.settings[0].episodes is None  # --quick holds for every setting
+    assert quick.settings[0].episodes is None and quick.settings[0].warmup_steps is None  # --quick: every setting
     learn = [t for k, t in study_tasks(full, tmp_path) if k[2] == "shared_sac"]
-    assert [t.kwargs["episodes"] for t in learn] == [5]
+    assert [(t.kwargs["episodes"], t.kwargs["warmup_steps"]) for t in learn] == [(5, 7)]
+    learn = [t for k, t in study_tasks(quick, tmp_path) if k[2] == "shared_sac"]
+    assert [(t.kwargs["episodes"], t.kwargs["warmup_steps"]) for t in learn] == [(1, 30)]
 
 
 def test_setting_budget_and_per_setting_uavs(tmp_path: Path) -> None:
