@@ -249,9 +249,12 @@ def objective_table(res: StudyResult) -> list[str]:
 
 
 def _episodes_text(res: StudyResult) -> str:
+    """``E training episodes (W warm-up steps)``, with the settings' own values in brackets."""
     b = res.study.budget
     per = [f"{s.episodes} in {s.name}" for s in res.study.settings if s.episodes]
-    return f"{b.episodes}" + (f" ({', '.join(per)})" if per else "")
+    warm = [f"{s.warmup_steps} in {s.name}" for s in res.study.settings if s.warmup_steps is not None]
+    return (f"{b.episodes}" + (f" ({', '.join(per)})" if per else "") + f" training episodes ({b.warmup_steps}"
+            + (f" ({', '.join(warm)})" if warm else "") + " warm-up steps)")
 
 
 def write_report(out: Path, res: StudyResult, wall_s: float, recording: dict[str, Any] | None) -> dict[str, Any]:
@@ -280,7 +283,7 @@ def write_report(out: Path, res: StudyResult, wall_s: float, recording: dict[str
     lines = [f"# Study `{res.study.name}`: the CRB objective vs the number of UAVs", "",
              "Objective: the time-averaged (7a) of each scenario's `[beamformer] objective`, rad^2, evaluated "
              f"deterministically on {b.eval_episodes} episode(s) per seed; mean +- std over {b.seeds} seed(s). "
-             f"Learned methods: {_episodes_text(res)} training episodes ({b.warmup_steps} warm-up steps). K = 0: "
+             f"Learned methods: {_episodes_text(res)}. K = 0: "
              "the BS "
              "alone (the K = 1 scenario with the UAV silent, beamformer `off`).", "",
              f"Wall time {wall_s:.0f} s for {len(res.values)} tasks (sum of task times {task_wall:.0f} s: training "
