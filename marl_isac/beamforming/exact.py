@@ -13,8 +13,6 @@ split by bisection on the Lagrange multiplier of (12b) and then applies the sing
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import numpy as np
 
 from marl_isac.beamforming.base import (
@@ -26,38 +24,65 @@ from marl_isac.beamforming.base import (
     BeamformerUnsupported,
     SlotCSI,
 )
-from marl_isac.beamforming.nullspace import project
+from marl_isac.beamforming.nullspace import project, projector_terms
 from marl_isac.physics.linalg import sq_norm, vsum
 
 _TINY = 1e-12
 _PARALLEL = 1e-10  # relative size of b's part orthogonal to a below which b is taken parallel to a
+#: the status codes as int8 scalars (np.where then builds int8 statuses directly)
+_OK, _SILENT, _INFEASIBLE = (np.array(x, dtype=np.int8) for x in (STATUS_OK, STATUS_SILENT, STATUS_INFEASIBLE))
 
 
-class _Span(NamedTuple):
+class _Span:
     """a, b in the basis e1 = a/||a||, e2 = rest/beta2 of span{a, b}, batched (...): b = beta1 e1 + beta2 e2.
 
     a, rest (..., L): a and the part of b orthogonal to it (rest = 0 where b is parallel to a); norm_a, beta2
-    (...) real (beta2 >= 0); a_b (...) complex a^H b = ||a|| beta1; b1_sq (...) |beta1|^2."""
+    (...) real (beta2 >= 0); a_b (...) complex a^H b = ||a|| beta1; b1_sq (...) |beta1|^2. b parallel to a (always
+    for L = 2) within :data:`_PARALLEL` of ||b|| gets beta2 = 0: the remainder is rounding noise, not a direction
+    of the null space. ``rest`` and ``beta2`` are computed on first use (MRT needs neither).
 
-    a: np.ndarray
-    rest: np.ndarray
-    norm_a: np.ndarray
-    a_b: np.ndarray
-    b1_sq: np.ndarray
-    beta2: np.ndarray
+    Built from a, b (..., L) and, where the caller has them, ||a||^2 and ||b||^2 (...) (``sq_norm``'s numbers).
+    """
+
+    __slots__ = ("_b", "_nb_sq", "_rest", "_safe_na_sq", "a", "a_b", "b1_sq", "beta2_", "norm_a")
+
+    def __init__(self, a: np.ndarray, b: np.ndarray, na_sq: np.ndarray | None = None,
+                 nb_sq: np.ndarray | None = None) -> None:
+        na_sq = sq_norm(a) if na_sq is None else na_sq
+        self.a, self._b, self._nb_sq = a, b, nb_sq
+        self.a_b = a_b = vsum(np.conj(a) * b)
+        self._safe_na_sq = safe_na_sq = np.maximum(na_sq, 1e-300)  # a = 0 gives a_b = 0, coefficient 0
+        self.norm_a = np.sqrt(na_sq)
+        self.b1_sq = (a_b.real**2 + a_b.imag**2) / safe_na_sq
+        self._rest: np.ndarray | None = None
+
+    def _orthogonal(self) -> None:
+        a, b = self.a, self._b
+        rest = b - (self.a_b / self._safe_na_sq)[..., None] * a
+        rest_sq = sq_norm(rest)
+        keep = rest_sq > _PARALLEL**2 * (sq_norm(b) if self._nb_sq is None else self._nb_sq)
+        self._rest = rest * keep[..., None]
+        self.beta2_ = np.sqrt(rest_sq * keep)
+
+    @property
+    def rest(self) -> np.ndarray:
+        """The part of b orthogonal to a, (..., L)."""
+        if self._rest is None:
+            self._orthogonal()
+        return self._rest
+
+    @property
+    def beta2(self) -> np.ndarray:
+        """||rest||, (...)."""
+        if self._rest is None:
+            self._orthogonal()
+        return self.beta2_
 
 
-def _span_basis(a: np.ndarray, b: np.ndarray) -> _Span:
-    """The :class:`_Span` of a, b (..., L); b parallel to a (always for L = 2) within :data:`_PARALLEL` of ||b||
-    gets beta2 = 0: the remainder is rounding noise, not a direction of the null space."""
-    na_sq = sq_norm(a)
-    a_b = vsum(np.conj(a) * b)
-    safe_na_sq = np.maximum(na_sq, 1e-300)  # a = 0 gives a_b = 0, coefficient 0
-    rest = b - (a_b / safe_na_sq)[..., None] * a
-    rest_sq = sq_norm(rest)
-    keep = rest_sq > _PARALLEL**2 * sq_norm(b)
-    rest = rest * keep[..., None]
-    return _Span(a, rest, np.sqrt(na_sq), a_b, (a_b.real**2 + a_b.imag**2) / safe_na_sq, np.sqrt(rest_sq * keep))
+def _span_basis(a: np.ndarray, b: np.ndarray, na_sq: np.ndarray | None = None, nb_sq: np.ndarray | None = None
+                ) -> _Span:
+    """The :class:`_Span` of a, b (..., L) (``na_sq``, ``nb_sq``: their squared norms where the caller has them)."""
+    return _Span(a, b, na_sq, nb_sq)
 
 
 def _closed_form(sp: _Span, budget: np.ndarray, p_max: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -66,11 +91,13 @@ def _closed_form(sp: _Span, budget: np.ndarray, p_max: np.ndarray) -> tuple[np.n
     slot is unusable: budget < 0 or a = 0)."""
     safe_budget = np.maximum(budget, 0.0)
     mrt_ok = p_max * sp.b1_sq <= safe_budget
+    scale = np.sqrt(p_max) * ((budget >= 0) & (sp.norm_a > _TINY))
+    if mrt_ok.all():  # MRT in the null space meets the SINR in every slot (phi = 0): w = sqrt(P) a / ||a||
+        return (scale / np.maximum(sp.norm_a, 1e-300))[..., None] * sp.a, scale
     radius = np.sqrt(sp.b1_sq + sp.beta2 * sp.beta2)
     ratio = np.sqrt(safe_budget / np.maximum(p_max, 1e-300)) / np.maximum(radius, 1e-300)
     # phi <= pi/2 always (arccos of ratio >= 0 minus an angle in [0, pi/2]); phi < 0 only where MRT fits
     phi = np.maximum(np.arccos(np.minimum(ratio, 1.0)) - np.arctan2(sp.beta2, np.sqrt(sp.b1_sq)), 0.0) * ~mrt_ok
-    scale = np.sqrt(p_max) * ((budget >= 0) & (sp.norm_a > _TINY))
     x = scale * np.cos(phi)
     size_ab = np.maximum(np.abs(sp.a_b), 1e-300)  # a_b = 0 only where MRT fits (sin phi = 0)
     coef_rest = (-scale * np.sin(phi) / (np.maximum(sp.beta2, 1e-300) * size_ab)) * np.conj(sp.a_b)
@@ -129,9 +156,11 @@ class ExactBeamformer(BeamformerBase):
                 "use beamformer 'sdr' for several targets or CUs"
             )
         budget = csi.interference_budget()[..., 0]  # (...,)
-        # a = P a_t(theta_us) and b = P H_uc^H in one projection, (..., K, 2, L)
-        both = project(csi.a_bs, np.concatenate([csi.a_target, np.conj(csi.h_uc)], axis=-2))
-        sp = _span_basis(both[..., 0, :], both[..., 1, :])
+        # a = P a_t(theta_us) and b = P H_uc^H in one projection, (..., K, 2, L), and their squared norms (..., K, 2)
+        null = projector_terms(csi.a_bs)
+        both = project(csi.a_bs, np.concatenate([csi.a_target, np.conj(csi.h_uc)], axis=-2), null)
+        norms = sq_norm(both)
+        sp = _span_basis(both[..., 0, :], both[..., 1, :], norms[..., 0], norms[..., 1])
         p_max = np.asarray(csi.p_max, dtype=float)
         infeasible = budget < 0
         if csi.n_uavs == 1:
@@ -143,10 +172,11 @@ class ExactBeamformer(BeamformerBase):
         w, _ = _closed_form(sp, share, p_max)
         # re-projection removes the rounding left along a_t(theta_bu), (12c): w ~ a / ||a|| amplifies it where the
         # target direction nearly coincides with the BS direction (||P a_t|| << ||a_t||)
-        w = project(csi.a_bs, w)
-        status = np.where(infeasible[..., None], STATUS_INFEASIBLE, np.where(sp.norm_a > _TINY, STATUS_OK,
-                                                                            STATUS_SILENT))
-        return BeamformerResult(w, status.astype(np.int8))
+        w = project(csi.a_bs, w, null)
+        status = np.where(sp.norm_a > _TINY, _OK, _SILENT)
+        if infeasible.any():
+            status = np.where(infeasible[..., None], _INFEASIBLE, status)
+        return BeamformerResult(w, status)
 
 
 def coupled_split(
