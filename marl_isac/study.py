@@ -48,8 +48,8 @@ STUDIES_DIR = Path(str(files("marl_isac.presets") / "studies"))
 TOP_KEYS = ("name", "uav_counts", "seeds", "seed", "episodes", "warmup_steps", "eval_episodes", "bs_spec", "record",
             "oracle", "quick", "setting", "method")
 BUDGET_KEYS = ("seeds", "episodes", "warmup_steps", "eval_episodes", "oracle")
-ORACLE_KEYS = ("spacing", "n_fading", "max_sweeps")
-SETTING_KEYS = ("name", "title", "env", "set", "fleet", "episodes", "oracle")
+ORACLE_KEYS = ("spacing", "n_fading", "max_sweeps", "hover_spacing", "window_m")
+SETTING_KEYS = ("name", "title", "env", "set", "fleet", "episodes", "warmup_steps", "oracle")
 MAX_UAVS_STUDY = 8
 #: K = 0: the UAVs of the K = 1 fleet fly but send nothing (no AN), the BS senses alone.
 SILENT_BEAMFORMER = "off"
@@ -89,6 +89,7 @@ class Setting:
     fleets: dict[int, tuple[tuple[tuple[float, float], tuple[float, float]], ...]]
     episodes: int | None = None  # the learners' training episodes here (None: the study's)
     oracle: dict[str, Any] = field(default_factory=dict)  # the oracle budget keys that differ here
+    warmup_steps: int | None = None  # the learners' warm-up here (None: the study's)
 
     def scenario(self, k: int) -> dict[str, Any]:
         """The scenario of K UAVs as data: uav[0]'s hardware at each declared start/end; K = 0 is the K = 1 fleet
@@ -153,6 +154,12 @@ class Budget:
     spacing: float
     n_fading: int
     max_sweeps: int
+    #: the hover points' search lattice (m): every point of the oracle lattice at a multiple of it from q_I
+    #: (None: the oracle lattice itself)
+    hover_spacing: float | None = None
+    #: the best-response DP searches within this distance (m, per axis) of each UAV's current path (None: every
+    #: reachable cell; ``oracle_multi.best_response_oracle``)
+    window_m: float | None = None
 
 
 @dataclass(frozen=True)
@@ -234,6 +241,13 @@ def _budget(data: Mapping[str, Any], where: str, base: Budget | None = None) -> 
         d["n_fading"] = _int(oracle, "n_fading", f"{where}oracle.", 1, 4096, 32)
     if "max_sweeps" in oracle or base is None:
         d["max_sweeps"] = _int(oracle, "max_sweeps", f"{where}oracle.", 1, 100, 6)
+    for key in ("hover_spacing", "window_m"):
+        if key in oracle or base is None:
+            v = oracle.get(key)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float))
+                                  or not (math.isfinite(v) and v > 0)):
+                raise ConfigError(f"{where}oracle.{key} = {v!r}: must be a positive number of metres")
+            d[key] = None if v is None else float(v)
     return Budget(**d)
 
 
@@ -286,7 +300,8 @@ def _setting(data: Any, where: str, uav_counts: Sequence[int]) -> Setting:
     default = Budget(1, 1, 0, 1, 1.0, 1, 1)
     checked = _budget({"oracle": dict(oracle)}, f"{where}.", default)  # validates the keys and values
     oracle_d = {k: getattr(checked, k) for k in oracle}
-    setting = Setting(name, title, scenario_to_dict(base), fleets, episodes, oracle_d)
+    warmup = _int(data, "warmup_steps", f"{where}.", 0, 10_000_000) if "warmup_steps" in data else None
+    setting = Setting(name, title, scenario_to_dict(base), fleets, episodes, oracle_d, warmup)
     for k in uav_counts:  # each K's scenario must be valid (area, separation, reachability of q_F)
         try:
             scenario_from_dict(setting.scenario(k))
@@ -399,7 +414,7 @@ def load_study(source: str | Path = "multi", quick: bool = False) -> Study:
             raise ConfigError(f"{where}record.uavs = {rk!r}: must be one of uav_counts >= 1 {[k for k in counts if k]}")
         rec = (rs, rk)
     if quick:  # the quick budget holds for every setting
-        settings = tuple(dataclasses.replace(s, episodes=None, oracle={}) for s in settings)
+        settings = tuple(dataclasses.replace(s, episodes=None, oracle={}, warmup_steps=None) for s in settings)
     study = Study(name, path, tuple(counts), seed, bs_spec, rec, quick_budget if quick else budget, settings, methods)
     for m in methods:
         for s in settings:
@@ -421,13 +436,34 @@ def _duplicate(names: Sequence[str]) -> str | None:
 
 
 # ------------------------------------------------------------------------------------------------ oracles
+def oracle_budget(study: Study, setting: Setting) -> Budget:
+    """The oracle tasks' budget in ``setting``: the study's, with the setting's own ``oracle`` keys."""
+    return dataclasses.replace(study.budget, **setting.oracle)
+
+
 def _check_oracle(study: Study, setting: Setting, k: int, method: Method) -> None:
+    from marl_isac.agents.oracle import uav_lattice
     from marl_isac.agents.oracle_multi import MAX_UAVS
 
+    where = f"{study.source}: method {method.name!r} (kind {method.kind!r}) at K = {k} in setting {setting.name!r}"
     if k > MAX_UAVS:
-        raise ConfigError(f"{study.source}: method {method.name!r} (kind {method.kind!r}) at K = {k} in setting "
-                          f"{setting.name!r}: the best-response DP (marl_isac.agents.oracle_multi) solves at most "
+        raise ConfigError(f"{where}: the best-response DP (marl_isac.agents.oracle_multi) solves at most "
                           f"{MAX_UAVS} UAVs; restrict the method with uavs = [...]")
+    b = oracle_budget(study, setting)
+    scenario = scenario_from_dict(setting.scenario(k))
+    try:
+        for u in range(k):
+            uav_lattice(scenario, b.spacing, u)
+    except ValueError as exc:
+        raise ConfigError(f"{where}: oracle.spacing = {b.spacing:g}: {exc}") from None
+    if b.window_m is not None and b.window_m < b.spacing:
+        raise ConfigError(f"{where}: oracle.window_m = {b.window_m:g}: must be at least oracle.spacing = "
+                          f"{b.spacing:g} m")
+    if b.hover_spacing is not None:
+        ratio = b.hover_spacing / b.spacing
+        if round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-9 * ratio:
+            raise ConfigError(f"{where}: oracle.hover_spacing = {b.hover_spacing:g}: must be a multiple (1, 2, "
+                              f"...) of oracle.spacing = {b.spacing:g} m")
 
 
 def _check_none(study: Study, setting: Setting, k: int, method: Method) -> None:
@@ -454,22 +490,49 @@ def reachable_mask(scenario: dict[str, Any], k: int, xs: np.ndarray, ys: np.ndar
     return reach(*u["start_m"]) + reach(*u["end_m"]) <= budget
 
 
+def hover_cells(scenario: dict[str, Any], k: int, xs: np.ndarray, ys: np.ndarray, hover_spacing: float | None
+                ) -> np.ndarray:
+    """The points (nx, ny) of UAV k's oracle lattice (axes xs, ys in m, anchored at its q_I) searched for its hover
+    point: those it can reach and leave in time (:func:`reachable_mask`) and, with ``hover_spacing`` (m), only those
+    at a multiple of it from q_I in x and y (a coarser search for a smaller budget)."""
+    mask = reachable_mask(scenario, k, xs, ys)
+    if hover_spacing is not None:
+        x0, y0 = scenario["uav"][k]["start_m"]
+
+        def on_grid(v: np.ndarray, origin: float) -> np.ndarray:
+            r = (v - origin) / hover_spacing
+            return np.abs(r - np.round(r)) < 1e-6
+
+        mask &= on_grid(xs, x0)[:, None] & on_grid(ys, y0)[None, :]
+    return mask
+
+
 def hover_points(scenario: dict[str, Any], budget: Budget) -> list[list[float]]:
     """Each UAV's hover point (m), coordinate-wise: starting from the midpoints of their straight lines, each UAV in
     turn takes the point of least expected objective (``oracle_multi.cost_grid``: the best-response DP's Monte Carlo,
     beamformer and objective; inf within the separation of another UAV) given the others standing at their points,
-    among the points it can reach and leave in time (:func:`reachable_mask`); ``max_sweeps`` rounds or until no
-    point moves. For K = 1 this is the minimum of the single UAV's static cost grid."""
+    among the points it can reach and leave in time (:func:`hover_cells`: only those are evaluated, in one batch);
+    ``max_sweeps`` rounds or until no point moves (a UAV whose others have not moved since its last grid keeps its
+    point without a new grid). For K = 1 this is the minimum of the single UAV's static cost grid over those
+    points."""
+    from marl_isac.agents.oracle import uav_lattice
     from marl_isac.agents.oracle_multi import cost_grid
 
     s = scenario_from_dict(scenario)
     points = np.array([(np.asarray(u["start_m"], float) + np.asarray(u["end_m"], float)) / 2 for u in scenario["uav"]])
+    seen: list[np.ndarray | None] = [None] * len(points)  # the others' points of each UAV's last grid
     for _ in range(budget.max_sweeps):
         moved = False
         for k in range(len(points)):
-            grid = cost_grid(s, k, np.delete(points, k, axis=0), spacing=budget.spacing, n_fading=budget.n_fading,
-                             seed=0, beamformer=s.beamformer.kind)
-            p = np.array(_argmin_point(grid.values, reachable_mask(scenario, k, grid.xs, grid.ys), grid.xs, grid.ys))
+            others = np.delete(points, k, axis=0)
+            if seen[k] is not None and np.array_equal(seen[k], others):
+                continue  # the same grid as last time: its point is already the minimum
+            seen[k] = others
+            lat = uav_lattice(s, budget.spacing, k)
+            cells = hover_cells(scenario, k, lat.xs, lat.ys, budget.hover_spacing)
+            grid = cost_grid(s, k, others, spacing=budget.spacing, n_fading=budget.n_fading, seed=0,
+                             beamformer=s.beamformer.kind, cells=cells)
+            p = np.array(_argmin_point(grid.values, cells, grid.xs, grid.ys))
             moved |= not np.allclose(p, points[k])
             points[k] = p
         if not moved:
@@ -485,40 +548,72 @@ def _argmin_point(cost: np.ndarray, mask: np.ndarray, xs: np.ndarray, ys: np.nda
 
 def best_response_paths(scenario: dict[str, Any], budget: Budget) -> tuple[np.ndarray, float, dict[str, Any]]:
     """The best-response DP's paths (K, N_u, 2) m, its expected objective (rad^2) and its diagnostics (converged,
-    sweeps, the objective after each sweep); for K = 1 it is the single-UAV DP optimum."""
+    sweeps, the objective after each sweep); for K = 1 (and no ``window_m``) it is the single-UAV DP optimum."""
     from marl_isac.agents.oracle_multi import best_response_oracle
 
     s = scenario_from_dict(scenario)
     res = best_response_oracle(s, spacing=budget.spacing, n_fading=budget.n_fading, seed=0,
-                               max_sweeps=budget.max_sweeps, beamformer=s.beamformer.kind)
+                               max_sweeps=budget.max_sweeps, beamformer=s.beamformer.kind, window_m=budget.window_m)
     return (np.asarray(res.paths, dtype=float), float(res.expected_objective),
             {"converged": bool(res.converged), "sweeps": int(res.sweeps), "history": [float(x) for x in res.history]})
 
 
 # ------------------------------------------------------------------------------------------------ tasks
+def rollouts(scenario: dict[str, Any], policies: Sequence[Mapping[str, Any]], seeds: Sequence[int]
+             ) -> list[dict[str, Any]]:
+    """Fly copy c with the policies ``policies[c]`` (one per agent, deterministic) on the episode of seed
+    ``seeds[c]``, all copies as one batch of :class:`~marl_isac.envs.vector.VectorUavIsacEnv` (one beamformer call
+    per slot for every copy; copy c draws what a single env reset with ``seeds[c]`` draws, so each copy is the
+    episode :func:`marl_isac.evaluate.rollout` flies). Returns per copy: ``crb`` the time-averaged (7a) objective
+    (rad^2), ``violations`` the slots where the UAVs' AN pushed a CU below gamma (as ``rollout`` counts them),
+    ``path`` (N_u, K, 2) m, and ``rho`` the BS parameter per slot (N_u,), None unless ``bs.beam = "param"``."""
+    from marl_isac.envs.vector import VectorUavIsacEnv
+
+    env = VectorUavIsacEnv(scenario_from_dict(scenario), num_envs=len(seeds))
+    obs, infos = env.reset(seed=list(seeds))
+    info = [infos["bs_0"]]
+    while not env.done:
+        actions = {a: np.stack([policies[c][a].act(obs[a][c], env.context(a, c), True) for c in range(len(seeds))])
+                   for a in env.possible_agents}
+        obs, _, _, _, infos = env.step(actions)
+        info.append(infos["bs_0"])
+    gamma_db = env.scenario.radio.sinr_threshold_db
+    sinr = np.stack([np.asarray(i["sinr_db"]) for i in info], axis=1)  # (B, N_u, C)
+    power = np.stack([np.asarray(i["uav_power_w"]) for i in info], axis=1)  # (B, N_u, K)
+    violations = np.sum(np.any(sinr < gamma_db - 1e-6, axis=2) & np.any(power > 0, axis=2), axis=1)
+    rho = np.stack([np.asarray(i["rho"]) for i in info], axis=1) if "rho" in info[0] else None
+    crb, path = env.crb_history, env.trajectory[..., :2]  # (B, N_u), (N_u, B, K, 2)
+    return [{"crb": float(np.mean(crb[c])), "violations": int(violations[c]), "path": path[:, c].tolist(),
+             "rho": None if rho is None else rho[c].tolist()} for c in range(len(seeds))]
+
+
+def _per_seed(flown: list[dict[str, Any]], seeds: int, eval_episodes: int) -> dict[str, Any]:
+    """Copies ordered (seed, episode) -> per seed the mean objective, the episodes' values, the violations."""
+    episodes = [[flown[s * eval_episodes + i]["crb"] for i in range(eval_episodes)] for s in range(seeds)]
+    return {"crb": [float(np.mean(e)) for e in episodes], "episodes": episodes,
+            "violations": int(sum(f["violations"] for f in flown))}
+
+
+def _eval_seeds(seeds: int, eval_episodes: int) -> list[int]:
+    """The evaluation episodes of every seed, (seed, episode) order: ``eval_seed(s, i)``."""
+    return [eval_seed(s, i) for s in range(seeds) for i in range(eval_episodes)]
+
+
 def _fly(scenario: dict[str, Any], plans: Sequence[Mapping[str, Any]], seeds: int, eval_episodes: int
          ) -> dict[str, Any]:
     """Fly one scripted plan per UAV (``{"kind": "straight_line"}``, ``{"kind": "hover_at", "point": [x, y]}`` or
-    ``{"kind": "follow", "path": [[x, y], ...]}``) with the BS on its fixed beam; per seed the mean objective over
-    its evaluation episodes, and the first episode's path (N_u, K, 2)."""
+    ``{"kind": "follow", "path": [[x, y], ...]}``) with the BS on its fixed beam, every seed's evaluation episodes
+    in one batch (:func:`rollouts`); per seed the mean objective over its episodes, and the first episode's path
+    (N_u, K, 2)."""
     from marl_isac.agents.scripted import FixedBeam, FollowPath, HoverAt, StraightLine
-    from marl_isac.envs.uav_isac import UavIsacEnv
-    from marl_isac.evaluate import rollout
 
     build = {"straight_line": lambda p: StraightLine(), "hover_at": lambda p: HoverAt(p["point"]),
              "follow": lambda p: FollowPath(np.asarray(p["path"]))}
-    env = UavIsacEnv(scenario_from_dict(scenario))
-    policies: dict[str, Any] = {a: build[p["kind"]](p) for a, p in zip(env.uav_agents, plans, strict=True)}
+    policies: dict[str, Any] = {f"uav_{k}": build[p["kind"]](p) for k, p in enumerate(plans)}
     policies["bs_0"] = FixedBeam(1.0)
-    per_seed, episodes, violations, path = [], [], 0, None
-    for s in range(seeds):
-        res = [rollout(env, policies, eval_seed(s, i)) for i in range(eval_episodes)]
-        episodes.append([r.crb_time_avg for r in res])
-        per_seed.append(float(np.mean(episodes[-1])))
-        violations += sum(r.sinr_violations for r in res)
-        if path is None:
-            path = res[0].trajectory[:, :, :2].tolist()
-    return {"crb": per_seed, "episodes": episodes, "path": path, "violations": int(violations)}
+    ep_seeds = _eval_seeds(seeds, eval_episodes)
+    flown = rollouts(scenario, [policies] * len(ep_seeds), ep_seeds)
+    return _per_seed(flown, seeds, eval_episodes) | {"path": flown[0]["path"]}
 
 
 def straight_task(scenario: dict[str, Any], seeds: int, eval_episodes: int) -> dict[str, Any]:
@@ -566,8 +661,6 @@ def learn_task(scenario: dict[str, Any], uav_spec: str, grouping: str, bs_spec: 
     reused (only re-evaluated); one of a different job is refused.
     """
     from marl_isac.agents.spec import load_agent_spec
-    from marl_isac.envs.uav_isac import UavIsacEnv
-    from marl_isac.evaluate import rollout
     from marl_isac.train import open_run, start_run
 
     c0 = time.process_time()
@@ -587,29 +680,19 @@ def learn_task(scenario: dict[str, Any], uav_spec: str, grouping: str, bs_spec: 
         if trainer.episode < episodes:  # Ctrl-C stopped training: no result
             raise KeyboardInterrupt
         train_wall = float(sum({int(r["episode"]): float(r["wall_s"]) for r in trainer.metrics}.values()))
-        env = UavIsacEnv(s)
-        per_seed, episodes_crb, violations, path, rho = [], [], 0, None, None
-        for r in range(seeds):
-            rhos: list[float] = []
-
-            def hook(e: Any, actions: Any, rewards: Any, infos: Any, rhos: list[float] = rhos) -> None:
-                rhos.append(float(infos["bs_0"]["rho"]))
-
-            res = [rollout(env, trainer.policies(r), eval_seed(r, i), on_step=hook if r == 0 and i == 0 else None)
-                   for i in range(eval_episodes)]
-            episodes_crb.append([x.crb_time_avg for x in res])
-            per_seed.append(float(np.mean(episodes_crb[-1])))
-            violations += sum(x.sinr_violations for x in res)
-            if r == 0:
-                path, rho = res[0].trajectory[:, :, :2].tolist(), rhos
+        ep_seeds = _eval_seeds(seeds, eval_episodes)
+        team = [trainer.policies(r) for r in range(seeds)]
+        flown = rollouts(scenario, [team[c // eval_episodes] for c in range(len(ep_seeds))], ep_seeds)
+        scored = _per_seed(flown, seeds, eval_episodes)
+        path, rho = flown[0]["path"], flown[0]["rho"]
         curves: dict[str, list[list[float]]] = {"crb": [[] for _ in range(seeds)], "reward": [[] for _ in range(seeds)]}
         for row in sorted(trainer.metrics, key=lambda x: (int(x["run"]), int(x["episode"]))):
             curves["crb"][int(row["run"])].append(float(row["crb_time_avg"]))
             curves["reward"][int(row["run"])].append(float(row["reward"]))
     finally:
         trainer.close()
-    return {"crb": per_seed, "episodes": episodes_crb, "path": path, "rho": rho, "curves": curves,
-            "violations": int(violations), "train_wall_s": train_wall, "cpu_s": time.process_time() - c0}
+    return scored | {"path": path, "rho": rho, "curves": curves, "train_wall_s": train_wall,
+                     "cpu_s": time.process_time() - c0}
 
 
 def _build_scripted(task_fn: Callable[..., dict[str, Any]], with_budget: bool) -> Callable[..., Task]:
@@ -617,7 +700,7 @@ def _build_scripted(task_fn: Callable[..., dict[str, Any]], with_budget: bool) -
         kwargs: dict[str, Any] = {"scenario": setting.scenario(k), "seeds": study.budget.seeds,
                                   "eval_episodes": study.budget.eval_episodes}
         if with_budget:
-            kwargs["budget"] = dataclasses.asdict(study.budget) | setting.oracle
+            kwargs["budget"] = dataclasses.asdict(oracle_budget(study, setting))
         return Task(task_fn, kwargs, name=task_name(setting.name, k, variant.name))
     return build
 
@@ -631,7 +714,8 @@ def _build_learn(study: Study, setting: Setting, k: int, variant: Variant, out: 
     bs = study.bs_spec if BS_VARIANTS[variant.bs][3] else "bs_fixed"
     name = task_name(setting.name, k, variant.name)
     return Task(learn_task, dict(scenario=scen, uav_spec=m.uav, grouping=m.grouping, bs_spec=bs, seed=study.seed,
-                                 seeds=b.seeds, episodes=setting.episodes or b.episodes, warmup_steps=b.warmup_steps,
+                                 seeds=b.seeds, episodes=setting.episodes or b.episodes,
+                                 warmup_steps=b.warmup_steps if setting.warmup_steps is None else setting.warmup_steps,
                                  eval_episodes=b.eval_episodes, out_dir=str(out / "runs" / name)), name=name)
 
 
@@ -652,8 +736,9 @@ def task_name(setting: str, k: int, variant: str) -> str:
 
 
 def study_tasks(study: Study, out: Path) -> list[tuple[tuple[str, int, str], Task]]:
-    """Every (setting, K, variant) of the study and its task, the learned ones first (the longest), larger K first;
-    K = 0 is one BS-only task per setting."""
+    """Every (setting, K, variant) of the study and its task, the longest first (so that no long task starts last):
+    the best-response DPs, then the learners, then hover and the rest, each by K from the largest; K = 0 is one
+    BS-only task per setting."""
     jobs: list[tuple[tuple[str, int, str], Task]] = []
     for s in study.settings:
         for k in study.uav_counts:
@@ -665,7 +750,8 @@ def study_tasks(study: Study, out: Path) -> list[tuple[tuple[str, int, str], Tas
             for v in study.variants():
                 if v.method.runs_at(k, s.name):
                     jobs.append(((s.name, k, v.name), METHOD_KINDS[v.method.kind].build(study, s, k, v, out)))
-    return sorted(jobs, key=lambda j: (j[1].fn is not learn_task, -j[0][1]))
+    rank = {best_response_task: 0, learn_task: 1, hover_task: 2}
+    return sorted(jobs, key=lambda j: (rank.get(j[1].fn, 3), -j[0][1]))
 
 
 # ------------------------------------------------------------------------------------------------ driver

@@ -249,9 +249,12 @@ def objective_table(res: StudyResult) -> list[str]:
 
 
 def _episodes_text(res: StudyResult) -> str:
+    """``E training episodes (W warm-up steps)``, with the settings' own values in brackets."""
     b = res.study.budget
     per = [f"{s.episodes} in {s.name}" for s in res.study.settings if s.episodes]
-    return f"{b.episodes}" + (f" ({', '.join(per)})" if per else "")
+    warm = [f"{s.warmup_steps} in {s.name}" for s in res.study.settings if s.warmup_steps is not None]
+    return (f"{b.episodes}" + (f" ({', '.join(per)})" if per else "") + f" training episodes ({b.warmup_steps}"
+            + (f" ({', '.join(warm)})" if warm else "") + " warm-up steps)")
 
 
 def write_report(out: Path, res: StudyResult, wall_s: float, recording: dict[str, Any] | None) -> dict[str, Any]:
@@ -269,6 +272,8 @@ def write_report(out: Path, res: StudyResult, wall_s: float, recording: dict[str
     cpu = sum(float(v.get("cpu_s", 0.0)) for v in res.values.values())
     budget = {"seeds": b.seeds, "episodes": b.episodes,
               "episodes_per_setting": {s.name: s.episodes or b.episodes for s in res.study.settings},
+              "warmup_steps_per_setting": {s.name: b.warmup_steps if s.warmup_steps is None else s.warmup_steps
+                                           for s in res.study.settings},
               "oracle_per_setting": {s.name: s.oracle for s in res.study.settings if s.oracle},
               "warmup_steps": b.warmup_steps,
               "eval_episodes": b.eval_episodes, "oracle_spacing": b.spacing, "oracle_fading": b.n_fading,
@@ -278,7 +283,7 @@ def write_report(out: Path, res: StudyResult, wall_s: float, recording: dict[str
     lines = [f"# Study `{res.study.name}`: the CRB objective vs the number of UAVs", "",
              "Objective: the time-averaged (7a) of each scenario's `[beamformer] objective`, rad^2, evaluated "
              f"deterministically on {b.eval_episodes} episode(s) per seed; mean +- std over {b.seeds} seed(s). "
-             f"Learned methods: {_episodes_text(res)} training episodes ({b.warmup_steps} warm-up steps). K = 0: "
+             f"Learned methods: {_episodes_text(res)}. K = 0: "
              "the BS "
              "alone (the K = 1 scenario with the UAV silent, beamformer `off`).", "",
              f"Wall time {wall_s:.0f} s for {len(res.values)} tasks (sum of task times {task_wall:.0f} s: training "
