@@ -106,8 +106,6 @@ def _unit_interval(text: str) -> float:
 MAX_RUNS = 256
 #: the oracle's lattice (cells x positions per episode) at most this many entries (resource bound, docs/limits.md)
 MAX_ORACLE_LATTICE = 4_000_000
-#: fading samples of the oracle's expected CRB at most (the study file's oracle.n_fading bound too)
-MAX_ORACLE_FADING = 4096
 
 
 def _check_oracle_budget(scenario: Any, spacing: float) -> None:
@@ -231,13 +229,22 @@ def _factories(specs: Any) -> set[str]:
     return out
 
 
-def _check_run_factories(run_dir: str, trusted: bool, agent_args: Sequence[str] | None = None) -> None:
+def _spec_factories(paths: Sequence[str]) -> set[str]:
+    """The network factories the agent spec files ``paths`` (paths or shipped names) name."""
+    from marl_isac.agents.spec import load_agent_spec
+
+    return _factories(load_agent_spec(path) for path in paths)
+
+
+def _check_run_factories(run_dir: str | Path, trusted: bool, allowed: set[str] | frozenset[str] = frozenset(),
+                         hint: str = "") -> None:
     """Refuse a run directory whose agent specs name network factories the user did not name.
 
     Rebuilding a run imports and calls the factories its ``run.json`` / checkpoint name: a copied or edited run
-    directory would otherwise choose the code that ``evaluate --checkpoint`` and ``train --resume`` run. Factories
-    are accepted when ``--trust-factories`` is given or when the ``--agent`` spec files name them. A directory
-    that cannot be read is left to the loader (it refuses it before building anything).
+    directory would otherwise choose the code that ``evaluate --checkpoint``, ``train --resume`` and
+    ``study --resume`` run. Factories are accepted when ``--trust-factories`` is given or when they are in
+    ``allowed`` (those the user's own spec files name). A directory that cannot be read is left to the loader (it
+    refuses it before building anything).
     """
     if trusted:
         return
@@ -255,15 +262,11 @@ def _check_run_factories(run_dir: str, trusted: bool, agent_args: Sequence[str] 
         named = _factories(RunIdentity.from_dict(data, where).specs.values())
     except (ValueError, OSError):
         return
-    if agent_args:
-        from marl_isac.agents.spec import load_agent_spec
-        from marl_isac.train import parse_agent_args
-
-        named -= _factories(load_agent_spec(path) for path in parse_agent_args(agent_args).values())
+    named -= allowed
     if named:
         raise ConfigError(f"{run_dir}: its agent specs name the network factories {sorted(named)}, which loading "
-                          f"the run would import and call; pass --trust-factories if you trust this run directory "
-                          f"(or, for train --resume, --agent with spec files naming them)")
+                          f"the run would import and call; pass --trust-factories if you trust this run directory"
+                          f"{hint}")
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
@@ -313,7 +316,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if args.resume and args.force:
         raise ConfigError("--resume with --force: pick one (--resume continues the run, --force starts afresh)")
     if args.resume:
-        _check_run_factories(args.out, args.trust_factories, args.agent)
+        from marl_isac.train import parse_agent_args
+
+        allowed = _spec_factories(list(parse_agent_args(args.agent).values())) if args.agent else set()
+        _check_run_factories(args.out, args.trust_factories, allowed,
+                             " (or --agent with spec files naming them)")
         # everything the run is comes from its checkpoint; explicit flags must agree with it
         expect = ExpectedRun(
             scenario=with_overrides(load_scenario(args.env), overrides) if args.env is not None else None,
@@ -436,9 +443,15 @@ def _cmd_study(args: argparse.Namespace) -> int:
     from marl_isac.study import load_study, run_study
     from marl_isac.sweep import SweepError
 
+    study = load_study(args.file or args.study, quick=args.quick)
+    runs = Path(args.out) / "runs"
+    if args.resume and runs.is_dir():  # the learners' runs are reopened (resumed, recorded): the study's specs vouch
+        allowed = _spec_factories([m.uav for m in study.methods if m.uav is not None] + [study.bs_spec])
+        for run_dir in sorted(p for p in runs.iterdir() if p.is_dir()):
+            _check_run_factories(run_dir, args.trust_factories, allowed, " (or a study file whose specs name them)")
     try:
-        summary = run_study(args.out, load_study(args.file or args.study, quick=args.quick), backend=args.backend,
-                            workers=args.workers, resume=args.resume, progress=not args.no_progress)
+        summary = run_study(args.out, study, backend=args.backend, workers=args.workers, resume=args.resume,
+                            progress=not args.no_progress)
     except SweepError as exc:
         print(f"marl-isac study: error: {exc}", file=sys.stderr)
         return 2
@@ -451,6 +464,8 @@ def _cmd_study(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every sub-command."""
+    from marl_isac.agents.oracle import MAX_FADING_SAMPLES
+
     parser = _Parser(prog="marl-isac", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -518,6 +533,8 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--backend", default="process", choices=["serial", "process", "ray"])
     st.add_argument("--workers", type=_at_least(1), default=None)
     st.add_argument("--no-progress", action="store_true")
+    st.add_argument("--trust-factories", action="store_true",
+                    help="--resume with runs whose specs name network factories the study file does not name")
     st.set_defaults(func=_cmd_study)
     sw = sub.add_parser("sweep", help="run a grid of trials from a SWEEP.toml (serial, process pool or Ray)")
     sw.add_argument("sweep", metavar="SWEEP.toml", help="the sweep file (see docs/sweeps.md)")
@@ -544,7 +561,7 @@ def build_parser() -> argparse.ArgumentParser:
     orc.add_argument("--max-sweeps", type=_at_least(1), default=10,
                      help="best-response sweeps at most (several UAVs)")
     orc.add_argument("--spacing", type=float, default=1.0, help="lattice spacing in m (must divide V_max * dt)")
-    orc.add_argument("--n-fading", type=_int_in(1, MAX_ORACLE_FADING, " (resource bound)"), default=64,
+    orc.add_argument("--n-fading", type=_int_in(1, MAX_FADING_SAMPLES, " (resource bound)"), default=64,
                      help="fading samples of the expected CRB (common to all)")
     orc.add_argument("--seed", type=_at_least(0), default=0, help="seed of the fading samples and of the env episodes")
     orc.add_argument("--episodes", type=_at_least(1), default=10, help="env episodes flying the oracle path")

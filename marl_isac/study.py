@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from marl_isac.agents.oracle import MAX_FADING_SAMPLES
 from marl_isac.config import load_scenario, read_toml, scenario_from_dict, scenario_to_dict, with_overrides
 from marl_isac.errors import ConfigError
 from marl_isac.sweep import Task, run_sweep, unwrap
@@ -238,7 +239,7 @@ def _budget(data: Mapping[str, Any], where: str, base: Budget | None = None) -> 
             raise ConfigError(f"{where}oracle.spacing = {sp!r}: must be a positive number of metres")
         d["spacing"] = float(sp)
     if "n_fading" in oracle or base is None:
-        d["n_fading"] = _int(oracle, "n_fading", f"{where}oracle.", 1, 4096, 32)
+        d["n_fading"] = _int(oracle, "n_fading", f"{where}oracle.", 1, MAX_FADING_SAMPLES, 32)
     if "max_sweeps" in oracle or base is None:
         d["max_sweeps"] = _int(oracle, "max_sweeps", f"{where}oracle.", 1, 100, 6)
     for key in ("hover_spacing", "window_m"):

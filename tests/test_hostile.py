@@ -14,6 +14,7 @@ import json
 import math
 import os
 import re
+import shutil
 import signal
 import socket
 import subprocess
@@ -778,10 +779,17 @@ def test_a_run_directory_cannot_choose_the_code_it_runs(capsys: pytest.CaptureFi
     plant(state["identity"])
     ckpt.write_checkpoint(run / "checkpoint.pt", "trainer", state)
     try:
+        # the same run planted among a study's learner runs: study --resume would resume / record it
+        study_out = tmp_path / "study_out"
+        shutil.copytree(run, study_out / "runs" / "one_target_k1_sac")
+        (tmp_path / "mini.toml").write_text(_MINI_STUDY)
         for argv in (["evaluate", "--checkpoint", str(run), "--episodes", "1"],
-                     ["train", "--resume", "--out", str(run), "--episodes", "2", "--no-progress"]):
-            one_error_line(capsys, argv, str(run), "h15_marker:actor", "--trust-factories")
+                     ["train", "--resume", "--out", str(run), "--episodes", "2", "--no-progress"],
+                     ["study", "multi", "--file", str(tmp_path / "mini.toml"), "--out", str(study_out), "--resume",
+                      "--backend", "serial", "--no-progress"]):
+            one_error_line(capsys, argv, "h15_marker:actor", "--trust-factories")
             assert not marker.exists(), "the planted module was imported"
+        assert not (study_out / "summary.json").exists()
         # trusted: the factory is imported (and then the learner's state does not fit it: one clear line)
         rc = main(["evaluate", "--checkpoint", str(run), "--episodes", "1", "--trust-factories"])
         assert marker.exists()

@@ -55,6 +55,9 @@ __all__ = [
 #: chunk's temporaries in cache; benchmarks/oracle.py measured 2^21 (the previous value) ~1.3x slower on the paper
 #: scenario and ~1.15x slower for two UAVs.
 CHUNK_ENTRIES = 1 << 16
+#: Fading samples of the expected CRB at most (resource bound, docs/limits.md): ``marl-isac oracle --n-fading`` and a
+#: study file's ``oracle.n_fading``.
+MAX_FADING_SAMPLES = 4096
 #: Relative tolerance when checking that a point lies on the lattice or that h divides V_max * dt.
 _LATTICE_RTOL = 1e-9
 
