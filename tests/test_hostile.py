@@ -961,7 +961,11 @@ def test_study_resume_reruns_a_damaged_stored_result(capsys: pytest.CaptureFixtu
                  "--no-progress"]) == 0
     capsys.readouterr()
     summary = _strict_loads((out / "summary.json").read_text())
-    assert summary["rows"] == summary0["rows"]
+
+    def numbers(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:  # the rerun task's own times differ
+        return [{k: v for k, v in row.items() if k not in ("wall_s", "cpu_s")} for row in rows]
+
+    assert numbers(summary["rows"]) == numbers(summary0["rows"])
     assert json.loads(first.read_text())["key"] == rec["key"]  # rerun and stored again
 
 
