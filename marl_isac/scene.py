@@ -29,7 +29,7 @@ from marl_isac.physics.channels import (
 )
 from marl_isac.physics.crb import crb_closed_form_terms, crb_slepian_bangs, illumination
 from marl_isac.physics.geometry import direction_cosine, distance, line_of_sight
-from marl_isac.physics.linalg import norm, sq_norm, vsum
+from marl_isac.physics.linalg import const, norm, sq_norm, vsum
 from marl_isac.physics.radar import reflection_coefficient, scatter_phase_slots
 from marl_isac.physics.sinr import received_power, sinr
 
@@ -143,6 +143,11 @@ class Scene:
         self._fixed_model = "zero" if self.phase_model == "random" else self.phase_model
         self._alpha_bs_fixed = reflection_coefficient(self.d_bt, self.d_bt, r.wavelength_m, self.rcs, r.gain_tx,
                                                       r.gain_rx, phase=self._fixed_model)
+        # the per-slot scalars as float64 0-d arrays (:func:`~marl_isac.physics.linalg.const`: the same numbers,
+        # cheaper in small-array arithmetic) and the UAV axes shaped for the line of sight to every node
+        self._c_noise_cu, self._c_noise_s, self._c_n_bs = const(self._noise_cu), const(self._noise_s), const(self.n_bs)
+        self._c_alpha_bs_sq0, self._c_deriv_sq0 = const(self._alpha_bs_sq[0]), const(self._deriv_sq[0])  # target 0
+        self._axis_rows = self._uav_axis_unit[:, None, :]  # (K, 1, 3)
 
     # ------------------------------------------------------------------------------------------------ BS side
     def draw_scatter(self, rng: np.random.Generator) -> np.ndarray:
@@ -233,7 +238,7 @@ class Scene:
         slot's complex reflection coefficients."""
         t, c = self._n_targets, len(self.cu_pos)
         # one line of sight from each UAV to every fixed node (targets, CUs, BS) and one steering vector each
-        dist, u = line_of_sight(uav_pos[..., :, None, :], self._nodes, self._uav_axis_unit[:, None, :])
+        dist, u = line_of_sight(uav_pos[..., :, None, :], self._nodes, self._axis_rows)
         steer = steering_vector(u, self.n_uav)  # (..., K, T + C + 1, L)
         alpha_bs, alpha_us = self._reflection(dist[..., :t], phase)
         return SlotCSI(
@@ -261,14 +266,14 @@ class Scene:
 
         ``fixed_beam``: w_b is the scenario's fixed sensing beam in every slot (its BS gain |a^H w_b|^2 is then the
         one computed once)."""
-        noise = self._noise_s
         if self._n_targets == 1:
             zeta = illumination(csi.alpha_us[..., 0], csi.a_target[..., 0, :], w_u)
             bs_gain = self._bs_gain_sense if fixed_beam else received_power(self._a_bt_h[0], w_b)
-            return crb_closed_form_terms(self._alpha_bs_sq[0], bs_gain, zeta, self._deriv_sq[0], self.n_bs,
-                                         noise)[..., None]
+            return crb_closed_form_terms(self._c_alpha_bs_sq0, bs_gain, zeta, self._c_deriv_sq0, self._c_n_bs,
+                                         self._c_noise_s)[..., None]
         alpha_bs = csi.sensing.alpha_bs if csi.sensing is not None else self.alpha_bs
-        return crb_slepian_bangs(self.u_bt, alpha_bs, w_b, csi.alpha_us, uav_gain(csi, w_u), noise, self.n_bs)
+        return crb_slepian_bangs(self.u_bt, alpha_bs, w_b, csi.alpha_us, uav_gain(csi, w_u), self._noise_s,
+                                 self.n_bs)
 
     def slot(
         self,
@@ -297,7 +302,7 @@ class Scene:
             w_u=w_u,
             status=result.status,
             crb=self.crb(w_b, csi, w_u, fixed_beam=self.beam == "sensing" and rho is None),
-            sinr=sinr(csi.signal_cu, csi.h_uc, w_u, csi.noise_cu),
+            sinr=sinr(csi.signal_cu, csi.h_uc, w_u, self._c_noise_cu),  # csi.noise_cu as a 0-d array
             uav_power=sq_norm(w_u),
             budget=csi.interference_budget(),
             csi=csi,

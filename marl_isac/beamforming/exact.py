@@ -25,12 +25,17 @@ from marl_isac.beamforming.base import (
     SlotCSI,
 )
 from marl_isac.beamforming.nullspace import project, projector_terms
-from marl_isac.physics.linalg import sq_norm, vsum
+from marl_isac.physics.linalg import const, sq_norm, vsum
 
 _TINY = 1e-12
 _PARALLEL = 1e-10  # relative size of b's part orthogonal to a below which b is taken parallel to a
 #: the status codes as int8 scalars (np.where then builds int8 statuses directly)
 _OK, _SILENT, _INFEASIBLE = (np.array(x, dtype=np.int8) for x in (STATUS_OK, STATUS_SILENT, STATUS_INFEASIBLE))
+#: the constants of the per-slot arithmetic as float64 0-d arrays (the same numbers as the Python floats, without
+#: numpy converting a Python scalar on every call)
+_C_TINY, _C_FLOOR, _C_ZERO = const(_TINY), const(1e-300), const(0.0)
+#: np.all / np.any over every axis as the ufunc reductions (ndarray.all's answer without its wrapper)
+_all, _any = np.logical_and.reduce, np.logical_or.reduce
 
 
 class _Span:
@@ -39,20 +44,22 @@ class _Span:
     a, rest (..., L): a and the part of b orthogonal to it (rest = 0 where b is parallel to a); norm_a, beta2
     (...) real (beta2 >= 0); a_b (...) complex a^H b = ||a|| beta1; b1_sq (...) |beta1|^2. b parallel to a (always
     for L = 2) within :data:`_PARALLEL` of ||b|| gets beta2 = 0: the remainder is rounding noise, not a direction
-    of the null space. ``rest`` and ``beta2`` are computed on first use (MRT needs neither).
+    of the null space. ``rest`` and ``beta2`` are computed on first use (MRT needs neither). ``aimed`` (...) bool:
+    ||a|| > 1e-12, a has a usable direction (else the UAV stays silent).
 
     Built from a, b (..., L) and, where the caller has them, ||a||^2 and ||b||^2 (...) (``sq_norm``'s numbers).
     """
 
-    __slots__ = ("_b", "_nb_sq", "_rest", "_safe_na_sq", "a", "a_b", "b1_sq", "beta2_", "norm_a")
+    __slots__ = ("_b", "_nb_sq", "_rest", "_safe_na_sq", "a", "a_b", "aimed", "b1_sq", "beta2_", "norm_a")
 
     def __init__(self, a: np.ndarray, b: np.ndarray, na_sq: np.ndarray | None = None,
                  nb_sq: np.ndarray | None = None) -> None:
         na_sq = sq_norm(a) if na_sq is None else na_sq
         self.a, self._b, self._nb_sq = a, b, nb_sq
         self.a_b = a_b = vsum(np.conj(a) * b)
-        self._safe_na_sq = safe_na_sq = np.maximum(na_sq, 1e-300)  # a = 0 gives a_b = 0, coefficient 0
-        self.norm_a = np.sqrt(na_sq)
+        self._safe_na_sq = safe_na_sq = np.maximum(na_sq, _C_FLOOR)  # a = 0 gives a_b = 0, coefficient 0
+        self.norm_a = norm_a = np.sqrt(na_sq)
+        self.aimed = norm_a > _C_TINY
         self.b1_sq = (a_b.real**2 + a_b.imag**2) / safe_na_sq
         self._rest: np.ndarray | None = None
 
@@ -89,11 +96,11 @@ def _closed_form(sp: _Span, budget: np.ndarray, p_max: np.ndarray) -> tuple[np.n
     """The optimum of (12) for one UAV and budget (...) in the basis of ``sp``: (w (..., L), x (...)) with
     w = x e1 + y e2, x = sqrt(P) cos phi the part along a and y = -sqrt(P) sin phi conj(beta1)/|beta1| (0 where the
     slot is unusable: budget < 0 or a = 0)."""
-    safe_budget = np.maximum(budget, 0.0)
+    safe_budget = np.maximum(budget, _C_ZERO)
     mrt_ok = p_max * sp.b1_sq <= safe_budget
-    scale = np.sqrt(p_max) * ((budget >= 0) & (sp.norm_a > _TINY))
-    if mrt_ok.all():  # MRT in the null space meets the SINR in every slot (phi = 0): w = sqrt(P) a / ||a||
-        return (scale / np.maximum(sp.norm_a, 1e-300))[..., None] * sp.a, scale
+    scale = np.sqrt(p_max) * ((budget >= _C_ZERO) & sp.aimed)
+    if _all(mrt_ok, axis=None):  # MRT in the null space meets the SINR in every slot (phi = 0): w = sqrt(P) a / ||a||
+        return (scale / np.maximum(sp.norm_a, _C_FLOOR))[..., None] * sp.a, scale
     radius = np.sqrt(sp.b1_sq + sp.beta2 * sp.beta2)
     ratio = np.sqrt(safe_budget / np.maximum(p_max, 1e-300)) / np.maximum(radius, 1e-300)
     # phi <= pi/2 always (arccos of ratio >= 0 minus an angle in [0, pi/2]); phi < 0 only where MRT fits
@@ -162,7 +169,7 @@ class ExactBeamformer(BeamformerBase):
         norms = sq_norm(both)
         sp = _span_basis(both[..., 0, :], both[..., 1, :], norms[..., 0], norms[..., 1])
         p_max = np.asarray(csi.p_max, dtype=float)
-        infeasible = budget < 0
+        infeasible = budget < _C_ZERO
         if csi.n_uavs == 1:
             share = budget[..., None]
         else:
@@ -173,8 +180,8 @@ class ExactBeamformer(BeamformerBase):
         # re-projection removes the rounding left along a_t(theta_bu), (12c): w ~ a / ||a|| amplifies it where the
         # target direction nearly coincides with the BS direction (||P a_t|| << ||a_t||)
         w = project(csi.a_bs, w, null)
-        status = np.where(sp.norm_a > _TINY, _OK, _SILENT)
-        if infeasible.any():
+        status = np.where(sp.aimed, _OK, _SILENT)
+        if _any(infeasible, axis=None):
             status = np.where(infeasible[..., None], _INFEASIBLE, status)
         return BeamformerResult(w, status)
 

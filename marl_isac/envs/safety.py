@@ -88,6 +88,7 @@ import osqp
 import scipy.sparse as sp
 
 from marl_isac.errors import ActionError, ConfigError
+from marl_isac.physics.linalg import const
 
 __all__ = [
     "BatchSafetyResult",
@@ -452,6 +453,9 @@ class SafetyFilter:
         self._area_lo = np.broadcast_to(area_lo, (k, 2)).copy()
         self._area_hi = np.broadcast_to(area_hi, (k, 2)).copy()
         self._step = v_max * dt  # the largest move per slot (axis) / the polygon's circumradius (euclidean)
+        # dt and the speed bound as float64 0-d arrays for the per-slot closed form (the same numbers as the floats,
+        # without numpy converting a Python scalar on every call)
+        self._c_dt, self._c_v_max, self._c_minus_v_max = const(dt), const(v_max), const(-v_max)
         pairs = [(i, j) for i in range(k) for j in range(i + 1, k)]
         self._pi = np.array([i for i, _ in pairs], dtype=np.intp)
         self._pj = np.array([j for _, j in pairs], dtype=np.intp)
@@ -500,14 +504,14 @@ class SafetyFilter:
                               np.minimum(self._area_hi, self.goals + radius)])
             boxes.setflags(write=False)
             self._boxes[m] = boxes
-        v = (boxes - p[..., None, :, :]) / self.dt  # both velocity bounds in one pass
+        v = (boxes - p[..., None, :, :]) / self._c_dt  # both velocity bounds in one pass
         return v[..., 0, :, :], v[..., 1, :, :], boxes[0], boxes[1]
 
     def _axis_clip(self, p: np.ndarray, d: np.ndarray, m: int) -> np.ndarray:
         """Exact projection onto the per-UAV box (the speed bound wins if the box is empty)."""
         lo_v, hi_v, _, _ = self._axis_bounds(p, m)
         v = np.minimum(np.maximum(d, lo_v), hi_v)
-        return np.minimum(np.maximum(v, -self.v_max), self.v_max)
+        return np.minimum(np.maximum(v, self._c_minus_v_max, out=v), self._c_v_max, out=v)
 
     def _poly_rows(self, p: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Per-UAV constraints of the "euclidean" norm as ``normals @ v_k <= b[k]`` and area bounds.
@@ -602,8 +606,10 @@ class SafetyFilter:
             nxt = np.where(reached[..., None], self.goals, p + v * self.dt)
         else:
             # Clip away the rounding of p + v * dt (at most an ulp) so the area bound holds exactly.
-            nxt = np.minimum(np.maximum(p + v * self.dt, self._area_lo), self._area_hi)
-        corr = np.hypot(v[..., 0] - d[..., 0], v[..., 1] - d[..., 1])
+            nxt = p + v * self._c_dt
+            nxt = np.minimum(np.maximum(nxt, self._area_lo, out=nxt), self._area_hi, out=nxt)
+        diff = v - d
+        corr = np.hypot(diff[..., 0], diff[..., 1])
         return BatchSafetyResult(velocity=v, correction=corr, status=np.zeros(p.shape[0], dtype=np.int8), position=nxt)
 
     # ------------------------------------------------------------------ projection

@@ -258,9 +258,8 @@ class UavIsacEnv(ParallelEnv):
         arrays, the shared keys converted once, each UAV key once for all UAVs."""
         shared, per_uav = self.vector.info_parts(fresh=False)  # views of the state: converted or copied here
         common = {k: (v.item(0) if v.ndim == 1 else v[0].copy()) for k, v in shared.items()}
-        own = [v[0].tolist() if v.ndim == 2 else list(v[0].copy()) for v in per_uav.values()]
-        infos = {agent: {**common, **dict(zip(per_uav, values, strict=True))}
-                 for agent, values in zip(self.uav_agents, zip(*own, strict=True), strict=True)}
+        own = {k: (v[0].tolist() if v.ndim == 2 else list(v[0].copy())) for k, v in per_uav.items()}  # K each
+        infos = {agent: {**common, **{k: v[i] for k, v in own.items()}} for i, agent in enumerate(self.uav_agents)}
         infos["bs_0"] = common
         return infos
 

@@ -42,7 +42,7 @@ from marl_isac.beamforming.base import Beamformer, aggregate, interference, per_
 from marl_isac.config import Scenario, check_beamformer, load_scenario
 from marl_isac.envs.safety import SafetyFilter, project_checked
 from marl_isac.errors import ActionError, ConfigError
-from marl_isac.physics.linalg import norm, vsum
+from marl_isac.physics.linalg import const, norm, vsum
 from marl_isac.scene import Scene, SlotOutcome
 from marl_isac.status import Feasibility, SafetyStatus
 
@@ -55,12 +55,14 @@ STATE_MARGIN_CLIP_DB = 60.0
 NO_PAIR_SEPARATION = -1.0
 #: ``rho`` in the state when ``bs.beam = "isac"`` (the Scene picks rho inside the slot, unreported)
 RHO_UNREPORTED = -1.0
-#: the :class:`~marl_isac.status.Feasibility` codes of the infos, as plain ints
-_FEASIBLE, _INFEASIBLE = int(Feasibility.FEASIBLE), int(Feasibility.INFEASIBLE)
+#: the :class:`~marl_isac.status.Feasibility` codes of the infos, as int64 0-d arrays (np.where builds int64 codes)
+_FEASIBLE, _INFEASIBLE = (np.array(int(x), dtype=np.int64) for x in (Feasibility.FEASIBLE, Feasibility.INFEASIBLE))
 #: slots of fading drawn per generator call (bounds memory to B x FADING_BLOCK x C x M complex numbers)
 FADING_BLOCK = 64
 #: seed of a copy's beamformer generator, [episode seed, this] (the SDR's Gaussian randomisation)
 _BEAMFORMER_SEED_TAG = 0x5D4
+#: np.all / np.any over every axis, called as the ufunc reductions (the same answer without ndarray.all's wrapper)
+_all, _any = np.logical_and.reduce, np.logical_or.reduce
 
 
 #: the optional UAV observation components, in the order they follow the paper's four numbers
@@ -116,7 +118,7 @@ def check_action(agent: str, actions: Mapping[str, Any], space: gymnasium.spaces
         if a.shape != shape:
             raise ActionError(f"actions[{agent!r}] = {_short(raw)} (shape {a.shape}): {allowed}")
         out[...] = a
-    if not np.isfinite(out).all():
+    if not _all(np.isfinite(out), axis=None):
         raise ActionError(f"actions[{agent!r}] = {_short(out.tolist())}: must be finite (no NaN or inf)")
     return out
 
@@ -271,13 +273,24 @@ class VectorUavIsacEnv:
         self._bs_param = s.bs.beam == "param"
         self._objective_kind = s.beamformer.objective
         #: an SINR below gamma (1 - 1e-9) breaks the CU's constraint (the slack absorbs the rounding of an active one)
-        self._gamma_violated = s.radio.sinr_threshold * (1.0 - 1e-9)
+        self._gamma_violated = const(s.radio.sinr_threshold * (1.0 - 1e-9))
         self._goal_xy = self.goal[:, :2].copy()
         self._pairs = np.triu_indices(k, 1)  # the UAV pairs (i < j) of min_separation_m
         self._others = ~np.eye(k, dtype=bool)  # [i, j]: UAV j is another UAV than i (the "other_uavs" observation)
         self._rho_fixed = None if self._fixed_rho is None else np.full(b, self._fixed_rho)  # (read-only, shared)
         if self._rho_fixed is not None:
             self._rho_fixed.setflags(write=False)
+        # the per-slot scalars as 0-d arrays (:func:`const`): action bounds, speed, reward weights, log-CRB reference
+        self._c_one, self._c_minus_one, self._c_zero = const(1.0), const(-1.0), const(0.0)
+        self._c_v_max = const(self.v_max)
+        r = s.reward
+        self._c_reward = (const(r.iota_s), const(-r.iota_crb * CRB_OBS_SCALE), const(r.iota_d), const(r.time_penalty),
+                          const(r.sinr_violation_penalty))
+        self._c_log_crb_ref = const(self._log_crb_ref)
+        self._c_crb_scale, self._c_ten = const(CRB_OBS_SCALE), const(10.0)
+        self._c_sinr_floor = const(1e-30)
+        self._c_diag = const(self._diag)
+        self._c_threshold_db = const(s.radio.sinr_threshold_db)
 
     # ------------------------------------------------------------------------------------------------ spaces
     def observation_space(self, agent: str) -> gymnasium.spaces.Box:
@@ -416,13 +429,14 @@ class VectorUavIsacEnv:
         then come from the state."""
         prev = self.current
         # np.minimum(np.maximum(.)) is np.clip without its argument handling (the same numbers)
-        velocity = np.minimum(np.maximum(uav[..., :2], -1.0), 1.0) * self.v_max
+        one, minus_one = self._c_one, self._c_minus_one
+        velocity = np.minimum(np.maximum(uav[..., :2], minus_one), one) * self._c_v_max
         power = None
         if self.agent_power:
-            power = (np.minimum(np.maximum(uav[..., 2], -1.0), 1.0) + 1.0) / 2.0 * self.scene.p_max
+            power = (np.minimum(np.maximum(uav[..., 2], minus_one), one) + 1.0) / 2.0 * self.scene.p_max
         rho = None
         if bs_action is not None and self._bs_param:
-            rho = np.minimum(np.maximum(bs_action[:, 0], 0.0), 1.0)
+            rho = np.minimum(np.maximum(bs_action[:, 0], self._c_zero), one)
         steps_left = self.n_slots - prev.t
         pos = prev.pos.copy()
         # every copy at once: the per-UAV closed form, or (separation couples the UAVs) the batched certificates
@@ -514,8 +528,8 @@ class VectorUavIsacEnv:
         objective = self._objective(out)
         log_crb = np.log(objective)
         return BatchState(
-            t=t, pos=pos, dist=dist, objective=objective, log_crb=log_crb, log_crb_rel=log_crb - self._log_crb_ref,
-            sinr_db=10.0 * np.log10(np.maximum(out.sinr, 1e-30)), min_sep=min_sep, rho=rho,
+            t=t, pos=pos, dist=dist, objective=objective, log_crb=log_crb, log_crb_rel=log_crb - self._c_log_crb_ref,
+            sinr_db=self._c_ten * np.log10(np.maximum(out.sinr, self._c_sinr_floor)), min_sep=min_sep, rho=rho,
             correction=correction, safety=safety, violated=violated, outcome=out,
         )
 
@@ -523,16 +537,17 @@ class VectorUavIsacEnv:
     def _rewards(self, prev: BatchState, st: BatchState, cu_violation: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Reward (16) per UAV plus R_c (docs/design.md), (B, K), and the BS's CRB reward, (B,)."""
         cfg = self.scenario.reward
-        r_s = cfg.iota_s * (prev.log_crb - st.log_crb)
-        r_c = -cfg.iota_crb * CRB_OBS_SCALE * st.log_crb_rel
-        uav_r = cfg.iota_d * (prev.dist - st.dist) + r_s[:, None] + r_c[:, None] + cfg.time_penalty  # (B, K)
+        iota_s, minus_iota_crb_scaled, iota_d, time_penalty, violation_penalty = self._c_reward  # cfg's, 0-d
+        r_s = iota_s * (prev.log_crb - st.log_crb)
+        r_c = minus_iota_crb_scaled * st.log_crb_rel  # -iota_crb CRB_OBS_SCALE log(CRB / CRB_ref)
+        uav_r = iota_d * (prev.dist - st.dist) + r_s[:, None] + r_c[:, None] + time_penalty  # (B, K)
         if st.t >= self.n_slots:
             uav_r = uav_r + cfg.terminal_reward * (st.dist <= cfg.terminal_tolerance_m)
         if st.violated is not self._no_violation and st.violated.any():
             uav_r = uav_r - cfg.sinr_violation_penalty * st.violated
         if cfg.team_reward:
             uav_r = np.broadcast_to(np.mean(uav_r, axis=-1, keepdims=True), uav_r.shape)
-        bs_r = -st.log_crb_rel * CRB_OBS_SCALE - cfg.sinr_violation_penalty * np.add.reduce(cu_violation, axis=-1)
+        bs_r = -st.log_crb_rel * self._c_crb_scale - violation_penalty * np.add.reduce(cu_violation, axis=-1)
         return uav_r, bs_r
 
     def _observations(self) -> dict[str, np.ndarray]:
@@ -556,11 +571,11 @@ class VectorUavIsacEnv:
         st = self.current
         k, b = self.n_uavs, self.num_envs
         xy = (st.pos[..., :2] - self._center) / self._half  # (B, K, 2)
-        log_crb = st.log_crb_rel * CRB_OBS_SCALE  # (B,)
+        log_crb = st.log_crb_rel * self._c_crb_scale  # (B,)
         time_left = (self.n_slots - st.t) / self.n_slots
         uav = np.empty((k, b, self._uav_obs_dim), dtype=np.float32)
         uav[..., :2] = xy.transpose(1, 0, 2)
-        uav[..., 2] = (st.dist / self._diag).T
+        uav[..., 2] = (st.dist / self._c_diag).T
         uav[..., 3] = log_crb
         col = 4
         if cfg["time_left"]:
@@ -578,7 +593,7 @@ class VectorUavIsacEnv:
         bs = np.empty((b, 2 + self.scene.n_cus), dtype=np.float32)
         bs[:, 0] = time_left
         bs[:, 1] = log_crb
-        bs[:, 2:] = (st.sinr_db - self.scenario.radio.sinr_threshold_db) / 10.0
+        bs[:, 2:] = (st.sinr_db - self._c_threshold_db) / self._c_ten
         return uav, bs
 
     def _infos(self) -> dict[str, dict[str, np.ndarray]]:
@@ -603,7 +618,7 @@ class VectorUavIsacEnv:
             "slot": np.full(b, st.t),
             "crb": keep(out.crb),
             "crb_mean": keep(out.crb_mean, dtype=float),
-            "crb_time_avg": vsum(self._crb_buf[:, : st.t + 1]) / (st.t + 1),  # running (7a); np.mean's numbers
+            "crb_time_avg": vsum(self._crb_buf[:, : st.t + 1]) / float(st.t + 1),  # running (7a); np.mean's numbers
             "sinr_db": keep(st.sinr_db),
             "uav_power_w": keep(out.uav_power),
             "feasibility": np.where(out.feasible, _FEASIBLE, _INFEASIBLE),

@@ -13,6 +13,8 @@ from numpy.typing import ArrayLike
 from marl_isac.physics.arrays import steering_derivative, steering_derivative_norm_sq, steering_vector
 from marl_isac.physics.linalg import vsum
 
+_all = np.logical_and.reduce  # ndarray.all's answer, without its wrapper
+
 
 def illumination(alpha_us: ArrayLike, a_target: np.ndarray, w_u: np.ndarray) -> np.ndarray:
     """zeta = sum_k |alpha_us,k a_t^H(theta_us,k) w_u,k|^2 (Proposition 1), summed over the UAV axis.
@@ -51,7 +53,7 @@ def crb_closed_form_terms(
     z = np.asarray(zeta, dtype=float)
     info = alpha_sq * np.asarray(bs_gain, dtype=float) + z * z * n_bs / (noise + z * n_bs)
     fisher = 2.0 / noise * info * deriv_sq
-    if fisher.all():  # the common case, without the cost of an errstate context
+    if _all(fisher, axis=None):  # the common case, without the cost of an errstate context
         return 1.0 / fisher
     with np.errstate(divide="ignore"):
         return 1.0 / fisher
