@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from marl_isac.beamforming.base import Beamformer, SensingCSI, SlotCSI, uav_gain
+from marl_isac.beamforming.base import Beamformer, SensingCSI, SlotCSI, frozen_from, uav_gain
 from marl_isac.beamforming.sensing import sensing_direction
 from marl_isac.config import Scenario
 from marl_isac.physics.arrays import steering_derivative_norm_sq, steering_vector
@@ -35,6 +35,7 @@ from marl_isac.physics.sinr import received_power, sinr
 
 #: candidate beam parameters of the "isac" BS beam rule, from pure sensing down to pure MRT
 _ISAC_RHOS = np.linspace(1.0, 0.0, 41)
+_ZERO = const(0.0)
 
 
 class _once:  # noqa: N801 - used as a decorator, like functools.cached_property
@@ -75,13 +76,13 @@ class SlotOutcome:
     @_once
     def feasible(self) -> np.ndarray | bool:
         """True unless some CU was below gamma even without AN (the UAVs must then stay silent); (...,)."""
-        ok = np.logical_and.reduce(self.budget >= 0, axis=-1)  # np.all's answer
+        ok = np.logical_and.reduce(self.budget >= _ZERO, axis=-1)  # np.all's answer
         return bool(ok) if ok.ndim == 0 else ok
 
     @_once
     def crb_mean(self) -> np.ndarray | float:
         """The slot's CRB averaged over targets: the per-slot term of the objective (7a); (...,)."""
-        mean = vsum(self.crb) / self.crb.shape[-1]  # np.mean over the targets
+        mean = vsum(self.crb) / float(self.crb.shape[-1])  # np.mean over the targets
         return float(mean) if mean.ndim == 0 else mean
 
 
@@ -241,7 +242,8 @@ class Scene:
         dist, u = line_of_sight(uav_pos[..., :, None, :], self._nodes, self._axis_rows)
         steer = steering_vector(u, self.n_uav)  # (..., K, T + C + 1, L)
         alpha_bs, alpha_us = self._reflection(dist[..., :t], phase)
-        return SlotCSI(
+        return frozen_from(
+            SlotCSI,
             a_target=steer[..., :t, :],
             alpha_us=alpha_us,
             a_bs=steer[..., t + c, :],
@@ -297,7 +299,8 @@ class Scene:
         csi = self.csi(uav_pos, h_bc, w_b, phase)
         result = beamformer(csi, power)
         w_u = result.w
-        return SlotOutcome(
+        return frozen_from(
+            SlotOutcome,
             w_b=w_b,
             w_u=w_u,
             status=result.status,

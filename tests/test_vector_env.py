@@ -211,3 +211,22 @@ def test_batched_safety_keeps_every_copy_safe(scenario: str) -> None:
             statuses.update(vec.current.safety.tolist())
         np.testing.assert_array_equal(vec.current.pos, np.broadcast_to(vec.goal, vec.current.pos.shape))
     assert 1 in statuses  # the converging copies were projected
+
+
+@pytest.mark.parametrize(("scenario", "beamformer"), [("paper", "exact"), ("two_uav_two_target", "mrt")])
+def test_slot_records_are_whole_frozen_dataclasses(scenario: str, beamformer: str) -> None:
+    """The per-slot records built by ``frozen_from`` (SlotOutcome, SlotCSI) carry every field, stay frozen and
+    rebuild through their own ``__init__`` (dataclasses.replace) with the same field values."""
+    import dataclasses
+
+    vec = VectorUavIsacEnv(scenario, 2, beamformer=beamformer)
+    vec.reset(seed=1)
+    out = vec.current.outcome
+    for record in (out, out.csi):
+        names = [f.name for f in dataclasses.fields(record)]
+        assert set(names) <= set(vars(record))
+        again = dataclasses.replace(record)
+        for name in names:
+            assert getattr(again, name) is getattr(record, name)
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            setattr(record, names[0], None)
