@@ -85,6 +85,11 @@ def check_action_names(actions: Any, agents: Sequence[str]) -> None:
     if not isinstance(actions, Mapping):
         raise ActionError(f"actions = {_short(actions)}: must be a dict {{agent name: action}} over the live agents "
                           f"{', '.join(agents)}")
+    for name in actions:  # the common case (every name known) without building a list
+        if name not in agents:
+            break
+    else:
+        return
     extra = [a for a in actions if a not in agents]
     if extra:
         raise ActionError(f"actions has unknown agent names {', '.join(_short(a) for a in extra[:8])}"
@@ -607,7 +612,8 @@ class VectorUavIsacEnv:
     def info_parts(self, fresh: bool = True) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
         """The infos of :meth:`step` in two parts: the keys every agent gets (B first), and the UAVs' own keys as
         (B, K, ...) arrays (UAV k's value at ``[:, k]``). ``fresh``: new arrays, never views of the state (False:
-        some are views of the state, for a caller that converts or copies what it keeps)."""
+        some are views of the state and the beamformer statuses keep their int8 codes, for a caller that converts
+        (``item`` / ``tolist``) or copies what it keeps)."""
         st = self.current
         out = st.outcome
         b = self.num_envs
@@ -629,7 +635,7 @@ class VectorUavIsacEnv:
         per_uav = {
             "position_m": keep(st.pos),
             "power_w": shared["uav_power_w"],
-            "beamformer_status": out.status.astype(np.int64),
+            "beamformer_status": out.status.astype(np.int64) if fresh else out.status,  # int8: the same .tolist()
             "safety_correction": keep(st.correction),
             "safety_status": safety,
             "sinr_violation": keep(st.violated),
