@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from marl_isac.beamforming.base import Beamformer, SensingCSI, SlotCSI, uav_gain
+from marl_isac.beamforming.base import Beamformer, SensingCSI, SlotCSI, frozen_from, uav_gain
 from marl_isac.beamforming.sensing import sensing_direction
 from marl_isac.config import Scenario
 from marl_isac.physics.arrays import steering_derivative_norm_sq, steering_vector
@@ -29,12 +29,13 @@ from marl_isac.physics.channels import (
 )
 from marl_isac.physics.crb import crb_closed_form_terms, crb_slepian_bangs, illumination
 from marl_isac.physics.geometry import direction_cosine, distance, line_of_sight
-from marl_isac.physics.linalg import norm, sq_norm, vsum
+from marl_isac.physics.linalg import const, norm, sq_norm, vsum
 from marl_isac.physics.radar import reflection_coefficient, scatter_phase_slots
 from marl_isac.physics.sinr import received_power, sinr
 
 #: candidate beam parameters of the "isac" BS beam rule, from pure sensing down to pure MRT
 _ISAC_RHOS = np.linspace(1.0, 0.0, 41)
+_ZERO = const(0.0)
 
 
 class _once:  # noqa: N801 - used as a decorator, like functools.cached_property
@@ -75,13 +76,13 @@ class SlotOutcome:
     @_once
     def feasible(self) -> np.ndarray | bool:
         """True unless some CU was below gamma even without AN (the UAVs must then stay silent); (...,)."""
-        ok = np.logical_and.reduce(self.budget >= 0, axis=-1)  # np.all's answer
+        ok = np.logical_and.reduce(self.budget >= _ZERO, axis=-1)  # np.all's answer
         return bool(ok) if ok.ndim == 0 else ok
 
     @_once
     def crb_mean(self) -> np.ndarray | float:
         """The slot's CRB averaged over targets: the per-slot term of the objective (7a); (...,)."""
-        mean = vsum(self.crb) / self.crb.shape[-1]  # np.mean over the targets
+        mean = vsum(self.crb) / float(self.crb.shape[-1])  # np.mean over the targets
         return float(mean) if mean.ndim == 0 else mean
 
 
@@ -143,6 +144,11 @@ class Scene:
         self._fixed_model = "zero" if self.phase_model == "random" else self.phase_model
         self._alpha_bs_fixed = reflection_coefficient(self.d_bt, self.d_bt, r.wavelength_m, self.rcs, r.gain_tx,
                                                       r.gain_rx, phase=self._fixed_model)
+        # the per-slot scalars as float64 0-d arrays (:func:`~marl_isac.physics.linalg.const`: the same numbers,
+        # cheaper in small-array arithmetic) and the UAV axes shaped for the line of sight to every node
+        self._c_noise_cu, self._c_noise_s, self._c_n_bs = const(self._noise_cu), const(self._noise_s), const(self.n_bs)
+        self._c_alpha_bs_sq0, self._c_deriv_sq0 = const(self._alpha_bs_sq[0]), const(self._deriv_sq[0])  # target 0
+        self._axis_rows = self._uav_axis_unit[:, None, :]  # (K, 1, 3)
 
     # ------------------------------------------------------------------------------------------------ BS side
     def draw_scatter(self, rng: np.random.Generator) -> np.ndarray:
@@ -233,10 +239,11 @@ class Scene:
         slot's complex reflection coefficients."""
         t, c = self._n_targets, len(self.cu_pos)
         # one line of sight from each UAV to every fixed node (targets, CUs, BS) and one steering vector each
-        dist, u = line_of_sight(uav_pos[..., :, None, :], self._nodes, self._uav_axis_unit[:, None, :])
+        dist, u = line_of_sight(uav_pos[..., :, None, :], self._nodes, self._axis_rows)
         steer = steering_vector(u, self.n_uav)  # (..., K, T + C + 1, L)
         alpha_bs, alpha_us = self._reflection(dist[..., :t], phase)
-        return SlotCSI(
+        return frozen_from(
+            SlotCSI,
             a_target=steer[..., :t, :],
             alpha_us=alpha_us,
             a_bs=steer[..., t + c, :],
@@ -261,14 +268,14 @@ class Scene:
 
         ``fixed_beam``: w_b is the scenario's fixed sensing beam in every slot (its BS gain |a^H w_b|^2 is then the
         one computed once)."""
-        noise = self._noise_s
         if self._n_targets == 1:
             zeta = illumination(csi.alpha_us[..., 0], csi.a_target[..., 0, :], w_u)
             bs_gain = self._bs_gain_sense if fixed_beam else received_power(self._a_bt_h[0], w_b)
-            return crb_closed_form_terms(self._alpha_bs_sq[0], bs_gain, zeta, self._deriv_sq[0], self.n_bs,
-                                         noise)[..., None]
+            return crb_closed_form_terms(self._c_alpha_bs_sq0, bs_gain, zeta, self._c_deriv_sq0, self._c_n_bs,
+                                         self._c_noise_s)[..., None]
         alpha_bs = csi.sensing.alpha_bs if csi.sensing is not None else self.alpha_bs
-        return crb_slepian_bangs(self.u_bt, alpha_bs, w_b, csi.alpha_us, uav_gain(csi, w_u), noise, self.n_bs)
+        return crb_slepian_bangs(self.u_bt, alpha_bs, w_b, csi.alpha_us, uav_gain(csi, w_u), self._noise_s,
+                                 self.n_bs)
 
     def slot(
         self,
@@ -292,12 +299,13 @@ class Scene:
         csi = self.csi(uav_pos, h_bc, w_b, phase)
         result = beamformer(csi, power)
         w_u = result.w
-        return SlotOutcome(
+        return frozen_from(
+            SlotOutcome,
             w_b=w_b,
             w_u=w_u,
             status=result.status,
             crb=self.crb(w_b, csi, w_u, fixed_beam=self.beam == "sensing" and rho is None),
-            sinr=sinr(csi.signal_cu, csi.h_uc, w_u, csi.noise_cu),
+            sinr=sinr(csi.signal_cu, csi.h_uc, w_u, self._c_noise_cu),  # csi.noise_cu as a 0-d array
             uav_power=sq_norm(w_u),
             budget=csi.interference_budget(),
             csi=csi,
