@@ -62,7 +62,7 @@ _SLACK = 1e-11
 _FLOOR_START = 1e-2  # relative eigenvalue floor of the SQP metric: adapted (x 0.1 after a full step, x 10 after a
 _FLOOR_MIN = 1e-12  # step below 1/4), between these bounds
 _AUGMENT = 10.0  # weight of the augmented-Lagrangian term, relative to the Lagrangian Hessian's size
-_NEAR_ACTIVE = 1e-6  # a constraint is corrected onto only if its normalised value is within this of the boundary
+_NEAR_ACTIVE = 1e-6  # augmented-Lagrangian term only on constraints this close to the boundary (normalised)
 _REFRESH = 4  # iterations between finite-difference Hessians in Z (SR1 updates in between)
 _AGGREGATE = {"mean": np.mean, "sum": np.sum, "max": np.max}
 KINDS: tuple[str, ...] = (
@@ -439,8 +439,8 @@ def sqp_solve(prob: _Problem, x0: np.ndarray, tol: float = 1e-10, max_iter: int 
         length = np.linalg.norm(d[:, : 2 * prob.m], axis=-1)
         d = d * np.minimum(1.0, 0.5 * radius / np.maximum(length, 1e-300))[:, None]
         slope = np.einsum("nx,nx->n", grad, d)  # < 0 unless converged
-        act = (nu_new[:, :m_q] > 0) & (g_q > -_NEAR_ACTIVE)  # in the QP's active set and on the boundary now
-        pick_x, pick_f, step = _line_search(prob, xr, d, slope, f_cur[rows], rows, alphas, act)
+        act = nu_new[:, :m_q] > 0  # in the QP's active set
+        pick_x, pick_f, step = _line_search(prob, xr, d, slope, f_cur[rows], rows, alphas, act, g_q, a_q)
         moved = np.isfinite(pick_f) & (slope < 0)
         pick_f = np.where(moved, pick_f, f_cur[rows])
         gain = f_cur[rows] - pick_f
@@ -461,11 +461,15 @@ def sqp_solve(prob: _Problem, x0: np.ndarray, tol: float = 1e-10, max_iter: int 
     return x
 
 
-def _correct(prob: _Problem, y: np.ndarray, act: np.ndarray, rows: np.ndarray) -> np.ndarray:
-    """Second-order correction: y (N', S, n) moved back onto the quadratic constraints in ``act`` (N', m_q), the
-    active set of the last QP, by two Gauss-Newton steps delta = -A^T (A A^T)^-1 g_act (A their gradients); then
-    :meth:`_Problem.restore` guarantees feasibility. Without it a step along an active CU constraint followed by a
-    joint down-scaling left every power budget slack, and the iterates zig-zagged (linear convergence)."""
+def _correct(prob: _Problem, y: np.ndarray, act: np.ndarray, rows: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """Second-order correction: y (N', S, n) moved onto the quadratic constraints in ``act`` (N', m_q), the active
+    set of the last QP, at their linearised values ``target`` (N', S, m_q) (<= 0: the boundary for a constraint
+    active now, a fraction of the way to it for one the QP step reaches), by two Gauss-Newton steps
+    delta = -A^T (A A^T)^-1 (g - target)_act (A their gradients); then :meth:`_Problem.restore` guarantees
+    feasibility. Without it a step along an active CU constraint followed by a joint down-scaling left every power
+    budget slack, and the iterates zig-zagged (linear convergence); correcting only onto constraints already on
+    the boundary let the second-order overshoot of a step onto a nearly active one trigger that down-scaling at
+    every iteration, so the iterates crept onto it geometrically (~0.8 per iteration)."""
     if not np.any(act):
         return prob.restore(y, rows)
     y0 = y
@@ -473,7 +477,7 @@ def _correct(prob: _Problem, y: np.ndarray, act: np.ndarray, rows: np.ndarray) -
     eye = np.eye(act.shape[-1], dtype=bool)
     for _ in range(2):
         g, a = prob.quadratic(y, rows)  # (N', S, m), (N', S, m, n)
-        g = np.where(on, g, 0.0)
+        g = np.where(on, g - target, 0.0)
         a = a * on[..., None]
         mm = a @ np.swapaxes(a, -1, -2) + np.where(eye & ~on[..., None], 1.0, 0.0)
         lam = np.linalg.solve(mm + 1e-14 * np.eye(act.shape[-1]), g[..., None])[..., 0]
@@ -490,12 +494,21 @@ def _line_search(
     rows: np.ndarray,
     alphas: np.ndarray,
     act: np.ndarray,
+    g0: np.ndarray,
+    a_q: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Armijo backtracking along x + alpha d, each trial corrected onto the active constraints (:func:`_correct`)
-    and restored to feasibility; the full step is tried first, the grid ``alphas`` only where it fails. Returns
-    (x_new, f_new (inf where no step passes), alpha)."""
+    """Armijo backtracking along x + alpha d, each trial corrected onto the QP's active constraints at their
+    linearised values min(0, g0 + alpha a_q d) (:func:`_correct`; g0 (N', m_q) the constraint values at x, a_q
+    (N', m_q, n) their gradients) and restored to feasibility; the full step is tried first, the grid ``alphas``
+    only where it fails. Returns (x_new, f_new (inf where no step passes), alpha)."""
     slope = np.minimum(slope, 0.0)
-    full = _correct(prob, (x + d)[:, None, :], act, rows)[:, 0]
+    g0 = np.minimum(g0, 0.0)
+    lin = np.einsum("nix,nx->ni", a_q, d)
+
+    def target(a: np.ndarray, sel: np.ndarray | slice) -> np.ndarray:  # (N'', S, m_q)
+        return np.minimum(g0[sel, None, :] + a[None, :, None] * lin[sel, None, :], 0.0)
+
+    full = _correct(prob, (x + d)[:, None, :], act, rows, target(np.ones(1), slice(None)))[:, 0]
     f_full = prob.merit(full, rows)
     ok = np.isfinite(f_full) & (f_full <= f0 + _ARMIJO * slope)
     out_x, out_f, out_a = full, np.where(ok, f_full, np.inf), np.where(ok, 1.0, 0.0)
@@ -503,7 +516,8 @@ def _line_search(
     for a in (alphas[:2], alphas[2:]):  # the first two backtracking steps, then the rest, where still needed
         if bad.size == 0:
             break
-        cand = _correct(prob, x[bad, None, :] + a[None, :, None] * d[bad, None, :], act[bad], rows[bad])
+        trial = x[bad, None, :] + a[None, :, None] * d[bad, None, :]
+        cand = _correct(prob, trial, act[bad], rows[bad], target(a, bad))
         f_new = prob.merit(cand, rows[bad])
         good = np.isfinite(f_new) & (f_new <= f0[bad, None] + _ARMIJO * a[None, :] * slope[bad, None])
         first = np.argmax(good, axis=1)
