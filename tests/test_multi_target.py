@@ -396,6 +396,26 @@ def test_one_target_two_cus_fast_matches_sdr() -> None:
         assert objective(csi, wf) >= objective(csi, ws) * (1 - 1e-6)
 
 
+def test_sqp_correction_reaches_the_linearised_constraint_values() -> None:
+    """The line search's second-order correction puts a perturbed point back on each constraint of the QP's active
+    set at its requested (linearised) value, also where that value is inside the feasible set (< 0, a constraint
+    the step only approaches), and leaves it feasible; correcting onto the boundary instead, or not at all, would
+    leave a residual of the size of the value or of the perturbation."""
+    rng = np.random.default_rng(7)
+    for _ in range(5):
+        red = reduce_slots(random_slot(rng, 2, 2, 2, 6))
+        prob = crb_fast_module._Problem(red, "illumination", None, None, np.zeros(1))
+        z = 0.8 * crb_fast_module.start_points(red, 1, rng)[:, 2]  # a random direction, strictly inside
+        x = np.concatenate([z.real.reshape(1, -1), z.imag.reshape(1, -1)], axis=-1)
+        y = x + 1e-3 * np.linalg.norm(x) * rng.standard_normal(x.shape)
+        act = np.array([[True, False, True, False]])  # UAV 0's power and CU 0's interference
+        target, _ = prob.quadratic(x[:, None], np.arange(1))  # the unperturbed point's values (< 0)
+        out = crb_fast_module._correct(prob, y[:, None], act, np.arange(1), target)
+        g_out, _ = prob.quadratic(out, np.arange(1))
+        assert np.max(np.abs(g_out[0, 0, act[0]] - target[0, 0, act[0]])) <= 1e-9
+        assert np.all(g_out <= 1e-12)
+
+
 def test_illumination_dual_certifies_the_sqp_optimum() -> None:
     """T = 1, C in {1, 2}, K in 1..3 (64 slots in one batch): the dual of crb_fast certifies (duality gap <= 1e-10)
     on nearly every slot, its beams are feasible, and the SQP from all its starts never finds more illumination

@@ -11,7 +11,7 @@ Each iteration uses the exact gradient and the Hessian
     d^2 f = J^T H_Z J + 2 sum_k E_k^H G E_k (in real form),
 
 with G = df/dZ (analytic, :func:`marl_isac.physics.crb.crb_and_gradient_reduced`), J = dZ/dx and H_Z the T^2 x T^2
-Hessian in Z (central differences of G every few iterations, SR1 updates in between). The objective is not convex
+Hessian in Z (forward differences of G every few iterations, SR1 updates in between). The objective is not convex
 (neither in z nor in Z, checked numerically), so the Lagrangian's Hessian gets an augmented-Lagrangian term on the
 active constraints and then |eigenvalues| (a descent metric that also leaves saddles); the QP on the linearised
 constraints is solved exactly by enumerating its active sets; steps are accepted by Armijo backtracking, each trial
@@ -55,8 +55,6 @@ from marl_isac.physics.crb import crb_and_gradient_reduced, crb_reduced
 _ARMIJO = 1e-4
 _BACKTRACK = 0.3  # backtracking grid 0.3^k, k = 1 .. 14 (down to ~5e-8), all trial points evaluated at once
 _N_BACKTRACK = 15
-_EXPAND = 16.0
-_N_NEAR = 24  # steps (1 - 2^-j) of the way to the boundary of the quadratic constraints
 _FD_STEP = 1e-5  # central-difference step for H_Z, relative to max(||Z||, sigma^2 / M)
 _SLACK = 1e-11
 _FLOOR_START = 1e-2  # relative eigenvalue floor of the SQP metric: adapted (x 0.1 after a full step, x 10 after a
@@ -234,7 +232,7 @@ class _Problem:
         """Per-target normalised CRB values (N', T'), gradients (N', T', 2m) and Hessians (N', T', 2m, 2m) at
         x (N', n) of the problems ``rows`` (T' = 1 for "illumination": minus the summed illumination).
 
-        H_Z comes from ``memory`` (central differences where it asks for a refresh, else its SR1 update)."""
+        H_Z comes from ``memory`` (forward differences where it asks for a refresh, else its SR1 update)."""
         xs = x[:, : 2 * self.m]
         n_ = x.shape[0]
         s = self.scale[rows][:, None]
@@ -260,7 +258,7 @@ class _Problem:
         h_z = memory.update(rows_m, xi, g_coord)
         if np.any(fresh):
             sel = np.flatnonzero(fresh)
-            h_z[sel] = _fd_hessian(gram[sel], phi[sel], z[sel], noise[sel], bh)
+            h_z[sel] = _fd_hessian(gram[sel], phi[sel], z[sel], noise[sel], bh, grad_z[sel])
             memory.store(rows_m[sel], h_z[sel])
         # J = dZ/dx in the basis: xi_j = sum_k 2 Re(c_k^H B_j E_k v_k)
         cb = np.einsum("nkt,jts->njks", np.conj(c), bh)  # c_k^H B_j
@@ -276,21 +274,23 @@ class _Problem:
         return crb / s, grad / s[..., None], hess / s[..., None, None]
 
 
-def _fd_hessian(gram: np.ndarray, phi: np.ndarray, z: np.ndarray, noise: np.ndarray, bh: np.ndarray) -> np.ndarray:
-    """H_Z,t (N, T, T^2, T^2): the Hessians of the CRBs in the coordinates of Z, by central differences of the
-    analytic gradient along the Hermitian basis ``bh`` (step 1e-5 max(||Z||, sigma^2 / M))."""
-    t = z.shape[-1]
+def _fd_hessian(
+    gram: np.ndarray, phi: np.ndarray, z: np.ndarray, noise: np.ndarray, bh: np.ndarray, g0: np.ndarray
+) -> np.ndarray:
+    """H_Z,t (N, T, T^2, T^2): the Hessians of the CRBs in the coordinates of Z, by forward differences of the
+    analytic gradient along the Hermitian basis ``bh`` from g0 = G (N, T, T, T) at Z (step 1e-5 max(||Z||,
+    sigma^2 / M); T^2 gradients; central differences cost twice as much, with no measurable gain)."""
     m_bs = gram.shape[-1] // 2
     step = _FD_STEP * np.maximum(np.linalg.norm(z, axis=(-2, -1)), noise / max(m_bs, 1))
-    zz = z[:, None] + step[:, None, None, None] * np.concatenate([bh, -bh])[None]
+    zz = z[:, None] + step[:, None, None, None] * bh[None]
     _, g_fd = crb_and_gradient_reduced(gram[:, None], phi[:, None], zz, noise[:, None])
-    dg = (g_fd[:, : t * t] - g_fd[:, t * t :]) / (2.0 * step[:, None, None, None, None])  # (N, T^2, T, T, T)
+    dg = (g_fd - g0[:, None]) / step[:, None, None, None, None]  # (N, T^2, T, T, T)
     h_z = np.real(np.einsum("iab,njtba->ntij", bh, dg))
     return 0.5 * (h_z + np.swapaxes(h_z, -1, -2))
 
 
 class _Curvature:
-    """Per problem and target, the T^2 x T^2 Hessian H_Z in the coordinates of Z: central differences every
+    """Per problem and target, the T^2 x T^2 Hessian H_Z in the coordinates of Z: forward differences every
     ``refresh`` iterations, symmetric-rank-one (SR1) secant updates from the gradients in between (H_Z may be
     indefinite: the CRBs are not convex in Z)."""
 
@@ -440,7 +440,13 @@ def sqp_solve(prob: _Problem, x0: np.ndarray, tol: float = 1e-10, max_iter: int 
         d = d * np.minimum(1.0, 0.5 * radius / np.maximum(length, 1e-300))[:, None]
         slope = np.einsum("nx,nx->n", grad, d)  # < 0 unless converged
         act = nu_new[:, :m_q] > 0  # in the QP's active set
-        pick_x, pick_f, step = _line_search(prob, xr, d, slope, f_cur[rows], rows, alphas, act, g_q, a_q)
+        # converged rows (the predicted decrease below tol) take no line search: they stop here
+        go = np.flatnonzero(-slope > tol * np.abs(f_cur[rows]))
+        pick_x, pick_f, step = xr.copy(), np.full(rows.size, np.inf), np.zeros(rows.size)
+        if go.size:
+            pick_x[go], pick_f[go], step[go] = _line_search(
+                prob, xr[go], d[go], slope[go], f_cur[rows[go]], rows[go], alphas, act[go], g_q[go], a_q[go]
+            )
         moved = np.isfinite(pick_f) & (slope < 0)
         pick_f = np.where(moved, pick_f, f_cur[rows])
         gain = f_cur[rows] - pick_f
