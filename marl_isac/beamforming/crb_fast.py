@@ -11,7 +11,7 @@ Each iteration uses the exact gradient and the Hessian
     d^2 f = J^T H_Z J + 2 sum_k E_k^H G E_k (in real form),
 
 with G = df/dZ (analytic, :func:`marl_isac.physics.crb.crb_and_gradient_reduced`), J = dZ/dx and H_Z the T^2 x T^2
-Hessian in Z (central differences of G every few iterations, SR1 updates in between). The objective is not convex
+Hessian in Z (forward differences of G every few iterations, SR1 updates in between). The objective is not convex
 (neither in z nor in Z, checked numerically), so the Lagrangian's Hessian gets an augmented-Lagrangian term on the
 active constraints and then |eigenvalues| (a descent metric that also leaves saddles); the QP on the linearised
 constraints is solved exactly by enumerating its active sets; steps are accepted by Armijo backtracking, each trial
@@ -55,14 +55,12 @@ from marl_isac.physics.crb import crb_and_gradient_reduced, crb_reduced
 _ARMIJO = 1e-4
 _BACKTRACK = 0.3  # backtracking grid 0.3^k, k = 1 .. 14 (down to ~5e-8), all trial points evaluated at once
 _N_BACKTRACK = 15
-_EXPAND = 16.0
-_N_NEAR = 24  # steps (1 - 2^-j) of the way to the boundary of the quadratic constraints
 _FD_STEP = 1e-5  # central-difference step for H_Z, relative to max(||Z||, sigma^2 / M)
 _SLACK = 1e-11
-_FLOOR_START = 1e-2  # relative eigenvalue floor of the SQP metric: adapted (x 0.1 after a full step, x 10 after a
+_FLOOR_START = 3e-2  # relative eigenvalue floor of the SQP metric: adapted (x 0.1 after a full step, x 10 after a
 _FLOOR_MIN = 1e-12  # step below 1/4), between these bounds
 _AUGMENT = 10.0  # weight of the augmented-Lagrangian term, relative to the Lagrangian Hessian's size
-_NEAR_ACTIVE = 1e-6  # a constraint is corrected onto only if its normalised value is within this of the boundary
+_NEAR_ACTIVE = 1e-6  # augmented-Lagrangian term only on constraints this close to the boundary (normalised)
 _REFRESH = 4  # iterations between finite-difference Hessians in Z (SR1 updates in between)
 _AGGREGATE = {"mean": np.mean, "sum": np.sum, "max": np.max}
 KINDS: tuple[str, ...] = (
@@ -234,7 +232,7 @@ class _Problem:
         """Per-target normalised CRB values (N', T'), gradients (N', T', 2m) and Hessians (N', T', 2m, 2m) at
         x (N', n) of the problems ``rows`` (T' = 1 for "illumination": minus the summed illumination).
 
-        H_Z comes from ``memory`` (central differences where it asks for a refresh, else its SR1 update)."""
+        H_Z comes from ``memory`` (forward differences where it asks for a refresh, else its SR1 update)."""
         xs = x[:, : 2 * self.m]
         n_ = x.shape[0]
         s = self.scale[rows][:, None]
@@ -260,7 +258,7 @@ class _Problem:
         h_z = memory.update(rows_m, xi, g_coord)
         if np.any(fresh):
             sel = np.flatnonzero(fresh)
-            h_z[sel] = _fd_hessian(gram[sel], phi[sel], z[sel], noise[sel], bh)
+            h_z[sel] = _fd_hessian(gram[sel], phi[sel], z[sel], noise[sel], bh, grad_z[sel])
             memory.store(rows_m[sel], h_z[sel])
         # J = dZ/dx in the basis: xi_j = sum_k 2 Re(c_k^H B_j E_k v_k)
         cb = np.einsum("nkt,jts->njks", np.conj(c), bh)  # c_k^H B_j
@@ -276,21 +274,23 @@ class _Problem:
         return crb / s, grad / s[..., None], hess / s[..., None, None]
 
 
-def _fd_hessian(gram: np.ndarray, phi: np.ndarray, z: np.ndarray, noise: np.ndarray, bh: np.ndarray) -> np.ndarray:
-    """H_Z,t (N, T, T^2, T^2): the Hessians of the CRBs in the coordinates of Z, by central differences of the
-    analytic gradient along the Hermitian basis ``bh`` (step 1e-5 max(||Z||, sigma^2 / M))."""
-    t = z.shape[-1]
+def _fd_hessian(
+    gram: np.ndarray, phi: np.ndarray, z: np.ndarray, noise: np.ndarray, bh: np.ndarray, g0: np.ndarray
+) -> np.ndarray:
+    """H_Z,t (N, T, T^2, T^2): the Hessians of the CRBs in the coordinates of Z, by forward differences of the
+    analytic gradient along the Hermitian basis ``bh`` from g0 = G (N, T, T, T) at Z (step 1e-5 max(||Z||,
+    sigma^2 / M); T^2 gradients; central differences cost twice as much, with no measurable gain)."""
     m_bs = gram.shape[-1] // 2
     step = _FD_STEP * np.maximum(np.linalg.norm(z, axis=(-2, -1)), noise / max(m_bs, 1))
-    zz = z[:, None] + step[:, None, None, None] * np.concatenate([bh, -bh])[None]
+    zz = z[:, None] + step[:, None, None, None] * bh[None]
     _, g_fd = crb_and_gradient_reduced(gram[:, None], phi[:, None], zz, noise[:, None])
-    dg = (g_fd[:, : t * t] - g_fd[:, t * t :]) / (2.0 * step[:, None, None, None, None])  # (N, T^2, T, T, T)
+    dg = (g_fd - g0[:, None]) / step[:, None, None, None, None]  # (N, T^2, T, T, T)
     h_z = np.real(np.einsum("iab,njtba->ntij", bh, dg))
     return 0.5 * (h_z + np.swapaxes(h_z, -1, -2))
 
 
 class _Curvature:
-    """Per problem and target, the T^2 x T^2 Hessian H_Z in the coordinates of Z: central differences every
+    """Per problem and target, the T^2 x T^2 Hessian H_Z in the coordinates of Z: forward differences every
     ``refresh`` iterations, symmetric-rank-one (SR1) secant updates from the gradients in between (H_Z may be
     indefinite: the CRBs are not convex in Z)."""
 
@@ -439,8 +439,14 @@ def sqp_solve(prob: _Problem, x0: np.ndarray, tol: float = 1e-10, max_iter: int 
         length = np.linalg.norm(d[:, : 2 * prob.m], axis=-1)
         d = d * np.minimum(1.0, 0.5 * radius / np.maximum(length, 1e-300))[:, None]
         slope = np.einsum("nx,nx->n", grad, d)  # < 0 unless converged
-        act = (nu_new[:, :m_q] > 0) & (g_q > -_NEAR_ACTIVE)  # in the QP's active set and on the boundary now
-        pick_x, pick_f, step = _line_search(prob, xr, d, slope, f_cur[rows], rows, alphas, act)
+        act = nu_new[:, :m_q] > 0  # in the QP's active set
+        # converged rows (the predicted decrease below tol) take no line search: they stop here
+        go = np.flatnonzero(-slope > tol * np.abs(f_cur[rows]))
+        pick_x, pick_f, step = xr.copy(), np.full(rows.size, np.inf), np.zeros(rows.size)
+        if go.size:
+            pick_x[go], pick_f[go], step[go] = _line_search(
+                prob, xr[go], d[go], slope[go], f_cur[rows[go]], rows[go], alphas, act[go], g_q[go], a_q[go]
+            )
         moved = np.isfinite(pick_f) & (slope < 0)
         pick_f = np.where(moved, pick_f, f_cur[rows])
         gain = f_cur[rows] - pick_f
@@ -461,11 +467,15 @@ def sqp_solve(prob: _Problem, x0: np.ndarray, tol: float = 1e-10, max_iter: int 
     return x
 
 
-def _correct(prob: _Problem, y: np.ndarray, act: np.ndarray, rows: np.ndarray) -> np.ndarray:
-    """Second-order correction: y (N', S, n) moved back onto the quadratic constraints in ``act`` (N', m_q), the
-    active set of the last QP, by two Gauss-Newton steps delta = -A^T (A A^T)^-1 g_act (A their gradients); then
-    :meth:`_Problem.restore` guarantees feasibility. Without it a step along an active CU constraint followed by a
-    joint down-scaling left every power budget slack, and the iterates zig-zagged (linear convergence)."""
+def _correct(prob: _Problem, y: np.ndarray, act: np.ndarray, rows: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """Second-order correction: y (N', S, n) moved onto the quadratic constraints in ``act`` (N', m_q), the active
+    set of the last QP, at their linearised values ``target`` (N', S, m_q) (<= 0: the boundary for a constraint
+    active now, a fraction of the way to it for one the QP step reaches), by two Gauss-Newton steps
+    delta = -A^T (A A^T)^-1 (g - target)_act (A their gradients); then :meth:`_Problem.restore` guarantees
+    feasibility. Without it a step along an active CU constraint followed by a joint down-scaling left every power
+    budget slack, and the iterates zig-zagged (linear convergence); correcting only onto constraints already on
+    the boundary let the second-order overshoot of a step onto a nearly active one trigger that down-scaling at
+    every iteration, so the iterates crept onto it geometrically (~0.8 per iteration)."""
     if not np.any(act):
         return prob.restore(y, rows)
     y0 = y
@@ -473,7 +483,7 @@ def _correct(prob: _Problem, y: np.ndarray, act: np.ndarray, rows: np.ndarray) -
     eye = np.eye(act.shape[-1], dtype=bool)
     for _ in range(2):
         g, a = prob.quadratic(y, rows)  # (N', S, m), (N', S, m, n)
-        g = np.where(on, g, 0.0)
+        g = np.where(on, g - target, 0.0)
         a = a * on[..., None]
         mm = a @ np.swapaxes(a, -1, -2) + np.where(eye & ~on[..., None], 1.0, 0.0)
         lam = np.linalg.solve(mm + 1e-14 * np.eye(act.shape[-1]), g[..., None])[..., 0]
@@ -490,12 +500,21 @@ def _line_search(
     rows: np.ndarray,
     alphas: np.ndarray,
     act: np.ndarray,
+    g0: np.ndarray,
+    a_q: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Armijo backtracking along x + alpha d, each trial corrected onto the active constraints (:func:`_correct`)
-    and restored to feasibility; the full step is tried first, the grid ``alphas`` only where it fails. Returns
-    (x_new, f_new (inf where no step passes), alpha)."""
+    """Armijo backtracking along x + alpha d, each trial corrected onto the QP's active constraints at their
+    linearised values min(0, g0 + alpha a_q d) (:func:`_correct`; g0 (N', m_q) the constraint values at x, a_q
+    (N', m_q, n) their gradients) and restored to feasibility; the full step is tried first, the grid ``alphas``
+    only where it fails. Returns (x_new, f_new (inf where no step passes), alpha)."""
     slope = np.minimum(slope, 0.0)
-    full = _correct(prob, (x + d)[:, None, :], act, rows)[:, 0]
+    g0 = np.minimum(g0, 0.0)
+    lin = np.einsum("nix,nx->ni", a_q, d)
+
+    def target(a: np.ndarray, sel: np.ndarray | slice) -> np.ndarray:  # (N'', S, m_q)
+        return np.minimum(g0[sel, None, :] + a[None, :, None] * lin[sel, None, :], 0.0)
+
+    full = _correct(prob, (x + d)[:, None, :], act, rows, target(np.ones(1), slice(None)))[:, 0]
     f_full = prob.merit(full, rows)
     ok = np.isfinite(f_full) & (f_full <= f0 + _ARMIJO * slope)
     out_x, out_f, out_a = full, np.where(ok, f_full, np.inf), np.where(ok, 1.0, 0.0)
@@ -503,7 +522,8 @@ def _line_search(
     for a in (alphas[:2], alphas[2:]):  # the first two backtracking steps, then the rest, where still needed
         if bad.size == 0:
             break
-        cand = _correct(prob, x[bad, None, :] + a[None, :, None] * d[bad, None, :], act[bad], rows[bad])
+        trial = x[bad, None, :] + a[None, :, None] * d[bad, None, :]
+        cand = _correct(prob, trial, act[bad], rows[bad], target(a, bad))
         f_new = prob.merit(cand, rows[bad])
         good = np.isfinite(f_new) & (f_new <= f0[bad, None] + _ARMIJO * a[None, :] * slope[bad, None])
         first = np.argmax(good, axis=1)
@@ -813,7 +833,7 @@ class CRBFastBeamformer(BeamformerBase):
     name = "crb_fast"
 
     def __init__(
-        self, objective: str = "mean", n_random: int = 1, n_sample: int = 256, n_keep: int = 2, seed: int = 0
+        self, objective: str = "mean", n_random: int = 1, n_sample: int = 256, n_keep: int = 3, seed: int = 0
     ) -> None:
         if objective not in CRB_OBJECTIVES:
             raise ValueError(f"objective = {objective!r}: unknown, must be one of {', '.join(CRB_OBJECTIVES)}")
