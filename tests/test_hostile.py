@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from study_files import ONE_TARGET_STRAIGHT
 
 from marl_isac import cli
 from marl_isac.cli import main
@@ -910,18 +911,7 @@ eval_episodes = 1
 spacing = 1.0
 n_fading = 2
 max_sweeps = 1
-
-[[setting]]
-name = "one_target"
-env = "three_uav"
-set = { "beamformer.kind" = "exact" }
-fleet.1 = { start_m = [[25.0, 0.0]], end_m = [[25.0, 50.0]] }
-fleet.2 = { start_m = [[15.0, 0.0], [35.0, 0.0]], end_m = [[15.0, 50.0], [35.0, 50.0]] }
-
-[[method]]
-name = "straight"
-kind = "straight_line"
-"""
+""" + ONE_TARGET_STRAIGHT
 
 
 @pytest.fixture(scope="module")

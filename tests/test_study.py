@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from study_files import ONE_TARGET_STRAIGHT
 
 from marl_isac.cli import main
 from marl_isac.config import scenario_from_dict, scenario_to_toml
@@ -29,18 +30,7 @@ record = { setting = "one_target", uavs = 2 }
 spacing = 1.0
 n_fading = 4
 max_sweeps = 1
-
-[[setting]]
-name = "one_target"
-env = "three_uav"
-set = { "beamformer.kind" = "exact" }
-fleet.1 = { start_m = [[25.0, 0.0]], end_m = [[25.0, 50.0]] }
-fleet.2 = { start_m = [[15.0, 0.0], [35.0, 0.0]], end_m = [[15.0, 50.0], [35.0, 50.0]] }
-
-[[method]]
-name = "straight"
-kind = "straight_line"
-
+""" + ONE_TARGET_STRAIGHT + """
 [[method]]
 name = "hover"
 kind = "hover"
