@@ -1,8 +1,11 @@
 """Golden rollouts (tests/golden): today's behaviour, frozen before the batched redesign, must keep holding.
 
 Tolerances: 1e-10 relative on every float64 quantity (CRB, SINR, powers, rewards, positions), one float32 ulp on
-observations (they are float32 by the space declaration), 1e-9 relative on the 20-episode SAC curves (same seeds,
-one thread: the run is deterministic; a reordering of floating-point sums would show up here first). The SDR cases
+observations (they are float32 by the space declaration), eight float32 ulps (~1e-6) relative on the 20-episode
+SAC curves (same seeds, one thread: the run is deterministic on one machine, but torch's float32 kernels are chosen by
+the CPU's instruction set, so the networks' last bits move between machines and the float64 rewards follow them:
+seen 7.7e-8 on an actor loss and 4.3e-9 on a reward on an AMD EPYC against the machine that froze the record; a
+wrong update or formula moves these curves by percent). The SDR cases
 get 1e-9: an interior-point solver's answer moves with the last bits of its input at about its own tolerance (the
 CRB still agrees to ~1e-11; the SINR of the active constraint (12b) to ~2e-10). "Relative" is
 to the scale of each recorded array (its largest magnitude): an entry that is zero up to rounding (an SINR margin
@@ -18,6 +21,7 @@ import pytest
 from golden.cases import ROLLOUT_CASES, oracle_record, rollout_record, sac_record
 
 GOLDEN = np.load(Path(__file__).parent / "golden" / "golden.npz")
+FLOAT32_ULP = 2.0**-23
 
 
 def _compare(prefix: str, got: dict[str, np.ndarray], rtol: float = 1e-10) -> None:
@@ -25,7 +29,7 @@ def _compare(prefix: str, got: dict[str, np.ndarray], rtol: float = 1e-10) -> No
     assert sorted(got) == expected_keys
     for key in expected_keys:
         want = GOLDEN[prefix + key]
-        tol = 2.0**-23 if key.startswith("obs/") else rtol
+        tol = FLOAT32_ULP if key.startswith("obs/") else rtol
         scale = float(np.nanmax(np.abs(want), initial=0.0))
         np.testing.assert_allclose(got[key], want, rtol=tol, atol=tol * scale, err_msg=f"{prefix}{key}")
 
@@ -44,7 +48,7 @@ def test_oracle_matches_golden() -> None:
 
 
 def test_sac_run_matches_golden() -> None:
-    _compare("sac/", sac_record(), rtol=1e-9)
+    _compare("sac/", sac_record(), rtol=8 * FLOAT32_ULP)
 
 
 def test_golden_cases_are_not_degenerate() -> None:
