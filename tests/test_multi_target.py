@@ -223,7 +223,12 @@ def test_reduced_fim_equals_dense_formula() -> None:
 
 
 def test_crb_gradient_in_z_matches_differences() -> None:
-    """d CRB_t = Tr(G_t dZ) for Hermitian dZ: the analytic gradient against central differences, T = 1..3."""
+    """d CRB_t = Tr(G_t dZ) for Hermitian dZ: the analytic gradient against central differences, T = 1..3.
+
+    The difference quotient is taken at steps 1e-4 .. 1e-7 and the best one must agree to 1e-6 relative: at a fixed
+    step, rounding in the CRB's solves (amplified by the FIM's condition number, which depends on the CPU's LAPACK
+    path) or truncation can reach ~2e-6 on some of these instances; a wrong gradient is off at every step.
+    """
     rng = np.random.default_rng(3)
     for _ in range(20):
         t, m = int(rng.integers(1, 4)), 8
@@ -233,11 +238,13 @@ def test_crb_gradient_in_z_matches_differences() -> None:
         crb, grad = crb_and_gradient_reduced(gram, phi, z, 0.5)
         d = _crandn(rng, t, t)
         d = d + np.conj(d).T
-        h = 1e-6
-        fd = (crb_reduced(gram, phi, z + h * d, 0.5) - crb_reduced(gram, phi, z - h * d, 0.5)) / (2 * h)
-        np.testing.assert_allclose(
-            np.real(np.einsum("tab,ba->t", grad, d)), fd, rtol=1e-6, atol=1e-9 * np.abs(crb).max()
-        )
+        analytic = np.real(np.einsum("tab,ba->t", grad, d))
+        scale = np.abs(analytic) + 1e-9 * np.abs(crb).max()
+        errors = []
+        for h in (1e-4, 1e-5, 1e-6, 1e-7):
+            fd = (crb_reduced(gram, phi, z + h * d, 0.5) - crb_reduced(gram, phi, z - h * d, 0.5)) / (2 * h)
+            errors.append(np.max(np.abs(fd - analytic) / scale))
+        assert min(errors) < 1e-6, errors
 
 
 def test_one_target_phases_do_not_matter() -> None:
