@@ -52,7 +52,7 @@ __all__ = [
     "BaseStation", "BeamformerConfig", "Field", "ObservationConfig", "Radio", "Record", "RewardConfig", "Scenario",
     "Table", "Target", "available_scenarios", "check_beamformer", "db_to_linear", "declare", "declared",
     "dbm_to_watt", "key_value_pairs", "limits_table", "linear_to_db", "load_scenario", "read_toml",
-    "scenario_from_dict", "scenario_to_dict", "scenario_to_toml", "watt_to_dbm", "with_overrides", "written",
+    "scenario_from_dict", "scenario_to_dict", "scenario_to_toml", "with_overrides", "written",
 ]  # fmt: skip
 
 #: Directory holding the ready scenarios inside the package (the repository's ``envs/`` links to it).
@@ -105,11 +105,6 @@ def linear_to_db(x: float) -> float:
 def dbm_to_watt(dbm: float) -> float:
     """Convert a power in dBm to watts."""
     return float(10.0 ** ((dbm - 30.0) / 10.0))
-
-
-def watt_to_dbm(w: float) -> float:
-    """Convert a positive power in watts to dBm."""
-    return float(10.0 * math.log10(w) + 30.0)
 
 
 # ----------------------------------------------------------------------------------------------------------------

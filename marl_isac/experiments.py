@@ -272,7 +272,7 @@ def reproduce(out: str | Path, cfg: ReproduceConfig | None = None, backend: str 
     raw = {"crb": [[m, k, v] for (m, k), v in crb.items()], "paths": paths,
            "curves": {m: c.tolist() for m, c in curves.items()}, "sweeps": sweeps}
     (out / "raw.json").write_text(json.dumps(raw, default=float))
-    rows = _summary_rows(crb, points, sweeps)
+    rows = _summary_rows(crb, sweeps)
     claims = evaluate_claims(crb, sweeps, curves)
     wall = time.perf_counter() - t_start
     _write_csv(out / "summary.csv", rows)
@@ -324,7 +324,7 @@ METHOD_ORDER = ("no_uav", "bm2_straight_opt", "bm2_straight_sdr", "bm3_straight_
                 "proposed_exact", "proposed_sdr", "oracle")
 
 
-def _summary_rows(crb: dict, points: dict[str, SweepPoint], sweeps: dict) -> list[dict]:
+def _summary_rows(crb: dict, sweeps: dict) -> list[dict]:
     rows = []
     for (method, key), vals in sorted(crb.items(), key=lambda kv: (METHOD_ORDER.index(kv[0][0]), kv[0][1])):
         v = np.asarray(vals, dtype=float)

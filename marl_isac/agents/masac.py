@@ -35,10 +35,8 @@ because the learner declares ``uses_state = True`` (see :mod:`marl_isac.agents.l
 from __future__ import annotations
 
 import math
-import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -71,10 +69,10 @@ from marl_isac.agents.sac import (
     mlp_forward,
     squashed_gaussian_log_prob,
 )
-from marl_isac.config import Record, declare, read_toml
+from marl_isac.config import Record, declare
 from marl_isac.errors import ConfigError
 
-__all__ = ["SHARING", "JointBatch", "JointReplayBuffer", "MASAC", "MASACSpec", "load_masac_spec"]
+__all__ = ["SHARING", "JointBatch", "JointReplayBuffer", "MASAC", "MASACSpec"]
 
 #: how the actors of a group relate: one actor for all agents, or one per agent
 SHARING = ("shared", "independent")
@@ -106,20 +104,6 @@ class MASACSpec(Record):
     def from_mapping(cls, data: Mapping[str, Any], path: str = "") -> MASACSpec:
         """Read a spec mapping (at ``path`` in messages) with the shared reader (:func:`learner_spec`)."""
         return learner_spec(cls, data, path)
-
-
-def load_masac_spec(path: str | os.PathLike[str]) -> MASACSpec:
-    """Read ``agents/masac.toml``-style files (see :class:`MASACSpec`).
-
-    Raises:
-        ConfigError: unreadable TOML, unknown key or bad value; the message starts with the path.
-    """
-    p = Path(path)
-    try:
-        return MASACSpec.from_mapping(read_toml(p))
-    except ConfigError as exc:
-        msg = str(exc)
-        raise ConfigError(msg if msg.startswith(str(p)) else f"{p}: {msg}") from None
 
 
 # ----------------------------------------------------------------------------------------------- replay

@@ -14,10 +14,7 @@ from marl_isac.agents.sac import AgentConfig, SACConfig, make_sac
 from marl_isac.agents.scripted import FixedBeam, HoverAt, StraightLine
 from marl_isac.config import MAX_COORD_M, Field, Table, declared, read_toml
 from marl_isac.errors import ConfigError
-from marl_isac.presets import preset_dir, resolve_preset
-
-#: Directory of the ready agent specs inside the package (the repository's ``agents/`` links to it).
-AGENTS_DIR: Path = preset_dir("agents")
+from marl_isac.presets import resolve_preset
 
 _KIND = Field("choice", "sac", choices=("sac", "masac", "straight_line", "hover_at", "bs_fixed"),
               why="the policy kind")
@@ -36,9 +33,6 @@ AGENT_FIELDS: dict[str, dict[str, Field]] = {
 }
 #: the scripted policy kinds (a :class:`ScriptedSpec` each)
 SCRIPTED_KINDS: tuple[str, ...] = tuple(_SCRIPTED_FIELDS)
-#: the learning kinds (``sac``: :class:`~marl_isac.agents.sac.AgentConfig`, ``masac``:
-#: :class:`~marl_isac.agents.masac.MASACSpec`)
-LEARNING_KINDS: tuple[str, ...] = ("sac", "masac")
 SPEC_KINDS: tuple[str, ...] = _KIND.choices
 
 
