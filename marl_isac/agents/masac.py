@@ -69,7 +69,7 @@ from marl_isac.agents.sac import (
     mlp_forward,
     squashed_gaussian_log_prob,
 )
-from marl_isac.config import Record, declare
+from marl_isac.config import Record, declare, positive_integers
 from marl_isac.errors import ConfigError
 
 __all__ = ["SHARING", "JointBatch", "JointReplayBuffer", "MASAC", "MASACSpec"]
@@ -145,13 +145,9 @@ class JointReplayBuffer:
 
     def __init__(self, n_runs: int, n_agents: int, obs_dim: int, act_dim: int, state_dim: int, capacity: int,
                  seed: int) -> None:
-        dims = {"n_runs": n_runs, "n_agents": n_agents, "obs_dim": obs_dim, "act_dim": act_dim,
-                "state_dim": state_dim, "capacity": capacity}
-        for name, value in dims.items():
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-                raise ConfigError(f"JointReplayBuffer.{name} = {value!r}: must be an integer >= 1")
-        self.n_runs, self.n_agents, self.obs_dim, self.act_dim, self.state_dim, self.capacity = (
-            int(v) for v in dims.values())
+        self.n_runs, self.n_agents, self.obs_dim, self.act_dim, self.state_dim, self.capacity = positive_integers(
+            "JointReplayBuffer", n_runs=n_runs, n_agents=n_agents, obs_dim=obs_dim, act_dim=act_dim,
+            state_dim=state_dim, capacity=capacity)
         self.seed = int(seed)
         n = self.n_agents
         #: field -> the shape of one transition's entry
@@ -272,15 +268,12 @@ class MASAC:
     def __init__(self, n_agents: int, obs_dim: int, act_dim: int, state_dim: int, n_runs: int,
                  config: SACConfig | None = None, sharing: str = "shared", seed: int = 0,
                  device: str | torch.device = "cpu") -> None:
-        for name, value in (("n_agents", n_agents), ("obs_dim", obs_dim), ("act_dim", act_dim),
-                            ("state_dim", state_dim), ("n_runs", n_runs)):
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-                raise ConfigError(f"MASAC.{name} = {value!r}: must be an integer >= 1")
+        self.n_agents, self.obs_dim, self.act_dim, self.state_dim, self.n_runs = positive_integers(
+            "MASAC", n_agents=n_agents, obs_dim=obs_dim, act_dim=act_dim, state_dim=state_dim, n_runs=n_runs)
         if sharing not in SHARING:
             raise ConfigError(f"MASAC.sharing = {sharing!r}: must be one of {list(SHARING)}")
         self.config = cfg = config if config is not None else SACConfig()
-        self.n_agents, self.obs_dim, self.act_dim = int(n_agents), int(obs_dim), int(act_dim)
-        self.state_dim, self.n_runs, self.seed, self.sharing = int(state_dim), int(n_runs), int(seed), sharing
+        self.seed, self.sharing = int(seed), sharing
         self.device = torch.device(device)
         n, R, A = self.n_agents, self.n_runs, self.act_dim
         #: actor networks per run (P): 1 shared, n independent

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from marl_isac import checkpoint as ckpt
-from marl_isac.errors import ConfigError
+from marl_isac.config import positive_integers
 
 __all__ = ["Batch", "ReplayBuffer", "read_cursor", "run_seed_sequence", "sample_rows"]
 
@@ -106,13 +106,8 @@ class ReplayBuffer:
     """
 
     def __init__(self, n_runs: int, obs_dim: int, act_dim: int, capacity: int, seed: int) -> None:
-        for name, value in (("n_runs", n_runs), ("obs_dim", obs_dim), ("act_dim", act_dim), ("capacity", capacity)):
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-                raise ConfigError(f"ReplayBuffer.{name} = {value!r}: must be an integer >= 1")
-        self.n_runs = int(n_runs)
-        self.obs_dim = int(obs_dim)
-        self.act_dim = int(act_dim)
-        self.capacity = int(capacity)
+        self.n_runs, self.obs_dim, self.act_dim, self.capacity = positive_integers(
+            "ReplayBuffer", n_runs=n_runs, obs_dim=obs_dim, act_dim=act_dim, capacity=capacity)
         self.seed = int(seed)
         shape = (self.n_runs, self.capacity)
         self._obs = torch.zeros((*shape, self.obs_dim), dtype=torch.float32)

@@ -63,7 +63,7 @@ from marl_isac.agents.replay import (
     ReplayBuffer,
     run_seed_sequence,
 )
-from marl_isac.config import Field, Record, Table, declare, declared, read_toml
+from marl_isac.config import Field, Record, Table, declare, declared, positive_integers, read_toml
 from marl_isac.errors import ConfigError
 
 __all__ = [
@@ -301,13 +301,9 @@ class _SACBase:
 
     def __init__(self, obs_dim: int, act_dim: int, n_runs: int, config: SACConfig | None, seed: int,
                  device: str | torch.device) -> None:
-        for name, value in (("obs_dim", obs_dim), ("act_dim", act_dim), ("n_runs", n_runs)):
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-                raise ConfigError(f"{type(self).__name__}.{name} = {value!r}: must be an integer >= 1")
+        self.obs_dim, self.act_dim, self.n_runs = positive_integers(
+            type(self).__name__, obs_dim=obs_dim, act_dim=act_dim, n_runs=n_runs)
         self.config = config if config is not None else SACConfig()
-        self.obs_dim = int(obs_dim)
-        self.act_dim = int(act_dim)
-        self.n_runs = int(n_runs)
         self.seed = int(seed)
         self.device = torch.device(device)
         cfg = self.config
@@ -781,11 +777,8 @@ class AgentReplayBuffer(ReplayBuffer):
     """
 
     def __init__(self, n_runs: int, n_agents: int, obs_dim: int, act_dim: int, capacity: int, seed: int) -> None:
-        for name, value in (("n_runs", n_runs), ("n_agents", n_agents)):
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-                raise ConfigError(f"AgentReplayBuffer.{name} = {value!r}: must be an integer >= 1")
-        self.n_agents = int(n_agents)
-        super().__init__(int(n_runs) * self.n_agents, obs_dim, act_dim, capacity, seed)
+        n_runs, self.n_agents = positive_integers("AgentReplayBuffer", n_runs=n_runs, n_agents=n_agents)
+        super().__init__(n_runs * self.n_agents, obs_dim, act_dim, capacity, seed)
 
     def add(self, obs: Any, act: Any, rew: Any, next_obs: Any, done: Any) -> None:
         """Store one step of every agent of every run: ``obs``/``next_obs`` ``(R, n, obs_dim)``, ``act``
@@ -821,12 +814,10 @@ class PerAgentSAC:
     uses_state = False
 
     def __init__(self, inner: _SACBase, n_agents: int) -> None:
-        if isinstance(n_agents, bool) or not isinstance(n_agents, (int, np.integer)) or n_agents < 1:
-            raise ConfigError(f"PerAgentSAC.n_agents = {n_agents!r}: must be an integer >= 1")
+        (self.n_agents,) = positive_integers("PerAgentSAC", n_agents=n_agents)
         if inner.n_runs % n_agents:
             raise ValueError(f"PerAgentSAC: the inner learner's {inner.n_runs} members are not R x {n_agents}")
         self.inner = inner
-        self.n_agents = int(n_agents)
         self.n_runs = inner.n_runs // self.n_agents
         self.obs_dim, self.act_dim = inner.obs_dim, inner.act_dim
         self.config = inner.config
