@@ -169,15 +169,6 @@ def positive_integers(owner: str, **values: Any) -> list[int]:
     return [int(v) for v in values.values()]
 
 
-def _unit(v: np.ndarray) -> np.ndarray | None:
-    """``v`` scaled to unit length without overflow, or None if its largest entry is below 1e-12."""
-    scale = float(np.max(np.abs(v)))
-    if not scale > 1e-12:
-        return None
-    u = v / scale
-    return u / float(np.linalg.norm(u))
-
-
 @dataclass(frozen=True)
 class Field:
     """The declaration of one field in TOML terms: kind, default, allowed range, unit and the reason.
@@ -290,7 +281,7 @@ class Field:
             v = tuple(float(x) for x in items)
             if kind == "interval" and not v[0] < v[1]:
                 raise _fail(path, v, "must be [low, high] with low < high")
-            if kind == "axis" and _unit(np.array(v)) is None:
+            if kind == "axis" and not max(map(abs, v)) > 1e-12:  # zero length (the physics normalises the rest)
                 raise _fail(path, v, f"must be {self.allowed()}")
             return v
         raise AssertionError(f"unknown field kind {kind!r}")  # pragma: no cover - declarations are static
