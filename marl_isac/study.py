@@ -42,7 +42,7 @@ from marl_isac.agents.oracle import MAX_FADING_SAMPLES
 from marl_isac.config import load_scenario, read_toml, scenario_from_dict, scenario_to_dict, with_overrides
 from marl_isac.errors import ConfigError
 from marl_isac.sweep import Task, run_sweep, unwrap
-from marl_isac.sweepfile import eval_seed
+from marl_isac.sweepfile import eval_seed, table_int
 
 #: The studies shipped with the package (``marl_isac/presets/studies/*.toml``).
 STUDIES_DIR = Path(str(files("marl_isac.presets") / "studies"))
@@ -185,15 +185,6 @@ class Study:
 
 
 # ------------------------------------------------------------------------------------------------ loading
-def _int(data: Mapping[str, Any], key: str, where: str, lo: int, hi: int | None = None,
-         default: Any = None) -> int:
-    value = data.get(key, default)
-    if isinstance(value, bool) or not isinstance(value, int) or value < lo or (hi is not None and value > hi):
-        allowed = f"in [{lo}, {hi}]" if hi is not None else f">= {lo}"
-        raise ConfigError(f"{where}{key} = {value!r}: must be an integer {allowed}")
-    return value
-
-
 def _str(data: Mapping[str, Any], key: str, where: str, default: Any = None) -> str:
     value = data.get(key, default)
     if not isinstance(value, str) or not value:
@@ -222,13 +213,13 @@ def resolve_study(source: str | Path) -> Path:
 def _budget(data: Mapping[str, Any], where: str, base: Budget | None = None) -> Budget:
     d = dataclasses.asdict(base) if base else {}
     if "seeds" in data or base is None:
-        d["seeds"] = _int(data, "seeds", where, 1, 100, 3)
+        d["seeds"] = table_int(data, "seeds", where, 1, 100, 3)
     if "episodes" in data or base is None:
-        d["episodes"] = _int(data, "episodes", where, 1, 100_000, 150)
+        d["episodes"] = table_int(data, "episodes", where, 1, 100_000, 150)
     if "warmup_steps" in data or base is None:
-        d["warmup_steps"] = _int(data, "warmup_steps", where, 0, 10_000_000, 1000)
+        d["warmup_steps"] = table_int(data, "warmup_steps", where, 0, 10_000_000, 1000)
     if "eval_episodes" in data or base is None:
-        d["eval_episodes"] = _int(data, "eval_episodes", where, 1, 10_000, 3)
+        d["eval_episodes"] = table_int(data, "eval_episodes", where, 1, 10_000, 3)
     oracle = data.get("oracle", {})
     if not isinstance(oracle, Mapping):
         raise ConfigError(f"{where}oracle = {oracle!r}: must be a table")
@@ -239,9 +230,9 @@ def _budget(data: Mapping[str, Any], where: str, base: Budget | None = None) -> 
             raise ConfigError(f"{where}oracle.spacing = {sp!r}: must be a positive number of metres")
         d["spacing"] = float(sp)
     if "n_fading" in oracle or base is None:
-        d["n_fading"] = _int(oracle, "n_fading", f"{where}oracle.", 1, MAX_FADING_SAMPLES, 32)
+        d["n_fading"] = table_int(oracle, "n_fading", f"{where}oracle.", 1, MAX_FADING_SAMPLES, 32)
     if "max_sweeps" in oracle or base is None:
-        d["max_sweeps"] = _int(oracle, "max_sweeps", f"{where}oracle.", 1, 100, 6)
+        d["max_sweeps"] = table_int(oracle, "max_sweeps", f"{where}oracle.", 1, 100, 6)
     for key in ("hover_spacing", "window_m"):
         if key in oracle or base is None:
             v = oracle.get(key)
@@ -294,14 +285,14 @@ def _setting(data: Any, where: str, uav_counts: Sequence[int]) -> Setting:
     if need:
         raise ConfigError(f"{where}.fleet.{need[0]}: missing; uav_counts needs the start and end points of "
                           f"{need[0]} UAV(s)" + (" (K = 0 flies the K = 1 fleet silently)" if need[0] == 1 else ""))
-    episodes = _int(data, "episodes", f"{where}.", 1, 100_000) if "episodes" in data else None
+    episodes = table_int(data, "episodes", f"{where}.", 1, 100_000) if "episodes" in data else None
     oracle = data.get("oracle", {})
     if not isinstance(oracle, Mapping):
         raise ConfigError(f"{where}.oracle = {oracle!r}: must be a table of oracle budget keys")
     default = Budget(1, 1, 0, 1, 1.0, 1, 1)
     checked = _budget({"oracle": dict(oracle)}, f"{where}.", default)  # validates the keys and values
     oracle_d = {k: getattr(checked, k) for k in oracle}
-    warmup = _int(data, "warmup_steps", f"{where}.", 0, 10_000_000) if "warmup_steps" in data else None
+    warmup = table_int(data, "warmup_steps", f"{where}.", 0, 10_000_000) if "warmup_steps" in data else None
     setting = Setting(name, title, scenario_to_dict(base), fleets, episodes, oracle_d, warmup)
     for k in uav_counts:  # each K's scenario must be valid (area, separation, reachability of q_F)
         try:
@@ -373,7 +364,7 @@ def load_study(source: str | Path = "multi", quick: bool = False) -> Study:
         raise ConfigError(f"{where}uav_counts = {counts!r}: must be a non-empty list of distinct integers in "
                           f"[0, {MAX_UAVS_STUDY}]")
     counts = sorted(counts)
-    seed = _int(data, "seed", where, 0, 2**31 - 1, 0)
+    seed = table_int(data, "seed", where, 0, 2**31 - 1, 0)
     budget = _budget(data, where)
     quick_data = data.get("quick", {})
     if not isinstance(quick_data, Mapping):

@@ -113,11 +113,14 @@ def _flatten(table: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
-def _count(data: Mapping[str, Any], key: str, default: int, lo: int, where: str, hi: int | None = None) -> int:
+def table_int(data: Mapping[str, Any], key: str, where: str, lo: int, hi: int | None = None,
+              default: Any = None) -> int:
+    """``data[key]`` (``default`` when absent), an integer (not a bool) in [lo, hi]; ``where`` is the message's
+    prefix to the key (sweep and study files)."""
     value = data.get(key, default)
     if isinstance(value, bool) or not isinstance(value, int) or value < lo or (hi is not None and value > hi):
         allowed = f"in [{lo}, {hi}]" if hi is not None else f">= {lo}"
-        raise ConfigError(f"{where}: {key} = {value!r}: must be an integer {allowed}")
+        raise ConfigError(f"{where}{key} = {value!r}: must be an integer {allowed}")
     return value
 
 
@@ -173,10 +176,10 @@ def load_sweep(path: str | Path) -> SweepSpec:
     name = data.get("name", source.stem)
     if not isinstance(name, str) or not name:
         raise ConfigError(f"{where}: name = {name!r}: must be a non-empty string")
-    episodes = _count(data, "episodes", 20, 1, where)
-    eval_episodes = _count(data, "eval_episodes", 3, 1, where, hi=EVAL_STRIDE)  # seeds' episodes must not overlap
-    cpus = _count(data, "cpus", 1, 1, where)
-    retries = _count(data, "retries", 2, 0, where)
+    episodes = table_int(data, "episodes", f"{where}: ", 1, default=20)
+    eval_episodes = table_int(data, "eval_episodes", f"{where}: ", 1, EVAL_STRIDE, 3)  # seeds' episodes: no overlap
+    cpus = table_int(data, "cpus", f"{where}: ", 1, default=1)
+    retries = table_int(data, "retries", f"{where}: ", 0, default=2)
 
     fixed = _flatten(data.get("set", {}))
     try:
