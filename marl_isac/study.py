@@ -40,7 +40,7 @@ import numpy as np
 
 from marl_isac.agents.oracle import MAX_FADING_SAMPLES
 from marl_isac.config import load_scenario, read_toml, scenario_from_dict, scenario_to_dict, with_overrides
-from marl_isac.errors import ConfigError
+from marl_isac.errors import ConfigError, prefix_errors
 from marl_isac.sweep import Task, run_sweep, unwrap
 from marl_isac.sweepfile import eval_seed, table_int
 
@@ -259,10 +259,8 @@ def _setting(data: Any, where: str, uav_counts: Sequence[int]) -> Setting:
     overrides = data.get("set", {})
     if not isinstance(overrides, Mapping):
         raise ConfigError(f"{where}.set = {overrides!r}: must be a table of scenario overrides")
-    try:
+    with prefix_errors(f"{where} ({name}): "):
         base = load_scenario(_str(data, "env", f"{where}."), dict(overrides))
-    except ConfigError as exc:
-        raise ConfigError(f"{where} ({name}): {exc}") from None
     fleet_data = data.get("fleet", {})
     if not isinstance(fleet_data, Mapping):
         raise ConfigError(f"{where}.fleet = {fleet_data!r}: must be a table fleet.K = {{start_m, end_m}}")
@@ -295,10 +293,8 @@ def _setting(data: Any, where: str, uav_counts: Sequence[int]) -> Setting:
     warmup = table_int(data, "warmup_steps", f"{where}.", 0, 10_000_000) if "warmup_steps" in data else None
     setting = Setting(name, title, scenario_to_dict(base), fleets, episodes, oracle_d, warmup)
     for k in uav_counts:  # each K's scenario must be valid (area, separation, reachability of q_F)
-        try:
+        with prefix_errors(f"{where}.fleet.{max(k, 1)} ({name}, K = {k}): "):
             scenario_from_dict(setting.scenario(k))
-        except ConfigError as exc:
-            raise ConfigError(f"{where}.fleet.{max(k, 1)} ({name}, K = {k}): {exc}") from None
     return setting
 
 
@@ -339,10 +335,8 @@ def _method(data: Any, where: str, uav_counts: Sequence[int], settings: Sequence
                           f"{', '.join(BS_VARIANTS)}")
     from marl_isac.agents.spec import load_agent_spec
 
-    try:
+    with prefix_errors(f"{where} ({name}).uav: "):
         load_agent_spec(uav)
-    except ConfigError as exc:
-        raise ConfigError(f"{where} ({name}).uav: {exc}") from None
     return Method(name, label, kind, uav, grouping, tuple(bs), uavs_t)
 
 
@@ -374,10 +368,8 @@ def load_study(source: str | Path = "multi", quick: bool = False) -> Study:
     bs_spec = _str(data, "bs_spec", where, "sac")
     from marl_isac.agents.spec import load_agent_spec
 
-    try:
+    with prefix_errors(f"{where}bs_spec: "):
         load_agent_spec(bs_spec)
-    except ConfigError as exc:
-        raise ConfigError(f"{where}bs_spec: {exc}") from None
     settings_data = data.get("setting")
     if not isinstance(settings_data, list) or not settings_data:
         raise ConfigError(f"{where}setting: missing; give at least one [[setting]] table")

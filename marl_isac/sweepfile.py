@@ -45,7 +45,7 @@ from typing import Any
 import numpy as np
 
 from marl_isac.config import BEAMFORMER_KINDS, read_toml, scenario_from_dict, scenario_to_dict, with_overrides
-from marl_isac.errors import ConfigError
+from marl_isac.errors import ConfigError, prefix_errors
 from marl_isac.sweep import Task, TrialResult, run_sweep
 
 TOP_KEYS: tuple[str, ...] = ("name", "env", "episodes", "eval_episodes", "cpus", "retries", "set", "grid", "plot")
@@ -150,11 +150,9 @@ def _agent_text(value: Any, sweep_dir: Path, where: str) -> str:
     if not isinstance(value, str) or not value:
         raise ConfigError(f"{where}: grid.agent value {value!r}: must be a preset name (e.g. 'sac') or a spec file")
     local = sweep_dir / value
-    try:
+    with prefix_errors(f"{where}: grid.agent = {value!r}: "):
         path = local if local.is_file() else resolve_spec_path(value)
         load_agent_spec(path)
-    except ConfigError as exc:
-        raise ConfigError(f"{where}: grid.agent = {value!r}: {exc}") from None
     return path.read_text()
 
 
@@ -182,10 +180,8 @@ def load_sweep(path: str | Path) -> SweepSpec:
     retries = table_int(data, "retries", f"{where}: ", 0, default=2)
 
     fixed = _flatten(data.get("set", {}))
-    try:
+    with prefix_errors(f"{where}: {'set: ' if fixed else ''}"):
         base = load_scenario(_resolve_env(data.get("env", "paper"), source.parent, where), fixed)
-    except ConfigError as exc:
-        raise ConfigError(f"{where}: {'set: ' if fixed else ''}{exc}") from None
 
     raw_grid = _flatten(data.get("grid", {}))
     if not raw_grid:
@@ -207,10 +203,8 @@ def load_sweep(path: str | Path) -> SweepSpec:
     # scenario fields: each value alone names its field if it is bad; then every combination
     for key in (k for k in grid if k not in SPECIAL_KEYS):
         for v in grid[key]:
-            try:
+            with prefix_errors(f"{where}: grid.{key} = {v!r}: "):
                 with_overrides(base, {key: v})
-            except ConfigError as exc:
-                raise ConfigError(f"{where}: grid.{key} = {v!r}: {exc}") from None
     ordered = {**{k: v for k, v in grid.items() if k not in SPECIAL_KEYS}, **{k: grid[k] for k in SPECIAL_KEYS}}
 
     plot = data.get("plot", {})
@@ -235,10 +229,8 @@ def load_sweep(path: str | Path) -> SweepSpec:
 def _check_trial(spec: SweepSpec, trial: Trial, where: str) -> None:
     from marl_isac.beamforming.registry import make_beamformer
 
-    try:
+    with prefix_errors(f"{where}: grid combination {trial.name}: "):
         s = scenario_from_dict(trial.scenario)
-    except ConfigError as exc:
-        raise ConfigError(f"{where}: grid combination {trial.name}: {exc}") from None
     agent = _parse_spec(spec.agent_specs[trial.config["agent"]])
     bf = trial.config["beamformer"] or s.beamformer.kind
     needs = getattr(agent, "action_dim", None)  # a learner spec declares its UAV action length; scripted ones adapt

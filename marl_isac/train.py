@@ -60,7 +60,7 @@ from marl_isac.checkpoint import CheckpointError
 from marl_isac.config import Scenario, key_value_pairs, scenario_from_dict, scenario_to_dict, with_overrides
 from marl_isac.envs.uav_isac import UavIsacEnv
 from marl_isac.envs.vector import VectorUavIsacEnv
-from marl_isac.errors import ConfigError
+from marl_isac.errors import ConfigError, prefix_errors
 
 METRIC_FIELDS = ("episode", "run", "reward", "crb_time_avg", "alpha", "critic_loss", "actor_loss", "alpha_loss",
                  "eval_crb_time_avg", "env_steps", "wall_s")
@@ -277,10 +277,8 @@ class RunIdentity:
             if digest != h:
                 raise ValueError(f"{w}.scenarios.{r}: its data does not match its scenario_sha256 {str(h)[:12]}... "
                                  f"(edited or corrupt)")
-            try:
+            with prefix_errors(f"{w}.scenarios.{r}: ", ValueError):
                 scenarios.append(scenario_from_dict(d))
-            except ConfigError as exc:
-                raise ValueError(f"{w}.scenarios.{r}: {exc}") from None
         if not all(isinstance(b, str) for b in beamformers):
             raise ValueError(f"{w}.beamformers: expected {runs} beamformer names")
         agents = ckpt.get(data, "agents", dict, w)

@@ -70,7 +70,7 @@ from marl_isac.agents.sac import (
     squashed_gaussian_log_prob,
 )
 from marl_isac.config import Record, declare, positive_integers
-from marl_isac.errors import ConfigError
+from marl_isac.errors import ConfigError, prefix_errors
 
 __all__ = ["SHARING", "JointBatch", "JointReplayBuffer", "MASAC", "MASACSpec"]
 
@@ -529,10 +529,8 @@ class MASAC:
         for key, ours in self._dims().items():
             if ckpt.get(state, key, type(ours), where) != ours:
                 raise ValueError(f"{where}.{key} = {state[key]!r} in the state, {ours!r} here")
-        try:
+        with prefix_errors(f"{where}.config: ", ValueError):
             config = SACConfig.from_mapping(ckpt.get(state, "config", Mapping, where))
-        except ConfigError as exc:
-            raise ValueError(f"{where}.config: {exc}") from None
         if config != self.config:
             raise ValueError(f"{where}.config: the state was made with different hyperparameters")
         seed = ckpt.get(state, "seed", int, where)

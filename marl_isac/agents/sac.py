@@ -64,7 +64,7 @@ from marl_isac.agents.replay import (
     run_seed_sequence,
 )
 from marl_isac.config import Field, Record, Table, declare, declared, positive_integers, read_toml
-from marl_isac.errors import ConfigError
+from marl_isac.errors import ConfigError, prefix_errors
 
 __all__ = [
     "ACTION_KINDS",
@@ -215,10 +215,8 @@ def load_sac_config(path: str | os.PathLike[str]) -> AgentConfig:
     """
     p = Path(path)
     data = read_toml(p)
-    try:
+    with prefix_errors(f"{p}: "):
         return AgentConfig.from_mapping(data)
-    except ConfigError as exc:
-        raise ConfigError(f"{p}: {exc}") from None
 
 
 def squashed_gaussian_log_prob(mean: torch.Tensor, log_std: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
@@ -454,10 +452,8 @@ class _SACBase:
         for key in ("obs_dim", "act_dim", "n_runs"):
             if ckpt.get(state, key, int, where) != getattr(self, key):
                 raise ValueError(f"{where}.{key} = {state[key]} in the state, {getattr(self, key)} here")
-        try:
+        with prefix_errors(f"{where}.config: ", ValueError):
             config = SACConfig.from_mapping(ckpt.get(state, "config", Mapping, where))
-        except ConfigError as exc:
-            raise ValueError(f"{where}.config: {exc}") from None
         if config != self.config:
             raise ValueError(f"{where}.config: the state was made with a different SACConfig")
 

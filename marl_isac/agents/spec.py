@@ -13,7 +13,7 @@ from marl_isac.agents.masac import MASAC, MASACSpec
 from marl_isac.agents.sac import AgentConfig, SACConfig, make_sac
 from marl_isac.agents.scripted import FixedBeam, HoverAt, StraightLine
 from marl_isac.config import MAX_COORD_M, Field, Table, declared, read_toml
-from marl_isac.errors import ConfigError
+from marl_isac.errors import ConfigError, prefix_errors
 from marl_isac.presets import resolve_preset
 
 _KIND = Field("choice", "sac", choices=("sac", "masac", "straight_line", "hover_at", "bs_fixed"),
@@ -89,7 +89,7 @@ def load_agent_spec(source: str | os.PathLike[str]) -> AgentSpec:
     """Load ``agents/NAME.toml`` (see :func:`spec_from_mapping`); a bad file is one ConfigError naming it."""
     path = resolve_spec_path(source)
     data = read_toml(path)
-    try:
+    with prefix_errors(f"{path}: "):
         spec = spec_from_mapping(data)
         sac = getattr(spec, "sac", None)
         if sac is not None and (sac.actor, sac.critic) != ("mlp", "mlp"):  # a file naming a factory: resolve it now
@@ -97,8 +97,6 @@ def load_agent_spec(source: str | os.PathLike[str]) -> AgentSpec:
 
             check_factories(sac)
         return spec
-    except ConfigError as exc:
-        raise ConfigError(f"{path}: {exc}") from None
 
 
 def _check_action(spec: AgentConfig | MASACSpec, group: str, agents: Sequence[str], act_dim: int) -> None:
