@@ -43,11 +43,8 @@ import numpy as np
 import torch
 
 from marl_isac import checkpoint as ckpt
-from marl_isac.agents.learner import UpdateSchedule
 from marl_isac.agents.replay import (
-    STREAM_EXPLORE,
     STREAM_INIT,
-    STREAM_NOISE,
     STREAM_REPLAY,
     read_cursor,
     run_seed_sequence,
@@ -60,12 +57,12 @@ from marl_isac.agents.sac import (
     SACConfig,
     _FlatAdam,
     _mlp_backward,
+    _RunStreams,
     _tensor_like,
     _torch_seed,
     _views,
     adam_state,
     learner_spec,
-    load_adam_state,
     mlp_forward,
     squashed_gaussian_log_prob,
 )
@@ -243,7 +240,7 @@ class JointReplayBuffer:
 
 
 # ----------------------------------------------------------------------------------------------- learner
-class MASAC:
+class MASAC(_RunStreams):
     """R independent MASAC learners of one group of n agents, batched (a
     :class:`~marl_isac.agents.learner.Learner` with ``uses_state = True``); see the module docstring.
 
@@ -326,17 +323,8 @@ class MASAC:
         if cfg.autotune:
             actor_groups.append((self.log_alpha, self._alpha_grad, cfg.lr_alpha))
         self.actor_opt = _FlatAdam(actor_groups)
-        self._noise_gens = [
-            torch.Generator(device=self.device).manual_seed(_torch_seed(run_seed_sequence(seed, r, STREAM_NOISE)))
-            for r in range(R)]
-        self._explore_rngs = [np.random.default_rng(run_seed_sequence(seed, r, STREAM_EXPLORE)) for r in range(R)]
+        self._seed_streams(seed)
         self.n_updates = 0
-
-    @property
-    def schedule(self) -> UpdateSchedule:
-        """Warm-up, batch size and updates per env step, from the config."""
-        c = self.config
-        return UpdateSchedule(c.warmup_steps, c.batch_size, c.updates_per_step)
 
     # ------------------------------------------------------------------ layouts
     def _to_actor(self, x: torch.Tensor) -> torch.Tensor:
@@ -396,8 +384,7 @@ class MASAC:
                 a = torch.tanh(mean)
             else:
                 eps = torch.empty(mean.shape, device=self.device)
-                for r, g in enumerate(self._noise_gens):
-                    torch.randn(eps.shape[1:], generator=g, out=eps[r], device=self.device)
+                self._draw_noise(eps)
                 std = raw.clamp(self.config.log_std_min, self.config.log_std_max).exp()
                 a = torch.tanh(torch.addcmul(mean, std, eps))
         return a.reshape(R, n, self.act_dim).cpu().numpy()
@@ -441,8 +428,7 @@ class MASAC:
         actor_in: list[torch.Tensor] = []
         mean, raw = self._heads(x, actor_in)  # (R, 2, n, B, A)
         eps = torch.empty(mean.shape, device=self.device)  # (R, 2, n, B, A), contiguous: run r draws eps[r]
-        for r, g in enumerate(self._noise_gens):
-            torch.randn(eps.shape[1:], generator=g, out=eps[r], device=self.device)
+        self._draw_noise(eps)
         log_std = raw.clamp(cfg.log_std_min, cfg.log_std_max)
         std = log_std.exp()
         u = torch.addcmul(mean, std, eps)
@@ -513,8 +499,7 @@ class MASAC:
                 "n_updates": self.n_updates, "actor": self._actor_flat.clone(), "critic": self._critic_flat.clone(),
                 "target": self._target_flat.clone(), "log_alpha": self.log_alpha.clone(),
                 "critic_opt": adam_state(self.critic_opt), "actor_opt": adam_state(self.actor_opt),
-                "noise_gens": [g.get_state() for g in self._noise_gens],
-                "explore_rngs": [rng.bit_generator.state for rng in self._explore_rngs]}
+                **self._stream_state()}
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         """Restore :meth:`state_dict` of a learner with the same dims, runs, sharing and config; every entry is
@@ -538,21 +523,4 @@ class MASAC:
         copies = [(dst, _tensor_like(state.get(key), dst, f"{where}.{key}")) for key, dst in (
             ("actor", self._actor_flat), ("critic", self._critic_flat), ("target", self._target_flat),
             ("log_alpha", self.log_alpha))]
-        noise = ckpt.get_list(state, "noise_gens", self.n_runs, where)
-        explore = ckpt.get_list(state, "explore_rngs", self.n_runs, where)
-        for name, opt in (("critic_opt", self.critic_opt), ("actor_opt", self.actor_opt)):
-            load_adam_state(_FlatAdam([(p.clone(), g, lr) for p, g, lr in opt.groups]),
-                            ckpt.get(state, name, Mapping, where), f"{where}.{name}")
-        for r, st in enumerate(noise):
-            ckpt.set_torch_state(torch.Generator(device=self.device), st, f"{where}.noise_gens.{r}")
-        for r, st in enumerate(explore):
-            ckpt.set_numpy_state(np.random.default_rng(0), st, f"{where}.explore_rngs.{r}")
-        for dst, src in copies:
-            dst.copy_(src)
-        load_adam_state(self.critic_opt, state["critic_opt"], f"{where}.critic_opt")
-        load_adam_state(self.actor_opt, state["actor_opt"], f"{where}.actor_opt")
-        for r, (g, st) in enumerate(zip(self._noise_gens, noise, strict=True)):
-            ckpt.set_torch_state(g, st, f"{where}.noise_gens.{r}")
-        for r, (rng, st) in enumerate(zip(self._explore_rngs, explore, strict=True)):
-            ckpt.set_numpy_state(rng, st, f"{where}.explore_rngs.{r}")
-        self.seed, self.n_updates = seed, n_updates
+        self._restore(copies, state, where, seed, n_updates)

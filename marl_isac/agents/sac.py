@@ -286,7 +286,81 @@ def _torch_seed(ss: np.random.SeedSequence) -> int:
     return int(ss.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1))
 
 
-class _SACBase:
+class _RunStreams:
+    """What the SAC backends (``_SACBase``) and :class:`~marl_isac.agents.masac.MASAC` share: run r's policy-noise
+    torch generator and exploration numpy generator, both seeded from ``(seed, r)``, the update schedule, and the
+    checked restore of a state (networks, both Adam states, the streams). The subclass sets the attributes below."""
+
+    config: SACConfig
+    n_runs: int
+    device: torch.device
+    seed: int
+    n_updates: int
+    critic_opt: _FlatAdam
+    actor_opt: _FlatAdam
+
+    def _seed_streams(self, seed: int) -> None:
+        """Run r's noise and exploration generators, seeded from ``(seed, r)``."""
+        self._noise_gens = [
+            torch.Generator(device=self.device).manual_seed(_torch_seed(run_seed_sequence(seed, r, STREAM_NOISE)))
+            for r in range(self.n_runs)
+        ]
+        self._explore_rngs = [np.random.default_rng(run_seed_sequence(seed, r, STREAM_EXPLORE))
+                              for r in range(self.n_runs)]
+
+    def _draw_noise(self, eps: torch.Tensor) -> None:
+        """Fill ``eps[r]`` (any shape after the run axis) with standard-normal draws from run r's generator."""
+        for r, g in enumerate(self._noise_gens):
+            torch.randn(eps.shape[1:], generator=g, out=eps[r], device=self.device)
+
+    @property
+    def schedule(self) -> UpdateSchedule:
+        """Warm-up, batch size and updates per env step, from the config (read by the training loop)."""
+        c = self.config
+        return UpdateSchedule(c.warmup_steps, c.batch_size, c.updates_per_step)
+
+    def _stream_state(self) -> dict[str, Any]:
+        """The random streams as checkpoint data (the torch noise generators' state tensors, the numpy
+        exploration generators' ``bit_generator.state`` mappings)."""
+        return {"noise_gens": [g.get_state() for g in self._noise_gens],
+                "explore_rngs": [rng.bit_generator.state for rng in self._explore_rngs]}
+
+    def _checked_streams(self, state: Mapping[str, Any], where: str) -> tuple[list[Any], list[Any]]:
+        """:meth:`_stream_state`'s entries of ``state``, validated on scratch generators (nothing changes)."""
+        noise = ckpt.get_list(state, "noise_gens", self.n_runs, where)
+        explore = ckpt.get_list(state, "explore_rngs", self.n_runs, where)
+        for r, st in enumerate(noise):
+            ckpt.set_torch_state(torch.Generator(device=self.device), st, f"{where}.noise_gens.{r}")
+        for r, st in enumerate(explore):
+            ckpt.set_numpy_state(np.random.default_rng(0), st, f"{where}.explore_rngs.{r}")
+        return noise, explore
+
+    def _restore(self, copies: Sequence[tuple[torch.Tensor, torch.Tensor]], state: Mapping[str, Any], where: str,
+                 seed: int, n_updates: int) -> None:
+        """The end of ``load_state_dict``: check both Adam states and the generator states of ``state`` on scratch
+        copies, then copy every checked ``(destination, source)`` tensor pair, the Adam states and the streams (a
+        failed check changes nothing)."""
+        opts = (("critic_opt", self.critic_opt), ("actor_opt", self.actor_opt))
+        check_adam_states(state, opts, where)
+        noise, explore = self._checked_streams(state, where)
+        with torch.no_grad():
+            for dst, src in copies:
+                dst.copy_(src)
+            for name, opt in opts:
+                load_adam_state(opt, state[name], f"{where}.{name}")
+        self._load_streams(noise, explore, where)
+        self.seed = seed
+        self.n_updates = n_updates
+
+    def _load_streams(self, noise: list[Any], explore: list[Any], where: str) -> None:
+        """Restore :meth:`_checked_streams`' result."""
+        for r, (g, st) in enumerate(zip(self._noise_gens, noise, strict=True)):
+            ckpt.set_torch_state(g, st, f"{where}.noise_gens.{r}")
+        for r, (rng, st) in enumerate(zip(self._explore_rngs, explore, strict=True)):
+            ckpt.set_numpy_state(rng, st, f"{where}.explore_rngs.{r}")
+
+
+class _SACBase(_RunStreams):
     """What both SAC backends share: dims, config, seeding, the per-run random streams, acting, the warm-up
     actions, the replay buffer and the per-update noise. A subclass supplies the networks (``_actor_head``) and
     ``update``."""
@@ -306,20 +380,9 @@ class _SACBase:
         self.device = torch.device(device)
         cfg = self.config
         self.target_entropy = float(-self.act_dim if cfg.target_entropy is None else cfg.target_entropy)
-        self._noise_gens = [
-            torch.Generator(device=self.device).manual_seed(_torch_seed(run_seed_sequence(seed, r, STREAM_NOISE)))
-            for r in range(self.n_runs)
-        ]
-        self._explore_rngs = [np.random.default_rng(run_seed_sequence(seed, r, STREAM_EXPLORE))
-                              for r in range(self.n_runs)]
+        self._seed_streams(seed)
         self._eps_buf = torch.empty((self.n_runs, 2, cfg.batch_size, self.act_dim), device=self.device)
         self.n_updates = 0
-
-    @property
-    def schedule(self) -> UpdateSchedule:
-        """Warm-up, batch size and updates per env step, from the config (read by the training loop)."""
-        c = self.config
-        return UpdateSchedule(c.warmup_steps, c.batch_size, c.updates_per_step)
 
     def _actor_head(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Mean and clamped log-std of every run's actor, each ``(R, N, act_dim)``, for ``obs (R, N, obs_dim)``."""
@@ -366,8 +429,7 @@ class _SACBase:
                 a = torch.tanh(self._actor_head(o)[0])
             else:
                 eps = torch.empty((self.n_runs, o.shape[1], self.act_dim), device=self.device)
-                for r, g in enumerate(self._noise_gens):
-                    torch.randn(eps.shape[1:], generator=g, out=eps[r], device=self.device)
+                self._draw_noise(eps)
                 a = self._sample(o, eps)[0]
         out = a.cpu().numpy()
         return out[:, 0] if squeeze else out
@@ -389,8 +451,7 @@ class _SACBase:
         eps = self._eps_buf
         if eps.shape[2] != B:
             eps = self._eps_buf = torch.empty((self.n_runs, 2, B, self.act_dim), device=self.device)
-        for r, g in enumerate(self._noise_gens):
-            torch.randn(eps.shape[1:], generator=g, out=eps[r], device=self.device)
+        self._draw_noise(eps)
         return eps.view(self.n_runs, 2 * B, self.act_dim)
 
     def _check_batch(self, batch: Batch) -> int:
@@ -404,46 +465,6 @@ class _SACBase:
     def alpha(self) -> np.ndarray:
         """Current temperature per run, ``(R,)``."""
         return self.log_alpha.detach().exp().cpu().numpy()
-
-    def _stream_state(self) -> dict[str, Any]:
-        """The random streams as checkpoint data (the torch noise generators' state tensors, the numpy
-        exploration generators' ``bit_generator.state`` mappings)."""
-        return {"noise_gens": [g.get_state() for g in self._noise_gens],
-                "explore_rngs": [rng.bit_generator.state for rng in self._explore_rngs]}
-
-    def _checked_streams(self, state: Mapping[str, Any], where: str) -> tuple[list[Any], list[Any]]:
-        """:meth:`_stream_state`'s entries of ``state``, validated on scratch generators (nothing changes)."""
-        noise = ckpt.get_list(state, "noise_gens", self.n_runs, where)
-        explore = ckpt.get_list(state, "explore_rngs", self.n_runs, where)
-        for r, st in enumerate(noise):
-            ckpt.set_torch_state(torch.Generator(device=self.device), st, f"{where}.noise_gens.{r}")
-        for r, st in enumerate(explore):
-            ckpt.set_numpy_state(np.random.default_rng(0), st, f"{where}.explore_rngs.{r}")
-        return noise, explore
-
-    def _restore(self, copies: Sequence[tuple[torch.Tensor, torch.Tensor]], state: Mapping[str, Any], where: str,
-                 seed: int, n_updates: int) -> None:
-        """The end of ``load_state_dict``: check both Adam states and the generator states of ``state`` on scratch
-        copies, then copy every checked ``(destination, source)`` tensor pair, the Adam states and the streams (a
-        failed check changes nothing)."""
-        opts = (("critic_opt", self.critic_opt), ("actor_opt", self.actor_opt))
-        check_adam_states(state, opts, where)
-        noise, explore = self._checked_streams(state, where)
-        with torch.no_grad():
-            for dst, src in copies:
-                dst.copy_(src)
-            for name, opt in opts:
-                load_adam_state(opt, state[name], f"{where}.{name}")
-        self._load_streams(noise, explore, where)
-        self.seed = seed
-        self.n_updates = n_updates
-
-    def _load_streams(self, noise: list[Any], explore: list[Any], where: str) -> None:
-        """Restore :meth:`_checked_streams`' result."""
-        for r, (g, st) in enumerate(zip(self._noise_gens, noise, strict=True)):
-            ckpt.set_torch_state(g, st, f"{where}.noise_gens.{r}")
-        for r, (rng, st) in enumerate(zip(self._explore_rngs, explore, strict=True)):
-            ckpt.set_numpy_state(rng, st, f"{where}.explore_rngs.{r}")
 
     def _check_header(self, state: Mapping[str, Any], where: str, fmt: int) -> None:
         """Check a state's format, dims, runs and config against this learner (ValueError naming the entry)."""
