@@ -55,9 +55,8 @@ from marl_isac.agents.sac import (
     ACTION_KINDS,
     BatchedSAC,
     SACConfig,
-    _FlatAdam,
     _mlp_backward,
-    _RunStreams,
+    _SACCommon,
     _tensor_like,
     _torch_seed,
     _views,
@@ -240,7 +239,7 @@ class JointReplayBuffer:
 
 
 # ----------------------------------------------------------------------------------------------- learner
-class MASAC(_RunStreams):
+class MASAC(_SACCommon):
     """R independent MASAC learners of one group of n agents, batched (a
     :class:`~marl_isac.agents.learner.Learner` with ``uses_state = True``); see the module docstring.
 
@@ -315,14 +314,9 @@ class MASAC(_RunStreams):
             self.critic_w[layer].copy_(torch.stack([w for w, _ in pairs]))
             self.critic_b[layer].copy_(torch.stack([b for _, b in pairs]).unsqueeze(1))
         self._target_flat.copy_(self._critic_flat)
-        #: log-temperature of actor p in run r at ``p R + r``
-        self.log_alpha = torch.full((P * R,), math.log(cfg.init_alpha), device=self.device)
-        self._alpha_grad = torch.zeros(P * R, device=self.device)
-        self.critic_opt = _FlatAdam([(self._critic_flat, self._critic_grad, cfg.lr_critic)])
-        actor_groups = [(self._actor_flat, self._actor_grad, cfg.lr_actor)]
-        if cfg.autotune:
-            actor_groups.append((self.log_alpha, self._alpha_grad, cfg.lr_alpha))
-        self.actor_opt = _FlatAdam(actor_groups)
+        # the log-temperature of actor p in run r is log_alpha[p R + r]
+        self._temperatures_and_optimisers(P * R, (self._critic_flat, self._critic_grad),
+                                          (self._actor_flat, self._actor_grad))
         self._seed_streams(seed)
         self.n_updates = 0
 

@@ -286,10 +286,11 @@ def _torch_seed(ss: np.random.SeedSequence) -> int:
     return int(ss.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1))
 
 
-class _RunStreams:
-    """What the SAC backends (``_SACBase``) and :class:`~marl_isac.agents.masac.MASAC` share: run r's policy-noise
-    torch generator and exploration numpy generator, both seeded from ``(seed, r)``, the update schedule, and the
-    checked restore of a state (networks, both Adam states, the streams). The subclass sets the attributes below."""
+class _SACCommon:
+    """What the SAC backends (``_SACBase``) and :class:`~marl_isac.agents.masac.MASAC` share: the temperatures and
+    the two Adams, run r's policy-noise torch generator and exploration numpy generator (both seeded from
+    ``(seed, r)``), the update schedule, and the checked restore of a state (networks, both Adam states, the
+    streams). The subclass sets the attributes below."""
 
     config: SACConfig
     n_runs: int
@@ -307,6 +308,18 @@ class _RunStreams:
         ]
         self._explore_rngs = [np.random.default_rng(run_seed_sequence(seed, r, STREAM_EXPLORE))
                               for r in range(self.n_runs)]
+
+    def _temperatures_and_optimisers(self, n: int, critic: tuple[torch.Tensor, torch.Tensor],
+                                     actor: tuple[torch.Tensor, torch.Tensor]) -> None:
+        """``n`` log-temperatures at ``log(init_alpha)`` (``log_alpha``, gradient ``_alpha_grad``), the critics'
+        Adam over ``critic = (parameters, gradient)`` and the actor's over ``actor`` and, with ``autotune``, the
+        log-temperatures (``critic_opt``, ``actor_opt``)."""
+        cfg = self.config
+        self.log_alpha = torch.full((n,), math.log(cfg.init_alpha), device=self.device)
+        self._alpha_grad = torch.zeros(n, device=self.device)
+        self.critic_opt = _FlatAdam([(*critic, cfg.lr_critic)])
+        alpha = [(self.log_alpha, self._alpha_grad, cfg.lr_alpha)] if cfg.autotune else []
+        self.actor_opt = _FlatAdam([(*actor, cfg.lr_actor), *alpha])
 
     def _draw_noise(self, eps: torch.Tensor) -> None:
         """Fill ``eps[r]`` (any shape after the run axis) with standard-normal draws from run r's generator."""
@@ -360,7 +373,7 @@ class _RunStreams:
             ckpt.set_numpy_state(rng, st, f"{where}.explore_rngs.{r}")
 
 
-class _SACBase(_RunStreams):
+class _SACBase(_SACCommon):
     """What both SAC backends share: dims, config, seeding, the per-run random streams, acting, the warm-up
     actions, the replay buffer and the per-update noise. A subclass supplies the networks (``_actor_head``) and
     ``update``."""
@@ -549,14 +562,8 @@ class BatchedSAC(_SACBase):
             self.critic_w[i].copy_(torch.stack(critic_w[0][i] + critic_w[1][i]))
             self.critic_b[i].copy_(torch.stack(critic_b[0][i] + critic_b[1][i]).unsqueeze(1))
         self._target_flat.copy_(self._critic_flat)
-        self.log_alpha = torch.full((R,), math.log(cfg.init_alpha), device=self.device)
-        self._alpha_grad = torch.zeros(R, device=self.device)
-
-        self.critic_opt = _FlatAdam([(self._critic_flat, self._critic_grad, cfg.lr_critic)])
-        actor_groups = [(self._actor_flat, self._actor_grad, cfg.lr_actor)]
-        if cfg.autotune:
-            actor_groups.append((self.log_alpha, self._alpha_grad, cfg.lr_alpha))
-        self.actor_opt = _FlatAdam(actor_groups)
+        self._temperatures_and_optimisers(R, (self._critic_flat, self._critic_grad),
+                                          (self._actor_flat, self._actor_grad))
         self._scratch: dict[str, torch.Tensor] = {}
 
     @staticmethod

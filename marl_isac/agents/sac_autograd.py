@@ -53,7 +53,6 @@ from marl_isac.agents.replay import STREAM_INIT, Batch, run_seed_sequence
 from marl_isac.agents.sac import (
     BatchedSAC,
     SACConfig,
-    _FlatAdam,
     _SACBase,
     _tensor_like,
     _torch_seed,
@@ -284,13 +283,8 @@ class AutogradSAC(_SACBase):
         self._target_flat = self._critic.flat.clone()
         self._actor_grad = torch.zeros_like(self._actor.flat)
         self._critic_grad = torch.zeros_like(self._critic.flat)
-        self.log_alpha = torch.full((R,), math.log(cfg.init_alpha), device=self.device)
-        self._alpha_grad = torch.zeros(R, device=self.device)
-        self.critic_opt = _FlatAdam([(self._critic.flat, self._critic_grad, cfg.lr_critic)])
-        actor_groups = [(self._actor.flat, self._actor_grad, cfg.lr_actor)]
-        if cfg.autotune:
-            actor_groups.append((self.log_alpha, self._alpha_grad, cfg.lr_alpha))
-        self.actor_opt = _FlatAdam(actor_groups)
+        self._temperatures_and_optimisers(R, (self._critic.flat, self._critic_grad),
+                                          (self._actor.flat, self._actor_grad))
 
     def _kernel_init(self) -> None:
         """Give the default MLPs :class:`BatchedSAC`'s initial weights: the same draws from run r's
