@@ -25,13 +25,15 @@ See ``docs/checkpoints.md`` for the trainer's checkpoint contents and the run-di
 
 from __future__ import annotations
 
+import csv
+import io
 import json
 import math
 import os
 import pickle
 import tempfile
 import zipfile
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import IO, Any
 
@@ -48,6 +50,7 @@ __all__ = [
     "read_checkpoint",
     "remove_stale_temp_files",
     "write_checkpoint",
+    "write_csv",
 ]
 
 FORMAT = "marl-isac-checkpoint"
@@ -180,6 +183,16 @@ def atomic_write(path: str | os.PathLike[str], write: Callable[[IO[bytes]], None
             pass
         raise
     _fsync_dir(dst.parent)
+
+
+def write_csv(path: str | os.PathLike[str], rows: Sequence[Mapping[str, Any]], fields: Sequence[str] | None = None
+              ) -> None:
+    """Write ``rows`` as CSV under the header ``fields`` (default: the first row's keys) with :func:`atomic_write`."""
+    text = io.StringIO(newline="")
+    w = csv.DictWriter(text, fieldnames=list(rows[0]) if fields is None else fields)
+    w.writeheader()
+    w.writerows(rows)
+    atomic_write(path, lambda fh: fh.write(text.getvalue().encode()))
 
 
 def temp_file_patterns(names: Iterable[str]) -> list[str]:

@@ -21,7 +21,6 @@ jobs go through :func:`marl_isac.sweep.run_sweep` (local process pool by default
 
 from __future__ import annotations
 
-import csv
 import json
 import math
 import time
@@ -32,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from marl_isac.checkpoint import write_csv
 from marl_isac.config import Scenario, load_scenario, scenario_from_dict, scenario_to_dict, with_overrides
 from marl_isac.sweep import Task, run_sweep, unwrap
 
@@ -275,7 +275,7 @@ def reproduce(out: str | Path, cfg: ReproduceConfig | None = None, backend: str 
     rows = _summary_rows(crb, sweeps)
     claims = evaluate_claims(crb, sweeps, curves)
     wall = time.perf_counter() - t_start
-    _write_csv(out / "summary.csv", rows)
+    write_csv(out / "summary.csv", rows)
     _write_md(out / "summary.md", rows, claims, cfg, wall, {m: j["train_wall_s"] for m, j in learned.items()})
     from marl_isac.viz.figures import write_figures
 
@@ -409,13 +409,6 @@ def evaluate_claims(crb: dict, sweeps: dict, curves: dict[str, np.ndarray]) -> l
                              f"proposed {ep[0]}, benchmark 4 {ep[1]}",
                   "holds": ep[1] > ep[0]})
     return c
-
-
-def _write_csv(path: Path, rows: list[dict]) -> None:
-    with path.open("w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
 
 
 def _write_md(path: Path, rows: list[dict], claims: list[dict], cfg: ReproduceConfig, wall: float,

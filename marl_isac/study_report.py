@@ -7,7 +7,6 @@ study does not have is left out (the report says which were left out).
 
 from __future__ import annotations
 
-import csv
 import json
 from collections.abc import Sequence
 from pathlib import Path
@@ -15,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from marl_isac.checkpoint import write_csv
 from marl_isac.config import scenario_from_dict
 from marl_isac.study import BS_ONLY, BS_VARIANTS, StudyResult, Variant, best_learned
 from marl_isac.viz.plots import draw_scene, moving_average
@@ -261,10 +261,7 @@ def write_report(out: Path, res: StudyResult, wall_s: float, recording: dict[str
     """Write ``summary.csv``, ``summary.md``, ``summary.json`` and the figures; return the summary."""
     rows = summary_rows(res)
     cl = claims(res)
-    with (out / "summary.csv").open("w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    write_csv(out / "summary.csv", rows)
     b = res.study.budget
     task_wall = sum(res.wall_s.values())
     train_wall = sum(v.get("train_wall_s", 0.0) for v in res.values.values())

@@ -32,7 +32,6 @@ the field. The BS holds its fixed beam (``agents/bs_fixed.toml``) in every trial
 
 from __future__ import annotations
 
-import csv
 import itertools
 import math
 import os
@@ -44,6 +43,7 @@ from typing import Any
 
 import numpy as np
 
+from marl_isac.checkpoint import write_csv
 from marl_isac.config import BEAMFORMER_KINDS, read_toml, scenario_from_dict, scenario_to_dict, with_overrides
 from marl_isac.errors import ConfigError, prefix_errors
 from marl_isac.sweep import Task, TrialResult, run_sweep
@@ -335,16 +335,6 @@ def result_rows(spec: SweepSpec, results: Sequence[TrialResult]) -> list[dict[st
     return rows
 
 
-def write_rows(path: Path, rows: Sequence[Mapping[str, Any]]) -> None:
-    """Write the rows as CSV (through a temporary file, then rename)."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    with tmp.open("w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
-    tmp.replace(path)
-
-
 def plot_rows(spec: SweepSpec, rows: Sequence[Mapping[str, Any]], path: Path) -> Path:
     """The swept metric against ``plot.x``: one line per combination of the other keys (seeds averaged, bars one
     standard deviation over seeds); a categorical axis when ``x`` is not numeric. Failed trials are left out."""
@@ -430,6 +420,6 @@ def run_sweep_file(path: str | Path, out: str | Path | None = None, backend: str
         if res.resumed:
             _check_stored(res.value, store / f"{task.key()}.json", res.name)
     rows = result_rows(spec, results)
-    write_rows(out_dir / "results.csv", rows)
+    write_csv(out_dir / "results.csv", rows)
     plot_rows(spec, rows, out_dir / "sweep.png")
     return spec, results, out_dir

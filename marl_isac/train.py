@@ -34,7 +34,6 @@ import copy
 import csv
 import fcntl
 import hashlib
-import io
 import json
 import math
 import os
@@ -873,12 +872,7 @@ def _metric_row(values: Sequence[float]) -> dict[str, Any]:
 
 def write_metrics(path: Path, rows: Sequence[Mapping[str, Any]]) -> None:
     """Write the metric rows as CSV, atomically (see :func:`marl_isac.checkpoint.atomic_write`)."""
-    text = io.StringIO(newline="")
-    w = csv.DictWriter(text, fieldnames=METRIC_FIELDS)
-    w.writeheader()
-    for row in rows:
-        w.writerow({k: row.get(k, "") for k in METRIC_FIELDS})
-    ckpt.atomic_write(path, lambda fh: fh.write(text.getvalue().encode()))
+    ckpt.write_csv(path, [{k: row.get(k, "") for k in METRIC_FIELDS} for row in rows], METRIC_FIELDS)
 
 
 def read_metrics(path: str | Path) -> list[dict[str, Any]]:
