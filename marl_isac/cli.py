@@ -53,7 +53,7 @@ _DEFAULT_ENV = "envs/paper.toml"
 
 
 def _add_env_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--env", default="envs/paper.toml", help="scenario TOML file or name in envs/ (default: paper)")
+    p.add_argument("--env", default=_DEFAULT_ENV, help="scenario TOML file or name in envs/ (default: paper)")
     p.add_argument("--beamformer", default=None, choices=["exact", "sdr", "mrt", "mrt_power", "off"],
                    help="beamformer service (default: the scenario's beamformer.kind)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -316,8 +316,6 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if args.resume and args.force:
         raise ConfigError("--resume with --force: pick one (--resume continues the run, --force starts afresh)")
     if args.resume:
-        from marl_isac.train import parse_agent_args
-
         allowed = _spec_factories(list(parse_agent_args(args.agent).values())) if args.agent else set()
         _check_run_factories(args.out, args.trust_factories, allowed,
                              " (or --agent with spec files naming them)")
@@ -400,6 +398,13 @@ def _cmd_oracle(args: argparse.Namespace) -> int:
     return 0
 
 
+def _print_claims(claims: Sequence[dict[str, Any]]) -> int:
+    """Print one ``[holds] claim: numbers`` line per claim; return how many hold."""
+    for c in claims:
+        print(f"[{'holds' if c['holds'] else 'fails'}] {c['claim']}: {c['numbers']}")
+    return sum(bool(c["holds"]) for c in claims)
+
+
 def _cmd_reproduce(args: argparse.Namespace) -> int:
     from marl_isac.experiments import parse_cli_config, reproduce
 
@@ -410,9 +415,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 
         record_reproduction(args.out, args.rerun)
         print(f"recorded the proposed method to {args.rerun}; open with: marl-isac view {args.rerun}", file=sys.stderr)
-    held = sum(bool(c["holds"]) for c in result["claims"])
-    for c in result["claims"]:
-        print(f"[{'holds' if c['holds'] else 'fails'}] {c['claim']}: {c['numbers']}")
+    held = _print_claims(result["claims"])
     print(f"{held}/{len(result['claims'])} claims hold; wall time {result['wall_s']:.0f} s; "
           f"figures and summary in {args.out}")
     return 0
@@ -455,10 +458,9 @@ def _cmd_study(args: argparse.Namespace) -> int:
     except SweepError as exc:
         print(f"marl-isac study: error: {exc}", file=sys.stderr)
         return 2
-    for c in summary["claims"]:
-        print(f"[{'holds' if c['holds'] else 'fails'}] {c['claim']}: {c['numbers']}")
-    print(f"study {summary['study']}: {sum(c['holds'] for c in summary['claims'])}/{len(summary['claims'])} claims "
-          f"hold; wall time {summary['budget']['wall_s']:.0f} s; summary and figures in {args.out}")
+    held = _print_claims(summary["claims"])
+    print(f"study {summary['study']}: {held}/{len(summary['claims'])} claims hold; wall time "
+          f"{summary['budget']['wall_s']:.0f} s; summary and figures in {args.out}")
     return 0
 
 
@@ -553,7 +555,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     orc = sub.add_parser("oracle", help="DP-optimal trajectories flown through the env: the exact DP for one UAV, "
                                          "best-response DP for K <= 3 UAVs (docs/oracle.md)")
-    orc.add_argument("--env", default="envs/paper.toml", help="scenario TOML file or name in envs/ (default: paper)")
+    orc.add_argument("--env", default=_DEFAULT_ENV, help="scenario TOML file or name in envs/ (default: paper)")
     orc.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                      help="override a scenario field in TOML terms (repeatable)")
     orc.add_argument("--beamformer", default=None, choices=registry.beamformer_names(),
