@@ -662,7 +662,3 @@ class VectorUavIsacEnv:
         margin = np.clip(st.sinr_db - self.scenario.radio.sinr_threshold_db, -clip, clip) / 10.0
         rho = st.rho if st.rho is not None else np.full(b, RHO_UNREPORTED)
         return np.concatenate([xy, time_left, log_crb, margin, np.asarray(rho)[:, None]], axis=-1).astype(np.float32)
-
-    def __getstate__(self) -> dict[str, Any]:
-        """Pickle state: everything (the beamformers and safety filters leave their solver handles behind)."""
-        return self.__dict__.copy()
