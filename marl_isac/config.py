@@ -610,9 +610,15 @@ FIELDS: dict[str, dict[str, Field]] = {
         "observation": _OPTIONAL_SECTION,
     },
     "scenario": _SCENARIO_FIELDS,
-    **{cls.SECTION: declared(cls) for cls in (Radio, BaseStation, BeamformerConfig, UAV, Target, CU, RewardConfig,
-                                              ObservationConfig)},
 }
+#: The record sections of a scenario file, in file order: TOML section -> (:class:`Scenario` attribute, record);
+#: the uav, target and cu sections are arrays of tables (:data:`_LIST_SECTIONS`).
+_RECORDS: dict[str, tuple[str, type[Record]]] = {
+    "radio": ("radio", Radio), "bs": ("bs", BaseStation), "beamformer": ("beamformer", BeamformerConfig),
+    "uav": ("uavs", UAV), "target": ("targets", Target), "cu": ("cus", CU), "reward": ("reward", RewardConfig),
+    "observation": ("observation", ObservationConfig),
+}
+FIELDS.update({section: declared(cls) for section, (_, cls) in _RECORDS.items()})
 _LIST_SECTIONS = ("uav", "target", "cu")
 
 
@@ -751,12 +757,10 @@ def scenario_from_dict(data: Mapping[str, Any]) -> Scenario:
     name = top.get("name")
     sc = top.table("scenario", FIELDS["scenario"])
     _check_slots(sc.key_path("horizon_s"), sc.get("dt_s"), sc.get("horizon_s"))
-    scenario = Scenario(
-        name=name, **sc.values(), radio=top.record("radio", Radio), bs=top.record("bs", BaseStation),
-        beamformer=top.record("beamformer", BeamformerConfig), uavs=top.records("uav", UAV),
-        targets=top.records("target", Target), cus=top.records("cu", CU), reward=top.record("reward", RewardConfig),
-        observation=top.record("observation", ObservationConfig),
-    )
+    values = {"name": name, **sc.values()}
+    for section, (attr, cls) in _RECORDS.items():  # in file order: the first bad section is the one named
+        values[attr] = top.records(section, cls) if section in _LIST_SECTIONS else top.record(section, cls)
+    scenario = Scenario(**values)
     _check_cross(scenario)
     _check_link_budget(scenario)
     check_beamformer(scenario, scenario.beamformer.kind)
@@ -769,18 +773,11 @@ def scenario_from_dict(data: Mapping[str, Any]) -> Scenario:
 
 def scenario_to_dict(s: Scenario) -> dict[str, Any]:
     """The scenario as a TOML-style mapping, every value as written; inverse of :func:`scenario_from_dict`."""
-    return {
-        "name": s.name,
-        "scenario": written(s, FIELDS["scenario"]),
-        "radio": written(s.radio),
-        "bs": written(s.bs),
-        "beamformer": written(s.beamformer),
-        "uav": [written(u) for u in s.uavs],
-        "target": [written(t) for t in s.targets],
-        "cu": [written(c) for c in s.cus],
-        "reward": written(s.reward),
-        "observation": written(s.observation),
-    }
+    d: dict[str, Any] = {"name": s.name, "scenario": written(s, FIELDS["scenario"])}
+    for section, (attr, _) in _RECORDS.items():
+        value = getattr(s, attr)
+        d[section] = [written(r) for r in value] if section in _LIST_SECTIONS else written(value)
+    return d
 
 
 def _toml_value(v: Any) -> str:
