@@ -51,7 +51,7 @@ __all__ = [
     "MAX_SDR_ANTENNAS", "MAX_SLOTS", "MAX_TARGETS", "MAX_UAVS", "POWER_VIOLATIONS", "SPEED_NORMS", "UAV",
     "BaseStation", "BeamformerConfig", "Field", "ObservationConfig", "Radio", "Record", "RewardConfig", "Scenario",
     "Table", "Target", "available_scenarios", "check_beamformer", "db_to_linear", "declare", "declared",
-    "dbm_to_watt", "key_value_pairs", "limits_table", "linear_to_db", "load_scenario", "positive_integers", "read_toml",
+    "dbm_to_watt", "key_value_pairs", "limits_table", "linear_to_db", "load_scenario", "read_toml",
     "scenario_from_dict", "scenario_to_dict", "scenario_to_toml", "with_overrides", "written",
 ]  # fmt: skip
 
@@ -155,18 +155,6 @@ def _is_number(value: Any) -> bool:
 
 def _fail(path: str, value: Any, requirement: str) -> ConfigError:
     return ConfigError(f"{path} = {_fmt(value)}: {requirement}")
-
-
-def positive_integers(owner: str, **values: Any) -> list[int]:
-    """Constructor arguments that count something (dims, runs, capacities) as ints, in the order given.
-
-    Raises:
-        ConfigError: ``OWNER.NAME = VALUE: must be an integer >= 1`` for the first that is not (a bool is not).
-    """
-    for name, value in values.items():
-        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-            raise ConfigError(f"{owner}.{name} = {value!r}: must be an integer >= 1")
-    return [int(v) for v in values.values()]
 
 
 @dataclass(frozen=True)

@@ -1,6 +1,9 @@
-"""Exceptions shared across the library, and :class:`prefix_errors`, which says where a ConfigError came from."""
+"""Exceptions shared across the library; :class:`prefix_errors`, which says where a ConfigError came from, and
+:func:`positive_integers`, the check of counting arguments."""
 
 from typing import Any
+
+import numpy as np
 
 
 class ConfigError(ValueError):
@@ -28,3 +31,15 @@ class prefix_errors:
     def __exit__(self, kind: type[BaseException] | None, exc: BaseException | None, tb: Any) -> None:
         if isinstance(exc, ConfigError):
             raise self.error(f"{self.prefix}{exc}") from None
+
+
+def positive_integers(owner: str, **values: Any) -> list[int]:
+    """Constructor arguments that count something (dims, runs, capacities) as ints, in the order given.
+
+    Raises:
+        ConfigError: ``OWNER.NAME = VALUE: must be an integer >= 1`` for the first that is not (a bool is not).
+    """
+    for name, value in values.items():
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+            raise ConfigError(f"{owner}.{name} = {value!r}: must be an integer >= 1")
+    return [int(v) for v in values.values()]

@@ -65,8 +65,8 @@ from marl_isac.agents.sac import (
     mlp_forward,
     squashed_gaussian_log_prob,
 )
-from marl_isac.config import Record, declare, positive_integers
-from marl_isac.errors import ConfigError, prefix_errors
+from marl_isac.config import Record, declare
+from marl_isac.errors import ConfigError, positive_integers, prefix_errors
 
 __all__ = ["SHARING", "JointBatch", "JointReplayBuffer", "MASAC", "MASACSpec"]
 

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from marl_isac import checkpoint as ckpt
-from marl_isac.config import positive_integers
+from marl_isac.errors import positive_integers
 
 __all__ = ["Batch", "ReplayBuffer", "read_cursor", "run_seed_sequence", "sample_rows"]
 

@@ -63,8 +63,8 @@ from marl_isac.agents.replay import (
     ReplayBuffer,
     run_seed_sequence,
 )
-from marl_isac.config import Field, Record, Table, declare, declared, positive_integers, read_toml
-from marl_isac.errors import ConfigError, prefix_errors
+from marl_isac.config import Field, Record, Table, declare, declared, read_toml
+from marl_isac.errors import ConfigError, positive_integers, prefix_errors
 
 __all__ = [
     "ACTION_KINDS",
