@@ -398,13 +398,6 @@ def _cmd_oracle(args: argparse.Namespace) -> int:
     return 0
 
 
-def _print_claims(claims: Sequence[dict[str, Any]]) -> int:
-    """Print one ``[holds] claim: numbers`` line per claim; return how many hold."""
-    for c in claims:
-        print(f"[{'holds' if c['holds'] else 'fails'}] {c['claim']}: {c['numbers']}")
-    return sum(bool(c["holds"]) for c in claims)
-
-
 def _cmd_reproduce(args: argparse.Namespace) -> int:
     from marl_isac.experiments import parse_cli_config, reproduce
 
@@ -415,7 +408,9 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 
         record_reproduction(args.out, args.rerun)
         print(f"recorded the proposed method to {args.rerun}; open with: marl-isac view {args.rerun}", file=sys.stderr)
-    held = _print_claims(result["claims"])
+    held = sum(bool(c["holds"]) for c in result["claims"])
+    for c in result["claims"]:
+        print(f"[{'holds' if c['holds'] else 'fails'}] {c['claim']}: {c['numbers']}")
     print(f"{held}/{len(result['claims'])} claims hold; wall time {result['wall_s']:.0f} s; "
           f"figures and summary in {args.out}")
     return 0
@@ -458,9 +453,10 @@ def _cmd_study(args: argparse.Namespace) -> int:
     except SweepError as exc:
         print(f"marl-isac study: error: {exc}", file=sys.stderr)
         return 2
-    held = _print_claims(summary["claims"])
-    print(f"study {summary['study']}: {held}/{len(summary['claims'])} claims hold; wall time "
-          f"{summary['budget']['wall_s']:.0f} s; summary and figures in {args.out}")
+    for c in summary["claims"]:
+        print(f"[{'holds' if c['holds'] else 'fails'}] {c['claim']}: {c['numbers']}")
+    print(f"study {summary['study']}: {sum(c['holds'] for c in summary['claims'])}/{len(summary['claims'])} claims "
+          f"hold; wall time {summary['budget']['wall_s']:.0f} s; summary and figures in {args.out}")
     return 0
 
 
