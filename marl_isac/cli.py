@@ -53,7 +53,7 @@ _DEFAULT_ENV = "envs/paper.toml"
 
 
 def _add_env_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--env", default="envs/paper.toml", help="scenario TOML file or name in envs/ (default: paper)")
+    p.add_argument("--env", default=_DEFAULT_ENV, help="scenario TOML file or name in envs/ (default: paper)")
     p.add_argument("--beamformer", default=None, choices=["exact", "sdr", "mrt", "mrt_power", "off"],
                    help="beamformer service (default: the scenario's beamformer.kind)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -316,8 +316,6 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if args.resume and args.force:
         raise ConfigError("--resume with --force: pick one (--resume continues the run, --force starts afresh)")
     if args.resume:
-        from marl_isac.train import parse_agent_args
-
         allowed = _spec_factories(list(parse_agent_args(args.agent).values())) if args.agent else set()
         _check_run_factories(args.out, args.trust_factories, allowed,
                              " (or --agent with spec files naming them)")
@@ -553,7 +551,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     orc = sub.add_parser("oracle", help="DP-optimal trajectories flown through the env: the exact DP for one UAV, "
                                          "best-response DP for K <= 3 UAVs (docs/oracle.md)")
-    orc.add_argument("--env", default="envs/paper.toml", help="scenario TOML file or name in envs/ (default: paper)")
+    orc.add_argument("--env", default=_DEFAULT_ENV, help="scenario TOML file or name in envs/ (default: paper)")
     orc.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                      help="override a scenario field in TOML terms (repeatable)")
     orc.add_argument("--beamformer", default=None, choices=registry.beamformer_names(),

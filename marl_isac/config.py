@@ -52,7 +52,7 @@ __all__ = [
     "BaseStation", "BeamformerConfig", "Field", "ObservationConfig", "Radio", "Record", "RewardConfig", "Scenario",
     "Table", "Target", "available_scenarios", "check_beamformer", "db_to_linear", "declare", "declared",
     "dbm_to_watt", "key_value_pairs", "limits_table", "linear_to_db", "load_scenario", "read_toml",
-    "scenario_from_dict", "scenario_to_dict", "scenario_to_toml", "watt_to_dbm", "with_overrides", "written",
+    "scenario_from_dict", "scenario_to_dict", "scenario_to_toml", "with_overrides", "written",
 ]  # fmt: skip
 
 #: Directory holding the ready scenarios inside the package (the repository's ``envs/`` links to it).
@@ -107,11 +107,6 @@ def dbm_to_watt(dbm: float) -> float:
     return float(10.0 ** ((dbm - 30.0) / 10.0))
 
 
-def watt_to_dbm(w: float) -> float:
-    """Convert a positive power in watts to dBm."""
-    return float(10.0 * math.log10(w) + 30.0)
-
-
 # ----------------------------------------------------------------------------------------------------------------
 # declarations and the one reader
 # ----------------------------------------------------------------------------------------------------------------
@@ -160,15 +155,6 @@ def _is_number(value: Any) -> bool:
 
 def _fail(path: str, value: Any, requirement: str) -> ConfigError:
     return ConfigError(f"{path} = {_fmt(value)}: {requirement}")
-
-
-def _unit(v: np.ndarray) -> np.ndarray | None:
-    """``v`` scaled to unit length without overflow, or None if its largest entry is below 1e-12."""
-    scale = float(np.max(np.abs(v)))
-    if not scale > 1e-12:
-        return None
-    u = v / scale
-    return u / float(np.linalg.norm(u))
 
 
 @dataclass(frozen=True)
@@ -283,7 +269,7 @@ class Field:
             v = tuple(float(x) for x in items)
             if kind == "interval" and not v[0] < v[1]:
                 raise _fail(path, v, "must be [low, high] with low < high")
-            if kind == "axis" and _unit(np.array(v)) is None:
+            if kind == "axis" and not max(map(abs, v)) > 1e-12:  # zero length (the physics normalises the rest)
                 raise _fail(path, v, f"must be {self.allowed()}")
             return v
         raise AssertionError(f"unknown field kind {kind!r}")  # pragma: no cover - declarations are static
@@ -612,9 +598,15 @@ FIELDS: dict[str, dict[str, Field]] = {
         "observation": _OPTIONAL_SECTION,
     },
     "scenario": _SCENARIO_FIELDS,
-    **{cls.SECTION: declared(cls) for cls in (Radio, BaseStation, BeamformerConfig, UAV, Target, CU, RewardConfig,
-                                              ObservationConfig)},
 }
+#: The record sections of a scenario file, in file order: TOML section -> (:class:`Scenario` attribute, record);
+#: the uav, target and cu sections are arrays of tables (:data:`_LIST_SECTIONS`).
+_RECORDS: dict[str, tuple[str, type[Record]]] = {
+    "radio": ("radio", Radio), "bs": ("bs", BaseStation), "beamformer": ("beamformer", BeamformerConfig),
+    "uav": ("uavs", UAV), "target": ("targets", Target), "cu": ("cus", CU), "reward": ("reward", RewardConfig),
+    "observation": ("observation", ObservationConfig),
+}
+FIELDS.update({section: declared(cls) for section, (_, cls) in _RECORDS.items()})
 _LIST_SECTIONS = ("uav", "target", "cu")
 
 
@@ -753,12 +745,10 @@ def scenario_from_dict(data: Mapping[str, Any]) -> Scenario:
     name = top.get("name")
     sc = top.table("scenario", FIELDS["scenario"])
     _check_slots(sc.key_path("horizon_s"), sc.get("dt_s"), sc.get("horizon_s"))
-    scenario = Scenario(
-        name=name, **sc.values(), radio=top.record("radio", Radio), bs=top.record("bs", BaseStation),
-        beamformer=top.record("beamformer", BeamformerConfig), uavs=top.records("uav", UAV),
-        targets=top.records("target", Target), cus=top.records("cu", CU), reward=top.record("reward", RewardConfig),
-        observation=top.record("observation", ObservationConfig),
-    )
+    values = {"name": name, **sc.values()}
+    for section, (attr, cls) in _RECORDS.items():  # in file order: the first bad section is the one named
+        values[attr] = top.records(section, cls) if section in _LIST_SECTIONS else top.record(section, cls)
+    scenario = Scenario(**values)
     _check_cross(scenario)
     _check_link_budget(scenario)
     check_beamformer(scenario, scenario.beamformer.kind)
@@ -771,18 +761,11 @@ def scenario_from_dict(data: Mapping[str, Any]) -> Scenario:
 
 def scenario_to_dict(s: Scenario) -> dict[str, Any]:
     """The scenario as a TOML-style mapping, every value as written; inverse of :func:`scenario_from_dict`."""
-    return {
-        "name": s.name,
-        "scenario": written(s, FIELDS["scenario"]),
-        "radio": written(s.radio),
-        "bs": written(s.bs),
-        "beamformer": written(s.beamformer),
-        "uav": [written(u) for u in s.uavs],
-        "target": [written(t) for t in s.targets],
-        "cu": [written(c) for c in s.cus],
-        "reward": written(s.reward),
-        "observation": written(s.observation),
-    }
+    d: dict[str, Any] = {"name": s.name, "scenario": written(s, FIELDS["scenario"])}
+    for section, (attr, _) in _RECORDS.items():
+        value = getattr(s, attr)
+        d[section] = [written(r) for r in value] if section in _LIST_SECTIONS else written(value)
+    return d
 
 
 def _toml_value(v: Any) -> str:

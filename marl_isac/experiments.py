@@ -21,7 +21,6 @@ jobs go through :func:`marl_isac.sweep.run_sweep` (local process pool by default
 
 from __future__ import annotations
 
-import csv
 import json
 import math
 import time
@@ -32,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from marl_isac.checkpoint import write_csv
 from marl_isac.config import Scenario, load_scenario, scenario_from_dict, scenario_to_dict, with_overrides
 from marl_isac.sweep import Task, run_sweep, unwrap
 
@@ -272,10 +272,10 @@ def reproduce(out: str | Path, cfg: ReproduceConfig | None = None, backend: str 
     raw = {"crb": [[m, k, v] for (m, k), v in crb.items()], "paths": paths,
            "curves": {m: c.tolist() for m, c in curves.items()}, "sweeps": sweeps}
     (out / "raw.json").write_text(json.dumps(raw, default=float))
-    rows = _summary_rows(crb, points, sweeps)
+    rows = _summary_rows(crb, sweeps)
     claims = evaluate_claims(crb, sweeps, curves)
     wall = time.perf_counter() - t_start
-    _write_csv(out / "summary.csv", rows)
+    write_csv(out / "summary.csv", rows)
     _write_md(out / "summary.md", rows, claims, cfg, wall, {m: j["train_wall_s"] for m, j in learned.items()})
     from marl_isac.viz.figures import write_figures
 
@@ -324,7 +324,7 @@ METHOD_ORDER = ("no_uav", "bm2_straight_opt", "bm2_straight_sdr", "bm3_straight_
                 "proposed_exact", "proposed_sdr", "oracle")
 
 
-def _summary_rows(crb: dict, points: dict[str, SweepPoint], sweeps: dict) -> list[dict]:
+def _summary_rows(crb: dict, sweeps: dict) -> list[dict]:
     rows = []
     for (method, key), vals in sorted(crb.items(), key=lambda kv: (METHOD_ORDER.index(kv[0][0]), kv[0][1])):
         v = np.asarray(vals, dtype=float)
@@ -409,13 +409,6 @@ def evaluate_claims(crb: dict, sweeps: dict, curves: dict[str, np.ndarray]) -> l
                              f"proposed {ep[0]}, benchmark 4 {ep[1]}",
                   "holds": ep[1] > ep[0]})
     return c
-
-
-def _write_csv(path: Path, rows: list[dict]) -> None:
-    with path.open("w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
 
 
 def _write_md(path: Path, rows: list[dict], claims: list[dict], cfg: ReproduceConfig, wall: float,

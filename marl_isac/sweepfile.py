@@ -32,7 +32,6 @@ the field. The BS holds its fixed beam (``agents/bs_fixed.toml``) in every trial
 
 from __future__ import annotations
 
-import csv
 import itertools
 import math
 import os
@@ -44,8 +43,9 @@ from typing import Any
 
 import numpy as np
 
+from marl_isac.checkpoint import write_csv
 from marl_isac.config import BEAMFORMER_KINDS, read_toml, scenario_from_dict, scenario_to_dict, with_overrides
-from marl_isac.errors import ConfigError
+from marl_isac.errors import ConfigError, prefix_errors
 from marl_isac.sweep import Task, TrialResult, run_sweep
 
 TOP_KEYS: tuple[str, ...] = ("name", "env", "episodes", "eval_episodes", "cpus", "retries", "set", "grid", "plot")
@@ -113,11 +113,14 @@ def _flatten(table: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
-def _count(data: Mapping[str, Any], key: str, default: int, lo: int, where: str, hi: int | None = None) -> int:
+def table_int(data: Mapping[str, Any], key: str, where: str, lo: int, hi: int | None = None,
+              default: Any = None) -> int:
+    """``data[key]`` (``default`` when absent), an integer (not a bool) in [lo, hi]; ``where`` is the message's
+    prefix to the key (sweep and study files)."""
     value = data.get(key, default)
     if isinstance(value, bool) or not isinstance(value, int) or value < lo or (hi is not None and value > hi):
         allowed = f"in [{lo}, {hi}]" if hi is not None else f">= {lo}"
-        raise ConfigError(f"{where}: {key} = {value!r}: must be an integer {allowed}")
+        raise ConfigError(f"{where}{key} = {value!r}: must be an integer {allowed}")
     return value
 
 
@@ -147,11 +150,9 @@ def _agent_text(value: Any, sweep_dir: Path, where: str) -> str:
     if not isinstance(value, str) or not value:
         raise ConfigError(f"{where}: grid.agent value {value!r}: must be a preset name (e.g. 'sac') or a spec file")
     local = sweep_dir / value
-    try:
+    with prefix_errors(f"{where}: grid.agent = {value!r}: "):
         path = local if local.is_file() else resolve_spec_path(value)
         load_agent_spec(path)
-    except ConfigError as exc:
-        raise ConfigError(f"{where}: grid.agent = {value!r}: {exc}") from None
     return path.read_text()
 
 
@@ -173,16 +174,14 @@ def load_sweep(path: str | Path) -> SweepSpec:
     name = data.get("name", source.stem)
     if not isinstance(name, str) or not name:
         raise ConfigError(f"{where}: name = {name!r}: must be a non-empty string")
-    episodes = _count(data, "episodes", 20, 1, where)
-    eval_episodes = _count(data, "eval_episodes", 3, 1, where, hi=EVAL_STRIDE)  # seeds' episodes must not overlap
-    cpus = _count(data, "cpus", 1, 1, where)
-    retries = _count(data, "retries", 2, 0, where)
+    episodes = table_int(data, "episodes", f"{where}: ", 1, default=20)
+    eval_episodes = table_int(data, "eval_episodes", f"{where}: ", 1, EVAL_STRIDE, 3)  # seeds' episodes: no overlap
+    cpus = table_int(data, "cpus", f"{where}: ", 1, default=1)
+    retries = table_int(data, "retries", f"{where}: ", 0, default=2)
 
     fixed = _flatten(data.get("set", {}))
-    try:
+    with prefix_errors(f"{where}: {'set: ' if fixed else ''}"):
         base = load_scenario(_resolve_env(data.get("env", "paper"), source.parent, where), fixed)
-    except ConfigError as exc:
-        raise ConfigError(f"{where}: {'set: ' if fixed else ''}{exc}") from None
 
     raw_grid = _flatten(data.get("grid", {}))
     if not raw_grid:
@@ -204,10 +203,8 @@ def load_sweep(path: str | Path) -> SweepSpec:
     # scenario fields: each value alone names its field if it is bad; then every combination
     for key in (k for k in grid if k not in SPECIAL_KEYS):
         for v in grid[key]:
-            try:
+            with prefix_errors(f"{where}: grid.{key} = {v!r}: "):
                 with_overrides(base, {key: v})
-            except ConfigError as exc:
-                raise ConfigError(f"{where}: grid.{key} = {v!r}: {exc}") from None
     ordered = {**{k: v for k, v in grid.items() if k not in SPECIAL_KEYS}, **{k: grid[k] for k in SPECIAL_KEYS}}
 
     plot = data.get("plot", {})
@@ -232,10 +229,8 @@ def load_sweep(path: str | Path) -> SweepSpec:
 def _check_trial(spec: SweepSpec, trial: Trial, where: str) -> None:
     from marl_isac.beamforming.registry import make_beamformer
 
-    try:
+    with prefix_errors(f"{where}: grid combination {trial.name}: "):
         s = scenario_from_dict(trial.scenario)
-    except ConfigError as exc:
-        raise ConfigError(f"{where}: grid combination {trial.name}: {exc}") from None
     agent = _parse_spec(spec.agent_specs[trial.config["agent"]])
     bf = trial.config["beamformer"] or s.beamformer.kind
     needs = getattr(agent, "action_dim", None)  # a learner spec declares its UAV action length; scripted ones adapt
@@ -340,16 +335,6 @@ def result_rows(spec: SweepSpec, results: Sequence[TrialResult]) -> list[dict[st
     return rows
 
 
-def write_rows(path: Path, rows: Sequence[Mapping[str, Any]]) -> None:
-    """Write the rows as CSV (through a temporary file, then rename)."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    with tmp.open("w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
-    tmp.replace(path)
-
-
 def plot_rows(spec: SweepSpec, rows: Sequence[Mapping[str, Any]], path: Path) -> Path:
     """The swept metric against ``plot.x``: one line per combination of the other keys (seeds averaged, bars one
     standard deviation over seeds); a categorical axis when ``x`` is not numeric. Failed trials are left out."""
@@ -435,6 +420,6 @@ def run_sweep_file(path: str | Path, out: str | Path | None = None, backend: str
         if res.resumed:
             _check_stored(res.value, store / f"{task.key()}.json", res.name)
     rows = result_rows(spec, results)
-    write_rows(out_dir / "results.csv", rows)
+    write_csv(out_dir / "results.csv", rows)
     plot_rows(spec, rows, out_dir / "sweep.png")
     return spec, results, out_dir

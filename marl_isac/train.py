@@ -34,7 +34,6 @@ import copy
 import csv
 import fcntl
 import hashlib
-import io
 import json
 import math
 import os
@@ -60,7 +59,7 @@ from marl_isac.checkpoint import CheckpointError
 from marl_isac.config import Scenario, key_value_pairs, scenario_from_dict, scenario_to_dict, with_overrides
 from marl_isac.envs.uav_isac import UavIsacEnv
 from marl_isac.envs.vector import VectorUavIsacEnv
-from marl_isac.errors import ConfigError
+from marl_isac.errors import ConfigError, prefix_errors
 
 METRIC_FIELDS = ("episode", "run", "reward", "crb_time_avg", "alpha", "critic_loss", "actor_loss", "alpha_loss",
                  "eval_crb_time_avg", "env_steps", "wall_s")
@@ -277,10 +276,8 @@ class RunIdentity:
             if digest != h:
                 raise ValueError(f"{w}.scenarios.{r}: its data does not match its scenario_sha256 {str(h)[:12]}... "
                                  f"(edited or corrupt)")
-            try:
+            with prefix_errors(f"{w}.scenarios.{r}: ", ValueError):
                 scenarios.append(scenario_from_dict(d))
-            except ConfigError as exc:
-                raise ValueError(f"{w}.scenarios.{r}: {exc}") from None
         if not all(isinstance(b, str) for b in beamformers):
             raise ValueError(f"{w}.beamformers: expected {runs} beamformer names")
         agents = ckpt.get(data, "agents", dict, w)
@@ -875,12 +872,7 @@ def _metric_row(values: Sequence[float]) -> dict[str, Any]:
 
 def write_metrics(path: Path, rows: Sequence[Mapping[str, Any]]) -> None:
     """Write the metric rows as CSV, atomically (see :func:`marl_isac.checkpoint.atomic_write`)."""
-    text = io.StringIO(newline="")
-    w = csv.DictWriter(text, fieldnames=METRIC_FIELDS)
-    w.writeheader()
-    for row in rows:
-        w.writerow({k: row.get(k, "") for k in METRIC_FIELDS})
-    ckpt.atomic_write(path, lambda fh: fh.write(text.getvalue().encode()))
+    ckpt.write_csv(path, [{k: row.get(k, "") for k in METRIC_FIELDS} for row in rows], METRIC_FIELDS)
 
 
 def read_metrics(path: str | Path) -> list[dict[str, Any]]:

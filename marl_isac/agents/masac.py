@@ -35,21 +35,16 @@ because the learner declares ``uses_state = True`` (see :mod:`marl_isac.agents.l
 from __future__ import annotations
 
 import math
-import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
 import torch
 
 from marl_isac import checkpoint as ckpt
-from marl_isac.agents.learner import UpdateSchedule
 from marl_isac.agents.replay import (
-    STREAM_EXPLORE,
     STREAM_INIT,
-    STREAM_NOISE,
     STREAM_REPLAY,
     read_cursor,
     run_seed_sequence,
@@ -60,21 +55,20 @@ from marl_isac.agents.sac import (
     ACTION_KINDS,
     BatchedSAC,
     SACConfig,
-    _FlatAdam,
     _mlp_backward,
+    _SACCommon,
     _tensor_like,
     _torch_seed,
     _views,
     adam_state,
     learner_spec,
-    load_adam_state,
     mlp_forward,
     squashed_gaussian_log_prob,
 )
-from marl_isac.config import Record, declare, read_toml
-from marl_isac.errors import ConfigError
+from marl_isac.config import Record, declare
+from marl_isac.errors import ConfigError, positive_integers, prefix_errors
 
-__all__ = ["SHARING", "JointBatch", "JointReplayBuffer", "MASAC", "MASACSpec", "load_masac_spec"]
+__all__ = ["SHARING", "JointBatch", "JointReplayBuffer", "MASAC", "MASACSpec"]
 
 #: how the actors of a group relate: one actor for all agents, or one per agent
 SHARING = ("shared", "independent")
@@ -106,20 +100,6 @@ class MASACSpec(Record):
     def from_mapping(cls, data: Mapping[str, Any], path: str = "") -> MASACSpec:
         """Read a spec mapping (at ``path`` in messages) with the shared reader (:func:`learner_spec`)."""
         return learner_spec(cls, data, path)
-
-
-def load_masac_spec(path: str | os.PathLike[str]) -> MASACSpec:
-    """Read ``agents/masac.toml``-style files (see :class:`MASACSpec`).
-
-    Raises:
-        ConfigError: unreadable TOML, unknown key or bad value; the message starts with the path.
-    """
-    p = Path(path)
-    try:
-        return MASACSpec.from_mapping(read_toml(p))
-    except ConfigError as exc:
-        msg = str(exc)
-        raise ConfigError(msg if msg.startswith(str(p)) else f"{p}: {msg}") from None
 
 
 # ----------------------------------------------------------------------------------------------- replay
@@ -161,13 +141,9 @@ class JointReplayBuffer:
 
     def __init__(self, n_runs: int, n_agents: int, obs_dim: int, act_dim: int, state_dim: int, capacity: int,
                  seed: int) -> None:
-        dims = {"n_runs": n_runs, "n_agents": n_agents, "obs_dim": obs_dim, "act_dim": act_dim,
-                "state_dim": state_dim, "capacity": capacity}
-        for name, value in dims.items():
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-                raise ConfigError(f"JointReplayBuffer.{name} = {value!r}: must be an integer >= 1")
-        self.n_runs, self.n_agents, self.obs_dim, self.act_dim, self.state_dim, self.capacity = (
-            int(v) for v in dims.values())
+        self.n_runs, self.n_agents, self.obs_dim, self.act_dim, self.state_dim, self.capacity = positive_integers(
+            "JointReplayBuffer", n_runs=n_runs, n_agents=n_agents, obs_dim=obs_dim, act_dim=act_dim,
+            state_dim=state_dim, capacity=capacity)
         self.seed = int(seed)
         n = self.n_agents
         #: field -> the shape of one transition's entry
@@ -263,7 +239,7 @@ class JointReplayBuffer:
 
 
 # ----------------------------------------------------------------------------------------------- learner
-class MASAC:
+class MASAC(_SACCommon):
     """R independent MASAC learners of one group of n agents, batched (a
     :class:`~marl_isac.agents.learner.Learner` with ``uses_state = True``); see the module docstring.
 
@@ -288,15 +264,12 @@ class MASAC:
     def __init__(self, n_agents: int, obs_dim: int, act_dim: int, state_dim: int, n_runs: int,
                  config: SACConfig | None = None, sharing: str = "shared", seed: int = 0,
                  device: str | torch.device = "cpu") -> None:
-        for name, value in (("n_agents", n_agents), ("obs_dim", obs_dim), ("act_dim", act_dim),
-                            ("state_dim", state_dim), ("n_runs", n_runs)):
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-                raise ConfigError(f"MASAC.{name} = {value!r}: must be an integer >= 1")
+        self.n_agents, self.obs_dim, self.act_dim, self.state_dim, self.n_runs = positive_integers(
+            "MASAC", n_agents=n_agents, obs_dim=obs_dim, act_dim=act_dim, state_dim=state_dim, n_runs=n_runs)
         if sharing not in SHARING:
             raise ConfigError(f"MASAC.sharing = {sharing!r}: must be one of {list(SHARING)}")
         self.config = cfg = config if config is not None else SACConfig()
-        self.n_agents, self.obs_dim, self.act_dim = int(n_agents), int(obs_dim), int(act_dim)
-        self.state_dim, self.n_runs, self.seed, self.sharing = int(state_dim), int(n_runs), int(seed), sharing
+        self.seed, self.sharing = int(seed), sharing
         self.device = torch.device(device)
         n, R, A = self.n_agents, self.n_runs, self.act_dim
         #: actor networks per run (P): 1 shared, n independent
@@ -341,25 +314,11 @@ class MASAC:
             self.critic_w[layer].copy_(torch.stack([w for w, _ in pairs]))
             self.critic_b[layer].copy_(torch.stack([b for _, b in pairs]).unsqueeze(1))
         self._target_flat.copy_(self._critic_flat)
-        #: log-temperature of actor p in run r at ``p R + r``
-        self.log_alpha = torch.full((P * R,), math.log(cfg.init_alpha), device=self.device)
-        self._alpha_grad = torch.zeros(P * R, device=self.device)
-        self.critic_opt = _FlatAdam([(self._critic_flat, self._critic_grad, cfg.lr_critic)])
-        actor_groups = [(self._actor_flat, self._actor_grad, cfg.lr_actor)]
-        if cfg.autotune:
-            actor_groups.append((self.log_alpha, self._alpha_grad, cfg.lr_alpha))
-        self.actor_opt = _FlatAdam(actor_groups)
-        self._noise_gens = [
-            torch.Generator(device=self.device).manual_seed(_torch_seed(run_seed_sequence(seed, r, STREAM_NOISE)))
-            for r in range(R)]
-        self._explore_rngs = [np.random.default_rng(run_seed_sequence(seed, r, STREAM_EXPLORE)) for r in range(R)]
+        # the log-temperature of actor p in run r is log_alpha[p R + r]
+        self._temperatures_and_optimisers(P * R, (self._critic_flat, self._critic_grad),
+                                          (self._actor_flat, self._actor_grad))
+        self._seed_streams(seed)
         self.n_updates = 0
-
-    @property
-    def schedule(self) -> UpdateSchedule:
-        """Warm-up, batch size and updates per env step, from the config."""
-        c = self.config
-        return UpdateSchedule(c.warmup_steps, c.batch_size, c.updates_per_step)
 
     # ------------------------------------------------------------------ layouts
     def _to_actor(self, x: torch.Tensor) -> torch.Tensor:
@@ -419,8 +378,7 @@ class MASAC:
                 a = torch.tanh(mean)
             else:
                 eps = torch.empty(mean.shape, device=self.device)
-                for r, g in enumerate(self._noise_gens):
-                    torch.randn(eps.shape[1:], generator=g, out=eps[r], device=self.device)
+                self._draw_noise(eps)
                 std = raw.clamp(self.config.log_std_min, self.config.log_std_max).exp()
                 a = torch.tanh(torch.addcmul(mean, std, eps))
         return a.reshape(R, n, self.act_dim).cpu().numpy()
@@ -464,8 +422,7 @@ class MASAC:
         actor_in: list[torch.Tensor] = []
         mean, raw = self._heads(x, actor_in)  # (R, 2, n, B, A)
         eps = torch.empty(mean.shape, device=self.device)  # (R, 2, n, B, A), contiguous: run r draws eps[r]
-        for r, g in enumerate(self._noise_gens):
-            torch.randn(eps.shape[1:], generator=g, out=eps[r], device=self.device)
+        self._draw_noise(eps)
         log_std = raw.clamp(cfg.log_std_min, cfg.log_std_max)
         std = log_std.exp()
         u = torch.addcmul(mean, std, eps)
@@ -536,8 +493,7 @@ class MASAC:
                 "n_updates": self.n_updates, "actor": self._actor_flat.clone(), "critic": self._critic_flat.clone(),
                 "target": self._target_flat.clone(), "log_alpha": self.log_alpha.clone(),
                 "critic_opt": adam_state(self.critic_opt), "actor_opt": adam_state(self.actor_opt),
-                "noise_gens": [g.get_state() for g in self._noise_gens],
-                "explore_rngs": [rng.bit_generator.state for rng in self._explore_rngs]}
+                **self._stream_state()}
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         """Restore :meth:`state_dict` of a learner with the same dims, runs, sharing and config; every entry is
@@ -552,10 +508,8 @@ class MASAC:
         for key, ours in self._dims().items():
             if ckpt.get(state, key, type(ours), where) != ours:
                 raise ValueError(f"{where}.{key} = {state[key]!r} in the state, {ours!r} here")
-        try:
+        with prefix_errors(f"{where}.config: ", ValueError):
             config = SACConfig.from_mapping(ckpt.get(state, "config", Mapping, where))
-        except ConfigError as exc:
-            raise ValueError(f"{where}.config: {exc}") from None
         if config != self.config:
             raise ValueError(f"{where}.config: the state was made with different hyperparameters")
         seed = ckpt.get(state, "seed", int, where)
@@ -563,21 +517,4 @@ class MASAC:
         copies = [(dst, _tensor_like(state.get(key), dst, f"{where}.{key}")) for key, dst in (
             ("actor", self._actor_flat), ("critic", self._critic_flat), ("target", self._target_flat),
             ("log_alpha", self.log_alpha))]
-        noise = ckpt.get_list(state, "noise_gens", self.n_runs, where)
-        explore = ckpt.get_list(state, "explore_rngs", self.n_runs, where)
-        for name, opt in (("critic_opt", self.critic_opt), ("actor_opt", self.actor_opt)):
-            load_adam_state(_FlatAdam([(p.clone(), g, lr) for p, g, lr in opt.groups]),
-                            ckpt.get(state, name, Mapping, where), f"{where}.{name}")
-        for r, st in enumerate(noise):
-            ckpt.set_torch_state(torch.Generator(device=self.device), st, f"{where}.noise_gens.{r}")
-        for r, st in enumerate(explore):
-            ckpt.set_numpy_state(np.random.default_rng(0), st, f"{where}.explore_rngs.{r}")
-        for dst, src in copies:
-            dst.copy_(src)
-        load_adam_state(self.critic_opt, state["critic_opt"], f"{where}.critic_opt")
-        load_adam_state(self.actor_opt, state["actor_opt"], f"{where}.actor_opt")
-        for r, (g, st) in enumerate(zip(self._noise_gens, noise, strict=True)):
-            ckpt.set_torch_state(g, st, f"{where}.noise_gens.{r}")
-        for r, (rng, st) in enumerate(zip(self._explore_rngs, explore, strict=True)):
-            ckpt.set_numpy_state(rng, st, f"{where}.explore_rngs.{r}")
-        self.seed, self.n_updates = seed, n_updates
+        self._restore(copies, state, where, seed, n_updates)

@@ -64,7 +64,7 @@ from marl_isac.agents.replay import (
     run_seed_sequence,
 )
 from marl_isac.config import Field, Record, Table, declare, declared, read_toml
-from marl_isac.errors import ConfigError
+from marl_isac.errors import ConfigError, positive_integers, prefix_errors
 
 __all__ = [
     "ACTION_KINDS",
@@ -215,10 +215,8 @@ def load_sac_config(path: str | os.PathLike[str]) -> AgentConfig:
     """
     p = Path(path)
     data = read_toml(p)
-    try:
+    with prefix_errors(f"{p}: "):
         return AgentConfig.from_mapping(data)
-    except ConfigError as exc:
-        raise ConfigError(f"{p}: {exc}") from None
 
 
 def squashed_gaussian_log_prob(mean: torch.Tensor, log_std: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
@@ -288,7 +286,94 @@ def _torch_seed(ss: np.random.SeedSequence) -> int:
     return int(ss.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1))
 
 
-class _SACBase:
+class _SACCommon:
+    """What the SAC backends (``_SACBase``) and :class:`~marl_isac.agents.masac.MASAC` share: the temperatures and
+    the two Adams, run r's policy-noise torch generator and exploration numpy generator (both seeded from
+    ``(seed, r)``), the update schedule, and the checked restore of a state (networks, both Adam states, the
+    streams). The subclass sets the attributes below."""
+
+    config: SACConfig
+    n_runs: int
+    device: torch.device
+    seed: int
+    n_updates: int
+    critic_opt: _FlatAdam
+    actor_opt: _FlatAdam
+
+    def _seed_streams(self, seed: int) -> None:
+        """Run r's noise and exploration generators, seeded from ``(seed, r)``."""
+        self._noise_gens = [
+            torch.Generator(device=self.device).manual_seed(_torch_seed(run_seed_sequence(seed, r, STREAM_NOISE)))
+            for r in range(self.n_runs)
+        ]
+        self._explore_rngs = [np.random.default_rng(run_seed_sequence(seed, r, STREAM_EXPLORE))
+                              for r in range(self.n_runs)]
+
+    def _temperatures_and_optimisers(self, n: int, critic: tuple[torch.Tensor, torch.Tensor],
+                                     actor: tuple[torch.Tensor, torch.Tensor]) -> None:
+        """``n`` log-temperatures at ``log(init_alpha)`` (``log_alpha``, gradient ``_alpha_grad``), the critics'
+        Adam over ``critic = (parameters, gradient)`` and the actor's over ``actor`` and, with ``autotune``, the
+        log-temperatures (``critic_opt``, ``actor_opt``)."""
+        cfg = self.config
+        self.log_alpha = torch.full((n,), math.log(cfg.init_alpha), device=self.device)
+        self._alpha_grad = torch.zeros(n, device=self.device)
+        self.critic_opt = _FlatAdam([(*critic, cfg.lr_critic)])
+        alpha = [(self.log_alpha, self._alpha_grad, cfg.lr_alpha)] if cfg.autotune else []
+        self.actor_opt = _FlatAdam([(*actor, cfg.lr_actor), *alpha])
+
+    def _draw_noise(self, eps: torch.Tensor) -> None:
+        """Fill ``eps[r]`` (any shape after the run axis) with standard-normal draws from run r's generator."""
+        for r, g in enumerate(self._noise_gens):
+            torch.randn(eps.shape[1:], generator=g, out=eps[r], device=self.device)
+
+    @property
+    def schedule(self) -> UpdateSchedule:
+        """Warm-up, batch size and updates per env step, from the config (read by the training loop)."""
+        c = self.config
+        return UpdateSchedule(c.warmup_steps, c.batch_size, c.updates_per_step)
+
+    def _stream_state(self) -> dict[str, Any]:
+        """The random streams as checkpoint data (the torch noise generators' state tensors, the numpy
+        exploration generators' ``bit_generator.state`` mappings)."""
+        return {"noise_gens": [g.get_state() for g in self._noise_gens],
+                "explore_rngs": [rng.bit_generator.state for rng in self._explore_rngs]}
+
+    def _checked_streams(self, state: Mapping[str, Any], where: str) -> tuple[list[Any], list[Any]]:
+        """:meth:`_stream_state`'s entries of ``state``, validated on scratch generators (nothing changes)."""
+        noise = ckpt.get_list(state, "noise_gens", self.n_runs, where)
+        explore = ckpt.get_list(state, "explore_rngs", self.n_runs, where)
+        for r, st in enumerate(noise):
+            ckpt.set_torch_state(torch.Generator(device=self.device), st, f"{where}.noise_gens.{r}")
+        for r, st in enumerate(explore):
+            ckpt.set_numpy_state(np.random.default_rng(0), st, f"{where}.explore_rngs.{r}")
+        return noise, explore
+
+    def _restore(self, copies: Sequence[tuple[torch.Tensor, torch.Tensor]], state: Mapping[str, Any], where: str,
+                 seed: int, n_updates: int) -> None:
+        """The end of ``load_state_dict``: check both Adam states and the generator states of ``state`` on scratch
+        copies, then copy every checked ``(destination, source)`` tensor pair, the Adam states and the streams (a
+        failed check changes nothing)."""
+        opts = (("critic_opt", self.critic_opt), ("actor_opt", self.actor_opt))
+        check_adam_states(state, opts, where)
+        noise, explore = self._checked_streams(state, where)
+        with torch.no_grad():
+            for dst, src in copies:
+                dst.copy_(src)
+            for name, opt in opts:
+                load_adam_state(opt, state[name], f"{where}.{name}")
+        self._load_streams(noise, explore, where)
+        self.seed = seed
+        self.n_updates = n_updates
+
+    def _load_streams(self, noise: list[Any], explore: list[Any], where: str) -> None:
+        """Restore :meth:`_checked_streams`' result."""
+        for r, (g, st) in enumerate(zip(self._noise_gens, noise, strict=True)):
+            ckpt.set_torch_state(g, st, f"{where}.noise_gens.{r}")
+        for r, (rng, st) in enumerate(zip(self._explore_rngs, explore, strict=True)):
+            ckpt.set_numpy_state(rng, st, f"{where}.explore_rngs.{r}")
+
+
+class _SACBase(_SACCommon):
     """What both SAC backends share: dims, config, seeding, the per-run random streams, acting, the warm-up
     actions, the replay buffer and the per-update noise. A subclass supplies the networks (``_actor_head``) and
     ``update``."""
@@ -301,31 +386,16 @@ class _SACBase:
 
     def __init__(self, obs_dim: int, act_dim: int, n_runs: int, config: SACConfig | None, seed: int,
                  device: str | torch.device) -> None:
-        for name, value in (("obs_dim", obs_dim), ("act_dim", act_dim), ("n_runs", n_runs)):
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-                raise ConfigError(f"{type(self).__name__}.{name} = {value!r}: must be an integer >= 1")
+        self.obs_dim, self.act_dim, self.n_runs = positive_integers(
+            type(self).__name__, obs_dim=obs_dim, act_dim=act_dim, n_runs=n_runs)
         self.config = config if config is not None else SACConfig()
-        self.obs_dim = int(obs_dim)
-        self.act_dim = int(act_dim)
-        self.n_runs = int(n_runs)
         self.seed = int(seed)
         self.device = torch.device(device)
         cfg = self.config
         self.target_entropy = float(-self.act_dim if cfg.target_entropy is None else cfg.target_entropy)
-        self._noise_gens = [
-            torch.Generator(device=self.device).manual_seed(_torch_seed(run_seed_sequence(seed, r, STREAM_NOISE)))
-            for r in range(self.n_runs)
-        ]
-        self._explore_rngs = [np.random.default_rng(run_seed_sequence(seed, r, STREAM_EXPLORE))
-                              for r in range(self.n_runs)]
+        self._seed_streams(seed)
         self._eps_buf = torch.empty((self.n_runs, 2, cfg.batch_size, self.act_dim), device=self.device)
         self.n_updates = 0
-
-    @property
-    def schedule(self) -> UpdateSchedule:
-        """Warm-up, batch size and updates per env step, from the config (read by the training loop)."""
-        c = self.config
-        return UpdateSchedule(c.warmup_steps, c.batch_size, c.updates_per_step)
 
     def _actor_head(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Mean and clamped log-std of every run's actor, each ``(R, N, act_dim)``, for ``obs (R, N, obs_dim)``."""
@@ -372,8 +442,7 @@ class _SACBase:
                 a = torch.tanh(self._actor_head(o)[0])
             else:
                 eps = torch.empty((self.n_runs, o.shape[1], self.act_dim), device=self.device)
-                for r, g in enumerate(self._noise_gens):
-                    torch.randn(eps.shape[1:], generator=g, out=eps[r], device=self.device)
+                self._draw_noise(eps)
                 a = self._sample(o, eps)[0]
         out = a.cpu().numpy()
         return out[:, 0] if squeeze else out
@@ -395,8 +464,7 @@ class _SACBase:
         eps = self._eps_buf
         if eps.shape[2] != B:
             eps = self._eps_buf = torch.empty((self.n_runs, 2, B, self.act_dim), device=self.device)
-        for r, g in enumerate(self._noise_gens):
-            torch.randn(eps.shape[1:], generator=g, out=eps[r], device=self.device)
+        self._draw_noise(eps)
         return eps.view(self.n_runs, 2 * B, self.act_dim)
 
     def _check_batch(self, batch: Batch) -> int:
@@ -411,46 +479,6 @@ class _SACBase:
         """Current temperature per run, ``(R,)``."""
         return self.log_alpha.detach().exp().cpu().numpy()
 
-    def _stream_state(self) -> dict[str, Any]:
-        """The random streams as checkpoint data (the torch noise generators' state tensors, the numpy
-        exploration generators' ``bit_generator.state`` mappings)."""
-        return {"noise_gens": [g.get_state() for g in self._noise_gens],
-                "explore_rngs": [rng.bit_generator.state for rng in self._explore_rngs]}
-
-    def _checked_streams(self, state: Mapping[str, Any], where: str) -> tuple[list[Any], list[Any]]:
-        """:meth:`_stream_state`'s entries of ``state``, validated on scratch generators (nothing changes)."""
-        noise = ckpt.get_list(state, "noise_gens", self.n_runs, where)
-        explore = ckpt.get_list(state, "explore_rngs", self.n_runs, where)
-        for r, st in enumerate(noise):
-            ckpt.set_torch_state(torch.Generator(device=self.device), st, f"{where}.noise_gens.{r}")
-        for r, st in enumerate(explore):
-            ckpt.set_numpy_state(np.random.default_rng(0), st, f"{where}.explore_rngs.{r}")
-        return noise, explore
-
-    def _restore(self, copies: Sequence[tuple[torch.Tensor, torch.Tensor]], state: Mapping[str, Any], where: str,
-                 seed: int, n_updates: int) -> None:
-        """The end of ``load_state_dict``: check both Adam states and the generator states of ``state`` on scratch
-        copies, then copy every checked ``(destination, source)`` tensor pair, the Adam states and the streams (a
-        failed check changes nothing)."""
-        opts = (("critic_opt", self.critic_opt), ("actor_opt", self.actor_opt))
-        check_adam_states(state, opts, where)
-        noise, explore = self._checked_streams(state, where)
-        with torch.no_grad():
-            for dst, src in copies:
-                dst.copy_(src)
-            for name, opt in opts:
-                load_adam_state(opt, state[name], f"{where}.{name}")
-        self._load_streams(noise, explore, where)
-        self.seed = seed
-        self.n_updates = n_updates
-
-    def _load_streams(self, noise: list[Any], explore: list[Any], where: str) -> None:
-        """Restore :meth:`_checked_streams`' result."""
-        for r, (g, st) in enumerate(zip(self._noise_gens, noise, strict=True)):
-            ckpt.set_torch_state(g, st, f"{where}.noise_gens.{r}")
-        for r, (rng, st) in enumerate(zip(self._explore_rngs, explore, strict=True)):
-            ckpt.set_numpy_state(rng, st, f"{where}.explore_rngs.{r}")
-
     def _check_header(self, state: Mapping[str, Any], where: str, fmt: int) -> None:
         """Check a state's format, dims, runs and config against this learner (ValueError naming the entry)."""
         if ckpt.get(state, "format", int, where) != fmt:
@@ -458,10 +486,8 @@ class _SACBase:
         for key in ("obs_dim", "act_dim", "n_runs"):
             if ckpt.get(state, key, int, where) != getattr(self, key):
                 raise ValueError(f"{where}.{key} = {state[key]} in the state, {getattr(self, key)} here")
-        try:
+        with prefix_errors(f"{where}.config: ", ValueError):
             config = SACConfig.from_mapping(ckpt.get(state, "config", Mapping, where))
-        except ConfigError as exc:
-            raise ValueError(f"{where}.config: {exc}") from None
         if config != self.config:
             raise ValueError(f"{where}.config: the state was made with a different SACConfig")
 
@@ -536,14 +562,8 @@ class BatchedSAC(_SACBase):
             self.critic_w[i].copy_(torch.stack(critic_w[0][i] + critic_w[1][i]))
             self.critic_b[i].copy_(torch.stack(critic_b[0][i] + critic_b[1][i]).unsqueeze(1))
         self._target_flat.copy_(self._critic_flat)
-        self.log_alpha = torch.full((R,), math.log(cfg.init_alpha), device=self.device)
-        self._alpha_grad = torch.zeros(R, device=self.device)
-
-        self.critic_opt = _FlatAdam([(self._critic_flat, self._critic_grad, cfg.lr_critic)])
-        actor_groups = [(self._actor_flat, self._actor_grad, cfg.lr_actor)]
-        if cfg.autotune:
-            actor_groups.append((self.log_alpha, self._alpha_grad, cfg.lr_alpha))
-        self.actor_opt = _FlatAdam(actor_groups)
+        self._temperatures_and_optimisers(R, (self._critic_flat, self._critic_grad),
+                                          (self._actor_flat, self._actor_grad))
         self._scratch: dict[str, torch.Tensor] = {}
 
     @staticmethod
@@ -781,11 +801,8 @@ class AgentReplayBuffer(ReplayBuffer):
     """
 
     def __init__(self, n_runs: int, n_agents: int, obs_dim: int, act_dim: int, capacity: int, seed: int) -> None:
-        for name, value in (("n_runs", n_runs), ("n_agents", n_agents)):
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-                raise ConfigError(f"AgentReplayBuffer.{name} = {value!r}: must be an integer >= 1")
-        self.n_agents = int(n_agents)
-        super().__init__(int(n_runs) * self.n_agents, obs_dim, act_dim, capacity, seed)
+        n_runs, self.n_agents = positive_integers("AgentReplayBuffer", n_runs=n_runs, n_agents=n_agents)
+        super().__init__(n_runs * self.n_agents, obs_dim, act_dim, capacity, seed)
 
     def add(self, obs: Any, act: Any, rew: Any, next_obs: Any, done: Any) -> None:
         """Store one step of every agent of every run: ``obs``/``next_obs`` ``(R, n, obs_dim)``, ``act``
@@ -821,12 +838,10 @@ class PerAgentSAC:
     uses_state = False
 
     def __init__(self, inner: _SACBase, n_agents: int) -> None:
-        if isinstance(n_agents, bool) or not isinstance(n_agents, (int, np.integer)) or n_agents < 1:
-            raise ConfigError(f"PerAgentSAC.n_agents = {n_agents!r}: must be an integer >= 1")
+        (self.n_agents,) = positive_integers("PerAgentSAC", n_agents=n_agents)
         if inner.n_runs % n_agents:
             raise ValueError(f"PerAgentSAC: the inner learner's {inner.n_runs} members are not R x {n_agents}")
         self.inner = inner
-        self.n_agents = int(n_agents)
         self.n_runs = inner.n_runs // self.n_agents
         self.obs_dim, self.act_dim = inner.obs_dim, inner.act_dim
         self.config = inner.config
