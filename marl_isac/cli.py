@@ -91,6 +91,13 @@ def _int_in(lo: int, hi: int, why: str = "") -> Any:
     return parse
 
 
+def _workers(text: str) -> int:
+    """An argparse ``type`` for ``--workers``: the bound of :func:`marl_isac.sweep.max_workers`."""
+    from marl_isac.sweep import WORKERS_PER_CPU, max_workers
+
+    return _int_in(1, max_workers(), f" ({WORKERS_PER_CPU} x the CPUs of this machine)")(text)
+
+
 def _unit_interval(text: str) -> float:
     """An argparse ``type`` for a finite number in [0, 1] (the BS beam parameter rho)."""
     try:
@@ -518,7 +525,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--seeds", type=_at_least(1), default=None, help="independent seeds per sweep point")
     rp.add_argument("--out", default="results")
     rp.add_argument("--backend", default="process", choices=["serial", "process", "ray"])
-    rp.add_argument("--workers", type=_at_least(1), default=None)
+    rp.add_argument("--workers", type=_workers, default=None)
     rp.add_argument("--rerun", type=_rrd_path, default=None, metavar="PATH.rrd",
                     help="record the default point's runs to Rerun")
     rp.set_defaults(func=_cmd_reproduce)
@@ -529,7 +536,7 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--file", default=None, metavar="STUDY.toml", help="a study file instead of the shipped one")
     st.add_argument("--resume", action="store_true", help="reuse the tasks already finished in --out")
     st.add_argument("--backend", default="process", choices=["serial", "process", "ray"])
-    st.add_argument("--workers", type=_at_least(1), default=None)
+    st.add_argument("--workers", type=_workers, default=None)
     st.add_argument("--no-progress", action="store_true")
     st.add_argument("--trust-factories", action="store_true",
                     help="--resume with runs whose specs name network factories the study file does not name")
@@ -542,7 +549,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="an existing Ray cluster (default: RAY_ADDRESS, else a local instance on 127.0.0.1)")
     sw.add_argument("--out", default=None, metavar="DIR", help="output directory (default: sweeps/NAME)")
     sw.add_argument("--resume", action="store_true", help="skip the trials already finished in --out")
-    sw.add_argument("--workers", type=_at_least(1), default=None,
+    sw.add_argument("--workers", type=_workers, default=None,
                     help="parallel processes, or CPUs of the local Ray instance (default: the CPU count)")
     sw.add_argument("--no-progress", action="store_true")
     sw.set_defaults(func=_cmd_sweep)

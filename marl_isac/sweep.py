@@ -45,6 +45,13 @@ BACKENDS: tuple[str, ...] = ("serial", "process", "ray")
 TRANSIENT_ERRORS: tuple[type[BaseException], ...] = (ConnectionError, TimeoutError)
 #: The only address a local Ray instance listens on.
 LOOPBACK = "127.0.0.1"
+WORKERS_PER_CPU = 4  # upper bound of ``workers``: more processes than cores only wait, and each one loads torch
+
+
+def max_workers() -> int:
+    """The largest ``workers`` accepted: ``WORKERS_PER_CPU`` x the CPUs of this machine (the pool's processes and a
+    local Ray instance's CPUs run here; on a cluster given by ``address`` the count is not used)."""
+    return WORKERS_PER_CPU * (os.cpu_count() or 1)
 #: Longest Ray temp dir: a Unix socket path (at most 107 bytes) ends in /session_<date>_<time>_<us>_<pid>/sockets/...
 MAX_RAY_TEMP_CHARS = 107 - len("/session_2026-01-01_00-00-00_000000_4194304/sockets/plasma_store")
 #: Thread-count variables read by OpenMP / BLAS libraries when they load.
@@ -514,8 +521,10 @@ def run_sweep(
     """
     if backend not in BACKENDS:
         raise ValueError(f"backend = {backend!r}: must be one of {', '.join(BACKENDS)}")
-    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
-        raise ValueError(f"workers = {workers!r}: must be an integer >= 1")
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int)
+                                or not 1 <= workers <= max_workers()):
+        raise ValueError(f"workers = {workers!r}: must be an integer in [1, {max_workers()}] ({WORKERS_PER_CPU} x the "
+                         "CPUs of this machine)")
     if isinstance(retries, bool) or not isinstance(retries, int) or retries < 0:
         raise ValueError(f"retries = {retries!r}: must be an integer >= 0")
     results: list[TrialResult | None] = [None] * len(tasks)

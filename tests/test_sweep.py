@@ -23,7 +23,17 @@ from marl_isac.cli import main
 from marl_isac.config import load_scenario, scenario_from_dict, scenario_to_dict
 from marl_isac.errors import ConfigError
 from marl_isac.experiments import scripted_task
-from marl_isac.sweep import SweepError, Task, check_shared_dirs, ray_session, ray_temp_dir, run_sweep, unwrap
+from marl_isac.sweep import (
+    WORKERS_PER_CPU,
+    SweepError,
+    Task,
+    check_shared_dirs,
+    max_workers,
+    ray_session,
+    ray_temp_dir,
+    run_sweep,
+    unwrap,
+)
 from marl_isac.sweepfile import load_sweep, result_rows, run_sweep_file, tasks
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -136,6 +146,11 @@ def test_unknown_backend_and_bad_arguments_are_named() -> None:
         run_sweep([], retries=-1)
     with pytest.raises(ValueError, match="cpus = 0: must be an integer >= 1"):
         Task(_power, {"base": 2, "exponent": 2}, cpus=0)
+    limit = max_workers()
+    assert limit == WORKERS_PER_CPU * os.cpu_count()
+    for workers in (0, limit + 1, 10**9, True, 2.0):
+        with pytest.raises(ValueError, match=rf"workers = {workers!r}: must be an integer in \[1, {limit}\]"):
+            run_sweep([Task(_power, {"base": 2, "exponent": 2})], backend="process", workers=workers)
 
 
 @pytest.mark.parametrize("backend", ["serial", "process"])
