@@ -13,7 +13,9 @@ Beamformers: ``sdr`` (SCA with SDR steps in the reduced basis), ``crb_fast`` (pe
 ``--batch`` slots of the config, the vectorised environment's use), ``surrogate`` (``sdr`` with Algorithm 1's
 summed-illumination objective, the old behaviour), ``mrt`` (benchmark 3) and silent UAVs. Speed-ups of
 ``crb_fast`` (batched) are given against ``sdr`` (measured in the same run) and against ``sdr`` with the full
-null-space basis of Algorithm 1 as printed: measured on ``--full-slots`` slots at L = 8; at L = 32 one full-basis
+null-space basis of Algorithm 1 as printed: at L = 8 measured on every slot of the row (``--full-slots`` fewer; its
+SCA iteration count varies a lot between slots), the ratio given both with the median and with the mean of its
+times per slot (crb_fast batched: the batch's CPU time / B, a mean); at L = 32 one full-basis
 SDP takes tens of seconds, so its time is measured once per (K, C) and multiplied by the number of SDPs ``sdr``
 solved on the same slots (marked ~; not in ``--quick``). The surrogate runs in the reduced basis (the same optimum
 as the full basis, tested; the full basis costs 10-20 s per slot at L = 32).
@@ -114,10 +116,13 @@ def run_config(t: int, k: int, c: int, n_ant: int, args: argparse.Namespace, rng
         for m in METHODS:
             gaps[m].append(crb_objective(csi, beams[m][i]) / ref - 1.0)
     # the full-basis sdr (Algorithm 1's basis) for the speed-up
-    if n_ant <= 8:
+    n_full = len(csis) if args.full_slots is None else min(args.full_slots, len(csis))
+    t_full_all: list[float] = []
+    if n_ant <= 8:  # every slot of the row by default: its SCA iteration count varies a lot between slots
         full = SDRBeamformer(basis="full")
         full(csis[0])
-        t_full = float(np.median([timed(full, csi)[1] for csi in csis[: args.full_slots]]))
+        t_full_all = [timed(full, csi)[1] for csi in csis[:n_full]]
+        t_full = float(np.median(t_full_all))
         full_note = ""
     elif args.quick:  # one full-basis SDP at L = 32 takes 10-20 s: not in the quick run
         t_full, full_note = float("nan"), ""
@@ -134,6 +139,8 @@ def run_config(t: int, k: int, c: int, n_ant: int, args: argparse.Namespace, rng
         "times": {m: float(np.median(v)) for m, v in times.items()},
         "t_batch": t_batch,
         "t_full": t_full,
+        "t_full_mean": float(np.mean(t_full_all)) if t_full_all else t_full,
+        "n_full": len(t_full_all),
         "full_note": full_note,
         "n_sdp": float(np.median(n_sdp)),
     }
@@ -214,7 +221,8 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="a small subset of configs, 4 slots each")
     parser.add_argument("--slots", type=int, default=8, help="random slots per config")
     parser.add_argument("--restarts", type=int, default=4, help="random starts of the reference optimiser")
-    parser.add_argument("--full-slots", type=int, default=2, help="slots timed with the full-basis sdr at L = 8")
+    parser.add_argument("--full-slots", type=int, default=None,
+                        help="slots timed with the full-basis sdr at L = 8 (default: all --slots of the row)")
     parser.add_argument("--antennas", type=int, nargs="+", default=[8, 32], help="values of L (full table)")
     parser.add_argument("--batch", type=int, default=64, help="slots in crb_fast's batched call (B of the env)")
     parser.add_argument("--scenario", help="instead of the table: the UAVs' CRB reduction along this scenario's paths")
@@ -237,7 +245,7 @@ def main() -> None:
     if args.quick:
         configs = [(1, 2, 2, 8), (2, 1, 1, 8), (2, 2, 2, 8), (3, 3, 2, 8), (2, 2, 2, 32)]
         args.slots = min(args.slots, 4)
-        args.full_slots = min(args.full_slots, 1)
+        args.full_slots = 1 if args.full_slots is None else min(args.full_slots, 1)
     else:
         configs = list(itertools.product((1, 2, 3), (1, 2, 3), (1, 2), args.antennas))
         configs.sort(key=lambda x: (x[3], x[0], x[1], x[2]))
@@ -245,8 +253,9 @@ def main() -> None:
     cache: dict = {}
     head = " | ".join(f"{m} gap % med / max" for m in METHODS)
     print(f"| T | K | C | L | {head} | sdr (ms) | crb_fast (ms) | crb_fast batched (ms/slot) | mrt (ms) "
-          "| sdr SDPs | speed-up vs sdr | vs full-basis sdr |")  # fmt: skip
-    print("|" + "---|" * (4 + len(METHODS) + 7))
+          "| sdr SDPs | speed-up vs sdr | full-basis sdr (ms) med / mean (slots) | vs full-basis sdr (median) "
+          "| (mean) |")  # fmt: skip
+    print("|" + "---|" * (4 + len(METHODS) + 10))
     all_gaps = {m: [] for m in METHODS}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)  # cvxpy's "solution may be inaccurate" (handled by recovery)
@@ -259,10 +268,15 @@ def main() -> None:
             speed = tm["sdr"] / row["t_batch"]
             speed_full = row["t_full"] / row["t_batch"]
             full_cell = "-" if not np.isfinite(speed_full) else f"{row['full_note']}{speed_full:,.0f}x"
+            mean_full = row["t_full_mean"] / row["t_batch"]
+            mean_cell = "-" if not np.isfinite(mean_full) else f"{row['full_note']}{mean_full:,.0f}x"
+            n_cell = f"({row['n_full']})" if row["n_full"] else "(1 SDP x SDPs)"
+            t_full_cell = "-" if not np.isfinite(row["t_full"]) else (
+                f"{1e3 * row['t_full']:,.0f} / {1e3 * row['t_full_mean']:,.0f} {n_cell}")
             t, k, c, n_ant = cfg
             print(f"| {t} | {k} | {c} | {n_ant} | {cells} | {1e3 * tm['sdr']:.1f} | {1e3 * tm['crb_fast']:.1f} "
                   f"| {1e3 * row['t_batch']:.2f} | {1e3 * tm['mrt']:.2f} | {row['n_sdp']:.0f} | {speed:,.0f}x "
-                  f"| {full_cell} |", flush=True)  # fmt: skip
+                  f"| {t_full_cell} | {full_cell} | {mean_cell} |", flush=True)  # fmt: skip
     print("\nlargest gap over all configs (%): " + ", ".join(f"{m} {100 * max(v):.3g}" for m, v in all_gaps.items()))
 
 
