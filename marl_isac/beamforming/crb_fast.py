@@ -61,6 +61,8 @@ _FLOOR_START = 3e-2  # relative eigenvalue floor of the SQP metric: adapted (x 0
 _FLOOR_MIN = 1e-12  # step below 1/4), between these bounds
 _AUGMENT = 10.0  # weight of the augmented-Lagrangian term, relative to the Lagrangian Hessian's size
 _NEAR_ACTIVE = 1e-6  # augmented-Lagrangian term only on constraints this close to the boundary (normalised)
+_LAST_STEP = 1e-8  # relative predicted decrease of a full step after which the SQP stops (see sqp_solve)
+_CHUNK = 2048  # random points whose CRBs are evaluated in one batch (_sampled_starts): ~25 % faster than 16384
 _REFRESH = 4  # iterations between finite-difference Hessians in Z (SR1 updates in between)
 _AGGREGATE = {"mean": np.mean, "sum": np.sum, "max": np.max}
 KINDS: tuple[str, ...] = (
@@ -228,9 +230,14 @@ class _Problem:
         grad[..., k:, m : 2 * m] = v.imag
         return np.concatenate([power, interf], axis=-1), grad
 
-    def derivatives(self, x: np.ndarray, rows: np.ndarray, memory: _Curvature | None = None) -> tuple[np.ndarray, ...]:
-        """Per-target normalised CRB values (N', T'), gradients (N', T', 2m) and Hessians (N', T', 2m, 2m) at
-        x (N', n) of the problems ``rows`` (T' = 1 for "illumination": minus the summed illumination).
+    def derivatives(
+        self, x: np.ndarray, rows: np.ndarray, weights: np.ndarray, memory: _Curvature | None = None
+    ) -> tuple[np.ndarray, ...]:
+        """Per-target normalised CRB values (N', T'), gradients (N', T', 2m) and the weighted sum of their Hessians
+        sum_t weights_t d^2 CRB_t / f_0 (N', 2m, 2m) at x (N', n) of the problems ``rows`` (T' = 1 for
+        "illumination": minus the summed illumination); ``weights`` (N', T') (the aggregate's weights, or the
+        epigraph constraints' multipliers for "max"). Only the weighted sum is ever needed, so the T' Hessians are
+        never formed: the Hessians in Z and the gradients G_t are contracted with the weights first.
 
         H_Z comes from ``memory`` (forward differences where it asks for a refresh, else its SR1 update)."""
         xs = x[:, : 2 * self.m]
@@ -240,7 +247,8 @@ class _Problem:
             illum = self.illum[rows]
             g = 2.0 * np.einsum("nij,nj->ni", illum, xs)
             val = np.einsum("ni,ni->n", xs, g) / 2.0
-            return (-val[:, None] / s, -g[:, None, :] / s[..., None], -2.0 * illum[:, None] / s[..., None, None])
+            hess = -2.0 * illum * (weights[:, 0] / s[:, 0])[:, None, None]
+            return -val[:, None] / s, -g[:, None, :] / s[..., None], hess
         t = self.t
         e = self.red.e[rows]
         gram, phi, noise = self.gram[rows], self.phi[rows], self.noise[rows]
@@ -265,13 +273,16 @@ class _Problem:
         u = (cb[..., None, :] @ e[:, None])[..., 0, :].reshape(n_, t * t, self.m)  # c_k^H B_j E_k
         jac = np.concatenate([2.0 * u.real, -2.0 * u.imag], axis=-1)  # (N, T^2, 2m)
         grad = np.einsum("ntj,njx->ntx", g_coord, jac)
-        m_blk = np.zeros((n_, t, self.m, self.m), dtype=complex)
+        ws = weights / s  # (N', T)
+        h_w = np.einsum("nt,ntij->nij", ws, h_z)  # sum_t w_t H_Z,t / f_0
+        g_w = np.einsum("nt,ntab->nab", ws, grad_z)  # sum_t w_t G_t / f_0
+        m_blk = np.zeros((n_, self.m, self.m), dtype=complex)
         for i in range(self.k):
             ei = e[:, i]
             sl = slice(i * self.r, (i + 1) * self.r)
-            m_blk[:, :, sl, sl] = np.conj(np.swapaxes(ei, -1, -2))[:, None] @ grad_z @ ei[:, None]
-        hess = np.swapaxes(jac, -1, -2)[:, None] @ h_z @ jac[:, None] + 2.0 * _realblock(m_blk)
-        return crb / s, grad / s[..., None], hess / s[..., None, None]
+            m_blk[:, sl, sl] = np.conj(np.swapaxes(ei, -1, -2)) @ g_w @ ei
+        hess = np.swapaxes(jac, -1, -2) @ h_w @ jac + 2.0 * _realblock(m_blk)
+        return crb / s, grad / s[..., None], hess
 
 
 def _fd_hessian(
@@ -405,7 +416,8 @@ def sqp_solve(prob: _Problem, x0: np.ndarray, tol: float = 1e-10, max_iter: int 
         if rows.size == 0:
             break
         xr, nr = x[rows], nu[rows]
-        val, grad_t, hess_t = prob.derivatives(xr, rows, memory)
+        hess_w = nr[:, m_q:] if prob.epi else np.broadcast_to(prob.weights, (rows.size, prob.weights.size))
+        val, grad_t, hess = prob.derivatives(xr, rows, hess_w, memory)
         q = prob.q[rows]
         qx = np.einsum("nixy,ny->nix", q, xr)
         g_q = np.einsum("nix,nx->ni", qx, xr) - 1.0
@@ -417,13 +429,13 @@ def sqp_solve(prob: _Problem, x0: np.ndarray, tol: float = 1e-10, max_iter: int 
             grad[:, -1] = 1.0
             g_e = val - xr[:, -1:]
             a_e = np.concatenate([grad_t, -np.ones((nt, prob.t, 1))], axis=-1)
-            lag[:, :-1, :-1] += np.einsum("nt,ntxy->nxy", nr[:, m_q:], hess_t)
+            lag[:, :-1, :-1] += hess
             lag[:, -1, -1] += 1.0  # s enters linearly: a unit curvature keeps W definite (the correction fixes s)
             g_all = np.concatenate([g_q, g_e], axis=1)
             a_all = np.concatenate([a_q, a_e], axis=1)
         else:
             grad = np.einsum("t,ntx->nx", weights, grad_t)
-            lag = lag + np.einsum("t,ntxy->nxy", weights, hess_t)
+            lag = lag + hess
             g_all, a_all = g_q, a_q
         # augmented Lagrangian term rho A_act^T A_act on the constraints active at the last QP and now: it leaves
         # the QP's answer on their tangent space unchanged but makes a Lagrangian Hessian that is definite only on
@@ -462,7 +474,10 @@ def sqp_solve(prob: _Problem, x0: np.ndarray, tol: float = 1e-10, max_iter: int 
         x[rows] = new_x
         nu[rows] = nu_new
         scale = np.abs(f_cur[rows])
-        small = (-slope <= tol * scale) | (moved & (gain <= 1e-4 * tol * scale))
+        # a full, uncapped step whose predicted decrease was already below _LAST_STEP ends the run: in the Newton
+        # end game the point it reaches is converged to far below that (one iteration saved per start)
+        last = moved & (step >= 1.0) & (length <= 0.5 * radius) & (-slope <= _LAST_STEP * scale)
+        small = (-slope <= tol * scale) | (moved & (gain <= 1e-4 * tol * scale)) | last
         active[rows[~moved | small]] = False
     return x
 
@@ -589,14 +604,19 @@ def _sampled_starts(
     """The ``keep`` best of ``n`` random feasible points (complex Gaussian directions at full power, scaled jointly
     to the CUs' budgets), by the objective itself: a cheap look at the whole feasible set. (N, keep, K, r)."""
     n_, k, t, r = red.shape
-    z = _scale_inside(red, rng.standard_normal((n_, n, k, r)) + 1j * rng.standard_normal((n_, n, k, r)), margin=1.0)
-    c = (red.e[:, None] @ z[..., None])[..., 0]  # (N, n, K, T)
-    zz = np.swapaxes(c, -1, -2) @ np.conj(c)
+    raw = rng.standard_normal((n_, n, k, r)) + 1j * rng.standard_normal((n_, n, k, r))
     gram, phi, noise = sensing
-    crb = crb_reduced(gram[:, None], phi[:, None], zz, noise[:, None])
-    val = _AGGREGATE[kind](crb, axis=-1)
-    best = np.argsort(val, axis=1)[:, :keep]
-    return np.take_along_axis(z, best[..., None, None], axis=1)
+    out = np.empty((n_, min(keep, n), k, r), dtype=complex)
+    step = max(1, _CHUNK // max(n, 1))  # slots per chunk: the FIMs of ~_CHUNK points at a time stay in cache
+    for lo in range(0, n_, step):
+        sl = slice(lo, lo + step)
+        z = _scale_inside(_take(red, np.arange(n_)[sl]), raw[sl], margin=1.0)
+        c = (red.e[sl, None] @ z[..., None])[..., 0]  # (N'', n, K, T)
+        zz = np.swapaxes(c, -1, -2) @ np.conj(c)
+        crb = crb_reduced(gram[sl, None], phi[sl, None], zz, noise[sl, None])
+        best = np.argsort(_AGGREGATE[kind](crb, axis=-1), axis=1)[:, :keep]
+        out[sl] = np.take_along_axis(z, best[..., None, None], axis=1)
+    return out
 
 
 # ---------------------------------------------------------------------------------------------------- illumination
