@@ -61,7 +61,7 @@ _FLOOR_START = 3e-2  # relative eigenvalue floor of the SQP metric: adapted (x 0
 _FLOOR_MIN = 1e-12  # step below 1/4), between these bounds
 _AUGMENT = 10.0  # weight of the augmented-Lagrangian term, relative to the Lagrangian Hessian's size
 _NEAR_ACTIVE = 1e-6  # augmented-Lagrangian term only on constraints this close to the boundary (normalised)
-_LAST_STEP = 1e-8  # relative predicted decrease of a full step after which the SQP stops (see sqp_solve)
+_LAST_STEP = 1e-6  # relative predicted decrease of a full step after which the SQP stops (see sqp_solve)
 _CHUNK = 2048  # random points whose CRBs are evaluated in one batch (_sampled_starts): ~25 % faster than 16384
 _REFRESH = 4  # iterations between finite-difference Hessians in Z (SR1 updates in between)
 _AGGREGATE = {"mean": np.mean, "sum": np.sum, "max": np.max}
@@ -411,6 +411,7 @@ def sqp_solve(prob: _Problem, x0: np.ndarray, tol: float = 1e-10, max_iter: int 
     alphas = _BACKTRACK ** np.arange(1, _N_BACKTRACK)
     memory = _Curvature(n_, prob.t, prob.t * prob.t) if prob.kind != "illumination" else None
     floor = np.full(n_, _FLOOR_START)
+    prev = np.zeros(n_)  # predicted decrease of each problem's last step (0: none yet)
     for _ in range(max_iter):
         rows = np.flatnonzero(active)
         if rows.size == 0:
@@ -474,9 +475,12 @@ def sqp_solve(prob: _Problem, x0: np.ndarray, tol: float = 1e-10, max_iter: int 
         x[rows] = new_x
         nu[rows] = nu_new
         scale = np.abs(f_cur[rows])
-        # a full, uncapped step whose predicted decrease was already below _LAST_STEP ends the run: in the Newton
-        # end game the point it reaches is converged to far below that (one iteration saved per start)
-        last = moved & (step >= 1.0) & (length <= 0.5 * radius) & (-slope <= _LAST_STEP * scale)
+        # the Newton end game: a full, uncapped step whose predicted decrease is below _LAST_STEP and below 1 % of
+        # the last one (superlinear convergence seen, not a start on a saddle's flat top, where the predicted
+        # decrease is as small but grows) ends the run: the point it reaches is converged to far below that
+        last = moved & (step >= 1.0) & (length <= 0.5 * radius)
+        last &= (-slope <= _LAST_STEP * scale) & (-slope <= 1e-2 * prev[rows])
+        prev[rows] = np.where(moved, -slope, 0.0)  # the predicted decrease of the step just taken
         small = (-slope <= tol * scale) | (moved & (gain <= 1e-4 * tol * scale)) | last
         active[rows[~moved | small]] = False
     return x
