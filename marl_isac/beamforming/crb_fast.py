@@ -62,7 +62,7 @@ _FLOOR_MIN = 1e-12  # step below 1/4), between these bounds
 _AUGMENT = 10.0  # weight of the augmented-Lagrangian term, relative to the Lagrangian Hessian's size
 _NEAR_ACTIVE = 1e-6  # augmented-Lagrangian term only on constraints this close to the boundary (normalised)
 _LAST_STEP = 1e-6  # relative predicted decrease of a full step after which the SQP stops (see sqp_solve)
-_CHUNK = 2048  # random points whose CRBs are evaluated in one batch (_sampled_starts): ~25 % faster than 16384
+_CHUNK = 2048  # CRB evaluations per numpy batch (_chunked, _sampled_starts): the FIMs stay in cache (~25 % faster)
 _REFRESH = 4  # iterations between finite-difference Hessians in Z (SR1 updates in between)
 _AGGREGATE = {"mean": np.mean, "sum": np.sum, "max": np.max}
 KINDS: tuple[str, ...] = (
@@ -170,7 +170,7 @@ class _Problem:
         extra = z.ndim - 3
         gram, phi = self._bs(rows, extra)
         noise = self.noise[rows].reshape((-1,) + (1,) * extra)
-        return crb_reduced(gram, phi, z, noise)
+        return _chunked(crb_reduced, gram, phi, z, noise)
 
     def _bs(self, rows: np.ndarray | slice, extra: int) -> tuple[np.ndarray, np.ndarray]:
         gram, phi = self.gram[rows], self.phi[rows]
@@ -285,6 +285,22 @@ class _Problem:
         return crb / s, grad / s[..., None], hess
 
 
+def _chunked(fn, *args: np.ndarray):
+    """fn(*args) evaluated on slices of the leading axis of ``args`` (all (N, ...), broadcasting over the axes after
+    it) of at most ~_CHUNK CRB evaluations each (the broadcast size of the axes before the matrices), concatenated:
+    the same numbers as one call, but the intermediate arrays of the FIMs stay in cache (~25 % faster for the
+    large batches of the first iterations)."""
+    n_ = args[0].shape[0]
+    each = int(np.prod(np.broadcast_shapes(*(a.shape[1:-2] if a.ndim > 2 else a.shape[1:] for a in args))))
+    step = max(1, _CHUNK // max(each, 1))
+    if n_ <= step:
+        return fn(*args)
+    parts = [fn(*(a[lo : lo + step] for a in args)) for lo in range(0, n_, step)]
+    if isinstance(parts[0], tuple):
+        return tuple(np.concatenate(p, axis=0) for p in zip(*parts, strict=True))
+    return np.concatenate(parts, axis=0)
+
+
 def _fd_hessian(
     gram: np.ndarray, phi: np.ndarray, z: np.ndarray, noise: np.ndarray, bh: np.ndarray, g0: np.ndarray
 ) -> np.ndarray:
@@ -294,7 +310,7 @@ def _fd_hessian(
     m_bs = gram.shape[-1] // 2
     step = _FD_STEP * np.maximum(np.linalg.norm(z, axis=(-2, -1)), noise / max(m_bs, 1))
     zz = z[:, None] + step[:, None, None, None] * bh[None]
-    _, g_fd = crb_and_gradient_reduced(gram[:, None], phi[:, None], zz, noise[:, None])
+    _, g_fd = _chunked(crb_and_gradient_reduced, gram[:, None], phi[:, None], zz, noise[:, None])
     dg = (g_fd - g0[:, None]) / step[:, None, None, None, None]  # (N, T^2, T, T, T)
     h_z = np.real(np.einsum("iab,njtba->ntij", bh, dg))
     return 0.5 * (h_z + np.swapaxes(h_z, -1, -2))
