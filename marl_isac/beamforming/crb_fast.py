@@ -371,35 +371,54 @@ def _subsets(m: int) -> np.ndarray:
     return ((idx[:, None] >> np.arange(m)[None, :]) & 1).astype(bool)
 
 
-def qp_active_set(w_inv: np.ndarray, grad: np.ndarray, a: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _active_set_duals(mm: np.ndarray, b: np.ndarray, sets: np.ndarray) -> tuple[np.ndarray, ...]:
+    """For the dual system M (N, m, m), b (N, m) of :func:`qp_active_set` and active sets (N or 1, S, m): the
+    multipliers nu_S = M_SS^-1 b_S (N, S, m) (zero off S), whether each set is the QP's solution (N, S) and its
+    dual value nu^T b - nu^T M nu / 2 (N, S)."""
+    m = mm.shape[-1]
+    on = sets[:, :, :, None] & sets[:, :, None, :]
+    scale = np.max(np.abs(np.diagonal(mm, axis1=-2, axis2=-1)), axis=-1)[:, None, None, None] + 1e-300
+    eye = np.eye(m, dtype=bool)[None, None]
+    mat = np.where(on, mm[:, None], 0.0) + np.where(eye & ~on, scale, 0.0) + 1e-13 * scale * eye
+    rhs = np.where(sets, b[:, None, :], 0.0)
+    nu = np.linalg.solve(mat, rhs[..., None])[..., 0]  # (N, S, m)
+    nu = np.where(sets, nu, 0.0)
+    slack = b[:, None, :] - np.einsum("nkl,nsl->nsk", mm, nu)
+    size = np.abs(b[:, None, :]) + np.einsum("nkk->nk", mm)[:, None, :] * np.max(np.abs(nu), axis=-1, keepdims=True)
+    tol = 1e-10 * size
+    valid = np.all(np.where(sets, nu >= -tol, slack <= tol), axis=-1)
+    dual = np.einsum("nsk,nk->ns", nu, b) - 0.5 * np.einsum("nsk,nkl,nsl->ns", nu, mm, nu)
+    return nu, valid, dual
+
+
+def qp_active_set(
+    w_inv: np.ndarray, grad: np.ndarray, a: np.ndarray, g: np.ndarray, guess: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """min grad^T d + d^T W d / 2 s.t. g_i + a_i^T d <= 0 (W positive definite), by enumerating the active sets.
 
     w_inv (N, n, n) = W^-1; grad (N, n); a (N, m, n) constraint gradients; g (N, m) constraint values (<= 0, so
     d = 0 is feasible). With u = W^-1 grad, M = A^T W^-1 A and b = g - A^T u, the active set S gives
     nu_S = M_SS^-1 b_S and d = -u - W^-1 A_S nu_S; it is the solution iff nu_S >= 0 and b_i - (M nu)_i <= 0 off S.
-    Of the valid sets the one with the largest dual value nu^T b - nu^T M nu / 2 is taken. Returns (d, nu (N, m)).
+    Of the valid sets the one with the largest dual value nu^T b - nu^T M nu / 2 is taken. ``guess`` (N, m) bool,
+    an active set tried first (the last iteration's): where it is valid it is the solution (the QP is strictly
+    convex, its KKT point unique) and the 2^m sets are enumerated only for the other rows. Returns (d, nu (N, m)).
     """
     n_, m = g.shape
     u = np.einsum("nij,nj->ni", w_inv, grad)
     y = np.einsum("nij,nkj->nik", w_inv, a)  # (N, n, m) W^-1 A
     mm = np.einsum("nki,nil->nkl", a, y)  # (N, m, m)
     b = g - np.einsum("nki,ni->nk", a, u)
-    sets = _subsets(m)  # (S, m)
-    on = sets[None, :, :, None] & sets[None, :, None, :]
-    scale = np.max(np.abs(np.diagonal(mm, axis1=-2, axis2=-1)), axis=-1)[:, None, None, None] + 1e-300
-    eye = np.eye(m, dtype=bool)[None, None]
-    mat = np.where(on, mm[:, None], 0.0) + np.where(eye & ~on, scale, 0.0) + 1e-13 * scale * eye
-    rhs = np.where(sets[None], b[:, None, :], 0.0)
-    nu = np.linalg.solve(mat, rhs[..., None])[..., 0]  # (N, S, m)
-    nu = np.where(sets[None], nu, 0.0)
-    slack = b[:, None, :] - np.einsum("nkl,nsl->nsk", mm, nu)
-    size = np.abs(b[:, None, :]) + np.einsum("nkk->nk", mm)[:, None, :] * np.max(np.abs(nu), axis=-1, keepdims=True)
-    tol = 1e-10 * size
-    valid = np.all(np.where(sets[None], nu >= -tol, slack <= tol), axis=-1)
-    dual = np.einsum("nsk,nk->ns", nu, b) - 0.5 * np.einsum("nsk,nkl,nsl->ns", nu, mm, nu)
-    best = np.argmax(np.where(valid, dual, -np.inf), axis=1)
-    nu_b = nu[np.arange(n_), best]
-    nu_b = np.where(np.any(valid, axis=1)[:, None], nu_b, 0.0)  # none valid (numerically): the unconstrained step
+    nu_b = np.zeros((n_, m))
+    rest = np.arange(n_)
+    if guess is not None:
+        nu_g, valid_g, _ = _active_set_duals(mm, b, guess[:, None, :])
+        nu_b = np.where(valid_g, nu_g[:, 0], 0.0)
+        rest = np.flatnonzero(~valid_g[:, 0])
+    if rest.size:
+        nu, valid, dual = _active_set_duals(mm[rest], b[rest], _subsets(m)[None])
+        best = np.argmax(np.where(valid, dual, -np.inf), axis=1)
+        # none valid (numerically): the unconstrained step
+        nu_b[rest] = np.where(np.any(valid, axis=1)[:, None], nu[np.arange(rest.size), best], 0.0)
     d = -u - np.einsum("nik,nk->ni", y, nu_b)
     return d, nu_b
 
@@ -462,7 +481,7 @@ def sqp_solve(prob: _Problem, x0: np.ndarray, tol: float = 1e-10, max_iter: int 
             a_n = a_all * near[..., None]
             size = np.max(np.abs(lag), axis=(-2, -1)) / np.maximum(np.max(np.sum(a_n**2, -1), -1), 1e-300)
             lag = lag + (_AUGMENT * size)[:, None, None] * (np.swapaxes(a_n, -1, -2) @ a_n)
-        d, nu_new = qp_active_set(_pd_inverse(lag, floor[rows]), grad, a_all, np.minimum(g_all, 0.0))
+        d, nu_new = qp_active_set(_pd_inverse(lag, floor[rows]), grad, a_all, np.minimum(g_all, 0.0), nr > 0)
         # a step longer than the feasible set is wide (its radius sqrt(sum_k P_um,k)) is cut to half that width
         radius = prob.radius[rows]
         length = np.linalg.norm(d[:, : 2 * prob.m], axis=-1)
