@@ -110,26 +110,10 @@ class _Problem:
         self.epi = kind == "max"
         self.n = 2 * self.m + (1 if self.epi else 0)
         self.gram, self.phi, self.noise = gram, phi, noise
-        # quadratic constraints x^T Q_i x <= 1: K powers, C interferences
-        eye = np.eye(r)
-        q_pow = np.zeros((n_, k, 2 * self.m, 2 * self.m))
-        for i in range(k):
-            blk = np.zeros((self.m, self.m), dtype=complex)
-            blk[i * r : (i + 1) * r, i * r : (i + 1) * r] = eye
-            q_pow[:, i] = _realblock(blk)[None] / np.where(red.p_max[:, i] > 0, red.p_max[:, i], 1.0)[:, None, None]
-        hc = red.h  # (N, K, C, r)
-        c = hc.shape[2]
-        q_int = np.zeros((n_, c, 2 * self.m, 2 * self.m))
-        for j in range(c):
-            full = np.zeros((n_, self.m, self.m), dtype=complex)
-            for i in range(k):
-                row = hc[:, i, j, :]
-                full[:, i * r : (i + 1) * r, i * r : (i + 1) * r] = np.conj(row)[:, :, None] * row[:, None, :]
-            q_int[:, j] = _realblock(full) / red.budget[:, j, None, None]
-        q = np.concatenate([q_pow, q_int], axis=1)
-        if self.epi:
-            q = np.pad(q, ((0, 0), (0, 0), (0, 1), (0, 1)))
-        self.q = q  # (N, K + C, n, n)
+        # quadratic constraints x^T Q_i x <= 1: K powers (Q = I on UAV i's coordinates / P_um,i), C interferences
+        # (Q = the real form of blockdiag_i(h_ic^H h_ic) / I_c); never formed densely (quadratic, curvature)
+        self.m_q = k + red.h.shape[2]
+        self.p_safe = np.where(red.p_max > 0, red.p_max, 1.0)  # (N, K)
         if kind == "illumination":  # -sum_kt |c_kt|^2 = -z^H (E^H E) z per UAV, normalised later
             blk = np.zeros((n_, self.m, self.m), dtype=complex)
             for i in range(k):
@@ -212,7 +196,7 @@ class _Problem:
         """Values x^T Q_i x - 1 (N', S, K + C) and gradients (N', S, K + C, n) of the power and CU constraints at
         x (N', S, n), from the UAVs' coordinates directly (the dense Q_i only in the SQP's linearisation)."""
         z = self.z_of(x[..., : 2 * self.m])  # (N', S, K, r)
-        p = self.red.p_max[rows][:, None, :]  # (N', 1, K)
+        p = self.p_safe[rows][:, None, :]  # (N', 1, K)
         h = self.red.h[rows][:, None]  # (N', 1, K, C, r)
         budget = self.red.budget[rows][:, None, :]  # (N', 1, C)
         power = np.sum(z.real**2 + z.imag**2, axis=-1) / p - 1.0  # (N', S, K)
@@ -229,6 +213,24 @@ class _Problem:
         grad[..., k:, :m] = v.real
         grad[..., k:, m : 2 * m] = v.imag
         return np.concatenate([power, interf], axis=-1), grad
+
+    def curvature(self, nu: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """sum_i nu_i Q_i (N', n, n) of the quadratic constraints (:meth:`quadratic`) for multipliers nu (N', K + C):
+        diagonal on the UAVs' power blocks, the real form of blockdiag_i(sum_c nu_c h_ic^H h_ic / I_c) for the CUs."""
+        k, r, m = self.k, self.r, self.m
+        h = self.red.h[rows]  # (N', K, C, r)
+        wc = nu[:, k:] / self.red.budget[rows]  # (N', C)
+        blk = np.einsum("nc,nkci,nkcj->nkij", wc, np.conj(h), h)  # (N', K, r, r)
+        full = np.zeros((rows.size, m, m), dtype=complex)
+        for i in range(k):
+            full[:, i * r : (i + 1) * r, i * r : (i + 1) * r] = blk[:, i]
+        out = np.zeros((rows.size, self.n, self.n))
+        out[:, : 2 * m, : 2 * m] = _realblock(full)
+        diag = np.repeat(nu[:, :k] / self.p_safe[rows], r, axis=1)  # (N', m): UAV i's r coordinates
+        idx = np.arange(m)
+        out[:, idx, idx] += diag
+        out[:, m + idx, m + idx] += diag
+        return out
 
     def derivatives(
         self, x: np.ndarray, rows: np.ndarray, weights: np.ndarray, memory: _Curvature | None = None
@@ -435,7 +437,7 @@ def sqp_solve(prob: _Problem, x0: np.ndarray, tol: float = 1e-10, max_iter: int 
     """
     x = prob.restore(x0)
     n_ = x.shape[0]
-    m_q = prob.q.shape[1]
+    m_q = prob.m_q
     m = m_q + (prob.t if prob.epi else 0)
     nu = np.zeros((n_, m))
     active = np.ones(n_, dtype=bool)
@@ -454,11 +456,8 @@ def sqp_solve(prob: _Problem, x0: np.ndarray, tol: float = 1e-10, max_iter: int 
         xr, nr = x[rows], nu[rows]
         hess_w = nr[:, m_q:] if prob.epi else np.broadcast_to(prob.weights, (rows.size, prob.weights.size))
         val, grad_t, hess = prob.derivatives(xr, rows, hess_w, memory)
-        q = prob.q[rows]
-        qx = np.einsum("nixy,ny->nix", q, xr)
-        g_q = np.einsum("nix,nx->ni", qx, xr) - 1.0
-        a_q = 2.0 * qx
-        lag = np.einsum("ni,nixy->nxy", 2.0 * nr[:, :m_q], q)
+        g_q, a_q = (v[:, 0] for v in prob.quadratic(xr[:, None], rows))  # x^T Q_i x - 1, 2 Q_i x
+        lag = prob.curvature(2.0 * nr[:, :m_q], rows)
         if prob.epi:
             nt = rows.size
             grad = np.zeros((nt, prob.n))
