@@ -58,7 +58,8 @@ _N_BACKTRACK = 15
 _FD_STEP = 1e-5  # central-difference step for H_Z, relative to max(||Z||, sigma^2 / M)
 _SLACK = 1e-11
 _FLOOR_START = 3e-2  # relative eigenvalue floor of the SQP metric: adapted (x 0.1 after a full step, x 10 after a
-_FLOOR_MIN = 1e-12  # step below 1/4), between these bounds
+_FLOOR_MIN = 1e-12  # step below 1/4, x _FLOOR_CAPPED after a capped full step), between these bounds
+_FLOOR_CAPPED = 3.0
 _AUGMENT = 10.0  # weight of the augmented-Lagrangian term, relative to the Lagrangian Hessian's size
 _NEAR_ACTIVE = 1e-6  # augmented-Lagrangian term only on constraints this close to the boundary (normalised)
 _LAST_STEP = 1e-6  # relative predicted decrease of a full step after which the SQP stops (see sqp_solve)
@@ -497,8 +498,12 @@ def sqp_solve(prob: _Problem, x0: np.ndarray, tol: float = 1e-10, max_iter: int 
         moved = np.isfinite(pick_f) & (slope < 0)
         pick_f = np.where(moved, pick_f, f_cur[rows])
         gain = f_cur[rows] - pick_f
+        # the floor: x 0.1 after a full step, x 10 after one below 1/4, and x _FLOOR_CAPPED after a full step that
+        # was capped (the model's minimiser far outside the set: more damping turns the next step toward the
+        # well-curved directions; shrinking it there made the next step longer still and capped again)
+        full = floor[rows] * np.where(length > 0.5 * radius, _FLOOR_CAPPED, 0.1)
         floor[rows] = np.clip(
-            np.where(step >= 1.0, floor[rows] * 0.1, np.where(step < 0.25, floor[rows] * 10.0, floor[rows])),
+            np.where(step >= 1.0, full, np.where(step < 0.25, floor[rows] * 10.0, floor[rows])),
             _FLOOR_MIN,
             1.0,
         )
