@@ -896,7 +896,7 @@ class CRBFastBeamformer(BeamformerBase):
     name = "crb_fast"
 
     def __init__(
-        self, objective: str = "mean", n_random: int = 1, n_sample: int = 256, n_keep: int = 3, seed: int = 0
+        self, objective: str = "mean", n_random: int = 1, n_sample: int = 128, n_keep: int = 3, seed: int = 0
     ) -> None:
         if objective not in CRB_OBJECTIVES:
             raise ValueError(f"objective = {objective!r}: unknown, must be one of {', '.join(CRB_OBJECTIVES)}")
