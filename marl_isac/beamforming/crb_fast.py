@@ -58,9 +58,12 @@ _N_BACKTRACK = 15
 _FD_STEP = 1e-5  # central-difference step for H_Z, relative to max(||Z||, sigma^2 / M)
 _SLACK = 1e-11
 _FLOOR_START = 3e-2  # relative eigenvalue floor of the SQP metric: adapted (x 0.1 after a full step, x 10 after a
-_FLOOR_MIN = 1e-12  # step below 1/4), between these bounds
+_FLOOR_MIN = 1e-12  # step below 1/4, x _FLOOR_CAPPED after a capped full step), between these bounds
+_FLOOR_CAPPED = 3.0
 _AUGMENT = 10.0  # weight of the augmented-Lagrangian term, relative to the Lagrangian Hessian's size
 _NEAR_ACTIVE = 1e-6  # augmented-Lagrangian term only on constraints this close to the boundary (normalised)
+_LAST_STEP = 1e-6  # relative predicted decrease of a full step after which the SQP stops (see sqp_solve)
+_CHUNK = 2048  # CRB evaluations per numpy batch (_chunked, _sampled_starts): the FIMs stay in cache (~25 % faster)
 _REFRESH = 4  # iterations between finite-difference Hessians in Z (SR1 updates in between)
 _AGGREGATE = {"mean": np.mean, "sum": np.sum, "max": np.max}
 KINDS: tuple[str, ...] = (
@@ -108,26 +111,10 @@ class _Problem:
         self.epi = kind == "max"
         self.n = 2 * self.m + (1 if self.epi else 0)
         self.gram, self.phi, self.noise = gram, phi, noise
-        # quadratic constraints x^T Q_i x <= 1: K powers, C interferences
-        eye = np.eye(r)
-        q_pow = np.zeros((n_, k, 2 * self.m, 2 * self.m))
-        for i in range(k):
-            blk = np.zeros((self.m, self.m), dtype=complex)
-            blk[i * r : (i + 1) * r, i * r : (i + 1) * r] = eye
-            q_pow[:, i] = _realblock(blk)[None] / np.where(red.p_max[:, i] > 0, red.p_max[:, i], 1.0)[:, None, None]
-        hc = red.h  # (N, K, C, r)
-        c = hc.shape[2]
-        q_int = np.zeros((n_, c, 2 * self.m, 2 * self.m))
-        for j in range(c):
-            full = np.zeros((n_, self.m, self.m), dtype=complex)
-            for i in range(k):
-                row = hc[:, i, j, :]
-                full[:, i * r : (i + 1) * r, i * r : (i + 1) * r] = np.conj(row)[:, :, None] * row[:, None, :]
-            q_int[:, j] = _realblock(full) / red.budget[:, j, None, None]
-        q = np.concatenate([q_pow, q_int], axis=1)
-        if self.epi:
-            q = np.pad(q, ((0, 0), (0, 0), (0, 1), (0, 1)))
-        self.q = q  # (N, K + C, n, n)
+        # quadratic constraints x^T Q_i x <= 1: K powers (Q = I on UAV i's coordinates / P_um,i), C interferences
+        # (Q = the real form of blockdiag_i(h_ic^H h_ic) / I_c); never formed densely (quadratic, curvature)
+        self.m_q = k + red.h.shape[2]
+        self.p_safe = np.where(red.p_max > 0, red.p_max, 1.0)  # (N, K)
         if kind == "illumination":  # -sum_kt |c_kt|^2 = -z^H (E^H E) z per UAV, normalised later
             blk = np.zeros((n_, self.m, self.m), dtype=complex)
             for i in range(k):
@@ -168,7 +155,7 @@ class _Problem:
         extra = z.ndim - 3
         gram, phi = self._bs(rows, extra)
         noise = self.noise[rows].reshape((-1,) + (1,) * extra)
-        return crb_reduced(gram, phi, z, noise)
+        return _chunked(crb_reduced, gram, phi, z, noise)
 
     def _bs(self, rows: np.ndarray | slice, extra: int) -> tuple[np.ndarray, np.ndarray]:
         gram, phi = self.gram[rows], self.phi[rows]
@@ -210,7 +197,7 @@ class _Problem:
         """Values x^T Q_i x - 1 (N', S, K + C) and gradients (N', S, K + C, n) of the power and CU constraints at
         x (N', S, n), from the UAVs' coordinates directly (the dense Q_i only in the SQP's linearisation)."""
         z = self.z_of(x[..., : 2 * self.m])  # (N', S, K, r)
-        p = self.red.p_max[rows][:, None, :]  # (N', 1, K)
+        p = self.p_safe[rows][:, None, :]  # (N', 1, K)
         h = self.red.h[rows][:, None]  # (N', 1, K, C, r)
         budget = self.red.budget[rows][:, None, :]  # (N', 1, C)
         power = np.sum(z.real**2 + z.imag**2, axis=-1) / p - 1.0  # (N', S, K)
@@ -228,9 +215,32 @@ class _Problem:
         grad[..., k:, m : 2 * m] = v.imag
         return np.concatenate([power, interf], axis=-1), grad
 
-    def derivatives(self, x: np.ndarray, rows: np.ndarray, memory: _Curvature | None = None) -> tuple[np.ndarray, ...]:
-        """Per-target normalised CRB values (N', T'), gradients (N', T', 2m) and Hessians (N', T', 2m, 2m) at
-        x (N', n) of the problems ``rows`` (T' = 1 for "illumination": minus the summed illumination).
+    def curvature(self, nu: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """sum_i nu_i Q_i (N', n, n) of the quadratic constraints (:meth:`quadratic`) for multipliers nu (N', K + C):
+        diagonal on the UAVs' power blocks, the real form of blockdiag_i(sum_c nu_c h_ic^H h_ic / I_c) for the CUs."""
+        k, r, m = self.k, self.r, self.m
+        h = self.red.h[rows]  # (N', K, C, r)
+        wc = nu[:, k:] / self.red.budget[rows]  # (N', C)
+        blk = np.einsum("nc,nkci,nkcj->nkij", wc, np.conj(h), h)  # (N', K, r, r)
+        full = np.zeros((rows.size, m, m), dtype=complex)
+        for i in range(k):
+            full[:, i * r : (i + 1) * r, i * r : (i + 1) * r] = blk[:, i]
+        out = np.zeros((rows.size, self.n, self.n))
+        out[:, : 2 * m, : 2 * m] = _realblock(full)
+        diag = np.repeat(nu[:, :k] / self.p_safe[rows], r, axis=1)  # (N', m): UAV i's r coordinates
+        idx = np.arange(m)
+        out[:, idx, idx] += diag
+        out[:, m + idx, m + idx] += diag
+        return out
+
+    def derivatives(
+        self, x: np.ndarray, rows: np.ndarray, weights: np.ndarray, memory: _Curvature | None = None
+    ) -> tuple[np.ndarray, ...]:
+        """Per-target normalised CRB values (N', T'), gradients (N', T', 2m) and the weighted sum of their Hessians
+        sum_t weights_t d^2 CRB_t / f_0 (N', 2m, 2m) at x (N', n) of the problems ``rows`` (T' = 1 for
+        "illumination": minus the summed illumination); ``weights`` (N', T') (the aggregate's weights, or the
+        epigraph constraints' multipliers for "max"). Only the weighted sum is ever needed, so the T' Hessians are
+        never formed: the Hessians in Z and the gradients G_t are contracted with the weights first.
 
         H_Z comes from ``memory`` (forward differences where it asks for a refresh, else its SR1 update)."""
         xs = x[:, : 2 * self.m]
@@ -240,7 +250,8 @@ class _Problem:
             illum = self.illum[rows]
             g = 2.0 * np.einsum("nij,nj->ni", illum, xs)
             val = np.einsum("ni,ni->n", xs, g) / 2.0
-            return (-val[:, None] / s, -g[:, None, :] / s[..., None], -2.0 * illum[:, None] / s[..., None, None])
+            hess = -2.0 * illum * (weights[:, 0] / s[:, 0])[:, None, None]
+            return -val[:, None] / s, -g[:, None, :] / s[..., None], hess
         t = self.t
         e = self.red.e[rows]
         gram, phi, noise = self.gram[rows], self.phi[rows], self.noise[rows]
@@ -265,13 +276,32 @@ class _Problem:
         u = (cb[..., None, :] @ e[:, None])[..., 0, :].reshape(n_, t * t, self.m)  # c_k^H B_j E_k
         jac = np.concatenate([2.0 * u.real, -2.0 * u.imag], axis=-1)  # (N, T^2, 2m)
         grad = np.einsum("ntj,njx->ntx", g_coord, jac)
-        m_blk = np.zeros((n_, t, self.m, self.m), dtype=complex)
+        ws = weights / s  # (N', T)
+        h_w = np.einsum("nt,ntij->nij", ws, h_z)  # sum_t w_t H_Z,t / f_0
+        g_w = np.einsum("nt,ntab->nab", ws, grad_z)  # sum_t w_t G_t / f_0
+        m_blk = np.zeros((n_, self.m, self.m), dtype=complex)
         for i in range(self.k):
             ei = e[:, i]
             sl = slice(i * self.r, (i + 1) * self.r)
-            m_blk[:, :, sl, sl] = np.conj(np.swapaxes(ei, -1, -2))[:, None] @ grad_z @ ei[:, None]
-        hess = np.swapaxes(jac, -1, -2)[:, None] @ h_z @ jac[:, None] + 2.0 * _realblock(m_blk)
-        return crb / s, grad / s[..., None], hess / s[..., None, None]
+            m_blk[:, sl, sl] = np.conj(np.swapaxes(ei, -1, -2)) @ g_w @ ei
+        hess = np.swapaxes(jac, -1, -2) @ h_w @ jac + 2.0 * _realblock(m_blk)
+        return crb / s, grad / s[..., None], hess
+
+
+def _chunked(fn, *args: np.ndarray):
+    """fn(*args) evaluated on slices of the leading axis of ``args`` (all (N, ...), broadcasting over the axes after
+    it) of at most ~_CHUNK CRB evaluations each (the broadcast size of the axes before the matrices), concatenated:
+    the same numbers as one call, but the intermediate arrays of the FIMs stay in cache (~25 % faster for the
+    large batches of the first iterations)."""
+    n_ = args[0].shape[0]
+    each = int(np.prod(np.broadcast_shapes(*(a.shape[1:-2] if a.ndim > 2 else a.shape[1:] for a in args))))
+    step = max(1, _CHUNK // max(each, 1))
+    if n_ <= step:
+        return fn(*args)
+    parts = [fn(*(a[lo : lo + step] for a in args)) for lo in range(0, n_, step)]
+    if isinstance(parts[0], tuple):
+        return tuple(np.concatenate(p, axis=0) for p in zip(*parts, strict=True))
+    return np.concatenate(parts, axis=0)
 
 
 def _fd_hessian(
@@ -283,7 +313,7 @@ def _fd_hessian(
     m_bs = gram.shape[-1] // 2
     step = _FD_STEP * np.maximum(np.linalg.norm(z, axis=(-2, -1)), noise / max(m_bs, 1))
     zz = z[:, None] + step[:, None, None, None] * bh[None]
-    _, g_fd = crb_and_gradient_reduced(gram[:, None], phi[:, None], zz, noise[:, None])
+    _, g_fd = _chunked(crb_and_gradient_reduced, gram[:, None], phi[:, None], zz, noise[:, None])
     dg = (g_fd - g0[:, None]) / step[:, None, None, None, None]  # (N, T^2, T, T, T)
     h_z = np.real(np.einsum("iab,njtba->ntij", bh, dg))
     return 0.5 * (h_z + np.swapaxes(h_z, -1, -2))
@@ -344,35 +374,54 @@ def _subsets(m: int) -> np.ndarray:
     return ((idx[:, None] >> np.arange(m)[None, :]) & 1).astype(bool)
 
 
-def qp_active_set(w_inv: np.ndarray, grad: np.ndarray, a: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _active_set_duals(mm: np.ndarray, b: np.ndarray, sets: np.ndarray) -> tuple[np.ndarray, ...]:
+    """For the dual system M (N, m, m), b (N, m) of :func:`qp_active_set` and active sets (N or 1, S, m): the
+    multipliers nu_S = M_SS^-1 b_S (N, S, m) (zero off S), whether each set is the QP's solution (N, S) and its
+    dual value nu^T b - nu^T M nu / 2 (N, S)."""
+    m = mm.shape[-1]
+    on = sets[:, :, :, None] & sets[:, :, None, :]
+    scale = np.max(np.abs(np.diagonal(mm, axis1=-2, axis2=-1)), axis=-1)[:, None, None, None] + 1e-300
+    eye = np.eye(m, dtype=bool)[None, None]
+    mat = np.where(on, mm[:, None], 0.0) + np.where(eye & ~on, scale, 0.0) + 1e-13 * scale * eye
+    rhs = np.where(sets, b[:, None, :], 0.0)
+    nu = np.linalg.solve(mat, rhs[..., None])[..., 0]  # (N, S, m)
+    nu = np.where(sets, nu, 0.0)
+    slack = b[:, None, :] - np.einsum("nkl,nsl->nsk", mm, nu)
+    size = np.abs(b[:, None, :]) + np.einsum("nkk->nk", mm)[:, None, :] * np.max(np.abs(nu), axis=-1, keepdims=True)
+    tol = 1e-10 * size
+    valid = np.all(np.where(sets, nu >= -tol, slack <= tol), axis=-1)
+    dual = np.einsum("nsk,nk->ns", nu, b) - 0.5 * np.einsum("nsk,nkl,nsl->ns", nu, mm, nu)
+    return nu, valid, dual
+
+
+def qp_active_set(
+    w_inv: np.ndarray, grad: np.ndarray, a: np.ndarray, g: np.ndarray, guess: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """min grad^T d + d^T W d / 2 s.t. g_i + a_i^T d <= 0 (W positive definite), by enumerating the active sets.
 
     w_inv (N, n, n) = W^-1; grad (N, n); a (N, m, n) constraint gradients; g (N, m) constraint values (<= 0, so
     d = 0 is feasible). With u = W^-1 grad, M = A^T W^-1 A and b = g - A^T u, the active set S gives
     nu_S = M_SS^-1 b_S and d = -u - W^-1 A_S nu_S; it is the solution iff nu_S >= 0 and b_i - (M nu)_i <= 0 off S.
-    Of the valid sets the one with the largest dual value nu^T b - nu^T M nu / 2 is taken. Returns (d, nu (N, m)).
+    Of the valid sets the one with the largest dual value nu^T b - nu^T M nu / 2 is taken. ``guess`` (N, m) bool,
+    an active set tried first (the last iteration's): where it is valid it is the solution (the QP is strictly
+    convex, its KKT point unique) and the 2^m sets are enumerated only for the other rows. Returns (d, nu (N, m)).
     """
     n_, m = g.shape
     u = np.einsum("nij,nj->ni", w_inv, grad)
     y = np.einsum("nij,nkj->nik", w_inv, a)  # (N, n, m) W^-1 A
     mm = np.einsum("nki,nil->nkl", a, y)  # (N, m, m)
     b = g - np.einsum("nki,ni->nk", a, u)
-    sets = _subsets(m)  # (S, m)
-    on = sets[None, :, :, None] & sets[None, :, None, :]
-    scale = np.max(np.abs(np.diagonal(mm, axis1=-2, axis2=-1)), axis=-1)[:, None, None, None] + 1e-300
-    eye = np.eye(m, dtype=bool)[None, None]
-    mat = np.where(on, mm[:, None], 0.0) + np.where(eye & ~on, scale, 0.0) + 1e-13 * scale * eye
-    rhs = np.where(sets[None], b[:, None, :], 0.0)
-    nu = np.linalg.solve(mat, rhs[..., None])[..., 0]  # (N, S, m)
-    nu = np.where(sets[None], nu, 0.0)
-    slack = b[:, None, :] - np.einsum("nkl,nsl->nsk", mm, nu)
-    size = np.abs(b[:, None, :]) + np.einsum("nkk->nk", mm)[:, None, :] * np.max(np.abs(nu), axis=-1, keepdims=True)
-    tol = 1e-10 * size
-    valid = np.all(np.where(sets[None], nu >= -tol, slack <= tol), axis=-1)
-    dual = np.einsum("nsk,nk->ns", nu, b) - 0.5 * np.einsum("nsk,nkl,nsl->ns", nu, mm, nu)
-    best = np.argmax(np.where(valid, dual, -np.inf), axis=1)
-    nu_b = nu[np.arange(n_), best]
-    nu_b = np.where(np.any(valid, axis=1)[:, None], nu_b, 0.0)  # none valid (numerically): the unconstrained step
+    nu_b = np.zeros((n_, m))
+    rest = np.arange(n_)
+    if guess is not None:
+        nu_g, valid_g, _ = _active_set_duals(mm, b, guess[:, None, :])
+        nu_b = np.where(valid_g, nu_g[:, 0], 0.0)
+        rest = np.flatnonzero(~valid_g[:, 0])
+    if rest.size:
+        nu, valid, dual = _active_set_duals(mm[rest], b[rest], _subsets(m)[None])
+        best = np.argmax(np.where(valid, dual, -np.inf), axis=1)
+        # none valid (numerically): the unconstrained step
+        nu_b[rest] = np.where(np.any(valid, axis=1)[:, None], nu[np.arange(rest.size), best], 0.0)
     d = -u - np.einsum("nik,nk->ni", y, nu_b)
     return d, nu_b
 
@@ -389,7 +438,7 @@ def sqp_solve(prob: _Problem, x0: np.ndarray, tol: float = 1e-10, max_iter: int 
     """
     x = prob.restore(x0)
     n_ = x.shape[0]
-    m_q = prob.q.shape[1]
+    m_q = prob.m_q
     m = m_q + (prob.t if prob.epi else 0)
     nu = np.zeros((n_, m))
     active = np.ones(n_, dtype=bool)
@@ -400,30 +449,29 @@ def sqp_solve(prob: _Problem, x0: np.ndarray, tol: float = 1e-10, max_iter: int 
     alphas = _BACKTRACK ** np.arange(1, _N_BACKTRACK)
     memory = _Curvature(n_, prob.t, prob.t * prob.t) if prob.kind != "illumination" else None
     floor = np.full(n_, _FLOOR_START)
+    prev = np.zeros(n_)  # predicted decrease of each problem's last step (0: none yet)
     for _ in range(max_iter):
         rows = np.flatnonzero(active)
         if rows.size == 0:
             break
         xr, nr = x[rows], nu[rows]
-        val, grad_t, hess_t = prob.derivatives(xr, rows, memory)
-        q = prob.q[rows]
-        qx = np.einsum("nixy,ny->nix", q, xr)
-        g_q = np.einsum("nix,nx->ni", qx, xr) - 1.0
-        a_q = 2.0 * qx
-        lag = np.einsum("ni,nixy->nxy", 2.0 * nr[:, :m_q], q)
+        hess_w = nr[:, m_q:] if prob.epi else np.broadcast_to(prob.weights, (rows.size, prob.weights.size))
+        val, grad_t, hess = prob.derivatives(xr, rows, hess_w, memory)
+        g_q, a_q = (v[:, 0] for v in prob.quadratic(xr[:, None], rows))  # x^T Q_i x - 1, 2 Q_i x
+        lag = prob.curvature(2.0 * nr[:, :m_q], rows)
         if prob.epi:
             nt = rows.size
             grad = np.zeros((nt, prob.n))
             grad[:, -1] = 1.0
             g_e = val - xr[:, -1:]
             a_e = np.concatenate([grad_t, -np.ones((nt, prob.t, 1))], axis=-1)
-            lag[:, :-1, :-1] += np.einsum("nt,ntxy->nxy", nr[:, m_q:], hess_t)
+            lag[:, :-1, :-1] += hess
             lag[:, -1, -1] += 1.0  # s enters linearly: a unit curvature keeps W definite (the correction fixes s)
             g_all = np.concatenate([g_q, g_e], axis=1)
             a_all = np.concatenate([a_q, a_e], axis=1)
         else:
             grad = np.einsum("t,ntx->nx", weights, grad_t)
-            lag = lag + np.einsum("t,ntxy->nxy", weights, hess_t)
+            lag = lag + hess
             g_all, a_all = g_q, a_q
         # augmented Lagrangian term rho A_act^T A_act on the constraints active at the last QP and now: it leaves
         # the QP's answer on their tangent space unchanged but makes a Lagrangian Hessian that is definite only on
@@ -433,7 +481,7 @@ def sqp_solve(prob: _Problem, x0: np.ndarray, tol: float = 1e-10, max_iter: int 
             a_n = a_all * near[..., None]
             size = np.max(np.abs(lag), axis=(-2, -1)) / np.maximum(np.max(np.sum(a_n**2, -1), -1), 1e-300)
             lag = lag + (_AUGMENT * size)[:, None, None] * (np.swapaxes(a_n, -1, -2) @ a_n)
-        d, nu_new = qp_active_set(_pd_inverse(lag, floor[rows]), grad, a_all, np.minimum(g_all, 0.0))
+        d, nu_new = qp_active_set(_pd_inverse(lag, floor[rows]), grad, a_all, np.minimum(g_all, 0.0), nr > 0)
         # a step longer than the feasible set is wide (its radius sqrt(sum_k P_um,k)) is cut to half that width
         radius = prob.radius[rows]
         length = np.linalg.norm(d[:, : 2 * prob.m], axis=-1)
@@ -450,8 +498,12 @@ def sqp_solve(prob: _Problem, x0: np.ndarray, tol: float = 1e-10, max_iter: int 
         moved = np.isfinite(pick_f) & (slope < 0)
         pick_f = np.where(moved, pick_f, f_cur[rows])
         gain = f_cur[rows] - pick_f
+        # the floor: x 0.1 after a full step, x 10 after one below 1/4, and x _FLOOR_CAPPED after a full step that
+        # was capped (the model's minimiser far outside the set: more damping turns the next step toward the
+        # well-curved directions; shrinking it there made the next step longer still and capped again)
+        full = floor[rows] * np.where(length > 0.5 * radius, _FLOOR_CAPPED, 0.1)
         floor[rows] = np.clip(
-            np.where(step >= 1.0, floor[rows] * 0.1, np.where(step < 0.25, floor[rows] * 10.0, floor[rows])),
+            np.where(step >= 1.0, full, np.where(step < 0.25, floor[rows] * 10.0, floor[rows])),
             _FLOOR_MIN,
             1.0,
         )
@@ -462,7 +514,13 @@ def sqp_solve(prob: _Problem, x0: np.ndarray, tol: float = 1e-10, max_iter: int 
         x[rows] = new_x
         nu[rows] = nu_new
         scale = np.abs(f_cur[rows])
-        small = (-slope <= tol * scale) | (moved & (gain <= 1e-4 * tol * scale))
+        # the Newton end game: a full, uncapped step whose predicted decrease is below _LAST_STEP and below 1 % of
+        # the last one (superlinear convergence seen, not a start on a saddle's flat top, where the predicted
+        # decrease is as small but grows) ends the run: the point it reaches is converged to far below that
+        last = moved & (step >= 1.0) & (length <= 0.5 * radius)
+        last &= (-slope <= _LAST_STEP * scale) & (-slope <= 1e-2 * prev[rows])
+        prev[rows] = np.where(moved, -slope, 0.0)  # the predicted decrease of the step just taken
+        small = (-slope <= tol * scale) | (moved & (gain <= 1e-4 * tol * scale)) | last
         active[rows[~moved | small]] = False
     return x
 
@@ -589,14 +647,19 @@ def _sampled_starts(
     """The ``keep`` best of ``n`` random feasible points (complex Gaussian directions at full power, scaled jointly
     to the CUs' budgets), by the objective itself: a cheap look at the whole feasible set. (N, keep, K, r)."""
     n_, k, t, r = red.shape
-    z = _scale_inside(red, rng.standard_normal((n_, n, k, r)) + 1j * rng.standard_normal((n_, n, k, r)), margin=1.0)
-    c = (red.e[:, None] @ z[..., None])[..., 0]  # (N, n, K, T)
-    zz = np.swapaxes(c, -1, -2) @ np.conj(c)
+    raw = rng.standard_normal((n_, n, k, r)) + 1j * rng.standard_normal((n_, n, k, r))
     gram, phi, noise = sensing
-    crb = crb_reduced(gram[:, None], phi[:, None], zz, noise[:, None])
-    val = _AGGREGATE[kind](crb, axis=-1)
-    best = np.argsort(val, axis=1)[:, :keep]
-    return np.take_along_axis(z, best[..., None, None], axis=1)
+    out = np.empty((n_, min(keep, n), k, r), dtype=complex)
+    step = max(1, _CHUNK // max(n, 1))  # slots per chunk: the FIMs of ~_CHUNK points at a time stay in cache
+    for lo in range(0, n_, step):
+        sl = slice(lo, lo + step)
+        z = _scale_inside(_take(red, np.arange(n_)[sl]), raw[sl], margin=1.0)
+        c = (red.e[sl, None] @ z[..., None])[..., 0]  # (N'', n, K, T)
+        zz = np.swapaxes(c, -1, -2) @ np.conj(c)
+        crb = crb_reduced(gram[sl, None], phi[sl, None], zz, noise[sl, None])
+        best = np.argsort(_AGGREGATE[kind](crb, axis=-1), axis=1)[:, :keep]
+        out[sl] = np.take_along_axis(z, best[..., None, None], axis=1)
+    return out
 
 
 # ---------------------------------------------------------------------------------------------------- illumination
@@ -833,7 +896,7 @@ class CRBFastBeamformer(BeamformerBase):
     name = "crb_fast"
 
     def __init__(
-        self, objective: str = "mean", n_random: int = 1, n_sample: int = 256, n_keep: int = 3, seed: int = 0
+        self, objective: str = "mean", n_random: int = 1, n_sample: int = 128, n_keep: int = 3, seed: int = 0
     ) -> None:
         if objective not in CRB_OBJECTIVES:
             raise ValueError(f"objective = {objective!r}: unknown, must be one of {', '.join(CRB_OBJECTIVES)}")
