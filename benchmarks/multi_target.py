@@ -105,6 +105,7 @@ def run_config(t: int, k: int, c: int, n_ant: int, args: argparse.Namespace, rng
     # batched: the config's slots plus fresh ones up to --batch (the vectorised environment's B)
     more = [random_slot(rng, k, t, c, n_ant) for _ in range(max(0, args.batch - len(csis)))]
     batch = csis + more
+    fast(stack(batch[:2]))  # warm up outside the timing (the first batched call of a process costs ~0.1 ms/slot more)
     batched, dt_batch = timed(fast, stack(batch))
     for i, csi in enumerate(csis):  # the batched answers are the per-slot ones (checked in the tests); keep the best
         if crb_objective(csi, batched.w[i]) < crb_objective(csi, beams["crb_fast"][i]):
