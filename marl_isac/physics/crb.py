@@ -120,22 +120,31 @@ def _fim_reduced(gram: np.ndarray, phi: np.ndarray, z: np.ndarray, noise: ArrayL
 
     C = V diag(Z, 0) V^H + sigma^2 I gives C^-1 V = V (diag(Z, 0) Gram + sigma^2 I)^-1, hence
     H = Gram (diag(Z, 0) Gram + sigma^2 I)^-1, J = 2 Re(Phi^H H Phi) + [Re Tr(H d_t H d_s)]_ts (theta block):
-    eq. (21) exactly, for any M, at the cost of 2T x 2T algebra.
+    eq. (21) exactly, for any M. The matrix inverted is block upper triangular, [[A, Z G_12], [0, sigma^2 I]]
+    with A = Z G_11 + sigma^2 I, so only X = A^-1 (T x T) is needed: H_11 = G_11 X, H_21 = G_21 X = H_12^H,
+    H_22 = (G_22 - G_21 X Z G_12) / sigma^2. With d_t = u_t f_t^T + f_t u_t^H (u_t = [z_t; 0], f_t = [0; e_t])
+    the trace term is 2 Re(P o P^T + H_22 o W^T), P = H_21 Z, W = Z H_11 Z (o: elementwise).
     """
     n_t = z.shape[-1]
     noise = np.asarray(noise, dtype=float)[..., None, None]
-    big = np.zeros((*z.shape[:-2], 2 * n_t, 2 * n_t), dtype=complex)
-    big[..., :n_t, :n_t] = z
-    lhs = big @ gram + noise * np.eye(2 * n_t)
-    # H = Gram lhs^-1 <=> lhs^H H^H = Gram^H = Gram
-    h = np.conj(np.swapaxes(np.linalg.solve(np.conj(np.swapaxes(lhs, -1, -2)), gram), -1, -2))
-    h = 0.5 * (h + np.conj(np.swapaxes(h, -1, -2)))
+    g11, g12, g21, g22 = gram[..., :n_t, :n_t], gram[..., :n_t, n_t:], gram[..., n_t:, :n_t], gram[..., n_t:, n_t:]
+    x = np.linalg.inv(z @ g11 + noise * np.eye(n_t))
+    h21 = g21 @ x
+    h = np.empty((*np.broadcast_shapes(gram.shape[:-2], z.shape[:-2]), 2 * n_t, 2 * n_t), dtype=complex)
+    h[..., :n_t, :n_t] = _hermitian_part(g11 @ x)
+    h[..., n_t:, :n_t] = h21
+    h[..., :n_t, n_t:] = np.conj(np.swapaxes(h21, -1, -2))
+    h[..., n_t:, n_t:] = _hermitian_part(g22 - h21 @ z @ g12) / noise
     fim = 2.0 * np.real(np.conj(np.swapaxes(phi, -1, -2)) @ (h @ phi))
-    hd = h[..., None, :, :] @ _covariance_derivatives(z, np.broadcast_to(np.eye(n_t), (*z.shape[:-2], n_t, n_t)))
-    flat = hd.reshape(*hd.shape[:-2], -1)  # Tr(X_t X_s) = vec(X_t) . vec(X_s^T)
-    flat_t = np.swapaxes(hd, -1, -2).reshape(flat.shape)
-    fim[..., :n_t, :n_t] += np.real(flat @ np.swapaxes(flat_t, -1, -2))
+    p = h21 @ z
+    w = z @ h[..., :n_t, :n_t] @ z
+    fim[..., :n_t, :n_t] += 2.0 * np.real(p * np.swapaxes(p, -1, -2) + h[..., n_t:, n_t:] * np.swapaxes(w, -1, -2))
     return fim, h
+
+
+def _hermitian_part(a: np.ndarray) -> np.ndarray:
+    """(A + A^H) / 2 over the last two axes."""
+    return 0.5 * (a + np.conj(np.swapaxes(a, -1, -2)))
 
 
 def fisher_information_z(
