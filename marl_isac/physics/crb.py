@@ -103,27 +103,16 @@ def bs_echo_model(
     return np.broadcast_to(gram, (*batch, 2 * n_t, 2 * n_t)), phi
 
 
-def _covariance_derivatives(z: np.ndarray, weights: np.ndarray) -> np.ndarray:
-    """sum_s weights[..., j, s] d_s for each j, d_s = [[0, z_s e_s^T], [e_s z_s^H, 0]] (2T x 2T): dC / d theta_s
-    in the basis V of :func:`bs_echo_model` (z_s the s-th column of Z). weights (..., J, T) real -> (..., J, 2T, 2T).
-    """
-    n_t = z.shape[-1]
-    top = z[..., None, :, :] * weights[..., :, None, :]  # Z diag(weights_j)
-    out = np.zeros((*top.shape[:-2], 2 * n_t, 2 * n_t), dtype=complex)
-    out[..., :n_t, n_t:] = top
-    out[..., n_t:, :n_t] = np.conj(np.swapaxes(top, -1, -2))
-    return out
-
-
-def _fim_reduced(gram: np.ndarray, phi: np.ndarray, z: np.ndarray, noise: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
-    """FIM (..., 3T, 3T) from :func:`bs_echo_model` and Z (..., T, T); also H = V^H C^-1 V (..., 2T, 2T).
+def _echo_information(gram: np.ndarray, z: np.ndarray, noise: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
+    """H = V^H C^-1 V (..., 2T, 2T) from :func:`bs_echo_model`'s Gram and Z (..., T, T), and the trace term
+    [Re Tr(H d_t H d_s)]_ts (..., T, T) of the FIM's theta block.
 
     C = V diag(Z, 0) V^H + sigma^2 I gives C^-1 V = V (diag(Z, 0) Gram + sigma^2 I)^-1, hence
-    H = Gram (diag(Z, 0) Gram + sigma^2 I)^-1, J = 2 Re(Phi^H H Phi) + [Re Tr(H d_t H d_s)]_ts (theta block):
-    eq. (21) exactly, for any M. The matrix inverted is block upper triangular, [[A, Z G_12], [0, sigma^2 I]]
-    with A = Z G_11 + sigma^2 I, so only X = A^-1 (T x T) is needed: H_11 = G_11 X, H_21 = G_21 X = H_12^H,
-    H_22 = (G_22 - G_21 X Z G_12) / sigma^2. With d_t = u_t f_t^T + f_t u_t^H (u_t = [z_t; 0], f_t = [0; e_t])
-    the trace term is 2 Re(P o P^T + H_22 o W^T), P = H_21 Z, W = Z H_11 Z (o: elementwise).
+    H = Gram (diag(Z, 0) Gram + sigma^2 I)^-1. The matrix inverted is block upper triangular,
+    [[A, Z G_12], [0, sigma^2 I]] with A = Z G_11 + sigma^2 I, so only X = A^-1 (T x T) is needed: H_11 = G_11 X,
+    H_21 = G_21 X = H_12^H, H_22 = (G_22 - G_21 X Z G_12) / sigma^2. With d_t = u_t f_t^T + f_t u_t^H
+    (u_t = [z_t; 0], f_t = [0; e_t]) the trace term is 2 Re(P o P^T + H_22 o W^T), P = H_21 Z, W = Z H_11 Z
+    (o: elementwise).
     """
     n_t = z.shape[-1]
     noise = np.asarray(noise, dtype=float)[..., None, None]
@@ -135,11 +124,45 @@ def _fim_reduced(gram: np.ndarray, phi: np.ndarray, z: np.ndarray, noise: ArrayL
     h[..., n_t:, :n_t] = h21
     h[..., :n_t, n_t:] = np.conj(np.swapaxes(h21, -1, -2))
     h[..., n_t:, n_t:] = _hermitian_part(g22 - h21 @ z @ g12) / noise
-    fim = 2.0 * np.real(np.conj(np.swapaxes(phi, -1, -2)) @ (h @ phi))
     p = h21 @ z
     w = z @ h[..., :n_t, :n_t] @ z
-    fim[..., :n_t, :n_t] += 2.0 * np.real(p * np.swapaxes(p, -1, -2) + h[..., n_t:, n_t:] * np.swapaxes(w, -1, -2))
+    return h, 2.0 * np.real(p * np.swapaxes(p, -1, -2) + h[..., n_t:, n_t:] * np.swapaxes(w, -1, -2))
+
+
+def _fim_reduced(gram: np.ndarray, phi: np.ndarray, z: np.ndarray, noise: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
+    """FIM (..., 3T, 3T) from :func:`bs_echo_model` and Z (..., T, T); also H = V^H C^-1 V (..., 2T, 2T).
+
+    J = 2 Re(Phi^H H Phi) + [Re Tr(H d_t H d_s)]_ts (theta block), H and the trace term from
+    :func:`_echo_information`: eq. (21) exactly, for any M, at the cost of 2T x 2T algebra.
+    """
+    n_t = z.shape[-1]
+    h, trace = _echo_information(gram, z, noise)
+    fim = 2.0 * np.real(np.conj(np.swapaxes(phi, -1, -2)) @ (h @ phi))
+    fim[..., :n_t, :n_t] += trace
     return fim, h
+
+
+def _theta_information(
+    gram: np.ndarray, phi: np.ndarray, z: np.ndarray, noise: ArrayLike
+) -> tuple[np.ndarray, np.ndarray]:
+    """The FIM's theta block with the reflection coefficients alpha_bs profiled out, S = J_tt - J_ta J_aa^-1 J_at
+    (..., T, T) (so [S^-1]_tt = [J^-1]_tt, the CRBs), and H (..., 2T, 2T) of :func:`_echo_information`.
+
+    In :func:`bs_echo_model`'s Phi the alpha columns are b_t e_t and j b_t e_t (b_t = a_t^H w_b, the first T rows
+    only), so for b_t != 0 (else alpha_bs,t is not identifiable and J singular) profiling them out removes from the
+    mean term every component along the first T rows: 2 Re(Phi_t^H H Phi_t) becomes 2 Re(conj(f) f^T o H_s), with
+    f_t = alpha_bs,t b_t = Phi[T + t, t] and H_s = H_22 - H_21 H_11^-1 H_12 = (G_22 - G_21 G_11^-1 G_12) / sigma^2
+    (H^-1 = diag(Z, 0) + sigma^2 Gram^-1): independent of Z. The trace term is unchanged (it is in J_tt only).
+    """
+    n_t = z.shape[-1]
+    h, trace = _echo_information(gram, z, noise)
+    g11, g12, g21, g22 = gram[..., :n_t, :n_t], gram[..., :n_t, n_t:], gram[..., n_t:, :n_t], gram[..., n_t:, n_t:]
+    schur = g22 - g21 @ np.linalg.solve(g11, g12)
+    t = np.arange(n_t)
+    f = phi[..., n_t + t, t]  # (..., T)
+    noise = np.asarray(noise, dtype=float)[..., None, None]
+    mean = 2.0 * np.real(np.conj(f)[..., :, None] * schur * f[..., None, :]) / noise
+    return mean + trace, h
 
 
 def _hermitian_part(a: np.ndarray) -> np.ndarray:
@@ -177,10 +200,10 @@ def _inverse(fim: np.ndarray) -> np.ndarray:
 
 
 def crb_reduced(gram: np.ndarray, phi: np.ndarray, z: np.ndarray, noise: ArrayLike) -> np.ndarray:
-    """Per-target CRBs [J^-1]_tt (..., T) in rad^2 from :func:`bs_echo_model` and the UAV echo covariance Z."""
-    n_t = z.shape[-1]
-    fim = _fim_reduced(gram, phi, np.asarray(z, dtype=complex), noise)[0]
-    return np.diagonal(_inverse(fim), axis1=-2, axis2=-1)[..., :n_t].copy()
+    """Per-target CRBs [J^-1]_tt (..., T) in rad^2 from :func:`bs_echo_model` and the UAV echo covariance Z, as
+    [S^-1]_tt of the profiled theta block S of :func:`_theta_information` (T x T instead of 3T x 3T)."""
+    s = _theta_information(gram, phi, np.asarray(z, dtype=complex), noise)[0]
+    return np.diagonal(_inverse(s), axis1=-2, axis2=-1).copy()
 
 
 def crb_and_gradient_reduced(
@@ -189,23 +212,25 @@ def crb_and_gradient_reduced(
     """Per-target CRBs (..., T) and their gradients dCRB_t / dZ (..., T, T, T), from :func:`bs_echo_model`.
 
     The gradient G_t is the Hermitian T x T matrix with d CRB_t = Tr(G_t dZ) for every Hermitian dZ. With
-    K = J^-1, k_t its t-th column, kappa_t = k_t[:T], D_t = sum_s kappa_t,s d_s and L = P0^H H Phi (reverse-mode
-    differentiation of [J^-1]_tt through eq. (21)):
-    G_t = herm(2 (L k_t)(L k_t)^H + 2 [H D_t H D_t H]_{:T,:T} - 4 diag(kappa_t) [H D_t H]_{T:,:T}).
+    K = J^-1, kappa_t = K[:T, t] (the t-th column of S^-1, :func:`_theta_information`), D_t = sum_s kappa_t,s d_s
+    (reverse-mode differentiation of [J^-1]_tt through eq. (21)):
+    G_t = herm(2 [H D_t H D_t H]_{:T,:T} - 4 diag(kappa_t) [H D_t H]_{T:,:T}). (The mean term's contribution
+    2 (L k_t)(L k_t)^H, L = P0^H H Phi, vanishes: the alpha rows of J k_t = e_t give b_t^* (L k_t)_t = 0.) With
+    D_t = U_t F^T + F U_t^H (U_t = [Z diag(kappa_t); 0], F = [0; I]) and A_t = H U_t:
+    H D_t H = A_t H_{T:,:} + H_{:,T:} A_t^H and [H D_t H D_t H]_{:T,:T} = A_t[:T] [H D_t H]_{T:,:T}
+    + H_12 U_t[:T]^H [H D_t H]_{:T,:T}.
     """
     n_t = z.shape[-1]
-    fim, h = _fim_reduced(gram, phi, z, noise)
-    kinv = _inverse(fim)
-    kcol = kinv[..., :, :n_t]  # (..., 3T, T)
-    crb = np.diagonal(kinv, axis1=-2, axis2=-1)[..., :n_t]
-    lk = (h @ phi)[..., :n_t, :] @ kcol  # (..., T, T): column t = L k_t
-    grad = 2.0 * np.einsum("...it,...jt->...tij", lk, np.conj(lk))
-    kappa = np.swapaxes(kcol[..., :n_t, :], -1, -2)  # (..., T, T): row t = kappa_t
-    d = _covariance_derivatives(z, kappa)  # (..., T, 2T, 2T): D_t
-    hdh = h[..., None, :, :] @ d @ h[..., None, :, :]  # H D_t H
-    grad = grad + 2.0 * (hdh @ d @ h[..., None, :, :])[..., :n_t, :n_t]
-    grad = grad - 4.0 * kappa[..., :, :, None] * hdh[..., n_t:, :n_t]
-    return crb, 0.5 * (grad + np.conj(np.swapaxes(grad, -1, -2)))
+    s, h = _theta_information(gram, phi, z, noise)
+    kappa = _inverse(s)  # symmetric: row t = kappa_t
+    crb = np.diagonal(kappa, axis1=-2, axis2=-1)
+    u = z[..., None, :, :] * kappa[..., :, None, :]  # (..., T, T, T): Z diag(kappa_t)
+    a = h[..., None, :, :n_t] @ u  # (..., T, 2T, T)
+    hdh = a @ h[..., None, n_t:, :] + h[..., None, :, n_t:] @ np.conj(np.swapaxes(a, -1, -2))
+    low = hdh[..., n_t:, :n_t]
+    grad = a[..., :n_t, :] @ low + h[..., None, :n_t, n_t:] @ (np.conj(np.swapaxes(u, -1, -2)) @ hdh[..., :n_t, :n_t])
+    grad = 2.0 * grad - 4.0 * kappa[..., :, :, None] * low
+    return crb, _hermitian_part(grad)
 
 
 def fisher_information(
