@@ -272,7 +272,7 @@ class _Problem:
             h_z[sel] = _fd_hessian(gram[sel], phi[sel], z[sel], noise[sel], bh, grad_z[sel])
             memory.store(rows_m[sel], h_z[sel])
         # J = dZ/dx in the basis: xi_j = sum_k 2 Re(c_k^H B_j E_k v_k)
-        cb = np.einsum("nkt,jts->njks", np.conj(c), bh)  # c_k^H B_j
+        cb = np.conj(c)[:, None] @ bh[None]  # (N', T^2, K, T): c_k^H B_j
         u = (cb[..., None, :] @ e[:, None])[..., 0, :].reshape(n_, t * t, self.m)  # c_k^H B_j E_k
         jac = np.concatenate([2.0 * u.real, -2.0 * u.imag], axis=-1)  # (N, T^2, 2m)
         grad = np.einsum("ntj,njx->ntx", g_coord, jac)
@@ -386,11 +386,11 @@ def _active_set_duals(mm: np.ndarray, b: np.ndarray, sets: np.ndarray) -> tuple[
     rhs = np.where(sets, b[:, None, :], 0.0)
     nu = np.linalg.solve(mat, rhs[..., None])[..., 0]  # (N, S, m)
     nu = np.where(sets, nu, 0.0)
-    slack = b[:, None, :] - np.einsum("nkl,nsl->nsk", mm, nu)
+    slack = b[:, None, :] - nu @ np.swapaxes(mm, -1, -2)
     size = np.abs(b[:, None, :]) + np.einsum("nkk->nk", mm)[:, None, :] * np.max(np.abs(nu), axis=-1, keepdims=True)
     tol = 1e-10 * size
     valid = np.all(np.where(sets, nu >= -tol, slack <= tol), axis=-1)
-    dual = np.einsum("nsk,nk->ns", nu, b) - 0.5 * np.einsum("nsk,nkl,nsl->ns", nu, mm, nu)
+    dual = np.sum(nu * (b[:, None, :] - 0.5 * (nu @ mm)), axis=-1)
     return nu, valid, dual
 
 
@@ -407,10 +407,10 @@ def qp_active_set(
     convex, its KKT point unique) and the 2^m sets are enumerated only for the other rows. Returns (d, nu (N, m)).
     """
     n_, m = g.shape
-    u = np.einsum("nij,nj->ni", w_inv, grad)
-    y = np.einsum("nij,nkj->nik", w_inv, a)  # (N, n, m) W^-1 A
-    mm = np.einsum("nki,nil->nkl", a, y)  # (N, m, m)
-    b = g - np.einsum("nki,ni->nk", a, u)
+    u = (w_inv @ grad[..., None])[..., 0]
+    y = w_inv @ np.swapaxes(a, -1, -2)  # (N, n, m) W^-1 A
+    mm = a @ y  # (N, m, m)
+    b = g - (a @ u[..., None])[..., 0]
     nu_b = np.zeros((n_, m))
     rest = np.arange(n_)
     if guess is not None:
@@ -422,7 +422,7 @@ def qp_active_set(
         best = np.argmax(np.where(valid, dual, -np.inf), axis=1)
         # none valid (numerically): the unconstrained step
         nu_b[rest] = np.where(np.any(valid, axis=1)[:, None], nu[np.arange(rest.size), best], 0.0)
-    d = -u - np.einsum("nik,nk->ni", y, nu_b)
+    d = -u - (y @ nu_b[..., None])[..., 0]
     return d, nu_b
 
 
