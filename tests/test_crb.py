@@ -352,3 +352,28 @@ def test_decoupling_improves_with_separation() -> None:
         single = crb_slepian_bangs(u[:1], alpha_bs[:1], w_b, alpha_us[:, :1], uav_gain[:, :1], noise, m)[0]
         gaps.append(abs(joint / single - 1))
     assert gaps[0] > gaps[2]
+
+
+@pytest.mark.parametrize("n_bs, sin_theta", [(8, [0.3, 0.3]), (2, [0.3, -0.2, 0.6])])
+def test_profiled_crbs_degenerate_slot_takes_the_full_fim(n_bs: int, sin_theta: list[float]) -> None:
+    """Two targets on one ray from the BS, or more targets than BS antennas (G_11 singular): the profiled form does
+    not apply there; the batch does not fail, that slot's CRBs are the full FIM's and the healthy slot's the
+    profiled ones, both equal to [J^-1]_tt of the 3T x 3T FIM computed independently."""
+    from marl_isac.physics.crb import _fim_reduced, bs_echo_model, crb_and_gradient_reduced, crb_reduced
+
+    rng = np.random.default_rng(3)
+    n_t = len(sin_theta)
+    u = np.array([sin_theta, np.linspace(-0.5, 0.5, n_t)])  # slot 0 degenerate, slot 1 healthy only if n_t <= n_bs
+    alpha = (rng.normal(size=(2, n_t)) + 1j * rng.normal(size=(2, n_t))) * 1e-3
+    w_b = rng.normal(size=(2, n_bs)) + 1j * rng.normal(size=(2, n_bs))
+    gram, phi = bs_echo_model(u, alpha, w_b, n_bs)
+    c = (rng.normal(size=(2, 3, n_t)) + 1j * rng.normal(size=(2, 3, n_t))) * 1e-2
+    z = np.einsum("bks,bkt->bst", c, np.conj(c))
+    crb = crb_reduced(gram, phi, z, 1e-6)
+    crb_g, grad = crb_and_gradient_reduced(gram, phi, z, 1e-6)
+    for i in range(2):
+        fim = _fim_reduced(gram[i], phi[i], z[i], 1e-6)[0]
+        want = np.diagonal(np.linalg.inv(fim))[:n_t]
+        assert np.allclose(crb[i], want, rtol=1e-6), (i, crb[i], want)
+        assert np.allclose(crb_g[i], want, rtol=1e-6)
+    assert np.all(np.isfinite(grad))

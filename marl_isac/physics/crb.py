@@ -157,12 +157,50 @@ def _theta_information(
     n_t = z.shape[-1]
     h, trace = _echo_information(gram, z, noise)
     g11, g12, g21, g22 = gram[..., :n_t, :n_t], gram[..., :n_t, n_t:], gram[..., n_t:, :n_t], gram[..., n_t:, n_t:]
-    schur = g22 - g21 @ np.linalg.solve(g11, g12)
+    schur = g22 - g21 @ _solve_or_nan(g11, g12)  # NaN where G_11 is singular: see _profiled_or_full
     t = np.arange(n_t)
     f = phi[..., n_t + t, t]  # (..., T)
     noise = np.asarray(noise, dtype=float)[..., None, None]
     mean = 2.0 * np.real(np.conj(f)[..., :, None] * schur * f[..., None, :]) / noise
     return mean + trace, h
+
+
+def _solve_or_nan(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """A^-1 B over a batch (A (..., n, n), B (..., n, p) of the same batch shape); NaN where an A is singular, so
+    that one degenerate slot does not fail the batch."""
+    try:
+        return np.linalg.solve(a, b)
+    except np.linalg.LinAlgError:
+        fa, fb = a.reshape(-1, *a.shape[-2:]), b.reshape(-1, *b.shape[-2:])
+        out = np.full(fb.shape, np.nan, dtype=np.result_type(a, b))
+        for i in range(fa.shape[0]):
+            try:
+                out[i] = np.linalg.solve(fa[i], fb[i])
+            except np.linalg.LinAlgError:
+                pass
+        return out.reshape(b.shape)
+
+
+def _profiled_or_full(
+    gram: np.ndarray, phi: np.ndarray, z: np.ndarray, noise: ArrayLike
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(S (..., T, T), H, degenerate (...,) bool) of :func:`_theta_information`. ``degenerate`` marks the slots where
+    G_11 = [a_s^H a_t] is singular (two targets on one ray from the BS, or more targets than BS antennas): there the
+    profiling does not apply, and the callers take the CRBs from the full 3T x 3T FIM (:func:`_fim_reduced`)."""
+    s, h = _theta_information(gram, phi, z, noise)
+    return s, h, ~np.all(np.isfinite(s), axis=(-2, -1))
+
+
+def _full_crbs(gram: np.ndarray, phi: np.ndarray, z: np.ndarray, noise: ArrayLike, rows: np.ndarray) -> np.ndarray:
+    """[J^-1]_tt (N, T) of the full FIM for the degenerate slots ``rows`` (a boolean mask over the batch)."""
+    n_t = z.shape[-1]
+    batch = rows.shape
+    g = np.broadcast_to(gram, (*batch, *gram.shape[-2:]))[rows]
+    p = np.broadcast_to(phi, (*batch, *phi.shape[-2:]))[rows]
+    zz = np.broadcast_to(z, (*batch, n_t, n_t))[rows]
+    nn = np.broadcast_to(np.asarray(noise, dtype=float), batch)[rows]
+    fim = _fim_reduced(g, p, zz, nn)[0]
+    return np.diagonal(_inverse(fim), axis1=-2, axis2=-1)[..., :n_t]
 
 
 def _hermitian_part(a: np.ndarray) -> np.ndarray:
@@ -202,8 +240,12 @@ def _inverse(fim: np.ndarray) -> np.ndarray:
 def crb_reduced(gram: np.ndarray, phi: np.ndarray, z: np.ndarray, noise: ArrayLike) -> np.ndarray:
     """Per-target CRBs [J^-1]_tt (..., T) in rad^2 from :func:`bs_echo_model` and the UAV echo covariance Z, as
     [S^-1]_tt of the profiled theta block S of :func:`_theta_information` (T x T instead of 3T x 3T)."""
-    s = _theta_information(gram, phi, np.asarray(z, dtype=complex), noise)[0]
-    return np.diagonal(_inverse(s), axis1=-2, axis2=-1).copy()
+    z = np.asarray(z, dtype=complex)
+    s, _, bad = _profiled_or_full(gram, phi, z, noise)
+    crb = np.diagonal(_inverse(np.where(bad[..., None, None], np.eye(s.shape[-1]), s)), axis1=-2, axis2=-1).copy()
+    if np.any(bad):
+        crb[bad] = _full_crbs(gram, phi, z, noise, bad)
+    return crb
 
 
 def crb_and_gradient_reduced(
@@ -219,18 +261,23 @@ def crb_and_gradient_reduced(
     D_t = U_t F^T + F U_t^H (U_t = [Z diag(kappa_t); 0], F = [0; I]) and A_t = H U_t:
     H D_t H = A_t H_{T:,:} + H_{:,T:} A_t^H and [H D_t H D_t H]_{:T,:T} = A_t[:T] [H D_t H]_{T:,:T}
     + H_12 U_t[:T]^H [H D_t H]_{:T,:T}.
+
+    Degenerate slots (G_11 singular, :func:`_profiled_or_full`): the CRBs of the full FIM and a zero gradient.
     """
     n_t = z.shape[-1]
-    s, h = _theta_information(gram, phi, z, noise)
-    kappa = _inverse(s)  # symmetric: row t = kappa_t
-    crb = np.diagonal(kappa, axis1=-2, axis2=-1)
+    s, h, bad = _profiled_or_full(gram, phi, z, noise)
+    kappa = _inverse(np.where(bad[..., None, None], np.eye(n_t), s))  # symmetric: row t = kappa_t
+    crb = np.diagonal(kappa, axis1=-2, axis2=-1).copy()
     u = z[..., None, :, :] * kappa[..., :, None, :]  # (..., T, T, T): Z diag(kappa_t)
     a = h[..., None, :, :n_t] @ u  # (..., T, 2T, T)
     hdh = a @ h[..., None, n_t:, :] + h[..., None, :, n_t:] @ np.conj(np.swapaxes(a, -1, -2))
     low = hdh[..., n_t:, :n_t]
     grad = a[..., :n_t, :] @ low + h[..., None, :n_t, n_t:] @ (np.conj(np.swapaxes(u, -1, -2)) @ hdh[..., :n_t, :n_t])
-    grad = 2.0 * grad - 4.0 * kappa[..., :, :, None] * low
-    return crb, _hermitian_part(grad)
+    grad = _hermitian_part(2.0 * grad - 4.0 * kappa[..., :, :, None] * low)
+    if np.any(bad):
+        crb[bad] = _full_crbs(gram, phi, z, noise, bad)
+        grad[bad] = 0.0
+    return crb, grad
 
 
 def fisher_information(
