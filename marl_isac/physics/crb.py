@@ -103,39 +103,109 @@ def bs_echo_model(
     return np.broadcast_to(gram, (*batch, 2 * n_t, 2 * n_t)), phi
 
 
-def _covariance_derivatives(z: np.ndarray, weights: np.ndarray) -> np.ndarray:
-    """sum_s weights[..., j, s] d_s for each j, d_s = [[0, z_s e_s^T], [e_s z_s^H, 0]] (2T x 2T): dC / d theta_s
-    in the basis V of :func:`bs_echo_model` (z_s the s-th column of Z). weights (..., J, T) real -> (..., J, 2T, 2T).
+def _echo_information(gram: np.ndarray, z: np.ndarray, noise: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
+    """H = V^H C^-1 V (..., 2T, 2T) from :func:`bs_echo_model`'s Gram and Z (..., T, T), and the trace term
+    [Re Tr(H d_t H d_s)]_ts (..., T, T) of the FIM's theta block.
+
+    C = V diag(Z, 0) V^H + sigma^2 I gives C^-1 V = V (diag(Z, 0) Gram + sigma^2 I)^-1, hence
+    H = Gram (diag(Z, 0) Gram + sigma^2 I)^-1. The matrix inverted is block upper triangular,
+    [[A, Z G_12], [0, sigma^2 I]] with A = Z G_11 + sigma^2 I, so only X = A^-1 (T x T) is needed: H_11 = G_11 X,
+    H_21 = G_21 X = H_12^H, H_22 = (G_22 - G_21 X Z G_12) / sigma^2. With d_t = u_t f_t^T + f_t u_t^H
+    (u_t = [z_t; 0], f_t = [0; e_t]) the trace term is 2 Re(P o P^T + H_22 o W^T), P = H_21 Z, W = Z H_11 Z
+    (o: elementwise).
     """
     n_t = z.shape[-1]
-    top = z[..., None, :, :] * weights[..., :, None, :]  # Z diag(weights_j)
-    out = np.zeros((*top.shape[:-2], 2 * n_t, 2 * n_t), dtype=complex)
-    out[..., :n_t, n_t:] = top
-    out[..., n_t:, :n_t] = np.conj(np.swapaxes(top, -1, -2))
-    return out
+    noise = np.asarray(noise, dtype=float)[..., None, None]
+    g11, g12, g21, g22 = gram[..., :n_t, :n_t], gram[..., :n_t, n_t:], gram[..., n_t:, :n_t], gram[..., n_t:, n_t:]
+    x = np.linalg.inv(z @ g11 + noise * np.eye(n_t))
+    h21 = g21 @ x
+    h = np.empty((*np.broadcast_shapes(gram.shape[:-2], z.shape[:-2]), 2 * n_t, 2 * n_t), dtype=complex)
+    h[..., :n_t, :n_t] = _hermitian_part(g11 @ x)
+    h[..., n_t:, :n_t] = h21
+    h[..., :n_t, n_t:] = np.conj(np.swapaxes(h21, -1, -2))
+    h[..., n_t:, n_t:] = _hermitian_part(g22 - h21 @ z @ g12) / noise
+    p = h21 @ z
+    w = z @ h[..., :n_t, :n_t] @ z
+    return h, 2.0 * np.real(p * np.swapaxes(p, -1, -2) + h[..., n_t:, n_t:] * np.swapaxes(w, -1, -2))
 
 
 def _fim_reduced(gram: np.ndarray, phi: np.ndarray, z: np.ndarray, noise: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
     """FIM (..., 3T, 3T) from :func:`bs_echo_model` and Z (..., T, T); also H = V^H C^-1 V (..., 2T, 2T).
 
-    C = V diag(Z, 0) V^H + sigma^2 I gives C^-1 V = V (diag(Z, 0) Gram + sigma^2 I)^-1, hence
-    H = Gram (diag(Z, 0) Gram + sigma^2 I)^-1, J = 2 Re(Phi^H H Phi) + [Re Tr(H d_t H d_s)]_ts (theta block):
-    eq. (21) exactly, for any M, at the cost of 2T x 2T algebra.
+    J = 2 Re(Phi^H H Phi) + [Re Tr(H d_t H d_s)]_ts (theta block), H and the trace term from
+    :func:`_echo_information`: eq. (21) exactly, for any M, at the cost of 2T x 2T algebra.
     """
     n_t = z.shape[-1]
-    noise = np.asarray(noise, dtype=float)[..., None, None]
-    big = np.zeros((*z.shape[:-2], 2 * n_t, 2 * n_t), dtype=complex)
-    big[..., :n_t, :n_t] = z
-    lhs = big @ gram + noise * np.eye(2 * n_t)
-    # H = Gram lhs^-1 <=> lhs^H H^H = Gram^H = Gram
-    h = np.conj(np.swapaxes(np.linalg.solve(np.conj(np.swapaxes(lhs, -1, -2)), gram), -1, -2))
-    h = 0.5 * (h + np.conj(np.swapaxes(h, -1, -2)))
+    h, trace = _echo_information(gram, z, noise)
     fim = 2.0 * np.real(np.conj(np.swapaxes(phi, -1, -2)) @ (h @ phi))
-    hd = h[..., None, :, :] @ _covariance_derivatives(z, np.broadcast_to(np.eye(n_t), (*z.shape[:-2], n_t, n_t)))
-    flat = hd.reshape(*hd.shape[:-2], -1)  # Tr(X_t X_s) = vec(X_t) . vec(X_s^T)
-    flat_t = np.swapaxes(hd, -1, -2).reshape(flat.shape)
-    fim[..., :n_t, :n_t] += np.real(flat @ np.swapaxes(flat_t, -1, -2))
+    fim[..., :n_t, :n_t] += trace
     return fim, h
+
+
+def _theta_information(
+    gram: np.ndarray, phi: np.ndarray, z: np.ndarray, noise: ArrayLike
+) -> tuple[np.ndarray, np.ndarray]:
+    """The FIM's theta block with the reflection coefficients alpha_bs profiled out, S = J_tt - J_ta J_aa^-1 J_at
+    (..., T, T) (so [S^-1]_tt = [J^-1]_tt, the CRBs), and H (..., 2T, 2T) of :func:`_echo_information`.
+
+    In :func:`bs_echo_model`'s Phi the alpha columns are b_t e_t and j b_t e_t (b_t = a_t^H w_b, the first T rows
+    only), so for b_t != 0 (else alpha_bs,t is not identifiable and J singular) profiling them out removes from the
+    mean term every component along the first T rows: 2 Re(Phi_t^H H Phi_t) becomes 2 Re(conj(f) f^T o H_s), with
+    f_t = alpha_bs,t b_t = Phi[T + t, t] and H_s = H_22 - H_21 H_11^-1 H_12 = (G_22 - G_21 G_11^-1 G_12) / sigma^2
+    (H^-1 = diag(Z, 0) + sigma^2 Gram^-1): independent of Z. The trace term is unchanged (it is in J_tt only).
+    """
+    n_t = z.shape[-1]
+    h, trace = _echo_information(gram, z, noise)
+    g11, g12, g21, g22 = gram[..., :n_t, :n_t], gram[..., :n_t, n_t:], gram[..., n_t:, :n_t], gram[..., n_t:, n_t:]
+    schur = g22 - g21 @ _solve_or_nan(g11, g12)  # NaN where G_11 is singular: see _profiled_or_full
+    t = np.arange(n_t)
+    f = phi[..., n_t + t, t]  # (..., T)
+    noise = np.asarray(noise, dtype=float)[..., None, None]
+    mean = 2.0 * np.real(np.conj(f)[..., :, None] * schur * f[..., None, :]) / noise
+    return mean + trace, h
+
+
+def _solve_or_nan(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """A^-1 B over a batch (A (..., n, n), B (..., n, p) of the same batch shape); NaN where an A is singular, so
+    that one degenerate slot does not fail the batch."""
+    try:
+        return np.linalg.solve(a, b)
+    except np.linalg.LinAlgError:
+        fa, fb = a.reshape(-1, *a.shape[-2:]), b.reshape(-1, *b.shape[-2:])
+        out = np.full(fb.shape, np.nan, dtype=np.result_type(a, b))
+        for i in range(fa.shape[0]):
+            try:
+                out[i] = np.linalg.solve(fa[i], fb[i])
+            except np.linalg.LinAlgError:
+                pass
+        return out.reshape(b.shape)
+
+
+def _profiled_or_full(
+    gram: np.ndarray, phi: np.ndarray, z: np.ndarray, noise: ArrayLike
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(S (..., T, T), H, degenerate (...,) bool) of :func:`_theta_information`. ``degenerate`` marks the slots where
+    G_11 = [a_s^H a_t] is singular (two targets on one ray from the BS, or more targets than BS antennas): there the
+    profiling does not apply, and the callers take the CRBs from the full 3T x 3T FIM (:func:`_fim_reduced`)."""
+    s, h = _theta_information(gram, phi, z, noise)
+    return s, h, ~np.all(np.isfinite(s), axis=(-2, -1))
+
+
+def _full_crbs(gram: np.ndarray, phi: np.ndarray, z: np.ndarray, noise: ArrayLike, rows: np.ndarray) -> np.ndarray:
+    """[J^-1]_tt (N, T) of the full FIM for the degenerate slots ``rows`` (a boolean mask over the batch)."""
+    n_t = z.shape[-1]
+    batch = rows.shape
+    g = np.broadcast_to(gram, (*batch, *gram.shape[-2:]))[rows]
+    p = np.broadcast_to(phi, (*batch, *phi.shape[-2:]))[rows]
+    zz = np.broadcast_to(z, (*batch, n_t, n_t))[rows]
+    nn = np.broadcast_to(np.asarray(noise, dtype=float), batch)[rows]
+    fim = _fim_reduced(g, p, zz, nn)[0]
+    return np.diagonal(_inverse(fim), axis1=-2, axis2=-1)[..., :n_t]
+
+
+def _hermitian_part(a: np.ndarray) -> np.ndarray:
+    """(A + A^H) / 2 over the last two axes."""
+    return 0.5 * (a + np.conj(np.swapaxes(a, -1, -2)))
 
 
 def fisher_information_z(
@@ -168,10 +238,14 @@ def _inverse(fim: np.ndarray) -> np.ndarray:
 
 
 def crb_reduced(gram: np.ndarray, phi: np.ndarray, z: np.ndarray, noise: ArrayLike) -> np.ndarray:
-    """Per-target CRBs [J^-1]_tt (..., T) in rad^2 from :func:`bs_echo_model` and the UAV echo covariance Z."""
-    n_t = z.shape[-1]
-    fim = _fim_reduced(gram, phi, np.asarray(z, dtype=complex), noise)[0]
-    return np.diagonal(_inverse(fim), axis1=-2, axis2=-1)[..., :n_t].copy()
+    """Per-target CRBs [J^-1]_tt (..., T) in rad^2 from :func:`bs_echo_model` and the UAV echo covariance Z, as
+    [S^-1]_tt of the profiled theta block S of :func:`_theta_information` (T x T instead of 3T x 3T)."""
+    z = np.asarray(z, dtype=complex)
+    s, _, bad = _profiled_or_full(gram, phi, z, noise)
+    crb = np.diagonal(_inverse(np.where(bad[..., None, None], np.eye(s.shape[-1]), s)), axis1=-2, axis2=-1).copy()
+    if np.any(bad):
+        crb[bad] = _full_crbs(gram, phi, z, noise, bad)
+    return crb
 
 
 def crb_and_gradient_reduced(
@@ -180,23 +254,30 @@ def crb_and_gradient_reduced(
     """Per-target CRBs (..., T) and their gradients dCRB_t / dZ (..., T, T, T), from :func:`bs_echo_model`.
 
     The gradient G_t is the Hermitian T x T matrix with d CRB_t = Tr(G_t dZ) for every Hermitian dZ. With
-    K = J^-1, k_t its t-th column, kappa_t = k_t[:T], D_t = sum_s kappa_t,s d_s and L = P0^H H Phi (reverse-mode
-    differentiation of [J^-1]_tt through eq. (21)):
-    G_t = herm(2 (L k_t)(L k_t)^H + 2 [H D_t H D_t H]_{:T,:T} - 4 diag(kappa_t) [H D_t H]_{T:,:T}).
+    K = J^-1, kappa_t = K[:T, t] (the t-th column of S^-1, :func:`_theta_information`), D_t = sum_s kappa_t,s d_s
+    (reverse-mode differentiation of [J^-1]_tt through eq. (21)):
+    G_t = herm(2 [H D_t H D_t H]_{:T,:T} - 4 diag(kappa_t) [H D_t H]_{T:,:T}). (The mean term's contribution
+    2 (L k_t)(L k_t)^H, L = P0^H H Phi, vanishes: the alpha rows of J k_t = e_t give b_t^* (L k_t)_t = 0.) With
+    D_t = U_t F^T + F U_t^H (U_t = [Z diag(kappa_t); 0], F = [0; I]) and A_t = H U_t:
+    H D_t H = A_t H_{T:,:} + H_{:,T:} A_t^H and [H D_t H D_t H]_{:T,:T} = A_t[:T] [H D_t H]_{T:,:T}
+    + H_12 U_t[:T]^H [H D_t H]_{:T,:T}.
+
+    Degenerate slots (G_11 singular, :func:`_profiled_or_full`): the CRBs of the full FIM and a zero gradient.
     """
     n_t = z.shape[-1]
-    fim, h = _fim_reduced(gram, phi, z, noise)
-    kinv = _inverse(fim)
-    kcol = kinv[..., :, :n_t]  # (..., 3T, T)
-    crb = np.diagonal(kinv, axis1=-2, axis2=-1)[..., :n_t]
-    lk = (h @ phi)[..., :n_t, :] @ kcol  # (..., T, T): column t = L k_t
-    grad = 2.0 * np.einsum("...it,...jt->...tij", lk, np.conj(lk))
-    kappa = np.swapaxes(kcol[..., :n_t, :], -1, -2)  # (..., T, T): row t = kappa_t
-    d = _covariance_derivatives(z, kappa)  # (..., T, 2T, 2T): D_t
-    hdh = h[..., None, :, :] @ d @ h[..., None, :, :]  # H D_t H
-    grad = grad + 2.0 * (hdh @ d @ h[..., None, :, :])[..., :n_t, :n_t]
-    grad = grad - 4.0 * kappa[..., :, :, None] * hdh[..., n_t:, :n_t]
-    return crb, 0.5 * (grad + np.conj(np.swapaxes(grad, -1, -2)))
+    s, h, bad = _profiled_or_full(gram, phi, z, noise)
+    kappa = _inverse(np.where(bad[..., None, None], np.eye(n_t), s))  # symmetric: row t = kappa_t
+    crb = np.diagonal(kappa, axis1=-2, axis2=-1).copy()
+    u = z[..., None, :, :] * kappa[..., :, None, :]  # (..., T, T, T): Z diag(kappa_t)
+    a = h[..., None, :, :n_t] @ u  # (..., T, 2T, T)
+    hdh = a @ h[..., None, n_t:, :] + h[..., None, :, n_t:] @ np.conj(np.swapaxes(a, -1, -2))
+    low = hdh[..., n_t:, :n_t]
+    grad = a[..., :n_t, :] @ low + h[..., None, :n_t, n_t:] @ (np.conj(np.swapaxes(u, -1, -2)) @ hdh[..., :n_t, :n_t])
+    grad = _hermitian_part(2.0 * grad - 4.0 * kappa[..., :, :, None] * low)
+    if np.any(bad):
+        crb[bad] = _full_crbs(gram, phi, z, noise, bad)
+        grad[bad] = 0.0
+    return crb, grad
 
 
 def fisher_information(
