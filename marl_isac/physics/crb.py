@@ -142,11 +142,16 @@ def _fim_reduced(gram: np.ndarray, phi: np.ndarray, z: np.ndarray, noise: ArrayL
     return fim, h
 
 
+_G11_RCOND = 1e-10  # smallest eigenvalue of G_11 relative to its largest below which a slot is degenerate
+
+
 def _theta_information(
     gram: np.ndarray, phi: np.ndarray, z: np.ndarray, noise: ArrayLike
-) -> tuple[np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The FIM's theta block with the reflection coefficients alpha_bs profiled out, S = J_tt - J_ta J_aa^-1 J_at
-    (..., T, T) (so [S^-1]_tt = [J^-1]_tt, the CRBs), and H (..., 2T, 2T) of :func:`_echo_information`.
+    (..., T, T) (so [S^-1]_tt = [J^-1]_tt, the CRBs), H (..., 2T, 2T) of :func:`_echo_information`, and the
+    degenerate slots (...,) bool: G_11 = [a_s^H a_t] singular (two targets on one ray from the BS, or more targets
+    than BS antennas), where the profiling does not apply (S is not meaningful there; see :func:`_profiled_crbs`).
 
     In :func:`bs_echo_model`'s Phi the alpha columns are b_t e_t and j b_t e_t (b_t = a_t^H w_b, the first T rows
     only), so for b_t != 0 (else alpha_bs,t is not identifiable and J singular) profiling them out removes from the
@@ -157,38 +162,29 @@ def _theta_information(
     n_t = z.shape[-1]
     h, trace = _echo_information(gram, z, noise)
     g11, g12, g21, g22 = gram[..., :n_t, :n_t], gram[..., :n_t, n_t:], gram[..., n_t:, :n_t], gram[..., n_t:, n_t:]
-    schur = g22 - g21 @ _solve_or_nan(g11, g12)  # NaN where G_11 is singular: see _profiled_or_full
+    # G_11 is a Gram matrix (Hermitian, PSD): singular to working precision where its eigenvalues spread by > 1e10
+    lam, vec = np.linalg.eigh(g11)
+    bad = ~(lam[..., 0] > _G11_RCOND * lam[..., -1])
+    inv_lam = np.where(bad[..., None], 0.0, 1.0 / np.where(bad[..., None], 1.0, lam))
+    schur = g22 - (g21 @ vec) @ (inv_lam[..., :, None] * (np.conj(np.swapaxes(vec, -1, -2)) @ g12))
     t = np.arange(n_t)
     f = phi[..., n_t + t, t]  # (..., T)
     noise = np.asarray(noise, dtype=float)[..., None, None]
-    mean = 2.0 * np.real(np.conj(f)[..., :, None] * schur * f[..., None, :]) / noise
-    return mean + trace, h
+    s = 2.0 * np.real(np.conj(f)[..., :, None] * schur * f[..., None, :]) / noise + trace
+    return s, h, np.broadcast_to(bad, s.shape[:-2])
 
 
-def _solve_or_nan(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """A^-1 B over a batch (A (..., n, n), B (..., n, p) of the same batch shape); NaN where an A is singular, so
-    that one degenerate slot does not fail the batch."""
-    try:
-        return np.linalg.solve(a, b)
-    except np.linalg.LinAlgError:
-        fa, fb = a.reshape(-1, *a.shape[-2:]), b.reshape(-1, *b.shape[-2:])
-        out = np.full(fb.shape, np.nan, dtype=np.result_type(a, b))
-        for i in range(fa.shape[0]):
-            try:
-                out[i] = np.linalg.solve(fa[i], fb[i])
-            except np.linalg.LinAlgError:
-                pass
-        return out.reshape(b.shape)
-
-
-def _profiled_or_full(
+def _profiled_crbs(
     gram: np.ndarray, phi: np.ndarray, z: np.ndarray, noise: ArrayLike
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(S (..., T, T), H, degenerate (...,) bool) of :func:`_theta_information`. ``degenerate`` marks the slots where
-    G_11 = [a_s^H a_t] is singular (two targets on one ray from the BS, or more targets than BS antennas): there the
-    profiling does not apply, and the callers take the CRBs from the full 3T x 3T FIM (:func:`_fim_reduced`)."""
-    s, h = _theta_information(gram, phi, z, noise)
-    return s, h, ~np.all(np.isfinite(s), axis=(-2, -1))
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(S^-1 (..., T, T), CRBs (..., T), H, degenerate (...,)) from :func:`_theta_information`; the degenerate slots'
+    CRBs from the full 3T x 3T FIM (:func:`_full_crbs`), their S^-1 the identity (not used)."""
+    s, h, bad = _theta_information(gram, phi, z, noise)
+    kappa = _inverse(np.where(bad[..., None, None], np.eye(s.shape[-1]), s))
+    crb = np.diagonal(kappa, axis1=-2, axis2=-1).copy()
+    if np.any(bad):
+        crb[bad] = _full_crbs(gram, phi, z, noise, bad)
+    return kappa, crb, h, bad
 
 
 def _full_crbs(gram: np.ndarray, phi: np.ndarray, z: np.ndarray, noise: ArrayLike, rows: np.ndarray) -> np.ndarray:
@@ -240,12 +236,7 @@ def _inverse(fim: np.ndarray) -> np.ndarray:
 def crb_reduced(gram: np.ndarray, phi: np.ndarray, z: np.ndarray, noise: ArrayLike) -> np.ndarray:
     """Per-target CRBs [J^-1]_tt (..., T) in rad^2 from :func:`bs_echo_model` and the UAV echo covariance Z, as
     [S^-1]_tt of the profiled theta block S of :func:`_theta_information` (T x T instead of 3T x 3T)."""
-    z = np.asarray(z, dtype=complex)
-    s, _, bad = _profiled_or_full(gram, phi, z, noise)
-    crb = np.diagonal(_inverse(np.where(bad[..., None, None], np.eye(s.shape[-1]), s)), axis1=-2, axis2=-1).copy()
-    if np.any(bad):
-        crb[bad] = _full_crbs(gram, phi, z, noise, bad)
-    return crb
+    return _profiled_crbs(gram, phi, np.asarray(z, dtype=complex), noise)[1]
 
 
 def crb_and_gradient_reduced(
@@ -262,21 +253,17 @@ def crb_and_gradient_reduced(
     H D_t H = A_t H_{T:,:} + H_{:,T:} A_t^H and [H D_t H D_t H]_{:T,:T} = A_t[:T] [H D_t H]_{T:,:T}
     + H_12 U_t[:T]^H [H D_t H]_{:T,:T}.
 
-    Degenerate slots (G_11 singular, :func:`_profiled_or_full`): the CRBs of the full FIM and a zero gradient.
+    Degenerate slots (G_11 singular, :func:`_theta_information`): the CRBs of the full FIM and a zero gradient.
     """
     n_t = z.shape[-1]
-    s, h, bad = _profiled_or_full(gram, phi, z, noise)
-    kappa = _inverse(np.where(bad[..., None, None], np.eye(n_t), s))  # symmetric: row t = kappa_t
-    crb = np.diagonal(kappa, axis1=-2, axis2=-1).copy()
+    kappa, crb, h, bad = _profiled_crbs(gram, phi, z, noise)  # kappa symmetric: row t = kappa_t
     u = z[..., None, :, :] * kappa[..., :, None, :]  # (..., T, T, T): Z diag(kappa_t)
     a = h[..., None, :, :n_t] @ u  # (..., T, 2T, T)
     hdh = a @ h[..., None, n_t:, :] + h[..., None, :, n_t:] @ np.conj(np.swapaxes(a, -1, -2))
     low = hdh[..., n_t:, :n_t]
     grad = a[..., :n_t, :] @ low + h[..., None, :n_t, n_t:] @ (np.conj(np.swapaxes(u, -1, -2)) @ hdh[..., :n_t, :n_t])
     grad = _hermitian_part(2.0 * grad - 4.0 * kappa[..., :, :, None] * low)
-    if np.any(bad):
-        crb[bad] = _full_crbs(gram, phi, z, noise, bad)
-        grad[bad] = 0.0
+    grad[bad] = 0.0
     return crb, grad
 
 
