@@ -25,6 +25,7 @@ See ``docs/checkpoints.md`` for the trainer's checkpoint contents and the run-di
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import json
@@ -149,9 +150,8 @@ def _fsync_dir(directory: Path) -> None:
     except OSError:
         return
     try:
-        os.fsync(fd)
-    except OSError:
-        pass
+        with contextlib.suppress(OSError):
+            os.fsync(fd)
     finally:
         os.close(fd)
 
@@ -177,10 +177,8 @@ def atomic_write(path: str | os.PathLike[str], write: Callable[[IO[bytes]], None
             os.fsync(fh.fileno())
         os.replace(tmp, dst)
     except BaseException:
-        try:
+        with contextlib.suppress(OSError):
             os.unlink(tmp)
-        except OSError:
-            pass
         raise
     _fsync_dir(dst.parent)
 
@@ -195,11 +193,6 @@ def write_csv(path: str | os.PathLike[str], rows: Sequence[Mapping[str, Any]], f
     atomic_write(path, lambda fh: fh.write(text.getvalue().encode()))
 
 
-def temp_file_patterns(names: Iterable[str]) -> list[str]:
-    """Glob patterns of the temporary files :func:`atomic_write` makes for the given file names."""
-    return [f".{name}.*.tmp" for name in names]
-
-
 def remove_stale_temp_files(directory: str | os.PathLike[str], names: Iterable[str]) -> list[Path]:
     """Remove the temporary files of interrupted :func:`atomic_write` calls for ``names`` in ``directory``.
 
@@ -207,8 +200,8 @@ def remove_stale_temp_files(directory: str | os.PathLike[str], names: Iterable[s
     """
     d = Path(directory)
     removed = []
-    for pattern in temp_file_patterns(names):
-        for p in sorted(d.glob(pattern)):
+    for name in names:
+        for p in sorted(d.glob(f".{name}.*.tmp")):  # the temporary files atomic_write makes for NAME
             try:
                 p.unlink()
             except FileNotFoundError:
@@ -305,11 +298,11 @@ def get(state: Any, key: str, kind: type | tuple[type, ...], where: str) -> Any:
         raise ValueError(f"{where}.{key}: missing")
     value = state[key]
     kinds = kind if isinstance(kind, tuple) else (kind,)
+    expected = "/".join(k.__name__ for k in kinds)
     if isinstance(value, bool) and bool not in kinds:
-        raise ValueError(f"{where}.{key} = {value!r}: expected {'/'.join(k.__name__ for k in kinds)}")
+        raise ValueError(f"{where}.{key} = {value!r}: expected {expected}")
     if not isinstance(value, kinds):
-        raise ValueError(f"{where}.{key}: expected {'/'.join(k.__name__ for k in kinds)}, "
-                         f"got {type(value).__name__}")
+        raise ValueError(f"{where}.{key}: expected {expected}, got {type(value).__name__}")
     return value
 
 
