@@ -30,6 +30,7 @@ left behind. See ``docs/checkpoints.md``.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import csv
 import fcntl
@@ -75,6 +76,7 @@ _PROBE = "write-probe"
 _LEGACY_TEMP = ("metrics.csv.tmp",)
 _RUN_FORMAT = "marl-isac-run"
 _TRAINER_OPTS = ("eval_every", "eval_episodes", "checkpoint_every")
+_COUNTERS = ("episode", "run", "env_steps")  # the metric fields that are integers
 
 
 class RunDirError(ValueError):
@@ -124,10 +126,8 @@ def vector_slots(envs: Sequence[UavIsacEnv]) -> tuple[list[VectorUavIsacEnv], li
         bf = env.beamformer
         name = getattr(bf, "name", None)
         key = (env.scenario, type(bf), name if isinstance(name, str) else id(bf))
-        for j, k in enumerate(keys):
-            if k == key:
-                runs[j].append(r)
-                break
+        if key in keys:
+            runs[keys.index(key)].append(r)
         else:
             keys.append(key)
             runs.append([r])
@@ -150,14 +150,10 @@ def assign_specs(env: UavIsacEnv, agent_args: Mapping[str, str | AgentSpec]
     unknown = sorted(set(agent_args) - known)
     if unknown:
         raise ConfigError(f"--agent {unknown[0]}=...: unknown agent group; use one of {sorted(known)}")
-    out: dict[str, tuple[str, str | AgentSpec]] = {}
-    for a in env.uav_agents:
-        if a in agent_args:
-            out[a] = (a, agent_args[a])
-        else:
-            out[a] = ("uav", agent_args.get("uav", "straight_line"))
-    bs = agent_args.get("bs_0", agent_args.get("bs", "bs_fixed"))
-    out["bs_0"] = ("bs", bs)
+    out: dict[str, tuple[str, str | AgentSpec]] = {
+        a: (a, agent_args[a]) if a in agent_args else ("uav", agent_args.get("uav", "straight_line"))
+        for a in env.uav_agents}
+    out["bs_0"] = ("bs", agent_args.get("bs_0", agent_args.get("bs", "bs_fixed")))
     return out
 
 
@@ -327,13 +323,11 @@ def _check_expected(identity: RunIdentity, expect: ExpectedRun, out: Path) -> No
             if bf != expect.beamformer:
                 raise ConfigError(f"--beamformer {expect.beamformer}: run {r} in {out} was trained with {bf!r}; "
                                   f"{hint}")
+    if expect.scenario is None and not expect.overrides:
+        return
+    flag = "--env/--set" if expect.scenario is not None else "--set"
     for r, s in enumerate(identity.scenarios):
-        given = expect.scenario
-        flag = "--env/--set" if given is not None else "--set"
-        if given is None and expect.overrides:
-            given = with_overrides(s, expect.overrides)
-        if given is None:
-            continue
+        given = expect.scenario if expect.scenario is not None else with_overrides(s, expect.overrides)
         diff = first_difference(scenario_to_dict(s), scenario_to_dict(given))
         if diff is not None:
             raise ConfigError(
@@ -405,11 +399,9 @@ class RunLock:
             os.close(fd)
             raise RunDirError(f"{d}: cannot lock {lock_path} ({exc.strerror or exc})") from None
         lock = cls(d, fd, [])
-        try:
+        with contextlib.suppress(OSError):  # the pid is only for messages
             os.ftruncate(fd, 0)
             os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
-        except OSError:
-            pass  # the pid is only for messages
         try:
             probe_fd, probe = tempfile.mkstemp(prefix=f".{_PROBE}.", suffix=".tmp", dir=d)
             os.close(probe_fd)
@@ -511,11 +503,9 @@ class Trainer:
                 self.specs[group] = _load_spec(source)
         #: the vector envs the runs are stepped through, and the runs of each one's copies (see :func:`vector_slots`)
         self.vectors, self.vector_runs = vector_slots(self.envs)
+        slot_of = {r: (j, i) for j, runs in enumerate(self.vector_runs) for i, r in enumerate(runs)}
         #: run r -> (vector env index, copy index)
-        self.slots: list[tuple[int, int]] = [(-1, -1)] * self.n_runs
-        for j, runs in enumerate(self.vector_runs):
-            for i, r in enumerate(runs):
-                self.slots[r] = (j, i)
+        self.slots: list[tuple[int, int]] = [slot_of[r] for r in range(self.n_runs)]
         self._one_vector = self.vector_runs == [list(range(self.n_runs))]
         #: every group in spec order (learning or scripted); ``groups`` are the ones that learn
         self.actors: list[Group] = []
@@ -808,10 +798,8 @@ class Trainer:
                 raise KeyboardInterrupt
             self._stop = True
 
-        try:
+        with contextlib.suppress(ValueError):  # not the main thread
             signal.signal(signal.SIGINT, _interrupt)
-        except ValueError:  # not the main thread
-            pass
         bar = tqdm(total=episodes, initial=self.episode, disable=not progress, unit="ep", dynamic_ncols=True)
         t_start, steps_start = time.perf_counter(), self.env_steps
         try:
@@ -827,10 +815,8 @@ class Trainer:
                     self.save_checkpoint()
         finally:
             bar.close()
-            try:
+            with contextlib.suppress(ValueError):
                 signal.signal(signal.SIGINT, previous)
-            except ValueError:
-                pass
         if self._saved_episode != self.episode:
             self.save_checkpoint()
 
@@ -863,10 +849,8 @@ def _metric_row(values: Sequence[float]) -> dict[str, Any]:
     for k, v in zip(METRIC_FIELDS, values, strict=True):
         if math.isnan(v):
             row[k] = ""
-        elif k in ("episode", "run", "env_steps"):
-            row[k] = int(v) if v.is_integer() else v
         else:
-            row[k] = v
+            row[k] = int(v) if k in _COUNTERS and v.is_integer() else v
     return row
 
 
@@ -880,7 +864,7 @@ def read_metrics(path: str | Path) -> list[dict[str, Any]]:
     with Path(path).open() as fh:
         rows = [{k: (float(v) if v not in ("", None) else None) for k, v in row.items()} for row in csv.DictReader(fh)]
     for row in rows:
-        for k in ("episode", "run", "env_steps"):
+        for k in _COUNTERS:
             if row.get(k) is not None:
                 row[k] = int(row[k])
     return rows
@@ -998,12 +982,9 @@ def _open(out: Path, require_checkpoint: bool, expect: ExpectedRun | None, kwarg
     if state is None and require_checkpoint:
         raise RunDirError(f"{out}: no {CHECKPOINT} yet (the run has not saved one)")
     try:
-        if state is not None:
-            identity = RunIdentity.from_dict(state.get("identity"), str(ckpt_path))
-            opts = _options(state, str(ckpt_path))
-        else:
-            identity = RunIdentity.from_dict(described.get("identity"), str(meta_path))
-            opts = _options(described, str(meta_path))
+        data, where = (state, str(ckpt_path)) if state is not None else (described, str(meta_path))
+        identity = RunIdentity.from_dict(data.get("identity"), where)
+        opts = _options(data, where)
         if state is not None and described is not None:
             other = RunIdentity.from_dict(described.get("identity"), str(meta_path))
             diff = identity.difference(other, f"in {CHECKPOINT}", f"in {RUN_JSON}")
@@ -1011,9 +992,9 @@ def _open(out: Path, require_checkpoint: bool, expect: ExpectedRun | None, kwarg
                 raise CheckpointError(f"{ckpt_path}: belongs to another run than {meta_path}: the checkpoint is "
                                       f"{identity.describe()}, the run {other.describe()} (first difference: "
                                       f"{diff}); copy back the right checkpoint, or train into a new --out")
+    except (CheckpointError, ConfigError):
+        raise
     except ValueError as exc:
-        if isinstance(exc, (CheckpointError, ConfigError)):
-            raise
         raise CheckpointError(str(exc)) from None
     if expect is not None:
         _check_expected(identity, expect, out)
@@ -1040,10 +1021,10 @@ def load_policies(source: str | Path | Trainer, env: UavIsacEnv | None = None, r
     if not 0 <= run < trainer.n_runs:
         raise ConfigError(f"run = {run}: {where} holds runs 0..{trainer.n_runs - 1}")
     trained = trainer.envs[run]
-    if env is not None and env.possible_agents != trained.possible_agents:
-        raise ConfigError(f"--checkpoint {where}: trained for agents {trained.possible_agents}, "
-                          f"the environment has {env.possible_agents}")
     if env is not None:
+        if env.possible_agents != trained.possible_agents:
+            raise ConfigError(f"--checkpoint {where}: trained for agents {trained.possible_agents}, "
+                              f"the environment has {env.possible_agents}")
         for a in env.possible_agents:
             for kind, ours, theirs in (("observation", env.observation_space(a), trained.observation_space(a)),
                                        ("action", env.action_space(a), trained.action_space(a))):
@@ -1068,13 +1049,11 @@ def checkpoint_environment(run_dir: str | Path, run: int = 0, scenario: Scenario
         raise ConfigError(f"--run {run}: {run_dir} holds runs 0..{trainer.n_runs - 1}")
     identity = trainer.identity()
     ours = identity.scenarios[run]
-    chosen = ours
-    notes = []
-    if scenario is not None:
-        chosen = scenario
+    chosen = scenario if scenario is not None else ours
     if overrides:
         chosen = with_overrides(chosen, overrides)
-    diff = first_difference(scenario_to_dict(ours), scenario_to_dict(chosen), "in the run", "given")
+    notes = []
+    diff = first_difference(scenario_to_dict(ours), scenario_to_dict(chosen))
     if diff is not None:
         notes.append(f"--env/--set override the run's scenario {ours.name!r}: evaluating on {chosen.name!r} "
                      f"({diff})")
