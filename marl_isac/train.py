@@ -652,11 +652,11 @@ class Trainer:
         self.metrics.extend(rows)
         return rows
 
-    def evaluate(self, episodes: int, seed_base: int = EVAL_SEED_BASE) -> np.ndarray:
-        """Deterministic evaluation of every run on fixed seeds: the mean time-averaged CRB (7a) per run."""
+    def evaluate(self, episodes: int) -> np.ndarray:
+        """Deterministic evaluation on the seeds ``EVAL_SEED_BASE + i``: the mean time-averaged CRB (7a) per run."""
         crbs = np.zeros((self.n_runs, episodes))
         for i in range(episodes):
-            obs = self._reset([seed_base + i] * self.n_runs)
+            obs = self._reset([EVAL_SEED_BASE + i] * self.n_runs)
             done = False
             while not done:
                 actions, _ = self._act(obs, explore=False, deterministic=True)
