@@ -706,8 +706,9 @@ class Trainer:
         for g in self.groups:
             st = ckpt.get(groups, g.name, Mapping, "state.groups")
             for what, obj in (("learner", g.learner), ("buffer", g.buffer)):
+                part = ckpt.get(st, what, Mapping, f"state.groups.{g.name}")
                 try:
-                    obj.load_state_dict(ckpt.get(st, what, Mapping, f"state.groups.{g.name}"))
+                    obj.load_state_dict(part)
                 except ValueError as exc:
                     raise ValueError(f"state.groups.{g.name}.{exc}") from None
         self.episode = episode

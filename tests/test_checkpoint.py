@@ -230,6 +230,8 @@ CORRUPTIONS: dict[str, tuple[Callable[[Path], None], str]] = {
     "missing field": (_edited(lambda o, m: m["state"].pop("env_steps")), "env_steps: missing"),
     "negative counter": (_edited(lambda o, m: _set(m, "state/episode", -1)), "episode = -1"),
     "field of the wrong type": (_edited(lambda o, m: _set(m, "state/episode", "1")), "state.episode"),
+    "learner state missing": (_edited(lambda o, m: m["state"]["groups"]["uav"].pop("learner")),
+                              "checkpoint.pt: state.groups.uav.learner: missing"),
     "unknown learning group": (_edited(lambda o, m: _set(m, "state/groups", {"bs": {}})), "state.groups"),
     "scenario edited, hash kept": (_edited(lambda o, m: _set(m, "identity/scenarios/0/uav/0/power_dbm", 30.0)),
                                    "scenario_sha256"),
