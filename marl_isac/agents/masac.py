@@ -51,6 +51,7 @@ from marl_isac.agents.replay import (
     sample_rows,
 )
 from marl_isac.agents.sac import (
+    _METRICS,
     ACTION_DIMS,
     ACTION_KINDS,
     BatchedSAC,
@@ -396,6 +397,7 @@ class MASAC(_SACCommon):
                                  self.seed)
 
     # ------------------------------------------------------------------ learning
+    @torch.no_grad()
     def update(self, batch: JointBatch) -> dict[str, np.ndarray]:
         """One gradient step of every run (gradients written out by hand, see the module docstring).
 
@@ -404,10 +406,6 @@ class MASAC(_SACCommon):
             ``actor_loss`` (mean over agents), ``alpha_loss`` and ``alpha`` (means over actors) and ``entropy``
             (minus the mean log-density of the actors' actions).
         """
-        with torch.no_grad():
-            return self._update(batch)
-
-    def _update(self, batch: JointBatch) -> dict[str, np.ndarray]:
         cfg = self.config
         R, n, A, S, P = self.n_runs, self.n_agents, self.act_dim, self.state_dim, self.n_actors
         obs, act, rew, next_obs, done, state, next_state = batch
@@ -474,8 +472,7 @@ class MASAC(_SACCommon):
         self.n_updates += 1
         info = torch.stack((critic_loss, per_agent.mean(1), alpha_loss.view(P, R).mean(0), alpha_p.view(P, R).mean(0),
                             -logp_now.mean((1, 2)))).cpu().numpy()
-        return {"critic_loss": info[0], "actor_loss": info[1], "alpha_loss": info[2], "alpha": info[3],
-                "entropy": info[4]}
+        return dict(zip(_METRICS, info, strict=True))
 
     @property
     def alpha(self) -> np.ndarray:

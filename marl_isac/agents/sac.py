@@ -92,6 +92,8 @@ _FACTORY_PATH = r"[A-Za-z_]\w*(\.[A-Za-z_]\w*)*:[A-Za-z_]\w*(\.[A-Za-z_]\w*)*"
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 _LOG2 = math.log(2.0)
 _STATE_FORMAT = 2  # layout of BatchedSAC.state_dict
+#: the per-run metrics every SAC learner's ``update`` returns, in the order of its stacked ``(5, R)`` array
+_METRICS = ("critic_loss", "actor_loss", "alpha_loss", "alpha", "entropy")
 
 
 @dataclass(frozen=True)
@@ -604,12 +606,6 @@ class BatchedSAC(_SACBase):
         mean, log_std = out.split(self.act_dim, dim=-1)
         return mean, log_std.clamp(self.config.log_std_min, self.config.log_std_max)
 
-    def _squash(
-        self, mean: torch.Tensor, log_std: torch.Tensor, eps: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """``(tanh(u), log pi, std)`` for ``u = mean + std * eps`` (:func:`tanh_gaussian`)."""
-        return tanh_gaussian(mean, log_std, eps)
-
     def _critic_input(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         """``(obs, act)`` for both critics: ``(2R, N, obs_dim + act_dim)``, critic c of run r at ``c * R + r``."""
         R, N = obs.shape[:2]
@@ -627,6 +623,7 @@ class BatchedSAC(_SACBase):
 
     # ------------------------------------------------------------------ learning
 
+    @torch.no_grad()
     def update(self, batch: Batch) -> dict[str, np.ndarray]:
         """One gradient step of every run on ``batch`` (tensors ``(R, B, ...)``, see :class:`Batch`).
 
@@ -639,10 +636,6 @@ class BatchedSAC(_SACBase):
             ``alpha_loss``, ``alpha`` (the temperature used in this step) and ``entropy`` (minus the mean
             log-density of the actor's actions).
         """
-        with torch.no_grad():
-            return self._update(batch)
-
-    def _update(self, batch: Batch) -> dict[str, np.ndarray]:
         R = self.n_runs
         A = self.act_dim
         cfg = self.config
@@ -657,7 +650,7 @@ class BatchedSAC(_SACBase):
         out = self._mlp(torch.cat((next_obs, obs), 1), self.actor_w, self.actor_b, actor_in, "actor")
         mean, raw_log_std = out.split(A, dim=-1)
         log_std = raw_log_std.clamp(cfg.log_std_min, cfg.log_std_max)
-        a, logp, std = self._squash(mean, log_std, eps)
+        a, logp, std = tanh_gaussian(mean, log_std, eps)
         next_a, pi = a[:, :B], a[:, B:]
 
         # Critic target, eq. (18): r + chi (1 - done) (min_i Q_target_i(s', a') - kappa log pi(a'|s')).
@@ -693,8 +686,7 @@ class BatchedSAC(_SACBase):
         # a = tanh(u), u = mean + std * eps; log pi has -log_std and -log(1 - tanh(u)^2), whose u-derivative
         # is 2 tanh(u).
         dlogp = (alpha / B).unsqueeze(2)  # (R, 1, 1)
-        a_now = pi
-        du = torch.addcmul(da * (1.0 - a_now * a_now), a_now, dlogp, value=2.0)
+        du = torch.addcmul(da * (1.0 - pi * pi), pi, dlogp, value=2.0)
         dlog_std = torch.addcmul(-dlogp, du, eps[:, B:] * std[:, B:])
         raw = raw_log_std[:, B:]
         dlog_std.mul_(((raw >= cfg.log_std_min) & (raw <= cfg.log_std_max)).to(dlog_std.dtype))
@@ -706,13 +698,7 @@ class BatchedSAC(_SACBase):
         self._target_flat.lerp_(self._critic_flat, cfg.tau)
         self.n_updates += 1
         info = torch.stack((c_loss, a_loss, alpha_loss, alpha[:, 0], -mean_logp)).cpu().numpy()
-        return {
-            "critic_loss": info[0],
-            "actor_loss": info[1],
-            "alpha_loss": info[2],
-            "alpha": info[3],
-            "entropy": info[4],
-        }
+        return dict(zip(_METRICS, info, strict=True))
 
     # ------------------------------------------------------------------ state
 
@@ -1057,24 +1043,16 @@ class _FlatAdam:
     framework's per-call bookkeeping.
     """
 
-    def __init__(
-        self, groups: list[tuple[torch.Tensor, torch.Tensor, float]], betas: tuple[float, float] = (0.9, 0.999),
-        eps: float = 1e-8,
-    ) -> None:
+    betas = (0.9, 0.999)  # torch's defaults
+    eps = 1e-8
+
+    def __init__(self, groups: list[tuple[torch.Tensor, torch.Tensor, float]]) -> None:
         self.groups = groups
-        self.betas = betas
-        self.eps = eps
         self.exp_avg = [torch.zeros_like(p) for p, _, _ in groups]
         self.exp_avg_sq = [torch.zeros_like(p) for p, _, _ in groups]
         self.steps = [torch.zeros((), dtype=torch.float32, device=p.device) for p, _, _ in groups]
         self.started = False
-        fused_ok = hasattr(torch, "_fused_adam_") and all(p.device.type in ("cpu", "cuda") for p, _, _ in groups)
-        self._fused = fused_ok
-
-    def reset(self) -> None:
-        for t in (*self.exp_avg, *self.exp_avg_sq, *self.steps):
-            t.zero_()
-        self.started = False
+        self._fused = hasattr(torch, "_fused_adam_") and all(p.device.type in ("cpu", "cuda") for p, _, _ in groups)
 
     def step(self) -> None:
         self.started = True

@@ -51,6 +51,7 @@ from torch.func import functional_call, stack_module_state, vmap
 from marl_isac import checkpoint as ckpt
 from marl_isac.agents.replay import STREAM_INIT, Batch, run_seed_sequence
 from marl_isac.agents.sac import (
+    _METRICS,
     BatchedSAC,
     SACConfig,
     _SACBase,
@@ -400,8 +401,7 @@ class AutogradSAC(_SACBase):
             self._target_flat.lerp_(self._critic.flat, cfg.tau)
         self.n_updates += 1
         info = torch.stack((c_loss, a_loss, t_loss, alpha[:, 0], -mean_logp)).detach().cpu().numpy()
-        return {"critic_loss": info[0], "actor_loss": info[1], "alpha_loss": info[2], "alpha": info[3],
-                "entropy": info[4]}
+        return dict(zip(_METRICS, info, strict=True))
 
     # ------------------------------------------------------------------ state
 
