@@ -44,7 +44,6 @@ import torch
 
 from marl_isac import checkpoint as ckpt
 from marl_isac.agents.replay import (
-    STREAM_INIT,
     STREAM_REPLAY,
     read_cursor,
     run_seed_sequence,
@@ -54,13 +53,11 @@ from marl_isac.agents.sac import (
     _METRICS,
     ACTION_DIMS,
     ACTION_KINDS,
-    BatchedSAC,
     SACConfig,
+    _initial_mlps,
     _mlp_backward,
     _SACCommon,
     _tensor_like,
-    _torch_seed,
-    _views,
     adam_state,
     learner_spec,
     mlp_forward,
@@ -279,42 +276,9 @@ class MASAC(_SACCommon):
 
         actor_sizes = [self.obs_dim] + [cfg.hidden] * cfg.layers + [2 * A]
         critic_sizes = [self.state_dim + n * A] + [cfg.hidden] * cfg.layers + [1]
-        layers_a = list(zip(actor_sizes[:-1], actor_sizes[1:], strict=True))
-        layers_c = list(zip(critic_sizes[:-1], critic_sizes[1:], strict=True))
-        # per run, from its own generator: the P actors, then critic j of agent i for j in (0, 1), i in 0..n-1
-        actor_init = [[[None] * R for _ in range(P)] for _ in layers_a]
-        critic_init = [[[None] * R for _ in range(2 * n)] for _ in layers_c]
-        for r in range(R):
-            g = torch.Generator().manual_seed(_torch_seed(run_seed_sequence(seed, r, STREAM_INIT)))
-            for p in range(P):
-                for layer, (fi, fo) in enumerate(layers_a):
-                    actor_init[layer][p][r] = BatchedSAC._init_linear(fi, fo, g)
-            for ji in range(2 * n):
-                for layer, (fi, fo) in enumerate(layers_c):
-                    critic_init[layer][ji][r] = BatchedSAC._init_linear(fi, fo, g)
-        actor_shapes = [((P * R, i, o), (P * R, 1, o)) for i, o in layers_a]
-        critic_shapes = [((2 * n * R, i, o), (2 * n * R, 1, o)) for i, o in layers_c]
-        n_actor = sum(math.prod(w) + math.prod(b) for w, b in actor_shapes)
-        n_critic = sum(math.prod(w) + math.prod(b) for w, b in critic_shapes)
-        self._actor_flat = torch.empty(n_actor, device=self.device)
-        self._critic_flat = torch.empty(n_critic, device=self.device)
-        self._target_flat = torch.empty(n_critic, device=self.device)
-        self._actor_grad = torch.zeros(n_actor, device=self.device)
-        self._critic_grad = torch.zeros(n_critic, device=self.device)
-        self.actor_w, self.actor_b = _views(self._actor_flat, actor_shapes)
-        self.critic_w, self.critic_b = _views(self._critic_flat, critic_shapes)
-        self.target_w, self.target_b = _views(self._target_flat, critic_shapes)
-        self._actor_gw, self._actor_gb = _views(self._actor_grad, actor_shapes)
-        self._critic_gw, self._critic_gb = _views(self._critic_grad, critic_shapes)
-        for layer in range(len(layers_a)):
-            pairs = [wb for per_p in actor_init[layer] for wb in per_p]  # index p R + r
-            self.actor_w[layer].copy_(torch.stack([w for w, _ in pairs]))
-            self.actor_b[layer].copy_(torch.stack([b for _, b in pairs]).unsqueeze(1))
-        for layer in range(len(layers_c)):
-            pairs = [wb for per_ji in critic_init[layer] for wb in per_ji]  # index (j n + i) R + r
-            self.critic_w[layer].copy_(torch.stack([w for w, _ in pairs]))
-            self.critic_b[layer].copy_(torch.stack([b for _, b in pairs]).unsqueeze(1))
-        self._target_flat.copy_(self._critic_flat)
+        # per run, from its own generator: the P actors (actor p of run r at p R + r), then critic j of agent i for
+        # j in (0, 1), i in 0..n-1 (at (j n + i) R + r)
+        self._flat_networks(*_initial_mlps(seed, R, [(P, actor_sizes), (2 * n, critic_sizes)]))
         # the log-temperature of actor p in run r is log_alpha[p R + r]
         self._temperatures_and_optimisers(P * R, (self._critic_flat, self._critic_grad),
                                           (self._actor_flat, self._actor_grad))

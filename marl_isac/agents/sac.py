@@ -42,6 +42,7 @@ Deterministic evaluation is ``tanh(mu(s))``.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 import os
 from collections.abc import Callable, Mapping, Sequence
@@ -199,6 +200,8 @@ class AgentConfig(Record):
 
 
 _S = TypeVar("_S")
+#: a stack of layers: every layer's weights ``(G, in, out)`` and biases ``(G, 1, out)``
+_Layers = tuple[list[torch.Tensor], list[torch.Tensor]]
 
 
 def learner_spec(cls: type[_S], data: Mapping[str, Any], path: str = "") -> _S:
@@ -289,10 +292,10 @@ def _torch_seed(ss: np.random.SeedSequence) -> int:
 
 
 class _SACCommon:
-    """What the SAC backends (``_SACBase``) and :class:`~marl_isac.agents.masac.MASAC` share: the temperatures and
-    the two Adams, run r's policy-noise torch generator and exploration numpy generator (both seeded from
-    ``(seed, r)``), the update schedule, and the checked restore of a state (networks, both Adam states, the
-    streams). The subclass sets the attributes below."""
+    """What the SAC backends (``_SACBase``) and :class:`~marl_isac.agents.masac.MASAC` share: the flat network
+    buffers of the hand-written learners, the temperatures and the two Adams, run r's policy-noise torch generator
+    and exploration numpy generator (both seeded from ``(seed, r)``), the update schedule, and the checked restore
+    of a state (networks, both Adam states, the streams). The subclass sets the attributes below."""
 
     config: SACConfig
     n_runs: int
@@ -301,6 +304,24 @@ class _SACCommon:
     n_updates: int
     critic_opt: _FlatAdam
     actor_opt: _FlatAdam
+
+    def _flat_networks(self, actor: _Layers, critic: _Layers) -> None:
+        """Keep the initial actor and critics (:func:`_initial_mlps`) in one flat buffer per network kind,
+        ``_actor_flat``, ``_critic_flat`` and ``_target_flat`` (the target critics, a copy), with zero gradients
+        ``_actor_grad``, ``_critic_grad``; ``actor_w``, ``actor_b``, ``critic_w``, ``critic_b``, ``target_w``,
+        ``target_b`` and the gradients ``_actor_gw``, ``_actor_gb``, ``_critic_gw``, ``_critic_gb`` are per-layer
+        views into them (:func:`_views`), so each Adam step is one fused kernel per buffer and the Polyak update
+        one ``lerp_``."""
+        self._actor_flat = _flatten(*actor).to(self.device)
+        self._critic_flat = _flatten(*critic).to(self.device)
+        self._target_flat = self._critic_flat.clone()
+        self._actor_grad = torch.zeros_like(self._actor_flat)
+        self._critic_grad = torch.zeros_like(self._critic_flat)
+        self.actor_w, self.actor_b = _views(self._actor_flat, *actor)
+        self.critic_w, self.critic_b = _views(self._critic_flat, *critic)
+        self.target_w, self.target_b = _views(self._target_flat, *critic)
+        self._actor_gw, self._actor_gb = _views(self._actor_grad, *actor)
+        self._critic_gw, self._critic_gb = _views(self._critic_grad, *critic)
 
     def _seed_streams(self, seed: int) -> None:
         """Run r's noise and exploration generators, seeded from ``(seed, r)``."""
@@ -518,63 +539,13 @@ class BatchedSAC(_SACBase):
     ) -> None:
         super().__init__(obs_dim, act_dim, n_runs, config, seed, device)
         cfg = self.config
-        R = self.n_runs
         actor_sizes = [self.obs_dim] + [cfg.hidden] * cfg.layers + [2 * self.act_dim]
         critic_sizes = [self.obs_dim + self.act_dim] + [cfg.hidden] * cfg.layers + [1]
-        actor_w: list[list[torch.Tensor]] = [[] for _ in actor_sizes[1:]]
-        actor_b: list[list[torch.Tensor]] = [[] for _ in actor_sizes[1:]]
-        critic_w: list[list[list[torch.Tensor]]] = [[[] for _ in critic_sizes[1:]] for _ in range(2)]
-        critic_b: list[list[list[torch.Tensor]]] = [[[] for _ in critic_sizes[1:]] for _ in range(2)]
-        for r in range(R):
-            g = torch.Generator().manual_seed(_torch_seed(run_seed_sequence(seed, r, STREAM_INIT)))
-            for layer, (fan_in, fan_out) in enumerate(zip(actor_sizes[:-1], actor_sizes[1:], strict=True)):
-                w, b = self._init_linear(fan_in, fan_out, g)
-                actor_w[layer].append(w)
-                actor_b[layer].append(b)
-            for c in range(2):
-                for layer, (fan_in, fan_out) in enumerate(zip(critic_sizes[:-1], critic_sizes[1:], strict=True)):
-                    w, b = self._init_linear(fan_in, fan_out, g)
-                    critic_w[c][layer].append(w)
-                    critic_b[c][layer].append(b)
-
-        # All weights live in two flat buffers, actor then critics (each layer's weight (G, in, out), then its
-        # bias (G, 1, out)); the attributes below are views into them, and so are the gradients. Adam and the
-        # Polyak update are then one kernel each over a contiguous segment.
-        n_layers = len(actor_sizes) - 1
-        actor_shapes = [((R, i, o), (R, 1, o)) for i, o in zip(actor_sizes[:-1], actor_sizes[1:], strict=True)]
-        critic_shapes = [((2 * R, i, o), (2 * R, 1, o)) for i, o in zip(critic_sizes[:-1], critic_sizes[1:],
-                                                                        strict=True)]
-        n_actor = sum(math.prod(w) + math.prod(b) for w, b in actor_shapes)
-        n_critic = sum(math.prod(w) + math.prod(b) for w, b in critic_shapes)
-        self._shapes = (actor_shapes, critic_shapes)
-        self._flat = torch.empty(n_actor + n_critic, device=self.device)
-        self._grad = torch.zeros(n_actor + n_critic, device=self.device)
-        self._actor_flat, self._critic_flat = self._flat[:n_actor], self._flat[n_actor:]
-        self._actor_grad, self._critic_grad = self._grad[:n_actor], self._grad[n_actor:]
-        self._target_flat = torch.empty(n_critic, device=self.device)
-        self.actor_w, self.actor_b = _views(self._actor_flat, actor_shapes)
-        self.critic_w, self.critic_b = _views(self._critic_flat, critic_shapes)
-        self.target_w, self.target_b = _views(self._target_flat, critic_shapes)
-        self._actor_gw, self._actor_gb = _views(self._actor_grad, actor_shapes)
-        self._critic_gw, self._critic_gb = _views(self._critic_grad, critic_shapes)
-        for i in range(n_layers):
-            self.actor_w[i].copy_(torch.stack(actor_w[i]))
-            self.actor_b[i].copy_(torch.stack(actor_b[i]).unsqueeze(1))
-            # Critic c of run r is row c * R + r.
-            self.critic_w[i].copy_(torch.stack(critic_w[0][i] + critic_w[1][i]))
-            self.critic_b[i].copy_(torch.stack(critic_b[0][i] + critic_b[1][i]).unsqueeze(1))
-        self._target_flat.copy_(self._critic_flat)
-        self._temperatures_and_optimisers(R, (self._critic_flat, self._critic_grad),
+        # critic c of run r is row c * R + r
+        self._flat_networks(*_initial_mlps(seed, self.n_runs, [(1, actor_sizes), (2, critic_sizes)]))
+        self._temperatures_and_optimisers(self.n_runs, (self._critic_flat, self._critic_grad),
                                           (self._actor_flat, self._actor_grad))
         self._scratch: dict[str, torch.Tensor] = {}
-
-    @staticmethod
-    def _init_linear(fan_in: int, fan_out: int, g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
-        """``torch.nn.Linear``'s default initialisation, U(-1/sqrt(fan_in), 1/sqrt(fan_in)), as (in, out)."""
-        bound = 1.0 / math.sqrt(fan_in)
-        w = (torch.rand((fan_in, fan_out), generator=g) * 2.0 - 1.0) * bound
-        b = (torch.rand((fan_out,), generator=g) * 2.0 - 1.0) * bound
-        return w, b
 
     # ------------------------------------------------------------------ forward passes
 
@@ -928,19 +899,44 @@ except (AttributeError, RuntimeError):  # pragma: no cover - torch without the f
     _add_relu_ = _add_relu_reference
 
 
-def _views(
-    flat: torch.Tensor, shapes: list[tuple[tuple[int, ...], tuple[int, ...]]]
-) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
-    """Split a flat buffer into per-layer weight and bias views of the given shapes (weight, bias, weight, ...)."""
-    ws, bs, at = [], [], 0
-    for w_shape, b_shape in shapes:
-        for shape, out in ((w_shape, ws), (b_shape, bs)):
-            n = math.prod(shape)
-            out.append(flat[at : at + n].view(shape))
-            at += n
-    if at != flat.numel():
-        raise ValueError(f"flat buffer of {flat.numel()} elements does not match the layer shapes ({at})")
-    return ws, bs
+def _init_linear(fan_in: int, fan_out: int, g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """``torch.nn.Linear``'s default initialisation, U(-1/sqrt(fan_in), 1/sqrt(fan_in)), as (in, out)."""
+    bound = 1.0 / math.sqrt(fan_in)
+    w = (torch.rand((fan_in, fan_out), generator=g) * 2.0 - 1.0) * bound
+    b = (torch.rand((fan_out,), generator=g) * 2.0 - 1.0) * bound
+    return w, b
+
+
+def _initial_mlps(seed: int, n_runs: int, nets: Sequence[tuple[int, Sequence[int]]]) -> list[_Layers]:
+    """The initial ReLU MLPs of R = ``n_runs`` runs: for each ``(copies, sizes)`` of ``nets``, every layer's
+    weights ``(copies R, in, out)`` and biases ``(copies R, 1, out)``, copy c of run r at ``c R + r``.
+
+    Run r draws from its own :data:`~marl_isac.agents.replay.STREAM_INIT` generator, seeded from ``(seed, r)``:
+    net by net, copy by copy, layer by layer (:func:`_init_linear`), so its networks are the same whatever R is.
+    """
+    draws = []  # draws[r][k][c][i]: layer i of copy c of net k in run r, (weight, bias)
+    for r in range(n_runs):
+        g = torch.Generator().manual_seed(_torch_seed(run_seed_sequence(seed, r, STREAM_INIT)))
+        draws.append([[[_init_linear(i, o, g) for i, o in itertools.pairwise(sizes)] for _ in range(copies)]
+                      for copies, sizes in nets])
+    out = []
+    for k, (copies, sizes) in enumerate(nets):
+        layers = [[draws[r][k][c][i] for c in range(copies) for r in range(n_runs)] for i in range(len(sizes) - 1)]
+        out.append(([torch.stack([w for w, _ in wb]) for wb in layers],
+                    [torch.stack([b for _, b in wb]).unsqueeze(1) for wb in layers]))
+    return out
+
+
+def _flatten(ws: list[torch.Tensor], bs: list[torch.Tensor]) -> torch.Tensor:
+    """Layers as one flat buffer: the first weight, its bias, the second weight, ..."""
+    return torch.cat([t.reshape(-1) for wb in zip(ws, bs, strict=True) for t in wb])
+
+
+def _views(flat: torch.Tensor, ws: list[torch.Tensor], bs: list[torch.Tensor]) -> _Layers:
+    """Inverse of :func:`_flatten`: per-layer views into ``flat`` shaped like the weights ``ws`` and biases ``bs``."""
+    shapes = [t.shape for wb in zip(ws, bs, strict=True) for t in wb]
+    parts = [part.view(shape) for part, shape in zip(flat.split([math.prod(s) for s in shapes]), shapes, strict=True)]
+    return parts[0::2], parts[1::2]
 
 
 def mlp_forward(x: torch.Tensor, ws: Sequence[torch.Tensor], bs: Sequence[torch.Tensor],

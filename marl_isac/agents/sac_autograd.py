@@ -54,6 +54,7 @@ from marl_isac.agents.sac import (
     _METRICS,
     BatchedSAC,
     SACConfig,
+    _init_linear,
     _SACBase,
     _tensor_like,
     _torch_seed,
@@ -300,7 +301,7 @@ class AutogradSAC(_SACBase):
                 for params, layers, index in [(actor, a_layers, (r,))] + [(critic, c_layers, (c, r)) for c in range(2)]:
                     for k in layers:
                         weight = params[f"{k}.weight"][index]  # (out, in)
-                        w, b = BatchedSAC._init_linear(weight.shape[1], weight.shape[0], g)
+                        w, b = _init_linear(weight.shape[1], weight.shape[0], g)
                         weight.copy_(w.T)
                         params[f"{k}.bias"][index].copy_(b)
 
