@@ -93,6 +93,8 @@ _FACTORY_PATH = r"[A-Za-z_]\w*(\.[A-Za-z_]\w*)*:[A-Za-z_]\w*(\.[A-Za-z_]\w*)*"
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 _LOG2 = math.log(2.0)
 _STATE_FORMAT = 2  # layout of BatchedSAC.state_dict
+#: BatchedSAC's per-layer tensor lists in its state, in this order
+_NETWORK_KEYS = ("actor_w", "actor_b", "critic_w", "critic_b", "target_w", "target_b")
 #: the per-run metrics every SAC learner's ``update`` returns, in the order of its stacked ``(5, R)`` array
 _METRICS = ("critic_loss", "actor_loss", "alpha_loss", "alpha", "entropy")
 
@@ -361,15 +363,16 @@ class _SACCommon:
         return {"noise_gens": [g.get_state() for g in self._noise_gens],
                 "explore_rngs": [rng.bit_generator.state for rng in self._explore_rngs]}
 
-    def _checked_streams(self, state: Mapping[str, Any], where: str) -> tuple[list[Any], list[Any]]:
-        """:meth:`_stream_state`'s entries of ``state``, validated on scratch generators (nothing changes)."""
+    def _set_streams(self, state: Mapping[str, Any], where: str, noise_gens: Sequence[torch.Generator],
+                     explore_rngs: Sequence[np.random.Generator]) -> None:
+        """Set R noise and R exploration generators to :meth:`_stream_state`'s entries of ``state`` (ValueError
+        naming a malformed entry)."""
         noise = ckpt.get_list(state, "noise_gens", self.n_runs, where)
         explore = ckpt.get_list(state, "explore_rngs", self.n_runs, where)
-        for r, st in enumerate(noise):
-            ckpt.set_torch_state(torch.Generator(device=self.device), st, f"{where}.noise_gens.{r}")
-        for r, st in enumerate(explore):
-            ckpt.set_numpy_state(np.random.default_rng(0), st, f"{where}.explore_rngs.{r}")
-        return noise, explore
+        for r, (g, st) in enumerate(zip(noise_gens, noise, strict=True)):
+            ckpt.set_torch_state(g, st, f"{where}.noise_gens.{r}")
+        for r, (rng, st) in enumerate(zip(explore_rngs, explore, strict=True)):
+            ckpt.set_numpy_state(rng, st, f"{where}.explore_rngs.{r}")
 
     def _restore(self, copies: Sequence[tuple[torch.Tensor, torch.Tensor]], state: Mapping[str, Any], where: str,
                  seed: int, n_updates: int) -> None:
@@ -378,22 +381,17 @@ class _SACCommon:
         failed check changes nothing)."""
         opts = (("critic_opt", self.critic_opt), ("actor_opt", self.actor_opt))
         check_adam_states(state, opts, where)
-        noise, explore = self._checked_streams(state, where)
+        runs = range(self.n_runs)
+        self._set_streams(state, where, [torch.Generator(device=self.device) for _ in runs],
+                          [np.random.default_rng(0) for _ in runs])
         with torch.no_grad():
             for dst, src in copies:
                 dst.copy_(src)
             for name, opt in opts:
                 load_adam_state(opt, state[name], f"{where}.{name}")
-        self._load_streams(noise, explore, where)
+        self._set_streams(state, where, self._noise_gens, self._explore_rngs)
         self.seed = seed
         self.n_updates = n_updates
-
-    def _load_streams(self, noise: list[Any], explore: list[Any], where: str) -> None:
-        """Restore :meth:`_checked_streams`' result."""
-        for r, (g, st) in enumerate(zip(self._noise_gens, noise, strict=True)):
-            ckpt.set_torch_state(g, st, f"{where}.noise_gens.{r}")
-        for r, (rng, st) in enumerate(zip(self._explore_rngs, explore, strict=True)):
-            ckpt.set_numpy_state(rng, st, f"{where}.explore_rngs.{r}")
 
 
 class _SACBase(_SACCommon):
@@ -688,13 +686,8 @@ class BatchedSAC(_SACBase):
             "seed": self.seed,
             "config": self.config.to_dict(),
             "n_updates": self.n_updates,
-            "actor_w": [t.detach().clone() for t in self.actor_w],
-            "actor_b": [t.detach().clone() for t in self.actor_b],
-            "critic_w": [t.detach().clone() for t in self.critic_w],
-            "critic_b": [t.detach().clone() for t in self.critic_b],
-            "target_w": [t.clone() for t in self.target_w],
-            "target_b": [t.clone() for t in self.target_b],
-            "log_alpha": self.log_alpha.detach().clone(),
+            **{name: [t.clone() for t in getattr(self, name)] for name in _NETWORK_KEYS},
+            "log_alpha": self.log_alpha.clone(),
             "critic_opt": adam_state(self.critic_opt),
             "actor_opt": adam_state(self.actor_opt),
             **self._stream_state(),
@@ -714,7 +707,7 @@ class BatchedSAC(_SACBase):
         seed = ckpt.get(state, "seed", int, where)
         n_updates = ckpt.get(state, "n_updates", int, where)
         copies: list[tuple[torch.Tensor, torch.Tensor]] = []
-        for name in ("actor_w", "actor_b", "critic_w", "critic_b", "target_w", "target_b"):
+        for name in _NETWORK_KEYS:
             dsts = getattr(self, name)
             srcs = ckpt.get_list(state, name, len(dsts), where)
             copies += [(d, _tensor_like(s, d, f"{where}.{name}.{i}"))

@@ -199,13 +199,9 @@ class _Ensemble:
         params, buffers = stack_module_state(modules)
         self.names = list(params)
         self.shapes = {k: (*groups, *v.shape[1:]) for k, v in params.items()}
-        self.numel = sum(math.prod(s) for s in self.shapes.values())
-        self.flat = torch.empty(self.numel, device=device)
-        at = 0
-        for k in self.names:
-            n = math.prod(self.shapes[k])
-            self.flat[at : at + n].copy_(params[k].detach().reshape(-1))
-            at += n
+        self.flat = torch.empty(sum(math.prod(s) for s in self.shapes.values()), device=device)
+        for k, view in self.views(self.flat).items():
+            view.copy_(params[k].detach().reshape(view.shape))
         self.buffers = {k: v.detach().to(device).reshape(*groups, *v.shape[1:]).clone() for k, v in buffers.items()}
         self.base = copy.deepcopy(modules[0]).to("meta")
         self.groups = groups
