@@ -350,9 +350,7 @@ class MASAC(_SACCommon):
 
     def random_action(self, n: int | None = None) -> np.ndarray:
         """Uniform warm-up actions ``(R, n, act_dim)``, run r from its own numpy generator."""
-        k = self.n_agents if n is None else n
-        return np.stack([rng.uniform(-1.0, 1.0, size=(k, self.act_dim)) for rng in self._explore_rngs]
-                        ).astype(np.float32)
+        return super().random_action(self.n_agents if n is None else n)
 
     def make_buffer(self, capacity: int | None = None) -> JointReplayBuffer:
         """The joint replay memory (runs, agents, dims, seed); capacity defaults to ``buffer_size``."""

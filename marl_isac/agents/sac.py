@@ -296,11 +296,12 @@ def _torch_seed(ss: np.random.SeedSequence) -> int:
 class _SACCommon:
     """What the SAC backends (``_SACBase``) and :class:`~marl_isac.agents.masac.MASAC` share: the flat network
     buffers of the hand-written learners, the temperatures and the two Adams, run r's policy-noise torch generator
-    and exploration numpy generator (both seeded from ``(seed, r)``), the update schedule, and the checked restore
-    of a state (networks, both Adam states, the streams). The subclass sets the attributes below."""
+    and exploration numpy generator (both seeded from ``(seed, r)``), the warm-up actions, the update schedule, and
+    the checked restore of a state (networks, both Adam states, the streams). The subclass sets the attributes below."""
 
     config: SACConfig
     n_runs: int
+    act_dim: int
     device: torch.device
     seed: int
     n_updates: int
@@ -345,6 +346,12 @@ class _SACCommon:
         self.critic_opt = _FlatAdam([(*critic, cfg.lr_critic)])
         alpha = [(self.log_alpha, self._alpha_grad, cfg.lr_alpha)] if cfg.autotune else []
         self.actor_opt = _FlatAdam([(*actor, cfg.lr_actor), *alpha])
+
+    def random_action(self, n: int | None = None) -> np.ndarray:
+        """Uniform actions in ``[-1, 1]`` for warm-up, ``(R, act_dim)`` (or ``(R, n, act_dim)``), run r from
+        its own numpy generator."""
+        shape = (self.act_dim,) if n is None else (n, self.act_dim)
+        return np.stack([rng.uniform(-1.0, 1.0, size=shape) for rng in self._explore_rngs]).astype(np.float32)
 
     def _draw_noise(self, eps: torch.Tensor) -> None:
         """Fill ``eps[r]`` (any shape after the run axis) with standard-normal draws from run r's generator."""
@@ -395,8 +402,8 @@ class _SACCommon:
 
 
 class _SACBase(_SACCommon):
-    """What both SAC backends share: dims, config, seeding, the per-run random streams, acting, the warm-up
-    actions, the replay buffer and the per-update noise. A subclass supplies the networks (``_actor_head``) and
+    """What both SAC backends share: dims, config, seeding, the per-run random streams, acting, the replay
+    buffer and the per-update noise. A subclass supplies the networks (``_actor_head``) and
     ``update``."""
 
     #: a :class:`~marl_isac.agents.learner.Learner` that learns, acting in [-1, 1]^act_dim
@@ -467,12 +474,6 @@ class _SACBase(_SACCommon):
                 a = self._sample(o, eps)[0]
         out = a.cpu().numpy()
         return out[:, 0] if squeeze else out
-
-    def random_action(self, n: int | None = None) -> np.ndarray:
-        """Uniform actions in ``[-1, 1]`` for warm-up, ``(R, act_dim)`` (or ``(R, n, act_dim)``), run r from
-        its own numpy generator."""
-        shape = (self.act_dim,) if n is None else (n, self.act_dim)
-        return np.stack([rng.uniform(-1.0, 1.0, size=shape) for rng in self._explore_rngs]).astype(np.float32)
 
     def make_buffer(self, capacity: int | None = None) -> ReplayBuffer:
         """A replay buffer matching this learner (runs, dims, seed); capacity defaults to ``buffer_size``."""
