@@ -172,10 +172,10 @@ def check_factories(config: SACConfig) -> None:
         resolve_factory(name, getattr(config, name))
 
 
-def _build(make: NetworkFactory, name: str, value: str, obs_dim: int, act_dim: int, cfg: SACConfig) -> nn.Module:
+def _build(make: NetworkFactory, name: str, obs_dim: int, act_dim: int, cfg: SACConfig) -> nn.Module:
     """``make(obs_dim, act_dim, cfg)``, checked to be a ``torch.nn.Module``; an error it raises is one ConfigError
-    naming the field (``value``: what the config names, for the message)."""
-    where = f"sac.{name} = {value!r}"
+    naming the field ``sac.<name>``."""
+    where = f"sac.{name} = {getattr(cfg, name)!r}"
     try:
         net = make(obs_dim, act_dim, cfg)
     except ConfigError:
@@ -270,9 +270,9 @@ class AutogradSAC(_SACBase):
         for r in range(R):
             with torch.random.fork_rng(devices=[]):
                 torch.manual_seed(_torch_seed(run_seed_sequence(seed, r, STREAM_INIT)))
-                actors.append(_build(make_actor, "actor", cfg.actor, self.obs_dim, self.act_dim, cfg))
+                actors.append(_build(make_actor, "actor", self.obs_dim, self.act_dim, cfg))
                 for c in range(2):
-                    critics[c].append(_build(make_critic, "critic", cfg.critic, self.obs_dim, self.act_dim, cfg))
+                    critics[c].append(_build(make_critic, "critic", self.obs_dim, self.act_dim, cfg))
         self._check_networks(actors[0], critics[0][0], cfg)
         self._actor = _Ensemble(actors, (R,), self.device)
         self._critic = _Ensemble(critics[0] + critics[1], (2, R), self.device)
