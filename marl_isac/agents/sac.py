@@ -42,6 +42,7 @@ Deterministic evaluation is ``tanh(mu(s))``.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 import os
 from collections.abc import Callable, Mapping, Sequence
@@ -92,6 +93,10 @@ _FACTORY_PATH = r"[A-Za-z_]\w*(\.[A-Za-z_]\w*)*:[A-Za-z_]\w*(\.[A-Za-z_]\w*)*"
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 _LOG2 = math.log(2.0)
 _STATE_FORMAT = 2  # layout of BatchedSAC.state_dict
+#: BatchedSAC's per-layer tensor lists in its state, in this order
+_NETWORK_KEYS = ("actor_w", "actor_b", "critic_w", "critic_b", "target_w", "target_b")
+#: the per-run metrics every SAC learner's ``update`` returns, in the order of its stacked ``(5, R)`` array
+_METRICS = ("critic_loss", "actor_loss", "alpha_loss", "alpha", "entropy")
 
 
 @dataclass(frozen=True)
@@ -197,6 +202,8 @@ class AgentConfig(Record):
 
 
 _S = TypeVar("_S")
+#: a stack of layers: every layer's weights ``(G, in, out)`` and biases ``(G, 1, out)``
+_Layers = tuple[list[torch.Tensor], list[torch.Tensor]]
 
 
 def learner_spec(cls: type[_S], data: Mapping[str, Any], path: str = "") -> _S:
@@ -287,18 +294,37 @@ def _torch_seed(ss: np.random.SeedSequence) -> int:
 
 
 class _SACCommon:
-    """What the SAC backends (``_SACBase``) and :class:`~marl_isac.agents.masac.MASAC` share: the temperatures and
-    the two Adams, run r's policy-noise torch generator and exploration numpy generator (both seeded from
-    ``(seed, r)``), the update schedule, and the checked restore of a state (networks, both Adam states, the
-    streams). The subclass sets the attributes below."""
+    """What the SAC backends (``_SACBase``) and :class:`~marl_isac.agents.masac.MASAC` share: the flat network
+    buffers of the hand-written learners, the temperatures and the two Adams, run r's policy-noise torch generator
+    and exploration numpy generator (both seeded from ``(seed, r)``), the warm-up actions, the update schedule, and
+    the checked restore of a state (networks, both Adam states, the streams). The subclass sets the attributes below."""
 
     config: SACConfig
     n_runs: int
+    act_dim: int
     device: torch.device
     seed: int
     n_updates: int
     critic_opt: _FlatAdam
     actor_opt: _FlatAdam
+
+    def _flat_networks(self, actor: _Layers, critic: _Layers) -> None:
+        """Keep the initial actor and critics (:func:`_initial_mlps`) in one flat buffer per network kind,
+        ``_actor_flat``, ``_critic_flat`` and ``_target_flat`` (the target critics, a copy), with zero gradients
+        ``_actor_grad``, ``_critic_grad``; ``actor_w``, ``actor_b``, ``critic_w``, ``critic_b``, ``target_w``,
+        ``target_b`` and the gradients ``_actor_gw``, ``_actor_gb``, ``_critic_gw``, ``_critic_gb`` are per-layer
+        views into them (:func:`_views`), so each Adam step is one fused kernel per buffer and the Polyak update
+        one ``lerp_``."""
+        self._actor_flat = _flatten(*actor).to(self.device)
+        self._critic_flat = _flatten(*critic).to(self.device)
+        self._target_flat = self._critic_flat.clone()
+        self._actor_grad = torch.zeros_like(self._actor_flat)
+        self._critic_grad = torch.zeros_like(self._critic_flat)
+        self.actor_w, self.actor_b = _views(self._actor_flat, *actor)
+        self.critic_w, self.critic_b = _views(self._critic_flat, *critic)
+        self.target_w, self.target_b = _views(self._target_flat, *critic)
+        self._actor_gw, self._actor_gb = _views(self._actor_grad, *actor)
+        self._critic_gw, self._critic_gb = _views(self._critic_grad, *critic)
 
     def _seed_streams(self, seed: int) -> None:
         """Run r's noise and exploration generators, seeded from ``(seed, r)``."""
@@ -321,6 +347,12 @@ class _SACCommon:
         alpha = [(self.log_alpha, self._alpha_grad, cfg.lr_alpha)] if cfg.autotune else []
         self.actor_opt = _FlatAdam([(*actor, cfg.lr_actor), *alpha])
 
+    def random_action(self, n: int | None = None) -> np.ndarray:
+        """Uniform actions in ``[-1, 1]`` for warm-up, ``(R, act_dim)`` (or ``(R, n, act_dim)``), run r from
+        its own numpy generator."""
+        shape = (self.act_dim,) if n is None else (n, self.act_dim)
+        return np.stack([rng.uniform(-1.0, 1.0, size=shape) for rng in self._explore_rngs]).astype(np.float32)
+
     def _draw_noise(self, eps: torch.Tensor) -> None:
         """Fill ``eps[r]`` (any shape after the run axis) with standard-normal draws from run r's generator."""
         for r, g in enumerate(self._noise_gens):
@@ -338,15 +370,16 @@ class _SACCommon:
         return {"noise_gens": [g.get_state() for g in self._noise_gens],
                 "explore_rngs": [rng.bit_generator.state for rng in self._explore_rngs]}
 
-    def _checked_streams(self, state: Mapping[str, Any], where: str) -> tuple[list[Any], list[Any]]:
-        """:meth:`_stream_state`'s entries of ``state``, validated on scratch generators (nothing changes)."""
+    def _set_streams(self, state: Mapping[str, Any], where: str, noise_gens: Sequence[torch.Generator],
+                     explore_rngs: Sequence[np.random.Generator]) -> None:
+        """Set R noise and R exploration generators to :meth:`_stream_state`'s entries of ``state`` (ValueError
+        naming a malformed entry)."""
         noise = ckpt.get_list(state, "noise_gens", self.n_runs, where)
         explore = ckpt.get_list(state, "explore_rngs", self.n_runs, where)
-        for r, st in enumerate(noise):
-            ckpt.set_torch_state(torch.Generator(device=self.device), st, f"{where}.noise_gens.{r}")
-        for r, st in enumerate(explore):
-            ckpt.set_numpy_state(np.random.default_rng(0), st, f"{where}.explore_rngs.{r}")
-        return noise, explore
+        for r, (g, st) in enumerate(zip(noise_gens, noise, strict=True)):
+            ckpt.set_torch_state(g, st, f"{where}.noise_gens.{r}")
+        for r, (rng, st) in enumerate(zip(explore_rngs, explore, strict=True)):
+            ckpt.set_numpy_state(rng, st, f"{where}.explore_rngs.{r}")
 
     def _restore(self, copies: Sequence[tuple[torch.Tensor, torch.Tensor]], state: Mapping[str, Any], where: str,
                  seed: int, n_updates: int) -> None:
@@ -355,27 +388,22 @@ class _SACCommon:
         failed check changes nothing)."""
         opts = (("critic_opt", self.critic_opt), ("actor_opt", self.actor_opt))
         check_adam_states(state, opts, where)
-        noise, explore = self._checked_streams(state, where)
+        runs = range(self.n_runs)
+        self._set_streams(state, where, [torch.Generator(device=self.device) for _ in runs],
+                          [np.random.default_rng(0) for _ in runs])
         with torch.no_grad():
             for dst, src in copies:
                 dst.copy_(src)
             for name, opt in opts:
                 load_adam_state(opt, state[name], f"{where}.{name}")
-        self._load_streams(noise, explore, where)
+        self._set_streams(state, where, self._noise_gens, self._explore_rngs)
         self.seed = seed
         self.n_updates = n_updates
 
-    def _load_streams(self, noise: list[Any], explore: list[Any], where: str) -> None:
-        """Restore :meth:`_checked_streams`' result."""
-        for r, (g, st) in enumerate(zip(self._noise_gens, noise, strict=True)):
-            ckpt.set_torch_state(g, st, f"{where}.noise_gens.{r}")
-        for r, (rng, st) in enumerate(zip(self._explore_rngs, explore, strict=True)):
-            ckpt.set_numpy_state(rng, st, f"{where}.explore_rngs.{r}")
-
 
 class _SACBase(_SACCommon):
-    """What both SAC backends share: dims, config, seeding, the per-run random streams, acting, the warm-up
-    actions, the replay buffer and the per-update noise. A subclass supplies the networks (``_actor_head``) and
+    """What both SAC backends share: dims, config, seeding, the per-run random streams, acting, the replay
+    buffer and the per-update noise. A subclass supplies the networks (``_actor_head``) and
     ``update``."""
 
     #: a :class:`~marl_isac.agents.learner.Learner` that learns, acting in [-1, 1]^act_dim
@@ -447,12 +475,6 @@ class _SACBase(_SACCommon):
         out = a.cpu().numpy()
         return out[:, 0] if squeeze else out
 
-    def random_action(self, n: int | None = None) -> np.ndarray:
-        """Uniform actions in ``[-1, 1]`` for warm-up, ``(R, act_dim)`` (or ``(R, n, act_dim)``), run r from
-        its own numpy generator."""
-        shape = (self.act_dim,) if n is None else (n, self.act_dim)
-        return np.stack([rng.uniform(-1.0, 1.0, size=shape) for rng in self._explore_rngs]).astype(np.float32)
-
     def make_buffer(self, capacity: int | None = None) -> ReplayBuffer:
         """A replay buffer matching this learner (runs, dims, seed); capacity defaults to ``buffer_size``."""
         cap = self.config.buffer_size if capacity is None else capacity
@@ -516,63 +538,13 @@ class BatchedSAC(_SACBase):
     ) -> None:
         super().__init__(obs_dim, act_dim, n_runs, config, seed, device)
         cfg = self.config
-        R = self.n_runs
         actor_sizes = [self.obs_dim] + [cfg.hidden] * cfg.layers + [2 * self.act_dim]
         critic_sizes = [self.obs_dim + self.act_dim] + [cfg.hidden] * cfg.layers + [1]
-        actor_w: list[list[torch.Tensor]] = [[] for _ in actor_sizes[1:]]
-        actor_b: list[list[torch.Tensor]] = [[] for _ in actor_sizes[1:]]
-        critic_w: list[list[list[torch.Tensor]]] = [[[] for _ in critic_sizes[1:]] for _ in range(2)]
-        critic_b: list[list[list[torch.Tensor]]] = [[[] for _ in critic_sizes[1:]] for _ in range(2)]
-        for r in range(R):
-            g = torch.Generator().manual_seed(_torch_seed(run_seed_sequence(seed, r, STREAM_INIT)))
-            for layer, (fan_in, fan_out) in enumerate(zip(actor_sizes[:-1], actor_sizes[1:], strict=True)):
-                w, b = self._init_linear(fan_in, fan_out, g)
-                actor_w[layer].append(w)
-                actor_b[layer].append(b)
-            for c in range(2):
-                for layer, (fan_in, fan_out) in enumerate(zip(critic_sizes[:-1], critic_sizes[1:], strict=True)):
-                    w, b = self._init_linear(fan_in, fan_out, g)
-                    critic_w[c][layer].append(w)
-                    critic_b[c][layer].append(b)
-
-        # All weights live in two flat buffers, actor then critics (each layer's weight (G, in, out), then its
-        # bias (G, 1, out)); the attributes below are views into them, and so are the gradients. Adam and the
-        # Polyak update are then one kernel each over a contiguous segment.
-        n_layers = len(actor_sizes) - 1
-        actor_shapes = [((R, i, o), (R, 1, o)) for i, o in zip(actor_sizes[:-1], actor_sizes[1:], strict=True)]
-        critic_shapes = [((2 * R, i, o), (2 * R, 1, o)) for i, o in zip(critic_sizes[:-1], critic_sizes[1:],
-                                                                        strict=True)]
-        n_actor = sum(math.prod(w) + math.prod(b) for w, b in actor_shapes)
-        n_critic = sum(math.prod(w) + math.prod(b) for w, b in critic_shapes)
-        self._shapes = (actor_shapes, critic_shapes)
-        self._flat = torch.empty(n_actor + n_critic, device=self.device)
-        self._grad = torch.zeros(n_actor + n_critic, device=self.device)
-        self._actor_flat, self._critic_flat = self._flat[:n_actor], self._flat[n_actor:]
-        self._actor_grad, self._critic_grad = self._grad[:n_actor], self._grad[n_actor:]
-        self._target_flat = torch.empty(n_critic, device=self.device)
-        self.actor_w, self.actor_b = _views(self._actor_flat, actor_shapes)
-        self.critic_w, self.critic_b = _views(self._critic_flat, critic_shapes)
-        self.target_w, self.target_b = _views(self._target_flat, critic_shapes)
-        self._actor_gw, self._actor_gb = _views(self._actor_grad, actor_shapes)
-        self._critic_gw, self._critic_gb = _views(self._critic_grad, critic_shapes)
-        for i in range(n_layers):
-            self.actor_w[i].copy_(torch.stack(actor_w[i]))
-            self.actor_b[i].copy_(torch.stack(actor_b[i]).unsqueeze(1))
-            # Critic c of run r is row c * R + r.
-            self.critic_w[i].copy_(torch.stack(critic_w[0][i] + critic_w[1][i]))
-            self.critic_b[i].copy_(torch.stack(critic_b[0][i] + critic_b[1][i]).unsqueeze(1))
-        self._target_flat.copy_(self._critic_flat)
-        self._temperatures_and_optimisers(R, (self._critic_flat, self._critic_grad),
+        # critic c of run r is row c * R + r
+        self._flat_networks(*_initial_mlps(seed, self.n_runs, [(1, actor_sizes), (2, critic_sizes)]))
+        self._temperatures_and_optimisers(self.n_runs, (self._critic_flat, self._critic_grad),
                                           (self._actor_flat, self._actor_grad))
         self._scratch: dict[str, torch.Tensor] = {}
-
-    @staticmethod
-    def _init_linear(fan_in: int, fan_out: int, g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
-        """``torch.nn.Linear``'s default initialisation, U(-1/sqrt(fan_in), 1/sqrt(fan_in)), as (in, out)."""
-        bound = 1.0 / math.sqrt(fan_in)
-        w = (torch.rand((fan_in, fan_out), generator=g) * 2.0 - 1.0) * bound
-        b = (torch.rand((fan_out,), generator=g) * 2.0 - 1.0) * bound
-        return w, b
 
     # ------------------------------------------------------------------ forward passes
 
@@ -604,12 +576,6 @@ class BatchedSAC(_SACBase):
         mean, log_std = out.split(self.act_dim, dim=-1)
         return mean, log_std.clamp(self.config.log_std_min, self.config.log_std_max)
 
-    def _squash(
-        self, mean: torch.Tensor, log_std: torch.Tensor, eps: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """``(tanh(u), log pi, std)`` for ``u = mean + std * eps`` (:func:`tanh_gaussian`)."""
-        return tanh_gaussian(mean, log_std, eps)
-
     def _critic_input(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         """``(obs, act)`` for both critics: ``(2R, N, obs_dim + act_dim)``, critic c of run r at ``c * R + r``."""
         R, N = obs.shape[:2]
@@ -627,6 +593,7 @@ class BatchedSAC(_SACBase):
 
     # ------------------------------------------------------------------ learning
 
+    @torch.no_grad()
     def update(self, batch: Batch) -> dict[str, np.ndarray]:
         """One gradient step of every run on ``batch`` (tensors ``(R, B, ...)``, see :class:`Batch`).
 
@@ -639,10 +606,6 @@ class BatchedSAC(_SACBase):
             ``alpha_loss``, ``alpha`` (the temperature used in this step) and ``entropy`` (minus the mean
             log-density of the actor's actions).
         """
-        with torch.no_grad():
-            return self._update(batch)
-
-    def _update(self, batch: Batch) -> dict[str, np.ndarray]:
         R = self.n_runs
         A = self.act_dim
         cfg = self.config
@@ -657,7 +620,7 @@ class BatchedSAC(_SACBase):
         out = self._mlp(torch.cat((next_obs, obs), 1), self.actor_w, self.actor_b, actor_in, "actor")
         mean, raw_log_std = out.split(A, dim=-1)
         log_std = raw_log_std.clamp(cfg.log_std_min, cfg.log_std_max)
-        a, logp, std = self._squash(mean, log_std, eps)
+        a, logp, std = tanh_gaussian(mean, log_std, eps)
         next_a, pi = a[:, :B], a[:, B:]
 
         # Critic target, eq. (18): r + chi (1 - done) (min_i Q_target_i(s', a') - kappa log pi(a'|s')).
@@ -693,8 +656,7 @@ class BatchedSAC(_SACBase):
         # a = tanh(u), u = mean + std * eps; log pi has -log_std and -log(1 - tanh(u)^2), whose u-derivative
         # is 2 tanh(u).
         dlogp = (alpha / B).unsqueeze(2)  # (R, 1, 1)
-        a_now = pi
-        du = torch.addcmul(da * (1.0 - a_now * a_now), a_now, dlogp, value=2.0)
+        du = torch.addcmul(da * (1.0 - pi * pi), pi, dlogp, value=2.0)
         dlog_std = torch.addcmul(-dlogp, du, eps[:, B:] * std[:, B:])
         raw = raw_log_std[:, B:]
         dlog_std.mul_(((raw >= cfg.log_std_min) & (raw <= cfg.log_std_max)).to(dlog_std.dtype))
@@ -706,13 +668,7 @@ class BatchedSAC(_SACBase):
         self._target_flat.lerp_(self._critic_flat, cfg.tau)
         self.n_updates += 1
         info = torch.stack((c_loss, a_loss, alpha_loss, alpha[:, 0], -mean_logp)).cpu().numpy()
-        return {
-            "critic_loss": info[0],
-            "actor_loss": info[1],
-            "alpha_loss": info[2],
-            "alpha": info[3],
-            "entropy": info[4],
-        }
+        return dict(zip(_METRICS, info, strict=True))
 
     # ------------------------------------------------------------------ state
 
@@ -731,13 +687,8 @@ class BatchedSAC(_SACBase):
             "seed": self.seed,
             "config": self.config.to_dict(),
             "n_updates": self.n_updates,
-            "actor_w": [t.detach().clone() for t in self.actor_w],
-            "actor_b": [t.detach().clone() for t in self.actor_b],
-            "critic_w": [t.detach().clone() for t in self.critic_w],
-            "critic_b": [t.detach().clone() for t in self.critic_b],
-            "target_w": [t.clone() for t in self.target_w],
-            "target_b": [t.clone() for t in self.target_b],
-            "log_alpha": self.log_alpha.detach().clone(),
+            **{name: [t.clone() for t in getattr(self, name)] for name in _NETWORK_KEYS},
+            "log_alpha": self.log_alpha.clone(),
             "critic_opt": adam_state(self.critic_opt),
             "actor_opt": adam_state(self.actor_opt),
             **self._stream_state(),
@@ -757,7 +708,7 @@ class BatchedSAC(_SACBase):
         seed = ckpt.get(state, "seed", int, where)
         n_updates = ckpt.get(state, "n_updates", int, where)
         copies: list[tuple[torch.Tensor, torch.Tensor]] = []
-        for name in ("actor_w", "actor_b", "critic_w", "critic_b", "target_w", "target_b"):
+        for name in _NETWORK_KEYS:
             dsts = getattr(self, name)
             srcs = ckpt.get_list(state, name, len(dsts), where)
             copies += [(d, _tensor_like(s, d, f"{where}.{name}.{i}"))
@@ -942,19 +893,44 @@ except (AttributeError, RuntimeError):  # pragma: no cover - torch without the f
     _add_relu_ = _add_relu_reference
 
 
-def _views(
-    flat: torch.Tensor, shapes: list[tuple[tuple[int, ...], tuple[int, ...]]]
-) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
-    """Split a flat buffer into per-layer weight and bias views of the given shapes (weight, bias, weight, ...)."""
-    ws, bs, at = [], [], 0
-    for w_shape, b_shape in shapes:
-        for shape, out in ((w_shape, ws), (b_shape, bs)):
-            n = math.prod(shape)
-            out.append(flat[at : at + n].view(shape))
-            at += n
-    if at != flat.numel():
-        raise ValueError(f"flat buffer of {flat.numel()} elements does not match the layer shapes ({at})")
-    return ws, bs
+def _init_linear(fan_in: int, fan_out: int, g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """``torch.nn.Linear``'s default initialisation, U(-1/sqrt(fan_in), 1/sqrt(fan_in)), as (in, out)."""
+    bound = 1.0 / math.sqrt(fan_in)
+    w = (torch.rand((fan_in, fan_out), generator=g) * 2.0 - 1.0) * bound
+    b = (torch.rand((fan_out,), generator=g) * 2.0 - 1.0) * bound
+    return w, b
+
+
+def _initial_mlps(seed: int, n_runs: int, nets: Sequence[tuple[int, Sequence[int]]]) -> list[_Layers]:
+    """The initial ReLU MLPs of R = ``n_runs`` runs: for each ``(copies, sizes)`` of ``nets``, every layer's
+    weights ``(copies R, in, out)`` and biases ``(copies R, 1, out)``, copy c of run r at ``c R + r``.
+
+    Run r draws from its own :data:`~marl_isac.agents.replay.STREAM_INIT` generator, seeded from ``(seed, r)``:
+    net by net, copy by copy, layer by layer (:func:`_init_linear`), so its networks are the same whatever R is.
+    """
+    draws = []  # draws[r][k][c][i]: layer i of copy c of net k in run r, (weight, bias)
+    for r in range(n_runs):
+        g = torch.Generator().manual_seed(_torch_seed(run_seed_sequence(seed, r, STREAM_INIT)))
+        draws.append([[[_init_linear(i, o, g) for i, o in itertools.pairwise(sizes)] for _ in range(copies)]
+                      for copies, sizes in nets])
+    out = []
+    for k, (copies, sizes) in enumerate(nets):
+        layers = [[draws[r][k][c][i] for c in range(copies) for r in range(n_runs)] for i in range(len(sizes) - 1)]
+        out.append(([torch.stack([w for w, _ in wb]) for wb in layers],
+                    [torch.stack([b for _, b in wb]).unsqueeze(1) for wb in layers]))
+    return out
+
+
+def _flatten(ws: list[torch.Tensor], bs: list[torch.Tensor]) -> torch.Tensor:
+    """Layers as one flat buffer: the first weight, its bias, the second weight, ..."""
+    return torch.cat([t.reshape(-1) for wb in zip(ws, bs, strict=True) for t in wb])
+
+
+def _views(flat: torch.Tensor, ws: list[torch.Tensor], bs: list[torch.Tensor]) -> _Layers:
+    """Inverse of :func:`_flatten`: per-layer views into ``flat`` shaped like the weights ``ws`` and biases ``bs``."""
+    shapes = [t.shape for wb in zip(ws, bs, strict=True) for t in wb]
+    parts = [part.view(shape) for part, shape in zip(flat.split([math.prod(s) for s in shapes]), shapes, strict=True)]
+    return parts[0::2], parts[1::2]
 
 
 def mlp_forward(x: torch.Tensor, ws: Sequence[torch.Tensor], bs: Sequence[torch.Tensor],
@@ -1057,24 +1033,16 @@ class _FlatAdam:
     framework's per-call bookkeeping.
     """
 
-    def __init__(
-        self, groups: list[tuple[torch.Tensor, torch.Tensor, float]], betas: tuple[float, float] = (0.9, 0.999),
-        eps: float = 1e-8,
-    ) -> None:
+    betas = (0.9, 0.999)  # torch's defaults
+    eps = 1e-8
+
+    def __init__(self, groups: list[tuple[torch.Tensor, torch.Tensor, float]]) -> None:
         self.groups = groups
-        self.betas = betas
-        self.eps = eps
         self.exp_avg = [torch.zeros_like(p) for p, _, _ in groups]
         self.exp_avg_sq = [torch.zeros_like(p) for p, _, _ in groups]
         self.steps = [torch.zeros((), dtype=torch.float32, device=p.device) for p, _, _ in groups]
         self.started = False
-        fused_ok = hasattr(torch, "_fused_adam_") and all(p.device.type in ("cpu", "cuda") for p, _, _ in groups)
-        self._fused = fused_ok
-
-    def reset(self) -> None:
-        for t in (*self.exp_avg, *self.exp_avg_sq, *self.steps):
-            t.zero_()
-        self.started = False
+        self._fused = hasattr(torch, "_fused_adam_") and all(p.device.type in ("cpu", "cuda") for p, _, _ in groups)
 
     def step(self) -> None:
         self.started = True

@@ -51,8 +51,10 @@ from torch.func import functional_call, stack_module_state, vmap
 from marl_isac import checkpoint as ckpt
 from marl_isac.agents.replay import STREAM_INIT, Batch, run_seed_sequence
 from marl_isac.agents.sac import (
+    _METRICS,
     BatchedSAC,
     SACConfig,
+    _init_linear,
     _SACBase,
     _tensor_like,
     _torch_seed,
@@ -170,10 +172,10 @@ def check_factories(config: SACConfig) -> None:
         resolve_factory(name, getattr(config, name))
 
 
-def _build(make: NetworkFactory, name: str, value: str, obs_dim: int, act_dim: int, cfg: SACConfig) -> nn.Module:
+def _build(make: NetworkFactory, name: str, obs_dim: int, act_dim: int, cfg: SACConfig) -> nn.Module:
     """``make(obs_dim, act_dim, cfg)``, checked to be a ``torch.nn.Module``; an error it raises is one ConfigError
-    naming the field (``value``: what the config names, for the message)."""
-    where = f"sac.{name} = {value!r}"
+    naming the field ``sac.<name>``."""
+    where = f"sac.{name} = {getattr(cfg, name)!r}"
     try:
         net = make(obs_dim, act_dim, cfg)
     except ConfigError:
@@ -197,13 +199,9 @@ class _Ensemble:
         params, buffers = stack_module_state(modules)
         self.names = list(params)
         self.shapes = {k: (*groups, *v.shape[1:]) for k, v in params.items()}
-        self.numel = sum(math.prod(s) for s in self.shapes.values())
-        self.flat = torch.empty(self.numel, device=device)
-        at = 0
-        for k in self.names:
-            n = math.prod(self.shapes[k])
-            self.flat[at : at + n].copy_(params[k].detach().reshape(-1))
-            at += n
+        self.flat = torch.empty(sum(math.prod(s) for s in self.shapes.values()), device=device)
+        for k, view in self.views(self.flat).items():
+            view.copy_(params[k].detach().reshape(view.shape))
         self.buffers = {k: v.detach().to(device).reshape(*groups, *v.shape[1:]).clone() for k, v in buffers.items()}
         self.base = copy.deepcopy(modules[0]).to("meta")
         self.groups = groups
@@ -272,9 +270,9 @@ class AutogradSAC(_SACBase):
         for r in range(R):
             with torch.random.fork_rng(devices=[]):
                 torch.manual_seed(_torch_seed(run_seed_sequence(seed, r, STREAM_INIT)))
-                actors.append(_build(make_actor, "actor", cfg.actor, self.obs_dim, self.act_dim, cfg))
+                actors.append(_build(make_actor, "actor", self.obs_dim, self.act_dim, cfg))
                 for c in range(2):
-                    critics[c].append(_build(make_critic, "critic", cfg.critic, self.obs_dim, self.act_dim, cfg))
+                    critics[c].append(_build(make_critic, "critic", self.obs_dim, self.act_dim, cfg))
         self._check_networks(actors[0], critics[0][0], cfg)
         self._actor = _Ensemble(actors, (R,), self.device)
         self._critic = _Ensemble(critics[0] + critics[1], (2, R), self.device)
@@ -299,7 +297,7 @@ class AutogradSAC(_SACBase):
                 for params, layers, index in [(actor, a_layers, (r,))] + [(critic, c_layers, (c, r)) for c in range(2)]:
                     for k in layers:
                         weight = params[f"{k}.weight"][index]  # (out, in)
-                        w, b = BatchedSAC._init_linear(weight.shape[1], weight.shape[0], g)
+                        w, b = _init_linear(weight.shape[1], weight.shape[0], g)
                         weight.copy_(w.T)
                         params[f"{k}.bias"][index].copy_(b)
 
@@ -400,8 +398,7 @@ class AutogradSAC(_SACBase):
             self._target_flat.lerp_(self._critic.flat, cfg.tau)
         self.n_updates += 1
         info = torch.stack((c_loss, a_loss, t_loss, alpha[:, 0], -mean_logp)).detach().cpu().numpy()
-        return {"critic_loss": info[0], "actor_loss": info[1], "alpha_loss": info[2], "alpha": info[3],
-                "entropy": info[4]}
+        return dict(zip(_METRICS, info, strict=True))
 
     # ------------------------------------------------------------------ state
 
