@@ -143,6 +143,20 @@ def test_centralised_critic_sees_state_and_joint_action() -> None:
         m.act(np.zeros((R, 2, D)))
 
 
+def test_update_names_a_misshapen_batch_field() -> None:
+    R, n, D, A, S, N = 2, 3, 4, 2, 9, 5
+    m = MASAC(n, D, A, S, R, SACConfig(hidden=16, layers=2, batch_size=4, buffer_size=10), seed=0)
+    good = JointBatch(torch.zeros(R, N, n, D), torch.zeros(R, N, n, A), torch.zeros(R, N, n), torch.zeros(R, N, n, D),
+                      torch.zeros(R, N), torch.zeros(R, N, S), torch.zeros(R, N, S))
+    for field in JointBatch._fields:
+        value = getattr(good, field)
+        for bad in (value[:1], value[..., :1, None], value[:, :0]):
+            with pytest.raises(ValueError, match=rf"^MASAC\.update: batch\.{field} has shape"):
+                m.update(good._replace(**{field: bad}))
+    assert m.n_updates == 0
+    assert np.all(np.isfinite(m.update(good)["critic_loss"])) and m.n_updates == 1
+
+
 def test_runs_are_independent() -> None:
     """Run 0 of an R = 2 learner is the R = 1 learner with the same seed (weights, actions, an update)."""
     cfg = SACConfig(hidden=16, layers=2, batch_size=4, buffer_size=10)

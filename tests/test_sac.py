@@ -81,6 +81,25 @@ def test_act_shapes_and_bounds() -> None:
         agent.act(np.zeros((3, 5)))
 
 
+@pytest.mark.parametrize("backend", ["kernel", "autograd"])
+def test_update_names_a_misshapen_batch_field_and_changes_nothing(backend: str) -> None:
+    R, B, D, A = 2, 6, 5, 3
+    agent = make_sac(D, A, R, dataclasses.replace(SMALL, backend=backend), seed=0)
+    good = Batch(torch.zeros(R, B, D), torch.zeros(R, B, A), torch.zeros(R, B), torch.zeros(R, B, D),
+                 torch.zeros(R, B))
+    before = [t.clone() for t in _params(agent, 0) + _params(agent, 1)] if backend == "kernel" else None
+    for field in Batch._fields:
+        value = getattr(good, field)
+        for bad in (value[:1], value[..., None], value[:, :0]):
+            with pytest.raises(ValueError, match=rf"update: batch\.{field} has shape"):
+                agent.update(good._replace(**{field: bad}))
+    assert agent.n_updates == 0
+    if before is not None:
+        for x, y in zip(before, _params(agent, 0) + _params(agent, 1), strict=True):
+            torch.testing.assert_close(x, y, rtol=0, atol=0)
+    assert set(agent.update(good)) >= {"critic_loss", "actor_loss", "alpha"} and agent.n_updates == 1
+
+
 def test_tanh_gaussian_log_prob_analytic_and_normalised() -> None:
     torch.manual_seed(0)
     mean = torch.tensor([[0.3, -1.2, 2.0]], dtype=torch.float64)

@@ -45,6 +45,7 @@ import torch
 from marl_isac import checkpoint as ckpt
 from marl_isac.agents.replay import (
     STREAM_REPLAY,
+    batch_size_of,
     read_cursor,
     run_seed_sequence,
     sample_rows,
@@ -371,10 +372,9 @@ class MASAC(_SACCommon):
         cfg = self.config
         R, n, A, S, P = self.n_runs, self.n_agents, self.act_dim, self.state_dim, self.n_actors
         obs, act, rew, next_obs, done, state, next_state = batch
-        B = obs.shape[1]
-        if obs.shape != (R, B, n, self.obs_dim) or state.shape != (R, B, S):
-            raise ValueError(f"MASAC.update: obs {tuple(obs.shape)} / state {tuple(state.shape)}, expected "
-                             f"(R={R}, B, n={n}, {self.obs_dim}) / (R, B, {S})")
+        tails = {"obs": (n, self.obs_dim), "act": (n, A), "rew": (n,), "next_obs": (n, self.obs_dim), "done": (),
+                 "state": (S,), "next_state": (S,)}
+        B = batch_size_of(batch, tails, R, "MASAC")
         alpha = self._agent_alpha()  # (R, n)
 
         # One actor pass over (o', o): halves 0 (next) and 1 (now), every agent.

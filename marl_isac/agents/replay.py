@@ -19,7 +19,7 @@ import torch
 from marl_isac import checkpoint as ckpt
 from marl_isac.errors import positive_integers
 
-__all__ = ["Batch", "ReplayBuffer", "read_cursor", "run_seed_sequence", "sample_rows"]
+__all__ = ["Batch", "ReplayBuffer", "batch_size_of", "read_cursor", "run_seed_sequence", "sample_rows"]
 
 # Tags that separate the random streams derived from one user seed (see run_seed_sequence).
 STREAM_REPLAY = 0
@@ -54,6 +54,27 @@ class Batch(NamedTuple):
     rew: torch.Tensor
     next_obs: torch.Tensor
     done: torch.Tensor
+
+
+def batch_size_of(batch: tuple[torch.Tensor, ...], tails: Mapping[str, tuple[int, ...]], n_runs: int,
+                  owner: str) -> int:
+    """The batch size B of a minibatch (a :class:`Batch` or another named tuple of tensors) whose field ``name``
+    must have shape ``(n_runs, B, *tails[name])``.
+
+    Raises:
+        ValueError: one line naming ``owner``, the first field of another shape, its shape and the expected one.
+    """
+    first = next(iter(tails))
+    lead = tuple(getattr(batch, first).shape[:2])
+    size = lead[1] if len(lead) == 2 else -1
+    for name, tail in tails.items():
+        shape = tuple(getattr(batch, name).shape)
+        expected = (n_runs, size, *tail)
+        if shape != expected or size < 1:
+            dims = ", ".join(["R=" + str(n_runs), "B", *map(str, tail)])
+            raise ValueError(f"{owner}.update: batch.{name} has shape {shape}, expected ({dims})"
+                             + (f" with B = {size} as in batch.{first}" if size >= 1 else " with B >= 1"))
+    return int(size)
 
 
 def sample_rows(rngs: Sequence[np.random.Generator], size: int, batch_size: int, run_offset: np.ndarray,

@@ -62,6 +62,7 @@ from marl_isac.agents.replay import (
     STREAM_NOISE,
     Batch,
     ReplayBuffer,
+    batch_size_of,
     run_seed_sequence,
 )
 from marl_isac.config import Field, Record, Table, declare, declared, read_toml
@@ -490,11 +491,11 @@ class _SACBase(_SACCommon):
         return eps.view(self.n_runs, 2 * B, self.act_dim)
 
     def _check_batch(self, batch: Batch) -> int:
-        """The batch size B of ``batch`` (ValueError unless it has R runs)."""
-        if batch.obs.shape[0] != self.n_runs:
-            raise ValueError(f"{type(self).__name__}.update: batch has {batch.obs.shape[0]} runs, expected "
-                             f"{self.n_runs}")
-        return int(batch.obs.shape[1])
+        """The batch size B of ``batch`` (ValueError unless every field is ``(R, B, ...)`` as :class:`Batch`
+        states)."""
+        obs, act = (self.obs_dim,), (self.act_dim,)
+        tails = {"obs": obs, "act": act, "rew": (), "next_obs": obs, "done": ()}
+        return batch_size_of(batch, tails, self.n_runs, type(self).__name__)
 
     @property
     def alpha(self) -> np.ndarray:
