@@ -7,9 +7,9 @@ whatever order they finish in. Nothing is lost on the way:
 * a task that raises is recorded as ``failed`` with a one-line error (``"ExcType: message"``) and the others go on;
 * transient failures are retried (``retries`` times): the worker process or node died under the task
   (a killed or out-of-memory process: ``BrokenProcessPool``, Ray's worker-crashed / node-died / object-lost
-  errors), or the task raised one of ``retry_on`` (default :data:`TRANSIENT_ERRORS`: ``ConnectionError``,
-  ``TimeoutError``). Any other exception is a property of the trial's configuration (the same seed gives the same
-  error), so it is recorded, not retried;
+  errors), or the task raised one of :data:`TRANSIENT_ERRORS` (``ConnectionError``, ``TimeoutError``). Any other
+  exception is a property of the trial's configuration (the same seed gives the same error), so it is recorded, not
+  retried;
 * with a ``store`` directory every successful result is written there as it arrives (one JSON file per trial,
   through a temporary file and a rename), and ``resume=True`` loads those instead of rerunning them.
 
@@ -35,7 +35,7 @@ from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
-from contextlib import contextmanager
+from contextlib import ExitStack, closing, contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -133,8 +133,7 @@ class _Outcome:
 
 def _set_thread_env(n: int) -> None:
     """Thread limits for numerical libraries loaded after this call (a fresh worker process)."""
-    for var in THREAD_ENV_VARS:
-        os.environ[var] = str(n)
+    os.environ.update(dict.fromkeys(THREAD_ENV_VARS, str(n)))
 
 
 @contextmanager
@@ -160,15 +159,20 @@ def thread_limit(n: int) -> Iterator[None]:
             torch.set_num_threads(saved_threads)
 
 
-def _execute(task: Task, retry_on: tuple[type[BaseException], ...]) -> _Outcome:
+def _execute(task: Task) -> _Outcome:
     """One attempt of ``task`` with its thread limit; an exception becomes a failed outcome (never propagates)."""
     t0 = time.perf_counter()
     with thread_limit(task.cpus):
         try:
             value = task()
         except Exception as exc:  # the trial's own failure: recorded by the driver
-            return _Outcome(False, None, error_line(exc), isinstance(exc, retry_on), time.perf_counter() - t0)
+            return _Outcome(False, None, error_line(exc), isinstance(exc, TRANSIENT_ERRORS), time.perf_counter() - t0)
     return _Outcome(True, value, "", False, time.perf_counter() - t0)
+
+
+def _lost(error: str) -> _Outcome:
+    """A transient failure outside the task body (its worker process or node died)."""
+    return _Outcome(False, None, error, True, 0.0)
 
 
 # ------------------------------------------------------------------------------------------------ backends
@@ -177,8 +181,7 @@ class _Serial:
 
     capacity = 1
 
-    def __init__(self, retry_on: tuple[type[BaseException], ...]) -> None:
-        self.retry_on = retry_on
+    def __init__(self) -> None:
         self.queue: deque[tuple[int, Task]] = deque()
 
     def submit(self, index: int, task: Task) -> None:
@@ -186,7 +189,7 @@ class _Serial:
 
     def wait(self) -> list[tuple[int, _Outcome]]:
         index, task = self.queue.popleft()
-        return [(index, _execute(task, self.retry_on))]
+        return [(index, _execute(task))]
 
     def close(self) -> None:
         self.queue.clear()
@@ -197,12 +200,11 @@ class _Pool:
     before numpy/torch load). A dead worker breaks the whole pool: every task in flight then counts one transient
     failure and a new pool takes over; at most ``workers`` tasks are in flight, so only those pay for a crash."""
 
-    def __init__(self, workers: int, threads: int, retry_on: tuple[type[BaseException], ...]) -> None:
+    def __init__(self, workers: int, threads: int) -> None:
         import multiprocessing
 
         self.capacity = workers
         self.threads = threads
-        self.retry_on = retry_on
         self.context = multiprocessing.get_context("spawn")
         self.pool = self._new_pool()
         self.inflight: dict[Future, int] = {}
@@ -212,7 +214,7 @@ class _Pool:
                                    initializer=_set_thread_env, initargs=(self.threads,))
 
     def submit(self, index: int, task: Task) -> None:
-        self.inflight[self.pool.submit(_execute, task, self.retry_on)] = index
+        self.inflight[self.pool.submit(_execute, task)] = index
 
     def wait(self) -> list[tuple[int, _Outcome]]:
         done, _ = wait(self.inflight, return_when=FIRST_COMPLETED)
@@ -224,12 +226,11 @@ class _Pool:
                 out.append((index, fut.result()))
             except BrokenProcessPool as exc:
                 broken = True
-                out.append((index, _Outcome(False, None, f"worker process died ({error_line(exc)})", True, 0.0)))
+                out.append((index, _lost(f"worker process died ({error_line(exc)})")))
         if broken:  # the remaining futures fail the same way; collect them and start afresh
             for fut, index in list(self.inflight.items()):
                 exc = fut.exception()  # waits until the pool has settled it
-                out.append((index, fut.result() if exc is None else
-                            _Outcome(False, None, f"worker process died ({error_line(exc)})", True, 0.0)))
+                out.append((index, fut.result() if exc is None else _lost(f"worker process died ({error_line(exc)})")))
             self.inflight.clear()
             self.pool.shutdown(wait=True, cancel_futures=True)
             self.pool = self._new_pool()
@@ -244,14 +245,13 @@ class _Ray:
 
     capacity = sys.maxsize  # Ray queues tasks by their resources
 
-    def __init__(self, ray: Any, retry_on: tuple[type[BaseException], ...]) -> None:
+    def __init__(self, ray: Any) -> None:
         self.ray = ray
-        self.retry_on = retry_on
         self.remote = ray.remote(max_retries=0)(_execute)
         self.inflight: dict[Any, int] = {}
 
     def submit(self, index: int, task: Task) -> None:
-        ref = self.remote.options(num_cpus=task.cpus, name=f"trial:{task.name or index}").remote(task, self.retry_on)
+        ref = self.remote.options(num_cpus=task.cpus, name=f"trial:{task.name or index}").remote(task)
         self.inflight[ref] = index
 
     def wait(self) -> list[tuple[int, _Outcome]]:
@@ -265,7 +265,7 @@ class _Ray:
                 cause = exc.cause if isinstance(getattr(exc, "cause", None), BaseException) else exc
                 out.append((index, _Outcome(False, None, error_line(cause), False, 0.0)))
             except self.ray.exceptions.RayError as exc:  # the worker, its node or the result object was lost
-                out.append((index, _Outcome(False, None, f"worker lost ({error_line(exc)})", True, 0.0)))
+                out.append((index, _lost(f"worker lost ({error_line(exc)})")))
         return out
 
     def close(self) -> None:
@@ -326,7 +326,7 @@ def _reset_ray_auth() -> None:
 
 @contextmanager
 def ray_session(address: str | None = None, temp_dir: str | os.PathLike[str] | None = None,
-                num_cpus: int | None = None, log_to_driver: bool = True) -> Iterator[Any]:
+                num_cpus: int | None = None) -> Iterator[Any]:
     """Connect to Ray for the duration of the block; yields the ``ray`` module.
 
     * Already connected (``ray.is_initialized()``): that connection is used and left open.
@@ -344,7 +344,7 @@ def ray_session(address: str | None = None, temp_dir: str | os.PathLike[str] | N
         return
     address = address or os.environ.get("RAY_ADDRESS") or None
     if address:
-        ray.init(address=address, log_to_driver=log_to_driver)
+        ray.init(address=address, log_to_driver=True)
         try:
             yield ray
         finally:
@@ -355,7 +355,7 @@ def ray_session(address: str | None = None, temp_dir: str | os.PathLike[str] | N
         _reset_ray_auth()
         try:
             ctx = ray.init(num_cpus=num_cpus, include_dashboard=False, _temp_dir=str(temp),
-                           _node_ip_address=LOOPBACK, log_to_driver=log_to_driver)
+                           _node_ip_address=LOOPBACK, log_to_driver=True)
             info = ctx.address_info
             hosts = {info["node_ip_address"], info["gcs_address"].rsplit(":", 1)[0]}
             if hosts != {LOOPBACK}:
@@ -495,7 +495,6 @@ def run_sweep(
     workers: int | None = None,
     *,
     retries: int = 2,
-    retry_on: tuple[type[BaseException], ...] = TRANSIENT_ERRORS,
     store: str | os.PathLike[str] | None = None,
     resume: bool = False,
     address: str | None = None,
@@ -510,8 +509,7 @@ def run_sweep(
       ``cpu_count // max(cpus)``) or ``ray`` (``pip install 'marl-isac[ray]'``; the cluster at ``address`` /
       ``RAY_ADDRESS``, else a loopback-only local instance of ``workers`` CPUs with its files under ``temp_dir``,
       see :func:`ray_session`).
-    retries: further attempts after a transient failure (see the module docstring); ``retry_on`` the exception
-      types of a task that count as transient.
+    retries: further attempts after a transient failure (see the module docstring).
     store: a directory on the driver where each successful result is written as it arrives (values must be JSON
       serialisable); ``resume`` loads the results found there instead of rerunning those trials (a store that
       holds results refuses to be reused without it).
@@ -546,7 +544,7 @@ def run_sweep(
             if r is not None and on_result is not None:
                 on_result(i, r)
         if todo:
-            with _open_backend(backend, tasks, todo, workers, retry_on, address, temp_dir, shared_dirs) as runner:
+            with _open_backend(backend, tasks, todo, workers, address, temp_dir, shared_dirs) as runner:
                 _drive(runner, tasks, todo, results, retries, store_dir, bar, on_result)
     finally:
         bar.close()
@@ -554,29 +552,22 @@ def run_sweep(
 
 
 @contextmanager
-def _open_backend(backend: str, tasks: Sequence[Task], todo: list[int], workers: int | None,
-                  retry_on: tuple[type[BaseException], ...], address: str | None,
+def _open_backend(backend: str, tasks: Sequence[Task], todo: list[int], workers: int | None, address: str | None,
                   temp_dir: str | os.PathLike[str] | None, shared_dirs: Sequence[str | os.PathLike[str]]
                   ) -> Iterator[Any]:
     threads = max(tasks[i].cpus for i in todo)
-    if backend == "serial":
-        runner: Any = _Serial(retry_on)
-    elif backend == "process":
-        n = workers or max((os.cpu_count() or 1) // threads, 1)
-        runner = _Pool(min(n, len(todo)), threads, retry_on)
-    else:
-        with ray_session(address, temp_dir, num_cpus=workers) as ray:
+    with ExitStack() as stack:
+        if backend == "serial":
+            runner: Any = _Serial()
+        elif backend == "process":
+            n = workers or max((os.cpu_count() or 1) // threads, 1)
+            runner = _Pool(min(n, len(todo)), threads)
+        else:
+            ray = stack.enter_context(ray_session(address, temp_dir, num_cpus=workers))
             check_shared_dirs(ray, shared_dirs)
-            runner = _Ray(ray, retry_on)
-            try:
-                yield runner
-            finally:
-                runner.close()
-        return
-    try:
-        yield runner
-    finally:
-        runner.close()
+            runner = _Ray(ray)
+        with closing(runner):
+            yield runner
 
 
 def _drive(runner: Any, tasks: Sequence[Task], todo: list[int], results: list[TrialResult | None], retries: int,
