@@ -124,6 +124,11 @@ def table_int(data: Mapping[str, Any], key: str, where: str, lo: int, hi: int | 
     return value
 
 
+def is_finite_number(value: Any) -> bool:
+    """Whether ``value`` is a finite int or float (not a bool)."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
 def _values(key: str, value: Any, where: str) -> list[Any]:
     """A grid entry: a non-empty list of distinct values."""
     if not isinstance(value, list) or not value:
@@ -383,12 +388,8 @@ def _check_stored(value: Any, path: Path, name: str) -> None:
     """A result ``--resume`` read back must be what :func:`run_trial` returns: the metrics of
     :data:`RESULT_COLUMNS` as finite numbers (the violation count an integer >= 0); else one ConfigError naming
     the file (a damaged or edited store)."""
-    ok = isinstance(value, Mapping)
-    for col in RESULT_COLUMNS[:5] if ok else ():
-        v = value.get(col)
-        ok = ok and not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
-    ok = ok and isinstance(value["sinr_violations"], int) and value["sinr_violations"] >= 0
-    if not ok:
+    if not (isinstance(value, Mapping) and all(is_finite_number(value.get(c)) for c in RESULT_COLUMNS[:5])
+            and isinstance(value["sinr_violations"], int) and value["sinr_violations"] >= 0):
         raise ConfigError(f"{path}: the stored result of trial {name!r} is not a sweep result (damaged or edited): "
                           f"delete it to run that trial again with --resume")
 
@@ -414,9 +415,10 @@ def run_sweep_file(path: str | Path, out: str | Path | None = None, backend: str
         raise FileExistsError(f"{out_dir} holds a sweep's results: pass --resume to continue it, or pick another --out")
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "sweep.toml").write_text(spec.source.read_text())
-    results = run_sweep(tasks(spec), backend=backend, workers=workers, retries=spec.retries, store=store,
-                        resume=resume, address=address, temp_dir=temp_dir, progress=progress)
-    for task, res in zip(tasks(spec), results, strict=True):
+    todo = tasks(spec)
+    results = run_sweep(todo, backend=backend, workers=workers, retries=spec.retries, store=store, resume=resume,
+                        address=address, temp_dir=temp_dir, progress=progress)
+    for task, res in zip(todo, results, strict=True):
         if res.resumed:
             _check_stored(res.value, store / f"{task.key()}.json", res.name)
     rows = result_rows(spec, results)
