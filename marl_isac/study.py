@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -42,7 +41,7 @@ from marl_isac.agents.oracle import MAX_FADING_SAMPLES
 from marl_isac.config import load_scenario, read_toml, scenario_from_dict, scenario_to_dict, with_overrides
 from marl_isac.errors import ConfigError, prefix_errors
 from marl_isac.sweep import Task, run_sweep, unwrap
-from marl_isac.sweepfile import eval_seed, table_int
+from marl_isac.sweepfile import eval_seed, is_finite_number, table_int
 
 #: The studies shipped with the package (``marl_isac/presets/studies/*.toml``).
 STUDIES_DIR = Path(str(files("marl_isac.presets") / "studies"))
@@ -51,6 +50,9 @@ TOP_KEYS = ("name", "uav_counts", "seeds", "seed", "episodes", "warmup_steps", "
 BUDGET_KEYS = ("seeds", "episodes", "warmup_steps", "eval_episodes", "oracle")
 ORACLE_KEYS = ("spacing", "n_fading", "max_sweeps", "hover_spacing", "window_m")
 SETTING_KEYS = ("name", "title", "env", "set", "fleet", "episodes", "warmup_steps", "oracle")
+#: the integer budget keys (top level, ``[quick]``, ``oracle``): (lowest, highest, default)
+INT_LIMITS = {"seeds": (1, 100, 3), "episodes": (1, 100_000, 150), "warmup_steps": (0, 10_000_000, 1000),
+              "eval_episodes": (1, 10_000, 3), "n_fading": (1, MAX_FADING_SAMPLES, 32), "max_sweeps": (1, 100, 6)}
 MAX_UAVS_STUDY = 8
 #: K = 0: the UAVs of the K = 1 fleet fly but send nothing (no AN), the BS senses alone.
 SILENT_BEAMFORMER = "off"
@@ -180,9 +182,6 @@ class Study:
     def variants(self) -> list[Variant]:
         return [v for m in self.methods for v in m.variants()]
 
-    def setting(self, name: str) -> Setting:
-        return next(s for s in self.settings if s.name == name)
-
 
 # ------------------------------------------------------------------------------------------------ loading
 def _str(data: Mapping[str, Any], key: str, where: str, default: Any = None) -> str:
@@ -211,41 +210,28 @@ def resolve_study(source: str | Path) -> Path:
 
 
 def _budget(data: Mapping[str, Any], where: str, base: Budget | None = None) -> Budget:
+    """The budget of ``data`` (keys absent from it: ``base``'s, or the defaults when there is no ``base``)."""
     d = dataclasses.asdict(base) if base else {}
-    if "seeds" in data or base is None:
-        d["seeds"] = table_int(data, "seeds", where, 1, 100, 3)
-    if "episodes" in data or base is None:
-        d["episodes"] = table_int(data, "episodes", where, 1, 100_000, 150)
-    if "warmup_steps" in data or base is None:
-        d["warmup_steps"] = table_int(data, "warmup_steps", where, 0, 10_000_000, 1000)
-    if "eval_episodes" in data or base is None:
-        d["eval_episodes"] = table_int(data, "eval_episodes", where, 1, 10_000, 3)
+    for key in ("seeds", "episodes", "warmup_steps", "eval_episodes"):
+        if key in data or base is None:
+            d[key] = table_int(data, key, where, *INT_LIMITS[key])
     oracle = data.get("oracle", {})
     if not isinstance(oracle, Mapping):
         raise ConfigError(f"{where}oracle = {oracle!r}: must be a table")
     _unknown(oracle, ORACLE_KEYS, f"{where}oracle.")
-    if "spacing" in oracle or base is None:
-        sp = oracle.get("spacing", 1.0)
-        if isinstance(sp, bool) or not isinstance(sp, (int, float)) or not (math.isfinite(sp) and sp > 0):
-            raise ConfigError(f"{where}oracle.spacing = {sp!r}: must be a positive number of metres")
-        d["spacing"] = float(sp)
-    if "n_fading" in oracle or base is None:
-        d["n_fading"] = table_int(oracle, "n_fading", f"{where}oracle.", 1, MAX_FADING_SAMPLES, 32)
-    if "max_sweeps" in oracle or base is None:
-        d["max_sweeps"] = table_int(oracle, "max_sweeps", f"{where}oracle.", 1, 100, 6)
-    for key in ("hover_spacing", "window_m"):
-        if key in oracle or base is None:
-            v = oracle.get(key)
-            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float))
-                                  or not (math.isfinite(v) and v > 0)):
-                raise ConfigError(f"{where}oracle.{key} = {v!r}: must be a positive number of metres")
-            d[key] = None if v is None else float(v)
+    for key in (k for k in ORACLE_KEYS if k in oracle or base is None):
+        if key in INT_LIMITS:
+            d[key] = table_int(oracle, key, f"{where}oracle.", *INT_LIMITS[key])
+            continue
+        v = oracle.get(key, 1.0 if key == "spacing" else None)  # hover_spacing, window_m: None is their default
+        if (v is not None or key == "spacing") and not (is_finite_number(v) and v > 0):
+            raise ConfigError(f"{where}oracle.{key} = {v!r}: must be a positive number of metres")
+        d[key] = None if v is None else float(v)
     return Budget(**d)
 
 
 def _point(value: Any, where: str) -> tuple[float, float]:
-    if (not isinstance(value, list) or len(value) != 2
-            or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in value)):
+    if not isinstance(value, list) or len(value) != 2 or not all(is_finite_number(x) for x in value):
         raise ConfigError(f"{where} = {value!r}: must be two finite numbers [x, y] in metres")
     return float(value[0]), float(value[1])
 
@@ -283,14 +269,14 @@ def _setting(data: Any, where: str, uav_counts: Sequence[int]) -> Setting:
     if need:
         raise ConfigError(f"{where}.fleet.{need[0]}: missing; uav_counts needs the start and end points of "
                           f"{need[0]} UAV(s)" + (" (K = 0 flies the K = 1 fleet silently)" if need[0] == 1 else ""))
-    episodes = table_int(data, "episodes", f"{where}.", 1, 100_000) if "episodes" in data else None
+    episodes = table_int(data, "episodes", f"{where}.", *INT_LIMITS["episodes"][:2]) if "episodes" in data else None
     oracle = data.get("oracle", {})
     if not isinstance(oracle, Mapping):
         raise ConfigError(f"{where}.oracle = {oracle!r}: must be a table of oracle budget keys")
-    default = Budget(1, 1, 0, 1, 1.0, 1, 1)
-    checked = _budget({"oracle": dict(oracle)}, f"{where}.", default)  # validates the keys and values
+    checked = _budget({"oracle": dict(oracle)}, f"{where}.", Budget(1, 1, 0, 1, 1.0, 1, 1))  # validates them
     oracle_d = {k: getattr(checked, k) for k in oracle}
-    warmup = table_int(data, "warmup_steps", f"{where}.", 0, 10_000_000) if "warmup_steps" in data else None
+    warmup = (table_int(data, "warmup_steps", f"{where}.", *INT_LIMITS["warmup_steps"][:2])
+              if "warmup_steps" in data else None)
     setting = Setting(name, title, scenario_to_dict(base), fleets, episodes, oracle_d, warmup)
     for k in uav_counts:  # each K's scenario must be valid (area, separation, reachability of q_F)
         with prefix_errors(f"{where}.fleet.{max(k, 1)} ({name}, K = {k}): "):
@@ -411,12 +397,8 @@ def load_study(source: str | Path = "multi", quick: bool = False) -> Study:
 
 
 def _duplicate(names: Sequence[str]) -> str | None:
-    seen: set[str] = set()
-    for n in names:
-        if n in seen:
-            return n
-        seen.add(n)
-    return None
+    """The first name that repeats an earlier one, None if they are distinct."""
+    return next((n for i, n in enumerate(names) if n in names[:i]), None)
 
 
 # ------------------------------------------------------------------------------------------------ oracles
@@ -451,11 +433,7 @@ def _check_oracle(study: Study, setting: Setting, k: int, method: Method) -> Non
 
 
 def _check_none(study: Study, setting: Setting, k: int, method: Method) -> None:
-    return None
-
-
-def _check_learn(study: Study, setting: Setting, k: int, method: Method) -> None:
-    return None  # the specs were loaded with the method; the trainer checks their actions against the env
+    return None  # learn: the specs were loaded with the method; the trainer checks their actions against the env
 
 
 def reachable_mask(scenario: dict[str, Any], k: int, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
@@ -708,10 +686,11 @@ METHOD_KINDS: dict[str, MethodKind] = {
     "straight_line": MethodKind(_build_scripted(straight_task, False), (), _check_none),
     "hover": MethodKind(_build_scripted(hover_task, True), (), _check_oracle),
     "best_response": MethodKind(_build_scripted(best_response_task, True), (), _check_oracle),
-    "learn": MethodKind(_build_learn, ("uav", "grouping", "bs"), _check_learn, learns=True),
+    "learn": MethodKind(_build_learn, ("uav", "grouping", "bs"), _check_none, learns=True),
 }
 #: the K = 0 row: the BS alone (silent UAVs on their straight lines)
 BS_ONLY = "bs_only"
+BS_ONLY_VARIANT = Variant(Method(BS_ONLY, "BS alone (K = 0)", "straight_line"), "fixed")
 
 
 def task_name(setting: str, k: int, variant: str) -> str:
@@ -726,14 +705,8 @@ def study_tasks(study: Study, out: Path) -> list[tuple[tuple[str, int, str], Tas
     jobs: list[tuple[tuple[str, int, str], Task]] = []
     for s in study.settings:
         for k in study.uav_counts:
-            if k == 0:
-                jobs.append(((s.name, 0, BS_ONLY), Task(straight_task, {
-                    "scenario": s.scenario(0), "seeds": study.budget.seeds,
-                    "eval_episodes": study.budget.eval_episodes}, name=task_name(s.name, 0, BS_ONLY))))
-                continue
-            for v in study.variants():
-                if v.method.runs_at(k, s.name):
-                    jobs.append(((s.name, k, v.name), METHOD_KINDS[v.method.kind].build(study, s, k, v, out)))
+            variants = [BS_ONLY_VARIANT] if k == 0 else [v for v in study.variants() if v.method.runs_at(k, s.name)]
+            jobs += [((s.name, k, v.name), METHOD_KINDS[v.method.kind].build(study, s, k, v, out)) for v in variants]
     rank = {best_response_task: 0, learn_task: 1, hover_task: 2}
     return sorted(jobs, key=lambda j: (rank.get(j[1].fn, 3), -j[0][1]))
 
@@ -754,10 +727,10 @@ class StudyResult:
 
 
 def run_study(out: str | Path, study: Study, backend: str = "process", workers: int | None = None,
-              resume: bool = False, progress: bool = True, record: bool = True) -> dict[str, Any]:
+              resume: bool = False, progress: bool = True) -> dict[str, Any]:
     """Run every task of ``study`` through the sweep engine (results stored in ``OUT/trials`` as they finish;
     ``resume`` reuses them), then write the figures, ``summary.csv`` / ``summary.md`` / ``summary.json`` and, with
-    ``record`` and a ``record`` point in the study, ``OUT/multi_uav.rrd``. Returns the summary as a dict."""
+    a ``record`` point in the study, ``OUT/multi_uav.rrd``. Returns the summary as a dict."""
     from marl_isac import study_report
 
     out = Path(out).resolve()  # absolute: tasks may run on other Ray nodes
@@ -774,9 +747,7 @@ def run_study(out: str | Path, study: Study, backend: str = "process", workers: 
     res = StudyResult(study, {key: v for (key, _), v in zip(jobs, values, strict=True)},
                       {key: r.wall_s for (key, _), r in zip(jobs, results, strict=True)})
     wall = time.perf_counter() - t0
-    recording = None
-    if record and study.record is not None:
-        recording = record_best(out, res, out / "multi_uav.rrd")
+    recording = record_best(out, res, out / "multi_uav.rrd") if study.record is not None else None
     summary = study_report.write_report(out, res, wall, recording)
     (out / "raw.json").write_text(json.dumps({"/".join(map(str, k)): v for k, v in res.values.items()}))
     return summary
