@@ -16,7 +16,7 @@ import numpy as np
 
 from marl_isac.checkpoint import write_csv
 from marl_isac.config import scenario_from_dict
-from marl_isac.study import BS_ONLY, BS_VARIANTS, StudyResult, Variant, best_learned
+from marl_isac.study import BS_ONLY, BS_ONLY_VARIANT, BS_VARIANTS, StudyResult, Variant, best_learned
 from marl_isac.viz.plots import draw_scene, moving_average
 
 FIGURES = ("crb_vs_k.png", "trajectories.png", "learning_curves.png", "bs_rho.png")
@@ -35,7 +35,7 @@ def _variants(res: StudyResult) -> dict[str, Variant]:
 
 
 def _labels(res: StudyResult) -> dict[str, str]:
-    return {BS_ONLY: "BS alone (K = 0)"} | {n: v.label for n, v in _variants(res).items()}
+    return {BS_ONLY: BS_ONLY_VARIANT.label} | {n: v.label for n, v in _variants(res).items()}
 
 
 def _of_kind(res: StudyResult, kind: str, bs: str = "fixed") -> list[str]:
@@ -80,7 +80,14 @@ def _reference(res: StudyResult, s: str, k: int) -> tuple[str, float] | None:
     if br and res.crb(s, k, br[0]) is not None:
         return br[0], float(_mean(res, s, k, br[0]))
     cands = [(float(np.mean(v["crb"])), key[2]) for key, v in res.values.items() if key[:2] == (s, k)]
-    return (min(cands)[1], min(cands)[0]) if cands else None
+    return min(cands)[::-1] if cands else None
+
+
+def _paired(res: StudyResult, a: str, b: str, points: Sequence[tuple[str, int]]
+            ) -> list[tuple[str, int, float, float]]:
+    """(setting, K, mean of variant a, mean of variant b) at the (setting, K) ``points`` where both ran."""
+    pairs = [(s, k, _mean(res, s, k, a), _mean(res, s, k, b)) for s, k in points]
+    return [p for p in pairs if p[2] is not None and p[3] is not None]
 
 
 def _claim(text: str, numbers: str, holds: bool) -> dict[str, Any]:
@@ -125,8 +132,8 @@ def oracle_gap_claims(res: StudyResult) -> list[dict[str, Any]]:
                 continue
             learned = res.crb(s.name, k, best)
             jl = float(np.mean(learned))
-            if br and res.crb(s.name, k, br[0]) is not None:
-                ref = float(np.mean(res.crb(s.name, k, br[0])))
+            ref = _mean(res, s.name, k, br[0]) if br else None
+            if ref is not None:
                 out.append(_claim(f"[{s.title}, K = {k}] the best learned method is within "
                                   f"{100 * ORACLE_GAP:g}% of the best-response DP",
                                   f"{labels[best]} {jl:.4e} vs {ref:.4e} ({100 * (jl / ref - 1):+.2f}%)",
@@ -145,20 +152,15 @@ def learner_claims(res: StudyResult) -> list[dict[str, Any]]:
     """Every pair of learned methods (BS fixed), in the study's order: the first beats the second at every K >= 2."""
     learned = _of_kind(res, "learn")
     labels = _labels(res)
+    points = [(s.name, k) for s in res.study.settings for k in res.study.uav_counts if k >= 2]
     out = []
     for i, a in enumerate(learned):
         for b in learned[i + 1:]:
-            parts, holds, any_point = [], True, False
-            for s in res.study.settings:
-                for k in (k for k in res.study.uav_counts if k >= 2):
-                    ja, jb = _mean(res, s.name, k, a), _mean(res, s.name, k, b)
-                    if ja is None or jb is None:
-                        continue
-                    any_point = True
-                    holds &= ja < jb
-                    parts.append(f"{s.name} K={k} {ja:.4e} vs {jb:.4e} ({100 * (ja / jb - 1):+.2f}%)")
-            if any_point:
-                out.append(_claim(f"{labels[a]} beats {labels[b]} at every K >= 2", "; ".join(parts), holds))
+            pairs = _paired(res, a, b, points)
+            if pairs:
+                out.append(_claim(f"{labels[a]} beats {labels[b]} at every K >= 2", "; ".join(
+                    f"{s} K={k} {ja:.4e} vs {jb:.4e} ({100 * (ja / jb - 1):+.2f}%)" for s, k, ja, jb in pairs),
+                    all(ja < jb for _, _, ja, jb in pairs)))
     return out
 
 
@@ -166,22 +168,15 @@ def bs_claims(res: StudyResult) -> list[dict[str, Any]]:
     """Per learned method with both BS variants: learning rho lowers the objective vs the fixed beam at every K."""
     vs = _variants(res)
     suffix = BS_VARIANTS["learned"][0]
+    points = [(s.name, k) for s in res.study.settings for k in res.study.uav_counts if k >= 1]
     out = []
     for fixed in _of_kind(res, "learn"):
-        learned = fixed + suffix
-        if learned not in vs:
-            continue
-        parts, holds = [], True
-        for s in res.study.settings:
-            for k in (k for k in res.study.uav_counts if k >= 1):
-                jf, jl = _mean(res, s.name, k, fixed), _mean(res, s.name, k, learned)
-                if jf is None or jl is None:
-                    continue
-                holds &= jl < jf
-                parts.append(f"{s.name} K={k} {100 * (jl / jf - 1):+.2f}%")
-        if parts:
+        pairs = _paired(res, fixed, fixed + suffix, points) if fixed + suffix in vs else []
+        if pairs:
             out.append(_claim(f"{vs[fixed].label}: the learned BS (rho by SAC) lowers the objective vs the fixed "
-                              "beam at every K", "; ".join(parts), holds))
+                              "beam at every K", "; ".join(f"{s} K={k} {100 * (jl / jf - 1):+.2f}%"
+                                                           for s, k, jf, jl in pairs),
+                              all(jl < jf for _, _, jf, jl in pairs)))
     return out
 
 
@@ -203,16 +198,11 @@ def sanity_claims(res: StudyResult) -> list[dict[str, Any]]:
             other = _of_kind(res, kind)
             if not br or not other:
                 continue
-            parts, holds = [], True
-            for k in (k for k in res.study.uav_counts if k >= 1):
-                jb, jo = _mean(res, s.name, k, br[0]), _mean(res, s.name, k, other[0])
-                if jb is None or jo is None:
-                    continue
-                holds &= jb <= jo * (1 + 1e-9)
-                parts.append(f"K={k} {jb:.4e} vs {jo:.4e}")
-            if parts:
+            pairs = _paired(res, br[0], other[0], [(s.name, k) for k in res.study.uav_counts if k >= 1])
+            if pairs:
                 out.append(_claim(f"[{s.title}] the best-response DP is at or below {_labels(res)[other[0]]} at "
-                                  "every K", "; ".join(parts), holds))
+                                  "every K", "; ".join(f"K={k} {jb:.4e} vs {jo:.4e}" for _, k, jb, jo in pairs),
+                                  all(jb <= jo * (1 + 1e-9) for _, _, jb, jo in pairs)))
     return out
 
 
@@ -280,9 +270,8 @@ def write_report(out: Path, res: StudyResult, wall_s: float, recording: dict[str
     lines = [f"# Study `{res.study.name}`: the CRB objective vs the number of UAVs", "",
              "Objective: the time-averaged (7a) of each scenario's `[beamformer] objective`, rad^2, evaluated "
              f"deterministically on {b.eval_episodes} episode(s) per seed; mean +- std over {b.seeds} seed(s). "
-             f"Learned methods: {_episodes_text(res)}. K = 0: "
-             "the BS "
-             "alone (the K = 1 scenario with the UAV silent, beamformer `off`).", "",
+             f"Learned methods: {_episodes_text(res)}. K = 0: the BS alone (the K = 1 scenario with the UAV silent, "
+             "beamformer `off`).", "",
              f"Wall time {wall_s:.0f} s for {len(res.values)} tasks (sum of task times {task_wall:.0f} s: training "
              f"{train_wall:.0f} s, oracle planning {plan_wall:.0f} s; the tasks' CPU time {cpu:.0f} s, what two "
              f"idle cores need ~{cpu / 2:.0f} s for).", "", "## Objective vs K", "",
