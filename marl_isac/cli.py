@@ -8,7 +8,7 @@ import json
 import math
 import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -61,19 +61,21 @@ def _add_env_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=_at_least(0), default=0)
 
 
-def _at_least(lo: int) -> Any:
+def _checked_int(text: str, lo: int, hi: int | None, allowed: str) -> int:
+    """``text`` as an integer in [lo, hi] (``hi`` None: no upper bound), else an ArgumentTypeError ``TEXT: must be
+    ALLOWED`` (TEXT quoted when it is no integer, the integer's value when it is out of range)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: must be {allowed}") from None
+    if value < lo or (hi is not None and value > hi):
+        raise argparse.ArgumentTypeError(f"{value}: must be {allowed}")
+    return value
+
+
+def _at_least(lo: int) -> Callable[[str], int]:
     """An argparse ``type`` for integers >= ``lo`` with a message naming the allowed range."""
-
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r}: must be an integer >= {lo}") from None
-        if value < lo:
-            raise argparse.ArgumentTypeError(f"{value}: must be an integer >= {lo}")
-        return value
-
-    return parse
+    return lambda text: _checked_int(text, lo, None, f"an integer >= {lo}")
 
 
 def _int_in(lo: int, hi: int, why: str = "") -> Any:
@@ -132,13 +134,7 @@ def _check_oracle_budget(scenario: Any, spacing: float) -> None:
 
 def _port(text: str) -> int:
     """An argparse ``type`` for TCP ports: 0 (pick a free port) to 65535."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: must be an integer port in [0, 65535] (0: a free port)") from None
-    if not 0 <= value <= 65535:
-        raise argparse.ArgumentTypeError(f"{value}: must be an integer port in [0, 65535] (0: a free port)")
-    return value
+    return _checked_int(text, 0, 65535, "an integer port in [0, 65535] (0: a free port)")
 
 
 def _rrd_path(text: str) -> str:
@@ -226,14 +222,8 @@ def _cmd_view(args: argparse.Namespace) -> int:
 
 def _factories(specs: Any) -> set[str]:
     """The network factories (``[sac] actor``/``critic`` other than ``"mlp"``) that agent specs name."""
-    out = set()
-    for spec in specs:
-        sac = getattr(spec, "sac", None)
-        for name in ("actor", "critic"):
-            value = getattr(sac, name, "mlp")
-            if value != "mlp":
-                out.add(value)
-    return out
+    sacs = [getattr(spec, "sac", None) for spec in specs]
+    return {getattr(sac, name, "mlp") for sac in sacs for name in ("actor", "critic")} - {"mlp"}
 
 
 def _spec_factories(paths: Sequence[str]) -> set[str]:
@@ -323,14 +313,14 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if args.resume and args.force:
         raise ConfigError("--resume with --force: pick one (--resume continues the run, --force starts afresh)")
     if args.resume:
-        allowed = _spec_factories(list(parse_agent_args(args.agent).values())) if args.agent else set()
-        _check_run_factories(args.out, args.trust_factories, allowed,
-                             " (or --agent with spec files naming them)")
+        agent_args = parse_agent_args(args.agent) if args.agent else None
+        allowed = _spec_factories(list(agent_args.values())) if agent_args else set()
+        _check_run_factories(args.out, args.trust_factories, allowed, " (or --agent with spec files naming them)")
         # everything the run is comes from its checkpoint; explicit flags must agree with it
         expect = ExpectedRun(
             scenario=with_overrides(load_scenario(args.env), overrides) if args.env is not None else None,
             overrides=overrides if args.env is None else None, beamformer=args.beamformer, seed=args.seed,
-            runs=args.runs, agent_args=parse_agent_args(args.agent) if args.agent else None)
+            runs=args.runs, agent_args=agent_args)
         trainer = open_run(args.out, expect=expect, threads=args.threads, **opts)
         print(f"resuming {args.out} at episode {trainer.episode}", file=sys.stderr)
     else:
@@ -405,6 +395,13 @@ def _cmd_oracle(args: argparse.Namespace) -> int:
     return 0
 
 
+def _print_claims(claims: Sequence[dict[str, Any]]) -> str:
+    """Print one ``[holds]`` / ``[fails]`` line per claim; return ``HELD/TOTAL``."""
+    for c in claims:
+        print(f"[{'holds' if c['holds'] else 'fails'}] {c['claim']}: {c['numbers']}")
+    return f"{sum(bool(c['holds']) for c in claims)}/{len(claims)}"
+
+
 def _cmd_reproduce(args: argparse.Namespace) -> int:
     from marl_isac.experiments import parse_cli_config, reproduce
 
@@ -415,11 +412,8 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 
         record_reproduction(args.out, args.rerun)
         print(f"recorded the proposed method to {args.rerun}; open with: marl-isac view {args.rerun}", file=sys.stderr)
-    held = sum(bool(c["holds"]) for c in result["claims"])
-    for c in result["claims"]:
-        print(f"[{'holds' if c['holds'] else 'fails'}] {c['claim']}: {c['numbers']}")
-    print(f"{held}/{len(result['claims'])} claims hold; wall time {result['wall_s']:.0f} s; "
-          f"figures and summary in {args.out}")
+    held = _print_claims(result["claims"])
+    print(f"{held} claims hold; wall time {result['wall_s']:.0f} s; figures and summary in {args.out}")
     return 0
 
 
@@ -460,10 +454,9 @@ def _cmd_study(args: argparse.Namespace) -> int:
     except SweepError as exc:
         print(f"marl-isac study: error: {exc}", file=sys.stderr)
         return 2
-    for c in summary["claims"]:
-        print(f"[{'holds' if c['holds'] else 'fails'}] {c['claim']}: {c['numbers']}")
-    print(f"study {summary['study']}: {sum(c['holds'] for c in summary['claims'])}/{len(summary['claims'])} claims "
-          f"hold; wall time {summary['budget']['wall_s']:.0f} s; summary and figures in {args.out}")
+    held = _print_claims(summary["claims"])
+    print(f"study {summary['study']}: {held} claims hold; wall time {summary['budget']['wall_s']:.0f} s; summary and "
+          f"figures in {args.out}")
     return 0
 
 
