@@ -7,9 +7,9 @@ whatever order they finish in. Nothing is lost on the way:
 * a task that raises is recorded as ``failed`` with a one-line error (``"ExcType: message"``) and the others go on;
 * transient failures are retried (``retries`` times): the worker process or node died under the task
   (a killed or out-of-memory process: ``BrokenProcessPool``, Ray's worker-crashed / node-died / object-lost
-  errors), or the task raised one of :data:`TRANSIENT_ERRORS` (``ConnectionError``, ``TimeoutError``). Any other
-  exception is a property of the trial's configuration (the same seed gives the same error), so it is recorded, not
-  retried;
+  errors), or the task raised one of ``retry_on`` (default :data:`TRANSIENT_ERRORS`: ``ConnectionError``,
+  ``TimeoutError``). Any other exception is a property of the trial's configuration (the same seed gives the same
+  error), so it is recorded, not retried;
 * with a ``store`` directory every successful result is written there as it arrives (one JSON file per trial,
   through a temporary file and a rename), and ``resume=True`` loads those instead of rerunning them.
 
@@ -159,14 +159,14 @@ def thread_limit(n: int) -> Iterator[None]:
             torch.set_num_threads(saved_threads)
 
 
-def _execute(task: Task) -> _Outcome:
+def _execute(task: Task, retry_on: tuple[type[BaseException], ...]) -> _Outcome:
     """One attempt of ``task`` with its thread limit; an exception becomes a failed outcome (never propagates)."""
     t0 = time.perf_counter()
     with thread_limit(task.cpus):
         try:
             value = task()
         except Exception as exc:  # the trial's own failure: recorded by the driver
-            return _Outcome(False, None, error_line(exc), isinstance(exc, TRANSIENT_ERRORS), time.perf_counter() - t0)
+            return _Outcome(False, None, error_line(exc), isinstance(exc, retry_on), time.perf_counter() - t0)
     return _Outcome(True, value, "", False, time.perf_counter() - t0)
 
 
@@ -181,7 +181,8 @@ class _Serial:
 
     capacity = 1
 
-    def __init__(self) -> None:
+    def __init__(self, retry_on: tuple[type[BaseException], ...]) -> None:
+        self.retry_on = retry_on
         self.queue: deque[tuple[int, Task]] = deque()
 
     def submit(self, index: int, task: Task) -> None:
@@ -189,7 +190,7 @@ class _Serial:
 
     def wait(self) -> list[tuple[int, _Outcome]]:
         index, task = self.queue.popleft()
-        return [(index, _execute(task))]
+        return [(index, _execute(task, self.retry_on))]
 
     def close(self) -> None:
         self.queue.clear()
@@ -200,11 +201,12 @@ class _Pool:
     before numpy/torch load). A dead worker breaks the whole pool: every task in flight then counts one transient
     failure and a new pool takes over; at most ``workers`` tasks are in flight, so only those pay for a crash."""
 
-    def __init__(self, workers: int, threads: int) -> None:
+    def __init__(self, workers: int, threads: int, retry_on: tuple[type[BaseException], ...]) -> None:
         import multiprocessing
 
         self.capacity = workers
         self.threads = threads
+        self.retry_on = retry_on
         self.context = multiprocessing.get_context("spawn")
         self.pool = self._new_pool()
         self.inflight: dict[Future, int] = {}
@@ -214,7 +216,7 @@ class _Pool:
                                    initializer=_set_thread_env, initargs=(self.threads,))
 
     def submit(self, index: int, task: Task) -> None:
-        self.inflight[self.pool.submit(_execute, task)] = index
+        self.inflight[self.pool.submit(_execute, task, self.retry_on)] = index
 
     def wait(self) -> list[tuple[int, _Outcome]]:
         done, _ = wait(self.inflight, return_when=FIRST_COMPLETED)
@@ -245,13 +247,14 @@ class _Ray:
 
     capacity = sys.maxsize  # Ray queues tasks by their resources
 
-    def __init__(self, ray: Any) -> None:
+    def __init__(self, ray: Any, retry_on: tuple[type[BaseException], ...]) -> None:
         self.ray = ray
+        self.retry_on = retry_on
         self.remote = ray.remote(max_retries=0)(_execute)
         self.inflight: dict[Any, int] = {}
 
     def submit(self, index: int, task: Task) -> None:
-        ref = self.remote.options(num_cpus=task.cpus, name=f"trial:{task.name or index}").remote(task)
+        ref = self.remote.options(num_cpus=task.cpus, name=f"trial:{task.name or index}").remote(task, self.retry_on)
         self.inflight[ref] = index
 
     def wait(self) -> list[tuple[int, _Outcome]]:
@@ -495,6 +498,7 @@ def run_sweep(
     workers: int | None = None,
     *,
     retries: int = 2,
+    retry_on: tuple[type[BaseException], ...] = TRANSIENT_ERRORS,
     store: str | os.PathLike[str] | None = None,
     resume: bool = False,
     address: str | None = None,
@@ -509,7 +513,8 @@ def run_sweep(
       ``cpu_count // max(cpus)``) or ``ray`` (``pip install 'marl-isac[ray]'``; the cluster at ``address`` /
       ``RAY_ADDRESS``, else a loopback-only local instance of ``workers`` CPUs with its files under ``temp_dir``,
       see :func:`ray_session`).
-    retries: further attempts after a transient failure (see the module docstring).
+    retries: further attempts after a transient failure (see the module docstring); ``retry_on`` the exception
+      types of a task that count as transient.
     store: a directory on the driver where each successful result is written as it arrives (values must be JSON
       serialisable); ``resume`` loads the results found there instead of rerunning those trials (a store that
       holds results refuses to be reused without it).
@@ -544,7 +549,7 @@ def run_sweep(
             if r is not None and on_result is not None:
                 on_result(i, r)
         if todo:
-            with _open_backend(backend, tasks, todo, workers, address, temp_dir, shared_dirs) as runner:
+            with _open_backend(backend, tasks, todo, workers, retry_on, address, temp_dir, shared_dirs) as runner:
                 _drive(runner, tasks, todo, results, retries, store_dir, bar, on_result)
     finally:
         bar.close()
@@ -552,20 +557,21 @@ def run_sweep(
 
 
 @contextmanager
-def _open_backend(backend: str, tasks: Sequence[Task], todo: list[int], workers: int | None, address: str | None,
+def _open_backend(backend: str, tasks: Sequence[Task], todo: list[int], workers: int | None,
+                  retry_on: tuple[type[BaseException], ...], address: str | None,
                   temp_dir: str | os.PathLike[str] | None, shared_dirs: Sequence[str | os.PathLike[str]]
                   ) -> Iterator[Any]:
     threads = max(tasks[i].cpus for i in todo)
     with ExitStack() as stack:
         if backend == "serial":
-            runner: Any = _Serial()
+            runner: Any = _Serial(retry_on)
         elif backend == "process":
             n = workers or max((os.cpu_count() or 1) // threads, 1)
-            runner = _Pool(min(n, len(todo)), threads)
+            runner = _Pool(min(n, len(todo)), threads, retry_on)
         else:
             ray = stack.enter_context(ray_session(address, temp_dir, num_cpus=workers))
             check_shared_dirs(ray, shared_dirs)
-            runner = _Ray(ray)
+            runner = _Ray(ray, retry_on)
         with closing(runner):
             yield runner
 

@@ -179,6 +179,12 @@ def test_transient_failures_are_retried(tmp_path: Path) -> None:
     no_retry = run_sweep([Task(_crash_once, {"marker": str(tmp_path / "crash2")})], backend="process", workers=1,
                          retries=0)[0]
     assert no_retry.status == "failed" and "worker process died" in no_retry.error and "\n" not in no_retry.error
+    # retry_on names what counts as transient: a ValueError is retried when listed, a ConnectionError not
+    negative = Task(_power, {"base": -1, "exponent": 2})
+    assert run_sweep([negative], backend="serial", retries=2, retry_on=(ValueError,))[0].attempts == 3
+    strict = run_sweep([Task(_flaky, {"marker": str(tmp_path / "flaky2")})], backend="process", workers=1,
+                       retry_on=())[0]
+    assert (strict.status, strict.attempts) == ("failed", 1) and strict.error.startswith("ConnectionError")
 
 
 def test_ray_temp_dir_follows_ray_tmpdir_and_must_be_short(tmp_path_factory: pytest.TempPathFactory,
