@@ -40,7 +40,7 @@ import numpy as np
 from marl_isac.agents.oracle import MAX_FADING_SAMPLES
 from marl_isac.config import load_scenario, read_toml, scenario_from_dict, scenario_to_dict, with_overrides
 from marl_isac.errors import ConfigError, prefix_errors
-from marl_isac.sweep import Task, run_sweep, unwrap
+from marl_isac.sweep import Task, TrialResult, run_sweep, store_path, unwrap
 from marl_isac.sweepfile import eval_seed, is_finite_number, table_int
 
 #: The studies shipped with the package (``marl_isac/presets/studies/*.toml``).
@@ -737,11 +737,15 @@ def run_study(out: str | Path, study: Study, backend: str = "process", workers: 
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     jobs = study_tasks(study, out)
-    results = run_sweep([t for _, t in jobs], backend=backend, workers=workers, store=out / "trials", resume=resume,
-                        progress=progress, shared_dirs=[out / "runs"] if backend == "ray" else ())
-    for (_, task), r in zip(jobs, results, strict=True):
+
+    def check_resumed(i: int, r: TrialResult) -> None:  # called for the stored results before anything runs
         if r.resumed:
-            _check_stored(r.value, task, out / "trials" / f"{task.key()}.json")
+            task = jobs[i][1]
+            _check_stored(r.value, task, store_path(out / "trials", task))
+
+    results = run_sweep([t for _, t in jobs], backend=backend, workers=workers, store=out / "trials", resume=resume,
+                        progress=progress, shared_dirs=[out / "runs"] if backend == "ray" else (),
+                        on_result=check_resumed)
     values = unwrap(results)
     (out / "study.toml").write_text(study.source.read_text())
     res = StudyResult(study, {key: v for (key, _), v in zip(jobs, values, strict=True)},

@@ -363,7 +363,8 @@ def write_figures(out: Path, res: StudyResult) -> list[Path]:
             ax.set_ylabel("training objective (rad$^2$)")
             ax.set_yscale("log")
             ax.grid(alpha=0.3)
-            ax.legend(fontsize=6)
+            if ax.get_legend_handles_labels()[0]:  # a panel with no learned method and no K = 0 row has no lines
+                ax.legend(fontsize=6)
     paths.append(_save(fig, out / FIGURES[2]))
 
     fig = _figure((5.2 * len(settings), 3.6))

@@ -449,13 +449,14 @@ def _read_markers(markers: list[str], token: str) -> list[str]:
 
 
 # ------------------------------------------------------------------------------------------------ the store
-def _store_path(store: Path, task: Task) -> Path:
+def store_path(store: Path, task: Task) -> Path:
+    """Where ``task``'s result is kept in the store directory ``store`` (``<store>/<task key>.json``)."""
     return store / f"{task.key()}.json"
 
 
 def _save(store: Path, task: Task, result: TrialResult) -> None:
     """Write one finished trial atomically (temporary file, fsync, rename)."""
-    path = _store_path(store, task)
+    path = store_path(store, task)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     arguments = json.loads(json.dumps(task.kwargs, default=repr))  # provenance only: repr what JSON cannot hold
     try:
@@ -471,7 +472,7 @@ def _save(store: Path, task: Task, result: TrialResult) -> None:
 
 
 def _load(store: Path, task: Task) -> TrialResult | None:
-    path = _store_path(store, task)
+    path = store_path(store, task)
     if not path.exists():
         return None
     try:  # NaN / Infinity are refused: a stored result is standard JSON, never a silent NaN
@@ -520,7 +521,8 @@ def run_sweep(
       holds results refuses to be reused without it).
     shared_dirs: directories the tasks themselves write on the node that runs them; on Ray each must be absolute and
       shared by every node (checked first).
-    progress: a tqdm bar over trials; ``on_result(index, result)`` is called for each trial as it is settled.
+    progress: a tqdm bar over trials; ``on_result(index, result)`` is called for each trial as it is settled (for
+      the results loaded by ``resume`` first, before any task runs; an exception it raises stops the sweep).
     """
     if backend not in BACKENDS:
         raise ValueError(f"backend = {backend!r}: must be one of {', '.join(BACKENDS)}")
@@ -536,7 +538,7 @@ def run_sweep(
         store_dir.mkdir(parents=True, exist_ok=True)
         if resume:
             results = [_load(store_dir, t) for t in tasks]
-        elif any(_store_path(store_dir, t).exists() for t in tasks):
+        elif any(store_path(store_dir, t).exists() for t in tasks):
             raise FileExistsError(f"{store_dir} holds results of this sweep: resume it (--resume) or pick another "
                                   "output directory")
     todo = [i for i, r in enumerate(results) if r is None]

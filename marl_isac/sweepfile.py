@@ -46,7 +46,7 @@ import numpy as np
 from marl_isac.checkpoint import write_csv
 from marl_isac.config import BEAMFORMER_KINDS, read_toml, scenario_from_dict, scenario_to_dict, with_overrides
 from marl_isac.errors import ConfigError, prefix_errors
-from marl_isac.sweep import Task, TrialResult, run_sweep
+from marl_isac.sweep import Task, TrialResult, run_sweep, store_path
 
 TOP_KEYS: tuple[str, ...] = ("name", "env", "episodes", "eval_episodes", "cpus", "retries", "set", "grid", "plot")
 SPECIAL_KEYS: tuple[str, ...] = ("agent", "beamformer", "seed")
@@ -416,11 +416,13 @@ def run_sweep_file(path: str | Path, out: str | Path | None = None, backend: str
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "sweep.toml").write_text(spec.source.read_text())
     todo = tasks(spec)
-    results = run_sweep(todo, backend=backend, workers=workers, retries=spec.retries, store=store, resume=resume,
-                        address=address, temp_dir=temp_dir, progress=progress)
-    for task, res in zip(todo, results, strict=True):
+
+    def check_resumed(i: int, res: TrialResult) -> None:  # called for the stored results before anything runs
         if res.resumed:
-            _check_stored(res.value, store / f"{task.key()}.json", res.name)
+            _check_stored(res.value, store_path(store, todo[i]), res.name)
+
+    results = run_sweep(todo, backend=backend, workers=workers, retries=spec.retries, store=store, resume=resume,
+                        address=address, temp_dir=temp_dir, progress=progress, on_result=check_resumed)
     rows = result_rows(spec, results)
     write_csv(out_dir / "results.csv", rows)
     plot_rows(spec, rows, out_dir / "sweep.png")

@@ -974,10 +974,12 @@ def test_study_resume_refuses_a_malformed_stored_value(capsys: pytest.CaptureFix
     study, out0, _ = mini_study
     out = tmp_path / "out"
     shutil.copytree(out0, out)
-    first = _stored(out)[0]
+    first, *_, last = _stored(out)
     first.write_text(json.dumps({**json.loads(first.read_text()), "value": value}))
+    last.unlink()  # a trial left to run: the damaged store must be refused before it runs
     one_error_line(capsys, ["study", "multi", "--file", str(study), "--out", str(out), "--backend", "serial",
                             "--resume", "--no-progress"], str(first), "not a study result")
+    assert not last.exists()
 
 
 # ------------------------------------------------------------------ one place starts Ray, and the study uses it
@@ -1104,7 +1106,7 @@ def test_sweep_resume_refuses_a_malformed_stored_value(capsys: pytest.CaptureFix
     AttributeError traceback); an intact store resumes to the same results.csv."""
     sweep = tmp_path / "s.toml"
     sweep.write_text('name = "t"\nenv = "paper"\nepisodes = 1\neval_episodes = 1\n[grid]\n'
-                     'agent = ["straight_line"]\n')
+                     'agent = ["straight_line"]\n"uav.power_dbm" = [30, 33]\n')
     out = tmp_path / "out"
     argv = ["sweep", str(sweep), "--backend", "serial", "--out", str(out), "--no-progress"]
     assert main(argv) == 0
@@ -1114,6 +1116,8 @@ def test_sweep_resume_refuses_a_malformed_stored_value(capsys: pytest.CaptureFix
     capsys.readouterr()
     strip = [re.sub(r",[0-9.]+,ok,", ",W,ok,", line) for line in csv_before.splitlines()]
     assert [re.sub(r",[0-9.]+,ok,", ",W,ok,", line) for line in (out / "results.csv").read_text().splitlines()] == strip
-    (stored,) = (out / "trials").glob("*.json")
+    stored, other = sorted((out / "trials").glob("*.json"))
     stored.write_text(json.dumps({**json.loads(stored.read_text()), "value": value}))
+    other.unlink()  # a trial left to run: the damaged store must be refused before it runs
     one_error_line(capsys, [*argv, "--resume"], str(stored), "not a sweep result")
+    assert not other.exists()
