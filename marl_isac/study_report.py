@@ -17,7 +17,7 @@ import numpy as np
 from marl_isac.checkpoint import write_csv
 from marl_isac.config import scenario_from_dict
 from marl_isac.study import BS_ONLY, BS_ONLY_VARIANT, BS_VARIANTS, StudyResult, Variant, best_learned
-from marl_isac.viz.plots import draw_scene, moving_average
+from marl_isac.viz.plots import draw_scene, moving_average, new_figure, save_figure
 
 FIGURES = ("crb_vs_k.png", "trajectories.png", "learning_curves.png", "bs_rho.png")
 #: the learned-vs-oracle tolerance of the issue's acceptance line
@@ -292,12 +292,7 @@ def write_report(out: Path, res: StudyResult, wall_s: float, recording: dict[str
 
 # ------------------------------------------------------------------------------------------------ figures
 def _figure(figsize: tuple[float, float]) -> Any:
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=figsize, dpi=110)
-    FigureCanvasAgg(fig)
-    return fig
+    return new_figure(figsize, dpi=110)
 
 
 def write_figures(out: Path, res: StudyResult) -> list[Path]:
@@ -329,7 +324,7 @@ def write_figures(out: Path, res: StudyResult) -> list[Path]:
         ax.set_title(s.title)
         ax.grid(alpha=0.3, which="both")
         ax.legend(fontsize=6)
-    paths.append(_save(fig, out / FIGURES[0]))
+    paths.append(save_figure(fig, out / FIGURES[0]))
 
     fig = _figure((4.2 * max(len(ks), 1), 4.2 * len(settings)))
     show = [*_of_kind(res, "straight_line"), *_of_kind(res, "hover"), *_of_kind(res, "best_response")]
@@ -341,7 +336,7 @@ def write_figures(out: Path, res: StudyResult) -> list[Path]:
                      for n in [*show, *([best] if best else [])] if (s.name, k, n) in res.values}
             draw_scene(ax, scenario_from_dict(s.scenario(k)), None, named)
             ax.set_title(f"{s.title}, K = {k}", fontsize=9)
-    paths.append(_save(fig, out / FIGURES[1]))
+    paths.append(save_figure(fig, out / FIGURES[1]))
 
     fig = _figure((4.2 * max(len(ks), 1), 3.4 * len(settings)))
     for i, s in enumerate(settings):
@@ -365,7 +360,7 @@ def write_figures(out: Path, res: StudyResult) -> list[Path]:
             ax.grid(alpha=0.3)
             if ax.get_legend_handles_labels()[0]:  # a panel with no learned method and no K = 0 row has no lines
                 ax.legend(fontsize=6)
-    paths.append(_save(fig, out / FIGURES[2]))
+    paths.append(save_figure(fig, out / FIGURES[2]))
 
     fig = _figure((5.2 * len(settings), 3.6))
     for i, s in enumerate(settings):
@@ -384,11 +379,5 @@ def write_figures(out: Path, res: StudyResult) -> list[Path]:
         ax.grid(alpha=0.3)
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=6)
-    paths.append(_save(fig, out / FIGURES[3]))
+    paths.append(save_figure(fig, out / FIGURES[3]))
     return paths
-
-
-def _save(fig: Any, path: Path) -> Path:
-    fig.tight_layout()
-    fig.savefig(path)
-    return path

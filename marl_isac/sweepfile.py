@@ -47,6 +47,7 @@ from marl_isac.checkpoint import write_csv
 from marl_isac.config import BEAMFORMER_KINDS, read_toml, scenario_from_dict, scenario_to_dict, with_overrides
 from marl_isac.errors import ConfigError, prefix_errors
 from marl_isac.sweep import Task, TrialResult, run_sweep, store_path
+from marl_isac.viz.plots import new_figure, save_figure
 
 TOP_KEYS: tuple[str, ...] = ("name", "env", "episodes", "eval_episodes", "cpus", "retries", "set", "grid", "plot")
 SPECIAL_KEYS: tuple[str, ...] = ("agent", "beamformer", "seed")
@@ -343,17 +344,13 @@ def result_rows(spec: SweepSpec, results: Sequence[TrialResult]) -> list[dict[st
 def plot_rows(spec: SweepSpec, rows: Sequence[Mapping[str, Any]], path: Path) -> Path:
     """The swept metric against ``plot.x``: one line per combination of the other keys (seeds averaged, bars one
     standard deviation over seeds); a categorical axis when ``x`` is not numeric. Failed trials are left out."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     x_key, metric = spec.plot_x, spec.plot_metric
     others = [k for k in spec.columns if k not in (x_key, "seed")]
     xs = spec.grid[x_key]
     numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in xs)
     pos = {v: (float(v) if numeric else float(i)) for i, v in enumerate(xs)}
-    fig, ax = plt.subplots(figsize=(5.5, 4.0), dpi=120)
+    fig = new_figure((5.5, 4.0), dpi=120)
+    ax = fig.add_subplot()
     ok = [r for r in rows if r["status"] == "ok"]
     for combo in itertools.product(*(spec.grid[k] for k in others)):
         sel = [r for r in ok if all(r[k] == v for k, v in zip(others, combo, strict=True))]
@@ -378,10 +375,7 @@ def plot_rows(spec: SweepSpec, rows: Sequence[Mapping[str, Any]], path: Path) ->
     ax.grid(True, alpha=0.3)
     if ax.get_legend_handles_labels()[0]:
         ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def _check_stored(value: Any, path: Path, name: str) -> None:

@@ -271,17 +271,13 @@ class UavIsacEnv(ParallelEnv):
             return None
         import matplotlib
 
-        from marl_isac.viz.plots import draw_scene
+        from marl_isac.viz.plots import draw_scene, new_figure
 
         if self.render_mode == "rgb_array":
-            from matplotlib.backends.backend_agg import FigureCanvasAgg
-            from matplotlib.figure import Figure
-
-            fig = Figure(figsize=(5, 5), dpi=80)
-            canvas = FigureCanvasAgg(fig)
+            fig = new_figure((5, 5), dpi=80)
             draw_scene(fig.add_subplot(111), self.scenario, self.trajectory)
-            canvas.draw()
-            return np.asarray(canvas.buffer_rgba())[..., :3].copy()
+            fig.canvas.draw()
+            return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
         import matplotlib.pyplot as plt
 
         if self._fig is None:

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from marl_isac.config import Scenario
-from marl_isac.viz.plots import draw_scene, moving_average
+from marl_isac.viz.plots import draw_scene, moving_average, new_figure, save_figure
 
 LABELS = {
     "no_uav": "1) without UAV",
@@ -24,13 +25,8 @@ FIGURES = ("fig3_trajectories.png", "fig5_convergence.png", "fig4a_crb_vs_power.
            "fig4c_crb_vs_sinr.png")
 
 
-def _figure(figsize: tuple[float, float] = (5.0, 4.0)):
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=figsize, dpi=120)
-    FigureCanvasAgg(fig)
-    return fig
+def _figure(figsize: tuple[float, float] = (5.0, 4.0)) -> Any:
+    return new_figure(figsize, dpi=120)
 
 
 def write_figures(out: Path, scenario: Scenario, paths: dict[str, list], curves: dict[str, np.ndarray],
@@ -41,7 +37,7 @@ def write_figures(out: Path, scenario: Scenario, paths: dict[str, list], curves:
     fig = _figure((5.5, 5.0))
     draw_scene(fig.add_subplot(111), scenario, None, {k: np.asarray(v) for k, v in paths.items()})
     fig.axes[0].set_title("Fig. 3: UAV trajectories")
-    written.append(_save(fig, out / FIGURES[0]))
+    written.append(save_figure(fig, out / FIGURES[0]))
 
     fig = _figure()
     ax = fig.add_subplot(111)
@@ -57,7 +53,7 @@ def write_figures(out: Path, scenario: Scenario, paths: dict[str, list], curves:
     ax.set_title("Fig. 5: convergence")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    written.append(_save(fig, out / FIGURES[1]))
+    written.append(save_figure(fig, out / FIGURES[1]))
 
     for fname, sweep, xlabel in ((FIGURES[2], "power", "UAV max. power P_um (W)"),
                                  (FIGURES[3], "antennas", "UAV antennas L"),
@@ -76,11 +72,5 @@ def write_figures(out: Path, scenario: Scenario, paths: dict[str, list], curves:
         ax.set_ylabel("time-averaged CRB (rad$^2$)")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
-        written.append(_save(fig, out / fname))
+        written.append(save_figure(fig, out / fname))
     return written
-
-
-def _save(fig, path: Path) -> Path:
-    fig.tight_layout()
-    fig.savefig(path)
-    return path

@@ -3,12 +3,32 @@
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from marl_isac.config import Scenario
 
 _COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink", "tab:gray")
+
+
+def new_figure(figsize: tuple[float, float], dpi: float) -> Any:
+    """A matplotlib ``Figure`` on its own Agg canvas (no pyplot, so no global figure state: safe in sweep workers
+    and threads); ``figsize`` in inches."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=figsize, dpi=dpi)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def save_figure(fig: Any, path: Path) -> Path:
+    """Lay ``fig`` out tightly and write it to ``path`` (the format from its suffix); returns ``path``."""
+    fig.tight_layout()
+    fig.savefig(path)
+    return path
 
 
 def draw_scene(ax, scenario: Scenario, trajectory: np.ndarray | None = None,
