@@ -340,7 +340,9 @@ def _check_agents(trainer: Trainer, agent_args: Mapping[str, str], out: Path) ->
     given = assign_specs(trainer.envs[0], agent_args)
     loaded: dict[str, AgentSpec] = {}
     for agent, (group, source) in given.items():
-        spec = loaded.setdefault(group, _load_spec(source))
+        if group not in loaded:  # the agents of one group share its spec: read it once
+            loaded[group] = _load_spec(source)
+        spec = loaded[group]
         ours_group = trainer.assignment[agent][0]
         if group != ours_group:
             raise ConfigError(f"--agent: {agent} follows group {ours_group!r} in the run in {out}, {group!r} as "
