@@ -286,8 +286,8 @@ def _project_polyhedron(tau: np.ndarray, g: np.ndarray, h: np.ndarray, max_iter:
     return None
 
 
-def _project_box_rows(tau: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: np.ndarray, low: np.ndarray,
-                      max_iter: int = _NEWTON_ITERS) -> tuple[np.ndarray, np.ndarray]:
+def _project_box_rows(tau: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: np.ndarray, low: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray]:
     """Euclidean projections of ``tau`` onto ``{x : lo <= x <= hi, rows x >= low}`` for a batch of problems.
 
     The dual of each projection has one multiplier per row: ``x(mu) = clip(tau + rows^T mu, lo, hi)`` minimises
@@ -306,8 +306,8 @@ def _project_box_rows(tau: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: np.
         tau, lo, hi: (U, n) points and box bounds; rows: (U, r, n) row normals; low: (U, r) offsets.
 
     Returns:
-        ``(x, solved)``: (U, n) projections and (U,) bool; an unsolved problem (an empty set, or ``max_iter``
-        reached) is left to the caller.
+        ``(x, solved)``: (U, n) projections and (U,) bool; an unsolved problem (an empty set, or
+        :data:`_NEWTON_ITERS` iterations reached) is left to the caller.
     """
     u_n, r = low.shape
     mu = np.zeros((u_n, r))
@@ -330,11 +330,11 @@ def _project_box_rows(tau: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: np.
         return 0.5 * (dev * dev).sum(axis=-1) - (m * res).sum(axis=-1)
 
     with np.errstate(all="ignore"):
-        for _ in range(max_iter):
+        for it in range(_NEWTON_ITERS + 1):
             y, x = (v[:, 0] for v in primal(mu[:, None]))
             grad = low - (rows * x[:, None, :]).sum(axis=-1)
             solved = np.all(grad <= scale, axis=1) & np.all((mu <= 0.0) | (grad >= -scale), axis=1)
-            if solved.all():
+            if solved.all() or it == _NEWTON_ITERS:
                 break
             act = mu + grad > 0.0
             free = ((y > lo) & (y < hi)).astype(float)
@@ -348,9 +348,6 @@ def _project_box_rows(tau: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: np.
             value = np.where(np.isfinite(cand).all(axis=-1), dual(cand), -np.inf)
             best = cand[np.arange(u_n), np.argmax(value, axis=1)]
             mu = np.where(solved[:, None], mu, best)
-        x = primal(mu[:, None])[1][:, 0]
-        grad = low - (rows * x[:, None, :]).sum(axis=-1)
-        solved = np.all(grad <= scale, axis=1) & np.all((mu <= 0.0) | (grad >= -scale), axis=1)
     return x, solved & np.isfinite(x).all(axis=1)
 
 
@@ -456,9 +453,7 @@ class SafetyFilter:
         # dt and the speed bound as float64 0-d arrays for the per-slot closed form (the same numbers as the floats,
         # without numpy converting a Python scalar on every call)
         self._c_dt, self._c_v_max, self._c_minus_v_max = const(dt), const(v_max), const(-v_max)
-        pairs = [(i, j) for i in range(k) for j in range(i + 1, k)]
-        self._pi = np.array([i for i, _ in pairs], dtype=np.intp)
-        self._pj = np.array([j for _, j in pairs], dtype=np.intp)
+        self._pi, self._pj = np.triu_indices(k, 1)  # the pairs i < j, in the order (0, 1), (0, 2), ..., (1, 2), ...
         self._coupled = k > 1 and min_separation > 0.0
         # a few ulps of the largest coordinate: the rounding of a position
         self._round = 16.0 * float(np.spacing(max(abs(ax[0]), abs(ax[1]), abs(ay[0]), abs(ay[1]), min_separation)))
@@ -491,43 +486,28 @@ class SafetyFilter:
 
     # ------------------------------------------------------------------ per-UAV closed forms
 
-    def _reach_radius(self, m: int) -> float:
-        """Radius of the set of positions from which the goal is reachable with ``m`` moves."""
-        return m * self.v_max * self.dt
-
-    def _axis_bounds(self, p: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Velocity bounds from the area and reachability (position boxes), and the position boxes."""
+    def _axis_clip(self, p: np.ndarray, d: np.ndarray, m: int) -> np.ndarray:
+        """Exact projection onto the per-UAV box of speed, area and reachability with ``m`` moves left (the speed
+        bound wins if the box is empty)."""
         boxes = self._boxes.get(m)
         if boxes is None:  # the position boxes [lo, hi] (2, K, 2) depend on m only: built once per m (read-only)
-            radius = self._reach_radius(m)
+            radius = m * self.v_max * self.dt  # the goal is reachable from positions within radius of it
             boxes = np.stack([np.maximum(self._area_lo, self.goals - radius),
                               np.minimum(self._area_hi, self.goals + radius)])
             boxes.setflags(write=False)
             self._boxes[m] = boxes
-        v = (boxes - p[..., None, :, :]) / self._c_dt  # both velocity bounds in one pass
-        return v[..., 0, :, :], v[..., 1, :, :], boxes[0], boxes[1]
-
-    def _axis_clip(self, p: np.ndarray, d: np.ndarray, m: int) -> np.ndarray:
-        """Exact projection onto the per-UAV box (the speed bound wins if the box is empty)."""
-        lo_v, hi_v, _, _ = self._axis_bounds(p, m)
-        v = np.minimum(np.maximum(d, lo_v), hi_v)
+        bounds = (boxes - p[..., None, :, :]) / self._c_dt  # both velocity bounds in one pass
+        v = np.minimum(np.maximum(d, bounds[..., 0, :, :]), bounds[..., 1, :, :])
         return np.minimum(np.maximum(v, self._c_minus_v_max, out=v), self._c_v_max, out=v)
 
-    def _poly_rows(self, p: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Per-UAV constraints of the "euclidean" norm as ``normals @ v_k <= b[k]`` and area bounds.
-
-        Returns ``b`` of shape ``(K, N)`` and the velocity area bounds ``lo_v, hi_v`` of shape ``(K, 2)``.
-        """
-        radius = self._reach_radius(m)
-        offset = (p - self.goals) @ self._normals.T  # (K, N)
-        b = np.minimum(self.v_max * self._apothem, (radius * self._apothem - offset) / self.dt)
-        lo_v = (self._area_lo - p) / self.dt
-        hi_v = (self._area_hi - p) / self.dt
-        return b, lo_v, hi_v
-
     def _poly_project(self, p: np.ndarray, v: np.ndarray, m: int) -> np.ndarray:
-        """Exact Euclidean projection of each ``v_k`` onto its per-UAV "euclidean" constraint set."""
-        b, lo_v, hi_v = self._poly_rows(p, m)  # (..., K, N), (..., K, 2)
+        """Exact Euclidean projection of each ``v_k`` onto its per-UAV "euclidean" constraint set with ``m`` moves
+        left: ``normals @ v_k <= b[k]`` (speed and reachability, ``b`` (..., K, N)) and the area bounds."""
+        radius = m * self.v_max * self.dt
+        offset = (p - self.goals) @ self._normals.T  # (..., K, N)
+        b = np.minimum(self.v_max * self._apothem, (radius * self._apothem - offset) / self.dt)
+        lo_v = (self._area_lo - p) / self.dt  # (..., K, 2)
+        hi_v = (self._area_hi - p) / self.dt
         c = np.concatenate([b, hi_v, -lo_v], axis=-1)
         rows = self._polygon_point(v.reshape(-1, 2), c.reshape(-1, c.shape[-1]), lo_v.reshape(-1, 2),
                                    hi_v.reshape(-1, 2))
@@ -1203,7 +1183,6 @@ class SafetyFilter:
         self.goals.setflags(write=False)
 
 
-
 def project_copies(copies: Sequence[SafetyFilter], positions: np.ndarray, desired: np.ndarray, steps_left: int
                    ) -> BatchSafetyResult:
     """:meth:`SafetyFilter.project` for B copies of one filter configuration in one call.
@@ -1247,6 +1226,7 @@ def project_checked(copies: Sequence[SafetyFilter], positions: np.ndarray, desir
     if not f._coupled:
         return f._finish(positions, desired, desired if m == 0 else f._closed_form(positions, desired, m), m)
     return f._project_coupled(list(copies), positions, desired, steps_left)
+
 
 def check_separable(scenario: Any) -> None:
     """Reject a scenario whose starts and ends admit no plan that keeps the UAVs ``min_separation_m`` apart.
