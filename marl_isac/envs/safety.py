@@ -718,14 +718,13 @@ class SafetyFilter:
     # ------------------------------------------------------------------ plan checks
 
     def _separated(self, pos: np.ndarray) -> bool:
-        """Whether every pair is at least ``d_min`` apart along every segment of the knots ``pos``."""
-        rel = pos[:, self._pi] - pos[:, self._pj]  # (M + 1, P, 2)
-        return bool(_segment_closest(rel[:-1], rel[1:])[1].min() >= self.min_separation)
+        """Whether every pair is at least ``d_min`` apart along every segment of the knots ``pos`` (M + 1, K, 2)."""
+        return bool(self._pairs_apart(pos[:-1], pos[1:]).min() >= self.min_separation)
 
     def _pairs_apart(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """Smallest distance of any pair along the straight moves from ``a`` to ``b`` (``(G, K, 2)``), (G,) m."""
-        rel_a = a[:, self._pi] - a[:, self._pj]
-        rel_b = b[:, self._pi] - b[:, self._pj]
+        """Smallest distance of any pair along the straight moves from ``a`` to ``b`` (``(..., K, 2)``), (...) m."""
+        rel_a = a[..., self._pi, :] - a[..., self._pj, :]
+        rel_b = b[..., self._pi, :] - b[..., self._pj, :]
         return _segment_closest(rel_a, rel_b)[1].min(axis=-1)
 
     def _steps_ok(self, start: np.ndarray, end: np.ndarray, length: np.ndarray | float) -> np.ndarray:
@@ -747,20 +746,16 @@ class SafetyFilter:
         for u, i in enumerate(idx.tolist()):
             pl = plans[i]
             groups.setdefault((pl.togo, pl.block), []).append(u)
-        failed = np.zeros(len(idx), dtype=bool)
+        certified = np.zeros(len(idx), dtype=bool)
         for (togo, block), members in groups.items():
             rows = np.asarray(members)
             cop = idx[rows]
             pos = np.stack([plans[i].pos for i in cop.tolist()])
-            new = self._certify(togo, pos, z[rows])
-            for (ntogo, npos, which) in new:
-                for i, k in zip(cop[which].tolist(), range(len(npos)), strict=True):
-                    copies[i]._plan = _Plan(ntogo, npos[k], block)
-            covered = np.zeros(len(rows), dtype=bool)
-            for (_, _, which) in new:
-                covered[which] = True
-            failed[rows[~covered]] = True
-        return idx[failed]
+            for ntogo, npos, which in self._certify(togo, pos, z[rows]):
+                for i, plan_pos in zip(cop[which].tolist(), npos, strict=True):
+                    copies[i]._plan = _Plan(ntogo, plan_pos, block)
+                certified[rows[which]] = True
+        return idx[~certified]
 
     def _certify(self, togo: tuple[int, ...], pos: np.ndarray, z: np.ndarray
                  ) -> list[tuple[tuple[int, ...], np.ndarray, np.ndarray]]:
@@ -784,11 +779,7 @@ class SafetyFilter:
             order += [("t", near), ("t", far), ("t", last)]
         order += [("s", far), ("s", last)]
         out = []
-        tried = set()
-        for kind, j in order:
-            if (kind, j) in tried:
-                continue
-            tried.add((kind, j))
+        for kind, j in dict.fromkeys(order):  # each candidate once, in order
             u = np.flatnonzero(undecided)
             if not u.size:
                 break
@@ -806,9 +797,7 @@ class SafetyFilter:
                 seg[:, -1] = pu[:, j]
                 inside = ((seg >= self._area_lo) & (seg <= self._area_hi)).reshape(len(u), -1).all(axis=1)
                 good = inside & self._steps_ok(seg[:, :-1], seg[:, 1:], (t[:-1] - t[1:])[:, None, None])
-                rel = seg[:, :, self._pi] - seg[:, :, self._pj]
-                sep = _segment_closest(rel[:, :-1], rel[:, 1:])[1].reshape(len(u), -1).min(axis=1)
-                good &= sep >= d_min
+                good &= self._pairs_apart(seg[:, :-1], seg[:, 1:]).min(axis=1) >= d_min
                 if good.any():
                     w = u[good]
                     out.append((togo[1:], np.concatenate([seg[good], pos[w, j + 1:]], axis=1), w))
@@ -836,8 +825,7 @@ class SafetyFilter:
         for u, pl in enumerate(plans):
             pos, togo = pl.pos, pl.togo
             y1[u] = pos[1] if togo[1] == n - 1 else pos[0] + (pos[1] - pos[0]) * (1.0 / (togo[0] - togo[1]))
-        normal, dist = self._normals_of(np.stack([p, y1]))  # (1, U, P, 2), (1, U, P)
-        normal, dist = normal[0], dist[0]
+        normal, dist = (v[0] for v in self._normals_of(np.stack([p, y1])))  # (U, P, 2), (U, P)
         n_pair = len(self._pi)
         nx = 2 * k_uav
         # the rows as lows <= G x <= highs, x = (z - y1) / a: per-UAV rows first, then one per pair
@@ -919,13 +907,18 @@ class SafetyFilter:
         t = np.asarray(togo, dtype=float)
         lengths = (t[:-1] - t[1:]) * self._step  # (M,)
         reach = t[1:-1] * self._step  # (M - 1,)
-        lo_a, hi_a, g = self._area_lo, self._area_hi, self.goals
-        if self.speed_norm == "axis":
+        lo_a, hi_a, g, normals, ap = self._area_lo, self._area_hi, self.goals, self._normals, self._apothem
+        axis = self.speed_norm == "axis"
+        if axis:
             step = np.abs(out[1:] - out[:-1]) - lengths[:, None, None]
             gap = np.abs(out[1:-1] - g) - reach[:, None, None]
-            inside = np.all(out[1:-1] >= lo_a) and np.all(out[1:-1] <= hi_a)
-            if np.all(step <= 0.0) and np.all(gap <= 0.0) and inside:
-                return out
+        else:
+            step = (out[1:] - out[:-1]) @ normals.T - (lengths * ap)[:, None, None]
+            gap = (out[1:-1] - g) @ normals.T - (reach * ap)[:, None, None]
+        inside = np.all(out[1:-1] >= lo_a) and np.all(out[1:-1] <= hi_a)
+        if np.all(step <= 0.0) and np.all(gap <= 0.0) and inside:
+            return out
+        if axis:
             # Python floats: for a few UAVs cheaper than numpy calls on (K, 2) arrays, with the same IEEE results.
             pts = out.tolist()
             goal, alo, ahi = g.tolist(), lo_a[0].tolist(), hi_a[0].tolist()
@@ -935,13 +928,6 @@ class SafetyFilter:
                     cur[k] = [min(max(cur[k][c], max(pk[c] - ln, gk[c] - r, alo[c])),
                                   min(pk[c] + ln, gk[c] + r, ahi[c])) for c in (0, 1)]
             return np.array(pts)
-        normals = self._normals
-        ap = self._apothem
-        steps = (out[1:] - out[:-1]) @ normals.T - (lengths * ap)[:, None, None]
-        gap = (out[1:-1] - g) @ normals.T - (reach * ap)[:, None, None]
-        inside = np.all(out[1:-1] >= lo_a) and np.all(out[1:-1] <= hi_a)
-        if np.all(steps <= 0.0) and np.all(gap <= 0.0) and inside:
-            return out
         g_off = g @ normals.T  # (K, N)
         for n in range(1, len(t) - 1):
             b = np.minimum(out[n - 1] @ normals.T + lengths[n - 1] * ap, g_off + reach[n - 1] * ap)
@@ -1092,15 +1078,14 @@ class SafetyFilter:
         lo = np.concatenate(lows)
         hi = np.concatenate(highs)
         # Dual warm start: the multipliers of the previous slot's rows with the same knots (u = 0, the plan
-        # shifted by one slot, is the primal warm start).
+        # shifted by one slot, is the primal warm start). Without slacks the blocks cover all r0 rows.
+        edges = np.cumsum([width for _, width in blocks])[:-1]
         y0 = np.zeros(r0)
         if not slack and self._duals:
-            start = 0
-            for key, width in blocks:
+            for (key, width), part in zip(blocks, np.split(y0, edges), strict=True):
                 prev = self._duals.get(key)
                 if prev is not None and prev.shape == (width,):
-                    y0[start:start + width] = prev
-                start += width
+                    part[:] = prev
         try:
             solver = osqp.OSQP(algebra="builtin")
             solver.setup(p_mat, q, a_mat, lo, hi, **_OSQP_SETTINGS)
@@ -1117,11 +1102,7 @@ class SafetyFilter:
         if not slack:
             y = np.asarray(res.y, dtype=float)
             if np.isfinite(y).all():
-                duals, start = {}, 0
-                for key, width in blocks:
-                    duals[key] = y[start:start + width].copy()
-                    start += width
-                self._duals = duals
+                self._duals = {key: part.copy() for (key, _), part in zip(blocks, np.split(y, edges), strict=True)}
         out = pos.copy()
         out[1:-1] += a * u.reshape(nk, k_uav, 2)
         return out
@@ -1208,12 +1189,12 @@ def project_copies(copies: Sequence[SafetyFilter], positions: np.ndarray, desire
     shape = (len(copies), *f._shape)
     if p.shape != shape or d.shape != shape:
         raise ActionError(f"positions and desired must have shape {shape}, got {p.shape} and {d.shape}")
-    m = int(steps_left) - 1
-    if m < 0:
+    n = int(steps_left)
+    if n < 1:
         raise ValueError(f"steps_left must be >= 1, got {steps_left!r}")
     if not (np.isfinite(d).all() and np.isfinite(p).all()):
         raise ActionError("positions and desired velocities must be finite")
-    return project_checked(copies, p, d, m + 1)
+    return project_checked(copies, p, d, n)
 
 
 def project_checked(copies: Sequence[SafetyFilter], positions: np.ndarray, desired: np.ndarray, steps_left: int
