@@ -570,9 +570,9 @@ class SafetyFilter:
             return self._axis_clip(p, d, m)
         return self._poly_project(p, d, m)
 
-    def _finish(self, p: np.ndarray, d: np.ndarray, v: np.ndarray, m: int) -> BatchSafetyResult:
-        """The uncoupled result for copies (..., K, 2): the last move snapped onto the goals, status ``"ok"``."""
-        if m == 0:
+    def _project_uncoupled(self, p: np.ndarray, d: np.ndarray, n: int) -> BatchSafetyResult:
+        """The uncoupled filter, ``n`` moves left, for copies (B, K, 2): the closed form, or the goals if n = 1."""
+        if n == 1:
             v = (self.goals - p) / self.dt
             if self.speed_norm == "axis":
                 clipped = np.minimum(np.maximum(v, -self.v_max), self.v_max)
@@ -585,6 +585,7 @@ class SafetyFilter:
                 v = np.where(reached[..., None], v, v * (self.v_max / np.maximum(speed, 1e-300))[..., None])
             nxt = np.where(reached[..., None], self.goals, p + v * self.dt)
         else:
+            v = self._closed_form(p, d, n - 1)
             # Clip away the rounding of p + v * dt (at most an ulp) so the area bound holds exactly.
             nxt = p + v * self._c_dt
             nxt = np.minimum(np.maximum(nxt, self._area_lo, out=nxt), self._area_hi, out=nxt)
@@ -830,12 +831,10 @@ class SafetyFilter:
         nx = 2 * k_uav
         # the rows as lows <= G x <= highs, x = (z - y1) / a: per-UAV rows first, then one per pair
         blocks, lows, highs = [], [], []
+        lo, hi = self._area_lo, self._area_hi  # the box rows: the area ("axis": and speed and reachability)
         if self.speed_norm == "axis":
-            lo = np.maximum(np.maximum(self._area_lo, self.goals - m * a), p - a)
-            hi = np.minimum(np.minimum(self._area_hi, self.goals + m * a), p + a)
-            blocks.append(np.broadcast_to(np.eye(nx), (u_n, nx, nx)))
-            lows.append(((lo - y1) / a).reshape(u_n, nx))
-            highs.append(((hi - y1) / a).reshape(u_n, nx))
+            lo = np.maximum(np.maximum(lo, self.goals - m * a), p - a)
+            hi = np.minimum(np.minimum(hi, self.goals + m * a), p + a)
         else:
             nq = POLYGON_SIDES // 2
             nrm = self._normals[:nq]
@@ -847,9 +846,9 @@ class SafetyFilter:
             blocks.append(np.broadcast_to(poly.reshape(k_uav * nq, nx), (u_n, k_uav * nq, nx)))
             lows.append(np.maximum(-ap - off_p, -m * ap - off_g).reshape(u_n, -1))
             highs.append(np.minimum(ap - off_p, m * ap - off_g).reshape(u_n, -1))
-            blocks.append(np.broadcast_to(np.eye(nx), (u_n, nx, nx)))
-            lows.append(((self._area_lo - y1) / a).reshape(u_n, nx))
-            highs.append(((self._area_hi - y1) / a).reshape(u_n, nx))
+        blocks.append(np.broadcast_to(np.eye(nx), (u_n, nx, nx)))
+        lows.append(((lo - y1) / a).reshape(u_n, nx))
+        highs.append(((hi - y1) / a).reshape(u_n, nx))
         b = np.minimum(self.min_separation + max(_FIRST_MARGIN * a, self._round), dist)  # (U, P)
         rel = y1[:, self._pi] - y1[:, self._pj]
         sep = np.zeros((u_n, n_pair, k_uav, 2))
@@ -1203,9 +1202,8 @@ def project_checked(copies: Sequence[SafetyFilter], positions: np.ndarray, desir
     the same projection without re-validating what its caller (the vector environment's own state and clipped
     actions) guarantees."""
     f = copies[0]
-    m = steps_left - 1
     if not f._coupled:
-        return f._finish(positions, desired, desired if m == 0 else f._closed_form(positions, desired, m), m)
+        return f._project_uncoupled(positions, desired, steps_left)
     return f._project_coupled(list(copies), positions, desired, steps_left)
 
 
