@@ -509,11 +509,10 @@ class SafetyFilter:
         lo_v = (self._area_lo - p) / self.dt  # (..., K, 2)
         hi_v = (self._area_hi - p) / self.dt
         c = np.concatenate([b, hi_v, -lo_v], axis=-1)
-        rows = self._polygon_point(v.reshape(-1, 2), c.reshape(-1, c.shape[-1]), lo_v.reshape(-1, 2),
-                                   hi_v.reshape(-1, 2))
+        rows = self._polygon_point(v.reshape(-1, 2), c.reshape(-1, c.shape[-1]))
         return rows.reshape(v.shape)
 
-    def _polygon_point(self, v: np.ndarray, c: np.ndarray, lo_v: np.ndarray, hi_v: np.ndarray) -> np.ndarray:
+    def _polygon_point(self, v: np.ndarray, c: np.ndarray) -> np.ndarray:
         """Exact projection of each row of ``v`` onto the polygon ``facet_normals @ z <= c[k]``.
 
         The polygon (facet normals: the :data:`POLYGON_SIDES` polygon normals, +e_x, +e_y, -e_x, -e_y; the last
@@ -525,7 +524,7 @@ class SafetyFilter:
         violation is returned.
 
         Args:
-            v: ``(K, 2)`` points; c: ``(K, M)`` facet offsets; lo_v, hi_v: ``(K, 2)`` the box part of ``c``.
+            v: ``(K, 2)`` points; c: ``(K, M)`` facet offsets, ending with the box's ``hi_v`` and ``-lo_v``.
         """
         g = self._facet_normals  # (M, 2) unit rows: polygon normals, +e_x, +e_y, -e_x, -e_y
         tol = 1e-12 * (1.0 + np.abs(c))
@@ -562,7 +561,7 @@ class SafetyFilter:
                 out[k] = fc[np.argmin(dist2)]
             else:
                 out[k] = cand[np.argmin(worst)]
-        return np.minimum(np.maximum(out, lo_v), hi_v)  # the area rows exactly (vertex rounding)
+        return np.minimum(np.maximum(out, -c[:, -2:]), c[:, -4:-2])  # the area rows exactly (vertex rounding)
 
     def _closed_form(self, p: np.ndarray, d: np.ndarray, m: int) -> np.ndarray:
         """Exact per-UAV projection of the desired velocities, ignoring separation."""
@@ -931,7 +930,7 @@ class SafetyFilter:
         for n in range(1, len(t) - 1):
             b = np.minimum(out[n - 1] @ normals.T + lengths[n - 1] * ap, g_off + reach[n - 1] * ap)
             c = np.concatenate([b, hi_a, -lo_a], axis=1)
-            out[n] = self._polygon_point(out[n], c, lo_a, hi_a)
+            out[n] = self._polygon_point(out[n], c)
         return out
 
     def _normals_of(self, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -1073,7 +1072,7 @@ class SafetyFilter:
             off = np.repeat(inv_len[1:-1], k2)
             idx = np.arange(nx - k2)
             band = sp.csc_matrix((-2.0 * off, (idx, idx + k2)), shape=(n_var, n_var))
-            p_mat = (p_mat + sp.diags(np.concatenate([2.0 * diag, np.zeros(n_var - nx)]), format="csc") + band).tocsc()
+            p_mat = (p_mat + sp.diags(2.0 * diag, format="csc") + band).tocsc()  # no slacks: n_var = nx
         lo = np.concatenate(lows)
         hi = np.concatenate(highs)
         # Dual warm start: the multipliers of the previous slot's rows with the same knots (u = 0, the plan
