@@ -286,8 +286,8 @@ def _project_polyhedron(tau: np.ndarray, g: np.ndarray, h: np.ndarray, max_iter:
     return None
 
 
-def _project_box_rows(tau: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: np.ndarray, low: np.ndarray,
-                      max_iter: int = _NEWTON_ITERS) -> tuple[np.ndarray, np.ndarray]:
+def _project_box_rows(tau: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: np.ndarray, low: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray]:
     """Euclidean projections of ``tau`` onto ``{x : lo <= x <= hi, rows x >= low}`` for a batch of problems.
 
     The dual of each projection has one multiplier per row: ``x(mu) = clip(tau + rows^T mu, lo, hi)`` minimises
@@ -306,8 +306,8 @@ def _project_box_rows(tau: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: np.
         tau, lo, hi: (U, n) points and box bounds; rows: (U, r, n) row normals; low: (U, r) offsets.
 
     Returns:
-        ``(x, solved)``: (U, n) projections and (U,) bool; an unsolved problem (an empty set, or ``max_iter``
-        reached) is left to the caller.
+        ``(x, solved)``: (U, n) projections and (U,) bool; an unsolved problem (an empty set, or
+        :data:`_NEWTON_ITERS` iterations reached) is left to the caller.
     """
     u_n, r = low.shape
     mu = np.zeros((u_n, r))
@@ -330,11 +330,11 @@ def _project_box_rows(tau: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: np.
         return 0.5 * (dev * dev).sum(axis=-1) - (m * res).sum(axis=-1)
 
     with np.errstate(all="ignore"):
-        for _ in range(max_iter):
+        for it in range(_NEWTON_ITERS + 1):
             y, x = (v[:, 0] for v in primal(mu[:, None]))
             grad = low - (rows * x[:, None, :]).sum(axis=-1)
             solved = np.all(grad <= scale, axis=1) & np.all((mu <= 0.0) | (grad >= -scale), axis=1)
-            if solved.all():
+            if solved.all() or it == _NEWTON_ITERS:
                 break
             act = mu + grad > 0.0
             free = ((y > lo) & (y < hi)).astype(float)
@@ -348,9 +348,6 @@ def _project_box_rows(tau: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: np.
             value = np.where(np.isfinite(cand).all(axis=-1), dual(cand), -np.inf)
             best = cand[np.arange(u_n), np.argmax(value, axis=1)]
             mu = np.where(solved[:, None], mu, best)
-        x = primal(mu[:, None])[1][:, 0]
-        grad = low - (rows * x[:, None, :]).sum(axis=-1)
-        solved = np.all(grad <= scale, axis=1) & np.all((mu <= 0.0) | (grad >= -scale), axis=1)
     return x, solved & np.isfinite(x).all(axis=1)
 
 
@@ -456,9 +453,7 @@ class SafetyFilter:
         # dt and the speed bound as float64 0-d arrays for the per-slot closed form (the same numbers as the floats,
         # without numpy converting a Python scalar on every call)
         self._c_dt, self._c_v_max, self._c_minus_v_max = const(dt), const(v_max), const(-v_max)
-        pairs = [(i, j) for i in range(k) for j in range(i + 1, k)]
-        self._pi = np.array([i for i, _ in pairs], dtype=np.intp)
-        self._pj = np.array([j for _, j in pairs], dtype=np.intp)
+        self._pi, self._pj = np.triu_indices(k, 1)  # the pairs i < j, in the order (0, 1), (0, 2), ..., (1, 2), ...
         self._coupled = k > 1 and min_separation > 0.0
         # a few ulps of the largest coordinate: the rounding of a position
         self._round = 16.0 * float(np.spacing(max(abs(ax[0]), abs(ax[1]), abs(ay[0]), abs(ay[1]), min_separation)))
@@ -491,49 +486,33 @@ class SafetyFilter:
 
     # ------------------------------------------------------------------ per-UAV closed forms
 
-    def _reach_radius(self, m: int) -> float:
-        """Radius of the set of positions from which the goal is reachable with ``m`` moves."""
-        return m * self.v_max * self.dt
-
-    def _axis_bounds(self, p: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Velocity bounds from the area and reachability (position boxes), and the position boxes."""
+    def _axis_clip(self, p: np.ndarray, d: np.ndarray, m: int) -> np.ndarray:
+        """Exact projection onto the per-UAV box of speed, area and reachability with ``m`` moves left (the speed
+        bound wins if the box is empty)."""
         boxes = self._boxes.get(m)
         if boxes is None:  # the position boxes [lo, hi] (2, K, 2) depend on m only: built once per m (read-only)
-            radius = self._reach_radius(m)
+            radius = m * self.v_max * self.dt  # the goal is reachable from positions within radius of it
             boxes = np.stack([np.maximum(self._area_lo, self.goals - radius),
                               np.minimum(self._area_hi, self.goals + radius)])
             boxes.setflags(write=False)
             self._boxes[m] = boxes
-        v = (boxes - p[..., None, :, :]) / self._c_dt  # both velocity bounds in one pass
-        return v[..., 0, :, :], v[..., 1, :, :], boxes[0], boxes[1]
-
-    def _axis_clip(self, p: np.ndarray, d: np.ndarray, m: int) -> np.ndarray:
-        """Exact projection onto the per-UAV box (the speed bound wins if the box is empty)."""
-        lo_v, hi_v, _, _ = self._axis_bounds(p, m)
-        v = np.minimum(np.maximum(d, lo_v), hi_v)
+        bounds = (boxes - p[..., None, :, :]) / self._c_dt  # both velocity bounds in one pass
+        v = np.minimum(np.maximum(d, bounds[..., 0, :, :]), bounds[..., 1, :, :])
         return np.minimum(np.maximum(v, self._c_minus_v_max, out=v), self._c_v_max, out=v)
 
-    def _poly_rows(self, p: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Per-UAV constraints of the "euclidean" norm as ``normals @ v_k <= b[k]`` and area bounds.
-
-        Returns ``b`` of shape ``(K, N)`` and the velocity area bounds ``lo_v, hi_v`` of shape ``(K, 2)``.
-        """
-        radius = self._reach_radius(m)
-        offset = (p - self.goals) @ self._normals.T  # (K, N)
-        b = np.minimum(self.v_max * self._apothem, (radius * self._apothem - offset) / self.dt)
-        lo_v = (self._area_lo - p) / self.dt
-        hi_v = (self._area_hi - p) / self.dt
-        return b, lo_v, hi_v
-
     def _poly_project(self, p: np.ndarray, v: np.ndarray, m: int) -> np.ndarray:
-        """Exact Euclidean projection of each ``v_k`` onto its per-UAV "euclidean" constraint set."""
-        b, lo_v, hi_v = self._poly_rows(p, m)  # (..., K, N), (..., K, 2)
+        """Exact Euclidean projection of each ``v_k`` onto its per-UAV "euclidean" constraint set with ``m`` moves
+        left: ``normals @ v_k <= b[k]`` (speed and reachability, ``b`` (..., K, N)) and the area bounds."""
+        radius = m * self.v_max * self.dt
+        offset = (p - self.goals) @ self._normals.T  # (..., K, N)
+        b = np.minimum(self.v_max * self._apothem, (radius * self._apothem - offset) / self.dt)
+        lo_v = (self._area_lo - p) / self.dt  # (..., K, 2)
+        hi_v = (self._area_hi - p) / self.dt
         c = np.concatenate([b, hi_v, -lo_v], axis=-1)
-        rows = self._polygon_point(v.reshape(-1, 2), c.reshape(-1, c.shape[-1]), lo_v.reshape(-1, 2),
-                                   hi_v.reshape(-1, 2))
+        rows = self._polygon_point(v.reshape(-1, 2), c.reshape(-1, c.shape[-1]))
         return rows.reshape(v.shape)
 
-    def _polygon_point(self, v: np.ndarray, c: np.ndarray, lo_v: np.ndarray, hi_v: np.ndarray) -> np.ndarray:
+    def _polygon_point(self, v: np.ndarray, c: np.ndarray) -> np.ndarray:
         """Exact projection of each row of ``v`` onto the polygon ``facet_normals @ z <= c[k]``.
 
         The polygon (facet normals: the :data:`POLYGON_SIDES` polygon normals, +e_x, +e_y, -e_x, -e_y; the last
@@ -545,7 +524,7 @@ class SafetyFilter:
         violation is returned.
 
         Args:
-            v: ``(K, 2)`` points; c: ``(K, M)`` facet offsets; lo_v, hi_v: ``(K, 2)`` the box part of ``c``.
+            v: ``(K, 2)`` points; c: ``(K, M)`` facet offsets, ending with the box's ``hi_v`` and ``-lo_v``.
         """
         g = self._facet_normals  # (M, 2) unit rows: polygon normals, +e_x, +e_y, -e_x, -e_y
         tol = 1e-12 * (1.0 + np.abs(c))
@@ -582,7 +561,7 @@ class SafetyFilter:
                 out[k] = fc[np.argmin(dist2)]
             else:
                 out[k] = cand[np.argmin(worst)]
-        return np.minimum(np.maximum(out, lo_v), hi_v)  # the area rows exactly (vertex rounding)
+        return np.minimum(np.maximum(out, -c[:, -2:]), c[:, -4:-2])  # the area rows exactly (vertex rounding)
 
     def _closed_form(self, p: np.ndarray, d: np.ndarray, m: int) -> np.ndarray:
         """Exact per-UAV projection of the desired velocities, ignoring separation."""
@@ -590,9 +569,9 @@ class SafetyFilter:
             return self._axis_clip(p, d, m)
         return self._poly_project(p, d, m)
 
-    def _finish(self, p: np.ndarray, d: np.ndarray, v: np.ndarray, m: int) -> BatchSafetyResult:
-        """The uncoupled result for copies (..., K, 2): the last move snapped onto the goals, status ``"ok"``."""
-        if m == 0:
+    def _project_uncoupled(self, p: np.ndarray, d: np.ndarray, n: int) -> BatchSafetyResult:
+        """The uncoupled filter, ``n`` moves left, for copies (B, K, 2): the closed form, or the goals if n = 1."""
+        if n == 1:
             v = (self.goals - p) / self.dt
             if self.speed_norm == "axis":
                 clipped = np.minimum(np.maximum(v, -self.v_max), self.v_max)
@@ -605,6 +584,7 @@ class SafetyFilter:
                 v = np.where(reached[..., None], v, v * (self.v_max / np.maximum(speed, 1e-300))[..., None])
             nxt = np.where(reached[..., None], self.goals, p + v * self.dt)
         else:
+            v = self._closed_form(p, d, n - 1)
             # Clip away the rounding of p + v * dt (at most an ulp) so the area bound holds exactly.
             nxt = p + v * self._c_dt
             nxt = np.minimum(np.maximum(nxt, self._area_lo, out=nxt), self._area_hi, out=nxt)
@@ -738,14 +718,13 @@ class SafetyFilter:
     # ------------------------------------------------------------------ plan checks
 
     def _separated(self, pos: np.ndarray) -> bool:
-        """Whether every pair is at least ``d_min`` apart along every segment of the knots ``pos``."""
-        rel = pos[:, self._pi] - pos[:, self._pj]  # (M + 1, P, 2)
-        return bool(_segment_closest(rel[:-1], rel[1:])[1].min() >= self.min_separation)
+        """Whether every pair is at least ``d_min`` apart along every segment of the knots ``pos`` (M + 1, K, 2)."""
+        return bool(self._pairs_apart(pos[:-1], pos[1:]).min() >= self.min_separation)
 
     def _pairs_apart(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """Smallest distance of any pair along the straight moves from ``a`` to ``b`` (``(G, K, 2)``), (G,) m."""
-        rel_a = a[:, self._pi] - a[:, self._pj]
-        rel_b = b[:, self._pi] - b[:, self._pj]
+        """Smallest distance of any pair along the straight moves from ``a`` to ``b`` (``(..., K, 2)``), (...) m."""
+        rel_a = a[..., self._pi, :] - a[..., self._pj, :]
+        rel_b = b[..., self._pi, :] - b[..., self._pj, :]
         return _segment_closest(rel_a, rel_b)[1].min(axis=-1)
 
     def _steps_ok(self, start: np.ndarray, end: np.ndarray, length: np.ndarray | float) -> np.ndarray:
@@ -767,20 +746,16 @@ class SafetyFilter:
         for u, i in enumerate(idx.tolist()):
             pl = plans[i]
             groups.setdefault((pl.togo, pl.block), []).append(u)
-        failed = np.zeros(len(idx), dtype=bool)
+        certified = np.zeros(len(idx), dtype=bool)
         for (togo, block), members in groups.items():
             rows = np.asarray(members)
             cop = idx[rows]
             pos = np.stack([plans[i].pos for i in cop.tolist()])
-            new = self._certify(togo, pos, z[rows])
-            for (ntogo, npos, which) in new:
-                for i, k in zip(cop[which].tolist(), range(len(npos)), strict=True):
-                    copies[i]._plan = _Plan(ntogo, npos[k], block)
-            covered = np.zeros(len(rows), dtype=bool)
-            for (_, _, which) in new:
-                covered[which] = True
-            failed[rows[~covered]] = True
-        return idx[failed]
+            for ntogo, npos, which in self._certify(togo, pos, z[rows]):
+                for i, plan_pos in zip(cop[which].tolist(), npos, strict=True):
+                    copies[i]._plan = _Plan(ntogo, plan_pos, block)
+                certified[rows[which]] = True
+        return idx[~certified]
 
     def _certify(self, togo: tuple[int, ...], pos: np.ndarray, z: np.ndarray
                  ) -> list[tuple[tuple[int, ...], np.ndarray, np.ndarray]]:
@@ -804,11 +779,7 @@ class SafetyFilter:
             order += [("t", near), ("t", far), ("t", last)]
         order += [("s", far), ("s", last)]
         out = []
-        tried = set()
-        for kind, j in order:
-            if (kind, j) in tried:
-                continue
-            tried.add((kind, j))
+        for kind, j in dict.fromkeys(order):  # each candidate once, in order
             u = np.flatnonzero(undecided)
             if not u.size:
                 break
@@ -826,9 +797,7 @@ class SafetyFilter:
                 seg[:, -1] = pu[:, j]
                 inside = ((seg >= self._area_lo) & (seg <= self._area_hi)).reshape(len(u), -1).all(axis=1)
                 good = inside & self._steps_ok(seg[:, :-1], seg[:, 1:], (t[:-1] - t[1:])[:, None, None])
-                rel = seg[:, :, self._pi] - seg[:, :, self._pj]
-                sep = _segment_closest(rel[:, :-1], rel[:, 1:])[1].reshape(len(u), -1).min(axis=1)
-                good &= sep >= d_min
+                good &= self._pairs_apart(seg[:, :-1], seg[:, 1:]).min(axis=1) >= d_min
                 if good.any():
                     w = u[good]
                     out.append((togo[1:], np.concatenate([seg[good], pos[w, j + 1:]], axis=1), w))
@@ -856,18 +825,15 @@ class SafetyFilter:
         for u, pl in enumerate(plans):
             pos, togo = pl.pos, pl.togo
             y1[u] = pos[1] if togo[1] == n - 1 else pos[0] + (pos[1] - pos[0]) * (1.0 / (togo[0] - togo[1]))
-        normal, dist = self._normals_of(np.stack([p, y1]))  # (1, U, P, 2), (1, U, P)
-        normal, dist = normal[0], dist[0]
+        normal, dist = (v[0] for v in self._normals_of(np.stack([p, y1])))  # (U, P, 2), (U, P)
         n_pair = len(self._pi)
         nx = 2 * k_uav
         # the rows as lows <= G x <= highs, x = (z - y1) / a: per-UAV rows first, then one per pair
         blocks, lows, highs = [], [], []
+        lo, hi = self._area_lo, self._area_hi  # the box rows: the area ("axis": and speed and reachability)
         if self.speed_norm == "axis":
-            lo = np.maximum(np.maximum(self._area_lo, self.goals - m * a), p - a)
-            hi = np.minimum(np.minimum(self._area_hi, self.goals + m * a), p + a)
-            blocks.append(np.broadcast_to(np.eye(nx), (u_n, nx, nx)))
-            lows.append(((lo - y1) / a).reshape(u_n, nx))
-            highs.append(((hi - y1) / a).reshape(u_n, nx))
+            lo = np.maximum(np.maximum(lo, self.goals - m * a), p - a)
+            hi = np.minimum(np.minimum(hi, self.goals + m * a), p + a)
         else:
             nq = POLYGON_SIDES // 2
             nrm = self._normals[:nq]
@@ -879,9 +845,9 @@ class SafetyFilter:
             blocks.append(np.broadcast_to(poly.reshape(k_uav * nq, nx), (u_n, k_uav * nq, nx)))
             lows.append(np.maximum(-ap - off_p, -m * ap - off_g).reshape(u_n, -1))
             highs.append(np.minimum(ap - off_p, m * ap - off_g).reshape(u_n, -1))
-            blocks.append(np.broadcast_to(np.eye(nx), (u_n, nx, nx)))
-            lows.append(((self._area_lo - y1) / a).reshape(u_n, nx))
-            highs.append(((self._area_hi - y1) / a).reshape(u_n, nx))
+        blocks.append(np.broadcast_to(np.eye(nx), (u_n, nx, nx)))
+        lows.append(((lo - y1) / a).reshape(u_n, nx))
+        highs.append(((hi - y1) / a).reshape(u_n, nx))
         b = np.minimum(self.min_separation + max(_FIRST_MARGIN * a, self._round), dist)  # (U, P)
         rel = y1[:, self._pi] - y1[:, self._pj]
         sep = np.zeros((u_n, n_pair, k_uav, 2))
@@ -939,13 +905,18 @@ class SafetyFilter:
         t = np.asarray(togo, dtype=float)
         lengths = (t[:-1] - t[1:]) * self._step  # (M,)
         reach = t[1:-1] * self._step  # (M - 1,)
-        lo_a, hi_a, g = self._area_lo, self._area_hi, self.goals
-        if self.speed_norm == "axis":
+        lo_a, hi_a, g, normals, ap = self._area_lo, self._area_hi, self.goals, self._normals, self._apothem
+        axis = self.speed_norm == "axis"
+        if axis:
             step = np.abs(out[1:] - out[:-1]) - lengths[:, None, None]
             gap = np.abs(out[1:-1] - g) - reach[:, None, None]
-            inside = np.all(out[1:-1] >= lo_a) and np.all(out[1:-1] <= hi_a)
-            if np.all(step <= 0.0) and np.all(gap <= 0.0) and inside:
-                return out
+        else:
+            step = (out[1:] - out[:-1]) @ normals.T - (lengths * ap)[:, None, None]
+            gap = (out[1:-1] - g) @ normals.T - (reach * ap)[:, None, None]
+        inside = np.all(out[1:-1] >= lo_a) and np.all(out[1:-1] <= hi_a)
+        if np.all(step <= 0.0) and np.all(gap <= 0.0) and inside:
+            return out
+        if axis:
             # Python floats: for a few UAVs cheaper than numpy calls on (K, 2) arrays, with the same IEEE results.
             pts = out.tolist()
             goal, alo, ahi = g.tolist(), lo_a[0].tolist(), hi_a[0].tolist()
@@ -955,18 +926,11 @@ class SafetyFilter:
                     cur[k] = [min(max(cur[k][c], max(pk[c] - ln, gk[c] - r, alo[c])),
                                   min(pk[c] + ln, gk[c] + r, ahi[c])) for c in (0, 1)]
             return np.array(pts)
-        normals = self._normals
-        ap = self._apothem
-        steps = (out[1:] - out[:-1]) @ normals.T - (lengths * ap)[:, None, None]
-        gap = (out[1:-1] - g) @ normals.T - (reach * ap)[:, None, None]
-        inside = np.all(out[1:-1] >= lo_a) and np.all(out[1:-1] <= hi_a)
-        if np.all(steps <= 0.0) and np.all(gap <= 0.0) and inside:
-            return out
         g_off = g @ normals.T  # (K, N)
         for n in range(1, len(t) - 1):
             b = np.minimum(out[n - 1] @ normals.T + lengths[n - 1] * ap, g_off + reach[n - 1] * ap)
             c = np.concatenate([b, hi_a, -lo_a], axis=1)
-            out[n] = self._polygon_point(out[n], c, lo_a, hi_a)
+            out[n] = self._polygon_point(out[n], c)
         return out
 
     def _normals_of(self, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -1108,19 +1072,18 @@ class SafetyFilter:
             off = np.repeat(inv_len[1:-1], k2)
             idx = np.arange(nx - k2)
             band = sp.csc_matrix((-2.0 * off, (idx, idx + k2)), shape=(n_var, n_var))
-            p_mat = (p_mat + sp.diags(np.concatenate([2.0 * diag, np.zeros(n_var - nx)]), format="csc") + band).tocsc()
+            p_mat = (p_mat + sp.diags(2.0 * diag, format="csc") + band).tocsc()  # no slacks: n_var = nx
         lo = np.concatenate(lows)
         hi = np.concatenate(highs)
         # Dual warm start: the multipliers of the previous slot's rows with the same knots (u = 0, the plan
-        # shifted by one slot, is the primal warm start).
+        # shifted by one slot, is the primal warm start). Without slacks the blocks cover all r0 rows.
+        edges = np.cumsum([width for _, width in blocks])[:-1]
         y0 = np.zeros(r0)
         if not slack and self._duals:
-            start = 0
-            for key, width in blocks:
+            for (key, width), part in zip(blocks, np.split(y0, edges), strict=True):
                 prev = self._duals.get(key)
                 if prev is not None and prev.shape == (width,):
-                    y0[start:start + width] = prev
-                start += width
+                    part[:] = prev
         try:
             solver = osqp.OSQP(algebra="builtin")
             solver.setup(p_mat, q, a_mat, lo, hi, **_OSQP_SETTINGS)
@@ -1137,11 +1100,7 @@ class SafetyFilter:
         if not slack:
             y = np.asarray(res.y, dtype=float)
             if np.isfinite(y).all():
-                duals, start = {}, 0
-                for key, width in blocks:
-                    duals[key] = y[start:start + width].copy()
-                    start += width
-                self._duals = duals
+                self._duals = {key: part.copy() for (key, _), part in zip(blocks, np.split(y, edges), strict=True)}
         out = pos.copy()
         out[1:-1] += a * u.reshape(nk, k_uav, 2)
         return out
@@ -1203,7 +1162,6 @@ class SafetyFilter:
         self.goals.setflags(write=False)
 
 
-
 def project_copies(copies: Sequence[SafetyFilter], positions: np.ndarray, desired: np.ndarray, steps_left: int
                    ) -> BatchSafetyResult:
     """:meth:`SafetyFilter.project` for B copies of one filter configuration in one call.
@@ -1229,12 +1187,12 @@ def project_copies(copies: Sequence[SafetyFilter], positions: np.ndarray, desire
     shape = (len(copies), *f._shape)
     if p.shape != shape or d.shape != shape:
         raise ActionError(f"positions and desired must have shape {shape}, got {p.shape} and {d.shape}")
-    m = int(steps_left) - 1
-    if m < 0:
+    n = int(steps_left)
+    if n < 1:
         raise ValueError(f"steps_left must be >= 1, got {steps_left!r}")
     if not (np.isfinite(d).all() and np.isfinite(p).all()):
         raise ActionError("positions and desired velocities must be finite")
-    return project_checked(copies, p, d, m + 1)
+    return project_checked(copies, p, d, n)
 
 
 def project_checked(copies: Sequence[SafetyFilter], positions: np.ndarray, desired: np.ndarray, steps_left: int
@@ -1243,10 +1201,10 @@ def project_checked(copies: Sequence[SafetyFilter], positions: np.ndarray, desir
     the same projection without re-validating what its caller (the vector environment's own state and clipped
     actions) guarantees."""
     f = copies[0]
-    m = steps_left - 1
     if not f._coupled:
-        return f._finish(positions, desired, desired if m == 0 else f._closed_form(positions, desired, m), m)
+        return f._project_uncoupled(positions, desired, steps_left)
     return f._project_coupled(list(copies), positions, desired, steps_left)
+
 
 def check_separable(scenario: Any) -> None:
     """Reject a scenario whose starts and ends admit no plan that keeps the UAVs ``min_separation_m`` apart.
