@@ -497,6 +497,11 @@ def _mixed_commands(kinds: list[str], copies: list[SafetyFilter], p: np.ndarray,
                      else _adversary(kind, copies[i], p[i]) for i, kind in enumerate(kinds)])
 
 
+def test_project_copies_refuses_an_empty_batch() -> None:
+    with pytest.raises(ActionError, match="at least one SafetyFilter"):
+        project_copies([], np.zeros((0, 2, 2)), np.zeros((0, 2, 2)), 3)
+
+
 @pytest.mark.parametrize("scenario", ["three_uav", "two_uav"])
 def test_project_copies_is_the_per_copy_filter(scenario: str) -> None:
     """B copies in one call give, bit for bit, what B filters projecting one copy each give (statuses included)."""

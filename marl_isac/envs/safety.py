@@ -384,8 +384,9 @@ class SafetyFilter:
             testing that both agree.
 
     The filter is stateful for K >= 2 with ``d_min > 0``: it keeps the plan made at the previous call and uses it
-    when :meth:`project` is called with the positions it returned (within 1e-9 m) and one move less. Any other
-    call (the first after :meth:`reset`, or positions from elsewhere) plans afresh from the given positions.
+    when :meth:`project` is called with the positions it returned (within 1e-9 max(1, |p|) m) and one move less.
+    Any other call (the first after :meth:`reset`, or positions from elsewhere) plans afresh from the given
+    positions.
 
     Raises:
         ConfigError: if a value is out of its allowed range.
@@ -696,8 +697,9 @@ class SafetyFilter:
         return plans
 
     def _current_plan(self, plan: _Plan | None, p: np.ndarray, n: int) -> _Plan:
-        """``plan`` if ``p`` is where it stands (within 1e-9 m) with ``n`` moves left, else a fresh one (from
-        :meth:`initial_plan` of ``self``, whose cache then serves every copy starting at the same positions)."""
+        """``plan`` if ``p`` is where it stands (within 1e-9 max(1, |p|) m) with ``n`` moves left, else a fresh
+        one (from :meth:`initial_plan` of ``self``, whose cache then serves every copy starting at the same
+        positions)."""
         if plan is not None and plan.togo[0] == n:
             if plan.pos[0].tolist() == p.tolist():
                 return plan
@@ -1181,6 +1183,8 @@ def project_copies(copies: Sequence[SafetyFilter], positions: np.ndarray, desire
         ActionError: wrong shapes or non-finite values, or positions that admit no separated plan.
         ValueError: ``steps_left < 1``.
     """
+    if len(copies) == 0:
+        raise ActionError("copies: must hold at least one SafetyFilter (B >= 1)")
     f = copies[0]
     p = np.asarray(positions, dtype=float)
     d = np.asarray(desired, dtype=float)
