@@ -219,12 +219,13 @@ def _budget(data: Mapping[str, Any], where: str, base: Budget | None = None) -> 
     if not isinstance(oracle, Mapping):
         raise ConfigError(f"{where}oracle = {oracle!r}: must be a table")
     _unknown(oracle, ORACLE_KEYS, f"{where}oracle.")
-    for key in (k for k in ORACLE_KEYS if k in oracle or base is None):
+    metres = {"spacing": 1.0, "hover_spacing": None, "window_m": None}  # the other oracle keys: their defaults
+    for key in (k for k in ORACLE_KEYS if k in oracle or base is None):  # in ORACLE_KEYS order: the first error
         if key in INT_LIMITS:
             d[key] = table_int(oracle, key, f"{where}oracle.", *INT_LIMITS[key])
             continue
-        v = oracle.get(key, 1.0 if key == "spacing" else None)  # hover_spacing, window_m: None is their default
-        if (v is not None or key == "spacing") and not (is_finite_number(v) and v > 0):
+        v = oracle.get(key, metres[key])  # None (absent) is allowed only where it is the default
+        if (v is not None or metres[key] is not None) and not (is_finite_number(v) and v > 0):
             raise ConfigError(f"{where}oracle.{key} = {v!r}: must be a positive number of metres")
         d[key] = None if v is None else float(v)
     return Budget(**d)

@@ -126,8 +126,14 @@ def table_int(data: Mapping[str, Any], key: str, where: str, lo: int, hi: int | 
 
 
 def is_finite_number(value: Any) -> bool:
-    """Whether ``value`` is a finite int or float (not a bool)."""
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    """Whether ``value`` is an int or float (not a bool) with a finite float value (an int beyond the float range,
+    ~1.8e308, is not: it cannot be converted)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return False
+    try:
+        return math.isfinite(value)
+    except OverflowError:
+        return False
 
 
 def _values(key: str, value: Any, where: str) -> list[Any]:

@@ -1099,7 +1099,8 @@ def test_a_bad_factory_fails_when_the_spec_file_loads(capsys: pytest.CaptureFixt
 
 @pytest.mark.parametrize("value", [5, {"crb_time_avg": "a"}, {"crb_time_avg": 1e-4, "crb_time_avg_std": 0.0,
                                                              "return_uav": 1.0, "return_bs": 1.0,
-                                                             "sinr_violations": -2}])
+                                                             "sinr_violations": -2},
+                                   {"crb_time_avg": 10**400}])  # an int beyond float range: was an OverflowError
 def test_sweep_resume_refuses_a_malformed_stored_value(capsys: pytest.CaptureFixture[str], tmp_path: Path,
                                                        value: Any) -> None:
     """A stored sweep trial whose value is not a trial's metrics: one line naming the file (was an

@@ -153,8 +153,11 @@ def test_update_names_a_misshapen_batch_field() -> None:
         for bad in (value[:1], value[..., :1, None], value[:, :0]):
             with pytest.raises(ValueError, match=rf"^MASAC\.update: batch\.{field} has shape"):
                 m.update(good._replace(**{field: bad}))
+    with pytest.raises(ValueError, match=r"^MASAC\.update: batch has 6 fields, expected 7"):
+        m.update(tuple(good)[:6])
     assert m.n_updates == 0
     assert np.all(np.isfinite(m.update(good)["critic_loss"])) and m.n_updates == 1
+    assert np.all(np.isfinite(m.update(tuple(good))["critic_loss"]))  # a plain tuple in field order, as before
 
 
 def test_runs_are_independent() -> None:

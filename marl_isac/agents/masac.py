@@ -371,10 +371,10 @@ class MASAC(_SACCommon):
         """
         cfg = self.config
         R, n, A, S, P = self.n_runs, self.n_agents, self.act_dim, self.state_dim, self.n_actors
-        obs, act, rew, next_obs, done, state, next_state = batch
         tails = {"obs": (n, self.obs_dim), "act": (n, A), "rew": (n,), "next_obs": (n, self.obs_dim), "done": (),
                  "state": (S,), "next_state": (S,)}
         B = batch_size_of(batch, tails, R, "MASAC")
+        obs, act, rew, next_obs, done, state, next_state = batch
         alpha = self._agent_alpha()  # (R, n)
 
         # One actor pass over (o', o): halves 0 (next) and 1 (now), every agent.

@@ -64,16 +64,19 @@ def batch_size_of(batch: tuple[torch.Tensor, ...], tails: Mapping[str, tuple[int
     Raises:
         ValueError: one line naming ``owner``, the first field of another shape, its shape and the expected one.
     """
+    if len(batch) != len(tails):
+        raise ValueError(f"{owner}.update: batch has {len(batch)} fields, expected {len(tails)}: {', '.join(tails)}")
+    fields = dict(zip(tails, batch, strict=True))  # by position: a plain tuple in field order works too
     first = next(iter(tails))
-    lead = tuple(getattr(batch, first).shape[:2])
+    lead = tuple(fields[first].shape[:2])
     size = lead[1] if len(lead) == 2 else -1
     for name, tail in tails.items():
-        shape = tuple(getattr(batch, name).shape)
-        expected = (n_runs, size, *tail)
-        if shape != expected or size < 1:
+        shape = tuple(fields[name].shape)
+        if shape != (n_runs, size, *tail) or size < 1:
             dims = ", ".join(["R=" + str(n_runs), "B", *map(str, tail)])
+            where = f" with B = {size} as in batch.{first}" if size >= 1 and name != first else ""
             raise ValueError(f"{owner}.update: batch.{name} has shape {shape}, expected ({dims})"
-                             + (f" with B = {size} as in batch.{first}" if size >= 1 else " with B >= 1"))
+                             + (where if size >= 1 else " with B >= 1"))
     return int(size)
 
 

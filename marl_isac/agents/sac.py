@@ -610,8 +610,8 @@ class BatchedSAC(_SACBase):
         R = self.n_runs
         A = self.act_dim
         cfg = self.config
-        obs, act, rew, next_obs, done = batch
         B = self._check_batch(batch)
+        obs, act, rew, next_obs, done = batch
         eps = self._update_noise(B)  # samples [0, B): next states, [B, 2B): current states
         alpha = self.log_alpha.exp().unsqueeze(1)  # (R, 1)
 

@@ -362,8 +362,8 @@ class AutogradSAC(_SACBase):
         """One gradient step of every run on ``batch`` (tensors ``(R, B, ...)``), in the kernel's order; the
         same per-run ``(R,)`` metrics as :meth:`BatchedSAC.update`."""
         cfg = self.config
-        obs, act, rew, next_obs, done = batch
         B = self._check_batch(batch)
+        obs, act, rew, next_obs, done = batch
         with torch.no_grad():
             eps = self._update_noise(B).clone()
             alpha = self.log_alpha.exp().unsqueeze(1)  # (R, 1)
