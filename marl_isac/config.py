@@ -42,7 +42,7 @@ import numpy as np
 from marl_isac.beamforming.base import CRB_OBJECTIVES
 from marl_isac.beamforming.registry import beamformer_names
 from marl_isac.beamforming.registry import entry as registry_entry
-from marl_isac.errors import ConfigError
+from marl_isac.errors import ConfigError, is_finite_number
 from marl_isac.physics.radar import REFLECTION_PHASES
 from marl_isac.presets import available_presets, preset_dir, resolve_preset
 
@@ -127,7 +127,7 @@ def _fmt(value: Any, depth: int = 0) -> str:
     if isinstance(value, (bool, np.bool_)):
         text = repr(bool(value))
     elif isinstance(value, numbers.Integral):
-        text = repr(int(value)) if abs(int(value)) < 10**30 else f"{float(value):g}"
+        text = repr(int(value)) if abs(int(value)) < 10**30 else _huge(int(value))
     elif isinstance(value, numbers.Real):
         text = repr(float(value))
     elif isinstance(value, (list, tuple)):
@@ -149,8 +149,12 @@ def _fmt(value: Any, depth: int = 0) -> str:
     return text if len(text) <= 120 else text[:117] + "..."
 
 
-def _is_number(value: Any) -> bool:
-    return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
+def _huge(value: int) -> str:
+    """An int of 30 or more digits, short: ``1e+30`` (``~1e400`` beyond the float range)."""
+    try:
+        return f"{float(value):g}"
+    except OverflowError:
+        return f"{'-' if value < 0 else ''}~1e{int(math.log10(abs(value)))}"
 
 
 def _fail(path: str, value: Any, requirement: str) -> ConfigError:
@@ -228,7 +232,7 @@ class Field:
         if value is None and self.default is None:
             return None
         if kind in ("number", "integer"):
-            ok = _is_number(value) and math.isfinite(float(value)) if kind == "number" else (
+            ok = is_finite_number(value) if kind == "number" else (
                 isinstance(value, numbers.Integral) and not isinstance(value, (bool, np.bool_)))
             if not ok:
                 raise _fail(path, value, f"must be {self.allowed()}")
@@ -263,7 +267,7 @@ class Field:
             size = {"axis": 3, "interval": 2}.get(kind, self.size)
             items = value.tolist() if isinstance(value, np.ndarray) and value.ndim == 1 else value
             if not isinstance(items, (list, tuple)) or len(items) != size or not all(
-                    _is_number(v) and math.isfinite(float(v)) and abs(float(v)) <= (self.hi or math.inf)
+                    is_finite_number(v) and abs(float(v)) <= (self.hi or math.inf)
                     for v in items):
                 raise _fail(path, value, f"must be {self.allowed()}")
             v = tuple(float(x) for x in items)

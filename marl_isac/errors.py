@@ -1,6 +1,8 @@
-"""Exceptions shared across the library; :class:`prefix_errors`, which says where a ConfigError came from, and
-:func:`positive_integers`, the check of counting arguments."""
+"""Exceptions shared across the library; :class:`prefix_errors`, which says where a ConfigError came from,
+:func:`positive_integers`, the check of counting arguments, and :func:`is_finite_number`, the check of a number."""
 
+import math
+import numbers
 from typing import Any
 
 import numpy as np
@@ -43,3 +45,14 @@ def positive_integers(owner: str, **values: Any) -> list[int]:
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
             raise ConfigError(f"{owner}.{name} = {value!r}: must be an integer >= 1")
     return [int(v) for v in values.values()]
+
+
+def is_finite_number(value: Any) -> bool:
+    """Whether ``value`` is a real number (an int or float of Python or numpy, not a bool) whose float value is
+    finite; an int beyond the float range (|x| > ~1.8e308) is not, since it cannot be converted."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+        return False
+    try:
+        return math.isfinite(float(value))
+    except OverflowError:
+        return False

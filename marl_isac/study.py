@@ -39,9 +39,9 @@ import numpy as np
 
 from marl_isac.agents.oracle import MAX_FADING_SAMPLES
 from marl_isac.config import load_scenario, read_toml, scenario_from_dict, scenario_to_dict, with_overrides
-from marl_isac.errors import ConfigError, prefix_errors
+from marl_isac.errors import ConfigError, is_finite_number, prefix_errors
 from marl_isac.sweep import Task, TrialResult, run_sweep, store_path, unwrap
-from marl_isac.sweepfile import eval_seed, is_finite_number, table_int
+from marl_isac.sweepfile import eval_seed, table_int
 
 #: The studies shipped with the package (``marl_isac/presets/studies/*.toml``).
 STUDIES_DIR = Path(str(files("marl_isac.presets") / "studies"))

@@ -33,7 +33,6 @@ the field. The BS holds its fixed beam (``agents/bs_fixed.toml``) in every trial
 from __future__ import annotations
 
 import itertools
-import math
 import os
 import tempfile
 from collections.abc import Mapping, Sequence
@@ -45,7 +44,7 @@ import numpy as np
 
 from marl_isac.checkpoint import write_csv
 from marl_isac.config import BEAMFORMER_KINDS, read_toml, scenario_from_dict, scenario_to_dict, with_overrides
-from marl_isac.errors import ConfigError, prefix_errors
+from marl_isac.errors import ConfigError, is_finite_number, prefix_errors
 from marl_isac.sweep import Task, TrialResult, run_sweep, store_path
 from marl_isac.viz.plots import new_figure, save_figure
 
@@ -123,17 +122,6 @@ def table_int(data: Mapping[str, Any], key: str, where: str, lo: int, hi: int | 
         allowed = f"in [{lo}, {hi}]" if hi is not None else f">= {lo}"
         raise ConfigError(f"{where}{key} = {value!r}: must be an integer {allowed}")
     return value
-
-
-def is_finite_number(value: Any) -> bool:
-    """Whether ``value`` is an int or float (not a bool) with a finite float value (an int beyond the float range,
-    ~1.8e308, is not: it cannot be converted)."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        return False
-    try:
-        return math.isfinite(value)
-    except OverflowError:
-        return False
 
 
 def _values(key: str, value: Any, where: str) -> list[Any]:

@@ -186,6 +186,18 @@ def test_overrides_are_one_mapping_in_the_api() -> None:
                                                                          ).scenario
 
 
+@pytest.mark.parametrize(("key", "value", "shown"), [
+    ("uav.power_dbm", 10**400, "uav[0].power_dbm = ~1e400: must be a finite number"),
+    ("uav.antennas", -(10**4000), "uav[0].antennas = -~1e4000: must be an integer in [2, 1024]"),
+    ("bs.position_m", [10**400, 0, 0], "bs.position_m = [~1e400, 0, 0]: must be a list of 3 finite numbers"),
+    ("uav.antennas", 10**30, "uav[0].antennas = 1e+30: must be an integer"),
+])
+def test_an_int_beyond_the_float_range_is_one_config_error(key: str, value: object, shown: str) -> None:
+    """Python ints have no size limit (TOML's stop at 64 bits): such an override was an OverflowError traceback."""
+    with pytest.raises(ConfigError, match=re.escape(shown)):
+        load_scenario("paper", {key: value})
+
+
 def test_overrides_leave_the_source_mapping_untouched() -> None:
     import tomllib
 
