@@ -46,6 +46,8 @@ def _overrides(pairs: Sequence[str]) -> dict[str, Any]:
             out[key] = value
         except RecursionError:
             raise ConfigError(f"--set {key}=...: the value is nested too deeply to parse") from None
+        except ValueError as exc:  # a value tomllib cannot convert: an integer of more digits than Python converts
+            raise ConfigError(f"--set {key}=...: the value cannot be read ({str(exc).split(';')[0]})") from None
     return out
 
 

@@ -900,6 +900,8 @@ def read_toml(path: str | Path) -> dict[str, Any]:
         raise ConfigError(f"{p}: invalid TOML: {str(exc).splitlines()[0] if str(exc) else exc}") from None
     except RecursionError:
         raise ConfigError(f"{p}: invalid TOML: arrays or inline tables nested too deeply to parse") from None
+    except ValueError as exc:  # a value tomllib cannot convert: an integer of more digits than Python converts
+        raise ConfigError(f"{p}: invalid TOML: a value cannot be read ({str(exc).split(';')[0]})") from None
 
 
 def load_scenario(source: str | Path | Mapping[str, Any], overrides: Mapping[str, Any] | None = None) -> Scenario:

@@ -137,6 +137,8 @@ SET_CASES: list[tuple[str, list[str], tuple[str, ...]]] = [
     ("radio_list", ["radio=[1]"], ("radio = [1]: must be a table",)),
     ("uav_scalar", ["uav=5"], ("uav = 5: must be an array of tables",)),
     ("uav_empty", ["uav=[]"], ("uav = []: must have at least one",)),
+    ("int_400_digits", ["uav.power_dbm=1" + "0" * 400], ("uav[0].power_dbm = ~1e400", "finite number")),
+    ("int_5000_digits", ["uav.power_dbm=" + "1" * 5000], ("uav.power_dbm", "cannot be read")),
     ("deep_value", ["uav.power_dbm=" + "[" * 3000 + "]" * 3000], ("uav.power_dbm", "nested too deeply")),
     # malformed keys
     ("index_out_of_range", ["uav.7.power_dbm=40"], ("uav.7.power_dbm", "index 7 out of range")),
@@ -239,6 +241,10 @@ FILE_CASES: list[tuple[str, Callable[[], bytes], tuple[str, ...]]] = [
      ("scenario.horizon_s = 10000000.0", "resource bound")),
     ("antennas_1e8", lambda: _paper_with("antennas = 8\narray_axis = [1.0", "antennas = 100000000\narray_axis = [1.0"
                                          ).encode(), ("uav[0].antennas = 100000000", "resource bound")),
+    ("int_5000_digits", lambda: _paper_with("power_dbm = 40.0", "power_dbm = " + "1" * 5000).encode(),
+     ("invalid TOML", "cannot be read")),  # beyond what Python converts (was a ValueError naming no file)
+    ("int_400_digits", lambda: _paper_with("power_dbm = 40.0", "power_dbm = 1" + "0" * 400).encode(),
+     ("uav[0].power_dbm = ~1e400", "[-30, 50] dBm")),  # beyond the float range (was an OverflowError)
     ("nan_literal", lambda: _paper_with("beta0_db = -30.0", "beta0_db = nan").encode(), ("radio.beta0_db = nan",)),
     ("string_number", lambda: _paper_with("dt_s = 1.0", 'dt_s = "1.0"').encode(), ("scenario.dt_s = '1.0'",)),
     ("unknown_section", lambda: (PAPER_TEXT + "\n[extra]\nx = 1\n").encode(), ("extra = {x: 1}: unknown key",)),
