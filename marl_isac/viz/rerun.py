@@ -32,6 +32,7 @@ slots, or on :meth:`RerunRecorder.close`), with gains and patterns computed for 
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import signal
@@ -136,6 +137,12 @@ def _pattern_column(rr: Any, strips: np.ndarray) -> Any:
     return rr.LineStrips3D.columns(strips=arr).partition([1] * len(strips))
 
 
+def _arrows_column(rr: Any, origins: np.ndarray, vectors: np.ndarray) -> Any:
+    """``send_columns`` column of T arrows per row from ``origins`` (N, 3) along ``vectors`` (N, T, 3)."""
+    n, t = vectors.shape[:2]
+    return rr.Arrows3D.columns(origins=np.repeat(origins, t, axis=0), vectors=vectors.reshape(-1, 3)).partition([t] * n)
+
+
 def _unit(v: np.ndarray) -> np.ndarray:
     n = np.linalg.norm(v, axis=-1, keepdims=True)
     return v / np.where(n > 0, n, 1.0)
@@ -178,15 +185,8 @@ class _Buffer:
     pidx: list[int] = field(default_factory=list)
     traj_start: list[int] = field(default_factory=list)
     episodes_done: int = 0
-    crb: list[np.ndarray] = field(default_factory=list)  # (T,)
-    sinr_db: list[np.ndarray] = field(default_factory=list)  # (C,)
-    power: list[np.ndarray] = field(default_factory=list)  # (K,)
-    correction: list[np.ndarray] = field(default_factory=list)  # (K,)
     outcomes: list[Any] = field(default_factory=list)  # EnvOutcome (env.last_outcome)
-    reward_slots: list[int] = field(default_factory=list)
-    reward_steps: list[int] = field(default_factory=list)
-    reward_episodes: list[int] = field(default_factory=list)
-    rewards: list[Mapping[str, float]] = field(default_factory=list)
+    rewards: list[Mapping[str, float]] = field(default_factory=list)  # empty at the reset slot
 
     def __len__(self) -> int:
         return len(self.slots)
@@ -236,14 +236,13 @@ class RerunRecorder:
 
         if pattern_every < 1:
             raise ValueError(f"pattern_every = {pattern_every}: must be >= 1")
-        if flush_every is not None and flush_every < 1:
-            raise ValueError(f"flush_every = {flush_every}: must be >= 1 or None")
+        for name, value in (("flush_every", flush_every), ("flush_episodes", flush_episodes)):
+            if value is not None and value < 1:
+                raise ValueError(f"{name} = {value}: must be >= 1 or None")
         self._rr = rr
         self.path = Path(path) if path is not None else None
         self.application_id = application_id
         self.rec = rr.RecordingStream(application_id, make_default=False, make_thread_default=False)
-        if flush_episodes is not None and flush_episodes < 1:
-            raise ValueError(f"flush_episodes = {flush_episodes}: must be >= 1 or None")
         self.flush_every = flush_every if flush_every is not None else (1 if spawn else None)
         self.flush_episodes = flush_episodes if flush_episodes is not None else (1 if spawn else 8)
         self.pattern_every = pattern_every
@@ -284,44 +283,43 @@ class RerunRecorder:
     def log_scene(self, env: Any) -> None:
         """Static geometry of ``env.scene``: BS, CUs, targets, flight area, UAV start/end markers, axes."""
         rr = self._rr
-        rec = self.rec
         sc = env.scene
         s = env.scenario
-        rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-        rec.log("world/bs", rr.Points3D([sc.bs_pos], labels=["BS"], colors=[[230, 60, 60]], radii=[1.2]), static=True)
-        rec.log("world/cus", rr.Points3D(sc.cu_pos, labels=[f"CU {c}" for c in range(len(sc.cu_pos))],
-                                         colors=[[60, 120, 230]], radii=[1.0]), static=True)
-        rec.log("world/targets", rr.Points3D(sc.target_pos, labels=[f"target {t}" for t in range(len(sc.target_pos))],
-                                             colors=[[240, 170, 30]], radii=[1.0]), static=True)
+
+        def static(entity: str, data: Any) -> None:
+            self.rec.log(entity, data, static=True)
+
+        static("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP)
+        static("world/bs", rr.Points3D([sc.bs_pos], labels=["BS"], colors=[[230, 60, 60]], radii=[1.2]))
+        static("world/cus", rr.Points3D(sc.cu_pos, labels=[f"CU {c}" for c in range(len(sc.cu_pos))],
+                                        colors=[[60, 120, 230]], radii=[1.0]))
+        static("world/targets", rr.Points3D(sc.target_pos, labels=[f"target {t}" for t in range(len(sc.target_pos))],
+                                            colors=[[240, 170, 30]], radii=[1.0]))
         (x0, x1), (y0, y1) = s.area_x_m, s.area_y_m
         z_fly = float(np.mean(env.start[:, 2]))
         rect = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1], [x0, y0]], dtype=float)
         strips = [np.c_[rect, np.full(5, z)] for z in (0.0, z_fly)]
-        rec.log("world/area", rr.LineStrips3D(strips, colors=[[150, 150, 150], [90, 200, 90]], radii=[0.1],
-                                              labels=["ground", "flight area"]), static=True)
+        static("world/area", rr.LineStrips3D(strips, colors=[[150, 150, 150], [90, 200, 90]], radii=[0.1],
+                                             labels=["ground", "flight area"]))
         for k in range(env.n_uavs):
             color = _UAV_COLORS[k % len(_UAV_COLORS)]
             # static styling; the per-slot geometry comes column-wise from _flush and combines with it
-            rec.log(f"world/uav_{k}/position", rr.Points3D.from_fields(colors=[color], radii=[1.0],
-                                                                        labels=[f"UAV {k}"]), static=True)
-            rec.log(f"world/uav_{k}/trajectory", rr.LineStrips3D.from_fields(colors=[color], radii=[0.25]),
-                    static=True)
-            rec.log(f"world/uav_{k}/an_beam", rr.Arrows3D.from_fields(colors=[[250, 210, 60]], radii=[0.25]),
-                    static=True)
-            rec.log(f"world/uav_{k}/null", rr.Arrows3D.from_fields(colors=[[90, 200, 240]], radii=[0.2]), static=True)
-            rec.log(f"world/uav_{k}/pattern", rr.LineStrips3D.from_fields(colors=[[250, 140, 40]], radii=[0.12]),
-                    static=True)
-            rec.log(f"world/uav_{k}/start", rr.Points3D([env.start[k]], labels=[f"q_I {k}"],
-                                                         colors=[[120, 220, 120]], radii=[0.6]), static=True)
-            rec.log(f"world/uav_{k}/end", rr.Points3D([env.goal[k]], labels=[f"q_F {k}"],
-                                                       colors=[[220, 120, 220]], radii=[0.6]), static=True)
+            static(f"world/uav_{k}/position", rr.Points3D.from_fields(colors=[color], radii=[1.0], labels=[f"UAV {k}"]))
+            static(f"world/uav_{k}/trajectory", rr.LineStrips3D.from_fields(colors=[color], radii=[0.25]))
+            static(f"world/uav_{k}/an_beam", rr.Arrows3D.from_fields(colors=[[250, 210, 60]], radii=[0.25]))
+            static(f"world/uav_{k}/null", rr.Arrows3D.from_fields(colors=[[90, 200, 240]], radii=[0.2]))
+            static(f"world/uav_{k}/pattern", rr.LineStrips3D.from_fields(colors=[[250, 140, 40]], radii=[0.12]))
+            static(f"world/uav_{k}/start", rr.Points3D([env.start[k]], labels=[f"q_I {k}"], colors=[[120, 220, 120]],
+                                                       radii=[0.6]))
+            static(f"world/uav_{k}/end", rr.Points3D([env.goal[k]], labels=[f"q_F {k}"], colors=[[220, 120, 220]],
+                                                     radii=[0.6]))
         for c in range(len(sc.cu_pos)):
-            rec.log(f"metrics/sinr_db/cu_{c}", rr.SeriesLines(names=f"CU {c}"), static=True)
-        rec.log("metrics/sinr_db/threshold", rr.SeriesLines(names="gamma", colors=[[200, 60, 60]]), static=True)
+            static(f"metrics/sinr_db/cu_{c}", rr.SeriesLines(names=f"CU {c}"))
+        static("metrics/sinr_db/threshold", rr.SeriesLines(names="gamma", colors=[[200, 60, 60]]))
         for t in range(len(sc.target_pos)):
-            rec.log(f"metrics/crb/target_{t}", rr.SeriesLines(names=f"CRB target {t} (rad^2)"), static=True)
-        rec.log("world/bs/beam", rr.Arrows3D.from_fields(colors=[[230, 60, 60]], radii=[0.25]), static=True)
-        rec.log("world/bs/pattern", rr.LineStrips3D.from_fields(colors=[[240, 90, 160]], radii=[0.12]), static=True)
+            static(f"metrics/crb/target_{t}", rr.SeriesLines(names=f"CRB target {t} (rad^2)"))
+        static("world/bs/beam", rr.Arrows3D.from_fields(colors=[[230, 60, 60]], radii=[0.25]))
+        static("world/bs/pattern", rr.LineStrips3D.from_fields(colors=[[240, 90, 160]], radii=[0.12]))
         self._scene_env = id(env)
         # look at the flight area from the south-west, above the UAVs
         span = float(max(x1 - x0, y1 - y0))
@@ -366,16 +364,8 @@ class RerunRecorder:
         b.traj_start.append(self._ep_start)
         b.pidx.append(len(b.path))
         b.path.append(out.positions_m)
-        b.crb.append(out.crb)
-        b.sinr_db.append(out.sinr_db)
-        b.power.append(out.uav_power_w)
-        b.correction.append(out.safety_correction)
         b.outcomes.append(out)
-        if rewards:
-            b.reward_slots.append(slot)
-            b.reward_steps.append(self._step)
-            b.reward_episodes.append(self.episode)
-            b.rewards.append(dict(rewards))
+        b.rewards.append(dict(rewards))
         self._step += 1
         b.episodes_done += int(end)
         if (end and b.episodes_done >= self.flush_episodes) or (
@@ -432,8 +422,13 @@ class RerunRecorder:
         slots = np.asarray(b.slots, dtype=np.int64)
         episodes = np.asarray(b.episodes, dtype=np.int64)
         steps = np.asarray(b.steps, dtype=np.int64)
-        idx = [rr.TimeColumn("slot", sequence=slots), rr.TimeColumn("episode", sequence=episodes),
-               rr.TimeColumn("step", sequence=steps)]
+
+        def times(rows: np.ndarray | slice = slice(None)) -> list[Any]:
+            """The three time columns of the buffered slots selected by ``rows``."""
+            return [rr.TimeColumn(name, sequence=seq[rows])
+                    for name, seq in (("slot", slots), ("episode", episodes), ("step", steps))]
+
+        idx = times()
         path = np.stack(b.path)  # (P, K, 3)
         pidx = np.asarray(b.pidx)
         pos = path[pidx]  # (N, K, 3)
@@ -451,10 +446,8 @@ class RerunRecorder:
         g_t = np.abs(np.einsum("nktl,nkl->nkt", a_t.conj(), w_u)) ** 2 / (n_uav * p_max[None, :, None])
         g_b = np.abs(np.einsum("nkl,nkl->nk", a_bs.conj(), w_u)) ** 2 / (n_uav * p_max[None, :])
         pat = ((slots % self.pattern_every) == 0) | np.asarray(b.ends, dtype=bool)
-        pat_idx = [rr.TimeColumn("slot", sequence=slots[pat]), rr.TimeColumn("episode", sequence=episodes[pat]),
-                   rr.TimeColumn("step", sequence=steps[pat])]
+        pat_idx = times(pat)
         ones = [1] * n
-        n_t = len(tgt)
         for k in range(k_uav):
             e = f"world/uav_{k}"
             p = pos[:, k, :]
@@ -462,22 +455,18 @@ class RerunRecorder:
             rec.send_columns(f"{e}/trajectory", idx, rr.LineStrips3D.columns(
                 strips=_strips_array(path[take, k, :], lengths)).partition(ones))
             vec = (tgt[None, :, :] - p[:, None, :]) * g_t[:, k, :, None]  # (N, T, 3)
-            rec.send_columns(f"{e}/an_beam", idx, rr.Arrows3D.columns(
-                origins=np.repeat(p, n_t, axis=0), vectors=vec.reshape(-1, 3)).partition([n_t] * n))
+            rec.send_columns(f"{e}/an_beam", idx, _arrows_column(rr, p, vec))
             null = _unit(sc.bs_pos[None, :] - p) * 0.6 * self.pattern_radius_m
             labels = [f"null {x:.0f} dB" for x in _db(g_b[:, k])]
             rec.send_columns(f"{e}/null", idx, rr.Arrows3D.columns(origins=p, vectors=null, labels=labels))
             if pat.any():
                 patt = self._pattern_strips(p[pat], sc.uav_axis[k], tgt[0], w_u[pat, k, :], n_uav * p_max[k],
                                             self.pattern_radius_m)
-                rec.send_columns(f"{e}/pattern", pat_idx,
-                                 _pattern_column(rr, patt))
+                rec.send_columns(f"{e}/pattern", pat_idx, _pattern_column(rr, patt))
         m = w_b.shape[-1]
         g_bs = np.abs(np.einsum("nm,tm->nt", w_b, sc.a_bt.conj())) ** 2 / (m * sc.p_bs)  # (N, T), no zgemm
         vec = (tgt - sc.bs_pos)[None, :, :] * g_bs[..., None]
-        rec.send_columns("world/bs/beam", idx, rr.Arrows3D.columns(
-            origins=np.repeat(np.broadcast_to(sc.bs_pos, (n, 3)), n_t, axis=0), vectors=vec.reshape(-1, 3)
-        ).partition([n_t] * n))
+        rec.send_columns("world/bs/beam", idx, _arrows_column(rr, np.broadcast_to(sc.bs_pos, (n, 3)), vec))
         # the BS pattern only where its beam changed (a fixed beam: once per episode); the viewer holds the last one
         prev = [None, *b.outcomes[:-1]]
         changed = np.array([p is None or b.episodes[i] != b.episodes[i - 1]
@@ -487,31 +476,29 @@ class RerunRecorder:
         if bs_pat.any():
             patt = self._pattern_strips(np.broadcast_to(sc.bs_pos, (int(bs_pat.sum()), 3)).copy(), sc.bs_axis,
                                         tgt[0], w_b[bs_pat], m * sc.p_bs, 1.5 * self.pattern_radius_m)
-            bs_idx = [rr.TimeColumn("slot", sequence=slots[bs_pat]),
-                      rr.TimeColumn("episode", sequence=episodes[bs_pat]),
-                      rr.TimeColumn("step", sequence=steps[bs_pat])]
-            rec.send_columns("world/bs/pattern", bs_idx, _pattern_column(rr, patt))
+            rec.send_columns("world/bs/pattern", times(bs_pat), _pattern_column(rr, patt))
         # scalars
-        crb = np.stack(b.crb)
+        def scalars(entity: str, values: np.ndarray, rows: list[Any] = idx) -> None:
+            rec.send_columns(entity, rows, rr.Scalars.columns(scalars=values))
+
+        crb = np.stack([o.crb for o in b.outcomes])
         for t in range(crb.shape[1]):
-            rec.send_columns(f"metrics/crb/target_{t}", idx, rr.Scalars.columns(scalars=crb[:, t]))
-        sinr = np.stack(b.sinr_db)
+            scalars(f"metrics/crb/target_{t}", crb[:, t])
+        sinr = np.stack([o.sinr_db for o in b.outcomes])
         for c in range(sinr.shape[1]):
-            rec.send_columns(f"metrics/sinr_db/cu_{c}", idx, rr.Scalars.columns(scalars=sinr[:, c]))
-        rec.send_columns("metrics/sinr_db/threshold", idx,
-                         rr.Scalars.columns(scalars=np.full(n, env.scenario.radio.sinr_threshold_db)))
-        power = np.stack(b.power)
-        corr = np.asarray(b.correction, dtype=float)
+            scalars(f"metrics/sinr_db/cu_{c}", sinr[:, c])
+        scalars("metrics/sinr_db/threshold", np.full(n, env.scenario.radio.sinr_threshold_db))
+        power = np.stack([o.uav_power_w for o in b.outcomes])
+        corr = np.asarray([o.safety_correction for o in b.outcomes], dtype=float)
         for k in range(k_uav):
-            rec.send_columns(f"metrics/uav_power_w/uav_{k}", idx, rr.Scalars.columns(scalars=power[:, k]))
-            rec.send_columns(f"metrics/safety_correction/uav_{k}", idx, rr.Scalars.columns(scalars=corr[:, k]))
-        if b.rewards:
-            ridx = [rr.TimeColumn("slot", sequence=np.asarray(b.reward_slots, dtype=np.int64)),
-                    rr.TimeColumn("episode", sequence=np.asarray(b.reward_episodes, dtype=np.int64)),
-                    rr.TimeColumn("step", sequence=np.asarray(b.reward_steps, dtype=np.int64))]
-            for agent in b.rewards[0]:
-                vals = np.array([r.get(agent, np.nan) for r in b.rewards], dtype=float)
-                rec.send_columns(f"metrics/reward/{agent}", ridx, rr.Scalars.columns(scalars=vals))
+            scalars(f"metrics/uav_power_w/uav_{k}", power[:, k])
+            scalars(f"metrics/safety_correction/uav_{k}", corr[:, k])
+        rewarded = np.array([bool(r) for r in b.rewards])
+        if rewarded.any():
+            ridx = times(rewarded)
+            rewards = [r for r in b.rewards if r]
+            for agent in rewards[0]:
+                scalars(f"metrics/reward/{agent}", np.array([r.get(agent, np.nan) for r in rewards], dtype=float), ridx)
         carry = [] if b.ends[-1] else b.path[self._ep_start:]  # mid-episode: keep the path for the strips
         self._buf = _Buffer(path=list(carry))
         self._ep_start = 0
@@ -659,12 +646,9 @@ def stop_group(proc: subprocess.Popen, timeout_s: float = 5.0) -> None:
             os.killpg(proc.pid, sig)
         except ProcessLookupError:
             break
-        try:
+        with contextlib.suppress(subprocess.TimeoutExpired):
             proc.wait(timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            continue
-    if proc.poll() is None:
-        proc.wait()
+    proc.wait()
 
 
 def _resolve_port(port: int | None, default: int, flag: str, check: bool, taken: int | None = None) -> int:
@@ -713,19 +697,18 @@ def view(path: str | Path, web: bool = False, port: int | None = None, web_port:
         return 0
     if not path.is_file():
         raise ConfigError(f"{path}: no such recording (a .rrd file written by --rerun)")
+    if not web and not has_display():
+        raise ConfigError(
+            f"no display ($DISPLAY / $WAYLAND_DISPLAY unset) for the native viewer: serve the web viewer instead "
+            f"with: marl-isac view {path} --web [--port {DEFAULT_GRPC_PORT}] [--web-port {DEFAULT_WEB_PORT}] "
+            f"and open the printed http://127.0.0.1:... URL (forward the ports with ssh -L if remote)"
+        )
+    proc = spawn_tied(cmd)
     if not web:
-        if not has_display():
-            raise ConfigError(
-                f"no display ($DISPLAY / $WAYLAND_DISPLAY unset) for the native viewer: serve the web viewer instead "
-                f"with: marl-isac view {path} --web [--port {DEFAULT_GRPC_PORT}] [--web-port {DEFAULT_WEB_PORT}] "
-                f"and open the printed http://127.0.0.1:... URL (forward the ports with ssh -L if remote)"
-            )
-        proc = spawn_tied(cmd)
         try:
             return proc.wait()
         finally:
             stop_group(proc)
-    proc = spawn_tied(cmd)
     url = web_viewer_url(grpc, http)
     print(f"serving {path} (pid {proc.pid}); open {url}\npress Ctrl-C to stop", flush=True)
 
