@@ -173,23 +173,21 @@ class _Buffer:
     """The slots not sent yet, of one or several episodes (references, no copies of the big arrays).
 
     ``path`` holds the UAV positions (K, 3) of the buffered slots, preceded by those of the current episode that an
-    earlier mid-episode flush already sent (the growing trajectory strips need them); slot i is ``path[pidx[i]]``
-    and its episode starts at ``path[traj_start[i]]``.
+    earlier mid-episode flush already sent (the growing trajectory strips need them): the N buffered slots are
+    ``path[-N:]``, and slot i's episode starts at ``path[traj_start[i]]``.
     """
 
-    slots: list[int] = field(default_factory=list)
     steps: list[int] = field(default_factory=list)
     episodes: list[int] = field(default_factory=list)
     ends: list[bool] = field(default_factory=list)  # the slot is its episode's last
     path: list[np.ndarray] = field(default_factory=list)
-    pidx: list[int] = field(default_factory=list)
     traj_start: list[int] = field(default_factory=list)
     episodes_done: int = 0
     outcomes: list[Any] = field(default_factory=list)  # EnvOutcome (env.last_outcome)
     rewards: list[Mapping[str, float]] = field(default_factory=list)  # empty at the reset slot
 
     def __len__(self) -> int:
-        return len(self.slots)
+        return len(self.outcomes)
 
 
 class RerunRecorder:
@@ -357,12 +355,10 @@ class RerunRecorder:
         self._last_slot = slot
         self._env = env
         end = not env.agents
-        b.slots.append(slot)
         b.steps.append(self._step)
         b.episodes.append(self.episode)
         b.ends.append(end)
         b.traj_start.append(self._ep_start)
-        b.pidx.append(len(b.path))
         b.path.append(out.positions_m)
         b.outcomes.append(out)
         b.rewards.append(dict(rewards))
@@ -419,7 +415,7 @@ class RerunRecorder:
         rec = self.rec
         sc = env.scene
         n = len(b)
-        slots = np.asarray(b.slots, dtype=np.int64)
+        slots = np.asarray([o.slot for o in b.outcomes], dtype=np.int64)
         episodes = np.asarray(b.episodes, dtype=np.int64)
         steps = np.asarray(b.steps, dtype=np.int64)
 
@@ -430,9 +426,9 @@ class RerunRecorder:
 
         idx = times()
         path = np.stack(b.path)  # (P, K, 3)
-        pidx = np.asarray(b.pidx)
+        pidx = np.arange(len(path) - n, len(path))
         pos = path[pidx]  # (N, K, 3)
-        take = np.concatenate([np.arange(s0, p0 + 1) for s0, p0 in zip(b.traj_start, b.pidx, strict=True)])
+        take = np.concatenate([np.arange(s0, p0 + 1) for s0, p0 in zip(b.traj_start, pidx, strict=True)])
         lengths = pidx - np.asarray(b.traj_start) + 1
         k_uav = pos.shape[1]
         w_u = np.stack([o.w_u for o in b.outcomes])  # (N, K, L)
