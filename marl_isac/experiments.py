@@ -168,10 +168,9 @@ def train_task(scenarios: list[dict], beamformer: str, spec: str, seed: int, epi
         spec_path = str(Path(out_dir) / f"{Path(spec).stem}_warmup.toml")
         Path(out_dir).mkdir(parents=True, exist_ok=True)
         lines = [ln for ln in text.splitlines() if not ln.strip().startswith("warmup_steps")]
-        idx = next((i for i, ln in enumerate(lines) if ln.strip() == "[sac]"), None)
-        if idx is None:
-            lines += ["[sac]"]
-            idx = len(lines) - 1
+        if not any(ln.strip() == "[sac]" for ln in lines):
+            lines.append("[sac]")
+        idx = next(i for i, ln in enumerate(lines) if ln.strip() == "[sac]")
         lines.insert(idx + 1, f"warmup_steps = {min(warmup_steps, agent.sac.buffer_size)}")
         Path(spec_path).write_text("\n".join(lines) + "\n")
     scen = [scenario_from_dict(d) for d in scenarios]
@@ -218,28 +217,26 @@ def reproduce(out: str | Path, cfg: ReproduceConfig | None = None, backend: str 
     runs = [(k, s) for s in range(cfg.seeds) for k in keys]
     run_scen = [scen[k] for k, _ in runs]
     sdr_runs = [i for i, (k, _) in enumerate(runs) if cfg.sdr_all_points or k == "default"]
-    tasks = [
-        Task(train_task, dict(scenarios=run_scen, beamformer="exact", spec=cfg.sac_spec, seed=0,
-                              episodes=cfg.episodes, eval_episodes=cfg.eval_episodes,
-                              eval_beamformers={"sdr": sdr_runs}, out_dir=str(out / "runs" / "proposed"),
-                              warmup_steps=cfg.warmup_steps, sdr_eval_episodes=cfg.sdr_eval_episodes), "proposed"),
-        Task(train_task, dict(scenarios=run_scen, beamformer="mrt_power", spec=cfg.bm4_spec, seed=1,
-                              episodes=cfg.episodes, eval_episodes=cfg.eval_episodes, eval_beamformers={},
-                              out_dir=str(out / "runs" / "bm4"), warmup_steps=cfg.warmup_steps,
-                              sdr_eval_episodes=cfg.sdr_eval_episodes,
-                              eval_overrides={"reward.power_violation": "clip"}), "bm4"),
-    ]
-    scripted = {"no_uav": ("off", "straight_line"), "bm2_straight_opt": ("exact", "straight_line"),
-                "bm3_straight_mrt": ("mrt", "straight_line")}
+
+    def train(name: str, beamformer: str, spec: str, seed: int, eval_beamformers: dict, **extra: Any) -> Task:
+        return Task(train_task, dict(scenarios=run_scen, beamformer=beamformer, spec=spec, seed=seed,
+                                     episodes=cfg.episodes, eval_episodes=cfg.eval_episodes,
+                                     eval_beamformers=eval_beamformers, out_dir=str(out / "runs" / name),
+                                     warmup_steps=cfg.warmup_steps, sdr_eval_episodes=cfg.sdr_eval_episodes, **extra),
+                    name)
+
+    def straight_line(name: str, k: str, beamformer: str, episodes: int = cfg.eval_episodes) -> Task:
+        return Task(scripted_task, dict(scenario=scen[k], beamformer=beamformer, policy="straight_line",
+                                        episodes=episodes, seed=EVAL_SEED), f"{name}@{k}")
+
+    tasks = [train("proposed", "exact", cfg.sac_spec, 0, {"sdr": sdr_runs}),
+             train("bm4", "mrt_power", cfg.bm4_spec, 1, {}, eval_overrides={"reward.power_violation": "clip"})]
+    scripted = {"no_uav": "off", "bm2_straight_opt": "exact", "bm3_straight_mrt": "mrt"}  # beamformer per method
     for k in keys:
-        for name, (bf, pol) in scripted.items():
-            tasks.append(Task(scripted_task, dict(scenario=scen[k], beamformer=bf, policy=pol,
-                                                  episodes=cfg.eval_episodes, seed=EVAL_SEED), f"{name}@{k}"))
+        tasks += [straight_line(name, k, bf) for name, bf in scripted.items()]
         tasks.append(Task(oracle_task, dict(scenario=scen[k], spacing=cfg.oracle_spacing, n_fading=cfg.oracle_fading,
                                             episodes=cfg.eval_episodes, seed=EVAL_SEED), f"oracle@{k}"))
-    sdr_bm2 = Task(scripted_task, dict(scenario=scen["default"], beamformer="sdr", policy="straight_line",
-                                       episodes=cfg.sdr_eval_episodes, seed=EVAL_SEED), "bm2_sdr@default")
-    tasks.append(sdr_bm2)
+    tasks.append(straight_line("bm2_sdr", "default", "sdr", cfg.sdr_eval_episodes))
     # train_task writes its checkpoints on the node that runs it: on Ray that directory must be shared
     results = unwrap(run_sweep(tasks, backend=backend, workers=workers, progress=progress,
                                shared_dirs=[out / "runs"] if backend == "ray" else ()))
@@ -388,16 +385,15 @@ def evaluate_claims(crb: dict, sweeps: dict, curves: dict[str, np.ndarray]) -> l
                   "numbers": f"first step {first:.3e}, last step {last:.3e}", "holds": bool(last < first)})
     if len(sweeps["power"]) >= 2:
         lo, hi = sweeps["power"][0][1], sweeps["power"][-1][1]
-        gaps = {bm: (_mean(crb, bm, lo) - _mean(crb, "proposed_exact", lo), _mean(crb, bm, hi)
-                     - _mean(crb, "proposed_exact", hi)) for bm in ("bm2_straight_opt", "bm3_straight_mrt",
-                                                                   "bm4_traj_mrt")}
+        gaps = {bm: tuple(_mean(crb, bm, k) - _mean(crb, "proposed_exact", k) for k in (lo, hi))
+                for bm in ("bm2_straight_opt", "bm3_straight_mrt", "bm4_traj_mrt")}
         c.append({"claim": "the gap to every benchmark widens as P_um grows",
                   "numbers": "; ".join(f"{bm.split('_')[0]}: {g0:.2e} -> {g1:.2e}" for bm, (g0, g1) in gaps.items()),
                   "holds": all(g1 > g0 for g0, g1 in gaps.values())})
     if len(sweeps["sinr"]) >= 2:
         lo, hi = sweeps["sinr"][0][1], sweeps["sinr"][-1][1]
-        rise = {m: _mean(crb, m, hi) / _mean(crb, m, lo) - 1 for m in ("proposed_exact", "bm2_straight_opt",
-                                                                      "bm4_traj_mrt")}
+        rise = {m: _mean(crb, m, hi) / _mean(crb, m, lo) - 1
+                for m in ("proposed_exact", "bm2_straight_opt", "bm4_traj_mrt")}
         c.append({"claim": "proposed less sensitive to gamma than benchmarks 2 and 4 (CRB rise over the gamma range)",
                   "numbers": ", ".join(f"{m.split('_')[0]} +{100 * r:.1f}%" for m, r in rise.items()),
                   "holds": rise["proposed_exact"] < min(rise["bm2_straight_opt"], rise["bm4_traj_mrt"])})
