@@ -47,10 +47,7 @@ def rollout(
         raise ValueError(f"no policy for agents {missing}: give one per agent of {env.possible_agents}")
     obs, infos = env.reset(seed=seed)
     gamma_db = env.scenario.radio.sinr_threshold_db
-    sinr = [infos["bs_0"]["sinr_db"]]
-    power = [infos["bs_0"]["uav_power_w"]]
-    infeasible = int(infos["bs_0"]["feasibility"] == _INFEASIBLE)
-    separation = [infos["bs_0"]["min_separation_m"]]
+    slots = [infos["bs_0"]]  # the shared info of every slot, the reset slot first
     returns = dict.fromkeys(env.possible_agents, 0.0)
     if on_step is not None:
         on_step(env, {}, {}, infos)
@@ -59,22 +56,19 @@ def rollout(
         obs, rewards, _, _, infos = env.step(actions)
         for a, r in rewards.items():
             returns[a] += r
-        info = infos["bs_0"]
-        sinr.append(info["sinr_db"])
-        power.append(info["uav_power_w"])
-        infeasible += int(info["feasibility"] == _INFEASIBLE)
-        separation.append(info["min_separation_m"])
+        slots.append(infos["bs_0"])
         if on_step is not None:
             on_step(env, actions, rewards, infos)
-    sinr_arr = np.array(sinr)
-    power_arr = np.array(power)
+    sinr_arr = np.array([info["sinr_db"] for info in slots])
+    power_arr = np.array([info["uav_power_w"] for info in slots])
+    infeasible = sum(int(info["feasibility"] == _INFEASIBLE) for info in slots)
     # a violation is a slot where the UAVs' AN pushed a CU below gamma (infeasible slots with w = 0 are not)
     violations = int(np.sum(np.any(sinr_arr < gamma_db - 1e-6, axis=1) & np.any(power_arr > 0, axis=1)))
     crb = env.crb_history
     return EpisodeResult(
         crb_time_avg=float(np.mean(crb)), crb=crb, sinr_db=sinr_arr, uav_power_w=power_arr,
         trajectory=env.trajectory, returns=returns, sinr_violations=violations, infeasible_slots=infeasible,
-        min_separation_m=float(min(separation)) if env.n_uavs > 1 else None,
+        min_separation_m=float(min(info["min_separation_m"] for info in slots)) if env.n_uavs > 1 else None,
     )
 
 
