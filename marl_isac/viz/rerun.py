@@ -443,13 +443,12 @@ class RerunRecorder:
         g_b = np.abs(np.einsum("nkl,nkl->nk", a_bs.conj(), w_u)) ** 2 / (n_uav * p_max[None, :])
         pat = ((slots % self.pattern_every) == 0) | np.asarray(b.ends, dtype=bool)
         pat_idx = times(pat)
-        ones = [1] * n
         for k in range(k_uav):
             e = f"world/uav_{k}"
             p = pos[:, k, :]
             rec.send_columns(f"{e}/position", idx, rr.Points3D.columns(positions=p))
             rec.send_columns(f"{e}/trajectory", idx, rr.LineStrips3D.columns(
-                strips=_strips_array(path[take, k, :], lengths)).partition(ones))
+                strips=_strips_array(path[take, k, :], lengths)).partition([1] * n))
             vec = (tgt[None, :, :] - p[:, None, :]) * g_t[:, k, :, None]  # (N, T, 3)
             rec.send_columns(f"{e}/an_beam", idx, _arrows_column(rr, p, vec))
             null = _unit(sc.bs_pos[None, :] - p) * 0.6 * self.pattern_radius_m
@@ -514,9 +513,8 @@ class RerunRecorder:
             for key in ("reward", "crb_time_avg", "critic_loss", "actor_loss", "alpha", "alpha_loss",
                         "eval_crb_time_avg"):
                 v = row.get(key)
-                if v is None or v == "":
-                    continue
-                rec.log(f"train/{key}/run_{r}", rr.Scalars(float(v)))
+                if v is not None and v != "":
+                    rec.log(f"train/{key}/run_{r}", rr.Scalars(float(v)))
         rec.reset_time()
 
     # -------------------------------------------------------------------------------------------- teardown
