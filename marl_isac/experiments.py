@@ -244,15 +244,12 @@ def reproduce(out: str | Path, cfg: ReproduceConfig | None = None, backend: str 
 
     # collect per (method, point): the CRB samples (over seeds for learned, over episodes for scripted)
     crb: dict[tuple[str, str], list[float]] = {}
-    paths: dict[str, list] = {}
-    for name in scripted:
+    for name in [*scripted, "oracle"]:
         for k in keys:
             crb[(name, k)] = by_name[f"{name}@{k}"]["crb"]
-    for k in keys:
-        crb[("oracle", k)] = by_name[f"oracle@{k}"]["crb"]
     crb[("bm2_straight_sdr", "default")] = by_name["bm2_sdr@default"]["crb"]
-    paths["shortest path"] = by_name["bm2_straight_opt@default"]["path"]
-    paths["oracle"] = by_name["oracle@default"]["path"]
+    paths: dict[str, list] = {"shortest path": by_name["bm2_straight_opt@default"]["path"],
+                              "oracle": by_name["oracle@default"]["path"]}
     learned = {"proposed": by_name["proposed"], "bm4_traj_mrt": by_name["bm4"]}
     for method, job in learned.items():
         train_bf = "exact" if method == "proposed" else "mrt_power"
