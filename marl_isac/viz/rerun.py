@@ -182,7 +182,6 @@ class _Buffer:
     ends: list[bool] = field(default_factory=list)  # the slot is its episode's last
     path: list[np.ndarray] = field(default_factory=list)
     traj_start: list[int] = field(default_factory=list)
-    episodes_done: int = 0
     outcomes: list[Any] = field(default_factory=list)  # EnvOutcome (env.last_outcome)
     rewards: list[Mapping[str, float]] = field(default_factory=list)  # empty at the reset slot
 
@@ -363,8 +362,7 @@ class RerunRecorder:
         b.outcomes.append(out)
         b.rewards.append(dict(rewards))
         self._step += 1
-        b.episodes_done += int(end)
-        if (end and b.episodes_done >= self.flush_episodes) or (
+        if (end and sum(b.ends) >= self.flush_episodes) or (
                 self.flush_every is not None and len(b) >= self.flush_every):
             self._flush()
 
