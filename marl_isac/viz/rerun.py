@@ -470,9 +470,9 @@ class RerunRecorder:
             patt = self._pattern_strips(np.broadcast_to(sc.bs_pos, (int(bs_pat.sum()), 3)).copy(), sc.bs_axis,
                                         tgt[0], w_b[bs_pat], m * sc.p_bs, 1.5 * self.pattern_radius_m)
             rec.send_columns("world/bs/pattern", times(bs_pat), _pattern_column(rr, patt))
-        # scalars
-        def scalars(entity: str, values: np.ndarray, rows: list[Any] = idx) -> None:
-            rec.send_columns(entity, rows, rr.Scalars.columns(scalars=values))
+        def scalars(entity: str, values: np.ndarray, rows: list[Any] | None = None) -> None:
+            """Send one scalar per buffered slot (or per slot of ``rows``, time columns from ``times``)."""
+            rec.send_columns(entity, idx if rows is None else rows, rr.Scalars.columns(scalars=values))
 
         crb = np.stack([o.crb for o in b.outcomes])
         for t in range(crb.shape[1]):
