@@ -267,6 +267,28 @@ def test_view_without_display_points_to_web(tmp_path: Path, monkeypatch: pytest.
     assert viz.has_display({"DISPLAY": ":0"}) and not viz.has_display({})
 
 
+def test_a_spawned_viewer_that_never_listens_is_stopped(monkeypatch: pytest.MonkeyPatch) -> None:
+    """spawn=True and no port within the wait: one RuntimeError, and the viewer process does not run on."""
+    import sys
+
+    started: list[subprocess.Popen] = []
+    real_popen = subprocess.Popen
+
+    def popen(cmd: list[str], **kwargs: Any) -> subprocess.Popen:
+        started.append(real_popen(cmd, **kwargs))
+        return started[-1]
+
+    monkeypatch.setattr(viz, "rerun_executable", lambda: [sys.executable, "-c", "import time; time.sleep(120)"])
+    monkeypatch.setattr(viz, "_wait_for_port", lambda port, timeout: False)
+    monkeypatch.setattr(viz.subprocess, "Popen", popen)
+    with pytest.raises(RuntimeError, match="did not open port"):
+        RerunRecorder(spawn=True)
+    (proc,) = started
+    assert proc.poll() is not None  # stopped and reaped
+    with pytest.raises(ProcessLookupError):
+        os.kill(proc.pid, 0)
+
+
 def test_cli_evaluate_writes_a_readable_file(tmp_path: Path) -> None:
     path = tmp_path / "x.rrd"
     assert main(["evaluate", "--rerun", str(path), "--episodes", "1", "--json"]) == 0

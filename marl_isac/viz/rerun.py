@@ -259,7 +259,11 @@ class RerunRecorder:
             self.viewer = subprocess.Popen(
                 [*rerun_executable(), "--bind", LOCALHOST, "--port", str(port), "--expect-data-soon"])
             if not _wait_for_port(port, 20.0):
-                raise RuntimeError(f"the spawned Rerun viewer (pid {self.viewer.pid}) did not open port {port}")
+                pid = self.viewer.pid
+                self.viewer.kill()  # it would run on, unused: nothing holds it once this constructor fails
+                self.viewer.wait()
+                raise RuntimeError(f"the spawned Rerun viewer (pid {pid}) did not open port {port} within 20 s; "
+                                   "it was stopped")
             sinks.append(rr.GrpcSink(f"rerun+http://{LOCALHOST}:{port}/proxy"))
         if sinks:
             self.rec.set_sinks(*sinks)
