@@ -40,6 +40,7 @@ import socket
 import subprocess
 import sys
 import time
+import weakref
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -274,7 +275,7 @@ class RerunRecorder:
         self._next_episode = 0
         self._step = 0
         self._last_slot = -1
-        self._scene_env: int | None = None
+        self._scene_env: weakref.ref | None = None  # the env whose scene was logged last (id() could be reused)
         self._buf = _Buffer()
         self._ep_start = 0  # index in self._buf.path where the current episode's positions begin
         self._env: Any | None = None
@@ -321,7 +322,7 @@ class RerunRecorder:
             static(f"metrics/crb/target_{t}", rr.SeriesLines(names=f"CRB target {t} (rad^2)"))
         static("world/bs/beam", rr.Arrows3D.from_fields(colors=[[230, 60, 60]], radii=[0.25]))
         static("world/bs/pattern", rr.LineStrips3D.from_fields(colors=[[240, 90, 160]], radii=[0.12]))
-        self._scene_env = id(env)
+        self._scene_env = weakref.ref(env)
         # look at the flight area from the south-west, above the UAVs
         span = float(max(x1 - x0, y1 - y0))
         center = np.array([(x0 + x1) / 2.0, (y0 + y1) / 2.0, z_fly / 3.0])
@@ -345,7 +346,7 @@ class RerunRecorder:
         """
         if self._closed:
             raise RuntimeError("RerunRecorder.on_step after close()")
-        if self._scene_env != id(env):
+        if self._scene_env is None or self._scene_env() is not env:
             self._flush()  # the buffered slots belong to the previous env
             self.log_scene(env)
         out = env.last_outcome  # the public, typed outcome of the slot (beams, CRB, SINR, positions, statuses)
