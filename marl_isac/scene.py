@@ -115,11 +115,11 @@ class Scene:
         self.d_bt = distance(self.bs_pos, self.target_pos)  # (T,)
         self.u_bt = direction_cosine(self.bs_pos, self.target_pos, self.bs_axis)
         self.a_bt = steering_vector(self.u_bt, self.n_bs)  # (T, M)
-        self.alpha_bs = reflection_coefficient(self.d_bt, self.d_bt, r.wavelength_m, self.rcs, r.gain_tx, r.gain_rx)
+        self.alpha_bs = self._alpha(self.d_bt)
         self.phase_model = r.reflection_phase
         #: whether the slots need drawn scattering phases: "random" with T >= 2 (for one target the phase provably
         #: does not change the CRB (eq. (6) has |alpha| only) nor any beam, so nothing is drawn)
-        self.draws_phase = self.phase_model == "random" and len(self.target_pos) > 1
+        self.draws_phase = self.phase_model == "random" and self._n_targets > 1
         self.d_bc = distance(self.bs_pos, self.cu_pos)  # (C,)
         self.u_bc = direction_cosine(self.bs_pos, self.cu_pos, self.bs_axis)
 
@@ -138,34 +138,33 @@ class Scene:
         self._w_sense = np.sqrt(self.p_bs) * self.sense_dir
         self._a_bt_h = np.conj(self.a_bt)  # rows a^H(theta_bs,t), (T, M)
         self._bs_gain_sense = received_power(self._a_bt_h[0], self._w_sense)  # |a^H w_b|^2 of the fixed beam (T = 1)
-        self._alpha_bs_sq = np.abs(self.alpha_bs) ** 2  # |alpha_bs|^2 (T,): the phase model leaves it unchanged
-        self._deriv_sq = steering_derivative_norm_sq(self.u_bt, self.n_bs)  # ||da/dtheta||^2 at the BS, (T,)
         # where no scattering phase is drawn alpha_bs does not move ("random" with psi = 0 gives the "zero" numbers)
         self._fixed_model = "zero" if self.phase_model == "random" else self.phase_model
-        self._alpha_bs_fixed = reflection_coefficient(self.d_bt, self.d_bt, r.wavelength_m, self.rcs, r.gain_tx,
-                                                      r.gain_rx, phase=self._fixed_model)
+        self._alpha_bs_fixed = self._alpha(self.d_bt, phase=self._fixed_model)
         # the per-slot scalars as float64 0-d arrays (:func:`~marl_isac.physics.linalg.const`: the same numbers,
         # cheaper in small-array arithmetic) and the UAV axes shaped for the line of sight to every node
         self._c_noise_cu, self._c_noise_s, self._c_n_bs = const(self._noise_cu), const(self._noise_s), const(self.n_bs)
-        self._c_alpha_bs_sq0, self._c_deriv_sq0 = const(self._alpha_bs_sq[0]), const(self._deriv_sq[0])  # target 0
+        # target 0's |alpha_bs|^2 (the phase model leaves it unchanged) and ||da/dtheta||^2 at the BS, for eq. (6)
+        self._c_alpha_bs_sq0 = const(np.abs(self.alpha_bs[0]) ** 2)
+        self._c_deriv_sq0 = const(steering_derivative_norm_sq(self.u_bt, self.n_bs)[0])
         self._axis_rows = self._uav_axis_unit[:, None, :]  # (K, 1, 3)
 
     # ------------------------------------------------------------------------------------------------ BS side
     def draw_scatter(self, rng: np.random.Generator) -> np.ndarray:
         """One slot's fading G_2^H for every CU, (C, M), drawn from ``rng``."""
-        return rician_scatter(rng, (len(self.cu_pos), self.n_bs))
+        return rician_scatter(rng, (self.n_cus, self.n_bs))
 
     def draw_scatter_slots(self, rngs: Sequence[np.random.Generator], n_slots: int) -> np.ndarray:
         """The fading of ``n_slots`` consecutive slots for each of B copies, (B, n_slots, C, M): [i, n] is the n-th of
         successive :meth:`draw_scatter` calls on ``rngs[i]``."""
-        return rician_scatter_slots(rngs, n_slots, (len(self.cu_pos), self.n_bs))
+        return rician_scatter_slots(rngs, n_slots, (self.n_cus, self.n_bs))
 
     def draw_phase_slots(self, rngs: Sequence[np.random.Generator], n_slots: int) -> np.ndarray | None:
         """The targets' scattering phases psi (rad) of ``n_slots`` slots for each of B copies, (B, n_slots, T), from
         ``rngs`` (i.i.d. U[0, 2 pi)); None when the scenario needs none (:attr:`draws_phase` False)."""
         if not self.draws_phase:
             return None
-        return scatter_phase_slots(rngs, n_slots, len(self.target_pos))
+        return scatter_phase_slots(rngs, n_slots, self._n_targets)
 
     def reflection(self, uav_pos: np.ndarray, phase: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """The complex reflection coefficients (alpha_bs (..., T), alpha_us (..., K, T)) of eq. (5) for UAVs at
@@ -175,22 +174,22 @@ class Scene:
         """
         return self._reflection(distance(uav_pos[..., :, None, :], self.target_pos), phase)
 
+    def _alpha(self, d_tx: np.ndarray, **phase: Any) -> np.ndarray:
+        """The reflection coefficients of eq. (5) of the paths d_tx (m) -> target -> BS (d_bt), (..., T)."""
+        wavelength, gain_tx, gain_rx = self._gains
+        return reflection_coefficient(d_tx, self.d_bt, wavelength, self.rcs, gain_tx, gain_rx, **phase)
+
     def _reflection(self, d_ut: np.ndarray, phase: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`reflection` from the UAV-target distances d_ut (..., K, T) m."""
         model = self.phase_model
-        wavelength, gain_tx, gain_rx = self._gains
         if phase is not None and model != "random":
             raise ValueError(f"Scene.slot(phase=...): radio.reflection_phase = {model!r} takes no scattering phases "
                              f"(only 'random' does)")
         if phase is None:
-            return self._alpha_bs_fixed, reflection_coefficient(d_ut, self.d_bt, wavelength, self.rcs, gain_tx,
-                                                                gain_rx, phase=self._fixed_model)
+            return self._alpha_bs_fixed, self._alpha(d_ut, phase=self._fixed_model)
         psi = np.asarray(phase, dtype=float)
-        alpha_bs = reflection_coefficient(self.d_bt, self.d_bt, wavelength, self.rcs, gain_tx, gain_rx,
-                                          phase=model, scatter_phase=psi)
-        alpha_us = reflection_coefficient(d_ut, self.d_bt, wavelength, self.rcs, gain_tx, gain_rx,
-                                          phase=model, scatter_phase=psi[..., None, :])
-        return alpha_bs, alpha_us
+        alpha_bs = self._alpha(self.d_bt, phase=model, scatter_phase=psi)
+        return alpha_bs, self._alpha(d_ut, phase=model, scatter_phase=psi[..., None, :])
 
     def bs_channel(self, scatter: np.ndarray) -> np.ndarray:
         """Rician BS-CU rows H_bc (..., C, M) of eq. (3) for fading samples ``scatter`` (..., C, M)."""
@@ -225,7 +224,7 @@ class Scene:
                 cand = self._mix(_ISAC_RHOS.reshape(-1, *([1] * len(batch))), comm)  # (41, ..., M)
                 ok = np.all(np.abs(np.einsum("...cm,...m->...c", h_bc, cand)) ** 2 >= need, axis=-1)  # (41, ...)
                 rho = np.where(ok.any(axis=0), _ISAC_RHOS[np.argmax(ok, axis=0)], 0.0)
-        return self._mix(np.asarray(rho, dtype=float), comm)
+        return self._mix(rho, comm)
 
     def _mix(self, rho: np.ndarray, comm: np.ndarray) -> np.ndarray:
         rho = np.asarray(rho, dtype=float)[..., None]
@@ -237,7 +236,7 @@ class Scene:
         """The beamformer's input for UAVs at ``uav_pos`` (..., K, 3) m, BS channels (..., C, M), BS beam (..., M)
         and scattering phases ``phase`` (..., T) rad (see :meth:`reflection`): perfect CSI, the UAVs know the
         slot's complex reflection coefficients."""
-        t, c = self._n_targets, len(self.cu_pos)
+        t, c = self._n_targets, self.n_cus
         # one line of sight from each UAV to every fixed node (targets, CUs, BS) and one steering vector each
         dist, u = line_of_sight(uav_pos[..., :, None, :], self._nodes, self._axis_rows)
         steer = steering_vector(u, self.n_uav)  # (..., K, T + C + 1, L)
@@ -259,7 +258,7 @@ class Scene:
         """The BS side of the slots (what a CRB-aware beamformer needs for T >= 2): w_b (..., M) and the complex
         alpha_bs (..., T) broadcast to one batch."""
         batch = np.broadcast_shapes(w_b.shape[:-1], alpha_bs.shape[:-1])
-        shape = (*batch, len(self.target_pos))
+        shape = (*batch, self._n_targets)
         return SensingCSI(np.broadcast_to(self.u_bt, shape), np.broadcast_to(alpha_bs, shape),
                           np.broadcast_to(w_b, (*batch, self.n_bs)), self._noise_s)
 
