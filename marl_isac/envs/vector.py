@@ -39,7 +39,7 @@ from gymnasium.utils import seeding
 from marl_isac.agents.policy import AgentContext
 from marl_isac.beamforming import make_beamformer
 from marl_isac.beamforming.base import Beamformer, aggregate, interference, per_slot
-from marl_isac.config import Scenario, check_beamformer, load_scenario
+from marl_isac.config import Scenario, check_beamformer, load_scenario, with_overrides
 from marl_isac.envs.safety import SafetyFilter, project_checked
 from marl_isac.errors import ActionError, ConfigError
 from marl_isac.physics.linalg import const, norm, vsum
@@ -63,15 +63,8 @@ FADING_BLOCK = 64
 _BEAMFORMER_SEED_TAG = 0x5D4
 #: np.all / np.any over every axis, called as the ufunc reductions (the same answer without ndarray.all's wrapper)
 _all, _any = np.logical_and.reduce, np.logical_or.reduce
-
-
 #: the optional UAV observation components, in the order they follow the paper's four numbers
 OBS_EXTRAS = ("time_left", "other_uavs", "own_power", "agent_index")
-
-
-def obs_extra_size(name: str, n_uavs: int) -> int:
-    """The length of the optional UAV observation component ``name`` (:data:`OBS_EXTRAS`) with K = ``n_uavs``."""
-    return {"time_left": 1, "other_uavs": 2 * (n_uavs - 1), "own_power": 1, "agent_index": n_uavs}[name]
 
 
 def _short(value: Any) -> str:
@@ -159,8 +152,6 @@ def copy_seeds(seed: int, n: int) -> list[int]:
 def resolve_scenario(scenario: Scenario | str | Path, overrides: Mapping[str, Any] | None) -> Scenario:
     """A Scenario from a Scenario, a preset name or a TOML path, with ``--set``-style overrides applied."""
     if isinstance(scenario, Scenario):
-        from marl_isac.config import with_overrides
-
         return with_overrides(scenario, overrides) if overrides else scenario
     return load_scenario(scenario, overrides)
 
@@ -213,10 +204,10 @@ class VectorUavIsacEnv:
             raise ValueError(f"num_envs = {num_envs!r}: must be an integer in [1, {MAX_COPIES}]")
         self.scenario = s = resolve_scenario(scenario, overrides)
         self.num_envs = b = int(num_envs)
-        if beamformer is not None:  # the scenario's own beamformer.kind was checked on load
-            check_beamformer(s, beamformer if isinstance(beamformer, str) else beamformer.name, "beamformer")
-        if beamformer is None:
+        if beamformer is None:  # the scenario's own beamformer.kind was checked on load
             beamformer = s.beamformer.kind
+        else:
+            check_beamformer(s, beamformer if isinstance(beamformer, str) else beamformer.name, "beamformer")
         if isinstance(beamformer, str):
             beamformer = make_beamformer(beamformer, n_randomizations=s.beamformer.n_randomizations,
                                          objective=s.beamformer.objective)
@@ -232,7 +223,6 @@ class VectorUavIsacEnv:
                           if beamformer.stateful else None)
         self.agent_power = bool(beamformer.agent_power)
         self._mrt_safe = make_beamformer("mrt")
-        self._fixed_rho = {"sensing": 1.0, "mrt_cu": 0.0, "param": s.bs.beam_param}.get(s.bs.beam)
         self.scene = Scene(s)
         self.n_uavs = k = s.n_uavs
         self.uav_agents = [f"uav_{i}" for i in range(k)]
@@ -254,7 +244,8 @@ class VectorUavIsacEnv:
 
         #: the extra UAV observation components in effect (``observation.*`` with "auto" resolved for this K)
         self.obs_parts = {name: s.observation.enabled(name, k) for name in OBS_EXTRAS}
-        self._uav_obs_dim = uav_obs = 4 + sum(obs_extra_size(name, k) for name, on in self.obs_parts.items() if on)
+        extra_size = {"time_left": 1, "other_uavs": 2 * (k - 1), "own_power": 1, "agent_index": k}
+        self._uav_obs_dim = uav_obs = 4 + sum(extra_size[name] for name, on in self.obs_parts.items() if on)
         self._act_dim = act_dim = 3 if self.agent_power else 2
         box = gymnasium.spaces.Box
         self.observation_spaces = {a: box(-np.inf, np.inf, shape=(uav_obs,), dtype=np.float32)
@@ -271,10 +262,15 @@ class VectorUavIsacEnv:
         self._fading = np.empty((b, 0, s.n_cus, self.scene.n_bs), dtype=complex)  # drawn blocks (B, n, C, M)
         self._phases: np.ndarray | None = None  # the block's scattering phases (B, n, T), None if not drawn
         self._fading_next = 0
-        self._no_violation = np.zeros((b, k), dtype=bool)  # no UAV broke a CU's SINR (read-only, shared)
-        self._no_violation.setflags(write=False)
-        self._no_pair = np.full(b, NO_PAIR_SEPARATION)  # min_separation_m for K = 1 (read-only, shared)
-        self._no_pair.setflags(write=False)
+        # read-only arrays shared by every slot: no UAV broke a CU's SINR; min_separation_m for K = 1; the BS beam
+        # parameter of a fixed beam rule (None for "isac": the Scene picks rho inside the slot)
+        self._no_violation = np.zeros((b, k), dtype=bool)
+        self._no_pair = np.full(b, NO_PAIR_SEPARATION)
+        fixed_rho = {"sensing": 1.0, "mrt_cu": 0.0, "param": s.bs.beam_param}.get(s.bs.beam)
+        self._rho_fixed = None if fixed_rho is None else np.full(b, fixed_rho)
+        for shared in (self._no_violation, self._no_pair, self._rho_fixed):
+            if shared is not None:
+                shared.setflags(write=False)
         self._bs_param = s.bs.beam == "param"
         self._objective_kind = s.beamformer.objective
         #: an SINR below gamma (1 - 1e-9) breaks the CU's constraint (the slack absorbs the rounding of an active one)
@@ -282,9 +278,6 @@ class VectorUavIsacEnv:
         self._goal_xy = self.goal[:, :2].copy()
         self._pairs = np.triu_indices(k, 1)  # the UAV pairs (i < j) of min_separation_m
         self._others = ~np.eye(k, dtype=bool)  # [i, j]: UAV j is another UAV than i (the "other_uavs" observation)
-        self._rho_fixed = None if self._fixed_rho is None else np.full(b, self._fixed_rho)  # (read-only, shared)
-        if self._rho_fixed is not None:
-            self._rho_fixed.setflags(write=False)
         # the per-slot scalars as 0-d arrays (:func:`const`): action bounds, speed, reward weights, log-CRB reference
         self._c_one, self._c_minus_one, self._c_zero = const(1.0), const(-1.0), const(0.0)
         self._c_v_max = const(self.v_max)
@@ -487,8 +480,8 @@ class VectorUavIsacEnv:
             self._fading = self.scene.draw_scatter_slots(self.np_random, FADING_BLOCK)
             self._phases = self.scene.draw_phase_slots(self._phase_rng, FADING_BLOCK)
             self._fading_next = 0
+        i = self._fading_next
         self._fading_next += 1
-        i = self._fading_next - 1
         return self._fading[:, i], None if self._phases is None else self._phases[:, i]
 
     def _evaluate(self, pos: np.ndarray, rho: np.ndarray | None, power: np.ndarray | None) -> SlotOutcome:
@@ -528,7 +521,7 @@ class VectorUavIsacEnv:
             min_sep = np.min(np.hypot(sep[..., 0], sep[..., 1]), axis=-1)
         else:
             min_sep = self._no_pair
-        if rho is None and self._fixed_rho is not None:
+        if rho is None:
             rho = self._rho_fixed
         objective = self._objective(out)
         log_crb = np.log(objective)
