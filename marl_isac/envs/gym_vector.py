@@ -26,6 +26,7 @@ from marl_isac.agents.scripted import FixedBeam, StraightLine
 from marl_isac.beamforming.base import Beamformer
 from marl_isac.config import Scenario
 from marl_isac.envs.vector import VectorUavIsacEnv
+from marl_isac.envs.wrappers import joint_box
 from marl_isac.errors import ActionError
 
 __all__ = ["UavIsacVectorEnv"]
@@ -68,13 +69,9 @@ class UavIsacVectorEnv(VectorEnv):
                 raise ValueError(f"others[{name!r}]: not a scripted agent; the others are {sorted(policies)}")
             policies[name] = policy
         self.others = policies
-        obs_sp = [vec.observation_space(a) for a in self.learners]
         act_sp = [vec.action_space(a) for a in self.learners]
-        box = gymnasium.spaces.Box
-        self.single_observation_space = box(np.concatenate([s.low for s in obs_sp]),
-                                            np.concatenate([s.high for s in obs_sp]), dtype=np.float32)
-        self.single_action_space = box(np.concatenate([s.low for s in act_sp]),
-                                       np.concatenate([s.high for s in act_sp]), dtype=np.float32)
+        self.single_observation_space = joint_box([vec.observation_space(a) for a in self.learners])
+        self.single_action_space = joint_box(act_sp)
         self.observation_space = gymnasium.vector.utils.batch_space(self.single_observation_space, self.num_envs)
         self.action_space = gymnasium.vector.utils.batch_space(self.single_action_space, self.num_envs)
         self._cuts = np.cumsum([0, *(s.shape[0] for s in act_sp)]).tolist()

@@ -48,7 +48,6 @@ __all__ = [
 ]
 
 
-
 @dataclass(frozen=True)
 class EnvOutcome:
     """The last slot of :class:`UavIsacEnv` (``env.last_outcome``), typed; SI units, shapes for K UAVs, T targets,

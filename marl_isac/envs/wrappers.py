@@ -33,8 +33,15 @@ from marl_isac.agents.scripted import FixedBeam, StraightLine
 from marl_isac.beamforming.base import Beamformer
 from marl_isac.config import Scenario
 from marl_isac.envs.uav_isac import UavIsacEnv
+from marl_isac.errors import ActionError
 
 __all__ = ["JointUavEnv", "SingleUavEnv"]
+
+
+def joint_box(spaces: Sequence[gymnasium.spaces.Box]) -> gymnasium.spaces.Box:
+    """The float32 Box of several agents' spaces concatenated in order (a joint action or observation)."""
+    return gymnasium.spaces.Box(np.concatenate([sp.low for sp in spaces]),
+                                np.concatenate([sp.high for sp in spaces]), dtype=np.float32)
 
 
 class _UavGymEnv(gymnasium.Env):
@@ -86,13 +93,8 @@ class _UavGymEnv(gymnasium.Env):
             self.observation_space = par.observation_space(learners[0])
             self.action_space = spaces[0]
         else:
-            obs_spaces = [par.observation_space(a) for a in learners]
-            self.observation_space = gymnasium.spaces.Box(
-                np.concatenate([sp.low for sp in obs_spaces]), np.concatenate([sp.high for sp in obs_spaces]),
-                dtype=np.float32)
-            self.action_space = gymnasium.spaces.Box(
-                np.concatenate([sp.low for sp in spaces]), np.concatenate([sp.high for sp in spaces]),
-                dtype=np.float32)
+            self.observation_space = joint_box([par.observation_space(a) for a in learners])
+            self.action_space = joint_box(spaces)
         self._obs: dict[str, np.ndarray] = {}
 
     @property
@@ -120,8 +122,6 @@ class _UavGymEnv(gymnasium.Env):
     def _split_action(self, action: Any) -> dict[str, Any]:
         if len(self.learners) == 1:
             return {self.learners[0]: action}
-        from marl_isac.errors import ActionError
-
         shape = self.action_space.shape
         try:
             a = np.asarray(action)
