@@ -61,8 +61,8 @@ _FEASIBLE, _INFEASIBLE = (np.array(int(x), dtype=np.int64) for x in (Feasibility
 FADING_BLOCK = 64
 #: seed of a copy's beamformer generator, [episode seed, this] (the SDR's Gaussian randomisation)
 _BEAMFORMER_SEED_TAG = 0x5D4
-#: np.all / np.any over every axis, called as the ufunc reductions (the same answer without ndarray.all's wrapper)
-_all, _any = np.logical_and.reduce, np.logical_or.reduce
+#: np.all over every axis, called as the ufunc reduction (the same answer without ndarray.all's wrapper)
+_all = np.logical_and.reduce
 #: the optional UAV observation components, in the order they follow the paper's four numbers
 OBS_EXTRAS = ("time_left", "other_uavs", "own_power", "agent_index")
 
@@ -238,7 +238,6 @@ class VectorUavIsacEnv:
         ) for _ in range(b)]
         self._center = np.array([np.mean(s.area_x_m), np.mean(s.area_y_m)])
         self._half = np.array([np.ptp(s.area_x_m), np.ptp(s.area_y_m)]) / 2.0
-        self._diag = float(np.hypot(*(2 * self._half)))
         self.crb_ref = float(np.mean(self._bs_only_crb()))  # the BS alone (no UAV), fixed sensing beam
         self._log_crb_ref = float(np.log(self.crb_ref))
 
@@ -287,7 +286,7 @@ class VectorUavIsacEnv:
         self._c_log_crb_ref = const(self._log_crb_ref)
         self._c_crb_scale, self._c_ten = const(CRB_OBS_SCALE), const(10.0)
         self._c_sinr_floor = const(1e-30)
-        self._c_diag = const(self._diag)
+        self._c_diag = const(np.hypot(*(2 * self._half)))  # the flight area's diagonal, m
         self._c_threshold_db = const(s.radio.sinr_threshold_db)
 
     # ------------------------------------------------------------------------------------------------ spaces
