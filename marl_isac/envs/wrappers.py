@@ -151,11 +151,8 @@ class _UavGymEnv(gymnasium.Env):
         if not par.agents:
             raise RuntimeError("step() called on a finished episode (or before reset()): call reset() first")
         own = self._split_action(action)
-        actions: dict[str, Any] = {
-            name: policy.act(self._obs.get(name), par.context(name), True)
-            for name, policy in self.others.items()
-            if name in par.agents
-        }
+        actions: dict[str, Any] = {name: policy.act(self._obs.get(name), par.context(name), True)
+                                   for name, policy in self.others.items()}  # every agent is live until the end
         actions.update(own)
         self._obs, rewards, terminations, truncations, infos = par.step(actions)
         first = self.learners[0]
