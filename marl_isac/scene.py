@@ -131,9 +131,10 @@ class Scene:
         self.isac_margin = s.bs.isac_margin
 
         # what the slots reuse: the fixed nodes a UAV looks at (targets, CUs, the BS: one line of sight each), the
-        # UAVs' unit array axes, the LoS part of the BS-CU channels, the BS's own sensing factors of eq. (6)
+        # UAVs' unit array axes (shaped for that line of sight), the LoS part of the BS-CU channels, the BS's own
+        # sensing factors of eq. (6)
         self._nodes = np.concatenate([self.target_pos, self.cu_pos, self.bs_pos[None]])  # (T + C + 1, 3)
-        self._uav_axis_unit = self.uav_axis / norm(self.uav_axis, keepdims=True)
+        self._axis_rows = (self.uav_axis / norm(self.uav_axis, keepdims=True))[:, None, :]  # (K, 1, 3)
         self._bs_los, self._bs_scale = rician_terms(self.u_bc, self.d_bc, self.n_bs, r.beta0, r.rician_k)
         self._w_sense = np.sqrt(self.p_bs) * self.sense_dir
         self._a_bt_h = np.conj(self.a_bt)  # rows a^H(theta_bs,t), (T, M)
@@ -142,12 +143,11 @@ class Scene:
         self._fixed_model = "zero" if self.phase_model == "random" else self.phase_model
         self._alpha_bs_fixed = self._alpha(self.d_bt, phase=self._fixed_model)
         # the per-slot scalars as float64 0-d arrays (:func:`~marl_isac.physics.linalg.const`: the same numbers,
-        # cheaper in small-array arithmetic) and the UAV axes shaped for the line of sight to every node
+        # cheaper in small-array arithmetic)
         self._c_noise_cu, self._c_noise_s, self._c_n_bs = const(self._noise_cu), const(self._noise_s), const(self.n_bs)
         # target 0's |alpha_bs|^2 (the phase model leaves it unchanged) and ||da/dtheta||^2 at the BS, for eq. (6)
         self._c_alpha_bs_sq0 = const(np.abs(self.alpha_bs[0]) ** 2)
         self._c_deriv_sq0 = const(steering_derivative_norm_sq(self.u_bt, self.n_bs)[0])
-        self._axis_rows = self._uav_axis_unit[:, None, :]  # (K, 1, 3)
 
     # ------------------------------------------------------------------------------------------------ BS side
     def draw_scatter(self, rng: np.random.Generator) -> np.ndarray:
