@@ -171,6 +171,29 @@ def test_gymnasium_vector_env_matches_single_uav_views() -> None:
     assert joint.single_action_space.shape == (4,)
 
 
+def test_single_and_vector_views_check_the_scripted_agents_alike() -> None:
+    """One rule (wrappers.scripted_others) for both views: a learner or unknown name is a ValueError, a policy
+    without act() a TypeError, and a given policy replaces the default one."""
+    from marl_isac.agents.scripted import HoverAt
+    from marl_isac.envs import SingleUavEnv
+    from marl_isac.envs.gym_vector import UavIsacVectorEnv
+
+    def single(others: dict) -> object:
+        return SingleUavEnv("two_uav", beamformer="mrt", others=others)
+
+    def vector(others: dict) -> object:
+        return UavIsacVectorEnv(2, "two_uav", beamformer="mrt", others=others)
+
+    for make in (single, vector):
+        for name in ("uav_0", "uav_9"):
+            with pytest.raises(ValueError, match=rf"others\['{name}'\]: not a scripted agent.*learning: \['uav_0'\]"):
+                make({name: HoverAt([0.0, 0.0])})
+        with pytest.raises(TypeError, match=r"others\['bs_0'\] = 1: must have an act"):
+            make({"bs_0": 1})
+        hover = HoverAt([0.0, 0.0])
+        assert make({"uav_1": hover}).others["uav_1"] is hover
+
+
 def _closest_along(prev: np.ndarray, cur: np.ndarray) -> np.ndarray:
     """Smallest distance of any UAV pair along the straight moves prev -> cur ((B, K, 2) each), per copy (B,)."""
     k = prev.shape[1]

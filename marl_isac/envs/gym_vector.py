@@ -22,11 +22,10 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 
 from marl_isac.agents.policy import Policy
-from marl_isac.agents.scripted import FixedBeam, StraightLine
 from marl_isac.beamforming.base import Beamformer
 from marl_isac.config import Scenario
 from marl_isac.envs.vector import VectorUavIsacEnv
-from marl_isac.envs.wrappers import joint_box
+from marl_isac.envs.wrappers import joint_box, scripted_others
 from marl_isac.errors import ActionError
 
 __all__ = ["UavIsacVectorEnv"]
@@ -62,13 +61,7 @@ class UavIsacVectorEnv(VectorEnv):
         if not self.learners or any(a not in vec.uav_agents for a in self.learners) or \
                 len(set(self.learners)) != len(self.learners):
             raise ValueError(f"learners = {self.learners}: must be distinct UAV agents of {vec.uav_agents}")
-        policies: dict[str, Policy] = {a: StraightLine() for a in vec.uav_agents if a not in self.learners}
-        policies["bs_0"] = FixedBeam(rho=1.0)
-        for name, policy in (others or {}).items():
-            if name not in policies:
-                raise ValueError(f"others[{name!r}]: not a scripted agent; the others are {sorted(policies)}")
-            policies[name] = policy
-        self.others = policies
+        self.others = scripted_others(vec.uav_agents, self.learners, others)
         act_sp = [vec.action_space(a) for a in self.learners]
         self.single_observation_space = joint_box([vec.observation_space(a) for a in self.learners])
         self.single_action_space = joint_box(act_sp)

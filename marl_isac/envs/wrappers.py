@@ -44,6 +44,27 @@ def joint_box(spaces: Sequence[gymnasium.spaces.Box]) -> gymnasium.spaces.Box:
                                 np.concatenate([sp.high for sp in spaces]), dtype=np.float32)
 
 
+def scripted_others(uav_agents: Sequence[str], learners: Sequence[str], others: Mapping[str, Policy] | None
+                    ) -> dict[str, Policy]:
+    """The policies of the agents that do not learn: ``others`` where given, else the defaults (a UAV flies
+    :class:`~marl_isac.agents.scripted.StraightLine` to q_F, the BS holds :class:`~marl_isac.agents.scripted.FixedBeam`
+    with rho = 1).
+
+    Raises:
+        ValueError: an ``others`` key that is a learner or not an agent. TypeError: a policy without ``act``.
+    """
+    policies: dict[str, Policy] = {a: StraightLine() for a in uav_agents if a not in learners}
+    policies["bs_0"] = FixedBeam(rho=1.0)
+    for name, policy in (others or {}).items():
+        if name not in policies:
+            raise ValueError(f"others[{name!r}]: not a scripted agent; the others are {sorted(policies)} "
+                             f"(learning: {list(learners)})")
+        if not callable(getattr(policy, "act", None)):
+            raise TypeError(f"others[{name!r}] = {policy!r}: must have an act(obs, ctx, deterministic) method")
+        policies[name] = policy
+    return policies
+
+
 class _UavGymEnv(gymnasium.Env):
     """Some UAVs of :class:`~marl_isac.envs.uav_isac.UavIsacEnv` as one Gymnasium ``Env``, the other agents scripted.
 
@@ -76,16 +97,7 @@ class _UavGymEnv(gymnasium.Env):
             raise ValueError(f"agents = {learners}: must be a non-empty list of distinct UAV agents of "
                              f"{par.uav_agents}")
         self.learners = learners
-        policies: dict[str, Policy] = {a: StraightLine() for a in par.uav_agents if a not in learners}
-        policies["bs_0"] = FixedBeam(rho=1.0)
-        for name, policy in (others or {}).items():
-            if name not in policies:
-                raise ValueError(f"others[{name!r}]: not a scripted agent; the others are {sorted(policies)} "
-                                 f"(learning: {learners})")
-            if not callable(getattr(policy, "act", None)):
-                raise TypeError(f"others[{name!r}] = {policy!r}: must have an act(obs, ctx, deterministic) method")
-            policies[name] = policy
-        self.others: dict[str, Policy] = policies
+        self.others = scripted_others(par.uav_agents, learners, others)
         self.render_mode = render_mode
         spaces = [par.action_space(a) for a in learners]
         self._cuts = np.cumsum([0, *(sp.shape[0] for sp in spaces)]).tolist()
