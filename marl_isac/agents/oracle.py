@@ -106,12 +106,6 @@ def _phases(scene: Scene, n_fading: int, seed: int) -> np.ndarray | None:
     return None if drawn is None else drawn[0]
 
 
-def _positions(scenario: Scenario, xy: np.ndarray) -> np.ndarray:
-    """Horizontal points (..., 2) -> flat 3-D UAV positions (P, 1, 3) (K = 1) at the altitude of uav[0]."""
-    xy = np.asarray(xy, dtype=float).reshape(-1, 2)
-    return np.concatenate([xy, np.full((len(xy), 1), scenario.uavs[0].altitude_m)], axis=-1)[:, None, :]
-
-
 def slot_objective(
     scene: Scene,
     beamformer: Beamformer,
@@ -159,11 +153,13 @@ def slot_objective(
 
 
 def _crb_batched(scenario: Scenario, xy: np.ndarray, n_fading: int, seed: int, average: bool) -> np.ndarray:
-    """CRB (6) at points ``xy`` over the common samples: (P, n_fading), or its mean over samples (P,)."""
+    """CRB (6) at horizontal points ``xy`` (..., 2) over the common samples, uav[0] (K = 1) at its altitude:
+    (P, n_fading), or its mean over samples (P,)."""
     _check_scope(scenario)
     scene = Scene(scenario)
-    return slot_objective(scene, ExactBeamformer(), _positions(scenario, xy), _fading(scene, n_fading, seed),
-                          average=average)
+    xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+    positions = np.concatenate([xy, np.full((len(xy), 1), scenario.uavs[0].altitude_m)], axis=-1)[:, None, :]
+    return slot_objective(scene, ExactBeamformer(), positions, _fading(scene, n_fading, seed), average=average)
 
 
 def crb_samples(scenario: Scenario, xy: np.ndarray, n_fading: int = 64, seed: int = 0) -> np.ndarray:
@@ -186,9 +182,8 @@ def expected_crb_grid(
     ``np.random.default_rng(seed)``, the same samples at every point (see :func:`crb_samples`); the AN beam is the
     ``exact`` optimum of (12). Only single-UAV, single-target, single-CU scenarios (:class:`ValueError` otherwise).
     """
-    gx, gy = np.meshgrid(np.asarray(xs, dtype=float), np.asarray(ys, dtype=float), indexing="ij")
-    xy = np.stack([gx.ravel(), gy.ravel()], axis=-1)
-    return _crb_batched(scenario, xy, n_fading, seed, average=True).reshape(gx.shape)
+    xy = np.stack(np.meshgrid(np.asarray(xs, dtype=float), np.asarray(ys, dtype=float), indexing="ij"), axis=-1)
+    return _crb_batched(scenario, xy, n_fading, seed, average=True).reshape(xy.shape[:2])
 
 
 def lattice_moves(scenario: Scenario, spacing: float) -> np.ndarray:
@@ -233,10 +228,13 @@ def _lattice_index(coords: np.ndarray, value: float, spacing: float, name: str) 
     return i
 
 
-def _shift(value: np.ndarray, pad: int, di: int, dj: int) -> np.ndarray:
-    """``out[i, j] = value[i + di, j + dj]`` with inf outside, from an array padded by ``pad`` cells of inf."""
-    nx, ny = value.shape[0] - 2 * pad, value.shape[1] - 2 * pad
-    return value[pad + di:pad + di + nx, pad + dj:pad + dj + ny]
+def _shifted(value: np.ndarray, moves: np.ndarray, fill: float) -> np.ndarray:
+    """(n_moves, nx, ny): ``out[o, i, j] = value[i + di, j + dj]`` for move o = (di, dj), ``fill`` off the grid."""
+    pad = int(np.max(np.abs(moves)))
+    nx, ny = value.shape
+    padded = np.full((nx + 2 * pad, ny + 2 * pad), fill, dtype=value.dtype)
+    padded[pad:pad + nx, pad:pad + ny] = value
+    return np.stack([padded[pad + di:pad + di + nx, pad + dj:pad + dj + ny] for di, dj in moves])
 
 
 def solve_dp(
@@ -258,27 +256,20 @@ def solve_dp(
     raises :class:`ValueError` when ``goal`` cannot be reached from ``start`` in ``n_moves`` moves.
     """
     cost = np.asarray(cost, dtype=float)
-    per_slot = cost.ndim == 3
-    if per_slot and cost.shape[0] != n_moves + 1:
+    if cost.ndim == 3 and cost.shape[0] != n_moves + 1:
         raise ValueError(f"cost has {cost.shape[0]} slots: a per-slot cost needs n_moves + 1 = {n_moves + 1}")
     shape = cost.shape[-2:]
-
-    def paid(t: int) -> np.ndarray:
-        return cost[t] if per_slot else cost
-
-    pad = int(np.max(np.abs(moves)))
+    paid = np.broadcast_to(cost, (n_moves + 1, *shape))
     value = np.full(shape, np.inf)
-    value[goal] = paid(n_moves)[goal]
+    value[goal] = paid[n_moves][goal]
     choice = np.empty((n_moves, *shape), dtype=np.int16)
-    padded = np.full((shape[0] + 2 * pad, shape[1] + 2 * pad), np.inf)
     for t in range(n_moves - 1, -1, -1):
-        padded[pad:pad + shape[0], pad:pad + shape[1]] = value
-        cand = np.stack([_shift(padded, pad, int(di), int(dj)) for di, dj in moves])
+        cand = _shifted(value, moves, np.inf)
         if allowed is not None:
             cand = np.where(allowed[t], cand, np.inf)
         best = np.argmin(cand, axis=0)
         choice[t] = best
-        value = paid(t) + np.take_along_axis(cand, best[None], axis=0)[0]
+        value = paid[t] + np.take_along_axis(cand, best[None], axis=0)[0]
     total = float(value[start])
     if not math.isfinite(total):
         raise ValueError(f"q_F (cell {goal}) is unreachable from q_I (cell {start}) in {n_moves} lattice moves")
@@ -300,6 +291,11 @@ class Lattice:
     goal: tuple[int, int]
     moves: np.ndarray
     spacing: float
+
+    @property
+    def grid(self) -> np.ndarray:
+        """All lattice points (nx, ny, 2) in m."""
+        return np.stack(np.meshgrid(self.xs, self.ys, indexing="ij"), axis=-1)
 
     def points(self, cells: np.ndarray) -> np.ndarray:
         """Horizontal positions (..., 2) in m of lattice cells (..., 2) int."""
@@ -325,24 +321,13 @@ def uav_lattice(scenario: Scenario, spacing: float, uav: int = 0) -> Lattice:
 def reachable_cells(lat: Lattice, n_moves: int) -> np.ndarray:
     """(n_moves + 1, nx, ny) bool: the cells the UAV can occupy at visit t (reachable from q_I in t moves, and q_F
     reachable from them in n_moves - t) on the lattice with its moves."""
-    shape = (len(lat.xs), len(lat.ys))
-    pad = int(np.max(np.abs(lat.moves)))
-
-    def dilate(mask: np.ndarray) -> np.ndarray:
-        padded = np.zeros((shape[0] + 2 * pad, shape[1] + 2 * pad), dtype=bool)
-        padded[pad:pad + shape[0], pad:pad + shape[1]] = mask
-        out = np.zeros(shape, dtype=bool)
-        for di, dj in lat.moves:  # the move set is symmetric
-            out |= padded[pad + di:pad + di + shape[0], pad + dj:pad + dj + shape[1]]
-        return out
-
-    fwd = np.zeros((n_moves + 1, *shape), dtype=bool)
+    fwd = np.zeros((n_moves + 1, len(lat.xs), len(lat.ys)), dtype=bool)
     bwd = np.zeros_like(fwd)
     fwd[0][lat.start] = True
     bwd[n_moves][lat.goal] = True
-    for t in range(n_moves):
-        fwd[t + 1] = dilate(fwd[t])
-        bwd[n_moves - 1 - t] = dilate(bwd[n_moves - t])
+    for t in range(n_moves):  # one move on (the move set is symmetric)
+        fwd[t + 1] = np.any(_shifted(fwd[t], lat.moves, False), axis=0)
+        bwd[n_moves - 1 - t] = np.any(_shifted(bwd[n_moves - t], lat.moves, False), axis=0)
     return fwd & bwd
 
 
@@ -360,14 +345,12 @@ def optimal_trajectory(scenario: Scenario, spacing: float = 1.0, n_fading: int =
     uav = scenario.uavs[0]
     visited = np.any(reachable_cells(lat, scenario.n_slots), axis=0)  # cells some feasible path visits
     cost = np.full(visited.shape, np.inf)
-    gx, gy = np.meshgrid(lat.xs, lat.ys, indexing="ij")
-    cost[visited] = _crb_batched(scenario, np.stack([gx[visited], gy[visited]], axis=-1), n_fading, seed, True)
+    cost[visited] = _crb_batched(scenario, lat.grid[visited], n_fading, seed, True)
     total, cells = solve_dp(cost, lat.moves, lat.start, lat.goal, scenario.n_slots)
     path = lat.points(cells)
     path[0] = uav.start_m[:2]
     path[-1] = uav.end_m[:2]
-    xs, ys = lat.xs, lat.ys
-    return OracleResult(path=path, crb_time_avg=total / scenario.n_positions, cost_grid=cost, xs=xs, ys=ys,
+    return OracleResult(path=path, crb_time_avg=total / scenario.n_positions, cost_grid=cost, xs=lat.xs, ys=lat.ys,
                         spacing=float(spacing), n_fading=int(n_fading))
 
 
