@@ -137,25 +137,21 @@ class _Problem:
     beamformer: Beamformer
     objective: str
     lattices: list[Lattice]
-    seed: int = 0
+    seed: int
     #: the targets' scattering phases (S, T) paired with the fading samples (None: the scenario draws none)
-    phase: np.ndarray | None = None
-    altitude: np.ndarray = field(init=False)
+    phase: np.ndarray | None
+    #: the UAVs' altitudes (K,) in m
+    altitude: np.ndarray
     #: memoised cost maps: (uav, others' positions as bytes) -> (nx, ny) expected objective, NaN = not evaluated
     cache: dict[tuple[int, bytes], np.ndarray] = field(init=False, default_factory=dict)
 
-    def __post_init__(self) -> None:
-        self.altitude = np.array([u.altitude_m for u in self.scenario.uavs], dtype=float)
+    def positions(self, xy: np.ndarray) -> np.ndarray:
+        """Joint horizontal positions (..., K, 2) in m -> (..., K, 3) at the UAVs' altitudes."""
+        return np.concatenate([xy, np.broadcast_to(self.altitude[:, None], (*xy.shape[:-1], 1))], axis=-1)
 
     def placements(self, k: int, xy: np.ndarray, others: np.ndarray) -> np.ndarray:
         """Joint positions (P, K, 3): UAV k at the points ``xy`` (P, 2), the others at ``others`` (K-1, 2)."""
-        n_k = len(self.altitude)
-        pos = np.empty((len(xy), n_k, 3))
-        rest = [j for j in range(n_k) if j != k]
-        pos[:, k, :2] = xy
-        pos[:, rest, :2] = others
-        pos[..., 2] = self.altitude
-        return pos
+        return self.positions(np.insert(np.broadcast_to(others, (len(xy), *others.shape)), [k], xy[:, None], axis=1))
 
     def evaluate(self, pos: np.ndarray) -> np.ndarray:
         """Expected slot objective (P,) at joint positions (P, K, 3) (a stateful beamformer, e.g. ``sdr``, is
@@ -187,16 +183,10 @@ def _problem(scenario: Scenario, spacing: float | None, n_fading: int, seed: int
     scene = Scene(scenario)
     lattices = [] if spacing is None else [uav_lattice(scenario, spacing, k) for k in range(scenario.n_uavs)]
     return _Problem(scenario, scene, _fading(scene, n_fading, seed), bf, scenario.beamformer.objective, lattices,
-                    seed, _phases(scene, n_fading, seed))
+                    seed, _phases(scene, n_fading, seed), np.array([u.altitude_m for u in scenario.uavs], dtype=float))
 
 
 # ---------------------------------------------------------------------------------------------- separation
-def _lattice_points(lat: Lattice) -> np.ndarray:
-    """All lattice points (nx, ny, 2) in m."""
-    gx, gy = np.meshgrid(lat.xs, lat.ys, indexing="ij")
-    return np.stack([gx, gy], axis=-1)
-
-
 def _separated(points: np.ndarray, others: np.ndarray, d_min: float) -> np.ndarray:
     """True where a point (..., 2) is at least d_min (horizontally) from every other UAV position (J, 2)."""
     if d_min <= 0 or len(others) == 0:
@@ -210,20 +200,24 @@ def _moves_separated(lat: Lattice, others: np.ndarray, d_min: float) -> np.ndarr
     the whole slot (straight segments c -> c + move and o[t] -> o[t + 1]); others (N_u, J, 2). None if no UAV."""
     if d_min <= 0 or others.shape[1] == 0:
         return None
-    pts = _lattice_points(lat)
+    pts = lat.grid
     step = lat.moves * lat.spacing  # (O, 2)
     n_t = len(others) - 1
     allowed = np.ones((n_t, len(step), *pts.shape[:2]), dtype=bool)
     for t in range(n_t):
         for o0, o1 in zip(others[t], others[t + 1], strict=True):
-            rel = pts - o0  # (nx, ny, 2): relative position at the start of the slot
-            d = step - (o1 - o0)  # (O, 2): relative displacement over the slot
-            dd = np.sum(d * d, axis=-1)[:, None, None]
-            s = -np.einsum("xyi,oi->oxy", rel, d) / np.where(dd > 0, dd, 1.0)
-            s = np.clip(np.where(dd > 0, s, 0.0), 0.0, 1.0)
-            closest = rel[None] + s[..., None] * d[:, None, None, :]
-            allowed[t] &= np.linalg.norm(closest, axis=-1) >= d_min - _SEP_SLACK_M
+            # relative position at the start of the slot (nx, ny, 2) and relative displacement over it (O, 2)
+            allowed[t] &= _segments_clear((pts - o0)[None], (step - (o1 - o0))[:, None, None], d_min)
     return allowed
+
+
+def _segments_clear(rel: np.ndarray, d: np.ndarray, d_min: float) -> np.ndarray:
+    """True where two UAVs flying straight over a slot stay d_min apart: ``rel`` (..., 2) their relative position
+    at the start of the slot, ``d`` (..., 2) the relative displacement over it (broadcast against each other)."""
+    dd = np.sum(d * d, axis=-1)
+    s = -np.sum(rel * d, axis=-1) / np.where(dd > 0, dd, 1.0)
+    s = np.clip(np.where(dd > 0, s, 0.0), 0.0, 1.0)
+    return np.linalg.norm(rel + s[..., None] * d, axis=-1) >= d_min - _SEP_SLACK_M
 
 
 # ---------------------------------------------------------------------------------------------- cost grids
@@ -234,8 +228,7 @@ def _slot_costs(prob: _Problem, k: int, others: np.ndarray, needed: np.ndarray) 
     Slots with the same others' positions share one cost map, memoised in ``prob.cache`` across calls (a later
     sweep re-evaluates only the cells and configurations it has not seen), so each (configuration, cell) is
     evaluated once per run."""
-    lat = prob.lattices[k]
-    pts = _lattice_points(lat)
+    pts = prob.lattices[k].grid
     d_min = prob.scenario.min_separation_m
     cost = np.full(needed.shape, np.inf)
     groups: dict[bytes, list[int]] = {}
@@ -314,9 +307,7 @@ def evaluate_paths(
 
 
 def _evaluate_paths(prob: _Problem, paths: np.ndarray) -> float:
-    pos = np.concatenate([np.swapaxes(paths, 0, 1), np.broadcast_to(prob.altitude[:, None],
-                                                                   (paths.shape[1], len(prob.altitude), 1))], axis=-1)
-    return float(np.mean(prob.evaluate(pos)))
+    return float(np.mean(prob.evaluate(prob.positions(np.swapaxes(paths, 0, 1)))))
 
 
 # ---------------------------------------------------------------------------------------------- best response
@@ -328,9 +319,9 @@ def _straight_lines(prob: _Problem) -> list[np.ndarray]:
     frac = np.arange(n + 1)[:, None] / n
     cells: list[np.ndarray] = []
     for k, lat in enumerate(prob.lattices):
-        u = s.uavs[k]
-        line = np.asarray(u.start_m[:2]) + frac * (np.asarray(u.end_m[:2]) - np.asarray(u.start_m[:2]))  # (N_u, 2)
-        pts = _lattice_points(lat)
+        q_i, q_f = np.asarray(s.uavs[k].start_m[:2]), np.asarray(s.uavs[k].end_m[:2])
+        line = q_i + frac * (q_f - q_i)  # (N_u, 2)
+        pts = lat.grid
         cost = np.sum((pts[None] - line[:, None, None, :]) ** 2, axis=-1)  # (N_u, nx, ny)
         others = (np.stack([prob.lattices[j].points(cells[j]) for j in range(k)], axis=1) if k
                   else np.zeros((n + 1, 0, 2)))
@@ -459,38 +450,29 @@ def joint_dp(
         raise ValueError(f"joint_dp: the scenario has {scenario.n_uavs} UAVs; it solves exactly two")
     prob = _problem(scenario, spacing, n_fading, seed, beamformer)
     lat0, lat1 = prob.lattices
-    p0, p1 = _lattice_points(lat0).reshape(-1, 2), _lattice_points(lat1).reshape(-1, 2)  # (A, 2), (B, 2)
+    p0, p1 = lat0.grid.reshape(-1, 2), lat1.grid.reshape(-1, 2)  # (A, 2), (B, 2)
     a, b = len(p0), len(p1)
     d_min = scenario.min_separation_m
-    pos = np.empty((a, b, 2, 3))
-    pos[:, :, 0, :2] = p0[:, None]
-    pos[:, :, 1, :2] = p1[None]
-    pos[..., 2] = prob.altitude
+    xy = np.stack(np.broadcast_arrays(p0[:, None], p1[None]), axis=2)  # (A, B, 2 UAVs, 2)
     sep = np.linalg.norm(p0[:, None] - p1[None], axis=-1) >= d_min - _SEP_SLACK_M  # (A, B)
-    cost = np.full(a * b, np.inf)
-    cost[sep.ravel()] = prob.evaluate(pos.reshape(-1, 2, 3)[sep.ravel()])
-    cost = cost.reshape(a, b)
-    nx0, ny0 = len(lat0.xs), len(lat0.ys)
-    nx1, ny1 = len(lat1.xs), len(lat1.ys)
+    cost = np.full((a, b), np.inf)
+    cost[sep] = prob.evaluate(prob.positions(xy[sep]))
+    ny0, ny1 = len(lat0.ys), len(lat1.ys)
 
-    def successors(lat: Lattice, pts: np.ndarray, nx: int, ny: int) -> np.ndarray:
+    def successors(lat: Lattice) -> np.ndarray:
         """(A, O) index of the cell after each move, -1 off the lattice."""
-        ij = np.stack(np.unravel_index(np.arange(len(pts)), (nx, ny)), axis=-1)[:, None, :] + lat.moves[None]
-        inside = (ij[..., 0] >= 0) & (ij[..., 0] < nx) & (ij[..., 1] >= 0) & (ij[..., 1] < ny)
-        return np.where(inside, ij[..., 0] * ny + ij[..., 1], -1)
+        shape = (len(lat.xs), len(lat.ys))
+        ij = np.stack(np.unravel_index(np.arange(shape[0] * shape[1]), shape), axis=-1)[:, None, :] + lat.moves[None]
+        inside = np.all((ij >= 0) & (ij < shape), axis=-1)
+        return np.where(inside, ij[..., 0] * shape[1] + ij[..., 1], -1)
 
-    nxt0, nxt1 = successors(lat0, p0, nx0, ny0), successors(lat1, p1, nx1, ny1)  # (A, O)
+    nxt0, nxt1 = successors(lat0), successors(lat1)  # (A, O)
     n_o = len(lat0.moves)
     # joint move (o0, o1) from pair (i, j): both inside, and the relative segment stays d_min from the origin
     ok = (nxt0[:, None, :, None] >= 0) & (nxt1[None, :, None, :] >= 0)  # (A, B, O, O)
     if d_min > 0:
-        rel = p0[:, None] - p1[None]  # (A, B, 2)
         d = (lat0.moves[:, None] - lat1.moves[None]) * spacing  # (O, O, 2)
-        dd = np.sum(d * d, axis=-1)
-        s = -np.einsum("abi,pqi->abpq", rel, d) / np.where(dd > 0, dd, 1.0)
-        s = np.clip(np.where(dd > 0, s, 0.0), 0.0, 1.0)
-        closest = rel[:, :, None, None] + s[..., None] * d
-        ok &= np.linalg.norm(closest, axis=-1) >= d_min - _SEP_SLACK_M
+        ok &= _segments_clear((p0[:, None] - p1[None])[:, :, None, None], d, d_min)
     n = scenario.n_slots
     start = (lat0.start[0] * ny0 + lat0.start[1], lat1.start[0] * ny1 + lat1.start[1])
     goal = (lat0.goal[0] * ny0 + lat0.goal[1], lat1.goal[0] * ny1 + lat1.goal[1])
