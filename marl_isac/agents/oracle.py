@@ -228,13 +228,13 @@ def _lattice_index(coords: np.ndarray, value: float, spacing: float, name: str) 
     return i
 
 
-def _shifted(value: np.ndarray, moves: np.ndarray, fill: float) -> np.ndarray:
-    """(n_moves, nx, ny): ``out[o, i, j] = value[i + di, j + dj]`` for move o = (di, dj), ``fill`` off the grid."""
+def _shifted(value: np.ndarray, moves: np.ndarray, fill: float) -> list[np.ndarray]:
+    """One (nx, ny) view per move o = (di, dj): ``out[o][i, j] = value[i + di, j + dj]``, ``fill`` off the grid."""
     pad = int(np.max(np.abs(moves)))
     nx, ny = value.shape
     padded = np.full((nx + 2 * pad, ny + 2 * pad), fill, dtype=value.dtype)
     padded[pad:pad + nx, pad:pad + ny] = value
-    return np.stack([padded[pad + di:pad + di + nx, pad + dj:pad + dj + ny] for di, dj in moves])
+    return [padded[pad + di:pad + di + nx, pad + dj:pad + dj + ny] for di, dj in moves.tolist()]
 
 
 def solve_dp(
@@ -264,7 +264,7 @@ def solve_dp(
     value[goal] = paid[n_moves][goal]
     choice = np.empty((n_moves, *shape), dtype=np.int16)
     for t in range(n_moves - 1, -1, -1):
-        cand = _shifted(value, moves, np.inf)
+        cand = np.stack(_shifted(value, moves, np.inf))
         if allowed is not None:
             cand = np.where(allowed[t], cand, np.inf)
         best = np.argmin(cand, axis=0)
@@ -326,8 +326,8 @@ def reachable_cells(lat: Lattice, n_moves: int) -> np.ndarray:
     fwd[0][lat.start] = True
     bwd[n_moves][lat.goal] = True
     for t in range(n_moves):  # one move on (the move set is symmetric)
-        fwd[t + 1] = np.any(_shifted(fwd[t], lat.moves, False), axis=0)
-        bwd[n_moves - 1 - t] = np.any(_shifted(bwd[n_moves - t], lat.moves, False), axis=0)
+        fwd[t + 1] = np.logical_or.reduce(_shifted(fwd[t], lat.moves, False))
+        bwd[n_moves - 1 - t] = np.logical_or.reduce(_shifted(bwd[n_moves - t], lat.moves, False))
     return fwd & bwd
 
 
