@@ -215,7 +215,7 @@ def _segments_clear(rel: np.ndarray, d: np.ndarray, d_min: float) -> np.ndarray:
     """True where two UAVs flying straight over a slot stay d_min apart: ``rel`` (..., 2) their relative position
     at the start of the slot, ``d`` (..., 2) the relative displacement over it (broadcast against each other)."""
     dd = np.sum(d * d, axis=-1)
-    s = -np.sum(rel * d, axis=-1) / np.where(dd > 0, dd, 1.0)
+    s = -np.einsum("...i,...i->...", rel, d) / np.where(dd > 0, dd, 1.0)
     s = np.clip(np.where(dd > 0, s, 0.0), 0.0, 1.0)
     return np.linalg.norm(rel + s[..., None] * d, axis=-1) >= d_min - _SEP_SLACK_M
 
