@@ -96,11 +96,9 @@ class UavTeamEnv(ParallelEnv):
         self._bs_obs: np.ndarray | None = None
 
     def observation_space(self, agent: str) -> gymnasium.spaces.Box:
-        """The wrapped env's observation space of ``agent``."""
         return self.env.observation_space(agent)
 
     def action_space(self, agent: str) -> gymnasium.spaces.Box:
-        """The wrapped env's action space of ``agent``."""
         return self.env.action_space(agent)
 
     def state(self) -> np.ndarray:
@@ -134,11 +132,9 @@ class UavTeamEnv(ParallelEnv):
         return self._keep(obs), self._keep(rewards), terms, truncs, self._keep(infos)
 
     def render(self) -> np.ndarray | None:
-        """The wrapped env's rendering."""
         return self.env.render()
 
     def close(self) -> None:
-        """Close the wrapped env."""
         self.env.close()
 
 
@@ -217,7 +213,6 @@ class UavIsacTaskClass(TaskClass):
         return True
 
     def supports_discrete_actions(self) -> bool:
-        """False."""
         return False
 
     def has_render(self, env: EnvBase) -> bool:
@@ -264,7 +259,6 @@ class UavIsacTaskClass(TaskClass):
 
     @staticmethod
     def env_name() -> str:
-        """``"marl_isac"``."""
         return "marl_isac"
 
     @staticmethod
@@ -291,7 +285,6 @@ class UavIsacTask(Task):
 
     @staticmethod
     def associated_class() -> type[UavIsacTaskClass]:
-        """:class:`UavIsacTaskClass`."""
         return UavIsacTaskClass
 
     def get_from_yaml(self, path: str | None = None) -> UavIsacTaskClass:
@@ -365,8 +358,7 @@ def benchmarl_policies(experiment: Any, env: UavIsacEnv, bs_rho: float = 1.0) ->
     policies: dict[str, Policy] = {}
     for group, agents in experiment.group_map.items():
         actor = BenchmarlPolicy(experiment.group_policies[group], group, agents)
-        for a in agents:
-            policies[a] = actor
+        policies.update(dict.fromkeys(agents, actor))
     if BS_AGENT not in policies:
         policies[BS_AGENT] = FixedBeam(bs_rho)
     missing = [a for a in env.possible_agents if a not in policies]
