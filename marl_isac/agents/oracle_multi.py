@@ -277,15 +277,11 @@ def cost_grid(
                          f"(N, {scenario.n_uavs - 1}, 2), the other UAVs' positions in m")
     lat = prob.lattices[uav]
     shape = (len(others), len(lat.xs), len(lat.ys))
-    if cells is None:
-        needed = np.ones(shape, dtype=bool)
-    else:
-        mask = np.asarray(cells)
-        if mask.dtype != bool or mask.shape not in (shape[1:], shape):
-            raise ValueError(f"cells has shape {mask.shape} and dtype {mask.dtype}: must be bool {shape[1:]} or "
-                             f"{shape}, the lattice cells to evaluate")
-        needed = np.broadcast_to(mask, shape)
-    values = _slot_costs(prob, uav, others, needed)
+    mask = np.ones(shape, dtype=bool) if cells is None else np.asarray(cells)
+    if mask.dtype != bool or mask.shape not in (shape[1:], shape):
+        raise ValueError(f"cells has shape {mask.shape} and dtype {mask.dtype}: must be bool {shape[1:]} or "
+                         f"{shape}, the lattice cells to evaluate")
+    values = _slot_costs(prob, uav, others, np.broadcast_to(mask, shape))
     return CostGrid(values if per_slot else values[0], lat.xs, lat.ys)
 
 
