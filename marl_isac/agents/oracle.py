@@ -234,7 +234,7 @@ def _shifted(value: np.ndarray, moves: np.ndarray, fill: float) -> list[np.ndarr
     nx, ny = value.shape
     padded = np.full((nx + 2 * pad, ny + 2 * pad), fill, dtype=value.dtype)
     padded[pad:pad + nx, pad:pad + ny] = value
-    return [padded[pad + di:pad + di + nx, pad + dj:pad + dj + ny] for di, dj in moves.tolist()]
+    return [padded[pad + di:pad + di + nx, pad + dj:pad + dj + ny] for di, dj in np.asarray(moves).tolist()]
 
 
 def solve_dp(
