@@ -48,7 +48,8 @@ is evaluated in one fixed batch (``evaluate_paths``), and the time average uses 
 Beamformer: ``exact`` (closed form, K UAVs sharing one CU) where it applies (T = 1, C = 1), else ``crb_fast``
 (K, T, C general; a local method: the grid values are its answers), or any registered name / instance. Cost: one
 best response evaluates up to N_u x (reachable cells) x n_fading slots, memoised per configuration of the other
-UAVs across sweeps; two_uav (1 m lattice, 64 samples, exact) takes ~12 s of CPU (benchmarks/oracle.py, docs/oracle.md).
+UAVs across sweeps; two_uav (1 m lattice, 64 samples, exact) takes ~6.5 s of CPU (benchmarks/oracle.py,
+docs/oracle.md).
 ``crb_fast`` costs ~10 ms per slot, so T >= 2 needs few samples or a small area. A stateful beamformer (``sdr``) is
 reseeded before every evaluation.
 """
@@ -79,7 +80,7 @@ MAX_UAVS = 3
 _IMPROVE_RTOL = 1e-12
 #: Halvings of the ``exact`` beamformer's bisection on log lam (K >= 2): its bracket is ~55 wide, so 64 halvings
 #: leave 3e-18, below double precision; the env's 80 give the same beams (benchmarks/oracle.py checks the grids
-#: agree) and cost a quarter more.
+#: agree; their cost is within its noise, docs/oracle.md).
 _BISECTION_STEPS = 64
 #: Slack (m) in favour of "separated" when comparing a distance with d_min (rounding only).
 _SEP_SLACK_M = 1e-9
