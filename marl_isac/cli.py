@@ -115,23 +115,6 @@ def _unit_interval(text: str) -> float:
 
 #: independent runs of one ``train`` at most (resource bound, docs/limits.md)
 MAX_RUNS = 256
-#: the oracle's lattice (cells x positions per episode) at most this many entries (resource bound, docs/limits.md)
-MAX_ORACLE_LATTICE = 4_000_000
-
-
-def _check_oracle_budget(scenario: Any, spacing: float) -> None:
-    """Refuse a lattice too large to hold before the oracle allocates it (its cost: one float per entry per
-    array, and the DP's work grows with entries x moves per slot)."""
-    if not (math.isfinite(spacing) and spacing > 0):
-        return  # the oracle's own check names it
-    (x0, x1), (y0, y1) = scenario.area_x_m, scenario.area_y_m
-    nx, ny = math.floor((x1 - x0) / spacing) + 1, math.floor((y1 - y0) / spacing) + 1
-    entries = nx * ny * scenario.n_positions
-    if entries > MAX_ORACLE_LATTICE:
-        finest = math.sqrt((x1 - x0) * (y1 - y0) * scenario.n_positions / MAX_ORACLE_LATTICE)
-        raise ConfigError(f"--spacing {spacing:g}: the lattice has {nx} x {ny} cells x {scenario.n_positions} "
-                          f"positions = {entries:.3g} entries, more than the bound {MAX_ORACLE_LATTICE:.0e} (about "
-                          f"{8 * entries / 2**30:.3g} GiB per float array); use a spacing of at least ~{finest:.2g} m")
 
 
 def _port(text: str) -> int:
@@ -365,7 +348,10 @@ def _cmd_oracle(args: argparse.Namespace) -> int:
     from marl_isac.evaluate import evaluate
 
     scenario = load_scenario(args.env, _overrides(args.set))
-    _check_oracle_budget(scenario, args.spacing)
+    from marl_isac.agents.oracle import check_lattice_budget
+
+    if math.isfinite(args.spacing) and args.spacing > 0:  # else the oracle's own check names it
+        check_lattice_budget(scenario, args.spacing, f"--spacing {args.spacing:g}")
     single = scenario.n_uavs == 1 and scenario.n_targets == 1 and scenario.n_cus == 1 and args.beamformer in (
         None, "exact")
     t0 = time.perf_counter()

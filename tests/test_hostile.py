@@ -1035,6 +1035,7 @@ def test_study_ray_backend_goes_through_ray_session(tmp_path: Path, monkeypatch:
 @pytest.mark.parametrize(("argv", "needles"), [
     (["--spacing", "1e-3"], ("--spacing 0.001", "50001 x 50001", "bound", "at least")),
     (["--spacing", "0.1"], ("--spacing 0.1", "501 x 501", "bound")),
+    (["--spacing", "1e-160"], ("--spacing 1e-160", "more than 1e308 entries", "at least")),  # was an OverflowError
     (["--n-fading", "100000000"], ("--n-fading", "[1, 4096]")),
     (["--n-fading", "0"], ("--n-fading", "[1, 4096]")),
     (["--n-fading", "2.5"], ("--n-fading", "[1, 4096]")),
@@ -1045,6 +1046,24 @@ def test_oracle_resource_bounds(capsys: pytest.CaptureFixture[str], env: str, ar
     """A lattice of 1.5e11 entries used to be attempted (out of memory after allocating), and 1e8 fading samples
     ran for minutes: both are refused at once with the bound and what to use instead."""
     one_error_line(capsys, ["oracle", "--env", env, *argv], *needles)
+
+
+@pytest.mark.parametrize(("kwargs", "needle"), [
+    ({"spacing": 1e-3}, "spacing = 0.001 m: the lattice has 50001 x 50001 cells"),
+    ({"spacing": 1e-200}, "more than 1e308 entries"),
+    ({"n_fading": 10**9}, "n_fading = 1000000000: must be an integer in [1, 4096]"),
+    ({"n_fading": 2.5}, "n_fading = 2.5: must be an integer in [1, 4096]"),
+])
+def test_oracle_api_resource_bounds(kwargs: dict[str, Any], needle: str) -> None:
+    """The Python oracles check the same bounds as the CLI before allocating (1 mm asked numpy for 142 GiB, 1e9
+    fading samples for 119 GiB, 1e-200 m overflowed)."""
+    from marl_isac.agents.oracle import optimal_trajectory
+    from marl_isac.agents.oracle_multi import best_response_oracle
+
+    with pytest.raises(ValueError, match=re.escape(needle)):
+        optimal_trajectory(load_scenario("paper"), **kwargs)
+    with pytest.raises(ValueError, match=re.escape(needle.split(":")[-1].strip()[:20])):
+        best_response_oracle(load_scenario("two_uav"), **kwargs)
 
 
 # ------------------------------------------------------------------ the BenchMARL task config (optional extra)

@@ -58,6 +58,9 @@ CHUNK_ENTRIES = 1 << 16
 #: Fading samples of the expected CRB at most (resource bound, docs/limits.md): ``marl-isac oracle --n-fading`` and a
 #: study file's ``oracle.n_fading``.
 MAX_FADING_SAMPLES = 4096
+#: The lattice (cells x positions per episode) at most this many entries (resource bound, docs/limits.md): each
+#: float array of the DP is 8 bytes an entry (~31 MiB at the bound).
+MAX_ORACLE_LATTICE = 4_000_000
 #: Relative tolerance when checking that a point lies on the lattice or that h divides V_max * dt.
 _LATTICE_RTOL = 1e-9
 
@@ -93,8 +96,9 @@ def _check_scope(scenario: Scenario) -> None:
 
 def _fading(scene: Scene, n_fading: int, seed: int) -> np.ndarray:
     """The common fading samples G_2^H, (S, C, M), drawn from ``np.random.default_rng(seed)``."""
-    if n_fading < 1:
-        raise ValueError(f"n_fading = {n_fading}: must be >= 1")
+    if isinstance(n_fading, bool) or not isinstance(n_fading, (int, np.integer)) or not (
+            1 <= n_fading <= MAX_FADING_SAMPLES):
+        raise ValueError(f"n_fading = {n_fading!r}: must be an integer in [1, {MAX_FADING_SAMPLES}] (resource bound)")
     return rician_scatter(np.random.default_rng(seed), (n_fading, len(scene.cu_pos), scene.n_bs))
 
 
@@ -302,11 +306,38 @@ class Lattice:
         return np.stack([self.xs[cells[..., 0]], self.ys[cells[..., 1]]], axis=-1)
 
 
+def check_lattice_budget(scenario: Scenario, spacing: float, label: str | None = None) -> None:
+    """Refuse a lattice of more than :data:`MAX_ORACLE_LATTICE` entries (cells of the flight area at ``spacing`` m
+    x positions per episode) before anything is allocated; the count is a float, so no spacing overflows it.
+    ``label`` starts the message (default ``spacing = <spacing> m``; the CLI names its flag).
+
+    Raises:
+        ValueError: a spacing that is not a positive finite number, or a lattice above the bound (with the
+            finest spacing that fits).
+    """
+    if not (isinstance(spacing, (int, float, np.floating)) and math.isfinite(spacing) and spacing > 0):
+        raise ValueError(f"spacing = {spacing!r}: must be a positive number of metres")
+    label = label if label is not None else f"spacing = {spacing:g} m"
+    (x0, x1), (y0, y1) = scenario.area_x_m, scenario.area_y_m
+    nx, ny = (x1 - x0) / spacing + 1.0, (y1 - y0) / spacing + 1.0
+    entries = nx * ny * scenario.n_positions
+    if entries > MAX_ORACLE_LATTICE:
+        finest = math.sqrt((x1 - x0) * (y1 - y0) * scenario.n_positions / MAX_ORACLE_LATTICE)
+        cells = " x ".join(f"{math.floor(n)}" if n < 1e15 else f"{n:.3g}" for n in (nx, ny))
+        size = (f"{entries:.3g} entries, more than the bound {MAX_ORACLE_LATTICE:.0e} (about "
+                f"{8 * entries / 2**30:.3g} GiB per float array)" if math.isfinite(entries) else
+                f"more than 1e308 entries (the bound is {MAX_ORACLE_LATTICE:.0e})")
+        raise ValueError(f"{label}: the lattice has {cells} cells x {scenario.n_positions} positions = {size}; use a "
+                         f"spacing of at least ~{finest:.2g} m")
+
+
 def uav_lattice(scenario: Scenario, spacing: float, uav: int = 0) -> Lattice:
     """The lattice of spacing ``spacing`` (m) over the flight area for UAV ``uav``, anchored at its q_I.
 
-    Raises :class:`ValueError` when the spacing does not divide V_max * dt or q_F is not a lattice point.
+    Raises :class:`ValueError` when the lattice is above :data:`MAX_ORACLE_LATTICE` entries
+    (:func:`check_lattice_budget`), the spacing does not divide V_max * dt or q_F is not a lattice point.
     """
+    check_lattice_budget(scenario, spacing)
     moves = lattice_moves(scenario, spacing)
     u = scenario.uavs[uav]
     xs = _lattice_axis(*scenario.area_x_m, float(u.start_m[0]), spacing)
