@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from marl_isac.errors import ActionError, ConfigError
+from marl_isac.limits import MAX_EPISODES, MAX_EVAL_EPISODES, MAX_SEEDS, MAX_THREADS
 
 #: Exit status of every reported error (argparse's convention).
 EXIT_ERROR = 2
@@ -466,7 +467,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--run", type=_at_least(0), default=0, help="which run of a --checkpoint with --runs > 1")
     ev.set_defaults(env=None)  # None: the checkpoint's scenario, else paper
     ev.add_argument("--bs-rho", type=_unit_interval, default=1.0, help="BS beam parameter for bs.beam = 'param'")
-    ev.add_argument("--episodes", type=_at_least(1), default=10)
+    ev.add_argument("--episodes", type=_int_in(1, MAX_EVAL_EPISODES, " (resource bound)"), default=10)
     ev.add_argument("--json", action="store_true", help="print one JSON object")
     ev.add_argument("--rerun", type=_rrd_path, default=None, metavar="PATH.rrd",
                     help="record the episodes to a Rerun file")
@@ -478,7 +479,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="agent spec per group: uav (all UAVs: sac shared, masac), uav_K, bs (sac_bs with "
                          "--set bs.beam=param); "
                          "default: uav=agents/sac.toml, bs=agents/bs_fixed.toml")
-    tr.add_argument("--episodes", type=_at_least(1), default=300, help="total training episodes")
+    tr.add_argument("--episodes", type=_int_in(1, MAX_EPISODES, " (resource bound)"), default=300,
+                    help="total training episodes")
     tr.add_argument("--runs", type=_int_in(1, MAX_RUNS, " (resource bound)"), default=None,
                     help="independent runs (seeds), one batched model (default 1)")
     tr.add_argument("--out", default="runs/default", help="run directory (locked while training)")
@@ -489,10 +491,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="--resume a run whose specs name network factories (their code is imported and run)")
     tr.add_argument("--force", action="store_true", help="delete the run already in --out and start afresh")
     tr.add_argument("--eval-every", type=_at_least(0), default=None, help="0: never (default 50)")
-    tr.add_argument("--eval-episodes", type=_at_least(1), default=None, help="(default 3)")
+    tr.add_argument("--eval-episodes", type=_int_in(1, MAX_EVAL_EPISODES, " (resource bound)"), default=None,
+                    help="(default 3)")
     tr.add_argument("--checkpoint-every", type=_at_least(0), default=None, help="0: only at the end (default 25)")
     tr.set_defaults(env=None, seed=None)  # None: not given (a fresh run uses paper and seed 0)
-    tr.add_argument("--threads", type=_at_least(1), default=1,
+    tr.add_argument("--threads", type=_int_in(1, MAX_THREADS, " (resource bound)"), default=1,
                     help="torch intra-op threads (default: 1, the fastest on a shared CPU; docs/training.md)")
     tr.add_argument("--no-progress", action="store_true")
     tr.add_argument("--rerun", type=_rrd_path, default=None, metavar="PATH.rrd",
@@ -502,8 +505,10 @@ def build_parser() -> argparse.ArgumentParser:
     rp = sub.add_parser("reproduce", help="regenerate every result of Sec. IV (figures, summary.csv/md)")
     rp.add_argument("--quick", action="store_true", help="a reduced budget (a few minutes)")
     rp.add_argument("--smoke", action="store_true", help="a tiny budget for tests (seconds)")
-    rp.add_argument("--episodes", type=_at_least(1), default=None, help="training episodes per learned method")
-    rp.add_argument("--seeds", type=_at_least(1), default=None, help="independent seeds per sweep point")
+    rp.add_argument("--episodes", type=_int_in(1, MAX_EPISODES, " (resource bound)"), default=None,
+                    help="training episodes per learned method")
+    rp.add_argument("--seeds", type=_int_in(1, MAX_SEEDS, " (resource bound)"), default=None,
+                    help="independent seeds per sweep point")
     rp.add_argument("--out", default="results")
     rp.add_argument("--backend", default="process", choices=["serial", "process", "ray"])
     rp.add_argument("--workers", type=_workers, default=None)
@@ -550,7 +555,8 @@ def build_parser() -> argparse.ArgumentParser:
     orc.add_argument("--n-fading", type=_int_in(1, MAX_FADING_SAMPLES, " (resource bound)"), default=64,
                      help="fading samples of the expected CRB (common to all)")
     orc.add_argument("--seed", type=_at_least(0), default=0, help="seed of the fading samples and of the env episodes")
-    orc.add_argument("--episodes", type=_at_least(1), default=10, help="env episodes flying the oracle path")
+    orc.add_argument("--episodes", type=_int_in(1, MAX_EVAL_EPISODES, " (resource bound)"), default=10,
+                     help="env episodes flying the oracle path")
     orc.add_argument("--json", action="store_true", help="print one JSON object")
     orc.set_defaults(func=_cmd_oracle)
 

@@ -40,6 +40,7 @@ import numpy as np
 from marl_isac.agents.oracle import MAX_FADING_SAMPLES
 from marl_isac.config import load_scenario, read_toml, scenario_from_dict, scenario_to_dict, with_overrides
 from marl_isac.errors import ConfigError, is_finite_number, prefix_errors
+from marl_isac.limits import MAX_EPISODES, MAX_EVAL_EPISODES, MAX_SEEDS
 from marl_isac.sweep import Task, TrialResult, run_sweep, store_path, unwrap
 from marl_isac.sweepfile import eval_seed, table_int
 
@@ -51,8 +52,9 @@ BUDGET_KEYS = ("seeds", "episodes", "warmup_steps", "eval_episodes", "oracle")
 ORACLE_KEYS = ("spacing", "n_fading", "max_sweeps", "hover_spacing", "window_m")
 SETTING_KEYS = ("name", "title", "env", "set", "fleet", "episodes", "warmup_steps", "oracle")
 #: the integer budget keys (top level, ``[quick]``, ``oracle``): (lowest, highest, default)
-INT_LIMITS = {"seeds": (1, 100, 3), "episodes": (1, 100_000, 150), "warmup_steps": (0, 10_000_000, 1000),
-              "eval_episodes": (1, 10_000, 3), "n_fading": (1, MAX_FADING_SAMPLES, 32), "max_sweeps": (1, 100, 6)}
+INT_LIMITS = {"seeds": (1, MAX_SEEDS, 3), "episodes": (1, MAX_EPISODES, 150),
+              "warmup_steps": (0, 10_000_000, 1000), "eval_episodes": (1, MAX_EVAL_EPISODES, 3),
+              "n_fading": (1, MAX_FADING_SAMPLES, 32), "max_sweeps": (1, 100, 6)}
 MAX_UAVS_STUDY = 8
 #: K = 0: the UAVs of the K = 1 fleet fly but send nothing (no AN), the BS senses alone.
 SILENT_BEAMFORMER = "off"

@@ -40,6 +40,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from marl_isac.limits import MAX_THREADS
+
 BACKENDS: tuple[str, ...] = ("serial", "process", "ray")
 #: Exceptions raised by a task that are worth another attempt (a flaky connection, a timeout).
 TRANSIENT_ERRORS: tuple[type[BaseException], ...] = (ConnectionError, TimeoutError)
@@ -72,8 +74,9 @@ class Task:
     cpus: int = 1
 
     def __post_init__(self) -> None:
-        if isinstance(self.cpus, bool) or not isinstance(self.cpus, int) or self.cpus < 1:
-            raise ValueError(f"Task {self.name!r}: cpus = {self.cpus!r}: must be an integer >= 1")
+        if isinstance(self.cpus, bool) or not isinstance(self.cpus, int) or not 1 <= self.cpus <= MAX_THREADS:
+            raise ValueError(f"Task {self.name!r}: cpus = {self.cpus!r}: must be an integer in [1, {MAX_THREADS}] "
+                             "(resource bound: each is a torch / OpenMP thread)")
 
     def __call__(self) -> Any:
         """Run the task in this process."""

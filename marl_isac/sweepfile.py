@@ -6,9 +6,9 @@ of a scripted UAV policy, or a SAC training followed by a deterministic evaluati
     name = "power"              # the sweep's name (default: the file's stem)
     env = "paper"               # base scenario: a TOML path (relative to this file or the working directory)
                                 # or a name in envs/
-    episodes = 20               # training episodes of a learned agent (>= 1)
+    episodes = 20               # training episodes of a learned agent (1 .. 100000)
     eval_episodes = 3           # evaluation episodes of every trial (1 .. 10000)
-    cpus = 1                    # CPU cores (and torch/BLAS threads) per trial (>= 1)
+    cpus = 1                    # CPU cores (and torch/BLAS threads) per trial (1 .. 256)
     retries = 2                 # further attempts after a transient failure (>= 0)
 
     [set]                       # overrides applied to every trial, the keys of --set
@@ -45,6 +45,7 @@ import numpy as np
 from marl_isac.checkpoint import write_csv
 from marl_isac.config import BEAMFORMER_KINDS, read_toml, scenario_from_dict, scenario_to_dict, with_overrides
 from marl_isac.errors import ConfigError, is_finite_number, prefix_errors
+from marl_isac.limits import MAX_EPISODES, MAX_EVAL_EPISODES, MAX_THREADS
 from marl_isac.sweep import Task, TrialResult, run_sweep, store_path
 from marl_isac.viz.plots import new_figure, save_figure
 
@@ -57,7 +58,7 @@ RESULT_COLUMNS: tuple[str, ...] = ("crb_time_avg", "crb_time_avg_std", "return_u
                                    "wall_s", "status", "error", "attempts")
 #: First evaluation seed; seed s evaluates on EVAL_SEED + EVAL_STRIDE * s + i, i < eval_episodes.
 EVAL_SEED = 3_000_000
-EVAL_STRIDE = 10_000
+EVAL_STRIDE = MAX_EVAL_EPISODES
 
 
 @dataclass(frozen=True)
@@ -174,9 +175,9 @@ def load_sweep(path: str | Path) -> SweepSpec:
     name = data.get("name", source.stem)
     if not isinstance(name, str) or not name:
         raise ConfigError(f"{where}: name = {name!r}: must be a non-empty string")
-    episodes = table_int(data, "episodes", f"{where}: ", 1, default=20)
+    episodes = table_int(data, "episodes", f"{where}: ", 1, MAX_EPISODES, 20)
     eval_episodes = table_int(data, "eval_episodes", f"{where}: ", 1, EVAL_STRIDE, 3)  # seeds' episodes: no overlap
-    cpus = table_int(data, "cpus", f"{where}: ", 1, default=1)
+    cpus = table_int(data, "cpus", f"{where}: ", 1, MAX_THREADS, 1)
     retries = table_int(data, "retries", f"{where}: ", 0, default=2)
 
     fixed = _flatten(data.get("set", {}))

@@ -144,8 +144,9 @@ def test_unknown_backend_and_bad_arguments_are_named() -> None:
         run_sweep([Task(_power, {"base": 2, "exponent": 2})], backend="slurm")
     with pytest.raises(ValueError, match="retries = -1: must be an integer >= 0"):
         run_sweep([], retries=-1)
-    with pytest.raises(ValueError, match="cpus = 0: must be an integer >= 1"):
-        Task(_power, {"base": 2, "exponent": 2}, cpus=0)
+    for cpus in (0, 100_000):  # 100,000 threads crashed the worker
+        with pytest.raises(ValueError, match=rf"cpus = {cpus}: must be an integer in \[1, 256\]"):
+            Task(_power, {"base": 2, "exponent": 2}, cpus=cpus)
     limit = max_workers()
     assert limit == WORKERS_PER_CPU * os.cpu_count()
     for workers in (0, limit + 1, 10**9, True, 2.0):
@@ -370,7 +371,9 @@ BASE = '[grid]\nagent = ["straight_line"]\n'
     (BASE + 'beamformer = ["maximal"]\n', "grid.beamformer = 'maximal'"),
     ('[grid]\nagent = ["no_such_agent"]\n', "grid.agent = 'no_such_agent'"),
     ('[grid]\nagent = ["sac"]\nbeamformer = ["mrt_power"]\n', "grid.agent = 'sac'"),
-    ('episodes = 0\n' + BASE, "episodes = 0: must be an integer >= 1"),
+    ('episodes = 0\n' + BASE, "episodes = 0: must be an integer in [1, 100000]"),
+    ('episodes = 1000000000000\n' + BASE, "episodes = 1000000000000: must be an integer in [1, 100000]"),
+    ('cpus = 100000\n' + BASE, "cpus = 100000: must be an integer in [1, 256]"),  # was a segfault
     ('eval_episodes = 20000\n' + BASE, "eval_episodes = 20000: must be an integer in [1, 10000]"),
     (BASE + 'beamformer.kind = ["mrt"]\n', "grid.beamformer.kind"),
     ('env = "nowhere"\n' + BASE, "scenario = 'nowhere'"),
