@@ -80,6 +80,11 @@ MAX_COORD_M = 1e5
 AUTO = "auto"
 #: Minimum distance (m) between a target / CU / UAV waypoint and the BS or a UAV waypoint.
 _COINCIDENCE_M = 0.1
+#: The BS must see each target at |cos theta| >= this (theta from broadside: at least 0.057 deg off its array axis)
+#: and any two targets with sin theta apart by >= this: there the float64 FIM inverts to ~1e-5 relative of a
+#: 60-digit inverse (M = 8); on the axis the angle is unobservable (CRB infinite), and at a sin theta difference of
+#: 1e-5 the float64 FIM is indefinite (the CRBs came out negative).
+MIN_TARGET_ANGLE_GAP = 1e-3
 #: Measured cost of one slot with the exact beamformer (paper scenario), for the horizon bound's message.
 _SLOT_COST_S, _SLOT_COST_BYTES = 8e-5, 500.0
 _ANTENNA_COST = (
@@ -695,6 +700,27 @@ def _check_cross(s: Scenario) -> None:
                 raise _fail(name, p, f"must be at least {_COINCIDENCE_M} m from {wname} (3-D point {_fmt(w)})")
 
 
+def _check_target_angles(s: Scenario) -> None:
+    """Every target's angle at the BS must be estimable (:data:`MIN_TARGET_ANGLE_GAP`): off the array axis, and
+    apart from every other target's (same direction cosine as :func:`marl_isac.physics.geometry.direction_cosine`)."""
+    from marl_isac.physics.geometry import direction_cosine  # deferred: the physics package imports this module
+
+    sin = direction_cosine(s.bs.position_m, np.array([t.position_m for t in s.targets]), s.bs.array_axis)
+    for i, u in enumerate(sin.tolist()):
+        cos = math.sqrt(max(0.0, 1.0 - u * u))
+        if cos < MIN_TARGET_ANGLE_GAP:
+            raise _fail(f"target[{i}].position_m", s.targets[i].position_m,
+                        f"lies on the BS array axis (|cos theta| = {cos:.2g} < {MIN_TARGET_ANGLE_GAP:g}, theta from "
+                        f"broadside): the BS cannot estimate its angle there (infinite CRB); move it off bs.array_axis")
+        for j in range(i):
+            gap = abs(u - sin[j])
+            if gap < MIN_TARGET_ANGLE_GAP:
+                raise _fail(f"target[{i}].position_m", s.targets[i].position_m,
+                            f"is seen by the BS in almost the direction of target[{j}] (sin theta {u:.6g} vs "
+                            f"{sin[j]:.6g}, apart by {gap:.2g} < {MIN_TARGET_ANGLE_GAP:g}): their angles cannot be "
+                            f"told apart in float64 (the CRB is not computable); move them apart in angle")
+
+
 def _check_link_budget(s: Scenario) -> None:
     """The largest UAV-to-CU interference-to-noise ratio must stay within :data:`MAX_INR_DB`.
 
@@ -754,6 +780,7 @@ def scenario_from_dict(data: Mapping[str, Any]) -> Scenario:
         values[attr] = top.records(section, cls) if section in _LIST_SECTIONS else top.record(section, cls)
     scenario = Scenario(**values)
     _check_cross(scenario)
+    _check_target_angles(scenario)
     _check_link_budget(scenario)
     check_beamformer(scenario, scenario.beamformer.kind)
     if scenario.n_uavs > 1 and scenario.min_separation_m > 0.0:  # a separated plan to q_F must exist (safety.py)

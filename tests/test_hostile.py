@@ -200,6 +200,32 @@ def test_an_int_beyond_the_float_range_is_one_config_error(key: str, value: obje
         load_scenario("paper", {key: value})
 
 
+@pytest.mark.parametrize(("scenario", "key", "where", "needle"), [
+    ("paper", "target.0.position_m", [0.0, 40.0, 10.0], "lies on the BS array axis"),  # endfire: CRB inf, obs NaN
+    ("paper", "target.0.position_m", [0.0, 0.0, 10.0], "lies on the BS array axis"),
+    ("two_uav_two_target", "target.1.position_m", [45.1, 35.0, 1.5], "almost the direction of target[0]"),  # CRB < 0
+    ("two_uav_two_target", "target.1.position_m", [22.5, 32.5, 5.75], "almost the direction of target[0]"),  # one ray
+])
+def test_targets_the_bs_cannot_tell_apart_are_refused(scenario: str, key: str, where: list[float],
+                                                      needle: str) -> None:
+    """Valid-looking target positions gave an infinite CRB (and NaN observations), negative CRBs, or a LinAlgError
+    traceback: they are refused at load, naming the target."""
+    index = key.split(".")[1]
+    with pytest.raises(ConfigError, match=re.escape(f"target[{index}].position_m = ") + ".*" + re.escape(needle)):
+        load_scenario(scenario, {key: where})
+
+
+def test_close_targets_above_the_angle_gap_give_finite_positive_crbs() -> None:
+    """Just above the gap (sin theta 1.2e-3 apart) the scenario loads and every slot's CRBs are finite and > 0."""
+    env = parallel_env("two_uav_two_target", beamformer="off", overrides={"target.1.position_m": [45.5, 35.0, 1.5]})
+    env.reset(seed=0)
+    for _ in range(5):
+        _, rewards, _, _, infos = env.step({a: np.zeros(env.action_space(a).shape) for a in env.agents})
+        crb = np.asarray(infos["uav_0"]["crb"])
+        assert crb.shape == (2,) and np.all(np.isfinite(crb)) and np.all(crb > 0)
+        assert all(np.isfinite(r) for r in rewards.values())
+
+
 def test_overrides_leave_the_source_mapping_untouched() -> None:
     import tomllib
 
