@@ -545,7 +545,13 @@ def test_docs_agent_table_is_the_declarations() -> None:
         ({"kind": "sac", "action": "teleport"}, "specs.uav.action = 'teleport': must be one of 'velocity'"),
         ({"kind": "sac", "sac": {"gamma": 1.0}}, "specs.uav.sac.gamma = 1.0: must be in (0, 1)"),
         ({"kind": "sac", "sac": {"tau": 0.0}}, "specs.uav.sac.tau = 0.0: must be in (0, 1]"),
-        ({"kind": "sac", "sac": {"hidden": 0}}, "specs.uav.sac.hidden = 0: must be an integer >= 1"),
+        ({"kind": "sac", "sac": {"hidden": 0}}, "specs.uav.sac.hidden = 0: must be an integer in [1, 4096]"),
+        # unbounded sizes and rates allocated terabytes or trained on NaN (buffer 1e12, alpha 1e300, log-std 1e308)
+        ({"kind": "sac", "sac": {"buffer_size": 10**12}}, "specs.uav.sac.buffer_size = 1000000000000: must be an "
+                                                          "integer in [1, 1e+07] (resource bound"),
+        ({"kind": "sac", "sac": {"init_alpha": 1e300}}, "specs.uav.sac.init_alpha = 1e+300: must be in (0, 1000]"),
+        ({"kind": "sac", "sac": {"log_std_min": -1e308}}, "specs.uav.sac.log_std_min = -1e+308: must be in [-50, 10]"),
+        ({"kind": "sac", "sac": {"lr_critic": 1e300}}, "specs.uav.sac.lr_critic = 1e+300: must be in (0, 1]"),
         ({"kind": "sac", "sac": 3}, "specs.uav.sac = 3: must be a table"),
         ({"kind": "sac", "policy": "x"}, "specs.uav.policy = 'x': unknown key; allowed keys: kind, action, sac"),
         ({"kind": "hover_at"}, "specs.uav.point: missing required key (expected a list of 2 finite numbers"),

@@ -118,26 +118,40 @@ class SACConfig(Record):
     """
 
     SECTION = "sac"
-    hidden: int = declare("integer", 128, lo=1, why="units per hidden layer (Table I: 128)")
-    layers: int = declare("integer", 3, lo=1, why="hidden layers in actor and each critic (Table I: 3)")
-    lr_actor: float = declare("number", 3e-4, lo=0.0, lo_open=True, why="Adam learning rate of the actor")
-    lr_critic: float = declare("number", 3e-4, lo=0.0, lo_open=True, why="Adam learning rate of the critics")
-    lr_alpha: float = declare("number", 3e-4, lo=0.0, lo_open=True, why="Adam learning rate of log-temperature")
-    batch_size: int = declare("integer", 128, lo=1, why="minibatch per run per gradient step (Table I: 128)")
+    hidden: int = declare("integer", 128, lo=1, hi=4096, why="units per hidden layer (Table I: 128)",
+                          cost="resource bound: each run holds ~7 hidden^2 float32 weights per layer (actor, two "
+                               "critics, two targets); 4096 is ~0.5 GB per layer and run, 1e9 asked for 16 GB at once")
+    layers: int = declare("integer", 3, lo=1, hi=64, why="hidden layers in actor and each critic (Table I: 3)",
+                          cost="resource bound: 1e5 layers allocated until memory ran out")
+    lr_actor: float = declare("number", 3e-4, lo=0.0, lo_open=True, hi=1.0,
+                              why="Adam learning rate of the actor (above 1 every step overshoots: NaN actions)")
+    lr_critic: float = declare("number", 3e-4, lo=0.0, lo_open=True, hi=1.0,
+                               why="Adam learning rate of the critics (above 1 every step overshoots)")
+    lr_alpha: float = declare("number", 3e-4, lo=0.0, lo_open=True, hi=1.0,
+                              why="Adam learning rate of log-temperature (above 1 every step overshoots)")
+    batch_size: int = declare("integer", 128, lo=1, hi=65_536, why="minibatch per run per gradient step (Table I: 128)",
+                              cost="resource bound: the update's activations grow as batch_size x hidden per layer")
     gamma: float = declare("number", 0.99, lo=0.0, lo_open=True, hi=1.0, hi_open=True,
                            why="discount factor chi (Table I: 0.99)")
     tau: float = declare("number", 0.005, lo=0.0, lo_open=True, hi=1.0,
                          why="Polyak rate of the target critics (Table I: 0.005)")
-    buffer_size: int = declare("integer", 100_000, lo=1, why="replay capacity per run; at least batch_size")
-    warmup_steps: int = declare("integer", 1000, lo=0,
+    buffer_size: int = declare("integer", 100_000, lo=1, hi=10_000_000, why="replay capacity per run; at least "
+                               "batch_size", cost="resource bound: the memory is preallocated, (2 obs_dim + act_dim "
+                               "+ 2) float32 a transition per run; 1e12 asked for 16 TB")
+    warmup_steps: int = declare("integer", 1000, lo=0, hi=10_000_000,
                                 why="environment steps per run with uniform random actions and no updates")
-    updates_per_step: int = declare("integer", 1, lo=1, why="gradient steps per environment step")
-    init_alpha: float = declare("number", 0.2, lo=0.0, lo_open=True,
-                                why="initial temperature kappa (as in Haarnoja et al.; learned with autotune)")
+    updates_per_step: int = declare("integer", 1, lo=1, hi=1000, why="gradient steps per environment step",
+                                    cost="resource bound: each is a full SAC update of every run")
+    init_alpha: float = declare("number", 0.2, lo=0.0, lo_open=True, hi=1e3,
+                                why="initial temperature kappa (as in Haarnoja et al.; learned with autotune); "
+                                    "1e300 overflowed float32: NaN actions")
     autotune: bool = declare("boolean", True, why="learn the temperature towards the target entropy")
-    target_entropy: float | None = declare("number", None, why="H0; absent means minus the action length")
-    log_std_min: float = declare("number", -20.0, why="lower clamp of the policy's log standard deviation")
-    log_std_max: float = declare("number", 2.0, why="upper clamp of the policy's log standard deviation")
+    target_entropy: float | None = declare("number", None, lo=-1e3, hi=1e3,
+                                           why="H0; absent means minus the action length (1e308: NaN actions)")
+    log_std_min: float = declare("number", -20.0, lo=-50.0, hi=10.0,
+                                 why="lower clamp of the policy's log standard deviation (float32 std e^-50 .. e^10)")
+    log_std_max: float = declare("number", 2.0, lo=-50.0, hi=10.0,
+                                 why="upper clamp of the policy's log standard deviation (float32 std e^-50 .. e^10)")
     backend: str = declare("choice", "kernel", choices=("kernel", "autograd"),
                            why="gradients by the hand-written kernel (ReLU MLPs) or by autograd (any module)")
     sharing: str = declare("choice", "shared", choices=("shared", "independent"),
