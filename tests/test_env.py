@@ -12,6 +12,7 @@ import json
 import math
 import numbers
 import pickle
+import re
 import warnings
 from collections.abc import Iterator
 from pathlib import Path
@@ -151,6 +152,25 @@ def test_parallel_api(scenario: str, beamformer: str | None) -> None:
 @pytest.mark.parametrize(("scenario", "beamformer"), API_CASES)
 def test_parallel_seed(scenario: str, beamformer: str | None) -> None:
     parallel_seed_test(lambda: make(scenario, beamformer))
+
+
+def test_aec_refuses_a_bad_action_at_its_own_step_and_goes_on() -> None:
+    """The AEC form checks each action when its agent gives it (the converter used to store it and fail at the last
+    agent's step, and every later step, until reset); after a refusal the same agent acts again."""
+    e = env("paper")
+    e.reset(seed=0)
+    first = e.agent_selection
+    for bad in ("garbage", np.array([np.nan, 0.0]), np.zeros(3)):
+        with pytest.raises(ActionError, match=re.escape(f"actions['{first}']")):
+            e.step(bad)
+        assert e.agent_selection == first
+    ref = env("paper")
+    ref.reset(seed=0)
+    for _ in range(6):
+        a = np.full(e.action_space(e.agent_selection).shape, 0.5)
+        e.step(a)
+        ref.step(a)
+    np.testing.assert_array_equal(e.observe("uav_0"), ref.observe("uav_0"))  # the refused calls changed nothing
 
 
 @pytest.mark.parametrize(("scenario", "beamformer"), API_CASES)

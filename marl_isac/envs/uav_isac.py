@@ -26,7 +26,8 @@ from typing import Any
 import gymnasium
 import numpy as np
 from pettingzoo import ParallelEnv
-from pettingzoo.utils.conversions import parallel_to_aec
+from pettingzoo.utils.conversions import parallel_to_aec_wrapper
+from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 
 from marl_isac.agents.policy import AgentContext
 from marl_isac.beamforming.base import Beamformer
@@ -37,6 +38,7 @@ from marl_isac.envs.vector import (
     RHO_UNREPORTED,
     STATE_MARGIN_CLIP_DB,
     VectorUavIsacEnv,
+    check_action,
     is_seed,
 )
 from marl_isac.scene import SlotOutcome
@@ -311,6 +313,19 @@ def parallel_env(scenario: Scenario | str | Path = "paper", **kwargs: Any) -> Ua
     return UavIsacEnv(scenario, **kwargs)
 
 
-def env(scenario: Scenario | str | Path = "paper", **kwargs: Any):
-    """The AEC form through PettingZoo's ``parallel_to_aec`` converter."""
-    return parallel_to_aec(parallel_env(scenario, **kwargs))
+class _CheckedAEC(parallel_to_aec_wrapper):
+    """PettingZoo's parallel-to-AEC converter, checking each agent's action when that agent gives it: the converter
+    collects the actions and steps the parallel env after the last agent, so a bad first action was refused at the
+    last agent's call (named after the first) and stayed stored, refusing every later step until ``reset``."""
+
+    def step(self, action: Any) -> None:
+        agent = self.agent_selection
+        if not (self.terminations[agent] or self.truncations[agent]):
+            check_action(agent, {agent: action}, self.action_space(agent), ())
+        super().step(action)
+
+
+def env(scenario: Scenario | str | Path = "paper", **kwargs: Any) -> OrderEnforcingWrapper:
+    """The AEC form: PettingZoo's parallel-to-AEC converter (each action checked as it is given) with its
+    order-enforcing wrapper, as ``pettingzoo.utils.conversions.parallel_to_aec`` builds it."""
+    return OrderEnforcingWrapper(_CheckedAEC(parallel_env(scenario, **kwargs)))
