@@ -43,7 +43,14 @@ from typing import Any
 import numpy as np
 
 from marl_isac.checkpoint import write_csv
-from marl_isac.config import BEAMFORMER_KINDS, read_toml, scenario_from_dict, scenario_to_dict, with_overrides
+from marl_isac.config import (
+    BEAMFORMER_KINDS,
+    check_beamformer,
+    read_toml,
+    scenario_from_dict,
+    scenario_to_dict,
+    with_overrides,
+)
 from marl_isac.errors import ConfigError, is_finite_number, prefix_errors
 from marl_isac.limits import MAX_EPISODES, MAX_EVAL_EPISODES, MAX_THREADS
 from marl_isac.sweep import Task, TrialResult, run_sweep, store_path
@@ -228,12 +235,17 @@ def load_sweep(path: str | Path) -> SweepSpec:
 
 
 def _check_trial(spec: SweepSpec, trial: Trial, where: str) -> None:
+    from marl_isac.agents.spec import SCRIPTED_ROLES
     from marl_isac.beamforming.registry import make_beamformer
 
     with prefix_errors(f"{where}: grid combination {trial.name}: "):
         s = scenario_from_dict(trial.scenario)
+        bf = trial.config["beamformer"] or s.beamformer.kind
+        check_beamformer(s, bf, "grid.beamformer")  # the beamformer's own resource bounds (sdr: <= 32 antennas)
     agent = _parse_spec(spec.agent_specs[trial.config["agent"]])
-    bf = trial.config["beamformer"] or s.beamformer.kind
+    if SCRIPTED_ROLES.get(getattr(agent, "kind", ""), "uav") != "uav":
+        raise ConfigError(f"{where}: grid.agent = {trial.config['agent']!r}: kind = {agent.kind!r} drives the BS, "
+                          f"but grid.agent names the UAVs' policy")
     needs = getattr(agent, "action_dim", None)  # a learner spec declares its UAV action length; scripted ones adapt
     if needs is None:
         return

@@ -374,6 +374,10 @@ BASE = '[grid]\nagent = ["straight_line"]\n'
     ('episodes = 0\n' + BASE, "episodes = 0: must be an integer in [1, 100000]"),
     ('episodes = 1000000000000\n' + BASE, "episodes = 1000000000000: must be an integer in [1, 100000]"),
     ('cpus = 100000\n' + BASE, "cpus = 100000: must be an integer in [1, 256]"),  # was a segfault
+    # checked at load (they failed only when their trial ran)
+    ('[grid]\nagent = ["bs_fixed"]\n', "grid.agent = 'bs_fixed': kind = 'bs_fixed' drives the BS"),
+    ('[grid]\nagent = ["straight_line"]\nbeamformer = ["sdr"]\n"uav.antennas" = [64]\n',
+     "uav[0].antennas = 64: must be at most 32 with grid.beamformer = 'sdr'"),
     ('eval_episodes = 20000\n' + BASE, "eval_episodes = 20000: must be an integer in [1, 10000]"),
     (BASE + 'beamformer.kind = ["mrt"]\n', "grid.beamformer.kind"),
     ('env = "nowhere"\n' + BASE, "scenario = 'nowhere'"),

@@ -106,6 +106,12 @@ def test_agent_arguments_are_validated(tmp_path: Path, spec: str) -> None:
     bad.write_text('kind = "bs_fixed"\nrho = 2.0\n')
     with pytest.raises(ConfigError, match="rho"):
         Trainer(make_envs([load_scenario("paper")], "exact"), {"bs": str(bad)})
+    # a scripted kind drives the agents it declares (spec.SCRIPTED_ROLES): straight_line on the BS failed at its
+    # first step with a numpy broadcast error, bs_fixed on a UAV trained silently
+    with pytest.raises(ConfigError, match=r"--agent bs: kind = 'straight_line' is a UAV policy, but bs_0 is the BS"):
+        Trainer(make_envs([load_scenario("paper")], "exact"), {"bs": "straight_line"})
+    with pytest.raises(ConfigError, match=r"--agent uav: kind = 'bs_fixed' is a BS policy, but uav_0 is a UAV"):
+        Trainer(make_envs([load_scenario("paper")], "exact"), {"uav": "bs_fixed"})
 
 
 def test_train_and_evaluate_checkpoint_cli(tmp_path: Path, spec: str, capsys: pytest.CaptureFixture) -> None:
@@ -259,7 +265,14 @@ def test_learners_are_built_by_spec_kind_and_declare_their_schedule(spec: str) -
     from marl_isac.agents.learner import Learner, ScriptedLearner, UpdateSchedule
     from marl_isac.agents.masac import MASAC
     from marl_isac.agents.sac import BatchedSAC
-    from marl_isac.agents.spec import SCRIPTED_KINDS, SPEC_KINDS, ScriptedSpec, load_agent_spec, make_learner
+    from marl_isac.agents.spec import (
+        SCRIPTED_KINDS,
+        SCRIPTED_ROLES,
+        SPEC_KINDS,
+        ScriptedSpec,
+        load_agent_spec,
+        make_learner,
+    )
 
     sac = make_learner(load_agent_spec(spec), group="uav", agents=["uav_0", "uav_1"], obs_dim=5, act_dim=2,
                        n_runs=3, seed=7)
@@ -280,8 +293,10 @@ def test_learners_are_built_by_spec_kind_and_declare_their_schedule(spec: str) -
     assert isinstance(masac, MASAC) and isinstance(masac, Learner) and masac.uses_state and masac.n_agents == 2
     buf = masac.make_buffer(10)
     assert (buf.n_runs, buf.n_agents, buf.obs_dim, buf.act_dim, buf.state_dim) == (3, 2, 5, 2, 8)
-    for scripted_spec in scripted_specs:
-        learner = make_learner(scripted_spec, group="g", agents=["uav_0"], obs_dim=5, act_dim=2, n_runs=2, seed=0)
+    for scripted_spec in scripted_specs:  # each on the agent its kind drives (a UAV, or the BS with its 1-D rho)
+        on_bs = SCRIPTED_ROLES[scripted_spec.kind] == "bs"
+        learner = make_learner(scripted_spec, group="g", agents=["bs_0" if on_bs else "uav_0"], obs_dim=5,
+                               act_dim=1 if on_bs else 2, n_runs=2, seed=0)
         assert isinstance(learner, ScriptedLearner) and isinstance(learner, Learner)
         assert not learner.learns and learner.make_buffer() is None and learner.state_dict() == {}
         assert not learner.uses_state

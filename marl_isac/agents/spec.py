@@ -26,6 +26,8 @@ _SCRIPTED_FIELDS: dict[str, dict[str, Field]] = {
                  "power_fraction": _POWER_FRACTION},
     "bs_fixed": {"kind": _KIND, "rho": Field("number", 1.0, lo=0.0, hi=1.0, why="the BS beam's sensing share rho")},
 }
+#: which agents each scripted policy kind can drive: a UAV ("uav", a velocity action) or the BS ("bs", its beam rho)
+SCRIPTED_ROLES: dict[str, str] = {"straight_line": "uav", "hover_at": "uav", "bs_fixed": "bs"}
 #: the declarations of a SAC agent file by section (docs/limits.md renders them with ``limits_table``)
 AGENT_FIELDS: dict[str, dict[str, Field]] = {
     "": {**declared(AgentConfig), "kind": _KIND, "sac": Field("table", {}, why="the SAC hyperparameters")},
@@ -128,6 +130,11 @@ def _masac_learner(spec: AgentSpec, group: str, agents: Sequence[str], obs_dim: 
 def _scripted_learner(spec: AgentSpec, group: str, agents: Sequence[str], obs_dim: int, act_dim: int, n_runs: int,
                       seed: int, state_dim: int) -> ScriptedLearner:
     assert isinstance(spec, ScriptedSpec)
+    role, needed = SCRIPTED_ROLES[spec.kind], "bs" if agents[0] == "bs_0" else "uav"
+    if role != needed:
+        kinds = sorted(k for k, r in SCRIPTED_ROLES.items() if r == needed)
+        raise ConfigError(f"--agent {group}: kind = {spec.kind!r} is a {role.upper()} policy, but {agents[0]} is "
+                          f"{'the BS' if needed == 'bs' else 'a UAV'}: use one of {kinds} (or a learning kind)")
     return ScriptedLearner([spec.build() for _ in agents], n_runs, obs_dim, act_dim)
 
 
