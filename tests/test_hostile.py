@@ -226,6 +226,25 @@ def test_close_targets_above_the_angle_gap_give_finite_positive_crbs() -> None:
         assert all(np.isfinite(r) for r in rewards.values())
 
 
+def test_python_api_misuse_is_one_clear_error() -> None:
+    """Raw KeyError / AttributeError / numpy errors of the Python API (found by probing) are one named error."""
+    from marl_isac.envs.gym_vector import UavIsacVectorEnv
+
+    venv = UavIsacVectorEnv(2)
+    with pytest.raises(RuntimeError, match=r"step\(\) before reset\(\)"):  # was KeyError: 'bs_0'
+        venv.step(np.zeros((2, 2)))
+    venv.reset(seed=0)
+    for bad in ([[0.0, 0.0], [0.0]], "ab"):  # was numpy's "setting an array element with a sequence"
+        with pytest.raises(ActionError, match=r"actions: must be a float array of shape \(2, 2\)"):
+            venv.step(bad)
+    assert np.all(np.isfinite(venv.step(np.zeros((2, 2)))[1]))  # still usable
+    with pytest.raises(ValueError, match=re.escape("learners = 'uav_0': must be a list of UAV agents")):
+        UavIsacVectorEnv(2, learners="uav_0")  # was read as the letters ['u', 'a', 'v', '_', '0']
+    for bf in (5, object()):  # was AttributeError: no attribute 'name'
+        with pytest.raises(ConfigError, match=r"beamformer = .*: must be a registered name \(exact"):
+            parallel_env("paper", beamformer=bf)
+
+
 def test_overrides_leave_the_source_mapping_untouched() -> None:
     import tomllib
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
-from typing import NamedTuple, Protocol, TypeVar
+from typing import NamedTuple, Protocol, TypeVar, runtime_checkable
 
 import numpy as np
 
@@ -178,6 +178,7 @@ class BeamformerResult(NamedTuple):
     status: np.ndarray
 
 
+@runtime_checkable
 class Beamformer(Protocol):
     """A beamformer service: called by the environment once per slot for all UAVs (and all copies of a batch).
 

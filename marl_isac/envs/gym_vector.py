@@ -57,6 +57,8 @@ class UavIsacVectorEnv(VectorEnv):
         self.vector = vec = VectorUavIsacEnv(scenario, num_envs, beamformer=beamformer,
                                              overrides={**(overrides or {}), **extra_overrides})
         self.num_envs = vec.num_envs
+        if isinstance(learners, str):
+            raise ValueError(f"learners = {learners!r}: must be a list of UAV agents, e.g. [{learners!r}]")
         self.learners = list(learners) if learners is not None else ["uav_0"]
         if not self.learners or any(a not in vec.uav_agents for a in self.learners) or \
                 len(set(self.learners)) != len(self.learners):
@@ -91,7 +93,12 @@ class UavIsacVectorEnv(VectorEnv):
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         """One slot in every copy: ``actions`` (B, action_dim) for the learners, scripted actions for the others."""
         vec = self.vector
-        a = np.asarray(actions)
+        if not self._obs:
+            raise RuntimeError("step() before reset(): call reset() first")
+        try:
+            a = np.asarray(actions, dtype=float)
+        except (TypeError, ValueError):  # ragged lists, strings, objects that are not numbers
+            raise ActionError(f"actions: must be a float array of shape {self.action_space.shape}") from None
         if a.shape != self.action_space.shape:
             raise ActionError(f"actions have shape {a.shape}: must be {self.action_space.shape}")
         acts = {name: a[:, self._cuts[i]:self._cuts[i + 1]] for i, name in enumerate(self.learners)}

@@ -39,7 +39,7 @@ from gymnasium.utils import seeding
 from marl_isac.agents.policy import AgentContext
 from marl_isac.beamforming import make_beamformer
 from marl_isac.beamforming.base import Beamformer, aggregate, interference, per_slot
-from marl_isac.config import Scenario, check_beamformer, load_scenario, with_overrides
+from marl_isac.config import BEAMFORMER_KINDS, Scenario, check_beamformer, load_scenario, with_overrides
 from marl_isac.envs.safety import SafetyFilter, project_checked
 from marl_isac.errors import ActionError, ConfigError
 from marl_isac.physics.linalg import const, norm, vsum
@@ -206,6 +206,10 @@ class VectorUavIsacEnv:
         self.num_envs = b = int(num_envs)
         if beamformer is None:  # the scenario's own beamformer.kind was checked on load
             beamformer = s.beamformer.kind
+        elif not isinstance(beamformer, (str, Beamformer)):  # the protocol is runtime-checkable: its members
+            raise ConfigError(f"beamformer = {beamformer!r}: must be a registered name ({', '.join(BEAMFORMER_KINDS)}) "
+                              "or a Beamformer (marl_isac.beamforming.base.Beamformer: callable, declaring name, "
+                              "agent_power, stateful, max_targets, max_cus and reset)")
         else:
             check_beamformer(s, beamformer if isinstance(beamformer, str) else beamformer.name, "beamformer")
         if isinstance(beamformer, str):
