@@ -210,7 +210,8 @@ class Field:
         elif self.kind in ("boolean", "switch"):
             text = "true or false" if self.kind == "boolean" else f"true, false or {AUTO!r}"
         elif self.kind == "string":
-            text = "a non-empty string" + (f" of at most {self.hi:g} characters" if self.hi else "")
+            text = ("a non-empty string" + (f" of at most {self.hi:g} characters" if self.hi else "")
+                    + " (printable: no newlines or other control characters)")
         elif self.kind == "choice":
             text = ", ".join(repr(c) for c in self.choices)
             text = f"{text} or {self.pattern_text}" if self.pattern else f"one of {text}"
@@ -264,7 +265,7 @@ class Field:
         if kind in ("string", "choice"):
             ok = isinstance(value, str) and bool(value)
             ok = ok and (value in self.choices or bool(self.pattern and re.fullmatch(self.pattern, value))
-                         if kind == "choice" else len(value) <= (self.hi or math.inf))
+                         if kind == "choice" else len(value) <= (self.hi or math.inf) and value.isprintable())
             if not ok:
                 raise _fail(path, value, f"must be {self.allowed()}")
             return value

@@ -188,8 +188,9 @@ class Study:
 # ------------------------------------------------------------------------------------------------ loading
 def _str(data: Mapping[str, Any], key: str, where: str, default: Any = None) -> str:
     value = data.get(key, default)
-    if not isinstance(value, str) or not value:
-        raise ConfigError(f"{where}{key} = {value!r}: must be a non-empty string")
+    if not isinstance(value, str) or not value or not value.isprintable():  # a newline could forge output lines
+        raise ConfigError(f"{where}{key} = {value!r}: must be a non-empty string (printable: no newlines or other "
+                          "control characters)")
     return value
 
 

@@ -180,8 +180,9 @@ def load_sweep(path: str | Path) -> SweepSpec:
         if table in data and not isinstance(data[table], dict):
             raise ConfigError(f"{where}: {table} = {data[table]!r}: must be a table ([{table}])")
     name = data.get("name", source.stem)
-    if not isinstance(name, str) or not name:
-        raise ConfigError(f"{where}: name = {name!r}: must be a non-empty string")
+    if not isinstance(name, str) or not name or not name.isprintable():  # a newline could forge output lines
+        raise ConfigError(f"{where}: name = {name!r}: must be a non-empty string (printable: no newlines or other "
+                          "control characters)")
     episodes = table_int(data, "episodes", f"{where}: ", 1, MAX_EPISODES, 20)
     eval_episodes = table_int(data, "eval_episodes", f"{where}: ", 1, EVAL_STRIDE, 3)  # seeds' episodes: no overlap
     cpus = table_int(data, "cpus", f"{where}: ", 1, MAX_THREADS, 1)

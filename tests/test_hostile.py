@@ -130,6 +130,8 @@ SET_CASES: list[tuple[str, list[str], tuple[str, ...]]] = [
     ("axis_zero", ["bs.array_axis=[0, 0, 0]"], ("bs.array_axis = [0.0, 0.0, 0.0]", "non-zero length")),
     ("name_empty", ['name=""'], ("name = ''", "non-empty string")),
     ("name_long", ["name=" + "x" * 300], ("name = 'xxx", "at most 200 characters")),
+    # a newline in a name forged a second "marl-isac: error:" line in the output
+    ("name_newline", ['name="a\\nmarl-isac: error: fake"'], ("name = 'a\\nmarl-isac", "printable")),
     ("speed_norm", ["scenario.speed_norm=manhattan"], ("scenario.speed_norm = 'manhattan'", "'axis'")),
     ("kind", ["beamformer.kind=magic"], ("beamformer.kind = 'magic'", "'exact'")),
     ("time_penalty_positive", ["reward.time_penalty=1"], ("reward.time_penalty = 1", "[-10000, 0]")),
