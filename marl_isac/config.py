@@ -40,7 +40,7 @@ from typing import Any, TypeVar
 import numpy as np
 
 from marl_isac.beamforming.base import CRB_OBJECTIVES
-from marl_isac.beamforming.registry import beamformer_names
+from marl_isac.beamforming.registry import MAX_RANDOMIZATIONS, beamformer_names
 from marl_isac.beamforming.registry import entry as registry_entry
 from marl_isac.errors import ConfigError, is_finite_number
 from marl_isac.physics.radar import REFLECTION_PHASES
@@ -71,7 +71,6 @@ MAX_SDR_ANTENNAS: int = registry_entry("sdr").max_antennas  # declared by the sd
 MAX_UAVS = 16
 MAX_TARGETS = 64
 MAX_CUS = 64
-MAX_RANDOMIZATIONS = 10_000
 #: Largest UAV-to-CU interference-to-noise ratio (dB) at the nearest point a UAV can reach (see _check_link_budget).
 MAX_INR_DB = 150.0
 #: Largest magnitude of a coordinate (m) or of an array-axis component.

@@ -242,6 +242,14 @@ def test_python_api_misuse_is_one_clear_error() -> None:
     assert np.all(np.isfinite(venv.step(np.zeros((2, 2)))[1]))  # still usable
     with pytest.raises(ValueError, match=re.escape("learners = 'uav_0': must be a list of UAV agents")):
         UavIsacVectorEnv(2, learners="uav_0")  # was read as the letters ['u', 'a', 'v', '_', '0']
+    from marl_isac.beamforming import make_beamformer
+
+    for kw, needle in (({"seed": -1}, "seed = -1: must be an integer >= 0"),  # was numpy's own message
+                       ({"n_randomizations": 0}, "n_randomizations = 0: must be an integer in [1, 10000]"),
+                       ({"n_randomizations": 10**12}, "n_randomizations = 1000000000000: must be an integer")):
+        with pytest.raises(ValueError, match=re.escape(needle)):
+            make_beamformer("sdr", **kw)
+    assert make_beamformer("sdr", seed=np.int64(3)).name == "sdr"
     for bf in (5, object()):  # was AttributeError: no attribute 'name'
         with pytest.raises(ConfigError, match=r"beamformer = .*: must be a registered name \(exact"):
             parallel_env("paper", beamformer=bf)

@@ -8,6 +8,7 @@ A researcher adds a beamformer with :func:`register` (before building environmen
 
 from __future__ import annotations
 
+import numbers
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -55,14 +56,30 @@ def describe() -> dict[str, str]:
     return {e.name: e.summary for e in _REGISTRY.values()}
 
 
+#: N_gr of Algorithm 1 at most (resource bound: each Gaussian-randomisation candidate costs O(L^2) per UAV per slot);
+#: the scenario field beamformer.n_randomizations has the same bound.
+MAX_RANDOMIZATIONS = 10_000
+
+
 def make_beamformer(kind: str, *, n_randomizations: int = 100, seed: int = 0, objective: str = "mean") -> Beamformer:
-    """The beamformer named ``kind`` (see :func:`describe`); ``n_randomizations`` is N_gr of Algorithm 1, ``seed``
-    seeds a stateful beamformer's generator and ``objective`` ("mean" | "max" | "sum" over the targets' CRBs) is
-    what the CRB-aware ones (sdr, crb_fast) minimise (each ignored by beamformers that do not use it)."""
+    """The beamformer named ``kind`` (see :func:`describe`); ``n_randomizations`` is N_gr of Algorithm 1 (1 ..
+    :data:`MAX_RANDOMIZATIONS`), ``seed`` (an integer >= 0) seeds a stateful beamformer's generator and
+    ``objective`` ("mean" | "max" | "sum" over the targets' CRBs) is what the CRB-aware ones (sdr, crb_fast)
+    minimise (each ignored by beamformers that do not use it).
+
+    Raises:
+        ValueError: an unknown kind, or ``n_randomizations`` / ``seed`` outside their ranges (named).
+    """
     entry = _REGISTRY.get(kind)
     if entry is None:
         raise ValueError(f"beamformer = {kind!r}: unknown kind, must be one of {', '.join(_REGISTRY)}")
-    return entry.build(n_randomizations, seed, objective)
+    if isinstance(n_randomizations, bool) or not isinstance(n_randomizations, numbers.Integral) or not (
+            1 <= n_randomizations <= MAX_RANDOMIZATIONS):
+        raise ValueError(f"n_randomizations = {n_randomizations!r}: must be an integer in [1, {MAX_RANDOMIZATIONS}] "
+                         "(resource bound)")
+    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or seed < 0:
+        raise ValueError(f"seed = {seed!r}: must be an integer >= 0")
+    return entry.build(int(n_randomizations), int(seed), objective)
 
 
 def _exact(n_randomizations: int, seed: int, objective: str) -> Beamformer:
