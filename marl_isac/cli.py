@@ -118,6 +118,13 @@ def _unit_interval(text: str) -> float:
 MAX_RUNS = 256
 
 
+def _nonempty_path(text: str) -> str:
+    """An argparse ``type`` for a directory argument: a non-empty path (``""`` would mean the working directory)."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError(f"{text!r}: must be a non-empty path")
+    return text
+
+
 def _port(text: str) -> int:
     """An argparse ``type`` for TCP ports: 0 (pick a free port) to 65535."""
     return _checked_int(text, 0, 65535, "an integer port in [0, 65535] (0: a free port)")
@@ -256,6 +263,10 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from marl_isac.agents.scripted import FixedBeam, parse_policy
     from marl_isac.evaluate import evaluate
 
+    if args.checkpoint and args.policy is not None:
+        raise ConfigError(f"--policy {args.policy!r}: the policies come from --checkpoint; give one of the two")
+    if not args.checkpoint and args.run != 0:
+        raise ConfigError(f"--run {args.run}: picks a run of a --checkpoint; give --checkpoint too")
     if args.checkpoint:
         # the run's own scenario and beamformer; --env / --set / --beamformer override them, and say so
         from marl_isac.config import load_scenario
@@ -271,7 +282,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         if args.env is None:
             args.env = _DEFAULT_ENV
         env = _make_env(args)
-        uav = parse_policy(args.policy)
+        uav = parse_policy(args.policy or "straight_line")
         policies = {a: uav for a in env.uav_agents}
         policies["bs_0"] = FixedBeam(args.bs_rho)
     recorder = _open_recorder(args.rerun)
@@ -284,7 +295,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             print(f"recorded {args.episodes} episode(s) to {args.rerun}; open with: marl-isac view {args.rerun}",
                   file=sys.stderr)
     summary.update({"env": env.scenario.name, "beamformer": env.beamformer.name,
-                    "policy": "checkpoint:" + args.checkpoint if args.checkpoint else args.policy})
+                    "policy": "checkpoint:" + args.checkpoint if args.checkpoint else args.policy or "straight_line"})
     _print_result(summary, args.json)
     return 0
 
@@ -458,8 +469,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     ev = sub.add_parser("evaluate", help="fly a scripted or trained policy through a scenario, print metrics")
     _add_env_args(ev)
-    ev.add_argument("--policy", default="straight_line", help="'straight_line' or 'hover_at X,Y'")
-    ev.add_argument("--checkpoint", default=None,
+    ev.add_argument("--policy", default=None, help="'straight_line' (default) or 'hover_at X,Y'; not with --checkpoint")
+    ev.add_argument("--checkpoint", default=None, type=_nonempty_path,
                     help="a training run directory (runs/NAME) to evaluate, on its own scenario and beamformer "
                          "unless --env/--set/--beamformer override them")
     ev.add_argument("--trust-factories", action="store_true",
@@ -483,7 +494,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="total training episodes")
     tr.add_argument("--runs", type=_int_in(1, MAX_RUNS, " (resource bound)"), default=None,
                     help="independent runs (seeds), one batched model (default 1)")
-    tr.add_argument("--out", default="runs/default", help="run directory (locked while training)")
+    tr.add_argument("--out", default="runs/default", type=_nonempty_path, help="run directory (locked while training)")
     tr.add_argument("--resume", action="store_true",
                     help="continue the run in --out from its checkpoint; --env/--set/--seed/--runs/--agent/"
                          "--beamformer, if given, must agree with the run")
@@ -509,7 +520,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="training episodes per learned method")
     rp.add_argument("--seeds", type=_int_in(1, MAX_SEEDS, " (resource bound)"), default=None,
                     help="independent seeds per sweep point")
-    rp.add_argument("--out", default="results")
+    rp.add_argument("--out", default="results", type=_nonempty_path)
     rp.add_argument("--backend", default="process", choices=["serial", "process", "ray"])
     rp.add_argument("--workers", type=_workers, default=None)
     rp.add_argument("--rerun", type=_rrd_path, default=None, metavar="PATH.rrd",
@@ -517,7 +528,8 @@ def build_parser() -> argparse.ArgumentParser:
     rp.set_defaults(func=_cmd_reproduce)
     st = sub.add_parser("study", help="a study from a study file: 'multi' = the CRB objective vs the number of UAVs")
     st.add_argument("study", choices=["multi"], help="the shipped study (marl_isac/presets/studies/NAME.toml)")
-    st.add_argument("--out", required=True, metavar="DIR", help="output directory (figures, summary.*, runs/)")
+    st.add_argument("--out", required=True, metavar="DIR", type=_nonempty_path,
+                    help="output directory (figures, summary.*, runs/)")
     st.add_argument("--quick", action="store_true", help="the study file's [quick] budget (a few minutes)")
     st.add_argument("--file", default=None, metavar="STUDY.toml", help="a study file instead of the shipped one")
     st.add_argument("--resume", action="store_true", help="reuse the tasks already finished in --out")
@@ -533,7 +545,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="where trials run (default: process; ray when --address is given)")
     sw.add_argument("--address", default=None, metavar="HOST:PORT",
                     help="an existing Ray cluster (default: RAY_ADDRESS, else a local instance on 127.0.0.1)")
-    sw.add_argument("--out", default=None, metavar="DIR", help="output directory (default: sweeps/NAME)")
+    sw.add_argument("--out", default=None, metavar="DIR", type=_nonempty_path,
+                    help="output directory (default: sweeps/NAME)")
     sw.add_argument("--resume", action="store_true", help="skip the trials already finished in --out")
     sw.add_argument("--workers", type=_workers, default=None,
                     help="parallel processes, or CPUs of the local Ray instance (default: the CPU count)")

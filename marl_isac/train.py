@@ -137,8 +137,15 @@ def vector_slots(envs: Sequence[UavIsacEnv]) -> tuple[list[VectorUavIsacEnv], li
 
 
 def parse_agent_args(items: Sequence[str]) -> dict[str, str]:
-    """``["uav=agents/sac.toml", "bs=agents/bs_fixed.toml"]`` -> {"uav": path, "bs": path}."""
-    return dict(key_value_pairs(items, "--agent", "GROUP=SPEC, e.g. uav=agents/sac.toml"))
+    """``["uav=agents/sac.toml", "bs=agents/bs_fixed.toml"]`` -> {"uav": path, "bs": path}; a group given twice is
+    a ConfigError (which one was meant?)."""
+    out: dict[str, str] = {}
+    for group, spec in key_value_pairs(items, "--agent", "GROUP=SPEC, e.g. uav=agents/sac.toml"):
+        if group in out:
+            raise ConfigError(f"--agent {group}={spec}: {group} was given already ({group}={out[group]}); give "
+                              "each group once")
+        out[group] = spec
+    return out
 
 
 def assign_specs(env: UavIsacEnv, agent_args: Mapping[str, str | AgentSpec]

@@ -349,6 +349,16 @@ CLI_CASES: list[tuple[str, list[str], tuple[str, ...]]] = [
     ("bs_rho_word", ["evaluate", "--bs-rho", "x"], ("--bs-rho", "'x'")),
     ("policy_unknown", ["evaluate", "--policy", "teleport"], ("--policy 'teleport'",)),
     ("policy_bad_point", ["evaluate", "--policy", "hover_at x,y"], ("--policy 'hover_at x,y'",)),
+    # silently ignored or misread before: an empty directory (the working directory), --run or --policy that the
+    # command did not use, a group given twice
+    ("train_out_empty", ["train", "--out", ""], ("--out", "'': must be a non-empty path")),
+    ("evaluate_checkpoint_empty", ["evaluate", "--checkpoint", ""], ("--checkpoint", "non-empty path")),
+    ("sweep_out_empty", ["sweep", "x.toml", "--out", " "], ("--out", "non-empty path")),
+    ("run_without_checkpoint", ["evaluate", "--run", "1"], ("--run 1", "give --checkpoint too")),
+    ("policy_with_checkpoint", ["evaluate", "--checkpoint", "runs/x", "--policy", "straight_line"],
+     ("--policy 'straight_line'", "give one of the two")),
+    ("agent_twice", ["train", "--agent", "uav=sac", "--agent", "uav=straight_line"],
+     ("--agent uav=straight_line", "was given already (uav=sac)")),
     ("runs_zero", ["train", "--runs", "0"], ("--runs", "[1, 256]")),
     ("runs_huge", ["train", "--runs", "100000000"], ("--runs", "[1, 256]", "resource bound")),
     ("threads_zero", ["train", "--threads", "0"], ("--threads", "must be an integer in [1, 256]")),
