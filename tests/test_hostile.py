@@ -349,6 +349,8 @@ CLI_CASES: list[tuple[str, list[str], tuple[str, ...]]] = [
     ("bs_rho_word", ["evaluate", "--bs-rho", "x"], ("--bs-rho", "'x'")),
     ("policy_unknown", ["evaluate", "--policy", "teleport"], ("--policy 'teleport'",)),
     ("policy_bad_point", ["evaluate", "--policy", "hover_at x,y"], ("--policy 'hover_at x,y'",)),
+    ("policy_far_point", ["evaluate", "--policy", "hover_at 1e300,0"], ("--policy 'hover_at 1e300,0'", "100000 m")),
+    ("policy_nan_point", ["evaluate", "--policy", "hover_at nan,0"], ("--policy 'hover_at nan,0'", "finite")),
     # silently ignored or misread before: an empty directory (the working directory), --run or --policy that the
     # command did not use, a group given twice
     ("train_out_empty", ["train", "--out", ""], ("--out", "'': must be a non-empty path")),

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
 
 from marl_isac.agents.policy import AgentContext
+from marl_isac.config import MAX_COORD_M
 
 
 def _reach(delta: np.ndarray, ctx: AgentContext) -> float:
@@ -102,5 +104,8 @@ def parse_policy(spec: str) -> StraightLine | HoverAt:
             x, y = (float(v) for v in rest.split(","))
         except ValueError:
             raise ValueError(f"--policy {spec!r}: hover_at needs a point, e.g. 'hover_at 35,25'") from None
+        if not all(math.isfinite(v) and abs(v) <= MAX_COORD_M for v in (x, y)):
+            raise ValueError(f"--policy {spec!r}: the point must be finite with |x|, |y| <= {MAX_COORD_M:g} m "
+                             "(the bound of scenario coordinates)")
         return HoverAt((x, y))
     raise ValueError(f"--policy {spec!r}: must be 'straight_line' or 'hover_at X,Y'")
