@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numbers
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
@@ -41,10 +42,25 @@ def rollout(
     on_step: Callable[[UavIsacEnv, dict, dict, dict], None] | None = None,
 ) -> EpisodeResult:
     """Run one episode with one policy per agent; ``on_step(env, actions, rewards, infos)`` sees every slot
-    (``actions``/``rewards`` are empty for the reset slot)."""
+    (``actions``/``rewards`` are empty for the reset slot).
+
+    Raises:
+        TypeError: ``env`` is not an environment (e.g. a scenario name: build it with ``parallel_env``) or a policy
+            has no ``act``. ValueError: a missing or unknown agent in ``policies``.
+    """
+    if not isinstance(env, UavIsacEnv):
+        raise TypeError(f"env = {env!r}: must be a UavIsacEnv (marl_isac.envs.parallel_env(scenario))")
+    if not isinstance(policies, Mapping):
+        raise TypeError(f"policies = {policies!r}: must be a mapping agent -> policy")
     missing = [a for a in env.possible_agents if a not in policies]
     if missing:
         raise ValueError(f"no policy for agents {missing}: give one per agent of {env.possible_agents}")
+    unknown = [a for a in policies if a not in env.possible_agents]
+    if unknown:
+        raise ValueError(f"policies for unknown agents {unknown}: the agents are {env.possible_agents}")
+    for a, p in policies.items():
+        if not callable(getattr(p, "act", None)):
+            raise TypeError(f"policies[{a!r}] = {p!r}: must have an act(obs, ctx, deterministic) method")
     obs, infos = env.reset(seed=seed)
     gamma_db = env.scenario.radio.sinr_threshold_db
     slots = [infos["bs_0"]]  # the shared info of every slot, the reset slot first
@@ -98,6 +114,8 @@ def evaluate(env: UavIsacEnv, policies: Mapping[str, Policy], episodes: int, see
              on_step: Callable[[UavIsacEnv, dict, dict, dict], None] | None = None) -> dict:
     """Run ``episodes`` episodes with seeds seed, seed + 1, ... and summarise them (see :func:`summarize`);
     ``on_step`` is passed to every :func:`rollout` (e.g. a Rerun recorder's hook)."""
-    if episodes < 1:
-        raise ValueError(f"episodes = {episodes}: must be >= 1")
+    if isinstance(episodes, bool) or not isinstance(episodes, numbers.Integral) or episodes < 1:
+        raise ValueError(f"episodes = {episodes!r}: must be an integer >= 1")
+    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or seed < 0:
+        raise ValueError(f"seed = {seed!r}: must be an integer >= 0 (episode i uses seed + i)")
     return summarize([rollout(env, policies, seed + i, on_step=on_step) for i in range(episodes)])

@@ -250,6 +250,19 @@ def test_python_api_misuse_is_one_clear_error() -> None:
         with pytest.raises(ValueError, match=re.escape(needle)):
             make_beamformer("sdr", **kw)
     assert make_beamformer("sdr", seed=np.int64(3)).name == "sdr"
+    from marl_isac.agents.scripted import FixedBeam, StraightLine
+    from marl_isac.evaluate import evaluate
+
+    env = parallel_env("paper")
+    policies = {"uav_0": StraightLine(), "bs_0": FixedBeam(1.0)}
+    for args, error, needle in (  # were TypeErrors / AttributeErrors from deep inside, or silently accepted
+            ((env, policies, 1, None), ValueError, "seed = None: must be an integer >= 0"),
+            ((env, policies, 1.5, 0), ValueError, "episodes = 1.5: must be an integer >= 1"),
+            (("paper", policies, 1, 0), TypeError, "env = 'paper': must be a UavIsacEnv"),
+            ((env, {**policies, "uav_0": 5}, 1, 0), TypeError, "policies['uav_0'] = 5: must have an act"),
+            ((env, {**policies, "uav_9": StraightLine()}, 1, 0), ValueError, "policies for unknown agents ['uav_9']")):
+        with pytest.raises(error, match=re.escape(needle)):
+            evaluate(*args)
     for bf in (5, object()):  # was AttributeError: no attribute 'name'
         with pytest.raises(ConfigError, match=r"beamformer = .*: must be a registered name \(exact"):
             parallel_env("paper", beamformer=bf)
