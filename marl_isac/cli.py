@@ -362,8 +362,7 @@ def _cmd_oracle(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.env, _overrides(args.set))
     from marl_isac.agents.oracle import check_lattice_budget
 
-    if math.isfinite(args.spacing) and args.spacing > 0:  # else the oracle's own check names it
-        check_lattice_budget(scenario, args.spacing, f"--spacing {args.spacing:g}")
+    check_lattice_budget(scenario, args.spacing, f"--spacing {args.spacing:g}")  # before anything is allocated
     single = scenario.n_uavs == 1 and scenario.n_targets == 1 and scenario.n_cus == 1 and args.beamformer in (
         None, "exact")
     t0 = time.perf_counter()

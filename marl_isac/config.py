@@ -43,6 +43,7 @@ from marl_isac.beamforming.base import CRB_OBJECTIVES
 from marl_isac.beamforming.registry import MAX_RANDOMIZATIONS, beamformer_names
 from marl_isac.beamforming.registry import entry as registry_entry
 from marl_isac.errors import ConfigError, is_finite_number
+from marl_isac.physics.geometry import direction_cosine
 from marl_isac.physics.radar import REFLECTION_PHASES
 from marl_isac.presets import available_presets, preset_dir, resolve_preset
 
@@ -703,8 +704,6 @@ def _check_cross(s: Scenario) -> None:
 def _check_target_angles(s: Scenario) -> None:
     """Every target's angle at the BS must be estimable (:data:`MIN_TARGET_ANGLE_GAP`): off the array axis, and
     apart from every other target's (same direction cosine as :func:`marl_isac.physics.geometry.direction_cosine`)."""
-    from marl_isac.physics.geometry import direction_cosine  # deferred: the physics package imports this module
-
     sin = direction_cosine(s.bs.position_m, np.array([t.position_m for t in s.targets]), s.bs.array_axis)
     for i, u in enumerate(sin.tolist()):
         cos = math.sqrt(max(0.0, 1.0 - u * u))

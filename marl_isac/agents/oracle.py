@@ -190,14 +190,19 @@ def expected_crb_grid(
     return _crb_batched(scenario, xy, n_fading, seed, average=True).reshape(xy.shape[:2])
 
 
+def _check_spacing(spacing: float) -> None:
+    """A lattice spacing must be a positive finite number of metres (ValueError naming it otherwise)."""
+    if not (isinstance(spacing, (int, float, np.floating)) and math.isfinite(spacing) and spacing > 0):
+        raise ValueError(f"spacing = {spacing!r}: must be a positive number of metres")
+
+
 def lattice_moves(scenario: Scenario, spacing: float) -> np.ndarray:
     """The allowed per-slot moves in lattice steps, (n_moves, 2) int, the "stay" move (0, 0) first.
 
     ``spacing`` must divide V_max * dt (m = V_max dt / h an integer >= 1); raises :class:`ValueError` otherwise.
     """
+    _check_spacing(spacing)
     reach = scenario.v_max_mps * scenario.dt_s
-    if not (math.isfinite(spacing) and spacing > 0):
-        raise ValueError(f"spacing = {spacing!r}: must be a positive number of metres")
     ratio = reach / spacing
     m = int(round(ratio))
     if m < 1 or abs(ratio - m) > _LATTICE_RTOL * max(1.0, ratio):
@@ -315,8 +320,7 @@ def check_lattice_budget(scenario: Scenario, spacing: float, label: str | None =
         ValueError: a spacing that is not a positive finite number, or a lattice above the bound (with the
             finest spacing that fits).
     """
-    if not (isinstance(spacing, (int, float, np.floating)) and math.isfinite(spacing) and spacing > 0):
-        raise ValueError(f"spacing = {spacing!r}: must be a positive number of metres")
+    _check_spacing(spacing)
     label = label if label is not None else f"spacing = {spacing:g} m"
     (x0, x1), (y0, y1) = scenario.area_x_m, scenario.area_y_m
     nx, ny = (x1 - x0) / spacing + 1.0, (y1 - y0) / spacing + 1.0

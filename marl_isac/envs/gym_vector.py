@@ -96,9 +96,11 @@ class UavIsacVectorEnv(VectorEnv):
         if not self._obs:
             raise RuntimeError("step() before reset(): call reset() first")
         try:
-            a = np.asarray(actions, dtype=float)
-        except (TypeError, ValueError):  # ragged lists, strings, objects that are not numbers
-            raise ActionError(f"actions: must be a float array of shape {self.action_space.shape}") from None
+            a = np.asarray(actions)  # no copy for an ndarray (the common case); check_action converts per agent
+        except ValueError:  # ragged lists
+            a = None
+        if a is None or a.dtype.kind not in "fiu":
+            raise ActionError(f"actions: must be a float array of shape {self.action_space.shape}")
         if a.shape != self.action_space.shape:
             raise ActionError(f"actions have shape {a.shape}: must be {self.action_space.shape}")
         acts = {name: a[:, self._cuts[i]:self._cuts[i + 1]] for i, name in enumerate(self.learners)}
