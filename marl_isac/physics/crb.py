@@ -7,6 +7,8 @@ Two routes, which agree where both apply (tests/test_crb.py):
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from numpy.typing import ArrayLike
 
@@ -145,22 +147,53 @@ def _fim_reduced(gram: np.ndarray, phi: np.ndarray, z: np.ndarray, noise: ArrayL
 _G11_RCOND = 1e-10  # smallest eigenvalue of G_11 relative to its largest below which a slot is degenerate
 
 
-def _theta_information(
-    gram: np.ndarray, phi: np.ndarray, z: np.ndarray, noise: ArrayLike
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The FIM's theta block with the reflection coefficients alpha_bs profiled out, S = J_tt - J_ta J_aa^-1 J_at
-    (..., T, T) (so [S^-1]_tt = [J^-1]_tt, the CRBs), H (..., 2T, 2T) of :func:`_echo_information`, and the
-    degenerate slots (...,) bool: G_11 = [a_s^H a_t] singular (two targets on one ray from the BS, or more targets
-    than BS antennas), where the profiling does not apply (S is not meaningful there; see :func:`_profiled_crbs`).
+@dataclass(frozen=True)
+class EchoModel:
+    """The beam-independent part of the per-target CRBs of a batch of slots (:func:`echo_model`), computed once per
+    slot and reused for every Z a beamformer tries there.
 
-    In :func:`bs_echo_model`'s Phi the alpha columns are b_t e_t and j b_t e_t (b_t = a_t^H w_b, the first T rows
-    only), so for b_t != 0 (else alpha_bs,t is not identifiable and J singular) profiling them out removes from the
-    mean term every component along the first T rows: 2 Re(Phi_t^H H Phi_t) becomes 2 Re(conj(f) f^T o H_s), with
-    f_t = alpha_bs,t b_t = Phi[T + t, t] and H_s = H_22 - H_21 H_11^-1 H_12 = (G_22 - G_21 G_11^-1 G_12) / sigma^2
-    (H^-1 = diag(Z, 0) + sigma^2 Gram^-1): independent of Z. The trace term is unchanged (it is in J_tt only).
+    gram (..., 2T, 2T), phi (..., 2T, 3T): :func:`bs_echo_model`; noise (...): sigma_s^2 in W; mean_info
+    (..., T, T): the mean term of the profiled theta information S (:func:`_theta_information`), independent of
+    Z; degenerate (...) bool: G_11 = [a_s^H a_t] singular, where the profiling does not apply (the CRBs then come
+    from the full 3T x 3T FIM). Every array has the same leading batch shape.
     """
-    n_t = z.shape[-1]
-    h, trace = _echo_information(gram, z, noise)
+
+    gram: np.ndarray
+    phi: np.ndarray
+    noise: np.ndarray
+    mean_info: np.ndarray
+    degenerate: np.ndarray
+
+    def take(self, rows: np.ndarray | slice) -> EchoModel:
+        """The slots ``rows`` of the leading axis."""
+        return EchoModel(*(getattr(self, f)[rows] for f in _ECHO_FIELDS))
+
+    def lift(self, extra: int) -> EchoModel:
+        """The same slots with ``extra`` unit axes after the leading one, to broadcast against Z (N, S.., T, T)."""
+        if extra == 0:
+            return self
+        return EchoModel(*(_lift(getattr(self, f), extra, core) for f, core in _ECHO_FIELDS.items()))
+
+
+_ECHO_FIELDS = {"gram": 2, "phi": 2, "noise": 0, "mean_info": 2, "degenerate": 0}  # field -> trailing core axes
+
+
+def _lift(x: np.ndarray, extra: int, core: int) -> np.ndarray:
+    lead = x.shape[: x.ndim - core]
+    return x.reshape(lead[:1] + (1,) * extra + lead[1:] + x.shape[x.ndim - core :])
+
+
+def echo_model(gram: np.ndarray, phi: np.ndarray, noise: ArrayLike) -> EchoModel:
+    """:class:`EchoModel` of slots with :func:`bs_echo_model`'s Gram (..., 2T, 2T) and Phi (..., 2T, 3T) and
+    sigma_s^2 ``noise`` (...) W.
+
+    In Phi the alpha columns are b_t e_t and j b_t e_t (b_t = a_t^H w_b, the first T rows only), so for b_t != 0
+    (else alpha_bs,t is not identifiable and J singular) profiling them out removes from the mean term every
+    component along the first T rows: 2 Re(Phi_t^H H Phi_t) becomes 2 Re(conj(f) f^T o H_s), with
+    f_t = alpha_bs,t b_t = Phi[T + t, t] and H_s = H_22 - H_21 H_11^-1 H_12 = (G_22 - G_21 G_11^-1 G_12) / sigma^2
+    (H^-1 = diag(Z, 0) + sigma^2 Gram^-1): independent of Z (the trace term, in J_tt only, carries all of Z).
+    """
+    n_t = gram.shape[-1] // 2
     g11, g12, g21, g22 = gram[..., :n_t, :n_t], gram[..., :n_t, n_t:], gram[..., n_t:, :n_t], gram[..., n_t:, n_t:]
     # G_11 is a Gram matrix (Hermitian, PSD): singular to working precision where its eigenvalues spread by > 1e10
     lam, vec = np.linalg.eigh(g11)
@@ -169,21 +202,32 @@ def _theta_information(
     schur = g22 - (g21 @ vec) @ (inv_lam[..., :, None] * (np.conj(np.swapaxes(vec, -1, -2)) @ g12))
     t = np.arange(n_t)
     f = phi[..., n_t + t, t]  # (..., T)
-    noise = np.asarray(noise, dtype=float)[..., None, None]
-    s = 2.0 * np.real(np.conj(f)[..., :, None] * schur * f[..., None, :]) / noise + trace
-    return s, h, np.broadcast_to(bad, s.shape[:-2])
+    batch = np.broadcast_shapes(gram.shape[:-2], phi.shape[:-2], np.shape(noise))
+    noise = np.broadcast_to(np.asarray(noise, dtype=float), batch)
+    mean = 2.0 * np.real(np.conj(f)[..., :, None] * schur * f[..., None, :]) / noise[..., None, None]
+    return EchoModel(
+        np.broadcast_to(gram, (*batch, *gram.shape[-2:])), np.broadcast_to(phi, (*batch, *phi.shape[-2:])), noise,
+        np.broadcast_to(mean, (*batch, n_t, n_t)), np.broadcast_to(bad, batch),
+    )  # fmt: skip
 
 
-def _profiled_crbs(
-    gram: np.ndarray, phi: np.ndarray, z: np.ndarray, noise: ArrayLike
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _theta_information(model: EchoModel, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The FIM's theta block with the reflection coefficients alpha_bs profiled out, S = J_tt - J_ta J_aa^-1 J_at
+    (..., T, T) (so [S^-1]_tt = [J^-1]_tt, the CRBs): ``model.mean_info`` (:func:`echo_model`) plus the trace term
+    of :func:`_echo_information`; also H (..., 2T, 2T). Not meaningful on ``model.degenerate`` slots."""
+    h, trace = _echo_information(model.gram, z, model.noise)
+    return model.mean_info + trace, h
+
+
+def _profiled_crbs(model: EchoModel, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(S^-1 (..., T, T), CRBs (..., T), H, degenerate (...,)) from :func:`_theta_information`; the degenerate slots'
     CRBs from the full 3T x 3T FIM (:func:`_full_crbs`), their S^-1 the identity (not used)."""
-    s, h, bad = _theta_information(gram, phi, z, noise)
+    s, h = _theta_information(model, z)
+    bad = np.broadcast_to(model.degenerate, s.shape[:-2])
     kappa = _inverse(np.where(bad[..., None, None], np.eye(s.shape[-1]), s))
     crb = np.diagonal(kappa, axis1=-2, axis2=-1).copy()
     if np.any(bad):
-        crb[bad] = _full_crbs(gram, phi, z, noise, bad)
+        crb[bad] = _full_crbs(model.gram, model.phi, z, model.noise, bad)
     return kappa, crb, h, bad
 
 
@@ -236,13 +280,25 @@ def _inverse(fim: np.ndarray) -> np.ndarray:
 def crb_reduced(gram: np.ndarray, phi: np.ndarray, z: np.ndarray, noise: ArrayLike) -> np.ndarray:
     """Per-target CRBs [J^-1]_tt (..., T) in rad^2 from :func:`bs_echo_model` and the UAV echo covariance Z, as
     [S^-1]_tt of the profiled theta block S of :func:`_theta_information` (T x T instead of 3T x 3T)."""
-    return _profiled_crbs(gram, phi, np.asarray(z, dtype=complex), noise)[1]
+    return crb_of(echo_model(gram, phi, noise), z)
+
+
+def crb_of(model: EchoModel, z: np.ndarray) -> np.ndarray:
+    """:func:`crb_reduced` from a precomputed :class:`EchoModel` (its batch broadcasting against Z (..., T, T))."""
+    return _profiled_crbs(model, np.asarray(z, dtype=complex))[1]
 
 
 def crb_and_gradient_reduced(
     gram: np.ndarray, phi: np.ndarray, z: np.ndarray, noise: ArrayLike
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Per-target CRBs (..., T) and their gradients dCRB_t / dZ (..., T, T, T), from :func:`bs_echo_model`.
+    """Per-target CRBs (..., T) and their gradients dCRB_t / dZ (..., T, T, T): :func:`crb_and_gradient_of` of
+    :func:`echo_model` (gram, phi, noise)."""
+    return crb_and_gradient_of(echo_model(gram, phi, noise), z)
+
+
+def crb_and_gradient_of(model: EchoModel, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-target CRBs (..., T) and their gradients dCRB_t / dZ (..., T, T, T), from a precomputed
+    :class:`EchoModel` (batch broadcasting against Z (..., T, T)).
 
     The gradient G_t is the Hermitian T x T matrix with d CRB_t = Tr(G_t dZ) for every Hermitian dZ. With
     K = J^-1, kappa_t = K[:T, t] (the t-th column of S^-1, :func:`_theta_information`), D_t = sum_s kappa_t,s d_s
@@ -255,8 +311,9 @@ def crb_and_gradient_reduced(
 
     Degenerate slots (G_11 singular, :func:`_theta_information`): the CRBs of the full FIM and a zero gradient.
     """
+    z = np.asarray(z, dtype=complex)
     n_t = z.shape[-1]
-    kappa, crb, h, bad = _profiled_crbs(gram, phi, z, noise)  # kappa symmetric: row t = kappa_t
+    kappa, crb, h, bad = _profiled_crbs(model, z)  # kappa symmetric: row t = kappa_t
     u = z[..., None, :, :] * kappa[..., :, None, :]  # (..., T, T, T): Z diag(kappa_t)
     a = h[..., None, :, :n_t] @ u  # (..., T, 2T, T)
     hdh = a @ h[..., None, n_t:, :] + h[..., None, :, n_t:] @ np.conj(np.swapaxes(a, -1, -2))
