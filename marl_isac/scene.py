@@ -284,6 +284,7 @@ class Scene:
         power: np.ndarray | None = None,
         rho: np.ndarray | float | None = None,
         phase: np.ndarray | None = None,
+        warm: np.ndarray | None = None,
     ) -> SlotOutcome:
         """Evaluate slots: BS channel and beam, the beamformer service for all UAVs, SINR (4) and CRB (6)/(21).
 
@@ -292,11 +293,14 @@ class Scene:
         broadcast (the oracle passes points (P, 1, K, 3) against fading samples (S, C, M)). ``phase`` (..., T) rad:
         the targets' scattering phases for ``radio.reflection_phase = "random"`` (from :meth:`draw_phase_slots`;
         None: psi = 0, the only choice that needs no draw; for one target every choice gives the same slot).
+        ``warm`` (..., K, L): the previous slot's UAV beams, for a beamformer that declares ``warm_start``
+        (:func:`~marl_isac.beamforming.base.takes_warm_start`; the caller passes None to any other, and for a cold
+        solve).
         """
         h_bc = self.bs_channel(scatter)
         w_b = self.bs_beam(h_bc, rho)
         csi = self.csi(uav_pos, h_bc, w_b, phase)
-        result = beamformer(csi, power)
+        result = beamformer(csi, power, warm=warm) if warm is not None else beamformer(csi, power)
         w_u = result.w
         return frozen_from(
             SlotOutcome,

@@ -186,7 +186,9 @@ class Beamformer(Protocol):
     ``agent_power`` (the UAV agents choose each UAV's AN power; their action gets a third component),
     ``stateful`` (it carries random state: the vector environment keeps one instance per copy and reseeds it with
     ``reset(seed)`` when the copy is reset with a seed), ``max_targets`` / ``max_cus`` (the largest T and C it
-    solves, None for any).
+    solves, None for any). Optional (read with :func:`takes_warm_start`, so that a beamformer written before it
+    still satisfies the protocol): ``warm_start = True`` (it takes ``warm=``, the same copy's beams of the
+    previous slot, as a start; the environment passes them on every slot after the first of an episode).
     """
 
     name: str
@@ -201,7 +203,8 @@ class Beamformer(Protocol):
 
     def __call__(self, csi: SlotCSI, power: np.ndarray | None = None) -> BeamformerResult:
         """Return the UAV beams for this slot (or batch of slots); ``power`` (..., K) is used only by agent-powered
-        MRT."""
+        MRT. A beamformer with ``warm_start`` also takes ``warm`` (..., K, L): each slot's beams one slot before
+        (a start, never a constraint: the answer must be a function of the slot and ``warm`` alone)."""
         ...
 
 
@@ -211,11 +214,17 @@ class BeamformerBase:
     name = "base"
     agent_power = False
     stateful = False
+    warm_start = False
     max_targets: int | None = None
     max_cus: int | None = None
 
     def reset(self, seed: int | list[int] | None) -> None:
         """Nothing to reseed."""
+
+
+def takes_warm_start(beamformer: Beamformer) -> bool:
+    """Whether ``beamformer`` declares ``warm_start`` (an optional member of the protocol, False when absent)."""
+    return bool(getattr(beamformer, "warm_start", False))
 
 
 def uav_gain(csi: SlotCSI, w: np.ndarray) -> np.ndarray:

@@ -50,7 +50,7 @@ from marl_isac.beamforming.base import (
 )
 from marl_isac.beamforming.nullspace import project
 from marl_isac.beamforming.reduced import Reduced, reduce_slots
-from marl_isac.physics.crb import crb_and_gradient_reduced, crb_reduced
+from marl_isac.physics.crb import EchoModel, crb_and_gradient_of, crb_of, echo_model
 
 _ARMIJO = 1e-4
 _BACKTRACK = 0.3  # backtracking grid 0.3^k, k = 1 .. 14 (down to ~5e-8), all trial points evaluated at once
@@ -105,7 +105,7 @@ def _realblock(m: np.ndarray) -> np.ndarray:
 class _Problem:
     """The batched reduced problem in real coordinates x (N, n), n = 2 K r (+1 for the epigraph variable of max)."""
 
-    def __init__(self, red: Reduced, kind: str, gram: np.ndarray | None, phi: np.ndarray | None, noise: np.ndarray):
+    def __init__(self, red: Reduced, kind: str, echo: EchoModel | None):
         self.red = red
         self.kind = kind
         n_, k, t, r = red.shape
@@ -113,7 +113,7 @@ class _Problem:
         self.m = k * r  # complex unknowns
         self.epi = kind == "max"
         self.n = 2 * self.m + (1 if self.epi else 0)
-        self.gram, self.phi, self.noise = gram, phi, noise
+        self.echo = echo  # the BS side of every problem's slot (None for "illumination")
         # quadratic constraints x^T Q_i x <= 1: K powers (Q = I on UAV i's coordinates / P_um,i), C interferences
         # (Q = the real form of blockdiag_i(h_ic^H h_ic) / I_c); never formed densely (quadratic, curvature)
         self.m_q = k + red.h.shape[2]
@@ -137,7 +137,7 @@ class _Problem:
         z = x[..., : self.m] + 1j * x[..., self.m : 2 * self.m]
         return z.reshape(*x.shape[:-1], self.k, self.r)
 
-    def echo(self, x: np.ndarray, rows: np.ndarray | slice = slice(None)) -> tuple[np.ndarray, np.ndarray]:
+    def echo_of(self, x: np.ndarray, rows: np.ndarray | slice = slice(None)) -> tuple[np.ndarray, np.ndarray]:
         """c (..., K, T) and Z (..., T, T) for x (N', ..., n) belonging to problems ``rows``."""
         e = self.red.e[rows]
         z = self.z_of(x)
@@ -154,16 +154,8 @@ class _Problem:
             e = e.reshape(e.shape[:1] + (1,) * (z.ndim - 3) + e.shape[1:])
             c = (e @ z[..., None])[..., 0]
             return -np.sum(np.abs(c) ** 2, axis=(-2, -1))[..., None]
-        _, z = self.echo(x, rows)
-        extra = z.ndim - 3
-        gram, phi = self._bs(rows, extra)
-        noise = self.noise[rows].reshape((-1,) + (1,) * extra)
-        return _chunked(crb_reduced, gram, phi, z, noise)
-
-    def _bs(self, rows: np.ndarray | slice, extra: int) -> tuple[np.ndarray, np.ndarray]:
-        gram, phi = self.gram[rows], self.phi[rows]
-        shape = (1,) * extra
-        return gram.reshape(gram.shape[:1] + shape + gram.shape[1:]), phi.reshape(phi.shape[:1] + shape + phi.shape[1:])
+        _, z = self.echo_of(x, rows)
+        return _chunked(crb_of, self.echo.take(rows).lift(z.ndim - 3), z)
 
     def merit(self, x: np.ndarray, rows: np.ndarray | slice = slice(None)) -> np.ndarray:
         """The normalised objective (N', ...) of x (N', ..., n): mean / sum / max of CRB_t / f_0 (the epigraph
@@ -257,9 +249,9 @@ class _Problem:
             return -val[:, None] / s, -g[:, None, :] / s[..., None], hess
         t = self.t
         e = self.red.e[rows]
-        gram, phi, noise = self.gram[rows], self.phi[rows], self.noise[rows]
-        c, z = self.echo(xs, rows)
-        crb, grad_z = crb_and_gradient_reduced(gram, phi, z, noise)  # (N', T), (N', T, T, T)
+        echo = self.echo.take(rows)
+        c, z = self.echo_of(xs, rows)
+        crb, grad_z = crb_and_gradient_of(echo, z)  # (N', T), (N', T, T, T)
         bh = self.basis_h  # (T^2, T, T)
         xi = np.real(np.einsum("jab,nba->nj", bh, z))  # coordinates of Z
         g_coord = np.real(np.einsum("jab,ntba->ntj", bh, grad_z))  # (N', T, T^2): coordinates of G_t
@@ -272,7 +264,7 @@ class _Problem:
         h_z = memory.update(rows_m, xi, g_coord)
         if np.any(fresh):
             sel = np.flatnonzero(fresh)
-            h_z[sel] = _fd_hessian(gram[sel], phi[sel], z[sel], noise[sel], bh, grad_z[sel])
+            h_z[sel] = _fd_hessian(echo.take(sel), z[sel], bh, grad_z[sel])
             memory.store(rows_m[sel], h_z[sel])
         # J = dZ/dx in the basis: xi_j = sum_k 2 Re(c_k^H B_j E_k v_k)
         cb = np.conj(c)[:, None] @ bh[None]  # (N', T^2, K, T): c_k^H B_j
@@ -291,32 +283,28 @@ class _Problem:
         return crb / s, grad / s[..., None], hess
 
 
-def _chunked(fn, *args: np.ndarray):
-    """fn(*args) evaluated on slices of the leading axis of ``args`` (all (N, ...), broadcasting over the axes after
-    it) of at most ~_CHUNK CRB evaluations each (the broadcast size of the axes before the matrices), concatenated:
-    the same numbers as one call, but the intermediate arrays of the FIMs stay in cache (~25 % faster for the
-    large batches of the first iterations)."""
-    n_ = args[0].shape[0]
-    each = int(np.prod(np.broadcast_shapes(*(a.shape[1:-2] if a.ndim > 2 else a.shape[1:] for a in args))))
-    step = max(1, _CHUNK // max(each, 1))
+def _chunked(fn, echo: EchoModel, z: np.ndarray):
+    """fn(echo, z) (Z (N, ..., T, T), the model's slots (N, ...) broadcasting against it) evaluated on slices of the
+    leading axis of at most ~_CHUNK CRB evaluations each, concatenated: the same numbers as one call, but the
+    intermediate arrays of the FIMs stay in cache (~25 % faster for the large batches of the first iterations)."""
+    n_ = z.shape[0]
+    step = max(1, _CHUNK // max(int(np.prod(z.shape[1:-2])), 1))
     if n_ <= step:
-        return fn(*args)
-    parts = [fn(*(a[lo : lo + step] for a in args)) for lo in range(0, n_, step)]
+        return fn(echo, z)
+    parts = [fn(echo.take(slice(lo, lo + step)), z[lo : lo + step]) for lo in range(0, n_, step)]
     if isinstance(parts[0], tuple):
         return tuple(np.concatenate(p, axis=0) for p in zip(*parts, strict=True))
     return np.concatenate(parts, axis=0)
 
 
-def _fd_hessian(
-    gram: np.ndarray, phi: np.ndarray, z: np.ndarray, noise: np.ndarray, bh: np.ndarray, g0: np.ndarray
-) -> np.ndarray:
+def _fd_hessian(echo: EchoModel, z: np.ndarray, bh: np.ndarray, g0: np.ndarray) -> np.ndarray:
     """H_Z,t (N, T, T^2, T^2): the Hessians of the CRBs in the coordinates of Z, by forward differences of the
     analytic gradient along the Hermitian basis ``bh`` from g0 = G (N, T, T, T) at Z (step 1e-5 max(||Z||,
     sigma^2 / M); T^2 gradients; central differences cost twice as much, with no measurable gain)."""
-    m_bs = gram.shape[-1] // 2
-    step = _FD_STEP * np.maximum(np.linalg.norm(z, axis=(-2, -1)), noise / max(m_bs, 1))
+    m_bs = echo.gram.shape[-1] // 2
+    step = _FD_STEP * np.maximum(np.linalg.norm(z, axis=(-2, -1)), echo.noise / max(m_bs, 1))
     zz = z[:, None] + step[:, None, None, None] * bh[None]
-    _, g_fd = _chunked(crb_and_gradient_reduced, gram[:, None], phi[:, None], zz, noise[:, None])
+    _, g_fd = _chunked(crb_and_gradient_of, echo.lift(1), zz)
     dg = (g_fd - g0[:, None]) / step[:, None, None, None, None]  # (N, T^2, T, T, T)
     h_z = np.real(np.einsum("iab,njtba->ntij", bh, dg))
     return 0.5 * (h_z + np.swapaxes(h_z, -1, -2))
@@ -644,14 +632,11 @@ def start_points(red: Reduced, n_random: int, rng: np.random.Generator) -> np.nd
     return _scale_inside(red, z, margin=1.0)
 
 
-def _sampled_starts(
-    red: Reduced, kind: str, sensing: tuple[np.ndarray, np.ndarray, np.ndarray], n: int, keep: int, rng
-) -> np.ndarray:
+def _sampled_starts(red: Reduced, kind: str, echo: EchoModel, n: int, keep: int, rng) -> np.ndarray:
     """The ``keep`` best of ``n`` random feasible points (complex Gaussian directions at full power, scaled jointly
     to the CUs' budgets), by the objective itself: a cheap look at the whole feasible set. (N, keep, K, r)."""
     n_, k, t, r = red.shape
     raw = rng.standard_normal((n_, n, k, r)) + 1j * rng.standard_normal((n_, n, k, r))
-    gram, phi, noise = sensing
     out = np.empty((n_, min(keep, n), k, r), dtype=complex)
     step = max(1, _CHUNK // max(n, 1))  # slots per chunk: the FIMs of ~_CHUNK points at a time stay in cache
     for lo in range(0, n_, step):
@@ -659,7 +644,7 @@ def _sampled_starts(
         z = _scale_inside(_take(red, np.arange(n_)[sl]), raw[sl], margin=1.0)
         c = (red.e[sl, None] @ z[..., None])[..., 0]  # (N'', n, K, T)
         zz = np.swapaxes(c, -1, -2) @ np.conj(c)
-        crb = crb_reduced(gram[sl, None], phi[sl, None], zz, noise[sl, None])
+        crb = crb_of(echo.take(sl).lift(1), zz)
         best = np.argsort(_AGGREGATE[kind](crb, axis=-1), axis=1)[:, :keep]
         out[sl] = np.take_along_axis(z, best[..., None, None], axis=1)
     return out
@@ -777,7 +762,7 @@ def _take(red: Reduced, idx: np.ndarray) -> Reduced:
 def solve_reduced(
     red: Reduced,
     kind: str,
-    sensing: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
+    sensing: EchoModel | None,
     n_random: int = 1,
     seed: int = 0,
     tol: float = 1e-10,
@@ -787,7 +772,7 @@ def solve_reduced(
     n_keep: int = 2,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Best coordinates z (N, K, r) over all starts and silence, and the objective value (N,) (rad^2, or minus the
-    illumination in W for kind = "illumination"). ``sensing`` = (Gram, Phi, sigma_s^2) per slot (N, ...);
+    illumination in W for kind = "illumination"). ``sensing``: the BS side of the N slots (:class:`EchoModel`);
     ``starts`` (N, S', K, r) extra start coordinates (made feasible first), ``default_starts`` adds those of
     :func:`start_points` and the ``n_keep`` best of ``n_sample`` random feasible points (:func:`_sampled_starts`)."""
     if kind == "illumination" and default_starts and starts is None:
@@ -800,21 +785,18 @@ def solve_reduced(
         return z, -np.sum(np.abs(np.einsum("nktr,nkr->nkt", red.e, z)) ** 2, axis=(-2, -1))
     n_, k, t, r = red.shape
     rng = np.random.default_rng(seed)
-    gram = phi = noise = None
     if kind != "illumination":
-        gram, phi, noise = sensing
-        crb0 = crb_reduced(gram, phi, np.zeros((n_, t, t), dtype=complex), noise)
+        crb0 = crb_of(sensing, np.zeros((n_, t, t), dtype=complex))
     parts = [start_points(red, n_random, rng)] if default_starts else []
     if default_starts and n_sample > 0 and kind != "illumination":
-        parts.append(_sampled_starts(red, kind, (gram, phi, noise), n_sample, n_keep, rng))
+        parts.append(_sampled_starts(red, kind, sensing, n_sample, n_keep, rng))
     if starts is not None:
         parts.append(starts)
     z0 = np.concatenate(parts, axis=1)  # (N, S, K, r)
     n_s = z0.shape[1]
     idx = np.repeat(np.arange(n_), n_s)
     rep = _take(red, idx)
-    sub = (gram[idx], phi[idx], noise[idx]) if gram is not None else (None, None, None)
-    prob = _Problem(rep, kind, *sub)
+    prob = _Problem(rep, kind, None if kind == "illumination" else sensing.take(idx))
     zf = z0.reshape(n_ * n_s, k, r)
     x0 = np.concatenate([zf.real.reshape(n_ * n_s, -1), zf.imag.reshape(n_ * n_s, -1)], axis=-1)
     raw = prob.crbs(x0)  # (N S, T')
@@ -871,7 +853,7 @@ def polish_batch(csi: SlotCSI, w: np.ndarray) -> np.ndarray:
     return w * np.sqrt(worst)[:, None, None]
 
 
-def _flat_sensing(csi: SlotCSI, n_: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _flat_sensing(csi: SlotCSI, n_: int) -> EchoModel:
     if csi.sensing is None:
         raise ValueError(
             "SlotCSI.sensing = None: beamformer 'crb_fast' needs the BS side of the slot (SensingCSI) for T >= 2"
@@ -879,7 +861,7 @@ def _flat_sensing(csi: SlotCSI, n_: int) -> tuple[np.ndarray, np.ndarray, np.nda
     gram, phi = csi.sensing.echo_model
     t2 = gram.shape[-1]
     noise = np.broadcast_to(np.asarray(csi.sensing.noise, dtype=float), csi.batch_shape).reshape(n_)
-    return gram.reshape(n_, t2, t2), phi.reshape(n_, t2, -1), noise
+    return echo_model(gram.reshape(n_, t2, t2), phi.reshape(n_, t2, -1), noise)
 
 
 class CRBFastBeamformer(BeamformerBase):
@@ -897,6 +879,7 @@ class CRBFastBeamformer(BeamformerBase):
     """
 
     name = "crb_fast"
+    warm_start = True
 
     def __init__(
         self, objective: str = "mean", n_random: int = 1, n_sample: int = 128, n_keep: int = 3, seed: int = 0
@@ -913,8 +896,12 @@ class CRBFastBeamformer(BeamformerBase):
         self.seed = int(seed)
         self._warned_no_sensing = False
 
-    def __call__(self, csi: SlotCSI, power: np.ndarray | None = None) -> BeamformerResult:
-        """Beams for this slot (or batch of slots); ``power`` is ignored."""
+    def __call__(
+        self, csi: SlotCSI, power: np.ndarray | None = None, warm: np.ndarray | None = None
+    ) -> BeamformerResult:
+        """Beams for this slot (or batch of slots); ``power`` is ignored. ``warm`` (..., K, L): the same slots'
+        beams one slot before (the environment's warm start, T >= 2): where it is not all zero the SQP starts from
+        it alone (:func:`solve_warm`), elsewhere from the full set of starts."""
         batch = csi.batch_shape
         n_ = int(np.prod(batch)) if batch else 1
         k, c, ll = csi.n_uavs, csi.n_cus, csi.n_antennas
@@ -924,13 +911,16 @@ class CRBFastBeamformer(BeamformerBase):
         status = np.full((n_, k), STATUS_INFEASIBLE, dtype=np.int8)
         rows = np.flatnonzero(feasible)
         if rows.size:
-            w_ok, st_ok = self._solve(csi, rows, n_)
+            prev = None if warm is None else np.reshape(np.asarray(warm, dtype=complex), (n_, k, ll))[rows]
+            w_ok, st_ok = self._solve(csi, rows, n_, prev)
             w[rows], status[rows] = w_ok, st_ok
         if not batch:
             return BeamformerResult(w[0], status[0])
         return BeamformerResult(w.reshape(*batch, k, ll), status.reshape(*batch, k))
 
-    def _solve(self, csi: SlotCSI, rows: np.ndarray, n_: int) -> tuple[np.ndarray, np.ndarray]:
+    def _solve(
+        self, csi: SlotCSI, rows: np.ndarray, n_: int, warm: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray]:
         t = csi.n_targets
         red = _take(reduce_slots(csi), rows)
         if t == 1 or csi.sensing is None:
@@ -939,14 +929,11 @@ class CRBFastBeamformer(BeamformerBase):
                 self._warned_no_sensing = True
             kind, sensing = "illumination", None
         else:
-            gram, phi, noise = _flat_sensing(csi, n_)
-            kind, sensing = self.objective, (gram[rows], phi[rows], noise[rows])
+            kind, sensing = self.objective, _flat_sensing(csi, n_).take(rows)
         why = "non-finite beams"
         try:
             with np.errstate(all="ignore"):
-                z, _ = solve_reduced(
-                    red, kind, sensing, self.n_random, self.seed, n_sample=self.n_sample, n_keep=self.n_keep
-                )
+                z = self._coordinates(red, kind, sensing, warm)
                 w = red.beams(z)
         except np.linalg.LinAlgError as err:
             why = f"LinAlgError: {err}"
@@ -965,6 +952,35 @@ class CRBFastBeamformer(BeamformerBase):
                 status[i] = STATUS_FALLBACK
         w = polish_batch(sub, w * red.useful[..., None])
         return w, status
+
+
+    def _coordinates(
+        self, red: Reduced, kind: str, sensing: EchoModel | None, warm: np.ndarray | None
+    ) -> np.ndarray:
+        """The solution z (N, K, r): warm-started (:func:`solve_warm`) where ``warm`` (N, K, L) has a beam and the
+        objective is a CRB, from every start elsewhere (each slot's answer depends on its own data alone)."""
+        cold = np.arange(red.shape[0])
+        z = np.zeros(red.shape[:2] + red.shape[3:], dtype=complex)
+        if warm is not None and kind != "illumination":
+            z_warm = np.einsum("nkrl,nkl->nkr", np.conj(red.basis), warm)
+            has = np.any(z_warm != 0, axis=(-2, -1))
+            hot = np.flatnonzero(has)
+            if hot.size:
+                z[hot] = solve_warm(_take(red, hot), kind, sensing.take(hot), z_warm[hot])
+            cold = np.flatnonzero(~has)
+        if cold.size:
+            z[cold], _ = solve_reduced(
+                _take(red, cold), kind, None if sensing is None else sensing.take(cold), self.n_random, self.seed,
+                n_sample=self.n_sample, n_keep=self.n_keep,
+            )  # fmt: skip
+        return z
+
+
+def solve_warm(red: Reduced, kind: str, sensing: EchoModel, z_warm: np.ndarray) -> np.ndarray:
+    """The SQP of :func:`solve_reduced` from one start per slot, the previous slot's beams z_warm (N, K, r) in
+    this slot's basis (silence is still a candidate); returns z (N, K, r)."""
+    z, _ = solve_reduced(red, kind, sensing, starts=z_warm[:, None], default_starts=False)
+    return z
 
 
 def _flatten(csi: SlotCSI, n_: int) -> SlotCSI:
@@ -1017,10 +1033,9 @@ def refine_beams(csi: SlotCSI, w: np.ndarray, objective: str, seed: int = 0, wit
         w = w[None]
     red = reduce_slots(csi)
     z = np.einsum("nkrl,skl->nskr", np.conj(red.basis), w)  # (1, S, K, r)
-    gram, phi, noise = _flat_sensing(csi, 1)
     with np.errstate(all="ignore"):
         zb, _ = solve_reduced(
-            red, objective, (gram, phi, noise), seed=seed, starts=z, default_starts=with_starts,
+            red, objective, _flat_sensing(csi, 1), seed=seed, starts=z, default_starts=with_starts,
             n_sample=256 if with_starts else 0,
         )  # fmt: skip
     out = red.beams(zb)[0]

@@ -38,7 +38,7 @@ from gymnasium.utils import seeding
 
 from marl_isac.agents.policy import AgentContext
 from marl_isac.beamforming import make_beamformer
-from marl_isac.beamforming.base import Beamformer, aggregate, interference, per_slot
+from marl_isac.beamforming.base import Beamformer, aggregate, interference, per_slot, takes_warm_start
 from marl_isac.config import BEAMFORMER_KINDS, Scenario, check_beamformer, load_scenario, with_overrides
 from marl_isac.envs.safety import SafetyFilter, project_checked
 from marl_isac.errors import ActionError, ConfigError
@@ -226,6 +226,9 @@ class VectorUavIsacEnv:
         self._per_copy = ([beamformer] + [copy.deepcopy(beamformer) for _ in range(b - 1)]
                           if beamformer.stateful else None)
         self.agent_power = bool(beamformer.agent_power)
+        # a warm-starting beamformer gets each copy's beams of the previous slot (the state holds them: a
+        # checkpoint restores them with the rest, and copy i sees what the single env with its seed sees)
+        self._warm = takes_warm_start(beamformer) and self._per_copy is None
         self._mrt_safe = make_beamformer("mrt")
         self.scene = Scene(s)
         self.n_uavs = k = s.n_uavs
@@ -445,7 +448,7 @@ class VectorUavIsacEnv:
         res = project_checked(self.safety, pos[..., :2], velocity, steps_left)
         pos[..., :2] = res.position  # p + v dt inside the area; exactly q_F after the last move (7e)
         correction, safety = res.correction, res.status  # int8 codes (the infos hold them as int64)
-        out = self._evaluate(pos, rho, power)
+        out = self._evaluate(pos, rho, power, prev.outcome.w_u)
         t = prev.t + 1
         cu_violation = out.sinr < self._gamma_violated  # (B, C)
         if self.agent_power:  # blame every UAV that sent AN a CU could not tolerate
@@ -459,10 +462,13 @@ class VectorUavIsacEnv:
 
     # ------------------------------------------------------------------------------------------------ physics
     def _beamform(self, pos: np.ndarray, scatter: np.ndarray, bf: Beamformer, power: np.ndarray | None,
-                  rho: np.ndarray | None, phase: np.ndarray | None = None) -> SlotOutcome:
-        """One batched slot; a stateful beamformer answers copy by copy with its own instance (same code path)."""
+                  rho: np.ndarray | None, phase: np.ndarray | None = None, warm: np.ndarray | None = None
+                  ) -> SlotOutcome:
+        """One batched slot; a stateful beamformer answers copy by copy with its own instance (same code path);
+        ``warm`` (B, K, L): the previous slot's beams, for a warm-starting beamformer (None: cold)."""
         if self._per_copy is None or bf is not self.beamformer:
-            return self.scene.slot(pos, scatter, bf, power=power, rho=rho, phase=phase)
+            return self.scene.slot(pos, scatter, bf, power=power, rho=rho, phase=phase,
+                                   warm=warm if bf is self.beamformer else None)
         per_copy = iter(self._per_copy)
 
         def solve(csi: Any, p: np.ndarray | None) -> Any:
@@ -487,12 +493,14 @@ class VectorUavIsacEnv:
         self._fading_next += 1
         return self._fading[:, i], None if self._phases is None else self._phases[:, i]
 
-    def _evaluate(self, pos: np.ndarray, rho: np.ndarray | None, power: np.ndarray | None) -> SlotOutcome:
+    def _evaluate(self, pos: np.ndarray, rho: np.ndarray | None, power: np.ndarray | None,
+                  warm: np.ndarray | None = None) -> SlotOutcome:
         scatter, phase = self._next_fading()  # (B, C, M) and (B, T) or None, copy i from its own generators
         if self.agent_power and power is None:
             # benchmark 4 at q_I: no power was chosen yet, so the first slot uses the largest SINR-safe MRT power
             return self._beamform(pos, scatter, self._mrt_safe, None, rho, phase)
-        out = self._beamform(pos, scatter, self.beamformer, power, rho, phase)
+        warm = warm if self._warm else None
+        out = self._beamform(pos, scatter, self.beamformer, power, rho, phase, warm)
         if power is not None and self.scenario.reward.power_violation == "clip":
             # benchmark 4 with clipping: scale the agents' powers down jointly until every CU meets gamma
             over = np.any(out.sinr < self.scenario.radio.sinr_threshold, axis=-1)  # (B,)
@@ -502,7 +510,7 @@ class VectorUavIsacEnv:
                 with np.errstate(divide="ignore", invalid="ignore"):
                     scale = np.min(np.where(leak > 0, budget / leak, np.inf), axis=-1)
                 scale = np.where(over, np.minimum(scale, 1.0), 1.0)
-                out = self._beamform(pos, scatter, self.beamformer, power * scale[:, None], rho, phase)
+                out = self._beamform(pos, scatter, self.beamformer, power * scale[:, None], rho, phase, warm)
         return out
 
     def _objective(self, out: SlotOutcome) -> np.ndarray:
