@@ -35,6 +35,7 @@ from marl_isac.beamforming import (
     target_crbs,
 )
 from marl_isac.beamforming import crb_fast as crb_fast_module
+from marl_isac.beamforming import sqp as sqp_module
 from marl_isac.beamforming.instances import random_slot
 from marl_isac.beamforming.reduced import reduce_slots
 from marl_isac.beamforming.reference import multistart_reference
@@ -411,14 +412,14 @@ def test_sqp_correction_reaches_the_linearised_constraint_values() -> None:
     rng = np.random.default_rng(7)
     for _ in range(5):
         red = reduce_slots(random_slot(rng, 2, 2, 2, 6))
-        prob = crb_fast_module._Problem(red, "illumination", None, None, np.zeros(1))
+        prob = sqp_module.ReducedProblem(red, "illumination", None)
         z = 0.8 * crb_fast_module.start_points(red, 1, rng)[:, 2]  # a random direction, strictly inside
         x = np.concatenate([z.real.reshape(1, -1), z.imag.reshape(1, -1)], axis=-1)
         y = x + 1e-3 * np.linalg.norm(x) * rng.standard_normal(x.shape)
         act = np.array([[True, False, True, False]])  # UAV 0's power and CU 0's interference
-        target, _ = prob.quadratic(x[:, None], np.arange(1))  # the unperturbed point's values (< 0)
-        out = crb_fast_module._correct(prob, y[:, None], act, np.arange(1), target)
-        g_out, _ = prob.quadratic(out, np.arange(1))
+        target, _ = prob.quadratic(x[:, None])  # the unperturbed point's values (< 0)
+        out = sqp_module._correct(prob, y[:, None], act, target)
+        g_out, _ = prob.quadratic(out)
         assert np.max(np.abs(g_out[0, 0, act[0]] - target[0, 0, act[0]])) <= 1e-9
         assert np.all(g_out <= 1e-12)
 
