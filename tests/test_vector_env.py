@@ -6,6 +6,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from gymnasium.vector import AutoresetMode
 
 from marl_isac.envs.uav_isac import parallel_env
 from marl_isac.envs.vector import VectorUavIsacEnv, copy_seeds
@@ -61,7 +62,7 @@ def test_int_seed_spawns_documented_per_copy_seeds() -> None:
 def test_batched_shapes_and_next_step_autoreset() -> None:
     b = 4
     vec = VectorUavIsacEnv("three_uav", b, beamformer="mrt")
-    assert vec.metadata["autoreset_mode"] == "next_step"
+    assert vec.metadata["autoreset_mode"] == AutoresetMode.NEXT_STEP
     obs, infos = vec.reset(seed=list(range(b)))
     k, c, t = vec.n_uavs, vec.scenario.n_cus, vec.scenario.n_targets
     assert all(obs[a].shape == (b, *vec.observation_space(a).shape) and obs[a].dtype == np.float32 for a in obs)
@@ -253,3 +254,105 @@ def test_slot_records_are_whole_frozen_dataclasses(scenario: str, beamformer: st
             assert getattr(again, name) is getattr(record, name)
         with pytest.raises(dataclasses.FrozenInstanceError):
             setattr(record, names[0], None)
+
+
+# ---------------------------------------------------------------------------------------------------- Gymnasium's
+# vector conventions: seeds, autoreset mode, close
+def _vector_episode(venv: Any, seed: int, actions: np.ndarray) -> list[tuple[np.ndarray, ...]]:
+    """Every output of ``reset(seed=seed)`` and of one step per row of ``actions`` (B, action_dim)."""
+    obs, _ = venv.reset(seed=seed)
+    out = [(obs.copy(),)]
+    for a in actions:
+        obs, reward, term, trunc, _ = venv.step(a)
+        out.append((obs.copy(), np.asarray(reward, dtype=float), np.asarray(term), np.asarray(trunc)))
+    return out
+
+
+def test_the_three_vectorization_modes_give_the_same_episodes_for_an_int_seed() -> None:
+    """``make_vec(..., vectorization_mode=m).reset(seed=s)`` seeds copy i with s + i whatever m (Gymnasium's rule in
+    SyncVectorEnv / AsyncVectorEnv, which the batched view follows): the same first observations, then the same
+    episode (rewards, truncation at N_u - 1 steps, the NEXT_STEP reset) in every mode."""
+    import gymnasium
+
+    from marl_isac.envs import ENV_ID
+
+    b, seed = 3, 5
+    kwargs = {"scenario": "paper", "beamformer": "exact"}
+    probe = VectorUavIsacEnv("paper", 1, beamformer="exact")
+    n = probe.n_slots
+    actions = np.random.default_rng(4).uniform(-1.0, 1.0, (n + 2, b, 2)).astype(np.float32)
+    runs = {}
+    for mode in ("sync", "async", "vector_entry_point"):
+        venv = gymnasium.make_vec(ENV_ID, num_envs=b, vectorization_mode=mode, **kwargs)
+        try:
+            runs[mode] = _vector_episode(venv, seed, actions)
+        finally:
+            venv.close()
+    ref = runs["sync"]
+    paths = np.stack([x[0] for x in ref], axis=1)  # (B, steps + 1, obs_dim)
+    assert len({path.tobytes() for path in paths}) == b  # copies seeded 5, 6, 7: different fading, other episodes
+    for mode in ("async", "vector_entry_point"):
+        for t, (got, want) in enumerate(zip(runs[mode], ref, strict=True)):
+            for g, w in zip(got, want, strict=True):
+                np.testing.assert_array_equal(g, w, err_msg=f"{mode}, step {t}")
+    assert [bool(x[3].all()) for x in ref[1:]].index(True) == n - 1  # truncated after N_u - 1 steps, in every copy
+
+
+def test_the_gymnasium_vector_view_maps_an_int_seed_to_consecutive_seeds() -> None:
+    """The batched Gymnasium view: ``seed=s`` is ``seed=[s, s + 1, ..., s + B - 1]`` (numpy integers too); the
+    native VectorUavIsacEnv keeps its documented SeedSequence rule (golden runs and training results use it)."""
+    from marl_isac.envs.gym_vector import UavIsacVectorEnv
+
+    venv = UavIsacVectorEnv(3, "paper", beamformer="exact")
+    by_int = venv.reset(seed=np.int64(9))[1]["sinr_db"]  # the reset slot's fading, per copy
+    by_list = venv.reset(seed=[9, 10, 11])[1]["sinr_db"]
+    np.testing.assert_array_equal(by_int, by_list)
+    native = VectorUavIsacEnv("paper", 3, beamformer="exact")
+    spawned = native.reset(seed=9)[1]["bs_0"]["sinr_db"]
+    np.testing.assert_array_equal(spawned, native.reset(seed=copy_seeds(9, 3))[1]["bs_0"]["sinr_db"])
+    assert not np.array_equal(spawned, by_int)
+    with pytest.raises(ValueError, match=r"seed = -1: must be None, an integer >= 0, or a list of 3 integers >= 0"):
+        venv.reset(seed=-1)
+
+
+def test_autoreset_mode_is_gymnasiums_enum() -> None:
+    from gymnasium.vector import AutoresetMode
+
+    assert VectorUavIsacEnv.metadata["autoreset_mode"] is AutoresetMode.NEXT_STEP
+
+
+def test_close_releases_the_batch_and_is_idempotent() -> None:
+    """close() frees the per-copy buffers (state, path, CRB history, fading block, per-copy beamformers): the memory
+    the batch held comes back; a second close is a no-op; reset / step afterwards are one clear error."""
+    import gc
+    import tracemalloc
+
+    from gymnasium.error import ClosedEnvironmentError
+
+    from marl_isac.envs.gym_vector import UavIsacVectorEnv
+
+    gc.collect()
+    tracemalloc.start()
+    try:
+        vec = VectorUavIsacEnv("paper", 512, beamformer="exact")
+        vec.reset(seed=0)
+        vec.step({"uav_0": np.zeros((512, 2))})
+        held = tracemalloc.get_traced_memory()[0]
+        vec.close()
+        gc.collect()
+        freed = held - tracemalloc.get_traced_memory()[0]
+    finally:
+        tracemalloc.stop()
+    # the fading block alone is 512 x 64 x C x M complex numbers (4 MiB for the paper's C = 1, M = 8)
+    assert freed >= 512 * 64 * vec.scene.n_cus * vec.scene.n_bs * 16
+    vec.close()
+    for call in (lambda: vec.reset(seed=0), lambda: vec.step({"uav_0": np.zeros((512, 2))}), lambda: vec.state()):
+        with pytest.raises(ClosedEnvironmentError, match="closed"):
+            call()
+    venv = UavIsacVectorEnv(2, "paper", beamformer="exact")
+    venv.reset(seed=0)
+    venv.close()
+    venv.close()
+    assert venv.closed
+    with pytest.raises(ClosedEnvironmentError, match="closed"):
+        venv.reset(seed=0)

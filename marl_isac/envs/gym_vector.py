@@ -7,7 +7,10 @@ observations, rewards and infos with B in front, computed for all copies in one 
 other agents follow scripted policies (the BS ``FixedBeam(rho=1)``, other UAVs ``StraightLine()``), acting per copy.
 
 ``gymnasium.make_vec("marl_isac/UavIsac-v0", num_envs=B, vectorization_mode="vector_entry_point")`` builds it;
-``reset(seed=...)`` takes an int or B ints (see :mod:`marl_isac.envs.vector`); autoreset is ``NEXT_STEP``.
+``reset(seed=s)`` seeds copy i with ``s + i``, Gymnasium's rule (``SyncVectorEnv`` / ``AsyncVectorEnv``), so the three
+vectorization modes give the same episodes; ``seed=[s_0, ..., s_{B-1}]`` seeds copy i with ``s_i`` (the native
+:class:`~marl_isac.envs.vector.VectorUavIsacEnv` spawns per-copy seeds from an int instead, see its module). Autoreset
+is ``NEXT_STEP``; ``close()`` releases the batch (:meth:`VectorUavIsacEnv.close`).
 Infos: the learning UAV's info keys as (B, ...) arrays, each with its ``_key`` mask (all True: every copy steps).
 """
 
@@ -24,7 +27,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from marl_isac.agents.policy import Policy
 from marl_isac.beamforming.base import Beamformer
 from marl_isac.config import Scenario
-from marl_isac.envs.vector import VectorUavIsacEnv
+from marl_isac.envs.vector import VectorUavIsacEnv, is_seed
 from marl_isac.envs.wrappers import joint_box, scripted_others
 from marl_isac.errors import ActionError
 
@@ -87,7 +90,10 @@ class UavIsacVectorEnv(VectorEnv):
 
     def reset(self, *, seed: int | Sequence[int] | None = None, options: dict[str, Any] | None = None
               ) -> tuple[np.ndarray, dict[str, Any]]:
-        """Start every copy's episode (seed: None, one int, or B ints)."""
+        """Start every copy's episode. ``seed``: None (continue every copy's generators), an int s (copy i gets
+        s + i, as in Gymnasium's own vector envs) or B ints (copy i gets the i-th)."""
+        if is_seed(seed):
+            seed = [int(seed) + i for i in range(self.num_envs)]
         return self._join(*self.vector.reset(seed=seed))
 
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
@@ -115,3 +121,7 @@ class UavIsacVectorEnv(VectorEnv):
         reward = np.mean([rewards[n] for n in self.learners], axis=0)
         first = self.learners[0]
         return joined, reward, terms[first], truncs[first], info
+
+    def close_extras(self, **kwargs: Any) -> None:
+        """Release the batch (:meth:`VectorUavIsacEnv.close`); ``VectorEnv.close`` calls this once."""
+        self.vector.close()

@@ -17,10 +17,15 @@ The targets' random scattering phases (``radio.reflection_phase = "random"``, T 
 each copy, spawned from its ``np_random`` when that is seeded, so the fading stream is the same whatever the phase
 model (and bit for bit the one of earlier versions).
 
+The Gymnasium vector view (:class:`~marl_isac.envs.gym_vector.UavIsacVectorEnv`) follows Gymnasium's rule instead:
+there ``reset(seed=s)`` seeds copy i with ``s + i``, as ``SyncVectorEnv`` and ``AsyncVectorEnv`` do.
+
 Autoreset: every copy has the same fixed horizon, so all copies end together. ``metadata["autoreset_mode"]`` is
-``"next_step"`` (Gymnasium's default): after the step that ends the episodes, the next ``step()`` resets every copy
-(continuing its generators) and returns the first observations with zero rewards and no truncation; ``reset()`` may
-be called instead.
+``gymnasium.vector.AutoresetMode.NEXT_STEP`` (Gymnasium's default): after the step that ends the episodes, the next
+``step()`` resets every copy (continuing its generators) and returns the first observations with zero rewards and no
+truncation; ``reset()`` may be called instead.
+
+``close()`` releases what the batch holds (see :meth:`VectorUavIsacEnv.close`); the env is closed for good then.
 """
 
 from __future__ import annotations
@@ -34,7 +39,9 @@ from typing import Any
 
 import gymnasium
 import numpy as np
+from gymnasium.error import ClosedEnvironmentError
 from gymnasium.utils import seeding
+from gymnasium.vector import AutoresetMode
 
 from marl_isac.agents.policy import AgentContext
 from marl_isac.beamforming import make_beamformer
@@ -190,7 +197,9 @@ class VectorUavIsacEnv:
     :class:`~marl_isac.envs.uav_isac.UavIsacEnv`, with B in front (module docstring).
     """
 
-    metadata = {"name": "uav_isac_vector_v0", "autoreset_mode": "next_step"}
+    metadata = {"name": "uav_isac_vector_v0", "autoreset_mode": AutoresetMode.NEXT_STEP}
+    #: True once :meth:`close` ran
+    closed = False
 
     def __init__(
         self,
@@ -320,10 +329,29 @@ class VectorUavIsacEnv:
     # ------------------------------------------------------------------------------------------------ state
     @property
     def current(self) -> BatchState:
-        """The copies' state after the last slot (raises before the first ``reset()``)."""
+        """The copies' state after the last slot (raises before the first ``reset()`` and after ``close()``)."""
         if self._state is None:
+            self._check_open()
             raise RuntimeError("no episode yet: call reset() first")
         return self._state
+
+    def _check_open(self) -> None:
+        if self.closed:
+            raise ClosedEnvironmentError(f"{type(self).__name__} is closed (close() was called): build a new one")
+
+    def close(self) -> None:
+        """Release what the batch holds, for good: the copies' state (the slot's CSI, beams, CRBs, SINRs), the path
+        and CRB-history buffers (N_u B K 3 and B N_u floats for N_u positions), the block of drawn fading
+        (B x 64 x C x M complex numbers, the largest part) and the per-copy instances of a stateful beamformer (with
+        the SDR's compiled problems); the caller's own beamformer object is left as it was. Calling it again does
+        nothing; ``reset()``, ``step()`` and ``state()`` then raise ``gymnasium.error.ClosedEnvironmentError``."""
+        if self.closed:
+            return
+        self.closed = True
+        self._state = None
+        self._path = self._crb_buf = None
+        self._fading, self._phases, self._fading_next = None, None, 0
+        self._per_copy = None
 
     @property
     def t(self) -> int:
@@ -368,6 +396,7 @@ class VectorUavIsacEnv:
 
     def restart(self, seed: int | Sequence[int] | None = None) -> None:
         """:meth:`reset` without its outputs (the state then holds the reset slot)."""
+        self._check_open()
         b = self.num_envs
         seeds = checked_seeds(seed, b)
         if seeds is not None:
@@ -393,6 +422,7 @@ class VectorUavIsacEnv:
         ``actions``: ``{agent: (B, action_dim)}`` for every UAV (and ``bs_0`` when ``bs.beam = "param"``).
         """
         if self._state is None:
+            self._check_open()
             raise RuntimeError("step() before reset(): call reset() first")
         if self.done:  # next-step autoreset
             obs, infos = self.reset()
