@@ -16,6 +16,7 @@ import torch
 from gymnasium.vector import AutoresetMode
 
 from marl_isac.envs import ENV_ID, JOINT_ENV_ID, JointUavEnv, SingleUavEnv, parallel_env
+from marl_isac.envs import env as marl_env
 
 
 def _import_torchrl() -> tuple:
@@ -134,3 +135,82 @@ def test_gymnasium_async_vector_env(env_id: str, kwargs: dict, cls: type) -> Non
         assert last_info["beamformer_status"].dtype.kind in "iu"
     finally:
         venv.close()
+
+
+# ---------------------------------------------------------------------------------------------------- PettingZoo
+def test_pettingzoo_registry_builds_the_parallel_and_aec_forms() -> None:
+    """``pettingzoo.make`` builds the registered env (under the id and PettingZoo's ``_v0`` spelling) with the
+    constructor's arguments, and its episode is the direct constructor's; the AEC form steps the same slots."""
+    import pettingzoo
+
+    from marl_isac.envs import PETTINGZOO_ENV_ID, UavIsacEnv, raw_env
+
+    par = pettingzoo.make("parallel", PETTINGZOO_ENV_ID, scenario="two_uav", beamformer="mrt",
+                          render_mode="rgb_array")
+    assert isinstance(par, UavIsacEnv) and par.render_mode == "rgb_array" and par.n_uavs == 2
+    assert pettingzoo.spec("parallel", "marl_isac/uav_isac_v0").id == PETTINGZOO_ENV_ID
+    ref = parallel_env("two_uav", beamformer="mrt")
+    obs, _ = par.reset(seed=3)
+    want, _ = ref.reset(seed=3)
+    aec = pettingzoo.make("aec", "marl_isac/uav_isac_v0", scenario="two_uav", beamformer="mrt")
+    assert isinstance(aec, pettingzoo.AECEnv) and isinstance(raw_env("two_uav", beamformer="mrt"), pettingzoo.AECEnv)
+    aec.reset(seed=3)
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        for a in par.agents:
+            np.testing.assert_array_equal(obs[a], want[a])
+            np.testing.assert_array_equal(aec.observe(a), want[a])
+        acts = {a: par.action_space(a).sample() for a in par.agents}
+        acts = {a: rng.uniform(-1, 1, par.action_space(a).shape).astype(np.float32) for a in acts}
+        obs, *_ = par.step(acts)
+        want, *_ = ref.step(acts)
+        for _ in range(len(aec.agents)):
+            aec.step(acts[aec.agent_selection])
+
+
+def test_max_cycles_sets_the_number_of_slots() -> None:
+    """``max_cycles=n`` (PettingZoo's horizon argument, through ``pettingzoo.make`` too): n slots of the scenario's
+    dt_s, so horizon_s = n dt_s; every agent is truncated after n steps, the time left counts down over n, and the
+    UAV still lands on q_F at the last move (7e)."""
+    import pettingzoo
+
+    from marl_isac.envs import PETTINGZOO_ENV_ID
+
+    n = 52  # the paper's q_F is 50 slots of V_max dt away
+    par = pettingzoo.make("parallel", PETTINGZOO_ENV_ID, scenario="paper", beamformer="exact", max_cycles=n)
+    s = par.scenario
+    assert par.n_slots == n and s.dt_s == 1.0 and s.horizon_s == n * s.dt_s
+    par.reset(seed=0)
+    rng = np.random.default_rng(1)
+    steps = 0
+    while par.agents:
+        obs, _, terms, truncs, infos = par.step({a: rng.uniform(-1, 1, par.action_space(a).shape)
+                                                 for a in par.agents})
+        steps += 1
+        assert not any(terms.values()) and all(truncs.values()) == (steps == n)
+        assert obs["bs_0"][0] == pytest.approx((n - steps) / n, abs=1e-7)
+    assert steps == n
+    np.testing.assert_allclose(infos["uav_0"]["position_m"], s.uavs[0].end_xyz_m, atol=1e-9)
+    # the same through the constructor and the AEC form; an override of dt_s applies before max_cycles
+    assert parallel_env("paper", beamformer="exact", max_cycles=n).n_slots == n
+    half = parallel_env("paper", beamformer="exact", max_cycles=120, overrides={"scenario.dt_s": 0.5})
+    assert half.scenario.horizon_s == 60.0 and half.n_slots == 120
+    assert marl_env("paper", beamformer="exact", max_cycles=n).unwrapped.n_slots == n
+    assert parallel_env("paper", beamformer="exact", max_cycles=None).n_slots == 60
+
+
+@pytest.mark.parametrize("bad", [0, -1, 10_001, 1.5, True, "60", np.float64(60.0)])
+def test_max_cycles_outside_its_range_is_one_clear_error(bad: object) -> None:
+    from marl_isac.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"max_cycles = .*: must be None or an integer in \[1, 10000\]"):
+        parallel_env("paper", beamformer="exact", max_cycles=bad)
+
+
+def test_max_cycles_too_short_to_reach_q_f_or_set_twice_is_refused() -> None:
+    from marl_isac.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"max_cycles = 49 .*uav\[0\]\.end_m .*unreachable"):
+        parallel_env("paper", beamformer="exact", max_cycles=49)
+    with pytest.raises(ConfigError, match=r"max_cycles = 60 and overrides\['scenario.horizon_s'\]"):
+        parallel_env("paper", beamformer="exact", max_cycles=60, overrides={"scenario.horizon_s": 70.0})

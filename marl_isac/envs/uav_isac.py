@@ -31,7 +31,7 @@ from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 
 from marl_isac.agents.policy import AgentContext
 from marl_isac.beamforming.base import Beamformer
-from marl_isac.config import Scenario
+from marl_isac.config import MAX_SLOTS, Scenario, with_overrides
 from marl_isac.envs.vector import (
     CRB_OBS_SCALE,
     NO_PAIR_SEPARATION,
@@ -40,14 +40,44 @@ from marl_isac.envs.vector import (
     VectorUavIsacEnv,
     check_action,
     is_seed,
+    resolve_scenario,
 )
+from marl_isac.errors import ConfigError
 from marl_isac.scene import SlotOutcome
 from marl_isac.status import BeamformerStatus, Feasibility, SafetyStatus
 
 __all__ = [
     "CRB_OBS_SCALE", "NO_PAIR_SEPARATION", "RHO_UNREPORTED", "STATE_MARGIN_CLIP_DB", "EnvOutcome", "UavIsacEnv",
-    "env", "parallel_env",
+    "env", "parallel_env", "raw_env", "with_max_cycles",
 ]
+
+
+def with_max_cycles(scenario: Scenario | str | Path, overrides: Mapping[str, Any] | None, max_cycles: Any) -> Scenario:
+    """The scenario (with ``overrides`` applied) with an episode of ``max_cycles`` slots: PettingZoo's horizon
+    argument. The slot length stays ``dt_s``, so ``horizon_s = max_cycles x dt_s`` (T_u of the paper; N_u - 1 =
+    max_cycles moves), and the result is validated as any scenario (q_F must stay reachable, (7e)).
+
+    Raises:
+        ConfigError: one line naming ``max_cycles``: not an integer in [1, MAX_SLOTS], a horizon too short for some
+            UAV to reach q_F, or ``overrides`` that set ``scenario.horizon_s`` as well.
+    """
+    if isinstance(max_cycles, (bool, np.bool_)) or not isinstance(max_cycles, (int, np.integer)) \
+            or not 1 <= max_cycles <= MAX_SLOTS:
+        raise ConfigError(f"max_cycles = {max_cycles!r}: must be None or an integer in [1, {MAX_SLOTS}], the number "
+                          "of slots of an episode (scenario.horizon_s = max_cycles x scenario.dt_s)")
+    n = int(max_cycles)
+    s = resolve_scenario(scenario, overrides)
+    if overrides and s.horizon_s != resolve_scenario(scenario, None).horizon_s:
+        raise ConfigError(f"max_cycles = {n} and overrides['scenario.horizon_s'] = {s.horizon_s:g} both set the "
+                          "horizon: give one of them")
+    if n == s.n_slots:
+        return s
+    horizon = n * s.dt_s
+    try:
+        return with_overrides(s, {"scenario.horizon_s": horizon})
+    except ConfigError as exc:
+        raise ConfigError(f"max_cycles = {n} (scenario.horizon_s = {n} x {s.dt_s:g} s = {horizon:g} s): {exc}"
+                          ) from None
 
 
 @dataclass(frozen=True)
@@ -121,11 +151,15 @@ class UavIsacEnv(ParallelEnv):
         render_mode: str | None = None,
         *,
         overrides: Mapping[str, Any] | None = None,
+        max_cycles: int | None = None,
     ) -> None:
         """``overrides``: scenario overrides in TOML terms (one mapping, as in :func:`marl_isac.config.load_scenario`;
-        never keyword arguments, so a key cannot collide with a parameter name)."""
+        never keyword arguments, so a key cannot collide with a parameter name). ``max_cycles``: the number of slots
+        of an episode instead of the scenario's (:func:`with_max_cycles`; None keeps ``horizon_s``)."""
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode = {render_mode!r}: must be one of {self.metadata['render_modes']} or None")
+        if max_cycles is not None:
+            scenario, overrides = with_max_cycles(scenario, overrides, max_cycles), None
         self.render_mode = render_mode
         self.vector = vec = VectorUavIsacEnv(scenario, 1, beamformer=beamformer, overrides=overrides)
         self.scenario = vec.scenario
@@ -325,7 +359,13 @@ class _CheckedAEC(parallel_to_aec_wrapper):
         super().step(action)
 
 
+def raw_env(scenario: Scenario | str | Path = "paper", **kwargs: Any) -> parallel_to_aec_wrapper:
+    """The AEC form without PettingZoo's order-enforcing wrapper (PettingZoo's ``raw_env`` convention): the
+    parallel-to-AEC converter over :func:`parallel_env`, each action checked as it is given."""
+    return _CheckedAEC(parallel_env(scenario, **kwargs))
+
+
 def env(scenario: Scenario | str | Path = "paper", **kwargs: Any) -> OrderEnforcingWrapper:
-    """The AEC form: PettingZoo's parallel-to-AEC converter (each action checked as it is given) with its
-    order-enforcing wrapper, as ``pettingzoo.utils.conversions.parallel_to_aec`` builds it."""
-    return OrderEnforcingWrapper(_CheckedAEC(parallel_env(scenario, **kwargs)))
+    """The AEC form: :func:`raw_env` in its order-enforcing wrapper, as
+    ``pettingzoo.utils.conversions.parallel_to_aec`` builds it."""
+    return OrderEnforcingWrapper(raw_env(scenario, **kwargs))
