@@ -214,3 +214,36 @@ def test_max_cycles_too_short_to_reach_q_f_or_set_twice_is_refused() -> None:
         parallel_env("paper", beamformer="exact", max_cycles=49)
     with pytest.raises(ConfigError, match=r"max_cycles = 60 and overrides\['scenario.horizon_s'\]"):
         parallel_env("paper", beamformer="exact", max_cycles=60, overrides={"scenario.horizon_s": 70.0})
+
+
+# ---------------------------------------------------------------------------------------------------- SuperSuit
+def test_supersuit_vector_env_with_padded_spaces() -> None:
+    """SuperSuit's Markov vector env needs one observation and one action space for all agents: the BS's differ
+    from the UAVs', so ``pad_observations_v0`` and ``pad_action_space_v0`` come first (docs/environment-api.md).
+    Each copy's rows are then its agents' observations zero-padded (copy i seeded s + i), a full episode runs, and
+    the padded BS action reaches the env as its own first entry."""
+    ss = pytest.importorskip("supersuit")
+    par = ss.pad_action_space_v0(ss.pad_observations_v0(parallel_env("two_uav", beamformer="mrt")))
+    venv = ss.concat_vec_envs_v1(ss.pettingzoo_env_to_vec_env_v1(par), 2, num_cpus=0, base_class="gymnasium")
+    agents = ["uav_0", "uav_1", "bs_0"]
+    n_agents = len(agents)
+    widest = max(par.unwrapped.observation_space(a).shape[0] for a in agents)  # the env's own spaces
+    assert venv.num_envs == 2 * n_agents and venv.action_space.shape == (2,)
+    assert venv.observation_space.shape == (widest,)
+    obs, _ = venv.reset(seed=4)
+    refs = [parallel_env("two_uav", beamformer="mrt") for _ in range(2)]
+    want = [r.reset(seed=4 + i)[0] for i, r in enumerate(refs)]
+    rng = np.random.default_rng(0)
+    for step in range(refs[0].n_slots):
+        for i in range(2):
+            for j, a in enumerate(agents):
+                row = obs[i * n_agents + j]
+                np.testing.assert_array_equal(row[:want[i][a].size], want[i][a], err_msg=f"step {step} copy {i} {a}")
+                assert not row[want[i][a].size:].any()
+        act = rng.uniform(-1, 1, (venv.num_envs, 2)).astype(np.float32)
+        act[n_agents - 1::n_agents, 0] = rng.uniform(0, 1, 2)  # the BS's rho, its first entry
+        obs, reward, term, trunc, _ = venv.step(act)
+        want = [r.step({a: act[i * n_agents + j][:r.action_space(a).shape[0]] for j, a in enumerate(agents)})[0]
+                for i, r in enumerate(refs)]
+    assert trunc.all() and not term.any()
+    venv.close()

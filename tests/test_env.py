@@ -180,6 +180,137 @@ def test_aec_api(scenario: str, beamformer: str | None) -> None:
     api_test(env(scenario, beamformer=beamformer), num_cycles=130)
 
 
+# ---------------------------------------------------------------------------------------------------- bounded spaces
+# Every observation and state component has the bounds the physics gives it (docs/environment-api.md): positions in
+# the flight area, distances within its diagonal, time left in [0, 1], the log-CRB above the scenario's best CRB.
+BOUND_CASES = [("paper", "exact", None), ("paper", "mrt_power", {"observation.own_power": True}),
+               ("three_uav", "mrt", None), ("two_uav_two_target", "mrt", None),
+               ("paper", "off", {"bs.beam": "param"}), ("paper", "exact", {"bs.beam": "mrt_cu"})]
+
+
+@pytest.mark.parametrize(("scenario", "beamformer", "overrides"), BOUND_CASES,
+                         ids=["paper", "mrt_power", "three_uav", "two_target", "param", "mrt_cu"])
+def test_every_space_is_bounded_and_holds_every_observation(scenario: str, beamformer: str,
+                                                            overrides: dict | None) -> None:
+    """Finite low < high in every observation Box and the state Box, and every observation and state of random
+    (beyond the box), bang-bang and, for the BS, uniform-rho episodes lies inside them."""
+    e = make(scenario, beamformer, overrides)
+    spaces = {a: e.observation_space(a) for a in e.possible_agents} | {"state": e.state_space}
+    for name, sp in spaces.items():
+        assert np.all(np.isfinite(sp.low)) and np.all(np.isfinite(sp.high)) and np.all(sp.low < sp.high), name
+    rng = np.random.default_rng(5)
+    for episode in range(3):
+        obs, _ = e.reset(seed=episode)
+        while True:
+            for a, o in obs.items():
+                assert spaces[a].contains(o), (episode, a, o, spaces[a])
+            assert spaces["state"].contains(e.state()), (episode, e.state(), spaces["state"])
+            if not e.agents:
+                break
+            acts = random_actions(e, rng, scale=1.5)
+            if episode == 1:
+                acts = {a: np.sign(v) if a != "bs_0" else np.round(v) for a, v in acts.items()}
+            obs, *_ = e.step(acts)
+
+
+def test_log_crb_bounds_are_the_scenarios() -> None:
+    """Paper (one target, the BS on its sensing beam): the log-CRB lies in [10 log(CRB_min / CRB_ref), 0], CRB_min
+    from (6) at the BS's full array gain M P_bs and the largest UAV illumination L P_um |alpha_us|^2 at the UAV's
+    closest approach to the target (the point of the flight area below the target, at altitude H); the silent UAV
+    (beamformer off) sits on the upper bound."""
+    e = make("paper", "exact")
+    s = e.scenario
+    r, t, u = s.radio, s.targets[0], s.uavs[0]
+    bs = np.array(s.bs.position_m, dtype=float)
+    tgt = np.array(t.position_m, dtype=float)
+    near = np.array([np.clip(tgt[0], *s.area_x_m), np.clip(tgt[1], *s.area_y_m), u.altitude_m])
+    d_bt = distance(bs, tgt)
+    a_bs = reflection_coefficient(d_bt, d_bt, r.wavelength_m, t.rcs_m2, r.gain_tx, r.gain_rx)
+    a_us = reflection_coefficient(distance(near, tgt), d_bt, r.wavelength_m, t.rcs_m2, r.gain_tx, r.gain_rx)
+    m = s.bs.antennas
+    zeta = float(np.abs(a_us) ** 2 * u.antennas * u.power_w)
+    crb_min = crb_closed_form(a_bs, m * s.bs.power_w, zeta, direction_cosine(bs, tgt, np.array(s.bs.array_axis)), m,
+                              r.noise_sensing_w)
+    want = 10.0 * np.log(float(crb_min) / e.crb_ref)
+    for sp, col in ((e.observation_space("uav_0"), 3), (e.observation_space("bs_0"), 1), (e.state_space, 3)):
+        assert sp.low[col] == pytest.approx(want, rel=1e-6) and sp.high[col] == 0.0
+    off = make("paper", "off")
+    obs, _ = off.reset(seed=0)
+    assert obs["uav_0"][3] == 0.0 and off.state()[3] == 0.0
+
+
+def test_crb_lower_bound_holds_for_random_slepian_bangs_fims() -> None:
+    """The T >= 2 bound of physics.crb.crb_lower_bound is below [J^-1]_tt of the FIM (21) for random geometries,
+    BS beams of power <= P_bs and UAV echoes within the illumination bound; for one target it is (6) at the extremes."""
+    from marl_isac.physics.arrays import steering_derivative_norm_sq
+    from marl_isac.physics.crb import crb_lower_bound, fisher_information
+
+    rng = np.random.default_rng(11)
+    ratios = []
+    for _ in range(300):
+        t, m, k, ell = int(rng.integers(2, 5)), int(rng.integers(5, 16)), int(rng.integers(1, 4)), 4
+        u = rng.uniform(-0.9, 0.9, t)
+        a_bs = 1e-3 * rng.lognormal(0, 2, t) * np.exp(2j * np.pi * rng.uniform(size=t))
+        p, noise = rng.lognormal(0, 1), rng.lognormal(-3, 2)
+        w = rng.normal(size=m) + 1j * rng.normal(size=m)
+        w *= np.sqrt(p * rng.uniform(0.2, 1.0)) / np.linalg.norm(w)
+        a_max, p_k = 1e-3 * rng.lognormal(0, 2, (k, t)), rng.lognormal(0, 1, k)
+        a_us = a_max * rng.uniform(0.2, 1.0, (k, t)) * np.exp(2j * np.pi * rng.uniform(size=(k, t)))
+        gain = np.sqrt(ell * p_k[:, None]) * rng.uniform(0, 1, (k, t)) * np.exp(2j * np.pi * rng.uniform(size=(k, t)))
+        floor = crb_lower_bound(np.abs(a_bs) ** 2, steering_derivative_norm_sq(u, m),
+                                np.sum(a_max**2 * ell * p_k[:, None], axis=0), m, p, noise)
+        crb = np.diagonal(np.linalg.inv(fisher_information(u, a_bs, w, a_us, gain, noise, m)))[:t]
+        ratios.append(np.min(crb / floor))
+    assert min(ratios) > 1.0
+    one = crb_lower_bound([2e-6], [3.0], [4e-9], 8, 2.0, 1e-9)
+    assert one[0] == pytest.approx(float(crb_closed_form(np.sqrt(2e-6), 16.0, 4e-9, 0.0, 8, 1e-9)) * (
+        np.pi**2 * 8 * 63 / 12) / 3.0, rel=1e-12)
+
+
+def _checker_warnings(par: UavIsacEnv) -> set[str]:
+    """The distinct warnings PettingZoo's API, parallel-API and state checkers give for ``par``."""
+    from pettingzoo.test import state_test
+    from pettingzoo.utils.conversions import parallel_to_aec
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        api_test(parallel_to_aec(par), num_cycles=130)
+        parallel_api_test(par, num_cycles=130)
+        state_test(parallel_to_aec(par), par)
+    return {str(w.message) for w in caught}
+
+
+def _with_boxes(par: UavIsacEnv, bound: float) -> UavIsacEnv:
+    """``par`` with every observation Box and the state Box replaced by [-bound, bound] of the same shape."""
+    box = gymnasium.spaces.Box
+    for a in par.possible_agents:
+        par.vector.observation_spaces[a] = box(-bound, bound, par.observation_space(a).shape, np.float32)
+    par.state_space = box(-bound, bound, par.state_space.shape, np.float32)
+    return par
+
+
+@pytest.mark.parametrize(("scenario", "beamformer"), [("paper", "exact"), ("two_uav_two_target", "mrt")])
+def test_pettingzoo_checkers_find_nothing_unbounded(scenario: str, beamformer: str) -> None:
+    """PettingZoo's checkers give the env exactly the warnings they give a copy whose boxes are finite by construction
+    ([-f32 max, f32 max]): the heterogeneous agents' advisories, nothing about the bounds; boxes of +-inf (the
+    control) draw more, so this comparison notices an unbounded space without reading any warning's wording."""
+    got = _checker_warnings(make(scenario, beamformer))
+    finite = _checker_warnings(_with_boxes(make(scenario, beamformer), float(np.finfo(np.float32).max)))
+    unbounded = _checker_warnings(_with_boxes(make(scenario, beamformer), np.inf))
+    assert got == finite
+    assert unbounded > finite
+
+
+def test_gymnasium_env_checker_raises_no_warning() -> None:
+    """Gymnasium's env checker, every warning an error, on both views (bounds, observations inside the spaces,
+    seeding, render modes)."""
+    for env_id, kwargs in ((ENV_ID, {"scenario": "paper", "beamformer": "exact"}),
+                           (JOINT_ENV_ID, {"scenario": "two_uav", "beamformer": "mrt"})):
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            check_env(gymnasium.make(env_id, **kwargs).unwrapped)
+
+
 def test_paper_defaults() -> None:
     e = parallel_env("paper")
     assert e.possible_agents == ["uav_0", "bs_0"]

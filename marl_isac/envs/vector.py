@@ -49,14 +49,21 @@ from marl_isac.beamforming.base import Beamformer, aggregate, interference, per_
 from marl_isac.config import BEAMFORMER_KINDS, Scenario, check_beamformer, load_scenario, with_overrides
 from marl_isac.envs.safety import SafetyFilter, project_checked
 from marl_isac.errors import ActionError, ConfigError
+from marl_isac.physics.arrays import steering_derivative_norm_sq
+from marl_isac.physics.crb import crb_lower_bound
 from marl_isac.physics.linalg import const, norm, vsum
 from marl_isac.scene import Scene, SlotOutcome
 from marl_isac.status import Feasibility, SafetyStatus
 
 #: log-CRB observations are log(CRB / CRB_bs_only) times this factor, so that a 10 % CRB change is about 1.
 CRB_OBS_SCALE = 10.0
-#: the SINR margin SINR_dB - gamma_dB in the centralised state is clipped to +-this many dB (then divided by 10)
+#: the SINR margin SINR_dB - gamma_dB in the centralised state is clipped to +-this many dB (then divided by 10); the
+#: same window bounds the observations on the sides the physics leaves open (:meth:`VectorUavIsacEnv.space_bounds`):
+#: the BS's SINR margins above (Rician fading has unbounded support) and the CRB above 10^6 CRB_ref where the BS
+#: beam may leave the targets unlit
 STATE_MARGIN_CLIP_DB = 60.0
+#: the SINR floor of ``sinr_db`` (infos, observations): 1e-30, -300 dB (an SINR of 0 has no dB value)
+SINR_FLOOR = 1e-30
 #: ``min_separation_m`` of the infos when there is no UAV pair (K = 1): a negative distance cannot occur, and unlike
 #: +inf or NaN it stays valid strict JSON
 NO_PAIR_SEPARATION = -1.0
@@ -257,15 +264,16 @@ class VectorUavIsacEnv:
         #: the extra UAV observation components in effect (``observation.*`` with "auto" resolved for this K)
         self.obs_parts = {name: s.observation.enabled(name, k) for name in OBS_EXTRAS}
         extra_size = {"time_left": 1, "other_uavs": 2 * (k - 1), "own_power": 1, "agent_index": k}
-        self._uav_obs_dim = uav_obs = 4 + sum(extra_size[name] for name, on in self.obs_parts.items() if on)
+        self._uav_obs_dim = 4 + sum(extra_size[name] for name, on in self.obs_parts.items() if on)
         self._act_dim = act_dim = 3 if self.agent_power else 2
         box = gymnasium.spaces.Box
-        self.observation_spaces = {a: box(-np.inf, np.inf, shape=(uav_obs,), dtype=np.float32)
-                                   for a in self.uav_agents}
-        self.observation_spaces["bs_0"] = box(-np.inf, np.inf, shape=(2 + s.n_cus,), dtype=np.float32)
+        bounds = self.space_bounds()
+        self._crb_clip = bounds.pop("crb_clip")  # the log-CRBs' upper clip where the physics gives no bound, or None
+        self.observation_spaces = {a: bounds["uav"] for a in self.uav_agents}
+        self.observation_spaces["bs_0"] = bounds["bs"]
         self.action_spaces = {a: box(-1.0, 1.0, shape=(act_dim,), dtype=np.float32) for a in self.uav_agents}
         self.action_spaces["bs_0"] = box(0.0, 1.0, shape=(1,), dtype=np.float32)
-        self.state_space = self._make_state_space()
+        self.state_space = bounds["state"]
         self.np_random = [seeding.np_random(None)[0] for _ in range(b)]
         self._phase_rng = [g.spawn(1)[0] for g in self.np_random]  # the scattering phases' streams
         self._crb_buf = np.empty((b, self.n_slots + 1))  # mean CRB of every visited position, up to slot t
@@ -298,7 +306,8 @@ class VectorUavIsacEnv:
                           const(r.sinr_violation_penalty))
         self._c_log_crb_ref = const(self._log_crb_ref)
         self._c_crb_scale, self._c_ten = const(CRB_OBS_SCALE), const(10.0)
-        self._c_sinr_floor = const(1e-30)
+        self._c_sinr_floor = const(SINR_FLOOR)
+        self._c_margin_clip = const(STATE_MARGIN_CLIP_DB / 10.0)
         self._c_diag = const(np.hypot(*(2 * self._half)))  # the flight area's diagonal, m
         self._c_threshold_db = const(s.radio.sinr_threshold_db)
 
@@ -311,14 +320,63 @@ class VectorUavIsacEnv:
         """The action space of ``agent`` in one copy."""
         return self.action_spaces[agent]
 
-    def _make_state_space(self) -> gymnasium.spaces.Box:
-        """The Box of :meth:`state` (per copy): exact bounds where the layout guarantees them, unbounded log-CRBs."""
-        k, t, c = self.n_uavs, self.scenario.n_targets, self.scenario.n_cus
+    def space_bounds(self) -> dict[str, Any]:
+        """The per-copy Boxes of the observations (``"uav"``, every UAV's; ``"bs"``) and of :meth:`state`
+        (``"state"``), each component bounded as the physics bounds it, in the layout of
+        :meth:`observation_arrays` and :meth:`state`; ``"crb_clip"``: the upper clip of the log-CRBs where the
+        physics gives them no upper bound, else None.
+
+        Positions (q - centre) / half-width in [-1, 1] (the safety filter keeps every UAV in the flight area), the
+        other UAVs' relative positions in [-2, 2], the distance to q_F over the area's diagonal in [0, 1], the time
+        left in [0, 1], the AN power over P_um in [0, 1], the one-hot index in [0, 1]. The log-CRB
+        CRB_OBS_SCALE log(CRB / CRB_ref): from below, the scenario's smallest CRB
+        (:func:`~marl_isac.physics.crb.crb_lower_bound`: the BS's full array gain M P_bs, every UAV at its closest
+        approach to the target, at altitude H, with its full power and array gain L P_um); from above, 0 where the
+        BS holds its sensing beam and T = 1 (the UAVs' AN only adds information in (6), CRB <= CRB_ref), else
+        10^(STATE_MARGIN_CLIP_DB / 10) CRB_ref, where the observation is clipped (an MRT or low-rho beam can leave the
+        target unlit while the UAVs are silent: the CRB has no finite bound). The BS's SINR margins
+        (SINR_dB - gamma_dB) / 10: from below the SINR floor (:data:`SINR_FLOOR`, -300 dB), from above clipped at
+        +STATE_MARGIN_CLIP_DB / 10 (Rician fading is unbounded); in the state +-STATE_MARGIN_CLIP_DB / 10 as before.
+        """
+        s, sc = self.scenario, self.scene
+        k, n_t, c = self.n_uavs, s.n_targets, s.n_cus
+        # each UAV's closest approach to each target: the point of the flight area nearest to it, at the UAV's altitude
+        area_lo, area_hi = (np.array([s.area_x_m[i], s.area_y_m[i]], dtype=float) for i in (0, 1))
+        nearest = np.empty((n_t, k, 3))
+        nearest[..., :2] = np.clip(sc.target_pos[:, None, :2], area_lo, area_hi)
+        nearest[..., 2] = self.start[:, 2]
+        alpha_us = np.abs(sc.reflection(nearest)[1])  # (T, K, T): [t, k, s] is UAV k at target t's point, target s
+        a_max = alpha_us[np.arange(n_t), :, np.arange(n_t)]  # (T, K)
+        zeta_max = np.sum(a_max**2 * sc.n_uav * sc.p_max, axis=-1)  # (T,) W
+        floor = crb_lower_bound(np.abs(sc.alpha_bs) ** 2, steering_derivative_norm_sq(sc.u_bt, sc.n_bs), zeta_max,
+                                sc.n_bs, sc.p_bs, s.radio.noise_sensing_w)  # (T,) rad^2
+        crb_lo_t = CRB_OBS_SCALE * (np.log(floor) - self._log_crb_ref)
+        crb_lo = CRB_OBS_SCALE * (float(np.log(aggregate(floor, s.beamformer.objective))) - self._log_crb_ref)
+        exact_high = n_t == 1 and s.bs.beam == "sensing"
+        crb_hi = 0.0 if exact_high else CRB_OBS_SCALE * STATE_MARGIN_CLIP_DB / 10.0 * float(np.log(10.0))
         m = STATE_MARGIN_CLIP_DB / 10.0
-        rho_low = RHO_UNREPORTED if self.scenario.bs.beam == "isac" else 0.0
-        low = np.array([-1.0] * (2 * k) + [0.0] + [-np.inf] * t + [-m] * c + [rho_low], dtype=np.float32)
-        high = np.array([1.0] * (2 * k) + [1.0] + [np.inf] * t + [m] * c + [1.0], dtype=np.float32)
-        return gymnasium.spaces.Box(low, high, dtype=np.float32)
+        margin_lo = (10.0 * np.log10(SINR_FLOOR) - s.radio.sinr_threshold_db) / 10.0
+
+        uav = [(-1.0, 1.0)] * 2 + [(0.0, 1.0), (crb_lo, crb_hi)]
+        parts = self.obs_parts
+        if parts["time_left"]:
+            uav += [(0.0, 1.0)]
+        if parts["other_uavs"]:
+            uav += [(-2.0, 2.0)] * (2 * (k - 1))
+        if parts["own_power"]:
+            uav += [(0.0, 1.0)]
+        if parts["agent_index"]:
+            uav += [(0.0, 1.0)] * k
+        bs = [(0.0, 1.0), (crb_lo, crb_hi)] + [(margin_lo, m)] * c
+        rho_low = RHO_UNREPORTED if s.bs.beam == "isac" else 0.0
+        state = ([(-1.0, 1.0)] * (2 * k) + [(0.0, 1.0)] + [(lo, crb_hi) for lo in crb_lo_t.tolist()]
+                 + [(-m, m)] * c + [(rho_low, 1.0)])
+
+        def box(pairs: list[tuple[float, float]]) -> gymnasium.spaces.Box:
+            low, high = (np.array(side, dtype=np.float32) for side in zip(*pairs, strict=True))
+            return gymnasium.spaces.Box(low, high, dtype=np.float32)
+
+        return {"uav": box(uav), "bs": box(bs), "state": box(state), "crb_clip": None if exact_high else crb_hi}
 
     def _bs_only_crb(self) -> np.ndarray:
         sc = self.scene
@@ -603,6 +661,8 @@ class VectorUavIsacEnv:
         k, b = self.n_uavs, self.num_envs
         xy = (st.pos[..., :2] - self._center) / self._half  # (B, K, 2)
         log_crb = st.log_crb_rel * self._c_crb_scale  # (B,)
+        if self._crb_clip is not None:  # no physical upper bound here (space_bounds)
+            log_crb = np.minimum(log_crb, self._crb_clip)
         time_left = (self.n_slots - st.t) / self.n_slots
         uav = np.empty((k, b, self._uav_obs_dim), dtype=np.float32)
         uav[..., :2] = xy.transpose(1, 0, 2)
@@ -624,7 +684,7 @@ class VectorUavIsacEnv:
         bs = np.empty((b, 2 + self.scene.n_cus), dtype=np.float32)
         bs[:, 0] = time_left
         bs[:, 1] = log_crb
-        bs[:, 2:] = (st.sinr_db - self._c_threshold_db) / self._c_ten
+        bs[:, 2:] = np.minimum((st.sinr_db - self._c_threshold_db) / self._c_ten, self._c_margin_clip)
         return uav, bs
 
     def _infos(self) -> dict[str, dict[str, np.ndarray]]:
@@ -684,6 +744,8 @@ class VectorUavIsacEnv:
         xy = ((st.pos[..., :2] - self._center) / self._half).reshape(b, -1)
         time_left = np.full((b, 1), (self.n_slots - st.t) / self.n_slots)
         log_crb = (np.log(st.outcome.crb) - self._log_crb_ref) * CRB_OBS_SCALE
+        if self._crb_clip is not None:  # no physical upper bound here (space_bounds)
+            log_crb = np.minimum(log_crb, self._crb_clip)
         clip = STATE_MARGIN_CLIP_DB
         margin = np.clip(st.sinr_db - self.scenario.radio.sinr_threshold_db, -clip, clip) / 10.0
         rho = st.rho if st.rho is not None else np.full(b, RHO_UNREPORTED)

@@ -60,6 +60,31 @@ def crb_closed_form_terms(
         return 1.0 / fisher
 
 
+def crb_lower_bound(
+    alpha_sq: ArrayLike, deriv_sq: ArrayLike, zeta_max: ArrayLike, n_bs: int, p_bs: float, noise: float
+) -> np.ndarray:
+    """A lower bound on each target's CRB over every BS beam of power P_bs and every UAV illumination up to
+    ``zeta_max``, (T,) rad^2: what bounds the normalised log-CRB of the observations from below.
+
+    alpha_sq (T,): |alpha_bs,t|^2; deriv_sq (T,): ||da/dtheta_t||^2 at the BS; zeta_max (T,): a bound on each
+    target's UAV illumination, zeta_t <= sum_k |alpha_us,kt|^2 L P_k (|a^H w_k|^2 <= L ||w_k||^2), |alpha_us,kt| at
+    UAV k's closest approach to target t; n_bs M; p_bs P_bs (W); noise sigma_s^2 (W).
+
+    One target: eq. (6) at the largest BS gain |a^H w_b|^2 = M P_bs and zeta = zeta_max (the information grows with
+    both), the exact minimum. T >= 2: CRB_t = [J^-1]_tt >= 1 / J_tt (J positive definite), and from (21) with
+    C >= sigma^2 I, ||A||_2^2 <= T M and ||Z||_2 <= tr Z <= sum_t zeta_t:
+    J_tt <= 2 ||d mu / d theta_t||^2 / sigma^2 + ||dC / d theta_t||_F^2 / sigma^4
+    <= 8 |alpha_bs,t|^2 M P_bs ||da_t||^2 / sigma^2 + 4 T M ||da_t||^2 (sum_s zeta_s)^2 / sigma^4 (loose, finite).
+    """
+    a2, d2, z = (np.atleast_1d(np.asarray(x, dtype=float)) for x in (alpha_sq, deriv_sq, zeta_max))
+    if a2.shape[-1] == 1:
+        return np.asarray(crb_closed_form_terms(a2, n_bs * p_bs, z, d2, n_bs, noise), dtype=float)
+    n_t = a2.shape[-1]
+    total = np.sum(z, axis=-1, keepdims=True)
+    j_tt = 8.0 * a2 * n_bs * p_bs * d2 / noise + 4.0 * n_t * n_bs * d2 * total**2 / noise**2
+    return 1.0 / j_tt
+
+
 def uav_echo_covariance(alpha_us: ArrayLike, uav_gain: ArrayLike) -> np.ndarray:
     """Z = sum_k c_k c_k^H, c_k = [alpha_us,kt a_t^H(theta_us,kt) w_u,k]_t: the UAV echo covariance in target space.
 
