@@ -8,6 +8,7 @@ from collections import defaultdict
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
+from urllib.parse import parse_qs, urlparse
 
 import numpy as np
 import pytest
@@ -242,11 +243,45 @@ def test_view_web_binds_localhost_only(capsys: pytest.CaptureFixture[str]) -> No
     assert "0.0.0.0" not in cmd and "::" not in cmd
     native = view_command("run.rrd")
     assert native[native.index("--bind") + 1] == "127.0.0.1" and "--serve-web" not in native
-    assert web_viewer_url(12345, 12346) == ("http://127.0.0.1:12346/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A12345"
-                                             "%2Fproxy")
+    web = urlparse(web_viewer_url(12345, 12346))
+    assert (web.scheme, web.hostname, web.port, web.path) == ("http", "127.0.0.1", 12346, "/")
+    inner = urlparse(parse_qs(web.query)["url"][0])
+    assert (inner.scheme, inner.hostname, inner.port) == ("rerun+http", "127.0.0.1", 12345)
     assert main(["view", "run.rrd", "--web", "--port", "12345", "--web-port", "12346", "--dry-run"]) == 0
     printed = capsys.readouterr().out.split()
     assert printed[printed.index("--bind") + 1] == "127.0.0.1" and "--serve-web" in printed
+
+
+def _served_relay_path() -> str:
+    """The path of the gRPC endpoint the installed rerun serves: a relay started in this process on 127.0.0.1 (an
+    ephemeral port), stopped again by disconnecting its recording."""
+    import inspect
+
+    import rerun as rr
+
+    serve = getattr(rr, "serve_relay", None) or getattr(rr, "serve_grpc", None)
+    if serve is None or "bind_ip" not in inspect.signature(serve).parameters:
+        pytest.skip("this rerun cannot serve on 127.0.0.1 only")
+    rec = rr.RecordingStream("marl_isac_url_probe")
+    try:
+        return urlparse(serve(bind_ip="127.0.0.1", grpc_port=0, recording=rec)).path
+    finally:
+        rec.disconnect()
+
+
+def test_printed_urls_name_the_endpoint_the_installed_rerun_serves() -> None:
+    """``view --web``'s URL and the live viewer's sink use the path the installed rerun serves (/relay from 0.47 on,
+    /proxy before: rerun_endpoint_path derives it from the installed version)."""
+    from marl_isac.viz.rerun import grpc_url, rerun_endpoint_path
+
+    served = _served_relay_path()
+    inner = urlparse(parse_qs(urlparse(web_viewer_url(12345, 12346)).query)["url"][0])
+    assert inner.path == served
+    assert urlparse(grpc_url(4321)).path == served and urlparse(grpc_url(4321)).port == 4321
+    assert rerun_endpoint_path() == served
+    assert rerun_endpoint_path("0.46.3") == "/proxy" and rerun_endpoint_path("0.27.0") == "/proxy"
+    assert rerun_endpoint_path("0.47.0") == "/relay" and rerun_endpoint_path("0.48.0rc1") == "/relay"
+    assert rerun_endpoint_path("1.2.0") == "/relay"
 
 
 def test_view_without_display_points_to_web(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,

@@ -269,7 +269,7 @@ class VectorUavIsacEnv:
         box = gymnasium.spaces.Box
         bounds = self.space_bounds()
         self._crb_clip = bounds.pop("crb_clip")  # the log-CRBs' upper clip where the physics gives no bound, or None
-        self.observation_spaces = {a: bounds["uav"] for a in self.uav_agents}
+        self.observation_spaces = {a: copy.deepcopy(bounds["uav"]) for a in self.uav_agents}  # one Box per agent
         self.observation_spaces["bs_0"] = bounds["bs"]
         self.action_spaces = {a: box(-1.0, 1.0, shape=(act_dim,), dtype=np.float32) for a in self.uav_agents}
         self.action_spaces["bs_0"] = box(0.0, 1.0, shape=(1,), dtype=np.float32)

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import shutil
 import signal
 import socket
@@ -81,10 +82,31 @@ def rerun_executable() -> list[str]:
     return [found] if found else [sys.executable, "-m", "rerun_cli"]
 
 
+#: the first rerun-sdk release whose servers name their gRPC endpoint ``/relay``; earlier ones name it ``/proxy``
+#: (0.47 still accepts ``/proxy``)
+RELAY_SINCE = (0, 47)
+
+
+def rerun_endpoint_path(version: str | None = None) -> str:
+    """The path of a Rerun server's gRPC endpoint for rerun-sdk ``version`` (default: the installed one):
+    ``"/relay"`` from :data:`RELAY_SINCE` on, ``"/proxy"`` before."""
+    if version is None:
+        from importlib.metadata import version as installed
+
+        version = installed("rerun-sdk")
+    release = tuple(int(x) for x in re.findall(r"\d+", version)[:2])
+    return "/relay" if release >= RELAY_SINCE else "/proxy"
+
+
+def grpc_url(port: int = DEFAULT_GRPC_PORT) -> str:
+    """The ``rerun+http://`` URL of the gRPC server on 127.0.0.1:``port`` (a viewer's or ``--serve-web``'s)."""
+    return f"rerun+http://{LOCALHOST}:{port}{rerun_endpoint_path()}"
+
+
 def web_viewer_url(port: int = DEFAULT_GRPC_PORT, web_port: int = DEFAULT_WEB_PORT) -> str:
-    """The URL of the web viewer served by :func:`view_command` with ``web=True``."""
-    proxy = f"rerun+http://{LOCALHOST}:{port}/proxy"
-    return f"http://{LOCALHOST}:{web_port}/?url={quote(proxy, safe='')}"
+    """The URL of the web viewer served by :func:`view_command` with ``web=True``: the viewer page on ``web_port``,
+    reading the gRPC server on ``port`` (:func:`grpc_url`)."""
+    return f"http://{LOCALHOST}:{web_port}/?url={quote(grpc_url(port), safe='')}"
 
 
 def view_command(path: str | Path, web: bool = False, port: int | None = None, web_port: int | None = None
@@ -265,7 +287,7 @@ class RerunRecorder:
                 self.viewer.wait()
                 raise RuntimeError(f"the spawned Rerun viewer (pid {pid}) did not open port {port} within 20 s; "
                                    "it was stopped")
-            sinks.append(rr.GrpcSink(f"rerun+http://{LOCALHOST}:{port}/proxy"))
+            sinks.append(rr.GrpcSink(grpc_url(port)))
         if sinks:
             self.rec.set_sinks(*sinks)
         self._timeline = "slot"
