@@ -199,6 +199,19 @@ def test_max_cycles_sets_the_number_of_slots() -> None:
     assert parallel_env("paper", beamformer="exact", max_cycles=None).n_slots == 60
 
 
+def test_pettingzoos_max_cycles_convention_test_passes() -> None:
+    """PettingZoo's own ``max_cycles_test`` (4 cycles, parallel and AEC forms) on a paper scenario whose q_F is
+    3 m from q_I, so that 4 slots reach it."""
+    import functools
+    from types import SimpleNamespace
+
+    from pettingzoo.test import max_cycles_test
+
+    kwargs = {"beamformer": "exact", "overrides": {"uav.end_m": [25.0, 3.0]}}
+    max_cycles_test(SimpleNamespace(parallel_env=functools.partial(parallel_env, "paper", **kwargs),
+                                    env=functools.partial(marl_env, "paper", **kwargs)))
+
+
 @pytest.mark.parametrize("bad", [0, -1, 10_001, 1.5, True, "60", np.float64(60.0)])
 def test_max_cycles_outside_its_range_is_one_clear_error(bad: object) -> None:
     from marl_isac.errors import ConfigError
