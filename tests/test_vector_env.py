@@ -331,22 +331,23 @@ def test_close_releases_the_batch_and_is_idempotent() -> None:
 
     from marl_isac.envs.gym_vector import UavIsacVectorEnv
 
+    b = 256
     gc.collect()
     tracemalloc.start()
     try:
-        vec = VectorUavIsacEnv("paper", 512, beamformer="exact")
+        vec = VectorUavIsacEnv("paper", b, beamformer="exact")
         vec.reset(seed=0)
-        vec.step({"uav_0": np.zeros((512, 2))})
+        vec.step({"uav_0": np.zeros((b, 2))})
         held = tracemalloc.get_traced_memory()[0]
         vec.close()
         gc.collect()
         freed = held - tracemalloc.get_traced_memory()[0]
     finally:
         tracemalloc.stop()
-    # the fading block alone is 512 x 64 x C x M complex numbers (4 MiB for the paper's C = 1, M = 8)
-    assert freed >= 512 * 64 * vec.scene.n_cus * vec.scene.n_bs * 16
+    # the fading block alone is B x 64 x C x M complex numbers (2 MiB for the paper's C = 1, M = 8)
+    assert freed >= b * 64 * vec.scene.n_cus * vec.scene.n_bs * 16
     vec.close()
-    for call in (lambda: vec.reset(seed=0), lambda: vec.step({"uav_0": np.zeros((512, 2))}), lambda: vec.state()):
+    for call in (lambda: vec.reset(seed=0), lambda: vec.step({"uav_0": np.zeros((b, 2))}), lambda: vec.state()):
         with pytest.raises(ClosedEnvironmentError, match="closed"):
             call()
     venv = UavIsacVectorEnv(2, "paper", beamformer="exact")
