@@ -48,6 +48,7 @@ __all__ = [
     "atomic_write",
     "decode",
     "encode",
+    "free_space",
     "read_checkpoint",
     "remove_stale_temp_files",
     "write_checkpoint",
@@ -220,7 +221,55 @@ def write_checkpoint(path: str | os.PathLike[str], kind: str, state: Mapping[str
     meta, tensors = encode(state)
     payload = {"format": FORMAT, "version": VERSION, "kind": kind,
                "meta": json.dumps(meta, allow_nan=False, separators=(",", ":")), "tensors": tensors}
-    atomic_write(path, lambda fh: torch.save(payload, fh))
+    atomic_write(path, lambda fh: _torch_save(payload, fh, path))
+
+
+class _Writes:
+    """The file object ``torch.save`` writes through, remembering the ``OSError`` of a failed write: torch's zip
+    writer reports it as ``RuntimeError: [enforce fail at inline_container.cc:...] unexpected pos`` (the OSError
+    only as its context), which :func:`_torch_save` turns back into the OSError."""
+
+    def __init__(self, fh: IO[bytes]) -> None:
+        self.fh = fh
+        self.error: OSError | None = None
+
+    def write(self, data: bytes) -> int:
+        try:
+            return self.fh.write(data)
+        except OSError as exc:
+            self.error = exc
+            raise
+
+    def flush(self) -> None:
+        self.fh.flush()
+
+
+def _torch_save(payload: Any, fh: IO[bytes], path: str | os.PathLike[str]) -> None:
+    """``torch.save(payload, fh)``; a write that failed (disk full, quota, file size limit) is raised as that
+    ``OSError``, with ``path`` as its file name, not as torch's RuntimeError."""
+    writer = _Writes(fh)
+    try:
+        torch.save(payload, writer)  # type: ignore[arg-type]
+    except RuntimeError:
+        if writer.error is None:
+            raise
+        err = writer.error
+        raise OSError(err.errno, err.strerror or str(err), os.fspath(path)) from None
+
+
+def free_space(directory: str | os.PathLike[str]) -> str:
+    """The space left to an unprivileged writer on the file system of ``directory``, e.g. ``"1.9 MB"`` (decimal
+    units), or ``"unknown"`` when it cannot be read."""
+    try:
+        st = os.statvfs(directory)
+    except OSError:
+        return "unknown"
+    n = float(st.f_bavail * st.f_frsize)
+    for unit in ("B", "kB", "MB", "GB"):
+        if n < 1000:
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1000
+    return f"{n:.1f} TB"
 
 
 def read_checkpoint(path: str | os.PathLike[str], kind: str) -> dict[str, Any]:

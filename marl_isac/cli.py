@@ -103,6 +103,17 @@ def _workers(text: str) -> int:
     return _int_in(1, max_workers(), f" ({WORKERS_PER_CPU} x the CPUs of this machine)")(text)
 
 
+def _ray_address(text: str) -> str:
+    """An argparse ``type`` for ``--address``: the form HOST:PORT (:func:`marl_isac.sweep.ray_address`)."""
+    from marl_isac.sweep import RayAddressError, ray_address
+
+    try:
+        ray_address(text, "--address")
+    except RayAddressError as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("--address ")) from None
+    return text
+
+
 def _unit_interval(text: str) -> float:
     """An argparse ``type`` for a finite number in [0, 1] (the BS beam parameter rho)."""
     try:
@@ -282,7 +293,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         if args.env is None:
             args.env = _DEFAULT_ENV
         env = _make_env(args)
-        uav = parse_policy(args.policy or "straight_line")
+        uav = parse_policy("straight_line" if args.policy is None else args.policy)  # "" is refused, not the default
         policies = {a: uav for a in env.uav_agents}
         policies["bs_0"] = FixedBeam(args.bs_rho)
     recorder = _open_recorder(args.rerun)
@@ -542,7 +553,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("sweep", metavar="SWEEP.toml", help="the sweep file (see docs/sweeps.md)")
     sw.add_argument("--backend", default=None, choices=["serial", "process", "ray"],
                     help="where trials run (default: process; ray when --address is given)")
-    sw.add_argument("--address", default=None, metavar="HOST:PORT",
+    sw.add_argument("--address", default=None, metavar="HOST:PORT", type=_ray_address,
                     help="an existing Ray cluster (default: RAY_ADDRESS, else a local instance on 127.0.0.1)")
     sw.add_argument("--out", default=None, metavar="DIR", type=_nonempty_path,
                     help="output directory (default: sweeps/NAME)")

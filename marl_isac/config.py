@@ -30,6 +30,7 @@ import dataclasses
 import json
 import math
 import numbers
+import os
 import re
 import tomllib
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -42,7 +43,7 @@ import numpy as np
 from marl_isac.beamforming.base import CRB_OBJECTIVES
 from marl_isac.beamforming.registry import MAX_RANDOMIZATIONS, beamformer_names
 from marl_isac.beamforming.registry import entry as registry_entry
-from marl_isac.errors import ConfigError, is_finite_number
+from marl_isac.errors import ConfigError, is_finite_number, not_a_regular_file
 from marl_isac.physics.geometry import direction_cosine
 from marl_isac.physics.radar import REFLECTION_PHASES
 from marl_isac.presets import available_presets, preset_dir, resolve_preset
@@ -845,11 +846,11 @@ def _apply_override(d: dict[str, Any], key: str, value: Any) -> None:
             raise ConfigError(f"override {key!r}: the scenario has no [[{head}]] entries")
         entries = d[head] = list(entries)
         indices = list(range(len(entries)))
-        if rest[0].isascii() and rest[0].isdigit():
+        if re.fullmatch(r"[+-]?[0-9]+", rest[0]):  # an index: 0 .. K-1 only (no negative indices from the end)
             idx = int(rest[0])
-            if idx >= len(entries):
-                raise ConfigError(
-                    f"override {key!r}: index {idx} out of range, the scenario has {len(entries)} [[{head}]] entries")
+            if not 0 <= idx < len(entries):
+                raise ConfigError(f"override {key!r}: index {rest[0]} out of range: must be an integer in "
+                                  f"[0, {len(entries) - 1}] (the scenario has {len(entries)} [[{head}]] entries)")
             if len(rest) == 1:
                 entries[idx] = value
                 return
@@ -899,6 +900,9 @@ def key_value_pairs(items: Sequence[str], flag: str, example: str) -> list[tuple
     """Split command-line ``KEY=VALUE`` items (``--set``, ``--agent``); a missing ``=`` is a ConfigError."""
     pairs = []
     for item in items:
+        if "\n" in item or "\r" in item:  # a second line would be a second, silently dropped, assignment
+            raise ConfigError(f"{flag} {item!r}: must be one KEY=VALUE on one line (it holds a newline); give each "
+                              f"assignment its own {flag}")
         if "=" not in item:
             raise ConfigError(f"{flag} {item!r}: must be {example}")
         key, value = item.split("=", 1)
@@ -909,8 +913,11 @@ def key_value_pairs(items: Sequence[str], flag: str, example: str) -> list[tuple
 def read_toml(path: str | Path) -> dict[str, Any]:
     """Parse a TOML file; any failure (syntax, encoding, nesting, I/O) becomes one :class:`ConfigError` naming it."""
     p = Path(path)
-    try:
-        with p.open("rb") as fh:
+    try:  # non-blocking: a FIFO is refused below, never waited on
+        with os.fdopen(os.open(p, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC), "rb") as fh:
+            what = not_a_regular_file(fh.fileno())
+            if what is not None:
+                raise ConfigError(f"{p}: {what}; a TOML file is expected")
             raw = fh.read()
     except OSError as exc:
         raise ConfigError(f"{p}: cannot read: {exc.strerror or exc}") from None
@@ -920,6 +927,7 @@ def read_toml(path: str | Path) -> dict[str, Any]:
         raise ConfigError(
             f"{p}: not a UTF-8 text file (byte 0x{raw[exc.start]:02x} at offset {exc.start}); TOML files must be UTF-8"
         ) from None
+    text = text.removeprefix("\ufeff")  # a UTF-8 byte order mark (Windows editors write one) is not content
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

@@ -1,8 +1,13 @@
 """Exceptions shared across the library; :class:`prefix_errors`, which says where a ConfigError came from,
-:func:`positive_integers`, the check of counting arguments, and :func:`is_finite_number`, the check of a number."""
+:func:`positive_integers`, the check of counting arguments, :func:`is_finite_number`, the check of a number,
+:func:`path_name`, the check of a name that becomes a file or directory name, and :func:`not_a_regular_file`, what
+an input path is when it is no regular file."""
 
 import math
 import numbers
+import os
+import re
+import stat
 from typing import Any
 
 import numpy as np
@@ -56,3 +61,39 @@ def is_finite_number(value: Any) -> bool:
         return math.isfinite(float(value))
     except OverflowError:
         return False
+
+
+#: The one rule for a name that becomes a path component (a sweep's default output directory ``sweeps/NAME``, a
+#: study's run directories ``runs/SETTING-kK-METHOD``): 1 to 64 ASCII letters, digits, ``_``, ``-`` and ``.``, not
+#: starting with ``.`` or ``-``, so it can name neither a parent (``..``), a root (``/tmp/x``), a subdirectory
+#: (``a/b``) nor a hidden file or an option.
+PATH_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}")
+PATH_NAME_RULE = ("a name of 1 to 64 letters, digits, '_', '-' or '.', not starting with '.' or '-' (it names a "
+                  "directory: no '/' and no '..')")
+
+
+def path_name(field: str, value: Any) -> str:
+    """``value`` if it is a name that may become a path component (:data:`PATH_NAME`), else one ConfigError
+    ``FIELD = VALUE: must be ...`` (``field`` is the message's name of the field, e.g. ``"s.toml: name"``)."""
+    if not isinstance(value, str) or PATH_NAME.fullmatch(value) is None:
+        raise ConfigError(f"{field} = {value!r}: must be {PATH_NAME_RULE}")
+    return value
+
+
+def not_a_regular_file(path: str | os.PathLike[str] | int) -> str | None:
+    """What ``path`` (or an open file descriptor) is when it exists but is no regular file (symbolic links
+    followed): ``"is a directory"``, ``"is not a regular file (a FIFO)"``, ... ; None when it is a regular file or
+    does not exist (or cannot be examined: the caller's open then says why). Nothing is opened, so a FIFO never
+    blocks and a device is never read."""
+    try:
+        mode = os.stat(path).st_mode
+    except (OSError, ValueError, OverflowError):
+        return None
+    if stat.S_ISREG(mode):
+        return None
+    if stat.S_ISDIR(mode):
+        return "is a directory"
+    kinds = ((stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
+             (stat.S_ISSOCK, "a socket"))
+    kind = next((name for test, name in kinds if test(mode)), "not a file")
+    return f"is not a regular file ({kind})"

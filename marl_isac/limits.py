@@ -11,3 +11,11 @@ MAX_SEEDS = 100
 #: torch / OpenMP threads of one process at most (``--threads``, a sweep task's ``cpus``): libgomp fails to create
 #: 20,000 threads and 100,000 crashed the process.
 MAX_THREADS = 256
+#: Copies of one ``VectorUavIsacEnv`` at most: on the development machine (2 shared cores) construction + reset of
+#: ``paper`` take 3.4 + 3.2 s and 0.5 GiB at 2^14 copies, 14 + 9 s and 1.7 GiB at 2^16, 49 + 43 s and 6.7 GiB at 2^18
+#: (a step 0.06 / 0.2 / 1.0 s); 2^20 took minutes and ~27 GiB.
+MAX_VECTOR_ENVS = 2**16
+#: Trials of one sweep file at most: loading checks every grid combination (~6 ms each on the development machine:
+#: 2,000 trials in 11 s), the driver keeps one result per trial and the store one file per trial; a grid of 4e6
+#: combinations started validating for hours.
+MAX_SWEEP_TRIALS = 10_000

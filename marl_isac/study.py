@@ -39,8 +39,9 @@ import numpy as np
 
 from marl_isac.agents.oracle import MAX_FADING_SAMPLES
 from marl_isac.config import load_scenario, read_toml, scenario_from_dict, scenario_to_dict, with_overrides
-from marl_isac.errors import ConfigError, is_finite_number, prefix_errors
+from marl_isac.errors import ConfigError, is_finite_number, not_a_regular_file, path_name, prefix_errors
 from marl_isac.limits import MAX_EPISODES, MAX_EVAL_EPISODES, MAX_SEEDS
+from marl_isac.locks import DirectoryLock
 from marl_isac.sweep import Task, TrialResult, run_sweep, store_path, unwrap
 from marl_isac.sweepfile import eval_seed, table_int
 
@@ -205,6 +206,9 @@ def resolve_study(source: str | Path) -> Path:
     path = Path(source)
     if path.is_file():
         return path
+    what = not_a_regular_file(path)
+    if what is not None:  # it exists: say what it is, never read it
+        raise ConfigError(f"study = {str(source)!r}: {what}, not a study TOML file")
     for cand in (STUDIES_DIR / path.name, STUDIES_DIR / f"{path.name}.toml"):
         if path.parent == Path(".") and cand.is_file():
             return cand
@@ -244,7 +248,7 @@ def _setting(data: Any, where: str, uav_counts: Sequence[int]) -> Setting:
     if not isinstance(data, Mapping):
         raise ConfigError(f"{where}: must be a table ([[setting]])")
     _unknown(data, SETTING_KEYS, f"{where}.")
-    name = _str(data, "name", f"{where}.")
+    name = path_name(f"{where}.name", data.get("name"))  # a part of its run directories' names
     title = _str(data, "title", f"{where}.", name)
     overrides = data.get("set", {})
     if not isinstance(overrides, Mapping):
@@ -296,9 +300,7 @@ def _method(data: Any, where: str, uav_counts: Sequence[int], settings: Sequence
         raise ConfigError(f"{where}.kind = {kind!r}: must be one of {', '.join(METHOD_KINDS)}")
     mk = METHOD_KINDS[kind]
     _unknown(data, ("name", "label", "kind", "uavs", *mk.keys), f"{where}.")
-    name = _str(data, "name", f"{where}.")
-    if not name.isidentifier():
-        raise ConfigError(f"{where}.name = {name!r}: must be an identifier (letters, digits, underscores)")
+    name = path_name(f"{where}.name", data.get("name"))  # a part of its run directories' names
     label = _str(data, "label", f"{where}.", name)
     uavs = data.get("uavs")
     table = uavs if isinstance(uavs, Mapping) else {} if uavs is None else {"*": uavs}
@@ -341,7 +343,7 @@ def load_study(source: str | Path = "multi", quick: bool = False) -> Study:
     data = read_toml(path)
     where = f"{path}: "
     _unknown(data, TOP_KEYS, where)
-    name = _str(data, "name", where, path.stem)
+    name = path_name(f"{where}name", data.get("name", path.stem))
     counts = data.get("uav_counts", [0, 1, 2, 3])
     if (not isinstance(counts, list) or not counts or len(set(counts)) != len(counts)
             or any(isinstance(k, bool) or not isinstance(k, int) or not 0 <= k <= MAX_UAVS_STUDY for k in counts)):
@@ -735,10 +737,28 @@ def run_study(out: str | Path, study: Study, backend: str = "process", workers: 
     """Run every task of ``study`` through the sweep engine (results stored in ``OUT/trials`` as they finish;
     ``resume`` reuses them), then write the figures, ``summary.csv`` / ``summary.md`` / ``summary.json`` and, with
     a ``record`` point in the study, ``OUT/multi_uav.rrd``. Returns the summary as a dict."""
+    out = Path(out).resolve()  # absolute: tasks may run on other Ray nodes
+    _import_factories(study)  # the run starts: the factories its specs name are imported, once
+    with DirectoryLock.acquire(out, "study"):  # one study at a time writes OUT (a second is refused at once)
+        return _run_study(out, study, backend, workers, resume, progress)
+
+
+def _import_factories(study: Study) -> None:
+    """Import and check the network factories of every spec the study's learners use (once, before any task)."""
+    from marl_isac.agents.spec import import_factories
+
+    for m in study.methods:
+        if METHOD_KINDS[m.kind].learns:
+            with prefix_errors(f"{study.source}: method {m.name!r}: "):
+                import_factories(m.uav)
+                if any(BS_VARIANTS[b][3] for b in m.bs):
+                    import_factories(study.bs_spec)
+
+
+def _run_study(out: Path, study: Study, backend: str, workers: int | None, resume: bool, progress: bool
+               ) -> dict[str, Any]:
     from marl_isac import study_report
 
-    out = Path(out).resolve()  # absolute: tasks may run on other Ray nodes
-    out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     jobs = study_tasks(study, out)
 

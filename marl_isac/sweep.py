@@ -25,10 +25,16 @@ Ray instance started when no address is given listens on 127.0.0.1 only (see :fu
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
+import re
 import secrets
+import select
+import signal
+import socket
+import subprocess
 import sys
 import time
 from collections import deque
@@ -62,6 +68,48 @@ THREAD_ENV_VARS: tuple[str, ...] = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENB
 
 class SweepError(RuntimeError):
     """Trials of a sweep failed (raised by :func:`unwrap`), or a sweep cannot start (unsafe or unshared paths)."""
+
+
+class RayAddressError(ValueError):
+    """A Ray cluster address (``--address``, ``RAY_ADDRESS``) is not ``HOST:PORT``, or nothing answers there."""
+
+
+#: A Ray cluster address: the head node's GCS ``HOST:PORT`` (a host name, an IPv4 address or a bracketed IPv6
+#: address, and a port in 1..65535).
+_RAY_ADDRESS = re.compile(r"(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9](?:[A-Za-z0-9.-]*[A-Za-z0-9])?):([0-9]{1,5})")
+#: Seconds to wait for a TCP connection to a Ray cluster's address before reporting it unreachable.
+RAY_CONNECT_TIMEOUT_S = 5.0
+
+
+def ray_address(text: str, source: str = "--address") -> tuple[str, int]:
+    """The (host, port) of a Ray cluster address ``HOST:PORT``; ``source`` names where it came from in the message.
+
+    Raises:
+        RayAddressError: one line ``SOURCE 'TEXT': must be HOST:PORT ...``.
+    """
+    match = _RAY_ADDRESS.fullmatch(text) if isinstance(text, str) else None
+    if match is None or not 1 <= int(match.group(2)) <= 65535:
+        raise RayAddressError(f"{source} {text!r}: must be HOST:PORT, the Ray head node's GCS address with a port in "
+                              f"1..65535 (e.g. 10.0.0.5:6379)")
+    return match.group(1).strip("[]"), int(match.group(2))
+
+
+def check_ray_address(text: str, source: str = "--address") -> None:
+    """:func:`ray_address`, then a TCP connection to it (closed at once): a cluster that does not answer is one
+    line naming the address, instead of whatever Ray reports after its own retries.
+
+    Raises:
+        RayAddressError: malformed, or nothing accepts a connection there within :data:`RAY_CONNECT_TIMEOUT_S`.
+    """
+    host, port = ray_address(text, source)
+    try:
+        with socket.create_connection((host, port), timeout=RAY_CONNECT_TIMEOUT_S):
+            pass
+    except OSError as exc:
+        reason = "timed out" if isinstance(exc, TimeoutError) else (exc.strerror or type(exc).__name__)
+        raise RayAddressError(f"{source} {text!r}: cannot reach a Ray cluster there ({reason}); start one with "
+                              f"'ray start --head' on that host, or leave the address out for a local instance"
+                              ) from None
 
 
 @dataclass(frozen=True)
@@ -344,11 +392,16 @@ def ray_session(address: str | None = None, temp_dir: str | os.PathLike[str] | N
       the instance reports any address but 127.0.0.1: a :class:`SweepError`). This holds whether or not Ray
       was imported before (see :func:`_loopback_node_address`).
     """
+    loaded = sys.modules.get("ray")
+    if loaded is None or not loaded.is_initialized():  # a cluster address is checked before Ray is imported
+        source = "--address" if address else "RAY_ADDRESS"
+        address = address or os.environ.get("RAY_ADDRESS") or None
+        if address:
+            check_ray_address(address, source)
     ray = _import_ray()
     if ray.is_initialized():
         yield ray
         return
-    address = address or os.environ.get("RAY_ADDRESS") or None
     if address:
         ray.init(address=address, log_to_driver=True)
         try:
@@ -357,11 +410,15 @@ def ray_session(address: str | None = None, temp_dir: str | os.PathLike[str] | N
             ray.shutdown()
         return
     temp = ray_temp_dir(temp_dir)
+    watchdog = start_watchdog()  # kills what the instance starts if this process dies, even by SIGKILL
+    before = set(_children(os.getpid()))
     with _environ(local_ray_env()), _loopback_node_address(ray):
         _reset_ray_auth()
         try:
             ctx = ray.init(num_cpus=num_cpus, include_dashboard=False, _temp_dir=str(temp),
                            _node_ip_address=LOOPBACK, log_to_driver=True)
+            if watchdog is not None:  # the processes ray.init started: GCS, raylet, monitors (their agents below)
+                watchdog.watch(sorted(set(_children(os.getpid())) - before - {watchdog.pid}))
             info = ctx.address_info
             hosts = {info["node_ip_address"], info["gcs_address"].rsplit(":", 1)[0]}
             if hosts != {LOOPBACK}:
@@ -369,8 +426,129 @@ def ray_session(address: str | None = None, temp_dir: str | os.PathLike[str] | N
                                  "stopped it")
             yield ray
         finally:
+            if watchdog is not None:  # also what a failed start left
+                watchdog.watch(sorted(set(_children(os.getpid())) - before - {watchdog.pid}))
             ray.shutdown()
             _reset_ray_auth()
+            if watchdog is not None:
+                watchdog.close()  # kills what shutdown left behind (the agents may outlive the raylet)
+
+
+# ------------------------------------------------------------------------------------------------ the watchdog
+#: Seconds between the watchdog's looks for new descendants of the processes it watches.
+WATCHDOG_POLL_S = 0.5
+
+
+def _process_table() -> dict[int, tuple[int, int]]:
+    """Every process of this machine as pid -> (parent pid, start time in clock ticks since boot), from /proc."""
+    table = {}
+    for entry in os.scandir("/proc"):
+        if not entry.name.isdigit():
+            continue
+        with contextlib.suppress(OSError, IndexError, ValueError):
+            with open(f"/proc/{entry.name}/stat", "rb") as fh:
+                fields = fh.read().rsplit(b")", 1)[1].split()  # after the command name, which may hold anything
+            table[int(entry.name)] = (int(fields[1]), int(fields[19]))
+    return table
+
+
+def _children(pid: int) -> list[int]:
+    """The pids of ``pid``'s children (Linux; empty elsewhere)."""
+    if not os.path.isdir("/proc"):
+        return []
+    return [p for p, (ppid, _) in _process_table().items() if ppid == pid]
+
+
+class Watchdog:
+    """A helper process that kills, by pid, the processes registered with :meth:`watch` and every descendant they
+    start, once the process that started it is gone (its pipe reaches end of file: a normal :meth:`close`, a
+    crash, SIGKILL), then exits. Each pid is recorded with its start time, so a pid the system reuses for another
+    process is never signalled. Linux only (it reads /proc); see :func:`start_watchdog`.
+
+    Used for the local Ray instance: its GCS and raylet follow a killed driver, but Ray's DashboardAgent and
+    RuntimeEnvAgent outlived the raylet (they try to report its death to the dead GCS), and stayed.
+    """
+
+    def __init__(self, proc: subprocess.Popen[bytes]) -> None:
+        self.proc = proc
+
+    @property
+    def pid(self) -> int:
+        """The watchdog's own pid."""
+        return self.proc.pid
+
+    def watch(self, pids: Sequence[int]) -> None:
+        """Register processes (and, from now on, their descendants) to be killed when this process is gone."""
+        if pids and self.proc.stdin is not None and not self.proc.stdin.closed:
+            with contextlib.suppress(OSError):
+                self.proc.stdin.write("".join(f"{int(p)}\n" for p in pids).encode())
+                self.proc.stdin.flush()
+
+    def close(self, timeout: float = 10.0) -> None:
+        """Let the watchdog kill what is still alive of the registered processes now, and wait for it to exit."""
+        if self.proc.stdin is not None and not self.proc.stdin.closed:
+            with contextlib.suppress(OSError):
+                self.proc.stdin.close()
+        try:
+            self.proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+
+
+def start_watchdog() -> Watchdog | None:
+    """Start a :class:`Watchdog` for this process; None where there is no /proc (not Linux).
+
+    It runs in its own session (a Ctrl-C in the terminal reaches the driver, which shuts Ray down itself, not the
+    watchdog) and imports only this module and the standard library.
+    """
+    if not os.path.isdir("/proc/self"):
+        return None
+    root = str(Path(__file__).resolve().parents[1])  # the marl_isac this process runs
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([root, *filter(None, [os.environ.get("PYTHONPATH")])])}
+    proc = subprocess.Popen([sys.executable, "-c", "from marl_isac.sweep import _watchdog_main; _watchdog_main()"],
+                            stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True, env=env)
+    return Watchdog(proc)
+
+
+def _watchdog_main() -> None:
+    """The watchdog process (:class:`Watchdog`): read pids from stdin, follow their descendants every
+    :data:`WATCHDOG_POLL_S`, and at end of file SIGKILL every one of them that is still the process it was."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    tracked: dict[int, int] = {}  # pid -> start time
+    pending = b""
+    while True:
+        ready, _, _ = select.select([0], [], [], WATCHDOG_POLL_S)
+        data = os.read(0, 65536) if ready else None
+        table = _process_table()
+        if data:
+            *lines, pending = (pending + data).split(b"\n")
+            for line in lines:
+                pid = int(line) if line.strip().isdigit() else 0
+                if pid in table:
+                    tracked.setdefault(pid, table[pid][1])
+        _add_descendants(tracked, table)
+        if data == b"":  # end of file: the driver closed the pipe, or died
+            break
+    for pid, start in tracked.items():
+        if table.get(pid, (0, None))[1] == start:
+            with contextlib.suppress(OSError):
+                os.kill(pid, signal.SIGKILL)
+
+
+def _add_descendants(tracked: dict[int, int], table: dict[int, tuple[int, int]]) -> None:
+    """Add to ``tracked`` (pid -> start time) every live descendant of a tracked process that is still the one
+    recorded (pid and start time)."""
+    children: dict[int, list[int]] = {}
+    for pid, (ppid, _) in table.items():
+        children.setdefault(ppid, []).append(pid)
+    stack = [p for p, start in tracked.items() if table.get(p, (0, None))[1] == start]
+    while stack:
+        for child in children.get(stack.pop(), ()):
+            if child not in tracked:
+                tracked[child] = table[child][1]
+                stack.append(child)
 
 
 @contextmanager

@@ -33,6 +33,7 @@ the field. The BS holds its fixed beam (``agents/bs_fixed.toml``) in every trial
 from __future__ import annotations
 
 import itertools
+import math
 import os
 import tempfile
 from collections.abc import Mapping, Sequence
@@ -51,8 +52,9 @@ from marl_isac.config import (
     scenario_to_dict,
     with_overrides,
 )
-from marl_isac.errors import ConfigError, is_finite_number, prefix_errors
-from marl_isac.limits import MAX_EPISODES, MAX_EVAL_EPISODES, MAX_THREADS
+from marl_isac.errors import ConfigError, is_finite_number, not_a_regular_file, path_name, prefix_errors
+from marl_isac.limits import MAX_EPISODES, MAX_EVAL_EPISODES, MAX_SWEEP_TRIALS, MAX_THREADS
+from marl_isac.locks import DirectoryLock
 from marl_isac.sweep import Task, TrialResult, run_sweep, store_path
 from marl_isac.viz.plots import new_figure, save_figure
 
@@ -170,7 +172,7 @@ def load_sweep(path: str | Path) -> SweepSpec:
 
     source = Path(path)
     if not source.is_file():
-        raise ConfigError(f"sweep file {str(path)!r}: no such file")
+        raise ConfigError(f"sweep file {str(path)!r}: {not_a_regular_file(source) or 'no such file'}")
     where = str(source)
     data = read_toml(source)
     unknown = [k for k in data if k not in TOP_KEYS]
@@ -179,10 +181,13 @@ def load_sweep(path: str | Path) -> SweepSpec:
     for table in ("set", "grid", "plot"):
         if table in data and not isinstance(data[table], dict):
             raise ConfigError(f"{where}: {table} = {data[table]!r}: must be a table ([{table}])")
-    name = data.get("name", source.stem)
-    if not isinstance(name, str) or not name or not name.isprintable():  # a newline could forge output lines
-        raise ConfigError(f"{where}: name = {name!r}: must be a non-empty string (printable: no newlines or other "
-                          "control characters)")
+    if "name" in data:
+        name = path_name(f"{where}: name", data["name"])  # it names the default output directory sweeps/NAME
+    else:
+        try:
+            name = path_name(f"{where}: name", source.stem)
+        except ConfigError as exc:
+            raise ConfigError(f"{exc} (the file's stem, the default name; give name = ...)") from None
     episodes = table_int(data, "episodes", f"{where}: ", 1, MAX_EPISODES, 20)
     eval_episodes = table_int(data, "eval_episodes", f"{where}: ", 1, EVAL_STRIDE, 3)  # seeds' episodes: no overlap
     cpus = table_int(data, "cpus", f"{where}: ", 1, MAX_THREADS, 1)
@@ -202,6 +207,12 @@ def load_sweep(path: str | Path) -> SweepSpec:
     grid = {k: _values(k, v, where) for k, v in raw_grid.items()}
     grid.setdefault("beamformer", [base.beamformer.kind])
     grid.setdefault("seed", [0])
+    n_trials = math.prod(len(v) for v in grid.values())
+    if n_trials > MAX_SWEEP_TRIALS:  # before any combination is built or checked
+        sizes = " x ".join(f"{len(v)} {k}" for k, v in grid.items())
+        raise ConfigError(f"{where}: grid: {n_trials} trials ({sizes}): at most {MAX_SWEEP_TRIALS} (resource bound: "
+                          f"loading checks every combination, ~6 ms each, and every trial runs at least one "
+                          f"evaluation episode; split the sweep into several files)")
     for bf in grid["beamformer"]:
         if bf not in BEAMFORMER_KINDS:
             raise ConfigError(f"{where}: grid.beamformer = {bf!r}: must be one of {', '.join(BEAMFORMER_KINDS)}")
@@ -410,22 +421,29 @@ def run_sweep_file(path: str | Path, out: str | Path | None = None, backend: str
     """Load a sweep file and run it; write ``OUT/trials/*.json`` (each trial as it finishes), ``OUT/results.csv``,
     ``OUT/sweep.png`` and a copy of the file (``OUT/sweep.toml``). ``OUT`` defaults to ``sweeps/NAME``. Returns
     the spec, the results (in grid order) and ``OUT``."""
+    from marl_isac.agents.spec import import_factories
+
     spec = load_sweep(path)
+    for value, text in spec.agent_specs.items():  # the run starts: the factories the specs name are imported, once
+        with prefix_errors(f"{spec.source}: grid.agent = {value!r}: "):
+            import_factories(_parse_spec(text))
     out_dir = Path(out) if out is not None else Path("sweeps") / spec.name
-    store = out_dir / "trials"
-    if not resume and ((out_dir / "results.csv").exists() or any(store.glob("*.json"))):
-        raise FileExistsError(f"{out_dir} holds a sweep's results: pass --resume to continue it, or pick another --out")
-    out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "sweep.toml").write_text(spec.source.read_text())
-    todo = tasks(spec)
+    with DirectoryLock.acquire(out_dir, "sweep"):  # one sweep at a time writes OUT (a second is refused at once)
+        store = out_dir / "trials"
+        if not resume and ((out_dir / "results.csv").exists() or any(store.glob("*.json"))):
+            raise FileExistsError(f"{out_dir} holds a sweep's results: pass --resume to continue it, or pick another "
+                                  f"--out")
+        (out_dir / "sweep.toml").write_text(spec.source.read_text())
+        todo = tasks(spec)
 
-    def check_resumed(i: int, res: TrialResult) -> None:  # called for the stored results before anything runs
-        if res.resumed:
-            _check_stored(res.value, store_path(store, todo[i]), res.name)
+        def check_resumed(i: int, res: TrialResult) -> None:  # called for the stored results before anything runs
+            if res.resumed:
+                _check_stored(res.value, store_path(store, todo[i]), res.name)
 
-    results = run_sweep(todo, backend=backend, workers=workers, retries=spec.retries, store=store, resume=resume,
-                        address=address, temp_dir=temp_dir, progress=progress, on_result=check_resumed)
-    rows = result_rows(spec, results)
-    write_csv(out_dir / "results.csv", rows)
-    plot_rows(spec, rows, out_dir / "sweep.png")
+        results = run_sweep(todo, backend=backend, workers=workers, retries=spec.retries, store=store,
+                            resume=resume, address=address, temp_dir=temp_dir, progress=progress,
+                            on_result=check_resumed)
+        rows = result_rows(spec, results)
+        write_csv(out_dir / "results.csv", rows)
+        plot_rows(spec, rows, out_dir / "sweep.png")
     return spec, results, out_dir

@@ -22,9 +22,10 @@ the seed and the number of runs (plus, for information, the library version and 
 checkpoint whose identity differs from its directory's ``run.json``, or from what ``train --resume`` is told
 explicitly, is refused with an error naming the first field that differs.
 
-Every process that writes a run directory holds an exclusive ``fcntl.flock`` on ``RUN/.lock`` (:class:`RunLock`)
-for as long as its :class:`Trainer` lives; the OS drops it when the process dies, even by SIGKILL. Taking the
-lock also checks that the directory is writable and removes the temporary files of saves that a killed writer
+Every process that writes a run directory holds an exclusive ``fcntl.flock`` on ``RUN/.lock`` (:class:`RunLock`,
+a :class:`~marl_isac.locks.DirectoryLock`: a ``.lock`` that is a symbolic or hard link is refused, never written
+through) for as long as its :class:`Trainer` lives; the OS drops it when the process dies, even by SIGKILL. Taking
+the lock also checks that the directory is writable and removes the temporary files of saves that a killed writer
 left behind. See ``docs/checkpoints.md``.
 """
 
@@ -33,7 +34,6 @@ from __future__ import annotations
 import contextlib
 import copy
 import csv
-import fcntl
 import hashlib
 import json
 import math
@@ -61,6 +61,7 @@ from marl_isac.config import Scenario, key_value_pairs, scenario_from_dict, scen
 from marl_isac.envs.uav_isac import UavIsacEnv
 from marl_isac.envs.vector import VectorUavIsacEnv
 from marl_isac.errors import ConfigError, prefix_errors
+from marl_isac.locks import DirectoryLock
 
 METRIC_FIELDS = ("episode", "run", "reward", "crb_time_avg", "alpha", "critic_loss", "actor_loss", "alpha_loss",
                  "eval_crb_time_avg", "env_steps", "wall_s")
@@ -68,7 +69,6 @@ EVAL_SEED_BASE = 1_000_000
 CHECKPOINT = "checkpoint.pt"
 RUN_JSON = "run.json"
 METRICS = "metrics.csv"
-LOCK = ".lock"
 #: The files that make a directory a run: ``train`` refuses to start in a directory holding any of them unless
 #: told ``--resume`` (continue) or ``--force`` (delete them, start afresh).
 RUN_FILES = (CHECKPOINT, METRICS, RUN_JSON)
@@ -361,92 +361,44 @@ def _check_agents(trainer: Trainer, agent_args: Mapping[str, str], out: Path) ->
 
 
 # ----------------------------------------------------------------------------------------------- run-directory lock
-class RunLock:
-    """An exclusive ``fcntl.flock`` on ``RUN/.lock`` (the file holds the owner's pid, for messages).
-
-    Held until :meth:`release` or until this object is collected; the OS releases it when the process ends, even
-    by SIGKILL, so a dead owner never blocks a directory. The lock file itself is never removed (removing it
-    would let two processes lock two different files). Use :meth:`acquire`.
+class RunLock(DirectoryLock):
+    """The lock of a run directory: a :class:`~marl_isac.locks.DirectoryLock` on ``RUN/.lock`` (an exclusive
+    ``flock``, the file holding the owner's pid; a ``.lock`` that is a symbolic or hard link is refused), taken with
+    the checks a writer of the run needs (the directory is writable) and the clean-up only a lock holder may do
+    (temporary files of interrupted saves). Use :meth:`acquire`.
     """
 
-    def __init__(self, directory: Path, fd: int, removed: list[Path]) -> None:
-        self.directory = directory
-        self._fd: int | None = fd
+    def __init__(self, directory: Path, fd: int) -> None:
+        super().__init__(directory, fd)
         #: Temporary files of interrupted saves removed when the lock was taken.
-        self.removed = removed
+        self.removed: list[Path] = []
 
     @classmethod
-    def acquire(cls, directory: str | os.PathLike[str]) -> RunLock:
+    def acquire(cls, directory: str | os.PathLike[str], user: str = "training", hint: str = "pick another --out",
+                error: type[ValueError] = RunDirError) -> RunLock:
         """Create ``directory`` if needed, lock it, check that it is writable, remove stale temporary files.
 
         Raises:
-            RunDirError: the directory cannot be created or written, or another process (or another open
-                Trainer of this process) holds its lock. One line naming the directory.
+            RunDirError: the directory cannot be created or written, its lock file is a link, or another process
+                (or another open Trainer of this process) holds its lock. One line naming the directory.
         """
-        d = Path(directory)
-        if d.exists() and not d.is_dir():
-            raise RunDirError(f"{d}: exists and is not a directory")
-        try:
-            d.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise RunDirError(f"{d}: cannot create the run directory ({exc.strerror or exc})") from None
-        lock_path = d / LOCK
-        try:
-            fd = os.open(lock_path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
-        except OSError as exc:
-            raise RunDirError(f"{d}: not writable, cannot open its lock file {lock_path} "
-                              f"({exc.strerror or exc})") from None
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            holder = _lock_holder(fd)
-            os.close(fd)
-            who = "this process: close its other Trainer first" if holder == str(os.getpid()) else f"pid {holder}"
-            raise RunDirError(f"{d} is in use by another training ({who}; lock {lock_path}): wait for it to end, "
-                              f"or pick another --out") from None
-        except OSError as exc:
-            os.close(fd)
-            raise RunDirError(f"{d}: cannot lock {lock_path} ({exc.strerror or exc})") from None
-        lock = cls(d, fd, [])
-        with contextlib.suppress(OSError):  # the pid is only for messages
-            os.ftruncate(fd, 0)
-            os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        lock = super().acquire(directory, user, hint, error)
+        assert isinstance(lock, RunLock)
+        d = lock.directory
         try:
             probe_fd, probe = tempfile.mkstemp(prefix=f".{_PROBE}.", suffix=".tmp", dir=d)
             os.close(probe_fd)
             os.unlink(probe)
         except OSError as exc:
             lock.release()
-            raise RunDirError(f"{d}: not writable ({exc.strerror or exc}); a run directory must hold its "
-                              f"checkpoint") from None
+            raise error(f"{d}: not writable ({exc.strerror or exc}); a run directory must hold its "
+                        f"checkpoint") from None
         lock.removed = ckpt.remove_stale_temp_files(d, (*RUN_FILES, _PROBE))
         for name in _LEGACY_TEMP:
             if (d / name).exists():
                 (d / name).unlink()
                 lock.removed.append(d / name)
         return lock
-
-    @property
-    def held(self) -> bool:
-        """Whether this object still holds the lock."""
-        return self._fd is not None
-
-    def release(self) -> None:
-        """Release the lock (idempotent)."""
-        if self._fd is not None:
-            fd, self._fd = self._fd, None
-            os.close(fd)  # closing the only descriptor of the open file drops the flock
-
-    def __del__(self) -> None:
-        self.release()
-
-
-def _lock_holder(fd: int) -> str:
-    try:
-        text = os.pread(fd, 32, 0).decode(errors="replace").strip()
-    except OSError:
-        text = ""
-    return text if text.isdigit() else "unknown"
 
 
 # ----------------------------------------------------------------------------------------------- trainer
@@ -767,8 +719,9 @@ class Trainer:
             try:
                 write(path)
             except OSError as exc:
-                raise RunDirError(f"{path}: cannot write ({exc.strerror or exc}); the previous file is intact "
-                                  f"and training stopped at episode {self.episode}") from None
+                raise RunDirError(f"{path}: cannot write ({exc.strerror or exc}; {ckpt.free_space(path.parent)} "
+                                  f"free on its file system); the previous file is intact and training stopped at "
+                                  f"episode {self.episode}") from None
         self._saved_episode = self.episode
 
     def close(self) -> None:
@@ -969,6 +922,9 @@ def open_run(out_dir: str | Path, *, lock: bool = True, require_checkpoint: bool
         ConfigError: ``expect`` conflicts with the run (the message names the flag and the first difference).
     """
     out = Path(out_dir)
+    if out.exists() and not out.is_dir():  # e.g. RUN/checkpoint.pt given for RUN
+        raise RunDirError(f"{out}: {'is a file' if out.is_file() else 'is not a directory'}, not a run directory: "
+                          f"give the run directory ({out.parent}), the one holding {CHECKPOINT} and {RUN_JSON}")
     if not out.is_dir():
         raise RunDirError(f"{out}: no such run directory" + (" (a new run starts without --resume)" if lock else ""))
     held = RunLock.acquire(out) if lock else None

@@ -10,6 +10,7 @@ import json
 import math
 import os
 import pickle
+import re
 import shutil
 import signal
 import subprocess
@@ -435,3 +436,55 @@ def test_unwritable_run_directories_fail_at_once_naming_the_path(tmp_path: Path,
         for d in dirs:
             if d.exists():
                 os.chmod(d, 0o755)  # let pytest clean up
+
+
+class _FillingFile:
+    """A file object over ``fh`` whose writes fail with ENOSPC once ``room`` bytes are written: a disk that fills
+    during the save (what torch's zip writer meets on a full tmpfs)."""
+
+    def __init__(self, fh: object, room: int) -> None:
+        self.fh, self.room = fh, room
+
+    def write(self, data: bytes) -> int:
+        if len(data) > self.room:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        self.room -= len(data)
+        return self.fh.write(data)  # type: ignore[attr-defined]
+
+    def __getattr__(self, name: str) -> object:
+        return getattr(self.fh, name)
+
+    def __enter__(self) -> _FillingFile:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.fh.close()  # type: ignore[attr-defined]
+
+
+def test_a_disk_that_fills_inside_torch_save_is_one_line_and_keeps_the_checkpoint(
+        tmp_path: Path, spec: str, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture) -> None:
+    """Full disk during a checkpoint: torch's zip writer turned the ENOSPC of the file's write into
+    ``RuntimeError: [enforce fail at inline_container.cc:...] unexpected pos`` (a traceback). Now one line naming the
+    file, the error and the free space, the previous checkpoint byte-identical, no temporary file left."""
+    out = tmp_path / "run"
+    assert main(["train", "--agent", f"uav={spec}", "--episodes", "1", "--checkpoint-every", "1", "--eval-every", "0",
+                 "--out", str(out), "--no-progress"]) == 0
+    capsys.readouterr()
+    before = (out / "checkpoint.pt").read_bytes()
+    real_fdopen = os.fdopen
+    monkeypatch.setattr(os, "fdopen", lambda fd, *a, **k: _FillingFile(real_fdopen(fd, *a, **k), 4096))
+    rc = main(["train", "--resume", "--out", str(out), "--episodes", "2", "--no-progress"])
+    monkeypatch.undo()
+    err = capsys.readouterr().err
+    assert err.startswith(f"resuming {out} at episode 1\n"), err
+    line = _one_line(err.split("\n", 1)[1])
+    assert rc == 2 and str(out / "checkpoint.pt") in line and os.strerror(errno.ENOSPC) in line, line
+    assert "previous file is intact" in line and "episode 2" in line, line
+    shown = re.search(r"; ([0-9.]+) (B|kB|MB|GB|TB) free on its file system\)", line)
+    assert shown, line
+    free = os.statvfs(out).f_bavail * os.statvfs(out).f_frsize  # what the message reported, to its rounding
+    value = float(shown.group(1)) * {"B": 1, "kB": 1e3, "MB": 1e6, "GB": 1e9, "TB": 1e12}[shown.group(2)]
+    assert abs(value - free) <= 0.05 * free + 1e6, (line, free)
+    assert (out / "checkpoint.pt").read_bytes() == before
+    assert not list(out.glob(".*.tmp"))
+    assert open_run(out, lock=False).episode == 1

@@ -9,6 +9,7 @@ strict JSON results, the field table of docs/limits.md, physics that stays finit
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import json
 import math
@@ -318,7 +319,9 @@ FILE_CASES: list[tuple[str, Callable[[], bytes], tuple[str, ...]]] = [
     ("unknown_section", lambda: (PAPER_TEXT + "\n[extra]\nx = 1\n").encode(), ("extra = {x: 1}: unknown key",)),
     ("table_as_array", lambda: _paper_with("[[target]]", "[target]").encode(), ("target = {", "array of tables")),
     ("negative_rcs", lambda: _paper_with("rcs_m2 = 4.0", "rcs_m2 = -4.0").encode(), ("target[0].rcs_m2 = -4.0",)),
-    ("bom_utf8", lambda: b"\xef\xbb\xbf" + PAPER_TEXT.encode(), ("invalid TOML",)),
+    # a UTF-8 byte order mark is skipped (test_a_utf8_bom_toml_file_is_read); what follows it is still checked
+    ("bom_utf8_then_bad", lambda: b"\xef\xbb\xbf" + _paper_with("dt_s = 1.0", "dt_s = [").encode(), ("invalid TOML",)),
+    ("bom_utf16", lambda: PAPER_TEXT.encode("utf-16"), ("not a UTF-8 text file",)),
 ]
 
 
@@ -440,7 +443,7 @@ def test_paths(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
     env = tmp_path / "scenario.toml"
     env.write_text(PAPER_TEXT)
     one_error_line(capsys, ["evaluate", "--env", str(tmp_path / "missing.toml")], "missing.toml", "no such file")
-    one_error_line(capsys, ["evaluate", "--env", str(tmp_path)], str(tmp_path), "no such file")
+    one_error_line(capsys, ["evaluate", "--env", str(tmp_path)], str(tmp_path), "is a directory")
     one_error_line(capsys, ["evaluate", "--env", "a\x00b"], "a\\x00b")
     one_error_line(capsys, ["evaluate", "--env", "x" * 5000])
     one_error_line(capsys, ["evaluate", "--env", "/proc/self/mem"], "/proc/self/mem", "cannot read")
@@ -1248,3 +1251,399 @@ def test_sweep_resume_refuses_a_malformed_stored_value(capsys: pytest.CaptureFix
     other.unlink()  # a trial left to run: the damaged store must be refused before it runs
     one_error_line(capsys, [*argv, "--resume"], str(stored), "not a sweep result")
     assert not other.exists()
+
+
+# ======================================================================== issue 23: security and data (items 1-8)
+_TINY_SWEEP = 'env = "paper"\nepisodes = 1\neval_episodes = 1\n[grid]\nagent = ["straight_line"]\n'
+
+
+# --------------------------------------------------------------- 1. names that become path components
+@pytest.mark.parametrize("name", ["../../escaped", "ABSOLUTE", "a/b", "..", ".hidden", "-rf", "", "x" * 65, "caf\u00e9",
+                                  "a\\\\b"])
+def test_a_sweep_name_cannot_put_results_outside_sweeps(capsys: pytest.CaptureFixture[str], tmp_path: Path,
+                                                        monkeypatch: pytest.MonkeyPatch, name: str) -> None:
+    """A sweep's name becomes ``sweeps/NAME`` (without --out): a name that is a path (``../../x``, ``/tmp/x``,
+    ``a/b``) wrote results.csv, sweep.png, sweep.toml and trials/ wherever it pointed. One rule for every name that
+    becomes a path component; the refusal names the field, and nothing is written anywhere."""
+    work = tmp_path / "work"
+    work.mkdir()
+    monkeypatch.chdir(work)
+    if name == "ABSOLUTE":
+        name = str(tmp_path / "absolute_target")
+    sweep = tmp_path / "s.toml"
+    sweep.write_text(f"name = {json.dumps(name)}\n" + _TINY_SWEEP)
+    one_error_line(capsys, ["sweep", str(sweep), "--backend", "serial", "--no-progress"], f"{sweep}: name = ",
+                   "letters, digits")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.toml", "work"] and not any(work.iterdir())
+
+
+def test_a_sweep_named_by_its_file_stem_follows_the_same_rule(capsys: pytest.CaptureFixture[str], tmp_path: Path,
+                                                              monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.chdir(tmp_path)
+    bad, good = tmp_path / "two words.toml", tmp_path / "power-1.5.toml"
+    for p in (bad, good):
+        p.write_text(_TINY_SWEEP)
+    one_error_line(capsys, ["sweep", str(bad), "--backend", "serial", "--no-progress"], "name = 'two words'",
+                   "the file's stem")
+    assert main(["sweep", str(good), "--backend", "serial", "--no-progress"]) == 0
+    capsys.readouterr()
+    assert (tmp_path / "sweeps" / "power-1.5" / "results.csv").is_file()
+
+
+@pytest.mark.parametrize(("where", "old", "new"), [
+    ("setting[0].name", 'name = "one_target"', 'name = "../../../escaped"'),
+    ("setting[0].name", 'name = "one_target"', 'name = "/tmp/escaped"'),
+    ("method[0].name", 'name = "straight"', 'name = "a/b"'),
+    ("name", 'name = "mini"', 'name = "../mini"'),
+])
+def test_study_names_that_become_paths_are_checked(tmp_path: Path, where: str, old: str, new: str) -> None:
+    """A setting's name is part of its run directories ``OUT/runs/SETTING-kK-METHOD`` (``../../x`` put them
+    outside --out); settings, methods and the study's own name follow the sweep names' rule."""
+    from marl_isac.study import load_study
+
+    path = tmp_path / "study.toml"
+    assert old in _MINI_STUDY
+    path.write_text(_MINI_STUDY.replace(old, new, 1))
+    with pytest.raises(ConfigError) as exc:
+        load_study(path)
+    text = str(exc.value)
+    assert "\n" not in text and f"{where} = " in text and "letters, digits" in text, text
+
+
+# --------------------------------------------------------------- 2. validation never imports a user-named module
+_IMPORT_MARKER = '''
+import os, pathlib
+pathlib.Path(os.environ["H23_MARKER"]).write_text("imported")
+s = "not a factory"
+'''
+
+
+def test_validating_a_sweep_imports_no_factory_module(capsys: pytest.CaptureFixture[str], tmp_path: Path,
+                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    """``sac.actor = "MOD:s"`` in an agent file a sweep's grid names: loading (validating) the sweep imported MOD
+    (its top-level code ran) before refusing the spec. Validation checks the reference's form only; the module is
+    imported when the run starts (once, before any trial), and a bad one is then one line."""
+    from marl_isac.sweepfile import load_sweep
+
+    (tmp_path / "h23_marker.py").write_text(_IMPORT_MARKER)
+    marker = tmp_path / "imported.txt"
+    monkeypatch.setenv("H23_MARKER", str(marker))
+    monkeypatch.syspath_prepend(str(tmp_path))
+    (tmp_path / "agent.toml").write_text('kind = "sac"\n[sac]\nbackend = "autograd"\nactor = "h23_marker:s"\n')
+    sweep = tmp_path / "s.toml"
+    sweep.write_text('name = "t"\nenv = "paper"\nepisodes = 1\neval_episodes = 1\n[grid]\nagent = ["agent.toml"]\n')
+    try:
+        load_sweep(sweep)
+        assert not marker.exists() and "h23_marker" not in sys.modules, "validation imported the module"
+        for bad in ("h23_marker", "h23_marker:", "h23 marker:s", "h23_marker:_private", ".rel:f", "a..b:f"):
+            (tmp_path / "agent.toml").write_text(f'kind = "sac"\n[sac]\nbackend = "autograd"\nactor = "{bad}"\n')
+            with pytest.raises(ConfigError, match="sac.actor"):
+                load_sweep(sweep)
+        assert not marker.exists()
+        (tmp_path / "agent.toml").write_text('kind = "sac"\n[sac]\nbackend = "autograd"\nactor = "h23_marker:s"\n')
+        out = tmp_path / "out"
+        one_error_line(capsys, ["sweep", str(sweep), "--backend", "serial", "--out", str(out), "--no-progress"],
+                       "sac.actor = 'h23_marker:s'", "not a Python function or class")
+        assert not list(out.glob("trials/*.json")) and not (out / "results.csv").exists()
+    finally:
+        sys.modules.pop("h23_marker", None)
+
+
+# --------------------------------------------------------------- 3. a planted .lock link is never written through
+@pytest.mark.parametrize("link", ["symbolic", "hard"])
+def test_a_planted_lock_link_is_refused_and_its_target_untouched(capsys: pytest.CaptureFixture[str], tmp_path: Path,
+                                                                 link: str) -> None:
+    """``RUN/.lock`` a link to another file: ``train --resume`` overwrote that file with its pid (the lock was
+    opened following symlinks). The lock file is opened with O_NOFOLLOW and must be a regular file of one link."""
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious\n")
+    run = tmp_path / "run"
+    run.mkdir()
+    if link == "symbolic":
+        (run / ".lock").symlink_to(victim)
+    else:
+        os.link(victim, run / ".lock")
+    for argv in (["train", "--resume", "--out", str(run), "--episodes", "1", "--no-progress"],
+                 ["train", "--out", str(run), "--episodes", "1", "--no-progress"]):
+        one_error_line(capsys, argv, str(run / ".lock"), f"{link} link")
+        assert victim.read_text() == "precious\n"
+
+
+# --------------------------------------------------------------- 4. one sweep / study per output directory
+_HOLD_LOCK = ("import sys\nfrom marl_isac.locks import DirectoryLock\nlock = DirectoryLock.acquire(sys.argv[1])\n"
+              "print('held', flush=True)\nsys.stdin.read()\n")
+
+
+def test_a_second_sweep_or_study_on_one_directory_is_refused_at_once(capsys: pytest.CaptureFixture[str],
+                                                                     tmp_path: Path) -> None:
+    """``sweep --out D`` started twice: both ran every trial and both wrote results.csv. A sweep (and a study) holds
+    its output directory's lock for the whole run: the second is refused at once, naming D and the holder's pid."""
+    sweep = tmp_path / "s.toml"
+    sweep.write_text('name = "t"\n' + _TINY_SWEEP)
+    (tmp_path / "mini.toml").write_text(_MINI_STUDY)
+    for out, argv in (
+            (tmp_path / "sweep_out", ["sweep", str(sweep), "--backend", "serial", "--no-progress", "--out"]),
+            (tmp_path / "study_out", ["study", "multi", "--file", str(tmp_path / "mini.toml"), "--backend", "serial",
+                                      "--no-progress", "--out"])):
+        env = {**os.environ, "PYTHONPATH": str(REPO)}
+        holder = subprocess.Popen([sys.executable, "-c", _HOLD_LOCK, str(out)], stdin=subprocess.PIPE,
+                                  stdout=subprocess.PIPE, text=True, env=env)
+        try:
+            assert holder.stdout is not None and holder.stdout.readline().strip() == "held"
+            t0 = time.monotonic()
+            one_error_line(capsys, [*argv, str(out)], str(out), f"pid {holder.pid}", "in use")
+            assert time.monotonic() - t0 < 10
+            assert sorted(p.name for p in out.iterdir()) == [".lock"], list(out.iterdir())
+        finally:
+            assert holder.stdin is not None
+            holder.stdin.close()
+            holder.wait(timeout=30)
+    # released: the directory is usable again
+    assert main(["sweep", str(sweep), "--backend", "serial", "--no-progress", "--out", str(tmp_path / "sweep_out")]
+                ) == 0
+    capsys.readouterr()
+
+
+# --------------------------------------------------------------- 5. a SIGKILLed Ray driver leaves no Ray process
+def _proc_start(pid: int) -> int | None:
+    try:
+        return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[19])
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+_FAKE_DRIVER = '''
+import os, subprocess, sys, time
+from marl_isac import sweep
+# a stand-in for Ray: a server that spawns an agent which outlives it (as Ray's agents outlive the raylet)
+agent_code = "import time\\ntime.sleep(300)"
+server_code = ("import subprocess, sys, time\\n"
+               "p = subprocess.Popen([sys.executable, '-c', %r])\\n"
+               "print(p.pid, flush=True)\\ntime.sleep(300)" % agent_code)
+watchdog = sweep.start_watchdog()
+server = subprocess.Popen([sys.executable, "-c", server_code], stdout=subprocess.PIPE, text=True)
+watchdog.watch([server.pid])
+agent = int(server.stdout.readline())
+print(server.pid, agent, watchdog.pid, flush=True)
+time.sleep(300)
+'''
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the watchdog reads /proc")
+def test_the_ray_watchdog_kills_what_a_sigkilled_driver_started(tmp_path: Path) -> None:
+    """The mechanism behind the Ray backend's clean-up, on stand-in processes: a driver registers a server with the
+    watchdog; the server starts an agent; SIGKILL of the driver must take down the server and the agent (which
+    Ray's DashboardAgent and RuntimeEnvAgent outlived), by pid, within a few seconds, and the watchdog exits."""
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    driver = subprocess.Popen([sys.executable, "-c", _FAKE_DRIVER], stdout=subprocess.PIPE, text=True, env=env)
+    pids: list[int] = []
+    try:
+        assert driver.stdout is not None
+        pids = [int(x) for x in driver.stdout.readline().split()]
+        assert len(pids) == 3, pids
+        starts = {p: _proc_start(p) for p in pids}
+        time.sleep(1.5)  # the watchdog has polled the server's descendants (the agent)
+        assert all(_proc_start(p) == starts[p] for p in pids), "a process died too early"
+        driver.kill()
+        driver.wait(timeout=10)
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and any(not _gone(p) and _proc_start(p) == starts[p] for p in pids):
+            time.sleep(0.05)
+        alive = [p for p in pids if not _gone(p) and _proc_start(p) == starts[p]]
+        assert not alive, f"outlived the SIGKILLed driver: {alive}"
+    finally:
+        if driver.poll() is None:
+            driver.kill()
+            driver.wait()
+        for p in pids:
+            if not _gone(p):
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(p, signal.SIGKILL)  # only the pids this test saw start
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the watchdog reads /proc")
+def test_a_sigkilled_ray_sweep_leaves_no_ray_process(tmp_path: Path) -> None:
+    """SIGKILL of ``sweep --backend ray`` while trials run: every process its local Ray instance started (GCS,
+    raylet, DashboardAgent, RuntimeEnvAgent, workers) is gone shortly after (the agents used to stay alive)."""
+    psutil = pytest.importorskip("psutil")
+    pytest.importorskip("ray")
+    sweep = tmp_path / "s.toml"
+    sweep.write_text('name = "r"\nenv = "paper"\nepisodes = 200\neval_episodes = 1\n[grid]\nagent = ["sac"]\n'
+                     '"uav.power_dbm" = [30, 31, 32, 33]\n')
+    env = {**os.environ, "PYTHONPATH": str(REPO), "RAY_TMPDIR": "/tmp", "MPLBACKEND": "Agg"}
+    driver = subprocess.Popen([sys.executable, "-m", "marl_isac.cli", "sweep", str(sweep), "--backend", "ray",
+                               "--workers", "2", "--out", str(tmp_path / "out"), "--no-progress"],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    seen: dict[int, float] = {}
+    try:
+        me = psutil.Process(driver.pid)
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline and driver.poll() is None:
+            with contextlib.suppress(psutil.Error):
+                for c in me.children(recursive=True):
+                    with contextlib.suppress(psutil.Error):
+                        seen.setdefault(c.pid, c.create_time())
+                names = [" ".join(c.cmdline()) for c in me.children(recursive=True)]
+                if any("ray::trial" in n for n in names) and any("Agent" in n for n in names):
+                    break
+            time.sleep(0.2)
+        assert driver.poll() is None, "the sweep ended before it could be killed"
+        time.sleep(1.0)
+        with contextlib.suppress(psutil.Error):
+            for c in me.children(recursive=True):
+                seen.setdefault(c.pid, c.create_time())
+        driver.kill()
+        driver.wait(timeout=10)
+
+        def alive() -> list[str]:
+            out = []
+            for pid, created in seen.items():
+                with contextlib.suppress(psutil.Error):
+                    p = psutil.Process(pid)
+                    if p.create_time() == created and p.status() != psutil.STATUS_ZOMBIE:
+                        out.append(f"{pid} {' '.join(p.cmdline())[:60]}")
+            return out
+
+        deadline = time.monotonic() + 15
+        while alive() and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert len(seen) >= 4 and not alive(), alive()
+    finally:
+        if driver.poll() is None:
+            driver.kill()
+            driver.wait()
+        for pid, created in seen.items():  # only the processes this test saw the sweep start
+            with contextlib.suppress(psutil.Error):
+                p = psutil.Process(pid)
+                if p.create_time() == created:
+                    p.kill()
+
+
+# --------------------------------------------------------------- 7. unbounded work
+def test_a_sweep_grid_beyond_the_trial_bound_is_refused_before_validation(tmp_path: Path) -> None:
+    """A grid of 4e6 trials started validating them one by one (hours); more than limits.MAX_SWEEP_TRIALS is one
+    ConfigError naming the grid, the count and the bound, before any combination is built."""
+    from marl_isac.limits import MAX_SWEEP_TRIALS
+    from marl_isac.sweepfile import load_sweep
+
+    powers = ", ".join(f"{30 + i / 1000:.3f}" for i in range(2000))
+    seeds = ", ".join(str(s) for s in range(2000))
+    path = tmp_path / "s.toml"
+    path.write_text(f'name = "t"\nenv = "paper"\n[grid]\nagent = ["straight_line"]\n"uav.power_dbm" = [{powers}]\n'
+                    f"seed = [{seeds}]\n")
+    t0 = time.monotonic()
+    with pytest.raises(ConfigError) as exc:
+        load_sweep(path)
+    text = str(exc.value)
+    assert time.monotonic() - t0 < 15
+    assert "\n" not in text and "4000000 trials" in text and f"{MAX_SWEEP_TRIALS}" in text and "grid" in text, text
+
+
+def test_num_envs_beyond_what_the_machine_can_step_is_refused() -> None:
+    """``VectorUavIsacEnv("paper", num_envs=2**20)`` (the old bound) took minutes to reset and step; the bound is
+    limits.MAX_VECTOR_ENVS (measured in docs/limits.md), checked before anything is allocated."""
+    from marl_isac.envs.vector import VectorUavIsacEnv
+    from marl_isac.limits import MAX_VECTOR_ENVS
+
+    assert MAX_VECTOR_ENVS <= 2**16
+    for n in (MAX_VECTOR_ENVS + 1, 2**20):
+        t0 = time.monotonic()
+        with pytest.raises(ValueError, match=rf"num_envs = {n}: must be an integer in \[1, {MAX_VECTOR_ENVS}\]"):
+            VectorUavIsacEnv("paper", num_envs=n)
+        assert time.monotonic() - t0 < 1.0
+
+
+# --------------------------------------------------------------- 8. unclear or silent messages
+@pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="needs mkfifo")
+def test_a_directory_fifo_or_device_as_an_input_file_says_what_it_is(capsys: pytest.CaptureFixture[str],
+                                                                      tmp_path: Path) -> None:
+    """A directory, FIFO or /dev/zero given as --env / --file / a sweep file said "no such file"; now it says what
+    it is, at once (a FIFO is never opened, /dev/zero never read)."""
+    fifo = tmp_path / "pipe.toml"
+    os.mkfifo(fifo)
+    cases = [(tmp_path, "is a directory"), (fifo, "is not a regular file (a FIFO)")]
+    if Path("/dev/zero").exists():
+        cases.append((Path("/dev/zero"), "is not a regular file (a character device)"))
+    for path, what in cases:
+        t0 = time.monotonic()
+        one_error_line(capsys, ["evaluate", "--env", str(path)], str(path), what)
+        one_error_line(capsys, ["study", "multi", "--file", str(path), "--out", str(tmp_path / "o")], str(path), what)
+        one_error_line(capsys, ["sweep", str(path), "--out", str(tmp_path / "o")], str(path), what)
+        one_error_line(capsys, ["train", "--agent", f"uav={path}", "--out", str(tmp_path / "r")], str(path), what)
+        assert time.monotonic() - t0 < 20
+    from marl_isac.config import read_toml
+
+    with pytest.raises(ConfigError, match="is not a regular file"):
+        read_toml(fifo)  # never blocks waiting for a writer
+
+
+def test_a_utf8_bom_toml_file_is_read(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    """A TOML file starting with a UTF-8 byte order mark (Windows editors write one) said only "Invalid statement
+    (line 1, col 1)"; the mark is skipped, and the file gives the same scenario as without it."""
+    bom = tmp_path / "bom.toml"
+    bom.write_bytes(b"\xef\xbb\xbf" + PAPER_TEXT.encode())
+    plain = tmp_path / "bom_plain.toml"
+    plain.write_text(PAPER_TEXT)
+    assert 'name = "paper"' in PAPER_TEXT and load_scenario(bom) == load_scenario(plain)
+    assert main(["evaluate", "--env", str(bom), "--episodes", "1", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["env"] == "paper"
+
+
+def test_evaluate_a_checkpoint_file_says_it_wants_the_run_directory(capsys: pytest.CaptureFixture[str],
+                                                                   tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "checkpoint.pt").write_bytes(b"")
+    one_error_line(capsys, ["evaluate", "--checkpoint", str(run / "checkpoint.pt")], str(run / "checkpoint.pt"),
+                   "is a file", f"the run directory ({run})")
+    one_error_line(capsys, ["train", "--resume", "--out", str(run / "checkpoint.pt")], "is a file",
+                   "run directory")
+
+
+@pytest.mark.parametrize(("sets", "needles"), [
+    (["uav.-1.power_dbm=3"], ("uav.-1.power_dbm", "index -1", "[0, 1]", "2 [[uav]] entries")),
+    (["uav.-3.power_dbm=3"], ("index -3 out of range", "[0, 1]")),
+    (["uav.2.power_dbm=3"], ("index 2 out of range", "[0, 1]")),
+    (['uav.power_dbm=37\nname="x"'], ("--set", "one KEY=VALUE", "newline")),
+    (['name="x"\r'], ("--set", "newline")),
+])
+def test_set_index_and_multi_line_values(capsys: pytest.CaptureFixture[str], sets: list[str],
+                                         needles: tuple[str, ...]) -> None:
+    """``--set uav.-1.power_dbm=3`` said "too many levels" (the index is what is wrong: it must be 0..K-1);
+    ``--set $'uav.power_dbm=37\\nname="x"'`` applied the first line and dropped the second without a word."""
+    argv = ["evaluate", "--env", "two_uav", "--episodes", "1"]
+    for s in sets:
+        argv += ["--set", s]
+    one_error_line(capsys, argv, *needles)
+
+
+def test_evaluate_refuses_an_empty_policy(capsys: pytest.CaptureFixture[str]) -> None:
+    """``evaluate --policy ""`` silently flew the straight line (the default)."""
+    one_error_line(capsys, ["evaluate", "--policy", "", "--episodes", "1"], "--policy ''", "straight_line")
+    one_error_line(capsys, ["evaluate", "--policy", "  ", "--episodes", "1"], "--policy '", "must be 'straight_line'")
+
+
+def test_a_malformed_or_unreachable_ray_address_is_one_line(capsys: pytest.CaptureFixture[str], tmp_path: Path,
+                                                            monkeypatch: pytest.MonkeyPatch) -> None:
+    """A malformed ``--address`` gave Ray's "Invalid address format", an unreachable one a token-authentication
+    message; the form HOST:PORT is checked first, then that something listens there (one line naming it), before
+    Ray is imported or anything is written."""
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    sweep = tmp_path / "s.toml"
+    sweep.write_text('name = "t"\n' + _TINY_SWEEP)
+    out = tmp_path / "out"
+    for bad in ("nonsense", "host:port", "10.0.0.5:0", "10.0.0.5:70000", ":6379", "a b:1", "h:1:2"):
+        one_error_line(capsys, ["sweep", str(sweep), "--address", bad, "--out", str(out), "--no-progress"],
+                       "--address", repr(bad), "HOST:PORT")
+    with socket.socket() as s:  # a port nothing listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    t0 = time.monotonic()
+    one_error_line(capsys, ["sweep", str(sweep), "--address", f"127.0.0.1:{port}", "--out", str(out),
+                            "--no-progress"], f"127.0.0.1:{port}", "cannot reach")
+    assert time.monotonic() - t0 < 15
+    monkeypatch.setenv("RAY_ADDRESS", "nonsense")
+    one_error_line(capsys, ["sweep", str(sweep), "--backend", "ray", "--out", str(out), "--no-progress"],
+                   "RAY_ADDRESS", "HOST:PORT")
+    assert not (out / "results.csv").exists() and not list(out.glob("trials/*.json"))

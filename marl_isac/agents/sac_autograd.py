@@ -40,6 +40,7 @@ import copy
 import importlib
 import inspect
 import math
+import sys
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -132,9 +133,7 @@ def resolve_factory(name: str, value: str) -> NetworkFactory:
     if value == "mlp":
         return MLPActor if name == "actor" else MLPCritic
     where = f"sac.{name} = {value!r}"
-    module_name, _, attr = value.partition(":")
-    if not attr or any(not part or part.startswith("_") for part in attr.split(".")):
-        raise ConfigError(f"{where}: expected a factory 'package.module:function' with public attribute names")
+    module_name, attr = _factory_reference(name, value)
     try:
         obj: Any = importlib.import_module(module_name)
     except ImportError as exc:
@@ -160,16 +159,41 @@ def resolve_factory(name: str, value: str) -> NetworkFactory:
     return obj
 
 
-def check_factories(config: SACConfig) -> None:
+def _factory_reference(name: str, value: str) -> tuple[str, str]:
+    """The (module, attribute path) of a factory reference ``"package.module:function"``, checked by its form only
+    (nothing imported): a module path and public attribute names (no ``_``-prefixed part).
+
+    Raises:
+        ConfigError: one line naming the field ``sac.<name>``.
+    """
+    module_name, _, attr = value.partition(":")
+    if (not attr or not all(part.isidentifier() for part in module_name.split("."))
+            or any(not part.isidentifier() or part.startswith("_") for part in attr.split("."))):
+        raise ConfigError(f"sac.{name} = {value!r}: expected a factory 'package.module:function' with public "
+                          f"attribute names")
+    return module_name, attr
+
+
+def check_factories(config: SACConfig, import_modules: bool = True) -> None:
     """Resolve the factories ``config.actor`` / ``config.critic`` name (:func:`resolve_factory`: import, kind and
-    signature checks, nothing called), so that a spec file naming a bad one fails when it is loaded, not when a
-    learner is first built (in a sweep: in every trial).
+    signature checks, nothing called), so that a bad one fails before any training (a sweep or study checks its
+    specs once when it starts, not in every trial).
+
+    ``import_modules=False`` is validation (loading a spec file, a sweep or a study file): it never imports a
+    module, so it runs no code the user has only named. The form of every reference is checked; a factory whose
+    module is already imported in this process (``builtins``, ``os``, ``torch.nn``, ...) is resolved in full; one
+    whose module is not is left to the run's start (``import_modules=True``, or the learner's construction).
 
     Raises:
         ConfigError: as :func:`resolve_factory`.
     """
     for name in ("actor", "critic"):
-        resolve_factory(name, getattr(config, name))
+        value = getattr(config, name)
+        if value == "mlp":
+            continue
+        module_name, _ = _factory_reference(name, value)
+        if import_modules or module_name in sys.modules:
+            resolve_factory(name, value)
 
 
 def _build(make: NetworkFactory, name: str, obs_dim: int, act_dim: int, cfg: SACConfig) -> nn.Module:

@@ -88,17 +88,42 @@ def spec_from_mapping(data: Any, path: str = "") -> AgentSpec:
 
 
 def load_agent_spec(source: str | os.PathLike[str]) -> AgentSpec:
-    """Load ``agents/NAME.toml`` (see :func:`spec_from_mapping`); a bad file is one ConfigError naming it."""
+    """Load ``agents/NAME.toml`` (see :func:`spec_from_mapping`); a bad file is one ConfigError naming it.
+
+    Loading validates: the network factories a spec names are checked without importing a module that is not
+    imported yet (:func:`~marl_isac.agents.sac_autograd.check_factories`); :func:`import_factories` imports them
+    when a run starts.
+    """
     path = resolve_spec_path(source)
     data = read_toml(path)
     with prefix_errors(f"{path}: "):
         spec = spec_from_mapping(data)
-        sac = getattr(spec, "sac", None)
-        if sac is not None and (sac.actor, sac.critic) != ("mlp", "mlp"):  # a file naming a factory: resolve it now
-            from marl_isac.agents.sac_autograd import check_factories
-
-            check_factories(sac)
+        _check_factories(spec, import_modules=False)
         return spec
+
+
+def _check_factories(spec: AgentSpec, import_modules: bool) -> None:
+    sac = getattr(spec, "sac", None)
+    if sac is not None and (sac.actor, sac.critic) != ("mlp", "mlp"):  # a spec naming a factory
+        from marl_isac.agents.sac_autograd import check_factories
+
+        check_factories(sac, import_modules=import_modules)
+
+
+def import_factories(source: str | os.PathLike[str] | AgentSpec) -> None:
+    """Import and check the network factories an agent spec (a file, a preset name or a spec) names: what a run
+    does when it starts (a sweep or study once, before any trial), so that a bad factory fails once, not in
+    every trial. A spec file's errors name the file.
+
+    Raises:
+        ConfigError: as :func:`~marl_isac.agents.sac_autograd.resolve_factory`.
+    """
+    if isinstance(source, SPEC_TYPES):
+        _check_factories(source, import_modules=True)
+        return
+    path = resolve_spec_path(source)
+    with prefix_errors(f"{path}: "):
+        _check_factories(load_agent_spec(path), import_modules=True)
 
 
 def _check_action(spec: AgentConfig | MASACSpec, group: str, agents: Sequence[str], act_dim: int) -> None:

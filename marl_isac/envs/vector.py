@@ -121,8 +121,8 @@ def check_action(agent: str, actions: Mapping[str, Any], space: gymnasium.spaces
     return out
 
 
-#: the most copies one vector env holds: ~20 KiB of state per copy (paper), so 2^20 copies need ~20 GiB
-MAX_COPIES = 2**20
+#: the most copies one vector env holds (measured: marl_isac.limits.MAX_VECTOR_ENVS, docs/limits.md)
+from marl_isac.limits import MAX_VECTOR_ENVS as MAX_COPIES  # noqa: E402 - the bound lives in limits.py
 
 
 def is_seed(value: Any) -> bool:

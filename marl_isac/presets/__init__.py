@@ -16,7 +16,7 @@ import os
 from importlib.resources import files
 from pathlib import Path
 
-from marl_isac.errors import ConfigError
+from marl_isac.errors import ConfigError, not_a_regular_file
 
 __all__ = ["PRESET_KINDS", "available_presets", "preset_dir", "resolve_preset"]
 
@@ -43,11 +43,15 @@ def available_presets(kind: str) -> list[str]:
 def resolve_preset(kind: str, source: str | os.PathLike[str]) -> Path:
     """The TOML file that ``source`` names: an existing file as given, else a ready preset of ``kind``.
 
-    Raises a :class:`ConfigError` naming the argument and the available preset names when neither exists.
+    Raises a :class:`ConfigError` naming the argument and the available preset names when neither exists, or
+    saying what it is when it exists but is no regular file (a directory, a FIFO, a device).
     """
     path = Path(source)
     if path.is_file():
         return path
+    what = not_a_regular_file(path)
+    if what is not None:  # it exists: say what it is (a directory, a FIFO, a device), never read it
+        raise ConfigError(f"{PRESET_KINDS[kind]} = {str(source)!r}: {what}, not a {PRESET_KINDS[kind]} TOML file")
     if not path.is_absolute() and path.parent in (Path("."), Path(kind)):
         d = preset_dir(kind)
         for cand in (d / path.name, d / f"{path.name}.toml"):
