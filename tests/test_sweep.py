@@ -374,7 +374,7 @@ BASE = '[grid]\nagent = ["straight_line"]\n'
     ('episodes = 0\n' + BASE, "episodes = 0: must be an integer in [1, 100000]"),
     ('episodes = 1000000000000\n' + BASE, "episodes = 1000000000000: must be an integer in [1, 100000]"),
     ('cpus = 100000\n' + BASE, "cpus = 100000: must be an integer in [1, 256]"),  # was a segfault
-    ('name = "a\\nb"\n' + BASE, "name = 'a\\nb': must be a non-empty string (printable"),
+    ('name = "a\\nb"\n' + BASE, "name = 'a\\nb': must be a name of 1 to 64 letters, digits"),
     # checked at load (they failed only when their trial ran)
     ('[grid]\nagent = ["bs_fixed"]\n', "grid.agent = 'bs_fixed': kind = 'bs_fixed' drives the BS"),
     ('[grid]\nagent = ["straight_line"]\nbeamformer = ["sdr"]\n"uav.antennas" = [64]\n',
