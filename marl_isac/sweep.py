@@ -36,6 +36,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections import deque
 from collections.abc import Callable, Iterator, Sequence
@@ -411,14 +412,12 @@ def ray_session(address: str | None = None, temp_dir: str | os.PathLike[str] | N
         return
     temp = ray_temp_dir(temp_dir)
     watchdog = start_watchdog()  # kills what the instance starts if this process dies, even by SIGKILL
-    before = set(_children(os.getpid()))
     with _environ(local_ray_env()), _loopback_node_address(ray):
         _reset_ray_auth()
         try:
-            ctx = ray.init(num_cpus=num_cpus, include_dashboard=False, _temp_dir=str(temp),
-                           _node_ip_address=LOOPBACK, log_to_driver=True)
-            if watchdog is not None:  # the processes ray.init started: GCS, raylet, monitors (their agents below)
-                watchdog.watch(sorted(set(_children(os.getpid())) - before - {watchdog.pid}))
+            with _registering(watchdog):  # the processes ray.init starts: GCS, raylet, monitors (agents below them)
+                ctx = ray.init(num_cpus=num_cpus, include_dashboard=False, _temp_dir=str(temp),
+                               _node_ip_address=LOOPBACK, log_to_driver=True)
             info = ctx.address_info
             hosts = {info["node_ip_address"], info["gcs_address"].rsplit(":", 1)[0]}
             if hosts != {LOOPBACK}:
@@ -426,8 +425,6 @@ def ray_session(address: str | None = None, temp_dir: str | os.PathLike[str] | N
                                  "stopped it")
             yield ray
         finally:
-            if watchdog is not None:  # also what a failed start left
-                watchdog.watch(sorted(set(_children(os.getpid())) - before - {watchdog.pid}))
             ray.shutdown()
             _reset_ray_auth()
             if watchdog is not None:
@@ -494,6 +491,34 @@ class Watchdog:
         except subprocess.TimeoutExpired:
             self.proc.kill()
             self.proc.wait()
+
+
+@contextmanager
+def _registering(watchdog: Watchdog | None, every_s: float = 0.2) -> Iterator[None]:
+    """Register with ``watchdog`` every child this process starts during the block (looked up every ``every_s``
+    and once at the end, also when the block fails), so that a driver killed in the middle of ``ray.init`` leaves
+    nothing behind either. The block must start no other process (``ray.init`` is all this process does then)."""
+    if watchdog is None:
+        yield
+        return
+    me, before = os.getpid(), set(_children(os.getpid())) | {watchdog.pid}
+    stop = threading.Event()
+
+    def register() -> None:
+        watchdog.watch(sorted(set(_children(me)) - before))
+
+    def poll() -> None:
+        while not stop.wait(every_s):
+            register()
+
+    thread = threading.Thread(target=poll, name="marl-isac-ray-watchdog", daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        thread.join()
+        register()
 
 
 def start_watchdog() -> Watchdog | None:

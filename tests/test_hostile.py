@@ -1463,9 +1463,11 @@ def test_the_ray_watchdog_kills_what_a_sigkilled_driver_started(tmp_path: Path) 
 
 @pytest.mark.slow
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the watchdog reads /proc")
-def test_a_sigkilled_ray_sweep_leaves_no_ray_process(tmp_path: Path) -> None:
-    """SIGKILL of ``sweep --backend ray`` while trials run: every process its local Ray instance started (GCS,
-    raylet, DashboardAgent, RuntimeEnvAgent, workers) is gone shortly after (the agents used to stay alive)."""
+@pytest.mark.parametrize("when", ["trials", "start"])
+def test_a_sigkilled_ray_sweep_leaves_no_ray_process(tmp_path: Path, when: str) -> None:
+    """SIGKILL of ``sweep --backend ray`` while trials run (or while Ray starts, as soon as its raylet runs): every
+    process its local Ray instance started (GCS, raylet, DashboardAgent, RuntimeEnvAgent, workers) is gone shortly
+    after (the agents used to stay alive)."""
     psutil = pytest.importorskip("psutil")
     pytest.importorskip("ray")
     sweep = tmp_path / "s.toml"
@@ -1485,11 +1487,13 @@ def test_a_sigkilled_ray_sweep_leaves_no_ray_process(tmp_path: Path) -> None:
                     with contextlib.suppress(psutil.Error):
                         seen.setdefault(c.pid, c.create_time())
                 names = [" ".join(c.cmdline()) for c in me.children(recursive=True)]
+                if when == "start" and any("raylet" in n for n in names):
+                    break
                 if any("ray::trial" in n for n in names) and any("Agent" in n for n in names):
                     break
             time.sleep(0.2)
         assert driver.poll() is None, "the sweep ended before it could be killed"
-        time.sleep(1.0)
+        time.sleep(1.0 if when == "trials" else 0.3)
         with contextlib.suppress(psutil.Error):
             for c in me.children(recursive=True):
                 seen.setdefault(c.pid, c.create_time())
