@@ -385,13 +385,15 @@ def ray_session(address: str | None = None, temp_dir: str | os.PathLike[str] | N
     """Connect to Ray for the duration of the block; yields the ``ray`` module.
 
     * Already connected (``ray.is_initialized()``): that connection is used and left open.
-    * ``address`` (or ``RAY_ADDRESS``): connect to that cluster; disconnect afterwards.
+    * ``address`` (or ``RAY_ADDRESS``): connect to that cluster; disconnect afterwards. The address must be
+      ``HOST:PORT`` and accept a TCP connection (:func:`check_ray_address`, before Ray is imported).
     * Neither: start a local instance of ``num_cpus`` CPUs whose every listening socket (GCS, raylet, object
       manager, workers, runtime-env agent) is on 127.0.0.1, without dashboard or usage statistics, its files under
       ``temp_dir`` (default: ``RAY_TMPDIR``, else Ray's default ``/tmp/ray``; keep the path short, Ray's Unix
       sockets live below it), no file written in ``$HOME``; it is shut down when the block ends (also when
       the instance reports any address but 127.0.0.1: a :class:`SweepError`). This holds whether or not Ray
-      was imported before (see :func:`_loopback_node_address`).
+      was imported before (see :func:`_loopback_node_address`). On Linux a :class:`Watchdog` kills every process
+      the instance started if this process dies, even by SIGKILL, and whatever ``ray.shutdown`` leaves.
     """
     loaded = sys.modules.get("ray")
     if loaded is None or not loaded.is_initialized():  # a cluster address is checked before Ray is imported
