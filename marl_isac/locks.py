@@ -75,7 +75,7 @@ class DirectoryLock:
                         ) from None
         try:
             info = os.fstat(fd)
-            if not stat.S_ISREG(info.st_mode) or info.st_nlink != 1:
+            if not stat.S_ISREG(info.st_mode) or info.st_nlink > 1:
                 what = "not a regular file" if not stat.S_ISREG(info.st_mode) else \
                     f"a hard link ({info.st_nlink} names for one file)"
                 raise error(f"{lock_path} is {what}: refusing to use it as the lock file (it is written); remove it")
