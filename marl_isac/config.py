@@ -530,6 +530,8 @@ class BeamformerConfig(Record):
                                     cost="resource bound: each candidate costs O(L^2) per UAV per slot")
     objective: str = declare("choice", "mean", choices=CRB_OBJECTIVES,
                              why="aggregate of the targets' CRBs that beamformers, rewards, infos and (7a) use")
+    warm_start: bool = declare("boolean", True, why="crb_fast starts each slot's solve (T >= 2) from the copy's "
+                               "previous beams; false: every slot from every start (a cold solve)")
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -39,7 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from marl_isac.agents.scripted import FollowPath
-from marl_isac.beamforming.base import Beamformer, aggregate
+from marl_isac.beamforming.base import Beamformer, aggregate, takes_warm_start
 from marl_isac.beamforming.exact import ExactBeamformer
 from marl_isac.config import Scenario
 from marl_isac.physics.channels import rician_scatter
@@ -55,6 +55,11 @@ __all__ = [
 #: chunk's temporaries in cache; benchmarks/oracle.py measured 2^21 (the previous value) ~1.3x slower on the paper
 #: scenario and ~1.15x slower for two UAVs.
 CHUNK_ENTRIES = 1 << 16
+#: a warm-starting beamformer's oracle evaluations (:func:`placement_chains`): placements whose UAVs moved at most
+#: this far (m, per axis) from the one before form a chain, and every this-many-th placement of a chain is also
+#: solved cold (the better answer goes on), so that a chain that followed a worse local optimum rejoins the best
+WARM_LINK_M = 1.5
+WARM_REFRESH = 8
 #: Fading samples of the expected CRB at most (resource bound, docs/limits.md): ``marl-isac oracle --n-fading`` and a
 #: study file's ``oracle.n_fading``.
 MAX_FADING_SAMPLES = 4096
@@ -137,6 +142,9 @@ def slot_objective(
     n_pos, k = positions.shape[:2]
     n_s = len(scatter)
     power = np.broadcast_to(scene.p_max, (n_s, k)) if beamformer.agent_power else None
+    if takes_warm_start(beamformer) and n_pos > 1:
+        value = _chained_objective(scene, beamformer, positions, scatter, objective, power, phase)
+        return value.mean(axis=1) if average else value
     broadcast = isinstance(beamformer, ExactBeamformer)
     chunk = max(1, CHUNK_ENTRIES // (n_s * scene.n_uav))
     out = np.empty((n_pos,) if average else (n_pos, n_s))
@@ -154,6 +162,78 @@ def slot_objective(
         value = aggregate(crb, objective)
         out[lo:lo + chunk] = value.mean(axis=1) if average else value
     return out
+
+
+def placement_chains(positions: np.ndarray, link_m: float = WARM_LINK_M) -> list[np.ndarray]:
+    """The placements (P, K, 3) in chains of neighbours, for warm starts: sorted by every UAV's (x, y) in turn,
+    a placement follows the one before it in the same chain where no UAV moved more than ``link_m`` (m, per axis)
+    between them, else it starts a new chain. Returns the chains' placement indices, in order."""
+    flat = positions[..., :2].reshape(len(positions), -1)
+    order = np.lexsort(flat.T[::-1])
+    step = np.max(np.abs(np.diff(flat[order], axis=0)), axis=-1, initial=0.0)
+    cuts = np.flatnonzero(step > link_m) + 1
+    return np.split(order, cuts)
+
+
+def _chained_objective(
+    scene: Scene,
+    beamformer: Beamformer,
+    positions: np.ndarray,
+    scatter: np.ndarray,
+    objective: str,
+    power: np.ndarray | None,
+    phase: np.ndarray | None,
+) -> np.ndarray:
+    """:func:`slot_objective` (P, S) for a warm-starting beamformer: along each chain of
+    :func:`placement_chains`, the beams of placement j (per fading sample) start the solve of placement j + 1, as
+    the env's previous slot starts its next one. A chain's first placement and every :data:`WARM_REFRESH`-th are
+    solved cold too, and the better of the two answers goes on; all chains advance in lockstep, one batched call
+    per step (chunked at :data:`CHUNK_ENTRIES`). Deterministic for given placements."""
+    n_pos, k = positions.shape[:2]
+    n_s = len(scatter)
+    chains = placement_chains(positions)
+    length = max(len(c) for c in chains)
+    out = np.empty((n_pos, n_s))
+    prev: dict[int, np.ndarray] = {}  # chain -> beams (S, K, L) of its last placement
+    chunk = max(1, CHUNK_ENTRIES // (n_s * scene.n_uav))
+    for j in range(length):
+        live = [c for c in range(len(chains)) if len(chains[c]) > j]
+        for lo in range(0, len(live), chunk):
+            part = live[lo:lo + chunk]
+            idx = np.array([chains[c][j] for c in part])
+            n = len(idx)
+            flat = np.broadcast_to(positions[idx][:, None], (n, n_s, k, 3)).reshape(n * n_s, k, 3)
+            fading = np.broadcast_to(scatter, (n, *scatter.shape)).reshape(n * n_s, *scatter.shape[1:])
+            pw = None if power is None else np.broadcast_to(scene.p_max, (n * n_s, k))
+            ph = None if phase is None else np.broadcast_to(phase, (n, *phase.shape)).reshape(n * n_s, -1)
+            best = None
+            if j % WARM_REFRESH == 0:
+                best = scene.slot(flat, fading, beamformer, pw, phase=ph)
+            if j > 0:
+                warm = np.concatenate([prev[c] for c in part], axis=0)
+                out_w = scene.slot(flat, fading, beamformer, pw, phase=ph, warm=warm)
+                if best is None:
+                    best = out_w
+                else:
+                    better = aggregate(out_w.crb, objective) < aggregate(best.crb, objective)
+                    best = _pick(better, out_w, best)
+            value = aggregate(best.crb, objective).reshape(n, n_s)
+            out[idx] = value
+            w = best.w_u.reshape(n, n_s, k, -1)
+            for i, c in enumerate(part):
+                prev[c] = w[i]
+    return out
+
+
+def _pick(mask: np.ndarray, a, b):
+    """The fields crb and w_u of slot outcome ``a`` where ``mask`` (N,), else of ``b`` (a light stand-in)."""
+    return _Picked(np.where(mask[:, None], a.crb, b.crb), np.where(mask[:, None, None], a.w_u, b.w_u))
+
+
+@dataclass(frozen=True)
+class _Picked:
+    crb: np.ndarray
+    w_u: np.ndarray
 
 
 def _crb_batched(scenario: Scenario, xy: np.ndarray, n_fading: int, seed: int, average: bool) -> np.ndarray:

@@ -235,12 +235,21 @@ def _slot_costs(prob: _Problem, k: int, others: np.ndarray, needed: np.ndarray) 
     groups: dict[bytes, list[int]] = {}
     for t in range(len(others)):
         groups.setdefault(np.round(others[t], 9).tobytes(), []).append(t)
+    todo = []  # (cache entry, its cells to evaluate, their placements), evaluated together in one batch
+    separated = {key: _separated(pts, others[slots[0]], d_min) for key, slots in groups.items()}
     for key, slots in groups.items():
-        ok = _separated(pts, others[slots[0]], d_min)
+        ok = separated[key]
         known = prob.cache.setdefault((k, key), np.full(ok.shape, np.nan))
         idx = np.flatnonzero(np.any(needed[slots], axis=0) & ok & np.isnan(known))
         if idx.size:
-            known.reshape(-1)[idx] = prob.evaluate(prob.placements(k, pts.reshape(-1, 2)[idx], others[slots[0]]))
+            todo.append((known, idx, prob.placements(k, pts.reshape(-1, 2)[idx], others[slots[0]])))
+    if todo:
+        values = prob.evaluate(np.concatenate([pl for _, _, pl in todo]))
+        for (known, idx, _), part in zip(todo, np.split(values, np.cumsum([len(i) for _, i, _ in todo])[:-1]),
+                                         strict=True):
+            known.reshape(-1)[idx] = part
+    for key, slots in groups.items():
+        ok, known = separated[key], prob.cache[(k, key)]
         for t in slots:
             use = needed[t] & ok
             cost[t][use] = known[use]

@@ -105,6 +105,34 @@ def start_points(red: Reduced, n_random: int, rng: np.random.Generator) -> np.nd
     return _scale_inside(red, z, margin=1.0)
 
 
+def assignment_starts(red: Reduced, cap: int) -> np.ndarray:
+    """Starts (N, S, K, r) that point every UAV at one target alone (E_k[t]^H, the direction of its largest echo
+    from t): all T^K assignments where there are at most ``cap`` of them, else the T in which every UAV points at
+    the same target and, if K T <= ``cap``, the K T in which one UAV points at one target and the others at the
+    sum of the targets;
+    each once as it is and once zero-forcing toward every CU, at full power scaled into the CUs' budgets. (A UAV
+    serving one target or sharing its power between two are different local optima: the AN's gain in the CRB is
+    convex in the illumination at low echo SNR.)"""
+    n_, k, t, r = red.shape
+    each = np.conj(red.e)  # (N, K, T, r)
+    if t**k <= cap:
+        plans = np.array(list(np.ndindex(*(t,) * k)), dtype=int).reshape(-1, k)  # (T^K, K): UAV i -> target
+    else:
+        plans = np.repeat(np.arange(t)[:, None], k, axis=1)  # every UAV at target t
+        if k * t <= cap:  # one UAV at one target, the others at the sum (target index t)
+            single = np.full((k * t, k), t)
+            single[np.arange(k * t), np.repeat(np.arange(k), t)] = np.tile(np.arange(t), k)
+            plans = np.concatenate([plans, single], axis=0)
+    norm = np.linalg.norm(each, axis=-1, keepdims=True)
+    both = np.sum(each / np.where(norm > 0, norm, 1.0), axis=2, keepdims=True)  # (N, K, 1, r)
+    choices = np.concatenate([each, both], axis=2)  # (N, K, T + 1, r)
+    z = choices[:, np.arange(k)[None, :], plans, :]  # (N, S, K, r)
+    z = np.concatenate([z, _zero_forcing(red, z, np.ones(red.h.shape[2], dtype=bool))], axis=1)
+    dead = np.linalg.norm(z, axis=-1, keepdims=True) <= 1e-300
+    z = np.where(dead, 1.0 + 0j, z) * red.useful[:, None, :, None]
+    return _scale_inside(red, z, margin=1.0)
+
+
 def _sampled_starts(red: Reduced, kind: str, echo: EchoModel, n: int, keep: int, rng) -> np.ndarray:
     """The ``keep`` best of ``n`` random feasible points (complex Gaussian directions at full power, scaled jointly
     to the CUs' budgets), by the objective itself: a cheap look at the whole feasible set. (N, keep, K, r)."""
@@ -243,11 +271,13 @@ def solve_reduced(
     default_starts: bool = True,
     n_sample: int = 0,
     n_keep: int = 2,
+    n_assign: int = 0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Best coordinates z (N, K, r) over all starts and silence, and the objective value (N,) (rad^2, or minus the
     illumination in W for kind = "illumination"). ``sensing``: the BS side of the N slots (:class:`EchoModel`);
     ``starts`` (N, S', K, r) extra start coordinates (made feasible first), ``default_starts`` adds those of
-    :func:`start_points` and the ``n_keep`` best of ``n_sample`` random feasible points (:func:`_sampled_starts`)."""
+    :func:`start_points`, the ``n_keep`` best of ``n_sample`` random feasible points (:func:`_sampled_starts`) and,
+    for a CRB objective, :func:`assignment_starts` with at most ``n_assign`` assignments enumerated (0: none)."""
     if kind == "illumination" and default_starts and starts is None:
         z_dual, certified = illumination_dual(red)
         if np.all(certified):
@@ -263,6 +293,8 @@ def solve_reduced(
     parts = [start_points(red, n_random, rng)] if default_starts else []
     if default_starts and n_sample > 0 and kind != "illumination":
         parts.append(_sampled_starts(red, kind, sensing, n_sample, n_keep, rng))
+    if default_starts and n_assign > 0 and kind != "illumination":
+        parts.append(assignment_starts(red, n_assign))
     if starts is not None:
         parts.append(starts)
     z0 = np.concatenate(parts, axis=1)  # (N, S, K, r)
@@ -347,18 +379,27 @@ class CRBFastBeamformer(BeamformerBase):
     warm_start = True
 
     def __init__(
-        self, objective: str = "mean", n_random: int = 1, n_sample: int = 128, n_keep: int = 3, seed: int = 0
+        self,
+        objective: str = "mean",
+        n_random: int = 4,
+        n_sample: int = 512,
+        n_keep: int = 8,
+        n_assign: int = 16,
+        seed: int = 0,
+        warm_start: bool = True,
     ) -> None:
         if objective not in CRB_OBJECTIVES:
             raise ValueError(f"objective = {objective!r}: unknown, must be one of {', '.join(CRB_OBJECTIVES)}")
-        for name, value in (("n_random", n_random), ("n_sample", n_sample), ("n_keep", n_keep)):
+        for name, value in (("n_random", n_random), ("n_sample", n_sample), ("n_keep", n_keep), ("n_assign", n_assign)):
             if value < 0:
                 raise ValueError(f"{name} = {value}: must be >= 0")
         self.objective = objective
         self.n_random = int(n_random)
         self.n_sample = int(n_sample)
         self.n_keep = int(n_keep)
+        self.n_assign = int(n_assign)
         self.seed = int(seed)
+        self.warm_start = bool(warm_start)  # the instance's declaration (a cold solve every slot when False)
         self._warned_no_sensing = False
 
     def __call__(
@@ -436,7 +477,7 @@ class CRBFastBeamformer(BeamformerBase):
         if cold.size:
             z[cold], _ = solve_reduced(
                 _take(red, cold), kind, None if sensing is None else sensing.take(cold), self.n_random, self.seed,
-                n_sample=self.n_sample, n_keep=self.n_keep,
+                n_sample=self.n_sample, n_keep=self.n_keep, n_assign=self.n_assign,
             )  # fmt: skip
         return z
 

@@ -16,10 +16,12 @@ from __future__ import annotations
 import numpy as np
 
 from marl_isac.beamforming.base import SensingCSI, SlotCSI
+from marl_isac.config import Scenario
 from marl_isac.physics.arrays import steering_vector
 from marl_isac.physics.channels import bs_cu_channel, rician_scatter, uav_cu_channel
 from marl_isac.physics.geometry import direction_cosine, distance
 from marl_isac.physics.radar import reflection_coefficient
+from marl_isac.scene import Scene
 
 _BS = np.array([0.0, 30.0, 10.0])
 _BS_AXIS = np.array([0.0, 1.0, 0.0])
@@ -92,3 +94,43 @@ def random_slot(
         sensing = SensingCSI(u_bt, alpha_bs, w_b, _NOISE)
         return SlotCSI(a_target, alpha_us, a_bs, h_uc, signal, _NOISE, gamma, np.full(n_uavs, _P_UAV), sensing)
     raise RuntimeError(f"random_slot: no feasible slot in {max_tries} draws (gamma_db = {gamma_db})")
+
+
+def scenario_slots(scenario: Scenario, rng: np.random.Generator, n: int, feasible: bool = True) -> SlotCSI:
+    """``n`` slots (a batch, leading axis n) of a shipped or user scenario as its environment builds them: the UAVs
+    at uniform random positions of the flight area at their altitudes, apart by at least ``min_separation_m``,
+    fresh BS-CU fading and (``radio.reflection_phase = "random"``) scattering phases from ``rng``, the BS beam of
+    the scenario's rule. With ``feasible``, slots where a CU is below gamma even without AN are redrawn."""
+    scene = Scene(scenario)
+    k = scenario.n_uavs
+    lo = np.array([scenario.area_x_m[0], scenario.area_y_m[0]])
+    hi = np.array([scenario.area_x_m[1], scenario.area_y_m[1]])
+    alt = np.array([u.altitude_m for u in scenario.uavs], dtype=float)
+    out: list[SlotCSI] = []
+    while len(out) < n:
+        xy = rng.uniform(lo, hi, (k, 2))
+        if k > 1 and np.min(distance(xy[:, None, :], xy[None, :, :]) + np.eye(k) * 1e9) < scenario.min_separation_m:
+            continue
+        h_bc = scene.bs_channel(scene.draw_scatter(rng))
+        phase = scene.draw_phase_slots([rng], 1)
+        csi = scene.csi(np.column_stack([xy, alt]), h_bc, scene.bs_beam(h_bc),
+                        None if phase is None else phase[0, 0])
+        if feasible and np.any(csi.interference_budget() < 0):
+            continue
+        out.append(csi)
+    return stack_slots(out)
+
+
+def stack_slots(csis: list[SlotCSI]) -> SlotCSI:
+    """Slots of one shape (K, T, C, L) along a new leading batch axis."""
+
+    def f(name: str) -> np.ndarray:
+        return np.stack([np.asarray(getattr(c, name)) for c in csis])
+
+    s = [c.sensing for c in csis]
+    sensing = None if s[0] is None else SensingCSI(
+        np.stack([x.sin_theta_bs for x in s]), np.stack([x.alpha_bs for x in s]), np.stack([x.w_b for x in s]),
+        np.array([x.noise for x in s], dtype=float),
+    )  # fmt: skip
+    names = ("a_target", "alpha_us", "a_bs", "h_uc", "signal_cu", "noise_cu", "gamma", "p_max")
+    return SlotCSI(*(f(n) for n in names), sensing)

@@ -12,7 +12,7 @@ import numbers
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from marl_isac.beamforming.base import Beamformer
+from marl_isac.beamforming.base import Beamformer, takes_warm_start
 
 #: factory(n_randomizations, seed, objective) -> Beamformer
 Factory = Callable[[int, int, str], Beamformer]
@@ -61,11 +61,14 @@ def describe() -> dict[str, str]:
 MAX_RANDOMIZATIONS = 10_000
 
 
-def make_beamformer(kind: str, *, n_randomizations: int = 100, seed: int = 0, objective: str = "mean") -> Beamformer:
+def make_beamformer(
+    kind: str, *, n_randomizations: int = 100, seed: int = 0, objective: str = "mean", warm_start: bool = True
+) -> Beamformer:
     """The beamformer named ``kind`` (see :func:`describe`); ``n_randomizations`` is N_gr of Algorithm 1 (1 ..
-    :data:`MAX_RANDOMIZATIONS`), ``seed`` (an integer >= 0) seeds a stateful beamformer's generator and
+    :data:`MAX_RANDOMIZATIONS`), ``seed`` (an integer >= 0) seeds a stateful beamformer's generator,
     ``objective`` ("mean" | "max" | "sum" over the targets' CRBs) is what the CRB-aware ones (sdr, crb_fast)
-    minimise (each ignored by beamformers that do not use it).
+    minimise and ``warm_start`` whether a warm-starting one (crb_fast) declares it (each ignored by beamformers
+    that do not use it).
 
     Raises:
         ValueError: an unknown kind, or ``n_randomizations`` / ``seed`` outside their ranges (named).
@@ -79,7 +82,10 @@ def make_beamformer(kind: str, *, n_randomizations: int = 100, seed: int = 0, ob
                          "(resource bound)")
     if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or seed < 0:
         raise ValueError(f"seed = {seed!r}: must be an integer >= 0")
-    return entry.build(int(n_randomizations), int(seed), objective)
+    beamformer = entry.build(int(n_randomizations), int(seed), objective)
+    if not warm_start and takes_warm_start(beamformer):
+        beamformer.warm_start = False
+    return beamformer
 
 
 def _exact(n_randomizations: int, seed: int, objective: str) -> Beamformer:

@@ -230,7 +230,7 @@ class VectorUavIsacEnv:
             check_beamformer(s, beamformer if isinstance(beamformer, str) else beamformer.name, "beamformer")
         if isinstance(beamformer, str):
             beamformer = make_beamformer(beamformer, n_randomizations=s.beamformer.n_randomizations,
-                                         objective=s.beamformer.objective)
+                                         objective=s.beamformer.objective, warm_start=s.beamformer.warm_start)
         self.beamformer: Beamformer = beamformer
         for what, have, most in (("targets", s.n_targets, beamformer.max_targets),
                                  ("CUs", s.n_cus, beamformer.max_cus)):
