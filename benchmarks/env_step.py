@@ -9,24 +9,52 @@ clock: on a shared machine it is the steadier number, and the one compared with 
 column, :data:`TARGETS`). One intra-op thread (numpy's BLAS is not used on these
 shapes, and torch is not involved).
 
-    .venv/bin/python benchmarks/env_step.py                     # the three rows at B = 1, 64, 1024
+Multi-target rows (``crb_fast``, the default beamformer of the multi-target scenarios) also print their rate as a
+fraction of the same scenario's ``mrt`` row at the same B, measured in the same run (issue 21's targets: at least
+0.5 at B = 64 and 0.25 at B = 1 for two_uav_two_target, 0.25, "within 4x", for the 3- and 8-UAV rows); they run at
+B <= 64 (``--batch`` larger values are skipped for them: one slot of 1024 copies takes seconds) and their loop
+baseline steps at most 4 single envs. ``--baseline DIR`` times every row a second time with the code of another
+checkout DIR (a subprocess with DIR first on the path; the scenario files of this tree), printed beside.
+
+    .venv/bin/python benchmarks/env_step.py                     # every row at B = 1, 64, 1024
     .venv/bin/python benchmarks/env_step.py --batch 1 64 --seconds 1
     .venv/bin/python benchmarks/env_step.py --batch 1 --repeat 5   # best of 5 (a shared machine's noise is one-sided)
+    .venv/bin/python benchmarks/env_step.py --rows multi --baseline ../old   # multi-target rows, old code beside
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import subprocess
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from marl_isac.envs.uav_isac import parallel_env
 from marl_isac.envs.vector import VectorUavIsacEnv
 
-ROWS: tuple[tuple[str, str], ...] = (("paper", "exact"), ("three_uav", "exact"), ("two_uav_two_target", "mrt"))
+ROWS: tuple[tuple[str, str], ...] = (
+    ("paper", "exact"), ("three_uav", "exact"),
+    ("two_uav_two_target", "mrt"), ("two_uav_two_target", "crb_fast"),
+    ("three_uav_three_target", "mrt"), ("three_uav_three_target", "crb_fast"),
+    ("eight_uav_three_target", "mrt"), ("eight_uav_three_target", "crb_fast"),
+)
+#: row groups for ``--rows``
+GROUPS = {"all": ROWS, "single": ROWS[:2], "multi": ROWS[2:]}
+#: rows whose beamformer is an iterative solver: B <= 64, at most 4 copies in the loop baseline
+COSTLY = frozenset({"crb_fast"})
+#: issue 21: a crb_fast row's rate as a fraction of the scenario's mrt row at the same B, (scenario, B) -> fraction
+MRT_FRACTION: dict[tuple[str, int], float] = {
+    ("two_uav_two_target", 64): 0.5, ("two_uav_two_target", 1): 0.25,
+    ("three_uav_three_target", 1): 0.25, ("three_uav_three_target", 64): 0.25,
+    ("eight_uav_three_target", 1): 0.25, ("eight_uav_three_target", 64): 0.25,
+}
 #: the issue's targets, aggregate env-steps per CPU second of the vector env: (scenario, B) -> steps/s
 TARGETS: dict[tuple[str, int], float] = {("paper", 1): 5_000, ("paper", 1024): 300_000, ("three_uav", 1024): 50_000}
 
@@ -85,8 +113,9 @@ LOOP_CAP = 64
 
 
 def bench_loop(scenario: str, beamformer: str, batch: int, seconds: float, seed: int = 0) -> Timing:
-    """A Python loop over B (at most :data:`LOOP_CAP`) single environments with the same kind of actions."""
-    batch = min(batch, LOOP_CAP)
+    """A Python loop over B (at most :data:`LOOP_CAP`, 4 for :data:`COSTLY` rows) single environments with the same
+    kind of actions."""
+    batch = min(batch, 4 if beamformer in COSTLY else LOOP_CAP)
     envs = [parallel_env(scenario, beamformer=beamformer) for _ in range(batch)]
     rng = np.random.default_rng(seed)
     env0 = envs[0]
@@ -111,12 +140,31 @@ def _target(scenario: str, batch: int, cpu_rate: float) -> str:
     return "" if goal is None else f"{goal:,.0f} {'met' if cpu_rate >= goal else 'MISSED'}"
 
 
+def _scenario_path(scenario: str) -> str:
+    """The TOML file of a shipped scenario in this tree (a baseline checkout may predate the file)."""
+    return str(Path(__file__).resolve().parents[1] / "envs" / f"{scenario}.toml")
+
+
+def bench_baseline(tree: str, scenario: str, beamformer: str, batch: int, seconds: float) -> Timing:
+    """:func:`bench_vector` run by the code of the checkout ``tree`` (a subprocess with it first on the path)."""
+    code = ("import json, sys; sys.path.insert(0, sys.argv[1]); import env_step as e; "
+            "t = e.bench_vector(sys.argv[2], sys.argv[3], int(sys.argv[4]), float(sys.argv[5])); "
+            "print(json.dumps([t.env_steps, t.wall_s, t.cpu_s]))")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(tree).resolve()), str(Path(__file__).parent)])}
+    out = subprocess.run([sys.executable, "-c", code, str(Path(__file__).parent), _scenario_path(scenario),
+                          beamformer, str(batch), str(seconds)], env=env, capture_output=True, text=True, check=True)
+    return Timing(*json.loads(out.stdout.strip().splitlines()[-1]))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch", type=int, nargs="+", default=[1, 64, 1024])
     parser.add_argument("--seconds", type=float, default=2.0, help="wall-clock budget per measurement")
     parser.add_argument("--repeat", type=int, default=1,
                         help="measurements per cell; the fastest (by CPU time) is reported")
+    parser.add_argument("--rows", choices=sorted(GROUPS), default="all")
+    parser.add_argument("--no-loop", action="store_true", help="skip the loop baseline")
+    parser.add_argument("--baseline", metavar="DIR", help="also time every row with the code of checkout DIR")
     args = parser.parse_args()
     if args.repeat < 1:
         parser.error(f"--repeat = {args.repeat}: must be >= 1")
@@ -125,15 +173,37 @@ def main() -> None:
         return max((bench(scenario, beamformer, b, args.seconds) for _ in range(args.repeat)),
                    key=lambda t: t.cpu_rate)
 
-    print(f"{'scenario / beamformer':32s} {'B':>5s} {'vector steps/s':>15s} {'(cpu)':>10s} "
-          f"{'loop steps/s':>13s} {'(cpu)':>10s} {'vector/loop':>12s} {'target (cpu)':>14s}")
-    for scenario, beamformer in ROWS:
+    print(f"{'scenario / beamformer':36s} {'B':>5s} {'vector steps/s':>15s} {'(cpu)':>10s} "
+          f"{'loop (cpu)':>11s} {'vector/loop':>12s} {'baseline (cpu)':>15s} {'new/base':>9s} "
+          f"{'vs mrt (cpu)':>13s} {'target (cpu)':>16s}")
+    mrt: dict[tuple[str, int], float] = {}
+    for scenario, beamformer in GROUPS[args.rows]:
         for b in args.batch:
+            if beamformer in COSTLY and b > 64:
+                continue
             vec = best(bench_vector, scenario, beamformer, b)
-            loop = best(bench_loop, scenario, beamformer, b)
-            print(f"{scenario + ' / ' + beamformer:32s} {b:5d} {vec.rate:15,.0f} {vec.cpu_rate:10,.0f} "
-                  f"{loop.rate:13,.0f} {loop.cpu_rate:10,.0f} {vec.cpu_rate / loop.cpu_rate:11.1f}x "
-                  f"{_target(scenario, b, vec.cpu_rate):>14s}", flush=True)
+            cells = [f"{scenario + ' / ' + beamformer:36s} {b:5d} {vec.rate:15,.0f} {vec.cpu_rate:10,.0f}"]
+            if args.no_loop:
+                cells.append(f"{'-':>11s} {'-':>12s}")
+            else:
+                loop = best(bench_loop, scenario, beamformer, b)
+                cells.append(f"{loop.cpu_rate:11,.0f} {vec.cpu_rate / loop.cpu_rate:11.1f}x")
+            if args.baseline:
+                base = max((bench_baseline(args.baseline, scenario, beamformer, b, args.seconds)
+                            for _ in range(args.repeat)), key=lambda t: t.cpu_rate)
+                cells.append(f"{base.cpu_rate:15,.0f} {vec.cpu_rate / base.cpu_rate:8.1f}x")
+            else:
+                cells.append(f"{'-':>15s} {'-':>9s}")
+            if beamformer == "mrt":
+                mrt[(scenario, b)] = vec.cpu_rate
+            frac = vec.cpu_rate / mrt[(scenario, b)] if (scenario, b) in mrt and beamformer != "mrt" else None
+            goal = MRT_FRACTION.get((scenario, b)) if beamformer in COSTLY else None
+            cells.append(f"{'-' if frac is None else f'{frac:.3f}':>13s}")
+            if goal is not None and frac is not None:
+                cells.append(f"{f'>= {goal:g} ' + ('met' if frac >= goal else 'MISSED'):>16s}")
+            else:
+                cells.append(f"{_target(scenario, b, vec.cpu_rate):>16s}")
+            print(" ".join(cells), flush=True)
 
 
 if __name__ == "__main__":

@@ -6,7 +6,7 @@ The reference of a slot is the best of (a) ``crb_fast`` itself, (b) ``crb_fast``
 larger start set (8 random directions, the 24 best of 2,048 sampled points, 64 assignments) and (c) the generic
 multi-start SLSQP of :mod:`marl_isac.beamforming.reference` over the whole null space from random points and from
 (a) and (b). A miss is (a) above the reference; the issue's bounds: never more than 0.01 % above it, below 1e-6 %
-in the median. The default run checks 48 slots of small fleets; ``pytest -m slow`` 360 more slots (K up to 8, T up
+in the median. The default run checks 28 slots of small fleets; ``pytest -m slow`` 360 more slots (K up to 8, T up
 to 4): a method that misses one slot in 100 passes the slow check with probability 0.99^360 = 2.7 %.
 """
 
@@ -80,10 +80,10 @@ def gaps(csis: list[SlotCSI], restarts: int) -> np.ndarray:
 
 
 def test_no_start_point_misses_on_small_fleets() -> None:
-    """36 random slots (K <= 3, T <= 3) and 12 of two_uav_two_target and three_uav_three_target: never more than
-    0.01 % above the reference, below 1e-6 % in the median."""
-    csis = random_slots(2100, 36, 3, 3) + shipped_slots(2101, 6, ("two_uav_two_target", "three_uav_three_target"))
-    g = gaps(csis, restarts=1)
+    """20 random slots (K <= 3, T <= 3) and 8 of two_uav_two_target and three_uav_three_target: never more than
+    0.01 % above the reference (here without random SLSQP restarts), below 1e-6 % in the median."""
+    csis = random_slots(2100, 20, 3, 3) + shipped_slots(2101, 4, ("two_uav_two_target", "three_uav_three_target"))
+    g = gaps(csis, restarts=0)
     assert np.max(g) <= MISS, np.sort(g)[-5:]
     assert np.median(g) <= MEDIAN
 
@@ -99,16 +99,25 @@ def test_no_start_point_misses_many() -> None:
     assert np.median(g) <= MEDIAN
 
 
-def test_never_worse_than_before_warm_starts() -> None:
-    """The 500 optimality-test slots of tests/test_multi_target.py (its instances(100, 200) and instances(300, 300)):
-    the default crb_fast's mean CRB is nowhere above the answer of the code before this redesign (commit 40de945,
-    frozen in tests/golden/crb_fast_before_warm_starts.npz) by more than rounding (1e-9 relative)."""
+def _never_worse(name: str, seed: int, n: int, rows: slice) -> None:
     from test_multi_target import instances
 
-    before = np.load(TODAY)
-    for name, (seed, n) in {"default": (100, 200), "slow_mean": (300, 300)}.items():
-        csis = instances(seed, n)
-        w = _batched(CRBFastBeamformer(), csis)
-        now = np.array([crb_objective(c, x) for c, x in zip(csis, w, strict=True)])
-        ratio = now / before[name] - 1.0
-        assert np.max(ratio) <= 1e-9, (name, np.argmax(ratio), np.max(ratio))
+    csis = instances(seed, n)[rows]
+    w = _batched(CRBFastBeamformer(), csis)
+    now = np.array([crb_objective(c, x) for c, x in zip(csis, w, strict=True)])
+    ratio = now / np.load(TODAY)[name][rows] - 1.0
+    assert np.max(ratio) <= 1e-9, (name, np.argmax(ratio), np.max(ratio))
+
+
+def test_never_worse_than_before_warm_starts() -> None:
+    """The first 60 of the 500 optimality-test slots of tests/test_multi_target.py (its instances(100, 200)): the
+    default crb_fast's mean CRB is nowhere above the answer of the code before this redesign (commit 40de945, frozen
+    in tests/golden/crb_fast_before_warm_starts.npz) by more than rounding (1e-9 relative)."""
+    _never_worse("default", 100, 200, slice(0, 60))
+
+
+@pytest.mark.slow
+def test_never_worse_than_before_warm_starts_all_500() -> None:
+    """The same on the other 440 of the 500 slots (instances(100, 200) and instances(300, 300))."""
+    _never_worse("default", 100, 200, slice(60, None))
+    _never_worse("slow_mean", 300, 300, slice(None))

@@ -837,3 +837,18 @@ def test_shipped_multi_target_scenarios_are_mostly_feasible() -> None:
     assert "two_uav_two_target" in names
     for name in names:
         assert _feasible_fraction(name, [0, 1, 2, 3]) >= 0.8, name
+
+
+def test_slot_at_picks_every_batched_field_of_the_slot() -> None:
+    """SlotCSI.at gives the slot's own values, the sensing noise and the power budgets included (it kept the whole
+    batch's arrays, so a batched slot whose sigma_s^2 or P_um differ per slot could not be taken apart)."""
+    rng = np.random.default_rng(41)
+    a, b = random_slot(rng, 2, 2, 1, 4), random_slot(rng, 2, 2, 1, 4)
+    b = replace(b, sensing=replace(b.sensing, noise=2e-7), p_max=np.array([10.0, 5.0]))
+    batch = stack([a, b])
+    for i, one in enumerate((a, b)):
+        got = batch.at((i,))
+        assert np.ndim(got.sensing.noise) == 0 and got.sensing.noise == one.sensing.noise
+        assert np.array_equal(got.p_max, one.p_max)
+        assert crb_objective(got, np.zeros((2, 4), dtype=complex)) == pytest.approx(
+            crb_objective(one, np.zeros((2, 4), dtype=complex)), rel=1e-12)

@@ -161,12 +161,12 @@ class SlotCSI:
         sensing = self.sensing
         if sensing is not None:
             sensing = SensingCSI(pick(sensing.sin_theta_bs, 1), pick(sensing.alpha_bs, 1), pick(sensing.w_b, 1),
-                                 sensing.noise)
+                                 per_slot_scalar(sensing.noise))
         return SlotCSI(
             a_target=pick(self.a_target, 3), alpha_us=pick(self.alpha_us, 2), a_bs=pick(self.a_bs, 2),
             h_uc=pick(self.h_uc, 3), signal_cu=pick(self.signal_cu, 1), noise_cu=per_slot_scalar(self.noise_cu),
             gamma=per_slot_scalar(self.gamma),
-            p_max=self.p_max, sensing=sensing,
+            p_max=pick(self.p_max, 1), sensing=sensing,
         )
 
 
