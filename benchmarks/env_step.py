@@ -6,8 +6,8 @@ same kind of actions (the baseline a user would write without the batch axis; at
 env-step does not depend on B). It prints aggregate env-steps per second
 (B x slots / s) of both, and their ratio. Resets are not timed. CPU time of this process is reported beside the wall
 clock: on a shared machine it is the steadier number, and the one compared with the issue's targets (last
-column, :data:`TARGETS`). One intra-op thread (numpy's BLAS is not used on these
-shapes, and torch is not involved).
+column, :data:`TARGETS`). numpy's BLAS is pinned to one thread before numpy loads, as the CLI runs it (its threads
+only slow the small batched eigh / solve of crb_fast and the safety filter), and torch is not involved.
 
 Multi-target rows (``crb_fast``, the default beamformer of the multi-target scenarios) also print their rate as a
 fraction of the same scenario's ``mrt`` row at the same B, measured in the same run (issue 21's targets: at least
@@ -24,20 +24,24 @@ checkout DIR (a subprocess with DIR first on the path; the scenario files of thi
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
-import subprocess
-import sys
-import time
-from collections.abc import Callable
-from dataclasses import dataclass
-from pathlib import Path
 
-import numpy as np
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
-from marl_isac.envs.uav_isac import parallel_env
-from marl_isac.envs.vector import VectorUavIsacEnv
+import argparse  # noqa: E402
+import json  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from collections.abc import Callable  # noqa: E402
+from dataclasses import dataclass  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from marl_isac.envs.uav_isac import parallel_env  # noqa: E402
+from marl_isac.envs.vector import VectorUavIsacEnv  # noqa: E402
 
 ROWS: tuple[tuple[str, str], ...] = (
     ("paper", "exact"), ("three_uav", "exact"),

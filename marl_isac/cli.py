@@ -2,6 +2,15 @@
 
 from __future__ import annotations
 
+import os
+
+# numpy's BLAS (OpenBLAS) runs threads inside every small batched eigh / solve of the beamformers and the safety
+# filter, which never gains on these sizes and loses badly on a shared machine (a cold three_uav_three_target
+# crb_fast solve: 9.95 s with the default threads, 0.61 s with one, at load 8 on 2 cores; docs/training.md,
+# Threads). The CLI therefore loads numpy single-threaded unless the environment sets these itself.
+for _var in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
 import argparse
 import errno
 import json
