@@ -614,3 +614,93 @@ def test_exact_batched_equals_per_slot_near_degenerate() -> None:
         np.testing.assert_allclose(one.w, batched.w[i], rtol=0, atol=1e-12 * np.sqrt(p_max[0]))
     for i in range(n):
         assert_feasible(csi.at((i,)), batched.w[i])
+
+
+def _degenerate_slots(n_ant: int, n_uavs: int, rng: np.random.Generator, n: int) -> SlotCSI:
+    """n slots of K UAVs with L antennas near the degeneracies of the closed form: the target direction cosine 1e-7
+    to 0.3 off the BS direction (||P a_t|| / ||a_t|| down to ~1e-7), the CU often 1e-3 off the target, reflection
+    coefficients down to 1e-8, CU channels down to 1e-6 (far CUs) and interference budgets from 1e-9 to 10 x the
+    leakage of MRT without the null-space constraint (noise = budget, so that signal / gamma - noise keeps it)."""
+    k = n_uavs
+    u_bs = rng.uniform(-0.9, 0.9, (n, k))
+    offset = rng.choice([1e-7, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 0.3], (n, k)) * rng.choice([-1.0, 1.0], (n, k))
+    u_t = u_bs + offset
+    u_c = np.where(rng.random((n, k)) < 0.3, u_t + 1e-3 * rng.uniform(-1, 1, (n, k)), rng.uniform(-1, 1, (n, k)))
+    scale = rng.choice([1e-3, 1e-4, 3e-5, 1e-6], (n, k))
+    h = scale[..., None] * np.conj(steering_vector(u_c, n_ant)) * np.exp(1j * rng.uniform(0, 2 * np.pi, (n, k, 1)))
+    a_t = steering_vector(u_t, n_ant)
+    p_max = np.full(k, 10.0)
+    full_mrt = np.sum(p_max * np.abs(np.sum(h * a_t, axis=-1)) ** 2 / n_ant, axis=-1)  # (n,)
+    # ... but at least 1e-11 of the full-power interference P ||h||^2: below it float64 cannot even evaluate
+    # |h w|^2 of a beam of power P to the feasibility check's 1e-9 (its rounding is ~eps ||h|| sqrt(P))
+    floor = 1e-11 * np.sum(p_max * np.sum(np.abs(h) ** 2, axis=-1), axis=-1)
+    budget = np.maximum(full_mrt * rng.choice([1e-9, 1e-6, 1e-3, 0.1, 1.0, 10.0], n), floor)
+    alpha = rng.choice([1e-3, 1e-5, 1e-8], (n, k, 1)) * np.exp(1j * rng.uniform(0, 2 * np.pi, (n, k, 1)))
+    gamma = 10.0
+    return SlotCSI(a_t[:, :, None], alpha, steering_vector(u_bs, n_ant), h[:, :, None],
+                   (gamma * 2.0 * budget)[:, None], budget, gamma, p_max)
+
+
+def test_exact_target_near_bs_direction_is_finite_and_optimal() -> None:
+    """Issue 23 item 9: one UAV, L = 2, BS at direction cosine 0.2, target at 0.2001, CU at -0.5 (1 km), alpha_us =
+    1e-5, P = 10 W, budget 1e-3 x the full-MRT leakage. The old closed form divided sin(phi) by max(beta2, 1e-300)
+    and |a^H b| (~1e-13 here) before multiplying by the zero remainder of b: inf x 0 = NaN beams with status ok."""
+    n_ant, p_max = 2, 10.0
+    a_t = steering_vector(np.array([[0.2001]]), n_ant)  # (K, T, L)
+    a_bs = steering_vector(np.array([0.2]), n_ant)
+    h = uav_cu_channel(np.array([[-0.5]]), np.array([[1000.0]]), n_ant, 1e-3)  # (K, C, L)
+    leak = p_max * abs(h[0, 0] @ a_t[0, 0]) ** 2 / n_ant  # MRT sqrt(P) a_t / ||a_t|| without the null space
+    noise, gamma = 1e-7, 1.0
+    csi = SlotCSI(a_t, np.array([[1e-5]]), a_bs, h, np.array([gamma * (1e-3 * leak + noise)]), noise, gamma,
+                  np.array([p_max]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # no overflow on the way either
+        result = ExactBeamformer()(csi)
+    assert np.all(np.isfinite(result.w)) and result.status[0] == STATUS_OK
+    assert_feasible(csi, result.w)
+    gain = abs(np.vdot(a_t[0, 0], result.w[0])) ** 2  # |a_t^H w|^2
+    reference = make_beamformer("crb_fast")(csi)
+    assert gain == pytest.approx(abs(np.vdot(a_t[0, 0], reference.w[0])) ** 2, rel=1e-9)
+    assert gain == pytest.approx(1.280365e-10, rel=1e-6)
+    # the closed form of L = 2 (the null space is one line, P a_t): all the budget, |b^H w|^2 = I
+    a = project(a_bs[0], a_t[0, 0])
+    b = project(a_bs[0], np.conj(h[0, 0]))
+    budget = csi.interference_budget()[0]
+    assert gain == pytest.approx(budget * np.vdot(a, a).real ** 2 / abs(np.vdot(a, b)) ** 2, rel=1e-9)
+
+
+@pytest.mark.parametrize("n_uavs", [1, 2])
+@pytest.mark.parametrize("n_ant", [2, 3, 4, 5, 6, 7, 8])
+def test_exact_near_degenerate_sweep_equals_certified_crb_fast(n_ant: int, n_uavs: int) -> None:
+    """``exact`` on near-degenerate slots (:func:`_degenerate_slots`) is finite (no RuntimeWarning either) and
+    feasible, and equals the illumination optimum that crb_fast's dual certifies (:func:`illumination_dual`, its
+    beams polished as ``crb_fast`` returns them) on every certified slot where crb_fast keeps the CU's constraint
+    (it treats a budget below 1e-12 of the full-power interference as zero): to 1e-9 relative plus the rounding
+    of P a_t itself, 1000 eps ||a_t|| / ||P a_t|| (the inputs carry no more): crb_fast's certified answer is never
+    better than exact's by more than that, and within 10 x that of it. For two UAVs crb_fast's certificate is
+    looser in the tightest slots (its primal leaves ~1e-6 of the budget unspent, up to 2e-6 below exact; exact
+    agrees with a 50-digit evaluation of the two-UAV split to 1e-10 there): within 1e-5."""
+    from marl_isac.beamforming.crb_fast import illumination_dual, polish_batch
+    from marl_isac.beamforming.reduced import reduce_slots
+
+    rng = np.random.default_rng(1000 * n_ant + n_uavs)
+    n = 400
+    csi = _degenerate_slots(n_ant, n_uavs, rng, n)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        result = ExactBeamformer()(csi)
+    assert np.all(np.isfinite(result.w))
+    for i in range(n):
+        assert_feasible(csi.at((i,)), result.w[i])
+    red = reduce_slots(csi)
+    z, certified = illumination_dual(red)
+    kept = np.all(red.budget != 1.0, axis=-1) | (csi.interference_budget()[:, 0] == 1.0)  # 1.0: a dropped CU
+    check = certified & kept
+    assert check.mean() > 0.3  # (L = 2: the dual's kink at the optimum leaves many slots uncertified)
+    ours, best = objective(csi, result.w), objective(csi, polish_batch(csi, red.beams(z)))
+    a_p = project(csi.a_bs, csi.a_target[:, :, 0])
+    kappa = np.max(np.sqrt(n_ant) / np.linalg.norm(a_p, axis=-1), axis=-1)  # ||a_t|| / ||P a_t||, worst UAV
+    tol = 1e-9 + 1000 * np.finfo(float).eps * kappa
+    rel = (best - ours) / np.maximum(best, 1e-300)  # > 0: crb_fast's certified answer better than exact
+    assert np.all(rel[check] <= tol[check]), np.max(rel[check] / tol[check])
+    assert np.all(np.abs(rel[check]) <= (10 * tol if n_uavs == 1 else np.maximum(10 * tol, 1e-5))[check])

@@ -24,10 +24,13 @@ from marl_isac.beamforming.base import (
     BeamformerUnsupported,
     SlotCSI,
 )
-from marl_isac.beamforming.nullspace import project, projector_terms
+from marl_isac.beamforming.nullspace import CANCELLED, project, projector_terms
 from marl_isac.physics.linalg import const, sq_norm, vsum
 
 _TINY = 1e-12
+#: (||b|| / beta2)^2 P |beta1|^2 / I above which :meth:`_Span.refine` runs: one Gram-Schmidt pass's skew would
+#: move the interference by more than ~2 eps sqrt(1e12) ~ 4e-10 of I (the feasibility tolerance is 1e-9)
+_SKEW_SHOWS = 1e12
 _PARALLEL = 1e-10  # relative size of b's part orthogonal to a below which b is taken parallel to a
 #: the status codes as int8 scalars (np.where then builds int8 statuses directly)
 _OK, _SILENT, _INFEASIBLE = (np.array(x, dtype=np.int8) for x in (STATUS_OK, STATUS_SILENT, STATUS_INFEASIBLE))
@@ -47,15 +50,17 @@ class _Span:
     of the null space. ``rest`` and ``beta2`` are computed on first use (MRT needs neither). ``aimed`` (...) bool:
     ||a|| > 1e-12, a has a usable direction (else the UAV stays silent).
 
-    Built from a, b (..., L) and, where the caller has them, ||a||^2 and ||b||^2 (...) (``sq_norm``'s numbers).
+    Built from a, b (..., L) and, where the caller has them, ||a||^2 and ||b||^2 (...) (``sq_norm``'s numbers) and
+    the null space they were projected onto (``null`` = (a_bs (..., L), :func:`projector_terms` of it)).
     """
 
-    __slots__ = ("_b", "_nb_sq", "_rest", "_safe_na_sq", "a", "a_b", "aimed", "b1_sq", "beta2_", "norm_a")
+    __slots__ = ("_b", "_nb_sq", "_null", "_rest", "_safe_na_sq", "a", "a_b", "aimed", "b1_sq", "beta2_", "norm_a")
 
     def __init__(self, a: np.ndarray, b: np.ndarray, na_sq: np.ndarray | None = None,
-                 nb_sq: np.ndarray | None = None) -> None:
+                 nb_sq: np.ndarray | None = None, null: tuple[np.ndarray, tuple[np.ndarray, np.ndarray]] | None = None
+                 ) -> None:
         na_sq = sq_norm(a) if na_sq is None else na_sq
-        self.a, self._b, self._nb_sq = a, b, nb_sq
+        self.a, self._b, self._nb_sq, self._null = a, b, nb_sq, null
         self.a_b = a_b = vsum(np.conj(a) * b)
         self._safe_na_sq = safe_na_sq = np.maximum(na_sq, _C_FLOOR)  # a = 0 gives a_b = 0, coefficient 0
         self.norm_a = norm_a = np.sqrt(na_sq)
@@ -67,9 +72,40 @@ class _Span:
         a, b = self.a, self._b
         rest = b - (self.a_b / self._safe_na_sq)[..., None] * a
         rest_sq = sq_norm(rest)
-        keep = rest_sq > _PARALLEL**2 * (sq_norm(b) if self._nb_sq is None else self._nb_sq)
+        nb_sq = self._nb_sq = sq_norm(b) if self._nb_sq is None else self._nb_sq
+        if self._null is not None:
+            # a = P a_t carries ~eps ||a_t|| along a_t(theta_bu) (one projection's rounding) and rest gets it times
+            # |a^H b| / ||a||^2: where ||a|| << ||a_t|| (the target seen close to the BS direction) and b is nearly
+            # parallel to a (always for L = 2), that is above _PARALLEL ||b|| and would pass for a direction of the
+            # null space (L = 2 has none): projected out in those slots
+            cancelled = rest_sq < CANCELLED * nb_sq
+            if _any(cancelled, axis=None):
+                a_bs, (conj_bs, bs_sq) = self._null
+                shape = rest.shape
+                pick = np.broadcast_to(cancelled, shape[:-1])
+                rest[pick] = project(np.broadcast_to(a_bs, shape)[pick], rest[pick],
+                                     (np.broadcast_to(conj_bs, shape)[pick],
+                                      np.broadcast_to(bs_sq, (*shape[:-1], 1))[pick]))
+                rest_sq = sq_norm(rest)
+        keep = rest_sq > _PARALLEL**2 * nb_sq
         self._rest = rest * keep[..., None]
         self.beta2_ = np.sqrt(rest_sq * keep)
+
+    def refine(self, slots: np.ndarray) -> None:
+        """Gram-Schmidt rest against a a second time in the slots ``slots`` (bool (...)): one pass leaves it off
+        orthogonal to a by ~eps ||b|| / beta2, which a beam's part along e2 turns into interference, an error of
+        ~eps (||b|| / beta2) sqrt(P |beta1|^2 / I) of sqrt(I) under a tight budget I. Only those slots (each
+        slot's beam does not depend on the batch it is solved in, and the others cost nothing)."""
+        rest = self.rest
+        shape = rest.shape
+        at = np.nonzero(np.broadcast_to(slots, shape[:-1]))  # index arrays, found once
+        a = np.broadcast_to(self.a, shape)[at]
+        part = rest[at]
+        part -= (vsum(np.conj(a) * part) / np.broadcast_to(self._safe_na_sq, shape[:-1])[at])[:, None] * a
+        rest[at] = part
+        if self.beta2_.shape != shape[:-1] or not self.beta2_.flags.writeable:
+            self.beta2_ = np.array(np.broadcast_to(self.beta2_, shape[:-1]))
+        self.beta2_[at] = np.sqrt(sq_norm(part))
 
     @property
     def rest(self) -> np.ndarray:
@@ -86,10 +122,11 @@ class _Span:
         return self.beta2_
 
 
-def _span_basis(a: np.ndarray, b: np.ndarray, na_sq: np.ndarray | None = None, nb_sq: np.ndarray | None = None
-                ) -> _Span:
-    """The :class:`_Span` of a, b (..., L) (``na_sq``, ``nb_sq``: their squared norms where the caller has them)."""
-    return _Span(a, b, na_sq, nb_sq)
+def _span_basis(a: np.ndarray, b: np.ndarray, na_sq: np.ndarray | None = None, nb_sq: np.ndarray | None = None,
+                null: tuple[np.ndarray, tuple[np.ndarray, np.ndarray]] | None = None) -> _Span:
+    """The :class:`_Span` of a, b (..., L) (``na_sq``, ``nb_sq``: their squared norms where the caller has them;
+    ``null``: the null space they lie in)."""
+    return _Span(a, b, na_sq, nb_sq, null)
 
 
 def _closed_form(sp: _Span, budget: np.ndarray, p_max: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -97,30 +134,45 @@ def _closed_form(sp: _Span, budget: np.ndarray, p_max: np.ndarray) -> tuple[np.n
     w = x e1 + y e2, x = sqrt(P) cos phi the part along a and y = -sqrt(P) sin phi conj(beta1)/|beta1| (0 where the
     slot is unusable: budget < 0 or a = 0)."""
     safe_budget = np.maximum(budget, _C_ZERO)
-    mrt_ok = p_max * sp.b1_sq <= safe_budget
+    mrt_leak = p_max * sp.b1_sq
+    mrt_ok = mrt_leak <= safe_budget
     scale = np.sqrt(p_max) * ((budget >= _C_ZERO) & sp.aimed)
     if _all(mrt_ok, axis=None):  # MRT in the null space meets the SINR in every slot (phi = 0): w = sqrt(P) a / ||a||
         return (scale / np.maximum(sp.norm_a, _C_FLOOR))[..., None] * sp.a, scale
+    beta2 = sp.beta2
+    # the slots of transmitting UAVs where rest's skew toward a would show in the interference (tight ones: where MRT
+    # fits, only beta2 < 1e-6 ||b|| passes, and beta2 = 0 refines a zero rest)
+    skewed = (scale > _C_ZERO) & (mrt_leak * sp._nb_sq > _SKEW_SHOWS * safe_budget * (beta2 * beta2))
+    if _any(skewed, axis=None):
+        sp.refine(skewed)
     radius = np.sqrt(sp.b1_sq + sp.beta2 * sp.beta2)
     ratio = np.sqrt(safe_budget / np.maximum(p_max, 1e-300)) / np.maximum(radius, 1e-300)
     # phi <= pi/2 always (arccos of ratio >= 0 minus an angle in [0, pi/2]); phi < 0 only where MRT fits
     phi = np.maximum(np.arccos(np.minimum(ratio, 1.0)) - np.arctan2(sp.beta2, np.sqrt(sp.b1_sq)), 0.0) * ~mrt_ok
     x = scale * np.cos(phi)
-    size_ab = np.maximum(np.abs(sp.a_b), 1e-300)  # a_b = 0 only where MRT fits (sin phi = 0)
-    coef_rest = (-scale * np.sin(phi) / (np.maximum(sp.beta2, 1e-300) * size_ab)) * np.conj(sp.a_b)
+    # y e2 = -scale sin(phi) (conj(a_b) / |a_b|) (rest / beta2), as a unit phase times the unit vector e2: each
+    # factor is bounded (no quotient of two small numbers). e2 = 0 where b is parallel to a (beta2 = 0: always for
+    # L = 2, where phi > 0 leaves power unused); the phase is 0 where a_b = 0 (then MRT fits and sin phi = 0)
+    phase = np.conj(sp.a_b) / np.maximum(np.abs(sp.a_b), _C_FLOOR)  # |phase| <= 1 even for a tiny a_b
+    beta2 = sp.beta2
+    has_rest = beta2 > _C_ZERO  # then beta2 > 1e-10 ||b||
+    inv_beta2 = np.where(has_rest, 1.0 / np.where(has_rest, beta2, 1.0), 0.0)
+    coef_rest = (-scale * np.sin(phi) * inv_beta2) * phase
     w = (x / np.maximum(sp.norm_a, 1e-300))[..., None] * sp.a + coef_rest[..., None] * sp.rest
     return w, x
 
 
 def exact_single(
-    a: np.ndarray, b: np.ndarray, budget: np.ndarray, p_max: np.ndarray
+    a: np.ndarray, b: np.ndarray, budget: np.ndarray, p_max: np.ndarray,
+    null: tuple[np.ndarray, tuple[np.ndarray, np.ndarray]] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Closed-form optimum of max |a^H w|^2 s.t. |b^H w|^2 <= budget, ||w||^2 <= p_max, batched over (...).
 
-    a, b: (..., L) already projected into the null space; budget, p_max: (...) in W. A negative budget is
-    infeasible and gives w = 0. Returns (w (..., L), objective |a^H w|^2 (...)).
+    a, b: (..., L) already projected into the null space (``null``: (a_bs, :func:`projector_terms` of it), the
+    direction they were projected off, where known); budget, p_max: (...) in W. A negative budget is infeasible and
+    gives w = 0. Returns (w (..., L), objective |a^H w|^2 (...)).
     """
-    sp = _span_basis(a, b)
+    sp = _span_basis(a, b, null=null)
     w, x = _closed_form(sp, np.asarray(budget, dtype=float), np.asarray(p_max, dtype=float))
     return w, sp.norm_a**2 * x**2
 
@@ -133,10 +185,11 @@ def exact_beams(
     a_target, a_bs, h_uc: (..., L) (h_uc a row, received = h_uc @ w); budget, p_max: (...). Returns (w, gain) with
     gain = |a_t^H(theta_us) w|^2.
     """
-    a = project(a_bs, a_target)
-    b = project(a_bs, np.conj(h_uc))
-    w, gain = exact_single(a, b, budget, p_max)
-    return project(a_bs, w), gain  # re-projection removes the rounding left along a_t(theta_bu), (12c)
+    null = projector_terms(a_bs)
+    a = project(a_bs, a_target, null)
+    b = project(a_bs, np.conj(h_uc), null)
+    w, gain = exact_single(a, b, budget, p_max, (a_bs, null))
+    return project(a_bs, w, null), gain  # re-projection removes the rounding left along a_t(theta_bu), (12c)
 
 
 class ExactBeamformer(BeamformerBase):
@@ -167,7 +220,7 @@ class ExactBeamformer(BeamformerBase):
         null = projector_terms(csi.a_bs)
         both = project(csi.a_bs, np.concatenate([csi.a_target, np.conj(csi.h_uc)], axis=-2), null)
         norms = sq_norm(both)
-        sp = _span_basis(both[..., 0, :], both[..., 1, :], norms[..., 0], norms[..., 1])
+        sp = _span_basis(both[..., 0, :], both[..., 1, :], norms[..., 0], norms[..., 1], (csi.a_bs, null))
         p_max = np.asarray(csi.p_max, dtype=float)
         infeasible = budget < _C_ZERO
         if csi.n_uavs == 1:
@@ -259,9 +312,13 @@ class _SpendModel:
         """log lam of the closed-form single-UAV bounds (n,), (n,): lam_k solves s_k(lam_k) = fraction mrt_k, so
         with sum_k mrt_k fraction = I the root lies in [min_k lam_k, max_k lam_k] (S(lam) >= I below every lam_k,
         <= I above every one). fraction (n,) in (0, 1)."""
-        q = 2.0 * fraction[:, None] * self.b1_ratio - 1.0  # cos 2 alpha, alpha the UAV's beam tilt off b
+        f = fraction[:, None]
+        q = 2.0 * f * self.b1_ratio - 1.0  # cos 2 alpha, alpha the UAV's beam tilt off b
         one_minus_c = self.one_minus_c
-        rho = (1.0 - one_minus_c) - q * np.sqrt(self.sin_sq / ((1.0 - q) * (1.0 + q)))  # c2 - q tan-ratio
+        # sin^2 2 psi / ((1 - q)(1 + q)) with sin^2 2 psi = 4 cos^2 psi sin^2 psi, 1 + q = 2 f cos^2 psi and
+        # 1 - q = 2 (1 - f + f sin^2 psi): cos^2 psi cancels, so neither a tiny f cos^2 psi nor f -> 1 divides by 0
+        sin_sq_psi = 0.5 * one_minus_c
+        rho = (1.0 - one_minus_c) - q * np.sqrt(sin_sq_psi / (f * ((1.0 - f) + f * sin_sq_psi)))  # c2 - q tan-ratio
         rho = np.where(self.step, 1.0, rho)
         usable = self.half > 0
         log_lam = np.log(np.maximum(rho, 1e-300) / self.rate)

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from marl_isac.beamforming.base import SlotCSI
-from marl_isac.beamforming.nullspace import project
+from marl_isac.beamforming.nullspace import project, project_accurate
 
 _RANK_TOL = 1e-12  # directions below this fraction of the largest Gram eigenvalue (of unit vectors) are dropped
 _ZERO_BUDGET = 1e-12  # I_c below this fraction of the full-power interference: treated as "no interference"
@@ -62,12 +62,15 @@ def reduce_slots(csi: SlotCSI) -> Reduced:
     p_max = np.broadcast_to(np.asarray(csi.p_max, dtype=float), (*batch, k)).reshape(n, k)
     budget = np.reshape(csi.interference_budget(), (n, c))
 
-    a_p = project(a_bs, a_t)  # (N, K, T, L)
-    b_p = project(a_bs, np.conj(h_uc))  # (N, K, C, L): P H_uc^H
+    # accurate to their own size (project_accurate): one pass leaves eps ||a_t|| along a_t(theta_bu), which the
+    # normalisation below amplifies where a target or CU is seen close to the BS direction
+    a_p, _ = project_accurate(a_bs, a_t)  # (N, K, T, L)
+    b_p, _ = project_accurate(a_bs, np.conj(h_uc))  # (N, K, C, L): P H_uc^H
     spend = np.sum(p_max[:, :, None] * np.sum(np.abs(b_p) ** 2, axis=-1), axis=1)  # (N, C) full-power interference
     zero = budget <= _ZERO_BUDGET * spend  # no interference allowed (or none possible)
     # remove the channel directions of zero-budget CUs from every vector of the span (Gram-Schmidt over <= C vectors)
     stack = np.concatenate([a_p, b_p * ~zero[:, None, :, None]], axis=2)  # (N, K, T + C, L)
+    b_p_in = b_p
     for j in range(c):
         v = b_p[:, :, j, :]
         nv = np.sum(np.abs(v) ** 2, axis=-1)
@@ -76,6 +79,14 @@ def reduce_slots(csi: SlotCSI) -> Reduced:
         coef = np.einsum("nkl,nkil->nki", np.conj(u), stack)
         stack = stack - use[:, :, None, None] * coef[..., None] * u[:, :, None, :]
         b_p = b_p - use[:, :, None, None] * np.einsum("nkl,nkil->nki", np.conj(u), b_p)[..., None] * u[:, :, None, :]
+    if c and zero.any():
+        # what the removal leaves of a vector inside the removed span is rounding noise (eps ||v||, in any direction):
+        # normalised below it would become a direction that does not exist (for L = 2 b_p is parallel to a_p, and
+        # the noise normalised would illuminate the target through the CU's channel); such a remainder is dropped
+        # by the rank rule of the Gram eigenvalues below, applied to it against the vector's size before removal
+        before = np.sum(np.abs(np.concatenate([a_p, b_p_in * ~zero[:, None, :, None]], axis=2)) ** 2, axis=-1)
+        left = np.sum(np.abs(stack) ** 2, axis=-1)
+        stack = stack * (left > _RANK_TOL * before)[..., None]
     # unit vectors first: the CU channels are ~1e-3 of the steering vectors, and a direction of the span that only
     # a CU channel adds (what a tight SINR budget is about) must not fall under a tolerance set by the targets
     norms = np.linalg.norm(stack, axis=-1, keepdims=True)
@@ -86,7 +97,17 @@ def reduce_slots(csi: SlotCSI) -> Reduced:
     keep = lam > _RANK_TOL * np.where(top > 0, top, 1.0)
     scale = np.where(keep, 1.0 / np.sqrt(np.where(keep, lam, 1.0)), 0.0)
     basis = np.einsum("nkil,nkij->nkjl", stack, vec * scale[:, :, None, :])  # (N, K, r, L) orthonormal rows
-    e = alpha[..., None] * np.einsum("nktl,nkrl->nktr", np.conj(a_t), basis)
+    # ... to ~eps / lam only (lam the smallest kept eigenvalue: small where the span's vectors are nearly parallel, a
+    # target or CU close to another); under a tight budget the optimum's error is that times sqrt(P |h|^2 / I). One
+    # symmetric (Loewdin) correction q <- q - (G - I) q / 2 brings the skew to ~(eps / lam)^2, so that ||z|| is the
+    # beam's power and h z its interference. Projected first: the scaling 1 / sqrt(lam) amplifies the rounding
+    # along a_t(theta_bu) as well
+    basis = project(a_bs[:, :, None, :], basis)
+    skew = np.einsum("nkil,nkjl->nkij", basis, np.conj(basis)) - keep[..., None] * np.eye(keep.shape[-1])
+    basis = basis - 0.5 * np.einsum("nkij,nkjl->nkil", skew, basis)
+    # a_kt^H q = (P a_kt)^H q for q in the null space; through P a_kt, the rounding the normalisation above amplified
+    # along a_t(theta_bu) does not meet a_kt's large part along it (a target seen close to the BS direction)
+    e = alpha[..., None] * np.einsum("nktl,nkrl->nktr", np.conj(a_p), basis)
     h = np.einsum("nkcl,nkrl->nkcr", h_uc, basis) * ~zero[:, None, :, None]
     norm_a = np.sum(np.abs(a_p) ** 2, axis=-1)
     weight = np.abs(alpha) ** 2 * norm_a * p_max[..., None]
