@@ -126,7 +126,8 @@ def test_hand_written_gradients_equal_autograd(sharing: str) -> None:
 def test_centralised_critic_sees_state_and_joint_action() -> None:
     R, n, D, A, S, N = 2, 3, 4, 2, 9, 5
     m = MASAC(n, D, A, S, R, SACConfig(hidden=16, layers=2, batch_size=4, buffer_size=10), seed=0)
-    state, joint = torch.randn(R, N, S), torch.rand(R, N, n * A) * 2 - 1
+    g = torch.Generator().manual_seed(3)
+    state, joint = torch.randn(R, N, S, generator=g), torch.rand(R, N, n * A, generator=g) * 2 - 1
     x = m.critic_input(state, joint)
     assert x.shape == (2 * n * R, N, S + n * A)
     for j in range(2):
