@@ -9,16 +9,20 @@ the whole straight move), the speed bound and the area hold, and that every UAV 
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import pickle
+from pathlib import Path
 
 import cloudpickle
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import HealthCheck, assume, example, given, settings
 from hypothesis import strategies as st
 from scipy.optimize import nnls
 
+from marl_isac.agents.oracle_multi import best_response_oracle
+from marl_isac.agents.scripted import FixedBeam, FollowPath
 from marl_isac.config import ENVS_DIR, Scenario, load_scenario
 from marl_isac.envs import safety
 from marl_isac.envs.safety import (
@@ -31,8 +35,9 @@ from marl_isac.envs.safety import (
     check_separable,
     project_copies,
 )
-from marl_isac.envs.uav_isac import UavIsacEnv
+from marl_isac.envs.uav_isac import UavIsacEnv, parallel_env
 from marl_isac.errors import ActionError, ConfigError
+from marl_isac.evaluate import rollout
 
 T_U = 60
 V_MAX = 1.0
@@ -215,10 +220,15 @@ def test_no_collision_and_arrival_on_random_small_scenarios(data: st.DataObject)
 @pytest.mark.parametrize("k", [1, 2, 3])
 @pytest.mark.parametrize("shortcut", [True, False])
 @settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
-@given(data=st.data())
-def test_paper_like_geometry_both_paths(k: int, speed_norm: str, shortcut: bool, data: st.DataObject) -> None:
+@given(commands=_command_sequence(3, T_U))
+# issue 23 item 16, found by a random draw: with shortcut=False, K = 2, "euclidean", both UAVs moved 1.0 m at slot
+# 58 with a speed 6.8e-12 above V_max dt (the plan QP's knots were clipped into the 16-gon with a facet tolerance
+# of 1e-12 of the absolute coordinates, ~5e-11 m, which at the vertex (1, 0) lies outside the disc)
+@example(commands=["swap"] * 43 + ["corner"] * (T_U - 43))
+def test_paper_like_geometry_both_paths(k: int, speed_norm: str, shortcut: bool, commands: list[object]) -> None:
+    """Commands drawn for three UAVs; the first k rows of each explicit command are used."""
     filt, starts, _ = _make(k, speed_norm, shortcut=shortcut)
-    _fly(filt, starts, T_U, data.draw(_command_sequence(k, T_U)))
+    _fly(filt, starts, T_U, [c if isinstance(c, str) else np.asarray(c)[:k] for c in commands])
 
 
 def test_plan_is_kept_feasible() -> None:
@@ -595,3 +605,97 @@ def test_batched_first_move_qp_is_the_exact_projection(seed: int) -> None:
             active += bool(np.any(rows[n] @ ref - low[n] < 1e-9))
     assert u - empty > u // 2 and solved.sum() >= 0.8 * (u - empty), (empty, solved.sum())
     assert active > u // 5  # many with binding rows
+
+
+# ------------------------------------------------------------------------------------------------ separable plans
+DATA = Path(__file__).parent / "data"
+
+
+def _best_response_paths(name: str) -> tuple[Scenario, np.ndarray]:
+    """A stored best-response DP result (``tests/data/<name>_best_response.json``: the scenario, the oracle's
+    settings and its paths (K, N_u, 2) m; ``test_stored_best_response_paths_are_the_oracle_s`` regenerates them)."""
+    meta = json.loads((DATA / f"{name}_best_response.json").read_text())
+    source = meta["scenario"]
+    s = load_scenario(DATA / source if source.endswith(".toml") else source)
+    return s, np.asarray(meta["paths_m"], dtype=float)
+
+
+@pytest.mark.parametrize("name", ["two_uav", "crossing_two_uav"])
+def test_env_flies_separable_best_response_paths_exactly(name: str) -> None:
+    """Issue 23 item 10: FollowPath on the best-response DP paths (separated at and between the slots, in the area,
+    one lattice step per slot) is flown exactly, every slot of the full-length episode, status ok: the filter
+    returns a command that admits a plan unchanged. The old filter bent them where its certificate's cheap
+    continuations failed and the first-move QP's separation row, linearised on the old plan, cut the command off
+    (two_uav: UAV 0 0.085 m off from slot 39 on; the crossing: 15 UAV-slots, up to 0.38 m)."""
+    s, paths = _best_response_paths(name)
+    assert _closest_along_path(paths) >= s.min_separation_m  # the plan is separable (what the DP promises)
+    team = {f"uav_{k}": FollowPath(p) for k, p in enumerate(paths)}
+    team["bs_0"] = FixedBeam(1.0)
+    statuses: list[int] = []
+    out = rollout(parallel_env(s, beamformer="off"), team, seed=0,
+                  on_step=lambda env, a, r, infos: statuses.append(int(infos["uav_0"]["safety_status"])) if a else None)
+    flown = out.trajectory[:, :, :2].swapaxes(0, 1)  # (K, N_u, 2)
+    assert flown.shape == paths.shape
+    assert np.max(np.abs(flown - paths)) <= 1e-9, np.argwhere(np.abs(flown - paths).max(axis=-1) > 1e-9)[:4]
+    assert statuses == [0] * s.n_slots
+
+
+def _closest_along_path(paths: np.ndarray) -> float:
+    """Smallest pair distance of paths (K, N_u, 2) along every straight move (tests' own check)."""
+    return min(_closest_along(paths[:, t], paths[:, t + 1]) for t in range(paths.shape[1] - 1))
+
+
+def test_separable_command_the_certificate_cannot_continue_is_flown() -> None:
+    """The rule itself, at the two_uav slot the old filter bent: the command keeps the pair >= d_min along the
+    move, stays in the area and keeps q_F reachable, the cheap continuations of the current plan (the straight
+    line to the goals) are not separated, and a plan from the commanded positions exists: the command is
+    returned unchanged, status ok, and the kept plan starts there. An unseparated command is still projected."""
+    s, paths = _best_response_paths("two_uav")
+    filt, starts = _from_scenario(s)
+    n = s.n_slots
+    p = starts.astype(float)
+    for t in range(38):
+        p = filt.project(p, (paths[:, t + 1] - p) / s.dt_s, n - t).position
+    np.testing.assert_array_equal(p, paths[:, 38])
+    command = (paths[:, 39] - p) / s.dt_s
+    res = filt.project(p, command, n - 38)
+    assert res.status == "ok" and np.max(np.abs(res.position - paths[:, 39])) <= 1e-12
+    assert np.array_equal(filt._plan.pos[0], res.position)  # noqa: SLF001 - the invariant is internal
+    # from the same state, the UAVs pressed into each other: projected, still separated
+    filt2, _ = _from_scenario(s)
+    q = starts.astype(float)
+    for t in range(38):
+        q = filt2.project(q, (paths[:, t + 1] - q) / s.dt_s, n - t).position
+    pressed = filt2.project(q, _adversary("collide", filt2, q), n - 38)
+    assert pressed.status == "projected"
+    assert _closest_along(q, pressed.position) >= s.min_separation_m - SEPARATION_TOL_M
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["two_uav", "crossing_two_uav"])
+def test_stored_best_response_paths_are_the_oracle_s(name: str) -> None:
+    """The stored paths are what best_response_oracle returns for the stored settings (~1 minute for two_uav)."""
+    meta = json.loads((DATA / f"{name}_best_response.json").read_text())
+    s, paths = _best_response_paths(name)
+    res = best_response_oracle(s, spacing=meta["spacing"], n_fading=meta["n_fading"], seed=meta["seed"])
+    np.testing.assert_array_equal(res.paths, paths)
+
+
+@pytest.mark.parametrize("speed_norm", ["axis", "euclidean"])
+def test_final_moves_are_scaled_into_the_speed_set(speed_norm: str) -> None:
+    """The last step of the filter (issue 23 item 16): a move a rounding error longer than V_max dt (what a
+    facet test at 1e-12 of its offsets or a QP leaves) is scaled back to it, inside the area; others are kept bit
+    for bit."""
+    filt, _, _ = _make(2, speed_norm)
+    p = np.array([[[20.0, 10.0], [49.5, 30.0]]])
+    step = V_MAX * DT
+    over = p + np.array([[[step * (1 + 7e-12), 2e-10], [1e-11, -step * (1 + 3e-12)]]])
+    out, scaled = filt._within_speed(p, over)  # noqa: SLF001 - the final step is internal
+    assert scaled.tolist() == [True]
+    move = out[0] - p[0]
+    assert np.all(_speed(move, speed_norm) <= step * (1 + SPEED_RTOL))
+    assert np.all(out <= AREA[1]) and np.all(out >= AREA[0])
+    np.testing.assert_allclose(out, over, rtol=0, atol=1e-9)
+    inside = p + np.array([[[0.3, 0.4], [-0.5, 0.5]]])
+    kept, scaled = filt._within_speed(p, inside)  # noqa: SLF001
+    assert scaled.tolist() == [False] and np.array_equal(kept, inside)

@@ -33,6 +33,9 @@ within a slot). A plan exists at the start (checked when a scenario is loaded, :
    then straight to a later knot of the current plan (or to ``q_F``), or the current plan shifted by ``c`` minus
    its next knot with the shift tapering off in time; speed, area and separation are checked in closed form on
    the new segments. The admissible first moves lie in the per-UAV set, so ``c`` is then their projection.
+   If no candidate passes but the move to ``c`` is separated within the slot, a plan of ``c``'s own is sought
+   (:meth:`SafetyFilter._plan_through`: the initial planner from ``c``); if one is found ``c`` is flown, status
+   ``"ok"``. So a command that admits a plan (a separated oracle path) is flown exactly.
 2. Otherwise the first-move QP (``2K`` variables; for the box norm solved for all copies at once on its dual by
    :func:`_project_box_rows`, otherwise or where that does not converge exactly by a dual active-set method): the next
    positions closest to the command under the per-UAV constraints and, per pair, the separation of the first
@@ -589,6 +592,11 @@ class SafetyFilter:
             # Clip away the rounding of p + v * dt (at most an ulp) so the area bound holds exactly.
             nxt = p + v * self._c_dt
             nxt = np.minimum(np.maximum(nxt, self._area_lo, out=nxt), self._area_hi, out=nxt)
+            if self.speed_norm == "euclidean":  # (a box clip is exact)
+                nxt, scaled = self._within_speed(p, nxt)
+                if scaled.any():
+                    v = v.copy()  # (the closed form may return the command itself)
+                    v[scaled] = (nxt[scaled] - p[scaled]) / self._c_dt
         diff = v - d
         corr = np.hypot(diff[..., 0], diff[..., 1])
         return BatchSafetyResult(velocity=v, correction=corr, status=np.zeros(p.shape[0], dtype=np.int8), position=nxt)
@@ -645,6 +653,8 @@ class SafetyFilter:
         todo = np.arange(b)
         if self.shortcut:
             todo = self._advance(copies, plans, todo, nxt)
+            if todo.size:
+                todo = self._plan_through(copies, todo, p, nxt, n)
         if todo.size:
             v = v.copy()
             speed = np.hypot(d[todo, :, 0], d[todo, :, 1])
@@ -667,8 +677,65 @@ class SafetyFilter:
                 copies[i]._plan = _Plan(plan.togo[1:], plan.pos[1:], plan.block)
                 status[i] = code
             v[todo] = (nxt[todo] - p[todo]) / self.dt  # the first knot of the projected plans
+        nxt, scaled = self._within_speed(p, nxt)
+        if scaled.any():  # rounding of a QP or of a facet test: the plan now starts where the UAVs are
+            v = v.copy()
+            v[scaled] = (nxt[scaled] - p[scaled]) / self.dt
+            for i in np.flatnonzero(scaled).tolist():
+                plan = copies[i]._plan
+                pos = plan.pos.copy()
+                pos[0] = nxt[i]
+                copies[i]._plan = plan._replace(pos=pos)
         corr = np.hypot(v[..., 0] - d[..., 0], v[..., 1] - d[..., 1])
         return BatchSafetyResult(v, corr, status, nxt)
+
+    def _within_speed(self, p: np.ndarray, nxt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The next positions (B, K, 2) with every move ``nxt - p`` inside the speed set: a move longer than
+        ``V_max dt (1 + 5e-13)`` (in the disc of "euclidean", per axis for "axis") is scaled back to ``V_max dt``.
+
+        The projections keep their constraints to a relative tolerance (a facet test at 1e-12 of its offsets, the
+        QPs' rounding), which at a vertex of the 16-gon, on the disc, can leave a move some 1e-12 too long; this
+        final step makes the answer satisfy the bound the environment and the tests check,
+        ``||move|| <= V_max dt (1 + 1e-12)`` (the scaled move is ``V_max dt`` to rounding, inside the area; the UAV
+        moves by the excess only). Moves within the rounding of ``p + v dt`` (a few ulps of the coordinates) are left
+        bit for bit. Returns (positions, which copies were scaled (B,) bool)."""
+        move = nxt - p
+        step = self._step
+        if self.speed_norm == "axis":
+            size = np.maximum(np.abs(move[..., 0]), np.abs(move[..., 1]))
+        else:
+            size = np.hypot(move[..., 0], move[..., 1])
+        over = size > step * (1.0 + 0.5 * _SPEED_RTOL)
+        if not over.any():
+            return nxt, np.zeros(len(p), dtype=bool)
+        shrink = np.where(over, step / np.where(over, size, 1.0), 1.0)
+        out = np.where(over[..., None], p + move * shrink[..., None], nxt)
+        out = np.minimum(np.maximum(out, self._area_lo), self._area_hi)
+        return out, over.any(axis=-1)
+
+    def _plan_through(self, copies: list[SafetyFilter], idx: np.ndarray, p: np.ndarray, nxt: np.ndarray, n: int
+                      ) -> np.ndarray:
+        """Certify the per-UAV projections ``nxt`` of the copies ``idx`` that :meth:`_certify` left, by a plan of
+        their own: where the move ``p -> nxt`` keeps every pair ``d_min`` apart along the whole slot (the per-UAV
+        projection already keeps the area and q_F reachable), the planner of :meth:`initial_plan` (the straight
+        lines to the goals if separated, else the sequential convex programme) is run from ``nxt`` with the moves
+        left; if it finds a separated plan, ``nxt`` is flown unchanged (status ok) and that plan kept.
+
+        This is what makes a separable command (one that admits a plan, such as the next move of a separated
+        oracle path) pass unchanged: the cheap continuations of the certificate follow the *current* plan, and the
+        first-move QP linearises the separation on the current plan's first segment, an inner approximation that
+        can cut off a separated command far from that plan (the two_uav best-response paths were bent by 0.085 m
+        this way). A move that is not separated within the slot goes on to the QPs. Returns the copies left."""
+        d_min = self.min_separation
+        apart = self._pairs_apart(p[idx], nxt[idx]) >= d_min
+        left = np.ones(len(idx), dtype=bool)
+        for u in np.flatnonzero(apart).tolist():
+            i = int(idx[u])
+            plan = self._plan_from(nxt[i], n - 1)
+            if plan is not None:
+                copies[i]._plan = plan
+                left[u] = False
+        return idx[left]
 
     def _plan_move(self, copy: SafetyFilter, plan: _Plan, target: np.ndarray, n: int) -> tuple[_Plan, int]:
         """The plan QP of one copy around its current plan, blended until separated; else the plan itself.
@@ -928,11 +995,14 @@ class SafetyFilter:
                     cur[k] = [min(max(cur[k][c], max(pk[c] - ln, gk[c] - r, alo[c])),
                                   min(pk[c] + ln, gk[c] + r, ahi[c])) for c in (0, 1)]
             return np.array(pts)
-        g_off = g @ normals.T  # (K, N)
         for n in range(1, len(t) - 1):
-            b = np.minimum(out[n - 1] @ normals.T + lengths[n - 1] * ap, g_off + reach[n - 1] * ap)
-            c = np.concatenate([b, hi_a, -lo_a], axis=1)
-            out[n] = self._polygon_point(out[n], c)
+            # in the frame of the previous knot (the step itself): the facet test's tolerance, 1e-12 of the offsets,
+            # is then relative to the step, not to the coordinates (1e-12 of 50 m let a step end 7e-12 m outside
+            # the disc at a vertex of the 16-gon)
+            prev = out[n - 1]
+            b = np.minimum(lengths[n - 1] * ap, (g - prev) @ normals.T + reach[n - 1] * ap)
+            c = np.concatenate([b, hi_a - prev, prev - lo_a], axis=1)
+            out[n] = prev + self._polygon_point(out[n] - prev, c)
         return out
 
     def _normals_of(self, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
