@@ -24,6 +24,8 @@ from marl_isac.beamforming.base import SlotCSI
 from marl_isac.beamforming.nullspace import project, project_accurate
 
 _RANK_TOL = 1e-12  # directions below this fraction of the largest Gram eigenvalue (of unit vectors) are dropped
+_EPS = float(np.finfo(float).eps)
+_SKEW_SHOWS = 1e-24  # (eps / lam)^2 (1 + P ||h||^2 / I) above which the basis gets its correction (errors ~1e-12)
 _ZERO_BUDGET = 1e-12  # I_c below this fraction of the full-power interference: treated as "no interference"
 
 
@@ -97,14 +99,22 @@ def reduce_slots(csi: SlotCSI) -> Reduced:
     keep = lam > _RANK_TOL * np.where(top > 0, top, 1.0)
     scale = np.where(keep, 1.0 / np.sqrt(np.where(keep, lam, 1.0)), 0.0)
     basis = np.einsum("nkil,nkij->nkjl", stack, vec * scale[:, :, None, :])  # (N, K, r, L) orthonormal rows
-    # ... to ~eps / lam only (lam the smallest kept eigenvalue: small where the span's vectors are nearly parallel, a
-    # target or CU close to another); under a tight budget the optimum's error is that times sqrt(P |h|^2 / I). One
-    # symmetric (Loewdin) correction q <- q - (G - I) q / 2 brings the skew to ~(eps / lam)^2, so that ||z|| is the
-    # beam's power and h z its interference. Projected first: the scaling 1 / sqrt(lam) amplifies the rounding
-    # along a_t(theta_bu) as well
-    basis = project(a_bs[:, :, None, :], basis)
-    skew = np.einsum("nkil,nkjl->nkij", basis, np.conj(basis)) - keep[..., None] * np.eye(keep.shape[-1])
-    basis = basis - 0.5 * np.einsum("nkij,nkjl->nkil", skew, basis)
+    # ... to ~eps / lam only (lam the smallest kept eigenvalue, relative: small where the span's vectors are nearly
+    # parallel, a target or CU close to another), and under a tight budget I the optimum's interference is off by
+    # that times sqrt(P ||P h^H||^2 / I). Where the two would show above 1e-12, one symmetric (Loewdin) correction
+    # q <- q - (G - I) q / 2 brings the skew to ~(eps / lam)^2, so that ||z|| is the beam's power and h z its
+    # interference; projected first, since the scaling 1 / sqrt(lam) amplifies the rounding along a_t(theta_bu) as
+    # well. Only those UAVs (a slot's basis does not depend on its batch, and the others cost nothing)
+    lam_min = np.min(np.where(keep, lam, np.inf), axis=-1) / np.where(top[..., 0] > 0, top[..., 0], 1.0)  # (N, K)
+    live = ~zero & (budget > 0)  # the CUs whose budget the beams must meet (N, C)
+    tight = np.max(np.where(live[:, None, :], p_max[:, :, None] * np.sum(np.abs(b_p_in) ** 2, axis=-1)
+                            / np.where(live, budget, 1.0)[:, None, :], 0.0), axis=-1, initial=0.0)  # (N, K)
+    skewed = np.nonzero((_EPS / lam_min) ** 2 * (1.0 + tight) > _SKEW_SHOWS)
+    if skewed[0].size:
+        part = project(a_bs[skewed][:, None, :], basis[skewed])  # (M, r, L)
+        skew = (part[:, :, None, :] * np.conj(part)[:, None, :, :]).sum(axis=-1) - keep[skewed][..., None] * np.eye(
+            keep.shape[-1])
+        basis[skewed] = part - 0.5 * (skew[..., None] * part[:, None, :, :]).sum(axis=-2)
     # a_kt^H q = (P a_kt)^H q for q in the null space; through P a_kt, the rounding the normalisation above amplified
     # along a_t(theta_bu) does not meet a_kt's large part along it (a target seen close to the BS direction)
     e = alpha[..., None] * np.einsum("nktl,nkrl->nktr", np.conj(a_p), basis)
