@@ -590,6 +590,29 @@ def test_crb_fast_numerical_failure_falls_back_with_warning(monkeypatch: pytest.
     assert_feasible(csi, res.w)
 
 
+def test_crb_fast_failure_of_one_slot_leaves_the_others_of_its_batch_alone(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A LinAlgError that numpy raises for a whole batch because of one slot sends only that slot to the MRT
+    fallback: the other slots get the answer they get alone (it sent the whole batch to MRT)."""
+    real = crb_fast_module.sqp_solve
+
+    def fragile(prob, x0, *args, **kwargs):  # fails wherever the marked slot (P_um = 7 W) is in the batch
+        if np.any(prob.red.p_max == 7.0):
+            raise np.linalg.LinAlgError("simulated singular matrix")
+        return real(prob, x0, *args, **kwargs)
+
+    rng = np.random.default_rng(54)
+    csis = [random_slot(rng, 2, 2, 1, 6) for _ in range(3)]
+    csis[1] = replace(csis[1], p_max=np.array([7.0, 7.0]))
+    alone = [CRBFastBeamformer()(c) for c in (csis[0], csis[2])]
+    monkeypatch.setattr(crb_fast_module, "sqp_solve", fragile)
+    with pytest.warns(RuntimeWarning):
+        res = CRBFastBeamformer()(stack(csis))
+    assert list(res.status[1]) == [STATUS_FALLBACK] * 2
+    for i, one in zip((0, 2), alone, strict=True):
+        assert list(res.status[i]) == list(one.status) == [STATUS_OK] * 2
+        assert crb_objective(csis[i], res.w[i]) == pytest.approx(crb_objective(csis[i], one.w), rel=1e-12)
+
+
 def test_slot_without_sensing_uses_the_surrogate_once_warned() -> None:
     csi = replace(random_slot(np.random.default_rng(53), 2, 2, 1, 6), sensing=None)
     for bf in (SDRBeamformer(), CRBFastBeamformer()):

@@ -442,8 +442,20 @@ class CRBFastBeamformer(BeamformerBase):
                 z = self._coordinates(red, kind, sensing, warm)
                 w = red.beams(z)
         except np.linalg.LinAlgError as err:
+            # numpy raises for the whole batch where one slot's matrix fails: solve slot by slot, so that only the
+            # slots that fail on their own fall back (a slot's answer never depends on the batch it is solved in)
             why = f"LinAlgError: {err}"
             w = np.full((rows.size, csi.n_uavs, csi.n_antennas), np.nan, dtype=complex)
+            for i in range(rows.size):
+                one = np.array([i])
+                red_i = _take(red, one)
+                try:
+                    with np.errstate(all="ignore"):
+                        z_i = self._coordinates(red_i, kind, None if sensing is None else sensing.take(one),
+                                                None if warm is None else warm[one])
+                    w[i] = red_i.beams(z_i)[0]
+                except np.linalg.LinAlgError:
+                    pass  # this slot's own failure: MRT below
         flat = _flatten(csi, n_)
         sub = _rows(flat, rows)
         status = np.where(red.useful, STATUS_OK, STATUS_SILENT).astype(np.int8)
