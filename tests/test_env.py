@@ -1140,6 +1140,29 @@ def test_pickle_round_trip_continues_bit_identically(scenario: str, kind: str) -
         assert all(c.beamformer._cache for c in copies)  # rebuilt lazily
 
 
+def test_pickle_round_trip_keeps_the_warm_start() -> None:
+    """crb_fast's warm start (the previous slot's beams, part of the env's state): a copy pickled mid-episode
+    continues bit for bit, and a copy that starts every slot cold gives other beams (the warm start is real)."""
+    e = parallel_env("two_uav_two_target", beamformer="crb_fast")
+    e.reset(seed=3)
+    rng = np.random.default_rng(0)
+    for _ in range(2):
+        e.step(random_actions(e, rng))
+    twin = pickle.loads(pickle.dumps(e))
+    cold = parallel_env("two_uav_two_target", beamformer="crb_fast", overrides={"beamformer.warm_start": False})
+    cold.reset(seed=3)
+    rng_c = np.random.default_rng(0)
+    for _ in range(2):
+        cold.step(random_actions(cold, rng_c))
+    for _ in range(4):
+        actions = random_actions(e, rng)
+        ref = e.step(actions)
+        assert_same(twin.step({a: v.copy() for a, v in actions.items()}), ref)
+        assert_same(_outcome_tree(twin), _outcome_tree(e))
+        cold.step({a: v.copy() for a, v in actions.items()})
+    assert not np.array_equal(cold.last_outcome.w_u, e.last_outcome.w_u)
+
+
 def test_pickle_fresh_env_and_gymnasium_views() -> None:
     """An env pickled before reset, and the Gymnasium views, behave as the original after the round trip."""
     e = parallel_env("paper")
