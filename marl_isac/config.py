@@ -40,7 +40,7 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from marl_isac.beamforming.base import CRB_OBJECTIVES
+from marl_isac.beamforming.base import CRB_OBJECTIVES, WARM_STARTS
 from marl_isac.beamforming.registry import MAX_RANDOMIZATIONS, beamformer_names
 from marl_isac.beamforming.registry import entry as registry_entry
 from marl_isac.errors import ConfigError, is_finite_number, not_a_regular_file
@@ -532,6 +532,8 @@ class BeamformerConfig(Record):
                              why="aggregate of the targets' CRBs that beamformers, rewards, infos and (7a) use")
     warm_start: bool = declare("boolean", True, why="crb_fast starts each slot's solve (T >= 2) from the copy's "
                                "previous beams; false: every slot from every start (a cold solve)")
+    warm_starts: str = declare("choice", "structured", choices=WARM_STARTS,
+                               why="the starts a warm-started crb_fast solve adds to the previous beams")
 
 
 @dataclass(frozen=True, kw_only=True)

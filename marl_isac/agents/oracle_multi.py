@@ -177,7 +177,8 @@ def _problem(scenario: Scenario, spacing: float | None, n_fading: int, seed: int
         bf = ExactBeamformer(bisection_steps=_BISECTION_STEPS)
     if isinstance(bf, str):
         bf = make_beamformer(bf, n_randomizations=scenario.beamformer.n_randomizations, seed=seed,
-                             objective=scenario.beamformer.objective)
+                             objective=scenario.beamformer.objective, warm_start=scenario.beamformer.warm_start,
+                             warm_starts=scenario.beamformer.warm_starts)
     for what, have, most in (("targets", scenario.n_targets, bf.max_targets), ("CUs", scenario.n_cus, bf.max_cus)):
         if most is not None and have > most:
             raise ValueError(f"beamformer = {bf.name!r} solves at most {most} {what}; the scenario has {have}")

@@ -24,6 +24,8 @@ STATUS_SILENT = BeamStatus.SILENT
 
 #: aggregates of the per-target CRBs a CRB-aware beamformer minimises (all identical for one target)
 CRB_OBJECTIVES: tuple[str, ...] = ("mean", "max", "sum")
+#: what ``crb_fast``'s warm-started solve adds to the previous slot's beams as starts (its ``solve_warm``)
+WARM_STARTS: tuple[str, ...] = ("none", "structured", "assignments")
 #: the warning of a CRB-aware beamformer given a slot without its BS side (``SlotCSI.sensing = None``, T >= 2)
 NO_SENSING = (
     "beamformer '{name}' (objective {objective!r}): SlotCSI.sensing = None, so the per-target CRBs cannot be "

@@ -42,6 +42,7 @@ from marl_isac.beamforming.base import (
     STATUS_INFEASIBLE,
     STATUS_OK,
     STATUS_SILENT,
+    WARM_STARTS,
     BeamformerBase,
     BeamformerResult,
     SensingCSI,
@@ -387,9 +388,12 @@ class CRBFastBeamformer(BeamformerBase):
         n_assign: int = 16,
         seed: int = 0,
         warm_start: bool = True,
+        warm_starts: str = "structured",
     ) -> None:
         if objective not in CRB_OBJECTIVES:
             raise ValueError(f"objective = {objective!r}: unknown, must be one of {', '.join(CRB_OBJECTIVES)}")
+        if warm_starts not in WARM_STARTS:
+            raise ValueError(f"warm_starts = {warm_starts!r}: unknown, must be one of {', '.join(WARM_STARTS)}")
         for name, value in (("n_random", n_random), ("n_sample", n_sample), ("n_keep", n_keep), ("n_assign", n_assign)):
             if value < 0:
                 raise ValueError(f"{name} = {value}: must be >= 0")
@@ -400,6 +404,7 @@ class CRBFastBeamformer(BeamformerBase):
         self.n_assign = int(n_assign)
         self.seed = int(seed)
         self.warm_start = bool(warm_start)  # the instance's declaration (a cold solve every slot when False)
+        self.warm_starts = warm_starts
         self._warned_no_sensing = False
 
     def __call__(
@@ -484,7 +489,8 @@ class CRBFastBeamformer(BeamformerBase):
             has = np.any(z_warm != 0, axis=(-2, -1))
             hot = np.flatnonzero(has)
             if hot.size:
-                z[hot] = solve_warm(_take(red, hot), kind, sensing.take(hot), z_warm[hot])
+                z[hot] = solve_warm(_take(red, hot), kind, sensing.take(hot), z_warm[hot], self.warm_starts,
+                                    self.n_assign)
             cold = np.flatnonzero(~has)
         if cold.size:
             z[cold], _ = solve_reduced(
@@ -494,11 +500,22 @@ class CRBFastBeamformer(BeamformerBase):
         return z
 
 
-def solve_warm(red: Reduced, kind: str, sensing: EchoModel, z_warm: np.ndarray) -> np.ndarray:
-    """The SQP of :func:`solve_reduced` from one start per slot, the previous slot's beams z_warm (N, K, r) in
-    this slot's basis re-fitted to this slot's CU budgets (:func:`rebudget`; silence is still a candidate);
-    returns z (N, K, r)."""
-    z, _ = solve_reduced(red, kind, sensing, starts=rebudget(red, z_warm)[:, None], default_starts=False)
+def solve_warm(
+    red: Reduced, kind: str, sensing: EchoModel, z_warm: np.ndarray, extra: str = "structured", n_assign: int = 16
+) -> np.ndarray:
+    """The SQP of :func:`solve_reduced` from the previous slot's beams z_warm (N, K, r) in this slot's basis,
+    re-fitted to this slot's CU budgets (:func:`rebudget`), and the starts :data:`WARM_STARTS` names by ``extra``:
+    "none", "structured" (also the two deterministic starts of :func:`start_points`: every UAV toward the sum of
+    the targets, zero-forcing toward the CUs or not) or "assignments" (also :func:`assignment_starts` with at most
+    ``n_assign`` plans); silence is still a candidate. Returns z (N, K, r). Measured against cold solves along
+    straight-line episodes (docs/beamforming.md): "none" leaves 1.6-9 % of the slots more than 0.01 % worse,
+    "structured" 0-2 % (time averages within 3e-5), "assignments" none."""
+    starts = [rebudget(red, z_warm)[:, None]]
+    if extra in ("structured", "assignments"):
+        starts.append(start_points(red, 0, np.random.default_rng(0)))
+    if extra == "assignments":
+        starts.append(assignment_starts(red, n_assign))
+    z, _ = solve_reduced(red, kind, sensing, starts=np.concatenate(starts, axis=1), default_starts=False)
     return z
 
 

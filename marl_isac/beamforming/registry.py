@@ -12,7 +12,7 @@ import numbers
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from marl_isac.beamforming.base import Beamformer, takes_warm_start
+from marl_isac.beamforming.base import WARM_STARTS, Beamformer, takes_warm_start
 
 #: factory(n_randomizations, seed, objective) -> Beamformer
 Factory = Callable[[int, int, str], Beamformer]
@@ -62,13 +62,20 @@ MAX_RANDOMIZATIONS = 10_000
 
 
 def make_beamformer(
-    kind: str, *, n_randomizations: int = 100, seed: int = 0, objective: str = "mean", warm_start: bool = True
+    kind: str,
+    *,
+    n_randomizations: int = 100,
+    seed: int = 0,
+    objective: str = "mean",
+    warm_start: bool = True,
+    warm_starts: str = "structured",
 ) -> Beamformer:
     """The beamformer named ``kind`` (see :func:`describe`); ``n_randomizations`` is N_gr of Algorithm 1 (1 ..
     :data:`MAX_RANDOMIZATIONS`), ``seed`` (an integer >= 0) seeds a stateful beamformer's generator,
     ``objective`` ("mean" | "max" | "sum" over the targets' CRBs) is what the CRB-aware ones (sdr, crb_fast)
-    minimise and ``warm_start`` whether a warm-starting one (crb_fast) declares it (each ignored by beamformers
-    that do not use it).
+    minimise, ``warm_start`` whether a warm-starting one (crb_fast) declares it and ``warm_starts``
+    (:data:`~marl_isac.beamforming.base.WARM_STARTS`) what its warm solves add to the previous beams (each ignored
+    by beamformers that do not use it).
 
     Raises:
         ValueError: an unknown kind, or ``n_randomizations`` / ``seed`` outside their ranges (named).
@@ -83,8 +90,10 @@ def make_beamformer(
     if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or seed < 0:
         raise ValueError(f"seed = {seed!r}: must be an integer >= 0")
     beamformer = entry.build(int(n_randomizations), int(seed), objective)
-    if not warm_start and takes_warm_start(beamformer):
-        beamformer.warm_start = False
+    if takes_warm_start(beamformer):
+        if warm_starts not in WARM_STARTS:
+            raise ValueError(f"warm_starts = {warm_starts!r}: unknown, must be one of {', '.join(WARM_STARTS)}")
+        beamformer.warm_start, beamformer.warm_starts = bool(warm_start), warm_starts
     return beamformer
 
 

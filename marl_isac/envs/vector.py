@@ -230,7 +230,8 @@ class VectorUavIsacEnv:
             check_beamformer(s, beamformer if isinstance(beamformer, str) else beamformer.name, "beamformer")
         if isinstance(beamformer, str):
             beamformer = make_beamformer(beamformer, n_randomizations=s.beamformer.n_randomizations,
-                                         objective=s.beamformer.objective, warm_start=s.beamformer.warm_start)
+                                         objective=s.beamformer.objective, warm_start=s.beamformer.warm_start,
+                                         warm_starts=s.beamformer.warm_starts)
         self.beamformer: Beamformer = beamformer
         for what, have, most in (("targets", s.n_targets, beamformer.max_targets),
                                  ("CUs", s.n_cus, beamformer.max_cus)):
