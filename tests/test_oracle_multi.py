@@ -369,3 +369,38 @@ def test_random_phases_enter_the_expectation_as_the_env_draws_them() -> None:
     blind = slot_objective(scene, bf, pos, scatter, "mean")
     assert np.max(np.abs(got / blind - 1.0)) > 1e-6  # the phases matter for two targets
     assert _phases(Scene(load_scenario("paper")), 4, 3) is None
+
+
+def test_placement_chains_link_neighbours_only() -> None:
+    """Placements are chained where no UAV moved more than WARM_LINK_M (per axis) from the one before, in the
+    order given; a jump of another UAV or across the area starts a new chain; every placement is in one chain."""
+    from marl_isac.agents.oracle import WARM_LINK_M, placement_chains
+
+    row = np.stack([np.stack([[x, 20.0, 30.0], [40.0, 20.0, 30.0]]) for x in np.arange(0.0, 6.0)])  # (6, K, 3)
+    moved = row.copy()
+    moved[:, 1, 0] = 10.0  # the other UAV elsewhere: a second chain of the same cells
+    far = row[:1].copy()
+    far[0, 0, 1] = 50.0
+    chains = placement_chains(np.concatenate([row, moved, far]))
+    assert [len(c) for c in chains] == [6, 6, 1]
+    assert sorted(np.concatenate(chains).tolist()) == list(range(13))
+    pos = np.concatenate([row, moved, far])
+    for c in chains:
+        steps = np.abs(np.diff(pos[c][..., :2], axis=0))
+        assert np.all(steps <= WARM_LINK_M)
+
+
+def test_warm_chained_cost_grid_equals_cold_solves() -> None:
+    """crb_fast's oracle evaluations chain neighbouring cells (the previous cell's beams start the next, under the
+    same fading sample): a row of the two-target cost grid equals the one of cold solves at every cell to 1e-9."""
+    from marl_isac.agents.oracle import uav_lattice
+    from marl_isac.beamforming.crb_fast import CRBFastBeamformer
+
+    s = load_scenario("two_uav_two_target")
+    lat = uav_lattice(s, 1.0, 0)
+    cells = np.zeros((len(lat.xs), len(lat.ys)), dtype=bool)
+    cells[10:30, 20] = True
+    grids = [cost_grid(s, 0, np.array([[40.0, 20.0]]), n_fading=2, beamformer=bf, cells=cells).values[cells]
+             for bf in (CRBFastBeamformer(warm_start=False), CRBFastBeamformer(warm_starts="none"))]
+    assert np.all(np.isfinite(grids[0]))
+    np.testing.assert_allclose(grids[1], grids[0], rtol=1e-9)

@@ -165,14 +165,13 @@ def slot_objective(
 
 
 def placement_chains(positions: np.ndarray, link_m: float = WARM_LINK_M) -> list[np.ndarray]:
-    """The placements (P, K, 3) in chains of neighbours, for warm starts: sorted by every UAV's (x, y) in turn,
-    a placement follows the one before it in the same chain where no UAV moved more than ``link_m`` (m, per axis)
-    between them, else it starts a new chain. Returns the chains' placement indices, in order."""
+    """The placements (P, K, 3) in chains of neighbours, for warm starts: in the order given, a placement follows
+    the one before it in the same chain where no UAV moved more than ``link_m`` (m, per axis) between them, else it
+    starts a new chain. The callers' orders make chains of the natural neighbours: a cost map's cells in lattice
+    order (a row of cells is one chain), a path's slots in time. Returns the chains' placement indices."""
     flat = positions[..., :2].reshape(len(positions), -1)
-    order = np.lexsort(flat.T[::-1])
-    step = np.max(np.abs(np.diff(flat[order], axis=0)), axis=-1, initial=0.0)
-    cuts = np.flatnonzero(step > link_m) + 1
-    return np.split(order, cuts)
+    step = np.max(np.abs(np.diff(flat, axis=0)), axis=-1, initial=0.0)
+    return np.split(np.arange(len(positions)), np.flatnonzero(step > link_m) + 1)
 
 
 def _chained_objective(
