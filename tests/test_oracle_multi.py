@@ -392,7 +392,9 @@ def test_placement_chains_link_neighbours_only() -> None:
 
 def test_warm_chained_cost_grid_equals_cold_solves() -> None:
     """crb_fast's oracle evaluations chain neighbouring cells (the previous cell's beams start the next, under the
-    same fading sample): a row of the two-target cost grid equals the one of cold solves at every cell to 1e-9."""
+    same fading sample): on this row of a two-target cost grid (20 cells x 2 samples) they equal cold solves at
+    every cell to 1e-9 (elsewhere a chain can stay in a worse basin: 6 of 216 cells, by up to 6.9e-4, measured on
+    four rows; agents.oracle._chained_objective)."""
     from marl_isac.agents.oracle import uav_lattice
     from marl_isac.beamforming.crb_fast import CRBFastBeamformer
 
@@ -401,6 +403,6 @@ def test_warm_chained_cost_grid_equals_cold_solves() -> None:
     cells = np.zeros((len(lat.xs), len(lat.ys)), dtype=bool)
     cells[10:30, 20] = True
     grids = [cost_grid(s, 0, np.array([[40.0, 20.0]]), n_fading=2, beamformer=bf, cells=cells).values[cells]
-             for bf in (CRBFastBeamformer(warm_start=False), CRBFastBeamformer(warm_starts="none"))]
+             for bf in (CRBFastBeamformer(warm_start=False), CRBFastBeamformer())]
     assert np.all(np.isfinite(grids[0]))
     np.testing.assert_allclose(grids[1], grids[0], rtol=1e-9)

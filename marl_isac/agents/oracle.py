@@ -56,10 +56,8 @@ __all__ = [
 #: scenario and ~1.15x slower for two UAVs.
 CHUNK_ENTRIES = 1 << 16
 #: a warm-starting beamformer's oracle evaluations (:func:`placement_chains`): placements whose UAVs moved at most
-#: this far (m, per axis) from the one before form a chain, and every this-many-th placement of a chain is also
-#: solved cold (the better answer goes on), so that a chain that followed a worse local optimum rejoins the best
+#: this far (m, per axis) from the one before form a chain
 WARM_LINK_M = 1.5
-WARM_REFRESH = 8
 #: Fading samples of the expected CRB at most (resource bound, docs/limits.md): ``marl-isac oracle --n-fading`` and a
 #: study file's ``oracle.n_fading``.
 MAX_FADING_SAMPLES = 4096
@@ -185,9 +183,11 @@ def _chained_objective(
 ) -> np.ndarray:
     """:func:`slot_objective` (P, S) for a warm-starting beamformer: along each chain of
     :func:`placement_chains`, the beams of placement j (per fading sample) start the solve of placement j + 1, as
-    the env's previous slot starts its next one. A chain's first placement and every :data:`WARM_REFRESH`-th are
-    solved cold too, and the better of the two answers goes on; all chains advance in lockstep, one batched call
-    per step (chunked at :data:`CHUNK_ENTRIES`). Deterministic for given placements."""
+    the env's previous slot starts its next one; a chain's first placement is solved cold. All chains advance in
+    lockstep, one batched call per step (chunked at :data:`CHUNK_ENTRIES`). Deterministic for given placements.
+    (Measured on four 54-cell rows of two_uav_two_target cost maps x 4 samples, against cold solves of every cell:
+    crb_fast's default warm starts 2.3x faster, 6 of 216 cells above the cold value by up to 6.9e-4; the
+    previous beams alone 4.3x faster, 28 cells up to 2.7e-3; a cold solve every 8th cell changed neither count.)"""
     n_pos, k = positions.shape[:2]
     n_s = len(scatter)
     chains = placement_chains(positions)
@@ -205,34 +205,13 @@ def _chained_objective(
             fading = np.broadcast_to(scatter, (n, *scatter.shape)).reshape(n * n_s, *scatter.shape[1:])
             pw = None if power is None else np.broadcast_to(scene.p_max, (n * n_s, k))
             ph = None if phase is None else np.broadcast_to(phase, (n, *phase.shape)).reshape(n * n_s, -1)
-            best = None
-            if j % WARM_REFRESH == 0:
-                best = scene.slot(flat, fading, beamformer, pw, phase=ph)
-            if j > 0:
-                warm = np.concatenate([prev[c] for c in part], axis=0)
-                out_w = scene.slot(flat, fading, beamformer, pw, phase=ph, warm=warm)
-                if best is None:
-                    best = out_w
-                else:
-                    better = aggregate(out_w.crb, objective) < aggregate(best.crb, objective)
-                    best = _pick(better, out_w, best)
-            value = aggregate(best.crb, objective).reshape(n, n_s)
-            out[idx] = value
-            w = best.w_u.reshape(n, n_s, k, -1)
+            warm = None if j == 0 else np.concatenate([prev[c] for c in part], axis=0)
+            res = scene.slot(flat, fading, beamformer, pw, phase=ph, warm=warm)
+            out[idx] = aggregate(res.crb, objective).reshape(n, n_s)
+            w = res.w_u.reshape(n, n_s, k, -1)
             for i, c in enumerate(part):
                 prev[c] = w[i]
     return out
-
-
-def _pick(mask: np.ndarray, a, b):
-    """The fields crb and w_u of slot outcome ``a`` where ``mask`` (N,), else of ``b`` (a light stand-in)."""
-    return _Picked(np.where(mask[:, None], a.crb, b.crb), np.where(mask[:, None, None], a.w_u, b.w_u))
-
-
-@dataclass(frozen=True)
-class _Picked:
-    crb: np.ndarray
-    w_u: np.ndarray
 
 
 def _crb_batched(scenario: Scenario, xy: np.ndarray, n_fading: int, seed: int, average: bool) -> np.ndarray:

@@ -176,12 +176,9 @@ def _problem(scenario: Scenario, spacing: float | None, n_fading: int, seed: int
     if bf == "exact":
         bf = ExactBeamformer(bisection_steps=_BISECTION_STEPS)
     if isinstance(bf, str):
-        # the oracle's warm starts chain neighbouring lattice cells under the same fading sample and phases
-        # (agents.oracle.placement_chains): the neighbour's beams are a close start (a row of 52 cells x 4 samples:
-        # equal to cold solves within 2.2e-11), so its warm solves add no other starts
         bf = make_beamformer(bf, n_randomizations=scenario.beamformer.n_randomizations, seed=seed,
                              objective=scenario.beamformer.objective, warm_start=scenario.beamformer.warm_start,
-                             warm_starts="none")
+                             warm_starts=scenario.beamformer.warm_starts)
     for what, have, most in (("targets", scenario.n_targets, bf.max_targets), ("CUs", scenario.n_cus, bf.max_cus)):
         if most is not None and have > most:
             raise ValueError(f"beamformer = {bf.name!r} solves at most {most} {what}; the scenario has {have}")
