@@ -9,20 +9,35 @@ Rows, each against a baseline measured in the same run (interleaved, best of ``-
   default chunk, the ``exact`` bisection at 64 halvings) against chunk 2^21 with the env's 80 halvings; the
   sweeps, the objective and whether the two found the same paths.
 
-Run: ``.venv/bin/python benchmarks/oracle.py [--repeats N] [--n-fading S] [--n-fading-multi S] [--skip-multi]``.
+* with ``--two-target K [K ...]``: the best-response DP of the study's two-target setting (``two_uav_two_target``
+  with the study's fleets for K = 1, 2, 3: q_I -> q_F straight up 60 m in 60 slots; ``crb_fast``, spacing 1 m,
+  ``--n-fading-two`` samples, default 16, at most 3 sweeps), once per K, its CPU time and sweeps (issue 21: at most
+  10 minutes of CPU with 16 samples for every K <= 3).
+
+Run: ``.venv/bin/python benchmarks/oracle.py [--repeats N] [--n-fading S] [--n-fading-multi S] [--skip-multi]
+[--two-target 1 2 3] [--n-fading-two S]``. numpy's BLAS is pinned to one thread before numpy loads.
 """
 
 from __future__ import annotations
 
-import argparse
-import time
+import os
 
-import numpy as np
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
-import marl_isac.agents.oracle as oracle
-from marl_isac.agents.oracle_multi import best_response_oracle
-from marl_isac.beamforming.exact import ExactBeamformer
-from marl_isac.config import load_scenario
+import argparse  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+import marl_isac.agents.oracle as oracle  # noqa: E402
+from marl_isac.agents.oracle_multi import best_response_oracle  # noqa: E402
+from marl_isac.beamforming.exact import ExactBeamformer  # noqa: E402
+from marl_isac.config import load_scenario, scenario_from_dict, scenario_to_dict  # noqa: E402
+
+#: the study's two-target fleets (marl_isac/presets/studies/multi.toml, setting two_targets): K -> [(q_I, q_F)]
+TWO_TARGET_FLEETS = {1: [((30.0, 0.0), (30.0, 60.0))], 2: [((20.0, 0.0), (20.0, 60.0)), ((40.0, 0.0), (40.0, 60.0))],
+                     3: [((15.0, 0.0), (15.0, 60.0)), ((30.0, 0.0), (30.0, 60.0)), ((45.0, 0.0), (45.0, 60.0))]}
 
 BASELINE_CHUNK = 1 << 21
 CHUNKS = (1 << 14, 1 << 15, 1 << 16, 1 << 17, 1 << 18, BASELINE_CHUNK)
@@ -90,6 +105,22 @@ def multi_rows(n_fading: int, repeats: int) -> list[str]:
     return rows
 
 
+def two_target_rows(uavs: list[int], n_fading: int) -> list[str]:
+    """The study's two-target best responses (module docstring), one row per K."""
+    base = scenario_to_dict(load_scenario("two_uav_two_target"))
+    rows = []
+    for k in uavs:
+        d = dict(base)
+        d["uav"] = [{**base["uav"][0], "start_m": list(q_i), "end_m": list(q_f)} for q_i, q_f in TWO_TARGET_FLEETS[k]]
+        t0 = time.process_time()
+        res = best_response_oracle(scenario_from_dict(d), spacing=1.0, n_fading=n_fading, seed=0, max_sweeps=3)
+        cpu = time.process_time() - t0
+        rows.append(f"| two-target best response, K = {k}, {n_fading} samples | crb_fast, {res.sweeps} sweep(s), "
+                    f"{'converged' if res.converged else 'not converged'}, J = {res.expected_objective:.5e} | "
+                    f"{cpu:.1f} s | {'within' if cpu <= 600 else 'OVER'} 600 s | - |")
+    return rows
+
+
 def main() -> None:
     """Print the table."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -97,14 +128,21 @@ def main() -> None:
     parser.add_argument("--n-fading", type=int, default=64, help="fading samples of the single-UAV oracle")
     parser.add_argument("--n-fading-multi", type=int, default=64, help="fading samples of the best response")
     parser.add_argument("--skip-multi", action="store_true", help="only the single-UAV rows")
+    parser.add_argument("--two-target", type=int, nargs="*", default=[], choices=(1, 2, 3), metavar="K",
+                        help="also the study's two-target best responses at these K")
+    parser.add_argument("--n-fading-two", type=int, default=16, help="fading samples of the two-target rows")
+    parser.add_argument("--skip-single", action="store_true", help="no single-UAV rows")
     args = parser.parse_args()
     print("| oracle | configuration | CPU time | speed-up vs baseline | agree (rel.) |")
     print("|---|---|---:|---:|---:|")
-    for row in single_rows(args.n_fading, args.repeats):
-        print(row, flush=True)
+    if not args.skip_single:
+        for row in single_rows(args.n_fading, args.repeats):
+            print(row, flush=True)
     if not args.skip_multi:
         for row in multi_rows(args.n_fading_multi, max(1, args.repeats // 3)):
             print(row, flush=True)
+    for row in two_target_rows(args.two_target, args.n_fading_two):
+        print(row, flush=True)
 
 
 if __name__ == "__main__":
