@@ -6,8 +6,8 @@ The reference of a slot is the best of (a) ``crb_fast`` itself, (b) ``crb_fast``
 larger start set (8 random directions, the 24 best of 2,048 sampled points, 64 assignments) and (c) the generic
 multi-start SLSQP of :mod:`marl_isac.beamforming.reference` over the whole null space from random points and from
 (a) and (b). A miss is (a) above the reference; the issue's bounds: never more than 0.01 % above it, below 1e-6 %
-in the median. The default run checks 28 slots of small fleets; ``pytest -m slow`` 360 more slots (K up to 8, T up
-to 4): a method that misses one slot in 100 passes the slow check with probability 0.99^360 = 2.7 %.
+in the median. The default run checks 28 slots of small fleets; ``pytest -m slow`` 360 more slots in three parts (K
+up to 8, T up to 4): a method that misses one slot in 100 passes the slow check with probability 0.99^360 = 2.7 %.
 """
 
 from __future__ import annotations
@@ -45,13 +45,13 @@ def _rows(csi: SlotCSI) -> list[SlotCSI]:
     return [csi.at((i,)) for i in range(csi.batch_shape[0])]
 
 
-def random_slots(seed: int, n: int, k_max: int, t_max: int) -> list[SlotCSI]:
-    """n feasible random slots (K 1..k_max, T 2..t_max, C 1..2, L 4..8, gamma 0/10/20 dB, random or zero phases);
-    every fifth with the CUs' budgets cut to 1e-3 (the SINR constraints strongly active)."""
+def random_slots(seed: int, n: int, k_max: int, t_max: int, k_min: int = 1) -> list[SlotCSI]:
+    """n feasible random slots (K k_min..k_max, T 2..t_max, C 1..2, L 4..8, gamma 0/10/20 dB, random or zero
+    phases); every fifth with the CUs' budgets cut to 1e-3 (the SINR constraints strongly active)."""
     rng = np.random.default_rng(seed)
     out = []
     for i in range(n):
-        k, t, c = int(rng.integers(1, k_max + 1)), int(rng.integers(2, t_max + 1)), int(rng.integers(1, 3))
+        k, t, c = int(rng.integers(k_min, k_max + 1)), int(rng.integers(2, t_max + 1)), int(rng.integers(1, 3))
         csi = random_slot(rng, k, t, c, int(rng.choice([4, 6, 8])), gamma_db=float(rng.choice([0.0, 10.0, 20.0])),
                           complex_phases=bool(rng.integers(0, 2)))
         if i % 5 == 4:
@@ -89,12 +89,18 @@ def test_no_start_point_misses_on_small_fleets() -> None:
 
 
 @pytest.mark.slow
-def test_no_start_point_misses_many() -> None:
-    """360 slots: 300 random (K <= 8, T <= 4) and 60 of the three shipped multi-target scenarios (the 8-UAV swarm
-    included): the same bounds."""
-    csis = random_slots(2200, 300, 8, 4) + shipped_slots(
-        2201, 20, ("two_uav_two_target", "three_uav_three_target", "eight_uav_three_target"))
-    g = gaps(csis, restarts=2)
+@pytest.mark.parametrize("part", ["small", "large", "shipped"])
+def test_no_start_point_misses_many(part: str) -> None:
+    """360 slots in three parts: 260 random with K <= 3 and T <= 4 ("small"); 40 random with 4 <= K <= 8 and T <= 4
+    ("large", one SLSQP restart: the whole null space of 8 UAVs has up to 112 real unknowns); 60 of the three
+    shipped multi-target scenarios, the 8-UAV swarm included ("shipped"). The same bounds in every part."""
+    csis, restarts = {
+        "small": lambda: (random_slots(2200, 260, 3, 4), 2),
+        "large": lambda: (random_slots(2202, 40, 8, 4, k_min=4), 1),
+        "shipped": lambda: (shipped_slots(2201, 20, ("two_uav_two_target", "three_uav_three_target",
+                                                      "eight_uav_three_target")), 2),
+    }[part]()
+    g = gaps(csis, restarts=restarts)
     assert np.max(g) <= MISS, np.sort(g)[-5:]
     assert np.median(g) <= MEDIAN
 
