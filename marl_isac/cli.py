@@ -325,6 +325,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
         agent_args = parse_agent_args(args.agent or ["uav=agents/sac.toml", "bs=agents/bs_fixed.toml"])
         trainer = start_run(args.out, [scenario] * (args.runs or 1), args.beamformer, agent_args, args.seed or 0,
                             force=args.force, threads=args.threads, **opts)
+        ran = trainer.envs[0].scenario.bs.beam
+        if ran != scenario.bs.beam:  # the BS agent's spec chose its beam rule (start_run / bs_scenario)
+            print(f"marl-isac train: note: --agent bs={agent_args.get('bs_0', agent_args.get('bs'))} acts on "
+                  f"bs.beam = {ran!r}: the run's scenario has it (the scenario had {scenario.bs.beam!r})",
+                  file=sys.stderr)
     with trainer:  # holds the run directory's lock until the command ends
         for path in trainer.removed_temp_files:
             print(f"marl-isac train: removed {path}, left by an interrupted save", file=sys.stderr)
@@ -486,8 +491,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr = sub.add_parser("train", help="train SAC agents (Algorithm 2) on a scenario")
     _add_env_args(tr)
     tr.add_argument("--agent", action="append", metavar="GROUP=SPEC",
-                    help="agent spec per group: uav (all UAVs: sac shared, masac), uav_K, bs (sac_bs with "
-                         "--set bs.beam=param); "
+                    help="agent spec per group: uav (all UAVs: sac shared, masac), uav_K, bs (bs_fixed, sac_bs: "
+                         "the learned leak / split, bs_oracle: the per-slot BS oracle); "
                          "default: uav=agents/sac.toml, bs=agents/bs_fixed.toml")
     tr.add_argument("--episodes", type=_int_in(1, MAX_EPISODES, " (resource bound)"), default=300,
                     help="total training episodes")

@@ -48,7 +48,8 @@ from marl_isac.physics.radar import REFLECTION_PHASES
 from marl_isac.presets import available_presets, preset_dir, resolve_preset
 
 __all__ = [
-    "AUTO", "BEAMS", "BEAMFORMER_KINDS", "CU", "ENVS_DIR", "FIELDS", "MAX_ANTENNAS", "MAX_CUS", "MAX_INR_DB",
+    "AUTO", "BEAMS", "BEAMFORMER_KINDS", "CU", "ENVS_DIR", "FIELDS", "LEAK_BEAMS", "MAX_ANTENNAS", "MAX_CUS",
+    "MAX_INR_DB",
     "MAX_SDR_ANTENNAS", "MAX_SLOTS", "MAX_TARGETS", "MAX_UAVS", "POWER_VIOLATIONS", "SPEED_NORMS", "UAV",
     "BaseStation", "BeamformerConfig", "Field", "ObservationConfig", "Radio", "Record", "RewardConfig", "Scenario",
     "Table", "Target", "available_scenarios", "check_beamformer", "db_to_linear", "declare", "declared",
@@ -60,7 +61,9 @@ __all__ = [
 ENVS_DIR: Path = preset_dir("envs")
 
 #: Allowed values of the string-valued options.
-BEAMS: tuple[str, ...] = ("sensing", "mrt_cu", "isac", "param")
+BEAMS: tuple[str, ...] = ("sensing", "mrt_cu", "isac", "param", "leak", "oracle")
+#: the BS beam rules whose action is the leak / split of :mod:`marl_isac.bs_action` (the agent's, or the oracle's)
+LEAK_BEAMS: tuple[str, ...] = ("leak", "oracle")
 BEAMFORMER_KINDS: tuple[str, ...] = beamformer_names()  # the one list of names (the beamformer registry)
 SPEED_NORMS: tuple[str, ...] = ("axis", "euclidean")
 POWER_VIOLATIONS: tuple[str, ...] = ("penalize", "clip")
@@ -430,6 +433,12 @@ class BaseStation(Record):
     beam: str = declare("choice", "sensing", choices=BEAMS, why="the BS beam rule")
     beam_param: float = declare("number", 1.0, lo=0.0, hi=1.0, why="rho for beam = 'param'")
     isac_margin_db: float = _db(0.0, 30.0, "dB", "SNR margin over gamma for beam = 'isac'", 3.0)
+    leak_min_db: float = _db(-120.0, -10.0, "dB", "smallest non-zero leak of beam = 'leak' / 'oracle' (action 0+; "
+                             "the leak axis is linear in dB from here to 0 dB)", -60.0)
+    split_range_db: float = _db(0.0, 60.0, "dB", "each target's sensing weight vs target 1 spans +-this "
+                                "(beam = 'leak' / 'oracle', T >= 2; 0: equal weights)", 20.0)
+    oracle_points: int = declare("integer", 33, lo=3, hi=1025, why="grid points per action coordinate of the "
+                                 "per-slot BS oracle (beam = 'oracle'); each costs a beamformer call per slot")
 
     power_w = _si("power_dbm", dbm_to_watt, "Maximum BS power P_bm (W).")
     isac_margin = _si("isac_margin_db", db_to_linear, "SNR margin over gamma for beam = 'isac', linear.")

@@ -16,9 +16,10 @@ from typing import Any
 
 import numpy as np
 
-from marl_isac.beamforming.base import Beamformer, SensingCSI, SlotCSI, frozen_from, uav_gain
-from marl_isac.beamforming.sensing import sensing_direction
-from marl_isac.config import Scenario
+from marl_isac.beamforming.base import Beamformer, SensingCSI, SlotCSI, aggregate, frozen_from, uav_gain
+from marl_isac.beamforming.sensing import sensing_direction, sensing_phases
+from marl_isac.bs_action import BsActionRule, leak_thresholds, search
+from marl_isac.config import LEAK_BEAMS, Scenario
 from marl_isac.physics.arrays import steering_derivative_norm_sq, steering_vector
 from marl_isac.physics.channels import (
     rician_channel,
@@ -36,6 +37,8 @@ from marl_isac.physics.sinr import received_power, sinr
 #: candidate beam parameters of the "isac" BS beam rule, from pure sensing down to pure MRT
 _ISAC_RHOS = np.linspace(1.0, 0.0, 41)
 _ZERO = const(0.0)
+#: the BS oracle evaluates its candidates in chunks of at most this many slots (candidates x batch)
+_ORACLE_CHUNK = 1 << 15
 
 
 class _once:  # noqa: N801 - used as a decorator, like functools.cached_property
@@ -61,7 +64,8 @@ class SlotOutcome:
     w_b (..., M) and w_u (..., K, L): BS and UAV beams (complex, sqrt(W)); status (..., K): beamformer status per
     UAV; crb (..., T): CRB of every target angle (rad^2); sinr (..., C): linear SINR (4) per CU; uav_power (..., K):
     ||w_u,k||^2 (W); budget (..., C): interference budget I_c of (12b) (W, < 0 where a CU is below gamma without
-    AN); csi: the beamformer's input.
+    AN); csi: the beamformer's input; bs_action (..., n): the BS action in effect for ``bs.beam = "leak"`` /
+    ``"oracle"`` (:mod:`marl_isac.bs_action`; the oracle's choice), None for the other beam rules.
     """
 
     w_b: np.ndarray
@@ -72,6 +76,7 @@ class SlotOutcome:
     uav_power: np.ndarray
     budget: np.ndarray
     csi: SlotCSI
+    bs_action: np.ndarray | None = None
 
     @_once
     def feasible(self) -> np.ndarray | bool:
@@ -129,6 +134,13 @@ class Scene:
         self.beam = s.bs.beam
         self.beam_param = s.bs.beam_param
         self.isac_margin = s.bs.isac_margin
+        #: the BS action's parameterisation (``bs.beam = "leak"`` / ``"oracle"``; None for the other rules)
+        self.bs_rule = BsActionRule(self._n_targets, s.bs.leak_min_db, s.bs.split_range_db,
+                                    oracle=s.bs.beam == "oracle") if s.bs.beam in LEAK_BEAMS else None
+        self.oracle_points = s.bs.oracle_points
+        self._objective_kind = s.beamformer.objective
+        # the targets' phase-aligned steering vectors e^{j phi_t} a(theta_t), (T, M): s(w) of the split
+        self._sense_terms = np.exp(1j * sensing_phases(self.a_bt))[:, None] * self.a_bt
 
         # what the slots reuse: the fixed nodes a UAV looks at (targets, CUs, the BS: one line of sight each), the
         # UAVs' unit array axes (shaped for that line of sight), the LoS part of the BS-CU channels, the BS's own
@@ -195,7 +207,8 @@ class Scene:
         """Rician BS-CU rows H_bc (..., C, M) of eq. (3) for fading samples ``scatter`` (..., C, M)."""
         return rician_channel(self._bs_los, self._bs_scale, scatter)
 
-    def bs_beam(self, h_bc: np.ndarray, rho: np.ndarray | float | None = None) -> np.ndarray:
+    def bs_beam(self, h_bc: np.ndarray, rho: np.ndarray | float | None = None,
+                bs_action: np.ndarray | None = None) -> np.ndarray:
         """The BS beam w_b (..., M) with ||w_b||^2 = P_bm, for channels h_bc (..., C, M).
 
         The beam parameter rho in [0, 1] mixes the unit sensing direction s (a(theta_bs)/sqrt(M) for one target)
@@ -203,17 +216,17 @@ class Scene:
         with phi aligning c to s. rho = 1 is the paper's fixed sensing beam ("sensing"), rho = 0 serves the CUs only
         ("mrt_cu"); "isac" takes the largest rho on a grid of 41 that keeps every CU's SNR above margin * gamma;
         "param" uses ``rho`` (the BS agent's action, scalar or (...)) or the scenario's ``bs.beam_param``.
+        "leak" and "oracle" take ``bs_action`` (..., n) (None: all zeros, the fixed sensing beam), see
+        :meth:`leak_beam`.
         """
+        if self.bs_rule is not None:
+            return self.leak_beam(h_bc, bs_action)
         batch = h_bc.shape[:-2]
         if self.beam == "sensing" and rho is None:
             out = np.empty((*batch, self.n_bs), dtype=complex)
             out[...] = self._w_sense
             return out
-        comm = np.sum(np.conj(h_bc) / norm(h_bc, keepdims=True), axis=-2)
-        comm = comm / norm(comm, keepdims=True)
-        overlap = vsum(np.conj(comm) * self.sense_dir, keepdims=True)  # np.vdot(comm, s)
-        size = np.abs(overlap)
-        comm = np.where(size > 0, comm * (overlap / np.where(size > 0, size, 1.0)), comm)
+        comm = self._cu_direction(h_bc, self.sense_dir)
         if rho is None:
             if self.beam == "mrt_cu":
                 rho = 0.0
@@ -230,6 +243,98 @@ class Scene:
         rho = np.asarray(rho, dtype=float)[..., None]
         v = np.sqrt(rho) * self.sense_dir + np.sqrt(1.0 - rho) * comm
         return np.sqrt(self.p_bs) * v / norm(v, keepdims=True)
+
+    @staticmethod
+    def _cu_direction(h_bc: np.ndarray, sense: np.ndarray) -> np.ndarray:
+        """The unit MRT direction to the CUs c (..., M): the sum of the CUs' unit conjugate channels, normalised and
+        rotated into phase with the sensing direction ``sense`` (M,) or (..., M) (s^H c real and >= 0)."""
+        comm = np.sum(np.conj(h_bc) / norm(h_bc, keepdims=True), axis=-2)
+        comm = comm / norm(comm, keepdims=True)
+        overlap = vsum(np.conj(comm) * sense, keepdims=True)  # np.vdot(comm, s)
+        size = np.abs(overlap)
+        return np.where(size > 0, comm * (overlap / np.where(size > 0, size, 1.0)), comm)
+
+    def _leak_directions(self, h_bc: np.ndarray, bs_action: np.ndarray | None
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The leak l (...), the unit sensing direction s(w) (M,) or (..., M) and the unit leak direction c_perp
+        (..., M) (orthogonal to s; 0 where c is parallel to s) of BS actions (..., n) (None: zeros)."""
+        rule = self.bs_rule
+        assert rule is not None
+        if bs_action is None:
+            bs_action = np.zeros(rule.dim)
+        a = np.asarray(bs_action, dtype=float)
+        leak = rule.leak(a[..., 0])
+        if self._n_targets == 1 or rule.split_range_db <= 0.0:
+            sense = self.sense_dir
+        else:
+            v = np.einsum("...t,tm->...m", np.sqrt(rule.weights(a[..., 1:])), self._sense_terms)
+            sense = v / norm(v, keepdims=True)
+        comm = self._cu_direction(h_bc, sense)
+        perp = comm - vsum(np.conj(sense) * comm, keepdims=True) * sense
+        size = norm(perp, keepdims=True)
+        perp = np.where(size > 1e-12, perp / np.where(size > 1e-12, size, 1.0), 0.0)
+        return leak, sense, perp
+
+    def leak_beam(self, h_bc: np.ndarray, bs_action: np.ndarray | None) -> np.ndarray:
+        """The BS beam of ``bs.beam = "leak"`` / ``"oracle"`` (:mod:`marl_isac.bs_action`), (..., M):
+        w_b = sqrt(P_bm) (sqrt(1 - l) s(w) + sqrt(l) c_perp) for channels h_bc (..., C, M) and BS actions
+        ``bs_action`` (..., n) (None: zeros, the fixed sensing beam); ||w_b||^2 = P_bm exactly (s and c_perp are
+        orthonormal; where c is parallel to s, c_perp = 0 and w_b = sqrt(P_bm (1 - l)) s)."""
+        leak, sense, perp = self._leak_directions(h_bc, bs_action)
+        leak = leak[..., None]
+        v = np.sqrt(1.0 - leak) * sense + np.sqrt(leak) * perp
+        return np.sqrt(self.p_bs) * v
+
+    def bs_thresholds(self, h_bc: np.ndarray, bs_action: np.ndarray) -> np.ndarray:
+        """The leaks (..., C) at which each CU's BS signal first reaches gamma sigma_c^2 (its interference budget
+        (12b) turns >= 0), for the sensing split of ``bs_action`` (..., n): :func:`~marl_isac.bs_action.leak_thresholds`
+        (0: served at l = 0; NaN: at no l)."""
+        _, sense, perp = self._leak_directions(h_bc, bs_action)
+        x = np.einsum("...cm,...m->...c", h_bc, np.broadcast_to(sense, perp.shape))
+        y = np.einsum("...cm,...m->...c", h_bc, perp)
+        return leak_thresholds(x, y, self._gamma * self._noise_cu / self.p_bs)
+
+    def oracle_action(self, uav_pos: np.ndarray, h_bc: np.ndarray, beamformer: Beamformer,
+                      power: np.ndarray | None = None, phase: np.ndarray | None = None,
+                      warm: np.ndarray | None = None, proposal: np.ndarray | None = None
+                      ) -> tuple[np.ndarray, np.ndarray]:
+        """The per-slot BS oracle of ``bs.beam = "oracle"``: for every slot, the BS action (..., n) that minimises the
+        slot's CRB objective (``beamformer.objective`` over the targets, the term of (7a)) given the slot (UAV
+        positions (..., K, 3) m, BS channels h_bc (..., C, M), the beamformer's response to each candidate beam with
+        ``power`` (..., K) W, ``phase`` (..., T) rad and ``warm`` (..., K, L) as :meth:`slot` takes them), searched
+        by :func:`marl_isac.bs_action.search` with ``bs.oracle_points`` grid points per coordinate. ``proposal``
+        (..., n): the BS agent's action, a candidate besides the fixed beam (a = 0). Returns (action, objective).
+        """
+        lead = [uav_pos.shape[:-2], h_bc.shape[:-2]]
+        lead += [x.shape[:-1] for x in (power, phase) if x is not None]
+        lead += [warm.shape[:-2]] if warm is not None else []
+        batch = np.broadcast_shapes(*lead)
+        size = max(int(np.prod(batch)), 1)
+
+        def objective(cand: np.ndarray) -> np.ndarray:
+            g = cand.shape[0]
+            out = np.empty((g, *batch))
+            step = max(_ORACLE_CHUNK // size, 1)
+            for i in range(0, g, step):
+                c = cand[i:i + step]
+                shape = (c.shape[0], *batch)
+                h = np.broadcast_to(h_bc, (*shape, *h_bc.shape[-2:]))
+                w_b = self.leak_beam(h, c)
+                csi = self.csi(np.broadcast_to(uav_pos, (*shape, *uav_pos.shape[-2:])), h, w_b,
+                               None if phase is None else np.broadcast_to(phase, (*shape, phase.shape[-1])))
+                p = None if power is None else np.broadcast_to(power, (*shape, power.shape[-1]))
+                if warm is not None:
+                    res = beamformer(csi, p, warm=np.broadcast_to(warm, (*shape, *warm.shape[-2:])))
+                else:
+                    res = beamformer(csi, p)
+                out[i:i + step] = aggregate(self.crb(w_b, csi, res.w), self._objective_kind)
+            return out
+
+        def thresholds(best: np.ndarray) -> np.ndarray:
+            return self.bs_thresholds(np.broadcast_to(h_bc, (*batch, *h_bc.shape[-2:])), best)
+
+        assert self.bs_rule is not None
+        return search(objective, self.bs_rule, batch, self.oracle_points, thresholds, proposal)
 
     # ------------------------------------------------------------------------------------------------ UAV side
     def csi(self, uav_pos: np.ndarray, h_bc: np.ndarray, w_b: np.ndarray, phase: np.ndarray | None = None) -> SlotCSI:
@@ -285,6 +390,8 @@ class Scene:
         rho: np.ndarray | float | None = None,
         phase: np.ndarray | None = None,
         warm: np.ndarray | None = None,
+        bs_action: np.ndarray | None = None,
+        bs_search: bool = True,
     ) -> SlotOutcome:
         """Evaluate slots: BS channel and beam, the beamformer service for all UAVs, SINR (4) and CRB (6)/(21).
 
@@ -295,10 +402,16 @@ class Scene:
         None: psi = 0, the only choice that needs no draw; for one target every choice gives the same slot).
         ``warm`` (..., K, L): the previous slot's UAV beams, for a beamformer that declares ``warm_start``
         (:func:`~marl_isac.beamforming.base.takes_warm_start`; the caller passes None to any other, and for a cold
-        solve).
+        solve). ``bs_action`` (..., n): the BS agent's action for ``bs.beam = "leak"`` (None: the fixed beam); for
+        ``"oracle"`` the slot's beam is :meth:`oracle_action`'s, ``bs_action`` one of its candidates (with
+        ``bs_search`` False: ``bs_action`` as given, e.g. the oracle's choice re-evaluated).
         """
         h_bc = self.bs_channel(scatter)
-        w_b = self.bs_beam(h_bc, rho)
+        if self.beam == "oracle" and bs_search:
+            bs_action = self.oracle_action(uav_pos, h_bc, beamformer, power, phase, warm, bs_action)[0]
+        elif self.bs_rule is not None and bs_action is None:  # the fixed beam, one action per slot
+            bs_action = np.zeros((*np.broadcast_shapes(uav_pos.shape[:-2], h_bc.shape[:-2]), self.bs_rule.dim))
+        w_b = self.bs_beam(h_bc, rho, bs_action)
         csi = self.csi(uav_pos, h_bc, w_b, phase)
         result = beamformer(csi, power, warm=warm) if warm is not None else beamformer(csi, power)
         w_u = result.w
@@ -312,4 +425,5 @@ class Scene:
             uav_power=sq_norm(w_u),
             budget=csi.interference_budget(),
             csi=csi,
+            bs_action=bs_action if self.bs_rule is not None else None,
         )

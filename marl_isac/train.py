@@ -51,6 +51,7 @@ import torch
 
 from marl_isac import __version__
 from marl_isac import checkpoint as ckpt
+from marl_isac.agents import spec as agent_specs
 from marl_isac.agents.learner import Learner, ScriptedLearner
 from marl_isac.agents.masac import JointReplayBuffer, MASACSpec
 from marl_isac.agents.policy import AgentContext
@@ -527,12 +528,11 @@ class Trainer:
             self.actors.append(Group(group, members, spec, learner, learner.make_buffer() if learner.learns else None,
                                      space.low.astype(float), space.high.astype(float)))
         self.groups: list[Group] = [g for g in self.actors if g.learner.learns]
-        other_beams = [e.scenario.bs.beam for e in self.envs if e.scenario.bs.beam != "param"]
-        for g in self.groups:
-            if "bs_0" in g.agents and other_beams:
-                raise ConfigError(f"--agent {g.name}: a learning BS acts on its beam parameter rho, which the "
-                                  f"environment uses only with bs.beam = 'param' (the run has bs.beam = "
-                                  f"{other_beams[0]!r}): add --set bs.beam=param, or keep bs=bs_fixed")
+        for g in self.actors:  # a learning BS or the BS oracle needs a beam rule that uses its action
+            errors = [agent_specs.bs_beam_error(g.spec, g.learner.learns, g.name, e.scenario.bs.beam)
+                      for e in self.envs if "bs_0" in g.agents]
+            if any(errors):
+                raise ConfigError(next(m for m in errors if m))
         #: whether any learning group declared that it needs the centralised state (``uses_state``)
         self._needs_state = any(g.learner.uses_state for g in self.groups)
         #: scripted agent -> its policy (a :class:`~marl_isac.agents.policy.Policy`)
@@ -912,10 +912,16 @@ def start_run(out_dir: str | Path, scenarios: Sequence[Scenario], beamformer: st
     locked and checked writable. A directory that already holds a run (any of :data:`RUN_FILES`) is refused
     unless ``force``, which deletes those files (nothing else) and starts afresh.
 
+    The BS agent's beam rule is set on every run's scenario where the scenario's own does not suit it
+    (:func:`~marl_isac.agents.spec.bs_scenario`: ``agents/sac_bs.toml`` acts on ``bs.beam = "leak"``, ``bs_oracle``
+    on ``"oracle"``); the run's identity holds the scenario as trained.
+
     Raises:
         RunDirError: locked by another process, not writable, or already holding a run (without ``force``).
     """
     out = Path(out_dir)
+    bs = agent_args.get("bs_0", agent_args.get("bs"))
+    scenarios = [agent_specs.bs_scenario(s, bs) for s in scenarios] if bs is not None else list(scenarios)
     trainer = Trainer(make_envs(scenarios, beamformer), agent_args, seed=seed, out_dir=out, **kwargs)
     try:
         trainer._lock = lock = RunLock.acquire(out)

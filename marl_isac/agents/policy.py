@@ -7,6 +7,8 @@ from typing import Protocol
 
 import numpy as np
 
+from marl_isac.bs_action import BsActionRule
+
 
 @dataclass(frozen=True)
 class AgentContext:
@@ -22,6 +24,9 @@ class AgentContext:
     dt: float
     speed_norm: str
     action_dim: int
+    #: the BS's action parameterisation (:class:`marl_isac.bs_action.BsActionRule`) when ``bs.beam`` is "leak" or
+    #: "oracle" (its action is then the residual leak / split, 0 = the fixed beam); None otherwise and for UAVs
+    bs_rule: BsActionRule | None = None
 
 
 class Policy(Protocol):

@@ -1,4 +1,5 @@
-"""Scripted policies: straight line (benchmarks 2 and 3), hover at a point, follow a given path, fixed BS beam."""
+"""Scripted policies: straight line (benchmarks 2 and 3), hover at a point, follow a given path, fixed BS beam, and the
+per-slot BS oracle."""
 
 from __future__ import annotations
 
@@ -81,7 +82,11 @@ class FollowPath:
 
 
 class FixedBeam:
-    """The BS's scripted policy: a constant beam parameter rho (1 = the paper's sensing beam)."""
+    """The BS's scripted policy: a constant beam parameter rho (1 = the paper's sensing beam).
+
+    Under ``bs.beam = "leak"`` / ``"oracle"`` (the context carries the BS's :class:`~marl_isac.bs_action.BsActionRule`)
+    rho is the power share of the sensing direction: the action is the leak 1 - rho with equal target weights
+    (rho = 1: all zeros, the fixed beam exactly)."""
 
     def __init__(self, rho: float = 1.0) -> None:
         if not 0.0 <= rho <= 1.0:
@@ -89,8 +94,27 @@ class FixedBeam:
         self.rho = rho
 
     def act(self, obs: np.ndarray, ctx: AgentContext | None = None, deterministic: bool = True) -> np.ndarray:
-        """Return [rho]."""
+        """Return [rho] (the leak action of 1 - rho under "leak" / "oracle")."""
+        rule = None if ctx is None else ctx.bs_rule
+        if rule is not None:
+            return rule.action(leak=1.0 - self.rho).astype(np.float32)
         return np.array([self.rho], dtype=np.float32)
+
+
+class BsOracle:
+    """The per-slot BS oracle as the BS's scripted policy (``--agent bs=bs_oracle``): the beam is searched inside every
+    slot (:meth:`marl_isac.scene.Scene.oracle_action`: the leak / split with the lowest CRB given the slot's positions,
+    fading and UAV beamformer response), which ``bs.beam = "oracle"`` makes the environment do; this policy proposes
+    the fixed beam (all zeros), one of the oracle's candidates. In any other beam rule it refuses to act: it would
+    silently be a fixed beam."""
+
+    def act(self, obs: np.ndarray, ctx: AgentContext | None = None, deterministic: bool = True) -> np.ndarray:
+        """The fixed-beam proposal (n,) zeros; ValueError unless the environment runs ``bs.beam = "oracle"``."""
+        rule = None if ctx is None else ctx.bs_rule
+        if rule is None or not rule.oracle:
+            raise ValueError("the BS oracle (kind = 'bs_oracle') searches the beam inside the slot: it needs "
+                             "bs.beam = 'oracle' (--set bs.beam=oracle)")
+        return np.zeros(rule.dim, dtype=np.float32)
 
 
 def parse_policy(spec: str) -> StraightLine | HoverAt:

@@ -11,12 +11,12 @@ from typing import Any
 from marl_isac.agents.learner import Learner, ScriptedLearner
 from marl_isac.agents.masac import MASAC, MASACSpec
 from marl_isac.agents.sac import AgentConfig, SACConfig, make_sac
-from marl_isac.agents.scripted import FixedBeam, HoverAt, StraightLine
-from marl_isac.config import MAX_COORD_M, Field, Table, declared, read_toml
+from marl_isac.agents.scripted import BsOracle, FixedBeam, HoverAt, StraightLine
+from marl_isac.config import MAX_COORD_M, Field, Scenario, Table, declared, read_toml, with_overrides
 from marl_isac.errors import ConfigError, prefix_errors
 from marl_isac.presets import resolve_preset
 
-_KIND = Field("choice", "sac", choices=("sac", "masac", "straight_line", "hover_at", "bs_fixed"),
+_KIND = Field("choice", "sac", choices=("sac", "masac", "straight_line", "hover_at", "bs_fixed", "bs_oracle"),
               why="the policy kind")
 _POWER_FRACTION = Field("number", 1.0, lo=0.0, hi=1.0, why="fraction of P_um the UAV transmits")
 #: the declared parameters of each scripted policy kind (a :class:`ScriptedSpec` each)
@@ -25,12 +25,21 @@ _SCRIPTED_FIELDS: dict[str, dict[str, Field]] = {
     "hover_at": {"kind": _KIND, "point": Field("vector", size=2, hi=MAX_COORD_M, unit="m", why="hover point (x, y)"),
                  "power_fraction": _POWER_FRACTION},
     "bs_fixed": {"kind": _KIND, "rho": Field("number", 1.0, lo=0.0, hi=1.0, why="the BS beam's sensing share rho")},
+    "bs_oracle": {"kind": _KIND},
 }
 #: which agents each scripted policy kind can drive: a UAV ("uav", a velocity action) or the BS ("bs", its beam rho)
-SCRIPTED_ROLES: dict[str, str] = {"straight_line": "uav", "hover_at": "uav", "bs_fixed": "bs"}
+SCRIPTED_ROLES: dict[str, str] = {"straight_line": "uav", "hover_at": "uav", "bs_fixed": "bs", "bs_oracle": "bs"}
+#: the BS beam rules a learning BS acts on (its action is rho for "param", the leak / split of
+#: :mod:`marl_isac.bs_action` for "leak"); ``bs_beam`` of its agent file picks the one a new run is given
+LEARNING_BS_BEAMS: tuple[str, ...] = ("leak", "param")
+#: ``bs_beam`` of a learning agent file: the BS beam rule it acts on when it drives the BS
+_BS_BEAM = Field("choice", None, choices=LEARNING_BS_BEAMS,
+                 why="the BS beam rule this spec acts on as the BS; a new run's scenario gets it unless it has one "
+                     "of these already")
 #: the declarations of a SAC agent file by section (docs/limits.md renders them with ``limits_table``)
 AGENT_FIELDS: dict[str, dict[str, Field]] = {
-    "": {**declared(AgentConfig), "kind": _KIND, "sac": Field("table", {}, why="the SAC hyperparameters")},
+    "": {**declared(AgentConfig), "kind": _KIND, "bs_beam": _BS_BEAM,
+         "sac": Field("table", {}, why="the SAC hyperparameters")},
     "sac": declared(SACConfig),
 }
 #: the scripted policy kinds (a :class:`ScriptedSpec` each)
@@ -40,17 +49,20 @@ SPEC_KINDS: tuple[str, ...] = _KIND.choices
 
 @dataclass(frozen=True)
 class ScriptedSpec:
-    """A scripted policy: ``kind`` (straight_line, hover_at, bs_fixed) and its parameters (as given, checked)."""
+    """A scripted policy: ``kind`` (straight_line, hover_at, bs_fixed, bs_oracle) and its parameters (as given,
+    checked)."""
 
     kind: str
     params: dict[str, Any] = field(default_factory=dict)
 
-    def build(self) -> StraightLine | HoverAt | FixedBeam:
+    def build(self) -> StraightLine | HoverAt | FixedBeam | BsOracle:
         """The policy object."""
         if self.kind == "straight_line":
             return StraightLine(**self.params)
         if self.kind == "hover_at":
             return HoverAt(**self.params)
+        if self.kind == "bs_oracle":
+            return BsOracle(**self.params)
         return FixedBeam(**self.params)
 
 
@@ -76,6 +88,9 @@ def spec_from_mapping(data: Any, path: str = "") -> AgentSpec:
     has_kind = isinstance(data, Mapping) and "kind" in data
     kind = _KIND.read(f"{path}.kind" if path else "kind", data["kind"]) if has_kind else "sac"
     if kind in ("sac", "masac"):
+        if isinstance(data, Mapping) and "bs_beam" in data:  # read by bs_beam_of (the run's scenario), not the spec
+            _BS_BEAM.read(f"{path}.bs_beam" if path else "bs_beam", data["bs_beam"])
+            data = {k: v for k, v in data.items() if k != "bs_beam"}
         return (AgentConfig if kind == "sac" else MASACSpec).from_mapping(data, path)
     table = Table(data, path, _SCRIPTED_FIELDS[kind])
     values = table.values()  # every parameter checked (a missing required one fails here)
@@ -101,9 +116,50 @@ def load_agent_spec(source: str | os.PathLike[str]) -> AgentSpec:
         return spec
 
 
+def bs_beam_of(source: str | os.PathLike[str] | AgentSpec) -> str | None:
+    """The BS beam rule a BS agent ``source`` (a spec path, a shipped name or a spec) needs a new run's scenario to have
+    when the scenario's ``bs.beam`` does not suit it (:func:`bs_beam_error`): ``"oracle"`` for ``kind = "bs_oracle"``,
+    a learning file's ``bs_beam``; None: nothing to set (a fixed beam works under every rule; a learning spec object
+    or a file without ``bs_beam`` leaves the scenario as it is)."""
+    if isinstance(source, ScriptedSpec):
+        return "oracle" if source.kind == "bs_oracle" else None
+    if not isinstance(source, (str, os.PathLike)):
+        return None
+    path = resolve_spec_path(source)
+    spec = load_agent_spec(path)  # every field checked, bs_beam included
+    if isinstance(spec, ScriptedSpec):
+        return bs_beam_of(spec)
+    data = read_toml(path)
+    return data.get("bs_beam") if isinstance(data, Mapping) else None
+
+
+def bs_scenario(scenario: Scenario, source: str | os.PathLike[str] | AgentSpec) -> Scenario:
+    """``scenario`` with the BS beam rule the BS agent ``source`` needs (:func:`bs_beam_of`), where its own rule
+    does not suit the agent (a learning BS keeps "param" or "leak", the oracle needs "oracle"); otherwise as it is."""
+    want = bs_beam_of(source)
+    have = scenario.bs.beam
+    if want is None or have == want or (want in LEARNING_BS_BEAMS and have in LEARNING_BS_BEAMS):
+        return scenario
+    return with_overrides(scenario, {"bs.beam": want})
+
+
+def bs_beam_error(spec: AgentSpec, learns: bool, group: str, beam: str) -> str | None:
+    """Why the BS agent ``spec`` (of group ``group``; ``learns``: a learning kind) cannot act in a scenario with
+    ``bs.beam = beam``, as one line naming what to set; None when it can."""
+    if learns and beam not in LEARNING_BS_BEAMS:
+        return (f"--agent {group}: a learning BS acts on its beam parameter rho (bs.beam = 'param') or on the leak / "
+                f"split of its beam (bs.beam = 'leak'), the environment uses neither with bs.beam = {beam!r}: add "
+                f"--set bs.beam=leak (what agents/sac_bs.toml sets in a new run) or --set bs.beam=param, or keep "
+                f"bs=bs_fixed")
+    if isinstance(spec, ScriptedSpec) and spec.kind == "bs_oracle" and beam != "oracle":
+        return (f"--agent {group}: kind = 'bs_oracle' searches the BS beam inside every slot, which the environment "
+                f"does with bs.beam = 'oracle' (the run has bs.beam = {beam!r}): add --set bs.beam=oracle")
+    return None
+
+
 def _check_action(spec: AgentConfig | MASACSpec, group: str, agents: Sequence[str], act_dim: int) -> None:
-    """The spec's ``action`` must fit the environment's action length (the BS's is its 1-D beam parameter)."""
-    want = spec.action_dim if agents[0] != "bs_0" else 1
+    """The spec's ``action`` must fit the environment's action length (the BS's is whatever its beam rule takes)."""
+    want = spec.action_dim if agents[0] != "bs_0" else act_dim
     if act_dim != want:
         raise ConfigError(
             f"--agent {group}: spec action = {spec.action!r} needs a {want}-D action, but the environment's "

@@ -168,7 +168,7 @@ class BatchState:
     log_crb_rel: np.ndarray  # (B,) log(objective / CRB_ref), the normalised log-CRB of rewards and observations
     sinr_db: np.ndarray  # (B, C)
     min_sep: np.ndarray  # (B,) closest UAV pair (horizontal), m; NO_PAIR_SEPARATION for K = 1
-    rho: np.ndarray | None  # (B,) BS beam parameter in effect, None for "isac"
+    rho: np.ndarray | None  # (B,) BS beam parameter in effect (1 - leak for "leak" / "oracle"), None for "isac"
     correction: np.ndarray  # (B, K) m/s
     safety: np.ndarray  # (B,) SafetyStatus codes
     violated: np.ndarray  # (B, K) bool: this UAV's AN broke a CU's SINR (agent-powered MRT)
@@ -229,6 +229,10 @@ class VectorUavIsacEnv:
         # a warm-starting beamformer gets each copy's beams of the previous slot (the state holds them: a
         # checkpoint restores them with the rest, and copy i sees what the single env with its seed sees)
         self._warm = takes_warm_start(beamformer) and self._per_copy is None
+        if s.bs.beam == "oracle" and beamformer.stateful:
+            raise ConfigError(f"bs.beam = 'oracle' with beamformer = {beamformer.name!r}: the per-slot BS oracle calls "
+                              "the beamformer on every candidate beam, which a stateful (randomised) beamformer "
+                              "cannot serve copy by copy; use a deterministic one (e.g. 'exact', 'crb_fast', 'mrt')")
         self._mrt_safe = make_beamformer("mrt")
         self.scene = Scene(s)
         self.n_uavs = k = s.n_uavs
@@ -256,9 +260,18 @@ class VectorUavIsacEnv:
         box = gymnasium.spaces.Box
         self.observation_spaces = {a: box(-np.inf, np.inf, shape=(uav_obs,), dtype=np.float32)
                                    for a in self.uav_agents}
-        self.observation_spaces["bs_0"] = box(-np.inf, np.inf, shape=(2 + s.n_cus,), dtype=np.float32)
+        #: the BS action's parameterisation for ``bs.beam = "leak"`` / ``"oracle"`` (None for the rho rules); the BS
+        #: then also observes the UAVs' positions and, for T >= 2, every target's log-CRB (what its split acts on)
+        self.bs_rule = self.scene.bs_rule
+        self._bs_leak = self.bs_rule is not None
+        self._bs_extra = (2 * k + (s.n_targets if s.n_targets > 1 else 0)) if self._bs_leak else 0
+        self.observation_spaces["bs_0"] = box(-np.inf, np.inf, shape=(2 + s.n_cus + self._bs_extra,),
+                                              dtype=np.float32)
         self.action_spaces = {a: box(-1.0, 1.0, shape=(act_dim,), dtype=np.float32) for a in self.uav_agents}
-        self.action_spaces["bs_0"] = box(0.0, 1.0, shape=(1,), dtype=np.float32)
+        if self.bs_rule is not None:  # the residual leak / split action, 0 = the fixed beam (marl_isac.bs_action)
+            self.action_spaces["bs_0"] = box(-1.0, 1.0, shape=(self.bs_rule.dim,), dtype=np.float32)
+        else:
+            self.action_spaces["bs_0"] = box(0.0, 1.0, shape=(1,), dtype=np.float32)
         self.state_space = self._make_state_space()
         self.np_random = [seeding.np_random(None)[0] for _ in range(b)]
         self._phase_rng = [g.spawn(1)[0] for g in self.np_random]  # the scattering phases' streams
@@ -272,7 +285,7 @@ class VectorUavIsacEnv:
         # parameter of a fixed beam rule (None for "isac": the Scene picks rho inside the slot)
         self._no_violation = np.zeros((b, k), dtype=bool)
         self._no_pair = np.full(b, NO_PAIR_SEPARATION)
-        fixed_rho = {"sensing": 1.0, "mrt_cu": 0.0, "param": s.bs.beam_param}.get(s.bs.beam)
+        fixed_rho = {"sensing": 1.0, "mrt_cu": 0.0, "param": s.bs.beam_param, "leak": 1.0}.get(s.bs.beam)
         self._rho_fixed = None if fixed_rho is None else np.full(b, fixed_rho)
         for shared in (self._no_violation, self._no_pair, self._rho_fixed):
             if shared is not None:
@@ -357,7 +370,7 @@ class VectorUavIsacEnv:
         return AgentContext(
             agent=agent, index=k, position=pos, goal=goal, steps_left=self.n_slots - st.t, n_slots=self.n_slots,
             v_max=self.v_max, dt=self.dt, speed_norm=self.scenario.speed_norm,
-            action_dim=self.action_spaces[agent].shape[0],
+            action_dim=self.action_spaces[agent].shape[0], bs_rule=self.bs_rule if k < 0 else None,
         )
 
     # ------------------------------------------------------------------------------------------------ API
@@ -393,7 +406,8 @@ class VectorUavIsacEnv:
     def step(self, actions: Mapping[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
         """Advance every copy one slot: safety filter, move, fading, BS beam, beamformer service, SINR, CRB, rewards.
 
-        ``actions``: ``{agent: (B, action_dim)}`` for every UAV (and ``bs_0`` when ``bs.beam = "param"``).
+        ``actions``: ``{agent: (B, action_dim)}`` for every UAV (and ``bs_0`` when ``bs.beam`` is "param", "leak"
+        or "oracle").
         """
         if self._state is None:
             raise RuntimeError("step() before reset(): call reset() first")
@@ -413,7 +427,7 @@ class VectorUavIsacEnv:
         for i, a in enumerate(self.uav_agents):
             check_action(a, actions, self.action_spaces[a], batch, uav[..., i, :])
         bs = None
-        if "bs_0" in actions or self._bs_param:
+        if "bs_0" in actions or self._bs_param or self._bs_leak:
             bs = check_action("bs_0", actions, self.action_spaces["bs_0"], batch)
         return uav, bs
 
@@ -438,9 +452,11 @@ class VectorUavIsacEnv:
         power = None
         if self.agent_power:
             power = (np.minimum(np.maximum(uav[..., 2], minus_one), one) + 1.0) / 2.0 * self.scene.p_max
-        rho = None
+        rho = leak_action = None
         if bs_action is not None and self._bs_param:
             rho = np.minimum(np.maximum(bs_action[:, 0], self._c_zero), one)
+        elif bs_action is not None and self._bs_leak:
+            leak_action = np.minimum(np.maximum(bs_action, minus_one), one)
         steps_left = self.n_slots - prev.t
         pos = prev.pos.copy()
         # every copy at once: the per-UAV closed form, or (separation couples the UAVs) the batched certificates
@@ -448,7 +464,7 @@ class VectorUavIsacEnv:
         res = project_checked(self.safety, pos[..., :2], velocity, steps_left)
         pos[..., :2] = res.position  # p + v dt inside the area; exactly q_F after the last move (7e)
         correction, safety = res.correction, res.status  # int8 codes (the infos hold them as int64)
-        out = self._evaluate(pos, rho, power, prev.outcome.w_u)
+        out = self._evaluate(pos, rho, power, prev.outcome.w_u, leak_action)
         t = prev.t + 1
         cu_violation = out.sinr < self._gamma_violated  # (B, C)
         if self.agent_power:  # blame every UAV that sent AN a CU could not tolerate
@@ -462,20 +478,23 @@ class VectorUavIsacEnv:
 
     # ------------------------------------------------------------------------------------------------ physics
     def _beamform(self, pos: np.ndarray, scatter: np.ndarray, bf: Beamformer, power: np.ndarray | None,
-                  rho: np.ndarray | None, phase: np.ndarray | None = None, warm: np.ndarray | None = None
-                  ) -> SlotOutcome:
+                  rho: np.ndarray | None, phase: np.ndarray | None = None, warm: np.ndarray | None = None,
+                  bs_action: np.ndarray | None = None, bs_search: bool = True) -> SlotOutcome:
         """One batched slot; a stateful beamformer answers copy by copy with its own instance (same code path);
-        ``warm`` (B, K, L): the previous slot's beams, for a warm-starting beamformer (None: cold)."""
+        ``warm`` (B, K, L): the previous slot's beams, for a warm-starting beamformer (None: cold); ``bs_action``
+        (B, n): the BS action of ``bs.beam = "leak"`` / ``"oracle"`` (None: the fixed beam / no proposal), searched
+        around by the oracle unless ``bs_search`` is False."""
         if self._per_copy is None or bf is not self.beamformer:
             return self.scene.slot(pos, scatter, bf, power=power, rho=rho, phase=phase,
-                                   warm=warm if bf is self.beamformer else None)
+                                   warm=warm if bf is self.beamformer else None, bs_action=bs_action,
+                                   bs_search=bs_search)
         per_copy = iter(self._per_copy)
 
         def solve(csi: Any, p: np.ndarray | None) -> Any:
             return next(per_copy)(csi, p)
 
         return self.scene.slot(pos, scatter, lambda csi, p: per_slot(solve, csi, p), power=power, rho=rho,
-                               phase=phase)
+                               phase=phase, bs_action=bs_action)
 
     def _next_fading(self) -> tuple[np.ndarray, np.ndarray | None]:
         """The next slot's fading (B, C, M) and scattering phases (B, T) or None, of every copy, from blocks of
@@ -494,13 +513,13 @@ class VectorUavIsacEnv:
         return self._fading[:, i], None if self._phases is None else self._phases[:, i]
 
     def _evaluate(self, pos: np.ndarray, rho: np.ndarray | None, power: np.ndarray | None,
-                  warm: np.ndarray | None = None) -> SlotOutcome:
+                  warm: np.ndarray | None = None, bs_action: np.ndarray | None = None) -> SlotOutcome:
         scatter, phase = self._next_fading()  # (B, C, M) and (B, T) or None, copy i from its own generators
         if self.agent_power and power is None:
             # benchmark 4 at q_I: no power was chosen yet, so the first slot uses the largest SINR-safe MRT power
-            return self._beamform(pos, scatter, self._mrt_safe, None, rho, phase)
+            return self._beamform(pos, scatter, self._mrt_safe, None, rho, phase, bs_action=bs_action)
         warm = warm if self._warm else None
-        out = self._beamform(pos, scatter, self.beamformer, power, rho, phase, warm)
+        out = self._beamform(pos, scatter, self.beamformer, power, rho, phase, warm, bs_action)
         if power is not None and self.scenario.reward.power_violation == "clip":
             # benchmark 4 with clipping: scale the agents' powers down jointly until every CU meets gamma
             over = np.any(out.sinr < self.scenario.radio.sinr_threshold, axis=-1)  # (B,)
@@ -510,7 +529,11 @@ class VectorUavIsacEnv:
                 with np.errstate(divide="ignore", invalid="ignore"):
                     scale = np.min(np.where(leak > 0, budget / leak, np.inf), axis=-1)
                 scale = np.where(over, np.minimum(scale, 1.0), 1.0)
-                out = self._beamform(pos, scatter, self.beamformer, power * scale[:, None], rho, phase, warm)
+                # the BS beam stays the one in effect (the oracle's choice for the agents' powers: the scale that
+                # keeps every CU at gamma was computed under it)
+                action = out.bs_action if self._bs_leak else None
+                out = self._beamform(pos, scatter, self.beamformer, power * scale[:, None], rho, phase, warm,
+                                     action, bs_search=False)
         return out
 
     def _objective(self, out: SlotOutcome) -> np.ndarray:
@@ -532,7 +555,9 @@ class VectorUavIsacEnv:
             min_sep = np.min(np.hypot(sep[..., 0], sep[..., 1]), axis=-1)
         else:
             min_sep = self._no_pair
-        if rho is None:
+        if self._bs_leak:  # the power share of the sensing direction, 1 - leak, of the action in effect
+            rho = 1.0 - self.bs_rule.leak(out.bs_action[..., 0])
+        elif rho is None:
             rho = self._rho_fixed
         objective = self._objective(out)
         log_crb = np.log(objective)
@@ -567,14 +592,16 @@ class VectorUavIsacEnv:
         return obs
 
     def observation_arrays(self) -> tuple[np.ndarray, np.ndarray]:
-        """The observations of all UAVs, (K, B, obs_dim), and of the BS, (B, 2 + C): float32, every entry computed in
-        float64 and rounded once.
+        """The observations of all UAVs, (K, B, obs_dim), and of the BS, (B, bs_obs_dim): float32, every entry
+        computed in float64 and rounded once.
 
         UAV k: its (x, y) normalised to the flight area, its distance to q_F over the area's diagonal and the slot's
         normalised log-CRB (the paper's four numbers), then the components of :attr:`obs_parts` that are on, in
         the order of :data:`OBS_EXTRAS`: time left (N_u - n) / N_u; the other UAVs' normalised (x, y) minus its own,
         in UAV order; its AN power over P_max; the one-hot agent index e_k of length K. The BS: the time left, the
-        normalised log-CRB and each CU's SINR margin (SINR_dB - gamma_dB) / 10.
+        normalised log-CRB and each CU's SINR margin (SINR_dB - gamma_dB) / 10; with ``bs.beam = "leak"`` /
+        ``"oracle"`` also every UAV's normalised (x, y) in UAV order and, for T >= 2, each target's normalised
+        log-CRB 10 log(CRB_t / CRB_ref) (what its leak and split act on), (B, 2 + C + 2K (+ T)).
         """
         cfg = self.obs_parts
         st = self.current
@@ -599,10 +626,15 @@ class VectorUavIsacEnv:
             col += 1
         if cfg["agent_index"]:
             uav[..., col:col + k] = np.eye(k)[:, None, :]
-        bs = np.empty((b, 2 + self.scene.n_cus), dtype=np.float32)
+        c = self.scene.n_cus
+        bs = np.empty((b, 2 + c + self._bs_extra), dtype=np.float32)
         bs[:, 0] = time_left
         bs[:, 1] = log_crb
-        bs[:, 2:] = (st.sinr_db - self._c_threshold_db) / self._c_ten
+        bs[:, 2:2 + c] = (st.sinr_db - self._c_threshold_db) / self._c_ten
+        if self._bs_extra:  # "leak" / "oracle": the UAVs' normalised (x, y), then (T >= 2) each target's log-CRB
+            bs[:, 2 + c:2 + c + 2 * k] = xy.reshape(b, 2 * k)
+            if self._bs_extra > 2 * k:
+                bs[:, 2 + c + 2 * k:] = (np.log(st.outcome.crb) - self._c_log_crb_ref) * self._c_crb_scale
         return uav, bs
 
     def _infos(self) -> dict[str, dict[str, np.ndarray]]:
