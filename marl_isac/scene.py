@@ -139,8 +139,10 @@ class Scene:
                                     oracle=s.bs.beam == "oracle") if s.bs.beam in LEAK_BEAMS else None
         self.oracle_points = s.bs.oracle_points
         self._objective_kind = s.beamformer.objective
-        # the targets' phase-aligned steering vectors e^{j phi_t} a(theta_t), (T, M): s(w) of the split
-        self._sense_terms = np.exp(1j * sensing_phases(self.a_bt))[:, None] * self.a_bt
+        # the targets' phase-aligned steering vectors e^{j phi_t} a(theta_t), (T, M): s(w) of the split (the phase
+        # search runs again only where a split is used)
+        self._sense_terms = (np.exp(1j * sensing_phases(self.a_bt))[:, None] * self.a_bt
+                             if self.bs_rule is not None and self._n_targets > 1 else None)
 
         # what the slots reuse: the fixed nodes a UAV looks at (targets, CUs, the BS: one line of sight each), the
         # UAVs' unit array axes (shaped for that line of sight), the LoS part of the BS-CU channels, the BS's own

@@ -285,7 +285,7 @@ class VectorUavIsacEnv:
         # parameter of a fixed beam rule (None for "isac": the Scene picks rho inside the slot)
         self._no_violation = np.zeros((b, k), dtype=bool)
         self._no_pair = np.full(b, NO_PAIR_SEPARATION)
-        fixed_rho = {"sensing": 1.0, "mrt_cu": 0.0, "param": s.bs.beam_param, "leak": 1.0}.get(s.bs.beam)
+        fixed_rho = {"sensing": 1.0, "mrt_cu": 0.0, "param": s.bs.beam_param}.get(s.bs.beam)
         self._rho_fixed = None if fixed_rho is None else np.full(b, fixed_rho)
         for shared in (self._no_violation, self._no_pair, self._rho_fixed):
             if shared is not None:
