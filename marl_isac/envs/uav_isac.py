@@ -96,7 +96,9 @@ class UavIsacEnv(ParallelEnv):
     Agents ``uav_0 ... uav_{K-1}`` and ``bs_0``. UAV action: Box([-1, 1]^2) velocity / V_max, or Box([-1, 1]^3) with
     the AN power as third component (P_u = (a + 1) / 2 * P_um) when the beamformer is ``mrt_power`` (benchmark 4).
     BS action: Box([0, 1]^1), the beam parameter rho (1 = all power on the sensing direction, the paper's beam;
-    0 = MRT to the CUs); it is used when ``bs.beam = "param"``, otherwise the scenario's fixed beam rule applies.
+    0 = MRT to the CUs); it is used when ``bs.beam = "param"``; with ``bs.beam = "leak"`` / ``"oracle"`` it is
+    Box([-1, 1]^n), the residual leak / split of :mod:`marl_isac.bs_action` (0 = the fixed beam; the oracle's
+    candidate); otherwise the scenario's fixed beam rule applies.
 
     Infos (numbers only, the same keys on every step from ``reset()`` on; see docs/environment-api.md):
     every agent gets ``slot``, ``crb`` (T,) rad^2, ``crb_mean`` rad^2, ``crb_time_avg`` (the running mean of
