@@ -64,7 +64,7 @@ def _declared_bounds() -> list[tuple[str, str, Any]]:
             name = f"{section}[0].{key}" if section in ("uav", "target", "cu") else f"{section}.{key}"
             integer = f.kind == "integer"
             if f.hi is not None:
-                cases.append((f"{section}.{key}", name, int(f.hi) * 10 + 7 if integer else f.hi * 10 + 1.5))
+                cases.append((f"{section}.{key}", name, int(f.hi) * 10 + 7 if integer else abs(f.hi) * 10 + 1.5))
             if f.lo is not None:
                 cases.append((f"{section}.{key}", name, int(f.lo) - 1 if integer else (f.lo if f.lo_open else
                                                                                           f.lo - abs(f.lo) - 1.5)))

@@ -283,7 +283,7 @@ def test_learners_are_built_by_spec_kind_and_declare_their_schedule(spec: str) -
     assert sac.make_buffer().n_runs == 3
     with pytest.raises(ConfigError, match="--agent uav: spec action = 'velocity' needs a 2-D action"):
         make_learner(load_agent_spec(spec), group="uav", agents=["uav_0"], obs_dim=5, act_dim=3, n_runs=1, seed=0)
-    scripted_specs = [load_agent_spec("straight_line"), load_agent_spec("bs_fixed"),
+    scripted_specs = [load_agent_spec("straight_line"), load_agent_spec("bs_fixed"), load_agent_spec("bs_oracle"),
                       ScriptedSpec("hover_at", {"point": [35.0, 25.0]})]
     assert sorted(s.kind for s in scripted_specs) == sorted(SCRIPTED_KINDS)  # every scripted kind
     assert set(SPEC_KINDS) == {"sac", "masac", *SCRIPTED_KINDS}
@@ -293,7 +293,7 @@ def test_learners_are_built_by_spec_kind_and_declare_their_schedule(spec: str) -
     assert isinstance(masac, MASAC) and isinstance(masac, Learner) and masac.uses_state and masac.n_agents == 2
     buf = masac.make_buffer(10)
     assert (buf.n_runs, buf.n_agents, buf.obs_dim, buf.act_dim, buf.state_dim) == (3, 2, 5, 2, 8)
-    for scripted_spec in scripted_specs:  # each on the agent its kind drives (a UAV, or the BS with its 1-D rho)
+    for scripted_spec in scripted_specs:  # each on the agent its kind drives (a UAV, or the BS)
         on_bs = SCRIPTED_ROLES[scripted_spec.kind] == "bs"
         learner = make_learner(scripted_spec, group="g", agents=["bs_0" if on_bs else "uav_0"], obs_dim=5,
                                act_dim=1 if on_bs else 2, n_runs=2, seed=0)
