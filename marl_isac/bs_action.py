@@ -26,8 +26,9 @@ exactly (``bs.beam = "sensing"``), so a policy that starts near 0 starts at the 
 
 :func:`search` is the per-slot BS oracle of ``bs.beam = "oracle"``: the action minimising the slot's CRB objective
 given everything the slot knows (positions, fading, the UAV beamformer's response), searched coordinate-wise on grids
-with two refinements and, on the leak axis, each CU's exact feasibility threshold; the fixed beam (a = 0) and the
-agent's own action are candidates, so the result is never worse than either.
+with two refinements (after a joint coarse grid when there is a split) and, on the leak axis, each CU's exact
+feasibility threshold; the fixed beam (a = 0) and the agent's own action are candidates, so the result is never worse
+than either.
 """
 
 from __future__ import annotations
@@ -138,6 +139,8 @@ def search(objective: Callable[[np.ndarray], np.ndarray], rule: BsActionRule, ba
         batch: the slots' batch shape.
         points: grid points per coordinate (the leak on a_0 in [0, 1], each split entry on [-1, 1]); each coordinate
             is then refined twice around its best point (:data:`REFINE_POINTS` points over +-1 and +-1/4 steps).
+            With a split (n >= 2, ``split_range_db > 0``) a joint grid of :data:`JOINT_POINTS`^n actions comes first
+            and the coordinates are swept :data:`SWEEPS_SPLIT` times.
         thresholds: actions (*batch, n) -> the leaks (*batch, C) at which each CU is first served
             (:func:`leak_thresholds`; NaN: never): evaluated just above each, and above their maximum.
         proposal: an extra candidate (*batch, n) (the BS agent's action), or None.
