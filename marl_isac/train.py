@@ -1041,7 +1041,10 @@ def load_policies(source: str | Path | Trainer, env: UavIsacEnv | None = None, r
         if env.possible_agents != trained.possible_agents:
             raise ConfigError(f"--checkpoint {where}: trained for agents {trained.possible_agents}, "
                               f"the environment has {env.possible_agents}")
+        learned = {a for g in trainer.groups for a in g.agents}  # a scripted policy acts in any space
         for a in env.possible_agents:
+            if a not in learned:
+                continue
             for kind, ours, theirs in (("observation", env.observation_space(a), trained.observation_space(a)),
                                        ("action", env.action_space(a), trained.action_space(a))):
                 if ours.shape != theirs.shape:

@@ -318,3 +318,29 @@ def test_learned_bs_trains_briefly(tmp_path) -> None:
         assert trainer.envs[0].scenario.bs.beam == "leak"
     finally:
         trainer.close()
+
+
+def test_checkpoints_evaluate_under_the_oracle_and_refuse_another_action_rule(tmp_path) -> None:
+    """``evaluate --checkpoint RUN --set bs.beam=oracle``: the oracle beside a run's learned UAVs (a scripted BS acts
+    in any space, so its larger observation under "oracle" is no mismatch); a BS learned on the leak refuses the rho
+    rule (its observation lacks the UAV positions)."""
+    from marl_isac.train import checkpoint_environment
+
+    trainer = start_run(tmp_path / "uav", [load_scenario("paper")], None, {"uav": "sac", "bs": "bs_fixed"}, 0,
+                        eval_every=0, threads=1)
+    with trainer:
+        trainer.fit(1, progress=False)
+    env, policies, notes = checkpoint_environment(tmp_path / "uav", overrides={"bs.beam": "oracle",
+                                                                               "bs.oracle_points": 9})
+    assert env.scenario.bs.beam == "oracle" and notes
+    fixed_env, fixed_policies, _ = checkpoint_environment(tmp_path / "uav")
+    oracle = rollout(env, {**policies, "bs_0": BsOracle()}, 3).crb_time_avg
+    assert oracle <= rollout(fixed_env, fixed_policies, 3).crb_time_avg
+    trainer = start_run(tmp_path / "bs", [load_scenario("paper")], None, {"uav": "straight_line", "bs": "sac_bs"}, 0,
+                        eval_every=0, threads=1)
+    with trainer:
+        trainer.fit(1, progress=False)
+    with pytest.raises(ConfigError, match=r"bs_0 was trained with observation shape \(5,\), the environment gives "
+                                          r"\(3,\)"):
+        checkpoint_environment(tmp_path / "bs", overrides={"bs.beam": "param"})
+    assert checkpoint_environment(tmp_path / "bs", overrides={"bs.beam": "oracle"})[0].scenario.bs.beam == "oracle"
