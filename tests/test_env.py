@@ -185,11 +185,13 @@ def test_aec_api(scenario: str, beamformer: str | None) -> None:
 # the flight area, distances within its diagonal, time left in [0, 1], the log-CRB above the scenario's best CRB.
 BOUND_CASES = [("paper", "exact", None), ("paper", "mrt_power", {"observation.own_power": True}),
                ("three_uav", "mrt", None), ("two_uav_two_target", "mrt", None),
-               ("paper", "off", {"bs.beam": "param"}), ("paper", "exact", {"bs.beam": "mrt_cu"})]
+               ("paper", "off", {"bs.beam": "param"}), ("paper", "exact", {"bs.beam": "mrt_cu"}),
+               ("paper", "exact", {"bs.beam": "leak"}), ("two_uav_two_target", "mrt", {"bs.beam": "leak"})]
 
 
 @pytest.mark.parametrize(("scenario", "beamformer", "overrides"), BOUND_CASES,
-                         ids=["paper", "mrt_power", "three_uav", "two_target", "param", "mrt_cu"])
+                         ids=["paper", "mrt_power", "three_uav", "two_target", "param", "mrt_cu", "leak",
+                              "leak_two_target"])
 def test_every_space_is_bounded_and_holds_every_observation(scenario: str, beamformer: str,
                                                             overrides: dict | None) -> None:
     """Finite low < high in every observation Box and the state Box, and every observation and state of random
