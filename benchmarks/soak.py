@@ -4,8 +4,8 @@ Every ``envs/*.toml`` is stepped with every beamformer it supports (``exact`` ne
 is slow and gets :data:`SDR_SHARE` of the steps of the others) for a total of ``--steps`` environment steps
 (default 1e6), cycling per episode through the action policies of :data:`POLICIES`:
 
-* ``random``: uniform in the action box; ``bang``: every component +-1e300 (clipped to +-1 by the env);
 * ``collide``: each UAV at full speed (1e300) towards its nearest other UAV;
+* ``random``: uniform in the action box; ``bang``: every component +-1e300 (clipped to +-1 by the env);
 * ``edge``: each UAV at full speed towards its nearest corner of the flight area;
 * ``swap``: each UAV towards another UAV's final waypoint; ``away``: away from its own final waypoint;
 * ``mixed``: one of the above drawn per slot.
@@ -72,11 +72,11 @@ def _toward(direction: np.ndarray) -> np.ndarray:
     return np.sign(direction) * HUGE
 
 
-POLICIES: dict[str, Policy] = {
-    "random": lambda env, rng: rng.uniform(-1.0, 1.0, (env.n_uavs, 2)),
-    "bang": lambda env, rng: rng.choice([-HUGE, HUGE], (env.n_uavs, 2)),
+POLICIES: dict[str, Policy] = {  # "collide" first: a pair's first episode already makes separation bind
     "collide": lambda env, rng: _toward(_nearest_other(env.positions[:, :2])) if env.n_uavs > 1
     else rng.choice([-HUGE, HUGE], (1, 2)),
+    "random": lambda env, rng: rng.uniform(-1.0, 1.0, (env.n_uavs, 2)),
+    "bang": lambda env, rng: rng.choice([-HUGE, HUGE], (env.n_uavs, 2)),
     "edge": lambda env, rng: np.where(
         env.positions[:, :2] - np.array([np.mean(env.scenario.area_x_m), np.mean(env.scenario.area_y_m)]) < 0.0,
         -HUGE, HUGE),  # toward the nearest edges of the flight area
@@ -270,7 +270,8 @@ def soak(total_steps: int, *, seed: int = 0, scenarios: Iterable[Path] | None = 
          beamformers: Sequence[str] = BEAMFORMER_KINDS, sdr_share: float = SDR_SHARE,
          report: Callable[[SoakRow], None] | None = None, batch: int = 1) -> list[SoakRow]:
     """Run the soak; ``total_steps`` is split evenly over the supported pairs (``sdr`` gets ``sdr_share`` of a
-    share, at least one step). Returns one :class:`SoakRow` per pair; ``report`` is called as each finishes.
+    share, at least one step; every other pair at least two whole episodes, so that arrival (7e) is checked twice).
+    Returns one :class:`SoakRow` per pair; ``report`` is called as each finishes.
     ``batch`` > 1 steps a :class:`VectorUavIsacEnv` of that many copies instead of one env (:func:`soak_vector`)."""
     paths = sorted(ENVS_DIR.glob("*.toml")) if scenarios is None else [Path(p) for p in scenarios]
     pairs = [(p, kind, env) for p in paths for kind in beamformers if (env := supported(p, kind)) is not None]
@@ -281,11 +282,12 @@ def soak(total_steps: int, *, seed: int = 0, scenarios: Iterable[Path] | None = 
         warnings.simplefilter("ignore", UserWarning)  # cvxpy's "solution may be inaccurate" on some SDR slots
         for n, ((path, kind, env), w) in enumerate(zip(pairs, weights, strict=True)):
             row = SoakRow(path.stem, kind, env.scenario.min_separation_m, env.scenario.v_max_mps)
+            least = 1 if kind == "sdr" else 2 * env.scenario.n_slots * batch
+            steps = max(least, round(unit * w))
             if batch > 1:
-                soak_vector(VectorUavIsacEnv(env.scenario, batch, beamformer=kind), row, max(1, round(unit * w)),
-                            seed=seed + 1000 * n)
+                soak_vector(VectorUavIsacEnv(env.scenario, batch, beamformer=kind), row, steps, seed=seed + 1000 * n)
             else:
-                soak_pair(env, row, max(1, round(unit * w)), seed=seed + 1000 * n)
+                soak_pair(env, row, steps, seed=seed + 1000 * n)
             rows.append(row)
             if report is not None:
                 report(row)

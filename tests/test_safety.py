@@ -162,7 +162,8 @@ def _fly(filt: SafetyFilter, starts: np.ndarray, n: int, commands: list[object])
 
 
 _PROPERTY = settings(max_examples=12, deadline=None,
-                     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+                     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
+                                            HealthCheck.large_base_example])  # 8 UAVs x 60 slots of commands
 
 
 # ------------------------------------------------------------------------------------------------ properties
@@ -219,7 +220,8 @@ def test_no_collision_and_arrival_on_random_small_scenarios(data: st.DataObject)
 @pytest.mark.parametrize("speed_norm", ["axis", "euclidean"])
 @pytest.mark.parametrize("k", [1, 2, 3])
 @pytest.mark.parametrize("shortcut", [True, False])
-@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
+                                            HealthCheck.large_base_example])  # 8 UAVs x 60 slots of commands
 @given(commands=_command_sequence(3, T_U))
 # issue 23 item 16, found by a random draw: with shortcut=False, K = 2, "euclidean", both UAVs moved 1.0 m at slot
 # 58 with a speed 6.8e-12 above V_max dt (the plan QP's knots were clipped into the 16-gon with a facet tolerance
