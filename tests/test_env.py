@@ -1103,8 +1103,10 @@ def _outcome_tree(e: UavIsacEnv) -> dict[str, Any]:
     return dataclasses.asdict(e.last_outcome)
 
 
-@pytest.mark.parametrize("kind", ["exact", "sdr", "mrt", "mrt_power", "off"])
-@pytest.mark.parametrize("scenario", SCENARIO_FILES)
+@pytest.mark.parametrize(("scenario", "kind"), [
+    # sdr with three targets costs 10-30 s here (an SDP per SCA step): pytest -m slow; two_uav_two_target stays
+    pytest.param(s, k, marks=[pytest.mark.slow] if k == "sdr" and load_scenario(s).n_targets > 2 else [])
+    for s in SCENARIO_FILES for k in ["exact", "sdr", "mrt", "mrt_power", "off"]])
 def test_pickle_round_trip_continues_bit_identically(scenario: str, kind: str) -> None:
     """pickle and cloudpickle copies taken mid-episode continue exactly as the original (every envs/*.toml)."""
     import cloudpickle

@@ -448,10 +448,11 @@ def test_illumination_dual_certifies_the_sqp_optimum() -> None:
 
 
 def test_crb_fast_near_multistart_optimum() -> None:
-    """200 random slots (K 1..3, T 2..3, C 1..2, L 4..8, tight budgets on a fifth): crb_fast's mean CRB is never
-    more than 1 % above the best of a multi-start SLSQP over the full null space (from a random point and from the
-    beam under test), and within 0.1 % in the median; every beam meets (12b)-(12d)."""
-    csis = instances(100, 200)
+    """60 random slots (K 1..3, T 2..3, C 1..2, L 4..8, tight budgets on a fifth; 31 of the 36 shapes): crb_fast's
+    mean CRB is never more than 1 % above the best of a multi-start SLSQP over the full null space (from a random
+    point and from the beam under test), and within 0.1 % in the median; every beam meets (12b)-(12d) (300 slots per
+    objective and 6 restarts: the slow test below)."""
+    csis = instances(100, 60)
     fast = CRBFastBeamformer()
     beams = [fast(c).w for c in csis]
     for c, w in zip(csis, beams, strict=True):

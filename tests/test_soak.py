@@ -1,5 +1,9 @@
 """The short version of benchmarks/soak.py: a few thousand env steps of random, bang-bang and adversarial actions
-over every envs/*.toml x beamformer, with zero violations of speed, area, arrival (7e), separation and finiteness."""
+over every envs/*.toml x beamformer, with zero violations of speed, area, arrival (7e), separation and finiteness.
+
+The default run flies every action policy on every scenario with beamformer off (the safety filter does not depend
+on the beamformer), a whole episode of exact / mrt / mrt_power and a few slots of crb_fast and sdr (sdr where a slot
+costs well under a second); ``pytest -m slow`` adds every scenario x beamformer for two whole episodes each."""
 
 from __future__ import annotations
 
@@ -11,7 +15,7 @@ from types import ModuleType
 import numpy as np
 import pytest
 
-from marl_isac.config import ENVS_DIR
+from marl_isac.config import ENVS_DIR, load_scenario
 
 SOAK_PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "soak.py"
 
@@ -30,23 +34,54 @@ def soak() -> ModuleType:
     return _load_soak()
 
 
+def _check(soak: ModuleType, rows: list, whole_episodes: bool) -> None:
+    """No violation in any row; whole episodes arrive exactly at q_F; multi-UAV rows that flew the adversaries met
+    the separation bound (binding, and it held)."""
+    for r in rows:
+        assert r.violations == 0, soak.format_row(r)
+        assert r.nonfinite == 0 and r.speed_excess <= 1e-12 * r.v_max and r.area_excess <= 0.0
+        if whole_episodes and r.beamformer != "sdr":
+            assert r.episodes >= 2 and r.arrival_error == 0.0  # q_F exactly, every episode
+        if whole_episodes and r.scenario != "paper" and r.beamformer != "sdr":
+            # the adversaries really pushed the UAVs together: separation was binding, and it held
+            assert r.min_separation - 1e-9 <= r.min_sep <= r.min_separation + 1e-6, soak.format_row(r)
+            assert r.statuses.get("projected", 0) > 0
+
+
 def test_short_soak_has_no_violation(soak: ModuleType) -> None:
-    rows = soak.soak(3000, seed=1, sdr_share=0.01)
+    """Every policy (7 episodes) on every scenario with beamformer off; at least one episode of exact / mrt /
+    mrt_power, two slots of crb_fast on every scenario, one slot of sdr on those with at most two targets."""
+    paths = sorted(ENVS_DIR.glob("*.toml"))
+    n_slots = {p.stem: load_scenario(p).n_slots for p in paths}
+    policies = len(soak.POLICIES)
+    off = [row for p in paths for row in soak.soak(policies * n_slots[p.stem], seed=1, scenarios=[p],
+                                                   beamformers=("off",))]
+    assert [(r.scenario, r.episodes) for r in off] == [(s, policies) for s in n_slots]  # every policy ran
+    _check(soak, off, whole_episodes=True)
+    rows = [row for k in ("exact", "mrt", "mrt_power") for row in soak.soak(sum(n_slots.values()), seed=2,
+                                                                             beamformers=(k,))]
+    assert all(r.episodes >= 1 and r.arrival_error == 0.0 for r in rows)  # a whole episode each
+    rows += soak.soak(2 * len(paths), seed=3, beamformers=("crb_fast",))
+    rows += soak.soak(4, seed=4, beamformers=("sdr",), sdr_share=1.0,
+                      scenarios=[p for p in paths if load_scenario(p).n_targets <= 2])
+    pairs = {(r.scenario, r.beamformer) for r in rows}
+    assert ("two_uav_two_target", "exact") not in pairs  # ... with the beamformers that apply to it
+    assert {("paper", k) for k in ("exact", "sdr", "mrt", "mrt_power", "crb_fast")} <= pairs
+    assert {s for s, k in pairs if k in ("mrt", "crb_fast")} == set(n_slots)
+    _check(soak, rows, whole_episodes=False)
+
+
+@pytest.mark.slow
+def test_soak_has_no_violation(soak: ModuleType) -> None:
+    """Every scenario x beamformer for at least two whole episodes (sdr: a few slots; about a minute)."""
+    rows = soak.soak(4000, seed=1, sdr_share=0.01)
     pairs = {(r.scenario, r.beamformer) for r in rows}
     scenarios = {p.stem for p in ENVS_DIR.glob("*.toml")}
     assert {s for s, _ in pairs} == scenarios  # every scenario ran ...
     assert ("two_uav_two_target", "exact") not in pairs  # ... with the beamformers that apply to it
     assert {("paper", k) for k in ("exact", "sdr", "mrt", "mrt_power", "off")} <= pairs
-    assert sum(r.steps for r in rows) >= 2900
-    for r in rows:
-        assert r.violations == 0, soak.format_row(r)
-        assert r.nonfinite == 0 and r.speed_excess <= 1e-12 * r.v_max and r.area_excess <= 0.0
-        if r.beamformer != "sdr":
-            assert r.episodes >= 2 and r.arrival_error == 0.0  # q_F exactly, every episode
-        if r.scenario != "paper" and r.beamformer != "sdr":
-            # the adversaries really pushed the UAVs together: separation was binding, and it held
-            assert r.min_separation - 1e-9 <= r.min_sep <= r.min_separation + 1e-6, soak.format_row(r)
-            assert r.statuses.get("projected", 0) > 0
+    assert sum(r.steps for r in rows) >= 3900
+    _check(soak, rows, whole_episodes=True)
 
 
 def test_soak_detects_violations(soak: ModuleType) -> None:
