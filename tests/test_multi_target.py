@@ -463,9 +463,10 @@ def test_crb_fast_near_multistart_optimum() -> None:
 
 
 def test_sdr_near_multistart_optimum() -> None:
-    """16 random slots: sdr (SCA with SDR steps) is never more than 1 % above the multi-start optimum, within
-    0.1 % in the median, and feasible; the surrogate objective of Algorithm 1 is markedly worse in the median."""
-    csis = instances(200, 16, n_ant=(4, 6))
+    """8 random slots: sdr (SCA with SDR steps) is never more than 1 % above the multi-start optimum, within
+    0.1 % in the median, and feasible; the surrogate objective of Algorithm 1 is markedly worse in the median (8 %
+    there; 100 slots per objective: the slow test below)."""
+    csis = instances(200, 8, n_ant=(4, 6))
     sdr, sur = SDRBeamformer(), SDRBeamformer(objective="surrogate")
     beams = [sdr(c).w for c in csis]
     for c, w in zip(csis, beams, strict=True):

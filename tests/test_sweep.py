@@ -10,14 +10,18 @@ from __future__ import annotations
 import csv
 import ipaddress
 import os
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import psutil
 import pytest
+from sweep_tasks import _crash_once, _flaky, _power
 
 from marl_isac.cli import main
 from marl_isac.config import load_scenario, scenario_from_dict, scenario_to_dict
@@ -70,31 +74,6 @@ def _config_and_metrics(rows: list[dict]) -> list[dict]:
     return [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]
 
 
-# --------------------------------------------------------------------------------------- task functions
-def _power(base: int, exponent: int) -> int:
-    if base < 0:
-        raise ValueError(f"base = {base}: negative\n(second line)")
-    return base**exponent
-
-
-def _flaky(marker: str) -> str:
-    """Fails transiently (ConnectionError) on the first attempt, succeeds on the next."""
-    if not Path(marker).exists():
-        Path(marker).write_text("attempted")
-        raise ConnectionError("link dropped")
-    return "ok"
-
-
-def _crash_once(marker: str) -> int:
-    """Kills its own worker process on the first attempt; returns the torch and OpenMP thread counts on the next."""
-    if not Path(marker).exists():
-        Path(marker).write_text("attempted")
-        os.kill(os.getpid(), signal.SIGKILL)
-    import torch
-
-    return torch.get_num_threads() * 100 + int(os.environ["OMP_NUM_THREADS"])
-
-
 # --------------------------------------------------------------------------------------- Ray helpers
 def _is_loopback_v4(ip: str) -> bool:
     addr = ipaddress.ip_address(ip)
@@ -123,15 +102,30 @@ def _ray_listeners(temp_dir: Path) -> list[tuple[str, str, int]]:
     return out
 
 
+def _short_dir() -> Iterator[Path]:
+    """A fresh directory right below the system's temp dir, removed afterwards: Ray's Unix sockets below a temp dir
+    need it short (sweep.MAX_RAY_TEMP_CHARS), and pytest's own (with pytest-xdist's popen-gwN level) can be longer."""
+    path = Path(tempfile.mkdtemp(prefix="ray-"))
+    try:
+        yield path
+    finally:
+        shutil.rmtree(path, ignore_errors=True)
+
+
+@pytest.fixture
+def short_tmp() -> Iterator[Path]:
+    yield from _short_dir()
+
+
 @pytest.fixture(scope="module")
-def ray_temp(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return tmp_path_factory.mktemp("ray")
+def ray_temp() -> Iterator[Path]:
+    yield from _short_dir()
 
 
 @pytest.fixture(scope="module")
 def ray_local(ray_temp: Path):
-    """One local Ray instance for the module (ray_session, as run_sweep starts it); its workers can import this
-    test module (for the crash test)."""
+    """One local Ray instance for the module (ray_session, as run_sweep starts it); its workers can import the
+    tests' modules (sweep_tasks, for the crash test)."""
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("PYTHONPATH", os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep))
         with ray_session(temp_dir=ray_temp, num_cpus=2) as ray:
@@ -188,9 +182,8 @@ def test_transient_failures_are_retried(tmp_path: Path) -> None:
     assert (strict.status, strict.attempts) == ("failed", 1) and strict.error.startswith("ConnectionError")
 
 
-def test_ray_temp_dir_follows_ray_tmpdir_and_must_be_short(tmp_path_factory: pytest.TempPathFactory,
-                                                           monkeypatch: pytest.MonkeyPatch) -> None:
-    tmp_path = tmp_path_factory.mktemp("rt")
+def test_ray_temp_dir_follows_ray_tmpdir_and_must_be_short(short_tmp: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    tmp_path = short_tmp
     monkeypatch.setenv("RAY_TMPDIR", str(tmp_path))
     assert ray_temp_dir() == tmp_path.resolve() / "ray"
     assert ray_temp_dir(tmp_path / "r") == tmp_path.resolve() / "r"
@@ -220,12 +213,12 @@ def test_scripted_evaluations_are_identical_across_backends() -> None:
 
 # --------------------------------------------------------------------------------------- Ray
 def test_run_sweep_starts_a_private_loopback_ray_and_stops_it(tmp_path_factory: pytest.TempPathFactory,
-                                                              monkeypatch: pytest.MonkeyPatch) -> None:
+                                                              monkeypatch: pytest.MonkeyPatch, short_tmp: Path) -> None:
     """Before the module's shared instance exists: run_sweep starts its own and shuts it down."""
     import ray
 
     assert not ray.is_initialized(), "this test must run before the module's shared Ray instance starts"
-    home, ray_tmp = tmp_path_factory.mktemp("home"), tmp_path_factory.mktemp("rt")  # short: Ray's sockets
+    home, ray_tmp = tmp_path_factory.mktemp("home"), short_tmp  # short: Ray's sockets
     monkeypatch.setenv("HOME", str(home))
     before = dict(os.environ)
     older = {p.pid for p in psutil.Process().children(recursive=True)}  # e.g. multiprocessing's resource tracker
