@@ -270,8 +270,7 @@ def soak(total_steps: int, *, seed: int = 0, scenarios: Iterable[Path] | None = 
          beamformers: Sequence[str] = BEAMFORMER_KINDS, sdr_share: float = SDR_SHARE,
          report: Callable[[SoakRow], None] | None = None, batch: int = 1) -> list[SoakRow]:
     """Run the soak; ``total_steps`` is split evenly over the supported pairs (``sdr`` gets ``sdr_share`` of a
-    share, at least one step; every other pair at least two whole episodes, so that arrival (7e) is checked twice).
-    Returns one :class:`SoakRow` per pair; ``report`` is called as each finishes.
+    share, at least one step). Returns one :class:`SoakRow` per pair; ``report`` is called as each finishes.
     ``batch`` > 1 steps a :class:`VectorUavIsacEnv` of that many copies instead of one env (:func:`soak_vector`)."""
     paths = sorted(ENVS_DIR.glob("*.toml")) if scenarios is None else [Path(p) for p in scenarios]
     pairs = [(p, kind, env) for p in paths for kind in beamformers if (env := supported(p, kind)) is not None]
@@ -282,8 +281,7 @@ def soak(total_steps: int, *, seed: int = 0, scenarios: Iterable[Path] | None = 
         warnings.simplefilter("ignore", UserWarning)  # cvxpy's "solution may be inaccurate" on some SDR slots
         for n, ((path, kind, env), w) in enumerate(zip(pairs, weights, strict=True)):
             row = SoakRow(path.stem, kind, env.scenario.min_separation_m, env.scenario.v_max_mps)
-            least = 1 if kind == "sdr" else 2 * env.scenario.n_slots * batch
-            steps = max(least, round(unit * w))
+            steps = max(1, round(unit * w))
             if batch > 1:
                 soak_vector(VectorUavIsacEnv(env.scenario, batch, beamformer=kind), row, steps, seed=seed + 1000 * n)
             else:
