@@ -25,7 +25,7 @@ from pathlib import Path
 
 import psutil
 
-from marl_isac.sweepfile import run_sweep_file
+from marl_isac.experiments.sweepfile import run_sweep_file
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import argparse
 
-from marl_isac.experiments import parse_cli_config, reproduce
+from marl_isac.experiments.reproduction import parse_cli_config, reproduce
 
 
 def main() -> None:

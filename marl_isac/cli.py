@@ -106,15 +106,15 @@ def _int_in(lo: int, hi: int, why: str = "") -> Any:
 
 
 def _workers(text: str) -> int:
-    """An argparse ``type`` for ``--workers``: the bound of :func:`marl_isac.sweep.max_workers`."""
-    from marl_isac.sweep import WORKERS_PER_CPU, max_workers
+    """An argparse ``type`` for ``--workers``: the bound of :func:`marl_isac.experiments.sweep.max_workers`."""
+    from marl_isac.experiments.sweep import WORKERS_PER_CPU, max_workers
 
     return _int_in(1, max_workers(), f" ({WORKERS_PER_CPU} x the CPUs of this machine)")(text)
 
 
 def _ray_address(text: str) -> str:
-    """An argparse ``type`` for ``--address``: the form HOST:PORT (:func:`marl_isac.sweep.ray_address`)."""
-    from marl_isac.sweep import RayAddressError, ray_address
+    """An argparse ``type`` for ``--address``: the form HOST:PORT (:func:`marl_isac.experiments.sweep.ray_address`)."""
+    from marl_isac.experiments.sweep import RayAddressError, ray_address
 
     try:
         ray_address(text, "--address")
@@ -422,12 +422,12 @@ def _print_claims(claims: Sequence[dict[str, Any]]) -> str:
 
 
 def _cmd_reproduce(args: argparse.Namespace) -> int:
-    from marl_isac.experiments import parse_cli_config, reproduce
+    from marl_isac.experiments.reproduction import parse_cli_config, reproduce
 
     cfg = parse_cli_config(args.quick, args.smoke, args.episodes, args.seeds)
     result = reproduce(args.out, cfg, backend=args.backend, workers=args.workers)
     if args.rerun:
-        from marl_isac.experiments import record_reproduction
+        from marl_isac.experiments.reproduction import record_reproduction
 
         record_reproduction(args.out, args.rerun)
         print(f"recorded the proposed method to {args.rerun}; open with: marl-isac view {args.rerun}", file=sys.stderr)
@@ -437,8 +437,8 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
-    from marl_isac.sweep import SweepError
-    from marl_isac.sweepfile import run_sweep_file, summary_line
+    from marl_isac.experiments.sweep import SweepError
+    from marl_isac.experiments.sweepfile import run_sweep_file, summary_line
 
     backend = args.backend or ("ray" if args.address else "process")
     if args.address and backend != "ray":
@@ -458,8 +458,8 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def _cmd_study(args: argparse.Namespace) -> int:
-    from marl_isac.study import load_study, run_study
-    from marl_isac.sweep import SweepError
+    from marl_isac.experiments.study import load_study, run_study
+    from marl_isac.experiments.sweep import SweepError
 
     study = load_study(args.file or args.study, quick=args.quick)
     runs = Path(args.out) / "runs"

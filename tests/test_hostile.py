@@ -922,7 +922,7 @@ def test_sweep_checks_every_learner_kinds_action_at_load(tmp_path: Path, kind: s
                                                          fits: bool) -> None:
     """Every learner spec kind declaring an action length is checked against the beamformer's UAV action when the
     sweep file loads (a MASAC spec used to pass and fail trial by trial)."""
-    from marl_isac.sweepfile import load_sweep
+    from marl_isac.experiments.sweepfile import load_sweep
 
     (tmp_path / "agent.toml").write_text(f'kind = "{kind}"\naction = "{action}"\n')
     path = tmp_path / "s.toml"
@@ -1098,15 +1098,15 @@ def test_ray_is_started_in_one_place() -> None:
     listening-socket test) calls ray.init; every other module goes through it."""
     callers = sorted(str(p.relative_to(REPO)) for p in (REPO / "marl_isac").rglob("*.py")
                      if re.search(r"\bray\.init\(|\bray_init\(|\binit\(\s*address", p.read_text()))
-    assert callers == ["marl_isac/sweep.py"], callers
+    assert callers == ["marl_isac/experiments/sweep.py"], callers
 
 
 def test_study_ray_backend_goes_through_ray_session(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                                     mini_study: tuple[Path, Path, dict[str, Any]]) -> None:
     from contextlib import contextmanager
 
-    from marl_isac import sweep
-    from marl_isac.study import load_study, run_study
+    from marl_isac.experiments import sweep
+    from marl_isac.experiments.study import load_study, run_study
 
     seen: list[Any] = []
 
@@ -1207,8 +1207,8 @@ def test_benchmarl_task_yaml_runs_nothing(tmp_path: Path) -> None:
 def test_a_bad_factory_fails_when_the_spec_file_loads(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
     """A spec file naming a bad factory fails when a sweep or study file naming it loads (it used to fail in each
     trial, after the others had run), and train fails before its run directory is made."""
-    from marl_isac.study import load_study
-    from marl_isac.sweepfile import load_sweep
+    from marl_isac.experiments.study import load_study
+    from marl_isac.experiments.sweepfile import load_sweep
 
     spec = tmp_path / "evil_sac.toml"
     spec.write_text('kind = "sac"\n[sac]\nbackend = "autograd"\ncritic = "builtins:exec"\n')
@@ -1299,7 +1299,7 @@ def test_a_sweep_named_by_its_file_stem_follows_the_same_rule(capsys: pytest.Cap
 def test_study_names_that_become_paths_are_checked(tmp_path: Path, where: str, old: str, new: str) -> None:
     """A setting's name is part of its run directories ``OUT/runs/SETTING-kK-METHOD`` (``../../x`` put them
     outside --out); settings, methods and the study's own name follow the sweep names' rule."""
-    from marl_isac.study import load_study
+    from marl_isac.experiments.study import load_study
 
     path = tmp_path / "study.toml"
     assert old in _MINI_STUDY
@@ -1323,7 +1323,7 @@ def test_validating_a_sweep_imports_no_factory_module(capsys: pytest.CaptureFixt
     """``sac.actor = "MOD:s"`` in an agent file a sweep's grid names: loading (validating) the sweep imported MOD
     (its top-level code ran) before refusing the spec. Validation checks the reference's form only; the module is
     imported when the run starts (once, before any trial), and a bad one is then one line."""
-    from marl_isac.sweepfile import load_sweep
+    from marl_isac.experiments.sweepfile import load_sweep
 
     (tmp_path / "h23_marker.py").write_text(_IMPORT_MARKER)
     marker = tmp_path / "imported.txt"
@@ -1414,7 +1414,7 @@ def _proc_start(pid: int) -> int | None:
 
 _FAKE_DRIVER = '''
 import os, subprocess, sys, time
-from marl_isac import sweep
+from marl_isac.experiments import sweep
 # a stand-in for Ray: a server that spawns an agent which outlives it (as Ray's agents outlive the raylet)
 agent_code = "import time\\ntime.sleep(300)"
 server_code = ("import subprocess, sys, time\\n"
@@ -1528,8 +1528,8 @@ def test_a_sigkilled_ray_sweep_leaves_no_ray_process(tmp_path: Path, when: str) 
 def test_a_sweep_grid_beyond_the_trial_bound_is_refused_before_validation(tmp_path: Path) -> None:
     """A grid of 4e6 trials started validating them one by one (hours); more than limits.MAX_SWEEP_TRIALS is one
     ConfigError naming the grid, the count and the bound, before any combination is built."""
+    from marl_isac.experiments.sweepfile import load_sweep
     from marl_isac.limits import MAX_SWEEP_TRIALS
-    from marl_isac.sweepfile import load_sweep
 
     powers = ", ".join(f"{30 + i / 1000:.3f}" for i in range(2000))
     seeds = ", ".join(str(s) for s in range(2000))

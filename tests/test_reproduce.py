@@ -11,7 +11,7 @@ import pytest
 
 from marl_isac.cli import main
 from marl_isac.config import load_scenario
-from marl_isac.experiments import METHOD_ORDER, ReproduceConfig, evaluate_claims, sweep_points
+from marl_isac.experiments.reproduction import METHOD_ORDER, ReproduceConfig, evaluate_claims, sweep_points
 from marl_isac.viz.figures import FIGURES
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

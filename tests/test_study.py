@@ -15,8 +15,8 @@ from study_files import ONE_TARGET_STRAIGHT
 from marl_isac.cli import main
 from marl_isac.config import scenario_from_dict, scenario_to_toml
 from marl_isac.errors import ConfigError
-from marl_isac.study import load_study, run_study, study_tasks
-from marl_isac.sweepfile import eval_seed
+from marl_isac.experiments.study import load_study, run_study, study_tasks
+from marl_isac.experiments.sweepfile import eval_seed
 
 TINY = """
 name = "tiny"
@@ -203,8 +203,8 @@ def test_setting_budget_and_per_setting_uavs(tmp_path: Path) -> None:
 
 def test_claims_follow_the_numbers(tmp_path: Path) -> None:
     """Claims computed from known per-seed values: the marginal gains, the oracle gap, the BS-alone check."""
-    from marl_isac.study import StudyResult
-    from marl_isac.study_report import claims, summary_rows
+    from marl_isac.experiments.study import StudyResult
+    from marl_isac.experiments.study_report import claims, summary_rows
 
     text = TINY.replace("uav_counts = [0, 1, 2]", "uav_counts = [0, 1, 2, 3]").replace(
         "uavs = [1]", "uavs = [1, 2, 3]").replace("uavs = [2]", "uavs = [1, 2, 3]").replace(
@@ -247,7 +247,7 @@ def test_hover_points_search_the_reachable_sub_lattice(tmp_path: Path) -> None:
     """The hover point is the minimum of the expected cost over exactly the points the UAV can reach and leave in
     time, on the ``hover_spacing`` sub-lattice anchored at q_I (the cost grid evaluates only those points)."""
     from marl_isac.agents.oracle_multi import cost_grid
-    from marl_isac.study import Budget, hover_cells, hover_points
+    from marl_isac.experiments.study import Budget, hover_cells, hover_points
 
     study = load_study(_write(tmp_path, TINY))
     d = study.settings[0].scenario(1)
@@ -275,7 +275,7 @@ def test_batched_rollouts_are_the_single_episodes(tmp_path: Path) -> None:
     from marl_isac.agents.scripted import FixedBeam, HoverAt, StraightLine
     from marl_isac.envs.uav_isac import UavIsacEnv
     from marl_isac.evaluate import rollout
-    from marl_isac.study import rollouts
+    from marl_isac.experiments.study import rollouts
 
     d = load_study(_write(tmp_path, TINY)).settings[0].scenario(2)
     d["bs"].update(beam="param", beam_param=0.9)

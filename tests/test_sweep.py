@@ -22,8 +22,8 @@ import pytest
 from marl_isac.cli import main
 from marl_isac.config import load_scenario, scenario_from_dict, scenario_to_dict
 from marl_isac.errors import ConfigError
-from marl_isac.experiments import scripted_task
-from marl_isac.sweep import (
+from marl_isac.experiments.reproduction import scripted_task
+from marl_isac.experiments.sweep import (
     WORKERS_PER_CPU,
     SweepError,
     Task,
@@ -34,7 +34,7 @@ from marl_isac.sweep import (
     run_sweep,
     unwrap,
 )
-from marl_isac.sweepfile import load_sweep, result_rows, run_sweep_file, tasks
+from marl_isac.experiments.sweepfile import load_sweep, result_rows, run_sweep_file, tasks
 
 ROOT = Path(__file__).resolve().parents[1]
 TESTS = Path(__file__).resolve().parent
@@ -283,7 +283,7 @@ def test_a_trial_that_raises_is_recorded_and_the_others_finish_on_ray(ray_local)
     good = dict(scenario=paper, beamformer="off", seed=0, episodes=1, eval_episodes=1)
     specs = ['kind = "straight_line"', 'kind = "straight_line"\npower_fraction = 0.5', 'kind = "warp_drive"',
              'kind = "hover_at"\npoint = [25.0, 25.0]']
-    from marl_isac.sweepfile import run_trial
+    from marl_isac.experiments.sweepfile import run_trial
 
     ts = [Task(run_trial, good | {"agent_spec": s}, name=f"t{i}") for i, s in enumerate(specs)]
     res = run_sweep(ts, backend="ray")

@@ -1,4 +1,5 @@
-"""Sweep files (``marl-isac sweep SWEEP.toml``): a grid of trials, run through :func:`marl_isac.sweep.run_sweep`.
+"""Sweep files (``marl-isac sweep SWEEP.toml``): a grid of trials, run through
+:func:`marl_isac.experiments.sweep.run_sweep`.
 
 A sweep file names a base scenario, fixed overrides and a grid; every point of the grid is one trial: an evaluation
 of a scripted UAV policy, or a SAC training followed by a deterministic evaluation. The format::
@@ -53,9 +54,9 @@ from marl_isac.config import (
     with_overrides,
 )
 from marl_isac.errors import ConfigError, is_finite_number, not_a_regular_file, path_name, prefix_errors
+from marl_isac.experiments.sweep import Task, TrialResult, run_sweep, store_path
 from marl_isac.limits import MAX_EPISODES, MAX_EVAL_EPISODES, MAX_SWEEP_TRIALS, MAX_THREADS
 from marl_isac.locks import DirectoryLock
-from marl_isac.sweep import Task, TrialResult, run_sweep, store_path
 from marl_isac.viz.plots import new_figure, save_figure
 
 TOP_KEYS: tuple[str, ...] = ("name", "env", "episodes", "eval_episodes", "cpus", "retries", "set", "grid", "plot")
@@ -294,8 +295,8 @@ def trials(spec: SweepSpec) -> list[Trial]:
 
 
 def tasks(spec: SweepSpec) -> list[Task]:
-    """One :class:`~marl_isac.sweep.Task` of :func:`run_trial` per trial; everything a worker needs travels in its
-    arguments (the scenario as a dict, the agent spec as text), so no file has to be shared."""
+    """One :class:`~marl_isac.experiments.sweep.Task` of :func:`run_trial` per trial; everything a worker needs
+    travels in its arguments (the scenario as a dict, the agent spec as text), so no file has to be shared."""
     return [Task(run_trial, dict(scenario=t.scenario, agent_spec=spec.agent_specs[t.config["agent"]],
                                  beamformer=t.config["beamformer"], seed=t.config["seed"], episodes=spec.episodes,
                                  eval_episodes=spec.eval_episodes), name=t.name, cpus=spec.cpus)

@@ -13,15 +13,16 @@ load time, never a stand-in.
 The objective is the time-averaged (7a) of the scenario's ``[beamformer] objective`` over the N_u visited
 positions, rad^2. Seed s (0 <= s < ``seeds``) is run s of every batched training (one
 :class:`~marl_isac.train.Trainer` per method variant, setting and K, its runs trained in lockstep) and is scored on
-the deterministic evaluation episodes ``eval_seed(s, i)`` (:func:`marl_isac.sweepfile.eval_seed`), the same
-episodes for every method; error bars are the standard deviation over seeds. K = 0 is the BS alone: the scenario
-of K = 1 with the UAV silent (beamformer ``off``: w_u = 0, so the CRB is the BS-only CRB of the same physics path;
-a scenario cannot have zero UAVs).
+the deterministic evaluation episodes ``eval_seed(s, i)`` (:func:`marl_isac.experiments.sweepfile.eval_seed`), the
+same episodes for every method; error bars are the standard deviation over seeds. K = 0 is the BS alone: the
+scenario of K = 1 with the UAV silent (beamformer ``off``: w_u = 0, so the CRB is the BS-only CRB of the same
+physics path; a scenario cannot have zero UAVs).
 
-One :class:`~marl_isac.sweep.Task` per (setting, K, method variant) goes through :func:`marl_isac.sweep.run_sweep`
-(serial, process pool or Ray); :func:`run_study` then writes the figures, ``summary.csv`` / ``summary.md`` /
-``summary.json`` (claims checked against the numbers, :mod:`marl_isac.study_report`) and a Rerun recording of the
-best learned method's episode at the study's ``record`` point.
+One :class:`~marl_isac.experiments.sweep.Task` per (setting, K, method variant) goes through
+:func:`marl_isac.experiments.sweep.run_sweep` (serial, process pool or Ray); :func:`run_study` then writes the
+figures, ``summary.csv`` / ``summary.md`` / ``summary.json`` (claims checked against the numbers,
+:mod:`marl_isac.experiments.study_report`) and a Rerun recording of the best learned method's episode at the
+study's ``record`` point.
 """
 
 from __future__ import annotations
@@ -40,10 +41,10 @@ import numpy as np
 from marl_isac.agents.oracle import MAX_FADING_SAMPLES
 from marl_isac.config import load_scenario, read_toml, scenario_from_dict, scenario_to_dict, with_overrides
 from marl_isac.errors import ConfigError, is_finite_number, not_a_regular_file, path_name, prefix_errors
+from marl_isac.experiments.sweep import Task, TrialResult, run_sweep, store_path, unwrap
+from marl_isac.experiments.sweepfile import eval_seed, table_int
 from marl_isac.limits import MAX_EPISODES, MAX_EVAL_EPISODES, MAX_SEEDS
 from marl_isac.locks import DirectoryLock
-from marl_isac.sweep import Task, TrialResult, run_sweep, store_path, unwrap
-from marl_isac.sweepfile import eval_seed, table_int
 
 #: The studies shipped with the package (``marl_isac/presets/studies/*.toml``).
 STUDIES_DIR = Path(str(files("marl_isac.presets") / "studies"))
@@ -757,7 +758,7 @@ def _import_factories(study: Study) -> None:
 
 def _run_study(out: Path, study: Study, backend: str, workers: int | None, resume: bool, progress: bool
                ) -> dict[str, Any]:
-    from marl_isac import study_report
+    from marl_isac.experiments import study_report
 
     t0 = time.perf_counter()
     jobs = study_tasks(study, out)

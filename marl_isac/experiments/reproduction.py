@@ -16,7 +16,7 @@ oracle                    exact         DP-optimal path (marl_isac.agents.oracle
 
 The SAC runs of all sweep points and seeds of one method train together as ONE batched model
 (:class:`~marl_isac.train.Trainer` with one environment per run), so a sweep costs little more than one run; the
-jobs go through :func:`marl_isac.sweep.run_sweep` (local process pool by default, Ray on request).
+jobs go through :func:`marl_isac.experiments.sweep.run_sweep` (local process pool by default, Ray on request).
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ import numpy as np
 
 from marl_isac.checkpoint import write_csv
 from marl_isac.config import Scenario, load_scenario, scenario_from_dict, scenario_to_dict, with_overrides
-from marl_isac.sweep import Task, run_sweep, unwrap
+from marl_isac.experiments.sweep import Task, run_sweep, unwrap
 
 EVAL_SEED = 2_000_000
 

@@ -531,9 +531,10 @@ def start_watchdog() -> Watchdog | None:
     """
     if not os.path.isdir("/proc/self"):
         return None
-    root = str(Path(__file__).resolve().parents[1])  # the marl_isac this process runs
+    root = str(Path(__file__).resolve().parents[2])  # the marl_isac this process runs
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([root, *filter(None, [os.environ.get("PYTHONPATH")])])}
-    proc = subprocess.Popen([sys.executable, "-c", "from marl_isac.sweep import _watchdog_main; _watchdog_main()"],
+    code = "from marl_isac.experiments.sweep import _watchdog_main; _watchdog_main()"
+    proc = subprocess.Popen([sys.executable, "-c", code],
                             stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True, env=env)
     return Watchdog(proc)
