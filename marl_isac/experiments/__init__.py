@@ -8,4 +8,27 @@
 
 Nothing in the library (every other module of :mod:`marl_isac` but :mod:`marl_isac.cli`) imports this package
 (``tests/test_layout.py``); docs/design.md §1 draws the two layers.
+
+``marl_isac.experiments`` was the Sec. IV module before it became this package: its names are imported here from
+:mod:`~marl_isac.experiments.reproduction`, so ``from marl_isac.experiments import reproduce`` keeps working. The
+other old paths (``marl_isac.study``, ``marl_isac.study_report``, ``marl_isac.sweep``, ``marl_isac.sweepfile``) are
+the moved modules under their former names.
 """
+
+from marl_isac.experiments.reproduction import (
+    EVAL_SEED,
+    METHOD_ORDER,
+    ReproduceConfig,
+    SweepPoint,
+    evaluate_claims,
+    oracle_task,
+    parse_cli_config,
+    record_reproduction,
+    reproduce,
+    scripted_task,
+    sweep_points,
+    train_task,
+)
+
+__all__ = ["EVAL_SEED", "METHOD_ORDER", "ReproduceConfig", "SweepPoint", "evaluate_claims", "oracle_task",
+           "parse_cli_config", "record_reproduction", "reproduce", "scripted_task", "sweep_points", "train_task"]
