@@ -826,7 +826,8 @@ def test_bad_network_factory_is_one_config_error(factory_modules: Path, value: s
                                                  ) -> None:
     """A factory that is a built-in, not callable, takes other arguments, raises, returns no Module, or gives a
     network that fails or is NaN at the start: one ConfigError line naming the field and value, nothing trained."""
-    from marl_isac.agents.sac import SACConfig, make_sac
+    from marl_isac.agents.sac import SACConfig
+    from marl_isac.agents.sac_backends import make_sac
 
     cfg = SACConfig(backend="autograd", actor=value, hidden=8, layers=1, batch_size=4, buffer_size=8)
     with pytest.raises(ConfigError) as exc:
@@ -838,7 +839,8 @@ def test_bad_network_factory_is_one_config_error(factory_modules: Path, value: s
 
 
 def test_good_network_factory_still_trains(factory_modules: Path) -> None:
-    from marl_isac.agents.sac import SACConfig, make_sac
+    from marl_isac.agents.sac import SACConfig
+    from marl_isac.agents.sac_backends import make_sac
 
     cfg = SACConfig(backend="autograd", actor="h15_nets:good_actor", hidden=8, layers=1, batch_size=4, buffer_size=8)
     agent = make_sac(3, 2, 2, cfg, seed=0)

@@ -19,9 +19,9 @@ from marl_isac.agents.sac import (
     PerAgentSAC,
     SACConfig,
     load_sac_config,
-    make_sac,
     squashed_gaussian_log_prob,
 )
+from marl_isac.agents.sac_backends import make_sac
 from marl_isac.errors import ConfigError
 
 REPO = Path(__file__).resolve().parents[1]

@@ -17,8 +17,9 @@ from torch.func import functional_call
 from marl_isac import checkpoint as ckpt
 from marl_isac.agents.learner import Learner
 from marl_isac.agents.replay import Batch, ReplayBuffer
-from marl_isac.agents.sac import AgentConfig, BatchedSAC, SACConfig, load_sac_config, make_sac
+from marl_isac.agents.sac import AgentConfig, BatchedSAC, SACConfig, load_sac_config
 from marl_isac.agents.sac_autograd import AutogradSAC, copy_kernel_weights
+from marl_isac.agents.sac_backends import make_sac
 from marl_isac.config import load_scenario
 from marl_isac.errors import ConfigError
 from marl_isac.train import Trainer, make_envs, open_run, start_run

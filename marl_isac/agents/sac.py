@@ -14,8 +14,9 @@ layers are evaluated with ``torch.baddbmm``. Nothing couples the runs:
 
 A single run is R = 1 of the same code.
 
-Backends and sharing (``[sac] backend`` / ``sharing``, see :func:`make_sac`): :class:`BatchedSAC` is the ``"kernel"``
-backend; :class:`marl_isac.agents.sac_autograd.AutogradSAC` the ``"autograd"`` one (any ``torch.nn.Module``,
+Backends and sharing (``[sac] backend`` / ``sharing``, see :func:`marl_isac.agents.sac_backends.make_sac`):
+:class:`BatchedSAC` is the ``"kernel"`` backend; :class:`marl_isac.agents.sac_autograd.AutogradSAC` the
+``"autograd"`` one (any ``torch.nn.Module``,
 gradients by autograd over a ``torch.func`` ensemble). Both evaluate the same loss functions of this module
 (:func:`tanh_gaussian`, :func:`soft_target`, :func:`critic_loss`, :func:`actor_loss`, :func:`temperature_loss`) and
 share acting, seeding, noise and checkpoint plumbing (``_SACBase``). With ``sharing = "independent"``,
@@ -79,7 +80,6 @@ __all__ = [
     "critic_loss",
     "learner_spec",
     "load_sac_config",
-    "make_sac",
     "soft_target",
     "squashed_gaussian_log_prob",
     "tanh_gaussian",
@@ -867,24 +867,6 @@ class PerAgentSAC:
         if ckpt.get(state, "n_agents", int, "learner") != self.n_agents:
             raise ValueError(f"learner.n_agents = {state['n_agents']} in the state, {self.n_agents} here")
         self.inner.load_state_dict(ckpt.get(state, "members", Mapping, "learner"))
-
-
-def make_sac(
-    obs_dim: int, act_dim: int, n_runs: int, config: SACConfig | None = None, seed: int = 0, n_agents: int = 1,
-    device: str | torch.device = "cpu",
-) -> _SACBase | PerAgentSAC:
-    """The SAC learner a config describes for a group of ``n_agents`` agents over ``n_runs`` runs: the
-    ``backend`` (:class:`BatchedSAC` or :class:`~marl_isac.agents.sac_autograd.AutogradSAC`), shared by the
-    group, or, with ``sharing = "independent"``, a :class:`PerAgentSAC` over ``n_runs * n_agents`` members."""
-    cfg = config if config is not None else SACConfig()
-    members = n_runs * n_agents if cfg.sharing == "independent" else n_runs
-    if cfg.backend == "autograd":
-        from marl_isac.agents.sac_autograd import AutogradSAC  # it imports this module
-
-        inner: _SACBase = AutogradSAC(obs_dim, act_dim, members, cfg, seed=seed, device=device)
-    else:
-        inner = BatchedSAC(obs_dim, act_dim, members, cfg, seed=seed, device=device)
-    return PerAgentSAC(inner, n_agents) if cfg.sharing == "independent" else inner
 
 
 def _tensor_like(src: Any, like: torch.Tensor, where: str) -> torch.Tensor:

@@ -10,7 +10,8 @@ from typing import Any
 
 from marl_isac.agents.learner import Learner, ScriptedLearner
 from marl_isac.agents.masac import MASAC, MASACSpec
-from marl_isac.agents.sac import AgentConfig, SACConfig, make_sac
+from marl_isac.agents.sac import AgentConfig, SACConfig
+from marl_isac.agents.sac_backends import make_sac
 from marl_isac.agents.scripted import FixedBeam, HoverAt, StraightLine
 from marl_isac.config import MAX_COORD_M, Field, Table, declared, read_toml
 from marl_isac.errors import ConfigError, prefix_errors
