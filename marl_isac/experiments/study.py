@@ -31,7 +31,7 @@ import dataclasses
 import json
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from importlib.resources import files
 from pathlib import Path
 from typing import Any
@@ -41,6 +41,20 @@ import numpy as np
 from marl_isac.agents.oracle import MAX_FADING_SAMPLES
 from marl_isac.config import load_scenario, read_toml, scenario_from_dict, scenario_to_dict, with_overrides
 from marl_isac.errors import ConfigError, is_finite_number, not_a_regular_file, path_name, prefix_errors
+from marl_isac.experiments.study_records import (
+    BS_ONLY,
+    BS_ONLY_VARIANT,
+    BS_VARIANTS,
+    SILENT_BEAMFORMER,
+    Budget,
+    Method,
+    Setting,
+    Study,
+    StudyResult,
+    Variant,
+    best_learned,
+)
+from marl_isac.experiments.study_report import write_report
 from marl_isac.experiments.sweep import Task, TrialResult, run_sweep, store_path, unwrap
 from marl_isac.experiments.sweepfile import eval_seed, table_int
 from marl_isac.limits import MAX_EPISODES, MAX_EVAL_EPISODES, MAX_SEEDS
@@ -58,8 +72,6 @@ INT_LIMITS = {"seeds": (1, MAX_SEEDS, 3), "episodes": (1, MAX_EPISODES, 150),
               "warmup_steps": (0, 10_000_000, 1000), "eval_episodes": (1, MAX_EVAL_EPISODES, 3),
               "n_fading": (1, MAX_FADING_SAMPLES, 32), "max_sweeps": (1, 100, 6)}
 MAX_UAVS_STUDY = 8
-#: K = 0: the UAVs of the K = 1 fleet fly but send nothing (no AN), the BS senses alone.
-SILENT_BEAMFORMER = "off"
 
 
 # ------------------------------------------------------------------------------------------------ method table
@@ -79,114 +91,6 @@ GROUPINGS: dict[str, Callable[[Any, int], dict[str, Any]]] = {
     "shared": lambda spec, k: {"uav": spec},
     "per_uav": lambda spec, k: {f"uav_{i}": spec for i in range(k)},
 }
-#: BS variant -> (suffix of the variant's name, suffix of its label, scenario overrides, learns)
-BS_VARIANTS: dict[str, tuple[str, str, dict[str, Any], bool]] = {
-    "fixed": ("", "", {}, False),
-    "learned": ("+bs", ", learned BS", {"bs.beam": "param"}, True),
-}
-
-
-@dataclass(frozen=True)
-class Setting:
-    """A base scenario (TOML-terms dict, ``set`` applied) and the UAVs' (start, end) points per K (m)."""
-
-    name: str
-    title: str
-    base: dict[str, Any]
-    fleets: dict[int, tuple[tuple[tuple[float, float], tuple[float, float]], ...]]
-    episodes: int | None = None  # the learners' training episodes here (None: the study's)
-    oracle: dict[str, Any] = field(default_factory=dict)  # the oracle budget keys that differ here
-    warmup_steps: int | None = None  # the learners' warm-up here (None: the study's)
-
-    def scenario(self, k: int) -> dict[str, Any]:
-        """The scenario of K UAVs as data: uav[0]'s hardware at each declared start/end; K = 0 is the K = 1 fleet
-        with the beamformer ``off`` (the BS alone)."""
-        fleet = self.fleets[max(k, 1)]
-        template = self.base["uav"][0]
-        d = dict(self.base)
-        d["uav"] = [{**template, "start_m": list(s), "end_m": list(e)} for s, e in fleet]
-        if k == 0:
-            d["beamformer"] = {**d["beamformer"], "kind": SILENT_BEAMFORMER}
-        d["name"] = f"{self.base['name']}_k{k}"
-        return d
-
-
-@dataclass(frozen=True)
-class Method:
-    """A declared method: its name, label, kind and (learned kinds) the UAV spec, grouping, BS variants."""
-
-    name: str
-    label: str
-    kind: str
-    uav: str | None = None
-    grouping: str | None = None
-    bs: tuple[str, ...] = ("fixed",)
-    uavs: dict[str, tuple[int, ...]] = field(default_factory=dict)
-
-    def runs_at(self, k: int, setting: str) -> bool:
-        """Whether the method runs with K UAVs in ``setting`` (K >= 1; ``uavs`` restricts it to the K given for that
-        setting, or for every setting under the key ``"*"``; default every K)."""
-        allowed = self.uavs.get(setting, self.uavs.get("*"))
-        return k >= 1 and (allowed is None or k in allowed)
-
-    def variants(self) -> list[Variant]:
-        """One variant per BS variant (a scripted method has the fixed BS only)."""
-        return [Variant(self, b) for b in self.bs]
-
-
-@dataclass(frozen=True)
-class Variant:
-    """A method with one BS variant: the unit of a row of the results."""
-
-    method: Method
-    bs: str
-
-    @property
-    def name(self) -> str:
-        return self.method.name + BS_VARIANTS[self.bs][0]
-
-    @property
-    def label(self) -> str:
-        return self.method.label + BS_VARIANTS[self.bs][1]
-
-
-@dataclass(frozen=True)
-class Budget:
-    """Training and evaluation budget (``--quick`` replaces any of it)."""
-
-    seeds: int
-    episodes: int
-    warmup_steps: int
-    eval_episodes: int
-    spacing: float
-    n_fading: int
-    max_sweeps: int
-    #: the hover points' search lattice (m): every point of the oracle lattice at a multiple of it from q_I
-    #: (None: the oracle lattice itself)
-    hover_spacing: float | None = None
-    #: the best-response DP searches within this distance (m, per axis) of each UAV's current path (None: every
-    #: reachable cell; ``oracle_multi.best_response_oracle``)
-    window_m: float | None = None
-
-
-@dataclass(frozen=True)
-class Study:
-    """A validated study file."""
-
-    name: str
-    source: Path
-    uav_counts: tuple[int, ...]
-    seed: int
-    bs_spec: str
-    record: tuple[str, int] | None
-    budget: Budget
-    settings: tuple[Setting, ...]
-    methods: tuple[Method, ...]
-
-    def variants(self) -> list[Variant]:
-        return [v for m in self.methods for v in m.variants()]
-
-
 # ------------------------------------------------------------------------------------------------ loading
 def _str(data: Mapping[str, Any], key: str, where: str, default: Any = None) -> str:
     value = data.get(key, default)
@@ -695,11 +599,6 @@ METHOD_KINDS: dict[str, MethodKind] = {
     "best_response": MethodKind(_build_scripted(best_response_task, True), (), _check_oracle),
     "learn": MethodKind(_build_learn, ("uav", "grouping", "bs"), _check_none, learns=True),
 }
-#: the K = 0 row: the BS alone (silent UAVs on their straight lines)
-BS_ONLY = "bs_only"
-BS_ONLY_VARIANT = Variant(Method(BS_ONLY, "BS alone (K = 0)", "straight_line"), "fixed")
-
-
 def task_name(setting: str, k: int, variant: str) -> str:
     """``SETTING/kK/VARIANT``: the name of a trial (and of its run directory)."""
     return f"{setting}-k{k}-{variant}"
@@ -719,20 +618,6 @@ def study_tasks(study: Study, out: Path) -> list[tuple[tuple[str, int, str], Tas
 
 
 # ------------------------------------------------------------------------------------------------ driver
-@dataclass
-class StudyResult:
-    """The numbers of a finished study: per (setting, K, variant) the task's value (see the task functions)."""
-
-    study: Study
-    values: dict[tuple[str, int, str], dict[str, Any]]
-    wall_s: dict[tuple[str, int, str], float] = field(default_factory=dict)
-
-    def crb(self, setting: str, k: int, variant: str) -> list[float] | None:
-        """Per-seed objective (rad^2) of a row, None where the study has no such row."""
-        v = self.values.get((setting, k, variant))
-        return None if v is None else list(v["crb"])
-
-
 def run_study(out: str | Path, study: Study, backend: str = "process", workers: int | None = None,
               resume: bool = False, progress: bool = True) -> dict[str, Any]:
     """Run every task of ``study`` through the sweep engine (results stored in ``OUT/trials`` as they finish;
@@ -758,8 +643,6 @@ def _import_factories(study: Study) -> None:
 
 def _run_study(out: Path, study: Study, backend: str, workers: int | None, resume: bool, progress: bool
                ) -> dict[str, Any]:
-    from marl_isac.experiments import study_report
-
     t0 = time.perf_counter()
     jobs = study_tasks(study, out)
 
@@ -777,7 +660,7 @@ def _run_study(out: Path, study: Study, backend: str, workers: int | None, resum
                       {key: r.wall_s for (key, _), r in zip(jobs, results, strict=True)})
     wall = time.perf_counter() - t0
     recording = record_best(out, res, out / "multi_uav.rrd") if study.record is not None else None
-    summary = study_report.write_report(out, res, wall, recording)
+    summary = write_report(out, res, wall, recording)
     (out / "raw.json").write_text(json.dumps({"/".join(map(str, k)): v for k, v in res.values.items()}))
     return summary
 
@@ -810,13 +693,6 @@ def _check_stored(value: Any, task: Task, path: Path) -> None:
                           f"delete it to run that task again with --resume")
 
 
-def best_learned(res: StudyResult, setting: str, k: int) -> str | None:
-    """The learned variant with the lowest mean objective at (setting, K), None if none ran there."""
-    cands = [(float(np.mean(v["crb"])), key[2]) for key, v in res.values.items()
-             if key[0] == setting and key[1] == k and "curves" in v]
-    return min(cands)[1] if cands else None
-
-
 def record_best(out: Path, res: StudyResult, path: Path) -> dict[str, Any] | None:
     """Record run 0 of the best learned variant at the study's ``record`` point: its scene and one deterministic
     evaluation episode (seed 0's first). Returns what was recorded (variant, objective, path)."""
@@ -838,5 +714,7 @@ def record_best(out: Path, res: StudyResult, path: Path) -> dict[str, Any] | Non
     return {"setting": setting, "uavs": k, "variant": variant, "crb_time_avg": crb, "path": str(path)}
 
 
-__all__: Sequence[str] = ["BS_VARIANTS", "GROUPINGS", "METHOD_KINDS", "Study", "StudyResult", "load_study",
-                          "run_study", "study_tasks"]
+#: the records (:mod:`~marl_isac.experiments.study_records`) are this module's names too
+__all__: Sequence[str] = ["BS_ONLY", "BS_ONLY_VARIANT", "BS_VARIANTS", "GROUPINGS", "METHOD_KINDS", "SILENT_BEAMFORMER",
+                          "Budget", "Method", "MethodKind", "Setting", "Study", "StudyResult", "Variant",
+                          "best_learned", "load_study", "run_study", "study_tasks"]

@@ -16,7 +16,14 @@ import numpy as np
 
 from marl_isac.checkpoint import write_csv
 from marl_isac.config import scenario_from_dict
-from marl_isac.experiments.study import BS_ONLY, BS_ONLY_VARIANT, BS_VARIANTS, StudyResult, Variant, best_learned
+from marl_isac.experiments.study_records import (
+    BS_ONLY,
+    BS_ONLY_VARIANT,
+    BS_VARIANTS,
+    StudyResult,
+    Variant,
+    best_learned,
+)
 from marl_isac.viz.plots import draw_scene, moving_average, new_figure, save_figure
 
 FIGURES = ("crb_vs_k.png", "trajectories.png", "learning_curves.png", "bs_rho.png")
