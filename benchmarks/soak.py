@@ -19,7 +19,7 @@ scenario x beamformer:
 
 ``speed+`` and ``area+`` are the largest excesses over the bound (<= 0 is a pass), ``arrival`` the largest distance
 to q_F after the last move, ``min sep`` the smallest distance of any pair (along the moves), ``projected`` /
-``fallback`` the safety statuses seen (see :mod:`marl_isac.envs.safety`).
+``fallback`` the safety statuses seen (see :mod:`marl_isac.safety`).
 
     .venv/bin/python benchmarks/soak.py                    # 1e6 steps (about half an hour)
     .venv/bin/python benchmarks/soak.py --steps 5000       # a short version
@@ -42,9 +42,9 @@ import numpy as np
 
 from marl_isac.beamforming import BEAMFORMER_KINDS, make_beamformer
 from marl_isac.config import ENVS_DIR, load_scenario
-from marl_isac.envs.safety import SEPARATION_TOL_M
 from marl_isac.envs.uav_isac import UavIsacEnv
 from marl_isac.envs.vector import VectorUavIsacEnv
+from marl_isac.safety import SEPARATION_TOL_M
 from marl_isac.status import SafetyStatus
 
 #: share of a beamformer's steps that ``sdr`` gets (one SDR slot costs tens of milliseconds)

@@ -788,7 +788,7 @@ def scenario_from_dict(data: Mapping[str, Any]) -> Scenario:
     _check_link_budget(scenario)
     check_beamformer(scenario, scenario.beamformer.kind)
     if scenario.n_uavs > 1 and scenario.min_separation_m > 0.0:  # a separated plan to q_F must exist (safety.py)
-        from marl_isac.envs.safety import check_separable  # deferred: marl_isac.envs imports this module
+        from marl_isac.safety import check_separable  # deferred: osqp and scipy.sparse take ~0.5 s to import
 
         check_separable(scenario)
     return scenario

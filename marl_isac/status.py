@@ -41,7 +41,7 @@ class BeamformerStatus(IntEnum):
 
 
 class SafetyStatus(IntEnum):
-    """Outcome of the slot's safety projection (the strings of :class:`marl_isac.envs.safety.SafetyResult`)."""
+    """Outcome of the slot's safety projection (the strings of :class:`marl_isac.safety.SafetyResult`)."""
 
     OK = 0
     PROJECTED = 1

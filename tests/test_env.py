@@ -510,7 +510,7 @@ def test_status_table_covers_every_component_string() -> None:
 
     codes = [v for k, v in vars(base).items() if k.startswith("STATUS_")]
     assert sorted(codes) == sorted(BeamformerStatus)  # every beamformer status constant is a code of the one table
-    from marl_isac.envs.safety import STATUSES
+    from marl_isac.safety import STATUSES
 
     for text in STATUSES:  # the strings of safety.SafetyResult
         assert safety_code(text).name.lower() == text

@@ -1,4 +1,4 @@
-"""Tests of the velocity safety filter (marl_isac.envs.safety): speed, area, arrival at q_F and separation.
+"""Tests of the velocity safety filter (marl_isac.safety): speed, area, arrival at q_F and separation.
 
 The property tests fly whole episodes with random, bang-bang (+-1e300) and adversarial commands (towards the
 nearest UAV, the centroid, the area's corners, another UAV's goal, away from the own goal) on every envs/*.toml
@@ -21,11 +21,14 @@ from hypothesis import HealthCheck, assume, example, given, settings
 from hypothesis import strategies as st
 from scipy.optimize import nnls
 
+from marl_isac import safety
 from marl_isac.agents.oracle_multi import best_response_oracle
 from marl_isac.agents.scripted import FixedBeam, FollowPath
 from marl_isac.config import ENVS_DIR, Scenario, load_scenario
-from marl_isac.envs import safety
-from marl_isac.envs.safety import (
+from marl_isac.envs.uav_isac import UavIsacEnv, parallel_env
+from marl_isac.errors import ActionError, ConfigError
+from marl_isac.evaluate import rollout
+from marl_isac.safety import (
     COARSE_KNOTS,
     FINE_KNOTS,
     SEPARATION_TOL_M,
@@ -35,9 +38,6 @@ from marl_isac.envs.safety import (
     check_separable,
     project_copies,
 )
-from marl_isac.envs.uav_isac import UavIsacEnv, parallel_env
-from marl_isac.errors import ActionError, ConfigError
-from marl_isac.evaluate import rollout
 
 T_U = 60
 V_MAX = 1.0

@@ -47,11 +47,11 @@ from marl_isac.agents.policy import AgentContext
 from marl_isac.beamforming import make_beamformer
 from marl_isac.beamforming.base import Beamformer, aggregate, interference, per_slot, takes_warm_start
 from marl_isac.config import BEAMFORMER_KINDS, Scenario, check_beamformer, load_scenario, with_overrides
-from marl_isac.envs.safety import SafetyFilter, project_checked
 from marl_isac.errors import ActionError, ConfigError
 from marl_isac.physics.arrays import steering_derivative_norm_sq
 from marl_isac.physics.crb import crb_lower_bound
 from marl_isac.physics.linalg import const, norm, vsum
+from marl_isac.safety import SafetyFilter, project_checked
 from marl_isac.scene import Scene, SlotOutcome
 from marl_isac.status import Feasibility, SafetyStatus
 
