@@ -29,6 +29,8 @@ OLD_PATHS = {"marl_isac.study": "marl_isac.experiments.study",
              "marl_isac.study_report": "marl_isac.experiments.study_report",
              "marl_isac.sweep": "marl_isac.experiments.sweep",
              "marl_isac.sweepfile": "marl_isac.experiments.sweepfile"}
+#: old paths inside the library (the safety filter moved out of envs/, below config)
+LIBRARY_OLD_PATHS = {"marl_isac.envs.safety": "marl_isac.safety"}
 
 
 def _module_name(path: Path) -> str:
@@ -139,10 +141,10 @@ def test_cycle_finder_finds_a_loop() -> None:
     assert _cycles(graph) == [["a", "b", "c"], ["d", "e"]]
 
 
-@pytest.mark.parametrize("old", sorted(OLD_PATHS))
+@pytest.mark.parametrize("old", sorted(OLD_PATHS | LIBRARY_OLD_PATHS))
 def test_old_module_paths_are_the_new_modules(old: str) -> None:
     """``import marl_isac.study`` (and the rest) gives the moved module itself: every name, private ones too."""
-    new = importlib.import_module(OLD_PATHS[old])
+    new = importlib.import_module((OLD_PATHS | LIBRARY_OLD_PATHS)[old])
     assert importlib.import_module(old) is new
 
 
