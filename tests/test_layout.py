@@ -171,3 +171,18 @@ def test_importing_the_library_loads_no_application() -> None:
             "print(sorted(m for m in sys.modules if m.startswith(('marl_isac.experiments', 'marl_isac.cli'))))\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=REPO)
     assert out.stdout.strip() == "[]", out.stdout
+
+
+def test_stored_trial_results_keep_their_keys() -> None:
+    """A sweep store written before the move still resumes: a task's key (the file name of its stored result) is
+    the one the old module path gave (these hashes were computed by the code before the move)."""
+    from marl_isac.experiments.reproduction import scripted_task
+    from marl_isac.experiments.study import straight_task
+    from marl_isac.experiments.sweep import Task
+    from marl_isac.experiments.sweepfile import run_trial
+
+    kw = {"scenario": {"name": "x"}, "seeds": 1, "eval_episodes": 2}
+    assert Task(straight_task, kw).key() == "d8fce2da0287f7e7408e"
+    assert Task(scripted_task, {"a": 1}).key() == "e99e9b8a803df08bd527"
+    assert Task(run_trial, {"a": 1}).key() == "1f07f56bfd2d1fad9b92"
+    assert Task(run_trial, {"a": 2}).key() != "1f07f56bfd2d1fad9b92"

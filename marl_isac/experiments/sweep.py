@@ -113,6 +113,12 @@ def check_ray_address(text: str, source: str = "--address") -> None:
                               ) from None
 
 
+#: modules that moved (docs/design.md §1) -> the name their task functions had in the keys of stored results
+FORMER_MODULES = {"marl_isac.experiments.reproduction": "marl_isac.experiments",
+                  "marl_isac.experiments.study": "marl_isac.study",
+                  "marl_isac.experiments.sweepfile": "marl_isac.sweepfile"}
+
+
 @dataclass(frozen=True)
 class Task:
     """A unit of sweep work: ``fn(**kwargs)`` on ``cpus`` cores; ``fn`` must be importable (module level)."""
@@ -132,8 +138,10 @@ class Task:
         return self.fn(**self.kwargs)
 
     def key(self) -> str:
-        """A stable identity of (function, arguments): the file name of its stored result."""
-        text = json.dumps({"fn": f"{self.fn.__module__}.{self.fn.__qualname__}", "kwargs": self.kwargs},
+        """A stable identity of (function, arguments): the file name of its stored result (a function of a moved
+        module is named by its former module, :data:`FORMER_MODULES`, so stores written before the move resume)."""
+        module = FORMER_MODULES.get(self.fn.__module__, self.fn.__module__)
+        text = json.dumps({"fn": f"{module}.{self.fn.__qualname__}", "kwargs": self.kwargs},
                           sort_keys=True, default=repr)
         return hashlib.sha256(text.encode()).hexdigest()[:20]
 
