@@ -186,3 +186,13 @@ def test_stored_trial_results_keep_their_keys() -> None:
     assert Task(scripted_task, {"a": 1}).key() == "e99e9b8a803df08bd527"
     assert Task(run_trial, {"a": 1}).key() == "1f07f56bfd2d1fad9b92"
     assert Task(run_trial, {"a": 2}).key() != "1f07f56bfd2d1fad9b92"
+
+
+def test_the_sweep_engine_imports_light() -> None:
+    """The Ray watchdog process imports the sweep engine alone: the package above it must not pull in the
+    reproduction (config, physics, numpy), as the engine did not before it moved."""
+    code = ("import sys, marl_isac.experiments.sweep\n"
+            "print(sorted(m for m in sys.modules if m.startswith('marl_isac') or m == 'numpy'))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=REPO)
+    assert out.stdout.split() == ["['marl_isac',", "'marl_isac.experiments',", "'marl_isac.experiments.sweep',",
+                                  "'marl_isac.limits']"], out.stdout

@@ -9,26 +9,26 @@
 Nothing in the library (every other module of :mod:`marl_isac` but :mod:`marl_isac.cli`) imports this package
 (``tests/test_layout.py``); docs/design.md §1 draws the two layers.
 
-``marl_isac.experiments`` was the Sec. IV module before it became this package: its names are imported here from
-:mod:`~marl_isac.experiments.reproduction`, so ``from marl_isac.experiments import reproduce`` keeps working. The
+``marl_isac.experiments`` was the Sec. IV module before it became this package: its names are served here from
+:mod:`~marl_isac.experiments.reproduction` (imported on first use, so that importing the sweep engine alone, as the
+Ray watchdog process does, stays light), and ``from marl_isac.experiments import reproduce`` keeps working. The
 other old paths (``marl_isac.study``, ``marl_isac.study_report``, ``marl_isac.sweep``, ``marl_isac.sweepfile``) are
 the moved modules under their former names.
 """
 
-from marl_isac.experiments.reproduction import (
-    EVAL_SEED,
-    METHOD_ORDER,
-    ReproduceConfig,
-    SweepPoint,
-    evaluate_claims,
-    oracle_task,
-    parse_cli_config,
-    record_reproduction,
-    reproduce,
-    scripted_task,
-    sweep_points,
-    train_task,
-)
+from __future__ import annotations
 
+from typing import Any
+
+#: the names of the former ``marl_isac.experiments`` module, now :mod:`marl_isac.experiments.reproduction`'s
 __all__ = ["EVAL_SEED", "METHOD_ORDER", "ReproduceConfig", "SweepPoint", "evaluate_claims", "oracle_task",
            "parse_cli_config", "record_reproduction", "reproduce", "scripted_task", "sweep_points", "train_task"]
+
+
+def __getattr__(name: str) -> Any:
+    """A name of the former Sec. IV module, from :mod:`~marl_isac.experiments.reproduction`."""
+    if name in __all__:
+        from marl_isac.experiments import reproduction
+
+        return getattr(reproduction, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
