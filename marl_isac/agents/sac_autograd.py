@@ -37,7 +37,6 @@ Network contract:
 from __future__ import annotations
 
 import copy
-import importlib
 import inspect
 import math
 import sys
@@ -50,6 +49,7 @@ from torch import nn
 from torch.func import functional_call, stack_module_state, vmap
 
 from marl_isac import checkpoint as ckpt
+from marl_isac.agents.factories import import_reference, parse_reference
 from marl_isac.agents.replay import STREAM_INIT, Batch, run_seed_sequence
 from marl_isac.agents.sac import (
     _METRICS,
@@ -133,22 +133,8 @@ def resolve_factory(name: str, value: str) -> NetworkFactory:
     if value == "mlp":
         return MLPActor if name == "actor" else MLPCritic
     where = f"sac.{name} = {value!r}"
-    module_name, attr = _factory_reference(name, value)
-    try:
-        obj: Any = importlib.import_module(module_name)
-    except ImportError as exc:
-        raise ConfigError(f"{where}: cannot import {module_name!r} ({' '.join(str(exc).split())})") from None
-    except Exception as exc:  # the module's own code failed: its error, on one line
-        raise ConfigError(f"{where}: importing {module_name!r} raised {type(exc).__name__}: "
-                          f"{' '.join(str(exc).split())}") from None
-    for part in attr.split("."):
-        if not hasattr(obj, part):
-            raise ConfigError(f"{where}: {module_name!r} has no attribute {attr!r}")
-        obj = getattr(obj, part)
-    if not (inspect.isfunction(obj) or inspect.isclass(obj)):
-        what = "a built-in" if inspect.isbuiltin(obj) or inspect.ismethoddescriptor(obj) else type(obj).__name__
-        raise ConfigError(f"{where}: {attr!r} is {what}, not a Python function or class "
-                          f"(obs_dim, act_dim, config) -> torch.nn.Module")
+    obj = import_reference(f"sac.{name}", value, "(obs_dim, act_dim, config) -> torch.nn.Module")
+    attr = value.partition(":")[2]
     if inspect.isclass(obj) and not issubclass(obj, nn.Module):
         raise ConfigError(f"{where}: {attr!r} is a class but not a torch.nn.Module subclass")
     try:
@@ -157,21 +143,6 @@ def resolve_factory(name: str, value: str) -> NetworkFactory:
         raise ConfigError(f"{where}: {attr!r} does not take the factory's arguments (obs_dim, act_dim, config)"
                           ) from None
     return obj
-
-
-def _factory_reference(name: str, value: str) -> tuple[str, str]:
-    """The (module, attribute path) of a factory reference ``"package.module:function"``, checked by its form only
-    (nothing imported): a module path and public attribute names (no ``_``-prefixed part).
-
-    Raises:
-        ConfigError: one line naming the field ``sac.<name>``.
-    """
-    module_name, _, attr = value.partition(":")
-    if (not attr or not all(part.isidentifier() for part in module_name.split("."))
-            or any(not part.isidentifier() or part.startswith("_") for part in attr.split("."))):
-        raise ConfigError(f"sac.{name} = {value!r}: expected a factory 'package.module:function' with public "
-                          f"attribute names")
-    return module_name, attr
 
 
 def check_factories(config: SACConfig, import_modules: bool = True) -> None:
@@ -191,7 +162,7 @@ def check_factories(config: SACConfig, import_modules: bool = True) -> None:
         value = getattr(config, name)
         if value == "mlp":
             continue
-        module_name, _ = _factory_reference(name, value)
+        module_name, _ = parse_reference(f"sac.{name}", value)
         if import_modules or module_name in sys.modules:
             resolve_factory(name, value)
 
