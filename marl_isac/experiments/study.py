@@ -77,8 +77,10 @@ MAX_UAVS_STUDY = 8
 # ------------------------------------------------------------------------------------------------ method table
 @dataclass(frozen=True)
 class MethodKind:
-    """What a method ``kind`` runs: ``build(study, setting, k, variant, out) -> Task``, its extra TOML keys, and
-    ``check(study, setting, k, method)`` raising :class:`ConfigError` when this installation cannot run it."""
+    """What a method ``kind`` runs: ``build(study, setting, k, variant, out) -> Task``, its extra TOML keys (a
+    non-learning kind finds their values in ``method.params``), and ``check(study, setting, k, method)`` raising
+    :class:`ConfigError` when this installation cannot run it (or a value of its keys is wrong); ``learns``: its
+    tasks train agents (the ``uav``, ``grouping`` and ``bs`` keys, as ``learn``'s)."""
 
     build: Callable[..., Task]
     keys: tuple[str, ...]
@@ -220,8 +222,8 @@ def _method(data: Any, where: str, uav_counts: Sequence[int], settings: Sequence
             raise ConfigError(f"{w} = {ks!r}: must be a non-empty list of values of uav_counts >= 1 "
                               f"{[k for k in uav_counts if k >= 1]}")
         uavs_t[key] = tuple(ks)
-    if not mk.learns:
-        return Method(name, label, kind, uavs=uavs_t)
+    if not mk.learns:  # its own keys (MethodKind.keys) as given: its check validates them
+        return Method(name, label, kind, uavs=uavs_t, params={key: data[key] for key in mk.keys if key in data})
     uav = _str(data, "uav", f"{where}.")
     grouping = data.get("grouping", "shared")
     if grouping not in GROUPINGS:
@@ -472,12 +474,15 @@ def _eval_seeds(seeds: int, eval_episodes: int) -> list[int]:
     return [eval_seed(s, i) for s in range(seeds) for i in range(eval_episodes)]
 
 
-def _fly(scenario: dict[str, Any], plans: Sequence[Mapping[str, Any]], seeds: int, eval_episodes: int
-         ) -> dict[str, Any]:
+def fly(scenario: dict[str, Any], plans: Sequence[Mapping[str, Any]], seeds: int, eval_episodes: int
+        ) -> dict[str, Any]:
     """Fly one scripted plan per UAV (``{"kind": "straight_line"}``, ``{"kind": "hover_at", "point": [x, y]}`` or
     ``{"kind": "follow", "path": [[x, y], ...]}``) with the BS on its fixed beam, every seed's evaluation episodes
-    in one batch (:func:`rollouts`); per seed the mean objective over its episodes, and the first episode's path
-    (N_u, K, 2)."""
+    (``eval_seed(s, i)``, the episodes of every method) in one batch (:func:`rollouts`).
+
+    Returns what every study task returns (and ``--resume`` checks): ``crb`` the per-seed mean objective (rad^2),
+    ``episodes`` the per-seed lists of the episodes' values, ``violations`` the SINR violations of all of them, and
+    ``path`` the first episode's (N_u, K, 2) m."""
     from marl_isac.agents.scripted import FixedBeam, FollowPath, HoverAt, StraightLine
 
     build = {"straight_line": lambda p: StraightLine(), "hover_at": lambda p: HoverAt(p["point"]),
@@ -492,7 +497,7 @@ def _fly(scenario: dict[str, Any], plans: Sequence[Mapping[str, Any]], seeds: in
 def straight_task(scenario: dict[str, Any], seeds: int, eval_episodes: int) -> dict[str, Any]:
     """Every UAV on its straight line q_I -> q_F (benchmark 2 of the paper, for K UAVs)."""
     c0 = time.process_time()
-    out = _fly(scenario, [{"kind": "straight_line"}] * len(scenario["uav"]), seeds, eval_episodes)
+    out = fly(scenario, [{"kind": "straight_line"}] * len(scenario["uav"]), seeds, eval_episodes)
     return out | {"cpu_s": time.process_time() - c0}
 
 
@@ -501,7 +506,7 @@ def hover_task(scenario: dict[str, Any], budget: dict[str, Any], seeds: int, eva
     t0, c0 = time.perf_counter(), time.process_time()
     points = hover_points(scenario, Budget(**budget))
     plan_s = time.perf_counter() - t0
-    out = _fly(scenario, [{"kind": "hover_at", "point": p} for p in points], seeds, eval_episodes)
+    out = fly(scenario, [{"kind": "hover_at", "point": p} for p in points], seeds, eval_episodes)
     return out | {"points": points, "plan_wall_s": plan_s, "cpu_s": time.process_time() - c0}
 
 
@@ -511,7 +516,7 @@ def best_response_task(scenario: dict[str, Any], budget: dict[str, Any], seeds: 
     t0, c0 = time.perf_counter(), time.process_time()
     paths, expected, info = best_response_paths(scenario, Budget(**budget))
     plan_s = time.perf_counter() - t0
-    out = _fly(scenario, [{"kind": "follow", "path": p.tolist()} for p in paths], seeds, eval_episodes)
+    out = fly(scenario, [{"kind": "follow", "path": p.tolist()} for p in paths], seeds, eval_episodes)
     return out | {"expected": expected, "plan_wall_s": plan_s, "oracle": info, "cpu_s": time.process_time() - c0}
 
 
@@ -599,6 +604,22 @@ METHOD_KINDS: dict[str, MethodKind] = {
     "best_response": MethodKind(_build_scripted(best_response_task, True), (), _check_oracle),
     "learn": MethodKind(_build_learn, ("uav", "grouping", "bs"), _check_none, learns=True),
 }
+def register_method(name: str, kind: MethodKind) -> None:
+    """Add the method kind ``name`` to :data:`METHOD_KINDS`, before :func:`load_study` reads a file that names it
+    (docs/extending.md). A name already taken is refused: a study's rows must not change meaning silently.
+
+    Raises:
+        ValueError: ``name`` is not an identifier or is taken, or ``kind`` is not a :class:`MethodKind`.
+    """
+    if not isinstance(name, str) or not name.isidentifier():
+        raise ValueError(f"method kind {name!r}: must be an identifier (letters, digits, underscores)")
+    if name in METHOD_KINDS:
+        raise ValueError(f"method kind {name!r}: already registered (kinds: {', '.join(METHOD_KINDS)})")
+    if not isinstance(kind, MethodKind):
+        raise ValueError(f"method kind {name!r}: {kind!r} is not a MethodKind(build, keys, check, learns)")
+    METHOD_KINDS[name] = kind
+
+
 def task_name(setting: str, k: int, variant: str) -> str:
     """``SETTING/kK/VARIANT``: the name of a trial (and of its run directory)."""
     return f"{setting}-k{k}-{variant}"
@@ -717,4 +738,4 @@ def record_best(out: Path, res: StudyResult, path: Path) -> dict[str, Any] | Non
 #: the records (:mod:`~marl_isac.experiments.study_records`) are this module's names too
 __all__: Sequence[str] = ["BS_ONLY", "BS_ONLY_VARIANT", "BS_VARIANTS", "GROUPINGS", "METHOD_KINDS", "SILENT_BEAMFORMER",
                           "Budget", "Method", "MethodKind", "Setting", "Study", "StudyResult", "Variant",
-                          "best_learned", "load_study", "run_study", "study_tasks"]
+                          "best_learned", "fly", "load_study", "register_method", "run_study", "study_tasks"]

@@ -52,7 +52,8 @@ class Setting:
 
 @dataclass(frozen=True)
 class Method:
-    """A declared method: its name, label, kind and (learned kinds) the UAV spec, grouping, BS variants."""
+    """A declared method: its name, label, kind and (learned kinds) the UAV spec, grouping, BS variants, or (other
+    kinds) the values of the kind's own keys."""
 
     name: str
     label: str
@@ -61,6 +62,8 @@ class Method:
     grouping: str | None = None
     bs: tuple[str, ...] = ("fixed",)
     uavs: dict[str, tuple[int, ...]] = field(default_factory=dict)
+    #: a non-learning kind's own keys (``MethodKind.keys``) as the file gives them
+    params: dict[str, Any] = field(default_factory=dict)
 
     def runs_at(self, k: int, setting: str) -> bool:
         """Whether the method runs with K UAVs in ``setting`` (K >= 1; ``uavs`` restricts it to the K given for that
