@@ -234,13 +234,16 @@ def _cmd_view(args: argparse.Namespace) -> int:
 
 
 def _factories(specs: Any) -> set[str]:
-    """The network factories (``[sac] actor``/``critic`` other than ``"mlp"``) that agent specs name."""
+    """The factories that agent specs name: network factories (``[sac] actor``/``critic`` other than ``"mlp"``)
+    and learner factories (``kind = "learner"``: ``factory``)."""
+    specs = list(specs)
     sacs = [getattr(spec, "sac", None) for spec in specs]
-    return {getattr(sac, name, "mlp") for sac in sacs for name in ("actor", "critic")} - {"mlp"}
+    learners = {spec.factory for spec in specs if getattr(spec, "kind", None) == "learner"}
+    return ({getattr(sac, name, "mlp") for sac in sacs for name in ("actor", "critic")} - {"mlp"}) | learners
 
 
 def _spec_factories(paths: Sequence[str]) -> set[str]:
-    """The network factories the agent spec files ``paths`` (paths or shipped names) name."""
+    """The factories the agent spec files ``paths`` (paths or shipped names) name."""
     from marl_isac.agents.spec import load_agent_spec
 
     return _factories(load_agent_spec(path) for path in paths)
@@ -248,7 +251,7 @@ def _spec_factories(paths: Sequence[str]) -> set[str]:
 
 def _check_run_factories(run_dir: str | Path, trusted: bool, allowed: set[str] | frozenset[str] = frozenset(),
                          hint: str = "") -> None:
-    """Refuse a run directory whose agent specs name network factories the user did not name.
+    """Refuse a run directory whose agent specs name factories (networks, learners) the user did not name.
 
     Rebuilding a run imports and calls the factories its ``run.json`` / checkpoint name: a copied or edited run
     directory would otherwise choose the code that ``evaluate --checkpoint``, ``train --resume`` and
@@ -274,7 +277,7 @@ def _check_run_factories(run_dir: str | Path, trusted: bool, allowed: set[str] |
         return
     named -= allowed
     if named:
-        raise ConfigError(f"{run_dir}: its agent specs name the network factories {sorted(named)}, which loading "
+        raise ConfigError(f"{run_dir}: its agent specs name the factories {sorted(named)}, which loading "
                           f"the run would import and call; pass --trust-factories if you trust this run directory"
                           f"{hint}")
 
@@ -493,7 +496,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="a training run directory (runs/NAME) to evaluate, on its own scenario and beamformer "
                          "unless --env/--set/--beamformer override them")
     ev.add_argument("--trust-factories", action="store_true",
-                    help="allow a --checkpoint run whose specs name network factories (their code is imported and run)")
+                    help="allow a --checkpoint run whose specs name factories (their code is imported and run)")
     ev.add_argument("--run", type=_at_least(0), default=0, help="which run of a --checkpoint with --runs > 1")
     ev.set_defaults(env=None)  # None: the checkpoint's scenario, else paper
     ev.add_argument("--bs-rho", type=_unit_interval, default=1.0, help="BS beam parameter for bs.beam = 'param'")
@@ -518,7 +521,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="continue the run in --out from its checkpoint; --env/--set/--seed/--runs/--agent/"
                          "--beamformer, if given, must agree with the run")
     tr.add_argument("--trust-factories", action="store_true",
-                    help="--resume a run whose specs name network factories (their code is imported and run)")
+                    help="--resume a run whose specs name factories (their code is imported and run)")
     tr.add_argument("--force", action="store_true", help="delete the run already in --out and start afresh")
     tr.add_argument("--eval-every", type=_at_least(0), default=None, help="0: never (default 50)")
     tr.add_argument("--eval-episodes", type=_int_in(1, MAX_EVAL_EPISODES, " (resource bound)"), default=None,
@@ -556,7 +559,7 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--workers", type=_workers, default=None)
     st.add_argument("--no-progress", action="store_true")
     st.add_argument("--trust-factories", action="store_true",
-                    help="--resume with runs whose specs name network factories the study file does not name")
+                    help="--resume with runs whose specs name factories the study file does not name")
     st.set_defaults(func=_cmd_study)
     sw = sub.add_parser("sweep", help="run a grid of trials from a SWEEP.toml (serial, process pool or Ray)")
     sw.add_argument("sweep", metavar="SWEEP.toml", help="the sweep file (see docs/sweeps.md)")

@@ -51,6 +51,7 @@ import torch
 
 from marl_isac import __version__
 from marl_isac import checkpoint as ckpt
+from marl_isac.agents.custom import LearnerSpec
 from marl_isac.agents.learner import Learner, ScriptedLearner
 from marl_isac.agents.masac import JointReplayBuffer, MASACSpec
 from marl_isac.agents.policy import AgentContext
@@ -172,7 +173,7 @@ def spec_to_dict(spec: AgentSpec) -> dict[str, Any]:
     """An agent spec as data (the TOML file's content, resolved: every SAC field present)."""
     if isinstance(spec, ScriptedSpec):
         return {"kind": spec.kind, **json.loads(json.dumps(spec.params))}
-    if isinstance(spec, MASACSpec):
+    if isinstance(spec, (MASACSpec, LearnerSpec)):
         return spec.to_dict()
     return {"kind": spec.kind, "action": spec.action, "sac": spec.sac.to_dict()}
 

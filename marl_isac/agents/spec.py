@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from marl_isac.agents.custom import LearnerSpec, build_learner, check_learner_factory
 from marl_isac.agents.learner import Learner, ScriptedLearner
 from marl_isac.agents.masac import MASAC, MASACSpec
 from marl_isac.agents.sac import AgentConfig, SACConfig
@@ -17,7 +18,7 @@ from marl_isac.config import MAX_COORD_M, Field, Table, declared, read_toml
 from marl_isac.errors import ConfigError, prefix_errors
 from marl_isac.presets import resolve_preset
 
-_KIND = Field("choice", "sac", choices=("sac", "masac", "straight_line", "hover_at", "bs_fixed"),
+_KIND = Field("choice", "sac", choices=("sac", "masac", "straight_line", "hover_at", "bs_fixed", "learner"),
               why="the policy kind")
 _POWER_FRACTION = Field("number", 1.0, lo=0.0, hi=1.0, why="fraction of P_um the UAV transmits")
 #: the declared parameters of each scripted policy kind (a :class:`ScriptedSpec` each)
@@ -55,9 +56,9 @@ class ScriptedSpec:
         return FixedBeam(**self.params)
 
 
-AgentSpec = AgentConfig | MASACSpec | ScriptedSpec
+AgentSpec = AgentConfig | MASACSpec | ScriptedSpec | LearnerSpec
 #: the spec classes (what ``--agent`` accepts besides a path or preset name)
-SPEC_TYPES: tuple[type, ...] = (AgentConfig, MASACSpec, ScriptedSpec)
+SPEC_TYPES: tuple[type, ...] = (AgentConfig, MASACSpec, ScriptedSpec, LearnerSpec)
 
 
 def resolve_spec_path(source: str | os.PathLike[str]) -> Path:
@@ -78,6 +79,8 @@ def spec_from_mapping(data: Any, path: str = "") -> AgentSpec:
     kind = _KIND.read(f"{path}.kind" if path else "kind", data["kind"]) if has_kind else "sac"
     if kind in ("sac", "masac"):
         return (AgentConfig if kind == "sac" else MASACSpec).from_mapping(data, path)
+    if kind == "learner":  # a researcher's own learner (marl_isac.agents.custom)
+        return LearnerSpec.from_mapping(data, path)
     table = Table(data, path, _SCRIPTED_FIELDS[kind])
     values = table.values()  # every parameter checked (a missing required one fails here)
     spec = ScriptedSpec(kind, {k: v for k, v in values.items() if k in data and k != "kind"})
@@ -104,6 +107,8 @@ def load_agent_spec(source: str | os.PathLike[str]) -> AgentSpec:
 
 
 def _check_factories(spec: AgentSpec, import_modules: bool) -> None:
+    if isinstance(spec, LearnerSpec):
+        check_learner_factory(spec, import_modules=import_modules)
     sac = getattr(spec, "sac", None)
     if sac is not None and (sac.actor, sac.critic) != ("mlp", "mlp"):  # a spec naming a factory
         from marl_isac.agents.sac_autograd import check_factories
@@ -166,7 +171,8 @@ def _scripted_learner(spec: AgentSpec, group: str, agents: Sequence[str], obs_di
 
 #: spec kind -> factory ``(spec, group, agents, obs_dim, act_dim, n_runs, seed, state_dim) -> Learner``
 LEARNER_FACTORIES: dict[str, Callable[..., Learner]] = {
-    "sac": _sac_learner, "masac": _masac_learner, **dict.fromkeys(SCRIPTED_KINDS, _scripted_learner)}
+    "sac": _sac_learner, "masac": _masac_learner, **dict.fromkeys(SCRIPTED_KINDS, _scripted_learner),
+    "learner": build_learner}
 
 
 def make_learner(spec: AgentSpec, *, group: str, agents: Sequence[str], obs_dim: int, act_dim: int, n_runs: int,
