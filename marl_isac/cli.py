@@ -65,8 +65,10 @@ _DEFAULT_ENV = "envs/paper.toml"
 
 
 def _add_env_args(p: argparse.ArgumentParser) -> None:
+    from marl_isac.beamforming.registry import beamformer_names
+
     p.add_argument("--env", default=_DEFAULT_ENV, help="scenario TOML file or name in envs/ (default: paper)")
-    p.add_argument("--beamformer", default=None, choices=["exact", "sdr", "mrt", "mrt_power", "off"],
+    p.add_argument("--beamformer", default=None, choices=beamformer_names(),  # the registry's one list
                    help="beamformer service (default: the scenario's beamformer.kind)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a scenario field in TOML terms, e.g. --set uav.power_dbm=37 (repeatable)")
