@@ -150,13 +150,18 @@ def _scenario_path(scenario: str) -> str:
 
 
 def bench_baseline(tree: str, scenario: str, beamformer: str, batch: int, seconds: float) -> Timing:
-    """:func:`bench_vector` run by the code of the checkout ``tree`` (a subprocess with it first on the path)."""
-    code = ("import json, sys; sys.path.insert(0, sys.argv[1]); import env_step as e; "
+    """:func:`bench_vector` run by the code of the checkout ``tree`` (a subprocess with it first on the path: ahead
+    of the working directory, which ``python -c`` puts first and which is this checkout when run from its root)."""
+    code = ("import json, pathlib, sys; tree = pathlib.Path(sys.argv[6]); sys.path[:0] = [str(tree), sys.argv[1]]; "
+            "import marl_isac; assert pathlib.Path(marl_isac.__file__).resolve().is_relative_to(tree), "
+            "marl_isac.__file__; import env_step as e; "
             "t = e.bench_vector(sys.argv[2], sys.argv[3], int(sys.argv[4]), float(sys.argv[5])); "
             "print(json.dumps([t.env_steps, t.wall_s, t.cpu_s]))")
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(tree).resolve()), str(Path(__file__).parent)])}
+    root = Path(tree).resolve()
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(root), str(Path(__file__).parent)])}
     out = subprocess.run([sys.executable, "-c", code, str(Path(__file__).parent), _scenario_path(scenario),
-                          beamformer, str(batch), str(seconds)], env=env, capture_output=True, text=True, check=True)
+                          beamformer, str(batch), str(seconds), str(root)], env=env, capture_output=True, text=True,
+                         check=True)
     return Timing(*json.loads(out.stdout.strip().splitlines()[-1]))
 
 
