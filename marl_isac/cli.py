@@ -65,8 +65,10 @@ _DEFAULT_ENV = "envs/paper.toml"
 
 
 def _add_env_args(p: argparse.ArgumentParser) -> None:
+    from marl_isac.beamforming.registry import beamformer_names
+
     p.add_argument("--env", default=_DEFAULT_ENV, help="scenario TOML file or name in envs/ (default: paper)")
-    p.add_argument("--beamformer", default=None, choices=["exact", "sdr", "mrt", "mrt_power", "off"],
+    p.add_argument("--beamformer", default=None, choices=beamformer_names(),  # the registry's one list
                    help="beamformer service (default: the scenario's beamformer.kind)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a scenario field in TOML terms, e.g. --set uav.power_dbm=37 (repeatable)")
@@ -106,15 +108,15 @@ def _int_in(lo: int, hi: int, why: str = "") -> Any:
 
 
 def _workers(text: str) -> int:
-    """An argparse ``type`` for ``--workers``: the bound of :func:`marl_isac.sweep.max_workers`."""
-    from marl_isac.sweep import WORKERS_PER_CPU, max_workers
+    """An argparse ``type`` for ``--workers``: the bound of :func:`marl_isac.experiments.sweep.max_workers`."""
+    from marl_isac.experiments.sweep import WORKERS_PER_CPU, max_workers
 
     return _int_in(1, max_workers(), f" ({WORKERS_PER_CPU} x the CPUs of this machine)")(text)
 
 
 def _ray_address(text: str) -> str:
-    """An argparse ``type`` for ``--address``: the form HOST:PORT (:func:`marl_isac.sweep.ray_address`)."""
-    from marl_isac.sweep import RayAddressError, ray_address
+    """An argparse ``type`` for ``--address``: the form HOST:PORT (:func:`marl_isac.experiments.sweep.ray_address`)."""
+    from marl_isac.experiments.sweep import RayAddressError, ray_address
 
     try:
         ray_address(text, "--address")
@@ -234,13 +236,16 @@ def _cmd_view(args: argparse.Namespace) -> int:
 
 
 def _factories(specs: Any) -> set[str]:
-    """The network factories (``[sac] actor``/``critic`` other than ``"mlp"``) that agent specs name."""
+    """The factories that agent specs name: network factories (``[sac] actor``/``critic`` other than ``"mlp"``)
+    and learner factories (``kind = "learner"``: ``factory``)."""
+    specs = list(specs)
     sacs = [getattr(spec, "sac", None) for spec in specs]
-    return {getattr(sac, name, "mlp") for sac in sacs for name in ("actor", "critic")} - {"mlp"}
+    learners = {spec.factory for spec in specs if getattr(spec, "kind", None) == "learner"}
+    return ({getattr(sac, name, "mlp") for sac in sacs for name in ("actor", "critic")} - {"mlp"}) | learners
 
 
 def _spec_factories(paths: Sequence[str]) -> set[str]:
-    """The network factories the agent spec files ``paths`` (paths or shipped names) name."""
+    """The factories the agent spec files ``paths`` (paths or shipped names) name."""
     from marl_isac.agents.spec import load_agent_spec
 
     return _factories(load_agent_spec(path) for path in paths)
@@ -248,7 +253,7 @@ def _spec_factories(paths: Sequence[str]) -> set[str]:
 
 def _check_run_factories(run_dir: str | Path, trusted: bool, allowed: set[str] | frozenset[str] = frozenset(),
                          hint: str = "") -> None:
-    """Refuse a run directory whose agent specs name network factories the user did not name.
+    """Refuse a run directory whose agent specs name factories (networks, learners) the user did not name.
 
     Rebuilding a run imports and calls the factories its ``run.json`` / checkpoint name: a copied or edited run
     directory would otherwise choose the code that ``evaluate --checkpoint``, ``train --resume`` and
@@ -274,7 +279,7 @@ def _check_run_factories(run_dir: str | Path, trusted: bool, allowed: set[str] |
         return
     named -= allowed
     if named:
-        raise ConfigError(f"{run_dir}: its agent specs name the network factories {sorted(named)}, which loading "
+        raise ConfigError(f"{run_dir}: its agent specs name the factories {sorted(named)}, which loading "
                           f"the run would import and call; pass --trust-factories if you trust this run directory"
                           f"{hint}")
 
@@ -427,12 +432,12 @@ def _print_claims(claims: Sequence[dict[str, Any]]) -> str:
 
 
 def _cmd_reproduce(args: argparse.Namespace) -> int:
-    from marl_isac.experiments import parse_cli_config, reproduce
+    from marl_isac.experiments.reproduction import parse_cli_config, reproduce
 
     cfg = parse_cli_config(args.quick, args.smoke, args.episodes, args.seeds)
     result = reproduce(args.out, cfg, backend=args.backend, workers=args.workers)
     if args.rerun:
-        from marl_isac.experiments import record_reproduction
+        from marl_isac.experiments.reproduction import record_reproduction
 
         record_reproduction(args.out, args.rerun)
         print(f"recorded the proposed method to {args.rerun}; open with: marl-isac view {args.rerun}", file=sys.stderr)
@@ -442,8 +447,8 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
-    from marl_isac.sweep import SweepError
-    from marl_isac.sweepfile import run_sweep_file, summary_line
+    from marl_isac.experiments.sweep import SweepError
+    from marl_isac.experiments.sweepfile import run_sweep_file, summary_line
 
     backend = args.backend or ("ray" if args.address else "process")
     if args.address and backend != "ray":
@@ -463,8 +468,8 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def _cmd_study(args: argparse.Namespace) -> int:
-    from marl_isac.study import load_study, run_study
-    from marl_isac.sweep import SweepError
+    from marl_isac.experiments.study import load_study, run_study
+    from marl_isac.experiments.sweep import SweepError
 
     study = load_study(args.file or args.study, quick=args.quick)
     runs = Path(args.out) / "runs"
@@ -498,7 +503,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="a training run directory (runs/NAME) to evaluate, on its own scenario and beamformer "
                          "unless --env/--set/--beamformer override them")
     ev.add_argument("--trust-factories", action="store_true",
-                    help="allow a --checkpoint run whose specs name network factories (their code is imported and run)")
+                    help="allow a --checkpoint run whose specs name factories (their code is imported and run)")
     ev.add_argument("--run", type=_at_least(0), default=0, help="which run of a --checkpoint with --runs > 1")
     ev.set_defaults(env=None)  # None: the checkpoint's scenario, else paper
     ev.add_argument("--bs-rho", type=_unit_interval, default=1.0, help="BS beam parameter for bs.beam = 'param'")
@@ -523,7 +528,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="continue the run in --out from its checkpoint; --env/--set/--seed/--runs/--agent/"
                          "--beamformer, if given, must agree with the run")
     tr.add_argument("--trust-factories", action="store_true",
-                    help="--resume a run whose specs name network factories (their code is imported and run)")
+                    help="--resume a run whose specs name factories (their code is imported and run)")
     tr.add_argument("--force", action="store_true", help="delete the run already in --out and start afresh")
     tr.add_argument("--eval-every", type=_at_least(0), default=None, help="0: never (default 50)")
     tr.add_argument("--eval-episodes", type=_int_in(1, MAX_EVAL_EPISODES, " (resource bound)"), default=None,
@@ -561,7 +566,7 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--workers", type=_workers, default=None)
     st.add_argument("--no-progress", action="store_true")
     st.add_argument("--trust-factories", action="store_true",
-                    help="--resume with runs whose specs name network factories the study file does not name")
+                    help="--resume with runs whose specs name factories the study file does not name")
     st.set_defaults(func=_cmd_study)
     sw = sub.add_parser("sweep", help="run a grid of trials from a SWEEP.toml (serial, process pool or Ray)")
     sw.add_argument("sweep", metavar="SWEEP.toml", help="the sweep file (see docs/sweeps.md)")

@@ -286,7 +286,7 @@ def test_learners_are_built_by_spec_kind_and_declare_their_schedule(spec: str) -
     scripted_specs = [load_agent_spec("straight_line"), load_agent_spec("bs_fixed"), load_agent_spec("bs_oracle"),
                       ScriptedSpec("hover_at", {"point": [35.0, 25.0]})]
     assert sorted(s.kind for s in scripted_specs) == sorted(SCRIPTED_KINDS)  # every scripted kind
-    assert set(SPEC_KINDS) == {"sac", "masac", *SCRIPTED_KINDS}
+    assert set(SPEC_KINDS) == {"sac", "masac", "learner", *SCRIPTED_KINDS}
     assert not sac.uses_state
     masac = make_learner(load_agent_spec("masac"), group="uav", agents=["uav_0", "uav_1"], obs_dim=5, act_dim=2,
                          n_runs=3, seed=7, state_dim=8)
