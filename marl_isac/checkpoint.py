@@ -55,7 +55,7 @@ __all__ = [
 ]
 
 FORMAT = "marl-isac-checkpoint"
-VERSION = 2
+VERSION = 3  # 3: learners' reward handling (shaping, reward_norm) and exploration noise changed
 _TENSOR_KEY = "$tensor"
 _TOP_KEYS = {"format", "version", "kind", "meta", "tensors"}
 

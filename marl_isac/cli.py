@@ -301,11 +301,15 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
+    from marl_isac.agents.sac import resolve_device
     from marl_isac.config import load_scenario, with_overrides
     from marl_isac.train import ExpectedRun, open_run, parse_agent_args, start_run
 
     opts = {k: getattr(args, k) for k in ("eval_every", "eval_episodes", "checkpoint_every")
             if getattr(args, k) is not None}
+    if args.device is not None:
+        resolve_device(args.device, "--device")  # one error line naming the flag before anything is built
+        opts["device"] = args.device
     overrides = _overrides(args.set)
     if args.resume and args.force:
         raise ConfigError("--resume with --force: pick one (--resume continues the run, --force starts afresh)")
@@ -507,6 +511,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.set_defaults(env=None, seed=None)  # None: not given (a fresh run uses paper and seed 0)
     tr.add_argument("--threads", type=_int_in(1, MAX_THREADS, " (resource bound)"), default=1,
                     help="torch intra-op threads (default: 1, the fastest on a shared CPU; docs/training.md)")
+    tr.add_argument("--device", choices=("cpu", "cuda", "auto"), default=None,
+                    help="where the learners' networks and replay memory live (default: each agent spec's "
+                         "[sac] device, cpu in the shipped ones); auto: cuda if torch sees a GPU, else cpu")
     tr.add_argument("--no-progress", action="store_true")
     tr.add_argument("--rerun", type=_rrd_path, default=None, metavar="PATH.rrd",
                     help="record training curves to a Rerun file")

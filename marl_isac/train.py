@@ -51,10 +51,11 @@ import torch
 
 from marl_isac import __version__
 from marl_isac import checkpoint as ckpt
-from marl_isac.agents.learner import Learner, ScriptedLearner
+from marl_isac.agents.learner import Learner, RewardNorm, ScriptedLearner
 from marl_isac.agents.masac import JointReplayBuffer, MASACSpec
 from marl_isac.agents.policy import AgentContext
 from marl_isac.agents.replay import ReplayBuffer
+from marl_isac.agents.sac import resolve_device
 from marl_isac.agents.spec import SPEC_TYPES, AgentSpec, ScriptedSpec, load_agent_spec, make_learner, spec_from_mapping
 from marl_isac.checkpoint import CheckpointError
 from marl_isac.config import Scenario, key_value_pairs, scenario_from_dict, scenario_to_dict, with_overrides
@@ -103,6 +104,8 @@ class Group:
     buffer: ReplayBuffer | JointReplayBuffer | None
     low: np.ndarray
     high: np.ndarray
+    #: the affine map of its stored rewards, fixed before its first update when the learner ``normalizes_rewards``
+    reward_norm: RewardNorm | None = None
 
     def to_env(self, a: np.ndarray) -> np.ndarray:
         """The learner's actions ``(..., act_dim)`` in the agent's Box: as they are when the learner acts in the Box
@@ -474,6 +477,7 @@ class Trainer:
         eval_episodes: int = 3,
         checkpoint_every: int = 25,
         threads: int | None = None,
+        device: str | None = None,
     ) -> None:
         if not envs:
             raise ValueError("Trainer needs at least one environment (one per run)")
@@ -496,6 +500,10 @@ class Trainer:
             if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
                 raise ConfigError(f"threads = {threads!r}: must be an integer >= 1")
             torch.set_num_threads(threads)
+        if device is not None:
+            resolve_device(device, "device")  # one error line before anything is built
+        #: ``train --device``: where every learning group's tensors live (None: each spec's ``[sac] device``)
+        self.device = device
         env0 = self.envs[0]
         for e in self.envs[1:]:
             if e.n_slots != env0.n_slots:
@@ -523,7 +531,7 @@ class Trainer:
             space, obs_space = env0.action_space(members[0]), env0.observation_space(members[0])
             learner = make_learner(spec, group=group, agents=members, obs_dim=obs_space.shape[0],
                                    act_dim=space.shape[0], n_runs=self.n_runs, seed=self.seed * 1000 + gi,
-                                   state_dim=env0.state_space.shape[0])
+                                   state_dim=env0.state_space.shape[0], device=device)
             self.actors.append(Group(group, members, spec, learner, learner.make_buffer() if learner.learns else None,
                                      space.low.astype(float), space.high.astype(float)))
         self.groups: list[Group] = [g for g in self.actors if g.learner.learns]
@@ -535,6 +543,8 @@ class Trainer:
                                   f"{other_beams[0]!r}): add --set bs.beam=param, or keep bs=bs_fixed")
         #: whether any learning group declared that it needs the centralised state (``uses_state``)
         self._needs_state = any(g.learner.uses_state for g in self.groups)
+        #: whether any learning group drops the env's telescoping reward terms (``drops_shaping``: Phi is tracked)
+        self._needs_potential = any(g.learner.drops_shaping for g in self.groups)
         #: scripted agent -> its policy (a :class:`~marl_isac.agents.policy.Policy`)
         self.scripted: dict[str, Any] = {a: p for g in self.actors if isinstance(g.learner, ScriptedLearner)
                                          for a, p in zip(g.agents, g.learner.policies, strict=True)}
@@ -585,6 +595,36 @@ class Trainer:
             return None
         return self._gather([{"state": v.state()} for v in self.vectors])["state"]
 
+    def _potentials(self) -> dict[str, np.ndarray] | None:
+        """Every UAV's shaping potential Phi after the last slot, ``{agent: (R,)}`` (see
+        :meth:`~marl_isac.envs.vector.VectorUavIsacEnv.shaping_potential`), when a learner drops the telescoping
+        terms (else None)."""
+        if not self._needs_potential:
+            return None
+        phi = self._gather([{"phi": v.shaping_potential()} for v in self.vectors])["phi"]  # (R, K)
+        return {a: phi[:, k] for k, a in enumerate(self.envs[0].uav_agents)}
+
+    def stored_rewards(self, g: Group, rewards: Mapping[str, np.ndarray], phi: Mapping[str, np.ndarray] | None,
+                       next_phi: Mapping[str, np.ndarray] | None, done: bool) -> np.ndarray:
+        """The rewards ``(R, n)`` of one step of group ``g``'s agents as its buffer stores them: the env's; without
+        the telescoping terms ``Phi(s) - Phi(s')`` of each UAV when the learner ``drops_shaping`` (``phi``,
+        ``next_phi``: :meth:`_potentials` before and after the step); then mapped by the group's
+        :class:`~marl_isac.agents.learner.RewardNorm` once it is fixed."""
+        rw = np.stack([rewards[a] for a in g.agents], axis=1)
+        if g.learner.drops_shaping and phi is not None and next_phi is not None:
+            zero = np.zeros(self.n_runs)
+            rw = rw - np.stack([phi.get(a, zero) - next_phi.get(a, zero) for a in g.agents], axis=1)
+        if g.reward_norm is not None:
+            rw = g.reward_norm.apply(rw, done)
+        return rw
+
+    def _fix_reward_norm(self, g: Group) -> None:
+        """Before group ``g``'s first update: fix its :class:`~marl_isac.agents.learner.RewardNorm` from the
+        transitions stored so far (the warm-up) and map them with it."""
+        assert g.buffer is not None
+        g.reward_norm = RewardNorm.from_moments(*g.buffer.reward_moments())
+        g.buffer.normalize_rewards(g.reward_norm)
+
     def _contexts(self, agents: Sequence[str]) -> list[list[AgentContext]]:
         """``[run][i]``: the kinematic context of ``agents[i]`` in every run."""
         return [[self.vectors[j].context(a, i) for a in agents] for j, i in self.slots]
@@ -614,26 +654,30 @@ class Trainer:
         """One training episode in every run; returns the per-run metric rows."""
         t0 = time.perf_counter()
         obs = self._reset([episode_seed(self.seed, r, self.episode) for r in range(self.n_runs)])
+        for g in self.groups:
+            g.learner.begin_episode(self.envs[0].n_slots)
         returns = np.zeros(self.n_runs)
         losses: dict[str, list[np.ndarray]] = {"alpha": [], "critic_loss": [], "actor_loss": [], "alpha_loss": []}
         uavs = self.envs[0].uav_agents
         done = False
         crb = np.zeros(self.n_runs)
         state = self._states()
+        phi = self._potentials()
         while not done:
             actions, raw = self._act(obs, explore=self.env_steps < self.warmup_steps, deterministic=False)
             next_obs, rewards, done, crb = self._step(actions)
             next_state = self._states()
+            next_phi = self._potentials()
             for g in self.groups:
                 assert g.buffer is not None
                 o = np.stack([obs[a] for a in g.agents], axis=1)
                 o2 = np.stack([next_obs[a] for a in g.agents], axis=1)
-                rw = np.stack([rewards[a] for a in g.agents], axis=1)
+                rw = self.stored_rewards(g, rewards, phi, next_phi, done)
                 # The horizon T_u is part of the problem (7a), not a time limit imposed on an endless task: the
                 # last transition is terminal, so no value is bootstrapped from beyond q_F.
                 extra = {"state": state, "next_state": next_state} if g.learner.uses_state else {}
                 g.buffer.add(o, raw[g.name], rw, o2, np.full_like(rw, float(done)), **extra)
-            state = next_state
+            state, phi = next_state, next_phi
             returns += np.stack([rewards[a] for a in uavs], axis=1).mean(axis=1)
             obs = next_obs
             self.env_steps += 1
@@ -641,6 +685,8 @@ class Trainer:
                 assert g.buffer is not None
                 due = g.learner.schedule.updates_due(self.env_steps, len(g.buffer))
                 if due:
+                    if g.reward_norm is None and g.learner.normalizes_rewards:
+                        self._fix_reward_norm(g)
                     for _ in range(due):
                         out = g.learner.update(g.buffer.sample(g.learner.schedule.batch_size))
                     for k in losses:
@@ -692,8 +738,8 @@ class Trainer:
     def state_dict(self) -> dict[str, Any]:
         """Learners, buffers and counters: enough to continue bit-identically at an episode boundary."""
         return {"episode": self.episode, "env_steps": self.env_steps, "seed": self.seed,
-                "groups": {g.name: {"learner": g.learner.state_dict(), "buffer": g.buffer.state_dict()}
-                           for g in self.groups}}
+                "groups": {g.name: {"learner": g.learner.state_dict(), "buffer": g.buffer.state_dict(),
+                                    **_norm_state(g.reward_norm)} for g in self.groups}}
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         """Restore :meth:`state_dict`.
@@ -720,6 +766,7 @@ class Trainer:
                     obj.load_state_dict(part)
                 except ValueError as exc:
                     raise ValueError(f"state.groups.{g.name}.{exc}") from None
+            g.reward_norm = _read_norm(st, g, f"state.groups.{g.name}")
         self.episode = episode
         self.env_steps = env_steps
 
@@ -829,6 +876,30 @@ class Trainer:
                 signal.signal(signal.SIGINT, previous)
         if self._saved_episode != self.episode:
             self.save_checkpoint()
+
+
+def _norm_state(norm: RewardNorm | None) -> dict[str, Any]:
+    """A group's :class:`~marl_isac.agents.learner.RewardNorm` as checkpoint data (nothing before it is fixed)."""
+    if norm is None:
+        return {}
+    return {"reward_norm": {k: torch.as_tensor(np.asarray(getattr(norm, k), dtype=float))
+                            for k in ("shift", "shift_done", "scale")}}
+
+
+def _read_norm(state: Mapping[str, Any], g: Group, where: str) -> RewardNorm | None:
+    """Inverse of :func:`_norm_state`, checked: the layout of the group's buffer, finite, positive scales."""
+    if "reward_norm" not in state:
+        return None
+    if not g.learner.normalizes_rewards:
+        raise ValueError(f"{where}.reward_norm: the group's learner does not normalise its rewards")
+    assert g.buffer is not None
+    shape = tuple(np.shape(g.buffer.reward_moments()[0]))
+    part = ckpt.get(state, "reward_norm", Mapping, where)
+    values = {k: ckpt.get_tensor(part, k, shape, torch.float64, f"{where}.reward_norm").numpy().copy()
+              for k in ("shift", "shift_done", "scale")}
+    if not all(np.all(np.isfinite(v)) for v in values.values()) or not np.all(values["scale"] > 0):
+        raise ValueError(f"{where}.reward_norm: shifts must be finite and scales finite and > 0")
+    return RewardNorm(**values)
 
 
 class LearnedPolicy:
@@ -960,8 +1031,8 @@ def open_run(out_dir: str | Path, *, lock: bool = True, require_checkpoint: bool
             one while another process trains is safe.
         require_checkpoint: refuse a run that has not saved a checkpoint yet (else it starts at episode 0).
         expect: explicit ``train --resume`` arguments, each of which must agree with the run's identity.
-        kwargs: trainer options (``eval_every``, ``eval_episodes``, ``checkpoint_every``, ``threads``) that
-            replace the run's.
+        kwargs: trainer options (``eval_every``, ``eval_episodes``, ``checkpoint_every``, ``threads``,
+            ``device``) that replace the run's.
 
     Raises:
         RunDirError: no such run, locked, not writable.

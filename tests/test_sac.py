@@ -631,3 +631,62 @@ def test_independent_uavs_in_the_training_loop(tmp_path: Path) -> None:
                     strict=True):
         torch.testing.assert_close(a, b, rtol=0, atol=0)
     assert [r["crb_time_avg"] for r in full.metrics] == [r["crb_time_avg"] for r in resumed.metrics]
+
+
+# ---------------------------------------------------------------- exploration noise
+def test_colored_noise_has_unit_variance_and_the_spectrum_asked_for() -> None:
+    from marl_isac.agents.sac import colored_noise
+
+    rng = np.random.default_rng(0)
+    for n in (1, 2, 7, 60, 61):  # odd and even lengths (with and without a Nyquist bin)
+        z = colored_noise(rng, (20_000,), n)
+        assert z.shape == (20_000, n)
+        assert np.all(np.abs(z.var(axis=0) - 1.0) < 0.06)  # every step of unit variance (4 sigma: 0.04)
+    # the spectrum falls as 1 / f^exponent: pink halves the power per octave, white is flat
+    for exponent, slope in ((1.0, -1.0), (0.0, 0.0), (2.0, -2.0)):
+        z = colored_noise(rng, (20_000,), 64, exponent)
+        power = (np.abs(np.fft.rfft(z, axis=-1)) ** 2).mean(axis=0)
+        fitted = np.polyfit(np.log([2, 4, 8, 16]), np.log(power[[2, 4, 8, 16]]), 1)[0]
+        assert abs(fitted - slope) < 0.1, (exponent, fitted)
+    white = colored_noise(rng, (20_000,), 64, 0.0)
+    pink = colored_noise(rng, (20_000,), 64)
+    assert abs(np.corrcoef(white[:, 10], white[:, 11])[0, 1]) < 0.03
+    assert np.corrcoef(pink[:, 10], pink[:, 11])[0, 1] > 0.4  # neighbouring steps move together
+
+
+def test_pink_exploration_follows_the_episode_and_white_is_as_before() -> None:
+    """With exploration = "pink" an episode's warm-up actions are uniform on [-1, 1] at every step but correlated
+    over the episode, drawn again at every begin_episode; with "white" they are the independent draws of before."""
+    pink = BatchedSAC(3, 2, 2, dataclasses.replace(SMALL, exploration="pink"), seed=4)
+    steps = 50
+    warm = []
+    for _ in range(40):
+        pink.begin_episode(steps)
+        warm.append(np.stack([pink.random_action(1)[:, 0] for _ in range(steps)], axis=1))  # (R, steps, A)
+    warm = np.stack(warm)  # (episodes, R, steps, A)
+    assert np.all(np.abs(warm) <= 1.0)
+    hist = np.histogram(warm, bins=4, range=(-1, 1))[0] / warm.size
+    assert np.all(np.abs(hist - 0.25) < 0.02)  # uniform marginals
+    lag1 = np.corrcoef(warm[:, :, :-1].ravel(), warm[:, :, 1:].ravel())[0, 1]
+    assert lag1 > 0.4
+    assert not np.allclose(warm[0], warm[1])  # a new sequence every episode
+    # past the announced episode, and without one, the noise is white (the old draws)
+    white = BatchedSAC(3, 2, 2, dataclasses.replace(SMALL, exploration="white"), seed=4)
+    white.begin_episode(steps)
+    fresh = BatchedSAC(3, 2, 2, dataclasses.replace(SMALL, exploration="white"), seed=4)
+    assert np.array_equal(white.random_action(2), fresh.random_action(2))
+    obs = np.zeros((2, 1, 3), dtype=np.float32)
+    assert np.array_equal(white.act(obs), fresh.act(obs))
+    # the stochastic actions of a pink episode use the episode's sequence: the same seed gives the same episode
+    a, b = (BatchedSAC(3, 2, 8, dataclasses.replace(SMALL, exploration="pink"), seed=9) for _ in range(2))
+    for learner in (a, b):
+        learner.begin_episode(60)
+    obs = np.zeros((8, 1, 3), dtype=np.float32)
+    first = np.stack([a.act(obs) for _ in range(60)])  # (steps, R, 1, A), the same mean at every step
+    assert all(np.array_equal(x, b.act(obs)) for x in first)
+    centred = first - first.mean(axis=0)
+    assert np.corrcoef(centred[:-1].ravel(), centred[1:].ravel())[0, 1] > 0.3
+    white.begin_episode(60)
+    steps = np.stack([white.act(obs[:2]) for _ in range(60)])
+    centred = steps - steps.mean(axis=0)
+    assert abs(np.corrcoef(centred[:-1].ravel(), centred[1:].ravel())[0, 1]) < 0.25

@@ -334,3 +334,59 @@ def test_scripted_learner_acts_per_run_from_each_context() -> None:
     assert not np.array_equal(acts[0], acts[1])
     with pytest.raises(ValueError, match="context"):
         learner.act(obs)
+
+
+# ----------------------------------------------------------------------------------------------- device
+def test_device_flag_cpu_equals_the_default_run_bit_for_bit(tmp_path: Path, spec: str,
+                                                            capsys: pytest.CaptureFixture) -> None:
+    """``train --device cpu`` trains exactly the run that no flag trains (weights, metrics), and the learner's
+    tensors (networks, optimiser, replay memory) live on the CPU."""
+    def train(name: str, *flags: str) -> Trainer:
+        out = tmp_path / name
+        rc = main(["train", "--env", "paper", "--beamformer", "exact", "--agent", f"uav={spec}", "--episodes", "2",
+                   "--seed", "2", "--out", str(out), "--no-progress", "--eval-every", "0", "--eval-episodes", "1",
+                   *flags])
+        assert rc == 0, capsys.readouterr().err
+        return open_run(out, lock=False)
+
+    default, cpu, auto = train("default"), train("cpu", "--device", "cpu"), train("auto", "--device", "auto")
+    assert default.env_steps == 120 and default.groups[0].learner.n_updates > 0  # warm-up 60: it learned
+    _same(default, cpu)
+    if not torch.cuda.is_available():  # auto is the CPU here
+        _same(default, auto)
+    learner, buffer = cpu.groups[0].learner, cpu.groups[0].buffer
+    tensors = [*_weights(cpu), *learner.critic_opt.exp_avg, buffer.sample(4).obs, buffer._obs]
+    assert all(t.device == torch.device("cpu") for t in tensors)
+
+
+def test_device_names_are_checked_and_auto_follows_torch(monkeypatch: pytest.MonkeyPatch, spec: str,
+                                                         tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    from marl_isac.agents.sac import SACConfig, resolve_device
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert resolve_device("auto") == torch.device("cpu") and resolve_device("cpu") == torch.device("cpu")
+    with pytest.raises(ConfigError, match=r"^sac.device = 'cuda': .*no GPU"):
+        resolve_device("cuda")
+    with pytest.raises(ConfigError, match="'tpu': must be one of cpu, cuda, auto"):
+        resolve_device("tpu")
+    with pytest.raises(ConfigError, match="sac.device = 'gpu'"):
+        SACConfig.from_mapping({"device": "gpu"})
+    # the CLI: one error line naming the flag, nothing written
+    out = tmp_path / "run"
+    rc = main(["train", "--agent", f"uav={spec}", "--episodes", "1", "--out", str(out), "--no-progress",
+               "--device", "cuda"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "--device = 'cuda'" in err[0] and "no GPU" in err[0]
+    assert not out.exists()
+    # a spec asking for cuda: refused naming the group's field; --device cpu replaces it
+    cuda_spec = tmp_path / "cuda.toml"
+    cuda_spec.write_text(Path(spec).read_text() + 'device = "cuda"\n')
+    with pytest.raises(ConfigError, match=r"--agent uav: sac.device = 'cuda'"):
+        Trainer(make_envs([load_scenario("paper")], "exact"), {"uav": str(cuda_spec)})
+    trainer = Trainer(make_envs([load_scenario("paper")], "exact"), {"uav": str(cuda_spec)}, device="cpu")
+    assert trainer.groups[0].learner.device == torch.device("cpu")
+    with pytest.raises(ConfigError, match="device = 'cuda'"):
+        Trainer(make_envs([load_scenario("paper")], "exact"), {"uav": spec}, device="cuda")
+    # with a GPU, auto takes it (resolution only: nothing is allocated)
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    assert resolve_device("auto") == torch.device("cuda") and resolve_device("cuda") == torch.device("cuda")

@@ -13,6 +13,8 @@ implement it). The Trainer only uses what the protocol declares:
   by the trainer (SAC);
 * ``random_action(n) -> (R, n, act_dim)`` for the warm-up, taken while the env-step count is below the largest
   ``schedule.warmup_steps`` of the learning groups;
+* ``begin_episode(n_steps)``: called before every training episode (n_steps env steps), e.g. to draw exploration
+  noise that is correlated over the episode (SAC's ``exploration = "pink"``);
 * ``make_buffer()``: the replay memory the trainer adds every transition to, ``(R, n, ...)`` per step;
 * ``schedule`` (:class:`UpdateSchedule`, data): how many ``update(buffer.sample(schedule.batch_size))`` calls are
   due after each env step;
@@ -23,6 +25,11 @@ implement it). The Trainer only uses what the protocol declares:
   ``buffer.add(obs, act, rew, next_obs, done, state=(R, state_dim), next_state=(R, state_dim))``, ``act`` being the
   group's joint action ``(R, n, act_dim)``, and :func:`~marl_isac.agents.spec.make_learner` passes ``state_dim``.
   The trainer reads this declaration; it never asks which learner it holds.
+* ``drops_shaping``: True when the learner wants each UAV's reward without the environment's telescoping terms
+  R_d + R_s of (16) (``Phi[n - 1] - Phi[n]`` of :meth:`~marl_isac.envs.vector.VectorUavIsacEnv.shaping_potential`,
+  whose sum over an episode does not depend on the path); ``normalizes_rewards``: True when the trainer should
+  normalise the group's rewards from its warm-up data (:class:`RewardNorm`). The trainer applies both to what it
+  stores (:meth:`marl_isac.train.Trainer.stored_rewards`); the BS's reward has no telescoping terms.
 
 :class:`~marl_isac.agents.sac.BatchedSAC` implements the protocol for ``kind = "sac"``,
 :class:`~marl_isac.agents.masac.MASAC` for ``kind = "masac"`` (with ``uses_state``); :class:`ScriptedLearner`
@@ -40,7 +47,7 @@ import numpy as np
 from marl_isac.agents.policy import AgentContext, Policy
 from marl_isac.agents.replay import Batch
 
-__all__ = ["Learner", "ScriptedLearner", "UpdateSchedule"]
+__all__ = ["Learner", "RewardNorm", "ScriptedLearner", "UpdateSchedule"]
 
 
 @dataclass(frozen=True)
@@ -64,6 +71,39 @@ class UpdateSchedule:
         return self.updates_per_step
 
 
+@dataclass(frozen=True)
+class RewardNorm:
+    """The affine map of a group's rewards fixed from its warm-up data, broadcastable to the stored rewards
+    ``(R, n)`` (per run, or per agent where each agent has its own memory).
+
+    A stored reward r becomes ``(r - shift) / scale`` on a non-terminal transition and ``(r - shift_done) / scale``
+    on the terminal one: ``shift`` / ``shift_done`` are the mean rewards of the stored non-terminal / terminal
+    transitions, ``scale`` the standard deviation of the non-terminal ones (1 where it is 0). Every episode of the
+    environment has the same number of steps and ends with one terminal step, so the shifts change every return by
+    the same constant and the scale multiplies all of them: no optimal policy changes, while the rewards the
+    critics fit get mean ~0 and standard deviation ~1 whatever the scenario's units (a UAV that lowers the CRB by
+    0.1 % and one that lowers it by 20 % give the learner signals of the same size).
+    """
+
+    shift: np.ndarray
+    shift_done: np.ndarray
+    scale: np.ndarray
+
+    @classmethod
+    def from_moments(cls, mean: np.ndarray, mean_done: np.ndarray, std: np.ndarray) -> RewardNorm:
+        """From a buffer's :meth:`~marl_isac.agents.replay.ReplayBuffer.reward_moments` (NaN ``mean_done`` where no
+        terminal transition is stored yet: the non-terminal mean is used)."""
+        mean = np.asarray(mean, dtype=float)
+        std = np.asarray(std, dtype=float)
+        mean_done = np.where(np.isnan(mean_done), mean, mean_done)
+        scale = np.where(std > 1e-12 * np.maximum(1.0, np.abs(mean)), std, 1.0)
+        return cls(mean, mean_done, scale)
+
+    def apply(self, rew: np.ndarray, done: bool) -> np.ndarray:
+        """``rew`` ``(R, n)`` of one step of every run (all runs end together) mapped as the class says."""
+        return (np.asarray(rew, dtype=float) - (self.shift_done if done else self.shift)) / self.scale
+
+
 @runtime_checkable
 class Learner(Protocol):
     """What acts (and possibly learns) for one group of n agents in R runs; see the module docstring."""
@@ -79,6 +119,10 @@ class Learner(Protocol):
     uses_context: bool
     #: True: the buffer stores the centralised state with every (joint) transition (see the module docstring)
     uses_state: bool
+    #: True: the trainer stores the UAVs' rewards without the env's telescoping terms (module docstring)
+    drops_shaping: bool
+    #: True: the trainer normalises the group's stored rewards from its warm-up data (:class:`RewardNorm`)
+    normalizes_rewards: bool
 
     @property
     def schedule(self) -> UpdateSchedule:
@@ -92,6 +136,10 @@ class Learner(Protocol):
 
     def random_action(self, n: int | None = None) -> np.ndarray:
         """Warm-up actions ``(R, n, act_dim)``."""
+        ...
+
+    def begin_episode(self, n_steps: int) -> None:
+        """A training episode of ``n_steps`` env steps starts."""
         ...
 
     def make_buffer(self) -> Any:
@@ -122,6 +170,8 @@ class ScriptedLearner:
     box_actions = True
     uses_context = True
     uses_state = False
+    drops_shaping = False
+    normalizes_rewards = False
 
     def __init__(self, policies: Sequence[Policy], n_runs: int, obs_dim: int, act_dim: int) -> None:
         self.policies = list(policies)
@@ -150,6 +200,9 @@ class ScriptedLearner:
     def random_action(self, n: int | None = None) -> np.ndarray:
         """A scripted policy does not explore."""
         raise TypeError("a scripted policy has no warm-up actions; call act()")
+
+    def begin_episode(self, n_steps: int) -> None:
+        """Nothing to prepare."""
 
     def make_buffer(self) -> None:
         """No replay memory."""

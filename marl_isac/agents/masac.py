@@ -47,6 +47,7 @@ from marl_isac.agents.replay import (
     STREAM_REPLAY,
     batch_size_of,
     read_cursor,
+    reward_moments,
     run_seed_sequence,
     sample_rows,
 )
@@ -136,10 +137,11 @@ class JointReplayBuffer:
         state_dim: the centralised state's length.
         capacity: joint transitions kept per run.
         seed: user seed.
+        device: where the storage and the sampled batches live (the learner's device; default CPU).
     """
 
     def __init__(self, n_runs: int, n_agents: int, obs_dim: int, act_dim: int, state_dim: int, capacity: int,
-                 seed: int) -> None:
+                 seed: int, device: str | torch.device = "cpu") -> None:
         self.n_runs, self.n_agents, self.obs_dim, self.act_dim, self.state_dim, self.capacity = positive_integers(
             "JointReplayBuffer", n_runs=n_runs, n_agents=n_agents, obs_dim=obs_dim, act_dim=act_dim,
             state_dim=state_dim, capacity=capacity)
@@ -149,7 +151,9 @@ class JointReplayBuffer:
         self.fields: dict[str, tuple[int, ...]] = {
             "obs": (n, self.obs_dim), "act": (n, self.act_dim), "rew": (n,), "next_obs": (n, self.obs_dim),
             "done": (), "state": (self.state_dim,), "next_state": (self.state_dim,)}
-        self._store = {k: torch.zeros((self.n_runs, self.capacity, *s)) for k, s in self.fields.items()}
+        self.device = torch.device(device)
+        self._store = {k: torch.zeros((self.n_runs, self.capacity, *s), device=self.device)
+                       for k, s in self.fields.items()}
         self._ptr = 0
         self._size = 0
         self._rngs = [np.random.default_rng(run_seed_sequence(seed, r, STREAM_REPLAY)) for r in range(self.n_runs)]
@@ -185,7 +189,7 @@ class JointReplayBuffer:
             want = (R, *self.fields[name])
             if arr.shape != want:
                 raise ValueError(f"JointReplayBuffer.add: {name} has shape {arr.shape}, expected {want}")
-            arrays[name] = torch.from_numpy(arr)
+            arrays[name] = torch.from_numpy(arr).to(self.device)
         for name, arr in arrays.items():
             self._store[name][:, self._ptr] = arr
         self._ptr = (self._ptr + 1) % self.capacity
@@ -196,16 +200,33 @@ class JointReplayBuffer:
 
         The returned tensors are reused by the next call with the same ``batch_size``; copy them if kept.
         """
-        flat = sample_rows(self._rngs, self._size, batch_size, self._run_offset, "JointReplayBuffer")
+        flat = sample_rows(self._rngs, self._size, batch_size, self._run_offset, "JointReplayBuffer", self.device)
         out = self._out.get(batch_size)
         if out is None:
             out = self._out[batch_size] = JointBatch(**{
-                k: torch.empty((self.n_runs, batch_size, *s)) for k, s in self.fields.items()})
+                k: torch.empty((self.n_runs, batch_size, *s), device=self.device) for k, s in self.fields.items()})
         rc = self.n_runs * self.capacity
         for name, shape in self.fields.items():
             width = math.prod(shape)
             torch.index_select(self._store[name].view(rc, width), 0, flat, out=getattr(out, name).view(-1, width))
         return out
+
+    def reward_moments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """As :meth:`~marl_isac.agents.replay.ReplayBuffer.reward_moments`, per run and agent (each agent's critics
+        learn its own reward): ``(R, n)`` each."""
+        n = self._size
+        return reward_moments(self._store["rew"][:, :n], self._store["done"][:, :n])
+
+    def normalize_rewards(self, norm: Any) -> None:
+        """Map every stored reward with ``norm`` (a :class:`~marl_isac.agents.learner.RewardNorm`, ``(R, n)``)."""
+        n = self._size
+        dev = self.device
+        shift, shift_done, scale = (torch.as_tensor(np.broadcast_to(x, (self.n_runs, self.n_agents)),
+                                                    dtype=torch.float64, device=dev)[:, None]
+                                    for x in (norm.shift, norm.shift_done, norm.scale))
+        rew = self._store["rew"][:, :n].to(torch.float64)
+        done = (self._store["done"][:, :n] > 0.5)[..., None]
+        self._store["rew"][:, :n] = ((rew - torch.where(done, shift_done, shift)) / scale).to(torch.float32)
 
     def state_dict(self) -> dict[str, Any]:
         """The filled part of every field (tensors), the cursor and each run's generator state."""
@@ -343,8 +364,9 @@ class MASAC(_SACCommon):
             if deterministic:
                 a = torch.tanh(mean)
             else:
-                eps = torch.empty(mean.shape, device=self.device)
-                self._draw_noise(eps)
+                eps = torch.empty((R, n, self.act_dim), device=self.device)
+                self._acting_noise(eps)
+                eps = eps.view(mean.shape)
                 std = raw.clamp(self.config.log_std_min, self.config.log_std_max).exp()
                 a = torch.tanh(torch.addcmul(mean, std, eps))
         return a.reshape(R, n, self.act_dim).cpu().numpy()
@@ -357,7 +379,7 @@ class MASAC(_SACCommon):
         """The joint replay memory (runs, agents, dims, seed); capacity defaults to ``buffer_size``."""
         cap = self.config.buffer_size if capacity is None else capacity
         return JointReplayBuffer(self.n_runs, self.n_agents, self.obs_dim, self.act_dim, self.state_dim, cap,
-                                 self.seed)
+                                 self.seed, self.device)
 
     # ------------------------------------------------------------------ learning
     @torch.no_grad()

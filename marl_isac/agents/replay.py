@@ -4,8 +4,9 @@ Every array has a leading run axis ``R``: run ``r`` only ever reads and writes r
 sample indices from its own generator, seeded from ``(seed, r)``. Consequently run 0 of an ``R = 2`` buffer
 behaves bit-identically to the single run of an ``R = 1`` buffer with the same seed, whatever run 1 holds.
 
-Storage is preallocated torch tensors of shape ``(R, capacity, ...)`` (float32), so :meth:`ReplayBuffer.sample`
-is one ``index_select`` per field into preallocated output tensors and no numpy -> torch copy of the batch.
+Storage is preallocated torch tensors of shape ``(R, capacity, ...)`` (float32) on the learner's device, so
+:meth:`ReplayBuffer.sample` is one ``index_select`` per field into preallocated output tensors on that device and no
+numpy -> torch copy of the batch (on a GPU only each step's transition and the sampled indices cross the bus).
 """
 
 from __future__ import annotations
@@ -19,7 +20,8 @@ import torch
 from marl_isac import checkpoint as ckpt
 from marl_isac.errors import positive_integers
 
-__all__ = ["Batch", "ReplayBuffer", "batch_size_of", "read_cursor", "run_seed_sequence", "sample_rows"]
+__all__ = ["Batch", "ReplayBuffer", "batch_size_of", "read_cursor", "reward_moments", "run_seed_sequence",
+           "sample_rows"]
 
 # Tags that separate the random streams derived from one user seed (see run_seed_sequence).
 STREAM_REPLAY = 0
@@ -81,10 +83,10 @@ def batch_size_of(batch: tuple[torch.Tensor, ...], tails: Mapping[str, tuple[int
 
 
 def sample_rows(rngs: Sequence[np.random.Generator], size: int, batch_size: int, run_offset: np.ndarray,
-                owner: str) -> torch.Tensor:
+                owner: str, device: torch.device | None = None) -> torch.Tensor:
     """Flat row indices ``(R batch_size,)`` into run-major storage of capacity C: for run r, ``batch_size`` slots
     drawn uniformly with replacement from the ``size`` filled ones by ``rngs[r]``, offset by ``run_offset[r]``
-    (= r C, shape (R, 1)).
+    (= r C, shape (R, 1)); on ``device`` (the indices are drawn by numpy, so they are the same on every device).
 
     Raises:
         RuntimeError: the buffer is empty (``owner`` names it).
@@ -94,7 +96,22 @@ def sample_rows(rngs: Sequence[np.random.Generator], size: int, batch_size: int,
     idx = np.empty((len(rngs), batch_size), dtype=np.int64)
     for r, rng in enumerate(rngs):
         idx[r] = rng.integers(0, size, size=batch_size)
-    return torch.from_numpy((idx + run_offset).reshape(-1))
+    flat = torch.from_numpy((idx + run_offset).reshape(-1))
+    return flat if device is None or device.type == "cpu" else flat.to(device)
+
+
+def reward_moments(rew: torch.Tensor, done: torch.Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``rew`` ``(R, S, ...)`` and ``done`` ``(R, S)`` (1.0 terminal) -> per run and trailing index, float64: the mean
+    of the non-terminal rewards, the mean of the terminal ones (NaN where there is none) and the standard deviation
+    (population) of the non-terminal ones; ``(R, ...)`` each."""
+    r = rew.detach().to("cpu", torch.float64).numpy()
+    d = (done.detach().cpu().numpy() > 0.5).reshape(*done.shape, *([1] * (r.ndim - 2)))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        live = np.sum(~d, axis=1)
+        mean = np.sum(np.where(d, 0.0, r), axis=1) / live
+        mean_done = np.sum(np.where(d, r, 0.0), axis=1) / np.sum(d, axis=1)
+        std = np.sqrt(np.sum(np.where(d, 0.0, (r - np.expand_dims(mean, 1)) ** 2), axis=1) / live)
+    return mean, np.where(np.isfinite(mean_done), mean_done, np.nan), std
 
 
 def read_cursor(state: Mapping[str, Any], buffer: Any, dims: Sequence[str], where: str) -> tuple[int, int, int]:
@@ -127,18 +144,21 @@ class ReplayBuffer:
         act_dim: action length.
         capacity: transitions kept per run; the oldest are overwritten.
         seed: user seed; run r samples with a generator seeded from ``(seed, r)``.
+        device: where the storage and the sampled batches live (the learner's device; default CPU).
     """
 
-    def __init__(self, n_runs: int, obs_dim: int, act_dim: int, capacity: int, seed: int) -> None:
+    def __init__(self, n_runs: int, obs_dim: int, act_dim: int, capacity: int, seed: int,
+                 device: str | torch.device = "cpu") -> None:
         self.n_runs, self.obs_dim, self.act_dim, self.capacity = positive_integers(
             "ReplayBuffer", n_runs=n_runs, obs_dim=obs_dim, act_dim=act_dim, capacity=capacity)
         self.seed = int(seed)
+        self.device = dev = torch.device(device)
         shape = (self.n_runs, self.capacity)
-        self._obs = torch.zeros((*shape, self.obs_dim), dtype=torch.float32)
-        self._next_obs = torch.zeros((*shape, self.obs_dim), dtype=torch.float32)
-        self._act = torch.zeros((*shape, self.act_dim), dtype=torch.float32)
-        self._rew = torch.zeros(shape, dtype=torch.float32)
-        self._done = torch.zeros(shape, dtype=torch.float32)
+        self._obs = torch.zeros((*shape, self.obs_dim), dtype=torch.float32, device=dev)
+        self._next_obs = torch.zeros((*shape, self.obs_dim), dtype=torch.float32, device=dev)
+        self._act = torch.zeros((*shape, self.act_dim), dtype=torch.float32, device=dev)
+        self._rew = torch.zeros(shape, dtype=torch.float32, device=dev)
+        self._done = torch.zeros(shape, dtype=torch.float32, device=dev)
         self._ptr = 0
         self._size = 0
         self._rngs = [np.random.default_rng(run_seed_sequence(seed, r, STREAM_REPLAY)) for r in range(self.n_runs)]
@@ -188,9 +208,9 @@ class ReplayBuffer:
         if n > self.capacity:
             raise ValueError(f"ReplayBuffer.add: {n} transitions per run exceed the capacity {self.capacity}")
         idx = (self._ptr + np.arange(n)) % self.capacity
-        idx_t = torch.from_numpy(idx)
+        idx_t = torch.from_numpy(idx).to(self.device)
         for store, arr in parts:
-            store[:, idx_t] = torch.from_numpy(arr)
+            store[:, idx_t] = torch.from_numpy(arr).to(self.device)
         self._ptr = int((self._ptr + n) % self.capacity)
         self._size = min(self._size + n, self.capacity)
 
@@ -199,15 +219,16 @@ class ReplayBuffer:
 
         The returned tensors are reused by the next call with the same ``batch_size``; copy them if kept.
         """
-        flat = sample_rows(self._rngs, self._size, batch_size, self._run_offset, "ReplayBuffer")
+        flat = sample_rows(self._rngs, self._size, batch_size, self._run_offset, "ReplayBuffer", self.device)
         out = self._out.get(batch_size)
         if out is None:
+            dev = self.device
             out = Batch(
-                obs=torch.empty((self.n_runs, batch_size, self.obs_dim)),
-                act=torch.empty((self.n_runs, batch_size, self.act_dim)),
-                rew=torch.empty((self.n_runs, batch_size)),
-                next_obs=torch.empty((self.n_runs, batch_size, self.obs_dim)),
-                done=torch.empty((self.n_runs, batch_size)),
+                obs=torch.empty((self.n_runs, batch_size, self.obs_dim), device=dev),
+                act=torch.empty((self.n_runs, batch_size, self.act_dim), device=dev),
+                rew=torch.empty((self.n_runs, batch_size), device=dev),
+                next_obs=torch.empty((self.n_runs, batch_size, self.obs_dim), device=dev),
+                done=torch.empty((self.n_runs, batch_size), device=dev),
             )
             self._out[batch_size] = out
         rc = self.n_runs * self.capacity
@@ -217,6 +238,24 @@ class ReplayBuffer:
         torch.index_select(self._next_obs.view(rc, self.obs_dim), 0, flat, out=out.next_obs.view(-1, self.obs_dim))
         torch.index_select(self._done.view(rc), 0, flat, out=out.done.view(-1))
         return out
+
+    def reward_moments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per run, over the stored transitions: the mean reward of the non-terminal ones, of the terminal ones (NaN
+        when none is stored) and the standard deviation of the non-terminal ones; each ``(R, 1)`` float64 (the
+        layout of :class:`~marl_isac.agents.learner.RewardNorm` for a memory shared by a group's agents)."""
+        mean, mean_done, std = reward_moments(self._rew[:, : self._size], self._done[:, : self._size])
+        return mean[:, None], mean_done[:, None], std[:, None]
+
+    def normalize_rewards(self, norm: Any) -> None:
+        """Map every stored reward with ``norm`` (a :class:`~marl_isac.agents.learner.RewardNorm` whose arrays hold
+        one value per run, or per member for :class:`~marl_isac.agents.sac.AgentReplayBuffer`)."""
+        n = self._size
+        shift, shift_done, scale = (
+            torch.as_tensor(np.reshape(x, (self.n_runs, 1)), dtype=torch.float64, device=self.device)
+            for x in (norm.shift, norm.shift_done, norm.scale))
+        rew = self._rew[:, :n].to(torch.float64)
+        done = self._done[:, :n] > 0.5
+        self._rew[:, :n] = ((rew - torch.where(done, shift_done, shift)) / scale).to(torch.float32)
 
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to resume exactly: the stored transitions (filled part only, as tensors), the cursor

@@ -80,6 +80,7 @@ __all__ = [
     "learner_spec",
     "load_sac_config",
     "make_sac",
+    "resolve_device",
     "soft_target",
     "squashed_gaussian_log_prob",
     "tanh_gaussian",
@@ -87,6 +88,16 @@ __all__ = [
 ]
 
 ACTION_KINDS = ("velocity", "velocity_power")
+#: the exploration noise of training episodes (``[sac] exploration``, :func:`colored_noise`)
+EXPLORATION_KINDS = ("pink", "white")
+#: the spectral exponent of "pink" exploration noise: power spectral density ~ 1 / f^PINK_EXPONENT
+PINK_EXPONENT = 1.0
+#: where a learner's tensors live (``[sac] device``, ``train --device``; :func:`resolve_device`)
+DEVICES = ("cpu", "cuda", "auto")
+#: how a SAC learner takes the environment's reward terms that telescope (``[sac] shaping``)
+SHAPING_KINDS = ("drop", "env")
+#: how a SAC learner's rewards are scaled (``[sac] reward_norm``, :class:`~marl_isac.agents.learner.RewardNorm`)
+REWARD_NORMS = ("warmup", "none")
 #: the UAV action length each ``action`` kind needs: (v_x, v_y), or (v_x, v_y, P_u)
 ACTION_DIMS: dict[str, int] = {"velocity": 2, "velocity_power": 3}
 #: a network factory named by import path, ``package.module:function`` (``[sac] actor`` / ``critic``)
@@ -162,6 +173,20 @@ class SACConfig(Record):
     critic: str = declare("choice", "mlp", choices=("mlp",), pattern=_FACTORY_PATH,
                           pattern_text="a factory 'package.module:function'",
                           why="the critic network; a factory (obs_dim, act_dim, config) -> nn.Module needs autograd")
+    exploration: str = declare("choice", "pink", choices=EXPLORATION_KINDS,
+                               why="the training episodes' exploration noise: 'pink' (correlated over the episode, "
+                                   "1/f spectrum) or 'white' (independent per step, Haarnoja et al.); warm-up "
+                                   "actions stay uniform on [-1, 1] per step with either")
+    device: str = declare("choice", "cpu", choices=DEVICES,
+                          why="where the networks, optimisers and replay memory live: 'cuda' (the GPU; an error "
+                              "without one), 'auto' (cuda if torch.cuda.is_available(), else cpu); train --device "
+                              "replaces it")
+    shaping: str = declare("choice", "drop", choices=SHAPING_KINDS,
+                           why="'drop': learn without the env's telescoping reward terms R_d + R_s (path-independent "
+                               "undiscounted, a bias toward q_F with gamma < 1); 'env': the rewards as the env gives")
+    reward_norm: str = declare("choice", "warmup", choices=REWARD_NORMS,
+                               why="'warmup': rewards centred and scaled by their mean and spread in the warm-up "
+                                   "data (policy-invariant: fixed-length episodes); 'none': as stored")
 
     def __post_init__(self) -> None:
         """Check every field against its declaration, then the cross-field rules."""
@@ -219,6 +244,49 @@ class AgentConfig(Record):
 _S = TypeVar("_S")
 #: a stack of layers: every layer's weights ``(G, in, out)`` and biases ``(G, 1, out)``
 _Layers = tuple[list[torch.Tensor], list[torch.Tensor]]
+
+
+def colored_noise(rng: np.random.Generator, shape: tuple[int, ...], n_steps: int,
+                  exponent: float = PINK_EXPONENT) -> np.ndarray:
+    """Gaussian noise sequences ``(*shape, n_steps)`` whose power spectral density falls as ``1 / f^exponent``
+    (0: white, 1: pink), each step of unit variance; the lowest frequency is the sequence's own, 1 / n_steps (the
+    constant bin gets its amplitude).
+
+    Drawn in the frequency domain: the real and imaginary part of bin k of ``numpy.fft.rfft``'s layout are
+    independent ``N(0, a_k^2)`` with ``a_k = f_k^(-exponent / 2)`` (the constant bin and, for even n_steps, the
+    Nyquist bin real), then inverse-transformed; ``irfft`` makes every step a sum of those parts with weights
+    ``1 / N`` (the real bins) and ``2 / N`` (cos, sin of the others), so every step has the variance
+    ``(a_0^2 + 4 sum_k a_k^2 + a_Nyq^2) / N^2``, which the result is divided by.
+    """
+    n = int(n_steps)
+    freqs = np.fft.rfftfreq(n)
+    freqs[0] = freqs[1] if n > 1 else 1.0
+    amp = freqs ** (-exponent / 2.0)
+    spec = rng.standard_normal((*shape, len(freqs))) * amp + 1j * rng.standard_normal((*shape, len(freqs))) * amp
+    spec[..., 0] = spec[..., 0].real
+    real_bins = [0]
+    if n % 2 == 0 and n > 1:
+        spec[..., -1] = spec[..., -1].real
+        real_bins.append(len(freqs) - 1)
+    var = (sum(amp[k] ** 2 for k in real_bins) + 4.0 * float(np.sum(np.delete(amp, real_bins) ** 2))) / n**2
+    return np.fft.irfft(spec, n=n, axis=-1) / math.sqrt(var)
+
+
+def resolve_device(device: str, source: str = "sac.device") -> torch.device:
+    """The torch device a :data:`DEVICES` name means here: ``"auto"`` is ``cuda`` when
+    ``torch.cuda.is_available()``, else ``cpu``; ``source`` names the setting in the error.
+
+    Raises:
+        ConfigError: a name not in :data:`DEVICES`, or ``"cuda"`` on a machine where torch sees no GPU.
+    """
+    if device not in DEVICES:
+        raise ConfigError(f"{source} = {device!r}: must be one of {', '.join(DEVICES)}")
+    available = torch.cuda.is_available()
+    if device == "cuda" and not available:
+        raise ConfigError(f"{source} = 'cuda': torch {torch.__version__} sees no GPU on this machine "
+                          f"(torch.cuda.is_available() is False); use 'cpu', or 'auto' to take a GPU only where there "
+                          f"is one")
+    return torch.device("cuda" if device == "cuda" or (device == "auto" and available) else "cpu")
 
 
 def learner_spec(cls: type[_S], data: Mapping[str, Any], path: str = "") -> _S:
@@ -323,6 +391,16 @@ class _SACCommon:
     critic_opt: _FlatAdam
     actor_opt: _FlatAdam
 
+    @property
+    def drops_shaping(self) -> bool:
+        """``[sac] shaping = "drop"`` (see :class:`~marl_isac.agents.learner.Learner`)."""
+        return self.config.shaping == "drop"
+
+    @property
+    def normalizes_rewards(self) -> bool:
+        """``[sac] reward_norm = "warmup"`` (see :class:`~marl_isac.agents.learner.RewardNorm`)."""
+        return self.config.reward_norm == "warmup"
+
     def _flat_networks(self, actor: _Layers, critic: _Layers) -> None:
         """Keep the initial actor and critics (:func:`_initial_mlps`) in one flat buffer per network kind,
         ``_actor_flat``, ``_critic_flat`` and ``_target_flat`` (the target critics, a copy), with zero gradients
@@ -362,11 +440,48 @@ class _SACCommon:
         alpha = [(self.log_alpha, self._alpha_grad, cfg.lr_alpha)] if cfg.autotune else []
         self.actor_opt = _FlatAdam([(*actor, cfg.lr_actor), *alpha])
 
+    def begin_episode(self, n_steps: int) -> None:
+        """A training episode of ``n_steps`` env steps starts (the trainer calls this): with ``exploration =
+        "pink"`` its warm-up and exploration actions follow one :func:`colored_noise` sequence of that length per
+        run, agent and action component, drawn from run r's exploration generator at the episode's first action."""
+        self._episode = [int(n_steps), 0]
+        self._episode_noise: np.ndarray | None = None
+
+    def _exploration_noise(self, n: int) -> np.ndarray | None:
+        """This step's ``(R, n, act_dim)`` standard-normal (per step) draws of the episode's pink sequences, or None
+        (white noise: ``exploration = "white"``, no episode announced, or past its last step)."""
+        episode = getattr(self, "_episode", None)
+        if self.config.exploration != "pink" or episode is None or episode[1] >= episode[0]:
+            return None
+        if self._episode_noise is None:
+            self._episode_noise = np.stack([colored_noise(rng, (n, self.act_dim), episode[0])
+                                            for rng in self._explore_rngs])  # (R, n, A, N)
+        elif self._episode_noise.shape[1] != n:
+            raise ValueError(f"{type(self).__name__}: {n} agents acting, the episode's noise was drawn for "
+                             f"{self._episode_noise.shape[1]}")
+        z = self._episode_noise[..., episode[1]]
+        episode[1] += 1
+        return z
+
     def random_action(self, n: int | None = None) -> np.ndarray:
-        """Uniform actions in ``[-1, 1]`` for warm-up, ``(R, act_dim)`` (or ``(R, n, act_dim)``), run r from
-        its own numpy generator."""
+        """Actions uniform on ``[-1, 1]`` for warm-up, ``(R, act_dim)`` (or ``(R, n, act_dim)``), run r from
+        its own numpy generator: independent per step (``exploration = "white"``), or ``erf(z / sqrt 2)`` of the
+        episode's pink sequences z (uniform at every step, correlated over the episode)."""
+        z = self._exploration_noise(1 if n is None else n)
+        if z is not None:
+            a = torch.erf(torch.from_numpy(z / math.sqrt(2.0))).numpy().astype(np.float32)
+            return a[:, 0] if n is None else a
         shape = (self.act_dim,) if n is None else (n, self.act_dim)
         return np.stack([rng.uniform(-1.0, 1.0, size=shape) for rng in self._explore_rngs]).astype(np.float32)
+
+    def _acting_noise(self, eps: torch.Tensor) -> None:
+        """Fill ``eps`` ``(R, n, act_dim)`` with this step's exploration draws: the episode's pink sequences, or
+        white noise from run r's torch generator (:meth:`_exploration_noise`)."""
+        z = self._exploration_noise(eps.shape[1])
+        if z is None:
+            self._draw_noise(eps)
+        else:
+            eps.copy_(torch.from_numpy(z).to(eps.dtype))
 
     def _draw_noise(self, eps: torch.Tensor) -> None:
         """Fill ``eps[r]`` (any shape after the run axis) with standard-normal draws from run r's generator."""
@@ -485,7 +600,7 @@ class _SACBase(_SACCommon):
                 a = torch.tanh(self._actor_head(o)[0])
             else:
                 eps = torch.empty((self.n_runs, o.shape[1], self.act_dim), device=self.device)
-                self._draw_noise(eps)
+                self._acting_noise(eps)
                 a = self._sample(o, eps)[0]
         out = a.cpu().numpy()
         return out[:, 0] if squeeze else out
@@ -493,7 +608,7 @@ class _SACBase(_SACCommon):
     def make_buffer(self, capacity: int | None = None) -> ReplayBuffer:
         """A replay buffer matching this learner (runs, dims, seed); capacity defaults to ``buffer_size``."""
         cap = self.config.buffer_size if capacity is None else capacity
-        return ReplayBuffer(self.n_runs, self.obs_dim, self.act_dim, cap, self.seed)
+        return ReplayBuffer(self.n_runs, self.obs_dim, self.act_dim, cap, self.seed, self.device)
 
     def _update_noise(self, B: int) -> torch.Tensor:
         """The standard-normal draws of one update, ``(R, 2B, A)``: run r's from its own generator, samples
@@ -766,9 +881,14 @@ class AgentReplayBuffer(ReplayBuffer):
     per member.
     """
 
-    def __init__(self, n_runs: int, n_agents: int, obs_dim: int, act_dim: int, capacity: int, seed: int) -> None:
+    def __init__(self, n_runs: int, n_agents: int, obs_dim: int, act_dim: int, capacity: int, seed: int,
+                 device: str | torch.device = "cpu") -> None:
         n_runs, self.n_agents = positive_integers("AgentReplayBuffer", n_runs=n_runs, n_agents=n_agents)
-        super().__init__(n_runs * self.n_agents, obs_dim, act_dim, capacity, seed)
+        super().__init__(n_runs * self.n_agents, obs_dim, act_dim, capacity, seed, device)
+
+    def reward_moments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """As :meth:`ReplayBuffer.reward_moments`, per member: ``(R, n)`` each (agent i of run r at ``[r, i]``)."""
+        return tuple(x.reshape(self.n_runs // self.n_agents, self.n_agents) for x in super().reward_moments())
 
     def add(self, obs: Any, act: Any, rew: Any, next_obs: Any, done: Any) -> None:
         """Store one step of every agent of every run: ``obs``/``next_obs`` ``(R, n, obs_dim)``, ``act``
@@ -818,6 +938,16 @@ class PerAgentSAC:
         return self.inner.schedule
 
     @property
+    def drops_shaping(self) -> bool:
+        """The inner learner's (one config for every member)."""
+        return self.inner.drops_shaping
+
+    @property
+    def normalizes_rewards(self) -> bool:
+        """The inner learner's (one config for every member)."""
+        return self.inner.normalizes_rewards
+
+    @property
     def alpha(self) -> np.ndarray:
         """Temperature of every agent of every run, ``(R, n)``."""
         return self.inner.alpha.reshape(self.n_runs, self.n_agents)
@@ -838,6 +968,10 @@ class PerAgentSAC:
         a = self.inner.act(self._members(obs), deterministic).reshape(self.n_runs, self.n_agents, self.act_dim)
         return a[:, 0] if squeeze else a
 
+    def begin_episode(self, n_steps: int) -> None:
+        """Every member's episode starts (:meth:`_SACCommon.begin_episode`)."""
+        self.inner.begin_episode(n_steps)
+
     def random_action(self, n: int | None = None) -> np.ndarray:
         """Warm-up actions ``(R, n, act_dim)``, agent i of run r from its own generator."""
         if n is not None and n != self.n_agents:
@@ -848,7 +982,8 @@ class PerAgentSAC:
     def make_buffer(self, capacity: int | None = None) -> AgentReplayBuffer:
         """Every agent's own replay memory (:class:`AgentReplayBuffer`), ``buffer_size`` transitions each."""
         cap = self.config.buffer_size if capacity is None else capacity
-        return AgentReplayBuffer(self.n_runs, self.n_agents, self.obs_dim, self.act_dim, cap, self.inner.seed)
+        return AgentReplayBuffer(self.n_runs, self.n_agents, self.obs_dim, self.act_dim, cap, self.inner.seed,
+                                 self.inner.device)
 
     def update(self, batch: Batch) -> dict[str, np.ndarray]:
         """One gradient step of every agent of every run on ``batch`` (``(R n, B, ...)``, from
@@ -871,12 +1006,15 @@ class PerAgentSAC:
 
 def make_sac(
     obs_dim: int, act_dim: int, n_runs: int, config: SACConfig | None = None, seed: int = 0, n_agents: int = 1,
-    device: str | torch.device = "cpu",
+    device: str | torch.device | None = None,
 ) -> _SACBase | PerAgentSAC:
     """The SAC learner a config describes for a group of ``n_agents`` agents over ``n_runs`` runs: the
     ``backend`` (:class:`BatchedSAC` or :class:`~marl_isac.agents.sac_autograd.AutogradSAC`), shared by the
-    group, or, with ``sharing = "independent"``, a :class:`PerAgentSAC` over ``n_runs * n_agents`` members."""
+    group, or, with ``sharing = "independent"``, a :class:`PerAgentSAC` over ``n_runs * n_agents`` members; on
+    ``device`` (None: the config's ``device``, :func:`resolve_device`), all R runs on that one device."""
     cfg = config if config is not None else SACConfig()
+    if device is None:
+        device = resolve_device(cfg.device)
     members = n_runs * n_agents if cfg.sharing == "independent" else n_runs
     if cfg.backend == "autograd":
         from marl_isac.agents.sac_autograd import AutogradSAC  # it imports this module

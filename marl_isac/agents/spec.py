@@ -10,7 +10,7 @@ from typing import Any
 
 from marl_isac.agents.learner import Learner, ScriptedLearner
 from marl_isac.agents.masac import MASAC, MASACSpec
-from marl_isac.agents.sac import AgentConfig, SACConfig, make_sac
+from marl_isac.agents.sac import AgentConfig, SACConfig, make_sac, resolve_device
 from marl_isac.agents.scripted import FixedBeam, HoverAt, StraightLine
 from marl_isac.config import MAX_COORD_M, Field, Table, declared, read_toml
 from marl_isac.errors import ConfigError, prefix_errors
@@ -110,25 +110,35 @@ def _check_action(spec: AgentConfig | MASACSpec, group: str, agents: Sequence[st
             f"{agents[0]} has {act_dim} (velocity_power needs --beamformer mrt_power)")
 
 
+def _device(spec: AgentConfig | MASACSpec, group: str, device: str | None) -> Any:
+    """The torch device of a learning group: ``device`` (``train --device``) if given, else its spec's
+    ``[sac] device``."""
+    if device is not None:
+        return resolve_device(device, "device")
+    return resolve_device(spec.sac.device, f"--agent {group}: sac.device")
+
+
 def _sac_learner(spec: AgentSpec, group: str, agents: Sequence[str], obs_dim: int, act_dim: int, n_runs: int,
-                 seed: int, state_dim: int) -> Learner:
+                 seed: int, state_dim: int, device: str | None) -> Learner:
     assert isinstance(spec, AgentConfig)
     _check_action(spec, group, agents, act_dim)
-    return make_sac(obs_dim, act_dim, n_runs, spec.sac, seed=seed, n_agents=len(agents))
+    return make_sac(obs_dim, act_dim, n_runs, spec.sac, seed=seed, n_agents=len(agents),
+                    device=_device(spec, group, device))
 
 
 def _masac_learner(spec: AgentSpec, group: str, agents: Sequence[str], obs_dim: int, act_dim: int, n_runs: int,
-                   seed: int, state_dim: int) -> MASAC:
+                   seed: int, state_dim: int, device: str | None) -> MASAC:
     assert isinstance(spec, MASACSpec)
     _check_action(spec, group, agents, act_dim)
     if state_dim < 1:
         raise ConfigError(f"--agent {group}: kind = 'masac' needs the environment's centralised state "
                           f"(state_dim = {state_dim})")
-    return MASAC(len(agents), obs_dim, act_dim, state_dim, n_runs, spec.sac, sharing=spec.sharing, seed=seed)
+    return MASAC(len(agents), obs_dim, act_dim, state_dim, n_runs, spec.sac, sharing=spec.sharing, seed=seed,
+                 device=_device(spec, group, device))
 
 
 def _scripted_learner(spec: AgentSpec, group: str, agents: Sequence[str], obs_dim: int, act_dim: int, n_runs: int,
-                      seed: int, state_dim: int) -> ScriptedLearner:
+                      seed: int, state_dim: int, device: str | None) -> ScriptedLearner:
     assert isinstance(spec, ScriptedSpec)
     role, needed = SCRIPTED_ROLES[spec.kind], "bs" if agents[0] == "bs_0" else "uav"
     if role != needed:
@@ -138,20 +148,22 @@ def _scripted_learner(spec: AgentSpec, group: str, agents: Sequence[str], obs_di
     return ScriptedLearner([spec.build() for _ in agents], n_runs, obs_dim, act_dim)
 
 
-#: spec kind -> factory ``(spec, group, agents, obs_dim, act_dim, n_runs, seed, state_dim) -> Learner``
+#: spec kind -> factory ``(spec, group, agents, obs_dim, act_dim, n_runs, seed, state_dim, device) -> Learner``
 LEARNER_FACTORIES: dict[str, Callable[..., Learner]] = {
     "sac": _sac_learner, "masac": _masac_learner, **dict.fromkeys(SCRIPTED_KINDS, _scripted_learner)}
 
 
 def make_learner(spec: AgentSpec, *, group: str, agents: Sequence[str], obs_dim: int, act_dim: int, n_runs: int,
-                 seed: int, state_dim: int = 0) -> Learner:
+                 seed: int, state_dim: int = 0, device: str | None = None) -> Learner:
     """The :class:`~marl_isac.agents.learner.Learner` of group ``group`` (``agents`` share its policy, or with
     ``kind = "masac"`` and ``sharing = "independent"`` each have their own actor) over ``n_runs`` runs; ``obs_dim``
     and ``act_dim`` are one agent's observation and action lengths, ``state_dim`` the environment's centralised
     state length (needed by learners with ``uses_state``). ``seed`` seeds a learning kind's weights and random
-    streams (run r from ``(seed, r)``).
+    streams (run r from ``(seed, r)``). ``device`` (``"cpu"``, ``"cuda"``, ``"auto"``; ``train --device``) places a
+    learning kind's tensors, replacing its spec's ``[sac] device`` (None: the spec's).
 
     Raises:
-        ConfigError: the spec's action does not fit the environment's action space (the message names the group).
+        ConfigError: the spec's action does not fit the environment's action space (the message names the group),
+            or the device is ``"cuda"`` on a machine without a GPU.
     """
-    return LEARNER_FACTORIES[spec.kind](spec, group, agents, obs_dim, act_dim, n_runs, seed, state_dim)
+    return LEARNER_FACTORIES[spec.kind](spec, group, agents, obs_dim, act_dim, n_runs, seed, state_dim, device)

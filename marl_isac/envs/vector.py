@@ -559,6 +559,21 @@ class VectorUavIsacEnv:
         bs_r = -st.log_crb_rel * self._c_crb_scale - violation_penalty * np.add.reduce(cu_violation, axis=-1)
         return uav_r, bs_r
 
+    def shaping_potential(self) -> np.ndarray:
+        """Phi (B, K): the potential of the telescoping part of every UAV's reward (16) after the last slot,
+        ``Phi = iota_d d + iota_s log(objective)`` (d: the UAV's distance to q_F in m, the objective of the slot in
+        rad^2), so that the R_d + R_s of :meth:`_rewards` for the move from slot n - 1 to n is
+        ``Phi[n - 1] - Phi[n]``.
+
+        Those terms sum to ``Phi[0] - Phi[N]`` over an episode whatever the path (q_F is reached: the safety filter
+        sees to it), so they carry no information about the objective; a learner that discounts by gamma < 1
+        sees them as a bias instead (an early approach to q_F counts more than a late one). :mod:`marl_isac.train`
+        removes them from what it stores for learners that declare ``drops_shaping``.
+        """
+        st = self.current
+        cfg = self.scenario.reward
+        return cfg.iota_d * st.dist + cfg.iota_s * st.log_crb[:, None]
+
     def _observations(self) -> dict[str, np.ndarray]:
         """Each agent's observation (B, obs_dim) float32 (:meth:`observation_arrays` split by agent)."""
         uav, bs = self.observation_arrays()
