@@ -106,6 +106,17 @@ class Group:
     high: np.ndarray
     #: the affine map of its stored rewards, fixed before its first update when the learner ``normalizes_rewards``
     reward_norm: RewardNorm | None = None
+    #: whether the learner sees the time left appended to each agent's observation (:func:`time_column`)
+    time_input: bool = False
+
+    def observations(self, obs: Mapping[str, np.ndarray], steps_left: int, n_slots: int) -> np.ndarray:
+        """The group's agents' observations ``(R, n, obs_dim)`` as its learner sees them: the env's, with the time
+        left ``steps_left / n_slots`` appended when :attr:`time_input`."""
+        o = np.stack([obs[a] for a in self.agents], axis=1).astype(np.float32)
+        if not self.time_input:
+            return o
+        t = np.full((*o.shape[:2], 1), steps_left / n_slots, dtype=np.float32)
+        return np.concatenate([o, t], axis=-1)
 
     def to_env(self, a: np.ndarray) -> np.ndarray:
         """The learner's actions ``(..., act_dim)`` in the agent's Box: as they are when the learner acts in the Box
@@ -113,6 +124,16 @@ class Group:
         if self.learner.box_actions:
             return np.asarray(a, dtype=np.float32)
         return (self.low + (a + 1.0) * 0.5 * (self.high - self.low)).astype(np.float32)
+
+
+def time_column(spec: AgentSpec, env: UavIsacEnv, agents: Sequence[str]) -> bool:
+    """Whether the learner of a group sees the time left appended to its observations: a learning spec with
+    ``[sac] time_input`` for a group of UAVs whose observation lacks it (``observation.time_left`` off, as for the
+    paper's single UAV; the BS observes it always). A fixed-horizon task's values and best actions depend on the
+    time left (Pardo et al., "Time Limits in Reinforcement Learning", 2018)."""
+    sac = getattr(spec, "sac", None)
+    return bool(sac is not None and sac.time_input and "bs_0" not in agents
+                and not env.vector.obs_parts["time_left"])
 
 
 def vector_slots(envs: Sequence[UavIsacEnv]) -> tuple[list[VectorUavIsacEnv], list[list[int]]]:
@@ -529,11 +550,12 @@ class Trainer:
         for gi, (group, spec) in enumerate(self.specs.items()):
             members = [a for a, (g, _) in self.assignment.items() if g == group]
             space, obs_space = env0.action_space(members[0]), env0.observation_space(members[0])
-            learner = make_learner(spec, group=group, agents=members, obs_dim=obs_space.shape[0],
+            timed = time_column(spec, env0, members)
+            learner = make_learner(spec, group=group, agents=members, obs_dim=obs_space.shape[0] + int(timed),
                                    act_dim=space.shape[0], n_runs=self.n_runs, seed=self.seed * 1000 + gi,
                                    state_dim=env0.state_space.shape[0], device=device)
             self.actors.append(Group(group, members, spec, learner, learner.make_buffer() if learner.learns else None,
-                                     space.low.astype(float), space.high.astype(float)))
+                                     space.low.astype(float), space.high.astype(float), time_input=timed))
         self.groups: list[Group] = [g for g in self.actors if g.learner.learns]
         other_beams = [e.scenario.bs.beam for e in self.envs if e.scenario.bs.beam != "param"]
         for g in self.groups:
@@ -548,6 +570,8 @@ class Trainer:
         #: scripted agent -> its policy (a :class:`~marl_isac.agents.policy.Policy`)
         self.scripted: dict[str, Any] = {a: p for g in self.actors if isinstance(g.learner, ScriptedLearner)
                                          for a, p in zip(g.agents, g.learner.policies, strict=True)}
+        #: moves per episode (every run has the same horizon)
+        self.n_slots = env0.n_slots
         #: env steps with warm-up actions: the longest warm-up of the learning groups
         self.warmup_steps = max((g.learner.schedule.warmup_steps for g in self.groups), default=0)
         self.episode = 0
@@ -625,6 +649,10 @@ class Trainer:
         g.reward_norm = RewardNorm.from_moments(*g.buffer.reward_moments())
         g.buffer.normalize_rewards(g.reward_norm)
 
+    def _steps_left(self) -> int:
+        """Moves left in the current episode (the same in every run)."""
+        return self.n_slots - self.vectors[0].current.t
+
     def _contexts(self, agents: Sequence[str]) -> list[list[AgentContext]]:
         """``[run][i]``: the kinematic context of ``agents[i]`` in every run."""
         return [[self.vectors[j].context(a, i) for a in agents] for j, i in self.slots]
@@ -637,7 +665,7 @@ class Trainer:
         actions: dict[str, np.ndarray] = {}
         raw: dict[str, np.ndarray] = {}
         for g in self.actors:
-            o = np.stack([obs[a] for a in g.agents], axis=1).astype(np.float32)  # (R, n, obs)
+            o = g.observations(obs, self._steps_left(), self.n_slots)  # (R, n, obs)
             if explore and g.learner.learns:
                 a = g.learner.random_action(len(g.agents))
             else:
@@ -664,14 +692,15 @@ class Trainer:
         state = self._states()
         phi = self._potentials()
         while not done:
+            left = self._steps_left()
             actions, raw = self._act(obs, explore=self.env_steps < self.warmup_steps, deterministic=False)
             next_obs, rewards, done, crb = self._step(actions)
             next_state = self._states()
             next_phi = self._potentials()
             for g in self.groups:
                 assert g.buffer is not None
-                o = np.stack([obs[a] for a in g.agents], axis=1)
-                o2 = np.stack([next_obs[a] for a in g.agents], axis=1)
+                o = g.observations(obs, left, self.n_slots)
+                o2 = g.observations(next_obs, left - 1, self.n_slots)
                 rw = self.stored_rewards(g, rewards, phi, next_phi, done)
                 # The horizon T_u is part of the problem (7a), not a time limit imposed on an endless task: the
                 # last transition is terminal, so no value is bootstrapped from beyond q_F.
@@ -915,7 +944,8 @@ class LearnedPolicy:
         """tanh(mean) of the run's actor (a sample if not deterministic), mapped to the agent's Box."""
         learner = self.group.learner
         o = np.zeros((learner.n_runs, len(self.group.agents), learner.obs_dim), dtype=np.float32)
-        o[self.run, self.index] = obs
+        o[self.run, self.index] = self.group.observations({a: np.asarray(obs)[None] for a in self.group.agents},
+                                                          ctx.steps_left, ctx.n_slots)[0, 0]
         a = learner.act(o, deterministic=deterministic)[self.run, self.index]
         return self.group.to_env(a)
 

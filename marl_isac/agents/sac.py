@@ -177,6 +177,10 @@ class SACConfig(Record):
                                why="the training episodes' exploration noise: 'pink' (correlated over the episode, "
                                    "1/f spectrum) or 'white' (independent per step, Haarnoja et al.); warm-up "
                                    "actions stay uniform on [-1, 1] per step with either")
+    time_input: bool = declare("boolean", True,
+                               why="append the time left (N_u - n) / N_u to a UAV's observation where the scenario's "
+                                   "observation lacks it: the task has a fixed horizon, so values and best actions "
+                                   "depend on it")
     device: str = declare("choice", "cpu", choices=DEVICES,
                           why="where the networks, optimisers and replay memory live: 'cuda' (the GPU; an error "
                               "without one), 'auto' (cuda if torch.cuda.is_available(), else cpu); train --device "
