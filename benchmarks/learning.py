@@ -19,6 +19,12 @@ The target of issue 22: median >= 90 %, worst >= 70 % at N = 8.
 Seed sets: ``--set tuning`` (seeds 0-7, the ones changes were tried on) and ``--set heldout`` (1000-1007, used only
 to measure), or ``--seeds`` explicitly. ``--sac KEY=VALUE`` replaces a ``[sac]`` value of the spec (experiments).
 
+``--setting NAME`` measures a setting of the shipped multi-UAV study instead (``one_target``, ``two_targets``;
+``marl_isac/presets/studies/multi.toml``) at each K of ``--uavs`` (its fleet of K UAVs), with ``--override
+KEY=VALUE`` scenario overrides (e.g. ``beamformer.kind=mrt``) and ``--runs R`` training seeds batched in one trainer
+(the row shows their mean; each run's share is in the JSON). The DP is then the best-response DP for every K (the
+single-UAV DP where it applies: K = 1 with one target, one CU and ``exact``).
+
 Run: ``.venv/bin/python benchmarks/learning.py [--set tuning|heldout] [--n 8] [--uavs 1] [--episodes 120]
 [--threads 1] [--json OUT.json]``; ~1 minute of CPU per scenario at K = 1 with the defaults.
 """
@@ -52,7 +58,8 @@ SEED_SETS: dict[str, tuple[int, ...]] = {"tuning": tuple(range(8)), "heldout": t
 
 @dataclass(frozen=True)
 class Row:
-    """One scenario: the three time-averaged CRBs (rad^2, mean over the evaluation episodes) and the wall times."""
+    """One scenario: the three time-averaged CRBs (rad^2, mean over the evaluation episodes; ``learned`` the mean over
+    the training runs, each run's in ``learned_runs``) and the wall times."""
 
     seed: int
     name: str
@@ -63,6 +70,7 @@ class Row:
     dp: float
     train_wall_s: float
     dp_wall_s: float
+    learned_runs: tuple[float, ...] = ()
 
     @property
     def dp_gain(self) -> float:
@@ -101,10 +109,12 @@ def references(scenario: Scenario, eval_episodes: int, n_fading: int) -> tuple[f
     env = UavIsacEnv(scenario)
     straight = evaluate(env, _team(scenario, StraightLine()), eval_episodes, EVAL_SEED_BASE)["crb_time_avg"]
     t0 = time.perf_counter()
-    if scenario.n_uavs == 1:
+    single = (scenario.n_uavs, scenario.n_targets, scenario.n_cus) == (1, 1, 1) and scenario.beamformer.kind == "exact"
+    if single:
         paths = {"uav_0": oracle_policy(optimal_trajectory(scenario, spacing=1.0, n_fading=n_fading, seed=0))}
     else:
-        paths = oracle_team_policy(best_response_oracle(scenario, spacing=1.0, n_fading=n_fading, seed=0))
+        paths = oracle_team_policy(best_response_oracle(scenario, spacing=1.0, n_fading=n_fading, seed=0,
+                                                        beamformer=scenario.beamformer.kind))
     wall = time.perf_counter() - t0
     dp = evaluate(env, {**paths, "bs_0": FixedBeam(scenario.bs.beam_param)}, eval_episodes,
                   EVAL_SEED_BASE)["crb_time_avg"]
@@ -112,30 +122,51 @@ def references(scenario: Scenario, eval_episodes: int, n_fading: int) -> tuple[f
 
 
 def learned_crb(scenario: Scenario, spec: AgentSpec, episodes: int, seed: int, eval_episodes: int,
-                threads: int | None) -> tuple[float, float]:
-    """(learned CRB on the evaluation episodes, training wall s) of ``spec`` trained ``episodes`` episodes."""
+                threads: int | None, runs: int = 1) -> tuple[list[float], float]:
+    """(learned CRB of each of ``runs`` training runs on the evaluation episodes, training wall s) of ``spec``
+    trained ``episodes`` episodes (the runs batched in one trainer, run r seeded from (seed, r))."""
     t0 = time.perf_counter()
-    trainer = Trainer(make_envs([scenario], None), {"uav": spec, "bs": "bs_fixed"}, seed=seed, eval_every=0,
+    trainer = Trainer(make_envs([scenario] * runs, None), {"uav": spec, "bs": "bs_fixed"}, seed=seed, eval_every=0,
                       checkpoint_every=0, threads=threads)
     trainer.fit(episodes, progress=False)
     wall = time.perf_counter() - t0
-    out = evaluate(UavIsacEnv(scenario), trainer.policies(0), eval_episodes, EVAL_SEED_BASE)["crb_time_avg"]
-    return float(out), wall
+    env = UavIsacEnv(scenario)
+    out = [float(evaluate(env, trainer.policies(r), eval_episodes, EVAL_SEED_BASE)["crb_time_avg"])
+           for r in range(runs)]
+    return out, wall
 
 
-def run(seeds: Sequence[int], spec: AgentSpec, *, n_uavs: int = 1, episodes: int = 120, train_seed: int = 0,
-        eval_episodes: int = 10, n_fading: int = 64, threads: int | None = 1, log: Any = None) -> list[Row]:
-    """Train and score on the generated scenario of every seed (module docstring); one :class:`Row` each."""
+def measure(cases: Sequence[tuple[int, Scenario]], spec: AgentSpec, *, episodes: int = 120, train_seed: int = 0,
+            eval_episodes: int = 10, n_fading: int = 64, threads: int | None = 1, runs: int = 1,
+            log: Any = None) -> list[Row]:
+    """Train and score on every ``(label, scenario)`` (module docstring); one :class:`Row` each."""
     rows = []
-    for seed in seeds:
-        scenario = random_scenario(seed, n_uavs=n_uavs)
+    for label, scenario in cases:
         straight, dp, dp_wall = references(scenario, eval_episodes, n_fading)
-        learned, wall = learned_crb(scenario, spec, episodes, train_seed, eval_episodes, threads)
-        row = Row(seed, scenario.name, n_uavs, scenario.n_slots, straight, learned, dp, wall, dp_wall)
+        learned, wall = learned_crb(scenario, spec, episodes, train_seed, eval_episodes, threads, runs)
+        row = Row(label, scenario.name, scenario.n_uavs, scenario.n_slots, straight, statistics.fmean(learned), dp,
+                  wall, dp_wall, tuple(learned))
         rows.append(row)
         if log is not None:
             print(table([row], header=not rows[:-1]), file=log, flush=True)
     return rows
+
+
+def run(seeds: Sequence[int], spec: AgentSpec, *, n_uavs: int = 1, **kwargs: Any) -> list[Row]:
+    """:func:`measure` on the generated scenario of every seed."""
+    return measure([(seed, random_scenario(seed, n_uavs=n_uavs)) for seed in seeds], spec, **kwargs)
+
+
+def study_cases(setting: str, uav_counts: Sequence[int], overrides: Mapping[str, Any]) -> list[tuple[int, Scenario]]:
+    """``(K, scenario)`` of a setting of the shipped multi-UAV study at each K, with ``overrides`` applied."""
+    from marl_isac.config import scenario_from_dict, with_overrides
+    from marl_isac.study import load_study
+
+    study = load_study("multi")
+    found = [s for s in study.settings if s.name == setting]
+    if not found:
+        raise SystemExit(f"--setting {setting}: the multi study has {[s.name for s in study.settings]}")
+    return [(k, with_overrides(scenario_from_dict(found[0].scenario(k)), overrides)) for k in uav_counts]
 
 
 def summary(rows: Sequence[Row]) -> dict[str, float]:
@@ -148,7 +179,7 @@ def summary(rows: Sequence[Row]) -> dict[str, float]:
 
 def table(rows: Sequence[Row], header: bool = True) -> str:
     """The rows as a markdown table (CRBs in 1e-4 rad^2)."""
-    lines = ["| seed | K | slots | straight | learned | DP | DP gain | learned vs DP | share | train s |",
+    lines = ["| seed / K | K | slots | straight | learned | DP | DP gain | learned vs DP | share | train s |",
              "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"] if header else []
     lines += [f"| {r.seed} | {r.n_uavs} | {r.n_slots} | {r.straight * 1e4:.4f} | {r.learned * 1e4:.4f} | "
               f"{r.dp * 1e4:.4f} | {100 * r.dp_gain:.2f} % | {100 * r.gap_to_dp:+.2f} % | {100 * r.share:.1f} % | "
@@ -156,13 +187,16 @@ def table(rows: Sequence[Row], header: bool = True) -> str:
     return "\n".join(lines)
 
 
-def _sac_overrides(items: Sequence[str]) -> dict[str, Any]:
+def _sac_overrides(items: Sequence[str], flag: str = "--sac") -> dict[str, Any]:
     out: dict[str, Any] = {}
     for item in items:
         key, sep, value = item.partition("=")
         if not sep:
-            raise SystemExit(f"--sac {item}: expected KEY=VALUE (a TOML value)")
-        out[key.strip()] = tomllib.loads(f"v = {value}")["v"]
+            raise SystemExit(f"{flag} {item}: expected KEY=VALUE (a TOML value)")
+        try:
+            out[key.strip()] = tomllib.loads(f"v = {value}")["v"]
+        except tomllib.TOMLDecodeError:
+            out[key.strip()] = value  # a bare string
     return out
 
 
@@ -171,7 +205,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--set", choices=sorted(SEED_SETS), default="tuning", help="the seed set (default tuning)")
     p.add_argument("--seeds", type=int, nargs="+", default=None, help="explicit scenario seeds (replace --set)")
     p.add_argument("--n", type=int, default=8, help="scenarios of the set (default 8)")
-    p.add_argument("--uavs", type=int, choices=(1, 2), default=1)
+    p.add_argument("--uavs", type=int, nargs="+", choices=(1, 2, 3), default=[1],
+                   help="K: generated scenarios take one (1 or 2); --setting measures each")
+    p.add_argument("--setting", default=None, help="a setting of the multi-UAV study instead of generated scenarios")
+    p.add_argument("--override", action="append", default=[], metavar="KEY=VALUE", help="scenario override")
+    p.add_argument("--runs", type=int, default=1, help="training runs per scenario, batched (default 1)")
     p.add_argument("--agent", default="sac", help="the UAVs' agent spec (default agents/sac.toml)")
     p.add_argument("--sac", action="append", default=[], metavar="KEY=VALUE", help="replace a [sac] value")
     p.add_argument("--episodes", type=int, default=120)
@@ -181,10 +219,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--json", default=None, help="write the rows and the summary to this file")
     args = p.parse_args(argv)
-    seeds = args.seeds if args.seeds is not None else SEED_SETS[args.set][: args.n]
     spec = spec_with(args.agent, _sac_overrides(args.sac))
-    rows = run(seeds, spec, n_uavs=args.uavs, episodes=args.episodes, train_seed=args.train_seed,
-               eval_episodes=args.eval_episodes, n_fading=args.n_fading, threads=args.threads, log=sys.stdout)
+    overrides = _sac_overrides(args.override, "--override")
+    if args.setting is not None:
+        cases = study_cases(args.setting, args.uavs, overrides)
+    else:
+        from marl_isac.config import with_overrides
+
+        if len(args.uavs) != 1 or args.uavs[0] > 2:
+            raise SystemExit("--uavs: generated scenarios take one K, 1 or 2")
+        seeds = args.seeds if args.seeds is not None else SEED_SETS[args.set][: args.n]
+        cases = [(seed, with_overrides(random_scenario(seed, n_uavs=args.uavs[0]), overrides)) for seed in seeds]
+    rows = measure(cases, spec, episodes=args.episodes, train_seed=args.train_seed, eval_episodes=args.eval_episodes,
+                   n_fading=args.n_fading, threads=args.threads, runs=args.runs, log=sys.stdout)
     s = summary(rows)
     print(f"\nmedian share {100 * s['median_share']:.1f} %, worst {100 * s['worst_share']:.1f} %, mean "
           f"{100 * s['mean_share']:.1f} %; median learned vs DP {100 * s['median_gap_to_dp']:+.2f} %; "

@@ -53,3 +53,42 @@ def test_shared_sac_beats_two_straight_lines_on_two_uav() -> None:
     assert learned["final_position"] == [[25.0, 50.0, 30.0], [35.0, 50.0, 30.0]]
     assert learned["sinr_violations"] == 0
     assert learned["min_separation_m"] >= two.min_separation_m - 1e-9
+
+
+def _benchmark():
+    import importlib.util
+    import sys
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "learning.py"
+    spec = importlib.util.spec_from_file_location("learning_benchmark", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # its dataclasses look their module up
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_learning_benchmark_table_on_a_tiny_budget(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """benchmarks/learning.py end to end on one generated scenario and 2 training episodes: its straight line and DP
+    are the ones flown through the env, the share is computed from the three CRBs, and the table and JSON hold it."""
+    import json
+
+    bench = _benchmark()
+    out = tmp_path / "bench.json"
+    assert bench.main(["--seeds", "7", "--episodes", "2", "--eval-episodes", "1", "--n-fading", "4",
+                       "--sac", "warmup_steps=60", "--sac", "batch_size=16", "--json", str(out)]) == 0
+    text = capsys.readouterr().out
+    data = json.loads(out.read_text())
+    (row,) = data["rows"]
+    assert row["seed"] == 7 and row["n_slots"] == 40 and row["n_uavs"] == 1
+    assert row["dp"] < row["straight"]  # the DP's paths beat the straight line on the flown episode
+    share = (row["straight"] - row["learned"]) / (row["straight"] - row["dp"])
+    assert data["summary"]["median_share"] == pytest.approx(share)
+    assert f"{100 * share:.1f} %" in text and "| seed / K | K | slots |" in text and "median share" in text
+    from marl_isac.scenarios import random_scenario
+
+    s = random_scenario(7)
+    env = UavIsacEnv(s)
+    straight = evaluate(env, {"uav_0": StraightLine(), "bs_0": FixedBeam(1.0)}, 1, EVAL_SEED_BASE)["crb_time_avg"]
+    assert row["straight"] == pytest.approx(straight, rel=1e-12)
+    with pytest.raises(SystemExit, match="KEY=VALUE"):
+        bench.main(["--seeds", "7", "--sac", "hidden"])

@@ -53,3 +53,27 @@ def test_rewards_and_observations_follow_their_definitions(seed: int) -> None:
     assert env.crb_ref == pytest.approx(ref, rel=1e-12)
     assert info["crb_time_avg"] == pytest.approx(np.mean(env.crb_history), rel=1e-12)
     assert len(env.crb_history) == 61
+
+
+def test_shaping_potential_is_the_telescoping_part_of_the_reward() -> None:
+    """R_d + R_s of every slot is Phi[n - 1] - Phi[n] with Phi = iota_d d + iota_s log(objective) (two UAVs, the
+    other reward terms switched off), and Phi follows its definition from the infos."""
+    from marl_isac.envs.vector import VectorUavIsacEnv
+
+    s = load_scenario("two_uav", {"reward.iota_d": 0.7, "reward.iota_s": 3.0, "reward.iota_crb": 0.0,
+                                  "reward.time_penalty": 0.0, "reward.terminal_reward": 0.0})
+    env = VectorUavIsacEnv(s, 3, beamformer="exact")
+    env.reset(seed=[1, 2, 3])
+    rng = np.random.default_rng(0)
+    goal = np.array([u.end_m[:2] for u in s.uavs])
+    phi = env.shaping_potential()
+    for _ in range(s.n_slots):
+        actions = {a: rng.uniform(-1, 1, (3, 2)) for a in env.uav_agents} | {"bs_0": np.ones((3, 1))}
+        _, rewards, _, _, infos = env.step(actions)
+        d = np.linalg.norm(np.stack([infos[a]["position_m"][:, :2] for a in env.uav_agents], axis=1) - goal, axis=-1)
+        want = 0.7 * d + 3.0 * np.log(infos["bs_0"]["crb_mean"])[:, None]
+        now = env.shaping_potential()
+        np.testing.assert_allclose(now, want, rtol=1e-12)
+        got = np.stack([rewards[a] for a in env.uav_agents], axis=1)
+        np.testing.assert_allclose(got, phi - now, rtol=1e-9, atol=1e-12)
+        phi = now

@@ -390,3 +390,81 @@ def test_device_names_are_checked_and_auto_follows_torch(monkeypatch: pytest.Mon
     # with a GPU, auto takes it (resolution only: nothing is allocated)
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
     assert resolve_device("auto") == torch.device("cuda") and resolve_device("cuda") == torch.device("cuda")
+
+
+# ----------------------------------------------------------------------------------------------- rewards the learner sees
+def _stored(tmp_path: Path, name: str, extra: str, episodes: int, warmup: int = 600) -> Trainer:
+    spec = tmp_path / f"{name}.toml"
+    spec.write_text(TINY_SAC.replace("warmup_steps = 60", f"warmup_steps = {warmup}") + extra)
+    trainer = Trainer(make_envs([load_scenario("paper")], "exact"), {"uav": str(spec)}, seed=5, eval_every=0)
+    trainer.fit(episodes, progress=False)
+    return trainer
+
+
+def test_dropped_shaping_leaves_the_crb_reward(tmp_path: Path) -> None:
+    """shaping = "drop": the stored UAV reward is the env's without R_d + R_s, i.e. -iota_crb 10 log(CRB / CRB_ref) +
+    time penalty (+ the terminal reward at q_F), read here off the stored next observation (its log-CRB entry);
+    "env" stores the env's rewards, which differ from it by exactly the telescoping terms."""
+    env_r = _stored(tmp_path, "env", 'shaping = "env"\nreward_norm = "none"\n', 2)
+    drop = _stored(tmp_path, "drop", 'shaping = "drop"\nreward_norm = "none"\n', 2)
+    s = load_scenario("paper")
+    n = 2 * s.n_slots
+    buf_d, buf_e = drop.groups[0].buffer, env_r.groups[0].buffer
+    assert torch.equal(buf_d._obs[0, :n], buf_e._obs[0, :n])  # the same warm-up episodes
+    next_obs = buf_d._next_obs[0, :n].double().numpy()
+    done = buf_d._done[0, :n].numpy() > 0.5
+    want = -s.reward.iota_crb * next_obs[:, 3] + s.reward.time_penalty + s.reward.terminal_reward * done
+    np.testing.assert_allclose(buf_d._rew[0, :n].numpy(), want, rtol=1e-5, atol=1e-5)
+    assert done.sum() == 2 and np.abs(buf_e._rew[0, :n].numpy() - want).max() > 0.5  # R_d is ~1 per move
+
+
+def test_rewards_are_normalised_from_the_warmup(tmp_path: Path) -> None:
+    """reward_norm = "warmup": at the first update the warm-up transitions' rewards are mapped to mean 0 and
+    standard deviation 1 (non-terminal) and mean 0 (terminal), and every later reward by the same map."""
+    raw = _stored(tmp_path, "raw", 'reward_norm = "none"\n', 2, warmup=70)
+    norm = _stored(tmp_path, "norm", 'reward_norm = "warmup"\n', 2, warmup=70)
+    g = norm.groups[0]
+    assert g.reward_norm is not None and raw.groups[0].reward_norm is None
+    size = len(g.buffer)
+    assert size == 120
+    r_raw = raw.groups[0].buffer._rew[0, :size].double().numpy()
+    r_norm = g.buffer._rew[0, :size].double().numpy()
+    done = g.buffer._done[0, :size].numpy() > 0.5
+    warm = np.arange(len(r_raw)) < 70  # before the first update both runs are the same
+    live = warm & ~done
+    assert abs(r_raw[live].mean() - g.reward_norm.shift[0, 0]) < 1e-6
+    assert abs(r_raw[live].std() - g.reward_norm.scale[0, 0]) < 1e-6 * max(1.0, r_raw[live].std())
+    assert abs(r_raw[warm & done].mean() - g.reward_norm.shift_done[0, 0]) < 1e-5
+    assert abs(r_norm[live].mean()) < 1e-5 and abs(r_norm[live].std() - 1.0) < 1e-5
+    np.testing.assert_allclose(r_norm[warm & done], 0.0, atol=1e-5)
+    # after the first update the rewards are the normalised ones of their own transitions (stored next obs)
+    s = load_scenario("paper")
+    later = ~warm
+    next_obs = g.buffer._next_obs[0, :size].double().numpy()
+    raw_later = -s.reward.iota_crb * next_obs[:, 3] + s.reward.time_penalty + s.reward.terminal_reward * done
+    want = (raw_later - np.where(done, g.reward_norm.shift_done[0, 0], g.reward_norm.shift[0, 0])) / \
+        g.reward_norm.scale[0, 0]
+    np.testing.assert_allclose(r_norm[later], want[later], rtol=1e-4, atol=1e-3)
+
+
+def test_time_input_is_appended_where_the_scenario_lacks_it(tmp_path: Path) -> None:
+    """time_input: a single paper UAV's learner sees 4 + 1 inputs, the last the time left (N_u - n) / N_u, in acting,
+    in its buffer and in evaluate() (the same CRB as the trainer's own evaluation); two_uav observes it already."""
+    from marl_isac.evaluate import evaluate
+    from marl_isac.envs.uav_isac import UavIsacEnv
+    from marl_isac.train import EVAL_SEED_BASE
+
+    timed = _stored(tmp_path, "timed", "", 1, warmup=30)
+    g = timed.groups[0]
+    assert g.time_input and g.learner.obs_dim == 5
+    n = load_scenario("paper").n_slots
+    np.testing.assert_allclose(g.buffer._obs[0, :n, 4].numpy(), (n - np.arange(n)) / n, rtol=1e-6)
+    np.testing.assert_allclose(g.buffer._next_obs[0, :n, 4].numpy(), (n - 1 - np.arange(n)) / n, rtol=1e-6, atol=1e-7)
+    env = UavIsacEnv(load_scenario("paper"), beamformer="exact")
+    ours = evaluate(env, timed.policies(0), 1, EVAL_SEED_BASE)["crb_time_avg"]
+    assert ours == pytest.approx(float(timed.evaluate(1)[0]), rel=1e-12)
+    plain = _stored(tmp_path, "plain", "time_input = false\n", 1, warmup=30)
+    assert not plain.groups[0].time_input and plain.groups[0].learner.obs_dim == 4
+    two = Trainer(make_envs([load_scenario("two_uav")], "exact"), {"uav": "sac"}, seed=0)
+    assert not two.groups[0].time_input and two.groups[0].learner.obs_dim == two.envs[0].observation_space(
+        "uav_0").shape[0]
