@@ -667,7 +667,7 @@ class Trainer:
         for g in self.actors:
             o = g.observations(obs, self._steps_left(), self.n_slots)  # (R, n, obs)
             if explore and g.learner.learns:
-                a = g.learner.random_action(len(g.agents))
+                a = g.learner.random_action(len(g.agents), contexts=self._contexts(g.agents))
             else:
                 ctx = self._contexts(g.agents) if g.learner.uses_context else None
                 a = g.learner.act(o, deterministic=deterministic, contexts=ctx)

@@ -392,7 +392,7 @@ def test_device_names_are_checked_and_auto_follows_torch(monkeypatch: pytest.Mon
     assert resolve_device("auto") == torch.device("cuda") and resolve_device("cuda") == torch.device("cuda")
 
 
-# ----------------------------------------------------------------------------------------------- rewards the learner sees
+# ------------------------------------------------------------------------------------- rewards the learner sees
 def _stored(tmp_path: Path, name: str, extra: str, episodes: int, warmup: int = 600) -> Trainer:
     spec = tmp_path / f"{name}.toml"
     spec.write_text(TINY_SAC.replace("warmup_steps = 60", f"warmup_steps = {warmup}") + extra)
@@ -450,8 +450,8 @@ def test_rewards_are_normalised_from_the_warmup(tmp_path: Path) -> None:
 def test_time_input_is_appended_where_the_scenario_lacks_it(tmp_path: Path) -> None:
     """time_input: a single paper UAV's learner sees 4 + 1 inputs, the last the time left (N_u - n) / N_u, in acting,
     in its buffer and in evaluate() (the same CRB as the trainer's own evaluation); two_uav observes it already."""
-    from marl_isac.evaluate import evaluate
     from marl_isac.envs.uav_isac import UavIsacEnv
+    from marl_isac.evaluate import evaluate
     from marl_isac.train import EVAL_SEED_BASE
 
     timed = _stored(tmp_path, "timed", "", 1, warmup=30)

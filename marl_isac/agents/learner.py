@@ -11,8 +11,8 @@ implement it). The Trainer only uses what the protocol declares:
   passed when ``uses_context`` says the learner steers by kinematics); ``box_actions`` says whether they are
   already in the agent's Box (scripted policies) or squashed into [-1, 1]^act_dim and mapped affinely onto the Box
   by the trainer (SAC);
-* ``random_action(n) -> (R, n, act_dim)`` for the warm-up, taken while the env-step count is below the largest
-  ``schedule.warmup_steps`` of the learning groups;
+* ``random_action(n, contexts) -> (R, n, act_dim)`` for the warm-up, taken while the env-step count is below the
+  largest ``schedule.warmup_steps`` of the learning groups (``contexts[r][i]`` as for ``act``, always passed);
 * ``begin_episode(n_steps)``: called before every training episode (n_steps env steps), e.g. to draw exploration
   noise that is correlated over the episode (SAC's ``exploration = "pink"``);
 * ``make_buffer()``: the replay memory the trainer adds every transition to, ``(R, n, ...)`` per step;
@@ -134,7 +134,8 @@ class Learner(Protocol):
         """``(R, n, obs_dim) -> (R, n, act_dim)`` (or ``(R, obs_dim) -> (R, act_dim)``)."""
         ...
 
-    def random_action(self, n: int | None = None) -> np.ndarray:
+    def random_action(self, n: int | None = None,
+                      contexts: Sequence[Sequence[AgentContext]] | None = None) -> np.ndarray:
         """Warm-up actions ``(R, n, act_dim)``."""
         ...
 
@@ -197,7 +198,7 @@ class ScriptedLearner:
                 out[r, i] = policy.act(o[r, i], contexts[r][i], True)
         return out
 
-    def random_action(self, n: int | None = None) -> np.ndarray:
+    def random_action(self, n: int | None = None, contexts: Any = None) -> np.ndarray:
         """A scripted policy does not explore."""
         raise TypeError("a scripted policy has no warm-up actions; call act()")
 

@@ -371,9 +371,10 @@ class MASAC(_SACCommon):
                 a = torch.tanh(torch.addcmul(mean, std, eps))
         return a.reshape(R, n, self.act_dim).cpu().numpy()
 
-    def random_action(self, n: int | None = None) -> np.ndarray:
-        """Uniform warm-up actions ``(R, n, act_dim)``, run r from its own numpy generator."""
-        return super().random_action(self.n_agents if n is None else n)
+    def random_action(self, n: int | None = None, contexts: Any = None) -> np.ndarray:
+        """Warm-up actions ``(R, n, act_dim)``, run r from its own numpy generator (see
+        :meth:`~marl_isac.agents.sac._SACCommon.random_action`)."""
+        return super().random_action(self.n_agents if n is None else n, contexts)
 
     def make_buffer(self, capacity: int | None = None) -> JointReplayBuffer:
         """The joint replay memory (runs, agents, dims, seed); capacity defaults to ``buffer_size``."""

@@ -22,6 +22,8 @@ class AgentContext:
     dt: float
     speed_norm: str
     action_dim: int
+    #: the flight area ((x_min, x_max), (y_min, y_max)) in m (None: unknown)
+    area: tuple[tuple[float, float], tuple[float, float]] | None = None
 
 
 class Policy(Protocol):

@@ -56,6 +56,7 @@ import torch.nn.functional as F
 
 from marl_isac import checkpoint as ckpt
 from marl_isac.agents.learner import UpdateSchedule
+from marl_isac.agents.policy import AgentContext
 from marl_isac.agents.replay import (
     STREAM_EXPLORE,
     STREAM_INIT,
@@ -92,6 +93,12 @@ ACTION_KINDS = ("velocity", "velocity_power")
 EXPLORATION_KINDS = ("pink", "white")
 #: the spectral exponent of "pink" exploration noise: power spectral density ~ 1 / f^PINK_EXPONENT
 PINK_EXPONENT = 1.0
+#: the warm-up actions (``[sac] warmup_actions``, :meth:`_SACCommon.random_action`)
+WARMUP_KINDS = ("excursions", "uniform")
+#: the exploration noise's weight around an excursion's course (share of V_max)
+EXCURSION_NOISE = 0.5
+#: draws of an excursion's waypoint before it falls back to q_F (the straight line)
+EXCURSION_TRIES = 64
 #: where a learner's tensors live (``[sac] device``, ``train --device``; :func:`resolve_device`)
 DEVICES = ("cpu", "cuda", "auto")
 #: how a SAC learner takes the environment's reward terms that telescope (``[sac] shaping``)
@@ -181,6 +188,10 @@ class SACConfig(Record):
                                why="append the time left (N_u - n) / N_u to a UAV's observation where the scenario's "
                                    "observation lacks it: the task has a fixed horizon, so values and best actions "
                                    "depend on it")
+    warmup_actions: str = declare("choice", "excursions", choices=WARMUP_KINDS,
+                                  why="warm-up: 'excursions' (each UAV toward a random point it can visit and still "
+                                      "reach q_F, with the exploration noise around that course) or 'uniform' "
+                                      "(uniform on [-1, 1] at every step)")
     device: str = declare("choice", "cpu", choices=DEVICES,
                           why="where the networks, optimisers and replay memory live: 'cuda' (the GPU; an error "
                               "without one), 'auto' (cuda if torch.cuda.is_available(), else cpu); train --device "
@@ -450,6 +461,7 @@ class _SACCommon:
         run, agent and action component, drawn from run r's exploration generator at the episode's first action."""
         self._episode = [int(n_steps), 0]
         self._episode_noise: np.ndarray | None = None
+        self._excursions: dict[tuple[int, int], np.ndarray] = {}
 
     def _exploration_noise(self, n: int) -> np.ndarray | None:
         """This step's ``(R, n, act_dim)`` standard-normal (per step) draws of the episode's pink sequences, or None
@@ -467,16 +479,65 @@ class _SACCommon:
         episode[1] += 1
         return z
 
-    def random_action(self, n: int | None = None) -> np.ndarray:
-        """Actions uniform on ``[-1, 1]`` for warm-up, ``(R, act_dim)`` (or ``(R, n, act_dim)``), run r from
-        its own numpy generator: independent per step (``exploration = "white"``), or ``erf(z / sqrt 2)`` of the
-        episode's pink sequences z (uniform at every step, correlated over the episode)."""
-        z = self._exploration_noise(1 if n is None else n)
+    def random_action(self, n: int | None = None,
+                      contexts: Sequence[Sequence[AgentContext]] | None = None) -> np.ndarray:
+        """Warm-up actions in ``[-1, 1]``, ``(R, act_dim)`` (or ``(R, n, act_dim)``), run r from its own numpy
+        generator.
+
+        Uniform on ``[-1, 1]`` at every step: independent per step (``exploration = "white"``), or ``erf(z /
+        sqrt 2)`` of the episode's colored sequences z (uniform at every step, correlated over the episode). With
+        ``warmup_actions = "excursions"`` and the agents' ``contexts`` (``[run][agent]``), a UAV's velocity
+        components are instead its course toward the episode's excursion point (:meth:`_excursion_point`, at full
+        speed, then hovering there; the safety filter brings it to q_F in time) plus :data:`EXCURSION_NOISE` times
+        those uniform draws, clipped to ``[-1, 1]``: the warm-up then visits the whole region a trajectory can
+        reach instead of the neighbourhood of the straight line.
+        """
+        m = 1 if n is None else n
+        z = self._exploration_noise(m)
         if z is not None:
-            a = torch.erf(torch.from_numpy(z / math.sqrt(2.0))).numpy().astype(np.float32)
-            return a[:, 0] if n is None else a
-        shape = (self.act_dim,) if n is None else (n, self.act_dim)
-        return np.stack([rng.uniform(-1.0, 1.0, size=shape) for rng in self._explore_rngs]).astype(np.float32)
+            a = torch.erf(torch.from_numpy(z / math.sqrt(2.0))).numpy()
+        else:
+            a = np.stack([rng.uniform(-1.0, 1.0, size=(m, self.act_dim)) for rng in self._explore_rngs])
+        if self.config.warmup_actions == "excursions" and contexts is not None and self.act_dim >= 2:
+            for r, row in enumerate(contexts):
+                for i, ctx in enumerate(row[:m]):
+                    course = self._excursion_course(r, i, ctx)
+                    if course is not None:
+                        a[r, i, :2] = np.clip(course + EXCURSION_NOISE * a[r, i, :2], -1.0, 1.0)
+        a = a.astype(np.float32)
+        return a[:, 0] if n is None else a
+
+    def _excursion_course(self, run: int, agent: int, ctx: AgentContext) -> np.ndarray | None:
+        """The velocity / V_max (2,) toward the episode's excursion point of UAV ``agent`` of run ``run`` (None for
+        the BS, or without the flight area)."""
+        if ctx.index < 0 or ctx.area is None:
+            return None
+        points = getattr(self, "_excursions", None)
+        if points is None:
+            points = self._excursions = {}
+        key = (run, agent)
+        if key not in points:
+            points[key] = self._excursion_point(self._explore_rngs[run], ctx)
+        step = (points[key] - np.asarray(ctx.position, dtype=float)) / (ctx.v_max * ctx.dt)
+        if ctx.speed_norm == "axis":
+            return np.clip(step, -1.0, 1.0)
+        return step / max(1.0, float(np.hypot(*step)))
+
+    @staticmethod
+    def _excursion_point(rng: np.random.Generator, ctx: AgentContext) -> np.ndarray:
+        """A point uniform over the part of the flight area from which the UAV, where ``ctx`` has it now, can
+        visit and still reach q_F in ``ctx.steps_left`` moves at V_max (its norm, ``ctx.speed_norm``), by
+        rejection (at most :data:`EXCURSION_TRIES` draws; then q_F itself)."""
+        assert ctx.area is not None
+        (x0, x1), (y0, y1) = ctx.area
+        here, goal = np.asarray(ctx.position, dtype=float), np.asarray(ctx.goal, dtype=float)
+        reach = ctx.steps_left * ctx.v_max * ctx.dt * (1.0 - 1e-9)
+        dist = (lambda d: float(np.max(np.abs(d)))) if ctx.speed_norm == "axis" else (lambda d: float(np.hypot(*d)))
+        for _ in range(EXCURSION_TRIES):
+            w = np.array([rng.uniform(x0, x1), rng.uniform(y0, y1)])
+            if dist(w - here) + dist(goal - w) <= reach:
+                return w
+        return goal
 
     def _acting_noise(self, eps: torch.Tensor) -> None:
         """Fill ``eps`` ``(R, n, act_dim)`` with this step's exploration draws: the episode's pink sequences, or
@@ -976,11 +1037,13 @@ class PerAgentSAC:
         """Every member's episode starts (:meth:`_SACCommon.begin_episode`)."""
         self.inner.begin_episode(n_steps)
 
-    def random_action(self, n: int | None = None) -> np.ndarray:
-        """Warm-up actions ``(R, n, act_dim)``, agent i of run r from its own generator."""
+    def random_action(self, n: int | None = None, contexts: Any = None) -> np.ndarray:
+        """Warm-up actions ``(R, n, act_dim)``, agent i of run r from its own generator (and its own context
+        ``contexts[r][i]``)."""
         if n is not None and n != self.n_agents:
             raise ValueError(f"PerAgentSAC.random_action: n = {n}, but the group has {self.n_agents} agents")
-        a = self.inner.random_action().reshape(self.n_runs, self.n_agents, self.act_dim)
+        members = None if contexts is None else [[ctx] for row in contexts for ctx in row]
+        a = self.inner.random_action(None, members).reshape(self.n_runs, self.n_agents, self.act_dim)
         return a[:, 0] if n is None and self.n_agents == 1 else a
 
     def make_buffer(self, capacity: int | None = None) -> AgentReplayBuffer:

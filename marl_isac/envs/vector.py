@@ -243,6 +243,7 @@ class VectorUavIsacEnv:
             n_uavs=k, v_max=self.v_max, dt=self.dt, speed_norm=s.speed_norm, area_x=tuple(s.area_x_m),
             area_y=tuple(s.area_y_m), min_separation=s.min_separation_m, goals=self.goal[:, :2],
         ) for _ in range(b)]
+        self._area = (tuple(map(float, s.area_x_m)), tuple(map(float, s.area_y_m)))
         self._center = np.array([np.mean(s.area_x_m), np.mean(s.area_y_m)])
         self._half = np.array([np.ptp(s.area_x_m), np.ptp(s.area_y_m)]) / 2.0
         self.crb_ref = float(np.mean(self._bs_only_crb()))  # the BS alone (no UAV), fixed sensing beam
@@ -357,7 +358,7 @@ class VectorUavIsacEnv:
         return AgentContext(
             agent=agent, index=k, position=pos, goal=goal, steps_left=self.n_slots - st.t, n_slots=self.n_slots,
             v_max=self.v_max, dt=self.dt, speed_norm=self.scenario.speed_norm,
-            action_dim=self.action_spaces[agent].shape[0],
+            action_dim=self.action_spaces[agent].shape[0], area=self._area,
         )
 
     # ------------------------------------------------------------------------------------------------ API
