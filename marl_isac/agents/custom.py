@@ -111,14 +111,20 @@ def _resolve(spec: LearnerSpec) -> Any:
 
 
 def build_learner(spec: Any, group: str, agents: Sequence[str], obs_dim: int, act_dim: int, n_runs: int,
-                  seed: int, state_dim: int) -> Learner:
+                  seed: int, state_dim: int, device: str | None = None) -> Learner:
     """The learner ``spec`` (a :class:`LearnerSpec`) names for ``group`` (the entry of
     :data:`marl_isac.agents.spec.LEARNER_FACTORIES`), checked against the protocol and the sizes asked for.
+    ``device`` (``train --device``) is for the built-in learners: a factory places its own tensors, so only
+    ``None`` or ``"cpu"`` is accepted here.
 
     Raises:
-        ConfigError: the factory cannot be resolved, raises, or returns something that is not such a learner.
+        ConfigError: the factory cannot be resolved, raises, or returns something that is not such a learner; or
+            ``device`` asks for a GPU.
     """
     assert isinstance(spec, LearnerSpec)
+    if device not in (None, "cpu"):
+        raise ConfigError(f"--agent {group}: --device {device} applies to the built-in learners (sac, masac); a "
+                          f"kind = 'learner' factory ({spec.factory!r}) places its own tensors: leave --device out")
     make = _resolve(spec)
     where = f"--agent {group}: factory = {spec.factory!r}"
     args = dict(obs_dim=obs_dim, act_dim=act_dim, n_runs=n_runs, n_agents=len(agents), seed=seed,

@@ -27,6 +27,8 @@ class AgentContext:
     #: the BS's action parameterisation (:class:`marl_isac.bs_action.BsActionRule`) when ``bs.beam`` is "leak" or
     #: "oracle" (its action is then the residual leak / split, 0 = the fixed beam); None otherwise and for UAVs
     bs_rule: BsActionRule | None = None
+    #: the flight area ((x_min, x_max), (y_min, y_max)) in m (None: unknown)
+    area: tuple[tuple[float, float], tuple[float, float]] | None = None
 
 
 class Policy(Protocol):

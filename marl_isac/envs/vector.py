@@ -264,6 +264,7 @@ class VectorUavIsacEnv:
             n_uavs=k, v_max=self.v_max, dt=self.dt, speed_norm=s.speed_norm, area_x=tuple(s.area_x_m),
             area_y=tuple(s.area_y_m), min_separation=s.min_separation_m, goals=self.goal[:, :2],
         ) for _ in range(b)]
+        self._area = (tuple(map(float, s.area_x_m)), tuple(map(float, s.area_y_m)))
         self._center = np.array([np.mean(s.area_x_m), np.mean(s.area_y_m)])
         self._half = np.array([np.ptp(s.area_x_m), np.ptp(s.area_y_m)]) / 2.0
         self.crb_ref = float(np.mean(self._bs_only_crb()))  # the BS alone (no UAV), fixed sensing beam
@@ -459,6 +460,7 @@ class VectorUavIsacEnv:
             agent=agent, index=k, position=pos, goal=goal, steps_left=self.n_slots - st.t, n_slots=self.n_slots,
             v_max=self.v_max, dt=self.dt, speed_norm=self.scenario.speed_norm,
             action_dim=self.action_spaces[agent].shape[0], bs_rule=self.bs_rule if k < 0 else None,
+            area=self._area,
         )
 
     # ------------------------------------------------------------------------------------------------ API
@@ -673,6 +675,21 @@ class VectorUavIsacEnv:
             uav_r = np.broadcast_to(np.mean(uav_r, axis=-1, keepdims=True), uav_r.shape)
         bs_r = -st.log_crb_rel * self._c_crb_scale - violation_penalty * np.add.reduce(cu_violation, axis=-1)
         return uav_r, bs_r
+
+    def shaping_potential(self) -> np.ndarray:
+        """Phi (B, K): the potential of the telescoping part of every UAV's reward (16) after the last slot,
+        ``Phi = iota_d d + iota_s log(objective)`` (d: the UAV's distance to q_F in m, the objective of the slot in
+        rad^2), so that the R_d + R_s of :meth:`_rewards` for the move from slot n - 1 to n is
+        ``Phi[n - 1] - Phi[n]``.
+
+        Those terms sum to ``Phi[0] - Phi[N]`` over an episode whatever the path (q_F is reached: the safety filter
+        sees to it), so they carry no information about the objective; a learner that discounts by gamma < 1
+        sees them as a bias instead (an early approach to q_F counts more than a late one). :mod:`marl_isac.train`
+        removes them from what it stores for learners that declare ``drops_shaping``.
+        """
+        st = self.current
+        cfg = self.scenario.reward
+        return cfg.iota_d * st.dist + cfg.iota_s * st.log_crb[:, None]
 
     def _observations(self) -> dict[str, np.ndarray]:
         """Each agent's observation (B, obs_dim) float32 (:meth:`observation_arrays` split by agent)."""
