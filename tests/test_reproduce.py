@@ -76,6 +76,9 @@ def test_reproduce_smoke_writes_every_figure_and_summary(tmp_path: Path, capsys:
     assert "| claim | numbers | holds |" in md and "claims hold" in md
     summary = json.loads((out / "summary.json").read_text())
     assert len(summary["claims"]) >= 11
+    made_by = summary["provenance"]  # what produced it: the versions installed here, the checkout's commit
+    assert made_by["numpy"] == np.__version__ and made_by["marl-isac"] and made_by["commit"]
+    assert "## Provenance" in md and f"| numpy | {np.__version__} |" in md
     no_uav = [float(r["crb_mean"]) for r in rows if r["method"] == "no_uav" and r["point"] == "default"][0]
     oracle = [float(r["crb_mean"]) for r in rows if r["method"] == "oracle" and r["point"] == "default"][0]
     assert oracle < 0.9 * no_uav  # the DP optimum with the exact beamformer, whatever the training budget

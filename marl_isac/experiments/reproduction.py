@@ -23,9 +23,12 @@ from __future__ import annotations
 
 import json
 import math
+import platform
+import subprocess
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
+from importlib import metadata
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +39,8 @@ from marl_isac.config import Scenario, load_scenario, scenario_from_dict, scenar
 from marl_isac.experiments.sweep import Task, run_sweep, unwrap
 
 EVAL_SEED = 2_000_000
+#: the installed packages whose versions a reproduction records (:func:`provenance`)
+RECORDED_PACKAGES = ("numpy", "scipy", "torch", "cvxpy", "osqp", "clarabel", "gymnasium", "pettingzoo", "matplotlib")
 
 
 @dataclass(frozen=True)
@@ -270,11 +275,13 @@ def reproduce(out: str | Path, cfg: ReproduceConfig | None = None, backend: str 
     claims = evaluate_claims(crb, sweeps, curves)
     wall = time.perf_counter() - t_start
     write_csv(out / "summary.csv", rows)
-    _write_md(out / "summary.md", rows, claims, cfg, wall, {m: j["train_wall_s"] for m, j in learned.items()})
+    made_by = provenance()
+    _write_md(out / "summary.md", rows, claims, cfg, wall, {m: j["train_wall_s"] for m, j in learned.items()},
+              made_by)
     from marl_isac.viz.figures import write_figures
 
     write_figures(out, base, paths, curves, crb, sweeps)
-    result = {"rows": rows, "claims": claims, "wall_s": wall, "config": asdict(cfg)}
+    result = {"rows": rows, "claims": claims, "wall_s": wall, "config": asdict(cfg), "provenance": made_by}
     (out / "summary.json").write_text(json.dumps(result, indent=1, default=float))
     return result
 
@@ -404,8 +411,36 @@ def evaluate_claims(crb: dict, sweeps: dict, curves: dict[str, np.ndarray]) -> l
     return c
 
 
+def provenance() -> dict[str, str]:
+    """What produced a result: marl-isac's version, the git commit of the checkout it runs from (``+dirty`` when
+    ``marl_isac/``, ``agents/`` or ``envs/`` differ from it; ``unknown`` outside a git checkout), Python, the
+    platform and the versions of :data:`RECORDED_PACKAGES` (``absent`` if one is not installed)."""
+    from marl_isac import __version__
+
+    root = Path(__file__).resolve().parents[2]
+
+    def git(*args: str) -> str | None:
+        try:
+            done = subprocess.run(["git", "-C", str(root), *args], capture_output=True, text=True, timeout=10)
+        except (OSError, subprocess.SubprocessError):
+            return None
+        return done.stdout.strip() if done.returncode == 0 else None
+
+    commit = git("rev-parse", "HEAD") if (root / ".git").exists() else None
+    if commit and git("status", "--porcelain", "--", "marl_isac", "agents", "envs"):
+        commit += "+dirty"
+    out = {"marl-isac": __version__, "commit": commit or "unknown", "python": platform.python_version(),
+           "platform": platform.platform()}
+    for name in RECORDED_PACKAGES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "absent"
+    return out
+
+
 def _write_md(path: Path, rows: list[dict], claims: list[dict], cfg: ReproduceConfig, wall: float,
-              train_wall: dict[str, float]) -> None:
+              train_wall: dict[str, float], made_by: dict[str, str]) -> None:
     lines = ["# Reproduction of Sec. IV", "",
              f"Budget: {cfg.episodes} training episodes, {cfg.seeds} seed(s), {cfg.eval_episodes} evaluation episodes; "
              f"wall time of this invocation {wall:.0f} s; SAC training time recorded in the run checkpoints: "
@@ -417,6 +452,7 @@ def _write_md(path: Path, rows: list[dict], claims: list[dict], cfg: ReproduceCo
               "| method | point | sweeps | mean | std | n |", "|---|---|---|---|---|---|"]
     lines += [f"| {r['method']} | {r['point']} | {r['sweeps']} | {r['crb_mean']:.4e} | {r['crb_std']:.1e} | {r['n']} |"
               for r in rows]
+    lines += ["", "## Provenance", "", "| | |", "|---|---|"] + [f"| {k} | {v} |" for k, v in made_by.items()]
     path.write_text("\n".join(lines) + "\n")
 
 
@@ -432,4 +468,5 @@ def parse_cli_config(quick: bool, smoke: bool, episodes: int | None, seeds: int 
     return cfg
 
 
-__all__: Sequence[str] = ["ReproduceConfig", "evaluate_claims", "parse_cli_config", "reproduce", "sweep_points"]
+__all__: Sequence[str] = ["ReproduceConfig", "evaluate_claims", "parse_cli_config", "provenance", "reproduce",
+                          "sweep_points"]
