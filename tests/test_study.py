@@ -290,3 +290,16 @@ def test_batched_rollouts_are_the_single_episodes(tmp_path: Path) -> None:
         np.testing.assert_allclose(f["path"], r.trajectory[:, :, :2], rtol=0, atol=1e-12)
         assert f["violations"] == r.sinr_violations
         assert f["rho"] == pytest.approx([0.9] + [0.6] * (len(f["rho"]) - 1))  # slot 0: the reset slot's beam
+
+
+def test_bs_variants_reach_the_learn_tasks(tmp_path: Path) -> None:
+    """bs = ["fixed", "learned", "oracle"]: the fixed beam with bs_fixed, the learned BS with the study's bs_spec on
+    bs.beam = "leak" (its residual action, 0 = the fixed beam), the per-slot BS oracle with bs_oracle on
+    bs.beam = "oracle"; one task each, named by the variant."""
+    text = TINY.replace('uav = "sac"\nuavs = [2]', 'uav = "sac"\nuavs = [2]\nbs = ["fixed", "learned", "oracle"]')
+    jobs = dict(study_tasks(load_study(_write(tmp_path, text)), tmp_path))
+    got = {m: (t.kwargs["bs_spec"], scenario_from_dict(t.kwargs["scenario"]).bs.beam)
+           for (s, k, m), t in jobs.items() if m.startswith("shared_sac")}
+    base = scenario_from_dict(jobs[("one_target", 2, "shared_sac")].kwargs["scenario"]).bs.beam
+    assert got == {"shared_sac": ("bs_fixed", base), "shared_sac+bs": ("sac_bs", "leak"),
+                   "shared_sac+bs_oracle": ("bs_oracle", "oracle")}

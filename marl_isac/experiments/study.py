@@ -264,7 +264,7 @@ def load_study(source: str | Path = "multi", quick: bool = False) -> Study:
         raise ConfigError(f"{where}quick = {quick_data!r}: must be a table of budget keys")
     _unknown(quick_data, BUDGET_KEYS, f"{where}quick.")
     quick_budget = _budget(quick_data, f"{where}quick.", budget)
-    bs_spec = _str(data, "bs_spec", where, "sac")
+    bs_spec = _str(data, "bs_spec", where, "sac_bs")
     from marl_isac.agents.spec import load_agent_spec
 
     with prefix_errors(f"{where}bs_spec: "):
@@ -586,10 +586,10 @@ def _build_scripted(task_fn: Callable[..., dict[str, Any]], with_budget: bool) -
 def _build_learn(study: Study, setting: Setting, k: int, variant: Variant, out: Path) -> Task:
     m, b = variant.method, study.budget
     scen = setting.scenario(k)
-    overrides = BS_VARIANTS[variant.bs][2]
+    overrides = BS_VARIANTS[variant.bs].overrides
     if overrides:
         scen = scenario_to_dict(with_overrides(scenario_from_dict(scen), overrides))
-    bs = study.bs_spec if BS_VARIANTS[variant.bs][3] else "bs_fixed"
+    bs = BS_VARIANTS[variant.bs].spec or study.bs_spec
     name = task_name(setting.name, k, variant.name)
     return Task(learn_task, dict(scenario=scen, uav_spec=m.uav, grouping=m.grouping, bs_spec=bs, seed=study.seed,
                                  seeds=b.seeds, episodes=setting.episodes or b.episodes,
@@ -658,7 +658,7 @@ def _import_factories(study: Study) -> None:
         if METHOD_KINDS[m.kind].learns:
             with prefix_errors(f"{study.source}: method {m.name!r}: "):
                 import_factories(m.uav)
-                if any(BS_VARIANTS[b][3] for b in m.bs):
+                if any(BS_VARIANTS[b].learns for b in m.bs):
                     import_factories(study.bs_spec)
 
 

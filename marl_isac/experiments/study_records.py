@@ -11,17 +11,35 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
 #: K = 0: the UAVs of the K = 1 fleet fly but send nothing (no AN), the BS senses alone.
 SILENT_BEAMFORMER = "off"
 
-#: BS variant -> (suffix of the variant's name, suffix of its label, scenario overrides, learns)
-BS_VARIANTS: dict[str, tuple[str, str, dict[str, Any], bool]] = {
-    "fixed": ("", "", {}, False),
-    "learned": ("+bs", ", learned BS", {"bs.beam": "param"}, True),
+class BsVariant(NamedTuple):
+    """How the BS acts in a learned method's variant: the suffixes of the variant's name and label, the scenario
+    overrides it needs, and the BS's agent spec (None: the study's ``bs_spec``, which learns)."""
+
+    suffix: str
+    label: str
+    overrides: dict[str, Any]
+    spec: str | None
+
+    @property
+    def learns(self) -> bool:
+        """Whether the BS learns in this variant (it then uses the study's ``bs_spec``)."""
+        return self.spec is None
+
+
+#: BS variant -> how the BS acts: its fixed beam; learned (the residual leak toward the CUs and, with several
+#: targets, the split of its sensing beam, bs.beam = "leak", 0 = the fixed beam); the per-slot BS oracle (the best
+#: leak / split of every slot, searched, bs.beam = "oracle": the reference for what learning the BS can gain)
+BS_VARIANTS: dict[str, BsVariant] = {
+    "fixed": BsVariant("", "", {}, "bs_fixed"),
+    "learned": BsVariant("+bs", ", learned BS", {"bs.beam": "leak"}, None),
+    "oracle": BsVariant("+bs_oracle", ", per-slot BS oracle", {"bs.beam": "oracle"}, "bs_oracle"),
 }
 
 
@@ -85,11 +103,11 @@ class Variant:
 
     @property
     def name(self) -> str:
-        return self.method.name + BS_VARIANTS[self.bs][0]
+        return self.method.name + BS_VARIANTS[self.bs].suffix
 
     @property
     def label(self) -> str:
-        return self.method.label + BS_VARIANTS[self.bs][1]
+        return self.method.label + BS_VARIANTS[self.bs].label
 
 
 @dataclass(frozen=True)
@@ -155,5 +173,5 @@ def best_learned(res: StudyResult, setting: str, k: int) -> str | None:
     return min(cands)[1] if cands else None
 
 
-__all__: Sequence[str] = ["BS_ONLY", "BS_ONLY_VARIANT", "BS_VARIANTS", "SILENT_BEAMFORMER", "Budget", "Method",
-                          "Setting", "Study", "StudyResult", "Variant", "best_learned"]
+__all__: Sequence[str] = ["BS_ONLY", "BS_ONLY_VARIANT", "BS_VARIANTS", "SILENT_BEAMFORMER", "Budget", "BsVariant",
+                          "Method", "Setting", "Study", "StudyResult", "Variant", "best_learned"]

@@ -172,18 +172,20 @@ def learner_claims(res: StudyResult) -> list[dict[str, Any]]:
 
 
 def bs_claims(res: StudyResult) -> list[dict[str, Any]]:
-    """Per learned method with both BS variants: learning rho lowers the objective vs the fixed beam at every K."""
+    """Per learned method with the fixed-beam variant and another BS variant (learned: the leak / split by SAC;
+    the per-slot BS oracle): that variant lowers the objective vs the fixed beam at every K."""
     vs = _variants(res)
-    suffix = BS_VARIANTS["learned"][0]
     points = [(s.name, k) for s in res.study.settings for k in res.study.uav_counts if k >= 1]
+    what = {"learned": "the learned BS (leak / split by SAC)", "oracle": "the per-slot BS oracle"}
     out = []
     for fixed in _of_kind(res, "learn"):
-        pairs = _paired(res, fixed, fixed + suffix, points) if fixed + suffix in vs else []
-        if pairs:
-            out.append(_claim(f"{vs[fixed].label}: the learned BS (rho by SAC) lowers the objective vs the fixed "
-                              "beam at every K", "; ".join(f"{s} K={k} {100 * (jl / jf - 1):+.2f}%"
-                                                           for s, k, jf, jl in pairs),
-                              all(jl < jf for _, _, jf, jl in pairs)))
+        for variant, text in what.items():
+            other = fixed + BS_VARIANTS[variant].suffix
+            pairs = _paired(res, fixed, other, points) if other in vs else []
+            if pairs:
+                out.append(_claim(f"{vs[fixed].label}: {text} lowers the objective vs the fixed beam at every K",
+                                  "; ".join(f"{s} K={k} {100 * (jl / jf - 1):+.2f}%" for s, k, jf, jl in pairs),
+                                  all(jl < jf for _, _, jf, jl in pairs)))
     return out
 
 
@@ -323,7 +325,7 @@ def write_figures(out: Path, res: StudyResult) -> list[Path]:
             if pts:
                 ax.errorbar([p[0] + 0.03 * (n - 3) for p in pts], [p[1][0] for p in pts],
                             yerr=[p[1][1] for p in pts], marker="os^vD*<>p"[n % 9], capsize=3, label=labels[name],
-                            ls="--" if name.endswith(BS_VARIANTS["learned"][0]) else "-")
+                            ls="--" if name.endswith(BS_VARIANTS["learned"].suffix) else "-")
         ax.set_xticks(list(st.uav_counts))
         ax.set_xlabel("number of UAVs K")
         ax.set_ylabel("time-averaged CRB objective (rad$^2$)")
@@ -356,7 +358,7 @@ def write_figures(out: Path, res: StudyResult) -> list[Path]:
                 c = np.asarray(v["curves"]["crb"], dtype=float)  # (seeds, episodes)
                 window = max(1, min(20, c.shape[1] // 5))
                 ax.plot(np.arange(1, c.shape[1] + 1), moving_average(c.mean(axis=0), window), label=labels[name],
-                        ls="--" if name.endswith(BS_VARIANTS["learned"][0]) else "-")
+                        ls="--" if name.endswith(BS_VARIANTS["learned"].suffix) else "-")
             j0 = res.crb(s.name, 0, BS_ONLY)
             if j0 is not None:
                 ax.axhline(float(np.mean(j0)), c="k", ls=":", lw=1, label=labels[BS_ONLY])
@@ -373,7 +375,7 @@ def write_figures(out: Path, res: StudyResult) -> list[Path]:
     for i, s in enumerate(settings):
         ax = fig.add_subplot(1, len(settings), i + 1)
         for name, v in _variants(res).items():
-            if not BS_VARIANTS[v.bs][3]:
+            if not BS_VARIANTS[v.bs].learns:
                 continue
             for k in ks:
                 val = res.values.get((s.name, k, name))
