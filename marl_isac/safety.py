@@ -323,7 +323,7 @@ def _project_box_rows(tau: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: np.
         """``tau + rows^T m`` and its clip into the box for candidates m (U, C, r): (U, C, n) each. Explicit
         products and sums over fixed axes (not einsum), so a problem's numbers do not depend on the batch."""
         y = tau[:, None, :] + (rows[:, None, :, :] * m[..., None]).sum(axis=-2)
-        return y, np.minimum(np.maximum(y, lo[:, None, :]), hi[:, None, :])
+        return y, np.clip(y, lo[:, None, :], hi[:, None, :])
 
     def dual(m: np.ndarray) -> np.ndarray:
         """q at candidates m (U, C, r): (U, C)."""
@@ -501,8 +501,8 @@ class SafetyFilter:
             boxes.setflags(write=False)
             self._boxes[m] = boxes
         bounds = (boxes - p[..., None, :, :]) / self._c_dt  # both velocity bounds in one pass
-        v = np.minimum(np.maximum(d, bounds[..., 0, :, :]), bounds[..., 1, :, :])
-        return np.minimum(np.maximum(v, self._c_minus_v_max, out=v), self._c_v_max, out=v)
+        v = np.clip(d, bounds[..., 0, :, :], bounds[..., 1, :, :])  # (an empty box gives its upper bound)
+        return np.clip(v, self._c_minus_v_max, self._c_v_max)
 
     def _poly_project(self, p: np.ndarray, v: np.ndarray, m: int) -> np.ndarray:
         """Exact Euclidean projection of each ``v_k`` onto its per-UAV "euclidean" constraint set with ``m`` moves
@@ -565,7 +565,7 @@ class SafetyFilter:
                 out[k] = fc[np.argmin(dist2)]
             else:
                 out[k] = cand[np.argmin(worst)]
-        return np.minimum(np.maximum(out, -c[:, -2:]), c[:, -4:-2])  # the area rows exactly (vertex rounding)
+        return np.clip(out, -c[:, -2:], c[:, -4:-2])  # the area rows exactly (vertex rounding)
 
     def _closed_form(self, p: np.ndarray, d: np.ndarray, m: int) -> np.ndarray:
         """Exact per-UAV projection of the desired velocities, ignoring separation."""
@@ -578,7 +578,7 @@ class SafetyFilter:
         if n == 1:
             v = (self.goals - p) / self.dt
             if self.speed_norm == "axis":
-                clipped = np.minimum(np.maximum(v, -self.v_max), self.v_max)
+                clipped = np.clip(v, -self.v_max, self.v_max)
                 reached = np.all(clipped == v, axis=-1)
                 v = clipped
             else:
@@ -590,8 +590,7 @@ class SafetyFilter:
         else:
             v = self._closed_form(p, d, n - 1)
             # Clip away the rounding of p + v * dt (at most an ulp) so the area bound holds exactly.
-            nxt = p + v * self._c_dt
-            nxt = np.minimum(np.maximum(nxt, self._area_lo, out=nxt), self._area_hi, out=nxt)
+            nxt = np.clip(p + v * self._c_dt, self._area_lo, self._area_hi)
             if self.speed_norm == "euclidean":  # (a box clip is exact)
                 nxt, scaled = self._within_speed(p, nxt)
                 if scaled.any():
@@ -649,7 +648,7 @@ class SafetyFilter:
             corr = np.hypot(v[..., 0] - d[..., 0], v[..., 1] - d[..., 1])
             return BatchSafetyResult(v, corr, status, np.broadcast_to(self.goals, p.shape).copy())
         v = self._closed_form(p, d, n - 1)
-        nxt = np.minimum(np.maximum(p + v * self.dt, self._area_lo), self._area_hi)
+        nxt = np.clip(p + v * self.dt, self._area_lo, self._area_hi)
         todo = np.arange(b)
         if self.shortcut:
             todo = self._advance(copies, plans, todo, nxt)
@@ -710,7 +709,7 @@ class SafetyFilter:
             return nxt, np.zeros(len(p), dtype=bool)
         shrink = np.where(over, step / np.where(over, size, 1.0), 1.0)
         out = np.where(over[..., None], p + move * shrink[..., None], nxt)
-        out = np.minimum(np.maximum(out, self._area_lo), self._area_hi)
+        out = np.clip(out, self._area_lo, self._area_hi)
         return out, over.any(axis=-1)
 
     def _plan_through(self, copies: list[SafetyFilter], idx: np.ndarray, p: np.ndarray, nxt: np.ndarray, n: int
@@ -939,7 +938,7 @@ class SafetyFilter:
             if xu is not None:
                 x[u], solved[u] = xu, True
         v = self._closed_form(p, (y1 + a * x.reshape(u_n, k_uav, 2) - p) / self.dt, m)
-        return np.minimum(np.maximum(p + v * self.dt, self._area_lo), self._area_hi), solved
+        return np.clip(p + v * self.dt, self._area_lo, self._area_hi), solved
 
     # ------------------------------------------------------------------ plan construction
 

@@ -536,17 +536,16 @@ class VectorUavIsacEnv:
         state; returns the rewards (:meth:`_rewards`: the UAVs' (B, K), the BS's (B,)); observations and infos
         then come from the state."""
         prev = self.current
-        # np.minimum(np.maximum(.)) is np.clip without its argument handling (the same numbers)
         one, minus_one = self._c_one, self._c_minus_one
-        velocity = np.minimum(np.maximum(uav[..., :2], minus_one), one) * self._c_v_max
+        velocity = np.clip(uav[..., :2], minus_one, one) * self._c_v_max
         power = None
         if self.agent_power:
-            power = (np.minimum(np.maximum(uav[..., 2], minus_one), one) + 1.0) / 2.0 * self.scene.p_max
+            power = (np.clip(uav[..., 2], minus_one, one) + 1.0) / 2.0 * self.scene.p_max
         rho = leak_action = None
         if bs_action is not None and self._bs_param:
-            rho = np.minimum(np.maximum(bs_action[:, 0], self._c_zero), one)
+            rho = np.clip(bs_action[:, 0], self._c_zero, one)
         elif bs_action is not None and self._bs_leak:
-            leak_action = np.minimum(np.maximum(bs_action, minus_one), one)
+            leak_action = np.clip(bs_action, minus_one, one)
         steps_left = self.n_slots - prev.t
         pos = prev.pos.copy()
         # every copy at once: the per-UAV closed form, or (separation couples the UAVs) the batched certificates
