@@ -81,7 +81,7 @@ class SlotOutcome:
     @_once
     def feasible(self) -> np.ndarray | bool:
         """True unless some CU was below gamma even without AN (the UAVs must then stay silent); (...,)."""
-        ok = np.logical_and.reduce(self.budget >= _ZERO, axis=-1)  # np.all's answer
+        ok = np.all(self.budget >= _ZERO, axis=-1)
         return bool(ok) if ok.ndim == 0 else ok
 
     @_once

@@ -37,8 +37,6 @@ _OK, _SILENT, _INFEASIBLE = (np.array(x, dtype=np.int8) for x in (STATUS_OK, STA
 #: the constants of the per-slot arithmetic as float64 0-d arrays (the same numbers as the Python floats, without
 #: numpy converting a Python scalar on every call)
 _C_TINY, _C_FLOOR, _C_ZERO = const(_TINY), const(1e-300), const(0.0)
-#: np.all / np.any over every axis as the ufunc reductions (ndarray.all's answer without its wrapper)
-_all, _any = np.logical_and.reduce, np.logical_or.reduce
 
 
 class _Span:
@@ -79,7 +77,7 @@ class _Span:
             # parallel to a (always for L = 2), that is above _PARALLEL ||b|| and would pass for a direction of the
             # null space (L = 2 has none): projected out in those slots
             cancelled = rest_sq < CANCELLED * nb_sq
-            if _any(cancelled, axis=None):
+            if np.any(cancelled):
                 a_bs, (conj_bs, bs_sq) = self._null
                 shape = rest.shape
                 pick = np.broadcast_to(cancelled, shape[:-1])
@@ -137,13 +135,13 @@ def _closed_form(sp: _Span, budget: np.ndarray, p_max: np.ndarray) -> tuple[np.n
     mrt_leak = p_max * sp.b1_sq
     mrt_ok = mrt_leak <= safe_budget
     scale = np.sqrt(p_max) * ((budget >= _C_ZERO) & sp.aimed)
-    if _all(mrt_ok, axis=None):  # MRT in the null space meets the SINR in every slot (phi = 0): w = sqrt(P) a / ||a||
+    if np.all(mrt_ok):  # MRT in the null space meets the SINR in every slot (phi = 0): w = sqrt(P) a / ||a||
         return (scale / np.maximum(sp.norm_a, _C_FLOOR))[..., None] * sp.a, scale
     beta2 = sp.beta2
     # the slots of transmitting UAVs where rest's skew toward a would show in the interference (tight ones: where MRT
     # fits, only beta2 < 1e-6 ||b|| passes, and beta2 = 0 refines a zero rest)
     skewed = (scale > _C_ZERO) & (mrt_leak * sp._nb_sq > _SKEW_SHOWS * safe_budget * (beta2 * beta2))
-    if _any(skewed, axis=None):
+    if np.any(skewed):
         sp.refine(skewed)
     radius = np.sqrt(sp.b1_sq + sp.beta2 * sp.beta2)
     ratio = np.sqrt(safe_budget / np.maximum(p_max, 1e-300)) / np.maximum(radius, 1e-300)
@@ -234,7 +232,7 @@ class ExactBeamformer(BeamformerBase):
         # target direction nearly coincides with the BS direction (||P a_t|| << ||a_t||)
         w = project(csi.a_bs, w, null)
         status = np.where(sp.aimed, _OK, _SILENT)
-        if _any(infeasible, axis=None):
+        if np.any(infeasible):
             status = np.where(infeasible[..., None], _INFEASIBLE, status)
         return BeamformerResult(w, status)
 

@@ -6,8 +6,6 @@ import numpy as np
 
 from marl_isac.physics.linalg import sq_norm, vsum
 
-_any = np.logical_or.reduce
-
 
 def nullspace_projector(a_bs: np.ndarray) -> np.ndarray:
     """w_perp = I - a a^H / (a^H a) for a = a_t(theta_bu), eq. (9); a_bs (..., L) -> (..., L, L)."""
@@ -50,7 +48,7 @@ def project_accurate(a_bs: np.ndarray, v: np.ndarray, terms: tuple[np.ndarray, n
     out_sq = sq_norm(out)
     removed = (coef.real**2 + coef.imag**2)[..., 0] * a_sq[..., 0]  # |coef|^2 ||a||^2 = ||v||^2 - ||P v||^2
     cancelled = out_sq < CANCELLED * (out_sq + removed)
-    if _any(cancelled, axis=None):  # (the second pass only there: each vector's answer is the batch's)
+    if np.any(cancelled):  # (the second pass only there: each vector's answer is the batch's)
         out = np.where(cancelled[..., None], out - (vsum(conj_a * out, keepdims=True) / a_sq) * a, out)
         out_sq = sq_norm(out)
     return out, out_sq

@@ -75,8 +75,6 @@ _FEASIBLE, _INFEASIBLE = (np.array(int(x), dtype=np.int64) for x in (Feasibility
 FADING_BLOCK = 64
 #: seed of a copy's beamformer generator, [episode seed, this] (the SDR's Gaussian randomisation)
 _BEAMFORMER_SEED_TAG = 0x5D4
-#: np.all over every axis, called as the ufunc reduction (the same answer without ndarray.all's wrapper)
-_all = np.logical_and.reduce
 #: the optional UAV observation components, in the order they follow the paper's four numbers
 OBS_EXTRAS = ("time_left", "other_uavs", "own_power", "agent_index")
 
@@ -130,7 +128,7 @@ def check_action(agent: str, actions: Mapping[str, Any], space: gymnasium.spaces
         if a.shape != shape:
             raise ActionError(f"actions[{agent!r}] = {_short(raw)} (shape {a.shape}): {allowed}")
         out[...] = a
-    if not _all(np.isfinite(out), axis=None):
+    if not np.all(np.isfinite(out)):
         raise ActionError(f"actions[{agent!r}] = {_short(out.tolist())}: must be finite (no NaN or inf)")
     return out
 
@@ -670,7 +668,7 @@ class VectorUavIsacEnv:
             uav_r = uav_r - cfg.sinr_violation_penalty * st.violated
         if cfg.team_reward:
             uav_r = np.broadcast_to(np.mean(uav_r, axis=-1, keepdims=True), uav_r.shape)
-        bs_r = -st.log_crb_rel * self._c_crb_scale - violation_penalty * np.add.reduce(cu_violation, axis=-1)
+        bs_r = -st.log_crb_rel * self._c_crb_scale - violation_penalty * np.sum(cu_violation, axis=-1)
         return uav_r, bs_r
 
     def _observations(self) -> dict[str, np.ndarray]:

@@ -13,10 +13,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from marl_isac.physics.arrays import steering_derivative, steering_derivative_norm_sq, steering_vector
-from marl_isac.physics.linalg import const, vsum
-
-_all = np.logical_and.reduce  # ndarray.all's answer, without its wrapper
-_ONE = const(1.0)
+from marl_isac.physics.linalg import vsum
 
 
 def illumination(alpha_us: ArrayLike, a_target: np.ndarray, w_u: np.ndarray) -> np.ndarray:
@@ -56,8 +53,6 @@ def crb_closed_form_terms(
     z = np.asarray(zeta, dtype=float)
     info = alpha_sq * np.asarray(bs_gain, dtype=float) + z * z * n_bs / (noise + z * n_bs)
     fisher = 2.0 / noise * info * deriv_sq
-    if _all(fisher, axis=None):  # the common case, without the cost of an errstate context
-        return _ONE / fisher
     with np.errstate(divide="ignore"):
         return 1.0 / fisher
 

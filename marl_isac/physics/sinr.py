@@ -18,5 +18,5 @@ def sinr(signal_cu: np.ndarray, h_uc: np.ndarray, w_u: np.ndarray, noise_cu: flo
     signal_cu: (..., C) received BS power |H_bc w_b|^2; h_uc: (..., K, C, L) UAV-CU rows; w_u: (..., K, L) UAV
     beams. Returns (..., C). The BS multicasts one ISAC stream, so the only interference is the UAVs' AN.
     """
-    interference = np.add.reduce(received_power(h_uc, w_u[..., :, None, :]), axis=-2)  # sum over the UAVs
+    interference = np.sum(received_power(h_uc, w_u[..., :, None, :]), axis=-2)  # sum over the UAVs
     return np.asarray(signal_cu) / (noise_cu + interference)
