@@ -91,7 +91,6 @@ import osqp
 import scipy.sparse as sp
 
 from marl_isac.errors import ActionError, ConfigError
-from marl_isac.physics.linalg import const
 
 __all__ = [
     "BatchSafetyResult",
@@ -454,9 +453,6 @@ class SafetyFilter:
         self._area_lo = np.broadcast_to(area_lo, (k, 2)).copy()
         self._area_hi = np.broadcast_to(area_hi, (k, 2)).copy()
         self._step = v_max * dt  # the largest move per slot (axis) / the polygon's circumradius (euclidean)
-        # dt and the speed bound as float64 0-d arrays for the per-slot closed form (the same numbers as the floats,
-        # without numpy converting a Python scalar on every call)
-        self._c_dt, self._c_v_max, self._c_minus_v_max = const(dt), const(v_max), const(-v_max)
         self._pi, self._pj = np.triu_indices(k, 1)  # the pairs i < j, in the order (0, 1), (0, 2), ..., (1, 2), ...
         self._coupled = k > 1 and min_separation > 0.0
         # a few ulps of the largest coordinate: the rounding of a position
@@ -500,9 +496,9 @@ class SafetyFilter:
                               np.minimum(self._area_hi, self.goals + radius)])
             boxes.setflags(write=False)
             self._boxes[m] = boxes
-        bounds = (boxes - p[..., None, :, :]) / self._c_dt  # both velocity bounds in one pass
+        bounds = (boxes - p[..., None, :, :]) / self.dt  # both velocity bounds in one pass
         v = np.clip(d, bounds[..., 0, :, :], bounds[..., 1, :, :])  # (an empty box gives its upper bound)
-        return np.clip(v, self._c_minus_v_max, self._c_v_max)
+        return np.clip(v, -self.v_max, self.v_max)
 
     def _poly_project(self, p: np.ndarray, v: np.ndarray, m: int) -> np.ndarray:
         """Exact Euclidean projection of each ``v_k`` onto its per-UAV "euclidean" constraint set with ``m`` moves
@@ -590,12 +586,12 @@ class SafetyFilter:
         else:
             v = self._closed_form(p, d, n - 1)
             # Clip away the rounding of p + v * dt (at most an ulp) so the area bound holds exactly.
-            nxt = np.clip(p + v * self._c_dt, self._area_lo, self._area_hi)
+            nxt = np.clip(p + v * self.dt, self._area_lo, self._area_hi)
             if self.speed_norm == "euclidean":  # (a box clip is exact)
                 nxt, scaled = self._within_speed(p, nxt)
                 if scaled.any():
                     v = v.copy()  # (the closed form may return the command itself)
-                    v[scaled] = (nxt[scaled] - p[scaled]) / self._c_dt
+                    v[scaled] = (nxt[scaled] - p[scaled]) / self.dt
         diff = v - d
         corr = np.hypot(diff[..., 0], diff[..., 1])
         return BatchSafetyResult(velocity=v, correction=corr, status=np.zeros(p.shape[0], dtype=np.int8), position=nxt)

@@ -30,13 +30,12 @@ from marl_isac.physics.channels import (
 )
 from marl_isac.physics.crb import crb_closed_form_terms, crb_slepian_bangs, illumination
 from marl_isac.physics.geometry import direction_cosine, distance, line_of_sight
-from marl_isac.physics.linalg import const, norm, sq_norm, vsum
+from marl_isac.physics.linalg import norm, sq_norm, vsum
 from marl_isac.physics.radar import reflection_coefficient, scatter_phase_slots
 from marl_isac.physics.sinr import received_power, sinr
 
 #: candidate beam parameters of the "isac" BS beam rule, from pure sensing down to pure MRT
 _ISAC_RHOS = np.linspace(1.0, 0.0, 41)
-_ZERO = const(0.0)
 #: the BS oracle evaluates its candidates in chunks of at most this many slots (candidates x batch)
 _ORACLE_CHUNK = 1 << 15
 
@@ -81,7 +80,7 @@ class SlotOutcome:
     @_once
     def feasible(self) -> np.ndarray | bool:
         """True unless some CU was below gamma even without AN (the UAVs must then stay silent); (...,)."""
-        ok = np.all(self.budget >= _ZERO, axis=-1)
+        ok = np.all(self.budget >= 0.0, axis=-1)
         return bool(ok) if ok.ndim == 0 else ok
 
     @_once
@@ -156,12 +155,9 @@ class Scene:
         # where no scattering phase is drawn alpha_bs does not move ("random" with psi = 0 gives the "zero" numbers)
         self._fixed_model = "zero" if self.phase_model == "random" else self.phase_model
         self._alpha_bs_fixed = self._alpha(self.d_bt, phase=self._fixed_model)
-        # the per-slot scalars as float64 0-d arrays (:func:`~marl_isac.physics.linalg.const`: the same numbers,
-        # cheaper in small-array arithmetic)
-        self._c_noise_cu, self._c_noise_s, self._c_n_bs = const(self._noise_cu), const(self._noise_s), const(self.n_bs)
         # target 0's |alpha_bs|^2 (the phase model leaves it unchanged) and ||da/dtheta||^2 at the BS, for eq. (6)
-        self._c_alpha_bs_sq0 = const(np.abs(self.alpha_bs[0]) ** 2)
-        self._c_deriv_sq0 = const(steering_derivative_norm_sq(self.u_bt, self.n_bs)[0])
+        self._alpha_bs_sq0 = float(np.abs(self.alpha_bs[0]) ** 2)
+        self._deriv_sq0 = float(steering_derivative_norm_sq(self.u_bt, self.n_bs)[0])
 
     # ------------------------------------------------------------------------------------------------ BS side
     def draw_scatter(self, rng: np.random.Generator) -> np.ndarray:
@@ -377,8 +373,8 @@ class Scene:
         if self._n_targets == 1:
             zeta = illumination(csi.alpha_us[..., 0], csi.a_target[..., 0, :], w_u)
             bs_gain = self._bs_gain_sense if fixed_beam else received_power(self._a_bt_h[0], w_b)
-            return crb_closed_form_terms(self._c_alpha_bs_sq0, bs_gain, zeta, self._c_deriv_sq0, self._c_n_bs,
-                                         self._c_noise_s)[..., None]
+            return crb_closed_form_terms(self._alpha_bs_sq0, bs_gain, zeta, self._deriv_sq0, self.n_bs,
+                                         self._noise_s)[..., None]
         alpha_bs = csi.sensing.alpha_bs if csi.sensing is not None else self.alpha_bs
         return crb_slepian_bangs(self.u_bt, alpha_bs, w_b, csi.alpha_us, uav_gain(csi, w_u), self._noise_s,
                                  self.n_bs)
@@ -423,7 +419,7 @@ class Scene:
             w_u=w_u,
             status=result.status,
             crb=self.crb(w_b, csi, w_u, fixed_beam=self.beam == "sensing" and rho is None),
-            sinr=sinr(csi.signal_cu, csi.h_uc, w_u, self._c_noise_cu),  # csi.noise_cu as a 0-d array
+            sinr=sinr(csi.signal_cu, csi.h_uc, w_u, self._noise_cu),
             uav_power=sq_norm(w_u),
             budget=csi.interference_budget(),
             csi=csi,

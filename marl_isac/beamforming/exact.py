@@ -25,7 +25,7 @@ from marl_isac.beamforming.base import (
     SlotCSI,
 )
 from marl_isac.beamforming.nullspace import CANCELLED, project, projector_terms
-from marl_isac.physics.linalg import const, sq_norm, vsum
+from marl_isac.physics.linalg import sq_norm, vsum
 
 _TINY = 1e-12
 #: (||b|| / beta2)^2 P |beta1|^2 / I above which :meth:`_Span.refine` runs: one Gram-Schmidt pass's skew would
@@ -34,9 +34,8 @@ _SKEW_SHOWS = 1e12
 _PARALLEL = 1e-10  # relative size of b's part orthogonal to a below which b is taken parallel to a
 #: the status codes as int8 scalars (np.where then builds int8 statuses directly)
 _OK, _SILENT, _INFEASIBLE = (np.array(x, dtype=np.int8) for x in (STATUS_OK, STATUS_SILENT, STATUS_INFEASIBLE))
-#: the constants of the per-slot arithmetic as float64 0-d arrays (the same numbers as the Python floats, without
-#: numpy converting a Python scalar on every call)
-_C_TINY, _C_FLOOR, _C_ZERO = const(_TINY), const(1e-300), const(0.0)
+#: the floor of a norm that divides (a = 0 gives a_b = 0, a coefficient 0)
+_FLOOR = 1e-300
 
 
 class _Span:
@@ -60,9 +59,9 @@ class _Span:
         na_sq = sq_norm(a) if na_sq is None else na_sq
         self.a, self._b, self._nb_sq, self._null = a, b, nb_sq, null
         self.a_b = a_b = vsum(np.conj(a) * b)
-        self._safe_na_sq = safe_na_sq = np.maximum(na_sq, _C_FLOOR)  # a = 0 gives a_b = 0, coefficient 0
+        self._safe_na_sq = safe_na_sq = np.maximum(na_sq, _FLOOR)  # a = 0 gives a_b = 0, coefficient 0
         self.norm_a = norm_a = np.sqrt(na_sq)
-        self.aimed = norm_a > _C_TINY
+        self.aimed = norm_a > _TINY
         self.b1_sq = (a_b.real**2 + a_b.imag**2) / safe_na_sq
         self._rest: np.ndarray | None = None
 
@@ -131,16 +130,16 @@ def _closed_form(sp: _Span, budget: np.ndarray, p_max: np.ndarray) -> tuple[np.n
     """The optimum of (12) for one UAV and budget (...) in the basis of ``sp``: (w (..., L), x (...)) with
     w = x e1 + y e2, x = sqrt(P) cos phi the part along a and y = -sqrt(P) sin phi conj(beta1)/|beta1| (0 where the
     slot is unusable: budget < 0 or a = 0)."""
-    safe_budget = np.maximum(budget, _C_ZERO)
+    safe_budget = np.maximum(budget, 0.0)
     mrt_leak = p_max * sp.b1_sq
     mrt_ok = mrt_leak <= safe_budget
-    scale = np.sqrt(p_max) * ((budget >= _C_ZERO) & sp.aimed)
+    scale = np.sqrt(p_max) * ((budget >= 0.0) & sp.aimed)
     if np.all(mrt_ok):  # MRT in the null space meets the SINR in every slot (phi = 0): w = sqrt(P) a / ||a||
-        return (scale / np.maximum(sp.norm_a, _C_FLOOR))[..., None] * sp.a, scale
+        return (scale / np.maximum(sp.norm_a, _FLOOR))[..., None] * sp.a, scale
     beta2 = sp.beta2
     # the slots of transmitting UAVs where rest's skew toward a would show in the interference (tight ones: where MRT
     # fits, only beta2 < 1e-6 ||b|| passes, and beta2 = 0 refines a zero rest)
-    skewed = (scale > _C_ZERO) & (mrt_leak * sp._nb_sq > _SKEW_SHOWS * safe_budget * (beta2 * beta2))
+    skewed = (scale > 0.0) & (mrt_leak * sp._nb_sq > _SKEW_SHOWS * safe_budget * (beta2 * beta2))
     if np.any(skewed):
         sp.refine(skewed)
     radius = np.sqrt(sp.b1_sq + sp.beta2 * sp.beta2)
@@ -151,9 +150,9 @@ def _closed_form(sp: _Span, budget: np.ndarray, p_max: np.ndarray) -> tuple[np.n
     # y e2 = -scale sin(phi) (conj(a_b) / |a_b|) (rest / beta2), as a unit phase times the unit vector e2: each
     # factor is bounded (no quotient of two small numbers). e2 = 0 where b is parallel to a (beta2 = 0: always for
     # L = 2, where phi > 0 leaves power unused); the phase is 0 where a_b = 0 (then MRT fits and sin phi = 0)
-    phase = np.conj(sp.a_b) / np.maximum(np.abs(sp.a_b), _C_FLOOR)  # |phase| <= 1 even for a tiny a_b
+    phase = np.conj(sp.a_b) / np.maximum(np.abs(sp.a_b), _FLOOR)  # |phase| <= 1 even for a tiny a_b
     beta2 = sp.beta2
-    has_rest = beta2 > _C_ZERO  # then beta2 > 1e-10 ||b||
+    has_rest = beta2 > 0.0  # then beta2 > 1e-10 ||b||
     inv_beta2 = np.where(has_rest, 1.0 / np.where(has_rest, beta2, 1.0), 0.0)
     coef_rest = (-scale * np.sin(phi) * inv_beta2) * phase
     w = (x / np.maximum(sp.norm_a, 1e-300))[..., None] * sp.a + coef_rest[..., None] * sp.rest
@@ -220,7 +219,7 @@ class ExactBeamformer(BeamformerBase):
         norms = sq_norm(both)
         sp = _span_basis(both[..., 0, :], both[..., 1, :], norms[..., 0], norms[..., 1], (csi.a_bs, null))
         p_max = np.asarray(csi.p_max, dtype=float)
-        infeasible = budget < _C_ZERO
+        infeasible = budget < 0.0
         if csi.n_uavs == 1:
             share = budget[..., None]
         else:

@@ -50,7 +50,7 @@ from marl_isac.config import BEAMFORMER_KINDS, Scenario, check_beamformer, load_
 from marl_isac.errors import ActionError, ConfigError
 from marl_isac.physics.arrays import steering_derivative_norm_sq
 from marl_isac.physics.crb import crb_lower_bound
-from marl_isac.physics.linalg import const, norm, vsum
+from marl_isac.physics.linalg import norm, vsum
 from marl_isac.safety import SafetyFilter, project_checked
 from marl_isac.scene import Scene, SlotOutcome
 from marl_isac.status import Feasibility, SafetyStatus
@@ -69,8 +69,8 @@ SINR_FLOOR = 1e-30
 NO_PAIR_SEPARATION = -1.0
 #: ``rho`` in the state when ``bs.beam = "isac"`` (the Scene picks rho inside the slot, unreported)
 RHO_UNREPORTED = -1.0
-#: the :class:`~marl_isac.status.Feasibility` codes of the infos, as int64 0-d arrays (np.where builds int64 codes)
-_FEASIBLE, _INFEASIBLE = (np.array(int(x), dtype=np.int64) for x in (Feasibility.FEASIBLE, Feasibility.INFEASIBLE))
+#: the :class:`~marl_isac.status.Feasibility` codes of the infos (np.where builds int64 codes)
+_FEASIBLE, _INFEASIBLE = int(Feasibility.FEASIBLE), int(Feasibility.INFEASIBLE)
 #: slots of fading drawn per generator call (bounds memory to B x FADING_BLOCK x C x M complex numbers)
 FADING_BLOCK = 64
 #: seed of a copy's beamformer generator, [episode seed, this] (the SDR's Gaussian randomisation)
@@ -308,22 +308,11 @@ class VectorUavIsacEnv:
         self._bs_param = s.bs.beam == "param"
         self._objective_kind = s.beamformer.objective
         #: an SINR below gamma (1 - 1e-9) breaks the CU's constraint (the slack absorbs the rounding of an active one)
-        self._gamma_violated = const(s.radio.sinr_threshold * (1.0 - 1e-9))
+        self._gamma_violated = s.radio.sinr_threshold * (1.0 - 1e-9)
         self._goal_xy = self.goal[:, :2].copy()
         self._pairs = np.triu_indices(k, 1)  # the UAV pairs (i < j) of min_separation_m
         self._others = ~np.eye(k, dtype=bool)  # [i, j]: UAV j is another UAV than i (the "other_uavs" observation)
-        # the per-slot scalars as 0-d arrays (:func:`const`): action bounds, speed, reward weights, log-CRB reference
-        self._c_one, self._c_minus_one, self._c_zero = const(1.0), const(-1.0), const(0.0)
-        self._c_v_max = const(self.v_max)
-        r = s.reward
-        self._c_reward = (const(r.iota_s), const(-r.iota_crb * CRB_OBS_SCALE), const(r.iota_d), const(r.time_penalty),
-                          const(r.sinr_violation_penalty))
-        self._c_log_crb_ref = const(self._log_crb_ref)
-        self._c_crb_scale, self._c_ten = const(CRB_OBS_SCALE), const(10.0)
-        self._c_sinr_floor = const(SINR_FLOOR)
-        self._c_margin_clip = const(STATE_MARGIN_CLIP_DB / 10.0)
-        self._c_diag = const(np.hypot(*(2 * self._half)))  # the flight area's diagonal, m
-        self._c_threshold_db = const(s.radio.sinr_threshold_db)
+        self._diag = float(np.hypot(*(2 * self._half)))  # the flight area's diagonal, m
 
     # ------------------------------------------------------------------------------------------------ spaces
     def observation_space(self, agent: str) -> gymnasium.spaces.Box:
@@ -534,16 +523,15 @@ class VectorUavIsacEnv:
         state; returns the rewards (:meth:`_rewards`: the UAVs' (B, K), the BS's (B,)); observations and infos
         then come from the state."""
         prev = self.current
-        one, minus_one = self._c_one, self._c_minus_one
-        velocity = np.clip(uav[..., :2], minus_one, one) * self._c_v_max
+        velocity = np.clip(uav[..., :2], -1.0, 1.0) * self.v_max
         power = None
         if self.agent_power:
-            power = (np.clip(uav[..., 2], minus_one, one) + 1.0) / 2.0 * self.scene.p_max
+            power = (np.clip(uav[..., 2], -1.0, 1.0) + 1.0) / 2.0 * self.scene.p_max
         rho = leak_action = None
         if bs_action is not None and self._bs_param:
-            rho = np.clip(bs_action[:, 0], self._c_zero, one)
+            rho = np.clip(bs_action[:, 0], 0.0, 1.0)
         elif bs_action is not None and self._bs_leak:
-            leak_action = np.clip(bs_action, minus_one, one)
+            leak_action = np.clip(bs_action, -1.0, 1.0)
         steps_left = self.n_slots - prev.t
         pos = prev.pos.copy()
         # every copy at once: the per-UAV closed form, or (separation couples the UAVs) the batched certificates
@@ -649,8 +637,8 @@ class VectorUavIsacEnv:
         objective = self._objective(out)
         log_crb = np.log(objective)
         return BatchState(
-            t=t, pos=pos, dist=dist, objective=objective, log_crb=log_crb, log_crb_rel=log_crb - self._c_log_crb_ref,
-            sinr_db=self._c_ten * np.log10(np.maximum(out.sinr, self._c_sinr_floor)), min_sep=min_sep, rho=rho,
+            t=t, pos=pos, dist=dist, objective=objective, log_crb=log_crb, log_crb_rel=log_crb - self._log_crb_ref,
+            sinr_db=10.0 * np.log10(np.maximum(out.sinr, SINR_FLOOR)), min_sep=min_sep, rho=rho,
             correction=correction, safety=safety, violated=violated, outcome=out,
         )
 
@@ -658,17 +646,16 @@ class VectorUavIsacEnv:
     def _rewards(self, prev: BatchState, st: BatchState, cu_violation: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Reward (16) per UAV plus R_c (docs/design.md), (B, K), and the BS's CRB reward, (B,)."""
         cfg = self.scenario.reward
-        iota_s, minus_iota_crb_scaled, iota_d, time_penalty, violation_penalty = self._c_reward  # cfg's, 0-d
-        r_s = iota_s * (prev.log_crb - st.log_crb)
-        r_c = minus_iota_crb_scaled * st.log_crb_rel  # -iota_crb CRB_OBS_SCALE log(CRB / CRB_ref)
-        uav_r = iota_d * (prev.dist - st.dist) + r_s[:, None] + r_c[:, None] + time_penalty  # (B, K)
+        r_s = cfg.iota_s * (prev.log_crb - st.log_crb)
+        r_c = -cfg.iota_crb * CRB_OBS_SCALE * st.log_crb_rel  # -iota_crb CRB_OBS_SCALE log(CRB / CRB_ref)
+        uav_r = cfg.iota_d * (prev.dist - st.dist) + r_s[:, None] + r_c[:, None] + cfg.time_penalty  # (B, K)
         if st.t >= self.n_slots:
             uav_r = uav_r + cfg.terminal_reward * (st.dist <= cfg.terminal_tolerance_m)
         if st.violated is not self._no_violation and st.violated.any():
             uav_r = uav_r - cfg.sinr_violation_penalty * st.violated
         if cfg.team_reward:
             uav_r = np.broadcast_to(np.mean(uav_r, axis=-1, keepdims=True), uav_r.shape)
-        bs_r = -st.log_crb_rel * self._c_crb_scale - violation_penalty * np.sum(cu_violation, axis=-1)
+        bs_r = -st.log_crb_rel * CRB_OBS_SCALE - cfg.sinr_violation_penalty * np.sum(cu_violation, axis=-1)
         return uav_r, bs_r
 
     def _observations(self) -> dict[str, np.ndarray]:
@@ -694,13 +681,13 @@ class VectorUavIsacEnv:
         st = self.current
         k, b = self.n_uavs, self.num_envs
         xy = (st.pos[..., :2] - self._center) / self._half  # (B, K, 2)
-        log_crb = st.log_crb_rel * self._c_crb_scale  # (B,)
+        log_crb = st.log_crb_rel * CRB_OBS_SCALE  # (B,)
         if self._crb_clip is not None:  # no physical upper bound here (space_bounds)
             log_crb = np.minimum(log_crb, self._crb_clip)
         time_left = (self.n_slots - st.t) / self.n_slots
         uav = np.empty((k, b, self._uav_obs_dim), dtype=np.float32)
         uav[..., :2] = xy.transpose(1, 0, 2)
-        uav[..., 2] = (st.dist / self._c_diag).T
+        uav[..., 2] = (st.dist / self._diag).T
         uav[..., 3] = log_crb
         col = 4
         if cfg["time_left"]:
@@ -719,11 +706,12 @@ class VectorUavIsacEnv:
         bs = np.empty((b, 2 + c + self._bs_extra), dtype=np.float32)
         bs[:, 0] = time_left
         bs[:, 1] = log_crb
-        bs[:, 2:2 + c] = np.minimum((st.sinr_db - self._c_threshold_db) / self._c_ten, self._c_margin_clip)
+        margin_db = st.sinr_db - self.scenario.radio.sinr_threshold_db
+        bs[:, 2:2 + c] = np.minimum(margin_db / 10.0, STATE_MARGIN_CLIP_DB / 10.0)
         if self._bs_extra:  # "leak" / "oracle": the UAVs' normalised (x, y), then (T >= 2) each target's log-CRB
             bs[:, 2 + c:2 + c + 2 * k] = xy.reshape(b, 2 * k)
             if self._bs_extra > 2 * k:
-                per_target = (np.log(st.outcome.crb) - self._c_log_crb_ref) * self._c_crb_scale
+                per_target = (np.log(st.outcome.crb) - self._log_crb_ref) * CRB_OBS_SCALE
                 if self._crb_clip is not None:
                     per_target = np.minimum(per_target, self._crb_clip)
                 bs[:, 2 + c + 2 * k:] = per_target

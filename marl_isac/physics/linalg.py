@@ -12,15 +12,6 @@ import numpy as np
 _add = np.add.reduce
 
 
-def const(value: float) -> np.ndarray:
-    """A float64 constant as a read-only 0-d array, for the per-slot arithmetic on float64 (or complex128) arrays:
-    the same numbers as the Python float, without numpy converting a Python scalar on every call (about a third of
-    a small array's ufunc call). Not for float32 arrays, which a 0-d float64 array would promote."""
-    out = np.array(value, dtype=float)
-    out.setflags(write=False)
-    return out
-
-
 def vsum(x: np.ndarray, keepdims: bool = False) -> np.ndarray:
     """Sum over the last axis, (...)."""
     return _add(x, axis=-1, keepdims=keepdims)

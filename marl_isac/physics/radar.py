@@ -7,15 +7,13 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import ArrayLike
 
-from marl_isac.physics.linalg import const
-
 #: models of the echo phase arg(alpha) (``radio.reflection_phase``):
 #: "random": a target scattering phase psi_t ~ U[0, 2 pi), i.i.d. per slot and target (Swerling-I-like), common to
 #: every path through target t; "geometric": the propagation phase -2 pi (d_T + d_R) / lambda of each path;
 #: "zero": real coefficients (the paper's tacit choice).
 REFLECTION_PHASES: tuple[str, ...] = ("random", "geometric", "zero")
-#: (4 pi)^3 of the radar equation, a float64 0-d array (cheaper than the Python float in small-array arithmetic)
-_FOUR_PI_CUBED = const((4 * np.pi) ** 3)
+#: (4 pi)^3 of the radar equation
+_FOUR_PI_CUBED = (4 * np.pi) ** 3
 
 
 def reflection_coefficient(
