@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from marl_isac.beamforming.base import Beamformer, SensingCSI, SlotCSI, aggregate, frozen_from, uav_gain
+from marl_isac.beamforming.base import Beamformer, SensingCSI, SlotCSI, aggregate, uav_gain
 from marl_isac.beamforming.sensing import sensing_direction, sensing_phases
 from marl_isac.bs_action import BsActionRule, leak_thresholds, search
 from marl_isac.config import LEAK_BEAMS, Scenario
@@ -344,8 +344,7 @@ class Scene:
         dist, u = line_of_sight(uav_pos[..., :, None, :], self._nodes, self._axis_rows)
         steer = steering_vector(u, self.n_uav)  # (..., K, T + C + 1, L)
         alpha_bs, alpha_us = self._reflection(dist[..., :t], phase)
-        return frozen_from(
-            SlotCSI,
+        return SlotCSI(
             a_target=steer[..., :t, :],
             alpha_us=alpha_us,
             a_bs=steer[..., t + c, :],
@@ -413,8 +412,7 @@ class Scene:
         csi = self.csi(uav_pos, h_bc, w_b, phase)
         result = beamformer(csi, power, warm=warm) if warm is not None else beamformer(csi, power)
         w_u = result.w
-        return frozen_from(
-            SlotOutcome,
+        return SlotOutcome(
             w_b=w_b,
             w_u=w_u,
             status=result.status,

@@ -239,7 +239,7 @@ def test_batched_safety_keeps_every_copy_safe(scenario: str) -> None:
 
 @pytest.mark.parametrize(("scenario", "beamformer"), [("paper", "exact"), ("two_uav_two_target", "mrt")])
 def test_slot_records_are_whole_frozen_dataclasses(scenario: str, beamformer: str) -> None:
-    """The per-slot records built by ``frozen_from`` (SlotOutcome, SlotCSI) carry every field, stay frozen and
+    """The per-slot records (SlotOutcome, SlotCSI) carry every field, stay frozen and
     rebuild through their own ``__init__`` (dataclasses.replace) with the same field values."""
     import dataclasses
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
-from typing import NamedTuple, Protocol, TypeVar, runtime_checkable
+from typing import NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -15,7 +15,6 @@ from marl_isac.status import BeamformerStatus
 #: A beamformer's status per UAV and slot, stored as small integers (int8 arrays, batched like the beams); the one
 #: table of codes is :class:`marl_isac.status.BeamformerStatus`.
 BeamStatus = BeamformerStatus
-_T = TypeVar("_T")
 
 STATUS_OK = BeamStatus.OK
 STATUS_INFEASIBLE = BeamStatus.INFEASIBLE
@@ -31,16 +30,6 @@ NO_SENSING = (
     "beamformer '{name}' (objective {objective!r}): SlotCSI.sensing = None, so the per-target CRBs cannot be "
     "evaluated; using the summed illumination (surrogate) objective for such slots"
 )
-
-
-def frozen_from(cls: type[_T], **fields: object) -> _T:
-    """An instance of the frozen dataclass ``cls`` from every one of its fields, as ``cls(**fields)`` builds it but
-    without the generated ``__init__``'s one ``object.__setattr__`` per field (~0.1 µs each, a per-slot cost for
-    :class:`SlotCSI` and :class:`~marl_isac.scene.SlotOutcome`). Only for dataclasses without ``__post_init__`` and
-    ``__slots__``, with every field given (the per-slot builders do; tests/test_vector_env.py checks the fields)."""
-    obj = object.__new__(cls)
-    obj.__dict__.update(fields)
-    return obj
 
 
 class BeamformerUnsupported(ValueError):

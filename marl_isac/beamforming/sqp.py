@@ -30,6 +30,8 @@ not depend on the batch it is solved in).
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 
 from marl_isac.beamforming.reduced import Reduced
@@ -129,8 +131,7 @@ class ReducedProblem:
 
     def take(self, rows: np.ndarray) -> ReducedProblem:
         """The problems ``rows`` (their data, scale and illumination matrices)."""
-        out = object.__new__(ReducedProblem)
-        out.__dict__.update(self.__dict__)
+        out = copy.copy(self)
         out.red = Reduced(*(getattr(self.red, f)[rows] for f in Reduced.__dataclass_fields__))
         out.echo = None if self.echo is None else self.echo.take(rows)
         out.p_safe, out.scale, out.radius = self.p_safe[rows], self.scale[rows], self.radius[rows]
