@@ -20,9 +20,10 @@ from __future__ import annotations
 
 from typing import Any
 
-#: the names of the former ``marl_isac.experiments`` module, now :mod:`marl_isac.experiments.reproduction`'s
+#: the names of the Sec. IV module (the former ``marl_isac.experiments``), :mod:`marl_isac.experiments.reproduction`
 __all__ = ["EVAL_SEED", "METHOD_ORDER", "ReproduceConfig", "SweepPoint", "evaluate_claims", "oracle_task",
-           "parse_cli_config", "record_reproduction", "reproduce", "scripted_task", "sweep_points", "train_task"]
+           "parse_cli_config", "provenance", "record_reproduction", "reproduce", "scripted_task", "sweep_points",
+           "train_task"]
 
 
 def __getattr__(name: str) -> Any:
