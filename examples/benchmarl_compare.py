@@ -12,7 +12,7 @@ threads; on a shared machine the CPU time is the steadier of the two.
   the periodic evaluation off.
 * ``masac`` / ``mappo``: BenchMARL's algorithms on :func:`marl_isac.integrations.benchmarl.uav_isac_task` (the UAV
   group, the BS on its fixed beam rho = 1, the centralised state for the critics), actor and critics MLPs of three
-  ReLU layers of 128 units (``agents/sac.toml``), lr 3e-4, gamma 0.99, policy parameters shared in the group.
+  ReLU layers of 128 units (``agents/sac_paper.toml``), lr 3e-4, gamma 0.99, policy parameters shared in the group.
   MASAC: 10 envs x 60 steps per iteration (gcd(episodes, 10) envs for budgets that are not a multiple of 10, so
   that BenchMARL collects exactly episodes * 60 frames), one gradient step per env step, batch 128, 1000 random
   warm-up frames, tau 0.005, initial temperature 0.2 (ours' values). MAPPO: the same iterations, 10 epochs of
@@ -47,7 +47,7 @@ from marl_isac.train import checkpoint_environment, start_run
 
 STEPS_PER_EPISODE = 60  # T_u / dt of every shipped scenario (checked against the env below)
 METHODS = ("straight", "sac", "masac", "mappo")
-HIDDEN = [128, 128, 128]  # agents/sac.toml: 3 hidden layers of 128 units
+HIDDEN = [128, 128, 128]  # agents/sac_paper.toml: 3 hidden layers of 128 units
 
 
 def _score(env: UavIsacEnv, policies: dict, episodes: int, seed: int) -> dict[str, float]:
@@ -69,7 +69,7 @@ def run_ours(scenario: str, beamformer: str, args: argparse.Namespace, out: Path
     from marl_isac.config import load_scenario
 
     t0, c0 = time.perf_counter(), time.process_time()
-    trainer = start_run(out, [load_scenario(scenario)], beamformer, {"uav": "sac", "bs": "bs_fixed"}, args.seed,
+    trainer = start_run(out, [load_scenario(scenario)], beamformer, {"uav": "sac_paper", "bs": "bs_fixed"}, args.seed,
                         force=True, threads=args.threads, eval_every=0, checkpoint_every=0)
     with trainer:
         trainer.fit(args.episodes, progress=False)

@@ -1,7 +1,7 @@
 """Train Stable-Baselines3's SAC on one UAV of the paper scenario and compare it with our SAC and the baselines.
 
 SB3 learns on :class:`~marl_isac.envs.wrappers.SingleUavEnv` (the BS holds its fixed beam, the beamformer is
-Algorithm 1, ``"exact"``) with the hyperparameters of ``agents/sac.toml`` (Table I): three hidden ReLU layers of
+Algorithm 1, ``"exact"``) with the hyperparameters of ``agents/sac_paper.toml`` (Table I): three hidden ReLU layers of
 128 units in the actor and in each of the two critics, one learning rate 3e-4, batch 128, gamma 0.99, tau 0.005,
 a 100k replay buffer, 1000 uniform warm-up steps, one gradient step per environment step, and a learned
 temperature starting at 0.2 with target entropy -|A| = -2. As in our Trainer, the last slot of an episode is
@@ -46,7 +46,7 @@ from marl_isac.train import Trainer, episode_seed, make_envs
 SCENARIO = "paper"
 BEAMFORMER = "exact"
 AGENT = "uav_0"
-SAC_SPEC = Path(__file__).resolve().parents[1] / "agents" / "sac.toml"
+SAC_SPEC = Path(__file__).resolve().parents[1] / "agents" / "sac_paper.toml"
 EVAL_SEED = 12_345
 EVAL_EPISODES = 10
 
@@ -137,7 +137,7 @@ def train_ours(episodes: int, seed: int, learning_starts: int | None = None,
                               path.read_text())
             if n != 1:
                 raise ValueError(f"{spec}: expected one 'warmup_steps = N' line to override, found {n}")
-            path = Path(tmp) / "sac.toml"
+            path = Path(tmp) / "sac_paper.toml"
             path.write_text(text)
         trainer = Trainer(make_envs([load_scenario(SCENARIO)], BEAMFORMER),
                           {"uav": str(path), "bs": "bs_fixed"}, seed=seed, eval_every=0, checkpoint_every=0,
@@ -213,9 +213,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--episodes", type=int, default=300, help="training episodes (timesteps = 60 x episodes)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1, help="torch.set_num_threads")
-    parser.add_argument("--ours", action="store_true", help="also train our Trainer (agents/sac.toml), same budget")
+    parser.add_argument("--ours", action="store_true",
+                        help="also train our Trainer (agents/sac_paper.toml), same budget")
     parser.add_argument("--learning-starts", type=int, default=None,
-                        help="override the warm-up of agents/sac.toml (1000) for both learners")
+                        help="override the warm-up of agents/sac_paper.toml (1000) for both learners")
     parser.add_argument("--eval-episodes", type=int, default=EVAL_EPISODES)
     parser.add_argument("--eval-seed", type=int, default=EVAL_SEED)
     args = parser.parse_args(argv)

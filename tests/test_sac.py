@@ -364,9 +364,12 @@ def test_shipped_agent_files() -> None:
     auto = load_sac_config(REPO / "agents" / "sac_autograd.toml")
     assert (ind.sac.sharing, ind.sac.backend) == ("independent", "kernel")
     assert (auto.sac.sharing, auto.sac.backend) == ("shared", "autograd")
-    # apart from what they are about, both are agents/sac.toml
-    for other, changed in ((ind, {"sharing"}), (auto, {"backend"})):
-        diff = {k for k, v in other.sac.to_dict().items() if main.sac.to_dict()[k] != v}
+    paper = load_sac_config(REPO / "agents" / "sac_paper.toml")  # Algorithm 2 as published: the code's defaults
+    assert {k for k, v in paper.sac.to_dict().items() if SACConfig().to_dict()[k] != v} == set()
+    beyond = {"shaping", "reward_norm", "exploration", "warmup_actions", "time_input"}
+    # apart from what they are about, the others are agents/sac_paper.toml
+    for other, changed in ((main, beyond), (ind, {"sharing"}), (auto, {"backend"})):
+        diff = {k for k, v in other.sac.to_dict().items() if paper.sac.to_dict()[k] != v}
         assert diff == changed, diff
 
 

@@ -57,7 +57,7 @@ class ReproduceConfig:
     sinr_db: tuple[float, ...] = (0.0, 5.0, 10.0, 15.0, 20.0)
     oracle_spacing: float = 1.0
     oracle_fading: int = 256
-    sac_spec: str = "agents/sac.toml"
+    sac_spec: str = "agents/sac_paper.toml"
     bm4_spec: str = "agents/sac_mrt_power.toml"
     warmup_steps: int | None = None
     sdr_all_points: bool = False

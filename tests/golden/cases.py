@@ -96,11 +96,12 @@ def oracle_record() -> dict[str, np.ndarray]:
 
 
 def sac_record() -> dict[str, np.ndarray]:
-    """A 20-episode shared-SAC run on the paper scenario at seed 0 (one thread): per-episode reward and CRB."""
+    """A 20-episode run of the paper's SAC (agents/sac_paper.toml, Algorithm 2) on the paper scenario at seed 0 (one
+    thread): per-episode reward and CRB."""
     from marl_isac.config import load_scenario
     from marl_isac.train import Trainer, make_envs
 
-    trainer = Trainer(make_envs([load_scenario("paper")], "exact"), {"uav": "sac", "bs": "bs_fixed"}, seed=0,
+    trainer = Trainer(make_envs([load_scenario("paper")], "exact"), {"uav": "sac_paper", "bs": "bs_fixed"}, seed=0,
                       eval_every=0, threads=1)
     trainer.fit(SAC_EPISODES, progress=False)
     rows = [r for r in trainer.metrics if r["run"] == 0]
