@@ -54,6 +54,8 @@ def test_committed_results_cover_every_point_and_method() -> None:
     for method in (*SCRIPTED, "oracle", "proposed_exact", "bm4_traj_mrt"):
         assert {k for m, k in committed if m == method} == points, method
     assert all(np.isfinite(v) and 1e-5 < v < 1e-2 for v in committed.values())
+    md = (RESULTS / "summary.md").read_text()
+    assert "## Provenance" in md and "| commit |" in md  # what produced them
 
 
 def test_committed_scripted_rows_match_the_code_at_the_default_point() -> None:
