@@ -368,7 +368,9 @@ def test_shipped_agent_files() -> None:
     assert {k for k, v in paper.sac.to_dict().items() if SACConfig().to_dict()[k] != v} == set()
     beyond = {"shaping", "reward_norm", "exploration", "warmup_actions", "time_input"}
     # apart from what they are about, the others are agents/sac_paper.toml
-    for other, changed in ((main, beyond), (ind, {"sharing"}), (auto, {"backend"})):
+    multi = load_sac_config(REPO / "agents" / "sac_multi.toml")  # the default learner without its reward handling
+    for other, changed in ((main, beyond), (multi, beyond - {"shaping", "reward_norm"}), (ind, {"sharing"}),
+                           (auto, {"backend"})):
         diff = {k for k, v in other.sac.to_dict().items() if paper.sac.to_dict()[k] != v}
         assert diff == changed, diff
 
