@@ -60,7 +60,9 @@ MRT_FRACTION: dict[tuple[str, int], float] = {
     ("eight_uav_three_target", 1): 0.25, ("eight_uav_three_target", 64): 0.25,
 }
 #: the issue's targets, aggregate env-steps per CPU second of the vector env: (scenario, B) -> steps/s
-TARGETS: dict[tuple[str, int], float] = {("paper", 1): 5_000, ("paper", 1024): 300_000, ("three_uav", 1024): 50_000}
+#: the vector env's rate targets (CPU env-steps/s); the former single-env target (paper, B = 1: 5,000) is no longer a
+#: goal, the vector env being the fast path (issue 24)
+TARGETS: dict[tuple[str, int], float] = {("paper", 1024): 300_000, ("three_uav", 1024): 50_000}
 
 
 @dataclass(frozen=True)
