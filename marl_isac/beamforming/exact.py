@@ -92,8 +92,13 @@ class _Span:
         """Gram-Schmidt rest against a a second time in the slots ``slots`` (bool (...)): one pass leaves it off
         orthogonal to a by ~eps ||b|| / beta2, which a beam's part along e2 turns into interference, an error of
         ~eps (||b|| / beta2) sqrt(P |beta1|^2 / I) of sqrt(I) under a tight budget I. Only those slots (each
-        slot's beam does not depend on the batch it is solved in, and the others cost nothing)."""
+        slot's beam does not depend on the batch it is solved in, and the others cost nothing). ``slots`` may have
+        more axes or longer ones than a and b (budgets per fading sample for channels shared by the samples, as in
+        the oracles' cost grids): rest is then first expanded to their common shape, so each slot is refined alone."""
         rest = self.rest
+        full = np.broadcast_shapes(rest.shape[:-1], np.shape(slots))
+        if full != rest.shape[:-1]:
+            rest = self._rest = np.array(np.broadcast_to(rest, (*full, rest.shape[-1])))
         shape = rest.shape
         at = np.nonzero(np.broadcast_to(slots, shape[:-1]))  # index arrays, found once
         a = np.broadcast_to(self.a, shape)[at]
