@@ -212,6 +212,17 @@ def _as_pair(value: Any, name: str) -> tuple[float, float]:
     return lo, hi
 
 
+def _pair_closer_than(points: np.ndarray, d_min: float) -> tuple[int, int, float] | None:
+    """The first pair (i < j, in order) of ``points`` (K, 2) m closer than ``d_min`` m, with its distance; None if
+    every pair is at least ``d_min`` apart."""
+    for i in range(len(points)):
+        for j in range(i + 1, len(points)):
+            dist = float(np.hypot(*(points[i] - points[j])))
+            if dist < d_min:
+                return i, j, dist
+    return None
+
+
 def _segment_closest(r0: np.ndarray, r1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Point of each segment ``r0 -> r1`` closest to the origin and its distance.
 
@@ -430,14 +441,13 @@ class SafetyFilter:
         area_hi = np.array([ax[1], ay[1]])
         if np.any(g < area_lo) or np.any(g > area_hi):
             raise ConfigError(f"goals must lie inside the area x in {ax}, y in {ay}, got {g.tolist()}")
-        for i in range(k):
-            for j in range(i + 1, k):
-                dist = float(np.hypot(*(g[i] - g[j])))
-                if dist < min_separation:
-                    raise ConfigError(
-                        f"goals {i} and {j} are {dist:.6g} m apart, less than min_separation="
-                        f"{min_separation!r}: separation and reachability would conflict on the last move"
-                    )
+        close = _pair_closer_than(g, min_separation)
+        if close is not None:
+            i, j, dist = close
+            raise ConfigError(
+                f"goals {i} and {j} are {dist:.6g} m apart, less than min_separation="
+                f"{min_separation!r}: separation and reachability would conflict on the last move"
+            )
 
         self.n_uavs = k
         self.v_max = v_max
@@ -1294,14 +1304,13 @@ def check_separable(scenario: Any) -> None:
     starts = np.array([u.start_m[:2] for u in scenario.uavs], dtype=float)
     ends = np.array([u.end_m[:2] for u in scenario.uavs], dtype=float)
     for key, pts in (("start_m", starts), ("end_m", ends)):
-        for i in range(k):
-            for j in range(i + 1, k):
-                dist = float(np.hypot(*(pts[i] - pts[j])))
-                if dist < d_min:
-                    raise ConfigError(
-                        f"uav[{i}].{key} = {pts[i].tolist()}, uav[{j}].{key} = {pts[j].tolist()}: {dist:g} m apart, "
-                        f"less than scenario.min_separation_m = {d_min:g}"
-                    )
+        close = _pair_closer_than(pts, d_min)
+        if close is not None:
+            i, j, dist = close
+            raise ConfigError(
+                f"uav[{i}].{key} = {pts[i].tolist()}, uav[{j}].{key} = {pts[j].tolist()}: {dist:g} m apart, "
+                f"less than scenario.min_separation_m = {d_min:g}"
+            )
     filt = SafetyFilter(
         n_uavs=k, v_max=scenario.v_max_mps, dt=scenario.dt_s, speed_norm=scenario.speed_norm,
         area_x=tuple(scenario.area_x_m), area_y=tuple(scenario.area_y_m), min_separation=d_min, goals=ends,
