@@ -398,6 +398,12 @@ class _SACCommon:
     the checked restore of a state (networks, both Adam states, the streams). The subclass sets the attributes below."""
 
     config: SACConfig
+    #: the training episode announced by :meth:`begin_episode`: [its env steps, steps taken] (None: none announced)
+    _episode: list[int] | None = None
+    #: the episode's pink sequences (R, n, act_dim, steps), drawn at its first action (None until then)
+    _episode_noise: np.ndarray | None = None
+    #: the episode's excursion points per (run, agent), drawn at first use (None: none yet)
+    _excursions: dict[tuple[int, int], np.ndarray] | None = None
     n_runs: int
     act_dim: int
     device: torch.device
@@ -466,13 +472,13 @@ class _SACCommon:
         "pink"`` its warm-up and exploration actions follow one :func:`colored_noise` sequence of that length per
         run, agent and action component, drawn from run r's exploration generator at the episode's first action."""
         self._episode = [int(n_steps), 0]
-        self._episode_noise: np.ndarray | None = None
-        self._excursions: dict[tuple[int, int], np.ndarray] = {}
+        self._episode_noise = None
+        self._excursions = {}
 
     def _exploration_noise(self, n: int) -> np.ndarray | None:
         """This step's ``(R, n, act_dim)`` standard-normal (per step) draws of the episode's pink sequences, or None
         (white noise: ``exploration = "white"``, no episode announced, or past its last step)."""
-        episode = getattr(self, "_episode", None)
+        episode = self._episode
         if self.config.exploration != "pink" or episode is None or episode[1] >= episode[0]:
             return None
         if self._episode_noise is None:
@@ -518,9 +524,9 @@ class _SACCommon:
         the BS, or without the flight area)."""
         if ctx.index < 0 or ctx.area is None:
             return None
-        points = getattr(self, "_excursions", None)
-        if points is None:
-            points = self._excursions = {}
+        if self._excursions is None:
+            self._excursions = {}
+        points = self._excursions
         key = (run, agent)
         if key not in points:
             points[key] = self._excursion_point(self._explore_rngs[run], ctx)
