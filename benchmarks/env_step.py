@@ -20,6 +20,7 @@ checkout DIR (a subprocess with DIR first on the path; the scenario files of thi
     .venv/bin/python benchmarks/env_step.py --batch 1 64 --seconds 1
     .venv/bin/python benchmarks/env_step.py --batch 1 --repeat 5   # best of 5 (a shared machine's noise is one-sided)
     .venv/bin/python benchmarks/env_step.py --rows multi --baseline ../old   # multi-target rows, old code beside
+    .venv/bin/python benchmarks/env_step.py --rows multi --batch 1 64 --no-loop --warm-starts none  # fast warm starts
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 import argparse  # noqa: E402
+import functools  # noqa: E402
 import json  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
@@ -40,6 +42,7 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from marl_isac.beamforming.base import WARM_STARTS  # noqa: E402
 from marl_isac.envs.uav_isac import parallel_env  # noqa: E402
 from marl_isac.envs.vector import VectorUavIsacEnv  # noqa: E402
 
@@ -100,9 +103,10 @@ def _timed(step: Callable[[], None], reset: Callable[[], None], n_slots: int, co
     return Timing(steps, wall, cpu)
 
 
-def bench_vector(scenario: str, beamformer: str, batch: int, seconds: float, seed: int = 0) -> Timing:
-    """The vector environment with B copies."""
-    env = VectorUavIsacEnv(scenario, batch, beamformer=beamformer)
+def bench_vector(scenario: str, beamformer: str, batch: int, seconds: float, seed: int = 0,
+                 overrides: dict[str, object] | None = None) -> Timing:
+    """The vector environment with B copies (``overrides``: scenario overrides, e.g. the beamformer's warm starts)."""
+    env = VectorUavIsacEnv(scenario, batch, beamformer=beamformer, overrides=overrides)
     rng = np.random.default_rng(seed)
     shapes = {a: (batch, *env.action_space(a).shape) for a in env.possible_agents}
     lows = {a: env.action_space(a).low for a in env.possible_agents}
@@ -176,6 +180,8 @@ def main() -> None:
     parser.add_argument("--rows", choices=sorted(GROUPS), default="all")
     parser.add_argument("--no-loop", action="store_true", help="skip the loop baseline")
     parser.add_argument("--baseline", metavar="DIR", help="also time every row with the code of checkout DIR")
+    parser.add_argument("--warm-starts", choices=WARM_STARTS, default=None,
+                        help="the crb_fast rows' [beamformer] warm_starts in this tree (default: the scenario's)")
     args = parser.parse_args()
     if args.repeat < 1:
         parser.error(f"--repeat = {args.repeat}: must be >= 1")
@@ -192,7 +198,8 @@ def main() -> None:
         for b in args.batch:
             if beamformer in COSTLY and b > 64:
                 continue
-            vec = best(bench_vector, scenario, beamformer, b)
+            warm = {"beamformer.warm_starts": args.warm_starts} if args.warm_starts and beamformer in COSTLY else None
+            vec = best(functools.partial(bench_vector, overrides=warm), scenario, beamformer, b)
             cells = [f"{scenario + ' / ' + beamformer:36s} {b:5d} {vec.rate:15,.0f} {vec.cpu_rate:10,.0f}"]
             if args.no_loop:
                 cells.append(f"{'-':>11s} {'-':>12s}")
