@@ -4,6 +4,7 @@ numbers checked against ``marl-isac evaluate`` and against each other)."""
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -294,12 +295,57 @@ def test_batched_rollouts_are_the_single_episodes(tmp_path: Path) -> None:
 
 def test_bs_variants_reach_the_learn_tasks(tmp_path: Path) -> None:
     """bs = ["fixed", "learned", "oracle"]: the fixed beam with bs_fixed, the learned BS with the study's bs_spec on
-    bs.beam = "leak" (its residual action, 0 = the fixed beam), the per-slot BS oracle with bs_oracle on
-    bs.beam = "oracle"; one task each, named by the variant."""
+    bs.beam = "leak" (its residual action, 0 = the fixed beam): one training task each, named by the variant; the
+    per-slot BS oracle (bs_oracle on bs.beam = "oracle") trains nothing: it is an evaluation of the fixed variant's
+    task, on the same scenario but for the beam rule."""
     text = TINY.replace('uav = "sac"\nuavs = [2]', 'uav = "sac"\nuavs = [2]\nbs = ["fixed", "learned", "oracle"]')
     jobs = dict(study_tasks(load_study(_write(tmp_path, text)), tmp_path))
     got = {m: (t.kwargs["bs_spec"], scenario_from_dict(t.kwargs["scenario"]).bs.beam)
            for (s, k, m), t in jobs.items() if m.startswith("shared_sac")}
-    base = scenario_from_dict(jobs[("one_target", 2, "shared_sac")].kwargs["scenario"]).bs.beam
-    assert got == {"shared_sac": ("bs_fixed", base), "shared_sac+bs": ("sac_bs", "leak"),
-                   "shared_sac+bs_oracle": ("bs_oracle", "oracle")}
+    fixed = jobs[("one_target", 2, "shared_sac")].kwargs
+    base = scenario_from_dict(fixed["scenario"]).bs.beam
+    assert got == {"shared_sac": ("bs_fixed", base), "shared_sac+bs": ("sac_bs", "leak")}
+    (also,) = fixed["also"]
+    assert (also["name"], also["bs_spec"]) == ("shared_sac+bs_oracle", "bs_oracle")
+    oracle = scenario_from_dict(also["scenario"])
+    assert oracle.bs.beam == "oracle"
+    assert oracle == dataclasses.replace(scenario_from_dict(fixed["scenario"]), bs=oracle.bs)
+    assert jobs[("one_target", 2, "shared_sac+bs")].kwargs["also"] == []
+
+
+def test_bs_oracle_needs_the_fixed_variant(tmp_path: Path) -> None:
+    text = TINY.replace('uav = "sac"\nuavs = [2]', 'uav = "sac"\nuavs = [2]\nbs = ["learned", "oracle"]')
+    with pytest.raises(ConfigError, match=r"method\[3\]\.bs.*'oracle'.*'fixed'"):
+        load_study(_write(tmp_path, text))
+
+
+def test_bs_oracle_row_flies_the_fixed_rows_uavs(tmp_path: Path) -> None:
+    """The per-slot BS oracle row is the fixed row's trained UAV policies beside the searched beam: each of its
+    episodes equals a single-env rollout of those policies with ``BsOracle`` on ``bs.beam = "oracle"``; the UAVs
+    see the slot's CRB, so their paths move only a little, and the searched beam lowers the objective."""
+    from marl_isac.agents.scripted import BsOracle
+    from marl_isac.envs.uav_isac import UavIsacEnv
+    from marl_isac.evaluate import rollout
+    from marl_isac.train import open_run
+
+    text = TINY.replace('uav = "sac"\nuavs = [2]', 'uav = "sac"\nuavs = [2]\nbs = ["fixed", "oracle"]')
+    text = text.replace('record = { setting = "one_target", uavs = 2 }\n', "")
+    study = load_study(_write(tmp_path, text))
+    summary = run_study(tmp_path / "out", study, backend="serial", progress=False)
+    raw = json.loads((tmp_path / "out" / "raw.json").read_text())
+    fixed, oracle = raw["one_target/2/shared_sac"], raw["one_target/2/shared_sac+bs_oracle"]
+    assert "curves" not in oracle and not (tmp_path / "out" / "runs" / "one_target-k2-shared_sac+bs_oracle").exists()
+    (job,) = [t for key, t in study_tasks(study, tmp_path / "out") if key == ("one_target", 2, "shared_sac")]
+    env = UavIsacEnv(scenario_from_dict(job.kwargs["also"][0]["scenario"]))
+    trainer = open_run(tmp_path / "out" / "runs" / "one_target-k2-shared_sac", lock=False)
+    try:
+        for s in range(study.budget.seeds):
+            team = trainer.policies(s) | {"bs_0": BsOracle()}
+            for i in range(study.budget.eval_episodes):
+                r = rollout(env, team, eval_seed(s, i))
+                assert oracle["episodes"][s][i] == pytest.approx(r.crb_time_avg, rel=1e-12)
+    finally:
+        trainer.close()
+    np.testing.assert_allclose(oracle["path"], fixed["path"], atol=0.1)  # the same policies
+    assert np.mean(oracle["episodes"]) < np.mean(fixed["episodes"])
+    assert {(r["uavs"], r["method"]) for r in summary["rows"]} >= {(2, "shared_sac"), (2, "shared_sac+bs_oracle")}

@@ -232,6 +232,11 @@ def _method(data: Any, where: str, uav_counts: Sequence[int], settings: Sequence
     if (not isinstance(bs, list) or not bs or any(b not in BS_VARIANTS for b in bs) or len(set(bs)) != len(bs)):
         raise ConfigError(f"{where}.bs = {bs!r}: must be a non-empty list of distinct values from "
                           f"{', '.join(BS_VARIANTS)}")
+    for b in bs:
+        needs = BS_VARIANTS[b].flies
+        if needs is not None and needs not in bs:
+            raise ConfigError(f"{where}.bs = {bs!r}: {b!r} flies the UAVs trained in the {needs!r} variant; "
+                              f"add {needs!r} to the list")
     from marl_isac.agents.spec import load_agent_spec
 
     with prefix_errors(f"{where} ({name}).uav: "):
@@ -529,7 +534,8 @@ def _with_warmup(spec: Any, warmup_steps: int) -> Any:
 
 
 def learn_task(scenario: dict[str, Any], uav_spec: str, grouping: str, bs_spec: str, seed: int, seeds: int,
-               episodes: int, warmup_steps: int, eval_episodes: int, out_dir: str) -> dict[str, Any]:
+               episodes: int, warmup_steps: int, eval_episodes: int, out_dir: str,
+               also: Sequence[Mapping[str, Any]] = ()) -> dict[str, Any]:
     """Train ``seeds`` runs of one batched trainer (UAV groups by ``grouping``, the BS by ``bs_spec``), then fly
     each run's deterministic policy on its seed's evaluation episodes.
 
@@ -537,6 +543,12 @@ def learn_task(scenario: dict[str, Any], uav_spec: str, grouping: str, bs_spec: 
     and its BS parameter rho per slot (N_u,), the training curves (per run and episode: the training episode's
     objective and the UAVs' mean return) and the training wall time (s). A finished checkpoint in ``out_dir`` is
     reused (only re-evaluated); one of a different job is refused.
+
+    ``also``: further evaluations of the same trained UAVs, each ``{"name", "scenario", "bs_spec"}``: the UAV
+    policies flown in that scenario (the same but for its BS overrides) beside the BS policy of that scripted spec
+    (a BS variant that ``flies`` this one, e.g. the per-slot BS oracle). Their results, keyed by name under
+    ``"also"``, have the evaluation keys above (``crb``, ``episodes``, ``violations``, ``path``, ``rho``) and their
+    own ``cpu_s``; no curves (they trained nothing).
     """
     from marl_isac.agents.spec import load_agent_spec
     from marl_isac.train import open_run, start_run
@@ -563,14 +575,31 @@ def learn_task(scenario: dict[str, Any], uav_spec: str, grouping: str, bs_spec: 
         flown = rollouts(scenario, [team[c // eval_episodes] for c in range(len(ep_seeds))], ep_seeds)
         scored = _per_seed(flown, seeds, eval_episodes)
         path, rho = flown[0]["path"], flown[0]["rho"]
+        extra = {e["name"]: _fly_beside(e, team, ep_seeds, seeds, eval_episodes) for e in also}
         curves: dict[str, list[list[float]]] = {"crb": [[] for _ in range(seeds)], "reward": [[] for _ in range(seeds)]}
         for row in sorted(trainer.metrics, key=lambda x: (int(x["run"]), int(x["episode"]))):
             curves["crb"][int(row["run"])].append(float(row["crb_time_avg"]))
             curves["reward"][int(row["run"])].append(float(row["reward"]))
     finally:
         trainer.close()
-    return scored | {"path": path, "rho": rho, "curves": curves, "train_wall_s": train_wall,
-                     "cpu_s": time.process_time() - c0}
+    cpu = time.process_time() - c0 - sum(v["cpu_s"] for v in extra.values())
+    return scored | {"path": path, "rho": rho, "curves": curves, "train_wall_s": train_wall, "cpu_s": cpu} | (
+        {"also": extra} if extra else {})
+
+
+def _fly_beside(evaluation: Mapping[str, Any], team: Sequence[Mapping[str, Any]], ep_seeds: Sequence[int],
+                seeds: int, eval_episodes: int) -> dict[str, Any]:
+    """One of :func:`learn_task`'s ``also`` evaluations: every run's UAV policies with the BS of
+    ``evaluation["bs_spec"]`` in ``evaluation["scenario"]``, on the same evaluation episodes."""
+    from marl_isac.agents.spec import load_agent_spec
+
+    t0, c0 = time.perf_counter(), time.process_time()
+    bs = load_agent_spec(evaluation["bs_spec"]).build()
+    teams = [{**t, "bs_0": bs} for t in team]
+    flown = rollouts(evaluation["scenario"], [teams[c // eval_episodes] for c in range(len(ep_seeds))], ep_seeds)
+    return _per_seed(flown, seeds, eval_episodes) | {"path": flown[0]["path"], "rho": flown[0]["rho"],
+                                                      "cpu_s": time.process_time() - c0,
+                                                      "wall_s": time.perf_counter() - t0}
 
 
 def _build_scripted(task_fn: Callable[..., dict[str, Any]], with_budget: bool) -> Callable[..., Task]:
@@ -583,18 +612,27 @@ def _build_scripted(task_fn: Callable[..., dict[str, Any]], with_budget: bool) -
     return build
 
 
-def _build_learn(study: Study, setting: Setting, k: int, variant: Variant, out: Path) -> Task:
-    m, b = variant.method, study.budget
+def _variant_scenario(setting: Setting, k: int, bs: str) -> dict[str, Any]:
+    """The scenario (as data) of K UAVs in ``setting`` with BS variant ``bs``'s overrides."""
     scen = setting.scenario(k)
-    overrides = BS_VARIANTS[variant.bs].overrides
-    if overrides:
-        scen = scenario_to_dict(with_overrides(scenario_from_dict(scen), overrides))
+    overrides = BS_VARIANTS[bs].overrides
+    return scenario_to_dict(with_overrides(scenario_from_dict(scen), overrides)) if overrides else scen
+
+
+def _build_learn(study: Study, setting: Setting, k: int, variant: Variant, out: Path) -> Task:
+    """The training task of ``variant``, which also evaluates every variant of the method that flies its UAVs
+    (``BsVariant.flies``)."""
+    m, b = variant.method, study.budget
     bs = BS_VARIANTS[variant.bs].spec or study.bs_spec
     name = task_name(setting.name, k, variant.name)
-    return Task(learn_task, dict(scenario=scen, uav_spec=m.uav, grouping=m.grouping, bs_spec=bs, seed=study.seed,
-                                 seeds=b.seeds, episodes=setting.episodes or b.episodes,
+    also = [{"name": Variant(m, o).name, "scenario": _variant_scenario(setting, k, o), "bs_spec": BS_VARIANTS[o].spec}
+            for o in m.bs if BS_VARIANTS[o].flies == variant.bs]
+    return Task(learn_task, dict(scenario=_variant_scenario(setting, k, variant.bs), uav_spec=m.uav,
+                                 grouping=m.grouping, bs_spec=bs, seed=study.seed, seeds=b.seeds,
+                                 episodes=setting.episodes or b.episodes,
                                  warmup_steps=b.warmup_steps if setting.warmup_steps is None else setting.warmup_steps,
-                                 eval_episodes=b.eval_episodes, out_dir=str(out / "runs" / name)), name=name)
+                                 eval_episodes=b.eval_episodes, out_dir=str(out / "runs" / name), also=also),
+                name=name)
 
 
 #: method kind -> how it runs (the one table from declared methods to code)
@@ -632,7 +670,8 @@ def study_tasks(study: Study, out: Path) -> list[tuple[tuple[str, int, str], Tas
     jobs: list[tuple[tuple[str, int, str], Task]] = []
     for s in study.settings:
         for k in study.uav_counts:
-            variants = [BS_ONLY_VARIANT] if k == 0 else [v for v in study.variants() if v.method.runs_at(k, s.name)]
+            variants = [BS_ONLY_VARIANT] if k == 0 else [v for v in study.variants() if v.method.runs_at(k, s.name)
+                                                          and BS_VARIANTS[v.bs].flies is None]
             jobs += [((s.name, k, v.name), METHOD_KINDS[v.method.kind].build(study, s, k, v, out)) for v in variants]
     rank = {best_response_task: 0, learn_task: 1, hover_task: 2}
     return sorted(jobs, key=lambda j: (rank.get(j[1].fn, 3), -j[0][1]))
@@ -677,8 +716,13 @@ def _run_study(out: Path, study: Study, backend: str, workers: int | None, resum
                         on_result=check_resumed)
     values = unwrap(results)
     (out / "study.toml").write_text(study.source.read_text())
-    res = StudyResult(study, {key: v for (key, _), v in zip(jobs, values, strict=True)},
-                      {key: r.wall_s for (key, _), r in zip(jobs, results, strict=True)})
+    rows: dict[tuple[str, int, str], dict[str, Any]] = {}
+    walls: dict[tuple[str, int, str], float] = {}
+    for (key, _), v, r in zip(jobs, values, results, strict=True):
+        rows[key], walls[key] = v, r.wall_s
+        for name, flown in v.get("also", {}).items():  # the variants evaluated on this task's trained UAVs
+            rows[(key[0], key[1], name)], walls[(key[0], key[1], name)] = flown, flown["wall_s"]
+    res = StudyResult(study, rows, walls)
     wall = time.perf_counter() - t0
     recording = record_best(out, res, out / "multi_uav.rrd") if study.record is not None else None
     summary = write_report(out, res, wall, recording)
@@ -705,6 +749,11 @@ def _check_stored(value: Any, task: Task, path: Path) -> None:
           and (seeds is None or len(crb) == seeds) and _finite_array(v.get("episodes"), 2)
           and _finite_array(v.get("path"), 3) and isinstance(v.get("violations"), int)
           and not isinstance(v.get("violations"), bool) and v["violations"] >= 0)
+    if ok and "also" in v:  # the variants evaluated on the task's trained UAVs: the same evaluation keys
+        also = v["also"]
+        ok = isinstance(also, Mapping) and all(
+            isinstance(a, Mapping) and _finite_array(a.get("crb"), 1) and _finite_array(a.get("episodes"), 2)
+            and _finite_array(a.get("path"), 3) for a in also.values())
     if ok and "curves" in v:
         curves = v["curves"]
         ok = isinstance(curves, Mapping) and all(

@@ -20,12 +20,14 @@ SILENT_BEAMFORMER = "off"
 
 class BsVariant(NamedTuple):
     """How the BS acts in a learned method's variant: the suffixes of the variant's name and label, the scenario
-    overrides it needs, and the BS's agent spec (None: the study's ``bs_spec``, which learns)."""
+    overrides it needs, the BS's agent spec (None: the study's ``bs_spec``, which learns) and, for a variant that
+    trains nothing of its own, the variant whose trained UAVs it flies (None: it trains its own)."""
 
     suffix: str
     label: str
     overrides: dict[str, Any]
     spec: str | None
+    flies: str | None = None
 
     @property
     def learns(self) -> bool:
@@ -34,12 +36,14 @@ class BsVariant(NamedTuple):
 
 
 #: BS variant -> how the BS acts: its fixed beam; learned (the residual leak toward the CUs and, with several
-#: targets, the split of its sensing beam, bs.beam = "leak", 0 = the fixed beam); the per-slot BS oracle (the best
-#: leak / split of every slot, searched, bs.beam = "oracle": the reference for what learning the BS can gain)
+#: targets, the split of its sensing beam, bs.beam = "leak", 0 = the fixed beam, UAVs and BS trained together); the
+#: per-slot BS oracle (the best leak / split of every slot, searched, bs.beam = "oracle") beside the UAVs trained
+#: with the fixed beam: the same UAV policies as the "fixed" row, so the two rows differ by the BS beam alone, the
+#: reference for what learning the BS can gain (and no training run searches the beam in every slot)
 BS_VARIANTS: dict[str, BsVariant] = {
     "fixed": BsVariant("", "", {}, "bs_fixed"),
     "learned": BsVariant("+bs", ", learned BS", {"bs.beam": "leak"}, None),
-    "oracle": BsVariant("+bs_oracle", ", per-slot BS oracle", {"bs.beam": "oracle"}, "bs_oracle"),
+    "oracle": BsVariant("+bs_oracle", ", per-slot BS oracle", {"bs.beam": "oracle"}, "bs_oracle", flies="fixed"),
 }
 
 
