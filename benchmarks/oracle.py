@@ -11,11 +11,14 @@ Rows, each against a baseline measured in the same run (interleaved, best of ``-
 
 * with ``--two-target K [K ...]``: the best-response DP of the study's two-target setting (``two_uav_two_target``
   with the study's fleets for K = 1, 2, 3: q_I -> q_F straight up 60 m in 60 slots; ``crb_fast``, spacing 1 m,
-  ``--n-fading-two`` samples, default 16, at most 3 sweeps), once per K, its CPU time and sweeps (issue 21: at most
-  10 minutes of CPU with 16 samples for every K <= 3).
+  ``--n-fading-two`` samples, default 16, at most 3 sweeps), once per K and ``--warm-starts`` mode of the beamformer
+  (default ``structured none``, the first the baseline), its CPU time, sweeps and whether it found the baseline's
+  paths (issue 21: at most 10 minutes of CPU with 16 samples for every K <= 3; the study's two-target setting runs
+  ``none``).
 
 Run: ``.venv/bin/python benchmarks/oracle.py [--repeats N] [--n-fading S] [--n-fading-multi S] [--skip-multi]
-[--two-target 1 2 3] [--n-fading-two S]``. numpy's BLAS is pinned to one thread before numpy loads.
+[--two-target 1 2 3] [--n-fading-two S] [--warm-starts structured none]``. numpy's BLAS is pinned to one thread
+before numpy loads.
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ import numpy as np  # noqa: E402
 
 import marl_isac.agents.oracle as oracle  # noqa: E402
 from marl_isac.agents.oracle_multi import best_response_oracle  # noqa: E402
+from marl_isac.beamforming.base import WARM_STARTS  # noqa: E402
 from marl_isac.beamforming.exact import ExactBeamformer  # noqa: E402
 from marl_isac.config import load_scenario, scenario_from_dict, scenario_to_dict  # noqa: E402
 
@@ -105,19 +109,27 @@ def multi_rows(n_fading: int, repeats: int) -> list[str]:
     return rows
 
 
-def two_target_rows(uavs: list[int], n_fading: int) -> list[str]:
-    """The study's two-target best responses (module docstring), one row per K."""
+def two_target_rows(uavs: list[int], n_fading: int, warm_starts: list[str]) -> list[str]:
+    """The study's two-target best responses (module docstring), one row per K and ``beamformer.warm_starts``
+    mode; the first mode is the baseline of the speed-up, the agreement and the paths' comparison."""
     base = scenario_to_dict(load_scenario("two_uav_two_target"))
     rows = []
     for k in uavs:
         d = dict(base)
         d["uav"] = [{**base["uav"][0], "start_m": list(q_i), "end_m": list(q_f)} for q_i, q_f in TWO_TARGET_FLEETS[k]]
-        t0 = time.process_time()
-        res = best_response_oracle(scenario_from_dict(d), spacing=1.0, n_fading=n_fading, seed=0, max_sweeps=3)
-        cpu = time.process_time() - t0
-        rows.append(f"| two-target best response, K = {k}, {n_fading} samples | crb_fast, {res.sweeps} sweep(s), "
-                    f"{'converged' if res.converged else 'not converged'}, J = {res.expected_objective:.5e} | "
-                    f"{cpu:.1f} s | {'within' if cpu <= 600 else 'OVER'} 600 s | - |")
+        first = None
+        for mode in warm_starts:
+            d["beamformer"] = {**base["beamformer"], "warm_starts": mode}
+            t0 = time.process_time()
+            res = best_response_oracle(scenario_from_dict(d), spacing=1.0, n_fading=n_fading, seed=0, max_sweeps=3)
+            cpu = time.process_time() - t0
+            first = first or (cpu, res)
+            same = np.array_equal(res.paths, first[1].paths)
+            rows.append(f"| two-target best response, K = {k}, {n_fading} samples | crb_fast warm_starts = {mode}, "
+                        f"{res.sweeps} sweep(s), {'converged' if res.converged else 'not converged'}, "
+                        f"J = {res.expected_objective:.6e}, same paths as {warm_starts[0]}: {same}, "
+                        f"{'within' if cpu <= 600 else 'OVER'} 600 s | {cpu:.1f} s | {first[0] / cpu:5.2f} | "
+                        f"{abs(res.expected_objective / first[1].expected_objective - 1):.1e} |")
     return rows
 
 
@@ -131,6 +143,8 @@ def main() -> None:
     parser.add_argument("--two-target", type=int, nargs="*", default=[], choices=(1, 2, 3), metavar="K",
                         help="also the study's two-target best responses at these K")
     parser.add_argument("--n-fading-two", type=int, default=16, help="fading samples of the two-target rows")
+    parser.add_argument("--warm-starts", nargs="+", default=["structured", "none"], choices=WARM_STARTS,
+                        help="crb_fast warm_starts modes of the two-target rows (the first is their baseline)")
     parser.add_argument("--skip-single", action="store_true", help="no single-UAV rows")
     args = parser.parse_args()
     print("| oracle | configuration | CPU time | speed-up vs baseline | agree (rel.) |")
@@ -141,7 +155,7 @@ def main() -> None:
     if not args.skip_multi:
         for row in multi_rows(args.n_fading_multi, max(1, args.repeats // 3)):
             print(row, flush=True)
-    for row in two_target_rows(args.two_target, args.n_fading_two):
+    for row in two_target_rows(args.two_target, args.n_fading_two, args.warm_starts):
         print(row, flush=True)
 
 
