@@ -187,6 +187,20 @@ def test_quick_budget_replaces_keys(tmp_path: Path) -> None:
     assert [(t.kwargs["episodes"], t.kwargs["warmup_steps"]) for t in learn] == [(1, 30)]
 
 
+def test_quick_set_overrides_every_setting_under_quick_only(tmp_path: Path) -> None:
+    """``[quick] set``: scenario overrides on top of each setting's own, in the tasks' scenarios under --quick only;
+    a bad one is one error naming quick.set, even when the study is not run quick."""
+    text = TINY.replace("[oracle]", '[quick]\nset = { "bs.oracle_points" = 5 }\n[oracle]', 1)
+    full, quick = load_study(_write(tmp_path, text)), load_study(tmp_path / "study.toml", quick=True)
+    points = {name: {scenario_from_dict(t.kwargs["scenario"]).bs.oracle_points for k, t in study_tasks(st, tmp_path)}
+              for name, st in (("full", full), ("quick", quick))}
+    default = scenario_from_dict(full.settings[0].base).bs.oracle_points
+    assert default != 5 and points == {"full": {default}, "quick": {5}}
+    bad = TINY.replace("[oracle]", '[quick]\nset = { "bs.oracle_points" = 1 }\n[oracle]', 1)
+    with pytest.raises(ConfigError, match=r"quick\.set.*oracle_points"):
+        load_study(_write(tmp_path, bad, "bad.toml"))
+
+
 def test_setting_budget_and_per_setting_uavs(tmp_path: Path) -> None:
     """A setting's own oracle budget reaches its oracle tasks (not under --quick); ``uavs`` as a table restricts a
     method per setting."""

@@ -267,8 +267,11 @@ def load_study(source: str | Path = "multi", quick: bool = False) -> Study:
     quick_data = data.get("quick", {})
     if not isinstance(quick_data, Mapping):
         raise ConfigError(f"{where}quick = {quick_data!r}: must be a table of budget keys")
-    _unknown(quick_data, BUDGET_KEYS, f"{where}quick.")
-    quick_budget = _budget(quick_data, f"{where}quick.", budget)
+    _unknown(quick_data, (*BUDGET_KEYS, "set"), f"{where}quick.")
+    quick_budget = _budget({k: v for k, v in quick_data.items() if k != "set"}, f"{where}quick.", budget)
+    quick_set = quick_data.get("set", {})
+    if not isinstance(quick_set, Mapping):
+        raise ConfigError(f"{where}quick.set = {quick_set!r}: must be a table of scenario overrides")
     bs_spec = _str(data, "bs_spec", where, "sac_bs")
     from marl_isac.agents.spec import load_agent_spec
 
@@ -278,6 +281,10 @@ def load_study(source: str | Path = "multi", quick: bool = False) -> Study:
     if not isinstance(settings_data, list) or not settings_data:
         raise ConfigError(f"{where}setting: missing; give at least one [[setting]] table")
     settings = tuple(_setting(s, f"{where}setting[{i}]", counts) for i, s in enumerate(settings_data))
+    quick_bases = []  # every setting's scenario with [quick].set on top of its own set (checked even when not quick)
+    for s in settings:
+        with prefix_errors(f"{where}quick.set (setting {s.name!r}): "):
+            quick_bases.append(scenario_to_dict(with_overrides(scenario_from_dict(s.base), dict(quick_set))))
     dup = _duplicate([s.name for s in settings])
     if dup:
         raise ConfigError(f"{where}setting.name = {dup!r}: setting names must be distinct")
@@ -302,7 +309,8 @@ def load_study(source: str | Path = "multi", quick: bool = False) -> Study:
             raise ConfigError(f"{where}record.uavs = {rk!r}: must be one of uav_counts >= 1 {[k for k in counts if k]}")
         rec = (rs, rk)
     if quick:  # the quick budget holds for every setting
-        settings = tuple(dataclasses.replace(s, episodes=None, oracle={}, warmup_steps=None) for s in settings)
+        settings = tuple(dataclasses.replace(s, episodes=None, oracle={}, warmup_steps=None, base=b)
+                         for s, b in zip(settings, quick_bases, strict=True))
     study = Study(name, path, tuple(counts), seed, bs_spec, rec, quick_budget if quick else budget, settings, methods)
     for m in methods:
         for s in settings:
