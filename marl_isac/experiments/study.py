@@ -578,12 +578,9 @@ def learn_task(scenario: dict[str, Any], uav_spec: str, grouping: str, bs_spec: 
         if trainer.episode < episodes:  # Ctrl-C stopped training: no result
             raise KeyboardInterrupt
         train_wall = float(sum({int(r["episode"]): float(r["wall_s"]) for r in trainer.metrics}.values()))
-        ep_seeds = _eval_seeds(seeds, eval_episodes)
         team = [trainer.policies(r) for r in range(seeds)]
-        flown = rollouts(scenario, [team[c // eval_episodes] for c in range(len(ep_seeds))], ep_seeds)
-        scored = _per_seed(flown, seeds, eval_episodes)
-        path, rho = flown[0]["path"], flown[0]["rho"]
-        extra = {e["name"]: _fly_beside(e, team, ep_seeds, seeds, eval_episodes) for e in also}
+        scored = _fly_team(scenario, team, eval_episodes)
+        extra = {e["name"]: _fly_beside(e, team, eval_episodes) for e in also}
         curves: dict[str, list[list[float]]] = {"crb": [[] for _ in range(seeds)], "reward": [[] for _ in range(seeds)]}
         for row in sorted(trainer.metrics, key=lambda x: (int(x["run"]), int(x["episode"]))):
             curves["crb"][int(row["run"])].append(float(row["crb_time_avg"]))
@@ -591,23 +588,27 @@ def learn_task(scenario: dict[str, Any], uav_spec: str, grouping: str, bs_spec: 
     finally:
         trainer.close()
     cpu = time.process_time() - c0 - sum(v["cpu_s"] for v in extra.values())
-    return scored | {"path": path, "rho": rho, "curves": curves, "train_wall_s": train_wall, "cpu_s": cpu} | (
-        {"also": extra} if extra else {})
+    return scored | {"curves": curves, "train_wall_s": train_wall, "cpu_s": cpu} | ({"also": extra} if extra else {})
 
 
-def _fly_beside(evaluation: Mapping[str, Any], team: Sequence[Mapping[str, Any]], ep_seeds: Sequence[int],
-                seeds: int, eval_episodes: int) -> dict[str, Any]:
+def _fly_team(scenario: dict[str, Any], team: Sequence[Mapping[str, Any]], eval_episodes: int) -> dict[str, Any]:
+    """Run s's policies ``team[s]`` on seed s's evaluation episodes, all in one batch: per seed the mean objective,
+    the episodes' values, the violations (:func:`_per_seed`), and run 0's first path and BS parameter rho."""
+    ep_seeds = _eval_seeds(len(team), eval_episodes)
+    flown = rollouts(scenario, [team[c // eval_episodes] for c in range(len(ep_seeds))], ep_seeds)
+    return _per_seed(flown, len(team), eval_episodes) | {"path": flown[0]["path"], "rho": flown[0]["rho"]}
+
+
+def _fly_beside(evaluation: Mapping[str, Any], team: Sequence[Mapping[str, Any]], eval_episodes: int
+                ) -> dict[str, Any]:
     """One of :func:`learn_task`'s ``also`` evaluations: every run's UAV policies with the BS of
     ``evaluation["bs_spec"]`` in ``evaluation["scenario"]``, on the same evaluation episodes."""
     from marl_isac.agents.spec import load_agent_spec
 
     t0, c0 = time.perf_counter(), time.process_time()
     bs = load_agent_spec(evaluation["bs_spec"]).build()
-    teams = [{**t, "bs_0": bs} for t in team]
-    flown = rollouts(evaluation["scenario"], [teams[c // eval_episodes] for c in range(len(ep_seeds))], ep_seeds)
-    return _per_seed(flown, seeds, eval_episodes) | {"path": flown[0]["path"], "rho": flown[0]["rho"],
-                                                      "cpu_s": time.process_time() - c0,
-                                                      "wall_s": time.perf_counter() - t0}
+    scored = _fly_team(evaluation["scenario"], [{**t, "bs_0": bs} for t in team], eval_episodes)
+    return scored | {"cpu_s": time.process_time() - c0, "wall_s": time.perf_counter() - t0}
 
 
 def _build_scripted(task_fn: Callable[..., dict[str, Any]], with_budget: bool) -> Callable[..., Task]:
@@ -746,22 +747,27 @@ def _finite_array(x: Any, ndim: int) -> bool:
     return a.ndim == ndim and bool(np.all(np.isfinite(a)))
 
 
+def _evaluation_ok(value: Any, seeds: int | None) -> bool:
+    """Whether ``value`` has an evaluation's keys: per-seed positive finite CRBs (``seeds`` of them unless None),
+    per-episode CRBs, a path (N_u, K, 2) and a non-negative violation count."""
+    if not isinstance(value, Mapping):
+        return False
+    crb, violations = value.get("crb"), value.get("violations")
+    return (_finite_array(crb, 1) and bool(np.all(np.asarray(crb, dtype=float) > 0))
+            and (seeds is None or len(crb) == seeds) and _finite_array(value.get("episodes"), 2)
+            and _finite_array(value.get("path"), 3) and isinstance(violations, int)
+            and not isinstance(violations, bool) and violations >= 0)
+
+
 def _check_stored(value: Any, task: Task, path: Path) -> None:
     """A result ``--resume`` read back must have the shape a study task returns (per-seed positive finite CRBs,
     per-episode CRBs, a path (N_u, K, 2), a violation count, and for learned methods finite curves); else one
     ConfigError naming the file (a damaged or edited store)."""
     seeds = task.kwargs.get("seeds")
     v = value if isinstance(value, Mapping) else {}
-    crb = v.get("crb")
-    ok = (isinstance(value, Mapping) and _finite_array(crb, 1) and bool(np.all(np.asarray(crb, dtype=float) > 0))
-          and (seeds is None or len(crb) == seeds) and _finite_array(v.get("episodes"), 2)
-          and _finite_array(v.get("path"), 3) and isinstance(v.get("violations"), int)
-          and not isinstance(v.get("violations"), bool) and v["violations"] >= 0)
+    ok = _evaluation_ok(value, seeds)
     if ok and "also" in v:  # the variants evaluated on the task's trained UAVs: the same evaluation keys
-        also = v["also"]
-        ok = isinstance(also, Mapping) and all(
-            isinstance(a, Mapping) and _finite_array(a.get("crb"), 1) and _finite_array(a.get("episodes"), 2)
-            and _finite_array(a.get("path"), 3) for a in also.values())
+        ok = isinstance(v["also"], Mapping) and all(_evaluation_ok(a, seeds) for a in v["also"].values())
     if ok and "curves" in v:
         curves = v["curves"]
         ok = isinstance(curves, Mapping) and all(
