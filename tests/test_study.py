@@ -216,6 +216,25 @@ def test_setting_budget_and_per_setting_uavs(tmp_path: Path) -> None:
     assert quick[("one_target", 1, "br_dp")].kwargs["budget"]["n_fading"] == 4
 
 
+def test_oracle_tasks_get_only_the_keys_they_read(tmp_path: Path) -> None:
+    """The hover and best-response tasks' arguments hold only the oracle keys each reads: a hover-only key or the
+    training budget changed in the file leaves the DP task as it was (``--resume`` keeps its result), while a key it
+    reads changes it."""
+    base = dict(study_tasks(load_study(_write(tmp_path, TINY)), tmp_path))
+    edits = {"hover_spacing": TINY.replace("max_sweeps = 1", "max_sweeps = 1\nhover_spacing = 2.0", 1),
+             "episodes": TINY.replace("episodes = 2", "episodes = 3", 1),
+             "window_m": TINY.replace("max_sweeps = 1", "max_sweeps = 1\nwindow_m = 2.0", 1)}
+    jobs = {key: dict(study_tasks(load_study(_write(tmp_path, text, f"{key}.toml")), tmp_path))
+            for key, text in edits.items()}
+    dp, hover = ("one_target", 1, "br_dp"), ("one_target", 1, "hover")
+    assert set(base[dp].kwargs["budget"]) == {"spacing", "n_fading", "max_sweeps", "window_m"}
+    assert set(base[hover].kwargs["budget"]) == {"spacing", "n_fading", "max_sweeps", "hover_spacing"}
+    assert jobs["hover_spacing"][dp].kwargs == base[dp].kwargs and jobs["episodes"][dp].kwargs == base[dp].kwargs
+    assert jobs["hover_spacing"][hover].kwargs["budget"]["hover_spacing"] == 2.0
+    assert jobs["window_m"][hover].kwargs == base[hover].kwargs
+    assert jobs["window_m"][dp].kwargs["budget"]["window_m"] == 2.0
+
+
 def test_claims_follow_the_numbers(tmp_path: Path) -> None:
     """Claims computed from known per-seed values: the marginal gains, the oracle gap, the BS-alone check."""
     from marl_isac.experiments.study import StudyResult
@@ -262,7 +281,7 @@ def test_hover_points_search_the_reachable_sub_lattice(tmp_path: Path) -> None:
     """The hover point is the minimum of the expected cost over exactly the points the UAV can reach and leave in
     time, on the ``hover_spacing`` sub-lattice anchored at q_I (the cost grid evaluates only those points)."""
     from marl_isac.agents.oracle_multi import cost_grid
-    from marl_isac.experiments.study import Budget, hover_cells, hover_points
+    from marl_isac.experiments.study import hover_cells, hover_points
 
     study = load_study(_write(tmp_path, TINY))
     d = study.settings[0].scenario(1)
@@ -276,7 +295,7 @@ def test_hover_points_search_the_reachable_sub_lattice(tmp_path: Path) -> None:
         on = np.ones_like(cells) if hs is None else (np.mod(gx - 25.0, hs) == 0) & (np.mod(gy, hs) == 0)
         np.testing.assert_array_equal(cells, (slack >= 0) & on)
         assert 0 < cells.sum() < (0.75 if hs is None else 0.1) * cells.size
-        point = hover_points(d, Budget(1, 1, 0, 1, 1.0, 2, 1, hs))[0]
+        point = hover_points(d, spacing=1.0, n_fading=2, max_sweeps=1, hover_spacing=hs)[0]
         masked = np.where(cells, full.values, np.inf)
         i, j = np.unravel_index(int(np.argmin(masked)), masked.shape)
         assert point == [full.xs[i], full.ys[j]]

@@ -66,6 +66,9 @@ TOP_KEYS = ("name", "uav_counts", "seeds", "seed", "episodes", "warmup_steps", "
             "oracle", "quick", "setting", "method")
 BUDGET_KEYS = ("seeds", "episodes", "warmup_steps", "eval_episodes", "oracle")
 ORACLE_KEYS = ("spacing", "n_fading", "max_sweeps", "hover_spacing", "window_m")
+#: the ``[oracle]`` keys that the hover and the best-response tasks read (their task arguments)
+HOVER_KEYS = ("spacing", "n_fading", "max_sweeps", "hover_spacing")
+BEST_RESPONSE_KEYS = ("spacing", "n_fading", "max_sweeps", "window_m")
 SETTING_KEYS = ("name", "title", "env", "set", "fleet", "episodes", "warmup_steps", "oracle")
 #: the integer budget keys (top level, ``[quick]``, ``oracle``): (lowest, highest, default)
 INT_LIMITS = {"seeds": (1, MAX_SEEDS, 3), "episodes": (1, MAX_EPISODES, 150),
@@ -395,30 +398,32 @@ def hover_cells(scenario: dict[str, Any], k: int, xs: np.ndarray, ys: np.ndarray
     return mask
 
 
-def hover_points(scenario: dict[str, Any], budget: Budget) -> list[list[float]]:
+def hover_points(scenario: dict[str, Any], spacing: float, n_fading: int, max_sweeps: int,
+                 hover_spacing: float | None = None) -> list[list[float]]:
     """Each UAV's hover point (m), coordinate-wise: starting from the midpoints of their straight lines, each UAV in
     turn takes the point of least expected objective (``oracle_multi.cost_grid``: the best-response DP's Monte Carlo,
     beamformer and objective; inf within the separation of another UAV) given the others standing at their points,
     among the points it can reach and leave in time (:func:`hover_cells`: only those are evaluated, in one batch);
     ``max_sweeps`` rounds or until no point moves (a UAV whose others have not moved since its last grid keeps its
     point without a new grid). For K = 1 this is the minimum of the single UAV's static cost grid over those
-    points."""
+    points. ``spacing`` (m), ``n_fading``, ``hover_spacing`` (m): the study file's ``[oracle]`` keys
+    (:data:`HOVER_KEYS`)."""
     from marl_isac.agents.oracle import uav_lattice
     from marl_isac.agents.oracle_multi import cost_grid
 
     s = scenario_from_dict(scenario)
     points = np.array([(np.asarray(u["start_m"], float) + np.asarray(u["end_m"], float)) / 2 for u in scenario["uav"]])
     seen: list[np.ndarray | None] = [None] * len(points)  # the others' points of each UAV's last grid
-    for _ in range(budget.max_sweeps):
+    for _ in range(max_sweeps):
         moved = False
         for k in range(len(points)):
             others = np.delete(points, k, axis=0)
             if seen[k] is not None and np.array_equal(seen[k], others):
                 continue  # the same grid as last time: its point is already the minimum
             seen[k] = others
-            lat = uav_lattice(s, budget.spacing, k)
-            cells = hover_cells(scenario, k, lat.xs, lat.ys, budget.hover_spacing)
-            grid = cost_grid(s, k, others, spacing=budget.spacing, n_fading=budget.n_fading, seed=0,
+            lat = uav_lattice(s, spacing, k)
+            cells = hover_cells(scenario, k, lat.xs, lat.ys, hover_spacing)
+            grid = cost_grid(s, k, others, spacing=spacing, n_fading=n_fading, seed=0,
                              beamformer=s.beamformer.kind, cells=cells)
             p = np.array(_argmin_point(grid.values, cells, grid.xs, grid.ys))
             moved |= not np.allclose(p, points[k])
@@ -434,14 +439,17 @@ def _argmin_point(cost: np.ndarray, mask: np.ndarray, xs: np.ndarray, ys: np.nda
     return [float(xs[i]), float(ys[j])]
 
 
-def best_response_paths(scenario: dict[str, Any], budget: Budget) -> tuple[np.ndarray, float, dict[str, Any]]:
+def best_response_paths(scenario: dict[str, Any], spacing: float, n_fading: int, max_sweeps: int,
+                        window_m: float | None = None) -> tuple[np.ndarray, float, dict[str, Any]]:
     """The best-response DP's paths (K, N_u, 2) m, its expected objective (rad^2) and its diagnostics (converged,
-    sweeps, the objective after each sweep); for K = 1 (and no ``window_m``) it is the single-UAV DP optimum."""
+    sweeps, the objective after each sweep); for K = 1 (and no ``window_m``) it is the single-UAV DP optimum.
+    ``spacing`` (m), ``n_fading``, ``max_sweeps``, ``window_m`` (m): the study file's ``[oracle]`` keys
+    (:data:`BEST_RESPONSE_KEYS`)."""
     from marl_isac.agents.oracle_multi import best_response_oracle
 
     s = scenario_from_dict(scenario)
-    res = best_response_oracle(s, spacing=budget.spacing, n_fading=budget.n_fading, seed=0,
-                               max_sweeps=budget.max_sweeps, beamformer=s.beamformer.kind, window_m=budget.window_m)
+    res = best_response_oracle(s, spacing=spacing, n_fading=n_fading, seed=0, max_sweeps=max_sweeps,
+                               beamformer=s.beamformer.kind, window_m=window_m)
     return (np.asarray(res.paths, dtype=float), float(res.expected_objective),
             {"converged": bool(res.converged), "sweeps": int(res.sweeps), "history": [float(x) for x in res.history]})
 
@@ -517,7 +525,7 @@ def straight_task(scenario: dict[str, Any], seeds: int, eval_episodes: int) -> d
 def hover_task(scenario: dict[str, Any], budget: dict[str, Any], seeds: int, eval_episodes: int) -> dict[str, Any]:
     """Every UAV flies to its hover point (:func:`hover_points`), waits, and leaves in time to reach q_F."""
     t0, c0 = time.perf_counter(), time.process_time()
-    points = hover_points(scenario, Budget(**budget))
+    points = hover_points(scenario, **budget)
     plan_s = time.perf_counter() - t0
     out = fly(scenario, [{"kind": "hover_at", "point": p} for p in points], seeds, eval_episodes)
     return out | {"points": points, "plan_wall_s": plan_s, "cpu_s": time.process_time() - c0}
@@ -527,7 +535,7 @@ def best_response_task(scenario: dict[str, Any], budget: dict[str, Any], seeds: 
                        ) -> dict[str, Any]:
     """The best-response DP's paths (:func:`best_response_paths`), flown through the environment."""
     t0, c0 = time.perf_counter(), time.process_time()
-    paths, expected, info = best_response_paths(scenario, Budget(**budget))
+    paths, expected, info = best_response_paths(scenario, **budget)
     plan_s = time.perf_counter() - t0
     out = fly(scenario, [{"kind": "follow", "path": p.tolist()} for p in paths], seeds, eval_episodes)
     return out | {"expected": expected, "plan_wall_s": plan_s, "oracle": info, "cpu_s": time.process_time() - c0}
@@ -611,12 +619,16 @@ def _fly_beside(evaluation: Mapping[str, Any], team: Sequence[Mapping[str, Any]]
     return scored | {"cpu_s": time.process_time() - c0, "wall_s": time.perf_counter() - t0}
 
 
-def _build_scripted(task_fn: Callable[..., dict[str, Any]], with_budget: bool) -> Callable[..., Task]:
+def _build_scripted(task_fn: Callable[..., dict[str, Any]], oracle_keys: Sequence[str] = ()) -> Callable[..., Task]:
+    """A scripted method's task builder: ``task_fn(scenario, seeds, eval_episodes[, budget])``, ``budget`` the
+    setting's values of exactly the ``oracle_keys`` the task reads (so that a key it does not read, or the training
+    budget, never changes its arguments: ``--resume`` keeps its result)."""
     def build(study: Study, setting: Setting, k: int, variant: Variant, out: Path) -> Task:
         kwargs: dict[str, Any] = {"scenario": setting.scenario(k), "seeds": study.budget.seeds,
                                   "eval_episodes": study.budget.eval_episodes}
-        if with_budget:
-            kwargs["budget"] = dataclasses.asdict(oracle_budget(study, setting))
+        if oracle_keys:
+            b = oracle_budget(study, setting)
+            kwargs["budget"] = {key: getattr(b, key) for key in oracle_keys}
         return Task(task_fn, kwargs, name=task_name(setting.name, k, variant.name))
     return build
 
@@ -646,9 +658,9 @@ def _build_learn(study: Study, setting: Setting, k: int, variant: Variant, out: 
 
 #: method kind -> how it runs (the one table from declared methods to code)
 METHOD_KINDS: dict[str, MethodKind] = {
-    "straight_line": MethodKind(_build_scripted(straight_task, False), (), _check_none),
-    "hover": MethodKind(_build_scripted(hover_task, True), (), _check_oracle),
-    "best_response": MethodKind(_build_scripted(best_response_task, True), (), _check_oracle),
+    "straight_line": MethodKind(_build_scripted(straight_task), (), _check_none),
+    "hover": MethodKind(_build_scripted(hover_task, HOVER_KEYS), (), _check_oracle),
+    "best_response": MethodKind(_build_scripted(best_response_task, BEST_RESPONSE_KEYS), (), _check_oracle),
     "learn": MethodKind(_build_learn, ("uav", "grouping", "bs"), _check_none, learns=True),
 }
 def register_method(name: str, kind: MethodKind) -> None:
