@@ -53,7 +53,7 @@ from marl_isac import __version__
 from marl_isac import checkpoint as ckpt
 from marl_isac.agents import spec as agent_specs
 from marl_isac.agents.custom import LearnerSpec
-from marl_isac.agents.learner import Learner, RewardNorm, ScriptedLearner, declared_option
+from marl_isac.agents.learner import FrozenLearner, Learner, RewardNorm, ScriptedLearner, declared_option
 from marl_isac.agents.masac import JointReplayBuffer, MASACSpec
 from marl_isac.agents.policy import AgentContext
 from marl_isac.agents.replay import ReplayBuffer
@@ -440,6 +440,12 @@ class Trainer:
     With ``out_dir``, checkpoints go there, under the directory's lock (taken at the first save if
     :func:`start_run` / :func:`open_run` did not already); :meth:`close` (or leaving a ``with`` block) releases it.
     ``agent_args`` maps groups to spec paths, names or :data:`~marl_isac.agents.spec.AgentSpec` objects.
+
+    ``frozen`` maps groups to learners trained before (e.g. ``other.groups[i].learner`` of a finished trainer with
+    the same runs and spaces): each such group flies its learner's deterministic policy, run r by run r's actor,
+    and neither explores nor learns (:class:`~marl_isac.agents.learner.FrozenLearner`), while the other groups learn
+    beside it: a BS trained beside UAV policies trained before it. A trainer with frozen groups keeps no run
+    directory (``out_dir`` must be None: a run's identity cannot hold weights it does not own).
     """
 
     def __init__(
@@ -453,9 +459,14 @@ class Trainer:
         checkpoint_every: int = 25,
         threads: int | None = None,
         device: str | None = None,
+        frozen: Mapping[str, Learner] | None = None,
     ) -> None:
         if not envs:
             raise ValueError("Trainer needs at least one environment (one per run)")
+        frozen = dict(frozen or {})
+        if frozen and out_dir is not None:
+            raise ConfigError("frozen groups: a trainer with frozen groups keeps no run directory (out_dir must be "
+                              "None: the run's identity cannot hold the frozen groups' weights)")
         for name, value, lo in (("seed", seed, 0), ("eval_every", eval_every, 0), ("eval_episodes", eval_episodes, 1),
                                 ("checkpoint_every", checkpoint_every, 0)):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < lo:
@@ -501,13 +512,26 @@ class Trainer:
         self._one_vector = self.vector_runs == [list(range(self.n_runs))]
         #: every group in spec order (learning or scripted); ``groups`` are the ones that learn
         self.actors: list[Group] = []
+        if any(g not in self.specs for g in frozen):
+            raise ConfigError(f"frozen = {next(g for g in frozen if g not in self.specs)!r}: not a group of this "
+                              f"run (its groups: {', '.join(self.specs)})")
+        #: the groups that fly a learner trained before (``frozen``)
+        self.frozen: tuple[str, ...] = tuple(g for g in self.specs if g in frozen)
         for gi, (group, spec) in enumerate(self.specs.items()):
             members = [a for a, (g, _) in self.assignment.items() if g == group]
             space, obs_space = env0.action_space(members[0]), env0.observation_space(members[0])
             timed = time_column(spec, env0, members)
-            learner = make_learner(spec, group=group, agents=members, obs_dim=obs_space.shape[0] + int(timed),
-                                   act_dim=space.shape[0], n_runs=self.n_runs, seed=self.seed * 1000 + gi,
-                                   state_dim=env0.state_space.shape[0], device=device)
+            obs_dim = obs_space.shape[0] + int(timed)
+            if group in frozen:
+                learner: Learner = FrozenLearner(frozen[group])
+                want, got = (self.n_runs, obs_dim, space.shape[0]), (learner.n_runs, learner.obs_dim, learner.act_dim)
+                if got != want:
+                    raise ConfigError(f"frozen[{group!r}]: a learner of {got[0]} runs, obs_dim {got[1]}, act_dim "
+                                      f"{got[2]}; this run's group {group!r} needs {want[0]}, {want[1]}, {want[2]}")
+            else:
+                learner = make_learner(spec, group=group, agents=members, obs_dim=obs_dim, act_dim=space.shape[0],
+                                       n_runs=self.n_runs, seed=self.seed * 1000 + gi,
+                                       state_dim=env0.state_space.shape[0], device=device)
             self.actors.append(Group(group, members, spec, learner, learner.make_buffer() if learner.learns else None,
                                      space.low.astype(float), space.high.astype(float), time_input=timed))
         self.groups: list[Group] = [g for g in self.actors if g.learner.learns]
@@ -818,9 +842,10 @@ class Trainer:
         self.close()
 
     def policies(self, run: int = 0) -> dict[str, Any]:
-        """Deterministic per-agent policies of one run, for :func:`marl_isac.evaluate.evaluate`."""
+        """Deterministic per-agent policies of one run (the learning groups', the frozen groups' and the scripted
+        ones), for :func:`marl_isac.evaluate.evaluate`."""
         out: dict[str, Any] = dict(self.scripted)
-        for g in self.groups:
+        for g in (g for g in self.actors if g.learner.learns or g.name in self.frozen):
             for i, agent in enumerate(g.agents):
                 out[agent] = LearnedPolicy(g, run, i)
         return out

@@ -382,3 +382,42 @@ def test_bs_oracle_row_flies_the_fixed_rows_uavs(tmp_path: Path) -> None:
     np.testing.assert_allclose(oracle["path"], fixed["path"], atol=0.1)  # the same policies
     assert np.mean(oracle["episodes"]) < np.mean(fixed["episodes"])
     assert {(r["uavs"], r["method"]) for r in summary["rows"]} >= {(2, "shared_sac"), (2, "shared_sac+bs_oracle")}
+
+
+def test_bs_learned_after_the_uavs_trains_beside_the_fixed_rows_frozen_uavs(tmp_path: Path) -> None:
+    """bs = ["fixed", "learned_after"]: the BS variant learned after the UAVs has no task and no run directory of
+    its own; the fixed row's task trains the study's bs_spec beside its trained UAVs, frozen, for the same episodes
+    and warm-up: a trainer built here the same way (``Trainer(..., frozen=...)`` on the fixed run's learners) gives
+    every one of its evaluation episodes (single-env rollouts, rel 1e-12) and its training curves."""
+    from marl_isac.agents.spec import load_agent_spec
+    from marl_isac.envs.uav_isac import UavIsacEnv
+    from marl_isac.evaluate import rollout
+    from marl_isac.experiments.study import _with_warmup
+    from marl_isac.train import Trainer, make_envs, open_run
+
+    text = TINY.replace('uav = "sac"\nuavs = [2]', 'uav = "sac"\nuavs = [2]\nbs = ["fixed", "learned_after"]')
+    study = load_study(_write(tmp_path, text))
+    jobs = dict(study_tasks(study, tmp_path / "out"))
+    assert [m for (_, k, m) in jobs if m.startswith("shared_sac")] == ["shared_sac"]
+    (also,) = jobs[("one_target", 2, "shared_sac")].kwargs["also"]
+    assert (also["name"], also["bs_spec"], also["learns"]) == ("shared_sac+bs_after", "sac_bs", True)
+    assert scenario_from_dict(also["scenario"]).bs.beam == "leak"
+    run_study(tmp_path / "out", study, backend="serial", progress=False)
+    after = json.loads((tmp_path / "out" / "raw.json").read_text())["one_target/2/shared_sac+bs_after"]
+    assert not (tmp_path / "out" / "runs" / "one_target-k2-shared_sac+bs_after").exists()
+    trained = open_run(tmp_path / "out" / "runs" / "one_target-k2-shared_sac", lock=False)
+    try:
+        s = scenario_from_dict(also["scenario"])
+        bs = _with_warmup(load_agent_spec("sac_bs"), study.budget.warmup_steps)
+        staged = Trainer(make_envs([s] * study.budget.seeds, None), {"uav": "sac", "bs": bs}, seed=study.seed,
+                         eval_every=0, frozen={g.name: g.learner for g in trained.groups})
+        staged.fit(study.budget.episodes, progress=False)
+        env = UavIsacEnv(s)
+        for seed in range(study.budget.seeds):
+            for i in range(study.budget.eval_episodes):
+                r = rollout(env, staged.policies(seed), eval_seed(seed, i))
+                assert after["episodes"][seed][i] == pytest.approx(r.crb_time_avg, rel=1e-12)
+            curve = [row["crb_time_avg"] for row in staged.metrics if row["run"] == seed]
+            assert after["curves"]["crb"][seed] == pytest.approx(curve, rel=1e-12)
+    finally:
+        trained.close()

@@ -470,3 +470,49 @@ def test_time_input_is_appended_where_the_scenario_lacks_it(tmp_path: Path) -> N
     two = Trainer(make_envs([load_scenario("two_uav")], "exact"), {"uav": str(spec)}, seed=0)
     assert not two.groups[0].time_input and two.groups[0].learner.obs_dim == two.envs[0].observation_space(
         "uav_0").shape[0]
+
+
+def test_a_frozen_group_flies_its_trained_policy_run_by_run(tmp_path: Path, spec: str) -> None:
+    """Frozen UAVs fly each run's trained deterministic policy: a training episode beside the fixed beam is the
+    rollout of that run's trained policies on the episode's seed (the two runs have different weights)."""
+    from marl_isac.evaluate import rollout
+    from marl_isac.train import episode_seed
+
+    paper = [load_scenario("paper")] * 2
+    trained = Trainer(make_envs(paper, "exact"), {"uav": spec}, seed=4, eval_every=0)
+    trained.fit(2, progress=False)
+    staged = Trainer(make_envs(paper, "exact"), {"uav": spec}, seed=9, eval_every=0,
+                     frozen={"uav": trained.groups[0].learner})
+    assert staged.groups == [] and staged.frozen == ("uav",) and staged.warmup_steps == 0
+    staged.fit(1, progress=False)
+    env = make_envs(paper[:1], "exact")[0]
+    got = [rollout(env, trained.policies(r), episode_seed(9, r, 0)).crb_time_avg for r in range(2)]
+    assert [row["crb_time_avg"] for row in staged.metrics] == pytest.approx(got, rel=1e-12)
+    assert got[0] != pytest.approx(rollout(env, trained.policies(1), episode_seed(9, 0, 0)).crb_time_avg, rel=1e-6)
+
+
+def test_a_bs_learns_beside_frozen_uavs_and_leaves_them_as_they_were(tmp_path: Path, spec: str) -> None:
+    """Only the BS learns beside frozen UAVs (their weights untouched, through the BS's warm-up and updates); a
+    frozen trainer keeps no run directory; a frozen learner of other shapes or an unknown group is one error."""
+    paper = [load_scenario("paper", {"bs.beam": "leak"})] * 2
+    trained = Trainer(make_envs(paper, "exact"), {"uav": spec}, seed=4, eval_every=0)
+    trained.fit(2, progress=False)
+    before = [w.detach().clone() for w in _weights(trained)]
+    bs = tmp_path / "bs.toml"
+    bs.write_text('kind = "sac"\nbs_beam = "leak"\n[sac]\nhidden = 16\nlayers = 2\nwarmup_steps = 60\n'
+                  'batch_size = 32\nbuffer_size = 2000\ngamma = 0.01\n')
+    staged = Trainer(make_envs(paper, "exact"), {"uav": spec, "bs": str(bs)}, seed=4, eval_every=0,
+                     frozen={"uav": trained.groups[0].learner})
+    assert [g.name for g in staged.groups] == ["bs"]
+    staged.fit(3, progress=False)  # 60 warm-up steps, then 120 BS updates
+    assert staged.env_steps == 180 and staged.metrics[-1]["critic_loss"] != ""
+    for a, b in zip(before, _weights(trained), strict=True):
+        assert torch.equal(a, b.detach())
+    assert set(staged.policies(0)) == {"uav_0", "bs_0"}
+    with pytest.raises(ConfigError, match="out_dir must be None"):
+        Trainer(make_envs(paper, "exact"), {"uav": spec}, out_dir=tmp_path / "run",
+                frozen={"uav": trained.groups[0].learner})
+    with pytest.raises(ConfigError, match=r"frozen\['uav'\]: a learner of 2 runs.*needs 1"):
+        Trainer(make_envs(paper[:1], "exact"), {"uav": spec}, frozen={"uav": trained.groups[0].learner})
+    with pytest.raises(ConfigError, match="frozen = 'drone': not a group of this run"):
+        Trainer(make_envs(paper, "exact"), {"uav": spec}, frozen={"drone": trained.groups[0].learner})

@@ -40,7 +40,9 @@ members above keeps working):
 
 :class:`~marl_isac.agents.sac.BatchedSAC` implements the protocol for ``kind = "sac"``,
 :class:`~marl_isac.agents.masac.MASAC` for ``kind = "masac"`` (with ``uses_state``); :class:`ScriptedLearner`
-is the learner that does not learn, through which the scripted policies (straight line, hover, fixed BS beam) act.
+is the learner that does not learn, through which the scripted policies (straight line, hover, fixed BS beam) act;
+:class:`FrozenLearner` flies a trained learner's deterministic policy without learning (a group trained before,
+beside which others learn: ``Trainer(..., frozen=...)``).
 """
 
 from __future__ import annotations
@@ -54,7 +56,8 @@ import numpy as np
 from marl_isac.agents.policy import AgentContext, Policy
 from marl_isac.agents.replay import Batch
 
-__all__ = ["OPTIONAL", "Learner", "RewardNorm", "ScriptedLearner", "UpdateSchedule", "declared_option"]
+__all__ = ["OPTIONAL", "FrozenLearner", "Learner", "RewardNorm", "ScriptedLearner", "UpdateSchedule",
+           "declared_option"]
 
 #: the protocol's optional declarations and their defaults (module docstring); ``begin_episode`` is optional too
 OPTIONAL: dict[str, bool] = {"warmup_contexts": False, "drops_shaping": False, "normalizes_rewards": False}
@@ -221,6 +224,56 @@ class ScriptedLearner:
 
     def state_dict(self) -> dict[str, Any]:
         """Nothing to keep (the policies are rebuilt from their spec)."""
+        return {}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Nothing to restore."""
+
+
+class FrozenLearner:
+    """A trained learner's deterministic policy, run by run, that neither explores nor learns: the group flies
+    ``tanh(mean)`` of run r's actor in run r (``inner.act(obs, deterministic=True)``) while other groups learn
+    beside it (:class:`~marl_isac.train.Trainer`'s ``frozen``). It stores nothing in checkpoints (its weights are
+    the inner learner's, which the trainer does not own)."""
+
+    learns = False
+    uses_state = False
+    drops_shaping = False
+    normalizes_rewards = False
+
+    def __init__(self, inner: Learner) -> None:
+        self.inner = inner
+        self.n_runs, self.obs_dim, self.act_dim = int(inner.n_runs), int(inner.obs_dim), int(inner.act_dim)
+        self.box_actions = bool(inner.box_actions)
+        self.uses_context = bool(inner.uses_context)
+
+    @property
+    def schedule(self) -> UpdateSchedule:
+        """Never explores, never updates."""
+        return UpdateSchedule()
+
+    def act(self, obs: Any, deterministic: bool = True,
+            contexts: Sequence[Sequence[AgentContext]] | None = None) -> np.ndarray:
+        """The inner learner's deterministic actions ``(R, n, act_dim)`` (``deterministic`` is ignored)."""
+        return self.inner.act(obs, deterministic=True, contexts=contexts)
+
+    def random_action(self, n: int | None = None, contexts: Any = None) -> np.ndarray:
+        """A frozen policy does not explore."""
+        raise TypeError("a frozen policy has no warm-up actions; call act()")
+
+    def begin_episode(self, n_steps: int) -> None:
+        """Nothing to prepare (no exploration noise)."""
+
+    def make_buffer(self) -> None:
+        """No replay memory."""
+        return None
+
+    def update(self, batch: Batch) -> Mapping[str, np.ndarray]:
+        """A frozen policy does not learn."""
+        raise TypeError("a frozen policy does not learn")
+
+    def state_dict(self) -> dict[str, Any]:
+        """Nothing of its own to keep."""
         return {}
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:

@@ -560,11 +560,14 @@ def learn_task(scenario: dict[str, Any], uav_spec: str, grouping: str, bs_spec: 
     objective and the UAVs' mean return) and the training wall time (s). A finished checkpoint in ``out_dir`` is
     reused (only re-evaluated); one of a different job is refused.
 
-    ``also``: further evaluations of the same trained UAVs, each ``{"name", "scenario", "bs_spec"}``: the UAV
-    policies flown in that scenario (the same but for its BS overrides) beside the BS policy of that scripted spec
-    (a BS variant that ``flies`` this one, e.g. the per-slot BS oracle). Their results, keyed by name under
+    ``also``: further evaluations of the same trained UAVs (the BS variants that ``flies`` this one), each
+    ``{"name", "scenario", "bs_spec", "learns"}``: the UAV policies flown in that scenario (the same but for its BS
+    overrides) beside the BS of that spec; a scripted one (the per-slot BS oracle) as it is, a learning one
+    (``learns``) first trained for ``episodes`` episodes (``warmup_steps`` of warm-up, the same seeds) beside the
+    trained UAV policies, which fly frozen (``Trainer(..., frozen=...)``). Their results, keyed by name under
     ``"also"``, have the evaluation keys above (``crb``, ``episodes``, ``violations``, ``path``, ``rho``) and their
-    own ``cpu_s``; no curves (they trained nothing).
+    own ``cpu_s``; a trained BS also its training ``curves`` (no run directory: it is trained again when the task
+    is).
     """
     from marl_isac.agents.spec import load_agent_spec
     from marl_isac.train import open_run, start_run
@@ -588,15 +591,44 @@ def learn_task(scenario: dict[str, Any], uav_spec: str, grouping: str, bs_spec: 
         train_wall = float(sum({int(r["episode"]): float(r["wall_s"]) for r in trainer.metrics}.values()))
         team = [trainer.policies(r) for r in range(seeds)]
         scored = _fly_team(scenario, team, eval_episodes)
-        extra = {e["name"]: _fly_beside(e, team, eval_episodes) for e in also}
-        curves: dict[str, list[list[float]]] = {"crb": [[] for _ in range(seeds)], "reward": [[] for _ in range(seeds)]}
-        for row in sorted(trainer.metrics, key=lambda x: (int(x["run"]), int(x["episode"]))):
-            curves["crb"][int(row["run"])].append(float(row["crb_time_avg"]))
-            curves["reward"][int(row["run"])].append(float(row["reward"]))
+        extra = {e["name"]: (_train_beside(e, trainer, episodes, warmup_steps, eval_episodes) if e.get("learns")
+                             else _fly_beside(e, team, eval_episodes)) for e in also}
+        curves = _curves(trainer)
     finally:
         trainer.close()
     cpu = time.process_time() - c0 - sum(v["cpu_s"] for v in extra.values())
     return scored | {"curves": curves, "train_wall_s": train_wall, "cpu_s": cpu} | ({"also": extra} if extra else {})
+
+
+def _curves(trainer: Any) -> dict[str, list[list[float]]]:
+    """A trainer's training curves: per run and episode, the episode's objective and the UAVs' mean return."""
+    curves: dict[str, list[list[float]]] = {"crb": [[] for _ in range(trainer.n_runs)],
+                                            "reward": [[] for _ in range(trainer.n_runs)]}
+    for row in sorted(trainer.metrics, key=lambda x: (int(x["run"]), int(x["episode"]))):
+        curves["crb"][int(row["run"])].append(float(row["crb_time_avg"]))
+        curves["reward"][int(row["run"])].append(float(row["reward"]))
+    return curves
+
+
+def _train_beside(evaluation: Mapping[str, Any], trained: Any, episodes: int, warmup_steps: int,
+                  eval_episodes: int) -> dict[str, Any]:
+    """One of :func:`learn_task`'s ``also`` evaluations with a learning BS: ``evaluation["bs_spec"]`` trained for
+    ``episodes`` episodes in ``evaluation["scenario"]`` beside the UAV groups of the finished trainer ``trained``,
+    frozen (each run's UAVs fly that run's trained policy), then every run flown on its seed's evaluation
+    episodes; with the training curves."""
+    from marl_isac.agents.spec import load_agent_spec
+    from marl_isac.train import Trainer, make_envs
+
+    t0, c0 = time.perf_counter(), time.process_time()
+    bs = _with_warmup(load_agent_spec(evaluation["bs_spec"]), warmup_steps)
+    uavs = {name: source for name, source in trained.agent_args.items() if name != "bs"}
+    envs = make_envs([scenario_from_dict(evaluation["scenario"])] * trained.n_runs, None)
+    staged = Trainer(envs, uavs | {"bs": bs}, seed=trained.seed, eval_every=0,
+                     frozen={g.name: g.learner for g in trained.groups})
+    staged.fit(episodes, progress=False)
+    scored = _fly_team(evaluation["scenario"], [staged.policies(r) for r in range(staged.n_runs)], eval_episodes)
+    return scored | {"curves": _curves(staged), "train_wall_s": time.perf_counter() - t0,
+                     "cpu_s": time.process_time() - c0, "wall_s": time.perf_counter() - t0}
 
 
 def _fly_team(scenario: dict[str, Any], team: Sequence[Mapping[str, Any]], eval_episodes: int) -> dict[str, Any]:
@@ -646,7 +678,8 @@ def _build_learn(study: Study, setting: Setting, k: int, variant: Variant, out: 
     m, b = variant.method, study.budget
     bs = BS_VARIANTS[variant.bs].spec or study.bs_spec
     name = task_name(setting.name, k, variant.name)
-    also = [{"name": Variant(m, o).name, "scenario": _variant_scenario(setting, k, o), "bs_spec": BS_VARIANTS[o].spec}
+    also = [{"name": Variant(m, o).name, "scenario": _variant_scenario(setting, k, o),
+             "bs_spec": BS_VARIANTS[o].spec or study.bs_spec, "learns": BS_VARIANTS[o].learns}
             for o in m.bs if BS_VARIANTS[o].flies == variant.bs]
     return Task(learn_task, dict(scenario=_variant_scenario(setting, k, variant.bs), uav_spec=m.uav,
                                  grouping=m.grouping, bs_spec=bs, seed=study.seed, seeds=b.seeds,
@@ -790,14 +823,15 @@ def _check_stored(value: Any, task: Task, path: Path) -> None:
 
 
 def record_best(out: Path, res: StudyResult, path: Path) -> dict[str, Any] | None:
-    """Record run 0 of the best learned variant at the study's ``record`` point: its scene and one deterministic
-    evaluation episode (seed 0's first). Returns what was recorded (variant, objective, path)."""
+    """Record run 0 of the best learned variant with a run directory of its own at the study's ``record`` point: its
+    scene and one deterministic evaluation episode (seed 0's first). Returns what was recorded (variant, objective,
+    path)."""
     from marl_isac.train import open_run
     from marl_isac.viz.rerun import RerunRecorder, record_evaluation_episode
 
     assert res.study.record is not None
     setting, k = res.study.record
-    variant = best_learned(res, setting, k)
+    variant = best_learned(res, setting, k, own_run=True)
     if variant is None:
         return None
     trainer = open_run(out / "runs" / task_name(setting, k, variant), lock=False)

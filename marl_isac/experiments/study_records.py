@@ -36,13 +36,16 @@ class BsVariant(NamedTuple):
 
 
 #: BS variant -> how the BS acts: its fixed beam; learned (the residual leak toward the CUs and, with several
-#: targets, the split of its sensing beam, bs.beam = "leak", 0 = the fixed beam, UAVs and BS trained together); the
-#: per-slot BS oracle (the best leak / split of every slot, searched, bs.beam = "oracle") beside the UAVs trained
-#: with the fixed beam: the same UAV policies as the "fixed" row, so the two rows differ by the BS beam alone, the
-#: reference for what learning the BS can gain (and no training run searches the beam in every slot)
+#: targets, the split of its sensing beam, bs.beam = "leak", 0 = the fixed beam, UAVs and BS trained together);
+#: learned after the UAVs (the same BS learner, trained beside the "fixed" row's trained UAV policies, which fly
+#: frozen: a best response of the BS to them, as one round of the best-response DP); the per-slot BS oracle (the
+#: best leak / split of every slot, searched, bs.beam = "oracle") beside the UAVs trained with the fixed beam. The
+#: last two fly the same UAV policies as the "fixed" row, so their rows differ from it by the BS beam alone; the
+#: oracle is the reference for what learning the BS can gain (and no training run searches the beam in every slot)
 BS_VARIANTS: dict[str, BsVariant] = {
     "fixed": BsVariant("", "", {}, "bs_fixed"),
     "learned": BsVariant("+bs", ", learned BS", {"bs.beam": "leak"}, None),
+    "learned_after": BsVariant("+bs_after", ", BS learned after the UAVs", {"bs.beam": "leak"}, None, flies="fixed"),
     "oracle": BsVariant("+bs_oracle", ", per-slot BS oracle", {"bs.beam": "oracle"}, "bs_oracle", flies="fixed"),
 }
 
@@ -170,10 +173,13 @@ class StudyResult:
         return None if v is None else list(v["crb"])
 
 
-def best_learned(res: StudyResult, setting: str, k: int) -> str | None:
-    """The learned variant with the lowest mean objective at (setting, K), None if none ran there."""
+def best_learned(res: StudyResult, setting: str, k: int, own_run: bool = False) -> str | None:
+    """The learned variant with the lowest mean objective at (setting, K), None if none ran there; with
+    ``own_run``, among the variants that train in a run directory of their own (not a BS variant that ``flies``
+    another variant's UAVs)."""
+    flies = {v.name: BS_VARIANTS[v.bs].flies for v in res.study.variants()}
     cands = [(float(np.mean(v["crb"])), key[2]) for key, v in res.values.items()
-             if key[0] == setting and key[1] == k and "curves" in v]
+             if key[0] == setting and key[1] == k and "curves" in v and not (own_run and flies.get(key[2]))]
     return min(cands)[1] if cands else None
 
 

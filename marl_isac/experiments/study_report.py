@@ -172,11 +172,14 @@ def learner_claims(res: StudyResult) -> list[dict[str, Any]]:
 
 
 def bs_claims(res: StudyResult) -> list[dict[str, Any]]:
-    """Per learned method with the fixed-beam variant and another BS variant (learned: the leak / split by SAC;
-    the per-slot BS oracle): that variant lowers the objective vs the fixed beam at every K."""
+    """Per learned method with the fixed-beam variant and another BS variant (learned: the leak / split by SAC,
+    with the UAVs or after them; the per-slot BS oracle): that variant lowers the objective vs the fixed beam at
+    every K."""
     vs = _variants(res)
     points = [(s.name, k) for s in res.study.settings for k in res.study.uav_counts if k >= 1]
-    what = {"learned": "the learned BS (leak / split by SAC)", "oracle": "the per-slot BS oracle"}
+    what = {"learned": "the learned BS (leak / split by SAC)",
+            "learned_after": "the BS learned after the UAVs (beside their trained policies)",
+            "oracle": "the per-slot BS oracle"}
     out = []
     for fixed in _of_kind(res, "learn"):
         for variant, text in what.items():
