@@ -516,3 +516,18 @@ def test_a_bs_learns_beside_frozen_uavs_and_leaves_them_as_they_were(tmp_path: P
         Trainer(make_envs(paper[:1], "exact"), {"uav": spec}, frozen={"uav": trained.groups[0].learner})
     with pytest.raises(ConfigError, match="frozen = 'drone': not a group of this run"):
         Trainer(make_envs(paper, "exact"), {"uav": spec}, frozen={"drone": trained.groups[0].learner})
+
+
+def test_the_training_docs_frozen_example_runs_as_written() -> None:
+    """docs/training.md's frozen-group example, with one training episode instead of 120: the UAVs train beside the
+    fixed beam, then only the BS learns beside them, and run 0's policies include both."""
+    import re
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "training.md").read_text()
+    start = text.index("**Frozen groups.**")
+    (code,) = re.findall(r"^```python\n(.*?)^```", text[start: text.index("\n## ", start)], flags=re.S | re.M)
+    assert code.count(".fit(120)") == 2
+    scope: dict = {}
+    exec(code.replace(".fit(120)", ".fit(1, progress=False)"), scope)  # noqa: S102 - the docs' own example
+    assert [g.name for g in scope["bs"].groups] == ["bs"] and scope["bs"].frozen == ("uav",)
+    assert set(scope["policies"]) == {"uav_0", "uav_1", "bs_0"}
