@@ -56,7 +56,7 @@ from marl_isac.agents.custom import LearnerSpec
 from marl_isac.agents.learner import FrozenLearner, Learner, RewardNorm, ScriptedLearner, declared_option
 from marl_isac.agents.masac import JointReplayBuffer, MASACSpec
 from marl_isac.agents.policy import AgentContext
-from marl_isac.agents.replay import ReplayBuffer
+from marl_isac.agents.replay import NStepTransition, NStepWindow, ReplayBuffer
 from marl_isac.agents.sac import resolve_device
 from marl_isac.agents.spec import SPEC_TYPES, AgentSpec, ScriptedSpec, load_agent_spec, make_learner, spec_from_mapping
 from marl_isac.checkpoint import CheckpointError
@@ -605,19 +605,28 @@ class Trainer:
         phi = self._gather([{"phi": v.shaping_potential()} for v in self.vectors])["phi"]  # (R, K)
         return {a: phi[:, k] for k, a in enumerate(self.envs[0].uav_agents)}
 
-    def stored_rewards(self, g: Group, rewards: Mapping[str, np.ndarray], phi: Mapping[str, np.ndarray] | None,
-                       next_phi: Mapping[str, np.ndarray] | None, done: bool) -> np.ndarray:
-        """The rewards ``(R, n)`` of one step of group ``g``'s agents as its buffer stores them: the env's; without
+    def step_rewards(self, g: Group, rewards: Mapping[str, np.ndarray], phi: Mapping[str, np.ndarray] | None,
+                     next_phi: Mapping[str, np.ndarray] | None) -> np.ndarray:
+        """The rewards ``(R, n)`` of one step of group ``g``'s agents as it learns from them: the env's; without
         the telescoping terms ``Phi(s) - Phi(s')`` of each UAV when the learner ``drops_shaping`` (``phi``,
-        ``next_phi``: :meth:`_potentials` before and after the step); then mapped by the group's
-        :class:`~marl_isac.agents.learner.RewardNorm` once it is fixed."""
+        ``next_phi``: :meth:`_potentials` before and after the step). The buffer stores their (n-step) returns,
+        mapped by the group's :class:`~marl_isac.agents.learner.RewardNorm` once it is fixed (:meth:`_store`)."""
         rw = np.stack([rewards[a] for a in g.agents], axis=1)
         if declared_option(g.learner, "drops_shaping") and phi is not None and next_phi is not None:
             zero = np.zeros(self.n_runs)
             rw = rw - np.stack([phi.get(a, zero) - next_phi.get(a, zero) for a in g.agents], axis=1)
-        if g.reward_norm is not None:
-            rw = g.reward_norm.apply(rw, done)
         return rw
+
+    def _store(self, g: Group, transitions: Sequence[NStepTransition]) -> None:
+        """Add group ``g``'s released (n-step) transitions to its buffer, each return mapped by the group's
+        :class:`~marl_isac.agents.learner.RewardNorm` once it is fixed."""
+        assert g.buffer is not None
+        for tr in transitions:
+            ret = g.reward_norm.apply(tr.ret, tr.terminal) if g.reward_norm is not None else tr.ret
+            # The horizon T_u is part of the problem (7a), not a time limit imposed on an endless task: the
+            # last transition is terminal, so no value is bootstrapped from beyond q_F.
+            extra = {"state": tr.state, "next_state": tr.next_state} if g.learner.uses_state else {}
+            g.buffer.add(tr.obs, tr.act, ret, tr.next_obs, np.full_like(ret, tr.done), **extra)
 
     def _fix_reward_norm(self, g: Group) -> None:
         """Before group ``g``'s first update: fix its :class:`~marl_isac.agents.learner.RewardNorm` from the
@@ -666,6 +675,7 @@ class Trainer:
             if hasattr(g.learner, "begin_episode"):  # optional (marl_isac.agents.learner)
                 g.learner.begin_episode(self.envs[0].n_slots)
         returns = np.zeros(self.n_runs)
+        windows = {g.name: NStepWindow(g.learner.schedule.n_step, g.learner.schedule.discount) for g in self.groups}
         losses: dict[str, list[np.ndarray]] = {"alpha": [], "critic_loss": [], "actor_loss": [], "alpha_loss": []}
         uavs = self.envs[0].uav_agents
         done = False
@@ -679,14 +689,11 @@ class Trainer:
             next_state = self._states()
             next_phi = self._potentials()
             for g in self.groups:
-                assert g.buffer is not None
                 o = g.observations(obs, left, self.n_slots)
                 o2 = g.observations(next_obs, left - 1, self.n_slots)
-                rw = self.stored_rewards(g, rewards, phi, next_phi, done)
-                # The horizon T_u is part of the problem (7a), not a time limit imposed on an endless task: the
-                # last transition is terminal, so no value is bootstrapped from beyond q_F.
-                extra = {"state": state, "next_state": next_state} if g.learner.uses_state else {}
-                g.buffer.add(o, raw[g.name], rw, o2, np.full_like(rw, float(done)), **extra)
+                rw = self.step_rewards(g, rewards, phi, next_phi)
+                states = (state, next_state) if g.learner.uses_state else (None, None)
+                self._store(g, windows[g.name].push(o, raw[g.name], rw, o2, done, *states))
             state, phi = next_state, next_phi
             returns += np.stack([rewards[a] for a in uavs], axis=1).mean(axis=1)
             obs = next_obs

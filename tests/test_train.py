@@ -277,7 +277,7 @@ def test_learners_are_built_by_spec_kind_and_declare_their_schedule(spec: str) -
     sac = make_learner(load_agent_spec(spec), group="uav", agents=["uav_0", "uav_1"], obs_dim=5, act_dim=2,
                        n_runs=3, seed=7)
     assert isinstance(sac, BatchedSAC) and isinstance(sac, Learner) and sac.learns and not sac.box_actions
-    assert sac.schedule == UpdateSchedule(warmup_steps=60, batch_size=32, updates_per_step=1)
+    assert sac.schedule == UpdateSchedule(warmup_steps=60, batch_size=32, updates_per_step=1, n_step=1, discount=0.99)
     assert sac.act(np.zeros((3, 2, 5)), deterministic=True).shape == (3, 2, 2)
     assert sac.random_action(2).shape == (3, 2, 2) and np.all(np.abs(sac.random_action(2)) <= 1.0)
     assert sac.make_buffer().n_runs == 3
@@ -531,3 +531,57 @@ def test_the_training_docs_frozen_example_runs_as_written() -> None:
     exec(code.replace(".fit(120)", ".fit(1, progress=False)"), scope)  # noqa: S102 - the docs' own example
     assert [g.name for g in scope["bs"].groups] == ["bs"] and scope["bs"].frozen == ("uav",)
     assert set(scope["policies"]) == {"uav_0", "uav_1", "bs_0"}
+
+
+def test_n_step_window_releases_discounted_returns_and_bootstrap_weights() -> None:
+    """NStepWindow(3, 0.9) on a 5-step episode, computed by hand: the returns, the observation n steps later, and
+    the stored done value that makes the critic target r + gamma (1 - done) V = R_n + gamma^n V; n = 1 is the
+    one-step transition unchanged."""
+    from marl_isac.agents.replay import NStepWindow
+
+    g, T = 0.9, 5
+    rew = np.arange(1.0, T + 1)[:, None, None] * np.array([1.0, -2.0])[None, :, None]  # (T, R=2, n=1)
+    obs = np.arange(T + 1, dtype=np.float32)[:, None, None, None] * np.ones((1, 2, 1, 3), np.float32)
+    for n in (1, 3):
+        window, out = NStepWindow(n, g), []
+        for t in range(T):
+            got = window.push(obs[t], obs[t][..., :2], rew[t], obs[t + 1], t == T - 1)
+            released = min(n, T) if t == T - 1 else int(t >= n - 1)  # the last step releases every step held
+            assert len(got) == released
+            out += got
+        assert len(out) == T
+        for t, tr in enumerate(out):
+            m = min(n, T - t)
+            np.testing.assert_allclose(tr.ret, sum(g ** k * rew[t + k] for k in range(m)), rtol=1e-15)
+            np.testing.assert_array_equal(tr.obs, obs[t])
+            np.testing.assert_array_equal(tr.next_obs, obs[t + m])
+            assert tr.terminal == (t + n >= T)
+            if tr.terminal:
+                assert tr.done == 1.0
+            else:
+                assert g * (1.0 - tr.done) == pytest.approx(g ** n, rel=1e-15) and (n > 1 or tr.done == 0.0)
+    with pytest.raises(ValueError, match="n_step = 0"):
+        NStepWindow(0, g)
+
+
+def test_the_trainer_stores_n_step_returns_of_the_env_rewards(tmp_path: Path, spec: str) -> None:
+    """With [sac] n_step = 3 the buffer holds, in order, the discounted 3-step sums of the rewards that the
+    one-step run of the same seed stores (the warm-up actions do not depend on n_step), the observation 3 steps
+    later, and the bootstrap weight 1 - gamma^2 (1 on the episode's last 3 transitions)."""
+    one = Trainer(make_envs([load_scenario("paper")] * 2, "exact"), {"uav": spec}, seed=1, eval_every=0)
+    n3 = tmp_path / "n3.toml"
+    n3.write_text(TINY_SAC + "n_step = 3\n")
+    three = Trainer(make_envs([load_scenario("paper")] * 2, "exact"), {"uav": str(n3)}, seed=1, eval_every=0)
+    for t in (one, three):
+        t.train_episode()  # 60 steps of warm-up: stored, no update
+    b1, b3 = one.groups[0].buffer, three.groups[0].buffer
+    T, g = one.n_slots, 0.99
+    assert len(b1) == len(b3) == T
+    r1 = b1._rew[:, :T].double().numpy()
+    want = np.stack([sum(g ** k * r1[:, t + k] for k in range(min(3, T - t))) for t in range(T)], axis=1)
+    np.testing.assert_allclose(b3._rew[:, :T].double().numpy(), want, rtol=1e-6)
+    torch.testing.assert_close(b3._obs[:, :T], b1._obs[:, :T], rtol=0, atol=0)
+    torch.testing.assert_close(b3._next_obs[:, : T - 3], b1._next_obs[:, 2: T - 1], rtol=0, atol=0)
+    done = b3._done[:, :T].double().numpy()
+    np.testing.assert_allclose(done[:, : T - 3], 1 - g ** 2, rtol=1e-6)
+    assert np.all(done[:, T - 3:] == 1.0) and np.all(b1._done[:, : T - 1].numpy() == 0.0)

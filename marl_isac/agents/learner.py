@@ -36,7 +36,8 @@ members above keeps working):
   :meth:`~marl_isac.envs.vector.VectorUavIsacEnv.shaping_potential`, whose sum over an episode does not depend on
   the path); ``normalizes_rewards`` (default False): True when the trainer should normalise the group's rewards
   from its warm-up data (:class:`RewardNorm`). The trainer applies both to what it stores
-  (:meth:`marl_isac.train.Trainer.stored_rewards`); the BS's reward has no telescoping terms.
+  (:meth:`marl_isac.train.Trainer.step_rewards`, then the norm on each stored return); the BS's reward has no
+  telescoping terms.
 
 :class:`~marl_isac.agents.sac.BatchedSAC` implements the protocol for ``kind = "sac"``,
 :class:`~marl_isac.agents.masac.MASAC` for ``kind = "masac"`` (with ``uses_state``); :class:`ScriptedLearner`
@@ -76,11 +77,16 @@ class UpdateSchedule:
         warmup_steps: env steps with uniform random actions and no updates (0: none).
         batch_size: transitions per run per gradient step.
         updates_per_step: gradient steps after each env step once warm (0: the learner never updates).
+        n_step: env steps summed into each stored transition's return before the critic bootstraps
+            (:class:`~marl_isac.agents.replay.NStepWindow`; 1: one-step transitions).
+        discount: the discount of those sums (the learner's gamma; read only when ``n_step > 1``).
     """
 
     warmup_steps: int = 0
     batch_size: int = 1
     updates_per_step: int = 0
+    n_step: int = 1
+    discount: float = 1.0
 
     def updates_due(self, env_steps: int, stored: int) -> int:
         """Gradient steps due after env step ``env_steps`` with ``stored`` transitions per run in the buffer."""

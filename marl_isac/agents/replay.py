@@ -20,8 +20,8 @@ import torch
 from marl_isac import checkpoint as ckpt
 from marl_isac.errors import positive_integers
 
-__all__ = ["Batch", "ReplayBuffer", "batch_size_of", "read_cursor", "reward_moments", "run_seed_sequence",
-           "sample_rows"]
+__all__ = ["Batch", "NStepTransition", "NStepWindow", "ReplayBuffer", "batch_size_of", "read_cursor",
+           "reward_moments", "run_seed_sequence", "sample_rows"]
 
 # Tags that separate the random streams derived from one user seed (see run_seed_sequence).
 STREAM_REPLAY = 0
@@ -56,6 +56,59 @@ class Batch(NamedTuple):
     rew: torch.Tensor
     next_obs: torch.Tensor
     done: torch.Tensor
+
+
+class NStepTransition(NamedTuple):
+    """An n-step transition of every run: ``obs`` / ``act`` / ``state`` of step t, the discounted return ``ret``
+    ``(R, n_agents)`` of steps t .. t + m - 1 (m <= n, float64), ``next_obs`` / ``next_state`` after step t + m - 1,
+    ``terminal`` (the episode ended within the m steps: no bootstrap) and ``done`` the value a buffer stores so
+    that the critic target ``ret + gamma (1 - done) V(next)`` of eq. (18) discounts the bootstrap by gamma^n:
+    ``1 - gamma^(n - 1)`` (0 for n = 1), or 1 when terminal."""
+
+    obs: np.ndarray
+    act: np.ndarray
+    ret: np.ndarray
+    next_obs: np.ndarray
+    terminal: bool
+    done: float
+    state: np.ndarray | None = None
+    next_state: np.ndarray | None = None
+
+
+class NStepWindow:
+    """The last ``n`` one-step transitions of every run's current episode (all runs step together), turned into
+    n-step transitions: once n steps are held, each step releases the oldest with the return
+    ``sum_k discount^k r_(t+k)`` (k < n) and the observation n steps later; the episode's last step releases every
+    step held, each with its return to the end (terminal). ``n = 1`` gives the one-step transitions unchanged.
+    Nothing is kept across episodes (an episode always ends with a terminal step), so checkpoints at episode
+    boundaries need no state of it.
+    """
+
+    def __init__(self, n: int, discount: float) -> None:
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+            raise ValueError(f"n_step = {n!r}: must be an integer >= 1")
+        if not 0.0 < float(discount) <= 1.0:
+            raise ValueError(f"discount = {discount!r}: must be in (0, 1]")
+        self.n, self.discount = int(n), float(discount)
+        self._held: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]] = []
+
+    def push(self, obs: np.ndarray, act: np.ndarray, rew: np.ndarray, next_obs: np.ndarray, done: bool,
+             state: np.ndarray | None = None, next_state: np.ndarray | None = None) -> list[NStepTransition]:
+        """Add step t (``obs``, ``act``, ``rew`` ``(R, n_agents)``, ``next_obs``, whether the episode ended, and the
+        centralised ``state`` / ``next_state`` where the learner stores them); returns the transitions released."""
+        self._held.append((np.array(obs, copy=True), np.array(act, copy=True), np.asarray(rew, dtype=float),
+                           None if state is None else np.array(state, copy=True)))
+        out: list[NStepTransition] = []
+        while self._held and (done or len(self._held) == self.n):
+            ret = self._held[0][2].copy()
+            for k, step in enumerate(self._held[1:], start=1):
+                ret += self.discount ** k * step[2]
+            o, a, _, st = self._held.pop(0)
+            out.append(NStepTransition(o, a, ret, next_obs, bool(done),
+                                       1.0 if done else 1.0 - self.discount ** (self.n - 1), st, next_state))
+            if not done:
+                break
+        return out
 
 
 def batch_size_of(batch: tuple[torch.Tensor, ...], tails: Mapping[str, tuple[int, ...]], n_runs: int,

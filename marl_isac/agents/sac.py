@@ -160,6 +160,10 @@ class SACConfig(Record):
                                 why="environment steps per run with uniform random actions and no updates")
     updates_per_step: int = declare("integer", 1, lo=1, hi=1000, why="gradient steps per environment step",
                                     cost="resource bound: each is a full SAC update of every run")
+    n_step: int = declare("integer", 1, lo=1, hi=1000,
+                          why="rewards summed (discounted by gamma) in each stored return before the critic "
+                              "bootstraps, the bootstrap then discounted by gamma^n_step (1: the one-step target of "
+                              "eq. (18)); the entropy bonus enters at the bootstrap only")
     init_alpha: float = declare("number", 0.2, lo=0.0, lo_open=True, hi=1e3,
                                 why="initial temperature kappa (as in Haarnoja et al.; learned with autotune); "
                                     "1e300 overflowed float32: NaN actions")
@@ -569,7 +573,7 @@ class _SACCommon:
     def schedule(self) -> UpdateSchedule:
         """Warm-up, batch size and updates per env step, from the config (read by the training loop)."""
         c = self.config
-        return UpdateSchedule(c.warmup_steps, c.batch_size, c.updates_per_step)
+        return UpdateSchedule(c.warmup_steps, c.batch_size, c.updates_per_step, c.n_step, c.gamma)
 
     def _stream_state(self) -> dict[str, Any]:
         """The random streams as checkpoint data (the torch noise generators' state tensors, the numpy
