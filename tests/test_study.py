@@ -242,7 +242,8 @@ def test_claims_follow_the_numbers(tmp_path: Path) -> None:
 
     text = TINY.replace("uav_counts = [0, 1, 2]", "uav_counts = [0, 1, 2, 3]").replace(
         "uavs = [1]", "uavs = [1, 2, 3]").replace("uavs = [2]", "uavs = [1, 2, 3]").replace(
-        "[[method]]\nname = \"hover\"", "[[method]]\nname = \"hover\"", 1)
+        "[[method]]\nname = \"hover\"", "[[method]]\nname = \"hover\"", 1).replace(
+        'uav = "sac"\n', 'uav = "sac"\nbs = ["fixed", "learned_after"]\n', 1)
     text = text.replace(
         "fleet.2 = {", "fleet.3 = { start_m = [[15.0, 0.0], [25.0, 0.0], [35.0, 0.0]], end_m = [[15.0, 50.0], "
         "[25.0, 50.0], [35.0, 50.0]] }\nfleet.2 = {", 1)
@@ -253,7 +254,8 @@ def test_claims_follow_the_numbers(tmp_path: Path) -> None:
            (s, 1, "shared_sac"): [6.1, 6.4], (s, 2, "shared_sac"): [6.9, 7.3], (s, 3, "shared_sac"): [6.0, 6.0]}
     crb |= {(s, 2, "br_dp"): [5.0, 5.0], (s, 3, "br_dp"): [4.5, 4.5], (s, 2, "hover"): [5.5, 5.5],
             (s, 3, "hover"): [5.0, 5.0]}
-    values = {k: {"crb": v, "violations": 0, "path": None} | ({"curves": {}} if k[2] == "shared_sac" else {})
+    crb[(s, 1, "shared_sac+bs_after")] = [5.0, 5.0]  # a BS moving its beam below the DP: not the DP-gap's learner
+    values = {k: {"crb": v, "violations": 0, "path": None} | ({"curves": {}} if "shared_sac" in k[2] else {})
               for k, v in crb.items()}
     res = StudyResult(study, values)
     by_text = {c["claim"]: c for c in claims(res)}
@@ -333,13 +335,15 @@ def test_bs_variants_reach_the_learn_tasks(tmp_path: Path) -> None:
     task, on the same scenario but for the beam rule."""
     text = TINY.replace('uav = "sac"\nuavs = [2]', 'uav = "sac"\nuavs = [2]\nbs = ["fixed", "learned", "oracle"]')
     jobs = dict(study_tasks(load_study(_write(tmp_path, text)), tmp_path))
+    from marl_isac.experiments.study import _spec_data
+
     got = {m: (t.kwargs["bs_spec"], scenario_from_dict(t.kwargs["scenario"]).bs.beam)
            for (s, k, m), t in jobs.items() if m.startswith("shared_sac")}
     fixed = jobs[("one_target", 2, "shared_sac")].kwargs
     base = scenario_from_dict(fixed["scenario"]).bs.beam
-    assert got == {"shared_sac": ("bs_fixed", base), "shared_sac+bs": ("sac_bs", "leak")}
+    assert got == {"shared_sac": (_spec_data("bs_fixed"), base), "shared_sac+bs": (_spec_data("sac_bs"), "leak")}
     (also,) = fixed["also"]
-    assert (also["name"], also["bs_spec"]) == ("shared_sac+bs_oracle", "bs_oracle")
+    assert (also["name"], also["bs_spec"]) == ("shared_sac+bs_oracle", _spec_data("bs_oracle"))
     oracle = scenario_from_dict(also["scenario"])
     assert oracle.bs.beam == "oracle"
     assert oracle == dataclasses.replace(scenario_from_dict(fixed["scenario"]), bs=oracle.bs)
@@ -400,7 +404,9 @@ def test_bs_learned_after_the_uavs_trains_beside_the_fixed_rows_frozen_uavs(tmp_
     jobs = dict(study_tasks(study, tmp_path / "out"))
     assert [m for (_, k, m) in jobs if m.startswith("shared_sac")] == ["shared_sac"]
     (also,) = jobs[("one_target", 2, "shared_sac")].kwargs["also"]
-    assert (also["name"], also["bs_spec"], also["learns"]) == ("shared_sac+bs_after", "sac_bs", True)
+    from marl_isac.experiments.study import _spec_data
+
+    assert (also["name"], also["bs_spec"], also["learns"]) == ("shared_sac+bs_after", _spec_data("sac_bs"), True)
     assert scenario_from_dict(also["scenario"]).bs.beam == "leak"
     run_study(tmp_path / "out", study, backend="serial", progress=False)
     after = json.loads((tmp_path / "out" / "raw.json").read_text())["one_target/2/shared_sac+bs_after"]
@@ -421,3 +427,26 @@ def test_bs_learned_after_the_uavs_trains_beside_the_fixed_rows_frozen_uavs(tmp_
             assert after["curves"]["crb"][seed] == pytest.approx(curve, rel=1e-12)
     finally:
         trained.close()
+
+
+def test_a_learn_task_is_its_specs_content(tmp_path: Path) -> None:
+    """A learn task's arguments carry its agent specs' content: editing the spec file makes it a new task for
+    --resume, and its run directory, trained with the old spec, is refused rather than reused."""
+    from marl_isac.experiments.study import learn_task
+
+    spec = tmp_path / "mine.toml"
+    spec.write_text('kind = "sac"\n[sac]\nhidden = 16\nbatch_size = 16\nbuffer_size = 500\n')
+    text = TINY.replace('uav = "sac"', f'uav = "{spec}"')
+    key = {}
+    for hidden in (16, 24):
+        spec.write_text(spec.read_text().replace("hidden = 16", f"hidden = {hidden}"))
+        job = dict(study_tasks(load_study(_write(tmp_path, text)), tmp_path / "out"))[("one_target", 2, "shared_sac")]
+        key[hidden] = job.key()
+        assert job.kwargs["uav_spec"]["sac"]["hidden"] == hidden
+        kwargs = {**job.kwargs, "episodes": 1, "warmup_steps": 20, "seeds": 1, "eval_episodes": 1}
+        if hidden == 16:
+            learn_task(**kwargs)
+        else:
+            with pytest.raises(ValueError, match="holds a different training job"):
+                learn_task(**kwargs)
+    assert key[16] != key[24]

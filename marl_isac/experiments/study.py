@@ -549,7 +549,24 @@ def _with_warmup(spec: Any, warmup_steps: int) -> Any:
     return dataclasses.replace(spec, sac=dataclasses.replace(sac, warmup_steps=min(warmup_steps, sac.buffer_size)))
 
 
-def learn_task(scenario: dict[str, Any], uav_spec: str, grouping: str, bs_spec: str, seed: int, seeds: int,
+def _spec_data(source: str) -> dict[str, Any]:
+    """An agent spec (a name or a path) as data, resolved (every field present): a learn task's arguments carry
+    the specs' content, not their names, so a task whose spec file changed is a new task for ``--resume``."""
+    from marl_isac.agents.spec import load_agent_spec
+    from marl_isac.train import spec_to_dict
+
+    return spec_to_dict(load_agent_spec(source))
+
+
+def _spec(source: str | Mapping[str, Any]) -> Any:
+    """The agent spec of a task argument: its data (:func:`_spec_data`), or a name or path (older callers)."""
+    from marl_isac.agents.spec import load_agent_spec, spec_from_mapping
+
+    return spec_from_mapping(source) if isinstance(source, Mapping) else load_agent_spec(source)
+
+
+def learn_task(scenario: dict[str, Any], uav_spec: str | Mapping[str, Any], grouping: str,
+               bs_spec: str | Mapping[str, Any], seed: int, seeds: int,
                episodes: int, warmup_steps: int, eval_episodes: int, out_dir: str,
                also: Sequence[Mapping[str, Any]] = ()) -> dict[str, Any]:
     """Train ``seeds`` runs of one batched trainer (UAV groups by ``grouping``, the BS by ``bs_spec``), then fly
@@ -569,18 +586,20 @@ def learn_task(scenario: dict[str, Any], uav_spec: str, grouping: str, bs_spec: 
     own ``cpu_s``; a trained BS also its training ``curves`` (no run directory: it is trained again when the task
     is).
     """
-    from marl_isac.agents.spec import load_agent_spec
-    from marl_isac.train import open_run, start_run
+    from marl_isac.train import open_run, spec_to_dict, start_run
 
     c0 = time.process_time()
     s = scenario_from_dict(scenario)
-    uav = _with_warmup(load_agent_spec(uav_spec), warmup_steps)
-    agents = GROUPINGS[grouping](uav, s.n_uavs) | {"bs": _with_warmup(load_agent_spec(bs_spec), warmup_steps)}
+    uav = _with_warmup(_spec(uav_spec), warmup_steps)
+    agents = GROUPINGS[grouping](uav, s.n_uavs) | {"bs": _with_warmup(_spec(bs_spec), warmup_steps)}
     out = Path(out_dir)
     if (out / "checkpoint.pt").exists():
         trainer = open_run(out)
-        if [e.scenario for e in trainer.envs] != [s] * seeds:
-            raise ValueError(f"{out} holds a different training job: pick a new --out")
+        same_specs = {g: spec_to_dict(x) for g, x in trainer.specs.items()} == {
+            g: spec_to_dict(x) for g, x in agents.items()}
+        if [e.scenario for e in trainer.envs] != [s] * seeds or not same_specs:
+            trainer.close()
+            raise ValueError(f"{out} holds a different training job (scenario or agent specs): pick a new --out")
     else:
         trainer = start_run(out, [s] * seeds, None, agents, seed, force=True, eval_every=0,
                             checkpoint_every=max(episodes // 4, 1))
@@ -616,11 +635,10 @@ def _train_beside(evaluation: Mapping[str, Any], trained: Any, episodes: int, wa
     ``episodes`` episodes in ``evaluation["scenario"]`` beside the UAV groups of the finished trainer ``trained``,
     frozen (each run's UAVs fly that run's trained policy), then every run flown on its seed's evaluation
     episodes; with the training curves."""
-    from marl_isac.agents.spec import load_agent_spec
     from marl_isac.train import Trainer, make_envs
 
     t0, c0 = time.perf_counter(), time.process_time()
-    bs = _with_warmup(load_agent_spec(evaluation["bs_spec"]), warmup_steps)
+    bs = _with_warmup(_spec(evaluation["bs_spec"]), warmup_steps)
     uavs = {name: source for name, source in trained.agent_args.items() if name != "bs"}
     envs = make_envs([scenario_from_dict(evaluation["scenario"])] * trained.n_runs, None)
     staged = Trainer(envs, uavs | {"bs": bs}, seed=trained.seed, eval_every=0,
@@ -643,10 +661,8 @@ def _fly_beside(evaluation: Mapping[str, Any], team: Sequence[Mapping[str, Any]]
                 ) -> dict[str, Any]:
     """One of :func:`learn_task`'s ``also`` evaluations: every run's UAV policies with the BS of
     ``evaluation["bs_spec"]`` in ``evaluation["scenario"]``, on the same evaluation episodes."""
-    from marl_isac.agents.spec import load_agent_spec
-
     t0, c0 = time.perf_counter(), time.process_time()
-    bs = load_agent_spec(evaluation["bs_spec"]).build()
+    bs = _spec(evaluation["bs_spec"]).build()
     scored = _fly_team(evaluation["scenario"], [{**t, "bs_0": bs} for t in team], eval_episodes)
     return scored | {"cpu_s": time.process_time() - c0, "wall_s": time.perf_counter() - t0}
 
@@ -679,10 +695,10 @@ def _build_learn(study: Study, setting: Setting, k: int, variant: Variant, out: 
     bs = BS_VARIANTS[variant.bs].spec or study.bs_spec
     name = task_name(setting.name, k, variant.name)
     also = [{"name": Variant(m, o).name, "scenario": _variant_scenario(setting, k, o),
-             "bs_spec": BS_VARIANTS[o].spec or study.bs_spec, "learns": BS_VARIANTS[o].learns}
+             "bs_spec": _spec_data(BS_VARIANTS[o].spec or study.bs_spec), "learns": BS_VARIANTS[o].learns}
             for o in m.bs if BS_VARIANTS[o].flies == variant.bs]
-    return Task(learn_task, dict(scenario=_variant_scenario(setting, k, variant.bs), uav_spec=m.uav,
-                                 grouping=m.grouping, bs_spec=bs, seed=study.seed, seeds=b.seeds,
+    return Task(learn_task, dict(scenario=_variant_scenario(setting, k, variant.bs), uav_spec=_spec_data(m.uav),
+                                 grouping=m.grouping, bs_spec=_spec_data(bs), seed=study.seed, seeds=b.seeds,
                                  episodes=setting.episodes or b.episodes,
                                  warmup_steps=b.warmup_steps if setting.warmup_steps is None else setting.warmup_steps,
                                  eval_episodes=b.eval_episodes, out_dir=str(out / "runs" / name), also=also),

@@ -173,13 +173,20 @@ class StudyResult:
         return None if v is None else list(v["crb"])
 
 
-def best_learned(res: StudyResult, setting: str, k: int, own_run: bool = False) -> str | None:
+def best_learned(res: StudyResult, setting: str, k: int, own_run: bool = False, fixed_bs: bool = False
+                 ) -> str | None:
     """The learned variant with the lowest mean objective at (setting, K), None if none ran there; with
     ``own_run``, among the variants that train in a run directory of their own (not a BS variant that ``flies``
-    another variant's UAVs)."""
-    flies = {v.name: BS_VARIANTS[v.bs].flies for v in res.study.variants()}
+    another variant's UAVs); with ``fixed_bs``, among those with the BS on its fixed beam (the beam the
+    best-response DP plans with)."""
+    variants = {v.name: v for v in res.study.variants()}
+
+    def allowed(name: str) -> bool:
+        v = variants.get(name)
+        return v is None or ((not own_run or BS_VARIANTS[v.bs].flies is None) and (not fixed_bs or v.bs == "fixed"))
+
     cands = [(float(np.mean(v["crb"])), key[2]) for key, v in res.values.items()
-             if key[0] == setting and key[1] == k and "curves" in v and not (own_run and flies.get(key[2]))]
+             if key[0] == setting and key[1] == k and "curves" in v and allowed(key[2])]
     return min(cands)[1] if cands else None
 
 

@@ -126,15 +126,16 @@ def marginal_claims(res: StudyResult) -> list[dict[str, Any]]:
 
 
 def oracle_gap_claims(res: StudyResult) -> list[dict[str, Any]]:
-    """At every (setting, K >= 1): the best learned method within :data:`ORACLE_GAP` of the best-response DP, and
-    better than straight lines at every seed."""
+    """At every (setting, K >= 1): the best learned method with the BS on its fixed beam (the beam the
+    best-response DP plans with; a BS that moves its beam can end below the DP) within :data:`ORACLE_GAP` of the
+    best-response DP, and better than straight lines at every seed."""
     out = []
     br = _of_kind(res, "best_response")
     straight = _of_kind(res, "straight_line")
     labels = _labels(res)
     for s in res.study.settings:
         for k in (k for k in res.study.uav_counts if k >= 1):
-            best = best_learned(res, s.name, k)
+            best = best_learned(res, s.name, k, fixed_bs=True)
             if best is None:
                 continue
             learned = res.crb(s.name, k, best)
