@@ -366,10 +366,10 @@ def test_shipped_agent_files() -> None:
     assert (auto.sac.sharing, auto.sac.backend) == ("shared", "autograd")
     paper = load_sac_config(REPO / "agents" / "sac_paper.toml")  # Algorithm 2 as published: the code's defaults
     assert {k for k, v in paper.sac.to_dict().items() if SACConfig().to_dict()[k] != v} == set()
-    beyond = {"shaping", "reward_norm", "exploration", "warmup_actions", "time_input"}
+    beyond = {"shaping", "reward_norm", "exploration", "warmup_actions", "time_input", "n_step"}
     # apart from what they are about, the others are agents/sac_paper.toml
     multi = load_sac_config(REPO / "agents" / "sac_multi.toml")  # the default learner without its reward handling
-    for other, changed in ((main, beyond), (multi, beyond - {"shaping", "reward_norm"}), (ind, {"sharing"}),
+    for other, changed in ((main, beyond), (multi, beyond - {"shaping", "reward_norm", "n_step"}), (ind, {"sharing"}),
                            (auto, {"backend"})):
         diff = {k for k, v in other.sac.to_dict().items() if paper.sac.to_dict()[k] != v}
         assert diff == changed, diff
