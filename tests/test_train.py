@@ -585,3 +585,26 @@ def test_the_trainer_stores_n_step_returns_of_the_env_rewards(tmp_path: Path, sp
     done = b3._done[:, :T].double().numpy()
     np.testing.assert_allclose(done[:, : T - 3], 1 - g ** 2, rtol=1e-6)
     assert np.all(done[:, T - 3:] == 1.0) and np.all(b1._done[:, : T - 1].numpy() == 0.0)
+
+
+def test_n_step_returns_with_the_warmup_norm_stay_finite_whatever_the_bootstrap_weight(tmp_path: Path) -> None:
+    """gamma = 0.3, n_step = 3 stores done = 1 - 0.09 = 0.91 on every bootstrapping transition: the norm still tells
+    them from the terminal ones (done == 1), so its moments, the stored returns and the losses are finite and the
+    non-terminal returns are centred; an n_step whose weight float32 cannot hold is one error."""
+    spec = tmp_path / "n3.toml"
+    spec.write_text(TINY_SAC + 'gamma = 0.3\nn_step = 3\nreward_norm = "warmup"\n')
+    trainer = Trainer(make_envs([load_scenario("paper")], "exact"), {"uav": str(spec)}, seed=2, eval_every=0)
+    trainer.fit(2, progress=False)
+    g = trainer.groups[0]
+    assert np.all(np.isfinite([g.reward_norm.shift, g.reward_norm.shift_done, g.reward_norm.scale]))
+    done = g.buffer._done[:, :len(g.buffer)].numpy()
+    rew = g.buffer._rew[:, :len(g.buffer)].double().numpy()
+    assert np.all(np.isfinite(rew))
+    np.testing.assert_allclose(np.unique(done), [0.91, 1.0], rtol=1e-6)
+    warm = rew[:, :60][done[:, :60] < 1.0]  # the warm-up episode's bootstrapping returns, mapped by their own moments
+    assert abs(warm.mean()) < 1e-6 and warm.std() == pytest.approx(1.0, rel=1e-6)
+    assert np.isfinite(trainer.metrics[-1]["critic_loss"])
+    with pytest.raises(ConfigError, match=r"sac.n_step = 20: with sac.gamma = 0.3 the bootstrap weight"):
+        bad = tmp_path / "bad.toml"
+        bad.write_text(TINY_SAC + "gamma = 0.3\nn_step = 20\n")
+        Trainer(make_envs([load_scenario("paper")], "exact"), {"uav": str(bad)})

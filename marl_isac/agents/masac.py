@@ -50,6 +50,7 @@ from marl_isac.agents.replay import (
     reward_moments,
     run_seed_sequence,
     sample_rows,
+    terminal,
 )
 from marl_isac.agents.sac import (
     _METRICS,
@@ -225,7 +226,7 @@ class JointReplayBuffer:
                                                     dtype=torch.float64, device=dev)[:, None]
                                     for x in (norm.shift, norm.shift_done, norm.scale))
         rew = self._store["rew"][:, :n].to(torch.float64)
-        done = (self._store["done"][:, :n] > 0.5)[..., None]
+        done = terminal(self._store["done"][:, :n])[..., None]
         self._store["rew"][:, :n] = ((rew - torch.where(done, shift_done, shift)) / scale).to(torch.float32)
 
     def state_dict(self) -> dict[str, Any]:

@@ -21,7 +21,7 @@ from marl_isac import checkpoint as ckpt
 from marl_isac.errors import positive_integers
 
 __all__ = ["Batch", "NStepTransition", "NStepWindow", "ReplayBuffer", "batch_size_of", "read_cursor",
-           "reward_moments", "run_seed_sequence", "sample_rows"]
+           "reward_moments", "run_seed_sequence", "sample_rows", "terminal"]
 
 # Tags that separate the random streams derived from one user seed (see run_seed_sequence).
 STREAM_REPLAY = 0
@@ -56,6 +56,13 @@ class Batch(NamedTuple):
     rew: torch.Tensor
     next_obs: torch.Tensor
     done: torch.Tensor
+
+
+def terminal(done: torch.Tensor) -> torch.Tensor:
+    """Which stored transitions ended their episode: ``done == 1`` exactly (an n-step transition that bootstraps
+    stores ``1 - gamma^(n - 1)`` < 1, :class:`NStepTransition`; ``SACConfig`` refuses an ``n_step`` whose weight
+    rounds to 1 in float32)."""
+    return done >= 1.0
 
 
 class NStepTransition(NamedTuple):
@@ -158,7 +165,7 @@ def reward_moments(rew: torch.Tensor, done: torch.Tensor) -> tuple[np.ndarray, n
     of the non-terminal rewards, the mean of the terminal ones (NaN where there is none) and the standard deviation
     (population) of the non-terminal ones; ``(R, ...)`` each."""
     r = rew.detach().to("cpu", torch.float64).numpy()
-    d = (done.detach().cpu().numpy() > 0.5).reshape(*done.shape, *([1] * (r.ndim - 2)))
+    d = terminal(done.detach().cpu()).numpy().reshape(*done.shape, *([1] * (r.ndim - 2)))
     with np.errstate(invalid="ignore", divide="ignore"):
         live = np.sum(~d, axis=1)
         mean = np.sum(np.where(d, 0.0, r), axis=1) / live
@@ -307,7 +314,7 @@ class ReplayBuffer:
             torch.as_tensor(np.reshape(x, (self.n_runs, 1)), dtype=torch.float64, device=self.device)
             for x in (norm.shift, norm.shift_done, norm.scale))
         rew = self._rew[:, :n].to(torch.float64)
-        done = self._done[:, :n] > 0.5
+        done = terminal(self._done[:, :n])
         self._rew[:, :n] = ((rew - torch.where(done, shift_done, shift)) / scale).to(torch.float32)
 
     def state_dict(self) -> dict[str, Any]:

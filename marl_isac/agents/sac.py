@@ -223,6 +223,11 @@ class SACConfig(Record):
             raise ConfigError(
                 f"sac.log_std_min = {self.log_std_min}: must be < sac.log_std_max = {self.log_std_max}"
             )
+        if self.n_step > 1 and np.float32(1.0 - self.gamma ** (self.n_step - 1)) >= 1.0:
+            raise ConfigError(
+                f"sac.n_step = {self.n_step}: with sac.gamma = {self.gamma:g} the bootstrap weight gamma^(n_step - 1) "
+                f"= {self.gamma ** (self.n_step - 1):.3g} is lost in float32 (1 - it rounds to 1): use fewer steps"
+            )
 
     @classmethod
     def from_mapping(cls, d: Mapping[str, Any], path: str = "sac") -> SACConfig:

@@ -644,9 +644,10 @@ def _train_beside(evaluation: Mapping[str, Any], trained: Any, episodes: int, wa
     staged = Trainer(envs, uavs | {"bs": bs}, seed=trained.seed, eval_every=0,
                      frozen={g.name: g.learner for g in trained.groups})
     staged.fit(episodes, progress=False)
+    train_wall = time.perf_counter() - t0
     scored = _fly_team(evaluation["scenario"], [staged.policies(r) for r in range(staged.n_runs)], eval_episodes)
-    return scored | {"curves": _curves(staged), "train_wall_s": time.perf_counter() - t0,
-                     "cpu_s": time.process_time() - c0, "wall_s": time.perf_counter() - t0}
+    return scored | {"curves": _curves(staged), "train_wall_s": train_wall, "cpu_s": time.process_time() - c0,
+                     "wall_s": time.perf_counter() - t0}
 
 
 def _fly_team(scenario: dict[str, Any], team: Sequence[Mapping[str, Any]], eval_episodes: int) -> dict[str, Any]:

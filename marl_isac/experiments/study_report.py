@@ -266,7 +266,8 @@ def write_report(out: Path, res: StudyResult, wall_s: float, recording: dict[str
     cl = claims(res)
     write_csv(out / "summary.csv", rows)
     b = res.study.budget
-    task_wall = sum(res.wall_s.values())
+    flies = {v.name: BS_VARIANTS[v.bs].flies for v in res.study.variants()}
+    task_wall = sum(w for key, w in res.wall_s.items() if not flies.get(key[2]))  # an "also" row: in its task's
     train_wall = sum(v.get("train_wall_s", 0.0) for v in res.values.values())
     plan_wall = sum(v.get("plan_wall_s", 0.0) for v in res.values.values())
     cpu = sum(float(v.get("cpu_s", 0.0)) for v in res.values.values())
