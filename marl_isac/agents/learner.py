@@ -178,25 +178,56 @@ class Learner(Protocol):
         ...
 
 
-class ScriptedLearner:
-    """The learner that does not learn: one scripted :class:`~marl_isac.agents.policy.Policy` per agent of the
-    group, the same in every run; its actions are in the agents' Box and need each agent's context."""
+class _ActsOnly:
+    """What a learner that acts but never learns has in common (:class:`ScriptedLearner`, :class:`FrozenLearner`):
+    no warm-up, no replay memory, no updates, nothing in checkpoints. ``_kind`` names it in the errors."""
 
+    _kind = "this policy"
     learns = False
-    box_actions = True
-    uses_context = True
     uses_state = False
     drops_shaping = False
     normalizes_rewards = False
-
-    def __init__(self, policies: Sequence[Policy], n_runs: int, obs_dim: int, act_dim: int) -> None:
-        self.policies = list(policies)
-        self.n_runs, self.obs_dim, self.act_dim = int(n_runs), int(obs_dim), int(act_dim)
 
     @property
     def schedule(self) -> UpdateSchedule:
         """Never explores, never updates."""
         return UpdateSchedule()
+
+    def random_action(self, n: int | None = None, contexts: Any = None) -> np.ndarray:
+        """It does not explore."""
+        raise TypeError(f"{self._kind} has no warm-up actions; call act()")
+
+    def begin_episode(self, n_steps: int) -> None:
+        """Nothing to prepare."""
+
+    def make_buffer(self) -> None:
+        """No replay memory."""
+        return None
+
+    def update(self, batch: Batch) -> Mapping[str, np.ndarray]:
+        """It does not learn."""
+        raise TypeError(f"{self._kind} does not learn")
+
+    def state_dict(self) -> dict[str, Any]:
+        """Nothing of its own to keep (scripted policies are rebuilt from their spec; a frozen learner's weights
+        are the inner learner's)."""
+        return {}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Nothing to restore."""
+
+
+class ScriptedLearner(_ActsOnly):
+    """The learner that does not learn: one scripted :class:`~marl_isac.agents.policy.Policy` per agent of the
+    group, the same in every run; its actions are in the agents' Box and need each agent's context."""
+
+    _kind = "a scripted policy"
+    box_actions = True
+    uses_context = True
+
+    def __init__(self, policies: Sequence[Policy], n_runs: int, obs_dim: int, act_dim: int) -> None:
+        self.policies = list(policies)
+        self.n_runs, self.obs_dim, self.act_dim = int(n_runs), int(obs_dim), int(act_dim)
 
     def act(self, obs: Any, deterministic: bool = True,
             contexts: Sequence[Sequence[AgentContext]] | None = None) -> np.ndarray:
@@ -213,39 +244,14 @@ class ScriptedLearner:
                 out[r, i] = policy.act(o[r, i], contexts[r][i], True)
         return out
 
-    def random_action(self, n: int | None = None, contexts: Any = None) -> np.ndarray:
-        """A scripted policy does not explore."""
-        raise TypeError("a scripted policy has no warm-up actions; call act()")
 
-    def begin_episode(self, n_steps: int) -> None:
-        """Nothing to prepare."""
-
-    def make_buffer(self) -> None:
-        """No replay memory."""
-        return None
-
-    def update(self, batch: Batch) -> Mapping[str, np.ndarray]:
-        """A scripted policy does not learn."""
-        raise TypeError("a scripted policy does not learn")
-
-    def state_dict(self) -> dict[str, Any]:
-        """Nothing to keep (the policies are rebuilt from their spec)."""
-        return {}
-
-    def load_state_dict(self, state: Mapping[str, Any]) -> None:
-        """Nothing to restore."""
-
-
-class FrozenLearner:
+class FrozenLearner(_ActsOnly):
     """A trained learner's deterministic policy, run by run, that neither explores nor learns: the group flies
     ``tanh(mean)`` of run r's actor in run r (``inner.act(obs, deterministic=True)``) while other groups learn
     beside it (:class:`~marl_isac.train.Trainer`'s ``frozen``). It stores nothing in checkpoints (its weights are
     the inner learner's, which the trainer does not own)."""
 
-    learns = False
-    uses_state = False
-    drops_shaping = False
-    normalizes_rewards = False
+    _kind = "a frozen policy"
 
     def __init__(self, inner: Learner) -> None:
         self.inner = inner
@@ -253,34 +259,7 @@ class FrozenLearner:
         self.box_actions = bool(inner.box_actions)
         self.uses_context = bool(inner.uses_context)
 
-    @property
-    def schedule(self) -> UpdateSchedule:
-        """Never explores, never updates."""
-        return UpdateSchedule()
-
     def act(self, obs: Any, deterministic: bool = True,
             contexts: Sequence[Sequence[AgentContext]] | None = None) -> np.ndarray:
         """The inner learner's deterministic actions ``(R, n, act_dim)`` (``deterministic`` is ignored)."""
         return self.inner.act(obs, deterministic=True, contexts=contexts)
-
-    def random_action(self, n: int | None = None, contexts: Any = None) -> np.ndarray:
-        """A frozen policy does not explore."""
-        raise TypeError("a frozen policy has no warm-up actions; call act()")
-
-    def begin_episode(self, n_steps: int) -> None:
-        """Nothing to prepare (no exploration noise)."""
-
-    def make_buffer(self) -> None:
-        """No replay memory."""
-        return None
-
-    def update(self, batch: Batch) -> Mapping[str, np.ndarray]:
-        """A frozen policy does not learn."""
-        raise TypeError("a frozen policy does not learn")
-
-    def state_dict(self) -> dict[str, Any]:
-        """Nothing of its own to keep."""
-        return {}
-
-    def load_state_dict(self, state: Mapping[str, Any]) -> None:
-        """Nothing to restore."""

@@ -558,16 +558,15 @@ def _spec_data(source: str) -> dict[str, Any]:
     return spec_to_dict(load_agent_spec(source))
 
 
-def _spec(source: str | Mapping[str, Any]) -> Any:
-    """The agent spec of a task argument: its data (:func:`_spec_data`), or a name or path (older callers)."""
-    from marl_isac.agents.spec import load_agent_spec, spec_from_mapping
+def _spec(data: Mapping[str, Any]) -> Any:
+    """The agent spec of a task argument (:func:`_spec_data`'s data)."""
+    from marl_isac.agents.spec import spec_from_mapping
 
-    return spec_from_mapping(source) if isinstance(source, Mapping) else load_agent_spec(source)
+    return spec_from_mapping(data)
 
 
-def learn_task(scenario: dict[str, Any], uav_spec: str | Mapping[str, Any], grouping: str,
-               bs_spec: str | Mapping[str, Any], seed: int, seeds: int,
-               episodes: int, warmup_steps: int, eval_episodes: int, out_dir: str,
+def learn_task(scenario: dict[str, Any], uav_spec: Mapping[str, Any], grouping: str, bs_spec: Mapping[str, Any],
+               seed: int, seeds: int, episodes: int, warmup_steps: int, eval_episodes: int, out_dir: str,
                also: Sequence[Mapping[str, Any]] = ()) -> dict[str, Any]:
     """Train ``seeds`` runs of one batched trainer (UAV groups by ``grouping``, the BS by ``bs_spec``), then fly
     each run's deterministic policy on its seed's evaluation episodes.
